@@ -1,0 +1,126 @@
+"""A path: an N x D float64 array of configurations plus the space they live in.
+
+Files: ``.npy`` (the bare array) or ``.msgpack`` (array, space and metadata; schema in
+docs/path-format.md).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+
+import msgpack
+import numpy as np
+
+from .codec import CodecError, decode_array, encode_array
+from .space import Space, space_from_description
+
+FORMAT = "pathmod.path"
+VERSION = 1
+
+
+class PathError(ValueError):
+    """A path that cannot be loaded or does not fit its space."""
+
+
+def validate_states(states, dim: int) -> np.ndarray:
+    """N x dim finite float64 array, or a PathError saying what is wrong."""
+    a = np.asarray(states)
+    if a.ndim == 1 and a.size == 0:
+        a = a.reshape(0, dim)
+    if a.ndim != 2:
+        raise PathError(f"a path is an N x {dim} array, got shape {a.shape}")
+    if a.shape[1] != dim:
+        raise PathError(f"configurations have dimension {a.shape[1]}, the space needs {dim}")
+    if not np.issubdtype(a.dtype, np.number):
+        raise PathError(f"path values must be numbers, got dtype {a.dtype}")
+    a = a.astype(np.float64)
+    if not np.all(np.isfinite(a)):
+        bad = int(np.argwhere(~np.all(np.isfinite(a), axis=1))[0, 0])
+        raise PathError(f"path has NaN or infinite values (first at node {bad})")
+    return a
+
+
+@dataclass
+class Path:
+    states: np.ndarray
+    space: Space
+    metadata: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        self.states = validate_states(self.states, self.space.dim)
+
+    def __len__(self) -> int:
+        return len(self.states)
+
+    @property
+    def nodes(self) -> int:
+        return len(self.states)
+
+    def edge_lengths(self) -> np.ndarray:
+        if len(self.states) < 2:
+            return np.zeros(0)
+        return self.space.distance_many(self.states[:-1], self.states[1:])
+
+    def length(self) -> float:
+        return float(self.edge_lengths().sum())
+
+    def copy(self) -> "Path":
+        return Path(self.states.copy(), self.space, dict(self.metadata))
+
+    # --- files -----------------------------------------------------------------------
+    def to_msgpack(self) -> bytes:
+        return msgpack.packb({"format": FORMAT, "version": VERSION, "array": encode_array(self.states),
+                              "space": self.space.describe(), "metadata": self.metadata}, use_bin_type=True)
+
+    @classmethod
+    def from_msgpack(cls, blob: bytes) -> "Path":
+        try:
+            m = msgpack.unpackb(blob, raw=False)
+        except Exception as e:
+            raise PathError(f"not a msgpack path file: {e}") from None
+        if not isinstance(m, dict) or m.get("format") != FORMAT:
+            raise PathError("not a pathmod path (missing format 'pathmod.path')")
+        if m.get("version") != VERSION:
+            raise PathError(f"unsupported path file version {m.get('version')!r} (this reads {VERSION})")
+        try:
+            space = space_from_description(m.get("space"))
+            states = decode_array(m.get("array"), ndim=2)
+        except (CodecError, ValueError) as e:
+            raise PathError(str(e)) from None
+        meta = m.get("metadata") or {}
+        if not isinstance(meta, dict):
+            raise PathError("metadata must be a map")
+        return cls(states, space, meta)
+
+    def save(self, filename: str) -> None:
+        ext = os.path.splitext(filename)[1].lower()
+        tmp = filename + ".tmp"
+        if ext == ".npy":
+            with open(tmp, "wb") as f:
+                np.save(f, self.states)
+        elif ext == ".msgpack":
+            with open(tmp, "wb") as f:
+                f.write(self.to_msgpack())
+        else:
+            raise PathError(f"unknown path file type {ext!r} (use .npy or .msgpack)")
+        os.replace(tmp, filename)  # never leave a half-written file behind
+
+
+def load_path(filename: str, space: Space) -> Path:
+    """Load ``.npy`` or ``.msgpack``; the states must fit ``space`` (a msgpack file's own space
+    description is kept in metadata but the caller's space is authoritative)."""
+    ext = os.path.splitext(filename)[1].lower()
+    if not os.path.exists(filename):
+        raise PathError(f"no such file: {filename}")
+    if ext == ".npy":
+        try:
+            a = np.load(filename, allow_pickle=False)
+        except Exception as e:
+            raise PathError(f"cannot read {filename}: {e}") from None
+        return Path(validate_states(a, space.dim), space)
+    if ext == ".msgpack":
+        with open(filename, "rb") as f:
+            p = Path.from_msgpack(f.read())
+        return Path(validate_states(p.states, space.dim), space, p.metadata)
+    raise PathError(f"unknown path file type {ext!r} (use .npy or .msgpack)")

@@ -1,0 +1,115 @@
+"""Built-in scenes: the paper's three environments, each with its query and original path.
+
+``load_scene(name_or_file)`` resolves a built-in name or an MJCF file. The geometry is
+documented in docs/scenes.md; the MJCF files are in ``data/``.
+"""
+
+from __future__ import annotations
+
+import os
+from importlib import resources
+
+import numpy as np
+
+from ..scene import Scene, SceneError
+from ..space import quat_from_rotvec, quat_mul, quat_normalize
+
+
+def _xml(name: str) -> str:
+    return resources.files(__package__).joinpath("data", f"{name}.xml").read_text()
+
+
+def _line(scene: Scene, n: int) -> np.ndarray:
+    """``n`` evenly spaced nodes on the straight line from start to goal."""
+    return scene.space.interpolate(scene.start, scene.goal, np.linspace(0.0, 1.0, n))
+
+
+def _narrow_original(scene: Scene) -> np.ndarray:
+    # the box is pulled straight out; the line rises into the upper plate before leaving it
+    return _line(scene, 502)
+
+
+def _walls_original(scene: Scene) -> np.ndarray:
+    # a straight line through all five walls that misses every window
+    return _line(scene, 1002)
+
+
+def _hook_original(scene: Scene) -> np.ndarray:
+    """A haptic operator's path: dense in open space, sparse near the slots, noisy, with the roll
+    between the walls lagging so the hook enters the second slot slightly tilted. 347 nodes."""
+    rng = np.random.default_rng(20070601)
+    # keyframes along x: (x, y, z, roll angle about x)
+    keys = np.array([
+        [40, 0, 0, 0.0], [75, 3, -2, 0.0], [95, 1.0, 0.6, 0.0], [120, -1, 0, 0.0],
+        [140, 0, 4, 0.4], [165, 2, 0, 1.2], [195, -0.5, 0.5, 1.45], [225, 0, 0, np.pi / 2],
+        [260, 0, 0, np.pi / 2],
+    ])
+    # node spacing: sparse where the hook overlaps a wall, dense elsewhere
+    xs = [40.0]
+    while xs[-1] < 260:
+        x = xs[-1]
+        near_slot = (84 < x < 118) or (184 < x < 218)
+        xs.append(min(260.0, x + (2.6 if near_slot else 0.78)))
+    xs = np.asarray(xs)
+    xs = np.interp(np.linspace(0, len(xs) - 1, 347), np.arange(len(xs)), xs)  # exactly 347 nodes
+    y = np.interp(xs, keys[:, 0], keys[:, 1])
+    z = np.interp(xs, keys[:, 0], keys[:, 2])
+    roll = np.interp(xs, keys[:, 0], keys[:, 3])
+    # tremor: smooth-ish noise (a low-pass filtered random walk) plus white jitter
+    def tremor(sigma, n=len(xs)):
+        w = rng.normal(0, sigma, n)
+        return np.convolve(w, np.ones(5) / 5, mode="same") * 1.6 + rng.normal(0, sigma * 0.3, n)
+    y, z = y + tremor(0.9), z + tremor(0.7)
+    q = np.empty((len(xs), 7))
+    q[:, 0], q[:, 1], q[:, 2] = xs, y, z
+    rot = np.stack([roll + tremor(0.03), tremor(0.035), tremor(0.06)], axis=1)
+    base = quat_from_rotvec(np.stack([roll, 0 * roll, 0 * roll], axis=1))
+    noise = quat_from_rotvec(rot - np.stack([roll, 0 * roll, 0 * roll], axis=1))
+    q[:, 3:] = quat_normalize(quat_mul(noise, base))
+    q[0], q[-1] = scene.start, scene.goal
+    return q
+
+
+BUILTIN = {
+    "narrow": dict(
+        original=_narrow_original,
+        description="a box between two close plates, pulled out along a line that cuts into one plate",
+        paper={"table": 1, "directions": 5, "max_steps": 5, "step_size": 0.1,
+               "original": {"length": 22.5, "nodes": 502, "collisions": 76, "invalid_edges": 78},
+               "random_walk": {"length": 22.99, "nodes": 427, "collisions": 0, "invalid_edges": 2}}),
+    "walls": dict(
+        original=_walls_original,
+        description="a cube crossing five walls with one small window each, along a line that misses them",
+        paper={"table": 2, "directions": 6, "max_steps": 5, "step_size": 0.1,
+               "original": {"length": 16, "nodes": 1002, "collisions": 162, "invalid_edges": 167},
+               "random_walk": {"length": 261, "nodes": 1461, "collisions": 0, "invalid_edges": 6}}),
+    "hook_rigid": dict(
+        original=_hook_original,
+        description="a flat hook through a horizontal then a vertical thin slot (needs a 90 degree roll)",
+        paper={"table": 3, "directions": 10, "max_steps": 25, "step_size": 1.0,
+               "original": {"length": 1475, "nodes": 347, "collisions": 49, "invalid_edges": 292},
+               "random_walk": {"length": 1450, "nodes": 322, "collisions": 0, "invalid_edges": 246}}),
+}
+
+
+def builtin_names() -> list[str]:
+    return list(BUILTIN)
+
+
+_cache: dict[str, Scene] = {}
+
+
+def load_scene(name: str, agent: str | None = None) -> Scene:
+    """A built-in scene by name, or an MJCF file (``agent``: the moving body's name)."""
+    if name in BUILTIN:
+        if name not in _cache:
+            spec = BUILTIN[name]
+            _cache[name] = Scene.from_xml(_xml(name), name=name, original_factory=spec["original"],
+                                          description=spec["description"], paper=spec["paper"])
+        return _cache[name]
+    if name.endswith(".xml") or os.path.sep in name:
+        return Scene.from_file(name, agent=agent)
+    raise SceneError(f"unknown scene {name!r} (built-in: {', '.join(BUILTIN)}; or give an MJCF file)")
+
+
+__all__ = ["BUILTIN", "builtin_names", "load_scene", "Scene", "SceneError"]

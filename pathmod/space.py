@@ -1,0 +1,274 @@
+"""Configuration spaces: SE(3) for a free-flying body, a bounded real vector for joints.
+
+A space answers the geometric questions every other part asks: distance, interpolation,
+bounds, normalisation, and random sampling (always from a caller's ``numpy.random.Generator``,
+so results are reproducible from a seed).
+
+SE(3) configurations are ``x y z qw qx qy qz`` (MuJoCo's order). The distance is
+
+    d(a, b) = |p_a - p_b| + w * angle(q_a, q_b),    angle in [0, pi]
+
+with ``w`` the rotation weight. With ``w`` equal to the agent's bounding radius (the default the
+scene picks), ``d`` bounds how far any point of the agent moves between ``a`` and ``b`` along the
+interpolated motion, which is what makes a checking resolution in distance units meaningful.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+def _as_states(q: np.ndarray, dim: int) -> np.ndarray:
+    q = np.asarray(q, dtype=np.float64)
+    if q.ndim == 1:
+        q = q[None, :]
+    if q.ndim != 2 or q.shape[1] != dim:
+        raise ValueError(f"expected configurations of dimension {dim}, got shape {q.shape}")
+    return q
+
+
+def quat_normalize(q: np.ndarray) -> np.ndarray:
+    """Unit quaternions (w, x, y, z) with w >= 0, vectorised over the last axis."""
+    q = np.asarray(q, dtype=np.float64)
+    n = np.linalg.norm(q, axis=-1, keepdims=True)
+    if np.any(n < 1e-12):
+        raise ValueError("zero quaternion")
+    q = q / n
+    return np.where(q[..., :1] < 0, -q, q)
+
+
+def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    aw, ax, ay, az = np.moveaxis(np.asarray(a), -1, 0)
+    bw, bx, by, bz = np.moveaxis(np.asarray(b), -1, 0)
+    return np.stack([
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    ], axis=-1)
+
+
+def quat_from_rotvec(v: np.ndarray) -> np.ndarray:
+    v = np.asarray(v, dtype=np.float64)
+    theta = np.linalg.norm(v, axis=-1, keepdims=True)
+    half = 0.5 * theta
+    # sin(x)/x is smooth at 0; np.sinc(x/pi) == sin(x)/x
+    k = 0.5 * np.sinc(half / np.pi)
+    return np.concatenate([np.cos(half), v * k], axis=-1)
+
+
+def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    w, x, y, z = np.asarray(q, dtype=np.float64)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def quat_angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Rotation angle between unit quaternions, in [0, pi] (q and -q are the same rotation)."""
+    dot = np.abs(np.sum(np.asarray(a) * np.asarray(b), axis=-1))
+    return 2.0 * np.arccos(np.clip(dot, 0.0, 1.0))
+
+
+def slerp(a: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Shortest-arc spherical interpolation; ``a``, ``b`` (4,), ``t`` (n,) -> (n, 4)."""
+    t = np.asarray(t, dtype=np.float64)[:, None]
+    dot = float(np.dot(a, b))
+    if dot < 0.0:  # shortest arc
+        b = -b
+        dot = -dot
+    if dot > 0.9995:  # nearly equal: linear then renormalise, avoids 0/0
+        out = a + t * (b - a)
+    else:
+        theta = np.arccos(dot)
+        s = np.sin(theta)
+        out = (np.sin((1.0 - t) * theta) / s) * a + (np.sin(t * theta) / s) * b
+    return quat_normalize(out)
+
+
+@dataclass(frozen=True)
+class SE3Space:
+    """Free-flying rigid body: position in an axis-aligned box, any orientation."""
+
+    low: tuple[float, float, float]
+    high: tuple[float, float, float]
+    rotation_weight: float = 1.0
+    dim: int = field(default=7, init=False)
+    kind: str = field(default="se3", init=False)
+
+    def __post_init__(self):
+        lo, hi = np.asarray(self.low, float), np.asarray(self.high, float)
+        if lo.shape != (3,) or hi.shape != (3,) or np.any(hi <= lo) or not np.all(np.isfinite(lo + hi)):
+            raise ValueError(f"invalid SE(3) bounds {self.low} .. {self.high}")
+        if not (self.rotation_weight > 0 and np.isfinite(self.rotation_weight)):
+            raise ValueError("rotation weight must be positive")
+
+    # --- description -----------------------------------------------------------------
+    def describe(self) -> dict:
+        return {"type": "se3", "low": list(map(float, self.low)), "high": list(map(float, self.high)),
+                "rotation_weight": float(self.rotation_weight)}
+
+    @property
+    def extent(self) -> float:
+        """Largest distance between two states (OMPL's getMaximumExtent)."""
+        return float(np.linalg.norm(np.subtract(self.high, self.low)) + self.rotation_weight * np.pi)
+
+    # --- metric ----------------------------------------------------------------------
+    def distance(self, a, b) -> float:
+        return float(self.distance_many(a, b)[0])
+
+    def distance_many(self, a, b) -> np.ndarray:
+        a, b = _as_states(a, 7), _as_states(b, 7)
+        return np.linalg.norm(a[:, :3] - b[:, :3], axis=1) + self.rotation_weight * quat_angle(a[:, 3:], b[:, 3:])
+
+    def interpolate(self, a, b, t) -> np.ndarray:
+        """States at fractions ``t`` (scalar or array) from ``a`` to ``b``."""
+        a, b = np.asarray(a, float), np.asarray(b, float)
+        ts = np.atleast_1d(np.asarray(t, dtype=np.float64))
+        out = np.empty((ts.size, 7))
+        out[:, :3] = a[:3] + ts[:, None] * (b[:3] - a[:3])
+        out[:, 3:] = slerp(a[3:], b[3:], ts)
+        return out if np.ndim(t) else out[0]
+
+    # --- bounds ----------------------------------------------------------------------
+    def in_bounds_many(self, q) -> np.ndarray:
+        q = _as_states(q, 7)
+        return np.all((q[:, :3] >= self.low) & (q[:, :3] <= self.high), axis=1)
+
+    def in_bounds(self, q) -> bool:
+        return bool(self.in_bounds_many(q)[0])
+
+    def normalize(self, q) -> np.ndarray:
+        q = np.array(q, dtype=np.float64, copy=True)
+        q[..., 3:] = quat_normalize(q[..., 3:])
+        return q
+
+    # --- sampling --------------------------------------------------------------------
+    def sample_uniform(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        out = np.empty((n, 7))
+        out[:, :3] = rng.uniform(self.low, self.high, size=(n, 3))
+        out[:, 3:] = quat_normalize(rng.normal(size=(n, 4)))  # uniform on SO(3)
+        return out
+
+    def random_directions(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        """``n`` tangent directions (v, omega) of unit length in this metric (|v| + w|omega| = 1)."""
+        g = rng.normal(size=(n, 6))
+        norm = np.linalg.norm(g[:, :3], axis=1) + np.linalg.norm(g[:, 3:], axis=1)
+        g /= norm[:, None]
+        g[:, 3:] /= self.rotation_weight
+        return g
+
+    def step(self, q, direction, size: float) -> np.ndarray:
+        """Move ``q`` by ``size`` along a tangent ``direction``: translate, then rotate in the world frame."""
+        q = np.asarray(q, float)
+        d = np.asarray(direction, float) * size
+        out = np.empty(7)
+        out[:3] = q[:3] + d[:3]
+        out[3:] = quat_normalize(quat_mul(quat_from_rotvec(d[3:]), q[3:]))
+        return out
+
+    def sample_near(self, rng: np.random.Generator, q, radius: float, n: int = 1) -> np.ndarray:
+        """``n`` states within distance ``radius`` of ``q`` (uniform direction, uniform size)."""
+        dirs = self.random_directions(rng, n)
+        sizes = rng.uniform(0.0, radius, size=n)
+        return np.stack([self.step(q, d, s) for d, s in zip(dirs, sizes)])
+
+    def enforce_bounds(self, q) -> np.ndarray:
+        q = self.normalize(q)
+        q[..., :3] = np.clip(q[..., :3], self.low, self.high)
+        return q
+
+
+@dataclass(frozen=True)
+class JointSpace:
+    """Bounded real vector space of hinge and slide joints (Euclidean metric, linear interpolation).
+
+    Unlimited hinges are bounded to [-pi, pi] and not wrapped, so a motion never jumps across the
+    seam: the simple choice that keeps interpolation and distance consistent.
+    """
+
+    low: tuple[float, ...]
+    high: tuple[float, ...]
+    names: tuple[str, ...] = ()
+    kind: str = field(default="joints", init=False)
+
+    def __post_init__(self):
+        lo, hi = np.asarray(self.low, float), np.asarray(self.high, float)
+        if lo.ndim != 1 or lo.shape != hi.shape or lo.size == 0 or np.any(hi <= lo):
+            raise ValueError(f"invalid joint bounds {self.low} .. {self.high}")
+
+    @property
+    def dim(self) -> int:
+        return len(self.low)
+
+    def describe(self) -> dict:
+        return {"type": "joints", "low": list(map(float, self.low)), "high": list(map(float, self.high)),
+                "names": list(self.names)}
+
+    @property
+    def extent(self) -> float:
+        return float(np.linalg.norm(np.subtract(self.high, self.low)))
+
+    def distance(self, a, b) -> float:
+        return float(self.distance_many(a, b)[0])
+
+    def distance_many(self, a, b) -> np.ndarray:
+        a, b = _as_states(a, self.dim), _as_states(b, self.dim)
+        return np.linalg.norm(a - b, axis=1)
+
+    def interpolate(self, a, b, t) -> np.ndarray:
+        a, b = np.asarray(a, float), np.asarray(b, float)
+        ts = np.atleast_1d(np.asarray(t, dtype=np.float64))
+        out = a + ts[:, None] * (b - a)
+        return out if np.ndim(t) else out[0]
+
+    def in_bounds_many(self, q) -> np.ndarray:
+        q = _as_states(q, self.dim)
+        return np.all((q >= self.low) & (q <= self.high), axis=1)
+
+    def in_bounds(self, q) -> bool:
+        return bool(self.in_bounds_many(q)[0])
+
+    def normalize(self, q) -> np.ndarray:
+        return np.array(q, dtype=np.float64, copy=True)
+
+    def sample_uniform(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        return rng.uniform(self.low, self.high, size=(n, self.dim))
+
+    def random_directions(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        g = rng.normal(size=(n, self.dim))
+        return g / np.linalg.norm(g, axis=1, keepdims=True)
+
+    def step(self, q, direction, size: float) -> np.ndarray:
+        return np.asarray(q, float) + size * np.asarray(direction, float)
+
+    def sample_near(self, rng: np.random.Generator, q, radius: float, n: int = 1) -> np.ndarray:
+        dirs = self.random_directions(rng, n)
+        return np.asarray(q, float) + dirs * rng.uniform(0.0, radius, size=(n, 1))
+
+    def enforce_bounds(self, q) -> np.ndarray:
+        return np.clip(np.asarray(q, float), self.low, self.high)
+
+
+Space = SE3Space | JointSpace
+
+
+def space_from_description(desc: dict) -> Space:
+    """Inverse of ``space.describe()``; raises ValueError on anything malformed."""
+    if not isinstance(desc, dict):
+        raise ValueError("space description must be a map")
+    kind = desc.get("type")
+    try:
+        if kind == "se3":
+            return SE3Space(tuple(map(float, desc["low"])), tuple(map(float, desc["high"])),
+                            float(desc.get("rotation_weight", 1.0)))
+        if kind == "joints":
+            return JointSpace(tuple(map(float, desc["low"])), tuple(map(float, desc["high"])),
+                              tuple(map(str, desc.get("names", ()))))
+    except (KeyError, TypeError) as e:
+        raise ValueError(f"malformed space description: {e}") from None
+    raise ValueError(f"unknown space type {kind!r}")

@@ -1,0 +1,22 @@
+"""Validity checkers: is a configuration, a batch, an edge valid? See ``base.Checker``."""
+
+from __future__ import annotations
+
+from .base import Checker, CheckStats, bisection_order
+
+#: checker kind -> "module:Class"; a new checker is one module plus one line here
+CHECKERS = {
+    "mujoco": "pathmod.validity.mujoco_checker:MujocoChecker",
+    "fcl": "pathmod.validity.fcl_checker:FclChecker",
+}
+
+
+def make_checker(kind: str, scene, resolution: float, **kw) -> Checker:
+    import importlib
+    if kind not in CHECKERS:
+        raise ValueError(f"unknown checker {kind!r} (choose from {', '.join(CHECKERS)})")
+    mod, cls = CHECKERS[kind].split(":")
+    return getattr(importlib.import_module(mod), cls)(scene, resolution, **kw)
+
+
+__all__ = ["Checker", "CheckStats", "bisection_order", "make_checker", "CHECKERS"]

@@ -1,0 +1,131 @@
+"""MuJoCo validity checker: ``mj_kinematics`` + ``mj_collision`` on the scene's own model.
+
+The checker works on a private copy of the model whose collision filters are rewritten so that
+MuJoCo itself generates only agent-world contacts, which makes "any contact" mean "invalid":
+
+- original contype/conaffinity bits are kept in the low 16 bits for world geoms and moved to the
+  high 16 bits on one side for agent geoms, so agent-world pairs collide exactly when the
+  original bits say so, while world-world and agent-agent pairs can never match;
+- margins and gaps are zeroed so a contact means touching or penetrating, not "near".
+
+Batches of configurations go through ``mujoco.batch`` (mujoco >= 4, all cores) when the batch is
+large enough to pay for it, otherwise through a per-configuration loop. Geoms on a mocap body
+never collide with the world, so the agent must have joints (the scene enforces that).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from .base import Checker
+
+try:  # mujoco >= 4
+    from mujoco import batch as _mjbatch
+except ImportError:  # pragma: no cover - older mujoco
+    _mjbatch = None
+
+
+@dataclass
+class Contact:
+    depth: float  # penetration depth (>= 0)
+    normal: np.ndarray  # unit vector: moving the agent along it separates the pair
+    pos: np.ndarray
+    agent_geom: int
+    world_geom: int
+
+
+def collision_model(scene) -> mujoco.MjModel:
+    """A copy of the scene's model whose filters only let agent-world pairs collide."""
+    m = mujoco.MjModel.from_xml_string(scene.xml)
+    if np.any(m.geom_contype >= 1 << 16) or np.any(m.geom_conaffinity >= 1 << 16):
+        raise ValueError("contype/conaffinity above 16 bits are not supported")
+    agent = np.zeros(m.ngeom, dtype=bool)
+    agent[scene.agent_geoms] = True
+    ct, ca = m.geom_contype.copy(), m.geom_conaffinity.copy()
+    m.geom_contype[:] = np.where(agent, ct << 16, ct)
+    m.geom_conaffinity[:] = np.where(agent, ca, ca << 16)
+    m.geom_margin[:] = 0.0
+    m.geom_gap[:] = 0.0
+    # explicit <pair>s bypass the bit filters: keep only agent-world ones
+    for p in range(m.npair):
+        g1, g2 = m.pair_geom1[p], m.pair_geom2[p]
+        if agent[g1] == agent[g2]:
+            m.pair_geom1[p] = m.pair_geom2[p] = g1  # a geom never collides with itself
+        m.pair_margin[p] = 0.0
+        m.pair_gap[p] = 0.0
+    # no physics is run: switch off what mj_kinematics/mj_collision do not need
+    m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_GRAVITY)
+    return m
+
+
+class MujocoChecker(Checker):
+    name = "mujoco"
+    #: below this many configurations the Python loop beats the batch call's fixed cost
+    batch_threshold = 64
+
+    def __init__(self, scene, resolution: float, nthread: int | None = None, batch_size: int = 2048):
+        super().__init__(scene.space, resolution)
+        self.scene = scene
+        self.model = collision_model(scene)
+        self.data = mujoco.MjData(self.model)
+        self.adr = np.asarray(scene.qpos_adr)
+        self.agent_geoms = set(int(g) for g in scene.agent_geoms)
+        self.nthread = nthread if nthread is not None else (os.cpu_count() or 1)
+        self.batch_size = batch_size
+        self._batch = None
+
+    # --- one configuration -----------------------------------------------------------
+    def _collide_one(self, q: np.ndarray) -> int:
+        d = self.data
+        d.qpos[self.adr] = q
+        mujoco.mj_kinematics(self.model, d)
+        mujoco.mj_collision(self.model, d)
+        return d.ncon
+
+    def contacts(self, q) -> list[Contact]:
+        """Agent-world contacts at ``q`` with depth and a separating normal (for retraction)."""
+        self._collide_one(np.asarray(q, float))
+        out = []
+        for c in self.data.contact[: self.data.ncon]:
+            g1, g2 = int(c.geom1), int(c.geom2)
+            n = np.array(c.frame[:3])  # points from geom1 to geom2
+            if g1 in self.agent_geoms:
+                n, ag, wg = -n, g1, g2
+            else:
+                ag, wg = g2, g1
+            out.append(Contact(max(0.0, -float(c.dist)), n, np.array(c.pos), ag, wg))
+        return out
+
+    def penetration(self, q) -> tuple[float, np.ndarray]:
+        """Deepest penetration and its separating normal (0 and zeros when free)."""
+        cs = self.contacts(q)
+        if not cs:
+            return 0.0, np.zeros(3)
+        c = max(cs, key=lambda c: c.depth)
+        return c.depth, c.normal
+
+    # --- many configurations ---------------------------------------------------------
+    def _collision_free(self, qs: np.ndarray) -> np.ndarray:
+        if _mjbatch is not None and self.nthread > 1 and len(qs) >= self.batch_threshold:
+            return self._collision_free_batch(qs)
+        return np.fromiter((self._collide_one(q) == 0 for q in qs), dtype=bool, count=len(qs))
+
+    def _collision_free_batch(self, qs: np.ndarray) -> np.ndarray:
+        if self._batch is None:
+            # persistent=True: without it the batch does not keep the qpos written through bind()
+            self._batch = _mjbatch.Batch(self.model, self.batch_size, self.nthread, persistent=True)
+            self._qpos = self._batch.bind("qpos")
+            self._qpos[:] = self.model.qpos0
+        b, out = self._batch, np.empty(len(qs), dtype=bool)
+        for s in range(0, len(qs), self.batch_size):
+            part = qs[s:s + self.batch_size]
+            k = len(part)
+            self._qpos[:k, self.adr] = part
+            ids = None if k == self.batch_size else np.arange(k)
+            b.forward(ids, stage=mujoco.mjtStage.mjSTAGE_POS)
+            out[s:s + k] = b.bind("ncon").reshape(-1)[:k] == 0
+        return out
