@@ -1,0 +1,195 @@
+"""The generic path modifier (paper sections 2.1-2.2, Algorithms 2.1-2.3).
+
+``modify(path, checker, settings)`` runs, for each strategy in ``settings.strategies`` in turn:
+node evaluation, segmentation, segment evaluation, segment modification, path evaluation; it
+returns as soon as a path is accepted, otherwise it falls back to the next strategy, applied to
+the previous attempt's path (``fallback_input="previous"``) or to the input again ("original").
+Accepted paths then go through the post-processing stages in ``settings.postprocess``, each of
+which must never turn a valid path invalid.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from types import MappingProxyType
+from typing import Mapping
+
+import numpy as np
+
+from ..path import Path
+from . import standard  # noqa: F401  (registers the standard parts)
+from .parts import Context, SegmentReport, Verdict, lookup
+
+
+@dataclass(frozen=True)
+class ModifierSettings:
+    """Which part runs at each step, by registered name, and their parameters.
+
+    strategies: segment modifiers, tried in order until one's path is accepted (Algorithm 2.3).
+    node_evaluator, segmenter, segment_evaluator: None means "what the strategy asks for".
+    path_evaluator: "valid" (start to goal, no colliding node, no invalid edge), "strict"
+        (also at 4x finer resolution) or "collision-free" (the paper's weaker test).
+    postprocess: stages applied to an accepted path (e.g. "shortcut"); each keeps it valid.
+    params: per part name, a mapping of that part's parameters (see each part's Params).
+    seed: every random choice derives from it; the same seed gives the same path.
+    time_budget: seconds for the whole call (None: unlimited); strategies see the deadline.
+    fallback_input: "previous" (next strategy repairs the last attempt) or "original".
+    """
+    strategies: tuple[str, ...] = ("random-walk",)
+    node_evaluator: str | None = None
+    segmenter: str | None = None
+    segment_evaluator: str | None = None
+    path_evaluator: str = "valid"
+    postprocess: tuple[str, ...] = ()
+    params: Mapping[str, Mapping] = field(default_factory=lambda: MappingProxyType({}))
+    seed: int = 0
+    time_budget: float | None = None
+    fallback_input: str = "previous"
+
+    def __post_init__(self):
+        if not self.strategies:
+            raise ValueError("at least one strategy is needed")
+        if self.fallback_input not in ("previous", "original"):
+            raise ValueError("fallback_input must be 'previous' or 'original'")
+        for name in self.strategies:
+            lookup("strategy", name)
+        for name in self.postprocess:
+            lookup("postprocess", name)
+        lookup("path_evaluator", self.path_evaluator)
+
+
+@dataclass
+class Attempt:
+    strategy: str
+    segments: list[SegmentReport]
+    verdict: Verdict
+    checks: int
+    seconds: float
+    nodes_in: int
+    nodes_out: int
+
+
+@dataclass
+class ModifyResult:
+    path: Path
+    accepted: bool
+    attempts: list[Attempt]
+    strategy: str | None  # the strategy whose path was accepted
+    postprocess: list[dict]
+    verdict: Verdict  # of the returned path
+    checks: int
+    edges: int
+    seconds: float
+
+    def summary(self) -> dict:
+        m = self.verdict.metrics
+        return {"accepted": self.accepted, "strategy": self.strategy, "checks": self.checks,
+                "seconds": self.seconds, "metrics": m.as_dict() if m else None,
+                "strict_valid": self.verdict.strict_valid, "reasons": self.verdict.reasons,
+                "attempts": [{"strategy": a.strategy, "accepted": a.verdict.accepted, "reasons": a.verdict.reasons,
+                              "checks": a.checks, "seconds": a.seconds,
+                              "segments": [s.__dict__ for s in a.segments if s.decision != "keep"]}
+                             for a in self.attempts],
+                "postprocess": self.postprocess}
+
+
+def _params(settings: ModifierSettings, name: str) -> dict:
+    return dict(settings.params.get(name, {}))
+
+
+def apply_strategy(states: np.ndarray, strategy, settings: ModifierSettings, ctx: Context):
+    """Steps 1-4 for one strategy: returns the new states and the per-segment reports."""
+    node_eval = lookup("node_evaluator", settings.node_evaluator or strategy.node_evaluator)
+    segmenter = lookup("segmenter", settings.segmenter or strategy.segmenter)
+    seg_eval = lookup("segment_evaluator", settings.segment_evaluator or strategy.segment_evaluator)
+    ctx.states = states
+    ctx.report = node_eval(states, ctx)  # step 1
+    segments = segmenter(ctx.report, ctx)  # step 2 (Algorithm 2.1)
+    repl: list[tuple[int, int, np.ndarray]] = []  # (lo, hi, nodes replacing states[lo:hi])
+    reports = []
+    covered = -1  # a strategy may widen a segment over its neighbours: they are then merged
+    for i, seg in enumerate(segments):  # Algorithm 2.2
+        if seg.lo < covered or (seg.hi <= covered and len(seg)):
+            reports.append(SegmentReport(i, seg.kind, seg.lo, seg.hi, "merged", nodes_in=len(seg)))
+            continue
+        decision = seg_eval(seg, ctx)  # step 3
+        if decision == "keep" or ctx.expired():
+            why = "keep" if decision == "keep" else "out of time"
+            reports.append(SegmentReport(i, seg.kind, seg.lo, seg.hi, why, nodes_in=len(seg), nodes_out=len(seg)))
+            continue
+        before = ctx.checker.stats.snapshot()
+        t0 = time.perf_counter()
+        out = strategy.modify(seg, ctx)  # step 4
+        lo, hi = out.widened_to or (seg.lo, seg.hi)
+        if out.widened_to:  # the wider replacement supersedes earlier ones inside it
+            repl = [r for r in repl if not (lo <= r[0] <= hi and (r[0] < hi or r[1] == r[0]))
+                    and not (r[0] < hi and lo < r[1])]
+            covered = hi
+        repl.append((lo, hi, np.asarray(out.states, float).reshape(-1, states.shape[1])))
+        reports.append(SegmentReport(i, seg.kind, seg.lo, seg.hi, "modify", strategy.name, hi - lo, len(out.states),
+                                     out.fixed, ctx.checker.stats.since(before).states,
+                                     time.perf_counter() - t0, out.note))
+    parts, cur = [], 0
+    for lo, hi, nodes in sorted(repl, key=lambda r: (r[0], r[1])):
+        parts.append(states[cur:lo])
+        parts.append(nodes)
+        cur = hi
+    parts.append(states[cur:])
+    new = np.concatenate(parts)
+    return new, reports
+
+
+def modify(path: Path, checker, settings: ModifierSettings | None = None, start=None, goal=None,
+           scene=None) -> ModifyResult:
+    """Run the generic modifier. ``start``/``goal`` default to the path's first and last nodes."""
+    settings = settings or ModifierSettings()
+    t0 = time.perf_counter()
+    deadline = None if settings.time_budget is None else time.monotonic() + settings.time_budget
+    s0, e0 = checker.stats.states, checker.stats.edges
+    space = path.space
+    if len(path):
+        start = path.states[0] if start is None else start
+        goal = path.states[-1] if goal is None else goal
+    evaluator = lookup("path_evaluator", settings.path_evaluator)
+    attempts: list[Attempt] = []
+    current = path
+    result_path, verdict, used = path, None, None
+    for k, name in enumerate(settings.strategies):
+        strategy = lookup("strategy", name)(_params(settings, name))
+        ctx = Context(checker, np.random.default_rng([settings.seed, k]), start, goal, deadline,
+                      _params(settings, name), scene=scene)
+        a0, t1 = checker.stats.states, time.perf_counter()
+        src = current if settings.fallback_input == "previous" else path
+        if len(src) == 0:
+            new = src.states
+            reports = []
+        else:
+            new, reports = apply_strategy(src.states, strategy, settings, ctx)
+        new_path = Path(new, space, dict(path.metadata))
+        verdict = evaluator(new_path, ctx)  # step 5 (Algorithm 2.3)
+        attempts.append(Attempt(name, reports, verdict, checker.stats.states - a0, time.perf_counter() - t1,
+                                len(src), len(new_path)))
+        current = result_path = new_path
+        if verdict.accepted:
+            used = name
+            break
+        if ctx.expired():
+            break
+    post = []
+    if used is not None:
+        for name in settings.postprocess:
+            fn = lookup("postprocess", name)
+            ctx = Context(checker, np.random.default_rng([settings.seed, 1000 + len(post)]), start, goal, deadline,
+                          _params(settings, name), scene=scene)
+            p0, t1 = checker.stats.states, time.perf_counter()
+            candidate = fn(result_path, ctx)
+            v = evaluator(candidate, ctx)
+            kept = v.accepted  # a stage that broke the path is discarded, never returned
+            post.append({"stage": name, "kept": kept, "length_before": result_path.length(),
+                         "length_after": candidate.length(), "nodes_after": len(candidate),
+                         "checks": checker.stats.states - p0, "seconds": time.perf_counter() - t1})
+            if kept:
+                result_path, verdict = candidate, v
+    return ModifyResult(result_path, used is not None, attempts, used, post, verdict,
+                        checker.stats.states - s0, checker.stats.edges - e0, time.perf_counter() - t0)

@@ -1,0 +1,153 @@
+"""The data passed between the five steps of the generic path modifier, and the registry.
+
+The paper (Consuegra et al., sections 2.1-2.2) splits path modification into five steps; each
+is a named, swappable part here:
+
+1. node evaluation   ``NodeEvaluator(states, ctx) -> NodeReport``   which nodes (and edges) are valid
+2. segmentation      ``Segmenter(report, ctx) -> list[Segment]``      Algorithm 2.1
+3. segment evaluation ``SegmentEvaluator(segment, ctx) -> str``      what to do with it ("keep", "modify")
+4. segment modification ``Strategy.modify(segment, ctx) -> SegmentOutcome``  Algorithm 2.2
+5. path evaluation   ``PathEvaluator(path, ctx) -> Verdict``        Algorithm 2.3 (accept, or fall back)
+
+A part is registered under a name with ``register(kind, name)``; settings pick parts by name.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+
+KINDS = ("node_evaluator", "segmenter", "segment_evaluator", "strategy", "path_evaluator", "postprocess")
+REGISTRY: dict[str, dict[str, Any]] = {k: {} for k in KINDS}
+
+
+def register(kind: str, name: str):
+    """Decorator: make a part available to settings under ``name``."""
+    if kind not in REGISTRY:
+        raise ValueError(f"unknown part kind {kind!r}")
+
+    def deco(obj):
+        REGISTRY[kind][name] = obj
+        return obj
+    return deco
+
+
+def lookup(kind: str, name: str):
+    from .. import strategies  # noqa: F401  (registers the built-in strategies)
+    try:
+        return REGISTRY[kind][name]
+    except KeyError:
+        raise ValueError(f"unknown {kind.replace('_', ' ')} {name!r} (choose from {', '.join(sorted(REGISTRY[kind]))})") from None
+
+
+@dataclass
+class NodeReport:
+    """Step 1's answer: per-node validity and, optionally, per-edge validity (None: not evaluated)."""
+    nodes: np.ndarray  # (N,) bool
+    edges: np.ndarray | None = None  # (N-1,) bool
+
+
+@dataclass
+class Segment:
+    """A run of the path. ``lo:hi`` are the nodes it owns (may be empty for a bad edge between two
+    valid nodes); ``before``/``after`` are the indices of the valid nodes that bound an invalid
+    segment (the paper's "last valid before" and "first valid after"), or None at the path's ends."""
+    kind: str  # "valid" or "invalid"
+    lo: int
+    hi: int
+    before: int | None = None
+    after: int | None = None
+
+    def __len__(self):
+        return self.hi - self.lo
+
+
+@dataclass
+class SegmentOutcome:
+    """Step 4's answer: the nodes that replace ``segment.lo:segment.hi`` (anchors excluded)."""
+    states: np.ndarray
+    fixed: bool  # the strategy believes the replacement plus its anchors is valid
+    note: str = ""
+    widened_to: tuple[int, int] | None = None  # if the strategy replaced more than the segment
+
+
+@dataclass
+class SegmentReport:
+    index: int
+    kind: str
+    lo: int
+    hi: int
+    decision: str
+    strategy: str | None = None
+    nodes_in: int = 0
+    nodes_out: int = 0
+    fixed: bool | None = None
+    checks: int = 0
+    seconds: float = 0.0
+    note: str = ""
+
+
+@dataclass
+class Verdict:
+    accepted: bool
+    reasons: list[str] = field(default_factory=list)
+    metrics: Any = None  # PathMetrics
+    strict_valid: bool | None = None  # re-checked at 4x finer resolution
+
+
+@dataclass
+class Context:
+    """What every part may use: the checker (and its space), the query, a seeded RNG, a deadline."""
+    checker: Any
+    rng: np.random.Generator
+    start: np.ndarray | None = None
+    goal: np.ndarray | None = None
+    deadline: float | None = None  # time.monotonic() value
+    params: dict = field(default_factory=dict)  # the parameters of the part being run
+    states: np.ndarray | None = None  # the path being modified
+    report: NodeReport | None = None
+    scene: Any = None
+
+    @property
+    def space(self):
+        return self.checker.space
+
+    def time_left(self) -> float:
+        return float("inf") if self.deadline is None else self.deadline - time.monotonic()
+
+    def expired(self) -> bool:
+        return self.time_left() <= 0
+
+
+class Strategy:
+    """Base for segment modifiers. Subclasses set ``name``, a ``Params`` dataclass, and
+    ``modify``; they may also name the node evaluator and segmenter they expect."""
+    name = "strategy"
+    node_evaluator = "collision"
+    segmenter = "invalid-runs"
+    segment_evaluator = "modify-invalid"
+    Params: type = None  # a dataclass of documented parameters with defaults
+
+    def __init__(self, params: dict | None = None):
+        self.params = _make_params(self.Params, params or {}, self.name) if self.Params else None
+
+    def modify(self, segment: Segment, ctx: Context) -> SegmentOutcome:  # pragma: no cover
+        raise NotImplementedError
+
+
+def _make_params(cls, given: dict, who: str):
+    import dataclasses
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(given) - names
+    if unknown:
+        raise ValueError(f"{who}: unknown parameter(s) {', '.join(sorted(unknown))} (known: {', '.join(sorted(names))})")
+    return cls(**given)
+
+
+NodeEvaluator = Callable[[np.ndarray, Context], NodeReport]
+Segmenter = Callable[[NodeReport, Context], list]
+SegmentEvaluator = Callable[[Segment, Context], str]
+PathEvaluator = Callable[[Any, Context], Verdict]

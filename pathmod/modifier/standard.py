@@ -1,0 +1,129 @@
+"""The standard node evaluators, segmenters, segment evaluators and path evaluators."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..metrics import evaluate
+from ..path import Path
+from .parts import Context, NodeReport, Segment, Verdict, register
+
+
+# --- 1. node evaluation ------------------------------------------------------------------
+@register("node_evaluator", "collision")
+def collision_nodes(states: np.ndarray, ctx: Context) -> NodeReport:
+    """The paper's Random Walk criterion: a node is invalid if it collides (or is out of bounds)."""
+    return NodeReport(ctx.checker.valid_batch(states) if len(states) else np.zeros(0, bool))
+
+
+@register("node_evaluator", "collision-and-edges")
+def collision_and_edges(states: np.ndarray, ctx: Context) -> NodeReport:
+    """Nodes by collision, plus every edge at the checker's resolution (the paper's "collision
+    status and connectivity")."""
+    if len(states) == 0:
+        return NodeReport(np.zeros(0, bool), np.zeros(0, bool))
+    nodes = ctx.checker.valid_batch(states)
+    edges = ctx.checker.edges_valid(states)
+    return NodeReport(nodes, edges)
+
+
+# --- 2. segmentation (Algorithm 2.1) -----------------------------------------------------
+def _runs(flags: np.ndarray):
+    """(value, lo, hi) for each maximal run of equal values."""
+    n = len(flags)
+    i = 0
+    while i < n:
+        j = i
+        while j < n and flags[j] == flags[i]:
+            j += 1
+        yield bool(flags[i]), i, j
+        i = j
+
+
+@register("segmenter", "invalid-runs")
+def invalid_runs(report: NodeReport, ctx: Context) -> list[Segment]:
+    """Valid segments are runs of valid nodes; an invalid segment is a run of invalid nodes,
+    bounded by the last valid node before it and the first valid node after it (paper 2.3)."""
+    n = len(report.nodes)
+    segs = []
+    for ok, lo, hi in _runs(report.nodes):
+        if ok:
+            segs.append(Segment("valid", lo, hi))
+        else:
+            segs.append(Segment("invalid", lo, hi, lo - 1 if lo > 0 else None, hi if hi < n else None))
+    return segs
+
+
+@register("segmenter", "invalid-runs-and-edges")
+def invalid_runs_and_edges(report: NodeReport, ctx: Context) -> list[Segment]:
+    """As ``invalid-runs``, and a bad edge between two valid nodes becomes an empty invalid
+    segment between them, so strategies can bridge it."""
+    segs = []
+    for s in invalid_runs(report, ctx):
+        if s.kind == "invalid" or report.edges is None:
+            segs.append(s)
+            continue
+        lo = s.lo
+        for i in range(s.lo, s.hi - 1):
+            if not report.edges[i]:
+                segs.append(Segment("valid", lo, i + 1))
+                segs.append(Segment("invalid", i + 1, i + 1, i, i + 1))
+                lo = i + 1
+        segs.append(Segment("valid", lo, s.hi))
+    return segs
+
+
+# --- 3. segment evaluation ---------------------------------------------------------------
+@register("segment_evaluator", "modify-invalid")
+def modify_invalid(segment: Segment, ctx: Context) -> str:
+    """Keep valid segments as they are; modify invalid ones."""
+    return "modify" if segment.kind == "invalid" else "keep"
+
+
+# --- 5. path evaluation (Algorithm 2.3) --------------------------------------------------
+def _verdict(path: Path, ctx: Context, need_edges: bool) -> Verdict:
+    m = evaluate(path, ctx.checker, ctx.start, ctx.goal)
+    reasons = []
+    if m.nodes == 0:
+        reasons.append("empty path")
+    if m.colliding_nodes:
+        reasons.append(f"{m.colliding_nodes} colliding node(s)")
+    if need_edges and m.invalid_edges:
+        reasons.append(f"{m.invalid_edges} invalid edge(s)")
+    sp = path.space
+    if m.nodes and ctx.start is not None and sp.distance(path.states[0], ctx.start) > 1e-6:
+        reasons.append("does not start at the start")
+    if m.nodes and ctx.goal is not None and sp.distance(path.states[-1], ctx.goal) > 1e-6:
+        reasons.append("does not end at the goal")
+    strict = strict_valid(path, ctx.checker)
+    return Verdict(not reasons, reasons, m, strict)
+
+
+def strict_valid(path: Path, checker, factor: float = 4.0) -> bool:
+    """OMPL's "correct solution strict": every node and edge valid at ``factor`` x finer resolution."""
+    if len(path) == 0:
+        return False
+    q = path.states
+    return bool(checker.valid_batch(q).all() and checker.edges_valid(q, checker.resolution / factor).all())
+
+
+@register("path_evaluator", "valid")
+def valid_path(path: Path, ctx: Context) -> Verdict:
+    """Accept only a path from start to goal with no colliding node and no invalid edge."""
+    return _verdict(path, ctx, need_edges=True)
+
+
+@register("path_evaluator", "collision-free")
+def collision_free_path(path: Path, ctx: Context) -> Verdict:
+    """The paper's weaker criterion: no colliding node (invalid edges allowed)."""
+    return _verdict(path, ctx, need_edges=False)
+
+
+@register("path_evaluator", "strict")
+def strict_path(path: Path, ctx: Context) -> Verdict:
+    """``valid`` and also valid at 4x finer resolution."""
+    v = _verdict(path, ctx, need_edges=True)
+    if v.accepted and not v.strict_valid:
+        v.accepted = False
+        v.reasons.append("fails the 4x finer re-check")
+    return v
