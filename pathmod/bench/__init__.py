@@ -1,0 +1,8 @@
+"""Benchmarks behind ``pathmod bench NAME``: each prints a table and writes JSON.
+
+A new benchmark is one module with a ``run(args) -> int`` and one line here.
+"""
+
+BENCHMARKS = {
+    "paper": "pathmod.bench.paper:run",
+}

@@ -1,0 +1,262 @@
+"""The ``pathmod`` command line.
+
+Library commands live here; the networked packages (``services``, ``recorder``) add theirs
+through the ``pathmod.commands`` entry points, so importing pathmod never imports zenoh.
+Every user error prints one line ``pathmod: error: ...`` and exits 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+import numpy as np
+
+from .metrics import PathMetrics, evaluate
+from .path import Path, PathError, load_path
+from .scene import SceneError
+
+
+class CliError(Exception):
+    """A user error: printed as one line, exit code 2."""
+
+
+# --- shared helpers ----------------------------------------------------------------------
+def add_scene_args(p: argparse.ArgumentParser, checker: bool = True) -> None:
+    p.add_argument("scene", help="built-in scene name (see `pathmod scenes`), an MJCF file or an OMPL.app .cfg")
+    p.add_argument("--agent", help="name of the moving body (default: the only body with a free joint)")
+    if checker:
+        p.add_argument("--checker", default="mujoco", choices=("mujoco", "fcl"), help="validity checker")
+        p.add_argument("--resolution", type=float, help="edge checking resolution in distance units "
+                       "(default: derived from the scene's thinnest part, docs/validity.md)")
+
+
+def open_scene(args):
+    from .scenes import load_scene
+    return load_scene(args.scene, agent=getattr(args, "agent", None))
+
+
+def open_checker(scene, args):
+    if args.resolution is not None and not (args.resolution > 0 and np.isfinite(args.resolution)):
+        raise CliError("--resolution must be a positive number")
+    try:
+        return scene.checker(args.checker, args.resolution)
+    except ImportError as e:
+        raise CliError(f"checker {args.checker!r} is not available: {e}") from None
+
+
+METRIC_ROWS = (("length", "Path length", "{:.2f}"), ("nodes", "Nodes", "{:d}"),
+               ("colliding_nodes", "Colliding nodes", "{:d}"), ("invalid_edges", "Invalid edges", "{:d}"),
+               ("components", "Components", "{:d}"), ("connects", "Start to goal", "{}"))
+
+
+def metrics_table(columns: dict[str, PathMetrics | dict]) -> str:
+    """Rows are the paper's columns, one column per path (e.g. before / after)."""
+    cols = {k: (v.as_dict() if isinstance(v, PathMetrics) else v) for k, v in columns.items()}
+    width = max(len(r[1]) for r in METRIC_ROWS) + 2
+    cw = max(12, *(len(k) + 2 for k in cols))
+    lines = [" " * width + "".join(f"{k:>{cw}}" for k in cols)]
+    for key, label, fmt in METRIC_ROWS:
+        vals = []
+        for c in cols.values():
+            v = c.get(key)
+            vals.append("-" if v is None else (("yes" if v else "no") if isinstance(v, bool) else fmt.format(v)))
+        lines.append(f"{label:<{width}}" + "".join(f"{v:>{cw}}" for v in vals))
+    return "\n".join(lines)
+
+
+def repair_report_text(summary: dict) -> str:
+    """The table ``pathmod repair`` and ``pathmod request`` print (from ``RepairReport.summary()``)."""
+    out = [metrics_table({"before": summary["before"], "after": summary["metrics"] or {}})]
+    out.append(f"strict re-check (4x finer): {'pass' if summary.get('strict_valid') else 'fail'}")
+    for a in summary["attempts"]:
+        fixed = sum(1 for s in a["segments"] if s.get("fixed"))
+        out.append(f"strategy {a['strategy']}: {'accepted' if a['accepted'] else 'rejected'}"
+                   f" ({len(a['segments'])} segment(s) modified, {fixed} fixed, {a['checks']} checks,"
+                   f" {a['seconds'] * 1000:.1f} ms){'' if a['accepted'] else ': ' + '; '.join(a['reasons'])}")
+    for p in summary.get("postprocess", []):
+        out.append(f"postprocess {p['stage']}: length {p['length_before']:.2f} -> {p['length_after']:.2f}"
+                   f"{'' if p['kept'] else ' (discarded: it broke the path)'}")
+    out.append(f"result: {'ACCEPTED' if summary['accepted'] else 'NOT ACCEPTED'}"
+               f" in {summary['seconds'] * 1000:.1f} ms, {summary['checks']} validity checks")
+    return "\n".join(out)
+
+
+def method_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--method", action="append", metavar="NAME",
+                   help="strategy to apply; repeat for a fallback chain (default: the best chain, see docs)")
+    p.add_argument("--directions", type=int, help="random walk: directions per invalid node (d)")
+    p.add_argument("--max-steps", type=int, help="random walk: steps per direction (m)")
+    p.add_argument("--step-size", type=float, help="random walk: step length (s)")
+    p.add_argument("--param", action="append", default=[], metavar="STRATEGY.KEY=VALUE",
+                   help="any strategy parameter, e.g. --param bridge.max_samples=5000")
+    p.add_argument("--postprocess", action="append", metavar="STAGE", help="post-processing stage (repeatable)")
+    p.add_argument("--no-postprocess", action="store_true", help="skip post-processing")
+    p.add_argument("--seed", type=int, default=0, help="random seed (same seed, same path)")
+    p.add_argument("--time-budget", type=float, help="seconds allowed for the repair")
+
+
+def settings_from_args(args):
+    from .repair import make_settings
+    methods = [m for item in (args.method or []) for m in item.split(",") if m]
+    params: dict[str, dict] = {}
+    rw = {k: v for k, v in (("directions", args.directions), ("max_steps", args.max_steps),
+                            ("step_size", args.step_size)) if v is not None}
+    if rw:
+        params["random-walk"] = rw
+        params["ordered-random-walk"] = dict(rw)
+    for item in args.param:
+        key, sep, value = item.partition("=")
+        name, dot, field = key.rpartition(".")
+        if not sep or not dot:
+            raise CliError(f"--param takes STRATEGY.KEY=VALUE, got {item!r}")
+        try:
+            params.setdefault(name, {})[field] = json.loads(value)
+        except json.JSONDecodeError:
+            params.setdefault(name, {})[field] = value
+    post = () if args.no_postprocess else args.postprocess
+    try:
+        return make_settings(methods or None, params, args.seed, args.time_budget, post)
+    except (ValueError, TypeError) as e:
+        raise CliError(str(e)) from None
+
+
+# --- commands ----------------------------------------------------------------------------
+def cmd_check(args) -> int:
+    scene = open_scene(args)
+    checker = open_checker(scene, args)
+    path = load_path(args.path, scene.space)
+    m = evaluate(path, checker, scene.start, scene.goal)
+    if args.json:
+        print(json.dumps(m.as_dict()))
+    else:
+        print(metrics_table({os.path.basename(args.path): m}))
+        print(f"resolution {checker.resolution:g}, checker {checker.name}, {checker.stats.states} validity checks")
+    return 0
+
+
+def cmd_repair(args) -> int:
+    from .repair import repair
+    scene = open_scene(args)
+    checker = open_checker(scene, args)
+    path = load_path(args.input, scene.space)
+    settings = settings_from_args(args)
+    try:
+        report = repair(scene, path, settings, checker, query=args.query)
+    except ValueError as e:
+        raise CliError(str(e)) from None
+    report.path.metadata.update({"scene": scene.name, "repaired_by": list(settings.strategies), "seed": args.seed})
+    report.path.save(args.output)
+    summary = report.summary()
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(summary, f, indent=1, default=_json_default)
+    print(repair_report_text(summary))
+    print(f"wrote {args.output}")
+    return 0 if report.accepted else 1
+
+
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(type(o).__name__)
+
+
+def cmd_scenes(args) -> int:
+    from .scenes import BUILTIN, load_scene
+    if args.action == "export":
+        if not args.name or not args.dir:
+            raise CliError("usage: pathmod scenes export NAME DIR")
+        scene = load_scene(args.name)
+        os.makedirs(args.dir, exist_ok=True)
+        xml_file = os.path.join(args.dir, f"{scene.name}.xml")
+        with open(xml_file, "w") as f:
+            f.write(scene.xml)
+        out = [xml_file]
+        if scene.original_factory is not None:
+            npy = os.path.join(args.dir, f"{scene.name}.original.npy")
+            scene.original_path().save(npy)
+            out.append(npy)
+        print("wrote " + ", ".join(out))
+        return 0
+    if args.action not in (None, "list"):
+        raise CliError(f"unknown scenes action {args.action!r} (list, export)")
+    for name in BUILTIN:
+        s = load_scene(name)
+        print(f"{name:<12} {s.space.kind:<6} dim {s.space.dim}  resolution {s.resolution:g}  {s.description}")
+    return 0
+
+
+def cmd_bench(args) -> int:
+    from .bench import BENCHMARKS
+    if args.which not in BENCHMARKS:
+        raise CliError(f"unknown benchmark {args.which!r} (choose from {', '.join(BENCHMARKS)})")
+    import importlib
+    mod, fn = BENCHMARKS[args.which].split(":")
+    return getattr(importlib.import_module(mod), fn)(args)
+
+
+# --- parser ------------------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="pathmod", description="Capture and repair motion paths.")
+    sub = ap.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("check", help="print a path's metrics in a scene")
+    add_scene_args(p)
+    p.add_argument("path", help="path file (.npy N x D, or .msgpack)")
+    p.add_argument("--json", action="store_true", help="print the metrics as JSON")
+    p.set_defaults(fn=cmd_check)
+
+    p = sub.add_parser("repair", help="repair a path with the generic modifier")
+    add_scene_args(p)
+    p.add_argument("input", help="path file (.npy or .msgpack)")
+    p.add_argument("-o", "--output", required=True, help="where to write the repaired path (.npy or .msgpack)")
+    p.add_argument("--query", choices=("scene", "path"), default="scene",
+                   help="repair toward the scene's start/goal (default) or keep the path's own ends")
+    p.add_argument("--json", metavar="FILE", help="also write the full report as JSON")
+    method_args(p)
+    p.set_defaults(fn=cmd_repair)
+
+    p = sub.add_parser("scenes", help="list the built-in scenes, or export one")
+    p.add_argument("action", nargs="?", help="list (default) or export")
+    p.add_argument("name", nargs="?")
+    p.add_argument("dir", nargs="?")
+    p.set_defaults(fn=cmd_scenes)
+
+    p = sub.add_parser("bench", help="run a benchmark and print its table")
+    p.add_argument("which", help="paper, validity, ...")
+    p.add_argument("--seeds", type=int, default=5, help="number of seeds")
+    p.add_argument("--json", metavar="FILE", help="where to write the numbers as JSON")
+    p.add_argument("--scenes", help="comma-separated scene names (default: all that apply)")
+    p.add_argument("--quick", action="store_true", help="a short run (CI smoke test)")
+    p.set_defaults(fn=cmd_bench)
+
+    serve = sub.add_parser("serve", help="run a service").add_subparsers(dest="service", required=True)
+    _load_plugins(sub, serve)
+    return ap
+
+
+def _load_plugins(sub, serve) -> None:
+    from importlib.metadata import entry_points
+    for ep in entry_points(group="pathmod.commands"):
+        ep.load()(sub, serve)
+
+
+def main(argv=None) -> int:
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    try:
+        return int(args.fn(args) or 0)
+    except (CliError, PathError, SceneError) as e:
+        print(f"pathmod: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,67 @@
+"""The front door: repair a path in a scene, with metrics before and after.
+
+``repair()`` is what the CLI, the repair service and the benchmarks call, so the same inputs and
+seed give the same repaired path wherever it runs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from types import MappingProxyType
+
+from .metrics import PathMetrics, evaluate
+from .modifier import ModifierSettings, ModifyResult, modify
+from .path import Path
+
+#: the chain ``pathmod repair`` runs without ``--method`` (docs/strategies.md explains the choice)
+DEFAULT_METHODS: tuple[str, ...] = ("random-walk",)
+DEFAULT_POSTPROCESS: tuple[str, ...] = ()
+
+
+@dataclass
+class RepairReport:
+    before: PathMetrics
+    result: ModifyResult
+
+    @property
+    def path(self) -> Path:
+        return self.result.path
+
+    @property
+    def after(self) -> PathMetrics:
+        return self.result.verdict.metrics
+
+    @property
+    def accepted(self) -> bool:
+        return self.result.accepted
+
+    def summary(self) -> dict:
+        return {"before": self.before.as_dict(), **self.result.summary()}
+
+
+def make_settings(methods=None, params=None, seed: int = 0, time_budget: float | None = None,
+                  postprocess=None, path_evaluator: str = "valid") -> ModifierSettings:
+    return ModifierSettings(strategies=tuple(methods or DEFAULT_METHODS),
+                            postprocess=tuple(DEFAULT_POSTPROCESS if postprocess is None else postprocess),
+                            params=MappingProxyType({k: MappingProxyType(dict(v)) for k, v in (params or {}).items()}),
+                            seed=int(seed), time_budget=time_budget, path_evaluator=path_evaluator)
+
+
+def repair(scene, path: Path, settings: ModifierSettings | None = None, checker=None,
+           query: str = "scene") -> RepairReport:
+    """Repair ``path`` in ``scene``.
+
+    query: "scene" repairs toward the scene's start and goal when it has them (the path's own
+    ends otherwise); "path" always keeps the path's own first and last nodes as the query (what a
+    recorded operator path wants).
+    """
+    if query not in ("scene", "path"):
+        raise ValueError("query must be 'scene' or 'path'")
+    checker = checker or scene.checker()
+    start = scene.start if query == "scene" else None
+    goal = scene.goal if query == "scene" else None
+    if len(path) and start is None:
+        start, goal = path.states[0], path.states[-1]
+    before = evaluate(path, checker, start, goal)
+    result = modify(path, checker, settings or make_settings(), start, goal, scene=scene)
+    return RepairReport(before, result)

@@ -1,0 +1,60 @@
+"""One place for the zenoh flags every networked command takes (as zenoh-python's examples do).
+
+``-m/--mode``, ``-e/--connect``, ``-l/--listen``, ``-c/--config`` (JSON5 file), ``--cfg KEY:VALUE``
+(repeatable; VALUE is JSON5), ``--no-multicast-scouting``; the ``ZENOH_CONFIG`` environment
+variable names a config file used when ``-c`` is not given. Flags override the file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+
+DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+
+
+def add_zenoh_args(parser: argparse.ArgumentParser) -> None:
+    g = parser.add_argument_group("zenoh")
+    g.add_argument("-m", "--mode", choices=("peer", "client", "router"), help="zenoh session mode")
+    g.add_argument("-e", "--connect", action="append", default=[], metavar="ENDPOINT",
+                   help=f"endpoint to connect to, e.g. {DEFAULT_ROUTER} (repeatable)")
+    g.add_argument("-l", "--listen", action="append", default=[], metavar="ENDPOINT",
+                   help="endpoint to listen on (repeatable)")
+    g.add_argument("-c", "--config", metavar="FILE", help="zenoh JSON5 config file (default: $ZENOH_CONFIG)")
+    g.add_argument("--cfg", action="append", default=[], metavar="KEY:VALUE",
+                   help="set a config key to a JSON5 value, e.g. --cfg 'scouting/gossip/enabled:false'")
+    g.add_argument("--no-multicast-scouting", action="store_true", help="disable multicast scouting")
+
+
+def make_config(mode: str | None = None, connect=(), listen=(), config_file: str | None = None,
+                cfg=(), multicast: bool = True):
+    """A ``zenoh.Config`` from explicit values (what the CLI flags and tests both use)."""
+    import zenoh
+    config_file = config_file or os.environ.get("ZENOH_CONFIG")
+    conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+    if mode:
+        conf.insert_json5("mode", json.dumps(mode))
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    if not multicast:
+        conf.insert_json5("scouting/multicast/enabled", "false")
+    for item in cfg:
+        key, sep, value = item.partition(":")
+        if not sep or not key:
+            raise ValueError(f"--cfg takes KEY:VALUE, got {item!r}")
+        conf.insert_json5(key, value)
+    return conf
+
+
+def config_from_args(args: argparse.Namespace, default_mode: str | None = None):
+    return make_config(args.mode or default_mode, args.connect, args.listen, args.config, args.cfg,
+                       multicast=not args.no_multicast_scouting)
+
+
+def loopback_config(port: int, *, listen: bool = False, mode: str = "peer"):
+    """A session on 127.0.0.1:``port`` with multicast scouting off (tests and the demo)."""
+    ep = f"tcp/127.0.0.1:{port}"
+    return make_config(mode, connect=() if listen else (ep,), listen=(ep,) if listen else (), multicast=False)

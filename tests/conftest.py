@@ -1,0 +1,40 @@
+"""Shared test helpers: scenes, and free loopback ports for zenoh sessions."""
+
+from __future__ import annotations
+
+import os
+import socket
+import sys
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SHARED = os.path.join(os.path.dirname(ROOT), "shared")
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 nobody listens on now (parallel runs get different ones)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def port() -> int:
+    return free_port()
+
+
+@pytest.fixture(scope="session")
+def shared_dir() -> str:
+    if not os.path.isdir(SHARED):
+        pytest.skip("../shared is not beside the checkout")
+    return SHARED
+
+
+def run_cli(*args, timeout=300, env=None):
+    """Run ``python -m pathmod.cli ARGS`` in a subprocess; returns CompletedProcess."""
+    import subprocess
+    e = dict(os.environ, **(env or {}))
+    e["PYTHONPATH"] = ROOT + os.pathsep + e.get("PYTHONPATH", "")
+    return subprocess.run([sys.executable, "-m", "pathmod.cli", *map(str, args)], capture_output=True, text=True,
+                          timeout=timeout, env=e, cwd=ROOT)
