@@ -1,0 +1,324 @@
+"""Path quality after repair: post-processing stages ``(path, ctx) -> Path``.
+
+Each stage follows OMPL's ``PathSimplifier`` routine of the same name (ompl/geometric/src/
+PathSimplifier.cpp) and only ever replaces a piece of a valid path by a piece whose every new
+edge passed ``common.motion_valid`` (the checker's resolution and the strict 4x finer one), so a
+valid path stays valid and strict-valid. The generic modifier re-evaluates the result and
+discards a stage that broke the path anyway. Stages take their parameters from
+``ctx.params`` (``--param shortcut.max_steps=500``) and respect the modifier's deadline.
+
+- ``shortcut``: a greedy pass (from each node, jump as far ahead as a valid straight motion
+  allows), then OMPL's ``shortcutPath``: random pairs of points anywhere on the path.
+- ``partial-shortcut``: OMPL's ``partialShortcutPath``: interpolate only one component (SE(3):
+  position or rotation; joints: one joint) between two random nodes.
+- ``reduce-vertices``: OMPL's ``reduceVertices``: drop the nodes between nearby random pairs.
+- ``smooth``: OMPL's ``smoothBSpline``: subdivide, then move every other node toward the
+  midpoint of its neighbours' midpoints when both new motions are valid.
+- ``resample``: split long edges and merge short ones toward a node spacing.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from .modifier.parts import Context, _make_params, register
+from .path import Path
+from .strategies.common import motion_valid
+
+
+def _params(cls, ctx: Context, name: str):
+    return _make_params(cls, dict(ctx.params or {}), name)
+
+
+def _deadline(ctx: Context, limit: float) -> float:
+    return time.monotonic() + min(limit, max(0.0, ctx.time_left()))
+
+
+def _cum(space, q: np.ndarray) -> np.ndarray:
+    return np.concatenate([[0.0], np.cumsum(space.distance_many(q[:-1], q[1:]))]) if len(q) > 1 else np.zeros(len(q))
+
+
+def _point_at(space, q: np.ndarray, cum: np.ndarray, s: float) -> tuple[int, np.ndarray]:
+    """(edge index, state) at arc length ``s``."""
+    i = int(np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(q) - 2))
+    span = cum[i + 1] - cum[i]
+    t = 0.0 if span <= 0 else (s - cum[i]) / span
+    return i, space.interpolate(q[i], q[i + 1], float(np.clip(t, 0, 1)))
+
+
+# --- shortcut ------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ShortcutParams:
+    max_steps: int = 300  # random shortcut attempts
+    max_empty_steps: int = 60  # stop after this many attempts in a row that changed nothing
+    greedy: bool = True  # run the greedy farthest-jump pass first
+    time_limit: float = 1.0  # seconds
+
+
+def greedy_shortcut(q: np.ndarray, checker, deadline: float = float("inf")) -> np.ndarray:
+    """From each kept node, jump to a far node with a valid straight motion (doubling search,
+    then bisection back to the first failure): O(n log n) motion checks."""
+    n = len(q)
+    if n < 3:
+        return q
+    out, i = [0], 0
+    while i < n - 1 and time.monotonic() < deadline:
+        good, bad, k = i + 1, None, 2
+        while True:
+            j = min(i + k, n - 1)
+            if j <= good:
+                break
+            if not motion_valid(checker, q[i], q[j]):
+                bad = j
+                break
+            good = j
+            if j == n - 1:
+                break
+            k *= 2
+        while bad is not None and bad - good > 1:
+            mid = (good + bad) // 2
+            if motion_valid(checker, q[i], q[mid]):
+                good = mid
+            else:
+                bad = mid
+        out.append(good)
+        i = good
+    if out[-1] != n - 1:  # out of time: keep the rest as it was
+        out.extend(range(out[-1] + 1, n))
+    return q[out]
+
+
+def random_shortcut(q: np.ndarray, checker, rng, max_steps: int, max_empty: int,
+                    deadline: float = float("inf")) -> np.ndarray:
+    """OMPL's shortcutPath: two random points on the path; if the straight motion between them
+    is valid and shorter, it replaces the piece between them."""
+    space = checker.space
+    empty = 0
+    for _ in range(max_steps):
+        if len(q) < 3 or empty >= max_empty or time.monotonic() > deadline:
+            break
+        cum = _cum(space, q)
+        s1, s2 = np.sort(rng.uniform(0, cum[-1], size=2))
+        i, a = _point_at(space, q, cum, s1)
+        j, b = _point_at(space, q, cum, s2)
+        if j <= i:
+            empty += 1
+            continue
+        # snap to a node when the point is close to it (fewer, cleaner nodes)
+        tol = 1e-3 * cum[-1]
+        left = [q[i]] if s1 - cum[i] > tol else []
+        right = [q[j + 1]] if cum[j + 1] - s2 > tol else []
+        if not left:
+            a = q[i]
+        if not right:
+            b = q[j + 1]
+        old_len = (s2 if right else cum[j + 1]) - (s1 if left else cum[i])
+        if space.distance(a, b) >= old_len - 1e-9:
+            empty += 1
+            continue
+        ok = motion_valid(checker, a, b)
+        ok = ok and (not left or motion_valid(checker, q[i], a)) and (not right or motion_valid(checker, b, q[j + 1]))
+        if not ok:
+            empty += 1
+            continue
+        piece = ([a] if left else [q[i]]) + ([b] if right else [q[j + 1]])
+        q = np.vstack([q[:i + 1] if left else q[:i], np.array(piece), q[j + 1:] if right else q[j + 2:]])
+        empty = 0
+    return q
+
+
+@register("postprocess", "shortcut")
+def shortcut(path: Path, ctx: Context) -> Path:
+    p = _params(ShortcutParams, ctx, "shortcut")
+    deadline = _deadline(ctx, p.time_limit)
+    q = path.states
+    if p.greedy:
+        q = greedy_shortcut(q, ctx.checker, deadline)
+    q = random_shortcut(q, ctx.checker, ctx.rng, p.max_steps, p.max_empty_steps, deadline)
+    return Path(q, path.space, dict(path.metadata))
+
+
+# --- partial shortcut ----------------------------------------------------------------
+@dataclass(frozen=True)
+class PartialShortcutParams:
+    max_steps: int = 100
+    max_empty_steps: int = 30
+    time_limit: float = 0.5
+
+
+def _components(space) -> list[np.ndarray]:
+    if space.kind == "se3":
+        return [np.arange(0, 3), np.arange(3, 7)]
+    return [np.array([k]) for k in range(space.dim)]
+
+
+@register("postprocess", "partial-shortcut")
+def partial_shortcut(path: Path, ctx: Context) -> Path:
+    """OMPL's partialShortcutPath: between two random nodes, one component of the intermediate
+    nodes is set to its interpolation between the two; kept when valid and shorter."""
+    p = _params(PartialShortcutParams, ctx, "partial-shortcut")
+    deadline = _deadline(ctx, p.time_limit)
+    space, checker, rng = path.space, ctx.checker, ctx.rng
+    q = path.states.copy()
+    comps = _components(space)
+    empty = 0
+    for _ in range(p.max_steps):
+        n = len(q)
+        if n < 3 or empty >= p.max_empty_steps or time.monotonic() > deadline:
+            break
+        i, j = np.sort(rng.choice(n, size=2, replace=False))
+        if j - i < 2:
+            empty += 1
+            continue
+        comp = comps[int(rng.integers(len(comps)))]
+        cum = _cum(space, q[i:j + 1])
+        ts = cum[1:-1] / cum[-1] if cum[-1] > 0 else np.linspace(0, 1, j - i + 1)[1:-1]
+        interp = space.interpolate(q[i], q[j], ts)
+        new = q[i + 1:j].copy()
+        new[:, comp] = interp[:, comp]
+        new = space.normalize(new)
+        piece = np.vstack([q[i][None], new, q[j][None]])
+        if _cum(space, piece)[-1] >= cum[-1] - 1e-9:
+            empty += 1
+            continue
+        if checker.valid_batch(new).all() and all(motion_valid(checker, a, b) for a, b in zip(piece[:-1], piece[1:])):
+            q[i + 1:j] = new
+            empty = 0
+        else:
+            empty += 1
+    return Path(q, space, dict(path.metadata))
+
+
+# --- reduce vertices -----------------------------------------------------------------
+@dataclass(frozen=True)
+class ReduceVerticesParams:
+    max_steps: int = 0  # 0: as many as the path has nodes (OMPL's default)
+    max_empty_steps: int = 0  # 0: as many as the path has nodes
+    range_ratio: float = 0.33  # how far apart (in nodes, as a fraction of the path) a pair may be
+    time_limit: float = 0.5
+
+
+@register("postprocess", "reduce-vertices")
+def reduce_vertices(path: Path, ctx: Context) -> Path:
+    """OMPL's reduceVertices: random pairs of nodes at most ``range_ratio`` of the path apart;
+    the nodes between them go when the straight motion is valid."""
+    p = _params(ReduceVerticesParams, ctx, "reduce-vertices")
+    deadline = _deadline(ctx, p.time_limit)
+    checker, rng = ctx.checker, ctx.rng
+    q = path.states
+    steps = p.max_steps or len(q)
+    max_empty = p.max_empty_steps or len(q)
+    empty = 0
+    for _ in range(steps):
+        n = len(q)
+        if n < 3 or empty >= max_empty or time.monotonic() > deadline:
+            break
+        reach = max(2, int(p.range_ratio * n))
+        i = int(rng.integers(n - 2))
+        j = int(rng.integers(i + 2, min(n - 1, i + reach) + 1))
+        if motion_valid(checker, q[i], q[j]):
+            q = np.vstack([q[:i + 1], q[j:]])
+            empty = 0
+        else:
+            empty += 1
+    return Path(q, path.space, dict(path.metadata))
+
+
+# --- B-spline-style smoothing --------------------------------------------------------
+@dataclass(frozen=True)
+class SmoothParams:
+    max_steps: int = 3  # subdivide-and-smooth rounds (OMPL: 5)
+    min_change: float = 0.0  # skip moves smaller than this (space distance units)
+    max_nodes: int = 2000  # stop subdividing beyond this many nodes
+    time_limit: float = 0.5
+
+
+def _subdivide(q: np.ndarray, checker) -> np.ndarray:
+    """Insert each edge's midpoint where both halves pass the motion check (they lie on a valid
+    edge, but the halves are checked at a different discretisation, so they are re-checked)."""
+    space = checker.space
+    out = [q[0]]
+    for a, b in zip(q[:-1], q[1:]):
+        m = space.interpolate(a, b, 0.5)
+        if motion_valid(checker, a, m) and motion_valid(checker, m, b):
+            out.append(m)
+        out.append(b)
+    return np.array(out)
+
+
+@register("postprocess", "smooth")
+def smooth(path: Path, ctx: Context) -> Path:
+    """OMPL's smoothBSpline, with every moved node's two new motions re-checked."""
+    p = _params(SmoothParams, ctx, "smooth")
+    deadline = _deadline(ctx, p.time_limit)
+    space, checker = path.space, ctx.checker
+    q = path.states
+    if len(q) < 3:
+        return path
+    for _ in range(p.max_steps):
+        if time.monotonic() > deadline or 2 * len(q) > p.max_nodes:
+            break
+        q = _subdivide(q, checker)
+        moved = 0
+        for i in range(2, len(q) - 1, 2):
+            if time.monotonic() > deadline:
+                break
+            t1 = space.interpolate(q[i - 1], q[i], 0.5)
+            t2 = space.interpolate(q[i], q[i + 1], 0.5)
+            t = space.interpolate(t1, t2, 0.5)
+            if space.distance(t, q[i]) <= p.min_change:
+                continue
+            if checker.is_valid(t) and motion_valid(checker, q[i - 1], t) and motion_valid(checker, t, q[i + 1]):
+                q[i] = t
+                moved += 1
+        if not moved:
+            break
+    return Path(q, space, dict(path.metadata))
+
+
+# --- resample ------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ResampleParams:
+    spacing: float = 0.0  # target node spacing (space distance units); 0: 8 x the checker's resolution
+    time_limit: float = 0.5
+
+
+@register("postprocess", "resample")
+def resample(path: Path, ctx: Context) -> Path:
+    """Toward one node every ``spacing``: merge nodes closer than half of it (when the merged
+    motion is valid) and split edges longer than 1.5x it into equal parts (each part re-checked;
+    an edge whose parts fail stays whole)."""
+    p = _params(ResampleParams, ctx, "resample")
+    deadline = _deadline(ctx, p.time_limit)
+    space, checker = path.space, ctx.checker
+    spacing = p.spacing or 8 * checker.resolution
+    q = path.states
+    if len(q) < 2:
+        return path
+    # merge: drop node k when it is close to the last kept node and the jump over it is valid
+    keep = [q[0]]
+    for k in range(1, len(q) - 1):
+        if (space.distance(keep[-1], q[k]) < spacing / 2 and time.monotonic() < deadline
+                and motion_valid(checker, keep[-1], q[k + 1])):
+            continue
+        keep.append(q[k])
+    keep.append(q[-1])
+    # split long edges
+    out = [keep[0]]
+    for a, b in zip(keep[:-1], keep[1:]):
+        d = space.distance(a, b)
+        parts = int(np.ceil(d / spacing - 1e-9))
+        if parts >= 2 and d > 1.5 * spacing and time.monotonic() < deadline:
+            mids = space.interpolate(a, b, np.arange(1, parts) / parts)
+            chain = np.vstack([a[None], mids, b[None]])
+            if all(motion_valid(checker, x, y) for x, y in zip(chain[:-1], chain[1:])):
+                out.extend(mids)
+        out.append(b)
+    return Path(np.array(out), space, dict(path.metadata))
+
+
+__all__ = ["shortcut", "partial_shortcut", "reduce_vertices", "smooth", "resample", "greedy_shortcut",
+           "random_shortcut"]

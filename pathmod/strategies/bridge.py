@@ -1,0 +1,351 @@
+"""Hint-guided bridge: RRT-Connect between the valid nodes that bound an invalid segment.
+
+Kuffner and LaValle's RRT-Connect (ICRA 2000) grows one tree from each anchor and alternates
+"extend toward a sample" with "connect the other tree to the new node". Two changes make it a
+*repair* method rather than a planner:
+
+- the operator's nodes are the hint: most samples are drawn in a tube around the polyline
+  anchor -> invalid nodes -> anchor (at a log-uniform radius, so the tube's width needs no
+  tuning per scene), a few uniformly in bounds; before sampling, each tree first tries to
+  follow the hint itself (toward the hint nodes in order), which is all it takes when the
+  operator was only a little off;
+- an extension that hits an obstacle keeps its last valid part (``edge_last_valid``), so the
+  trees creep along obstacle surfaces into narrow passages.
+
+Edges are checked at the checker's resolution and at the strict one (``common.motion_valid``).
+Each bridge is bounded by ``max_samples`` and ``time_limit`` (and the modifier's deadline). If a
+bridge fails, the segment is widened over its neighbouring invalid segments (or, at the path's
+ends, over more of the valid run) and bridged again, up to ``widen`` times; the segment note
+says so. A segment that still cannot be bridged is returned unchanged with ``fixed=False``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..modifier.parts import Context, Segment, SegmentOutcome, Strategy, register
+from ..modifier.standard import invalid_runs_and_edges
+from ..space import quat_mul, quat_normalize
+from .retraction import RetractionParams, _Retractor
+from .common import anchors, chain_valid, fine_resolution, motion_last_valid, motion_valid
+
+
+@dataclass(frozen=True)
+class BridgeParams:
+    max_samples: int = 4000  # samples per bridge attempt (each widening gets a fresh budget)
+    time_limit: float = 2.0  # seconds per bridge attempt
+    uniform_fraction: float = 0.1  # share of samples drawn anywhere in bounds
+    shift_fraction: float = 0.3  # share of iterations that try the hint shifted as a whole
+    retract: int = 3  # contact-guided corrections of a shifted hint (0: none)
+    range_fraction: float = 0.1  # longest extension, as a fraction of the space's extent
+    widen: int = 3  # how many times a failing segment may be widened
+    simplify: bool = True  # shortcut the bridge itself before returning it
+
+    def __post_init__(self):
+        if self.max_samples < 1 or not self.time_limit > 0 or not 0 <= self.uniform_fraction <= 1:
+            raise ValueError("bridge needs max_samples >= 1, time_limit > 0, 0 <= uniform_fraction <= 1")
+        if not self.range_fraction > 0 or self.widen < 0:
+            raise ValueError("bridge needs range_fraction > 0 and widen >= 0")
+
+
+class _Tree:
+    """Nodes in a growing array (vectorised nearest neighbour), each with its parent's index."""
+
+    def __init__(self, root: np.ndarray):
+        self.q = np.empty((64, len(root)))
+        self.parent = np.empty(64, dtype=np.int64)
+        self.q[0], self.parent[0], self.n = root, -1, 1
+
+    def add(self, q, parent: int) -> int:
+        if self.n == len(self.q):
+            self.q = np.concatenate([self.q, np.empty_like(self.q)])
+            self.parent = np.concatenate([self.parent, np.empty_like(self.parent)])
+        self.q[self.n], self.parent[self.n] = q, parent
+        self.n += 1
+        return self.n - 1
+
+    def nearest(self, space, q) -> tuple[int, float]:
+        d = space.distance_many(self.q[:self.n], q)
+        i = int(np.argmin(d))
+        return i, float(d[i])
+
+    def branch(self, i: int) -> list[np.ndarray]:
+        """Nodes from the root to ``i``."""
+        out = []
+        while i >= 0:
+            out.append(self.q[i])
+            i = int(self.parent[i])
+        return out[::-1]
+
+
+TRAPPED, ADVANCED, REACHED = 0, 1, 2
+
+
+def quat_conj(q):
+    return np.asarray(q) * np.array([1.0, -1.0, -1.0, -1.0])
+
+
+class _Planner:
+    def __init__(self, ctx: Context, p: BridgeParams, deadline: float):
+        self.ctx, self.p, self.deadline = ctx, p, deadline
+        self.space, self.checker = ctx.space, ctx.checker
+        self.range = p.range_fraction * self.space.extent
+        self.min_step = 2 * fine_resolution(self.checker)  # an extension shorter than this is not progress
+        # contact-guided corrections of shifted hints, where the checker reports contacts
+        self.retractor = _Retractor(self.checker, RetractionParams()) if hasattr(self.checker, "contacts") else None
+
+    def extend(self, tree: _Tree, target) -> tuple[int, int]:
+        near, d = tree.nearest(self.space, target)
+        if d < 1e-12:
+            return REACHED, near
+        q = target if d <= self.range else self.space.interpolate(tree.q[near], target, self.range / d)
+        ok, frac = motion_last_valid(self.checker, tree.q[near], q)
+        if ok:
+            return (REACHED if q is target else ADVANCED), tree.add(q, near)
+        if frac * min(d, self.range) < self.min_step:
+            return TRAPPED, near
+        # keep the valid part, backed off a little from the obstacle; the shorter edge has its
+        # own discretisation, so it is checked again
+        q2 = self.space.normalize(self.space.interpolate(tree.q[near], q, frac * 0.9))
+        if not motion_valid(self.checker, tree.q[near], q2):
+            return TRAPPED, near
+        return ADVANCED, tree.add(q2, near)
+
+    def connect(self, tree: _Tree, target) -> tuple[int, int]:
+        while True:
+            status, i = self.extend(tree, target)
+            if status != ADVANCED or time.monotonic() > self.deadline:
+                return status, i
+
+    def solve(self, qa, qb, hint: np.ndarray, rng: np.random.Generator) -> tuple[list | None, int]:
+        """Nodes strictly between qa and qb (excluded), or None; and the samples used."""
+        if motion_valid(self.checker, qa, qb):
+            return [], 0
+        ta, tb = _Tree(qa), _Tree(qb)
+        # 1. follow the hint: each tree extends toward the hint nodes in order (its own way)
+        for tree, other, order in ((ta, tb, hint), (tb, ta, hint[::-1])):
+            i = 0
+            for h in order:
+                status, i = self.extend(tree, h)
+                if status == TRAPPED:
+                    break
+            s2, j = self.connect(other, tree.q[i])
+            if s2 == REACHED:
+                return self._join(ta, tb, tree, i, j), 0
+        poly = np.vstack([qa[None], hint, qb[None]]) if len(hint) else np.vstack([qa, qb])
+        # 2. the hint's interior moved as a whole out of contact (an operator off by an offset)
+        if len(hint):
+            chain = self._corrected(hint)
+            if chain is not None:
+                got = self._through(ta, tb, chain)
+                if got is not None:
+                    return got, 0
+        # 3. RRT-Connect with tube sampling around the hint polyline, plus shifted copies of it
+        seg = self.space.distance_many(poly[:-1], poly[1:])
+        cum = np.concatenate([[0.0], np.cumsum(seg)])
+        rmin = max(self.checker.resolution, 1e-9)
+        rmax = max(cum[-1], 0.05 * self.space.extent, rmin * 2)
+        a, b = ta, tb
+        samples, batch, portals = 0, [], []
+        while samples < self.p.max_samples and time.monotonic() < self.deadline:
+            samples += 1
+            if rng.random() < self.p.shift_fraction:
+                chain = self._shifted(rng, poly, rmin, rmax)
+                if chain is not None:
+                    portals.append(chain)
+                    got = self._through(ta, tb, chain)
+                    if got is not None:
+                        return got, samples
+                continue
+            if not batch:
+                batch = list(self._samples(rng, poly, cum, rmin, rmax, 32))
+            target = batch.pop()
+            status, i = self.extend(a, target)
+            if status != TRAPPED:
+                s2, j = self.connect(b, a.q[i])
+                if s2 == REACHED:
+                    return self._join(ta, tb, a, i, j), samples
+                if portals and samples % 8 == 0:  # the trees have grown: try the portals again
+                    for chain in portals[-4:]:
+                        got = self._through(ta, tb, chain)
+                        if got is not None:
+                            return got, samples
+            a, b = b, a
+        return None, samples
+
+    def _shifted(self, rng, poly, rmin, rmax):
+        """The hint polyline moved as a whole by one random displacement across the direction
+        of travel (a sloppy operator is often just off by an offset); None unless valid."""
+        sp = self.space
+        travel = poly[-1] - poly[0]
+        dq = perturb(sp, rng, poly[:1], rmin, rmax)[0]
+        if sp.kind == "se3":
+            dv = dq[:3] - poly[0, :3]
+            u = travel[:3] / (np.linalg.norm(travel[:3]) or 1.0)
+            dv = dv - (dv @ u) * u
+            rot = quat_mul(dq[3:], quat_conj(poly[0, 3:]))  # the world-frame rotation applied
+            chain = np.empty_like(poly)
+            chain[:, :3] = poly[:, :3] + dv
+            chain[:, 3:] = quat_normalize(quat_mul(np.broadcast_to(rot, (len(poly), 4)), poly[:, 3:]))
+        else:
+            dv = dq - poly[0]
+            u = travel / (np.linalg.norm(travel) or 1.0)
+            chain = poly + (dv - (dv @ u) * u)
+        chain = sp.enforce_bounds(chain)
+        return self._corrected(chain)
+
+    def _corrected(self, chain):
+        """``chain`` if valid, else up to ``p.retract`` rigid contact corrections of it."""
+        if chain_valid(self.checker, chain):
+            return chain
+        if self.retractor is None:
+            return None
+        travel = self.retractor.travel_dofs(chain[0], chain[-1])
+        for _ in range(self.p.retract):
+            chain = self.retractor.shift_chain(chain, travel)
+            if chain_valid(self.checker, chain):
+                return chain
+        return None
+
+    def _through(self, ta: _Tree, tb: _Tree, chain: np.ndarray):
+        """Connect tree A to the chain's first node and tree B to its last: a solution or None."""
+        sa, ia = self.connect(ta, chain[0])
+        if sa != REACHED:
+            return None
+        sb, ib = self.connect(tb, chain[-1])
+        if sb != REACHED:
+            return None
+        nodes = ta.branch(ia)[1:] + list(chain[1:-1]) + tb.branch(ib)[::-1][:-1]
+        return _dedupe(nodes)
+
+    def _samples(self, rng, poly, cum, rmin, rmax, n):
+        sp = self.space
+        out = np.empty((n, sp.dim))
+        uni = rng.random(n) < self.p.uniform_fraction
+        out[uni] = sp.sample_uniform(rng, int(uni.sum()))
+        k = int((~uni).sum())
+        if k:
+            # a point on the hint polyline, then a perturbation of log-uniform size
+            s = rng.uniform(0, cum[-1], size=k) if cum[-1] > 0 else np.zeros(k)
+            idx = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(poly) - 2)
+            span = np.maximum(cum[idx + 1] - cum[idx], 1e-12)
+            t = np.clip((s - cum[idx]) / span, 0, 1)
+            bases = np.array([sp.interpolate(poly[ii], poly[ii + 1], tt) for ii, tt in zip(idx, t)])
+            out[~uni] = sp.enforce_bounds(perturb(sp, rng, bases, rmin, rmax))
+        return out
+
+    @staticmethod
+    def _join(ta, tb, tree, i, j) -> list:
+        ia, ib = (i, j) if tree is ta else (j, i)
+        nodes = ta.branch(ia) + tb.branch(ib)[::-1]
+        return _dedupe(nodes[1:-1])  # without the two roots (the anchors)
+
+
+def _dedupe(nodes: list) -> list:
+    out = []
+    for q in nodes:
+        if not out or np.max(np.abs(out[-1] - q)) > 1e-12:
+            out.append(q)
+    return out
+
+
+def perturb(space, rng, qs: np.ndarray, rmin: float, rmax: float) -> np.ndarray:
+    """Random displacements of log-uniform size in [rmin, rmax], applied to a random subset of
+    the configuration's components (SE(3): position and rotation separately; joints: each joint
+    kept or not), so that samples that leave most components exactly as the hint had them are
+    common: a narrow passage is usually narrow in a few components only."""
+    n = len(qs)
+    logr = lambda k: np.exp(rng.uniform(np.log(rmin), np.log(rmax), size=k))
+    if space.kind == "se3":
+        mask = rng.random((n, 2)) < 0.6
+        mask[~mask.any(axis=1), rng.integers(2)] = True
+        v = rng.normal(size=(n, 3))
+        v *= (logr(n) * mask[:, 0] / np.linalg.norm(v, axis=1))[:, None]
+        w = rng.normal(size=(n, 3))
+        w *= (logr(n) * mask[:, 1] / np.linalg.norm(w, axis=1) / space.rotation_weight)[:, None]
+        return np.array([space.step(q, np.concatenate([dv, dw]), 1.0) for q, dv, dw in zip(qs, v, w)])
+    mask = rng.random((n, space.dim)) < max(0.5, 1.0 / space.dim)
+    g = rng.normal(size=(n, space.dim)) * mask
+    norm = np.linalg.norm(g, axis=1)
+    norm[norm == 0] = 1.0
+    return qs + g * (logr(n) / norm)[:, None]
+
+
+def shortcut_nodes(checker, nodes: list) -> list:
+    """Greedy: from each kept node, jump to the farthest later node with a valid motion."""
+    if len(nodes) <= 2:
+        return list(nodes)
+    out, i, n = [nodes[0]], 0, len(nodes)
+    while i < n - 1:
+        j = n - 1
+        while j > i + 1 and not motion_valid(checker, nodes[i], nodes[j]):
+            j -= 1
+        out.append(nodes[j])
+        i = j
+    return out
+
+
+@register("strategy", "bridge")
+class Bridge(Strategy):
+    name = "bridge"
+    node_evaluator = "collision-and-strict-edges"
+    segmenter = "invalid-runs-and-edges"
+    Params = BridgeParams
+
+    def modify(self, segment: Segment, ctx: Context) -> SegmentOutcome:
+        p, states = self.params, ctx.states
+        invalid = [s for s in invalid_runs_and_edges(ctx.report, ctx) if s.kind == "invalid"]
+        k = next((i for i, s in enumerate(invalid) if (s.lo, s.hi) == (segment.lo, segment.hi)), None)
+        notes, used = [], 0
+        for w in range(p.widen + 1):
+            seg = segment if w == 0 else self._widened(segment, invalid, k, w, len(states))
+            if seg is None:
+                break
+            if w and (seg.lo, seg.hi, seg.before, seg.after) == (prev.lo, prev.hi, prev.before, prev.after):
+                break  # cannot widen any further
+            prev = seg
+            qa, qb, head, tail = anchors(seg, ctx)
+            if qa is None or qb is None:
+                which = "start" if qa is None else "goal"
+                return SegmentOutcome(states[segment.lo:segment.hi], False,
+                                      f"no valid {which} to bridge from: the query's {which} is invalid or missing")
+            deadline = time.monotonic() + min(p.time_limit, max(0.0, ctx.time_left()))
+            planner = _Planner(ctx, p, deadline)
+            hint = states[seg.lo:seg.hi]
+            nodes, n = planner.solve(np.asarray(qa, float), np.asarray(qb, float), hint, ctx.rng)
+            used += n
+            if nodes is not None:
+                if p.simplify:
+                    nodes = shortcut_nodes(ctx.checker, [qa, *nodes, qb])[1:-1]
+                out = np.array(head + list(nodes) + tail).reshape(-1, ctx.space.dim)
+                note = f"bridged {len(seg)} node(s) with {len(out)} in {n} sample(s)"
+                if w:
+                    notes.append(f"widened to nodes {seg.lo}:{seg.hi}")
+                    return SegmentOutcome(out, True, "; ".join(notes + [note]), widened_to=(seg.lo, seg.hi))
+                return SegmentOutcome(out, True, note)
+            notes.append(f"bridge over {seg.lo}:{seg.hi} failed ({n} samples)")
+            if ctx.expired():
+                notes.append("out of time")
+                break
+        return SegmentOutcome(states[segment.lo:segment.hi], False, "; ".join(notes) + "; not fixed")
+
+    @staticmethod
+    def _widened(segment: Segment, invalid: list, k: int | None, w: int, n: int) -> Segment | None:
+        """The segment merged with ``w`` invalid neighbours on each side; where there are none,
+        the anchor moves ``w`` times the segment's span further into the valid run."""
+        span = max(4, (segment.after if segment.after is not None else n) -
+                   (segment.before if segment.before is not None else -1))
+        if k is None:
+            return None
+        first, last = invalid[max(0, k - w)], invalid[min(len(invalid) - 1, k + w)]
+        before, after = first.before, last.after
+        if k - w < 0 and before is not None:  # no more invalid neighbours before: extend into valid nodes
+            before = max(0, before - (w - k) * span)
+        if k + w >= len(invalid) and after is not None:
+            after = min(n - 1, after + (k + w - len(invalid) + 1) * span)
+        lo = before + 1 if before is not None else 0
+        hi = after if after is not None else n
+        return Segment("invalid", lo, hi, before, after)

@@ -1,0 +1,179 @@
+"""Retraction: push colliding nodes out of collision along the contact normals.
+
+For each invalid node (and, for a bad edge between two valid nodes, the colliding states the
+edge passes through, one per checking step), read MuJoCo's contacts (penetration depth and
+separating normal) and move the agent so every contact point travels its depth plus a margin
+along its normal: a least-squares step ``dq = W (A W)^+ d`` through the contact Jacobians
+(``mj_jac``), so the same code serves a free body and a jointed arm. ``W`` weights a free body's
+rotation down (rotating a long body to clear one corner tends to hit something else). A few
+iterations handle contacts that a step uncovers.
+
+Cheap for shallow penetrations, the common case in a sloppy operator path. Nodes that cannot be
+freed are kept as they are (still invalid) and counted in the note, so the next strategy in the
+fallback chain sees them; the outcome is ``fixed`` only if every node is free and every edge,
+from the previous node of the modified segment on, is valid.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from ..modifier.parts import Context, Segment, SegmentOutcome, Strategy, register
+from .common import STRICT_FACTOR, anchors, fine_resolution, motion_valid
+
+
+@dataclass(frozen=True)
+class RetractionParams:
+    iterations: int = 6  # contact reads per node before giving up on it
+    margin: float = 0.5  # extra distance past the contact, in units of the checker's resolution
+    rotation_gain: float = 0.3  # free body: how readily a step rotates (1: as readily as it translates)
+
+    def __post_init__(self):
+        if self.iterations < 1 or self.margin < 0 or self.rotation_gain < 0:
+            raise ValueError("retraction needs iterations >= 1, margin >= 0, rotation_gain >= 0")
+
+
+class _Retractor:
+    """Contact-Jacobian steps on the checker's own model (so contacts mean exactly 'invalid')."""
+
+    def __init__(self, checker, p: RetractionParams):
+        self.checker, self.p = checker, p
+        m = checker.model
+        self.m = m
+        bodies = set(int(b) for b in checker.scene.agent_bodies)
+        dofs = []
+        for j in range(m.njnt):
+            if int(m.jnt_bodyid[j]) in bodies:
+                nd = {0: 6, 1: 3, 2: 1, 3: 1}[int(m.jnt_type[j])]
+                dofs.extend(range(m.jnt_dofadr[j], m.jnt_dofadr[j] + nd))
+        self.dofs = np.array(dofs)
+        w = np.ones(len(dofs))
+        if checker.space.kind == "se3":  # free joint: dofs 3..5 are rotations
+            w[3:6] = p.rotation_gain / checker.space.rotation_weight
+        self.w = w
+        self.jacp = np.zeros((3, m.nv))
+        self.margin = p.margin * checker.resolution
+
+    def step(self, q: np.ndarray) -> np.ndarray | None:
+        """The dof displacement that moves every contact of ``q`` out by its depth plus the
+        margin (least squares); None when ``q`` has no contact."""
+        checker = self.checker
+        cs = checker.contacts(q)
+        if not cs:
+            return None
+        mujoco.mj_comPos(self.m, checker.data)  # mj_jac needs cdof and subtree_com
+        rows, depth = [], []
+        for c in cs:
+            body = int(self.m.geom_bodyid[c.agent_geom])
+            mujoco.mj_jac(self.m, checker.data, self.jacp, None, c.pos, body)
+            rows.append(c.normal @ self.jacp[:, self.dofs])
+            depth.append(c.depth + self.margin)
+        A = np.array(rows) * self.w
+        return self.w * (np.linalg.pinv(A, rcond=1e-6) @ np.array(depth))
+
+    def apply(self, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
+        qpos = self.checker.scene.full_qpos(q)
+        qvel = np.zeros(self.m.nv)
+        qvel[self.dofs] = dq
+        mujoco.mj_integratePos(self.m, qpos, qvel, 1.0)
+        return self.checker.space.enforce_bounds(qpos[self.checker.adr])
+
+    def free(self, q: np.ndarray) -> tuple[np.ndarray, bool]:
+        """(moved configuration, whether it is collision-free and in bounds)."""
+        for _ in range(self.p.iterations):
+            dq = self.step(q)
+            if dq is None:
+                return q, self.checker.space.in_bounds(q)
+            q = self.apply(q, dq)
+        return q, self.checker.is_valid(q)
+
+    def shift_chain(self, chain: np.ndarray, travel: np.ndarray | None = None, samples: int = 12) -> np.ndarray:
+        """One rigid correction of a whole chain of nodes: the mean retraction step of (up to
+        ``samples``) colliding states along it, without its component along ``travel`` (a dof
+        direction), applied to every node. Moves a chain that is off by an offset into a gap."""
+        checker, sp = self.checker, self.checker.space
+        dense = [chain[:1]]
+        for a, b in zip(chain[:-1], chain[1:]):
+            n = checker.segments(a, b)
+            dense.append(sp.interpolate(a, b, np.arange(1, n + 1) / n))
+        dense = np.vstack(dense)
+        bad = np.flatnonzero(~checker.valid_batch(dense))
+        if len(bad) == 0:
+            return chain
+        pick = bad[np.linspace(0, len(bad) - 1, min(samples, len(bad))).astype(int)]
+        steps = [d for d in (self.step(dense[i]) for i in pick) if d is not None]
+        if not steps:
+            return chain
+        dq = np.mean(steps, axis=0)
+        big = max(np.linalg.norm(s) for s in steps)
+        if travel is not None and np.linalg.norm(travel) > 0:
+            u = travel / np.linalg.norm(travel)
+            dq = dq - (dq @ u) * u
+        norm = np.linalg.norm(dq)
+        if norm < 1e-12:
+            return chain
+        dq *= big / norm  # move as far as the deepest state needs, in the mean direction
+        return np.array([self.apply(q, dq) for q in chain])
+
+    def travel_dofs(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """The dof displacement a -> b (translation for a free body: rotation left free)."""
+        if self.checker.space.kind == "se3":
+            t = np.zeros(len(self.dofs))
+            t[:3] = b[:3] - a[:3]
+            return t
+        return np.asarray(b, float) - np.asarray(a, float)
+
+
+@register("strategy", "retraction")
+class Retraction(Strategy):
+    name = "retraction"
+    node_evaluator = "collision-and-strict-edges"
+    segmenter = "invalid-runs-and-edges"
+    Params = RetractionParams
+
+    def modify(self, segment: Segment, ctx: Context) -> SegmentOutcome:
+        checker, states, space = ctx.checker, ctx.states, ctx.space
+        original = states[segment.lo:segment.hi]
+        if not hasattr(checker, "contacts"):
+            return SegmentOutcome(original, False, f"checker {checker.name!r} reports no contacts: cannot retract")
+        qa, qb, head, tail = anchors(segment, ctx)
+        nodes = list(original)
+        if not nodes and qa is not None and qb is not None:
+            nodes = self._edge_collisions(qa, qb, ctx)  # a bad edge: retract where it collides
+        r = _Retractor(checker, self.params)
+        out, unfreed = [], 0
+        for q in nodes:
+            if checker.is_valid(q):
+                out.append(q)
+                continue
+            q2, ok = r.free(np.asarray(q, float))
+            unfreed += not ok
+            out.append(q2 if ok else q)
+        full = [x for x in ([qa] if qa is not None else []) + out + ([qb] if qb is not None else [])]
+        bad_edges = sum(not motion_valid(checker, a, b) for a, b in zip(full[:-1], full[1:]))
+        fixed = unfreed == 0 and bad_edges == 0 and qa is not None and qb is not None
+        note = f"freed {len(nodes) - unfreed} of {len(nodes)} node(s)"
+        if unfreed:
+            note += f"; {unfreed} could not be freed (kept)"
+        if bad_edges:
+            note += f"; {bad_edges} edge(s) still invalid"
+        if qa is None or qb is None:
+            note += "; the query's start or goal is invalid"
+        return SegmentOutcome(np.array(head + out + tail).reshape(-1, space.dim), fixed, note)
+
+    @staticmethod
+    def _edge_collisions(qa, qb, ctx: Context) -> list:
+        """The colliding states of the edge qa -> qb, about one per checker resolution."""
+        checker, space = ctx.checker, ctx.space
+        n = checker.segments(qa, qb, fine_resolution(checker))
+        qs = space.interpolate(qa, qb, np.arange(1, n) / n)
+        bad = np.flatnonzero(~checker.valid_batch(qs)) if len(qs) else np.zeros(0, int)
+        if len(bad):
+            return [qs[i] for i in bad[::int(STRICT_FACTOR)]]
+        n = checker.segments(qa, qb)  # invalid only at the coarse grid's states
+        qs = space.interpolate(qa, qb, np.arange(1, n) / n)
+        bad = np.flatnonzero(~checker.valid_batch(qs)) if len(qs) else np.zeros(0, int)
+        return [qs[i] for i in bad]
