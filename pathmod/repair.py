@@ -14,8 +14,8 @@ from .modifier import ModifierSettings, ModifyResult, modify
 from .path import Path
 
 #: the chain ``pathmod repair`` runs without ``--method`` (docs/strategies.md explains the choice)
-DEFAULT_METHODS: tuple[str, ...] = ("random-walk",)
-DEFAULT_POSTPROCESS: tuple[str, ...] = ()
+DEFAULT_METHODS: tuple[str, ...] = ("retraction", "bridge")
+DEFAULT_POSTPROCESS: tuple[str, ...] = ("shortcut", "reduce-vertices", "smooth", "resample")
 
 
 @dataclass

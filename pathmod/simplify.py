@@ -26,7 +26,7 @@ import numpy as np
 
 from .modifier.parts import Context, _make_params, register
 from .path import Path
-from .strategies.common import motion_valid
+from .strategies.common import motion_valid, quick_then_full
 
 
 def _params(cls, ctx: Context, name: str):
@@ -52,8 +52,8 @@ def _point_at(space, q: np.ndarray, cum: np.ndarray, s: float) -> tuple[int, np.
 # --- shortcut ------------------------------------------------------------------------
 @dataclass(frozen=True)
 class ShortcutParams:
-    max_steps: int = 300  # random shortcut attempts
-    max_empty_steps: int = 60  # stop after this many attempts in a row that changed nothing
+    max_steps: int = 100  # random shortcut attempts
+    max_empty_steps: int = 20  # stop after this many attempts in a row that changed nothing
     greedy: bool = True  # run the greedy farthest-jump pass first
     time_limit: float = 1.0  # seconds
 
@@ -71,7 +71,7 @@ def greedy_shortcut(q: np.ndarray, checker, deadline: float = float("inf")) -> n
             j = min(i + k, n - 1)
             if j <= good:
                 break
-            if not motion_valid(checker, q[i], q[j]):
+            if not checker.edge_valid(q[i], q[j], check_ends=False):
                 bad = j
                 break
             good = j
@@ -80,10 +80,12 @@ def greedy_shortcut(q: np.ndarray, checker, deadline: float = float("inf")) -> n
             k *= 2
         while bad is not None and bad - good > 1:
             mid = (good + bad) // 2
-            if motion_valid(checker, q[i], q[mid]):
+            if checker.edge_valid(q[i], q[mid], check_ends=False):
                 good = mid
             else:
                 bad = mid
+        while good > i + 1 and not motion_valid(checker, q[i], q[good]):
+            good = i + 1 + (good - i - 1) // 2  # the strict states failed: back off
         out.append(good)
         i = good
     if out[-1] != n - 1:  # out of time: keep the rest as it was
@@ -97,6 +99,7 @@ def random_shortcut(q: np.ndarray, checker, rng, max_steps: int, max_empty: int,
     is valid and shorter, it replaces the piece between them."""
     space = checker.space
     empty = 0
+    min_gain = 1e-3 * float(np.sum(space.distance_many(q[:-1], q[1:]))) if len(q) > 1 else 0.0
     for _ in range(max_steps):
         if len(q) < 3 or empty >= max_empty or time.monotonic() > deadline:
             break
@@ -116,10 +119,10 @@ def random_shortcut(q: np.ndarray, checker, rng, max_steps: int, max_empty: int,
         if not right:
             b = q[j + 1]
         old_len = (s2 if right else cum[j + 1]) - (s1 if left else cum[i])
-        if space.distance(a, b) >= old_len - 1e-9:
+        if space.distance(a, b) >= old_len - min_gain:  # not worth its motion checks
             empty += 1
             continue
-        ok = motion_valid(checker, a, b)
+        ok = quick_then_full(checker, a, b)
         ok = ok and (not left or motion_valid(checker, q[i], a)) and (not right or motion_valid(checker, b, q[j + 1]))
         if not ok:
             empty += 1

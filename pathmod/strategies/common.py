@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..modifier.parts import Context, NodeReport, Segment, register
+from ..space import quat_normalize
 
 #: the strict re-check's refinement (OMPL's "correct solution strict" uses 4)
 STRICT_FACTOR = 4.0
@@ -48,6 +49,13 @@ def motion_valid(checker, a, b) -> bool:
     return True
 
 
+def quick_then_full(checker, a, b) -> bool:
+    """``motion_valid``, after a cheaper test at the checker's resolution alone: for searches that
+    probe many edges that turn out valid (greedy shortcutting), the strict states are only
+    checked on the probes that pass."""
+    return bool(checker.edge_valid(a, b, check_ends=False) and motion_valid(checker, a, b))
+
+
 def motion_last_valid(checker, a, b) -> tuple[bool, float]:
     """As ``motion_valid``, walking from ``a`` (chunks of 16, 64, ...): (whole edge valid, the
     last valid fraction). OMPL's ``checkMotion(s1, s2, lastValid)``."""
@@ -65,23 +73,74 @@ def motion_last_valid(checker, a, b) -> tuple[bool, float]:
     return True, 1.0
 
 
+def interpolate_pairs(space, A: np.ndarray, B: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Row-wise ``space.interpolate(A[i], B[i], t[i])``, vectorised (same formulas)."""
+    t = np.asarray(t, float)[:, None]
+    if space.kind != "se3":
+        return A + t * (B - A)
+    out = np.empty((len(A), 7))
+    out[:, :3] = A[:, :3] + t * (B[:, :3] - A[:, :3])
+    qa, qb = A[:, 3:], B[:, 3:].copy()
+    dot = np.sum(qa * qb, axis=1)
+    flip = dot < 0
+    qb[flip] *= -1
+    dot = np.abs(dot)
+    lin = dot > 0.9995
+    theta = np.arccos(np.clip(dot, -1, 1))[:, None]
+    s = np.where(lin[:, None], 1.0, np.sin(theta))
+    sl = (np.sin((1.0 - t) * theta) / s) * qa + (np.sin(t * theta) / s) * qb
+    q = np.where(lin[:, None], qa + t * (qb - qa), sl)
+    out[:, 3:] = quat_normalize(q)
+    return out
+
+
+def edge_states(checker, nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """All interior states both resolutions check on the edges of ``nodes``, in one array, and
+    the index of the edge each belongs to."""
+    sp = checker.space
+    d = sp.distance_many(nodes[:-1], nodes[1:])
+    idx, ts = [], []
+    for res in (checker.resolution, fine_resolution(checker)):
+        n = np.maximum(1, np.ceil(d / res - 1e-9)).astype(np.int64)
+        cnt = n - 1
+        if cnt.sum() == 0:
+            continue
+        e = np.repeat(np.arange(len(d)), cnt)
+        start = np.cumsum(cnt) - cnt
+        k = np.arange(cnt.sum()) - np.repeat(start, cnt) + 1
+        idx.append(e)
+        ts.append(k / n[e])
+    if not idx:
+        return np.zeros((0, sp.dim)), np.zeros(0, np.int64)
+    e, t = np.concatenate(idx), np.concatenate(ts)
+    return interpolate_pairs(sp, nodes[:-1][e], nodes[1:][e], t), e
+
+
 def chain_valid(checker, nodes: np.ndarray) -> bool:
-    """Every node and every edge of a short chain valid at both resolutions: nodes first (one
-    batch), then all edges' states in one batch."""
+    """Every node and every edge of a chain valid at both resolutions: nodes first (one batch),
+    then all edges' states in one batch."""
     nodes = np.asarray(nodes, float)
     if not checker.valid_batch(nodes).all():
         return False
-    parts = [checker.space.interpolate(a, b, _grid(checker, a, b)[:-1]) for a, b in zip(nodes[:-1], nodes[1:])]
-    parts = [x for x in parts if len(x)]
     checker.stats.edges += len(nodes) - 1
-    return not parts or bool(checker.valid_batch(np.vstack(parts)).all())
+    qs, _ = edge_states(checker, nodes)
+    return len(qs) == 0 or bool(checker.valid_batch(qs).all())
 
 
 def path_motions_valid(checker, states: np.ndarray) -> np.ndarray:
     """Per edge of ``states``: valid at both resolutions (nodes included), batched."""
+    states = np.asarray(states, float)
     if len(states) < 2:
         return np.zeros(0, bool)
-    return checker.edges_valid(states) & checker.edges_valid(states, fine_resolution(checker))
+    nodes = checker.valid_batch(states)
+    out = nodes[:-1] & nodes[1:]
+    checker.stats.edges += len(out)
+    qs, e = edge_states(checker, states)
+    if len(qs):
+        keep = out[e]
+        ok = checker.valid_batch(qs[keep])
+        out[np.unique(e[keep][~ok])] = False
+    return out
 
 
 @register("node_evaluator", "collision-and-strict-edges")

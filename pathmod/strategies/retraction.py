@@ -22,7 +22,7 @@ import mujoco
 import numpy as np
 
 from ..modifier.parts import Context, Segment, SegmentOutcome, Strategy, register
-from .common import STRICT_FACTOR, anchors, fine_resolution, motion_valid
+from .common import STRICT_FACTOR, anchors, edge_states, fine_resolution, motion_valid
 
 
 @dataclass(frozen=True)
@@ -30,6 +30,7 @@ class RetractionParams:
     iterations: int = 6  # contact reads per node before giving up on it
     margin: float = 0.5  # extra distance past the contact, in units of the checker's resolution
     rotation_gain: float = 0.3  # free body: how readily a step rotates (1: as readily as it translates)
+    keep_partial: bool = False  # on failure, return the freed nodes (True) or the segment as it was
 
     def __post_init__(self):
         if self.iterations < 1 or self.margin < 0 or self.rotation_gain < 0:
@@ -95,11 +96,7 @@ class _Retractor:
         ``samples``) colliding states along it, without its component along ``travel`` (a dof
         direction), applied to every node. Moves a chain that is off by an offset into a gap."""
         checker, sp = self.checker, self.checker.space
-        dense = [chain[:1]]
-        for a, b in zip(chain[:-1], chain[1:]):
-            n = checker.segments(a, b)
-            dense.append(sp.interpolate(a, b, np.arange(1, n + 1) / n))
-        dense = np.vstack(dense)
+        dense = np.vstack([chain, edge_states(checker, chain)[0]])
         bad = np.flatnonzero(~checker.valid_batch(dense))
         if len(bad) == 0:
             return chain
@@ -144,14 +141,20 @@ class Retraction(Strategy):
         if not nodes and qa is not None and qb is not None:
             nodes = self._edge_collisions(qa, qb, ctx)  # a bad edge: retract where it collides
         r = _Retractor(checker, self.params)
-        out, unfreed = [], 0
-        for q in nodes:
-            if checker.is_valid(q):
-                out.append(q)
-                continue
-            q2, ok = r.free(np.asarray(q, float))
-            unfreed += not ok
-            out.append(q2 if ok else q)
+        out, unfreed, last = [], 0, qa
+        for k, q in enumerate(nodes):
+            if not checker.is_valid(q):
+                q2, ok = r.free(np.asarray(q, float))
+                unfreed += not ok
+                q = q2 if ok else q
+            else:
+                ok = True
+            if not self.params.keep_partial and (not ok or (last is not None and not motion_valid(checker, last, q))):
+                # it cannot be fixed any more and would be returned as it was: stop paying for it
+                why = "could not be freed" if not ok else "could not be reconnected to the previous node"
+                return SegmentOutcome(original, False, f"node {k + 1} of {len(nodes)} {why}; segment left as it was")
+            out.append(q)
+            last = q
         full = [x for x in ([qa] if qa is not None else []) + out + ([qb] if qb is not None else [])]
         bad_edges = sum(not motion_valid(checker, a, b) for a, b in zip(full[:-1], full[1:]))
         fixed = unfreed == 0 and bad_edges == 0 and qa is not None and qb is not None
@@ -162,6 +165,10 @@ class Retraction(Strategy):
             note += f"; {bad_edges} edge(s) still invalid"
         if qa is None or qb is None:
             note += "; the query's start or goal is invalid"
+        if not fixed and not self.params.keep_partial:
+            # the operator's own nodes are a better hint for the next strategy than nodes
+            # pushed to both sides of an obstacle
+            return SegmentOutcome(original, False, note + "; segment left as it was")
         return SegmentOutcome(np.array(head + out + tail).reshape(-1, space.dim), fixed, note)
 
     @staticmethod

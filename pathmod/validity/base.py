@@ -145,8 +145,10 @@ class Checker:
         todo = np.flatnonzero(out)
         self.stats.edges += len(todo)
         owners, states = [], []
-        for i in todo:
-            n = self.segments(qs[i], qs[i + 1], resolution)
+        res = self.resolution if resolution is None else resolution
+        # the same counts as segments(), computed for all edges at once
+        counts = np.maximum(1, np.ceil(self.space.distance_many(qs[todo], qs[todo + 1]) / res - 1e-9)).astype(int)
+        for i, n in zip(todo, counts):
             if n > 1:
                 states.append(self.space.interpolate(qs[i], qs[i + 1], np.arange(1, n) / n))
                 owners.append(np.full(n - 1, i))

@@ -1,0 +1,1 @@
+"""Comparison benchmarks (``python -m benchmarks.compare``); OMPL is the optional ``bench`` extra."""

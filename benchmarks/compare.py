@@ -1,0 +1,199 @@
+"""Repair methods side by side: ``python -m benchmarks.compare`` (or ``pathmod bench compare``).
+
+On each scene, the same input path (the scene's operator-like original) and the same validity
+checker (our MujocoChecker at the scene's resolution) for every method:
+
+- ``pathmod``: our default pipeline (``repair.DEFAULT_METHODS`` then ``DEFAULT_POSTPROCESS``);
+- ``random-walk``: the paper's Random Walk with the paper's parameters for that scene;
+- ``ompl-repair``: OMPL's ``PathSimplifier.simplifyMax`` on the input (it runs ``checkAndRepair``);
+- ``ompl-rrtconnect``: OMPL's RRTConnect from the start and goal alone, then ``simplifyMax``,
+  with a time limit.
+
+A run is *accepted* when our checker finds it starts at the start, ends at the goal, has no
+colliding node and no invalid edge, and passes the strict (4x finer) re-check. OMPL runs one
+process per seed (its RNG can only be seeded before the first draw): ``benchmarks/ompl_runner.py``.
+Prints one table per scene and writes JSON (every run).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+METHODS = ("pathmod", "random-walk", "ompl-repair", "ompl-rrtconnect")
+
+
+def _evaluate(scene, checker, states, seconds, checks, clearance, extra=None) -> dict:
+    from pathmod.metrics import evaluate
+    from pathmod.modifier.standard import strict_valid
+    from pathmod.path import Path
+    from pathmod.quality import smoothness
+    if states is None or len(states) == 0:
+        return {"accepted": False, "strict": False, "seconds": seconds, "checks": checks, "length": None,
+                "nodes": 0, "colliding_nodes": None, "invalid_edges": None, **(extra or {})}
+    path = Path(np.asarray(states, float), scene.space)
+    s0 = checker.stats.snapshot()  # our evaluation is not counted as the method's checks
+    m = evaluate(path, checker, scene.start, scene.goal)
+    strict = strict_valid(path, checker)
+    c = clearance.of(path)
+    checker.stats = s0
+    return {"accepted": bool(m.connects and strict), "strict": bool(strict), "seconds": seconds, "checks": checks,
+            "length": m.length, "nodes": m.nodes, "colliding_nodes": m.colliding_nodes,
+            "invalid_edges": m.invalid_edges, "smoothness": smoothness(path), "clearance": c["min"],
+            **(extra or {})}
+
+
+def _ompl(scene_name: str, path_file: str, seed: int, time_limit: float) -> dict | None:
+    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    try:
+        r = subprocess.run([sys.executable, "-m", "benchmarks.ompl_runner", scene_name, path_file, str(seed),
+                            str(time_limit)], capture_output=True, text=True, cwd=ROOT, env=env,
+                           timeout=4 * time_limit + 300)
+    except subprocess.TimeoutExpired:
+        return None
+    lines = [x for x in r.stdout.splitlines() if x.startswith("{")]
+    if r.returncode != 0 or not lines:
+        sys.stderr.write(f"ompl run failed ({scene_name}, seed {seed}): {r.stderr[-500:]}\n")
+        return None
+    return json.loads(lines[-1])
+
+
+def run_scene(name: str, seeds: int, time_limit: float, methods, log=print) -> dict:
+    from pathmod.metrics import evaluate
+    from pathmod.quality import Clearance, quality
+    from pathmod.repair import make_settings, repair
+    from pathmod.scenes import load_scene
+    scene = load_scene(name)
+    checker = scene.checker()
+    path = scene.original_path()
+    checker.valid_batch(path.states)  # build the batch checker once, outside every timing
+    clearance = Clearance(scene)
+    original = {**evaluate(path, checker, scene.start, scene.goal).as_dict(), **quality(scene, path, clearance)}
+    paper = scene.paper or {}
+    rw_params = {k: paper[k] for k in ("directions", "max_steps", "step_size") if k in paper}
+    runs = {m: [] for m in methods}
+    with tempfile.TemporaryDirectory() as tmp:
+        path_file = os.path.join(tmp, "input.npy")
+        np.save(path_file, path.states)
+        for seed in range(seeds):
+            if "pathmod" in runs:
+                c0, t0 = checker.stats.states, time.perf_counter()
+                rep = repair(scene, path, make_settings(seed=seed), checker)
+                dt, checks = time.perf_counter() - t0, checker.stats.states - c0
+                runs["pathmod"].append(_evaluate(scene, checker, rep.path.states, dt, checks, clearance,
+                                                 {"seed": seed, "strategy": rep.result.strategy}))
+            if "random-walk" in runs:
+                c0, t0 = checker.stats.states, time.perf_counter()
+                rep = repair(scene, path, make_settings(["random-walk"], {"random-walk": rw_params}, seed=seed,
+                                                        postprocess=()), checker)
+                dt, checks = time.perf_counter() - t0, checker.stats.states - c0
+                runs["random-walk"].append(_evaluate(scene, checker, rep.path.states, dt, checks, clearance,
+                                                     {"seed": seed}))
+            if "ompl-repair" in runs or "ompl-rrtconnect" in runs:
+                out = _ompl(name, path_file, seed, time_limit)
+                for key in ("ompl-repair", "ompl-rrtconnect"):
+                    if key not in runs:
+                        continue
+                    o = (out or {}).get(key) or {}
+                    runs[key].append(_evaluate(scene, checker, o.get("states"), o.get("seconds"), o.get("checks"),
+                                               clearance, {"seed": seed, "solved": o.get("solved")}))
+            log(f"  {name} seed {seed}: " + ", ".join(
+                f"{m} {'ok' if r[-1]['accepted'] else 'FAIL'} {r[-1]['seconds'] or 0:.2f}s" for m, r in runs.items()))
+    return {"scene": name, "original": original, "params": {"random-walk": rw_params, "time_limit": time_limit},
+            "runs": runs, "summary": {m: summarise(r) for m, r in runs.items()}}
+
+
+def _median(vals):
+    vals = [v for v in vals if v is not None]
+    return float(np.median(vals)) if vals else None
+
+
+def summarise(runs: list[dict]) -> dict:
+    ok = [r for r in runs if r["accepted"]]
+    return {"runs": len(runs), "accepted": len(ok), "success": len(ok) / len(runs) if runs else 0.0,
+            "median_seconds": _median([r["seconds"] for r in runs]),
+            "median_length": _median([r["length"] for r in ok]),
+            "median_colliding_nodes": _median([r["colliding_nodes"] for r in runs]),
+            "median_invalid_edges": _median([r["invalid_edges"] for r in runs]),
+            "median_checks": _median([r["checks"] for r in runs]),
+            "median_smoothness": _median([r.get("smoothness") for r in ok]),
+            "median_clearance": _median([r.get("clearance") for r in ok])}
+
+
+def format_table(results: list[dict]) -> str:
+    f = lambda v, fmt: "-" if v is None else fmt.format(v)
+    head = (f"{'scene':<12}{'method':<17}{'accepted':>10}{'time s':>9}{'length':>10}{'x orig':>8}{'coll':>6}"
+            f"{'inv':>6}{'checks':>10}{'smooth':>10}{'clear':>8}")
+    rows = [head, "-" * len(head)]
+    for res in results:
+        o = res["original"]
+        rows.append(f"{res['scene']:<12}{'(input)':<17}{'-':>10}{'-':>9}{o['length']:>10.2f}{1.0:>8.2f}"
+                    f"{o['colliding_nodes']:>6d}{o['invalid_edges']:>6d}{'-':>10}{f(o['smoothness'], '{:.3g}'):>10}"
+                    f"{f(o['clearance_min'], '{:.3f}'):>8}")
+        for m, s in res["summary"].items():
+            ratio = None if s["median_length"] is None else s["median_length"] / o["length"]
+            rows.append(f"{'':<12}{m:<17}{str(s['accepted']) + '/' + str(s['runs']):>10}"
+                        f"{f(s['median_seconds'], '{:.3f}'):>9}{f(s['median_length'], '{:.2f}'):>10}"
+                        f"{f(ratio, '{:.2f}'):>8}{f(s['median_colliding_nodes'], '{:.0f}'):>6}"
+                        f"{f(s['median_invalid_edges'], '{:.0f}'):>6}{f(s['median_checks'], '{:.0f}'):>10}"
+                        f"{f(s['median_smoothness'], '{:.3g}'):>10}{f(s['median_clearance'], '{:.3f}'):>8}")
+    return "\n".join(rows)
+
+
+def default_scenes() -> list[str]:
+    from pathmod.scenes import BUILTIN
+    return list(BUILTIN)
+
+
+def run(args) -> int:
+    """Entry point for ``pathmod bench compare`` (its shared flags: --seeds --scenes --quick --json)."""
+    quick = getattr(args, "quick", False)
+    seeds = 2 if quick else (args.seeds if getattr(args, "seeds", None) else 20)
+    time_limit = getattr(args, "time_limit", None) or (2.0 if quick else 10.0)
+    names = args.scenes.split(",") if getattr(args, "scenes", None) else default_scenes()
+    methods = tuple(getattr(args, "methods", None).split(",")) if getattr(args, "methods", None) else METHODS
+    try:
+        import ompl  # noqa: F401
+    except ImportError:
+        print("ompl is not installed (pip install 'pathmod[bench]'): OMPL columns skipped", file=sys.stderr)
+        methods = tuple(m for m in methods if not m.startswith("ompl"))
+    results = []
+    for name in names:
+        print(f"scene {name}: {seeds} seed(s)", flush=True)
+        results.append(run_scene(name, seeds, time_limit, methods, log=lambda s: print(s, flush=True)))
+    print()
+    print(format_table(results))
+    print("accepted: start to goal, no colliding node, no invalid edge, strict 4x re-check passed (our checker); "
+          "time, checks: medians over all runs; length, smoothness, clearance: medians over accepted runs")
+    out = getattr(args, "json", None) or "bench-compare.json"
+    with open(out, "w") as f:
+        json.dump({"benchmark": "compare", "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+                   "machine": f"{platform.platform()}, {os.cpu_count()} cores, {platform.processor() or ''}",
+                   "seeds": seeds, "time_limit": time_limit, "methods": list(methods), "results": results}, f,
+                  indent=1)
+    print(f"wrote {out}")
+    return 0
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.compare", description=__doc__.split("\n")[0])
+    ap.add_argument("--scenes", help="comma-separated scene names (default: every built-in scene)")
+    ap.add_argument("--seeds", type=int, default=20, help="seeds per scene and method (default 20)")
+    ap.add_argument("--time-limit", type=float, help="OMPL RRTConnect time limit in seconds (default 10)")
+    ap.add_argument("--methods", help=f"comma-separated subset of {','.join(METHODS)}")
+    ap.add_argument("--quick", action="store_true", help="2 seeds, 2 s limit: a smoke test")
+    ap.add_argument("--json", help="output file (default bench-compare.json)")
+    return run(ap.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,119 @@
+"""One seeded OMPL run in its own process: ``python -m benchmarks.ompl_runner SCENE PATH.npy SEED TIME``.
+
+OMPL's ``RNG.setSeed`` only works before the first random draw, so each seed needs a fresh
+process (FIELD_NOTES). The state validity checker is a plain Python callable around *our*
+checker, the motion-check resolution is ours as a fraction of the space's extent, and the SO(3)
+weight makes OMPL's distance equal ours (OMPL's SO(3) distance is half the rotation angle), so
+both sides discretise edges the same way. Prints one JSON line: for "ompl-repair" (the input path
+through ``PathSimplifier.simplifyMax``, which runs ``checkAndRepair``) and "ompl-rrtconnect"
+(RRTConnect from start and goal, then ``simplifyMax``): the states, seconds and validity checks.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+
+import numpy as np
+
+
+def _setup(scene, checker):
+    from ompl import base as ob, geometric as og
+    sp = scene.space
+    if sp.kind == "se3":
+        space = ob.SE3StateSpace()
+        b = ob.RealVectorBounds(3)
+        for k in range(3):
+            b.setLow(k, float(sp.low[k]))
+            b.setHigh(k, float(sp.high[k]))
+        space.setBounds(b)
+        space.setSubspaceWeight(1, 2.0 * sp.rotation_weight)
+
+        def to_q(s):
+            r = s.rotation()
+            return np.array([s.getX(), s.getY(), s.getZ(), r.w, r.x, r.y, r.z])
+
+        def from_q(s, q):
+            s.setXYZ(float(q[0]), float(q[1]), float(q[2]))
+            r = s.rotation()
+            r.w, r.x, r.y, r.z = (float(v) for v in q[3:])
+    else:
+        space = ob.RealVectorStateSpace(sp.dim)
+        b = ob.RealVectorBounds(sp.dim)
+        for k in range(sp.dim):
+            b.setLow(k, float(sp.low[k]))
+            b.setHigh(k, float(sp.high[k]))
+        space.setBounds(b)
+
+        def to_q(s):
+            return np.array([s[k] for k in range(sp.dim)])
+
+        def from_q(s, q):
+            for k in range(sp.dim):
+                s[k] = float(q[k])
+    ss = og.SimpleSetup(space)
+    ss.setStateValidityChecker(lambda s: checker.is_valid(to_q(s)))
+    si = ss.getSpaceInformation()
+    si.setStateValidityCheckingResolution(checker.resolution / si.getMaximumExtent())
+    si.setup()
+    return ss, si, space, to_q, from_q
+
+
+def _path(og, ob, si, space, from_q, states):
+    p = og.PathGeometric(si)
+    for q in states:
+        s = space.allocState()
+        from_q(s, q)
+        p.append(s)
+    return p
+
+
+def _states(p, to_q):
+    return np.array([to_q(p.getState(i)) for i in range(p.getStateCount())])
+
+
+def main(argv) -> int:
+    scene_name, path_file, seed, time_limit = argv[0], argv[1], int(argv[2]), float(argv[3])
+    from ompl import base as ob, geometric as og, util as ou
+    ou.RNG.setSeed(seed)  # before any draw: this process's whole OMPL RNG sequence follows
+    ou.setLogLevel(ou.LOG_ERROR)
+    from pathmod.scenes import load_scene
+    scene = load_scene(scene_name)
+    checker = scene.checker()
+    states = np.load(path_file)
+    checker.valid_batch(states)  # warm the batch checker, as the pathmod side does
+    ss, si, space, to_q, from_q = _setup(scene, checker)
+    out = {}
+    # 1. OMPL repair + simplify of the operator's path
+    p = _path(og, ob, si, space, from_q, states)
+    c0, t0 = checker.stats.states, time.perf_counter()
+    og.PathSimplifier(si).simplifyMax(p)
+    out["ompl-repair"] = {"states": _states(p, to_q).tolist(), "seconds": time.perf_counter() - t0,
+                          "checks": checker.stats.states - c0}
+    # 2. OMPL RRTConnect from scratch, then simplifyMax
+    start, goal = space.allocState(), space.allocState()
+    from_q(start, scene.start)
+    from_q(goal, scene.goal)
+    ss.setStartAndGoalStates(start, goal)
+    ss.setPlanner(og.RRTConnect(si))
+    c0, t0 = checker.stats.states, time.perf_counter()
+    solved = ss.solve(time_limit)
+    exact = bool(solved) and ss.haveExactSolutionPath()
+    res = {"solved": exact}
+    if exact:
+        p = ss.getSolutionPath()
+        og.PathSimplifier(si).simplifyMax(p)
+        res["states"] = _states(p, to_q).tolist()
+    res["seconds"] = time.perf_counter() - t0
+    res["checks"] = checker.stats.states - c0
+    out["ompl-rrtconnect"] = res
+    sys.stdout.write(json.dumps(out) + "\n")
+    sys.stdout.flush()
+    return 0
+
+
+if __name__ == "__main__":
+    import os
+    code = main(sys.argv[1:])
+    os._exit(code)  # skip nanobind's leak report and slow teardown

@@ -1,0 +1,78 @@
+"""Path quality measures beyond the paper's columns: smoothness and clearance.
+
+- ``smoothness(path)``: OMPL's ``PathGeometric::smoothness`` (Bhattacharyya's definition): for
+  each three consecutive nodes a, b, c with edge lengths ab, bc and chord ac, the turning angle
+  ``pi - acos((ab^2 + bc^2 - ac^2) / (2 ab bc))`` gives a curvature ``k = 2 angle / (ab + bc)``;
+  the smoothness is the sum of ``k^2`` (0 for a straight path, lower is smoother).
+- ``clearance(scene, path)``: the smallest distance between the agent and the world over the
+  path's nodes (OMPL's ``PathGeometric::clearance`` takes the minimum over states too), from
+  MuJoCo's ``mj_geomDistance`` between every agent geom and every world geom that could collide
+  with it, capped at ``distmax``; also the mean over nodes. Negative means penetration.
+"""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+
+from .path import Path
+
+
+def smoothness(path: Path) -> float:
+    q = path.states
+    if len(q) < 3:
+        return 0.0
+    sp = path.space
+    ab = sp.distance_many(q[:-2], q[1:-1])
+    bc = sp.distance_many(q[1:-1], q[2:])
+    ac = sp.distance_many(q[:-2], q[2:])
+    s = 0.0
+    for a, b, c in zip(ab, bc, ac):
+        if a > 1e-12 and b > 1e-12:
+            v = (a * a + b * b - c * c) / (2.0 * a * b)
+            if -1.0 < v < 1.0:
+                angle = math.pi - math.acos(v)
+                k = 2.0 * angle / (a + b)
+                s += k * k
+    return float(s)
+
+
+class Clearance:
+    """Distances between the agent and the world for one scene (holds an MjData: one per thread)."""
+
+    def __init__(self, scene, distmax: float | None = None):
+        m = scene.model
+        self.m, self.d, self.scene = m, mujoco.MjData(m), scene
+        agent = set(int(g) for g in scene.agent_geoms)
+        world = [g for g in range(m.ngeom) if g not in agent]
+        # the pairs the collision filters allow (the checker's own rule)
+        self.pairs = [(a, w) for a in agent for w in world
+                      if (m.geom_contype[a] & m.geom_conaffinity[w]) or (m.geom_contype[w] & m.geom_conaffinity[a])]
+        lo, hi = scene.world_aabb()
+        self.distmax = float(distmax if distmax is not None else np.linalg.norm(hi - lo))
+
+    def at(self, q) -> float:
+        self.d.qpos[:] = self.scene.full_qpos(np.asarray(q, float))
+        mujoco.mj_kinematics(self.m, self.d)
+        if not self.pairs:
+            return self.distmax
+        return min(mujoco.mj_geomDistance(self.m, self.d, a, w, self.distmax, None) for a, w in self.pairs)
+
+    def of(self, path: Path) -> dict:
+        if len(path) == 0:
+            return {"min": None, "mean": None}
+        c = np.array([self.at(q) for q in path.states])
+        return {"min": float(c.min()), "mean": float(c.mean())}
+
+
+def quality(scene, path: Path, clearance: Clearance | None = None) -> dict:
+    """Length, nodes, smoothness and clearance (min and mean over nodes) of ``path``."""
+    out = {"length": path.length(), "nodes": len(path), "smoothness": smoothness(path)}
+    try:
+        c = (clearance or Clearance(scene)).of(path)
+    except Exception:  # a scene without MuJoCo geometry (e.g. mesh-only): no clearance
+        c = {"min": None, "mean": None}
+    out["clearance_min"], out["clearance_mean"] = c["min"], c["mean"]
+    return out
