@@ -111,12 +111,12 @@ class Scene:
         joints = [j for j in range(m.njnt) if m.jnt_bodyid[j] in bodies]
         if not joints:
             raise SceneError(f"agent {self.agent!r} has no joints: it cannot move")
-        types = [m.jnt_type[j] for j in joints]
+        types = [int(m.jnt_type[j]) for j in joints]  # plain ints: enum == numpy int is unreliable
         J = mujoco.mjtJoint
         if types[0] == J.mjJNT_FREE and len(joints) == 1:
             self.qpos_adr = np.arange(m.jnt_qposadr[joints[0]], m.jnt_qposadr[joints[0]] + 7)
             self.space: Space = SE3Space(*self._se3_bounds(), rotation_weight=self.bounding_radius)
-        elif all(t in (J.mjJNT_HINGE, J.mjJNT_SLIDE) for t in types):
+        elif all(t in (int(J.mjJNT_HINGE), int(J.mjJNT_SLIDE)) for t in types):
             self.qpos_adr = np.array([m.jnt_qposadr[j] for j in joints])
             lo, hi = [], []
             for j in joints:

@@ -1,4 +1,5 @@
-"""Built-in scenes: the paper's three environments, each with its query and original path.
+"""Built-in scenes: the paper's three environments and two more (maze, arm_shelf), each with
+its query and original path.
 
 ``load_scene(name_or_file)`` resolves a built-in name or an MJCF file. The geometry is
 documented in docs/scenes.md; the MJCF files are in ``data/``.
@@ -70,6 +71,59 @@ def _hook_original(scene: Scene) -> np.ndarray:
     return q
 
 
+def _smooth_noise(rng, n: int, sigma: float, width: int = 9) -> np.ndarray:
+    """Operator tremor: low-pass filtered white noise (zero at both ends)."""
+    w = np.convolve(rng.normal(0.0, sigma, n + width), np.ones(width) / np.sqrt(width), mode="same")[:n]
+    return w * np.sin(np.linspace(0, np.pi, n)) ** 0.5
+
+
+def _polyline(points: np.ndarray, spacing: float) -> np.ndarray:
+    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    s = np.linspace(0.0, cum[-1], int(np.ceil(cum[-1] / spacing)) + 1)
+    return np.stack([np.interp(s, cum, points[:, k]) for k in range(points.shape[1])], axis=1)
+
+
+def _maze_original(scene: Scene) -> np.ndarray:
+    """An operator steering through the serpentine: row by row, but cutting every U-turn short
+    (through the end of the wall it turns around) and, in the middle row, drifting into the wall
+    beside it; tremor in position and yaw. Seeded; about 780 nodes."""
+    rng = np.random.default_rng(20261213)
+    ys = (0.3, 0.9, 1.5, 2.1, 2.7)
+    pts = [(0.3, 0.3)]
+    for k in range(4):
+        x_turn = 2.7 if k % 2 == 0 else 0.3
+        inward = -1 if k % 2 == 0 else 1
+        # the turn starts early and ends late: the cut corner crosses the wall's end
+        pts += [(x_turn + inward * 0.45, ys[k]), (x_turn + inward * 0.15, (ys[k] + ys[k + 1]) / 2),
+                (x_turn + inward * 0.45, ys[k + 1])]
+        if k == 1:
+            pts += [(1.6, ys[2] - 0.22), (1.2, ys[2])]  # drifts into the wall below row 2
+    pts.append((0.3, 2.7))
+    xy = _polyline(np.array(pts), 0.02)
+    n = len(xy)
+    q = np.zeros((n, 7))
+    q[:, 0] = xy[:, 0] + _smooth_noise(rng, n, 0.02)
+    q[:, 1] = xy[:, 1] + _smooth_noise(rng, n, 0.02)
+    yaw = _smooth_noise(rng, n, 0.05)
+    q[:, 3] = np.cos(yaw / 2)
+    q[:, 6] = np.sin(yaw / 2)
+    q[0], q[-1] = scene.start, scene.goal
+    return q
+
+
+def _arm_original(scene: Scene) -> np.ndarray:
+    """A leader-arm operator: the straight joint motion from start to goal (which sweeps the
+    forearm through the shelf's top board), with joint tremor. Seeded; 300 nodes."""
+    rng = np.random.default_rng(4242)
+    n = 300
+    q = scene.space.interpolate(scene.start, scene.goal, np.linspace(0.0, 1.0, n))
+    for k in range(q.shape[1]):
+        q[:, k] += _smooth_noise(rng, n, 0.01)
+    q[0], q[-1] = scene.start, scene.goal
+    return q
+
+
 BUILTIN = {
     "narrow": dict(
         original=_narrow_original,
@@ -89,6 +143,14 @@ BUILTIN = {
         paper={"table": 3, "directions": 10, "max_steps": 25, "step_size": 1.0,
                "original": {"length": 1475, "nodes": 347, "collisions": 49, "invalid_edges": 292},
                "random_walk": {"length": 1450, "nodes": 322, "collisions": 0, "invalid_edges": 246}}),
+    "maze": dict(
+        original=_maze_original,
+        description="a cube through a serpentine of 0.5 m corridors; the operator cuts every U-turn",
+        paper={}),
+    "arm_shelf": dict(
+        original=_arm_original,
+        description="a 4-hinge arm reaching into a shelf; the joint motion sweeps through the top board",
+        paper={}),
 }
 
 
