@@ -35,8 +35,10 @@ from .common import anchors, chain_valid, fine_resolution, motion_last_valid, mo
 
 @dataclass(frozen=True)
 class BridgeParams:
-    max_samples: int = 4000  # samples per bridge attempt (each widening gets a fresh budget)
-    time_limit: float = 2.0  # seconds per bridge attempt
+    max_samples: int = 2000  # samples per bridge attempt (each widening gets a fresh budget)
+    # seconds per bridge attempt: a safety net only, so that results do not depend on the
+    # machine's speed (the sample budget is what normally ends a failing attempt)
+    time_limit: float = 20.0
     uniform_fraction: float = 0.1  # share of samples drawn anywhere in bounds
     shift_fraction: float = 0.3  # share of iterations that try the hint shifted as a whole
     retract: int = 3  # contact-guided corrections of a shifted hint (0: none)

@@ -1,0 +1,236 @@
+"""The repair strategies: each fixes what it is meant to, reports what it cannot, and is
+deterministic; the default pipeline handles the trivial and bad cases."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pathmod.modifier import ModifierSettings, Segment, modify
+from pathmod.modifier.parts import Context, lookup
+from pathmod.modifier.standard import strict_valid
+from pathmod.path import Path
+from pathmod.repair import DEFAULT_METHODS, make_settings, repair
+from pathmod.scenes import load_scene
+
+from ._scenes import closed_wall, dip, gap_wall, line, side_wall
+
+
+def _run(scene, states, methods, seed=0, post=(), params=None, start=None, goal=None, time_budget=None):
+    checker = scene.checker()
+    s = ModifierSettings(strategies=tuple(methods), postprocess=tuple(post), seed=seed, params=params or {},
+                         time_budget=time_budget)
+    path = Path(states, scene.space)
+    r = modify(path, checker, s, scene.start if start is None else start, scene.goal if goal is None else goal,
+               scene=scene)
+    return r, checker
+
+
+def _segments(r):
+    return [s for a in r.attempts for s in a.segments if s.decision == "modify"]
+
+
+# --- bridge ------------------------------------------------------------------------------
+def test_bridge_finds_the_gap_and_the_result_passes_strict():
+    sc = gap_wall()
+    r, checker = _run(sc, line(sc), ["bridge"])
+    assert r.accepted, r.verdict.reasons
+    assert r.verdict.strict_valid and strict_valid(r.path, checker)
+    assert np.allclose(r.path.states[0], sc.start) and np.allclose(r.path.states[-1], sc.goal)
+    # it went through the gap (y > 0.6 somewhere near the wall)
+    q = r.path.states
+    dense = np.vstack([sc.space.interpolate(a, b, np.linspace(0, 1, 50)) for a, b in zip(q[:-1], q[1:])])
+    near = np.abs(dense[:, 0] - 1.0) < 0.05
+    assert near.any() and (dense[near, 1] > 0.6).all()
+
+
+def test_bridge_is_deterministic():
+    sc = gap_wall()
+    a, _ = _run(sc, line(sc), ["bridge"], seed=3)
+    b, _ = _run(sc, line(sc), ["bridge"], seed=3)
+    c, _ = _run(sc, line(sc), ["bridge"], seed=4)
+    assert np.array_equal(a.path.states, b.path.states)
+    assert a.accepted and c.accepted
+
+
+def test_bridge_failure_is_reported_and_widened_not_hidden():
+    sc = closed_wall()
+    states = line(sc)
+    params = {"bridge": {"max_samples": 150, "time_limit": 0.3, "widen": 2}}
+    r, checker = _run(sc, states, ["bridge"], params=params)
+    assert not r.accepted
+    segs = _segments(r)
+    assert segs and all(s.fixed is False for s in segs)
+    assert "widened" in segs[0].note or "bridge over" in segs[0].note
+    assert segs[0].note.count("failed") >= 2  # the first try and at least one widening
+    assert "not fixed" in segs[0].note
+    # the unfixed segment is returned as it was: the colliding nodes are still there
+    assert np.array_equal(r.path.states, states)
+    assert r.verdict.metrics.colliding_nodes > 0
+
+
+def test_bridge_respects_the_time_budget():
+    sc = closed_wall()
+    import time
+    t = time.perf_counter()
+    r, _ = _run(sc, line(sc), ["bridge"], params={"bridge": {"time_limit": 5.0}}, time_budget=0.5)
+    assert time.perf_counter() - t < 3.0
+    assert not r.accepted
+
+
+def test_bridge_over_a_bad_edge_between_valid_nodes():
+    sc = gap_wall()
+    states = np.array([sc.start, sc.goal])  # two valid nodes, one edge through the wall
+    r, _ = _run(sc, states, ["bridge"])
+    assert r.accepted and len(r.path) > 2
+    seg = _segments(r)[0]
+    assert seg.lo == seg.hi == 1  # the empty invalid segment of the bad edge
+
+
+def test_bridge_solves_hook_rigid():
+    sc = load_scene("hook_rigid")
+    rep = repair(sc, sc.original_path(), make_settings(["bridge"], seed=0, postprocess=()))
+    assert rep.accepted and rep.result.verdict.strict_valid
+
+
+# --- retraction --------------------------------------------------------------------------
+def test_retraction_frees_shallow_penetration():
+    sc = side_wall()
+    states = dip(sc)
+    r, checker = _run(sc, states, ["retraction"])
+    assert r.accepted, (r.verdict.reasons, [s.note for s in _segments(r)])
+    assert r.verdict.strict_valid
+    seg = _segments(r)[0]
+    assert seg.fixed and "freed" in seg.note
+    # the nodes moved only a little: out by the penetration plus the margin, sideways
+    moved = np.abs(r.path.states[:, :3] - states[:, :3]).max(axis=0)
+    assert moved[1] < 0.1 and moved[0] < 0.02
+
+
+def test_retraction_reports_what_it_cannot_fix_and_leaves_it():
+    sc = closed_wall()
+    states = line(sc)
+    r, _ = _run(sc, states, ["retraction"])
+    assert not r.accepted
+    seg = _segments(r)[0]
+    assert seg.fixed is False and "left as it was" in seg.note
+    assert np.array_equal(r.path.states, states)
+
+
+def test_retraction_keep_partial_returns_freed_nodes():
+    sc = closed_wall()
+    r, checker = _run(sc, line(sc), ["retraction"], params={"retraction": {"keep_partial": True}})
+    seg = _segments(r)[0]
+    assert seg.fixed is False and "edge(s) still invalid" in seg.note
+    assert r.verdict.metrics.colliding_nodes == 0  # every node pushed out, the wall still between
+
+
+def test_retraction_needs_contacts():
+    sc = side_wall()
+    checker = sc.checker()
+
+    class NoContacts:  # a checker that answers validity but reports no contacts
+        name, space, resolution, stats = "plain", checker.space, checker.resolution, checker.stats
+        valid_batch, is_valid, edges_valid = checker.valid_batch, checker.is_valid, checker.edges_valid
+        edge_valid, segments = checker.edge_valid, checker.segments
+
+    r = modify(Path(dip(sc), sc.space), NoContacts(), ModifierSettings(strategies=("retraction",)), sc.start, sc.goal)
+    assert not r.accepted and "reports no contacts" in _segments(r)[0].note
+
+
+def test_retraction_in_joint_space_uses_the_jacobian():
+    sc = load_scene("arm_shelf")
+    checker = sc.checker()
+    q = sc.original_path().states
+    bad = np.flatnonzero(~checker.valid_batch(q))
+    strat = lookup("strategy", "retraction")({})
+    from pathmod.strategies.retraction import _Retractor, RetractionParams
+    r = _Retractor(checker, RetractionParams())
+    freed = sum(r.free(q[i])[1] for i in bad[:10])
+    assert freed >= 5  # shallow arm-board contacts are pushed out through the joints
+    assert strat.name == "retraction"
+
+
+# --- ordered random walk -----------------------------------------------------------------
+def test_ordered_random_walk_moves_forward_only():
+    sc = side_wall()
+    r, _ = _run(sc, dip(sc), ["ordered-random-walk"],
+                params={"ordered-random-walk": {"directions": 10, "step_size": 0.03}})
+    assert r.accepted, [s.note for s in _segments(r)]
+    x = r.path.states[:, 0]
+    assert np.all(np.diff(x) > -0.05)  # no back-and-forth along the direction of travel
+
+
+def test_ordered_random_walk_reports_failure():
+    sc = closed_wall()
+    r, _ = _run(sc, line(sc), ["ordered-random-walk"])
+    assert not r.accepted
+    seg = _segments(r)[0]
+    assert seg.fixed is False and "not connected" in seg.note
+
+
+def test_random_walk_faithful_baseline_still_registered():
+    assert lookup("strategy", "random-walk").name == "random-walk"
+
+
+# --- the default pipeline and trivial cases ---------------------------------------------
+def test_default_chain():
+    assert DEFAULT_METHODS == ("retraction", "bridge")
+
+
+@pytest.mark.parametrize("name", ["narrow", "walls", "hook_rigid", "maze"])
+def test_default_pipeline_repairs_builtin_scenes(name):
+    sc = load_scene(name)
+    rep = repair(sc, sc.original_path(), make_settings(seed=1))
+    assert rep.accepted and rep.result.verdict.strict_valid, rep.result.verdict.reasons
+    assert rep.after.colliding_nodes == 0 and rep.after.invalid_edges == 0
+
+
+def test_empty_path():
+    sc = gap_wall()
+    r, _ = _run(sc, np.zeros((0, 7)), list(DEFAULT_METHODS))
+    assert not r.accepted and "empty path" in r.verdict.reasons
+
+
+def test_one_valid_node_at_start_and_goal():
+    sc = gap_wall()
+    r, _ = _run(sc, sc.start[None], list(DEFAULT_METHODS), start=sc.start, goal=sc.start)
+    assert r.accepted and len(r.path) == 1
+
+
+def test_all_valid_path_is_unchanged():
+    sc = gap_wall()
+    states = sc.space.interpolate(sc.start, np.array([0.5, 0, 0, 1, 0, 0, 0]), np.linspace(0, 1, 20))
+    r, _ = _run(sc, states, list(DEFAULT_METHODS), goal=states[-1])
+    assert r.accepted and np.array_equal(r.path.states, states)
+
+
+def test_all_invalid_nodes_are_bridged_from_the_query():
+    sc = gap_wall()
+    inside = np.tile(np.array([1.0, 0, 0, 1, 0, 0, 0]), (5, 1))
+    inside[:, 1] = np.linspace(-0.2, 0.2, 5)  # every node inside the wall
+    r, _ = _run(sc, inside, list(DEFAULT_METHODS))
+    assert r.accepted
+    assert np.allclose(r.path.states[0], sc.start) and np.allclose(r.path.states[-1], sc.goal)
+
+
+def test_all_invalid_with_the_path_as_query_cannot_be_fixed():
+    sc = gap_wall()
+    inside = np.tile(np.array([1.0, 0, 0, 1, 0, 0, 0]), (5, 1))
+    r, _ = _run(sc, inside, ["bridge"], start=inside[0], goal=inside[-1])
+    assert not r.accepted
+    assert "invalid" in _segments(r)[0].note
+
+
+@pytest.mark.parametrize("end", ["first", "last"])
+def test_invalid_first_or_last_node(end):
+    sc = gap_wall()
+    states = line(sc)[:40] if end == "first" else line(sc)[60:]
+    states = states.copy()
+    k = 0 if end == "first" else -1
+    states[k] = [1.0, 0, 0, 1, 0, 0, 0]  # inside the wall
+    start = sc.start if end == "first" else states[0]
+    goal = states[-1] if end == "first" else sc.goal
+    r, _ = _run(sc, states, list(DEFAULT_METHODS), start=start, goal=goal)
+    assert r.accepted, r.verdict.reasons
+    assert np.allclose(r.path.states[0], start) and np.allclose(r.path.states[-1], goal)
