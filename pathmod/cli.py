@@ -79,6 +79,11 @@ def repair_report_text(summary: dict) -> str:
     for p in summary.get("postprocess", []):
         out.append(f"postprocess {p['stage']}: length {p['length_before']:.2f} -> {p['length_after']:.2f}"
                    f"{'' if p['kept'] else ' (discarded: it broke the path)'}")
+    q = summary.get("quality")
+    if q:
+        f = lambda v: "-" if v is None else f"{v:.4g}"
+        out.append(f"smoothness {f(q['before']['smoothness'])} -> {f(q['after']['smoothness'])}, "
+                   f"clearance (min over nodes) {f(q['before']['clearance_min'])} -> {f(q['after']['clearance_min'])}")
     out.append(f"result: {'ACCEPTED' if summary['accepted'] else 'NOT ACCEPTED'}"
                f" in {summary['seconds'] * 1000:.1f} ms, {summary['checks']} validity checks")
     return "\n".join(out)
@@ -149,7 +154,7 @@ def cmd_repair(args) -> int:
         raise CliError(str(e)) from None
     report.path.metadata.update({"scene": scene.name, "repaired_by": list(settings.strategies), "seed": args.seed})
     report.path.save(args.output)
-    summary = report.summary()
+    summary = report.summary(scene)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(summary, f, indent=1, default=_json_default)

@@ -14,14 +14,15 @@ from .modifier import ModifierSettings, ModifyResult, modify
 from .path import Path
 
 #: the chain ``pathmod repair`` runs without ``--method`` (docs/strategies.md explains the choice)
-DEFAULT_METHODS: tuple[str, ...] = ("retraction", "bridge")
-DEFAULT_POSTPROCESS: tuple[str, ...] = ("shortcut", "reduce-vertices", "smooth", "resample")
+DEFAULT_METHODS: tuple[str, ...] = ("bridge",)
+DEFAULT_POSTPROCESS: tuple[str, ...] = ("shortcut", "reduce-vertices", "resample")
 
 
 @dataclass
 class RepairReport:
     before: PathMetrics
     result: ModifyResult
+    input: Path | None = None
 
     @property
     def path(self) -> Path:
@@ -35,8 +36,17 @@ class RepairReport:
     def accepted(self) -> bool:
         return self.result.accepted
 
-    def summary(self) -> dict:
-        return {"before": self.before.as_dict(), **self.result.summary()}
+    def quality(self, scene) -> dict:
+        """Length, nodes, smoothness (OMPL's) and clearance, before and after (pathmod.quality)."""
+        from .quality import Clearance, quality
+        c = Clearance(scene)
+        return {"before": quality(scene, self.input, c), "after": quality(scene, self.path, c)}
+
+    def summary(self, scene=None) -> dict:
+        out = {"before": self.before.as_dict(), **self.result.summary()}
+        if scene is not None:
+            out["quality"] = self.quality(scene)
+        return out
 
 
 def make_settings(methods=None, params=None, seed: int = 0, time_budget: float | None = None,
@@ -64,4 +74,4 @@ def repair(scene, path: Path, settings: ModifierSettings | None = None, checker=
         start, goal = path.states[0], path.states[-1]
     before = evaluate(path, checker, start, goal)
     result = modify(path, checker, settings or make_settings(), start, goal, scene=scene)
-    return RepairReport(before, result)
+    return RepairReport(before, result, path)

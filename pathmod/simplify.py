@@ -55,7 +55,7 @@ class ShortcutParams:
     max_steps: int = 100  # random shortcut attempts
     max_empty_steps: int = 20  # stop after this many attempts in a row that changed nothing
     greedy: bool = True  # run the greedy farthest-jump pass first
-    time_limit: float = 1.0  # seconds
+    time_limit: float = 10.0  # seconds: a safety net (results should not depend on machine speed)
 
 
 def greedy_shortcut(q: np.ndarray, checker, deadline: float = float("inf")) -> np.ndarray:
@@ -149,7 +149,7 @@ def shortcut(path: Path, ctx: Context) -> Path:
 class PartialShortcutParams:
     max_steps: int = 100
     max_empty_steps: int = 30
-    time_limit: float = 0.5
+    time_limit: float = 10.0  # seconds: a safety net only
 
 
 def _components(space) -> list[np.ndarray]:
@@ -201,7 +201,7 @@ class ReduceVerticesParams:
     max_steps: int = 0  # 0: as many as the path has nodes (OMPL's default)
     max_empty_steps: int = 0  # 0: as many as the path has nodes
     range_ratio: float = 0.33  # how far apart (in nodes, as a fraction of the path) a pair may be
-    time_limit: float = 0.5
+    time_limit: float = 10.0  # seconds: a safety net only
 
 
 @register("postprocess", "reduce-vertices")
@@ -236,7 +236,7 @@ class SmoothParams:
     max_steps: int = 3  # subdivide-and-smooth rounds (OMPL: 5)
     min_change: float = 0.0  # skip moves smaller than this (space distance units)
     max_nodes: int = 2000  # stop subdividing beyond this many nodes
-    time_limit: float = 0.5
+    time_limit: float = 10.0  # seconds: a safety net only
 
 
 def _subdivide(q: np.ndarray, checker) -> np.ndarray:
@@ -286,7 +286,7 @@ def smooth(path: Path, ctx: Context) -> Path:
 @dataclass(frozen=True)
 class ResampleParams:
     spacing: float = 0.0  # target node spacing (space distance units); 0: 8 x the checker's resolution
-    time_limit: float = 0.5
+    time_limit: float = 10.0  # seconds: a safety net only
 
 
 @register("postprocess", "resample")

@@ -175,7 +175,7 @@ def test_random_walk_faithful_baseline_still_registered():
 
 # --- the default pipeline and trivial cases ---------------------------------------------
 def test_default_chain():
-    assert DEFAULT_METHODS == ("retraction", "bridge")
+    assert DEFAULT_METHODS == ("bridge",)
 
 
 @pytest.mark.parametrize("name", ["narrow", "walls", "hook_rigid", "maze"])

@@ -1,0 +1,153 @@
+"""Post-processing stages: never make a valid path invalid, shorten where they should, are
+deterministic; the generic modifier discards a stage that breaks a path; quality measures."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pathmod.modifier import ModifierSettings, modify, register
+from pathmod.modifier.parts import Context, lookup
+from pathmod.modifier.standard import strict_valid
+from pathmod.path import Path
+from pathmod.quality import Clearance, quality, smoothness
+from pathmod.strategies.common import path_motions_valid
+
+from ._scenes import gap_wall
+
+STAGES = ["shortcut", "partial-shortcut", "reduce-vertices", "smooth", "resample"]
+
+
+def _around_the_wall(sc, n_per_leg=15, jitter=0.0, seed=0):
+    """A valid zig-zag path through the gap: start -> before the gap -> through it -> goal."""
+    rng = np.random.default_rng(seed)
+    way = np.array([sc.start, [0.6, 0.8, 0, 1, 0, 0, 0], [1.4, 0.8, 0, 1, 0, 0, 0], sc.goal], float)
+    legs = [sc.space.interpolate(a, b, np.linspace(0, 1, n_per_leg))[:-1] for a, b in zip(way[:-1], way[1:])]
+    q = np.vstack(legs + [way[-1:]])
+    q[1:-1, :2] += rng.normal(0, jitter, size=(len(q) - 2, 2))
+    return q
+
+
+def _ctx(checker, sc, seed=0, params=None):
+    return Context(checker, np.random.default_rng(seed), sc.start, sc.goal, None, params or {})
+
+
+@pytest.fixture(scope="module")
+def setup():
+    sc = gap_wall()
+    checker = sc.checker()
+    q = _around_the_wall(sc, jitter=0.03)
+    assert path_motions_valid(checker, q).all(), "the test path must start valid"
+    return sc, checker, Path(q, sc.space)
+
+
+@pytest.mark.parametrize("stage", STAGES)
+def test_stage_keeps_a_valid_path_valid_and_strict(setup, stage):
+    sc, checker, path = setup
+    out = lookup("postprocess", stage)(path, _ctx(checker, sc))
+    assert len(out) >= 2
+    assert np.allclose(out.states[0], path.states[0]) and np.allclose(out.states[-1], path.states[-1])
+    assert path_motions_valid(checker, out.states).all()
+    assert strict_valid(out, checker)
+
+
+@pytest.mark.parametrize("stage", ["shortcut", "partial-shortcut", "reduce-vertices"])
+def test_shortening_stages_do_not_lengthen(setup, stage):
+    sc, checker, path = setup
+    out = lookup("postprocess", stage)(path, _ctx(checker, sc))
+    assert out.length() <= path.length() + 1e-9
+
+
+def test_shortcut_shortens_a_jittery_path_and_cannot_cut_through_the_wall(setup):
+    sc, checker, path = setup
+    out = lookup("postprocess", "shortcut")(path, _ctx(checker, sc))
+    assert out.length() < 0.95 * path.length()
+    assert len(out) < len(path)
+    # the straight line start -> goal is blocked: the result still goes through the gap
+    assert out.states[:, 1].max() > 0.6
+
+
+@pytest.mark.parametrize("stage", STAGES)
+def test_stage_is_deterministic(setup, stage):
+    sc, checker, path = setup
+    a = lookup("postprocess", stage)(path, _ctx(checker, sc, seed=5))
+    b = lookup("postprocess", stage)(path, _ctx(checker, sc, seed=5))
+    assert np.array_equal(a.states, b.states)
+
+
+def test_smooth_rounds_corners(setup):
+    sc, checker, path = setup
+    short = lookup("postprocess", "shortcut")(path, _ctx(checker, sc))
+    sm = lookup("postprocess", "smooth")(short, _ctx(checker, sc))
+    assert len(sm) > len(short) and sm.length() <= short.length() + 1e-9
+    # the sharpest turn is gentler (OMPL's smoothness sum itself grows with the node count)
+    def sharpest(q):
+        v = np.diff(q[:, :3], axis=0)
+        v = v[np.linalg.norm(v, axis=1) > 1e-9]
+        c = np.sum(v[:-1] * v[1:], axis=1) / np.linalg.norm(v[:-1], axis=1) / np.linalg.norm(v[1:], axis=1)
+        return np.arccos(np.clip(c, -1, 1)).max()
+    assert sharpest(sm.states) < sharpest(short.states)
+
+
+def test_resample_spacing(setup):
+    sc, checker, path = setup
+    short = lookup("postprocess", "shortcut")(path, _ctx(checker, sc))
+    out = lookup("postprocess", "resample")(short, _ctx(checker, sc, params={"spacing": 0.1}))
+    assert out.edge_lengths().max() <= 0.15 + 1e-9
+    assert len(out) > len(short)
+
+
+def test_unknown_stage_parameter_is_an_error(setup):
+    sc, checker, path = setup
+    with pytest.raises(ValueError, match="unknown parameter"):
+        lookup("postprocess", "shortcut")(path, _ctx(checker, sc, params={"bogus": 1}))
+
+
+@pytest.mark.parametrize("n", [0, 1, 2])
+def test_stages_on_tiny_paths(n):
+    sc = gap_wall()
+    checker = sc.checker()
+    q = sc.space.interpolate(sc.start, np.array([0.5, 0, 0, 1, 0, 0, 0]), np.linspace(0, 1, n)) if n else np.zeros((0, 7))
+    for stage in STAGES:
+        out = lookup("postprocess", stage)(Path(q, sc.space), _ctx(checker, sc))
+        assert len(out) == n or (stage == "resample" and len(out) > n)  # resample splits the long edge
+        if n:
+            assert np.allclose(out.states[[0, -1]], q[[0, -1]])
+
+
+@register("postprocess", "test-break")
+def _breaker(path, ctx):
+    """A broken stage: replaces the path by the straight (blocked) line."""
+    return Path(np.array([path.states[0], path.states[-1]]), path.space)
+
+
+def test_modifier_discards_a_stage_that_breaks_the_path(setup):
+    sc, checker, path = setup
+    s = ModifierSettings(strategies=("bridge",), postprocess=("test-break", "shortcut"))
+    r = modify(path, checker, s, sc.start, sc.goal)
+    assert r.accepted
+    assert r.postprocess[0]["stage"] == "test-break" and r.postprocess[0]["kept"] is False
+    assert r.postprocess[1]["kept"] is True
+    assert r.verdict.metrics.invalid_edges == 0
+
+
+def test_smoothness_definition():
+    sc = gap_wall()
+    straight = Path(sc.space.interpolate(sc.start, sc.goal, np.linspace(0, 1, 5)), sc.space)
+    corner = Path(np.array([sc.start, [1, 0.5, 0, 1, 0, 0, 0], sc.goal], float), sc.space)
+    assert smoothness(straight) == pytest.approx(0.0, abs=1e-9)
+    # one turn: angle pi - acos(...), k = 2 angle / (a + b)
+    a = b = np.hypot(1, 0.5)
+    angle = np.pi - np.arccos((a * a + b * b - 4) / (2 * a * b))
+    assert smoothness(corner) == pytest.approx((2 * angle / (a + b)) ** 2)
+
+
+def test_clearance_sign_and_report():
+    sc = gap_wall()
+    c = Clearance(sc)
+    free = np.array([0, 0, 0, 1, 0, 0, 0], float)  # 0.85 from the wall's face minus the cube
+    inside = np.array([1, 0, 0, 1, 0, 0, 0], float)
+    assert c.at(free) == pytest.approx(1.0 - 0.05 - 0.1, abs=1e-6)
+    assert c.at(inside) < 0
+    q = quality(sc, Path(np.array([free, free]), sc.space), c)
+    assert q["clearance_min"] == pytest.approx(0.85, abs=1e-6) and q["smoothness"] == 0.0
