@@ -1,0 +1,270 @@
+"""FCL validity checker: exact triangle meshes, built from the same MJCF model as the scene.
+
+Geometry (MuJoCo geom -> FCL):
+
+- box, sphere, capsule, cylinder, ellipsoid -> the FCL primitive of the same size (FCL's capsule
+  and cylinder share MuJoCo's local z axis; the ellipsoid is tested by GJK on its implicit
+  support function, exact up to GJK's tolerance);
+- plane -> ``fcl.Halfspace`` (MuJoCo collides a plane as the half-space below it, ``z <= 0`` in
+  the geom frame, unbounded, whatever its visual size);
+- mesh -> ``fcl.BVHModel`` of the mesh's own triangles. MuJoCo collides a mesh as its convex
+  hull; FCL does not, so a wall with a hole modelled as one mesh is solid to MuJoCo and has a
+  hole for FCL. A BVH tests surfaces only: a body entirely inside a closed mesh, touching no
+  triangle, is *not* reported as colliding;
+- height fields and SDF geoms are refused (ValueError).
+
+Which pairs are tested follows ``mj_collision``'s filters exactly: only agent-world pairs; a
+pair collides iff ``(ct1 & ca2) || (ct2 & ca1)``, the two geoms are not on the same weld body,
+not parent and child through welds (unless ``filterparent`` is disabled; the world body is
+exempt), not excluded by ``<exclude>``; explicit ``<pair>`` elements are added regardless. Margins
+are ignored (as the MuJoCo checker zeroes them): touching or penetrating is a collision.
+
+Poses: world geoms are placed once at ``qpos0``. For a single free body the agent geom poses are
+computed for the whole batch in numpy; otherwise (joint-space arms) ``mj_kinematics`` runs per
+configuration on ``scene.full_qpos(q)``. Each agent geom is queried against an FCL broadphase
+(``DynamicAABBTreeCollisionManager``) holding exactly the world geoms it may collide with, so the
+Python callback runs only for pairs whose bounding boxes overlap.
+
+Penetration depth and normals: ``contacts(q)`` / ``penetration(q)`` return FCL's contacts. FCL
+reports a contact normal and depth for primitive pairs; for mesh pairs the depth is a per-triangle
+estimate, much less reliable than MuJoCo's (which, however, sees the convex hull). Prefer the
+MuJoCo checker's values for retraction on primitive scenes.
+"""
+
+from __future__ import annotations
+
+import fcl
+import mujoco
+import numpy as np
+
+from ..space import quat_mul
+from .base import Checker
+from .mujoco_checker import Contact
+
+G = mujoco.mjtGeom
+
+
+def geom_to_fcl(m: mujoco.MjModel, g: int) -> fcl.CollisionGeometry:
+    """The FCL geometry of MuJoCo geom ``g``, in the geom's own frame."""
+    t, s = int(m.geom_type[g]), m.geom_size[g]
+    if t == G.mjGEOM_BOX:
+        return fcl.Box(2 * s[0], 2 * s[1], 2 * s[2])
+    if t == G.mjGEOM_SPHERE:
+        return fcl.Sphere(float(s[0]))
+    if t == G.mjGEOM_CAPSULE:
+        return fcl.Capsule(float(s[0]), 2 * float(s[1]))
+    if t == G.mjGEOM_CYLINDER:
+        return fcl.Cylinder(float(s[0]), 2 * float(s[1]))
+    if t == G.mjGEOM_ELLIPSOID:
+        return fcl.Ellipsoid(float(s[0]), float(s[1]), float(s[2]))
+    if t == G.mjGEOM_PLANE:
+        return fcl.Halfspace(np.array([0.0, 0.0, 1.0]), 0.0)
+    if t == G.mjGEOM_MESH:
+        mid = int(m.geom_dataid[g])
+        va, vn = int(m.mesh_vertadr[mid]), int(m.mesh_vertnum[mid])
+        fa, fn = int(m.mesh_faceadr[mid]), int(m.mesh_facenum[mid])
+        bvh = fcl.BVHModel()
+        bvh.beginModel(fn, vn)
+        bvh.addSubModel(np.asarray(m.mesh_vert[va:va + vn], float), np.asarray(m.mesh_face[fa:fa + fn]))
+        bvh.endModel()
+        return bvh
+    name = m.geom(g).name or f"#{g}"
+    raise ValueError(f"FCL checker: geom {name} has unsupported type {mujoco.mjtGeom(t).name}")
+
+
+def allowed_pairs(m: mujoco.MjModel, agent_geoms, world_geoms) -> set[tuple[int, int]]:
+    """(agent geom, world geom) pairs that ``mj_collision`` would test (see module docstring)."""
+    pairs: set[tuple[int, int]] = set()
+    if m.opt.disableflags & (mujoco.mjtDisableBit.mjDSBL_CONTACT | mujoco.mjtDisableBit.mjDSBL_CONSTRAINT):
+        return pairs
+    filterparent = not (m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_FILTERPARENT)
+    excluded = set()
+    for sig in m.exclude_signature:
+        b1, b2 = int(sig) >> 16, int(sig) & 0xFFFF
+        excluded.add((b1, b2)); excluded.add((b2, b1))
+    ct, ca = m.geom_contype, m.geom_conaffinity
+    weld = m.body_weldid
+    for a in agent_geoms:
+        ba = int(m.geom_bodyid[a])
+        wa = int(weld[ba]); pa = int(weld[m.body_parentid[wa]])
+        for w in world_geoms:
+            bw = int(m.geom_bodyid[w])
+            ww = int(weld[bw]); pw = int(weld[m.body_parentid[ww]])
+            if not ((ct[a] & ca[w]) or (ct[w] & ca[a])):
+                continue
+            if wa == ww:
+                continue
+            if filterparent and wa != 0 and ww != 0 and (wa == pw or ww == pa):
+                continue
+            if (ba, bw) in excluded:
+                continue
+            pairs.add((int(a), int(w)))
+    agent = set(int(g) for g in agent_geoms)
+    for p in range(m.npair):
+        g1, g2 = int(m.pair_geom1[p]), int(m.pair_geom2[p])
+        if (g1 in agent) != (g2 in agent):
+            pairs.add((g1, g2) if g1 in agent else (g2, g1))
+    return pairs
+
+
+class FclChecker(Checker):
+    """Exact (triangle-level) collision checking with python-fcl. Not thread safe."""
+
+    name = "fcl"
+
+    def __init__(self, scene, resolution: float):
+        super().__init__(scene.space, resolution)
+        self.scene = scene
+        m = self.model = scene.model
+        self.adr = np.asarray(scene.qpos_adr)
+        self.data = mujoco.MjData(m)
+        mujoco.mj_kinematics(m, self.data)  # world poses at qpos0
+        agent = [int(g) for g in scene.agent_geoms]
+        aset = set(agent)
+        world = [g for g in range(m.ngeom) if g not in aset]
+        pairs = allowed_pairs(m, agent, world)
+        self._geoms: dict[int, fcl.CollisionGeometry] = {}
+        self.world_objects: dict[int, fcl.CollisionObject] = {}
+        for w in sorted({w for _, w in pairs}):
+            obj = fcl.CollisionObject(self._geom(w))
+            self._place(obj, self.data.geom_xpos[w], self.data.geom_xmat[w])
+            self.world_objects[w] = obj
+        # one broadphase per distinct set of partner world geoms (usually a single one)
+        managers: dict[tuple[int, ...], fcl.DynamicAABBTreeCollisionManager] = {}
+        self.agent_objects: dict[int, fcl.CollisionObject] = {}
+        self._queries: list[tuple[int, fcl.CollisionObject, fcl.DynamicAABBTreeCollisionManager]] = []
+        self.partners: dict[int, tuple[int, ...]] = {}
+        for a in agent:
+            partners = tuple(sorted(w for aa, w in pairs if aa == a))
+            self.partners[a] = partners
+            obj = fcl.CollisionObject(self._geom(a))
+            self.agent_objects[a] = obj
+            if not partners:
+                continue
+            if partners not in managers:
+                mgr = fcl.DynamicAABBTreeCollisionManager()
+                mgr.registerObjects([self.world_objects[w] for w in partners])
+                mgr.setup()
+                managers[partners] = mgr
+            self._queries.append((a, obj, managers[partners]))
+        self._managers = managers
+        self._request = fcl.CollisionRequest()
+        # single free body: geom poses = body pose * fixed local offset, vectorised per batch
+        self._rigid = scene.space.kind == "se3" and len(scene.agent_bodies) == 1
+        if self._rigid:
+            q_idx = [a for a, _, _ in self._queries]
+            self._local_pos = np.asarray(m.geom_pos[q_idx], float)
+            self._local_quat = np.asarray(m.geom_quat[q_idx], float)
+
+    def _geom(self, g: int) -> fcl.CollisionGeometry:
+        # share one FCL geometry between objects of the same geom (BVH building is the costly part)
+        if g not in self._geoms:
+            self._geoms[g] = geom_to_fcl(self.model, g)
+        return self._geoms[g]
+
+    @staticmethod
+    def _place(obj: fcl.CollisionObject, pos, xmat) -> None:
+        obj.setRotation(np.asarray(xmat, float).reshape(3, 3))
+        obj.setTranslation(np.asarray(pos, float))
+
+    # --- poses -----------------------------------------------------------------------
+    def _poses_rigid(self, qs: np.ndarray):
+        """(n, k, 3) positions and (n, k, 4) quaternions of the queried agent geoms."""
+        p, q = qs[:, None, :3], qs[:, None, 3:7]
+        q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+        lp = self._local_pos[None]
+        # rotate local offsets by q: v + 2 w (u x v) + 2 u x (u x v), u = vector part
+        w, u = q[..., :1], q[..., 1:]
+        t = 2.0 * np.cross(u, lp)
+        pos = p + lp + w * t + np.cross(u, t)
+        quat = quat_mul(q, self._local_quat[None])
+        return pos, quat
+
+    def _collides_now(self) -> bool:
+        hit = [False]
+
+        def cb(o1, o2, _):
+            if fcl.collide(o1, o2, self._request, fcl.CollisionResult()):
+                hit[0] = True
+            return hit[0]
+
+        for _, obj, mgr in self._queries:
+            mgr.collide(obj, None, cb)
+            if hit[0]:
+                return True
+        return False
+
+    def _collision_free(self, qs: np.ndarray) -> np.ndarray:
+        out = np.empty(len(qs), dtype=bool)
+        if not self._queries:
+            out[:] = True
+            return out
+        if self._rigid:
+            pos, quat = self._poses_rigid(qs)
+            objs = [obj for _, obj, _ in self._queries]
+            for i in range(len(qs)):
+                for k, obj in enumerate(objs):
+                    obj.setQuatRotation(quat[i, k])
+                    obj.setTranslation(pos[i, k])
+                out[i] = not self._collides_now()
+            return out
+        for i, q in enumerate(qs):
+            self._pose_from_kinematics(q)
+            out[i] = not self._collides_now()
+        return out
+
+    def _pose_from_kinematics(self, q: np.ndarray) -> None:
+        d = self.data
+        d.qpos[self.adr] = q
+        mujoco.mj_kinematics(self.model, d)
+        for a, obj, _ in self._queries:
+            self._place(obj, d.geom_xpos[a], d.geom_xmat[a])
+
+    def _set_pose(self, q: np.ndarray) -> None:
+        q = np.asarray(q, float)
+        if self._rigid:
+            pos, quat = self._poses_rigid(q[None])
+            for k, (_, obj, _) in enumerate(self._queries):
+                obj.setQuatRotation(quat[0, k])
+                obj.setTranslation(pos[0, k])
+        else:
+            self._pose_from_kinematics(q)
+
+    # --- diagnostics -----------------------------------------------------------------
+    def contacts(self, q, max_per_pair: int = 4) -> list[Contact]:
+        """Agent-world contacts at ``q`` (pairwise, slow; for diagnostics and retraction).
+
+        ``normal`` is the direction that separates the agent; ``depth`` is FCL's penetration
+        estimate (exact for primitive pairs, a per-triangle estimate for meshes).
+        """
+        self._set_pose(q)
+        req = fcl.CollisionRequest(num_max_contacts=max_per_pair, enable_contact=True)
+        out = []
+        for a, obj, _ in self._queries:
+            for w in self.partners[a]:
+                res = fcl.CollisionResult()
+                if fcl.collide(obj, self.world_objects[w], req, res):
+                    for c in res.contacts:
+                        n = -np.asarray(c.normal, float)  # FCL's normal points from o1 (agent) to o2
+                        nn = np.linalg.norm(n)
+                        out.append(Contact(max(0.0, float(c.penetration_depth)), n / nn if nn > 0 else n,
+                                           np.asarray(c.pos, float), a, w))
+        return out
+
+    def penetration(self, q) -> tuple[float, np.ndarray]:
+        """Deepest penetration and its separating normal (0 and zeros when free)."""
+        cs = self.contacts(q)
+        if not cs:
+            return 0.0, np.zeros(3)
+        c = max(cs, key=lambda c: c.depth)
+        return c.depth, c.normal
+
+    def distance(self, q) -> float:
+        """Smallest agent-world distance at ``q`` over the tested pairs (0 when in contact)."""
+        self._set_pose(q)
+        req = fcl.DistanceRequest()
+        best = np.inf
+        for a, obj, _ in self._queries:
+            for w in self.partners[a]:
+                best = min(best, fcl.distance(obj, self.world_objects[w], req, fcl.DistanceResult()))
+        return float(max(best, 0.0))
