@@ -60,7 +60,7 @@ def _custom_text(m: mujoco.MjModel, name: str) -> str | None:
 
 def _geom_thickness(m: mujoco.MjModel, g: int) -> float:
     """Smallest full dimension of a geom (inf for planes and height fields: half-spaces)."""
-    t, size = m.geom_type[g], m.geom_size[g]
+    t, size = int(m.geom_type[g]), m.geom_size[g]  # int: numpy ints fail `in` against mjtGeom
     G = mujoco.mjtGeom
     if t in (G.mjGEOM_PLANE, G.mjGEOM_HFIELD):
         return math.inf
@@ -111,7 +111,7 @@ class Scene:
         joints = [j for j in range(m.njnt) if m.jnt_bodyid[j] in bodies]
         if not joints:
             raise SceneError(f"agent {self.agent!r} has no joints: it cannot move")
-        types = [m.jnt_type[j] for j in joints]
+        types = [int(m.jnt_type[j]) for j in joints]  # int: numpy ints fail `in` against mjtJoint
         J = mujoco.mjtJoint
         if types[0] == J.mjJNT_FREE and len(joints) == 1:
             self.qpos_adr = np.arange(m.jnt_qposadr[joints[0]], m.jnt_qposadr[joints[0]] + 7)
@@ -200,7 +200,7 @@ class Scene:
         m, d = self.model, self._kinematics_at()
         lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
         for g in range(m.ngeom):
-            if g in self.agent_geoms or m.geom_type[g] in (mujoco.mjtGeom.mjGEOM_PLANE, mujoco.mjtGeom.mjGEOM_HFIELD):
+            if g in self.agent_geoms or int(m.geom_type[g]) in (mujoco.mjtGeom.mjGEOM_PLANE, mujoco.mjtGeom.mjGEOM_HFIELD):
                 continue
             c, h = m.geom_aabb[g, :3], m.geom_aabb[g, 3:]
             R = d.geom_xmat[g].reshape(3, 3)

@@ -9,7 +9,10 @@ import sys
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SHARED = os.path.join(os.path.dirname(ROOT), "shared")
+# shared/ sits beside the clone (CI, /work/main); git worktrees sit one level deeper (/work/wt/NAME)
+SHARED = next((d for d in (os.path.join(os.path.dirname(ROOT), "shared"),
+                           os.path.join(os.path.dirname(os.path.dirname(ROOT)), "shared")) if os.path.isdir(d)),
+              os.path.join(os.path.dirname(ROOT), "shared"))
 
 
 def free_port() -> int:

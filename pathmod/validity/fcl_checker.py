@@ -132,8 +132,11 @@ class FclChecker(Checker):
         # one broadphase per distinct set of partner world geoms (usually a single one)
         managers: dict[tuple[int, ...], fcl.DynamicAABBTreeCollisionManager] = {}
         self.agent_objects: dict[int, fcl.CollisionObject] = {}
-        self._queries: list[tuple[int, fcl.CollisionObject, fcl.DynamicAABBTreeCollisionManager]] = []
+        # (agent geom, its object, broadphase of its bounded partners or None, unbounded partners)
+        self._queries: list[tuple] = []
         self.partners: dict[int, tuple[int, ...]] = {}
+        # half-spaces have infinite bounding boxes, which crash FCL's AABB tree: test them pairwise
+        unbounded = {w for w in self.world_objects if m.geom_type[w] == G.mjGEOM_PLANE}
         for a in agent:
             partners = tuple(sorted(w for aa, w in pairs if aa == a))
             self.partners[a] = partners
@@ -141,18 +144,20 @@ class FclChecker(Checker):
             self.agent_objects[a] = obj
             if not partners:
                 continue
-            if partners not in managers:
+            bounded = tuple(w for w in partners if w not in unbounded)
+            if bounded and bounded not in managers:
                 mgr = fcl.DynamicAABBTreeCollisionManager()
-                mgr.registerObjects([self.world_objects[w] for w in partners])
+                mgr.registerObjects([self.world_objects[w] for w in bounded])
                 mgr.setup()
-                managers[partners] = mgr
-            self._queries.append((a, obj, managers[partners]))
+                managers[bounded] = mgr
+            direct = [self.world_objects[w] for w in partners if w in unbounded]
+            self._queries.append((a, obj, managers.get(bounded), direct))
         self._managers = managers
         self._request = fcl.CollisionRequest()
         # single free body: geom poses = body pose * fixed local offset, vectorised per batch
         self._rigid = scene.space.kind == "se3" and len(scene.agent_bodies) == 1
         if self._rigid:
-            q_idx = [a for a, _, _ in self._queries]
+            q_idx = [q[0] for q in self._queries]
             self._local_pos = np.asarray(m.geom_pos[q_idx], float)
             self._local_quat = np.asarray(m.geom_quat[q_idx], float)
 
@@ -188,10 +193,15 @@ class FclChecker(Checker):
                 hit[0] = True
             return hit[0]
 
-        for _, obj, mgr in self._queries:
-            mgr.collide(obj, None, cb)
-            if hit[0]:
-                return True
+        req = self._request
+        for _, obj, mgr, direct in self._queries:
+            for w in direct:
+                if fcl.collide(obj, w, req, fcl.CollisionResult()):
+                    return True
+            if mgr is not None:
+                mgr.collide(obj, None, cb)
+                if hit[0]:
+                    return True
         return False
 
     def _collision_free(self, qs: np.ndarray) -> np.ndarray:
@@ -201,7 +211,7 @@ class FclChecker(Checker):
             return out
         if self._rigid:
             pos, quat = self._poses_rigid(qs)
-            objs = [obj for _, obj, _ in self._queries]
+            objs = [q[1] for q in self._queries]
             for i in range(len(qs)):
                 for k, obj in enumerate(objs):
                     obj.setQuatRotation(quat[i, k])
@@ -217,14 +227,14 @@ class FclChecker(Checker):
         d = self.data
         d.qpos[self.adr] = q
         mujoco.mj_kinematics(self.model, d)
-        for a, obj, _ in self._queries:
+        for a, obj, *_ in self._queries:
             self._place(obj, d.geom_xpos[a], d.geom_xmat[a])
 
     def _set_pose(self, q: np.ndarray) -> None:
         q = np.asarray(q, float)
         if self._rigid:
             pos, quat = self._poses_rigid(q[None])
-            for k, (_, obj, _) in enumerate(self._queries):
+            for k, (_, obj, *_) in enumerate(self._queries):
                 obj.setQuatRotation(quat[0, k])
                 obj.setTranslation(pos[0, k])
         else:
@@ -240,7 +250,7 @@ class FclChecker(Checker):
         self._set_pose(q)
         req = fcl.CollisionRequest(num_max_contacts=max_per_pair, enable_contact=True)
         out = []
-        for a, obj, _ in self._queries:
+        for a, obj, *_ in self._queries:
             for w in self.partners[a]:
                 res = fcl.CollisionResult()
                 if fcl.collide(obj, self.world_objects[w], req, res):
@@ -264,7 +274,7 @@ class FclChecker(Checker):
         self._set_pose(q)
         req = fcl.DistanceRequest()
         best = np.inf
-        for a, obj, _ in self._queries:
+        for a, obj, *_ in self._queries:
             for w in self.partners[a]:
                 best = min(best, fcl.distance(obj, self.world_objects[w], req, fcl.DistanceResult()))
         return float(max(best, 0.0))

@@ -1,0 +1,255 @@
+"""FclChecker on small hand-made MJCF models: meshes with holes, filters, primitives, arms."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+
+from pathmod.scene import Scene
+from pathmod.validity.fcl_checker import FclChecker, allowed_pairs
+
+ID = [1.0, 0.0, 0.0, 0.0]
+
+
+def box_mesh(boxes):
+    """Vertices and triangles (outward) of several axis-aligned boxes (lo, hi) in one mesh."""
+    verts, faces = [], []
+    for lo, hi in boxes:
+        base = len(verts)
+        for i in range(8):
+            verts.append([hi[0] if i & 1 else lo[0], hi[1] if i & 2 else lo[1], hi[2] if i & 4 else lo[2]])
+        for quad in ((0, 2, 3, 1), (4, 5, 7, 6), (0, 1, 5, 4), (2, 6, 7, 3), (0, 4, 6, 2), (1, 3, 7, 5)):
+            a, b, c, d = (base + k for k in quad)
+            faces += [[a, b, c], [a, c, d]]
+    return np.array(verts, float), np.array(faces, int)
+
+
+def frame_wall(hole=0.5, outer=1.5, thick=0.1, x=0.0):
+    """A square wall in the y-z plane with a square hole in the middle, as four boxes."""
+    h, o, t = hole / 2, outer / 2, thick / 2
+    return [((x - t, -o, h), (x + t, o, o)), ((x - t, -o, -o), (x + t, o, -h)),
+            ((x - t, -o, -h), (x + t, -h, h)), ((x - t, h, -h), (x + t, o, h))]
+
+
+def mesh_xml(name, verts, faces):
+    v = " ".join(f"{c:g}" for c in verts.ravel())
+    f = " ".join(str(i) for i in faces.ravel())
+    return f'<mesh name="{name}" vertex="{v}" face="{f}"/>'
+
+
+def wall_scene(agent_geom='<geom type="sphere" size="0.1"/>', extra_world="", option=""):
+    v, f = box_mesh(frame_wall())
+    xml = f"""<mujoco>
+      <option {option}/>
+      <asset>{mesh_xml("wall", v, f)}</asset>
+      <worldbody>
+        <geom name="wall" type="mesh" mesh="wall"/>
+        {extra_world}
+        <body name="agent"><freejoint/>{agent_geom}</body>
+      </worldbody></mujoco>"""
+    return Scene.from_xml(xml, name="wall", bounds=np.array([-3, -3, -3, 3, 3, 3.0]))
+
+
+def at(x, y=0.0, z=0.0, quat=ID):
+    return np.array([x, y, z, *quat])
+
+
+def test_wall_with_hole_mujoco_solid_fcl_has_hole():
+    scene = wall_scene()
+    mj, fc = scene.checker("mujoco"), scene.checker("fcl")
+    through_hole = at(0.0)
+    on_frame = at(0.0, 0.0, 0.5)  # inside the top bar
+    far = at(1.0)
+    # MuJoCo sees the convex hull: the hole is filled
+    assert not mj.is_valid(through_hole)
+    # FCL sees the triangles: the hole is open
+    assert fc.is_valid(through_hole)
+    assert not fc.is_valid(on_frame) and not mj.is_valid(on_frame)
+    assert fc.is_valid(far) and mj.is_valid(far)
+    # a sphere grazing the hole's edge collides with the triangles
+    assert not fc.is_valid(at(0.0, 0.0, 0.25 - 0.05))
+    # the straight motion through the hole is valid for FCL only
+    a, b = at(-1.0), at(1.0)
+    assert fc.edge_valid(a, b) and not mj.edge_valid(a, b)
+    # ... but not if it passes through the frame
+    assert not fc.edge_valid(at(-1.0, 0, 0.5), at(1.0, 0, 0.5))
+
+
+def test_mesh_agent_through_mesh_hole():
+    # the agent itself a mesh (a small cross of boxes), through the hole and into the frame
+    v, f = box_mesh([((-0.1, -0.02, -0.02), (0.1, 0.02, 0.02)), ((-0.02, -0.15, -0.02), (0.02, 0.15, 0.02))])
+    xml = wall_scene().xml.replace("</asset>", mesh_xml("cross", v, f) + "</asset>")
+    xml = xml.replace('<geom type="sphere" size="0.1"/>', '<geom type="mesh" mesh="cross"/>')
+    scene = Scene.from_xml(xml, name="cross", bounds=np.array([-3, -3, -3, 3, 3, 3.0]))
+    fc = scene.checker("fcl")
+    assert fc.is_valid(at(0.0))
+    # rotated 90 degrees about x the 0.3 long arm points along z: still fits the 0.5 hole
+    assert fc.is_valid(at(0.0, quat=[np.cos(np.pi / 4), np.sin(np.pi / 4), 0, 0]))
+    # shifted so an arm's end enters the side post
+    assert not fc.is_valid(at(0.0, 0.2, 0.0))
+
+
+def test_body_inside_closed_mesh_is_not_reported():
+    # documented limitation of surface BVHs: fully inside a closed mesh, no triangle is touched
+    v, f = box_mesh([((-1, -1, -1), (1, 1, 1))])
+    xml = f"""<mujoco><asset>{mesh_xml("cube", v, f)}</asset><worldbody>
+      <geom type="mesh" mesh="cube"/><body name="agent"><freejoint/><geom type="sphere" size="0.1"/></body>
+      </worldbody></mujoco>"""
+    scene = Scene.from_xml(xml, name="inside", bounds=np.array([-3, -3, -3, 3, 3, 3.0]))
+    fc, mj = scene.checker("fcl"), scene.checker("mujoco")
+    assert fc.is_valid(at(0.0)) and not mj.is_valid(at(0.0))
+    assert not fc.is_valid(at(1.0)) and not mj.is_valid(at(1.0))  # across the surface
+
+
+PRIMS = {
+    "box": '<geom type="box" size="0.2 0.1 0.05"/>',
+    "sphere": '<geom type="sphere" size="0.15"/>',
+    "capsule": '<geom type="capsule" size="0.05 0.2"/>',
+    "cylinder": '<geom type="cylinder" size="0.08 0.2"/>',
+    "ellipsoid": '<geom type="ellipsoid" size="0.2 0.1 0.05"/>',
+    "offset_box": '<geom type="box" size="0.1 0.1 0.1" pos="0.2 0.1 0" euler="0 30 45"/>',
+}
+
+
+@pytest.mark.parametrize("agent", sorted(PRIMS))
+def test_primitives_agree_with_mujoco_away_from_contact(agent):
+    world = """<geom type="box" size="0.3 0.4 0.2" pos="1 0 0" euler="10 20 30"/>
+               <geom type="sphere" size="0.3" pos="-1 0.5 0"/>
+               <geom type="capsule" size="0.1 0.4" pos="0 -1 0" euler="90 0 0"/>
+               <geom type="cylinder" size="0.2 0.3" pos="0 1 1"/>
+               <geom type="ellipsoid" size="0.3 0.2 0.1" pos="0.5 0.5 -1"/>
+               <geom type="plane" size="1 1 0.1" pos="0 0 -1.5"/>"""
+    xml = f"""<mujoco><worldbody>{world}<body name="agent"><freejoint/>{PRIMS[agent]}</body>
+              </worldbody></mujoco>"""
+    scene = Scene.from_xml(xml, name=agent, bounds=np.array([-2, -2, -2, 2, 2, 2.0]))
+    mj, fc = scene.checker("mujoco"), scene.checker("fcl")
+    rng = np.random.default_rng(7)
+    Q = scene.space.sample_uniform(rng, 1500)
+    a, b = mj.valid_batch(Q), fc.valid_batch(Q)
+    assert 0.1 < a.mean() < 0.95  # both answers occur
+    bad = np.flatnonzero(a != b)
+    assert len(bad) <= 0.02 * len(Q)
+    for i in bad:  # disagreements only at grazing contact
+        assert fc.distance(Q[i]) < 1e-3 or mj.penetration(Q[i])[0] < 1e-3
+
+
+def test_plane_is_a_half_space():
+    xml = """<mujoco><worldbody><geom type="plane" size="0.1 0.1 0.1"/>
+             <body name="agent"><freejoint/><geom type="sphere" size="0.1"/></body></worldbody></mujoco>"""
+    scene = Scene.from_xml(xml, name="plane", bounds=np.array([-5, -5, -5, 5, 5, 5.0]))
+    fc, mj = scene.checker("fcl"), scene.checker("mujoco")
+    for q, ok in ((at(3, 3, 0.2), True), (at(3, 3, 0.05), False), (at(3, 3, -2.0), False)):
+        assert fc.is_valid(q) == ok == mj.is_valid(q)
+
+
+def filter_scene(world_attrs, agent_attrs, extra="", option=""):
+    xml = f"""<mujoco><option {option}/><worldbody>
+      <geom name="w" type="box" size="0.5 0.5 0.5" {world_attrs}/>
+      <body name="agent"><freejoint/><geom name="a" type="sphere" size="0.2" {agent_attrs}/></body>
+      </worldbody>{extra}</mujoco>"""
+    return Scene.from_xml(xml, name="filters", bounds=np.array([-3, -3, -3, 3, 3, 3.0]))
+
+
+@pytest.mark.parametrize("w,a,collides", [
+    ('contype="1" conaffinity="1"', 'contype="1" conaffinity="1"', True),
+    ('contype="0" conaffinity="0"', 'contype="1" conaffinity="1"', False),
+    ('contype="2" conaffinity="0"', 'contype="0" conaffinity="2"', True),   # one side suffices
+    ('contype="0" conaffinity="4"', 'contype="4" conaffinity="0"', True),
+    ('contype="2" conaffinity="2"', 'contype="1" conaffinity="1"', False),
+])
+def test_contype_conaffinity_as_mujoco(w, a, collides):
+    scene = filter_scene(w, a)
+    q = at(0.3)
+    fc, mj = scene.checker("fcl"), scene.checker("mujoco")
+    assert fc.is_valid(q) == mj.is_valid(q) == (not collides)
+
+
+def test_explicit_pair_and_disabled_contacts():
+    pair = '<contact><pair geom1="w" geom2="a"/></contact>'
+    scene = filter_scene('contype="0" conaffinity="0"', 'contype="0" conaffinity="0"', extra=pair)
+    assert not scene.checker("fcl").is_valid(at(0.3)) and not scene.checker("mujoco").is_valid(at(0.3))
+    m = filter_scene("", "").model
+    m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
+    assert allowed_pairs(m, [1], [0]) == set()
+
+
+def arm_xml(exclude=""):
+    return f"""<mujoco><compiler angle="radian"/><worldbody>
+      <geom name="post" type="box" size="0.1 0.3 0.5" pos="0.6 0 0.5"/>
+      <geom name="floor" type="plane" size="2 2 0.1" pos="0 0 0.05"/>
+      <body name="base" pos="0 0 0.1">
+        <geom name="base_geom" type="cylinder" size="0.1 0.1"/>
+        <body name="link1" pos="0 0 0.3"><joint name="j1" type="hinge" axis="0 0 1" range="-3 3"/>
+          <geom name="l1" type="box" pos="0.2 0 0" size="0.2 0.04 0.04"/>
+          <body name="link2" pos="0.4 0 0"><joint name="j2" type="hinge" axis="0 1 0" range="-2 2"/>
+            <geom name="l2" type="box" pos="0.2 0 0" size="0.2 0.04 0.04"/>
+          </body>
+        </body>
+      </body></worldbody>{exclude}</mujoco>"""
+
+
+def test_joint_space_arm_agrees_with_mujoco():
+    # agent: link1 and its child; base (a static body, parent of link1) is world: filtered by
+    # MuJoCo's parent rule only if base were not welded to the world (it is: no joint)
+    scene = Scene.from_xml(arm_xml(), name="arm", agent="link1")
+    mj, fc = scene.checker("mujoco"), scene.checker("fcl")
+    assert fc.name == "fcl" and not fc._rigid
+    rng = np.random.default_rng(3)
+    Q = scene.space.sample_uniform(rng, 800)
+    a, b = mj.valid_batch(Q), fc.valid_batch(Q)
+    assert 0.05 < a.mean() < 0.95
+    assert (a == b).mean() > 0.98
+    # pointing straight at the post collides, pointing away does not
+    assert not fc.is_valid(np.array([0.0, 0.0])) and fc.is_valid(np.array([2.5, 0.0]))
+
+
+def test_capsule_piercing_a_box_is_a_collision():
+    # MuJoCo 4.0.1's capsule-box test misses a capsule whose segment passes through a box with
+    # both caps outside (ncon 0, mj_geomDistance > 0; docs/validity.md); FCL reports it
+    xml = """<mujoco><worldbody><geom type="box" size="0.1 0.3 0.5"/>
+      <body name="agent"><freejoint/><geom type="capsule" fromto="-0.2 0 0 0.2 0 0" size="0.04"/></body>
+      </worldbody></mujoco>"""
+    scene = Scene.from_xml(xml, name="pierce", bounds=np.array([-2, -2, -2, 2, 2, 2.0]))
+    fc = scene.checker("fcl")
+    assert not fc.is_valid(at(0.0)) and not fc.is_valid(at(0.0, 0.1, 0.2))
+    assert fc.is_valid(at(0.0, 0.0, 0.6))
+
+
+def test_exclude_and_parent_filters_match_mujoco():
+    m = mujoco.MjModel.from_xml_string(arm_xml('<contact><exclude body1="base" body2="link1"/></contact>'))
+    agent = [m.geom("l1").id, m.geom("l2").id]
+    world = [g for g in range(m.ngeom) if g not in agent]
+    pairs = allowed_pairs(m, agent, world)
+    assert (m.geom("l1").id, m.geom("base_geom").id) not in pairs  # excluded
+    assert (m.geom("l2").id, m.geom("base_geom").id) in pairs
+    # a jointed parent: link2 against a geom on link1 would be parent-filtered; here link1's
+    # weld parent is the world, which the parent filter exempts
+    assert (m.geom("l1").id, m.geom("post").id) in pairs
+
+
+def test_unsupported_geom_is_refused():
+    xml = """<mujoco><asset><hfield name="h" nrow="3" ncol="3" size="1 1 0.1 0.1"/></asset><worldbody>
+      <geom type="hfield" hfield="h"/><body name="agent"><freejoint/><geom type="sphere" size="0.1"/></body>
+      </worldbody></mujoco>"""
+    scene = Scene.from_xml(xml, name="hf", bounds=np.array([-1, -1, -1, 1, 1, 1.0]))
+    with pytest.raises(ValueError, match="unsupported"):
+        FclChecker(scene, 0.01)
+
+
+def test_contacts_and_penetration():
+    scene = filter_scene("", "")
+    fc = scene.checker("fcl")
+    assert fc.contacts(at(2.0)) == [] and fc.penetration(at(2.0))[0] == 0.0
+    depth, normal = fc.penetration(at(0.65))  # sphere r=0.2 at x=0.65 overlaps the box face x=0.5 by 0.05
+    assert depth == pytest.approx(0.05, abs=1e-3)
+    assert normal == pytest.approx([1, 0, 0], abs=1e-3)  # moving +x separates
+    assert fc.distance(at(1.0)) == pytest.approx(0.3, abs=1e-6)
+
+
+def test_counts_and_bounds():
+    scene = wall_scene()
+    fc = scene.checker("fcl")
+    out = fc.valid_batch(np.stack([at(0.0), at(10.0)]))  # second out of bounds
+    assert out.tolist() == [True, False] and fc.stats.states == 2
+    assert fc.valid_batch(np.zeros((0, 7))).shape == (0,)
