@@ -13,10 +13,12 @@ file is self-contained::
       <numeric name="pathmod_start" data="x y z qw qx qy qz"/>
       <numeric name="pathmod_goal" data="x y z qw qx qy qz"/>
       <numeric name="pathmod_resolution" data="0.05"/>
+      <text name="pathmod_checker" data="fcl"/>
     </custom>
 
 Default checking resolution (docs/validity.md): a quarter of the thinnest part in the scene
-(world obstacle or agent geom), capped at 1% of the space's extent. Because the SE(3) rotation
+(world obstacle or agent geom; a mesh's thickness is measured by ray casting, and zero-thickness
+surfaces are skipped), capped at 1% of the space's extent. Because the SE(3) rotation
 weight is the agent's bounding radius, a motion of length ``r`` moves no point of the agent more
 than ``r``; with consecutive checked states at most a quarter of the thinnest part apart, an agent
 part cannot pass through an obstacle between two checks (that needs a displacement of at least
@@ -68,7 +70,13 @@ def _geom_thickness(m: mujoco.MjModel, g: int) -> float:
         return 2.0 * float(size[0])
     if t == G.mjGEOM_BOX or t == G.mjGEOM_ELLIPSOID:
         return 2.0 * float(np.min(size[:3]))
-    # meshes and anything else: the smallest side of its local bounding box
+    if t == G.mjGEOM_MESH:
+        # a mesh's box says little (flat panels, L-shaped walls): measure it (0 = a surface)
+        from .meshes import mesh_thickness
+        mid = int(m.geom_dataid[g])
+        va, vn, fa, fn = m.mesh_vertadr[mid], m.mesh_vertnum[mid], m.mesh_faceadr[mid], m.mesh_facenum[mid]
+        return mesh_thickness(m.mesh_vert[va:va + vn], m.mesh_face[fa:fa + fn])
+    # anything else: the smallest side of its local bounding box
     return 2.0 * float(np.min(m.geom_aabb[g, 3:]))
 
 
@@ -87,6 +95,7 @@ class Scene:
     description: str = ""
     paper: dict = field(default_factory=dict)  # the paper's table for this scene, if any
     source: str | None = None  # file the scene came from, if any
+    default_checker: str = "mujoco"  # "fcl" for mesh scenes: MuJoCo collides meshes as convex hulls
 
     def __post_init__(self):
         m = self.model
@@ -148,6 +157,7 @@ class Scene:
         kw.setdefault("start", _custom_numeric(m, "pathmod_start"))
         kw.setdefault("goal", _custom_numeric(m, "pathmod_goal"))
         kw.setdefault("bounds", _custom_numeric(m, "pathmod_bounds"))
+        kw.setdefault("default_checker", _custom_text(m, "pathmod_checker") or "mujoco")
         res = _custom_numeric(m, "pathmod_resolution")
         if res is not None and res.size:
             kw.setdefault("resolution_override", float(res[0]))
@@ -223,8 +233,12 @@ class Scene:
 
     @cached_property
     def thinnest_part(self) -> float:
+        """Thinnest geom (inf if none is finite). Zero-thickness surfaces are skipped: crossing a
+        surface between two checks needs a displacement of at least the agent part's own
+        thickness, which the minimum still covers."""
         m = self.model
-        return min(_geom_thickness(m, g) for g in range(m.ngeom))
+        ts = [t for t in (_geom_thickness(m, g) for g in range(m.ngeom)) if t > 0]
+        return min(ts) if ts else math.inf
 
     @property
     def resolution(self) -> float:
@@ -236,9 +250,10 @@ class Scene:
         return float(min(cap, t / 4.0)) if math.isfinite(t) else float(cap)
 
     # --- checkers and paths ----------------------------------------------------------
-    def checker(self, kind: str = "mujoco", resolution: float | None = None, **kw):
+    def checker(self, kind: str | None = None, resolution: float | None = None, **kw):
+        """A validity checker of ``kind`` (default: ``default_checker``) at ``resolution``."""
         from .validity import make_checker
-        return make_checker(kind, self, resolution or self.resolution, **kw)
+        return make_checker(kind or self.default_checker, self, resolution or self.resolution, **kw)
 
     def original_path(self) -> Path:
         if self.original_factory is None:

@@ -100,13 +100,16 @@ _cache: dict[str, Scene] = {}
 
 
 def load_scene(name: str, agent: str | None = None) -> Scene:
-    """A built-in scene by name, or an MJCF file (``agent``: the moving body's name)."""
+    """A built-in scene by name, an MJCF file (``agent``: the moving body's name) or an OMPL.app ``.cfg``."""
     if name in BUILTIN:
         if name not in _cache:
             spec = BUILTIN[name]
             _cache[name] = Scene.from_xml(_xml(name), name=name, original_factory=spec["original"],
                                           description=spec["description"], paper=spec["paper"])
         return _cache[name]
+    if name.endswith(".cfg"):  # an OMPL.app problem: meshes, checked with FCL
+        from .ompl_app import load_ompl_app
+        return load_ompl_app(name)
     if name.endswith(".xml") or os.path.sep in name:
         return Scene.from_file(name, agent=agent)
     raise SceneError(f"unknown scene {name!r} (built-in: {', '.join(BUILTIN)}; or give an MJCF file)")

@@ -1,0 +1,244 @@
+"""OMPL.app SE(3) problems (``.cfg`` + COLLADA meshes) as pathmod scenes.
+
+``load_ompl_app("cubicles.cfg")`` builds an MJCF holding the environment and robot meshes, so a
+``Scene`` works unchanged: the robot is a free body, bounds, start and goal come from the
+``.cfg``. Conventions (checked against the shipped ``.path`` files with FCL, see tests):
+
+- meshes are read with trimesh (optional dependency: ``pip install pathmod[mesh]``) and turned
+  Z-up as OMPL.app's loader does: a vertex (x, y, z) becomes (x, z, -y), a proper rotation;
+- the robot mesh is shifted so the mean of its unique vertices is its frame's origin;
+- ``.cfg`` start/goal and ``.path`` states are already in that Z-up frame; we only reorder the
+  quaternion: a ``.path`` line ``x y z qx qy qz qw`` becomes ``x y z qw qx qy qz``;
+- duplicate (double-sided) triangles are dropped; meshes are not split.
+
+MuJoCo collides a mesh as its convex hull, which fills every cubicle and the hole in Easy's
+wall, so these scenes default to the FCL checker (``Scene.default_checker == "fcl"``).
+
+``noisy_path(scene, seed)`` makes an operator-like path from the shipped solution: densified,
+jittered, drifting into obstacles, with dropped nodes; ``scene.original_path()`` is seed 0.
+"""
+
+from __future__ import annotations
+
+import configparser
+import math
+import os
+
+import numpy as np
+
+from ..path import Path
+from ..scene import Scene, SceneError
+from ..space import quat_from_rotvec, quat_mul, quat_normalize
+
+#: the Y-up -> Z-up map OMPL.app applies to mesh vertices: (x, y, z) -> (x, z, -y)
+YUP_TO_ZUP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+
+
+def read_mesh(filename: str, centre: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices (Z-up, optionally centred on the mean of unique vertices) and unique triangles."""
+    try:
+        import trimesh
+    except ImportError:
+        raise SceneError("loading OMPL.app meshes needs trimesh and pycollada: pip install 'pathmod[mesh]'") from None
+    if not os.path.isfile(filename):
+        raise SceneError(f"mesh file not found: {filename}")
+    try:
+        mesh = trimesh.load(filename, force="mesh")
+    except Exception as e:
+        raise SceneError(f"cannot read mesh {filename}: {e}") from None
+    if not hasattr(mesh, "faces") or len(mesh.faces) == 0:
+        raise SceneError(f"mesh {filename} has no triangles")
+    mesh.merge_vertices()
+    v = np.asarray(mesh.vertices, float) @ YUP_TO_ZUP.T
+    f = np.asarray(mesh.faces, np.int64)
+    _, first = np.unique(np.sort(f, axis=1), axis=0, return_index=True)
+    f = f[np.sort(first)]  # double-sided exports repeat each triangle reversed
+    if centre:
+        v = v - np.unique(v, axis=0).mean(axis=0)
+    return v, f
+
+
+def axis_angle_quat(theta: float, axis) -> np.ndarray:
+    a = np.asarray(axis, float)
+    n = np.linalg.norm(a)
+    if n < 1e-12:
+        return np.array([1.0, 0.0, 0.0, 0.0])
+    return quat_normalize(np.concatenate([[math.cos(theta / 2)], math.sin(theta / 2) * a / n]))
+
+
+def read_cfg(filename: str) -> dict:
+    """The ``[problem]`` section: mesh files, start/goal (x y z qw qx qy qz), bounds."""
+    if not os.path.isfile(filename):
+        raise SceneError(f"no such scene file: {filename}")
+    cp = configparser.ConfigParser()
+    try:
+        cp.read(filename, encoding="utf-8")
+    except (configparser.Error, UnicodeDecodeError) as e:
+        raise SceneError(f"cannot parse {filename}: {e}") from None
+    if "problem" not in cp:
+        raise SceneError(f"{filename} has no [problem] section")
+    p = cp["problem"]
+    base = os.path.dirname(os.path.abspath(filename))
+
+    def num(key):
+        try:
+            return float(p[key])
+        except KeyError:
+            raise SceneError(f"{filename}: missing {key}") from None
+        except ValueError:
+            raise SceneError(f"{filename}: {key} is not a number: {p[key]!r}") from None
+
+    def pose(which):
+        q = axis_angle_quat(num(f"{which}.theta"), [num(f"{which}.axis.{c}") for c in "xyz"])
+        return np.concatenate([[num(f"{which}.{c}") for c in "xyz"], q])
+
+    for key in ("robot", "world"):
+        if key not in p:
+            raise SceneError(f"{filename}: missing {key}")
+    bounds = np.array([num(f"volume.min.{c}") for c in "xyz"] + [num(f"volume.max.{c}") for c in "xyz"])
+    if not np.all(bounds[:3] < bounds[3:]):
+        raise SceneError(f"{filename}: volume.min must be below volume.max")
+    name = p.get("name", os.path.splitext(os.path.basename(filename))[0])
+    return {"name": name, "robot": os.path.join(base, p["robot"]), "world": os.path.join(base, p["world"]),
+            "start": pose("start"), "goal": pose("goal"), "bounds": bounds}
+
+
+def read_ompl_path(filename: str) -> np.ndarray:
+    """A ``.path`` file (``x y z qx qy qz qw`` per line) as N x 7 states ``x y z qw qx qy qz``."""
+    try:
+        raw = np.loadtxt(filename, ndmin=2)
+    except (OSError, ValueError) as e:
+        raise SceneError(f"cannot read OMPL path {filename}: {e}") from None
+    if raw.shape[1] != 7:
+        raise SceneError(f"{filename}: expected 7 numbers per line, got {raw.shape[1]}")
+    return np.concatenate([raw[:, :3], quat_normalize(raw[:, [6, 3, 4, 5]])], axis=1)
+
+
+def _mesh_xml(name: str, v: np.ndarray, f: np.ndarray) -> str:
+    vs = " ".join(f"{x:.9g}" for x in v.ravel())
+    fs = " ".join(str(int(i)) for i in f.ravel())
+    # shell inertia: these meshes are open surfaces, whose volume MuJoCo cannot compute
+    return f'<mesh name="{name}" inertia="shell" vertex="{vs}" face="{fs}"/>'
+
+
+def build_mjcf(name: str, env, robot, bounds, start, goal) -> str:
+    nums = lambda a: " ".join(f"{x:.10g}" for x in np.asarray(a).ravel())
+    return f"""<mujoco model="{name}">
+  <!-- OMPL.app problem {name}, converted by pathmod (Z up; robot centred on its mean vertex).
+       MuJoCo collides these meshes as convex hulls: check with FCL (pathmod_checker). -->
+  <option gravity="0 0 0"/>
+  <custom>
+    <text name="pathmod_agent" data="robot"/>
+    <text name="pathmod_checker" data="fcl"/>
+    <numeric name="pathmod_bounds" data="{nums(bounds)}"/>
+    <numeric name="pathmod_start" data="{nums(start)}"/>
+    <numeric name="pathmod_goal" data="{nums(goal)}"/>
+  </custom>
+  <asset>
+    {_mesh_xml("env", *env)}
+    {_mesh_xml("robot", *robot)}
+  </asset>
+  <worldbody>
+    <geom name="env" type="mesh" mesh="env" rgba="0.7 0.7 0.7 1"/>
+    <body name="robot">
+      <freejoint name="robot_free"/>
+      <inertial pos="0 0 0" mass="1" diaginertia="1 1 1"/>
+      <geom name="robot" type="mesh" mesh="robot" rgba="0.2 0.4 0.9 1"/>
+    </body>
+  </worldbody>
+</mujoco>
+"""
+
+
+def shipped_path_file(scene: Scene) -> str:
+    if not scene.source:
+        raise SceneError(f"scene {scene.name!r} was not loaded from an OMPL.app .cfg")
+    return os.path.splitext(scene.source)[0] + ".path"
+
+
+def shipped_path(scene: Scene) -> Path:
+    """The solution path OMPL.app ships beside the ``.cfg`` (valid states), in our order."""
+    return Path(read_ompl_path(shipped_path_file(scene)), scene.space, {"scene": scene.name, "kind": "ompl_app"})
+
+
+def noisy_path(scene: Scene, seed: int = 0, spacing: float | None = None, jitter: float = 0.4,
+               drift: float = 1.0, drop: float = 0.15) -> Path:
+    """A sloppy operator's version of the shipped path, reproducible from ``seed``.
+
+    The shipped path is densified to about ``spacing`` (default: 1/150 of its length) and then
+    perturbed, all in units of the robot's bounding radius ``r`` (which is also the rotation
+    weight, so positions and angles perturb alike):
+
+    - jitter: smooth tremor, ``jitter * r / 10`` in position and the matching angle;
+    - drift: two or three slow excursions of up to ``drift * r / 2``, each aimed (among twelve
+      random places along the path and eight random directions) at an obstacle when one is in
+      reach: the collisions to repair;
+    - dropped nodes: a fraction ``drop`` of the interior nodes removed in runs (sparse stretches).
+
+    The first and last nodes are the scene's start and goal, unperturbed.
+    """
+    rng = np.random.default_rng([seed, 4099])
+    base = shipped_path(scene).states
+    sp = scene.space
+    lengths = sp.distance_many(base[:-1], base[1:])
+    total = float(lengths.sum())
+    spacing = spacing or total / 150.0
+    parts = []
+    for i in range(len(base) - 1):
+        k = max(1, int(math.ceil(lengths[i] / spacing)))
+        parts.append(sp.interpolate(base[i], base[i + 1], np.arange(k) / k))
+    parts.append(base[-1:])
+    q = np.concatenate(parts)
+    n = len(q)
+    r = scene.bounding_radius
+    s = np.linspace(0.0, 1.0, n)
+
+    def smooth(sigma, width=9):
+        w = rng.normal(0.0, sigma, (n + width, 3))
+        return np.stack([np.convolve(w[:, j], np.ones(width) / width, mode="same")[:n] for j in range(3)], 1) * 2.0
+
+    pos = jitter * r / 10.0 * smooth(1.0)
+    rot = jitter / 10.0 * smooth(1.0)
+    checker = scene.checker("fcl")
+    for _ in range(int(rng.integers(2, 4))):  # slow excursions, aimed at an obstacle if one is near
+        centres = rng.uniform(0.15, 0.85, 12)
+        amp = drift * r / 2.0 * rng.uniform(0.5, 1.0)
+        dirs = rng.normal(size=(8, 3))
+        dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+        c, d = centres[0], dirs[0]
+        for cc in centres:  # the first candidate centre from which some direction hits something
+            peak = int(round(cc * (n - 1)))
+            trial = np.repeat(q[peak:peak + 1], len(dirs), axis=0)
+            trial[:, :3] += pos[peak] + amp * dirs
+            hits = np.flatnonzero(~checker.valid_batch(trial))
+            if len(hits):
+                c, d = cc, dirs[hits[0]]
+                break
+        w = rng.uniform(0.04, 0.1)
+        bump = np.exp(-0.5 * ((s - c) / w) ** 2)[:, None]
+        pos += bump * amp * d
+        rot += bump * rng.normal(0.0, 0.15, 3)
+    ends = np.minimum(1.0, np.minimum(s, 1.0 - s) * 20.0)[:, None]  # fade in/out at start and goal
+    q = q.copy()
+    q[:, :3] += pos * ends
+    q[:, 3:] = quat_normalize(quat_mul(quat_from_rotvec(rot * ends), q[:, 3:]))
+    keep = np.ones(n, dtype=bool)
+    target = int(drop * (n - 2))
+    while (~keep).sum() < target:  # drop runs of 1-6 consecutive nodes
+        a = int(rng.integers(1, n - 1))
+        keep[a:min(n - 1, a + int(rng.integers(1, 7)))] = False
+    q = q[keep]
+    q[0], q[-1] = scene.start, scene.goal
+    q[:, :3] = np.clip(q[:, :3], sp.low, sp.high)
+    return Path(sp.normalize(q), sp, {"scene": scene.name, "kind": "noisy", "seed": seed})
+
+
+def load_ompl_app(filename: str) -> Scene:
+    """An OMPL.app problem (``.cfg``) as a Scene with the FCL checker as its default."""
+    cfg = read_cfg(filename)
+    env = read_mesh(cfg["world"])
+    robot = read_mesh(cfg["robot"], centre=True)
+    xml = build_mjcf(cfg["name"], env, robot, cfg["bounds"], cfg["start"], cfg["goal"])
+    return Scene.from_xml(xml, name=cfg["name"], source=os.path.abspath(filename),
+                          original_factory=lambda s: noisy_path(s, 0).states,
+                          description=f"OMPL.app problem {cfg['name']} (meshes, FCL)")

@@ -1,0 +1,115 @@
+"""OMPL.app mesh problems (../shared/scenes/ompl_app) as scenes: loading, conventions, noisy paths, CLI."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from conftest import run_cli
+from pathmod.metrics import evaluate
+from pathmod.scene import SceneError
+from pathmod.scenes import load_scene
+from pathmod.path import Path
+from pathmod.scenes.ompl_app import YUP_TO_ZUP, noisy_path, read_ompl_path, shipped_path
+
+pytest.importorskip("trimesh")
+PROBLEMS = ("cubicles", "Easy")
+
+
+@pytest.fixture(scope="module", params=PROBLEMS)
+def problem(request, shared_dir):
+    cfg = os.path.join(shared_dir, "scenes", "ompl_app", f"{request.param}.cfg")
+    return load_scene(cfg)
+
+
+def test_loads_as_scene_with_fcl_default(problem):
+    s = problem
+    assert s.space.kind == "se3" and s.space.dim == 7
+    assert s.default_checker == "fcl" and s.checker().name == "fcl"
+    assert s.model.ngeom == 2 and s.agent == "robot"
+    assert np.all(np.isfinite(s.start)) and np.all(np.isfinite(s.goal))
+    # bounds from the .cfg volume
+    assert s.space.in_bounds(s.start) and s.space.in_bounds(s.goal)
+    # a sensible resolution: positive, well below 1% of the extent, not degenerate
+    assert 0.05 < s.resolution <= 0.01 * s.space.extent
+    # the exported MJCF is self-contained: it reloads with the same query and default checker
+    from pathmod.scene import Scene
+    again = Scene.from_xml(s.xml, name="again")
+    assert again.default_checker == "fcl"
+    np.testing.assert_allclose(again.start, s.start)
+    assert again.resolution == pytest.approx(s.resolution)
+
+
+def test_shipped_path_is_valid_with_fcl(problem):
+    s = problem
+    p = shipped_path(s)
+    c = s.checker("fcl")
+    np.testing.assert_allclose(p.states[0], s.start, atol=1e-6)
+    np.testing.assert_allclose(p.states[-1], s.goal, atol=1e-6)
+    m = evaluate(p, c, s.start, s.goal)
+    assert m.colliding_nodes == 0 and m.invalid_edges == 0 and m.connects
+    # the convention has teeth: mapping the path's rotations through the Y-up map as well
+    # (q -> (w, M v), i.e. M R M^T) makes the same path collide
+    wrong = p.states.copy()
+    wrong[:, 4:] = wrong[:, 4:] @ YUP_TO_ZUP.T
+    m = evaluate(Path(wrong, s.space), c, s.start, s.goal)
+    assert m.colliding_nodes > 0 or m.invalid_edges > 0
+    # MuJoCo's convex hulls fill the free space the path uses
+    assert not s.checker("mujoco").valid_batch(p.states).all()
+
+
+def test_noisy_path_collides_and_is_deterministic(problem):
+    s = problem
+    a, b, other = noisy_path(s, 0), noisy_path(s, 0), noisy_path(s, 1)
+    np.testing.assert_array_equal(a.states, b.states)
+    assert not np.array_equal(a.states[1:-1], other.states[1:-1]) or len(a) != len(other)
+    np.testing.assert_allclose(a.states[0], s.start); np.testing.assert_allclose(a.states[-1], s.goal)
+    m = evaluate(a, s.checker(), s.start, s.goal)
+    assert m.colliding_nodes > 0 and m.invalid_edges > 0
+    np.testing.assert_array_equal(s.original_path().states, a.states)
+    # densified but with dropped nodes: more nodes than shipped, gaps larger than the spacing
+    gaps = s.space.distance_many(a.states[:-1], a.states[1:])
+    assert gaps.max() > 2.5 * np.median(gaps)
+
+
+def test_cli_check_cfg(problem, tmp_path):
+    s = problem
+    f = tmp_path / "noisy.npy"
+    s.original_path().save(str(f))
+    r = run_cli("check", s.source, f, "--json")
+    assert r.returncode == 0, r.stderr
+    m = json.loads(r.stdout)
+    assert m["colliding_nodes"] > 0 and m["nodes"] == len(s.original_path())
+    r = run_cli("check", s.source, f)
+    assert r.returncode == 0 and "checker fcl" in r.stdout
+    g = tmp_path / "shipped.npy"
+    np.save(g, shipped_path(s).states)
+    r = run_cli("check", s.source, g, "--json")
+    assert r.returncode == 0 and json.loads(r.stdout)["invalid_edges"] == 0
+
+
+def test_bad_cfg_files(tmp_path, shared_dir):
+    with pytest.raises(SceneError, match="no such"):
+        load_scene(str(tmp_path / "missing.cfg"))
+    bad = tmp_path / "bad.cfg"
+    bad.write_text("[problem]\nrobot = r.dae\nworld = w.dae\nstart.x = 1\n")
+    with pytest.raises(SceneError, match="missing"):
+        load_scene(str(bad))
+    src = open(os.path.join(shared_dir, "scenes", "ompl_app", "Easy.cfg")).read()
+    nomesh = tmp_path / "nomesh.cfg"
+    nomesh.write_text(src)  # meshes named relative to the .cfg: not beside this copy
+    with pytest.raises(SceneError, match="mesh file not found"):
+        load_scene(str(nomesh))
+    garbage = tmp_path / "garbage.cfg"
+    garbage.write_bytes(b"\x00\xff not an ini file")
+    with pytest.raises(SceneError):
+        load_scene(str(garbage))
+    r = run_cli("check", str(bad), str(bad))
+    assert r.returncode == 2 and "error" in r.stderr
+    p = tmp_path / "x.path"
+    p.write_text("1 2 3\n")
+    with pytest.raises(SceneError, match="7 numbers"):
+        read_ompl_path(str(p))
