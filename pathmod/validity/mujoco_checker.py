@@ -8,9 +8,17 @@ MuJoCo itself generates only agent-world contacts, which makes "any contact" mea
   original bits say so, while world-world and agent-agent pairs can never match;
 - margins and gaps are zeroed so a contact means touching or penetrating, not "near".
 
-Batches of configurations go through ``mujoco.batch`` (mujoco >= 4, all cores) when the batch is
-large enough to pay for it, otherwise through a per-configuration loop. Geoms on a mocap body
-never collide with the world, so the agent must have joints (the scene enforces that).
+Batches of configurations go through one of three engines, all giving identical answers (the
+same two MuJoCo calls on the same model; tests compare them):
+
+- ``"c"``: a small C loop (``cloop.py``, built on first use) calling ``mj_kinematics`` +
+  ``mj_collision`` on ``nthread`` threads: the fastest (docs/validity.md);
+- ``"batch"``: ``mujoco.batch`` (mujoco >= 4), ``forward(stage=mjSTAGE_POS)`` on all cores;
+- ``"loop"``: the per-configuration Python loop.
+
+``engine="auto"`` (the default) takes the C loop when it can be built, else ``mujoco.batch``,
+else the loop; batches below ``batch_threshold`` always use the loop (lowest fixed cost). Geoms on a
+mocap body never collide with the world, so the agent must have joints (the scene enforces that).
 """
 
 from __future__ import annotations
@@ -64,11 +72,15 @@ def collision_model(scene) -> mujoco.MjModel:
 
 class MujocoChecker(Checker):
     name = "mujoco"
-    #: below this many configurations the Python loop beats the batch call's fixed cost
-    batch_threshold = 64
+    engines = ("auto", "c", "batch", "loop")
+    #: below this many configurations the Python loop beats a batch call's fixed cost
+    batch_threshold = 8
 
-    def __init__(self, scene, resolution: float, nthread: int | None = None, batch_size: int = 2048):
+    def __init__(self, scene, resolution: float, nthread: int | None = None, batch_size: int = 8192,
+                 engine: str = "auto"):
         super().__init__(scene.space, resolution)
+        if engine not in self.engines:
+            raise ValueError(f"unknown engine {engine!r} (choose from {', '.join(self.engines)})")
         self.scene = scene
         self.model = collision_model(scene)
         self.data = mujoco.MjData(self.model)
@@ -77,6 +89,23 @@ class MujocoChecker(Checker):
         self.nthread = nthread if nthread is not None else (os.cpu_count() or 1)
         self.batch_size = batch_size
         self._batch = None
+        self._cloop = None
+        self.engine = self._pick_engine(engine)
+
+    def _pick_engine(self, engine: str) -> str:
+        if engine in ("auto", "c"):
+            from .cloop import CLoop, load
+            try:
+                self._cloop = CLoop(self.model, self.adr, self.nthread)
+                return "c"
+            except OSError:
+                if engine == "c":
+                    raise
+        if engine in ("auto", "batch") and _mjbatch is not None:
+            return "batch"
+        if engine == "batch":
+            raise OSError("mujoco.batch is not available in this mujoco version")
+        return "loop"
 
     # --- one configuration -----------------------------------------------------------
     def _collide_one(self, q: np.ndarray) -> int:
@@ -110,22 +139,29 @@ class MujocoChecker(Checker):
 
     # --- many configurations ---------------------------------------------------------
     def _collision_free(self, qs: np.ndarray) -> np.ndarray:
-        if _mjbatch is not None and self.nthread > 1 and len(qs) >= self.batch_threshold:
-            return self._collision_free_batch(qs)
+        if self.engine == "loop" or len(qs) < self.batch_threshold:
+            return self._collision_free_loop(qs)
+        if self.engine == "c":
+            return self._cloop.collision_free(qs)
+        return self._collision_free_batch(qs)
+
+    def _collision_free_loop(self, qs: np.ndarray) -> np.ndarray:
         return np.fromiter((self._collide_one(q) == 0 for q in qs), dtype=bool, count=len(qs))
 
     def _collision_free_batch(self, qs: np.ndarray) -> np.ndarray:
         if self._batch is None:
-            # persistent=True: without it the batch does not keep the qpos written through bind()
-            self._batch = _mjbatch.Batch(self.model, self.batch_size, self.nthread, persistent=True)
+            # not persistent: the state rows (bound qpos) are the input of every call, and one
+            # MjData per thread instead of one per simulation runs about twice as fast here
+            self._batch = _mjbatch.Batch(self.model, self.batch_size, self.nthread, persistent=False)
             self._qpos = self._batch.bind("qpos")
             self._qpos[:] = self.model.qpos0
+            self._ncon = self._batch.bind("ncon").reshape(-1)
         b, out = self._batch, np.empty(len(qs), dtype=bool)
         for s in range(0, len(qs), self.batch_size):
             part = qs[s:s + self.batch_size]
             k = len(part)
             self._qpos[:k, self.adr] = part
-            ids = None if k == self.batch_size else np.arange(k)
+            ids = None if k == self.batch_size else np.arange(k, dtype=np.int32)
             b.forward(ids, stage=mujoco.mjtStage.mjSTAGE_POS)
-            out[s:s + k] = b.bind("ncon").reshape(-1)[:k] == 0
+            out[s:s + k] = self._ncon[:k] == 0
         return out
