@@ -69,6 +69,8 @@ class Checker:
         self.space = space
         self.resolution = float(resolution)
         self.stats = CheckStats()
+        # bounded coordinates (SE(3): position; joints: all), as Python floats for is_valid
+        self._bounds = list(zip(map(float, space.low), map(float, space.high)))
 
     # --- to implement ----------------------------------------------------------------
     def _collision_free(self, qs: np.ndarray) -> np.ndarray:  # pragma: no cover - abstract
@@ -86,7 +88,19 @@ class Checker:
         return out
 
     def is_valid(self, q) -> bool:
-        return bool(self.valid_batch(q)[0])
+        """One configuration, without the batch machinery (same answer as ``valid_batch``)."""
+        q = np.asarray(q, dtype=np.float64)
+        if q.shape != (self.space.dim,):
+            return bool(self.valid_batch(q)[0])  # shape errors as valid_batch reports them
+        self.stats.states += 1
+        for x, (lo, hi) in zip(q.tolist(), self._bounds):
+            if not lo <= x <= hi:  # also False for NaN
+                return False
+        return self._collision_free_one(q)
+
+    def _collision_free_one(self, q: np.ndarray) -> bool:
+        """Override when one configuration has a cheaper path than a batch of one."""
+        return bool(self._collision_free(q[None])[0])
 
     # --- edges -----------------------------------------------------------------------
     def segments(self, a, b, resolution: float | None = None) -> int:

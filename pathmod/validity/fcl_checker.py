@@ -169,8 +169,8 @@ class FclChecker(Checker):
 
     @staticmethod
     def _place(obj: fcl.CollisionObject, pos, xmat) -> None:
-        obj.setRotation(np.asarray(xmat, float).reshape(3, 3))
-        obj.setTranslation(np.asarray(pos, float))
+        obj.setRotation(xmat.reshape(3, 3))
+        obj.setTranslation(pos)
 
     # --- poses -----------------------------------------------------------------------
     def _poses_rigid(self, qs: np.ndarray):
@@ -222,6 +222,12 @@ class FclChecker(Checker):
             self._pose_from_kinematics(q)
             out[i] = not self._collides_now()
         return out
+
+    def _collision_free_one(self, q: np.ndarray) -> bool:
+        if not self._queries:
+            return True
+        self._pose_from_kinematics(q)  # one mj_kinematics beats the vectorised path for one state
+        return not self._collides_now()
 
     def _pose_from_kinematics(self, q: np.ndarray) -> None:
         d = self.data

@@ -137,6 +137,9 @@ class MujocoChecker(Checker):
         c = max(cs, key=lambda c: c.depth)
         return c.depth, c.normal
 
+    def _collision_free_one(self, q: np.ndarray) -> bool:
+        return self._collide_one(q) == 0
+
     # --- many configurations ---------------------------------------------------------
     def _collision_free(self, qs: np.ndarray) -> np.ndarray:
         if self.engine == "loop" or len(qs) < self.batch_threshold:

@@ -1,0 +1,136 @@
+"""``pathmod bench validity``: configurations checked per second, per engine and thread count.
+
+For each scene (default: walls, the cube, and hook_rigid), the same uniformly sampled
+configurations go through:
+
+- the per-configuration path: ``checker.is_valid(q)`` called once per configuration (what a
+  strategy probing single states pays), MuJoCo and FCL;
+- the batch path: ``checker.valid_batch(Q)`` with each MuJoCo engine (the C loop, ``mujoco.batch``
+  as we configure it, and ``mujoco.batch`` persistent as first implemented) on 1 and 2 threads,
+  the Python loop, and FCL.
+
+Every row checks that its answers equal the Python loop's. Rates are the best of ``reps`` runs
+(the machine is shared: the best run is the least disturbed one); the load average is printed.
+Targets (issue #2): at least 1 M/s on 2 cores for the cube, 600 k/s for the hook.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import time
+
+import numpy as np
+
+from ..scenes import load_scene
+from ..validity.mujoco_checker import MujocoChecker, _mjbatch
+
+TARGETS = {"walls": 1_000_000, "hook_rigid": 600_000}
+
+
+class _PersistentBatch(MujocoChecker):
+    """The first implementation, for comparison: mujoco.batch with persistent=True."""
+
+    def _collision_free_batch(self, qs):
+        if self._batch is None:
+            import mujoco
+            self._batch = _mjbatch.Batch(self.model, self.batch_size, self.nthread, persistent=True)
+            self._qpos = self._batch.bind("qpos")
+            self._qpos[:] = self.model.qpos0
+            self._ncon = self._batch.bind("ncon").reshape(-1)
+        return MujocoChecker._collision_free_batch(self, qs)
+
+
+def _rate(fn, n: int, reps: int) -> tuple[float, object]:
+    out = fn()  # warm-up: builds batches, BVHs, threads
+    best = 0.0
+    for _ in range(reps):
+        t = time.perf_counter()
+        out = fn()
+        best = max(best, n / (time.perf_counter() - t))
+    return best, out
+
+
+def run_scene(name: str, n: int, reps: int) -> dict:
+    scene = load_scene(name)
+    rng = np.random.default_rng(0)
+    Q = scene.space.sample_uniform(rng, n)
+    res = scene.resolution
+    rows = []
+    ref = MujocoChecker(scene, res, engine="loop").valid_batch(Q)
+    n_single = min(n, 20_000)
+
+    def add(label, path, threads, fn, count, reference):
+        rate, out = _rate(fn, count, reps)
+        same = bool(np.array_equal(np.asarray(out, bool), reference))
+        rows.append({"method": label, "path": path, "threads": threads, "rate": rate, "same_as_loop": same})
+
+    mesh_scene = scene.default_checker == "fcl"
+    if not mesh_scene:  # MuJoCo sees meshes as convex hulls: its rates would be meaningless
+        c = MujocoChecker(scene, res, engine="loop")
+        add("mujoco is_valid()", "per-config", 1,
+            lambda: np.array([c.is_valid(q) for q in Q[:n_single]]), n_single, ref[:n_single])
+        add("mujoco Python loop", "batch", 1, lambda: c.valid_batch(Q), n, ref)
+        for engine in ("c", "batch"):
+            for threads in (1, 2):
+                try:
+                    ck = MujocoChecker(scene, res, engine=engine, nthread=threads)
+                except OSError as e:
+                    rows.append({"method": f"mujoco {engine}", "path": "batch", "threads": threads,
+                                 "rate": None, "same_as_loop": None, "error": str(e)})
+                    continue
+                label = {"c": "mujoco C loop", "batch": "mujoco.batch"}[engine]
+                add(label, "batch", threads, lambda ck=ck: ck.valid_batch(Q), n, ref)
+        if _mjbatch is not None:
+            for threads in (1, 2):
+                ck = _PersistentBatch(scene, res, engine="batch", nthread=threads, batch_size=2048)
+                add("mujoco.batch persistent (old)", "batch", threads, lambda ck=ck: ck.valid_batch(Q), n, ref)
+    fc = scene.checker("fcl", res)
+    fref = fc.valid_batch(Q) if mesh_scene else ref
+    add("fcl is_valid()", "per-config", 1, lambda: np.array([fc.is_valid(q) for q in Q[:n_single]]),
+        n_single, fref[:n_single])
+    add("fcl valid_batch", "batch", 1, lambda: fc.valid_batch(Q[:n_single]), n_single, fref[:n_single])
+    target = TARGETS.get(name)
+    best2 = max((r["rate"] or 0 for r in rows if r["threads"] == 2), default=0)
+    return {"scene": name, "configs": n, "free_fraction": float(np.mean(fref)), "rows": rows,
+            "target": target, "best_2_threads": best2, "target_met": (best2 >= target) if target else None}
+
+
+def format_scene(res: dict) -> str:
+    loop = next((r["rate"] for r in res["rows"] if r["method"] == "mujoco Python loop"), None)
+    lines = [f"{res['scene']}: {res['configs']} uniform configurations, {100 * res['free_fraction']:.0f}% free",
+             f"  {'method':<32}{'path':<12}{'threads':>8}{'configs/s':>14}{'vs loop':>9}  same"]
+    for r in res["rows"]:
+        if r["rate"] is None:
+            lines.append(f"  {r['method']:<32}{r['path']:<12}{r['threads']:>8}{'n/a':>14}  ({r.get('error', '')})")
+            continue
+        ratio = f"{r['rate'] / loop:.2f}x" if loop else "-"
+        lines.append(f"  {r['method']:<32}{r['path']:<12}{r['threads']:>8}{r['rate']:>14,.0f}{ratio:>9}"
+                     f"  {'yes' if r['same_as_loop'] else 'NO'}")
+    if res["target"]:
+        lines.append(f"  target >= {res['target']:,}/s on 2 threads: best {res['best_2_threads']:,.0f}/s "
+                     f"-> {'met' if res['target_met'] else 'NOT met'}")
+    return "\n".join(lines)
+
+
+def run(args) -> int:
+    names = args.scenes.split(",") if args.scenes else ["walls", "hook_rigid"]
+    n = 20_000 if args.quick else 200_000
+    reps = 2 if args.quick else 5
+    load = os.getloadavg()
+    print(f"validity throughput, {os.cpu_count()} CPUs, load average {load[0]:.2f} (shared machine: "
+          f"best of {reps} runs)\n")
+    results = []
+    for name in names:
+        res = run_scene(name, n, reps)
+        results.append(res)
+        print(format_scene(res))
+        print()
+    out = args.json or "bench-validity.json"
+    with open(out, "w") as f:
+        json.dump({"benchmark": "validity", "date": time.strftime("%Y-%m-%d %H:%M"), "machine": platform.platform(),
+                   "cpus": os.cpu_count(), "load_average": load, "results": results}, f, indent=1)
+    print(f"wrote {out}")
+    bad = [r for res in results for r in res["rows"] if r["same_as_loop"] is False]
+    return 1 if bad else 0
