@@ -40,8 +40,8 @@ def _hook_original(scene: Scene) -> np.ndarray:
     rng = np.random.default_rng(20070601)
     # keyframes along x: (x, y, z, roll angle about x)
     keys = np.array([
-        [40, 0, 0, 0.0], [75, 3, -2, 0.0], [95, 1.0, 0.6, 0.0], [120, -1, 0, 0.0],
-        [140, 0, 4, 0.4], [165, 2, 0, 1.2], [195, -0.5, 0.5, 1.45], [225, 0, 0, np.pi / 2],
+        [40, 0, 0, 0.0], [75, 3, -2, 0.0], [95, 1.0, 0.9, 0.0], [120, -1, -0.7, 0.0],
+        [140, 0, 4, 0.4], [165, 2, 0, 1.2], [195, -0.9, 0.5, 1.45], [215, 0.6, 0, np.pi / 2],
         [260, 0, 0, np.pi / 2],
     ])
     # node spacing: sparse where the hook overlaps a wall, dense elsewhere
@@ -59,10 +59,12 @@ def _hook_original(scene: Scene) -> np.ndarray:
     def tremor(sigma, n=len(xs)):
         w = rng.normal(0, sigma, n)
         return np.convolve(w, np.ones(5) / 5, mode="same") * 1.6 + rng.normal(0, sigma * 0.3, n)
-    y, z = y + tremor(0.9), z + tremor(0.7)
+    # the operator's hand shakes more in the tight spots, and cuts into the slot walls there
+    tight = 1.0 + 1.8 * (((xs > 84) & (xs < 118)) | ((xs > 184) & (xs < 218)))
+    y, z = y + tremor(0.9) * tight, z + tremor(1.0) * tight
     q = np.empty((len(xs), 7))
     q[:, 0], q[:, 1], q[:, 2] = xs, y, z
-    rot = np.stack([roll + tremor(0.03), tremor(0.035), tremor(0.06)], axis=1)
+    rot = np.stack([roll + tremor(0.05) * tight, tremor(0.05) * tight, tremor(0.06)], axis=1)
     base = quat_from_rotvec(np.stack([roll, 0 * roll, 0 * roll], axis=1))
     noise = quat_from_rotvec(rot - np.stack([roll, 0 * roll, 0 * roll], axis=1))
     q[:, 3:] = quat_normalize(quat_mul(noise, base))
