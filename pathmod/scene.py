@@ -60,13 +60,13 @@ def _custom_text(m: mujoco.MjModel, name: str) -> str | None:
 
 def _geom_thickness(m: mujoco.MjModel, g: int) -> float:
     """Smallest full dimension of a geom (inf for planes and height fields: half-spaces)."""
-    t, size = m.geom_type[g], m.geom_size[g]
+    t, size = int(m.geom_type[g]), m.geom_size[g]
     G = mujoco.mjtGeom
-    if t in (G.mjGEOM_PLANE, G.mjGEOM_HFIELD):
+    if t in (int(G.mjGEOM_PLANE), int(G.mjGEOM_HFIELD)):
         return math.inf
-    if t == G.mjGEOM_SPHERE or t == G.mjGEOM_CAPSULE or t == G.mjGEOM_CYLINDER:
+    if t in (int(G.mjGEOM_SPHERE), int(G.mjGEOM_CAPSULE), int(G.mjGEOM_CYLINDER)):
         return 2.0 * float(size[0])
-    if t == G.mjGEOM_BOX or t == G.mjGEOM_ELLIPSOID:
+    if t in (int(G.mjGEOM_BOX), int(G.mjGEOM_ELLIPSOID)):
         return 2.0 * float(np.min(size[:3]))
     # meshes and anything else: the smallest side of its local bounding box
     return 2.0 * float(np.min(m.geom_aabb[g, 3:]))
@@ -111,18 +111,18 @@ class Scene:
         joints = [j for j in range(m.njnt) if m.jnt_bodyid[j] in bodies]
         if not joints:
             raise SceneError(f"agent {self.agent!r} has no joints: it cannot move")
-        types = [m.jnt_type[j] for j in joints]
+        types = [int(m.jnt_type[j]) for j in joints]
         J = mujoco.mjtJoint
-        if types[0] == J.mjJNT_FREE and len(joints) == 1:
+        if types[0] == int(J.mjJNT_FREE) and len(joints) == 1:
             self.qpos_adr = np.arange(m.jnt_qposadr[joints[0]], m.jnt_qposadr[joints[0]] + 7)
             self.space: Space = SE3Space(*self._se3_bounds(), rotation_weight=self.bounding_radius)
-        elif all(t in (J.mjJNT_HINGE, J.mjJNT_SLIDE) for t in types):
+        elif all(t in (int(J.mjJNT_HINGE), int(J.mjJNT_SLIDE)) for t in types):
             self.qpos_adr = np.array([m.jnt_qposadr[j] for j in joints])
             lo, hi = [], []
             for j in joints:
                 if m.jnt_limited[j]:
                     lo.append(m.jnt_range[j, 0]); hi.append(m.jnt_range[j, 1])
-                elif m.jnt_type[j] == J.mjJNT_HINGE:
+                elif int(m.jnt_type[j]) == int(J.mjJNT_HINGE):
                     lo.append(-math.pi); hi.append(math.pi)
                 else:
                     raise SceneError(f"slide joint {m.joint(j).name!r} has no range: limit it")
@@ -200,7 +200,7 @@ class Scene:
         m, d = self.model, self._kinematics_at()
         lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
         for g in range(m.ngeom):
-            if g in self.agent_geoms or m.geom_type[g] in (mujoco.mjtGeom.mjGEOM_PLANE, mujoco.mjtGeom.mjGEOM_HFIELD):
+            if g in self.agent_geoms or int(m.geom_type[g]) in (int(mujoco.mjtGeom.mjGEOM_PLANE), int(mujoco.mjtGeom.mjGEOM_HFIELD)):
                 continue
             c, h = m.geom_aabb[g, :3], m.geom_aabb[g, 3:]
             R = d.geom_xmat[g].reshape(3, 3)

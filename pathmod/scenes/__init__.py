@@ -108,7 +108,10 @@ def load_scene(name: str, agent: str | None = None) -> Scene:
             spec = BUILTIN[name]
             _cache[name] = Scene.from_xml(_xml(name), name=name, original_factory=spec["original"],
                                           description=spec["description"], paper=spec["paper"])
-        return _cache[name]
+        scene = _cache[name]
+        if agent and agent != scene.agent:  # another body of a built-in world as the agent
+            return Scene.from_xml(scene.xml, name=name, agent=agent)
+        return scene
     if name.endswith(".xml") or os.path.sep in name:
         return Scene.from_file(name, agent=agent)
     raise SceneError(f"unknown scene {name!r} (built-in: {', '.join(BUILTIN)}; or give an MJCF file)")

@@ -1,0 +1,80 @@
+import json
+
+import numpy as np
+import pytest
+
+from conftest import run_cli
+
+
+def test_scenes_list_and_export(tmp_path):
+    r = run_cli("scenes")
+    assert r.returncode == 0
+    for n in ("narrow", "walls", "hook_rigid"):
+        assert n in r.stdout
+    r = run_cli("scenes", "export", "narrow", tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert np.load(tmp_path / "narrow.original.npy").shape == (502, 7)
+    # the exported MJCF is usable as a scene file on its own
+    r = run_cli("check", tmp_path / "narrow.xml", tmp_path / "narrow.original.npy", "--json")
+    assert r.returncode == 0, r.stderr
+    m = json.loads(r.stdout)
+    assert m["nodes"] == 502 and m["colliding_nodes"] == 77
+
+
+def test_repair_random_walk_writes_output_and_exit_code(tmp_path):
+    run_cli("scenes", "export", "walls", tmp_path)
+    out = tmp_path / "out.msgpack"
+    r = run_cli("repair", "walls", tmp_path / "walls.original.npy", "-o", out, "--method", "random-walk",
+                "--directions", 6, "--max-steps", 5, "--step-size", 0.1, "--seed", 2, "--json", tmp_path / "r.json")
+    # random walk leaves invalid edges on walls: not accepted, exit 1, but the file is written
+    assert r.returncode == 1, r.stderr
+    assert "before" in r.stdout and "after" in r.stdout and "NOT ACCEPTED" in r.stdout
+    rep = json.loads((tmp_path / "r.json").read_text())
+    assert rep["metrics"]["colliding_nodes"] == 0 and rep["metrics"]["invalid_edges"] > 0
+    from pathmod.path import Path
+    assert Path.from_msgpack(out.read_bytes()).metadata["scene"] == "walls"
+
+
+def test_repair_accepted_exits_zero(tmp_path):
+    q = np.zeros((10, 7)); q[:, 0] = np.linspace(0, 2, 10); q[:, 3] = 1
+    np.save(tmp_path / "free.npy", q)
+    r = run_cli("repair", "walls", tmp_path / "free.npy", "-o", tmp_path / "o.npy", "--query", "path",
+                "--method", "random-walk")
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert np.array_equal(np.load(tmp_path / "o.npy"), q)
+
+
+@pytest.mark.parametrize("args,msg", [
+    (("check", "atlantis", "x.npy"), "unknown scene"),
+    (("check", "walls", "/nonexistent.npy"), "no such file"),
+    (("check", "walls", "{bad6}"), "dimension"),
+    (("check", "walls", "{nan}"), "NaN"),
+    (("repair", "walls", "{nan}", "-o", "{out}"), "NaN"),
+    (("repair", "walls", "{good}", "-o", "{out}", "--method", "nope"), "unknown strategy"),
+    (("repair", "walls", "{good}", "-o", "{out}", "--directions", "0"), "directions"),
+    (("check", "walls", "{good}", "--resolution", "-1"), "resolution"),
+    (("check", "walls", "{good}", "--agent", "nobody"), "no body"),
+])
+def test_errors_print_one_line_and_exit_2(tmp_path, args, msg):
+    np.save(tmp_path / "bad6.npy", np.zeros((3, 6)))
+    nan = np.zeros((3, 7)); nan[:, 3] = 1; nan[1, 0] = np.nan
+    np.save(tmp_path / "nan.npy", nan)
+    good = np.zeros((3, 7)); good[:, 3] = 1
+    np.save(tmp_path / "good.npy", good)
+    files = {"bad6": tmp_path / "bad6.npy", "nan": tmp_path / "nan.npy", "good": tmp_path / "good.npy",
+             "out": tmp_path / "o.npy"}
+    r = run_cli(*[a.format(**files) for a in args])
+    assert r.returncode == 2, (r.stdout, r.stderr)
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("pathmod: error:") and msg in lines[0], r.stderr
+
+
+def test_bench_paper_quick(tmp_path):
+    out = tmp_path / "paper.json"
+    r = run_cli("bench", "paper", "--quick", "--json", out, "--scenes", "narrow,hook_rigid")
+    assert r.returncode == 0, r.stderr
+    assert "Table 1" in r.stdout and "Table 3" in r.stdout and "Random Walk" in r.stdout
+    data = json.loads(out.read_text())
+    hook = [x for x in data["results"] if x["scene"] == "hook_rigid"][0]
+    assert hook["random_walk"]["solved"] == 0  # the paper's result: it fails Hook-Rigid
+    assert hook["random_walk"]["stats"]["colliding_nodes"]["mean"] == 0

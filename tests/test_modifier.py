@@ -1,0 +1,133 @@
+"""The generic modifier's five steps, fallback and trivial cases, on the Walls scene."""
+
+import numpy as np
+import pytest
+
+from pathmod.modifier import ModifierSettings, Segment, SegmentOutcome, Strategy, modify, register
+from pathmod.modifier.parts import NodeReport, REGISTRY, lookup
+from pathmod.modifier.standard import invalid_runs, invalid_runs_and_edges
+from pathmod.path import Path
+from pathmod.scenes import load_scene
+
+
+@pytest.fixture(scope="module")
+def walls():
+    return load_scene("walls")
+
+
+def free_line(scene, n=20, x0=0.2, x1=2.0):
+    q = np.zeros((n, 7)); q[:, 0] = np.linspace(x0, x1, n); q[:, 3] = 1
+    return Path(q, scene.space)
+
+
+def test_segmentation_carries_bounding_valid_nodes():
+    rep = NodeReport(np.array([1, 1, 0, 0, 1, 0, 1], bool))
+    segs = invalid_runs(rep, None)
+    assert [(s.kind, s.lo, s.hi, s.before, s.after) for s in segs] == [
+        ("valid", 0, 2, None, None), ("invalid", 2, 4, 1, 4), ("valid", 4, 5, None, None),
+        ("invalid", 5, 6, 4, 6), ("valid", 6, 7, None, None)]
+    # invalid first and last nodes: no anchor on that side
+    segs = invalid_runs(NodeReport(np.array([0, 1, 0], bool)), None)
+    assert (segs[0].before, segs[0].after) == (None, 1) and (segs[-1].before, segs[-1].after) == (1, None)
+
+
+def test_bad_edges_become_empty_invalid_segments():
+    rep = NodeReport(np.array([1, 1, 1, 0, 1], bool), np.array([True, False, False, False]))
+    segs = invalid_runs_and_edges(rep, None)
+    kinds = [(s.kind, s.lo, s.hi, s.before, s.after) for s in segs]
+    assert ("invalid", 2, 2, 1, 2) in kinds  # the bad edge 1-2 between valid nodes
+    assert ("invalid", 3, 4, 2, 4) in kinds
+
+
+def test_all_valid_path_is_returned_unchanged(walls):
+    p = free_line(walls)
+    r = modify(p, walls.checker(), ModifierSettings())
+    assert r.accepted and r.strategy == "random-walk"
+    assert np.array_equal(r.path.states, p.states)
+    assert all(s.decision == "keep" for s in r.attempts[0].segments)
+
+
+def test_empty_and_single_node_paths(walls):
+    c = walls.checker()
+    r = modify(Path(np.zeros((0, 7)), walls.space), c)
+    assert not r.accepted and "empty path" in r.verdict.reasons
+    one = free_line(walls, n=1)
+    r = modify(one, c)
+    assert r.accepted and r.path.nodes == 1
+
+
+def test_all_invalid_path_is_not_accepted(walls):
+    q = np.zeros((5, 7)); q[:, 0] = 2.5; q[:, 3] = 1  # all inside the first wall
+    p = Path(q, walls.space)
+    r = modify(p, walls.checker(), ModifierSettings(params={"random-walk": {"step_size": 0.001, "max_steps": 1}}),
+               start=q[0], goal=q[-1])
+    assert not r.accepted
+    assert any("start" in x or "colliding" in x or "empty" in x for x in r.verdict.reasons)
+
+
+class _Straight(Strategy):
+    """Test strategy: replace an invalid run with nothing (join the anchors directly)."""
+    name = "test-drop"
+
+    def modify(self, segment, ctx):
+        return SegmentOutcome(np.zeros((0, ctx.space.dim)), fixed=False, note="dropped")
+
+
+def test_fallback_applies_the_next_strategy(walls):
+    register("strategy", "test-drop")(_Straight)
+    try:
+        p = walls.original_path()
+        # test-drop joins nodes across the walls: rejected (invalid edges); random walk then runs
+        s = ModifierSettings(strategies=("test-drop", "random-walk"), seed=1)
+        r = modify(p, walls.checker(), s, walls.start, walls.goal)
+        assert [a.strategy for a in r.attempts] == ["test-drop", "random-walk"]
+        assert not r.attempts[0].verdict.accepted
+        assert r.attempts[0].nodes_out == p.nodes - 157
+        # the second strategy repaired the first one's output (fallback_input="previous")
+        assert r.attempts[1].nodes_in == r.attempts[0].nodes_out
+        seg_reports = [s for s in r.attempts[0].segments if s.decision == "modify"]
+        assert len(seg_reports) == 5 and all(s.note == "dropped" and s.fixed is False for s in seg_reports)
+    finally:
+        REGISTRY["strategy"].pop("test-drop")
+
+
+def test_widened_segment_replaces_its_neighbours(walls):
+    class Widen(Strategy):
+        name = "test-widen"
+
+        def modify(self, segment, ctx):
+            # replace everything from two nodes before to two after with one node
+            lo, hi = max(0, segment.lo - 2), min(len(ctx.states), segment.hi + 2)
+            return SegmentOutcome(ctx.states[lo:lo + 1], False, "widened", widened_to=(lo, hi))
+    register("strategy", "test-widen")(Widen)
+    try:
+        p = walls.original_path()
+        r = modify(p, walls.checker(), ModifierSettings(strategies=("test-widen",)))
+        # five invalid runs (157 nodes) each widened by 2 + 2 valid nodes, each replaced by one node
+        assert r.attempts[0].nodes_out == p.nodes - (157 + 5 * 4) + 5
+    finally:
+        REGISTRY["strategy"].pop("test-widen")
+
+
+def test_unknown_parts_are_clear_errors():
+    with pytest.raises(ValueError, match="unknown strategy 'nope'"):
+        ModifierSettings(strategies=("nope",))
+    with pytest.raises(ValueError, match="unknown path evaluator"):
+        ModifierSettings(path_evaluator="nope")
+    with pytest.raises(ValueError, match="unknown parameter"):
+        lookup("strategy", "random-walk")({"dirs": 3})
+
+
+def test_path_evaluators(walls):
+    c = walls.checker()
+    p = walls.original_path()
+    from pathmod.modifier.parts import Context
+    ctx = Context(c, np.random.default_rng(0), walls.start, walls.goal)
+    v = lookup("path_evaluator", "valid")(p, ctx)
+    assert not v.accepted and v.strict_valid is False
+    assert any("colliding" in x for x in v.reasons) and any("invalid edge" in x for x in v.reasons)
+    ok = free_line(walls)
+    ctx2 = Context(c, np.random.default_rng(0), ok.states[0], ok.states[-1])
+    assert lookup("path_evaluator", "strict")(ok, ctx2).accepted
+    ctx3 = Context(c, np.random.default_rng(0), walls.start, walls.goal)
+    assert "does not start at the start" in lookup("path_evaluator", "valid")(ok, ctx3).reasons

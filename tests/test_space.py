@@ -1,0 +1,96 @@
+import numpy as np
+import pytest
+
+from pathmod.space import (JointSpace, SE3Space, quat_angle, quat_from_rotvec, quat_mul, quat_normalize,
+                           space_from_description)
+
+
+@pytest.fixture
+def se3():
+    return SE3Space((-1, -1, -1), (1, 1, 1), rotation_weight=0.5)
+
+
+def test_se3_distance_is_translation_plus_weighted_angle(se3):
+    a = np.array([0, 0, 0, 1, 0, 0, 0.0])
+    b = np.array([0.3, 0.4, 0, *quat_from_rotvec(np.array([0, 0, np.pi / 2]))])
+    assert se3.distance(a, b) == pytest.approx(0.5 + 0.5 * np.pi / 2)
+    # q and -q are the same rotation
+    b2 = b.copy(); b2[3:] *= -1
+    assert se3.distance(a, b2) == pytest.approx(se3.distance(a, b))
+
+
+def test_se3_interpolation_endpoints_and_shortest_arc(se3):
+    a = np.array([0, 0, 0, 1, 0, 0, 0.0])
+    qb = quat_from_rotvec(np.array([0, 0, 0.5]))
+    b = np.array([1, 0, 0, *(-qb)])  # opposite sign: must still take the short way
+    ts = np.linspace(0, 1, 11)
+    s = se3.interpolate(a, b, ts)
+    assert np.allclose(s[0], a)
+    assert se3.distance(s[-1], b) == pytest.approx(0, abs=1e-9)
+    angles = quat_angle(s[:-1, 3:], s[1:, 3:])
+    assert np.allclose(angles, 0.05, atol=1e-9)  # uniform and short: 0.5 rad in 10 steps
+    assert np.allclose(np.linalg.norm(s[:, 3:], axis=1), 1)
+    assert se3.interpolate(a, b, 0.5).shape == (7,)
+
+
+def test_se3_bounds_normalize_and_sampling(se3):
+    rng = np.random.default_rng(1)
+    q = se3.sample_uniform(rng, 100)
+    assert se3.in_bounds_many(q).all()
+    assert np.allclose(np.linalg.norm(q[:, 3:], axis=1), 1)
+    assert not se3.in_bounds([2, 0, 0, 1, 0, 0, 0])
+    n = se3.normalize([0, 0, 0, -2, 0, 0, 0])
+    assert np.allclose(n[3:], [1, 0, 0, 0])
+    with pytest.raises(ValueError):
+        se3.normalize([0, 0, 0, 0, 0, 0, 0])
+
+
+def test_se3_random_directions_have_unit_metric_length(se3):
+    rng = np.random.default_rng(2)
+    q = np.array([0, 0, 0, 1, 0, 0, 0.0])
+    for d in se3.random_directions(rng, 20):
+        assert se3.distance(q, se3.step(q, d, 0.1)) == pytest.approx(0.1, rel=1e-6)
+    near = se3.sample_near(rng, q, 0.2, n=50)
+    assert (se3.distance_many(np.repeat(q[None], 50, 0), near) <= 0.2 + 1e-9).all()
+
+
+def test_sampling_is_deterministic(se3):
+    a = se3.sample_uniform(np.random.default_rng(7), 5)
+    b = se3.sample_uniform(np.random.default_rng(7), 5)
+    assert np.array_equal(a, b)
+
+
+def test_joint_space():
+    js = JointSpace((-1, -2), (1, 2), ("a", "b"))
+    assert js.dim == 2
+    assert js.distance([0, 0], [3, 4]) == pytest.approx(5)
+    assert np.allclose(js.interpolate([0, 0], [1, 1], [0.5]), [[0.5, 0.5]])
+    assert not js.in_bounds([0, 3])
+    rng = np.random.default_rng(0)
+    assert js.in_bounds_many(js.sample_uniform(rng, 50)).all()
+    d = js.random_directions(rng, 3)
+    assert np.allclose(np.linalg.norm(d, axis=1), 1)
+
+
+def test_descriptions_round_trip(se3):
+    js = JointSpace((-1,), (1,), ("j",))
+    for sp in (se3, js):
+        assert space_from_description(sp.describe()) == sp
+    for bad in ({"type": "nope"}, {"type": "se3"}, "x", {"type": "se3", "low": [0, 0, 0], "high": [0, 0, 0]}):
+        with pytest.raises(ValueError):
+            space_from_description(bad)
+
+
+def test_bad_spaces_rejected():
+    with pytest.raises(ValueError):
+        SE3Space((0, 0, 0), (0, 1, 1))
+    with pytest.raises(ValueError):
+        SE3Space((0, 0, 0), (1, 1, 1), rotation_weight=0)
+    with pytest.raises(ValueError):
+        JointSpace((1,), (0,))
+
+
+def test_quaternion_helpers():
+    q = quat_from_rotvec(np.array([0.3, 0, 0]))
+    assert np.allclose(quat_mul(q, q), quat_from_rotvec(np.array([0.6, 0, 0])))
+    assert quat_angle(q, quat_normalize(np.array([1, 0, 0, 0.0]))) == pytest.approx(0.3)
