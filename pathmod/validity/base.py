@@ -36,24 +36,15 @@ class CheckStats:
 
 
 def bisection_order(n: int) -> np.ndarray:
-    """Indices 1..n-1 of an edge split into n parts, coarse to fine (n/2, n/4, 3n/4, ...)."""
+    """Indices 1..n-1 of an edge split into n parts, coarse to fine (n/2, then n/4 and 3n/4, ...).
+
+    Ordering by the lowest set bit (largest first) is exactly bisection when n is a power of two
+    and a close coarse-to-fine order otherwise; it is vectorised, so long edges cost nothing here.
+    """
     if n <= 1:
         return np.zeros(0, dtype=np.int64)
-    order, seen = [], set()
-    queue = [(1, n - 1)]
-    while queue:
-        nxt = []
-        for lo, hi in queue:
-            if lo > hi:
-                continue
-            mid = (lo + hi) // 2
-            if mid not in seen:
-                seen.add(mid)
-                order.append(mid)
-            nxt.append((lo, mid - 1))
-            nxt.append((mid + 1, hi))
-        queue = nxt
-    return np.asarray(order, dtype=np.int64)
+    i = np.arange(1, n, dtype=np.int64)
+    return i[np.argsort(-(i & -i), kind="stable")]
 
 
 class Checker:
@@ -62,6 +53,8 @@ class Checker:
     name = "base"
     #: first chunk sizes when checking an edge: small first for early exit, then all the rest
     _edge_chunks = (1, 7, 24)
+    #: most interpolated states held at once when checking a whole path
+    _max_batch = 65536
 
     def __init__(self, space: Space, resolution: float):
         if not (resolution > 0 and math.isfinite(resolution)):
@@ -144,14 +137,22 @@ class Checker:
         out = nodes[:-1] & nodes[1:]
         todo = np.flatnonzero(out)
         self.stats.edges += len(todo)
-        owners, states = [], []
+        owners, states, pending = [], [], 0
+
+        def flush():
+            ok = self.valid_batch(np.concatenate(states))
+            out[np.unique(np.concatenate(owners)[~ok])] = False
+            owners.clear(), states.clear()
+
         for i in todo:
             n = self.segments(qs[i], qs[i + 1], resolution)
             if n > 1:
                 states.append(self.space.interpolate(qs[i], qs[i + 1], np.arange(1, n) / n))
                 owners.append(np.full(n - 1, i))
+                pending += n - 1
+                if pending >= self._max_batch:  # bound memory on long edges at fine resolution
+                    flush()
+                    pending = 0
         if states:
-            ok = self.valid_batch(np.concatenate(states))
-            bad = np.unique(np.concatenate(owners)[~ok])
-            out[bad] = False
+            flush()
         return out
