@@ -38,13 +38,16 @@ class CheckStats:
 def bisection_order(n: int) -> np.ndarray:
     """Indices 1..n-1 of an edge split into n parts, coarse to fine (n/2, then n/4 and 3n/4, ...).
 
-    Ordering by the lowest set bit (largest first) is exactly bisection when n is a power of two
-    and a close coarse-to-fine order otherwise; it is vectorised, so long edges cost nothing here.
+    Each index is mapped onto the next power-of-two grid and ordered by its lowest set bit,
+    largest first: exact bisection when n is a power of two, a close coarse-to-fine order
+    otherwise. Vectorised, so long edges cost nothing here.
     """
     if n <= 1:
         return np.zeros(0, dtype=np.int64)
     i = np.arange(1, n, dtype=np.int64)
-    return i[np.argsort(-(i & -i), kind="stable")]
+    grid = 1 << int(n - 1).bit_length()
+    j = (i * grid) // n
+    return i[np.argsort(-(j & -j), kind="stable")]
 
 
 class Checker:
