@@ -55,3 +55,38 @@ def mesh_thickness(verts, faces) -> float:
     t = np.minimum(_ray_hits(c, n, tris, eps), _ray_hits(c, -n, tris, eps))
     t = t[np.isfinite(t)]
     return float(t.min()) if len(t) else 0.0
+
+
+def hull_faces(m, mesh_id: int) -> np.ndarray | None:
+    """Triangles (global vertex ids) of the convex hull MuJoCo collides a mesh as; None if none."""
+    adr = int(m.mesh_graphadr[mesh_id])
+    if adr < 0:
+        return None
+    g = m.mesh_graph[adr:]
+    nv, nf = int(g[0]), int(g[1])
+    off = 2 + 3 * nv + 3 * nf  # numvert, numface, vert_edgeadr, vert_globalid, edge_localid
+    return np.asarray(g[off:off + 3 * nf], dtype=np.int64).reshape(nf, 3)
+
+
+def mesh_is_convex(m, mesh_id: int, tol: float = 1e-6) -> bool:
+    """True if MuJoCo's convex hull of the mesh is the mesh itself (every triangle lies on the
+    hull's surface), i.e. MuJoCo's collision answer is exact for it."""
+    va, vn = int(m.mesh_vertadr[mesh_id]), int(m.mesh_vertnum[mesh_id])
+    fa, fn = int(m.mesh_faceadr[mesh_id]), int(m.mesh_facenum[mesh_id])
+    v = np.asarray(m.mesh_vert[va:va + vn], float)
+    hull = hull_faces(m, mesh_id)
+    if hull is None or len(hull) < 4:
+        return False  # flat or degenerate: MuJoCo's hull may still fill in concave outlines
+    tri = v[hull]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    norm = np.linalg.norm(n, axis=1)
+    ok = norm > 0
+    n, p0 = n[ok] / norm[ok, None], tri[ok, 0]
+    inside = v[np.unique(hull)].mean(axis=0)
+    flip = np.einsum("ij,ij->i", n, inside - p0) > 0  # orient every plane outward
+    n[flip] = -n[flip]
+    d = np.einsum("ij,ij->i", n, p0)
+    c = v[np.asarray(m.mesh_face[fa:fa + fn])].mean(axis=1)
+    scale = max(float(np.ptp(v, axis=0).max()), 1e-12)
+    gap = (c @ n.T - d[None, :]).max(axis=1)  # ~0 on the hull's surface, < 0 strictly inside
+    return bool(np.all(gap >= -tol * scale))

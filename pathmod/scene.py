@@ -95,7 +95,9 @@ class Scene:
     description: str = ""
     paper: dict = field(default_factory=dict)  # the paper's table for this scene, if any
     source: str | None = None  # file the scene came from, if any
-    default_checker: str = "mujoco"  # "fcl" for mesh scenes: MuJoCo collides meshes as convex hulls
+    #: "fcl" when the MJCF says so (pathmod_checker) or has a non-convex colliding mesh (MuJoCo
+    #: collides a mesh as its convex hull), else "mujoco"
+    default_checker: str = "mujoco"
 
     def __post_init__(self):
         m = self.model
@@ -157,7 +159,7 @@ class Scene:
         kw.setdefault("start", _custom_numeric(m, "pathmod_start"))
         kw.setdefault("goal", _custom_numeric(m, "pathmod_goal"))
         kw.setdefault("bounds", _custom_numeric(m, "pathmod_bounds"))
-        kw.setdefault("default_checker", _custom_text(m, "pathmod_checker") or "mujoco")
+        kw.setdefault("default_checker", _custom_text(m, "pathmod_checker") or _default_checker(m))
         res = _custom_numeric(m, "pathmod_resolution")
         if res is not None and res.size:
             kw.setdefault("resolution_override", float(res[0]))
@@ -264,6 +266,16 @@ class Scene:
         qpos = self.model.qpos0.copy()
         qpos[self.qpos_adr] = q
         return qpos
+
+
+def _default_checker(m: mujoco.MjModel) -> str:
+    """"fcl" when a colliding mesh is not convex (MuJoCo would see its convex hull), else "mujoco"."""
+    from .meshes import mesh_is_convex
+    for g in range(m.ngeom):
+        if (int(m.geom_type[g]) == int(mujoco.mjtGeom.mjGEOM_MESH) and (m.geom_contype[g] or m.geom_conaffinity[g])
+                and not mesh_is_convex(m, int(m.geom_dataid[g]))):
+            return "fcl"
+    return "mujoco"
 
 
 def _only_free_body(m: mujoco.MjModel) -> str:

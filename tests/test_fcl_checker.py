@@ -253,3 +253,36 @@ def test_counts_and_bounds():
     out = fc.valid_batch(np.stack([at(0.0), at(10.0)]))  # second out of bounds
     assert out.tolist() == [True, False] and fc.stats.states == 2
     assert fc.valid_batch(np.zeros((0, 7))).shape == (0,)
+
+
+def test_default_checker_follows_mesh_convexity():
+    from pathmod.meshes import mesh_is_convex
+    from pathmod.scenes import builtin_names, load_scene
+    wall = wall_scene()
+    assert not mesh_is_convex(wall.model, 0)
+    assert wall.default_checker == "fcl" and wall.checker().name == "fcl"
+    v, f = box_mesh([((-1, -1, -1), (1, 1, 1))])
+    xml = f"""<mujoco><asset>{mesh_xml("cube", v, f)}</asset><worldbody>
+      <geom type="mesh" mesh="cube"/><body name="agent"><freejoint/><geom type="sphere" size="0.1"/></body>
+      </worldbody></mujoco>"""
+    cube = Scene.from_xml(xml, name="cube", bounds=np.array([-3, -3, -3, 3, 3, 3.0]))
+    assert mesh_is_convex(cube.model, 0) and cube.default_checker == "mujoco"
+    # a non-convex mesh that never collides does not matter
+    quiet = Scene.from_xml(wall.xml.replace('<geom name="wall" type="mesh" mesh="wall"/>',
+                                            '<geom name="wall" type="mesh" mesh="wall" contype="0" conaffinity="0"/>'),
+                           name="quiet", bounds=np.array([-3, -3, -3, 3, 3, 3.0]))
+    assert quiet.default_checker == "mujoco"
+    assert all(load_scene(n).default_checker == "mujoco" for n in builtin_names())
+
+
+def test_mesh_thickness():
+    from pathmod.meshes import mesh_thickness
+    v, f = box_mesh(frame_wall(thick=0.1))
+    assert mesh_thickness(v, f) == pytest.approx(0.1)
+    v, f = box_mesh([((0, 0, 0), (1, 2, 0.3))])
+    assert mesh_thickness(v, f) == pytest.approx(0.3)
+    panel = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0.0]])
+    assert mesh_thickness(panel, np.array([[0, 1, 2], [0, 2, 3]])) == 0.0  # a surface
+    assert mesh_thickness(panel, np.zeros((0, 3), int)) == 0.0
+    # the wall-with-hole scene's resolution: a quarter of the 0.1 wall (the 0.2 sphere is thicker)
+    assert wall_scene().resolution == pytest.approx(0.025)
