@@ -286,3 +286,15 @@ def test_mesh_thickness():
     assert mesh_thickness(panel, np.zeros((0, 3), int)) == 0.0
     # the wall-with-hole scene's resolution: a quarter of the 0.1 wall (the 0.2 sphere is thicker)
     assert wall_scene().resolution == pytest.approx(0.025)
+
+
+def test_non_colliding_geoms_are_not_converted():
+    # a visual-only height field (contype = conaffinity = 0) must not stop the FCL checker
+    xml = """<mujoco><asset><hfield name="h" nrow="3" ncol="3" size="1 1 0.1 0.1"/></asset><worldbody>
+      <geom type="hfield" hfield="h" contype="0" conaffinity="0"/><geom type="box" size="0.2 0.2 0.2" pos="1 0 0"/>
+      <body name="agent"><freejoint/><geom type="sphere" size="0.1"/>
+        <geom type="hfield" hfield="h" contype="0" conaffinity="0"/></body>
+      </worldbody></mujoco>"""
+    scene = Scene.from_xml(xml, name="hfv", bounds=np.array([-2, -2, -2, 2, 2, 2.0]))
+    fc = FclChecker(scene, 0.01)
+    assert fc.is_valid(at(0.0, 0.0, 1.0)) and not fc.is_valid(at(0.85))

@@ -11,7 +11,8 @@ Geometry (MuJoCo geom -> FCL):
   hull; FCL does not, so a wall with a hole modelled as one mesh is solid to MuJoCo and has a
   hole for FCL. A BVH tests surfaces only: a body entirely inside a closed mesh, touching no
   triangle, is *not* reported as colliding;
-- height fields and SDF geoms are refused (ValueError).
+- height fields and SDF geoms that can collide are refused (ValueError); geoms that never
+  collide (contype = conaffinity = 0, say visual meshes) are not converted at all.
 
 Which pairs are tested follows ``mj_collision``'s filters exactly: only agent-world pairs; a
 pair collides iff ``(ct1 & ca2) || (ct2 & ca1)``, the two geoms are not on the same weld body,
@@ -140,10 +141,10 @@ class FclChecker(Checker):
         for a in agent:
             partners = tuple(sorted(w for aa, w in pairs if aa == a))
             self.partners[a] = partners
+            if not partners:  # never collides (e.g. a visual-only geom): no FCL geometry needed
+                continue
             obj = fcl.CollisionObject(self._geom(a))
             self.agent_objects[a] = obj
-            if not partners:
-                continue
             bounded = tuple(w for w in partners if w not in unbounded)
             if bounded and bounded not in managers:
                 mgr = fcl.DynamicAABBTreeCollisionManager()
