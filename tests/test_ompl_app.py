@@ -13,7 +13,7 @@ from pathmod.metrics import evaluate
 from pathmod.scene import SceneError
 from pathmod.scenes import load_scene
 from pathmod.path import Path
-from pathmod.scenes.ompl_app import YUP_TO_ZUP, noisy_path, read_ompl_path, shipped_path
+from pathmod.scenes.ompl_app import YUP_TO_ZUP, noisy_path, read_ompl_path, shipped_path, write_ompl_path
 
 pytest.importorskip("trimesh")
 PROBLEMS = ("cubicles", "Easy")
@@ -75,20 +75,21 @@ def test_noisy_path_collides_and_is_deterministic(problem):
     assert gaps.max() > 2.5 * np.median(gaps)
 
 
-def test_cli_check_cfg(problem, tmp_path):
-    s = problem
+def test_cli_check_cfg(shared_dir, tmp_path):
+    # one problem (the CLI path is the same for both); Easy is the smaller
+    s = load_scene(os.path.join(shared_dir, "scenes", "ompl_app", "Easy.cfg"))
     f = tmp_path / "noisy.npy"
     s.original_path().save(str(f))
     r = run_cli("check", s.source, f, "--json")
     assert r.returncode == 0, r.stderr
     m = json.loads(r.stdout)
     assert m["colliding_nodes"] > 0 and m["nodes"] == len(s.original_path())
-    r = run_cli("check", s.source, f)
-    assert r.returncode == 0 and "checker fcl" in r.stdout
     g = tmp_path / "shipped.npy"
     np.save(g, shipped_path(s).states)
-    r = run_cli("check", s.source, g, "--json")
-    assert r.returncode == 0 and json.loads(r.stdout)["invalid_edges"] == 0
+    r = run_cli("check", s.source, g)
+    assert r.returncode == 0, r.stderr
+    rows = {line.rsplit(None, 1)[0]: line.split()[-1] for line in r.stdout.splitlines()[1:] if line.strip()}
+    assert "checker fcl" in r.stdout and rows["Invalid edges"] == "0" and rows["Colliding nodes"] == "0"
 
 
 def test_bad_cfg_files(tmp_path, shared_dir):
@@ -113,3 +114,14 @@ def test_bad_cfg_files(tmp_path, shared_dir):
     p.write_text("1 2 3\n")
     with pytest.raises(SceneError, match="7 numbers"):
         read_ompl_path(str(p))
+
+
+def test_ompl_path_round_trip(problem, tmp_path):
+    p = shipped_path(problem).states
+    f = str(tmp_path / "out.path")
+    write_ompl_path(p, f)
+    np.testing.assert_allclose(read_ompl_path(f), p, atol=1e-12)
+    raw = np.loadtxt(f)
+    np.testing.assert_allclose(raw[:, 6], p[:, 3])  # scalar last in OMPL's files
+    with pytest.raises(ValueError):
+        write_ompl_path(np.zeros((3, 6)), f)

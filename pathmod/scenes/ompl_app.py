@@ -114,6 +114,14 @@ def read_ompl_path(filename: str) -> np.ndarray:
     return np.concatenate([raw[:, :3], quat_normalize(raw[:, [6, 3, 4, 5]])], axis=1)
 
 
+def write_ompl_path(states, filename: str) -> None:
+    """Write N x 7 states ``x y z qw qx qy qz`` as an OMPL.app ``.path`` (``x y z qx qy qz qw``)."""
+    q = np.asarray(states, float)
+    if q.ndim != 2 or q.shape[1] != 7:
+        raise ValueError(f"expected N x 7 SE(3) states, got shape {q.shape}")
+    np.savetxt(filename, q[:, [0, 1, 2, 4, 5, 6, 3]], fmt="%.17g")
+
+
 def _mesh_xml(name: str, v: np.ndarray, f: np.ndarray) -> str:
     vs = " ".join(f"{x:.9g}" for x in v.ravel())
     fs = " ".join(str(int(i)) for i in f.ravel())
