@@ -125,3 +125,15 @@ def test_ompl_path_round_trip(problem, tmp_path):
     np.testing.assert_allclose(raw[:, 6], p[:, 3])  # scalar last in OMPL's files
     with pytest.raises(ValueError):
         write_ompl_path(np.zeros((3, 6)), f)
+
+
+def test_noisy_path_without_noise_is_the_densified_shipped_path(problem):
+    s = problem
+    p = noisy_path(s, 3, jitter=0.0, drift=0.0, drop=0.0)
+    m = evaluate(p, s.checker(), s.start, s.goal)
+    assert m.colliding_nodes == 0 and m.invalid_edges == 0 and m.connects
+    assert len(p) > len(shipped_path(s))
+    assert p.length() == pytest.approx(shipped_path(s).length(), rel=1e-6)
+    q = noisy_path(s, 3)
+    np.testing.assert_allclose(np.linalg.norm(q.states[:, 3:], axis=1), 1.0)
+    assert s.space.in_bounds_many(q.states).all()

@@ -225,7 +225,7 @@ def noisy_path(scene: Scene, seed: int = 0, spacing: float | None = None, jitter
         w = rng.uniform(0.04, 0.1)
         bump = np.exp(-0.5 * ((s - c) / w) ** 2)[:, None]
         pos += bump * amp * d
-        rot += bump * rng.normal(0.0, 0.15, 3)
+        rot += bump * drift * rng.normal(0.0, 0.15, 3)
     ends = np.minimum(1.0, np.minimum(s, 1.0 - s) * 20.0)[:, None]  # fade in/out at start and goal
     q = q.copy()
     q[:, :3] += pos * ends
