@@ -77,3 +77,24 @@ def test_joint_space_agent_through_c_loop():
     assert 0.05 < ref.mean() < 0.98
     for engine in engines_available():
         np.testing.assert_array_equal(scene.checker("mujoco", engine=engine).valid_batch(Q), ref)
+
+
+def test_c_loop_builds_into_a_fresh_cache(tmp_path):
+    import os
+    import shutil
+    import subprocess
+    import sys
+    if shutil.which(os.environ.get("CC", "cc")) is None:
+        pytest.skip("no C compiler")
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(os.environ, PATHMOD_CACHE=str(tmp_path), PYTHONPATH=root)
+    code = "from pathmod.validity import cloop; import sys; sys.exit(0 if cloop.load() else cloop.load.error)"
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert [f for f in os.listdir(tmp_path) if f.endswith(".so")]
+    # an unusable cache directory is a fallback, not a crash
+    env["PATHMOD_CACHE"] = "/proc/no/such/dir"
+    code = ("from pathmod.scenes import load_scene; c = load_scene('walls').checker();"
+            "print(c.engine)")
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and r.stdout.strip() == "batch", r.stderr
