@@ -41,8 +41,8 @@ def _hook_original(scene: Scene) -> np.ndarray:
     rng = np.random.default_rng(20070601)
     # keyframes along x: (x, y, z, roll angle about x)
     keys = np.array([
-        [40, 0, 0, 0.0], [75, 3, -2, 0.0], [95, 1.0, 0.6, 0.0], [120, -1, 0, 0.0],
-        [140, 0, 4, 0.4], [165, 2, 0, 1.2], [195, -0.5, 0.5, 1.45], [225, 0, 0, np.pi / 2],
+        [40, 0, 0, 0.0], [75, 3, -2, 0.0], [95, 1.0, 0.9, 0.0], [120, -1, -0.7, 0.0],
+        [140, 0, 4, 0.4], [165, 2, 0, 1.2], [195, -0.9, 0.5, 1.45], [215, 0.6, 0, np.pi / 2],
         [260, 0, 0, np.pi / 2],
     ])
     # node spacing: sparse where the hook overlaps a wall, dense elsewhere
@@ -60,10 +60,12 @@ def _hook_original(scene: Scene) -> np.ndarray:
     def tremor(sigma, n=len(xs)):
         w = rng.normal(0, sigma, n)
         return np.convolve(w, np.ones(5) / 5, mode="same") * 1.6 + rng.normal(0, sigma * 0.3, n)
-    y, z = y + tremor(0.9), z + tremor(0.7)
+    # the operator's hand shakes more in the tight spots, and cuts into the slot walls there
+    tight = 1.0 + 1.8 * (((xs > 84) & (xs < 118)) | ((xs > 184) & (xs < 218)))
+    y, z = y + tremor(0.9) * tight, z + tremor(1.0) * tight
     q = np.empty((len(xs), 7))
     q[:, 0], q[:, 1], q[:, 2] = xs, y, z
-    rot = np.stack([roll + tremor(0.03), tremor(0.035), tremor(0.06)], axis=1)
+    rot = np.stack([roll + tremor(0.05) * tight, tremor(0.05) * tight, tremor(0.06)], axis=1)
     base = quat_from_rotvec(np.stack([roll, 0 * roll, 0 * roll], axis=1))
     noise = quat_from_rotvec(rot - np.stack([roll, 0 * roll, 0 * roll], axis=1))
     q[:, 3:] = quat_normalize(quat_mul(noise, base))
@@ -162,13 +164,19 @@ _cache: dict[str, Scene] = {}
 
 
 def load_scene(name: str, agent: str | None = None) -> Scene:
-    """A built-in scene by name, or an MJCF file (``agent``: the moving body's name)."""
+    """A built-in scene by name, an MJCF file (``agent``: the moving body's name) or an OMPL.app ``.cfg``."""
     if name in BUILTIN:
         if name not in _cache:
             spec = BUILTIN[name]
             _cache[name] = Scene.from_xml(_xml(name), name=name, original_factory=spec["original"],
                                           description=spec["description"], paper=spec["paper"])
-        return _cache[name]
+        scene = _cache[name]
+        if agent and agent != scene.agent:  # another body of a built-in world as the agent
+            return Scene.from_xml(scene.xml, name=name, agent=agent)
+        return scene
+    if name.endswith(".cfg"):  # an OMPL.app problem: meshes, checked with FCL
+        from .ompl_app import load_ompl_app
+        return load_ompl_app(name)
     if name.endswith(".xml") or os.path.sep in name:
         return Scene.from_file(name, agent=agent)
     raise SceneError(f"unknown scene {name!r} (built-in: {', '.join(BUILTIN)}; or give an MJCF file)")

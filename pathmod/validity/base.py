@@ -36,24 +36,18 @@ class CheckStats:
 
 
 def bisection_order(n: int) -> np.ndarray:
-    """Indices 1..n-1 of an edge split into n parts, coarse to fine (n/2, n/4, 3n/4, ...)."""
+    """Indices 1..n-1 of an edge split into n parts, coarse to fine (n/2, then n/4 and 3n/4, ...).
+
+    Each index is mapped onto the next power-of-two grid and ordered by its lowest set bit,
+    largest first: exact bisection when n is a power of two, a close coarse-to-fine order
+    otherwise. Vectorised, so long edges cost nothing here.
+    """
     if n <= 1:
         return np.zeros(0, dtype=np.int64)
-    order, seen = [], set()
-    queue = [(1, n - 1)]
-    while queue:
-        nxt = []
-        for lo, hi in queue:
-            if lo > hi:
-                continue
-            mid = (lo + hi) // 2
-            if mid not in seen:
-                seen.add(mid)
-                order.append(mid)
-            nxt.append((lo, mid - 1))
-            nxt.append((mid + 1, hi))
-        queue = nxt
-    return np.asarray(order, dtype=np.int64)
+    i = np.arange(1, n, dtype=np.int64)
+    grid = 1 << int(n - 1).bit_length()
+    j = (i * grid) // n
+    return i[np.argsort(-(j & -j), kind="stable")]
 
 
 class Checker:
@@ -62,6 +56,8 @@ class Checker:
     name = "base"
     #: first chunk sizes when checking an edge: small first for early exit, then all the rest
     _edge_chunks = (1, 7, 24)
+    #: most interpolated states held at once when checking a whole path
+    _max_batch = 65536
 
     def __init__(self, space: Space, resolution: float):
         if not (resolution > 0 and math.isfinite(resolution)):
@@ -69,6 +65,8 @@ class Checker:
         self.space = space
         self.resolution = float(resolution)
         self.stats = CheckStats()
+        # bounded coordinates (SE(3): position; joints: all), as Python floats for is_valid
+        self._bounds = list(zip(map(float, space.low), map(float, space.high)))
 
     # --- to implement ----------------------------------------------------------------
     def _collision_free(self, qs: np.ndarray) -> np.ndarray:  # pragma: no cover - abstract
@@ -86,7 +84,19 @@ class Checker:
         return out
 
     def is_valid(self, q) -> bool:
-        return bool(self.valid_batch(q)[0])
+        """One configuration, without the batch machinery (same answer as ``valid_batch``)."""
+        q = np.asarray(q, dtype=np.float64)
+        if q.shape != (self.space.dim,):
+            return bool(self.valid_batch(q)[0])  # shape errors as valid_batch reports them
+        self.stats.states += 1
+        for x, (lo, hi) in zip(q.tolist(), self._bounds):
+            if not lo <= x <= hi:  # also False for NaN
+                return False
+        return self._collision_free_one(q)
+
+    def _collision_free_one(self, q: np.ndarray) -> bool:
+        """Override when one configuration has a cheaper path than a batch of one."""
+        return bool(self._collision_free(q[None])[0])
 
     # --- edges -----------------------------------------------------------------------
     def segments(self, a, b, resolution: float | None = None) -> int:
@@ -144,16 +154,25 @@ class Checker:
         out = nodes[:-1] & nodes[1:]
         todo = np.flatnonzero(out)
         self.stats.edges += len(todo)
-        owners, states = [], []
+        owners, states, pending = [], [], 0
+
+        def flush():
+            ok = self.valid_batch(np.concatenate(states))
+            out[np.unique(np.concatenate(owners)[~ok])] = False
+            owners.clear(), states.clear()
+
         res = self.resolution if resolution is None else resolution
-        # the same counts as segments(), computed for all edges at once
+        # the same counts as segments(), computed for all edges at once (a Python loop of
+        # distance() calls costs about 40 ms per 1000 edges)
         counts = np.maximum(1, np.ceil(self.space.distance_many(qs[todo], qs[todo + 1]) / res - 1e-9)).astype(int)
         for i, n in zip(todo, counts):
             if n > 1:
                 states.append(self.space.interpolate(qs[i], qs[i + 1], np.arange(1, n) / n))
                 owners.append(np.full(n - 1, i))
+                pending += n - 1
+                if pending >= self._max_batch:  # bound memory on long edges at fine resolution
+                    flush()
+                    pending = 0
         if states:
-            ok = self.valid_batch(np.concatenate(states))
-            bad = np.unique(np.concatenate(owners)[~ok])
-            out[bad] = False
+            flush()
         return out
