@@ -76,7 +76,7 @@ def run_scene(name: str, seeds: int, time_limit: float, methods, log=print) -> d
     checker = scene.checker()
     path = scene.original_path()
     checker.valid_batch(path.states)  # build the batch checker once, outside every timing
-    clearance = Clearance(scene)
+    clearance = Clearance(scene, checker=checker)
     original = {**evaluate(path, checker, scene.start, scene.goal).as_dict(), **quality(scene, path, clearance)}
     paper = scene.paper or {}
     rw_params = {k: paper[k] for k in ("directions", "max_steps", "step_size") if k in paper}
@@ -136,7 +136,7 @@ def format_table(results: list[dict]) -> str:
     rows = [head, "-" * len(head)]
     for res in results:
         o = res["original"]
-        rows.append(f"{res['scene']:<12}{'(input)':<17}{'-':>10}{'-':>9}{o['length']:>10.2f}{1.0:>8.2f}"
+        rows.append(f"{os.path.basename(res['scene']):<12}{'(input)':<17}{'-':>10}{'-':>9}{o['length']:>10.2f}{1.0:>8.2f}"
                     f"{o['colliding_nodes']:>6d}{o['invalid_edges']:>6d}{'-':>10}{f(o['smoothness'], '{:.3g}'):>10}"
                     f"{f(o['clearance_min'], '{:.3f}'):>8}")
         for m, s in res["summary"].items():
@@ -149,9 +149,17 @@ def format_table(results: list[dict]) -> str:
     return "\n".join(rows)
 
 
+# ../shared beside the checkout (or beside the worktrees' parent)
+OMPL_APP = next((d for d in (os.path.join(os.path.dirname(ROOT), "shared", "scenes", "ompl_app"),
+                             os.path.join(os.path.dirname(os.path.dirname(ROOT)), "shared", "scenes", "ompl_app"))
+                 if os.path.isdir(d)), "")
+
+
 def default_scenes() -> list[str]:
+    """Every built-in scene, then the OMPL.app problems beside the checkout, if present."""
     from pathmod.scenes import BUILTIN
-    return list(BUILTIN)
+    extra = [os.path.join(OMPL_APP, f) for f in ("Easy.cfg", "cubicles.cfg") if os.path.isfile(os.path.join(OMPL_APP, f))]
+    return list(BUILTIN) + extra
 
 
 def run(args) -> int:

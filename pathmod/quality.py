@@ -40,9 +40,15 @@ def smoothness(path: Path) -> float:
 
 
 class Clearance:
-    """Distances between the agent and the world for one scene (holds an MjData: one per thread)."""
+    """Distances between the agent and the world for one scene (holds an MjData: one per thread).
 
-    def __init__(self, scene, distmax: float | None = None):
+    Scenes checked with FCL by default (meshes: MuJoCo would measure their convex hulls) use the
+    FCL checker's exact ``distance`` instead (0 in contact, never negative)."""
+
+    def __init__(self, scene, distmax: float | None = None, checker=None):
+        self.exact = None
+        if getattr(scene, "default_checker", "mujoco") != "mujoco":
+            self.exact = checker if hasattr(checker, "distance") else scene.checker()
         m = scene.model
         self.m, self.d, self.scene = m, mujoco.MjData(m), scene
         agent = set(int(g) for g in scene.agent_geoms)
@@ -54,6 +60,8 @@ class Clearance:
         self.distmax = float(distmax if distmax is not None else np.linalg.norm(hi - lo))
 
     def at(self, q) -> float:
+        if self.exact is not None:
+            return self.exact.distance(np.asarray(q, float))
         self.d.qpos[:] = self.scene.full_qpos(np.asarray(q, float))
         mujoco.mj_kinematics(self.m, self.d)
         if not self.pairs:
