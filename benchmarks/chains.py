@@ -38,7 +38,7 @@ def main(argv=None) -> int:
             runs = []
             for seed in range(args.seeds):
                 c0, t0 = checker.stats.states, time.perf_counter()
-                rep = repair(sc, path, make_settings(list(chain), seed=seed), checker)
+                rep = repair(sc, path, make_settings(list(chain), seed=seed, postprocess=DEFAULT_POSTPROCESS), checker)
                 dt, checks = time.perf_counter() - t0, checker.stats.states - c0
                 ok = rep.accepted and strict_valid(rep.path, checker)
                 runs.append({"seed": seed, "accepted": ok, "seconds": dt, "checks": checks,

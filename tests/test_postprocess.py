@@ -13,7 +13,7 @@ from pathmod.path import Path
 from pathmod.quality import Clearance, quality, smoothness
 from pathmod.strategies.common import path_motions_valid
 
-from ._scenes import gap_wall
+from _scenes import gap_wall
 
 STAGES = ["shortcut", "partial-shortcut", "reduce-vertices", "smooth", "resample"]
 

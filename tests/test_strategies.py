@@ -13,7 +13,7 @@ from pathmod.path import Path
 from pathmod.repair import DEFAULT_METHODS, make_settings, repair
 from pathmod.scenes import load_scene
 
-from ._scenes import closed_wall, dip, gap_wall, line, side_wall
+from _scenes import closed_wall, dip, gap_wall, line, side_wall
 
 
 def _run(scene, states, methods, seed=0, post=(), params=None, start=None, goal=None, time_budget=None):
