@@ -155,6 +155,26 @@ OMPL_APP = next((d for d in (os.path.join(os.path.dirname(ROOT), "shared", "scen
                  if os.path.isdir(d)), "")
 
 
+def markdown_table(results: list[dict]) -> str:
+    """The same table as ``format_table``, as Markdown (docs/benchmarks.md)."""
+    f = lambda v, fmt: "-" if v is None else fmt.format(v)
+    rows = ["| scene | method | accepted | median time s | median length | x original | colliding nodes | "
+            "invalid edges | validity checks | smoothness | clearance |", "|---" * 11 + "|"]
+    for res in results:
+        o = res["original"]
+        name = os.path.basename(res["scene"])
+        rows.append(f"| {name} | (input) | - | - | {o['length']:.2f} | 1.00 | {o['colliding_nodes']} | "
+                    f"{o['invalid_edges']} | - | {f(o['smoothness'], '{:.3g}')} | {f(o['clearance_min'], '{:.3f}')} |")
+        for m, s in res["summary"].items():
+            ratio = None if s["median_length"] is None else s["median_length"] / o["length"]
+            rows.append(f"| | {m} | {s['accepted']}/{s['runs']} | {f(s['median_seconds'], '{:.3f}')} | "
+                        f"{f(s['median_length'], '{:.2f}')} | {f(ratio, '{:.2f}')} | "
+                        f"{f(s['median_colliding_nodes'], '{:.0f}')} | {f(s['median_invalid_edges'], '{:.0f}')} | "
+                        f"{f(s['median_checks'], '{:.0f}')} | {f(s['median_smoothness'], '{:.3g}')} | "
+                        f"{f(s['median_clearance'], '{:.3f}')} |")
+    return "\n".join(rows)
+
+
 def default_scenes() -> list[str]:
     """Every built-in scene, then the OMPL.app problems beside the checkout, if present."""
     from pathmod.scenes import BUILTIN
@@ -200,7 +220,16 @@ def main(argv=None) -> int:
     ap.add_argument("--methods", help=f"comma-separated subset of {','.join(METHODS)}")
     ap.add_argument("--quick", action="store_true", help="2 seeds, 2 s limit: a smoke test")
     ap.add_argument("--json", help="output file (default bench-compare.json)")
-    return run(ap.parse_args(argv))
+    ap.add_argument("--render", metavar="FILE", help="print a saved result file as a Markdown table and exit")
+    args = ap.parse_args(argv)
+    if args.render:
+        with open(args.render) as f:
+            data = json.load(f)
+        print(f"{data['date']}, {data['machine']}; {data['seeds']} seeds, RRTConnect limit {data['time_limit']} s")
+        print()
+        print(markdown_table(data["results"]))
+        return 0
+    return run(args)
 
 
 if __name__ == "__main__":

@@ -234,3 +234,14 @@ def test_invalid_first_or_last_node(end):
     r, _ = _run(sc, states, list(DEFAULT_METHODS), start=start, goal=goal)
     assert r.accepted, r.verdict.reasons
     assert np.allclose(r.path.states[0], start) and np.allclose(r.path.states[-1], goal)
+
+
+def test_retraction_and_bridge_with_the_fcl_checker():
+    sc = side_wall()
+    checker = sc.checker("fcl")
+    for method, states in (("retraction", dip(sc)), ("bridge", line(gap_wall()))):
+        scene = sc if method == "retraction" else gap_wall()
+        ck = checker if method == "retraction" else scene.checker("fcl")
+        r = modify(Path(states, scene.space), ck, ModifierSettings(strategies=(method,)), scene.start, scene.goal,
+                   scene=scene)
+        assert r.accepted and r.verdict.strict_valid, (method, [s.note for s in _segments(r)])

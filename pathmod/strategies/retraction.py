@@ -43,7 +43,7 @@ class _Retractor:
     def __init__(self, checker, p: RetractionParams):
         self.checker, self.p = checker, p
         m = checker.model
-        self.m = m
+        self.m, self.d = m, mujoco.MjData(m)
         bodies = set(int(b) for b in checker.scene.agent_bodies)
         dofs = []
         for j in range(m.njnt):
@@ -65,11 +65,15 @@ class _Retractor:
         cs = checker.contacts(q)
         if not cs:
             return None
-        mujoco.mj_comPos(self.m, checker.data)  # mj_jac needs cdof and subtree_com
+        # own kinematics at q: a checker need not leave its MjData there (FCL poses the body
+        # directly); mj_jac also needs mj_comPos (cdof, subtree_com)
+        self.d.qpos[:] = checker.scene.full_qpos(q)
+        mujoco.mj_kinematics(self.m, self.d)
+        mujoco.mj_comPos(self.m, self.d)
         rows, depth = [], []
         for c in cs:
             body = int(self.m.geom_bodyid[c.agent_geom])
-            mujoco.mj_jac(self.m, checker.data, self.jacp, None, c.pos, body)
+            mujoco.mj_jac(self.m, self.d, self.jacp, None, c.pos, body)
             rows.append(c.normal @ self.jacp[:, self.dofs])
             depth.append(c.depth + self.margin)
         A = np.array(rows) * self.w
