@@ -22,6 +22,7 @@ import mujoco
 import numpy as np
 
 from ..modifier.parts import Context, Segment, SegmentOutcome, Strategy, register
+from ..space import quat_from_rotvec, quat_mul, quat_normalize
 from .common import STRICT_FACTOR, anchors, edge_states, fine_resolution, motion_valid
 
 
@@ -57,27 +58,54 @@ class _Retractor:
         self.w = w
         self.jacp = np.zeros((3, m.nv))
         self.margin = p.margin * checker.resolution
+        self.max_contacts = 16
+        # the MuJoCo checker's model only makes agent-world contacts: collide on it directly
+        self.own_collision = checker.name == "mujoco"
+        self.agent_mask = np.zeros(m.ngeom, bool)
+        self.agent_mask[np.asarray(checker.scene.agent_geoms)] = True
+
+    def _contacts(self, q: np.ndarray):
+        """(depths, separating normals, points, agent geoms) at ``q``, with own kinematics at q
+        (a checker need not leave its MjData there: FCL poses the body directly)."""
+        self.d.qpos[:] = self.checker.scene.full_qpos(q)
+        mujoco.mj_kinematics(self.m, self.d)
+        if self.own_collision:  # the MuJoCo checker's model: read MuJoCo's contacts as arrays
+            mujoco.mj_collision(self.m, self.d)
+            n = self.d.ncon
+            if n == 0:
+                return None
+            c = self.d.contact
+            g1 = c.geom1[:n]
+            flip = self.agent_mask[g1]  # frame normal points from geom1 to geom2
+            normal = np.where(flip[:, None], -1.0, 1.0) * c.frame[:n, :3]
+            agent = np.where(flip, g1, c.geom2[:n])
+            return np.maximum(0.0, -c.dist[:n]), normal, np.array(c.pos[:n]), agent
+        cs = self.checker.contacts(q)
+        if not cs:
+            return None
+        return (np.array([x.depth for x in cs]), np.array([x.normal for x in cs]), np.array([x.pos for x in cs]),
+                np.array([x.agent_geom for x in cs]))
 
     def step(self, q: np.ndarray) -> np.ndarray | None:
         """The dof displacement that moves every contact of ``q`` out by its depth plus the
-        margin (least squares); None when ``q`` has no contact."""
-        checker = self.checker
-        cs = checker.contacts(q)
-        if not cs:
+        margin (damped least squares); None when ``q`` has no contact."""
+        got = self._contacts(q)
+        if got is None:
             return None
-        # own kinematics at q: a checker need not leave its MjData there (FCL poses the body
-        # directly); mj_jac also needs mj_comPos (cdof, subtree_com)
-        self.d.qpos[:] = checker.scene.full_qpos(q)
-        mujoco.mj_kinematics(self.m, self.d)
-        mujoco.mj_comPos(self.m, self.d)
-        rows, depth = [], []
-        for c in cs:
-            body = int(self.m.geom_bodyid[c.agent_geom])
-            mujoco.mj_jac(self.m, self.d, self.jacp, None, c.pos, body)
-            rows.append(c.normal @ self.jacp[:, self.dofs])
-            depth.append(c.depth + self.margin)
-        A = np.array(rows) * self.w
-        return self.w * (np.linalg.pinv(A, rcond=1e-6) @ np.array(depth))
+        depth, normal, pos, agent = got
+        if len(depth) > self.max_contacts:  # the deepest ones carry the information
+            keep = np.argsort(-depth)[:self.max_contacts]
+            depth, normal, pos, agent = depth[keep], normal[keep], pos[keep], agent[keep]
+        mujoco.mj_comPos(self.m, self.d)  # mj_jac needs cdof and subtree_com
+        rows = np.empty((len(depth), len(self.dofs)))
+        for k in range(len(depth)):
+            mujoco.mj_jac(self.m, self.d, self.jacp, None, pos[k], int(self.m.geom_bodyid[agent[k]]))
+            rows[k] = normal[k] @ self.jacp[:, self.dofs]
+        A = rows * self.w
+        b = depth + self.margin
+        # damped least squares (Levenberg-Marquardt step): min-norm-like, cheap, no SVD
+        H = A.T @ A + 1e-9 * (1.0 + np.trace(A.T @ A)) * np.eye(A.shape[1])
+        return self.w * np.linalg.solve(H, A.T @ b)
 
     def apply(self, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
         qpos = self.checker.scene.full_qpos(q)
@@ -117,6 +145,11 @@ class _Retractor:
         if norm < 1e-12:
             return chain
         dq *= big / norm  # move as far as the deepest state needs, in the mean direction
+        if sp.kind == "se3":  # mj_integratePos for a free joint, vectorised: p += v, q = q * exp(w)
+            out = np.empty_like(chain)
+            out[:, :3] = chain[:, :3] + dq[:3]
+            out[:, 3:] = quat_normalize(quat_mul(chain[:, 3:], quat_from_rotvec(dq[3:6])[None]))
+            return sp.enforce_bounds(out)
         return np.array([self.apply(q, dq) for q in chain])
 
     def travel_dofs(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
