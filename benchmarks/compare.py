@@ -5,7 +5,8 @@ checker (our MujocoChecker at the scene's resolution) for every method:
 
 - ``pathmod``: our default pipeline (``repair.DEFAULT_METHODS`` then ``DEFAULT_POSTPROCESS``);
 - ``random-walk``: the paper's Random Walk with the paper's parameters for that scene;
-- ``ompl-repair``: OMPL's ``PathSimplifier.simplifyMax`` on the input (it runs ``checkAndRepair``);
+- ``ompl-repair``: OMPL's ``PathSimplifier`` on the input: simplifyMax's loop (which runs
+  ``checkAndRepair``) bounded by the time limit (``simplify(path, maxTime)``);
 - ``ompl-rrtconnect``: OMPL's RRTConnect from the start and goal alone, then ``simplifyMax``,
   with a time limit.
 
@@ -54,12 +55,13 @@ def _evaluate(scene, checker, states, seconds, checks, clearance, extra=None) ->
 
 def _ompl(scene_name: str, path_file: str, seed: int, time_limit: float) -> dict | None:
     env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    limit = 3 * time_limit + 120  # both OMPL runs are bounded by time_limit; this is for hangs
     try:
         r = subprocess.run([sys.executable, "-m", "benchmarks.ompl_runner", scene_name, path_file, str(seed),
-                            str(time_limit)], capture_output=True, text=True, cwd=ROOT, env=env,
-                           timeout=4 * time_limit + 300)
+                            str(time_limit)], capture_output=True, text=True, cwd=ROOT, env=env, timeout=limit)
     except subprocess.TimeoutExpired:
-        return None
+        sys.stderr.write(f"ompl run timed out ({scene_name}, seed {seed}) after {limit:.0f} s\n")
+        return {"ompl-repair": {"seconds": limit, "timeout": True}, "ompl-rrtconnect": {"seconds": limit, "timeout": True}}
     lines = [x for x in r.stdout.splitlines() if x.startswith("{")]
     if r.returncode != 0 or not lines:
         sys.stderr.write(f"ompl run failed ({scene_name}, seed {seed}): {r.stderr[-500:]}\n")

@@ -5,7 +5,8 @@ process (FIELD_NOTES). The state validity checker is a plain Python callable aro
 checker, the motion-check resolution is ours as a fraction of the space's extent, and the SO(3)
 weight makes OMPL's distance equal ours (OMPL's SO(3) distance is half the rotation angle), so
 both sides discretise edges the same way. Prints one JSON line: for "ompl-repair" (the input path
-through ``PathSimplifier.simplifyMax``, which runs ``checkAndRepair``) and "ompl-rrtconnect"
+through ``PathSimplifier.simplify(path, TIME)``: simplifyMax's loop, which runs ``checkAndRepair``,
+bounded by the time limit) and "ompl-rrtconnect"
 (RRTConnect from start and goal, then ``simplifyMax``): the states, seconds and validity checks.
 """
 
@@ -85,10 +86,12 @@ def main(argv) -> int:
     checker.valid_batch(states)  # warm the batch checker, as the pathmod side does
     ss, si, space, to_q, from_q = _setup(scene, checker)
     out = {}
-    # 1. OMPL repair + simplify of the operator's path
+    # 1. OMPL repair + simplify of the operator's path: simplifyMax's loop (checkAndRepair
+    # inside) bounded by the time limit, as simplify(path, maxTime) does; unbounded it took
+    # minutes on some inputs here
     p = _path(og, ob, si, space, from_q, states)
     c0, t0 = checker.stats.states, time.perf_counter()
-    og.PathSimplifier(si).simplifyMax(p)
+    og.PathSimplifier(si).simplify(p, time_limit)
     out["ompl-repair"] = {"states": _states(p, to_q).tolist(), "seconds": time.perf_counter() - t0,
                           "checks": checker.stats.states - c0}
     # 2. OMPL RRTConnect from scratch, then simplifyMax
