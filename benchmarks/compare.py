@@ -197,21 +197,26 @@ def run(args) -> int:
         print("ompl is not installed (pip install 'pathmod[bench]'): OMPL columns skipped", file=sys.stderr)
         methods = tuple(m for m in methods if not m.startswith("ompl"))
     results = []
+    out = getattr(args, "json", None) or "bench-compare.json"
     for name in names:
         print(f"scene {name}: {seeds} seed(s)", flush=True)
         results.append(run_scene(name, seeds, time_limit, methods, log=lambda s: print(s, flush=True)))
+        _write(out, seeds, time_limit, methods, results)  # after every scene: a long run keeps what it has
     print()
     print(format_table(results))
     print("accepted: start to goal, no colliding node, no invalid edge, strict 4x re-check passed (our checker); "
           "time, checks: medians over all runs; length, smoothness, clearance: medians over accepted runs")
-    out = getattr(args, "json", None) or "bench-compare.json"
-    with open(out, "w") as f:
+    print(f"wrote {out}")
+    return 0
+
+
+def _write(out, seeds, time_limit, methods, results) -> None:
+    with open(out + ".tmp", "w") as f:
         json.dump({"benchmark": "compare", "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
                    "machine": f"{platform.platform()}, {os.cpu_count()} cores, {platform.processor() or ''}",
                    "seeds": seeds, "time_limit": time_limit, "methods": list(methods), "results": results}, f,
                   indent=1)
-    print(f"wrote {out}")
-    return 0
+    os.replace(out + ".tmp", out)
 
 
 def main(argv=None) -> int:
