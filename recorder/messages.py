@@ -1,0 +1,161 @@
+"""Wire messages of the capture side: teleop samples, device info, control requests, paths.
+
+Every message is a msgpack map with ``"v": 1`` and a ``"type"``; arrays go through
+:mod:`pathmod.codec` (raw little-endian bytes). Decoders validate everything and raise
+:class:`MessageError` with a message that says what is wrong, so a service can count and reject
+bad input without crashing. The schemas are written down in docs/recorder.md.
+"""
+
+from __future__ import annotations
+
+import math
+
+import msgpack
+import numpy as np
+
+from pathmod.codec import CodecError, decode_array, encode_array
+
+VERSION = 1
+#: largest payload a decoder accepts (a sample is ~150 bytes; a path of 100k SE(3) nodes ~6 MB)
+MAX_SAMPLE_BYTES = 64 * 1024
+MAX_PATH_BYTES = 64 * 1024 * 1024
+#: the episode events a device or a control request can raise
+EVENTS = ("start", "stop", "mark", "discard", "pause", "resume")
+
+
+class MessageError(ValueError):
+    """A payload that is not a valid message of the expected type."""
+
+
+def _unpack(blob, limit: int, what: str) -> dict:
+    blob = bytes(blob)
+    if len(blob) > limit:
+        raise MessageError(f"{what} of {len(blob)} bytes exceeds the limit of {limit}")
+    try:
+        m = msgpack.unpackb(blob, raw=False, strict_map_key=True)
+    except Exception as e:
+        raise MessageError(f"{what} is not msgpack: {e}") from None
+    if not isinstance(m, dict):
+        raise MessageError(f"{what} must be a msgpack map, got {type(m).__name__}")
+    if m.get("v") != VERSION:
+        raise MessageError(f"{what} has unsupported version {m.get('v')!r} (this reads {VERSION})")
+    return m
+
+
+def _int(m: dict, key: str, what: str, lo: int = 0) -> int:
+    v = m.get(key)
+    if not isinstance(v, int) or isinstance(v, bool) or v < lo:
+        raise MessageError(f"{what} field {key!r} must be an integer >= {lo}, got {v!r}")
+    return v
+
+
+# --- teleop samples ----------------------------------------------------------------------
+def encode_sample(device: str, seq: int, t_mono_ns: int, t_wall_ns: int, q: np.ndarray,
+                  buttons: int = 0, events=()) -> bytes:
+    """One device state. ``events``: list of ``{"event": name, ...}`` raised at this sample
+    (carried in the sequenced stream, so they are ordered with the data and recoverable)."""
+    return msgpack.packb({"v": VERSION, "type": "sample", "device": device, "seq": int(seq),
+                          "t_mono": int(t_mono_ns), "t_wall": int(t_wall_ns),
+                          "q": encode_array(np.asarray(q, dtype=np.float64)), "buttons": int(buttons),
+                          "events": list(events)}, use_bin_type=True)
+
+
+def decode_sample(blob, dim: int | None = None) -> dict:
+    """A validated sample map; ``"q"`` decoded to a finite float64 vector."""
+    m = _unpack(blob, MAX_SAMPLE_BYTES, "sample")
+    if m.get("type") != "sample":
+        raise MessageError(f"expected a sample, got type {m.get('type')!r}")
+    if not isinstance(m.get("device"), str) or not m["device"]:
+        raise MessageError("sample field 'device' must be a non-empty string")
+    for k in ("seq", "t_mono", "t_wall", "buttons"):
+        _int(m, k, "sample")
+    try:
+        q = decode_array(m.get("q"), ndim=1, max_bytes=8 * 64)
+    except CodecError as e:
+        raise MessageError(f"sample configuration: {e}") from None
+    if dim is not None and q.shape[0] != dim:
+        raise MessageError(f"sample configuration has dimension {q.shape[0]}, the device's space needs {dim}")
+    if not np.all(np.isfinite(q)):
+        raise MessageError("sample configuration has NaN or infinite values")
+    ev = m.get("events", [])
+    if not isinstance(ev, list) or not all(isinstance(e, dict) and e.get("event") in EVENTS for e in ev):
+        raise MessageError(f"sample events must be a list of maps with 'event' in {EVENTS}")
+    m["q"] = q.astype(np.float64)
+    return m
+
+
+# --- device info (the teleop's info queryable, and the start event's header) -------------
+def device_info(device: str, scene: str, space: dict, rate_hz: float, kind: str, operator: str = "",
+                **extra) -> dict:
+    return {"device": device, "scene": scene, "space": space, "rate_hz": float(rate_hz), "kind": kind,
+            "operator": operator, **extra}
+
+
+def check_info(info) -> dict:
+    if not isinstance(info, dict):
+        raise MessageError("device info must be a map")
+    for k in ("device", "scene", "kind"):
+        if not isinstance(info.get(k), str):
+            raise MessageError(f"device info field {k!r} must be a string")
+    r = info.get("rate_hz")
+    if not isinstance(r, (int, float)) or not (0 < r < 1e6) or not math.isfinite(r):
+        raise MessageError(f"device info 'rate_hz' must be a positive number, got {r!r}")
+    if not isinstance(info.get("space"), dict):
+        raise MessageError("device info 'space' must be a space description map")
+    return info
+
+
+def pack(m: dict) -> bytes:
+    return msgpack.packb({"v": VERSION, **m}, use_bin_type=True)
+
+
+def unpack(blob, what: str = "message", limit: int = MAX_SAMPLE_BYTES) -> dict:
+    return _unpack(blob, limit, what)
+
+
+# --- control requests --------------------------------------------------------------------
+CONTROL_OPS = ("start", "stop", "pause", "resume", "mark", "discard", "list", "get", "export")
+
+
+def decode_control(blob) -> dict:
+    """``{"v":1, "op": one of CONTROL_OPS, "device"?: str, "episode"?: str, ...}``."""
+    m = _unpack(blob, MAX_SAMPLE_BYTES, "control request")
+    op = m.get("op")
+    if op not in CONTROL_OPS:
+        raise MessageError(f"unknown control op {op!r} (one of {', '.join(CONTROL_OPS)})")
+    if op in ("start", "stop", "pause", "resume", "mark", "discard") and not isinstance(m.get("device"), str):
+        raise MessageError(f"control op {op!r} needs a 'device' string")
+    if op in ("get", "export") and not isinstance(m.get("episode"), str):
+        raise MessageError(f"control op {op!r} needs an 'episode' string")
+    return m
+
+
+# --- paths published for repair ----------------------------------------------------------
+def encode_path_message(path_id: str, scene: str, space: dict, states: np.ndarray, timestamps=None,
+                        metadata: dict | None = None) -> bytes:
+    """The one place a recorded path is put on the wire (``<prefix>/paths/<path id>``).
+
+    Kept in one function so that adopting the services' protocol is a one-line change."""
+    m = {"v": VERSION, "type": "path", "path_id": path_id, "scene": scene, "space": space,
+         "states": encode_array(np.asarray(states, dtype=np.float64)), "metadata": metadata or {}}
+    if timestamps is not None:
+        m["timestamps"] = encode_array(np.asarray(timestamps, dtype=np.int64))
+    return msgpack.packb(m, use_bin_type=True)
+
+
+def decode_path_message(blob) -> dict:
+    """A path message (recorded or repaired); ``"states"`` decoded to N x D float64."""
+    m = _unpack(blob, MAX_PATH_BYTES, "path message")
+    if m.get("type") not in ("path", "repaired"):
+        raise MessageError(f"expected a path message, got type {m.get('type')!r}")
+    if not isinstance(m.get("path_id"), str):
+        raise MessageError("path message needs a 'path_id' string")
+    try:
+        m["states"] = decode_array(m.get("states"), ndim=2, max_bytes=MAX_PATH_BYTES)
+    except CodecError as e:
+        raise MessageError(f"path states: {e}") from None
+    if not np.all(np.isfinite(m["states"])):
+        raise MessageError("path states have NaN or infinite values")
+    if not isinstance(m.get("metadata", {}), dict):
+        raise MessageError("path metadata must be a map")
+    return m
