@@ -1,5 +1,179 @@
-"""Capture commands (teleop, serve recorder, demo). Filled in by the recorder issue."""
+"""Capture commands: ``pathmod teleop``, ``pathmod serve recorder``, ``pathmod recorder OP``,
+``pathmod demo``; and the options of ``pathmod bench recorder``.
+
+zenoh (and the device back ends) are imported only inside the command functions, so building
+the parser stays cheap.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sys
+import threading
+
+
+def _zargs(p):
+    from services.zenoh_config import add_zenoh_args
+    add_zenoh_args(p)
+    p.add_argument("--prefix", default="pathmod", help="key expression prefix (default: pathmod)")
+
+
+def _term_as_interrupt():
+    # SIGTERM (what process managers send) shuts down as cleanly as Ctrl-C
+    def h(*_):
+        raise KeyboardInterrupt
+    signal.signal(signal.SIGTERM, h)
+
+
+def cmd_teleop(args) -> int:
+    import zenoh
+    from pathmod.cli import CliError
+    from pathmod.scenes import load_scene
+    from services.zenoh_config import config_from_args
+    from .devices import DeviceError, make_device
+    from .teleop import teleop
+    scene = load_scene(args.scene)
+    opts = {k: v for k, v in (("rate_hz", args.rate), ("operator", args.operator)) if v}
+    if args.device == "scripted":
+        opts.update(seed=args.seed, duration=args.duration)
+    for item in args.opt:
+        k, sep, v = item.partition("=")
+        if not sep:
+            raise CliError(f"--opt takes KEY=VALUE, got {item!r}")
+        try:
+            opts[k] = json.loads(v)
+        except json.JSONDecodeError:
+            opts[k] = v
+    try:
+        dev = make_device(args.device, scene, **opts)
+    except (DeviceError, TypeError) as e:
+        raise CliError(str(e)) from None
+    dev_id = args.device_id or f"{args.device}-{os.getpid()}"
+    _term_as_interrupt()
+    stop = threading.Event()
+    with zenoh.open(config_from_args(args)) as session:
+        try:
+            if args.device == "keyboard":
+                print("keys: w/s a/d r/f move, u/o i/k j/l rotate, space start/stop, m mark, x discard, q quit",
+                      file=sys.stderr)
+            stats = teleop(session, dev, dev_id, args.prefix, stop, args.linger, history_seconds=args.history)
+        except DeviceError as e:
+            raise CliError(str(e)) from None
+        except KeyboardInterrupt:
+            stop.set()
+            stats = None
+    if stats:
+        print(f"{dev_id}: {stats['samples']} samples at {stats['rate_hz']:.1f} Hz (nominal {dev.rate_hz:g}),"
+              f" {stats['late_ticks']} late ticks")
+    return 0
+
+
+def cmd_serve_recorder(args) -> int:
+    import time
+    import zenoh
+    from services.zenoh_config import config_from_args
+    from .service import Recorder, RecorderSettings
+    spacing = args.spacing
+    if spacing not in ("auto",):
+        spacing = float(spacing) or None
+    settings = RecorderSettings(store=args.store, prefix=args.prefix, recorder_id=args.id,
+                                flush_interval=args.flush_interval, fsync=args.fsync, spacing=spacing,
+                                publish=not args.no_publish, resume_timeout=args.resume_timeout)
+    _term_as_interrupt()
+    with zenoh.open(config_from_args(args)) as session:
+        rec = Recorder(session, settings).start()
+        print(f"recorder {args.id}: storing in {os.path.abspath(args.store)}", flush=True)
+        try:
+            while True:
+                time.sleep(1.0)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            rec.close()
+    return 0
+
+
+def cmd_recorder(args) -> int:
+    import zenoh
+    from pathmod.cli import CliError
+    from services.zenoh_config import config_from_args
+    from .client import ControlError, control, status
+    fields = {k: v for k, v in (("device", args.device), ("episode", args.episode), ("label", args.label),
+                                ("format", args.format)) if v}
+    with zenoh.open(config_from_args(args)) as session:
+        try:
+            out = status(session, args.prefix, args.id) if args.op == "status" else \
+                control(session, args.op, args.prefix, args.id, **fields)
+        except ControlError as e:
+            raise CliError(str(e)) from None
+    out.pop("v", None)
+    print(json.dumps(out, indent=1, default=str))
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from .demo import run_demo
+    return run_demo(args)
 
 
 def register(sub, serve_sub) -> None:
     """Add this package's commands to the ``pathmod`` CLI; zenoh is imported only when one runs."""
+    from .devices.base import DEVICES
+    import recorder.devices  # noqa: F401  (registers the built-in devices; imports no zenoh)
+    p = sub.add_parser("teleop", help="drive the agent with a device and publish its samples over zenoh")
+    p.add_argument("--device", required=True, choices=sorted(DEVICES), help="input device")
+    p.add_argument("--scene", required=True, help="scene the agent moves in")
+    p.add_argument("--device-id", help="id in key expressions (default: DEVICE-PID)")
+    p.add_argument("--rate", type=float, help="sample rate in Hz (default: the device's: scripted 1000, others 100)")
+    p.add_argument("--operator", help="operator name stored with the episodes")
+    p.add_argument("--seed", type=int, default=0, help="scripted: operator seed")
+    p.add_argument("--duration", type=float, default=4.0, help="scripted: seconds for the route")
+    p.add_argument("--opt", action="append", default=[], metavar="KEY=VALUE", help="any device option (JSON value)")
+    p.add_argument("--linger", type=float, default=2.0, help="seconds to keep serving history after the device is done")
+    p.add_argument("--history", type=float, default=60.0, help="seconds of samples kept for recovery")
+    _zargs(p)
+    p.set_defaults(fn=cmd_teleop)
+
+    p = serve_sub.add_parser("recorder", help="record every device's episodes, publish them for repair")
+    p.add_argument("--store", default="recordings", help="directory for episodes (default: ./recordings)")
+    p.add_argument("--id", default="main", help="recorder id in key expressions")
+    p.add_argument("--flush-interval", type=float, default=0.005, help="seconds between file writes (default 0.005)")
+    p.add_argument("--fsync", action="store_true", help="fsync on every flush (survives power loss, slower)")
+    p.add_argument("--spacing", default="auto", help="resample finished paths to this node spacing; 'auto' (the"
+                   " scene's checking resolution) or 0 (keep every sample)")
+    p.add_argument("--resume-timeout", type=float, default=5.0,
+                   help="seconds to wait for the device of an interrupted episode before finalising it")
+    p.add_argument("--no-publish", action="store_true", help="do not publish finished paths for repair")
+    _zargs(p)
+    p.set_defaults(fn=cmd_serve_recorder)
+
+    p = sub.add_parser("recorder", help="control a running recorder")
+    p.add_argument("op", choices=("status", "list", "get", "start", "stop", "pause", "resume", "mark", "discard", "export"))
+    p.add_argument("--device")
+    p.add_argument("--episode")
+    p.add_argument("--label")
+    p.add_argument("--format", choices=("mcap", "npy"))
+    p.add_argument("--id", default="main", help="recorder id")
+    _zargs(p)
+    p.set_defaults(fn=cmd_recorder)
+
+    p = sub.add_parser("demo", help="record and repair a scripted operator's paths in Walls and Hook-Rigid")
+    p.add_argument("--out", help="output directory (default: a new folder demo-YYYYmmdd-HHMMSS)")
+    p.add_argument("--seed", type=int, default=1, help="operator and repair seed")
+    p.add_argument("--duration", type=float, default=4.0, help="seconds per episode")
+    p.add_argument("--scenes", default="walls,hook_rigid", help="comma-separated scenes")
+    p.add_argument("--repair", choices=("auto", "service", "builtin"), default="auto",
+                   help="repair with `pathmod serve repair` (service), the recorder's stand-in responder"
+                   " (builtin), or the service when installed (auto)")
+    p.add_argument("--port", type=int, help="router port (default: a free one)")
+    p.set_defaults(fn=cmd_demo)
+
+    bench = sub.choices.get("bench")
+    if bench is not None:  # options of `pathmod bench recorder`
+        g = bench.add_argument_group("recorder benchmark")
+        g.add_argument("--devices", type=int, default=8, help="recorder: scripted devices")
+        g.add_argument("--seconds", type=float, default=60.0, help="recorder: seconds of load")
+        g.add_argument("--rate", type=float, default=1000.0, help="recorder: rate per device (Hz)")
+        g.add_argument("--no-kill", action="store_true", help="recorder: skip the kill -9 phase")

@@ -1,0 +1,35 @@
+"""Talking to a recorder: control requests and status (what the CLI, the demo and tests use)."""
+
+from __future__ import annotations
+
+import msgpack
+
+from . import keys, messages
+
+
+class ControlError(RuntimeError):
+    """The recorder refused a request (its message says why) or did not answer."""
+
+
+def _get(session, key: str, payload: bytes | None, timeout: float) -> dict:
+    replies = list(session.get(key, payload=payload, timeout=timeout))
+    if not replies:
+        raise ControlError(f"no recorder answered on {key}")
+    r = replies[0]
+    if r.ok is None:
+        try:
+            err = msgpack.unpackb(r.err.payload.to_bytes(), raw=False).get("error")
+        except Exception:
+            err = r.err.payload.to_bytes()[:200]
+        raise ControlError(str(err))
+    return messages.unpack(r.ok.payload.to_bytes(), "reply", messages.MAX_PATH_BYTES)
+
+
+def control(session, op: str, prefix: str = keys.DEFAULT_PREFIX, recorder_id: str = "main",
+            timeout: float = 5.0, **fields) -> dict:
+    """Send ``{"op": op, **fields}`` to the recorder's control queryable; raises ControlError."""
+    return _get(session, keys.recorder(prefix, recorder_id, "control"), messages.pack({"op": op, **fields}), timeout)
+
+
+def status(session, prefix: str = keys.DEFAULT_PREFIX, recorder_id: str = "main", timeout: float = 5.0) -> dict:
+    return _get(session, keys.recorder(prefix, recorder_id, "status"), None, timeout)

@@ -1,0 +1,91 @@
+"""Episode exports: MCAP (JSON channels, opens in Foxglove) and .npy.
+
+MCAP topics, all JSON-encoded with JSON Schemas:
+
+- ``/pathmod/<device>/pose``: ``foxglove.PoseInFrame`` (frame ``world``), one per sample, so
+  Foxglove's 3D panel shows the agent moving;
+- ``/pathmod/<device>/sample``: ``pathmod.Sample`` (seq, monotonic and wall ns, configuration,
+  buttons), the exact recorded data;
+- ``/pathmod/<device>/events``: ``pathmod.Event`` (start, stop, mark, ..., gaps, recoveries).
+
+Log time is the sample's wall-clock time. ``.npy`` export is the N x D configurations in
+sequence order (the same as a path file); ``<name>.timestamps.npy`` beside it holds
+(seq, t_mono_ns, t_wall_ns) per row.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+
+from .finalize import load_episode
+
+POSE_SCHEMA = {"type": "object", "title": "foxglove.PoseInFrame", "properties": {
+    "timestamp": {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}},
+    "frame_id": {"type": "string"},
+    "pose": {"type": "object", "properties": {
+        "position": {"type": "object", "properties": {k: {"type": "number"} for k in "xyz"}},
+        "orientation": {"type": "object", "properties": {k: {"type": "number"} for k in "xyzw"}}}}}}
+SAMPLE_SCHEMA = {"type": "object", "title": "pathmod.Sample", "properties": {
+    "seq": {"type": "integer"}, "t_mono_ns": {"type": "integer"}, "t_wall_ns": {"type": "integer"},
+    "q": {"type": "array", "items": {"type": "number"}}, "buttons": {"type": "integer"}}}
+EVENT_SCHEMA = {"type": "object", "title": "pathmod.Event", "properties": {
+    "event": {"type": "string"}, "seq": {"type": "integer"}, "label": {"type": "string"}}}
+
+
+def export_mcap(episode_file: str, out: str) -> str:
+    from mcap.writer import Writer
+    ep = load_episode(episode_file)
+    header = ep["header"] or {}
+    dev = header.get("device", "device")
+    space_kind = ((header.get("info") or {}).get("space") or {}).get("type")
+    t0 = int(ep["t_wall"][0]) if len(ep["t_wall"]) else int(header.get("created_wall_ns", 0))
+    with open(out + ".tmp", "wb") as f:
+        w = Writer(f)
+        w.start(profile="", library="pathmod-recorder")
+        reg = lambda name, schema: w.register_schema(name=name, encoding="jsonschema", data=json.dumps(schema).encode())  # noqa: E731
+        ch_pose = w.register_channel(topic=f"/pathmod/{dev}/pose", message_encoding="json",
+                                     schema_id=reg("foxglove.PoseInFrame", POSE_SCHEMA))
+        ch_s = w.register_channel(topic=f"/pathmod/{dev}/sample", message_encoding="json",
+                                  schema_id=reg("pathmod.Sample", SAMPLE_SCHEMA))
+        ch_e = w.register_channel(topic=f"/pathmod/{dev}/events", message_encoding="json",
+                                  schema_id=reg("pathmod.Event", EVENT_SCHEMA))
+        for seq, tm, tw, q in zip(ep["seqs"], ep["t_mono"], ep["t_wall"], ep["states"]):
+            tw = int(tw)
+            w.add_message(ch_s, log_time=tw, publish_time=tw, sequence=int(seq) & 0xFFFFFFFF, data=json.dumps(
+                {"seq": int(seq), "t_mono_ns": int(tm), "t_wall_ns": tw, "q": [float(v) for v in q]}).encode())
+            if space_kind == "se3":
+                pose = {"timestamp": {"sec": tw // 10**9, "nsec": tw % 10**9}, "frame_id": "world",
+                        "pose": {"position": dict(zip("xyz", map(float, q[:3]))),
+                                 "orientation": {"w": float(q[3]), "x": float(q[4]), "y": float(q[5]), "z": float(q[6])}}}
+                w.add_message(ch_pose, log_time=tw, publish_time=tw, sequence=int(seq) & 0xFFFFFFFF, data=json.dumps(pose).encode())
+        seq_time = dict(zip(map(int, ep["seqs"]), map(int, ep["t_wall"])))
+        extra = [{"event": "gap", "seq": g["from"], "label": f"lost {g['from']}..{g['to']}"} for g in ep["gaps"]]
+        extra += [{"event": "recovery", "seq": r.get("last_seq") or 0, "label": f"recovered after a crash, {r.get('dropped_bytes', 0)} torn bytes dropped"}
+                  for r in ep["recoveries"]]
+        for e in ep["events"] + extra:
+            t = seq_time.get(int(e.get("seq") or 0), e.get("t_wall_ns", t0))
+            w.add_message(ch_e, log_time=int(t), publish_time=int(t), data=json.dumps(
+                {"event": e.get("event"), "seq": int(e.get("seq") or 0), "label": str(e.get("label", ""))}).encode())
+        w.finish()
+    os.replace(out + ".tmp", out)
+    return out
+
+
+def export_npy(episode_file: str, out: str) -> str:
+    ep = load_episode(episode_file)
+    np.save(out, ep["states"])
+    base = out[:-4] if out.endswith(".npy") else out
+    np.save(base + ".timestamps.npy", np.stack([ep["seqs"], ep["t_mono"], ep["t_wall"]], axis=1))
+    return out if out.endswith(".npy") else out + ".npy"
+
+
+EXPORTERS = {"mcap": export_mcap, "npy": export_npy}
+
+
+def export_episode(episode_file: str, out: str, fmt: str = "mcap") -> str:
+    if fmt not in EXPORTERS:
+        raise ValueError(f"unknown export format {fmt!r} ({', '.join(EXPORTERS)})")
+    return EXPORTERS[fmt](episode_file, out)

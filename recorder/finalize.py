@@ -1,0 +1,108 @@
+"""From an episode file to a path: ordered, de-duplicated, optionally resampled, with metadata.
+
+Reading the file (not the recorder's memory) is deliberate: the stored path is exactly what was
+made durable, whether the episode ended normally or was recovered after a crash.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pathmod.path import Path
+from pathmod.space import space_from_description
+
+from . import episode_file as ef
+from . import messages
+
+
+def load_episode(filename: str) -> dict:
+    """Everything in an episode file: header, samples (sorted by seq, unique), events, gaps,
+    recoveries, footer, and whether the tail was torn."""
+    res = ef.read_records(filename)
+    header, footer = None, None
+    by_seq: dict[int, tuple] = {}
+    events, gaps, recoveries = [], [], []
+    bad = 0
+    for kind, payload in res.records:
+        if kind == ef.SAMPLE:
+            try:
+                m = messages.decode_sample(payload)
+            except messages.MessageError:
+                bad += 1  # cannot happen for files this recorder wrote; counted, never used
+                continue
+            by_seq.setdefault(m["seq"], (m["t_mono"], m["t_wall"], m["q"], m["buttons"]))
+        elif kind == ef.HEADER:
+            header = ef.unpack(payload)
+        elif kind == ef.EVENT:
+            events.append(ef.unpack(payload))
+        elif kind == ef.GAP:
+            gaps.append(ef.unpack(payload))
+        elif kind == ef.RECOVERY:
+            recoveries.append(ef.unpack(payload))
+        elif kind == ef.FOOTER:
+            footer = ef.unpack(payload)
+    seqs = np.array(sorted(by_seq), dtype=np.int64)
+    dim = len(next(iter(by_seq.values()))[2]) if by_seq else 0
+    states = np.array([by_seq[s][2] for s in seqs]).reshape(len(seqs), dim) if len(seqs) else np.zeros((0, 7))
+    t_mono = np.array([by_seq[s][0] for s in seqs], dtype=np.int64)
+    t_wall = np.array([by_seq[s][1] for s in seqs], dtype=np.int64)
+    return {"header": header, "footer": footer, "seqs": seqs, "states": states, "t_mono": t_mono,
+            "t_wall": t_wall, "events": events, "gaps": gaps, "recoveries": recoveries,
+            "torn_bytes": res.torn_bytes, "problem": res.problem, "undecodable": bad}
+
+
+def resample(states: np.ndarray, space, spacing: float) -> np.ndarray:
+    """Nodes every ``spacing`` (in the space's distance) along the path, ends kept."""
+    if len(states) < 2 or not spacing or spacing <= 0:
+        return states.copy()
+    d = space.distance_many(states[:-1], states[1:])
+    cum = np.concatenate([[0.0], np.cumsum(d)])
+    total = cum[-1]
+    if total <= spacing:
+        return states[[0, -1]].copy()
+    targets = np.append(np.arange(0.0, total, spacing), total)
+    idx = np.clip(np.searchsorted(cum, targets, side="right") - 1, 0, len(d) - 1)
+    out = np.empty((len(targets), states.shape[1]))
+    for k, (i, s) in enumerate(zip(idx, targets)):
+        t = 0.0 if d[i] == 0 else min(1.0, (s - cum[i]) / d[i])
+        out[k] = space.interpolate(states[i], states[i + 1], t)
+    out[0], out[-1] = states[0], states[-1]
+    return out
+
+
+def achieved_rate(t_mono: np.ndarray) -> float:
+    if len(t_mono) < 2 or t_mono[-1] <= t_mono[0]:
+        return 0.0
+    return (len(t_mono) - 1) / ((t_mono[-1] - t_mono[0]) / 1e9)
+
+
+def episode_path(ep: dict, spacing: float | None) -> tuple[Path, dict]:
+    """The episode as a Path (resampled when ``spacing``) and its metadata."""
+    header = ep["header"] or {}
+    info = header.get("info") or {}
+    space = space_from_description(info["space"])
+    raw = ep["states"]
+    states = resample(raw, space, spacing) if spacing else raw
+    nominal = float(info.get("rate_hz") or 0.0)
+    rate = achieved_rate(ep["t_mono"])
+    footer = ep["footer"] or {}
+    seqs = ep["seqs"]
+    marks = [{"seq": e.get("seq"), "label": e.get("label", "")} for e in ep["events"] if e.get("event") == "mark"]
+    meta = {
+        "episode": header.get("episode"), "scene": info.get("scene"), "device": info.get("device"),
+        "device_kind": info.get("kind"), "operator": info.get("operator", ""),
+        "rate_nominal_hz": nominal, "rate_achieved_hz": rate,
+        "rate_ratio": rate / nominal if nominal else None,
+        "samples": int(len(seqs)), "seq_first": int(seqs[0]) if len(seqs) else None,
+        "seq_last": int(seqs[-1]) if len(seqs) else None,
+        "gaps": [[g["from"], g["to"]] for g in ep["gaps"]],
+        "lost": int(sum(g["to"] - g["from"] + 1 for g in ep["gaps"])),
+        "duplicates": footer.get("duplicates", 0), "out_of_order": footer.get("out_of_order", 0),
+        "recovered": footer.get("recovered", 0),
+        "interrupted": bool(ep["recoveries"]) or footer.get("status") == "interrupted",
+        "recoveries": ep["recoveries"], "marks": marks,
+        "resampled_spacing": spacing or None, "nodes": int(len(states)),
+        "t_start_wall_ns": int(ep["t_wall"][0]) if len(seqs) else None,
+        "duration_s": float((ep["t_mono"][-1] - ep["t_mono"][0]) / 1e9) if len(seqs) > 1 else 0.0,
+    }
+    return Path(states, space, meta), meta

@@ -1,0 +1,153 @@
+"""The teleop publisher: devices -> samples on ``<prefix>/teleop/<device>/state``.
+
+Per device it declares a liveliness token (``.../alive``), publishes its info (``.../info``,
+also a queryable), the episode events (``.../events``, for observers; the authoritative copy
+rides in the sequenced samples) and keeps a history of its last samples behind a queryable
+(``.../history?from=A;to=B``): a recorder that missed sequence numbers fetches them there, which
+is how a brief link loss or a recorder restart loses nothing. Samples are put with congestion
+control BLOCK (zenoh's default DROP silently drops under load).
+
+Several devices can share one process and one loop (the benchmark runs eight this way): each
+tick reads every device once and publishes its sample.
+"""
+
+from __future__ import annotations
+
+import collections
+import os
+import threading
+import time
+from dataclasses import dataclass, field
+
+from . import keys, messages
+
+HISTORY_BATCH = 500  # samples per history reply
+
+
+@dataclass
+class LossSimulation:
+    """Test hook: sequence numbers never put on the wire (``drop``, still served from history)
+    and ones lost for good (``forget``: neither published nor kept in history)."""
+
+    drop: set = field(default_factory=set)
+    forget: set = field(default_factory=set)
+
+
+class DeviceChannel:
+    """One device's publisher, token, history and queryables on a session."""
+
+    def __init__(self, session, device, device_id: str, prefix: str = keys.DEFAULT_PREFIX,
+                 history_seconds: float = 60.0, loss: LossSimulation | None = None):
+        import zenoh
+        self.device, self.id, self.prefix = device, keys.check_id(device_id, "device id"), prefix
+        self.run = time.time_ns()  # identifies this publisher's sequence (a restart begins a new one)
+        self.seq = 0
+        self.loss = loss or LossSimulation()
+        self.info = messages.device_info(device_id, device.scene.name, device.scene.space.describe(),
+                                         device.rate_hz, device.kind, device.operator,
+                                         **{k: v for k, v in device.info().items() if k not in ("kind", "rate_hz", "operator")},
+                                         run=self.run, pid=os.getpid())
+        self._history = collections.deque(maxlen=max(1, int(history_seconds * device.rate_hz)))
+        self._lock = threading.Lock()
+        self.published = 0
+        k = lambda leaf: keys.teleop(prefix, device_id, leaf)  # noqa: E731
+        self._pub = session.declare_publisher(k("state"), congestion_control=zenoh.CongestionControl.BLOCK)
+        self._events = session.declare_publisher(k("events"), congestion_control=zenoh.CongestionControl.BLOCK)
+        self._info_pub = session.declare_publisher(k("info"))
+        self._token = session.liveliness().declare_token(k("alive"))
+        self._qinfo = session.declare_queryable(k("info"), lambda q: q.reply(q.key_expr, messages.pack({"type": "info", **self.info})))
+        self._qhist = session.declare_queryable(k("history"), self._serve_history)
+        self._info_pub.put(messages.pack({"type": "info", **self.info}))
+        self._last_info = time.monotonic()
+
+    def _serve_history(self, query) -> None:
+        try:
+            lo = int(query.parameters.get("from", "0"))
+            hi = int(query.parameters.get("to", str(2 ** 62)))
+        except ValueError:
+            query.reply_err(messages.pack({"type": "error", "error": "history takes integer from= and to="}))
+            return
+        with self._lock:
+            found = [raw for s, raw in self._history if lo <= s <= hi]
+        for i in range(0, len(found), HISTORY_BATCH):
+            query.reply(query.key_expr, messages.pack({"type": "history", "device": self.id,
+                                                       "samples": found[i:i + HISTORY_BATCH]}))
+        if not found:
+            query.reply(query.key_expr, messages.pack({"type": "history", "device": self.id, "samples": []}))
+
+    def step(self) -> bool:
+        """Read the device once and publish its sample; False once the device is done."""
+        cmd = self.device.read()
+        events = list(cmd.events)
+        for e in events:
+            if e["event"] == "start":
+                e["info"] = self.info
+        now_m, now_w = time.monotonic_ns(), time.time_ns()
+        raw = messages.encode_sample(self.id, self.seq, now_m, now_w, cmd.q, cmd.buttons, events)
+        # history before the put: a recorder that sees a gap can always fetch what preceded it
+        if self.seq not in self.loss.forget:
+            with self._lock:
+                self._history.append((self.seq, raw))
+        if self.seq not in self.loss.drop and self.seq not in self.loss.forget:
+            self._pub.put(raw)
+            self.published += 1
+        for e in events:
+            self._events.put(messages.pack({"type": "event", "device": self.id, "seq": self.seq, **e}))
+        self.seq += 1
+        if time.monotonic() - self._last_info > 1.0:
+            self._heartbeat()
+        return not cmd.done
+
+    def _heartbeat(self) -> None:
+        # the info doubles as a heartbeat: its "seq" (last one sent) reveals a lost tail
+        self._info_pub.put(messages.pack({"type": "info", **self.info, "seq": self.seq - 1}))
+        self._last_info = time.monotonic()
+
+    def close(self) -> None:
+        if self.seq:
+            self._heartbeat()
+        for e in (self._qhist, self._qinfo, self._token, self._info_pub, self._events, self._pub):
+            try:
+                e.undeclare()
+            except Exception:
+                pass
+
+
+def run_loop(channels: list[DeviceChannel], rate_hz: float, stop: threading.Event | None = None,
+             linger: float = 1.0, on_tick=None) -> dict:
+    """Step every channel at ``rate_hz`` (absolute deadlines, so the average rate holds even when
+    one tick is late) until all devices are done or ``stop`` is set; then keep serving history for
+    ``linger`` seconds. Returns the achieved rate and how many ticks ran late."""
+    stop = stop or threading.Event()
+    period = 1.0 / rate_hz
+    t0 = time.perf_counter()
+    ticks, late = 0, 0
+    active = list(channels)
+    while active and not stop.is_set():
+        active = [c for c in active if c.step()]
+        ticks += 1
+        if on_tick:
+            on_tick(ticks)
+        deadline = t0 + ticks * period
+        delay = deadline - time.perf_counter()
+        if delay > 0:
+            time.sleep(delay)
+        elif delay < -period:
+            late += 1
+    elapsed = time.perf_counter() - t0
+    end = time.monotonic() + linger
+    while time.monotonic() < end and not stop.is_set():
+        time.sleep(0.02)
+    return {"ticks": ticks, "seconds": elapsed, "rate_hz": ticks / elapsed if elapsed > 0 else 0.0, "late_ticks": late}
+
+
+def teleop(session, device, device_id: str, prefix: str = keys.DEFAULT_PREFIX, stop=None, linger: float = 1.0,
+           loss: LossSimulation | None = None, history_seconds: float = 60.0) -> dict:
+    """Open ``device``, publish it until it is done (or ``stop``), close everything."""
+    with device:
+        ch = DeviceChannel(session, device, device_id, prefix, history_seconds, loss)
+        try:
+            stats = run_loop([ch], device.rate_hz, stop, linger)
+        finally:
+            ch.close()
+    return {**stats, "device": device_id, "samples": ch.seq, "published": ch.published}
