@@ -1,0 +1,204 @@
+"""``pathmod demo``: the whole capture-and-repair loop on this machine, in one command.
+
+It starts, on loopback, a zenoh router (in this process), the recorder service and the repair
+service (subprocesses; the recorder's stand-in responder in this process when the repair service
+is not installed, or with ``--repair builtin``), then one scripted haptic operator per scene
+(subprocesses, concurrently). Each operator records one episode; the recorder finalises it and
+publishes it; the repair service repairs it; the recorder stores the result. The demo then
+prints the paper's table for each scene (recorded vs repaired), writes ``<scene>.recorded.npy``,
+``<scene>.repaired.npy`` and ``<scene>.png`` into ``--out``, shuts everything down and exits
+non-zero if any step failed. (A repair that is not accepted is a result, reported in the
+table, not a failed step.)
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+PREFIX = "pathmod"
+
+
+class DemoError(RuntimeError):
+    pass
+
+
+def _repair_service_installed() -> bool:
+    from pathmod.cli import build_parser
+    ap = build_parser()
+    for action in ap._subparsers._group_actions:
+        serve = action.choices.get("serve")
+        if serve is not None:
+            for a in serve._subparsers._group_actions:
+                return "repair" in a.choices
+    return False
+
+
+def _spawn(args: list[str], log: str) -> subprocess.Popen:
+    env = dict(os.environ)
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
+    f = open(log, "w")
+    return subprocess.Popen([sys.executable, "-m", "pathmod.cli", *args], stdout=f, stderr=subprocess.STDOUT,
+                            env=env, start_new_session=True)
+
+
+def _stop(p: subprocess.Popen, timeout: float = 10.0) -> int:
+    if p.poll() is None:
+        p.send_signal(signal.SIGINT)
+        try:
+            p.wait(timeout)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+    return p.returncode
+
+
+def _wait(pred, timeout: float, what: str, step: float = 0.05):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        v = pred()
+        if v:
+            return v
+        time.sleep(step)
+    raise DemoError(f"timed out after {timeout:g} s waiting for {what}")
+
+
+def run_demo(args) -> int:
+    import zenoh
+    from pathmod.cli import metrics_table
+    from pathmod.metrics import evaluate
+    from pathmod.path import Path
+    from pathmod.scenes import load_scene
+    from services.zenoh_config import loopback_config
+    from . import keys
+    from .client import ControlError, control
+    from .plot import plot_paths
+
+    out = args.out or time.strftime("demo-%Y%m%d-%H%M%S")
+    os.makedirs(out, exist_ok=True)
+    logs = os.path.join(out, "logs")
+    os.makedirs(logs, exist_ok=True)
+    store = os.path.join(out, "recordings")
+    scenes = [s for s in args.scenes.split(",") if s]
+    for s in scenes:
+        load_scene(s)  # unknown scenes fail here, before anything starts
+    port = args.port or _free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    zargs = ["-m", "peer", "-e", ep, "--no-multicast-scouting"]
+    use_service = args.repair == "service" or (args.repair == "auto" and _repair_service_installed())
+    procs: dict[str, subprocess.Popen] = {}
+    responder = None
+    failures: list[str] = []
+    t0 = time.monotonic()
+    print(f"demo: output in {os.path.abspath(out)}; router on {ep}; repair by "
+          f"{'`pathmod serve repair`' if use_service else 'the built-in responder (recorder.repair_responder)'}",
+          flush=True)
+    try:
+        with zenoh.open(loopback_config(port, listen=True, mode="router")) as session:
+            procs["recorder"] = _spawn(["serve", "recorder", "--store", store, *zargs], os.path.join(logs, "recorder.log"))
+            if use_service:
+                procs["repair"] = _spawn(["serve", "repair", *zargs], os.path.join(logs, "repair.log"))
+            else:
+                from .repair_responder import RepairResponder
+                responder = RepairResponder(session, PREFIX, seed=args.seed).start()
+            alive = lambda key: list(session.liveliness().get(key, timeout=1.0))  # noqa: E731
+            _wait(lambda: alive(keys.recorder(PREFIX, "main", "alive")) or _dead(procs), 30, "the recorder")
+            _check(procs)
+            probe = session.declare_publisher(keys.paths(PREFIX, "probe"))
+            _wait(lambda: probe.matching_status.matching or _dead(procs), 30, "the repair service to subscribe")
+            probe.undeclare()
+            _check(procs)
+            print(f"demo: services up in {time.monotonic() - t0:.1f} s; recording "
+                  f"{', '.join(scenes)} ({args.duration:g} s each at 1 kHz)", flush=True)
+            for s in scenes:
+                procs[f"teleop-{s}"] = _spawn(["teleop", "--device", "scripted", "--scene", s, "--device-id",
+                                               f"demo-{s.replace('_', '-')}", "--seed", str(args.seed),
+                                               "--duration", str(args.duration), *zargs],
+                                              os.path.join(logs, f"teleop-{s}.log"))
+            for s in scenes:
+                p = procs[f"teleop-{s}"]
+                try:
+                    rc = p.wait(args.duration + 60)
+                except subprocess.TimeoutExpired:
+                    rc = None
+                if rc != 0:
+                    failures.append(f"teleop {s} exited with {rc} (see {logs})")
+
+            def episodes():
+                try:
+                    lst = control(session, "list")["episodes"]
+                except ControlError:
+                    return None
+                got = {e.get("scene"): e for e in lst if e.get("device", "").startswith("demo-")}
+                return got if all(s in got and got[s].get("repaired") for s in scenes) else None
+            try:
+                eps = _wait(episodes, 90, "the repaired paths", step=0.2)
+            except DemoError as e:
+                failures.append(str(e))
+                eps = {}
+            for s in scenes:
+                e = eps.get(s)
+                if not e:
+                    failures.append(f"no repaired episode for {s}")
+                    continue
+                scene = load_scene(s)
+                d = os.path.join(store, e["episode"])
+                rec = _load(os.path.join(d, "recorded.msgpack"), scene)
+                rep = _load(os.path.join(d, "repaired.msgpack"), scene)
+                checker = scene.checker()
+                a, b = rec.states[0], rec.states[-1]
+                m_rec, m_rep = evaluate(rec, checker, a, b), evaluate(rep, checker, a, b)
+                rec.save(os.path.join(out, f"{s}.recorded.npy"))
+                rep.save(os.path.join(out, f"{s}.repaired.npy"))
+                plot_paths(scene, {"recorded": rec.states, "repaired": rep.states}, os.path.join(out, f"{s}.png"),
+                           f"{s}: recorded by a scripted operator, repaired over zenoh")
+                meta = rec.metadata
+                print(f"\n== {s}: episode {e['episode']}")
+                print(f"   {meta['samples']} samples at {meta['rate_achieved_hz']:.0f} Hz (nominal "
+                      f"{meta['rate_nominal_hz']:.0f}), {meta['lost']} lost, resampled to {meta['nodes']} nodes"
+                      f" (spacing {meta['resampled_spacing']})")
+                print(metrics_table({"recorded": m_rec, "repaired": m_rep}))
+                acc = rep.metadata.get("accepted")
+                print(f"   repair {'accepted' if acc else 'not accepted' if acc is not None else 'done'}")
+    except DemoError as e:
+        failures.append(str(e))
+    finally:
+        if responder is not None:
+            responder.close()
+        for name, p in procs.items():
+            rc = _stop(p)
+            if name in ("recorder", "repair") and rc not in (0, -signal.SIGINT, 130):
+                failures.append(f"{name} exited with {rc} (see {logs})")
+    print(f"\ndemo: wrote {', '.join(sorted(f for f in os.listdir(out) if f.endswith(('.npy', '.png'))))}"
+          f" in {out} ({time.monotonic() - t0:.1f} s)")
+    for f in failures:
+        print(f"demo: FAILED: {f}", file=sys.stderr)
+    return 1 if failures else 0
+
+
+def _load(filename, scene):
+    from pathmod.path import load_path
+    return load_path(filename, scene.space)
+
+
+def _dead(procs) -> bool:
+    return any(p.poll() is not None for p in procs.values())
+
+
+def _check(procs) -> None:
+    for name, p in procs.items():
+        if p.poll() is not None:
+            raise DemoError(f"{name} exited early with {p.returncode}")
+
+
+def _free_port() -> int:
+    import socket
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
