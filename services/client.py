@@ -1,0 +1,201 @@
+"""Client side of the repair service: find live services, send a repair, survive a service dying.
+
+Discovery: every repair service holds a liveliness token ``<prefix>/alive/repair/<id>``. The
+client asks for them once (``liveliness().get``, bounded by ``discovery_timeout``) and then keeps
+the set current with a liveliness subscriber, so choosing a service costs nothing per request.
+
+Spreading: each request goes to the live service this client has the fewest requests
+outstanding on (ties in turn), addressed at ``<prefix>/repair/<id>``.
+
+Failure: a service that vanishes mid-request (its session closes or its process dies) ends the
+zenoh query with no reply; the client then sends the same request, with the same request id, to
+another live service, until one answers or the caller's deadline passes. ``busy`` and
+``shutting_down`` replies are retried the same way. Any other error reply is final
+(``RemoteError``). No service at all raises ``NoServiceError`` at once instead of waiting.
+"""
+
+from __future__ import annotations
+
+import itertools
+import threading
+import time
+import uuid
+
+import numpy as np
+
+from .keys import DEFAULT_PREFIX, Keys
+from .protocol import (DEFAULT_LIMITS, RETRYABLE, ErrorReply, PathMessage, ProtocolError, RepairReply, RepairRequest,
+                       StatusReply, decode, encode)
+
+
+class NoServiceError(RuntimeError):
+    """No repair service is reachable on the zenoh network."""
+
+
+class RemoteError(RuntimeError):
+    """A service answered with an error reply."""
+
+    def __init__(self, error: ErrorReply):
+        super().__init__(f"{error.code}: {error.message}" + (f" (service {error.service})" if error.service else ""))
+        self.error = error
+        self.code = error.code
+
+
+class RequestTimeout(TimeoutError):
+    pass
+
+
+def request_from_settings(scene: str, path, settings=None, *, seed=None, time_budget=None, query="scene",
+                          request_id=None, path_id=None) -> RepairRequest:
+    """A RepairRequest from what ``pathmod.repair.repair`` takes.
+
+    ``settings``: a ``ModifierSettings`` (its strategies, parameters, post-processing, evaluator,
+    seed and budget are sent as they are, so the service repeats the local run exactly), a dict
+    of RepairRequest fields (methods, params, postprocess, path_evaluator), or None (the
+    service's defaults). ``seed``/``time_budget`` override. ``path``: a Path or an N x D array.
+    """
+    from pathmod.modifier import ModifierSettings
+    fields: dict = {}
+    if isinstance(settings, ModifierSettings):
+        fields = {"methods": list(settings.strategies), "postprocess": list(settings.postprocess),
+                  "params": {k: dict(v) for k, v in settings.params.items()}, "path_evaluator": settings.path_evaluator,
+                  "seed": settings.seed, "time_budget": settings.time_budget}
+    elif isinstance(settings, dict):
+        fields = dict(settings)
+    elif settings is not None:
+        raise TypeError("settings must be a ModifierSettings, a dict or None")
+    if seed is not None:
+        fields["seed"] = seed
+    if time_budget is not None:
+        fields["time_budget"] = time_budget
+    if hasattr(path, "states") and hasattr(path, "space"):
+        pm = PathMessage.from_path(path, path_id=path_id, scene=scene)
+    else:
+        pm = PathMessage(np.asarray(path, dtype=np.float64), path_id=path_id, scene=scene)
+    return RepairRequest(request_id or uuid.uuid4().hex, scene, pm, query=query, **fields)
+
+
+class RepairClient:
+    """Send repairs to whichever repair services are alive. Thread safe; close() when done."""
+
+    def __init__(self, session, prefix: str = DEFAULT_PREFIX, discovery_timeout: float = 1.0,
+                 limits=DEFAULT_LIMITS):
+        self.session, self.keys, self.limits = session, Keys(prefix), limits
+        self.discovery_timeout = discovery_timeout
+        self._lock = threading.Lock()
+        self._live: set[str] = set()
+        self._outstanding: dict[str, int] = {}
+        self._turn = itertools.count()
+        self._discovered = False
+        self._sub = session.liveliness().declare_subscriber(self.keys.alive_all(), self._on_alive, history=True)
+
+    def close(self) -> None:
+        if self._sub is not None:
+            self._sub.undeclare()
+            self._sub = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # --- discovery -------------------------------------------------------------------------
+    def _on_alive(self, sample) -> None:
+        import zenoh
+        sid = Keys.last_chunk(sample.key_expr)
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._live.add(sid)
+            else:
+                self._live.discard(sid)
+
+    def services(self, refresh: bool = False) -> list[str]:
+        """Ids of the live repair services (asks the network on first use or ``refresh``)."""
+        if refresh or not self._discovered:
+            found = set()
+            for r in self.session.liveliness().get(self.keys.alive_all(), timeout=self.discovery_timeout):
+                if r.ok is not None:
+                    found.add(Keys.last_chunk(r.ok.key_expr))
+            with self._lock:
+                self._live |= found
+                self._discovered = True
+        with self._lock:
+            return sorted(self._live)
+
+    def status(self, timeout: float = 2.0) -> list[StatusReply]:
+        """The status of every repair service that answers within ``timeout``."""
+        import zenoh
+        out = []
+        for r in self.session.get(self.keys.status_all(), timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE):
+            if r.ok is not None:
+                try:
+                    out.append(decode(r.ok.payload.to_bytes(), self.limits, expect="status"))
+                except ProtocolError:
+                    pass
+        return sorted(out, key=lambda s: s.service)
+
+    def _pick(self, avoid: set[str]) -> str | None:
+        live = self.services()
+        cands = [s for s in live if s not in avoid] or live
+        if not cands:
+            return None
+        turn = next(self._turn)
+        with self._lock:
+            return min(cands, key=lambda s: (self._outstanding.get(s, 0), (cands.index(s) - turn) % len(cands)))
+
+    # --- requests --------------------------------------------------------------------------
+    def repair(self, scene: str, path, settings=None, *, timeout: float = 60.0, **kw) -> RepairReply:
+        """Repair ``path`` in the service-side scene ``scene``; see ``request_from_settings`` for
+        ``settings`` and the keywords. Raises NoServiceError, RemoteError or RequestTimeout."""
+        return self.submit(request_from_settings(scene, path, settings, **kw), timeout=timeout)
+
+    def submit(self, request: RepairRequest, timeout: float = 60.0) -> RepairReply:
+        import zenoh
+        payload = encode(request)
+        deadline = time.monotonic() + timeout
+        avoid: set[str] = set()
+        backoff = 0.02
+        while True:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise RequestTimeout(f"no repair reply within {timeout:g} s (request {request.request_id})")
+            sid = self._pick(avoid)
+            if sid is None:
+                if not avoid:
+                    raise NoServiceError(f"no repair service reachable (no liveliness token under "
+                                         f"{self.keys.alive_all()!r}; is `pathmod serve repair` running and "
+                                         f"connected to the same zenoh network?)")
+                time.sleep(min(backoff, max(0.0, remaining)))  # all known services gone: wait for one
+                backoff = min(backoff * 2, 0.5)
+                self.services(refresh=True)
+                continue
+            with self._lock:
+                self._outstanding[sid] = self._outstanding.get(sid, 0) + 1
+            try:
+                replies = self.session.get(self.keys.repair_at(sid), payload=payload, timeout=remaining,
+                                           consolidation=zenoh.ConsolidationMode.NONE,
+                                           congestion_control=zenoh.CongestionControl.BLOCK)
+                reply = next(iter(replies), None)
+            finally:
+                with self._lock:
+                    self._outstanding[sid] -= 1
+            if reply is None:  # the service vanished (or the deadline passed): try another
+                avoid.add(sid)
+                with self._lock:
+                    self._live.discard(sid)
+                continue
+            if reply.ok is None:
+                raise RemoteError(ErrorReply("internal", f"zenoh error reply: {reply.err.payload.to_bytes()!r}",
+                                             request.request_id, sid))
+            msg = decode(reply.ok.payload.to_bytes(), self.limits, expect=("repair_reply", "error"))
+            if isinstance(msg, RepairReply):
+                return msg
+            if msg.code in RETRYABLE:
+                avoid.add(sid)
+                if set(self.services()) <= avoid:  # everyone is busy: back off, then try all again
+                    time.sleep(min(backoff, max(0.0, deadline - time.monotonic())))
+                    backoff = min(backoff * 2, 0.5)
+                    avoid.clear()
+                continue
+            raise RemoteError(msg)

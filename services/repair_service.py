@@ -1,0 +1,409 @@
+"""The repair service (``pathmod serve repair``): ``pathmod.repair.repair`` behind zenoh.
+
+Flow: a query on ``<prefix>/repair`` or ``<prefix>/repair/<service id>`` is decoded and fully
+validated in the zenoh callback (bad input gets its error reply at once), checked against the
+reply cache (a repeated request id gets the stored answer), then put on a bounded queue (full:
+an immediate ``busy`` reply). One runner thread per worker process takes jobs off the queue and
+waits for the answer at most the job's budget plus a grace period; a worker that overruns is
+killed (``timeout`` reply) and one that dies is replaced (``worker_crashed`` reply). Recorded
+paths published on ``<prefix>/paths/<id>`` go through the same queue and their results are
+published on ``<prefix>/repaired/<id>``.
+
+``RepairService(config, session)`` runs on a session you own (tests, embedding);
+``main(config)`` opens the session, serves until SIGINT/SIGTERM, then shuts down cleanly.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import queue
+import signal
+import statistics
+import sys
+import threading
+import time
+import uuid
+import zlib
+from collections import OrderedDict, deque
+from dataclasses import dataclass, field
+
+from .keys import DEFAULT_PREFIX, Keys, check_chunk
+from .protocol import (DEFAULT_LIMITS, ErrorReply, Limits, PathMessage, ProtocolError, RepairReply, RepairRequest,
+                       StatusReply, decode, encode, fit_states)
+from .scene_registry import SceneRegistry, UnknownScene
+from .workers import WorkerHandle
+
+
+@dataclass
+class RepairServiceConfig:
+    """Everything ``pathmod serve repair`` can set; defaults in brackets in ``--help``.
+
+    workers: worker processes (None: one per core). queue_limit: admitted requests waiting for a
+    worker beyond which new ones get ``busy``. default/max_time_budget: seconds of repair per
+    request when the request gives none / the most a request may ask for. timeout_grace: extra
+    seconds past the budget before the worker is killed (the budget is also passed to the
+    modifier, which stops itself at it; the grace covers its final evaluation). cache_size:
+    answers kept for request-id deduplication. auto_*: repair of recorded paths; auto_shard
+    (k, n) takes only paths whose id hashes to k modulo n, so n services split the stream.
+    drain_timeout: seconds in-flight work may take to finish on shutdown.
+    """
+
+    prefix: str = DEFAULT_PREFIX
+    service_id: str | None = None
+    workers: int | None = None
+    queue_limit: int = 16
+    scene_dir: str | None = None
+    plugins: tuple[str, ...] = ()
+    default_time_budget: float = 10.0
+    max_time_budget: float = 120.0
+    timeout_grace: float = 0.5
+    limits: Limits = DEFAULT_LIMITS
+    cache_size: int = 1024
+    auto_repair: bool = True
+    auto_shard: tuple[int, int] = (0, 1)
+    auto_methods: tuple[str, ...] | None = None
+    auto_seed: int = 0
+    auto_time_budget: float | None = None
+    auto_query: str = "path"
+    drain_timeout: float = 10.0
+    zenoh: object = None  # a zenoh.Config for main(); None: zenoh's defaults
+    log: object = field(default=None, repr=False)  # callable(str) for one-line events; None: stderr
+
+    def __post_init__(self):
+        self.service_id = check_chunk(self.service_id or f"repair-{uuid.uuid4().hex[:8]}", "service id")
+        self.workers = int(self.workers or os.cpu_count() or 1)
+        if self.workers < 1 or self.queue_limit < 1:
+            raise ValueError("workers and queue_limit must be >= 1")
+        k, n = self.auto_shard
+        if not (n >= 1 and 0 <= k < n):
+            raise ValueError(f"auto_shard must be (k, n) with 0 <= k < n, got {self.auto_shard}")
+        if not (0 < self.default_time_budget <= self.max_time_budget):
+            raise ValueError("need 0 < default_time_budget <= max_time_budget")
+        if self.auto_query not in ("scene", "path"):
+            raise ValueError("auto_query must be 'scene' or 'path'")
+
+
+@dataclass
+class Job:
+    request: RepairRequest
+    task: dict
+    digest: bytes
+    received: float
+    hard_timeout: float
+    waiters: list = field(default_factory=list)  # callables taking the answer's bytes
+    path_id: str | None = None
+
+
+def _blocking():
+    import zenoh
+    return zenoh.CongestionControl.BLOCK
+
+
+class RepairService:
+    """One repair service on a zenoh session. Thread safe; ``start()`` then ``close()``."""
+
+    def __init__(self, config: RepairServiceConfig, session):
+        self.config, self.session = config, session
+        self.sid = config.service_id
+        self.keys = Keys(config.prefix)
+        self.registry = SceneRegistry(config.scene_dir)
+        self._queue: queue.Queue = queue.Queue(maxsize=config.queue_limit)
+        self._lock = threading.Lock()
+        self._cache: OrderedDict[str, tuple[bytes, bytes]] = OrderedDict()  # id -> (digest, answer)
+        self._inflight: dict[str, Job] = {}
+        self._latencies: deque = deque(maxlen=1000)
+        self.served = self.failed = self.rejected_busy = self.busy_workers = 0
+        self.state = "starting"
+        self._started = time.monotonic()
+        self._handles: list[WorkerHandle] = []
+        self._runners: list[threading.Thread] = []
+        self._decls: list = []
+        self._token = self._paths_sub = None
+        self._closed = threading.Event()
+        for mod in config.plugins:  # strategies from plugins must be known here to validate requests
+            __import__(mod)
+
+    # --- lifecycle -----------------------------------------------------------------------
+    def start(self) -> "RepairService":
+        c = self.config
+        self._handles = [WorkerHandle(i, c.scene_dir, c.plugins) for i in range(c.workers)]
+        for h in self._handles:
+            h.start()
+        for h in self._handles:
+            h.wait_ready()
+        for h in self._handles:
+            t = threading.Thread(target=self._runner, args=(h,), name=f"{self.sid}-runner-{h.index}", daemon=True)
+            t.start()
+            self._runners.append(t)
+        s = self.session
+        self._decls.append(s.declare_queryable(self.keys.repair, lambda q: self._on_query(q, self.keys.repair),
+                                               complete=True))
+        mine = self.keys.repair_at(self.sid)
+        self._decls.append(s.declare_queryable(mine, lambda q: self._on_query(q, mine), complete=True))
+        self._decls.append(s.declare_queryable(self.keys.status(self.sid), self._on_status, complete=True))
+        if c.auto_repair:
+            self._paths_sub = s.declare_subscriber(self.keys.paths_all, self._on_path)
+        self.state = "running"
+        # the token last: a client that sees it can be served at once
+        self._token = s.liveliness().declare_token(self.keys.alive(self.sid))
+        self._log(f"repair service {self.sid} ready: {c.workers} worker(s), queue {c.queue_limit}, prefix "
+                  f"{c.prefix!r}, auto-repair {'on' if c.auto_repair else 'off'}")
+        return self
+
+    def close(self) -> None:
+        """Stop: leave the network view, reject queued work, let running work finish within
+        ``drain_timeout`` (then stop it), undeclare everything, stop the workers."""
+        if self._closed.is_set():
+            return
+        self._closed.set()
+        self.state = "stopping"
+        if self._token is not None:
+            self._token.undeclare()
+        if self._paths_sub is not None:
+            self._paths_sub.undeclare()
+        while True:  # queued but not started: the client can retry elsewhere
+            try:
+                job = self._queue.get_nowait()
+            except queue.Empty:
+                break
+            if job is not None:
+                self._finish(job, ("error", "shutting_down", "the service stopped before running this request"), 0.0)
+        for _ in self._runners:
+            self._queue.put(None)  # blocks only while runners still hold queue slots
+        deadline = time.monotonic() + self.config.drain_timeout
+        for t in self._runners:
+            t.join(max(0.0, deadline - time.monotonic()))
+        for h in self._handles:
+            h.closed = True
+            if any(t.is_alive() for t in self._runners):
+                h.kill()  # the runner then reports shutting_down to its job's waiters
+        for t in self._runners:
+            t.join(5.0)
+        for d in self._decls:
+            d.undeclare()
+        for h in self._handles:
+            h.close()
+        self._log(f"repair service {self.sid} stopped: served {self.served}, failed {self.failed}")
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # --- status ----------------------------------------------------------------------------
+    def status(self) -> StatusReply:
+        with self._lock:
+            lat = statistics.median(self._latencies) if self._latencies else None
+        return StatusReply(self.sid, self.config.workers, self.busy_workers, self._queue.qsize(),
+                           self.config.queue_limit, self.served, self.failed, self.rejected_busy, lat,
+                           time.monotonic() - self._started, self.registry.names(), self.config.auto_repair,
+                           self.state)
+
+    def _on_status(self, query) -> None:
+        try:
+            query.reply(self.keys.status(self.sid), encode(self.status()))
+        finally:
+            query.drop()
+
+    # --- admission -------------------------------------------------------------------------
+    def _on_query(self, query, key: str) -> None:
+        received = time.monotonic()
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+
+        def answer(data: bytes, q=query):
+            try:
+                q.reply(key, data, congestion_control=_blocking())
+            except Exception as e:  # the querier may be gone: nothing to do but note it
+                self._log(f"reply failed: {e}")
+            finally:
+                q.drop()
+
+        try:
+            if self._closed.is_set():
+                raise ProtocolError("shutting_down", "the service is stopping")
+            req = decode(payload, self.config.limits, expect="repair_request")
+            self._admit(req, hashlib.sha1(payload).digest(), answer, received)
+        except ProtocolError as e:
+            self._reject(e, answer)
+        except Exception as e:  # never let a bug leave the query unanswered
+            self._reject(ProtocolError("internal", f"{type(e).__name__}: {e}"), answer)
+
+    def _on_path(self, sample) -> None:
+        """A recorded path: repair it if it falls in this service's shard, publish the result."""
+        path_id = Keys.last_chunk(sample.key_expr)
+        k, n = self.config.auto_shard
+        if zlib.crc32(path_id.encode()) % n != k:
+            return
+        out_key = self.keys.repaired(path_id)
+
+        def publish(data: bytes):
+            try:
+                self.session.put(out_key, data, congestion_control=_blocking())
+            except Exception as e:
+                self._log(f"publish on {out_key} failed: {e}")
+
+        payload = sample.payload.to_bytes()
+        digest = hashlib.sha1(payload).digest()
+        rid = f"auto:{path_id}:{digest.hex()[:12]}"  # the same path again: the cached answer
+        try:
+            if self._closed.is_set():
+                raise ProtocolError("shutting_down", "the service is stopping", rid)
+            pm = decode(payload, self.config.limits, expect="path")
+            if not pm.scene:
+                raise ProtocolError("invalid_field", f"recorded path {path_id!r} names no scene: cannot repair it", rid)
+            pm.path_id = path_id
+            c = self.config
+            req = RepairRequest(rid, pm.scene, pm, list(c.auto_methods) if c.auto_methods else None, {}, None, None,
+                                c.auto_seed, c.auto_time_budget, c.auto_query)
+            self._admit(req, digest, publish, time.monotonic(), path_id=path_id)
+        except ProtocolError as e:
+            e.request_id = e.request_id or rid
+            self._reject(e, publish)
+        except Exception as e:
+            self._reject(ProtocolError("internal", f"{type(e).__name__}: {e}", rid), publish)
+
+    def _reject(self, e: ProtocolError, waiter) -> None:
+        with self._lock:
+            if e.code == "busy":
+                self.rejected_busy += 1
+            else:
+                self.failed += 1
+        waiter(encode(ErrorReply.from_exception(e, self.sid)))
+
+    def _admit(self, req: RepairRequest, digest: bytes, waiter, received: float, path_id: str | None = None) -> None:
+        rid = req.request_id
+        with self._lock:
+            hit = self._cache.get(rid)
+            if hit is None and rid in self._inflight:
+                job = self._inflight[rid]
+                if job.digest != digest:
+                    raise ProtocolError("conflict", f"request id {rid!r} is in use for a different request", rid)
+                job.waiters.append(waiter)  # a retry while the first try runs: one repair, two replies
+                return
+        if hit is not None:
+            if hit[0] != digest:
+                raise ProtocolError("conflict", f"request id {rid!r} was used for a different request", rid)
+            with self._lock:
+                self._cache.move_to_end(rid)
+            waiter(hit[1])
+            return
+        job = self._prepare(req, digest, received, path_id)
+        job.waiters.append(waiter)
+        with self._lock:
+            if rid in self._inflight:  # lost a race with an identical request: join it
+                self._inflight[rid].waiters.append(waiter)
+                return
+            if self._closed.is_set():
+                raise ProtocolError("shutting_down", "the service is stopping", rid)
+            try:
+                self._queue.put_nowait(job)
+            except queue.Full:
+                raise ProtocolError("busy", f"service {self.sid} has {self.config.queue_limit} requests queued; "
+                                    "retry later or on another service", rid) from None
+            self._inflight[rid] = job
+
+    def _prepare(self, req: RepairRequest, digest: bytes, received: float, path_id) -> Job:
+        """Everything that can be checked without running the repair."""
+        rid, c = req.request_id, self.config
+        try:
+            scene = self.registry.get(req.scene)
+        except UnknownScene as e:
+            raise ProtocolError("unknown_scene", str(e), rid) from None
+        except Exception as e:  # a scene file that fails to load is the server's problem, named
+            raise ProtocolError("unknown_scene", f"scene {req.scene!r} cannot be loaded: {e}", rid) from None
+        states = fit_states(req.path.states, scene.space, c.limits, rid)
+        budget = c.default_time_budget if req.time_budget is None else req.time_budget
+        if budget > c.max_time_budget:
+            raise ProtocolError("invalid_field", f"time_budget {budget:g} s exceeds this service's limit of "
+                                f"{c.max_time_budget:g} s", rid)
+        self._check_settings(req)
+        task = {"scene": req.scene, "states": states, "methods": req.methods, "params": req.params,
+                "postprocess": req.postprocess, "path_evaluator": req.path_evaluator, "seed": req.seed,
+                "time_budget": budget, "query": req.query}
+        return Job(req, task, digest, received, budget + c.timeout_grace, path_id=path_id or req.path.path_id)
+
+    @staticmethod
+    def _check_settings(req: RepairRequest) -> None:
+        from pathmod.modifier.parts import lookup
+        from pathmod.repair import make_settings
+        try:
+            s = make_settings(req.methods, req.params, req.seed, None, req.postprocess, req.path_evaluator or "valid")
+            for name in s.strategies:
+                lookup("strategy", name)(dict(s.params.get(name, {})))
+        except (ValueError, TypeError, KeyError) as e:
+            raise ProtocolError("bad_settings", str(e).strip("'\""), req.request_id) from None
+
+    # --- running ---------------------------------------------------------------------------
+    def _runner(self, handle: WorkerHandle) -> None:
+        while True:
+            job = self._queue.get()
+            if job is None:
+                return
+            with self._lock:
+                self.busy_workers += 1
+            started = time.monotonic()
+            try:
+                answer = handle.run(job.task, job.hard_timeout)
+            except Exception as e:
+                answer = ("error", "internal", f"{type(e).__name__}: {e}")
+            if self._closed.is_set() and answer[0] == "error" and answer[1] in ("worker_crashed", "timeout"):
+                answer = ("error", "shutting_down", "the service stopped while this request ran")
+            with self._lock:
+                self.busy_workers -= 1
+            self._finish(job, answer, started)
+
+    def _finish(self, job: Job, answer: tuple, started: float) -> None:
+        req, now = job.request, time.monotonic()
+        if answer[0] == "ok":
+            _, states, summary, seconds = answer
+            scene = self.registry.get(req.scene)
+            meta = dict(req.path.metadata)
+            meta.update({"scene": req.scene, "repaired_by": summary.get("strategy"), "seed": req.seed,
+                         "service": self.sid})
+            report = {k: v for k, v in summary.items() if k not in ("before", "metrics")}
+            reply = RepairReply(req.request_id, self.sid,
+                                PathMessage(states, job.path_id, req.scene, scene.space.describe(), None, meta),
+                                bool(summary["accepted"]), summary["before"], summary["metrics"], report,
+                                {"queued": (started or now) - job.received, "repair": seconds,
+                                 "service": now - job.received})
+            data, ok = encode(reply), True
+        else:
+            data, ok = encode(ErrorReply(answer[1], answer[2], req.request_id, self.sid)), False
+        with self._lock:
+            if ok:
+                self._cache[req.request_id] = (job.digest, data)
+                while len(self._cache) > self.config.cache_size:
+                    self._cache.popitem(last=False)
+                self.served += 1
+                self._latencies.append(now - job.received)
+            else:
+                self.failed += 1
+            self._inflight.pop(req.request_id, None)
+            waiters = list(job.waiters)
+        for w in waiters:
+            w(data)
+
+    def _log(self, msg: str) -> None:
+        (self.config.log or (lambda m: print(m, file=sys.stderr, flush=True)))(msg)
+
+
+def main(config: RepairServiceConfig, stop: threading.Event | None = None, ready: threading.Event | None = None) -> int:
+    """Serve until ``stop`` is set or SIGINT/SIGTERM arrives; returns an exit code."""
+    import zenoh
+    stop = stop or threading.Event()
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop.set())
+    with zenoh.open(config.zenoh if config.zenoh is not None else zenoh.Config()) as session:
+        service = RepairService(config, session)
+        try:
+            service.start()
+            if ready is not None:
+                ready.set()
+            while not stop.wait(0.2):
+                pass
+        finally:
+            service.close()
+    return 0

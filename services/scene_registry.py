@@ -1,0 +1,71 @@
+"""The scenes a service can repair in: pathmod's built-ins plus ``<scene dir>/<name>.xml``.
+
+A request names a scene; it never carries MJCF or a file name, so it cannot make the server read
+an arbitrary file or pull in an ``<include>``: names are single safe words (no separators, no
+``..``), and the resolved file must lie inside the configured directory (symlinks included).
+Inline scenes are not supported. Scene files themselves are trusted server configuration; their
+own includes resolve relative to the scene directory as MuJoCo does.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import threading
+
+from pathmod.scene import Scene, SceneError
+
+_NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_-]{0,63}$")
+
+
+class UnknownScene(LookupError):
+    pass
+
+
+class SceneRegistry:
+    """Thread-safe, caching lookup of scenes by name."""
+
+    def __init__(self, scene_dir: str | None = None):
+        self.scene_dir = os.path.realpath(scene_dir) if scene_dir else None
+        if self.scene_dir and not os.path.isdir(self.scene_dir):
+            raise SceneError(f"scene directory {scene_dir!r} does not exist")
+        self._cache: dict[str, Scene] = {}
+        self._lock = threading.Lock()
+
+    def names(self) -> list[str]:
+        from pathmod.scenes import builtin_names
+        out = list(builtin_names())
+        if self.scene_dir:
+            for f in sorted(os.listdir(self.scene_dir)):
+                stem, ext = os.path.splitext(f)
+                if ext == ".xml" and _NAME.match(stem) and stem not in out:
+                    out.append(stem)
+        return out
+
+    def _file(self, name: str) -> str | None:
+        if not self.scene_dir:
+            return None
+        f = os.path.realpath(os.path.join(self.scene_dir, name + ".xml"))
+        if os.path.dirname(f) != self.scene_dir or not os.path.isfile(f):
+            return None
+        return f
+
+    def get(self, name: str) -> Scene:
+        """The scene called ``name``; UnknownScene if there is none (or the name is unsafe);
+        SceneError if its file does not load."""
+        if not isinstance(name, str) or not _NAME.match(name):
+            raise UnknownScene(f"invalid scene name {name!r}: scenes are named by one word of A-Z a-z 0-9 _ -")
+        with self._lock:
+            if name in self._cache:
+                return self._cache[name]
+        from pathmod.scenes import BUILTIN, load_scene
+        if name in BUILTIN:
+            scene = load_scene(name)
+        else:
+            f = self._file(name)
+            if f is None:
+                raise UnknownScene(f"unknown scene {name!r} (this service has: {', '.join(self.names())})")
+            scene = Scene.from_file(f)
+        with self._lock:
+            self._cache[name] = scene
+        return scene

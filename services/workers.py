@@ -1,0 +1,189 @@
+"""Worker processes: each holds its own scenes and MuJoCo checkers and runs ``pathmod.repair``.
+
+Processes, not threads, so a repair that crashes (a segfault in native code, ``os._exit`` in a
+plugin) or overruns its budget costs only its own request: the owner kills it and starts a new
+one. One ``WorkerHandle`` is driven by exactly one thread of the service (not thread safe).
+
+A task is a dict (pickled over a pipe): scene, states, methods, params, postprocess,
+path_evaluator, seed, time_budget, query. The answer is ``("ok", states, summary, seconds)`` or
+``("error", code, message)`` with a protocol error code.
+"""
+
+from __future__ import annotations
+
+import importlib
+import multiprocessing as mp
+import os
+import signal
+import time
+
+# modules every worker needs, imported once in the fork server so a (re)started worker is ready
+# in milliseconds instead of the second a fresh interpreter takes to import numpy and MuJoCo
+_PRELOAD = ["numpy", "mujoco", "pathmod.repair", "pathmod.scenes", "pathmod.strategies", "services.scene_registry"]
+
+
+def _context():
+    if "forkserver" in mp.get_all_start_methods():
+        ctx = mp.get_context("forkserver")
+        ctx.set_forkserver_preload(_PRELOAD)
+        return ctx
+    return mp.get_context("spawn")
+
+
+def run_task(task: dict, registry, checkers: dict):
+    """Run one repair task in this process; returns the answer tuple (never raises)."""
+    from pathmod.path import Path, PathError
+    from pathmod.repair import make_settings, repair
+    from pathmod.scene import SceneError
+    from .scene_registry import UnknownScene
+    try:
+        scene = registry.get(task["scene"])
+    except (UnknownScene, SceneError) as e:
+        return ("error", "unknown_scene", str(e))
+    try:
+        settings = make_settings(task.get("methods"), task.get("params") or {}, task.get("seed", 0),
+                                 task.get("time_budget"), task.get("postprocess"),
+                                 task.get("path_evaluator") or "valid")
+    except (ValueError, TypeError, KeyError) as e:
+        return ("error", "bad_settings", str(e))
+    checker = checkers.get(task["scene"])
+    if checker is None:
+        checker = checkers[task["scene"]] = scene.checker()
+    try:
+        path = Path(task["states"], scene.space)
+    except PathError as e:
+        return ("error", "bad_path", str(e))
+    t0 = time.perf_counter()
+    try:
+        report = repair(scene, path, settings, checker, query=task.get("query", "scene"))
+    except (ValueError, TypeError) as e:  # strategy parameters are checked when the strategy is built
+        return ("error", "bad_settings", f"{type(e).__name__}: {e}")
+    return ("ok", report.path.states, report.summary(), time.perf_counter() - t0)
+
+
+def _worker_main(conn, scene_dir, plugins):
+    # Ctrl-C reaches the whole process group; the service decides what happens to running work
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        for mod in plugins:
+            importlib.import_module(mod)
+        from .scene_registry import SceneRegistry
+        registry = SceneRegistry(scene_dir)
+    except Exception as e:
+        conn.send(("failed", f"{type(e).__name__}: {e}"))
+        return
+    conn.send(("ready", os.getpid()))
+    checkers: dict = {}
+    while True:
+        try:
+            task = conn.recv()
+        except (EOFError, OSError):  # the service went away: nothing left to do
+            return
+        if task is None:
+            return
+        try:
+            answer = run_task(task, registry, checkers)
+        except Exception as e:  # a bug in a strategy must not take the worker down
+            answer = ("error", "internal", f"{type(e).__name__}: {e}")
+        try:
+            conn.send(answer)
+        except (OSError, ValueError):
+            return
+
+
+class WorkerStartError(RuntimeError):
+    pass
+
+
+class WorkerHandle:
+    """One worker process and its pipe."""
+
+    def __init__(self, index: int, scene_dir: str | None = None, plugins=(), start_timeout: float = 60.0):
+        self.index, self.scene_dir, self.plugins = index, scene_dir, tuple(plugins)
+        self.start_timeout = start_timeout
+        self.proc = self.conn = None
+        self.closed = False
+        self.restarts = 0
+
+    def start(self) -> None:
+        ctx = _context()
+        parent, child = ctx.Pipe()
+        self.proc = ctx.Process(target=_worker_main, args=(child, self.scene_dir, self.plugins),
+                                name=f"pathmod-repair-worker-{self.index}", daemon=True)
+        self.proc.start()
+        child.close()
+        self.conn = parent
+
+    def wait_ready(self) -> None:
+        if not self.conn.poll(self.start_timeout):
+            self.kill()
+            raise WorkerStartError(f"worker {self.index} did not start within {self.start_timeout:g} s")
+        try:
+            msg = self.conn.recv()
+        except EOFError:
+            raise WorkerStartError(f"worker {self.index} died while starting") from None
+        if msg[0] != "ready":
+            raise WorkerStartError(f"worker {self.index} failed to start: {msg[1]}")
+
+    def restart(self) -> None:
+        self.kill()
+        if self.closed:
+            return
+        self.restarts += 1
+        self.start()
+        self.wait_ready()
+
+    def run(self, task: dict, timeout: float):
+        """Send ``task``, wait at most ``timeout`` seconds for its answer. A dead worker gives
+        ``("error", "worker_crashed", ...)``; an overrun kills it and gives ``timeout``; either way
+        the worker is replaced before this returns (unless the handle was closed)."""
+        if self.closed:
+            return ("error", "shutting_down", "the service is stopping")
+        if self.proc is None or not self.proc.is_alive():  # died while idle: not this task's fault
+            try:
+                self.restart()
+            except WorkerStartError as e:
+                self.proc = None
+                return ("error", "internal", str(e))
+        try:
+            self.conn.send(task)
+            if self.conn.poll(timeout):
+                return self.conn.recv()
+        except (EOFError, OSError, BrokenPipeError):
+            self.proc.join(1.0)
+            code = self.proc.exitcode
+            self._replace()
+            if self.closed:
+                return ("error", "shutting_down", "the service stopped while this request ran")
+            return ("error", "worker_crashed", f"the worker process died while repairing (exit code {code})")
+        self._replace()
+        if self.closed:
+            return ("error", "shutting_down", "the service stopped while this request ran")
+        return ("error", "timeout", f"the repair did not finish within {timeout:.3g} s; its worker was stopped")
+
+    def _replace(self) -> None:
+        try:
+            self.restart()
+        except WorkerStartError:
+            # leave it dead: the next run() tries again, and the error shows in the logs/status
+            self.proc = None
+
+    def kill(self) -> None:
+        if self.proc is not None and self.proc.is_alive():
+            self.proc.kill()
+        if self.proc is not None:
+            self.proc.join(2.0)
+        if self.conn is not None:
+            self.conn.close()
+        self.conn = None
+
+    def close(self, timeout: float = 2.0) -> None:
+        """Ask the worker to exit; kill it if it does not."""
+        self.closed = True
+        if self.proc is not None and self.proc.is_alive() and self.conn is not None:
+            try:
+                self.conn.send(None)
+            except (OSError, ValueError):
+                pass
+            self.proc.join(timeout)
+        self.kill()
