@@ -259,4 +259,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # run the canonical module's main, so plugins raising pathmod.cli.CliError are caught here too
+    from pathmod.cli import main as _main
+    sys.exit(_main())

@@ -1,5 +1,220 @@
-"""Networked commands (serve repair, request, router). Filled in by the service issue."""
+"""Networked commands: ``serve repair``, ``request``, ``services``, ``router``.
+
+zenoh is imported only inside the command functions, so ``pathmod`` itself never needs it.
+With no zenoh flags (and no ``ZENOH_CONFIG``) every command connects to the local router at
+``tcp/127.0.0.1:7447`` (``pathmod router`` listens there by default) and also scouts by multicast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+
+from .keys import DEFAULT_PREFIX
+from .zenoh_config import DEFAULT_ROUTER, add_zenoh_args, config_from_args
+
+
+def _zenoh_conf(args, **kw):
+    from pathmod.cli import CliError
+    try:
+        return config_from_args(args, **kw)
+    except Exception as e:  # a bad --cfg or config file: one line, not a traceback
+        raise CliError(f"zenoh configuration: {e}") from None
+
+
+def _open(conf):
+    import zenoh
+    from pathmod.cli import CliError
+    try:
+        return zenoh.open(conf)
+    except Exception as e:
+        raise CliError(f"no repair service reachable: cannot open a zenoh session ({e})") from None
+
+
+# --- serve repair ------------------------------------------------------------------------
+def cmd_serve_repair(args) -> int:
+    from pathmod.cli import CliError
+    from .protocol import Limits
+    from .repair_service import RepairServiceConfig, main
+    try:
+        k, _, n = args.auto_shard.partition("/")
+        limits = Limits(max_bytes=args.max_bytes, max_nodes=args.max_nodes)
+        config = RepairServiceConfig(
+            prefix=args.prefix, service_id=args.id, workers=args.workers, queue_limit=args.queue,
+            scene_dir=args.scene_dir, plugins=tuple(args.plugin), default_time_budget=args.default_time_budget,
+            max_time_budget=args.max_time_budget, timeout_grace=args.timeout_grace, limits=limits,
+            cache_size=args.cache_size, auto_repair=args.auto_repair, auto_shard=(int(k), int(n)),
+            auto_methods=tuple(args.auto_method) or None, auto_seed=args.auto_seed,
+            auto_time_budget=args.auto_time_budget, auto_query=args.auto_query, drain_timeout=args.drain_timeout,
+            zenoh=_zenoh_conf(args, default_connect=(DEFAULT_ROUTER,)))
+    except (ValueError, ImportError) as e:
+        raise CliError(str(e)) from None
+    return main(config)
+
+
+def _add_serve_repair(serve_sub) -> None:
+    p = serve_sub.add_parser("repair", help="serve repairs over zenoh (worker processes, bounded queue)")
+    p.add_argument("--prefix", default=DEFAULT_PREFIX, help="key expression prefix")
+    p.add_argument("--id", help="service id in key expressions (default: repair-<random>)")
+    p.add_argument("--workers", type=int, help="worker processes (default: one per core)")
+    p.add_argument("--queue", type=int, default=16, help="requests that may wait; beyond it the reply is 'busy'")
+    p.add_argument("--scene-dir", help="directory of extra scenes, <name>.xml, requested by name")
+    p.add_argument("--plugin", action="append", default=[], metavar="MODULE",
+                   help="module to import in the service and its workers (registers strategies)")
+    p.add_argument("--default-time-budget", type=float, default=10.0, help="seconds when a request gives none")
+    p.add_argument("--max-time-budget", type=float, default=120.0, help="most seconds a request may ask for")
+    p.add_argument("--timeout-grace", type=float, default=0.5, help="seconds past the budget before a worker is killed")
+    p.add_argument("--max-nodes", type=int, default=100_000, help="largest path accepted")
+    p.add_argument("--max-bytes", type=int, default=16 * 1024 * 1024, help="largest message accepted")
+    p.add_argument("--cache-size", type=int, default=1024, help="answers kept for retried request ids")
+    p.add_argument("--auto-repair", action=argparse.BooleanOptionalAction, default=True,
+                   help="repair paths published on <prefix>/paths/<id>, publish on <prefix>/repaired/<id>")
+    p.add_argument("--auto-shard", default="0/1", metavar="K/N",
+                   help="with N services, each takes the recorded paths whose id hashes to K mod N")
+    p.add_argument("--auto-method", action="append", default=[], metavar="NAME",
+                   help="strategy chain for recorded paths (default: pathmod's default chain)")
+    p.add_argument("--auto-seed", type=int, default=0, help="seed for recorded paths")
+    p.add_argument("--auto-time-budget", type=float, help="budget for recorded paths (default: --default-time-budget)")
+    p.add_argument("--auto-query", choices=("path", "scene"), default="path",
+                   help="recorded paths keep their own ends (path) or go to the scene's start/goal")
+    p.add_argument("--drain-timeout", type=float, default=10.0, help="seconds running work may finish on shutdown")
+    add_zenoh_args(p)
+    p.set_defaults(fn=cmd_serve_repair)
+
+
+# --- request -----------------------------------------------------------------------------
+def _read_path(filename: str):
+    import numpy as np
+    from pathmod.cli import CliError
+    from pathmod.path import Path, PathError
+    if not os.path.exists(filename):
+        raise CliError(f"no such file: {filename}")
+    ext = os.path.splitext(filename)[1].lower()
+    try:
+        if ext == ".npy":
+            return np.load(filename, allow_pickle=False)
+        if ext == ".msgpack":
+            with open(filename, "rb") as f:
+                return Path.from_msgpack(f.read())
+    except PathError:
+        raise
+    except Exception as e:
+        raise CliError(f"cannot read {filename}: {e}") from None
+    raise CliError(f"unknown path file type {ext!r} (use .npy or .msgpack)")
+
+
+def cmd_request(args) -> int:
+    import time
+
+    from pathmod.cli import CliError, _json_default, repair_report_text, settings_from_args
+    from pathmod.path import Path
+    from pathmod.space import space_from_description
+    from .client import NoServiceError, RemoteError, RepairClient, RequestTimeout, request_from_settings
+    settings = settings_from_args(args)  # validates the strategy options exactly as `pathmod repair` does
+    fields = {"methods": list(settings.strategies) if args.method else None,
+              "params": {k: dict(v) for k, v in settings.params.items()},
+              "postprocess": [] if args.no_postprocess else (args.postprocess or None)}
+    src = _read_path(args.input)
+    req = request_from_settings(args.scene, src, fields, seed=args.seed, time_budget=args.time_budget,
+                                query=args.query, request_id=args.request_id)
+    conf = _zenoh_conf(args, default_connect=(DEFAULT_ROUTER,))
+    t0 = time.perf_counter()
+    with _open(conf) as session:
+        try:
+            with RepairClient(session, args.prefix, discovery_timeout=args.discovery_timeout) as client:
+                reply = client.submit(req, timeout=args.timeout)
+        except NoServiceError as e:
+            raise CliError(str(e)) from None
+        except RemoteError as e:
+            raise CliError(f"repair service error {e}") from None
+        except RequestTimeout as e:
+            raise CliError(str(e)) from None
+    rtt = time.perf_counter() - t0
+    space = space_from_description(reply.path.space)
+    out = Path(reply.path.states, space, reply.path.metadata)
+    out.save(args.output)
+    summary = reply.summary()
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({**summary, "service": reply.service, "timings": reply.timings}, f, indent=1,
+                      default=_json_default)
+    print(repair_report_text(summary))
+    t = reply.timings
+    print(f"served by {reply.service}: repair {t.get('repair', 0) * 1000:.1f} ms, in service "
+          f"{t.get('service', 0) * 1000:.1f} ms, command total {rtt * 1000:.1f} ms")
+    print(f"wrote {args.output}")
+    return 0 if reply.accepted else 1
+
+
+def _add_request(sub) -> None:
+    from pathmod.cli import method_args
+    p = sub.add_parser("request", help="repair a path on a repair service over zenoh (prints what `repair` prints)")
+    p.add_argument("scene", help="scene name known to the service (built-ins, or its --scene-dir)")
+    p.add_argument("input", help="path file (.npy or .msgpack)")
+    p.add_argument("-o", "--output", required=True, help="where to write the repaired path (.npy or .msgpack)")
+    p.add_argument("--query", choices=("scene", "path"), default="scene",
+                   help="repair toward the scene's start/goal (default) or keep the path's own ends")
+    p.add_argument("--json", metavar="FILE", help="also write the full reply as JSON")
+    p.add_argument("--prefix", default=DEFAULT_PREFIX, help="key expression prefix")
+    p.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for an answer, retries included")
+    p.add_argument("--discovery-timeout", type=float, default=1.0, help="seconds to look for live services")
+    p.add_argument("--request-id", help="idempotency key (default: random); a retry with it gets the same answer")
+    method_args(p)
+    add_zenoh_args(p)
+    p.set_defaults(fn=cmd_request)
+
+
+# --- services ----------------------------------------------------------------------------
+def cmd_services(args) -> int:
+    from .client import RepairClient
+    with _open(_zenoh_conf(args, default_connect=(DEFAULT_ROUTER,))) as session:
+        with RepairClient(session, args.prefix, discovery_timeout=args.discovery_timeout) as client:
+            live = client.services()
+            status = {s.service: s for s in client.status(timeout=args.discovery_timeout)}
+    if args.json:
+        print(json.dumps([dict(status[s].__dict__) if s in status else {"service": s} for s in live]))
+        return 0 if live else 1
+    if not live:
+        print(f"no repair service reachable under {args.prefix!r}")
+        return 1
+    print(f"{'service':<20}{'state':>10}{'workers':>9}{'busy':>6}{'queue':>9}{'served':>8}{'failed':>8}"
+          f"{'busy rej':>10}{'median ms':>11}")
+    for sid in live:
+        s = status.get(sid)
+        if s is None:
+            print(f"{sid:<20}{'(no status)':>10}")
+            continue
+        med = "-" if s.median_latency is None else f"{s.median_latency * 1000:.1f}"
+        print(f"{sid:<20}{s.state:>10}{s.workers:>9}{s.busy_workers:>6}{f'{s.queue_depth}/{s.queue_limit}':>9}"
+              f"{s.served:>8}{s.failed:>8}{s.rejected_busy:>10}{med:>11}")
+    return 0
+
+
+def _add_services(sub) -> None:
+    p = sub.add_parser("services", help="list the live repair services and their status")
+    p.add_argument("--prefix", default=DEFAULT_PREFIX, help="key expression prefix")
+    p.add_argument("--discovery-timeout", type=float, default=1.0, help="seconds to wait for answers")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    add_zenoh_args(p)
+    p.set_defaults(fn=cmd_services)
+
+
+# --- router ------------------------------------------------------------------------------
+def cmd_router(args) -> int:
+    from .router import run_router
+    return run_router(_zenoh_conf(args, default_mode="router", default_listen=(DEFAULT_ROUTER,)))
+
+
+def _add_router(sub) -> None:
+    p = sub.add_parser("router", help=f"run a zenoh router in this process (default listen {DEFAULT_ROUTER})")
+    add_zenoh_args(p)
+    p.set_defaults(fn=cmd_router)
 
 
 def register(sub, serve_sub) -> None:
     """Add this package's commands to the ``pathmod`` CLI; zenoh is imported only when one runs."""
+    _add_serve_repair(serve_sub)
+    _add_request(sub)
+    _add_services(sub)
+    _add_router(sub)

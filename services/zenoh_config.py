@@ -28,11 +28,19 @@ def add_zenoh_args(parser: argparse.ArgumentParser) -> None:
 
 
 def make_config(mode: str | None = None, connect=(), listen=(), config_file: str | None = None,
-                cfg=(), multicast: bool = True):
-    """A ``zenoh.Config`` from explicit values (what the CLI flags and tests both use)."""
+                cfg=(), multicast: bool = True, default_connect=(), default_listen=()):
+    """A ``zenoh.Config`` from explicit values (what the CLI flags and tests both use).
+
+    ``default_connect``/``default_listen`` apply only when no config file (``-c`` or
+    ``ZENOH_CONFIG``) and no explicit endpoints of that kind are given: how the commands find
+    the local ``pathmod router`` with no flags at all.
+    """
     import zenoh
     config_file = config_file or os.environ.get("ZENOH_CONFIG")
     conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+    if not config_file:
+        connect = connect or default_connect
+        listen = listen or default_listen
     if mode:
         conf.insert_json5("mode", json.dumps(mode))
     if connect:
@@ -49,9 +57,25 @@ def make_config(mode: str | None = None, connect=(), listen=(), config_file: str
     return conf
 
 
-def config_from_args(args: argparse.Namespace, default_mode: str | None = None):
+def config_from_args(args: argparse.Namespace, default_mode: str | None = None, default_connect=(),
+                     default_listen=()):
     return make_config(args.mode or default_mode, args.connect, args.listen, args.config, args.cfg,
-                       multicast=not args.no_multicast_scouting)
+                       multicast=not args.no_multicast_scouting, default_connect=default_connect,
+                       default_listen=default_listen)
+
+
+def describe_config(conf) -> str:
+    """One line naming the mode and endpoints, for a command's start-up message."""
+    def get(key):
+        try:
+            return json.loads(conf.get_json(key))
+        except Exception:
+            return None
+    mode = get("mode") or "peer"
+    listen = get("listen/endpoints")
+    if isinstance(listen, dict):
+        listen = listen.get(mode)
+    return f"mode {mode}, connect {get('connect/endpoints') or []}, listen {listen or []}"
 
 
 def loopback_config(port: int, *, listen: bool = False, mode: str = "peer"):
