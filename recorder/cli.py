@@ -31,7 +31,7 @@ def cmd_teleop(args) -> int:
     import zenoh
     from pathmod.cli import CliError
     from pathmod.scenes import load_scene
-    from services.zenoh_config import config_from_args
+    from services.zenoh_config import DEFAULT_ROUTER, config_from_args
     from .devices import DeviceError, make_device
     from .teleop import teleop
     scene = load_scene(args.scene)
@@ -53,7 +53,7 @@ def cmd_teleop(args) -> int:
     dev_id = args.device_id or f"{args.device}-{os.getpid()}"
     _term_as_interrupt()
     stop = threading.Event()
-    with zenoh.open(config_from_args(args)) as session:
+    with zenoh.open(config_from_args(args, default_connect=(DEFAULT_ROUTER,))) as session:
         try:
             if args.device == "keyboard":
                 print("keys: w/s a/d r/f move, u/o i/k j/l rotate, space start/stop, m mark, x discard, q quit",
@@ -73,7 +73,7 @@ def cmd_teleop(args) -> int:
 def cmd_serve_recorder(args) -> int:
     import time
     import zenoh
-    from services.zenoh_config import config_from_args
+    from services.zenoh_config import DEFAULT_ROUTER, config_from_args
     from .service import Recorder, RecorderSettings
     spacing = args.spacing
     if spacing not in ("auto",):
@@ -82,7 +82,7 @@ def cmd_serve_recorder(args) -> int:
                                 flush_interval=args.flush_interval, fsync=args.fsync, spacing=spacing,
                                 publish=not args.no_publish, resume_timeout=args.resume_timeout)
     _term_as_interrupt()
-    with zenoh.open(config_from_args(args)) as session:
+    with zenoh.open(config_from_args(args, default_connect=(DEFAULT_ROUTER,))) as session:
         rec = Recorder(session, settings).start()
         print(f"recorder {args.id}: storing in {os.path.abspath(args.store)}", flush=True)
         try:
@@ -98,11 +98,11 @@ def cmd_serve_recorder(args) -> int:
 def cmd_recorder(args) -> int:
     import zenoh
     from pathmod.cli import CliError
-    from services.zenoh_config import config_from_args
+    from services.zenoh_config import DEFAULT_ROUTER, config_from_args
     from .client import ControlError, control, status
     fields = {k: v for k, v in (("device", args.device), ("episode", args.episode), ("label", args.label),
                                 ("format", args.format)) if v}
-    with zenoh.open(config_from_args(args)) as session:
+    with zenoh.open(config_from_args(args, default_connect=(DEFAULT_ROUTER,))) as session:
         try:
             out = status(session, args.prefix, args.id) if args.op == "status" else \
                 control(session, args.op, args.prefix, args.id, **fields)
@@ -164,9 +164,7 @@ def register(sub, serve_sub) -> None:
     p.add_argument("--seed", type=int, default=1, help="operator and repair seed")
     p.add_argument("--duration", type=float, default=4.0, help="seconds per episode")
     p.add_argument("--scenes", default="walls,hook_rigid", help="comma-separated scenes")
-    p.add_argument("--repair", choices=("auto", "service", "builtin"), default="auto",
-                   help="repair with `pathmod serve repair` (service), the recorder's stand-in responder"
-                   " (builtin), or the service when installed (auto)")
+    p.add_argument("--workers", type=int, default=1, help="repair service worker processes (default 1)")
     p.add_argument("--port", type=int, help="router port (default: a free one)")
     p.set_defaults(fn=cmd_demo)
 

@@ -1,9 +1,9 @@
 """``pathmod demo``: the whole capture-and-repair loop on this machine, in one command.
 
-It starts, on loopback, a zenoh router (in this process), the recorder service and the repair
-service (subprocesses; the recorder's stand-in responder in this process when the repair service
-is not installed, or with ``--repair builtin``), then one scripted haptic operator per scene
-(subprocesses, concurrently). Each operator records one episode; the recorder finalises it and
+It starts, on loopback, a zenoh router (in this process), the recorder service
+(``pathmod serve recorder``) and the repair service (``pathmod serve repair``) as subprocesses,
+then one scripted haptic operator per scene (``pathmod teleop --device scripted``, subprocesses,
+concurrently). Each operator records one episode; the recorder finalises it and
 publishes it; the repair service repairs it; the recorder stores the result. The demo then
 prints the paper's table for each scene (recorded vs repaired), writes ``<scene>.recorded.npy``,
 ``<scene>.repaired.npy`` and ``<scene>.png`` into ``--out``, shuts everything down and exits
@@ -26,17 +26,6 @@ PREFIX = "pathmod"
 
 class DemoError(RuntimeError):
     pass
-
-
-def _repair_service_installed() -> bool:
-    from pathmod.cli import build_parser
-    ap = build_parser()
-    for action in ap._subparsers._group_actions:
-        serve = action.choices.get("serve")
-        if serve is not None:
-            for a in serve._subparsers._group_actions:
-                return "repair" in a.choices
-    return False
 
 
 def _spawn(args: list[str], log: str) -> subprocess.Popen:
@@ -91,22 +80,15 @@ def run_demo(args) -> int:
     port = args.port or _free_port()
     ep = f"tcp/127.0.0.1:{port}"
     zargs = ["-m", "peer", "-e", ep, "--no-multicast-scouting"]
-    use_service = args.repair == "service" or (args.repair == "auto" and _repair_service_installed())
     procs: dict[str, subprocess.Popen] = {}
-    responder = None
     failures: list[str] = []
     t0 = time.monotonic()
-    print(f"demo: output in {os.path.abspath(out)}; router on {ep}; repair by "
-          f"{'`pathmod serve repair`' if use_service else 'the built-in responder (recorder.repair_responder)'}",
-          flush=True)
+    print(f"demo: output in {os.path.abspath(out)}; router on {ep}", flush=True)
     try:
         with zenoh.open(loopback_config(port, listen=True, mode="router")) as session:
             procs["recorder"] = _spawn(["serve", "recorder", "--store", store, *zargs], os.path.join(logs, "recorder.log"))
-            if use_service:
-                procs["repair"] = _spawn(["serve", "repair", *zargs], os.path.join(logs, "repair.log"))
-            else:
-                from .repair_responder import RepairResponder
-                responder = RepairResponder(session, PREFIX, seed=args.seed).start()
+            procs["repair"] = _spawn(["serve", "repair", "--workers", str(args.workers), "--auto-seed", str(args.seed),
+                                      *zargs], os.path.join(logs, "repair.log"))
             alive = lambda key: list(session.liveliness().get(key, timeout=1.0))  # noqa: E731
             _wait(lambda: alive(keys.recorder(PREFIX, "main", "alive")) or _dead(procs), 30, "the recorder")
             _check(procs)
@@ -169,8 +151,6 @@ def run_demo(args) -> int:
     except DemoError as e:
         failures.append(str(e))
     finally:
-        if responder is not None:
-            responder.close()
         for name, p in procs.items():
             rc = _stop(p)
             if name in ("recorder", "repair") and rc not in (0, -signal.SIGINT, 130):

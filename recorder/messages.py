@@ -131,31 +131,38 @@ def decode_control(blob) -> dict:
 
 
 # --- paths published for repair ----------------------------------------------------------
+#: metadata keys sent with a path, and the longest gap list (the services' limit is 64 KB of metadata;
+#: the full record stays in the episode's summary.json)
+MAX_WIRE_GAPS = 200
+
+
 def encode_path_message(path_id: str, scene: str, space: dict, states: np.ndarray, timestamps=None,
                         metadata: dict | None = None) -> bytes:
-    """The one place a recorded path is put on the wire (``<prefix>/paths/<path id>``).
+    """The one place a recorded path is put on the wire (``<prefix>/paths/<path id>``): the
+    services' ``path`` message (services/protocol.py, docs/protocol.md). ``timestamps`` are seconds."""
+    from services.protocol import PathMessage, encode
+    meta = dict(metadata or {})
+    if len(meta.get("gaps") or ()) > MAX_WIRE_GAPS:
+        meta["gaps"] = meta["gaps"][:MAX_WIRE_GAPS]
+        meta["gaps_truncated"] = True
+    meta.pop("recoveries", None)
+    return encode(PathMessage(np.asarray(states, dtype=np.float64), path_id, scene, space,
+                              None if timestamps is None else np.asarray(timestamps, dtype=np.float64), meta))
 
-    Kept in one function so that adopting the services' protocol is a one-line change."""
-    m = {"v": VERSION, "type": "path", "path_id": path_id, "scene": scene, "space": space,
-         "states": encode_array(np.asarray(states, dtype=np.float64)), "metadata": metadata or {}}
-    if timestamps is not None:
-        m["timestamps"] = encode_array(np.asarray(timestamps, dtype=np.int64))
-    return msgpack.packb(m, use_bin_type=True)
 
-
-def decode_path_message(blob) -> dict:
-    """A path message (recorded or repaired); ``"states"`` decoded to N x D float64."""
-    m = _unpack(blob, MAX_PATH_BYTES, "path message")
-    if m.get("type") not in ("path", "repaired"):
-        raise MessageError(f"expected a path message, got type {m.get('type')!r}")
-    if not isinstance(m.get("path_id"), str):
-        raise MessageError("path message needs a 'path_id' string")
+def decode_repaired(blob) -> dict:
+    """What the repair service publishes on ``<prefix>/repaired/<path id>``: a ``repair_reply``
+    (-> ``{"ok": True, "states", "accepted", "before", "after", "report", "metadata"}``), an
+    ``error`` (-> ``{"ok": False, "code", "message"}``) or a bare ``path``. Raises MessageError."""
+    from services.protocol import ProtocolError, decode
     try:
-        m["states"] = decode_array(m.get("states"), ndim=2, max_bytes=MAX_PATH_BYTES)
-    except CodecError as e:
-        raise MessageError(f"path states: {e}") from None
-    if not np.all(np.isfinite(m["states"])):
-        raise MessageError("path states have NaN or infinite values")
-    if not isinstance(m.get("metadata", {}), dict):
-        raise MessageError("path metadata must be a map")
-    return m
+        m = decode(bytes(blob), expect=("repair_reply", "error", "path"))
+    except ProtocolError as e:
+        raise MessageError(f"{e.code}: {e.message}") from None
+    kind = type(m).__name__
+    if kind == "ErrorReply":
+        return {"ok": False, "code": m.code, "message": m.message}
+    if kind == "PathMessage":
+        return {"ok": True, "states": m.states, "metadata": dict(m.metadata), "accepted": None}
+    return {"ok": True, "states": m.path.states, "metadata": dict(m.path.metadata), "accepted": m.accepted,
+            "before": m.before, "after": m.after, "report": m.report, "service": m.service}

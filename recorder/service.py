@@ -579,7 +579,7 @@ class Recorder:
 
     def _republish(self, pid: str) -> None:
         summ = self.done.get(pid)
-        if not summ or summ.get("repaired"):
+        if not summ or summ.get("repaired") or summ.get("repair_error"):
             self._pending_publish.pop(pid, None)
             return
         from pathmod.path import Path
@@ -589,7 +589,7 @@ class Recorder:
     def _on_repaired(self, key: str, payload: bytes) -> None:
         pid = keys.chunk(key, -1)
         try:
-            m = messages.decode_path_message(payload)
+            m = messages.decode_repaired(payload)
         except messages.MessageError as e:
             self._error("rejected", f"repaired {pid}: {e}")
             return
@@ -598,25 +598,29 @@ class Recorder:
         if summ is None or not os.path.exists(os.path.join(d, "recorded.msgpack")):
             self._error("rejected", f"repaired path for unknown episode {pid!r}")
             return
+        self._pending_publish.pop(pid, None)
+        if not m["ok"]:
+            self.errors.append(f"repair of {pid} failed: {m['code']}: {m['message']}")
+            summ = {**summ, "repair_error": f"{m['code']}: {m['message']}"}
+            self._write_summary(d, summ)
+            self.done[pid] = summ
+            return
         from pathmod.path import Path
         with open(os.path.join(d, "recorded.msgpack"), "rb") as f:
             rec = Path.from_msgpack(f.read())
         if m["states"].shape[1:] != (rec.space.dim,):
             self._error("rejected", f"repaired {pid}: states of dimension {m['states'].shape[1:]} for a {rec.space.dim}-D space")
             return
-        meta = dict(m.get("metadata") or {})
-        for k in ("accepted", "report", "summary"):
-            if k in m:
+        meta = {**m["metadata"], "episode": pid, "repaired_from": "recorded.msgpack"}
+        for k in ("accepted", "before", "after", "service"):
+            if m.get(k) is not None:
                 meta[k] = m[k]
-        rp = Path(m["states"], rec.space, {**meta, "episode": pid, "repaired_from": "recorded.msgpack"})
+        rp = Path(m["states"], rec.space, meta)
         rp.save(os.path.join(d, "repaired.msgpack"))
         rp.save(os.path.join(d, "repaired.npy"))
-        summ = {**summ, "repaired": "repaired.msgpack", "repaired_nodes": len(rp)}
-        if "accepted" in meta:
-            summ["repair_accepted"] = meta["accepted"]
+        summ = {**summ, "repaired": "repaired.msgpack", "repaired_nodes": len(rp), "repair_accepted": m.get("accepted")}
         self._write_summary(d, summ)
         self.done[pid] = summ
-        self._pending_publish.pop(pid, None)
         self.counters["repaired"] += 1
 
     @staticmethod
