@@ -291,6 +291,11 @@ class Recorder:
             self.counters["before_info"] += 1
             st.max_seq = max(st.max_seq, seq)
             return
+        dim = len(st.info["space"].get("low", ())) if st.info["space"].get("type") == "joints" else 7
+        if len(m["q"]) != dim:
+            self._error("rejected", f"sample {seq} from {st.device}: configuration of dimension {len(m['q'])}, "
+                                    f"its {st.info['space'].get('type')} space needs {dim}")
+            return
         if live and st.episode is not None and st.episode.resume_deadline is not None:
             st.episode.resume_deadline = None  # the device of a recovered episode is back
         if seq > st.max_seq + 1:

@@ -135,6 +135,8 @@ def run_loop(channels: list[DeviceChannel], rate_hz: float, stop: threading.Even
         elif delay < -period:
             late += 1
     elapsed = time.perf_counter() - t0
+    for c in channels:
+        c._heartbeat()  # reveals a lost tail while the history is still served
     end = time.monotonic() + linger
     while time.monotonic() < end and not stop.is_set():
         time.sleep(0.02)
