@@ -1,0 +1,348 @@
+"""The recorder over real zenoh sessions: scripted operators end to end through the real repair
+service, several devices at once, gaps (recovered and lost), duplicates and out-of-order
+samples, malformed input, control requests, exports, and the keyboard through a pty."""
+
+from __future__ import annotations
+
+import json
+import os
+import pty
+import subprocess
+import sys
+import threading
+import time
+
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+
+from conftest import ROOT, free_port
+from pathmod.metrics import evaluate
+from pathmod.path import load_path
+from pathmod.scenes import load_scene
+from recorder import keys, messages
+from recorder.client import ControlError, control, status
+from recorder.devices import Command, Device, make_device
+from recorder.service import Recorder, RecorderSettings
+from recorder.teleop import DeviceChannel, LossSimulation, run_loop, teleop
+from services.zenoh_config import loopback_config
+
+
+def wait_for(pred, timeout=20.0, step=0.05):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        v = pred()
+        if v:
+            return v
+        time.sleep(step)
+    raise AssertionError("timed out")
+
+
+@pytest.fixture(scope="module")
+def net(tmp_path_factory):
+    from services.repair_service import RepairService, RepairServiceConfig
+    port = free_port()
+    store = str(tmp_path_factory.mktemp("store"))
+    with zenoh.open(loopback_config(port, listen=True, mode="router")) as router, \
+            zenoh.open(loopback_config(port)) as srv, zenoh.open(loopback_config(port)) as dev:
+        svc = RepairService(RepairServiceConfig(workers=1, log=lambda s: None), srv).start()
+        rec = Recorder(srv, RecorderSettings(store, recovery_delay=0.01)).start()
+        time.sleep(0.3)  # declarations reach the router
+        try:
+            yield {"port": port, "store": store, "rec": rec, "dev": dev, "srv": srv}
+        finally:
+            rec.close()
+            svc.close()
+
+
+def summary(net, eid):
+    with open(os.path.join(net["store"], eid, "summary.json")) as f:
+        return json.load(f)
+
+
+def episodes_of(net, device):
+    return [e for e in net["rec"].done.values() if e.get("device") == device]
+
+
+def finished(net, device, n=1, repaired=True):
+    def ok():
+        eps = episodes_of(net, device)
+        if len(eps) >= n and all(e.get("repaired") or not repaired for e in eps):
+            return eps
+    return wait_for(ok, 30)
+
+
+# --- end to end ------------------------------------------------------------------------------
+def test_scripted_operator_end_to_end(net):
+    scene = load_scene("walls")
+    stats = teleop(net["dev"], make_device("scripted", scene, seed=1, duration=1.0), "e2e-walls", linger=0.3)
+    assert stats["samples"] == 1001
+    (ep,) = finished(net, "e2e-walls")
+    d = os.path.join(net["store"], ep["episode"])
+    for f in ("episode.rec", "recorded.msgpack", "recorded.npy", "repaired.msgpack", "repaired.npy", "summary.json"):
+        assert os.path.exists(os.path.join(d, f)), f
+    rec = load_path(os.path.join(d, "recorded.msgpack"), scene.space)
+    rep = load_path(os.path.join(d, "repaired.msgpack"), scene.space)
+    meta = rec.metadata
+    assert meta["samples"] == 1001 and meta["lost"] == 0 and meta["gaps"] == []
+    assert meta["scene"] == "walls" and meta["device"] == "e2e-walls" and meta["device_kind"] == "scripted"
+    assert meta["operator"] == "scripted-seed1" and meta["rate_nominal_hz"] == 1000.0
+    assert 0.8 < meta["rate_ratio"] < 1.2
+    assert meta["interrupted"] is False and [m["label"] for m in meta["marks"]] == [f"wall{i}" for i in range(5)]
+    assert meta["resampled_spacing"] == scene.resolution and len(rec) == meta["nodes"] < 1001
+    # the recorded path is what the device sent, resampled: ends kept exactly
+    with make_device("scripted", scene, seed=1, duration=1.0) as dev:
+        truth = np.array([dev.read().q for _ in range(dev.ticks)])
+    assert np.allclose(rec.states[0], truth[0]) and np.allclose(rec.states[-1], truth[-1])
+    # the repair service's answer, stored beside it
+    assert "accepted" in rep.metadata and rep.metadata["service"].startswith("repair-")
+    c = scene.checker()
+    before, after = evaluate(rec, c), evaluate(rep, c)
+    assert after.colliding_nodes <= before.colliding_nodes
+    assert summary(net, ep["episode"])["repaired"] == "repaired.msgpack"
+
+
+def test_several_devices_at_once(net):
+    walls, hook = load_scene("walls"), load_scene("hook_rigid")
+    devs = [("multi-a", walls, 2), ("multi-b", hook, 3), ("multi-c", walls, 4)]
+    chans = []
+    for name, scene, seed in devs:
+        d = make_device("scripted", scene, seed=seed, duration=1.0).open()
+        chans.append(DeviceChannel(net["dev"], d, name))
+    try:
+        run_loop(chans, 1000.0, linger=0.3)
+    finally:
+        for c in chans:
+            c.close()
+            c.device.close()
+    for name, scene, _ in devs:
+        (ep,) = finished(net, name)
+        s = summary(net, ep["episode"])
+        assert s["samples"] == 1001 and s["lost"] == 0 and s["scene"] == scene.name and s["status"] == "complete"
+
+
+# --- gaps ----------------------------------------------------------------------------------
+def test_dropped_samples_are_fetched_from_history(net):
+    before = net["rec"].counters["recovered"]
+    drop = set(range(100, 150)) | {500, 998, 999, 1000}  # including the tail and the stop event
+    teleop(net["dev"], make_device("scripted", load_scene("walls"), seed=5, duration=1.0), "gap-recover",
+           linger=1.0, loss=LossSimulation(drop=drop))
+    (ep,) = finished(net, "gap-recover")
+    s = summary(net, ep["episode"])
+    assert s["samples"] == 1001 and s["lost"] == 0 and s["gaps"] == []
+    assert s["recovered"] == len(drop)
+    assert net["rec"].counters["recovered"] - before == len(drop)
+
+
+def test_lost_samples_are_recorded_as_gaps(net):
+    before = net["rec"].counters["lost"]
+    forget = set(range(200, 210)) | {700}
+    teleop(net["dev"], make_device("scripted", load_scene("walls"), seed=6, duration=1.0), "gap-lost",
+           linger=1.0, loss=LossSimulation(forget=forget))
+    (ep,) = finished(net, "gap-lost")
+    s = summary(net, ep["episode"])
+    assert s["gaps"] == [[200, 209], [700, 700]] and s["lost"] == 11
+    assert s["samples"] == 1001 - 11
+    assert net["rec"].counters["lost"] - before == 11
+
+
+# --- hand-made streams: duplicates, disorder, malformed samples ----------------------------
+class RawDevice:
+    """Publishes exactly the bytes a test gives, as a device called ``name`` would."""
+
+    def __init__(self, session, name, scene="walls"):
+        sc = load_scene(scene)
+        self.name, self.s = name, session
+        self.info = messages.device_info(name, scene, sc.space.describe(), 1000.0, "test", "tester", run=1)
+        self.q = np.array(sc.start)
+
+    def sample(self, seq, events=(), q=None):
+        ev = [dict(e, info=self.info) if e.get("event") == "start" else e for e in events]
+        return messages.encode_sample(self.name, seq, time.monotonic_ns(), time.time_ns(),
+                                      self.q if q is None else q, 0, ev)
+
+    def put(self, payload, key=None):
+        self.s.put(key or keys.teleop("pathmod", self.name, "state"), payload,
+                   congestion_control=zenoh.CongestionControl.BLOCK)
+
+
+def test_duplicates_and_out_of_order(net):
+    r = RawDevice(net["dev"], "raw-order")
+    c0 = dict(net["rec"].counters)
+    for seq in (0, 1, 2, 2, 4, 3, 1, 5):
+        r.put(r.sample(seq, [{"event": "start"}] if seq == 0 else [{"event": "stop"}] if seq == 5 else []))
+    (ep,) = finished(net, "raw-order", repaired=False)
+    s = summary(net, ep["episode"])
+    assert s["samples"] == 6 and s["lost"] == 0
+    assert s["duplicates"] == 2 and s["out_of_order"] == 1
+    c = net["rec"].counters
+    assert c["duplicates"] - c0.get("duplicates", 0) == 2 and c["out_of_order"] - c0.get("out_of_order", 0) == 1
+
+
+def test_malformed_samples_are_counted_and_never_stored(net):
+    r = RawDevice(net["dev"], "raw-bad")
+    rec = net["rec"]
+    rejected0 = rec.counters["rejected"]
+    r.put(r.sample(0, [{"event": "start"}]))
+    good = msgpack.unpackb(r.sample(1))
+    bad = [b"\x00\xffgarbage", msgpack.packb([1, 2, 3]), msgpack.packb({**good, "v": 9}),
+           r.sample(1, q=np.full(7, np.nan)), r.sample(1, q=np.zeros(3)),  # NaN, wrong dimension
+           msgpack.packb({**good, "seq": -4}), msgpack.packb({**good, "events": "start"}),
+           msgpack.packb({**good, "device": "someone-else"}),  # not the device of its key
+           b"\x93" + b"x" * 200_000]  # huge
+    for b in bad:
+        r.put(b)
+    r.put(r.sample(1))
+    r.put(r.sample(2, [{"event": "stop"}]))
+    (ep,) = finished(net, "raw-bad", repaired=False)
+    s = summary(net, ep["episode"])
+    assert s["samples"] == 3 and s["lost"] == 0
+    assert rec.counters["rejected"] - rejected0 == len(bad)
+    st = status(net["dev"])
+    assert st["rejected"] >= len(bad) and any("raw-bad" in e for e in st["errors"])
+
+
+# --- control ---------------------------------------------------------------------------------
+class StillDevice(Device):
+    """A device that holds still and raises no events (the recorder's control starts episodes)."""
+
+    kind = "still"
+    rate_hz = 500.0
+
+    def read(self):
+        return Command(np.array(self.scene.start), 0, [])
+
+
+def test_control_requests(net):
+    s = net["dev"]
+    dev = StillDevice(load_scene("walls"), operator="op").open()
+    ch = DeviceChannel(s, dev, "ctl-still")
+    stop = threading.Event()
+    t = threading.Thread(target=run_loop, args=([ch], dev.rate_hz, stop, 0.0), daemon=True)
+    t.start()
+    try:
+        wait_for(lambda: "ctl-still" in net["rec"].streams and net["rec"].streams["ctl-still"].info)
+        r = control(s, "start", device="ctl-still")
+        eid = r["episode"]
+        with pytest.raises(ControlError, match="already recording"):
+            control(s, "start", device="ctl-still")
+        time.sleep(0.2)
+        control(s, "pause", device="ctl-still")
+        with pytest.raises(ControlError, match="already paused"):
+            control(s, "pause", device="ctl-still")
+        time.sleep(0.2)
+        control(s, "resume", device="ctl-still")
+        control(s, "mark", device="ctl-still", label="here")
+        time.sleep(0.2)
+        got = control(s, "get", episode=eid)["episode"]
+        assert got["status"] == "recording" and got["samples"] > 0
+        control(s, "stop", device="ctl-still")
+        with pytest.raises(ControlError, match="no episode recording"):
+            control(s, "stop", device="ctl-still")
+        (ep,) = finished(net, "ctl-still")
+    finally:
+        stop.set()
+        t.join()
+        ch.close()
+    summ = summary(net, eid)
+    # about 0.4 s of 500 Hz recorded, the paused 0.2 s not; pausing is not a gap
+    assert 120 < summ["samples"] < 260 and summ["lost"] == 0
+    assert [m["label"] for m in summ["marks"]] == ["here"]
+    listed = control(s, "list")["episodes"]
+    assert any(e["episode"] == eid for e in listed)
+    full = control(s, "get", episode=eid, states=True)
+    assert full["recorded"]["shape"][1] == 7
+    # a discarded episode is never finalised into a path
+    ch2 = DeviceChannel(s, dev, "ctl-still2")
+    stop2 = threading.Event()
+    t2 = threading.Thread(target=run_loop, args=([ch2], dev.rate_hz, stop2, 0.0), daemon=True)
+    t2.start()
+    try:
+        wait_for(lambda: "ctl-still2" in net["rec"].streams and net["rec"].streams["ctl-still2"].info)
+        eid2 = control(s, "start", device="ctl-still2")["episode"]
+        time.sleep(0.1)
+        control(s, "discard", device="ctl-still2")
+    finally:
+        stop2.set()
+        t2.join()
+        ch2.close()
+    d2 = os.path.join(net["store"], eid2)
+    assert summary(net, eid2)["status"] == "discarded" and not os.path.exists(os.path.join(d2, "recorded.msgpack"))
+
+
+def test_bad_control_requests_get_clear_errors(net):
+    s = net["dev"]
+    n0 = net["rec"].counters["bad_control"]
+    key = keys.recorder("pathmod", "main", "control")
+    cases = [(b"\xffnot msgpack", "not msgpack"), (msgpack.packb({"v": 1, "op": "explode"}), "unknown control op"),
+             (msgpack.packb({"v": 1, "op": "start"}), "needs a 'device'"),
+             (msgpack.packb({"v": 1, "op": "start", "device": "nobody"}), "unknown device"),
+             (msgpack.packb({"v": 1, "op": "start", "device": "bad/key*"}), "must be 1-64 characters"),
+             (msgpack.packb({"v": 1, "op": "get", "episode": "no-such"}), "no episode"),
+             (msgpack.packb({"v": 1, "op": "export", "episode": "no-such"}), "no episode"),
+             (msgpack.packb({"v": 2, "op": "list"}), "version"), (b"", "not msgpack")]
+    for payload, msg in cases:
+        replies = list(s.get(key, payload=payload, timeout=5))
+        assert len(replies) == 1 and replies[0].err is not None, payload
+        err = msgpack.unpackb(replies[0].err.payload.to_bytes())["error"]
+        assert msg in err, (payload, err)
+    assert net["rec"].counters["bad_control"] - n0 == len(cases)
+    assert status(s)["bad_control"] >= len(cases)
+
+
+# --- exports -------------------------------------------------------------------------------
+def test_mcap_and_npy_export(net):
+    from mcap.reader import make_reader
+    (ep,) = finished(net, "e2e-walls") if episodes_of(net, "e2e-walls") else [None]
+    if ep is None:
+        pytest.skip("needs the end-to-end test's episode")
+    out = control(net["dev"], "export", episode=ep["episode"], format="mcap")["file"]
+    topics = {}
+    with open(out, "rb") as f:
+        reader = make_reader(f)
+        for schema, channel, msg in reader.iter_messages():
+            assert channel.message_encoding == "json" and schema.encoding == "jsonschema"
+            topics.setdefault(channel.topic, []).append(json.loads(msg.data))
+    assert len(topics["/pathmod/e2e-walls/sample"]) == 1001
+    assert len(topics["/pathmod/e2e-walls/pose"]) == 1001
+    pose = topics["/pathmod/e2e-walls/pose"][0]
+    assert pose["frame_id"] == "world" and set(pose["pose"]["orientation"]) == set("xyzw")
+    ev = [e["event"] for e in topics["/pathmod/e2e-walls/events"]]
+    assert ev.count("mark") == 5 and "stop" in ev
+    npy = control(net["dev"], "export", episode=ep["episode"], format="npy")["file"]
+    assert np.load(npy).shape == (1001, 7)
+    assert np.load(npy.replace(".npy", ".timestamps.npy")).shape == (1001, 3)
+
+
+# --- the keyboard, through a pty, as a real `pathmod teleop` process -----------------------
+def test_keyboard_teleop_through_a_pty(net):
+    master, slave = pty.openpty()
+    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    p = subprocess.Popen([sys.executable, "-m", "pathmod.cli", "teleop", "--device", "keyboard", "--scene", "walls",
+                          "--device-id", "kbd", "--linger", "0.5", "-e", f"tcp/127.0.0.1:{net['port']}",
+                          "--no-multicast-scouting"], stdin=slave, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         env=env, cwd=ROOT)
+    os.close(slave)
+    try:
+        wait_for(lambda: "kbd" in net["rec"].streams and net["rec"].streams["kbd"].info, 30)
+        os.write(master, b" ")
+        for _ in range(20):  # hold w for ~0.5 s, as key repeat does
+            os.write(master, b"w")
+            time.sleep(0.025)
+        os.write(master, b"m")
+        time.sleep(0.1)
+        os.write(master, b"q")  # quit stops the episode
+        out, err = p.communicate(timeout=20)
+    finally:
+        os.close(master)
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 0, err
+    (ep,) = finished(net, "kbd")
+    s = summary(net, ep["episode"])
+    assert s["device_kind"] == "keyboard" and s["lost"] == 0 and s["samples"] > 30
+    assert len(s["marks"]) == 1
+    path = load_path(os.path.join(net["store"], ep["episode"], "recorded.msgpack"), load_scene("walls").space)
+    assert path.states[-1, 0] > path.states[0, 0] + 0.2  # it moved along +x
+    assert np.allclose(path.states[:, 1:3], 0)
