@@ -1,0 +1,144 @@
+"""Crash recovery with a real ``kill -9`` of a recorder subprocess.
+
+While a scripted device records, the recorder process is killed. Its episode file keeps every
+record up to the last flush; a torn record at the end is dropped; the restarted recorder marks
+the episode interrupted and, as the device is still publishing, fetches what it missed from the
+device's history, so the finished episode has no gap. If the device is gone by then, the episode
+is finalised from what was on disk.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+import zenoh
+
+from conftest import ROOT, free_port
+from pathmod.scenes import load_scene
+from recorder import episode_file as ef
+from recorder.devices import make_device
+from recorder.finalize import load_episode
+from recorder.teleop import DeviceChannel, run_loop
+from services.zenoh_config import loopback_config
+
+
+def spawn_recorder(port, store, *extra):
+    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    return subprocess.Popen([sys.executable, "-m", "pathmod.cli", "serve", "recorder", "--store", store,
+                             "--spacing", "0", "--resume-timeout", "1.5", "-m", "peer", "-e",
+                             f"tcp/127.0.0.1:{port}", "--no-multicast-scouting", *extra],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env, cwd=ROOT)
+
+
+def wait_for(pred, timeout=30.0, step=0.05):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        v = pred()
+        if v:
+            return v
+        time.sleep(step)
+    raise AssertionError("timed out")
+
+
+def recorder_alive(session):
+    return bool(list(session.liveliness().get("pathmod/recorder/main/alive", timeout=1.0)))
+
+
+def episode_dirs(store):
+    return [d for d in os.listdir(store) if os.path.isfile(os.path.join(store, d, "episode.rec"))]
+
+
+def read_summary(store, eid):
+    try:
+        with open(os.path.join(store, eid, "summary.json")) as f:
+            return json.load(f)
+    except (OSError, ValueError):
+        return None
+
+
+@pytest.fixture
+def bus():
+    port = free_port()
+    with zenoh.open(loopback_config(port, listen=True, mode="router")) as router, \
+            zenoh.open(loopback_config(port)) as dev:
+        yield port, dev
+
+
+def start_device(session, name, seconds, seed=7):
+    d = make_device("scripted", load_scene("walls"), seed=seed, duration=seconds).open()
+    ch = DeviceChannel(session, d, name)
+    t = threading.Thread(target=run_loop, args=([ch], 1000.0, None, 1.0), daemon=True)
+    t.start()
+    return ch, t
+
+
+def test_kill9_mid_episode_then_restart_recovers_everything(bus, tmp_path):
+    port, session = bus
+    store = str(tmp_path / "store")
+    p = spawn_recorder(port, store)
+    try:
+        wait_for(lambda: recorder_alive(session))
+        ch, t = start_device(session, "crash-dev", 3.0)
+        wait_for(lambda: ch.seq > 1200, 10, 0.01)
+        published = ch.seq
+        p.send_signal(signal.SIGKILL)
+        p.wait()
+        (eid,) = episode_dirs(store)
+        rec = os.path.join(store, eid, "episode.rec")
+        on_disk = ef.read_records(rec)
+        samples = sum(1 for k, _ in on_disk.records if k == ef.SAMPLE)
+        # what reached the disk is all but the last flush interval's (and the bus's in-flight) worth
+        assert on_disk.records[0][0] == ef.HEADER
+        assert published - 300 < samples <= published, (published, samples)
+        # simulate a write torn by the crash: half a record at the end
+        torn = ef.frame(ef.SAMPLE, b"z" * 120)[:57]
+        with open(rec, "ab") as f:
+            f.write(torn)
+        p = spawn_recorder(port, store)
+        t.join(10)  # the device finishes its route meanwhile
+        s = wait_for(lambda: read_summary(store, eid), 30)
+        ch.close()
+        assert s["status"] == "interrupted" and s["interrupted"] is True
+        assert s["samples"] == 3001 and s["lost"] == 0 and s["gaps"] == []  # the history filled the hole
+        # what was published while no recorder ran came from the device's history, the rest live
+        assert 0 < s["recovered"] <= 3001 - samples
+        ep = load_episode(rec)
+        assert ep["torn_bytes"] == 0 and list(ep["seqs"]) == list(range(3001))
+        (recovery,) = ep["recoveries"]
+        assert recovery["dropped_bytes"] == len(torn) and recovery["samples"] == samples
+        assert ep["footer"]["status"] == "interrupted"
+    finally:
+        if p.poll() is None:
+            p.send_signal(signal.SIGINT)
+            p.wait(10)
+
+
+def test_kill9_and_the_device_is_gone(bus, tmp_path):
+    port, session = bus
+    store = str(tmp_path / "store")
+    p = spawn_recorder(port, store)
+    try:
+        wait_for(lambda: recorder_alive(session))
+        ch, t = start_device(session, "gone-dev", 3.0)
+        wait_for(lambda: ch.seq > 800, 10, 0.01)
+        p.send_signal(signal.SIGKILL)
+        p.wait()
+        ch.close()  # the device goes away with the recorder down: nothing to replay
+        (eid,) = episode_dirs(store)
+        samples = sum(1 for k, _ in ef.read_records(os.path.join(store, eid, "episode.rec")).records if k == ef.SAMPLE)
+        p = spawn_recorder(port, store)
+        s = wait_for(lambda: read_summary(store, eid), 30)
+        assert s["status"] == "interrupted" and s["samples"] == samples
+        assert os.path.exists(os.path.join(store, eid, "recorded.npy"))
+    finally:
+        if p.poll() is None:
+            p.send_signal(signal.SIGINT)
+            p.wait(10)
+        t.join(10)
