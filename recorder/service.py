@@ -1,6 +1,7 @@
 """The recorder service: every device's samples -> durable episode files -> paths for repair.
 
-Threads: zenoh callbacks only enqueue; one *writer* thread owns all state (streams, episodes,
+Threads: samples wait in zenoh's own FIFO and other messages are enqueued by small callbacks;
+one *writer* thread drains both and owns all state (streams, episodes,
 files) and does the decoding, gap bookkeeping, writing and flushing, so no state is shared;
 a *finisher* thread turns closed episodes into paths, stores them and publishes them (reading a
 long episode back must not delay other devices' writes). Control requests are answered by the
@@ -37,6 +38,8 @@ from .finalize import episode_path, load_episode
 
 LAT_BIN_US = 100  # latency histogram: 0.1 ms bins up to 10 s
 LAT_BINS = 100_000
+SAMPLE_QUEUE = 200_000  # samples waiting for the writer; when full, zenoh pushes back on the publishers
+IDLE_SLEEP = 0.0005  # the writer's poll period when nothing arrives
 
 
 @dataclass(frozen=True)
@@ -113,7 +116,8 @@ class Recorder:
         self.done: dict[str, dict] = {}  # finalised episodes: id -> summary
         self.counters = collections.Counter()
         self.errors = collections.deque(maxlen=20)
-        self.lat_hist = np.zeros(LAT_BINS, dtype=np.int64)
+        self.lat_hist = np.zeros(LAT_BINS, dtype=np.int64)  # publish -> durable write
+        self.rx_hist = np.zeros(LAT_BINS, dtype=np.int64)  # publish -> taken off zenoh's queue (the bus's share)
         self._stop = threading.Event()
         self._finisher = ThreadPoolExecutor(1, thread_name_prefix="recorder-finish")
         self._thread = threading.Thread(target=self._run, name="recorder-writer", daemon=True)
@@ -130,8 +134,10 @@ class Recorder:
         p, rid = self.s.prefix, self.s.recorder_id
         put = self.q.put
         S = self.session
-        self._decls = [
-            S.declare_subscriber(f"{p}/teleop/*/state", lambda smp: put(("sample", smp.key_expr, smp.payload.to_bytes(), time.monotonic_ns()))),
+        # samples queue up on zenoh's side and the writer thread drains them itself: a Python
+        # callback per sample would make each of thousands per second wait for the GIL
+        self._state_sub = S.declare_subscriber(f"{p}/teleop/*/state", zenoh.handlers.FifoChannel(SAMPLE_QUEUE))
+        self._decls = [self._state_sub,
             S.declare_subscriber(f"{p}/teleop/*/info", lambda smp: put(("info", smp.key_expr, smp.payload.to_bytes(), 0))),
             S.declare_subscriber(keys.repaired(p), lambda smp: self._finisher.submit(self._safe, self._on_repaired, str(smp.key_expr), smp.payload.to_bytes())),
             S.liveliness().declare_subscriber(f"{p}/teleop/*/alive", lambda smp: put(("alive", smp.key_expr, smp.kind == zenoh.SampleKind.PUT, 0)), history=True),
@@ -165,11 +171,12 @@ class Recorder:
         self.close()
 
     # --- status --------------------------------------------------------------------------
-    def latency_ms(self, pct: float) -> float | None:
-        total = int(self.lat_hist.sum())
+    def latency_ms(self, pct: float, hist=None) -> float | None:
+        hist = self.lat_hist if hist is None else hist
+        total = int(hist.sum())
         if not total:
             return None
-        k = int(np.searchsorted(np.cumsum(self.lat_hist), pct / 100.0 * total))
+        k = int(np.searchsorted(np.cumsum(hist), pct / 100.0 * total))
         return (k + 1) * LAT_BIN_US / 1000.0
 
     def status(self) -> dict:
@@ -184,6 +191,7 @@ class Recorder:
                 "episodes_active": active, "episodes_done": len(self.done), "repaired": c["repaired"],
                 "latency_p50_ms": self.latency_ms(50), "latency_p99_ms": self.latency_ms(99),
                 "latency_max_ms": self.latency_ms(100), "queue": self.q.qsize(),
+                "bus_latency_p50_ms": self.latency_ms(50, self.rx_hist), "bus_latency_p99_ms": self.latency_ms(99, self.rx_hist),
                 "devices": sorted(self.streams), "errors": list(self.errors)}
 
     def _error(self, counter: str, msg: str) -> None:
@@ -192,30 +200,35 @@ class Recorder:
 
     # --- the writer thread ---------------------------------------------------------------
     def _run(self) -> None:
-        handlers = {"sample": self._on_sample_raw, "info": self._on_info, "alive": self._on_alive,
-                    "control": self._on_control, "history": self._on_history, "history_done": self._on_history_done,
-                    "wake": lambda *a: None}
+        handlers = {"info": self._on_info, "alive": self._on_alive, "control": self._on_control,
+                    "history": self._on_history, "history_done": self._on_history_done, "wake": lambda *a: None}
+        sub = self._state_sub
         while not self._stop.is_set():
-            try:
-                item = self.q.get(timeout=self.s.flush_interval)
-            except queue.Empty:
-                item = None
-            n = 0
-            while item is not None:
-                try:
-                    handlers[item[0]](*item[1:])
-                except Exception as e:  # one bad message never stops the recorder
-                    self._error("internal_errors", f"{item[0]}: {type(e).__name__}: {e}")
-                    traceback.print_exc()
-                n += 1
-                if n >= 2000:
+            busy = False
+            for _ in range(4000):  # samples first, in bounded batches so flushes stay on time
+                smp = sub.try_recv()
+                if smp is None:
                     break
+                busy = True
+                self._guard(self._on_sample_raw, "sample", smp.key_expr, smp.payload.to_bytes(), time.monotonic_ns())
+            for _ in range(1000):
                 try:
                     item = self.q.get_nowait()
                 except queue.Empty:
-                    item = None
+                    break
+                busy = True
+                self._guard(handlers[item[0]], item[0], *item[1:])
             self._tick()
+            if not busy:
+                time.sleep(IDLE_SLEEP)
         self._flush_all(force=True)
+
+    def _guard(self, fn, what, *a) -> None:
+        try:
+            fn(*a)
+        except Exception as e:  # one bad message never stops the recorder
+            self._error("internal_errors", f"{what}: {type(e).__name__}: {e}")
+            traceback.print_exc()
 
     def _writers(self):
         for st in self.streams.values():
@@ -270,6 +283,7 @@ class Recorder:
         except (messages.MessageError, ValueError) as e:
             self._error("rejected", f"{key}: {e}")
             return
+        self.rx_hist[min(LAT_BINS - 1, max(0, (rx_ns - m["t_mono"]) // 1000 // LAT_BIN_US))] += 1
         self._on_sample(m, payload, live=True)
 
     def _stream(self, dev: str) -> Stream:

@@ -74,7 +74,8 @@ def bus():
 def start_device(session, name, seconds, seed=7):
     d = make_device("scripted", load_scene("walls"), seed=seed, duration=seconds).open()
     ch = DeviceChannel(session, d, name)
-    t = threading.Thread(target=run_loop, args=([ch], 1000.0, None, 1.0), daemon=True)
+    ch.stop = threading.Event()
+    t = threading.Thread(target=run_loop, args=([ch], 1000.0, ch.stop, 1.0), daemon=True)
     t.start()
     return ch, t
 
@@ -130,7 +131,9 @@ def test_kill9_and_the_device_is_gone(bus, tmp_path):
         wait_for(lambda: ch.seq > 800, 10, 0.01)
         p.send_signal(signal.SIGKILL)
         p.wait()
-        ch.close()  # the device goes away with the recorder down: nothing to replay
+        ch.stop.set()  # the device goes away with the recorder down: nothing to replay
+        t.join(10)
+        ch.close()
         (eid,) = episode_dirs(store)
         samples = sum(1 for k, _ in ef.read_records(os.path.join(store, eid, "episode.rec")).records if k == ef.SAMPLE)
         p = spawn_recorder(port, store)

@@ -77,7 +77,10 @@ class ScriptedDevice(Device):
 
 
 def simulate(route: Route, space, dt: float, duration: float, seed: int):
-    """The operator's motion: (ticks x 7 states, {tick: mark label})."""
+    """The operator's motion: (ticks x 7 states, {tick: mark label}).
+
+    Scalar recurrences (the aim's progress, the spring, the drift) run as plain-float loops and
+    everything else is vectorised, so a minute at 1 kHz takes a fraction of a second."""
     rng = np.random.default_rng(seed)
     P = route.positions()
     Q = route.quaternions()
@@ -87,61 +90,83 @@ def simulate(route: Route, space, dt: float, duration: float, seed: int):
     rot_err = quat_from_rotvec(rng.normal(0.0, route.rot_error, size=(len(Q), 3)))
     Qa = quat_normalize(quat_mul(rot_err, Q))
     Qa[0], Qa[-1] = Q[0], Q[-1]
-    # the aim point's route, by arc length
     seg = np.linalg.norm(np.diff(aim, axis=0), axis=1)
     cum = np.concatenate([[0.0], np.cumsum(seg)])
-    total = cum[-1]
+    total = float(cum[-1])
+    n = int(round(duration / dt)) + 1
+
+    def points(s):  # aim positions at arc lengths s (vectorised)
+        return np.stack([np.interp(s, cum, aim[:, k]) for k in range(3)], axis=-1)
+
+    # pace along the route: slower near tight waypoints (a table over arc length)
+    grid = np.linspace(0.0, total, 2001)
     tight = aim[[i for i, w in enumerate(route.waypoints) if w.tight]]
-
-    def point(s):
-        i = int(np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(seg) - 1))
-        t = 0.0 if seg[i] == 0 else (s - cum[i]) / seg[i]
-        return aim[i] + t * (aim[i + 1] - aim[i]), i, t
-
-    def pace(p):
-        if not len(tight) or route.tight_radius <= 0:
-            return 1.0
-        d = float(np.min(np.linalg.norm(tight - p, axis=1))) / route.tight_radius
-        x = np.clip(d, 0.0, 1.0)
-        return route.tight_slowdown + (1 - route.tight_slowdown) * x * x * (3 - 2 * x)
-
+    if len(tight) and route.tight_radius > 0:
+        dist = np.min(np.linalg.norm(points(grid)[:, None, :] - tight[None], axis=2), axis=1) / route.tight_radius
+        x = np.clip(dist, 0.0, 1.0)
+        pace = route.tight_slowdown + (1 - route.tight_slowdown) * x * x * (3 - 2 * x)
+    else:
+        pace = np.ones_like(grid)
     settle = min(0.4, 0.15 * duration)
-    grid = np.linspace(0, total, 400)
-    v_free = float(np.sum(np.diff(grid) / [pace(point(s)[0]) for s in grid[1:]])) / max(duration - settle, dt)
+    v_free = float(np.sum(np.diff(grid) / pace[1:])) / max(duration - settle, dt)
+    # the aim point's progress s(t)
+    pace_l, step, s_now = pace.tolist(), total / 2000 if total > 0 else 1.0, 0.0
+    s_t = [0.0] * n
+    for k in range(n):
+        s_t[k] = s_now
+        s_now = min(total, s_now + v_free * pace_l[min(2000, int(s_now / step))] * dt)
+    s_t = np.asarray(s_t)
+    ref = points(s_t)
+    # the arm: an under-damped spring toward the aim (semi-implicit Euler), plus a slow drift
     w0, zeta = 2 * np.pi * route.stiffness_hz, route.damping
-    # tremor: three sinusoids per axis in the physiological band, plus a slow drift
+    kp, kd = w0 * w0 * dt, 2 * zeta * w0 * dt
+    pos = np.empty((n, 3))
+    noise = rng.normal(0, np.sqrt(dt) * 2.0, size=(n, 6)).tolist()
+    drift = np.empty((n, 6))
+    p, v, dr = aim[0].tolist(), [0.0, 0.0, 0.0], [0.0] * 6
+    ref_l = ref.tolist()
+    decay = 1.0 - 2.0 * dt
+    for k in range(n):
+        r = ref_l[k]
+        for j in range(3):
+            v[j] += kp * (r[j] - p[j]) - kd * v[j]
+            p[j] += v[j] * dt
+        pos[k] = p
+        nk = noise[k]
+        for j in range(6):
+            dr[j] = dr[j] * decay + nk[j]
+        drift[k] = dr
+    # orientation: the reference orientation at a lagged progress (the wrist follows the hand)
+    tau, lag, s_lag = 0.15, np.empty(n), 0.0
+    a = 1 - np.exp(-dt / tau)
+    for k, sv in enumerate(s_t.tolist()):
+        s_lag += a * (sv - s_lag)
+        lag[k] = s_lag
+    i = np.clip(np.searchsorted(cum, lag, side="right") - 1, 0, len(seg) - 1)
+    frac = np.where(seg[i] > 0, (lag - cum[i]) / np.where(seg[i] > 0, seg[i], 1), 0.0).clip(0, 1)
+    quat = np.empty((n, 4))
+    for j in range(len(seg)):
+        sel = i == j
+        if np.any(sel):
+            quat[sel] = slerp(Qa[j], Qa[j + 1], frac[sel])
+    # tremor: three sinusoids per axis in the physiological band (7-12 Hz), unit RMS, plus drift
     freqs = rng.uniform(7.0, 12.0, size=(3, 6))
     phases = rng.uniform(0, 2 * np.pi, size=(3, 6))
     amps = rng.uniform(0.5, 1.0, size=(3, 6))
-    amps /= np.sqrt(np.sum(amps ** 2, axis=0) / 2)  # unit RMS per axis
-    drift = np.zeros(6)
-    rot_scale = route.rot_error * 0.3
-    n = int(round(duration / dt)) + 1
+    amps /= np.sqrt(np.sum(amps ** 2, axis=0) / 2)
+    t = np.arange(n) * dt
+    trem = np.zeros((n, 6))
+    for c in range(3):
+        trem += amps[c] * np.sin(2 * np.pi * freqs[c] * t[:, None] + phases[c])
+    trem = trem * 0.8 + drift * 0.3
+    fade = np.clip((duration - t) / settle, 0.0, 1.0)[:, None]  # docked at the end: tremor fades out
     out = np.empty((n, 7))
-    marks: dict[int, str] = {}
-    marked = set()
-    p, v = aim[0].copy(), np.zeros(3)
-    q = Qa[0].copy()
-    s = 0.0
-    tau = 0.15  # orientation lag (s)
-    for k in range(n):
-        t = k * dt
-        ref, i, frac = point(s)
-        qref = slerp(Qa[i], Qa[i + 1], np.array([frac]))[0]
-        for j in (i, i + 1):  # mark a passage when the aim point passes it
-            if route.waypoints[j].mark and j not in marked and (j <= i or frac >= 1.0):
-                marked.add(j)
-                marks[k] = route.waypoints[j].mark
-        a = w0 * w0 * (ref - p) - 2 * zeta * w0 * v
-        v = v + a * dt
-        p = p + v * dt
-        q = slerp(q, qref, np.array([1 - np.exp(-dt / tau)]))[0]
-        s = min(total, s + v_free * pace(ref) * dt)
-        drift += rng.normal(0, np.sqrt(dt) * 2.0, size=6) - drift * dt * 2.0
-        trem = np.sum(amps * np.sin(2 * np.pi * freqs * t + phases), axis=0) * 0.8 + drift * 0.3
-        fade = 1.0 if t < duration - settle else max(0.0, (duration - t) / settle)  # docked at the end
-        out[k, :3] = p + route.tremor * fade * trem[:3]
-        out[k, 3:] = quat_normalize(quat_mul(quat_from_rotvec(rot_scale * fade * trem[3:]), q))
-    out[:, 3:] = quat_normalize(out[:, 3:])
+    out[:, :3] = pos + route.tremor * fade * trem[:, :3]
+    out[:, 3:] = quat_normalize(quat_mul(quat_from_rotvec(route.rot_error * 0.3 * fade * trem[:, 3:]), quat))
     out = space.enforce_bounds(out)
+    marks = {}
+    for j, w in enumerate(route.waypoints):
+        if w.mark:
+            k = int(np.searchsorted(s_t, cum[j]))
+            marks[min(k, n - 2)] = w.mark
     return out, marks
