@@ -218,6 +218,7 @@ class Recorder:
                     break
                 busy = True
                 self._guard(handlers[item[0]], item[0], *item[1:])
+                item = None  # a query is answered only once its last reference is gone
             self._tick()
             if not busy:
                 time.sleep(IDLE_SLEEP)
