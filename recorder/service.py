@@ -126,6 +126,7 @@ class Recorder:
         self._cpu0 = time.process_time()
         self._pending_publish: dict[str, list] = {}  # path id -> [next time, count left]
         self._n = 0
+        self._key_dev: dict[str, str] = {}  # key expression -> validated device id
 
     # --- lifecycle -----------------------------------------------------------------------
     def start(self) -> "Recorder":
@@ -210,7 +211,7 @@ class Recorder:
                 if smp is None:
                     break
                 busy = True
-                self._guard(self._on_sample_raw, "sample", smp.key_expr, smp.payload.to_bytes(), time.monotonic_ns())
+                self._guard(self._on_sample_raw, "sample", str(smp.key_expr), smp.payload.to_bytes(), time.monotonic_ns())
             for _ in range(1000):
                 try:
                     item = self.q.get_nowait()
@@ -277,10 +278,13 @@ class Recorder:
         self.counters["received"] += 1
         try:
             m = messages.decode_sample(payload)
-            dev = keys.chunk(key, -2)
+            dev = self._key_dev.get(key)
+            if dev is None:
+                dev = keys.check_id(keys.chunk(key, -2), "device id")
+                if len(self._key_dev) < 10_000:
+                    self._key_dev[key] = dev
             if m["device"] != dev:
                 raise messages.MessageError(f"sample from {m['device']!r} published on the key of {dev!r}")
-            keys.check_id(dev, "device id")
         except (messages.MessageError, ValueError) as e:
             self._error("rejected", f"{key}: {e}")
             return
