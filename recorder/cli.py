@@ -99,10 +99,12 @@ def cmd_recorder(args) -> int:
     import zenoh
     from pathmod.cli import CliError
     from services.zenoh_config import DEFAULT_ROUTER, config_from_args
-    from .client import ControlError, control, status
+    from .client import ControlError, control, status, wait_for_recorder
     fields = {k: v for k, v in (("device", args.device), ("episode", args.episode), ("label", args.label),
                                 ("format", args.format)) if v}
     with zenoh.open(config_from_args(args, default_connect=(DEFAULT_ROUTER,))) as session:
+        if not wait_for_recorder(session, args.prefix, args.id):
+            raise CliError(f"no recorder {args.id!r} reachable under {args.prefix!r}")
         try:
             out = status(session, args.prefix, args.id) if args.op == "status" else \
                 control(session, args.op, args.prefix, args.id, **fields)

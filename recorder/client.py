@@ -11,6 +11,21 @@ class ControlError(RuntimeError):
     """The recorder refused a request (its message says why) or did not answer."""
 
 
+def wait_for_recorder(session, prefix: str = keys.DEFAULT_PREFIX, recorder_id: str = "main",
+                      timeout: float = 3.0) -> bool:
+    """Wait until the recorder's liveliness token is visible (a fresh session learns routes in
+    the first moments; the recorder declares its queryables before its token)."""
+    import time
+    end = time.monotonic() + timeout
+    key = keys.recorder(prefix, recorder_id, "alive")
+    while True:
+        if list(session.liveliness().get(key, timeout=min(1.0, timeout))):
+            return True
+        if time.monotonic() > end:
+            return False
+        time.sleep(0.05)
+
+
 def _get(session, key: str, payload: bytes | None, timeout: float) -> dict:
     replies = list(session.get(key, payload=payload, timeout=timeout))
     if not replies:

@@ -40,6 +40,36 @@ LAT_BIN_US = 100  # latency histogram: 0.1 ms bins up to 10 s
 LAT_BINS = 100_000
 SAMPLE_QUEUE = 200_000  # samples waiting for the writer; when full, zenoh pushes back on the publishers
 IDLE_SLEEP = 0.0005  # the writer's poll period when nothing arrives
+#: a sample this far beyond the last one is rejected, not taken as a gap: no device loses five
+#: minutes at 1 kHz and comes back, and tracking that many missing numbers would cost memory
+MAX_SEQ_JUMP = 300_000
+
+
+class SeqSet:
+    """The sequence numbers an episode holds, one bit each from the episode's first (``base``)."""
+
+    def __init__(self, base: int, seqs=()):
+        self.base, self.bits, self.n = base, bytearray(), 0
+        for q in seqs:
+            self.add(int(q))
+
+    def add(self, seq: int) -> None:
+        i = seq - self.base
+        if i < 0:
+            raise ValueError("sequence number before the episode")
+        byte, bit = i >> 3, 1 << (i & 7)
+        if byte >= len(self.bits):
+            self.bits.extend(bytes(max(byte + 1 - len(self.bits), len(self.bits), 1024)))
+        if not self.bits[byte] & bit:
+            self.bits[byte] |= bit
+            self.n += 1
+
+    def __contains__(self, seq: int) -> bool:
+        i = seq - self.base
+        return 0 <= i and (i >> 3) < len(self.bits) and bool(self.bits[i >> 3] & (1 << (i & 7)))
+
+    def __len__(self) -> int:
+        return self.n
 
 
 @dataclass(frozen=True)
@@ -68,7 +98,11 @@ class Episode:
     info: dict
     s0: int
     s1: int | None = None
-    received: set = field(default_factory=set)
+    received: SeqSet | None = None
+
+    def __post_init__(self):
+        if self.received is None:
+            self.received = SeqSet(self.s0)
     paused: bool = False
     interrupted: bool = False
     status: str = "recording"  # recording | paused | closing | finalizing | done | discarded | interrupted
@@ -317,6 +351,9 @@ class Recorder:
             return
         if live and st.episode is not None and st.episode.resume_deadline is not None:
             st.episode.resume_deadline = None  # the device of a recovered episode is back
+        if seq > st.max_seq + MAX_SEQ_JUMP and st.max_seq >= 0:
+            self._error("rejected", f"sample {seq} from {st.device}: implausible jump from {st.max_seq}")
+            return
         if seq > st.max_seq + 1:
             self._add_missing(st, st.max_seq + 1, seq - 1)
         elif seq <= st.max_seq:
@@ -396,7 +433,7 @@ class Recorder:
         last = m.pop("seq", None)
         self._set_info(st, m)
         # heartbeat: the device's latest sequence number reveals a lost tail
-        if isinstance(last, int) and last > st.max_seq and st.max_seq >= 0:
+        if isinstance(last, int) and st.max_seq < last <= st.max_seq + MAX_SEQ_JUMP and st.max_seq >= 0:
             self._add_missing(st, st.max_seq + 1, last)
             st.max_seq = last
 
@@ -698,11 +735,11 @@ class Recorder:
             self.errors.append(f"recovered episode {eid}: {len(seqs)} samples, {res.torn_bytes} torn bytes dropped")
             st = self._stream(header["device"])
             st.info, st.run = info, info.get("run")
-            ep = Episode(eid, header["device"], d, w, dict(info), int(header["s0"]), received=set(int(s) for s in seqs),
-                         interrupted=True)
+            ep = Episode(eid, header["device"], d, w, dict(info), int(header["s0"]),
+                         received=SeqSet(int(header["s0"]), seqs), interrupted=True)
             stops = [e for e in ep_data["events"] if e.get("event") == "stop"]
             st.max_seq = int(seqs[-1]) if len(seqs) else ep.s0 - 1
-            holes = sorted(set(range(ep.s0, st.max_seq + 1)) - ep.received)
+            holes = np.setdiff1d(np.arange(ep.s0, st.max_seq + 1), seqs).tolist()
             if holes:
                 st.missing.update(holes)
                 st.requests.append([holes[0], holes[-1], 0, time.monotonic(), False])

@@ -190,7 +190,8 @@ def test_malformed_samples_are_counted_and_never_stored(net):
            r.sample(1, q=np.full(7, np.nan)), r.sample(1, q=np.zeros(3)),  # NaN, wrong dimension
            msgpack.packb({**good, "seq": -4}), msgpack.packb({**good, "events": "start"}),
            msgpack.packb({**good, "device": "someone-else"}),  # not the device of its key
-           b"\x93" + b"x" * 200_000]  # huge
+           b"\x93" + b"x" * 200_000,  # huge
+           r.sample(10**12)]  # an implausible jump in the sequence
     for b in bad:
         r.put(b)
     r.put(r.sample(1))
@@ -346,3 +347,26 @@ def test_keyboard_teleop_through_a_pty(net):
     path = load_path(os.path.join(net["store"], ep["episode"], "recorded.msgpack"), load_scene("walls").space)
     assert path.states[-1, 0] > path.states[0, 0] + 0.2  # it moved along +x
     assert np.allclose(path.states[:, 1:3], 0)
+
+
+# --- the command line --------------------------------------------------------------------------
+def run_cli(*args, timeout=60):
+    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    return subprocess.run([sys.executable, "-m", "pathmod.cli", *map(str, args)], capture_output=True, text=True,
+                          timeout=timeout, env=env, cwd=ROOT)
+
+
+def test_recorder_command_line(net):
+    z = ["-e", f"tcp/127.0.0.1:{net['port']}", "--no-multicast-scouting"]
+    r = run_cli("recorder", "status", *z)
+    assert r.returncode == 0, r.stderr
+    st = json.loads(r.stdout)
+    assert st["type"] == "status" and "latency_p99_ms" in st
+    r = run_cli("recorder", "list", *z)
+    assert r.returncode == 0 and "episodes" in json.loads(r.stdout)
+    r = run_cli("recorder", "stop", "--device", "nobody", *z)
+    assert r.returncode == 2 and "pathmod: error: unknown device 'nobody'" in r.stderr
+    r = run_cli("teleop", "--device", "scripted", "--scene", "nowhere", *z)
+    assert r.returncode == 2 and "unknown scene 'nowhere'" in r.stderr
+    r = run_cli("teleop", "--device", "keyboard", "--scene", "walls", *z)  # stdin is not a terminal
+    assert r.returncode == 2 and "needs a terminal" in r.stderr

@@ -1,0 +1,33 @@
+"""``pathmod demo``: router, recorder, repair service and scripted operators, end to end."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+
+from conftest import ROOT
+
+
+def test_demo_records_repairs_and_draws(tmp_path):
+    out = tmp_path / "demo"
+    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    r = subprocess.run([sys.executable, "-m", "pathmod.cli", "demo", "--out", str(out), "--duration", "2"],
+                       capture_output=True, text=True, timeout=180, env=env, cwd=ROOT)
+    assert r.returncode == 0, r.stdout + r.stderr
+    for scene in ("walls", "hook_rigid"):
+        rec, rep = np.load(out / f"{scene}.recorded.npy"), np.load(out / f"{scene}.repaired.npy")
+        assert rec.shape[1] == 7 and rep.shape[1] == 7 and len(rec) > 10
+        png = (out / f"{scene}.png").read_bytes()
+        assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000
+        assert f"== {scene}: episode demo-" in r.stdout
+    assert r.stdout.count("Colliding nodes") == 2 and "0 lost" in r.stdout
+
+
+def test_demo_fails_cleanly_on_a_bad_scene(tmp_path):
+    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    r = subprocess.run([sys.executable, "-m", "pathmod.cli", "demo", "--out", str(tmp_path / "d"), "--scenes", "atlantis"],
+                       capture_output=True, text=True, timeout=60, env=env, cwd=ROOT)
+    assert r.returncode == 2 and "unknown scene 'atlantis'" in r.stderr
