@@ -181,8 +181,10 @@ def run(args) -> int:
         out["crash_lost_before_replay"] = per
         out["crash_lost_after_replay"] = cexp - crash["stored"]
     out["lost"] = lost
+    load1 = os.getloadavg()[0]
+    out["load_average_after"] = load1
     print(f"recorder benchmark: {n} scripted devices x {rate:g} Hz for {seconds:g} s into one recorder"
-          f" (flush interval {flush * 1000:g} ms); machine: {os.cpu_count()} cores, shared")
+          f" (flush interval {flush * 1000:g} ms); machine: {os.cpu_count()} cores, load average {load1:.1f} at the end")
     w = max(len(r[0]) for r in rows) + 2
     print(f"{'':<{w}}{'measured':<36}target")
     for a, b, c in rows:
