@@ -169,7 +169,7 @@ RECORDED = [report(1, 0, -350, 0), report(2, 0, 0, 0), report(3, 0)[:2],   # pus
             report(1, 0, 0, 0), report(2, 0, 0, -175), report(3, 0)[:2],    # twist (yaw) at half scale
             bytes([3, 1]), bytes([3, 0]),                                    # left button press, release
             bytes([3, 2]), bytes([3, 0]),                                    # right button
-            bytes([3, 3]), bytes([3, 0]),                                    # both at once: discard
+            bytes([3, 1]), bytes([3, 3]), bytes([3, 0]),                     # both, as a hand does it: discard
             bytes([3, 1]), bytes([3, 0]),                                    # a new episode
             bytes([0x17, 90])]                                               # battery report: ignored
 
@@ -218,7 +218,8 @@ def test_spacemouse_replays_recorded_readings(walls):
     assert quat_angle(q[-1, 3:], walls.start[3:]) == pytest.approx(ticks_yawing * 0.01 * yaw_rate, rel=1e-6)
     events = [e["event"] for c in cmds for e in c.events]
     assert events == ["start", "mark", "discard", "start"]
-    assert cmds[8].buttons == 1
+    assert cmds[8].buttons == 1 and cmds[8].events == []  # acts on release
+    assert cmds[9].events == [{"event": "start"}]
 
 
 def test_spacemouse_without_pyspacemouse_says_how_to_install(walls):

@@ -8,8 +8,8 @@ with :func:`decode_report`; no extra package), or any callable returning the lat
 Mapping: pushing the cap forward (+y on the device) moves the agent along its +x, left (-x on the
 device) along +y, lifting it along +z; tilting and twisting it roll, pitch and yaw the agent.
 Readings inside ``deadzone`` are zero (a resting cap is never perfectly still), the rest is
-rescaled so motion starts smoothly at the dead-zone edge. Left button: start / stop an episode;
-right button: mark; both together: discard.
+rescaled so motion starts smoothly at the dead-zone edge. Buttons act on release: left starts /
+stops an episode, right marks, and both held together (in any order) discard the episode.
 
 Linux permissions (udev rule, e.g. ``/etc/udev/rules.d/99-spacemouse.rules``)::
 
@@ -166,6 +166,8 @@ class SpaceMouseDevice(Device):
         self.q = start_pose(scene)
         self._reader = None
         self._prev = (0, 0)
+        self._first = 0  # the button pressed first in the current press
+        self._chord = False  # both buttons were down during the current press
         self._recording = False
 
     def _open(self) -> None:
@@ -184,16 +186,23 @@ class SpaceMouseDevice(Device):
         v, w = twist_from_state(s, self.deadzone, self.linear_speed, self.angular_speed)
         self.q = integrate_twist(self.q, v, w, self.dt, "body", self.scene.space)
         b = (int(bool(s.buttons[0])) if len(s.buttons) > 0 else 0, int(bool(s.buttons[1])) if len(s.buttons) > 1 else 0)
-        pressed = (b[0] and not self._prev[0], b[1] and not self._prev[1])
+        # buttons act on release, so pressing both (never exactly at once by hand) is a chord
+        # (discard) and not a start/stop followed by a mark
         events = []
-        if b == (1, 1) and any(pressed):
-            if self._recording:
-                events.append({"event": "discard"})
-                self._recording = False
-        elif pressed[0]:
-            self._recording = not self._recording
-            events.append({"event": "start" if self._recording else "stop"})
-        elif pressed[1]:
-            events.append({"event": "mark", "label": "button"})
+        if b == (1, 1):
+            self._chord = True
+        if any(b) and not any(self._prev):
+            self._first = 0 if b[0] else 1
+        if not any(b) and any(self._prev):
+            if self._chord:
+                if self._recording:
+                    events.append({"event": "discard"})
+                    self._recording = False
+            elif self._first == 0:
+                self._recording = not self._recording
+                events.append({"event": "start" if self._recording else "stop"})
+            else:
+                events.append({"event": "mark", "label": "button"})
+            self._chord = False
         self._prev = b
         return Command(self.q.copy(), buttons=b[0] | (b[1] << 1), events=events)
