@@ -87,6 +87,7 @@ class RepairClient:
         self._outstanding: dict[str, int] = {}
         self._turn = itertools.count()
         self._discovered = False
+        self.stats = {"sent": 0, "retried": 0}  # queries sent; of them, re-sent after a vanish/busy
         self._sub = session.liveliness().declare_subscriber(self.keys.alive_all(), self._on_alive, history=True)
 
     def close(self) -> None:
@@ -172,6 +173,7 @@ class RepairClient:
                 continue
             with self._lock:
                 self._outstanding[sid] = self._outstanding.get(sid, 0) + 1
+                self.stats["retried" if avoid else "sent"] += 1
             try:
                 replies = self.session.get(self.keys.repair_at(sid), payload=payload, timeout=remaining,
                                            consolidation=zenoh.ConsolidationMode.NONE,

@@ -214,7 +214,8 @@ class RepairService:
 
         def answer(data: bytes, q=query):
             try:
-                q.reply(key, data, congestion_control=_blocking())
+                # a reply's congestion control is the query's: the client asks with BLOCK
+                q.reply(key, data)
             except Exception as e:  # the querier may be gone: nothing to do but note it
                 self._log(f"reply failed: {e}")
             finally:

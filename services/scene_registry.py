@@ -38,7 +38,7 @@ class SceneRegistry:
         if self.scene_dir:
             for f in sorted(os.listdir(self.scene_dir)):
                 stem, ext = os.path.splitext(f)
-                if ext == ".xml" and _NAME.match(stem) and stem not in out:
+                if ext == ".xml" and _NAME.match(stem) and stem not in out and self._file(stem):
                     out.append(stem)
         return out
 

@@ -30,8 +30,9 @@ def _context():
     return mp.get_context("spawn")
 
 
-def run_task(task: dict, registry, checkers: dict):
-    """Run one repair task in this process; returns the answer tuple (never raises)."""
+def run_task(task: dict, registry, checkers: dict, started=lambda: None):
+    """Run one repair task in this process; returns the answer tuple (never raises).
+    ``started()`` is called once the scene and checker are ready, when the repair clock starts."""
     from pathmod.path import Path, PathError
     from pathmod.repair import make_settings, repair
     from pathmod.scene import SceneError
@@ -53,6 +54,7 @@ def run_task(task: dict, registry, checkers: dict):
         path = Path(task["states"], scene.space)
     except PathError as e:
         return ("error", "bad_path", str(e))
+    started()
     t0 = time.perf_counter()
     try:
         report = repair(scene, path, settings, checker, query=task.get("query", "scene"))
@@ -82,7 +84,7 @@ def _worker_main(conn, scene_dir, plugins):
         if task is None:
             return
         try:
-            answer = run_task(task, registry, checkers)
+            answer = run_task(task, registry, checkers, lambda: conn.send(("started",)))
         except Exception as e:  # a bug in a strategy must not take the worker down
             answer = ("error", "internal", f"{type(e).__name__}: {e}")
         try:
@@ -147,8 +149,16 @@ class WorkerHandle:
                 return ("error", "internal", str(e))
         try:
             self.conn.send(task)
-            if self.conn.poll(timeout):
-                return self.conn.recv()
+            # loading a scene the first time is not the request's repair time: the clock starts
+            # when the worker says so (or when it answers early with an error)
+            if not self.conn.poll(self.start_timeout):
+                timeout = self.start_timeout
+            else:
+                first = self.conn.recv()
+                if first != ("started",):
+                    return first
+                if self.conn.poll(timeout):
+                    return self.conn.recv()
         except (EOFError, OSError, BrokenPipeError):
             self.proc.join(1.0)
             code = self.proc.exitcode

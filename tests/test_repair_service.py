@@ -1,0 +1,404 @@
+"""The repair service over real zenoh sessions on loopback (multicast off, free ports)."""
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+
+from conftest import ROOT, free_port, run_cli
+from pathmod.codec import encode_array
+from pathmod.repair import make_settings, repair
+from pathmod.scenes import load_scene
+from services.client import NoServiceError, RemoteError, RepairClient, request_from_settings
+from services.keys import Keys
+from services.protocol import ErrorReply, Limits, PathMessage, RepairReply, decode, encode
+from services.repair_service import RepairService, RepairServiceConfig, main
+from services.router import run_router
+from services.zenoh_config import loopback_config, make_config
+
+PLUGINS = ("tests.service_plugins",)
+QUIET = dict(log=lambda m: None)
+
+
+class Net:
+    pass
+
+
+@pytest.fixture(scope="module")
+def narrow():
+    return load_scene("narrow")
+
+
+@pytest.fixture(scope="module")
+def net(tmp_path_factory, narrow):
+    """One service (1 worker, a scene directory, test plugins) and a client session."""
+    scene_dir = tmp_path_factory.mktemp("scenes")
+    (scene_dir / "custom.xml").write_text(narrow.xml)
+    secret = tmp_path_factory.mktemp("secret") / "secret.xml"
+    secret.write_text(narrow.xml)
+    os.symlink(secret, scene_dir / "escape.xml")  # a link out of the directory must not resolve
+    port = free_port()
+    cfg = RepairServiceConfig(service_id="t-main", workers=1, scene_dir=str(scene_dir), plugins=PLUGINS,
+                              limits=Limits(max_nodes=5000, max_bytes=1 << 20), default_time_budget=5.0,
+                              max_time_budget=10.0, **QUIET)
+    with zenoh.open(loopback_config(port, listen=True)) as ss, zenoh.open(loopback_config(port)) as cs:
+        svc = RepairService(cfg, ss).start()
+        client = RepairClient(cs)
+        n = Net()
+        n.port, n.svc, n.client, n.session, n.keys = port, svc, client, cs, Keys()
+        try:
+            yield n
+        finally:
+            client.close()
+            svc.close()
+
+
+def raw_get(session, key, payload, timeout=15.0):
+    """One query, the decoded reply (or None when nothing answered)."""
+    for r in session.get(key, payload=payload, timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE):
+        return decode(r.ok.payload.to_bytes(), Limits(max_bytes=1 << 24))
+    return None
+
+
+def good(net, narrow, seed=1):
+    """A small real repair; the service must still answer it after any bad input."""
+    r = net.client.repair("narrow", narrow.original_path(), make_settings(seed=seed, time_budget=0.5), timeout=20)
+    assert isinstance(r, RepairReply) and r.service == "t-main"
+    return r
+
+
+def request_map(narrow, **over):
+    req = request_from_settings("narrow", narrow.original_path(), make_settings(seed=1, time_budget=0.5),
+                                request_id=over.pop("request_id", "bad-1"))
+    m = msgpack.unpackb(encode(req), raw=False)
+    m.update(over)
+    return m
+
+
+# --- the happy path ----------------------------------------------------------------------
+def test_service_repair_equals_local_repair(net, narrow):
+    settings = make_settings(seed=7)
+    local = repair(narrow, narrow.original_path(), settings)
+    r = net.client.repair("narrow", narrow.original_path(), settings, timeout=30)
+    assert np.array_equal(r.path.states, local.path.states)
+    assert r.accepted == local.accepted
+    assert r.before == local.before.as_dict() and r.after == local.after.as_dict()
+    assert [a["strategy"] for a in r.report["attempts"]] == list(settings.strategies)
+    assert r.path.space == narrow.space.describe() and r.path.metadata["service"] == "t-main"
+    assert r.timings["repair"] > 0 and r.timings["service"] >= r.timings["repair"]
+
+
+def test_shared_key_reaches_one_service(net, narrow):
+    req = request_from_settings("narrow", narrow.original_path(), make_settings(seed=2, time_budget=0.5))
+    r = raw_get(net.session, net.keys.repair, encode(req))
+    assert isinstance(r, RepairReply) and r.request_id == req.request_id
+
+
+def test_liveliness_and_status(net, narrow):
+    assert "t-main" in net.client.services(refresh=True)
+    good(net, narrow)
+    (s,) = [s for s in net.client.status() if s.service == "t-main"]
+    assert s.workers == 1 and s.state == "running" and s.queue_limit == 16
+    assert s.served >= 1 and s.median_latency > 0
+    assert {"narrow", "walls", "custom"} <= set(s.scenes) and "escape" not in s.scenes
+
+
+def test_scene_directory_scene_is_served(net, narrow):
+    r = net.client.repair("custom", narrow.original_path(), make_settings(seed=1, time_budget=0.5), timeout=20)
+    assert r.path.scene == "custom"
+
+
+def test_request_id_dedup_and_conflict(net, narrow):
+    req = request_from_settings("narrow", narrow.original_path(), make_settings(seed=3, time_budget=0.5),
+                                request_id="dedup-1")
+    first = raw_get(net.session, net.keys.repair_at("t-main"), encode(req))
+    served = net.svc.served
+    t0 = time.perf_counter()
+    again = raw_get(net.session, net.keys.repair_at("t-main"), encode(req))
+    assert time.perf_counter() - t0 < first.timings["repair"] + 0.5
+    assert net.svc.served == served  # not recomputed
+    assert np.array_equal(again.path.states, first.path.states) and again.timings == first.timings
+    other = request_from_settings("narrow", narrow.original_path(), make_settings(seed=4), request_id="dedup-1")
+    e = raw_get(net.session, net.keys.repair_at("t-main"), encode(other))
+    assert isinstance(e, ErrorReply) and e.code == "conflict"
+
+
+# --- every bad input gets its error reply, and the service goes on -----------------------
+def _bad_cases(narrow):
+    states = narrow.original_path().states
+    nan = states.copy()
+    nan[10, 0] = np.nan
+    inf = states.copy()
+    inf[3, 2] = np.inf
+    quat = states.copy()
+    quat[5, 3:] *= 2.0
+    return {
+        "garbage": (b"\x00\xffnot msgpack\xc1", "bad_message"),
+        "not a map": (msgpack.packb([1, 2]), "bad_message"),
+        "empty": (b"", "bad_message"),
+        "version": (msgpack.packb(request_map(narrow, v=99)), "unsupported_version"),
+        "missing scene": (msgpack.packb({k: v for k, v in request_map(narrow).items() if k != "scene"}),
+                          "invalid_field"),
+        "missing path": (msgpack.packb({k: v for k, v in request_map(narrow).items() if k != "path"}),
+                         "invalid_field"),
+        "wrong type": (msgpack.packb(request_map(narrow, seed="seven")), "invalid_field"),
+        "dimension": (msgpack.packb(request_map(narrow, path={"states": encode_array(np.zeros((4, 3)))})), "bad_path"),
+        "nan": (msgpack.packb(request_map(narrow, path={"states": encode_array(nan)})), "bad_path"),
+        "inf": (msgpack.packb(request_map(narrow, path={"states": encode_array(inf)})), "bad_path"),
+        "quaternion": (msgpack.packb(request_map(narrow, path={"states": encode_array(quat)})), "bad_path"),
+        "nodes": (msgpack.packb(request_map(narrow, path={"states": encode_array(np.tile(states, (11, 1)))})),
+                  "too_large"),
+        "bytes": (b"\x00" * ((1 << 20) + 1), "too_large"),
+        "unknown scene": (msgpack.packb(request_map(narrow, scene="atlantis")), "unknown_scene"),
+        "traversal": (msgpack.packb(request_map(narrow, scene="../secret/secret")), "unknown_scene"),
+        "absolute": (msgpack.packb(request_map(narrow, scene="/etc/passwd")), "unknown_scene"),
+        "file name": (msgpack.packb(request_map(narrow, scene="custom.xml")), "unknown_scene"),
+        "symlink out": (msgpack.packb(request_map(narrow, scene="escape")), "unknown_scene"),
+        "unknown method": (msgpack.packb(request_map(narrow, methods=["teleport"])), "bad_settings"),
+        "unknown param": (msgpack.packb(request_map(narrow, params={"random-walk": {"wings": 2}})), "bad_settings"),
+        "bad param": (msgpack.packb(request_map(narrow, params={"random-walk": {"directions": 0}})), "bad_settings"),
+        "budget": (msgpack.packb(request_map(narrow, time_budget=1e6)), "invalid_field"),
+    }
+
+
+BAD = list(_bad_cases(load_scene("narrow")))
+
+
+@pytest.mark.parametrize("case", BAD)
+def test_bad_input_gets_error_reply_then_service_still_serves(net, narrow, case):
+    payload, code = _bad_cases(narrow)[case]
+    failed = net.svc.failed
+    r = raw_get(net.session, net.keys.repair_at("t-main"), payload)
+    assert isinstance(r, ErrorReply), r
+    assert r.code == code, r.message
+    assert r.service == "t-main" and r.message
+    if code not in ("bad_message", "too_large") or case == "nodes":
+        assert r.request_id == "bad-1"
+    assert net.svc.failed == failed + 1
+    good(net, narrow)
+
+
+def test_slightly_unnormalised_quaternions_are_normalised(net, narrow):
+    q = narrow.original_path().states.copy()
+    q[:, 3:] *= 1.0 + 1e-4
+    r = net.client.repair("narrow", q, make_settings(seed=1, time_budget=0.5), timeout=20)
+    assert np.allclose(np.linalg.norm(r.path.states[:, 3:], axis=1), 1.0)
+
+
+def test_remote_error_raised_by_client(net, narrow):
+    with pytest.raises(RemoteError) as e:
+        net.client.repair("atlantis", narrow.original_path(), timeout=10)
+    assert e.value.code == "unknown_scene"
+
+
+# --- worker failures -------------------------------------------------------------------
+def test_timeout_reply_and_worker_reclaimed(net, narrow):
+    req = request_from_settings("narrow", narrow.original_path(),
+                                {"methods": ["test-sleep"], "params": {"test-sleep": {"seconds": 30}}}, time_budget=0.3)
+    t0 = time.perf_counter()
+    r = raw_get(net.session, net.keys.repair_at("t-main"), encode(req))
+    took = time.perf_counter() - t0
+    assert isinstance(r, ErrorReply) and r.code == "timeout", r
+    assert took < 5.0  # 0.3 s budget + 0.5 s grace, not the 30 s the strategy wanted
+    good(net, narrow)
+
+
+def test_worker_crash_is_an_error_for_that_request_only(net, narrow):
+    req = request_from_settings("narrow", narrow.original_path(), {"methods": ["test-crash"]})
+    r = raw_get(net.session, net.keys.repair_at("t-main"), encode(req))
+    assert isinstance(r, ErrorReply) and r.code == "worker_crashed" and "exit code 3" in r.message
+    good(net, narrow)
+
+
+def test_busy_reply_is_immediate_when_queue_full(narrow):
+    port = free_port()
+    cfg = RepairServiceConfig(service_id="t-busy", workers=1, queue_limit=1, plugins=PLUGINS, **QUIET)
+    with zenoh.open(loopback_config(port, listen=True)) as ss, zenoh.open(loopback_config(port)) as cs:
+        with RepairService(cfg, ss):
+            slow = {"methods": ["test-sleep"], "params": {"test-sleep": {"seconds": 1.0}}}
+            reqs = [encode(request_from_settings("narrow", narrow.original_path(), slow, request_id=f"b{i}"))
+                    for i in range(3)]
+            results = {}
+
+            def send(i):
+                results[i] = raw_get(cs, Keys().repair_at("t-busy"), reqs[i])
+            th = threading.Thread(target=send, args=(0,))
+            th.start()
+            time.sleep(0.3)  # b0 runs
+            th1 = threading.Thread(target=send, args=(1,))
+            th1.start()
+            time.sleep(0.2)  # b1 waits in the queue
+            t0 = time.perf_counter()
+            send(2)
+            busy_took = time.perf_counter() - t0
+            th.join(10)
+            th1.join(10)
+    assert isinstance(results[2], ErrorReply) and results[2].code == "busy"
+    assert busy_took < 0.5
+    assert all(isinstance(results[i], RepairReply) for i in (0, 1))
+
+
+def test_clean_shutdown_rejects_queued_and_stops_running(narrow):
+    port = free_port()
+    stop, ready = threading.Event(), threading.Event()
+    cfg = RepairServiceConfig(service_id="t-stop", workers=1, queue_limit=4, plugins=PLUGINS, drain_timeout=0.3,
+                              zenoh=loopback_config(port, listen=True), **QUIET)
+    th = threading.Thread(target=main, args=(cfg, stop, ready))
+    th.start()
+    assert ready.wait(30)
+    with zenoh.open(loopback_config(port)) as cs, RepairClient(cs) as client:
+        assert client.services() == ["t-stop"]
+        slow = {"methods": ["test-sleep"], "params": {"test-sleep": {"seconds": 20}}}
+        out = []
+        senders = [threading.Thread(target=lambda i=i: out.append(raw_get(cs, Keys().repair_at("t-stop"), encode(
+            request_from_settings("narrow", narrow.original_path(), slow, request_id=f"s{i}"))))) for i in range(3)]
+        for s in senders:
+            s.start()
+            time.sleep(0.1)
+        time.sleep(0.3)
+        t0 = time.perf_counter()
+        stop.set()
+        th.join(15)
+        assert not th.is_alive() and time.perf_counter() - t0 < 10
+        for s in senders:
+            s.join(5)
+        assert len(out) == 3 and all(isinstance(r, ErrorReply) and r.code == "shutting_down" for r in out), out
+        time.sleep(0.3)
+        assert client.services(refresh=True) == []
+
+
+# --- auto-repair of recorded paths -------------------------------------------------------
+def test_auto_repair_of_published_path(net, narrow):
+    got = {}
+    done = threading.Event()
+
+    def on(sample):
+        got[str(sample.key_expr)] = decode(sample.payload.to_bytes(), Limits(max_bytes=1 << 24))
+        if len(got) == 2:
+            done.set()
+    sub = net.session.declare_subscriber(net.keys.repaired_all, on)
+    try:
+        time.sleep(0.3)
+        pm = PathMessage.from_path(narrow.original_path(), path_id="rec-1", scene="narrow")
+        pm.metadata["operator"] = "test"
+        net.session.put(net.keys.paths("rec-1"), encode(pm), congestion_control=zenoh.CongestionControl.BLOCK)
+        nameless = PathMessage.from_path(narrow.original_path(), path_id="rec-2")
+        net.session.put(net.keys.paths("rec-2"), encode(nameless), congestion_control=zenoh.CongestionControl.BLOCK)
+        assert done.wait(20), got
+    finally:
+        sub.undeclare()
+    r = got[net.keys.repaired("rec-1")]
+    assert isinstance(r, RepairReply) and r.path.path_id == "rec-1" and r.path.metadata["operator"] == "test"
+    local = repair(narrow, narrow.original_path(), make_settings(seed=0, time_budget=5.0), query="path")
+    assert np.array_equal(r.path.states, local.path.states)
+    e = got[net.keys.repaired("rec-2")]
+    assert isinstance(e, ErrorReply) and e.code == "invalid_field" and "names no scene" in e.message
+
+
+# --- reachability, CLI, router -----------------------------------------------------------
+def test_no_service_reachable_is_immediate(narrow):
+    with zenoh.open(loopback_config(free_port())) as s, RepairClient(s, discovery_timeout=0.5) as c:
+        t0 = time.perf_counter()
+        with pytest.raises(NoServiceError, match="no repair service reachable"):
+            c.repair("narrow", narrow.original_path(), timeout=30)
+        assert time.perf_counter() - t0 < 3
+
+
+def test_cli_request_prints_the_repair_table_and_matches_local(net, narrow, tmp_path):
+    src = tmp_path / "in.npy"
+    np.save(src, narrow.original_path().states)
+    out = tmp_path / "out.msgpack"
+    zflags = ["-e", f"tcp/127.0.0.1:{net.port}", "--no-multicast-scouting"]
+    p = run_cli("request", "narrow", src, "-o", out, "--seed", 5, "--time-budget", 5, *zflags, timeout=120)
+    assert p.returncode in (0, 1), p.stderr
+    assert "Colliding nodes" in p.stdout and "result:" in p.stdout and "served by t-main" in p.stdout
+    from pathmod.path import Path
+    got = Path.from_msgpack(out.read_bytes())
+    local = repair(narrow, narrow.original_path(), make_settings(seed=5, time_budget=5))
+    assert np.array_equal(got.states, local.path.states)
+    p = run_cli("request", "atlantis", src, "-o", out, *zflags, timeout=120)
+    assert p.returncode == 2 and "unknown_scene" in p.stderr
+    p = run_cli("request", "narrow", src, "-o", out, "-e", f"tcp/127.0.0.1:{free_port()}", "--no-multicast-scouting",
+                "--discovery-timeout", "0.5", timeout=60)
+    assert p.returncode == 2 and "no repair service reachable" in p.stderr
+
+
+def test_router_in_process_routes_between_clients(narrow):
+    port = free_port()
+    stop, ready = threading.Event(), threading.Event()
+    conf = make_config("router", listen=[f"tcp/127.0.0.1:{port}"], multicast=False)
+    th = threading.Thread(target=run_router, args=(conf, stop, ready))
+    th.start()
+    try:
+        assert ready.wait(10)
+        cfg = RepairServiceConfig(service_id="t-routed", workers=1, **QUIET)
+        with zenoh.open(loopback_config(port, mode="client")) as ss, zenoh.open(loopback_config(port, mode="client")) as cs:
+            with RepairService(cfg, ss), RepairClient(cs) as client:
+                r = client.repair("narrow", narrow.original_path(), make_settings(seed=1, time_budget=0.5), timeout=20)
+                assert r.service == "t-routed"
+    finally:
+        stop.set()
+        th.join(10)
+    assert not th.is_alive()
+
+
+# --- scale-out: two services, one killed mid-stream --------------------------------------
+def _spawn_service(port, sid):
+    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    return subprocess.Popen([sys.executable, "-m", "pathmod.cli", "serve", "repair", "--id", sid, "--workers", "1",
+                             "--no-auto-repair", "-e", f"tcp/127.0.0.1:{port}", "--no-multicast-scouting"],
+                            cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+
+def test_two_services_share_a_stream_and_killing_one_loses_nothing(narrow):
+    port = free_port()
+    with zenoh.open(loopback_config(port, listen=True)) as cs:
+        procs = {sid: _spawn_service(port, sid) for sid in ("k-a", "k-b")}
+        try:
+            with RepairClient(cs) as client:
+                t_end = time.monotonic() + 60
+                while set(client.services(refresh=True)) != set(procs) and time.monotonic() < t_end:
+                    time.sleep(0.2)
+                assert set(client.services()) == set(procs)
+                n, results, errors = 16, {}, []
+                lock = threading.Lock()
+                path = narrow.original_path()
+
+                def worker(ids):
+                    for i in ids:
+                        try:
+                            r = client.repair("narrow", path, make_settings(seed=i, time_budget=0.4), timeout=60)
+                            with lock:
+                                results[i] = (r.service, time.monotonic())
+                        except Exception as e:  # recorded: the assertion below names it
+                            errors.append(repr(e))
+                threads = [threading.Thread(target=worker, args=(range(k, n, 4),)) for k in range(4)]
+                for t in threads:
+                    t.start()
+                while len(results) < 4 and time.monotonic() < t_end:
+                    time.sleep(0.01)
+                procs["k-a"].kill()  # SIGKILL: no goodbye, in-flight and queued requests vanish with it
+                killed_at = time.monotonic()
+                for t in threads:
+                    t.join(90)
+                assert not errors, errors
+                assert sorted(results) == list(range(n))
+                by = [s for s, _ in results.values()]
+                assert "k-a" in by and "k-b" in by  # both shared the stream
+                assert all(s == "k-b" for s, t in results.values() if t > killed_at + 0.5)
+                assert client.stats["retried"] >= 1  # something was in flight on k-a and went to k-b
+            procs["k-b"].send_signal(signal.SIGTERM)
+            assert procs["k-b"].wait(20) == 0
+            assert "stopped" in procs["k-b"].stderr.read()
+        finally:
+            for p in procs.values():
+                if p.poll() is None:
+                    p.kill()
+                    p.wait(10)
