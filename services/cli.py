@@ -47,6 +47,7 @@ def cmd_serve_repair(args) -> int:
             cache_size=args.cache_size, auto_repair=args.auto_repair, auto_shard=(int(k), int(n)),
             auto_methods=tuple(args.auto_method) or None, auto_seed=args.auto_seed,
             auto_time_budget=args.auto_time_budget, auto_query=args.auto_query, drain_timeout=args.drain_timeout,
+            worker_threads=args.worker_threads,
             zenoh=_zenoh_conf(args, default_connect=(DEFAULT_ROUTER,)))
     except (ValueError, ImportError) as e:
         raise CliError(str(e)) from None
@@ -78,6 +79,8 @@ def _add_serve_repair(serve_sub) -> None:
     p.add_argument("--auto-time-budget", type=float, help="budget for recorded paths (default: --default-time-budget)")
     p.add_argument("--auto-query", choices=("path", "scene"), default="path",
                    help="recorded paths keep their own ends (path) or go to the scene's start/goal")
+    p.add_argument("--worker-threads", type=int,
+                   help="MuJoCo batch threads per worker (default: cores divided among the workers)")
     p.add_argument("--drain-timeout", type=float, default=10.0, help="seconds running work may finish on shutdown")
     add_zenoh_args(p)
     p.set_defaults(fn=cmd_serve_repair)

@@ -15,7 +15,6 @@ published on ``<prefix>/repaired/<id>``.
 
 from __future__ import annotations
 
-import hashlib
 import os
 import queue
 import signal
@@ -46,7 +45,8 @@ class RepairServiceConfig:
     modifier, which stops itself at it; the grace covers its final evaluation). cache_size:
     answers kept for request-id deduplication. auto_*: repair of recorded paths; auto_shard
     (k, n) takes only paths whose id hashes to k modulo n, so n services split the stream.
-    drain_timeout: seconds in-flight work may take to finish on shutdown.
+    drain_timeout: seconds in-flight work may take to finish on shutdown. worker_threads: MuJoCo
+    batch threads per worker (None: the cores divided among the workers, at least 1).
     """
 
     prefix: str = DEFAULT_PREFIX
@@ -67,12 +67,14 @@ class RepairServiceConfig:
     auto_time_budget: float | None = None
     auto_query: str = "path"
     drain_timeout: float = 10.0
+    worker_threads: int | None = None
     zenoh: object = None  # a zenoh.Config for main(); None: zenoh's defaults
     log: object = field(default=None, repr=False)  # callable(str) for one-line events; None: stderr
 
     def __post_init__(self):
         self.service_id = check_chunk(self.service_id or f"repair-{uuid.uuid4().hex[:8]}", "service id")
         self.workers = int(self.workers or os.cpu_count() or 1)
+        self.worker_threads = int(self.worker_threads or max(1, (os.cpu_count() or 1) // self.workers))
         if self.workers < 1 or self.queue_limit < 1:
             raise ValueError("workers and queue_limit must be >= 1")
         k, n = self.auto_shard
@@ -93,6 +95,12 @@ class Job:
     hard_timeout: float
     waiters: list = field(default_factory=list)  # callables taking the answer's bytes
     path_id: str | None = None
+
+
+def _digest(payload: bytes) -> bytes:
+    """Fingerprint of a request, to tell a retry from a reused id (a client bug, not an attack:
+    crc32 and length are enough, and cost a tenth of a cryptographic hash on a 56 kB path)."""
+    return len(payload).to_bytes(8, "little") + zlib.crc32(payload).to_bytes(4, "little")
 
 
 def _blocking():
@@ -127,7 +135,7 @@ class RepairService:
     # --- lifecycle -----------------------------------------------------------------------
     def start(self) -> "RepairService":
         c = self.config
-        self._handles = [WorkerHandle(i, c.scene_dir, c.plugins) for i in range(c.workers)]
+        self._handles = [WorkerHandle(i, c.scene_dir, c.plugins, c.worker_threads) for i in range(c.workers)]
         for h in self._handles:
             h.start()
         for h in self._handles:
@@ -225,7 +233,7 @@ class RepairService:
             if self._closed.is_set():
                 raise ProtocolError("shutting_down", "the service is stopping")
             req = decode(payload, self.config.limits, expect="repair_request")
-            self._admit(req, hashlib.sha1(payload).digest(), answer, received)
+            self._admit(req, _digest(payload), answer, received)
         except ProtocolError as e:
             self._reject(e, answer)
         except Exception as e:  # never let a bug leave the query unanswered
@@ -246,8 +254,8 @@ class RepairService:
                 self._log(f"publish on {out_key} failed: {e}")
 
         payload = sample.payload.to_bytes()
-        digest = hashlib.sha1(payload).digest()
-        rid = f"auto:{path_id}:{digest.hex()[:12]}"  # the same path again: the cached answer
+        digest = _digest(payload)
+        rid = f"auto:{path_id}:{digest.hex()}"  # the same path again: the cached answer
         try:
             if self._closed.is_set():
                 raise ProtocolError("shutting_down", "the service is stopping", rid)

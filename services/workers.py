@@ -30,31 +30,37 @@ def _context():
     return mp.get_context("spawn")
 
 
-def run_task(task: dict, registry, checkers: dict, started=lambda: None):
+def run_task(task: dict, registry, checkers: dict, loading=lambda done: None, nthread: int | None = None):
     """Run one repair task in this process; returns the answer tuple (never raises).
-    ``started()`` is called once the scene and checker are ready, when the repair clock starts."""
+    ``loading(False)``/``loading(True)`` bracket the first load of a scene and its checker, which
+    does not count against the request's time budget."""
     from pathmod.path import Path, PathError
     from pathmod.repair import make_settings, repair
     from pathmod.scene import SceneError
     from .scene_registry import UnknownScene
+    cold = task["scene"] not in checkers
+    if cold:
+        loading(False)
     try:
         scene = registry.get(task["scene"])
+        if cold:
+            checkers[task["scene"]] = scene.checker(nthread=nthread)
     except (UnknownScene, SceneError) as e:
         return ("error", "unknown_scene", str(e))
+    finally:
+        if cold:
+            loading(True)
     try:
         settings = make_settings(task.get("methods"), task.get("params") or {}, task.get("seed", 0),
                                  task.get("time_budget"), task.get("postprocess"),
                                  task.get("path_evaluator") or "valid")
     except (ValueError, TypeError, KeyError) as e:
         return ("error", "bad_settings", str(e))
-    checker = checkers.get(task["scene"])
-    if checker is None:
-        checker = checkers[task["scene"]] = scene.checker()
+    checker = checkers[task["scene"]]
     try:
         path = Path(task["states"], scene.space)
     except PathError as e:
         return ("error", "bad_path", str(e))
-    started()
     t0 = time.perf_counter()
     try:
         report = repair(scene, path, settings, checker, query=task.get("query", "scene"))
@@ -63,7 +69,7 @@ def run_task(task: dict, registry, checkers: dict, started=lambda: None):
     return ("ok", report.path.states, report.summary(), time.perf_counter() - t0)
 
 
-def _worker_main(conn, scene_dir, plugins):
+def _worker_main(conn, scene_dir, plugins, nthread):
     # Ctrl-C reaches the whole process group; the service decides what happens to running work
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
@@ -84,7 +90,8 @@ def _worker_main(conn, scene_dir, plugins):
         if task is None:
             return
         try:
-            answer = run_task(task, registry, checkers, lambda: conn.send(("started",)))
+            answer = run_task(task, registry, checkers, lambda done: conn.send(("loaded" if done else "loading",)),
+                              nthread)
         except Exception as e:  # a bug in a strategy must not take the worker down
             answer = ("error", "internal", f"{type(e).__name__}: {e}")
         try:
@@ -100,8 +107,11 @@ class WorkerStartError(RuntimeError):
 class WorkerHandle:
     """One worker process and its pipe."""
 
-    def __init__(self, index: int, scene_dir: str | None = None, plugins=(), start_timeout: float = 60.0):
-        self.index, self.scene_dir, self.plugins = index, scene_dir, tuple(plugins)
+    def __init__(self, index: int, scene_dir: str | None = None, plugins=(), nthread: int | None = None,
+                 start_timeout: float = 60.0):
+        """nthread: threads of the worker's MuJoCo batch checker (None: all cores; a pool of
+        workers should split the cores between them, or they fight over them)."""
+        self.index, self.scene_dir, self.plugins, self.nthread = index, scene_dir, tuple(plugins), nthread
         self.start_timeout = start_timeout
         self.proc = self.conn = None
         self.closed = False
@@ -110,7 +120,7 @@ class WorkerHandle:
     def start(self) -> None:
         ctx = _context()
         parent, child = ctx.Pipe()
-        self.proc = ctx.Process(target=_worker_main, args=(child, self.scene_dir, self.plugins),
+        self.proc = ctx.Process(target=_worker_main, args=(child, self.scene_dir, self.plugins, self.nthread),
                                 name=f"pathmod-repair-worker-{self.index}", daemon=True)
         self.proc.start()
         child.close()
@@ -149,16 +159,17 @@ class WorkerHandle:
                 return ("error", "internal", str(e))
         try:
             self.conn.send(task)
-            # loading a scene the first time is not the request's repair time: the clock starts
-            # when the worker says so (or when it answers early with an error)
-            if not self.conn.poll(self.start_timeout):
-                timeout = self.start_timeout
-            else:
-                first = self.conn.recv()
-                if first != ("started",):
-                    return first
-                if self.conn.poll(timeout):
-                    return self.conn.recv()
+            # loading a scene the first time is not the request's repair time: the worker
+            # brackets it with "loading"/"loaded" and the clock restarts after it
+            limit = timeout
+            while self.conn.poll(limit):
+                msg = self.conn.recv()
+                if msg == ("loading",):
+                    limit = self.start_timeout
+                elif msg == ("loaded",):
+                    limit = timeout
+                else:
+                    return msg
         except (EOFError, OSError, BrokenPipeError):
             self.proc.join(1.0)
             code = self.proc.exitcode

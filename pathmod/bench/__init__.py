@@ -5,4 +5,5 @@ A new benchmark is one module with a ``run(args) -> int`` and one line here.
 
 BENCHMARKS = {
     "paper": "pathmod.bench.paper:run",
+    "service": "services.bench:run",  # networked repair: overhead and worker scaling (needs zenoh)
 }

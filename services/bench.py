@@ -1,0 +1,186 @@
+"""``pathmod bench service``: what the network costs, and how throughput scales with workers.
+
+1. Round-trip overhead: the same repair of a 1000-node path run locally (``repair()``) and
+   through a repair service in another process (zenoh on loopback, 1 worker). Reported per
+   request as ``round trip - repair time measured inside the worker`` (paired, so the repair's
+   own run-to-run noise cancels), and as the difference of the two medians. Two requests: a
+   valid 1000-node path (the repair is only its evaluation, so the overhead dominates) and the
+   walls scene's 1002-node original (a real repair).
+2. Throughput: narrow-sized requests (the 502-node original, one seed each) sent by 4 client
+   threads to a service with 1 worker, then with 2; the target is 2 workers >= 80% of twice 1.
+
+Targets: overhead <= 2 ms median; throughput ratio >= 0.8. Numbers depend on the machine's free
+cores: on a shared 2-core machine the 2-worker run competes with the client and other load.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _free_port() -> int:
+    import socket
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class _Service:
+    """``pathmod serve repair`` in a subprocess on a loopback port (the benchmark's session listens)."""
+
+    def __init__(self, port: int, workers: int, sid: str):
+        env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+        self.sid = sid
+        self.proc = subprocess.Popen([sys.executable, "-m", "pathmod.cli", "serve", "repair", "--id", sid,
+                                      "--workers", str(workers), "--no-auto-repair", "--max-time-budget", "600",
+                                      "-e", f"tcp/127.0.0.1:{port}", "--no-multicast-scouting"],
+                                     cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+    def wait(self, client, timeout=60.0):
+        end = time.monotonic() + timeout
+        while self.sid not in client.services(refresh=True):
+            if time.monotonic() > end or self.proc.poll() is not None:
+                raise RuntimeError(f"repair service {self.sid} did not come up")
+            time.sleep(0.2)
+
+    def stop(self):
+        self.proc.terminate()
+        try:
+            self.proc.wait(20)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+
+
+def _valid_path(scene, n=1000):
+    """A collision-free n-node path (the start, drifting 5 cm along x in free space)."""
+    from pathmod.path import Path
+    q = np.repeat(scene.start[None], n, 0)
+    q[:, 0] += np.linspace(0.0, 0.05, n)
+    return Path(q, scene.space)
+
+
+def overhead(client, reps: int) -> list[dict]:
+    from pathmod.repair import make_settings, repair
+    from pathmod.scenes import load_scene
+    from .client import request_from_settings
+    from .protocol import encode
+    rows = []
+    cases = [("valid 1000-node path (narrow)", "narrow", _valid_path(load_scene("narrow")), "path"),
+             ("walls original, 1002 nodes", "walls", load_scene("walls").original_path(), "scene")]
+    for label, name, path, query in cases:
+        scene = load_scene(name)
+        settings = make_settings(seed=1)
+        checker = scene.checker()
+        repair(scene, path, settings, checker, query=query)  # warm-up
+        local = []
+        for _ in range(reps):
+            t = time.perf_counter()
+            repair(scene, path, settings, checker, query=query)
+            local.append(time.perf_counter() - t)
+        client.repair(name, path, settings, query=query, timeout=600)  # warm-up (worker loads the scene)
+        rtt, paired = [], []
+        for _ in range(reps):
+            t = time.perf_counter()
+            r = client.repair(name, path, settings, query=query, timeout=600)
+            dt = time.perf_counter() - t
+            rtt.append(dt)
+            paired.append(dt - r.timings["repair"])
+        size = len(encode(request_from_settings(name, path, settings)))
+        rows.append({"case": label, "nodes": len(path), "request_bytes": size, "reps": reps,
+                     "local_ms": 1e3 * statistics.median(local), "network_ms": 1e3 * statistics.median(rtt),
+                     "paired_overhead_ms": 1e3 * statistics.median(paired),
+                     "median_difference_ms": 1e3 * (statistics.median(rtt) - statistics.median(local))})
+    return rows
+
+
+def throughput(client, n: int, concurrency: int = 4) -> dict:
+    from pathmod.repair import make_settings
+    from pathmod.scenes import load_scene
+    path = load_scene("narrow").original_path()
+    client.repair("narrow", path, make_settings(seed=10_000), timeout=600)  # warm-up
+    todo = list(range(n))
+    lock = threading.Lock()
+    errors = []
+
+    def work():
+        while True:
+            with lock:
+                if not todo:
+                    return
+                i = todo.pop()
+            try:
+                client.repair("narrow", path, make_settings(seed=i), timeout=600)
+            except Exception as e:
+                errors.append(repr(e))
+    t = time.perf_counter()
+    threads = [threading.Thread(target=work) for _ in range(concurrency)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    wall = time.perf_counter() - t
+    if errors:
+        raise RuntimeError(f"{len(errors)} requests failed: {errors[0]}")
+    return {"requests": n, "seconds": wall, "per_second": n / wall}
+
+
+def run(args) -> int:
+    import zenoh
+    from .client import RepairClient
+    from .zenoh_config import loopback_config
+    quick = getattr(args, "quick", False)
+    reps = 10 if quick else 50
+    n = 8 if quick else 24
+    port = _free_port()
+    result = {"machine": {"cpus": os.cpu_count(), "python": platform.python_version()}}
+    with zenoh.open(loopback_config(port, listen=True)) as session, RepairClient(session) as client:
+        svc = _Service(port, 1, "bench-1")
+        try:
+            svc.wait(client)
+            result["overhead"] = overhead(client, reps)
+            result["throughput_1"] = throughput(client, n)
+        finally:
+            svc.stop()
+        svc = _Service(port, 2, "bench-2")
+        try:
+            svc.wait(client)
+            result["throughput_2"] = throughput(client, n)
+        finally:
+            svc.stop()
+    t1, t2 = result["throughput_1"]["per_second"], result["throughput_2"]["per_second"]
+    result["throughput_ratio"] = t2 / (2 * t1)
+    print(format_table(result))
+    if getattr(args, "json", None):
+        with open(args.json, "w") as f:
+            json.dump(result, f, indent=1)
+    return 0
+
+
+def format_table(res: dict) -> str:
+    lines = [f"Round-trip overhead of a networked repair (1 worker, loopback; {res['machine']['cpus']} cores)",
+             f"{'request':<32}{'bytes':>8}{'local ms':>10}{'network ms':>12}{'overhead ms':>13}{'diff ms':>9}",
+             ]
+    for r in res["overhead"]:
+        lines.append(f"{r['case']:<32}{r['request_bytes']:>8}{r['local_ms']:>10.2f}{r['network_ms']:>12.2f}"
+                     f"{r['paired_overhead_ms']:>13.2f}{r['median_difference_ms']:>9.2f}")
+    lines.append("overhead = median(round trip - repair time inside the worker); diff = median(network) - "
+                 "median(local); target <= 2 ms")
+    t1, t2 = res["throughput_1"], res["throughput_2"]
+    lines += ["", "Throughput, narrow-sized requests (502 nodes), 4 client threads",
+              f"{'workers':<10}{'requests':>10}{'seconds':>10}{'req/s':>8}",
+              f"{1:<10}{t1['requests']:>10}{t1['seconds']:>10.2f}{t1['per_second']:>8.2f}",
+              f"{2:<10}{t2['requests']:>10}{t2['seconds']:>10.2f}{t2['per_second']:>8.2f}",
+              f"2 workers / (2 x 1 worker) = {res['throughput_ratio']:.2f} (target >= 0.80)"]
+    return "\n".join(lines)
