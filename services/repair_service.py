@@ -185,7 +185,7 @@ class RepairService:
         for h in self._handles:
             h.closed = True
             if any(t.is_alive() for t in self._runners):
-                h.kill()  # the runner then reports shutting_down to its job's waiters
+                h.interrupt()  # the runner then reports shutting_down to its job's waiters
         for t in self._runners:
             t.join(5.0)
         for d in self._decls:

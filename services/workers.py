@@ -189,13 +189,24 @@ class WorkerHandle:
             # leave it dead: the next run() tries again, and the error shows in the logs/status
             self.proc = None
 
+    def interrupt(self) -> None:
+        """Kill the process only (safe from another thread): the thread in ``run`` sees the pipe
+        close and cleans up; with ``closed`` set it does not start a new one."""
+        proc = self.proc
+        if proc is not None and proc.is_alive():
+            proc.kill()
+
     def kill(self) -> None:
+        """Kill the process and close the pipe; only from the thread that drives ``run``."""
         if self.proc is not None and self.proc.is_alive():
             self.proc.kill()
         if self.proc is not None:
             self.proc.join(2.0)
         if self.conn is not None:
-            self.conn.close()
+            try:
+                self.conn.close()
+            except OSError:
+                pass
         self.conn = None
 
     def close(self, timeout: float = 2.0) -> None:

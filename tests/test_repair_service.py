@@ -374,7 +374,7 @@ def test_two_services_share_a_stream_and_killing_one_loses_nothing(narrow):
                 def worker(ids):
                     for i in ids:
                         try:
-                            r = client.repair("narrow", path, make_settings(seed=i, time_budget=0.4), timeout=60)
+                            r = client.repair("narrow", path, make_settings(seed=i, time_budget=5), timeout=60)
                             with lock:
                                 results[i] = (r.service, time.monotonic())
                         except Exception as e:  # recorded: the assertion below names it
