@@ -51,7 +51,15 @@ def cmd_serve_repair(args) -> int:
             zenoh=_zenoh_conf(args, default_connect=(DEFAULT_ROUTER,)))
     except (ValueError, ImportError) as e:
         raise CliError(str(e)) from None
-    return main(config)
+    from .workers import WorkerStartError
+    try:
+        return main(config)
+    except (ImportError, WorkerStartError) as e:  # a bad --plugin, a worker that cannot start
+        raise CliError(str(e)) from None
+    except Exception as e:
+        if type(e).__name__ == "ZError":  # zenoh could not open the session (e.g. no router in client mode)
+            raise CliError(f"cannot open a zenoh session: {e}") from None
+        raise
 
 
 def _add_serve_repair(serve_sub) -> None:

@@ -330,6 +330,37 @@ def test_cli_request_prints_the_repair_table_and_matches_local(net, narrow, tmp_
     assert p.returncode == 2 and "no repair service reachable" in p.stderr
 
 
+def test_cli_zenoh_config_file_cfg_flag_and_services_listing(net, narrow, tmp_path):
+    src = tmp_path / "in.npy"
+    np.save(src, narrow.original_path().states)
+    conf = tmp_path / "zenoh.json5"
+    conf.write_text('{mode: "peer", connect: {endpoints: ["tcp/127.0.0.1:%d"]}, scouting: {multicast: {enabled: false}}}'
+                    % net.port)
+    p = run_cli("request", "narrow", src, "-o", tmp_path / "a.npy", "--seed", 1, "--time-budget", 1,
+                env={"ZENOH_CONFIG": str(conf)}, timeout=120)
+    assert p.returncode in (0, 1), p.stderr
+    assert "served by t-main" in p.stdout
+    p = run_cli("request", "narrow", src, "-o", tmp_path / "b.npy", "--seed", 1, "--time-budget", 1,
+                "--cfg", f'connect/endpoints:["tcp/127.0.0.1:{net.port}"]', "--no-multicast-scouting", timeout=120)
+    assert p.returncode in (0, 1), p.stderr
+    assert np.array_equal(np.load(tmp_path / "a.npy"), np.load(tmp_path / "b.npy"))
+    p = run_cli("services", "-e", f"tcp/127.0.0.1:{net.port}", "--no-multicast-scouting", timeout=60)
+    assert p.returncode == 0 and "t-main" in p.stdout and "running" in p.stdout, p.stdout + p.stderr
+    p = run_cli("request", "narrow", src, "-o", tmp_path / "c.npy", "--cfg", "nonsense", timeout=60)
+    assert p.returncode == 2 and "KEY:VALUE" in p.stderr
+
+
+def test_serve_repair_cli_rejects_bad_configuration(tmp_path):
+    p = run_cli("serve", "repair", "--scene-dir", tmp_path / "missing", "-e", f"tcp/127.0.0.1:{free_port()}",
+                "--no-multicast-scouting", timeout=60)
+    assert p.returncode == 2 and "does not exist" in p.stderr
+    p = run_cli("serve", "repair", "--auto-shard", "3/2", timeout=60)
+    assert p.returncode == 2 and "auto_shard" in p.stderr
+    p = run_cli("serve", "repair", "--plugin", "no_such_module_xyz", "-e", f"tcp/127.0.0.1:{free_port()}",
+                "--no-multicast-scouting", timeout=60)
+    assert p.returncode == 2 and "no_such_module_xyz" in p.stderr
+
+
 def test_router_in_process_routes_between_clients(narrow):
     port = free_port()
     stop, ready = threading.Event(), threading.Event()
