@@ -151,10 +151,10 @@ def test_lost_samples_are_recorded_as_gaps(net):
 class RawDevice:
     """Publishes exactly the bytes a test gives, as a device called ``name`` would."""
 
-    def __init__(self, session, name, scene="walls"):
+    def __init__(self, session, name, scene="walls", scene_name=None):
         sc = load_scene(scene)
         self.name, self.s = name, session
-        self.info = messages.device_info(name, scene, sc.space.describe(), 1000.0, "test", "tester", run=1)
+        self.info = messages.device_info(name, scene_name or scene, sc.space.describe(), 1000.0, "test", "tester", run=1)
         self.q = np.array(sc.start)
 
     def sample(self, seq, events=(), q=None):
@@ -370,3 +370,40 @@ def test_recorder_command_line(net):
     assert r.returncode == 2 and "unknown scene 'nowhere'" in r.stderr
     r = run_cli("teleop", "--device", "keyboard", "--scene", "walls", *z)  # stdin is not a terminal
     assert r.returncode == 2 and "needs a terminal" in r.stderr
+
+
+# --- the hand-off to the repair service ----------------------------------------------------------
+def test_repair_errors_are_stored_and_garbage_answers_rejected(net):
+    r = RawDevice(net["dev"], "raw-noscene", scene_name="atlantis")  # a scene the repair service lacks
+    rec = net["rec"]
+    n0 = rec.counters["rejected"]
+    for seq in range(5):
+        q = np.array(r.q)
+        q[0] += 0.1 * seq
+        r.put(r.sample(seq, [{"event": "start"}] if seq == 0 else [{"event": "stop"}] if seq == 4 else [], q=q))
+    (ep,) = wait_for(lambda: [e for e in episodes_of(net, "raw-noscene") if e.get("repair_error")], 30)
+    assert "unknown_scene" in ep["repair_error"] and not ep.get("repaired")
+    assert summary(net, ep["episode"])["repair_error"] == ep["repair_error"]
+    put = lambda k, b: net["dev"].put(k, b, congestion_control=zenoh.CongestionControl.BLOCK)  # noqa: E731
+    put(keys.repaired("pathmod", ep["episode"]), b"\x00garbage")
+    put(keys.repaired("pathmod", "no-such-episode"), messages.encode_path_message("x", "walls", {}, np.zeros((2, 7))))
+    put(keys.teleop("pathmod", "raw-noscene", "info"), b"\xffnot an info")
+    wait_for(lambda: rec.counters["rejected"] - n0 >= 3)
+
+
+def test_path_is_republished_until_a_repair_service_answers(tmp_path):
+    from services.repair_service import RepairService, RepairServiceConfig
+    port = free_port()
+    with zenoh.open(loopback_config(port, listen=True, mode="router")) as router, \
+            zenoh.open(loopback_config(port)) as s:
+        with Recorder(s, RecorderSettings(str(tmp_path), republish_interval=0.5, republish_count=20)) as rec:
+            time.sleep(0.2)
+            teleop(s, make_device("scripted", load_scene("walls"), seed=9, duration=0.5), "late", linger=0.2)
+            (ep,) = wait_for(lambda: [e for e in rec.done.values() if e.get("device") == "late"], 20)
+            assert ep["status"] == "complete" and not ep.get("repaired")  # nobody repairs yet
+            svc = RepairService(RepairServiceConfig(workers=1, log=lambda m: None), s).start()
+            try:
+                wait_for(lambda: rec.done[ep["episode"]].get("repaired"), 30)
+            finally:
+                svc.close()
+            assert rec.counters["published"] >= 2
