@@ -139,7 +139,8 @@ def run_demo(args) -> int:
                 rec.save(os.path.join(out, f"{s}.recorded.npy"))
                 rep.save(os.path.join(out, f"{s}.repaired.npy"))
                 plot_paths(scene, {"recorded": rec.states, "repaired": rep.states}, os.path.join(out, f"{s}.png"),
-                           f"{s}: recorded by a scripted operator, repaired over zenoh")
+                           f"{s}: recorded by a scripted operator, repaired over zenoh",
+                           {"recorded": ~checker.valid_batch(rec.states), "repaired": ~checker.valid_batch(rep.states)})
                 meta = rec.metadata
                 print(f"\n== {s}: episode {e['episode']}")
                 print(f"   {meta['samples']} samples at {meta['rate_achieved_hz']:.0f} Hz (nominal "

@@ -70,10 +70,16 @@ def resample(states: np.ndarray, space, spacing: float) -> np.ndarray:
     return out
 
 
-def achieved_rate(t_mono: np.ndarray) -> float:
-    if len(t_mono) < 2 or t_mono[-1] <= t_mono[0]:
+def achieved_rate(t_mono: np.ndarray, seqs: np.ndarray | None = None) -> float:
+    """Samples per second of device time, over consecutive sequence numbers only (so pauses and
+    gaps do not count as slowness)."""
+    if len(t_mono) < 2:
         return 0.0
-    return (len(t_mono) - 1) / ((t_mono[-1] - t_mono[0]) / 1e9)
+    dt = np.diff(t_mono)
+    if seqs is not None:
+        dt = dt[np.diff(seqs) == 1]
+    total = float(dt.sum())
+    return len(dt) / (total / 1e9) if total > 0 else 0.0
 
 
 def episode_path(ep: dict, spacing: float | None) -> tuple[Path, dict]:
@@ -84,7 +90,7 @@ def episode_path(ep: dict, spacing: float | None) -> tuple[Path, dict]:
     raw = ep["states"]
     states = resample(raw, space, spacing) if spacing else raw
     nominal = float(info.get("rate_hz") or 0.0)
-    rate = achieved_rate(ep["t_mono"])
+    rate = achieved_rate(ep["t_mono"], ep["seqs"])
     footer = ep["footer"] or {}
     seqs = ep["seqs"]
     marks = [{"seq": e.get("seq"), "label": e.get("label", "")} for e in ep["events"] if e.get("event") == "mark"]

@@ -30,8 +30,9 @@ def _world_boxes(scene):
     return out
 
 
-def plot_paths(scene, paths: dict, filename: str, title: str = "") -> str:
-    """``paths``: label -> N x 7 states (SE(3)); writes a PNG with a 3D and a top view."""
+def plot_paths(scene, paths: dict, filename: str, title: str = "", colliding: dict | None = None) -> str:
+    """``paths``: label -> N x 7 states (SE(3)); writes a PNG with a 3D and a top view.
+    ``colliding``: label -> boolean mask of that path's nodes in collision (drawn as crosses)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -50,10 +51,18 @@ def plot_paths(scene, paths: dict, filename: str, title: str = "") -> str:
         ax2.add_patch(Polygon([lo, (hi[0], lo[1]), hi, (lo[0], hi[1])], closed=True,
                               facecolor=(0.7, 0.6, 0.5, 0.25), edgecolor=(0.5, 0.4, 0.3, 0.6), linewidth=0.5))
     colors = ["tab:red", "tab:green", "tab:blue", "tab:purple"]
-    for (label, q), col in zip(paths.items(), colors):
+    widths = [2.6, 1.0, 1.0, 1.0]  # the first path wide and light underneath, so both show
+    alphas = [0.45, 1.0, 1.0, 1.0]
+    for k, ((label, q), col) in enumerate(zip(paths.items(), colors)):
         q = np.asarray(q)
-        ax3.plot(q[:, 0], q[:, 1], q[:, 2], color=col, linewidth=1.0, label=label)
-        ax2.plot(q[:, 0], q[:, 1], color=col, linewidth=1.0, label=label)
+        kw = dict(color=col, linewidth=widths[k], alpha=alphas[k], label=label)
+        ax3.plot(q[:, 0], q[:, 1], q[:, 2], **kw)
+        ax2.plot(q[:, 0], q[:, 1], **kw)
+        bad = (colliding or {}).get(label)
+        if bad is not None and np.any(bad):
+            c = q[np.asarray(bad)]
+            ax3.scatter(c[:, 0], c[:, 1], c[:, 2], marker="x", s=12, color=col, label=f"{label}: in collision")
+            ax2.scatter(c[:, 0], c[:, 1], marker="x", s=12, color=col, label=f"{label}: in collision")
     for ax in (ax2,):
         ax.set_xlabel("x"); ax.set_ylabel("y"); ax.set_title("top view (x-y)")
         ax.legend(loc="upper right", fontsize=8)

@@ -112,6 +112,8 @@ class Episode:
     lost: int = 0
     marks: int = 0
     resume_deadline: float | None = None
+    t_first: int | None = None  # device stamps (ns) of the earliest and latest stored samples
+    t_last: int | None = None
 
     def holds(self, seq: int) -> bool:
         return seq >= self.s0 and (self.s1 is None or seq <= self.s1)
@@ -120,7 +122,14 @@ class Episode:
         return {"episode": self.id, "device": self.device, "status": "paused" if self.paused else self.status,
                 "samples": len(self.received), "s0": self.s0, "s1": self.s1, "lost": self.lost,
                 "duplicates": self.duplicates, "out_of_order": self.out_of_order, "recovered": self.recovered,
-                "interrupted": self.interrupted, "scene": self.info.get("scene")}
+                "interrupted": self.interrupted, "scene": self.info.get("scene"),
+                "rate_nominal_hz": self.info.get("rate_hz"), "rate_achieved_hz": self.rate()}
+
+    def rate(self) -> float | None:
+        """A live estimate (pauses count as time; the finished path's metadata excludes them)."""
+        if self.t_first is None or self.t_last is None or self.t_last <= self.t_first:
+            return None
+        return (len(self.received) - 1) / ((self.t_last - self.t_first) / 1e9)
 
 
 @dataclass
@@ -387,6 +396,9 @@ class Recorder:
         if ep is not None and ep.status != "discarded" and not ep.paused and seq not in ep.received:
             ep.writer.append(ef.SAMPLE, payload, m["t_mono"] if live else None)
             ep.received.add(seq)
+            t = m["t_mono"]
+            ep.t_first = t if ep.t_first is None else min(ep.t_first, t)
+            ep.t_last = t if ep.t_last is None else max(ep.t_last, t)
             self.counters["stored"] += 1
         elif ep is None:
             st.idle.append((seq, payload, m))

@@ -238,6 +238,7 @@ def test_control_requests(net):
         time.sleep(0.2)
         got = control(s, "get", episode=eid)["episode"]
         assert got["status"] == "recording" and got["samples"] > 0
+        assert got["rate_nominal_hz"] == 500.0 and 150 < got["rate_achieved_hz"] < 700
         control(s, "stop", device="ctl-still")
         with pytest.raises(ControlError, match="no episode recording"):
             control(s, "stop", device="ctl-still")
@@ -249,6 +250,7 @@ def test_control_requests(net):
     summ = summary(net, eid)
     # about 0.4 s of 500 Hz recorded, the paused 0.2 s not; pausing is not a gap
     assert 120 < summ["samples"] < 260 and summ["lost"] == 0
+    assert 0.8 < summ["rate_ratio"] < 1.2  # the pause is not slowness
     assert [m["label"] for m in summ["marks"]] == ["here"]
     listed = control(s, "list")["episodes"]
     assert any(e["episode"] == eid for e in listed)
