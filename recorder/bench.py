@@ -141,7 +141,8 @@ def run(args) -> int:
         n, seconds = min(n, 4), min(seconds, 5.0)
     flush = 0.005
     tmp = tempfile.mkdtemp(prefix="pathmod-bench-recorder-")
-    sock = __import__("socket").socket()
+    import socket
+    sock = socket.socket()
     sock.bind(("127.0.0.1", 0))
     port = sock.getsockname()[1]
     sock.close()

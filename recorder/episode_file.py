@@ -69,12 +69,15 @@ class EpisodeWriter:
         """Write the buffer out; returns the publish stamps of the samples made durable."""
         if self._buf:
             view = memoryview(self._buf)
-            while view:
-                n = os.write(self.fd, view)
-                view = view[n:]
+            written = 0
+            try:
+                while written < len(view):
+                    written += os.write(self.fd, view[written:])
+            finally:
+                view.release()
+                del self._buf[:written]  # on an error (disk full) the rest is kept for the next flush
             if self.fsync:
                 os.fsync(self.fd)
-            self._buf = bytearray()
         self.last_flush = time.monotonic()
         stamps, self._stamps = self._stamps, []
         return stamps

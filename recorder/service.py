@@ -263,7 +263,7 @@ class Recorder:
                 busy = True
                 self._guard(handlers[item[0]], item[0], *item[1:])
                 item = None  # a query is answered only once its last reference is gone
-            self._tick()
+            self._guard(self._tick, "tick")  # e.g. a full disk: counted, the buffer kept for the next try
             if not busy:
                 time.sleep(IDLE_SLEEP)
         self._flush_all(force=True)
@@ -273,7 +273,8 @@ class Recorder:
             fn(*a)
         except Exception as e:  # one bad message never stops the recorder
             self._error("internal_errors", f"{what}: {type(e).__name__}: {e}")
-            traceback.print_exc()
+            if self.counters["internal_errors"] <= 10:
+                traceback.print_exc()
 
     def _writers(self):
         for st in self.streams.values():
@@ -647,7 +648,8 @@ class Recorder:
     def _publish(self, pid: str, path, ep=None) -> None:
         msg = messages.encode_path_message(pid, path.metadata.get("scene") or "", path.space.describe(), path.states,
                                            None, path.metadata)
-        self.session.put(keys.paths(self.s.prefix, pid), msg, congestion_control=__import__("zenoh").CongestionControl.BLOCK)
+        import zenoh
+        self.session.put(keys.paths(self.s.prefix, pid), msg, congestion_control=zenoh.CongestionControl.BLOCK)
         self.counters["published"] += 1
 
     def _republish(self, pid: str) -> None:

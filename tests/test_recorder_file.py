@@ -148,3 +148,18 @@ def test_seqset():
     assert len(s) == 3
     with pytest.raises(ValueError):
         s.add(50)
+
+
+def test_a_full_disk_keeps_the_buffer_for_the_next_flush(tmp_path):
+    fn = tmp_path / "episode.rec"
+    w = ef.EpisodeWriter(str(fn))
+    w.append_map(ef.HEADER, {"episode": "e"})
+    w.append(ef.SAMPLE, b"s" * 50, 7)
+    good_fd, w.fd = w.fd, os.open("/dev/full", os.O_WRONLY)  # every write fails with ENOSPC
+    with pytest.raises(OSError):
+        w.flush()
+    os.close(w.fd)
+    w.fd = good_fd
+    assert w.flush() == [7]
+    w.close()
+    assert [k for k, _ in ef.read_records(str(fn)).records] == [ef.HEADER, ef.SAMPLE]
