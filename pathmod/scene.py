@@ -13,10 +13,12 @@ file is self-contained::
       <numeric name="pathmod_start" data="x y z qw qx qy qz"/>
       <numeric name="pathmod_goal" data="x y z qw qx qy qz"/>
       <numeric name="pathmod_resolution" data="0.05"/>
+      <text name="pathmod_checker" data="fcl"/>
     </custom>
 
 Default checking resolution (docs/validity.md): a quarter of the thinnest part in the scene
-(world obstacle or agent geom), capped at 1% of the space's extent. Because the SE(3) rotation
+(world obstacle or agent geom; a mesh's thickness is measured by ray casting, and zero-thickness
+surfaces are skipped), capped at 1% of the space's extent. Because the SE(3) rotation
 weight is the agent's bounding radius, a motion of length ``r`` moves no point of the agent more
 than ``r``; with consecutive checked states at most a quarter of the thinnest part apart, an agent
 part cannot pass through an obstacle between two checks (that needs a displacement of at least
@@ -60,15 +62,21 @@ def _custom_text(m: mujoco.MjModel, name: str) -> str | None:
 
 def _geom_thickness(m: mujoco.MjModel, g: int) -> float:
     """Smallest full dimension of a geom (inf for planes and height fields: half-spaces)."""
-    t, size = m.geom_type[g], m.geom_size[g]
+    t, size = int(m.geom_type[g]), m.geom_size[g]
     G = mujoco.mjtGeom
-    if t in (G.mjGEOM_PLANE, G.mjGEOM_HFIELD):
+    if t in (int(G.mjGEOM_PLANE), int(G.mjGEOM_HFIELD)):
         return math.inf
-    if t == G.mjGEOM_SPHERE or t == G.mjGEOM_CAPSULE or t == G.mjGEOM_CYLINDER:
+    if t in (int(G.mjGEOM_SPHERE), int(G.mjGEOM_CAPSULE), int(G.mjGEOM_CYLINDER)):
         return 2.0 * float(size[0])
-    if t == G.mjGEOM_BOX or t == G.mjGEOM_ELLIPSOID:
+    if t in (int(G.mjGEOM_BOX), int(G.mjGEOM_ELLIPSOID)):
         return 2.0 * float(np.min(size[:3]))
-    # meshes and anything else: the smallest side of its local bounding box
+    if t == int(G.mjGEOM_MESH):
+        # a mesh's box says little (flat panels, L-shaped walls): measure it (0 = a surface)
+        from .meshes import mesh_thickness
+        mid = int(m.geom_dataid[g])
+        va, vn, fa, fn = m.mesh_vertadr[mid], m.mesh_vertnum[mid], m.mesh_faceadr[mid], m.mesh_facenum[mid]
+        return mesh_thickness(m.mesh_vert[va:va + vn], m.mesh_face[fa:fa + fn])
+    # anything else: the smallest side of its local bounding box
     return 2.0 * float(np.min(m.geom_aabb[g, 3:]))
 
 
@@ -87,6 +95,9 @@ class Scene:
     description: str = ""
     paper: dict = field(default_factory=dict)  # the paper's table for this scene, if any
     source: str | None = None  # file the scene came from, if any
+    #: "fcl" when the MJCF says so (pathmod_checker) or has a non-convex colliding mesh (MuJoCo
+    #: collides a mesh as its convex hull), else "mujoco"
+    default_checker: str = "mujoco"
 
     def __post_init__(self):
         m = self.model
@@ -111,18 +122,18 @@ class Scene:
         joints = [j for j in range(m.njnt) if m.jnt_bodyid[j] in bodies]
         if not joints:
             raise SceneError(f"agent {self.agent!r} has no joints: it cannot move")
-        types = [m.jnt_type[j] for j in joints]
+        types = [int(m.jnt_type[j]) for j in joints]
         J = mujoco.mjtJoint
-        if types[0] == J.mjJNT_FREE and len(joints) == 1:
+        if types[0] == int(J.mjJNT_FREE) and len(joints) == 1:
             self.qpos_adr = np.arange(m.jnt_qposadr[joints[0]], m.jnt_qposadr[joints[0]] + 7)
             self.space: Space = SE3Space(*self._se3_bounds(), rotation_weight=self.bounding_radius)
-        elif all(t in (J.mjJNT_HINGE, J.mjJNT_SLIDE) for t in types):
+        elif all(t in (int(J.mjJNT_HINGE), int(J.mjJNT_SLIDE)) for t in types):
             self.qpos_adr = np.array([m.jnt_qposadr[j] for j in joints])
             lo, hi = [], []
             for j in joints:
                 if m.jnt_limited[j]:
                     lo.append(m.jnt_range[j, 0]); hi.append(m.jnt_range[j, 1])
-                elif m.jnt_type[j] == J.mjJNT_HINGE:
+                elif int(m.jnt_type[j]) == int(J.mjJNT_HINGE):
                     lo.append(-math.pi); hi.append(math.pi)
                 else:
                     raise SceneError(f"slide joint {m.joint(j).name!r} has no range: limit it")
@@ -148,6 +159,7 @@ class Scene:
         kw.setdefault("start", _custom_numeric(m, "pathmod_start"))
         kw.setdefault("goal", _custom_numeric(m, "pathmod_goal"))
         kw.setdefault("bounds", _custom_numeric(m, "pathmod_bounds"))
+        kw.setdefault("default_checker", _custom_text(m, "pathmod_checker") or _default_checker(m))
         res = _custom_numeric(m, "pathmod_resolution")
         if res is not None and res.size:
             kw.setdefault("resolution_override", float(res[0]))
@@ -200,7 +212,7 @@ class Scene:
         m, d = self.model, self._kinematics_at()
         lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
         for g in range(m.ngeom):
-            if g in self.agent_geoms or m.geom_type[g] in (mujoco.mjtGeom.mjGEOM_PLANE, mujoco.mjtGeom.mjGEOM_HFIELD):
+            if g in self.agent_geoms or int(m.geom_type[g]) in (int(mujoco.mjtGeom.mjGEOM_PLANE), int(mujoco.mjtGeom.mjGEOM_HFIELD)):
                 continue
             c, h = m.geom_aabb[g, :3], m.geom_aabb[g, 3:]
             R = d.geom_xmat[g].reshape(3, 3)
@@ -223,8 +235,12 @@ class Scene:
 
     @cached_property
     def thinnest_part(self) -> float:
+        """Thinnest geom (inf if none is finite). Zero-thickness surfaces are skipped: crossing a
+        surface between two checks needs a displacement of at least the agent part's own
+        thickness, which the minimum still covers."""
         m = self.model
-        return min(_geom_thickness(m, g) for g in range(m.ngeom))
+        ts = [t for t in (_geom_thickness(m, g) for g in range(m.ngeom)) if t > 0]
+        return min(ts) if ts else math.inf
 
     @property
     def resolution(self) -> float:
@@ -236,9 +252,10 @@ class Scene:
         return float(min(cap, t / 4.0)) if math.isfinite(t) else float(cap)
 
     # --- checkers and paths ----------------------------------------------------------
-    def checker(self, kind: str = "mujoco", resolution: float | None = None, **kw):
+    def checker(self, kind: str | None = None, resolution: float | None = None, **kw):
+        """A validity checker of ``kind`` (default: ``default_checker``) at ``resolution``."""
         from .validity import make_checker
-        return make_checker(kind, self, resolution or self.resolution, **kw)
+        return make_checker(kind or self.default_checker, self, resolution or self.resolution, **kw)
 
     def original_path(self) -> Path:
         if self.original_factory is None:
@@ -249,6 +266,16 @@ class Scene:
         qpos = self.model.qpos0.copy()
         qpos[self.qpos_adr] = q
         return qpos
+
+
+def _default_checker(m: mujoco.MjModel) -> str:
+    """"fcl" when a colliding mesh is not convex (MuJoCo would see its convex hull), else "mujoco"."""
+    from .meshes import mesh_is_convex
+    for g in range(m.ngeom):
+        if (int(m.geom_type[g]) == int(mujoco.mjtGeom.mjGEOM_MESH) and (m.geom_contype[g] or m.geom_conaffinity[g])
+                and not mesh_is_convex(m, int(m.geom_dataid[g]))):
+            return "fcl"
+    return "mujoco"
 
 
 def _only_free_body(m: mujoco.MjModel) -> str:

@@ -7,4 +7,5 @@ BENCHMARKS = {
     "paper": "pathmod.bench.paper:run",
     "recorder": "recorder.bench:run",
     "service": "services.bench:run",  # networked repair: overhead and worker scaling (needs zenoh)
+    "validity": "pathmod.bench.validity:run",
 }
