@@ -77,6 +77,7 @@ def run_demo(args) -> int:
     scenes = [s for s in args.scenes.split(",") if s]
     for s in scenes:
         load_scene(s)  # unknown scenes fail here, before anything starts
+    old = set(os.listdir(store)) if os.path.isdir(store) else set()  # an --out used before
     port = args.port or _free_port()
     ep = f"tcp/127.0.0.1:{port}"
     zargs = ["-m", "peer", "-e", ep, "--no-multicast-scouting"]
@@ -117,7 +118,8 @@ def run_demo(args) -> int:
                     lst = control(session, "list")["episodes"]
                 except ControlError:
                     return None
-                got = {e.get("scene"): e for e in lst if e.get("device", "").startswith("demo-")}
+                got = {e.get("scene"): e for e in lst
+                       if e.get("device", "").startswith("demo-") and e.get("episode") not in old}
                 return got if all(s in got and got[s].get("repaired") for s in scenes) else None
             try:
                 eps = _wait(episodes, 90, "the repaired paths", step=0.2)

@@ -62,6 +62,10 @@ class EpisodeWriter:
     def append_map(self, kind: int, m: dict) -> None:
         self.append(kind, msgpack.packb(m, use_bin_type=True))
 
+    @property
+    def pending(self) -> bool:
+        return bool(self._buf)
+
     def due(self, now: float) -> bool:
         return bool(self._buf) and now - self.last_flush >= self.flush_interval
 

@@ -52,13 +52,16 @@ def _int(m: dict, key: str, what: str, lo: int = 0) -> int:
 
 # --- teleop samples ----------------------------------------------------------------------
 def encode_sample(device: str, seq: int, t_mono_ns: int, t_wall_ns: int, q: np.ndarray,
-                  buttons: int = 0, events=()) -> bytes:
+                  buttons: int = 0, events=(), run: int | None = None) -> bytes:
     """One device state. ``events``: list of ``{"event": name, ...}`` raised at this sample
-    (carried in the sequenced stream, so they are ordered with the data and recoverable)."""
-    return msgpack.packb({"v": VERSION, "type": "sample", "device": device, "seq": int(seq),
-                          "t_mono": int(t_mono_ns), "t_wall": int(t_wall_ns),
-                          "q": encode_array(np.asarray(q, dtype=np.float64)), "buttons": int(buttons),
-                          "events": list(events)}, use_bin_type=True)
+    (carried in the sequenced stream, so they are ordered with the data and recoverable).
+    ``run``: the publisher's start time (ns); ``seq`` counts from 0 within a run."""
+    m = {"v": VERSION, "type": "sample", "device": device, "seq": int(seq),
+         "t_mono": int(t_mono_ns), "t_wall": int(t_wall_ns),
+         "q": encode_array(np.asarray(q, dtype=np.float64)), "buttons": int(buttons), "events": list(events)}
+    if run is not None:
+        m["run"] = int(run)
+    return msgpack.packb(m, use_bin_type=True)
 
 
 def decode_sample(blob, dim: int | None = None) -> dict:
@@ -77,6 +80,9 @@ def decode_sample(blob, dim: int | None = None) -> dict:
         v = m.get(k)
         if type(v) is not int or v < 0:
             raise MessageError(f"sample field {k!r} must be an integer >= 0, got {v!r}")
+    run = m.get("run")
+    if run is not None and (type(run) is not int or run < 0):
+        raise MessageError(f"sample field 'run' must be an integer >= 0, got {run!r}")
     a = m.get("q")
     if type(a) is not dict or a.get("dtype") != "<f8" or type(a.get("data")) is not bytes:
         raise MessageError("sample configuration must be a float64 array map (dtype '<f8', shape, data)")

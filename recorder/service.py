@@ -39,7 +39,7 @@ from .finalize import episode_path, load_episode
 LAT_BIN_US = 100  # latency histogram: 0.1 ms bins up to 10 s
 LAT_BINS = 100_000
 SAMPLE_QUEUE = 200_000  # samples waiting for the writer; when full, zenoh pushes back on the publishers
-IDLE_SLEEP = 0.0005  # the writer's poll period when nothing arrives
+IDLE_SLEEP = (0.0005, 0.02)  # the writer's poll period when nothing arrives: from, backing off to
 #: a sample this far beyond the last one is rejected, not taken as a gap: no device loses five
 #: minutes at 1 kHz and comes back, and tracking that many missing numbers would cost memory
 MAX_SEQ_JUMP = 300_000
@@ -247,6 +247,7 @@ class Recorder:
         handlers = {"info": self._on_info, "alive": self._on_alive, "control": self._on_control,
                     "history": self._on_history, "history_done": self._on_history_done, "wake": lambda *a: None}
         sub = self._state_sub
+        idle = IDLE_SLEEP[0]
         while not self._stop.is_set():
             busy = False
             for _ in range(4000):  # samples first, in bounded batches so flushes stay on time
@@ -264,8 +265,11 @@ class Recorder:
                 self._guard(handlers[item[0]], item[0], *item[1:])
                 item = None  # a query is answered only once its last reference is gone
             self._guard(self._tick, "tick")  # e.g. a full disk: counted, the buffer kept for the next try
-            if not busy:
-                time.sleep(IDLE_SLEEP)
+            if busy:
+                idle = IDLE_SLEEP[0]
+            else:  # a live device keeps the poll fast; an idle recorder backs off and costs ~nothing
+                time.sleep(min(idle, max(0.0, self._next_deadline() - time.monotonic())) if self._has_buffered() else idle)
+                idle = min(IDLE_SLEEP[1], idle * 1.5)
         self._flush_all(force=True)
 
     def _guard(self, fn, what, *a) -> None:
@@ -275,6 +279,13 @@ class Recorder:
             self._error("internal_errors", f"{what}: {type(e).__name__}: {e}")
             if self.counters["internal_errors"] <= 10:
                 traceback.print_exc()
+
+    def _has_buffered(self) -> bool:
+        return any(ep.writer.pending for ep in self._writers())
+
+    def _next_deadline(self) -> float:
+        return min((ep.writer.last_flush + ep.writer.flush_interval for ep in self._writers() if ep.writer.pending),
+                   default=time.monotonic())
 
     def _writers(self):
         for st in self.streams.values():
@@ -346,9 +357,17 @@ class Recorder:
         st.last_rx = time.monotonic()
         st.alive = True
         seq = m["seq"]
+        run = m.get("run")
+        if run is not None and st.run is not None and run != st.run:
+            if run < st.run:  # from a previous run of the device (a late history reply)
+                self.counters["stale"] += 1
+                return
+            self._restart_stream(st, run)
         for e in m["events"]:
             if e["event"] == "start" and isinstance(e.get("info"), dict):
                 self._set_info(st, e["info"])
+        if run is not None and st.run is None:
+            st.run = run
         if st.info is None:
             # no episode can hold it before the device's info arrives (at most a second): track only
             self.counters["before_info"] += 1
@@ -422,14 +441,22 @@ class Recorder:
             self._error("rejected", f"info from {st.device}: {e}")
             return
         run = info.get("run")
+        if st.run is not None and run is not None and run < st.run:
+            return  # a late message from a previous run of this device (run is its start time)
         if st.run is not None and run is not None and run != st.run:
-            # the device restarted: its sequence begins again
-            if st.episode is not None:
-                self._stop_episode(st, st.max_seq, interrupted=True)
-            st.max_seq, st.missing, st.requests = -1, set(), []
-            st.idle.clear()
+            self._restart_stream(st, run)
         st.run = run if run is not None else st.run
         st.info = info
+
+    def _restart_stream(self, st: Stream, run: int) -> None:
+        """The device restarted: its sequence begins again; an open episode ends, interrupted."""
+        if st.episode is not None:
+            self._stop_episode(st, st.max_seq, interrupted=True)
+        st.max_seq, st.requests = -1, []
+        st.missing = set()
+        st.idle.clear()
+        st.run = run
+        self.counters["device_restarts"] += 1
 
     def _on_info(self, key, payload: bytes, _) -> None:
         try:
@@ -444,6 +471,8 @@ class Recorder:
         m.pop("v", None)
         m.pop("type", None)
         last = m.pop("seq", None)
+        if st.run is not None and m.get("run") is not None and m["run"] < st.run:
+            return  # stale: from a previous run
         self._set_info(st, m)
         # heartbeat: the device's latest sequence number reveals a lost tail
         if isinstance(last, int) and st.max_seq < last <= st.max_seq + MAX_SEQ_JUMP and st.max_seq >= 0:
@@ -537,9 +566,16 @@ class Recorder:
     def _new_episode(self, st: Stream, s0: int, source: str) -> Episode:
         self._n += 1
         stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime())
-        eid = f"{st.device}-{stamp}-{s0}"
-        d = os.path.join(self.s.store, eid)
-        os.makedirs(d, exist_ok=True)
+        eid = base = f"{st.device}-{stamp}-{s0}"
+        k = 1
+        while True:  # a device restarted within the same second must not append to an old episode
+            d = os.path.join(self.s.store, eid)
+            try:
+                os.makedirs(d)
+                break
+            except FileExistsError:
+                k += 1
+                eid = f"{base}.{k}"
         w = ef.EpisodeWriter(os.path.join(d, "episode.rec"), self.s.flush_interval, self.s.fsync)
         w.append_map(ef.HEADER, {"format": "pathmod.episode", "version": 1, "episode": eid, "device": st.device,
                                  "info": st.info, "s0": s0, "recorder": self.s.recorder_id,

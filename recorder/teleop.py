@@ -83,7 +83,7 @@ class DeviceChannel:
             if e["event"] == "start":
                 e["info"] = self.info
         now_m, now_w = time.monotonic_ns(), time.time_ns()
-        raw = messages.encode_sample(self.id, self.seq, now_m, now_w, cmd.q, cmd.buttons, events)
+        raw = messages.encode_sample(self.id, self.seq, now_m, now_w, cmd.q, cmd.buttons, events, self.run)
         # history before the put: a recorder that sees a gap can always fetch what preceded it
         if self.seq not in self.loss.forget:
             with self._lock:

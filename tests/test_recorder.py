@@ -409,3 +409,10 @@ def test_path_is_republished_until_a_repair_service_answers(tmp_path):
             finally:
                 svc.close()
             assert rec.counters["published"] >= 2
+
+
+def test_a_restarted_device_gets_a_new_episode(net):
+    for _ in range(2):  # same device id, sequence restarting at 0, within the same second
+        teleop(net["dev"], make_device("scripted", load_scene("walls"), seed=1, duration=0.2), "restarted", linger=0.1)
+    eps = finished(net, "restarted", n=2, repaired=False)
+    assert len({e["episode"] for e in eps}) == 2 and all(e["samples"] == 201 and e["lost"] == 0 for e in eps)
