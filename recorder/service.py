@@ -43,6 +43,7 @@ IDLE_SLEEP = (0.0005, 0.02)  # the writer's poll period when nothing arrives: fr
 #: a sample this far beyond the last one is rejected, not taken as a gap: no device loses five
 #: minutes at 1 kHz and comes back, and tracking that many missing numbers would cost memory
 MAX_SEQ_JUMP = 300_000
+MAX_DEVICES = 1000  # streams tracked at once (each keeps a small ring of recent samples)
 
 
 class SeqSet:
@@ -140,7 +141,8 @@ class Stream:
     max_seq: int = -1
     missing: set = field(default_factory=set)
     requests: list = field(default_factory=list)  # [lo, hi, attempts, due, in_flight]
-    idle: collections.deque = field(default_factory=lambda: collections.deque(maxlen=4096))
+    # the last samples outside any episode, (seq, raw): a start event recovered late claims them
+    idle: collections.deque = field(default_factory=lambda: collections.deque(maxlen=2048))
     episode: Episode | None = None
     closing: list = field(default_factory=list)
     alive: bool = True
@@ -349,11 +351,17 @@ class Recorder:
     def _stream(self, dev: str) -> Stream:
         st = self.streams.get(dev)
         if st is None:
+            if len(self.streams) >= MAX_DEVICES:
+                raise ValueError(f"too many devices ({MAX_DEVICES}); not tracking {dev!r}")
             st = self.streams[dev] = Stream(dev)
         return st
 
     def _on_sample(self, m: dict, payload: bytes, live: bool) -> None:
-        st = self._stream(m["device"])
+        try:
+            st = self._stream(m["device"])
+        except ValueError as e:
+            self._error("rejected", str(e))
+            return
         st.last_rx = time.monotonic()
         st.alive = True
         seq = m["seq"]
@@ -421,7 +429,7 @@ class Recorder:
             ep.t_last = t if ep.t_last is None else max(ep.t_last, t)
             self.counters["stored"] += 1
         elif ep is None:
-            st.idle.append((seq, payload, m))
+            st.idle.append((seq, payload))
         for e in m["events"]:
             if e["event"] != "start" and ep is not None and ep.status not in ("discarded", "finalizing"):
                 self._episode_event(st, ep, e["event"], seq, e, source="device")
@@ -467,7 +475,11 @@ class Recorder:
         except (messages.MessageError, ValueError) as e:
             self._error("rejected", f"{key}: {e}")
             return
-        st = self._stream(dev)
+        try:
+            st = self._stream(dev)
+        except ValueError as e:
+            self._error("rejected", str(e))
+            return
         m.pop("v", None)
         m.pop("type", None)
         last = m.pop("seq", None)
@@ -583,7 +595,7 @@ class Recorder:
         ep = Episode(eid, st.device, d, w, dict(st.info), s0)
         st.episode = ep
         # samples that arrived before a late (recovered) start event belong to it
-        for seq, raw, m in list(st.idle):
+        for seq, raw in list(st.idle):
             if seq >= s0 and seq not in ep.received:
                 w.append(ef.SAMPLE, raw, None)
                 ep.received.add(seq)
