@@ -39,7 +39,7 @@ from .finalize import episode_path, load_episode
 LAT_BIN_US = 100  # latency histogram: 0.1 ms bins up to 10 s
 LAT_BINS = 100_000
 SAMPLE_QUEUE = 200_000  # samples waiting for the writer; when full, zenoh pushes back on the publishers
-IDLE_SLEEP = (0.0005, 0.02)  # the writer's poll period when nothing arrives: from, backing off to
+IDLE_SLEEP = (0.0005, 0.02)  # the writer's poll period when nothing arrives: streaming, silent
 #: a sample this far beyond the last one is rejected, not taken as a gap: no device loses five
 #: minutes at 1 kHz and comes back, and tracking that many missing numbers would cost memory
 MAX_SEQ_JUMP = 300_000
@@ -249,7 +249,7 @@ class Recorder:
         handlers = {"info": self._on_info, "alive": self._on_alive, "control": self._on_control,
                     "history": self._on_history, "history_done": self._on_history_done, "wake": lambda *a: None}
         sub = self._state_sub
-        idle = IDLE_SLEEP[0]
+        last_busy = time.monotonic()
         while not self._stop.is_set():
             busy = False
             for _ in range(4000):  # samples first, in bounded batches so flushes stay on time
@@ -267,11 +267,14 @@ class Recorder:
                 self._guard(handlers[item[0]], item[0], *item[1:])
                 item = None  # a query is answered only once its last reference is gone
             self._guard(self._tick, "tick")  # e.g. a full disk: counted, the buffer kept for the next try
+            now = time.monotonic()
             if busy:
-                idle = IDLE_SLEEP[0]
-            else:  # a live device keeps the poll fast; an idle recorder backs off and costs ~nothing
-                time.sleep(min(idle, max(0.0, self._next_deadline() - time.monotonic())) if self._has_buffered() else idle)
-                idle = min(IDLE_SLEEP[1], idle * 1.5)
+                last_busy = now
+            else:  # while devices stream, poll fast; after 0.2 s of silence back off (costs ~nothing)
+                idle = IDLE_SLEEP[0] if now - last_busy < 0.2 else IDLE_SLEEP[1]
+                if self._has_buffered():
+                    idle = min(idle, max(0.0, self._next_deadline() - now))
+                time.sleep(idle)
         self._flush_all(force=True)
 
     def _guard(self, fn, what, *a) -> None:
