@@ -69,6 +69,11 @@ def run_demo(args) -> int:
     from .client import ControlError, control
     from .plot import plot_paths
 
+    from pathmod.cli import CliError
+    try:
+        import matplotlib  # noqa: F401  (the pictures; checked before anything starts)
+    except ImportError:
+        raise CliError("pathmod demo draws with matplotlib: pip install 'pathmod[plot]'") from None
     out = args.out or time.strftime("demo-%Y%m%d-%H%M%S")
     os.makedirs(out, exist_ok=True)
     logs = os.path.join(out, "logs")

@@ -36,7 +36,10 @@ EVENT_SCHEMA = {"type": "object", "title": "pathmod.Event", "properties": {
 
 
 def export_mcap(episode_file: str, out: str) -> str:
-    from mcap.writer import Writer
+    try:
+        from mcap.writer import Writer
+    except ImportError:
+        raise RuntimeError("MCAP export needs the mcap package: pip install 'pathmod[mcap]'") from None
     ep = load_episode(episode_file)
     header = ep["header"] or {}
     dev = header.get("device", "device")
