@@ -44,7 +44,8 @@ def cmd_serve_repair(args) -> int:
             prefix=args.prefix, service_id=args.id, workers=args.workers, queue_limit=args.queue,
             scene_dir=args.scene_dir, plugins=tuple(args.plugin), default_time_budget=args.default_time_budget,
             max_time_budget=args.max_time_budget, timeout_grace=args.timeout_grace, limits=limits,
-            cache_size=args.cache_size, auto_repair=args.auto_repair, auto_shard=(int(k), int(n)),
+            cache_size=args.cache_size, cache_bytes=int(args.cache_mb * 1024 * 1024), auto_repair=args.auto_repair,
+            auto_shard=(int(k), int(n)),
             auto_methods=tuple(args.auto_method) or None, auto_seed=args.auto_seed,
             auto_time_budget=args.auto_time_budget, auto_query=args.auto_query, drain_timeout=args.drain_timeout,
             worker_threads=args.worker_threads,
@@ -77,6 +78,7 @@ def _add_serve_repair(serve_sub) -> None:
     p.add_argument("--max-nodes", type=int, default=100_000, help="largest path accepted")
     p.add_argument("--max-bytes", type=int, default=16 * 1024 * 1024, help="largest message accepted")
     p.add_argument("--cache-size", type=int, default=1024, help="answers kept for retried request ids")
+    p.add_argument("--cache-mb", type=float, default=256, help="megabytes of answers kept for retried request ids")
     p.add_argument("--auto-repair", action=argparse.BooleanOptionalAction, default=True,
                    help="repair paths published on <prefix>/paths/<id>, publish on <prefix>/repaired/<id>")
     p.add_argument("--auto-shard", default="0/1", metavar="K/N",

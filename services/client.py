@@ -87,6 +87,7 @@ class RepairClient:
         self._outstanding: dict[str, int] = {}
         self._turn = itertools.count()
         self._discovered = False
+        self._appeared = threading.Event()  # set by the first liveliness PUT
         self.stats = {"sent": 0, "retried": 0}  # queries sent; of them, re-sent after a vanish/busy
         self._sub = session.liveliness().declare_subscriber(self.keys.alive_all(), self._on_alive, history=True)
 
@@ -108,19 +109,27 @@ class RepairClient:
         with self._lock:
             if sample.kind == zenoh.SampleKind.PUT:
                 self._live.add(sid)
+                self._appeared.set()
             else:
                 self._live.discard(sid)
 
     def services(self, refresh: bool = False) -> list[str]:
         """Ids of the live repair services (asks the network on first use or ``refresh``)."""
         if refresh or not self._discovered:
+            t0 = time.monotonic()
             found = set()
             for r in self.session.liveliness().get(self.keys.alive_all(), timeout=self.discovery_timeout):
                 if r.ok is not None:
                     found.add(Keys.last_chunk(r.ok.key_expr))
             with self._lock:
-                self._live |= found
-                self._discovered = True
+                # the answer is the network's view now: it also drops services whose goodbye
+                # (a liveliness delete) has not reached the subscriber yet
+                self._live = found | (self._live if not self._discovered else set())
+                first, self._discovered = not self._discovered, True
+            if first and not found:
+                # a session that has just opened may hear of tokens a moment after its first
+                # query (declarations travel asynchronously): wait for one, within the budget
+                self._appeared.wait(max(0.0, self.discovery_timeout - (time.monotonic() - t0)))
         with self._lock:
             return sorted(self._live)
 
@@ -137,8 +146,8 @@ class RepairClient:
         return sorted(out, key=lambda s: s.service)
 
     def _pick(self, avoid: set[str]) -> str | None:
-        live = self.services()
-        cands = [s for s in live if s not in avoid] or live
+        """The live service (not in ``avoid``) with the fewest of our requests outstanding."""
+        cands = [s for s in self.services() if s not in avoid]
         if not cands:
             return None
         turn = next(self._turn)
@@ -156,24 +165,29 @@ class RepairClient:
         payload = encode(request)
         deadline = time.monotonic() + timeout
         avoid: set[str] = set()
+        tried: set[str] = set()
         backoff = 0.02
         while True:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
-                raise RequestTimeout(f"no repair reply within {timeout:g} s (request {request.request_id})")
+                raise RequestTimeout(f"no repair reply within {timeout:g} s (request {request.request_id}; "
+                                     f"tried {', '.join(sorted(tried)) or 'no service'})")
             sid = self._pick(avoid)
             if sid is None:
                 if not avoid:
                     raise NoServiceError(f"no repair service reachable (no liveliness token under "
                                          f"{self.keys.alive_all()!r}; is `pathmod serve repair` running and "
                                          f"connected to the same zenoh network?)")
-                time.sleep(min(backoff, max(0.0, remaining)))  # all known services gone: wait for one
+                # every live service vanished or is busy: back off, look again, try them all
+                time.sleep(min(backoff, max(0.0, deadline - time.monotonic())))
                 backoff = min(backoff * 2, 0.5)
                 self.services(refresh=True)
+                avoid.clear()
                 continue
             with self._lock:
                 self._outstanding[sid] = self._outstanding.get(sid, 0) + 1
-                self.stats["retried" if avoid else "sent"] += 1
+                self.stats["retried" if tried else "sent"] += 1
+                tried.add(sid)
             try:
                 replies = self.session.get(self.keys.repair_at(sid), payload=payload, timeout=remaining,
                                            consolidation=zenoh.ConsolidationMode.NONE,
@@ -184,20 +198,18 @@ class RepairClient:
                     self._outstanding[sid] -= 1
             if reply is None:  # the service vanished (or the deadline passed): try another
                 avoid.add(sid)
-                with self._lock:
-                    self._live.discard(sid)
                 continue
             if reply.ok is None:
                 raise RemoteError(ErrorReply("internal", f"zenoh error reply: {reply.err.payload.to_bytes()!r}",
                                              request.request_id, sid))
-            msg = decode(reply.ok.payload.to_bytes(), self.limits, expect=("repair_reply", "error"))
+            try:
+                msg = decode(reply.ok.payload.to_bytes(), self.limits, expect=("repair_reply", "error"))
+            except ProtocolError as e:
+                raise RemoteError(ErrorReply("internal", f"malformed reply from {sid}: {e}", request.request_id,
+                                             sid)) from None
             if isinstance(msg, RepairReply):
                 return msg
             if msg.code in RETRYABLE:
                 avoid.add(sid)
-                if set(self.services()) <= avoid:  # everyone is busy: back off, then try all again
-                    time.sleep(min(backoff, max(0.0, deadline - time.monotonic())))
-                    backoff = min(backoff * 2, 0.5)
-                    avoid.clear()
                 continue
             raise RemoteError(msg)

@@ -43,7 +43,8 @@ class RepairServiceConfig:
     request when the request gives none / the most a request may ask for. timeout_grace: extra
     seconds past the budget before the worker is killed (the budget is also passed to the
     modifier, which stops itself at it; the grace covers its final evaluation). cache_size:
-    answers kept for request-id deduplication. auto_*: repair of recorded paths; auto_shard
+    answers kept for request-id deduplication
+    (at most cache_size of them and cache_bytes in all). auto_*: repair of recorded paths; auto_shard
     (k, n) takes only paths whose id hashes to k modulo n, so n services split the stream.
     drain_timeout: seconds in-flight work may take to finish on shutdown. worker_threads: MuJoCo
     batch threads per worker (None: the cores divided among the workers, at least 1).
@@ -60,6 +61,7 @@ class RepairServiceConfig:
     timeout_grace: float = 0.5
     limits: Limits = DEFAULT_LIMITS
     cache_size: int = 1024
+    cache_bytes: int = 256 * 1024 * 1024
     auto_repair: bool = True
     auto_shard: tuple[int, int] = (0, 1)
     auto_methods: tuple[str, ...] | None = None
@@ -119,6 +121,7 @@ class RepairService:
         self._queue: queue.Queue = queue.Queue(maxsize=config.queue_limit)
         self._lock = threading.Lock()
         self._cache: OrderedDict[str, tuple[bytes, bytes]] = OrderedDict()  # id -> (digest, answer)
+        self._cache_used = 0  # bytes of answers in the cache
         self._inflight: dict[str, Job] = {}
         self._latencies: deque = deque(maxlen=1000)
         self.served = self.failed = self.rejected_busy = self.busy_workers = 0
@@ -382,9 +385,12 @@ class RepairService:
             data, ok = encode(ErrorReply(answer[1], answer[2], req.request_id, self.sid)), False
         with self._lock:
             if ok:
+                old = self._cache.pop(req.request_id, None)
+                self._cache_used += len(data) - (len(old[1]) if old else 0)
                 self._cache[req.request_id] = (job.digest, data)
-                while len(self._cache) > self.config.cache_size:
-                    self._cache.popitem(last=False)
+                while self._cache and (len(self._cache) > self.config.cache_size
+                                       or self._cache_used > self.config.cache_bytes):
+                    self._cache_used -= len(self._cache.popitem(last=False)[1][1])
                 self.served += 1
                 self._latencies.append(now - job.received)
             else:

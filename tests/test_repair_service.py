@@ -50,6 +50,7 @@ def net(tmp_path_factory, narrow):
                               max_time_budget=10.0, **QUIET)
     with zenoh.open(loopback_config(port, listen=True)) as ss, zenoh.open(loopback_config(port)) as cs:
         svc = RepairService(cfg, ss).start()
+        wait_alive(cs, "t-main")
         client = RepairClient(cs)
         n = Net()
         n.port, n.svc, n.client, n.session, n.keys = port, svc, client, cs, Keys()
@@ -58,6 +59,16 @@ def net(tmp_path_factory, narrow):
         finally:
             client.close()
             svc.close()
+
+
+def wait_alive(session, sid, timeout=20.0):
+    """Until ``session`` has heard of service ``sid`` (its token is declared after its queryables,
+    so a query sent after this reaches them: declarations travel asynchronously)."""
+    with RepairClient(session, discovery_timeout=0.5) as c:
+        end = time.monotonic() + timeout
+        while sid not in c.services(refresh=True):
+            assert time.monotonic() < end, f"service {sid} never appeared"
+            time.sleep(0.05)
 
 
 def raw_get(session, key, payload, timeout=15.0):
@@ -69,13 +80,13 @@ def raw_get(session, key, payload, timeout=15.0):
 
 def good(net, narrow, seed=1):
     """A small real repair; the service must still answer it after any bad input."""
-    r = net.client.repair("narrow", narrow.original_path(), make_settings(seed=seed, time_budget=0.5), timeout=20)
+    r = net.client.repair("narrow", narrow.original_path(), make_settings(seed=seed, time_budget=5), timeout=20)
     assert isinstance(r, RepairReply) and r.service == "t-main"
     return r
 
 
 def request_map(narrow, **over):
-    req = request_from_settings("narrow", narrow.original_path(), make_settings(seed=1, time_budget=0.5),
+    req = request_from_settings("narrow", narrow.original_path(), make_settings(seed=1, time_budget=5),
                                 request_id=over.pop("request_id", "bad-1"))
     m = msgpack.unpackb(encode(req), raw=False)
     m.update(over)
@@ -96,7 +107,7 @@ def test_service_repair_equals_local_repair(net, narrow):
 
 
 def test_shared_key_reaches_one_service(net, narrow):
-    req = request_from_settings("narrow", narrow.original_path(), make_settings(seed=2, time_budget=0.5))
+    req = request_from_settings("narrow", narrow.original_path(), make_settings(seed=2, time_budget=5))
     r = raw_get(net.session, net.keys.repair, encode(req))
     assert isinstance(r, RepairReply) and r.request_id == req.request_id
 
@@ -111,12 +122,12 @@ def test_liveliness_and_status(net, narrow):
 
 
 def test_scene_directory_scene_is_served(net, narrow):
-    r = net.client.repair("custom", narrow.original_path(), make_settings(seed=1, time_budget=0.5), timeout=20)
+    r = net.client.repair("custom", narrow.original_path(), make_settings(seed=1, time_budget=5), timeout=20)
     assert r.path.scene == "custom"
 
 
 def test_request_id_dedup_and_conflict(net, narrow):
-    req = request_from_settings("narrow", narrow.original_path(), make_settings(seed=3, time_budget=0.5),
+    req = request_from_settings("narrow", narrow.original_path(), make_settings(seed=3, time_budget=5),
                                 request_id="dedup-1")
     first = raw_get(net.session, net.keys.repair_at("t-main"), encode(req))
     served = net.svc.served
@@ -128,6 +139,22 @@ def test_request_id_dedup_and_conflict(net, narrow):
     other = request_from_settings("narrow", narrow.original_path(), make_settings(seed=4), request_id="dedup-1")
     e = raw_get(net.session, net.keys.repair_at("t-main"), encode(other))
     assert isinstance(e, ErrorReply) and e.code == "conflict"
+
+
+def test_reply_cache_is_bounded(narrow):
+    port = free_port()
+    cfg = RepairServiceConfig(service_id="t-cache", workers=1, cache_size=1, **QUIET)
+    with zenoh.open(loopback_config(port, listen=True)) as ss, zenoh.open(loopback_config(port)) as cs:
+        with RepairService(cfg, ss) as svc:
+            wait_alive(cs, "t-cache")
+            reqs = [encode(request_from_settings("narrow", narrow.original_path(),
+                                                 make_settings(seed=i, time_budget=5), request_id=f"c{i}"))
+                    for i in range(2)]
+            for r in reqs + reqs[1:]:  # c0, c1, then c1 again: cached
+                assert isinstance(raw_get(cs, Keys().repair_at("t-cache"), r), RepairReply)
+            assert svc.served == 2 and len(svc._cache) == 1
+            assert isinstance(raw_get(cs, Keys().repair_at("t-cache"), reqs[0]), RepairReply)  # evicted: recomputed
+            assert svc.served == 3
 
 
 # --- every bad input gets its error reply, and the service goes on -----------------------
@@ -188,7 +215,7 @@ def test_bad_input_gets_error_reply_then_service_still_serves(net, narrow, case)
 def test_slightly_unnormalised_quaternions_are_normalised(net, narrow):
     q = narrow.original_path().states.copy()
     q[:, 3:] *= 1.0 + 1e-4
-    r = net.client.repair("narrow", q, make_settings(seed=1, time_budget=0.5), timeout=20)
+    r = net.client.repair("narrow", q, make_settings(seed=1, time_budget=5), timeout=20)
     assert np.allclose(np.linalg.norm(r.path.states[:, 3:], axis=1), 1.0)
 
 
@@ -217,11 +244,19 @@ def test_worker_crash_is_an_error_for_that_request_only(net, narrow):
     good(net, narrow)
 
 
+def _until(cond, timeout=20.0):
+    end = time.monotonic() + timeout
+    while not cond():
+        assert time.monotonic() < end, "condition not reached"
+        time.sleep(0.01)
+
+
 def test_busy_reply_is_immediate_when_queue_full(narrow):
     port = free_port()
     cfg = RepairServiceConfig(service_id="t-busy", workers=1, queue_limit=1, plugins=PLUGINS, **QUIET)
     with zenoh.open(loopback_config(port, listen=True)) as ss, zenoh.open(loopback_config(port)) as cs:
-        with RepairService(cfg, ss):
+        with RepairService(cfg, ss) as svc:
+            wait_alive(cs, "t-busy")
             slow = {"methods": ["test-sleep"], "params": {"test-sleep": {"seconds": 1.0}}}
             reqs = [encode(request_from_settings("narrow", narrow.original_path(), slow, request_id=f"b{i}"))
                     for i in range(3)]
@@ -231,15 +266,16 @@ def test_busy_reply_is_immediate_when_queue_full(narrow):
                 results[i] = raw_get(cs, Keys().repair_at("t-busy"), reqs[i])
             th = threading.Thread(target=send, args=(0,))
             th.start()
-            time.sleep(0.3)  # b0 runs
+            _until(lambda: svc.busy_workers == 1)  # b0 runs
             th1 = threading.Thread(target=send, args=(1,))
             th1.start()
-            time.sleep(0.2)  # b1 waits in the queue
+            _until(lambda: svc._queue.qsize() == 1)  # b1 waits in the queue
             t0 = time.perf_counter()
             send(2)
             busy_took = time.perf_counter() - t0
-            th.join(10)
-            th1.join(10)
+            th.join(20)
+            th1.join(20)
+            assert svc.rejected_busy == 1
     assert isinstance(results[2], ErrorReply) and results[2].code == "busy"
     assert busy_took < 0.5
     assert all(isinstance(results[i], RepairReply) for i in (0, 1))
@@ -254,6 +290,7 @@ def test_clean_shutdown_rejects_queued_and_stops_running(narrow):
     th.start()
     assert ready.wait(30)
     with zenoh.open(loopback_config(port)) as cs, RepairClient(cs) as client:
+        wait_alive(cs, "t-stop")
         assert client.services() == ["t-stop"]
         slow = {"methods": ["test-sleep"], "params": {"test-sleep": {"seconds": 20}}}
         out = []
@@ -372,7 +409,7 @@ def test_router_in_process_routes_between_clients(narrow):
         cfg = RepairServiceConfig(service_id="t-routed", workers=1, **QUIET)
         with zenoh.open(loopback_config(port, mode="client")) as ss, zenoh.open(loopback_config(port, mode="client")) as cs:
             with RepairService(cfg, ss), RepairClient(cs) as client:
-                r = client.repair("narrow", narrow.original_path(), make_settings(seed=1, time_budget=0.5), timeout=20)
+                r = client.repair("narrow", narrow.original_path(), make_settings(seed=1, time_budget=5), timeout=20)
                 assert r.service == "t-routed"
     finally:
         stop.set()
