@@ -139,10 +139,15 @@ class RepairService:
     def start(self) -> "RepairService":
         c = self.config
         self._handles = [WorkerHandle(i, c.scene_dir, c.plugins, c.worker_threads) for i in range(c.workers)]
-        for h in self._handles:
-            h.start()
-        for h in self._handles:
-            h.wait_ready()
+        try:
+            for h in self._handles:
+                h.start()
+            for h in self._handles:
+                h.wait_ready()
+        except BaseException:
+            for h in self._handles:
+                h.close(0.5)
+            raise
         for h in self._handles:
             t = threading.Thread(target=self._runner, args=(h,), name=f"{self.sid}-runner-{h.index}", daemon=True)
             t.start()
@@ -180,8 +185,6 @@ class RepairService:
                 break
             if job is not None:
                 self._finish(job, ("error", "shutting_down", "the service stopped before running this request"), 0.0)
-        for _ in self._runners:
-            self._queue.put(None)  # blocks only while runners still hold queue slots
         deadline = time.monotonic() + self.config.drain_timeout
         for t in self._runners:
             t.join(max(0.0, deadline - time.monotonic()))
@@ -350,9 +353,15 @@ class RepairService:
     # --- running ---------------------------------------------------------------------------
     def _runner(self, handle: WorkerHandle) -> None:
         while True:
-            job = self._queue.get()
-            if job is None:
-                return
+            try:
+                job = self._queue.get(timeout=0.2)  # the timeout only bounds how late an idle runner sees close()
+            except queue.Empty:
+                if self._closed.is_set():
+                    return
+                continue
+            if self._closed.is_set():
+                self._finish(job, ("error", "shutting_down", "the service stopped before running this request"), 0.0)
+                continue
             with self._lock:
                 self.busy_workers += 1
             started = time.monotonic()

@@ -339,6 +339,31 @@ def test_auto_repair_of_published_path(net, narrow):
     assert isinstance(e, ErrorReply) and e.code == "invalid_field" and "names no scene" in e.message
 
 
+def test_auto_shard_takes_only_its_share(narrow):
+    import zlib
+    ids = [f"shard-{i}" for i in range(20)]
+    mine = next(i for i in ids if zlib.crc32(i.encode()) % 2 == 1)
+    other = next(i for i in ids if zlib.crc32(i.encode()) % 2 == 0)
+    port = free_port()
+    cfg = RepairServiceConfig(service_id="t-shard", workers=1, auto_shard=(1, 2), **QUIET)
+    got, done = {}, threading.Event()
+    with zenoh.open(loopback_config(port, listen=True)) as ss, zenoh.open(loopback_config(port)) as cs:
+        with RepairService(cfg, ss):
+            wait_alive(cs, "t-shard")
+            sub = cs.declare_subscriber(Keys().repaired_all,
+                                        lambda smp: (got.__setitem__(Keys.last_chunk(smp.key_expr), 1), done.set()))
+            try:
+                time.sleep(0.3)
+                for pid in (other, mine):
+                    pm = PathMessage.from_path(narrow.original_path(), path_id=pid, scene="narrow")
+                    cs.put(Keys().paths(pid), encode(pm), congestion_control=zenoh.CongestionControl.BLOCK)
+                assert done.wait(20)
+                time.sleep(0.5)  # the other path would have been answered by now too
+            finally:
+                sub.undeclare()
+    assert set(got) == {mine}
+
+
 # --- reachability, CLI, router -----------------------------------------------------------
 def test_no_service_reachable_is_immediate(narrow):
     with zenoh.open(loopback_config(free_port())) as s, RepairClient(s, discovery_timeout=0.5) as c:
