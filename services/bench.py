@@ -8,6 +8,8 @@
    walls scene's 1002-node original (a real repair).
 2. Throughput: narrow-sized requests (the 502-node original, one seed each) sent by 4 client
    threads to a service with 1 worker, then with 2; the target is 2 workers >= 80% of twice 1.
+   Every worker gets one MuJoCo thread here, so the comparison is of the pool, not of MuJoCo's
+   own batch threading (a lone worker would otherwise use every core for its batches).
 
 Targets: overhead <= 2 ms median; throughput ratio >= 0.8. Numbers depend on the machine's free
 cores: on a shared 2-core machine the 2-worker run competes with the client and other load.
@@ -39,11 +41,12 @@ def _free_port() -> int:
 class _Service:
     """``pathmod serve repair`` in a subprocess on a loopback port (the benchmark's session listens)."""
 
-    def __init__(self, port: int, workers: int, sid: str):
+    def __init__(self, port: int, workers: int, sid: str, worker_threads: int = 1):
         env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
         self.sid = sid
         self.proc = subprocess.Popen([sys.executable, "-m", "pathmod.cli", "serve", "repair", "--id", sid,
-                                      "--workers", str(workers), "--no-auto-repair", "--max-time-budget", "600",
+                                      "--workers", str(workers), "--worker-threads", str(worker_threads),
+                                      "--no-auto-repair", "--max-time-budget", "600",
                                       "-e", f"tcp/127.0.0.1:{port}", "--no-multicast-scouting"],
                                      cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
@@ -144,7 +147,8 @@ def run(args) -> int:
     reps = 10 if quick else 50
     n = 8 if quick else 24
     port = _free_port()
-    result = {"machine": {"cpus": os.cpu_count(), "python": platform.python_version()}}
+    result = {"machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
+                          "load_before": os.getloadavg()[0]}}
     with zenoh.open(loopback_config(port, listen=True)) as session, RepairClient(session) as client:
         svc = _Service(port, 1, "bench-1")
         try:
@@ -159,6 +163,7 @@ def run(args) -> int:
             result["throughput_2"] = throughput(client, n)
         finally:
             svc.stop()
+    result["machine"]["load_after"] = os.getloadavg()[0]
     t1, t2 = result["throughput_1"]["per_second"], result["throughput_2"]["per_second"]
     result["throughput_ratio"] = t2 / (2 * t1)
     print(format_table(result))
@@ -169,7 +174,9 @@ def run(args) -> int:
 
 
 def format_table(res: dict) -> str:
-    lines = [f"Round-trip overhead of a networked repair (1 worker, loopback; {res['machine']['cpus']} cores)",
+    m = res["machine"]
+    lines = [f"Round-trip overhead of a networked repair (1 worker, loopback; {m['cpus']} cores, load average "
+             f"{m['load_before']:.1f} before, {m['load_after']:.1f} after)",
              f"{'request':<32}{'bytes':>8}{'local ms':>10}{'network ms':>12}{'overhead ms':>13}{'diff ms':>9}",
              ]
     for r in res["overhead"]:
@@ -179,7 +186,7 @@ def format_table(res: dict) -> str:
                  "median(local); target <= 2 ms")
     t1, t2 = res["throughput_1"], res["throughput_2"]
     lines += ["", "Throughput, narrow-sized requests (502 nodes), 4 client threads",
-              f"{'workers':<10}{'requests':>10}{'seconds':>10}{'req/s':>8}",
+              f"{'workers':<10}{'requests':>10}{'seconds':>10}{'req/s':>8}   (one MuJoCo thread per worker)",
               f"{1:<10}{t1['requests']:>10}{t1['seconds']:>10.2f}{t1['per_second']:>8.2f}",
               f"{2:<10}{t2['requests']:>10}{t2['seconds']:>10.2f}{t2['per_second']:>8.2f}",
               f"2 workers / (2 x 1 worker) = {res['throughput_ratio']:.2f} (target >= 0.80)"]
