@@ -5,5 +5,6 @@ A new benchmark is one module with a ``run(args) -> int`` and one line here.
 
 BENCHMARKS = {
     "paper": "pathmod.bench.paper:run",
+    "validity": "pathmod.bench.validity:run",
     "service": "services.bench:run",  # networked repair: overhead and worker scaling (needs zenoh)
 }
