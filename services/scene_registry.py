@@ -1,4 +1,5 @@
-"""The scenes a service can repair in: pathmod's built-ins plus ``<scene dir>/<name>.xml``.
+"""The scenes a service can repair in: pathmod's built-ins plus ``<scene dir>/<name>.xml`` (MJCF)
+or ``<scene dir>/<name>.cfg`` (an OMPL.app problem, checked with FCL).
 
 A request names a scene; it never carries MJCF or a file name, so it cannot make the server read
 an arbitrary file or pull in an ``<include>``: names are single safe words (no separators, no
@@ -13,7 +14,9 @@ import os
 import re
 import threading
 
-from pathmod.scene import Scene, SceneError
+from pathmod.scene import Scene, SceneError  # noqa: F401
+
+_EXTS = (".xml", ".cfg")  # tried in this order
 
 _NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_-]{0,63}$")
 
@@ -38,17 +41,19 @@ class SceneRegistry:
         if self.scene_dir:
             for f in sorted(os.listdir(self.scene_dir)):
                 stem, ext = os.path.splitext(f)
-                if ext == ".xml" and _NAME.match(stem) and stem not in out and self._file(stem):
+                if ext in _EXTS and _NAME.match(stem) and stem not in out and self._file(stem):
                     out.append(stem)
         return out
 
     def _file(self, name: str) -> str | None:
         if not self.scene_dir:
             return None
-        f = os.path.realpath(os.path.join(self.scene_dir, name + ".xml"))
-        if os.path.dirname(f) != self.scene_dir or not os.path.isfile(f):
-            return None
-        return f
+        for ext in _EXTS:
+            f = os.path.realpath(os.path.join(self.scene_dir, name + ext))
+            # after symlinks, the file must still be directly in the scene directory
+            if os.path.dirname(f) == self.scene_dir and os.path.isfile(f) and f.endswith(ext):
+                return f
+        return None
 
     def get(self, name: str) -> Scene:
         """The scene called ``name``; UnknownScene if there is none (or the name is unsafe);
@@ -65,7 +70,7 @@ class SceneRegistry:
             f = self._file(name)
             if f is None:
                 raise UnknownScene(f"unknown scene {name!r} (this service has: {', '.join(self.names())})")
-            scene = Scene.from_file(f)
+            scene = load_scene(f)
         with self._lock:
             self._cache[name] = scene
         return scene

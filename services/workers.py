@@ -44,7 +44,9 @@ def run_task(task: dict, registry, checkers: dict, loading=lambda done: None, nt
     try:
         scene = registry.get(task["scene"])
         if cold:
-            checkers[task["scene"]] = scene.checker(nthread=nthread)
+            # only MuJoCo's checker has batch threads to split (mesh scenes default to FCL)
+            kw = {"nthread": nthread} if scene.default_checker == "mujoco" else {}
+            checkers[task["scene"]] = scene.checker(**kw)
     except (UnknownScene, SceneError) as e:
         return ("error", "unknown_scene", str(e))
     finally:

@@ -126,6 +126,24 @@ def test_scene_directory_scene_is_served(net, narrow):
     assert r.path.scene == "custom"
 
 
+def test_ompl_app_scene_from_scene_directory(tmp_path, shared_dir):
+    import shutil
+    src = os.path.join(shared_dir, "scenes", "ompl_app")
+    for f in ("Easy.cfg", "Easy.path", "Easy_env.dae", "Easy_robot.dae"):
+        shutil.copy(os.path.join(src, f), tmp_path / f)
+    scene = load_scene(str(tmp_path / "Easy.cfg"))
+    port = free_port()
+    cfg = RepairServiceConfig(service_id="t-mesh", workers=1, scene_dir=str(tmp_path), **QUIET)
+    with zenoh.open(loopback_config(port, listen=True)) as ss, zenoh.open(loopback_config(port)) as cs:
+        with RepairService(cfg, ss), RepairClient(cs) as client:
+            wait_alive(cs, "t-mesh")
+            assert "Easy" in client.status()[0].scenes
+            settings = make_settings(seed=1, time_budget=5)
+            r = client.repair("Easy", scene.original_path(), settings, timeout=60)
+    local = repair(scene, scene.original_path(), settings)
+    assert r.path.scene == "Easy" and np.array_equal(r.path.states, local.path.states)
+
+
 def test_request_id_dedup_and_conflict(net, narrow):
     req = request_from_settings("narrow", narrow.original_path(), make_settings(seed=3, time_budget=5),
                                 request_id="dedup-1")
