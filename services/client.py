@@ -174,11 +174,12 @@ class RepairClient:
                                      f"tried {', '.join(sorted(tried)) or 'no service'})")
             sid = self._pick(avoid)
             if sid is None:
-                if not avoid:
+                if not tried:  # never found one: say so now rather than wait out the deadline
                     raise NoServiceError(f"no repair service reachable (no liveliness token under "
                                          f"{self.keys.alive_all()!r}; is `pathmod serve repair` running and "
                                          f"connected to the same zenoh network?)")
-                # every live service vanished or is busy: back off, look again, try them all
+                # every service we know vanished or is busy: back off, look again, try them all
+                # (until the deadline: a restarted service comes back with a new token)
                 time.sleep(min(backoff, max(0.0, deadline - time.monotonic())))
                 backoff = min(backoff * 2, 0.5)
                 self.services(refresh=True)

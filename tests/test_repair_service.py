@@ -299,6 +299,23 @@ def test_busy_reply_is_immediate_when_queue_full(narrow):
     assert all(isinstance(results[i], RepairReply) for i in (0, 1))
 
 
+def test_two_workers_run_two_requests_at_once(narrow):
+    port = free_port()
+    cfg = RepairServiceConfig(service_id="t-pool", workers=2, plugins=PLUGINS, **QUIET)
+    with zenoh.open(loopback_config(port, listen=True)) as ss, zenoh.open(loopback_config(port)) as cs:
+        with RepairService(cfg, ss) as svc, RepairClient(cs) as client:
+            slow = {"methods": ["test-sleep"], "params": {"test-sleep": {"seconds": 1.0}}}
+            out = []
+            th = [threading.Thread(target=lambda i=i: out.append(client.repair("narrow", narrow.original_path(), slow,
+                                                                               seed=i, timeout=30))) for i in range(2)]
+            for t in th:
+                t.start()
+            _until(lambda: svc.busy_workers == 2)  # both worker processes busy at the same time
+            for t in th:
+                t.join(30)
+    assert len(out) == 2 and {r.service for r in out} == {"t-pool"}
+
+
 def test_clean_shutdown_rejects_queued_and_stops_running(narrow):
     port = free_port()
     stop, ready = threading.Event(), threading.Event()
