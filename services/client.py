@@ -75,6 +75,18 @@ def request_from_settings(scene: str, path, settings=None, *, seed=None, time_bu
     return RepairRequest(request_id or uuid.uuid4().hex, scene, pm, query=query, **fields)
 
 
+def publish_path(session, msg: PathMessage, prefix: str = DEFAULT_PREFIX) -> str:
+    """Publish a recorded path on ``<prefix>/paths/<msg.path_id>`` (what the recorder does; a
+    repair service with auto-repair answers on ``<prefix>/repaired/<id>``). Blocking congestion
+    control: a path is never silently dropped. Returns the key."""
+    import zenoh
+    if not msg.path_id:
+        raise ValueError("a published path needs a path_id")
+    key = Keys(prefix).paths(msg.path_id)
+    session.put(key, encode(msg), congestion_control=zenoh.CongestionControl.BLOCK)
+    return key
+
+
 class RepairClient:
     """Send repairs to whichever repair services are alive. Thread safe; close() when done."""
 

@@ -16,7 +16,7 @@ from conftest import ROOT, free_port, run_cli
 from pathmod.codec import encode_array
 from pathmod.repair import make_settings, repair
 from pathmod.scenes import load_scene
-from services.client import NoServiceError, RemoteError, RepairClient, request_from_settings
+from services.client import NoServiceError, RemoteError, RepairClient, publish_path, request_from_settings
 from services.keys import Keys
 from services.protocol import ErrorReply, Limits, PathMessage, RepairReply, decode, encode
 from services.repair_service import RepairService, RepairServiceConfig, main
@@ -362,7 +362,7 @@ def test_auto_repair_of_published_path(net, narrow):
         pm.metadata["operator"] = "test"
         net.session.put(net.keys.paths("rec-1"), encode(pm), congestion_control=zenoh.CongestionControl.BLOCK)
         nameless = PathMessage.from_path(narrow.original_path(), path_id="rec-2")
-        net.session.put(net.keys.paths("rec-2"), encode(nameless), congestion_control=zenoh.CongestionControl.BLOCK)
+        assert publish_path(net.session, nameless) == "pathmod/paths/rec-2"
         assert done.wait(20), got
     finally:
         sub.undeclare()
