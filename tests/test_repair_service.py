@@ -23,7 +23,7 @@ from services.repair_service import RepairService, RepairServiceConfig, main
 from services.router import run_router
 from services.zenoh_config import loopback_config, make_config
 
-PLUGINS = ("tests.service_plugins",)
+PLUGINS = ("service_plugins",)  # tests/ is on sys.path (conftest), for pytest and python -m pytest alike
 QUIET = dict(log=lambda m: None)
 
 
