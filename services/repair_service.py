@@ -43,7 +43,8 @@ class RepairServiceConfig:
     request when the request gives none / the most a request may ask for. timeout_grace: extra
     seconds past the budget before the worker is killed (the budget is also passed to the
     modifier, which stops itself at it; the grace covers its final evaluation). cache_size:
-    answers kept for request-id deduplication. auto_*: repair of recorded paths; auto_shard
+    answers kept for request-id deduplication
+    (at most cache_size of them and cache_bytes in all). auto_*: repair of recorded paths; auto_shard
     (k, n) takes only paths whose id hashes to k modulo n, so n services split the stream.
     drain_timeout: seconds in-flight work may take to finish on shutdown. worker_threads: MuJoCo
     batch threads per worker (None: the cores divided among the workers, at least 1).
@@ -60,6 +61,7 @@ class RepairServiceConfig:
     timeout_grace: float = 0.5
     limits: Limits = DEFAULT_LIMITS
     cache_size: int = 1024
+    cache_bytes: int = 256 * 1024 * 1024
     auto_repair: bool = True
     auto_shard: tuple[int, int] = (0, 1)
     auto_methods: tuple[str, ...] | None = None
@@ -119,6 +121,7 @@ class RepairService:
         self._queue: queue.Queue = queue.Queue(maxsize=config.queue_limit)
         self._lock = threading.Lock()
         self._cache: OrderedDict[str, tuple[bytes, bytes]] = OrderedDict()  # id -> (digest, answer)
+        self._cache_used = 0  # bytes of answers in the cache
         self._inflight: dict[str, Job] = {}
         self._latencies: deque = deque(maxlen=1000)
         self.served = self.failed = self.rejected_busy = self.busy_workers = 0
@@ -136,10 +139,15 @@ class RepairService:
     def start(self) -> "RepairService":
         c = self.config
         self._handles = [WorkerHandle(i, c.scene_dir, c.plugins, c.worker_threads) for i in range(c.workers)]
-        for h in self._handles:
-            h.start()
-        for h in self._handles:
-            h.wait_ready()
+        try:
+            for h in self._handles:
+                h.start()
+            for h in self._handles:
+                h.wait_ready()
+        except BaseException:
+            for h in self._handles:
+                h.close(0.5)
+            raise
         for h in self._handles:
             t = threading.Thread(target=self._runner, args=(h,), name=f"{self.sid}-runner-{h.index}", daemon=True)
             t.start()
@@ -177,8 +185,6 @@ class RepairService:
                 break
             if job is not None:
                 self._finish(job, ("error", "shutting_down", "the service stopped before running this request"), 0.0)
-        for _ in self._runners:
-            self._queue.put(None)  # blocks only while runners still hold queue slots
         deadline = time.monotonic() + self.config.drain_timeout
         for t in self._runners:
             t.join(max(0.0, deadline - time.monotonic()))
@@ -347,9 +353,15 @@ class RepairService:
     # --- running ---------------------------------------------------------------------------
     def _runner(self, handle: WorkerHandle) -> None:
         while True:
-            job = self._queue.get()
-            if job is None:
-                return
+            try:
+                job = self._queue.get(timeout=0.2)  # the timeout only bounds how late an idle runner sees close()
+            except queue.Empty:
+                if self._closed.is_set():
+                    return
+                continue
+            if self._closed.is_set():
+                self._finish(job, ("error", "shutting_down", "the service stopped before running this request"), 0.0)
+                continue
             with self._lock:
                 self.busy_workers += 1
             started = time.monotonic()
@@ -382,9 +394,12 @@ class RepairService:
             data, ok = encode(ErrorReply(answer[1], answer[2], req.request_id, self.sid)), False
         with self._lock:
             if ok:
+                old = self._cache.pop(req.request_id, None)
+                self._cache_used += len(data) - (len(old[1]) if old else 0)
                 self._cache[req.request_id] = (job.digest, data)
-                while len(self._cache) > self.config.cache_size:
-                    self._cache.popitem(last=False)
+                while self._cache and (len(self._cache) > self.config.cache_size
+                                       or self._cache_used > self.config.cache_bytes):
+                    self._cache_used -= len(self._cache.popitem(last=False)[1][1])
                 self.served += 1
                 self._latencies.append(now - job.received)
             else:
