@@ -11,17 +11,20 @@ from types import MappingProxyType
 
 from .metrics import PathMetrics, evaluate
 from .modifier import ModifierSettings, ModifyResult, modify
+from . import strategies  # noqa: F401  (registers the built-in strategies and stages)
+from .modifier.parts import REGISTRY
 from .path import Path
 
 #: the chain ``pathmod repair`` runs without ``--method`` (docs/strategies.md explains the choice)
-DEFAULT_METHODS: tuple[str, ...] = ("random-walk",)
-DEFAULT_POSTPROCESS: tuple[str, ...] = ()
+DEFAULT_METHODS: tuple[str, ...] = ("bridge",)
+DEFAULT_POSTPROCESS: tuple[str, ...] = ("shortcut", "reduce-vertices", "resample")
 
 
 @dataclass
 class RepairReport:
     before: PathMetrics
     result: ModifyResult
+    input: Path | None = None
 
     @property
     def path(self) -> Path:
@@ -35,14 +38,32 @@ class RepairReport:
     def accepted(self) -> bool:
         return self.result.accepted
 
-    def summary(self) -> dict:
-        return {"before": self.before.as_dict(), **self.result.summary()}
+    def quality(self, scene) -> dict:
+        """Length, nodes, smoothness (OMPL's) and clearance, before and after (pathmod.quality)."""
+        from .quality import Clearance, quality
+        c = Clearance(scene)
+        return {"before": quality(scene, self.input, c), "after": quality(scene, self.path, c)}
+
+    def summary(self, scene=None) -> dict:
+        out = {"before": self.before.as_dict(), **self.result.summary()}
+        if scene is not None:
+            out["quality"] = self.quality(scene)
+        return out
 
 
 def make_settings(methods=None, params=None, seed: int = 0, time_budget: float | None = None,
                   postprocess=None, path_evaluator: str = "valid") -> ModifierSettings:
+    """Settings for ``repair``. Without ``methods``: the default chain and, unless ``postprocess``
+    says otherwise, the default post-processing. With explicit ``methods`` nothing is added that
+    was not asked for (``--method random-walk`` reproduces the paper, not the paper plus
+    shortcutting). Parameters of a strategy are validated even when it is not in the chain."""
+    if postprocess is None:
+        postprocess = DEFAULT_POSTPROCESS if not methods else ()
+    for name, given in (params or {}).items():
+        if name in REGISTRY["strategy"]:
+            REGISTRY["strategy"][name](dict(given))  # raises ValueError on a bad value or name
     return ModifierSettings(strategies=tuple(methods or DEFAULT_METHODS),
-                            postprocess=tuple(DEFAULT_POSTPROCESS if postprocess is None else postprocess),
+                            postprocess=tuple(postprocess),
                             params=MappingProxyType({k: MappingProxyType(dict(v)) for k, v in (params or {}).items()}),
                             seed=int(seed), time_budget=time_budget, path_evaluator=path_evaluator)
 
@@ -64,4 +85,4 @@ def repair(scene, path: Path, settings: ModifierSettings | None = None, checker=
         start, goal = path.states[0], path.states[-1]
     before = evaluate(path, checker, start, goal)
     result = modify(path, checker, settings or make_settings(), start, goal, scene=scene)
-    return RepairReport(before, result)
+    return RepairReport(before, result, path)

@@ -8,4 +8,5 @@ BENCHMARKS = {
     "recorder": "recorder.bench:run",
     "service": "services.bench:run",  # networked repair: overhead and worker scaling (needs zenoh)
     "validity": "pathmod.bench.validity:run",
+    "compare": "benchmarks.compare:run",  # needs the repository checkout (benchmarks/ is not installed)
 }

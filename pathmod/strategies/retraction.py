@@ -1,0 +1,223 @@
+"""Retraction: push colliding nodes out of collision along the contact normals.
+
+For each invalid node (and, for a bad edge between two valid nodes, the colliding states the
+edge passes through, one per checking step), read MuJoCo's contacts (penetration depth and
+separating normal) and move the agent so every contact point travels its depth plus a margin
+along its normal: a least-squares step ``dq = W (A W)^+ d`` through the contact Jacobians
+(``mj_jac``), so the same code serves a free body and a jointed arm. ``W`` weights a free body's
+rotation down (rotating a long body to clear one corner tends to hit something else). A few
+iterations handle contacts that a step uncovers.
+
+Cheap for shallow penetrations, the common case in a sloppy operator path. Nodes that cannot be
+freed are kept as they are (still invalid) and counted in the note, so the next strategy in the
+fallback chain sees them; the outcome is ``fixed`` only if every node is free and every edge,
+from the previous node of the modified segment on, is valid.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from ..modifier.parts import Context, Segment, SegmentOutcome, Strategy, register
+from ..space import quat_from_rotvec, quat_mul, quat_normalize
+from .common import STRICT_FACTOR, anchors, edge_states, fine_resolution, motion_valid
+
+
+@dataclass(frozen=True)
+class RetractionParams:
+    iterations: int = 6  # contact reads per node before giving up on it
+    margin: float = 0.5  # extra distance past the contact, in units of the checker's resolution
+    rotation_gain: float = 0.3  # free body: how readily a step rotates (1: as readily as it translates)
+    keep_partial: bool = False  # on failure, return the freed nodes (True) or the segment as it was
+
+    def __post_init__(self):
+        if self.iterations < 1 or self.margin < 0 or self.rotation_gain < 0:
+            raise ValueError("retraction needs iterations >= 1, margin >= 0, rotation_gain >= 0")
+
+
+class _Retractor:
+    """Contact-Jacobian steps on the checker's own model (so contacts mean exactly 'invalid')."""
+
+    def __init__(self, checker, p: RetractionParams):
+        self.checker, self.p = checker, p
+        m = checker.model
+        self.m, self.d = m, mujoco.MjData(m)
+        bodies = set(int(b) for b in checker.scene.agent_bodies)
+        dofs = []
+        for j in range(m.njnt):
+            if int(m.jnt_bodyid[j]) in bodies:
+                nd = {0: 6, 1: 3, 2: 1, 3: 1}[int(m.jnt_type[j])]
+                dofs.extend(range(m.jnt_dofadr[j], m.jnt_dofadr[j] + nd))
+        self.dofs = np.array(dofs)
+        w = np.ones(len(dofs))
+        if checker.space.kind == "se3":  # free joint: dofs 3..5 are rotations
+            w[3:6] = p.rotation_gain / checker.space.rotation_weight
+        self.w = w
+        self.jacp = np.zeros((3, m.nv))
+        self.margin = p.margin * checker.resolution
+        self.max_contacts = 16
+        # the MuJoCo checker's model only makes agent-world contacts: collide on it directly
+        self.own_collision = checker.name == "mujoco"
+        self.agent_mask = np.zeros(m.ngeom, bool)
+        self.agent_mask[np.asarray(checker.scene.agent_geoms)] = True
+
+    def _contacts(self, q: np.ndarray):
+        """(depths, separating normals, points, agent geoms) at ``q``, with own kinematics at q
+        (a checker need not leave its MjData there: FCL poses the body directly)."""
+        self.d.qpos[:] = self.checker.scene.full_qpos(q)
+        mujoco.mj_kinematics(self.m, self.d)
+        if self.own_collision:  # the MuJoCo checker's model: read MuJoCo's contacts as arrays
+            mujoco.mj_collision(self.m, self.d)
+            n = self.d.ncon
+            if n == 0:
+                return None
+            c = self.d.contact
+            g1 = c.geom1[:n]
+            flip = self.agent_mask[g1]  # frame normal points from geom1 to geom2
+            normal = np.where(flip[:, None], -1.0, 1.0) * c.frame[:n, :3]
+            agent = np.where(flip, g1, c.geom2[:n])
+            return np.maximum(0.0, -c.dist[:n]), normal, np.array(c.pos[:n]), agent
+        cs = self.checker.contacts(q)
+        if not cs:
+            return None
+        return (np.array([x.depth for x in cs]), np.array([x.normal for x in cs]), np.array([x.pos for x in cs]),
+                np.array([x.agent_geom for x in cs]))
+
+    def step(self, q: np.ndarray) -> np.ndarray | None:
+        """The dof displacement that moves every contact of ``q`` out by its depth plus the
+        margin (damped least squares); None when ``q`` has no contact."""
+        got = self._contacts(q)
+        if got is None:
+            return None
+        depth, normal, pos, agent = got
+        if len(depth) > self.max_contacts:  # the deepest ones carry the information
+            keep = np.argsort(-depth)[:self.max_contacts]
+            depth, normal, pos, agent = depth[keep], normal[keep], pos[keep], agent[keep]
+        mujoco.mj_comPos(self.m, self.d)  # mj_jac needs cdof and subtree_com
+        rows = np.empty((len(depth), len(self.dofs)))
+        for k in range(len(depth)):
+            mujoco.mj_jac(self.m, self.d, self.jacp, None, pos[k], int(self.m.geom_bodyid[agent[k]]))
+            rows[k] = normal[k] @ self.jacp[:, self.dofs]
+        A = rows * self.w
+        b = depth + self.margin
+        # damped least squares (Levenberg-Marquardt step): min-norm-like, cheap, no SVD
+        H = A.T @ A + 1e-9 * (1.0 + np.trace(A.T @ A)) * np.eye(A.shape[1])
+        return self.w * np.linalg.solve(H, A.T @ b)
+
+    def apply(self, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
+        qpos = self.checker.scene.full_qpos(q)
+        qvel = np.zeros(self.m.nv)
+        qvel[self.dofs] = dq
+        mujoco.mj_integratePos(self.m, qpos, qvel, 1.0)
+        return self.checker.space.enforce_bounds(qpos[self.checker.adr])
+
+    def free(self, q: np.ndarray) -> tuple[np.ndarray, bool]:
+        """(moved configuration, whether it is collision-free and in bounds)."""
+        for _ in range(self.p.iterations):
+            dq = self.step(q)
+            if dq is None:
+                return q, self.checker.space.in_bounds(q)
+            q = self.apply(q, dq)
+        return q, self.checker.is_valid(q)
+
+    def shift_chain(self, chain: np.ndarray, travel: np.ndarray | None = None, samples: int = 12) -> np.ndarray:
+        """One rigid correction of a whole chain of nodes: the mean retraction step of (up to
+        ``samples``) colliding states along it, without its component along ``travel`` (a dof
+        direction), applied to every node. Moves a chain that is off by an offset into a gap."""
+        checker, sp = self.checker, self.checker.space
+        dense = np.vstack([chain, edge_states(checker, chain)[0]])
+        bad = np.flatnonzero(~checker.valid_batch(dense))
+        if len(bad) == 0:
+            return chain
+        pick = bad[np.linspace(0, len(bad) - 1, min(samples, len(bad))).astype(int)]
+        steps = [d for d in (self.step(dense[i]) for i in pick) if d is not None]
+        if not steps:
+            return chain
+        dq = np.mean(steps, axis=0)
+        big = max(np.linalg.norm(s) for s in steps)
+        if travel is not None and np.linalg.norm(travel) > 0:
+            u = travel / np.linalg.norm(travel)
+            dq = dq - (dq @ u) * u
+        norm = np.linalg.norm(dq)
+        if norm < 1e-12:
+            return chain
+        dq *= big / norm  # move as far as the deepest state needs, in the mean direction
+        if sp.kind == "se3":  # mj_integratePos for a free joint, vectorised: p += v, q = q * exp(w)
+            out = np.empty_like(chain)
+            out[:, :3] = chain[:, :3] + dq[:3]
+            out[:, 3:] = quat_normalize(quat_mul(chain[:, 3:], quat_from_rotvec(dq[3:6])[None]))
+            return sp.enforce_bounds(out)
+        return np.array([self.apply(q, dq) for q in chain])
+
+    def travel_dofs(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """The dof displacement a -> b (translation for a free body: rotation left free)."""
+        if self.checker.space.kind == "se3":
+            t = np.zeros(len(self.dofs))
+            t[:3] = b[:3] - a[:3]
+            return t
+        return np.asarray(b, float) - np.asarray(a, float)
+
+
+@register("strategy", "retraction")
+class Retraction(Strategy):
+    name = "retraction"
+    node_evaluator = "collision-and-strict-edges"
+    segmenter = "invalid-runs-and-edges"
+    Params = RetractionParams
+
+    def modify(self, segment: Segment, ctx: Context) -> SegmentOutcome:
+        checker, states, space = ctx.checker, ctx.states, ctx.space
+        original = states[segment.lo:segment.hi]
+        if not hasattr(checker, "contacts"):
+            return SegmentOutcome(original, False, f"checker {checker.name!r} reports no contacts: cannot retract")
+        qa, qb, head, tail = anchors(segment, ctx)
+        nodes = list(original)
+        if not nodes and qa is not None and qb is not None:
+            nodes = self._edge_collisions(qa, qb, ctx)  # a bad edge: retract where it collides
+        r = _Retractor(checker, self.params)
+        out, unfreed, last = [], 0, qa
+        for k, q in enumerate(nodes):
+            if not checker.is_valid(q):
+                q2, ok = r.free(np.asarray(q, float))
+                unfreed += not ok
+                q = q2 if ok else q
+            else:
+                ok = True
+            if not self.params.keep_partial and (not ok or (last is not None and not motion_valid(checker, last, q))):
+                # it cannot be fixed any more and would be returned as it was: stop paying for it
+                why = "could not be freed" if not ok else "could not be reconnected to the previous node"
+                return SegmentOutcome(original, False, f"node {k + 1} of {len(nodes)} {why}; segment left as it was")
+            out.append(q)
+            last = q
+        full = [x for x in ([qa] if qa is not None else []) + out + ([qb] if qb is not None else [])]
+        bad_edges = sum(not motion_valid(checker, a, b) for a, b in zip(full[:-1], full[1:]))
+        fixed = unfreed == 0 and bad_edges == 0 and qa is not None and qb is not None
+        note = f"freed {len(nodes) - unfreed} of {len(nodes)} node(s)"
+        if unfreed:
+            note += f"; {unfreed} could not be freed (kept)"
+        if bad_edges:
+            note += f"; {bad_edges} edge(s) still invalid"
+        if qa is None or qb is None:
+            note += "; the query's start or goal is invalid"
+        if not fixed and not self.params.keep_partial:
+            # the operator's own nodes are a better hint for the next strategy than nodes
+            # pushed to both sides of an obstacle
+            return SegmentOutcome(original, False, note + "; segment left as it was")
+        return SegmentOutcome(np.array(head + out + tail).reshape(-1, space.dim), fixed, note)
+
+    @staticmethod
+    def _edge_collisions(qa, qb, ctx: Context) -> list:
+        """The colliding states of the edge qa -> qb, about one per checker resolution."""
+        checker, space = ctx.checker, ctx.space
+        n = checker.segments(qa, qb, fine_resolution(checker))
+        qs = space.interpolate(qa, qb, np.arange(1, n) / n)
+        bad = np.flatnonzero(~checker.valid_batch(qs)) if len(qs) else np.zeros(0, int)
+        if len(bad):
+            return [qs[i] for i in bad[::int(STRICT_FACTOR)]]
+        n = checker.segments(qa, qb)  # invalid only at the coarse grid's states
+        qs = space.interpolate(qa, qb, np.arange(1, n) / n)
+        bad = np.flatnonzero(~checker.valid_batch(qs)) if len(qs) else np.zeros(0, int)
+        return [qs[i] for i in bad]
