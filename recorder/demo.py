@@ -7,8 +7,8 @@ concurrently). Each operator records one episode; the recorder finalises it and
 publishes it; the repair service repairs it; the recorder stores the result. The demo then
 prints the paper's table for each scene (recorded vs repaired), writes ``<scene>.recorded.npy``,
 ``<scene>.repaired.npy`` and ``<scene>.png`` into ``--out``, shuts everything down and exits
-non-zero if any step failed. (A repair that is not accepted is a result, reported in the
-table, not a failed step.)
+non-zero if any step failed. A repair that is not accepted counts as a failed step: the point of
+the product is that every recorded path comes back valid.
 """
 
 from __future__ import annotations
@@ -156,6 +156,8 @@ def run_demo(args) -> int:
                 print(metrics_table({"recorded": m_rec, "repaired": m_rep}))
                 acc = rep.metadata.get("accepted")
                 print(f"   repair {'accepted' if acc else 'not accepted' if acc is not None else 'done'}")
+                if not acc:
+                    failures.append(f"{s}: the repaired path was not accepted")
     except DemoError as e:
         failures.append(str(e))
     finally:
