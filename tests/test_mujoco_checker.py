@@ -118,3 +118,21 @@ def test_joint_space_agent():
     assert c.is_valid([0.0])
     assert not c.is_valid([1.0])  # swung into the plate at y=0.6
     assert not c.is_valid([2.0])  # outside the joint range
+
+
+def test_capsule_piercing_a_thin_box_is_a_collision():
+    """MuJoCo 4.0.1's capsule-box collider misses this case; the checker splits capsules into a
+    cylinder and two spheres (the same shape) so it is caught."""
+    xml = """<mujoco><worldbody><geom name="board" type="box" size="0.5 0.5 0.02"/>
+      <body name="agent"><freejoint/><geom type="capsule" fromto="0 0 -0.3 0 0 0.3" size="0.03"/></body>
+      </worldbody></mujoco>"""
+    s = Scene.from_xml(xml, bounds=np.array([-2, -2, -2, 2, 2, 2.0]))
+    c = s.checker("mujoco")
+    pierce = np.array([0, 0, 0, 1, 0, 0, 0.0])
+    assert not c.is_valid(pierce)
+    assert c.valid_batch(np.repeat(pierce[None], 100, 0)).sum() == 0  # batch engines agree
+    assert not c.is_valid([0, 0, 0.31, 1, 0, 0, 0])  # the spherical end cap touches the board
+    assert c.is_valid([0, 0, 0.36, 1, 0, 0, 0])
+    assert c.penetration(pierce)[0] > 0
+    # the agent's geoms (now three) are still the agent's: no self-contacts reported
+    assert all(x.agent_geom in c.agent_geoms for x in c.contacts(pierce))

@@ -61,8 +61,8 @@ class _Retractor:
         self.max_contacts = 16
         # the MuJoCo checker's model only makes agent-world contacts: collide on it directly
         self.own_collision = checker.name == "mujoco"
-        self.agent_mask = np.zeros(m.ngeom, bool)
-        self.agent_mask[np.asarray(checker.scene.agent_geoms)] = True
+        # by body: the checker's model may number geoms differently from scene.model
+        self.agent_mask = np.isin(m.geom_bodyid, np.asarray(checker.scene.agent_bodies))
 
     def _contacts(self, q: np.ndarray):
         """(depths, separating normals, points, agent geoms) at ``q``, with own kinematics at q

@@ -46,13 +46,49 @@ class Contact:
     world_geom: int
 
 
+def _capsules_as_cylinder_and_spheres(scene) -> mujoco.MjModel:
+    """The scene's model with every capsule replaced by the same shape built from a cylinder and
+    two end spheres (an exact union).
+
+    Why: MuJoCo 4.0.1's capsule-box collider misses a capsule that pierces a thin box with both
+    ends sticking out (no contact, positive distance); sphere-box and the general convex
+    collider used for cylinder-box do not. Capsules named in an explicit <pair> are left alone.
+    """
+    src = scene.model
+    capsules = [g for g in range(src.ngeom) if int(src.geom_type[g]) == int(mujoco.mjtGeom.mjGEOM_CAPSULE)]
+    paired = set(src.pair_geom1.tolist()) | set(src.pair_geom2.tolist())
+    capsules = [g for g in capsules if g not in paired]
+    if not capsules:
+        return mujoco.MjModel.from_xml_string(scene.xml)
+    spec = mujoco.MjSpec.from_string(scene.xml)
+    geoms = list(spec.geoms)
+    if len(geoms) != src.ngeom or any(int(geoms[g].type) != int(mujoco.mjtGeom.mjGEOM_CAPSULE) for g in capsules):
+        return mujoco.MjModel.from_xml_string(scene.xml)  # cannot match spec to model: keep it as is
+    from ..space import quat_to_matrix
+    for g in capsules:
+        gs = geoms[g]
+        if gs.frame is not None:
+            gs.set_frame(None)  # compiled pos/quat below are relative to the body
+        r, h = float(src.geom_size[g, 0]), float(src.geom_size[g, 1])
+        pos, quat = src.geom_pos[g].copy(), src.geom_quat[g].copy()
+        gs.type = mujoco.mjtGeom.mjGEOM_CYLINDER
+        gs.fromto = [np.nan] * 6
+        gs.pos, gs.quat, gs.size = pos, quat, [r, h, 0]
+        axis = quat_to_matrix(quat)[:, 2]
+        for sign in (-1.0, 1.0):
+            gs.parent.add_geom(type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[r, 0, 0], pos=pos + sign * h * axis,
+                               contype=int(src.geom_contype[g]), conaffinity=int(src.geom_conaffinity[g]),
+                               group=int(src.geom_group[g]))
+    return spec.compile()
+
+
 def collision_model(scene) -> mujoco.MjModel:
     """A copy of the scene's model whose filters only let agent-world pairs collide."""
-    m = mujoco.MjModel.from_xml_string(scene.xml)
+    m = _capsules_as_cylinder_and_spheres(scene)
     if np.any(m.geom_contype >= 1 << 16) or np.any(m.geom_conaffinity >= 1 << 16):
         raise ValueError("contype/conaffinity above 16 bits are not supported")
-    agent = np.zeros(m.ngeom, dtype=bool)
-    agent[scene.agent_geoms] = True
+    # bodies keep their ids in the copy; geoms may not (split capsules), so go by body
+    agent = np.isin(m.geom_bodyid, scene.agent_bodies)
     ct, ca = m.geom_contype.copy(), m.geom_conaffinity.copy()
     m.geom_contype[:] = np.where(agent, ct << 16, ct)
     m.geom_conaffinity[:] = np.where(agent, ca, ca << 16)
@@ -85,7 +121,8 @@ class MujocoChecker(Checker):
         self.model = collision_model(scene)
         self.data = mujoco.MjData(self.model)
         self.adr = np.asarray(scene.qpos_adr)
-        self.agent_geoms = set(int(g) for g in scene.agent_geoms)
+        # geom ids of the collision copy (capsules may have been split), not of scene.model
+        self.agent_geoms = set(np.flatnonzero(np.isin(self.model.geom_bodyid, scene.agent_bodies)).tolist())
         self.nthread = nthread if nthread is not None else (os.cpu_count() or 1)
         self.batch_size = batch_size
         self._batch = None
