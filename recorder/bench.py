@@ -23,6 +23,8 @@ import tempfile
 import threading
 import time
 
+from services.procs import wait_until
+
 from . import episode_file as ef
 
 
@@ -41,14 +43,6 @@ def _spawn_recorder(port: int, store: str, flush: float) -> subprocess.Popen:
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
 
 
-def _wait(pred, timeout, step=0.05):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        v = pred()
-        if v:
-            return v
-        time.sleep(step)
-    return None
 
 
 def _summaries(store):
@@ -91,7 +85,7 @@ def _phase(session, port, store, n, seconds, rate, flush, kill_at=None):
     rec = _spawn_recorder(port, store, flush)
     res = {}
     try:
-        if not _wait(lambda: list(session.liveliness().get("pathmod/recorder/main/alive", timeout=1.0)), 60):
+        if not wait_until(lambda: list(session.liveliness().get("pathmod/recorder/main/alive", timeout=1.0)), 60):
             raise RuntimeError("the recorder did not start")
         chans = _devices(session, n, seconds, rate)
         cpu0, t0 = _cpu_seconds(rec.pid), time.monotonic()
@@ -111,7 +105,7 @@ def _phase(session, port, store, n, seconds, rate, flush, kill_at=None):
         res["published"] = sum(c.seq for c in chans)
         res["expected_per_device"] = chans[0].seq
         res["publisher"] = stats
-        done = _wait(lambda: (lambda s: s if len(s) >= n else None)(_summaries(store)), 120, 0.2) or _summaries(store)
+        done = wait_until(lambda: (lambda s: s if len(s) >= n else None)(_summaries(store)), 120, 0.2) or _summaries(store)
         res["stored"] = sum(s.get("samples", 0) for s in done)
         res["lost_in_gaps"] = sum(s.get("lost", 0) for s in done)
         res["episodes"] = len(done)

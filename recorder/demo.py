@@ -21,6 +21,8 @@ import time
 
 import numpy as np
 
+from services.procs import stop_process, wait_until
+
 PREFIX = "pathmod"
 
 
@@ -37,25 +39,11 @@ def _spawn(args: list[str], log: str) -> subprocess.Popen:
                             env=env, start_new_session=True)
 
 
-def _stop(p: subprocess.Popen, timeout: float = 10.0) -> int:
-    if p.poll() is None:
-        p.send_signal(signal.SIGINT)
-        try:
-            p.wait(timeout)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
-    return p.returncode
-
-
 def _wait(pred, timeout: float, what: str, step: float = 0.05):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        v = pred()
-        if v:
-            return v
-        time.sleep(step)
-    raise DemoError(f"timed out after {timeout:g} s waiting for {what}")
+    v = wait_until(pred, timeout, step)
+    if not v:
+        raise DemoError(f"timed out after {timeout:g} s waiting for {what}")
+    return v
 
 
 def run_demo(args) -> int:
@@ -162,7 +150,7 @@ def run_demo(args) -> int:
         failures.append(str(e))
     finally:
         for name, p in procs.items():
-            rc = _stop(p)
+            rc = stop_process(p)
             if name in ("recorder", "repair") and rc not in (0, -signal.SIGINT, 130):
                 failures.append(f"{name} exited with {rc} (see {logs})")
     print(f"\ndemo: wrote {', '.join(sorted(f for f in os.listdir(out) if f.endswith(('.npy', '.png'))))}"

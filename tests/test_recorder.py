@@ -26,17 +26,14 @@ from recorder.client import ControlError, control, status
 from recorder.devices import Command, Device, make_device
 from recorder.service import Recorder, RecorderSettings
 from recorder.teleop import DeviceChannel, LossSimulation, run_loop, teleop
+from services.procs import wait_until
 from services.zenoh_config import loopback_config
 
 
 def wait_for(pred, timeout=20.0, step=0.05):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        v = pred()
-        if v:
-            return v
-        time.sleep(step)
-    raise AssertionError("timed out")
+    v = wait_until(pred, timeout, step)
+    assert v, "timed out"
+    return v
 
 
 @pytest.fixture(scope="module")

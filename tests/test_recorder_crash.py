@@ -26,6 +26,7 @@ from recorder import episode_file as ef
 from recorder.devices import make_device
 from recorder.finalize import load_episode
 from recorder.teleop import DeviceChannel, run_loop
+from services.procs import wait_until
 from services.zenoh_config import loopback_config
 
 
@@ -38,13 +39,9 @@ def spawn_recorder(port, store, *extra):
 
 
 def wait_for(pred, timeout=30.0, step=0.05):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        v = pred()
-        if v:
-            return v
-        time.sleep(step)
-    raise AssertionError("timed out")
+    v = wait_until(pred, timeout, step)
+    assert v, "timed out"
+    return v
 
 
 def recorder_alive(session):

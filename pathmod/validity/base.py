@@ -83,6 +83,19 @@ class Checker:
             out[out] = self._collision_free(qs[out])
         return out
 
+    def contacts(self, q) -> list:
+        """Agent-world contacts at ``q`` (depth, separating normal, point, geoms); checkers that
+        can compute them override this."""
+        raise NotImplementedError(f"the {self.name} checker does not report contacts")
+
+    def penetration(self, q) -> tuple[float, np.ndarray]:
+        """Deepest penetration and its separating normal (0 and zeros when free)."""
+        cs = self.contacts(q)
+        if not cs:
+            return 0.0, np.zeros(3)
+        c = max(cs, key=lambda c: c.depth)
+        return c.depth, c.normal
+
     def is_valid(self, q) -> bool:
         """One configuration, without the batch machinery (same answer as ``valid_batch``)."""
         q = np.asarray(q, dtype=np.float64)

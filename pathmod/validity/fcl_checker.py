@@ -268,14 +268,6 @@ class FclChecker(Checker):
                                            np.asarray(c.pos, float), a, w))
         return out
 
-    def penetration(self, q) -> tuple[float, np.ndarray]:
-        """Deepest penetration and its separating normal (0 and zeros when free)."""
-        cs = self.contacts(q)
-        if not cs:
-            return 0.0, np.zeros(3)
-        c = max(cs, key=lambda c: c.depth)
-        return c.depth, c.normal
-
     def distance(self, q) -> float:
         """Smallest agent-world distance at ``q`` over the tested pairs (0 when in contact)."""
         self._set_pose(q)

@@ -166,14 +166,6 @@ class MujocoChecker(Checker):
             out.append(Contact(max(0.0, -float(c.dist)), n, np.array(c.pos), ag, wg))
         return out
 
-    def penetration(self, q) -> tuple[float, np.ndarray]:
-        """Deepest penetration and its separating normal (0 and zeros when free)."""
-        cs = self.contacts(q)
-        if not cs:
-            return 0.0, np.zeros(3)
-        c = max(cs, key=lambda c: c.depth)
-        return c.depth, c.normal
-
     def _collision_free_one(self, q: np.ndarray) -> bool:
         return self._collide_one(q) == 0
 
