@@ -5,6 +5,8 @@ A new benchmark is one module with a ``run(args) -> int`` and one line here.
 
 BENCHMARKS = {
     "paper": "pathmod.bench.paper:run",
+    "recorder": "recorder.bench:run",
+    "service": "services.bench:run",  # networked repair: overhead and worker scaling (needs zenoh)
     "validity": "pathmod.bench.validity:run",
     "compare": "benchmarks.compare:run",  # needs the repository checkout (benchmarks/ is not installed)
 }

@@ -1,0 +1,228 @@
+"""Client side of the repair service: find live services, send a repair, survive a service dying.
+
+Discovery: every repair service holds a liveliness token ``<prefix>/alive/repair/<id>``. The
+client asks for them once (``liveliness().get``, bounded by ``discovery_timeout``) and then keeps
+the set current with a liveliness subscriber, so choosing a service costs nothing per request.
+
+Spreading: each request goes to the live service this client has the fewest requests
+outstanding on (ties in turn), addressed at ``<prefix>/repair/<id>``.
+
+Failure: a service that vanishes mid-request (its session closes or its process dies) ends the
+zenoh query with no reply; the client then sends the same request, with the same request id, to
+another live service, until one answers or the caller's deadline passes. ``busy`` and
+``shutting_down`` replies are retried the same way. Any other error reply is final
+(``RemoteError``). No service at all raises ``NoServiceError`` at once instead of waiting.
+"""
+
+from __future__ import annotations
+
+import itertools
+import threading
+import time
+import uuid
+
+import numpy as np
+
+from .keys import DEFAULT_PREFIX, Keys
+from .protocol import (DEFAULT_LIMITS, RETRYABLE, ErrorReply, PathMessage, ProtocolError, RepairReply, RepairRequest,
+                       StatusReply, decode, encode)
+
+
+class NoServiceError(RuntimeError):
+    """No repair service is reachable on the zenoh network."""
+
+
+class RemoteError(RuntimeError):
+    """A service answered with an error reply."""
+
+    def __init__(self, error: ErrorReply):
+        super().__init__(f"{error.code}: {error.message}" + (f" (service {error.service})" if error.service else ""))
+        self.error = error
+        self.code = error.code
+
+
+class RequestTimeout(TimeoutError):
+    pass
+
+
+def request_from_settings(scene: str, path, settings=None, *, seed=None, time_budget=None, query="scene",
+                          request_id=None, path_id=None) -> RepairRequest:
+    """A RepairRequest from what ``pathmod.repair.repair`` takes.
+
+    ``settings``: a ``ModifierSettings`` (its strategies, parameters, post-processing, evaluator,
+    seed and budget are sent as they are, so the service repeats the local run exactly), a dict
+    of RepairRequest fields (methods, params, postprocess, path_evaluator), or None (the
+    service's defaults). ``seed``/``time_budget`` override. ``path``: a Path or an N x D array.
+    """
+    from pathmod.modifier import ModifierSettings
+    fields: dict = {}
+    if isinstance(settings, ModifierSettings):
+        fields = {"methods": list(settings.strategies), "postprocess": list(settings.postprocess),
+                  "params": {k: dict(v) for k, v in settings.params.items()}, "path_evaluator": settings.path_evaluator,
+                  "seed": settings.seed, "time_budget": settings.time_budget}
+    elif isinstance(settings, dict):
+        fields = dict(settings)
+    elif settings is not None:
+        raise TypeError("settings must be a ModifierSettings, a dict or None")
+    if seed is not None:
+        fields["seed"] = seed
+    if time_budget is not None:
+        fields["time_budget"] = time_budget
+    if hasattr(path, "states") and hasattr(path, "space"):
+        pm = PathMessage.from_path(path, path_id=path_id, scene=scene)
+    else:
+        pm = PathMessage(np.asarray(path, dtype=np.float64), path_id=path_id, scene=scene)
+    return RepairRequest(request_id or uuid.uuid4().hex, scene, pm, query=query, **fields)
+
+
+def publish_path(session, msg: PathMessage, prefix: str = DEFAULT_PREFIX) -> str:
+    """Publish a recorded path on ``<prefix>/paths/<msg.path_id>`` (what the recorder does; a
+    repair service with auto-repair answers on ``<prefix>/repaired/<id>``). Blocking congestion
+    control: a path is never silently dropped. Returns the key."""
+    import zenoh
+    if not msg.path_id:
+        raise ValueError("a published path needs a path_id")
+    key = Keys(prefix).paths(msg.path_id)
+    session.put(key, encode(msg), congestion_control=zenoh.CongestionControl.BLOCK)
+    return key
+
+
+class RepairClient:
+    """Send repairs to whichever repair services are alive. Thread safe; close() when done."""
+
+    def __init__(self, session, prefix: str = DEFAULT_PREFIX, discovery_timeout: float = 1.0,
+                 limits=DEFAULT_LIMITS):
+        self.session, self.keys, self.limits = session, Keys(prefix), limits
+        self.discovery_timeout = discovery_timeout
+        self._lock = threading.Lock()
+        self._live: set[str] = set()
+        self._outstanding: dict[str, int] = {}
+        self._turn = itertools.count()
+        self._discovered = False
+        self._appeared = threading.Event()  # set by the first liveliness PUT
+        self.stats = {"sent": 0, "retried": 0}  # queries sent; of them, re-sent after a vanish/busy
+        self._sub = session.liveliness().declare_subscriber(self.keys.alive_all(), self._on_alive, history=True)
+
+    def close(self) -> None:
+        if self._sub is not None:
+            self._sub.undeclare()
+            self._sub = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # --- discovery -------------------------------------------------------------------------
+    def _on_alive(self, sample) -> None:
+        import zenoh
+        sid = Keys.last_chunk(sample.key_expr)
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._live.add(sid)
+                self._appeared.set()
+            else:
+                self._live.discard(sid)
+
+    def services(self, refresh: bool = False) -> list[str]:
+        """Ids of the live repair services (asks the network on first use or ``refresh``)."""
+        if refresh or not self._discovered:
+            t0 = time.monotonic()
+            found = set()
+            for r in self.session.liveliness().get(self.keys.alive_all(), timeout=self.discovery_timeout):
+                if r.ok is not None:
+                    found.add(Keys.last_chunk(r.ok.key_expr))
+            with self._lock:
+                # the answer is the network's view now: it also drops services whose goodbye
+                # (a liveliness delete) has not reached the subscriber yet
+                self._live = found | (self._live if not self._discovered else set())
+                first, self._discovered = not self._discovered, True
+            if first and not found:
+                # a session that has just opened may hear of tokens a moment after its first
+                # query (declarations travel asynchronously): wait for one, within the budget
+                self._appeared.wait(max(0.0, self.discovery_timeout - (time.monotonic() - t0)))
+        with self._lock:
+            return sorted(self._live)
+
+    def status(self, timeout: float = 2.0) -> list[StatusReply]:
+        """The status of every repair service that answers within ``timeout``."""
+        import zenoh
+        out = []
+        for r in self.session.get(self.keys.status_all(), timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE):
+            if r.ok is not None:
+                try:
+                    out.append(decode(r.ok.payload.to_bytes(), self.limits, expect="status"))
+                except ProtocolError:
+                    pass
+        return sorted(out, key=lambda s: s.service)
+
+    def _pick(self, avoid: set[str]) -> str | None:
+        """The live service (not in ``avoid``) with the fewest of our requests outstanding."""
+        cands = [s for s in self.services() if s not in avoid]
+        if not cands:
+            return None
+        turn = next(self._turn)
+        with self._lock:
+            return min(cands, key=lambda s: (self._outstanding.get(s, 0), (cands.index(s) - turn) % len(cands)))
+
+    # --- requests --------------------------------------------------------------------------
+    def repair(self, scene: str, path, settings=None, *, timeout: float = 60.0, **kw) -> RepairReply:
+        """Repair ``path`` in the service-side scene ``scene``; see ``request_from_settings`` for
+        ``settings`` and the keywords. Raises NoServiceError, RemoteError or RequestTimeout."""
+        return self.submit(request_from_settings(scene, path, settings, **kw), timeout=timeout)
+
+    def submit(self, request: RepairRequest, timeout: float = 60.0) -> RepairReply:
+        import zenoh
+        payload = encode(request)
+        deadline = time.monotonic() + timeout
+        avoid: set[str] = set()
+        tried: set[str] = set()
+        backoff = 0.02
+        while True:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise RequestTimeout(f"no repair reply within {timeout:g} s (request {request.request_id}; "
+                                     f"tried {', '.join(sorted(tried)) or 'no service'})")
+            sid = self._pick(avoid)
+            if sid is None:
+                if not tried:  # never found one: say so now rather than wait out the deadline
+                    raise NoServiceError(f"no repair service reachable (no liveliness token under "
+                                         f"{self.keys.alive_all()!r}; is `pathmod serve repair` running and "
+                                         f"connected to the same zenoh network?)")
+                # every service we know vanished or is busy: back off, look again, try them all
+                # (until the deadline: a restarted service comes back with a new token)
+                time.sleep(min(backoff, max(0.0, deadline - time.monotonic())))
+                backoff = min(backoff * 2, 0.5)
+                self.services(refresh=True)
+                avoid.clear()
+                continue
+            with self._lock:
+                self._outstanding[sid] = self._outstanding.get(sid, 0) + 1
+                self.stats["retried" if tried else "sent"] += 1
+                tried.add(sid)
+            try:
+                replies = self.session.get(self.keys.repair_at(sid), payload=payload, timeout=remaining,
+                                           consolidation=zenoh.ConsolidationMode.NONE,
+                                           congestion_control=zenoh.CongestionControl.BLOCK)
+                reply = next(iter(replies), None)
+            finally:
+                with self._lock:
+                    self._outstanding[sid] -= 1
+            if reply is None:  # the service vanished (or the deadline passed): try another
+                avoid.add(sid)
+                continue
+            if reply.ok is None:
+                raise RemoteError(ErrorReply("internal", f"zenoh error reply: {reply.err.payload.to_bytes()!r}",
+                                             request.request_id, sid))
+            try:
+                msg = decode(reply.ok.payload.to_bytes(), self.limits, expect=("repair_reply", "error"))
+            except ProtocolError as e:
+                raise RemoteError(ErrorReply("internal", f"malformed reply from {sid}: {e}", request.request_id,
+                                             sid)) from None
+            if isinstance(msg, RepairReply):
+                return msg
+            if msg.code in RETRYABLE:
+                avoid.add(sid)
+                continue
+            raise RemoteError(msg)
