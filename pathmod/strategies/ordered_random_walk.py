@@ -13,23 +13,15 @@ resolution too, so ``fixed`` is honest.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 from ..modifier.parts import Context, Segment, SegmentOutcome, Strategy, register
 from .common import anchors, motion_valid
+from .random_walk import RandomWalkParams
 
 
-@dataclass(frozen=True)
-class OrderedRandomWalkParams:
-    directions: int = 5  # d: random directions per invalid node
-    max_steps: int = 5  # m: steps walked along a direction before giving up on it
-    step_size: float = 0.1  # s: length of one step, in the space's distance units
-
-    def __post_init__(self):
-        if self.directions < 1 or self.max_steps < 1 or not self.step_size > 0:
-            raise ValueError("ordered-random-walk needs directions >= 1, max_steps >= 1, step_size > 0")
+#: the same d, m, s as the faithful method, so the two compare parameter for parameter
+OrderedRandomWalkParams = RandomWalkParams
 
 
 def _progress(space, poly: np.ndarray, qs: np.ndarray) -> np.ndarray:

@@ -27,7 +27,7 @@ class RandomWalkParams:
 
     def __post_init__(self):
         if self.directions < 1 or self.max_steps < 1 or not self.step_size > 0:
-            raise ValueError("random-walk needs directions >= 1, max_steps >= 1, step_size > 0")
+            raise ValueError("a random walk needs directions >= 1, max_steps >= 1, step_size > 0")
 
 
 @register("strategy", "random-walk")
