@@ -1,4 +1,7 @@
-"""Regenerate pathmod/scenes/data/*.xml (the shipped MJCF files) from the numbers below.
+"""Regenerate the paper scenes' MJCF files (pathmod/scenes/data/{narrow,walls,hook_rigid}.xml).
+
+maze.xml and arm_shelf.xml are written by hand (docs/scenes.md and docs/strategies.md describe
+them).
 
 The XML files are the source of truth that ships; this script documents how they were made.
 Run: python tools/make_scene_xml.py
