@@ -132,8 +132,9 @@ def settings_from_args(args):
 # --- commands ----------------------------------------------------------------------------
 def cmd_check(args) -> int:
     scene = open_scene(args)
-    checker = open_checker(scene, args)
     path = load_path(args.path, scene.space)
+    scene = scene.covering(path.states)  # as repair does: the path may define the workspace
+    checker = open_checker(scene, args)
     m = evaluate(path, checker, scene.start, scene.goal)
     if args.json:
         print(json.dumps(m.as_dict()))

@@ -78,6 +78,11 @@ def repair(scene, path: Path, settings: ModifierSettings | None = None, checker=
     """
     if query not in ("scene", "path"):
         raise ValueError("query must be 'scene' or 'path'")
+    grown = scene.covering(path.states)
+    if grown is not scene:  # the path leaves model-derived bounds: check in the grown space
+        scene, checker = grown, grown.checker(checker.name if checker else None,
+                                              checker.resolution if checker else None)
+        path = Path(path.states, scene.space, dict(path.metadata))
     checker = checker or scene.checker()
     start = scene.start if query == "scene" else None
     goal = scene.goal if query == "scene" else None

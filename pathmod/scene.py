@@ -16,6 +16,9 @@ file is self-contained::
       <text name="pathmod_checker" data="fcl"/>
     </custom>
 
+Without ``pathmod_bounds``, SE(3) bounds are the obstacles' bounding box grown by the agent's
+bounding radius, and ``Scene.covering(path)`` grows them further to contain a given path.
+
 Default checking resolution (docs/validity.md): a quarter of the thinnest part in the scene
 (world obstacle or agent geom; a mesh's thickness is measured by ray casting, and zero-thickness
 surfaces are skipped), capped at 1% of the space's extent. Because the SE(3) rotation
@@ -223,6 +226,33 @@ class Scene:
             lo, hi = -np.ones(3), np.ones(3)
         return lo, hi
 
+    def covering(self, states) -> "Scene":
+        """This scene, with SE(3) bounds grown to contain ``states`` when the MJCF gives none.
+
+        Why: without explicit bounds they come from the obstacles' box, but an operator's path
+        defines the workspace as much as the obstacles do; its nodes must not turn invalid just
+        for leaving that box. Scenes with explicit bounds (all built-ins) are returned unchanged.
+        """
+        q = np.asarray(states, float)
+        if self.space.kind != "se3" or self.bounds is not None or q.ndim != 2 or len(q) == 0:
+            return self
+        p = q[:, :3][np.all(np.isfinite(q[:, :3]), axis=1)]
+        if len(p) == 0:
+            return self
+        lo, hi = np.asarray(self.space.low), np.asarray(self.space.high)
+        r = self.bounding_radius
+        nlo, nhi = np.minimum(lo, p.min(0) - r), np.maximum(hi, p.max(0) + r)
+        if np.array_equal(nlo, lo) and np.array_equal(nhi, hi):
+            return self
+        import dataclasses
+        grown = dataclasses.replace(self, bounds=np.concatenate([nlo, nhi]))
+        grown.bounds_from = "model and path"
+        return grown
+
+    #: where the SE(3) bounds came from: "mjcf" (pathmod_bounds or the .cfg), "model" (the
+    #: obstacles' box plus the agent's radius), or "model and path" (grown by ``covering``)
+    bounds_from = "mjcf"
+
     def _se3_bounds(self):
         if self.bounds is not None:
             b = np.asarray(self.bounds, float)
@@ -231,6 +261,7 @@ class Scene:
             return tuple(b[:3]), tuple(b[3:])
         lo, hi = self.world_aabb()
         r = self.bounding_radius
+        self.bounds_from = "model"
         return tuple(lo - r), tuple(hi + r)
 
     @cached_property

@@ -58,3 +58,24 @@ def test_unknown_scene():
 
 def test_builtin_registry_lists_the_paper_scenes():
     assert set(PAPER) <= set(BUILTIN)
+
+
+def test_model_derived_bounds_grow_to_cover_the_path(tmp_path):
+    """Without explicit bounds, an operator path that leaves the obstacles' box is not 'invalid'
+    for that reason alone; check and repair agree on the grown space."""
+    from pathmod.repair import make_settings, repair
+    from pathmod.path import Path
+    xml = """<mujoco><worldbody><geom type="box" pos="1 0 0" size="0.05 0.3 0.3"/>
+      <body name="robot"><freejoint/><geom type="sphere" size="0.1"/></body></worldbody></mujoco>"""
+    s = Scene.from_xml(xml)
+    assert s.bounds_from == "model"
+    q = np.zeros((40, 7)); q[:, 0] = np.linspace(0, 3, 40); q[:, 3] = 1  # ends far past the box
+    assert not s.checker().is_valid(q[-1])  # out of the model-derived bounds
+    g = s.covering(q)
+    assert g.bounds_from == "model and path" and g.space.in_bounds_many(q).all()
+    assert g.checker().is_valid(q[-1])
+    r = repair(s, Path(q, s.space), make_settings(seed=0))
+    assert r.accepted, r.result.verdict.reasons  # around or over the small box
+    # explicit bounds are never grown
+    w = load_scene("walls")
+    assert w.covering(q * 100) is w
