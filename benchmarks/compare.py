@@ -131,24 +131,35 @@ def summarise(runs: list[dict]) -> dict:
             "median_clearance": _median([r.get("clearance") for r in ok])}
 
 
-def format_table(results: list[dict]) -> str:
+def _table_rows(results: list[dict]):
+    """One list of formatted cells per row (the input path first, then each method), shared by
+    the terminal table and the Markdown one so the two always say the same."""
     f = lambda v, fmt: "-" if v is None else fmt.format(v)
-    head = (f"{'scene':<12}{'method':<17}{'accepted':>10}{'time s':>9}{'length':>10}{'x orig':>8}{'coll':>6}"
-            f"{'inv':>6}{'checks':>10}{'smooth':>10}{'clear':>8}")
-    rows = [head, "-" * len(head)]
     for res in results:
         o = res["original"]
-        rows.append(f"{os.path.basename(res['scene']):<12}{'(input)':<17}{'-':>10}{'-':>9}{o['length']:>10.2f}{1.0:>8.2f}"
-                    f"{o['colliding_nodes']:>6d}{o['invalid_edges']:>6d}{'-':>10}{f(o['smoothness'], '{:.3g}'):>10}"
-                    f"{f(o['clearance_min'], '{:.3f}'):>8}")
+        yield [os.path.basename(res["scene"]), "(input)", "-", "-", f"{o['length']:.2f}", "1.00",
+               f"{o['colliding_nodes']:d}", f"{o['invalid_edges']:d}", "-", f(o["smoothness"], "{:.3g}"),
+               f(o["clearance_min"], "{:.3f}")]
         for m, s in res["summary"].items():
             ratio = None if s["median_length"] is None else s["median_length"] / o["length"]
-            rows.append(f"{'':<12}{m:<17}{str(s['accepted']) + '/' + str(s['runs']):>10}"
-                        f"{f(s['median_seconds'], '{:.3f}'):>9}{f(s['median_length'], '{:.2f}'):>10}"
-                        f"{f(ratio, '{:.2f}'):>8}{f(s['median_colliding_nodes'], '{:.0f}'):>6}"
-                        f"{f(s['median_invalid_edges'], '{:.0f}'):>6}{f(s['median_checks'], '{:.0f}'):>10}"
-                        f"{f(s['median_smoothness'], '{:.3g}'):>10}{f(s['median_clearance'], '{:.3f}'):>8}")
-    return "\n".join(rows)
+            yield ["", m, f"{s['accepted']}/{s['runs']}", f(s["median_seconds"], "{:.3f}"),
+                   f(s["median_length"], "{:.2f}"), f(ratio, "{:.2f}"), f(s["median_colliding_nodes"], "{:.0f}"),
+                   f(s["median_invalid_edges"], "{:.0f}"), f(s["median_checks"], "{:.0f}"),
+                   f(s["median_smoothness"], "{:.3g}"), f(s["median_clearance"], "{:.3f}")]
+
+
+#: (terminal header, width, Markdown header) per column; the first two are left-aligned
+_COLUMNS = (("scene", -12, "scene"), ("method", -17, "method"), ("accepted", 10, "accepted"),
+            ("time s", 9, "median time s"), ("length", 10, "median length"), ("x orig", 8, "x original"),
+            ("coll", 6, "colliding nodes"), ("inv", 6, "invalid edges"), ("checks", 10, "validity checks"),
+            ("smooth", 10, "smoothness"), ("clear", 8, "clearance"))
+
+
+def format_table(results: list[dict]) -> str:
+    def line(cells):
+        return "".join(f"{c:<{-w}}" if w < 0 else f"{c:>{w}}" for c, (_, w, _) in zip(cells, _COLUMNS))
+    head = line([h for h, _, _ in _COLUMNS])
+    return "\n".join([head, "-" * len(head), *(line(r) for r in _table_rows(results))])
 
 
 # ../shared beside the checkout (or beside the worktrees' parent)
@@ -159,22 +170,10 @@ OMPL_APP = next((d for d in (os.path.join(os.path.dirname(ROOT), "shared", "scen
 
 def markdown_table(results: list[dict]) -> str:
     """The same table as ``format_table``, as Markdown (docs/benchmarks.md)."""
-    f = lambda v, fmt: "-" if v is None else fmt.format(v)
-    rows = ["| scene | method | accepted | median time s | median length | x original | colliding nodes | "
-            "invalid edges | validity checks | smoothness | clearance |", "|---" * 11 + "|"]
-    for res in results:
-        o = res["original"]
-        name = os.path.basename(res["scene"])
-        rows.append(f"| {name} | (input) | - | - | {o['length']:.2f} | 1.00 | {o['colliding_nodes']} | "
-                    f"{o['invalid_edges']} | - | {f(o['smoothness'], '{:.3g}')} | {f(o['clearance_min'], '{:.3f}')} |")
-        for m, s in res["summary"].items():
-            ratio = None if s["median_length"] is None else s["median_length"] / o["length"]
-            rows.append(f"| | {m} | {s['accepted']}/{s['runs']} | {f(s['median_seconds'], '{:.3f}')} | "
-                        f"{f(s['median_length'], '{:.2f}')} | {f(ratio, '{:.2f}')} | "
-                        f"{f(s['median_colliding_nodes'], '{:.0f}')} | {f(s['median_invalid_edges'], '{:.0f}')} | "
-                        f"{f(s['median_checks'], '{:.0f}')} | {f(s['median_smoothness'], '{:.3g}')} | "
-                        f"{f(s['median_clearance'], '{:.3f}')} |")
-    return "\n".join(rows)
+    def line(cells):
+        return "|" + "|".join(f" {c} " if c else " " for c in cells) + "|"
+    rows = [line([h for _, _, h in _COLUMNS]), "|---" * len(_COLUMNS) + "|"]
+    return "\n".join(rows + [line(r) for r in _table_rows(results)])
 
 
 def default_scenes() -> list[str]:
