@@ -34,7 +34,7 @@ def evaluate(path: Path, checker, start=None, goal=None, resolution: float | Non
     if n == 0:
         return PathMetrics(0.0, 0, 0, 0, 0, False)
     nodes_ok = checker.valid_batch(q)
-    edges_ok = checker.edges_valid(q, resolution)
+    edges_ok = checker.edges_valid(q, resolution, nodes=nodes_ok)
     # runs of collision-free nodes joined by valid edges; colliding nodes belong to none.
     # A run starts at every valid node whose incoming edge is invalid (an edge touching a
     # colliding node is invalid, so this covers runs after colliding nodes too).

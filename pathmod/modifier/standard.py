@@ -23,7 +23,7 @@ def collision_and_edges(states: np.ndarray, ctx: Context) -> NodeReport:
     if len(states) == 0:
         return NodeReport(np.zeros(0, bool), np.zeros(0, bool))
     nodes = ctx.checker.valid_batch(states)
-    edges = ctx.checker.edges_valid(states)
+    edges = ctx.checker.edges_valid(states, nodes=nodes)
     return NodeReport(nodes, edges)
 
 
@@ -104,7 +104,8 @@ def strict_valid(path: Path, checker, factor: float = 4.0) -> bool:
     if len(path) == 0:
         return False
     q = path.states
-    return bool(checker.valid_batch(q).all() and checker.edges_valid(q, checker.resolution / factor).all())
+    nodes = checker.valid_batch(q)
+    return bool(nodes.all() and checker.edges_valid(q, checker.resolution / factor, nodes=nodes).all())
 
 
 @register("path_evaluator", "valid")

@@ -127,12 +127,13 @@ def chain_valid(checker, nodes: np.ndarray) -> bool:
     return len(qs) == 0 or bool(checker.valid_batch(qs).all())
 
 
-def path_motions_valid(checker, states: np.ndarray) -> np.ndarray:
-    """Per edge of ``states``: valid at both resolutions (nodes included), batched."""
+def path_motions_valid(checker, states: np.ndarray, nodes: np.ndarray | None = None) -> np.ndarray:
+    """Per edge of ``states``: valid at both resolutions (nodes included), batched; ``nodes``:
+    the checker's ``valid_batch(states)`` when the caller has it already."""
     states = np.asarray(states, float)
     if len(states) < 2:
         return np.zeros(0, bool)
-    nodes = checker.valid_batch(states)
+    nodes = checker.valid_batch(states) if nodes is None else np.asarray(nodes, bool)
     out = nodes[:-1] & nodes[1:]
     checker.stats.edges += len(out)
     qs, e = edge_states(checker, states)
@@ -149,7 +150,8 @@ def collision_and_strict_edges(states: np.ndarray, ctx: Context) -> NodeReport:
     strict one, so the repaired path also passes the strict re-check."""
     if len(states) == 0:
         return NodeReport(np.zeros(0, bool), np.zeros(0, bool))
-    return NodeReport(ctx.checker.valid_batch(states), path_motions_valid(ctx.checker, states))
+    nodes = ctx.checker.valid_batch(states)
+    return NodeReport(nodes, path_motions_valid(ctx.checker, states, nodes))
 
 
 def anchors(segment: Segment, ctx: Context) -> tuple[np.ndarray | None, np.ndarray | None, list[np.ndarray], list[np.ndarray]]:

@@ -154,16 +154,17 @@ class Checker:
                 return False, float(part[k - 1]) if k > 0 else (float(ts[s - 1]) if s > 0 else 0.0)
         return True, 1.0
 
-    def edges_valid(self, qs, resolution: float | None = None) -> np.ndarray:
+    def edges_valid(self, qs, resolution: float | None = None, nodes: np.ndarray | None = None) -> np.ndarray:
         """Validity of every consecutive edge of a path (N-1 bools).
 
-        Nodes are checked once, and the interior states of all edges go to the checker in one
-        batch: for whole-path metrics throughput matters more than early exit.
+        Nodes are checked once (pass ``nodes``, this checker's ``valid_batch(qs)``, when you have
+        it already), and the interior states of all edges go to the checker in one batch: for
+        whole-path metrics throughput matters more than early exit.
         """
         qs = np.asarray(qs, float)
         if len(qs) < 2:
             return np.zeros(0, dtype=bool)
-        nodes = self.valid_batch(qs)
+        nodes = self.valid_batch(qs) if nodes is None else np.asarray(nodes, bool)
         out = nodes[:-1] & nodes[1:]
         todo = np.flatnonzero(out)
         self.stats.edges += len(todo)
