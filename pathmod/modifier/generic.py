@@ -98,6 +98,13 @@ def _params(settings: ModifierSettings, name: str) -> dict:
     return dict(settings.params.get(name, {}))
 
 
+def _superseded(r: tuple, lo: int, hi: int) -> bool:
+    """Whether replacement ``r = (r_lo, r_hi, nodes)`` falls within a widened one over ``lo:hi``:
+    it starts inside, overlaps it, or is an empty insertion at its end."""
+    r_lo, r_hi = r[0], r[1]
+    return lo <= r_lo < hi or (r_lo < hi and lo < r_hi) or r_lo == r_hi == hi
+
+
 def apply_strategy(states: np.ndarray, strategy, settings: ModifierSettings, ctx: Context):
     """Steps 1-4 for one strategy: returns the new states and the per-segment reports."""
     node_eval = lookup("node_evaluator", settings.node_evaluator or strategy.node_evaluator)
@@ -110,7 +117,7 @@ def apply_strategy(states: np.ndarray, strategy, settings: ModifierSettings, ctx
     reports = []
     covered = -1  # a strategy may widen a segment over its neighbours: they are then merged
     for i, seg in enumerate(segments):  # Algorithm 2.2
-        if seg.lo < covered or (seg.hi <= covered and len(seg)):
+        if seg.lo < covered:  # inside a segment an earlier strategy call widened over
             reports.append(SegmentReport(i, seg.kind, seg.lo, seg.hi, "merged", nodes_in=len(seg)))
             continue
         decision = seg_eval(seg, ctx)  # step 3
@@ -123,8 +130,7 @@ def apply_strategy(states: np.ndarray, strategy, settings: ModifierSettings, ctx
         out = strategy.modify(seg, ctx)  # step 4
         lo, hi = out.widened_to or (seg.lo, seg.hi)
         if out.widened_to:  # the wider replacement supersedes earlier ones inside it
-            repl = [r for r in repl if not (lo <= r[0] <= hi and (r[0] < hi or r[1] == r[0]))
-                    and not (r[0] < hi and lo < r[1])]
+            repl = [r for r in repl if not _superseded(r, lo, hi)]
             covered = hi
         repl.append((lo, hi, np.asarray(out.states, float).reshape(-1, states.shape[1])))
         reports.append(SegmentReport(i, seg.kind, seg.lo, seg.hi, "modify", strategy.name, hi - lo, len(out.states),
