@@ -14,6 +14,7 @@ import sys
 
 import numpy as np
 
+from .codec import to_plain
 from .metrics import PathMetrics, evaluate
 from .path import Path, PathError, load_path
 from .scene import SceneError
@@ -159,18 +160,10 @@ def cmd_repair(args) -> int:
     summary = report.summary(scene)
     if args.json:
         with open(args.json, "w") as f:
-            json.dump(summary, f, indent=1, default=_json_default)
+            json.dump(to_plain(summary), f, indent=1)
     print(repair_report_text(summary))
     print(f"wrote {args.output}")
     return 0 if report.accepted else 1
-
-
-def _json_default(o):
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(type(o).__name__)
 
 
 def cmd_scenes(args) -> int:

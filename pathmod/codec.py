@@ -15,6 +15,19 @@ class CodecError(ValueError):
     """A payload that does not decode to what it claims."""
 
 
+def to_plain(o):
+    """numpy scalars and arrays, and tuples, as plain Python (for JSON and msgpack report maps)."""
+    if isinstance(o, dict):
+        return {str(k): to_plain(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [to_plain(v) for v in o]
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    return o
+
+
 def encode_array(a: np.ndarray) -> dict:
     a = np.asarray(a)
     dt = a.dtype.newbyteorder("<") if a.dtype.byteorder == ">" else a.dtype

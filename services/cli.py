@@ -120,7 +120,8 @@ def _read_path(filename: str):
 def cmd_request(args) -> int:
     import time
 
-    from pathmod.cli import CliError, _json_default, repair_report_text, settings_from_args
+    from pathmod.cli import CliError, repair_report_text, settings_from_args
+    from pathmod.codec import to_plain
     from pathmod.path import Path
     from pathmod.space import space_from_description
     from .client import NoServiceError, RemoteError, RepairClient, RequestTimeout, request_from_settings
@@ -150,8 +151,7 @@ def cmd_request(args) -> int:
     summary = reply.summary()
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({**summary, "service": reply.service, "timings": reply.timings}, f, indent=1,
-                      default=_json_default)
+            json.dump(to_plain({**summary, "service": reply.service, "timings": reply.timings}), f, indent=1)
     print(repair_report_text(summary))
     t = reply.timings
     print(f"served by {reply.service}: repair {t.get('repair', 0) * 1000:.1f} ms, in service "

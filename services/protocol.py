@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import msgpack
 import numpy as np
 
-from pathmod.codec import CodecError, decode_array, encode_array
+from pathmod.codec import CodecError, decode_array, encode_array, to_plain
 
 VERSION = 1
 
@@ -107,19 +107,6 @@ def _finite(x: float, what: str, rid) -> float:
     return float(x)
 
 
-def _plain(o):
-    """numpy scalars/arrays and tuples to msgpack-native types (for report dicts)."""
-    if isinstance(o, dict):
-        return {str(k): _plain(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_plain(v) for v in o]
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    return o
-
-
 # --- messages ----------------------------------------------------------------------------
 MESSAGE_TYPES: dict[str, type] = {}
 
@@ -156,7 +143,7 @@ class PathMessage:
         return Path(self.states, space, dict(self.metadata))
 
     def to_map(self) -> dict:
-        m = {"states": encode_array(np.asarray(self.states, dtype=np.float64)), "metadata": _plain(self.metadata)}
+        m = {"states": encode_array(np.asarray(self.states, dtype=np.float64)), "metadata": to_plain(self.metadata)}
         for k in ("path_id", "scene", "space"):
             if getattr(self, k) is not None:
                 m[k] = getattr(self, k)
@@ -234,7 +221,7 @@ class RepairRequest:
 
     def to_map(self) -> dict:
         m = {"request_id": self.request_id, "scene": self.scene, "path": self.path.to_map(),
-             "params": _plain(self.params), "seed": int(self.seed), "query": self.query}
+             "params": to_plain(self.params), "seed": int(self.seed), "query": self.query}
         for k in ("methods", "postprocess", "path_evaluator", "time_budget"):
             v = getattr(self, k)
             if v is not None:
@@ -291,8 +278,8 @@ class RepairReply:
 
     def to_map(self) -> dict:
         return {"request_id": self.request_id, "service": self.service, "path": self.path.to_map(),
-                "accepted": bool(self.accepted), "before": _plain(self.before), "after": _plain(self.after),
-                "report": _plain(self.report), "timings": _plain(self.timings)}
+                "accepted": bool(self.accepted), "before": to_plain(self.before), "after": to_plain(self.after),
+                "report": to_plain(self.report), "timings": to_plain(self.timings)}
 
     @classmethod
     def from_map(cls, m: dict, limits: Limits, rid=None) -> "RepairReply":
@@ -349,7 +336,7 @@ class StatusReply:
     state: str = "running"  # "starting", "running", "stopping"
 
     def to_map(self) -> dict:
-        return _plain(dict(self.__dict__))
+        return to_plain(dict(self.__dict__))
 
     @classmethod
     def from_map(cls, m: dict, limits: Limits, rid=None) -> "StatusReply":
