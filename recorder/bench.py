@@ -9,6 +9,13 @@ interval's worth plus what was in flight), then after a restart and the history 
 
 The recorder runs as a subprocess (``pathmod serve recorder``); the router and the devices run in
 this process (one loop steps every device each millisecond, as the teleop publisher does).
+
+The floor: this machine's virtual CPUs stall for tens of milliseconds a few times a second
+(a Python loop that only sleeps 1 ms sees it), so an absolute p99 says as much about the
+machine's moment as about the recorder. During phase 1 a bare subscriber in a third process
+(``floor_sink``: the recorder's drain loop, one write per batch, no bookkeeping) takes the same
+samples at the same time; its publish -> write latency is the floor any Python recorder on this
+bus and machine would see, and the difference is the recorder's own share.
 """
 
 from __future__ import annotations
@@ -34,13 +41,66 @@ def _cpu_seconds(pid: int) -> float:
     return (int(parts[11]) + int(parts[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def _spawn_recorder(port: int, store: str, flush: float) -> subprocess.Popen:
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    env = dict(os.environ, PYTHONPATH=root + os.pathsep + os.environ.get("PYTHONPATH", ""))
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _env() -> dict:
+    return dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+
+
+def _spawn_recorder(port: int, store: str, flush: float, when_drained: bool = True) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "pathmod.cli", "serve", "recorder", "--store", store, "--spacing", "0",
-                             "--no-publish", "--flush-interval", str(flush), "--resume-timeout", "3", "-m", "peer",
+                             "--no-publish", "--flush-interval", str(flush),
+                             "--write-when-drained" if when_drained else "--no-write-when-drained",
+                             "--resume-timeout", "3", "-m", "peer",
                              "-e", f"tcp/127.0.0.1:{port}", "--no-multicast-scouting"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=_env())
+
+
+def floor_sink(port: int, out: str, store: str) -> None:
+    """The bare subscriber of the floor measurement (run as ``python -m recorder.bench floor``):
+    drain zenoh's queue as the recorder does, append each batch's payloads to one file with one
+    write, and histogram publish -> write; on SIGTERM, write the percentiles to ``out`` (JSON)."""
+    import msgpack
+    import numpy as np
+    import zenoh
+    from services.zenoh_config import loopback_config
+    from .service import IDLE_SLEEP, LAT_BIN_NS, LAT_BINS, SAMPLE_QUEUE
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    hist = np.zeros(LAT_BINS, dtype=np.int64)
+    fd = os.open(os.path.join(store, "floor.bin"), os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+    with zenoh.open(loopback_config(port)) as session:
+        sub = session.declare_subscriber("pathmod/teleop/*/state", zenoh.handlers.FifoChannel(SAMPLE_QUEUE))
+        while not stop.is_set():
+            stamps, chunks = [], []
+            while len(stamps) < 256:
+                smp = sub.try_recv()
+                if smp is None:
+                    break
+                raw = smp.payload.to_bytes()
+                stamps.append(msgpack.unpackb(raw)["t_mono"])
+                chunks.append(raw)
+            if not stamps:
+                time.sleep(IDLE_SLEEP[0])
+                continue
+            os.write(fd, b"".join(chunks))
+            t = time.monotonic_ns()
+            for s in stamps:
+                hist[min(LAT_BINS - 1, max(0, (t - s) // LAT_BIN_NS))] += 1
+    os.close(fd)
+    total = int(hist.sum())
+    cum = np.cumsum(hist)
+    pct = {k: (int(np.searchsorted(cum, q * total)) + 1) * LAT_BIN_NS / 1e6 if total else None
+           for k, q in (("p50", 0.5), ("p99", 0.99), ("max", 1.0))}
+    with open(out, "w") as f:
+        json.dump({"samples": total, **pct}, f)
+
+
+def _spawn_floor(port: int, store: str) -> subprocess.Popen:
+    os.makedirs(store, exist_ok=True)
+    return subprocess.Popen([sys.executable, "-m", "recorder.bench", "floor", str(port), os.path.join(store, "floor.json"),
+                             store], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=_env(), cwd=ROOT)
 
 
 
@@ -79,14 +139,17 @@ def _devices(session, n, seconds, rate):
     return chans
 
 
-def _phase(session, port, store, n, seconds, rate, flush, kill_at=None):
+def _phase(session, port, store, n, seconds, rate, flush, kill_at=None, when_drained=True, floor=False):
     from .client import status
     from .teleop import run_loop
-    rec = _spawn_recorder(port, store, flush)
+    rec = _spawn_recorder(port, store, flush, when_drained)
+    sink = _spawn_floor(port, store + "-floor") if floor else None
     res = {}
     try:
         if not wait_until(lambda: list(session.liveliness().get("pathmod/recorder/main/alive", timeout=1.0)), 60):
             raise RuntimeError("the recorder did not start")
+        if sink is not None:
+            time.sleep(1.0)  # its subscription must be known before the first sample
         chans = _devices(session, n, seconds, rate)
         cpu0, t0 = _cpu_seconds(rec.pid), time.monotonic()
         stats = {}
@@ -100,6 +163,11 @@ def _phase(session, port, store, n, seconds, rate, flush, kill_at=None):
             res["on_disk_after_kill"] = sum(_disk_samples(store).values())
             rec = _spawn_recorder(port, store, flush)
         th.join()
+        if sink is not None:
+            sink.terminate()
+            sink.wait(20)
+            with open(os.path.join(store + "-floor", "floor.json")) as f:
+                res["floor_ms"] = json.load(f)
         res["load_seconds"] = time.monotonic() - t0
         res["cpu_seconds"] = _cpu_seconds(rec.pid) - (cpu0 if kill_at is None else 0.0)
         res["published"] = sum(c.seq for c in chans)
@@ -118,6 +186,8 @@ def _phase(session, port, store, n, seconds, rate, flush, kill_at=None):
         for c in chans:
             c.close()
     finally:
+        if sink is not None and sink.poll() is None:
+            sink.kill()
         if rec.poll() is None:
             rec.send_signal(signal.SIGINT)
             try:
@@ -133,22 +203,26 @@ def run(args) -> int:
     n, seconds, rate = args.devices, args.seconds, args.rate
     if args.quick:
         n, seconds = min(n, 4), min(seconds, 5.0)
-    flush = 0.005
+    flush = getattr(args, "flush_interval", 0.005)
+    drained = getattr(args, "write_when_drained", True)
+    floor = not getattr(args, "no_floor", False)
     tmp = tempfile.mkdtemp(prefix="pathmod-bench-recorder-")
     import socket
     sock = socket.socket()
     sock.bind(("127.0.0.1", 0))
     port = sock.getsockname()[1]
     sock.close()
-    out = {"devices": n, "seconds": seconds, "rate_hz": rate, "flush_interval_s": flush}
+    out = {"devices": n, "seconds": seconds, "rate_hz": rate, "flush_interval_s": flush, "write_when_drained": drained}
     try:
         with zenoh.open(loopback_config(port, listen=True, mode="router")) as session:
-            load = _phase(session, port, os.path.join(tmp, "load"), n, seconds, rate, flush)
+            load = _phase(session, port, os.path.join(tmp, "load"), n, seconds, rate, flush, when_drained=drained,
+                          floor=floor)
             out["load"] = load
             crash = None
             if not args.no_kill:
                 cs = min(seconds, 10.0)
-                crash = _phase(session, port, os.path.join(tmp, "crash"), n, cs, rate, flush, kill_at=cs / 2)
+                crash = _phase(session, port, os.path.join(tmp, "crash"), n, cs, rate, flush, kill_at=cs / 2,
+                               when_drained=drained)
                 out["crash"] = crash
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -163,6 +237,10 @@ def run(args) -> int:
             ("publish -> durable write p99", f"{lat['p99']:.1f} ms", "< 20 ms"),
             ("publish -> durable write max", f"{lat['max']:.1f} ms", ""),
             ("  of which publish -> recorder dequeue", f"p50 {load['bus_latency_ms']['p50']:.1f} ms, p99 {load['bus_latency_ms']['p99']:.1f} ms", ""),
+            *([("floor: bare subscriber, same samples, same time", f"p50 {fl['p50']:.1f} ms, p99 {fl['p99']:.1f} ms, "
+                f"max {fl['max']:.1f} ms", "(the machine's share)"),
+               ("recorder p99 - floor p99", f"{lat['p99'] - fl['p99']:.1f} ms", "(the recorder's share)")]
+              if (fl := load.get("floor_ms")) and fl.get("p99") is not None else []),
             ("recorder CPU", f"{100 * load['recorder_cpu_fraction']:.0f}% of one core", "reported"),
             ("publisher loop rate", f"{pub.get('rate_hz', 0):.1f} Hz ({pub.get('late_ticks', 0)} late ticks)", f"{rate:g} Hz")]
     if crash:
@@ -179,7 +257,7 @@ def run(args) -> int:
     load1 = os.getloadavg()[0]
     out["load_average_after"] = load1
     print(f"recorder benchmark: {n} scripted devices x {rate:g} Hz for {seconds:g} s into one recorder"
-          f" (flush interval {flush * 1000:g} ms); machine: {os.cpu_count()} cores, load average {load1:.1f} at the end")
+          f" (flush interval {flush * 1000:g} ms, write when drained {'on' if drained else 'off'}); machine: {os.cpu_count()} cores, load average {load1:.1f} at the end")
     w = max(len(r[0]) for r in rows) + 2
     print(f"{'':<{w}}{'measured':<36}target")
     for a, b, c in rows:
@@ -188,3 +266,10 @@ def run(args) -> int:
         with open(args.json, "w") as f:
             json.dump(out, f, indent=1)
     return 0 if lost == 0 else 1
+
+
+if __name__ == "__main__":  # python -m recorder.bench floor PORT OUT STORE (the floor measurement's subscriber)
+    if len(sys.argv) == 5 and sys.argv[1] == "floor":
+        floor_sink(int(sys.argv[2]), sys.argv[3], sys.argv[4])
+    else:
+        sys.exit("usage: python -m recorder.bench floor PORT OUT.json STORE_DIR (run by `pathmod bench recorder`)")

@@ -7,6 +7,8 @@ the parser stays cheap.
 
 from __future__ import annotations
 
+import argparse
+
 import json
 import os
 import signal
@@ -79,7 +81,8 @@ def cmd_serve_recorder(args) -> int:
     if spacing not in ("auto",):
         spacing = float(spacing) or None
     settings = RecorderSettings(store=args.store, prefix=args.prefix, recorder_id=args.id,
-                                flush_interval=args.flush_interval, fsync=args.fsync, spacing=spacing,
+                                flush_interval=args.flush_interval, write_when_drained=args.write_when_drained,
+                                fsync=args.fsync, spacing=spacing,
                                 publish=not args.no_publish, resume_timeout=args.resume_timeout)
     _term_as_interrupt()
     with zenoh.open(config_from_args(args, default_connect=(DEFAULT_ROUTER,))) as session:
@@ -141,7 +144,11 @@ def register(sub, serve_sub) -> None:
     p = serve_sub.add_parser("recorder", help="record every device's episodes, publish them for repair")
     p.add_argument("--store", default="recordings", help="directory for episodes (default: ./recordings)")
     p.add_argument("--id", default="main", help="recorder id in key expressions")
-    p.add_argument("--flush-interval", type=float, default=0.005, help="seconds between file writes (default 0.005)")
+    p.add_argument("--flush-interval", type=float, default=0.005,
+                   help="the longest a received record waits in memory before it is written, in seconds (default 0.005)")
+    p.add_argument("--write-when-drained", action=argparse.BooleanOptionalAction, default=True,
+                   help="also write as soon as every received sample is handled (default: on; off: write only at "
+                        "the flush interval, fewer system calls, higher latency)")
     p.add_argument("--fsync", action="store_true", help="fsync on every flush (survives power loss, slower)")
     p.add_argument("--spacing", default="auto", help="resample finished paths to this node spacing; 'auto' (the"
                    " scene's checking resolution) or 0 (keep every sample)")
@@ -177,3 +184,7 @@ def register(sub, serve_sub) -> None:
         g.add_argument("--seconds", type=float, default=60.0, help="recorder: seconds of load")
         g.add_argument("--rate", type=float, default=1000.0, help="recorder: rate per device (Hz)")
         g.add_argument("--no-kill", action="store_true", help="recorder: skip the kill -9 phase")
+        g.add_argument("--flush-interval", type=float, default=0.005, help="recorder: the recorder's --flush-interval")
+        g.add_argument("--no-floor", action="store_true", help="recorder: skip the bare-subscriber floor measurement")
+        g.add_argument("--write-when-drained", action=argparse.BooleanOptionalAction, default=True,
+                       help="recorder: the recorder's --write-when-drained")

@@ -37,9 +37,11 @@ from . import keys, messages
 from .finalize import episode_path, load_episode
 
 LAT_BIN_US = 100  # latency histogram: 0.1 ms bins up to 10 s
+LAT_BIN_NS = LAT_BIN_US * 1000
 LAT_BINS = 100_000
 SAMPLE_QUEUE = 200_000  # samples waiting for the writer; when full, zenoh pushes back on the publishers
-IDLE_SLEEP = (0.0005, 0.02)  # the writer's poll period when nothing arrives: streaming, silent
+IDLE_SLEEP = (0.0005, 0.02)
+DRAIN_BATCH = 256  # samples handled between flush checks (about 5 ms of work after a stall)  # the writer's poll period when nothing arrives: streaming, silent
 #: a sample this far beyond the last one is rejected, not taken as a gap: no device loses five
 #: minutes at 1 kHz and comes back, and tracking that many missing numbers would cost memory
 MAX_SEQ_JUMP = 300_000
@@ -78,7 +80,8 @@ class RecorderSettings:
     store: str
     prefix: str = keys.DEFAULT_PREFIX
     recorder_id: str = "main"
-    flush_interval: float = 0.005  # seconds between writes to the file (bounded data at risk)
+    flush_interval: float = 0.005  # the longest a received record waits in memory (bounded data at risk)
+    write_when_drained: bool = True  # also write as soon as zenoh's queue is empty (lower latency, more writes)
     fsync: bool = False  # also fsync on every flush
     spacing: float | str | None = "auto"  # resample on stop: "auto" (the scene's resolution), a number, or None
     recovery_delay: float = 0.01  # wait before asking for a gap (a late sample may still come)
@@ -251,10 +254,11 @@ class Recorder:
         sub = self._state_sub
         last_busy = time.monotonic()
         while not self._stop.is_set():
-            busy = False
-            for _ in range(4000):  # samples first, in bounded batches so flushes stay on time
+            busy = drained = False
+            for _ in range(DRAIN_BATCH):  # samples first, in bounded batches so flushes stay on time
                 smp = sub.try_recv()
                 if smp is None:
+                    drained = True
                     break
                 busy = True
                 self._guard(self._on_sample_raw, "sample", str(smp.key_expr), smp.payload.to_bytes(), time.monotonic_ns())
@@ -266,7 +270,10 @@ class Recorder:
                 busy = True
                 self._guard(handlers[item[0]], item[0], *item[1:])
                 item = None  # a query is answered only once its last reference is gone
-            self._guard(self._tick, "tick")  # e.g. a full disk: counted, the buffer kept for the next try
+            # caught up with zenoh's queue: write what is buffered now (one write per file for
+            # the whole batch) instead of letting it wait out the flush interval; during a
+            # backlog the interval still bounds how long a record stays in memory
+            self._guard(self._tick, "tick", drained and self.s.write_when_drained)
             now = time.monotonic()
             if busy:
                 last_busy = now
@@ -301,16 +308,15 @@ class Recorder:
     def _flush_all(self, force=False) -> None:
         now = time.monotonic()
         for ep in list(self._writers()):
-            if force or ep.writer.due(now):
+            if ep.writer.pending and (force or ep.writer.due(now)):
                 stamps = ep.writer.flush()
                 self.counters["flushes"] += 1
-                if stamps:
-                    t = time.monotonic_ns()
-                    us = (t - np.asarray(stamps, dtype=np.int64)) // 1000
-                    np.add.at(self.lat_hist, np.clip(us // LAT_BIN_US, 0, LAT_BINS - 1), 1)
+                t, h = time.monotonic_ns(), self.lat_hist
+                for s in stamps:  # a few stamps per write: a plain loop beats numpy's call overhead
+                    h[min(LAT_BINS - 1, max(0, (t - s) // LAT_BIN_NS))] += 1
 
-    def _tick(self) -> None:
-        self._flush_all()
+    def _tick(self, flush_pending: bool = False) -> None:
+        self._flush_all(force=flush_pending)
         now = time.monotonic()
         for st in list(self.streams.values()):
             for r in list(st.requests):

@@ -21,6 +21,7 @@ from conftest import ROOT, free_port
 from pathmod.metrics import evaluate
 from pathmod.path import load_path
 from pathmod.scenes import load_scene
+from recorder import episode_file as ef
 from recorder import keys, messages
 from recorder.client import ControlError, control, status
 from recorder.devices import Command, Device, make_device
@@ -413,3 +414,33 @@ def test_a_restarted_device_gets_a_new_episode(net):
         teleop(net["dev"], make_device("scripted", load_scene("walls"), seed=1, duration=0.2), "restarted", linger=0.1)
     eps = finished(net, "restarted", n=2, repaired=False)
     assert len({e["episode"] for e in eps}) == 2 and all(e["samples"] == 201 and e["lost"] == 0 for e in eps)
+
+
+@pytest.mark.parametrize("when_drained", [True, False])
+def test_samples_reach_the_file_when_drained_or_at_the_flush_interval(tmp_path, when_drained):
+    """With write-when-drained (the default) a sample is in the file as soon as the recorder has
+    handled it; without, it waits for the flush interval (10 s here), and close() still writes it."""
+    port = free_port()
+    store = str(tmp_path)
+    with zenoh.open(loopback_config(port, listen=True)) as srv, zenoh.open(loopback_config(port)) as dev:
+        rec = Recorder(srv, RecorderSettings(store, flush_interval=10.0, write_when_drained=when_drained)).start()
+        try:
+            time.sleep(0.3)
+            r = RawDevice(dev, f"flush-{int(when_drained)}")
+            for seq in range(5):
+                r.put(r.sample(seq, [{"event": "start"}] if seq == 0 else []))
+            wait_for(lambda: rec.counters["stored"] >= 5)
+            (d,) = [e for e in os.listdir(store) if os.path.isdir(os.path.join(store, e))]
+            fn = os.path.join(store, d, "episode.rec")
+
+            def on_disk():
+                return sum(1 for k, _ in ef.read_records(fn).records if k == ef.SAMPLE)
+            if when_drained:
+                assert wait_until(lambda: on_disk() == 5, 2.0)
+                assert rec.latency_ms(100) < 2000  # measured at the write, not at the 10 s interval
+            else:
+                time.sleep(1.0)
+                assert on_disk() == 0
+        finally:
+            rec.close()
+        assert on_disk() == 5
