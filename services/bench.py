@@ -5,7 +5,14 @@
    request as ``round trip - repair time measured inside the worker`` (paired, so the repair's
    own run-to-run noise cancels), and as the difference of the two medians. Two requests: a
    valid 1000-node path (the repair is only its evaluation, so the overhead dominates) and the
-   walls scene's 1002-node original (a real repair).
+   walls scene's 1002-node original (a real repair). The worker gets as many MuJoCo threads as
+   the local checker has, so both sides do the same work.
+   The floor: a bare zenoh queryable in another process (``echo``) that waits as long as the
+   repair took and answers with as many bytes, asked with the same request bytes. It is the
+   part of the overhead no service on this bus and machine avoids, measured in the same run:
+   loopback zenoh, and waking processes that sat idle while the repair ran (on this virtual
+   machine an idle CPU is handed back to the host, and waking it costs a few tenths of a
+   millisecond per process, so a 250 ms repair costs more overhead than a 5 ms one).
 2. Throughput: narrow-sized requests (the 502-node original, one seed each) sent by 4 client
    threads to a service with 1 worker, then with 2; the target is 2 workers >= 80% of twice 1.
    Every worker gets one MuJoCo thread here, so the comparison is of the pool, not of MuJoCo's
@@ -20,6 +27,7 @@ from __future__ import annotations
 import json
 import os
 import platform
+import signal
 import statistics
 import subprocess
 import sys
@@ -27,6 +35,8 @@ import threading
 import time
 
 import numpy as np
+
+from .procs import wait_until
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -66,6 +76,43 @@ class _Service:
             self.proc.wait()
 
 
+def echo_main(port: int) -> None:
+    """The floor's queryable (``python -m services.bench echo PORT``): on ``pathmod/bench/echo``
+    with parameters ``wait=<s>;bytes=<n>``, sleep ``wait`` seconds and reply with ``n`` bytes."""
+    import zenoh
+    from .zenoh_config import loopback_config
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    with zenoh.open(loopback_config(port)) as session:
+        def on_query(q):
+            time.sleep(float(q.parameters.get("wait", "0")))
+            q.reply(q.key_expr, bytes(int(q.parameters.get("bytes", "0"))))
+        # keep both: zenoh undeclares what is garbage collected
+        queryable = session.declare_queryable("pathmod/bench/echo", on_query, complete=True)
+        token = session.liveliness().declare_token("pathmod/bench/echo-alive")
+        stop.wait()
+        token.undeclare()
+        queryable.undeclare()
+
+
+def _floor(session, payload: bytes, wait: float, reply_bytes: int, reps: int) -> float:
+    """Median of (round trip - wait) of a bare zenoh get to the echo queryable, in seconds."""
+    import zenoh
+    key = f"pathmod/bench/echo?wait={wait:.6f};bytes={reply_bytes}"
+    out = []
+    for i in range(reps + 1):
+        t = time.perf_counter()
+        replies = session.get(key, payload=payload, timeout=60, consolidation=zenoh.ConsolidationMode.NONE,
+                              congestion_control=zenoh.CongestionControl.BLOCK)
+        r = next(iter(replies), None)
+        dt = time.perf_counter() - t
+        if r is None or r.ok is None:
+            raise RuntimeError("the echo queryable did not answer")
+        if i:  # the first one warms up
+            out.append(dt - wait)
+    return statistics.median(out)
+
+
 def _valid_path(scene, n=1000):
     """A collision-free n-node path (the start, drifting 5 cm along x in free space)."""
     from pathmod.path import Path
@@ -74,7 +121,7 @@ def _valid_path(scene, n=1000):
     return Path(q, scene.space)
 
 
-def overhead(client, reps: int) -> list[dict]:
+def overhead(client, reps: int, echo: bool = True) -> list[dict]:
     from pathmod.repair import make_settings, repair
     from pathmod.scenes import load_scene
     from .client import request_from_settings
@@ -93,18 +140,23 @@ def overhead(client, reps: int) -> list[dict]:
             repair(scene, path, settings, checker, query=query)
             local.append(time.perf_counter() - t)
         client.repair(name, path, settings, query=query, timeout=600)  # warm-up (worker loads the scene)
-        rtt, paired = [], []
+        rtt, paired, inner, reply_bytes = [], [], [], 0
         for _ in range(reps):
             t = time.perf_counter()
             r = client.repair(name, path, settings, query=query, timeout=600)
             dt = time.perf_counter() - t
             rtt.append(dt)
             paired.append(dt - r.timings["repair"])
-        size = len(encode(request_from_settings(name, path, settings)))
-        rows.append({"case": label, "nodes": len(path), "request_bytes": size, "reps": reps,
-                     "local_ms": 1e3 * statistics.median(local), "network_ms": 1e3 * statistics.median(rtt),
+            inner.append(r.timings["repair"])
+            reply_bytes = len(encode(r))
+        payload = encode(request_from_settings(name, path, settings, query=query))
+        floor = _floor(client.session, payload, statistics.median(inner), reply_bytes, reps) if echo else None
+        rows.append({"case": label, "nodes": len(path), "request_bytes": len(payload), "reply_bytes": reply_bytes,
+                     "reps": reps, "local_ms": 1e3 * statistics.median(local),
+                     "network_ms": 1e3 * statistics.median(rtt),
                      "paired_overhead_ms": 1e3 * statistics.median(paired),
-                     "median_difference_ms": 1e3 * (statistics.median(rtt) - statistics.median(local))})
+                     "median_difference_ms": 1e3 * (statistics.median(rtt) - statistics.median(local)),
+                     "floor_ms": None if floor is None else 1e3 * floor})
     return rows
 
 
@@ -150,10 +202,23 @@ def run(args) -> int:
     result = {"machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
                           "load_before": os.getloadavg()[0]}}
     with zenoh.open(loopback_config(port, listen=True)) as session, RepairClient(session) as client:
+        # the overhead service's worker gets every core for its batches, as the local repair does
+        svc = _Service(port, 1, "bench-overhead", worker_threads=os.cpu_count() or 1)
+        echo = subprocess.Popen([sys.executable, "-m", "services.bench", "echo", str(port)], cwd=ROOT,
+                                env=dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", "")),
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        try:
+            svc.wait(client)
+            if not wait_until(lambda: list(session.liveliness().get("pathmod/bench/echo-alive", timeout=1.0)), 60):
+                raise RuntimeError("the floor's echo queryable did not come up")
+            result["overhead"] = overhead(client, reps)
+        finally:
+            svc.stop()
+            echo.terminate()
+            echo.wait(20)
         svc = _Service(port, 1, "bench-1")
         try:
             svc.wait(client)
-            result["overhead"] = overhead(client, reps)
             result["throughput_1"] = throughput(client, n)
         finally:
             svc.stop()
@@ -177,13 +242,18 @@ def format_table(res: dict) -> str:
     m = res["machine"]
     lines = [f"Round-trip overhead of a networked repair (1 worker, loopback; {m['cpus']} cores, load average "
              f"{m['load_before']:.1f} before, {m['load_after']:.1f} after)",
-             f"{'request':<32}{'bytes':>8}{'local ms':>10}{'network ms':>12}{'overhead ms':>13}{'diff ms':>9}",
+             f"{'request':<32}{'bytes':>8}{'local ms':>10}{'network ms':>12}{'overhead ms':>13}{'diff ms':>9}"
+             f"{'floor ms':>10}{'ours ms':>9}",
              ]
     for r in res["overhead"]:
+        fl = r.get("floor_ms")
+        tail = f"{fl:>10.2f}{r['paired_overhead_ms'] - fl:>9.2f}" if fl is not None else ""
         lines.append(f"{r['case']:<32}{r['request_bytes']:>8}{r['local_ms']:>10.2f}{r['network_ms']:>12.2f}"
-                     f"{r['paired_overhead_ms']:>13.2f}{r['median_difference_ms']:>9.2f}")
-    lines.append("overhead = median(round trip - repair time inside the worker); diff = median(network) - "
-                 "median(local); target <= 2 ms")
+                     f"{r['paired_overhead_ms']:>13.2f}{r['median_difference_ms']:>9.2f}{tail}")
+    lines += ["overhead = median(round trip - repair time inside the worker); diff = median(network) - "
+              "median(local); target <= 2 ms",
+              "floor = a bare zenoh get answered by another process after the same wait with as many bytes; "
+              "ours = overhead - floor"]
     t1, t2 = res["throughput_1"], res["throughput_2"]
     lines += ["", "Throughput, narrow-sized requests (502 nodes), 4 client threads",
               f"{'workers':<10}{'requests':>10}{'seconds':>10}{'req/s':>8}   (one MuJoCo thread per worker)",
@@ -191,3 +261,10 @@ def format_table(res: dict) -> str:
               f"{2:<10}{t2['requests']:>10}{t2['seconds']:>10.2f}{t2['per_second']:>8.2f}",
               f"2 workers / (2 x 1 worker) = {res['throughput_ratio']:.2f} (target >= 0.80)"]
     return "\n".join(lines)
+
+
+if __name__ == "__main__":  # python -m services.bench echo PORT (the floor's queryable)
+    if len(sys.argv) == 3 and sys.argv[1] == "echo":
+        echo_main(int(sys.argv[2]))
+    else:
+        sys.exit("usage: python -m services.bench echo PORT (run by `pathmod bench service`)")

@@ -168,8 +168,8 @@ class PathMessage:
             raise ProtocolError("bad_path", f"{what} states have dimension {d} (1..{limits.max_dim} allowed)", rid)
         if states.dtype != np.float64:
             states = states.astype(np.float64)
-        bad = ~np.isfinite(states).all(axis=1)
-        if bad.any():
+        if not np.isfinite(states).all():  # the whole-array test first: a tenth of the per-row one
+            bad = ~np.isfinite(states).all(axis=1)
             raise ProtocolError("bad_path", f"{what} has NaN or infinite values (first at node {int(np.argmax(bad))})", rid)
         ts = _field(m, "timestamps", dict, what, required=False, rid=rid)
         if ts is not None:
@@ -401,14 +401,17 @@ def fit_states(states: np.ndarray, space, limits: Limits = DEFAULT_LIMITS, rid=N
                             f"{space.dim}", rid)
     out = np.array(states, dtype=np.float64, copy=True)
     if space.kind == "se3" and n:
-        norms = np.linalg.norm(out[:, 3:7], axis=1)
-        off = np.abs(norms - 1.0) > limits.quat_tolerance
-        if off.any():
-            i = int(np.argmax(off))
+        q = out[:, 3:7]
+        norms = np.sqrt(np.einsum("ij,ij->i", q, q))
+        dev = np.abs(norms - 1.0)
+        worst = float(dev.max())
+        if not worst <= limits.quat_tolerance:
+            i = int(np.argmax(dev))
             raise ProtocolError("bad_path", f"quaternion at node {i} has norm {norms[i]:.6g}; norms within "
                                 f"{limits.quat_tolerance:g} of 1 are normalised, others rejected", rid)
-        # rescale only nodes measurably off, so an already-unit path arrives bit-identical (a
-        # networked repair then equals the local one); q and -q are left as given
-        fix = np.abs(norms - 1.0) > 1e-12
-        out[fix, 3:7] /= norms[fix, None]
+        if worst > 1e-12:
+            # rescale only nodes measurably off, so an already-unit path arrives bit-identical (a
+            # networked repair then equals the local one); q and -q are left as given
+            fix = dev > 1e-12
+            out[fix, 3:7] /= norms[fix, None]
     return out

@@ -27,8 +27,10 @@ import zlib
 from collections import OrderedDict, deque
 from dataclasses import dataclass, field
 
+import msgpack
+
 from .keys import DEFAULT_PREFIX, Keys, check_chunk
-from .protocol import (DEFAULT_LIMITS, ErrorReply, Limits, PathMessage, ProtocolError, RepairReply, RepairRequest,
+from .protocol import (DEFAULT_LIMITS, ErrorReply, Limits, ProtocolError, RepairRequest,
                        StatusReply, decode, encode, fit_states)
 from .scene_registry import SceneRegistry, UnknownScene
 from .workers import WorkerHandle
@@ -123,6 +125,7 @@ class RepairService:
         self._cache: OrderedDict[str, tuple[bytes, bytes]] = OrderedDict()  # id -> (digest, answer)
         self._cache_used = 0  # bytes of answers in the cache
         self._inflight: dict[str, Job] = {}
+        self._good_settings: set[bytes] = set()  # settings that passed _check_settings
         self._latencies: deque = deque(maxlen=1000)
         self.served = self.failed = self.rejected_busy = self.busy_workers = 0
         self.state = "starting"
@@ -336,19 +339,34 @@ class RepairService:
         self._check_settings(req)
         task = {"scene": req.scene, "states": states, "methods": req.methods, "params": req.params,
                 "postprocess": req.postprocess, "path_evaluator": req.path_evaluator, "seed": req.seed,
-                "time_budget": budget, "query": req.query}
+                "time_budget": budget, "query": req.query,
+                "reply": {"request_id": rid, "service": self.sid, "path_id": path_id or req.path.path_id,
+                          "scene": req.scene, "seed": req.seed, "metadata": req.path.metadata,
+                          "received": received, "sent": None}}
         return Job(req, task, digest, received, budget + c.timeout_grace, path_id=path_id or req.path.path_id)
 
-    @staticmethod
-    def _check_settings(req: RepairRequest) -> None:
+    def _check_settings(self, req: RepairRequest) -> None:
+        """Build the strategies the request names, so bad settings fail before they are queued.
+        Clients mostly send the same few settings: a combination that passed once is not rebuilt."""
         from pathmod.modifier.parts import lookup
         from pathmod.repair import make_settings
+        try:
+            key = msgpack.packb([req.methods, req.params, req.postprocess, req.path_evaluator], use_bin_type=True)
+        except (TypeError, ValueError):  # cannot happen for decoded input; then just check every time
+            key = None
+        if key is not None and key in self._good_settings:
+            return
         try:
             s = make_settings(req.methods, req.params, req.seed, None, req.postprocess, req.path_evaluator or "valid")
             for name in s.strategies:
                 lookup("strategy", name)(dict(s.params.get(name, {})))
         except (ValueError, TypeError, KeyError) as e:
             raise ProtocolError("bad_settings", str(e).strip("'\""), req.request_id) from None
+        if key is not None:
+            with self._lock:
+                if len(self._good_settings) >= 256:
+                    self._good_settings.clear()
+                self._good_settings.add(key)
 
     # --- running ---------------------------------------------------------------------------
     def _runner(self, handle: WorkerHandle) -> None:
@@ -364,7 +382,7 @@ class RepairService:
                 continue
             with self._lock:
                 self.busy_workers += 1
-            started = time.monotonic()
+            started = job.task["reply"]["sent"] = time.monotonic()
             try:
                 answer = handle.run(job.task, job.hard_timeout)
             except Exception as e:
@@ -376,20 +394,10 @@ class RepairService:
             self._finish(job, answer, started)
 
     def _finish(self, job: Job, answer: tuple, started: float) -> None:
+        """Cache and send the answer; the worker has already encoded a successful reply."""
         req, now = job.request, time.monotonic()
         if answer[0] == "ok":
-            _, states, summary, seconds = answer
-            scene = self.registry.get(req.scene)
-            meta = dict(req.path.metadata)
-            meta.update({"scene": req.scene, "repaired_by": summary.get("strategy"), "seed": req.seed,
-                         "service": self.sid})
-            report = {k: v for k, v in summary.items() if k not in ("before", "metrics")}
-            reply = RepairReply(req.request_id, self.sid,
-                                PathMessage(states, job.path_id, req.scene, scene.space.describe(), None, meta),
-                                bool(summary["accepted"]), summary["before"], summary["metrics"], report,
-                                {"queued": (started or now) - job.received, "repair": seconds,
-                                 "service": now - job.received})
-            data, ok = encode(reply), True
+            data, ok = answer[1], True
         else:
             data, ok = encode(ErrorReply(answer[1], answer[2], req.request_id, self.sid)), False
         with self._lock:

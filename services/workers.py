@@ -5,8 +5,11 @@ plugin) or overruns its budget costs only its own request: the owner kills it an
 one. One ``WorkerHandle`` is driven by exactly one thread of the service (not thread safe).
 
 A task is a dict (pickled over a pipe): scene, states, methods, params, postprocess,
-path_evaluator, seed, time_budget, query. The answer is ``("ok", states, summary, seconds)`` or
-``("error", code, message)`` with a protocol error code.
+path_evaluator, seed, time_budget, query, and ``reply`` (what the repair reply says besides the
+result: request id, service, path id, metadata, receipt and dispatch times). The worker encodes
+the reply itself, so the service only forwards bytes: the answer is ``("ok", reply bytes,
+accepted, seconds)`` or ``("error", code, message)`` with a protocol error code. Without
+``reply`` (a task run in-process) the answer is ``("ok", states, summary, seconds)``.
 """
 
 from __future__ import annotations
@@ -19,7 +22,8 @@ import time
 
 # modules every worker needs, imported once in the fork server so a (re)started worker is ready
 # in milliseconds instead of the second a fresh interpreter takes to import numpy and MuJoCo
-_PRELOAD = ["numpy", "mujoco", "pathmod.repair", "pathmod.scenes", "pathmod.strategies", "services.scene_registry"]
+_PRELOAD = ["numpy", "mujoco", "pathmod.repair", "pathmod.scenes", "pathmod.strategies", "services.scene_registry",
+            "services.protocol"]
 
 
 def _context():
@@ -68,7 +72,28 @@ def run_task(task: dict, registry, checkers: dict, loading=lambda done: None, nt
         report = repair(scene, path, settings, checker, query=task.get("query", "scene"))
     except (ValueError, TypeError) as e:  # strategy parameters are checked when the strategy is built
         return ("error", "bad_settings", f"{type(e).__name__}: {e}")
-    return ("ok", report.path.states, report.summary(), time.perf_counter() - t0)
+    seconds = time.perf_counter() - t0
+    summary = report.summary()
+    if "reply" not in task:
+        return ("ok", report.path.states, summary, seconds)
+    return ("ok", encode_reply(task["reply"], scene, report.path.states, summary, seconds), bool(summary["accepted"]),
+            seconds)
+
+
+def encode_reply(info: dict, scene, states, summary: dict, seconds: float) -> bytes:
+    """The repair reply's bytes. ``info``: request_id, service, path_id, scene, seed, metadata,
+    received and sent (CLOCK_MONOTONIC, which every process of a machine shares)."""
+    from .protocol import PathMessage, RepairReply, encode
+    meta = dict(info["metadata"])
+    meta.update({"scene": info["scene"], "repaired_by": summary.get("strategy"), "seed": info["seed"],
+                 "service": info["service"]})
+    report = {k: v for k, v in summary.items() if k not in ("before", "metrics")}
+    now = time.monotonic()
+    reply = RepairReply(info["request_id"], info["service"],
+                        PathMessage(states, info["path_id"], info["scene"], scene.space.describe(), None, meta),
+                        bool(summary["accepted"]), summary["before"], summary["metrics"], report,
+                        {"queued": info["sent"] - info["received"], "repair": seconds, "service": now - info["received"]})
+    return encode(reply)
 
 
 def _worker_main(conn, scene_dir, plugins, nthread):
