@@ -147,11 +147,16 @@ class WorkerHandle:
     def start(self) -> None:
         ctx = _context()
         parent, child = ctx.Pipe()
-        self.proc = ctx.Process(target=_worker_main, args=(child, self.scene_dir, self.plugins, self.nthread),
-                                name=f"pathmod-repair-worker-{self.index}", daemon=True)
-        self.proc.start()
-        child.close()
-        self.conn = parent
+        proc = ctx.Process(target=_worker_main, args=(child, self.scene_dir, self.plugins, self.nthread),
+                           name=f"pathmod-repair-worker-{self.index}", daemon=True)
+        try:
+            proc.start()
+        except BaseException:
+            parent.close()
+            raise
+        finally:
+            child.close()
+        self.proc, self.conn = proc, parent  # only a started process: kill() and close() join it
 
     def wait_ready(self) -> None:
         if not self.conn.poll(self.start_timeout):

@@ -530,3 +530,22 @@ def test_two_services_share_a_stream_and_killing_one_loses_nothing(narrow):
                 if p.poll() is None:
                     p.kill()
                     p.wait(10)
+
+
+def test_a_worker_that_fails_to_start_can_still_be_closed(monkeypatch):
+    """A start that fails (no processes allowed, a bad main module) must surface its own error;
+    closing the half-made handle afterwards must not hide it behind another."""
+    import multiprocessing.process
+    from services.workers import WorkerHandle
+
+    class Refused(RuntimeError):
+        pass
+
+    def refuse(self):
+        raise Refused("no new processes here")
+    monkeypatch.setattr(multiprocessing.process.BaseProcess, "start", refuse)
+    h = WorkerHandle(0)
+    with pytest.raises(Refused):
+        h.start()
+    h.close()
+    assert h.proc is None and h.conn is None
