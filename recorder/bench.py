@@ -48,10 +48,10 @@ def _env() -> dict:
     return dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
 
 
-def _spawn_recorder(port: int, store: str, flush: float, when_drained: bool = True) -> subprocess.Popen:
+def _spawn_recorder(port: int, store: str, flush: float, each_batch: bool = True) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "pathmod.cli", "serve", "recorder", "--store", store, "--spacing", "0",
                              "--no-publish", "--flush-interval", str(flush),
-                             "--write-when-drained" if when_drained else "--no-write-when-drained",
+                             "--write-each-batch" if each_batch else "--no-write-each-batch",
                              "--resume-timeout", "3", "-m", "peer",
                              "-e", f"tcp/127.0.0.1:{port}", "--no-multicast-scouting"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=_env())
@@ -139,10 +139,10 @@ def _devices(session, n, seconds, rate):
     return chans
 
 
-def _phase(session, port, store, n, seconds, rate, flush, kill_at=None, when_drained=True, floor=False):
+def _phase(session, port, store, n, seconds, rate, flush, kill_at=None, each_batch=True, floor=False):
     from .client import status
     from .teleop import run_loop
-    rec = _spawn_recorder(port, store, flush, when_drained)
+    rec = _spawn_recorder(port, store, flush, each_batch)
     sink = _spawn_floor(port, store + "-floor") if floor else None
     res = {}
     try:
@@ -204,7 +204,7 @@ def run(args) -> int:
     if args.quick:
         n, seconds = min(n, 4), min(seconds, 5.0)
     flush = getattr(args, "flush_interval", 0.005)
-    drained = getattr(args, "write_when_drained", True)
+    each_batch = getattr(args, "write_each_batch", True)
     floor = not getattr(args, "no_floor", False)
     tmp = tempfile.mkdtemp(prefix="pathmod-bench-recorder-")
     import socket
@@ -212,17 +212,17 @@ def run(args) -> int:
     sock.bind(("127.0.0.1", 0))
     port = sock.getsockname()[1]
     sock.close()
-    out = {"devices": n, "seconds": seconds, "rate_hz": rate, "flush_interval_s": flush, "write_when_drained": drained}
+    out = {"devices": n, "seconds": seconds, "rate_hz": rate, "flush_interval_s": flush, "write_each_batch": each_batch}
     try:
         with zenoh.open(loopback_config(port, listen=True, mode="router")) as session:
-            load = _phase(session, port, os.path.join(tmp, "load"), n, seconds, rate, flush, when_drained=drained,
+            load = _phase(session, port, os.path.join(tmp, "load"), n, seconds, rate, flush, each_batch=each_batch,
                           floor=floor)
             out["load"] = load
             crash = None
             if not args.no_kill:
                 cs = min(seconds, 10.0)
                 crash = _phase(session, port, os.path.join(tmp, "crash"), n, cs, rate, flush, kill_at=cs / 2,
-                               when_drained=drained)
+                               each_batch=each_batch)
                 out["crash"] = crash
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -257,7 +257,7 @@ def run(args) -> int:
     load1 = os.getloadavg()[0]
     out["load_average_after"] = load1
     print(f"recorder benchmark: {n} scripted devices x {rate:g} Hz for {seconds:g} s into one recorder"
-          f" (flush interval {flush * 1000:g} ms, write when drained {'on' if drained else 'off'}); machine: {os.cpu_count()} cores, load average {load1:.1f} at the end")
+          f" (flush interval {flush * 1000:g} ms, write each batch {'on' if each_batch else 'off'}); machine: {os.cpu_count()} cores, load average {load1:.1f} at the end")
     w = max(len(r[0]) for r in rows) + 2
     print(f"{'':<{w}}{'measured':<36}target")
     for a, b, c in rows:

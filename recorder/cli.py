@@ -81,7 +81,7 @@ def cmd_serve_recorder(args) -> int:
     if spacing not in ("auto",):
         spacing = float(spacing) or None
     settings = RecorderSettings(store=args.store, prefix=args.prefix, recorder_id=args.id,
-                                flush_interval=args.flush_interval, write_when_drained=args.write_when_drained,
+                                flush_interval=args.flush_interval, write_each_batch=args.write_each_batch,
                                 fsync=args.fsync, spacing=spacing,
                                 publish=not args.no_publish, resume_timeout=args.resume_timeout)
     _term_as_interrupt()
@@ -146,8 +146,8 @@ def register(sub, serve_sub) -> None:
     p.add_argument("--id", default="main", help="recorder id in key expressions")
     p.add_argument("--flush-interval", type=float, default=0.005,
                    help="the longest a received record waits in memory before it is written, in seconds (default 0.005)")
-    p.add_argument("--write-when-drained", action=argparse.BooleanOptionalAction, default=True,
-                   help="also write as soon as every received sample is handled (default: on; off: write only at "
+    p.add_argument("--write-each-batch", action=argparse.BooleanOptionalAction, default=True,
+                   help="write after every batch of samples handled, at most 64 (default: on; off: write only at "
                         "the flush interval, fewer system calls, higher latency)")
     p.add_argument("--fsync", action="store_true", help="fsync on every flush (survives power loss, slower)")
     p.add_argument("--spacing", default="auto", help="resample finished paths to this node spacing; 'auto' (the"
@@ -186,5 +186,5 @@ def register(sub, serve_sub) -> None:
         g.add_argument("--no-kill", action="store_true", help="recorder: skip the kill -9 phase")
         g.add_argument("--flush-interval", type=float, default=0.005, help="recorder: the recorder's --flush-interval")
         g.add_argument("--no-floor", action="store_true", help="recorder: skip the bare-subscriber floor measurement")
-        g.add_argument("--write-when-drained", action=argparse.BooleanOptionalAction, default=True,
-                       help="recorder: the recorder's --write-when-drained")
+        g.add_argument("--write-each-batch", action=argparse.BooleanOptionalAction, default=True,
+                       help="recorder: the recorder's --write-each-batch")

@@ -41,7 +41,7 @@ LAT_BIN_NS = LAT_BIN_US * 1000
 LAT_BINS = 100_000
 SAMPLE_QUEUE = 200_000  # samples waiting for the writer; when full, zenoh pushes back on the publishers
 IDLE_SLEEP = (0.0005, 0.02)
-DRAIN_BATCH = 256  # samples handled between flush checks (about 5 ms of work after a stall)  # the writer's poll period when nothing arrives: streaming, silent
+DRAIN_BATCH = 64  # samples handled between writes while catching up (a few ms of work)  # the writer's poll period when nothing arrives: streaming, silent
 #: a sample this far beyond the last one is rejected, not taken as a gap: no device loses five
 #: minutes at 1 kHz and comes back, and tracking that many missing numbers would cost memory
 MAX_SEQ_JUMP = 300_000
@@ -81,7 +81,7 @@ class RecorderSettings:
     prefix: str = keys.DEFAULT_PREFIX
     recorder_id: str = "main"
     flush_interval: float = 0.005  # the longest a received record waits in memory (bounded data at risk)
-    write_when_drained: bool = True  # also write as soon as zenoh's queue is empty (lower latency, more writes)
+    write_each_batch: bool = True  # write after every batch of samples handled (lower latency, more writes)
     fsync: bool = False  # also fsync on every flush
     spacing: float | str | None = "auto"  # resample on stop: "auto" (the scene's resolution), a number, or None
     recovery_delay: float = 0.01  # wait before asking for a gap (a late sample may still come)
@@ -150,6 +150,7 @@ class Stream:
     closing: list = field(default_factory=list)
     alive: bool = True
     last_rx: float = 0.0
+    dim: int = 7  # configuration size of the device's space (set with info)
 
 
 class Recorder:
@@ -254,11 +255,10 @@ class Recorder:
         sub = self._state_sub
         last_busy = time.monotonic()
         while not self._stop.is_set():
-            busy = drained = False
-            for _ in range(DRAIN_BATCH):  # samples first, in bounded batches so flushes stay on time
+            busy = False
+            for _ in range(DRAIN_BATCH):  # samples first, in small batches so writes stay prompt
                 smp = sub.try_recv()
                 if smp is None:
-                    drained = True
                     break
                 busy = True
                 self._guard(self._on_sample_raw, "sample", str(smp.key_expr), smp.payload.to_bytes(), time.monotonic_ns())
@@ -270,10 +270,10 @@ class Recorder:
                 busy = True
                 self._guard(handlers[item[0]], item[0], *item[1:])
                 item = None  # a query is answered only once its last reference is gone
-            # caught up with zenoh's queue: write what is buffered now (one write per file for
-            # the whole batch) instead of letting it wait out the flush interval; during a
-            # backlog the interval still bounds how long a record stays in memory
-            self._guard(self._tick, "tick", drained and self.s.write_when_drained)
+            # write what this batch added now (one write per file) instead of letting it wait out
+            # the flush interval: a sample is durable once handled, and during a backlog after a
+            # stall every batch of DRAIN_BATCH samples is written as it is done
+            self._guard(self._tick, "tick", self.s.write_each_batch)
             now = time.monotonic()
             if busy:
                 last_busy = now
@@ -380,7 +380,8 @@ class Recorder:
                 self.counters["stale"] += 1
                 return
             self._restart_stream(st, run)
-        for e in m["events"]:
+        events = m["events"]
+        for e in events:
             if e["event"] == "start" and isinstance(e.get("info"), dict):
                 self._set_info(st, e["info"])
         if run is not None and st.run is None:
@@ -390,7 +391,7 @@ class Recorder:
             self.counters["before_info"] += 1
             st.max_seq = max(st.max_seq, seq)
             return
-        dim = len(st.info["space"].get("low", ())) if st.info["space"].get("type") == "joints" else 7
+        dim = st.dim
         if len(m["q"]) != dim:
             self._error("rejected", f"sample {seq} from {st.device}: configuration of dimension {len(m['q'])}, "
                                     f"its {st.info['space'].get('type')} space needs {dim}")
@@ -423,7 +424,7 @@ class Recorder:
         if ep is not None and live and seq < st.max_seq:
             ep.out_of_order += 1
         # a start opens an episode that holds this sample; the other events apply after it
-        for e in m["events"]:
+        for e in events:
             if e["event"] == "start":
                 if st.episode is not None and st.episode.holds(seq) and st.episode.s0 < seq:
                     self._stop_episode(st, seq - 1)
@@ -439,11 +440,12 @@ class Recorder:
             self.counters["stored"] += 1
         elif ep is None:
             st.idle.append((seq, payload))
-        for e in m["events"]:
+        for e in events:
             if e["event"] != "start" and ep is not None and ep.status not in ("discarded", "finalizing"):
                 self._episode_event(st, ep, e["event"], seq, e, source="device")
-        for c in list(st.closing):
-            self._maybe_finish(st, c)
+        if st.closing:
+            for c in list(st.closing):
+                self._maybe_finish(st, c)
 
     def _episode_for(self, st: Stream, seq: int) -> Episode | None:
         for ep in [st.episode, *st.closing]:
@@ -464,6 +466,8 @@ class Recorder:
             self._restart_stream(st, run)
         st.run = run if run is not None else st.run
         st.info = info
+        sp = info["space"]
+        st.dim = len(sp.get("low", ())) if sp.get("type") == "joints" else 7
 
     def _restart_stream(self, st: Stream, run: int) -> None:
         """The device restarted: its sequence begins again; an open episode ends, interrupted."""

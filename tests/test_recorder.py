@@ -416,17 +416,17 @@ def test_a_restarted_device_gets_a_new_episode(net):
     assert len({e["episode"] for e in eps}) == 2 and all(e["samples"] == 201 and e["lost"] == 0 for e in eps)
 
 
-@pytest.mark.parametrize("when_drained", [True, False])
-def test_samples_reach_the_file_when_drained_or_at_the_flush_interval(tmp_path, when_drained):
-    """With write-when-drained (the default) a sample is in the file as soon as the recorder has
-    handled it; without, it waits for the flush interval (10 s here), and close() still writes it."""
+@pytest.mark.parametrize("each_batch", [True, False])
+def test_samples_reach_the_file_after_each_batch_or_at_the_flush_interval(tmp_path, each_batch):
+    """With write-each-batch (the default) a sample is in the file as soon as the recorder has
+    handled its batch; without, it waits for the flush interval (10 s here), and close() still writes it."""
     port = free_port()
     store = str(tmp_path)
     with zenoh.open(loopback_config(port, listen=True)) as srv, zenoh.open(loopback_config(port)) as dev:
-        rec = Recorder(srv, RecorderSettings(store, flush_interval=10.0, write_when_drained=when_drained)).start()
+        rec = Recorder(srv, RecorderSettings(store, flush_interval=10.0, write_each_batch=each_batch)).start()
         try:
             time.sleep(0.3)
-            r = RawDevice(dev, f"flush-{int(when_drained)}")
+            r = RawDevice(dev, f"flush-{int(each_batch)}")
             for seq in range(5):
                 r.put(r.sample(seq, [{"event": "start"}] if seq == 0 else []))
             wait_for(lambda: rec.counters["stored"] >= 5)
@@ -435,7 +435,7 @@ def test_samples_reach_the_file_when_drained_or_at_the_flush_interval(tmp_path, 
 
             def on_disk():
                 return sum(1 for k, _ in ef.read_records(fn).records if k == ef.SAMPLE)
-            if when_drained:
+            if each_batch:
                 assert wait_until(lambda: on_disk() == 5, 2.0)
                 assert rec.latency_ms(100) < 2000  # measured at the write, not at the 10 s interval
             else:
