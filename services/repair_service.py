@@ -5,7 +5,8 @@ validated in the zenoh callback (bad input gets its error reply at once), checke
 reply cache (a repeated request id gets the stored answer), then put on a bounded queue (full:
 an immediate ``busy`` reply). One runner thread per worker process takes jobs off the queue and
 waits for the answer at most the job's budget plus a grace period; a worker that overruns is
-killed (``timeout`` reply) and one that dies is replaced (``worker_crashed`` reply). Recorded
+killed (``timeout`` reply) and one that dies is replaced (``worker_crashed`` reply). The worker
+encodes a successful reply itself; the service caches those bytes and forwards them. Recorded
 paths published on ``<prefix>/paths/<id>`` go through the same queue and their results are
 published on ``<prefix>/repaired/<id>``.
 
