@@ -3,8 +3,8 @@
 # Run from the repository root:  docker compose -f docker/compose.yaml up --build
 #
 # Docker has no UDP multicast, so every pathmod process is a zenoh *client* of the router with
-# an explicit tcp endpoint and multicast scouting off.
-x-zenoh: &zenoh ["-m", "client", "-e", "tcp/router:7447", "--no-multicast-scouting"]
+# an explicit tcp endpoint and multicast scouting off. tests/test_docker_files.py runs these
+# commands as written (router mapped to loopback): keep them in step with the CLI.
 
 services:
   router:
