@@ -5,7 +5,9 @@ stamp to the moment its record was written to the file, as the recorder measures
 flush; CLOCK_MONOTONIC is shared by processes on one machine), recorder CPU (from /proc), and
 the publishers' achieved rate. Phase 2 (crash): the same load, the recorder killed with
 SIGKILL half way; samples published before the kill but not in the files (at most the flush
-interval's worth plus what was in flight), then after a restart and the history replay.
+interval's worth plus what was in flight), of them those published 20 ms or more before the kill
+(no longer in flight: what the recorder itself had not written), then after a restart and the
+history replay.
 
 The recorder runs as a subprocess (``pathmod serve recorder``); the router and the devices run in
 this process (one loop steps every device each millisecond, as the teleop publisher does).
@@ -105,6 +107,9 @@ def _spawn_floor(port: int, store: str) -> subprocess.Popen:
 
 
 
+OLD = 0.02  # seconds: a sample published this long before the kill has reached the recorder
+
+
 def _summaries(store):
     out = []
     for d in sorted(os.listdir(store)):
@@ -156,11 +161,15 @@ def _phase(session, port, store, n, seconds, rate, flush, kill_at=None, each_bat
         th = threading.Thread(target=lambda: stats.update(run_loop(chans, rate, linger=3.0)), daemon=True)
         th.start()
         if kill_at is not None:
-            time.sleep(kill_at)
+            time.sleep(max(0.0, kill_at - OLD))
+            old = [c.seq for c in chans]  # published OLD s before the kill: no longer in flight
+            time.sleep(OLD)
             res["published_at_kill"] = sum(c.seq for c in chans)
             os.kill(rec.pid, signal.SIGKILL)
             rec.wait()
-            res["on_disk_after_kill"] = sum(_disk_samples(store).values())
+            disk = _disk_samples(store)
+            res["on_disk_after_kill"] = sum(disk.values())
+            res["old_not_on_disk"] = sum(max(0, o - disk.get(c.id, 0)) for o, c in zip(old, chans))
             rec = _spawn_recorder(port, store, flush)
         th.join()
         if sink is not None:
@@ -249,6 +258,8 @@ def run(args) -> int:
         rows += [("kill -9 under load: published before kill", f"{crash['published_at_kill']}", ""),
                  ("  on disk right after the kill", f"{crash['on_disk_after_kill']}", ""),
                  ("  lost before replay", f"{per} ({per / n / rate * 1000:.1f} ms per device)", f"<= flush ({flush * 1000:g} ms) + in flight"),
+                 (f"  of them published >= {OLD * 1000:g} ms before the kill", f"{crash['old_not_on_disk']}",
+                  f"0 (the recorder's own buffer: <= {flush * 1000:g} ms)"),
                  ("  lost after restart + history replay", f"{cexp - crash['stored']}", "0"),
                  ("  episodes marked interrupted", f"{crash['interrupted']} of {crash['episodes']}", f"{n}")]
         out["crash_lost_before_replay"] = per
