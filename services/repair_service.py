@@ -188,7 +188,7 @@ class RepairService:
             except queue.Empty:
                 break
             if job is not None:
-                self._finish(job, ("error", "shutting_down", "the service stopped before running this request"), 0.0)
+                self._finish(job, ("error", "shutting_down", "the service stopped before running this request"))
         deadline = time.monotonic() + self.config.drain_timeout
         for t in self._runners:
             t.join(max(0.0, deadline - time.monotonic()))
@@ -379,11 +379,11 @@ class RepairService:
                     return
                 continue
             if self._closed.is_set():
-                self._finish(job, ("error", "shutting_down", "the service stopped before running this request"), 0.0)
+                self._finish(job, ("error", "shutting_down", "the service stopped before running this request"))
                 continue
             with self._lock:
                 self.busy_workers += 1
-            started = job.task["reply"]["sent"] = time.monotonic()
+            job.task["reply"]["sent"] = time.monotonic()
             try:
                 answer = handle.run(job.task, job.hard_timeout)
             except Exception as e:
@@ -392,9 +392,9 @@ class RepairService:
                 answer = ("error", "shutting_down", "the service stopped while this request ran")
             with self._lock:
                 self.busy_workers -= 1
-            self._finish(job, answer, started)
+            self._finish(job, answer)
 
-    def _finish(self, job: Job, answer: tuple, started: float) -> None:
+    def _finish(self, job: Job, answer: tuple) -> None:
         """Cache and send the answer; the worker has already encoded a successful reply."""
         req, now = job.request, time.monotonic()
         if answer[0] == "ok":

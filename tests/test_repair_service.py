@@ -103,7 +103,8 @@ def test_service_repair_equals_local_repair(net, narrow):
     assert r.before == local.before.as_dict() and r.after == local.after.as_dict()
     assert [a["strategy"] for a in r.report["attempts"]] == list(settings.strategies)
     assert r.path.space == narrow.space.describe() and r.path.metadata["service"] == "t-main"
-    assert r.timings["repair"] > 0 and r.timings["service"] >= r.timings["repair"]
+    t = r.timings  # stamped in the service (receipt, dispatch) and in the worker (the reply)
+    assert t["repair"] > 0 and t["queued"] >= 0 and t["service"] >= t["queued"] + t["repair"]
 
 
 def test_shared_key_reaches_one_service(net, narrow):
