@@ -8,7 +8,6 @@ the parser stays cheap.
 from __future__ import annotations
 
 import argparse
-
 import json
 import os
 import signal

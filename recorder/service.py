@@ -40,8 +40,8 @@ LAT_BIN_US = 100  # latency histogram: 0.1 ms bins up to 10 s
 LAT_BIN_NS = LAT_BIN_US * 1000
 LAT_BINS = 100_000
 SAMPLE_QUEUE = 200_000  # samples waiting for the writer; when full, zenoh pushes back on the publishers
-IDLE_SLEEP = (0.0005, 0.02)
-DRAIN_BATCH = 64  # samples handled between writes while catching up (a few ms of work)  # the writer's poll period when nothing arrives: streaming, silent
+IDLE_SLEEP = (0.0005, 0.02)  # the writer's poll period when nothing arrives: streaming, silent
+DRAIN_BATCH = 64  # samples handled between writes while catching up (a few ms of work)
 #: a sample this far beyond the last one is rejected, not taken as a gap: no device loses five
 #: minutes at 1 kHz and comes back, and tracking that many missing numbers would cost memory
 MAX_SEQ_JUMP = 300_000
@@ -272,7 +272,8 @@ class Recorder:
                 item = None  # a query is answered only once its last reference is gone
             # write what this batch added now (one write per file) instead of letting it wait out
             # the flush interval: a sample is durable once handled, and during a backlog after a
-            # stall every batch of DRAIN_BATCH samples is written as it is done
+            # stall every batch of DRAIN_BATCH samples is written as it is done. A failed write
+            # (a full disk) is counted and its buffer kept for the next try.
             self._guard(self._tick, "tick", self.s.write_each_batch)
             now = time.monotonic()
             if busy:
