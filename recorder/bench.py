@@ -67,7 +67,7 @@ def floor_sink(port: int, out: str, store: str) -> None:
     import numpy as np
     import zenoh
     from services.zenoh_config import loopback_config
-    from .service import IDLE_SLEEP, LAT_BIN_NS, LAT_BINS, SAMPLE_QUEUE
+    from .service import DRAIN_BATCH, IDLE_SLEEP, LAT_BIN_NS, LAT_BINS, SAMPLE_QUEUE, hist_percentile_ms
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     hist = np.zeros(LAT_BINS, dtype=np.int64)
@@ -76,7 +76,7 @@ def floor_sink(port: int, out: str, store: str) -> None:
         sub = session.declare_subscriber("pathmod/teleop/*/state", zenoh.handlers.FifoChannel(SAMPLE_QUEUE))
         while not stop.is_set():
             stamps, chunks = [], []
-            while len(stamps) < 256:
+            while len(stamps) < DRAIN_BATCH:
                 smp = sub.try_recv()
                 if smp is None:
                     break
@@ -91,20 +91,15 @@ def floor_sink(port: int, out: str, store: str) -> None:
             for s in stamps:
                 hist[min(LAT_BINS - 1, max(0, (t - s) // LAT_BIN_NS))] += 1
     os.close(fd)
-    total = int(hist.sum())
-    cum = np.cumsum(hist)
-    pct = {k: (int(np.searchsorted(cum, q * total)) + 1) * LAT_BIN_NS / 1e6 if total else None
-           for k, q in (("p50", 0.5), ("p99", 0.99), ("max", 1.0))}
     with open(out, "w") as f:
-        json.dump({"samples": total, **pct}, f)
+        json.dump({"samples": int(hist.sum()), **{k: hist_percentile_ms(hist, q) for k, q in
+                                                  (("p50", 50), ("p99", 99), ("max", 100))}}, f)
 
 
 def _spawn_floor(port: int, store: str) -> subprocess.Popen:
     os.makedirs(store, exist_ok=True)
     return subprocess.Popen([sys.executable, "-m", "recorder.bench", "floor", str(port), os.path.join(store, "floor.json"),
                              store], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=_env(), cwd=ROOT)
-
-
 
 
 OLD = 0.02  # seconds: a sample published this long before the kill has reached the recorder

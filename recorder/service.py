@@ -48,6 +48,15 @@ MAX_SEQ_JUMP = 300_000
 MAX_DEVICES = 1000  # streams tracked at once (each keeps a small ring of recent samples)
 
 
+def hist_percentile_ms(hist: np.ndarray, pct: float) -> float | None:
+    """The ``pct``-th percentile (upper bin edge, ms) of a latency histogram of LAT_BIN_US bins."""
+    total = int(hist.sum())
+    if not total:
+        return None
+    k = int(np.searchsorted(np.cumsum(hist), pct / 100.0 * total))
+    return (k + 1) * LAT_BIN_US / 1000.0
+
+
 class SeqSet:
     """The sequence numbers an episode holds, one bit each from the episode's first (``base``)."""
 
@@ -222,12 +231,7 @@ class Recorder:
 
     # --- status --------------------------------------------------------------------------
     def latency_ms(self, pct: float, hist=None) -> float | None:
-        hist = self.lat_hist if hist is None else hist
-        total = int(hist.sum())
-        if not total:
-            return None
-        k = int(np.searchsorted(np.cumsum(hist), pct / 100.0 * total))
-        return (k + 1) * LAT_BIN_US / 1000.0
+        return hist_percentile_ms(self.lat_hist if hist is None else hist, pct)
 
     def status(self) -> dict:
         c = self.counters
