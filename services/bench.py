@@ -14,7 +14,8 @@
    machine an idle CPU is handed back to the host, and waking it costs a few tenths of a
    millisecond per process, so a 250 ms repair costs more overhead than a 5 ms one).
 2. Throughput: narrow-sized requests (the 502-node original, one seed each) sent by 4 client
-   threads to a service with 1 worker, then with 2; the target is 2 workers >= 80% of twice 1.
+   threads to a service with 1 worker and to one with 2, in alternating rounds (both services
+   stay up: an idle pool costs nothing); the target is 2 workers >= 80% of twice 1.
    Every worker gets one MuJoCo thread here, so the comparison is of the pool, not of MuJoCo's
    own batch threading (a lone worker would otherwise use every core for its batches).
 
@@ -36,6 +37,7 @@ import time
 
 import numpy as np
 
+from .client import RepairClient
 from .procs import wait_until
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -160,6 +162,17 @@ def overhead(client, reps: int, echo: bool = True) -> list[dict]:
     return rows
 
 
+class _PinnedClient(RepairClient):
+    """A RepairClient that sends only to service ``sid`` (the throughput rounds address each pool)."""
+
+    def __init__(self, session, sid: str):
+        super().__init__(session)
+        self.sid = sid
+
+    def services(self, refresh: bool = False) -> list[str]:
+        return [s for s in super().services(refresh) if s == self.sid]
+
+
 def throughput(client, n: int, concurrency: int = 4) -> dict:
     from pathmod.repair import make_settings
     from pathmod.scenes import load_scene
@@ -193,11 +206,10 @@ def throughput(client, n: int, concurrency: int = 4) -> dict:
 
 def run(args) -> int:
     import zenoh
-    from .client import RepairClient
     from .zenoh_config import loopback_config
     quick = getattr(args, "quick", False)
     reps = 10 if quick else 50
-    n = 8 if quick else 24
+    n, rounds = (8, 1) if quick else (16, 3)
     port = _free_port()
     result = {"machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
                           "load_before": os.getloadavg()[0]}}
@@ -216,18 +228,26 @@ def run(args) -> int:
             svc.stop()
             echo.terminate()
             echo.wait(20)
-        svc = _Service(port, 1, "bench-1")
+        # both pools up at once, measured in alternating rounds, so a slow spell of the machine
+        # falls on both rather than on whichever ran second; each client sends to one pool only
+        svcs = [_Service(port, 1, "bench-1"), _Service(port, 2, "bench-2")]
         try:
-            svc.wait(client)
-            result["throughput_1"] = throughput(client, n)
+            for svc in svcs:
+                svc.wait(client)
+            pinned = [_PinnedClient(session, svc.sid) for svc in svcs]
+            runs: dict = {1: [], 2: []}
+            for _ in range(rounds):
+                for workers, c in zip((1, 2), pinned):
+                    runs[workers].append(throughput(c, n))
+            for workers, rs in runs.items():
+                req, sec = sum(r["requests"] for r in rs), sum(r["seconds"] for r in rs)
+                result[f"throughput_{workers}"] = {"requests": req, "seconds": sec, "per_second": req / sec,
+                                                   "rounds": rs}
+            for c in pinned:
+                c.close()
         finally:
-            svc.stop()
-        svc = _Service(port, 2, "bench-2")
-        try:
-            svc.wait(client)
-            result["throughput_2"] = throughput(client, n)
-        finally:
-            svc.stop()
+            for svc in svcs:
+                svc.stop()
     result["machine"]["load_after"] = os.getloadavg()[0]
     t1, t2 = result["throughput_1"]["per_second"], result["throughput_2"]["per_second"]
     result["throughput_ratio"] = t2 / (2 * t1)
@@ -255,11 +275,14 @@ def format_table(res: dict) -> str:
               "floor = a bare zenoh get answered by another process after the same wait with as many bytes; "
               "ours = overhead - floor"]
     t1, t2 = res["throughput_1"], res["throughput_2"]
+    ratios = [b["per_second"] / (2 * a["per_second"]) for a, b in zip(t1.get("rounds", ()), t2.get("rounds", ()))]
+    by_round = f"; by round: {' '.join(f'{r:.2f}' for r in ratios)}" if len(ratios) > 1 else ""
     lines += ["", "Throughput, narrow-sized requests (502 nodes), 4 client threads",
-              f"{'workers':<10}{'requests':>10}{'seconds':>10}{'req/s':>8}   (one MuJoCo thread per worker)",
+              f"{'workers':<10}{'requests':>10}{'seconds':>10}{'req/s':>8}   (one MuJoCo thread per worker; "
+              f"{len(t1.get('rounds', ())) or 1} alternating round(s))",
               f"{1:<10}{t1['requests']:>10}{t1['seconds']:>10.2f}{t1['per_second']:>8.2f}",
               f"{2:<10}{t2['requests']:>10}{t2['seconds']:>10.2f}{t2['per_second']:>8.2f}",
-              f"2 workers / (2 x 1 worker) = {res['throughput_ratio']:.2f} (target >= 0.80)"]
+              f"2 workers / (2 x 1 worker) = {res['throughput_ratio']:.2f} (target >= 0.80){by_round}"]
     return "\n".join(lines)
 
 
