@@ -10,9 +10,12 @@ from __future__ import annotations
 
 import math
 import struct
+from typing import Annotated, Any, Literal, TypedDict
 
 import msgpack
+import msgspec
 import numpy as np
+from msgspec import Meta
 
 from pathmod.codec import CodecError, decode_array, encode_array
 
@@ -64,40 +67,60 @@ def encode_sample(device: str, seq: int, t_mono_ns: int, t_wall_ns: int, q: np.n
     return msgpack.packb(m, use_bin_type=True)
 
 
-def decode_sample(blob, dim: int | None = None) -> dict:
-    """A validated sample map; ``"q"`` decoded to a finite float64 vector (read-only).
+_NonNeg = Annotated[int, Meta(ge=0)]
 
-    The recorder calls this thousands of times a second, so the checks are written out inline
-    (about 4x faster than the general ``decode_array``); they accept exactly what it accepts
-    for a 1-D float64 array, and nothing else."""
-    m = _unpack(blob, MAX_SAMPLE_BYTES, "sample")
-    if m.get("type") != "sample":
-        raise MessageError(f"expected a sample, got type {m.get('type')!r}")
-    dev = m.get("device")
-    if type(dev) is not str or not dev:
-        raise MessageError("sample field 'device' must be a non-empty string")
-    for k in ("seq", "t_mono", "t_wall", "buttons"):
-        v = m.get(k)
-        if type(v) is not int or v < 0:
-            raise MessageError(f"sample field {k!r} must be an integer >= 0, got {v!r}")
-    run = m.get("run")
-    if run is not None and (type(run) is not int or run < 0):
-        raise MessageError(f"sample field 'run' must be an integer >= 0, got {run!r}")
-    a = m.get("q")
-    if type(a) is not dict or a.get("dtype") != "<f8" or type(a.get("data")) is not bytes:
-        raise MessageError("sample configuration must be a float64 array map (dtype '<f8', shape, data)")
-    shape, data = a.get("shape"), a["data"]
-    if (type(shape) is not list or len(shape) != 1 or type(shape[0]) is not int or not 0 < shape[0] <= 64
-            or len(data) != 8 * shape[0]):
-        raise MessageError(f"sample configuration must be a 1-D array of 1..64 values matching its data, got shape {shape!r}")
-    vals = struct.unpack(f"<{shape[0]}d", data)
-    if not all(map(math.isfinite, vals)):
+
+class _Array(TypedDict):
+    dtype: Literal["<f8"]
+    shape: Annotated[list[Annotated[int, Meta(gt=0, le=64)]], Meta(min_length=1, max_length=1)]
+    data: bytes
+
+
+class _SampleOptional(TypedDict, total=False):
+    run: _NonNeg | None
+    events: list[dict[str, Any]]
+
+
+class _Sample(_SampleOptional):
+    v: Literal[1]
+    type: Literal["sample"]
+    device: Annotated[str, Meta(min_length=1)]
+    seq: _NonNeg
+    t_mono: _NonNeg
+    t_wall: _NonNeg
+    q: _Array
+    buttons: _NonNeg
+
+
+# the schema is checked in C while decoding: a third of the time of the checks written out in
+# Python, which matters at thousands of samples a second and when the recorder catches up
+_SAMPLE = msgspec.msgpack.Decoder(_Sample)
+
+
+def decode_sample(blob, dim: int | None = None) -> dict:
+    """A validated sample map; ``"q"`` decoded to a finite float64 vector (read-only)."""
+    blob = bytes(blob)
+    if len(blob) > MAX_SAMPLE_BYTES:
+        raise MessageError(f"sample of {len(blob)} bytes exceeds the limit of {MAX_SAMPLE_BYTES}")
+    try:
+        m = _SAMPLE.decode(blob)
+    except msgspec.ValidationError as e:
+        if str(e).endswith("`$.v`"):
+            raise MessageError(f"sample has an unsupported protocol version (this reads {VERSION}): {e}") from None
+        raise MessageError(f"invalid sample: {e}") from None
+    except msgspec.DecodeError as e:
+        raise MessageError(f"sample is not msgpack: {e}") from None
+    a = m["q"]
+    n, data = a["shape"][0], a["data"]
+    if len(data) != 8 * n:
+        raise MessageError(f"sample configuration has {len(data)} bytes of data for shape [{n}]")
+    if not all(map(math.isfinite, struct.unpack(f"<{n}d", data))):
         raise MessageError("sample configuration has NaN or infinite values")
-    if dim is not None and shape[0] != dim:
-        raise MessageError(f"sample configuration has dimension {shape[0]}, the device's space needs {dim}")
-    ev = m.get("events", [])
-    if type(ev) is not list or (ev and not all(type(e) is dict and e.get("event") in EVENTS for e in ev)):
-        raise MessageError(f"sample events must be a list of maps with 'event' in {EVENTS}")
+    if dim is not None and n != dim:
+        raise MessageError(f"sample configuration has dimension {n}, the device's space needs {dim}")
+    ev = m.setdefault("events", [])
+    if ev and not all(e.get("event") in EVENTS for e in ev):
+        raise MessageError(f"sample events must be maps with 'event' in {EVENTS}")
     m["q"] = np.frombuffer(data, dtype="<f8")
     return m
 
