@@ -37,6 +37,11 @@ from services.procs import wait_until
 from . import episode_file as ef
 
 
+def _nice_of(pid: int) -> int:
+    with open(f"/proc/{pid}/stat") as f:
+        return int(f.read().rsplit(")", 1)[1].split()[16])
+
+
 def _cpu_seconds(pid: int) -> float:
     with open(f"/proc/{pid}/stat") as f:
         parts = f.read().rsplit(")", 1)[1].split()
@@ -50,9 +55,9 @@ def _env() -> dict:
     return dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
 
 
-def _spawn_recorder(port: int, store: str, flush: float, each_batch: bool = True) -> subprocess.Popen:
+def _spawn_recorder(port: int, store: str, flush: float, each_batch: bool = True, nice: int = 0) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "pathmod.cli", "serve", "recorder", "--store", store, "--spacing", "0",
-                             "--no-publish", "--flush-interval", str(flush),
+                             "--no-publish", "--flush-interval", str(flush), "--nice", str(nice),
                              "--write-each-batch" if each_batch else "--no-write-each-batch",
                              "--resume-timeout", "3", "-m", "peer",
                              "-e", f"tcp/127.0.0.1:{port}", "--no-multicast-scouting"],
@@ -139,10 +144,10 @@ def _devices(session, n, seconds, rate):
     return chans
 
 
-def _phase(session, port, store, n, seconds, rate, flush, kill_at=None, each_batch=True, floor=False):
+def _phase(session, port, store, n, seconds, rate, flush, kill_at=None, each_batch=True, floor=False, nice=0):
     from .client import status
     from .teleop import run_loop
-    rec = _spawn_recorder(port, store, flush, each_batch)
+    rec = _spawn_recorder(port, store, flush, each_batch, nice)
     sink = _spawn_floor(port, store + "-floor") if floor else None
     res = {}
     try:
@@ -151,6 +156,7 @@ def _phase(session, port, store, n, seconds, rate, flush, kill_at=None, each_bat
         if sink is not None:
             time.sleep(1.0)  # its subscription must be known before the first sample
         chans = _devices(session, n, seconds, rate)
+        res["recorder_nice"] = _nice_of(rec.pid)
         cpu0, t0 = _cpu_seconds(rec.pid), time.monotonic()
         stats = {}
         th = threading.Thread(target=lambda: stats.update(run_loop(chans, rate, linger=3.0)), daemon=True)
@@ -165,7 +171,7 @@ def _phase(session, port, store, n, seconds, rate, flush, kill_at=None, each_bat
             disk = _disk_samples(store)
             res["on_disk_after_kill"] = sum(disk.values())
             res["old_not_on_disk"] = sum(max(0, o - disk.get(c.id, 0)) for o, c in zip(old, chans))
-            rec = _spawn_recorder(port, store, flush)
+            rec = _spawn_recorder(port, store, flush, each_batch, nice)
         th.join()
         if sink is not None:
             sink.terminate()
@@ -210,23 +216,25 @@ def run(args) -> int:
     flush = getattr(args, "flush_interval", 0.005)
     each_batch = getattr(args, "write_each_batch", True)
     floor = not getattr(args, "no_floor", False)
+    nice = getattr(args, "recorder_nice", -10)
     tmp = tempfile.mkdtemp(prefix="pathmod-bench-recorder-")
     import socket
     sock = socket.socket()
     sock.bind(("127.0.0.1", 0))
     port = sock.getsockname()[1]
     sock.close()
-    out = {"devices": n, "seconds": seconds, "rate_hz": rate, "flush_interval_s": flush, "write_each_batch": each_batch}
+    out = {"devices": n, "seconds": seconds, "rate_hz": rate, "flush_interval_s": flush, "write_each_batch": each_batch,
+           "recorder_nice_asked": nice}
     try:
         with zenoh.open(loopback_config(port, listen=True, mode="router")) as session:
             load = _phase(session, port, os.path.join(tmp, "load"), n, seconds, rate, flush, each_batch=each_batch,
-                          floor=floor)
+                          floor=floor, nice=nice)
             out["load"] = load
             crash = None
             if not args.no_kill:
                 cs = min(seconds, 10.0)
                 crash = _phase(session, port, os.path.join(tmp, "crash"), n, cs, rate, flush, kill_at=cs / 2,
-                               each_batch=each_batch)
+                               each_batch=each_batch, nice=nice)
                 out["crash"] = crash
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -263,7 +271,8 @@ def run(args) -> int:
     load1 = os.getloadavg()[0]
     out["load_average_after"] = load1
     print(f"recorder benchmark: {n} scripted devices x {rate:g} Hz for {seconds:g} s into one recorder"
-          f" (flush interval {flush * 1000:g} ms, write each batch {'on' if each_batch else 'off'}); machine: {os.cpu_count()} cores, load average {load1:.1f} at the end")
+          f" (flush interval {flush * 1000:g} ms, write each batch {'on' if each_batch else 'off'}, recorder at nice "
+          f"{load['recorder_nice']}{'' if load['recorder_nice'] == nice else f', asked {nice}'}); machine: {os.cpu_count()} cores, load average {load1:.1f} at the end")
     w = max(len(r[0]) for r in rows) + 2
     print(f"{'':<{w}}{'measured':<36}target")
     for a, b, c in rows:

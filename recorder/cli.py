@@ -84,6 +84,8 @@ def cmd_serve_recorder(args) -> int:
                                 fsync=args.fsync, spacing=spacing,
                                 publish=not args.no_publish, resume_timeout=args.resume_timeout)
     _term_as_interrupt()
+    if args.nice:
+        _set_nice(args.nice)
     with zenoh.open(config_from_args(args, default_connect=(DEFAULT_ROUTER,))) as session:
         rec = Recorder(session, settings).start()
         print(f"recorder {args.id}: storing in {os.path.abspath(args.store)}", flush=True)
@@ -95,6 +97,16 @@ def cmd_serve_recorder(args) -> int:
         finally:
             rec.close()
     return 0
+
+
+def _set_nice(nice: int) -> None:
+    """Run this process at niceness ``nice`` (before zenoh starts its threads, which inherit it).
+    Lowering it needs root or CAP_SYS_NICE; without, say so and go on at the current one."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, nice)
+    except OSError as e:
+        print(f"recorder: cannot run at nice {nice} ({e.strerror}; lowering it needs root or CAP_SYS_NICE): "
+              f"staying at nice {os.getpriority(os.PRIO_PROCESS, 0)}", file=sys.stderr, flush=True)
 
 
 def cmd_recorder(args) -> int:
@@ -149,6 +161,9 @@ def register(sub, serve_sub) -> None:
                    help="write after every batch of samples handled, at most 64 (default: on; off: write only at "
                         "the flush interval, fewer system calls, higher latency)")
     p.add_argument("--fsync", action="store_true", help="fsync on every flush (survives power loss, slower)")
+    p.add_argument("--nice", type=int, default=0,
+                   help="run at this niceness, e.g. -10 so repairs and other work on the machine cannot delay "
+                        "samples (lowering it needs root or CAP_SYS_NICE; default: unchanged)")
     p.add_argument("--spacing", default="auto", help="resample finished paths to this node spacing; 'auto' (the"
                    " scene's checking resolution) or 0 (keep every sample)")
     p.add_argument("--resume-timeout", type=float, default=5.0,
@@ -185,5 +200,7 @@ def register(sub, serve_sub) -> None:
         g.add_argument("--no-kill", action="store_true", help="recorder: skip the kill -9 phase")
         g.add_argument("--flush-interval", type=float, default=0.005, help="recorder: the recorder's --flush-interval")
         g.add_argument("--no-floor", action="store_true", help="recorder: skip the bare-subscriber floor measurement")
+        g.add_argument("--recorder-nice", type=int, default=-10,
+                       help="recorder: the recorder's --nice (default -10; 0 for normal priority)")
         g.add_argument("--write-each-batch", action=argparse.BooleanOptionalAction, default=True,
                        help="recorder: the recorder's --write-each-batch")

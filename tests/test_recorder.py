@@ -444,3 +444,36 @@ def test_samples_reach_the_file_after_each_batch_or_at_the_flush_interval(tmp_pa
         finally:
             rec.close()
         assert on_disk() == 5
+
+
+def _nice_of_threads(pid):
+    """Niceness of each thread of ``pid``, the main thread first."""
+    out = []
+    for tid in sorted(os.listdir(f"/proc/{pid}/task"), key=lambda t: (int(t) != pid, int(t))):
+        with open(f"/proc/{pid}/task/{tid}/stat") as f:
+            out.append(int(f.read().rsplit(")", 1)[1].split()[16]))
+    return out
+
+
+@pytest.mark.parametrize("nice", [5, -3])
+def test_serve_recorder_runs_at_the_niceness_asked(tmp_path, nice):
+    """--nice applies before zenoh starts its threads, so they (and the writer) inherit it; a
+    niceness the process may not take (below 0 without root) is reported, not fatal."""
+    port = free_port()
+    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    with zenoh.open(loopback_config(port, listen=True)) as s:
+        p = subprocess.Popen([sys.executable, "-m", "pathmod.cli", "serve", "recorder", "--store", str(tmp_path / "st"),
+                              "--nice", str(nice), "-e", f"tcp/127.0.0.1:{port}", "--no-multicast-scouting"],
+                             env=env, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            assert wait_until(lambda: list(s.liveliness().get("pathmod/recorder/main/alive", timeout=1.0)), 60)
+            allowed = nice >= 0 or os.geteuid() == 0
+            expect = nice if allowed else os.getpriority(os.PRIO_PROCESS, 0)
+            threads = _nice_of_threads(p.pid)
+            # the main thread and every thread started after it (zenoh's, the writer) run at it
+            assert threads[0] == expect and threads.count(expect) >= 3, threads
+        finally:
+            p.send_signal(2)
+            out, err = p.communicate(timeout=30)
+    assert p.returncode == 0, err
+    assert ("cannot run at nice" in err) == (not allowed)
