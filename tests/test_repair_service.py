@@ -305,16 +305,23 @@ def test_two_workers_run_two_requests_at_once(narrow):
     cfg = RepairServiceConfig(service_id="t-pool", workers=2, plugins=PLUGINS, **QUIET)
     with zenoh.open(loopback_config(port, listen=True)) as ss, zenoh.open(loopback_config(port)) as cs:
         with RepairService(cfg, ss) as svc, RepairClient(cs) as client:
+            wait_alive(cs, "t-pool")  # on a loaded machine the token may take longer than discovery waits
             slow = {"methods": ["test-sleep"], "params": {"test-sleep": {"seconds": 1.0}}}
-            out = []
-            th = [threading.Thread(target=lambda i=i: out.append(client.repair("narrow", narrow.original_path(), slow,
-                                                                               seed=i, timeout=30))) for i in range(2)]
+            out, errors = [], []
+
+            def send(i):
+                try:
+                    out.append(client.repair("narrow", narrow.original_path(), slow, seed=i, timeout=30))
+                except Exception as e:  # said in the assertion below, not lost in the thread
+                    errors.append(repr(e))
+            th = [threading.Thread(target=send, args=(i,)) for i in range(2)]
             for t in th:
                 t.start()
-            _until(lambda: svc.busy_workers == 2)  # both worker processes busy at the same time
+            _until(lambda: svc.busy_workers == 2 or errors)  # both worker processes busy at the same time
+            assert not errors, errors
             for t in th:
                 t.join(30)
-    assert len(out) == 2 and {r.service for r in out} == {"t-pool"}
+    assert len(out) == 2 and {r.service for r in out} == {"t-pool"}, errors
 
 
 def test_clean_shutdown_rejects_queued_and_stops_running(narrow):
@@ -470,6 +477,7 @@ def test_router_in_process_routes_between_clients(narrow):
         cfg = RepairServiceConfig(service_id="t-routed", workers=1, **QUIET)
         with zenoh.open(loopback_config(port, mode="client")) as ss, zenoh.open(loopback_config(port, mode="client")) as cs:
             with RepairService(cfg, ss), RepairClient(cs) as client:
+                wait_alive(cs, "t-routed")
                 r = client.repair("narrow", narrow.original_path(), make_settings(seed=1, time_budget=5), timeout=20)
                 assert r.service == "t-routed"
     finally:
