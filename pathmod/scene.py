@@ -184,7 +184,8 @@ class Scene:
         with tempfile.TemporaryDirectory() as tmp:
             out = os.path.join(tmp, "scene.xml")
             mujoco.mj_saveLastXML(out, m)
-            xml = open(out).read()
+            with open(out) as f:
+                xml = f.read()
         name = os.path.splitext(os.path.basename(filename))[0]
         return cls.from_xml(xml, name=name, agent=agent, source=filename)
 

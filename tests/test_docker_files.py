@@ -33,8 +33,14 @@ def _spawn(args, cwd, log):
                             stdout=log, stderr=subprocess.STDOUT)
 
 
+def _tail(fn: str, n: int = 2000) -> str:
+    with open(fn) as f:
+        return f.read()[-n:]
+
+
 def test_compose_services_work_together_as_written(tmp_path):
-    services = yaml.safe_load(open(COMPOSE))["services"]
+    with open(COMPOSE) as f:
+        services = yaml.safe_load(f)["services"]
     assert set(services) == {"router", "repair", "recorder", "operator"}
     port = free_port()
     here = f"tcp/127.0.0.1:{port}"
@@ -56,9 +62,10 @@ def test_compose_services_work_together_as_written(tmp_path):
         # the recorder's default store, in its working directory as in the image
         found = wait_until(lambda: glob.glob(str(tmp_path / "recordings" / "*" / "repaired.npy")), 120, 0.2)
         assert found, "no repaired path stored; logs:\n" + "\n".join(
-            f"--- {f.name}\n{open(f.name).read()[-2000:]}" for f in logs)
+            f"--- {f.name}\n{_tail(f.name)}" for f in logs)
         d = os.path.dirname(found[0])
-        summary = json.load(open(os.path.join(d, "summary.json")))
+        with open(os.path.join(d, "summary.json")) as f:
+            summary = json.load(f)
         assert summary["scene"] == "walls" and summary["lost"] == 0
         scene = load_scene("walls")
         m = evaluate(Path(np.load(found[0]), scene.space), scene.checker())
@@ -72,7 +79,8 @@ def test_compose_services_work_together_as_written(tmp_path):
 
 
 def test_the_image_copies_every_package_the_command_loads():
-    text = open(DOCKERFILE).read()
+    with open(DOCKERFILE) as f:
+        text = f.read()
     copied = set(re.findall(r"^COPY (\w+) \./\1$", text, flags=re.M))
     import tomllib
     with open(os.path.join(ROOT, "pyproject.toml"), "rb") as f:
