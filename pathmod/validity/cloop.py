@@ -40,7 +40,8 @@ def _build() -> str:
     libs = sorted(glob.glob(os.path.join(mjdir, "libmujoco.so*")) + glob.glob(os.path.join(mjdir, "libmujoco*.dylib")))
     if not os.path.isfile(os.path.join(inc, "mujoco", "mujoco.h")) or not libs:
         raise OSError(f"the mujoco package at {mjdir} ships no headers or library")
-    src = open(_SRC, "rb").read()
+    with open(_SRC, "rb") as f:
+        src = f.read()
     key = hashlib.sha256(src + mujoco.__version__.encode() + libs[-1].encode() + sys.platform.encode()).hexdigest()[:16]
     out_dir = _cache_dir()
     target = os.path.join(out_dir, f"pathmod_collide_{key}.so")
