@@ -17,4 +17,4 @@ WORKDIR /home/pathmod
 # SIGTERM (docker stop) shuts the services down cleanly: in-flight work finishes or is rejected
 STOPSIGNAL SIGTERM
 ENTRYPOINT ["pathmod"]
-CMD ["serve", "repair", "-m", "client", "-e", "tcp/router:7447", "--no-multicast-scouting"]
+CMD ["serve", "repair", "-m", "client", "-e", "tcp/router:7447", "--no-multicast-scouting", "--cfg", "connect/timeout_ms:30000"]

@@ -3,8 +3,10 @@
 # Run from the repository root:  docker compose -f docker/compose.yaml up --build
 #
 # Docker has no UDP multicast, so every pathmod process is a zenoh *client* of the router with
-# an explicit tcp endpoint and multicast scouting off. tests/test_docker_files.py runs these
-# commands as written (router mapped to loopback): keep them in step with the CLI.
+# an explicit tcp endpoint and multicast scouting off. depends_on orders the starts but does not
+# wait for the router to listen: connect/timeout_ms makes each client retry for 30 s instead of
+# failing at once. tests/test_docker_files.py runs these commands as written (router mapped to
+# loopback, all started together): keep them in step with the CLI.
 
 services:
   router:
@@ -19,15 +21,16 @@ services:
     build: {context: .., dockerfile: docker/Dockerfile}
     image: pathmod:latest
     # add --scene-dir /scenes and a volume to serve your own scenes; --workers defaults to one per core
-    command: ["serve", "repair", "-m", "client", "-e", "tcp/router:7447",
-              "--no-multicast-scouting"]
+    command: ["serve", "repair", "-m", "client", "-e", "tcp/router:7447", "--no-multicast-scouting",
+              "--cfg", "connect/timeout_ms:30000"]
     depends_on: [router]
     restart: unless-stopped
     stop_grace_period: 15s
 
   recorder:
     image: pathmod:latest
-    command: ["serve", "recorder", "-m", "client", "-e", "tcp/router:7447", "--no-multicast-scouting"]
+    command: ["serve", "recorder", "--nice", "-10", "-m", "client", "-e", "tcp/router:7447", "--no-multicast-scouting",
+              "--cfg", "connect/timeout_ms:30000"]
     volumes:
       - recordings:/home/pathmod/recordings
     depends_on: [router, repair]
@@ -35,8 +38,9 @@ services:
 
   operator:
     image: pathmod:latest
-    command: ["teleop", "--device", "scripted", "--scene", "walls", "-m", "client", "-e", "tcp/router:7447",
-              "--no-multicast-scouting"]
+    # --wait-recorder: the route starts once the recorder is up, or its first seconds are missed
+    command: ["teleop", "--device", "scripted", "--scene", "walls", "--wait-recorder", "60", "-m", "client",
+              "-e", "tcp/router:7447", "--no-multicast-scouting", "--cfg", "connect/timeout_ms:30000"]
     depends_on: [router, recorder]
 
 volumes:

@@ -33,6 +33,7 @@ def cmd_teleop(args) -> int:
     from pathmod.cli import CliError
     from pathmod.scenes import load_scene
     from services.zenoh_config import DEFAULT_ROUTER, config_from_args
+    from .client import wait_for_recorder
     from .devices import DeviceError, make_device
     from .teleop import teleop
     scene = load_scene(args.scene)
@@ -55,6 +56,9 @@ def cmd_teleop(args) -> int:
     _term_as_interrupt()
     stop = threading.Event()
     with zenoh.open(config_from_args(args, default_connect=(DEFAULT_ROUTER,))) as session:
+        if args.wait_recorder > 0 and not wait_for_recorder(session, args.prefix, "*", args.wait_recorder):
+            raise CliError(f"no recorder reachable under {args.prefix!r} within {args.wait_recorder:g} s "
+                           f"(is `pathmod serve recorder` running and connected to the same zenoh network?)")
         try:
             if args.device == "keyboard":
                 print("keys: w/s a/d r/f move, u/o i/k j/l rotate, space start/stop, m mark, x discard, q quit",
@@ -148,6 +152,9 @@ def register(sub, serve_sub) -> None:
     p.add_argument("--duration", type=float, default=4.0, help="scripted: seconds for the route")
     p.add_argument("--opt", action="append", default=[], metavar="KEY=VALUE", help="any device option (JSON value)")
     p.add_argument("--linger", type=float, default=2.0, help="seconds to keep serving history after the device is done")
+    p.add_argument("--wait-recorder", type=float, default=0.0, metavar="SECONDS",
+                   help="wait up to SECONDS for a recorder before the device starts (a scripted operator started "
+                        "with the recorder, as in docker/); default 0: start at once")
     p.add_argument("--history", type=float, default=60.0, help="seconds of samples kept for recovery")
     _zargs(p)
     p.set_defaults(fn=cmd_teleop)

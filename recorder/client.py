@@ -14,7 +14,8 @@ class ControlError(RuntimeError):
 def wait_for_recorder(session, prefix: str = keys.DEFAULT_PREFIX, recorder_id: str = "main",
                       timeout: float = 3.0) -> bool:
     """Wait until the recorder's liveliness token is visible (a fresh session learns routes in
-    the first moments; the recorder declares its queryables before its token)."""
+    the first moments; the recorder declares its queryables before its token). ``recorder_id``
+    "*": any recorder."""
     import time
     end = time.monotonic() + timeout
     key = keys.recorder(prefix, recorder_id, "alive")

@@ -11,7 +11,6 @@ import os
 import re
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
@@ -49,16 +48,16 @@ def test_compose_services_work_together_as_written(tmp_path):
     assert here in router and "--no-multicast-scouting" in router
     procs, logs = [], []
     try:
-        log = open(tmp_path / "router.log", "w")
-        logs.append(log)
-        procs.append(_spawn(["router", *router], tmp_path, log))
-        for name in ("repair", "recorder", "operator"):  # the compose file's dependency order
-            cmd = services[name]["command"]
-            assert "tcp/router:7447" in cmd and "--no-multicast-scouting" in cmd and cmd[cmd.index("-m") + 1] == "client"
+        # the compose file's dependency order, nothing waited for: as Docker starts them, the
+        # router may not listen yet when the others connect (they must retry, not fail)
+        for name in ("router", "repair", "recorder", "operator"):
+            cmd = router if name == "router" else services[name]["command"]
+            if name != "router":
+                assert "tcp/router:7447" in cmd and "--no-multicast-scouting" in cmd and cmd[cmd.index("-m") + 1] == "client"
+                cmd = [here if a == "tcp/router:7447" else a for a in cmd]
             log = open(tmp_path / f"{name}.log", "w")
             logs.append(log)
-            procs.append(_spawn([here if a == "tcp/router:7447" else a for a in cmd], tmp_path, log))
-            time.sleep(1.0 if name != "operator" else 0.0)
+            procs.append(_spawn(["router", *cmd] if name == "router" else cmd, tmp_path, log))
         # the recorder's default store, in its working directory as in the image
         found = wait_until(lambda: glob.glob(str(tmp_path / "recordings" / "*" / "repaired.npy")), 120, 0.2)
         assert found, "no repaired path stored; logs:\n" + "\n".join(

@@ -477,3 +477,11 @@ def test_serve_recorder_runs_at_the_niceness_asked(tmp_path, nice):
             out, err = p.communicate(timeout=30)
     assert p.returncode == 0, err
     assert ("cannot run at nice" in err) == (not allowed)
+
+
+def test_teleop_waits_for_a_recorder_or_says_there_is_none(tmp_path):
+    port = free_port()
+    with zenoh.open(loopback_config(port, listen=True)):
+        r = run_cli("teleop", "--device", "scripted", "--scene", "walls", "--duration", "0.2", "--wait-recorder", "1",
+                    "-e", f"tcp/127.0.0.1:{port}", "--no-multicast-scouting", timeout=60)
+    assert r.returncode == 2 and "no recorder reachable under 'pathmod' within 1 s" in r.stderr
