@@ -161,6 +161,11 @@ class Stream:
     last_rx: float = 0.0
     dim: int = 7  # configuration size of the device's space (set with info)
 
+    def use_info(self, info: dict) -> None:
+        self.info = info
+        sp = info["space"]
+        self.dim = len(sp.get("low", ())) if sp.get("type") == "joints" else 7
+
 
 class Recorder:
     """``Recorder(session, settings).start()`` ... ``.close()``; or use it as a context manager."""
@@ -470,9 +475,7 @@ class Recorder:
         if st.run is not None and run is not None and run != st.run:
             self._restart_stream(st, run)
         st.run = run if run is not None else st.run
-        st.info = info
-        sp = info["space"]
-        st.dim = len(sp.get("low", ())) if sp.get("type") == "joints" else 7
+        st.use_info(info)
 
     def _restart_stream(self, st: Stream, run: int) -> None:
         """The device restarted: its sequence begins again; an open episode ends, interrupted."""
@@ -508,13 +511,29 @@ class Recorder:
         if isinstance(last, int) and st.max_seq < last <= st.max_seq + MAX_SEQ_JUMP and st.max_seq >= 0:
             self._add_missing(st, st.max_seq + 1, last)
             st.max_seq = last
+        ep = st.episode
+        if ep is not None and ep.resume_deadline is not None and st.run == m.get("run"):
+            ep.resume_deadline = None  # the device of a recovered episode answers: it is back
 
     def _on_alive(self, key, alive: bool, _) -> None:
-        st = self.streams.get(keys.chunk(key, -2))
+        dev = keys.chunk(key, -2)
+        st = self.streams.get(dev)
         if st is not None:
             st.alive = alive
             if not alive:
                 st.last_rx = min(st.last_rx, time.monotonic())
+        if alive and st is not None and st.episode is not None and st.episode.resume_deadline is not None:
+            self._ask_info(dev)
+
+    def _ask_info(self, dev: str) -> None:
+        """Ask the device of a recovered episode for its info and last sequence number: after a
+        restart that came when the device had finished (nothing live will come), the recorder
+        still learns what it missed and fetches it from the device's history."""
+        import zenoh
+        put = self.q.put
+        self.session.get(keys.teleop(self.s.prefix, dev, "info"), zenoh.handlers.Callback(
+            lambda r: put(("info", r.ok.key_expr, r.ok.payload.to_bytes(), 0)) if r.ok is not None else None),
+            timeout=self.s.recovery_timeout)
 
     # --- gaps and recovery -----------------------------------------------------------------
     def _add_missing(self, st: Stream, lo: int, hi: int) -> None:
@@ -814,7 +833,8 @@ class Recorder:
             self.counters["recovered_episodes"] += 1
             self.errors.append(f"recovered episode {eid}: {len(seqs)} samples, {res.torn_bytes} torn bytes dropped")
             st = self._stream(header["device"])
-            st.info, st.run = info, info.get("run")
+            st.use_info(info)
+            st.run = info.get("run")
             ep = Episode(eid, header["device"], d, w, dict(info), int(header["s0"]),
                          received=SeqSet(int(header["s0"]), seqs), interrupted=True)
             stops = [e for e in ep_data["events"] if e.get("event") == "stop"]

@@ -55,7 +55,9 @@ class DeviceChannel:
         self._events = session.declare_publisher(k("events"), congestion_control=zenoh.CongestionControl.BLOCK)
         self._info_pub = session.declare_publisher(k("info"))
         self._token = session.liveliness().declare_token(k("alive"))
-        self._qinfo = session.declare_queryable(k("info"), lambda q: q.reply(q.key_expr, messages.pack({"type": "info", **self.info})))
+        # the info answered with the last sequence number published, as the heartbeat carries it
+        self._qinfo = session.declare_queryable(
+            k("info"), lambda q: q.reply(q.key_expr, messages.pack({"type": "info", **self.info, "seq": self.seq - 1})))
         self._qhist = session.declare_queryable(k("history"), self._serve_history)
         self._info_pub.put(messages.pack({"type": "info", **self.info}))
         self._last_info = time.monotonic()

@@ -144,3 +144,30 @@ def test_kill9_and_the_device_is_gone(bus, tmp_path):
             p.send_signal(signal.SIGINT)
             p.wait(10)
         t.join(10)
+
+
+def test_kill9_and_the_device_finishes_before_the_restart(bus, tmp_path):
+    """The device ends its route while no recorder runs, but still serves its history: the
+    restarted recorder asks it for its last sequence number and fetches the rest, so nothing is
+    lost although no live sample ever comes again."""
+    port, session = bus
+    store = str(tmp_path / "store")
+    p = spawn_recorder(port, store)
+    try:
+        wait_for(lambda: recorder_alive(session))
+        ch, t = start_device(session, "done-dev", 2.0)
+        wait_for(lambda: ch.seq > 600, 10, 0.01)
+        p.send_signal(signal.SIGKILL)
+        p.wait()
+        t.join(10)  # the route is over (and the final heartbeat sent) before the recorder is back
+        assert not t.is_alive() and ch.seq == 2001
+        (eid,) = episode_dirs(store)
+        p = spawn_recorder(port, store)
+        s = wait_for(lambda: read_summary(store, eid), 30)
+        ch.close()
+        assert s["status"] == "interrupted" and s["samples"] == 2001 and s["lost"] == 0, s
+        assert list(load_episode(os.path.join(store, eid, "episode.rec"))["seqs"]) == list(range(2001))
+    finally:
+        if p.poll() is None:
+            p.send_signal(signal.SIGINT)
+            p.wait(10)
