@@ -77,17 +77,27 @@ def start_device(session, name, seconds, seed=7):
     return ch, t
 
 
-def test_kill9_mid_episode_then_restart_recovers_everything(bus, tmp_path):
-    port, session = bus
-    store = str(tmp_path / "store")
+def record_then_kill(port, session, store, name, seconds, after):
+    """A recorder records device ``name`` (a ``seconds`` route) and is SIGKILLed once ``after``
+    samples are out; returns the still-running device's (channel, thread)."""
     p = spawn_recorder(port, store)
     try:
         wait_for(lambda: recorder_alive(session))
-        ch, t = start_device(session, "crash-dev", 3.0)
-        wait_for(lambda: ch.seq > 1200, 10, 0.01)
-        published = ch.seq
+        ch, t = start_device(session, name, seconds)
+        wait_for(lambda: ch.seq > after, 10, 0.01)
+    finally:
         p.send_signal(signal.SIGKILL)
         p.wait()
+    return ch, t
+
+
+def test_kill9_mid_episode_then_restart_recovers_everything(bus, tmp_path):
+    port, session = bus
+    store = str(tmp_path / "store")
+    ch, t = record_then_kill(port, session, store, "crash-dev", 3.0, 1200)
+    published = ch.seq
+    p = None
+    try:
         (eid,) = episode_dirs(store)
         rec = os.path.join(store, eid, "episode.rec")
         on_disk = ef.read_records(rec)
@@ -115,7 +125,7 @@ def test_kill9_mid_episode_then_restart_recovers_everything(bus, tmp_path):
         assert recovery["dropped_bytes"] == len(torn) and recovery["samples"] == samples
         assert ep["footer"]["status"] == "interrupted"
     finally:
-        if p.poll() is None:
+        if p is not None and p.poll() is None:
             p.send_signal(signal.SIGINT)
             p.wait(10)
 
@@ -123,13 +133,9 @@ def test_kill9_mid_episode_then_restart_recovers_everything(bus, tmp_path):
 def test_kill9_and_the_device_is_gone(bus, tmp_path):
     port, session = bus
     store = str(tmp_path / "store")
-    p = spawn_recorder(port, store)
+    ch, t = record_then_kill(port, session, store, "gone-dev", 3.0, 800)
+    p = None
     try:
-        wait_for(lambda: recorder_alive(session))
-        ch, t = start_device(session, "gone-dev", 3.0)
-        wait_for(lambda: ch.seq > 800, 10, 0.01)
-        p.send_signal(signal.SIGKILL)
-        p.wait()
         ch.stop.set()  # the device goes away with the recorder down: nothing to replay
         t.join(10)
         ch.close()
@@ -140,7 +146,7 @@ def test_kill9_and_the_device_is_gone(bus, tmp_path):
         assert s["status"] == "interrupted" and s["samples"] == samples
         assert os.path.exists(os.path.join(store, eid, "recorded.npy"))
     finally:
-        if p.poll() is None:
+        if p is not None and p.poll() is None:
             p.send_signal(signal.SIGINT)
             p.wait(10)
         t.join(10)
@@ -152,13 +158,9 @@ def test_kill9_and_the_device_finishes_before_the_restart(bus, tmp_path):
     lost although no live sample ever comes again."""
     port, session = bus
     store = str(tmp_path / "store")
-    p = spawn_recorder(port, store)
+    ch, t = record_then_kill(port, session, store, "done-dev", 2.0, 600)
+    p = None
     try:
-        wait_for(lambda: recorder_alive(session))
-        ch, t = start_device(session, "done-dev", 2.0)
-        wait_for(lambda: ch.seq > 600, 10, 0.01)
-        p.send_signal(signal.SIGKILL)
-        p.wait()
         t.join(10)  # the route is over (and the final heartbeat sent) before the recorder is back
         assert not t.is_alive() and ch.seq == 2001
         (eid,) = episode_dirs(store)
@@ -168,6 +170,6 @@ def test_kill9_and_the_device_finishes_before_the_restart(bus, tmp_path):
         assert s["status"] == "interrupted" and s["samples"] == 2001 and s["lost"] == 0, s
         assert list(load_episode(os.path.join(store, eid, "episode.rec"))["seqs"]) == list(range(2001))
     finally:
-        if p.poll() is None:
+        if p is not None and p.poll() is None:
             p.send_signal(signal.SIGINT)
             p.wait(10)
