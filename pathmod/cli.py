@@ -16,7 +16,7 @@ import numpy as np
 
 from .codec import to_plain
 from .metrics import PathMetrics, evaluate
-from .path import Path, PathError, load_path
+from .path import PathError, load_path
 from .scene import SceneError
 
 

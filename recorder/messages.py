@@ -17,7 +17,7 @@ import msgspec
 import numpy as np
 from msgspec import Meta
 
-from pathmod.codec import CodecError, decode_array, encode_array
+from pathmod.codec import encode_array
 
 VERSION = 1
 #: largest payload a decoder accepts (a sample is ~150 bytes; a path of 100k SE(3) nodes ~6 MB)

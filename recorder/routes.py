@@ -8,7 +8,7 @@ entry gets the straight line from start to goal. Orientations are rotation vecto
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -82,7 +82,6 @@ def route_for(scene) -> Route:
     if scene.start is None or scene.goal is None or scene.space.kind != "se3":
         from .devices.base import DeviceError
         raise DeviceError(f"scene {scene.name!r} has no route and no SE(3) start/goal for the scripted operator")
-    from pathmod.space import quat_angle
     rv = lambda q: _quat_to_rotvec(q)  # noqa: E731
     ext = float(np.linalg.norm(np.subtract(scene.space.high, scene.space.low)))
     return Route((Waypoint(tuple(scene.start[:3]), tuple(rv(scene.start[3:]))),

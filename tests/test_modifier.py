@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from pathmod.modifier import ModifierSettings, Segment, SegmentOutcome, Strategy, modify, register
+from pathmod.modifier import ModifierSettings, SegmentOutcome, Strategy, modify, register
 from pathmod.modifier.parts import NodeReport, REGISTRY, lookup
 from pathmod.modifier.standard import invalid_runs, invalid_runs_and_edges
 from pathmod.path import Path

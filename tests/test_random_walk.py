@@ -1,7 +1,6 @@
 import numpy as np
 import pytest
 
-from pathmod.metrics import evaluate
 from pathmod.modifier import ModifierSettings, modify
 from pathmod.path import Path
 from pathmod.scenes import load_scene

@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pathmod.modifier import ModifierSettings, Segment, modify
-from pathmod.modifier.parts import Context, lookup
+from pathmod.modifier import ModifierSettings, modify
+from pathmod.modifier.parts import lookup
 from pathmod.modifier.standard import strict_valid
 from pathmod.path import Path
 from pathmod.repair import DEFAULT_METHODS, make_settings, repair

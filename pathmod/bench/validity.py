@@ -34,7 +34,6 @@ class _PersistentBatch(MujocoChecker):
 
     def _collision_free_batch(self, qs):
         if self._batch is None:
-            import mujoco
             self._batch = _mjbatch.Batch(self.model, self.batch_size, self.nthread, persistent=True)
             self._qpos = self._batch.bind("qpos")
             self._qpos[:] = self.model.qpos0

@@ -131,7 +131,7 @@ class MujocoChecker(Checker):
 
     def _pick_engine(self, engine: str) -> str:
         if engine in ("auto", "c"):
-            from .cloop import CLoop, load
+            from .cloop import CLoop
             try:
                 self._cloop = CLoop(self.model, self.adr, self.nthread)
                 return "c"
