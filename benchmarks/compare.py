@@ -29,7 +29,8 @@ import time
 
 import numpy as np
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from services.procs import ROOT, child_env
+
 METHODS = ("pathmod", "random-walk", "ompl-repair", "ompl-rrtconnect")
 
 
@@ -54,7 +55,7 @@ def _evaluate(scene, checker, states, seconds, checks, clearance, extra=None) ->
 
 
 def _ompl(scene_name: str, path_file: str, seed: int, time_limit: float) -> dict | None:
-    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    env = child_env()
     limit = 3 * time_limit + 120  # both OMPL runs are bounded by time_limit; this is for hangs
     try:
         r = subprocess.run([sys.executable, "-m", "benchmarks.ompl_runner", scene_name, path_file, str(seed),

@@ -32,7 +32,7 @@ import tempfile
 import threading
 import time
 
-from services.procs import wait_until
+from services.procs import ROOT, child_env, wait_until
 
 from . import episode_file as ef
 
@@ -48,20 +48,13 @@ def _cpu_seconds(pid: int) -> float:
     return (int(parts[11]) + int(parts[12])) / os.sysconf("SC_CLK_TCK")
 
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-def _env() -> dict:
-    return dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
-
-
 def _spawn_recorder(port: int, store: str, flush: float, each_batch: bool = True, nice: int = 0) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "pathmod.cli", "serve", "recorder", "--store", store, "--spacing", "0",
                              "--no-publish", "--flush-interval", str(flush), "--nice", str(nice),
                              "--write-each-batch" if each_batch else "--no-write-each-batch",
                              "--resume-timeout", "3", "-m", "peer",
                              "-e", f"tcp/127.0.0.1:{port}", "--no-multicast-scouting"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=_env())
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=child_env())
 
 
 def floor_sink(port: int, out: str, store: str) -> None:
@@ -104,7 +97,7 @@ def floor_sink(port: int, out: str, store: str) -> None:
 def _spawn_floor(port: int, store: str) -> subprocess.Popen:
     os.makedirs(store, exist_ok=True)
     return subprocess.Popen([sys.executable, "-m", "recorder.bench", "floor", str(port), os.path.join(store, "floor.json"),
-                             store], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=_env(), cwd=ROOT)
+                             store], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=child_env(), cwd=ROOT)
 
 
 OLD = 0.02  # seconds: a sample published this long before the kill has reached the recorder

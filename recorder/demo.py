@@ -19,9 +19,7 @@ import subprocess
 import sys
 import time
 
-import numpy as np
-
-from services.procs import stop_process, wait_until
+from services.procs import child_env, stop_process, wait_until
 
 PREFIX = "pathmod"
 
@@ -31,12 +29,9 @@ class DemoError(RuntimeError):
 
 
 def _spawn(args: list[str], log: str) -> subprocess.Popen:
-    env = dict(os.environ)
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
     f = open(log, "w")
     return subprocess.Popen([sys.executable, "-m", "pathmod.cli", *args], stdout=f, stderr=subprocess.STDOUT,
-                            env=env, start_new_session=True)
+                            env=child_env(), start_new_session=True)
 
 
 def _wait(pred, timeout: float, what: str, step: float = 0.05):
@@ -50,7 +45,6 @@ def run_demo(args) -> int:
     import zenoh
     from pathmod.cli import metrics_table
     from pathmod.metrics import evaluate
-    from pathmod.path import Path
     from pathmod.scenes import load_scene
     from services.zenoh_config import loopback_config
     from . import keys

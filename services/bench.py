@@ -38,9 +38,8 @@ import time
 import numpy as np
 
 from .client import RepairClient
-from .procs import wait_until
+from .procs import ROOT, child_env, wait_until
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def _free_port() -> int:
@@ -54,7 +53,7 @@ class _Service:
     """``pathmod serve repair`` in a subprocess on a loopback port (the benchmark's session listens)."""
 
     def __init__(self, port: int, workers: int, sid: str, worker_threads: int = 1):
-        env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+        env = child_env()
         self.sid = sid
         self.proc = subprocess.Popen([sys.executable, "-m", "pathmod.cli", "serve", "repair", "--id", sid,
                                       "--workers", str(workers), "--worker-threads", str(worker_threads),
@@ -217,7 +216,7 @@ def run(args) -> int:
         # the overhead service's worker gets every core for its batches, as the local repair does
         svc = _Service(port, 1, "bench-overhead", worker_threads=os.cpu_count() or 1)
         echo = subprocess.Popen([sys.executable, "-m", "services.bench", "echo", str(port)], cwd=ROOT,
-                                env=dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", "")),
+                                env=child_env(),
                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         try:
             svc.wait(client)

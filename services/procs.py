@@ -2,9 +2,19 @@
 
 from __future__ import annotations
 
+import os
 import signal
 import subprocess
 import time
+
+#: the checkout holding pathmod, services and recorder (a subprocess must import these same ones)
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def child_env(**extra) -> dict:
+    """This process's environment for a child Python, with the checkout first on PYTHONPATH (and
+    ``extra`` variables set), so ``python -m pathmod.cli`` runs this code, installed or not."""
+    return dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""), **extra)
 
 
 def wait_until(pred, timeout: float, step: float = 0.05):

@@ -8,6 +8,8 @@ import sys
 
 import pytest
 
+from services.procs import child_env  # noqa: F401  (tests import it from here)
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # shared/ sits beside the clone (CI, /work/main); git worktrees sit one level deeper (/work/wt/NAME)
 SHARED = next((d for d in (os.path.join(os.path.dirname(ROOT), "shared"),
@@ -37,7 +39,5 @@ def shared_dir() -> str:
 def run_cli(*args, timeout=300, env=None):
     """Run ``python -m pathmod.cli ARGS`` in a subprocess; returns CompletedProcess."""
     import subprocess
-    e = dict(os.environ, **(env or {}))
-    e["PYTHONPATH"] = ROOT + os.pathsep + e.get("PYTHONPATH", "")
     return subprocess.run([sys.executable, "-m", "pathmod.cli", *map(str, args)], capture_output=True, text=True,
-                          timeout=timeout, env=e, cwd=ROOT)
+                          timeout=timeout, env=child_env(**(env or {})), cwd=ROOT)

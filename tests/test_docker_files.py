@@ -15,7 +15,7 @@ import sys
 import numpy as np
 import pytest
 
-from conftest import ROOT, free_port
+from conftest import ROOT, child_env, free_port
 from pathmod.metrics import evaluate
 from pathmod.path import Path
 from pathmod.scenes import load_scene
@@ -27,7 +27,7 @@ DOCKERFILE = os.path.join(ROOT, "docker", "Dockerfile")
 
 
 def _spawn(args, cwd, log):
-    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    env = child_env()
     return subprocess.Popen([sys.executable, "-m", "pathmod.cli", *args], cwd=cwd, env=env,
                             stdout=log, stderr=subprocess.STDOUT)
 

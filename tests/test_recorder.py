@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from conftest import ROOT, free_port
+from conftest import ROOT, child_env, free_port
 from pathmod.metrics import evaluate
 from pathmod.path import load_path
 from pathmod.scenes import load_scene
@@ -319,7 +319,7 @@ def test_mcap_and_npy_export(net):
 # --- the keyboard, through a pty, as a real `pathmod teleop` process -----------------------
 def test_keyboard_teleop_through_a_pty(net):
     master, slave = pty.openpty()
-    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    env = child_env()
     p = subprocess.Popen([sys.executable, "-m", "pathmod.cli", "teleop", "--device", "keyboard", "--scene", "walls",
                           "--device-id", "kbd", "--linger", "0.5", "-e", f"tcp/127.0.0.1:{net['port']}",
                           "--no-multicast-scouting"], stdin=slave, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
@@ -351,7 +351,7 @@ def test_keyboard_teleop_through_a_pty(net):
 
 # --- the command line --------------------------------------------------------------------------
 def run_cli(*args, timeout=60):
-    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    env = child_env()
     return subprocess.run([sys.executable, "-m", "pathmod.cli", *map(str, args)], capture_output=True, text=True,
                           timeout=timeout, env=env, cwd=ROOT)
 
@@ -460,7 +460,7 @@ def test_serve_recorder_runs_at_the_niceness_asked(tmp_path, nice):
     """--nice applies before zenoh starts its threads, so they (and the writer) inherit it; a
     niceness the process may not take (below 0 without root) is reported, not fatal."""
     port = free_port()
-    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    env = child_env()
     with zenoh.open(loopback_config(port, listen=True)) as s:
         p = subprocess.Popen([sys.executable, "-m", "pathmod.cli", "serve", "recorder", "--store", str(tmp_path / "st"),
                               "--nice", str(nice), "-e", f"tcp/127.0.0.1:{port}", "--no-multicast-scouting"],

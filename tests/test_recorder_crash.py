@@ -15,12 +15,11 @@ import signal
 import subprocess
 import sys
 import threading
-import time
 
 import pytest
 import zenoh
 
-from conftest import ROOT, free_port
+from conftest import ROOT, child_env, free_port
 from pathmod.scenes import load_scene
 from recorder import episode_file as ef
 from recorder.devices import make_device
@@ -31,7 +30,7 @@ from services.zenoh_config import loopback_config
 
 
 def spawn_recorder(port, store, *extra):
-    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    env = child_env()
     return subprocess.Popen([sys.executable, "-m", "pathmod.cli", "serve", "recorder", "--store", store,
                              "--spacing", "0", "--resume-timeout", "1.5", "-m", "peer", "-e",
                              f"tcp/127.0.0.1:{port}", "--no-multicast-scouting", *extra],

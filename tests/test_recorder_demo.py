@@ -2,18 +2,17 @@
 
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
 
 import numpy as np
 
-from conftest import ROOT
+from conftest import ROOT, child_env
 
 
 def test_demo_records_repairs_and_draws(tmp_path):
     out = tmp_path / "demo"
-    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    env = child_env()
     r = subprocess.run([sys.executable, "-m", "pathmod.cli", "demo", "--out", str(out), "--duration", "2"],
                        capture_output=True, text=True, timeout=180, env=env, cwd=ROOT)
     assert r.returncode == 0, r.stdout + r.stderr
@@ -27,7 +26,7 @@ def test_demo_records_repairs_and_draws(tmp_path):
 
 
 def test_demo_fails_cleanly_on_a_bad_scene(tmp_path):
-    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    env = child_env()
     r = subprocess.run([sys.executable, "-m", "pathmod.cli", "demo", "--out", str(tmp_path / "d"), "--scenes", "atlantis"],
                        capture_output=True, text=True, timeout=60, env=env, cwd=ROOT)
     assert r.returncode == 2 and "unknown scene 'atlantis'" in r.stderr

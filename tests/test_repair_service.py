@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from conftest import ROOT, free_port, run_cli
+from conftest import ROOT, child_env, free_port, run_cli
 from pathmod.codec import encode_array
 from pathmod.repair import make_settings, repair
 from pathmod.scenes import load_scene
@@ -488,7 +488,7 @@ def test_router_in_process_routes_between_clients(narrow):
 
 # --- scale-out: two services, one killed mid-stream --------------------------------------
 def _spawn_service(port, sid):
-    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    env = child_env()
     return subprocess.Popen([sys.executable, "-m", "pathmod.cli", "serve", "repair", "--id", sid, "--workers", "1",
                              "--no-auto-repair", "-e", f"tcp/127.0.0.1:{port}", "--no-multicast-scouting"],
                             cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
