@@ -162,25 +162,19 @@ def anchors(segment: Segment, ctx: Context) -> tuple[np.ndarray | None, np.ndarr
     replacement (``head``/``tail``), so a repaired path still begins at the start and ends at the
     goal. An anchor is None when there is nothing valid to join (e.g. the start itself collides).
     """
-    states, checker = ctx.states, ctx.checker
-    head, tail = [], []
-    if segment.before is not None:
-        qa = states[segment.before]
-    else:
-        qa = ctx.start if ctx.start is not None else None
-        if qa is not None and checker.is_valid(qa):
-            head = [np.asarray(qa, float)]
-        else:
-            qa = None
-    if segment.after is not None:
-        qb = states[segment.after]
-    else:
-        qb = ctx.goal if ctx.goal is not None else None
-        if qb is not None and checker.is_valid(qb):
-            tail = [np.asarray(qb, float)]
-        else:
-            qb = None
+    qa, head = _anchor(ctx, segment.before, ctx.start)
+    qb, tail = _anchor(ctx, segment.after, ctx.goal)
     return qa, qb, head, tail
+
+
+def _anchor(ctx: Context, index: int | None, query):
+    """(anchor, nodes to emit) for one side: the valid node at ``index``, else the query's end
+    when it is valid (emitted with the replacement), else nothing."""
+    if index is not None:
+        return ctx.states[index], []
+    if query is not None and ctx.checker.is_valid(query):
+        return query, [np.asarray(query, float)]
+    return None, []
 
 
 def progress(space, polyline: np.ndarray, qs: np.ndarray) -> np.ndarray:
