@@ -15,7 +15,6 @@ class SleepParams:
 
 @register("strategy", "test-sleep")
 class Sleep(Strategy):
-    name = "test-sleep"
     Params = SleepParams
 
     def modify(self, segment, ctx):
@@ -25,7 +24,6 @@ class Sleep(Strategy):
 
 @register("strategy", "test-crash")
 class Crash(Strategy):
-    name = "test-crash"
 
     def modify(self, segment, ctx):
         os._exit(3)

@@ -30,6 +30,8 @@ def register(kind: str, name: str):
         raise ValueError(f"unknown part kind {kind!r}")
 
     def deco(obj):
+        if kind == "strategy":
+            obj.name = name  # reports and parameter errors use it: one spelling, the registered one
         REGISTRY[kind][name] = obj
         return obj
     return deco
@@ -123,8 +125,9 @@ class Context:
 
 
 class Strategy:
-    """Base for segment modifiers. Subclasses set ``name``, a ``Params`` dataclass, and
-    ``modify``; they may also name the node evaluator and segmenter they expect."""
+    """Base for segment modifiers. Subclasses set a ``Params`` dataclass and ``modify``; they may
+    also name the node evaluator and segmenter they expect. ``register("strategy", NAME)`` sets
+    ``name`` (set it yourself for a strategy used without registering it)."""
     name = "strategy"
     node_evaluator = "collision"
     segmenter = "invalid-runs"

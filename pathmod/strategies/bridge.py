@@ -292,7 +292,6 @@ def shortcut_nodes(checker, nodes: list) -> list:
 
 @register("strategy", "bridge")
 class Bridge(Strategy):
-    name = "bridge"
     node_evaluator = "collision-and-strict-edges"
     segmenter = "invalid-runs-and-edges"
     Params = BridgeParams

@@ -37,7 +37,6 @@ def _progress(space, poly: np.ndarray, qs: np.ndarray) -> np.ndarray:
 
 @register("strategy", "ordered-random-walk")
 class OrderedRandomWalk(Strategy):
-    name = "ordered-random-walk"
     node_evaluator = "collision-and-strict-edges"
     segmenter = "invalid-runs-and-edges"
     Params = OrderedRandomWalkParams

@@ -32,7 +32,6 @@ class RandomWalkParams:
 
 @register("strategy", "random-walk")
 class RandomWalk(Strategy):
-    name = "random-walk"
     node_evaluator = "collision"
     segmenter = "invalid-runs"
     Params = RandomWalkParams

@@ -163,7 +163,6 @@ class _Retractor:
 
 @register("strategy", "retraction")
 class Retraction(Strategy):
-    name = "retraction"
     node_evaluator = "collision-and-strict-edges"
     segmenter = "invalid-runs-and-edges"
     Params = RetractionParams
