@@ -7,9 +7,8 @@ one. One ``WorkerHandle`` is driven by exactly one thread of the service (not th
 A task is a dict (pickled over a pipe): scene, states, methods, params, postprocess,
 path_evaluator, seed, time_budget, query, and ``reply`` (what the repair reply says besides the
 result: request id, service, path id, metadata, receipt and dispatch times). The worker encodes
-the reply itself, so the service only forwards bytes: the answer is ``("ok", reply bytes,
-accepted, seconds)`` or ``("error", code, message)`` with a protocol error code. Without
-``reply`` (a task run in-process) the answer is ``("ok", states, summary, seconds)``.
+the reply itself, so the service only forwards bytes: the answer is ``("ok", reply bytes)`` or
+``("error", code, message)`` with a protocol error code.
 """
 
 from __future__ import annotations
@@ -73,11 +72,7 @@ def run_task(task: dict, registry, checkers: dict, loading=lambda done: None, nt
     except (ValueError, TypeError) as e:  # strategy parameters are checked when the strategy is built
         return ("error", "bad_settings", f"{type(e).__name__}: {e}")
     seconds = time.perf_counter() - t0
-    summary = report.summary()
-    if "reply" not in task:
-        return ("ok", report.path.states, summary, seconds)
-    return ("ok", encode_reply(task["reply"], scene, report.path.states, summary, seconds), bool(summary["accepted"]),
-            seconds)
+    return ("ok", encode_reply(task["reply"], scene, report.path.states, report.summary(), seconds))
 
 
 def encode_reply(info: dict, scene, states, summary: dict, seconds: float) -> bytes:
