@@ -32,7 +32,7 @@ import tempfile
 import threading
 import time
 
-from services.procs import ROOT, child_env, wait_until
+from services.procs import ROOT, child_env, free_port, wait_until
 
 from . import episode_file as ef
 
@@ -211,11 +211,7 @@ def run(args) -> int:
     floor = not getattr(args, "no_floor", False)
     nice = getattr(args, "recorder_nice", -10)
     tmp = tempfile.mkdtemp(prefix="pathmod-bench-recorder-")
-    import socket
-    sock = socket.socket()
-    sock.bind(("127.0.0.1", 0))
-    port = sock.getsockname()[1]
-    sock.close()
+    port = free_port()
     out = {"devices": n, "seconds": seconds, "rate_hz": rate, "flush_interval_s": flush, "write_each_batch": each_batch,
            "recorder_nice_asked": nice}
     try:

@@ -19,7 +19,7 @@ import subprocess
 import sys
 import time
 
-from services.procs import child_env, stop_process, wait_until
+from services.procs import child_env, free_port, stop_process, wait_until
 
 PREFIX = "pathmod"
 
@@ -65,7 +65,7 @@ def run_demo(args) -> int:
     for s in scenes:
         load_scene(s)  # unknown scenes fail here, before anything starts
     old = set(os.listdir(store)) if os.path.isdir(store) else set()  # an --out used before
-    port = args.port or _free_port()
+    port = args.port or free_port()
     ep = f"tcp/127.0.0.1:{port}"
     zargs = ["-m", "peer", "-e", ep, "--no-multicast-scouting"]
     procs: dict[str, subprocess.Popen] = {}
@@ -167,10 +167,3 @@ def _check(procs) -> None:
     for name, p in procs.items():
         if p.poll() is not None:
             raise DemoError(f"{name} exited early with {p.returncode}")
-
-
-def _free_port() -> int:
-    import socket
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]

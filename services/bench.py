@@ -38,15 +38,8 @@ import time
 import numpy as np
 
 from .client import RepairClient
-from .procs import ROOT, child_env, wait_until
+from .procs import ROOT, child_env, free_port, wait_until
 
-
-
-def _free_port() -> int:
-    import socket
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class _Service:
@@ -209,7 +202,7 @@ def run(args) -> int:
     quick = getattr(args, "quick", False)
     reps = 10 if quick else 50
     n, rounds = (8, 1) if quick else (16, 3)
-    port = _free_port()
+    port = free_port()
     result = {"machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
                           "load_before": os.getloadavg()[0]}}
     with zenoh.open(loopback_config(port, listen=True)) as session, RepairClient(session) as client:

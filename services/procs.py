@@ -11,6 +11,14 @@ import time
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 nobody listens on now (parallel runs get different ones)."""
+    import socket
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def child_env(**extra) -> dict:
     """This process's environment for a child Python, with the checkout first on PYTHONPATH (and
     ``extra`` variables set), so ``python -m pathmod.cli`` runs this code, installed or not."""

@@ -3,25 +3,17 @@
 from __future__ import annotations
 
 import os
-import socket
 import sys
 
 import pytest
 
-from services.procs import child_env  # noqa: F401  (tests import it from here)
+from services.procs import child_env, free_port  # noqa: F401  (tests import them from here)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # shared/ sits beside the clone (CI, /work/main); git worktrees sit one level deeper (/work/wt/NAME)
 SHARED = next((d for d in (os.path.join(os.path.dirname(ROOT), "shared"),
                            os.path.join(os.path.dirname(os.path.dirname(ROOT)), "shared")) if os.path.isdir(d)),
               os.path.join(os.path.dirname(ROOT), "shared"))
-
-
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 nobody listens on now (parallel runs get different ones)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture
