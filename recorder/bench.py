@@ -65,7 +65,8 @@ def floor_sink(port: int, out: str, store: str) -> None:
     import numpy as np
     import zenoh
     from services.zenoh_config import loopback_config
-    from .service import DRAIN_BATCH, IDLE_SLEEP, LAT_BIN_NS, LAT_BINS, SAMPLE_QUEUE, hist_percentile_ms
+    from .latency import LAT_BIN_NS, LAT_BINS, hist_percentile_ms
+    from .service import DRAIN_BATCH, IDLE_SLEEP, SAMPLE_QUEUE
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     hist = np.zeros(LAT_BINS, dtype=np.int64)

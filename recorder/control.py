@@ -1,0 +1,109 @@
+"""Control: the requests on ``recorder/<id>/control`` (list, get, export, start, stop, pause,
+resume, mark, discard), answered by the writer thread in order with the samples, so "stop" means
+"after the last sample seen". Bad requests get one error reply and are counted in ``bad_control``.
+
+:class:`Control` is one part of :class:`recorder.service.Recorder` (a mixin): it uses the
+Recorder's ``s``, ``streams``, ``done``, ``_error``, ``_finisher`` and the episode operations of
+recorder.episodes.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+from . import episode_file as ef
+from . import keys, messages
+from .episodes import read_summary
+from .streams import Stream
+
+
+class Control:
+    """One handler per op (``_op_<name>``); the episode events share one."""
+
+    def _on_control(self, query, *_):
+        try:
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            req = messages.decode_control(payload)
+            handler = getattr(self, f"_op_{req['op']}", None) or self._op_episode_event
+            reply = handler(req, query)
+        except (messages.MessageError, ValueError, KeyError) as e:
+            self._reject_control(query, str(e) if not isinstance(e, KeyError) else f"unknown {e}")
+            return
+        if reply is not None:  # None: answered later, by the finisher thread
+            query.reply(query.key_expr, messages.pack({"type": "control_reply", "ok": True, **reply}))
+
+    def _reject_control(self, query, msg: str) -> None:
+        self._error("bad_control", f"control: {msg}")
+        query.reply_err(messages.pack({"type": "error", "error": msg}))
+
+    def _op_list(self, req, query) -> dict:
+        eps = [ep.brief() for st in self.streams.values() for ep in [st.episode, *st.closing] if ep]
+        shown = ("episode", "device", "status", "samples", "lost", "scene", "repaired", "interrupted")
+        return {"episodes": eps + [{k: v for k, v in s.items() if k in shown} for s in self.done.values()]}
+
+    def _op_get(self, req, query) -> dict:
+        eid = keys.check_id(req["episode"], "episode id")
+        for st in self.streams.values():
+            for ep in [st.episode, *st.closing]:
+                if ep is not None and ep.id == eid:
+                    return {"episode": ep.brief()}
+        s = self.done.get(eid) or read_summary(os.path.join(self.s.store, eid))
+        if s is None:
+            raise ValueError(f"no episode {eid!r}")
+        out = {"episode": s, "dir": os.path.join(self.s.store, eid)}
+        if req.get("states"):
+            from pathmod.codec import encode_array
+            from pathmod.path import Path
+            for which in ("recorded", "repaired"):
+                f = os.path.join(self.s.store, eid, f"{which}.msgpack")
+                if os.path.exists(f):
+                    with open(f, "rb") as fh:
+                        out[which] = encode_array(Path.from_msgpack(fh.read()).states)
+        return out
+
+    def _op_export(self, req, query) -> None:
+        from .export import EXPORTERS, export_episode
+        eid = keys.check_id(req["episode"], "episode id")
+        d = os.path.join(self.s.store, eid)
+        if not os.path.isfile(os.path.join(d, "episode.rec")):
+            raise ValueError(f"no episode {eid!r}")
+        fmt = req.get("format", "mcap")
+        if fmt not in EXPORTERS:
+            raise ValueError(f"unknown export format {fmt!r} ({', '.join(EXPORTERS)})")
+
+        def job():  # minutes of samples take seconds to export: never on the writer thread
+            try:
+                f = export_episode(os.path.join(d, "episode.rec"), os.path.join(d, f"{eid}.{fmt}"), fmt)
+                query.reply(query.key_expr, messages.pack({"type": "control_reply", "ok": True, "file": f}))
+            except Exception as e:
+                self._reject_control(query, f"export failed: {type(e).__name__}: {e}")
+        self._finisher.submit(job)
+        return None
+
+    def _device_stream(self, req) -> Stream:
+        dev = keys.check_id(req["device"], "device id")
+        st = self.streams.get(dev)
+        if st is None or st.info is None:
+            raise ValueError(f"unknown device {dev!r} (no samples or info from it yet)")
+        return st
+
+    def _op_start(self, req, query) -> dict:
+        st = self._device_stream(req)
+        if st.episode is not None:
+            raise ValueError(f"device {st.device!r} is already recording episode {st.episode.id}")
+        ep = self._new_episode(st, st.max_seq + 1, source="control")  # from the next sample on
+        ep.writer.append_map(ef.EVENT, {"event": "start", "seq": ep.s0, "source": "control", "t_wall_ns": time.time_ns()})
+        return {"episode": ep.id, "s0": ep.s0}
+
+    def _op_episode_event(self, req, query) -> dict:
+        """stop, pause, resume, mark, discard: at the last sample seen from the device."""
+        st = self._device_stream(req)
+        ep, op = st.episode, req["op"]
+        if ep is None:
+            raise ValueError(f"device {st.device!r} has no episode recording")
+        if op == "pause" and ep.paused or op == "resume" and not ep.paused:
+            raise ValueError(f"episode {ep.id} is already {'paused' if ep.paused else 'recording'}")
+        extra = {"label": req["label"]} if "label" in req else {}
+        self._episode_event(st, ep, op, st.max_seq, extra, source="control")
+        return {"episode": ep.id, "seq": st.max_seq}

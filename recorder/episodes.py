@@ -1,0 +1,253 @@
+"""Episodes: one device's recording from start to stop, its file, and recovery after a crash.
+
+An episode is started by the device's ``start`` event or a control ``start``, ended by ``stop``
+(or interrupted: the device restarted or vanished), thrown away by ``discard``. Its samples go to
+an append-only ``episode.rec`` (see episode_file); once stopped and nothing within it is still
+being fetched, the file gets a footer and is closed, and the finisher thread turns it into a
+path (recorder.publishing). After a crash (or a stop while recording) the next start finds the
+files without a footer, truncates them to their last good record and resumes them.
+
+:class:`Episodes` is one part of :class:`recorder.service.Recorder` (a mixin over the writer
+thread's state): it uses the Recorder's ``s``, ``streams``, ``done``, ``counters``, ``errors``,
+``_finisher``, ``_safe``, and ``_stream`` / ``_declare_lost`` of recorder.streams and
+``_finalise`` of recorder.publishing. Runs on the writer thread (recovery: before it starts).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import episode_file as ef
+from .finalize import load_episode
+from .streams import GapRequest, Stream
+
+
+class SeqSet:
+    """The sequence numbers an episode holds, one bit each from the episode's first (``base``)."""
+
+    def __init__(self, base: int, seqs=()):
+        self.base, self.bits, self.n = base, bytearray(), 0
+        for q in seqs:
+            self.add(int(q))
+
+    def add(self, seq: int) -> None:
+        i = seq - self.base
+        if i < 0:
+            raise ValueError("sequence number before the episode")
+        byte, bit = i >> 3, 1 << (i & 7)
+        if byte >= len(self.bits):
+            self.bits.extend(bytes(max(byte + 1 - len(self.bits), len(self.bits), 1024)))
+        if not self.bits[byte] & bit:
+            self.bits[byte] |= bit
+            self.n += 1
+
+    def __contains__(self, seq: int) -> bool:
+        i = seq - self.base
+        return 0 <= i and (i >> 3) < len(self.bits) and bool(self.bits[i >> 3] & (1 << (i & 7)))
+
+    def __len__(self) -> int:
+        return self.n
+
+
+@dataclass
+class Episode:
+    id: str
+    device: str
+    dir: str
+    writer: ef.EpisodeWriter
+    info: dict
+    s0: int
+    s1: int | None = None
+    received: SeqSet | None = None
+
+    def __post_init__(self):
+        if self.received is None:
+            self.received = SeqSet(self.s0)
+    paused: bool = False
+    interrupted: bool = False
+    status: str = "recording"  # recording | paused | closing | finalizing | done | discarded | interrupted
+    duplicates: int = 0
+    out_of_order: int = 0
+    recovered: int = 0
+    lost: int = 0
+    marks: int = 0
+    resume_deadline: float | None = None
+    t_first: int | None = None  # device stamps (ns) of the earliest and latest stored samples
+    t_last: int | None = None
+
+    def holds(self, seq: int) -> bool:
+        return seq >= self.s0 and (self.s1 is None or seq <= self.s1)
+
+    def brief(self) -> dict:
+        return {"episode": self.id, "device": self.device, "status": "paused" if self.paused else self.status,
+                "samples": len(self.received), "s0": self.s0, "s1": self.s1, "lost": self.lost,
+                "duplicates": self.duplicates, "out_of_order": self.out_of_order, "recovered": self.recovered,
+                "interrupted": self.interrupted, "scene": self.info.get("scene"),
+                "rate_nominal_hz": self.info.get("rate_hz"), "rate_achieved_hz": self.rate()}
+
+    def rate(self) -> float | None:
+        """A live estimate (pauses count as time; the finished path's metadata excludes them)."""
+        if self.t_first is None or self.t_last is None or self.t_last <= self.t_first:
+            return None
+        return (len(self.received) - 1) / ((self.t_last - self.t_first) / 1e9)
+
+
+def write_summary(d: str, summary: dict) -> None:
+    """``<d>/summary.json``, replaced atomically (a crash leaves the old one or the new one)."""
+    tmp = os.path.join(d, "summary.json.tmp")
+    with open(tmp, "w") as f:
+        json.dump(summary, f, indent=1, default=lambda o: o.item() if hasattr(o, "item") else str(o))
+    os.replace(tmp, os.path.join(d, "summary.json"))
+
+
+def read_summary(d: str) -> dict | None:
+    try:
+        with open(os.path.join(d, "summary.json")) as f:
+            return json.load(f)
+    except (OSError, ValueError):
+        return None
+
+
+class Episodes:
+    """Opening, events, stopping, discarding and closing episodes; resuming them after a crash."""
+
+    def _new_episode(self, st: Stream, s0: int, source: str) -> Episode:
+        stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime())
+        eid = base = f"{st.device}-{stamp}-{s0}"
+        k = 1
+        while True:  # a device restarted within the same second must not append to an old episode
+            d = os.path.join(self.s.store, eid)
+            try:
+                os.makedirs(d)
+                break
+            except FileExistsError:
+                k += 1
+                eid = f"{base}.{k}"
+        w = ef.EpisodeWriter(os.path.join(d, "episode.rec"), self.s.flush_interval, self.s.fsync)
+        w.append_map(ef.HEADER, {"format": "pathmod.episode", "version": 1, "episode": eid, "device": st.device,
+                                 "info": st.info, "s0": s0, "recorder": self.s.recorder_id,
+                                 "created_wall_ns": time.time_ns(), "source": source})
+        ep = Episode(eid, st.device, d, w, dict(st.info), s0)
+        st.episode = ep
+        # samples that arrived before a late (recovered) start event belong to it
+        for seq, raw in list(st.idle):
+            if seq >= s0 and seq not in ep.received:
+                w.append(ef.SAMPLE, raw, None)
+                ep.received.add(seq)
+                self.counters["stored"] += 1
+        st.idle.clear()
+        return ep
+
+    def _episode_event(self, st: Stream, ep: Episode, ev: str, seq: int, extra: dict, source: str) -> None:
+        rec = {"event": ev, "seq": seq, "source": source, "t_wall_ns": time.time_ns()}
+        if "label" in extra:
+            rec["label"] = str(extra["label"])[:200]
+        ep.writer.append_map(ef.EVENT, rec)
+        if ev == "stop":
+            self._stop_episode(st, seq)
+        elif ev == "discard":
+            self._discard(st, ep)
+        elif ev == "pause":
+            ep.paused = True
+        elif ev == "resume":
+            ep.paused = False
+        elif ev == "mark":
+            ep.marks += 1
+
+    def _stop_episode(self, st: Stream, s1: int, interrupted: bool = False) -> None:
+        ep = st.episode
+        if ep is None:
+            return
+        ep.s1 = max(s1, ep.s0 - 1)
+        ep.interrupted = ep.interrupted or interrupted
+        ep.status = "closing"
+        st.episode = None
+        st.closing.append(ep)
+        if interrupted:
+            # nothing more will come: whatever is still missing is lost
+            pending = sorted(s for s in st.missing if ep.holds(s))
+            if pending:
+                st.requests = [r for r in st.requests if r.hi < ep.s0 or r.lo > ep.s1]
+                self._declare_lost(st, pending)
+        self._maybe_finish(st, ep)
+
+    def _discard(self, st: Stream, ep: Episode) -> None:
+        ep.status = "discarded"
+        ep.writer.append_map(ef.FOOTER, {"status": "discarded", "t_wall_ns": time.time_ns()})
+        ep.writer.close()
+        if st.episode is ep:
+            st.episode = None
+        if ep in st.closing:
+            st.closing.remove(ep)
+        self.done[ep.id] = {**ep.brief(), "status": "discarded"}
+        write_summary(ep.dir, self.done[ep.id])
+
+    def _maybe_finish(self, st: Stream, ep: Episode) -> None:
+        if ep.status != "closing":
+            return
+        if any(ep.holds(s) for s in st.missing):
+            return
+        ep.status = "finalizing"
+        st.closing.remove(ep)
+        status = "interrupted" if ep.interrupted else "complete"
+        ep.writer.append_map(ef.FOOTER, {"status": status, "s0": ep.s0, "s1": ep.s1, "duplicates": ep.duplicates,
+                                         "out_of_order": ep.out_of_order, "recovered": ep.recovered,
+                                         "lost": ep.lost, "samples": len(ep.received), "t_wall_ns": time.time_ns()})
+        ep.writer.close(sync=True)
+        self._finisher.submit(self._safe, self._finalise, ep.dir, ep.brief())
+
+    # --- crash recovery --------------------------------------------------------------------
+    def _recover_store(self) -> None:
+        """Finished episodes are listed; an episode file without a footer (the recorder died)
+        is truncated to its last good record, marked interrupted, and resumed: samples of the
+        same device run continue it, and what the recorder missed is fetched from history."""
+        for eid in sorted(os.listdir(self.s.store)):
+            d = os.path.join(self.s.store, eid)
+            rec = os.path.join(d, "episode.rec")
+            if not os.path.isfile(rec):
+                continue
+            summ = read_summary(d)
+            if summ is not None and summ.get("status") in ("complete", "interrupted", "discarded"):
+                self.done[eid] = summ
+                continue
+            res = ef.read_records(rec)
+            if res.torn_bytes:
+                ef.truncate_to(rec, res.good_bytes)
+            ep_data = load_episode(rec)
+            header = ep_data["header"]
+            if header is None:
+                self.errors.append(f"{rec}: no readable header, left as is")
+                continue
+            if ep_data["footer"] is not None:  # died while finalising: finish the job
+                self._finisher.submit(self._safe, self._finalise, d, {"episode": eid, "device": header["device"]})
+                continue
+            info = header["info"]
+            w = ef.EpisodeWriter(rec, self.s.flush_interval, self.s.fsync)
+            seqs = ep_data["seqs"]
+            w.append_map(ef.RECOVERY, {"records": len(res.records), "dropped_bytes": res.torn_bytes,
+                                       "problem": res.problem, "samples": int(len(seqs)),
+                                       "last_seq": int(seqs[-1]) if len(seqs) else None, "t_wall_ns": time.time_ns()})
+            w.flush()
+            self.counters["recovered_episodes"] += 1
+            self.errors.append(f"recovered episode {eid}: {len(seqs)} samples, {res.torn_bytes} torn bytes dropped")
+            st = self._stream(header["device"])
+            st.use_info(info)
+            st.run = info.get("run")
+            ep = Episode(eid, header["device"], d, w, dict(info), int(header["s0"]),
+                         received=SeqSet(int(header["s0"]), seqs), interrupted=True)
+            stops = [e for e in ep_data["events"] if e.get("event") == "stop"]
+            st.max_seq = int(seqs[-1]) if len(seqs) else ep.s0 - 1
+            holes = np.setdiff1d(np.arange(ep.s0, st.max_seq + 1), seqs).tolist()
+            if holes:
+                st.missing.update(holes)
+                st.requests.append(GapRequest(holes[0], holes[-1], due=time.monotonic()))
+            st.last_rx = time.monotonic()
+            ep.resume_deadline = time.monotonic() + self.s.resume_timeout
+            st.episode = ep
+            if stops:
+                self._stop_episode(st, int(stops[-1]["seq"]))

@@ -1,0 +1,114 @@
+"""Publishing: a closed episode becomes a path, goes to the repair service, and its answer is stored.
+
+Runs on the *finisher* thread (reading a long episode back must not delay other devices' writes):
+the episode file is read back and turned into a path (recorder.finalize), stored as
+``recorded.msgpack`` / ``recorded.npy`` with ``summary.json``, and published on ``paths/<id>``.
+Until the repair service answers on ``repaired/<id>`` the path is re-published every
+``republish_interval`` seconds, ``republish_count`` times; the answer is checked against the
+recorded path and stored as ``repaired.msgpack`` / ``repaired.npy`` (or, when the repair failed,
+as ``repair_error`` in the summary).
+
+:class:`Publishing` is one part of :class:`recorder.service.Recorder` (a mixin): it uses the
+Recorder's ``s``, ``session``, ``done``, ``counters``, ``errors``, ``_error``, ``_finisher`` and
+``_safe``.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+from . import keys, messages
+from .episodes import read_summary, write_summary
+from .finalize import episode_path, load_episode
+
+
+class Publishing:
+    """Finalising closed episodes into paths, publishing them, storing the repair's answer."""
+
+    def _spacing(self, scene_name: str):
+        sp = self.s.spacing
+        if sp == "auto":
+            try:
+                from pathmod.scenes import load_scene
+                return load_scene(scene_name).resolution
+            except Exception:
+                return None
+        return float(sp) if sp else None
+
+    def _finalise(self, d: str, brief: dict) -> None:
+        ep = load_episode(os.path.join(d, "episode.rec"))
+        info = (ep["header"] or {}).get("info") or {}
+        path, meta = episode_path(ep, self._spacing(info.get("scene", "")))
+        path.save(os.path.join(d, "recorded.msgpack"))
+        path.save(os.path.join(d, "recorded.npy"))
+        status = "interrupted" if meta["interrupted"] else "complete"
+        summary = {**brief, **meta, "status": status, "recorded": "recorded.msgpack", "repaired": None}
+        write_summary(d, summary)
+        self.done[meta["episode"]] = summary
+        if self.s.publish and len(path) >= 2:
+            self._publish(meta["episode"], path)
+            self._pending_publish[meta["episode"]] = [time.monotonic() + self.s.republish_interval, self.s.republish_count]
+
+    def _publish(self, pid: str, path) -> None:
+        msg = messages.encode_path_message(pid, path.metadata.get("scene") or "", path.space.describe(), path.states,
+                                           None, path.metadata)
+        import zenoh
+        self.session.put(keys.paths(self.s.prefix, pid), msg, congestion_control=zenoh.CongestionControl.BLOCK)
+        self.counters["published"] += 1
+
+    def _republish_due(self, now: float) -> None:
+        """On the writer's tick: hand the paths whose re-publishing is due to the finisher."""
+        for pid, (due, left) in list(self._pending_publish.items()):
+            if now >= due:
+                if left <= 0:
+                    del self._pending_publish[pid]
+                else:
+                    self._pending_publish[pid] = [now + self.s.republish_interval, left - 1]
+                    self._finisher.submit(self._safe, self._republish, pid)
+
+    def _republish(self, pid: str) -> None:
+        summ = self.done.get(pid)
+        if not summ or summ.get("repaired") or summ.get("repair_error"):
+            self._pending_publish.pop(pid, None)
+            return
+        from pathmod.path import Path
+        with open(os.path.join(self.s.store, pid, "recorded.msgpack"), "rb") as f:
+            self._publish(pid, Path.from_msgpack(f.read()))
+
+    def _on_repaired(self, key: str, payload: bytes) -> None:
+        pid = keys.chunk(key, -1)
+        try:
+            m = messages.decode_repaired(payload)
+        except messages.MessageError as e:
+            self._error("rejected", f"repaired {pid}: {e}")
+            return
+        d = os.path.join(self.s.store, pid)
+        summ = self.done.get(pid) or read_summary(d)
+        if summ is None or not os.path.exists(os.path.join(d, "recorded.msgpack")):
+            self._error("rejected", f"repaired path for unknown episode {pid!r}")
+            return
+        self._pending_publish.pop(pid, None)
+        if not m["ok"]:
+            self.errors.append(f"repair of {pid} failed: {m['code']}: {m['message']}")
+            summ = {**summ, "repair_error": f"{m['code']}: {m['message']}"}
+            write_summary(d, summ)
+            self.done[pid] = summ
+            return
+        from pathmod.path import Path
+        with open(os.path.join(d, "recorded.msgpack"), "rb") as f:
+            rec = Path.from_msgpack(f.read())
+        if m["states"].shape[1:] != (rec.space.dim,):
+            self._error("rejected", f"repaired {pid}: states of dimension {m['states'].shape[1:]} for a {rec.space.dim}-D space")
+            return
+        meta = {**m["metadata"], "episode": pid, "repaired_from": "recorded.msgpack"}
+        for k in ("accepted", "before", "after", "service"):
+            if m.get(k) is not None:
+                meta[k] = m[k]
+        rp = Path(m["states"], rec.space, meta)
+        rp.save(os.path.join(d, "repaired.msgpack"))
+        rp.save(os.path.join(d, "repaired.npy"))
+        summ = {**summ, "repaired": "repaired.msgpack", "repaired_nodes": len(rp), "repair_accepted": m.get("accepted")}
+        write_summary(d, summ)
+        self.done[pid] = summ
+        self.counters["repaired"] += 1

@@ -1,0 +1,333 @@
+"""Streams: each device's samples as they arrive, and the bookkeeping of its sequence gaps.
+
+Per device the recorder tracks the sequence: a sample beyond the next expected one opens a gap
+(a :class:`GapRequest`), which is fetched from the device's history queryable (retried
+``recovery_retries`` times); what is still missing after that is recorded as lost (a GAP record),
+attributed to the episode it falls in. Repeated sequence numbers are duplicates (counted, not
+stored); late ones that fill a gap are out of order (stored, counted). A new ``run`` (the
+device's start time) means the device restarted: its sequence begins again.
+
+:class:`Streams` is one part of :class:`recorder.service.Recorder` (a mixin over the writer
+thread's state, so the per-sample path costs no more calls than one class did): it uses the
+Recorder's ``s``, ``session``, ``q``, ``streams``, ``counters``, ``rx_hist``, ``_error`` and the
+episode operations of :class:`recorder.episodes.Episodes`. Runs on the writer thread only.
+"""
+
+from __future__ import annotations
+
+import collections
+import time
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+from . import episode_file as ef
+from . import keys, messages
+from .latency import LAT_BIN_US, LAT_BINS
+
+#: a sample this far beyond the last one is rejected, not taken as a gap: no device loses five
+#: minutes at 1 kHz and comes back, and tracking that many missing numbers would cost memory
+MAX_SEQ_JUMP = 300_000
+MAX_DEVICES = 1000  # streams tracked at once (each keeps a small ring of recent samples)
+
+if TYPE_CHECKING:
+    from .episodes import Episode
+
+
+@dataclass(eq=False, slots=True)
+class GapRequest:
+    """Sequence numbers ``lo..hi`` (inclusive) to fetch from a device's history. Compared by
+    identity: the writer finds the request a history reply answers by the object itself."""
+
+    lo: int
+    hi: int
+    attempts: int = 0  # history queries sent so far
+    due: float = 0.0  # time.monotonic() at which to send the next one
+    in_flight: bool = False  # a query is out and its replies not finished
+
+
+@dataclass
+class Stream:
+    device: str
+    run: int | None = None
+    info: dict | None = None
+    max_seq: int = -1
+    missing: set = field(default_factory=set)
+    requests: list[GapRequest] = field(default_factory=list)
+    # the last samples outside any episode, (seq, raw): a start event recovered late claims them
+    idle: collections.deque = field(default_factory=lambda: collections.deque(maxlen=2048))
+    episode: Episode | None = None
+    closing: list = field(default_factory=list)
+    alive: bool = True
+    last_rx: float = 0.0
+    dim: int = 7  # configuration size of the device's space (set with info)
+
+    def use_info(self, info: dict) -> None:
+        self.info = info
+        sp = info["space"]
+        self.dim = len(sp.get("low", ())) if sp.get("type") == "joints" else 7
+
+
+class Streams:
+    """Sample intake, device info and liveliness, gap requests and history replies."""
+
+    # --- samples ---------------------------------------------------------------------------
+    def _on_sample_raw(self, key, payload: bytes, rx_ns: int) -> None:
+        self.counters["received"] += 1
+        try:
+            m = messages.decode_sample(payload)
+            dev = self._key_dev.get(key)
+            if dev is None:
+                dev = keys.check_id(keys.chunk(key, -2), "device id")
+                if len(self._key_dev) < 10_000:
+                    self._key_dev[key] = dev
+            if m["device"] != dev:
+                raise messages.MessageError(f"sample from {m['device']!r} published on the key of {dev!r}")
+        except (messages.MessageError, ValueError) as e:
+            self._error("rejected", f"{key}: {e}")
+            return
+        self.rx_hist[min(LAT_BINS - 1, max(0, (rx_ns - m["t_mono"]) // 1000 // LAT_BIN_US))] += 1
+        self._on_sample(m, payload, live=True)
+
+    def _stream(self, dev: str) -> Stream:
+        st = self.streams.get(dev)
+        if st is None:
+            if len(self.streams) >= MAX_DEVICES:
+                raise ValueError(f"too many devices ({MAX_DEVICES}); not tracking {dev!r}")
+            st = self.streams[dev] = Stream(dev)
+        return st
+
+    def _on_sample(self, m: dict, payload: bytes, live: bool) -> None:
+        try:
+            st = self._stream(m["device"])
+        except ValueError as e:
+            self._error("rejected", str(e))
+            return
+        st.last_rx = time.monotonic()
+        st.alive = True
+        seq = m["seq"]
+        run = m.get("run")
+        if run is not None and st.run is not None and run != st.run:
+            if run < st.run:  # from a previous run of the device (a late history reply)
+                self.counters["stale"] += 1
+                return
+            self._restart_stream(st, run)
+        events = m["events"]
+        for e in events:
+            if e["event"] == "start" and isinstance(e.get("info"), dict):
+                self._set_info(st, e["info"])
+        if run is not None and st.run is None:
+            st.run = run
+        if st.info is None:
+            # no episode can hold it before the device's info arrives (at most a second): track only
+            self.counters["before_info"] += 1
+            st.max_seq = max(st.max_seq, seq)
+            return
+        dim = st.dim
+        if len(m["q"]) != dim:
+            self._error("rejected", f"sample {seq} from {st.device}: configuration of dimension {len(m['q'])}, "
+                                    f"its {st.info['space'].get('type')} space needs {dim}")
+            return
+        if live and st.episode is not None and st.episode.resume_deadline is not None:
+            st.episode.resume_deadline = None  # the device of a recovered episode is back
+        if seq > st.max_seq + MAX_SEQ_JUMP and st.max_seq >= 0:
+            self._error("rejected", f"sample {seq} from {st.device}: implausible jump from {st.max_seq}")
+            return
+        if seq > st.max_seq + 1:
+            self._add_missing(st, st.max_seq + 1, seq - 1)
+        elif seq <= st.max_seq:
+            if seq in st.missing:
+                st.missing.discard(seq)
+                if live:
+                    self.counters["out_of_order"] += 1
+                else:
+                    self.counters["recovered"] += 1
+            else:
+                if live:
+                    self.counters["duplicates"] += 1
+                    ep = self._episode_for(st, seq)
+                    if ep:
+                        ep.duplicates += 1
+                return
+        st.max_seq = max(st.max_seq, seq)
+        ep = self._episode_for(st, seq)
+        if ep is not None and not live and seq not in ep.received:
+            ep.recovered += 1
+        if ep is not None and live and seq < st.max_seq:
+            ep.out_of_order += 1
+        # a start opens an episode that holds this sample; the other events apply after it
+        for e in events:
+            if e["event"] == "start":
+                if st.episode is not None and st.episode.holds(seq) and st.episode.s0 < seq:
+                    self._stop_episode(st, seq - 1)
+                if st.episode is None or st.episode.s0 != seq:
+                    self._new_episode(st, seq, source="device")
+                ep = st.episode
+        if ep is not None and ep.status != "discarded" and not ep.paused and seq not in ep.received:
+            ep.writer.append(ef.SAMPLE, payload, m["t_mono"] if live else None)
+            ep.received.add(seq)
+            t = m["t_mono"]
+            ep.t_first = t if ep.t_first is None else min(ep.t_first, t)
+            ep.t_last = t if ep.t_last is None else max(ep.t_last, t)
+            self.counters["stored"] += 1
+        elif ep is None:
+            st.idle.append((seq, payload))
+        for e in events:
+            if e["event"] != "start" and ep is not None and ep.status not in ("discarded", "finalizing"):
+                self._episode_event(st, ep, e["event"], seq, e, source="device")
+        if st.closing:
+            for c in list(st.closing):
+                self._maybe_finish(st, c)
+
+    def _episode_for(self, st: Stream, seq: int) -> Episode | None:
+        for ep in [st.episode, *st.closing]:
+            if ep is not None and ep.holds(seq):
+                return ep
+        return None
+
+    def _set_info(self, st: Stream, info: dict) -> None:
+        try:
+            messages.check_info(info)
+        except messages.MessageError as e:
+            self._error("rejected", f"info from {st.device}: {e}")
+            return
+        run = info.get("run")
+        if st.run is not None and run is not None and run < st.run:
+            return  # a late message from a previous run of this device (run is its start time)
+        if st.run is not None and run is not None and run != st.run:
+            self._restart_stream(st, run)
+        st.run = run if run is not None else st.run
+        st.use_info(info)
+
+    def _restart_stream(self, st: Stream, run: int) -> None:
+        """The device restarted: its sequence begins again; an open episode ends, interrupted."""
+        if st.episode is not None:
+            self._stop_episode(st, st.max_seq, interrupted=True)
+        st.max_seq, st.requests = -1, []
+        st.missing = set()
+        st.idle.clear()
+        st.run = run
+        self.counters["device_restarts"] += 1
+
+    def _on_info(self, key, payload: bytes, _) -> None:
+        try:
+            m = messages.unpack(payload, "info")
+            dev = keys.chunk(key, -2)
+            if m.get("device") != dev:
+                raise messages.MessageError("info device does not match its key")
+        except (messages.MessageError, ValueError) as e:
+            self._error("rejected", f"{key}: {e}")
+            return
+        try:
+            st = self._stream(dev)
+        except ValueError as e:
+            self._error("rejected", str(e))
+            return
+        m.pop("v", None)
+        m.pop("type", None)
+        last = m.pop("seq", None)
+        if st.run is not None and m.get("run") is not None and m["run"] < st.run:
+            return  # stale: from a previous run
+        self._set_info(st, m)
+        # heartbeat: the device's latest sequence number reveals a lost tail
+        if isinstance(last, int) and st.max_seq < last <= st.max_seq + MAX_SEQ_JUMP and st.max_seq >= 0:
+            self._add_missing(st, st.max_seq + 1, last)
+            st.max_seq = last
+        ep = st.episode
+        if ep is not None and ep.resume_deadline is not None and st.run == m.get("run"):
+            ep.resume_deadline = None  # the device of a recovered episode answers: it is back
+
+    def _on_alive(self, key, alive: bool, _) -> None:
+        dev = keys.chunk(key, -2)
+        st = self.streams.get(dev)
+        if st is not None:
+            st.alive = alive
+            if not alive:
+                st.last_rx = min(st.last_rx, time.monotonic())
+        if alive and st is not None and st.episode is not None and st.episode.resume_deadline is not None:
+            self._ask_info(dev)
+
+    def _ask_info(self, dev: str) -> None:
+        """Ask the device of a recovered episode for its info and last sequence number: after a
+        restart that came when the device had finished (nothing live will come), the recorder
+        still learns what it missed and fetches it from the device's history."""
+        import zenoh
+        put = self.q.put
+        self.session.get(keys.teleop(self.s.prefix, dev, "info"), zenoh.handlers.Callback(
+            lambda r: put(("info", r.ok.key_expr, r.ok.payload.to_bytes(), 0)) if r.ok is not None else None),
+            timeout=self.s.recovery_timeout)
+
+    # --- gaps and recovery -----------------------------------------------------------------
+    def _add_missing(self, st: Stream, lo: int, hi: int) -> None:
+        st.missing.update(range(lo, hi + 1))
+        st.requests.append(GapRequest(lo, hi, due=time.monotonic() + self.s.recovery_delay))
+
+    def _ask_history(self, st: Stream, r: GapRequest) -> None:
+        import zenoh
+        lo, hi = r.lo, r.hi
+        still = [s for s in range(lo, hi + 1) if s in st.missing]
+        if not still:
+            st.requests.remove(r)
+            return
+        r.lo, r.hi = still[0], still[-1]
+        r.attempts += 1
+        r.in_flight = True
+        dev, put = st.device, self.q.put
+        sel = f"{keys.teleop(self.s.prefix, dev, 'history')}?from={r.lo};to={r.hi}"
+        handler = zenoh.handlers.Callback(lambda reply: put(("history", dev, reply, 0)),
+                                          lambda: put(("history_done", dev, r, 0)))
+        try:
+            self.session.get(sel, handler, timeout=self.s.recovery_timeout)
+        except Exception as e:
+            self.errors.append(f"history query to {dev} failed: {e}")
+            put(("history_done", dev, r, 0))
+
+    def _on_history(self, dev: str, reply, _) -> None:
+        if not reply.ok:
+            return
+        try:
+            m = messages.unpack(reply.ok.payload.to_bytes(), "history reply", messages.MAX_PATH_BYTES)
+            raws = m.get("samples", [])
+        except messages.MessageError as e:
+            self._error("rejected", f"history from {dev}: {e}")
+            return
+        for raw in raws:
+            try:
+                s = messages.decode_sample(raw)
+            except messages.MessageError as e:
+                self._error("rejected", f"history sample from {dev}: {e}")
+                continue
+            if s["device"] == dev:
+                self._on_sample(s, raw, live=False)
+
+    def _on_history_done(self, dev: str, r: GapRequest, _) -> None:
+        st = self.streams.get(dev)
+        if st is None or r not in st.requests:
+            return
+        r.in_flight = False
+        still = [s for s in range(r.lo, r.hi + 1) if s in st.missing]
+        if not still:
+            st.requests.remove(r)
+        elif r.attempts < self.s.recovery_retries:
+            r.due = time.monotonic() + self.s.recovery_delay * 5 * r.attempts
+        else:
+            st.requests.remove(r)
+            self._declare_lost(st, still)
+        for c in list(st.closing):
+            self._maybe_finish(st, c)
+
+    def _declare_lost(self, st: Stream, seqs: list) -> None:
+        st.missing.difference_update(seqs)
+        self.counters["lost"] += len(seqs)
+        runs, start = [], seqs[0]
+        for a, b in zip(seqs, seqs[1:] + [None]):
+            if b != a + 1:
+                runs.append((start, a))
+                start = b
+        for lo, hi in runs:
+            for ep in [st.episode, *st.closing]:
+                if ep is None:
+                    continue
+                a, b = max(lo, ep.s0), hi if ep.s1 is None else min(hi, ep.s1)
+                if a <= b:
+                    ep.lost += b - a + 1
+                    ep.writer.append_map(ef.GAP, {"from": a, "to": b, "after_retries": self.s.recovery_retries})
