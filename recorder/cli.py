@@ -32,12 +32,20 @@ def cmd_teleop(args) -> int:
     import zenoh
     from pathmod.cli import CliError
     from pathmod.scenes import load_scene
-    from services.zenoh_config import DEFAULT_ROUTER, config_from_args
+    from services.zenoh_config import DEFAULT_ROUTER, config_from_args, config_identity
     from .client import wait_for_recorder
     from .devices import DeviceError, make_device
     from .teleop import teleop
     scene = load_scene(args.scene)
-    opts = {k: v for k, v in (("rate_hz", args.rate), ("operator", args.operator)) if v}
+    conf = config_from_args(args, default_connect=(DEFAULT_ROUTER,))
+    # under a `pathmod secure` operator identity the router passes only its own devices, NAME.<...>
+    ident = config_identity(conf)
+    owner = ident[1] if ident and ident[0] == "operator" else None
+    dev_id = args.device_id or (f"{owner}." if owner else "") + f"{args.device}-{os.getpid()}"
+    if owner and not dev_id.startswith(owner + "."):
+        raise CliError(f"as operator {owner!r}, device ids must start with '{owner}.' (the router drops any other), "
+                       f"got {dev_id!r}")
+    opts = {k: v for k, v in (("rate_hz", args.rate), ("operator", args.operator or owner)) if v}
     if args.device == "scripted":
         opts.update(seed=args.seed, duration=args.duration)
     for item in args.opt:
@@ -52,10 +60,9 @@ def cmd_teleop(args) -> int:
         dev = make_device(args.device, scene, **opts)
     except (DeviceError, TypeError) as e:
         raise CliError(str(e)) from None
-    dev_id = args.device_id or f"{args.device}-{os.getpid()}"
     _term_as_interrupt()
     stop = threading.Event()
-    with zenoh.open(config_from_args(args, default_connect=(DEFAULT_ROUTER,))) as session:
+    with zenoh.open(conf) as session:
         if args.wait_recorder > 0 and not wait_for_recorder(session, args.prefix, "*", args.wait_recorder):
             raise CliError(f"no recorder reachable under {args.prefix!r} within {args.wait_recorder:g} s "
                            f"(is `pathmod serve recorder` running and connected to the same zenoh network?)")
@@ -145,9 +152,10 @@ def register(sub, serve_sub) -> None:
     p = sub.add_parser("teleop", help="drive the agent with a device and publish its samples over zenoh")
     p.add_argument("--device", required=True, choices=sorted(DEVICES), help="input device")
     p.add_argument("--scene", required=True, help="scene the agent moves in")
-    p.add_argument("--device-id", help="id in key expressions (default: DEVICE-PID)")
+    p.add_argument("--device-id", help="id in key expressions (default: DEVICE-PID; under a `pathmod secure` "
+                   "operator config: NAME.DEVICE-PID)")
     p.add_argument("--rate", type=float, help="sample rate in Hz (default: the device's: scripted 1000, others 100)")
-    p.add_argument("--operator", help="operator name stored with the episodes")
+    p.add_argument("--operator", help="operator name stored with the episodes (default: the config's operator)")
     p.add_argument("--seed", type=int, default=0, help="scripted: operator seed")
     p.add_argument("--duration", type=float, default=4.0, help="scripted: seconds for the route")
     p.add_argument("--opt", action="append", default=[], metavar="KEY=VALUE", help="any device option (JSON value)")

@@ -44,7 +44,12 @@ def _get(session, key: str, payload: bytes | None, timeout: float) -> dict:
 def control(session, op: str, prefix: str = keys.DEFAULT_PREFIX, recorder_id: str = "main",
             timeout: float = 5.0, **fields) -> dict:
     """Send ``{"op": op, **fields}`` to the recorder's control queryable; raises ControlError."""
-    return _get(session, keys.recorder(prefix, recorder_id, "control"), messages.pack({"op": op, **fields}), timeout)
+    req = {"op": op, **fields}
+    try:
+        key = keys.control(prefix, recorder_id, op, messages.control_target(req))
+    except ValueError as e:  # a target that cannot be a key chunk (wildcards, '/')
+        raise ControlError(str(e)) from None
+    return _get(session, key, messages.pack(req), timeout)
 
 
 def status(session, prefix: str = keys.DEFAULT_PREFIX, recorder_id: str = "main", timeout: float = 5.0) -> dict:

@@ -25,6 +25,7 @@ class Control:
         try:
             payload = query.payload.to_bytes() if query.payload is not None else b""
             req = messages.decode_control(payload)
+            messages.check_control_key(query.key_expr, keys.recorder(self.s.prefix, self.s.recorder_id, "control"), req)
             handler = getattr(self, f"_op_{req['op']}", None) or self._op_episode_event
             reply = handler(req, query)
         except (messages.MessageError, ValueError, KeyError) as e:

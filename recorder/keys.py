@@ -21,8 +21,14 @@ def teleop(prefix: str, device: str, leaf: str) -> str:
 
 
 def recorder(prefix: str, rid: str, leaf: str) -> str:
-    """``<prefix>/recorder/<id>/<leaf>``; leaf: control, status, alive."""
+    """``<prefix>/recorder/<id>/<leaf>``; leaf: control (and ``control/**``), status, alive."""
     return f"{prefix}/recorder/{rid}/{leaf}"
+
+
+def control(prefix: str, rid: str, op: str, target: str | None = None) -> str:
+    """``<prefix>/recorder/<id>/control/<op>[/<target>]``: one control request's key (the target
+    is the device or episode it acts on), so access control can tell who may do what to whom."""
+    return "/".join([recorder(prefix, rid, "control"), op, *([check_id(target, "target")] if target is not None else [])])
 
 
 def paths(prefix: str, path_id: str = "*") -> str:

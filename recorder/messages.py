@@ -155,7 +155,27 @@ def unpack(blob, what: str = "message", limit: int = MAX_SAMPLE_BYTES) -> dict:
 
 
 # --- control requests --------------------------------------------------------------------
-CONTROL_OPS = ("start", "stop", "pause", "resume", "mark", "discard", "list", "get", "export")
+DEVICE_OPS = ("start", "stop", "pause", "resume", "mark", "discard")  # act on one device's episode
+EPISODE_OPS = ("get", "export")  # read one stored episode
+CONTROL_OPS = (*DEVICE_OPS, "list", *EPISODE_OPS)
+
+
+def control_target(req: dict) -> str | None:
+    """What a control request acts on: its device, its episode, or nothing (``list``)."""
+    return req.get("device") if req.get("op") in DEVICE_OPS else req.get("episode") if req.get("op") in EPISODE_OPS else None
+
+
+def check_control_key(key: str, control_key: str, req: dict) -> None:
+    """A request sent to ``<control_key>/<op>[/<target>]`` must be that op on that target, so an
+    access-control rule on the key (``pathmod secure``: an operator controls only its own
+    devices) binds the payload too. Requests on the bare ``control_key`` are not checked."""
+    key = str(key)
+    if key == control_key:
+        return
+    tail = key[len(control_key) + 1:].split("/") if key.startswith(control_key + "/") else None
+    target = control_target(req)
+    if tail != [req["op"]] + ([target] if target is not None else []):
+        raise MessageError(f"control request {req['op']!r} on {target!r} sent to key {key!r}, which names another")
 
 
 def decode_control(blob) -> dict:
@@ -164,9 +184,9 @@ def decode_control(blob) -> dict:
     op = m.get("op")
     if op not in CONTROL_OPS:
         raise MessageError(f"unknown control op {op!r} (one of {', '.join(CONTROL_OPS)})")
-    if op in ("start", "stop", "pause", "resume", "mark", "discard") and not isinstance(m.get("device"), str):
+    if op in DEVICE_OPS and not isinstance(m.get("device"), str):
         raise MessageError(f"control op {op!r} needs a 'device' string")
-    if op in ("get", "export") and not isinstance(m.get("episode"), str):
+    if op in EPISODE_OPS and not isinstance(m.get("episode"), str):
         raise MessageError(f"control op {op!r} needs an 'episode' string")
     return m
 

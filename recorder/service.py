@@ -103,7 +103,7 @@ class Recorder(Streams, Episodes, Publishing, Control):
             S.declare_subscriber(f"{p}/teleop/*/info", lambda smp: put(("info", smp.key_expr, smp.payload.to_bytes(), 0))),
             S.declare_subscriber(keys.repaired(p), lambda smp: self._finisher.submit(self._safe, self._on_repaired, str(smp.key_expr), smp.payload.to_bytes())),
             S.liveliness().declare_subscriber(f"{p}/teleop/*/alive", lambda smp: put(("alive", smp.key_expr, smp.kind == zenoh.SampleKind.PUT, 0)), history=True),
-            S.declare_queryable(keys.recorder(p, rid, "control"), lambda qr: put(("control", qr, None, 0))),
+            S.declare_queryable(keys.recorder(p, rid, "control") + "/**", lambda qr: put(("control", qr, None, 0))),
             S.declare_queryable(keys.recorder(p, rid, "status"), lambda qr: qr.reply(qr.key_expr, messages.pack({"type": "status", **self.status()}))),
             S.liveliness().declare_token(keys.recorder(p, rid, "alive")),
         ]

@@ -231,3 +231,5 @@ def register(sub, serve_sub) -> None:
     _add_request(sub)
     _add_services(sub)
     _add_router(sub)
+    from .secure import register as register_secure  # cryptography is imported only when it runs
+    register_secure(sub)

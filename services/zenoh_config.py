@@ -2,7 +2,9 @@
 
 ``-m/--mode``, ``-e/--connect``, ``-l/--listen``, ``-c/--config`` (JSON5 file), ``--cfg KEY:VALUE``
 (repeatable; VALUE is JSON5), ``--no-multicast-scouting``; the ``ZENOH_CONFIG`` environment
-variable names a config file used when ``-c`` is not given. Flags override the file.
+variable names a config file used when ``-c`` is not given. Flags override the file. Relative
+file names inside a config file (a usrpwd dictionary, TLS files) are taken relative to the
+file's own directory, so a directory of configs (``pathmod secure init``) works from anywhere.
 """
 
 from __future__ import annotations
@@ -12,6 +14,9 @@ import json
 import os
 
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+# config entries that name files
+FILE_KEYS = ("transport/auth/usrpwd/dictionary_file", *(f"transport/link/tls/{k}" for k in (
+    "root_ca_certificate", "listen_private_key", "listen_certificate", "connect_private_key", "connect_certificate")))
 
 
 def add_zenoh_args(parser: argparse.ArgumentParser) -> None:
@@ -38,6 +43,8 @@ def make_config(mode: str | None = None, connect=(), listen=(), config_file: str
     import zenoh
     config_file = config_file or os.environ.get("ZENOH_CONFIG")
     conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+    if config_file:
+        _resolve_files(conf, os.path.dirname(os.path.abspath(config_file)))
     if not config_file:
         connect = connect or default_connect
         listen = listen or default_listen
@@ -57,6 +64,29 @@ def make_config(mode: str | None = None, connect=(), listen=(), config_file: str
     return conf
 
 
+def _get(conf, key):
+    try:
+        return json.loads(conf.get_json(key))
+    except Exception:  # not set, or not a key of this zenoh version
+        return None
+
+
+def _resolve_files(conf, base: str) -> None:
+    for key in FILE_KEYS:
+        v = _get(conf, key)
+        if isinstance(v, str) and v and not os.path.isabs(v) and os.path.exists(os.path.join(base, v)):
+            conf.insert_json5(key, json.dumps(os.path.join(base, v)))
+
+
+def config_identity(conf) -> tuple[str, str] | None:
+    """``(role, name)`` of a ``pathmod secure`` config (its ``metadata/pathmod``), else None."""
+    m = _get(conf, "metadata")
+    m = m.get("pathmod") if isinstance(m, dict) else None
+    if isinstance(m, dict) and isinstance(m.get("role"), str) and isinstance(m.get("name"), str):
+        return m["role"], m["name"]
+    return None
+
+
 def config_from_args(args: argparse.Namespace, default_mode: str | None = None, default_connect=(),
                      default_listen=()):
     return make_config(args.mode or default_mode, args.connect, args.listen, args.config, args.cfg,
@@ -66,16 +96,13 @@ def config_from_args(args: argparse.Namespace, default_mode: str | None = None, 
 
 def describe_config(conf) -> str:
     """One line naming the mode and endpoints, for a command's start-up message."""
-    def get(key):
-        try:
-            return json.loads(conf.get_json(key))
-        except Exception:
-            return None
-    mode = get("mode") or "peer"
-    listen = get("listen/endpoints")
+    mode = _get(conf, "mode") or "peer"
+    listen = _get(conf, "listen/endpoints")
     if isinstance(listen, dict):
         listen = listen.get(mode)
-    return f"mode {mode}, connect {get('connect/endpoints') or []}, listen {listen or []}"
+    ident = config_identity(conf)
+    who = f", as {ident[0]} {ident[1]!r}" if ident else ""
+    return f"mode {mode}, connect {_get(conf, 'connect/endpoints') or []}, listen {listen or []}{who}"
 
 
 def loopback_config(port: int, *, listen: bool = False, mode: str = "peer"):

@@ -1,0 +1,243 @@
+"""``pathmod secure init DIR``: the files that make a pathmod network secure by default.
+
+It writes, in ``DIR``:
+
+- ``ca.pem``, ``ca.key``: a self-signed CA (the key stays here; it signs new identities);
+- ``pki/<name>.pem``, ``pki/<name>.key``: one certificate per identity, common name = the name;
+- ``usrpwd.txt``: the router's ``user:password`` dictionary (one random password per identity);
+- one zenoh JSON5 config per identity: ``router.json5`` (listens, mTLS, usrpwd dictionary,
+  default-deny ACL from ``services.acl``), ``repair.json5``, ``recorder.json5``, one per viewer
+  (``viewer.json5`` by default) and one per operator (``<operator>.json5``). Each client config
+  carries its endpoint, its user and password and its certificate, key and the CA inline
+  (base64), so ``pathmod <command> -c DIR/<name>.json5`` is all a user types, and one file is all
+  an operator needs to be given;
+- ``secure.json``: the settings and identities, so running ``init`` again on the same directory
+  keeps every existing certificate and password unless it is rotated (``--rotate NAME``).
+
+Every file holding a key or a password is created mode 0600. Every session is a zenoh *client*
+of the router with multicast and gossip scouting off: peers that scout each other would bypass
+the router's ACL (zenoh #2137).
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import os
+import re
+import secrets
+from dataclasses import dataclass
+
+from .acl import acl_config
+
+DEFAULT_LISTEN = "tls/127.0.0.1:7447"
+SERVICE_ROLES = ("router", "repair", "recorder")  # one identity each, named after the role
+_NAME = re.compile(r"^[A-Za-z0-9_-]{1,24}$")  # no '.': an operator's device ids are NAME.<anything>
+_RESERVED = {*SERVICE_ROLES, "ca", "pki", "usrpwd", "secure"}
+
+
+class SecureInitError(ValueError):
+    """Settings that cannot make a secure network (a bad name, a clash, a bad endpoint)."""
+
+
+@dataclass(frozen=True)
+class SecureSettings:
+    """What ``pathmod secure init`` makes.
+
+    ``listen``: the router's TLS endpoint. ``connect``: what every client connects to (default:
+    ``listen``, with a wildcard host 0.0.0.0/:: replaced by 127.0.0.1). ``hosts``: extra names
+    or addresses in the router's certificate (clients check the host they connect to against it).
+    ``rotate``: identities whose key, certificate and password are made anew (``ca``: the CA
+    and so every identity). ``days``: validity of the identities' certificates.
+    """
+
+    directory: str
+    listen: str = DEFAULT_LISTEN
+    connect: str | None = None
+    operators: tuple = ("operator",)
+    viewers: tuple = ("viewer",)
+    hosts: tuple = ()
+    prefix: str = "pathmod"
+    rotate: tuple = ()
+    days: int = 825
+
+    def roles(self) -> dict:
+        """``{identity name: role}``, checked (SecureInitError names what is wrong)."""
+        split_tls(self.listen)
+        if self.connect is not None:
+            split_tls(self.connect)
+        ids = {r: r for r in SERVICE_ROLES}
+        for role, names in (("operator", self.operators), ("viewer", self.viewers)):
+            for n in names:
+                if not isinstance(n, str) or not _NAME.match(n):
+                    raise SecureInitError(f"{role} name {n!r} must be 1-24 characters of letters, digits, '_', '-'")
+                if n in _RESERVED:
+                    raise SecureInitError(f"{role} name {n!r} is reserved ({', '.join(sorted(_RESERVED))})")
+                if n in ids:
+                    raise SecureInitError(f"name {n!r} is given twice")
+                ids[n] = role
+        if not self.operators:
+            raise SecureInitError("at least one --operator is needed (nothing could be recorded)")
+        unknown = set(self.rotate) - set(ids) - {"ca"}
+        if unknown:
+            raise SecureInitError(f"cannot rotate unknown identities: {', '.join(sorted(unknown))}")
+        return ids
+
+    @property
+    def client_endpoint(self) -> str:
+        if self.connect:
+            return self.connect
+        host, port = split_tls(self.listen)
+        return f"tls/{'127.0.0.1' if host in ('0.0.0.0', '::', '[::]') else host}:{port}"
+
+    def router_hosts(self) -> list[str]:
+        hosts = [split_tls(self.listen)[0], split_tls(self.client_endpoint)[0], *self.hosts, "localhost", "127.0.0.1"]
+        return [h.strip("[]") for h in hosts if h not in ("0.0.0.0", "::", "[::]")]
+
+
+def split_tls(endpoint: str) -> tuple[str, int]:
+    m = re.fullmatch(r"tls/(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.-]+):(\d{1,5})", endpoint or "")
+    if not m or not 0 < int(m.group(2)) < 65536:
+        raise SecureInitError(f"endpoint must be tls/HOST:PORT, got {endpoint!r}")
+    return m.group(1), int(m.group(2))
+
+
+def _b64(data: bytes) -> str:
+    return base64.b64encode(data).decode("ascii")
+
+
+def _scouting() -> dict:
+    return {"multicast": {"enabled": False}, "gossip": {"enabled": False}}
+
+
+def router_config(s: SecureSettings, ca, cert) -> dict:
+    """The router: listens on ``s.listen``, requires a CA-signed client certificate and a
+    password from the dictionary, and enforces the ACL."""
+    return {"mode": "router", "metadata": {"pathmod": {"role": "router", "name": "router"}},
+            "listen": {"endpoints": [s.listen]}, "scouting": _scouting(),
+            "transport": {"link": {"tls": {"root_ca_certificate_base64": _b64(ca.cert_pem),
+                                           "listen_certificate_base64": _b64(cert.cert_pem),
+                                           "listen_private_key_base64": _b64(cert.key_pem), "enable_mtls": True}},
+                          # relative to this file's directory (services.zenoh_config resolves it)
+                          "auth": {"usrpwd": {"dictionary_file": "usrpwd.txt"}}},
+            "access_control": acl_config(sorted(s.roles().items()), s.prefix)}
+
+
+def client_config(s: SecureSettings, name: str, role: str, ca, cert, password: str) -> dict:
+    return {"mode": "client", "metadata": {"pathmod": {"role": role, "name": name}},
+            "connect": {"endpoints": [s.client_endpoint]}, "scouting": _scouting(),
+            "transport": {"link": {"tls": {"root_ca_certificate_base64": _b64(ca.cert_pem),
+                                           "connect_certificate_base64": _b64(cert.cert_pem),
+                                           "connect_private_key_base64": _b64(cert.key_pem), "enable_mtls": True}},
+                          "auth": {"usrpwd": {"user": name, "password": password}}}}
+
+
+def _load_state(directory: str) -> dict:
+    try:
+        with open(os.path.join(directory, "secure.json")) as f:
+            return json.load(f)
+    except FileNotFoundError:
+        return {}
+
+
+def _read_passwords(directory: str) -> dict:
+    try:
+        with open(os.path.join(directory, "usrpwd.txt")) as f:
+            return dict(line.rstrip("\n").split(":", 1) for line in f if ":" in line)
+    except FileNotFoundError:
+        return {}
+
+
+def init(s: SecureSettings) -> dict:
+    """Write (or update) ``s.directory``; returns ``{name: config file}``."""
+    from .pki import Issued, issue, make_ca, write_private  # cryptography: only when this runs
+    ids = s.roles()
+    d = s.directory
+    os.makedirs(os.path.join(d, "pki"), exist_ok=True)
+    os.chmod(d, 0o700)
+    rotate_all = "ca" in s.rotate
+    if rotate_all or not os.path.exists(os.path.join(d, "ca.key")):
+        ca = make_ca(f"pathmod CA ({os.path.basename(os.path.abspath(d))})")
+        ca.save(os.path.join(d, "ca"))
+        rotate_all = True
+    else:
+        ca = Issued.load(os.path.join(d, "ca"))
+    old = _load_state(d).get("identities", {})
+    passwords = _read_passwords(d)
+    written = {}
+    for name, role in ids.items():
+        stem = os.path.join(d, "pki", name)
+        hosts = s.router_hosts() if role == "router" else ()
+        renew = (rotate_all or name in s.rotate or old.get(name, {}).get("role") != role
+                 or old.get(name, {}).get("hosts", []) != list(hosts) or not os.path.exists(stem + ".key"))
+        if renew:
+            cert = issue(ca, name, hosts, s.days)
+            cert.save(stem)
+            passwords[name] = secrets.token_urlsafe(24)
+        else:
+            cert = Issued.load(stem)
+            passwords.setdefault(name, secrets.token_urlsafe(24))
+        conf = router_config(s, ca, cert) if role == "router" else client_config(s, name, role, ca, cert, passwords[name])
+        fn = os.path.join(d, f"{name}.json5")
+        write_private(fn, (json.dumps(conf, indent=1) + "\n").encode())
+        written[name] = fn
+    for name in set(old) - set(ids):  # removed identities: no password, no ACL subject, no files
+        for fn in (os.path.join(d, f"{name}.json5"), os.path.join(d, "pki", f"{name}.key"),
+                   os.path.join(d, "pki", f"{name}.pem")):
+            if os.path.exists(fn):
+                os.remove(fn)
+    users = {n: p for n, p in passwords.items() if n in ids and n != "router"}
+    write_private(os.path.join(d, "usrpwd.txt"), "".join(f"{n}:{p}\n" for n, p in sorted(users.items())).encode())
+    state = {"listen": s.listen, "connect": s.connect, "hosts": list(s.hosts), "prefix": s.prefix,
+             "identities": {n: {"role": r, "hosts": s.router_hosts() if r == "router" else []}
+                            for n, r in ids.items()}}
+    with open(os.path.join(d, "secure.json"), "w") as f:
+        json.dump(state, f, indent=1)
+    return written
+
+
+def settings_from_args(args) -> SecureSettings:
+    """Flags not given keep what a previous ``init`` of the same directory chose."""
+    prev = _load_state(args.dir)
+    ids = prev.get("identities", {})
+    pick = lambda role: tuple(n for n, v in ids.items() if v["role"] == role)  # noqa: E731
+    return SecureSettings(
+        directory=args.dir, listen=args.listen or prev.get("listen") or DEFAULT_LISTEN,
+        connect=args.connect or prev.get("connect"), operators=tuple(args.operator) or pick("operator") or ("operator",),
+        viewers=tuple(args.viewer) or pick("viewer") or ("viewer",), hosts=tuple(args.host) or tuple(prev.get("hosts", ())),
+        prefix=args.prefix or prev.get("prefix") or "pathmod", rotate=tuple(args.rotate), days=args.days)
+
+
+def cmd_secure_init(args) -> int:
+    from pathmod.cli import CliError
+    try:
+        s = settings_from_args(args)
+        written = init(s)
+    except SecureInitError as e:
+        raise CliError(str(e)) from None
+    print(f"wrote a CA, {len(written)} identities and their configs in {os.path.abspath(s.directory)} "
+          f"(router listens on {s.listen}, clients connect to {s.client_endpoint})")
+    for name, fn in written.items():
+        print(f"  {s.roles()[name]:<9} {name:<24} {fn}")
+    print(f"start: pathmod router -c {written['router']}   then every command with -c {s.directory}/<name>.json5")
+    return 0
+
+
+def register(sub) -> None:
+    p = sub.add_parser("secure", help="secure a pathmod network: certificates, passwords, access control")
+    ssub = p.add_subparsers(dest="secure_command", metavar="COMMAND", required=True)
+    q = ssub.add_parser("init", help="write a CA, one certificate and zenoh config per identity, and the "
+                        "router's default-deny ACL (again on the same DIR: keep what exists, rotate what is asked)")
+    q.add_argument("dir", help="directory for the files (created; mode 0700)")
+    q.add_argument("--listen", help=f"the router's endpoint, tls/HOST:PORT (default {DEFAULT_LISTEN})")
+    q.add_argument("--connect", help="the endpoint clients connect to (default: --listen; 0.0.0.0 becomes 127.0.0.1)")
+    q.add_argument("--host", action="append", default=[], help="another name or address for the router's certificate")
+    q.add_argument("--operator", action="append", default=[], metavar="NAME",
+                   help="an operator identity (repeatable; default: one named 'operator')")
+    q.add_argument("--viewer", action="append", default=[], metavar="NAME",
+                   help="a read-only identity (repeatable; default: one named 'viewer')")
+    q.add_argument("--prefix", help="key expression prefix (default pathmod)")
+    q.add_argument("--rotate", action="append", default=[], metavar="NAME",
+                   help="make a new key, certificate and password for NAME ('ca': a new CA and everything)")
+    q.add_argument("--days", type=int, default=825, help="validity of the identities' certificates")
+    q.set_defaults(fn=cmd_secure_init)
