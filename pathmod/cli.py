@@ -97,8 +97,8 @@ def method_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--directions", type=int, help="random walk: directions per invalid node (d)")
     p.add_argument("--max-steps", type=int, help="random walk: steps per direction (m)")
     p.add_argument("--step-size", type=float, help="random walk: step length (s)")
-    p.add_argument("--param", action="append", default=[], metavar="STRATEGY.KEY=VALUE",
-                   help="any strategy parameter, e.g. --param bridge.max_samples=5000")
+    p.add_argument("--param", action="append", default=[], metavar="PART.KEY=VALUE",
+                   help="any strategy or stage parameter, e.g. --param bridge.max_samples=5000")
     p.add_argument("--postprocess", action="append", metavar="STAGE", help="post-processing stage (repeatable)")
     p.add_argument("--no-postprocess", action="store_true", help="skip post-processing")
     p.add_argument("--seed", type=int, default=0, help="random seed (same seed, same path)")
@@ -118,7 +118,7 @@ def settings_from_args(args):
         key, sep, value = item.partition("=")
         name, dot, field = key.rpartition(".")
         if not sep or not dot:
-            raise CliError(f"--param takes STRATEGY.KEY=VALUE, got {item!r}")
+            raise CliError(f"--param takes PART.KEY=VALUE, got {item!r}")
         try:
             params.setdefault(name, {})[field] = json.loads(value)
         except json.JSONDecodeError:

@@ -8,11 +8,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from types import MappingProxyType
+from typing import Mapping
 
 from .metrics import PathMetrics, evaluate
 from .modifier import ModifierSettings, ModifyResult, modify
 from . import strategies  # noqa: F401  (registers the built-in strategies and stages)
-from .modifier.parts import REGISTRY
 from .path import Path
 
 #: the chain ``pathmod repair`` runs without ``--method`` (docs/strategies.md explains the choice)
@@ -56,15 +56,14 @@ def make_settings(methods=None, params=None, seed: int = 0, time_budget: float |
     """Settings for ``repair``. Without ``methods``: the default chain and, unless ``postprocess``
     says otherwise, the default post-processing. With explicit ``methods`` nothing is added that
     was not asked for (``--method random-walk`` reproduces the paper, not the paper plus
-    shortcutting). Parameters of a strategy are validated even when it is not in the chain."""
+    shortcutting). Every part name and parameter is validated here (ValueError), including the
+    parameters of a part that is not in the chain."""
     if postprocess is None:
         postprocess = DEFAULT_POSTPROCESS if not methods else ()
-    for name, given in (params or {}).items():
-        if name in REGISTRY["strategy"]:
-            REGISTRY["strategy"][name](dict(given))  # raises ValueError on a bad value or name
     return ModifierSettings(strategies=tuple(methods or DEFAULT_METHODS),
                             postprocess=tuple(postprocess),
-                            params=MappingProxyType({k: MappingProxyType(dict(v)) for k, v in (params or {}).items()}),
+                            params=MappingProxyType({k: MappingProxyType(dict(v)) if isinstance(v, Mapping) else v
+                                                     for k, v in (params or {}).items()}),
                             seed=int(seed), time_budget=time_budget, path_evaluator=path_evaluator)
 
 

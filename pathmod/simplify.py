@@ -24,13 +24,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .modifier.parts import Context, _make_params, register
+from .modifier.parts import Context, make_params, register
 from .path import Path
 from .strategies.common import motion_valid, quick_then_full
 
 
 def _params(cls, ctx: Context, name: str):
-    return _make_params(cls, dict(ctx.params or {}), name)
+    return make_params(cls, dict(ctx.params or {}), name)
 
 
 def _deadline(ctx: Context, limit: float) -> float:
@@ -133,7 +133,7 @@ def random_shortcut(q: np.ndarray, checker, rng, max_steps: int, max_empty: int,
     return q
 
 
-@register("postprocess", "shortcut")
+@register("postprocess", "shortcut", params=ShortcutParams)
 def shortcut(path: Path, ctx: Context) -> Path:
     p = _params(ShortcutParams, ctx, "shortcut")
     deadline = _deadline(ctx, p.time_limit)
@@ -158,7 +158,7 @@ def _components(space) -> list[np.ndarray]:
     return [np.array([k]) for k in range(space.dim)]
 
 
-@register("postprocess", "partial-shortcut")
+@register("postprocess", "partial-shortcut", params=PartialShortcutParams)
 def partial_shortcut(path: Path, ctx: Context) -> Path:
     """OMPL's partialShortcutPath: between two random nodes, one component of the intermediate
     nodes is set to its interpolation between the two; kept when valid and shorter."""
@@ -204,7 +204,7 @@ class ReduceVerticesParams:
     time_limit: float = 10.0  # seconds: a safety net only
 
 
-@register("postprocess", "reduce-vertices")
+@register("postprocess", "reduce-vertices", params=ReduceVerticesParams)
 def reduce_vertices(path: Path, ctx: Context) -> Path:
     """OMPL's reduceVertices: random pairs of nodes at most ``range_ratio`` of the path apart;
     the nodes between them go when the straight motion is valid."""
@@ -252,7 +252,7 @@ def _subdivide(q: np.ndarray, checker) -> np.ndarray:
     return np.array(out)
 
 
-@register("postprocess", "smooth")
+@register("postprocess", "smooth", params=SmoothParams)
 def smooth(path: Path, ctx: Context) -> Path:
     """OMPL's smoothBSpline, with every moved node's two new motions re-checked."""
     p = _params(SmoothParams, ctx, "smooth")
@@ -289,7 +289,7 @@ class ResampleParams:
     time_limit: float = 10.0  # seconds: a safety net only
 
 
-@register("postprocess", "resample")
+@register("postprocess", "resample", params=ResampleParams)
 def resample(path: Path, ctx: Context) -> Path:
     """Toward one node every ``spacing``: merge nodes closer than half of it (when the merged
     motion is valid) and split edges longer than 1.5x it into equal parts (each part re-checked;

@@ -52,6 +52,8 @@ def test_repair_accepted_exits_zero(tmp_path):
     (("repair", "walls", "{nan}", "-o", "{out}"), "NaN"),
     (("repair", "walls", "{good}", "-o", "{out}", "--method", "nope"), "unknown strategy"),
     (("repair", "walls", "{good}", "-o", "{out}", "--directions", "0"), "directions"),
+    (("repair", "walls", "{good}", "-o", "{out}", "--param", "shortcut.bogus=1"), "unknown parameter"),
+    (("repair", "walls", "{good}", "-o", "{out}", "--param", "shortcutt.max_steps=1"), "no part"),
     (("check", "walls", "{good}", "--resolution", "-1"), "resolution"),
     (("check", "walls", "{good}", "--agent", "nobody"), "no body"),
 ])
@@ -65,6 +67,7 @@ def test_errors_print_one_line_and_exit_2(tmp_path, args, msg):
              "out": tmp_path / "o.npy"}
     r = run_cli(*[a.format(**files) for a in args])
     assert r.returncode == 2, (r.stdout, r.stderr)
+    assert not (tmp_path / "o.npy").exists()  # refused before any repair ran
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("pathmod: error:") and msg in lines[0], r.stderr
 

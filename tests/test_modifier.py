@@ -118,6 +118,27 @@ def test_unknown_parts_are_clear_errors():
         lookup("strategy", "random-walk")({"dirs": 3})
 
 
+@pytest.mark.parametrize("params,msg", [
+    ({"shortcut": {"bogus": 1}}, "shortcut: unknown parameter"),  # a stage, even one not in the chain
+    ({"smooth": {"max_steps": 1, "nope": 2}}, "smooth: unknown parameter"),
+    ({"bridge": {"max_samples": 0}}, "max_samples"),  # a bad value, not only a bad name
+    ({"random-walk": {"directions": "many"}}, "random-walk"),
+    ({"shortcutt": {"max_steps": 1}}, "'shortcutt', which is no part"),  # a misspelt part name
+    ({"valid": {"x": 1}}, "valid: takes no parameters"),
+    ({"bridge": 5}, "bridge: parameters must be a mapping"),
+])
+def test_parameters_are_validated_when_settings_are_made(params, msg):
+    """Before: make_settings accepted these and the repair raised after the strategies had run
+    (or ignored a misspelt part name)."""
+    from pathmod.repair import make_settings
+    with pytest.raises(ValueError, match=msg):
+        make_settings(params=params)
+    with pytest.raises(ValueError, match=msg):
+        ModifierSettings(strategies=("bridge",), params=params)
+    with pytest.raises(ValueError, match="unknown segmenter"):
+        ModifierSettings(segmenter="nope")
+
+
 def test_path_evaluators(walls):
     c = walls.checker()
     p = walls.original_path()

@@ -125,17 +125,26 @@ def test_retraction_keep_partial_returns_freed_nodes():
     assert r.verdict.metrics.colliding_nodes == 0  # every node pushed out, the wall still between
 
 
-def test_retraction_needs_contacts():
+def test_a_checker_without_contacts_runs_the_default_pipeline_and_retraction():
+    """A checker as docs/extending.md writes it declares no contact support: the default pipeline
+    (bridge, whose contact-guided corrections need contacts) still repairs, and retraction says
+    why it cannot retract instead of crashing (it used to raise AttributeError 'model')."""
+    from plain_checker import PlainChecker
+    sc = gap_wall()
+    checker = PlainChecker(sc, sc.resolution)
+    rep = repair(sc, Path(line(sc), sc.space), make_settings(seed=1), checker)
+    assert rep.accepted and rep.result.verdict.strict_valid, rep.result.verdict.reasons
+    assert not checker.supports_contacts
     sc = side_wall()
-    checker = sc.checker()
-
-    class NoContacts:  # a checker that answers validity but reports no contacts
-        name, space, resolution, stats = "plain", checker.space, checker.resolution, checker.stats
-        valid_batch, is_valid, edges_valid = checker.valid_batch, checker.is_valid, checker.edges_valid
-        edge_valid, segments = checker.edge_valid, checker.segments
-
-    r = modify(Path(dip(sc), sc.space), NoContacts(), ModifierSettings(strategies=("retraction",)), sc.start, sc.goal)
+    r = modify(Path(dip(sc), sc.space), PlainChecker(sc, sc.resolution), ModifierSettings(strategies=("retraction",)),
+               sc.start, sc.goal)
     assert not r.accepted and "reports no contacts" in _segments(r)[0].note
+
+
+def test_contact_support_is_declared_by_the_checkers_that_have_it():
+    sc = side_wall()
+    assert sc.checker("mujoco").supports_contacts and sc.checker("fcl").supports_contacts
+    assert sc.checker("mujoco").contacts(dip(sc)[50])  # and it really reports them
 
 
 def test_retraction_in_joint_space_uses_the_jacobian():

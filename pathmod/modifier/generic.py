@@ -19,7 +19,7 @@ import numpy as np
 
 from ..path import Path
 from . import standard  # noqa: F401  (registers the standard parts)
-from .parts import Context, SegmentReport, Verdict, lookup
+from .parts import Context, SegmentReport, Verdict, check_params, lookup
 
 
 @dataclass(frozen=True)
@@ -52,11 +52,16 @@ class ModifierSettings:
             raise ValueError("at least one strategy is needed")
         if self.fallback_input not in ("previous", "original"):
             raise ValueError("fallback_input must be 'previous' or 'original'")
+        # every name and every parameter once, here, so a typo fails before any work is done
         for name in self.strategies:
             lookup("strategy", name)
         for name in self.postprocess:
             lookup("postprocess", name)
         lookup("path_evaluator", self.path_evaluator)
+        for kind in ("node_evaluator", "segmenter", "segment_evaluator"):
+            if getattr(self, kind) is not None:
+                lookup(kind, getattr(self, kind))
+        check_params(self.params)
 
 
 @dataclass

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any, Callable, Mapping
 
 import numpy as np
 
@@ -24,14 +24,18 @@ KINDS = ("node_evaluator", "segmenter", "segment_evaluator", "strategy", "path_e
 REGISTRY: dict[str, dict[str, Any]] = {k: {} for k in KINDS}
 
 
-def register(kind: str, name: str):
-    """Decorator: make a part available to settings under ``name``."""
+def register(kind: str, name: str, params: type | None = None):
+    """Decorator: make a part available to settings under ``name``. ``params``: the dataclass of
+    a function part's parameters (a ``Strategy`` names its own as ``Params``); settings validate
+    what they are given against it when they are made, not when the part runs."""
     if kind not in REGISTRY:
         raise ValueError(f"unknown part kind {kind!r}")
 
     def deco(obj):
         if kind == "strategy":
             obj.name = name  # reports and parameter errors use it: one spelling, the registered one
+        if params is not None:
+            obj.Params = params
         REGISTRY[kind][name] = obj
         return obj
     return deco
@@ -135,19 +139,45 @@ class Strategy:
     Params: type = None  # a dataclass of documented parameters with defaults
 
     def __init__(self, params: dict | None = None):
-        self.params = _make_params(self.Params, params or {}, self.name) if self.Params else None
+        self.params = make_params(self.Params, params or {}, self.name) if self.Params else None
 
     def modify(self, segment: Segment, ctx: Context) -> SegmentOutcome:  # pragma: no cover
         raise NotImplementedError
 
 
-def _make_params(cls, given: dict, who: str):
+def make_params(cls, given, who: str):
+    """``cls(**given)``, with a clear ValueError naming ``who`` for an unknown or bad parameter."""
     import dataclasses
+    if not isinstance(given, Mapping):
+        raise ValueError(f"{who}: parameters must be a mapping of name to value, got {type(given).__name__}")
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = set(given) - names
     if unknown:
-        raise ValueError(f"{who}: unknown parameter(s) {', '.join(sorted(unknown))} (known: {', '.join(sorted(names))})")
-    return cls(**given)
+        raise ValueError(f"{who}: unknown parameter(s) {', '.join(sorted(map(str, unknown)))} "
+                         f"(known: {', '.join(sorted(names))})")
+    try:
+        return cls(**given)
+    except TypeError as e:
+        raise ValueError(f"{who}: {e}") from None
+
+
+def check_params(params: Mapping) -> None:
+    """Validate parameters given per part name (``{"bridge": {...}, "shortcut": {...}}``): every
+    name must be a registered part, and its values must fit that part's ``Params``. Raises a
+    ValueError saying what is wrong; called once, when settings are made."""
+    for name, given in params.items():
+        parts = [REGISTRY[k][name] for k in KINDS if name in REGISTRY[k]]
+        if not parts:
+            known = sorted({n for k in KINDS for n, p in REGISTRY[k].items() if getattr(p, "Params", None)})
+            raise ValueError(f"parameters given for {name!r}, which is no part "
+                             f"(parts with parameters: {', '.join(known)})")
+        for part in parts:
+            cls = getattr(part, "Params", None)
+            if cls is None:
+                if given:
+                    raise ValueError(f"{name}: takes no parameters, got {', '.join(sorted(map(str, given)))}")
+                continue
+            make_params(cls, given, name)
 
 
 NodeEvaluator = Callable[[np.ndarray, Context], NodeReport]

@@ -97,7 +97,7 @@ class _Planner:
         self.range = p.range_fraction * self.space.extent
         self.min_step = 2 * fine_resolution(self.checker)  # an extension shorter than this is not progress
         # contact-guided corrections of shifted hints, where the checker reports contacts
-        self.retractor = _Retractor(self.checker, RetractionParams()) if hasattr(self.checker, "contacts") else None
+        self.retractor = _Retractor(self.checker, RetractionParams()) if self.checker.supports_contacts else None
 
     def extend(self, tree: _Tree, target) -> tuple[int, int]:
         near, d = tree.nearest(self.space, target)

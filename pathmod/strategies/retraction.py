@@ -43,7 +43,8 @@ class _Retractor:
 
     def __init__(self, checker, p: RetractionParams):
         self.checker, self.p = checker, p
-        m = checker.model
+        m = getattr(checker, "model", None)
+        m = checker.scene.model if m is None else m  # the MjModel the contacts' geom ids refer to
         self.m, self.d = m, mujoco.MjData(m)
         bodies = set(int(b) for b in checker.scene.agent_bodies)
         dofs = []
@@ -59,8 +60,8 @@ class _Retractor:
         self.jacp = np.zeros((3, m.nv))
         self.margin = p.margin * checker.resolution
         self.max_contacts = 16
-        # the MuJoCo checker's model only makes agent-world contacts: collide on it directly
-        self.own_collision = checker.name == "mujoco"
+        # a model that only makes agent-world contacts (the MuJoCo checker's): collide on it directly
+        self.own_collision = checker.contacts_from_model
         # by body: the checker's model may number geoms differently from scene.model
         self.agent_mask = np.isin(m.geom_bodyid, np.asarray(checker.scene.agent_bodies))
 
@@ -112,7 +113,7 @@ class _Retractor:
         qvel = np.zeros(self.m.nv)
         qvel[self.dofs] = dq
         mujoco.mj_integratePos(self.m, qpos, qvel, 1.0)
-        return self.checker.space.enforce_bounds(qpos[self.checker.adr])
+        return self.checker.space.enforce_bounds(qpos[self.checker.scene.qpos_adr])
 
     def free(self, q: np.ndarray) -> tuple[np.ndarray, bool]:
         """(moved configuration, whether it is collision-free and in bounds)."""
@@ -170,7 +171,7 @@ class Retraction(Strategy):
     def modify(self, segment: Segment, ctx: Context) -> SegmentOutcome:
         checker, states, space = ctx.checker, ctx.states, ctx.space
         original = states[segment.lo:segment.hi]
-        if not hasattr(checker, "contacts"):
+        if not checker.supports_contacts:
             return SegmentOutcome(original, False, f"checker {checker.name!r} reports no contacts: cannot retract")
         qa, qb, head, tail = anchors(segment, ctx)
         nodes = list(original)

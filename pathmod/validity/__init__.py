@@ -11,12 +11,17 @@ CHECKERS = {
 }
 
 
-def make_checker(kind: str, scene, resolution: float, **kw) -> Checker:
+def checker_class(kind: str) -> type[Checker]:
+    """The class registered as ``kind`` (its capabilities, e.g. ``threaded``, are class attributes)."""
     import importlib
     if kind not in CHECKERS:
         raise ValueError(f"unknown checker {kind!r} (choose from {', '.join(CHECKERS)})")
     mod, cls = CHECKERS[kind].split(":")
-    return getattr(importlib.import_module(mod), cls)(scene, resolution, **kw)
+    return getattr(importlib.import_module(mod), cls)
 
 
-__all__ = ["Checker", "CheckStats", "bisection_order", "make_checker", "CHECKERS"]
+def make_checker(kind: str, scene, resolution: float, **kw) -> Checker:
+    return checker_class(kind)(scene, resolution, **kw)
+
+
+__all__ = ["Checker", "CheckStats", "bisection_order", "make_checker", "checker_class", "CHECKERS"]

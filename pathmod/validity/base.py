@@ -54,6 +54,16 @@ class Checker:
     """Base class: bounds, counting, edge discretisation. See the module docstring."""
 
     name = "base"
+    #: Capabilities a strategy may ask for, declared, never guessed from ``hasattr``:
+    #: ``supports_contacts``: ``contacts(q)`` is implemented. Such a checker also has ``scene``
+    #: (its ``model``, default ``scene.model``, is the MjModel the contacts' geom ids refer to);
+    #: retraction and bridge's contact-guided corrections need it and do without it otherwise.
+    supports_contacts = False
+    #: ``mj_collision`` on ``model`` makes exactly the contacts that make a state invalid (the
+    #: retractor then reads MuJoCo's contact arrays directly instead of calling ``contacts``)
+    contacts_from_model = False
+    #: the constructor takes ``nthread=`` (batches are split over that many threads)
+    threaded = False
     #: first chunk sizes when checking an edge: small first for early exit, then all the rest
     _edge_chunks = (1, 7, 24)
     #: most interpolated states held at once when checking a whole path
@@ -85,7 +95,7 @@ class Checker:
 
     def contacts(self, q) -> list:
         """Agent-world contacts at ``q`` (depth, separating normal, point, geoms); checkers that
-        can compute them override this."""
+        can compute them override this and set ``supports_contacts = True``."""
         raise NotImplementedError(f"the {self.name} checker does not report contacts")
 
     def penetration(self, q) -> tuple[float, np.ndarray]:

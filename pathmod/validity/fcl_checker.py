@@ -112,6 +112,7 @@ class FclChecker(Checker):
     """Exact (triangle-level) collision checking with python-fcl. Not thread safe."""
 
     name = "fcl"
+    supports_contacts = True
 
     def __init__(self, scene, resolution: float):
         super().__init__(scene.space, resolution)

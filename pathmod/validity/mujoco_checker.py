@@ -108,6 +108,9 @@ def collision_model(scene) -> mujoco.MjModel:
 
 class MujocoChecker(Checker):
     name = "mujoco"
+    supports_contacts = True
+    contacts_from_model = True  # collision_model() keeps only agent-world pairs
+    threaded = True
     engines = ("auto", "c", "batch", "loop")
     #: below this many configurations the Python loop beats a batch call's fixed cost
     batch_threshold = 8
