@@ -13,8 +13,11 @@ COPY recorder ./recorder
 RUN pip install . && useradd --create-home pathmod
 USER pathmod
 WORKDIR /home/pathmod
+# owned by pathmod, so the compose file's named volumes mounted here start writable by it
+RUN mkdir -p /home/pathmod/secure /home/pathmod/recordings
 
 # SIGTERM (docker stop) shuts the services down cleanly: in-flight work finishes or is rejected
 STOPSIGNAL SIGTERM
 ENTRYPOINT ["pathmod"]
-CMD ["serve", "repair", "-m", "client", "-e", "tcp/router:7447", "--no-multicast-scouting", "--cfg", "connect/timeout_ms:30000"]
+# what to run is the compose file's business (it runs every service in secure mode)
+CMD ["--help"]

@@ -47,6 +47,7 @@ class Grant:
     messages: tuple
     flows: tuple
     key_exprs: tuple
+    permission: str = "allow"  # an explicit "deny" beats every allow
 
 
 def publish(*keys) -> list[Grant]:
@@ -118,7 +119,10 @@ def role_grants(role: str, name: str = "", prefix: str = "pathmod") -> list[Gran
     if role == "viewer":
         read = [rkeys.control(p, "*", "list"), rkeys.control(p, "*", "get") + "/*", rkeys.recorder(p, "*", "status"),
                 rkeys.teleop(p, "*", "info"), rkeys.teleop(p, "*", "history"), k.status_all()]
-        return [*learn(p), *subscribe(f"{p}/**"), *watch(f"{p}/**"), *ask(*read)]
+        # `*` also matches the chunks `.` and `..`, which the recorder would take as paths out of its store
+        dots = tuple(rkeys.control(p, "*", "get") + f"/{d}" for d in (".", ".."))
+        return [*learn(p), *subscribe(f"{p}/**"), *watch(f"{p}/**"), *ask(*read),
+                Grant(("query",), ("ingress",), dots, "deny")]
     raise ValueError(f"unknown role {role!r} (one of {', '.join(ROLES)})")
 
 
@@ -137,7 +141,7 @@ def acl_config(identities, prefix: str = "pathmod") -> dict:
             ids = []
             for i, g in enumerate(role_grants(role, name, prefix)):
                 rid = f"{role}{'-' + name if key[1] else ''}-{i}"
-                rules.append({"id": rid, "permission": "allow", "messages": list(g.messages),
+                rules.append({"id": rid, "permission": g.permission, "messages": list(g.messages),
                               "flows": list(g.flows), "key_exprs": list(g.key_exprs)})
                 ids.append(rid)
             by_role[key] = ids

@@ -1,7 +1,8 @@
 """docker/, as far as it can be checked without a Docker engine: the compose file's pathmod
-commands are valid and work together exactly as written (every process a zenoh client of one
-router, explicit tcp endpoint, no multicast), run here as local processes with the router's
-host name mapped to loopback; and the image copies every package the console script loads."""
+commands are valid and work together exactly as written, in secure mode (`secure init` writes
+the configs into the shared volume, every other process a zenoh client of one router with its
+generated config), run here as local processes with the router's host name mapped to loopback
+and the volume to a directory; and the image copies every package the console script loads."""
 
 from __future__ import annotations
 
@@ -20,6 +21,7 @@ from pathmod.metrics import evaluate
 from pathmod.path import Path
 from pathmod.scenes import load_scene
 from services.procs import stop_process, wait_until
+from services.zenoh_config import make_config
 
 yaml = pytest.importorskip("yaml")
 COMPOSE = os.path.join(ROOT, "docker", "compose.yaml")
@@ -37,27 +39,39 @@ def _tail(fn: str, n: int = 2000) -> str:
         return f.read()[-n:]
 
 
-def test_compose_services_work_together_as_written(tmp_path):
+VOLUME = "/home/pathmod/secure"
+
+
+def test_compose_services_work_together_as_written_in_secure_mode(tmp_path):
     with open(COMPOSE) as f:
         services = yaml.safe_load(f)["services"]
-    assert set(services) == {"router", "repair", "recorder", "operator"}
+    assert set(services) == {"secure-init", "router", "repair", "recorder", "operator"}
     port = free_port()
-    here = f"tcp/127.0.0.1:{port}"
-    # zenohd's flags in the router's command are ones `pathmod router` shares: run it as the stand-in
-    router = [here if re.fullmatch(r"tcp/0\.0\.0\.0:7447", a) else a for a in services["router"]["command"]]
-    assert here in router and "--no-multicast-scouting" in router
+    here = f"tls/127.0.0.1:{port}"
+    conf_dir = str(tmp_path / "secure")
+    # the router's listen and the containers' connect endpoint both map to loopback here
+    local = lambda cmd: [a.replace(VOLUME, conf_dir) if a.startswith(VOLUME) else  # noqa: E731
+                         here if a in ("tls/0.0.0.0:7447", "tls/router:7447") else a for a in cmd]
+    init = services["secure-init"]["command"]
+    assert init[:3] == ["secure", "init", VOLUME] and "tls/router:7447" in init
+    r = subprocess.run([sys.executable, "-m", "pathmod.cli", *local(init)], cwd=tmp_path, env=child_env(),
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    for name in ("router", "repair", "recorder", "operator"):
+        cmd = services[name]["command"]
+        # each service is started by its generated config alone (endpoint, credentials, mTLS in it)
+        assert cmd[cmd.index("-c") + 1] == f"{VOLUME}/{name}.json5" and "-e" not in cmd and "-m" not in cmd
+        assert f"secure:{VOLUME}:ro" in services[name]["volumes"]
+        assert os.path.exists(os.path.join(conf_dir, f"{name}.json5"))
+    assert services["router"]["depends_on"]["secure-init"]["condition"] == "service_completed_successfully"
     procs, logs = [], []
     try:
         # the compose file's dependency order, nothing waited for: as Docker starts them, the
         # router may not listen yet when the others connect (they must retry, not fail)
         for name in ("router", "repair", "recorder", "operator"):
-            cmd = router if name == "router" else services[name]["command"]
-            if name != "router":
-                assert "tcp/router:7447" in cmd and "--no-multicast-scouting" in cmd and cmd[cmd.index("-m") + 1] == "client"
-                cmd = [here if a == "tcp/router:7447" else a for a in cmd]
             log = open(tmp_path / f"{name}.log", "w")
             logs.append(log)
-            procs.append(_spawn(["router", *cmd] if name == "router" else cmd, tmp_path, log))
+            procs.append(_spawn(local(services[name]["command"]), tmp_path, log))
         # the recorder's default store, in its working directory as in the image
         found = wait_until(lambda: glob.glob(str(tmp_path / "recordings" / "*" / "repaired.npy")), 120, 0.2)
         assert found, "no repaired path stored; logs:\n" + "\n".join(
@@ -66,9 +80,19 @@ def test_compose_services_work_together_as_written(tmp_path):
         with open(os.path.join(d, "summary.json")) as f:
             summary = json.load(f)
         assert summary["scene"] == "walls" and summary["lost"] == 0
+        # the operator's identity names its devices and its episodes
+        assert summary["device"].startswith("operator.") and summary["operator"] == "operator"
         scene = load_scene("walls")
         m = evaluate(Path(np.load(found[0]), scene.space), scene.checker())
         assert m.colliding_nodes == 0 and m.invalid_edges == 0
+        # from the host: the generated viewer config works, a plain tcp session does not connect
+        r = subprocess.run([sys.executable, "-m", "pathmod.cli", "services", "--json", "-c",
+                            os.path.join(conf_dir, "viewer.json5")], env=child_env(), capture_output=True,
+                           text=True, timeout=60)
+        assert r.returncode == 0 and len(json.loads(r.stdout)) == 1, r.stdout + r.stderr
+        import zenoh
+        with pytest.raises(zenoh.ZError):
+            zenoh.open(make_config("client", connect=(f"tcp/127.0.0.1:{port}",), multicast=False)).close()
     finally:
         for p in reversed(procs):
             stop_process(p, 20)

@@ -308,6 +308,9 @@ def test_the_viewer_reads_but_cannot_request_repairs_or_control(sec):
     assert sec.episode in [e["episode"] for e in eps]
     got = control(v, "get", episode=sec.episode, states=True)
     assert got["episode"]["episode"] == sec.episode and "repaired" in got
+    # attack 7: the episode id `..` would read the store's parent; the router drops it
+    payload = messages.pack({"op": "get", "episode": ".."})
+    assert list(v.get(rkeys.recorder("pathmod", "main", "control") + "/get/..", payload=payload, timeout=1.0)) == []
     for op, fields in (("discard", {"device": "alice.scripted-1"}), ("export", {"episode": sec.episode}),
                        ("start", {"device": "alice.scripted-1"})):
         with pytest.raises(ControlError, match="no recorder answered"):
