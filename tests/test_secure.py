@@ -355,3 +355,20 @@ def test_the_commands_take_the_generated_configs(sec, tmp_path):
     r = run_cli("request", "narrow", tmp_path / "in.npy", "-o", tmp_path / "out2.npy", "--timeout", "2",
                 "-c", sec.files["viewer"], timeout=60)
     assert r.returncode != 0 and not (tmp_path / "out2.npy").exists()
+    # teleop under an operator's config refuses a device id the router would drop
+    r = run_cli("teleop", "--device", "scripted", "--scene", "walls", "--device-id", "bob.x", "-c", sec.files["alice"])
+    assert r.returncode != 0 and "must start with 'alice.'" in r.stderr, r.stderr
+
+
+def test_secure_init_command_line(tmp_path):
+    r = run_cli("secure", "init", tmp_path / "s", "--operator", "alice", "--listen", "tls/0.0.0.0:7448",
+                "--host", "lab-router.example")
+    assert r.returncode == 0, r.stderr
+    assert "alice" in r.stdout and (tmp_path / "s" / "alice.json5").exists()
+    assert load(tmp_path / "s" / "alice.json5")["connect"]["endpoints"] == ["tls/127.0.0.1:7448"]
+    from cryptography import x509
+    cert = x509.load_pem_x509_certificate((tmp_path / "s" / "pki" / "router.pem").read_bytes())
+    names = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    assert "lab-router.example" in names.get_values_for_type(x509.DNSName)
+    r = run_cli("secure", "init", tmp_path / "t", "--operator", "router")
+    assert r.returncode != 0 and "reserved" in r.stderr and "Traceback" not in r.stderr
