@@ -6,13 +6,56 @@ hundreds of microseconds. Shared by the path file format and the wire protocol.
 
 from __future__ import annotations
 
+import math
+import reprlib
+
+import msgpack
 import numpy as np
 
 ALLOWED_DTYPES = {"<f8": np.float64, "<f4": np.float32, "<i8": np.int64, "<u8": np.uint64, "<i4": np.int32}
 
 
+#: how deep maps and lists may nest in a decoded message or file (metadata, parameters): deeper
+#: input is rejected at decode, before it reaches code that recurses (pickle, msgpack, repr)
+MAX_DEPTH = 32
+#: most dimensions of a decoded array (numpy's own limit is 64)
+MAX_NDIM = 32
+#: most maps and lists one message may unpack to: a byte of msgpack can be an empty list of 56
+#: bytes, so without a count 16 MiB of hostile input cost a gigabyte and seconds of allocation
+MAX_CONTAINERS = 100_000
+
+
 class CodecError(ValueError):
     """A payload that does not decode to what it claims."""
+
+
+def check_depth(obj, limit: int = MAX_DEPTH, what: str = "message") -> None:
+    """Raise CodecError when maps and lists in ``obj`` nest more than ``limit`` levels deep.
+    Iterative, so a hostile 1000-level input cannot exhaust the interpreter's stack here."""
+    todo = [(obj, 1)] if isinstance(obj, (dict, list, tuple)) else []
+    while todo:
+        o, d = todo.pop()
+        if d > limit:
+            raise CodecError(f"{what} nests maps and lists more than {limit} levels deep")
+        for x in (o.values() if isinstance(o, dict) else o):
+            if isinstance(x, (dict, list, tuple)):
+                todo.append((x, d + 1))
+        if isinstance(o, dict):
+            todo.extend((k, d + 1) for k in o if isinstance(k, tuple))
+
+
+def unpack_limited(data, max_containers: int = MAX_CONTAINERS, **kw):
+    """``msgpack.unpackb(data, **kw)`` that stops with a CodecError past ``max_containers`` maps
+    and lists (counted as they are built, so the limit holds before the memory is spent)."""
+    left = max_containers
+
+    def count(o):
+        nonlocal left
+        left -= 1
+        if left < 0:
+            raise CodecError(f"more than {max_containers} maps and lists in one message")
+        return o
+    return msgpack.unpackb(data, list_hook=count, object_hook=count, **kw)
 
 
 def to_plain(o):
@@ -45,18 +88,20 @@ def decode_array(m, *, max_bytes: int | None = None, ndim: int | None = None) ->
         if k not in m:
             raise CodecError(f"array is missing '{k}'")
     dtype, shape, data = m["dtype"], m["shape"], m["data"]
-    if dtype not in ALLOWED_DTYPES:
-        raise CodecError(f"unsupported dtype {dtype!r} (allowed: {', '.join(ALLOWED_DTYPES)})")
+    if not isinstance(dtype, str) or dtype not in ALLOWED_DTYPES:
+        raise CodecError(f"unsupported dtype {reprlib.repr(dtype)} (allowed: {', '.join(ALLOWED_DTYPES)})")
     if not isinstance(shape, (list, tuple)) or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in shape):
-        raise CodecError(f"shape must be a list of non-negative integers, got {shape!r}")
+        raise CodecError(f"shape must be a list of non-negative integers, got {reprlib.repr(shape)}")
+    if len(shape) > MAX_NDIM:
+        raise CodecError(f"an array has at most {MAX_NDIM} dimensions, got {len(shape)}")
     if ndim is not None and len(shape) != ndim:
         raise CodecError(f"expected a {ndim}-D array, got shape {list(shape)}")
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise CodecError("array data must be raw bytes")
     itemsize = np.dtype(ALLOWED_DTYPES[dtype]).itemsize
-    n = 1
-    for s in shape:
-        n *= s
+    n = math.prod(shape)
+    if math.prod(max(s, 1) for s in shape) * itemsize >= 2 ** 62:  # numpy refuses even an empty one
+        raise CodecError(f"array shape {list(shape)} is too big for any array")
     if max_bytes is not None and n * itemsize > max_bytes:
         raise CodecError(f"array of {n * itemsize} bytes exceeds the limit of {max_bytes}")
     if len(data) != n * itemsize:

@@ -12,11 +12,14 @@ from dataclasses import dataclass, field
 import msgpack
 import numpy as np
 
-from .codec import CodecError, decode_array, encode_array
+from .codec import CodecError, check_depth, decode_array, encode_array, unpack_limited
 from .space import Space, space_from_description
 
 FORMAT = "pathmod.path"
 VERSION = 1
+#: maps and lists a path file may hold (metadata: a recording's gaps, marks...); a bound, so a
+#: hostile file of a few MB cannot unpack to millions of objects
+MAX_FILE_CONTAINERS = 1_000_000
 
 
 class PathError(ValueError):
@@ -32,7 +35,7 @@ def validate_states(states, dim: int) -> np.ndarray:
         raise PathError(f"a path is an N x {dim} array, got shape {a.shape}")
     if a.shape[1] != dim:
         raise PathError(f"configurations have dimension {a.shape[1]}, the space needs {dim}")
-    if not np.issubdtype(a.dtype, np.number):
+    if not (np.issubdtype(a.dtype, np.integer) or np.issubdtype(a.dtype, np.floating)):  # complex too
         raise PathError(f"path values must be numbers, got dtype {a.dtype}")
     a = a.astype(np.float64)
     if not np.all(np.isfinite(a)):
@@ -76,11 +79,15 @@ class Path:
     @classmethod
     def from_msgpack(cls, blob: bytes) -> "Path":
         try:
-            m = msgpack.unpackb(blob, raw=False)
+            m = unpack_limited(blob, MAX_FILE_CONTAINERS, raw=False)
         except Exception as e:
             raise PathError(f"not a msgpack path file: {e}") from None
         if not isinstance(m, dict) or m.get("format") != FORMAT:
             raise PathError("not a pathmod path (missing format 'pathmod.path')")
+        try:
+            check_depth(m, what="path file")
+        except CodecError as e:
+            raise PathError(str(e)) from None
         if m.get("version") != VERSION:
             raise PathError(f"unsupported path file version {m.get('version')!r} (this reads {VERSION})")
         try:

@@ -105,7 +105,11 @@ class ReadResult:
 
 def read_records(filename: str) -> ReadResult:
     with open(filename, "rb") as f:
-        data = f.read()
+        return parse_records(f.read())
+
+
+def parse_records(data: bytes) -> ReadResult:
+    """The frames of an episode file's bytes, up to the first bad one."""
     res = ReadResult()
     off, n = 0, len(data)
     while off < n:

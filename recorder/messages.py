@@ -17,7 +17,8 @@ import msgspec
 import numpy as np
 from msgspec import Meta
 
-from pathmod.codec import encode_array
+from pathmod.codec import CodecError, check_depth, encode_array, unpack_limited
+from pathmod.space import space_from_description
 
 VERSION = 1
 #: largest payload a decoder accepts (a sample is ~150 bytes; a path of 100k SE(3) nodes ~6 MB)
@@ -36,11 +37,17 @@ def _unpack(blob, limit: int, what: str) -> dict:
     if len(blob) > limit:
         raise MessageError(f"{what} of {len(blob)} bytes exceeds the limit of {limit}")
     try:
-        m = msgpack.unpackb(blob, raw=False, strict_map_key=True)
+        m = unpack_limited(blob, raw=False, strict_map_key=True)
+    except CodecError as e:
+        raise MessageError(f"{what}: {e}") from None
     except Exception as e:
         raise MessageError(f"{what} is not msgpack: {e}") from None
     if not isinstance(m, dict):
         raise MessageError(f"{what} must be a msgpack map, got {type(m).__name__}")
+    try:  # before anything recurses into it (the episode header packs a device's info)
+        check_depth(m, what=what)
+    except CodecError as e:
+        raise MessageError(str(e)) from None
     if m.get("v") != VERSION:
         raise MessageError(f"{what} has unsupported version {m.get('v')!r} (this reads {VERSION})")
     return m
@@ -67,7 +74,8 @@ def encode_sample(device: str, seq: int, t_mono_ns: int, t_wall_ns: int, q: np.n
     return msgpack.packb(m, use_bin_type=True)
 
 
-_NonNeg = Annotated[int, Meta(ge=0)]
+# below 2**63: sequence numbers and clocks are stored in int64 arrays when an episode is finalised
+_NonNeg = Annotated[int, Meta(ge=0, le=2 ** 63 - 1)]
 
 
 class _Array(TypedDict):
@@ -110,6 +118,8 @@ def decode_sample(blob, dim: int | None = None) -> dict:
         raise MessageError(f"invalid sample: {e}") from None
     except msgspec.DecodeError as e:
         raise MessageError(f"sample is not msgpack: {e}") from None
+    except RecursionError:  # msgspec recurses into nested containers (events are free maps)
+        raise MessageError("sample nests maps and lists too deep") from None
     a = m["q"]
     n, data = a["shape"][0], a["data"]
     if len(data) != 8 * n:
@@ -119,8 +129,13 @@ def decode_sample(blob, dim: int | None = None) -> dict:
     if dim is not None and n != dim:
         raise MessageError(f"sample configuration has dimension {n}, the device's space needs {dim}")
     ev = m.setdefault("events", [])
-    if ev and not all(e.get("event") in EVENTS for e in ev):
-        raise MessageError(f"sample events must be maps with 'event' in {EVENTS}")
+    if ev:
+        if not all(e.get("event") in EVENTS for e in ev):
+            raise MessageError(f"sample events must be maps with 'event' in {EVENTS}")
+        try:  # events are packed again into the episode file
+            check_depth(ev, what="sample events")
+        except CodecError as e:
+            raise MessageError(str(e)) from None
     m["q"] = np.frombuffer(data, dtype="<f8")
     return m
 
@@ -143,6 +158,10 @@ def check_info(info) -> dict:
         raise MessageError(f"device info 'rate_hz' must be a positive number, got {r!r}")
     if not isinstance(info.get("space"), dict):
         raise MessageError("device info 'space' must be a space description map")
+    try:  # the recorder builds the episode's path in this space
+        space_from_description(info["space"])
+    except ValueError as e:
+        raise MessageError(f"device info 'space': {e}") from None
     return info
 
 

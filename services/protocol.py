@@ -20,7 +20,8 @@ from dataclasses import dataclass, field
 import msgpack
 import numpy as np
 
-from pathmod.codec import CodecError, decode_array, encode_array, to_plain
+from pathmod.codec import (MAX_CONTAINERS, MAX_DEPTH, CodecError, check_depth, decode_array, encode_array, to_plain,
+                           unpack_limited)
 
 VERSION = 1
 
@@ -63,6 +64,8 @@ class Limits:
     max_dim: int = 64
     quat_tolerance: float = 1e-3  # |norm - 1| up to this is normalised, beyond it rejected
     max_metadata_bytes: int = 64 * 1024
+    max_depth: int = MAX_DEPTH  # maps and lists nested deeper are rejected at decode (metadata, params)
+    max_containers: int = MAX_CONTAINERS  # maps and lists in one message
 
 
 DEFAULT_LIMITS = Limits()
@@ -364,13 +367,19 @@ def decode(data, limits: Limits = DEFAULT_LIMITS, expect: tuple[str, ...] | str 
     if len(data) > limits.max_bytes:
         raise ProtocolError("too_large", f"message of {len(data)} bytes exceeds the limit of {limits.max_bytes}")
     try:
-        m = msgpack.unpackb(data, raw=False, strict_map_key=False, max_bin_len=limits.max_bytes,
-                            max_str_len=limits.max_bytes, max_array_len=limits.max_nodes, max_map_len=10_000)
+        m = unpack_limited(data, limits.max_containers, raw=False, strict_map_key=False, max_bin_len=limits.max_bytes,
+                           max_str_len=limits.max_bytes, max_array_len=limits.max_nodes, max_map_len=10_000)
+    except CodecError as e:
+        raise ProtocolError("too_large", str(e)) from None
     except Exception as e:  # msgpack raises several unrelated types (ExtraData, ValueError, StackError...)
         raise ProtocolError("bad_message", f"not a msgpack message: {type(e).__name__}: {e}"[:300]) from None
     if not isinstance(m, dict):
         raise ProtocolError("bad_message", f"a message is a msgpack map, got {type(m).__name__}")
     rid = m.get("request_id") if isinstance(m.get("request_id"), str) else None
+    try:  # before anything recurses into it (pickling the task for a worker, packing the reply)
+        check_depth(m, limits.max_depth)
+    except CodecError as e:
+        raise ProtocolError("too_large", str(e), rid) from None
     v = m.get("v")
     if isinstance(v, bool) or not isinstance(v, int):
         raise ProtocolError("invalid_field" if "v" in m else "bad_message",
