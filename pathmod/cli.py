@@ -233,6 +233,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", metavar="FILE", help="where to write the numbers as JSON")
     p.add_argument("--scenes", help="comma-separated scene names (default: all that apply)")
     p.add_argument("--quick", action="store_true", help="a short run (CI smoke test)")
+    p.add_argument("--seconds", type=float, help="duration of a timed benchmark (feedback: per scene, default 30; recorder: default 60)")
     p.set_defaults(fn=cmd_bench)
 
     serve = sub.add_parser("serve", help="run a service").add_subparsers(dest="service", required=True)

@@ -204,7 +204,7 @@ def _phase(session, port, store, n, seconds, rate, flush, kill_at=None, each_bat
 def run(args) -> int:
     import zenoh
     from services.zenoh_config import loopback_config
-    n, seconds, rate = args.devices, args.seconds, args.rate
+    n, seconds, rate = args.devices, args.seconds or 60.0, args.rate  # --seconds: pathmod's bench option
     if args.quick:
         n, seconds = min(n, 4), min(seconds, 5.0)
     flush = getattr(args, "flush_interval", 0.005)

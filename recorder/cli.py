@@ -210,7 +210,6 @@ def register(sub, serve_sub) -> None:
     if bench is not None:  # options of `pathmod bench recorder`
         g = bench.add_argument_group("recorder benchmark")
         g.add_argument("--devices", type=int, default=8, help="recorder: scripted devices")
-        g.add_argument("--seconds", type=float, default=60.0, help="recorder: seconds of load")
         g.add_argument("--rate", type=float, default=1000.0, help="recorder: rate per device (Hz)")
         g.add_argument("--no-kill", action="store_true", help="recorder: skip the kill -9 phase")
         g.add_argument("--flush-interval", type=float, default=0.005, help="recorder: the recorder's --flush-interval")

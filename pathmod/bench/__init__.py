@@ -9,5 +9,6 @@ BENCHMARKS = {
     "service": "services.bench:run",  # networked repair: overhead and worker scaling (needs zenoh)
     "fuzz": "services.fuzz_bench:run",  # every decoder fuzzed, then the live services (needs zenoh)
     "validity": "pathmod.bench.validity:run",
-    "compare": "benchmarks.compare:run",  # needs the repository checkout (benchmarks/ is not installed)
+    "compare": "benchmarks.compare:run",
+    "feedback": "pathmod.bench.feedback:run",  # the haptic feedback step, paced at 1 kHz  # needs the repository checkout (benchmarks/ is not installed)
 }

@@ -34,17 +34,18 @@ def _cache_dir() -> str:
     return os.environ.get("PATHMOD_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "pathmod")
 
 
-def _build() -> str:
+def _build(src_path: str = _SRC, stem: str = "pathmod_collide") -> str:
+    """Compile ``src_path`` into a cached shared library (also used by ``pathmod.feedback``)."""
     mjdir = os.path.dirname(os.path.abspath(mujoco.__file__))
     inc = os.path.join(mjdir, "include")
     libs = sorted(glob.glob(os.path.join(mjdir, "libmujoco.so*")) + glob.glob(os.path.join(mjdir, "libmujoco*.dylib")))
     if not os.path.isfile(os.path.join(inc, "mujoco", "mujoco.h")) or not libs:
         raise OSError(f"the mujoco package at {mjdir} ships no headers or library")
-    with open(_SRC, "rb") as f:
+    with open(src_path, "rb") as f:
         src = f.read()
     key = hashlib.sha256(src + mujoco.__version__.encode() + libs[-1].encode() + sys.platform.encode()).hexdigest()[:16]
     out_dir = _cache_dir()
-    target = os.path.join(out_dir, f"pathmod_collide_{key}.so")
+    target = os.path.join(out_dir, f"{stem}_{key}.so")
     if os.path.isfile(target):
         return target
     os.makedirs(out_dir, exist_ok=True)
@@ -52,7 +53,7 @@ def _build() -> str:
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=out_dir)
     os.close(fd)
     # link the very library the Python bindings loaded, so both share one copy of MuJoCo
-    cmd = [cc, "-O2", "-shared", "-fPIC", f"-I{inc}", "-o", tmp, _SRC, libs[-1], f"-Wl,-rpath,{mjdir}", "-lpthread"]
+    cmd = [cc, "-O2", "-shared", "-fPIC", f"-I{inc}", "-o", tmp, src_path, libs[-1], f"-Wl,-rpath,{mjdir}", "-lpthread", "-lm"]
     try:
         r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
         if r.returncode != 0:
