@@ -8,6 +8,7 @@ the parser stays cheap.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import signal
@@ -22,10 +23,10 @@ def _zargs(p):
 
 
 def _term_as_interrupt():
-    # SIGTERM (what process managers send) shuts down as cleanly as Ctrl-C
+    """SIGTERM (what process managers send) shuts down as cleanly as Ctrl-C; returns the old handler."""
     def h(*_):
         raise KeyboardInterrupt
-    signal.signal(signal.SIGTERM, h)
+    return signal.signal(signal.SIGTERM, h)
 
 
 def cmd_teleop(args) -> int:
@@ -45,9 +46,59 @@ def cmd_teleop(args) -> int:
     if owner and not dev_id.startswith(owner + "."):
         raise CliError(f"as operator {owner!r}, device ids must start with '{owner}.' (the router drops any other), "
                        f"got {dev_id!r}")
-    opts = {k: v for k, v in (("rate_hz", args.rate), ("operator", args.operator or owner)) if v}
-    if args.device == "scripted":
-        opts.update(seed=args.seed, duration=args.duration)
+    try:
+        dev = make_device(args.device, scene, **_device_options(args, owner))
+    except (DeviceError, TypeError) as e:
+        raise CliError(str(e)) from None
+    stop, running = threading.Event(), threading.Event()
+
+    def interrupt(*_):
+        # Ctrl-C or SIGTERM while the device runs ends the session at the next tick (whole samples,
+        # the channel closed properly); before that, or a second time, it interrupts at once
+        if running.is_set() and not stop.is_set():
+            stop.set()
+        else:
+            raise KeyboardInterrupt
+    old_handlers = {sig: signal.signal(sig, interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
+    stats: dict = {}  # filled in by teleop as it runs, so the summary below has numbers however it ends
+    try:
+        with zenoh.open(conf) as session:
+            if args.wait_recorder > 0 and not wait_for_recorder(session, args.prefix, "*", args.wait_recorder):
+                raise CliError(f"no recorder reachable under {args.prefix!r} within {args.wait_recorder:g} s "
+                               f"(is `pathmod serve recorder` running and connected to the same zenoh network?)")
+            if dev.usage:
+                print(dev.usage, file=sys.stderr, flush=True)
+            running.set()
+            try:
+                teleop(session, dev, dev_id, args.prefix, stop, args.linger, history_seconds=args.history,
+                       stats=stats)
+            except DeviceError as e:
+                raise CliError(str(e)) from None
+    except KeyboardInterrupt:  # Ctrl-C (or SIGTERM) is how most sessions end
+        stop.set()
+    finally:
+        for sig, h in old_handlers.items():
+            signal.signal(sig, h)
+        if "samples" in stats:  # the device ran: say what it sent, however it ended
+            print(f"{dev_id}: {stats['samples']} samples at {stats.get('rate_hz', 0.0):.1f} Hz (nominal "
+                  f"{dev.rate_hz:g}), {stats.get('late_ticks', 0)} late ticks", flush=True)
+    return 0
+
+
+def _device_options(args, operator: str | None = None) -> dict:
+    """The chosen device's options: the common ones (``operator`` when none is given), its own
+    config fields given on the command line, and ``--opt KEY=VALUE``; an option of another
+    device is an error, not ignored."""
+    from pathmod.cli import CliError
+    from .devices import DEVICES, cli_options
+    opts = {k: v for k, v in (("rate_hz", args.rate), ("operator", args.operator or operator)) if v}
+    own = {name for name, _ in cli_options(DEVICES[args.device].Config)}
+    for name in sorted(_all_device_options()):
+        if hasattr(args, f"dev_{name}"):  # given (the default is SUPPRESS)
+            if name not in own:
+                raise CliError(f"--{name.replace('_', '-')} is not an option of the {args.device} device "
+                               f"(its options: {', '.join('--' + o.replace('_', '-') for o in sorted(own)) or 'none'})")
+            opts[name] = getattr(args, f"dev_{name}")
     for item in args.opt:
         k, sep, v = item.partition("=")
         if not sep:
@@ -56,30 +107,37 @@ def cmd_teleop(args) -> int:
             opts[k] = json.loads(v)
         except json.JSONDecodeError:
             opts[k] = v
-    try:
-        dev = make_device(args.device, scene, **opts)
-    except (DeviceError, TypeError) as e:
-        raise CliError(str(e)) from None
-    _term_as_interrupt()
-    stop = threading.Event()
-    with zenoh.open(conf) as session:
-        if args.wait_recorder > 0 and not wait_for_recorder(session, args.prefix, "*", args.wait_recorder):
-            raise CliError(f"no recorder reachable under {args.prefix!r} within {args.wait_recorder:g} s "
-                           f"(is `pathmod serve recorder` running and connected to the same zenoh network?)")
-        try:
-            if args.device == "keyboard":
-                print("keys: w/s a/d r/f move, u/o i/k j/l rotate, space start/stop, m mark, x discard, q quit",
-                      file=sys.stderr)
-            stats = teleop(session, dev, dev_id, args.prefix, stop, args.linger, history_seconds=args.history)
-        except DeviceError as e:
-            raise CliError(str(e)) from None
-        except KeyboardInterrupt:
-            stop.set()
-            stats = None
-    if stats:
-        print(f"{dev_id}: {stats['samples']} samples at {stats['rate_hz']:.1f} Hz (nominal {dev.rate_hz:g}),"
-              f" {stats['late_ticks']} late ticks")
-    return 0
+    return opts
+
+
+def _all_device_options() -> dict[str, list[str]]:
+    """Every registered device's command-line options: option name -> the devices that take it."""
+    from .devices import DEVICES, cli_options
+    out: dict[str, list[str]] = {}
+    for kind, cls in sorted(DEVICES.items()):
+        for name, _ in cli_options(cls.Config):
+            out.setdefault(name, []).append(kind)
+    return out
+
+
+def _add_device_options(p) -> None:
+    """One option group per device, from its config (an option two devices share appears once)."""
+    from .devices import DEVICES, cli_options
+    added: set[str] = set()
+    takers = _all_device_options()
+    for kind, cls in sorted(DEVICES.items()):
+        opts = [(n, kw) for n, kw in cli_options(cls.Config) if n not in added]
+        if not opts:
+            continue
+        g = p.add_argument_group(f"{kind} device options")
+        for name, kw in opts:
+            added.add(name)
+            default = next(f.default for f in dataclasses.fields(cls.Config) if f.name == name)
+            devs = takers[name]
+            who = "" if devs == [kind] else f" [{', '.join(devs)}]"
+            shown = "" if default is None or kw.get("action") else f" (default: {default})"
+            g.add_argument(f"--{name.replace('_', '-')}", dest=f"dev_{name}", default=argparse.SUPPRESS,
+                           **{**kw, "help": kw["help"] + shown + who})
 
 
 def cmd_serve_recorder(args) -> int:
@@ -154,16 +212,16 @@ def register(sub, serve_sub) -> None:
     p.add_argument("--scene", required=True, help="scene the agent moves in")
     p.add_argument("--device-id", help="id in key expressions (default: DEVICE-PID; under a `pathmod secure` "
                    "operator config: NAME.DEVICE-PID)")
-    p.add_argument("--rate", type=float, help="sample rate in Hz (default: the device's: scripted 1000, others 100)")
+    p.add_argument("--rate", type=float, help="sample rate in Hz (default: the device's: " + ", ".join(
+        f"{k} {c.rate_hz:g}" for k, c in sorted(DEVICES.items())) + ")")
     p.add_argument("--operator", help="operator name stored with the episodes (default: the config's operator)")
-    p.add_argument("--seed", type=int, default=0, help="scripted: operator seed")
-    p.add_argument("--duration", type=float, default=4.0, help="scripted: seconds for the route")
     p.add_argument("--opt", action="append", default=[], metavar="KEY=VALUE", help="any device option (JSON value)")
     p.add_argument("--linger", type=float, default=2.0, help="seconds to keep serving history after the device is done")
     p.add_argument("--wait-recorder", type=float, default=0.0, metavar="SECONDS",
                    help="wait up to SECONDS for a recorder before the device starts (a scripted operator started "
                         "with the recorder, as in docker/); default 0: start at once")
     p.add_argument("--history", type=float, default=60.0, help="seconds of samples kept for recovery")
+    _add_device_options(p)
     _zargs(p)
     p.set_defaults(fn=cmd_teleop)
 

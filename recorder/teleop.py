@@ -116,42 +116,50 @@ class DeviceChannel:
 
 
 def run_loop(channels: list[DeviceChannel], rate_hz: float, stop: threading.Event | None = None,
-             linger: float = 1.0, on_tick=None) -> dict:
+             linger: float = 1.0, on_tick=None, stats: dict | None = None) -> dict:
     """Step every channel at ``rate_hz`` (absolute deadlines, so the average rate holds even when
     one tick is late) until all devices are done or ``stop`` is set; then keep serving history for
-    ``linger`` seconds. Returns the achieved rate and how many ticks ran late."""
+    ``linger`` seconds. Returns the achieved rate and how many ticks ran late; ``stats`` (a dict)
+    gets the same numbers even when an exception (Ctrl-C) ends the loop."""
     stop = stop or threading.Event()
+    stats = {} if stats is None else stats
     period = 1.0 / rate_hz
     t0 = time.perf_counter()
     ticks, late = 0, 0
     active = list(channels)
-    while active and not stop.is_set():
-        active = [c for c in active if c.step()]
-        ticks += 1
-        if on_tick:
-            on_tick(ticks)
-        deadline = t0 + ticks * period
-        delay = deadline - time.perf_counter()
-        if delay > 0:
-            time.sleep(delay)
-        elif delay < -period:
-            late += 1
-    elapsed = time.perf_counter() - t0
+    try:
+        while active and not stop.is_set():
+            active = [c for c in active if c.step()]
+            ticks += 1
+            if on_tick:
+                on_tick(ticks)
+            deadline = t0 + ticks * period
+            delay = deadline - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+            elif delay < -period:
+                late += 1
+    finally:
+        elapsed = time.perf_counter() - t0
+        stats.update(ticks=ticks, seconds=elapsed, rate_hz=ticks / elapsed if elapsed > 0 else 0.0, late_ticks=late)
     for c in channels:
         c._heartbeat()  # reveals a lost tail while the history is still served
     end = time.monotonic() + linger
     while time.monotonic() < end and not stop.is_set():
         time.sleep(0.02)
-    return {"ticks": ticks, "seconds": elapsed, "rate_hz": ticks / elapsed if elapsed > 0 else 0.0, "late_ticks": late}
+    return stats
 
 
 def teleop(session, device, device_id: str, prefix: str = keys.DEFAULT_PREFIX, stop=None, linger: float = 1.0,
-           loss: LossSimulation | None = None, history_seconds: float = 60.0) -> dict:
-    """Open ``device``, publish it until it is done (or ``stop``), close everything."""
+           loss: LossSimulation | None = None, history_seconds: float = 60.0, stats: dict | None = None) -> dict:
+    """Open ``device``, publish it until it is done (or ``stop``), close everything. Returns (and
+    fills in ``stats``, also when interrupted) the loop's numbers, ``samples`` and ``published``."""
+    stats = {} if stats is None else stats
     with device:
         ch = DeviceChannel(session, device, device_id, prefix, history_seconds, loss)
         try:
-            stats = run_loop([ch], device.rate_hz, stop, linger)
+            run_loop([ch], device.rate_hz, stop, linger, stats=stats)
         finally:
             ch.close()
-    return {**stats, "device": device_id, "samples": ch.seq, "published": ch.published}
+            stats.update(device=device_id, samples=ch.seq, published=ch.published)
+    return stats

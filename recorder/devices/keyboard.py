@@ -27,10 +27,12 @@ import os
 import select
 import sys
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from ..twist import integrate_twist
-from .base import Command, Device, DeviceError, register_device
+from .base import Command, Device, DeviceConfig, DeviceError, option, register_device
 
 # key -> (index into the 6-vector twist [vx vy vz wx wy wz], sign)
 AXES = {"w": (0, 1), "s": (0, -1), "a": (1, 1), "d": (1, -1), "r": (2, 1), "f": (2, -1),
@@ -51,20 +53,30 @@ def default_speeds(scene) -> tuple[float, float]:
     return 0.05 * ext, 0.8
 
 
-@register_device("keyboard")
+@dataclass(frozen=True)
+class KeyboardConfig(DeviceConfig):
+    hold: float = option(0.3, "seconds an axis stays held after its key (bridges key-repeat gaps)")
+    linear_speed: float | None = option(None, "translation speed, scene units/s (default: 5%% of the workspace diagonal)")
+    angular_speed: float | None = option(None, "rotation speed, rad/s (default: 0.8)")
+    fd: int | None = option(None, "the terminal's file descriptor (default: stdin)", cli=False)
+
+
+@register_device("keyboard", KeyboardConfig)
 class KeyboardDevice(Device):
     rate_hz = 100.0
+    usage = "keys: w/s a/d r/f move, u/o i/k j/l rotate, space start/stop, m mark, x discard, q quit"
 
-    def __init__(self, scene, rate_hz: float | None = None, operator: str = "", fd: int | None = None,
-                 hold: float = 0.3, linear_speed: float | None = None, angular_speed: float | None = None):
-        super().__init__(scene, rate_hz, operator or os.environ.get("USER", "keyboard"))
+    def __init__(self, scene, config: KeyboardConfig | None = None, **options):
+        super().__init__(scene, config, **options)
+        c = self.config
+        self.operator = self.operator or os.environ.get("USER", "keyboard")
         if scene.space.kind != "se3":
             raise DeviceError("keyboard teleop drives SE(3) agents only")
-        self.fd = sys.stdin.fileno() if fd is None else fd
-        self.hold_ticks = max(1, int(round(hold * self.rate_hz)))
+        self.fd = sys.stdin.fileno() if c.fd is None else c.fd
+        self.hold_ticks = max(1, int(round(c.hold * self.rate_hz)))
         lin, ang = default_speeds(scene)
-        self.linear_speed = linear_speed or lin
-        self.angular_speed = angular_speed or ang
+        self.linear_speed = c.linear_speed or lin
+        self.angular_speed = c.angular_speed or ang
         self.q = start_pose(scene)
         self._until = np.zeros(6, dtype=np.int64)  # tick until which each axis is held
         self._sign = np.zeros(6)

@@ -20,27 +20,39 @@ the passage's label) when passing a marked waypoint, ``stop`` on the last, after
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from pathmod.space import quat_from_rotvec, quat_mul, quat_normalize, slerp
 
 from ..routes import Route, route_for
-from .base import Command, Device, DeviceError, register_device
+from .base import Command, Device, DeviceConfig, DeviceError, option, register_device
 
 
-@register_device("scripted")
+@dataclass(frozen=True)
+class ScriptedConfig(DeviceConfig):
+    seed: int = option(0, "operator seed (same seed, same motion)")
+    duration: float = option(4.0, "seconds for the route")
+    route: Route | None = option(None, "the waypoints to follow (default: the scene's route)", cli=False)
+
+    def __post_init__(self):
+        super().__post_init__()
+        if not self.duration > 0:
+            raise DeviceError("duration must be positive")
+
+
+@register_device("scripted", ScriptedConfig)
 class ScriptedDevice(Device):
     rate_hz = 1000.0
 
-    def __init__(self, scene, rate_hz: float | None = None, operator: str = "", seed: int = 0,
-                 duration: float = 4.0, route: Route | None = None):
-        super().__init__(scene, rate_hz, operator or f"scripted-seed{seed}")
+    def __init__(self, scene, config: ScriptedConfig | None = None, **options):
+        super().__init__(scene, config, **options)
         if scene.space.kind != "se3":
             raise DeviceError("the scripted operator drives SE(3) agents only")
-        if not duration > 0:
-            raise DeviceError("duration must be positive")
-        self.seed, self.duration = int(seed), float(duration)
-        self.route = route or route_for(scene)
+        self.seed, self.duration = int(self.config.seed), float(self.config.duration)
+        self.operator = self.operator or f"scripted-seed{self.seed}"
+        self.route = self.config.route or route_for(scene)
         self._states: np.ndarray | None = None
         self._marks: dict[int, str] = {}
         self._k = 0

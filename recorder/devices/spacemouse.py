@@ -29,7 +29,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from ..twist import integrate_twist
-from .base import Command, Device, DeviceError, register_device
+from .base import Command, Device, DeviceConfig, DeviceError, option, register_device
 from .keyboard import default_speeds, start_pose
 
 #: full-scale raw count of a 3Dconnexion axis (readings are divided by it to give [-1, 1])
@@ -145,24 +145,38 @@ class _PySpaceMouseReader:
 BACKENDS = {"pyspacemouse": lambda path: _PySpaceMouseReader(), "hidraw": _HidrawReader}
 
 
-@register_device("spacemouse")
+@dataclass(frozen=True)
+class SpaceMouseConfig(DeviceConfig):
+    backend: object = option("pyspacemouse", "how to read the device (or, in Python, a callable returning "
+                             "an AxisState)", choices=tuple(BACKENDS), type=str)
+    hidraw: str | None = option(None, "the /dev/hidrawN node the hidraw back end reads (default: the first SpaceMouse found)")
+    deadzone: float = option(0.08, "fraction of full deflection ignored, 0..1")
+    linear_speed: float | None = option(None, "translation speed at full deflection, scene units/s (default: 5%% of "
+                                        "the scene's extent)")
+    angular_speed: float | None = option(None, "rotation speed at full deflection, rad/s (default: 0.8)")
+
+    def __post_init__(self):
+        super().__post_init__()
+        if not 0 <= self.deadzone < 1:
+            raise DeviceError("deadzone must be in [0, 1)")
+        if not callable(self.backend) and self.backend not in BACKENDS:
+            raise DeviceError(f"unknown SpaceMouse backend {self.backend!r} ({', '.join(BACKENDS)} or a callable)")
+
+
+@register_device("spacemouse", SpaceMouseConfig)
 class SpaceMouseDevice(Device):
     rate_hz = 100.0
 
-    def __init__(self, scene, rate_hz: float | None = None, operator: str = "", backend="pyspacemouse",
-                 hidraw: str | None = None, deadzone: float = 0.08, linear_speed: float | None = None,
-                 angular_speed: float | None = None):
-        super().__init__(scene, rate_hz, operator or os.environ.get("USER", "spacemouse"))
+    def __init__(self, scene, config: SpaceMouseConfig | None = None, **options):
+        super().__init__(scene, config, **options)
+        c = self.config
+        self.operator = self.operator or os.environ.get("USER", "spacemouse")
         if scene.space.kind != "se3":
             raise DeviceError("SpaceMouse teleop drives SE(3) agents only")
-        if not 0 <= deadzone < 1:
-            raise DeviceError("deadzone must be in [0, 1)")
-        if not callable(backend) and backend not in BACKENDS:
-            raise DeviceError(f"unknown SpaceMouse backend {backend!r} ({', '.join(BACKENDS)} or a callable)")
-        self.backend, self.hidraw, self.deadzone = backend, hidraw, deadzone
+        self.backend, self.hidraw, self.deadzone = c.backend, c.hidraw, c.deadzone
         lin, ang = default_speeds(scene)
-        self.linear_speed = linear_speed or lin
-        self.angular_speed = angular_speed or ang
+        self.linear_speed = c.linear_speed or lin
+        self.angular_speed = c.angular_speed or ang
         self.q = start_pose(scene)
         self._reader = None
         self._prev = (0, 0)
