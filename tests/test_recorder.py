@@ -9,7 +9,6 @@ import os
 import pty
 import subprocess
 import sys
-import threading
 import time
 
 import msgpack
@@ -24,7 +23,7 @@ from pathmod.scenes import load_scene
 from recorder import episode_file as ef
 from recorder import keys, messages
 from recorder.client import ControlError, control, status
-from recorder.devices import Command, Device, make_device
+from recorder.devices import make_device
 from recorder.service import Recorder, RecorderSettings
 from recorder.teleop import DeviceChannel, LossSimulation, run_loop, teleop
 from services.procs import wait_until
@@ -149,10 +148,10 @@ def test_lost_samples_are_recorded_as_gaps(net):
 class RawDevice:
     """Publishes exactly the bytes a test gives, as a device called ``name`` would."""
 
-    def __init__(self, session, name, scene="walls", scene_name=None):
+    def __init__(self, session, name, scene="walls", scene_name=None, rate_hz=1000.0):
         sc = load_scene(scene)
         self.name, self.s = name, session
-        self.info = messages.device_info(name, scene_name or scene, sc.space.describe(), 1000.0, "test", "tester", run=1)
+        self.info = messages.device_info(name, scene_name or scene, sc.space.describe(), rate_hz, "test", "tester", run=1)
         self.q = np.array(sc.start)
 
     def sample(self, seq, events=(), q=None):
@@ -203,73 +202,118 @@ def test_malformed_samples_are_counted_and_never_stored(net):
 
 
 # --- control ---------------------------------------------------------------------------------
-class StillDevice(Device):
-    """A device that holds still and raises no events (the recorder's control starts episodes)."""
+class PacedDevice(RawDevice):
+    """A hand-driven 500 Hz device for the control tests: its info comes first (the recorder
+    then knows it, with no episode yet), its samples carry exact stamps 2 ms apart, and
+    :meth:`send` returns once the recorder has seen them, so every control request lands between
+    known sequence numbers, and counts and rates are exact however slow the machine is."""
 
-    kind = "still"
-    rate_hz = 500.0
+    def __init__(self, net, name):
+        super().__init__(net["dev"], name, rate_hz=500.0)
+        self.rec, self.seq, self.t0 = net["rec"], 0, time.monotonic_ns()
+        self.put(messages.pack({"type": "info", **self.info}), keys.teleop("pathmod", name, "info"))
+        wait_for(lambda: name in self.rec.streams and self.rec.streams[name].info)
 
-    def read(self):
-        return Command(np.array(self.scene.start), 0, [])
+    def send(self, n):
+        for _ in range(n):
+            q = np.array(self.q)
+            q[0] += 1e-3 * self.seq  # a path with a length
+            self.put(messages.encode_sample(self.name, self.seq, self.t0 + 2_000_000 * self.seq, time.time_ns(), q))
+            self.seq += 1
+        wait_for(lambda: self.rec.streams[self.name].max_seq == self.seq - 1)
+
+    def control(self, op, **kw):
+        return control(self.s, op, device=self.name, **kw)
+
+    def live(self, eid):
+        return control(self.s, "get", episode=eid)["episode"]
 
 
-def test_control_requests(net):
-    s = net["dev"]
-    dev = StillDevice(load_scene("walls"), operator="op").open()
-    ch = DeviceChannel(s, dev, "ctl-still")
-    stop = threading.Event()
-    t = threading.Thread(target=run_loop, args=([ch], dev.rate_hz, stop, 0.0), daemon=True)
-    t.start()
-    try:
-        wait_for(lambda: "ctl-still" in net["rec"].streams and net["rec"].streams["ctl-still"].info)
-        r = control(s, "start", device="ctl-still")
-        eid = r["episode"]
-        with pytest.raises(ControlError, match="already recording"):
-            control(s, "start", device="ctl-still")
-        time.sleep(0.2)
-        control(s, "pause", device="ctl-still")
-        with pytest.raises(ControlError, match="already paused"):
-            control(s, "pause", device="ctl-still")
-        time.sleep(0.2)
-        control(s, "resume", device="ctl-still")
-        control(s, "mark", device="ctl-still", label="here")
-        time.sleep(0.2)
-        got = control(s, "get", episode=eid)["episode"]
-        assert got["status"] == "recording" and got["samples"] > 0
-        assert got["rate_nominal_hz"] == 500.0 and 150 < got["rate_achieved_hz"] < 700
-        control(s, "stop", device="ctl-still")
-        with pytest.raises(ControlError, match="no episode recording"):
-            control(s, "stop", device="ctl-still")
-        (ep,) = finished(net, "ctl-still")
-    finally:
-        stop.set()
-        t.join()
-        ch.close()
-    summ = summary(net, eid)
-    # about 0.4 s of 500 Hz recorded, the paused 0.2 s not; pausing is not a gap
-    assert 120 < summ["samples"] < 260 and summ["lost"] == 0
-    assert 0.8 < summ["rate_ratio"] < 1.2  # the pause is not slowness
-    assert [m["label"] for m in summ["marks"]] == ["here"]
-    listed = control(s, "list")["episodes"]
-    assert any(e["episode"] == eid for e in listed)
-    full = control(s, "get", episode=eid, states=True)
-    assert full["recorded"]["shape"][1] == 7
-    # a discarded episode is never finalised into a path
-    ch2 = DeviceChannel(s, dev, "ctl-still2")
-    stop2 = threading.Event()
-    t2 = threading.Thread(target=run_loop, args=([ch2], dev.rate_hz, stop2, 0.0), daemon=True)
-    t2.start()
-    try:
-        wait_for(lambda: "ctl-still2" in net["rec"].streams and net["rec"].streams["ctl-still2"].info)
-        eid2 = control(s, "start", device="ctl-still2")["episode"]
-        time.sleep(0.1)
-        control(s, "discard", device="ctl-still2")
-    finally:
-        stop2.set()
-        t2.join()
-        ch2.close()
-    d2 = os.path.join(net["store"], eid2)
-    assert summary(net, eid2)["status"] == "discarded" and not os.path.exists(os.path.join(d2, "recorded.msgpack"))
+def test_control_start_records_from_the_next_sample(net):
+    d = PacedDevice(net, "ctl-start")
+    d.send(10)  # before any episode: not recorded
+    r = d.control("start")
+    assert r["s0"] == 10
+    with pytest.raises(ControlError, match="already recording"):
+        d.control("start")
+    d.send(5)
+    assert d.live(r["episode"])["samples"] == 5
+    d.control("stop")
+    (ep,) = finished(net, "ctl-start", repaired=False)
+    s = summary(net, r["episode"])
+    assert (s["samples"], s["seq_first"], s["seq_last"], s["lost"], s["status"]) == (5, 10, 14, 0, "complete")
+
+
+def test_control_pause_and_resume_skip_samples_without_a_gap(net):
+    d = PacedDevice(net, "ctl-pause")
+    eid = d.control("start")["episode"]
+    d.send(20)
+    d.control("pause")
+    with pytest.raises(ControlError, match="already paused"):
+        d.control("pause")
+    d.send(10)  # while paused: seen, not stored
+    got = d.live(eid)
+    assert got["status"] == "paused" and got["samples"] == 20
+    d.control("resume")
+    with pytest.raises(ControlError, match="already recording"):
+        d.control("resume")
+    d.send(20)
+    d.control("stop")
+    finished(net, "ctl-pause", repaired=False)
+    s = summary(net, eid)
+    assert s["samples"] == 40 and s["lost"] == 0 and s["gaps"] == []  # pausing is not a gap
+    assert s["rate_ratio"] == pytest.approx(1.0)  # nor slowness
+
+
+def test_control_mark_is_stored_with_its_label(net):
+    d = PacedDevice(net, "ctl-mark")
+    eid = d.control("start")["episode"]
+    d.send(5)
+    assert d.control("mark", label="here")["seq"] == 4  # at the last sample seen
+    d.send(5)
+    d.control("stop")
+    finished(net, "ctl-mark", repaired=False)
+    assert summary(net, eid)["marks"] == [{"seq": 4, "label": "here"}]
+
+
+def test_control_get_shows_the_live_episode(net):
+    d = PacedDevice(net, "ctl-get")
+    eid = d.control("start")["episode"]
+    d.send(50)
+    got = d.live(eid)
+    assert got["status"] == "recording" and got["samples"] == 50 and got["device"] == "ctl-get"
+    assert got["rate_nominal_hz"] == 500.0 and got["rate_achieved_hz"] == pytest.approx(500.0)
+    assert any(e["episode"] == eid and e["status"] == "recording" for e in control(d.s, "list")["episodes"])
+    d.control("stop")
+
+
+def test_control_stop_finalises_the_episode(net):
+    d = PacedDevice(net, "ctl-stop")
+    eid = d.control("start")["episode"]
+    d.send(30)
+    r = d.control("stop")
+    assert (r["episode"], r["seq"]) == (eid, 29)  # at the last sample seen
+    with pytest.raises(ControlError, match="no episode recording"):
+        d.control("stop")
+    (ep,) = finished(net, "ctl-stop", repaired=False)
+    assert ep["status"] == "complete" and ep["samples"] == 30
+    assert any(e["episode"] == eid and e["status"] == "complete" for e in control(d.s, "list")["episodes"])
+    full = control(d.s, "get", episode=eid, states=True)
+    assert full["dir"] == os.path.join(net["store"], eid) and full["recorded"]["shape"][1] == 7
+
+
+def test_control_discard_never_finalises(net):
+    d = PacedDevice(net, "ctl-discard")
+    eid = d.control("start")["episode"]
+    d.send(5)
+    d.control("discard")
+    with pytest.raises(ControlError, match="no episode recording"):
+        d.control("stop")
+    # the summary is written before the reply; no path, now or later
+    assert summary(net, eid)["status"] == "discarded"
+    d.send(5)
+    assert not os.path.exists(os.path.join(net["store"], eid, "recorded.msgpack"))
+    assert net["rec"].done[eid]["status"] == "discarded"
 
 
 def test_bad_control_requests_get_clear_errors(net):

@@ -8,6 +8,9 @@ import sys
 import numpy as np
 
 from conftest import ROOT, child_env
+from pathmod.metrics import evaluate
+from pathmod.path import Path
+from pathmod.scenes import load_scene
 
 
 def test_demo_records_repairs_and_draws(tmp_path):
@@ -19,6 +22,12 @@ def test_demo_records_repairs_and_draws(tmp_path):
     for scene in ("walls", "hook_rigid"):
         rec, rep = np.load(out / f"{scene}.recorded.npy"), np.load(out / f"{scene}.repaired.npy")
         assert rec.shape[1] == 7 and rep.shape[1] == 7 and len(rec) > 10
+        # the repaired path is valid, re-checked here with the scene's own checker: no colliding
+        # node, no invalid edge, from the recorded start to the recorded goal
+        sc = load_scene(scene)
+        m = evaluate(Path(rep, sc.space), sc.checker(), rec[0], rec[-1])
+        assert (m.colliding_nodes, m.invalid_edges, m.components, m.connects) == (0, 0, 1, True), (scene, m)
+        assert evaluate(Path(rec, sc.space), sc.checker()).colliding_nodes > 0  # there was something to repair
         png = (out / f"{scene}.png").read_bytes()
         assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000
         assert f"== {scene}: episode demo-" in r.stdout
