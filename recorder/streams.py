@@ -275,8 +275,9 @@ class Streams:
         sel = f"{keys.teleop(self.s.prefix, dev, 'history')}?from={r.lo};to={r.hi}"
         handler = zenoh.handlers.Callback(lambda reply: put(("history", dev, reply, 0)),
                                           lambda: put(("history_done", dev, r, 0)))
-        try:
-            self.session.get(sel, handler, timeout=self.s.recovery_timeout)
+        try:  # every reply counts: the device answers in batches on one key, which zenoh's default
+            # consolidation would reduce to the last batch
+            self.session.get(sel, handler, timeout=self.s.recovery_timeout, consolidation=zenoh.ConsolidationMode.NONE)
         except Exception as e:
             self.errors.append(f"history query to {dev} failed: {e}")
             put(("history_done", dev, r, 0))

@@ -132,6 +132,23 @@ def test_dropped_samples_are_fetched_from_history(net):
     assert net["rec"].counters["recovered"] - before == len(drop)
 
 
+def test_a_gap_longer_than_one_history_reply_is_fetched_in_one_query(net, tmp_path):
+    """The device answers a history query in replies of HISTORY_BATCH samples, all on one key;
+    zenoh's default consolidation would deliver only the last of them (each retry then got one
+    more batch, and a device that had finished before a recorder restart lost the first). With
+    one query allowed, every reply must count."""
+    from recorder.teleop import HISTORY_BATCH
+    drop = set(range(10, 2001))  # all but the first ten: only the heartbeats reveal them
+    assert len(drop) > 2 * HISTORY_BATCH
+    s = RecorderSettings(str(tmp_path), prefix="gaplong", recovery_retries=1, publish=False)
+    with Recorder(net["srv"], s) as rec:
+        wait_for(lambda: list(net["dev"].liveliness().get(keys.recorder("gaplong", "main", "alive"), timeout=1.0)))
+        teleop(net["dev"], make_device("scripted", load_scene("walls"), seed=8, duration=2.0), "gap-long",
+               "gaplong", linger=1.0, loss=LossSimulation(drop=drop))
+        (ep,) = wait_for(lambda: [e for e in rec.done.values() if e.get("device") == "gap-long"])
+    assert (ep["samples"], ep["lost"], ep["gaps"], ep["recovered"]) == (2001, 0, [], len(drop))
+
+
 def test_lost_samples_are_recorded_as_gaps(net):
     before = net["rec"].counters["lost"]
     forget = set(range(200, 210)) | {700}
