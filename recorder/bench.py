@@ -145,7 +145,7 @@ def _phase(session, port, store, n, seconds, rate, flush, kill_at=None, each_bat
     sink = _spawn_floor(port, store + "-floor") if floor else None
     res = {}
     try:
-        if not wait_until(lambda: list(session.liveliness().get("pathmod/recorder/main/alive", timeout=1.0)), 60):
+        if not wait_until(lambda: list(session.liveliness().get("pathmod/alive/recorder/main", timeout=1.0)), 60):
             raise RuntimeError("the recorder did not start")
         if sink is not None:
             time.sleep(1.0)  # its subscription must be known before the first sample

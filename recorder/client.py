@@ -4,21 +4,24 @@ from __future__ import annotations
 
 import msgpack
 
-from . import keys, messages
+from services.keys import DEFAULT_PREFIX, Keys
+
+from . import messages
 
 
 class ControlError(RuntimeError):
     """The recorder refused a request (its message says why) or did not answer."""
 
 
-def wait_for_recorder(session, prefix: str = keys.DEFAULT_PREFIX, recorder_id: str = "main",
+def wait_for_recorder(session, prefix: str = DEFAULT_PREFIX, recorder_id: str = "main",
                       timeout: float = 3.0) -> bool:
     """Wait until the recorder's liveliness token is visible (a fresh session learns routes in
     the first moments; the recorder declares its queryables before its token). ``recorder_id``
     "*": any recorder."""
     import time
     end = time.monotonic() + timeout
-    key = keys.recorder(prefix, recorder_id, "alive")
+    k = Keys(prefix)
+    key = k.alive_all("recorder") if recorder_id == "*" else k.alive(recorder_id, "recorder")
     while True:
         if list(session.liveliness().get(key, timeout=min(1.0, timeout))):
             return True
@@ -41,16 +44,16 @@ def _get(session, key: str, payload: bytes | None, timeout: float) -> dict:
     return messages.unpack(r.ok.payload.to_bytes(), "reply", messages.MAX_PATH_BYTES)
 
 
-def control(session, op: str, prefix: str = keys.DEFAULT_PREFIX, recorder_id: str = "main",
+def control(session, op: str, prefix: str = DEFAULT_PREFIX, recorder_id: str = "main",
             timeout: float = 5.0, **fields) -> dict:
     """Send ``{"op": op, **fields}`` to the recorder's control queryable; raises ControlError."""
     req = {"op": op, **fields}
     try:
-        key = keys.control(prefix, recorder_id, op, messages.control_target(req))
+        key = Keys(prefix).control(recorder_id, op, messages.control_target(req))
     except ValueError as e:  # a target that cannot be a key chunk (wildcards, '/')
         raise ControlError(str(e)) from None
     return _get(session, key, messages.pack(req), timeout)
 
 
-def status(session, prefix: str = keys.DEFAULT_PREFIX, recorder_id: str = "main", timeout: float = 5.0) -> dict:
-    return _get(session, keys.recorder(prefix, recorder_id, "status"), None, timeout)
+def status(session, prefix: str = DEFAULT_PREFIX, recorder_id: str = "main", timeout: float = 5.0) -> dict:
+    return _get(session, Keys(prefix).recorder(recorder_id, "status"), None, timeout)

@@ -13,7 +13,9 @@ import os
 import time
 
 from . import episode_file as ef
-from . import keys, messages
+from services.keys import check_id
+
+from . import messages
 from .episodes import read_summary
 from .streams import Stream
 
@@ -25,7 +27,7 @@ class Control:
         try:
             payload = query.payload.to_bytes() if query.payload is not None else b""
             req = messages.decode_control(payload)
-            messages.check_control_key(query.key_expr, keys.recorder(self.s.prefix, self.s.recorder_id, "control"), req)
+            messages.check_control_key(query.key_expr, self.keys.recorder(self.s.recorder_id, "control"), req)
             handler = getattr(self, f"_op_{req['op']}", None) or self._op_episode_event
             reply = handler(req, query)
         except (messages.MessageError, ValueError, KeyError) as e:
@@ -44,7 +46,7 @@ class Control:
         return {"episodes": eps + [{k: v for k, v in s.items() if k in shown} for s in self.done.values()]}
 
     def _op_get(self, req, query) -> dict:
-        eid = keys.check_id(req["episode"], "episode id")
+        eid = check_id(req["episode"], "episode id")
         for st in self.streams.values():
             for ep in [st.episode, *st.closing]:
                 if ep is not None and ep.id == eid:
@@ -65,7 +67,7 @@ class Control:
 
     def _op_export(self, req, query) -> None:
         from .export import EXPORTERS, export_episode
-        eid = keys.check_id(req["episode"], "episode id")
+        eid = check_id(req["episode"], "episode id")
         d = os.path.join(self.s.store, eid)
         if not os.path.isfile(os.path.join(d, "episode.rec")):
             raise ValueError(f"no episode {eid!r}")
@@ -83,7 +85,7 @@ class Control:
         return None
 
     def _device_stream(self, req) -> Stream:
-        dev = keys.check_id(req["device"], "device id")
+        dev = check_id(req["device"], "device id")
         st = self.streams.get(dev)
         if st is None or st.info is None:
             raise ValueError(f"unknown device {dev!r} (no samples or info from it yet)")

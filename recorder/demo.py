@@ -47,7 +47,7 @@ def run_demo(args) -> int:
     from pathmod.metrics import evaluate
     from pathmod.scenes import load_scene
     from services.zenoh_config import loopback_config
-    from . import keys
+    from services.keys import Keys
     from .client import ControlError, control
     from .plot import plot_paths
 
@@ -78,9 +78,9 @@ def run_demo(args) -> int:
             procs["repair"] = _spawn(["serve", "repair", "--workers", str(args.workers), "--auto-seed", str(args.seed),
                                       *zargs], os.path.join(logs, "repair.log"))
             alive = lambda key: list(session.liveliness().get(key, timeout=1.0))  # noqa: E731
-            _wait(lambda: alive(keys.recorder(PREFIX, "main", "alive")) or _dead(procs), 30, "the recorder")
+            _wait(lambda: alive(Keys(PREFIX).alive("main", "recorder")) or _dead(procs), 30, "the recorder")
             _check(procs)
-            probe = session.declare_publisher(keys.paths(PREFIX, "probe"))
+            probe = session.declare_publisher(Keys(PREFIX).paths("probe"))
             _wait(lambda: probe.matching_status.matching or _dead(procs), 30, "the repair service to subscribe")
             probe.undeclare()
             _check(procs)

@@ -18,7 +18,9 @@ from __future__ import annotations
 import os
 import time
 
-from . import keys, messages
+from services.keys import Keys
+
+from . import messages
 from .episodes import read_summary, write_summary
 from .finalize import episode_path, load_episode
 
@@ -54,7 +56,7 @@ class Publishing:
         msg = messages.encode_path_message(pid, path.metadata.get("scene") or "", path.space.describe(), path.states,
                                            None, path.metadata)
         import zenoh
-        self.session.put(keys.paths(self.s.prefix, pid), msg, congestion_control=zenoh.CongestionControl.BLOCK)
+        self.session.put(self.keys.paths(pid), msg, congestion_control=zenoh.CongestionControl.BLOCK)
         self.counters["published"] += 1
 
     def _republish_due(self, now: float) -> None:
@@ -77,7 +79,7 @@ class Publishing:
             self._publish(pid, Path.from_msgpack(f.read()))
 
     def _on_repaired(self, key: str, payload: bytes) -> None:
-        pid = keys.chunk(key, -1)
+        pid = Keys.chunk(key)
         try:
             m = messages.decode_repaired(payload)
         except messages.MessageError as e:

@@ -34,7 +34,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import keys, messages
+from services.keys import DEFAULT_PREFIX, Keys, check_id
+
+from . import messages
 from .control import Control
 from .episodes import Episodes
 from .latency import LAT_BIN_NS, LAT_BINS, hist_percentile_ms
@@ -51,7 +53,7 @@ class RecorderSettings:
     """How a recorder stores, flushes, recovers and publishes; the defaults are the CLI's."""
 
     store: str  # directory of the episodes, one folder each
-    prefix: str = keys.DEFAULT_PREFIX
+    prefix: str = DEFAULT_PREFIX
     recorder_id: str = "main"
     flush_interval: float = 0.005  # the longest a received record waits in memory (bounded data at risk)
     write_each_batch: bool = True  # write after every batch of samples handled (lower latency, more writes)
@@ -71,7 +73,8 @@ class Recorder(Streams, Episodes, Publishing, Control):
 
     def __init__(self, session, settings: RecorderSettings):
         self.session, self.s = session, settings
-        keys.check_id(settings.recorder_id, "recorder id")
+        check_id(settings.recorder_id, "recorder id")
+        self.keys = Keys(settings.prefix)
         os.makedirs(settings.store, exist_ok=True)
         self.q: queue.SimpleQueue = queue.SimpleQueue()
         self.streams: dict[str, Stream] = {}
@@ -93,19 +96,19 @@ class Recorder(Streams, Episodes, Publishing, Control):
     def start(self) -> "Recorder":
         import zenoh
         self._recover_store()
-        p, rid = self.s.prefix, self.s.recorder_id
+        k, rid = self.keys, self.s.recorder_id
         put = self.q.put
         S = self.session
         # samples queue up on zenoh's side and the writer thread drains them itself: a Python
         # callback per sample would make each of thousands per second wait for the GIL
-        self._state_sub = S.declare_subscriber(f"{p}/teleop/*/state", zenoh.handlers.FifoChannel(SAMPLE_QUEUE))
+        self._state_sub = S.declare_subscriber(k.teleop_all("state"), zenoh.handlers.FifoChannel(SAMPLE_QUEUE))
         self._decls = [self._state_sub,
-            S.declare_subscriber(f"{p}/teleop/*/info", lambda smp: put(("info", smp.key_expr, smp.payload.to_bytes(), 0))),
-            S.declare_subscriber(keys.repaired(p), lambda smp: self._finisher.submit(self._safe, self._on_repaired, str(smp.key_expr), smp.payload.to_bytes())),
-            S.liveliness().declare_subscriber(f"{p}/teleop/*/alive", lambda smp: put(("alive", smp.key_expr, smp.kind == zenoh.SampleKind.PUT, 0)), history=True),
-            S.declare_queryable(keys.recorder(p, rid, "control") + "/**", lambda qr: put(("control", qr, None, 0))),
-            S.declare_queryable(keys.recorder(p, rid, "status"), lambda qr: qr.reply(qr.key_expr, messages.pack({"type": "status", **self.status()}))),
-            S.liveliness().declare_token(keys.recorder(p, rid, "alive")),
+            S.declare_subscriber(k.teleop_all("info"), lambda smp: put(("info", smp.key_expr, smp.payload.to_bytes(), 0))),
+            S.declare_subscriber(k.repaired_all, lambda smp: self._finisher.submit(self._safe, self._on_repaired, str(smp.key_expr), smp.payload.to_bytes())),
+            S.liveliness().declare_subscriber(k.alive_all("teleop"), lambda smp: put(("alive", smp.key_expr, smp.kind == zenoh.SampleKind.PUT, 0)), history=True),
+            S.declare_queryable(k.recorder(rid, "control") + "/**", lambda qr: put(("control", qr, None, 0))),
+            S.declare_queryable(k.recorder(rid, "status"), lambda qr: qr.reply(qr.key_expr, messages.pack({"type": "status", **self.status()}))),
+            S.liveliness().declare_token(k.alive(rid, "recorder")),
         ]
         self._thread.start()
         return self

@@ -21,7 +21,9 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 from . import episode_file as ef
-from . import keys, messages
+from services.keys import Keys, check_id
+
+from . import messages
 from .latency import LAT_BIN_US, LAT_BINS
 
 #: a sample this far beyond the last one is rejected, not taken as a gap: no device loses five
@@ -77,7 +79,7 @@ class Streams:
             m = messages.decode_sample(payload)
             dev = self._key_dev.get(key)
             if dev is None:
-                dev = keys.check_id(keys.chunk(key, -2), "device id")
+                dev = check_id(Keys.chunk(key, -2), "device id")
                 if len(self._key_dev) < 10_000:
                     self._key_dev[key] = dev
             if m["device"] != dev:
@@ -211,7 +213,7 @@ class Streams:
     def _on_info(self, key, payload: bytes, _) -> None:
         try:
             m = messages.unpack(payload, "info")
-            dev = keys.chunk(key, -2)
+            dev = Keys.chunk(key, -2)
             if m.get("device") != dev:
                 raise messages.MessageError("info device does not match its key")
         except (messages.MessageError, ValueError) as e:
@@ -237,7 +239,7 @@ class Streams:
             ep.resume_deadline = None  # the device of a recovered episode answers: it is back
 
     def _on_alive(self, key, alive: bool, _) -> None:
-        dev = keys.chunk(key, -2)
+        dev = Keys.chunk(key)  # alive/teleop/<device>
         st = self.streams.get(dev)
         if st is not None:
             st.alive = alive
@@ -252,7 +254,7 @@ class Streams:
         still learns what it missed and fetches it from the device's history."""
         import zenoh
         put = self.q.put
-        self.session.get(keys.teleop(self.s.prefix, dev, "info"), zenoh.handlers.Callback(
+        self.session.get(self.keys.teleop(dev, "info"), zenoh.handlers.Callback(
             lambda r: put(("info", r.ok.key_expr, r.ok.payload.to_bytes(), 0)) if r.ok is not None else None),
             timeout=self.s.recovery_timeout)
 
@@ -272,7 +274,7 @@ class Streams:
         r.attempts += 1
         r.in_flight = True
         dev, put = st.device, self.q.put
-        sel = f"{keys.teleop(self.s.prefix, dev, 'history')}?from={r.lo};to={r.hi}"
+        sel = f"{self.keys.teleop(dev, 'history')}?from={r.lo};to={r.hi}"
         handler = zenoh.handlers.Callback(lambda reply: put(("history", dev, reply, 0)),
                                           lambda: put(("history_done", dev, r, 0)))
         try:  # every reply counts: the device answers in batches on one key, which zenoh's default

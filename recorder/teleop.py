@@ -1,7 +1,7 @@
 """The teleop publisher: devices -> samples on ``<prefix>/teleop/<device>/state``.
 
-Per device it declares a liveliness token (``.../alive``), publishes its info (``.../info``,
-also a queryable), the episode events (``.../events``, for observers; the authoritative copy
+Per device it declares a liveliness token (``<prefix>/alive/teleop/<device>``), publishes its
+info (``.../info``, also a queryable), the episode events (``.../events``, for observers; the authoritative copy
 rides in the sequenced samples) and keeps a history of its last samples behind a queryable
 (``.../history?from=A;to=B``): a recorder that missed sequence numbers fetches them there, which
 is how a brief link loss or a recorder restart loses nothing. Samples are put with congestion
@@ -19,7 +19,9 @@ import threading
 import time
 from dataclasses import dataclass, field
 
-from . import keys, messages
+from services.keys import DEFAULT_PREFIX, Keys, check_id
+
+from . import messages
 
 HISTORY_BATCH = 500  # samples per history reply
 
@@ -36,10 +38,10 @@ class LossSimulation:
 class DeviceChannel:
     """One device's publisher, token, history and queryables on a session."""
 
-    def __init__(self, session, device, device_id: str, prefix: str = keys.DEFAULT_PREFIX,
+    def __init__(self, session, device, device_id: str, prefix: str = DEFAULT_PREFIX,
                  history_seconds: float = 60.0, loss: LossSimulation | None = None):
         import zenoh
-        self.device, self.id, self.prefix = device, keys.check_id(device_id, "device id"), prefix
+        self.device, self.id, self.prefix = device, check_id(device_id, "device id"), prefix
         self.run = time.time_ns()  # identifies this publisher's sequence (a restart begins a new one)
         self.seq = 0
         self.loss = loss or LossSimulation()
@@ -50,11 +52,11 @@ class DeviceChannel:
         self._history = collections.deque(maxlen=max(1, int(history_seconds * device.rate_hz)))
         self._lock = threading.Lock()
         self.published = 0
-        k = lambda leaf: keys.teleop(prefix, device_id, leaf)  # noqa: E731
+        k = lambda leaf: Keys(prefix).teleop(device_id, leaf)  # noqa: E731
         self._pub = session.declare_publisher(k("state"), congestion_control=zenoh.CongestionControl.BLOCK)
         self._events = session.declare_publisher(k("events"), congestion_control=zenoh.CongestionControl.BLOCK)
         self._info_pub = session.declare_publisher(k("info"))
-        self._token = session.liveliness().declare_token(k("alive"))
+        self._token = session.liveliness().declare_token(Keys(prefix).alive(device_id, "teleop"))
         # the info answered with the last sequence number published, as the heartbeat carries it
         self._qinfo = session.declare_queryable(
             k("info"), lambda q: q.reply(q.key_expr, messages.pack({"type": "info", **self.info, "seq": self.seq - 1})))
@@ -150,7 +152,7 @@ def run_loop(channels: list[DeviceChannel], rate_hz: float, stop: threading.Even
     return stats
 
 
-def teleop(session, device, device_id: str, prefix: str = keys.DEFAULT_PREFIX, stop=None, linger: float = 1.0,
+def teleop(session, device, device_id: str, prefix: str = DEFAULT_PREFIX, stop=None, linger: float = 1.0,
            loss: LossSimulation | None = None, history_seconds: float = 60.0, stats: dict | None = None) -> dict:
     """Open ``device``, publish it until it is done (or ``stop``), close everything. Returns (and
     fills in ``stats``, also when interrupted) the loop's numbers, ``samples`` and ``published``."""

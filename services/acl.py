@@ -1,7 +1,7 @@
 """The router's access control for ``pathmod secure``: default deny, and per role exactly what it does.
 
-Every key expression comes from the key modules (``services.keys.Keys``, ``recorder.keys``), so
-the rules follow when a key changes. zenoh's ACL (checked with eclipse-zenoh 1.10) filters the
+Every key expression comes from the key module (``services.keys.Keys``, with wildcards in id
+positions), so the rules follow when a key changes. zenoh's ACL (checked with eclipse-zenoh 1.10) filters the
 messages that cross the router, per subject, in two directions: *ingress* is what a subject sends
 to the router, *egress* what the router sends to it. A message is allowed when its key
 expression is *included in* an allowed one (a subscriber on ``pathmod/**`` is not included in
@@ -29,7 +29,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from recorder import keys as rkeys
 from recorder.messages import DEVICE_OPS, EPISODE_OPS
 
 from .keys import Keys
@@ -93,7 +92,7 @@ def device_chunk(operator: str) -> str:
 
 def role_grants(role: str, name: str = "", prefix: str = "pathmod") -> list[Grant]:
     """What ``role`` may do (``name``: the operator's name)."""
-    k, p = Keys(prefix), prefix
+    k, w, p = Keys(prefix), Keys(prefix, patterns=True), prefix
     repair_keys = (k.repair, f"{k.repair}/*")
     if role == "router":
         return []  # the router's own session is not filtered; its links to others carry no grants
@@ -101,26 +100,26 @@ def role_grants(role: str, name: str = "", prefix: str = "pathmod") -> list[Gran
         return [*learn(p), *serve(*repair_keys, k.status_all()), *token(k.alive_all()),
                 *subscribe(k.paths_all), *publish(k.repaired_all)]
     if role == "recorder":
-        dev = lambda leaf: rkeys.teleop(p, "*", leaf)  # noqa: E731
-        control = rkeys.recorder(p, "*", "control")
-        return [*learn(p), *subscribe(dev("state"), dev("info"), k.repaired_all), *watch(dev("alive")),
+        dev = k.teleop_all
+        control = w.recorder("*", "control")
+        return [*learn(p), *subscribe(dev("state"), dev("info"), k.repaired_all), *watch(k.alive_all("teleop")),
                 *ask(dev("info"), dev("history")),
-                *serve(control, f"{control}/**", rkeys.recorder(p, "*", "status")),
-                *token(rkeys.recorder(p, "*", "alive")), *publish(k.paths_all)]
+                *serve(control, f"{control}/**", w.recorder("*", "status")),
+                *token(k.alive_all("recorder")), *publish(k.paths_all)]
     if role == "operator":
         own = device_chunk(name)
-        dev = lambda leaf: rkeys.teleop(p, own, leaf)  # noqa: E731
-        control = [rkeys.control(p, "*", op) + f"/{own}" for op in (*DEVICE_OPS, *EPISODE_OPS)]
-        return [*learn(p), *publish(dev("state"), dev("info"), dev("events")), *token(dev("alive")),
+        dev = lambda leaf: w.teleop(own, leaf)  # noqa: E731
+        control = [w.control("*", op, own) for op in (*DEVICE_OPS, *EPISODE_OPS)]
+        return [*learn(p), *publish(dev("state"), dev("info"), dev("events")), *token(w.alive(own, "teleop")),
                 *serve(dev("info"), dev("history")),
-                *ask(*control, rkeys.control(p, "*", "list"), rkeys.recorder(p, "*", "status")),
-                *watch(rkeys.recorder(p, "*", "alive")),
+                *ask(*control, w.control("*", "list"), w.recorder("*", "status")),
+                *watch(k.alive_all("recorder")),
                 *ask(*repair_keys, k.status_all()), *watch(k.alive_all())]
     if role == "viewer":
-        read = [rkeys.control(p, "*", "list"), rkeys.control(p, "*", "get") + "/*", rkeys.recorder(p, "*", "status"),
-                rkeys.teleop(p, "*", "info"), rkeys.teleop(p, "*", "history"), k.status_all()]
+        read = [w.control("*", "list"), w.control("*", "get", "*"), w.recorder("*", "status"),
+                k.teleop_all("info"), k.teleop_all("history"), k.status_all()]
         # `*` also matches the chunks `.` and `..`, which the recorder would take as paths out of its store
-        dots = tuple(rkeys.control(p, "*", "get") + f"/{d}" for d in (".", ".."))
+        dots = tuple(w.control("*", "get", d) for d in (".", ".."))
         return [*learn(p), *subscribe(f"{p}/**"), *watch(f"{p}/**"), *ask(*read),
                 Grant(("query",), ("ingress",), dots, "deny")]
     raise ValueError(f"unknown role {role!r} (one of {', '.join(ROLES)})")

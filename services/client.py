@@ -117,7 +117,7 @@ class RepairClient:
     # --- discovery -------------------------------------------------------------------------
     def _on_alive(self, sample) -> None:
         import zenoh
-        sid = Keys.last_chunk(sample.key_expr)
+        sid = Keys.chunk(sample.key_expr)
         with self._lock:
             if sample.kind == zenoh.SampleKind.PUT:
                 self._live.add(sid)
@@ -132,7 +132,7 @@ class RepairClient:
             found = set()
             for r in self.session.liveliness().get(self.keys.alive_all(), timeout=self.discovery_timeout):
                 if r.ok is not None:
-                    found.add(Keys.last_chunk(r.ok.key_expr))
+                    found.add(Keys.chunk(r.ok.key_expr))
             with self._lock:
                 # the answer is the network's view now: it also drops services whose goodbye
                 # (a liveliness delete) has not reached the subscriber yet

@@ -226,20 +226,21 @@ def fuzz_recorder(session, n: int, seed: int = 1, recorder_id: str = "main", tim
     seeds' device), repaired paths for a few episode ids, control requests (which must be
     answered). Counts what was sent, and control replies by ok/err/missing."""
     import zenoh
-    from recorder import keys
+    from .keys import Keys
+    keys = Keys(PREFIX)
     counts: collections.Counter = collections.Counter()
     block = zenoh.CongestionControl.BLOCK
     per = max(1, n // 4)
     for _, data in _payloads("sample", per, seed):
-        session.put(keys.teleop(PREFIX, "op7", "state"), data, congestion_control=block)
+        session.put(keys.teleop("op7", "state"), data, congestion_control=block)
         counts["sample"] += 1
     for _, data in _payloads("info", per, seed):
-        session.put(keys.teleop(PREFIX, "op7", "info"), data, congestion_control=block)
+        session.put(keys.teleop("op7", "info"), data, congestion_control=block)
         counts["info"] += 1
     for i, data in _payloads("repaired", per, seed):
-        session.put(keys.repaired(PREFIX, ("op7-1", "fuzz", "op7")[i % 3]), data, congestion_control=block)
+        session.put(keys.repaired(("op7-1", "fuzz", "op7")[i % 3]), data, congestion_control=block)
         counts["repaired"] += 1
-    ctl = keys.recorder(PREFIX, recorder_id, "control")
+    ctl = keys.recorder(recorder_id, "control")
     for _, data in _payloads("control", n - 3 * per, seed):
         replies = list(session.get(ctl, payload=data, timeout=timeout))
         counts["control " + ("missing" if not replies else "ok" if replies[0].ok is not None else "err")] += 1

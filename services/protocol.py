@@ -186,9 +186,9 @@ class PathMessage:
                 raise ProtocolError("bad_path", f"{what} timestamps must be finite and non-decreasing", rid)
         path_id = _field(m, "path_id", str, what, required=False, rid=rid)
         if path_id is not None:
-            from .keys import KeyExprError, check_chunk
+            from .keys import KeyExprError, check_id
             try:
-                check_chunk(path_id, "path id")
+                check_id(path_id, "path id")
             except KeyExprError as e:
                 raise ProtocolError("invalid_field", f"{what}: {e}", rid) from None
         scene = _field(m, "scene", str, what, required=False, rid=rid)

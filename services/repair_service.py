@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 
 import msgpack
 
-from .keys import DEFAULT_PREFIX, Keys, check_chunk
+from .keys import DEFAULT_PREFIX, Keys, check_id
 from .protocol import (DEFAULT_LIMITS, ErrorReply, Limits, ProtocolError, RepairRequest,
                        StatusReply, decode, encode, fit_states)
 from .scene_registry import SceneRegistry, UnknownScene
@@ -77,7 +77,7 @@ class RepairServiceConfig:
     log: object = field(default=None, repr=False)  # callable(str) for one-line events; None: stderr
 
     def __post_init__(self):
-        self.service_id = check_chunk(self.service_id or f"repair-{uuid.uuid4().hex[:8]}", "service id")
+        self.service_id = check_id(self.service_id or f"repair-{uuid.uuid4().hex[:8]}", "service id")
         self.workers = int(self.workers or os.cpu_count() or 1)
         self.worker_threads = int(self.worker_threads or max(1, (os.cpu_count() or 1) // self.workers))
         if self.workers < 1 or self.queue_limit < 1:
@@ -251,7 +251,7 @@ class RepairService:
 
     def _on_path(self, sample) -> None:
         """A recorded path: repair it if it falls in this service's shard, publish the result."""
-        path_id = Keys.last_chunk(sample.key_expr)
+        path_id = Keys.chunk(sample.key_expr)
         k, n = self.config.auto_shard
         if zlib.crc32(path_id.encode()) % n != k:
             return

@@ -7,7 +7,7 @@ import pytest
 
 from pathmod.codec import encode_array
 from pathmod.scenes import load_scene
-from services.keys import Keys, KeyExprError, check_chunk
+from services.keys import Keys, KeyExprError, check_id
 from services.protocol import (ERROR_CODES, VERSION, ErrorReply, Limits, PathMessage, ProtocolError, RepairReply,
                                RepairRequest, StatusReply, decode, encode, fit_states)
 
@@ -230,8 +230,36 @@ def test_keys_layout_and_checks():
     assert k.repair == "lab/pathmod/repair" and k.repair_at("s1") == "lab/pathmod/repair/s1"
     assert k.paths("p-1") == "lab/pathmod/paths/p-1" and k.repaired("p-1") == "lab/pathmod/repaired/p-1"
     assert k.alive("s1") == "lab/pathmod/alive/repair/s1" and k.status_all() == "lab/pathmod/status/repair/*"
-    for bad in ("a/b", "*", "**", "a$b", "", "..", "a?b", "a#b", "x" * 129, None):
+    # one liveliness layout for devices, recorders and services
+    assert k.alive("arm-1", "teleop") == "lab/pathmod/alive/teleop/arm-1"
+    assert k.alive("main", "recorder") == "lab/pathmod/alive/recorder/main"
+    assert k.alive_all("teleop") == "lab/pathmod/alive/teleop/*"
+    assert k.teleop("arm-1", "state") == "lab/pathmod/teleop/arm-1/state"
+    assert k.recorder("main", "control") == "lab/pathmod/recorder/main/control"
+    assert Keys.chunk(k.alive("arm-1", "teleop")) == "arm-1" and Keys.chunk(k.teleop("arm-1", "info"), -2) == "arm-1"
+    with pytest.raises(KeyExprError):
+        k.alive("x", "robot")
+    # one id rule: a key chunk and a safe single path segment
+    for good in ("a", "op7-0042", "repair-3fa2c1d0", "ep.2", "...", "x" * 128, "A_b.c-D"):
+        assert check_id(good) == good
+    for bad in ("a/b", "*", "**", "a$b", "", ".", "..", "a?b", "a#b", "a:b", "a@b", "a b", "a\\b", "x" * 129,
+                "\x00", "é", None, 3):
         with pytest.raises(KeyExprError):
-            check_chunk(bad)
+            check_id(bad)
+    for make in (k.paths, k.repaired, k.repair_at, k.status, lambda i: k.teleop(i, "state"),
+                 lambda i: k.recorder(i, "control"), lambda i: k.alive(i, "teleop")):
+        with pytest.raises(KeyExprError):
+            make("..")
+    assert k.control("main", "stop", "arm-1") == "lab/pathmod/recorder/main/control/stop/arm-1"
+    with pytest.raises(KeyExprError):
+        k.control("main", "stop", "a*")
+    # patterns (access-control rules): wildcards in id positions, still never a '/'
+    w = Keys("lab/pathmod", patterns=True)
+    assert w.teleop("alice.$*", "state") == "lab/pathmod/teleop/alice.$*/state"
+    assert w.control("*", "get", "*") == "lab/pathmod/recorder/*/control/get/*"
+    with pytest.raises(KeyExprError):
+        w.teleop("a/b", "state")
+    with pytest.raises(KeyExprError):
+        k.teleop("alice.$*", "state")
     with pytest.raises(KeyExprError):
         Keys("pathmod/*")

@@ -21,7 +21,8 @@ from pathmod.metrics import evaluate
 from pathmod.path import load_path
 from pathmod.scenes import load_scene
 from recorder import episode_file as ef
-from recorder import keys, messages
+from recorder import messages
+from services.keys import Keys
 from recorder.client import ControlError, control, status
 from recorder.devices import make_device
 from recorder.service import Recorder, RecorderSettings
@@ -142,7 +143,7 @@ def test_a_gap_longer_than_one_history_reply_is_fetched_in_one_query(net, tmp_pa
     assert len(drop) > 2 * HISTORY_BATCH
     s = RecorderSettings(str(tmp_path), prefix="gaplong", recovery_retries=1, publish=False)
     with Recorder(net["srv"], s) as rec:
-        wait_for(lambda: list(net["dev"].liveliness().get(keys.recorder("gaplong", "main", "alive"), timeout=1.0)))
+        wait_for(lambda: list(net["dev"].liveliness().get(Keys("gaplong").alive("main", "recorder"), timeout=1.0)))
         teleop(net["dev"], make_device("scripted", load_scene("walls"), seed=8, duration=2.0), "gap-long",
                "gaplong", linger=1.0, loss=LossSimulation(drop=drop))
         (ep,) = wait_for(lambda: [e for e in rec.done.values() if e.get("device") == "gap-long"])
@@ -177,7 +178,7 @@ class RawDevice:
                                       self.q if q is None else q, 0, ev)
 
     def put(self, payload, key=None):
-        self.s.put(key or keys.teleop("pathmod", self.name, "state"), payload,
+        self.s.put(key or Keys().teleop(self.name, "state"), payload,
                    congestion_control=zenoh.CongestionControl.BLOCK)
 
 
@@ -228,7 +229,7 @@ class PacedDevice(RawDevice):
     def __init__(self, net, name):
         super().__init__(net["dev"], name, rate_hz=500.0)
         self.rec, self.seq, self.t0 = net["rec"], 0, time.monotonic_ns()
-        self.put(messages.pack({"type": "info", **self.info}), keys.teleop("pathmod", name, "info"))
+        self.put(messages.pack({"type": "info", **self.info}), Keys().teleop(name, "info"))
         wait_for(lambda: name in self.rec.streams and self.rec.streams[name].info)
 
     def send(self, n):
@@ -336,11 +337,14 @@ def test_control_discard_never_finalises(net):
 def test_bad_control_requests_get_clear_errors(net):
     s = net["dev"]
     n0 = net["rec"].counters["bad_control"]
-    key = keys.recorder("pathmod", "main", "control")
+    key = Keys().recorder("main", "control")
     cases = [(b"\xffnot msgpack", "not msgpack"), (msgpack.packb({"v": 1, "op": "explode"}), "unknown control op"),
              (msgpack.packb({"v": 1, "op": "start"}), "needs a 'device'"),
              (msgpack.packb({"v": 1, "op": "start", "device": "nobody"}), "unknown device"),
-             (msgpack.packb({"v": 1, "op": "start", "device": "bad/key*"}), "must be 1-64 characters"),
+             (msgpack.packb({"v": 1, "op": "start", "device": "bad/key*"}), "must be 1-128 characters"),
+             # ids are one safe path segment: '..' cannot reach the store's parent
+             (msgpack.packb({"v": 1, "op": "get", "episode": ".."}), "not '.' or '..'"),
+             (msgpack.packb({"v": 1, "op": "export", "episode": ".."}), "not '.' or '..'"),
              (msgpack.packb({"v": 1, "op": "get", "episode": "no-such"}), "no episode"),
              (msgpack.packb({"v": 1, "op": "export", "episode": "no-such"}), "no episode"),
              (msgpack.packb({"v": 2, "op": "list"}), "version"), (b"", "not msgpack")]
@@ -446,9 +450,9 @@ def test_repair_errors_are_stored_and_garbage_answers_rejected(net):
     assert "unknown_scene" in ep["repair_error"] and not ep.get("repaired")
     assert summary(net, ep["episode"])["repair_error"] == ep["repair_error"]
     put = lambda k, b: net["dev"].put(k, b, congestion_control=zenoh.CongestionControl.BLOCK)  # noqa: E731
-    put(keys.repaired("pathmod", ep["episode"]), b"\x00garbage")
-    put(keys.repaired("pathmod", "no-such-episode"), messages.encode_path_message("x", "walls", {}, np.zeros((2, 7))))
-    put(keys.teleop("pathmod", "raw-noscene", "info"), b"\xffnot an info")
+    put(Keys().repaired(ep["episode"]), b"\x00garbage")
+    put(Keys().repaired("no-such-episode"), messages.encode_path_message("x", "walls", {}, np.zeros((2, 7))))
+    put(Keys().teleop("raw-noscene", "info"), b"\xffnot an info")
     wait_for(lambda: rec.counters["rejected"] - n0 >= 3)
 
 
@@ -527,7 +531,7 @@ def test_serve_recorder_runs_at_the_niceness_asked(tmp_path, nice):
                               "--nice", str(nice), "-e", f"tcp/127.0.0.1:{port}", "--no-multicast-scouting"],
                              env=env, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         try:
-            assert wait_until(lambda: list(s.liveliness().get("pathmod/recorder/main/alive", timeout=1.0)), 60)
+            assert wait_until(lambda: list(s.liveliness().get("pathmod/alive/recorder/main", timeout=1.0)), 60)
             allowed = nice >= 0 or os.geteuid() == 0
             expect = nice if allowed else os.getpriority(os.PRIO_PROCESS, 0)
             threads = _nice_of_threads(p.pid)

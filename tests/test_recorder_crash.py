@@ -44,7 +44,7 @@ def wait_for(pred, timeout=30.0, step=0.05):
 
 
 def recorder_alive(session):
-    return bool(list(session.liveliness().get("pathmod/recorder/main/alive", timeout=1.0)))
+    return bool(list(session.liveliness().get("pathmod/alive/recorder/main", timeout=1.0)))
 
 
 def episode_dirs(store):

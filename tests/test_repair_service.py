@@ -394,7 +394,7 @@ def test_auto_shard_takes_only_its_share(narrow):
         with RepairService(cfg, ss):
             wait_alive(cs, "t-shard")
             sub = cs.declare_subscriber(Keys().repaired_all,
-                                        lambda smp: (got.__setitem__(Keys.last_chunk(smp.key_expr), 1), done.set()))
+                                        lambda smp: (got.__setitem__(Keys.chunk(smp.key_expr), 1), done.set()))
             try:
                 time.sleep(0.3)
                 for pid in (other, mine):

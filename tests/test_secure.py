@@ -25,7 +25,6 @@ import zenoh
 
 from conftest import free_port, run_cli
 from pathmod.scenes import load_scene
-from recorder import keys as rkeys
 from recorder import messages
 from recorder.client import ControlError, control, wait_for_recorder
 from recorder.devices import make_device
@@ -184,10 +183,10 @@ def test_without_the_right_credentials_nobody_connects(sec):
     sub = sec.s["viewer"].declare_subscriber("pathmod/**", lambda s: seen.append(str(s.key_expr)))
     try:
         with open_as(with_auth(alice, "bob", pw("bob"))) as mixed:
-            mixed.put(rkeys.teleop("pathmod", "bob.mixed", "state"), b"x")
-            mixed.put(rkeys.teleop("pathmod", "alice.mixed", "state"), b"x")
-            assert list(mixed.get(rkeys.recorder("pathmod", "main", "status"), timeout=1.0)) == []
-        sec.s["bob"].put(rkeys.teleop("pathmod", "bob.sentinel1", "state"), b"x")  # sentinel
+            mixed.put(K.teleop("bob.mixed", "state"), b"x")
+            mixed.put(K.teleop("alice.mixed", "state"), b"x")
+            assert list(mixed.get(K.recorder("main", "status"), timeout=1.0)) == []
+        sec.s["bob"].put(K.teleop("bob.sentinel1", "state"), b"x")  # sentinel
         wait_for(lambda: "pathmod/teleop/bob.sentinel1/state" in seen)
         assert not [k for k in seen if "mixed" in k]
     finally:
@@ -205,7 +204,7 @@ def test_secure_run_records_and_repairs_while_bob_and_the_viewer_attack(sec):
     scene = load_scene("walls")
     dev = "alice.scripted-1"
     got = []  # what reaches the recorder's session from alice's device keys
-    tap = sec.s["recorder"].declare_subscriber(rkeys.teleop("pathmod", "*", "state"),
+    tap = sec.s["recorder"].declare_subscriber(K.teleop_all("state"),
                                                lambda s: got.append((str(s.key_expr), s.payload.to_bytes())))
     started = threading.Event()
     refused = {}
@@ -215,14 +214,14 @@ def test_secure_run_records_and_repairs_while_bob_and_the_viewer_attack(sec):
         bob, viewer = sec.s["bob"], sec.s["viewer"]
         run = int(time.time_ns())
         for i in range(20):  # a newer run would end the episode; seqs ahead would replace real samples
-            bob.put(rkeys.teleop("pathmod", dev, "state"), _forged_sample(dev, 5000 + i, run + 10 ** 12, scene))
-        bob.put(rkeys.teleop("pathmod", dev, "info"), messages.pack({"type": "info", "device": dev, "run": run}))
+            bob.put(K.teleop(dev, "state"), _forged_sample(dev, 5000 + i, run + 10 ** 12, scene))
+        bob.put(K.teleop(dev, "info"), messages.pack({"type": "info", "device": dev, "run": run}))
         for who, s in (("bob", bob), ("viewer", viewer)):
             try:
                 control(s, "stop", device=dev, timeout=1.0)
             except ControlError as e:
                 refused[who] = str(e)
-        bob.put(rkeys.teleop("pathmod", "bob.sentinel2", "state"), b"sentinel")
+        bob.put(K.teleop("bob.sentinel2", "state"), b"sentinel")
 
     t = threading.Thread(target=attack)
     t.start()
@@ -255,14 +254,14 @@ def test_secure_run_records_and_repairs_while_bob_and_the_viewer_attack(sec):
     # attack 5: a forged repair result for alice's episode never reaches the recorder
     repaired_seen = []
     tap = sec.s["recorder"].declare_subscriber(K.repaired_all, lambda s: repaired_seen.append(str(s.key_expr)))
-    tap2 = sec.s["recorder"].declare_subscriber(rkeys.teleop("pathmod", "*", "state"),
+    tap2 = sec.s["recorder"].declare_subscriber(K.teleop_all("state"),
                                                 lambda s: repaired_seen.append(str(s.key_expr)))
     try:
         before = np.load(os.path.join(d, "repaired.npy"))
         forged = PathMessage(np.array([scene.start, scene.goal], dtype=float), sec.episode, "walls")
         for s in (sec.s["bob"], sec.s["alice"], sec.s["viewer"]):
             s.put(K.repaired(sec.episode), encode(forged))
-        sec.s["bob"].put(rkeys.teleop("pathmod", "bob.sentinel3", "state"), b"sentinel")
+        sec.s["bob"].put(K.teleop("bob.sentinel3", "state"), b"sentinel")
         wait_for(lambda: any("bob.sentinel3" in k for k in repaired_seen))
         assert not [k for k in repaired_seen if "repaired" in k]
         assert np.array_equal(np.load(os.path.join(d, "repaired.npy")), before)
@@ -310,7 +309,7 @@ def test_the_viewer_reads_but_cannot_request_repairs_or_control(sec):
     assert got["episode"]["episode"] == sec.episode and "repaired" in got
     # attack 7: the episode id `..` would read the store's parent; the router drops it
     payload = messages.pack({"op": "get", "episode": ".."})
-    assert list(v.get(rkeys.recorder("pathmod", "main", "control") + "/get/..", payload=payload, timeout=1.0)) == []
+    assert list(v.get(K.recorder("main", "control") + "/get/..", payload=payload, timeout=1.0)) == []
     for op, fields in (("discard", {"device": "alice.scripted-1"}), ("export", {"episode": sec.episode}),
                        ("start", {"device": "alice.scripted-1"})):
         with pytest.raises(ControlError, match="no recorder answered"):
@@ -335,7 +334,7 @@ def test_operators_control_and_read_only_their_own_episodes(sec):
     # the key names the target and the recorder checks the payload names the same: a request for
     # bob's own device key carrying alice's device is refused by the recorder itself
     payload = messages.pack({"op": "stop", "device": "alice.scripted-1"})
-    (r,) = list(bob.get(rkeys.control("pathmod", "main", "stop", "bob.x"), payload=payload, timeout=5))
+    (r,) = list(bob.get(K.control("main", "stop", "bob.x"), payload=payload, timeout=5))
     assert r.ok is None and b"names another" in r.err.payload.to_bytes()
 
 
