@@ -10,16 +10,24 @@ outstanding on (ties in turn), addressed at ``<prefix>/repair/<id>``.
 Failure: a service that vanishes mid-request (its session closes or its process dies) ends the
 zenoh query with no reply; the client then sends the same request, with the same request id, to
 another live service, until one answers or the caller's deadline passes. ``busy`` and
-``shutting_down`` replies are retried the same way. Any other error reply is final
-(``RemoteError``). No service at all raises ``NoServiceError`` at once instead of waiting.
+``shutting_down`` replies are retried the same way, and so is ``unknown_scene`` (services may
+serve different scene directories) until every live service has said it. Once every service is
+busy or gone the client waits before the next round: as long as the busy reply's
+``retry_after`` hint says (the request's turn in the service's line, services/admission.py),
+stretched by a little jitter, or, with no hint, an exponential backoff with full jitter; never
+past the deadline. Any other error reply is final (``RemoteError``). No service at all raises
+``NoServiceError`` at once instead of waiting.
 """
 
 from __future__ import annotations
 
+import collections
 import itertools
+import random
 import threading
 import time
 import uuid
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -87,20 +95,39 @@ def publish_path(session, msg: PathMessage, prefix: str = DEFAULT_PREFIX) -> str
     return key
 
 
+@dataclass(frozen=True)
+class RetryPolicy:
+    """How long to wait once every service is busy or gone. With no hint from the service: a
+    random wait in [0, min(cap, base * 2**round)] seconds (exponential backoff, full jitter). With
+    a ``retry_after`` hint: the hint times 1 + U(0, hint_jitter) (late by a little rather than
+    early: early means one more busy reply). ``seed``: the jitter's random stream."""
+
+    base: float = 0.05
+    cap: float = 2.0
+    hint_jitter: float = 0.2
+    seed: int | None = None
+
+
 class RepairClient:
-    """Send repairs to whichever repair services are alive. Thread safe; close() when done."""
+    """Send repairs to whichever repair services are alive. Thread safe; close() when done.
+
+    ``stats``: ``sent`` (first tries), ``retried`` (queries re-sent after a vanish, busy or unknown
+    scene) and ``retries`` (a histogram: answered requests by how many times they were re-sent).
+    """
 
     def __init__(self, session, prefix: str = DEFAULT_PREFIX, discovery_timeout: float = 1.0,
-                 limits=DEFAULT_LIMITS):
+                 limits=DEFAULT_LIMITS, retry: RetryPolicy = RetryPolicy()):
         self.session, self.keys, self.limits = session, Keys(prefix), limits
         self.discovery_timeout = discovery_timeout
+        self.retry = retry
+        self._rng = random.Random(retry.seed)
         self._lock = threading.Lock()
         self._live: set[str] = set()
         self._outstanding: dict[str, int] = {}
         self._turn = itertools.count()
         self._discovered = False
         self._appeared = threading.Event()  # set by the first liveliness PUT
-        self.stats = {"sent": 0, "retried": 0}  # queries sent; of them, re-sent after a vanish/busy
+        self.stats = {"sent": 0, "retried": 0, "retries": collections.Counter()}
         self._sub = session.liveliness().declare_subscriber(self.keys.alive_all(), self._on_alive, history=True)
 
     def close(self) -> None:
@@ -176,31 +203,38 @@ class RepairClient:
         import zenoh
         payload = encode(request)
         deadline = time.monotonic() + timeout
-        avoid: set[str] = set()
+        avoid: set[str] = set()  # skipped until the next round: vanished or busy
+        no_scene: dict[str, ErrorReply] = {}  # services that do not know the scene (for good)
+        come_back: dict[str, float] = {}  # busy service -> when its hint says this request's turn comes
         tried: set[str] = set()
-        backoff = 0.02
+        sends = rounds = 0
         while True:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 raise RequestTimeout(f"no repair reply within {timeout:g} s (request {request.request_id}; "
                                      f"tried {', '.join(sorted(tried)) or 'no service'})")
-            sid = self._pick(avoid)
+            sid = self._pick(avoid | set(no_scene))
             if sid is None:
                 if not tried:  # never found one: say so now rather than wait out the deadline
                     raise NoServiceError(f"no repair service reachable (no liveliness token under "
                                          f"{self.keys.alive_all()!r}; is `pathmod serve repair` running and "
                                          f"connected to the same zenoh network?)")
-                # every service we know vanished or is busy: back off, look again, try them all
+                live = set(self.services())
+                if no_scene and live <= set(no_scene):  # every live service said the scene is unknown
+                    raise RemoteError(no_scene[sorted(no_scene)[0]])
+                # every service we know is busy or vanished: wait, look again, try them all
                 # (until the deadline: a restarted service comes back with a new token)
-                time.sleep(min(backoff, max(0.0, deadline - time.monotonic())))
-                backoff = min(backoff * 2, 0.5)
+                time.sleep(min(self._round_wait(come_back, live, rounds), max(0.0, deadline - time.monotonic())))
+                rounds += 1
                 self.services(refresh=True)
                 avoid.clear()
+                come_back.clear()
                 continue
             with self._lock:
                 self._outstanding[sid] = self._outstanding.get(sid, 0) + 1
-                self.stats["retried" if tried else "sent"] += 1
+                self.stats["retried" if sends else "sent"] += 1
                 tried.add(sid)
+            sends += 1
             try:
                 replies = self.session.get(self.keys.repair_at(sid), payload=payload, timeout=remaining,
                                            consolidation=zenoh.ConsolidationMode.NONE,
@@ -221,8 +255,24 @@ class RepairClient:
                 raise RemoteError(ErrorReply("internal", f"malformed reply from {sid}: {e}", request.request_id,
                                              sid)) from None
             if isinstance(msg, RepairReply):
+                with self._lock:
+                    self.stats["retries"][sends - 1] += 1
                 return msg
+            if msg.code == "unknown_scene":  # another service may serve other scenes
+                no_scene[sid] = msg
+                continue
             if msg.code in RETRYABLE:
                 avoid.add(sid)
+                if msg.retry_after is not None:
+                    come_back[sid] = time.monotonic() + msg.retry_after * (1 + self._rng.random() * self.retry.hint_jitter)
                 continue
             raise RemoteError(msg)
+
+    def _round_wait(self, come_back: dict, live: set, rounds: int) -> float:
+        """Seconds to wait before the next round: until the first live service's hinted time, or
+        an exponential backoff with full jitter when no service gave a hint."""
+        hinted = [t for s, t in come_back.items() if s in live]
+        if hinted:
+            return max(0.0, min(hinted) - time.monotonic())
+        r = self.retry
+        return self._rng.uniform(0.0, min(r.cap, r.base * 2 ** rounds))

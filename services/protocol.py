@@ -53,6 +53,7 @@ class ProtocolError(ValueError):
         assert code in ERROR_CODES, code
         super().__init__(message)
         self.code, self.message, self.request_id = code, message, request_id
+        self.retry_after: float | None = None  # busy: seconds the service suggests waiting
 
 
 @dataclass(frozen=True)
@@ -302,21 +303,28 @@ class ErrorReply:
     message: str
     request_id: str | None = None
     service: str | None = None
+    retry_after: float | None = None  # busy: seconds until this request's turn, as the service estimates it
 
     @classmethod
     def from_exception(cls, e: ProtocolError, service: str | None = None) -> "ErrorReply":
-        return cls(e.code, e.message, e.request_id, service)
+        return cls(e.code, e.message, e.request_id, service, getattr(e, "retry_after", None))
 
     def to_map(self) -> dict:
-        return {"code": self.code, "message": self.message, "request_id": self.request_id, "service": self.service}
+        m = {"code": self.code, "message": self.message, "request_id": self.request_id, "service": self.service}
+        if self.retry_after is not None:
+            m["retry_after"] = float(self.retry_after)
+        return m
 
     @classmethod
     def from_map(cls, m: dict, limits: Limits, rid=None) -> "ErrorReply":
         code = _field(m, "code", str, "error")
         if code not in ERROR_CODES:
             raise ProtocolError("invalid_field", f"unknown error code {code!r}")
+        wait = _field(m, "retry_after", (int, float), "error", required=False)
+        if wait is not None and not (math.isfinite(wait) and 0 <= wait <= 3600):
+            raise ProtocolError("invalid_field", f"error: 'retry_after' must be 0-3600 seconds, got {wait!r}")
         return cls(code, _field(m, "message", str, "error"), _field(m, "request_id", str, "error", required=False),
-                   _field(m, "service", str, "error", required=False))
+                   _field(m, "service", str, "error", required=False), None if wait is None else float(wait))
 
 
 @message("status")

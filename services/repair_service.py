@@ -34,6 +34,7 @@ from .keys import DEFAULT_PREFIX, Keys, check_id
 from .protocol import (DEFAULT_LIMITS, ErrorReply, Limits, ProtocolError, RepairRequest,
                        StatusReply, decode, encode, fit_states)
 from .scene_registry import SceneRegistry, UnknownScene
+from .admission import WaitLine
 from .workers import WorkerHandle
 
 
@@ -128,6 +129,7 @@ class RepairService:
         self._inflight: dict[str, Job] = {}
         self._good_settings: set[bytes] = set()  # settings that passed _check_settings
         self._latencies: deque = deque(maxlen=1000)
+        self._line = WaitLine(config.workers)  # the busy reply's retry_after
         self.served = self.failed = self.rejected_busy = self.busy_workers = 0
         self.state = "starting"
         self._started = time.monotonic()
@@ -319,8 +321,11 @@ class RepairService:
             try:
                 self._queue.put_nowait(job)
             except queue.Full:
-                raise ProtocolError("busy", f"service {self.sid} has {self.config.queue_limit} requests queued; "
-                                    "retry later or on another service", rid) from None
+                e = ProtocolError("busy", f"service {self.sid} has {self.config.queue_limit} requests queued; "
+                                  "retry later or on another service", rid)
+                e.retry_after = self._line.turned_away(rid)
+                raise e from None
+            self._line.admitted(rid)
             self._inflight[rid] = job
 
     def _prepare(self, req: RepairRequest, digest: bytes, received: float, path_id) -> Job:
@@ -383,11 +388,12 @@ class RepairService:
                 continue
             with self._lock:
                 self.busy_workers += 1
-            job.task["reply"]["sent"] = time.monotonic()
+            job.task["reply"]["sent"] = t0 = time.monotonic()
             try:
                 answer = handle.run(job.task, job.hard_timeout)
             except Exception as e:
                 answer = ("error", "internal", f"{type(e).__name__}: {e}")
+            self._line.ran(time.monotonic() - t0)
             if self._closed.is_set() and answer[0] == "error" and answer[1] in ("worker_crashed", "timeout"):
                 answer = ("error", "shutting_down", "the service stopped while this request ran")
             with self._lock:
