@@ -120,31 +120,32 @@ class FakeService:
             d.undeclare()
 
 
+def _times_asked(ss, cs, error: ErrorReply, policy: RetryPolicy, path, timeout: float) -> np.ndarray:
+    """When a fake service answering always ``error`` was asked, until the client gave up."""
+    fake = FakeService(ss, error.service, error)
+    try:
+        with RepairClient(cs, retry=policy) as client:
+            wait_services(client, [error.service])
+            with pytest.raises(RequestTimeout):
+                client.repair("narrow", path, timeout=timeout)
+    finally:
+        fake.close()
+    return np.array(fake.times)
+
+
 def test_busy_hints_are_honoured_and_without_one_the_backoff_is_jittered(valid_path):
     port = free_port()
     with zenoh.open(loopback_config(port, listen=True)) as ss, zenoh.open(loopback_config(port)) as cs:
-        fake = FakeService(ss, "hinting", ErrorReply("busy", "full", None, "hinting", retry_after=0.3))
-        try:
-            with RepairClient(cs, retry=RetryPolicy(seed=2)) as client:
-                wait_services(client, ["hinting"])
-                with pytest.raises(RequestTimeout):
-                    client.repair("narrow", valid_path, timeout=1.3)
-        finally:
-            fake.close()
-        gaps = np.diff(fake.times)
-        assert len(fake.times) >= 3 and all(0.3 <= g < 0.3 * 1.2 + 0.25 for g in gaps), gaps
+        times = _times_asked(ss, cs, ErrorReply("busy", "full", None, "hinting", retry_after=0.3),
+                             RetryPolicy(seed=2), valid_path, 1.3)
+        gaps = np.diff(times)
+        assert len(times) >= 3 and all(0.3 <= g < 0.3 * 1.2 + 0.25 for g in gaps), gaps
         # no hint: exponential backoff with full jitter (random, so only bounded: waits never
         # exceed the cap, and the number of tries stays far below a busy loop's)
-        fake = FakeService(ss, "silent", ErrorReply("busy", "full", None, "silent"))
-        try:
-            with RepairClient(cs, retry=RetryPolicy(base=0.02, cap=0.2, seed=3)) as client:
-                wait_services(client, ["silent"])
-                with pytest.raises(RequestTimeout):
-                    client.repair("narrow", valid_path, timeout=1.5)
-        finally:
-            fake.close()
-        gaps = np.diff(fake.times)
-        assert 4 <= len(fake.times) < 60 and gaps.max() < 0.2 + 0.25, (len(fake.times), gaps)
+        times = _times_asked(ss, cs, ErrorReply("busy", "full", None, "silent"),
+                             RetryPolicy(base=0.02, cap=0.2, seed=3), valid_path, 1.5)
+        gaps = np.diff(times)
+        assert 4 <= len(times) < 60 and gaps.max() < 0.2 + 0.25, (len(times), gaps)
 
 
 def test_unknown_scene_is_retried_on_another_service(tmp_path, valid_path):
