@@ -19,7 +19,7 @@ CHAINS = (("bridge",), ("retraction", "bridge"), ("ordered-random-walk", "bridge
 
 
 def main(argv=None) -> int:
-    from pathmod.modifier.standard import strict_valid
+    from pathmod.standard_parts import strict_valid
     from pathmod.repair import DEFAULT_POSTPROCESS, make_settings, repair
     from pathmod.scenes import BUILTIN, load_scene
     ap = argparse.ArgumentParser(prog="python -m benchmarks.chains")

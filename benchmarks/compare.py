@@ -36,7 +36,7 @@ METHODS = ("pathmod", "random-walk", "ompl-repair", "ompl-rrtconnect")
 
 def _evaluate(scene, checker, states, seconds, checks, clearance, extra=None) -> dict:
     from pathmod.metrics import evaluate
-    from pathmod.modifier.standard import strict_valid
+    from pathmod.standard_parts import strict_valid
     from pathmod.path import Path
     from pathmod.quality import smoothness
     if states is None or len(states) == 0:

@@ -44,6 +44,42 @@ def validate_states(states, dim: int) -> np.ndarray:
     return a
 
 
+def arc_lengths(states, space=None) -> np.ndarray:
+    """Length along the path up to each node (0 at the first): in the space's distance, or
+    Euclidean without a space (e.g. a polyline of positions). The one arc-length helper."""
+    q = np.asarray(states, float)
+    if len(q) < 2:
+        return np.zeros(len(q))
+    d = space.distance_many(q[:-1], q[1:]) if space is not None else np.linalg.norm(np.diff(q, axis=0), axis=1)
+    return np.concatenate([[0.0], np.cumsum(d)])
+
+
+def locate(cum: np.ndarray, s) -> tuple[np.ndarray, np.ndarray]:
+    """Where arc lengths ``s`` fall on a path with cumulative lengths ``cum`` (``arc_lengths``):
+    (edge index, fraction in [0, 1] along that edge), vectorised; a zero-length edge gives 0."""
+    s = np.asarray(s, float)
+    i = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, max(len(cum) - 2, 0))
+    span = cum[i + 1] - cum[i]
+    t = np.where(span > 0, (s - cum[i]) / np.where(span > 0, span, 1.0), 0.0)
+    return i, np.clip(t, 0.0, 1.0)
+
+
+def resample(states: np.ndarray, space, spacing: float) -> np.ndarray:
+    """Nodes every ``spacing`` (in the space's distance) along the path, both ends kept exactly."""
+    states = np.asarray(states, float)
+    if len(states) < 2 or not spacing or spacing <= 0:
+        return states.copy()
+    cum = arc_lengths(states, space)
+    total = cum[-1]
+    if total <= spacing:
+        return states[[0, -1]].copy()
+    targets = np.append(np.arange(0.0, total, spacing), total)
+    idx, t = locate(cum, targets)
+    out = np.array([space.interpolate(states[i], states[i + 1], float(f)) for i, f in zip(idx, t)])
+    out[0], out[-1] = states[0], states[-1]
+    return out
+
+
 @dataclass
 class Path:
     states: np.ndarray
@@ -67,6 +103,9 @@ class Path:
 
     def length(self) -> float:
         return float(self.edge_lengths().sum())
+
+    def arc_lengths(self) -> np.ndarray:
+        return arc_lengths(self.states, self.space)
 
     def copy(self) -> "Path":
         return Path(self.states.copy(), self.space, dict(self.metadata))

@@ -12,7 +12,6 @@ from typing import Mapping
 
 from .metrics import PathMetrics, evaluate
 from .modifier import ModifierSettings, ModifyResult, modify
-from . import strategies  # noqa: F401  (registers the built-in strategies and stages)
 from .path import Path
 
 #: the chain ``pathmod repair`` runs without ``--method`` (docs/strategies.md explains the choice)

@@ -50,6 +50,11 @@ def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     ], axis=-1)
 
 
+def quat_conj(q: np.ndarray) -> np.ndarray:
+    """The inverse rotation of unit quaternions (w, x, y, z)."""
+    return np.asarray(q) * np.array([1.0, -1.0, -1.0, -1.0])
+
+
 def quat_from_rotvec(v: np.ndarray) -> np.ndarray:
     v = np.asarray(v, dtype=np.float64)
     theta = np.linalg.norm(v, axis=-1, keepdims=True)
@@ -88,6 +93,27 @@ def slerp(a: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
         s = np.sin(theta)
         out = (np.sin((1.0 - t) * theta) / s) * a + (np.sin(t * theta) / s) * b
     return quat_normalize(out)
+
+
+def interpolate_pairs(space, A: np.ndarray, B: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Row-wise ``space.interpolate(A[i], B[i], t[i])``, vectorised (the same formulas)."""
+    t = np.asarray(t, float)[:, None]
+    if space.kind != "se3":
+        return A + t * (B - A)
+    out = np.empty((len(A), 7))
+    out[:, :3] = A[:, :3] + t * (B[:, :3] - A[:, :3])
+    qa, qb = A[:, 3:], B[:, 3:].copy()
+    dot = np.sum(qa * qb, axis=1)
+    flip = dot < 0
+    qb[flip] *= -1
+    dot = np.abs(dot)
+    lin = dot > 0.9995
+    theta = np.arccos(np.clip(dot, -1, 1))[:, None]
+    s = np.where(lin[:, None], 1.0, np.sin(theta))
+    sl = (np.sin((1.0 - t) * theta) / s) * qa + (np.sin(t * theta) / s) * qb
+    q = np.where(lin[:, None], qa + t * (qb - qa), sl)
+    out[:, 3:] = quat_normalize(q)
+    return out
 
 
 @dataclass(frozen=True)

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pathmod.path import Path
+from pathmod.path import Path, resample  # noqa: F401  (resample: one helper, in pathmod)
 from pathmod.space import space_from_description
 
 from . import episode_file as ef
@@ -49,25 +49,6 @@ def load_episode(filename: str) -> dict:
     return {"header": header, "footer": footer, "seqs": seqs, "states": states, "t_mono": t_mono,
             "t_wall": t_wall, "events": events, "gaps": gaps, "recoveries": recoveries,
             "torn_bytes": res.torn_bytes, "problem": res.problem, "undecodable": bad}
-
-
-def resample(states: np.ndarray, space, spacing: float) -> np.ndarray:
-    """Nodes every ``spacing`` (in the space's distance) along the path, ends kept."""
-    if len(states) < 2 or not spacing or spacing <= 0:
-        return states.copy()
-    d = space.distance_many(states[:-1], states[1:])
-    cum = np.concatenate([[0.0], np.cumsum(d)])
-    total = cum[-1]
-    if total <= spacing:
-        return states[[0, -1]].copy()
-    targets = np.append(np.arange(0.0, total, spacing), total)
-    idx = np.clip(np.searchsorted(cum, targets, side="right") - 1, 0, len(d) - 1)
-    out = np.empty((len(targets), states.shape[1]))
-    for k, (i, s) in enumerate(zip(idx, targets)):
-        t = 0.0 if d[i] == 0 else min(1.0, (s - cum[i]) / d[i])
-        out[k] = space.interpolate(states[i], states[i + 1], t)
-    out[0], out[-1] = states[0], states[-1]
-    return out
 
 
 def achieved_rate(t_mono: np.ndarray, seqs: np.ndarray | None = None) -> float:

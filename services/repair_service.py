@@ -354,7 +354,7 @@ class RepairService:
     def _check_settings(self, req: RepairRequest) -> None:
         """Build the strategies the request names, so bad settings fail before they are queued.
         Clients mostly send the same few settings: a combination that passed once is not rebuilt."""
-        from pathmod.modifier.parts import lookup
+        from pathmod.modifier import lookup
         from pathmod.repair import make_settings
         try:
             key = msgpack.packb([req.methods, req.params, req.postprocess, req.path_evaluator], use_bin_type=True)

@@ -5,7 +5,7 @@ import os
 import time
 from dataclasses import dataclass
 
-from pathmod.modifier.parts import SegmentOutcome, Strategy, register
+from pathmod.parts import SegmentOutcome, Strategy, register
 
 
 @dataclass(frozen=True)

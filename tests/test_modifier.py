@@ -4,8 +4,9 @@ import numpy as np
 import pytest
 
 from pathmod.modifier import ModifierSettings, SegmentOutcome, Strategy, modify, register
-from pathmod.modifier.parts import NodeReport, REGISTRY, lookup
-from pathmod.modifier.standard import invalid_runs, invalid_runs_and_edges
+from pathmod.modifier import NodeReport, lookup
+from pathmod.parts import REGISTRY
+from pathmod.standard_parts import invalid_runs, invalid_runs_and_edges
 from pathmod.path import Path
 from pathmod.scenes import load_scene
 
@@ -142,7 +143,7 @@ def test_parameters_are_validated_when_settings_are_made(params, msg):
 def test_path_evaluators(walls):
     c = walls.checker()
     p = walls.original_path()
-    from pathmod.modifier.parts import Context
+    from pathmod.modifier import Context
     ctx = Context(c, np.random.default_rng(0), walls.start, walls.goal)
     v = lookup("path_evaluator", "valid")(p, ctx)
     assert not v.accepted and v.strict_valid is False

@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 
 from pathmod.modifier import ModifierSettings, modify, register
-from pathmod.modifier.parts import Context, lookup
-from pathmod.modifier.standard import strict_valid
+from pathmod.modifier import Context, lookup
+from pathmod.standard_parts import strict_valid
 from pathmod.path import Path
 from pathmod.quality import Clearance, quality, smoothness
-from pathmod.strategies.common import path_motions_valid
+from pathmod.validity.motion import path_motions_valid
 
 from _scenes import gap_wall
 

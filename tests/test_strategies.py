@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from pathmod.modifier import ModifierSettings, modify
-from pathmod.modifier.parts import lookup
-from pathmod.modifier.standard import strict_valid
+from pathmod.modifier import lookup
+from pathmod.standard_parts import strict_valid
 from pathmod.path import Path
 from pathmod.repair import DEFAULT_METHODS, make_settings, repair
 from pathmod.scenes import load_scene
@@ -153,8 +153,8 @@ def test_retraction_in_joint_space_uses_the_jacobian():
     q = sc.original_path().states
     bad = np.flatnonzero(~checker.valid_batch(q))
     strat = lookup("strategy", "retraction")({})
-    from pathmod.strategies.retraction import _Retractor, RetractionParams
-    r = _Retractor(checker, RetractionParams())
+    from pathmod.strategies.retraction import Retractor, RetractionParams
+    r = Retractor(checker, RetractionParams())
     freed = sum(r.free(q[i])[1] for i in bad[:10])
     assert freed >= 5  # shallow arm-board contacts are pushed out through the joints
     assert strat.name == "retraction"

@@ -24,7 +24,7 @@ import time
 import numpy as np
 
 from ..scenes import load_scene
-from ..validity.mujoco_checker import MujocoChecker, _mjbatch
+from ..validity.mujoco_checker import MujocoChecker, mjbatch
 
 TARGETS = {"walls": 1_000_000, "hook_rigid": 600_000}
 
@@ -34,7 +34,7 @@ class _PersistentBatch(MujocoChecker):
 
     def _collision_free_batch(self, qs):
         if self._batch is None:
-            self._batch = _mjbatch.Batch(self.model, self.batch_size, self.nthread, persistent=True)
+            self._batch = mjbatch.Batch(self.model, self.batch_size, self.nthread, persistent=True)
             self._qpos = self._batch.bind("qpos")
             self._qpos[:] = self.model.qpos0
             self._ncon = self._batch.bind("ncon").reshape(-1)
@@ -81,7 +81,7 @@ def run_scene(name: str, n: int, reps: int) -> dict:
                     continue
                 label = {"c": "mujoco C loop", "batch": "mujoco.batch"}[engine]
                 add(label, "batch", threads, lambda ck=ck: ck.valid_batch(Q), n, ref)
-        if _mjbatch is not None:
+        if mjbatch is not None:
             for threads in (1, 2):
                 ck = _PersistentBatch(scene, res, engine="batch", nthread=threads, batch_size=2048)
                 add("mujoco.batch persistent (old)", "batch", threads, lambda ck=ck: ck.valid_batch(Q), n, ref)

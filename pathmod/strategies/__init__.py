@@ -1,12 +1,5 @@
-"""Built-in segment modification strategies. Importing this package registers them.
+"""Segment modification strategies, one module each (step 4 of the generic modifier).
 
-A new strategy is one module here (a ``Strategy`` subclass decorated with
-``@register("strategy", "name")``) plus its import below. See docs/extending.md.
+A strategy is a ``Strategy`` subclass decorated with ``@register("strategy", "name")``;
+``pathmod/builtins.py`` imports the built-in ones. See docs/extending.md.
 """
-
-from . import common  # noqa: F401  (the strict node evaluator)
-from . import random_walk  # noqa: F401
-from . import ordered_random_walk  # noqa: F401
-from . import retraction  # noqa: F401
-from . import bridge  # noqa: F401
-from .. import simplify  # noqa: F401  (registers the post-processing stages)

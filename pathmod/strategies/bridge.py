@@ -9,10 +9,11 @@ Kuffner and LaValle's RRT-Connect (ICRA 2000) grows one tree from each anchor an
   tuning per scene), a few uniformly in bounds; before sampling, each tree first tries to
   follow the hint itself (toward the hint nodes in order), which is all it takes when the
   operator was only a little off;
-- an extension that hits an obstacle keeps its last valid part (``edge_last_valid``), so the
-  trees creep along obstacle surfaces into narrow passages.
+- an extension that hits an obstacle keeps its last valid part, so the trees creep along
+  obstacle surfaces into narrow passages (RRT-Connect's moves are in ``rrt_connect.py``; this
+  module is the hint logic around them).
 
-Edges are checked at the checker's resolution and at the strict one (``common.motion_valid``).
+Edges are checked at the checker's resolution and at the strict one (``validity.motion``).
 Each bridge is bounded by ``max_samples`` and ``time_limit`` (and the modifier's deadline). If a
 bridge fails, the segment is widened over its neighbouring invalid segments (or, at the path's
 ends, over more of the valid run) and bridged again, up to ``widen`` times; the segment note
@@ -26,11 +27,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..modifier.parts import Context, Segment, SegmentOutcome, Strategy, register
-from ..modifier.standard import invalid_runs_and_edges
-from ..space import quat_mul, quat_normalize
-from .retraction import RetractionParams, _Retractor
-from .common import anchors, chain_valid, fine_resolution, motion_last_valid, motion_valid
+from ..parts import Context, Segment, SegmentOutcome, Strategy, register
+from ..path import arc_lengths, locate
+from ..postprocess import greedy_shortcut
+from ..space import quat_conj, quat_mul, quat_normalize
+from ..standard_parts import anchors
+from ..validity.motion import chain_valid, motion_valid
+from .retraction import RetractionParams, Retractor
+from .rrt_connect import REACHED, TRAPPED, RRTConnect, Tree, dedupe, join
 
 
 @dataclass(frozen=True)
@@ -53,80 +57,20 @@ class BridgeParams:
             raise ValueError("bridge needs range_fraction > 0 and widen >= 0")
 
 
-class _Tree:
-    """Nodes in a growing array (vectorised nearest neighbour), each with its parent's index."""
-
-    def __init__(self, root: np.ndarray):
-        self.q = np.empty((64, len(root)))
-        self.parent = np.empty(64, dtype=np.int64)
-        self.q[0], self.parent[0], self.n = root, -1, 1
-
-    def add(self, q, parent: int) -> int:
-        if self.n == len(self.q):
-            self.q = np.concatenate([self.q, np.empty_like(self.q)])
-            self.parent = np.concatenate([self.parent, np.empty_like(self.parent)])
-        self.q[self.n], self.parent[self.n] = q, parent
-        self.n += 1
-        return self.n - 1
-
-    def nearest(self, space, q) -> tuple[int, float]:
-        d = space.distance_many(self.q[:self.n], q)
-        i = int(np.argmin(d))
-        return i, float(d[i])
-
-    def branch(self, i: int) -> list[np.ndarray]:
-        """Nodes from the root to ``i``."""
-        out = []
-        while i >= 0:
-            out.append(self.q[i])
-            i = int(self.parent[i])
-        return out[::-1]
-
-
-TRAPPED, ADVANCED, REACHED = 0, 1, 2
-
-
-def quat_conj(q):
-    return np.asarray(q) * np.array([1.0, -1.0, -1.0, -1.0])
-
-
 class _Planner:
     def __init__(self, ctx: Context, p: BridgeParams, deadline: float):
         self.ctx, self.p, self.deadline = ctx, p, deadline
         self.space, self.checker = ctx.space, ctx.checker
-        self.range = p.range_fraction * self.space.extent
-        self.min_step = 2 * fine_resolution(self.checker)  # an extension shorter than this is not progress
+        self.rrt = RRTConnect(self.checker, p.range_fraction * self.space.extent, deadline)
+        self.extend, self.connect = self.rrt.extend, self.rrt.connect
         # contact-guided corrections of shifted hints, where the checker reports contacts
-        self.retractor = _Retractor(self.checker, RetractionParams()) if self.checker.supports_contacts else None
-
-    def extend(self, tree: _Tree, target) -> tuple[int, int]:
-        near, d = tree.nearest(self.space, target)
-        if d < 1e-12:
-            return REACHED, near
-        q = target if d <= self.range else self.space.interpolate(tree.q[near], target, self.range / d)
-        ok, frac = motion_last_valid(self.checker, tree.q[near], q)
-        if ok:
-            return (REACHED if q is target else ADVANCED), tree.add(q, near)
-        if frac * min(d, self.range) < self.min_step:
-            return TRAPPED, near
-        # keep the valid part, backed off a little from the obstacle; the shorter edge has its
-        # own discretisation, so it is checked again
-        q2 = self.space.normalize(self.space.interpolate(tree.q[near], q, frac * 0.9))
-        if not motion_valid(self.checker, tree.q[near], q2):
-            return TRAPPED, near
-        return ADVANCED, tree.add(q2, near)
-
-    def connect(self, tree: _Tree, target) -> tuple[int, int]:
-        while True:
-            status, i = self.extend(tree, target)
-            if status != ADVANCED or time.monotonic() > self.deadline:
-                return status, i
+        self.retractor = Retractor(self.checker, RetractionParams()) if self.checker.supports_contacts else None
 
     def solve(self, qa, qb, hint: np.ndarray, rng: np.random.Generator) -> tuple[list | None, int]:
         """Nodes strictly between qa and qb (excluded), or None; and the samples used."""
         if motion_valid(self.checker, qa, qb):
             return [], 0
-        ta, tb = _Tree(qa), _Tree(qb)
+        ta, tb = Tree(qa), Tree(qb)
         # 1. follow the hint: each tree extends toward the hint nodes in order (its own way)
         for tree, other, order in ((ta, tb, hint), (tb, ta, hint[::-1])):
             i = 0
@@ -136,7 +80,7 @@ class _Planner:
                     break
             s2, j = self.connect(other, tree.q[i])
             if s2 == REACHED:
-                return self._join(ta, tb, tree, i, j), 0
+                return join(ta, tb, tree, i, j), 0
         poly = np.vstack([qa[None], hint, qb[None]]) if len(hint) else np.vstack([qa, qb])
         # 2. the hint's interior moved as a whole out of contact (an operator off by an offset)
         if len(hint):
@@ -146,8 +90,7 @@ class _Planner:
                 if got is not None:
                     return got, 0
         # 3. RRT-Connect with tube sampling around the hint polyline, plus shifted copies of it
-        seg = self.space.distance_many(poly[:-1], poly[1:])
-        cum = np.concatenate([[0.0], np.cumsum(seg)])
+        cum = arc_lengths(poly, self.space)
         rmin = max(self.checker.resolution, 1e-9)
         rmax = max(cum[-1], 0.05 * self.space.extent, rmin * 2)
         a, b = ta, tb
@@ -169,7 +112,7 @@ class _Planner:
             if status != TRAPPED:
                 s2, j = self.connect(b, a.q[i])
                 if s2 == REACHED:
-                    return self._join(ta, tb, a, i, j), samples
+                    return join(ta, tb, a, i, j), samples
                 if portals and samples % 8 == 0:  # the trees have grown: try the portals again
                     for chain in portals[-4:]:
                         got = self._through(ta, tb, chain)
@@ -212,7 +155,7 @@ class _Planner:
                 return chain
         return None
 
-    def _through(self, ta: _Tree, tb: _Tree, chain: np.ndarray):
+    def _through(self, ta: Tree, tb: Tree, chain: np.ndarray):
         """Connect tree A to the chain's first node and tree B to its last: a solution or None."""
         sa, ia = self.connect(ta, chain[0])
         if sa != REACHED:
@@ -221,7 +164,7 @@ class _Planner:
         if sb != REACHED:
             return None
         nodes = ta.branch(ia)[1:] + list(chain[1:-1]) + tb.branch(ib)[::-1][:-1]
-        return _dedupe(nodes)
+        return dedupe(nodes)
 
     def _samples(self, rng, poly, cum, rmin, rmax, n):
         sp = self.space
@@ -232,26 +175,11 @@ class _Planner:
         if k:
             # a point on the hint polyline, then a perturbation of log-uniform size
             s = rng.uniform(0, cum[-1], size=k) if cum[-1] > 0 else np.zeros(k)
-            idx = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(poly) - 2)
-            span = np.maximum(cum[idx + 1] - cum[idx], 1e-12)
-            t = np.clip((s - cum[idx]) / span, 0, 1)
+            idx, t = locate(cum, s)
             bases = np.array([sp.interpolate(poly[ii], poly[ii + 1], tt) for ii, tt in zip(idx, t)])
             out[~uni] = sp.enforce_bounds(perturb(sp, rng, bases, rmin, rmax))
         return out
 
-    @staticmethod
-    def _join(ta, tb, tree, i, j) -> list:
-        ia, ib = (i, j) if tree is ta else (j, i)
-        nodes = ta.branch(ia) + tb.branch(ib)[::-1]
-        return _dedupe(nodes[1:-1])  # without the two roots (the anchors)
-
-
-def _dedupe(nodes: list) -> list:
-    out = []
-    for q in nodes:
-        if not out or np.max(np.abs(out[-1] - q)) > 1e-12:
-            out.append(q)
-    return out
 
 
 def perturb(space, rng, qs: np.ndarray, rmin: float, rmax: float) -> np.ndarray:
@@ -276,20 +204,6 @@ def perturb(space, rng, qs: np.ndarray, rmin: float, rmax: float) -> np.ndarray:
     return qs + g * (logr(n) / norm)[:, None]
 
 
-def shortcut_nodes(checker, nodes: list) -> list:
-    """Greedy: from each kept node, jump to the farthest later node with a valid motion."""
-    if len(nodes) <= 2:
-        return list(nodes)
-    out, i, n = [nodes[0]], 0, len(nodes)
-    while i < n - 1:
-        j = n - 1
-        while j > i + 1 and not motion_valid(checker, nodes[i], nodes[j]):
-            j -= 1
-        out.append(nodes[j])
-        i = j
-    return out
-
-
 @register("strategy", "bridge")
 class Bridge(Strategy):
     node_evaluator = "collision-and-strict-edges"
@@ -298,7 +212,7 @@ class Bridge(Strategy):
 
     def modify(self, segment: Segment, ctx: Context) -> SegmentOutcome:
         p, states = self.params, ctx.states
-        invalid = [s for s in invalid_runs_and_edges(ctx.report, ctx) if s.kind == "invalid"]
+        invalid = [s for s in ctx.segments if s.kind == "invalid"]  # the modifier's segmentation
         k = next((i for i, s in enumerate(invalid) if (s.lo, s.hi) == (segment.lo, segment.hi)), None)
         notes, used = [], 0
         for w in range(p.widen + 1):
@@ -319,8 +233,8 @@ class Bridge(Strategy):
             nodes, n = planner.solve(np.asarray(qa, float), np.asarray(qb, float), hint, ctx.rng)
             used += n
             if nodes is not None:
-                if p.simplify:
-                    nodes = shortcut_nodes(ctx.checker, [qa, *nodes, qb])[1:-1]
+                if p.simplify:  # the post-processing's greedy shortcut, on the bridge alone
+                    nodes = list(greedy_shortcut(np.array([qa, *nodes, qb]), ctx.checker, deadline)[1:-1])
                 out = np.array(head + list(nodes) + tail).reshape(-1, ctx.space.dim)
                 note = f"bridged {len(seg)} node(s) with {len(out)} in {n} sample(s)"
                 if w:

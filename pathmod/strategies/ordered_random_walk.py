@@ -15,8 +15,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..modifier.parts import Context, Segment, SegmentOutcome, Strategy, register
-from .common import anchors, motion_valid
+from ..parts import Context, Segment, SegmentOutcome, Strategy, register
+from ..path import arc_lengths
+from ..standard_parts import anchors
+from ..validity.motion import motion_valid
 from .random_walk import RandomWalkParams
 
 
@@ -30,7 +32,7 @@ def _progress(space, poly: np.ndarray, qs: np.ndarray) -> np.ndarray:
     for a, b in zip(poly[:-1], poly[1:]):
         dense.append(space.interpolate(a, b, np.linspace(0, 1, 9)[1:]))
     dense = np.vstack(dense)
-    cum = np.concatenate([[0.0], np.cumsum(space.distance_many(dense[:-1], dense[1:]))])
+    cum = arc_lengths(dense, space)
     total = cum[-1] if cum[-1] > 0 else 1.0
     return np.array([cum[int(np.argmin(space.distance_many(dense, q)))] / total for q in qs])
 

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..modifier.parts import Context, Segment, SegmentOutcome, Strategy, register
+from ..parts import Context, Segment, SegmentOutcome, Strategy, register
 
 
 @dataclass(frozen=True)

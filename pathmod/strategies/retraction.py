@@ -21,9 +21,10 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from ..modifier.parts import Context, Segment, SegmentOutcome, Strategy, register
+from ..parts import Context, Segment, SegmentOutcome, Strategy, register
 from ..space import quat_from_rotvec, quat_mul, quat_normalize
-from .common import STRICT_FACTOR, anchors, edge_states, fine_resolution, motion_valid
+from ..standard_parts import anchors
+from ..validity.motion import STRICT_FACTOR, edge_states, fine_resolution, motion_valid
 
 
 @dataclass(frozen=True)
@@ -38,8 +39,9 @@ class RetractionParams:
             raise ValueError("retraction needs iterations >= 1, margin >= 0, rotation_gain >= 0")
 
 
-class _Retractor:
-    """Contact-Jacobian steps on the checker's own model (so contacts mean exactly 'invalid')."""
+class Retractor:
+    """Contact-Jacobian steps on the checker's own model (so contacts mean exactly 'invalid'); needs a
+    checker with ``supports_contacts``. Shared with bridge (its contact-guided corrections)."""
 
     def __init__(self, checker, p: RetractionParams):
         self.checker, self.p = checker, p
@@ -129,7 +131,8 @@ class _Retractor:
         ``samples``) colliding states along it, without its component along ``travel`` (a dof
         direction), applied to every node. Moves a chain that is off by an offset into a gap."""
         checker, sp = self.checker, self.checker.space
-        dense = np.vstack([chain, edge_states(checker, chain)[0]])
+        both = (checker.resolution, fine_resolution(checker))
+        dense = np.vstack([chain, edge_states(sp, chain, np.arange(len(chain) - 1), both)[0]])
         bad = np.flatnonzero(~checker.valid_batch(dense))
         if len(bad) == 0:
             return chain
@@ -177,7 +180,7 @@ class Retraction(Strategy):
         nodes = list(original)
         if not nodes and qa is not None and qb is not None:
             nodes = self._edge_collisions(qa, qb, ctx)  # a bad edge: retract where it collides
-        r = _Retractor(checker, self.params)
+        r = Retractor(checker, self.params)
         out, unfreed, last = [], 0, qa
         for k, q in enumerate(nodes):
             if not checker.is_valid(q):

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from .base import Checker, CheckStats, bisection_order
+from .base import Checker, CheckStats
+from .motion import bisection_order
 
 #: checker kind -> "module:Class"; a new checker is one module plus one line here
 CHECKERS = {

@@ -1,12 +1,13 @@
-"""The validity checker protocol and the edge (motion) checking every checker shares.
+"""The validity checker protocol: is a configuration (or a batch) valid?
 
 A checker answers three questions, as OMPL's StateValidityChecker and MotionValidator do:
 
 - ``is_valid(q)``: one configuration (in bounds and collision-free);
 - ``valid_batch(Q)``: many configurations at once (a bool array);
 - ``edge_valid(a, b)``: the straight motion between two configurations, discretised so that no
-  two consecutive checked states are more than ``resolution`` apart (space distance units),
-  checked in bisection order (midpoint first) so a collision is usually found after a few checks.
+  two consecutive checked states are more than ``resolution`` apart (space distance units);
+  the edge methods are shortcuts to ``motion.py`` (OMPL's MotionValidator), where every motion
+  check lives.
 
 Subclasses implement only ``_collision_free(Q) -> bool array`` for in-bounds states. Counters
 in ``stats`` record how many states and edges were checked: a cost measure independent of the
@@ -21,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..space import Space
+from . import motion
 
 
 @dataclass
@@ -33,21 +35,6 @@ class CheckStats:
 
     def since(self, before: "CheckStats") -> "CheckStats":
         return CheckStats(self.states - before.states, self.edges - before.edges)
-
-
-def bisection_order(n: int) -> np.ndarray:
-    """Indices 1..n-1 of an edge split into n parts, coarse to fine (n/2, then n/4 and 3n/4, ...).
-
-    Each index is mapped onto the next power-of-two grid and ordered by its lowest set bit,
-    largest first: exact bisection when n is a power of two, a close coarse-to-fine order
-    otherwise. Vectorised, so long edges cost nothing here.
-    """
-    if n <= 1:
-        return np.zeros(0, dtype=np.int64)
-    i = np.arange(1, n, dtype=np.int64)
-    grid = 1 << int(n - 1).bit_length()
-    j = (i * grid) // n
-    return i[np.argsort(-(j & -j), kind="stable")]
 
 
 class Checker:
@@ -64,10 +51,6 @@ class Checker:
     contacts_from_model = False
     #: the constructor takes ``nthread=`` (batches are split over that many threads)
     threaded = False
-    #: first chunk sizes when checking an edge: small first for early exit, then all the rest
-    _edge_chunks = (1, 7, 24)
-    #: most interpolated states held at once when checking a whole path
-    _max_batch = 65536
 
     def __init__(self, space: Space, resolution: float):
         if not (resolution > 0 and math.isfinite(resolution)):
@@ -128,75 +111,15 @@ class Checker:
         return max(1, math.ceil(self.space.distance(a, b) / res - 1e-9))
 
     def edge_valid(self, a, b, resolution: float | None = None, check_ends: bool = True) -> bool:
-        """True if the whole straight motion a -> b is valid at the resolution."""
-        self.stats.edges += 1
-        if check_ends and not self.valid_batch(np.stack([np.asarray(a, float), np.asarray(b, float)])).all():
-            return False
-        n = self.segments(a, b, resolution)
-        if n <= 1:
-            return True
-        order = bisection_order(n)
-        ts = order / n
-        start = 0
-        for size in (*self._edge_chunks, len(ts)):
-            if start >= len(ts):
-                break
-            stop = min(len(ts), start + size)
-            if not self.valid_batch(self.space.interpolate(a, b, ts[start:stop])).all():
-                return False
-            start = stop
-        return True
+        """True if the whole straight motion a -> b is valid at the resolution (``motion.edge_valid``)."""
+        return motion.edge_valid(self, a, b, resolution, check_ends)
 
     def edge_last_valid(self, a, b, resolution: float | None = None) -> tuple[bool, float]:
         """Walk a -> b in order (``a`` assumed valid); return (whole edge valid, last valid fraction).
-
-        OMPL's ``checkMotion(s1, s2, lastValid)``: used by planners that extend toward a target.
-        """
-        self.stats.edges += 1
-        n = self.segments(a, b, resolution)
-        ts = np.arange(1, n + 1) / n
-        chunk = 8
-        for s in range(0, n, chunk):
-            part = ts[s:s + chunk]
-            ok = self.valid_batch(self.space.interpolate(a, b, part))
-            if not ok.all():
-                k = int(np.argmin(ok))
-                return False, float(part[k - 1]) if k > 0 else (float(ts[s - 1]) if s > 0 else 0.0)
-        return True, 1.0
+        OMPL's ``checkMotion(s1, s2, lastValid)`` (``motion.edge_last_valid``)."""
+        return motion.edge_last_valid(self, a, b, resolution)
 
     def edges_valid(self, qs, resolution: float | None = None, nodes: np.ndarray | None = None) -> np.ndarray:
-        """Validity of every consecutive edge of a path (N-1 bools).
-
-        Nodes are checked once (pass ``nodes``, this checker's ``valid_batch(qs)``, when you have
-        it already), and the interior states of all edges go to the checker in one batch: for
-        whole-path metrics throughput matters more than early exit.
-        """
-        qs = np.asarray(qs, float)
-        if len(qs) < 2:
-            return np.zeros(0, dtype=bool)
-        nodes = self.valid_batch(qs) if nodes is None else np.asarray(nodes, bool)
-        out = nodes[:-1] & nodes[1:]
-        todo = np.flatnonzero(out)
-        self.stats.edges += len(todo)
-        owners, states, pending = [], [], 0
-
-        def flush():
-            ok = self.valid_batch(np.concatenate(states))
-            out[np.unique(np.concatenate(owners)[~ok])] = False
-            owners.clear(), states.clear()
-
-        res = self.resolution if resolution is None else resolution
-        # the same counts as segments(), computed for all edges at once (a Python loop of
-        # distance() calls costs about 40 ms per 1000 edges)
-        counts = np.maximum(1, np.ceil(self.space.distance_many(qs[todo], qs[todo + 1]) / res - 1e-9)).astype(int)
-        for i, n in zip(todo, counts):
-            if n > 1:
-                states.append(self.space.interpolate(qs[i], qs[i + 1], np.arange(1, n) / n))
-                owners.append(np.full(n - 1, i))
-                pending += n - 1
-                if pending >= self._max_batch:  # bound memory on long edges at fine resolution
-                    flush()
-                    pending = 0
-        if states:
-            flush()
-        return out
+        """Validity of every consecutive edge of a path (N-1 bools), batched (``motion.edges_valid``);
+        ``nodes``: this checker's ``valid_batch(qs)`` when the caller has it already."""
+        return motion.edges_valid(self, qs, None if resolution is None else (resolution,), nodes)

@@ -32,9 +32,9 @@ import numpy as np
 from .base import Checker
 
 try:  # mujoco >= 4
-    from mujoco import batch as _mjbatch
+    from mujoco import batch as mjbatch
 except ImportError:  # pragma: no cover - older mujoco
-    _mjbatch = None
+    mjbatch = None
 
 
 @dataclass
@@ -141,7 +141,7 @@ class MujocoChecker(Checker):
             except OSError:
                 if engine == "c":
                     raise
-        if engine in ("auto", "batch") and _mjbatch is not None:
+        if engine in ("auto", "batch") and mjbatch is not None:
             return "batch"
         if engine == "batch":
             raise OSError("mujoco.batch is not available in this mujoco version")
@@ -187,7 +187,7 @@ class MujocoChecker(Checker):
         if self._batch is None:
             # not persistent: the state rows (bound qpos) are the input of every call, and one
             # MjData per thread instead of one per simulation runs about twice as fast here
-            self._batch = _mjbatch.Batch(self.model, self.batch_size, self.nthread, persistent=False)
+            self._batch = mjbatch.Batch(self.model, self.batch_size, self.nthread, persistent=False)
             self._qpos = self._batch.bind("qpos")
             self._qpos[:] = self.model.qpos0
             self._ncon = self._batch.bind("ncon").reshape(-1)

@@ -10,6 +10,8 @@ is a named, swappable part here:
 5. path evaluation   ``PathEvaluator(path, ctx) -> Verdict``        Algorithm 2.3 (accept, or fall back)
 
 A part is registered under a name with ``register(kind, name)``; settings pick parts by name.
+This module imports no part: ``pathmod.builtins`` registers the built-in ones (imported by
+``pathmod.modifier``, which is where parts are looked up at run time).
 """
 
 from __future__ import annotations
@@ -42,7 +44,7 @@ def register(kind: str, name: str, params: type | None = None):
 
 
 def lookup(kind: str, name: str):
-    from .. import strategies  # noqa: F401  (registers the built-in strategies)
+    """The part registered as ``name``; a ValueError naming the choices otherwise."""
     try:
         return REGISTRY[kind][name]
     except KeyError:
@@ -114,8 +116,9 @@ class Context:
     deadline: float | None = None  # time.monotonic() value
     params: dict = field(default_factory=dict)  # the parameters of the part being run
     states: np.ndarray | None = None  # the path being modified
-    report: NodeReport | None = None
+    report: NodeReport | None = None  # step 1's answer on ``states``
     scene: Any = None
+    segments: list | None = None  # step 2's answer on ``states`` (a strategy need not segment again)
 
     @property
     def space(self):

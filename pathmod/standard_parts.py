@@ -1,12 +1,19 @@
-"""The standard node evaluators, segmenters, segment evaluators and path evaluators."""
+"""The standard parts: node evaluators, segmenters, segment evaluator, path evaluators, and what
+strategies share about a segment (``anchors``).
+
+The strict node evaluator (``collision-and-strict-edges``) checks every edge at the checker's
+resolution and at the strict one (``validity.motion``), so a strategy that only replaces what it
+marks invalid produces a path that passes the strict re-check too.
+"""
 
 from __future__ import annotations
 
 import numpy as np
 
-from ..metrics import evaluate
-from ..path import Path
+from .metrics import evaluate
 from .parts import Context, NodeReport, Segment, Verdict, register
+from .path import Path
+from .validity.motion import STRICT_FACTOR, path_motions_valid
 
 
 # --- 1. node evaluation ------------------------------------------------------------------
@@ -25,6 +32,16 @@ def collision_and_edges(states: np.ndarray, ctx: Context) -> NodeReport:
     nodes = ctx.checker.valid_batch(states)
     edges = ctx.checker.edges_valid(states, nodes=nodes)
     return NodeReport(nodes, edges)
+
+
+@register("node_evaluator", "collision-and-strict-edges")
+def collision_and_strict_edges(states: np.ndarray, ctx: Context) -> NodeReport:
+    """Nodes by collision; an edge is valid only if it is at the checker's resolution and at the
+    strict one, so the repaired path also passes the strict re-check."""
+    if len(states) == 0:
+        return NodeReport(np.zeros(0, bool), np.zeros(0, bool))
+    nodes = ctx.checker.valid_batch(states)
+    return NodeReport(nodes, path_motions_valid(ctx.checker, states, nodes))
 
 
 # --- 2. segmentation (Algorithm 2.1) -----------------------------------------------------
@@ -73,6 +90,29 @@ def invalid_runs_and_edges(report: NodeReport, ctx: Context) -> list[Segment]:
     return segs
 
 
+def anchors(segment: Segment, ctx: Context) -> tuple[np.ndarray | None, np.ndarray | None, list[np.ndarray], list[np.ndarray]]:
+    """The valid configurations a replacement must join, and nodes it must start/end with.
+
+    Normally the bounding valid nodes (``before``/``after``). At the path's ends (first or last
+    node invalid) the query's start/goal take their place and are emitted as part of the
+    replacement (``head``/``tail``), so a repaired path still begins at the start and ends at the
+    goal. An anchor is None when there is nothing valid to join (e.g. the start itself collides).
+    """
+    qa, head = _anchor(ctx, segment.before, ctx.start)
+    qb, tail = _anchor(ctx, segment.after, ctx.goal)
+    return qa, qb, head, tail
+
+
+def _anchor(ctx: Context, index: int | None, query):
+    """(anchor, nodes to emit) for one side: the valid node at ``index``, else the query's end
+    when it is valid (emitted with the replacement), else nothing."""
+    if index is not None:
+        return ctx.states[index], []
+    if query is not None and ctx.checker.is_valid(query):
+        return query, [np.asarray(query, float)]
+    return None, []
+
+
 # --- 3. segment evaluation ---------------------------------------------------------------
 @register("segment_evaluator", "modify-invalid")
 def modify_invalid(segment: Segment, ctx: Context) -> str:
@@ -99,7 +139,7 @@ def _verdict(path: Path, ctx: Context, need_edges: bool) -> Verdict:
     return Verdict(not reasons, reasons, m, strict)
 
 
-def strict_valid(path: Path, checker, factor: float = 4.0) -> bool:
+def strict_valid(path: Path, checker, factor: float = STRICT_FACTOR) -> bool:
     """OMPL's "correct solution strict": every node and edge valid at ``factor`` x finer resolution."""
     if len(path) == 0:
         return False

@@ -6,6 +6,10 @@ returns as soon as a path is accepted, otherwise it falls back to the next strat
 the previous attempt's path (``fallback_input="previous"``) or to the input again ("original").
 Accepted paths then go through the post-processing stages in ``settings.postprocess``, each of
 which must never turn a valid path invalid.
+
+Layers (imports run one way): space -> validity -> parts -> {standard parts, strategies,
+post-processing} -> this module -> repair. Importing this module registers the built-in parts
+(``pathmod.builtins``); the names of ``pathmod.parts`` a part author needs are re-exported here.
 """
 
 from __future__ import annotations
@@ -17,9 +21,10 @@ from typing import Mapping
 
 import numpy as np
 
-from ..path import Path
-from . import standard  # noqa: F401  (registers the standard parts)
-from .parts import Context, SegmentReport, Verdict, check_params, lookup
+from . import builtins  # noqa: F401  (registers the built-in parts, once)
+from .parts import (Context, NodeReport, Segment, SegmentOutcome, SegmentReport, Strategy, Verdict, check_params,
+                    lookup, register)
+from .path import Path
 
 
 @dataclass(frozen=True)
@@ -117,7 +122,7 @@ def apply_strategy(states: np.ndarray, strategy, settings: ModifierSettings, ctx
     seg_eval = lookup("segment_evaluator", settings.segment_evaluator or strategy.segment_evaluator)
     ctx.states = states
     ctx.report = node_eval(states, ctx)  # step 1
-    segments = segmenter(ctx.report, ctx)  # step 2 (Algorithm 2.1)
+    segments = ctx.segments = segmenter(ctx.report, ctx)  # step 2 (Algorithm 2.1)
     repl: list[tuple[int, int, np.ndarray]] = []  # (lo, hi, nodes replacing states[lo:hi])
     reports = []
     covered = -1  # a strategy may widen a segment over its neighbours: they are then merged
@@ -204,3 +209,7 @@ def modify(path: Path, checker, settings: ModifierSettings | None = None, start=
                 result_path, verdict = candidate, v
     return ModifyResult(result_path, used is not None, attempts, used, post, verdict,
                         checker.stats.states - s0, checker.stats.edges - e0, time.perf_counter() - t0)
+
+
+__all__ = ["Attempt", "ModifierSettings", "ModifyResult", "apply_strategy", "modify", "Context", "NodeReport",
+           "Segment", "SegmentOutcome", "SegmentReport", "Strategy", "Verdict", "lookup", "register"]

@@ -1,8 +1,9 @@
-"""Path quality after repair: post-processing stages ``(path, ctx) -> Path``.
+"""Post-processing: stages ``(path, ctx) -> Path`` that improve an accepted path (registry kind
+``"postprocess"``).
 
 Each stage follows OMPL's ``PathSimplifier`` routine of the same name (ompl/geometric/src/
 PathSimplifier.cpp) and only ever replaces a piece of a valid path by a piece whose every new
-edge passed ``common.motion_valid`` (the checker's resolution and the strict 4x finer one), so a
+edge passed ``validity.motion.motion_valid`` (the checker's resolution and the strict 4x finer one), so a
 valid path stays valid and strict-valid. The generic modifier re-evaluates the result and
 discards a stage that broke the path anyway. Stages take their parameters from
 ``ctx.params`` (``--param shortcut.max_steps=500``) and respect the modifier's deadline.
@@ -24,9 +25,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .modifier.parts import Context, make_params, register
-from .path import Path
-from .strategies.common import motion_valid, quick_then_full
+from .parts import Context, make_params, register
+from .path import Path, arc_lengths, locate
+from .validity.motion import edge_valid, motion_valid, quick_then_full
 
 
 def _params(cls, ctx: Context, name: str):
@@ -37,16 +38,10 @@ def _deadline(ctx: Context, limit: float) -> float:
     return time.monotonic() + min(limit, max(0.0, ctx.time_left()))
 
 
-def _cum(space, q: np.ndarray) -> np.ndarray:
-    return np.concatenate([[0.0], np.cumsum(space.distance_many(q[:-1], q[1:]))]) if len(q) > 1 else np.zeros(len(q))
-
-
 def _point_at(space, q: np.ndarray, cum: np.ndarray, s: float) -> tuple[int, np.ndarray]:
     """(edge index, state) at arc length ``s``."""
-    i = int(np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(q) - 2))
-    span = cum[i + 1] - cum[i]
-    t = 0.0 if span <= 0 else (s - cum[i]) / span
-    return i, space.interpolate(q[i], q[i + 1], float(np.clip(t, 0, 1)))
+    i, t = locate(cum, s)
+    return int(i), space.interpolate(q[i], q[i + 1], float(t))
 
 
 # --- shortcut ------------------------------------------------------------------------
@@ -71,7 +66,7 @@ def greedy_shortcut(q: np.ndarray, checker, deadline: float = float("inf")) -> n
             j = min(i + k, n - 1)
             if j <= good:
                 break
-            if not checker.edge_valid(q[i], q[j], check_ends=False):
+            if not edge_valid(checker, q[i], q[j], check_ends=False):
                 bad = j
                 break
             good = j
@@ -80,7 +75,7 @@ def greedy_shortcut(q: np.ndarray, checker, deadline: float = float("inf")) -> n
             k *= 2
         while bad is not None and bad - good > 1:
             mid = (good + bad) // 2
-            if checker.edge_valid(q[i], q[mid], check_ends=False):
+            if edge_valid(checker, q[i], q[mid], check_ends=False):
                 good = mid
             else:
                 bad = mid
@@ -103,7 +98,7 @@ def random_shortcut(q: np.ndarray, checker, rng, max_steps: int, max_empty: int,
     for _ in range(max_steps):
         if len(q) < 3 or empty >= max_empty or time.monotonic() > deadline:
             break
-        cum = _cum(space, q)
+        cum = arc_lengths(q, space)
         s1, s2 = np.sort(rng.uniform(0, cum[-1], size=2))
         i, a = _point_at(space, q, cum, s1)
         j, b = _point_at(space, q, cum, s2)
@@ -177,14 +172,14 @@ def partial_shortcut(path: Path, ctx: Context) -> Path:
             empty += 1
             continue
         comp = comps[int(rng.integers(len(comps)))]
-        cum = _cum(space, q[i:j + 1])
+        cum = arc_lengths(q[i:j + 1], space)
         ts = cum[1:-1] / cum[-1] if cum[-1] > 0 else np.linspace(0, 1, j - i + 1)[1:-1]
         interp = space.interpolate(q[i], q[j], ts)
         new = q[i + 1:j].copy()
         new[:, comp] = interp[:, comp]
         new = space.normalize(new)
         piece = np.vstack([q[i][None], new, q[j][None]])
-        if _cum(space, piece)[-1] >= cum[-1] - 1e-9:
+        if arc_lengths(piece, space)[-1] >= cum[-1] - 1e-9:
             empty += 1
             continue
         if checker.valid_batch(new).all() and all(motion_valid(checker, a, b) for a, b in zip(piece[:-1], piece[1:])):

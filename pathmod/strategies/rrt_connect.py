@@ -1,0 +1,101 @@
+"""RRT-Connect's moves: two trees, "extend toward a target" and "connect (extend until blocked)".
+
+Kuffner and LaValle, "RRT-Connect: An efficient approach to single-query path planning" (ICRA
+2000). One change: an extension that hits an obstacle keeps its last valid part
+(``motion_last_valid``), backed off a little, so trees creep along obstacle surfaces into narrow
+passages. Every edge is checked at the checker's resolution and at the strict one
+(``validity.motion``). The sampling and the use of the operator's hint are bridge's (bridge.py).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from ..validity.motion import fine_resolution, motion_last_valid, motion_valid
+
+#: what ``extend`` did: blocked at once, moved part of the way, reached the target
+TRAPPED, ADVANCED, REACHED = 0, 1, 2
+
+
+class Tree:
+    """Nodes in a growing array (vectorised nearest neighbour), each with its parent's index."""
+
+    def __init__(self, root: np.ndarray):
+        self.q = np.empty((64, len(root)))
+        self.parent = np.empty(64, dtype=np.int64)
+        self.q[0], self.parent[0], self.n = root, -1, 1
+
+    def add(self, q, parent: int) -> int:
+        if self.n == len(self.q):
+            self.q = np.concatenate([self.q, np.empty_like(self.q)])
+            self.parent = np.concatenate([self.parent, np.empty_like(self.parent)])
+        self.q[self.n], self.parent[self.n] = q, parent
+        self.n += 1
+        return self.n - 1
+
+    def nearest(self, space, q) -> tuple[int, float]:
+        d = space.distance_many(self.q[:self.n], q)
+        i = int(np.argmin(d))
+        return i, float(d[i])
+
+    def branch(self, i: int) -> list[np.ndarray]:
+        """Nodes from the root to ``i``."""
+        out = []
+        while i >= 0:
+            out.append(self.q[i])
+            i = int(self.parent[i])
+        return out[::-1]
+
+
+class RRTConnect:
+    """``extend`` and ``connect`` for one checker, with the longest extension ``step`` (space
+    distance units) and a ``deadline`` (``time.monotonic()``) that stops ``connect``."""
+
+    def __init__(self, checker, step: float, deadline: float):
+        self.checker, self.space = checker, checker.space
+        self.range, self.deadline = step, deadline
+        self.min_step = 2 * fine_resolution(checker)  # an extension shorter than this is not progress
+
+    def extend(self, tree: Tree, target) -> tuple[int, int]:
+        """One step of ``tree`` toward ``target``: (status, index of the node it ended at)."""
+        near, d = tree.nearest(self.space, target)
+        if d < 1e-12:
+            return REACHED, near
+        q = target if d <= self.range else self.space.interpolate(tree.q[near], target, self.range / d)
+        ok, frac = motion_last_valid(self.checker, tree.q[near], q)
+        if ok:
+            return (REACHED if q is target else ADVANCED), tree.add(q, near)
+        if frac * min(d, self.range) < self.min_step:
+            return TRAPPED, near
+        # keep the valid part, backed off a little from the obstacle; the shorter edge has its
+        # own discretisation, so it is checked again
+        q2 = self.space.normalize(self.space.interpolate(tree.q[near], q, frac * 0.9))
+        if not motion_valid(self.checker, tree.q[near], q2):
+            return TRAPPED, near
+        return ADVANCED, tree.add(q2, near)
+
+    def connect(self, tree: Tree, target) -> tuple[int, int]:
+        """Extend ``tree`` toward ``target`` until it is reached or blocked (or time is up)."""
+        while True:
+            status, i = self.extend(tree, target)
+            if status != ADVANCED or time.monotonic() > self.deadline:
+                return status, i
+
+
+def join(ta: Tree, tb: Tree, tree: Tree, i: int, j: int) -> list:
+    """The nodes from ``ta``'s root to ``tb``'s root through the meeting nodes (``i`` in ``tree``,
+    ``j`` in the other), without the two roots."""
+    ia, ib = (i, j) if tree is ta else (j, i)
+    nodes = ta.branch(ia) + tb.branch(ib)[::-1]
+    return dedupe(nodes[1:-1])
+
+
+def dedupe(nodes: list) -> list:
+    """``nodes`` without consecutive repeats (a meeting node is in both trees)."""
+    out = []
+    for q in nodes:
+        if not out or np.max(np.abs(out[-1] - q)) > 1e-12:
+            out.append(q)
+    return out

@@ -1,0 +1,200 @@
+"""Motion checking: is the straight motion between configurations valid? OMPL's MotionValidator.
+
+A checker (``base.Checker``) answers for states; everything about edges is here, as functions
+of a checker, so every strategy, stage and metric checks motions the same way:
+
+- one resolution (what ``Checker.edge_valid``, ``edge_last_valid`` and ``edges_valid`` run):
+  the edge is split so that no two consecutive checked states are more than ``resolution``
+  apart; ``edge_valid`` checks them in bisection order (a collision is usually found after a
+  few checks), ``edge_last_valid`` walks from ``a`` (OMPL's ``checkMotion(s1, s2, lastValid)``),
+  ``edges_valid`` checks every edge of a path in large batches (throughput over early exit);
+- two resolutions (``motion_valid``, ``quick_then_full``, ``motion_last_valid``, ``chain_valid``,
+  ``path_motions_valid``): the checker's and the strict re-check's (``STRICT_FACTOR`` x finer).
+
+Why two: the path evaluator checks an edge at the checker's resolution ``r`` and the strict
+re-check at ``r / 4``. The two discretisations put their states at different fractions of the
+edge (``k / ceil(d / r)`` and ``j / ceil(4 d / r)``), so neither implies the other. Every edge a
+strategy or stage creates is therefore checked at both: a path built only from such edges passes
+``valid`` and ``strict`` by construction, for a deterministic checker.
+
+Every function counts one edge per motion in ``checker.stats.edges``; the states go through
+``checker.valid_batch`` (which counts them). Not thread safe (the checker is not).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..space import interpolate_pairs
+
+#: the strict re-check's refinement (OMPL's "correct solution strict" uses 4)
+STRICT_FACTOR = 4.0
+#: first chunk sizes when checking one edge in bisection order: small first for early exit
+EDGE_CHUNKS = (1, 7, 24)
+#: most interpolated states held at once when checking a whole path
+MAX_BATCH = 65536
+
+
+def fine_resolution(checker) -> float:
+    """The strict re-check's resolution."""
+    return checker.resolution / STRICT_FACTOR
+
+
+def bisection_order(n: int) -> np.ndarray:
+    """Indices 1..n-1 of an edge split into n parts, coarse to fine (n/2, then n/4 and 3n/4, ...).
+
+    Each index is mapped onto the next power-of-two grid and ordered by its lowest set bit,
+    largest first: exact bisection when n is a power of two, a close coarse-to-fine order
+    otherwise. Vectorised, so long edges cost nothing here.
+    """
+    if n <= 1:
+        return np.zeros(0, dtype=np.int64)
+    i = np.arange(1, n, dtype=np.int64)
+    grid = 1 << int(n - 1).bit_length()
+    j = (i * grid) // n
+    return i[np.argsort(-(j & -j), kind="stable")]
+
+
+# --- one resolution ------------------------------------------------------------------------
+def edge_valid(checker, a, b, resolution: float | None = None, check_ends: bool = True) -> bool:
+    """True if the whole straight motion a -> b is valid at ``resolution`` (default: the checker's)."""
+    checker.stats.edges += 1
+    if check_ends and not checker.valid_batch(np.stack([np.asarray(a, float), np.asarray(b, float)])).all():
+        return False
+    n = checker.segments(a, b, resolution)
+    if n <= 1:
+        return True
+    ts = bisection_order(n) / n
+    start = 0
+    for size in (*EDGE_CHUNKS, len(ts)):
+        if start >= len(ts):
+            break
+        stop = min(len(ts), start + size)
+        if not checker.valid_batch(checker.space.interpolate(a, b, ts[start:stop])).all():
+            return False
+        start = stop
+    return True
+
+
+def last_valid(checker, a, b, ts: np.ndarray) -> tuple[bool, float]:
+    """Walk the fractions ``ts`` (increasing, ending at 1) of a -> b in order, ``a`` assumed valid,
+    in chunks of 16, 64, 256, ...: (all valid, the last valid fraction before the first invalid
+    state, 0 if the first one is)."""
+    checker.stats.edges += 1
+    s, size = 0, 16
+    while s < len(ts):
+        ok = checker.valid_batch(checker.space.interpolate(a, b, ts[s:s + size]))
+        if not ok.all():
+            k = s + int(np.argmin(ok))
+            return False, float(ts[k - 1]) if k > 0 else 0.0
+        s += size
+        size *= 4
+    return True, 1.0
+
+
+def edge_last_valid(checker, a, b, resolution: float | None = None) -> tuple[bool, float]:
+    """``last_valid`` at one resolution (default: the checker's)."""
+    n = checker.segments(a, b, resolution)
+    return last_valid(checker, a, b, np.arange(1, n + 1) / n)
+
+
+def edge_states(space, states: np.ndarray, edges: np.ndarray, resolutions) -> tuple[np.ndarray, np.ndarray]:
+    """The interior states that each resolution checks on the given ``edges`` (indices ``i`` of
+    ``states[i] -> states[i + 1]``), in one array, and the edge index each belongs to."""
+    a, b = states[edges], states[edges + 1]
+    d = space.distance_many(a, b) if len(edges) else np.zeros(0)
+    idx, ts = [], []
+    for res in resolutions:
+        # the same counts as Checker.segments(), for all edges at once
+        n = np.maximum(1, np.ceil(d / res - 1e-9)).astype(np.int64)
+        cnt = n - 1
+        if cnt.sum() == 0:
+            continue
+        e = np.repeat(np.arange(len(d)), cnt)
+        first = np.cumsum(cnt) - cnt
+        k = np.arange(cnt.sum()) - np.repeat(first, cnt) + 1
+        idx.append(e)
+        ts.append(k / n[e])
+    if not idx:
+        return np.zeros((0, space.dim)), np.zeros(0, np.int64)
+    e, t = np.concatenate(idx), np.concatenate(ts)
+    return interpolate_pairs(space, a[e], b[e], t), np.asarray(edges)[e]
+
+
+def edges_valid(checker, states, resolutions=None, nodes: np.ndarray | None = None) -> np.ndarray:
+    """Per edge of a path (N-1 bools): both nodes valid and every interior state each of
+    ``resolutions`` (default: the checker's) would check valid. Nodes are checked once (pass
+    ``nodes``, the checker's ``valid_batch(states)``, when you have it already); the interior
+    states go to the checker in batches of up to ``MAX_BATCH``."""
+    states = np.asarray(states, float)
+    if len(states) < 2:
+        return np.zeros(0, dtype=bool)
+    nodes = checker.valid_batch(states) if nodes is None else np.asarray(nodes, bool)
+    out = nodes[:-1] & nodes[1:]
+    todo = np.flatnonzero(out)
+    checker.stats.edges += len(todo)
+    resolutions = tuple(resolutions or (checker.resolution,))
+    if not len(todo):
+        return out
+    # states per edge, to cut the edges into blocks of bounded size (memory on long paths)
+    d = checker.space.distance_many(states[todo], states[todo + 1])
+    per_edge = sum(np.maximum(1, np.ceil(d / r - 1e-9)).astype(np.int64) - 1 for r in resolutions)
+    block = np.cumsum(per_edge) // MAX_BATCH
+    for k in np.unique(block):
+        qs, owner = edge_states(checker.space, states, todo[block == k], resolutions)
+        if len(qs):
+            ok = checker.valid_batch(qs)
+            out[np.unique(owner[~ok])] = False
+    return out
+
+
+# --- two resolutions: the checker's and the strict re-check's -------------------------------
+def _grid(checker, a, b) -> np.ndarray:
+    """Fractions of a -> b (0 excluded, 1 included) that the checker's resolution and the strict
+    one would check: the union of both discretisations."""
+    n, m = checker.segments(a, b), checker.segments(a, b, fine_resolution(checker))
+    return np.union1d(np.arange(1, n + 1) / n, np.arange(1, m + 1) / m)
+
+
+def motion_valid(checker, a, b) -> bool:
+    """Edge a -> b (``b`` included, ``a`` assumed valid) valid at the checker's resolution and at
+    the strict one. Coarse to fine (every 64th state, 16th, 4th, all) in one ``valid_batch`` per
+    level, so a blocked edge is usually rejected after a few states and a free one costs at
+    most four calls."""
+    ts = _grid(checker, a, b)
+    checker.stats.edges += 1
+    idx = np.arange(len(ts))
+    done = np.zeros(len(ts), bool)
+    for stride in (64, 16, 4, 1):
+        level = idx[(idx % stride == 0) & ~done] if stride > 1 else idx[~done]
+        if len(level) == 0:
+            continue
+        if not checker.valid_batch(checker.space.interpolate(a, b, ts[level])).all():
+            return False
+        done[level] = True
+    return True
+
+
+def quick_then_full(checker, a, b) -> bool:
+    """``motion_valid``, after a cheaper test at the checker's resolution alone: for searches that
+    probe many edges that turn out invalid (shortcutting), the strict states are only checked on
+    the probes that pass."""
+    return bool(edge_valid(checker, a, b, check_ends=False) and motion_valid(checker, a, b))
+
+
+def motion_last_valid(checker, a, b) -> tuple[bool, float]:
+    """``last_valid`` over both resolutions' states: (whole edge valid, the last valid fraction)."""
+    return last_valid(checker, a, b, _grid(checker, a, b))
+
+
+def path_motions_valid(checker, states, nodes: np.ndarray | None = None) -> np.ndarray:
+    """Per edge of ``states``: valid at both resolutions (nodes included), batched."""
+    return edges_valid(checker, states, (checker.resolution, fine_resolution(checker)), nodes)
+
+
+def chain_valid(checker, nodes) -> bool:
+    """Every node and every edge of a chain valid at both resolutions: nodes first (one batch),
+    then the edges' states."""
+    nodes = np.asarray(nodes, float)
+    ok = checker.valid_batch(nodes)
+    return bool(ok.all() and path_motions_valid(checker, nodes, ok).all())
