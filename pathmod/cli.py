@@ -18,6 +18,7 @@ from .codec import to_plain
 from .metrics import PathMetrics, evaluate
 from .path import PathError, load_path
 from .scene import SceneError
+from .validity import CHECKERS
 
 
 class CliError(Exception):
@@ -29,7 +30,7 @@ def add_scene_args(p: argparse.ArgumentParser, checker: bool = True) -> None:
     p.add_argument("scene", help="built-in scene name (see `pathmod scenes`), an MJCF file or an OMPL.app .cfg")
     p.add_argument("--agent", help="name of the moving body (default: the only body with a free joint)")
     if checker:
-        p.add_argument("--checker", choices=("mujoco", "fcl"),
+        p.add_argument("--checker", choices=tuple(CHECKERS),
                        help="validity checker (default: the scene's; fcl for mesh scenes, else mujoco)")
         p.add_argument("--resolution", type=float, help="edge checking resolution in distance units "
                        "(default: derived from the scene's thinnest part, docs/validity.md)")

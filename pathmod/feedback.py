@@ -52,6 +52,7 @@ import mujoco
 import numpy as np
 
 from .validity.mujoco_checker import collision_model
+from .validity.motion import STRICT_FACTOR
 
 
 @dataclass(frozen=True)
@@ -168,7 +169,7 @@ class Feedback:
         self.resolution = float(resolution or scene.resolution)
         self.margin = float(s.margin if s.margin is not None else min(scene.thinnest_part, scene.bounding_radius))
         self.max_travel = float(s.max_travel or self.resolution)
-        self.substep = self.resolution / 4.0  # the strict re-check's spacing
+        self.substep = self.resolution / STRICT_FACTOR  # the strict re-check's spacing
         m = self.model = collision_model(scene)
         self._d, self._dg = mujoco.MjData(m), mujoco.MjData(m)  # checks; the proxy's distances
         self._adr = np.asarray(scene.qpos_adr)

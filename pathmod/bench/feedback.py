@@ -21,6 +21,7 @@ import time
 import numpy as np
 
 from ..feedback import Feedback
+from ..path import arc_lengths, locate
 from ..scenes import load_scene
 
 TARGET_P99_US = 200.0
@@ -32,13 +33,11 @@ def device_trajectory(scene, frames: int, seed: int = 0, pass_seconds: float = 1
     """The original path at constant speed, back and forth, plus a smooth seeded tremor."""
     orig = scene.original_path().states
     space = scene.space
-    seg = space.distance_many(orig[:-1], orig[1:])
-    arc = np.concatenate([[0.0], np.cumsum(seg)])
+    arc = arc_lengths(orig, space)
     per_pass = int(pass_seconds / PERIOD)
     phase = np.arange(frames) % (2 * per_pass)
     s = np.where(phase < per_pass, phase, 2 * per_pass - phase) / per_pass * arc[-1]
-    idx = np.clip(np.searchsorted(arc, s, side="right") - 1, 0, len(orig) - 2)
-    t = np.where(seg[idx] > 0, (s - arc[idx]) / np.where(seg[idx] > 0, seg[idx], 1), 0.0)
+    idx, t = locate(arc, s)
     out = np.array([space.interpolate(orig[i], orig[i + 1], ti) for i, ti in zip(idx, t)])
     # tremor: low-passed noise, about a resolution in size, on the positions (SE(3)) or joints
     rng = np.random.default_rng(seed)

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pathmod.path import arc_lengths, locate
 from pathmod.space import quat_from_rotvec, quat_mul, quat_normalize, slerp
 
 from ..routes import Route, route_for
@@ -102,8 +103,7 @@ def simulate(route: Route, space, dt: float, duration: float, seed: int):
     rot_err = quat_from_rotvec(rng.normal(0.0, route.rot_error, size=(len(Q), 3)))
     Qa = quat_normalize(quat_mul(rot_err, Q))
     Qa[0], Qa[-1] = Q[0], Q[-1]
-    seg = np.linalg.norm(np.diff(aim, axis=0), axis=1)
-    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    cum = arc_lengths(aim)  # Euclidean, over the aimed positions
     total = float(cum[-1])
     n = int(round(duration / dt)) + 1
 
@@ -154,10 +154,9 @@ def simulate(route: Route, space, dt: float, duration: float, seed: int):
     for k, sv in enumerate(s_t.tolist()):
         s_lag += a * (sv - s_lag)
         lag[k] = s_lag
-    i = np.clip(np.searchsorted(cum, lag, side="right") - 1, 0, len(seg) - 1)
-    frac = np.where(seg[i] > 0, (lag - cum[i]) / np.where(seg[i] > 0, seg[i], 1), 0.0).clip(0, 1)
+    i, frac = locate(cum, lag)
     quat = np.empty((n, 4))
-    for j in range(len(seg)):
+    for j in range(len(cum) - 1):
         sel = i == j
         if np.any(sel):
             quat[sel] = slerp(Qa[j], Qa[j + 1], frac[sel])
