@@ -29,7 +29,7 @@ from recorder import messages
 from recorder.client import ControlError, control, wait_for_recorder
 from recorder.devices import make_device
 from recorder.service import Recorder, RecorderSettings
-from recorder.teleop import teleop
+from recorder.teleop import LossSimulation, teleop
 from services.client import RepairClient, RequestTimeout, request_from_settings
 from services.keys import Keys
 from services.pki import issue, make_ca
@@ -198,9 +198,11 @@ def _forged_sample(device, seq, run, scene):
 
 
 def test_secure_run_records_and_repairs_while_bob_and_the_viewer_attack(sec):
-    """Alice records an episode; it is repaired by the real service and stored. Meanwhile bob
-    forges samples (a newer run, sequence numbers ahead: attacks 3 and 4), info and control on
-    alice's device, the viewer tries to stop it: the recorder receives none of it."""
+    """Alice records an episode; it is repaired by the real service and stored. Ten of her
+    samples never go on the wire: the recorder fetches them from her device's history (its query
+    and her reply pass the ACL). Meanwhile bob forges samples (a newer run, sequence numbers
+    ahead: attacks 3 and 4), info and control on alice's device, the viewer tries to stop it: the
+    recorder receives none of it."""
     scene = load_scene("walls")
     dev = "alice.scripted-1"
     got = []  # what reaches the recorder's session from alice's device keys
@@ -233,7 +235,7 @@ def test_secure_run_records_and_repairs_while_bob_and_the_viewer_attack(sec):
             started.set()
             return orig_read()
         device.read = read
-        stats = teleop(sec.s["alice"], device, dev, linger=0.3)
+        stats = teleop(sec.s["alice"], device, dev, linger=1.0, loss=LossSimulation(drop=set(range(300, 310))))
         t.join()
         wait_for(lambda: any(k.endswith("bob.sentinel2/state") for k, _ in got))
     finally:
@@ -241,12 +243,13 @@ def test_secure_run_records_and_repairs_while_bob_and_the_viewer_attack(sec):
     assert stats["samples"] == 1001
     assert set(refused) == {"bob", "viewer"} and all("no recorder answered" in m for m in refused.values())
     mine = [msgpack.unpackb(p) for k, p in got if k == f"pathmod/teleop/{dev}/state"]
-    assert len(mine) == 1001 and all(m["seq"] < 1001 for m in mine)  # none of bob's forgeries
+    assert len(mine) == 991 and all(m["seq"] < 1001 for m in mine)  # none of bob's forgeries
     ep = wait_for(lambda: next((e for e in sec.rec.done.values() if e.get("device") == dev and e.get("repaired")), None))
     d = os.path.join(sec.store, ep["episode"])
     with open(os.path.join(d, "summary.json")) as f:
         summary = json.load(f)
     assert summary["samples"] == 1001 and summary["lost"] == 0 and summary["interrupted"] is False
+    assert summary["recovered"] == 10
     assert summary["status"] == "complete" and summary["operator"] == "alice"
     assert os.path.exists(os.path.join(d, "repaired.npy"))
     sec.episode = ep["episode"]
