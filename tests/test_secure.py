@@ -26,7 +26,7 @@ import zenoh
 from conftest import free_port, run_cli
 from pathmod.scenes import load_scene
 from recorder import messages
-from recorder.client import ControlError, control, wait_for_recorder
+from recorder.client import ControlError, control, status, wait_for_recorder
 from recorder.devices import make_device
 from recorder.service import Recorder, RecorderSettings
 from recorder.teleop import LossSimulation, teleop
@@ -201,8 +201,9 @@ def test_secure_run_records_and_repairs_while_bob_and_the_viewer_attack(sec):
     """Alice records an episode; it is repaired by the real service and stored. Ten of her
     samples never go on the wire: the recorder fetches them from her device's history (its query
     and her reply pass the ACL). Meanwhile bob forges samples (a newer run, sequence numbers
-    ahead: attacks 3 and 4), info and control on alice's device, the viewer tries to stop it: the
-    recorder receives none of it."""
+    ahead: attacks 3 and 4), info and control on alice's device, the viewer tries to stop it and
+    floods the recorder with device ids (attack 6): the recorder receives none of it. Bob's
+    subscriber on everything (attack 2) gets nothing, while the viewer's, beside it, reads all."""
     scene = load_scene("walls")
     dev = "alice.scripted-1"
     got = []  # what reaches the recorder's session from alice's device keys
@@ -210,6 +211,13 @@ def test_secure_run_records_and_repairs_while_bob_and_the_viewer_attack(sec):
                                                lambda s: got.append((str(s.key_expr), s.payload.to_bytes())))
     started = threading.Event()
     refused = {}
+    seen = {"bob": [], "viewer": []}
+    def hear(who):
+        def on(smp):
+            if str(smp.key_expr) == K.teleop(dev, "state"):
+                seen[who].append(msgpack.unpackb(smp.payload.to_bytes()))
+        return on
+    subs = [sec.s[who].declare_subscriber("pathmod/**", hear(who)) for who in seen]
 
     def attack():
         started.wait(10)
@@ -224,6 +232,9 @@ def test_secure_run_records_and_repairs_while_bob_and_the_viewer_attack(sec):
             except ControlError as e:
                 refused[who] = str(e)
         bob.put(K.teleop("bob.sentinel2", "state"), b"sentinel")
+        for i in range(50):
+            viewer.put(K.teleop(f"viewer.flood{i}", "state"), _forged_sample(f"viewer.flood{i}", 0, run, scene))
+        status(viewer)  # the viewer's sentinel: answered over the same links, so the flood would be in
 
     t = threading.Thread(target=attack)
     t.start()
@@ -240,7 +251,13 @@ def test_secure_run_records_and_repairs_while_bob_and_the_viewer_attack(sec):
         wait_for(lambda: any(k.endswith("bob.sentinel2/state") for k, _ in got))
     finally:
         tap.undeclare()
+        for sub in subs:
+            sub.undeclare()
     assert stats["samples"] == 1001
+    assert not [k for k, _ in got if "flood" in k]
+    # bob hears only his own forgeries (a session's puts reach its own subscribers directly), the viewer alice's
+    assert len([m for m in seen["viewer"] if m["seq"] < 1001]) == 991
+    assert len(seen["bob"]) == 20 and all(m["seq"] >= 5000 for m in seen["bob"])
     assert set(refused) == {"bob", "viewer"} and all("no recorder answered" in m for m in refused.values())
     mine = [msgpack.unpackb(p) for k, p in got if k == f"pathmod/teleop/{dev}/state"]
     assert len(mine) == 991 and all(m["seq"] < 1001 for m in mine)  # none of bob's forgeries
