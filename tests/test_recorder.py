@@ -46,12 +46,21 @@ def net(tmp_path_factory):
             zenoh.open(loopback_config(port)) as srv, zenoh.open(loopback_config(port)) as dev:
         svc = RepairService(RepairServiceConfig(workers=1, log=lambda s: None), srv).start()
         rec = Recorder(srv, RecorderSettings(store, recovery_delay=0.01)).start()
-        time.sleep(0.3)  # declarations reach the router
+        recorder_seen(dev)
+        probe = dev.declare_publisher(Keys().paths("probe"))  # the repair service's subscriber
+        wait_for(lambda: probe.matching_status.matching)
+        probe.undeclare()
         try:
             yield {"port": port, "store": store, "rec": rec, "dev": dev, "srv": srv}
         finally:
             rec.close()
             svc.close()
+
+
+def recorder_seen(session, prefix="pathmod"):
+    """Wait until ``session`` sees the recorder's liveliness token, declared after its
+    subscribers and queryables: from then on they reach it too."""
+    wait_for(lambda: list(session.liveliness().get(Keys(prefix).alive("main", "recorder"), timeout=1.0)))
 
 
 def summary(net, eid):
@@ -143,7 +152,7 @@ def test_a_gap_longer_than_one_history_reply_is_fetched_in_one_query(net, tmp_pa
     assert len(drop) > 2 * HISTORY_BATCH
     s = RecorderSettings(str(tmp_path), prefix="gaplong", recovery_retries=1, publish=False)
     with Recorder(net["srv"], s) as rec:
-        wait_for(lambda: list(net["dev"].liveliness().get(Keys("gaplong").alive("main", "recorder"), timeout=1.0)))
+        recorder_seen(net["dev"], "gaplong")
         teleop(net["dev"], make_device("scripted", load_scene("walls"), seed=8, duration=2.0), "gap-long",
                "gaplong", linger=1.0, loss=LossSimulation(drop=drop))
         (ep,) = wait_for(lambda: [e for e in rec.done.values() if e.get("device") == "gap-long"])
@@ -462,7 +471,7 @@ def test_path_is_republished_until_a_repair_service_answers(tmp_path):
     with zenoh.open(loopback_config(port, listen=True, mode="router")) as router, \
             zenoh.open(loopback_config(port)) as s:
         with Recorder(s, RecorderSettings(str(tmp_path), republish_interval=0.5, republish_count=20)) as rec:
-            time.sleep(0.2)
+            recorder_seen(s)
             teleop(s, make_device("scripted", load_scene("walls"), seed=9, duration=0.5), "late", linger=0.2)
             (ep,) = wait_for(lambda: [e for e in rec.done.values() if e.get("device") == "late"], 20)
             assert ep["status"] == "complete" and not ep.get("repaired")  # nobody repairs yet
@@ -490,7 +499,7 @@ def test_samples_reach_the_file_after_each_batch_or_at_the_flush_interval(tmp_pa
     with zenoh.open(loopback_config(port, listen=True)) as srv, zenoh.open(loopback_config(port)) as dev:
         rec = Recorder(srv, RecorderSettings(store, flush_interval=10.0, write_each_batch=each_batch)).start()
         try:
-            time.sleep(0.3)
+            recorder_seen(dev)
             r = RawDevice(dev, f"flush-{int(each_batch)}")
             for seq in range(5):
                 r.put(r.sample(seq, [{"event": "start"}] if seq == 0 else []))
