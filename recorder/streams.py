@@ -30,6 +30,9 @@ from .latency import LAT_BIN_US, LAT_BINS
 #: minutes at 1 kHz and comes back, and tracking that many missing numbers would cost memory
 MAX_SEQ_JUMP = 300_000
 MAX_DEVICES = 1000  # streams tracked at once (each keeps a small ring of recent samples)
+#: samples seen before a device's info (it comes with the first, or within a second) fetched again
+#: once it is here; a longer stretch (a recorder joining a long stream) is outside any episode
+PRE_INFO_FETCH = 20_000
 
 if TYPE_CHECKING:
     from .episodes import Episode
@@ -62,6 +65,7 @@ class Stream:
     alive: bool = True
     last_rx: float = 0.0
     dim: int = 7  # configuration size of the device's space (set with info)
+    pre_info: list | None = None  # [lo, hi]: sequence numbers seen (and not stored) before the info
 
     def use_info(self, info: dict) -> None:
         self.info = info
@@ -120,8 +124,12 @@ class Streams:
         if run is not None and st.run is None:
             st.run = run
         if st.info is None:
-            # no episode can hold it before the device's info arrives (at most a second): track only
+            # no episode can hold it before the device's info arrives (at most a second): track it,
+            # to fetch from the device's history once the info is here (_set_info)
             self.counters["before_info"] += 1
+            if st.pre_info is None:
+                st.pre_info = [st.max_seq + 1, seq]
+            st.pre_info[1] = max(st.pre_info[1], seq)
             st.max_seq = max(st.max_seq, seq)
             return
         dim = st.dim
@@ -199,12 +207,19 @@ class Streams:
             self._restart_stream(st, run)
         st.run = run if run is not None else st.run
         st.use_info(info)
+        if st.pre_info is not None:
+            lo, hi = st.pre_info
+            st.pre_info = None
+            # what came before the info (and what was lost before it, say the start event: a new
+            # session's first puts can go out before the recorder's subscription reaches it)
+            if hi - lo < PRE_INFO_FETCH:
+                self._add_missing(st, lo, hi)
 
     def _restart_stream(self, st: Stream, run: int) -> None:
         """The device restarted: its sequence begins again; an open episode ends, interrupted."""
         if st.episode is not None:
             self._stop_episode(st, st.max_seq, interrupted=True)
-        st.max_seq, st.requests = -1, []
+        st.max_seq, st.requests, st.pre_info = -1, [], None
         st.missing = set()
         st.idle.clear()
         st.run = run

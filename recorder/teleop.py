@@ -33,6 +33,7 @@ class LossSimulation:
 
     drop: set = field(default_factory=set)
     forget: set = field(default_factory=set)
+    info: bool = True  # False: the info put when the channel opens never arrives (the heartbeats do)
 
 
 class DeviceChannel:
@@ -61,7 +62,8 @@ class DeviceChannel:
         self._qinfo = session.declare_queryable(
             k("info"), lambda q: q.reply(q.key_expr, messages.pack({"type": "info", **self.info, "seq": self.seq - 1})))
         self._qhist = session.declare_queryable(k("history"), self._serve_history)
-        self._info_pub.put(messages.pack({"type": "info", **self.info}))
+        if self.loss.info:
+            self._info_pub.put(messages.pack({"type": "info", **self.info}))
         self._last_info = time.monotonic()
 
     def _serve_history(self, query) -> None:

@@ -159,6 +159,18 @@ def test_a_gap_longer_than_one_history_reply_is_fetched_in_one_query(net, tmp_pa
     assert (ep["samples"], ep["lost"], ep["gaps"], ep["recovered"]) == (2001, 0, [], len(drop))
 
 
+def test_samples_that_arrive_before_the_device_info_are_fetched_again(net):
+    """A teleop session that starts publishing before the recorder's subscription reaches it
+    loses its first puts on the way: the info and the sample with the start event. The samples
+    after them arrive before any info, so they cannot be stored yet; once the info comes (the
+    heartbeat), the recorder fetches all of them from the device's history."""
+    teleop(net["dev"], make_device("scripted", load_scene("walls"), seed=3, duration=0.5), "late-info",
+           linger=1.0, loss=LossSimulation(drop={0, 1, 2}, info=False))
+    (ep,) = finished(net, "late-info", repaired=False)
+    s = summary(net, ep["episode"])
+    assert (s["samples"], s["lost"], s["gaps"], s["status"]) == (501, 0, [], "complete")
+
+
 def test_lost_samples_are_recorded_as_gaps(net):
     before = net["rec"].counters["lost"]
     forget = set(range(200, 210)) | {700}
