@@ -1,0 +1,237 @@
+"""Incremental string-pulling: a valid chain of configurations in, a short path out, as it grows.
+
+``StringPuller.push(nodes)`` takes the next nodes of a chain whose every edge is valid (at the
+checker's resolution and the strict one); the puller keeps only the nodes a taut string would
+touch, without waiting for the chain to end:
+
+- **probes**: every ``probe_spacing`` of arc length (and at least ``probe_growth`` of the
+  stretch visible so far, since a probe's cost grows with it), the straight motion from the last
+  committed node (the anchor) to the newest node is checked (``quick_then_full``: both
+  resolutions). When it fails, a bisection finds the farthest node still visible, which is
+  committed and becomes the anchor: batch ``shortcut``'s greedy pass, one probe at a time;
+- **polish**: every ``polish_every`` commits, the ``polish`` stages (batch ``shortcut`` and
+  ``reduce-vertices``, registered post-processing stages run as they are) rework the last
+  ``polish_window`` committed nodes, their first node and the anchor fixed;
+- **settle**: each edge between committed nodes goes through the ``postprocess`` stages
+  (``resample``, on the edge as a two-node path) and the ``strict`` path evaluator once,
+  remembered by its two nodes; so is the edge from the anchor to the last visible probe, ahead
+  of time, since that is where the path ends if the chain stops now.
+
+``finish(deadline)`` commits that last visible node and the chain's last node, polishes the last
+``polish`` (3) nodes (the corner at the anchor), settles the edges left and returns the path with
+a verdict combined from its edges' (a path is strict-valid exactly when every edge, as a two-node
+path, is; the whole path is evaluated again only if an edge failed). The work left at the end is
+about the last two edges, not the path. Every decision depends on the nodes alone, never on how
+they were split into pushes; the stages' time limits are safety nets only.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from .metrics import PathMetrics
+from .modifier.parts import Context, Verdict, lookup
+from .path import Path
+from .strategies.common import quick_then_full
+
+
+@dataclass(frozen=True)
+class PullSettings:
+    """probe_spacing: space distance units; the rest as in ``StreamingSettings``."""
+    probe_spacing: float
+    probe_growth: float = 0.1
+    polish: tuple[str, ...] = ("shortcut", "partial-shortcut", "reduce-vertices")
+    polish_every: int = 1
+    polish_window: int = 16
+    postprocess: tuple[str, ...] = ("resample",)
+    seed: int = 0
+
+
+class _Buf:
+    """A growing array of rows (amortised appends)."""
+
+    def __init__(self, width: int = 0, dtype=float):
+        self.a = np.empty((1024, width) if width else 1024, dtype)
+        self.n = 0
+
+    def extend(self, rows) -> None:
+        k = len(rows)
+        if self.n + k > len(self.a):
+            grown = np.empty((max(2 * len(self.a), self.n + k),) + self.a.shape[1:], self.a.dtype)
+            grown[:self.n] = self.a[:self.n]
+            self.a = grown
+        self.a[self.n:self.n + k] = rows
+        self.n += k
+
+    @property
+    def view(self) -> np.ndarray:
+        return self.a[:self.n]
+
+
+class StringPuller:
+    """See the module docstring. ``params``: per stage name, that stage's parameters."""
+
+    def __init__(self, checker, settings: PullSettings, params=None, scene=None):
+        self.checker, self.s, self.scene = checker, settings, scene
+        self.space = checker.space
+        self.params = params or {}
+        self._chain, self._arc = _Buf(self.space.dim), _Buf()
+        self._committed: list[int] = []  # indices into the chain: the anchors
+        self._good = 0  # farthest chain index known visible from the last anchor
+        self._next_probe = 0.0  # arc length at which the next probe is due
+        self._nodes: list[np.ndarray] = []  # the committed nodes, polished (ends at the anchor)
+        self._settled: dict[bytes, tuple] = {}  # edge (its two nodes) -> (inserted nodes, verdict)
+        self._provisional = None  # (key, settled) of the edge from the anchor to the last visible probe
+        self._fresh = self._polishes = 0
+        self.stats = {"probes": 0, "commits": 0, "polishes": 0, "settled": 0}
+
+    def __len__(self) -> int:
+        return self._chain.n
+
+    # --- growth ------------------------------------------------------------------------
+    def push(self, q: np.ndarray, probe: bool = True) -> None:
+        """Append chain nodes (the edge from the previous node must be valid). ``probe=False``
+        appends without probing (at the end, ``finish`` probes once for all of them)."""
+        if not len(q):
+            return
+        if self._chain.n:
+            d = self.space.distance_many(np.vstack([self._chain.view[-1][None], q[:-1]]), q)
+            arc = self._arc.view[-1] + np.cumsum(d)
+        else:
+            arc = np.concatenate([[0.0], np.cumsum(self.space.distance_many(q[:-1], q[1:]))])
+            self._committed, self._nodes = [0], [q[0].copy()]
+            self._next_probe = self.s.probe_spacing
+        self._chain.extend(q)
+        self._arc.extend(arc)
+        carc, c = self._arc.view, self._chain.view
+        while probe:
+            j = int(np.searchsorted(carc, self._next_probe, side="left"))
+            if j >= self._chain.n:
+                break
+            self._visible_to(j)
+            a = self._committed[-1]
+            if j > a + 1:  # settled ahead of time: at the end, finish() commits it (the edge is ready)
+                key = c[a].tobytes() + c[j].tobytes()
+                self._provisional = (key, self._settle_edge(c[a], c[j], None))
+            # where a probe fails the bisection finds the farthest visible node all the same, so
+            # probes may thin out as the visible stretch (and each probe's cost) grows
+            span = carc[j] - carc[self._committed[-1]]
+            self._next_probe = carc[j] + max(self.s.probe_spacing, self.s.probe_growth * span)
+
+    def _visible_to(self, j: int) -> None:
+        """Make chain node ``j`` visible from the anchor, committing nodes on the way."""
+        ch, c = self.checker, self._chain.view
+        while True:
+            a = self._committed[-1]
+            self.stats["probes"] += 1
+            if j <= self._good or j == a + 1 or quick_then_full(ch, c[a], c[j]):
+                self._good = max(self._good, j)
+                return
+            good, bad = max(self._good, a + 1), j
+            while bad - good > 1:
+                mid = (good + bad) // 2
+                if quick_then_full(ch, c[a], c[mid]):
+                    good = mid
+                else:
+                    bad = mid
+            self._commit(good)
+
+    def _commit(self, i: int, polish: bool = True) -> None:
+        self._committed.append(i)
+        self._good = i
+        self._nodes.append(self._chain.view[i].copy())
+        self.stats["commits"] += 1
+        self._fresh += 1
+        if polish:
+            if self._fresh >= self.s.polish_every:
+                self._polish()
+            self._settle()
+
+    def _ctx(self, rng_key: list, start, goal, deadline, name: str) -> Context:
+        return Context(self.checker, np.random.default_rng([self.s.seed, *rng_key]), start, goal, deadline,
+                       dict(self.params.get(name, {})), scene=self.scene)
+
+    def _polish(self, deadline: float | None = None, window: int | None = None) -> None:
+        """The ``polish`` stages on the last ``window`` (``polish_window``) committed nodes; their
+        first and last node stay where they are (the nodes before and the anchor do not move)."""
+        self._fresh = 0
+        w = np.array(self._nodes[-(window or self.s.polish_window):])
+        if len(w) < 3:
+            return
+        p = Path(w, self.space)
+        for k, name in enumerate(self.s.polish):
+            p = lookup("postprocess", name)(p, self._ctx([2000 + k, self._polishes], w[0], w[-1], deadline, name))
+        self._polishes += 1
+        self.stats["polishes"] += 1
+        self._nodes[-len(w):] = list(p.states)
+
+    def _settle(self, deadline: float | None = None) -> None:
+        """Post-process and check each edge between committed nodes that has not been yet
+        (remembered by its two nodes, so an edge a polish left alone is not done twice)."""
+        done = {}
+        for a, b in zip(self._nodes[:-1], self._nodes[1:]):
+            key = a.tobytes() + b.tobytes()
+            got = self._settled.get(key)
+            if got is None and self._provisional and self._provisional[0] == key:
+                got = self._provisional[1]
+            done[key] = got or self._settle_edge(a, b, deadline)
+        self._settled = done
+
+    def _settle_edge(self, a, b, deadline) -> tuple[np.ndarray, Verdict]:
+        """The ``postprocess`` stages on the edge a -> b (as a two-node path), then the strict
+        path evaluator on the result: (nodes inserted between a and b, verdict)."""
+        piece = out = Path(np.array([a, b]), self.space)
+        for k, name in enumerate(self.s.postprocess):
+            out = lookup("postprocess", name)(out, self._ctx([1000 + k], a, b, deadline, name))
+        strict = lookup("path_evaluator", "strict")
+        ctx = self._ctx([0], a, b, None, "")
+        v = strict(out, ctx)
+        if not v.accepted and out is not piece:  # a stage broke it (it should not): as it was
+            out, v = piece, strict(piece, ctx)
+        self.stats["settled"] += 1
+        return out.states[1:-1], v
+
+    def stitched(self) -> np.ndarray:
+        """The committed nodes so far (without the post-processing of their edges)."""
+        return np.array(self._nodes)
+
+    # --- end ---------------------------------------------------------------------------
+    def finish(self, deadline: float | None = None, polish: int = 0) -> tuple[Path, Verdict]:
+        """Commit the last node, settle the edges left (stages stop at ``deadline``): the path
+        and its strict verdict (combined from the edges'; the whole path is evaluated again only
+        when an edge failed). ``polish``: first polish the last ``polish`` nodes (if 3 or more:
+        the corner at the last anchor, which no polish so far could move)."""
+        if not self._chain.n:
+            empty = Path(np.zeros((0, self.space.dim)), self.space)
+            return empty, Verdict(False, ["empty path"], PathMetrics(0.0, 0, 0, 0, 0, False), False)
+        last = self._chain.n - 1
+        if self._good > self._committed[-1] + 1 and last > self._good:
+            self._commit(self._good, polish=False)  # its edge was settled ahead of time
+        if last > self._committed[-1]:
+            self._visible_to(last)
+            self._commit(last, polish=False)
+        if polish >= 3:
+            self._polish(deadline, polish)
+        self._settle(deadline)
+        parts = [self._nodes[0][None]]
+        verdicts = []
+        for a, b in zip(self._nodes[:-1], self._nodes[1:]):
+            inner, v = self._settled[a.tobytes() + b.tobytes()]
+            parts += [inner, b[None]]
+            verdicts.append(v)
+        path = Path(np.concatenate(parts), self.space)
+        if all(v.accepted for v in verdicts):
+            m = PathMetrics(path.length(), len(path), 0, 0, 1, True)
+            return path, Verdict(True, [], m, all(v.strict_valid for v in verdicts))
+        ctx = self._ctx([0], path.states[0], path.states[-1], None, "")
+        return path, lookup("path_evaluator", "strict")(path, ctx)
+
+    def reset(self, nodes: np.ndarray) -> None:
+        """Start again from a valid path (kept as it is: every node committed)."""
+        self.__init__(self.checker, self.s, self.params, self.scene)
+        self.push(nodes, probe=False)
+        for i in range(1, len(nodes)):
+            self._commit(i, polish=False)

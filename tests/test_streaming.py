@@ -1,0 +1,198 @@
+"""Streaming repair (pathmod.streaming, pathmod.stringpull): against batch repair on the built-in
+scenes and a scripted operator's recording, a stop in the middle of a stretch's repair, paths that
+start or end inside an obstacle, trivial inputs, bad input and determinism."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+
+from pathmod.modifier.parts import Context
+from pathmod.modifier.standard import strict_path
+from pathmod.path import Path
+from pathmod.repair import repair, make_settings
+from pathmod.scenes import load_scene
+from pathmod.streaming import StreamingRepairer, StreamingSettings, stream_repair
+from pathmod.strategies.common import interpolate_pairs
+
+
+def dense(scene, q: np.ndarray, n: int) -> np.ndarray:
+    """``n`` nodes evenly spaced by arc length along the polyline ``q`` (a densely sampled device)."""
+    sp = scene.space
+    cum = np.concatenate([[0.0], np.cumsum(sp.distance_many(q[:-1], q[1:]))])
+    s = np.linspace(0.0, cum[-1], n)
+    i = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(q) - 2)
+    t = np.clip((s - cum[i]) / np.maximum(cum[i + 1] - cum[i], 1e-12), 0.0, 1.0)
+    out = interpolate_pairs(sp, q[i], q[i + 1], t)
+    out[0], out[-1] = q[0], q[-1]
+    return out
+
+
+def strict_ok(scene, path: Path, start, goal) -> bool:
+    """The benchmarks' test: the strict path evaluator (every node and edge valid at the checker's
+    resolution and 4x finer), from ``start`` to ``goal``, with a fresh checker."""
+    ctx = Context(scene.checker(), np.random.default_rng(0), np.asarray(start), np.asarray(goal))
+    return strict_path(path, ctx).accepted
+
+
+def batch(scene, states, seed=3):
+    return repair(scene, Path(states, scene.space), make_settings(seed=seed), query="path")
+
+
+@pytest.mark.parametrize("name", ["walls", "hook_rigid", "narrow"])
+def test_streaming_agrees_with_batch_on_dense_originals(name):
+    scene = load_scene(name)
+    q = dense(scene, scene.original_path().states, 4000)
+    b = batch(scene, q)
+    r = stream_repair(scene, q, StreamingSettings(seed=3), batch=37)
+    assert b.accepted and b.result.verdict.strict_valid
+    assert r.accepted and r.strict_valid and not r.reasons
+    assert strict_ok(scene, r.path, q[0], q[-1])  # re-checked from scratch, not taken from the result
+    assert r.path.length() <= 1.1 * b.path.length()
+    assert all(s["accepted"] for s in r.stretches) and len(r.stretches) >= 1
+    assert r.nodes_in == len(q)
+
+
+def test_streaming_agrees_with_batch_on_a_scripted_recording():
+    from recorder.devices.scripted import simulate
+    from recorder.routes import route_for
+    scene = load_scene("walls")
+    q, _ = simulate(route_for(scene), scene.space, 1e-3, 6.0, seed=4)  # 6 s at 1 kHz
+    b = batch(scene, q)
+    r = stream_repair(scene, q, StreamingSettings(seed=3), batch=20)
+    assert b.accepted and r.accepted and r.strict_valid
+    assert strict_ok(scene, r.path, q[0], q[-1])
+    assert r.path.length() <= 1.1 * b.path.length()
+    assert len(r.path) < len(q) / 20  # the committed prefix stays compact
+
+
+def test_same_seed_same_path_however_the_stream_is_cut():
+    scene = load_scene("walls")
+    q = dense(scene, scene.original_path().states, 3000)
+    a = stream_repair(scene, q, StreamingSettings(seed=5), batch=1000)
+    b = stream_repair(scene, q, StreamingSettings(seed=5), batch=7)
+    assert np.array_equal(a.path.states, b.path.states)
+    assert [(s["lo"], s["hi"], s["to"]) for s in a.stretches] == [(s["lo"], s["hi"], s["to"]) for s in b.stretches]
+
+
+def test_a_stop_while_a_stretch_is_being_repaired_waits_for_it_and_completes_the_path():
+    scene = load_scene("walls")
+    q = dense(scene, scene.original_path().states, 3000)
+    rep = StreamingRepairer(scene, StreamingSettings(seed=1))
+    cut = int(np.searchsorted(q[:, 0], 4.2))  # past the first wall (x=2.5) and the stretch's slack
+    assert scene.checker().is_valid(q[cut - 1])
+    feeder = threading.Thread(target=rep.extend, args=(q[:cut],))
+    feeder.start()
+    assert rep.repairing.wait(60)  # the feeder thread is inside the stretch's repair now
+    r = rep.finish()  # the operator stops: waits for that repair, then repairs the tail
+    feeder.join()
+    assert r.stretches and r.stretches[0]["accepted"]
+    assert r.accepted and strict_ok(scene, r.path, q[0], q[cut - 1])
+    assert np.allclose(r.path.states[-1], q[cut - 1])  # nothing after the stop, nothing lost before
+
+
+def test_a_stop_inside_a_colliding_run_repairs_the_tail_to_the_goal():
+    scene = load_scene("walls")
+    q = dense(scene, scene.original_path().states, 3000)
+    rep = StreamingRepairer(scene, StreamingSettings(seed=2))
+    nodes = scene.checker().valid_batch(q)
+    inside = int(np.flatnonzero(~nodes)[-1]) - 10  # inside the last wall
+    rep.extend(q[:inside])
+    r = rep.finish(goal=scene.goal)
+    assert r.stretches[-1]["tail"] and r.stretches[-1]["accepted"]
+    assert r.accepted and strict_ok(scene, r.path, scene.start, scene.goal)
+
+
+def test_a_recording_that_ends_inside_an_obstacle_ends_at_its_last_valid_node():
+    scene = load_scene("walls")
+    q = dense(scene, scene.original_path().states, 3000)
+    nodes = scene.checker().valid_batch(q)
+    first_bad = int(np.flatnonzero(~nodes)[0])
+    end = first_bad + 20  # stops inside the first wall
+    r = stream_repair(scene, q[:end], StreamingSettings(seed=1))
+    assert not r.accepted and any("ends inside an obstacle" in x for x in r.reasons)
+    assert np.allclose(r.path.states[-1], q[first_bad - 1])
+    assert strict_ok(scene, r.path, q[0], q[first_bad - 1])  # what it returns is still strict-valid
+    assert not batch(scene, q[:end]).accepted  # batch repair cannot do better: its goal collides
+
+
+def test_a_recording_that_starts_inside_an_obstacle_starts_at_its_first_valid_node():
+    scene = load_scene("walls")
+    q = dense(scene, scene.original_path().states, 3000)
+    nodes = scene.checker().valid_batch(q)
+    bad = np.flatnonzero(~nodes)
+    start = bad[0] + 5
+    first_good = start + int(np.flatnonzero(nodes[start:])[0])
+    r = stream_repair(scene, q[start:], StreamingSettings(seed=1))
+    assert not r.accepted and any("starts inside an obstacle" in x for x in r.reasons)
+    assert np.allclose(r.path.states[0], q[first_good])
+    assert strict_ok(scene, r.path, q[first_good], q[-1])
+
+
+def test_empty_and_one_node_input():
+    scene = load_scene("walls")
+    r = StreamingRepairer(scene).finish()
+    assert len(r.path) == 0 and not r.accepted and r.reasons == ["empty path"]
+    rep = StreamingRepairer(scene)
+    rep.extend(scene.start)  # one configuration, not a k x dim array
+    r = rep.finish()
+    assert len(r.path) == 1 and r.accepted and np.allclose(r.path.states[0], scene.start)
+    rep = StreamingRepairer(scene)
+    rep.extend(np.zeros((0, 7)))
+    assert not rep.finish().accepted
+
+
+def test_one_node_inside_an_obstacle_gives_nothing_valid():
+    scene = load_scene("walls")
+    q = scene.original_path().states
+    inside = q[~scene.checker().valid_batch(q)][0]
+    rep = StreamingRepairer(scene)
+    rep.extend(inside)
+    r = rep.finish()
+    assert len(r.path) == 0 and not r.accepted and "no valid node" in r.reasons[0]
+
+
+def test_bad_input_is_a_clear_error_and_leaves_the_stream_as_it_was():
+    scene = load_scene("walls")
+    q = dense(scene, scene.original_path().states, 500)
+    rep = StreamingRepairer(scene)
+    rep.extend(q[:100])
+    bad = q[100:110].copy()
+    bad[3, 1] = np.nan
+    for junk, words in ((bad, "NaN"), (np.zeros((4, 3)), "dimension"), ("garbage", "numbers|shape"), (np.zeros((2, 2, 7)), "shape")):
+        with pytest.raises(ValueError, match=words):
+            rep.extend(junk)
+    assert len(rep) == 100
+    rep.extend(q[100:])
+    r = rep.finish()
+    assert r.accepted and np.allclose(r.path.states[-1], q[-1])
+    with pytest.raises(ValueError, match="after finish"):
+        rep.extend(q[:1])
+    assert rep.finish() is r  # a second call returns the same result
+
+
+def test_settings_are_checked():
+    with pytest.raises(ValueError):
+        StreamingSettings(slack=0)
+    with pytest.raises(ValueError, match="unknown"):
+        StreamingSettings(polish=("no-such-stage",))
+    with pytest.raises(ValueError, match="unknown"):
+        StreamingSettings(methods=("no-such-strategy",))
+
+
+def test_an_ompl_app_mesh_problem_checked_with_fcl(shared_dir):
+    """A model nobody here wrote: OMPL.app's Easy problem (meshes, FCL), its noisy path densified.
+    Both are strict-valid; the length is not held to 1.1x here: batch repair spends seconds
+    shortcutting the whole wandering path at random, which finish() has no time for (the
+    streaming path is still far shorter than the recording)."""
+    import os
+    pytest.importorskip("trimesh")
+    from pathmod.scenes.ompl_app import noisy_path
+    scene = load_scene(os.path.join(shared_dir, "scenes", "ompl_app", "Easy.cfg"))
+    q = dense(scene, noisy_path(scene, 0).states, 3000)
+    b = batch(scene, q)
+    r = stream_repair(scene, q, StreamingSettings(seed=3))
+    assert r.stretches and b.accepted and r.accepted and r.strict_valid
+    assert strict_ok(scene, r.path, q[0], q[-1]) and r.path.length() < 0.8 * Path(q, scene.space).length()
