@@ -21,7 +21,8 @@ path however it was fed):
    piece by piece, each piece checked once by the strict path evaluator.
 
 ``finish(goal=None)`` repairs the tail (the open stretch, if any), commits the last node,
-polishes and checks the last window within ``finish_budget`` seconds. A recording that ends
+polishes the corner before it and settles the last edges: about two edges' work, whatever the
+recording's length. A recording that ends
 inside an obstacle ends at its last valid node; one that starts inside an obstacle begins at its
 first valid node (both are reported, and the result is then not ``accepted``).
 
@@ -73,8 +74,11 @@ class StreamingSettings:
         but the last ``polish_keep`` are frozen (the work left for ``finish`` is about that much).
     postprocess: stages run on each piece of the path as it leaves the polish window. ``polish``
         then ``postprocess`` are batch repair's ``DEFAULT_POSTPROCESS``.
-    finish_budget: seconds for ``finish``'s polishing and post-processing (stages stop early;
-        the tail repair and the strict check are not cut short).
+    finish_window: ``finish`` polishes the last this many nodes (3: the corner at the last
+        anchor, the only one no polish while recording could move; 0: none).
+    finish_budget: seconds for ``finish``'s polishing and post-processing: a safety net (the
+        work is bounded by ``finish_window`` and the last edges; results do not depend on the
+        machine's speed unless it runs out). The tail repair and the strict check are not cut.
     """
     seed: int = 0
     methods: tuple[str, ...] | None = None
@@ -84,14 +88,14 @@ class StreamingSettings:
     context: float = 40.0
     slack: float = 20.0
     hint_spacing: float = 1.0
-    stretch_time_limit: float = 5.0
+    stretch_time_limit: float = 20.0
     stretch_postprocess: tuple[str, ...] = ("shortcut",)
     polish: tuple[str, ...] = ("shortcut", "partial-shortcut", "reduce-vertices")
     polish_every: int = 1
     polish_window: int = 16
     finish_window: int = 3
     postprocess: tuple[str, ...] = ("resample",)
-    finish_budget: float = 0.02
+    finish_budget: float = 0.5
 
     def __post_init__(self):
         if not (self.probe_spacing > 0 and self.probe_growth >= 0 and self.context >= 0 and self.slack > 0
