@@ -45,11 +45,11 @@ from typing import Mapping
 import numpy as np
 
 from .modifier import modify
-from .modifier.parts import lookup
-from .path import Path, PathError, validate_states
+from .parts import lookup
+from .path import Path, PathError, arc_lengths, validate_states
 from .repair import make_settings
 from .stringpull import PullSettings, StringPuller, _Buf
-from .strategies.common import path_motions_valid
+from .validity.motion import path_motions_valid
 
 
 @dataclass(frozen=True)
@@ -188,7 +188,7 @@ class StreamingRepairer:
             arc = self._arc.view[-1] + np.cumsum(self.space.distance_many(np.vstack([prev[None], q[:-1]]), q))
         else:
             edges = np.concatenate([[True], path_motions_valid(ch, q, nodes)])
-            arc = np.concatenate([[0.0], np.cumsum(self.space.distance_many(q[:-1], q[1:]))])
+            arc = arc_lengths(q, self.space)
         bad = ~nodes | ~edges
         if self._origin is None:
             first = np.flatnonzero(nodes)

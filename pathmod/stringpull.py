@@ -32,10 +32,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import builtins  # noqa: F401  (the post-processing stages and path evaluators it runs by name)
 from .metrics import PathMetrics
-from .modifier.parts import Context, Verdict, lookup
-from .path import Path
-from .strategies.common import quick_then_full
+from .parts import Context, Verdict, lookup
+from .path import Path, arc_lengths
+from .validity.motion import quick_then_full
 
 
 @dataclass(frozen=True)
@@ -101,7 +102,7 @@ class StringPuller:
             d = self.space.distance_many(np.vstack([self._chain.view[-1][None], q[:-1]]), q)
             arc = self._arc.view[-1] + np.cumsum(d)
         else:
-            arc = np.concatenate([[0.0], np.cumsum(self.space.distance_many(q[:-1], q[1:]))])
+            arc = arc_lengths(q, self.space)
             self._committed, self._nodes = [0], [q[0].copy()]
             self._next_probe = self.s.probe_spacing
         self._chain.extend(q)

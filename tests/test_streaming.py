@@ -9,25 +9,17 @@ import threading
 import numpy as np
 import pytest
 
-from pathmod.modifier.parts import Context
-from pathmod.modifier.standard import strict_path
-from pathmod.path import Path
+from pathmod.parts import Context
+from pathmod.path import Path, arc_lengths, resample
 from pathmod.repair import repair, make_settings
 from pathmod.scenes import load_scene
 from pathmod.streaming import StreamingRepairer, StreamingSettings, stream_repair
-from pathmod.strategies.common import interpolate_pairs
+from pathmod.standard_parts import strict_path
 
 
 def dense(scene, q: np.ndarray, n: int) -> np.ndarray:
-    """``n`` nodes evenly spaced by arc length along the polyline ``q`` (a densely sampled device)."""
-    sp = scene.space
-    cum = np.concatenate([[0.0], np.cumsum(sp.distance_many(q[:-1], q[1:]))])
-    s = np.linspace(0.0, cum[-1], n)
-    i = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(q) - 2)
-    t = np.clip((s - cum[i]) / np.maximum(cum[i + 1] - cum[i], 1e-12), 0.0, 1.0)
-    out = interpolate_pairs(sp, q[i], q[i + 1], t)
-    out[0], out[-1] = q[0], q[-1]
-    return out
+    """About ``n`` nodes evenly spaced along the polyline ``q`` (a densely sampled device)."""
+    return resample(q, scene.space, arc_lengths(q, scene.space)[-1] / (n - 1))
 
 
 def strict_ok(scene, path: Path, start, goal) -> bool:
