@@ -50,6 +50,16 @@ def open_checker(scene, args):
         raise CliError(f"checker {args.checker!r} is not available: {e}") from None
 
 
+def rule_text(scene, checker, states, given: bool) -> str:
+    """The resolution rule's outcome for this run: the resolution, what set it (``given``: by
+    --resolution, so the rule was not computed), and how many states a whole-path check of
+    ``states`` tests (docs/validity.md)."""
+    from .resolution import ResolutionRule, expected_checks
+    rule = ResolutionRule(checker.resolution, "given") if given else scene.resolution_rule
+    units = "rad" if scene.space.kind == "joints" else ""
+    return f"{rule.text(units)}; checker {checker.name}; about {expected_checks(scene.space, states, checker.resolution):,} checks for this path"
+
+
 METRIC_ROWS = (("length", "Path length", "{:.2f}"), ("nodes", "Nodes", "{:d}"),
                ("colliding_nodes", "Colliding nodes", "{:d}"), ("invalid_edges", "Invalid edges", "{:d}"),
                ("components", "Components", "{:d}"), ("connects", "Start to goal", "{}"))
@@ -137,12 +147,13 @@ def cmd_check(args) -> int:
     path = load_path(args.path, scene.space)
     scene = scene.covering(path.states)  # as repair does: the path may define the workspace
     checker = open_checker(scene, args)
+    print(rule_text(scene, checker, path.states, args.resolution is not None), file=sys.stderr if args.json else sys.stdout, flush=True)
     m = evaluate(path, checker, scene.start, scene.goal)
     if args.json:
         print(json.dumps(m.as_dict()))
     else:
         print(metrics_table({os.path.basename(args.path): m}))
-        print(f"resolution {checker.resolution:g}, checker {checker.name}, {checker.stats.states} validity checks")
+        print(f"{checker.stats.states:,} validity checks")
     return 0
 
 
@@ -152,6 +163,7 @@ def cmd_repair(args) -> int:
     checker = open_checker(scene, args)
     path = load_path(args.input, scene.space)
     settings = settings_from_args(args)
+    print(rule_text(scene, checker, path.states, args.resolution is not None), flush=True)
     try:
         report = repair(scene, path, settings, checker, query=args.query)
     except ValueError as e:

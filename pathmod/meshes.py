@@ -1,60 +1,168 @@
-"""Triangle-mesh helpers: the thickness of a mesh, for the default checking resolution.
+"""Triangle-mesh helpers: the robust thickness of a mesh (for the default checking resolution),
+and MuJoCo's convex hull of a mesh.
 
-A mesh's bounding box says little about how thin it is (an L-shaped thin wall has a large box;
-a single flat panel has a box of zero thickness). ``mesh_thickness`` measures it directly: from
-the centroid of every triangle, a ray is cast along the triangle's normal, both ways, and the
-nearest other triangle hit (beyond a tiny tolerance, so coplanar back faces of double-sided
-exports do not count) gives a local thickness; the mesh's thickness is the smallest of them. For
-a closed solid this is its thinnest wall (or a narrower gap between two of its parts, which only
-makes the resolution finer). A mesh where no ray hits anything (an open surface, a lone panel)
-has thickness 0: it is a surface.
+A mesh's bounding box says little about how thin it is (an L-shaped thin wall has a large box; a
+single flat panel has a box of zero thickness). ``mesh_thickness`` measures it: points are drawn
+on the surface, area-weighted (trimesh), and from each a ray is cast along the triangle's normal,
+both ways; the nearest other triangle hit (beyond a tiny tolerance, so coplanar back faces of
+double-sided exports do not count) gives a local thickness. The mesh's thickness is a low
+percentile (``PERCENTILE``) of these samples, not their minimum: a sliver or a degenerate
+triangle has (almost) no area, so it draws (almost) no samples and cannot set the resolution on
+its own, while a genuinely thin part covers a share of the surface and does. A mesh where fewer
+than ``MIN_HIT_SHARE`` of the rays hit anything (an open surface, a lone panel) has thickness
+0: it is a surface.
+
+Rays go to Embree through trimesh when ``embreex`` is installed, else to MuJoCo's own BVH ray
+caster (``mj_rayMesh``): both are C. The result is cached on disk (``pathmod.cache``) keyed by a
+hash of the vertices, faces and these parameters, so a service loading the same scene again pays
+nothing.
 """
 
 from __future__ import annotations
 
+import hashlib
+import os
+from typing import Callable
+
 import numpy as np
 
+from .cache import cache_dir
 
-def _ray_hits(orig: np.ndarray, dirs: np.ndarray, tris: np.ndarray, eps: float) -> np.ndarray:
-    """Nearest hit distance (> eps) of each ray against all triangles (Moller-Trumbore); inf if none."""
-    v0, e1, e2 = tris[:, 0], tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]
-    best = np.full(len(orig), np.inf)
-    chunk = max(1, 200_000 // max(1, len(tris)))
-    for s in range(0, len(orig), chunk):
-        o, d = orig[s:s + chunk, None, :], dirs[s:s + chunk, None, :]
-        p = np.cross(d, e2[None])
-        det = np.einsum("ijk,jk->ij", p, e1)
-        ok = np.abs(det) > 1e-14
-        inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
-        tv = o - v0[None]
-        u = np.einsum("ijk,ijk->ij", tv, p) * inv
-        q = np.cross(tv, e1[None])
-        v = np.einsum("ijk,ijk->ij", d, q) * inv
-        t = np.einsum("jk,ijk->ij", e2, q) * inv
-        hit = ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > eps)
-        best[s:s + chunk] = np.where(hit, t, np.inf).min(axis=1)
-    return best
+#: surface samples per mesh, and the percentile of their local thickness that is the mesh's
+SAMPLES = 1024
+PERCENTILE = 5.0
+#: below this share of hitting rays a mesh is an open surface (thickness 0)
+MIN_HIT_SHARE = 0.1
+_VERSION = b"thickness-v1"
+
+#: ray(origins, directions) -> distance to the nearest hit (inf if none), in the mesh's frame
+Ray = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 
-def mesh_thickness(verts, faces) -> float:
-    """Smallest local thickness of a triangle mesh (see the module docstring); 0 for a surface."""
+def _embree_ray(v: np.ndarray, f: np.ndarray) -> Ray | None:
+    try:
+        import trimesh
+        from trimesh.ray import has_embree
+    except ImportError:
+        return None
+    if not has_embree:
+        return None
+    from trimesh.ray.ray_pyembree import RayMeshIntersector
+    r = RayMeshIntersector(trimesh.Trimesh(v, f, process=False))
+
+    def ray(o, d):
+        loc, idx, _ = r.intersects_location(o, d, multiple_hits=False)
+        out = np.full(len(o), np.inf)
+        out[idx] = np.linalg.norm(loc - o[idx], axis=1)
+        return out
+    return ray
+
+
+def mujoco_ray(m, d, geom: int, world: bool = False) -> Ray:
+    """Rays against one mesh geom of a compiled model (``d`` after ``mj_kinematics``), in the
+    mesh's own frame (``mesh_vert``: MuJoCo recentres meshes) or, with ``world``, in world axes."""
+    import mujoco
+    pos, mat = np.array(d.geom_xpos[geom]), np.array(d.geom_xmat[geom]).reshape(3, 3)
+    if world:
+        pos, mat = np.zeros(3), np.eye(3)
+
+    def ray(o, dirs):
+        wo, wd = o @ mat.T + pos, dirs @ mat.T
+        out = np.array([mujoco.mj_rayMesh(m, d, geom, a, b) for a, b in zip(wo, wd)])
+        return np.where(out < 0, np.inf, out)
+    return ray
+
+
+def _standalone_mujoco_ray(v: np.ndarray, f: np.ndarray) -> Ray:
+    import mujoco
+    spec = mujoco.MjSpec()
+    mesh = spec.add_mesh(name="m")
+    mesh.uservert, mesh.userface = v.ravel().tolist(), f.ravel().tolist()
+    mesh.inertia = mujoco.mjtMeshInertia.mjMESH_INERTIA_SHELL
+    # contype 0: MuJoCo then builds no convex hull, the expensive part of compiling a big mesh
+    spec.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_MESH, meshname="m", contype=0, conaffinity=0)
+    m = spec.compile()
+    d = mujoco.MjData(m)
+    mujoco.mj_kinematics(m, d)
+    return mujoco_ray(m, d, 0, world=True)  # the geom sits at the origin: world = the input's frame
+
+
+def _key(v: np.ndarray, f: np.ndarray) -> str:
+    h = hashlib.sha256(_VERSION)
+    h.update(f"{SAMPLES} {PERCENTILE} {MIN_HIT_SHARE}".encode())
+    h.update(np.ascontiguousarray(v, np.float64).tobytes())
+    h.update(np.ascontiguousarray(f, np.int64).tobytes())
+    return h.hexdigest()[:32]
+
+
+def _cached(key: str) -> float | None:
+    try:
+        with open(os.path.join(cache_dir("thickness"), key)) as fh:
+            return float(fh.read())
+    except (OSError, ValueError):
+        return None
+
+
+def _store(key: str, value: float) -> None:
+    d = cache_dir("thickness")
+    try:
+        os.makedirs(d, exist_ok=True)
+        tmp = os.path.join(d, f".{key}.{os.getpid()}")
+        with open(tmp, "w") as fh:
+            fh.write(repr(value))
+        os.replace(tmp, os.path.join(d, key))  # atomic: a concurrent reader never sees half a file
+    except OSError:
+        pass  # a read-only cache costs time, not correctness
+
+
+def mesh_thickness(verts, faces, ray: Ray | None = None, cache: bool = True) -> float:
+    """Robust thickness of a triangle mesh (see the module docstring); 0 for a surface.
+
+    ``ray``: a ray caster in the mesh's frame (default: Embree if installed, else MuJoCo's)."""
     v = np.asarray(verts, float).reshape(-1, 3)
-    f = np.asarray(faces, int).reshape(-1, 3)
+    f = np.asarray(faces, np.int64).reshape(-1, 3)
     if len(f) == 0:
         return 0.0
+    key = _key(v, f)
+    if cache:
+        hit = _cached(key)
+        if hit is not None:
+            return hit
+    t = _measure(v, f, ray)
+    if cache:
+        _store(key, t)
+    return t
+
+
+def _measure(v: np.ndarray, f: np.ndarray, ray: Ray | None) -> float:
     tris = v[f]
     n = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
-    norm = np.linalg.norm(n, axis=1)
-    keep = norm > 1e-12 * max(1.0, float(np.max(norm)))
-    tris, n = tris[keep], n[keep] / norm[keep, None]
-    if len(tris) < 2:
+    area2 = np.linalg.norm(n, axis=1)
+    if len(f) < 2 or not np.any(area2 > 0):
         return 0.0
+    # area-weighted points on the surface (trimesh's sampler; seeded: same mesh, same answer)
+    rng = np.random.default_rng(0)
+    try:
+        import trimesh
+        pts, fi = trimesh.sample.sample_surface(trimesh.Trimesh(v, f, process=False), SAMPLES, seed=rng)
+    except ImportError:  # the same draw without trimesh: a face by area, a point by barycentres
+        fi = rng.choice(len(f), SAMPLES, p=area2 / area2.sum())
+        a, b = rng.random((2, SAMPLES))
+        flip = a + b > 1
+        a[flip], b[flip] = 1 - a[flip], 1 - b[flip]
+        t0 = tris[fi]
+        pts = t0[:, 0] + a[:, None] * (t0[:, 1] - t0[:, 0]) + b[:, None] * (t0[:, 2] - t0[:, 0])
+    normals = n[fi] / area2[fi, None]
     diag = float(np.linalg.norm(v.max(axis=0) - v.min(axis=0)))
     eps = 1e-6 * max(diag, 1e-12)
-    c = tris.mean(axis=1)
-    t = np.minimum(_ray_hits(c, n, tris, eps), _ray_hits(c, -n, tris, eps))
-    t = t[np.isfinite(t)]
-    return float(t.min()) if len(t) else 0.0
+    ray = ray or _embree_ray(v, f) or _standalone_mujoco_ray(v, f)
+    dirs = np.concatenate([normals, -normals])
+    dist = ray(np.concatenate([pts, pts]) + eps * dirs, dirs) + eps
+    local = np.minimum(dist[:SAMPLES], dist[SAMPLES:])
+    hit = local[np.isfinite(local)]
+    if len(hit) < MIN_HIT_SHARE * SAMPLES:
+        return 0.0
+    return float(np.percentile(hit, PERCENTILE))
 
 
 def hull_faces(m, mesh_id: int) -> np.ndarray | None:

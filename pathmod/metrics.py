@@ -2,7 +2,7 @@
 
 Length, nodes, colliding nodes, invalid edges, connected components (maximal runs of
 collision-free nodes joined by valid edges; colliding nodes belong to none), and whether the path connects the
-query's start to its goal (ends on them, within ``tol``, and every node and edge valid).
+query's start to its goal (ends on them, within ``end_tolerance``, and every node and edge valid).
 """
 
 from __future__ import annotations
@@ -27,8 +27,30 @@ class PathMetrics:
         return asdict(self)
 
 
+def end_tolerance(space, resolution: float) -> float:
+    """How near the query's start (goal) a path's first (last) node must be to count as on it:
+    one resolution step, the distance below which the checker cannot tell two states apart (a
+    motion that short has no interior state to check), and never below 1e-12 of the extent.
+    ``join_query`` makes such ends exact with a checked motion."""
+    return max(float(resolution), 1e-12 * space.extent)
+
+
+def join_query(path: Path, start, goal, tol: float) -> Path:
+    """``path`` with the query's exact start (goal) added before (after) an end that lies within
+    ``tol`` of it but not on it; the new edge is an ordinary edge, checked as any other."""
+    q, sp = path.states, path.space
+    if len(q) == 0:
+        return path
+    head = [np.asarray(start, float)[None]] if start is not None and 0 < sp.distance(q[0], start) <= tol else []
+    tail = [np.asarray(goal, float)[None]] if goal is not None and 0 < sp.distance(q[-1], goal) <= tol else []
+    if not head and not tail:
+        return path
+    return Path(np.concatenate(head + [q] + tail), sp, dict(path.metadata))
+
+
 def evaluate(path: Path, checker, start=None, goal=None, resolution: float | None = None,
-             tol: float = 1e-6) -> PathMetrics:
+             tol: float | None = None) -> PathMetrics:
+    """The paper's columns for ``path``; ``tol`` for its ends (default ``end_tolerance``)."""
     q = path.states
     n = len(q)
     if n == 0:
@@ -42,10 +64,13 @@ def evaluate(path: Path, checker, start=None, goal=None, resolution: float | Non
     components = int(nodes_ok[0]) + int(breaks)
     ends_ok = True
     sp = path.space
-    if start is not None:
-        ends_ok &= sp.distance(q[0], start) <= tol
-    if goal is not None:
-        ends_ok &= sp.distance(q[-1], goal) <= tol
+    tol = end_tolerance(sp, checker.resolution) if tol is None else tol
+    for end, query in ((q[0], start), (q[-1], goal)):
+        if query is not None:
+            d = sp.distance(end, query)
+            # an end near the query is joined to it by a motion shorter than one step: its two
+            # ends are all there is to check
+            ends_ok &= d <= tol and (d == 0 or bool(checker.is_valid(np.asarray(query, float))))
     connects = bool(ends_ok and nodes_ok.all() and edges_ok.all())
     return PathMetrics(path.length(), n, int(np.count_nonzero(~nodes_ok)), int(np.count_nonzero(~edges_ok)),
                        components, connects)

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from types import MappingProxyType
 from typing import Mapping
 
-from .metrics import PathMetrics, evaluate
+from .metrics import PathMetrics, end_tolerance, evaluate, join_query
 from .modifier import ModifierSettings, ModifyResult, modify
 from .path import Path
 
@@ -87,5 +87,7 @@ def repair(scene, path: Path, settings: ModifierSettings | None = None, checker=
     if len(path) and start is None:
         start, goal = path.states[0], path.states[-1]
     before = evaluate(path, checker, start, goal)
-    result = modify(path, checker, settings or make_settings(), start, goal, scene=scene)
+    # ends within the tolerance of the query become exact, by a motion checked like any edge
+    joined = join_query(path, start, goal, end_tolerance(scene.space, checker.resolution))
+    result = modify(joined, checker, settings or make_settings(), start, goal, scene=scene)
     return RepairReport(before, result, path)

@@ -19,13 +19,13 @@ file is self-contained::
 Without ``pathmod_bounds``, SE(3) bounds are the obstacles' bounding box grown by the agent's
 bounding radius, and ``Scene.covering(path)`` grows them further to contain a given path.
 
-Default checking resolution (docs/validity.md): a quarter of the thinnest part in the scene
-(world obstacle or agent geom; a mesh's thickness is measured by ray casting, and zero-thickness
-surfaces are skipped), capped at 1% of the space's extent. Because the SE(3) rotation
-weight is the agent's bounding radius, a motion of length ``r`` moves no point of the agent more
-than ``r``; with consecutive checked states at most a quarter of the thinnest part apart, an agent
-part cannot pass through an obstacle between two checks (that needs a displacement of at least
-the obstacle's plus the part's thickness).
+Loading keeps the file's own folder: ``Scene.from_file`` parses with ``MjSpec.from_file`` on the
+absolute path, so relative ``meshdir``, textures and ``<include>`` resolve against the file, not
+the working directory, and ``<custom>`` values come from the compiled model at full precision.
+Checkers get copies of that same spec or model (``scene.spec()``, ``scene.model``), never a
+re-written text. URDF files go through MuJoCo's own URDF compiler (``scenes.urdf``).
+
+Default checking resolution: ``pathmod.resolution`` (the rule, and what set it).
 """
 
 from __future__ import annotations
@@ -63,26 +63,6 @@ def _custom_text(m: mujoco.MjModel, name: str) -> str | None:
     return None
 
 
-def _geom_thickness(m: mujoco.MjModel, g: int) -> float:
-    """Smallest full dimension of a geom (inf for planes and height fields: half-spaces)."""
-    t, size = int(m.geom_type[g]), m.geom_size[g]
-    G = mujoco.mjtGeom
-    if t in (int(G.mjGEOM_PLANE), int(G.mjGEOM_HFIELD)):
-        return math.inf
-    if t in (int(G.mjGEOM_SPHERE), int(G.mjGEOM_CAPSULE), int(G.mjGEOM_CYLINDER)):
-        return 2.0 * float(size[0])
-    if t in (int(G.mjGEOM_BOX), int(G.mjGEOM_ELLIPSOID)):
-        return 2.0 * float(np.min(size[:3]))
-    if t == int(G.mjGEOM_MESH):
-        # a mesh's box says little (flat panels, L-shaped walls): measure it (0 = a surface)
-        from .meshes import mesh_thickness
-        mid = int(m.geom_dataid[g])
-        va, vn, fa, fn = m.mesh_vertadr[mid], m.mesh_vertnum[mid], m.mesh_faceadr[mid], m.mesh_facenum[mid]
-        return mesh_thickness(m.mesh_vert[va:va + vn], m.mesh_face[fa:fa + fn])
-    # anything else: the smallest side of its local bounding box
-    return 2.0 * float(np.min(m.geom_aabb[g, 3:]))
-
-
 @dataclass
 class Scene:
     """Everything needed to check and repair paths in one world."""
@@ -101,6 +81,10 @@ class Scene:
     #: "fcl" when the MJCF says so (pathmod_checker) or has a non-convex colliding mesh (MuJoCo
     #: collides a mesh as its convex hull), else "mujoco"
     default_checker: str = "mujoco"
+    #: the parsed MJCF (its own folder set) that ``spec()`` copies; None: parse ``xml``
+    spec_template: object = field(default=None, repr=False, compare=False)
+    #: the compiled model, when the constructor has it already
+    compiled: object = field(default=None, repr=False, compare=False)
 
     def __post_init__(self):
         m = self.model
@@ -123,6 +107,7 @@ class Scene:
         if len(self.agent_geoms) == 0:
             raise SceneError(f"agent {self.agent!r} has no geoms to collide with")
         joints = [j for j in range(m.njnt) if m.jnt_bodyid[j] in bodies]
+        self.joint_ids = np.array(joints, dtype=int)
         if not joints:
             raise SceneError(f"agent {self.agent!r} has no joints: it cannot move")
         types = [int(m.jnt_type[j]) for j in joints]
@@ -153,12 +138,14 @@ class Scene:
     # --- construction ----------------------------------------------------------------
     @classmethod
     def from_xml(cls, xml: str, name: str = "scene", agent: str | None = None, source: str | None = None,
-                 **kw) -> "Scene":
+                 spec=None, **kw) -> "Scene":
+        """A scene from MJCF text (``spec``: that text already parsed, its folder set)."""
         try:
-            m = mujoco.MjModel.from_xml_string(xml)
+            spec = spec if spec is not None else mujoco.MjSpec.from_string(xml)
+            m = spec.copy().compile()  # the template stays uncompiled for checkers to copy
         except Exception as e:
             raise SceneError(f"cannot load MJCF {source or name}: {e}") from None
-        agent = agent or _custom_text(m, "pathmod_agent") or _only_free_body(m)
+        agent = agent or _custom_text(m, "pathmod_agent") or _default_agent(m)
         kw.setdefault("start", _custom_numeric(m, "pathmod_start"))
         kw.setdefault("goal", _custom_numeric(m, "pathmod_goal"))
         kw.setdefault("bounds", _custom_numeric(m, "pathmod_bounds"))
@@ -166,33 +153,40 @@ class Scene:
         res = _custom_numeric(m, "pathmod_resolution")
         if res is not None and res.size:
             kw.setdefault("resolution_override", float(res[0]))
-        s = cls(name=name, xml=xml, agent=agent, source=source, **kw)
-        s.__dict__["model"] = m
-        return s
+        return cls(name=name, xml=xml, agent=agent, source=source, spec_template=spec, compiled=m, **kw)
 
     @classmethod
-    def from_file(cls, filename: str, agent: str | None = None) -> "Scene":
+    def from_file(cls, filename: str, agent: str | None = None, **kw) -> "Scene":
+        """An MJCF (or URDF) file, loaded against its own folder whatever the working directory."""
         import os
         if not os.path.isfile(filename):
             raise SceneError(f"no such scene file: {filename}")
-        try:
-            m = mujoco.MjModel.from_xml_path(filename)
-        except Exception as e:
-            raise SceneError(f"cannot load MJCF {filename}: {e}") from None
-        # keep a self-contained copy (includes and assets resolved by MuJoCo's own writer)
-        import tempfile
-        with tempfile.TemporaryDirectory() as tmp:
-            out = os.path.join(tmp, "scene.xml")
-            mujoco.mj_saveLastXML(out, m)
-            with open(out) as f:
-                xml = f.read()
+        path = os.path.abspath(filename)
         name = os.path.splitext(os.path.basename(filename))[0]
-        return cls.from_xml(xml, name=name, agent=agent, source=filename)
+        if path.lower().endswith(".urdf"):
+            from .scenes.urdf import urdf_spec
+            xml, spec = urdf_spec(path)
+        else:
+            try:
+                with open(path, encoding="utf-8") as f:
+                    xml = f.read()
+                spec = mujoco.MjSpec.from_file(path)
+            except Exception as e:
+                raise SceneError(f"cannot load MJCF {filename}: {e}") from None
+        return cls.from_xml(xml, name=name, agent=agent, source=path, spec=spec, **kw)
+
+    def spec(self) -> mujoco.MjSpec:
+        """A fresh copy of the scene's MjSpec (compiles to ``model``, assets from the scene's folder)."""
+        if self.spec_template is not None:
+            return self.spec_template.copy()
+        return mujoco.MjSpec.from_string(self.xml)
 
     @cached_property
     def model(self) -> mujoco.MjModel:
+        if self.compiled is not None:
+            return self.compiled
         try:
-            return mujoco.MjModel.from_xml_string(self.xml)
+            return self.spec().compile()
         except Exception as e:
             raise SceneError(f"cannot load MJCF for {self.name}: {e}") from None
 
@@ -266,22 +260,24 @@ class Scene:
         return tuple(lo - r), tuple(hi + r)
 
     @cached_property
+    def resolution_rule(self):
+        """The default resolution and what set it (``pathmod.resolution``); computed on first use
+        only, so a scene used at a given resolution never measures its meshes."""
+        from .resolution import ResolutionRule, resolution_rule
+        if self.resolution_override:
+            return ResolutionRule(float(self.resolution_override), "given")
+        return resolution_rule(self)
+
+    @property
     def thinnest_part(self) -> float:
-        """Thinnest geom (inf if none is finite). Zero-thickness surfaces are skipped: crossing a
-        surface between two checks needs a displacement of at least the agent part's own
-        thickness, which the minimum still covers."""
-        m = self.model
-        ts = [t for t in (_geom_thickness(m, g) for g in range(m.ngeom)) if t > 0]
-        return min(ts) if ts else math.inf
+        """Thinnest part that can touch (inf if none is finite): the rule's ``t``."""
+        from .resolution import resolution_rule
+        return resolution_rule(self).thickness if self.resolution_override else self.resolution_rule.thickness
 
     @property
     def resolution(self) -> float:
-        """Default edge-checking resolution (see the module docstring for the rule)."""
-        if self.resolution_override:
-            return self.resolution_override
-        t = self.thinnest_part
-        cap = 0.01 * self.space.extent
-        return float(min(cap, t / 4.0)) if math.isfinite(t) else float(cap)
+        """Default edge-checking resolution (``pathmod.resolution``)."""
+        return self.resolution_rule.resolution
 
     # --- checkers and paths ----------------------------------------------------------
     def checker(self, kind: str | None = None, resolution: float | None = None, **kw):
@@ -310,8 +306,22 @@ def _default_checker(m: mujoco.MjModel) -> str:
     return "mujoco"
 
 
-def _only_free_body(m: mujoco.MjModel) -> str:
+def _default_agent(m: mujoco.MjModel) -> str:
+    """The only free body; without free bodies, the only topmost jointed body (a fixed-base arm)."""
     free = [m.body(m.jnt_bodyid[j]).name for j in range(m.njnt) if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE]
-    if len(free) != 1:
+    if len(free) == 1:
+        return free[0]
+    if free:
         raise SceneError(f"name the agent body with --agent: the model has {len(free)} free bodies")
-    return free[0]
+    jointed = {int(m.jnt_bodyid[j]) for j in range(m.njnt)}
+    roots = []
+    for b in sorted(jointed):
+        p = int(m.body_parentid[b])
+        while p > 0 and p not in jointed:
+            p = int(m.body_parentid[p])
+        if p == 0:
+            roots.append(m.body(b).name or f"body #{b}")
+    if len(roots) != 1:
+        raise SceneError(f"name the agent body with --agent: the model has {len(roots)} movable parts"
+                         + (f" ({', '.join(roots[:6])})" if roots else ""))
+    return roots[0]

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .metrics import evaluate
+from .metrics import end_tolerance, evaluate
 from .parts import Context, NodeReport, Segment, Verdict, register
 from .path import Path
 from .validity.motion import STRICT_FACTOR, path_motions_valid
@@ -131,9 +131,10 @@ def _verdict(path: Path, ctx: Context, need_edges: bool) -> Verdict:
     if need_edges and m.invalid_edges:
         reasons.append(f"{m.invalid_edges} invalid edge(s)")
     sp = path.space
-    if m.nodes and ctx.start is not None and sp.distance(path.states[0], ctx.start) > 1e-6:
+    tol = end_tolerance(sp, ctx.checker.resolution)
+    if m.nodes and ctx.start is not None and sp.distance(path.states[0], ctx.start) > tol:
         reasons.append("does not start at the start")
-    if m.nodes and ctx.goal is not None and sp.distance(path.states[-1], ctx.goal) > 1e-6:
+    if m.nodes and ctx.goal is not None and sp.distance(path.states[-1], ctx.goal) > tol:
         reasons.append("does not end at the goal")
     strict = strict_valid(path, ctx.checker)
     return Verdict(not reasons, reasons, m, strict)

@@ -7,7 +7,7 @@ and copies each simulation's state in and out, so on 2 cores it stays well below
 
 The library is compiled with the system C compiler (``cc``, or ``$CC``) against the headers and
 ``libmujoco`` that ship inside the installed ``mujoco`` wheel, into a cache directory
-(``$PATHMOD_CACHE``, default ``~/.cache/pathmod``), keyed by the source and the MuJoCo version.
+(``pathmod.cache.cache_dir()``: ``$PATHMOD_CACHE``, else ``$XDG_CACHE_HOME/pathmod``), keyed by the source and the MuJoCo version.
 ``load()`` returns None, with the reason in ``load.error``, when that is not possible (no
 compiler, no headers, ``PATHMOD_NO_CLOOP=1``): callers then fall back to ``mujoco.batch``.
 """
@@ -25,13 +25,11 @@ import tempfile
 import mujoco
 import numpy as np
 
+from ..cache import cache_dir
+
 _SRC = os.path.join(os.path.dirname(os.path.abspath(__file__)), "_collide.c")
 _lib = None
 _tried = False
-
-
-def _cache_dir() -> str:
-    return os.environ.get("PATHMOD_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "pathmod")
 
 
 def _build(src_path: str = _SRC, stem: str = "pathmod_collide") -> str:
@@ -44,7 +42,7 @@ def _build(src_path: str = _SRC, stem: str = "pathmod_collide") -> str:
     with open(src_path, "rb") as f:
         src = f.read()
     key = hashlib.sha256(src + mujoco.__version__.encode() + libs[-1].encode() + sys.platform.encode()).hexdigest()[:16]
-    out_dir = _cache_dir()
+    out_dir = cache_dir()
     target = os.path.join(out_dir, f"{stem}_{key}.so")
     if os.path.isfile(target):
         return target

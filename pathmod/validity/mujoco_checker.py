@@ -23,6 +23,7 @@ mocap body never collide with the world, so the agent must have joints (the scen
 
 from __future__ import annotations
 
+import copy
 import os
 from dataclasses import dataclass
 
@@ -59,11 +60,11 @@ def _capsules_as_cylinder_and_spheres(scene) -> mujoco.MjModel:
     paired = set(src.pair_geom1.tolist()) | set(src.pair_geom2.tolist())
     capsules = [g for g in capsules if g not in paired]
     if not capsules:
-        return mujoco.MjModel.from_xml_string(scene.xml)
-    spec = mujoco.MjSpec.from_string(scene.xml)
+        return copy.copy(src)  # the scene's own model (its filters are rewritten on the copy)
+    spec = scene.spec()
     geoms = list(spec.geoms)
     if len(geoms) != src.ngeom or any(int(geoms[g].type) != int(mujoco.mjtGeom.mjGEOM_CAPSULE) for g in capsules):
-        return mujoco.MjModel.from_xml_string(scene.xml)  # cannot match spec to model: keep it as is
+        return copy.copy(src)  # cannot match spec to model: keep it as is
     from ..space import quat_to_matrix
     for g in capsules:
         gs = geoms[g]
