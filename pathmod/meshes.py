@@ -196,5 +196,12 @@ def mesh_is_convex(m, mesh_id: int, tol: float = 1e-6) -> bool:
     d = np.einsum("ij,ij->i", n, p0)
     c = v[np.asarray(m.mesh_face[fa:fa + fn])].mean(axis=1)
     scale = max(float(np.ptp(v, axis=0).max()), 1e-12)
-    gap = (c @ n.T - d[None, :]).max(axis=1)  # ~0 on the hull's surface, < 0 strictly inside
-    return bool(np.all(gap >= -tol * scale))
+    # in chunks, in a fixed random order: a concave mesh (most real link meshes) shows an inside
+    # triangle within the first chunk, instead of a faces x hull-facets product of gigabytes
+    order = np.random.default_rng(0).permutation(len(c))
+    for s in range(0, len(c), 512):
+        part = c[order[s:s + 512]]
+        gap = (part @ n.T - d[None, :]).max(axis=1)  # ~0 on the hull's surface, < 0 strictly inside
+        if np.any(gap < -tol * scale):
+            return False
+    return True
