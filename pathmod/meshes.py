@@ -4,8 +4,9 @@ and MuJoCo's convex hull of a mesh.
 A mesh's bounding box says little about how thin it is (an L-shaped thin wall has a large box; a
 single flat panel has a box of zero thickness). ``mesh_thickness`` measures it: points are drawn
 on the surface, area-weighted (trimesh), and from each a ray is cast along the triangle's normal,
-both ways; the nearest other triangle hit (beyond a tiny tolerance, so coplanar back faces of
-double-sided exports do not count) gives a local thickness. The mesh's thickness is a low
+both ways; the nearest other triangle hit beyond ``COINCIDENT`` of the mesh's size (nearer hits
+are the back faces of double-sided exports or overlapping shells, not walls) gives a local
+thickness. The mesh's thickness is a low
 percentile (``PERCENTILE``) of these samples, not their minimum: a sliver or a degenerate
 triangle has (almost) no area, so it draws (almost) no samples and cannot set the resolution on
 its own, while a genuinely thin part covers a share of the surface and does. A mesh where fewer
@@ -33,6 +34,9 @@ SAMPLES = 1024
 PERCENTILE = 5.0
 #: below this share of hitting rays a mesh is an open surface (thickness 0)
 MIN_HIT_SHARE = 0.1
+#: hits nearer than this share of the mesh's diagonal are skipped: coincident or overlapping
+#: shells (double-sided exports, link meshes built as unions of overlapping parts), not walls
+COINCIDENT = 1e-4
 _VERSION = b"thickness-v1"
 
 #: ray(origins, directions) -> distance to the nearest hit (inf if none), in the mesh's frame
@@ -89,7 +93,7 @@ def _standalone_mujoco_ray(v: np.ndarray, f: np.ndarray) -> Ray:
 
 def _key(v: np.ndarray, f: np.ndarray) -> str:
     h = hashlib.sha256(_VERSION)
-    h.update(f"{SAMPLES} {PERCENTILE} {MIN_HIT_SHARE}".encode())
+    h.update(f"{SAMPLES} {PERCENTILE} {MIN_HIT_SHARE} {COINCIDENT}".encode())
     h.update(np.ascontiguousarray(v, np.float64).tobytes())
     h.update(np.ascontiguousarray(f, np.int64).tobytes())
     return h.hexdigest()[:32]
@@ -154,7 +158,7 @@ def _measure(v: np.ndarray, f: np.ndarray, ray: Ray | None) -> float:
         pts = t0[:, 0] + a[:, None] * (t0[:, 1] - t0[:, 0]) + b[:, None] * (t0[:, 2] - t0[:, 0])
     normals = n[fi] / area2[fi, None]
     diag = float(np.linalg.norm(v.max(axis=0) - v.min(axis=0)))
-    eps = 1e-6 * max(diag, 1e-12)
+    eps = COINCIDENT * max(diag, 1e-12)
     ray = ray or _embree_ray(v, f) or _standalone_mujoco_ray(v, f)
     dirs = np.concatenate([normals, -normals])
     dist = ray(np.concatenate([pts, pts]) + eps * dirs, dirs) + eps

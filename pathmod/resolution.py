@@ -137,7 +137,7 @@ def resolution_rule(scene) -> ResolutionRule:
         t = geom_thickness(m, d, g)
         if 0 < t < best:
             best, who = t, g
-    name = None if who is None else (m.geom(who).name or f"geom #{who}")
+    name = None if who is None else (m.geom(who).name or f"geom #{who} (body {m.body(m.geom_bodyid[who]).name})")
     kw = dict(geom=name, thickness=best, lever=L, floor=floor, cap=cap, counted=len(counted))
     if not math.isfinite(best) or best / (4 * L) >= cap:
         return ResolutionRule(cap, "cap", **kw)
