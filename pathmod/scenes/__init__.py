@@ -1,5 +1,6 @@
-"""Built-in scenes: the paper's three environments and two more (maze, arm_shelf), each with
-its query and original path.
+"""Built-in scenes: the paper's three environments, maze and arm_shelf, and two real arms among
+obstacles (jaco_shelf: dm_control's Kinova Jaco; pusher_table: gymnasium's pusher), each with its
+query and original path.
 
 ``load_scene(name_or_file)`` resolves a built-in name or an MJCF file. The geometry is
 documented in docs/scenes.md; the MJCF files are in ``data/``.
@@ -126,6 +127,19 @@ def _arm_original(scene: Scene) -> np.ndarray:
     return q
 
 
+def _arm_operator(seed: int, n: int, sigma: float):
+    """A leader-arm operator for a real arm: the straight joint motion start -> goal (which sweeps
+    a link through an obstacle) with smoothed joint tremor. Seeded."""
+    def original(scene: Scene) -> np.ndarray:
+        rng = np.random.default_rng(seed)
+        q = scene.space.interpolate(scene.start, scene.goal, np.linspace(0.0, 1.0, n))
+        for k in range(q.shape[1]):
+            q[:, k] += _smooth_noise(rng, n, sigma)
+        q[0], q[-1] = scene.start, scene.goal
+        return scene.space.enforce_bounds(q)
+    return original
+
+
 BUILTIN = {
     "narrow": dict(
         original=_narrow_original,
@@ -153,6 +167,14 @@ BUILTIN = {
         original=_arm_original,
         description="a 4-hinge arm reaching into a shelf; the joint motion sweeps through the top board",
         paper={}),
+    "jaco_shelf": dict(
+        original=_arm_operator(7, 400, 0.012), robot="jaco",
+        description="dm_control's Kinova Jaco (6 hinges, meshes) reaching into a shelf through its top board",
+        paper={}),
+    "pusher_table": dict(
+        original=_arm_operator(7, 400, 0.012), robot="pusher",
+        description="gymnasium's pusher arm (7 hinges) sweeping its gripper through boxes on a table",
+        paper={}),
 }
 
 
@@ -168,16 +190,20 @@ def load_scene(name: str, agent: str | None = None) -> Scene:
     if name in BUILTIN:
         if name not in _cache:
             spec = BUILTIN[name]
-            _cache[name] = Scene.from_xml(_xml(name), name=name, original_factory=spec["original"],
+            xml, mj = _xml(name), None
+            if "robot" in spec:  # a real arm from an installed package (SceneError if missing)
+                from .robots import attach_robot
+                xml, mj = attach_robot(xml, spec["robot"])
+            _cache[name] = Scene.from_xml(xml, name=name, spec=mj, original_factory=spec["original"],
                                           description=spec["description"], paper=spec["paper"])
         scene = _cache[name]
         if agent and agent != scene.agent:  # another body of a built-in world as the agent
-            return Scene.from_xml(scene.xml, name=name, agent=agent)
+            return Scene.from_xml(scene.xml, name=name, agent=agent, spec=scene.spec())
         return scene
     if name.endswith(".cfg"):  # an OMPL.app problem: meshes, checked with FCL
         from .ompl_app import load_ompl_app
         return load_ompl_app(name)
-    if name.endswith(".xml") or os.path.sep in name:
+    if name.endswith((".xml", ".urdf")) or os.path.sep in name:
         return Scene.from_file(name, agent=agent)
     raise SceneError(f"unknown scene {name!r} (built-in: {', '.join(BUILTIN)}; or give an MJCF file)")
 
