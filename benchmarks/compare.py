@@ -1,7 +1,7 @@
 """Repair methods side by side: ``python -m benchmarks.compare`` (or ``pathmod bench compare``).
 
 On each scene, the same input path (the scene's operator-like original) and the same validity
-checker (our MujocoChecker at the scene's resolution) for every method:
+checker (the scene's default checker at the scene's resolution) for every method:
 
 - ``pathmod``: our default pipeline (``repair.DEFAULT_METHODS`` then ``DEFAULT_POSTPROCESS``);
 - ``random-walk``: the paper's Random Walk with the paper's parameters for that scene;
@@ -13,6 +13,8 @@ checker (our MujocoChecker at the scene's resolution) for every method:
 A run is *accepted* when our checker finds it starts at the start, ends at the goal, has no
 colliding node and no invalid edge, and passes the strict (4x finer) re-check. OMPL runs one
 process per seed (its RNG can only be seeded before the first draw): ``benchmarks/ompl_runner.py``.
+On jointed arms (arm_shelf, jaco_shelf, pusher_table) OMPL plans in a ``RealVectorStateSpace``
+over the joints' bounds with the same checker and motion resolution: the joint-space peer.
 Prints one table per scene and writes JSON (every run).
 """
 

@@ -7,7 +7,10 @@ weight makes OMPL's distance equal ours (OMPL's SO(3) distance is half the rotat
 both sides discretise edges the same way. Prints one JSON line: for "ompl-repair" (the input path
 through ``PathSimplifier.simplify(path, TIME)``: simplifyMax's loop, which runs ``checkAndRepair``,
 bounded by the time limit) and "ompl-rrtconnect"
-(RRTConnect from start and goal, then ``simplifyMax``): the states, seconds and validity checks.
+(RRTConnect from start and goal, then ``simplifyMax``): the states, seconds and validity checks;
+plus the OMPL space, its extent and the resolution it checks motions at (equal to ours). Joint
+scenes (arms) get a ``RealVectorStateSpace`` with the joints' bounds: OMPL's Euclidean distance
+and linear interpolation are ours, so the same resolution gives the same states on an edge.
 """
 
 from __future__ import annotations
@@ -85,7 +88,9 @@ def main(argv) -> int:
     states = np.load(path_file)
     checker.valid_batch(states)  # warm the batch checker, as the pathmod side does
     ss, si, space, to_q, from_q = _setup(scene, checker)
-    out = {}
+    # what OMPL was given, so the caller can verify it is our space at our resolution
+    out = {"space": f"{type(space).__name__}({scene.space.dim})", "extent": si.getMaximumExtent(),
+           "resolution": si.getStateValidityCheckingResolution() * si.getMaximumExtent()}
     # 1. OMPL repair + simplify of the operator's path: simplifyMax's loop (checkAndRepair
     # inside) bounded by the time limit, as simplify(path, maxTime) does; unbounded it took
     # minutes on some inputs here

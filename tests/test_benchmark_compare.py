@@ -24,3 +24,24 @@ def test_summarise_counts_only_accepted_lengths():
     assert s["accepted"] == 1 and s["success"] == 0.5
     assert s["median_length"] == 2.0 and s["median_seconds"] == 2.0 and s["median_colliding_nodes"] == 2.0
     assert np.isclose(s["median_checks"], 6)
+
+
+def test_ompl_joint_space_peer_checks_with_our_checker_at_our_resolution(tmp_path):
+    """The OMPL side of an arm comparison: RealVectorStateSpace, our checker, our resolution."""
+    import pytest
+    pytest.importorskip("ompl")
+    from benchmarks.compare import _ompl
+    from pathmod.scenes import load_scene
+    s = load_scene("pusher_table")
+    f = tmp_path / "input.npy"
+    np.save(f, s.original_path().states)
+    out = _ompl("pusher_table", str(f), 0, 0.5)
+    assert out["space"] == "RealVectorStateSpace(7)"
+    assert out["extent"] == pytest.approx(s.space.extent) and out["resolution"] == pytest.approx(s.resolution)
+    rep = np.array(out["ompl-repair"]["states"])
+    assert rep.shape[1] == 7 and out["ompl-repair"]["checks"] > 0
+    assert np.allclose(rep[0], s.start) and np.allclose(rep[-1], s.goal)  # simplify keeps the ends
+    rrt = out["ompl-rrtconnect"]
+    if rrt["solved"]:
+        q = np.array(rrt["states"])
+        assert np.allclose(q[0], s.start) and np.allclose(q[-1], s.goal)

@@ -61,7 +61,14 @@ def signed_distance(scene, pairs, q, cap):
     return min(mujoco.mj_geomDistance(m, d, a, w, cap, None) for a, w in pairs)
 
 
-@pytest.mark.parametrize("name", builtin_names())
+def _primitive_scenes() -> list[str]:
+    """Built-ins where MuJoCo is exact: no colliding non-convex mesh (a robot's link meshes collide
+    as convex hulls in MuJoCo and as triangles in FCL: they differ by design, docs/validity.md)."""
+    from pathmod.scene import _default_checker
+    return [n for n in builtin_names() if _default_checker(load_scene(n).model) == "mujoco"]
+
+
+@pytest.mark.parametrize("name", _primitive_scenes())
 def test_mujoco_and_fcl_agree(name):
     scene = load_scene(name)
     mj, fc = scene.checker("mujoco"), scene.checker("fcl")

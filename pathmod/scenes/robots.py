@@ -3,7 +3,7 @@
 ``ROBOTS`` names where each arm's MJCF ships (found with ``importlib.util.find_spec``, so the
 package is never imported: dm_control's import alone costs seconds and wants GL). A scene is a
 world MJCF of our own in ``data/`` (obstacles, query, bounds in ``<custom>``) with the robot's
-root body attached through ``MjSpec.attach_body`` under a prefix: the robot keeps its own meshes,
+root body attached by MJCF's ``<attach>`` under a prefix: the robot keeps its own meshes,
 defaults, contype/conaffinity and joint ranges, exactly as its authors wrote them.
 
 The robots' packages are optional (the ``robots`` extra): a missing one is a SceneError naming
@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
+from xml.sax.saxutils import escape
 
 import mujoco
 
@@ -39,22 +40,17 @@ def robot_file(robot: str) -> str:
     return f
 
 
-def attach_robot(world_xml: str, robot: str, pos=(0.0, 0.0, 0.0)) -> tuple[str, mujoco.MjSpec]:
-    """(portable MJCF text, spec) of ``world_xml`` with ``robot`` attached at ``pos`` as
-    ``ROBOT/...``. The text names the robot's meshes by absolute path, so an export loads on its
-    own; the spec (used for the scene's model) keeps every number at full precision."""
+def attach_robot(world_xml: str, robot: str) -> tuple[str, mujoco.MjSpec]:
+    """(MJCF text, spec) of ``world_xml`` with ``robot`` attached at the world's origin as
+    ``ROBOT/...``, by MJCF's own ``<asset><model file=.../>`` and ``<attach>``: the text names the
+    robot's installed file by absolute path, so it loads on its own from anywhere (an export
+    too), the robot's meshes resolve against its own folder, and every number stays as its
+    authors wrote it (no re-written copy)."""
     f = robot_file(robot)
-    child = mujoco.MjSpec.from_file(f)
-    # absolute mesh files: the attached copy no longer knows the child's folder
-    mesh_dir = os.path.join(os.path.dirname(f), child.meshdir or "")
-    for mesh in child.meshes:
-        if mesh.file and not os.path.isabs(mesh.file):
-            mesh.file = os.path.normpath(os.path.join(mesh_dir, mesh.file))
+    body = ROBOTS[robot][3]
+    xml = world_xml.replace("<worldbody>", f'<asset><model name="{robot}" file="{escape(f, {chr(34): "&quot;"})}"/></asset>\n'
+                            f'  <worldbody>\n    <attach model="{robot}" body="{body}" prefix="{robot}/"/>', 1)
     try:
-        world = mujoco.MjSpec.from_string(world_xml)
-        frame = world.worldbody.add_frame(pos=list(pos))
-        frame.attach_body(child.body(ROBOTS[robot][3]), f"{robot}/", "")
-        xml = world.to_xml()
+        return xml, mujoco.MjSpec.from_string(xml)
     except Exception as e:
-        raise SceneError(f"cannot attach the {robot} arm: {e}") from None
-    return xml, world
+        raise SceneError(f"cannot attach the {robot} arm from {f}: {e}") from None
