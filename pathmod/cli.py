@@ -14,7 +14,6 @@ import sys
 
 import numpy as np
 
-from .codec import to_plain
 from .metrics import PathMetrics, evaluate
 from .path import PathError, load_path
 from .scene import SceneError
@@ -80,25 +79,26 @@ def metrics_table(columns: dict[str, PathMetrics | dict]) -> str:
     return "\n".join(lines)
 
 
-def repair_report_text(summary: dict) -> str:
-    """The table ``pathmod repair`` and ``pathmod request`` print (from ``RepairReport.summary()``)."""
-    out = [metrics_table({"before": summary["before"], "after": summary["metrics"] or {}})]
-    out.append(f"strict re-check (4x finer): {'pass' if summary.get('strict_valid') else 'fail'}")
-    for a in summary["attempts"]:
+def repair_report_text(summary) -> str:
+    """The table ``pathmod repair`` and ``pathmod request`` print (from a ``RepairSummary``)."""
+    after = summary.after.as_dict() if summary.after is not None else {}
+    out = [metrics_table({"before": summary.before.as_dict(), "after": after})]
+    out.append(f"strict re-check (4x finer): {'pass' if summary.strict_valid else 'fail'}")
+    for a in summary.attempts:
         fixed = sum(1 for s in a["segments"] if s.get("fixed"))
         out.append(f"strategy {a['strategy']}: {'accepted' if a['accepted'] else 'rejected'}"
                    f" ({len(a['segments'])} segment(s) modified, {fixed} fixed, {a['checks']} checks,"
                    f" {a['seconds'] * 1000:.1f} ms){'' if a['accepted'] else ': ' + '; '.join(a['reasons'])}")
-    for p in summary.get("postprocess", []):
+    for p in summary.postprocess:
         out.append(f"postprocess {p['stage']}: length {p['length_before']:.2f} -> {p['length_after']:.2f}"
                    f"{'' if p['kept'] else ' (discarded: it broke the path)'}")
-    q = summary.get("quality")
+    q = summary.quality
     if q:
         f = lambda v: "-" if v is None else f"{v:.4g}"
         out.append(f"smoothness {f(q['before']['smoothness'])} -> {f(q['after']['smoothness'])}, "
                    f"clearance (min over nodes) {f(q['before']['clearance_min'])} -> {f(q['after']['clearance_min'])}")
-    out.append(f"result: {'ACCEPTED' if summary['accepted'] else 'NOT ACCEPTED'}"
-               f" in {summary['seconds'] * 1000:.1f} ms, {summary['checks']} validity checks")
+    out.append(f"result: {'ACCEPTED' if summary.accepted else 'NOT ACCEPTED'}"
+               f" in {summary.seconds * 1000:.1f} ms, {summary.checks} validity checks")
     return "\n".join(out)
 
 
@@ -173,7 +173,7 @@ def cmd_repair(args) -> int:
     summary = report.summary(scene)
     if args.json:
         with open(args.json, "w") as f:
-            json.dump(to_plain(summary), f, indent=1)
+            json.dump(summary.to_plain(), f, indent=1)
     print(repair_report_text(summary))
     print(f"wrote {args.output}")
     return 0 if report.accepted else 1

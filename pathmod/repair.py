@@ -13,6 +13,7 @@ from typing import Mapping
 from .metrics import PathMetrics, end_tolerance, evaluate, join_query
 from .modifier import ModifierSettings, ModifyResult, modify
 from .path import Path
+from .summary import RepairSummary
 
 #: the chain ``pathmod repair`` runs without ``--method`` (docs/strategies.md explains the choice)
 DEFAULT_METHODS: tuple[str, ...] = ("bridge",)
@@ -43,11 +44,13 @@ class RepairReport:
         c = Clearance(scene)
         return {"before": quality(scene, self.input, c), "after": quality(scene, self.path, c)}
 
-    def summary(self, scene=None) -> dict:
-        out = {"before": self.before.as_dict(), **self.result.summary()}
-        if scene is not None:
-            out["quality"] = self.quality(scene)
-        return out
+    def summary(self, scene=None) -> RepairSummary:
+        """The typed summary (what the service sends and the CLI prints); with ``scene``, also
+        the quality figures."""
+        s = self.result.summary()
+        return RepairSummary(s["accepted"], s["strategy"], self.before, self.after, s["strict_valid"], s["checks"],
+                             s["seconds"], tuple(s["reasons"]), tuple(s["attempts"]), tuple(s["postprocess"]),
+                             self.quality(scene) if scene is not None else None)
 
 
 def make_settings(methods=None, params=None, seed: int = 0, time_budget: float | None = None,
@@ -64,6 +67,30 @@ def make_settings(methods=None, params=None, seed: int = 0, time_budget: float |
                             params=MappingProxyType({k: MappingProxyType(dict(v)) if isinstance(v, Mapping) else v
                                                      for k, v in (params or {}).items()}),
                             seed=int(seed), time_budget=time_budget, path_evaluator=path_evaluator)
+
+
+def settings_to_data(settings: ModifierSettings) -> dict:
+    """Validated settings as plain data (lists, dicts, numbers: msgpack- and pickle-safe), to
+    send to another process, which rebuilds them with ``settings_from_data(data, trusted=True)``."""
+    from dataclasses import fields
+    out = {f.name: getattr(settings, f.name) for f in fields(ModifierSettings)}
+    out.update(strategies=list(settings.strategies), postprocess=list(settings.postprocess),
+               params={k: dict(v) for k, v in settings.params.items()})
+    return out
+
+
+def settings_from_data(data: dict, trusted: bool = False) -> ModifierSettings:
+    """``ModifierSettings`` from ``settings_to_data``'s output. ``trusted``: the data came from
+    settings that were validated already (a repair service's worker, fed by the service), so
+    the checks of ``ModifierSettings`` are not run again; never use it on data from a network."""
+    kw = dict(data, strategies=tuple(data["strategies"]), postprocess=tuple(data["postprocess"]),
+              params=MappingProxyType({k: MappingProxyType(dict(v)) for k, v in data["params"].items()}))
+    if not trusted:
+        return ModifierSettings(**kw)
+    s = object.__new__(ModifierSettings)  # what the frozen dataclass's __init__ does, minus __post_init__
+    for k, v in kw.items():
+        object.__setattr__(s, k, v)
+    return s
 
 
 def repair(scene, path: Path, settings: ModifierSettings | None = None, checker=None,

@@ -230,19 +230,12 @@ def encode_path_message(path_id: str, scene: str, space: dict, states: np.ndarra
                               None if timestamps is None else np.asarray(timestamps, dtype=np.float64), meta))
 
 
-def decode_repaired(blob) -> dict:
-    """What the repair service publishes on ``<prefix>/repaired/<path id>``: a ``repair_reply``
-    (-> ``{"ok": True, "states", "accepted", "before", "after", "report", "metadata"}``), an
-    ``error`` (-> ``{"ok": False, "code", "message"}``) or a bare ``path``. Raises MessageError."""
+def decode_repaired(blob):
+    """What the repair service publishes on ``<prefix>/repaired/<path id>``, as the protocol's
+    typed message: a ``RepairReply`` (path and ``RepairSummary``), an ``ErrorReply`` or a bare
+    ``PathMessage``. Raises MessageError."""
     from services.protocol import ProtocolError, decode
     try:
-        m = decode(bytes(blob), expect=("repair_reply", "error", "path"))
+        return decode(bytes(blob), expect=("repair_reply", "error", "path"))
     except ProtocolError as e:
         raise MessageError(f"{e.code}: {e.message}") from None
-    kind = type(m).__name__
-    if kind == "ErrorReply":
-        return {"ok": False, "code": m.code, "message": m.message}
-    if kind == "PathMessage":
-        return {"ok": True, "states": m.states, "metadata": dict(m.metadata), "accepted": None}
-    return {"ok": True, "states": m.path.states, "metadata": dict(m.path.metadata), "accepted": m.accepted,
-            "before": m.before, "after": m.after, "report": m.report, "service": m.service}

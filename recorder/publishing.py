@@ -19,6 +19,7 @@ import os
 import time
 
 from services.keys import Keys
+from services.protocol import ErrorReply, RepairReply
 
 from . import messages
 from .episodes import read_summary, write_summary
@@ -91,26 +92,30 @@ class Publishing:
             self._error("rejected", f"repaired path for unknown episode {pid!r}")
             return
         self._pending_publish.pop(pid, None)
-        if not m["ok"]:
-            self.errors.append(f"repair of {pid} failed: {m['code']}: {m['message']}")
-            summ = {**summ, "repair_error": f"{m['code']}: {m['message']}"}
+        if isinstance(m, ErrorReply):
+            self.errors.append(f"repair of {pid} failed: {m.code}: {m.message}")
+            summ = {**summ, "repair_error": f"{m.code}: {m.message}"}
             write_summary(d, summ)
             self.done[pid] = summ
             return
         from pathmod.path import Path
         with open(os.path.join(d, "recorded.msgpack"), "rb") as f:
             rec = Path.from_msgpack(f.read())
-        if m["states"].shape[1:] != (rec.space.dim,):
-            self._error("rejected", f"repaired {pid}: states of dimension {m['states'].shape[1:]} for a {rec.space.dim}-D space")
+        reply = m if isinstance(m, RepairReply) else None
+        pm = reply.path if reply is not None else m
+        if pm.states.shape[1:] != (rec.space.dim,):
+            self._error("rejected", f"repaired {pid}: states of dimension {pm.states.shape[1:]} for a {rec.space.dim}-D space")
             return
-        meta = {**m["metadata"], "episode": pid, "repaired_from": "recorded.msgpack"}
-        for k in ("accepted", "before", "after", "service"):
-            if m.get(k) is not None:
-                meta[k] = m[k]
-        rp = Path(m["states"], rec.space, meta)
+        meta = {**pm.metadata, "episode": pid, "repaired_from": "recorded.msgpack"}
+        if reply is not None:
+            s = reply.summary
+            meta.update({"accepted": s.accepted, "before": s.before.as_dict(), "service": reply.service})
+            if s.after is not None:
+                meta["after"] = s.after.as_dict()
+        rp = Path(pm.states, rec.space, meta)
         rp.save(os.path.join(d, "repaired.msgpack"))
         rp.save(os.path.join(d, "repaired.npy"))
-        summ = {**summ, "repaired": "repaired.msgpack", "repaired_nodes": len(rp), "repair_accepted": m.get("accepted")}
+        summ = {**summ, "repaired": "repaired.msgpack", "repaired_nodes": len(rp), "repair_accepted": reply.accepted if reply else None}
         write_summary(d, summ)
         self.done[pid] = summ
         self.counters["repaired"] += 1

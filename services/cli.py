@@ -148,11 +148,11 @@ def cmd_request(args) -> int:
     space = space_from_description(reply.path.space)
     out = Path(reply.path.states, space, reply.path.metadata)
     out.save(args.output)
-    summary = reply.summary()
     if args.json:
         with open(args.json, "w") as f:
-            json.dump(to_plain({**summary, "service": reply.service, "timings": reply.timings}), f, indent=1)
-    print(repair_report_text(summary))
+            json.dump(to_plain({**reply.summary.to_plain(), "service": reply.service, "timings": reply.timings}), f,
+                      indent=1)
+    print(repair_report_text(reply.summary))
     t = reply.timings
     print(f"served by {reply.service}: repair {t.get('repair', 0) * 1000:.1f} ms, in service "
           f"{t.get('service', 0) * 1000:.1f} ms, command total {rtt * 1000:.1f} ms")

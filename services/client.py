@@ -58,16 +58,21 @@ def request_from_settings(scene: str, path, settings=None, *, seed=None, time_bu
     """A RepairRequest from what ``pathmod.repair.repair`` takes.
 
     ``settings``: a ``ModifierSettings`` (its strategies, parameters, post-processing, evaluator,
-    seed and budget are sent as they are, so the service repeats the local run exactly), a dict
-    of RepairRequest fields (methods, params, postprocess, path_evaluator), or None (the
-    service's defaults). ``seed``/``time_budget`` override. ``path``: a Path or an N x D array.
+    seed and budget are sent as plain data, so the service repeats the local run exactly; parts
+    the request cannot name, a node evaluator, segmenter, segment evaluator or fallback input
+    other than the defaults, raise ValueError rather than being dropped), a dict of
+    RepairRequest fields (methods, params, postprocess, path_evaluator), or None (the service's
+    defaults). ``seed``/``time_budget`` override. ``path``: a Path or an N x D array.
     """
     from pathmod.modifier import ModifierSettings
+    from pathmod.repair import settings_to_data
     fields: dict = {}
     if isinstance(settings, ModifierSettings):
-        fields = {"methods": list(settings.strategies), "postprocess": list(settings.postprocess),
-                  "params": {k: dict(v) for k, v in settings.params.items()}, "path_evaluator": settings.path_evaluator,
-                  "seed": settings.seed, "time_budget": settings.time_budget}
+        data = settings_to_data(settings)
+        unsent = {k: data.pop(k) for k in ("node_evaluator", "segmenter", "segment_evaluator", "fallback_input")}
+        if unsent != {f: ModifierSettings.__dataclass_fields__[f].default for f in unsent}:
+            raise ValueError(f"a repair request cannot carry these settings: {unsent}")
+        fields = {"methods": data.pop("strategies"), **data}
     elif isinstance(settings, dict):
         fields = dict(settings)
     elif settings is not None:

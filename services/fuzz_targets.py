@@ -39,6 +39,7 @@ def _pickles(*values) -> None:
 
 
 def _protocol_targets() -> list[Target]:
+    from pathmod.summary import RepairSummary
     from services import protocol as P
 
     def path_msg(meta=None, ts=True):
@@ -70,8 +71,9 @@ def _protocol_targets() -> list[Target]:
                                           "fixed": True, "note": "ok"}]}]}
 
     def reply_seeds():
-        return [P.encode(P.RepairReply("9f1c2a7e", "repair-3fa2", path_msg(ts=False), True, metrics,
-                                       {**metrics, "colliding_nodes": 0}, report, {"queued": 0.001, "repair": 0.1})),
+        summary = RepairSummary.from_plain({**report, "before": metrics, "after": {**metrics, "colliding_nodes": 0}})
+        return [P.encode(P.RepairReply("9f1c2a7e", "repair-3fa2", path_msg(ts=False), summary,
+                                       {"queued": 0.001, "repair": 0.1})),
                 P.encode(P.ErrorReply("bad_path", "quaternion at node 3 has norm 2", "9f1c2a7e", "repair-3fa2"))]
 
     def reply(b):
@@ -104,6 +106,7 @@ def _protocol_targets() -> list[Target]:
 
 def _recorder_targets() -> list[Target]:
     from recorder import messages as M
+    from pathmod.summary import RepairSummary
     from services import protocol as P
 
     q = _states(1)[0]
@@ -147,9 +150,10 @@ def _recorder_targets() -> list[Target]:
                 M.encode_path_message("op7-1", "narrow", _scene().space.describe(), _states(), None, {"gaps": [[1, 2]]})]
 
     def check_repaired(m):
-        if m["ok"]:
+        if not isinstance(m, P.ErrorReply):
             from pathmod.path import Path
-            Path(m["states"], _scene().space, m["metadata"]).to_msgpack()  # stored as repaired.msgpack
+            pm = m.path if isinstance(m, P.RepairReply) else m
+            Path(pm.states, _scene().space, pm.metadata).to_msgpack()  # stored as repaired.msgpack
 
     return [Target("sample", sample, (M.MessageError,), sample_seeds, check_sample),
             Target("info", info, (M.MessageError,), info_seeds, check_info),

@@ -22,6 +22,7 @@ import numpy as np
 
 from pathmod.codec import (MAX_CONTAINERS, MAX_DEPTH, CodecError, check_depth, decode_array, encode_array, to_plain,
                            unpack_limited)
+from pathmod.summary import RepairSummary
 
 VERSION = 1
 
@@ -263,36 +264,34 @@ class RepairRequest:
 @message("repair_reply")
 @dataclass
 class RepairReply:
-    """The repaired path, metrics before and after (``pathmod.metrics.PathMetrics`` fields), the
-    modifier's report (attempts with per-segment decisions, post-processing, as in
-    ``RepairReport.summary()``) and timings in seconds (queued, repair, service total)."""
+    """The repaired path, what the repair did (``pathmod.summary.RepairSummary``, the one shape
+    the result has from the library to the recorder) and timings in seconds (queued, repair,
+    service total)."""
 
     request_id: str
     service: str
     path: PathMessage
-    accepted: bool
-    before: dict
-    after: dict | None
-    report: dict
+    summary: RepairSummary
     timings: dict = field(default_factory=dict)
 
-    def summary(self) -> dict:
-        """The same dict ``RepairReport.summary()`` gives, for ``pathmod.cli.repair_report_text``."""
-        return {"before": self.before, "metrics": self.after, **self.report}
+    @property
+    def accepted(self) -> bool:
+        return self.summary.accepted
 
     def to_map(self) -> dict:
         return {"request_id": self.request_id, "service": self.service, "path": self.path.to_map(),
-                "accepted": bool(self.accepted), "before": to_plain(self.before), "after": to_plain(self.after),
-                "report": to_plain(self.report), "timings": to_plain(self.timings)}
+                "summary": self.summary.to_plain(), "timings": to_plain(self.timings)}
 
     @classmethod
     def from_map(cls, m: dict, limits: Limits, rid=None) -> "RepairReply":
         what = "repair reply"
         rid = _field(m, "request_id", str, what)
         path = PathMessage.from_map(_field(m, "path", dict, what, rid=rid), limits, rid)
-        return cls(rid, _field(m, "service", str, what, rid=rid), path, _field(m, "accepted", bool, what, rid=rid),
-                   _field(m, "before", dict, what, rid=rid), _field(m, "after", dict, what, required=False, rid=rid),
-                   _field(m, "report", dict, what, rid=rid),
+        try:
+            summary = RepairSummary.from_plain(_field(m, "summary", dict, what, rid=rid))
+        except ValueError as e:
+            raise ProtocolError("invalid_field", f"{what}: {e}", rid) from None
+        return cls(rid, _field(m, "service", str, what, rid=rid), path, summary,
                    _field(m, "timings", dict, what, required=False, default={}, rid=rid))
 
 

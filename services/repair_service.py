@@ -28,7 +28,6 @@ import zlib
 from collections import OrderedDict, deque
 from dataclasses import dataclass, field
 
-import msgpack
 
 from .keys import DEFAULT_PREFIX, Keys, check_id
 from .protocol import (DEFAULT_LIMITS, ErrorReply, Limits, ProtocolError, RepairRequest,
@@ -127,7 +126,6 @@ class RepairService:
         self._cache: OrderedDict[str, tuple[bytes, bytes]] = OrderedDict()  # id -> (digest, answer)
         self._cache_used = 0  # bytes of answers in the cache
         self._inflight: dict[str, Job] = {}
-        self._good_settings: set[bytes] = set()  # settings that passed _check_settings
         self._latencies: deque = deque(maxlen=1000)
         self._line = WaitLine(config.workers)  # the busy reply's retry_after
         self.served = self.failed = self.rejected_busy = self.busy_workers = 0
@@ -342,37 +340,19 @@ class RepairService:
         if budget > c.max_time_budget:
             raise ProtocolError("invalid_field", f"time_budget {budget:g} s exceeds this service's limit of "
                                 f"{c.max_time_budget:g} s", rid)
-        self._check_settings(req)
-        task = {"scene": req.scene, "states": states, "methods": req.methods, "params": req.params,
-                "postprocess": req.postprocess, "path_evaluator": req.path_evaluator, "seed": req.seed,
-                "time_budget": budget, "query": req.query,
+        # the one validation of the request's settings; the worker gets them as plain data and
+        # rebuilds them without checking again
+        from pathmod.repair import make_settings, settings_to_data
+        try:
+            settings = make_settings(req.methods, req.params, req.seed, budget, req.postprocess,
+                                     req.path_evaluator or "valid")
+        except (ValueError, TypeError, KeyError) as e:
+            raise ProtocolError("bad_settings", str(e).strip("'\""), rid) from None
+        task = {"scene": req.scene, "states": states, "settings": settings_to_data(settings), "query": req.query,
                 "reply": {"request_id": rid, "service": self.sid, "path_id": path_id or req.path.path_id,
                           "scene": req.scene, "seed": req.seed, "metadata": req.path.metadata,
                           "received": received, "sent": None}}
         return Job(req, task, digest, received, budget + c.timeout_grace, path_id=path_id or req.path.path_id)
-
-    def _check_settings(self, req: RepairRequest) -> None:
-        """Build the strategies the request names, so bad settings fail before they are queued.
-        Clients mostly send the same few settings: a combination that passed once is not rebuilt."""
-        from pathmod.modifier import lookup
-        from pathmod.repair import make_settings
-        try:
-            key = msgpack.packb([req.methods, req.params, req.postprocess, req.path_evaluator], use_bin_type=True)
-        except (TypeError, ValueError):  # cannot happen for decoded input; then just check every time
-            key = None
-        if key is not None and key in self._good_settings:
-            return
-        try:
-            s = make_settings(req.methods, req.params, req.seed, None, req.postprocess, req.path_evaluator or "valid")
-            for name in s.strategies:
-                lookup("strategy", name)(dict(s.params.get(name, {})))
-        except (ValueError, TypeError, KeyError) as e:
-            raise ProtocolError("bad_settings", str(e).strip("'\""), req.request_id) from None
-        if key is not None:
-            with self._lock:
-                if len(self._good_settings) >= 256:
-                    self._good_settings.clear()
-                self._good_settings.add(key)
 
     # --- running ---------------------------------------------------------------------------
     def _runner(self, handle: WorkerHandle) -> None:

@@ -4,8 +4,8 @@ Processes, not threads, so a repair that crashes (a segfault in native code, ``o
 plugin) or overruns its budget costs only its own request: the owner kills it and starts a new
 one. One ``WorkerHandle`` is driven by exactly one thread of the service (not thread safe).
 
-A task is a dict (pickled over a pipe): scene, states, methods, params, postprocess,
-path_evaluator, seed, time_budget, query, and ``reply`` (what the repair reply says besides the
+A task is a dict (pickled over a pipe): scene, states, settings (``pathmod.repair.settings_to_data``
+of settings the service validated; rebuilt here without validating again), query, and ``reply`` (what the repair reply says besides the
 result: request id, service, path id, metadata, receipt and dispatch times). The worker encodes
 the reply itself, so the service only forwards bytes: the answer is ``("ok", reply bytes)`` or
 ``("error", code, message)`` with a protocol error code.
@@ -38,8 +38,9 @@ def run_task(task: dict, registry, checkers: dict, loading=lambda done: None, nt
     ``loading(False)``/``loading(True)`` bracket the first load of a scene and its checker, which
     does not count against the request's time budget."""
     from pathmod.path import Path, PathError
-    from pathmod.repair import make_settings, repair
+    from pathmod.repair import repair, settings_from_data
     from pathmod.scene import SceneError
+    from pathmod.validity import checker_class
     from .scene_registry import UnknownScene
     cold = task["scene"] not in checkers
     if cold:
@@ -47,20 +48,15 @@ def run_task(task: dict, registry, checkers: dict, loading=lambda done: None, nt
     try:
         scene = registry.get(task["scene"])
         if cold:
-            # only MuJoCo's checker has batch threads to split (mesh scenes default to FCL)
-            kw = {"nthread": nthread} if scene.default_checker == "mujoco" else {}
+            # a checker with batch threads (its class says so) gets the worker's share of the cores
+            kw = {"nthread": nthread} if checker_class(scene.default_checker).threaded else {}
             checkers[task["scene"]] = scene.checker(**kw)
     except (UnknownScene, SceneError) as e:
         return ("error", "unknown_scene", str(e))
     finally:
         if cold:
             loading(True)
-    try:
-        settings = make_settings(task.get("methods"), task.get("params") or {}, task.get("seed", 0),
-                                 task.get("time_budget"), task.get("postprocess"),
-                                 task.get("path_evaluator") or "valid")
-    except (ValueError, TypeError, KeyError) as e:
-        return ("error", "bad_settings", str(e))
+    settings = settings_from_data(task["settings"], trusted=True)
     checker = checkers[task["scene"]]
     try:
         path = Path(task["states"], scene.space)
@@ -69,24 +65,24 @@ def run_task(task: dict, registry, checkers: dict, loading=lambda done: None, nt
     t0 = time.perf_counter()
     try:
         report = repair(scene, path, settings, checker, query=task.get("query", "scene"))
-    except (ValueError, TypeError) as e:  # strategy parameters are checked when the strategy is built
+    except (ValueError, TypeError) as e:  # a part that refuses this path or scene at run time
         return ("error", "bad_settings", f"{type(e).__name__}: {e}")
     seconds = time.perf_counter() - t0
     return ("ok", encode_reply(task["reply"], scene, report.path.states, report.summary(), seconds))
 
 
-def encode_reply(info: dict, scene, states, summary: dict, seconds: float) -> bytes:
-    """The repair reply's bytes. ``info``: request_id, service, path_id, scene, seed, metadata,
-    received and sent (CLOCK_MONOTONIC, which every process of a machine shares)."""
+def encode_reply(info: dict, scene, states, summary, seconds: float) -> bytes:
+    """The repair reply's bytes. ``summary``: the report's ``RepairSummary``. ``info``:
+    request_id, service, path_id, scene, seed, metadata, received and sent (CLOCK_MONOTONIC,
+    which every process of a machine shares)."""
     from .protocol import PathMessage, RepairReply, encode
     meta = dict(info["metadata"])
-    meta.update({"scene": info["scene"], "repaired_by": summary.get("strategy"), "seed": info["seed"],
+    meta.update({"scene": info["scene"], "repaired_by": summary.strategy, "seed": info["seed"],
                  "service": info["service"]})
-    report = {k: v for k, v in summary.items() if k not in ("before", "metrics")}
     now = time.monotonic()
     reply = RepairReply(info["request_id"], info["service"],
                         PathMessage(states, info["path_id"], info["scene"], scene.space.describe(), None, meta),
-                        bool(summary["accepted"]), summary["before"], summary["metrics"], report,
+                        summary,
                         {"queued": info["sent"] - info["received"], "repair": seconds, "service": now - info["received"]})
     return encode(reply)
 

@@ -30,7 +30,7 @@ def test_repair_random_walk_writes_output_and_exit_code(tmp_path):
     assert r.returncode == 1, r.stderr
     assert "before" in r.stdout and "after" in r.stdout and "NOT ACCEPTED" in r.stdout
     rep = json.loads((tmp_path / "r.json").read_text())
-    assert rep["metrics"]["colliding_nodes"] == 0 and rep["metrics"]["invalid_edges"] > 0
+    assert rep["after"]["colliding_nodes"] == 0 and rep["after"]["invalid_edges"] > 0
     from pathmod.path import Path
     assert Path.from_msgpack(out.read_bytes()).metadata["scene"] == "walls"
 

@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 
 from pathmod.codec import encode_array
+from pathmod.metrics import PathMetrics
 from pathmod.scenes import load_scene
+from pathmod.summary import RepairSummary
 from services.keys import Keys, KeyExprError, check_id
 from services.protocol import (ERROR_CODES, VERSION, ErrorReply, Limits, PathMessage, ProtocolError, RepairReply,
                                RepairRequest, StatusReply, decode, encode, fit_states)
@@ -85,12 +87,30 @@ def test_repair_reply_round_trip_with_numpy_values_in_report():
               "postprocess": []}
     before = {"length": 2.0, "nodes": 5, "colliding_nodes": 1, "invalid_edges": 2, "components": 2, "connects": False}
     after = dict(before, colliding_nodes=0, invalid_edges=0, components=1, connects=True)
-    rep = RepairReply("r1", "svc", _path_msg(path_id="p1"), True, before, after, report, {"repair": 0.4})
+    summary = RepairSummary(True, "random-walk", PathMetrics(**before), PathMetrics(**after), True, np.int64(12),
+                            np.float64(0.5), (), tuple(report["attempts"]), ())
+    rep = RepairReply("r1", "svc", _path_msg(path_id="p1"), summary, {"repair": 0.4})
     back = decode(encode(rep))
-    assert isinstance(back, RepairReply)
-    assert back.report["attempts"][0]["segments"][0]["lo"] == 3 and back.report["checks"] == 12
-    assert back.summary()["metrics"] == after and back.summary()["before"] == before
+    assert isinstance(back, RepairReply) and back.accepted
+    assert back.summary.attempts[0]["segments"][0]["lo"] == 3 and back.summary.checks == 12
+    assert back.summary.after.as_dict() == after and back.summary.before.as_dict() == before
+    assert back.summary == RepairSummary.from_plain(summary.to_plain())
     assert back.path.path_id == "p1" and back.timings == {"repair": 0.4}
+
+
+def test_repair_summary_from_plain_rejects_bad_fields():
+    good = RepairSummary(False, None, PathMetrics(1.0, 2, 1, 1, 2, False), None, None, 3, 0.1).to_plain()
+    assert RepairSummary.from_plain(good).after is None
+    for bad in ({**good, "accepted": 1}, {**good, "before": {"length": 1.0}}, {**good, "checks": "3"},
+                {**good, "seconds": float("nan")}, {**good, "attempts": [1]}, {**good, "reasons": [None]},
+                {k: v for k, v in good.items() if k != "before"}, [good]):
+        with pytest.raises(ValueError):
+            RepairSummary.from_plain(bad)
+    m = msgpack.unpackb(encode(RepairReply("r1", "svc", _path_msg(), RepairSummary.from_plain(good))), raw=False)
+    m["summary"]["before"] = "x"
+    with pytest.raises(ProtocolError) as e:
+        decode(msgpack.packb(m, use_bin_type=True))
+    assert e.value.code == "invalid_field" and e.value.request_id == "r1"
 
 
 def test_error_and_status_round_trip():
@@ -263,3 +283,29 @@ def test_keys_layout_and_checks():
         k.teleop("alice.$*", "state")
     with pytest.raises(KeyExprError):
         Keys("pathmod/*")
+
+
+# --- settings travel as validated data ------------------------------------------------------
+def test_settings_travel_as_data_validated_once():
+    import pickle
+
+    from pathmod.modifier import ModifierSettings
+    from pathmod.repair import make_settings, settings_from_data, settings_to_data
+    from services.client import request_from_settings
+    s = make_settings(["random-walk", "bridge"], {"random-walk": {"directions": 5}}, seed=3, time_budget=2.0,
+                      postprocess=["shortcut"], path_evaluator="strict")
+    data = settings_to_data(s)
+    assert pickle.loads(pickle.dumps(data)) == data  # what a worker's task carries
+    assert settings_from_data(data) == s == settings_from_data(data, trusted=True)
+    # the worker's rebuild does not check again (the service did); an untrusted rebuild does
+    bogus = dict(data, strategies=["no-such-strategy"])
+    assert settings_from_data(bogus, trusted=True).strategies == ("no-such-strategy",)
+    with pytest.raises(ValueError, match="no-such-strategy"):
+        settings_from_data(bogus)
+    # the request carries the same settings, field for field
+    req = decode(encode(request_from_settings("narrow", np.zeros((2, 7)), s)))
+    assert make_settings(req.methods, req.params, req.seed, req.time_budget, req.postprocess,
+                         req.path_evaluator) == s
+    # settings a request cannot name are refused, not silently dropped
+    with pytest.raises(ValueError, match="segmenter"):
+        request_from_settings("narrow", np.zeros((2, 7)), ModifierSettings(segmenter="invalid-runs"))

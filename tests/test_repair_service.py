@@ -100,8 +100,10 @@ def test_service_repair_equals_local_repair(net, narrow):
     r = net.client.repair("narrow", narrow.original_path(), settings, timeout=30)
     assert np.array_equal(r.path.states, local.path.states)
     assert r.accepted == local.accepted
-    assert r.before == local.before.as_dict() and r.after == local.after.as_dict()
-    assert [a["strategy"] for a in r.report["attempts"]] == list(settings.strategies)
+    assert r.summary.before == local.before and r.summary.after == local.after
+    ls = local.summary()
+    assert (r.summary.strategy, r.summary.checks, r.summary.strict_valid) == (ls.strategy, ls.checks, ls.strict_valid)
+    assert [a["strategy"] for a in r.summary.attempts] == list(settings.strategies)
     assert r.path.space == narrow.space.describe() and r.path.metadata["service"] == "t-main"
     t = r.timings  # stamped in the service (receipt, dispatch) and in the worker (the reply)
     assert t["repair"] > 0 and t["queued"] >= 0 and t["service"] >= t["queued"] + t["repair"]
