@@ -2,15 +2,19 @@
 
 from __future__ import annotations
 
-import msgpack
-
 from services.keys import DEFAULT_PREFIX, Keys
+from services.protocol import ProtocolError, decode
 
 from . import messages
 
 
 class ControlError(RuntimeError):
-    """The recorder refused a request (its message says why) or did not answer."""
+    """The recorder refused a request (``code``: an error code of ``services.protocol.ERROR_CODES``;
+    the message says why) or did not answer (``code`` None)."""
+
+    def __init__(self, message: str, code: str | None = None):
+        super().__init__(f"{code}: {message}" if code else message)
+        self.code, self.message = code, message
 
 
 def wait_for_recorder(session, prefix: str = DEFAULT_PREFIX, recorder_id: str = "main",
@@ -35,13 +39,17 @@ def _get(session, key: str, payload: bytes | None, timeout: float) -> dict:
     if not replies:
         raise ControlError(f"no recorder answered on {key}")
     r = replies[0]
-    if r.ok is None:
+    if r.ok is None:  # not the recorder's way of refusing (that is an error message): zenoh's own
+        raise ControlError(f"zenoh error reply: {r.err.payload.to_bytes()[:200]!r}", "internal")
+    data = r.ok.payload.to_bytes()
+    m = messages.unpack(data, "reply", messages.MAX_PATH_BYTES)
+    if m.get("type") == "error":
         try:
-            err = msgpack.unpackb(r.err.payload.to_bytes(), raw=False).get("error")
-        except Exception:
-            err = r.err.payload.to_bytes()[:200]
-        raise ControlError(str(err))
-    return messages.unpack(r.ok.payload.to_bytes(), "reply", messages.MAX_PATH_BYTES)
+            err = decode(data, expect="error")
+        except ProtocolError as e:
+            raise ControlError(f"malformed error reply: {e}", "internal") from None
+        raise ControlError(err.message, err.code)
+    return m
 
 
 def control(session, op: str, prefix: str = DEFAULT_PREFIX, recorder_id: str = "main",

@@ -15,6 +15,8 @@ import time
 from . import episode_file as ef
 from services.keys import check_id
 
+from services.protocol import ErrorReply, ProtocolError, encode
+
 from . import messages
 from .episodes import read_summary
 from .streams import Stream
@@ -30,15 +32,22 @@ class Control:
             messages.check_control_key(query.key_expr, self.keys.recorder(self.s.recorder_id, "control"), req)
             handler = getattr(self, f"_op_{req['op']}", None) or self._op_episode_event
             reply = handler(req, query)
-        except (messages.MessageError, ValueError, KeyError) as e:
-            self._reject_control(query, str(e) if not isinstance(e, KeyError) else f"unknown {e}")
+        except ProtocolError as e:
+            self._reject_control(query, e.code, e.message)
+            return
+        except messages.MessageError as e:
+            self._reject_control(query, e.code, str(e))
+            return
+        except (ValueError, KeyError) as e:  # a bad id (KeyExprError) or a missing field
+            self._reject_control(query, "invalid_field", str(e) if not isinstance(e, KeyError) else f"unknown {e}")
             return
         if reply is not None:  # None: answered later, by the finisher thread
             query.reply(query.key_expr, messages.pack({"type": "control_reply", "ok": True, **reply}))
 
-    def _reject_control(self, query, msg: str) -> None:
+    def _reject_control(self, query, code: str, msg: str) -> None:
+        """The network's one error reply (``services.protocol.ErrorReply``), as the repair service sends it."""
         self._error("bad_control", f"control: {msg}")
-        query.reply_err(messages.pack({"type": "error", "error": msg}))
+        query.reply(query.key_expr, encode(ErrorReply(code, msg, None, self.s.recorder_id)))
 
     def _op_list(self, req, query) -> dict:
         eps = [ep.brief() for st in self.streams.values() for ep in [st.episode, *st.closing] if ep]
@@ -53,7 +62,7 @@ class Control:
                     return {"episode": ep.brief()}
         s = self.done.get(eid) or read_summary(os.path.join(self.s.store, eid))
         if s is None:
-            raise ValueError(f"no episode {eid!r}")
+            raise ProtocolError("not_found", f"no episode {eid!r}")
         out = {"episode": s, "dir": os.path.join(self.s.store, eid)}
         if req.get("states"):
             from pathmod.codec import encode_array
@@ -70,7 +79,7 @@ class Control:
         eid = check_id(req["episode"], "episode id")
         d = os.path.join(self.s.store, eid)
         if not os.path.isfile(os.path.join(d, "episode.rec")):
-            raise ValueError(f"no episode {eid!r}")
+            raise ProtocolError("not_found", f"no episode {eid!r}")
         fmt = req.get("format", "mcap")
         if fmt not in EXPORTERS:
             raise ValueError(f"unknown export format {fmt!r} ({', '.join(EXPORTERS)})")
@@ -80,7 +89,7 @@ class Control:
                 f = export_episode(os.path.join(d, "episode.rec"), os.path.join(d, f"{eid}.{fmt}"), fmt)
                 query.reply(query.key_expr, messages.pack({"type": "control_reply", "ok": True, "file": f}))
             except Exception as e:
-                self._reject_control(query, f"export failed: {type(e).__name__}: {e}")
+                self._reject_control(query, "internal", f"export failed: {type(e).__name__}: {e}")
         self._finisher.submit(job)
         return None
 
@@ -88,13 +97,13 @@ class Control:
         dev = check_id(req["device"], "device id")
         st = self.streams.get(dev)
         if st is None or st.info is None:
-            raise ValueError(f"unknown device {dev!r} (no samples or info from it yet)")
+            raise ProtocolError("not_found", f"unknown device {dev!r} (no samples or info from it yet)")
         return st
 
     def _op_start(self, req, query) -> dict:
         st = self._device_stream(req)
         if st.episode is not None:
-            raise ValueError(f"device {st.device!r} is already recording episode {st.episode.id}")
+            raise ProtocolError("invalid_state", f"device {st.device!r} is already recording episode {st.episode.id}")
         ep = self._new_episode(st, st.max_seq + 1, source="control")  # from the next sample on
         ep.writer.append_map(ef.EVENT, {"event": "start", "seq": ep.s0, "source": "control", "t_wall_ns": time.time_ns()})
         return {"episode": ep.id, "s0": ep.s0}
@@ -104,9 +113,9 @@ class Control:
         st = self._device_stream(req)
         ep, op = st.episode, req["op"]
         if ep is None:
-            raise ValueError(f"device {st.device!r} has no episode recording")
+            raise ProtocolError("invalid_state", f"device {st.device!r} has no episode recording")
         if op == "pause" and ep.paused or op == "resume" and not ep.paused:
-            raise ValueError(f"episode {ep.id} is already {'paused' if ep.paused else 'recording'}")
+            raise ProtocolError("invalid_state", f"episode {ep.id} is already {'paused' if ep.paused else 'recording'}")
         extra = {"label": req["label"]} if "label" in req else {}
         self._episode_event(st, ep, op, st.max_seq, extra, source="control")
         return {"episode": ep.id, "seq": st.max_seq}

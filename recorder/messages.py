@@ -29,27 +29,32 @@ EVENTS = ("start", "stop", "mark", "discard", "pause", "resume")
 
 
 class MessageError(ValueError):
-    """A payload that is not a valid message of the expected type."""
+    """A payload that is not a valid message of the expected type; ``code`` is one of the error
+    codes of ``services.protocol.ERROR_CODES`` (the one error vocabulary of the network)."""
+
+    def __init__(self, message: str, code: str = "invalid_field"):
+        super().__init__(message)
+        self.code = code
 
 
 def _unpack(blob, limit: int, what: str) -> dict:
     blob = bytes(blob)
     if len(blob) > limit:
-        raise MessageError(f"{what} of {len(blob)} bytes exceeds the limit of {limit}")
+        raise MessageError(f"{what} of {len(blob)} bytes exceeds the limit of {limit}", "too_large")
     try:
         m = unpack_limited(blob, raw=False, strict_map_key=True)
     except CodecError as e:
         raise MessageError(f"{what}: {e}") from None
     except Exception as e:
-        raise MessageError(f"{what} is not msgpack: {e}") from None
+        raise MessageError(f"{what} is not msgpack: {e}", "bad_message") from None
     if not isinstance(m, dict):
-        raise MessageError(f"{what} must be a msgpack map, got {type(m).__name__}")
+        raise MessageError(f"{what} must be a msgpack map, got {type(m).__name__}", "bad_message")
     try:  # before anything recurses into it (the episode header packs a device's info)
         check_depth(m, what=what)
     except CodecError as e:
         raise MessageError(str(e)) from None
     if m.get("v") != VERSION:
-        raise MessageError(f"{what} has unsupported version {m.get('v')!r} (this reads {VERSION})")
+        raise MessageError(f"{what} has unsupported version {m.get('v')!r} (this reads {VERSION})", "unsupported_version")
     return m
 
 

@@ -20,6 +20,7 @@ import time
 from dataclasses import dataclass, field
 
 from services.keys import DEFAULT_PREFIX, Keys, check_id
+from services.protocol import ErrorReply, encode
 
 from . import messages
 
@@ -71,7 +72,8 @@ class DeviceChannel:
             lo = int(query.parameters.get("from", "0"))
             hi = int(query.parameters.get("to", str(2 ** 62)))
         except ValueError:
-            query.reply_err(messages.pack({"type": "error", "error": "history takes integer from= and to="}))
+            query.reply(query.key_expr, encode(ErrorReply("invalid_field", "history takes integer from= and to=",
+                                                          None, self.id)))
             return
         with self._lock:
             found = [raw for s, raw in self._history if lo <= s <= hi]

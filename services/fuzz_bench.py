@@ -224,7 +224,8 @@ def fuzz_repair(session, n: int, seed: int = 1, threads: int = 4, timeout: float
 def fuzz_recorder(session, n: int, seed: int = 1, recorder_id: str = "main", timeout: float = 10.0) -> collections.Counter:
     """``n`` fuzzed payloads, a quarter each: samples and device info for device ``op7`` (the
     seeds' device), repaired paths for a few episode ids, control requests (which must be
-    answered). Counts what was sent, and control replies by ok/err/missing."""
+    answered). Counts what was sent, and control replies by ok/err (an error message)/missing."""
+    import msgpack
     import zenoh
     from .keys import Keys
     keys = Keys(PREFIX)
@@ -243,7 +244,9 @@ def fuzz_recorder(session, n: int, seed: int = 1, recorder_id: str = "main", tim
     ctl = keys.recorder(recorder_id, "control")
     for _, data in _payloads("control", n - 3 * per, seed):
         replies = list(session.get(ctl, payload=data, timeout=timeout))
-        counts["control " + ("missing" if not replies else "ok" if replies[0].ok is not None else "err")] += 1
+        kind = "missing" if not replies else "zenoh-err" if replies[0].ok is None else \
+            "err" if msgpack.unpackb(replies[0].ok.payload.to_bytes()).get("type") == "error" else "ok"
+        counts["control " + kind] += 1
     return counts
 
 

@@ -39,6 +39,9 @@ ERROR_CODES = {
     "timeout": "the repair exceeded its time budget; the worker was stopped",
     "worker_crashed": "the worker process died while repairing this request",
     "conflict": "this request id was already used for a different request",
+    "not_found": "no such device or episode (recorder control)",
+    "invalid_state": "the device or episode is not in a state that allows this (recorder control: already "
+                     "recording, not paused...)",
     "shutting_down": "the service is stopping and did not run this request",
     "internal": "an unexpected error in the service (a bug: please report it)",
 }

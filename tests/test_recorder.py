@@ -23,6 +23,7 @@ from pathmod.scenes import load_scene
 from recorder import episode_file as ef
 from recorder import messages
 from services.keys import Keys
+from services.protocol import decode
 from recorder.client import ControlError, control, status
 from recorder.devices import make_device
 from recorder.service import Recorder, RecorderSettings
@@ -369,11 +370,14 @@ def test_bad_control_requests_get_clear_errors(net):
              (msgpack.packb({"v": 1, "op": "get", "episode": "no-such"}), "no episode"),
              (msgpack.packb({"v": 1, "op": "export", "episode": "no-such"}), "no episode"),
              (msgpack.packb({"v": 2, "op": "list"}), "version"), (b"", "not msgpack")]
-    for payload, msg in cases:
+    codes = ["bad_message", "invalid_field", "invalid_field", "not_found", "invalid_field", "invalid_field",
+             "invalid_field", "not_found", "not_found", "unsupported_version", "bad_message"]
+    for (payload, msg), code in zip(cases, codes, strict=True):
         replies = list(s.get(key, payload=payload, timeout=5))
-        assert len(replies) == 1 and replies[0].err is not None, payload
-        err = msgpack.unpackb(replies[0].err.payload.to_bytes())["error"]
-        assert msg in err, (payload, err)
+        # the network's one error shape, as the repair service sends it: an error message
+        assert len(replies) == 1 and replies[0].ok is not None, payload
+        err = decode(replies[0].ok.payload.to_bytes(), expect="error")
+        assert (err.code, err.service) == (code, "main") and msg in err.message, (payload, err)
     assert net["rec"].counters["bad_control"] - n0 == len(cases)
     assert status(s)["bad_control"] >= len(cases)
 
@@ -451,7 +455,7 @@ def test_recorder_command_line(net):
     r = run_cli("recorder", "list", *z)
     assert r.returncode == 0 and "episodes" in json.loads(r.stdout)
     r = run_cli("recorder", "stop", "--device", "nobody", *z)
-    assert r.returncode == 2 and "pathmod: error: unknown device 'nobody'" in r.stderr
+    assert r.returncode == 2 and "pathmod: error: not_found: unknown device 'nobody'" in r.stderr
     r = run_cli("teleop", "--device", "scripted", "--scene", "nowhere", *z)
     assert r.returncode == 2 and "unknown scene 'nowhere'" in r.stderr
     r = run_cli("teleop", "--device", "keyboard", "--scene", "walls", *z)  # stdin is not a terminal

@@ -34,7 +34,7 @@ from services.client import RepairClient, RequestTimeout, request_from_settings
 from services.keys import Keys
 from services.pki import issue, make_ca
 from services.procs import wait_until
-from services.protocol import PathMessage, encode
+from services.protocol import PathMessage, decode, encode
 from services.repair_service import RepairService, RepairServiceConfig
 from services.secure import SecureSettings, init
 from services.zenoh_config import config_identity, make_config
@@ -355,7 +355,8 @@ def test_operators_control_and_read_only_their_own_episodes(sec):
     # bob's own device key carrying alice's device is refused by the recorder itself
     payload = messages.pack({"op": "stop", "device": "alice.scripted-1"})
     (r,) = list(bob.get(K.control("main", "stop", "bob.x"), payload=payload, timeout=5))
-    assert r.ok is None and b"names another" in r.err.payload.to_bytes()
+    err = decode(r.ok.payload.to_bytes(), expect="error")
+    assert err.code == "invalid_field" and "names another" in err.message
 
 
 def test_the_commands_take_the_generated_configs(sec, tmp_path):
