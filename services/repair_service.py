@@ -25,13 +25,14 @@ import threading
 import time
 import uuid
 import zlib
-from collections import OrderedDict, deque
+from collections import deque
 from dataclasses import dataclass, field
 
 
 from .keys import DEFAULT_PREFIX, Keys, check_id
 from .protocol import (DEFAULT_LIMITS, ErrorReply, Limits, ProtocolError, RepairRequest,
                        StatusReply, decode, encode, fit_states)
+from .reply_cache import ReplyCache, digest
 from .scene_registry import SceneRegistry, UnknownScene
 from .admission import WaitLine
 from .workers import WorkerHandle
@@ -102,12 +103,6 @@ class Job:
     path_id: str | None = None
 
 
-def _digest(payload: bytes) -> bytes:
-    """Fingerprint of a request, to tell a retry from a reused id (a client bug, not an attack:
-    crc32 and length are enough, and cost a tenth of a cryptographic hash on a 56 kB path)."""
-    return len(payload).to_bytes(8, "little") + zlib.crc32(payload).to_bytes(4, "little")
-
-
 def _blocking():
     import zenoh
     return zenoh.CongestionControl.BLOCK
@@ -123,12 +118,13 @@ class RepairService:
         self.registry = SceneRegistry(config.scene_dir)
         self._queue: queue.Queue = queue.Queue(maxsize=config.queue_limit)
         self._lock = threading.Lock()
-        self._cache: OrderedDict[str, tuple[bytes, bytes]] = OrderedDict()  # id -> (digest, answer)
-        self._cache_used = 0  # bytes of answers in the cache
+        self._cache = ReplyCache(config.cache_size, config.cache_bytes)  # guarded by _lock
         self._inflight: dict[str, Job] = {}
         self._latencies: deque = deque(maxlen=1000)
         self._line = WaitLine(config.workers)  # the busy reply's retry_after
         self.served = self.failed = self.rejected_busy = self.busy_workers = 0
+        # recorded paths heard on paths/*, and those left to other shards (what tests wait on)
+        self.auto_received = self.auto_skipped = 0
         self.state = "starting"
         self._started = time.monotonic()
         self._handles: list[WorkerHandle] = []
@@ -243,7 +239,7 @@ class RepairService:
             if self._closed.is_set():
                 raise ProtocolError("shutting_down", "the service is stopping")
             req = decode(payload, self.config.limits, expect="repair_request")
-            self._admit(req, _digest(payload), answer, received)
+            self._admit(req, digest(payload), answer, received)
         except ProtocolError as e:
             self._reject(e, answer)
         except Exception as e:  # never let a bug leave the query unanswered
@@ -253,7 +249,11 @@ class RepairService:
         """A recorded path: repair it if it falls in this service's shard, publish the result."""
         path_id = Keys.chunk(sample.key_expr)
         k, n = self.config.auto_shard
-        if zlib.crc32(path_id.encode()) % n != k:
+        mine = zlib.crc32(path_id.encode()) % n == k
+        with self._lock:
+            self.auto_received += 1
+            self.auto_skipped += not mine
+        if not mine:
             return
         out_key = self.keys.repaired(path_id)
 
@@ -264,8 +264,8 @@ class RepairService:
                 self._log(f"publish on {out_key} failed: {e}")
 
         payload = sample.payload.to_bytes()
-        digest = _digest(payload)
-        rid = f"auto:{path_id}:{digest.hex()}"  # the same path again: the cached answer
+        fingerprint = digest(payload)
+        rid = f"auto:{path_id}:{fingerprint.hex()}"  # the same path again: the cached answer
         try:
             if self._closed.is_set():
                 raise ProtocolError("shutting_down", "the service is stopping", rid)
@@ -276,7 +276,7 @@ class RepairService:
             c = self.config
             req = RepairRequest(rid, pm.scene, pm, list(c.auto_methods) if c.auto_methods else None, {}, None, None,
                                 c.auto_seed, c.auto_time_budget, c.auto_query)
-            self._admit(req, digest, publish, time.monotonic(), path_id=path_id)
+            self._admit(req, fingerprint, publish, time.monotonic(), path_id=path_id)
         except ProtocolError as e:
             e.request_id = e.request_id or rid
             self._reject(e, publish)
@@ -291,24 +291,20 @@ class RepairService:
                 self.failed += 1
         waiter(encode(ErrorReply.from_exception(e, self.sid)))
 
-    def _admit(self, req: RepairRequest, digest: bytes, waiter, received: float, path_id: str | None = None) -> None:
+    def _admit(self, req: RepairRequest, fingerprint: bytes, waiter, received: float, path_id: str | None = None) -> None:
         rid = req.request_id
         with self._lock:
-            hit = self._cache.get(rid)
+            hit = self._cache.get(rid, fingerprint)  # a retry of a finished request: its answer (or conflict)
             if hit is None and rid in self._inflight:
                 job = self._inflight[rid]
-                if job.digest != digest:
+                if job.digest != fingerprint:
                     raise ProtocolError("conflict", f"request id {rid!r} is in use for a different request", rid)
                 job.waiters.append(waiter)  # a retry while the first try runs: one repair, two replies
                 return
         if hit is not None:
-            if hit[0] != digest:
-                raise ProtocolError("conflict", f"request id {rid!r} was used for a different request", rid)
-            with self._lock:
-                self._cache.move_to_end(rid)
-            waiter(hit[1])
+            waiter(hit)
             return
-        job = self._prepare(req, digest, received, path_id)
+        job = self._prepare(req, fingerprint, received, path_id)
         job.waiters.append(waiter)
         with self._lock:
             if rid in self._inflight:  # lost a race with an identical request: join it
@@ -326,7 +322,7 @@ class RepairService:
             self._line.admitted(rid)
             self._inflight[rid] = job
 
-    def _prepare(self, req: RepairRequest, digest: bytes, received: float, path_id) -> Job:
+    def _prepare(self, req: RepairRequest, fingerprint: bytes, received: float, path_id) -> Job:
         """Everything that can be checked without running the repair."""
         rid, c = req.request_id, self.config
         try:
@@ -352,7 +348,7 @@ class RepairService:
                 "reply": {"request_id": rid, "service": self.sid, "path_id": path_id or req.path.path_id,
                           "scene": req.scene, "seed": req.seed, "metadata": req.path.metadata,
                           "received": received, "sent": None}}
-        return Job(req, task, digest, received, budget + c.timeout_grace, path_id=path_id or req.path.path_id)
+        return Job(req, task, fingerprint, received, budget + c.timeout_grace, path_id=path_id or req.path.path_id)
 
     # --- running ---------------------------------------------------------------------------
     def _runner(self, handle: WorkerHandle) -> None:
@@ -389,12 +385,7 @@ class RepairService:
             data, ok = encode(ErrorReply(answer[1], answer[2], req.request_id, self.sid)), False
         with self._lock:
             if ok:
-                old = self._cache.pop(req.request_id, None)
-                self._cache_used += len(data) - (len(old[1]) if old else 0)
-                self._cache[req.request_id] = (job.digest, data)
-                while self._cache and (len(self._cache) > self.config.cache_size
-                                       or self._cache_used > self.config.cache_bytes):
-                    self._cache_used -= len(self._cache.popitem(last=False)[1][1])
+                self._cache.put(req.request_id, job.digest, data)
                 self.served += 1
                 self._latencies.append(now - job.received)
             else:

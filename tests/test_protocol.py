@@ -309,3 +309,25 @@ def test_settings_travel_as_data_validated_once():
     # settings a request cannot name are refused, not silently dropped
     with pytest.raises(ValueError, match="segmenter"):
         request_from_settings("narrow", np.zeros((2, 7)), ModifierSettings(segmenter="invalid-runs"))
+
+
+# --- the repair service's reply cache ---------------------------------------------------------
+def test_reply_cache_bounds_evicts_oldest_use_and_tells_conflicts():
+    from services.reply_cache import ReplyCache, digest
+    c = ReplyCache(max_items=2, max_bytes=10)
+    a, b = digest(b"request a"), digest(b"request b")
+    assert a != b and digest(b"request a") == a
+    c.put("a", a, b"AAAA")
+    c.put("b", b, b"BBBB")
+    assert c.get("a", a) == b"AAAA"  # a is now the most recently used
+    c.put("c", a, b"CC")  # over the count: b, the least recently used, goes
+    assert (c.get("b", b), c.get("a", a), len(c), c.used_bytes) == (None, b"AAAA", 2, 6)
+    c.put("d", a, b"DDDDDD")  # over the count again: c goes (a was used since), 10 bytes fit
+    assert (len(c), c.used_bytes, c.get("c", a)) == (2, 10, None)
+    c.put("e", b, b"EEEEEE")  # over the bytes too: the oldest uses go until it fits
+    assert (len(c), c.used_bytes, c.get("e", b)) == (1, 6, b"EEEEEE")
+    with pytest.raises(ProtocolError) as e:
+        c.get("e", a)  # same id, other bytes: a client bug, not a retry
+    assert e.value.code == "conflict" and e.value.request_id == "e"
+    c.put("e", b, b"E")  # replacing an answer keeps the byte count right
+    assert c.used_bytes == 1

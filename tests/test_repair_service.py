@@ -53,7 +53,7 @@ def net(tmp_path_factory, narrow):
         wait_alive(cs, "t-main")
         client = RepairClient(cs)
         n = Net()
-        n.port, n.svc, n.client, n.session, n.keys = port, svc, client, cs, Keys()
+        n.port, n.svc, n.client, n.session, n.keys, n.service_session = port, svc, client, cs, Keys(), ss
         try:
             yield n
         finally:
@@ -69,6 +69,19 @@ def wait_alive(session, sid, timeout=20.0):
         while sid not in c.services(refresh=True):
             assert time.monotonic() < end, f"service {sid} never appeared"
             time.sleep(0.05)
+
+
+def wait_matching(session, key, timeout=20.0):
+    """Until a put on ``key`` from ``session`` would reach a subscriber (zenoh's matching status:
+    the routes are known), instead of sleeping and hoping they are."""
+    pub = session.declare_publisher(key)
+    try:
+        end = time.monotonic() + timeout
+        while not pub.matching_status.matching:
+            assert time.monotonic() < end, f"no subscriber for {key} appeared"
+            time.sleep(0.01)
+    finally:
+        pub.undeclare()
 
 
 def raw_get(session, key, payload, timeout=15.0):
@@ -136,13 +149,16 @@ def test_ompl_app_scene_from_scene_directory(tmp_path, shared_dir):
         shutil.copy(os.path.join(src, f), tmp_path / f)
     scene = load_scene(str(tmp_path / "Easy.cfg"))
     port = free_port()
-    cfg = RepairServiceConfig(service_id="t-mesh", workers=1, scene_dir=str(tmp_path), **QUIET)
+    # no time budget on either side: a budget that cuts in on a loaded machine would make the two
+    # paths differ for no fault of the service (the service's default is only a safety net here)
+    cfg = RepairServiceConfig(service_id="t-mesh", workers=1, scene_dir=str(tmp_path), default_time_budget=120,
+                              **QUIET)
     with zenoh.open(loopback_config(port, listen=True)) as ss, zenoh.open(loopback_config(port)) as cs:
         with RepairService(cfg, ss), RepairClient(cs) as client:
             wait_alive(cs, "t-mesh")
             assert "Easy" in client.status()[0].scenes
-            settings = make_settings(seed=1, time_budget=5)
-            r = client.repair("Easy", scene.original_path(), settings, timeout=60)
+            settings = make_settings(seed=1)
+            r = client.repair("Easy", scene.original_path(), settings, timeout=180)
     local = repair(scene, scene.original_path(), settings)
     assert r.path.scene == "Easy" and np.array_equal(r.path.states, local.path.states)
 
@@ -343,8 +359,8 @@ def test_clean_shutdown_rejects_queued_and_stops_running(narrow):
             request_from_settings("narrow", narrow.original_path(), slow, request_id=f"s{i}"))))) for i in range(3)]
         for s in senders:
             s.start()
-            time.sleep(0.1)
-        time.sleep(0.3)
+        # one request running and two queued, seen in the service's own status (not a pause)
+        _until(lambda: [(st.busy_workers, st.queue_depth) for st in client.status(timeout=1.0)] == [(1, 2)])
         t0 = time.perf_counter()
         stop.set()
         th.join(15)
@@ -352,8 +368,7 @@ def test_clean_shutdown_rejects_queued_and_stops_running(narrow):
         for s in senders:
             s.join(5)
         assert len(out) == 3 and all(isinstance(r, ErrorReply) and r.code == "shutting_down" for r in out), out
-        time.sleep(0.3)
-        assert client.services(refresh=True) == []
+        _until(lambda: client.services(refresh=True) == [])  # its token went first
 
 
 # --- auto-repair of recorded paths -------------------------------------------------------
@@ -367,7 +382,8 @@ def test_auto_repair_of_published_path(net, narrow):
             done.set()
     sub = net.session.declare_subscriber(net.keys.repaired_all, on)
     try:
-        time.sleep(0.3)
+        wait_matching(net.session, net.keys.paths("rec-1"))
+        wait_matching(net.service_session, net.keys.repaired("rec-1"))
         pm = PathMessage.from_path(narrow.original_path(), path_id="rec-1", scene="narrow")
         pm.metadata["operator"] = "test"
         net.session.put(net.keys.paths("rec-1"), encode(pm), congestion_control=zenoh.CongestionControl.BLOCK)
@@ -393,17 +409,22 @@ def test_auto_shard_takes_only_its_share(narrow):
     cfg = RepairServiceConfig(service_id="t-shard", workers=1, auto_shard=(1, 2), **QUIET)
     got, done = {}, threading.Event()
     with zenoh.open(loopback_config(port, listen=True)) as ss, zenoh.open(loopback_config(port)) as cs:
-        with RepairService(cfg, ss):
+        with RepairService(cfg, ss) as svc:
             wait_alive(cs, "t-shard")
             sub = cs.declare_subscriber(Keys().repaired_all,
                                         lambda smp: (got.__setitem__(Keys.chunk(smp.key_expr), 1), done.set()))
             try:
-                time.sleep(0.3)
+                # routes both ways, not a pause: the service hears paths/*, the test repaired/*
+                wait_matching(cs, Keys().paths(mine))
+                wait_matching(ss, Keys().repaired(mine))
                 for pid in (other, mine):
                     pm = PathMessage.from_path(narrow.original_path(), path_id=pid, scene="narrow")
                     cs.put(Keys().paths(pid), encode(pm), congestion_control=zenoh.CongestionControl.BLOCK)
                 assert done.wait(20)
-                time.sleep(0.5)  # the other path would have been answered by now too
+                # both reached the service, and it left the other one to the other shard: it will
+                # never be answered here, however slow the machine
+                _until(lambda: svc.auto_received == 2)
+                assert (svc.auto_skipped, svc.served, svc.failed) == (1, 1, 0)
             finally:
                 sub.undeclare()
     assert set(got) == {mine}
