@@ -1,5 +1,8 @@
 """The wire protocol: msgpack maps with a protocol version; arrays as dtype, shape and raw bytes.
 
+(Over 400 lines on purpose: every message of the network, its validation and the one
+decode entry point are read together, as docs/protocol.md is.)
+
 Five message types, each a dataclass with ``to_map``/``from_map`` registered by its ``type`` name:
 ``path`` (a recorded or repaired path), ``repair_request``, ``repair_reply``, ``error`` and
 ``status``. ``encode(msg) -> bytes`` and ``decode(data, limits) -> message`` are the only entry

@@ -1,5 +1,9 @@
 """The repair service (``pathmod serve repair``): ``pathmod.repair.repair`` behind zenoh.
 
+(About 400 lines: admission, the runners and shutdown share the queue, the in-flight table and
+their lock, so they stay in one class; the reply cache, workers, scenes, admission estimates and
+the protocol are modules of their own.)
+
 Flow: a query on ``<prefix>/repair`` or ``<prefix>/repair/<service id>`` is decoded and fully
 validated in the zenoh callback (bad input gets its error reply at once), checked against the
 reply cache (a repeated request id gets the stored answer), then put on a bounded queue (full:
