@@ -71,11 +71,11 @@ def test_bad_device_options_are_one_clear_line(capsys, argv, message):
 
 # --- a device added as docs/extending.md says -------------------------------------------------
 def guide_device_code() -> str:
-    """The code block of docs/extending.md's "A device" section, verbatim."""
+    """The code block of docs/extending.md for ``recorder/devices/sweep.py``, verbatim."""
     with open(os.path.join(ROOT, "docs", "extending.md")) as f:
-        page = f.read()
-    section = page[page.index("## A device"):]
-    return re.search(r"```python\n(.*?)```", section, re.S).group(1)
+        blocks = re.findall(r"```python\n(.*?)```", f.read(), re.S)
+    (code,) = [b for b in blocks if b.startswith("# recorder/devices/sweep.py\n")]
+    return code
 
 
 @pytest.fixture
