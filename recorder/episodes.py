@@ -118,7 +118,9 @@ class Episodes:
 
     def _new_episode(self, st: Stream, s0: int, source: str) -> Episode:
         stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime())
-        eid = base = f"{st.device}-{stamp}-{s0}"
+        # an episode id is a path id too (services.keys.check_id: at most 128 characters), so a
+        # long device id is cut: 80 + stamp + a 19-digit s0 + a ".k" suffix still fit
+        eid = base = f"{st.device[:80]}-{stamp}-{s0}"
         k = 1
         while True:  # a device restarted within the same second must not append to an old episode
             d = os.path.join(self.s.store, eid)

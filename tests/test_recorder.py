@@ -22,7 +22,7 @@ from pathmod.path import load_path
 from pathmod.scenes import load_scene
 from recorder import episode_file as ef
 from recorder import messages
-from services.keys import Keys
+from services.keys import Keys, check_id
 from services.protocol import decode
 from recorder.client import ControlError, control, status
 from recorder.devices import make_device
@@ -340,6 +340,21 @@ def test_control_stop_finalises_the_episode(net):
     assert any(e["episode"] == eid and e["status"] == "complete" for e in control(d.s, "list")["episodes"])
     full = control(d.s, "get", episode=eid, states=True)
     assert full["dir"] == os.path.join(net["store"], eid) and full["recorded"]["shape"][1] == 7
+
+
+def test_the_longest_device_id_still_makes_a_valid_episode_id(net):
+    name = "L" * 128  # the longest id the one rule allows
+    d = PacedDevice(net, name)
+    errors0 = net["rec"].counters["internal_errors"]
+    eid = d.control("start")["episode"]
+    assert check_id(eid) == eid and eid.startswith("L" * 80 + "-")
+    d.send(5)
+    d.control("stop")
+    (ep,) = finished(net, name, repaired=False)
+    assert ep["status"] == "complete" and ep["samples"] == 5
+    # published on paths/<episode id> (a key the one rule accepts), not failed on the way
+    wait_for(lambda: summary(net, eid) and os.path.exists(os.path.join(net["store"], eid, "recorded.msgpack")))
+    assert net["rec"].counters["internal_errors"] == errors0
 
 
 def test_control_discard_never_finalises(net):
