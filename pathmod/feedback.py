@@ -75,6 +75,10 @@ class FeedbackSettings:
     stiffness: float = 500.0
     #: projected Gauss-Seidel sweeps that project a blocked motion onto the contact planes
     pgs_sweeps: int = 20
+    #: SE(3): how much more a rotation costs than a translation moving the agent's points as far,
+    #: when a blocked motion is projected (1: the space's own metric; higher keeps the proxy
+    #: closer to the device's orientation, at the price of slower convergence in corners)
+    rotation_stiffness: float = 1.0
 
     def __post_init__(self):
         if self.margin is not None and not (self.margin >= 0 and math.isfinite(self.margin)):
@@ -83,6 +87,8 @@ class FeedbackSettings:
             raise ValueError(f"max_travel must be a positive length, got {self.max_travel}")
         if int(self.max_searches) < 1 or int(self.bisect_steps) < 0:
             raise ValueError("max_searches must be >= 1 and bisect_steps >= 0")
+        if not (self.rotation_stiffness > 0 and math.isfinite(self.rotation_stiffness)):
+            raise ValueError(f"rotation_stiffness must be positive, got {self.rotation_stiffness}")
         if not (self.stiffness >= 0 and math.isfinite(self.stiffness)):
             raise ValueError(f"stiffness must be non-negative, got {self.stiffness}")
 
@@ -107,11 +113,12 @@ class FeedbackResult:
     #: and rotation vector in the world frame; joints: proxy - device. A spring's force is
     #: stiffness * pull.
     pull: np.ndarray
+    margin: float = math.inf  # the margin ``distance`` is measured within (settings.margin resolved)
 
     def as_dict(self) -> dict:
         return {"depth": self.depth, "normal": self.normal.tolist(), "distance": self.distance,
                 "proxy": self.proxy.tolist(), "in_contact": self.in_contact, "searches": self.searches,
-                "checks": self.checks, "pull": self.pull.tolist()}
+                "checks": self.checks, "pull": self.pull.tolist(), "margin": self.margin}
 
 
 _SRC = os.path.join(os.path.dirname(os.path.abspath(__file__)), "_feedback.c")
@@ -192,8 +199,11 @@ class Feedback:
             "bound_qadr": np.asarray(self._adr[:len(lo)], np.int32),
             "bound_dof": np.arange(len(lo), dtype=np.int32),
             "bound_lo": lo, "bound_hi": hi,
-            # the metric's inverse weights: SE(3) |v| + w|omega| (the space's distance), joints 1
-            "minv": np.array([1, 1, 1] + [1 / w ** 2] * 3, float) if self._se3 else np.ones(len(dofs)),
+            # the projection's metric (inverse weights): SE(3) rotations cost rotation_stiffness
+            # times what the space's distance says, so pushing on an off-centre contact slides the
+            # proxy rather than rolling it away from the orientation the operator holds; joints 1
+            "minv": (np.array([1, 1, 1] + [1 / (s.rotation_stiffness * w) ** 2] * 3, float) if self._se3
+                     else np.ones(len(dofs))),
             "pair_world": pw.astype(np.int32), "pair_agent": pa.astype(np.int32),
             "pair_center": np.ascontiguousarray(centers), "pair_half": np.ascontiguousarray(halves),
             "pair_reach": m.geom_rbound[pa] + self.margin,
@@ -271,7 +281,7 @@ class Feedback:
         self._at_device = bool(o.at_device)
         return FeedbackResult(depth=o.depth, normal=np.array(o.normal), distance=o.distance,
                               proxy=self._p[self._adr].copy(), in_contact=bool(o.in_contact),
-                              searches=o.searches, checks=o.checks, pull=self._pull.copy())
+                              searches=o.searches, checks=o.checks, pull=self._pull.copy(), margin=self.margin)
 
     # --- helpers ------------------------------------------------------------------------------
     def _input(self, q) -> np.ndarray:

@@ -71,7 +71,7 @@ def cmd_teleop(args) -> int:
             running.set()
             try:
                 teleop(session, dev, dev_id, args.prefix, stop, args.linger, history_seconds=args.history,
-                       stats=stats)
+                       stats=stats, feedback=not args.no_feedback)
             except DeviceError as e:
                 raise CliError(str(e)) from None
     except KeyboardInterrupt:  # Ctrl-C (or SIGTERM) is how most sessions end
@@ -151,7 +151,8 @@ def cmd_serve_recorder(args) -> int:
     settings = RecorderSettings(store=args.store, prefix=args.prefix, recorder_id=args.id,
                                 flush_interval=args.flush_interval, write_each_batch=args.write_each_batch,
                                 fsync=args.fsync, spacing=spacing,
-                                publish=not args.no_publish, resume_timeout=args.resume_timeout)
+                                publish=not args.no_publish, resume_timeout=args.resume_timeout,
+                                repair_source=args.repair_source)
     _term_as_interrupt()
     if args.nice:
         _set_nice(args.nice)
@@ -222,6 +223,8 @@ def register(sub, serve_sub) -> None:
                         "with the recorder, as in docker/); default 0: start at once")
     p.add_argument("--history", type=float, default=60.0, help="seconds of samples kept for recovery")
     _add_device_options(p)
+    p.add_argument("--no-feedback", action="store_true",
+                   help="no collision feedback: no proxy stream, the device feels nothing (default: on)")
     _zargs(p)
     p.set_defaults(fn=cmd_teleop)
 
@@ -242,6 +245,9 @@ def register(sub, serve_sub) -> None:
     p.add_argument("--resume-timeout", type=float, default=5.0,
                    help="seconds to wait for the device of an interrupted episode before finalising it")
     p.add_argument("--no-publish", action="store_true", help="do not publish finished paths for repair")
+    p.add_argument("--repair-source", choices=("proxy", "raw"), default="proxy",
+                   help="the stream published for repair when a device sends both: the feedback's proxy "
+                        "(default) or the device's raw one")
     _zargs(p)
     p.set_defaults(fn=cmd_serve_recorder)
 

@@ -30,7 +30,7 @@ def load_episode(filename: str) -> dict:
             except messages.MessageError:
                 bad += 1  # cannot happen for files this recorder wrote; counted, never used
                 continue
-            by_seq.setdefault(m["seq"], (m["t_mono"], m["t_wall"], m["q"], m["buttons"]))
+            by_seq.setdefault(m["seq"], (m["t_mono"], m["t_wall"], m["q"], m["buttons"], m.get("proxy")))
         elif kind == ef.HEADER:
             header = ef.unpack(payload)
         elif kind == ef.EVENT:
@@ -46,7 +46,10 @@ def load_episode(filename: str) -> dict:
     states = np.array([by_seq[s][2] for s in seqs]).reshape(len(seqs), dim) if len(seqs) else np.zeros((0, 7))
     t_mono = np.array([by_seq[s][0] for s in seqs], dtype=np.int64)
     t_wall = np.array([by_seq[s][1] for s in seqs], dtype=np.int64)
-    return {"header": header, "footer": footer, "seqs": seqs, "states": states, "t_mono": t_mono,
+    # the feedback's proxy stream, when every sample carries one (feedback is on or off per device)
+    proxies = [by_seq[s][4] for s in seqs]
+    proxy = np.array(proxies).reshape(len(seqs), dim) if len(seqs) and all(p is not None for p in proxies) else None
+    return {"header": header, "footer": footer, "seqs": seqs, "states": states, "proxy": proxy, "t_mono": t_mono,
             "t_wall": t_wall, "events": events, "gaps": gaps, "recoveries": recoveries,
             "torn_bytes": res.torn_bytes, "problem": res.problem, "undecodable": bad}
 
@@ -93,3 +96,15 @@ def episode_path(ep: dict, spacing: float | None) -> tuple[Path, dict]:
         "duration_s": float((ep["t_mono"][-1] - ep["t_mono"][0]) / 1e9) if len(seqs) > 1 else 0.0,
     }
     return Path(states, space, meta), meta
+
+
+def proxy_path(ep: dict, meta: dict) -> Path | None:
+    """The episode's proxy stream (pathmod.feedback) as a Path, one node per sample; None when
+    the device recorded without feedback. Not resampled: every proxy and every edge between two
+    consecutive ones is valid by construction, and nodes interpolated across them would cut
+    corners at the surfaces the proxy slid along."""
+    if ep.get("proxy") is None:
+        return None
+    info = (ep["header"] or {}).get("info") or {}
+    space = space_from_description(info["space"])
+    return Path(ep["proxy"], space, {**meta, "kind": "proxy", "nodes": int(len(ep["proxy"])), "resampled_spacing": None})

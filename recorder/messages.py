@@ -67,15 +67,19 @@ def _int(m: dict, key: str, what: str, lo: int = 0) -> int:
 
 # --- teleop samples ----------------------------------------------------------------------
 def encode_sample(device: str, seq: int, t_mono_ns: int, t_wall_ns: int, q: np.ndarray,
-                  buttons: int = 0, events=(), run: int | None = None) -> bytes:
+                  buttons: int = 0, events=(), run: int | None = None, proxy: np.ndarray | None = None) -> bytes:
     """One device state. ``events``: list of ``{"event": name, ...}`` raised at this sample
     (carried in the sequenced stream, so they are ordered with the data and recoverable).
-    ``run``: the publisher's start time (ns); ``seq`` counts from 0 within a run."""
+    ``run``: the publisher's start time (ns); ``seq`` counts from 0 within a run. ``proxy``: the
+    feedback's proxy configuration at this sample (pathmod.feedback), when feedback is on: the
+    raw and the proxy stream share the sequence numbers."""
     m = {"v": VERSION, "type": "sample", "device": device, "seq": int(seq),
          "t_mono": int(t_mono_ns), "t_wall": int(t_wall_ns),
          "q": encode_array(np.asarray(q, dtype=np.float64)), "buttons": int(buttons), "events": list(events)}
     if run is not None:
         m["run"] = int(run)
+    if proxy is not None:
+        m["proxy"] = encode_array(np.asarray(proxy, dtype=np.float64))
     return msgpack.packb(m, use_bin_type=True)
 
 
@@ -92,6 +96,7 @@ class _Array(TypedDict):
 class _SampleOptional(TypedDict, total=False):
     run: _NonNeg | None
     events: list[dict[str, Any]]
+    proxy: _Array
 
 
 class _Sample(_SampleOptional):
@@ -125,14 +130,9 @@ def decode_sample(blob, dim: int | None = None) -> dict:
         raise MessageError(f"sample is not msgpack: {e}") from None
     except RecursionError:  # msgspec recurses into nested containers (events are free maps)
         raise MessageError("sample nests maps and lists too deep") from None
-    a = m["q"]
-    n, data = a["shape"][0], a["data"]
-    if len(data) != 8 * n:
-        raise MessageError(f"sample configuration has {len(data)} bytes of data for shape [{n}]")
-    if not all(map(math.isfinite, struct.unpack(f"<{n}d", data))):
-        raise MessageError("sample configuration has NaN or infinite values")
-    if dim is not None and n != dim:
-        raise MessageError(f"sample configuration has dimension {n}, the device's space needs {dim}")
+    m["q"] = _vector(m["q"], "configuration", dim)
+    if "proxy" in m:
+        m["proxy"] = _vector(m["proxy"], "proxy", len(m["q"]))
     ev = m.setdefault("events", [])
     if ev:
         if not all(e.get("event") in EVENTS for e in ev):
@@ -141,7 +141,69 @@ def decode_sample(blob, dim: int | None = None) -> dict:
             check_depth(ev, what="sample events")
         except CodecError as e:
             raise MessageError(str(e)) from None
-    m["q"] = np.frombuffer(data, dtype="<f8")
+    return m
+
+
+def _vector(a: dict, what: str, dim: int | None) -> np.ndarray:
+    """A sample's schema-checked array map -> a finite float64 vector (read-only)."""
+    n, data = a["shape"][0], a["data"]
+    if len(data) != 8 * n:
+        raise MessageError(f"sample {what} has {len(data)} bytes of data for shape [{n}]")
+    if not all(map(math.isfinite, struct.unpack(f"<{n}d", data))):
+        raise MessageError(f"sample {what} has NaN or infinite values")
+    if dim is not None and n != dim:
+        raise MessageError(f"sample {what} has dimension {n}, the device's space needs {dim}")
+    return np.frombuffer(data, dtype="<f8")
+
+
+# --- feedback (pathmod.feedback), on <prefix>/teleop/<device>/feedback for viewers ---------
+def encode_feedback(device: str, seq: int, t_mono_ns: int, result) -> bytes:
+    """One sample's feedback (a ``pathmod.feedback.FeedbackResult``); ``distance`` is None when
+    no obstacle is within the margin."""
+    return msgpack.packb({
+        "v": VERSION, "type": "feedback", "device": device, "seq": int(seq), "t_mono": int(t_mono_ns),
+        "depth": float(result.depth), "normal": [float(x) for x in result.normal],
+        "distance": None if math.isinf(result.distance) else float(result.distance),
+        "in_contact": bool(result.in_contact), "proxy": encode_array(np.asarray(result.proxy, dtype=np.float64)),
+        "pull": encode_array(np.asarray(result.pull, dtype=np.float64)), "searches": int(result.searches),
+        "checks": int(result.checks), "margin": float(result.margin)}, use_bin_type=True)
+
+
+class _Feedback(TypedDict):
+    v: Literal[1]
+    type: Literal["feedback"]
+    device: Annotated[str, Meta(min_length=1)]
+    seq: _NonNeg
+    t_mono: _NonNeg
+    depth: Annotated[float, Meta(ge=0)]
+    normal: Annotated[list[float], Meta(min_length=3, max_length=3)]
+    distance: Annotated[float, Meta(ge=0)] | None
+    in_contact: bool
+    proxy: _Array
+    pull: _Array
+    searches: _NonNeg
+    checks: _NonNeg
+    margin: Annotated[float, Meta(ge=0)]
+
+
+_FEEDBACK = msgspec.msgpack.Decoder(_Feedback)
+
+
+def decode_feedback(blob) -> dict:
+    """A validated feedback map, ``proxy`` and ``pull`` as float64 vectors. Raises MessageError."""
+    blob = bytes(blob)
+    if len(blob) > MAX_SAMPLE_BYTES:
+        raise MessageError(f"feedback of {len(blob)} bytes exceeds the limit of {MAX_SAMPLE_BYTES}")
+    try:
+        m = _FEEDBACK.decode(blob)
+    except msgspec.ValidationError as e:
+        raise MessageError(f"invalid feedback: {e}") from None
+    except msgspec.DecodeError as e:
+        raise MessageError(f"feedback is not msgpack: {e}") from None
+    m["proxy"] = _vector(m["proxy"], "proxy", None)
+    m["pull"] = _vector(m["pull"], "pull", None)
+    if not all(map(math.isfinite, [m["depth"], *m["normal"]] + ([m["distance"]] if m["distance"] is not None else []))):
+        raise MessageError("feedback has NaN or infinite values")
     return m
 
 

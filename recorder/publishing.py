@@ -2,7 +2,9 @@
 
 Runs on the *finisher* thread (reading a long episode back must not delay other devices' writes):
 the episode file is read back and turned into a path (recorder.finalize), stored as
-``recorded.msgpack`` / ``recorded.npy`` with ``summary.json``, and published on ``paths/<id>``.
+``recorded.msgpack`` / ``recorded.npy`` with ``summary.json`` (and, when the device sent the
+feedback's proxy stream, ``proxy.msgpack`` / ``proxy.npy`` beside it), and the one chosen by
+``repair_source`` (the proxy by default, when there is one) is published on ``paths/<id>``.
 Until the repair service answers on ``repaired/<id>`` the path is re-published every
 ``republish_interval`` seconds, ``republish_count`` times; the answer is checked against the
 recorded path and stored as ``repaired.msgpack`` / ``repaired.npy`` (or, when the repair failed,
@@ -23,7 +25,7 @@ from services.protocol import ErrorReply, RepairReply
 
 from . import messages
 from .episodes import read_summary, write_summary
-from .finalize import episode_path, load_episode
+from .finalize import episode_path, load_episode, proxy_path
 
 
 class Publishing:
@@ -45,12 +47,20 @@ class Publishing:
         path, meta = episode_path(ep, self._spacing(info.get("scene", "")))
         path.save(os.path.join(d, "recorded.msgpack"))
         path.save(os.path.join(d, "recorded.npy"))
+        proxy = proxy_path(ep, meta)
+        if proxy is not None:
+            proxy.save(os.path.join(d, "proxy.msgpack"))
+            proxy.save(os.path.join(d, "proxy.npy"))
+        source = "proxy.msgpack" if proxy is not None and self.s.repair_source == "proxy" else "recorded.msgpack"
         status = "interrupted" if meta["interrupted"] else "complete"
-        summary = {**brief, **meta, "status": status, "recorded": "recorded.msgpack", "repaired": None}
+        summary = {**brief, **meta, "status": status, "recorded": "recorded.msgpack",
+                   "proxy": "proxy.msgpack" if proxy is not None else None,
+                   "proxy_nodes": len(proxy) if proxy is not None else None,
+                   "repair_source": source, "repaired": None}
         write_summary(d, summary)
         self.done[meta["episode"]] = summary
         if self.s.publish and len(path) >= 2:
-            self._publish(meta["episode"], path)
+            self._publish(meta["episode"], proxy if source == "proxy.msgpack" else path)
             self._pending_publish[meta["episode"]] = [time.monotonic() + self.s.republish_interval, self.s.republish_count]
 
     def _publish(self, pid: str, path) -> None:
@@ -76,7 +86,7 @@ class Publishing:
             self._pending_publish.pop(pid, None)
             return
         from pathmod.path import Path
-        with open(os.path.join(self.s.store, pid, "recorded.msgpack"), "rb") as f:
+        with open(os.path.join(self.s.store, pid, summ.get("repair_source") or "recorded.msgpack"), "rb") as f:
             self._publish(pid, Path.from_msgpack(f.read()))
 
     def _on_repaired(self, key: str, payload: bytes) -> None:
@@ -99,14 +109,15 @@ class Publishing:
             self.done[pid] = summ
             return
         from pathmod.path import Path
-        with open(os.path.join(d, "recorded.msgpack"), "rb") as f:
+        source = summ.get("repair_source") or "recorded.msgpack"
+        with open(os.path.join(d, source), "rb") as f:
             rec = Path.from_msgpack(f.read())
         reply = m if isinstance(m, RepairReply) else None
         pm = reply.path if reply is not None else m
         if pm.states.shape[1:] != (rec.space.dim,):
             self._error("rejected", f"repaired {pid}: states of dimension {pm.states.shape[1:]} for a {rec.space.dim}-D space")
             return
-        meta = {**pm.metadata, "episode": pid, "repaired_from": "recorded.msgpack"}
+        meta = {**pm.metadata, "episode": pid, "repaired_from": source}
         if reply is not None:
             s = reply.summary
             meta.update({"accepted": s.accepted, "before": s.before.as_dict(), "service": reply.service})

@@ -66,6 +66,13 @@ class RecorderSettings:
     republish_interval: float = 10.0  # re-publish a path not yet repaired, this often
     republish_count: int = 3  # re-publications before the recorder stops asking
     publish: bool = True  # publish finalised paths for repair
+    #: which stream is published for repair when the device sent both: "proxy" (the feedback's
+    #: collision-free proxy, proxy.msgpack) or "raw" (the device's own, recorded.msgpack)
+    repair_source: str = "proxy"
+
+    def __post_init__(self):
+        if self.repair_source not in ("proxy", "raw"):
+            raise ValueError(f"repair_source must be 'proxy' or 'raw', not {self.repair_source!r}")
 
 
 class Recorder(Streams, Episodes, Publishing, Control):

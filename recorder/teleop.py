@@ -9,6 +9,13 @@ control BLOCK (zenoh's default DROP silently drops under load).
 
 Several devices can share one process and one loop (the benchmark runs eight this way): each
 tick reads every device once and publishes its sample.
+
+Collision feedback (on by default, ``feedback=False`` turns it off): each sample goes through the
+scene's :class:`pathmod.feedback.Feedback` in this loop (a haptic loop cannot wait for the
+network), the device feels the result (``Device.feel``: the scripted operator's hand is pushed
+back, the keyboard shows contact, the SpaceMouse moves from the proxy), the proxy rides in the
+sample beside the raw configuration, and the whole result is published on ``.../feedback``
+for viewers and remote devices (congestion control DROP: a viewer must never slow the loop).
 """
 
 from __future__ import annotations
@@ -41,16 +48,20 @@ class DeviceChannel:
     """One device's publisher, token, history and queryables on a session."""
 
     def __init__(self, session, device, device_id: str, prefix: str = DEFAULT_PREFIX,
-                 history_seconds: float = 60.0, loss: LossSimulation | None = None):
+                 history_seconds: float = 60.0, loss: LossSimulation | None = None, feedback: bool = True):
         import zenoh
         self.device, self.id, self.prefix = device, check_id(device_id, "device id"), prefix
+        self.feedback = None
+        if feedback:
+            from pathmod.feedback import Feedback
+            self.feedback = Feedback(device.scene)
         self.run = time.time_ns()  # identifies this publisher's sequence (a restart begins a new one)
         self.seq = 0
         self.loss = loss or LossSimulation()
         self.info = messages.device_info(device_id, device.scene.name, device.scene.space.describe(),
                                          device.rate_hz, device.kind, device.operator,
                                          **{k: v for k, v in device.info().items() if k not in ("kind", "rate_hz", "operator")},
-                                         run=self.run, pid=os.getpid())
+                                         run=self.run, pid=os.getpid(), feedback=self.feedback is not None)
         self._history = collections.deque(maxlen=max(1, int(history_seconds * device.rate_hz)))
         self._lock = threading.Lock()
         self.published = 0
@@ -58,6 +69,7 @@ class DeviceChannel:
         self._pub = session.declare_publisher(k("state"), congestion_control=zenoh.CongestionControl.BLOCK)
         self._events = session.declare_publisher(k("events"), congestion_control=zenoh.CongestionControl.BLOCK)
         self._info_pub = session.declare_publisher(k("info"))
+        self._feedback_pub = session.declare_publisher(k("feedback")) if self.feedback else None
         self._token = session.liveliness().declare_token(Keys(prefix).alive(device_id, "teleop"))
         # the info answered with the last sequence number published, as the heartbeat carries it
         self._qinfo = session.declare_queryable(
@@ -91,7 +103,9 @@ class DeviceChannel:
             if e["event"] == "start":
                 e["info"] = self.info
         now_m, now_w = time.monotonic_ns(), time.time_ns()
-        raw = messages.encode_sample(self.id, self.seq, now_m, now_w, cmd.q, cmd.buttons, events, self.run)
+        felt = self._feel(cmd.q)
+        raw = messages.encode_sample(self.id, self.seq, now_m, now_w, cmd.q, cmd.buttons, events, self.run,
+                                     proxy=None if self.feedback is None else self.feedback.proxy)
         # history before the put: a recorder that sees a gap can always fetch what preceded it
         if self.seq not in self.loss.forget:
             with self._lock:
@@ -101,10 +115,24 @@ class DeviceChannel:
             self.published += 1
         for e in events:
             self._events.put(messages.pack({"type": "event", "device": self.id, "seq": self.seq, **e}))
+        if felt is not None:
+            self._feedback_pub.put(messages.encode_feedback(self.id, self.seq, now_m, felt))
         self.seq += 1
         if time.monotonic() - self._last_info > 1.0:
             self._heartbeat()
         return not cmd.done
+
+    def _feel(self, q):
+        """This sample's feedback, handed to the device (None when feedback is off, or for a
+        sample the feedback cannot take: it keeps the previous proxy)."""
+        if self.feedback is None:
+            return None
+        try:
+            r = self.feedback.step(q)
+        except ValueError:
+            return None
+        self.device.feel(r)
+        return r
 
     def _heartbeat(self) -> None:
         # the info doubles as a heartbeat: its "seq" (last one sent) reveals a lost tail
@@ -114,7 +142,9 @@ class DeviceChannel:
     def close(self) -> None:
         if self.seq:
             self._heartbeat()
-        for e in (self._qhist, self._qinfo, self._token, self._info_pub, self._events, self._pub):
+        for e in (self._qhist, self._qinfo, self._token, self._info_pub, self._events, self._pub, self._feedback_pub):
+            if e is None:
+                continue
             try:
                 e.undeclare()
             except Exception:
@@ -157,12 +187,14 @@ def run_loop(channels: list[DeviceChannel], rate_hz: float, stop: threading.Even
 
 
 def teleop(session, device, device_id: str, prefix: str = DEFAULT_PREFIX, stop=None, linger: float = 1.0,
-           loss: LossSimulation | None = None, history_seconds: float = 60.0, stats: dict | None = None) -> dict:
+           loss: LossSimulation | None = None, history_seconds: float = 60.0, stats: dict | None = None,
+           feedback: bool = True) -> dict:
     """Open ``device``, publish it until it is done (or ``stop``), close everything. Returns (and
-    fills in ``stats``, also when interrupted) the loop's numbers, ``samples`` and ``published``."""
+    fills in ``stats``, also when interrupted) the loop's numbers, ``samples`` and ``published``.
+    ``feedback``: run the collision feedback (the module docstring)."""
     stats = {} if stats is None else stats
     with device:
-        ch = DeviceChannel(session, device, device_id, prefix, history_seconds, loss)
+        ch = DeviceChannel(session, device, device_id, prefix, history_seconds, loss, feedback)
         try:
             run_loop([ch], device.rate_hz, stop, linger, stats=stats)
         finally:

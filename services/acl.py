@@ -110,7 +110,7 @@ def role_grants(role: str, name: str = "", prefix: str = "pathmod") -> list[Gran
         own = device_chunk(name)
         dev = lambda leaf: w.teleop(own, leaf)  # noqa: E731
         control = [w.control("*", op, own) for op in (*DEVICE_OPS, *EPISODE_OPS)]
-        return [*learn(p), *publish(dev("state"), dev("info"), dev("events")), *token(w.alive(own, "teleop")),
+        return [*learn(p), *publish(dev("state"), dev("info"), dev("events"), dev("feedback")), *token(w.alive(own, "teleop")),
                 *serve(dev("info"), dev("history")),
                 *ask(*control, w.control("*", "list"), w.recorder("*", "status")),
                 *watch(k.alive_all("recorder")),

@@ -114,7 +114,7 @@ def _recorder_targets() -> list[Target]:
     def sample_seeds():
         return [M.encode_sample("op7", 41, 10 ** 12, 1.7e18, q, 3, [{"event": "start"}, {"event": "mark", "label": "x"}],
                                 run=123),
-                M.encode_sample("op7", 0, 5, 6, q)]
+                M.encode_sample("op7", 0, 5, 6, q), M.encode_sample("op7", 1, 5, 6, q, proxy=q)]
 
     def sample(b):
         m = M.decode_sample(b)
@@ -155,7 +155,18 @@ def _recorder_targets() -> list[Target]:
             pm = m.path if isinstance(m, P.RepairReply) else m
             Path(pm.states, _scene().space, pm.metadata).to_msgpack()  # stored as repaired.msgpack
 
+    def feedback_seeds():  # what a teleop loop publishes on .../feedback (pathmod.feedback's result)
+        from pathmod.feedback import FeedbackResult
+        return [M.encode_feedback("op7", 41, 10 ** 12, FeedbackResult(0.01, np.array([1.0, 0, 0]), d, q, c, 2, 5,
+                                                                        np.zeros(6), 0.2))
+                for d, c in ((0.05, True), (float("inf"), False))]
+
+    def check_feedback(m):
+        assert m["proxy"].dtype == np.float64 and np.isfinite(m["proxy"]).all() and np.isfinite(m["pull"]).all()
+        assert m["distance"] is None or m["distance"] >= 0
+
     return [Target("sample", sample, (M.MessageError,), sample_seeds, check_sample),
+            Target("feedback", M.decode_feedback, (M.MessageError,), feedback_seeds, check_feedback),
             Target("info", info, (M.MessageError,), info_seeds, check_info),
             Target("control", M.decode_control, (M.MessageError,), control_seeds,
                    lambda m: msgpack.packb(m, use_bin_type=True)),

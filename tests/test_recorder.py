@@ -84,7 +84,9 @@ def finished(net, device, n=1, repaired=True):
 # --- end to end ------------------------------------------------------------------------------
 def test_scripted_operator_end_to_end(net):
     scene = load_scene("walls")
-    stats = teleop(net["dev"], make_device("scripted", scene, seed=1, duration=1.0), "e2e-walls", linger=0.3)
+    # the raw stream only (feedback off): the recording is the planned motion, compared below
+    stats = teleop(net["dev"], make_device("scripted", scene, seed=1, duration=1.0), "e2e-walls", linger=0.3,
+                   feedback=False)
     assert stats["samples"] == 1001
     (ep,) = finished(net, "e2e-walls")
     d = os.path.join(net["store"], ep["episode"])
@@ -117,7 +119,7 @@ def test_several_devices_at_once(net):
     chans = []
     for name, scene, seed in devs:
         d = make_device("scripted", scene, seed=seed, duration=1.0).open()
-        chans.append(DeviceChannel(net["dev"], d, name))
+        chans.append(DeviceChannel(net["dev"], d, name, feedback=False))
     try:
         run_loop(chans, 1000.0, linger=0.3)
     finally:
@@ -135,7 +137,7 @@ def test_dropped_samples_are_fetched_from_history(net):
     before = net["rec"].counters["recovered"]
     drop = set(range(100, 150)) | {500, 998, 999, 1000}  # including the tail and the stop event
     teleop(net["dev"], make_device("scripted", load_scene("walls"), seed=5, duration=1.0), "gap-recover",
-           linger=1.0, loss=LossSimulation(drop=drop))
+           linger=1.0, loss=LossSimulation(drop=drop), feedback=False)
     (ep,) = finished(net, "gap-recover")
     s = summary(net, ep["episode"])
     assert s["samples"] == 1001 and s["lost"] == 0 and s["gaps"] == []
@@ -155,7 +157,7 @@ def test_a_gap_longer_than_one_history_reply_is_fetched_in_one_query(net, tmp_pa
     with Recorder(net["srv"], s) as rec:
         recorder_seen(net["dev"], "gaplong")
         teleop(net["dev"], make_device("scripted", load_scene("walls"), seed=8, duration=2.0), "gap-long",
-               "gaplong", linger=1.0, loss=LossSimulation(drop=drop))
+               "gaplong", linger=1.0, loss=LossSimulation(drop=drop), feedback=False)
         (ep,) = wait_for(lambda: [e for e in rec.done.values() if e.get("device") == "gap-long"])
     assert (ep["samples"], ep["lost"], ep["gaps"], ep["recovered"]) == (2001, 0, [], len(drop))
 
@@ -166,7 +168,7 @@ def test_samples_that_arrive_before_the_device_info_are_fetched_again(net):
     after them arrive before any info, so they cannot be stored yet; once the info comes (the
     heartbeat), the recorder fetches all of them from the device's history."""
     teleop(net["dev"], make_device("scripted", load_scene("walls"), seed=3, duration=0.5), "late-info",
-           linger=1.0, loss=LossSimulation(drop={0, 1, 2}, info=False))
+           linger=1.0, loss=LossSimulation(drop={0, 1, 2}, info=False), feedback=False)
     (ep,) = finished(net, "late-info", repaired=False)
     s = summary(net, ep["episode"])
     assert (s["samples"], s["lost"], s["gaps"], s["status"]) == (501, 0, [], "complete")
@@ -176,7 +178,7 @@ def test_lost_samples_are_recorded_as_gaps(net):
     before = net["rec"].counters["lost"]
     forget = set(range(200, 210)) | {700}
     teleop(net["dev"], make_device("scripted", load_scene("walls"), seed=6, duration=1.0), "gap-lost",
-           linger=1.0, loss=LossSimulation(forget=forget))
+           linger=1.0, loss=LossSimulation(forget=forget), feedback=False)
     (ep,) = finished(net, "gap-lost")
     s = summary(net, ep["episode"])
     assert s["gaps"] == [[200, 209], [700, 700]] and s["lost"] == 11
@@ -516,7 +518,7 @@ def test_path_is_republished_until_a_repair_service_answers(tmp_path):
 
 def test_a_restarted_device_gets_a_new_episode(net):
     for _ in range(2):  # same device id, sequence restarting at 0, within the same second
-        teleop(net["dev"], make_device("scripted", load_scene("walls"), seed=1, duration=0.2), "restarted", linger=0.1)
+        teleop(net["dev"], make_device("scripted", load_scene("walls"), seed=1, duration=0.2), "restarted", linger=0.1, feedback=False)
     eps = finished(net, "restarted", n=2, repaired=False)
     assert len({e["episode"] for e in eps}) == 2 and all(e["samples"] == 201 and e["lost"] == 0 for e in eps)
 

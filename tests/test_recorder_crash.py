@@ -69,7 +69,7 @@ def bus():
 
 def start_device(session, name, seconds, seed=7):
     d = make_device("scripted", load_scene("walls"), seed=seed, duration=seconds).open()
-    ch = DeviceChannel(session, d, name)
+    ch = DeviceChannel(session, d, name, feedback=False)  # the planned motion: known sample counts
     ch.stop = threading.Event()
     t = threading.Thread(target=run_loop, args=([ch], 1000.0, ch.stop, 1.0), daemon=True)
     t.start()

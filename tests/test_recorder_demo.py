@@ -9,8 +9,9 @@ import numpy as np
 
 from conftest import ROOT, child_env
 from pathmod.metrics import evaluate
-from pathmod.path import Path
+from pathmod.path import Path, resample
 from pathmod.scenes import load_scene
+from recorder.devices import make_device
 
 
 def test_demo_records_repairs_and_draws(tmp_path):
@@ -27,7 +28,12 @@ def test_demo_records_repairs_and_draws(tmp_path):
         sc = load_scene(scene)
         m = evaluate(Path(rep, sc.space), sc.checker(), rec[0], rec[-1])
         assert (m.colliding_nodes, m.invalid_edges, m.components, m.connects) == (0, 0, 1, True), (scene, m)
-        assert evaluate(Path(rec, sc.space), sc.checker()).colliding_nodes > 0  # there was something to repair
+        # the operator recorded with collision feedback (the default): its hand collided far less
+        # than the same seeded operator's planned motion (what it does without feedback) does
+        with make_device("scripted", sc, seed=1, duration=2.0) as d:
+            planned = resample(np.array([d.read().q for _ in range(d.ticks)]), sc.space, sc.resolution)
+        without = evaluate(Path(planned, sc.space), sc.checker()).colliding_nodes
+        assert without > 0 and evaluate(Path(rec, sc.space), sc.checker()).colliding_nodes <= 0.5 * without
         png = (out / f"{scene}.png").read_bytes()
         assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000
         assert f"== {scene}: episode demo-" in r.stdout

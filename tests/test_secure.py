@@ -246,7 +246,8 @@ def test_secure_run_records_and_repairs_while_bob_and_the_viewer_attack(sec):
             started.set()
             return orig_read()
         device.read = read
-        stats = teleop(sec.s["alice"], device, dev, linger=1.0, loss=LossSimulation(drop=set(range(300, 310))))
+        stats = teleop(sec.s["alice"], device, dev, linger=1.0, loss=LossSimulation(drop=set(range(300, 310))),
+                       feedback=False)
         t.join()
         wait_for(lambda: any(k.endswith("bob.sentinel2/state") for k, _ in got))
     finally:

@@ -10,5 +10,5 @@ BENCHMARKS = {
     "fuzz": "services.fuzz_bench:run",  # every decoder fuzzed, then the live services (needs zenoh)
     "validity": "pathmod.bench.validity:run",
     "compare": "benchmarks.compare:run",
-    "feedback": "pathmod.bench.feedback:run",  # the haptic feedback step, paced at 1 kHz  # needs the repository checkout (benchmarks/ is not installed)
+    "feedback": "recorder.feedback_bench:run",  # the feedback step at 1 kHz, and the scripted operator with it  # needs the repository checkout (benchmarks/ is not installed)
 }

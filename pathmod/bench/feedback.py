@@ -117,6 +117,12 @@ def format_table(results: list[dict]) -> str:
 
 
 def run(args) -> int:
+    """The step's cost (this module); ``pathmod bench feedback`` adds the scripted operator's
+    table (recorder/feedback_bench.py) when the recorder package is installed."""
+    return run_cost(args)
+
+
+def run_cost(args, extra: dict | None = None) -> int:
     names = args.scenes.split(",") if args.scenes else ["walls", "hook_rigid", "arm_shelf"]
     seconds = args.seconds if getattr(args, "seconds", None) else (3.0 if args.quick else 30.0)
     priority = _realtime()
@@ -133,6 +139,6 @@ def run(args) -> int:
     with open(out, "w") as f:
         json.dump({"benchmark": "feedback", "date": time.strftime("%Y-%m-%d %H:%M"), "machine": platform.platform(),
                    "cpus": os.cpu_count(), "load_average": load, "priority": priority, "seconds": seconds,
-                   "results": results}, f, indent=1)
+                   "results": results, **(extra or {})}, f, indent=1)
     print(f"\nwrote {out}")
     return 0

@@ -167,6 +167,10 @@ class Device:
     def read(self) -> Command:  # pragma: no cover - abstract
         raise NotImplementedError
 
+    def feel(self, feedback) -> None:
+        """The collision feedback of the sample just read (a ``pathmod.feedback.FeedbackResult``),
+        before the next ``read()``; devices that render or use it override this."""
+
     def info(self) -> dict:
         """What the recorder stores with an episode (see messages.device_info)."""
         return {"kind": self.kind, "rate_hz": self.rate_hz, "operator": self.operator}

@@ -59,6 +59,7 @@ class KeyboardConfig(DeviceConfig):
     linear_speed: float | None = option(None, "translation speed, scene units/s (default: 5%% of the workspace diagonal)")
     angular_speed: float | None = option(None, "rotation speed, rad/s (default: 0.8)")
     fd: int | None = option(None, "the terminal's file descriptor (default: stdin)", cli=False)
+    status: object = option(None, "where contact is shown (a text stream; default: stderr)", cli=False)
 
 
 @register_device("keyboard", KeyboardConfig)
@@ -78,6 +79,7 @@ class KeyboardDevice(Device):
         self.linear_speed = c.linear_speed or lin
         self.angular_speed = c.angular_speed or ang
         self.q = start_pose(scene)
+        self._contact = False  # the last feedback's contact state, shown when it changes
         self._until = np.zeros(6, dtype=np.int64)  # tick until which each axis is held
         self._sign = np.zeros(6)
         self._fast = np.ones(6)
@@ -146,3 +148,17 @@ class KeyboardDevice(Device):
             self.q = integrate_twist(self.q, np.zeros(3), w, self.dt, "body", self.scene.space)
         self._tick += 1
         return Command(self.q.copy(), buttons=int(self._recording), events=events, done=self._done)
+
+    def feel(self, feedback) -> None:
+        """Show contact in the terminal: one line when it begins (with the depth and the normal)
+        and one when it ends, so a held key does not flood the screen."""
+        if feedback.in_contact == self._contact:
+            return
+        self._contact = feedback.in_contact
+        out = self.config.status or sys.stderr
+        if feedback.in_contact:
+            n = ", ".join(f"{x:+.2f}" for x in feedback.normal)
+            out.write(f"\r[contact] depth {feedback.depth:.3g}, normal ({n}): the proxy holds at the surface\n")
+        else:
+            out.write("\r[free]\n")
+        out.flush()

@@ -16,6 +16,17 @@ The whole motion is simulated when the device opens; ``read()`` returns one tick
 (the teleop loop clocks it at ``rate_hz``). Events: ``start`` on the first tick, ``mark`` (with
 the passage's label) when passing a marked waypoint, ``stop`` on the last, after which
 ``Command.done`` is true. Button 0 is held while recording, like a stylus button.
+
+*Force feedback.* When the teleop loop hands it each sample's collision feedback
+(:meth:`ScriptedDevice.feel`, ``pathmod.feedback``; on by default), the operator holds a
+force-feedback device and the motion is simulated tick by tick instead (:class:`Operator`, the
+same seeded plan and spring): the device's rendering spring toward the proxy (``haptic_hz``) and
+its force field inside the feedback's margin push the hand back, so it slides along obstacles
+instead of sinking in; feeling contact, the operator slows down (``contact_pace``) and corrects
+its aiming error toward the route's true opening, and lets that correction go once free; the
+wrist yields to the felt torque, and the stiff device holds the tremor back along the surface
+normal. An episode with feedback can therefore last longer than
+``duration``.
 """
 
 from __future__ import annotations
@@ -36,11 +47,16 @@ class ScriptedConfig(DeviceConfig):
     seed: int = option(0, "operator seed (same seed, same motion)")
     duration: float = option(4.0, "seconds for the route")
     route: Route | None = option(None, "the waypoints to follow (default: the scene's route)", cli=False)
+    haptic_hz: float = option(15.0, "with feedback: the device's spring toward the proxy, as the hand's natural "
+                                    "frequency in Hz (the arm tracks its aim at about 2 Hz)")
+    contact_pace: float = option(0.3, "with feedback: the operator's pace while in contact (1 = the plan's)")
 
     def __post_init__(self):
         super().__post_init__()
         if not self.duration > 0:
             raise DeviceError("duration must be positive")
+        if not self.haptic_hz > 0 or not 0 < self.contact_pace <= 1:
+            raise DeviceError("haptic_hz must be positive and contact_pace in (0, 1]")
 
 
 @register_device("scripted", ScriptedConfig)
@@ -49,6 +65,7 @@ class ScriptedDevice(Device):
 
     def __init__(self, scene, config: ScriptedConfig | None = None, **options):
         super().__init__(scene, config, **options)
+        self._op: Operator | None = None
         if scene.space.kind != "se3":
             raise DeviceError("the scripted operator drives SE(3) agents only")
         self.seed, self.duration = int(self.config.seed), float(self.config.duration)
@@ -65,6 +82,16 @@ class ScriptedDevice(Device):
         if self._states is None:
             self._states, self._marks = simulate(self.route, self.scene.space, self.dt, self.duration, self.seed)
         self._k = 0
+        self._op = None
+
+    def feel(self, feedback) -> None:
+        """Feedback for the sample just read. From the first tick on, the motion becomes the
+        online operator's (its tick 0 is the plan's); feedback that starts later is ignored."""
+        if self._op is None and self._k == 1:
+            self._op = Operator(plan(self.route, self.scene.space, self.dt, self.duration, self.seed), self.route,
+                                self.scene.space, self.dt, self.config.haptic_hz, self.config.contact_pace)
+        if self._op is not None:
+            self._op.feel(feedback)
 
     @property
     def ticks(self) -> int:
@@ -75,6 +102,11 @@ class ScriptedDevice(Device):
     def read(self) -> Command:
         if not self.is_open:
             raise DeviceError("device is not open")
+        if self._op is not None:
+            q, marks, done = self._op.tick()
+            self._k += 1
+            events = [{"event": "mark", "label": m} for m in marks] + ([{"event": "stop"}] if done else [])
+            return Command(q, buttons=0 if done else 1, events=events, done=done)
         n = len(self._states)
         k = min(self._k, n - 1)
         events = []
@@ -89,11 +121,9 @@ class ScriptedDevice(Device):
         return Command(self._states[k].copy(), buttons=0 if done else 1, events=events, done=done)
 
 
-def simulate(route: Route, space, dt: float, duration: float, seed: int):
-    """The operator's motion: (ticks x 7 states, {tick: mark label}).
-
-    Scalar recurrences (the aim's progress, the spring, the drift) run as plain-float loops and
-    everything else is vectorised, so a minute at 1 kHz takes a fraction of a second."""
+def plan(route: Route, space, dt: float, duration: float, seed: int) -> dict:
+    """Everything the operator draws from its seed, and its route's geometry and pace (shared by
+    the planned motion and the online operator, so both draw the same numbers in the same order)."""
     rng = np.random.default_rng(seed)
     P = route.positions()
     Q = route.quaternions()
@@ -107,8 +137,8 @@ def simulate(route: Route, space, dt: float, duration: float, seed: int):
     total = float(cum[-1])
     n = int(round(duration / dt)) + 1
 
-    def points(s):  # aim positions at arc lengths s (vectorised)
-        return np.stack([np.interp(s, cum, aim[:, k]) for k in range(3)], axis=-1)
+    def points(s, where=aim):  # positions at arc lengths s (vectorised)
+        return np.stack([np.interp(s, cum, where[:, k]) for k in range(3)], axis=-1)
 
     # pace along the route: slower near tight waypoints (a table over arc length)
     grid = np.linspace(0.0, total, 2001)
@@ -121,8 +151,27 @@ def simulate(route: Route, space, dt: float, duration: float, seed: int):
         pace = np.ones_like(grid)
     settle = min(0.4, 0.15 * duration)
     v_free = float(np.sum(np.diff(grid) / pace[1:])) / max(duration - settle, dt)
+    noise = rng.normal(0, np.sqrt(dt) * 2.0, size=(n, 6)).tolist()
+    # tremor: three sinusoids per axis in the physiological band (7-12 Hz), unit RMS
+    freqs = rng.uniform(7.0, 12.0, size=(3, 6))
+    phases = rng.uniform(0, 2 * np.pi, size=(3, 6))
+    amps = rng.uniform(0.5, 1.0, size=(3, 6))
+    amps /= np.sqrt(np.sum(amps ** 2, axis=0) / 2)
+    return {"P": P, "aim": aim, "Qa": Qa, "cum": cum, "total": total, "n": n, "points": points,
+            "pace": pace.tolist(), "step": total / 2000 if total > 0 else 1.0, "settle": settle, "v_free": v_free,
+            "noise": noise, "freqs": freqs, "phases": phases, "amps": amps}
+
+
+def simulate(route: Route, space, dt: float, duration: float, seed: int):
+    """The operator's planned motion: (ticks x 7 states, {tick: mark label}).
+
+    Scalar recurrences (the aim's progress, the spring, the drift) run as plain-float loops and
+    everything else is vectorised, so a minute at 1 kHz takes a fraction of a second."""
+    pl = plan(route, space, dt, duration, seed)
+    aim, Qa, cum, total, n = pl["aim"], pl["Qa"], pl["cum"], pl["total"], pl["n"]
+    points, settle, v_free, noise = pl["points"], pl["settle"], pl["v_free"], pl["noise"]
     # the aim point's progress s(t)
-    pace_l, step, s_now = pace.tolist(), total / 2000 if total > 0 else 1.0, 0.0
+    pace_l, step, s_now = pl["pace"], pl["step"], 0.0
     s_t = [0.0] * n
     for k in range(n):
         s_t[k] = s_now
@@ -133,7 +182,6 @@ def simulate(route: Route, space, dt: float, duration: float, seed: int):
     w0, zeta = 2 * np.pi * route.stiffness_hz, route.damping
     kp, kd = w0 * w0 * dt, 2 * zeta * w0 * dt
     pos = np.empty((n, 3))
-    noise = rng.normal(0, np.sqrt(dt) * 2.0, size=(n, 6)).tolist()
     drift = np.empty((n, 6))
     p, v, dr = aim[0].tolist(), [0.0, 0.0, 0.0], [0.0] * 6
     ref_l = ref.tolist()
@@ -160,11 +208,8 @@ def simulate(route: Route, space, dt: float, duration: float, seed: int):
         sel = i == j
         if np.any(sel):
             quat[sel] = slerp(Qa[j], Qa[j + 1], frac[sel])
-    # tremor: three sinusoids per axis in the physiological band (7-12 Hz), unit RMS, plus drift
-    freqs = rng.uniform(7.0, 12.0, size=(3, 6))
-    phases = rng.uniform(0, 2 * np.pi, size=(3, 6))
-    amps = rng.uniform(0.5, 1.0, size=(3, 6))
-    amps /= np.sqrt(np.sum(amps ** 2, axis=0) / 2)
+    # tremor, plus drift
+    freqs, phases, amps = pl["freqs"], pl["phases"], pl["amps"]
     t = np.arange(n) * dt
     trem = np.zeros((n, 6))
     for c in range(3):
@@ -181,3 +226,97 @@ def simulate(route: Route, space, dt: float, duration: float, seed: int):
             k = int(np.searchsorted(s_t, cum[j]))
             marks[min(k, n - 2)] = w.mark
     return out, marks
+
+
+class Operator:
+    """The planned operator run tick by tick with a force-feedback device (the module docstring).
+
+    Same plan, spring, drift, wrist lag and tremor as :func:`simulate`; what the feedback adds:
+    the rendering spring and field accelerate the hand, contact slows the progress and fades the
+    aiming error (``alpha``: 1 = the plan's error, 0 = aiming at the true opening)."""
+
+    def __init__(self, pl: dict, route: Route, space, dt: float, haptic_hz: float, contact_pace: float):
+        self.pl, self.route, self.space, self.dt = pl, route, space, dt
+        self.wh, self.contact_pace = 2 * np.pi * haptic_hz, contact_pace
+        w0, zeta = 2 * np.pi * route.stiffness_hz, route.damping
+        self.w0, self.kp, self.kd = w0, w0 * w0 * dt, 2 * zeta * w0 * dt
+        self.decay, self.lag_a = 1.0 - 2.0 * dt, 1 - np.exp(-dt / 0.15)
+        self.k, self.s, self.s_lag, self.docked = 0, 0.0, 0.0, 0.0
+        self.p, self.v = pl["aim"][0].astype(float), np.zeros(3)
+        self.dr = np.zeros(6)
+        self.accel, self.wrist = np.zeros(3), np.zeros(3)
+        self.normal, self.guard = np.zeros(3), 0.0
+        self.rho, self.alpha = 1.0, 1.0
+        self.marks = [(float(pl["cum"][j]), w.mark) for j, w in enumerate(route.waypoints) if w.mark]
+        # how far the aim may lead the tool: the spring's lag at full pace (tracking error of a
+        # ramp, 2 zeta v / w0), twice over
+        self.max_lead = 2.0 * 2 * zeta * pl["v_free"] / w0
+        self.ref = pl["aim"][0].astype(float)
+        self.tick()  # tick 0, which the device has already sent from the plan
+
+    def feel(self, fb) -> None:
+        dt, wh = self.dt, self.wh
+        pull = np.asarray(fb.pull[:3], dtype=float)
+        a = wh * wh * pull  # the device's spring, hand -> proxy
+        if fb.in_contact:
+            n = pull / max(float(np.linalg.norm(pull)), 1e-12)
+            a -= 2 * 0.7 * wh * float(self.v @ n) * n  # the device damps it: no bouncing off
+        near = 0.0
+        if np.isfinite(fb.distance) and 0 < fb.margin < np.inf:  # the field inside the margin: a
+            near = 1.0 - fb.distance / fb.margin  # warning about as strong as the arm's own pull
+            a += self.w0 * self.w0 * near * fb.margin * 1.5 * np.asarray(fb.normal)
+        self.accel = a
+        # the stiff device holds the tremor back along the surface normal near an obstacle
+        self.normal, self.guard = np.asarray(fb.normal, dtype=float), (1.0 if fb.in_contact else near)
+        if fb.in_contact:  # feeling the obstacle: slow down, aim at the true opening
+            self.rho = self.contact_pace
+            self.alpha = max(0.0, self.alpha - dt / 0.2)
+        elif near > 0:  # close to one: slower, and more careful aiming
+            self.rho = 1.0 - 0.5 * near
+            self.alpha = max(0.0, self.alpha - near * dt / 0.3)
+        else:  # free: back to pace; the correction fades over 3 s
+            self.rho = 1.0
+            self.alpha = min(1.0, self.alpha + dt / 3.0)
+        # and never lets the aim run ahead of where the tool is (a hand held at a wall waits)
+        lead = float(np.linalg.norm(self.ref - np.asarray(fb.proxy[:3])))
+        self.rho *= float(np.clip(2.0 - lead / self.max_lead, 0.0, 1.0))
+        if len(fb.pull) == 6 and fb.in_contact:  # the wrist yields to the felt torque
+            self.wrist += dt * (wh * np.asarray(fb.pull[3:], dtype=float) - self.wrist / 0.5)
+        elif len(fb.pull) == 6:
+            self.wrist -= dt * self.wrist / 0.5
+
+    def tick(self):
+        """The next state, the marks passed, and whether this is the last tick."""
+        pl, dt, k = self.pl, self.dt, self.k
+        total = pl["total"]
+        s_prev = self.s
+        if self.k > 0:
+            self.s = min(total, self.s + pl["v_free"] * pl["pace"][min(2000, int(self.s / pl["step"]))] * dt * self.rho)
+        marks = [m for c, m in self.marks if s_prev < c <= self.s or (k == 0 and c == 0.0)]
+        r = pl["points"](self.s) + 0.0
+        if self.alpha < 1.0:
+            true = pl["points"](self.s, pl["P"])
+            r = true + self.alpha * (r - true)
+        self.ref = r
+        self.v += self.kp * (r - self.p) - self.kd * self.v + self.accel * dt
+        self.p = self.p + self.v * dt
+        self.dr = self.dr * self.decay + np.asarray(pl["noise"][k % pl["n"]])
+        self.s_lag += self.lag_a * (self.s - self.s_lag)
+        i, frac = locate(pl["cum"], np.array([self.s_lag]))
+        quat = slerp(pl["Qa"][i[0]], pl["Qa"][i[0] + 1], frac)[0]
+        t = k * dt
+        trem = (pl["amps"] * np.sin(2 * np.pi * pl["freqs"] * t + pl["phases"])).sum(axis=0) * 0.8 + self.dr * 0.3
+        if self.s >= total:
+            self.docked += dt
+        fade = float(np.clip(1.0 - self.docked / pl["settle"], 0.0, 1.0)) if pl["settle"] > 0 else 0.0
+        out = np.empty(7)
+        shake = self.route.tremor * fade * trem[:3]
+        inward = float(shake @ self.normal)
+        if self.guard > 0 and inward < 0:
+            shake -= self.guard * inward * self.normal
+        out[:3] = self.p + shake
+        rot = quat_from_rotvec(self.wrist + self.route.rot_error * 0.3 * fade * trem[3:])
+        out[3:] = quat_normalize(quat_mul(rot, quat))
+        self.k += 1
+        done = self.docked >= pl["settle"]
+        return self.space.enforce_bounds(out), marks, done

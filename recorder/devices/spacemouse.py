@@ -220,3 +220,8 @@ class SpaceMouseDevice(Device):
             self._chord = False
         self._prev = b
         return Command(self.q.copy(), buttons=b[0] | (b[1] << 1), events=events)
+
+    def feel(self, feedback) -> None:
+        """A velocity device has no position of its own to spring back to: the next twist moves
+        the proxy, so the pose slides along obstacles instead of drifting into them."""
+        self.q = np.array(feedback.proxy, dtype=float)

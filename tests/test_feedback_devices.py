@@ -1,0 +1,89 @@
+"""What each device does with the collision feedback (in process, real scenes): the scripted
+operator's hand is pushed back and slides, the keyboard shows contact, the SpaceMouse moves
+from the proxy. The recorder side (the proxy stream on the wire and in the episode) is in
+test_recorder_feedback.py."""
+
+from __future__ import annotations
+
+import io
+import os
+import pty
+
+import numpy as np
+import pytest
+
+from pathmod.feedback import Feedback
+from pathmod.scenes import load_scene
+from recorder.devices import make_device
+from recorder.devices.spacemouse import AxisState
+from recorder.feedback_bench import drive
+
+
+@pytest.mark.parametrize("name", ["walls", "hook_rigid"])
+def test_scripted_operator_with_feedback_slides_instead_of_sinking_in(name):
+    scene = load_scene(name)
+    checker = scene.checker()
+    without = with_ = 0
+    for seed in (0, 2):
+        raw0, _ = drive(scene, make_device("scripted", scene, seed=seed, duration=4.0), False)
+        raw1, proxy = drive(scene, make_device("scripted", scene, seed=seed, duration=4.0), True)
+        without += int((~checker.valid_batch(raw0)).sum())
+        with_ += int((~checker.valid_batch(raw1)).sum())
+        assert checker.valid_batch(proxy).all() and checker.edges_valid(proxy).all()  # 0 colliding proxy nodes
+        # it still gets there: the route ends docked at the goal
+        assert scene.space.distance(raw1[-1], scene.goal) == pytest.approx(scene.space.distance(raw0[-1], scene.goal),
+                                                                           abs=0.05 * scene.bounding_radius)
+        assert len(raw1) >= len(raw0)  # feeling contact, the operator slows down
+    assert with_ <= 0.1 * without, (with_, without)
+
+
+def test_scripted_operator_with_feedback_stays_seeded():
+    scene = load_scene("walls")
+    a, pa = drive(scene, make_device("scripted", scene, seed=3, duration=1.5), True)
+    b, pb = drive(scene, make_device("scripted", scene, seed=3, duration=1.5), True)
+    c, _ = drive(scene, make_device("scripted", scene, seed=4, duration=1.5), True)
+    assert np.array_equal(a, b) and np.array_equal(pa, pb)
+    assert len(a) != len(c) or not np.allclose(a, c)
+    # and without feedback it is exactly the planned motion
+    plan, _ = drive(scene, make_device("scripted", scene, seed=3, duration=1.5), False)
+    with make_device("scripted", scene, seed=3, duration=1.5) as d:
+        assert np.array_equal(plan, np.array([d.read().q for _ in range(d.ticks)]))
+
+
+def test_keyboard_shows_contact_in_the_terminal():
+    scene = load_scene("walls")
+    master, slave = pty.openpty()
+    out = io.StringIO()
+    try:
+        dev = make_device("keyboard", scene, fd=slave, status=out)
+        fb = Feedback(scene)
+        q = scene.start.copy()
+        lines = []
+        for x in list(np.linspace(2.0, 2.4, 40)) + list(np.linspace(2.4, 2.0, 40)):
+            q[0] = x
+            dev.feel(fb.step(q))
+            lines = [ln for ln in out.getvalue().splitlines() if ln]  # "\\r" starts a line too
+    finally:
+        os.close(master)
+        os.close(slave)
+    assert len(lines) == 2, lines  # one line when contact begins, one when it ends
+    assert lines[0].strip().startswith("[contact] depth") and "normal (-1.00" in lines[0]
+    assert lines[1].strip() == "[free]"
+
+
+def test_spacemouse_moves_from_the_proxy():
+    """Pushing the cap forward into the first wall: without feedback the pose sinks through it,
+    with feedback it slides along the proxy and never gets deeper than one tick's motion."""
+    scene = load_scene("walls")
+    push = AxisState(y=1.0, x=-0.3)  # forward, a little left
+
+    def device():
+        return make_device("spacemouse", scene, backend=lambda: push, deadzone=0.0, linear_speed=2.0)
+    checker = scene.checker()
+    raw0, _ = drive(scene, device(), False, limit=300)
+    raw1, proxy = drive(scene, device(), True, limit=300)
+    assert raw0[-1, 0] > 2.6  # straight through the wall
+    assert checker.valid_batch(proxy).all() and checker.edges_valid(proxy).all()
+    step = 2.0 * np.hypot(1.0, 0.3) / 100.0  # one tick at 100 Hz
+    assert max(checker.penetration(q)[0] for q in raw1) <= step + 1e-9
+    assert raw1[-1, 0] < 2.4 and raw1[-1, 1] > raw1[100, 1]  # held at the wall, sliding sideways
