@@ -82,6 +82,7 @@ def run_scene(name: str, seconds: float, seed: int = 0) -> dict:
     fb.reset(None)
     cost = np.empty(frames)
     late = np.zeros(frames, dtype=bool)
+    woke_late = np.zeros(frames, dtype=bool)  # started half a period after its tick: the machine, not the step
     contact = np.zeros(frames, dtype=bool)
     checks = np.empty(frames, dtype=np.int32)
     clock = time.perf_counter
@@ -92,6 +93,7 @@ def run_scene(name: str, seconds: float, seed: int = 0) -> dict:
         if wait > 0:
             time.sleep(wait)
         a = clock()
+        woke_late[k] = a > tick + 0.5 * PERIOD
         r = fb.step(device[k])
         b = clock()
         cost[k] = b - a
@@ -102,17 +104,21 @@ def run_scene(name: str, seconds: float, seed: int = 0) -> dict:
     return {"scene": name, "frames": frames, "contact_share": float(contact.mean()),
             "p50_us": float(np.percentile(us, 50)), "p99_us": float(np.percentile(us, 99)), "max_us": float(us.max()),
             "missed_share": float(late.mean()), "missed": int(late.sum()),
+            "missed_woke_late": int((late & woke_late).sum()),
             "checks_p50": float(np.median(checks)), "checks_max": int(checks.max()),
             "target_met": bool(np.percentile(us, 99) <= TARGET_P99_US and late.mean() <= TARGET_MISSED)}
 
 
 def format_table(results: list[dict]) -> str:
-    head = f"{'scene':<12}{'frames':>8}{'contact':>9}{'p50 us':>9}{'p99 us':>9}{'max us':>9}{'missed':>10}{'checks':>9}  target"
+    head = (f"{'scene':<12}{'frames':>8}{'contact':>9}{'p50 us':>9}{'p99 us':>9}{'max us':>9}{'missed':>10}"
+            f"{'woke late':>11}{'checks':>9}  target")
     lines = [head]
     for r in results:
         lines.append(f"{r['scene']:<12}{r['frames']:>8}{100 * r['contact_share']:>8.1f}%{r['p50_us']:>9.1f}"
-                     f"{r['p99_us']:>9.1f}{r['max_us']:>9.0f}{100 * r['missed_share']:>9.2f}%"
+                     f"{r['p99_us']:>9.1f}{r['max_us']:>9.0f}{100 * r['missed_share']:>9.2f}%{r['missed_woke_late']:>11d}"
                      f"{r['checks_p50']:>5.0f}/{r['checks_max']:<3d}  {'met' if r['target_met'] else 'NOT met'}")
+    lines.append("woke late: missed frames whose step started more than half a period after its tick (the "
+                 "process was not running: the machine's scheduling, not the step's cost)")
     return "\n".join(lines)
 
 
