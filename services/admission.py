@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 @dataclass
 class WaitLine:
     """``workers``: repairs that run at once. Seconds per repair: the lower quartile of the last
-    64 (``first_guess`` before any has run): an estimate too low costs the client one more busy
+    64 (``first_guess`` before 4 have run): an estimate too low costs the client one more busy
     reply, one too high leaves workers idle while clients wait, so it errs low. ``expiry``:
     seconds after which a request that has not come back has given up. ``max_wait``: the longest
     hint given (a request far back in line checks again meanwhile, as the estimate may be off)."""
@@ -41,7 +41,8 @@ class WaitLine:
     def seconds_per_repair(self) -> float:
         with self._lock:
             runs = sorted(self._runs)
-        return runs[len(runs) // 4] if runs else self.first_guess
+        # too few to tell a typical repair from the first one (which loads the scene): the guess
+        return runs[len(runs) // 4] if len(runs) >= 4 else self.first_guess
 
     def turned_away(self, request_id: str, now: float | None = None) -> float:
         """Put (or keep) ``request_id`` in line; the seconds it should wait before trying again."""

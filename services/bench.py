@@ -45,12 +45,12 @@ from .procs import ROOT, child_env, free_port, wait_until
 class _Service:
     """``pathmod serve repair`` in a subprocess on a loopback port (the benchmark's session listens)."""
 
-    def __init__(self, port: int, workers: int, sid: str, worker_threads: int = 1):
+    def __init__(self, port: int, workers: int, sid: str, worker_threads: int = 1, extra=()):
         env = child_env()
         self.sid = sid
         self.proc = subprocess.Popen([sys.executable, "-m", "pathmod.cli", "serve", "repair", "--id", sid,
                                       "--workers", str(workers), "--worker-threads", str(worker_threads),
-                                      "--no-auto-repair", "--max-time-budget", "600",
+                                      "--no-auto-repair", "--max-time-budget", "600", *extra,
                                       "-e", f"tcp/127.0.0.1:{port}", "--no-multicast-scouting"],
                                      cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 

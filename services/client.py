@@ -105,11 +105,13 @@ class RetryPolicy:
     """How long to wait once every service is busy or gone. With no hint from the service: a
     random wait in [0, min(cap, base * 2**round)] seconds (exponential backoff, full jitter). With
     a ``retry_after`` hint: the hint times 1 + U(0, hint_jitter) (late by a little rather than
-    early: early means one more busy reply). ``seed``: the jitter's random stream."""
+    early: early means one more busy reply). ``use_hints``: False ignores the hints (what
+    ``pathmod bench burst`` compares against). ``seed``: the jitter's random stream."""
 
     base: float = 0.05
     cap: float = 2.0
     hint_jitter: float = 0.2
+    use_hints: bool = True
     seed: int | None = None
 
 
@@ -268,7 +270,7 @@ class RepairClient:
                 continue
             if msg.code in RETRYABLE:
                 avoid.add(sid)
-                if msg.retry_after is not None:
+                if msg.retry_after is not None and self.retry.use_hints:
                     come_back[sid] = time.monotonic() + msg.retry_after * (1 + self._rng.random() * self.retry.hint_jitter)
                 continue
             raise RemoteError(msg)

@@ -7,6 +7,7 @@ BENCHMARKS = {
     "paper": "pathmod.bench.paper:run",
     "recorder": "recorder.bench:run",
     "service": "services.bench:run",  # networked repair: overhead and worker scaling (needs zenoh)
+    "burst": "services.burst_bench:run",  # a burst of requests on one busy service: retries and waits (needs zenoh)
     "fuzz": "services.fuzz_bench:run",  # every decoder fuzzed, then the live services (needs zenoh)
     "validity": "pathmod.bench.validity:run",
     "compare": "benchmarks.compare:run",
