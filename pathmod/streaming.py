@@ -121,6 +121,20 @@ class StreamResult:
     stream_seconds: float  # time spent in extend() while recording
     finish_seconds: float  # time finish() took
     metrics: object = None  # PathMetrics of the result
+    before: object = None  # PathMetrics of the recording (edges checked at both resolutions, as it streamed)
+    checks: int = 0  # validity checks spent (states)
+
+    def repair_summary(self):
+        """As a ``pathmod.summary.RepairSummary`` (what a repair reply carries)."""
+        from .metrics import PathMetrics
+        from .summary import RepairSummary
+        empty = PathMetrics(0.0, 0, 0, 0, 0, False)
+        attempt = {"strategy": "streaming", "accepted": self.accepted, "reasons": list(self.reasons),
+                   "checks": self.checks, "seconds": self.stream_seconds + self.finish_seconds,
+                   "segments": list(self.stretches)}
+        return RepairSummary(self.accepted, "streaming" if self.accepted else None, self.before or empty,
+                             self.metrics if len(self.path) else None, self.strict_valid, self.checks,
+                             self.stream_seconds + self.finish_seconds, tuple(self.reasons), (attempt,))
 
     def summary(self) -> dict:
         return {"accepted": self.accepted, "strict_valid": self.strict_valid, "reasons": self.reasons,
@@ -143,6 +157,7 @@ class StreamingRepairer:
         self.repairing = threading.Event()  # set while a stretch is being repaired (for observers)
         # stage 1: the raw stream; per node: valid, "bad" (collides or invalid edge into it), arc length
         self._raw, self._ok, self._bad, self._arc = _Buf(dim), _Buf(0, bool), _Buf(0, bool), _Buf(0)
+        self._edge = _Buf(0, bool)  # the edge into each node valid (both resolutions; True for the first)
         self._origin = None  # first valid raw node: the path starts there
         # stage 2: the next raw node to pass on; the open stretch [first bad, last bad + 1, slack]
         self._next = 0
@@ -198,6 +213,7 @@ class StreamingRepairer:
         self._raw.extend(q)
         self._ok.extend(nodes)
         self._bad.extend(bad)
+        self._edge.extend(edges)
         self._arc.extend(arc)
 
     # --- stage 2 -----------------------------------------------------------------------
@@ -334,11 +350,23 @@ class StreamingRepairer:
             self._next = end
         return r.accepted
 
+    def recording_metrics(self):
+        """The recording's ``PathMetrics`` from what stage 1 found (its edges checked at both
+        resolutions, so an edge only the strict re-check rejects counts as invalid)."""
+        from .metrics import PathMetrics
+        n = self._raw.n
+        if n == 0:
+            return PathMetrics(0.0, 0, 0, 0, 0, False)
+        ok, edge = self._ok.view, self._edge.view[1:]
+        return PathMetrics(float(self._arc.view[-1]), n, int(np.count_nonzero(~ok)), int(np.count_nonzero(~edge)),
+                           int(ok[0]) + int(np.count_nonzero(ok[1:] & ~edge)), bool(ok.all() and edge.all()))
+
     def _result(self, path: Path, reasons: list, verdict) -> StreamResult:
         ok = verdict is not None and verdict.accepted
         return StreamResult(path, ok and not reasons, bool(verdict and verdict.strict_valid),
                             reasons + (verdict.reasons if verdict else []), self.stretches, self._raw.n,
-                            self._stream_seconds, 0.0, verdict.metrics if verdict else None)
+                            self._stream_seconds, 0.0, verdict.metrics if verdict else None,
+                            self.recording_metrics(), self.checker.stats.states)
 
 
 def stream_repair(scene, states, settings: StreamingSettings | None = None, batch: int = 50, checker=None,

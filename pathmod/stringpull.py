@@ -39,6 +39,10 @@ from .path import Path, arc_lengths
 from .validity.motion import quick_then_full
 
 
+POLISH_PARAMS = {"shortcut": {"max_steps": 30, "max_empty_steps": 10},
+                 "partial-shortcut": {"max_steps": 30, "max_empty_steps": 10}}
+
+
 @dataclass(frozen=True)
 class PullSettings:
     """probe_spacing: space distance units; the rest as in ``StreamingSettings``."""
@@ -78,7 +82,9 @@ class StringPuller:
     def __init__(self, checker, settings: PullSettings, params=None, scene=None):
         self.checker, self.s, self.scene = checker, settings, scene
         self.space = checker.space
-        self.params = params or {}
+        # the polish runs after every commit, on a few nodes: a short random search each time does
+        # what batch's long one does once (the user's parameters for a stage replace these)
+        self.params = {**POLISH_PARAMS, **(params or {})}
         self._chain, self._arc = _Buf(self.space.dim), _Buf()
         self._committed: list[int] = []  # indices into the chain: the anchors
         self._good = 0  # farthest chain index known visible from the last anchor

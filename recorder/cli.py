@@ -152,7 +152,8 @@ def cmd_serve_recorder(args) -> int:
                                 flush_interval=args.flush_interval, write_each_batch=args.write_each_batch,
                                 fsync=args.fsync, spacing=spacing,
                                 publish=not args.no_publish, resume_timeout=args.resume_timeout,
-                                repair_source=args.repair_source)
+                                repair_source=args.repair_source, live_repair=args.live_repair,
+                                live_seed=args.live_seed)
     _term_as_interrupt()
     if args.nice:
         _set_nice(args.nice)
@@ -248,6 +249,10 @@ def register(sub, serve_sub) -> None:
     p.add_argument("--repair-source", choices=("proxy", "raw"), default="proxy",
                    help="the stream published for repair when a device sends both: the feedback's proxy "
                         "(default) or the device's raw one")
+    p.add_argument("--live-repair", action=argparse.BooleanOptionalAction, default=True,
+                   help="repair each episode while it records (pathmod.streaming, in a worker process; the stream "
+                        "--repair-source names) and publish the result at stop (default: on)")
+    p.add_argument("--live-seed", type=int, default=0, help="seed of the live repair")
     _zargs(p)
     p.set_defaults(fn=cmd_serve_recorder)
 
@@ -274,6 +279,7 @@ def register(sub, serve_sub) -> None:
     if bench is not None:  # options of `pathmod bench recorder`
         g = bench.add_argument_group("recorder benchmark")
         g.add_argument("--devices", type=int, default=8, help="recorder: scripted devices")
+        g.add_argument("--episodes", type=int, help="streaming: episodes per scene (default 5)")
         g.add_argument("--rate", type=float, default=1000.0, help="recorder: rate per device (Hz)")
         g.add_argument("--no-kill", action="store_true", help="recorder: skip the kill -9 phase")
         g.add_argument("--flush-interval", type=float, default=0.005, help="recorder: the recorder's --flush-interval")

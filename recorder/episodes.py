@@ -79,6 +79,7 @@ class Episode:
     resume_deadline: float | None = None
     t_first: int | None = None  # device stamps (ns) of the earliest and latest stored samples
     t_last: int | None = None
+    t_stop_ns: int | None = None  # CLOCK_MONOTONIC of the stop: the stop sample's stamp, or when a control stop came
 
     def holds(self, seq: int) -> bool:
         return seq >= self.s0 and (self.s1 is None or seq <= self.s1)
@@ -136,6 +137,8 @@ class Episodes:
                                  "created_wall_ns": time.time_ns(), "source": source})
         ep = Episode(eid, st.device, d, w, dict(st.info), s0)
         st.episode = ep
+        if self.live.enabled:
+            self.live.open(eid, st.info.get("scene", ""), s0, st.info.get("space"))
         # samples that arrived before a late (recovered) start event belong to it
         for seq, raw in list(st.idle):
             if seq >= s0 and seq not in ep.received:
@@ -166,6 +169,8 @@ class Episodes:
         if ep is None:
             return
         ep.s1 = max(s1, ep.s0 - 1)
+        if ep.t_stop_ns is None:  # from the device's last sample when it vanished; else now
+            ep.t_stop_ns = ep.t_last if interrupted and ep.t_last is not None else time.monotonic_ns()
         ep.interrupted = ep.interrupted or interrupted
         ep.status = "closing"
         st.episode = None
@@ -180,6 +185,7 @@ class Episodes:
 
     def _discard(self, st: Stream, ep: Episode) -> None:
         ep.status = "discarded"
+        self.live.drop(ep.id)
         ep.writer.append_map(ef.FOOTER, {"status": "discarded", "t_wall_ns": time.time_ns()})
         ep.writer.close()
         if st.episode is ep:
@@ -201,6 +207,8 @@ class Episodes:
                                          "out_of_order": ep.out_of_order, "recovered": ep.recovered,
                                          "lost": ep.lost, "samples": len(ep.received), "t_wall_ns": time.time_ns()})
         ep.writer.close(sync=True)
+        if self.live.close_feed(ep.id):  # its own thread: the path is ready long before the finisher's
+            self._live_thread.submit(self._safe, self._publish_live, ep.dir, ep.id, ep.info.get("scene"), ep.t_stop_ns)
         self._finisher.submit(self._safe, self._finalise, ep.dir, ep.brief())
 
     # --- crash recovery --------------------------------------------------------------------

@@ -297,6 +297,16 @@ def encode_path_message(path_id: str, scene: str, space: dict, states: np.ndarra
                               None if timestamps is None else np.asarray(timestamps, dtype=np.float64), meta))
 
 
+def encode_live_repaired(path_id: str, scene: str, path, summary, service: str) -> bytes:
+    """The recorder's live repair on ``<prefix>/repaired/<path id>``: the repair service's own
+    ``repair_reply`` (``summary``: a ``pathmod.summary.RepairSummary``), so every consumer reads
+    both alike; ``service`` names the recorder."""
+    from services.protocol import PathMessage, RepairReply, encode
+    msg = PathMessage(np.asarray(path.states, dtype=np.float64), path_id, scene, path.space.describe(), None,
+                      dict(path.metadata))
+    return encode(RepairReply(path_id, service, msg, summary))
+
+
 def decode_repaired(blob):
     """What the repair service publishes on ``<prefix>/repaired/<path id>``, as the protocol's
     typed message: a ``RepairReply`` (path and ``RepairSummary``), an ``ErrorReply`` or a bare

@@ -53,15 +53,55 @@ class Publishing:
             proxy.save(os.path.join(d, "proxy.npy"))
         source = "proxy.msgpack" if proxy is not None and self.s.repair_source == "proxy" else "recorded.msgpack"
         status = "interrupted" if meta["interrupted"] else "complete"
-        summary = {**brief, **meta, "status": status, "recorded": "recorded.msgpack",
-                   "proxy": "proxy.msgpack" if proxy is not None else None,
-                   "proxy_nodes": len(proxy) if proxy is not None else None,
-                   "repair_source": source, "repaired": None}
-        write_summary(d, summary)
-        self.done[meta["episode"]] = summary
+        with self._summary_lock:  # the live repair's thread may be adding its fields
+            summary = {**brief, **meta, "status": status, "recorded": "recorded.msgpack",
+                       "proxy": "proxy.msgpack" if proxy is not None else None,
+                       "proxy_nodes": len(proxy) if proxy is not None else None,
+                       "repair_source": source, "repaired": None, **self._live_fields.pop(meta["episode"], {})}
+            write_summary(d, summary)
+            self.done[meta["episode"]] = summary
         if self.s.publish and len(path) >= 2:
             self._publish(meta["episode"], proxy if source == "proxy.msgpack" else path)
             self._pending_publish[meta["episode"]] = [time.monotonic() + self.s.republish_interval, self.s.republish_count]
+
+    def _publish_live(self, d: str, pid: str, scene: str, t_stop: int | None) -> None:
+        """On the live thread, at stop: the live repair's result (recorder.live), stored as
+        ``live_repaired.msgpack`` / ``.npy`` and published on ``repaired/<id>``; its fields go into
+        the summary (now, or when the finisher writes it)."""
+        res = self.live.result(pid)
+        if res is None:
+            return
+        if "error" in res or res.get("space") is None:
+            self._add_live_fields(d, pid, {"live_repair": {"stream": self.live.stream, "error": res.get("error", "no space")}})
+            return
+        from pathmod.path import Path
+        from pathmod.space import space_from_description
+        s = res["summary"]
+        info = {"stream": self.live.stream, "accepted": res["accepted"], "strict_valid": s["strict_valid"],
+                "reasons": s["reasons"][:10], "nodes_in": s["nodes_in"], "nodes": s["nodes_out"], "length": s["length"],
+                "stretches": len(s["stretches"]), "stream_s": s["stream_seconds"], "finish_ms": 1e3 * s["finish_seconds"]}
+        path = Path(res["states"], space_from_description(res["space"]),
+                    {"episode": pid, "repair": "streaming", **{k: info[k] for k in ("stream", "accepted", "strict_valid")}})
+        path.save(os.path.join(d, "live_repaired.msgpack"))
+        path.save(os.path.join(d, "live_repaired.npy"))
+        if self.s.publish and len(path):
+            import zenoh
+            from pathmod.summary import RepairSummary
+            msg = messages.encode_live_repaired(pid, scene or "", path, RepairSummary.from_plain(res["repair_summary"]),
+                                                self._live_service)
+            self.session.put(self.keys.repaired(pid), msg, congestion_control=zenoh.CongestionControl.BLOCK)
+        out = {"live_repair": info, "live_repaired": "live_repaired.msgpack"}
+        if t_stop is not None:  # from the stop (the device's stamp, same machine clock) to written and published
+            out["repair_ready_ms"] = (time.monotonic_ns() - t_stop) / 1e6
+        self.counters["live_repaired"] += 1
+        self._add_live_fields(d, pid, out)
+
+    def _add_live_fields(self, d: str, pid: str, fields: dict) -> None:
+        with self._summary_lock:
+            if pid not in self.done:  # the finisher has not written the summary yet: it will add them
+                self._live_fields[pid] = fields
+                return
+        self._merge_summary(d, pid, fields)
 
     def _publish(self, pid: str, path) -> None:
         msg = messages.encode_path_message(pid, path.metadata.get("scene") or "", path.space.describe(), path.states,
@@ -96,6 +136,8 @@ class Publishing:
         except messages.MessageError as e:
             self._error("rejected", f"repaired {pid}: {e}")
             return
+        if isinstance(m, RepairReply) and m.service == self._live_service:
+            return  # this recorder's own live repair, stored when it was published
         d = os.path.join(self.s.store, pid)
         summ = self.done.get(pid) or read_summary(d)
         if summ is None or not os.path.exists(os.path.join(d, "recorded.msgpack")):
@@ -104,9 +146,7 @@ class Publishing:
         self._pending_publish.pop(pid, None)
         if isinstance(m, ErrorReply):
             self.errors.append(f"repair of {pid} failed: {m.code}: {m.message}")
-            summ = {**summ, "repair_error": f"{m.code}: {m.message}"}
-            write_summary(d, summ)
-            self.done[pid] = summ
+            self._merge_summary(d, pid, {"repair_error": f"{m.code}: {m.message}"})
             return
         from pathmod.path import Path
         source = summ.get("repair_source") or "recorded.msgpack"
@@ -126,7 +166,13 @@ class Publishing:
         rp = Path(pm.states, rec.space, meta)
         rp.save(os.path.join(d, "repaired.msgpack"))
         rp.save(os.path.join(d, "repaired.npy"))
-        summ = {**summ, "repaired": "repaired.msgpack", "repaired_nodes": len(rp), "repair_accepted": reply.accepted if reply else None}
-        write_summary(d, summ)
-        self.done[pid] = summ
+        self._merge_summary(d, pid, {"repaired": "repaired.msgpack", "repaired_nodes": len(rp),
+                                     "repair_accepted": reply.accepted if reply else None})
         self.counters["repaired"] += 1
+
+    def _merge_summary(self, d: str, pid: str, fields: dict) -> None:
+        """Add ``fields`` to an episode's summary (the finisher and the live thread both write it)."""
+        with self._summary_lock:
+            summ = {**(self.done.get(pid) or read_summary(d) or {}), **fields}
+            write_summary(d, summ)
+            self.done[pid] = summ

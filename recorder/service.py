@@ -40,6 +40,7 @@ from . import messages
 from .control import Control
 from .episodes import Episodes
 from .latency import LAT_BIN_NS, LAT_BINS, hist_percentile_ms
+from .live import LiveRepairs
 from .publishing import Publishing
 from .streams import Stream, Streams
 
@@ -69,6 +70,8 @@ class RecorderSettings:
     #: which stream is published for repair when the device sent both: "proxy" (the feedback's
     #: collision-free proxy, proxy.msgpack) or "raw" (the device's own, recorded.msgpack)
     repair_source: str = "proxy"
+    live_repair: bool = True  # repair each episode as it records (recorder.live), the repair_source stream
+    live_seed: int = 0  # the live repair's seed
 
     def __post_init__(self):
         if self.repair_source not in ("proxy", "raw"):
@@ -92,17 +95,23 @@ class Recorder(Streams, Episodes, Publishing, Control):
         self.rx_hist = np.zeros(LAT_BINS, dtype=np.int64)  # publish -> taken off zenoh's queue (the bus's share)
         self._stop = threading.Event()
         self._finisher = ThreadPoolExecutor(1, thread_name_prefix="recorder-finish")
+        self._live_thread = ThreadPoolExecutor(1, thread_name_prefix="recorder-live")  # live repair results
+        self._summary_lock = threading.Lock()  # summary.json: the finisher and the live thread
+        self._live_fields: dict[str, dict] = {}  # live repair fields waiting for the finisher's summary
         self._thread = threading.Thread(target=self._run, name="recorder-writer", daemon=True)
         self._decls = []
         self._t0 = time.monotonic()
         self._cpu0 = time.process_time()
         self._pending_publish: dict[str, list] = {}  # path id -> [next time, count left]
         self._key_dev: dict[str, str] = {}  # key expression -> validated device id
+        self.live = LiveRepairs(settings.repair_source if settings.live_repair else "off", settings.live_seed)
+        self._live_service = f"live:{settings.recorder_id}"  # the service name of its repaired paths
 
     # --- lifecycle -----------------------------------------------------------------------
     def start(self) -> "Recorder":
         import zenoh
         self._recover_store()
+        self.live.start()
         k, rid = self.keys, self.s.recorder_id
         put = self.q.put
         S = self.session
@@ -131,6 +140,8 @@ class Recorder(Streams, Episodes, Publishing, Control):
                 pass
         self._decls = []
         self._finisher.shutdown(wait=True)
+        self._live_thread.shutdown(wait=True)
+        self.live.close()
         for st in self.streams.values():
             for ep in [st.episode, *st.closing]:
                 if ep is not None and ep.writer.fd is not None:
@@ -257,3 +268,5 @@ class Recorder(Streams, Episodes, Publishing, Control):
             for c in list(st.closing):
                 self._maybe_finish(st, c)
         self._republish_due(now)
+        if self.live.feeds:
+            self.live.tick(now)

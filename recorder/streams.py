@@ -175,6 +175,8 @@ class Streams:
         if ep is not None and ep.status != "discarded" and not ep.paused and seq not in ep.received:
             ep.writer.append(ef.SAMPLE, payload, m["t_mono"] if live else None)
             ep.received.add(seq)
+            if self.live.feeds:
+                self.live.add(ep.id, seq, self.live.state_of(m), st.missing.__contains__)
             t = m["t_mono"]
             ep.t_first = t if ep.t_first is None else min(ep.t_first, t)
             ep.t_last = t if ep.t_last is None else max(ep.t_last, t)
@@ -183,6 +185,8 @@ class Streams:
             st.idle.append((seq, payload))
         for e in events:
             if e["event"] != "start" and ep is not None and ep.status not in ("discarded", "finalizing"):
+                if e["event"] == "stop" and ep.t_stop_ns is None:
+                    ep.t_stop_ns = m["t_mono"]  # repair_ready_ms counts from the device's stop
                 self._episode_event(st, ep, e["event"], seq, e, source="device")
         if st.closing:
             for c in list(st.closing):
@@ -347,5 +351,6 @@ class Streams:
                     continue
                 a, b = max(lo, ep.s0), hi if ep.s1 is None else min(hi, ep.s1)
                 if a <= b:
+                    self.live.skip(ep.id, a, b, st.missing.__contains__)
                     ep.lost += b - a + 1
                     ep.writer.append_map(ef.GAP, {"from": a, "to": b, "after_retries": self.s.recovery_retries})

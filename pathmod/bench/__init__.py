@@ -11,5 +11,6 @@ BENCHMARKS = {
     "fuzz": "services.fuzz_bench:run",  # every decoder fuzzed, then the live services (needs zenoh)
     "validity": "pathmod.bench.validity:run",
     "compare": "benchmarks.compare:run",
+    "streaming": "recorder.bench_streaming:run",  # live repair at stop vs batch (needs zenoh)
     "feedback": "recorder.feedback_bench:run",  # the feedback step at 1 kHz, and the scripted operator with it  # needs the repository checkout (benchmarks/ is not installed)
 }

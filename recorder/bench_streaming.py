@@ -1,0 +1,192 @@
+"""``pathmod bench streaming``: how soon after stop the repaired path is ready, against batch repair.
+
+Per scene, ``--episodes`` (5) episodes of ``--seconds`` (60) at 1 kHz are recorded by a recorder
+running as its own process (``pathmod serve recorder``, live repair on, ``--repair-source``
+proxy by default): the scripted operator with collision feedback on walls and hook_rigid
+(seeds 1..N), and on the jointed arm arm_shelf (the scripted operator drives SE(3) agents only)
+the scene's leader-arm path played once over the episode with a seeded tremor
+(``pathmod.bench.feedback.device_trajectory``), through the same feedback loop. The three
+scenes' operators record at the same time, one device each, so the recorder's live worker takes
+3 kHz. Per episode: ``repair_ready_ms`` (from the device's stop sample to the live-repaired path
+written and published, from ``summary.json``) and the live repair's own ``finish`` time; then, in
+this process, the batch repair (``pathmod.repair.repair``, default settings, ``query="path"``) of
+the same recording as the recorder publishes it for repair (``summary["repair_source"]``: the
+proxy stream, one node per sample, or the raw one resampled at the scene's resolution) and the
+length ratio. Both paths are re-checked here with the strict path evaluator. Targets (issue
+#10): repair_ready_ms p50 <= 50 and max <= 100 on walls and hook_rigid; strict-valid; length <=
+1.1x batch.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+
+import numpy as np
+
+from services.procs import child_env, free_port, wait_until
+
+from .devices.base import Command, Device
+
+SCENES = ("walls", "hook_rigid", "arm_shelf")
+TARGET_P50_MS, TARGET_MAX_MS = 50.0, 100.0
+
+
+class ReplayDevice(Device):
+    """Plays a given array of configurations at ``rate_hz``, with start and stop events."""
+    kind = "replay"
+    rate_hz = 1000.0
+
+    def __init__(self, scene, states: np.ndarray, operator: str = "replay"):
+        super().__init__(scene, operator=operator)
+        self.states, self._k = np.asarray(states, float), 0
+
+    def read(self) -> Command:
+        k, n = self._k, len(self.states)
+        events = ([{"event": "start"}] if k == 0 else []) + ([{"event": "stop"}] if k == n - 1 else [])
+        self._k += 1
+        return Command(self.states[min(k, n - 1)].copy(), 0 if k >= n - 1 else 1, events, done=k >= n - 1)
+
+
+def _device(scene, seed: int, seconds: float):
+    from .devices import make_device
+    if scene.space.kind == "se3":
+        return make_device("scripted", scene, seed=seed, duration=seconds)
+    from pathmod.bench.feedback import device_trajectory
+    return ReplayDevice(scene, device_trajectory(scene, int(seconds * 1000) + 1, seed, pass_seconds=seconds),
+                        f"leader-arm-seed{seed}")
+
+
+def _strict(scene, path) -> bool:
+    from pathmod.modifier import Context
+    from pathmod.standard_parts import strict_path
+    if len(path) == 0:
+        return False
+    ctx = Context(scene.checker(), np.random.default_rng(0), path.states[0], path.states[-1])
+    return strict_path(path, ctx).accepted
+
+
+def _record(session, store, scenes, seeds, seconds, log):
+    """Record one episode per scene at once for each seed; the summaries, per scene."""
+    from pathmod.scenes import load_scene
+    from .teleop import DeviceChannel, run_loop
+    out = {s: [] for s in scenes}
+    for seed in seeds:
+        chans = []
+        for name in scenes:
+            dev = _device(load_scene(name), seed, seconds).open()
+            chans.append(DeviceChannel(session, dev, f"bench-{name.replace('_', '-')}-{seed}"))
+        t0 = time.monotonic()
+        stats = run_loop(chans, 1000.0, linger=0.5)
+        for ch in chans:
+            ch.close()
+            ch.device.close()
+        for name, ch in zip(scenes, chans):
+            summ = wait_until(lambda: _summary(store, ch.id), 120, 0.05)
+            if summ is None:
+                raise RuntimeError(f"no live repair result for {ch.id}")
+            out[name].append(summ)
+        log(f"  seed {seed}: {seconds:g} s recorded in {time.monotonic() - t0:.1f} s "
+            f"(loop {stats['rate_hz']:.0f} Hz, {stats['late_ticks']} late ticks); repair_ready_ms "
+            + ", ".join(f"{n} {out[n][-1].get('repair_ready_ms', float('nan')):.0f}" for n in scenes))
+    return out
+
+
+def _summary(store, device):
+    for eid in os.listdir(store):
+        if eid.startswith(device + "-"):
+            try:
+                with open(os.path.join(store, eid, "summary.json")) as f:
+                    s = json.load(f)
+            except (OSError, ValueError):
+                return None
+            if s.get("recorded") and ("repair_ready_ms" in s or "error" in (s.get("live_repair") or {})):
+                return {**s, "dir": os.path.join(store, eid)}
+    return None
+
+
+def _batch(name, summ, seed):
+    from pathmod.path import Path
+    from pathmod.repair import make_settings, repair
+    from pathmod.scenes import load_scene
+    scene = load_scene(name)
+    with open(os.path.join(summ["dir"], summ.get("repair_source") or "recorded.msgpack"), "rb") as f:
+        rec = Path.from_msgpack(f.read())  # the stream the recorder publishes for repair
+    with open(os.path.join(summ["dir"], "live_repaired.msgpack"), "rb") as f:
+        live = Path.from_msgpack(f.read())
+    t0 = time.perf_counter()
+    b = repair(scene, Path(rec.states, scene.space), make_settings(seed=seed), query="path")
+    t = time.perf_counter() - t0
+    return {"batch_s": t, "batch_ok": _strict(scene, b.path) and b.accepted, "live_ok": _strict(scene, live),
+            "ratio": live.length() / b.path.length() if b.accepted and b.path.length() > 0 else None,
+            "batch_nodes_in": len(rec), "live_nodes": len(live), "samples": summ.get("samples")}
+
+
+def run(args) -> int:
+    import zenoh
+    from services.zenoh_config import loopback_config
+    seconds = args.seconds or 60.0
+    source = getattr(args, "repair_source", None) or "proxy"
+    episodes = getattr(args, "episodes", None) or (1 if args.quick else 5)
+    scenes = [s for s in (args.scenes.split(",") if args.scenes else SCENES) if s]
+    port, store = free_port(), tempfile.mkdtemp(prefix="pathmod-bench-streaming-")
+    log = lambda m: print(m, flush=True)  # noqa: E731
+    rec = subprocess.Popen([sys.executable, "-m", "pathmod.cli", "serve", "recorder", "--store", store,
+                            "--repair-source", source, "-m", "peer", "-e", f"tcp/127.0.0.1:{port}",
+                            "--no-multicast-scouting"], stdout=subprocess.DEVNULL, env=child_env())
+    try:
+        with zenoh.open(loopback_config(port, listen=True, mode="router")) as session:
+            from .client import wait_for_recorder
+            if not wait_for_recorder(session, "pathmod", "main", 60):
+                raise RuntimeError("the recorder did not come up")
+            log(f"streaming repair: {episodes} episode(s) x {seconds:g} s at 1 kHz per scene ({', '.join(scenes)}), "
+                f"one operator per scene at once, feedback on, the {source} stream repaired; recorder and its live "
+                "worker in their own processes")
+            _record(session, store, scenes, [900], 1.0, lambda m: None)  # warm-up: the worker loads the scenes
+            got = _record(session, store, scenes, range(1, episodes + 1), seconds, log)
+    finally:
+        rec.terminate()
+        rec.wait(10)
+    rows, table = {}, []
+    for name in scenes:
+        eps = got[name]
+        batch = [_batch(name, s, seed) for seed, s in enumerate(eps, 1)]
+        ready = np.array([s.get("repair_ready_ms", np.nan) for s in eps], float)
+        fin = np.array([(s.get("live_repair") or {}).get("finish_ms", np.nan) for s in eps], float)
+        ratios = np.array([b["ratio"] if b["ratio"] is not None else np.nan for b in batch], float)
+        row = {"episodes": len(eps), "ready_p50_ms": float(np.nanmedian(ready)), "ready_max_ms": float(np.nanmax(ready)),
+               "finish_p50_ms": float(np.nanmedian(fin)), "batch_p50_s": float(np.median([b["batch_s"] for b in batch])),
+               "batch_max_s": float(max(b["batch_s"] for b in batch)),
+               "live_strict_valid": sum(b["live_ok"] for b in batch), "batch_strict_valid": sum(b["batch_ok"] for b in batch),
+               "ratio_p50": float(np.nanmedian(ratios)) if np.isfinite(ratios).any() else None,
+               "ratio_max": float(np.nanmax(ratios)) if np.isfinite(ratios).any() else None,
+               "samples": [s.get("samples") for s in eps], "episodes_detail": [{**b, "repair_ready_ms": r}
+                                                                             for b, r in zip(batch, ready.tolist())]}
+        rows[name] = row
+        target = "" if name == "arm_shelf" else ("  ok" if row["ready_p50_ms"] <= TARGET_P50_MS and
+                                                 row["ready_max_ms"] <= TARGET_MAX_MS else "  MISSES")
+        fmt = lambda x: "-" if x is None else f"{x:.3f}"  # noqa: E731
+        table.append(f"{name:11s} {row['ready_p50_ms']:8.1f} {row['ready_max_ms']:8.1f} {row['finish_p50_ms']:9.1f} "
+                     f"{row['batch_p50_s']:9.2f} {row['batch_max_s']:9.2f} {row['live_strict_valid']}/{len(eps)}"
+                     f"{'':5s}{row['batch_strict_valid']}/{len(eps)}{'':5s}{fmt(row['ratio_p50']):>6s} "
+                     f"{fmt(row['ratio_max']):>6s}{target}")
+    print()
+    print("scene       ready_ms ready_ms finish_ms  batch_s   batch_s  strict-valid     length live/batch")
+    print("                 p50      max       p50      p50       max  live   batch        p50    max")
+    print("\n".join(table))
+    print(f"targets: repair_ready_ms p50 <= {TARGET_P50_MS:g}, max <= {TARGET_MAX_MS:g} (walls, hook_rigid); "
+          "strict-valid; length <= 1.1x batch. batch = pathmod.repair on the recorded (resampled) path, this process.")
+    out = args.json or os.path.join("benchmarks", "results", "streaming.json")
+    if os.path.isdir(os.path.dirname(out) or "."):
+        with open(out, "w") as f:
+            json.dump({"seconds": seconds, "episodes": episodes, "repair_source": source, "scenes": rows,
+                       "cpus": os.cpu_count()}, f, indent=1)
+        print(f"numbers in {out}")
+    shutil.rmtree(store, ignore_errors=True)
+    return 0

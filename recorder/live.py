@@ -1,0 +1,277 @@
+"""Live repair: every episode's stream goes to a ``pathmod.streaming`` repairer while it records.
+
+The repairers run in one worker *process* (``python -m recorder.live``), so the recorder's
+sample path never waits for the GIL behind a stretch's repair: the writer thread only appends
+each stored sample to its episode's batch (``add``) and, on its tick, queues full batches
+(``tick``), which a sender thread pickles to the worker's stdin. Samples go over in sequence
+order: one past a gap waits until the gap is filled from the device's history or declared lost
+(``skip``); numbers the episode will never hold (a pause) are skipped. When the episode closes,
+the writer hands over the rest and asks for the result (``close_feed``); the recorder's live
+thread waits for it (``result``): the worker repairs the tail and answers with the repaired
+states and the repairer's summary (recorder.publishing stores and publishes it).
+
+Which configuration is repaired is the ``stream`` setting: ``proxy`` (the sample's ``proxy``,
+the collision-feedback proxy, when the device sends one; else its ``q``), ``raw`` (always ``q``)
+or ``off``. An episode resumed after a recorder crash has no live repair (its earlier samples
+went to a repairer that died with the recorder); the repair service repairs it as before.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+STREAMS = ("proxy", "raw", "off")
+MAX_WAITING = 120_000  # samples held behind a gap before an episode's live repair gives up
+BATCH = 64  # samples per hand-off, or whatever arrived within HANDOFF seconds
+HANDOFF = 0.01
+
+
+@dataclass
+class _Feed:
+    """One episode's side on the writer thread."""
+    next_seq: int
+    batch: list
+    waiting: dict  # seq -> state, past a gap
+    last: float
+    failed: str | None = None
+
+
+class LiveRepairs:
+    """The recorder's handle on the worker process. ``open``/``add``/``skip``/``tick``/``drop`` run
+    on the writer thread, ``finish`` on the finisher thread."""
+
+    def __init__(self, stream: str = "proxy", seed: int = 0, timeout: float = 60.0):
+        if stream not in STREAMS:
+            raise ValueError(f"live repair stream must be one of {', '.join(STREAMS)}")
+        self.stream, self.seed, self.timeout = stream, int(seed), float(timeout)
+        self.feeds: dict[str, _Feed] = {}
+        self._results: dict[str, tuple] = {}
+        self._ready: dict[str, threading.Event] = {}
+        self.spaces: dict[str, dict | None] = {}  # episode -> its space's description (for the result)
+        self.ready = threading.Event()  # the worker has imported everything (episodes before wait in its pipe)
+        self._proc = None
+
+    @property
+    def enabled(self) -> bool:
+        return self.stream != "off"
+
+    def start(self) -> "LiveRepairs":
+        if not self.enabled:
+            return self
+        import queue
+        import subprocess
+        import sys
+        from services.procs import child_env
+        # a child interpreter of its own (not multiprocessing: it would run the parent's main
+        # script again, and forking a process that runs zenoh's threads is unsafe); pickled
+        # messages over its stdin/stdout, written by a sender thread so the writer never blocks
+        self._proc = subprocess.Popen([sys.executable, "-m", "recorder.live"], stdin=subprocess.PIPE,
+                                      stdout=subprocess.PIPE, env=child_env())
+        self._outbox: queue.SimpleQueue = queue.SimpleQueue()
+        self._sender = threading.Thread(target=self._send_loop, name="recorder-live-send", daemon=True)
+        self._reader = threading.Thread(target=self._read, name="recorder-live-results", daemon=True)
+        self._sender.start()
+        self._reader.start()
+        return self
+
+    def _put(self, msg) -> None:
+        self._outbox.put(msg)
+
+    def _send_loop(self) -> None:
+        import pickle
+        while True:
+            msg = self._outbox.get()
+            try:
+                pickle.dump(msg, self._proc.stdin, protocol=pickle.HIGHEST_PROTOCOL)
+                self._proc.stdin.flush()
+            except (OSError, ValueError):  # the worker is gone: results will time out
+                return
+            if msg[0] == "quit":
+                return
+
+    def close(self) -> None:
+        if self._proc is None:
+            return
+        self._put(("quit",))
+        try:
+            self._proc.wait(5)
+        except Exception:
+            self._proc.kill()
+            self._proc.wait()
+        self._reader.join(5)
+        self._proc = None
+
+    def _read(self) -> None:
+        import pickle
+        while True:
+            try:
+                kind, eid, result = pickle.load(self._proc.stdout)
+            except (EOFError, OSError, pickle.UnpicklingError, ValueError):
+                return
+            if kind == "ready":
+                self.ready.set()
+                continue
+            self._results[eid] = result
+            ev = self._ready.get(eid)
+            if ev is not None:
+                ev.set()
+
+    # --- the writer thread ---------------------------------------------------------------
+    def open(self, eid: str, scene: str, s0: int, space: dict | None = None) -> None:
+        if self._proc is None or not scene:
+            return
+        self.feeds[eid] = _Feed(s0, [], {}, time.monotonic())
+        self._ready[eid] = threading.Event()
+        self.spaces[eid] = space
+        self._put(("open", eid, scene, self.seed))
+
+    def state_of(self, m: dict) -> np.ndarray:
+        """The configuration of sample ``m`` that is repaired."""
+        if self.stream == "proxy":
+            p = m.get("proxy")
+            if p is not None and len(p) == len(m["q"]):
+                return p
+        return m["q"]
+
+    def add(self, eid: str, seq: int, q, missing) -> None:
+        """A stored sample. ``missing(seq)``: whether ``seq`` is still being fetched."""
+        f = self.feeds.get(eid)
+        if f is None or f.failed:
+            return
+        if seq == f.next_seq:
+            f.batch.append(q)
+            f.next_seq += 1
+            if f.waiting:
+                self._drain(f, missing)
+        elif seq > f.next_seq:
+            f.waiting[seq] = q
+            self._drain(f, missing)
+            if len(f.waiting) > MAX_WAITING:
+                f.failed = "too many samples waiting behind a gap"
+                f.waiting.clear()
+        # seq < next_seq: it came after its number was declared lost; the repair went on without it
+
+    def skip(self, eid: str, lo: int, hi: int, missing) -> None:
+        """Sequence numbers ``lo..hi`` will never come (lost)."""
+        f = self.feeds.get(eid)
+        if f is not None and not f.failed and lo <= f.next_seq <= hi:
+            f.next_seq = hi + 1
+            self._drain(f, missing)
+
+    @staticmethod
+    def _drain(f: _Feed, missing) -> None:
+        while f.waiting:
+            q = f.waiting.pop(f.next_seq, None)
+            if q is not None:
+                f.batch.append(q)
+                f.next_seq += 1
+                continue
+            if missing(f.next_seq):
+                return  # still being fetched: wait for it
+            f.next_seq = min(f.waiting)  # never coming (a pause): go on with the next one held
+
+    def tick(self, now: float, final: str | None = None) -> None:
+        """Hand full (or old enough) batches to the worker; ``final``: that episode's now."""
+        for eid, f in self.feeds.items():
+            if f.batch and (len(f.batch) >= BATCH or now - f.last >= HANDOFF or eid == final):
+                self._put(("extend", eid, np.array(f.batch)))
+                f.batch, f.last = [], now
+
+    def drop(self, eid: str) -> None:
+        """A discarded episode."""
+        if self.feeds.pop(eid, None) is not None:
+            self._put(("drop", eid))
+            self._ready.pop(eid, None)
+            self.spaces.pop(eid, None)
+
+    def close_feed(self, eid: str) -> bool:
+        """The episode stopped: hand over what is left and ask for the result (writer thread).
+        False if the episode has no live repair."""
+        f = self.feeds.get(eid)
+        if f is None:
+            return False
+        self.tick(time.monotonic(), final=eid)
+        del self.feeds[eid]
+        if f.failed:
+            self._put(("drop", eid))
+            self._results[eid] = {"error": f.failed}
+            self._ready[eid].set()
+        else:
+            self._put(("finish", eid))
+        return True
+
+    # --- the finisher thread -------------------------------------------------------------
+    def result(self, eid: str) -> dict | None:
+        """Wait for the repaired path of a closed feed: ``{"states", "summary", ...}`` or
+        ``{"error"}``; None if the episode had no live repair."""
+        ev = self._ready.get(eid)
+        if ev is None:
+            return None
+        if not ev.wait(self.timeout):
+            alive = self._proc is not None and self._proc.poll() is None
+            return {"error": f"no live repair result within {self.timeout:g} s" + ("" if alive else " (the worker died)")}
+        self._ready.pop(eid, None)
+        return {**self._results.pop(eid), "space": self.spaces.pop(eid, None)}
+
+
+def worker(inp, out) -> None:
+    """The worker process: one StreamingRepairer per episode, fed in order. Reads pickled
+    messages from ``inp``, writes ``("result", episode, dict)`` to ``out``."""
+    import pickle
+    from pathmod.scenes import load_scene
+    from pathmod.streaming import StreamingRepairer, StreamingSettings
+    reps: dict = {}
+
+    def answer(eid, result, kind="result"):
+        pickle.dump((kind, eid, result), out, protocol=pickle.HIGHEST_PROTOCOL)
+        out.flush()
+
+    answer(None, None, "ready")
+
+    while True:
+        try:
+            msg = pickle.load(inp)
+        except (EOFError, OSError, pickle.UnpicklingError, KeyboardInterrupt):  # the recorder is gone
+            return
+        op, eid = msg[0], (msg[1] if len(msg) > 1 else None)
+        try:
+            if op == "quit":
+                return
+            if op == "open":
+                _, _, scene, seed = msg
+                try:
+                    reps[eid] = StreamingRepairer(load_scene(scene), StreamingSettings(seed=seed))
+                except Exception as e:  # an unknown scene: no live repair for it
+                    reps[eid] = f"{type(e).__name__}: {e}"
+            elif op == "extend":
+                r = reps.get(eid)
+                if r is not None and not isinstance(r, str):
+                    r.extend(msg[2])
+            elif op == "drop":
+                reps.pop(eid, None)
+            elif op == "finish":
+                r = reps.pop(eid, None)
+                if r is None or isinstance(r, str):
+                    answer(eid, {"error": r or "no live repair for this episode"})
+                    continue
+                res = r.finish()
+                answer(eid, {"states": res.path.states, "summary": res.summary(), "accepted": res.accepted,
+                             "repair_summary": res.repair_summary().to_plain()})
+        except (BrokenPipeError, OSError):
+            return
+        except Exception as e:  # one episode's failure never stops the others
+            if isinstance(reps.get(eid), StreamingRepairer):
+                reps[eid] = f"{type(e).__name__}: {e}"
+            if op == "finish":
+                answer(eid, {"error": f"{type(e).__name__}: {e}"})
+
+
+if __name__ == "__main__":
+    import sys
+    _out = sys.stdout.buffer
+    sys.stdout = sys.stderr  # the pipe carries pickles only
+    worker(sys.stdin.buffer, _out)

@@ -1,0 +1,154 @@
+"""The recorder's live repair (recorder.live): each episode repaired while it records, the result
+written and published at stop with repair_ready_ms; gaps filled first; a device that vanishes;
+the hand-over order on the writer's side; off means off."""
+
+from __future__ import annotations
+
+import json
+import os
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from conftest import free_port
+from pathmod.parts import Context
+from pathmod.path import load_path
+from pathmod.scenes import load_scene
+from pathmod.standard_parts import strict_path
+from recorder import messages
+from recorder.devices import make_device
+from recorder.live import LiveRepairs
+from recorder.service import Recorder, RecorderSettings
+from recorder.teleop import DeviceChannel, LossSimulation, run_loop, teleop
+from services.keys import Keys
+from services.procs import wait_until
+from services.zenoh_config import loopback_config
+
+
+@pytest.fixture(scope="module")
+def net(tmp_path_factory):
+    port = free_port()
+    store = str(tmp_path_factory.mktemp("store"))
+    with zenoh.open(loopback_config(port, listen=True, mode="router")) as router, \
+            zenoh.open(loopback_config(port)) as srv, zenoh.open(loopback_config(port)) as dev:
+        replies = []
+        sub = dev.declare_subscriber(Keys().repaired_all, lambda s: replies.append(s.payload.to_bytes()))
+        rec = Recorder(srv, RecorderSettings(store, recovery_delay=0.01, repair_source="raw")).start()
+        assert rec.live.ready.wait(60)  # the worker process has imported pathmod
+        time.sleep(0.3)
+        try:
+            yield {"store": store, "rec": rec, "dev": dev, "replies": replies}
+        finally:
+            sub.undeclare()
+            rec.close()
+
+
+def live_done(net, device, timeout=60):
+    def ok():
+        eps = [e for e in net["rec"].done.values() if e.get("device") == device]
+        return eps if eps and all("live_repair" in e for e in eps) else None
+    got = wait_until(ok, timeout, 0.05)
+    assert got, f"no live repair for {device}"
+    return got
+
+
+def strict_ok(scene, path, start, goal) -> bool:
+    ctx = Context(scene.checker(), np.random.default_rng(0), np.asarray(start), np.asarray(goal))
+    return strict_path(path, ctx).accepted
+
+
+def test_an_episode_is_repaired_while_it_records_and_published_at_stop(net):
+    scene = load_scene("walls")
+    teleop(net["dev"], make_device("scripted", scene, seed=2, duration=3.0), "live-walls", linger=0.3)
+    (ep,) = live_done(net, "live-walls")
+    d = os.path.join(net["store"], ep["episode"])
+    with open(os.path.join(d, "summary.json")) as f:
+        on_disk = json.load(f)
+    assert on_disk["repair_ready_ms"] > 0 and on_disk["live_repaired"] == "live_repaired.msgpack"
+    live = on_disk["live_repair"]
+    assert live["accepted"] and live["strict_valid"] and live["stream"] == "raw"
+    assert live["nodes_in"] == on_disk["samples"] == 3001 and live["stretches"] >= 1
+    # the live path, re-checked from scratch, runs from the recording's first to its last sample
+    rec = load_path(os.path.join(d, "recorded.msgpack"), scene.space)
+    path = load_path(os.path.join(d, "live_repaired.msgpack"), scene.space)
+    assert np.load(os.path.join(d, "live_repaired.npy")).shape == path.states.shape
+    assert path.metadata["repair"] == "streaming" and len(path) < len(rec)
+    assert strict_ok(scene, path, rec.states[0], rec.states[-1])
+    # published as a repair reply naming the recorder, which does not take it for the service's
+    got = wait_until(lambda: [r for r in net["replies"] if ep["episode"].encode() in r], 10)
+    m = messages.decode_repaired(got[0])
+    assert m["ok"] and m["service"] == "live:main" and m["accepted"] and np.allclose(m["states"], path.states)
+    assert not on_disk.get("repaired") and not os.path.exists(os.path.join(d, "repaired.msgpack"))
+    # `pathmod recorder list` shows it
+    listed = net["rec"]._op_list({}, None)["episodes"]
+    (row,) = [e for e in listed if e["episode"] == ep["episode"]]
+    assert row["repair_ready_ms"] == on_disk["repair_ready_ms"]
+
+
+def test_samples_lost_on_the_bus_are_fetched_before_the_live_repair_goes_on(net):
+    scene = load_scene("hook_rigid")
+    loss = LossSimulation(drop=set(range(400, 450)) | {1200, 1201, 2500})
+    teleop(net["dev"], make_device("scripted", scene, seed=3, duration=3.0), "live-gaps", linger=0.5, loss=loss)
+    (ep,) = live_done(net, "live-gaps")
+    assert ep["lost"] == 0 and ep["samples"] == 3001
+    assert ep["live_repair"]["nodes_in"] == 3001 and ep["live_repair"]["accepted"]
+
+
+def test_a_device_that_vanishes_mid_episode_still_gets_its_live_repair(net):
+    scene = load_scene("walls")
+    dev = make_device("scripted", scene, seed=4, duration=3.0).open()
+    ch = DeviceChannel(net["dev"], dev, "live-vanish")
+    stop = threading.Event()
+    t = threading.Thread(target=run_loop, args=([ch], 1000.0, stop, 0.0))
+    t.start()
+    assert wait_until(lambda: ch.seq > 1500, 20, 0.01)
+    stop.set()  # the operator's machine goes away: no stop event, the token disappears
+    t.join()
+    ch.close()
+    (ep,) = live_done(net, "live-vanish", 60)
+    assert ep["interrupted"] and ep["status"] == "interrupted"
+    assert ep["live_repair"]["nodes_in"] == ep["samples"] and ep["repair_ready_ms"] > 0
+    path = load_path(os.path.join(net["store"], ep["episode"], "live_repaired.msgpack"), scene.space)
+    assert strict_ok(scene, path, path.states[0], path.states[-1])
+
+
+def test_the_writer_hands_samples_over_in_sequence_order():
+    live = LiveRepairs("raw")
+    sent = []
+    live._proc, live._put = object(), sent.append  # no worker: look at what would be sent
+    missing = {5, 6}
+    live.open("e", "walls", 0, {"type": "se3"})
+    for seq in (0, 1, 2, 3, 4, 7, 8):  # 5 and 6 are being fetched
+        live.add("e", seq, np.full(2, seq), missing.__contains__)
+    live.tick(time.monotonic() + 1)
+    missing.discard(5)
+    live.add("e", 5, np.full(2, 5), missing.__contains__)  # filled from history
+    missing.discard(6)
+    live.skip("e", 6, 6, missing.__contains__)  # declared lost
+    live.add("e", 12, np.full(2, 12), missing.__contains__)  # 9..11 never come (a pause)
+    live.add("e", 6, np.full(2, 6), missing.__contains__)  # too late: skipped already
+    assert live.close_feed("e")
+    fed = np.concatenate([m[2] for m in sent if m[0] == "extend"])[:, 0].tolist()
+    assert fed == [0, 1, 2, 3, 4, 5, 7, 8, 12]
+    assert [m[0] for m in sent] == ["open", "extend", "extend", "finish"]
+    # the proxy stream when the sample carries one, else q
+    m = {"q": np.zeros(7), "proxy": np.ones(7)}
+    assert LiveRepairs("proxy").state_of(m) is m["proxy"] and LiveRepairs("raw").state_of(m) is m["q"]
+    assert LiveRepairs("proxy").state_of({"q": m["q"]}) is m["q"]
+    with pytest.raises(ValueError):
+        LiveRepairs("both")
+
+
+def test_off_means_no_worker_and_no_live_fields(tmp_path):
+    port = free_port()
+    with zenoh.open(loopback_config(port, listen=True, mode="router")) as router, \
+            zenoh.open(loopback_config(port)) as s:
+        with Recorder(s, RecorderSettings(str(tmp_path), live_repair=False)) as rec:
+            assert rec.live._proc is None
+            time.sleep(0.3)
+            teleop(s, make_device("scripted", load_scene("walls"), seed=5, duration=0.5), "no-live", linger=0.2)
+            (ep,) = wait_until(lambda: [e for e in rec.done.values() if e.get("device") == "no-live"], 20)
+            assert "live_repair" not in ep and "repair_ready_ms" not in ep
