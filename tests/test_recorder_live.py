@@ -80,7 +80,9 @@ def test_an_episode_is_repaired_while_it_records_and_published_at_stop(net):
     # published as a repair reply naming the recorder, which does not take it for the service's
     got = wait_until(lambda: [r for r in net["replies"] if ep["episode"].encode() in r], 10)
     m = messages.decode_repaired(got[0])
-    assert m["ok"] and m["service"] == "live:main" and m["accepted"] and np.allclose(m["states"], path.states)
+    assert m.service == "live:main" and m.accepted and np.allclose(m.path.states, path.states)
+    assert m.summary.strategy == "streaming" and m.summary.before.nodes == 3001 and m.summary.after.connects
+    assert m.summary.before.colliding_nodes > 0  # the operator clipped the windows; the repair did not
     assert not on_disk.get("repaired") and not os.path.exists(os.path.join(d, "repaired.msgpack"))
     # `pathmod recorder list` shows it
     listed = net["rec"]._op_list({}, None)["episodes"]
