@@ -48,8 +48,10 @@ def _cpu_seconds(pid: int) -> float:
     return (int(parts[11]) + int(parts[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def _spawn_recorder(port: int, store: str, flush: float, each_batch: bool = True, nice: int = 0) -> subprocess.Popen:
+def _spawn_recorder(port: int, store: str, flush: float, each_batch: bool = True, nice: int = 0,
+                    live: str = "proxy") -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "pathmod.cli", "serve", "recorder", "--store", store, "--spacing", "0",
+                             "--live-repair", live,
                              "--no-publish", "--flush-interval", str(flush), "--nice", str(nice),
                              "--write-each-batch" if each_batch else "--no-write-each-batch",
                              "--resume-timeout", "3", "-m", "peer",
@@ -138,10 +140,11 @@ def _devices(session, n, seconds, rate):
     return chans
 
 
-def _phase(session, port, store, n, seconds, rate, flush, kill_at=None, each_batch=True, floor=False, nice=0):
+def _phase(session, port, store, n, seconds, rate, flush, kill_at=None, each_batch=True, floor=False, nice=0,
+           live="proxy"):
     from .client import status
     from .teleop import run_loop
-    rec = _spawn_recorder(port, store, flush, each_batch, nice)
+    rec = _spawn_recorder(port, store, flush, each_batch, nice, live)
     sink = _spawn_floor(port, store + "-floor") if floor else None
     res = {}
     try:
@@ -165,7 +168,7 @@ def _phase(session, port, store, n, seconds, rate, flush, kill_at=None, each_bat
             disk = _disk_samples(store)
             res["on_disk_after_kill"] = sum(disk.values())
             res["old_not_on_disk"] = sum(max(0, o - disk.get(c.id, 0)) for o, c in zip(old, chans))
-            rec = _spawn_recorder(port, store, flush, each_batch, nice)
+            rec = _spawn_recorder(port, store, flush, each_batch, nice, live)
         th.join()
         if sink is not None:
             sink.terminate()
@@ -211,20 +214,21 @@ def run(args) -> int:
     each_batch = getattr(args, "write_each_batch", True)
     floor = not getattr(args, "no_floor", False)
     nice = getattr(args, "recorder_nice", -10)
+    live = getattr(args, "recorder_live_repair", None) or "proxy"
     tmp = tempfile.mkdtemp(prefix="pathmod-bench-recorder-")
     port = free_port()
     out = {"devices": n, "seconds": seconds, "rate_hz": rate, "flush_interval_s": flush, "write_each_batch": each_batch,
-           "recorder_nice_asked": nice}
+           "recorder_nice_asked": nice, "live_repair": live}
     try:
         with zenoh.open(loopback_config(port, listen=True, mode="router")) as session:
             load = _phase(session, port, os.path.join(tmp, "load"), n, seconds, rate, flush, each_batch=each_batch,
-                          floor=floor, nice=nice)
+                          floor=floor, nice=nice, live=live)
             out["load"] = load
             crash = None
             if not args.no_kill:
                 cs = min(seconds, 10.0)
                 crash = _phase(session, port, os.path.join(tmp, "crash"), n, cs, rate, flush, kill_at=cs / 2,
-                               each_batch=each_batch, nice=nice)
+                               each_batch=each_batch, nice=nice, live=live)
                 out["crash"] = crash
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
