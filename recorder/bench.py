@@ -49,9 +49,9 @@ def _cpu_seconds(pid: int) -> float:
 
 
 def _spawn_recorder(port: int, store: str, flush: float, each_batch: bool = True, nice: int = 0,
-                    live: str = "proxy") -> subprocess.Popen:
+                    live: bool = True) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "pathmod.cli", "serve", "recorder", "--store", store, "--spacing", "0",
-                             "--live-repair", live,
+                             "--live-repair" if live else "--no-live-repair",
                              "--no-publish", "--flush-interval", str(flush), "--nice", str(nice),
                              "--write-each-batch" if each_batch else "--no-write-each-batch",
                              "--resume-timeout", "3", "-m", "peer",
@@ -141,7 +141,7 @@ def _devices(session, n, seconds, rate):
 
 
 def _phase(session, port, store, n, seconds, rate, flush, kill_at=None, each_batch=True, floor=False, nice=0,
-           live="proxy"):
+           live=True):
     from .client import status
     from .teleop import run_loop
     rec = _spawn_recorder(port, store, flush, each_batch, nice, live)
@@ -214,7 +214,7 @@ def run(args) -> int:
     each_batch = getattr(args, "write_each_batch", True)
     floor = not getattr(args, "no_floor", False)
     nice = getattr(args, "recorder_nice", -10)
-    live = getattr(args, "recorder_live_repair", None) or "proxy"
+    live = getattr(args, "recorder_live_repair", True)
     tmp = tempfile.mkdtemp(prefix="pathmod-bench-recorder-")
     port = free_port()
     out = {"devices": n, "seconds": seconds, "rate_hz": rate, "flush_interval_s": flush, "write_each_batch": each_batch,

@@ -280,8 +280,10 @@ def register(sub, serve_sub) -> None:
         g = bench.add_argument_group("recorder benchmark")
         g.add_argument("--devices", type=int, default=8, help="recorder: scripted devices")
         g.add_argument("--episodes", type=int, help="streaming: episodes per scene (default 5)")
-        g.add_argument("--recorder-live-repair", choices=("proxy", "raw", "off"),
-                       help="recorder: the recorder's --live-repair (default: its own, proxy)")
+        g.add_argument("--recorder-live-repair", action=argparse.BooleanOptionalAction, default=True,
+                       help="recorder: the recorder's --live-repair (default: on)")
+        g.add_argument("--repair-source", choices=("proxy", "raw"),
+                       help="streaming: the stream the recorder repairs (default: proxy, the recorder's own)")
         g.add_argument("--rate", type=float, default=1000.0, help="recorder: rate per device (Hz)")
         g.add_argument("--no-kill", action="store_true", help="recorder: skip the kill -9 phase")
         g.add_argument("--flush-interval", type=float, default=0.005, help="recorder: the recorder's --flush-interval")

@@ -62,7 +62,7 @@ def strict_ok(scene, path, start, goal) -> bool:
 
 def test_an_episode_is_repaired_while_it_records_and_published_at_stop(net):
     scene = load_scene("walls")
-    teleop(net["dev"], make_device("scripted", scene, seed=2, duration=3.0), "live-walls", linger=0.3)
+    sent = teleop(net["dev"], make_device("scripted", scene, seed=2, duration=3.0), "live-walls", linger=0.3)["samples"]
     (ep,) = live_done(net, "live-walls")
     d = os.path.join(net["store"], ep["episode"])
     with open(os.path.join(d, "summary.json")) as f:
@@ -70,7 +70,7 @@ def test_an_episode_is_repaired_while_it_records_and_published_at_stop(net):
     assert on_disk["repair_ready_ms"] > 0 and on_disk["live_repaired"] == "live_repaired.msgpack"
     live = on_disk["live_repair"]
     assert live["accepted"] and live["strict_valid"] and live["stream"] == "raw"
-    assert live["nodes_in"] == on_disk["samples"] == 3001 and live["stretches"] >= 1
+    assert live["nodes_in"] == on_disk["samples"] == sent and live["stretches"] >= 1
     # the live path, re-checked from scratch, runs from the recording's first to its last sample
     rec = load_path(os.path.join(d, "recorded.msgpack"), scene.space)
     path = load_path(os.path.join(d, "live_repaired.msgpack"), scene.space)
@@ -81,7 +81,7 @@ def test_an_episode_is_repaired_while_it_records_and_published_at_stop(net):
     got = wait_until(lambda: [r for r in net["replies"] if ep["episode"].encode() in r], 10)
     m = messages.decode_repaired(got[0])
     assert m.service == "live:main" and m.accepted and np.allclose(m.path.states, path.states)
-    assert m.summary.strategy == "streaming" and m.summary.before.nodes == 3001 and m.summary.after.connects
+    assert m.summary.strategy == "streaming" and m.summary.before.nodes == sent and m.summary.after.connects
     assert m.summary.before.colliding_nodes > 0  # the operator clipped the windows; the repair did not
     assert not on_disk.get("repaired") and not os.path.exists(os.path.join(d, "repaired.msgpack"))
     # `pathmod recorder list` shows it
@@ -93,10 +93,11 @@ def test_an_episode_is_repaired_while_it_records_and_published_at_stop(net):
 def test_samples_lost_on_the_bus_are_fetched_before_the_live_repair_goes_on(net):
     scene = load_scene("hook_rigid")
     loss = LossSimulation(drop=set(range(400, 450)) | {1200, 1201, 2500})
-    teleop(net["dev"], make_device("scripted", scene, seed=3, duration=3.0), "live-gaps", linger=0.5, loss=loss)
+    sent = teleop(net["dev"], make_device("scripted", scene, seed=3, duration=3.0), "live-gaps", linger=0.5,
+                  loss=loss)["samples"]
     (ep,) = live_done(net, "live-gaps")
-    assert ep["lost"] == 0 and ep["samples"] == 3001
-    assert ep["live_repair"]["nodes_in"] == 3001 and ep["live_repair"]["accepted"]
+    assert ep["lost"] == 0 and ep["samples"] == sent
+    assert ep["live_repair"]["nodes_in"] == sent and ep["live_repair"]["accepted"]
 
 
 def test_a_device_that_vanishes_mid_episode_still_gets_its_live_repair(net):
