@@ -72,8 +72,11 @@ class Checker:
             qs = qs[None, :]
         out = self.space.in_bounds_many(qs)
         self.stats.states += len(qs)
-        if out.any():
-            out[out] = self._collision_free(qs[out])
+        # in chunks: a checker's own per-state buffers stay bounded on a long path
+        for s in range(0, len(qs), motion.MAX_BATCH):
+            part = out[s:s + motion.MAX_BATCH]
+            if part.any():
+                part[part] = self._collision_free(qs[s:s + motion.MAX_BATCH][part])
         return out
 
     def contacts(self, q) -> list:

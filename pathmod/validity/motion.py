@@ -23,6 +23,8 @@ Every function counts one edge per motion in ``checker.stats.edges``; the states
 
 from __future__ import annotations
 
+from itertools import chain
+
 import numpy as np
 
 from ..space import interpolate_pairs
@@ -31,7 +33,8 @@ from ..space import interpolate_pairs
 STRICT_FACTOR = 4.0
 #: first chunk sizes when checking one edge in bisection order: small first for early exit
 EDGE_CHUNKS = (1, 7, 24)
-#: most interpolated states held at once when checking a whole path
+#: most interpolated states held at once by any check (a whole path, or one long edge): about
+#: 4 MB of SE(3) states, so memory stays bounded whatever the path or the resolution
 MAX_BATCH = 65536
 
 
@@ -55,6 +58,36 @@ def bisection_order(n: int) -> np.ndarray:
     return i[np.argsort(-(j & -j), kind="stable")]
 
 
+def coarse_to_fine_chunks(n: int, size: int | None = None):
+    """Indices 1..n-1 of an edge split into n parts, coarse to fine (every 2^L-th index, then the
+    odd multiples of 2^(L-1), ... down to the odd indices), in chunks of at most ``size``
+    (default ``MAX_BATCH``): ``bisection_order`` without ever holding all n indices."""
+    size = size or MAX_BATCH
+    if n <= 1:
+        return
+    top = 1 << (int(n - 1).bit_length() - 1)  # the largest power of two <= n - 1
+    st = top
+    while st >= 1:
+        first, step = st, (st if st == top else 2 * st)
+        count = (n - 1 - first) // step + 1
+        for j in range(0, count, size):
+            yield first + step * np.arange(j, min(count, j + size), dtype=np.int64)
+        st //= 2
+
+
+def fraction_chunks(ns, size: int | None = None):
+    """The fractions ``k / n`` (0 excluded, 1 included) of the union of the grids of ``ns``,
+    increasing, in chunks of roughly ``size`` (default ``MAX_BATCH``) per grid: windows of the
+    finest grid, so memory stays bounded whatever the edge's length."""
+    size = size or MAX_BATCH
+    ns = [int(n) for n in ns]
+    m = max(ns)
+    for j0 in range(0, m, size):
+        j1 = min(m, j0 + size)
+        parts = [np.arange(j0 * n // m + 1, j1 * n // m + 1) / n for n in ns]
+        yield np.unique(np.concatenate(parts))
+
+
 # --- one resolution ------------------------------------------------------------------------
 def edge_valid(checker, a, b, resolution: float | None = None, check_ends: bool = True) -> bool:
     """True if the whole straight motion a -> b is valid at ``resolution`` (default: the checker's)."""
@@ -64,6 +97,9 @@ def edge_valid(checker, a, b, resolution: float | None = None, check_ends: bool 
     n = checker.segments(a, b, resolution)
     if n <= 1:
         return True
+    if n > MAX_BATCH:  # a long edge: never hold its whole discretisation
+        return all(checker.valid_batch(checker.space.interpolate(a, b, idx / n)).all()
+                   for idx in coarse_to_fine_chunks(n))
     ts = bisection_order(n) / n
     start = 0
     for size in (*EDGE_CHUNKS, len(ts)):
@@ -81,20 +117,38 @@ def last_valid(checker, a, b, ts: np.ndarray) -> tuple[bool, float]:
     in chunks of 16, 64, 256, ...: (all valid, the last valid fraction before the first invalid
     state, 0 if the first one is)."""
     checker.stats.edges += 1
+    return _walk(checker, a, b, _growing(ts))
+
+
+def _growing(ts: np.ndarray):
+    """``ts`` in chunks of 16, 64, 256, ... (capped at ``MAX_BATCH``): a blocked edge is found early."""
     s, size = 0, 16
     while s < len(ts):
-        ok = checker.valid_batch(checker.space.interpolate(a, b, ts[s:s + size]))
-        if not ok.all():
-            k = s + int(np.argmin(ok))
-            return False, float(ts[k - 1]) if k > 0 else 0.0
+        yield ts[s:s + size]
         s += size
-        size *= 4
+        size = min(4 * size, MAX_BATCH)
+
+
+def _walk(checker, a, b, chunks) -> tuple[bool, float]:
+    """Check increasing fractions chunk by chunk: (all valid, last valid fraction)."""
+    prev = 0.0
+    for ts in chunks:
+        if not len(ts):
+            continue
+        ok = checker.valid_batch(checker.space.interpolate(a, b, ts))
+        if not ok.all():
+            k = int(np.argmin(ok))
+            return False, float(ts[k - 1]) if k > 0 else prev
+        prev = float(ts[-1])
     return True, 1.0
 
 
 def edge_last_valid(checker, a, b, resolution: float | None = None) -> tuple[bool, float]:
     """``last_valid`` at one resolution (default: the checker's)."""
     n = checker.segments(a, b, resolution)
+    if n > MAX_BATCH:
+        checker.stats.edges += 1
+        return _walk(checker, a, b, fraction_chunks([n]))
     return last_valid(checker, a, b, np.arange(1, n + 1) / n)
 
 
@@ -138,7 +192,14 @@ def edges_valid(checker, states, resolutions=None, nodes: np.ndarray | None = No
         return out
     # states per edge, to cut the edges into blocks of bounded size (memory on long paths)
     d = checker.space.distance_many(states[todo], states[todo + 1])
-    per_edge = sum(np.maximum(1, np.ceil(d / r - 1e-9)).astype(np.int64) - 1 for r in resolutions)
+    counts = [np.maximum(1, np.ceil(d / r - 1e-9)).astype(np.int64) for r in resolutions]
+    per_edge = sum(counts) - len(counts)
+    long = per_edge > MAX_BATCH
+    for i in np.flatnonzero(long):  # a long edge alone, streamed: never all its states at once
+        e = todo[i]
+        ns = [int(c[i]) for c in counts]
+        out[e] = _walk(checker, states[e], states[e + 1], fraction_chunks(ns))[0]
+    todo, per_edge = todo[~long], per_edge[~long]
     block = np.cumsum(per_edge) // MAX_BATCH
     for k in np.unique(block):
         qs, owner = edge_states(checker.space, states, todo[block == k], resolutions)
@@ -161,6 +222,11 @@ def motion_valid(checker, a, b) -> bool:
     the strict one. Coarse to fine (every 64th state, 16th, 4th, all) in one ``valid_batch`` per
     level, so a blocked edge is usually rejected after a few states and a free one costs at
     most four calls."""
+    n, m = checker.segments(a, b), checker.segments(a, b, fine_resolution(checker))
+    if n + m > MAX_BATCH:  # a long edge: each resolution coarse to fine, in bounded chunks
+        checker.stats.edges += 1
+        return all(checker.valid_batch(checker.space.interpolate(a, b, idx / k)).all()
+                   for k in (n, m) for idx in chain([np.array([k])], coarse_to_fine_chunks(k)))
     ts = _grid(checker, a, b)
     checker.stats.edges += 1
     idx = np.arange(len(ts))
@@ -184,6 +250,10 @@ def quick_then_full(checker, a, b) -> bool:
 
 def motion_last_valid(checker, a, b) -> tuple[bool, float]:
     """``last_valid`` over both resolutions' states: (whole edge valid, the last valid fraction)."""
+    n, m = checker.segments(a, b), checker.segments(a, b, fine_resolution(checker))
+    if n + m > MAX_BATCH:
+        checker.stats.edges += 1
+        return _walk(checker, a, b, fraction_chunks([n, m]))
     return last_valid(checker, a, b, _grid(checker, a, b))
 
 
