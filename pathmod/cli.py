@@ -8,6 +8,7 @@ Every user error prints one line ``pathmod: error: ...`` and exits 2.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
@@ -15,13 +16,21 @@ import sys
 import numpy as np
 
 from .metrics import PathMetrics, evaluate
+from .progress import progress_bar
+from .repair import DEFAULT_TIME_BUDGET
 from .path import PathError, load_path
+from .resolution import expected_checks
 from .scene import SceneError
+from .validity.motion import STRICT_FACTOR
 from .validity import CHECKERS
 
 
 class CliError(Exception):
     """A user error: printed as one line, exit code 2."""
+
+
+#: the default of --max-checks: about a minute of MuJoCo checks on one core
+DEFAULT_MAX_CHECKS = 2e7
 
 
 # --- shared helpers ----------------------------------------------------------------------
@@ -97,7 +106,9 @@ def repair_report_text(summary) -> str:
         f = lambda v: "-" if v is None else f"{v:.4g}"
         out.append(f"smoothness {f(q['before']['smoothness'])} -> {f(q['after']['smoothness'])}, "
                    f"clearance (min over nodes) {f(q['before']['clearance_min'])} -> {f(q['after']['clearance_min'])}")
+    budget = [r for r in summary.reasons if r.startswith("time budget")]
     out.append(f"result: {'ACCEPTED' if summary.accepted else 'NOT ACCEPTED'}"
+               f"{': ' + budget[0] if budget and not summary.accepted else ''}"
                f" in {summary.seconds * 1000:.1f} ms, {summary.checks} validity checks")
     return "\n".join(out)
 
@@ -113,7 +124,8 @@ def method_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--postprocess", action="append", metavar="STAGE", help="post-processing stage (repeatable)")
     p.add_argument("--no-postprocess", action="store_true", help="skip post-processing")
     p.add_argument("--seed", type=int, default=0, help="random seed (same seed, same path)")
-    p.add_argument("--time-budget", type=float, help="seconds allowed for the repair")
+    p.add_argument("--time-budget", type=float, default=None,
+                   help=f"seconds allowed for the repair (default {DEFAULT_TIME_BUDGET:g}; 0: unlimited)")
 
 
 def settings_from_args(args):
@@ -135,10 +147,29 @@ def settings_from_args(args):
         except json.JSONDecodeError:
             params.setdefault(name, {})[field] = value
     post = () if args.no_postprocess else args.postprocess
+    budget = DEFAULT_TIME_BUDGET if args.time_budget is None else (args.time_budget or None)
+    if budget is not None and not (budget > 0 and np.isfinite(budget)):
+        raise CliError("--time-budget must be a positive number of seconds (0: unlimited)")
     try:
-        return make_settings(methods or None, params, args.seed, args.time_budget, post)
+        return make_settings(methods or None, params, args.seed, budget, post)
     except (ValueError, TypeError) as e:
         raise CliError(str(e)) from None
+
+
+def guard_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--max-checks", type=float, default=DEFAULT_MAX_CHECKS,
+                   help=f"refuse a job expected to run more validity checks than this (default {DEFAULT_MAX_CHECKS:.0e})")
+    p.add_argument("--force", action="store_true", help="run even above --max-checks")
+    p.add_argument("--progress", action="store_true", help="run even above --max-checks, with a progress bar on stderr")
+
+
+def guard(args, expected: int):
+    """Fail fast (CliError) when the job is expected to run more than ``--max-checks`` checks and
+    the user did not ask for it; a progress bar context when ``--progress``, else a no-op one."""
+    if expected > args.max_checks and not (args.force or args.progress):
+        raise CliError(f"this job would run about {expected:,} validity checks (more than --max-checks "
+                       f"{args.max_checks:.0e}): give a coarser --resolution, or --force / --progress to run it anyway")
+    return progress_bar(checker=None, total=expected) if args.progress else contextlib.nullcontext()
 
 
 # --- commands ----------------------------------------------------------------------------
@@ -148,7 +179,10 @@ def cmd_check(args) -> int:
     scene = scene.covering(path.states)  # as repair does: the path may define the workspace
     checker = open_checker(scene, args)
     print(rule_text(scene, checker, path.states, args.resolution is not None), file=sys.stderr if args.json else sys.stdout, flush=True)
-    m = evaluate(path, checker, scene.start, scene.goal)
+    with guard(args, expected_checks(scene.space, path.states, checker.resolution)) as bar:
+        if bar is not None:
+            bar.watch(checker)
+        m = evaluate(path, checker, scene.start, scene.goal)
     if args.json:
         print(json.dumps(m.as_dict()))
     else:
@@ -160,14 +194,20 @@ def cmd_check(args) -> int:
 def cmd_repair(args) -> int:
     from .repair import repair
     scene = open_scene(args)
-    checker = open_checker(scene, args)
     path = load_path(args.input, scene.space)
+    scene = scene.covering(path.states)  # the checker repair() will use: the progress bar watches it
+    checker = open_checker(scene, args)
     settings = settings_from_args(args)
     print(rule_text(scene, checker, path.states, args.resolution is not None), flush=True)
-    try:
-        report = repair(scene, path, settings, checker, query=args.query)
-    except ValueError as e:
-        raise CliError(str(e)) from None
+    # the strict node evaluation checks the path at the resolution and at a 4x finer one
+    fine = expected_checks(scene.space, path.states, checker.resolution / STRICT_FACTOR)
+    with guard(args, fine + expected_checks(scene.space, path.states, checker.resolution)) as bar:
+        if bar is not None:
+            bar.watch(checker)
+        try:
+            report = repair(scene, path, settings, checker, query=args.query)
+        except ValueError as e:
+            raise CliError(str(e)) from None
     report.path.metadata.update({"scene": scene.name, "repaired_by": list(settings.strategies), "seed": args.seed})
     report.path.save(args.output)
     summary = report.summary(scene)
@@ -222,6 +262,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_scene_args(p)
     p.add_argument("path", help="path file (.npy N x D, or .msgpack)")
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
+    guard_args(p)
     p.set_defaults(fn=cmd_check)
 
     p = sub.add_parser("repair", help="repair a path with the generic modifier")
@@ -232,6 +273,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="repair toward the scene's start/goal (default) or keep the path's own ends")
     p.add_argument("--json", metavar="FILE", help="also write the full report as JSON")
     method_args(p)
+    guard_args(p)
     p.set_defaults(fn=cmd_repair)
 
     p = sub.add_parser("scenes", help="list the built-in scenes, or export one")

@@ -156,6 +156,10 @@ def apply_strategy(states: np.ndarray, strategy, settings: ModifierSettings, ctx
     return new, reports
 
 
+#: the reason a repair whose budget ran out before a path was accepted gives
+TIME_BUDGET_REASON = "time budget ({:g} s) ran out"
+
+
 def modify(path: Path, checker, settings: ModifierSettings | None = None, start=None, goal=None,
            scene=None) -> ModifyResult:
     """Run the generic modifier. ``start``/``goal`` default to the path's first and last nodes."""
@@ -192,9 +196,14 @@ def modify(path: Path, checker, settings: ModifierSettings | None = None, start=
             break
         if ctx.expired():
             break
+    expired = deadline is not None and time.monotonic() > deadline
+    if used is None and expired and verdict is not None:
+        verdict.reasons.append(TIME_BUDGET_REASON.format(settings.time_budget))
     post = []
     if used is not None:
         for name in settings.postprocess:
+            if deadline is not None and time.monotonic() > deadline:
+                break  # the budget is spent: the accepted path as it is
             fn = lookup("postprocess", name)
             ctx = Context(checker, np.random.default_rng([settings.seed, 1000 + len(post)]), start, goal, deadline,
                           _params(settings, name), scene=scene)
