@@ -13,8 +13,9 @@ its own, while a genuinely thin part covers a share of the surface and does. A m
 than ``MIN_HIT_SHARE`` of the rays hit anything (an open surface, a lone panel) has thickness
 0: it is a surface.
 
-Rays go to Embree through trimesh when ``embreex`` is installed, else to MuJoCo's own BVH ray
-caster (``mj_rayMesh``): both are C. The result is cached on disk (``pathmod.cache``) keyed by a
+Rays: for a geom of a compiled scene, MuJoCo's own BVH ray caster (``mj_rayMesh``; the BVH is
+built at compile time, so nothing is built again); for a bare mesh, Embree through trimesh when
+``embreex`` is installed, else MuJoCo's caster on a one-mesh model. The result is cached on disk (``pathmod.cache``) keyed by a
 hash of the vertices, faces and these parameters, so a service loading the same scene again pays
 nothing.
 """

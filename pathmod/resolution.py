@@ -71,24 +71,14 @@ def geom_thickness(m: mujoco.MjModel, d: mujoco.MjData, g: int) -> float:
     if t in (int(G.mjGEOM_BOX), int(G.mjGEOM_ELLIPSOID)):
         return 2.0 * float(np.min(size[:3]))
     if t == int(G.mjGEOM_MESH):
-        from .meshes import mesh_thickness, mujoco_ray, _embree_ray
+        from .meshes import mesh_thickness, mujoco_ray
         mid = int(m.geom_dataid[g])
         va, vn, fa, fn = m.mesh_vertadr[mid], m.mesh_vertnum[mid], m.mesh_faceadr[mid], m.mesh_facenum[mid]
         v, f = np.asarray(m.mesh_vert[va:va + vn], float), np.asarray(m.mesh_face[fa:fa + fn])
-        # MuJoCo's ray caster on the compiled model when Embree is not installed (no recompiling)
-        return mesh_thickness(v, f, ray=_lazy(lambda: _embree_ray(v, f) or mujoco_ray(m, d, g)))
+        # MuJoCo's own ray caster on the compiled model: its BVH exists already, so 2048 rays cost
+        # about 40 ms even on 10^5 triangles, where building Embree's scene first cost 0.2-0.4 s
+        return mesh_thickness(v, f, ray=mujoco_ray(m, d, g))
     return 2.0 * float(np.min(m.geom_aabb[g, 3:]))
-
-
-def _lazy(make):
-    """A ray caster built on first use (a cache hit never builds it)."""
-    box = []
-
-    def ray(o, dirs):
-        if not box:
-            box.append(make())
-        return box[0](o, dirs)
-    return ray
 
 
 def lever(scene) -> float:

@@ -145,3 +145,29 @@ def test_given_resolution_never_measures_meshes(tmp_path):
     c = s.checker(resolution=0.1)
     assert c.resolution == 0.1 and "resolution_rule" not in s.__dict__
     assert math.isfinite(s.thinnest_part)
+
+
+def test_thickness_is_cached_by_content(tmp_path, monkeypatch):
+    import os
+    from pathmod import meshes
+    monkeypatch.setenv("PATHMOD_CACHE", str(tmp_path))
+    v, f = _slab_with_sliver()
+    assert mesh_thickness(v, f) == pytest.approx(0.3)
+    assert len(os.listdir(tmp_path / "thickness")) == 1
+    monkeypatch.setattr(meshes, "_measure", lambda *a: pytest.fail("measured again despite the cache"))
+    assert mesh_thickness(v, f) == pytest.approx(0.3)  # read back exactly, not measured
+    w = v.copy()
+    w[0, 0] += 1e-9  # other content, other key
+    assert meshes._key(w, f) != meshes._key(v, f)
+
+
+def test_apartment_sized_mesh_scene_measures_its_walls(tmp_path, monkeypatch):
+    """The load benchmark's synthetic OMPL.app problem (here with few triangles): the robust
+    measure finds the 8-unit walls, not the slivers where boxes meet."""
+    pytest.importorskip("trimesh")
+    from pathmod.bench.load import synthetic_apartment
+    monkeypatch.setenv("PATHMOD_CACHE", str(tmp_path / "cache"))
+    s = load_scene(synthetic_apartment(str(tmp_path), triangles=3000))
+    rule = s.resolution_rule
+    assert rule.geom == "env" and rule.thickness == pytest.approx(8.0, rel=1e-6)
+    assert rule.resolution == pytest.approx(2.0, rel=1e-6)

@@ -13,4 +13,5 @@ BENCHMARKS = {
     "compare": "benchmarks.compare:run",
     "streaming": "recorder.bench_streaming:run",  # live repair at stop vs batch (needs zenoh)
     "feedback": "recorder.feedback_bench:run",  # the feedback step at 1 kHz, and the scripted operator with it  # needs the repository checkout (benchmarks/ is not installed)
+    "load": "pathmod.bench.load:run",  # scene load time with the default resolution (meshes, arms)
 }
