@@ -37,8 +37,14 @@ class MessageError(ValueError):
         self.code = code
 
 
+def _bytes(blob, what: str) -> bytes:
+    if not isinstance(blob, (bytes, bytearray, memoryview)):  # bytes(10**12) would allocate a terabyte
+        raise MessageError(f"{what} must be bytes, got {type(blob).__name__}")
+    return bytes(blob)
+
+
 def _unpack(blob, limit: int, what: str) -> dict:
-    blob = bytes(blob)
+    blob = _bytes(blob, what)
     if len(blob) > limit:
         raise MessageError(f"{what} of {len(blob)} bytes exceeds the limit of {limit}", "too_large")
     try:
@@ -117,7 +123,7 @@ _SAMPLE = msgspec.msgpack.Decoder(_Sample)
 
 def decode_sample(blob, dim: int | None = None) -> dict:
     """A validated sample map; ``"q"`` decoded to a finite float64 vector (read-only)."""
-    blob = bytes(blob)
+    blob = _bytes(blob, "sample")
     if len(blob) > MAX_SAMPLE_BYTES:
         raise MessageError(f"sample of {len(blob)} bytes exceeds the limit of {MAX_SAMPLE_BYTES}")
     try:
@@ -225,11 +231,34 @@ def check_info(info) -> dict:
         raise MessageError(f"device info 'rate_hz' must be a positive number, got {r!r}")
     if not isinstance(info.get("space"), dict):
         raise MessageError("device info 'space' must be a space description map")
+    for k in ("run", "seq"):  # compared with the stream's: an integer or nothing
+        v = info.get(k)
+        if v is not None and (not isinstance(v, int) or isinstance(v, bool) or not 0 <= v < 2 ** 63):
+            raise MessageError(f"device info {k!r} must be a non-negative 63-bit integer, got {type(v).__name__}")
     try:  # the recorder builds the episode's path in this space
         space_from_description(info["space"])
     except ValueError as e:
         raise MessageError(f"device info 'space': {e}") from None
     return info
+
+
+def decode_info(blob) -> dict:
+    """A device's info message (its publication and its queryable's answer), checked, without
+    ``v`` and ``type``; ``seq`` (the heartbeat's last sequence number) may be present."""
+    m = _unpack(blob, MAX_SAMPLE_BYTES, "info")
+    m.pop("v", None)
+    m.pop("type", None)
+    return check_info(m)
+
+
+def decode_history(blob) -> list:
+    """A device's history reply ``{"type": "history", "device", "samples": [raw sample, ...]}``:
+    the raw samples (each still to be checked by ``decode_sample``)."""
+    m = _unpack(blob, MAX_PATH_BYTES, "history reply")
+    raws = m.get("samples", [])
+    if not isinstance(raws, list) or not all(isinstance(r, bytes) for r in raws):
+        raise MessageError("history reply 'samples' must be a list of raw samples")
+    return raws
 
 
 def pack(m: dict) -> bytes:

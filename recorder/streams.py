@@ -231,7 +231,7 @@ class Streams:
 
     def _on_info(self, key, payload: bytes, _) -> None:
         try:
-            m = messages.unpack(payload, "info")
+            m = messages.decode_info(payload)
             dev = Keys.chunk(key, -2)
             if m.get("device") != dev:
                 raise messages.MessageError("info device does not match its key")
@@ -243,8 +243,6 @@ class Streams:
         except ValueError as e:
             self._error("rejected", str(e))
             return
-        m.pop("v", None)
-        m.pop("type", None)
         last = m.pop("seq", None)
         if st.run is not None and m.get("run") is not None and m["run"] < st.run:
             return  # stale: from a previous run
@@ -307,8 +305,7 @@ class Streams:
         if not reply.ok:
             return
         try:
-            m = messages.unpack(reply.ok.payload.to_bytes(), "history reply", messages.MAX_PATH_BYTES)
-            raws = m.get("samples", [])
+            raws = messages.decode_history(reply.ok.payload.to_bytes())
         except messages.MessageError as e:
             self._error("rejected", f"history from {dev}: {e}")
             return

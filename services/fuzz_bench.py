@@ -183,9 +183,15 @@ def _fresh_request_id(data: bytes, i: int) -> bytes:
     return data
 
 
-def fuzz_repair(session, n: int, seed: int = 1, threads: int = 4, timeout: float = 30.0) -> collections.Counter:
+#: live replies that are findings: a bug (internal), a lost query, a worker that died on its input
+LIVE_FAILURES = ("internal", "missing", "undecodable", "worker_crashed")
+
+
+def fuzz_repair(session, n: int, seed: int = 1, threads: int = 4, timeout: float = 30.0,
+                found: list | None = None) -> collections.Counter:
     """Send ``n`` fuzzed requests to ``<prefix>/repair``; count the replies by kind (``reply`` or
-    the error code), ``missing`` (no reply in ``timeout``) and ``undecodable`` replies."""
+    the error code), ``missing`` (no reply in ``timeout``) and ``undecodable`` replies. Payloads
+    whose reply is in ``LIVE_FAILURES`` are appended to ``found`` as (kind, payload, message)."""
     import zenoh
     from .keys import Keys
     from .protocol import ErrorReply, Limits, ProtocolError, decode
@@ -201,17 +207,19 @@ def fuzz_repair(session, n: int, seed: int = 1, threads: int = 4, timeout: float
             if item is None:
                 return
             i, data = item
-            kind = "missing"
-            for r in session.get(key, payload=_fresh_request_id(data, i), timeout=timeout,
-                                 congestion_control=zenoh.CongestionControl.BLOCK):
+            data = _fresh_request_id(data, i)
+            kind, msg = "missing", ""
+            for r in session.get(key, payload=data, timeout=timeout, congestion_control=zenoh.CongestionControl.BLOCK):
                 try:
                     m = decode(r.ok.payload.to_bytes(), Limits(max_bytes=1 << 26))
-                    kind = m.code if isinstance(m, ErrorReply) else "reply"
+                    kind, msg = (m.code, m.message) if isinstance(m, ErrorReply) else ("reply", "")
                 except (ProtocolError, AttributeError):
                     kind = "undecodable"
                 break
             with lock:
                 counts[kind] += 1
+                if kind in LIVE_FAILURES and found is not None:
+                    found.append((kind, data, msg))
 
     ts = [threading.Thread(target=sender, daemon=True) for _ in range(threads)]
     for t in ts:
@@ -265,14 +273,14 @@ def real_episode(session, store: str, device_id: str = "fuzz-real", timeout: flo
                     s = json.load(f)
             except (OSError, ValueError):
                 continue
-            if s.get("device") == device_id and s.get("status") in ("finished", "done", "interrupted", "recovered"):
+            if s.get("device") == device_id and s.get("status") in ("complete", "interrupted"):
                 return s
     s = wait_until(stored, timeout) or {}
     return {"sent": stats["samples"], "stored": s.get("samples"), "lost": s.get("lost"), "status": s.get("status"),
             "lossless": s.get("samples") == stats["samples"] and s.get("lost") == 0}
 
 
-def live(n: int, seed: int) -> dict:
+def live(n: int, seed: int, corpus: str) -> dict:
     import zenoh
     from pathmod.repair import make_settings
     from pathmod.scenes import load_scene
@@ -297,7 +305,10 @@ def live(n: int, seed: int) -> dict:
                 if not wait_for_recorder(session, timeout=60):
                     raise RuntimeError("the recorder did not come up")
                 t0 = time.perf_counter()
-                out["repair"] = dict(fuzz_repair(session, n, seed))
+                found: list = []
+                out["repair"] = dict(fuzz_repair(session, n, seed, found=found))
+                out["repair_findings"] = [{"kind": k, "message": m, "file": save(corpus, "live-request", d)}
+                                          for k, d, m in found]
                 out["repair_seconds"] = time.perf_counter() - t0
                 scene = load_scene("narrow")
                 r = client.repair("narrow", scene.original_path(), make_settings(seed=1, time_budget=2), timeout=60)
@@ -308,6 +319,7 @@ def live(n: int, seed: int) -> dict:
             out["recorder_after"] = real_episode(session, store)
             st = status(session)
             out["recorder_counters"] = {k: st.get(k) for k in ("received", "rejected", "bad_control", "internal_errors")}
+            out["recorder_errors"] = [e for e in st.get("errors", []) if "Error" in e or "Exception" in e]
         finally:
             for p in procs:
                 p.terminate()
@@ -346,19 +358,23 @@ def run(args) -> int:
     failed = sum(r["crashes"] + r["hangs"] + r["internal"] for r in rows)
     live_n = args.live if args.live is not None else (200 if quick else 20_000)
     if live_n:
-        lv = live(live_n, args.fuzz_seed)
+        lv = live(live_n, args.fuzz_seed, out)
         result["live"] = lv
         rep, rec = lv["repair"], lv["recorder"]
         print(f"\nlive repair service: {sum(rep.values())} fuzzed requests in {lv['repair_seconds']:.0f} s: "
               + ", ".join(f"{k} {v}" for k, v in sorted(rep.items(), key=lambda kv: -kv[1])))
         print(f"  internal {rep.get('internal', 0)}, missing {rep.get('missing', 0)}; a real repair afterwards: "
               f"{'served' if lv['repair_after']['served'] else 'NOT served'}")
+        for f in lv["repair_findings"][:10]:
+            print(f"    {f['kind']}: {f['message'][:150]} ({f['file']})")
         print(f"live recorder: {sum(rec.values())} fuzzed payloads in {lv['recorder_seconds']:.0f} s: "
               + ", ".join(f"{k} {v}" for k, v in rec.items()))
         c, a = lv["recorder_counters"], lv["recorder_after"]
         print(f"  recorder counters {c}; a real episode afterwards: {a['stored']}/{a['sent']} samples stored, "
               f"lost {a['lost']}: {'lossless' if a['lossless'] else 'NOT lossless'}")
-        failed += rep.get("internal", 0) + rep.get("missing", 0) + rep.get("undecodable", 0)
+        for e in lv["recorder_errors"][:10]:
+            print(f"    {e[:200]}")
+        failed += sum(rep.get(k, 0) for k in LIVE_FAILURES)
         failed += rec.get("control missing", 0) + (c.get("internal_errors") or 0)
         failed += (not lv["repair_after"]["served"]) + (not a["lossless"])
     if args.json:

@@ -1,10 +1,10 @@
 """The fuzz targets: every decoder as its callers use it, with valid seeds and a usability check.
 
 ``targets()`` names them in the benchmark's table order: the wire protocol's ``request``,
-``reply``, ``path-msg`` and ``status`` (services/protocol.py ``decode`` then ``fit_states``), the
-capture side's ``sample``, ``info``, ``control`` and ``repaired`` (recorder/messages.py), the
-array ``codec`` (pathmod/codec.py), path files (``path-npy``, ``path-msgpack``: pathmod/path.py
-``load_path``) and ``episode`` files (recorder/episode_file.py ``read_records``, then
+``reply``, ``path-msg`` and ``status`` (services/protocol.py ``decode`` then ``fit_states``),
+the capture side's ``sample``, ``info``, ``history``, ``control`` and ``repaired``
+(recorder/messages.py), the array ``codec`` (pathmod/codec.py), path files (``path-npy``,
+``path-msgpack``: pathmod/path.py ``load_path``) and ``episode`` files (recorder/episode_file.py ``read_records``, then
 recorder/finalize.py ``load_episode``). A target's ``check`` says what its callers need of an
 accepted value: a request pickles for a worker and encodes again; a device's info gives a space
 and packs into the episode header; a loaded path saves again.
@@ -129,16 +129,24 @@ def _recorder_targets() -> list[Target]:
         i = M.device_info("op7", "narrow", _scene().space.describe(), 1000.0, "scripted", "op7", run=123)
         return [M.pack({"type": "info", **i}), M.pack({"type": "info", **i, "seq": 41})]
 
-    def info(b):  # what the recorder does with a device's info message
-        m = M.unpack(b, "info")
-        for k in ("v", "type", "seq"):
-            m.pop(k, None)
-        return M.check_info(m)
-
     def check_info(m):
         from pathmod.space import space_from_description
         space_from_description(m["space"])
+        for k in ("run", "seq"):  # compared with the stream's
+            assert m.get(k) is None or type(m[k]) is int, f"{k} is a {type(m[k]).__name__}"
         msgpack.packb(m, use_bin_type=True)  # the episode's header carries it
+
+    def history_seeds():
+        return [M.pack({"type": "history", "device": "op7", "samples": [M.encode_sample("op7", i, i, i, q) for i in range(3)]})]
+
+    def history(b):  # what the recorder does with a device's answer to its history query
+        out = []
+        for raw in M.decode_history(b):
+            try:
+                out.append(M.decode_sample(raw))
+            except M.MessageError:
+                pass  # counted and skipped, one sample at a time
+        return out
 
     def control_seeds():
         return [M.pack(m) for m in ({"op": "start", "device": "op7"}, {"op": "get", "episode": "op7-1", "states": True},
@@ -167,7 +175,8 @@ def _recorder_targets() -> list[Target]:
 
     return [Target("sample", sample, (M.MessageError,), sample_seeds, check_sample),
             Target("feedback", M.decode_feedback, (M.MessageError,), feedback_seeds, check_feedback),
-            Target("info", info, (M.MessageError,), info_seeds, check_info),
+            Target("info", M.decode_info, (M.MessageError,), info_seeds, check_info),
+            Target("history", history, (M.MessageError,), history_seeds, lambda ms: [check_sample(m) for m in ms]),
             Target("control", M.decode_control, (M.MessageError,), control_seeds,
                    lambda m: msgpack.packb(m, use_bin_type=True)),
             Target("repaired", M.decode_repaired, (M.MessageError, P.ProtocolError), repaired_seeds, check_repaired)]

@@ -415,13 +415,25 @@ def decode(data, limits: Limits = DEFAULT_LIMITS, expect: tuple[str, ...] | str 
 
 # --- fitting a path to a scene's space ---------------------------------------------------
 def fit_states(states: np.ndarray, space, limits: Limits = DEFAULT_LIMITS, rid=None) -> np.ndarray:
-    """States checked against ``space`` (a pathmod space): dimension, and for SE(3) quaternions
-    normalised within ``limits.quat_tolerance`` or rejected. Returns a new array."""
+    """States checked against ``space`` (a pathmod space): dimension, coordinates at most one
+    extent outside the bounds, and for SE(3) quaternions normalised within
+    ``limits.quat_tolerance`` or rejected. Returns a new array."""
     n, d = states.shape
     if d != space.dim:
         raise ProtocolError("bad_path", f"configurations have dimension {d}, the scene's {space.kind} space needs "
                             f"{space.dim}", rid)
     out = np.array(states, dtype=np.float64, copy=True)
+    if n:
+        # a node may stray outside the scene (it is then an invalid node to repair), but at most one
+        # extent of the bounds on each axis: an edge 1e77 long would need 1e77 interpolated checks
+        lo, hi = np.asarray(space.low, dtype=np.float64), np.asarray(space.high, dtype=np.float64)
+        k = len(lo)
+        span = hi - lo
+        far = (out[:, :k] < lo - span) | (out[:, :k] > hi + span)
+        if far.any():
+            i, j = (int(x) for x in np.argwhere(far)[0])
+            raise ProtocolError("bad_path", f"node {i} is far outside the scene: coordinate {j} is {out[i, j]:.6g}, the "
+                                f"bounds are {lo[j]:g}..{hi[j]:g} (nodes may stray one extent outside them)", rid)
     if space.kind == "se3" and n:
         q = out[:, 3:7]
         norms = np.sqrt(np.einsum("ij,ij->i", q, q))

@@ -161,3 +161,41 @@ def test_device_info_needs_a_usable_space():
     for space in ({"type": "se3", "low": 5}, {"type": "se3", "low": [1, 1, 1], "high": [0, 0, 0]}, {"type": "tesseract"}):
         with pytest.raises(M.MessageError, match="device info 'space'"):
             M.check_info({**good, "space": space})
+
+
+def test_device_info_run_and_seq_are_integers():
+    """Found by the live fuzzing: an info whose ``run`` was a list made the recorder's comparison
+    with the stream's run raise (an internal error per message)."""
+    from recorder import messages as M
+    good = M.device_info("d", "walls", {"type": "se3", "low": [0, 0, 0], "high": [1, 1, 1]}, 100.0, "scripted", run=5)
+    assert M.decode_info(M.pack({"type": "info", **good, "seq": 3}))["seq"] == 3
+    for k, v in (("run", [1]), ("run", "5"), ("seq", {}), ("run", 2 ** 63), ("seq", -1), ("run", True)):
+        with pytest.raises(M.MessageError, match=f"'{k}' must be a non-negative 63-bit integer"):
+            M.decode_info(M.pack({"type": "info", **good, k: v}))
+
+
+def test_history_reply_samples_must_be_raw_bytes():
+    """``bytes(n)`` of an integer allocates n zero bytes: a history reply listing 10**12 as a
+    sample must not reach it."""
+    from recorder import messages as M
+    raw = M.encode_sample("d", 0, 0, 0, np.zeros(7))
+    assert M.decode_history(M.pack({"type": "history", "device": "d", "samples": [raw]})) == [raw]
+    for samples in (10 ** 12, [10 ** 12], "abc", [raw, "x"], {"a": raw}):
+        with pytest.raises(M.MessageError, match="list of raw samples"):
+            M.decode_history(M.pack({"type": "history", "device": "d", "samples": samples}))
+    with pytest.raises(M.MessageError, match="must be bytes"):
+        M.decode_sample(10 ** 12)
+
+
+def test_far_away_nodes_are_rejected_when_fitted_to_the_scene():
+    from services.protocol import ProtocolError, fit_states
+    from pathmod.scenes import load_scene
+    s = load_scene("narrow")
+    states = s.original_path().states.copy()
+    fit_states(states, s.space)
+    states[3, 0] = s.space.high[0] + 0.9 * (s.space.high[0] - s.space.low[0])  # outside, within one extent
+    fit_states(states, s.space)
+    states[3, 0] = 6.24e77
+    with pytest.raises(ProtocolError, match="node 3 is far outside the scene") as e:
+        fit_states(states, s.space)
+    assert e.value.code == "bad_path"
