@@ -48,7 +48,7 @@ def cmd_serve_repair(args) -> int:
             auto_shard=(int(k), int(n)),
             auto_methods=tuple(args.auto_method) or None, auto_seed=args.auto_seed,
             auto_time_budget=args.auto_time_budget, auto_query=args.auto_query, drain_timeout=args.drain_timeout,
-            worker_threads=args.worker_threads,
+            worker_threads=args.worker_threads, worker_memory_mb=args.worker_memory,
             zenoh=_zenoh_conf(args, default_connect=(DEFAULT_ROUTER,)))
     except (ValueError, ImportError) as e:
         raise CliError(str(e)) from None
@@ -91,6 +91,9 @@ def _add_serve_repair(serve_sub) -> None:
                    help="recorded paths keep their own ends (path) or go to the scene's start/goal")
     p.add_argument("--worker-threads", type=int,
                    help="MuJoCo batch threads per worker (default: cores divided among the workers)")
+    p.add_argument("--worker-memory", type=float, default=2048, metavar="MB",
+                   help="megabytes a worker may grow past its start (RLIMIT_AS); a request needing more fails "
+                        "with 'resource' (0: no limit)")
     p.add_argument("--drain-timeout", type=float, default=10.0, help="seconds running work may finish on shutdown")
     add_zenoh_args(p)
     p.set_defaults(fn=cmd_serve_repair)

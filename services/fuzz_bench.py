@@ -34,20 +34,12 @@ import tempfile
 import threading
 import time
 
-from .procs import ROOT, child_env, free_port, wait_until
+from .procs import ROOT, child_env, free_port, limit_memory, wait_until
 
 PREFIX = "pathmod"
 
 
 # --- offline: one child process per decoder ----------------------------------------------------
-def _vm_bytes() -> int:
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith("VmSize:"):
-                return int(line.split()[1]) * 1024
-    return 0
-
-
 def child(name: str, start: int, stop: int, skip: set, seed: int, time_limit: float, memory_mb: float, out: str,
           progress_file: str) -> None:
     """Run inputs ``start..stop-1`` (but ``skip``) of decoder ``name``; print a JSON line of counts
@@ -57,8 +49,7 @@ def child(name: str, start: int, stop: int, skip: set, seed: int, time_limit: fl
     t = targets()[name]
     seeds = t.seeds()
     fuzz.install_alarm()
-    limit = _vm_bytes() + int(memory_mb * 1024 * 1024)
-    resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
+    limit_memory(memory_mb)
     with open(progress_file, "r+b") as f:
         mark = mmap.mmap(f.fileno(), 8)
     counts: collections.Counter = collections.Counter()

@@ -12,10 +12,12 @@ and packs into the episode header; a loaded path saves again.
 
 from __future__ import annotations
 
+import atexit
 import functools
 import os
 import pickle
 import random
+import shutil
 import struct
 import tempfile
 
@@ -186,7 +188,9 @@ def _file_targets() -> list[Target]:
     from pathmod.codec import CodecError, decode_array, encode_array, unpack_limited
     from pathmod.path import Path, PathError, load_path
 
-    tmp = tempfile.mkdtemp(prefix="pathmod-fuzz-")
+    # in memory where there is a tmpfs: an open() on this machine's disk costs milliseconds
+    tmp = tempfile.mkdtemp(prefix="pathmod-fuzz-", dir="/dev/shm" if os.path.isdir("/dev/shm") else None)
+    atexit.register(shutil.rmtree, tmp, True)
 
     def codec(b):
         try:

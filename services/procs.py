@@ -46,3 +46,20 @@ def stop_process(p: subprocess.Popen, timeout: float = 10.0) -> int:
             p.kill()
             p.wait()
     return p.returncode
+
+
+def limit_memory(extra_mb: float) -> int:
+    """Cap this process's address space (``RLIMIT_AS``) at its size now plus ``extra_mb`` MB, so an
+    allocation past it raises MemoryError here instead of the kernel's OOM killer picking a
+    victim on the machine. Returns the limit in bytes (0: ``extra_mb`` <= 0, nothing set)."""
+    if not extra_mb or extra_mb <= 0:
+        return 0
+    import resource
+    with open("/proc/self/status") as f:
+        size = next((int(line.split()[1]) * 1024 for line in f if line.startswith("VmSize:")), 0)
+    limit = size + int(extra_mb * 1024 * 1024)
+    _, hard = resource.getrlimit(resource.RLIMIT_AS)
+    if hard != resource.RLIM_INFINITY:
+        limit = min(limit, hard)
+    resource.setrlimit(resource.RLIMIT_AS, (limit, hard))
+    return limit

@@ -41,6 +41,7 @@ ERROR_CODES = {
     "busy": "the service's queue is full; retry later or on another service",
     "timeout": "the repair exceeded its time budget; the worker was stopped",
     "worker_crashed": "the worker process died while repairing this request",
+    "resource": "the repair needed more memory than a worker may use (the service's --worker-memory)",
     "conflict": "this request id was already used for a different request",
     "not_found": "no such device or episode (recorder control)",
     "invalid_state": "the device or episode is not in a state that allows this (recorder control: already "

@@ -56,6 +56,8 @@ class RepairServiceConfig:
     (k, n) takes only paths whose id hashes to k modulo n, so n services split the stream.
     drain_timeout: seconds in-flight work may take to finish on shutdown. worker_threads: MuJoCo
     batch threads per worker (None: the cores divided among the workers, at least 1).
+    worker_memory_mb: megabytes a worker's address space may grow past its size at start
+    (RLIMIT_AS); a request that needs more fails alone with ``resource`` (0: no limit).
     """
 
     prefix: str = DEFAULT_PREFIX
@@ -78,6 +80,7 @@ class RepairServiceConfig:
     auto_query: str = "path"
     drain_timeout: float = 10.0
     worker_threads: int | None = None
+    worker_memory_mb: float = 2048.0
     zenoh: object = None  # a zenoh.Config for main(); None: zenoh's defaults
     log: object = field(default=None, repr=False)  # callable(str) for one-line events; None: stderr
 
@@ -142,7 +145,8 @@ class RepairService:
     # --- lifecycle -----------------------------------------------------------------------
     def start(self) -> "RepairService":
         c = self.config
-        self._handles = [WorkerHandle(i, c.scene_dir, c.plugins, c.worker_threads) for i in range(c.workers)]
+        self._handles = [WorkerHandle(i, c.scene_dir, c.plugins, c.worker_threads, memory_mb=c.worker_memory_mb or None)
+                         for i in range(c.workers)]
         try:
             for h in self._handles:
                 h.start()

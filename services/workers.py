@@ -87,7 +87,7 @@ def encode_reply(info: dict, scene, states, summary, seconds: float) -> bytes:
     return encode(reply)
 
 
-def _worker_main(conn, scene_dir, plugins, nthread):
+def _worker_main(conn, scene_dir, plugins, nthread, memory_mb=None):
     # Ctrl-C reaches the whole process group; the service decides what happens to running work
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
@@ -95,6 +95,9 @@ def _worker_main(conn, scene_dir, plugins, nthread):
             importlib.import_module(mod)
         from .scene_registry import SceneRegistry
         registry = SceneRegistry(scene_dir)
+        if memory_mb:
+            from .procs import limit_memory
+            limit_memory(memory_mb)
     except Exception as e:
         conn.send(("failed", f"{type(e).__name__}: {e}"))
         return
@@ -110,12 +113,17 @@ def _worker_main(conn, scene_dir, plugins, nthread):
         try:
             answer = run_task(task, registry, checkers, lambda done: conn.send(("loaded" if done else "loading",)),
                               nthread)
+        except MemoryError:  # past the worker's memory limit: this request fails alone
+            answer = ("error", "resource", f"the repair needed more memory than a worker may use ({memory_mb:g} MB "
+                      "above its start); ask for less (smaller parameters, a shorter path)")
         except Exception as e:  # a bug in a strategy must not take the worker down
             answer = ("error", "internal", f"{type(e).__name__}: {e}")
         try:
             conn.send(answer)
         except (OSError, ValueError):
             return
+        if answer[1:2] == ("resource",):
+            return  # start afresh: the owner replaces a worker it finds dead before the next task
 
 
 class WorkerStartError(RuntimeError):
@@ -126,10 +134,13 @@ class WorkerHandle:
     """One worker process and its pipe."""
 
     def __init__(self, index: int, scene_dir: str | None = None, plugins=(), nthread: int | None = None,
-                 start_timeout: float = 60.0):
+                 start_timeout: float = 60.0, memory_mb: float | None = None):
         """nthread: threads of the worker's MuJoCo batch checker (None: all cores; a pool of
-        workers should split the cores between them, or they fight over them)."""
+        workers should split the cores between them, or they fight over them). memory_mb: how
+        far the worker's address space may grow past its size at start (RLIMIT_AS; None: no limit);
+        a request that needs more gets a ``resource`` error."""
         self.index, self.scene_dir, self.plugins, self.nthread = index, scene_dir, tuple(plugins), nthread
+        self.memory_mb = memory_mb
         self.start_timeout = start_timeout
         self.proc = self.conn = None
         self.closed = False
@@ -138,7 +149,7 @@ class WorkerHandle:
     def start(self) -> None:
         ctx = _context()
         parent, child = ctx.Pipe()
-        proc = ctx.Process(target=_worker_main, args=(child, self.scene_dir, self.plugins, self.nthread),
+        proc = ctx.Process(target=_worker_main, args=(child, self.scene_dir, self.plugins, self.nthread, self.memory_mb),
                            name=f"pathmod-repair-worker-{self.index}", daemon=True)
         try:
             proc.start()
@@ -192,6 +203,9 @@ class WorkerHandle:
                 elif msg == ("loaded",):
                     limit = timeout
                 else:
+                    if msg[:2] == ("error", "resource"):  # the worker exits after it: replace it now, so
+                        self.proc.join(5.0)  # the next task does not meet a dying process
+                        self._replace()
                     return msg
         except (EOFError, OSError, BrokenPipeError):
             self.proc.join(1.0)

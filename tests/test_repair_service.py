@@ -581,3 +581,20 @@ def test_a_worker_that_fails_to_start_can_still_be_closed(monkeypatch):
         h.start()
     h.close()
     assert h.proc is None and h.conn is None
+
+
+def test_a_request_past_the_worker_memory_limit_fails_alone(narrow):
+    """Workers run under RLIMIT_AS: 20 million random-walk directions per node (1 GB of them for
+    SE(3)) is a ``resource`` error for that request; the worker is replaced, the next one is served."""
+    port = free_port()
+    cfg = RepairServiceConfig(service_id="t-mem", workers=1, worker_memory_mb=512, default_time_budget=5.0, **QUIET)
+    with zenoh.open(loopback_config(port, listen=True)) as ss, zenoh.open(loopback_config(port)) as cs:
+        with RepairService(cfg, ss) as svc, RepairClient(cs) as client:
+            wait_alive(cs, "t-mem")
+            with pytest.raises(RemoteError, match="more memory than a worker may use") as e:
+                client.repair("narrow", narrow.original_path(),
+                              make_settings(["random-walk"], {"random-walk": {"directions": 20_000_000}}, seed=1), timeout=60)
+            assert e.value.code == "resource"
+            good = client.repair("narrow", narrow.original_path(), make_settings(seed=1, time_budget=5), timeout=60)
+            assert isinstance(good, RepairReply) and good.service == "t-mem"
+            assert svc._handles[0].restarts == 1  # replaced once, for the request that ran out
