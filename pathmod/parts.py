@@ -16,6 +16,7 @@ This module imports no part: ``pathmod.builtins`` registers the built-in ones (i
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping
@@ -148,6 +149,35 @@ class Strategy:
         raise NotImplementedError
 
 
+def param(default, lo, hi):
+    """A part parameter: its default and its inclusive range ``lo..hi``. The range and the type
+    (int or float, finite) are checked when settings are made, so no request can ask for
+    unbounded work (``max_steps: 2**63``); docs/strategies.md lists every range."""
+    return field(default=default, metadata={"range": (lo, hi)})
+
+
+def check_ranges(p, who: str) -> None:
+    """Raise a ValueError naming ``who`` when a field of the params dataclass ``p`` declared with
+    ``param`` is of the wrong type or out of its range."""
+    import dataclasses
+    for f in dataclasses.fields(p):
+        if "range" not in f.metadata:
+            continue
+        lo, hi = f.metadata["range"]
+        v = getattr(p, f.name)
+        kind = f.type if isinstance(f.type, str) else f.type.__name__
+        if kind == "int":
+            ok, what = isinstance(v, int) and not isinstance(v, bool), "an integer"
+        else:
+            ok, what = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v), "a number"
+        if not ok or not lo <= v <= hi:
+            raise ValueError(f"{who}: {f.name} must be {what} in {_num(lo)}..{_num(hi)}, got {v!r}"[:300])
+
+
+def _num(x) -> str:
+    return f"{x:,}" if isinstance(x, int) else f"{x:g}"
+
+
 def make_params(cls, given, who: str):
     """``cls(**given)``, with a clear ValueError naming ``who`` for an unknown or bad parameter."""
     import dataclasses
@@ -159,9 +189,11 @@ def make_params(cls, given, who: str):
         raise ValueError(f"{who}: unknown parameter(s) {', '.join(sorted(map(str, unknown)))} "
                          f"(known: {', '.join(sorted(names))})")
     try:
-        return cls(**given)
+        p = cls(**given)
     except TypeError as e:
         raise ValueError(f"{who}: {e}") from None
+    check_ranges(p, who)
+    return p
 
 
 def check_params(params: Mapping) -> None:

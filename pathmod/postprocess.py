@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .parts import Context, make_params, register
+from .parts import Context, make_params, param, register
 from .path import Path, arc_lengths, locate
 from .validity.motion import edge_valid, motion_valid, quick_then_full
 
@@ -47,10 +47,10 @@ def _point_at(space, q: np.ndarray, cum: np.ndarray, s: float) -> tuple[int, np.
 # --- shortcut ------------------------------------------------------------------------
 @dataclass(frozen=True)
 class ShortcutParams:
-    max_steps: int = 100  # random shortcut attempts
-    max_empty_steps: int = 20  # stop after this many attempts in a row that changed nothing
+    max_steps: int = param(100, 0, 1_000_000)  # random shortcut attempts
+    max_empty_steps: int = param(20, 0, 1_000_000)  # stop after this many attempts in a row that changed nothing
     greedy: bool = True  # run the greedy farthest-jump pass first
-    time_limit: float = 10.0  # seconds: a safety net (results should not depend on machine speed)
+    time_limit: float = param(10.0, 1e-3, 3600)  # seconds: a safety net (results should not depend on machine speed)
 
 
 def greedy_shortcut(q: np.ndarray, checker, deadline: float = float("inf")) -> np.ndarray:
@@ -142,9 +142,9 @@ def shortcut(path: Path, ctx: Context) -> Path:
 # --- partial shortcut ----------------------------------------------------------------
 @dataclass(frozen=True)
 class PartialShortcutParams:
-    max_steps: int = 100
-    max_empty_steps: int = 30
-    time_limit: float = 10.0  # seconds: a safety net only
+    max_steps: int = param(100, 0, 1_000_000)
+    max_empty_steps: int = param(30, 0, 1_000_000)
+    time_limit: float = param(10.0, 1e-3, 3600)  # seconds: a safety net only
 
 
 def _components(space) -> list[np.ndarray]:
@@ -193,10 +193,10 @@ def partial_shortcut(path: Path, ctx: Context) -> Path:
 # --- reduce vertices -----------------------------------------------------------------
 @dataclass(frozen=True)
 class ReduceVerticesParams:
-    max_steps: int = 0  # 0: as many as the path has nodes (OMPL's default)
-    max_empty_steps: int = 0  # 0: as many as the path has nodes
-    range_ratio: float = 0.33  # how far apart (in nodes, as a fraction of the path) a pair may be
-    time_limit: float = 10.0  # seconds: a safety net only
+    max_steps: int = param(0, 0, 10_000_000)  # 0: as many as the path has nodes (OMPL's default)
+    max_empty_steps: int = param(0, 0, 10_000_000)  # 0: as many as the path has nodes
+    range_ratio: float = param(0.33, 0, 1)  # how far apart (in nodes, as a fraction of the path) a pair may be
+    time_limit: float = param(10.0, 1e-3, 3600)  # seconds: a safety net only
 
 
 @register("postprocess", "reduce-vertices", params=ReduceVerticesParams)
@@ -228,10 +228,10 @@ def reduce_vertices(path: Path, ctx: Context) -> Path:
 # --- B-spline-style smoothing --------------------------------------------------------
 @dataclass(frozen=True)
 class SmoothParams:
-    max_steps: int = 3  # subdivide-and-smooth rounds (OMPL: 5)
-    min_change: float = 0.0  # skip moves smaller than this (space distance units)
-    max_nodes: int = 2000  # stop subdividing beyond this many nodes
-    time_limit: float = 10.0  # seconds: a safety net only
+    max_steps: int = param(3, 0, 20)  # subdivide-and-smooth rounds (OMPL: 5)
+    min_change: float = param(0.0, 0, 1e6)  # skip moves smaller than this (space distance units)
+    max_nodes: int = param(2000, 2, 1_000_000)  # stop subdividing beyond this many nodes
+    time_limit: float = param(10.0, 1e-3, 3600)  # seconds: a safety net only
 
 
 def _subdivide(q: np.ndarray, checker) -> np.ndarray:
@@ -280,8 +280,8 @@ def smooth(path: Path, ctx: Context) -> Path:
 # --- resample ------------------------------------------------------------------------
 @dataclass(frozen=True)
 class ResampleParams:
-    spacing: float = 0.0  # target node spacing (space distance units); 0: 8 x the checker's resolution
-    time_limit: float = 10.0  # seconds: a safety net only
+    spacing: float = param(0.0, 0, 1e6)  # target node spacing (space distance units); 0: 8 x the checker's resolution
+    time_limit: float = param(10.0, 1e-3, 3600)  # seconds: a safety net only
 
 
 @register("postprocess", "resample", params=ResampleParams)

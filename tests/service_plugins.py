@@ -1,5 +1,6 @@
 """Strategies that misbehave on purpose, loaded into repair-service workers with ``--plugin``:
-one ignores its deadline (timeout handling), one kills its process (crash handling)."""
+one ignores its deadline (timeout handling), one allocates too much (the memory limit), one
+kills its process (crash handling)."""
 
 import os
 import time
@@ -20,6 +21,22 @@ class Sleep(Strategy):
     def modify(self, segment, ctx):
         time.sleep(self.params.seconds)  # deliberately deaf to ctx.deadline
         return SegmentOutcome(ctx.states[segment.lo:segment.hi], False, "slept")
+
+
+@dataclass(frozen=True)
+class HogParams:
+    megabytes: float = 1024.0
+
+
+@register("strategy", "test-hog")
+class Hog(Strategy):
+    """Allocates and touches ``megabytes`` (the worker memory limit's test)."""
+    Params = HogParams
+
+    def modify(self, segment, ctx):
+        import numpy as np
+        block = np.ones(int(self.params.megabytes * 2 ** 20 / 8))
+        return SegmentOutcome(ctx.states[segment.lo:segment.hi], False, f"held {block.nbytes} bytes")
 
 
 @register("strategy", "test-crash")

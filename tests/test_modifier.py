@@ -153,3 +153,37 @@ def test_path_evaluators(walls):
     assert lookup("path_evaluator", "strict")(ok, ctx2).accepted
     ctx3 = Context(c, np.random.default_rng(0), walls.start, walls.goal)
     assert "does not start at the start" in lookup("path_evaluator", "valid")(ok, ctx3).reasons
+
+
+def test_every_numeric_parameter_of_a_built_in_part_has_a_range():
+    """No request can ask for unbounded work: each int or float parameter of the built-in parts is
+    declared with ``param(default, lo, hi)``; out of range, of the wrong type or not finite, it is
+    refused when settings are made, naming the part."""
+    import dataclasses
+    from pathmod.parts import KINDS, REGISTRY, check_params
+    from pathmod.repair import make_settings  # noqa: F401  (registers the built-ins)
+    checked = 0
+    for kind in KINDS:
+        for name, part in REGISTRY[kind].items():
+            cls = getattr(part, "Params", None)
+            if cls is None or part.__module__.startswith(("service_plugins", "tests")):
+                continue
+            for f in dataclasses.fields(cls):
+                if f.type in ("bool", bool):
+                    continue
+                assert "range" in f.metadata, f"{name}.{f.name} has no range"
+                lo, hi = f.metadata["range"]
+                assert lo <= f.default <= hi, f"{name}.{f.name}: default outside its range"
+                for bad in (hi * 2 + 1, lo - 1, float("nan"), "3", None):
+                    with pytest.raises(ValueError, match=f"{name}: {f.name} must be"):
+                        check_params({name: {f.name: bad}})
+                checked += 1
+    assert checked >= 20
+
+
+def test_max_steps_of_2_63_is_refused():
+    from pathmod.repair import make_settings
+    with pytest.raises(ValueError, match=r"random-walk: max_steps must be an integer in 1..1,000, got 9223372036854775808"):
+        make_settings(["random-walk"], {"random-walk": {"max_steps": 2 ** 63}})
+    with pytest.raises(ValueError, match="shortcut: max_steps must be an integer"):
+        make_settings(None, {"shortcut": {"max_steps": 2 ** 63}})

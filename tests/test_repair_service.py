@@ -584,17 +584,24 @@ def test_a_worker_that_fails_to_start_can_still_be_closed(monkeypatch):
 
 
 def test_a_request_past_the_worker_memory_limit_fails_alone(narrow):
-    """Workers run under RLIMIT_AS: 20 million random-walk directions per node (1 GB of them for
-    SE(3)) is a ``resource`` error for that request; the worker is replaced, the next one is served."""
+    """Workers run under RLIMIT_AS: a repair that allocates past it is a ``resource`` error for
+    that request; the worker is replaced and the next request is served. (20 million random-walk
+    directions, which once took a worker past 900 MB, are out of range now: ``bad_settings``.)"""
     port = free_port()
-    cfg = RepairServiceConfig(service_id="t-mem", workers=1, worker_memory_mb=512, default_time_budget=5.0, **QUIET)
+    cfg = RepairServiceConfig(service_id="t-mem", workers=1, worker_memory_mb=256, default_time_budget=5.0,
+                              plugins=PLUGINS, **QUIET)
     with zenoh.open(loopback_config(port, listen=True)) as ss, zenoh.open(loopback_config(port)) as cs:
         with RepairService(cfg, ss) as svc, RepairClient(cs) as client:
             wait_alive(cs, "t-mem")
             with pytest.raises(RemoteError, match="more memory than a worker may use") as e:
                 client.repair("narrow", narrow.original_path(),
-                              make_settings(["random-walk"], {"random-walk": {"directions": 20_000_000}}, seed=1), timeout=60)
+                              make_settings(["test-hog"], {"test-hog": {"megabytes": 1024}}, seed=1), timeout=60)
             assert e.value.code == "resource"
+            req = request_from_settings("narrow", narrow.original_path(), make_settings(["random-walk"], seed=1))
+            req.params = {"random-walk": {"directions": 20_000_000}}  # past the client's own check
+            with pytest.raises(RemoteError, match="directions must be an integer in 1..1,000") as e:
+                client.submit(req, timeout=60)
+            assert e.value.code == "bad_settings"
             good = client.repair("narrow", narrow.original_path(), make_settings(seed=1, time_budget=5), timeout=60)
             assert isinstance(good, RepairReply) and good.service == "t-mem"
             assert svc._handles[0].restarts == 1  # replaced once, for the request that ran out

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..parts import Context, Segment, SegmentOutcome, Strategy, register
+from ..parts import Context, Segment, SegmentOutcome, Strategy, param, register
 from ..path import arc_lengths, locate
 from ..postprocess import greedy_shortcut
 from ..space import quat_conj, quat_mul, quat_normalize
@@ -39,22 +39,16 @@ from .rrt_connect import REACHED, TRAPPED, RRTConnect, Tree, dedupe, join
 
 @dataclass(frozen=True)
 class BridgeParams:
-    max_samples: int = 2000  # samples per bridge attempt (each widening gets a fresh budget)
+    max_samples: int = param(2000, 1, 1_000_000)  # samples per bridge attempt (each widening gets a fresh budget)
     # seconds per bridge attempt: a safety net only, so that results do not depend on the
     # machine's speed (the sample budget is what normally ends a failing attempt)
-    time_limit: float = 20.0
-    uniform_fraction: float = 0.1  # share of samples drawn anywhere in bounds
-    shift_fraction: float = 0.3  # share of iterations that try the hint shifted as a whole
-    retract: int = 3  # contact-guided corrections of a shifted hint (0: none)
-    range_fraction: float = 0.1  # longest extension, as a fraction of the space's extent
-    widen: int = 3  # how many times a failing segment may be widened
+    time_limit: float = param(20.0, 1e-3, 3600)
+    uniform_fraction: float = param(0.1, 0, 1)  # share of samples drawn anywhere in bounds
+    shift_fraction: float = param(0.3, 0, 1)  # share of iterations that try the hint shifted as a whole
+    retract: int = param(3, 0, 100)  # contact-guided corrections of a shifted hint (0: none)
+    range_fraction: float = param(0.1, 1e-6, 1)  # longest extension, as a fraction of the space's extent
+    widen: int = param(3, 0, 100)  # how many times a failing segment may be widened
     simplify: bool = True  # shortcut the bridge itself before returning it
-
-    def __post_init__(self):
-        if self.max_samples < 1 or not self.time_limit > 0 or not 0 <= self.uniform_fraction <= 1:
-            raise ValueError("bridge needs max_samples >= 1, time_limit > 0, 0 <= uniform_fraction <= 1")
-        if not self.range_fraction > 0 or self.widen < 0:
-            raise ValueError("bridge needs range_fraction > 0 and widen >= 0")
 
 
 class _Planner:

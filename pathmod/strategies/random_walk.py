@@ -16,18 +16,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..parts import Context, Segment, SegmentOutcome, Strategy, register
+from ..parts import Context, Segment, SegmentOutcome, Strategy, param, register
 
 
 @dataclass(frozen=True)
 class RandomWalkParams:
-    directions: int = 5  # d: random directions per invalid node
-    max_steps: int = 5  # m: steps walked along a direction before giving up on it
-    step_size: float = 0.1  # s: length of one step, in the space's distance units
-
-    def __post_init__(self):
-        if self.directions < 1 or self.max_steps < 1 or not self.step_size > 0:
-            raise ValueError("a random walk needs directions >= 1, max_steps >= 1, step_size > 0")
+    directions: int = param(5, 1, 1000)  # d: random directions per invalid node
+    max_steps: int = param(5, 1, 1000)  # m: steps walked along a direction before giving up on it
+    step_size: float = param(0.1, 1e-9, 1e6)  # s: length of one step, in the space's distance units
 
 
 @register("strategy", "random-walk")
@@ -44,6 +40,8 @@ class RandomWalk(Strategy):
         for i in range(segment.lo, segment.hi):
             node = states[i]
             for direction in space.random_directions(ctx.rng, p.directions):
+                if ctx.expired():  # the time budget bounds the walk whatever its parameters
+                    break
                 q = node
                 for _ in range(p.max_steps):
                     q = space.step(q, direction, p.step_size)

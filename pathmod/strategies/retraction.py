@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from ..parts import Context, Segment, SegmentOutcome, Strategy, register
+from ..parts import Context, Segment, SegmentOutcome, Strategy, param, register
 from ..space import quat_from_rotvec, quat_mul, quat_normalize
 from ..standard_parts import anchors
 from ..validity.motion import STRICT_FACTOR, edge_states, fine_resolution, motion_valid
@@ -29,14 +29,10 @@ from ..validity.motion import STRICT_FACTOR, edge_states, fine_resolution, motio
 
 @dataclass(frozen=True)
 class RetractionParams:
-    iterations: int = 6  # contact reads per node before giving up on it
-    margin: float = 0.5  # extra distance past the contact, in units of the checker's resolution
-    rotation_gain: float = 0.3  # free body: how readily a step rotates (1: as readily as it translates)
+    iterations: int = param(6, 1, 1000)  # contact reads per node before giving up on it
+    margin: float = param(0.5, 0, 1000)  # extra distance past the contact, in units of the checker's resolution
+    rotation_gain: float = param(0.3, 0, 100)  # free body: how readily a step rotates (1: as readily as it translates)
     keep_partial: bool = False  # on failure, return the freed nodes (True) or the segment as it was
-
-    def __post_init__(self):
-        if self.iterations < 1 or self.margin < 0 or self.rotation_gain < 0:
-            raise ValueError("retraction needs iterations >= 1, margin >= 0, rotation_gain >= 0")
 
 
 class Retractor:
