@@ -20,9 +20,10 @@ ALLOWED_DTYPES = {"<f8": np.float64, "<f4": np.float32, "<i8": np.int64, "<u8": 
 MAX_DEPTH = 32
 #: most dimensions of a decoded array (numpy's own limit is 64)
 MAX_NDIM = 32
-#: most maps and lists one message may unpack to: a byte of msgpack can be an empty list of 56
-#: bytes, so without a count 16 MiB of hostile input cost a gigabyte and seconds of allocation
-MAX_CONTAINERS = 100_000
+#: most maps and lists, with their entries, one message may unpack to: a byte of msgpack can be an
+#: empty list of 56 bytes or a list entry, so without a count 16 MiB of hostile input cost a
+#: gigabyte, or 16 million entries that every later walk over the message (depth, pickling) pays for
+MAX_ITEMS = 1_000_000
 
 
 class CodecError(ValueError):
@@ -44,16 +45,17 @@ def check_depth(obj, limit: int = MAX_DEPTH, what: str = "message") -> None:
             todo.extend((k, d + 1) for k in o if isinstance(k, tuple))
 
 
-def unpack_limited(data, max_containers: int = MAX_CONTAINERS, **kw):
-    """``msgpack.unpackb(data, **kw)`` that stops with a CodecError past ``max_containers`` maps
-    and lists (counted as they are built, so the limit holds before the memory is spent)."""
-    left = max_containers
+def unpack_limited(data, max_items: int = MAX_ITEMS, **kw):
+    """``msgpack.unpackb(data, **kw)`` that stops with a CodecError past ``max_items`` maps, lists
+    and their entries (counted as each container is built, so the limit holds before the rest of
+    the message is spent)."""
+    left = max_items
 
     def count(o):
         nonlocal left
-        left -= 1
+        left -= 1 + len(o)
         if left < 0:
-            raise CodecError(f"more than {max_containers} maps and lists in one message")
+            raise CodecError(f"more than {max_items} maps, lists and entries in one message")
         return o
     return msgpack.unpackb(data, list_hook=count, object_hook=count, **kw)
 

@@ -14,7 +14,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from pathmod.codec import MAX_CONTAINERS, CodecError, check_depth, unpack_limited
+from pathmod.codec import MAX_ITEMS, CodecError, check_depth, unpack_limited
 from services import fuzz
 from services.fuzz_targets import targets
 
@@ -126,12 +126,14 @@ def test_nesting_depth_is_checked_iteratively():
         check_depth(fuzz.deep(100_000))  # no recursion: a hostile depth cannot blow the stack here
 
 
-def test_container_count_is_bounded_while_unpacking():
+def test_container_and_entry_count_is_bounded_while_unpacking():
     ok = msgpack.packb([[]] * 10)
     assert unpack_limited(ok) == [[]] * 10
-    flood = msgpack.packb([[[]] * 1000] * 100)  # 100,101 lists from 100 KB
-    with pytest.raises(CodecError, match=f"more than {MAX_CONTAINERS} maps and lists"):
-        unpack_limited(flood)
+    lists = msgpack.packb([[[]] * 1000] * 1000)  # a million empty lists from 1 MB
+    ints = msgpack.packb([[0] * 100_000] * 11)  # 1.1 million entries from 1.1 MB
+    for flood in (lists, ints):
+        with pytest.raises(CodecError, match=f"more than {MAX_ITEMS} maps, lists and entries"):
+            unpack_limited(flood)
 
 
 def test_deep_metadata_is_rejected_at_decode_with_a_clear_error():
