@@ -206,6 +206,7 @@ def _file_targets() -> list[Target]:
 
     def loader(ext):
         def load(b):
+            os.makedirs(tmp, exist_ok=True)  # (a cleaner of temporary files may have taken it)
             f = os.path.join(tmp, f"p{os.getpid()}{ext}")
             with open(f, "wb") as fh:
                 fh.write(b)
@@ -258,6 +259,7 @@ def _episode_target(tmp: str) -> Target:
             return [fh.read()]
 
     def load(b):
+        os.makedirs(tmp, exist_ok=True)
         f = os.path.join(tmp, f"e{os.getpid()}.rec")
         with open(f, "wb") as fh:
             fh.write(b)
