@@ -6,6 +6,7 @@ hundreds of microseconds. Shared by the path file format and the wire protocol.
 
 from __future__ import annotations
 
+import gc
 import math
 import reprlib
 
@@ -20,9 +21,10 @@ ALLOWED_DTYPES = {"<f8": np.float64, "<f4": np.float32, "<i8": np.int64, "<u8": 
 MAX_DEPTH = 32
 #: most dimensions of a decoded array (numpy's own limit is 64)
 MAX_NDIM = 32
-#: most maps and lists, with their entries, one message may unpack to: a byte of msgpack can be an
-#: empty list of 56 bytes or a list entry, so without a count 16 MiB of hostile input cost a
+#: most maps and lists, and most entries in them, one message may unpack to: a byte of msgpack can
+#: be an empty list of 56 bytes or a list entry, so without a count 16 MiB of hostile input cost a
 #: gigabyte, or 16 million entries that every later walk over the message (depth, pickling) pays for
+MAX_CONTAINERS = 100_000
 MAX_ITEMS = 1_000_000
 
 
@@ -45,19 +47,27 @@ def check_depth(obj, limit: int = MAX_DEPTH, what: str = "message") -> None:
             todo.extend((k, d + 1) for k in o if isinstance(k, tuple))
 
 
-def unpack_limited(data, max_items: int = MAX_ITEMS, **kw):
-    """``msgpack.unpackb(data, **kw)`` that stops with a CodecError past ``max_items`` maps, lists
-    and their entries (counted as each container is built, so the limit holds before the rest of
-    the message is spent)."""
-    left = max_items
+def unpack_limited(data, max_items: int = MAX_ITEMS, max_containers: int = MAX_CONTAINERS, **kw):
+    """``msgpack.unpackb(data, **kw)`` that stops with a CodecError past ``max_containers`` maps and
+    lists or ``max_items`` entries in them (counted as each container is built, so the limits hold
+    before the rest of the message is spent)."""
+    containers, items = max_containers, max_items
 
     def count(o):
-        nonlocal left
-        left -= 1 + len(o)
-        if left < 0:
-            raise CodecError(f"more than {max_items} maps, lists and entries in one message")
+        nonlocal containers, items
+        containers -= 1
+        items -= len(o)
+        if containers < 0 or items < 0:
+            raise CodecError(f"more than {max_containers} maps and lists or {max_items} entries in one message")
         return o
-    return msgpack.unpackb(data, list_hook=count, object_hook=count, **kw)
+    # the cyclic collector would walk the growing heap again and again: 5x the time of the unpack
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        return msgpack.unpackb(data, list_hook=count, object_hook=count, **kw)
+    finally:
+        if enabled:
+            gc.enable()
 
 
 def to_plain(o):

@@ -17,7 +17,7 @@ from .space import Space, space_from_description
 
 FORMAT = "pathmod.path"
 VERSION = 1
-#: maps, lists and entries a path file may hold (metadata: a recording's gaps, marks...); a
+#: maps and lists, and entries, a path file may hold (metadata: a recording's gaps, marks...); a
 #: bound, so a hostile file cannot unpack to an unbounded number of objects
 MAX_FILE_ITEMS = 10_000_000
 
@@ -118,7 +118,7 @@ class Path:
     @classmethod
     def from_msgpack(cls, blob: bytes) -> "Path":
         try:
-            m = unpack_limited(blob, MAX_FILE_ITEMS, raw=False)
+            m = unpack_limited(blob, MAX_FILE_ITEMS, MAX_FILE_ITEMS, raw=False)
         except Exception as e:
             raise PathError(f"not a msgpack path file: {e}") from None
         if not isinstance(m, dict) or m.get("format") != FORMAT:

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 import msgpack
 import numpy as np
 
-from pathmod.codec import (MAX_DEPTH, MAX_ITEMS, CodecError, check_depth, decode_array, encode_array, to_plain,
+from pathmod.codec import (MAX_CONTAINERS, MAX_DEPTH, MAX_ITEMS, CodecError, check_depth, decode_array, encode_array, to_plain,
                            unpack_limited)
 from pathmod.summary import RepairSummary
 
@@ -74,7 +74,8 @@ class Limits:
     quat_tolerance: float = 1e-3  # |norm - 1| up to this is normalised, beyond it rejected
     max_metadata_bytes: int = 64 * 1024
     max_depth: int = MAX_DEPTH  # maps and lists nested deeper are rejected at decode (metadata, params)
-    max_items: int = MAX_ITEMS  # maps, lists and their entries in one message
+    max_containers: int = MAX_CONTAINERS  # maps and lists in one message
+    max_items: int = MAX_ITEMS  # entries of maps and lists in one message
 
 
 DEFAULT_LIMITS = Limits()
@@ -381,7 +382,7 @@ def decode(data, limits: Limits = DEFAULT_LIMITS, expect: tuple[str, ...] | str 
     if len(data) > limits.max_bytes:
         raise ProtocolError("too_large", f"message of {len(data)} bytes exceeds the limit of {limits.max_bytes}")
     try:
-        m = unpack_limited(data, limits.max_items, raw=False, strict_map_key=False, max_bin_len=limits.max_bytes,
+        m = unpack_limited(data, limits.max_items, limits.max_containers, raw=False, strict_map_key=False, max_bin_len=limits.max_bytes,
                            max_str_len=limits.max_bytes, max_array_len=limits.max_nodes, max_map_len=10_000)
     except CodecError as e:
         raise ProtocolError("too_large", str(e)) from None

@@ -14,7 +14,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from pathmod.codec import MAX_ITEMS, CodecError, check_depth, unpack_limited
+from pathmod.codec import MAX_CONTAINERS, MAX_ITEMS, CodecError, check_depth, unpack_limited
 from services import fuzz
 from services.fuzz_targets import targets
 
@@ -129,10 +129,10 @@ def test_nesting_depth_is_checked_iteratively():
 def test_container_and_entry_count_is_bounded_while_unpacking():
     ok = msgpack.packb([[]] * 10)
     assert unpack_limited(ok) == [[]] * 10
-    lists = msgpack.packb([[[]] * 1000] * 1000)  # a million empty lists from 1 MB
+    lists = msgpack.packb([[[]] * 1000] * 101)  # 101,101 empty lists from 100 KB
     ints = msgpack.packb([[0] * 100_000] * 11)  # 1.1 million entries from 1.1 MB
     for flood in (lists, ints):
-        with pytest.raises(CodecError, match=f"more than {MAX_ITEMS} maps, lists and entries"):
+        with pytest.raises(CodecError, match=f"more than {MAX_CONTAINERS} maps and lists or {MAX_ITEMS} entries"):
             unpack_limited(flood)
 
 
