@@ -166,8 +166,8 @@ def test_every_numeric_parameter_of_a_built_in_part_has_a_range():
     for kind in KINDS:
         for name, part in REGISTRY[kind].items():
             cls = getattr(part, "Params", None)
-            if cls is None or part.__module__.startswith(("service_plugins", "tests")):
-                continue
+            if cls is None or not getattr(part, "__module__", "").startswith("pathmod."):
+                continue  # the built-ins only (tests and the guide's examples register their own)
             for f in dataclasses.fields(cls):
                 if f.type in ("bool", bool):
                     continue
