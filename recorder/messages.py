@@ -197,7 +197,7 @@ _FEEDBACK = msgspec.msgpack.Decoder(_Feedback)
 
 def decode_feedback(blob) -> dict:
     """A validated feedback map, ``proxy`` and ``pull`` as float64 vectors. Raises MessageError."""
-    blob = bytes(blob)
+    blob = _bytes(blob, "feedback")
     if len(blob) > MAX_SAMPLE_BYTES:
         raise MessageError(f"feedback of {len(blob)} bytes exceeds the limit of {MAX_SAMPLE_BYTES}")
     try:
@@ -206,6 +206,8 @@ def decode_feedback(blob) -> dict:
         raise MessageError(f"invalid feedback: {e}") from None
     except msgspec.DecodeError as e:
         raise MessageError(f"feedback is not msgpack: {e}") from None
+    except RecursionError:  # msgspec recurses into nested containers (an unknown field nested deep)
+        raise MessageError("feedback nests maps and lists too deep") from None
     m["proxy"] = _vector(m["proxy"], "proxy", None)
     m["pull"] = _vector(m["pull"], "pull", None)
     if not all(map(math.isfinite, [m["depth"], *m["normal"]] + ([m["distance"]] if m["distance"] is not None else []))):
