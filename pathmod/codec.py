@@ -35,16 +35,22 @@ class CodecError(ValueError):
 def check_depth(obj, limit: int = MAX_DEPTH, what: str = "message") -> None:
     """Raise CodecError when maps and lists in ``obj`` nest more than ``limit`` levels deep.
     Iterative, so a hostile 1000-level input cannot exhaust the interpreter's stack here."""
-    todo = [(obj, 1)] if isinstance(obj, (dict, list, tuple)) else []
+    todo = [(obj, 1)] if type(obj) in _NESTED else []
     while todo:
         o, d = todo.pop()
         if d > limit:
             raise CodecError(f"{what} nests maps and lists more than {limit} levels deep")
-        for x in (o.values() if isinstance(o, dict) else o):
-            if isinstance(x, (dict, list, tuple)):
-                todo.append((x, d + 1))
-        if isinstance(o, dict):
-            todo.extend((k, d + 1) for k in o if isinstance(k, tuple))
+        if type(o) is dict:
+            if tuple in set(map(type, o)):  # msgpack decodes an array used as a key to a tuple
+                todo.extend((k, d + 1) for k in o if type(k) is tuple)
+            values = o.values()
+        else:
+            values = o
+        if not _NESTED.isdisjoint(map(type, values)):  # (a list of numbers is scanned at C speed)
+            todo.extend((x, d + 1) for x in values if type(x) in _NESTED)
+
+
+_NESTED = frozenset((dict, list, tuple))  # what msgpack decodes maps and arrays (and array keys) to
 
 
 def unpack_limited(data, max_items: int = MAX_ITEMS, max_containers: int = MAX_CONTAINERS, **kw):

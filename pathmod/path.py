@@ -17,9 +17,10 @@ from .space import Space, space_from_description
 
 FORMAT = "pathmod.path"
 VERSION = 1
-#: maps and lists, and entries, a path file may hold (metadata: a recording's gaps, marks...); a
-#: bound, so a hostile file cannot unpack to an unbounded number of objects
-MAX_FILE_ITEMS = 10_000_000
+#: maps and lists, and entries in them, a path file may hold (metadata: a recording's gaps,
+#: marks...; an hour at 1 kHz with a gap every 10 samples is about 360 000 lists and a million
+#: entries); a bound, so a hostile file cannot unpack to an unbounded number of objects
+MAX_FILE_CONTAINERS, MAX_FILE_ITEMS = 1_000_000, 2_000_000
 
 
 class PathError(ValueError):
@@ -118,7 +119,7 @@ class Path:
     @classmethod
     def from_msgpack(cls, blob: bytes) -> "Path":
         try:
-            m = unpack_limited(blob, MAX_FILE_ITEMS, MAX_FILE_ITEMS, raw=False)
+            m = unpack_limited(blob, MAX_FILE_ITEMS, MAX_FILE_CONTAINERS, raw=False)
         except Exception as e:
             raise PathError(f"not a msgpack path file: {e}") from None
         if not isinstance(m, dict) or m.get("format") != FORMAT:

@@ -124,6 +124,11 @@ def test_nesting_depth_is_checked_iteratively():
         check_depth(fuzz.deep(33))
     with pytest.raises(CodecError):
         check_depth(fuzz.deep(100_000))  # no recursion: a hostile depth cannot blow the stack here
+    check_depth({"k": [0] * 100_000, "m": [{"a": 1}]}, 3)  # lists of numbers are skipped whole
+    with pytest.raises(CodecError, match="more than 2 levels"):
+        check_depth({(1, (2, (3,))): 1}, 2)  # an array used as a map key unpacks to a tuple: counted
+    with pytest.raises(CodecError, match="more than 3 levels"):
+        check_depth([0, 1, {"a": [[1]]}], 3)
 
 
 def test_container_and_entry_count_is_bounded_while_unpacking():
