@@ -464,11 +464,11 @@ def test_cli_zenoh_config_file_cfg_flag_and_services_listing(net, narrow, tmp_pa
     conf = tmp_path / "zenoh.json5"
     conf.write_text('{mode: "peer", connect: {endpoints: ["tcp/127.0.0.1:%d"]}, scouting: {multicast: {enabled: false}}}'
                     % net.port)
-    p = run_cli("request", "narrow", src, "-o", tmp_path / "a.npy", "--seed", 1, "--time-budget", 1,
+    p = run_cli("request", "narrow", src, "-o", tmp_path / "a.npy", "--seed", 1, "--time-budget", 10,
                 env={"ZENOH_CONFIG": str(conf)}, timeout=120)
     assert p.returncode in (0, 1), p.stderr
     assert "served by t-main" in p.stdout
-    p = run_cli("request", "narrow", src, "-o", tmp_path / "b.npy", "--seed", 1, "--time-budget", 1,
+    p = run_cli("request", "narrow", src, "-o", tmp_path / "b.npy", "--seed", 1, "--time-budget", 10,
                 "--cfg", f'connect/endpoints:["tcp/127.0.0.1:{net.port}"]', "--no-multicast-scouting", timeout=120)
     assert p.returncode in (0, 1), p.stderr
     assert np.array_equal(np.load(tmp_path / "a.npy"), np.load(tmp_path / "b.npy"))

@@ -273,18 +273,21 @@ def test_secure_run_records_and_repairs_while_bob_and_the_viewer_attack(sec):
     sec.episode = ep["episode"]
 
     # attack 5: a forged repair result for alice's episode never reaches the recorder
+    # (the real results of alice's episode may still be published here: the recorder's own live
+    # repair and the service's; only the forged payload must never arrive)
     repaired_seen = []
-    tap = sec.s["recorder"].declare_subscriber(K.repaired_all, lambda s: repaired_seen.append(str(s.key_expr)))
+    tap = sec.s["recorder"].declare_subscriber(
+        K.repaired_all, lambda s: repaired_seen.append((str(s.key_expr), bytes(s.payload.to_bytes()))))
     tap2 = sec.s["recorder"].declare_subscriber(K.teleop_all("state"),
-                                                lambda s: repaired_seen.append(str(s.key_expr)))
+                                                lambda s: repaired_seen.append((str(s.key_expr), b"")))
     try:
         before = np.load(os.path.join(d, "repaired.npy"))
         forged = PathMessage(np.array([scene.start, scene.goal], dtype=float), sec.episode, "walls")
         for s in (sec.s["bob"], sec.s["alice"], sec.s["viewer"]):
             s.put(K.repaired(sec.episode), encode(forged))
         sec.s["bob"].put(K.teleop("bob.sentinel3", "state"), b"sentinel")
-        wait_for(lambda: any("bob.sentinel3" in k for k in repaired_seen))
-        assert not [k for k in repaired_seen if "repaired" in k]
+        wait_for(lambda: any("bob.sentinel3" in k for k, _ in repaired_seen))
+        assert not [k for k, p in repaired_seen if "repaired" in k and p == encode(forged)]
         assert np.array_equal(np.load(os.path.join(d, "repaired.npy")), before)
     finally:
         tap.undeclare()
