@@ -181,7 +181,8 @@ def run(args) -> int:
     print("                 p50      max       p50      p50       max  live   batch        p50    max")
     print("\n".join(table))
     print(f"targets: repair_ready_ms p50 <= {TARGET_P50_MS:g}, max <= {TARGET_MAX_MS:g} (walls, hook_rigid); "
-          "strict-valid; length <= 1.1x batch. batch = pathmod.repair on the recorded (resampled) path, this process.")
+          "strict-valid; length <= 1.1x batch. batch = pathmod.repair, in this process, on the stream the recorder "
+          "publishes for repair (summary repair_source).")
     out = args.json or os.path.join("benchmarks", "results", "streaming.json")
     if os.path.isdir(os.path.dirname(out) or "."):
         with open(out, "w") as f:
