@@ -121,21 +121,26 @@ class _Sample(_SampleOptional):
 _SAMPLE = msgspec.msgpack.Decoder(_Sample)
 
 
-def decode_sample(blob, dim: int | None = None) -> dict:
-    """A validated sample map; ``"q"`` decoded to a finite float64 vector (read-only)."""
-    blob = _bytes(blob, "sample")
+def _decode_schema(decoder, blob, what: str) -> dict:
+    """``decoder.decode(blob)`` (a msgspec schema, checked in C) with every failure a MessageError."""
+    blob = _bytes(blob, what)
     if len(blob) > MAX_SAMPLE_BYTES:
-        raise MessageError(f"sample of {len(blob)} bytes exceeds the limit of {MAX_SAMPLE_BYTES}")
+        raise MessageError(f"{what} of {len(blob)} bytes exceeds the limit of {MAX_SAMPLE_BYTES}")
     try:
-        m = _SAMPLE.decode(blob)
+        return decoder.decode(blob)
     except msgspec.ValidationError as e:
         if str(e).endswith("`$.v`"):
-            raise MessageError(f"sample has an unsupported protocol version (this reads {VERSION}): {e}") from None
-        raise MessageError(f"invalid sample: {e}") from None
+            raise MessageError(f"{what} has an unsupported protocol version (this reads {VERSION}): {e}") from None
+        raise MessageError(f"invalid {what}: {e}") from None
     except msgspec.DecodeError as e:
-        raise MessageError(f"sample is not msgpack: {e}") from None
-    except RecursionError:  # msgspec recurses into nested containers (events are free maps)
-        raise MessageError("sample nests maps and lists too deep") from None
+        raise MessageError(f"{what} is not msgpack: {e}") from None
+    except RecursionError:  # msgspec recurses into nested containers (free maps nested deep)
+        raise MessageError(f"{what} nests maps and lists too deep") from None
+
+
+def decode_sample(blob, dim: int | None = None) -> dict:
+    """A validated sample map; ``"q"`` decoded to a finite float64 vector (read-only)."""
+    m = _decode_schema(_SAMPLE, blob, "sample")
     m["q"] = _vector(m["q"], "configuration", dim)
     if "proxy" in m:
         m["proxy"] = _vector(m["proxy"], "proxy", len(m["q"]))
@@ -197,17 +202,7 @@ _FEEDBACK = msgspec.msgpack.Decoder(_Feedback)
 
 def decode_feedback(blob) -> dict:
     """A validated feedback map, ``proxy`` and ``pull`` as float64 vectors. Raises MessageError."""
-    blob = _bytes(blob, "feedback")
-    if len(blob) > MAX_SAMPLE_BYTES:
-        raise MessageError(f"feedback of {len(blob)} bytes exceeds the limit of {MAX_SAMPLE_BYTES}")
-    try:
-        m = _FEEDBACK.decode(blob)
-    except msgspec.ValidationError as e:
-        raise MessageError(f"invalid feedback: {e}") from None
-    except msgspec.DecodeError as e:
-        raise MessageError(f"feedback is not msgpack: {e}") from None
-    except RecursionError:  # msgspec recurses into nested containers (an unknown field nested deep)
-        raise MessageError("feedback nests maps and lists too deep") from None
+    m = _decode_schema(_FEEDBACK, blob, "feedback")
     m["proxy"] = _vector(m["proxy"], "proxy", None)
     m["pull"] = _vector(m["pull"], "pull", None)
     if not all(map(math.isfinite, [m["depth"], *m["normal"]] + ([m["distance"]] if m["distance"] is not None else []))):
