@@ -131,6 +131,11 @@ class Context:
     def expired(self) -> bool:
         return self.time_left() <= 0
 
+    def deadline_within(self, limit: float) -> float:
+        """A ``time.monotonic()`` deadline ``limit`` seconds away, or the modifier's, if sooner
+        (a part's own ``time_limit`` never outlives the whole call's budget)."""
+        return time.monotonic() + min(limit, max(0.0, self.time_left()))
+
 
 class Strategy:
     """Base for segment modifiers. Subclasses set a ``Params`` dataclass and ``modify``; they may

@@ -34,10 +34,6 @@ def _params(cls, ctx: Context, name: str):
     return make_params(cls, dict(ctx.params or {}), name)
 
 
-def _deadline(ctx: Context, limit: float) -> float:
-    return time.monotonic() + min(limit, max(0.0, ctx.time_left()))
-
-
 def _point_at(space, q: np.ndarray, cum: np.ndarray, s: float) -> tuple[int, np.ndarray]:
     """(edge index, state) at arc length ``s``."""
     i, t = locate(cum, s)
@@ -131,7 +127,7 @@ def random_shortcut(q: np.ndarray, checker, rng, max_steps: int, max_empty: int,
 @register("postprocess", "shortcut", params=ShortcutParams)
 def shortcut(path: Path, ctx: Context) -> Path:
     p = _params(ShortcutParams, ctx, "shortcut")
-    deadline = _deadline(ctx, p.time_limit)
+    deadline = ctx.deadline_within(p.time_limit)
     q = path.states
     if p.greedy:
         q = greedy_shortcut(q, ctx.checker, deadline)
@@ -158,7 +154,7 @@ def partial_shortcut(path: Path, ctx: Context) -> Path:
     """OMPL's partialShortcutPath: between two random nodes, one component of the intermediate
     nodes is set to its interpolation between the two; kept when valid and shorter."""
     p = _params(PartialShortcutParams, ctx, "partial-shortcut")
-    deadline = _deadline(ctx, p.time_limit)
+    deadline = ctx.deadline_within(p.time_limit)
     space, checker, rng = path.space, ctx.checker, ctx.rng
     q = path.states.copy()
     comps = _components(space)
@@ -204,7 +200,7 @@ def reduce_vertices(path: Path, ctx: Context) -> Path:
     """OMPL's reduceVertices: random pairs of nodes at most ``range_ratio`` of the path apart;
     the nodes between them go when the straight motion is valid."""
     p = _params(ReduceVerticesParams, ctx, "reduce-vertices")
-    deadline = _deadline(ctx, p.time_limit)
+    deadline = ctx.deadline_within(p.time_limit)
     checker, rng = ctx.checker, ctx.rng
     q = path.states
     steps = p.max_steps or len(q)
@@ -251,7 +247,7 @@ def _subdivide(q: np.ndarray, checker) -> np.ndarray:
 def smooth(path: Path, ctx: Context) -> Path:
     """OMPL's smoothBSpline, with every moved node's two new motions re-checked."""
     p = _params(SmoothParams, ctx, "smooth")
-    deadline = _deadline(ctx, p.time_limit)
+    deadline = ctx.deadline_within(p.time_limit)
     space, checker = path.space, ctx.checker
     q = path.states
     if len(q) < 3:
@@ -290,7 +286,7 @@ def resample(path: Path, ctx: Context) -> Path:
     motion is valid) and split edges longer than 1.5x it into equal parts (each part re-checked;
     an edge whose parts fail stays whole)."""
     p = _params(ResampleParams, ctx, "resample")
-    deadline = _deadline(ctx, p.time_limit)
+    deadline = ctx.deadline_within(p.time_limit)
     space, checker = path.space, ctx.checker
     spacing = p.spacing or 8 * checker.resolution
     q = path.states

@@ -42,13 +42,15 @@ def smoothness(path: Path) -> float:
 class Clearance:
     """Distances between the agent and the world for one scene (holds an MjData: one per thread).
 
-    Scenes checked with FCL by default (meshes: MuJoCo would measure their convex hulls) use the
-    FCL checker's exact ``distance`` instead (0 in contact, never negative)."""
+    Scenes whose default checker measures distances itself (``supports_distance``: FCL, the default
+    for meshes, whose convex hulls MuJoCo would measure) use that checker's exact ``distance``
+    instead (0 in contact, never negative)."""
 
     def __init__(self, scene, distmax: float | None = None, checker=None):
+        from .validity import checker_class
         self.exact = None
-        if getattr(scene, "default_checker", "mujoco") != "mujoco":
-            self.exact = checker if hasattr(checker, "distance") else scene.checker()
+        if checker_class(scene.default_checker).supports_distance:
+            self.exact = checker if getattr(checker, "supports_distance", False) else scene.checker()
         m = scene.model
         self.m, self.d, self.scene = m, mujoco.MjData(m), scene
         agent = set(int(g) for g in scene.agent_geoms)

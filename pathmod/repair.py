@@ -108,8 +108,8 @@ def repair(scene, path: Path, settings: ModifierSettings | None = None, checker=
         raise ValueError("query must be 'scene' or 'path'")
     grown = scene.covering(path.states)
     if grown is not scene:  # the path leaves model-derived bounds: check in the grown space
-        scene, checker = grown, grown.checker(checker.name if checker else None,
-                                              checker.resolution if checker else None)
+        # the same checker class on the grown scene (any Checker, registered in CHECKERS or not)
+        scene, checker = grown, type(checker)(grown, checker.resolution) if checker else None
         path = Path(path.states, scene.space, dict(path.metadata))
     checker = checker or scene.checker()
     start = scene.start if query == "scene" else None

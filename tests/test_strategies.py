@@ -141,6 +141,22 @@ def test_a_checker_without_contacts_runs_the_default_pipeline_and_retraction():
     assert not r.accepted and "reports no contacts" in _segments(r)[0].note
 
 
+def test_a_checker_of_any_class_follows_a_path_that_leaves_model_derived_bounds():
+    """Without explicit bounds, repair grows the scene to cover the path and rebuilds the checker
+    on it: as the same class (it used to look the checker up by name in CHECKERS, so an
+    unregistered checker failed with "unknown checker 'plain'")."""
+    from plain_checker import PlainChecker
+    from pathmod.scene import Scene
+    sc = Scene.from_xml("""<mujoco><worldbody><geom type="box" pos="1 0 0" size="0.05 0.5 0.5"/>
+      <body name="agent"><freejoint/><geom type="box" size="0.1 0.1 0.1"/></body></worldbody></mujoco>""",
+                        name="unbounded")
+    q = np.zeros((51, 7))
+    q[:, 3] = 1
+    q[:, 0] = np.linspace(-2.0, 0.5, 51)  # starts far outside the obstacle's box, ends before the wall
+    rep = repair(sc, Path(q, sc.space), make_settings(["random-walk"]), PlainChecker(sc, sc.resolution))
+    assert rep.accepted and rep.before.colliding_nodes == 0
+
+
 def test_contact_support_is_declared_by_the_checkers_that_have_it():
     sc = side_wall()
     assert sc.checker("mujoco").supports_contacts and sc.checker("fcl").supports_contacts

@@ -23,6 +23,11 @@ CHAINS = (("default", None, {}, None),
           ("retraction-fcl", ["retraction"], {"retraction": {"keep_partial": True}}, "fcl"))
 
 
+#: the parts whose ``time_limit`` is a safety net: lifted, so that a loaded machine cannot end a
+#: search early and the hashes depend on the code and the seed only
+TIMED = ("bridge", "shortcut", "partial-shortcut", "reduce-vertices", "smooth", "resample")
+
+
 def main(argv=None) -> int:
     from pathmod.repair import make_settings, repair
     from pathmod.scenes import builtin_names, load_scene
@@ -31,6 +36,8 @@ def main(argv=None) -> int:
     ap.add_argument("--scenes", help="comma-separated (default: every built-in scene)")
     ap.add_argument("--chains", help="comma-separated labels (default: all of " +
                     ", ".join(c[0] for c in CHAINS) + ")")
+    ap.add_argument("--time-limits", action="store_true",
+                    help="keep the parts' time limits (default: lifted, see TIMED)")
     args = ap.parse_args(argv)
     names = args.scenes.split(",") if args.scenes else list(builtin_names())
     chains = [c for c in CHAINS if not args.chains or c[0] in args.chains.split(",")]
@@ -40,7 +47,8 @@ def main(argv=None) -> int:
         for label, methods, params, kind in chains:
             checker = scene.checker(kind) if kind else None
             for seed in range(1, args.seeds + 1):
-                rep = repair(scene, path, make_settings(methods, params, seed=seed), checker)
+                given = dict(params) if args.time_limits else {**{n: {"time_limit": 1e9} for n in TIMED}, **params}
+                rep = repair(scene, path, make_settings(methods, given, seed=seed), checker)
                 h = hashlib.sha256(rep.path.states.astype("<f8").tobytes()).hexdigest()
                 print(f"{name:<12} {label:<20} seed {seed} nodes {len(rep.path):>5} "
                       f"accepted {int(rep.accepted)} {h}", flush=True)

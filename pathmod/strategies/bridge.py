@@ -221,7 +221,7 @@ class Bridge(Strategy):
                 which = "start" if qa is None else "goal"
                 return SegmentOutcome(states[segment.lo:segment.hi], False,
                                       f"no valid {which} to bridge from: the query's {which} is invalid or missing")
-            deadline = time.monotonic() + min(p.time_limit, max(0.0, ctx.time_left()))
+            deadline = ctx.deadline_within(p.time_limit)
             planner = _Planner(ctx, p, deadline)
             hint = states[seg.lo:seg.hi]
             nodes, n = planner.solve(np.asarray(qa, float), np.asarray(qb, float), hint, ctx.rng)

@@ -51,6 +51,8 @@ class Checker:
     contacts_from_model = False
     #: the constructor takes ``nthread=`` (batches are split over that many threads)
     threaded = False
+    #: ``distance(q)`` gives the exact agent-world distance (``quality.Clearance`` uses it)
+    supports_distance = False
 
     def __init__(self, space: Space, resolution: float):
         if not (resolution > 0 and math.isfinite(resolution)):

@@ -79,6 +79,7 @@ class FclChecker(Checker):
 
     name = "fcl"
     supports_contacts = True
+    supports_distance = True
 
     def __init__(self, scene, resolution: float):
         super().__init__(scene.space, resolution)
