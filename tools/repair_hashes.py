@@ -9,7 +9,11 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import os
 import sys
+
+# measure this checkout's code, not whatever pathmod is installed (an editable install elsewhere)
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 #: (label, methods, params, checker kind): methods None is the default pipeline (default chain and
 #: default post-processing); checker None is the scene's default checker. The FCL runs cover the
