@@ -34,10 +34,11 @@ class Publishing:
     def _spacing(self, scene_name: str):
         sp = self.s.spacing
         if sp == "auto":
+            # through the registry the repair service uses: a name, never a file (docs/security.md)
             try:
-                from pathmod.scenes import load_scene
-                return load_scene(scene_name).resolution
-            except Exception:
+                return self.scenes.get(scene_name).resolution
+            except Exception as e:
+                self.errors.append(f"scene {scene_name!r}: {e}: path not resampled")
                 return None
         return float(sp) if sp else None
 

@@ -42,7 +42,7 @@ from .episodes import Episodes
 from .latency import LAT_BIN_NS, LAT_BINS, hist_percentile_ms
 from .live import LiveRepairs
 from .publishing import Publishing
-from .streams import Stream, Streams
+from .streams import Stream, Streams, _token
 
 SAMPLE_QUEUE = 200_000  # samples waiting for the writer; when full, zenoh pushes back on the publishers
 IDLE_SLEEP = (0.0005, 0.02)  # the writer's poll period when nothing arrives: streaming, silent
@@ -72,6 +72,9 @@ class RecorderSettings:
     repair_source: str = "proxy"
     live_repair: bool = True  # repair each episode as it records (recorder.live), the repair_source stream
     live_seed: int = 0  # the live repair's seed
+    scene_dir: str | None = None  # scenes beyond the built-ins a device's info may name (services/scene_registry.py)
+    rebind_after: float = 3.0  # another session may take over a device id once its own fell silent this long
+    device_expiry: float = 60.0  # a device silent this long with nothing open is forgotten
 
     def __post_init__(self):
         if self.repair_source not in ("proxy", "raw"):
@@ -106,6 +109,10 @@ class Recorder(Streams, Episodes, Publishing, Control):
         self._key_dev: dict[str, str] = {}  # key expression -> validated device id
         self.live = LiveRepairs(settings.repair_source if settings.live_repair else "off", settings.live_seed)
         self._live_service = f"live:{settings.recorder_id}"  # the service name of its repaired paths
+        self._per_source = collections.Counter()  # source token -> streams bound to it
+        self._next_expiry = 0.0
+        from services.scene_registry import SceneRegistry
+        self.scenes = SceneRegistry(settings.scene_dir)
 
     # --- lifecycle -----------------------------------------------------------------------
     def start(self) -> "Recorder":
@@ -119,7 +126,7 @@ class Recorder(Streams, Episodes, Publishing, Control):
         # callback per sample would make each of thousands per second wait for the GIL
         self._state_sub = S.declare_subscriber(k.teleop_all("state"), zenoh.handlers.FifoChannel(SAMPLE_QUEUE))
         self._decls = [self._state_sub,
-            S.declare_subscriber(k.teleop_all("info"), lambda smp: put(("info", smp.key_expr, smp.payload.to_bytes(), 0))),
+            S.declare_subscriber(k.teleop_all("info"), lambda smp: put(("info", smp.key_expr, smp.payload.to_bytes(), _token(smp)))),
             S.declare_subscriber(k.repaired_all, lambda smp: self._finisher.submit(self._safe, self._on_repaired, str(smp.key_expr), smp.payload.to_bytes())),
             S.liveliness().declare_subscriber(k.alive_all("teleop"), lambda smp: put(("alive", smp.key_expr, smp.kind == zenoh.SampleKind.PUT, 0)), history=True),
             S.declare_queryable(k.recorder(rid, "control") + "/**", lambda qr: put(("control", qr, None, 0))),
@@ -167,6 +174,7 @@ class Recorder(Streams, Episodes, Publishing, Control):
                 "bad_control": c["bad_control"], "internal_errors": c["internal_errors"],
                 "duplicates": c["duplicates"], "out_of_order": c["out_of_order"],
                 "recovered": c["recovered"], "lost": c["lost"], "flushes": c["flushes"],
+                "foreign": c["foreign"], "rebinds": c["rebinds"], "expired": c["expired"],
                 "episodes_active": active, "episodes_done": len(self.done), "repaired": c["repaired"],
                 "latency_p50_ms": self.latency_ms(50), "latency_p99_ms": self.latency_ms(99),
                 "latency_max_ms": self.latency_ms(100), "queue": self.q.qsize(),
@@ -190,7 +198,8 @@ class Recorder(Streams, Episodes, Publishing, Control):
                 if smp is None:
                     break
                 busy = True
-                self._guard(self._on_sample_raw, "sample", str(smp.key_expr), smp.payload.to_bytes(), time.monotonic_ns())
+                self._guard(self._on_sample_raw, "sample", str(smp.key_expr), smp.payload.to_bytes(), time.monotonic_ns(),
+                            _token(smp))
             for _ in range(1000):
                 try:
                     item = self.q.get_nowait()
@@ -271,3 +280,6 @@ class Recorder(Streams, Episodes, Publishing, Control):
         self._republish_due(now)
         if self.live.feeds:
             self.live.tick(now)
+        if now >= self._next_expiry:
+            self._next_expiry = now + 1.0
+            self._expire_idle(now)

@@ -30,6 +30,9 @@ from .latency import LAT_BIN_US, LAT_BINS
 #: minutes at 1 kHz and comes back, and tracking that many missing numbers would cost memory
 MAX_SEQ_JUMP = 300_000
 MAX_DEVICES = 1000  # streams tracked at once (each keeps a small ring of recent samples)
+#: streams one source (one device session's token) may hold at once: a flood from one session
+#: fills its own share, not the table (the benchmark's eight devices per process each have a token)
+MAX_PER_SOURCE = 64
 #: samples seen before a device's info (it comes with the first, or within a second) fetched again
 #: once it is here; a longer stretch (a recorder joining a long stream) is outside any episode
 PRE_INFO_FETCH = 20_000
@@ -66,6 +69,9 @@ class Stream:
     last_rx: float = 0.0
     dim: int = 7  # configuration size of the device's space (set with info)
     pre_info: list | None = None  # [lo, hi]: sequence numbers seen (and not stored) before the info
+    source: bytes | None = None  # the token of the device session this stream is bound to
+    src_rx: float = 0.0  # time.monotonic() of the last message from that source
+    foreign: int = 0  # messages from other sources, ignored
 
     def use_info(self, info: dict) -> None:
         self.info = info
@@ -73,11 +79,17 @@ class Stream:
         self.dim = len(sp.get("low", ())) if sp.get("type") == "joints" else 7
 
 
+def _token(sample) -> bytes:
+    """The device session's token a sample or reply carries (its zenoh attachment), b"" if none."""
+    a = sample.attachment
+    return b"" if a is None else a.to_bytes()[:64]
+
+
 class Streams:
     """Sample intake, device info and liveliness, gap requests and history replies."""
 
     # --- samples ---------------------------------------------------------------------------
-    def _on_sample_raw(self, key, payload: bytes, rx_ns: int) -> None:
+    def _on_sample_raw(self, key, payload: bytes, rx_ns: int, src: bytes = b"") -> None:
         self.counters["received"] += 1
         try:
             m = messages.decode_sample(payload)
@@ -92,21 +104,81 @@ class Streams:
             self._error("rejected", f"{key}: {e}")
             return
         self.rx_hist[min(LAT_BINS - 1, max(0, (rx_ns - m["t_mono"]) // 1000 // LAT_BIN_US))] += 1
-        self._on_sample(m, payload, live=True)
+        self._on_sample(m, payload, live=True, src=src)
 
-    def _stream(self, dev: str) -> Stream:
+    # --- sources: a stream is bound to the session that announced it ------------------------
+    def _stream(self, dev: str, src: bytes | None = None) -> Stream:
+        """The stream of ``dev``, made (bound to ``src``; None: the first source heard, for an
+        episode recovered from the store) if new."""
         st = self.streams.get(dev)
         if st is None:
-            if len(self.streams) >= MAX_DEVICES:
-                raise ValueError(f"too many devices ({MAX_DEVICES}); not tracking {dev!r}")
-            st = self.streams[dev] = Stream(dev)
+            if self._per_source[src] >= MAX_PER_SOURCE:
+                raise ValueError(f"too many devices ({MAX_PER_SOURCE}) from one session; not tracking {dev!r}")
+            if len(self.streams) >= MAX_DEVICES and not self._evict_idle():
+                raise ValueError(f"too many devices ({MAX_DEVICES}) recording; not tracking {dev!r}")
+            st = self.streams[dev] = Stream(dev, source=src, src_rx=time.monotonic())
+            self._per_source[src] += 1
         return st
 
-    def _on_sample(self, m: dict, payload: bytes, live: bool) -> None:
+    def _from_source(self, st: Stream, src: bytes, live: bool = True) -> bool:
+        """Whether a message from ``src`` may act on ``st``. Only the bound session's messages
+        do; another session takes the device id over only once the bound one has been silent
+        for ``rebind_after`` seconds (a device that restarted has a new session). The rest are
+        counted (``foreign``) and ignored, so a forged newer ``run`` or far sequence number
+        never ends an episode or displaces real samples."""
+        now = time.monotonic()
+        if src == st.source:
+            st.src_rx = now
+            return True
+        if st.source is None or (live and now - st.src_rx > self.s.rebind_after):
+            self._per_source[st.source] -= 1
+            self._per_source[src] += 1
+            self.counters["rebinds"] += st.source is not None
+            st.source, st.src_rx = src, now
+            return True
+        st.foreign += 1
+        self.counters["foreign"] += 1
+        if st.foreign == 1 or st.foreign % 1000 == 0:
+            self.errors.append(f"{st.foreign} message(s) for {st.device} from a session other than the one "
+                               "it is bound to: ignored")
+        return False
+
+    def _release(self, st: Stream) -> None:
+        """The bound session is gone: the next session may bind at once. One already heard (a
+        restarted device whose first samples were ignored) is asked what it sent meanwhile."""
+        st.src_rx = float("-inf")
+        if st.foreign:
+            self._ask_info(st.device)
+
+    def _evict_idle(self) -> bool:
+        """Make room in a full table: drop the longest-silent stream with nothing to record."""
+        idle = [st for st in self.streams.values() if st.episode is None and not st.closing]
+        if not idle:
+            return False
+        self._drop_stream(min(idle, key=lambda st: st.last_rx))
+        return True
+
+    def _drop_stream(self, st: Stream) -> None:
+        del self.streams[st.device]
+        self._per_source[st.source] -= 1
+        if self._per_source[st.source] <= 0:
+            del self._per_source[st.source]
+        self.counters["expired"] += 1
+
+    def _expire_idle(self, now: float) -> None:
+        """Forget devices silent for ``device_expiry`` seconds with nothing open (on the tick)."""
+        for st in list(self.streams.values()):
+            if (st.episode is None and not st.closing and not st.requests
+                    and now - max(st.last_rx, st.src_rx) > self.s.device_expiry):
+                self._drop_stream(st)
+
+    def _on_sample(self, m: dict, payload: bytes, live: bool, src: bytes = b"") -> None:
         try:
-            st = self._stream(m["device"])
+            st = self._stream(m["device"], src)
         except ValueError as e:
             self._error("rejected", str(e))
+            return
+        if not self._from_source(st, src, live):
             return
         st.last_rx = time.monotonic()
         st.alive = True
@@ -229,7 +301,8 @@ class Streams:
         st.run = run
         self.counters["device_restarts"] += 1
 
-    def _on_info(self, key, payload: bytes, _) -> None:
+    def _on_info(self, key, payload: bytes, src) -> None:
+        src = src or b""
         try:
             m = messages.decode_info(payload)
             dev = Keys.chunk(key, -2)
@@ -239,18 +312,26 @@ class Streams:
             self._error("rejected", f"{key}: {e}")
             return
         try:
-            st = self._stream(dev)
+            st = self._stream(dev, src)
         except ValueError as e:
             self._error("rejected", str(e))
             return
+        if not self._from_source(st, src):
+            return
         last = m.pop("seq", None)
+        closed = m.pop("closed", False) is True
         if st.run is not None and m.get("run") is not None and m["run"] < st.run:
             return  # stale: from a previous run
         self._set_info(st, m)
         # heartbeat: the device's latest sequence number reveals a lost tail
-        if isinstance(last, int) and st.max_seq < last <= st.max_seq + MAX_SEQ_JUMP and st.max_seq >= 0:
+        # (from the start, too, after a restart: a restarted device's first samples may have come
+        # while the stream was still bound to its previous session)
+        if isinstance(last, int) and st.max_seq < last <= st.max_seq + MAX_SEQ_JUMP and (
+                st.max_seq >= 0 or (st.info is not None and last < PRE_INFO_FETCH)):
             self._add_missing(st, st.max_seq + 1, last)
             st.max_seq = last
+        if closed:  # the bound session says it is done: the next session may bind at once
+            self._release(st)
         ep = st.episode
         if ep is not None and ep.resume_deadline is not None and st.run == m.get("run"):
             ep.resume_deadline = None  # the device of a recovered episode answers: it is back
@@ -262,6 +343,10 @@ class Streams:
             st.alive = alive
             if not alive:
                 st.last_rx = min(st.last_rx, time.monotonic())
+                # the bound session's token is gone (zenoh drops a key's token only when its last
+                # holder does, so another session cannot fake this): the next session may bind at
+                # once; one already heard (a restarted device) is asked what it sent meanwhile
+                self._release(st)
         if alive and st is not None and st.episode is not None and st.episode.resume_deadline is not None:
             self._ask_info(dev)
 
@@ -272,7 +357,7 @@ class Streams:
         import zenoh
         put = self.q.put
         self.session.get(self.keys.teleop(dev, "info"), zenoh.handlers.Callback(
-            lambda r: put(("info", r.ok.key_expr, r.ok.payload.to_bytes(), 0)) if r.ok is not None else None),
+            lambda r: put(("info", r.ok.key_expr, r.ok.payload.to_bytes(), _token(r.ok))) if r.ok is not None else None),
             timeout=self.s.recovery_timeout)
 
     # --- gaps and recovery -----------------------------------------------------------------
@@ -304,6 +389,9 @@ class Streams:
     def _on_history(self, dev: str, reply, _) -> None:
         if not reply.ok:
             return
+        st = self.streams.get(dev)
+        if st is None or not self._from_source(st, _token(reply.ok), live=False):
+            return  # a history reply from another session than the device's (a fake queryable)
         try:
             raws = messages.decode_history(reply.ok.payload.to_bytes())
         except messages.MessageError as e:
@@ -316,7 +404,7 @@ class Streams:
                 self._error("rejected", f"history sample from {dev}: {e}")
                 continue
             if s["device"] == dev:
-                self._on_sample(s, raw, live=False)
+                self._on_sample(s, raw, live=False, src=st.source)
 
     def _on_history_done(self, dev: str, r: GapRequest, _) -> None:
         st = self.streams.get(dev)

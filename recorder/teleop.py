@@ -56,6 +56,9 @@ class DeviceChannel:
             from pathmod.feedback import Feedback
             self.feedback = Feedback(device.scene)
         self.run = time.time_ns()  # identifies this publisher's sequence (a restart begins a new one)
+        # rides as the zenoh attachment of everything this device sends: the recorder binds the
+        # stream to it and ignores messages for this device id without it (docs/security.md)
+        self.token = os.urandom(16)
         self.seq = 0
         self.loss = loss or LossSimulation()
         self.info = messages.device_info(device_id, device.scene.name, device.scene.space.describe(),
@@ -73,10 +76,11 @@ class DeviceChannel:
         self._token = session.liveliness().declare_token(Keys(prefix).alive(device_id, "teleop"))
         # the info answered with the last sequence number published, as the heartbeat carries it
         self._qinfo = session.declare_queryable(
-            k("info"), lambda q: q.reply(q.key_expr, messages.pack({"type": "info", **self.info, "seq": self.seq - 1})))
+            k("info"), lambda q: q.reply(q.key_expr, messages.pack({"type": "info", **self.info, "seq": self.seq - 1}),
+                             attachment=self.token))
         self._qhist = session.declare_queryable(k("history"), self._serve_history)
         if self.loss.info:
-            self._info_pub.put(messages.pack({"type": "info", **self.info}))
+            self._info_pub.put(messages.pack({"type": "info", **self.info}), attachment=self.token)
         self._last_info = time.monotonic()
 
     def _serve_history(self, query) -> None:
@@ -91,9 +95,10 @@ class DeviceChannel:
             found = [raw for s, raw in self._history if lo <= s <= hi]
         for i in range(0, len(found), HISTORY_BATCH):
             query.reply(query.key_expr, messages.pack({"type": "history", "device": self.id,
-                                                       "samples": found[i:i + HISTORY_BATCH]}))
+                                                       "samples": found[i:i + HISTORY_BATCH]}), attachment=self.token)
         if not found:
-            query.reply(query.key_expr, messages.pack({"type": "history", "device": self.id, "samples": []}))
+            query.reply(query.key_expr, messages.pack({"type": "history", "device": self.id, "samples": []}),
+                        attachment=self.token)
 
     def step(self) -> bool:
         """Read the device once and publish its sample; False once the device is done."""
@@ -111,7 +116,7 @@ class DeviceChannel:
             with self._lock:
                 self._history.append((self.seq, raw))
         if self.seq not in self.loss.drop and self.seq not in self.loss.forget:
-            self._pub.put(raw)
+            self._pub.put(raw, attachment=self.token)
             self.published += 1
         for e in events:
             self._events.put(messages.pack({"type": "event", "device": self.id, "seq": self.seq, **e}))
@@ -136,12 +141,15 @@ class DeviceChannel:
 
     def _heartbeat(self) -> None:
         # the info doubles as a heartbeat: its "seq" (last one sent) reveals a lost tail
-        self._info_pub.put(messages.pack({"type": "info", **self.info, "seq": self.seq - 1}))
+        self._info_pub.put(messages.pack({"type": "info", **self.info, "seq": self.seq - 1}), attachment=self.token)
         self._last_info = time.monotonic()
 
     def close(self) -> None:
-        if self.seq:
-            self._heartbeat()
+        # the last heartbeat also releases the recorder's binding of this device id to this
+        # session, so a restarted device (a new session) is taken at once
+        self._info_pub.put(messages.pack({"type": "info", **self.info, "closed": True,
+                                         **({"seq": self.seq - 1} if self.seq else {})}),
+                           attachment=self.token)
         for e in (self._qhist, self._qinfo, self._token, self._info_pub, self._events, self._pub, self._feedback_pub):
             if e is None:
                 continue

@@ -1,0 +1,151 @@
+"""Issue #12's attacks on an open network (no secure mode), each from its own real zenoh session
+on loopback: the recorder must refuse them or make them harmless.
+
+- 3, 4: forged samples (a newer ``run``, sequence numbers ahead of the device, a fake history
+  queryable) for a live device: the stream is bound to the device's session, so they are counted
+  as ``foreign`` and ignored; the episode completes with every real sample, none forged.
+- 6: a flood of 1,000 device ids in one burst: a real operator still records.
+- 7 (scene): a device's info naming ``/etc/passwd`` or ``../x``: a clear error, no file opened.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from conftest import free_port
+from pathmod.scenes import load_scene
+from recorder import messages
+from recorder.devices import make_device
+from recorder.finalize import load_episode
+from recorder.service import Recorder, RecorderSettings
+from recorder.teleop import DeviceChannel, LossSimulation, run_loop, teleop
+from services.keys import Keys
+from services.procs import wait_until
+from services.zenoh_config import loopback_config
+
+BLOCK = zenoh.CongestionControl.BLOCK
+
+
+def wait_for(pred, timeout=30.0):
+    v = wait_until(pred, timeout, 0.02)
+    assert v, "timed out"
+    return v
+
+
+@pytest.fixture
+def net(tmp_path):
+    port = free_port()
+    with zenoh.open(loopback_config(port, listen=True, mode="router")) as srv, \
+            zenoh.open(loopback_config(port)) as dev, zenoh.open(loopback_config(port)) as evil:
+        rec = Recorder(srv, RecorderSettings(str(tmp_path), publish=False, spacing=None)).start()
+        wait_for(lambda: list(dev.liveliness().get(Keys().alive("main", "recorder"), timeout=1.0)))
+        try:
+            yield {"rec": rec, "dev": dev, "evil": evil, "store": str(tmp_path)}
+        finally:
+            rec.close()
+
+
+def done(rec, device):
+    return wait_for(lambda: [e for e in rec.done.values() if e.get("device") == device] or None)[0]
+
+
+def test_forged_samples_neither_end_the_episode_nor_displace_real_ones(net):
+    """Attacks 3 and 4: while a device records, another session puts a sample with ``run`` + 1,
+    samples with sequence numbers ahead of the device (with and without a made-up attachment),
+    and answers the device's history queries with forged samples. None of it acts."""
+    rec, evil = net["rec"], net["evil"]
+    name = "victim"
+    d = make_device("scripted", load_scene("walls"), seed=3, duration=1.5).open()
+    ch = DeviceChannel(net["dev"], d, name, loss=LossSimulation(drop=set(range(300, 340))))  # fetched from history
+    forged_q = np.full(len(d.scene.start), 0.123)
+
+    def forged(seq, run, events=()):
+        return messages.encode_sample(name, seq, time.monotonic_ns(), time.time_ns(), forged_q, 0, list(events), run)
+
+    fake_history = evil.declare_queryable(  # attack 4 through the history: forged samples for any range
+        Keys().teleop(name, "history"),
+        lambda q: q.reply(q.key_expr, messages.pack({"type": "history", "device": name,
+                                                    "samples": [forged(s, ch.run) for s in range(300, 340)]})))
+    stop = threading.Event()
+    t = threading.Thread(target=run_loop, args=([ch], d.rate_hz, stop, 0.5), daemon=True)
+    t.start()
+    try:
+        wait_for(lambda: rec.counters["stored"] >= 200)
+        key = Keys().teleop(name, "state")
+        evil.put(key, forged(ch.seq + 1, ch.run + 1), congestion_control=BLOCK)  # attack 3
+        ahead = range(ch.seq + 5, ch.seq + 205)  # attack 4
+        for i, s in enumerate(ahead):
+            evil.put(key, forged(s, ch.run), congestion_control=BLOCK, attachment=None if i % 2 else os.urandom(16))
+        evil.put(Keys().teleop(name, "info"), messages.pack({"type": "info", **ch.info, "run": ch.run + 1}),
+                 congestion_control=BLOCK)
+        t.join(30)
+    finally:
+        stop.set()
+        t.join(5)
+        ch.close()
+        fake_history.undeclare()
+    ep = done(rec, name)
+    assert ep["status"] == "complete" and ep["lost"] == 0, ep
+    got = load_episode(os.path.join(net["store"], ep["episode"], "episode.rec"))
+    qs = np.asarray(got["states"])
+    assert list(got["seqs"]) == list(range(ch.seq))
+    assert ep["samples"] == ch.seq  # every real sample, the 40 dropped ones from the real history
+    assert not np.any(np.all(np.isclose(qs, forged_q), axis=1))  # no forged one
+    assert rec.counters["device_restarts"] == 0
+    st = rec.status()
+    assert st["foreign"] >= 202 and any("victim" in e and "bound" in e for e in st["errors"])
+
+
+def test_a_flood_of_device_ids_does_not_lock_out_a_real_operator(net):
+    """Attack 6: 1,000 tiny samples under different device ids as fast as one session sends
+    them: from one session (each a started episode), and with a fresh attachment each (no info:
+    streams that record nothing). Then a real operator records its whole episode."""
+    rec, evil = net["rec"], net["evil"]
+    sc = load_scene("walls")
+    info = lambda dev: messages.device_info(dev, "walls", sc.space.describe(), 1000.0, "x", "x", run=1)  # noqa: E731
+    t0 = time.monotonic()
+    for i in range(1000):
+        dev = f"flood-{i}"
+        evil.put(Keys().teleop(dev, "state"), messages.encode_sample(
+            dev, 0, 0, 0, sc.start, 0, [{"event": "start", "info": info(dev)}], 1))
+    burst = time.monotonic() - t0
+    for i in range(1000):
+        dev = f"flood2-{i}"
+        evil.put(Keys().teleop(dev, "state"), messages.encode_sample(dev, 0, 0, 0, sc.start, 0, [], 1),
+                 attachment=os.urandom(16))
+    wait_for(lambda: rec.counters["received"] >= 2000)
+    assert len(rec.streams) <= 1000
+    assert sum(1 for d in rec.streams if d.startswith("flood-")) <= 64  # one session's share
+    stats = teleop(net["dev"], make_device("scripted", sc, seed=1, duration=0.3), "real-operator", linger=0.3)
+    ep = done(rec, "real-operator")
+    assert ep["samples"] == stats["samples"] and ep["lost"] == 0 and ep["status"] == "complete"
+    print(f"flood of 1000 ids sent in {burst * 1000:.0f} ms")
+
+
+@pytest.mark.parametrize("scene", ["/etc/passwd", "../x", "walls/../../etc/passwd"])
+def test_a_device_info_naming_a_file_opens_nothing(net, monkeypatch, scene):
+    """Attack 7's last part: the scene a device's info names is resolved through the scene
+    registry (built-in names and the configured directory): a path is a clear error, never opened."""
+    import pathmod.scenes
+    opened = []
+    real = pathmod.scenes.load_scene
+    monkeypatch.setattr(pathmod.scenes, "load_scene", lambda n, *a, **k: (opened.append(n), real(n, *a, **k))[1])
+    rec = net["rec"]
+    object.__setattr__(rec.s, "spacing", "auto")  # the scene's resolution: the path that loads it
+    sc = load_scene("walls")
+    info = messages.device_info("bad-scene", scene, sc.space.describe(), 1000.0, "test", "x", run=1)
+    key = Keys().teleop("bad-scene", "state")
+    for seq in range(5):
+        ev = [{"event": "start", "info": info}] if seq == 0 else [{"event": "stop"}] if seq == 4 else []
+        net["dev"].put(key, messages.encode_sample("bad-scene", seq, time.monotonic_ns(), time.time_ns(),
+                                                   sc.start + 0.01 * seq, 0, ev, 1), congestion_control=BLOCK)
+    ep = done(rec, "bad-scene")
+    assert ep["samples"] == 5
+    wait_for(lambda: any(repr(scene) in e and "invalid scene name" in e for e in rec.errors))
+    assert scene not in opened
