@@ -22,6 +22,7 @@ import time
 
 from services.keys import Keys
 from services.protocol import ErrorReply, RepairReply
+from services.reply_cache import digest
 
 from . import messages
 from .episodes import read_summary, write_summary
@@ -105,8 +106,14 @@ class Publishing:
         self._merge_summary(d, pid, fields)
 
     def _publish(self, pid: str, path) -> None:
+        # a nonce per episode makes the repair service's request id for this message
+        # ("auto:<id>:<digest of the message>", services/repair_service.py) unguessable before
+        # the path is published; only a reply echoing it is stored (one nonce per episode: a
+        # re-published path is the same message, so the service's reply cache answers it)
+        nonce = self._nonces.setdefault(pid, os.urandom(12).hex())
         msg = messages.encode_path_message(pid, path.metadata.get("scene") or "", path.space.describe(), path.states,
-                                           None, path.metadata)
+                                           None, {**path.metadata, "request_nonce": nonce})
+        self._asked.setdefault(pid, set()).add(f"auto:{pid}:{digest(msg).hex()}")
         import zenoh
         self.session.put(self.keys.paths(pid), msg, congestion_control=zenoh.CongestionControl.BLOCK)
         self.counters["published"] += 1
@@ -143,6 +150,12 @@ class Publishing:
         summ = self.done.get(pid) or read_summary(d)
         if summ is None or not os.path.exists(os.path.join(d, "recorded.msgpack")):
             self._error("rejected", f"repaired path for unknown episode {pid!r}")
+            return
+        rid = getattr(m, "request_id", None)
+        if rid is None or rid not in self._asked.get(pid, ()):
+            # a bare path, or an answer to nothing this recorder asked (attack 5 of issue #12)
+            self._error("unrequested", f"repaired {pid}: not an answer to a request of this recorder "
+                                       f"(request id {rid!r}): ignored")
             return
         self._pending_publish.pop(pid, None)
         if isinstance(m, ErrorReply):

@@ -109,6 +109,8 @@ class Recorder(Streams, Episodes, Publishing, Control):
         self._key_dev: dict[str, str] = {}  # key expression -> validated device id
         self.live = LiveRepairs(settings.repair_source if settings.live_repair else "off", settings.live_seed)
         self._live_service = f"live:{settings.recorder_id}"  # the service name of its repaired paths
+        self._nonces: dict[str, str] = {}  # path id -> the nonce its published path carries
+        self._asked: dict[str, set] = {}  # path id -> request ids of the repairs this recorder asked for
         self._per_source = collections.Counter()  # source token -> streams bound to it
         self._next_expiry = 0.0
         from services.scene_registry import SceneRegistry
@@ -174,7 +176,7 @@ class Recorder(Streams, Episodes, Publishing, Control):
                 "bad_control": c["bad_control"], "internal_errors": c["internal_errors"],
                 "duplicates": c["duplicates"], "out_of_order": c["out_of_order"],
                 "recovered": c["recovered"], "lost": c["lost"], "flushes": c["flushes"],
-                "foreign": c["foreign"], "rebinds": c["rebinds"], "expired": c["expired"],
+                "foreign": c["foreign"], "rebinds": c["rebinds"], "expired": c["expired"], "unrequested": c["unrequested"],
                 "episodes_active": active, "episodes_done": len(self.done), "repaired": c["repaired"],
                 "latency_p50_ms": self.latency_ms(50), "latency_p99_ms": self.latency_ms(99),
                 "latency_max_ms": self.latency_ms(100), "queue": self.q.qsize(),
@@ -273,7 +275,11 @@ class Recorder(Streams, Episodes, Publishing, Control):
                 ep.resume_deadline = None
                 self.errors.append(f"device {st.device} did not come back: episode {ep.id} finalised as interrupted")
                 self._stop_episode(st, st.max_seq, interrupted=True)
-            if ep is not None and not st.alive and now - st.last_rx > 1.0 and not st.requests:
+            # a device whose token went: at once if it said it was done; else it may be the
+            # router that went (its clients reconnect within seconds and the device's history
+            # covers the gap), so wait resume_timeout for it
+            grace = 1.0 if st.closed else self.s.resume_timeout
+            if ep is not None and not st.alive and now - st.last_rx > grace and not st.requests:
                 self._stop_episode(st, st.max_seq, interrupted=True)
             for c in list(st.closing):
                 self._maybe_finish(st, c)

@@ -72,6 +72,7 @@ class Stream:
     source: bytes | None = None  # the token of the device session this stream is bound to
     src_rx: float = 0.0  # time.monotonic() of the last message from that source
     foreign: int = 0  # messages from other sources, ignored
+    closed: bool = False  # the bound session said it is done (its closing heartbeat)
 
     def use_info(self, info: dict) -> None:
         self.info = info
@@ -129,8 +130,10 @@ class Streams:
         now = time.monotonic()
         if src == st.source:
             st.src_rx = now
+            st.closed = False
             return True
         if st.source is None or (live and now - st.src_rx > self.s.rebind_after):
+            st.closed = False
             self._per_source[st.source] -= 1
             self._per_source[src] += 1
             self.counters["rebinds"] += st.source is not None
@@ -331,6 +334,7 @@ class Streams:
             self._add_missing(st, st.max_seq + 1, last)
             st.max_seq = last
         if closed:  # the bound session says it is done: the next session may bind at once
+            st.closed = True
             self._release(st)
         ep = st.episode
         if ep is not None and ep.resume_deadline is not None and st.run == m.get("run"):

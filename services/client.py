@@ -246,7 +246,7 @@ class RepairClient:
                 replies = self.session.get(self.keys.repair_at(sid), payload=payload, timeout=remaining,
                                            consolidation=zenoh.ConsolidationMode.NONE,
                                            congestion_control=zenoh.CongestionControl.BLOCK)
-                reply = next(iter(replies), None)
+                reply = self._answer(replies, sid, request.request_id)
             finally:
                 with self._lock:
                     self._outstanding[sid] -= 1
@@ -274,6 +274,24 @@ class RepairClient:
                     come_back[sid] = time.monotonic() + msg.retry_after * (1 + self._rng.random() * self.retry.hint_jitter)
                 continue
             raise RemoteError(msg)
+
+    def _answer(self, replies, sid: str, rid: str):
+        """The first reply that is the asked service's answer to this request: it names ``sid``
+        (a service this client discovered by its token) and echoes ``rid``. Others (another
+        queryable on the service's key) are counted in ``stats["ignored"]`` and skipped; under
+        a secure config the router's ACL already lets only the repair identity answer."""
+        for reply in replies:
+            if reply.ok is None:
+                return reply
+            try:
+                m = decode(reply.ok.payload.to_bytes(), self.limits, expect=("repair_reply", "error"))
+            except ProtocolError:
+                return reply  # reported as malformed by the caller
+            if m.service == sid and m.request_id in (rid, None):
+                return reply
+            with self._lock:
+                self.stats["ignored"] = self.stats.get("ignored", 0) + 1
+        return None
 
     def _round_wait(self, come_back: dict, live: set, rounds: int) -> float:
         """Seconds to wait before the next round: until the first live service's hinted time, or

@@ -10,6 +10,7 @@ on loopback: the recorder must refuse them or make them harmless.
 
 from __future__ import annotations
 
+import json
 import os
 import threading
 import time
@@ -149,3 +150,50 @@ def test_a_device_info_naming_a_file_opens_nothing(net, monkeypatch, scene):
     assert ep["samples"] == 5
     wait_for(lambda: any(repr(scene) in e and "invalid scene name" in e for e in rec.errors))
     assert scene not in opened
+
+
+def test_a_repair_result_is_stored_only_when_it_answers_the_recorders_request(tmp_path):
+    """Attack 5: a bare path put on ``repaired/<episode>``, a repair reply with a made-up request
+    id and an error reply for the episode change nothing; the real service's answer (its
+    request id echoes the nonce of the path the recorder published) is stored."""
+    from services.protocol import ErrorReply, PathMessage, RepairReply, decode, encode
+    from services.repair_service import RepairService, RepairServiceConfig
+    port = free_port()
+    sc = load_scene("walls")
+    with zenoh.open(loopback_config(port, listen=True, mode="router")) as srv, \
+            zenoh.open(loopback_config(port)) as dev, zenoh.open(loopback_config(port)) as evil:
+        real = []
+        tap = evil.declare_subscriber(Keys().repaired_all, lambda s: real.append(s.payload.to_bytes()))
+        svc = RepairService(RepairServiceConfig(workers=1, log=lambda s: None), srv).start()
+        rec = Recorder(srv, RecorderSettings(str(tmp_path))).start()
+        try:
+            wait_for(lambda: list(dev.liveliness().get(Keys().alive("main", "recorder"), timeout=1.0)))
+            probe = dev.declare_publisher(Keys().paths("probe"))
+            wait_for(lambda: probe.matching_status.matching)
+            probe.undeclare()
+            teleop(dev, make_device("scripted", sc, seed=1, duration=0.3), "to-repair", linger=0.2)
+            ep = wait_for(lambda: [e for e in rec.done.values() if e.get("repaired")] or None)[0]
+            d = os.path.join(str(tmp_path), ep["episode"])
+            before = np.load(os.path.join(d, "repaired.npy"))
+            wait_for(lambda: real)
+            genuine = decode(real[-1], expect="repair_reply")
+            assert isinstance(genuine, RepairReply) and genuine.request_id.startswith(f"auto:{ep['episode']}:")
+            two = np.array([sc.start, sc.goal], dtype=float)
+            fake_reply = RepairReply(f"auto:{ep['episode']}:{'0' * 64}", genuine.service,
+                                     PathMessage(two, ep["episode"], "walls", sc.space.describe()), genuine.summary)
+            forged = [encode(PathMessage(two, ep["episode"], "walls", sc.space.describe())), encode(fake_reply),
+                      encode(ErrorReply("internal", "forged", None, "fake")),
+                      encode(ErrorReply("internal", "forged", "auto:x:y", "fake"))]
+            for b in forged:
+                evil.put(Keys().repaired(ep["episode"]), b, congestion_control=BLOCK)
+            wait_for(lambda: rec.counters["unrequested"] >= len(forged))
+            rec._finisher.submit(lambda: None).result(10)  # every forged put handled
+            assert np.array_equal(np.load(os.path.join(d, "repaired.npy")), before)
+            with open(os.path.join(d, "summary.json")) as f:
+                s = json.load(f)
+            assert s["repaired_nodes"] == len(before) and not s.get("repair_error")
+            assert rec.status()["unrequested"] == len(forged) and rec.counters["repaired"] == 1
+        finally:
+            tap.undeclare()
+            rec.close()
+            svc.close()

@@ -1,0 +1,88 @@
+"""Faults (issue #12 item 6): a real router process killed (SIGKILL) and restarted on the same
+port mid-episode. The recorder, the repair service and the device are zenoh clients of it; zenoh
+reconnects them, and the device's history covers what was published while the router was down,
+so the episode is whole and repaired."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import zenoh
+
+from conftest import ROOT, child_env, free_port
+from pathmod.scenes import load_scene
+from recorder.devices import make_device
+from recorder.service import Recorder, RecorderSettings
+from recorder.teleop import DeviceChannel, run_loop
+from services.keys import Keys
+from services.procs import wait_until
+from services.zenoh_config import loopback_config
+
+
+def wait_for(pred, timeout=30.0):
+    v = wait_until(pred, timeout, 0.05)
+    assert v, "timed out"
+    return v
+
+
+def start_router(port):
+    p = subprocess.Popen([sys.executable, "-m", "pathmod.cli", "router", "-l", f"tcp/127.0.0.1:{port}",
+                          "--no-multicast-scouting"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                         env=child_env(), cwd=ROOT)
+
+    def up():
+        try:
+            zenoh.open(loopback_config(port, mode="client")).close()
+            return True
+        except zenoh.ZError:
+            return p.poll() is not None  # exited: the assertion below says so
+    wait_for(up)
+    assert p.poll() is None, p.stderr.read().decode()
+    return p
+
+
+def test_a_router_restart_mid_episode_loses_nothing(tmp_path):
+    from services.repair_service import RepairService, RepairServiceConfig
+    port = free_port()
+    router = start_router(port)
+    conf = loopback_config(port, mode="client")
+    try:
+        with zenoh.open(conf) as srv, zenoh.open(conf) as rep, zenoh.open(conf) as dev:
+            svc = RepairService(RepairServiceConfig(workers=1, log=lambda s: None), rep).start()
+            rec = Recorder(srv, RecorderSettings(str(tmp_path), resume_timeout=15.0)).start()
+            try:
+                wait_for(lambda: list(dev.liveliness().get(Keys().alive("main", "recorder"), timeout=1.0)))
+                d = make_device("scripted", load_scene("walls"), seed=2, duration=4.0).open()
+                ch = DeviceChannel(dev, d, "through-restart")
+                t = threading.Thread(target=run_loop, args=([ch], d.rate_hz, None, 3.0), daemon=True)
+                t.start()
+                wait_for(lambda: rec.counters["stored"] >= 500)
+                router.send_signal(signal.SIGKILL)
+                router.wait()
+                t_down = time.monotonic()
+                router = start_router(port)
+                # back: the recorder hears the device again (zenoh reconnects the clients by itself)
+                n = rec.counters["received"]
+                wait_for(lambda: rec.counters["received"] > n)
+                back = time.monotonic() - t_down
+                t.join(30)
+                ch.close()
+                ep = wait_for(lambda: [e for e in rec.done.values() if e.get("device") == "through-restart"
+                                       and e.get("repaired")] or None, 60)[0]
+                with open(os.path.join(str(tmp_path), ep["episode"], "summary.json")) as f:
+                    s = json.load(f)
+                assert s["samples"] == ch.seq and s["lost"] == 0, s
+                assert s["recovered"] > 0  # the gap came from the device's history
+                print(f"recorder hears the device {back:.1f} s after the router was killed")
+            finally:
+                rec.close()
+                svc.close()
+    finally:
+        router.kill()
+        router.wait()
