@@ -121,6 +121,8 @@ class Recorder(Streams, Episodes, Publishing, Control):
         import zenoh
         self._recover_store()
         self.live.start()
+        from services.link_watch import LinkWatch
+        self._links = LinkWatch(self.session)
         k, rid = self.keys, self.s.recorder_id
         put = self.q.put
         S = self.session
@@ -148,6 +150,8 @@ class Recorder(Streams, Episodes, Publishing, Control):
             except Exception:
                 pass
         self._decls = []
+        if getattr(self, "_links", None) is not None:
+            self._links.close()
         self._finisher.shutdown(wait=True)
         self._live_thread.shutdown(wait=True)
         self.live.close()
@@ -177,6 +181,7 @@ class Recorder(Streams, Episodes, Publishing, Control):
                 "duplicates": c["duplicates"], "out_of_order": c["out_of_order"],
                 "recovered": c["recovered"], "lost": c["lost"], "flushes": c["flushes"],
                 "foreign": c["foreign"], "rebinds": c["rebinds"], "expired": c["expired"], "unrequested": c["unrequested"],
+                "reconnects": self._links.reconnects if getattr(self, "_links", None) else 0,
                 "episodes_active": active, "episodes_done": len(self.done), "repaired": c["repaired"],
                 "latency_p50_ms": self.latency_ms(50), "latency_p99_ms": self.latency_ms(99),
                 "latency_max_ms": self.latency_ms(100), "queue": self.q.qsize(),

@@ -195,7 +195,7 @@ def cmd_services(args) -> int:
         print(f"no repair service reachable under {args.prefix!r}")
         return 1
     print(f"{'service':<20}{'state':>10}{'workers':>9}{'busy':>6}{'queue':>9}{'served':>8}{'failed':>8}"
-          f"{'busy rej':>10}{'median ms':>11}")
+          f"{'busy rej':>10}{'median ms':>11}{'reconnects':>12}")
     for sid in live:
         s = status.get(sid)
         if s is None:
@@ -203,7 +203,7 @@ def cmd_services(args) -> int:
             continue
         med = "-" if s.median_latency is None else f"{s.median_latency * 1000:.1f}"
         print(f"{sid:<20}{s.state:>10}{s.workers:>9}{s.busy_workers:>6}{f'{s.queue_depth}/{s.queue_limit}':>9}"
-              f"{s.served:>8}{s.failed:>8}{s.rejected_busy:>10}{med:>11}")
+              f"{s.served:>8}{s.failed:>8}{s.rejected_busy:>10}{med:>11}{s.reconnects:>12}")
     return 0
 
 

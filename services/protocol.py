@@ -352,6 +352,7 @@ class StatusReply:
     scenes: list = field(default_factory=list)
     auto_repair: bool = False
     state: str = "running"  # "starting", "running", "stopping"
+    reconnects: int = 0  # zenoh links the service's session regained (services/link_watch.py)
 
     def to_map(self) -> dict:
         return to_plain(dict(self.__dict__))
@@ -364,7 +365,8 @@ class StatusReply:
         return cls(_field(m, "service", str, w), **ints,
                    median_latency=_field(m, "median_latency", (int, float), w, required=False),
                    uptime=float(_field(m, "uptime", (int, float), w)), scenes=_field(m, "scenes", list, w),
-                   auto_repair=_field(m, "auto_repair", bool, w), state=_field(m, "state", str, w))
+                   auto_repair=_field(m, "auto_repair", bool, w), state=_field(m, "state", str, w),
+                   reconnects=_field(m, "reconnects", int, w, required=False) or 0)
 
 
 # --- encode / decode ---------------------------------------------------------------------

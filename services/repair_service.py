@@ -121,6 +121,7 @@ class RepairService:
     def __init__(self, config: RepairServiceConfig, session):
         self.config, self.session = config, session
         self.sid = config.service_id
+        self._links = None  # LinkWatch, from start()
         self.keys = Keys(config.prefix)
         self.registry = SceneRegistry(config.scene_dir)
         self._queue: queue.Queue = queue.Queue(maxsize=config.queue_limit)
@@ -144,7 +145,9 @@ class RepairService:
 
     # --- lifecycle -----------------------------------------------------------------------
     def start(self) -> "RepairService":
+        from .link_watch import LinkWatch
         c = self.config
+        self._links = LinkWatch(self.session)
         self._handles = [WorkerHandle(i, c.scene_dir, c.plugins, c.worker_threads, memory_mb=c.worker_memory_mb or None)
                          for i in range(c.workers)]
         try:
@@ -181,6 +184,8 @@ class RepairService:
         if self._closed.is_set():
             return
         self._closed.set()
+        if self._links is not None:
+            self._links.close()
         self.state = "stopping"
         if self._token is not None:
             self._token.undeclare()
@@ -221,7 +226,7 @@ class RepairService:
         return StatusReply(self.sid, self.config.workers, self.busy_workers, self._queue.qsize(),
                            self.config.queue_limit, self.served, self.failed, self.rejected_busy, lat,
                            time.monotonic() - self._started, self.registry.names(), self.config.auto_repair,
-                           self.state)
+                           self.state, self._links.reconnects if self._links else 0)
 
     def _on_status(self, query) -> None:
         try:

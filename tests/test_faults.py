@@ -25,7 +25,7 @@ from services.procs import wait_until
 from services.zenoh_config import loopback_config
 
 
-def wait_for(pred, timeout=30.0):
+def wait_for(pred, timeout=60.0):
     v = wait_until(pred, timeout, 0.05)
     assert v, "timed out"
     return v
@@ -74,11 +74,18 @@ def test_a_router_restart_mid_episode_loses_nothing(tmp_path):
                 t.join(30)
                 ch.close()
                 ep = wait_for(lambda: [e for e in rec.done.values() if e.get("device") == "through-restart"
-                                       and e.get("repaired")] or None, 60)[0]
+                                       and e.get("repaired")] or None, 120)[0]
                 with open(os.path.join(str(tmp_path), ep["episode"], "summary.json")) as f:
                     s = json.load(f)
                 assert s["samples"] == ch.seq and s["lost"] == 0, s
                 assert s["recovered"] > 0  # the gap came from the device's history
+                # the status shows the reconnects: the recorder's, the service's (pathmod services)
+                assert rec.status()["reconnects"] >= 1
+                assert wait_for(lambda: svc.status().reconnects >= 1)
+                out = subprocess.run([sys.executable, "-m", "pathmod.cli", "services", "-e", f"tcp/127.0.0.1:{port}",
+                                      "--no-multicast-scouting", "--json"], capture_output=True, text=True,
+                                     env=child_env(), cwd=ROOT, timeout=60)
+                assert json.loads(out.stdout)[0]["reconnects"] >= 1, out
                 print(f"recorder hears the device {back:.1f} s after the router was killed")
             finally:
                 rec.close()

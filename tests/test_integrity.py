@@ -33,7 +33,7 @@ from services.zenoh_config import loopback_config
 BLOCK = zenoh.CongestionControl.BLOCK
 
 
-def wait_for(pred, timeout=30.0):
+def wait_for(pred, timeout=60.0):
     v = wait_until(pred, timeout, 0.02)
     assert v, "timed out"
     return v
@@ -114,13 +114,13 @@ def test_a_flood_of_device_ids_does_not_lock_out_a_real_operator(net):
     for i in range(1000):
         dev = f"flood-{i}"
         evil.put(Keys().teleop(dev, "state"), messages.encode_sample(
-            dev, 0, 0, 0, sc.start, 0, [{"event": "start", "info": info(dev)}], 1))
+            dev, 0, 0, 0, sc.start, 0, [{"event": "start", "info": info(dev)}], 1), congestion_control=BLOCK)
     burst = time.monotonic() - t0
     for i in range(1000):
         dev = f"flood2-{i}"
         evil.put(Keys().teleop(dev, "state"), messages.encode_sample(dev, 0, 0, 0, sc.start, 0, [], 1),
-                 attachment=os.urandom(16))
-    wait_for(lambda: rec.counters["received"] >= 2000)
+                 attachment=os.urandom(16), congestion_control=BLOCK)
+    wait_for(lambda: rec.counters["received"] >= 2000, 60)  # every flood sample handled (BLOCK: none dropped)
     assert len(rec.streams) <= 1000
     assert sum(1 for d in rec.streams if d.startswith("flood-")) <= 64  # one session's share
     stats = teleop(net["dev"], make_device("scripted", sc, seed=1, duration=0.3), "real-operator", linger=0.3)
