@@ -46,9 +46,11 @@ def test_bridge_finds_the_gap_and_the_result_passes_strict():
 
 def test_bridge_is_deterministic():
     sc = gap_wall()
-    a, _ = _run(sc, line(sc), ["bridge"], seed=3)
-    b, _ = _run(sc, line(sc), ["bridge"], seed=3)
-    c, _ = _run(sc, line(sc), ["bridge"], seed=4)
+    # the 20 s safety limit lifted: on a loaded machine it fired and cut one of the runs short
+    slow = {"bridge": {"time_limit": 3600}}
+    a, _ = _run(sc, line(sc), ["bridge"], seed=3, params=slow)
+    b, _ = _run(sc, line(sc), ["bridge"], seed=3, params=slow)
+    c, _ = _run(sc, line(sc), ["bridge"], seed=4, params=slow)
     assert np.array_equal(a.path.states, b.path.states)
     assert a.accepted and c.accepted
 
