@@ -24,6 +24,7 @@ from recorder.live import LiveRepairs
 from recorder.service import Recorder, RecorderSettings
 from recorder.teleop import DeviceChannel, LossSimulation, run_loop, teleop
 from services.keys import Keys
+from test_recorder import recorder_seen
 from services.procs import wait_until
 from services.zenoh_config import loopback_config
 
@@ -38,7 +39,10 @@ def net(tmp_path_factory):
         sub = dev.declare_subscriber(Keys().repaired_all, lambda s: replies.append(s.payload.to_bytes()))
         rec = Recorder(srv, RecorderSettings(store, recovery_delay=0.01, repair_source="raw")).start()
         assert rec.live.ready.wait(60)  # the worker process has imported pathmod
-        time.sleep(0.3)
+        recorder_seen(dev)  # the recorder's subscribers reach the device's puts
+        probe = srv.declare_publisher(Keys().repaired("probe"))  # and its puts the replies subscriber
+        assert wait_until(lambda: probe.matching_status.matching, 20), "no repaired/ subscriber appeared"
+        probe.undeclare()
         try:
             yield {"store": store, "rec": rec, "dev": dev, "replies": replies}
         finally:
