@@ -284,7 +284,7 @@ class Recorder(Streams, Episodes, Publishing, Control):
             # router that went (its clients reconnect within seconds and the device's history
             # covers the gap), so wait resume_timeout for it
             grace = 1.0 if st.closed else self.s.resume_timeout
-            if ep is not None and not st.alive and now - st.last_rx > grace and not st.requests:
+            if ep is not None and not st.alive and now - max(st.last_rx, st.gone_at) > grace and not st.requests:
                 self._stop_episode(st, st.max_seq, interrupted=True)
             for c in list(st.closing):
                 self._maybe_finish(st, c)

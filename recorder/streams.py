@@ -73,6 +73,7 @@ class Stream:
     src_rx: float = 0.0  # time.monotonic() of the last message from that source
     foreign: int = 0  # messages from other sources, ignored
     closed: bool = False  # the bound session said it is done (its closing heartbeat)
+    gone_at: float = 0.0  # time.monotonic() its liveliness token went (a resume's grace counts from it)
 
     def use_info(self, info: dict) -> None:
         self.info = info
@@ -346,7 +347,9 @@ class Streams:
         if st is not None:
             st.alive = alive
             if not alive:
-                st.last_rx = min(st.last_rx, time.monotonic())
+                # the grace before an episode is given up counts from here, not from the last
+                # sample: a partition goes silent long (zenoh's 10 s lease) before the token goes
+                st.gone_at = time.monotonic()
                 # the bound session's token is gone (zenoh drops a key's token only when its last
                 # holder does, so another session cannot fake this): the next session may bind at
                 # once; one already heard (a restarted device) is asked what it sent meanwhile

@@ -14,6 +14,12 @@ import json
 import os
 
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+#: how often a session tries its connect endpoints again after losing them (a router restart, a
+#: partition): zenoh's default, 1 s doubling to 4 s, made a client wait up to ~4 s after its
+#: router was back (3-7 s measured); from 0.1 s growing 1.5x to at most 0.5 s a session is back
+#: within about half a second (``pathmod bench faults``), at the cost of one TCP connect attempt
+#: per 0.5 s while the router is gone. Applied when the config (file or --cfg) sets none.
+CONNECT_RETRY = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5}
 # config entries that name files
 FILE_KEYS = ("transport/auth/usrpwd/dictionary_file", *(f"transport/link/tls/{k}" for k in (
     "root_ca_certificate", "listen_private_key", "listen_certificate", "connect_private_key", "connect_certificate")))
@@ -61,6 +67,8 @@ def make_config(mode: str | None = None, connect=(), listen=(), config_file: str
         if not sep or not key:
             raise ValueError(f"--cfg takes KEY:VALUE, got {item!r}")
         conf.insert_json5(key, value)
+    if _get(conf, "connect/retry") is None:
+        conf.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
     return conf
 
 

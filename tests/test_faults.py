@@ -13,6 +13,7 @@ import sys
 import threading
 import time
 
+import pytest
 import zenoh
 
 from conftest import ROOT, child_env, free_port
@@ -93,3 +94,46 @@ def test_a_router_restart_mid_episode_loses_nothing(tmp_path):
     finally:
         router.kill()
         router.wait()
+
+
+# --- partitions (issue #12 item 6): the device cut off from the router mid-episode -------------
+def _assert_whole(r):
+    assert r["status"] == "complete" and r["lost"] == 0, r
+    assert r["samples"] == r["sent"], r  # every sample the device published is in the episode
+    assert r["device_restarts"] == 0, r
+
+
+def test_a_10s_partition_in_a_network_namespace_loses_nothing(tmp_path):
+    """The device process in its own network namespace, joined to the router's by a veth pair;
+    1 s into the episode the link goes down for 10 s (a blackhole: no FIN, no RST;
+    zenoh's 10 s lease may or may not expire), then up. The device's history covers the gap: the
+    episode ends normally with every sample published."""
+    from recorder.faults_bench import partition_episode
+    from services.faults import NetnsError
+    try:
+        r = partition_episode(str(tmp_path), "netns", hold=10.0, before=1.0, after=2.0)
+    except NetnsError as e:
+        pytest.skip(f"no network namespace here ({e}); test_a_partition_through_a_relay_loses_nothing covers it")
+    _assert_whole(r)
+    assert r["recovered"] > 0 or not r["lease_expired"], r
+    print(f"netns partition: heard again {r['back_s']:.2f} s after the heal, lease expired: {r['lease_expired']}, "
+          f"{r['recovered']} samples from history")
+
+
+@pytest.mark.parametrize("kind", ["relay-resume", "relay-drop"])
+def test_a_partition_through_a_relay_loses_nothing(tmp_path, kind):
+    """Where namespaces are not permitted too: a TCP relay between the device and the router stops
+    forwarding (holds the bytes, closes nothing), then forwards them (resume) or resets the
+    connection (drop). 3 s here (within zenoh's lease: the transport survives a resume); 10 s
+    when the machine cannot run the namespace test, and in ``pathmod bench faults``."""
+    from recorder.faults_bench import partition_episode
+    from services.faults import NetnsError, NetnsLink
+    try:
+        NetnsLink().close()
+        hold = 3.0
+    except NetnsError:
+        hold = 10.0 if kind == "relay-resume" else 3.0
+    r = partition_episode(str(tmp_path), kind, hold=hold, before=1.0, after=2.0)
+    _assert_whole(r)
+    if kind == "relay-drop":
+        assert r["recovered"] > 0, r  # what was in flight when the connection was reset came from history
