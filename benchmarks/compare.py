@@ -56,12 +56,14 @@ def _evaluate(scene, checker, states, seconds, checks, clearance, extra=None) ->
             **(extra or {})}
 
 
-def _ompl(scene_name: str, path_file: str, seed: int, time_limit: float) -> dict | None:
+def _ompl(scene_name: str, path_file: str, seed: int, time_limit: float,
+          runs=("ompl-repair", "ompl-rrtconnect")) -> dict | None:
     env = child_env()
     limit = 3 * time_limit + 120  # both OMPL runs are bounded by time_limit; this is for hangs
     try:
         r = subprocess.run([sys.executable, "-m", "benchmarks.ompl_runner", scene_name, path_file, str(seed),
-                            str(time_limit)], capture_output=True, text=True, cwd=ROOT, env=env, timeout=limit)
+                            str(time_limit), ",".join(runs)], capture_output=True, text=True, cwd=ROOT, env=env,
+                           timeout=limit)
     except subprocess.TimeoutExpired:
         sys.stderr.write(f"ompl run timed out ({scene_name}, seed {seed}) after {limit:.0f} s\n")
         return {"ompl-repair": {"seconds": limit, "timeout": True}, "ompl-rrtconnect": {"seconds": limit, "timeout": True}}
@@ -104,7 +106,8 @@ def run_scene(name: str, seeds: int, time_limit: float, methods, log=print) -> d
                 runs["random-walk"].append(_evaluate(scene, checker, rep.path.states, dt, checks, clearance,
                                                      {"seed": seed}))
             if "ompl-repair" in runs or "ompl-rrtconnect" in runs:
-                out = _ompl(name, path_file, seed, time_limit)
+                out = _ompl(name, path_file, seed, time_limit,
+                            tuple(m for m in ("ompl-repair", "ompl-rrtconnect") if m in runs))
                 for key in ("ompl-repair", "ompl-rrtconnect"):
                     if key not in runs:
                         continue

@@ -1,4 +1,5 @@
-"""One seeded OMPL run in its own process: ``python -m benchmarks.ompl_runner SCENE PATH.npy SEED TIME``.
+"""One seeded OMPL run in its own process: ``python -m benchmarks.ompl_runner SCENE PATH.npy SEED TIME [RUNS]``
+(RUNS: comma-separated ``ompl-repair``, ``ompl-rrtconnect``; default both).
 
 OMPL's ``RNG.setSeed`` only works before the first random draw, so each seed needs a fresh
 process (FIELD_NOTES). The state validity checker is a plain Python callable around *our*
@@ -79,6 +80,7 @@ def _states(p, to_q):
 
 def main(argv) -> int:
     scene_name, path_file, seed, time_limit = argv[0], argv[1], int(argv[2]), float(argv[3])
+    runs = set(argv[4].split(",")) if len(argv) > 4 else {"ompl-repair", "ompl-rrtconnect"}
     from ompl import base as ob, geometric as og, util as ou
     ou.RNG.setSeed(seed)  # before any draw: this process's whole OMPL RNG sequence follows
     ou.setLogLevel(ou.LOG_ERROR)
@@ -94,11 +96,16 @@ def main(argv) -> int:
     # 1. OMPL repair + simplify of the operator's path: simplifyMax's loop (checkAndRepair
     # inside) bounded by the time limit, as simplify(path, maxTime) does; unbounded it took
     # minutes on some inputs here
-    p = _path(og, ob, si, space, from_q, states)
-    c0, t0 = checker.stats.states, time.perf_counter()
-    og.PathSimplifier(si).simplify(p, time_limit)
-    out["ompl-repair"] = {"states": _states(p, to_q).tolist(), "seconds": time.perf_counter() - t0,
-                          "checks": checker.stats.states - c0}
+    if "ompl-repair" in runs:
+        p = _path(og, ob, si, space, from_q, states)
+        c0, t0 = checker.stats.states, time.perf_counter()
+        og.PathSimplifier(si).simplify(p, time_limit)
+        out["ompl-repair"] = {"states": _states(p, to_q).tolist(), "seconds": time.perf_counter() - t0,
+                              "checks": checker.stats.states - c0}
+    if "ompl-rrtconnect" not in runs:
+        sys.stdout.write(json.dumps(out) + "\n")
+        sys.stdout.flush()
+        return 0
     # 2. OMPL RRTConnect from scratch, then simplifyMax
     start, goal = space.allocState(), space.allocState()
     from_q(start, scene.start)

@@ -159,15 +159,3 @@ def test_thickness_is_cached_by_content(tmp_path, monkeypatch):
     w = v.copy()
     w[0, 0] += 1e-9  # other content, other key
     assert meshes._key(w, f) != meshes._key(v, f)
-
-
-def test_apartment_sized_mesh_scene_measures_its_walls(tmp_path, monkeypatch):
-    """The load benchmark's synthetic OMPL.app problem (here with few triangles): the robust
-    measure finds the 8-unit walls, not the slivers where boxes meet."""
-    pytest.importorskip("trimesh")
-    from pathmod.bench.load import synthetic_apartment
-    monkeypatch.setenv("PATHMOD_CACHE", str(tmp_path / "cache"))
-    s = load_scene(synthetic_apartment(str(tmp_path), triangles=3000))
-    rule = s.resolution_rule
-    assert rule.geom == "env" and rule.thickness == pytest.approx(8.0, rel=1e-6)
-    assert rule.resolution == pytest.approx(2.0, rel=1e-6)

@@ -15,4 +15,5 @@ BENCHMARKS = {
     "feedback": "recorder.feedback_bench:run",  # the feedback step at 1 kHz, and the scripted operator with it  # needs the repository checkout (benchmarks/ is not installed)
     "load": "pathmod.bench.load:run",  # scene load time with the default resolution (meshes, arms)
     "faults": "recorder.faults_bench:run",  # a router restart and a 10 s partition: reconnect times, samples lost (needs zenoh)
+    "large": "pathmod.bench.large:run",  # the large mesh problem: repair vs OMPL simplify, peak RSS (needs the checkout)
 }

@@ -4,8 +4,8 @@
 ``Scene`` works unchanged: the robot is a free body, bounds, start and goal come from the
 ``.cfg``. Conventions (checked against the shipped ``.path`` files with FCL, see tests):
 
-- meshes are read with trimesh (optional dependency: ``pip install pathmod[mesh]``) and turned
-  Z-up as OMPL.app's loader does: a vertex (x, y, z) becomes (x, z, -y), a proper rotation;
+- meshes are read by ``scenes.collada`` (numpy; trimesh for other formats or constructs, the
+  ``mesh`` extra), cached by content, and turned Z-up as OMPL.app's loader does: a vertex (x, y, z) becomes (x, z, -y), a proper rotation;
 - the robot mesh is shifted so the mean of its unique vertices is its frame's origin;
 - ``.cfg`` start/goal and ``.path`` states are already in that Z-up frame; we only reorder the
   quaternion: a ``.path`` line ``x y z qx qy qz qw`` becomes ``x y z qw qx qy qz``;
@@ -34,30 +34,31 @@ from ..space import quat_from_rotvec, quat_mul, quat_normalize
 YUP_TO_ZUP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
 
 
-def read_mesh(filename: str, centre: bool = False) -> tuple[np.ndarray, np.ndarray]:
-    """Vertices (Z-up, optionally centred on the mean of unique vertices) and unique triangles."""
+def _convert(filename: str, centre: bool) -> tuple[np.ndarray, np.ndarray]:
+    from .collada import merge_vertices, read_mesh_file, unique_rows
     try:
-        import trimesh
-    except ImportError:
-        raise SceneError("loading OMPL.app meshes needs trimesh and pycollada: pip install 'pathmod[mesh]'") from None
-    if not os.path.isfile(filename):
-        raise SceneError(f"mesh file not found: {filename}")
-    try:
-        # process=False: trimesh would merge vertices once here and we merge again below (each
-        # merge of a 10^5-triangle mesh costs about 0.5 s)
-        mesh = trimesh.load(filename, force="mesh", process=False)
+        v, f = read_mesh_file(filename)
+    except ImportError as e:
+        raise SceneError(f"cannot read mesh {filename}: {e}") from None
     except Exception as e:
         raise SceneError(f"cannot read mesh {filename}: {e}") from None
-    if not hasattr(mesh, "faces") or len(mesh.faces) == 0:
+    if len(f) == 0:
         raise SceneError(f"mesh {filename} has no triangles")
-    mesh.merge_vertices()
-    v = np.asarray(mesh.vertices, float) @ YUP_TO_ZUP.T
-    f = np.asarray(mesh.faces, np.int64)
-    _, first = np.unique(np.sort(f, axis=1), axis=0, return_index=True)
-    f = f[np.sort(first)]  # double-sided exports repeat each triangle reversed
+    v, f = merge_vertices(np.asarray(v, float), np.asarray(f, np.int64))
+    v = v @ YUP_TO_ZUP.T
+    f = f[unique_rows(np.sort(f, axis=1))[0]]  # double-sided exports repeat each triangle reversed
     if centre:
         v = v - np.unique(v, axis=0).mean(axis=0)
     return v, f
+
+
+def read_mesh(filename: str, centre: bool = False, cache: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices (Z-up, optionally centred on the mean of unique vertices) and unique triangles,
+    cached by the file's content (``scenes.collada``: numpy COLLADA reader, trimesh otherwise)."""
+    if not os.path.isfile(filename):
+        raise SceneError(f"mesh file not found: {filename}")
+    from .collada import cached_mesh
+    return cached_mesh(filename, lambda p: _convert(p, centre), tag=f"ompl_app centre={centre}", cache=cache)
 
 
 def axis_angle_quat(theta: float, axis) -> np.ndarray:
@@ -97,22 +98,39 @@ def read_cfg(filename: str) -> dict:
     for key in ("robot", "world"):
         if key not in p:
             raise SceneError(f"{filename}: missing {key}")
-    bounds = np.array([num(f"volume.min.{c}") for c in "xyz"] + [num(f"volume.max.{c}") for c in "xyz"])
-    if not np.all(bounds[:3] < bounds[3:]):
-        raise SceneError(f"{filename}: volume.min must be below volume.max")
+    vol = [f"volume.{e}.{c}" for e in ("min", "max") for c in "xyz"]
+    bounds = None  # none given (Apartment.cfg): the environment's box, as OMPL.app infers it
+    if any(k in p for k in vol):
+        bounds = np.array([num(k) for k in vol])
+        if not np.all(bounds[:3] < bounds[3:]):
+            raise SceneError(f"{filename}: volume.min must be below volume.max")
     name = p.get("name", os.path.splitext(os.path.basename(filename))[0])
     return {"name": name, "robot": os.path.join(base, p["robot"]), "world": os.path.join(base, p["world"]),
             "start": pose("start"), "goal": pose("goal"), "bounds": bounds}
 
 
 def read_ompl_path(filename: str) -> np.ndarray:
-    """A ``.path`` file (``x y z qx qy qz qw`` per line) as N x 7 states ``x y z qw qx qy qz``."""
+    """A ``.path`` file as N x 7 states ``x y z qw qx qy qz``. Two layouts occur: one state per
+    line ``x y z qx qy qz qw`` (cubicles, Easy), and OMPL's printout ``Compound state [
+    RealVectorState [x y z] SO3State [qx qy qz qw] ]`` (Apartment, Twistycool)."""
     try:
-        raw = np.loadtxt(filename, ndmin=2)
-    except (OSError, ValueError) as e:
+        with open(filename, encoding="utf-8") as f:
+            text = f.read()
+    except (OSError, UnicodeDecodeError) as e:
         raise SceneError(f"cannot read OMPL path {filename}: {e}") from None
-    if raw.shape[1] != 7:
-        raise SceneError(f"{filename}: expected 7 numbers per line, got {raw.shape[1]}")
+    if "State" in text:
+        import re
+        nums = [np.array(m.split(), float) for m in re.findall(r"State \[([^\]]*)\]", text)]
+        if not nums or len(nums) % 2 or any(len(a) != (3 if i % 2 == 0 else 4) for i, a in enumerate(nums)):
+            raise SceneError(f"{filename}: expected RealVectorState [x y z] and SO3State [x y z w] pairs")
+        raw = np.array([np.concatenate(nums[i:i + 2]) for i in range(0, len(nums), 2)])
+    else:
+        try:
+            raw = np.loadtxt(filename, ndmin=2)
+        except (OSError, ValueError) as e:
+            raise SceneError(f"cannot read OMPL path {filename}: {e}") from None
+        if raw.shape[1] != 7:
+            raise SceneError(f"{filename}: expected 7 numbers per line, got {raw.shape[1]}")
     return np.concatenate([raw[:, :3], quat_normalize(raw[:, [6, 3, 4, 5]])], axis=1)
 
 
@@ -250,7 +268,11 @@ def load_ompl_app(filename: str) -> Scene:
     cfg = read_cfg(filename)
     env = read_mesh(cfg["world"])
     robot = read_mesh(cfg["robot"], centre=True)
-    xml = build_mjcf(cfg["name"], env, robot, cfg["bounds"], cfg["start"], cfg["goal"])
+    bounds = cfg["bounds"]
+    if bounds is None:  # OMPL.app: the environment's vertices' box, grown to hold start and goal
+        ends = np.stack([cfg["start"][:3], cfg["goal"][:3]])
+        bounds = np.concatenate([np.minimum(env[0].min(0), ends.min(0)), np.maximum(env[0].max(0), ends.max(0))])
+    xml = build_mjcf(cfg["name"], env, robot, bounds, cfg["start"], cfg["goal"])
     return Scene.from_xml(xml, name=cfg["name"], source=os.path.abspath(filename),
                           original_factory=lambda s: noisy_path(s, 0).states,
                           description=f"OMPL.app problem {cfg['name']} (meshes, FCL)")

@@ -1,0 +1,141 @@
+"""The numpy COLLADA reader (pathmod.scenes.collada) against pycollada/trimesh, and the mesh cache."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+from pathmod.scene import SceneError
+from pathmod.scenes import collada
+from pathmod.scenes.collada import Unsupported, read_collada, read_mesh_file, unique_rows
+from pathmod.scenes.ompl_app import read_mesh
+
+pytest.importorskip("trimesh")
+pytest.importorskip("collada")
+
+
+def _triangles(v, f) -> np.ndarray:
+    """Triangles as sorted rows of 9 coordinates: compare meshes whatever their vertex order."""
+    t = np.asarray(v, float)[np.asarray(f)].reshape(len(f), 9)
+    key = np.round(t, 3) + 0.0  # sorted on rounded keys: float32 noise (and -0) cannot reorder rows
+    return t[np.lexsort(key.T[::-1])]
+
+
+def _same_as_trimesh(path: str) -> None:
+    v, f = read_collada(path)
+    tv, tf = collada._trimesh_read(path)
+    a, b = _triangles(v, f), _triangles(tv, tf)
+    assert a.shape == b.shape
+    scale = float(np.ptp(tv, axis=0).max())
+    np.testing.assert_allclose(a, b, atol=1e-7 * scale)  # float32 rounding at most
+
+
+def test_reader_matches_trimesh_on_the_shipped_problems(shared_dir):
+    d = os.path.join(shared_dir, "scenes", "ompl_app")
+    files = sorted(f for f in os.listdir(d) if f.endswith(".dae"))
+    assert len(files) == 4
+    for f in files:
+        _same_as_trimesh(os.path.join(d, f))
+
+
+def test_reader_matches_trimesh_on_the_synthetic_apartment(tmp_path):
+    from pathmod.bench.apartment import write_apartment
+    write_apartment(str(tmp_path), triangles=4000)
+    for f in ("Apartment_env.dae", "Apartment_robot.dae"):  # node matrices, instance_node, lines
+        _same_as_trimesh(str(tmp_path / f))
+
+
+_DOC = """<?xml version="1.0"?>
+<COLLADA xmlns="http://www.collada.org/2005/11/COLLADASchema" version="1.4.1">
+<library_geometries>
+ <geometry id="quad"><mesh>
+  <source id="qp"><float_array id="qpa" count="15">0 0 0 2 0 0 2 1 0 0 1 0 1 1.5 0</float_array>
+   <technique_common><accessor source="#qpa" count="5" stride="3"><param name="X" type="float"/><param name="Y" type="float"/><param name="Z" type="float"/></accessor></technique_common></source>
+  <source id="qn"><float_array id="qna" count="3">0 0 1</float_array>
+   <technique_common><accessor source="#qna" count="1" stride="3"><param name="X" type="float"/><param name="Y" type="float"/><param name="Z" type="float"/></accessor></technique_common></source>
+  <vertices id="qv"><input semantic="POSITION" source="#qp"/></vertices>
+  <polylist count="2"><input semantic="VERTEX" source="#qv" offset="0"/><input semantic="NORMAL" source="#qn" offset="1"/>
+   <vcount>4 3</vcount><p>0 0 1 0 2 0 3 0 3 0 2 0 4 0</p></polylist>
+  <polygons count="1"><input semantic="VERTEX" source="#qv" offset="0"/><p>0 1 4</p></polygons>
+  <lines count="1"><input semantic="VERTEX" source="#qv" offset="0"/><p>0 1</p></lines>
+ </mesh></geometry>
+</library_geometries>
+<library_nodes><node id="lib"><translate>0 0 5</translate><instance_geometry url="#quad"/></node></library_nodes>
+<library_visual_scenes><visual_scene id="s">
+ <node><rotate>0 0 1 90</rotate><scale>2 1 1</scale><instance_geometry url="#quad"/>
+  <node><translate>10 0 0</translate><instance_node url="#lib"/></node></node>
+</visual_scene></library_visual_scenes>
+<scene><instance_visual_scene url="#s"/></scene>
+</COLLADA>
+"""
+
+
+def test_polylist_polygons_instances_and_transforms(tmp_path):
+    f = tmp_path / "shapes.dae"
+    f.write_text(_DOC)
+    v, t = read_collada(str(f))
+    assert len(t) == 2 * (2 + 1 + 1)  # (quad fan + triangle + polygon) twice; the line is no triangle
+    _same_as_trimesh(str(f))
+    # by hand: rotate 90 about z after scaling x by 2: (x, y, z) -> (-y, 2x, z); the instance
+    # also moved by (10, 0, 5) before that
+    tri = v[t]
+    assert np.allclose(tri[0], [[0, 0, 0], [0, 4, 0], [-1, 4, 0]], atol=1e-6)
+    assert np.allclose(tri[4], [[0, 20, 5], [0, 24, 5], [-1, 24, 5]], atol=1e-6)
+
+
+def test_what_the_reader_does_not_handle_goes_to_trimesh(tmp_path):
+    f = tmp_path / "strips.dae"
+    f.write_text(_DOC.replace("<polygons count=\"1\">", "<tristrips count=\"1\">").replace("</polygons>", "</tristrips>"))
+    with pytest.raises(Unsupported):
+        read_collada(str(f))
+    v, t = read_mesh_file(str(f))  # pycollada/trimesh's reading, whatever it makes of it
+    tv, tt = collada._trimesh_read(str(f))
+    np.testing.assert_array_equal(_triangles(v, t), _triangles(tv, tt))
+
+
+@pytest.mark.parametrize("text, match", [
+    ("\x00\xff garbage", "cannot read mesh"),
+    ("<mesh/>", "not COLLADA"),
+    (_DOC.replace("0 0 1 0 2 0 3 0", "0 0 1 0 2 0 9 0"), "out of range"),
+    (_DOC.replace("2 1 0 0 1 0", "2 1 0 0 x 0"), "malformed"),
+    (_DOC.replace("<vcount>4 3</vcount>", "<vcount>4 4</vcount>"), "cannot read mesh"),
+])
+def test_bad_collada_is_a_clear_scene_error(tmp_path, text, match, monkeypatch):
+    monkeypatch.setenv("PATHMOD_CACHE", str(tmp_path / "cache"))
+    f = tmp_path / "bad.dae"
+    f.write_text(text)
+    with pytest.raises(SceneError, match=match):
+        read_mesh(str(f))
+    assert not os.path.isdir(tmp_path / "cache" / "meshes") or not os.listdir(tmp_path / "cache" / "meshes")
+
+
+def test_converted_meshes_are_cached_by_content(tmp_path, monkeypatch, shared_dir):
+    monkeypatch.setenv("PATHMOD_CACHE", str(tmp_path / "cache"))
+    src = os.path.join(shared_dir, "scenes", "ompl_app", "Easy_env.dae")
+    f = tmp_path / "env.dae"
+    f.write_bytes(open(src, "rb").read())
+    v, t = read_mesh(str(f))
+    assert len(os.listdir(tmp_path / "cache" / "meshes")) == 1
+    monkeypatch.setattr(collada, "read_collada", lambda p: pytest.fail("read again despite the cache"))
+    v2, t2 = read_mesh(str(f))
+    np.testing.assert_array_equal(v, v2)
+    np.testing.assert_array_equal(t, t2)
+    monkeypatch.undo()
+    monkeypatch.setenv("PATHMOD_CACHE", str(tmp_path / "cache"))
+    vc, _ = read_mesh(str(f), centre=True)  # another conversion, another entry
+    assert not np.allclose(vc, v) and len(os.listdir(tmp_path / "cache" / "meshes")) == 2
+    f.write_text(open(src).read().replace("<matrix>1.0000000", "<matrix>2.0000000", 1))  # other content
+    v3, _ = read_mesh(str(f))
+    assert not np.allclose(v3, v) and len(os.listdir(tmp_path / "cache" / "meshes")) == 3
+
+
+def test_unique_rows_is_numpy_unique_in_first_occurrence_order():
+    rng = np.random.default_rng(3)
+    for n in (0, 1, 7, 2000):
+        a = rng.integers(-3, 3, (n, 3))
+        first, inv = unique_rows(a)
+        u = np.unique(a, axis=0) if n else np.zeros((0, 3))
+        assert len(first) == len(u) and list(first) == sorted(first)
+        np.testing.assert_array_equal(a[first][inv], a)
