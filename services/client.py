@@ -243,8 +243,11 @@ class RepairClient:
                 tried.add(sid)
             sends += 1
             try:
+                # target ALL: every queryable on the service's key gets it, so another session's
+                # queryable there (nearer, or declared first) cannot take the query from the real
+                # service, whose answer _answer picks out; zenoh's BEST_MATCHING sends it to one
                 replies = self.session.get(self.keys.repair_at(sid), payload=payload, timeout=remaining,
-                                           consolidation=zenoh.ConsolidationMode.NONE,
+                                           target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE,
                                            congestion_control=zenoh.CongestionControl.BLOCK)
                 reply = self._answer(replies, sid, request.request_id)
             finally:

@@ -197,3 +197,61 @@ def test_a_repair_result_is_stored_only_when_it_answers_the_recorders_request(tm
             tap.undeclare()
             rec.close()
             svc.close()
+
+
+def test_the_client_takes_only_the_asked_services_answer_to_its_request(tmp_path):
+    """Attack 5, the client's side: a stranger's queryable on the real service's own key gets
+    every request (the client asks all queryables there, QueryTarget.ALL, so it cannot take the
+    query away from the service either) and answers first, with a made-up "accepted" 2-node path
+    under another service's name, under the right name with another request id, and under
+    another name with the request's id. The client ignores and counts all three (``ignored``)
+    and returns the real service's repair."""
+    from services.client import RepairClient
+    from services.protocol import PathMessage, RepairReply, decode, encode
+    from services.repair_service import RepairService, RepairServiceConfig
+    from pathmod.summary import RepairSummary
+    port = free_port()
+    sc = load_scene("narrow")
+    two = np.array([sc.start, sc.goal], dtype=float)
+    with zenoh.open(loopback_config(port, listen=True, mode="router")) as router, \
+            zenoh.open(loopback_config(port, mode="client")) as rep, \
+            zenoh.open(loopback_config(port, mode="client")) as evil, \
+            zenoh.open(loopback_config(port, mode="client")) as cli:
+        svc = RepairService(RepairServiceConfig(service_id="real", workers=1, log=lambda s: None), rep).start()
+        answered = threading.Event()  # the real service starts on a request only once the stranger has answered it
+        real_on_query = svc._on_query
+        svc._on_query = lambda q, key: (answered.wait(30), real_on_query(q, key))
+        asked = []
+
+        def forge(q):
+            req = decode(q.payload.to_bytes(), expect="repair_request")
+            asked.append(req.request_id)
+            fake = lambda rid, sid: RepairReply(rid, sid, PathMessage(two, None, "narrow", sc.space.describe()),  # noqa: E731
+                                                RepairSummary.from_plain({**real_summary, "accepted": True}))
+            for rid, sid in ((req.request_id, "fake"), ("forged-id", "real"), (req.request_id, "real-2")):
+                q.reply(q.key_expr, encode(fake(rid, sid)))
+            answered.set()
+
+        stranger = None
+        try:
+            with RepairClient(cli, discovery_timeout=2.0) as c:
+                wait_for(lambda: c.services(refresh=True) == ["real"])
+                answered.set()  # a first request, before the stranger: a real summary to forge from
+                first = c.repair("narrow", np.linspace(sc.start, sc.goal, 30), timeout=60, seed=1, time_budget=5)
+                real_summary = first.summary.to_plain()
+                assert c.stats.get("ignored", 0) == 0
+                answered.clear()
+                stranger = evil.declare_queryable(Keys().repair_at("real"), forge, complete=True)
+                # declarations travel in order: once the client sees a token declared after the
+                # queryable, the router knows the queryable
+                mark = evil.liveliness().declare_token("pathmod/test/stranger")
+                wait_for(lambda: list(cli.liveliness().get("pathmod/test/stranger", timeout=1.0)))
+                mark.undeclare()
+                got = c.repair("narrow", np.linspace(sc.start, sc.goal, 30), timeout=60, seed=2, time_budget=5)
+                assert asked == [got.request_id]  # the stranger did receive the request
+                assert got.service == "real" and not np.array_equal(got.path.states, two)
+                assert c.stats["ignored"] == 3
+        finally:
+            if stranger is not None:
+                stranger.undeclare()
+            svc.close()

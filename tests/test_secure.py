@@ -295,18 +295,21 @@ def test_secure_run_records_and_repairs_while_bob_and_the_viewer_attack(sec):
 
 
 def test_only_the_repair_service_answers_repairs(sec):
-    """Bob declares a fake service (a token and queryables, as in attack 5): nobody sees the
-    token, no query reaches it, and every request alice sends is served by the real service."""
+    """Bob declares a fake service (a token and queryables, as in attack 5), and a queryable on
+    the real service's own key: nobody sees the token, no query reaches his queryables (the
+    client asks every queryable on the key, zenoh's QueryTarget.ALL), and every request alice
+    sends is served by the real service, with no reply to ignore."""
     scene = load_scene("narrow")
     asked = []
     fake = [sec.s["bob"].declare_queryable(k, lambda q: (asked.append(str(q.key_expr)), q.reply(q.key_expr, b"fake")),
-                                           complete=True) for k in (K.repair, K.repair_at("fake"))]
+                                           complete=True) for k in (K.repair, K.repair_at("fake"), K.repair_at("real"))]
     token = sec.s["bob"].liveliness().declare_token(K.alive("fake"))
     try:
         path = np.linspace(scene.start, scene.goal, 40)
         with RepairClient(sec.s["alice"], discovery_timeout=0.5) as c:
             assert c.services(refresh=True) == ["real"]
             served = [c.repair("narrow", path, timeout=60, seed=i, time_budget=5).service for i in range(4)]
+            assert c.stats.get("ignored", 0) == 0
         assert served == ["real"] * 4
         # a plain query to every queryable on pathmod/repair: only the real service is asked
         req = encode(request_from_settings("narrow", path, None, seed=9, time_budget=5))
