@@ -112,6 +112,7 @@ class Recorder(Streams, Episodes, Publishing, Control):
         self._nonces: dict[str, str] = {}  # path id -> the nonce its published path carries
         self._asked: dict[str, set] = {}  # path id -> request ids of the repairs this recorder asked for
         self._per_source = collections.Counter()  # source token -> streams bound to it
+        self._tokens: set[str] = set()  # device ids whose liveliness token is alive
         self._next_expiry = 0.0
         from services.scene_registry import SceneRegistry
         self.scenes = SceneRegistry(settings.scene_dir)
@@ -155,10 +156,12 @@ class Recorder(Streams, Episodes, Publishing, Control):
         self._finisher.shutdown(wait=True)
         self._live_thread.shutdown(wait=True)
         self.live.close()
-        for st in self.streams.values():
-            for ep in [st.episode, *st.closing]:
-                if ep is not None and ep.writer.fd is not None:
-                    ep.writer.close(sync=True)  # left open on purpose: the next start resumes it
+        left = [ep for st in self.streams.values() for ep in [st.episode, *st.closing]
+                if ep is not None and ep.writer.fd is not None]
+        for ep in left:  # left open on purpose: the next start resumes it
+            ep.writer.close(sync=len(left) <= 8)
+        if len(left) > 8:
+            os.sync()  # one sync for them all: an fsync each took 11 s for 900 (a flood's episodes)
 
     def __enter__(self):
         return self.start()
@@ -180,7 +183,8 @@ class Recorder(Streams, Episodes, Publishing, Control):
                 "bad_control": c["bad_control"], "internal_errors": c["internal_errors"],
                 "duplicates": c["duplicates"], "out_of_order": c["out_of_order"],
                 "recovered": c["recovered"], "lost": c["lost"], "flushes": c["flushes"],
-                "foreign": c["foreign"], "rebinds": c["rebinds"], "expired": c["expired"], "unrequested": c["unrequested"],
+                "foreign": c["foreign"], "rebinds": c["rebinds"], "expired": c["expired"],
+                "evicted_episodes": c["evicted_episodes"], "unrequested": c["unrequested"],
                 "reconnects": self._links.reconnects if getattr(self, "_links", None) else 0,
                 "episodes_active": active, "episodes_done": len(self.done), "repaired": c["repaired"],
                 "latency_p50_ms": self.latency_ms(50), "latency_p99_ms": self.latency_ms(99),

@@ -33,6 +33,11 @@ MAX_DEVICES = 1000  # streams tracked at once (each keeps a small ring of recent
 #: streams one source (one device session's token) may hold at once: a flood from one session
 #: fills its own share, not the table (the benchmark's eight devices per process each have a token)
 MAX_PER_SOURCE = 64
+#: a full table ends the recording of a device with no liveliness token (a real DeviceChannel
+#: declares one before its first sample) once it has been silent this long, to make room
+EVICT_SILENT = 0.5
+#: device ids whose token the recorder holds as alive (a flood of tokens must not grow it forever)
+MAX_TOKENS = 10 * MAX_DEVICES
 #: samples seen before a device's info (it comes with the first, or within a second) fetched again
 #: once it is here; a longer stretch (a recorder joining a long stream) is outside any episode
 PRE_INFO_FETCH = 20_000
@@ -155,12 +160,29 @@ class Streams:
             self._ask_info(st.device)
 
     def _evict_idle(self) -> bool:
-        """Make room in a full table: drop the longest-silent stream with nothing to record."""
+        """Make room in a full table: drop the longest-silent stream with nothing to record; else
+        end the recording (interrupted: stored and finalised, never discarded) of the longest-
+        silent device that holds no liveliness token and has been silent ``EVICT_SILENT`` s,
+        which no real device is: a flood of started episodes under fresh device ids."""
         idle = [st for st in self.streams.values() if st.episode is None and not st.closing]
-        if not idle:
-            return False
-        self._drop_stream(min(idle, key=lambda st: st.last_rx))
-        return True
+        if idle:
+            self._drop_stream(min(idle, key=lambda st: st.last_rx))
+            return True
+        now = time.monotonic()
+        orphans = sorted((st for st in self.streams.values() if st.episode is not None
+                          and st.device not in self._tokens and now - st.last_rx > EVICT_SILENT),
+                         key=lambda st: st.last_rx)
+        for st in orphans[:8]:  # one whose episode finishes at once (nothing missing) frees its place
+            self._stop_episode(st, st.max_seq, interrupted=True)
+            self.counters["evicted_episodes"] += 1
+            if st.closing:
+                continue
+            self._drop_stream(st)
+            if self.counters["evicted_episodes"] == 1 or self.counters["evicted_episodes"] % 1000 == 0:
+                self.errors.append(f"table full: ended {self.counters['evicted_episodes']} silent recording(s) of "
+                                   "devices without a liveliness token, to make room")
+            return True
+        return False
 
     def _drop_stream(self, st: Stream) -> None:
         del self.streams[st.device]
@@ -343,6 +365,10 @@ class Streams:
 
     def _on_alive(self, key, alive: bool, _) -> None:
         dev = Keys.chunk(key)  # alive/teleop/<device>
+        if not alive:
+            self._tokens.discard(dev)
+        elif len(self._tokens) < MAX_TOKENS:
+            self._tokens.add(dev)
         st = self.streams.get(dev)
         if st is not None:
             st.alive = alive

@@ -40,11 +40,14 @@ def wait_for(pred, timeout=60.0):
 
 
 @pytest.fixture
-def net(tmp_path):
+def net(tmp_path, request):
+    """A router, the recorder on it, a device's session and an attacker's; ``indirect``
+    parametrization passes more RecorderSettings."""
     port = free_port()
     with zenoh.open(loopback_config(port, listen=True, mode="router")) as srv, \
             zenoh.open(loopback_config(port)) as dev, zenoh.open(loopback_config(port)) as evil:
-        rec = Recorder(srv, RecorderSettings(str(tmp_path), publish=False, spacing=None)).start()
+        rec = Recorder(srv, RecorderSettings(str(tmp_path), publish=False, spacing=None,
+                                             **getattr(request, "param", {}))).start()
         wait_for(lambda: list(dev.liveliness().get(Keys().alive("main", "recorder"), timeout=1.0)))
         try:
             yield {"rec": rec, "dev": dev, "evil": evil, "store": str(tmp_path)}
@@ -103,10 +106,13 @@ def test_forged_samples_neither_end_the_episode_nor_displace_real_ones(net):
     assert st["foreign"] >= 202 and any("victim" in e and "bound" in e for e in st["errors"])
 
 
+@pytest.mark.parametrize("net", [{"live_repair": False}], indirect=True)  # 1,000 live feeds take 5 s to close
 def test_a_flood_of_device_ids_does_not_lock_out_a_real_operator(net):
     """Attack 6: 1,000 tiny samples under different device ids as fast as one session sends
-    them: from one session (each a started episode), and with a fresh attachment each (no info:
-    streams that record nothing). Then a real operator records its whole episode."""
+    them: from one session (each a started episode), with a fresh attachment each (no info:
+    streams that record nothing), and 1,100 started episodes each under a fresh attachment (no
+    liveliness token), which fill the table. Then a real operator records its whole episode: the
+    full table ends the silent token-less recordings to make room."""
     rec, evil = net["rec"], net["evil"]
     sc = load_scene("walls")
     info = lambda dev: messages.device_info(dev, "walls", sc.space.describe(), 1000.0, "x", "x", run=1)  # noqa: E731
@@ -120,13 +126,24 @@ def test_a_flood_of_device_ids_does_not_lock_out_a_real_operator(net):
         dev = f"flood2-{i}"
         evil.put(Keys().teleop(dev, "state"), messages.encode_sample(dev, 0, 0, 0, sc.start, 0, [], 1),
                  attachment=os.urandom(16), congestion_control=BLOCK)
-    wait_for(lambda: rec.counters["received"] >= 2000, 60)  # every flood sample handled (BLOCK: none dropped)
+    for i in range(1100):  # started episodes, each under a fresh token: they fill the table
+        dev = f"flood3-{i}"
+        evil.put(Keys().teleop(dev, "state"), messages.encode_sample(
+            dev, 0, 0, 0, sc.start, 0, [{"event": "start", "info": info(dev)}], 1),
+            attachment=os.urandom(16), congestion_control=BLOCK)
+    wait_for(lambda: rec.counters["received"] >= 3100, 60)  # every flood sample handled (BLOCK: none dropped)
     assert len(rec.streams) <= 1000
     assert sum(1 for d in rec.streams if d.startswith("flood-")) <= 64  # one session's share
-    stats = teleop(net["dev"], make_device("scripted", sc, seed=1, duration=0.3), "real-operator", linger=0.3)
+    recording = sum(1 for st in list(rec.streams.values()) if st.episode is not None)
+    assert recording >= 900, recording  # the table is full of started episodes
+    stats = teleop(net["dev"], make_device("scripted", sc, seed=1, duration=1.0), "real-operator", linger=1.0)
     ep = done(rec, "real-operator")
     assert ep["samples"] == stats["samples"] and ep["lost"] == 0 and ep["status"] == "complete"
-    print(f"flood of 1000 ids sent in {burst * 1000:.0f} ms")
+    # room was made by ending silent token-less recordings (finalised as interrupted, not discarded)
+    assert rec.counters["evicted_episodes"] >= 1
+    ended = [e for e in list(rec.done.values()) if e.get("device", "").startswith("flood3-")]
+    assert ended and all(e["status"] == "interrupted" and e["samples"] == 1 for e in ended)
+    print(f"flood of 1000 ids sent in {burst * 1000:.0f} ms; {rec.counters['evicted_episodes']} flood episodes ended")
 
 
 @pytest.mark.parametrize("scene", ["/etc/passwd", "../x", "walls/../../etc/passwd"])
