@@ -1,7 +1,7 @@
 """``pathmod bench faults``: a router restart and a 10 s partition, timed, with samples lost.
 
 Two scenarios, each a function tests/test_faults.py runs once and asserts on, and the benchmark
-runs over a few rounds (``--seeds``, at most 5; ``--quick``: 1) to print p50 and max:
+runs over a few rounds (router restarts: ``--seeds``, at most 5; partitions: at most 2; ``--quick``: 1)
 
 - **router restart** (:func:`router_restart`): a ``pathmod router`` process killed with SIGKILL
   and started again on the same port, while the recorder, a repair service and a device (each a
@@ -209,23 +209,25 @@ def run(args) -> int:
     rows = []
     try:
         for streaming in (False, True):
-            r = router_restart(os.path.join(tmp, f"restart-{streaming}"), rounds + (0 if quick else 2), streaming)
+            r = router_restart(os.path.join(tmp, f"restart-{streaming}"), rounds, streaming)
             for who in ("repair", "recorder", "device"):
                 xs = [b[who] for b in r["rounds"]]
                 rows.append((f"router restart{', device at 1 kHz' if streaming else ', idle'}: {who}", len(xs),
                              _p(xs, statistics.median), _p(xs, max),
                              f"{r['missing'] + r['lost']}" if streaming and who == "device" else "-", "-"))
-        for kind in KINDS:
+        # each kind for `hold` s (zenoh's lease, 10 s, may expire), and one within the lease
+        for kind, h in [(k, hold) for k in KINDS] + [("netns", 4.0)]:
             res = []
-            for i in range(rounds):
+            label = f"partition {h:g} s, {kind}"
+            for i in range(1 if quick else min(rounds, 2)):  # 20 s each: the benchmark stays short
                 try:
-                    res.append(partition_episode(os.path.join(tmp, f"{kind}-{i}"), kind, hold))
+                    res.append(partition_episode(os.path.join(tmp, f"{kind}-{h}-{i}"), kind, h))
                 except NetnsError as e:
-                    rows.append((f"partition {hold:g} s, {kind}", 0, "-", "-", "-", f"skipped: {e}"))
+                    rows.append((label, 0, "-", "-", "-", f"skipped: {e}"))
                     break
             if res:
                 xs = [r["back_s"] for r in res]
-                rows.append((f"partition {hold:g} s, {kind}", len(res), _p(xs, statistics.median), _p(xs, max),
+                rows.append((label, len(res), _p(xs, statistics.median), _p(xs, max),
                              str(sum(r["missing"] + r["lost"] for r in res)),
                              f"{sum(r['lease_expired'] for r in res)}/{len(res)} lease expired; "
                              f"{sum(r['recovered'] for r in res)} from history; "
