@@ -67,7 +67,9 @@ def partition_episode(store: str, kind: str = "netns", hold: float = 10.0, befor
     proc = None
     try:
         with zenoh.open(make_config("router", listen=listen, multicast=False)) as router:
-            links = LinkWatch(router)  # the router's transports: a closed one means the lease expired
+            # the router's transports: the device's link opened again means the old one was closed
+            # (the lease expired, or the relay reset it) mid-run; its close at the end is no reconnect
+            links = LinkWatch(router)
             rec = Recorder(router, RecorderSettings(store, publish=False, spacing=None, live_repair=False,
                                                     resume_timeout=resume_timeout)).start()
             try:
@@ -83,7 +85,7 @@ def partition_episode(store: str, kind: str = "netns", hold: float = 10.0, befor
                       f"{before:g} s of samples from the device")
                 if proc.poll() is not None:
                     raise RuntimeError(f"the device exited early: {proc.communicate()[1][-2000:]}")
-                lost_before = links.lost
+                reconnects = links.reconnects
                 (link.cut if link else relay.hold)()
                 t_cut = time.monotonic()
                 time.sleep(hold)  # the fault itself: nothing gets through for this long
@@ -103,7 +105,7 @@ def partition_episode(store: str, kind: str = "netns", hold: float = 10.0, befor
                 return {"kind": kind, "hold_s": t_heal - t_cut,
                         "sent": sent, "samples": s["samples"], "lost": s["lost"], "missing": sent - s["samples"],
                         "recovered": s["recovered"], "status": s["status"], "back_s": back,
-                        "lease_expired": links.lost > lost_before, "device_restarts": rec.counters["device_restarts"]}
+                        "lease_expired": links.reconnects > reconnects, "device_restarts": rec.counters["device_restarts"]}
             finally:
                 if proc is not None and proc.poll() is None:
                     proc.kill()
