@@ -278,13 +278,17 @@ def smooth(path: Path, ctx: Context) -> Path:
 class ResampleParams:
     spacing: float = param(0.0, 0, 1e6)  # target node spacing (space distance units); 0: 8 x the checker's resolution
     time_limit: float = param(10.0, 1e-3, 3600)  # seconds: a safety net only
+    # False: split long edges without checking the parts, for a caller that runs the strict
+    # path evaluator on the result right after (pathmod.stringpull: one vectorised check, not
+    # four coarse-to-fine ones per part) and keeps the unsplit edge if it fails
+    check_splits: bool = True
 
 
 @register("postprocess", "resample", params=ResampleParams)
 def resample(path: Path, ctx: Context) -> Path:
     """Toward one node every ``spacing``: merge nodes closer than half of it (when the merged
-    motion is valid) and split edges longer than 1.5x it into equal parts (each part re-checked;
-    an edge whose parts fail stays whole)."""
+    motion is valid) and split edges longer than 1.5x it into equal parts (each part re-checked,
+    unless ``check_splits`` is off; an edge whose parts fail stays whole)."""
     p = _params(ResampleParams, ctx, "resample")
     deadline = ctx.deadline_within(p.time_limit)
     space, checker = path.space, ctx.checker
@@ -308,7 +312,7 @@ def resample(path: Path, ctx: Context) -> Path:
         if parts >= 2 and d > 1.5 * spacing and time.monotonic() < deadline:
             mids = space.interpolate(a, b, np.arange(1, parts) / parts)
             chain = np.vstack([a[None], mids, b[None]])
-            if all(motion_valid(checker, x, y) for x, y in zip(chain[:-1], chain[1:])):
+            if not p.check_splits or all(motion_valid(checker, x, y) for x, y in zip(chain[:-1], chain[1:])):
                 out.extend(mids)
         out.append(b)
     return Path(np.array(out), space, dict(path.metadata))

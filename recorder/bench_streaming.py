@@ -33,6 +33,7 @@ import numpy as np
 from services.procs import child_env, free_port, wait_until
 
 from .devices.base import Command, Device
+from .live import PHASES
 
 SCENES = ("walls", "hook_rigid", "arm_shelf")
 TARGET_P50_MS, TARGET_MAX_MS = 50.0, 100.0
@@ -168,6 +169,10 @@ def run(args) -> int:
                "ratio_max": float(np.nanmax(ratios)) if np.isfinite(ratios).any() else None,
                "samples": [s.get("samples") for s in eps], "episodes_detail": [{**b, "repair_ready_ms": r}
                                                                              for b, r in zip(batch, ready.tolist())]}
+        phases = [(s.get("live_repair") or {}).get("phases_ms") or {} for s in eps]
+        row["phases_p50_ms"] = {k: float(np.median([p[k] for p in phases if k in p])) for k in PHASES
+                                if any(k in p for p in phases)}
+        row["phases_max_ms"] = {k: float(max(p[k] for p in phases if k in p)) for k in row["phases_p50_ms"]}
         rows[name] = row
         target = "" if name == "arm_shelf" else ("  ok" if row["ready_p50_ms"] <= TARGET_P50_MS and
                                                  row["ready_max_ms"] <= TARGET_MAX_MS else "  MISSES")
@@ -183,6 +188,12 @@ def run(args) -> int:
     print(f"targets: repair_ready_ms p50 <= {TARGET_P50_MS:g}, max <= {TARGET_MAX_MS:g} (walls, hook_rigid); "
           "strict-valid; length <= 1.1x batch. batch = pathmod.repair, in this process, on the stream the recorder "
           "publishes for repair (summary repair_source).")
+    print()
+    print("where repair_ready_ms goes, p50 (max) per phase, ms (recorder/live.py PHASES):")
+    print("scene       " + " ".join(f"{k:>13s}" for k in PHASES))
+    for name in scenes:
+        p50, mx = rows[name]["phases_p50_ms"], rows[name]["phases_max_ms"]
+        print(f"{name:11s} " + " ".join(f"{p50[k]:6.1f} ({mx[k]:4.0f})" if k in p50 else f"{'-':>13s}" for k in PHASES))
     out = args.json or os.path.join("benchmarks", "results", "streaming.json")
     if os.path.isdir(os.path.dirname(out) or "."):
         with open(out, "w") as f:

@@ -80,6 +80,7 @@ class Episode:
     t_first: int | None = None  # device stamps (ns) of the earliest and latest stored samples
     t_last: int | None = None
     t_stop_ns: int | None = None  # CLOCK_MONOTONIC of the stop: the stop sample's stamp, or when a control stop came
+    t_stopped_ns: int | None = None  # when the recorder handled the stop (repair_ready_ms's phases)
 
     def holds(self, seq: int) -> bool:
         return seq >= self.s0 and (self.s1 is None or seq <= self.s1)
@@ -169,6 +170,7 @@ class Episodes:
         if ep is None:
             return
         ep.s1 = max(s1, ep.s0 - 1)
+        ep.t_stopped_ns = time.monotonic_ns()
         if ep.t_stop_ns is None:  # from the device's last sample when it vanished; else now
             ep.t_stop_ns = ep.t_last if interrupted and ep.t_last is not None else time.monotonic_ns()
         ep.interrupted = ep.interrupted or interrupted
@@ -203,12 +205,15 @@ class Episodes:
         ep.status = "finalizing"
         st.closing.remove(ep)
         status = "interrupted" if ep.interrupted else "complete"
+        # the live repair's tail goes first: the footer's fsync can take tens of ms
+        if self.live.close_feed(ep.id):  # its own thread: the path is ready long before the finisher's
+            self._live_begin()
+            self._live_thread.submit(self._safe, self._publish_live, ep.dir, ep.id, ep.info.get("scene"),
+                                     (ep.t_stop_ns, ep.t_stopped_ns))
         ep.writer.append_map(ef.FOOTER, {"status": status, "s0": ep.s0, "s1": ep.s1, "duplicates": ep.duplicates,
                                          "out_of_order": ep.out_of_order, "recovered": ep.recovered,
                                          "lost": ep.lost, "samples": len(ep.received), "t_wall_ns": time.time_ns()})
         ep.writer.close(sync=True)
-        if self.live.close_feed(ep.id):  # its own thread: the path is ready long before the finisher's
-            self._live_thread.submit(self._safe, self._publish_live, ep.dir, ep.id, ep.info.get("scene"), ep.t_stop_ns)
         self._finisher.submit(self._safe, self._finalise, ep.dir, ep.brief())
 
     # --- crash recovery --------------------------------------------------------------------

@@ -28,6 +28,11 @@ STREAMS = ("proxy", "raw", "off")
 MAX_WAITING = 120_000  # samples held behind a gap before an episode's live repair gives up
 BATCH = 64  # samples per hand-off, or whatever arrived within HANDOFF seconds
 HANDOFF = 0.01
+# repair_ready_ms, phase by phase (summary live_repair.phases_ms): the device's stop sample to the
+# recorder's handling of it (bus and intake queue); to the feed's close (missing samples fetched,
+# footer written and synced); to the worker starting finish() (hand-off, pipe, the worker's backlog);
+# finish() itself; the result back to the recorder; to its live thread; files written; published
+PHASES = ("to_recorder", "close", "to_worker", "finish", "back", "handoff", "write", "publish")
 
 
 @dataclass
@@ -115,6 +120,7 @@ class LiveRepairs:
             if kind == "ready":
                 self.ready.set()
                 continue
+            result["t_read_ns"] = time.monotonic_ns()
             self._results[eid] = result
             ev = self._ready.get(eid)
             if ev is not None:
@@ -201,7 +207,7 @@ class LiveRepairs:
             self._results[eid] = {"error": f.failed}
             self._ready[eid].set()
         else:
-            self._put(("finish", eid))
+            self._put(("finish", eid, time.monotonic_ns()))
         return True
 
     # --- the finisher thread -------------------------------------------------------------
@@ -258,9 +264,11 @@ def worker(inp, out) -> None:
                 if r is None or isinstance(r, str):
                     answer(eid, {"error": r or "no live repair for this episode"})
                     continue
+                t_in = time.monotonic_ns()
                 res = r.finish()
                 answer(eid, {"states": res.path.states, "summary": res.summary(), "accepted": res.accepted,
-                             "repair_summary": res.repair_summary().to_plain()})
+                             "repair_summary": res.repair_summary().to_plain(), "t_close_ns": msg[2],
+                             "t_in_ns": t_in, "t_out_ns": time.monotonic_ns()})
         except (BrokenPipeError, OSError):
             return
         except Exception as e:  # one episode's failure never stops the others

@@ -27,6 +27,9 @@ from services.reply_cache import digest
 from . import messages
 from .episodes import read_summary, write_summary
 from .finalize import episode_path, load_episode, proxy_path
+from .live import PHASES
+
+LIVE_YIELD_S = 2.0  # the longest the finisher waits for pending live repairs
 
 
 class Publishing:
@@ -43,7 +46,23 @@ class Publishing:
                 return None
         return float(sp) if sp else None
 
+    # the finisher (seconds of Python for a long episode) yields to the live thread: sharing the
+    # GIL with it would add tens of ms to repair_ready_ms (bounded: a stuck worker cannot hold it)
+    def _live_begin(self) -> None:
+        with self._live_cv:
+            self._live_pending += 1
+
+    def _live_end(self) -> None:
+        with self._live_cv:
+            self._live_pending -= 1
+            self._live_cv.notify_all()
+
+    def _yield_to_live(self) -> None:
+        with self._live_cv:
+            self._live_cv.wait_for(lambda: self._live_pending == 0, LIVE_YIELD_S)
+
     def _finalise(self, d: str, brief: dict) -> None:
+        self._yield_to_live()
         ep = load_episode(os.path.join(d, "episode.rec"))
         info = (ep["header"] or {}).get("info") or {}
         path, meta = episode_path(ep, self._spacing(info.get("scene", "")))
@@ -66,11 +85,18 @@ class Publishing:
             self._publish(meta["episode"], proxy if source == "proxy.msgpack" else path)
             self._pending_publish[meta["episode"]] = [time.monotonic() + self.s.republish_interval, self.s.republish_count]
 
-    def _publish_live(self, d: str, pid: str, scene: str, t_stop: int | None) -> None:
+    def _publish_live(self, d: str, pid: str, scene: str, stamps: tuple) -> None:
         """On the live thread, at stop: the live repair's result (recorder.live), stored as
         ``live_repaired.msgpack`` / ``.npy`` and published on ``repaired/<id>``; its fields go into
         the summary (now, or when the finisher writes it)."""
+        try:
+            self._publish_live_result(d, pid, scene, stamps)
+        finally:
+            self._live_end()
+
+    def _publish_live_result(self, d: str, pid: str, scene: str, stamps: tuple) -> None:
         res = self.live.result(pid)
+        t_got = time.monotonic_ns()
         if res is None:
             return
         if "error" in res or res.get("space") is None:
@@ -86,15 +112,23 @@ class Publishing:
                     {"episode": pid, "repair": "streaming", **{k: info[k] for k in ("stream", "accepted", "strict_valid")}})
         path.save(os.path.join(d, "live_repaired.msgpack"))
         path.save(os.path.join(d, "live_repaired.npy"))
+        t_saved = time.monotonic_ns()
         if self.s.publish and len(path):
             import zenoh
             from pathmod.summary import RepairSummary
             msg = messages.encode_live_repaired(pid, scene or "", path, RepairSummary.from_plain(res["repair_summary"]),
                                                 self._live_service)
             self.session.put(self.keys.repaired(pid), msg, congestion_control=zenoh.CongestionControl.BLOCK)
+        t_pub = time.monotonic_ns()
         out = {"live_repair": info, "live_repaired": "live_repaired.msgpack"}
+        t_stop, t_stopped = stamps
         if t_stop is not None:  # from the stop (the device's stamp, same machine clock) to written and published
-            out["repair_ready_ms"] = (time.monotonic_ns() - t_stop) / 1e6
+            out["repair_ready_ms"] = (t_pub - t_stop) / 1e6
+            # where that time went, phase by phase (they add up to repair_ready_ms)
+            marks = [t_stop, t_stopped, res.get("t_close_ns"), res.get("t_in_ns"), res.get("t_out_ns"),
+                     res.get("t_read_ns"), t_got, t_saved, t_pub]
+            if None not in marks:
+                info["phases_ms"] = {k: (b - a) / 1e6 for k, a, b in zip(PHASES, marks[:-1], marks[1:])}
         self.counters["live_repaired"] += 1
         self._add_live_fields(d, pid, out)
 

@@ -47,6 +47,7 @@ from .streams import Stream, Streams, _token
 SAMPLE_QUEUE = 200_000  # samples waiting for the writer; when full, zenoh pushes back on the publishers
 IDLE_SLEEP = (0.0005, 0.02)  # the writer's poll period when nothing arrives: streaming, silent
 DRAIN_BATCH = 64  # samples handled between writes while catching up (a few ms of work)
+SWITCH_INTERVAL_S = 0.001  # the GIL switch interval the recorder runs with (Python default: 0.005)
 
 
 @dataclass(frozen=True)
@@ -101,6 +102,7 @@ class Recorder(Streams, Episodes, Publishing, Control):
         self._live_thread = ThreadPoolExecutor(1, thread_name_prefix="recorder-live")  # live repair results
         self._summary_lock = threading.Lock()  # summary.json: the finisher and the live thread
         self._live_fields: dict[str, dict] = {}  # live repair fields waiting for the finisher's summary
+        self._live_cv, self._live_pending = threading.Condition(), 0  # live results not yet published
         self._thread = threading.Thread(target=self._run, name="recorder-writer", daemon=True)
         self._decls = []
         self._t0 = time.monotonic()
@@ -119,7 +121,11 @@ class Recorder(Streams, Episodes, Publishing, Control):
 
     # --- lifecycle -----------------------------------------------------------------------
     def start(self) -> "Recorder":
+        import sys
         import zenoh
+        # the writer, finisher, live and reader threads share one GIL: with Python's default 5 ms
+        # switch interval each hand-over of the live result between them could cost 5 ms
+        sys.setswitchinterval(min(sys.getswitchinterval(), SWITCH_INTERVAL_S))
         self._recover_store()
         self.live.start()
         from services.link_watch import LinkWatch

@@ -97,6 +97,17 @@ def test_resample_spacing(setup):
     assert len(out) > len(short)
 
 
+def test_resample_without_split_checks_splits_a_blocked_edge_and_checks_nothing(setup):
+    sc, checker, _ = setup
+    blocked = Path(np.array([sc.start, sc.goal]), sc.space)  # straight through the wall
+    kept = lookup("postprocess", "resample")(blocked, _ctx(checker, sc, params={"spacing": 0.1}))
+    assert len(kept) == 2  # its parts fail the check: the edge stays whole
+    before = checker.stats.states
+    split = lookup("postprocess", "resample")(blocked, _ctx(checker, sc, params={"spacing": 0.1, "check_splits": False}))
+    assert len(split) > 2 and checker.stats.states == before  # the caller's strict check decides
+    assert not strict_valid(split, checker)
+
+
 def test_unknown_stage_parameter_is_an_error(setup):
     sc, checker, path = setup
     with pytest.raises(ValueError, match="unknown parameter"):
