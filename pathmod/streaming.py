@@ -85,7 +85,6 @@ class StreamingSettings:
     params: Mapping[str, Mapping] = field(default_factory=lambda: MappingProxyType({}))
     probe_spacing: float = 1.0
     probe_growth: float = 0.1
-    probe_max: float = float("inf")
     context: float = 40.0
     slack: float = 20.0
     hint_spacing: float = 1.0
@@ -166,7 +165,7 @@ class StreamingRepairer:
         self.stretches: list[dict] = []
         # stage 3
         self._puller = StringPuller(self.checker, PullSettings(
-            self.s.probe_spacing * res, self.s.probe_growth, self.s.probe_max * res, self.s.polish, self.s.polish_every,
+            self.s.probe_spacing * res, self.s.probe_growth, self.s.polish, self.s.polish_every,
             self.s.polish_window, self.s.postprocess, self.s.seed), self.s.params, scene)
         self._final = False  # finish() has started: nodes passed on are not probed one by one
         self._stream_seconds = 0.0

@@ -51,7 +51,6 @@ class PullSettings:
     """probe_spacing: space distance units; the rest as in ``StreamingSettings``."""
     probe_spacing: float
     probe_growth: float = 0.1
-    probe_max: float = float("inf")
     polish: tuple[str, ...] = ("shortcut", "partial-shortcut", "reduce-vertices")
     polish_every: int = 1
     polish_window: int = 16
@@ -130,7 +129,7 @@ class StringPuller:
             # where a probe fails the bisection finds the farthest visible node all the same, so
             # probes may thin out as the visible stretch (and each probe's cost) grows
             span = carc[j] - carc[self._committed[-1]]
-            self._next_probe = carc[j] + min(max(self.s.probe_spacing, self.s.probe_growth * span), self.s.probe_max)
+            self._next_probe = carc[j] + max(self.s.probe_spacing, self.s.probe_growth * span)
 
     def _visible_to(self, j: int) -> None:
         """Make chain node ``j`` visible from the anchor, committing nodes on the way."""

@@ -52,7 +52,7 @@ class Control:
     def _op_list(self, req, query) -> dict:
         eps = [ep.brief() for st in self.streams.values() for ep in [st.episode, *st.closing] if ep]
         shown = ("episode", "device", "status", "samples", "lost", "scene", "repaired", "interrupted", "repair_ready_ms",
-                 "live_repaired")
+                 "live_repaired", "live_error")
         return {"episodes": eps + [{k: v for k, v in s.items() if k in shown} for s in self.done.values()]}
 
     def _op_get(self, req, query) -> dict:

@@ -3,12 +3,16 @@
 It starts, on loopback, a zenoh router (in this process), the recorder service
 (``pathmod serve recorder``) and the repair service (``pathmod serve repair``) as subprocesses,
 then one scripted haptic operator per scene (``pathmod teleop --device scripted``, subprocesses,
-concurrently). Each operator records one episode; the recorder finalises it and
-publishes it; the repair service repairs it; the recorder stores the result. The demo then
-prints the paper's table for each scene (recorded vs repaired), writes ``<scene>.recorded.npy``,
-``<scene>.repaired.npy`` and ``<scene>.png`` into ``--out``, shuts everything down and exits
-non-zero if any step failed. A repair that is not accepted counts as a failed step: the point of
-the product is that every recorded path comes back valid.
+concurrently), with collision feedback on (the operator feels the proxy's spring and slides along
+obstacles). Each operator records one episode; the recorder repairs its proxy stream live while
+it records (recorder.live) and has the repaired path ready ``repair_ready_ms`` after the stop;
+it then finalises the episode and publishes it; the repair service repairs it too; the recorder
+stores that result. The demo prints the paper's table for each scene (raw, proxy, live repaired,
+repaired by the service) with ``repair_ready_ms`` beside it, writes ``<scene>.recorded.npy``
+(raw), ``<scene>.proxy.npy``, ``<scene>.live_repaired.npy``, ``<scene>.repaired.npy`` (the
+service's) and ``<scene>.png`` (raw, proxy and live repaired paths) into ``--out``, shuts
+everything down and exits non-zero if any step failed. A repair that is not accepted counts as
+a failed step: the point of the product is that every recorded path comes back valid.
 """
 
 from __future__ import annotations
@@ -85,7 +89,8 @@ def run_demo(args) -> int:
             probe.undeclare()
             _check(procs)
             print(f"demo: services up in {time.monotonic() - t0:.1f} s; recording "
-                  f"{', '.join(scenes)} ({args.duration:g} s each at 1 kHz)", flush=True)
+                  f"{', '.join(scenes)} ({args.duration:g} s each at 1 kHz, collision feedback on, "
+                  "repaired live)", flush=True)
             for s in scenes:
                 procs[f"teleop-{s}"] = _spawn(["teleop", "--device", "scripted", "--scene", s, "--device-id",
                                                f"demo-{s.replace('_', '-')}", "--seed", str(args.seed),
@@ -107,7 +112,7 @@ def run_demo(args) -> int:
                     return None
                 got = {e.get("scene"): e for e in lst
                        if e.get("device", "").startswith("demo-") and e.get("episode") not in old}
-                return got if all(s in got and got[s].get("repaired") for s in scenes) else None
+                return got if all(s in got and got[s].get("repaired") and _live_done(got[s]) for s in scenes) else None
             try:
                 eps = _wait(episodes, 90, "the repaired paths", step=0.2)
             except DemoError as e:
@@ -118,28 +123,8 @@ def run_demo(args) -> int:
                 if not e:
                     failures.append(f"no repaired episode for {s}")
                     continue
-                scene = load_scene(s)
-                d = os.path.join(store, e["episode"])
-                rec = _load(os.path.join(d, "recorded.msgpack"), scene)
-                rep = _load(os.path.join(d, "repaired.msgpack"), scene)
-                checker = scene.checker()
-                a, b = rec.states[0], rec.states[-1]
-                m_rec, m_rep = evaluate(rec, checker, a, b), evaluate(rep, checker, a, b)
-                rec.save(os.path.join(out, f"{s}.recorded.npy"))
-                rep.save(os.path.join(out, f"{s}.repaired.npy"))
-                plot_paths(scene, {"recorded": rec.states, "repaired": rep.states}, os.path.join(out, f"{s}.png"),
-                           f"{s}: recorded by a scripted operator, repaired over zenoh",
-                           {"recorded": ~checker.valid_batch(rec.states), "repaired": ~checker.valid_batch(rep.states)})
-                meta = rec.metadata
-                print(f"\n== {s}: episode {e['episode']}")
-                print(f"   {meta['samples']} samples at {meta['rate_achieved_hz']:.0f} Hz (nominal "
-                      f"{meta['rate_nominal_hz']:.0f}), {meta['lost']} lost, resampled to {meta['nodes']} nodes"
-                      f" (spacing {meta['resampled_spacing']})")
-                print(metrics_table({"recorded": m_rec, "repaired": m_rep}))
-                acc = rep.metadata.get("accepted")
-                print(f"   repair {'accepted' if acc else 'not accepted' if acc is not None else 'done'}")
-                if not acc:
-                    failures.append(f"{s}: the repaired path was not accepted")
+                failures += _show(load_scene(s), s, os.path.join(store, e["episode"]), e, out, metrics_table, evaluate,
+                                  plot_paths)
     except DemoError as e:
         failures.append(str(e))
     finally:
@@ -152,6 +137,69 @@ def run_demo(args) -> int:
     for f in failures:
         print(f"demo: FAILED: {f}", file=sys.stderr)
     return 1 if failures else 0
+
+
+def _live_done(e: dict) -> bool:
+    """The episode's live repair has answered (its path, or an error in its summary)."""
+    return "repair_ready_ms" in e or "live_repaired" in e or e.get("live_error") is not None
+
+
+def _show(scene, s: str, d: str, e: dict, out: str, metrics_table, evaluate, plot_paths) -> list[str]:
+    """Print one scene's table and repair_ready_ms, write its arrays and picture: the failures."""
+    import json
+    failures = []
+    raw = _load(os.path.join(d, "recorded.msgpack"), scene)
+    proxy_file = os.path.join(d, "proxy.msgpack")
+    proxy = _load(proxy_file, scene) if os.path.exists(proxy_file) else None
+    live_file = os.path.join(d, "live_repaired.msgpack")
+    live = _load(live_file, scene) if os.path.exists(live_file) else None
+    rep = _load(os.path.join(d, "repaired.msgpack"), scene)
+    with open(os.path.join(d, "summary.json")) as f:
+        summ = json.load(f)
+    checker = scene.checker()
+    a, b = raw.states[0], raw.states[-1]
+    paths = {"raw": raw, "proxy": proxy, "live repaired": live, "repaired": rep}
+    table = {k: evaluate(p, checker, a, b) for k, p in paths.items() if p is not None}
+    raw.save(os.path.join(out, f"{s}.recorded.npy"))
+    rep.save(os.path.join(out, f"{s}.repaired.npy"))
+    drawn = {"raw": raw.states}
+    if proxy is not None:
+        proxy.save(os.path.join(out, f"{s}.proxy.npy"))
+        drawn["proxy"] = proxy.states
+    else:
+        failures.append(f"{s}: no proxy stream (was collision feedback off?)")
+    if live is not None:
+        live.save(os.path.join(out, f"{s}.live_repaired.npy"))
+        drawn["repaired"] = live.states
+    else:
+        failures.append(f"{s}: no live repaired path ({(summ.get('live_repair') or {}).get('error', 'no result')})")
+        drawn["repaired"] = rep.states
+    plot_paths(scene, drawn, os.path.join(out, f"{s}.png"),
+               f"{s}: a scripted operator with collision feedback, repaired live",
+               {k: ~checker.valid_batch(q) for k, q in drawn.items()})
+    meta = raw.metadata
+    print(f"\n== {s}: episode {e['episode']}")
+    print(f"   {meta['samples']} samples at {meta['rate_achieved_hz']:.0f} Hz (nominal "
+          f"{meta['rate_nominal_hz']:.0f}), {meta['lost']} lost, resampled to {meta['nodes']} nodes"
+          f" (spacing {meta['resampled_spacing']})")
+    lines = metrics_table(table).split("\n")
+    info = summ.get("live_repair") or {}
+    ready = summ.get("repair_ready_ms")
+    side = [f"repair_ready_ms  {ready:.1f}" if ready is not None else "repair_ready_ms  -",
+            "  (stop -> live repaired path published)",
+            f"live finish_ms   {info.get('finish_ms', float('nan')):.1f}",
+            f"live repair      {'accepted' if info.get('accepted') else 'not accepted'}, "
+            f"{'strict-valid' if info.get('strict_valid') else 'not strict-valid'}, {info.get('stretches', 0)} stretches"]
+    width = max(len(x) for x in lines)
+    for k, line in enumerate(lines):
+        print(f"{line:<{width}}   {side[k] if k < len(side) else ''}".rstrip())
+    acc = rep.metadata.get("accepted")
+    print(f"   repair {'accepted' if acc else 'not accepted' if acc is not None else 'done'}")
+    if not acc:
+        failures.append(f"{s}: the repaired path was not accepted")
+    if live is not None and not info.get("accepted"):
+        failures.append(f"{s}: the live repaired path was not accepted")
+    return failures
 
 
 def _load(filename, scene):

@@ -217,6 +217,17 @@ class Episodes:
         self._finisher.submit(self._safe, self._finalise, ep.dir, ep.brief())
 
     # --- crash recovery --------------------------------------------------------------------
+    def _resume_live(self, ep: Episode, ep_data: dict, st: Stream) -> None:
+        """A resumed episode gets live repair too: a new repairer is fed what the file holds, in
+        sequence order, before the samples still to come (from history or live) follow it."""
+        if not self.live.enabled:
+            return
+        self.live.open(ep.id, ep.info.get("scene", ""), ep.s0, ep.info.get("space"))
+        proxy = ep_data["proxy"]
+        for k, seq in enumerate(ep_data["seqs"].tolist()):
+            m = {"q": ep_data["states"][k], "proxy": proxy[k] if proxy is not None else None}
+            self.live.add(ep.id, seq, self.live.state_of(m), st.missing.__contains__)
+
     def _recover_store(self) -> None:
         """Finished episodes are listed; an episode file without a footer (the recorder died)
         is truncated to its last good record, marked interrupted, and resumed: samples of the
@@ -264,5 +275,6 @@ class Episodes:
             st.last_rx = time.monotonic()
             ep.resume_deadline = time.monotonic() + self.s.resume_timeout
             st.episode = ep
+            self._resume_live(ep, ep_data, st)
             if stops:
                 self._stop_episode(st, int(stops[-1]["seq"]))

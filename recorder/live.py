@@ -12,8 +12,8 @@ states and the repairer's summary (recorder.publishing stores and publishes it).
 
 Which configuration is repaired is the ``stream`` setting: ``proxy`` (the sample's ``proxy``,
 the collision-feedback proxy, when the device sends one; else its ``q``), ``raw`` (always ``q``)
-or ``off``. An episode resumed after a recorder crash has no live repair (its earlier samples
-went to a repairer that died with the recorder); the repair service repairs it as before.
+or ``off``. An episode resumed after a recorder crash gets a new repairer, fed first with the
+samples its file holds (recorder.episodes ``_resume_live``), then with the rest as they come.
 """
 
 from __future__ import annotations

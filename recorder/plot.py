@@ -31,7 +31,8 @@ def _world_boxes(scene):
 
 
 def plot_paths(scene, paths: dict, filename: str, title: str = "", colliding: dict | None = None) -> str:
-    """``paths``: label -> N x 7 states (SE(3)); writes a PNG with a 3D and a top view.
+    """``paths``: label -> N x 7 states (SE(3)); writes a PNG with a 3D and a top view (its
+    ``Description`` text names each path drawn and its node count).
     ``colliding``: label -> boolean mask of that path's nodes in collision (drawn as crosses)."""
     import matplotlib
     matplotlib.use("Agg")
@@ -76,6 +77,8 @@ def plot_paths(scene, paths: dict, filename: str, title: str = "", colliding: di
     if title:
         fig.suptitle(title)
     fig.tight_layout()
-    fig.savefig(filename, dpi=110)
+    # what was drawn, readable from the file (PNG text chunk "Description"): a test can check it
+    drawn = "; ".join(f"{label}: {len(q)} nodes" for label, q in paths.items())
+    fig.savefig(filename, dpi=110, metadata={"Description": f"paths: {drawn}"})
     plt.close(fig)
     return filename

@@ -100,7 +100,8 @@ class Publishing:
         if res is None:
             return
         if "error" in res or res.get("space") is None:
-            self._add_live_fields(d, pid, {"live_repair": {"stream": self.live.stream, "error": res.get("error", "no space")}})
+            err = res.get("error", "no space")
+            self._add_live_fields(d, pid, {"live_repair": {"stream": self.live.stream, "error": err}, "live_error": err})
             return
         from pathmod.path import Path
         from pathmod.space import space_from_description

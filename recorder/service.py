@@ -126,8 +126,8 @@ class Recorder(Streams, Episodes, Publishing, Control):
         # the writer, finisher, live and reader threads share one GIL: with Python's default 5 ms
         # switch interval each hand-over of the live result between them could cost 5 ms
         sys.setswitchinterval(min(sys.getswitchinterval(), SWITCH_INTERVAL_S))
+        self.live.start()  # first: a resumed episode's live repair is fed while the store is read
         self._recover_store()
-        self.live.start()
         from services.link_watch import LinkWatch
         self._links = LinkWatch(self.session)
         k, rid = self.keys, self.s.recorder_id

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 import zenoh
 
+from _recorder_net import recorder_net, recorder_seen  # noqa: F401  (recorder_seen: for the modules that import it from here)
 from conftest import ROOT, child_env, free_port
 from pathmod.metrics import evaluate
 from pathmod.path import load_path
@@ -40,28 +41,8 @@ def wait_for(pred, timeout=20.0, step=0.05):
 
 @pytest.fixture(scope="module")
 def net(tmp_path_factory):
-    from services.repair_service import RepairService, RepairServiceConfig
-    port = free_port()
-    store = str(tmp_path_factory.mktemp("store"))
-    with zenoh.open(loopback_config(port, listen=True, mode="router")) as router, \
-            zenoh.open(loopback_config(port)) as srv, zenoh.open(loopback_config(port)) as dev:
-        svc = RepairService(RepairServiceConfig(workers=1, log=lambda s: None), srv).start()
-        rec = Recorder(srv, RecorderSettings(store, recovery_delay=0.01)).start()
-        recorder_seen(dev)
-        probe = dev.declare_publisher(Keys().paths("probe"))  # the repair service's subscriber
-        wait_for(lambda: probe.matching_status.matching)
-        probe.undeclare()
-        try:
-            yield {"port": port, "store": store, "rec": rec, "dev": dev, "srv": srv}
-        finally:
-            rec.close()
-            svc.close()
-
-
-def recorder_seen(session, prefix="pathmod"):
-    """Wait until ``session`` sees the recorder's liveliness token, declared after its
-    subscribers and queryables: from then on they reach it too."""
-    wait_for(lambda: list(session.liveliness().get(Keys(prefix).alive("main", "recorder"), timeout=1.0)))
+    with recorder_net(str(tmp_path_factory.mktemp("store")), repair_service=True, recovery_delay=0.01) as n:
+        yield n
 
 
 def summary(net, eid):

@@ -3,8 +3,9 @@
 While a scripted device records, the recorder process is killed. Its episode file keeps every
 record up to the last flush; a torn record at the end is dropped; the restarted recorder marks
 the episode interrupted and, as the device is still publishing, fetches what it missed from the
-device's history, so the finished episode has no gap. If the device is gone by then, the episode
-is finalised from what was on disk.
+device's history, so the finished episode has no gap, and repairs it live (a new repairer fed
+the samples on disk first). If the device is gone by then, the episode is finalised from what
+was on disk.
 """
 
 from __future__ import annotations
@@ -16,11 +17,15 @@ import subprocess
 import sys
 import threading
 
+import numpy as np
 import pytest
 import zenoh
 
 from conftest import ROOT, child_env, free_port
+from pathmod.parts import Context
+from pathmod.path import load_path
 from pathmod.scenes import load_scene
+from pathmod.standard_parts import strict_path
 from recorder import episode_file as ef
 from recorder.devices import make_device
 from recorder.finalize import load_episode
@@ -123,6 +128,16 @@ def test_kill9_mid_episode_then_restart_recovers_everything(bus, tmp_path):
         (recovery,) = ep["recoveries"]
         assert recovery["dropped_bytes"] == len(torn) and recovery["samples"] == samples
         assert ep["footer"]["status"] == "interrupted"
+        # the resumed episode was repaired live too: the samples on disk, then those the history
+        # and the device brought, all of them, into one strict-valid path from start to goal
+        s = wait_for(lambda: (lambda x: x if x and ("live_repaired" in x or "live_error" in x) else None)(
+            read_summary(store, eid)), 30)
+        assert "live_error" not in s and s["live_repair"]["nodes_in"] == 3001, s.get("live_repair")
+        assert s["live_repair"]["accepted"] and s["live_repair"]["stretches"] >= 1  # the planned motion collides
+        scene = load_scene("walls")
+        live = load_path(os.path.join(store, eid, "live_repaired.msgpack"), scene.space)
+        ctx = Context(scene.checker(), np.random.default_rng(0), ep["states"][0], ep["states"][-1])
+        assert strict_path(live, ctx).accepted
     finally:
         if p is not None and p.poll() is None:
             p.send_signal(signal.SIGINT)

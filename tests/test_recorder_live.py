@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from conftest import free_port
+from _recorder_net import recorder_net
 from pathmod.parts import Context
 from pathmod.path import load_path
 from pathmod.scenes import load_scene
@@ -24,30 +24,15 @@ from recorder.live import LiveRepairs
 from recorder.service import Recorder, RecorderSettings
 from recorder.teleop import DeviceChannel, LossSimulation, run_loop, teleop
 from services.keys import Keys
-from test_recorder import recorder_seen
 from services.procs import wait_until
 from services.zenoh_config import loopback_config
 
 
 @pytest.fixture(scope="module")
 def net(tmp_path_factory):
-    port = free_port()
-    store = str(tmp_path_factory.mktemp("store"))
-    with zenoh.open(loopback_config(port, listen=True, mode="router")) as router, \
-            zenoh.open(loopback_config(port)) as srv, zenoh.open(loopback_config(port)) as dev:
-        replies = []
-        sub = dev.declare_subscriber(Keys().repaired_all, lambda s: replies.append(s.payload.to_bytes()))
-        rec = Recorder(srv, RecorderSettings(store, recovery_delay=0.01, repair_source="raw")).start()
-        assert rec.live.ready.wait(60)  # the worker process has imported pathmod
-        recorder_seen(dev)  # the recorder's subscribers reach the device's puts
-        probe = srv.declare_publisher(Keys().repaired("probe"))  # and its puts the replies subscriber
-        assert wait_until(lambda: probe.matching_status.matching, 20), "no repaired/ subscriber appeared"
-        probe.undeclare()
-        try:
-            yield {"store": store, "rec": rec, "dev": dev, "replies": replies}
-        finally:
-            sub.undeclare()
-            rec.close()
+    with recorder_net(str(tmp_path_factory.mktemp("store")), replies=True, recovery_delay=0.01,
+                      repair_source="raw") as n:
+        yield n
 
 
 def live_done(net, device, timeout=60):
@@ -150,12 +135,10 @@ def test_the_writer_hands_samples_over_in_sequence_order():
 
 
 def test_off_means_no_worker_and_no_live_fields(tmp_path):
-    port = free_port()
-    with zenoh.open(loopback_config(port, listen=True, mode="router")) as router, \
-            zenoh.open(loopback_config(port)) as s:
-        with Recorder(s, RecorderSettings(str(tmp_path), live_repair=False)) as rec:
-            assert rec.live._proc is None
-            time.sleep(0.3)
-            teleop(s, make_device("scripted", load_scene("walls"), seed=5, duration=0.5), "no-live", linger=0.2)
-            (ep,) = wait_until(lambda: [e for e in rec.done.values() if e.get("device") == "no-live"], 20)
-            assert "live_repair" not in ep and "repair_ready_ms" not in ep
+    with recorder_net(str(tmp_path), live_repair=False) as n:  # waits for the recorder's token, no sleep
+        rec = n["rec"]
+        assert rec.live._proc is None and not rec.live.enabled
+        teleop(n["dev"], make_device("scripted", load_scene("walls"), seed=5, duration=0.5), "no-live", linger=0.2)
+        (ep,) = wait_until(lambda: [e for e in rec.done.values() if e.get("device") == "no-live"], 20)
+        assert "live_repair" not in ep and "repair_ready_ms" not in ep and "live_repaired" not in ep
+        assert not os.path.exists(os.path.join(n["store"], ep["episode"], "live_repaired.msgpack"))
