@@ -141,7 +141,9 @@ def test_a_flood_of_device_ids_does_not_lock_out_a_real_operator(net):
     assert ep["samples"] == stats["samples"] and ep["lost"] == 0 and ep["status"] == "complete"
     # room was made by ending silent token-less recordings (finalised as interrupted, not discarded)
     assert rec.counters["evicted_episodes"] >= 1
-    ended = [e for e in list(rec.done.values()) if e.get("device", "").startswith("flood3-")]
+    # (the longest silent go first: the first flood's, from one session, or the third's, whichever
+    # the recorder drained sooner: both are started episodes of devices that hold no token)
+    ended = [e for e in list(rec.done.values()) if e.get("device", "").startswith(("flood-", "flood3-"))]
     assert ended and all(e["status"] == "interrupted" and e["samples"] == 1 for e in ended)
     print(f"flood of 1000 ids sent in {burst * 1000:.0f} ms; {rec.counters['evicted_episodes']} flood episodes ended")
 
