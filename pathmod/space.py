@@ -15,6 +15,7 @@ interpolated motion, which is what makes a checking resolution in distance units
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -27,6 +28,15 @@ def _as_states(q: np.ndarray, dim: int) -> np.ndarray:
     if q.ndim != 2 or q.shape[1] != dim:
         raise ValueError(f"expected configurations of dimension {dim}, got shape {q.shape}")
     return q
+
+
+def _float_pair(a, b, dim: int):
+    """``a`` and ``b`` as lists of Python floats when both are float64 vectors of length ``dim``,
+    else None (the caller then takes the general, validating path)."""
+    if (type(a) is np.ndarray and type(b) is np.ndarray and a.dtype == np.float64 and b.dtype == np.float64
+            and a.shape == (dim,) and b.shape == (dim,)):
+        return a.tolist(), b.tolist()
+    return None
 
 
 def quat_normalize(q: np.ndarray) -> np.ndarray:
@@ -145,7 +155,17 @@ class SE3Space:
 
     # --- metric ----------------------------------------------------------------------
     def distance(self, a, b) -> float:
-        return float(self.distance_many(a, b)[0])
+        """``distance_many`` for two states, in Python floats: the same operations in the same
+        order (numpy sums 3 or 4 terms left to right; only arccos must stay numpy's), so the same
+        value bit for bit, without a dozen numpy calls (``Checker.segments`` asks this per edge)."""
+        pair = _float_pair(a, b, 7)
+        if pair is None:
+            return float(self.distance_many(a, b)[0])
+        (ax, ay, az, aw, ai, aj, ak), (bx, by, bz, bw, bi, bj, bk) = pair
+        dx, dy, dz = ax - bx, ay - by, az - bz
+        dot = abs(aw * bw + ai * bi + aj * bj + ak * bk)
+        angle = 2.0 * float(np.arccos(min(max(dot, 0.0), 1.0)))
+        return math.sqrt(dx * dx + dy * dy + dz * dz) + self.rotation_weight * angle
 
     def distance_many(self, a, b) -> np.ndarray:
         a, b = _as_states(a, 7), _as_states(b, 7)
@@ -240,7 +260,16 @@ class JointSpace:
         return float(np.linalg.norm(np.subtract(self.high, self.low)))
 
     def distance(self, a, b) -> float:
-        return float(self.distance_many(a, b)[0])
+        """``distance_many`` for two states, in Python floats, bit for bit (numpy sums up to 7
+        squares left to right; longer rows it sums pairwise, so those stay numpy)."""
+        pair = _float_pair(a, b, self.dim) if self.dim <= 7 else None
+        if pair is None:
+            return float(self.distance_many(a, b)[0])
+        total = 0.0
+        for x, y in zip(*pair):
+            d = x - y
+            total += d * d
+        return math.sqrt(total)
 
     def distance_many(self, a, b) -> np.ndarray:
         a, b = _as_states(a, self.dim), _as_states(b, self.dim)

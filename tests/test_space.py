@@ -94,3 +94,19 @@ def test_quaternion_helpers():
     q = quat_from_rotvec(np.array([0.3, 0, 0]))
     assert np.allclose(quat_mul(q, q), quat_from_rotvec(np.array([0.6, 0, 0])))
     assert quat_angle(q, quat_normalize(np.array([1, 0, 0, 0.0]))) == pytest.approx(0.3)
+
+
+@pytest.mark.parametrize("space", [SE3Space((-1, -1, -1), (1, 1, 1), 0.7)]
+                         + [JointSpace(tuple([-3.0] * d), tuple([3.0] * d)) for d in (1, 4, 7, 9)])
+def test_scalar_distance_is_distance_many_bit_for_bit(space):
+    # Checker.segments asks space.distance per edge: it must round exactly as the batch does
+    rng = np.random.default_rng(4)
+    A, B = space.sample_uniform(rng, 20000), space.sample_uniform(rng, 20000)
+    B[:5000] = A[:5000] + rng.normal(size=(5000, space.dim)) * 1e-9  # nearly equal (and unnormalised)
+    B[5000:5010] = A[5000:5010]
+    got = np.array([space.distance(a, b) for a, b in zip(A, B)])
+    np.testing.assert_array_equal(got, space.distance_many(A, B))
+    # lists and other dtypes take the general path, same values
+    assert space.distance(A[0].tolist(), B[0]) == space.distance_many(A[:1], B[:1])[0]
+    with pytest.raises(ValueError):
+        space.distance(np.zeros(space.dim + 1), B[0])

@@ -51,7 +51,7 @@ def main(argv=None) -> int:
         for label, methods, params, kind in chains:
             checker = scene.checker(kind) if kind else None
             for seed in range(1, args.seeds + 1):
-                given = dict(params) if args.time_limits else {**{n: {"time_limit": 1e9} for n in TIMED}, **params}
+                given = dict(params) if args.time_limits else {**{n: {"time_limit": 3600} for n in TIMED}, **params}
                 rep = repair(scene, path, make_settings(methods, given, seed=seed), checker)
                 h = hashlib.sha256(rep.path.states.astype("<f8").tobytes()).hexdigest()
                 print(f"{name:<12} {label:<20} seed {seed} nodes {len(rep.path):>5} "

@@ -71,15 +71,19 @@ def run_scene(name: str, n: int, reps: int) -> dict:
         add("mujoco is_valid()", "per-config", 1,
             lambda: np.array([c.is_valid(q) for q in Q[:n_single]]), n_single, ref[:n_single])
         add("mujoco Python loop", "batch", 1, lambda: c.valid_batch(Q), n, ref)
-        for engine in ("c", "batch"):
+        for engine in ("c", "c-mj_collision", "batch"):
             for threads in (1, 2):
                 try:
-                    ck = MujocoChecker(scene, res, engine=engine, nthread=threads)
+                    ck = MujocoChecker(scene, res, engine=engine.split("-")[0], nthread=threads)
                 except OSError as e:
                     rows.append({"method": f"mujoco {engine}", "path": "batch", "threads": threads,
                                  "rate": None, "same_as_loop": None, "error": str(e)})
                     continue
-                label = {"c": "mujoco C loop", "batch": "mujoco.batch"}[engine]
+                if engine == "c-mj_collision":  # the C loop as it was: mj_collision per state
+                    from ..validity.cloop import CLoop
+                    ck._cloop = CLoop(ck.model, ck.adr, threads, None, scene.space.low, scene.space.high, scene.space.kind)
+                label = {"c": "mujoco C loop", "c-mj_collision": "mujoco C loop, mj_collision",
+                         "batch": "mujoco.batch"}[engine]
                 add(label, "batch", threads, lambda ck=ck: ck.valid_batch(Q), n, ref)
         if mjbatch is not None:
             for threads in (1, 2):
@@ -113,8 +117,61 @@ def format_scene(res: dict) -> str:
     return "\n".join(lines)
 
 
+def _calls(names: list[str], reps: int, against: str | None) -> list[dict]:
+    """``validity_calls`` on this code (pair loop, and the C loop on mj_collision), and on the
+    git ref ``against`` in a subprocess (its code, this file's measurements)."""
+    from . import validity_calls
+    runs = []
+    for name in names:
+        runs.append({"code": "this", **validity_calls.measure(name, reps)})
+        runs.append({"code": "this, C loop on mj_collision", **validity_calls.measure(name, reps, "mj_collision")})
+    if against:
+        for r in _calls_at(against, names, reps):
+            runs.append({"code": against, **r})
+    return runs
+
+
+def _calls_at(ref: str, names: list[str], reps: int) -> list[dict]:
+    """``validity_calls`` run on the checkout of git ref ``ref`` (exported to a temporary folder)."""
+    import subprocess
+    import sys
+    import tempfile
+    from . import validity_calls
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    with tempfile.TemporaryDirectory(prefix="pathmod-bench-") as tmp:
+        archive = subprocess.run(["git", "-C", root, "archive", ref], capture_output=True, check=True).stdout
+        subprocess.run(["tar", "-x", "-C", tmp], input=archive, check=True)
+        code = ("import runpy, sys; sys.argv = ['validity_calls'] + sys.argv[1:];"
+                f"runpy.run_path({validity_calls.__file__!r}, run_name='__main__')")
+        r = subprocess.run([sys.executable, "-c", code, "--scenes", ",".join(names), "--reps", str(reps)],
+                           capture_output=True, text=True, cwd=tmp, env=dict(os.environ, PYTHONPATH=tmp))
+        if r.returncode != 0:
+            raise RuntimeError(f"measuring {ref} failed: {r.stderr.strip()[-800:]}")
+        return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def format_calls(runs: list[dict]) -> str:
+    """One table per scene: a column per code version, microseconds per call (per state)."""
+    lines = []
+    for name in dict.fromkeys(r["scene"] for r in runs):
+        mine = [r for r in runs if r["scene"] == name]
+        lines.append(f"{name}: CPU microseconds per call (per state checked), one thread")
+        head = f"  {'call':<26}" + "".join(f"{r['code'][:24]:>26}" for r in mine)
+        lines.append(head)
+        calls = [row["call"] for row in mine[0]["rows"]] + [row["call"] for row in mine[0].get("ompl", [])]
+        for call in calls:
+            cells = []
+            for r in mine:
+                row = next((x for x in r["rows"] + r.get("ompl", []) if x["call"] == call), None)
+                per = f"{row['us_per_state']:>8.3f}" if row and row["us_per_state"] is not None else f"{'':>8}"
+                cells.append(f"{row['us_per_call']:>11.2f} ({per})" if row else f"{'-':>26}")
+            lines.append(f"  {call:<26}" + "".join(f"{c:>26}" for c in cells))
+        lines.append("")
+    return "\n".join(lines)
+
+
 def run(args) -> int:
-    names = args.scenes.split(",") if args.scenes else ["walls", "hook_rigid"]
+    names = args.scenes.split(",") if args.scenes else ["walls", "hook_rigid", "arm_shelf"]
     n = 20_000 if args.quick else 200_000
     reps = 2 if args.quick else 5
     load = os.getloadavg()
@@ -126,10 +183,14 @@ def run(args) -> int:
         results.append(res)
         print(format_scene(res))
         print()
+    calls = _calls([n for n in names if load_scene(n).default_checker == "mujoco"], 2 if args.quick else 5,
+                   getattr(args, "against", None))
+    print(format_calls(calls))
     out = args.json or "bench-validity.json"
     with open(out, "w") as f:
         json.dump({"benchmark": "validity", "date": time.strftime("%Y-%m-%d %H:%M"), "machine": platform.platform(),
-                   "cpus": os.cpu_count(), "load_average": load, "results": results}, f, indent=1)
+                   "cpus": os.cpu_count(), "load_average": load, "load_average_end": os.getloadavg(),
+                   "results": results, "calls": calls}, f, indent=1)
     print(f"wrote {out}")
     bad = [r for res in results for r in res["rows"] if r["same_as_loop"] is False]
     return 1 if bad else 0

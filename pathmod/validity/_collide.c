@@ -1,58 +1,360 @@
-/* pathmod: collision-free test of many configurations, mj_kinematics + mj_collision in C.
+/* pathmod: collision-free test of many configurations, in C.
  *
  * Built on first use by pathmod/validity/cloop.py (cc, against the MuJoCo headers and library in
  * the installed mujoco wheel) and called through ctypes, which releases the GIL. Each thread
- * owns one mjData over the shared, read-only mjModel (MuJoCo's documented pattern). */
+ * owns one mjData over the shared, read-only mjModel (MuJoCo's documented pattern).
+ *
+ * pathmod_check answers, for many configurations, "in bounds and collision-free?": every flag
+ * (batch mode) or the first configuration that is not (first-invalid mode, stopping early).
+ * A configuration's collision test is one of two, with the same answers (tests compare them):
+ * - mj_kinematics + mj_collision;
+ * - mj_kinematics, then only the agent-world geom pairs that mj_collision could test
+ *   (pathmod/validity/pairs.py), each behind cheap conservative rejections (AABBs of the static
+ *   world once per call, each agent geom's AABB once per state, MuJoCo's bounding-sphere rule),
+ *   then MuJoCo's own narrowphase function for the pair (mjCOLLISIONFUNC), stopping at the
+ *   first contact. mj_collision's broadphase (a covariance frame, sweep and prune over every
+ *   geom) and midphase are filters in front of the same narrowphase calls, so skipping them
+ *   changes no answer; the one post-filter (box-box contacts near a face) is handed back to
+ *   mj_collision (docs/validity.md). */
+#include <math.h>
 #include <pthread.h>
 #include <stdint.h>
+#include <stdlib.h>
 #include <mujoco/mujoco.h>
 
+/* The pairs a checker tests, built once per model in cloop.py. */
+typedef struct {
+  int npair;
+  const int32_t* g1;        /* geom_type[g1] <= geom_type[g2], as mj_collideGeoms orders them */
+  const int32_t* g2;
+  const double* margin;     /* the margin mj_collision gives the pair */
+  const uint8_t* boxbox;    /* both boxes: contacts go through the box-box post-filter */
+  const int32_t* aslot;     /* the pair's agent geom, as an index into agent[] */
+  const int32_t* wslot;     /* the pair's world geom, as an index into world[] */
+  int nagent;
+  const int32_t* agent;     /* agent geoms that appear in a pair */
+  int nworld;
+  const int32_t* world;     /* world geoms that appear in a pair (they never move) */
+} plan_t;
+
+/* Everything a checker's calls share, set up once in cloop.py. */
 typedef struct {
   const mjModel* m;
-  mjData* d;
-  const double* qs;
-  int64_t lo, hi;
-  int dim;
+  mjData** ds;              /* one per thread */
+  int nthread;
+  int dim;                  /* coordinates per configuration, written at qpos[adr] */
   const int32_t* adr;
-  uint8_t* out;
+  int nbound;               /* the first nbound coordinates must lie in [lo, hi] */
+  const double* lo;
+  const double* hi;
+  const plan_t* plan;       /* NULL: mj_collision decides every state */
+  int64_t min_per_thread;
+  int64_t fallbacks;        /* states the pair loop left to mj_collision (box-box post-filter) */
+} ctx_t;
+
+/* Blocks of states a thread takes at a time in first-invalid mode. */
+#define BLOCK 64
+
+/* An edge's states, interpolated in C exactly as pathmod/space.py does in numpy (same
+ * operations in the same order, libm's sin as numpy's; see docs/validity.md). */
+typedef struct {
+  int kind;                 /* 0: joints, a + t (b - a); 1: SE(3), position lerp and slerp */
+  const double* a;          /* dim values */
+  const double* b;          /* dim values; SE(3): its quaternion already on a's hemisphere */
+  int lin;                  /* SE(3): quaternions nearly equal, interpolated linearly */
+  double theta, s;          /* SE(3): the angle between the quaternions and its sine */
+} edge_t;
+
+typedef struct {
+  const ctx_t* c;
+  mjData* d;
+  const double* qs;         /* rows of configurations, or NULL: states of ``edge`` at ``ts`` */
+  const double* ts;
+  const edge_t* edge;
+  double* q;                /* per-thread buffer for one interpolated state */
+  int bad;                  /* a zero quaternion came out of the interpolation */
+  int64_t n;
+  uint8_t* out;             /* NULL: first-invalid mode */
+  int t, nt;                /* this thread, of nt: batch mode takes a contiguous share, first-invalid
+                               mode takes blocks t, t + nt, ... */
+  int64_t* found;           /* first-invalid mode: lowest invalid index seen (shared, atomic) */
+  int64_t fallbacks;
+  double* boxes;            /* per-thread scratch: agent and world AABBs */
+  int world_done;
+  int hot;
 } job_t;
+
+static int in_bounds(const ctx_t* c, const double* q) {
+  for (int k = 0; k < c->nbound; k++) {
+    if (!(c->lo[k] <= q[k] && q[k] <= c->hi[k])) return 0;  /* NaN too */
+  }
+  return 1;
+}
+
+static void set_qpos(const ctx_t* c, mjData* d, const double* q) {
+  for (int k = 0; k < c->dim; k++) d->qpos[c->adr[k]] = q[k];
+}
+
+/* World-frame AABB of geom g as (lo[3], hi[3]): its local box m->geom_aabb through the pose,
+ * grown by ``grow`` and by a relative 1e-9, so rounding never makes two boxes of touching geoms
+ * apart (a filter may only be looser than exact). Planes (rbound 0) get an infinite box. */
+static void world_aabb(const mjModel* m, const mjData* d, int g, double grow, double* box) {
+  if (!(m->geom_rbound[g] > 0)) {
+    for (int k = 0; k < 3; k++) {
+      box[k] = -HUGE_VAL;
+      box[3 + k] = HUGE_VAL;
+    }
+    return;
+  }
+  const double* c = m->geom_aabb + 6 * g;
+  const double* R = d->geom_xmat + 9 * g;
+  const double* p = d->geom_xpos + 3 * g;
+  if (m->geom_type[g] == mjGEOM_SPHERE) {  /* any rotation: the center plus the radius */
+    double half = m->geom_size[3 * g] + grow;
+    for (int k = 0; k < 3; k++) {
+      double h = half + 1e-9 * (1.0 + fabs(p[k]) + half);
+      box[k] = p[k] - h;
+      box[3 + k] = p[k] + h;
+    }
+    return;
+  }
+  for (int k = 0; k < 3; k++) {
+    const double* r = R + 3 * k;
+    double mid = p[k] + r[0] * c[0] + r[1] * c[1] + r[2] * c[2];
+    double half = fabs(r[0]) * c[3] + fabs(r[1]) * c[4] + fabs(r[2]) * c[5];
+    half += grow + 1e-9 * (1.0 + fabs(mid) + half);
+    box[k] = mid - half;
+    box[3 + k] = mid + half;
+  }
+}
+
+static int boxes_apart(const double* a, const double* b) {
+  return a[3] < b[0] || b[3] < a[0] || a[4] < b[1] || b[4] < a[1] || a[5] < b[2] || b[5] < a[2];
+}
+
+/* MuJoCo's bounding-sphere rule (mj_collision skips a pair whose spheres are apart by more than
+ * the margin; planes have rbound 0 and use their half-space), with the same kind of slack. */
+static int spheres_apart(const mjModel* m, const mjData* d, int g1, int g2, double margin) {
+  double r1 = m->geom_rbound[g1], r2 = m->geom_rbound[g2];
+  const double* p1 = d->geom_xpos + 3 * g1;
+  const double* p2 = d->geom_xpos + 3 * g2;
+  if (r1 > 0 && r2 > 0) {
+    double dx = p1[0] - p2[0], dy = p1[1] - p2[1], dz = p1[2] - p2[2];
+    double bound = (r1 + r2 + margin) * (1.0 + 1e-9) + 1e-12;
+    return dx * dx + dy * dy + dz * dz > bound * bound;
+  }
+  for (int s = 0; s < 2; s++) {
+    int gp = s ? g2 : g1, go = s ? g1 : g2;
+    double ro = m->geom_rbound[go];
+    if (m->geom_type[gp] == mjGEOM_PLANE && ro > 0) {
+      const double* R = d->geom_xmat + 9 * gp;
+      const double* pp = d->geom_xpos + 3 * gp;
+      const double* po = d->geom_xpos + 3 * go;
+      double dist = (po[0] - pp[0]) * R[2] + (po[1] - pp[1]) * R[5] + (po[2] - pp[2]) * R[8];
+      if (dist > (margin + ro) * (1.0 + 1e-9) + 1e-12) return 1;
+    }
+  }
+  return 0;
+}
+
+/* Where a point lies against box g (size + margin): 1 if clearly inside the box scaled by
+ * ``scale`` (each local coordinate below its half size by a relative 1e-9, so rounding cannot
+ * flip the answer), else 0. */
+static int inside_box(const mjModel* m, const mjData* d, int g, const double* pt, double margin,
+                      double scale) {
+  const double* p = d->geom_xpos + 3 * g;
+  const double* R = d->geom_xmat + 9 * g;
+  const double* s = m->geom_size + 3 * g;
+  double v[3] = {pt[0] - p[0], pt[1] - p[1], pt[2] - p[2]};
+  for (int k = 0; k < 3; k++) {
+    double local = R[k] * v[0] + R[3 + k] * v[1] + R[6 + k] * v[2];  /* R^T v */
+    if (fabs(local) >= (s[k] + margin) * scale * (1.0 - 1e-9)) return 0;
+  }
+  return 1;
+}
+
+/* mj_collision drops a box-box contact that lies outside one box grown by 1% unless it lies
+ * inside the other box shrunk by 1%. A contact that is clearly inside either shrunk box, or
+ * clearly inside both grown boxes, is kept whatever the rounding: then the state surely
+ * collides. Otherwise (rare) the caller lets mj_collision decide. */
+static int boxbox_sure(const mjModel* m, const mjData* d, const mjPreContact* con, int num,
+                       int g1, int g2, double margin) {
+  for (int i = 0; i < num; i++) {
+    const double* x = con[i].pos;
+    if (inside_box(m, d, g1, x, margin, 1 / 1.01) || inside_box(m, d, g2, x, margin, 1 / 1.01) ||
+        (inside_box(m, d, g1, x, margin, 1.01) && inside_box(m, d, g2, x, margin, 1.01)))
+      return 1;
+  }
+  return 0;
+}
+
+/* 1 if configuration q collides: kinematics, then the plan's pairs or mj_collision. */
+static int collides(job_t* j, const double* q) {
+  const ctx_t* c = j->c;
+  const mjModel* m = c->m;
+  mjData* d = j->d;
+  const plan_t* P = c->plan;
+  set_qpos(c, d, q);
+  mj_kinematics(m, d);
+  if (!P) {
+    mj_collision(m, d);
+    return d->ncon > 0;
+  }
+  double* abox = j->boxes;
+  double* wbox = j->boxes + 6 * P->nagent;
+  if (!j->world_done) {  /* the world never moves: its boxes once per call, grown by the margin */
+    double grow = 0;
+    for (int p = 0; p < P->npair; p++) grow = P->margin[p] > grow ? P->margin[p] : grow;
+    for (int w = 0; w < P->nworld; w++) world_aabb(m, d, P->world[w], grow, wbox + 6 * w);
+    j->world_done = 1;
+  }
+  for (int a = 0; a < P->nagent; a++) world_aabb(m, d, P->agent[a], 0, abox + 6 * a);
+  mjPreContact con[mjMAXCONPAIR];
+  for (int k = 0; k < P->npair; k++) {
+    /* the pair that collided last first, then the others in order: no effect on answers */
+    int p = k == 0 ? j->hot : (k <= j->hot ? k - 1 : k);
+    int g1 = P->g1[p], g2 = P->g2[p];
+    double margin = P->margin[p];
+    if (boxes_apart(abox + 6 * P->aslot[p], wbox + 6 * P->wslot[p])) continue;
+    if (spheres_apart(m, d, g1, g2, margin)) continue;
+    mjfCollision f = mjCOLLISIONFUNC[m->geom_type[g1]][m->geom_type[g2]];
+    if (!f) continue;
+    int num = f(m, d, con, g1, g2, margin);
+    if (num <= 0) continue;
+    if (P->boxbox[p] && !boxbox_sure(m, d, con, num, g1, g2, margin)) {
+      mj_collision(m, d);  /* near a box's face: let mj_collision decide this state */
+      j->fallbacks++;
+      return d->ncon > 0;
+    }
+    j->hot = p;
+    return 1;
+  }
+  return 0;
+}
+
+static const double* state(job_t* j, int64_t i) {
+  int dim = j->c->dim;
+  if (j->qs) return j->qs + i * dim;
+  const edge_t* e = j->edge;
+  const double t = j->ts[i];
+  double* q = j->q;
+  if (e->kind == 0) {
+    for (int k = 0; k < dim; k++) q[k] = e->a[k] + t * (e->b[k] - e->a[k]);
+    return q;
+  }
+  for (int k = 0; k < 3; k++) q[k] = e->a[k] + t * (e->b[k] - e->a[k]);
+  const double* qa = e->a + 3;
+  const double* qb = e->b + 3;
+  double* r = q + 3;
+  if (e->lin) {
+    for (int k = 0; k < 4; k++) r[k] = qa[k] + t * (qb[k] - qa[k]);
+  } else {
+    double c1 = sin((1.0 - t) * e->theta) / e->s, c2 = sin(t * e->theta) / e->s;
+    for (int k = 0; k < 4; k++) r[k] = c1 * qa[k] + c2 * qb[k];
+  }
+  double nrm = sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2] + r[3] * r[3]);
+  if (nrm < 1e-12) {  /* numpy raises "zero quaternion" here (and lets NaN through, as this does) */
+    j->bad = 1;
+    return q;
+  }
+  for (int k = 0; k < 4; k++) r[k] = r[k] / nrm;
+  if (r[0] < 0) {
+    for (int k = 0; k < 4; k++) r[k] = -r[k];
+  }
+  return q;
+}
+
+static int valid(job_t* j, int64_t i) {
+  const double* q = state(j, i);
+  return in_bounds(j->c, q) && !collides(j, q);
+}
 
 static void* run(void* arg) {
   job_t* j = (job_t*)arg;
-  mjData* d = j->d;
-  for (int64_t i = j->lo; i < j->hi; i++) {
-    const double* q = j->qs + i * j->dim;
-    for (int k = 0; k < j->dim; k++) d->qpos[j->adr[k]] = q[k];
-    mj_kinematics(j->m, d);
-    mj_collision(j->m, d);
-    j->out[i] = d->ncon == 0;
+  if (j->out) {
+    int64_t lo = j->n * j->t / j->nt, hi = j->n * (j->t + 1) / j->nt;
+    for (int64_t i = lo; i < hi; i++) j->out[i] = (uint8_t)valid(j, i);
+    return NULL;
+  }
+  for (int64_t b = (int64_t)j->t * BLOCK; b < j->n; b += (int64_t)j->nt * BLOCK) {
+    if (__atomic_load_n(j->found, __ATOMIC_RELAXED) < b) break;  /* an earlier state failed */
+    int64_t e = b + BLOCK < j->n ? b + BLOCK : j->n;
+    for (int64_t i = b; i < e; i++) {
+      if (!valid(j, i)) {
+        int64_t cur = __atomic_load_n(j->found, __ATOMIC_RELAXED);
+        while (i < cur && !__atomic_compare_exchange_n(j->found, &cur, i, 0, __ATOMIC_RELAXED, __ATOMIC_RELAXED)) {
+        }
+        return NULL;
+      }
+    }
   }
   return NULL;
 }
 
-/* out[i] = 1 if configuration i (row i of qs, n x dim, written at qpos[adr]) has no contact.
- * Uses min(nthread, ...) threads, the caller's included; returns the number of threads used. */
-int pathmod_collision_free(const mjModel* m, mjData** ds, int nthread, const double* qs,
-                           int64_t n, int dim, const int32_t* adr, uint8_t* out,
-                           int64_t min_per_thread) {
-  if (nthread < 1) nthread = 1;
-  if (min_per_thread < 1) min_per_thread = 1;
-  if (n / min_per_thread < nthread) nthread = (int)(n / min_per_thread);
-  if (nthread < 1) nthread = 1;
-  if (nthread > 64) nthread = 64;
+static int64_t check(ctx_t* c, const double* qs, const edge_t* edge, const double* ts, int64_t n,
+                     uint8_t* out) {
+  int nt = c->nthread < 1 ? 1 : c->nthread;
+  int64_t per = c->min_per_thread < 1 ? 1 : c->min_per_thread;
+  if (n / per < nt) nt = (int)(n / per);
+  if (nt < 1) nt = 1;
+  if (nt > 64) nt = 64;
+  const plan_t* plan = mjcb_contactfilter ? NULL : c->plan;  /* a user filter: only mj_collision knows */
+  size_t nbox = plan ? (size_t)(plan->nagent + plan->nworld) : 0;
+  size_t scratch = 6 * (nbox + 1) + (size_t)c->dim;  /* boxes, then one state */
+  double* buf = (double*)malloc(sizeof(double) * scratch * (size_t)nt);
+  if (!buf) return -1;
+  ctx_t local = *c;
+  local.plan = plan;
+  int64_t found = n;
   job_t jobs[64];
   pthread_t tid[64];
   int started[64] = {0};
-  for (int t = 0; t < nthread; t++) {
-    jobs[t] = (job_t){m, ds[t], qs, n * t / nthread, n * (t + 1) / nthread, dim, adr, out};
+  for (int t = 0; t < nt; t++) {
+    double* mine = buf + scratch * (size_t)t;
+    jobs[t] = (job_t){.c = &local, .d = c->ds[t], .qs = qs, .ts = ts, .edge = edge,
+                      .q = mine + 6 * (nbox + 1), .n = n, .out = out, .t = t, .nt = nt,
+                      .found = &found, .boxes = mine};
   }
-  for (int t = 1; t < nthread; t++) {
+  for (int t = 1; t < nt; t++) {
     started[t] = pthread_create(&tid[t], NULL, run, &jobs[t]) == 0;
     if (!started[t]) run(&jobs[t]);  /* no thread: do its share here */
   }
   run(&jobs[0]);
-  for (int t = 1; t < nthread; t++) {
+  for (int t = 1; t < nt; t++) {
     if (started[t]) pthread_join(tid[t], NULL);
   }
-  return nthread;
+  int bad = 0;
+  for (int t = 0; t < nt; t++) {
+    c->fallbacks += jobs[t].fallbacks;
+    bad |= jobs[t].bad;
+  }
+  free(buf);
+  if (bad) return -2;
+  return out ? n : found;
+}
+
+/* Batch mode (out given): out[i] = 1 if configuration i (row i of qs, n x dim) is in bounds and
+ * collision-free; returns n. First-invalid mode (out NULL): returns the lowest i whose
+ * configuration is not, or n, checking in blocks and stopping early. Uses up to c->nthread
+ * threads, the caller's included. Returns -1 when out of memory. */
+int64_t pathmod_check(ctx_t* c, const double* qs, int64_t n, uint8_t* out) {
+  return check(c, qs, NULL, NULL, n, out);
+}
+
+/* First-invalid mode over the states of an edge at fractions ts[0..n): the lowest i whose state
+ * is out of bounds or collides, else n; -2 if the interpolation met a zero quaternion. */
+int64_t pathmod_check_edge(ctx_t* c, const edge_t* edge, const double* ts, int64_t n) {
+  return check(c, NULL, edge, ts, n, NULL);
+}
+
+/* The states of an edge at fractions ts[0..n) into out (n x dim): what pathmod_check_edge checks,
+ * for tests that compare it with numpy's interpolation bit for bit. Returns -2 on a zero
+ * quaternion, else n. */
+int64_t pathmod_edge_states(const ctx_t* c, const edge_t* edge, const double* ts, int64_t n, double* out) {
+  job_t j = {.c = c, .ts = ts, .edge = edge, .n = n};
+  for (int64_t i = 0; i < n; i++) {
+    j.q = out + i * c->dim;
+    state(&j, i);
+  }
+  return j.bad ? -2 : n;
 }

@@ -3,15 +3,19 @@
 A checker answers three questions, as OMPL's StateValidityChecker and MotionValidator do:
 
 - ``is_valid(q)``: one configuration (in bounds and collision-free);
-- ``valid_batch(Q)``: many configurations at once (a bool array);
+- ``valid_batch(Q)``: many configurations at once (a bool array); ``first_invalid(Q)``: the
+  first one in order that is not valid (early exit), and ``edge_first_invalid(a, b, ts)`` the
+  same over the states of an edge at fractions ``ts`` (what every motion check asks);
 - ``edge_valid(a, b)``: the straight motion between two configurations, discretised so that no
   two consecutive checked states are more than ``resolution`` apart (space distance units);
   the edge methods are shortcuts to ``motion.py`` (OMPL's MotionValidator), where every motion
   check lives.
 
-Subclasses implement only ``_collision_free(Q) -> bool array`` for in-bounds states. Counters
-in ``stats`` record how many states and edges were checked: a cost measure independent of the
-machine. Checkers hold a MuJoCo or FCL scene and are not thread safe: use one per thread.
+Subclasses implement only ``_collision_free(Q) -> bool array`` for in-bounds states; the
+others have defaults built on it, which a checker with a faster way overrides (the MuJoCo C
+loop: bounds, interpolation and early exit in C). Counters in ``stats`` record how many states
+and edges were checked: a cost measure independent of the machine (early-exit calls count the
+states up to the first invalid one, as a walk in order would). Checkers hold a MuJoCo or FCL scene and are not thread safe: use one per thread.
 """
 
 from __future__ import annotations
@@ -81,6 +85,44 @@ class Checker:
                 part[part] = self._collision_free(qs[s:s + motion.MAX_BATCH][part])
         return out
 
+    def first_invalid(self, qs) -> int:
+        """Index of the first of ``qs`` (in order) that is not valid, else ``len(qs)``: the motion
+        checks' early exit. Counts the states a walk in order checks up to that one (``k + 1``,
+        or all), whatever a checker checks ahead. This default asks ``valid_batch`` in growing
+        chunks (1, 7, 24, then x4), so a blocked motion costs a few states; checkers with a
+        cheaper way (the MuJoCo C loop stops inside one call) override it."""
+        qs = np.asarray(qs, dtype=np.float64)
+        if qs.ndim == 1:
+            qs = qs[None, :]
+        before = self.stats.states
+        s, size = 0, 1
+        while s < len(qs):
+            ok = self.valid_batch(qs[s:s + size])
+            if not ok.all():
+                k = s + int(np.argmin(ok))
+                self.stats.states = before + k + 1
+                return k
+            s += size
+            size = 7 if size == 1 else (24 if size == 7 else 4 * size)
+        self.stats.states = before + len(qs)
+        return len(qs)
+
+    def edge_first_invalid(self, a, b, ts) -> int:
+        """``first_invalid`` of the states of a -> b at fractions ``ts`` (in the given order):
+        the motion checks' one primitive. This default interpolates the first ``EDGE_FIRST`` in
+        one call, then the rest in chunks growing x8, so a blocked edge interpolates few states;
+        a checker that interpolates inside its own loop (the MuJoCo C loop) overrides it."""
+        ts = np.asarray(ts, dtype=np.float64)
+        s, size = 0, motion.EDGE_FIRST
+        while s < len(ts):
+            part = ts[s:s + size]
+            k = self.first_invalid(self.space.interpolate(a, b, part))
+            if k < len(part):
+                return s + k
+            s += len(part)
+            size = min(8 * size, motion.MAX_BATCH)
+        return len(ts)
+
     def contacts(self, q) -> list:
         """Agent-world contacts at ``q`` (depth, separating normal, point, geoms); checkers that
         can compute them override this and set ``supports_contacts = True``."""
@@ -114,6 +156,13 @@ class Checker:
         """Number of parts an edge is split into (at least 1)."""
         res = self.resolution if resolution is None else resolution
         return max(1, math.ceil(self.space.distance(a, b) / res - 1e-9))
+
+    def segment_counts(self, a, b) -> tuple[int, int]:
+        """``segments`` at the checker's resolution and at the strict re-check's (``resolution /
+        motion.STRICT_FACTOR``), from one distance."""
+        d = self.space.distance(a, b)
+        fine = self.resolution / motion.STRICT_FACTOR
+        return max(1, math.ceil(d / self.resolution - 1e-9)), max(1, math.ceil(d / fine - 1e-9))
 
     def edge_valid(self, a, b, resolution: float | None = None, check_ends: bool = True) -> bool:
         """True if the whole straight motion a -> b is valid at the resolution (``motion.edge_valid``)."""

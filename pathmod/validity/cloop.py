@@ -1,9 +1,16 @@
-"""The C loop behind MujocoChecker's batch path: ``_collide.c``, built on first use.
+"""The C loops behind MujocoChecker's batch path: ``_collide.c``, built on first use.
 
 Why: ``mujoco.batch`` runs ``mj_fwdPosition`` (inertia, factorisation, constraint assembly, ...)
 and copies each simulation's state in and out, so on 2 cores it stays well below what
-``mj_kinematics`` + ``mj_collision`` cost in C (docs/validity.md has the numbers). The loop in
-``_collide.c`` does only those two calls, on ``nthread`` POSIX threads with one ``mjData`` each.
+``mj_kinematics`` + ``mj_collision`` cost in C (docs/validity.md has the numbers). ``_collide.c``
+does only kinematics and collision, on ``nthread`` POSIX threads with one ``mjData`` each, in
+one of two ways with the same answers:
+
+- ``pairs`` (the default, ``pair_plan``): only the agent-world geom pairs ``mj_collision`` could
+  test (``pairs.allowed_pairs``), behind AABB and bounding-sphere rejections, through MuJoCo's own
+  narrowphase functions, stopping at the first contact: no broadphase over the whole scene;
+- ``mj_collision`` itself (``pair_plan`` returns None for models it cannot plan exactly: flexes,
+  sleeping, contact overrides, ...).
 
 The library is compiled with the system C compiler (``cc``, or ``$CC``) against the headers and
 ``libmujoco`` that ship inside the installed ``mujoco`` wheel, into a cache directory
@@ -16,6 +23,7 @@ from __future__ import annotations
 
 import ctypes
 import glob
+import math
 import hashlib
 import os
 import subprocess
@@ -51,7 +59,8 @@ def _build(src_path: str = _SRC, stem: str = "pathmod_collide") -> str:
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=out_dir)
     os.close(fd)
     # link the very library the Python bindings loaded, so both share one copy of MuJoCo
-    cmd = [cc, "-O2", "-shared", "-fPIC", f"-I{inc}", "-o", tmp, src_path, libs[-1], f"-Wl,-rpath,{mjdir}", "-lpthread", "-lm"]
+    # -ffp-contract=off: no fused multiply-adds, so C arithmetic rounds as numpy's does
+    cmd = [cc, "-O2", "-ffp-contract=off", "-shared", "-fPIC", f"-I{inc}", "-o", tmp, src_path, libs[-1], f"-Wl,-rpath,{mjdir}", "-lpthread", "-lm"]
     try:
         r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
         if r.returncode != 0:
@@ -64,7 +73,8 @@ def _build(src_path: str = _SRC, stem: str = "pathmod_collide") -> str:
 
 
 def load():
-    """The ctypes function ``pathmod_collision_free``, or None (reason in ``load.error``)."""
+    """The ctypes library (``pathmod_check``, ``pathmod_check_edge``), or None (reason in
+    ``load.error``)."""
     global _lib, _tried
     if _tried:
         return _lib
@@ -75,11 +85,12 @@ def load():
         return None
     try:
         lib = ctypes.CDLL(_build())
-        f = lib.pathmod_collision_free
-        f.restype = ctypes.c_int
-        f.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int, ctypes.c_void_p, ctypes.c_int64,
-                      ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64]
-        _lib = f
+        P, N = ctypes.c_void_p, ctypes.c_int64
+        lib.pathmod_check.argtypes = [P, P, N, P]          # ctx, rows, n, out (or NULL)
+        lib.pathmod_check_edge.argtypes = [P, P, P, N]     # ctx, edge, fractions, n
+        lib.pathmod_edge_states.argtypes = [P, P, P, N, P]  # ctx, edge, fractions, n, out
+        lib.pathmod_check.restype = lib.pathmod_check_edge.restype = lib.pathmod_edge_states.restype = N
+        _lib = lib
     except (OSError, subprocess.SubprocessError, AttributeError) as e:
         load.error = str(e)
         _lib = None
@@ -89,33 +100,204 @@ def load():
 load.error = None
 
 
+class _Plan(ctypes.Structure):
+    """``plan_t`` in ``_collide.c``."""
+    _fields_ = [("npair", ctypes.c_int), ("g1", ctypes.c_void_p), ("g2", ctypes.c_void_p),
+                ("margin", ctypes.c_void_p), ("boxbox", ctypes.c_void_p), ("aslot", ctypes.c_void_p),
+                ("wslot", ctypes.c_void_p), ("nagent", ctypes.c_int), ("agent", ctypes.c_void_p),
+                ("nworld", ctypes.c_int), ("world", ctypes.c_void_p)]
+
+
+#: model features whose effect on mj_collision the pair loop does not reproduce: such models
+#: go through mj_collision itself
+_UNPLANNED_ENABLE = ("mjENBL_OVERRIDE", "mjENBL_SLEEP", "mjENBL_IPC", "mjENBL_SPECULATIVE")
+
+
+class PairPlan:
+    """The agent-world pairs of ``model`` that ``_collide.c``'s pair loop tests, as C arrays."""
+
+    def __init__(self, pairs: list[tuple[int, int]], model: mujoco.MjModel, margins: dict):
+        t = model.geom_type
+        g1, g2 = [], []
+        for a, w in pairs:  # mj_collideGeoms' order: lower geom type first
+            g1.append(a if t[a] <= t[w] else w)
+            g2.append(w if t[a] <= t[w] else a)
+        self.pairs = pairs
+        agent = sorted({a for a, _ in pairs})
+        world = sorted({w for _, w in pairs})
+        box = int(mujoco.mjtGeom.mjGEOM_BOX)
+        self._arrays = dict(
+            g1=np.array(g1, np.int32), g2=np.array(g2, np.int32),
+            margin=np.array([margins[p] for p in pairs], np.float64),
+            boxbox=np.array([t[a] == box and t[w] == box for a, w in pairs], np.uint8),
+            aslot=np.array([agent.index(a) for a, _ in pairs], np.int32),
+            wslot=np.array([world.index(w) for _, w in pairs], np.int32),
+            agent=np.array(agent, np.int32), world=np.array(world, np.int32))
+        A = self._arrays
+        self.struct = _Plan(len(pairs), *(A[k].ctypes.data for k in ("g1", "g2", "margin", "boxbox", "aslot", "wslot")),
+                            len(agent), A["agent"].ctypes.data, len(world), A["world"].ctypes.data)
+
+
+def pair_plan(model: mujoco.MjModel, agent_geoms) -> PairPlan | None:
+    """The pair loop's plan for ``model`` (agent geoms given, every other geom is the static
+    world), or None when only ``mj_collision`` itself gives the exact answer (see
+    ``_UNPLANNED_ENABLE``, flexes)."""
+    from .pairs import allowed_pairs
+    bits = model.opt.enableflags
+    if model.nflex or any(bits & int(getattr(mujoco.mjtEnableBit, f, 0)) for f in _UNPLANNED_ENABLE):
+        return None
+    agent = sorted(int(g) for g in agent_geoms)
+    world = sorted(set(range(model.ngeom)) - set(agent))
+    pairs = sorted(allowed_pairs(model, agent, world))
+    margins = {}
+    explicit = {}
+    for p in range(model.npair):
+        key = (int(model.pair_geom1[p]), int(model.pair_geom2[p]))
+        for k in (key, key[::-1]):
+            explicit[k] = max(explicit.get(k, 0.0), float(model.pair_margin[p]))
+    for a, w in pairs:  # a pair tested both ways (bits and <pair>) gets the larger margin
+        margins[(a, w)] = max(float(max(model.geom_margin[a], model.geom_margin[w])), explicit.get((a, w), 0.0))
+    return PairPlan(pairs, model, margins)
+
+
+class _Ctx(ctypes.Structure):
+    """``ctx_t`` in ``_collide.c``."""
+    _fields_ = [("m", ctypes.c_void_p), ("ds", ctypes.c_void_p), ("nthread", ctypes.c_int),
+                ("dim", ctypes.c_int), ("adr", ctypes.c_void_p), ("nbound", ctypes.c_int),
+                ("lo", ctypes.c_void_p), ("hi", ctypes.c_void_p), ("plan", ctypes.c_void_p),
+                ("min_per_thread", ctypes.c_int64), ("fallbacks", ctypes.c_int64)]
+
+
+class _Edge(ctypes.Structure):
+    """``edge_t`` in ``_collide.c``."""
+    _fields_ = [("kind", ctypes.c_int), ("a", ctypes.c_void_p), ("b", ctypes.c_void_p), ("lin", ctypes.c_int),
+                ("theta", ctypes.c_double), ("s", ctypes.c_double)]
+
+
 class CLoop:
-    """Collision-free flags for many configurations of one model, on ``nthread`` threads.
+    """Validity of many configurations of one model in C, on ``nthread`` threads: in bounds
+    (the first ``len(low)`` coordinates within ``low``..``high``) and collision-free, through
+    ``plan`` (a ``PairPlan``) when given, else ``mj_collision``. ``kind`` is the space's
+    (``"se3"`` or ``"joints"``): how ``edge_first_invalid`` interpolates.
 
     Holds one ``MjData`` per thread; like every checker, not for use from several Python threads.
     """
 
     #: below this many configurations per thread, starting a thread costs more than it saves
     min_per_thread = 256
+    #: batches up to this size are copied into a buffer of the loop's own (cheaper than asking
+    #: numpy for the address of every small array)
+    small = 64
+    #: the same for an edge's fractions
+    small_t = 256
 
-    def __init__(self, model: mujoco.MjModel, adr, nthread: int):
-        fn = load()
-        if fn is None:
+    def __init__(self, model: mujoco.MjModel, adr, nthread: int, plan: PairPlan | None = None,
+                 low=(), high=(), kind: str = "joints"):
+        lib = load()
+        if lib is None:
             raise OSError(f"C loop unavailable: {load.error}")
-        self._fn = fn
+        self._fn, self._edge_fn, self._states_fn = lib.pathmod_check, lib.pathmod_check_edge, lib.pathmod_edge_states
         self.model = model
         self.nthread = max(1, int(nthread))
         self._datas = [mujoco.MjData(model) for _ in range(self.nthread)]
         self._ptrs = (ctypes.c_void_p * self.nthread)(*[d._address for d in self._datas])
         self._adr = np.ascontiguousarray(adr, dtype=np.int32)
+        self.dim = len(self._adr)
+        self._lo = np.ascontiguousarray(low, dtype=np.float64)
+        self._hi = np.ascontiguousarray(high, dtype=np.float64)
+        if self._lo.shape != self._hi.shape or len(self._lo) > self.dim:
+            raise ValueError("bounds must be two equal-length sequences of at most dim values")
+        self.plan = plan
+        #: "pairs" or "mj_collision": which collision test answers
+        self.mode = "pairs" if plan is not None else "mj_collision"
+        self._ctx = _Ctx(model._address, ctypes.addressof(self._ptrs), self.nthread, self.dim,
+                         self._adr.ctypes.data, len(self._lo), self._lo.ctypes.data, self._hi.ctypes.data,
+                         ctypes.addressof(plan.struct) if plan is not None else None, self.min_per_thread, 0)
+        self._ctx_p = ctypes.addressof(self._ctx)
+        self._qbuf = np.zeros((self.small, self.dim))
+        self._qbuf_p = self._qbuf.ctypes.data
+        self._obuf = np.zeros(self.small, dtype=np.uint8)
+        self._obuf_p = self._obuf.ctypes.data
+        self._tbuf = np.zeros(self.small_t)
+        self._tbuf_p = self._tbuf.ctypes.data
+        self.kind = kind
+        if kind not in ("se3", "joints"):
+            raise ValueError(f"no C interpolation for a {kind!r} space")
+        self._ab = np.zeros((2, self.dim))
+        self._qa, self._qb = self._ab[0, 3:], self._ab[1, 3:]
+        self._edge = _Edge(int(kind == "se3"), self._ab[0].ctypes.data, self._ab[1].ctypes.data, 0, 0.0, 0.0)
+        self._edge_p = ctypes.addressof(self._edge)
 
-    def collision_free(self, qs: np.ndarray) -> np.ndarray:
-        qs = np.ascontiguousarray(qs, dtype=np.float64)
+    @property
+    def fallbacks(self) -> int:
+        """States the pair loop handed to ``mj_collision`` (box-box contacts near a box's face)."""
+        return int(self._ctx.fallbacks)
+
+    def _rows(self, qs: np.ndarray) -> tuple[int, int, object]:
+        """(address, count, keep-alive) of ``qs`` as C-contiguous float64 rows of ``dim``."""
         n = len(qs)
+        if qs.ndim != 2 or qs.shape[1] != self.dim:
+            raise ValueError(f"expected configurations of dimension {self.dim}, got shape {qs.shape}")
+        if n <= self.small:
+            self._qbuf[:n] = qs
+            return self._qbuf_p, n, None
+        qs = np.ascontiguousarray(qs, dtype=np.float64)
+        return qs.ctypes.data, n, qs
+
+    def valid(self, qs: np.ndarray) -> np.ndarray:
+        """Per configuration: in bounds and collision-free (a new bool array)."""
+        p, n, keep = self._rows(qs)
+        if n <= self.small:
+            self._fn(self._ctx_p, p, n, self._obuf_p)
+            return self._obuf[:n].astype(bool)
         out = np.empty(n, dtype=np.uint8)
-        if n:
-            if qs.shape[1] != len(self._adr):
-                raise ValueError(f"expected {len(self._adr)} coordinates, got {qs.shape[1]}")
-            self._fn(self.model._address, self._ptrs, self.nthread, qs.ctypes.data, n, len(self._adr),
-                     self._adr.ctypes.data, out.ctypes.data, self.min_per_thread)
+        self._fn(self._ctx_p, p, n, out.ctypes.data)
         return out.view(bool)
+
+    def first_invalid(self, qs: np.ndarray) -> int:
+        """Index of the first configuration that is out of bounds or collides, else ``len(qs)``;
+        checks in order and stops there (threads take interleaved blocks)."""
+        p, n, keep = self._rows(qs)
+        return int(self._fn(self._ctx_p, p, n, None)) if n else 0
+
+    def edge_first_invalid(self, a: np.ndarray, b: np.ndarray, ts: np.ndarray) -> int:
+        """``first_invalid`` of the states of a -> b (float64 vectors of ``dim``) at fractions
+        ``ts``, interpolated in C as the space does it in numpy (``space.interpolate``, bit for
+        bit: docs/validity.md), without materialising them."""
+        n = len(ts)
+        if not n:
+            return 0
+        if n <= self.small_t:
+            self._tbuf[:n] = ts
+            tp = self._tbuf_p
+        else:
+            ts = np.ascontiguousarray(ts, dtype=np.float64)
+            tp = ts.ctypes.data
+        self._set_edge(a, b)
+        k = self._edge_fn(self._ctx_p, self._edge_p, tp, n)
+        if k == -2:
+            raise ValueError("zero quaternion")
+        return k
+
+    def edge_states(self, a: np.ndarray, b: np.ndarray, ts: np.ndarray) -> np.ndarray:
+        """The states ``edge_first_invalid`` checks (for tests: they equal ``space.interpolate``)."""
+        ts = np.ascontiguousarray(ts, dtype=np.float64).reshape(-1)
+        self._set_edge(a, b)
+        out = np.empty((len(ts), self.dim))
+        if self._states_fn(self._ctx_p, self._edge_p, ts.ctypes.data, len(ts), out.ctypes.data) == -2:
+            raise ValueError("zero quaternion")
+        return out
+
+    def _set_edge(self, a: np.ndarray, b: np.ndarray) -> None:
+        self._ab[0] = a
+        self._ab[1] = b
+        if self.kind == "se3":  # the very operations of space.slerp, on the same values
+            dot = float(np.dot(self._qa, self._qb))
+            if dot < 0.0:
+                self._qb *= -1.0
+                dot = -dot
+            e = self._edge
+            e.lin = lin = dot > 0.9995
+            if not lin:
+                theta = np.arccos(dot)
+                e.theta, e.s = float(theta), math.sin(theta)  # libm's sin is numpy's (docs/validity.md)

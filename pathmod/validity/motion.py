@@ -17,8 +17,12 @@ edge (``k / ceil(d / r)`` and ``j / ceil(4 d / r)``), so neither implies the oth
 strategy or stage creates is therefore checked at both: a path built only from such edges passes
 ``valid`` and ``strict`` by construction, for a deterministic checker.
 
-Every function counts one edge per motion in ``checker.stats.edges``; the states go through
-``checker.valid_batch`` (which counts them). Not thread safe (the checker is not).
+Every function counts one edge per motion in ``checker.stats.edges``. The states of one motion
+go through one primitive, ``checker.edge_first_invalid(a, b, fractions)``: the states at those
+fractions, in the given order, up to the first invalid one (the MuJoCo C loop interpolates and
+checks them in one call and stops there; other checkers interpolate in chunks); a path's edges
+go through ``checker.valid_batch``. The checker counts the states. Not thread safe (the checker
+is not).
 """
 
 from __future__ import annotations
@@ -31,8 +35,9 @@ from ..space import interpolate_pairs
 
 #: the strict re-check's refinement (OMPL's "correct solution strict" uses 4)
 STRICT_FACTOR = 4.0
-#: first chunk sizes when checking one edge in bisection order: small first for early exit
-EDGE_CHUNKS = (1, 7, 24)
+#: states of an edge that ``Checker.edge_first_invalid``'s default interpolates first (a
+#: blocked edge rarely needs more); then chunks growing x8
+EDGE_FIRST = 32
 #: most interpolated states held at once by any check (a whole path, or one long edge): about
 #: 4 MB of SE(3) states, so memory stays bounded whatever the path or the resolution
 MAX_BATCH = 65536
@@ -41,6 +46,11 @@ MAX_BATCH = 65536
 def fine_resolution(checker) -> float:
     """The strict re-check's resolution."""
     return checker.resolution / STRICT_FACTOR
+
+
+#: below this many states, the fraction lists of a motion are built in plain Python (the same
+#: values in the same order as the numpy versions, without their fixed cost per call)
+SMALL = 128
 
 
 def bisection_order(n: int) -> np.ndarray:
@@ -52,8 +62,10 @@ def bisection_order(n: int) -> np.ndarray:
     """
     if n <= 1:
         return np.zeros(0, dtype=np.int64)
-    i = np.arange(1, n, dtype=np.int64)
     grid = 1 << int(n - 1).bit_length()
+    if n <= SMALL:  # the same stable sort on the same keys
+        return np.array(sorted(range(1, n), key=lambda i: -((i * grid // n) & -(i * grid // n))), dtype=np.int64)
+    i = np.arange(1, n, dtype=np.int64)
     j = (i * grid) // n
     return i[np.argsort(-(j & -j), kind="stable")]
 
@@ -92,41 +104,26 @@ def fraction_chunks(ns, size: int | None = None):
 def edge_valid(checker, a, b, resolution: float | None = None, check_ends: bool = True) -> bool:
     """True if the whole straight motion a -> b is valid at ``resolution`` (default: the checker's)."""
     checker.stats.edges += 1
-    if check_ends and not checker.valid_batch(np.stack([np.asarray(a, float), np.asarray(b, float)])).all():
+    if check_ends and checker.first_invalid(np.stack([np.asarray(a, float), np.asarray(b, float)])) < 2:
         return False
     n = checker.segments(a, b, resolution)
     if n <= 1:
         return True
     if n > MAX_BATCH:  # a long edge: never hold its whole discretisation
-        return all(checker.valid_batch(checker.space.interpolate(a, b, idx / n)).all()
-                   for idx in coarse_to_fine_chunks(n))
-    ts = bisection_order(n) / n
-    start = 0
-    for size in (*EDGE_CHUNKS, len(ts)):
-        if start >= len(ts):
-            break
-        stop = min(len(ts), start + size)
-        if not checker.valid_batch(checker.space.interpolate(a, b, ts[start:stop])).all():
-            return False
-        start = stop
-    return True
+        return all(_ordered_valid(checker, a, b, idx / n) for idx in coarse_to_fine_chunks(n))
+    return _ordered_valid(checker, a, b, bisection_order(n) / n)
+
+
+def _ordered_valid(checker, a, b, ts: np.ndarray) -> bool:
+    """Every state at fractions ``ts`` of a -> b valid, checked in the given order."""
+    return checker.edge_first_invalid(a, b, ts) == len(ts)
 
 
 def last_valid(checker, a, b, ts: np.ndarray) -> tuple[bool, float]:
-    """Walk the fractions ``ts`` (increasing, ending at 1) of a -> b in order, ``a`` assumed valid,
-    in chunks of 16, 64, 256, ...: (all valid, the last valid fraction before the first invalid
-    state, 0 if the first one is)."""
+    """Walk the fractions ``ts`` (increasing, ending at 1) of a -> b in order, ``a`` assumed valid:
+    (all valid, the last valid fraction before the first invalid state, 0 if the first one is)."""
     checker.stats.edges += 1
-    return _walk(checker, a, b, _growing(ts))
-
-
-def _growing(ts: np.ndarray):
-    """``ts`` in chunks of 16, 64, 256, ... (capped at ``MAX_BATCH``): a blocked edge is found early."""
-    s, size = 0, 16
-    while s < len(ts):
-        yield ts[s:s + size]
-        s += size
-        size = min(4 * size, MAX_BATCH)
+    return _walk(checker, a, b, [ts])
 
 
 def _walk(checker, a, b, chunks) -> tuple[bool, float]:
@@ -135,9 +132,8 @@ def _walk(checker, a, b, chunks) -> tuple[bool, float]:
     for ts in chunks:
         if not len(ts):
             continue
-        ok = checker.valid_batch(checker.space.interpolate(a, b, ts))
-        if not ok.all():
-            k = int(np.argmin(ok))
+        k = checker.edge_first_invalid(a, b, ts)
+        if k < len(ts):
             return False, float(ts[k - 1]) if k > 0 else prev
         prev = float(ts[-1])
     return True, 1.0
@@ -210,51 +206,68 @@ def edges_valid(checker, states, resolutions=None, nodes: np.ndarray | None = No
 
 
 # --- two resolutions: the checker's and the strict re-check's -------------------------------
-def _grid(checker, a, b) -> np.ndarray:
-    """Fractions of a -> b (0 excluded, 1 included) that the checker's resolution and the strict
-    one would check: the union of both discretisations."""
-    n, m = checker.segments(a, b), checker.segments(a, b, fine_resolution(checker))
+def _grid(n: int, m: int) -> np.ndarray:
+    """Fractions of an edge (0 excluded, 1 included) that ``n`` and ``m`` parts check: the union
+    of both discretisations, increasing (``k / n`` in Python and in numpy are the same double)."""
+    if n + m <= SMALL:
+        return np.array(sorted({k / n for k in range(1, n + 1)} | {k / m for k in range(1, m + 1)}))
     return np.union1d(np.arange(1, n + 1) / n, np.arange(1, m + 1) / m)
+
+
+def _levels(ts: np.ndarray, first: np.ndarray | None = None) -> np.ndarray:
+    """``ts`` coarse to fine: every 64th, then every 16th, 4th, and the rest (``first``, fractions
+    already in that order, go before all of them and are not repeated)."""
+    if len(ts) <= SMALL:
+        t = ts.tolist()
+        out = (t[::64] + [x for i, x in enumerate(t) if i % 16 == 0 and i % 64]
+               + [x for i, x in enumerate(t) if i % 4 == 0 and i % 16] + [x for i, x in enumerate(t) if i % 4])
+        if first is not None and len(first):
+            f = first.tolist()
+            seen = set(f)
+            out = f + [x for x in out if x not in seen]
+        return np.array(out)
+    idx = np.arange(len(ts))
+    order = np.concatenate([idx[idx % 64 == 0], idx[(idx % 16 == 0) & (idx % 64 != 0)],
+                            idx[(idx % 4 == 0) & (idx % 16 != 0)], idx[idx % 4 != 0]])
+    out = ts[order]
+    if first is not None and len(first):
+        out = np.concatenate([first, out[~np.isin(out, first)]])
+    return out
 
 
 def motion_valid(checker, a, b) -> bool:
     """Edge a -> b (``b`` included, ``a`` assumed valid) valid at the checker's resolution and at
-    the strict one. Coarse to fine (every 64th state, 16th, 4th, all) in one ``valid_batch`` per
-    level, so a blocked edge is usually rejected after a few states and a free one costs at
-    most four calls."""
-    n, m = checker.segments(a, b), checker.segments(a, b, fine_resolution(checker))
+    the strict one. Coarse to fine (every 64th state, 16th, 4th, all), so a blocked edge is
+    usually rejected after a few states."""
+    n, m = checker.segment_counts(a, b)
     if n + m > MAX_BATCH:  # a long edge: each resolution coarse to fine, in bounded chunks
         checker.stats.edges += 1
-        return all(checker.valid_batch(checker.space.interpolate(a, b, idx / k)).all()
+        return all(_ordered_valid(checker, a, b, idx / k)
                    for k in (n, m) for idx in chain([np.array([k])], coarse_to_fine_chunks(k)))
-    ts = _grid(checker, a, b)
     checker.stats.edges += 1
-    idx = np.arange(len(ts))
-    done = np.zeros(len(ts), bool)
-    for stride in (64, 16, 4, 1):
-        level = idx[(idx % stride == 0) & ~done] if stride > 1 else idx[~done]
-        if len(level) == 0:
-            continue
-        if not checker.valid_batch(checker.space.interpolate(a, b, ts[level])).all():
-            return False
-        done[level] = True
-    return True
+    return _ordered_valid(checker, a, b, _levels(_grid(n, m)))
 
 
 def quick_then_full(checker, a, b) -> bool:
-    """``motion_valid``, after a cheaper test at the checker's resolution alone: for searches that
-    probe many edges that turn out invalid (shortcutting), the strict states are only checked on
-    the probes that pass."""
-    return bool(edge_valid(checker, a, b, check_ends=False) and motion_valid(checker, a, b))
+    """``motion_valid``, the states of the checker's resolution first (in bisection order), then
+    the strict ones: for searches that probe many edges that turn out invalid (shortcutting),
+    the strict states are only checked on the probes whose coarse states pass. The same answer
+    as ``edge_valid(check_ends=False) and motion_valid``, in one pass over the union of states."""
+    n, m = checker.segment_counts(a, b)
+    if n + m > MAX_BATCH:
+        return bool(edge_valid(checker, a, b, check_ends=False) and motion_valid(checker, a, b))
+    checker.stats.edges += 1
+    coarse = bisection_order(n) / n
+    return _ordered_valid(checker, a, b, _levels(_grid(n, m), coarse))
 
 
 def motion_last_valid(checker, a, b) -> tuple[bool, float]:
     """``last_valid`` over both resolutions' states: (whole edge valid, the last valid fraction)."""
-    n, m = checker.segments(a, b), checker.segments(a, b, fine_resolution(checker))
+    n, m = checker.segment_counts(a, b)
     if n + m > MAX_BATCH:
         checker.stats.edges += 1
         return _walk(checker, a, b, fraction_chunks([n, m]))
-    return last_valid(checker, a, b, _grid(checker, a, b))
+    return last_valid(checker, a, b, _grid(n, m))
 
 
 def path_motions_valid(checker, states, nodes: np.ndarray | None = None) -> np.ndarray:

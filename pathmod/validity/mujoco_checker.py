@@ -135,9 +135,10 @@ class MujocoChecker(Checker):
 
     def _pick_engine(self, engine: str) -> str:
         if engine in ("auto", "c"):
-            from .cloop import CLoop
+            from .cloop import CLoop, pair_plan
             try:
-                self._cloop = CLoop(self.model, self.adr, self.nthread)
+                self._cloop = CLoop(self.model, self.adr, self.nthread, pair_plan(self.model, self.agent_geoms),
+                                    self.space.low, self.space.high, self.space.kind)
                 return "c"
             except OSError:
                 if engine == "c":
@@ -173,12 +174,62 @@ class MujocoChecker(Checker):
     def _collision_free_one(self, q: np.ndarray) -> bool:
         return self._collide_one(q) == 0
 
-    # --- many configurations ---------------------------------------------------------
+    # --- the C loop: bounds and collisions in one call --------------------------------
+    def is_valid(self, q) -> bool:
+        if self._cloop is None:
+            return super().is_valid(q)
+        q = np.asarray(q, dtype=np.float64)
+        if q.shape != (self.space.dim,):
+            return bool(self.valid_batch(q)[0])  # shape errors as valid_batch reports them
+        self.stats.states += 1
+        return self._cloop.first_invalid(q[None]) == 1
+
+    def valid_batch(self, qs) -> np.ndarray:
+        if self._cloop is None:
+            return super().valid_batch(qs)
+        qs = self._states(qs)
+        self.stats.states += len(qs)
+        return self._cloop.valid(qs)
+
+    def first_invalid(self, qs) -> int:
+        if self._cloop is None:
+            return super().first_invalid(qs)
+        qs = self._states(qs)
+        k = self._cloop.first_invalid(qs)
+        self.stats.states += min(k + 1, len(qs))
+        return k
+
+    def edge_first_invalid(self, a, b, ts) -> int:
+        if self._cloop is None:
+            return super().edge_first_invalid(a, b, ts)
+        a, b = self._vector(a), self._vector(b)
+        if type(ts) is not np.ndarray:
+            ts = np.asarray(ts, dtype=np.float64)
+        k = self._cloop.edge_first_invalid(a, b, ts)
+        n = len(ts)
+        self.stats.states += k + 1 if k < n else n
+        return k
+
+    def _vector(self, q) -> np.ndarray:
+        if type(q) is np.ndarray and q.dtype == np.float64 and q.shape == (self.space.dim,):
+            return q
+        q = np.asarray(q, dtype=np.float64)
+        if q.shape != (self.space.dim,):
+            raise ValueError(f"expected a configuration of dimension {self.space.dim}, got shape {q.shape}")
+        return q
+
+    def _states(self, qs) -> np.ndarray:
+        qs = np.asarray(qs, dtype=np.float64)
+        if qs.ndim == 1:
+            qs = qs[None, :]
+        if qs.ndim != 2 or qs.shape[1] != self.space.dim:
+            raise ValueError(f"expected configurations of dimension {self.space.dim}, got shape {qs.shape}")
+        return qs
+
+    # --- many configurations, other engines --------------------------------------------
     def _collision_free(self, qs: np.ndarray) -> np.ndarray:
         if self.engine == "loop" or len(qs) < self.batch_threshold:
             return self._collision_free_loop(qs)
-        if self.engine == "c":
-            return self._cloop.collision_free(qs)
         return self._collision_free_batch(qs)
 
     def _collision_free_loop(self, qs: np.ndarray) -> np.ndarray:

@@ -1,0 +1,150 @@
+"""The C loop's pair test and its C interpolation give mj_collision's and numpy's answers exactly."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+
+from pathmod.scene import Scene
+from pathmod.scenes import builtin_names, load_scene
+from pathmod.validity import cloop
+from pathmod.validity.motion import edge_states
+
+pytestmark = pytest.mark.skipif(cloop.load() is None, reason="no C loop here (no compiler)")
+
+
+def loops(scene):
+    """(pair loop, mj_collision loop) over the same collision model, one thread each."""
+    c = scene.checker("mujoco", nthread=1)
+    plan = cloop.pair_plan(c.model, c.agent_geoms)
+    assert plan is not None
+    low, high = scene.space.low, scene.space.high
+    kind = scene.space.kind
+    return c, cloop.CLoop(c.model, c.adr, 1, plan, low, high, kind), cloop.CLoop(c.model, c.adr, 1, None, low, high, kind)
+
+
+def near_contact_states(scene, n=3000):
+    """Uniform states, and states along the original path's edges (many touch or graze)."""
+    Q = scene.space.sample_uniform(np.random.default_rng(3), n)
+    P = scene.original_path().states
+    E, _ = edge_states(scene.space, P, np.arange(len(P) - 1), (scene.resolution / 4,))
+    return np.concatenate([Q, E[:20000]])
+
+
+@pytest.mark.parametrize("name", builtin_names())
+def test_pair_loop_equals_mj_collision(name):
+    scene = load_scene(name)
+    c, pairs, full = loops(scene)
+    assert pairs.mode == "pairs" and full.mode == "mj_collision"
+    Q = near_contact_states(scene)
+    ref = full.valid(Q)
+    assert 0.05 < ref.mean() < 0.99
+    np.testing.assert_array_equal(pairs.valid(Q), ref)
+    # and the checker's own answers (in bounds too) are the Python loop's
+    np.testing.assert_array_equal(c.valid_batch(Q), scene.checker("mujoco", engine="loop").valid_batch(Q))
+
+
+ZOO = """<mujoco><compiler angle="radian"/>
+  <worldbody>
+    <geom name="floor" type="plane" size="3 3 0.1" pos="0 0 -0.2"/>
+    <geom type="ellipsoid" size="0.2 0.1 0.3" pos="0.55 0.3 0.3"/>
+    <geom type="cylinder" size="0.08 0.3" pos="-0.5 0.4 0.3" euler="0.4 0 0"/>
+    <geom type="sphere" size="0.15" pos="0 -0.6 0.4"/>
+    <geom type="capsule" size="0.05 0.3" pos="-0.4 -0.4 0.5" euler="0 1.2 0"/>
+    <geom name="ignored" type="box" size="0.1 0.1 0.1" pos="0.4 -0.3 0.4" contype="2" conaffinity="2"/>
+    <body name="base" pos="0 0 0.3">
+      <joint name="j1" type="hinge" axis="0 0 1" range="-3 3"/>
+      <geom name="link1" type="capsule" fromto="0 0 0 0.5 0 0" size="0.04"/>
+      <body pos="0.5 0 0">
+        <joint type="hinge" axis="0 1 0" range="-2 2"/>
+        <geom type="box" pos="0.15 0 0" size="0.15 0.03 0.03"/>
+        <body pos="0.3 0 0">
+          <joint type="slide" axis="1 0 0" range="-0.1 0.2"/>
+          <geom name="tip" type="ellipsoid" size="0.06 0.04 0.04"/>
+        </body>
+      </body>
+    </body>
+  </worldbody>
+  <contact><pair geom1="tip" geom2="ignored"/><exclude body1="world" body2="base"/></contact>
+</mujoco>"""
+
+
+def test_pair_loop_on_every_shape_with_planes_pairs_and_excludes():
+    scene = Scene.from_xml(ZOO, name="zoo", agent="base")
+    c, pairs, full = loops(scene)
+    m = c.model
+    names = {mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, w) for _, w in pairs.plan.pairs}
+    assert {"ignored", "floor"} <= names  # "ignored" only through the explicit <pair>
+    base = m.body("base").id  # excluded from the world: none of its geoms is tested
+    assert all(m.geom_bodyid[a] != base for a, _ in pairs.plan.pairs)
+    Q = scene.space.sample_uniform(np.random.default_rng(0), 20000)
+    ref = full.valid(Q)
+    assert 0.05 < ref.mean() < 0.95
+    np.testing.assert_array_equal(pairs.valid(Q), ref)
+
+
+def test_unplanned_models_and_a_contact_filter_use_mj_collision():
+    scene = load_scene("walls")
+    c = scene.checker("mujoco", nthread=1)
+    m = c.model
+    m.opt.enableflags |= int(mujoco.mjtEnableBit.mjENBL_OVERRIDE)
+    try:
+        assert cloop.pair_plan(m, c.agent_geoms) is None
+    finally:
+        m.opt.enableflags &= ~int(mujoco.mjtEnableBit.mjENBL_OVERRIDE)
+    # a user's contact filter (here: nothing collides) is honoured by the pair loop too
+    Q = scene.original_path().states
+    _, pairs, full = loops(scene)
+    assert not pairs.valid(Q).all()
+    mujoco.set_mjcb_contactfilter(lambda m, d, g1, g2: 1)
+    try:
+        assert pairs.valid(Q).all() and full.valid(Q).all()
+    finally:
+        mujoco.set_mjcb_contactfilter(None)
+
+
+@pytest.mark.parametrize("name", ["walls", "hook_rigid", "arm_shelf", "pusher_table"])
+def test_first_invalid_and_threads(name):
+    scene = load_scene(name)
+    Q = near_contact_states(scene, 5000)
+    ok = scene.checker("mujoco", engine="loop").valid_batch(Q)
+    bad = np.flatnonzero(~ok)
+    for nthread in (1, 2):
+        c = scene.checker("mujoco", nthread=nthread)
+        c._cloop.min_per_thread = 8  # threads even on short runs
+        c._cloop._ctx.min_per_thread = 8
+        for start in (0, 100, 1000, int(bad[-1]) + 1):
+            part = Q[start:start + 3000]
+            want = int(np.argmin(ok[start:start + 3000])) if not ok[start:start + 3000].all() else len(part)
+            before = c.stats.states
+            assert c.first_invalid(part) == want
+            assert c.stats.states - before == min(want + 1, len(part))  # what a walk in order checks
+
+
+@pytest.mark.parametrize("name", ["walls", "hook_rigid", "arm_shelf", "jaco_shelf"])
+def test_c_interpolation_is_numpys_bit_for_bit(name):
+    scene = load_scene(name)
+    sp, c = scene.space, scene.checker("mujoco", nthread=1)
+    rng = np.random.default_rng(7)
+    A, B = sp.sample_uniform(rng, 400), sp.sample_uniform(rng, 400)
+    B[:100] = [sp.step(a, d, 1e-4) for a, d in zip(A[:100], sp.random_directions(rng, 100))]  # nearly equal
+    if sp.kind == "se3":
+        B[100:200, 3:] *= -1  # the other hemisphere: slerp flips b
+    P = scene.original_path().states
+    for a, b in [*zip(A, B), *zip(P[:-1], P[1:])]:
+        ts = np.concatenate([np.arange(1, 33) / 32, rng.uniform(0, 1, 8), [0.0]])
+        np.testing.assert_array_equal(c._cloop.edge_states(a, b, ts), sp.interpolate(a, b, ts))
+        assert c.edge_first_invalid(a, b, ts) == c.first_invalid(sp.interpolate(a, b, ts))
+
+
+def test_edge_first_invalid_default_matches_the_c_loop():
+    from pathmod.validity.base import Checker
+    scene = load_scene("hook_rigid")
+    c = scene.checker("mujoco", nthread=1)
+    P = scene.original_path().states
+    for a, b in zip(P[:-1], P[1:]):
+        ts = np.arange(1, 301) / 300
+        assert Checker.edge_first_invalid(c, a, b, ts) == c.edge_first_invalid(a, b, ts)
+    with pytest.raises(ValueError, match="dimension"):
+        c.edge_first_invalid(P[0][:3], P[1], ts)
