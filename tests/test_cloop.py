@@ -148,3 +148,30 @@ def test_edge_first_invalid_default_matches_the_c_loop():
         assert Checker.edge_first_invalid(c, a, b, ts) == c.edge_first_invalid(a, b, ts)
     with pytest.raises(ValueError, match="dimension"):
         c.edge_first_invalid(P[0][:3], P[1], ts)
+
+
+@pytest.mark.parametrize("name", ["walls", "hook_rigid", "arm_shelf"])
+def test_c_edges_interpolation_and_answers_are_numpys(name):
+    from pathmod.validity.base import Checker
+    scene = load_scene(name)
+    c = scene.checker("mujoco", nthread=2)
+    sp = scene.space
+    P = scene.original_path().states
+    rng = np.random.default_rng(2)
+    noisy = np.array([sp.normalize(q) for q in P + rng.normal(size=P.shape) * 0.02])
+    if sp.kind == "se3":
+        noisy[::3, 3:] *= -1  # the same rotation, the other hemisphere
+    res = (c.resolution, c.resolution / 4)
+    for X in (P, noisy):
+        edges = np.arange(len(X) - 1)
+        d = sp.distance_many(X[:-1], X[1:])
+        counts = np.stack([np.maximum(1, np.ceil(d / r - 1e-9)).astype(np.int64) for r in res], axis=1)
+        # edge by edge and resolution by resolution, as motion.edge_states orders them per resolution
+        for i in range(0, len(edges), 97):
+            want, _ = edge_states(sp, X, edges[i:i + 1], res)
+            np.testing.assert_array_equal(c._cloop.edges_states(X[i:i + 1], X[i + 1:i + 2], counts[i:i + 1]), want)
+        before = c.stats.states
+        got = c.edges_interior_valid(X, edges, res)
+        assert 0 < c.stats.states - before <= int((counts - 1).sum())
+        np.testing.assert_array_equal(got, Checker.edges_interior_valid(c, X, edges, res))
+        assert not got.all()

@@ -65,9 +65,29 @@ typedef struct {
   double theta, s;          /* SE(3): the angle between the quaternions and its sine */
 } edge_t;
 
+/* Many edges of a path at once (motion.edges_valid): edge i runs from a[i] to b[i] (rows of
+ * dim; SE(3): b's quaternion already on a's hemisphere, with the angle and its sine per edge, as
+ * space.interpolate_pairs computes them); its interior states are k / n for k = 1 .. n - 1, for
+ * each of the nres part counts n = counts[i * nres + r]. */
+typedef struct {
+  int64_t m;
+  int kind;
+  const double* a;
+  const double* b;
+  const uint8_t* lin;
+  const double* theta;
+  const double* s;
+  int nres;
+  const int64_t* counts;
+  uint8_t* out;             /* per edge: every interior state valid */
+  int64_t next;             /* the next edge a thread takes (atomic) */
+} edges_t;
+
 typedef struct {
   const ctx_t* c;
   mjData* d;
+  const edges_t* edges;     /* edges mode, else: */
+  int64_t checked;          /* edges mode: states checked, up to each edge's first invalid one */
   const double* qs;         /* rows of configurations, or NULL: states of ``edge`` at ``ts`` */
   const double* ts;
   const edge_t* edge;
@@ -232,15 +252,11 @@ static int collides(job_t* j, const double* q) {
   return 0;
 }
 
-static const double* state(job_t* j, int64_t i) {
-  int dim = j->c->dim;
-  if (j->qs) return j->qs + i * dim;
-  const edge_t* e = j->edge;
-  const double t = j->ts[i];
-  double* q = j->q;
+/* The state of edge e at fraction t into q (dim values); 0, or 1 on a zero quaternion. */
+static int interpolate(const edge_t* e, double t, int dim, double* q) {
   if (e->kind == 0) {
     for (int k = 0; k < dim; k++) q[k] = e->a[k] + t * (e->b[k] - e->a[k]);
-    return q;
+    return 0;
   }
   for (int k = 0; k < 3; k++) q[k] = e->a[k] + t * (e->b[k] - e->a[k]);
   const double* qa = e->a + 3;
@@ -253,15 +269,18 @@ static const double* state(job_t* j, int64_t i) {
     for (int k = 0; k < 4; k++) r[k] = c1 * qa[k] + c2 * qb[k];
   }
   double nrm = sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2] + r[3] * r[3]);
-  if (nrm < 1e-12) {  /* numpy raises "zero quaternion" here (and lets NaN through, as this does) */
-    j->bad = 1;
-    return q;
-  }
+  if (nrm < 1e-12) return 1;  /* numpy raises "zero quaternion" here (and lets NaN through, as this does) */
   for (int k = 0; k < 4; k++) r[k] = r[k] / nrm;
   if (r[0] < 0) {
     for (int k = 0; k < 4; k++) r[k] = -r[k];
   }
-  return q;
+  return 0;
+}
+
+static const double* state(job_t* j, int64_t i) {
+  if (j->qs) return j->qs + i * j->c->dim;
+  j->bad |= interpolate(j->edge, j->ts[i], j->c->dim, j->q);
+  return j->q;
 }
 
 static int valid(job_t* j, int64_t i) {
@@ -269,8 +288,43 @@ static int valid(job_t* j, int64_t i) {
   return in_bounds(j->c, q) && !collides(j, q);
 }
 
+/* Edges mode: take edges a few at a time; each edge's states in order, up to its first invalid. */
+static void run_edges(job_t* j) {
+  const edges_t* E = j->edges;
+  int dim = j->c->dim;
+  edge_t e = {.kind = E->kind};
+  for (;;) {
+    int64_t i0 = __atomic_fetch_add(&((edges_t*)E)->next, 8, __ATOMIC_RELAXED);
+    if (i0 >= E->m) return;
+    int64_t i1 = i0 + 8 < E->m ? i0 + 8 : E->m;
+    for (int64_t i = i0; i < i1; i++) {
+      e.a = E->a + i * dim;
+      e.b = E->b + i * dim;
+      if (E->kind) {
+        e.lin = E->lin[i];
+        e.theta = E->theta[i];
+        e.s = E->s[i];
+      }
+      int ok = 1;
+      for (int r = 0; r < E->nres && ok; r++) {
+        int64_t n = E->counts[i * E->nres + r];
+        for (int64_t k = 1; k < n && ok; k++) {
+          j->bad |= interpolate(&e, (double)k / (double)n, dim, j->q);
+          j->checked++;
+          ok = in_bounds(j->c, j->q) && !collides(j, j->q);
+        }
+      }
+      E->out[i] = (uint8_t)ok;
+    }
+  }
+}
+
 static void* run(void* arg) {
   job_t* j = (job_t*)arg;
+  if (j->edges) {
+    run_edges(j);
+    return NULL;
+  }
   if (j->out) {
     int64_t lo = j->n * j->t / j->nt, hi = j->n * (j->t + 1) / j->nt;
     for (int64_t i = lo; i < hi; i++) j->out[i] = (uint8_t)valid(j, i);
@@ -292,7 +346,7 @@ static void* run(void* arg) {
 }
 
 static int64_t check(ctx_t* c, const double* qs, const edge_t* edge, const double* ts, int64_t n,
-                     uint8_t* out) {
+                     uint8_t* out, edges_t* edges) {
   int nt = c->nthread < 1 ? 1 : c->nthread;
   int64_t per = c->min_per_thread < 1 ? 1 : c->min_per_thread;
   if (n / per < nt) nt = (int)(n / per);
@@ -311,7 +365,7 @@ static int64_t check(ctx_t* c, const double* qs, const edge_t* edge, const doubl
   int started[64] = {0};
   for (int t = 0; t < nt; t++) {
     double* mine = buf + scratch * (size_t)t;
-    jobs[t] = (job_t){.c = &local, .d = c->ds[t], .qs = qs, .ts = ts, .edge = edge,
+    jobs[t] = (job_t){.c = &local, .d = c->ds[t], .edges = edges, .qs = qs, .ts = ts, .edge = edge,
                       .q = mine + 6 * (nbox + 1), .n = n, .out = out, .t = t, .nt = nt,
                       .found = &found, .boxes = mine};
   }
@@ -324,12 +378,15 @@ static int64_t check(ctx_t* c, const double* qs, const edge_t* edge, const doubl
     if (started[t]) pthread_join(tid[t], NULL);
   }
   int bad = 0;
+  int64_t checked = 0;
   for (int t = 0; t < nt; t++) {
     c->fallbacks += jobs[t].fallbacks;
     bad |= jobs[t].bad;
+    checked += jobs[t].checked;
   }
   free(buf);
   if (bad) return -2;
+  if (edges) return checked;
   return out ? n : found;
 }
 
@@ -338,23 +395,28 @@ static int64_t check(ctx_t* c, const double* qs, const edge_t* edge, const doubl
  * configuration is not, or n, checking in blocks and stopping early. Uses up to c->nthread
  * threads, the caller's included. Returns -1 when out of memory. */
 int64_t pathmod_check(ctx_t* c, const double* qs, int64_t n, uint8_t* out) {
-  return check(c, qs, NULL, NULL, n, out);
+  return check(c, qs, NULL, NULL, n, out, NULL);
 }
 
 /* First-invalid mode over the states of an edge at fractions ts[0..n): the lowest i whose state
  * is out of bounds or collides, else n; -2 if the interpolation met a zero quaternion. */
 int64_t pathmod_check_edge(ctx_t* c, const edge_t* edge, const double* ts, int64_t n) {
-  return check(c, NULL, edge, ts, n, NULL);
+  return check(c, NULL, edge, ts, n, NULL, NULL);
+}
+
+/* Edges mode: edges->out[i] = every interior state of edge i valid (in bounds and collision-free);
+ * returns the states checked (each edge's up to its first invalid one), -2 on a zero quaternion.
+ * Threads take edges 8 at a time; ``work`` (the total interior states) decides how many run. */
+int64_t pathmod_check_edges(ctx_t* c, edges_t* edges, int64_t work) {
+  edges->next = 0;
+  return check(c, NULL, NULL, NULL, work, NULL, edges);
 }
 
 /* The states of an edge at fractions ts[0..n) into out (n x dim): what pathmod_check_edge checks,
  * for tests that compare it with numpy's interpolation bit for bit. Returns -2 on a zero
  * quaternion, else n. */
 int64_t pathmod_edge_states(const ctx_t* c, const edge_t* edge, const double* ts, int64_t n, double* out) {
-  job_t j = {.c = c, .ts = ts, .edge = edge, .n = n};
-  for (int64_t i = 0; i < n; i++) {
-    j.q = out + i * c->dim;
-    state(&j, i);
-  }
-  return j.bad ? -2 : n;
+  int bad = 0;
+  for (int64_t i = 0; i < n; i++) bad |= interpolate(edge, ts[i], c->dim, out + i * c->dim);
+  return bad ? -2 : n;
 }

@@ -123,6 +123,13 @@ class Checker:
             size = min(8 * size, motion.MAX_BATCH)
         return len(ts)
 
+    def edges_interior_valid(self, states, edges, resolutions) -> np.ndarray:
+        """Per edge ``states[i] -> states[i + 1]`` of ``edges``: every interior state each of
+        ``resolutions`` checks (``motion.edge_states``) valid; the ends are not checked. This
+        default materialises them in blocks (``motion.edges_interior_valid``); the MuJoCo C loop
+        interpolates them itself and stops each edge at its first invalid state."""
+        return motion.edges_interior_valid(self, states, edges, resolutions)
+
     def contacts(self, q) -> list:
         """Agent-world contacts at ``q`` (depth, separating normal, point, geoms); checkers that
         can compute them override this and set ``supports_contacts = True``."""

@@ -89,7 +89,9 @@ def load():
         lib.pathmod_check.argtypes = [P, P, N, P]          # ctx, rows, n, out (or NULL)
         lib.pathmod_check_edge.argtypes = [P, P, P, N]     # ctx, edge, fractions, n
         lib.pathmod_edge_states.argtypes = [P, P, P, N, P]  # ctx, edge, fractions, n, out
-        lib.pathmod_check.restype = lib.pathmod_check_edge.restype = lib.pathmod_edge_states.restype = N
+        lib.pathmod_check_edges.argtypes = [P, P, N]       # ctx, edges, total interior states
+        for f in (lib.pathmod_check, lib.pathmod_check_edge, lib.pathmod_edge_states, lib.pathmod_check_edges):
+            f.restype = N
         _lib = lib
     except (OSError, subprocess.SubprocessError, AttributeError) as e:
         load.error = str(e)
@@ -174,6 +176,13 @@ class _Edge(ctypes.Structure):
                 ("theta", ctypes.c_double), ("s", ctypes.c_double)]
 
 
+class _Edges(ctypes.Structure):
+    """``edges_t`` in ``_collide.c``."""
+    _fields_ = [("m", ctypes.c_int64), ("kind", ctypes.c_int), ("a", ctypes.c_void_p), ("b", ctypes.c_void_p),
+                ("lin", ctypes.c_void_p), ("theta", ctypes.c_void_p), ("s", ctypes.c_void_p), ("nres", ctypes.c_int),
+                ("counts", ctypes.c_void_p), ("out", ctypes.c_void_p), ("next", ctypes.c_int64)]
+
+
 class CLoop:
     """Validity of many configurations of one model in C, on ``nthread`` threads: in bounds
     (the first ``len(low)`` coordinates within ``low``..``high``) and collision-free, through
@@ -197,6 +206,7 @@ class CLoop:
         if lib is None:
             raise OSError(f"C loop unavailable: {load.error}")
         self._fn, self._edge_fn, self._states_fn = lib.pathmod_check, lib.pathmod_check_edge, lib.pathmod_edge_states
+        self._edges_fn = lib.pathmod_check_edges
         self.model = model
         self.nthread = max(1, int(nthread))
         self._datas = [mujoco.MjData(model) for _ in range(self.nthread)]
@@ -278,6 +288,58 @@ class CLoop:
         if k == -2:
             raise ValueError("zero quaternion")
         return k
+
+    def edges_valid(self, a: np.ndarray, b: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, int]:
+        """Per edge a[i] -> b[i] (rows of ``dim``): every interior state ``k / n`` (k = 1 .. n - 1)
+        valid, for each part count ``n`` in row i of ``counts`` (edges x resolutions), the states
+        interpolated in C exactly as ``space.interpolate_pairs`` does; and the states checked
+        (each edge's up to its first invalid one)."""
+        m = len(a)
+        out = np.ones(m, dtype=np.uint8)
+        if not m:
+            return out.view(bool), 0
+        a, b, lin, theta, sine = self._pair_params(a, b)
+        counts = np.ascontiguousarray(counts, dtype=np.int64).reshape(m, -1)
+        addr = [None if x is None else x.ctypes.data for x in (lin, theta, sine)]
+        E = _Edges(m, int(self.kind == "se3"), a.ctypes.data, b.ctypes.data, *addr, counts.shape[1],
+                   counts.ctypes.data, out.ctypes.data, 0)
+        checked = int(self._edges_fn(self._ctx_p, ctypes.addressof(E), int((counts - 1).clip(0).sum())))
+        if checked == -2:
+            raise ValueError("zero quaternion")
+        return out.view(bool), checked
+
+    def _pair_params(self, a, b):
+        """(a, b with b's quaternions on a's hemisphere, lin, theta, sin theta) per edge: the very
+        operations of ``space.interpolate_pairs`` (per state there, the same values per edge)."""
+        a = np.ascontiguousarray(a, dtype=np.float64)
+        b = np.array(b, dtype=np.float64, order="C")  # a copy: its quaternions may be flipped
+        if self.kind != "se3":
+            return a, b, None, None, None
+        qa, qb = a[:, 3:], b[:, 3:]
+        dot = np.sum(qa * qb, axis=1)
+        qb[dot < 0] *= -1
+        dot = np.abs(dot)
+        lin = dot > 0.9995
+        theta = np.arccos(np.clip(dot, -1, 1))
+        return a, b, lin.astype(np.uint8), theta, np.where(lin, 1.0, np.sin(theta))
+
+    def edges_states(self, a: np.ndarray, b: np.ndarray, counts: np.ndarray) -> np.ndarray:
+        """The states ``edges_valid`` checks, edge by edge, each resolution's in turn (for tests:
+        they equal ``motion.edge_states``'s, which go through ``space.interpolate_pairs``)."""
+        a, b, lin, theta, sine = self._pair_params(a, b)
+        counts = np.asarray(counts, dtype=np.int64).reshape(len(a), -1)
+        parts = []
+        for i in range(len(a)):
+            self._ab[0], self._ab[1] = a[i], b[i]
+            if lin is not None:
+                self._edge.lin, self._edge.theta, self._edge.s = int(lin[i]), float(theta[i]), float(sine[i])
+            for n in counts[i]:
+                ts = np.arange(1, n) / n
+                out = np.empty((len(ts), self.dim))
+                if self._states_fn(self._ctx_p, self._edge_p, ts.ctypes.data, len(ts), out.ctypes.data) == -2:
+                    raise ValueError("zero quaternion")
+                parts.append(out)
+        return np.concatenate(parts) if parts else np.zeros((0, self.dim))
 
     def edge_states(self, a: np.ndarray, b: np.ndarray, ts: np.ndarray) -> np.ndarray:
         """The states ``edge_first_invalid`` checks (for tests: they equal ``space.interpolate``)."""

@@ -195,13 +195,26 @@ def edges_valid(checker, states, resolutions=None, nodes: np.ndarray | None = No
         e = todo[i]
         ns = [int(c[i]) for c in counts]
         out[e] = _walk(checker, states[e], states[e + 1], fraction_chunks(ns))[0]
-    todo, per_edge = todo[~long], per_edge[~long]
+    rest = todo[~long]
+    out[rest] = checker.edges_interior_valid(states, rest, resolutions)
+    return out
+
+
+def edges_interior_valid(checker, states, edges, resolutions) -> np.ndarray:
+    """``Checker.edges_interior_valid``'s default: the edges' interior states (``edge_states``)
+    in blocks of about ``MAX_BATCH`` through ``valid_batch``."""
+    edges = np.asarray(edges, dtype=np.int64)
+    out = np.ones(len(edges), dtype=bool)
+    if not len(edges):
+        return out
+    d = checker.space.distance_many(states[edges], states[edges + 1])
+    per_edge = sum(np.maximum(1, np.ceil(d / r - 1e-9)).astype(np.int64) - 1 for r in resolutions)
     block = np.cumsum(per_edge) // MAX_BATCH
     for k in np.unique(block):
-        qs, owner = edge_states(checker.space, states, todo[block == k], resolutions)
+        qs, owner = edge_states(checker.space, states, edges[block == k], resolutions)
         if len(qs):
             ok = checker.valid_batch(qs)
-            out[np.unique(owner[~ok])] = False
+            out[np.isin(edges, owner[~ok])] = False
     return out
 
 

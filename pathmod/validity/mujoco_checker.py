@@ -210,6 +210,19 @@ class MujocoChecker(Checker):
         self.stats.states += k + 1 if k < n else n
         return k
 
+    def edges_interior_valid(self, states, edges, resolutions) -> np.ndarray:
+        if self._cloop is None:
+            return super().edges_interior_valid(states, edges, resolutions)
+        states = np.asarray(states, dtype=np.float64)
+        edges = np.asarray(edges, dtype=np.int64)
+        a, b = states[edges], states[edges + 1]
+        d = self.space.distance_many(a, b) if len(edges) else np.zeros(0)
+        # the same counts as motion.edge_states (Checker.segments for all edges at once)
+        counts = np.stack([np.maximum(1, np.ceil(d / r - 1e-9)).astype(np.int64) for r in resolutions], axis=1)
+        ok, checked = self._cloop.edges_valid(a, b, counts)
+        self.stats.states += checked
+        return ok
+
     def _vector(self, q) -> np.ndarray:
         if type(q) is np.ndarray and q.dtype == np.float64 and q.shape == (self.space.dim,):
             return q
