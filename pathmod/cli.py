@@ -289,7 +289,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenes", help="comma-separated scene names (default: all that apply)")
     p.add_argument("--quick", action="store_true", help="a short run (CI smoke test)")
     p.add_argument("--seconds", type=float, help="duration of a timed benchmark (feedback: per scene, default 30; recorder: default 60)")
-    p.add_argument("--against", metavar="REF", help="validity: also measure the calls on this git ref's code (before/after)")
+    p.add_argument("--against", metavar="REF", help="validity: also measure the calls on this code (a git ref or a checkout's folder): before/after")
     p.set_defaults(fn=cmd_bench)
 
     serve = sub.add_parser("serve", help="run a service").add_subparsers(dest="service", required=True)

@@ -298,3 +298,21 @@ def test_non_colliding_geoms_are_not_converted():
     scene = Scene.from_xml(xml, name="hfv", bounds=np.array([-2, -2, -2, 2, 2, 2.0]))
     fc = FclChecker(scene, 0.01)
     assert fc.is_valid(at(0.0, 0.0, 1.0)) and not fc.is_valid(at(0.85))
+
+
+def test_first_invalid_matches_valid_batch():
+    from pathmod.scenes import load_scene
+    from pathmod.validity.base import Checker
+    for name in ("walls", "arm_shelf"):
+        scene = load_scene(name)
+        c = scene.checker("fcl")
+        Q = np.concatenate([scene.space.sample_uniform(np.random.default_rng(1), 300), scene.original_path().states])
+        ok = c.valid_batch(Q)
+        Q[5, 0] = np.nan  # out of bounds
+        ok[5] = False
+        for start in range(0, len(Q), 37):
+            part, want = Q[start:start + 50], ok[start:start + 50]
+            k = len(part) if want.all() else int(np.argmin(want))
+            before = c.stats.states
+            assert c.first_invalid(part) == k == Checker.first_invalid(c, part)
+            assert c.stats.states - before - (min(k + 1, len(part))) == min(k + 1, len(part))  # both calls counted alike

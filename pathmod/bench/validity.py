@@ -132,22 +132,30 @@ def _calls(names: list[str], reps: int, against: str | None) -> list[dict]:
 
 
 def _calls_at(ref: str, names: list[str], reps: int) -> list[dict]:
-    """``validity_calls`` run on the checkout of git ref ``ref`` (exported to a temporary folder)."""
+    """``validity_calls`` run on other code: ``ref`` is a checkout's folder, or a git ref of this
+    repository (exported to a temporary folder)."""
     import subprocess
-    import sys
     import tempfile
-    from . import validity_calls
+    if os.path.isdir(ref):
+        return _calls_in(os.path.abspath(ref), ref, names, reps)
     root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     with tempfile.TemporaryDirectory(prefix="pathmod-bench-") as tmp:
         archive = subprocess.run(["git", "-C", root, "archive", ref], capture_output=True, check=True).stdout
         subprocess.run(["tar", "-x", "-C", tmp], input=archive, check=True)
-        code = ("import runpy, sys; sys.argv = ['validity_calls'] + sys.argv[1:];"
-                f"runpy.run_path({validity_calls.__file__!r}, run_name='__main__')")
-        r = subprocess.run([sys.executable, "-c", code, "--scenes", ",".join(names), "--reps", str(reps)],
-                           capture_output=True, text=True, cwd=tmp, env=dict(os.environ, PYTHONPATH=tmp))
-        if r.returncode != 0:
-            raise RuntimeError(f"measuring {ref} failed: {r.stderr.strip()[-800:]}")
-        return json.loads(r.stdout.strip().splitlines()[-1])
+        return _calls_in(tmp, ref, names, reps)
+
+
+def _calls_in(folder: str, label: str, names: list[str], reps: int) -> list[dict]:
+    import subprocess
+    import sys
+    from . import validity_calls
+    code = ("import runpy, sys; sys.argv = ['validity_calls'] + sys.argv[1:];"
+            f"runpy.run_path({validity_calls.__file__!r}, run_name='__main__')")
+    r = subprocess.run([sys.executable, "-c", code, "--scenes", ",".join(names), "--reps", str(reps)],
+                       capture_output=True, text=True, cwd=folder, env=dict(os.environ, PYTHONPATH=folder))
+    if r.returncode != 0:
+        raise RuntimeError(f"measuring {label} failed: {r.stderr.strip()[-800:]}")
+    return json.loads(r.stdout.strip().splitlines()[-1])
 
 
 def format_calls(runs: list[dict]) -> str:

@@ -49,7 +49,10 @@ def _build(src_path: str = _SRC, stem: str = "pathmod_collide") -> str:
         raise OSError(f"the mujoco package at {mjdir} ships no headers or library")
     with open(src_path, "rb") as f:
         src = f.read()
-    key = hashlib.sha256(src + mujoco.__version__.encode() + libs[-1].encode() + sys.platform.encode()).hexdigest()[:16]
+    # -ffp-contract=off: no fused multiply-adds, so C arithmetic rounds as numpy's does
+    flags = ["-O2", "-ffp-contract=off", "-shared", "-fPIC"]
+    key = hashlib.sha256(src + mujoco.__version__.encode() + libs[-1].encode() + sys.platform.encode()
+                         + " ".join(flags).encode()).hexdigest()[:16]
     out_dir = cache_dir()
     target = os.path.join(out_dir, f"{stem}_{key}.so")
     if os.path.isfile(target):
@@ -59,8 +62,7 @@ def _build(src_path: str = _SRC, stem: str = "pathmod_collide") -> str:
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=out_dir)
     os.close(fd)
     # link the very library the Python bindings loaded, so both share one copy of MuJoCo
-    # -ffp-contract=off: no fused multiply-adds, so C arithmetic rounds as numpy's does
-    cmd = [cc, "-O2", "-ffp-contract=off", "-shared", "-fPIC", f"-I{inc}", "-o", tmp, src_path, libs[-1], f"-Wl,-rpath,{mjdir}", "-lpthread", "-lm"]
+    cmd = [cc, *flags, f"-I{inc}", "-o", tmp, src_path, libs[-1], f"-Wl,-rpath,{mjdir}", "-lpthread", "-lm"]
     try:
         r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
         if r.returncode != 0:

@@ -120,7 +120,11 @@ class FclChecker(Checker):
                 mgr.setup()
                 managers[bounded] = mgr
             direct = [self.world_objects[w] for w in partners if w in unbounded]
-            self._queries.append((a, obj, managers.get(bounded), direct))
+            mgr = managers.get(bounded)
+            if len(bounded) == 1:  # one partner (a mesh scene's environment): no broadphase, no callback
+                direct.append(self.world_objects[bounded[0]])
+                mgr = None
+            self._queries.append((a, obj, mgr, direct))
         self._managers = managers
         self._request = fcl.CollisionRequest()
         # single free body: geom poses = body pose * fixed local offset, vectorised per batch
@@ -155,19 +159,19 @@ class FclChecker(Checker):
         return pos, quat
 
     def _collides_now(self) -> bool:
-        hit = [False]
-
-        def cb(o1, o2, _):
-            if fcl.collide(o1, o2, self._request, fcl.CollisionResult()):
-                hit[0] = True
-            return hit[0]
-
-        req = self._request
+        req, collide, Result = self._request, fcl.collide, fcl.CollisionResult
         for _, obj, mgr, direct in self._queries:
             for w in direct:
-                if fcl.collide(obj, w, req, fcl.CollisionResult()):
+                if collide(obj, w, req, Result()):
                     return True
             if mgr is not None:
+                hit = [False]
+
+                def cb(o1, o2, _):
+                    if collide(o1, o2, req, Result()):
+                        hit[0] = True
+                    return hit[0]
+
                 mgr.collide(obj, None, cb)
                 if hit[0]:
                     return True
@@ -191,6 +195,36 @@ class FclChecker(Checker):
             self._pose_from_kinematics(q)
             out[i] = not self._collides_now()
         return out
+
+    def first_invalid(self, qs) -> int:
+        """The first of ``qs`` out of bounds or colliding (``len(qs)`` if none), one state at a
+        time with the poses ``valid_batch`` uses (so the same answers), stopping there."""
+        qs = np.asarray(qs, dtype=np.float64)
+        if qs.ndim == 1:
+            qs = qs[None, :]
+        inb = self.space.in_bounds_many(qs)
+        n, k = len(qs), len(qs)
+        if self._rigid and self._queries:
+            stop = n if inb.all() else int(np.argmin(inb))  # poses of the states before the first out of bounds
+            pos, quat = self._poses_rigid(qs[:stop])
+            objs = [q[1] for q in self._queries]
+        for i in range(n):
+            if not inb[i]:
+                k = i
+                break
+            if not self._queries:
+                continue
+            if self._rigid:
+                for j, obj in enumerate(objs):
+                    obj.setQuatRotation(quat[i, j])
+                    obj.setTranslation(pos[i, j])
+            else:
+                self._pose_from_kinematics(qs[i])
+            if self._collides_now():
+                k = i
+                break
+        self.stats.states += k + 1 if k < n else n
+        return k
 
     def _collision_free_one(self, q: np.ndarray) -> bool:
         if not self._queries:
