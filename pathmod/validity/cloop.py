@@ -266,6 +266,11 @@ class CLoop:
         self._fn(self._ctx_p, p, n, out.ctypes.data)
         return out.view(bool)
 
+    def one(self, q: np.ndarray) -> bool:
+        """One configuration (a float64 vector of ``dim``): in bounds and collision-free."""
+        self._qbuf[0] = q
+        return self._fn(self._ctx_p, self._qbuf_p, 1, None) == 1
+
     def first_invalid(self, qs: np.ndarray) -> int:
         """Index of the first configuration that is out of bounds or collides, else ``len(qs)``;
         checks in order and stops there (threads take interleaved blocks)."""

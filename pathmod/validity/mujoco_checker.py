@@ -182,7 +182,7 @@ class MujocoChecker(Checker):
         if q.shape != (self.space.dim,):
             return bool(self.valid_batch(q)[0])  # shape errors as valid_batch reports them
         self.stats.states += 1
-        return self._cloop.first_invalid(q[None]) == 1
+        return self._cloop.one(q)
 
     def valid_batch(self, qs) -> np.ndarray:
         if self._cloop is None:
