@@ -13,6 +13,7 @@
 #define FB_MAXDOF 32   /* agent degrees of freedom */
 #define FB_MAXROWS 48  /* constraint rows per frame */
 #define FB_MAXCAND 64  /* distance candidates per frame */
+#define FB_MAXSEED 16  /* constraint rows one frame hands the next */
 
 typedef struct {
   int ndof;                  /* agent dofs */
@@ -21,6 +22,8 @@ typedef struct {
   int quat_adr;              /* qpos index of the free joint's quaternion */
   int max_searches, bisect_steps, pgs_sweeps, npair;
   double rot_weight, substep, max_travel, margin;
+  double skin;               /* gap (world length) a stop before a contact aims to leave */
+  double touch;              /* obstacles nearer the proxy than this become the next frame's rows */
   const int32_t* dofs;       /* qvel index of each agent dof */
   const int32_t* bound_qadr; /* qpos index of each bounded coordinate */
   const int32_t* bound_dof;  /* index (into dofs) of the same coordinate */
@@ -31,7 +34,7 @@ typedef struct {
   const int32_t* pair_agent;
   const double* pair_center; /* world geom's box (world frame), npair x 3 */
   const double* pair_half;
-  const double* pair_reach;  /* agent geom's bounding radius + margin */
+  const double* pair_reach;  /* agent geom's bounding radius + max(margin, touch) */
   const uint8_t* is_agent;   /* per geom */
   double* work;              /* scratch: 4 nq + 2 nv + 3 nv doubles */
 } fb_cfg;
@@ -41,6 +44,18 @@ typedef struct {
   double normal[3];
   int32_t in_contact, searches, checks, device_free, at_device;
 } fb_out;
+
+/* what one frame hands the next: a constraint row (row . dq >= 0) for each obstacle within
+ * `touch` of the proxy, from mj_geomDistance's witness points at the proxy itself, so a proxy
+ * resting on a surface slides from the first search instead of spending one to find the
+ * surface again (recomputed every frame at the final proxy: no stale plane outlives its
+ * obstacle) */
+typedef struct {
+  int32_t n, pad;
+  double normal[3];  /* the nearest one's, out of the obstacle */
+  double gap[FB_MAXSEED];  /* each row's contact distance at the proxy */
+  double rows[FB_MAXSEED * FB_MAXDOF];
+} fb_memo;
 
 typedef struct {
   const mjModel* m;
@@ -139,9 +154,31 @@ static int rows(ctx_t* x, double* J, int cap, int* deep) {
   return k;
 }
 
-/* dq: the motion nearest r (metric diag(1/minv)) with J dq >= 0, by projected Gauss-Seidel on
+/* how fast motion dq drives the deepest contact in d deeper (its row . dq, negated) */
+static double contact_rate(ctx_t* x, const double* dq) {
+  const fb_cfg* c = x->c;
+  const mjModel* m = x->m;
+  mjData* d = x->d;
+  double depth, n[3];
+  int kd = deepest(x, &depth, n);
+  if (kd < 0) return 0.0;
+  const mjContact* con = d->contact + kd;
+  int g0 = con->geom[0], g1 = con->geom[1];
+  if (g0 < 0 || g1 < 0) return 0.0;
+  mj_comPos(m, d);
+  mj_jac(m, d, x->jacp, NULL, con->pos, m->geom_bodyid[c->is_agent[g0] ? g0 : g1]);
+  double rate = 0.0;
+  for (int j = 0; j < c->ndof; j++) {
+    int col = c->dofs[j];
+    rate -= dq[j] * (n[0] * x->jacp[col] + n[1] * x->jacp[m->nv + col] + n[2] * x->jacp[2 * m->nv + col]);
+  }
+  return rate;
+}
+
+/* dq: the motion nearest r (metric diag(1/minv)) with J dq >= b, by projected Gauss-Seidel on
  * the multipliers (bounded work; validity never rests on it: every motion is checked) */
-static void project(const fb_cfg* c, const double* r, const double* J, int k, double* dq) {
+static int project(const fb_cfg* c, const double* r, const double* J, const double* b, int k, int nseed,
+                   int* seeds_active, double* dq) {
   double lam[FB_MAXROWS], diag[FB_MAXROWS];
   int nd = c->ndof;
   mju_copy(dq, r, nd);
@@ -154,7 +191,7 @@ static void project(const fb_cfg* c, const double* r, const double* J, int k, do
     double change = 0.0;
     for (int i = 0; i < k; i++) {
       const double* row = J + i * nd;
-      double g = mju_dot(row, dq, nd);
+      double g = mju_dot(row, dq, nd) - b[i];
       double nl = lam[i] - g / diag[i];
       if (nl < 0) nl = 0;
       double dl = nl - lam[i];
@@ -166,12 +203,17 @@ static void project(const fb_cfg* c, const double* r, const double* J, int k, do
     }
     if (change <= 1e-12 * (1.0 + length(c, r))) break;
   }
+  int active = 0;
+  *seeds_active = 0;
+  for (int i = 0; i < k; i++)
+    if (lam[i] > 0) { active++; if (i < nseed) (*seeds_active)++; }
+  return active;
 }
 
 /* move p along dq (length len) as far as it stays valid, checking at the strict spacing; a blocked
  * motion stops just before the contact and appends its rows. Returns the fraction moved. */
-static double advance(ctx_t* x, double* p, const double* dq, double len, double* J, int* k, int* blocked,
-                      double normal[3], int* have_normal) {
+static double advance(ctx_t* x, double* p, const double* dq, double len, const double* end, double* J, int* k,
+                      int* blocked, double normal[3], int* have_normal) {
   const fb_cfg* c = x->c;
   int n = (int)ceil(len / c->substep - 1e-9);
   if (n < 1) n = 1;
@@ -179,22 +221,34 @@ static double advance(ctx_t* x, double* p, const double* dq, double len, double*
   *blocked = 0;
   for (int i = 1; i <= n; i++) {
     double s = (double)i / n;
+    if (i == n && end) { mju_copy(x->q, end, x->m->nq); lo = s; continue; }  /* known valid: not checked again */
     if (valid(x, at(x, x->q, p, dq, s))) { lo = s; continue; }
     double hi = s, depth = 0.0, nn[3];
     int oob = x->oob;
     if (!oob && deepest(x, &depth, nn) >= 0) { mju_copy3(normal, nn); *have_normal = 1; }
     int deep, added = rows(x, J + (*k) * c->ndof, FB_MAXROWS - *k, &deep);
-    /* where the deepest contact began if it approached linearly (conservative advancement);
-     * bisection when that guess is not free */
+    /* where the deepest contact began if it approached linearly, less the skin (conservative
+     * advancement); bisection when that guess is not free */
     double rate = (!oob && deep >= 0) ? -mju_dot(J + (*k + deep) * c->ndof, dq, c->ndof) : 0.0;
-    double guess = rate > 0 ? hi - depth / rate - 0.01 * (hi - lo) : 0.5 * (lo + hi);
+    double guess = rate > 0 ? hi - (depth + c->skin) / rate : 0.5 * (lo + hi);
     *k += added;
     *blocked = 1;
     for (int b = 0; b < c->bisect_steps; b++) {
       if (guess <= lo) break;  /* already touching: stay */
       if (valid(x, at(x, x->q, p, dq, guess))) { lo = guess; break; }
       hi = guess;
-      guess = 0.5 * (lo + hi);
+      /* the failed state's deepest contact, advanced back the same way: a contact already there
+       * at lo (touching, or grazing at the collider's tolerance while sliding) ends the search,
+       * so a proxy resting on a surface does not spend its searches on halvings that all fail */
+      double mid = 0.5 * (lo + hi);
+      guess = mid;
+      if (!x->oob && deepest(x, &depth, nn) >= 0) {
+        double r = contact_rate(x, dq);
+        if (!(r > 0)) break;
+        double ca = hi - (depth + c->skin) / r;
+        if (ca <= lo) break;
+        if (ca < mid) guess = ca;
+      }
     }
     if (lo > 0.0) mju_copy(p, at(x, x->q, p, dq, lo), x->m->nq);
     return lo;
@@ -204,26 +258,36 @@ static double advance(ctx_t* x, double* p, const double* dq, double len, double*
 }
 
 /* up to max_searches constrained moves of p toward goal; returns the searches used */
-static int searches(ctx_t* x, double* p, const double* goal, double budget, int* bent, int* blocked_any,
-                    double normal[3], int* have_normal) {
+static int searches(ctx_t* x, double* p, const double* goal, int goal_free, const fb_memo* memo, double budget,
+                    int* bent, int* blocked_any, int* held, double normal[3], int* have_normal) {
   const fb_cfg* c = x->c;
-  double J[FB_MAXROWS * FB_MAXDOF], r[FB_MAXDOF], dq[FB_MAXDOF];
-  int k = 0, used = 0, moves = 0;
-  *blocked_any = 0;
+  double J[FB_MAXROWS * FB_MAXDOF], b[FB_MAXROWS], r[FB_MAXDOF], dq[FB_MAXDOF];
+  int nseed = memo->n, k = nseed, used = 0, moves = 0, partial = 0;
+  mju_copy(J, memo->rows, nseed * c->ndof);
+  /* a handed-over row lets its contact close to the skin (a linearised distance constraint);
+   * rows found by this frame's searches keep their contact from getting deeper */
+  for (int i = 0; i < FB_MAXROWS; i++) b[i] = i < nseed ? c->skin - memo->gap[i] : 0.0;
+  *blocked_any = *held = 0;
   for (int it = 0; it < c->max_searches; it++) {
+    int active = 0, seeds = 0;
     diff(x, p, goal, r);
-    if (k) project(c, r, J, k, dq); else mju_copy(dq, r, c->ndof);
+    if (k) active = project(c, r, J, b, k, nseed, &seeds, dq); else mju_copy(dq, r, c->ndof);
+    if (seeds) *held = 1;
     double len = length(c, dq);
-    if (len <= 1e-12 * (1.0 + c->max_travel) || budget <= 0.0) break;
+    /* a bent motion under a hundredth of a strict step is the projection's rounding: not worth a check */
+    if (len <= (active ? 1e-2 * c->substep : 1e-12 * (1.0 + c->max_travel)) || budget <= 0.0) break;
     int scaled = len > budget;
     if (scaled) { mju_scl(dq, dq, budget / len, c->ndof); len = budget; }
     int blocked;
-    double frac = advance(x, p, dq, len, J, &k, &blocked, normal, have_normal);
+    /* the straight motion to a free device ends at the device: its check is this frame's first */
+    const double* end = (!active && !scaled && goal_free) ? goal : NULL;
+    double frac = advance(x, p, dq, len, end, J, &k, &blocked, normal, have_normal);
     used++;
     budget -= frac * len;
-    if (frac > 0.0) moves++;
+    for (int i = 0; i < nseed; i++) b[i] -= frac * mju_dot(J + i * c->ndof, dq, c->ndof);  /* gap used up */
+    if (frac > 0.0) { moves++; partial |= frac < 1.0; }
     if (!blocked) {
-      if (!k) {  /* unconstrained and unblocked: done */
+      if (!active) {  /* unconstrained and unblocked: done */
         if (!scaled) mju_copy(p, goal, x->m->nq);  /* exactly the device, not its integral */
         break;
       }
@@ -231,7 +295,9 @@ static int searches(ctx_t* x, double* p, const double* goal, double budget, int*
     }
     *blocked_any = 1;
   }
-  *bent = moves > 1 || *blocked_any;
+  /* one whole move is the frame's edge, already checked at the strict spacing; two moves, or
+   * one cut short (its checks were spaced for the whole motion), need the straight edge checked */
+  *bent = moves > 1 || partial;
   return used;
 }
 
@@ -245,11 +311,61 @@ static int chord_valid(ctx_t* x, const double* start, const double* end) {
   return 1;
 }
 
-/* distance from the proxy's kinematics in dg to the nearest obstacle within the margin */
-static double nearest(ctx_t* x, mjData* dg, const double* p, double normal[3]) {
+/* memo's row for a contact at point pos (on the agent's side) with normal n out of the obstacle */
+static void seed_row(ctx_t* x, mjData* dg, int agent, const double pos[3], const double n[3], double gap,
+                     fb_memo* memo) {
   const fb_cfg* c = x->c;
   const mjModel* m = x->m;
-  if (c->margin <= 0 || c->npair == 0) return INFINITY;
+  mj_jac(m, dg, x->jacp, NULL, pos, m->geom_bodyid[agent]);
+  double* row = memo->rows + memo->n * c->ndof;
+  for (int j = 0; j < c->ndof; j++) {
+    int col = c->dofs[j];
+    row[j] = n[0] * x->jacp[col] + n[1] * x->jacp[m->nv + col] + n[2] * x->jacp[2 * m->nv + col];
+  }
+  memo->gap[memo->n++] = gap > 0 ? gap : 0.0;
+}
+
+/* memo's rows for an obstacle `dist` (< touch) from the proxy: the pair's contacts within touch
+ * from its own collider (a face resting on a face gives several points, so the next frame cannot
+ * roll the body about one of them), else one row along mj_geomDistance's witness segment ft */
+static void seed(ctx_t* x, mjData* dg, int world, int agent, const double ft[6], double dist, fb_memo* memo,
+                 double* nearest_seed) {
+  const fb_cfg* c = x->c;
+  const mjModel* m = x->m;
+  int first = m->geom_type[agent] <= m->geom_type[world];  /* the colliders take the lower type first */
+  int g1 = first ? agent : world, g2 = first ? world : agent;
+  mjfCollision f = mjCOLLISIONFUNC[m->geom_type[g1]][m->geom_type[g2]];
+  mjPreContact con[mjMAXCONPAIR];
+  int nc = f ? f(m, dg, con, g1, g2, c->touch) : 0;
+  double n[3];
+  for (int i = 0; i < nc && memo->n < FB_MAXSEED; i++) {
+    if (!(con[i].dist < c->touch)) continue;
+    double sgn = first ? -1.0 : 1.0;  /* normal: g1 -> g2; wanted: out of the obstacle */
+    for (int j = 0; j < 3; j++) n[j] = sgn * con[i].normal[j];
+    seed_row(x, dg, agent, con[i].pos, n, con[i].dist, memo);
+  }
+  if (nc == 0) {  /* the collider found nothing within touch (box-box with a margin can miss) */
+    double len;
+    n[0] = ft[3] - ft[0]; n[1] = ft[4] - ft[1]; n[2] = ft[5] - ft[2];
+    len = mju_normalize3(n);
+    if (!(len > 1e-3 * c->touch)) return;  /* too small a gap to give a direction: left to the searches */
+    seed_row(x, dg, agent, ft + 3, n, dist, memo);
+  }
+  if (dist < *nearest_seed) {
+    *nearest_seed = dist;
+    if (nc > 0) for (int j = 0; j < 3; j++) memo->normal[j] = (first ? -1.0 : 1.0) * con[0].normal[j];
+    else mju_copy3(memo->normal, n);
+  }
+}
+
+/* distance from the proxy's kinematics in dg to the nearest obstacle within the margin; the
+ * obstacles within `touch` become memo's rows */
+static double nearest(ctx_t* x, mjData* dg, const double* p, double normal[3], fb_memo* memo) {
+  const fb_cfg* c = x->c;
+  const mjModel* m = x->m;
+  double reach = c->margin > c->touch ? c->margin : c->touch;
+  memo->n = 0;
+  if (reach <= 0 || c->npair == 0) return INFINITY;
   mju_copy(dg->qpos, p, m->nq);
   mj_kinematics(m, dg);
   double lbs[FB_MAXCAND];
@@ -270,13 +386,18 @@ static double nearest(ctx_t* x, mjData* dg, const double* p, double normal[3]) {
     lbs[j] = lb;
     ids[j] = i;
   }
-  double best = c->margin, ft[6], best_ft[6];
-  int found = 0;
+  double best = c->margin, ft[6], best_ft[6], nearest_seed = INFINITY;
+  int found = 0, comp = 0;
   for (int k = 0; k < nc; k++) {
-    if (lbs[k] + c->margin >= best) break;  /* sorted: no later pair can be nearer */
+    double bound = best > c->touch ? best : c->touch;
+    if (lbs[k] + reach >= bound) break;  /* sorted: no later pair can be nearer */
     int i = ids[k];
-    double dist = mj_geomDistance(m, dg, c->pair_world[i], c->pair_agent[i], best, ft);
+    double dist = mj_geomDistance(m, dg, c->pair_world[i], c->pair_agent[i], bound, ft);
     if (dist < best) { best = dist; mju_copy(best_ft, ft, 6); found = 1; }
+    if (dist < c->touch && memo->n < FB_MAXSEED) {
+      if (!comp) { mj_comPos(m, dg); comp = 1; }
+      seed(x, dg, c->pair_world[i], c->pair_agent[i], ft, dist, memo, &nearest_seed);
+    }
   }
   if (!found) return INFINITY;
   double v[3] = {best_ft[3] - best_ft[0], best_ft[4] - best_ft[1], best_ft[5] - best_ft[2]};
@@ -288,14 +409,14 @@ static double nearest(ctx_t* x, mjData* dg, const double* p, double normal[3]) {
 /* One frame. proxy (nq, in/out): the proxy's full qpos; goal (nq): the device's; at_device: the
  * proxy equalled the device after the previous frame. pull (ndof): device -> proxy tangent. */
 int pathmod_feedback_step(const mjModel* m, mjData* d, mjData* dg, const fb_cfg* c, double* proxy,
-                          const double* goal, int at_device, fb_out* out, double* pull) {
+                          const double* goal, int at_device, fb_out* out, double* pull, fb_memo* memo) {
   if (c->ndof > FB_MAXDOF) return -1;
   int nq = m->nq, nv = m->nv;
   ctx_t x = {m, d, c, c->work, c->work + nq, c->work + 2 * nq, c->work + 3 * nq, c->work + 4 * nq,
              c->work + 4 * nq + 2 * nv, goal, 0, 0};
   double dev_normal[3] = {0, 0, 0}, block_normal[3] = {0, 0, 0}, near_normal[3] = {0, 0, 0};
   double dq[FB_MAXDOF];
-  int device_free = valid(&x, goal), have_dev = 0, have_block = 0, used = 0, blocked = 0;
+  int device_free = valid(&x, goal), have_dev = 0, have_block = 0, used = 0, blocked = 0, held = 0;
   out->depth = 0.0;
   if (!device_free && !x.oob) have_dev = deepest(&x, &out->depth, dev_normal) >= 0;
   diff(&x, proxy, goal, dq);
@@ -304,20 +425,25 @@ int pathmod_feedback_step(const mjModel* m, mjData* d, mjData* dg, const fb_cfg*
   } else {
     int bent;
     mju_copy(x.start, proxy, nq);
-    used = searches(&x, proxy, goal, c->max_travel, &bent, &blocked, block_normal, &have_block);
+    used = searches(&x, proxy, goal, device_free, memo, c->max_travel, &bent, &blocked, &held, block_normal,
+                    &have_block);
     if (bent && !chord_valid(&x, x.start, proxy)) {
       /* rare: the bent motion's chord clips a corner. Redo it within one strict step: a chord
        * that short has no interior states to check */
       mju_copy(proxy, x.start, nq);
-      int b2;
-      used += searches(&x, proxy, goal, c->substep, &bent, &b2, block_normal, &have_block);
+      int b2, h2;
+      used += searches(&x, proxy, goal, device_free, memo, c->substep, &bent, &b2, &h2, block_normal, &have_block);
       blocked |= b2;
+      held |= h2;
     }
   }
+  /* held back by a surface the proxy rests on (a handed-over row that bent the motion) counts
+   * as contact too: that frame's searches need not have hit the surface again */
+  if (held && !have_block) { mju_copy3(block_normal, memo->normal); have_block = 1; }
   out->device_free = device_free;
-  out->in_contact = blocked && have_block;
-  out->at_device = device_free && !blocked && memcmp(proxy, goal, sizeof(double) * nq) == 0;
-  out->distance = nearest(&x, dg, proxy, near_normal);
+  out->in_contact = (blocked || held) && have_block;
+  out->at_device = device_free && !blocked && !held && memcmp(proxy, goal, sizeof(double) * nq) == 0;
+  out->distance = nearest(&x, dg, proxy, near_normal, memo);
   const double* nrm = have_dev ? dev_normal : (out->in_contact ? block_normal : near_normal);
   mju_copy3(out->normal, nrm);
   out->searches = used;

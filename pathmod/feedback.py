@@ -11,14 +11,28 @@ trip), ``Feedback.step(q)`` answers:
   valid configuration that follows the device without passing through obstacles.
 
 The proxy, as CHAI3D constrains it, with a bounded number of collision searches per frame: move
-toward the device; when the motion is blocked, stop just before the contact (a conservative-
-advancement guess from the contact's depth, then bisection), take the contacts' constraint rows,
-project the rest of the motion onto the contact plane(s) (projected Gauss-Seidel on the rows'
-multipliers) and try again, at most ``max_searches`` times. Everything happens in MuJoCo's tangent
-space (``qvel``: ``mj_differentiatePos`` / ``mj_integratePos``), so one code path serves SE(3)
-bodies and jointed arms: a contact at point ``c`` with normal ``n`` on agent body ``b`` gives the
-row ``n^T J_b(c)`` (``mj_jac``), and a motion ``dq`` is allowed when every row has
+toward the device; when the motion is blocked, stop just before the contact, ``skin`` short of it
+(a conservative-advancement guess from the contact's depth and approach rate; if that state is
+not free, the same guess from the failed state's contact, or bisection; a contact already there
+at the start ends the search), take the contacts' constraint rows, project the rest of the motion
+onto the contact plane(s) (projected Gauss-Seidel on the rows' multipliers) and try again, at
+most ``max_searches`` times. Everything happens in MuJoCo's tangent space (``qvel``:
+``mj_differentiatePos`` / ``mj_integratePos``), so one code path serves SE(3) bodies and jointed
+arms: a contact at point ``c`` with normal ``n`` on agent body ``b`` gives the row
+``n^T J_b(c)`` (``mj_jac``), and a motion ``dq`` is allowed when every row has
 ``row . dq >= 0``. Bounds (SE(3) box, joint limits) are rows too.
+
+Reuse between frames (what keeps a proxy sliding on a surface cheap): each frame ends by
+handing the next one a row for every contact within ``touch`` (25 skins) of the final proxy, from
+the pair's own collider run with that margin (a face on a face gives several points) or, when it
+finds nothing, from ``mj_geomDistance``'s witness points; a handed-over row lets its contact close
+to the skin (``row . dq >= skin - gap``, a linearised distance constraint). The next frame's
+first search is then already bent along the surface and usually runs free, instead of spending a
+search to find the surface again and a chord check for the bend. The rows are recomputed at every
+frame's final proxy, so none outlives its obstacle; validity never rests on them (every motion is
+checked). The skin also keeps a resting proxy out of the collider's tolerance: MuJoCo's convex
+collider reports about 1e-7 of penetration for a body moved along a surface it touches at 1e-8,
+which, before the skin, wedged a sliding arm for 40% of its frames.
 
 Why the proxy's path is valid for the scene's checker, at its resolution and at the strict
 re-check's (a quarter of it): the proxy moves at most ``max_travel`` (default: the resolution) per
@@ -32,9 +46,12 @@ checker; for mesh scenes whose default is FCL, MuJoCo's convex hulls make the pr
 The frame runs in C (``_feedback.c``, built on first use like the checker's C loop): from Python,
 the fixed cost of each of its few dozen small MuJoCo calls would exceed the per-frame budget on a
 loaded machine. Nothing is allocated per frame except the result's arrays. In free space a frame
-is one collision call at the device, kinematics at the proxy and ``mj_geomDistance`` for the
-agent-world pairs whose bounding boxes come within the margin; in contact a few more calls per
-search (``result.checks`` counts them; ``pathmod bench feedback`` times them). The distance uses
+is one collision call at the device (none more when the device is within a strict step of the
+proxy, or its straight motion ends at the device, whose check that was), kinematics at the proxy
+and ``mj_geomDistance`` for the agent-world pairs whose bounding boxes come within the margin; in
+contact a few more calls per search (``result.checks`` counts them; ``pathmod bench feedback``
+times them). A frame's edge that is one whole straight move has been checked at the strict
+spacing already; only a bent or cut-short one gets its chord checked. The distance uses
 ``mj_geomDistance`` rather than geom margins because MuJoCo's box-box collider with a margin
 misses most separated pairs (measured: 361 of 436 near configurations on walls).
 One ``Feedback`` belongs to one device loop: not thread safe.
@@ -75,6 +92,10 @@ class FeedbackSettings:
     stiffness: float = 500.0
     #: projected Gauss-Seidel sweeps that project a blocked motion onto the contact planes
     pgs_sweeps: int = 20
+    #: the gap (scene length units) a proxy stopped before a contact aims to keep, so sliding
+    #: along a surface is not blocked by the collider's tolerance (about 1e-7 here); None: a
+    #: thousandth of the default margin (walls 0.2 mm, hook_rigid 2 mm, arm_shelf 40 um)
+    skin: float | None = None
     #: SE(3): how much more a rotation costs than a translation moving the agent's points as far,
     #: when a blocked motion is projected (1: the space's own metric; higher keeps the proxy
     #: closer to the device's orientation, at the price of slower convergence in corners)
@@ -83,6 +104,8 @@ class FeedbackSettings:
     def __post_init__(self):
         if self.margin is not None and not (self.margin >= 0 and math.isfinite(self.margin)):
             raise ValueError(f"margin must be a non-negative length, got {self.margin}")
+        if self.skin is not None and not (self.skin >= 0 and math.isfinite(self.skin)):
+            raise ValueError(f"skin must be a non-negative length, got {self.skin}")
         if self.max_travel is not None and not (self.max_travel > 0 and math.isfinite(self.max_travel)):
             raise ValueError(f"max_travel must be a positive length, got {self.max_travel}")
         if int(self.max_searches) < 1 or int(self.bisect_steps) < 0:
@@ -123,16 +146,23 @@ class FeedbackResult:
 
 _SRC = os.path.join(os.path.dirname(os.path.abspath(__file__)), "_feedback.c")
 _MAXDOF = 32  # FB_MAXDOF in _feedback.c
+_MAXSEED = 16  # FB_MAXSEED
 
 
 class _Cfg(ctypes.Structure):
     """``fb_cfg`` in _feedback.c (same field order)."""
     _fields_ = [(n, ctypes.c_int) for n in ("ndof", "nbound", "se3", "quat_adr", "max_searches", "bisect_steps",
                                              "pgs_sweeps", "npair")] + \
-               [(n, ctypes.c_double) for n in ("rot_weight", "substep", "max_travel", "margin")] + \
+               [(n, ctypes.c_double) for n in ("rot_weight", "substep", "max_travel", "margin", "skin", "touch")] + \
                [(n, ctypes.c_void_p) for n in ("dofs", "bound_qadr", "bound_dof", "bound_lo", "bound_hi", "minv",
                                                "pair_world", "pair_agent", "pair_center", "pair_half", "pair_reach",
                                                "is_agent", "work")]
+
+
+class _Memo(ctypes.Structure):
+    """``fb_memo`` in _feedback.c: the rows one frame hands the next."""
+    _fields_ = [("n", ctypes.c_int32), ("pad", ctypes.c_int32), ("normal", ctypes.c_double * 3),
+                ("gap", ctypes.c_double * _MAXSEED), ("rows", ctypes.c_double * (_MAXSEED * _MAXDOF))]
 
 
 class _Out(ctypes.Structure):
@@ -155,7 +185,7 @@ def _load():
             raise OSError(f"the feedback step could not be built (it needs a C compiler and the mujoco "
                           f"wheel's headers): {e}") from None
         fn.restype = ctypes.c_int
-        fn.argtypes = [ctypes.c_void_p] * 9
+        fn.argtypes = [ctypes.c_void_p] * 10
         _lib = fn
     return _lib
 
@@ -176,6 +206,9 @@ class Feedback:
         self.resolution = float(resolution or scene.resolution)
         self.margin = float(s.margin if s.margin is not None else min(scene.thinnest_part, scene.bounding_radius))
         self.max_travel = float(s.max_travel or self.resolution)
+        self.skin = float(s.skin if s.skin is not None else 1e-3 * min(scene.thinnest_part, scene.bounding_radius))
+        #: obstacles nearer the proxy than this constrain the next frame's first search (25 skins)
+        self.touch = 25.0 * self.skin
         self.substep = self.resolution / STRICT_FACTOR  # the strict re-check's spacing
         m = self.model = collision_model(scene)
         self._d, self._dg = mujoco.MjData(m), mujoco.MjData(m)  # checks; the proxy's distances
@@ -206,7 +239,7 @@ class Feedback:
                      else np.ones(len(dofs))),
             "pair_world": pw.astype(np.int32), "pair_agent": pa.astype(np.int32),
             "pair_center": np.ascontiguousarray(centers), "pair_half": np.ascontiguousarray(halves),
-            "pair_reach": m.geom_rbound[pa] + self.margin,
+            "pair_reach": m.geom_rbound[pa] + max(self.margin, self.touch),
             "is_agent": self._is_agent.astype(np.uint8),
             "work": np.zeros(4 * m.nq + 5 * m.nv),
         }
@@ -214,14 +247,16 @@ class Feedback:
                          quat_adr=int(self._adr[3]) if self._se3 else 0, max_searches=int(s.max_searches),
                          bisect_steps=int(s.bisect_steps), pgs_sweeps=int(s.pgs_sweeps), npair=len(pw),
                          rot_weight=float(w), substep=self.substep, max_travel=self.max_travel, margin=self.margin,
+                         skin=self.skin, touch=self.touch,
                          **{k: v.ctypes.data for k, v in a.items()})
         self._out = _Out()
+        self._memo = _Memo()
         self._p = m.qpos0.copy()  # proxy, full qpos
         self._g = m.qpos0.copy()  # device, full qpos
         self._pull = np.zeros(len(dofs))
         self._ptrs = [m._address, self._d._address, self._dg._address, ctypes.addressof(self._cfg),
                       self._p.ctypes.data, self._g.ctypes.data, None, ctypes.addressof(self._out),
-                      self._pull.ctypes.data]
+                      self._pull.ctypes.data, ctypes.addressof(self._memo)]
         self._has_proxy = False
         self._at_device = False
         if start is not None:
@@ -257,12 +292,14 @@ class Feedback:
         """Put the proxy at ``q`` (must be valid); None: forget it (the next sample places it)."""
         if q is None:
             self._has_proxy = self._at_device = False
+            self._memo.n = 0
             return
         full = self._full(self._input(q))
         if not self._valid_full(full):
             raise ValueError("the proxy must start at a valid configuration")
         self._p[:] = full
         self._has_proxy, self._at_device = True, False
+        self._memo.n = 0  # its rows belong to the old proxy
 
     @property
     def proxy(self) -> np.ndarray | None:
@@ -326,3 +363,4 @@ class Feedback:
             raise ValueError("the first device sample is in collision and the scene has no valid start: "
                              "the proxy needs a valid configuration to begin from")
         self._has_proxy, self._at_device = True, False
+        self._memo.n = 0

@@ -125,6 +125,39 @@ def test_proxy_slides_along_the_wall():
     assert last.proxy[0] == pytest.approx(2.25, abs=1e-3)  # held at the face
 
 
+@pytest.mark.parametrize("name", ["arm_shelf", "hook_rigid"])
+def test_a_proxy_held_by_a_surface_keeps_sliding_for_a_few_checks(name):
+    """The device runs through the obstacles along the original path: in the frames an obstacle
+    holds the proxy back, it still moves on (sliding; before the skin, the arm's proxy caught on
+    the collider's 1e-7 tolerance and stood still in 464 of its 625 contact frames, at 10
+    collision calls each), and the surface it rests on is handed to the next frame, so a frame
+    costs a few calls, not a search to find the surface again."""
+    scene = load_scene(name)
+    device = dense(scene, scene.original_path().states, 0.5 * scene.resolution)
+    res = drive(Feedback(scene), device)
+    held = [i for i, r in enumerate(res) if r.in_contact]
+    assert len(held) > 100
+    still = sum(np.array_equal(res[i].proxy, res[i - 1].proxy) for i in held if i > 0)
+    assert still <= 0.05 * len(held), (still, len(held))
+    assert np.median([res[i].checks for i in held]) <= 4
+    assert_proxy_path_valid(scene, [r.proxy for r in res])
+
+
+def test_a_proxy_pushed_into_a_face_stays_a_skin_off_it_for_one_check():
+    """Walls: pushed straight and sideways into the first wall, the proxy rests a skin (0.2 mm)
+    off the face, every frame one collision call at the device plus one move along the face."""
+    scene = load_scene("walls")
+    fb = Feedback(scene)
+    assert fb.skin == pytest.approx(2e-4)
+    device = np.tile(scene.start, (400, 1))
+    device[:, 0] = np.linspace(2.0, 2.4, 400)
+    device[:, 1] = np.linspace(-0.3, -0.1, 400)
+    res = drive(fb, device)
+    held = [r for r in res if r.in_contact]
+    assert len(held) > 100 and all(r.checks <= 2 for r in held)
+    assert all(2.25 - 3 * fb.skin <= r.proxy[0] < 2.25 for r in held[5:])
+
+
 # --- feedback direction ---------------------------------------------------------------------------
 def pair_distance(checker, q, contact) -> float:
     """Signed distance of one contact's geom pair at ``q`` (negative: penetration)."""
@@ -260,7 +293,7 @@ def test_bad_input_is_a_clear_error_and_leaves_the_proxy_alone():
         with pytest.raises(ValueError, match=msg):
             fb.step(bad)
     assert np.array_equal(fb.proxy, before)
-    for kw in ({"margin": -1.0}, {"max_travel": 0.0}, {"max_searches": 0}, {"stiffness": math.nan}):
+    for kw in ({"margin": -1.0}, {"max_travel": 0.0}, {"max_searches": 0}, {"stiffness": math.nan}, {"skin": -1e-3}):
         with pytest.raises(ValueError):
             FeedbackSettings(**kw)
 
