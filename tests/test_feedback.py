@@ -311,9 +311,14 @@ def test_a_first_sample_in_collision_starts_the_proxy_at_the_scene_start():
 
 def test_bench_feedback_prints_its_table(tmp_path):
     out = tmp_path / "fb.json"
-    r = run_cli("bench", "feedback", "--seconds", "0.5", "--scenes", "walls,arm_shelf", "--json", out)
+    r = run_cli("bench", "feedback", "--seconds", "0.5", "--scenes", "walls,arm_shelf", "--seeds", "1", "--json", out)
     assert r.returncode == 0, r.stderr
     assert "p99 us" in r.stdout and "walls" in r.stdout and "arm_shelf" in r.stdout
     res = json.loads(out.read_text())["results"]
     assert [x["scene"] for x in res] == ["walls", "arm_shelf"] and all(x["frames"] == 500 for x in res)
     assert all(0 < x["p50_us"] <= x["p99_us"] <= x["max_us"] for x in res)
+    # the floor: a bare loop paced the same way ran at the same time, and its misses are subtracted
+    assert "floor" in r.stdout and "step share" in r.stdout
+    for x in res:
+        assert 0 < x["floor"]["frames"] <= 500 and x["floor"]["granted"] == x["granted"]
+        assert x["excess_share"] == pytest.approx(x["missed_share"] - x["floor"]["missed_share"])

@@ -8,6 +8,7 @@ from __future__ import annotations
 import io
 import os
 import pty
+import select
 
 import numpy as np
 import pytest
@@ -69,6 +70,45 @@ def test_keyboard_shows_contact_in_the_terminal():
     assert len(lines) == 2, lines  # one line when contact begins, one when it ends
     assert lines[0].strip().startswith("[contact] depth") and "normal (-1.00" in lines[0]
     assert lines[1].strip() == "[free]"
+
+
+def test_keyboard_integrates_from_the_proxy():
+    """Holding w (+x) into the first wall, then d (-y) for a moment: without feedback the pose
+    goes through the wall; with it each tick integrates from the proxy, so the pose is never
+    deeper than one tick's motion and slides sideways along the wall."""
+    scene = load_scene("walls")
+    checker = scene.checker()
+
+    def run(feedback: bool):
+        master, slave = pty.openpty()
+        try:
+            dev = make_device("keyboard", scene, fd=slave, status=io.StringIO(), linear_speed=2.0)
+            fb = Feedback(scene) if feedback else None
+            raw, proxy = [], []
+            with dev:
+                for t in range(300):
+                    keys = (b"w" if t % 10 == 0 else b"") + (b"d" if t == 150 else b"")
+                    if keys:  # key repeat; wait until the terminal has the bytes
+                        os.write(master, keys)
+                        assert select.select([slave], [], [], 5.0)[0]
+                    c = dev.read()
+                    raw.append(c.q)
+                    if fb is not None:
+                        r = fb.step(c.q)
+                        dev.feel(r)
+                        proxy.append(r.proxy)
+            return np.array(raw), np.array(proxy)
+        finally:
+            os.close(master)
+            os.close(slave)
+
+    raw0, _ = run(False)
+    raw1, proxy = run(True)
+    assert raw0[-1, 0] > 2.6  # straight through the wall
+    assert checker.valid_batch(proxy).all() and checker.edges_valid(proxy).all()
+    assert max(checker.penetration(q)[0] for q in raw1) <= 2.0 / 100.0 + 1e-9  # one tick at 100 Hz
+    assert 2.2 < raw1[-1, 0] < 2.4  # held at the wall...
+    assert raw1[-1, 1] == pytest.approx(raw1[149, 1] - 0.6)  # ...sliding all the way while d was held (0.3 s at 2 m/s)
 
 
 def test_spacemouse_moves_from_the_proxy():

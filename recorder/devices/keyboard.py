@@ -18,7 +18,8 @@ q                     quit (stops a running episode first)
 A terminal sends a key once, then repeats it while held (after a delay of about 0.25-0.5 s), so a
 key counts as held for ``hold`` seconds after its last byte. Velocities are integrated at the
 device's fixed rate (100 Hz by default) into SE(3) configurations; time is counted in ticks, so
-the motion depends only on the bytes read, not on wall-clock jitter.
+the motion depends only on the bytes read, not on wall-clock jitter. With collision feedback
+(``feel``) each tick integrates from the proxy, as the SpaceMouse does.
 """
 
 from __future__ import annotations
@@ -150,8 +151,11 @@ class KeyboardDevice(Device):
         return Command(self.q.copy(), buttons=int(self._recording), events=events, done=self._done)
 
     def feel(self, feedback) -> None:
-        """Show contact in the terminal: one line when it begins (with the depth and the normal)
+        """The keys give velocities, so, as the SpaceMouse does, the next tick integrates from the
+        proxy (a held key slides the pose along an obstacle instead of driving it through); and
+        contact shows in the terminal: one line when it begins (with the depth and the normal)
         and one when it ends, so a held key does not flood the screen."""
+        self.q = np.array(feedback.proxy, dtype=float)
         if feedback.in_contact == self._contact:
             return
         self._contact = feedback.in_contact

@@ -1,0 +1,55 @@
+"""pathmod.realtime: a paced loop asks for what a haptic loop needs, says what it got, and gives
+it all back when it ends."""
+
+from __future__ import annotations
+
+import gc
+import os
+import time
+
+import pytest
+
+from pathmod.realtime import RealtimeLoop, RealtimeSettings
+
+
+def test_the_loop_restores_what_it_changed():
+    affinity, gc_on = os.sched_getaffinity(0), gc.isenabled()
+    policy = os.sched_getscheduler(0)
+    with RealtimeLoop(1e-3) as loop:
+        g = loop.granted
+        assert g["cpu"] == max(affinity) and os.sched_getaffinity(0) == {g["cpu"]}
+        assert g["gc_off"] and not gc.isenabled() and gc.get_freeze_count() > 0
+        if g["priority"].startswith("SCHED_FIFO"):
+            assert os.sched_getscheduler(0) == os.SCHED_FIFO
+        assert "CPU" in loop.describe() and "spin 200 us" in loop.describe()
+    assert os.sched_getaffinity(0) == affinity and gc.isenabled() == gc_on and gc.get_freeze_count() == 0
+    assert os.sched_getscheduler(0) == policy
+
+
+def test_a_plain_loop_changes_nothing():
+    affinity = os.sched_getaffinity(0)
+    plain = RealtimeSettings(priority=0, cpu=None, lock_memory=False, gc_off=False, spin=0.0)
+    with RealtimeLoop(1e-3, plain) as loop:
+        assert loop.granted["cpu"] is None and not loop.granted["memory_locked"] and not loop.granted["gc_off"]
+        assert loop.granted["priority"].startswith("normal") and os.sched_getaffinity(0) == affinity
+        assert gc.isenabled()
+
+
+def test_wait_returns_at_each_tick_never_before_it():
+    with RealtimeLoop(1e-3, RealtimeSettings(priority=0, lock_memory=False)) as loop:
+        back = [loop.wait(loop.t0 + k * loop.period) for k in range(100)]
+    assert all(b >= loop.t0 + k * loop.period for k, b in enumerate(back))
+    late = time.perf_counter() - 1.0
+    with RealtimeLoop(1e-3, RealtimeSettings(priority=0, lock_memory=False)) as loop:
+        assert loop.wait(late) >= late  # a tick already past returns at once
+
+
+def test_bad_settings_are_clear_errors():
+    for kw in ({"priority": 100}, {"spin": -1.0}, {"gc_interval": -1.0}):
+        with pytest.raises(ValueError):
+            RealtimeSettings(**kw)
+    with pytest.raises(ValueError, match="period"):
+        RealtimeLoop(0.0)
+    with pytest.raises(ValueError, match="CPU"):
+        with RealtimeLoop(1e-3, RealtimeSettings(priority=0, lock_memory=False, cpu=10 ** 6)):
+            pass
