@@ -360,7 +360,7 @@ static void seed(ctx_t* x, mjData* dg, int world, int agent, const double ft[6],
 
 /* distance from the proxy's kinematics in dg to the nearest obstacle within the margin; the
  * obstacles within `touch` become memo's rows */
-static double nearest(ctx_t* x, mjData* dg, const double* p, double normal[3], fb_memo* memo) {
+static double nearest(ctx_t* x, mjData* dg, const double* p, double normal[3], fb_memo* memo, double* grad) {
   const fb_cfg* c = x->c;
   const mjModel* m = x->m;
   double reach = c->margin > c->touch ? c->margin : c->touch;
@@ -387,13 +387,13 @@ static double nearest(ctx_t* x, mjData* dg, const double* p, double normal[3], f
     ids[j] = i;
   }
   double best = c->margin, ft[6], best_ft[6], nearest_seed = INFINITY;
-  int found = 0, comp = 0;
+  int found = 0, comp = 0, best_agent = -1;
   for (int k = 0; k < nc; k++) {
     double bound = best > c->touch ? best : c->touch;
     if (lbs[k] + reach >= bound) break;  /* sorted: no later pair can be nearer */
     int i = ids[k];
     double dist = mj_geomDistance(m, dg, c->pair_world[i], c->pair_agent[i], bound, ft);
-    if (dist < best) { best = dist; mju_copy(best_ft, ft, 6); found = 1; }
+    if (dist < best) { best = dist; mju_copy(best_ft, ft, 6); found = 1; best_agent = c->pair_agent[i]; }
     if (dist < c->touch && memo->n < FB_MAXSEED) {
       if (!comp) { mj_comPos(m, dg); comp = 1; }
       seed(x, dg, c->pair_world[i], c->pair_agent[i], ft, dist, memo, &nearest_seed);
@@ -403,13 +403,23 @@ static double nearest(ctx_t* x, mjData* dg, const double* p, double normal[3], f
   double v[3] = {best_ft[3] - best_ft[0], best_ft[4] - best_ft[1], best_ft[5] - best_ft[2]};
   double nv = mju_norm3(v);
   for (int j = 0; j < 3; j++) normal[j] = nv > 1e-12 ? v[j] / nv : 0.0;
+  if (nv > 1e-12) {  /* the distance's gradient over the agent's dofs: the normal at its witness point */
+    if (!comp) mj_comPos(m, dg);
+    mj_jac(m, dg, x->jacp, NULL, best_ft + 3, m->geom_bodyid[best_agent]);
+    for (int j = 0; j < c->ndof; j++) {
+      int col = c->dofs[j];
+      grad[j] = normal[0] * x->jacp[col] + normal[1] * x->jacp[m->nv + col] + normal[2] * x->jacp[2 * m->nv + col];
+    }
+  }
   return best > 0 ? best : 0.0;
 }
 
 /* One frame. proxy (nq, in/out): the proxy's full qpos; goal (nq): the device's; at_device: the
- * proxy equalled the device after the previous frame. pull (ndof): device -> proxy tangent. */
+ * proxy equalled the device after the previous frame. pull (ndof): device -> proxy tangent; grad
+ * (ndof): the proxy's nearest distance's gradient over the tangent (zeros beyond the margin). */
 int pathmod_feedback_step(const mjModel* m, mjData* d, mjData* dg, const fb_cfg* c, double* proxy,
-                          const double* goal, int at_device, fb_out* out, double* pull, fb_memo* memo) {
+                          const double* goal, int at_device, fb_out* out, double* pull, fb_memo* memo,
+                          double* grad) {
   if (c->ndof > FB_MAXDOF) return -1;
   int nq = m->nq, nv = m->nv;
   ctx_t x = {m, d, c, c->work, c->work + nq, c->work + 2 * nq, c->work + 3 * nq, c->work + 4 * nq,
@@ -443,16 +453,19 @@ int pathmod_feedback_step(const mjModel* m, mjData* d, mjData* dg, const fb_cfg*
   out->device_free = device_free;
   out->in_contact = (blocked || held) && have_block;
   out->at_device = device_free && !blocked && !held && memcmp(proxy, goal, sizeof(double) * nq) == 0;
-  out->distance = nearest(&x, dg, proxy, near_normal, memo);
+  mju_zero(grad, c->ndof);
+  out->distance = nearest(&x, dg, proxy, near_normal, memo, grad);
   const double* nrm = have_dev ? dev_normal : (out->in_contact ? block_normal : near_normal);
   mju_copy3(out->normal, nrm);
   out->searches = used;
   out->checks = x.checks;
   diff(&x, goal, proxy, pull);
-  if (c->se3) {  /* free joint: angular velocity in the device's body frame -> world frame */
+  if (c->se3) {  /* free joint: angular velocity in the body frame -> world frame */
     double w[3];
     mju_rotVecQuat(w, pull + 3, goal + c->quat_adr);
     mju_copy3(pull + 3, w);
+    mju_rotVecQuat(w, grad + 3, proxy + c->quat_adr);  /* (at the proxy: the gradient's frame) */
+    mju_copy3(grad + 3, w);
   }
   return 0;
 }

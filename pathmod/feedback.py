@@ -137,11 +137,16 @@ class FeedbackResult:
     #: stiffness * pull.
     pull: np.ndarray
     margin: float = math.inf  # the margin ``distance`` is measured within (settings.margin resolved)
+    #: the rate ``distance`` grows per unit of tangent motion of the proxy, in ``pull``'s
+    #: coordinates (SE(3): ``normal`` and the lever's moment; joints: ``J^T normal`` at the nearest
+    #: point): the direction a force field acts along in joint space; zeros beyond the margin
+    gradient: np.ndarray | None = None
 
     def as_dict(self) -> dict:
         return {"depth": self.depth, "normal": self.normal.tolist(), "distance": self.distance,
                 "proxy": self.proxy.tolist(), "in_contact": self.in_contact, "searches": self.searches,
-                "checks": self.checks, "pull": self.pull.tolist(), "margin": self.margin}
+                "checks": self.checks, "pull": self.pull.tolist(), "margin": self.margin,
+                "gradient": None if self.gradient is None else self.gradient.tolist()}
 
 
 _SRC = os.path.join(os.path.dirname(os.path.abspath(__file__)), "_feedback.c")
@@ -185,7 +190,7 @@ def _load():
             raise OSError(f"the feedback step could not be built (it needs a C compiler and the mujoco "
                           f"wheel's headers): {e}") from None
         fn.restype = ctypes.c_int
-        fn.argtypes = [ctypes.c_void_p] * 10
+        fn.argtypes = [ctypes.c_void_p] * 11
         _lib = fn
     return _lib
 
@@ -254,9 +259,10 @@ class Feedback:
         self._p = m.qpos0.copy()  # proxy, full qpos
         self._g = m.qpos0.copy()  # device, full qpos
         self._pull = np.zeros(len(dofs))
+        self._grad = np.zeros(len(dofs))
         self._ptrs = [m._address, self._d._address, self._dg._address, ctypes.addressof(self._cfg),
                       self._p.ctypes.data, self._g.ctypes.data, None, ctypes.addressof(self._out),
-                      self._pull.ctypes.data, ctypes.addressof(self._memo)]
+                      self._pull.ctypes.data, ctypes.addressof(self._memo), self._grad.ctypes.data]
         self._has_proxy = False
         self._at_device = False
         if start is not None:
@@ -318,7 +324,8 @@ class Feedback:
         self._at_device = bool(o.at_device)
         return FeedbackResult(depth=o.depth, normal=np.array(o.normal), distance=o.distance,
                               proxy=self._p[self._adr].copy(), in_contact=bool(o.in_contact),
-                              searches=o.searches, checks=o.checks, pull=self._pull.copy(), margin=self.margin)
+                              searches=o.searches, checks=o.checks, pull=self._pull.copy(), margin=self.margin,
+                              gradient=self._grad.copy())
 
     # --- helpers ------------------------------------------------------------------------------
     def _input(self, q) -> np.ndarray:

@@ -2,9 +2,10 @@
 scripted operator with and without force feedback.
 
 The operator part runs each seeded operator (``--seeds``, default 5; 4 s routes as in the demo)
-on walls and hook_rigid twice, in process and in simulated time (the teleop loop's order: read,
-feedback, feel), and counts colliding nodes: in the raw stream without feedback, in the raw
-stream with it, and in the recorded proxy stream (plus its invalid edges). Targets (issue #10):
+on walls, hook_rigid and the jointed arm arm_shelf (joint-space waypoints, a leader arm's
+operator) twice, in process and in simulated time (the teleop loop's order: read, feedback,
+feel), and counts colliding nodes: in the raw stream without feedback, in the raw stream with
+it, and in the recorded proxy stream (plus its invalid edges). Targets (issue #10):
 0 colliding proxy nodes; raw colliding nodes with feedback at most 10% of those without.
 """
 
@@ -19,7 +20,7 @@ from pathmod.scenes import load_scene
 from .devices import make_device
 
 TARGET_RAW_RATIO = 0.10
-SCENES = ("walls", "hook_rigid")
+SCENES = ("walls", "hook_rigid", "arm_shelf")
 
 
 def drive(scene, dev, feedback: bool = True, limit: int | None = None):

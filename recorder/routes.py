@@ -3,7 +3,9 @@
 Waypoints are where a careful operator aims: the middle of each window or slot, a little before
 and after it. ``tight`` marks waypoints inside a narrow passage (the operator slows down there);
 ``mark`` labels the passage (the operator presses "mark" when passing it). A scene without an
-entry gets the straight line from start to goal. Orientations are rotation vectors (axis * angle).
+entry gets the straight line from start to goal. SE(3) waypoints are positions with an
+orientation (a rotation vector, axis * angle); a jointed arm's are joint values (what a leader
+arm's operator holds), with the model's scales in radians.
 """
 
 from __future__ import annotations
@@ -17,8 +19,8 @@ from pathmod.space import quat_from_rotvec
 
 @dataclass(frozen=True)
 class Waypoint:
-    pos: tuple[float, float, float]
-    rotvec: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    pos: tuple[float, ...]  # SE(3): x, y, z; joints: one value per joint
+    rotvec: tuple[float, float, float] = (0.0, 0.0, 0.0)  # SE(3) only
     tight: bool = False
     mark: str = ""
 
@@ -67,11 +69,24 @@ def _hook() -> list[Waypoint]:
             Waypoint((218, 0, -2), r, tight=True), Waypoint((260, 0, 0), r)]
 
 
+def _arm_shelf() -> list[Waypoint]:
+    # the arm folds its elbow and turns to face the shelf above it, lowers to the middle
+    # compartment's height with the hand tucked in, then reaches in (joints: yaw, shoulder,
+    # elbow, wrist; start and goal from arm_shelf.xml). Each straight leg is collision free
+    # (5-9 cm from the shelf) and stays so under 0.04 rad of aiming error at the inner waypoints
+    # (99 of 100 seeded trials); the operator's 0.1 rad makes an unlucky seed clip the shelf.
+    return [Waypoint((0.9, -1.1, 0.9, 0.6)), Waypoint((0.6, -1.2, 1.9, -0.9)), Waypoint((0.0, -1.0, 1.9, -1.1)),
+            Waypoint((0.0, -0.55, 1.3, -0.8), tight=True), Waypoint((0.0, -0.25, 0.6, -0.35), tight=True, mark="shelf"),
+            Waypoint((0.0, 0.0, 0.0, 0.0), tight=True)]
+
+
 ROUTES = {
     "walls": lambda: Route(tuple(_walls()), tremor=0.01, aim_error=0.07, rot_error=0.05,
                            tight_radius=0.5, stiffness_hz=2.2, damping=0.6),
     "hook_rigid": lambda: Route(tuple(_hook()), tremor=0.25, aim_error=0.6, rot_error=0.03,
                                 tight_radius=15.0, stiffness_hz=2.0, damping=0.6),
+    "arm_shelf": lambda: Route(tuple(_arm_shelf()), tremor=0.004, aim_error=0.1, tight_radius=0.4,
+                               stiffness_hz=2.0, damping=0.6),
 }
 
 
@@ -79,9 +94,13 @@ def route_for(scene) -> Route:
     """The scene's route, or the straight start -> goal line for scenes without one."""
     if scene.name in ROUTES:
         return ROUTES[scene.name]()
-    if scene.start is None or scene.goal is None or scene.space.kind != "se3":
+    if scene.start is None or scene.goal is None:
         from .devices.base import DeviceError
-        raise DeviceError(f"scene {scene.name!r} has no route and no SE(3) start/goal for the scripted operator")
+        raise DeviceError(f"scene {scene.name!r} has no route and no start/goal for the scripted operator")
+    if scene.space.kind != "se3":  # joints: the straight line in joint space
+        ext = float(np.linalg.norm(np.subtract(scene.space.high, scene.space.low)))
+        return Route((Waypoint(tuple(map(float, scene.start))), Waypoint(tuple(map(float, scene.goal)))),
+                     tremor=ext * 3e-4, tight_radius=0.0)
     rv = lambda q: _quat_to_rotvec(q)  # noqa: E731
     ext = float(np.linalg.norm(np.subtract(scene.space.high, scene.space.low)))
     return Route((Waypoint(tuple(scene.start[:3]), tuple(rv(scene.start[3:]))),

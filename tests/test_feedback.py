@@ -282,6 +282,46 @@ def test_distance_matches_mujoco_geom_distance(name):
     assert compared > 20
 
 
+@pytest.mark.parametrize("name", ["arm_shelf", "hook_rigid"])
+def test_gradient_is_how_fast_the_distance_grows(name):
+    """Within the margin, ``gradient`` is the nearest distance's derivative over the proxy's
+    tangent motion (pull's coordinates): a small step along it opens the gap by |gradient|^2 per
+    unit step, as finite differences of the brute-force distance say; zeros beyond the margin."""
+    scene = load_scene(name)
+    fb = Feedback(scene)
+    checker = scene.checker()
+    m, d = checker.model, mujoco.MjData(checker.model)
+    agent = [g for g in range(m.ngeom) if np.isin(m.geom_bodyid[g], scene.agent_bodies)]
+    world = [g for g in range(m.ngeom) if g not in agent]
+
+    def dist(q):
+        d.qpos[scene.qpos_adr] = q
+        mujoco.mj_kinematics(m, d)
+        return min(mujoco.mj_geomDistance(m, d, w, a, 10 * fb.margin, None) for a in agent for w in world)
+
+    def moved(q, dq):
+        if scene.space.kind != "se3":
+            return q + dq
+        out = q.copy()
+        out[:3] += dq[:3]
+        out[3:] = quat_mul(quat_from_rotvec(dq[3:]), q[3:])  # world-frame rotation vector
+        return out
+    compared = 0
+    for q in dense(scene, scene.original_path().states, 0.2 * scene.resolution)[::11]:
+        r = fb.step(q)
+        g = r.gradient
+        if not math.isfinite(r.distance):
+            assert not g.any()
+            continue
+        if r.distance < 1e-3 * fb.margin:
+            continue  # touching: the witness direction is the collider's, not a smooth gradient
+        h = 1e-4 * fb.margin / np.linalg.norm(g) ** 2
+        rate = (dist(moved(r.proxy, h * g)) - dist(moved(r.proxy, -h * g))) / (2 * h)
+        assert rate == pytest.approx(float(g @ g), rel=0.05)
+        compared += 1
+    assert compared > 10
+
+
 # --- input and settings ---------------------------------------------------------------------------
 def test_bad_input_is_a_clear_error_and_leaves_the_proxy_alone():
     scene = load_scene("walls")

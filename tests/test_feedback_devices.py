@@ -38,6 +38,25 @@ def test_scripted_operator_with_feedback_slides_instead_of_sinking_in(name):
     assert with_ <= 0.1 * without, (with_, without)
 
 
+def test_scripted_leader_arm_operator_with_feedback_on_a_jointed_arm():
+    """arm_shelf, joint-space waypoints: seed 3's aiming error clips the shelf; with feedback the
+    leader arm's springs and the field along the distance's gradient keep the hand out, the proxy
+    never collides, and every seed still gets its arm into the shelf."""
+    scene = load_scene("arm_shelf")
+    checker = scene.checker()
+    raw0, _ = drive(scene, make_device("scripted", scene, seed=3, duration=4.0), False)
+    raw1, proxy = drive(scene, make_device("scripted", scene, seed=3, duration=4.0), True)
+    assert raw0.shape[1] == 4 and np.allclose(raw0[0], scene.start, atol=0.02) and np.allclose(raw0[-1], scene.goal, atol=1e-3)
+    without, with_ = int((~checker.valid_batch(raw0)).sum()), int((~checker.valid_batch(raw1)).sum())
+    assert without > 100 and with_ <= 0.1 * without, (with_, without)
+    assert checker.valid_batch(proxy).all() and checker.edges_valid(proxy).all()
+    assert scene.space.distance(proxy[-1], scene.goal) < 1e-3  # docked in the shelf
+    a, pa = drive(scene, make_device("scripted", scene, seed=3, duration=4.0), True)
+    assert np.array_equal(a, raw1) and np.array_equal(pa, proxy)  # seeded
+    other, _ = drive(scene, make_device("scripted", scene, seed=4, duration=4.0), False)
+    assert not np.allclose(other[1000], raw0[1000])
+
+
 def test_scripted_operator_with_feedback_stays_seeded():
     scene = load_scene("walls")
     a, pa = drive(scene, make_device("scripted", scene, seed=3, duration=1.5), True)

@@ -74,6 +74,23 @@ def test_proxy_stream_end_to_end(net):  # noqa: F811
     assert seqs == sorted(seqs) and any(messages.decode_feedback(b)["in_contact"] for b in got)
 
 
+def test_leader_arm_operator_through_the_recorder(net):  # noqa: F811
+    """The scripted operator on the jointed arm (joint-space route) in the live loop: the
+    recorder stores both streams exactly as the loop computed them, the proxy path is valid and
+    is what was repaired."""
+    scene = load_scene("arm_shelf")
+    stats = teleop(net["dev"], make_device("scripted", scene, seed=3, duration=1.5), "fb-arm", linger=0.3)
+    raw, proxy = truth(scene, 3, 1.5)
+    assert stats["samples"] == len(raw) and raw.shape[1] == 4
+    (ep,) = finished(net, "fb-arm")
+    d = os.path.join(net["store"], ep["episode"])
+    stored = load_episode(os.path.join(d, "episode.rec"))
+    assert np.array_equal(stored["states"], raw) and np.array_equal(stored["proxy"], proxy)
+    checker = scene.checker()
+    assert checker.valid_batch(proxy).all() and checker.edges_valid(proxy).all()
+    assert summary(net, ep["episode"])["repair_source"] == "proxy.msgpack"
+
+
 @pytest.fixture
 def local():
     """A router and a recorder (no repair service) of the test's own."""

@@ -1,5 +1,11 @@
 """A simulated haptic device: a seeded, human-like operator driving the agent along a route.
 
+SE(3) agents (walls, hook_rigid) are driven as a stylus moves a body: positions and an
+orientation. A jointed arm (arm_shelf) is driven as a leader arm is: the route's waypoints are
+joint values, and aiming error, spring, tremor and drift act on each joint (in radians); with
+feedback, the leader arm's joint springs pull toward the proxy and the force field acts along
+the distance's gradient over the joints (``FeedbackResult.gradient``).
+
 Real haptic devices (Phantom, Novint Falcon) report at 1 kHz, so that is the default rate. The
 operator model, all of it drawn from ``numpy.random.default_rng(seed)`` (same seed, same motion):
 
@@ -66,11 +72,13 @@ class ScriptedDevice(Device):
     def __init__(self, scene, config: ScriptedConfig | None = None, **options):
         super().__init__(scene, config, **options)
         self._op: Operator | None = None
-        if scene.space.kind != "se3":
-            raise DeviceError("the scripted operator drives SE(3) agents only")
         self.seed, self.duration = int(self.config.seed), float(self.config.duration)
         self.operator = self.operator or f"scripted-seed{self.seed}"
         self.route = self.config.route or route_for(scene)
+        want = 3 if scene.space.kind == "se3" else scene.space.dim
+        if any(len(w.pos) != want for w in self.route.waypoints):
+            raise DeviceError(f"the route's waypoints must have {want} coordinates for scene {scene.name!r} "
+                              f"({'positions' if want == 3 and scene.space.kind == 'se3' else 'joint values'})")
         self._states: np.ndarray | None = None
         self._marks: dict[int, str] = {}
         self._k = 0
@@ -125,20 +133,25 @@ def plan(route: Route, space, dt: float, duration: float, seed: int) -> dict:
     """Everything the operator draws from its seed, and its route's geometry and pace (shared by
     the planned motion and the online operator, so both draw the same numbers in the same order)."""
     rng = np.random.default_rng(seed)
-    P = route.positions()
-    Q = route.quaternions()
+    se3 = space.kind == "se3"
+    P = route.positions()  # SE(3): positions (the orientation rides in Qa); joints: joint values
     aim = P.copy()
     inner = slice(1, len(P) - 1)  # start and goal are not aimed at with error
     aim[inner] += rng.normal(0.0, route.aim_error, size=aim[inner].shape)
-    rot_err = quat_from_rotvec(rng.normal(0.0, route.rot_error, size=(len(Q), 3)))
-    Qa = quat_normalize(quat_mul(rot_err, Q))
-    Qa[0], Qa[-1] = Q[0], Q[-1]
-    cum = arc_lengths(aim)  # Euclidean, over the aimed positions
+    Qa = None
+    if se3:
+        Q = route.quaternions()
+        rot_err = quat_from_rotvec(rng.normal(0.0, route.rot_error, size=(len(Q), 3)))
+        Qa = quat_normalize(quat_mul(rot_err, Q))
+        Qa[0], Qa[-1] = Q[0], Q[-1]
+    k = P.shape[1]
+    m = k + 3 if se3 else k  # tremor and drift axes: position (and rotation) or joints
+    cum = arc_lengths(aim)  # Euclidean, over the aimed positions (joint values)
     total = float(cum[-1])
     n = int(round(duration / dt)) + 1
 
-    def points(s, where=aim):  # positions at arc lengths s (vectorised)
-        return np.stack([np.interp(s, cum, where[:, k]) for k in range(3)], axis=-1)
+    def points(s, where=aim):  # positions (joint values) at arc lengths s (vectorised)
+        return np.stack([np.interp(s, cum, where[:, j]) for j in range(k)], axis=-1)
 
     # pace along the route: slower near tight waypoints (a table over arc length)
     grid = np.linspace(0.0, total, 2001)
@@ -151,19 +164,21 @@ def plan(route: Route, space, dt: float, duration: float, seed: int) -> dict:
         pace = np.ones_like(grid)
     settle = min(0.4, 0.15 * duration)
     v_free = float(np.sum(np.diff(grid) / pace[1:])) / max(duration - settle, dt)
-    noise = rng.normal(0, np.sqrt(dt) * 2.0, size=(n, 6)).tolist()
+    noise = rng.normal(0, np.sqrt(dt) * 2.0, size=(n, m)).tolist()
     # tremor: three sinusoids per axis in the physiological band (7-12 Hz), unit RMS
-    freqs = rng.uniform(7.0, 12.0, size=(3, 6))
-    phases = rng.uniform(0, 2 * np.pi, size=(3, 6))
-    amps = rng.uniform(0.5, 1.0, size=(3, 6))
+    freqs = rng.uniform(7.0, 12.0, size=(3, m))
+    phases = rng.uniform(0, 2 * np.pi, size=(3, m))
+    amps = rng.uniform(0.5, 1.0, size=(3, m))
     amps /= np.sqrt(np.sum(amps ** 2, axis=0) / 2)
-    return {"P": P, "aim": aim, "Qa": Qa, "cum": cum, "total": total, "n": n, "points": points,
+    return {"se3": se3, "k": k, "m": m, "P": P, "aim": aim, "Qa": Qa, "cum": cum, "total": total, "n": n,
+            "points": points,
             "pace": pace.tolist(), "step": total / 2000 if total > 0 else 1.0, "settle": settle, "v_free": v_free,
             "noise": noise, "freqs": freqs, "phases": phases, "amps": amps}
 
 
 def simulate(route: Route, space, dt: float, duration: float, seed: int):
-    """The operator's planned motion: (ticks x 7 states, {tick: mark label}).
+    """The operator's planned motion: (ticks x states, {tick: mark label}); states are 7-vectors
+    for SE(3) routes, joint vectors for joint routes.
 
     Scalar recurrences (the aim's progress, the spring, the drift) run as plain-float loops and
     everything else is vectorised, so a minute at 1 kHz takes a fraction of a second."""
@@ -181,21 +196,37 @@ def simulate(route: Route, space, dt: float, duration: float, seed: int):
     # the arm: an under-damped spring toward the aim (semi-implicit Euler), plus a slow drift
     w0, zeta = 2 * np.pi * route.stiffness_hz, route.damping
     kp, kd = w0 * w0 * dt, 2 * zeta * w0 * dt
-    pos = np.empty((n, 3))
-    drift = np.empty((n, 6))
-    p, v, dr = aim[0].tolist(), [0.0, 0.0, 0.0], [0.0] * 6
+    kk, m = pl["k"], pl["m"]
+    pos = np.empty((n, kk))
+    drift = np.empty((n, m))
+    p, v, dr = aim[0].tolist(), [0.0] * kk, [0.0] * m
     ref_l = ref.tolist()
     decay = 1.0 - 2.0 * dt
     for k in range(n):
         r = ref_l[k]
-        for j in range(3):
+        for j in range(kk):
             v[j] += kp * (r[j] - p[j]) - kd * v[j]
             p[j] += v[j] * dt
         pos[k] = p
         nk = noise[k]
-        for j in range(6):
+        for j in range(m):
             dr[j] = dr[j] * decay + nk[j]
         drift[k] = dr
+    # tremor, plus drift
+    freqs, phases, amps = pl["freqs"], pl["phases"], pl["amps"]
+    t = np.arange(n) * dt
+    trem = np.zeros((n, m))
+    for c in range(3):
+        trem += amps[c] * np.sin(2 * np.pi * freqs[c] * t[:, None] + phases[c])
+    trem = trem * 0.8 + drift * 0.3
+    fade = np.clip((duration - t) / settle, 0.0, 1.0)[:, None]  # docked at the end: tremor fades out
+    marks = {}
+    for j, w in enumerate(route.waypoints):
+        if w.mark:
+            k = int(np.searchsorted(s_t, cum[j]))
+            marks[min(k, n - 2)] = w.mark
+    if not pl["se3"]:  # joints: the hand's joint values and their tremor
+        return space.enforce_bounds(pos + route.tremor * fade * trem), marks
     # orientation: the reference orientation at a lagged progress (the wrist follows the hand)
     tau, lag, s_lag = 0.15, np.empty(n), 0.0
     a = 1 - np.exp(-dt / tau)
@@ -208,24 +239,10 @@ def simulate(route: Route, space, dt: float, duration: float, seed: int):
         sel = i == j
         if np.any(sel):
             quat[sel] = slerp(Qa[j], Qa[j + 1], frac[sel])
-    # tremor, plus drift
-    freqs, phases, amps = pl["freqs"], pl["phases"], pl["amps"]
-    t = np.arange(n) * dt
-    trem = np.zeros((n, 6))
-    for c in range(3):
-        trem += amps[c] * np.sin(2 * np.pi * freqs[c] * t[:, None] + phases[c])
-    trem = trem * 0.8 + drift * 0.3
-    fade = np.clip((duration - t) / settle, 0.0, 1.0)[:, None]  # docked at the end: tremor fades out
     out = np.empty((n, 7))
     out[:, :3] = pos + route.tremor * fade * trem[:, :3]
     out[:, 3:] = quat_normalize(quat_mul(quat_from_rotvec(route.rot_error * 0.3 * fade * trem[:, 3:]), quat))
-    out = space.enforce_bounds(out)
-    marks = {}
-    for j, w in enumerate(route.waypoints):
-        if w.mark:
-            k = int(np.searchsorted(s_t, cum[j]))
-            marks[min(k, n - 2)] = w.mark
-    return out, marks
+    return space.enforce_bounds(out), marks
 
 
 class Operator:
@@ -242,10 +259,13 @@ class Operator:
         self.w0, self.kp, self.kd = w0, w0 * w0 * dt, 2 * zeta * w0 * dt
         self.decay, self.lag_a = 1.0 - 2.0 * dt, 1 - np.exp(-dt / 0.15)
         self.k, self.s, self.s_lag, self.docked = 0, 0.0, 0.0, 0.0
-        self.p, self.v = pl["aim"][0].astype(float), np.zeros(3)
-        self.dr = np.zeros(6)
-        self.accel, self.wrist = np.zeros(3), np.zeros(3)
-        self.normal, self.guard = np.zeros(3), 0.0
+        self.se3, kk = pl["se3"], pl["k"]
+        self.p, self.v = pl["aim"][0].astype(float), np.zeros(kk)
+        self.dr = np.zeros(pl["m"])
+        self.accel, self.wrist = np.zeros(kk), np.zeros(3)
+        # the direction out of the obstacle in the hand's coordinates: SE(3) the world normal;
+        # joints the felt pull (the feedback's normal is a world vector, not a joint one)
+        self.normal, self.guard = np.zeros(kk), 0.0
         self.rho, self.alpha = 1.0, 1.0
         self.marks = [(float(pl["cum"][j]), w.mark) for j, w in enumerate(route.waypoints) if w.mark]
         # how far the aim may lead the tool: the spring's lag at full pace (tracking error of a
@@ -255,19 +275,28 @@ class Operator:
         self.tick()  # tick 0, which the device has already sent from the plan
 
     def feel(self, fb) -> None:
-        dt, wh = self.dt, self.wh
-        pull = np.asarray(fb.pull[:3], dtype=float)
-        a = wh * wh * pull  # the device's spring, hand -> proxy
+        dt, wh, kk = self.dt, self.wh, self.pl["k"]
+        pull = np.asarray(fb.pull[:kk], dtype=float)
+        a = wh * wh * pull  # the device's spring, hand -> proxy (joints: a leader arm's joint springs)
+        n = pull / max(float(np.linalg.norm(pull)), 1e-12)
         if fb.in_contact:
-            n = pull / max(float(np.linalg.norm(pull)), 1e-12)
             a -= 2 * 0.7 * wh * float(self.v @ n) * n  # the device damps it: no bouncing off
-        near = 0.0
+        near, away = 0.0, np.asarray(fb.normal, dtype=float)
+        if not self.se3:  # joints: the distance's gradient is the field's direction
+            g = np.zeros(kk) if fb.gradient is None else np.asarray(fb.gradient, dtype=float)
+            gn = float(g @ g)
+            away = g / gn if gn > 1e-24 else np.zeros(kk)  # the joint motion that opens the gap by 1
         if np.isfinite(fb.distance) and 0 < fb.margin < np.inf:  # the field inside the margin: a
             near = 1.0 - fb.distance / fb.margin  # warning about as strong as the arm's own pull
-            a += self.w0 * self.w0 * near * fb.margin * 1.5 * np.asarray(fb.normal)
+            a += self.w0 * self.w0 * near * fb.margin * 1.5 * away
         self.accel = a
         # the stiff device holds the tremor back along the surface normal near an obstacle
-        self.normal, self.guard = np.asarray(fb.normal, dtype=float), (1.0 if fb.in_contact else near)
+        if fb.in_contact and not self.se3:
+            self.normal, self.guard = n, 1.0
+        else:
+            norm = float(np.linalg.norm(away))
+            self.normal = away / norm if norm > 0 else away
+            self.guard = 1.0 if fb.in_contact else near
         if fb.in_contact:  # feeling the obstacle: slow down, aim at the true opening
             self.rho = self.contact_pace
             self.alpha = max(0.0, self.alpha - dt / 0.2)
@@ -278,7 +307,7 @@ class Operator:
             self.rho = 1.0
             self.alpha = min(1.0, self.alpha + dt / 3.0)
         # and never lets the aim run ahead of where the tool is (a hand held at a wall waits)
-        lead = float(np.linalg.norm(self.ref - np.asarray(fb.proxy[:3])))
+        lead = float(np.linalg.norm(self.ref - np.asarray(fb.proxy[:kk])))
         self.rho *= float(np.clip(2.0 - lead / self.max_lead, 0.0, 1.0))
         if len(fb.pull) == 6 and fb.in_contact:  # the wrist yields to the felt torque
             self.wrist += dt * (wh * np.asarray(fb.pull[3:], dtype=float) - self.wrist / 0.5)
@@ -301,22 +330,25 @@ class Operator:
         self.v += self.kp * (r - self.p) - self.kd * self.v + self.accel * dt
         self.p = self.p + self.v * dt
         self.dr = self.dr * self.decay + np.asarray(pl["noise"][k % pl["n"]])
-        self.s_lag += self.lag_a * (self.s - self.s_lag)
-        i, frac = locate(pl["cum"], np.array([self.s_lag]))
-        quat = slerp(pl["Qa"][i[0]], pl["Qa"][i[0] + 1], frac)[0]
         t = k * dt
         trem = (pl["amps"] * np.sin(2 * np.pi * pl["freqs"] * t + pl["phases"])).sum(axis=0) * 0.8 + self.dr * 0.3
         if self.s >= total:
             self.docked += dt
         fade = float(np.clip(1.0 - self.docked / pl["settle"], 0.0, 1.0)) if pl["settle"] > 0 else 0.0
-        out = np.empty(7)
-        shake = self.route.tremor * fade * trem[:3]
+        kk = pl["k"]
+        shake = self.route.tremor * fade * trem[:kk]
         inward = float(shake @ self.normal)
         if self.guard > 0 and inward < 0:
             shake -= self.guard * inward * self.normal
+        self.k += 1
+        done = self.docked >= pl["settle"]
+        if not self.se3:
+            return self.space.enforce_bounds(self.p + shake), marks, done
+        self.s_lag += self.lag_a * (self.s - self.s_lag)
+        i, frac = locate(pl["cum"], np.array([self.s_lag]))
+        quat = slerp(pl["Qa"][i[0]], pl["Qa"][i[0] + 1], frac)[0]
+        out = np.empty(7)
         out[:3] = self.p + shake
         rot = quat_from_rotvec(self.wrist + self.route.rot_error * 0.3 * fade * trem[3:])
         out[3:] = quat_normalize(quat_mul(rot, quat))
-        self.k += 1
-        done = self.docked >= pl["settle"]
         return self.space.enforce_bounds(out), marks, done
