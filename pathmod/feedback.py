@@ -260,9 +260,16 @@ class Feedback:
         self._g = m.qpos0.copy()  # device, full qpos
         self._pull = np.zeros(len(dofs))
         self._grad = np.zeros(len(dofs))
-        self._ptrs = [m._address, self._d._address, self._dg._address, ctypes.addressof(self._cfg),
-                      self._p.ctypes.data, self._g.ctypes.data, None, ctypes.addressof(self._out),
-                      self._pull.ctypes.data, ctypes.addressof(self._memo), self._grad.ctypes.data]
+        # the call's arguments as ctypes objects, made once (converting eleven ints per call costs
+        # about 1 us); [6] is at_device, set per frame
+        self._args = [ctypes.c_void_p(a) for a in (
+            m._address, self._d._address, self._dg._address, ctypes.addressof(self._cfg), self._p.ctypes.data,
+            self._g.ctypes.data, 0, ctypes.addressof(self._out), self._pull.ctypes.data,
+            ctypes.addressof(self._memo), self._grad.ctypes.data)]
+        self._normal = np.ctypeslib.as_array(self._out.normal)  # a view: the result copies it
+        a0 = int(self._adr[0])
+        contiguous = np.array_equal(self._adr, np.arange(a0, a0 + len(self._adr)))
+        self._sel = slice(a0, a0 + len(self._adr)) if contiguous else self._adr  # the agent's qpos
         self._has_proxy = False
         self._at_device = False
         if start is not None:
@@ -317,15 +324,18 @@ class Feedback:
         self._g[self._adr] = q
         if not self._has_proxy:
             self._place_proxy()
-        ptrs = self._ptrs
-        ptrs[6] = int(self._at_device)
-        self._fn(*ptrs)
+        args = self._args
+        args[6].value = 1 if self._at_device else None
+        self._fn(*args)
         o = self._out
         self._at_device = bool(o.at_device)
-        return FeedbackResult(depth=o.depth, normal=np.array(o.normal), distance=o.distance,
-                              proxy=self._p[self._adr].copy(), in_contact=bool(o.in_contact),
-                              searches=o.searches, checks=o.checks, pull=self._pull.copy(), margin=self.margin,
-                              gradient=self._grad.copy())
+        # the dataclass's generated __init__ (a frozen one sets each field through
+        # object.__setattr__) costs more than the rest of the Python side of a frame
+        r = object.__new__(FeedbackResult)
+        r.__dict__.update(depth=o.depth, normal=self._normal.copy(), distance=o.distance,
+                          proxy=self._p[self._sel].copy(), in_contact=bool(o.in_contact), searches=o.searches,
+                          checks=o.checks, pull=self._pull.copy(), margin=self.margin, gradient=self._grad.copy())
+        return r
 
     # --- helpers ------------------------------------------------------------------------------
     def _input(self, q) -> np.ndarray:
