@@ -257,23 +257,32 @@ def test_distance_is_reported_within_the_margin_before_contact():
     assert seen_first is not None and seen_first < 801 - 100
 
 
+def brute_distance(scene, cap):
+    """q -> the smallest mj_geomDistance over all agent-world pairs (capped at ``cap``)."""
+    checker = scene.checker()
+    m, d = checker.model, mujoco.MjData(checker.model)
+    agent = [g for g in range(m.ngeom) if np.isin(m.geom_bodyid[g], scene.agent_bodies)]
+    world = [g for g in range(m.ngeom) if g not in agent]
+
+    def dist(q):
+        d.qpos[scene.qpos_adr] = q
+        mujoco.mj_kinematics(m, d)
+        return min(mujoco.mj_geomDistance(m, d, w, a, cap, None) for a in agent for w in world)
+    return dist
+
+
 @pytest.mark.parametrize("name", ["hook_rigid", "arm_shelf"])
 def test_distance_matches_mujoco_geom_distance(name):
     """Within the margin, the reported distance is the smallest mj_geomDistance over all
     agent-world pairs at the proxy (brute force), and inf beyond."""
     scene = load_scene(name)
     fb = Feedback(scene)
-    checker = scene.checker()
-    m, d = checker.model, mujoco.MjData(checker.model)
-    agent = [g for g in range(m.ngeom) if np.isin(m.geom_bodyid[g], scene.agent_bodies)]
-    world = [g for g in range(m.ngeom) if g not in agent]
+    dist = brute_distance(scene, fb.margin)
     device = dense(scene, scene.original_path().states, 0.2 * scene.resolution)
     compared = 0
     for q in device[::7]:
         r = fb.step(q)
-        d.qpos[scene.qpos_adr] = r.proxy
-        mujoco.mj_kinematics(m, d)
-        best = min(mujoco.mj_geomDistance(m, d, w, a, fb.margin, None) for a in agent for w in world)
+        best = dist(r.proxy)
         if best < fb.margin - 1e-9:
             assert r.distance == pytest.approx(max(best, 0.0), abs=1e-7)
             compared += 1
@@ -289,15 +298,7 @@ def test_gradient_is_how_fast_the_distance_grows(name):
     unit step, as finite differences of the brute-force distance say; zeros beyond the margin."""
     scene = load_scene(name)
     fb = Feedback(scene)
-    checker = scene.checker()
-    m, d = checker.model, mujoco.MjData(checker.model)
-    agent = [g for g in range(m.ngeom) if np.isin(m.geom_bodyid[g], scene.agent_bodies)]
-    world = [g for g in range(m.ngeom) if g not in agent]
-
-    def dist(q):
-        d.qpos[scene.qpos_adr] = q
-        mujoco.mj_kinematics(m, d)
-        return min(mujoco.mj_geomDistance(m, d, w, a, 10 * fb.margin, None) for a in agent for w in world)
+    dist = brute_distance(scene, 10 * fb.margin)
 
     def moved(q, dq):
         if scene.space.kind != "se3":

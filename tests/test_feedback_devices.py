@@ -98,25 +98,35 @@ def test_keyboard_integrates_from_the_proxy():
     scene = load_scene("walls")
     checker = scene.checker()
 
+    class Typing:
+        """The keyboard device with w typed every 10 ticks (key repeat) and d at tick 150."""
+
+        def __init__(self, dev, master):
+            self.dev, self.master, self.t = dev, master, 0
+
+        def __enter__(self):
+            self.dev.open()
+            return self
+
+        def __exit__(self, *exc):
+            self.dev.close()
+
+        def read(self):
+            keys = (b"w" if self.t % 10 == 0 else b"") + (b"d" if self.t == 150 else b"")
+            self.t += 1
+            if keys:  # wait until the terminal has the bytes
+                os.write(self.master, keys)
+                assert select.select([self.dev.fd], [], [], 5.0)[0]
+            return self.dev.read()
+
+        def feel(self, r):
+            self.dev.feel(r)
+
     def run(feedback: bool):
         master, slave = pty.openpty()
         try:
             dev = make_device("keyboard", scene, fd=slave, status=io.StringIO(), linear_speed=2.0)
-            fb = Feedback(scene) if feedback else None
-            raw, proxy = [], []
-            with dev:
-                for t in range(300):
-                    keys = (b"w" if t % 10 == 0 else b"") + (b"d" if t == 150 else b"")
-                    if keys:  # key repeat; wait until the terminal has the bytes
-                        os.write(master, keys)
-                        assert select.select([slave], [], [], 5.0)[0]
-                    c = dev.read()
-                    raw.append(c.q)
-                    if fb is not None:
-                        r = fb.step(c.q)
-                        dev.feel(r)
-                        proxy.append(r.proxy)
-            return np.array(raw), np.array(proxy)
+            return drive(scene, Typing(dev, master), feedback, limit=300)
         finally:
             os.close(master)
             os.close(slave)
