@@ -36,6 +36,8 @@ def cmd_teleop(args) -> int:
     from services.zenoh_config import DEFAULT_ROUTER, config_from_args, config_identity
     from .client import wait_for_recorder
     from .devices import DeviceError, make_device
+    from pathmod.realtime import RealtimeSettings
+
     from .teleop import teleop
     scene = load_scene(args.scene)
     conf = config_from_args(args, default_connect=(DEFAULT_ROUTER,))
@@ -71,7 +73,8 @@ def cmd_teleop(args) -> int:
             running.set()
             try:
                 teleop(session, dev, dev_id, args.prefix, stop, args.linger, history_seconds=args.history,
-                       stats=stats, feedback=not args.no_feedback)
+                       stats=stats, feedback=not args.no_feedback,
+                       realtime=RealtimeSettings() if args.realtime else None)
             except DeviceError as e:
                 raise CliError(str(e)) from None
     except KeyboardInterrupt:  # Ctrl-C (or SIGTERM) is how most sessions end
@@ -81,7 +84,8 @@ def cmd_teleop(args) -> int:
             signal.signal(sig, h)
         if "samples" in stats:  # the device ran: say what it sent, however it ended
             print(f"{dev_id}: {stats['samples']} samples at {stats.get('rate_hz', 0.0):.1f} Hz (nominal "
-                  f"{dev.rate_hz:g}), {stats.get('late_ticks', 0)} late ticks", flush=True)
+                  f"{dev.rate_hz:g}), {stats.get('late_ticks', 0)} late ticks"
+                  + (f" (loop: {stats['realtime']})" if "realtime" in stats else ""), flush=True)
     return 0
 
 
@@ -226,6 +230,9 @@ def register(sub, serve_sub) -> None:
     _add_device_options(p)
     p.add_argument("--no-feedback", action="store_true",
                    help="no collision feedback: no proxy stream, the device feels nothing (default: on)")
+    p.add_argument("--realtime", action="store_true",
+                   help="pace the device loop as a haptic loop: SCHED_FIFO when permitted, pinned to one CPU, memory "
+                        "locked, no collector pauses, spinning the last 200 us to each tick (pathmod.realtime)")
     _zargs(p)
     p.set_defaults(fn=cmd_teleop)
 

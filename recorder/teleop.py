@@ -160,29 +160,42 @@ class DeviceChannel:
 
 
 def run_loop(channels: list[DeviceChannel], rate_hz: float, stop: threading.Event | None = None,
-             linger: float = 1.0, on_tick=None, stats: dict | None = None) -> dict:
+             linger: float = 1.0, on_tick=None, stats: dict | None = None, realtime=None) -> dict:
     """Step every channel at ``rate_hz`` (absolute deadlines, so the average rate holds even when
     one tick is late) until all devices are done or ``stop`` is set; then keep serving history for
     ``linger`` seconds. Returns the achieved rate and how many ticks ran late; ``stats`` (a dict)
-    gets the same numbers even when an exception (Ctrl-C) ends the loop."""
+    gets the same numbers even when an exception (Ctrl-C) ends the loop. ``realtime`` (a
+    ``pathmod.realtime.RealtimeSettings``): pace the loop as a haptic loop (real-time priority,
+    pinned, memory locked, no collector pauses, sleep then spin to each tick; ``stats["realtime"]``
+    says what was granted); None: plain sleeps."""
+    from contextlib import nullcontext
+
+    from pathmod.realtime import RealtimeLoop
     stop = stop or threading.Event()
     stats = {} if stats is None else stats
     period = 1.0 / rate_hz
-    t0 = time.perf_counter()
     ticks, late = 0, 0
     active = list(channels)
+    pacer = RealtimeLoop(period, realtime) if realtime is not None else nullcontext()
+    t0 = time.perf_counter()
     try:
-        while active and not stop.is_set():
-            active = [c for c in active if c.step()]
-            ticks += 1
-            if on_tick:
-                on_tick(ticks)
-            deadline = t0 + ticks * period
-            delay = deadline - time.perf_counter()
-            if delay > 0:
-                time.sleep(delay)
-            elif delay < -period:
-                late += 1
+        with pacer:
+            if realtime is not None:
+                stats["realtime"] = pacer.describe()
+                t0 = pacer.t0 = time.perf_counter()  # entering (a full collection, locking memory) takes a while
+            while active and not stop.is_set():
+                active = [c for c in active if c.step()]
+                ticks += 1
+                if on_tick:
+                    on_tick(ticks)
+                deadline = t0 + ticks * period
+                delay = deadline - time.perf_counter()
+                if delay < -period:
+                    late += 1
+                elif realtime is not None:
+                    pacer.wait(deadline)
+                elif delay > 0:
+                    time.sleep(delay)
     finally:
         elapsed = time.perf_counter() - t0
         stats.update(ticks=ticks, seconds=elapsed, rate_hz=ticks / elapsed if elapsed > 0 else 0.0, late_ticks=late)
@@ -196,15 +209,15 @@ def run_loop(channels: list[DeviceChannel], rate_hz: float, stop: threading.Even
 
 def teleop(session, device, device_id: str, prefix: str = DEFAULT_PREFIX, stop=None, linger: float = 1.0,
            loss: LossSimulation | None = None, history_seconds: float = 60.0, stats: dict | None = None,
-           feedback: bool = True) -> dict:
+           feedback: bool = True, realtime=None) -> dict:
     """Open ``device``, publish it until it is done (or ``stop``), close everything. Returns (and
     fills in ``stats``, also when interrupted) the loop's numbers, ``samples`` and ``published``.
-    ``feedback``: run the collision feedback (the module docstring)."""
+    ``feedback``: run the collision feedback (the module docstring); ``realtime``: see run_loop."""
     stats = {} if stats is None else stats
     with device:
         ch = DeviceChannel(session, device, device_id, prefix, history_seconds, loss, feedback)
         try:
-            run_loop([ch], device.rate_hz, stop, linger, stats=stats)
+            run_loop([ch], device.rate_hz, stop, linger, stats=stats, realtime=realtime)
         finally:
             ch.close()
             stats.update(device=device_id, samples=ch.seq, published=ch.published)

@@ -7,6 +7,7 @@ import gc
 import os
 import time
 
+import numpy as np
 import pytest
 
 from pathmod.realtime import RealtimeLoop, RealtimeSettings
@@ -53,3 +54,29 @@ def test_bad_settings_are_clear_errors():
     with pytest.raises(ValueError, match="CPU"):
         with RealtimeLoop(1e-3, RealtimeSettings(priority=0, lock_memory=False, cpu=10 ** 6)):
             pass
+
+
+def test_the_teleop_loop_paced_as_a_haptic_loop():
+    """recorder.teleop.run_loop with ``realtime``: every channel stepped once per tick until it
+    is done, the granted pacing reported, and the process left as it was."""
+    from recorder.teleop import run_loop
+
+    class Channel:  # what run_loop needs of a DeviceChannel
+        def __init__(self, n):
+            self.n, self.times = n, []
+
+        def step(self):
+            self.times.append(time.perf_counter())
+            return len(self.times) < self.n
+
+        def _heartbeat(self):
+            pass
+
+    chans = [Channel(200), Channel(120)]
+    affinity = os.sched_getaffinity(0)
+    stats = run_loop(chans, 1000.0, linger=0.0, realtime=RealtimeSettings(lock_memory=False))
+    assert [len(c.times) for c in chans] == [200, 120] and stats["ticks"] == 200
+    assert "CPU" in stats["realtime"] and os.sched_getaffinity(0) == affinity and gc.isenabled()
+    t = np.array(chans[0].times)
+    # after the first, each tick starts at or after its deadline (absolute, 1 ms apart)
+    assert np.all(t[1:] >= t[0] + np.arange(1, 200) * 1e-3 - 1e-3)
