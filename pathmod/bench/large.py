@@ -1,7 +1,7 @@
 """``pathmod bench large``: repair on the large mesh problem against OMPL's simplifier.
 
 The problem is the synthetic Apartment (``pathmod.bench.apartment``, written into a temporary
-folder: the real Apartment is not installed here): 3.9 MB of COLLADA, a piano among rooms, the
+folder: the real Apartment is not installed here; ``--scenes FILE.cfg`` takes another problem): 3.9 MB of COLLADA, a piano among rooms, the
 operator-like input ``noisy_path(scene, 0)`` (colliding nodes and invalid edges). Every method
 gets the same input and the same checker (the scene's default: FCL at the default resolution):
 
@@ -53,7 +53,8 @@ def run(args) -> int:
     seeds = 2 if quick else (getattr(args, "seeds", None) or 5)
     time_limit = 20.0
     with tempfile.TemporaryDirectory() as tmp:
-        cfg = write_apartment(os.path.join(tmp, "apartment"))
+        given = getattr(args, "scenes", None)  # the real Apartment.cfg, where it is at hand
+        cfg = given.split(",")[0] if given else write_apartment(os.path.join(tmp, "apartment"))
         res = run_scene(cfg, seeds, time_limit, ("pathmod", "ompl-repair"), log=lambda s: print(s, flush=True))
         mem = peak_rss(cfg)
     print()

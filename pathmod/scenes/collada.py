@@ -280,8 +280,7 @@ def unique_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     s = a[order]
     new = np.concatenate([[True], np.any(s[1:] != s[:-1], axis=1)])
     group = np.cumsum(new) - 1
-    first = np.full(int(group[-1]) + 1, len(a), np.int64)
-    np.minimum.at(first, group, order)  # the earliest row of each group
+    first = order[new]  # lexsort is stable: a group's first sorted row is its earliest
     rank = np.empty_like(first)
     rank[np.argsort(first, kind="stable")] = np.arange(len(first))  # groups in first-occurrence order
     inv = np.empty(len(a), np.int64)
