@@ -46,7 +46,12 @@ def _summary(rec, store: str, device: str, timeout: float = 120.0) -> dict:
     ep = _wait(lambda: [e for e in list(rec.done.values()) if e.get("device") == device] or None, timeout,
                f"{device}'s episode to finish")[0]
     with open(os.path.join(store, ep["episode"], "summary.json")) as f:
-        return json.load(f)
+        s = json.load(f)
+    from .finalize import load_episode
+    seqs = load_episode(os.path.join(store, ep["episode"], "episode.rec"))["seqs"]
+    # what is on disk: the episode file's sequence numbers, each once, from 0
+    s["on_disk"] = len(seqs) if list(seqs) == list(range(len(seqs))) else -1
+    return s
 
 
 def partition_episode(store: str, kind: str = "netns", hold: float = 10.0, before: float = 2.0,
@@ -103,7 +108,7 @@ def partition_episode(store: str, kind: str = "netns", hold: float = 10.0, befor
                 sent = samples_sent(out, device)
                 s = _summary(rec, store, device)
                 return {"kind": kind, "hold_s": t_heal - t_cut,
-                        "sent": sent, "samples": s["samples"], "lost": s["lost"], "missing": sent - s["samples"],
+                        "sent": sent, "samples": s["samples"], "on_disk": s["on_disk"], "lost": s["lost"], "missing": sent - s["samples"],
                         "recovered": s["recovered"], "status": s["status"], "back_s": back,
                         "lease_expired": links.reconnects > reconnects, "device_restarts": rec.counters["device_restarts"]}
             finally:
@@ -183,7 +188,7 @@ def router_restart(store: str, rounds: int = 1, streaming: bool = True, down: fl
                     t.join(120)
                     ch.close()
                     s = _summary(rec, store, ch.id)
-                    out.update(sent=ch.seq, samples=s["samples"], lost=s["lost"], missing=ch.seq - s["samples"],
+                    out.update(sent=ch.seq, samples=s["samples"], on_disk=s["on_disk"], lost=s["lost"], missing=ch.seq - s["samples"],
                                recovered=s["recovered"], status=s["status"])
             finally:
                 if ch is not None and t is not None and t.is_alive():

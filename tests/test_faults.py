@@ -100,6 +100,7 @@ def test_a_router_restart_mid_episode_loses_nothing(tmp_path):
 def _assert_whole(r):
     assert r["status"] == "complete" and r["lost"] == 0, r
     assert r["samples"] == r["sent"], r  # every sample the device published is in the episode
+    assert r["on_disk"] == r["sent"], r  # its file holds sequence numbers 0..sent-1, each once
     assert r["device_restarts"] == 0, r
 
 
