@@ -163,15 +163,18 @@ class Streams:
         """Make room in a full table: drop the longest-silent stream with nothing to record; else
         end the recording (interrupted: stored and finalised, never discarded) of the longest-
         silent device that holds no liveliness token and has been silent ``EVICT_SILENT`` s,
-        which no real device is: a flood of started episodes under fresh device ids."""
+        which no real device is (a flood of started episodes under fresh device ids), or that
+        has been silent ``device_expiry`` s, token or not."""
         idle = [st for st in self.streams.values() if st.episode is None and not st.closing]
         if idle:
             self._drop_stream(min(idle, key=lambda st: st.last_rx))
             return True
         now = time.monotonic()
-        orphans = sorted((st for st in self.streams.values() if st.episode is not None
-                          and st.device not in self._tokens and now - st.last_rx > EVICT_SILENT),
-                         key=lambda st: st.last_rx)
+        # a real device sends every tick: one silent this long with its token up is hung (or
+        # a flood that declared tokens too)
+        orphans = sorted((st for st in self.streams.values() if st.episode is not None and (
+            now - st.last_rx > self.s.device_expiry or st.device not in self._tokens and now - st.last_rx > EVICT_SILENT)),
+            key=lambda st: st.last_rx)
         for st in orphans[:8]:  # one whose episode finishes at once (nothing missing) frees its place
             self._stop_episode(st, st.max_seq, interrupted=True)
             self.counters["evicted_episodes"] += 1
@@ -179,8 +182,8 @@ class Streams:
                 continue
             self._drop_stream(st)
             if self.counters["evicted_episodes"] == 1 or self.counters["evicted_episodes"] % 1000 == 0:
-                self.errors.append(f"table full: ended {self.counters['evicted_episodes']} silent recording(s) of "
-                                   "devices without a liveliness token, to make room")
+                self.errors.append(f"table full: ended {self.counters['evicted_episodes']} silent recording(s) "
+                                   "(no liveliness token, or silent for device_expiry) to make room")
             return True
         return False
 

@@ -143,9 +143,38 @@ def test_a_flood_of_device_ids_does_not_lock_out_a_real_operator(net):
     assert rec.counters["evicted_episodes"] >= 1
     # (the longest silent go first: the first flood's, from one session, or the third's, whichever
     # the recorder drained sooner: both are started episodes of devices that hold no token)
-    ended = [e for e in list(rec.done.values()) if e.get("device", "").startswith(("flood-", "flood3-"))]
-    assert ended and all(e["status"] == "interrupted" and e["samples"] == 1 for e in ended)
+    ended = wait_for(lambda: [e for e in list(rec.done.values())
+                              if e.get("device", "").startswith(("flood-", "flood3-"))] or None)
+    assert all(e["status"] == "interrupted" and e["samples"] == 1 for e in ended)  # the finisher wrote them
     print(f"flood of 1000 ids sent in {burst * 1000:.0f} ms; {rec.counters['evicted_episodes']} flood episodes ended")
+
+
+@pytest.mark.parametrize("net", [{"live_repair": False, "device_expiry": 1.0}], indirect=True)
+def test_a_flood_that_declares_tokens_too_gives_way_once_silent(net):
+    """Attack 6 with a liveliness token declared for each flooding id: 1,100 started episodes
+    fill the table and their tokens stay up. Once they have been silent ``device_expiry`` (1 s
+    here, 60 s by default), a full table ends them to make room, and a real operator records its
+    whole episode (what it sent before its stream was taken comes from its history)."""
+    rec, evil = net["rec"], net["evil"]
+    sc = load_scene("walls")
+    tokens = [evil.liveliness().declare_token(Keys().alive(f"floodT-{i}", "teleop")) for i in range(1100)]
+    try:
+        wait_for(lambda: sum(1 for d in list(rec._tokens) if d.startswith("floodT-")) >= 1000)
+        for i in range(1100):
+            dev = f"floodT-{i}"
+            info = messages.device_info(dev, "walls", sc.space.describe(), 1000.0, "x", "x", run=1)
+            evil.put(Keys().teleop(dev, "state"), messages.encode_sample(
+                dev, 0, 0, 0, sc.start, 0, [{"event": "start", "info": info}], 1),
+                attachment=os.urandom(16), congestion_control=BLOCK)
+        wait_for(lambda: rec.counters["received"] >= 1100)
+        assert sum(1 for st in list(rec.streams.values()) if st.episode is not None) >= 990  # full of recordings
+        stats = teleop(net["dev"], make_device("scripted", sc, seed=1, duration=2.5), "real-operator", linger=1.5)
+        ep = done(rec, "real-operator")
+        assert ep["samples"] == stats["samples"] and ep["lost"] == 0 and ep["status"] == "complete"
+        assert rec.counters["evicted_episodes"] >= 1
+    finally:
+        for t in tokens:
+            t.undeclare()
 
 
 @pytest.mark.parametrize("scene", ["/etc/passwd", "../x", "walls/../../etc/passwd"])
