@@ -12,7 +12,8 @@ checker (the scene's default checker at the scene's resolution) for every method
 
 A run is *accepted* when our checker finds it starts at the start, ends at the goal, has no
 colliding node and no invalid edge, and passes the strict (4x finer) re-check. OMPL runs one
-process per seed (its RNG can only be seeded before the first draw): ``benchmarks/ompl_runner.py``.
+process per seed (its RNG can only be seeded before the first draw, and not with 0, so our seed k is
+OMPL's k + 1): ``benchmarks/ompl_runner.py``.
 On jointed arms (arm_shelf, jaco_shelf, pusher_table) OMPL plans in a ``RealVectorStateSpace``
 over the joints' bounds with the same checker and motion resolution: the joint-space peer.
 Prints one table per scene and writes JSON (every run).
@@ -61,7 +62,8 @@ def _ompl(scene_name: str, path_file: str, seed: int, time_limit: float,
     env = child_env()
     limit = 3 * time_limit + 120  # both OMPL runs are bounded by time_limit; this is for hangs
     try:
-        r = subprocess.run([sys.executable, "-m", "benchmarks.ompl_runner", scene_name, path_file, str(seed),
+        # OMPL's RNG takes no seed 0 (it warns and uses 1): our seed k is OMPL's k + 1
+        r = subprocess.run([sys.executable, "-m", "benchmarks.ompl_runner", scene_name, path_file, str(seed + 1),
                             str(time_limit), ",".join(runs)], capture_output=True, text=True, cwd=ROOT, env=env,
                            timeout=limit)
     except subprocess.TimeoutExpired:

@@ -12,6 +12,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from .path import Path
+from .search_checks import pairs_valid
 
 
 @dataclass(frozen=True)
@@ -35,6 +36,18 @@ def end_tolerance(space, resolution: float) -> float:
     return max(float(resolution), 1e-12 * space.extent)
 
 
+def known_edges_valid(checker, q: np.ndarray, nodes_ok: np.ndarray, known, resolution=None) -> np.ndarray:
+    """Per edge of ``q``: valid at ``resolution`` (default the checker's), checking only the
+    edges ``known`` does not mark as found valid before (``evaluate``)."""
+    if known is None:
+        return checker.edges_valid(q, resolution, nodes=nodes_ok)
+    ok = nodes_ok[:-1] & nodes_ok[1:]
+    todo = np.flatnonzero(ok & ~np.asarray(known, bool))
+    if len(todo):
+        ok[todo] = pairs_valid(checker, q[todo], q[todo + 1], (resolution or checker.resolution,))
+    return ok
+
+
 def join_query(path: Path, start, goal, tol: float) -> Path:
     """``path`` with the query's exact start (goal) added before (after) an end that lies within
     ``tol`` of it but not on it; the new edge is an ordinary edge, checked as any other."""
@@ -49,14 +62,16 @@ def join_query(path: Path, start, goal, tol: float) -> Path:
 
 
 def evaluate(path: Path, checker, start=None, goal=None, resolution: float | None = None,
-             tol: float | None = None) -> PathMetrics:
-    """The paper's columns for ``path``; ``tol`` for its ends (default ``end_tolerance``)."""
+             tol: float | None = None, known: np.ndarray | None = None) -> PathMetrics:
+    """The paper's columns for ``path``; ``tol`` for its ends (default ``end_tolerance``).
+    ``known``: per edge, True where that very motion (same nodes, bit for bit) was found valid
+    at this resolution earlier in the same repair; those edges are not checked again."""
     q = path.states
     n = len(q)
     if n == 0:
         return PathMetrics(0.0, 0, 0, 0, 0, False)
     nodes_ok = checker.valid_batch(q)
-    edges_ok = checker.edges_valid(q, resolution, nodes=nodes_ok)
+    edges_ok = known_edges_valid(checker, q, nodes_ok, known, resolution)
     # runs of collision-free nodes joined by valid edges; colliding nodes belong to none.
     # A run starts at every valid node whose incoming edge is invalid (an edge touching a
     # colliding node is invalid, so this covers runs after colliding nodes too).

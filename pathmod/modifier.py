@@ -160,6 +160,56 @@ def apply_strategy(states: np.ndarray, strategy, settings: ModifierSettings, ctx
 TIME_BUDGET_REASON = "time budget ({:g} s) ran out"
 
 
+def _stage(name: str, k: int, path: Path, settings: ModifierSettings, checker, start, goal, deadline, scene,
+           coarse: bool = False):
+    """Post-processing stage ``name`` (the ``k``-th run) on ``path``: (candidate, its record, ctx)."""
+    ctx = Context(checker, np.random.default_rng([settings.seed, 1000 + k]), start, goal, deadline,
+                  _params(settings, name), scene=scene, coarse=coarse)
+    p0, t1 = checker.stats.states, time.perf_counter()
+    candidate = lookup("postprocess", name)(path, ctx)
+    return candidate, {"stage": name, "kept": True, "length_before": path.length(), "length_after": candidate.length(),
+                       "nodes_after": len(candidate), "checks": checker.stats.states - p0,
+                       "seconds": time.perf_counter() - t1}, ctx
+
+
+def _postprocess(path: Path, verdict: Verdict, settings: ModifierSettings, checker, start, goal, deadline, scene,
+                 evaluator):
+    """The accepted ``path`` through ``settings.postprocess``: (path, its verdict, one record per stage).
+
+    The stages run one after the other probing motions on the checker's grid alone
+    (``Context.coarse``), and the path evaluator judges the last path, in full, once: one check
+    of the result on both grids instead of one per stage and per probe. Should it reject that
+    path, the work is done again the strict way: the strategy's path is judged in full (its
+    verdict may have relied on ``Context.verified``), then each stage, checking both grids, is
+    judged as it runs; one whose path is rejected is discarded (``kept`` False) while the next
+    runs on the path before it."""
+    expired = lambda: deadline is not None and time.monotonic() > deadline  # noqa: E731
+    records, current, ctx = [], path, None
+    for k, name in enumerate(settings.postprocess):
+        if expired():
+            break  # the budget is spent: the accepted path as it is
+        current, rec, ctx = _stage(name, k, current, settings, checker, start, goal, deadline, scene, coarse=True)
+        records.append(rec)
+    full = lambda p: evaluator(p, Context(checker, np.random.default_rng(0), start, goal, deadline, scene=scene))  # noqa: E731
+    if ctx is None:  # no stage ran: the strategy's path, judged in full (see above)
+        return path, full(path), records
+    v = evaluator(current, ctx)
+    if v.accepted:
+        return current, v, records
+    records, current = [], path
+    verdict = full(path)
+    for k, name in enumerate(settings.postprocess):
+        if not verdict.accepted or expired():
+            break  # (the strategy's path, judged in full this time, is not accepted either)
+        candidate, rec, ctx = _stage(name, k, current, settings, checker, start, goal, deadline, scene)
+        v = evaluator(candidate, ctx)
+        rec["kept"] = v.accepted  # a stage that broke the path is discarded, never returned
+        records.append(rec)
+        if v.accepted:
+            current, verdict = candidate, v
+    return current, verdict, records
+
+
 def modify(path: Path, checker, settings: ModifierSettings | None = None, start=None, goal=None,
            scene=None) -> ModifyResult:
     """Run the generic modifier. ``start``/``goal`` default to the path's first and last nodes."""
@@ -173,12 +223,16 @@ def modify(path: Path, checker, settings: ModifierSettings | None = None, start=
         goal = path.states[-1] if goal is None else goal
     evaluator = lookup("path_evaluator", settings.path_evaluator)
     attempts: list[Attempt] = []
+    # edges found valid on both grids during the strategies, so that their path verdict does
+    # not check them again; kept only when post-processing follows, whose last path the
+    # evaluator then judges in full (the returned path is always checked edge by edge)
+    verified = set() if settings.postprocess else None
     current = path
     result_path, verdict, used = path, None, None
     for k, name in enumerate(settings.strategies):
         strategy = lookup("strategy", name)(_params(settings, name))
         ctx = Context(checker, np.random.default_rng([settings.seed, k]), start, goal, deadline,
-                      _params(settings, name), scene=scene)
+                      _params(settings, name), scene=scene, verified=verified)
         a0, t1 = checker.stats.states, time.perf_counter()
         src = current if settings.fallback_input == "previous" else path
         if len(src) == 0:
@@ -200,23 +254,10 @@ def modify(path: Path, checker, settings: ModifierSettings | None = None, start=
     if used is None and expired and verdict is not None:
         verdict.reasons.append(TIME_BUDGET_REASON.format(settings.time_budget))
     post = []
-    if used is not None:
-        for name in settings.postprocess:
-            if deadline is not None and time.monotonic() > deadline:
-                break  # the budget is spent: the accepted path as it is
-            fn = lookup("postprocess", name)
-            ctx = Context(checker, np.random.default_rng([settings.seed, 1000 + len(post)]), start, goal, deadline,
-                          _params(settings, name), scene=scene)
-            p0, t1 = checker.stats.states, time.perf_counter()
-            candidate = fn(result_path, ctx)
-            v = evaluator(candidate, ctx)
-            kept = v.accepted  # a stage that broke the path is discarded, never returned
-            post.append({"stage": name, "kept": kept, "length_before": result_path.length(),
-                         "length_after": candidate.length(), "nodes_after": len(candidate),
-                         "checks": checker.stats.states - p0, "seconds": time.perf_counter() - t1})
-            if kept:
-                result_path, verdict = candidate, v
-    return ModifyResult(result_path, used is not None, attempts, used, post, verdict,
+    if used is not None and settings.postprocess:
+        result_path, verdict, post = _postprocess(result_path, verdict, settings, checker, start, goal, deadline,
+                                                  scene, evaluator)
+    return ModifyResult(result_path, used is not None and verdict.accepted, attempts, used, post, verdict,
                         checker.stats.states - s0, checker.stats.edges - e0, time.perf_counter() - t0)
 
 

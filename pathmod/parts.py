@@ -120,6 +120,14 @@ class Context:
     report: NodeReport | None = None  # step 1's answer on ``states``
     scene: Any = None
     segments: list | None = None  # step 2's answer on ``states`` (a strategy need not segment again)
+    # edges (``search_checks.edge_keys``) found valid on both grids earlier in this repair; a
+    # part that checks an edge that way may add it, and the path evaluator does not check
+    # those again (None: no memory, everything is checked)
+    verified: set | None = None
+    # the caller checks the result on both grids itself (and redoes the work with this False if
+    # it fails), so a post-processing stage may probe on the checker's grid alone
+    # (``search_checks.Coarse``)
+    coarse: bool = False
 
     @property
     def space(self):

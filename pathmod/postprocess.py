@@ -27,7 +27,8 @@ import numpy as np
 
 from .parts import Context, make_params, param, register
 from .path import Path, arc_lengths, locate
-from .validity.motion import edge_valid, motion_valid, quick_then_full
+from .search_checks import Coarse, Strict, new_edges_valid, pairs_valid
+from .validity.motion import edge_valid, motion_valid
 
 
 def _params(cls, ctx: Context, name: str):
@@ -49,9 +50,12 @@ class ShortcutParams:
     time_limit: float = param(10.0, 1e-3, 3600)  # seconds: a safety net (results should not depend on machine speed)
 
 
-def greedy_shortcut(q: np.ndarray, checker, deadline: float = float("inf")) -> np.ndarray:
+def greedy_shortcut(q: np.ndarray, checker, deadline: float = float("inf"), motions=None) -> np.ndarray:
     """From each kept node, jump to a far node with a valid straight motion (doubling search,
-    then bisection back to the first failure): O(n log n) motion checks."""
+    then bisection back to the first failure): O(n log n) motion checks. Probes are checked on
+    the checker's grid; each jump is then checked on both unless ``motions`` is
+    ``search_checks.Coarse`` (a caller that verifies the result itself)."""
+    strict = motions is None or motions.strict
     n = len(q)
     if n < 3:
         return q
@@ -75,7 +79,7 @@ def greedy_shortcut(q: np.ndarray, checker, deadline: float = float("inf")) -> n
                 good = mid
             else:
                 bad = mid
-        while good > i + 1 and not motion_valid(checker, q[i], q[good]):
+        while strict and good > i + 1 and not motion_valid(checker, q[i], q[good]):
             good = i + 1 + (good - i - 1) // 2  # the strict states failed: back off
         out.append(good)
         i = good
@@ -84,11 +88,29 @@ def greedy_shortcut(q: np.ndarray, checker, deadline: float = float("inf")) -> n
     return q[out]
 
 
+def _lazily(search, q: np.ndarray, ctx: Context) -> np.ndarray:
+    """``search(motions)``'s result, probing on the checker's grid alone (``Coarse``); its new
+    edges are then checked on both grids, and if one fails, it runs again on ``Strict`` with the
+    same random draws, so the result is valid and strict-valid by construction, deterministically.
+    With ``ctx.coarse`` the caller checks the result itself: no check here."""
+    checker, rng = ctx.checker, ctx.rng
+    if ctx.coarse:
+        return search(Coarse(checker))
+    state = rng.bit_generator.state
+    out = search(Coarse(checker))
+    if new_edges_valid(checker, q, out):
+        return out
+    rng.bit_generator.state = state
+    return search(Strict(checker))
+
+
 def random_shortcut(q: np.ndarray, checker, rng, max_steps: int, max_empty: int,
-                    deadline: float = float("inf")) -> np.ndarray:
+                    deadline: float = float("inf"), motions=None) -> np.ndarray:
     """OMPL's shortcutPath: two random points on the path; if the straight motion between them
-    is valid and shorter, it replaces the piece between them."""
+    is valid and shorter, it replaces the piece between them. ``motions``: how probes are
+    checked (``search_checks.Strict`` by default)."""
     space = checker.space
+    motions = motions or Strict(checker)
     empty = 0
     min_gain = 1e-3 * float(np.sum(space.distance_many(q[:-1], q[1:]))) if len(q) > 1 else 0.0
     for _ in range(max_steps):
@@ -113,8 +135,8 @@ def random_shortcut(q: np.ndarray, checker, rng, max_steps: int, max_empty: int,
         if space.distance(a, b) >= old_len - min_gain:  # not worth its motion checks
             empty += 1
             continue
-        ok = quick_then_full(checker, a, b)
-        ok = ok and (not left or motion_valid(checker, q[i], a)) and (not right or motion_valid(checker, b, q[j + 1]))
+        ok = motions.probe(a, b)
+        ok = ok and (not left or motions.valid(q[i], a)) and (not right or motions.valid(b, q[j + 1]))
         if not ok:
             empty += 1
             continue
@@ -129,10 +151,11 @@ def shortcut(path: Path, ctx: Context) -> Path:
     p = _params(ShortcutParams, ctx, "shortcut")
     deadline = ctx.deadline_within(p.time_limit)
     q = path.states
-    if p.greedy:
-        q = greedy_shortcut(q, ctx.checker, deadline)
-    q = random_shortcut(q, ctx.checker, ctx.rng, p.max_steps, p.max_empty_steps, deadline)
-    return Path(q, path.space, dict(path.metadata))
+
+    def search(motions):
+        out = greedy_shortcut(q, ctx.checker, deadline, motions) if p.greedy else q
+        return random_shortcut(out, ctx.checker, ctx.rng, p.max_steps, p.max_empty_steps, deadline, motions)
+    return Path(_lazily(search, q, ctx), path.space, dict(path.metadata))
 
 
 # --- partial shortcut ----------------------------------------------------------------
@@ -202,23 +225,27 @@ def reduce_vertices(path: Path, ctx: Context) -> Path:
     p = _params(ReduceVerticesParams, ctx, "reduce-vertices")
     deadline = ctx.deadline_within(p.time_limit)
     checker, rng = ctx.checker, ctx.rng
-    q = path.states
-    steps = p.max_steps or len(q)
-    max_empty = p.max_empty_steps or len(q)
-    empty = 0
-    for _ in range(steps):
-        n = len(q)
-        if n < 3 or empty >= max_empty or time.monotonic() > deadline:
-            break
-        reach = max(2, int(p.range_ratio * n))
-        i = int(rng.integers(n - 2))
-        j = int(rng.integers(i + 2, min(n - 1, i + reach) + 1))
-        if motion_valid(checker, q[i], q[j]):
-            q = np.vstack([q[:i + 1], q[j:]])
-            empty = 0
-        else:
-            empty += 1
-    return Path(q, path.space, dict(path.metadata))
+    q0 = path.states
+
+    def search(motions):
+        q = q0
+        steps = p.max_steps or len(q)
+        max_empty = p.max_empty_steps or len(q)
+        empty = 0
+        for _ in range(steps):
+            n = len(q)
+            if n < 3 or empty >= max_empty or time.monotonic() > deadline:
+                break
+            reach = max(2, int(p.range_ratio * n))
+            i = int(rng.integers(n - 2))
+            j = int(rng.integers(i + 2, min(n - 1, i + reach) + 1))
+            if motions.probe(q[i], q[j]):
+                q = np.vstack([q[:i + 1], q[j:]])
+                empty = 0
+            else:
+                empty += 1
+        return q
+    return Path(_lazily(search, q0, ctx), path.space, dict(path.metadata))
 
 
 # --- B-spline-style smoothing --------------------------------------------------------
@@ -304,17 +331,30 @@ def resample(path: Path, ctx: Context) -> Path:
             continue
         keep.append(q[k])
     keep.append(q[-1])
-    # split long edges
-    out = [keep[0]]
-    for a, b in zip(keep[:-1], keep[1:]):
+    # split long edges: every part of every split edge checked in one batch
+    keep = np.array(keep)
+    mids = {}
+    for k, (a, b) in enumerate(zip(keep[:-1], keep[1:])):
         d = space.distance(a, b)
         parts = int(np.ceil(d / spacing - 1e-9))
-        if parts >= 2 and d > 1.5 * spacing and time.monotonic() < deadline:
-            mids = space.interpolate(a, b, np.arange(1, parts) / parts)
-            chain = np.vstack([a[None], mids, b[None]])
-            if not p.check_splits or all(motion_valid(checker, x, y) for x, y in zip(chain[:-1], chain[1:])):
-                out.extend(mids)
-        out.append(b)
+        if parts >= 2 and d > 1.5 * spacing:
+            mids[k] = np.vstack([a[None], space.interpolate(a, b, np.arange(1, parts) / parts), b[None]])
+    if mids and p.check_splits and time.monotonic() < deadline:
+        chains = list(mids.values())
+        grids = (checker.resolution,) if ctx.coarse else None  # None: both (see _lazily for coarse)
+        ok = pairs_valid(checker, np.concatenate([c[:-1] for c in chains]), np.concatenate([c[1:] for c in chains]),
+                         grids)
+        owner = np.repeat(np.arange(len(chains)), [len(c) - 1 for c in chains])
+        bad = set(np.unique(owner[~ok]).tolist())
+        mids = {k: c[1:-1] for n, (k, c) in enumerate(mids.items()) if n not in bad}  # a failed edge stays whole
+    elif not p.check_splits:  # the caller judges the result at once (see ResampleParams)
+        mids = {k: c[1:-1] for k, c in mids.items()}
+    else:
+        mids = {}
+    out = [keep[0]]
+    for k in range(len(keep) - 1):
+        out.extend(mids.get(k, ()))
+        out.append(keep[k + 1])
     return Path(np.array(out), space, dict(path.metadata))
 
 

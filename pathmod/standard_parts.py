@@ -10,9 +10,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from .metrics import end_tolerance, evaluate
+from .metrics import end_tolerance, evaluate, known_edges_valid
 from .parts import Context, NodeReport, Segment, Verdict, register
 from .path import Path
+from .search_checks import edge_keys
 from .validity.motion import STRICT_FACTOR, path_motions_valid
 
 
@@ -41,7 +42,22 @@ def collision_and_strict_edges(states: np.ndarray, ctx: Context) -> NodeReport:
     if len(states) == 0:
         return NodeReport(np.zeros(0, bool), np.zeros(0, bool))
     nodes = ctx.checker.valid_batch(states)
-    return NodeReport(nodes, path_motions_valid(ctx.checker, states, nodes))
+    edges = path_motions_valid(ctx.checker, states, nodes)
+    remember(ctx, states, edges)
+    return NodeReport(nodes, edges)
+
+
+def remember(ctx: Context, states: np.ndarray, edges_ok: np.ndarray) -> None:
+    """Note the edges of ``states`` that ``edges_ok`` says passed both grids in ``ctx.verified``."""
+    if ctx.verified is not None and len(states) > 1:
+        ctx.verified.update(k for k, ok in zip(edge_keys(states), edges_ok) if ok)
+
+
+def _known(path: Path, ctx: Context) -> np.ndarray | None:
+    """Per edge of ``path``: whether it is in ``ctx.verified`` (None without a memory)."""
+    if not ctx.verified or len(path) < 2:
+        return None
+    return np.array([k in ctx.verified for k in edge_keys(path.states)])
 
 
 # --- 2. segmentation (Algorithm 2.1) -----------------------------------------------------
@@ -122,7 +138,8 @@ def modify_invalid(segment: Segment, ctx: Context) -> str:
 
 # --- 5. path evaluation (Algorithm 2.3) --------------------------------------------------
 def _verdict(path: Path, ctx: Context, need_edges: bool) -> Verdict:
-    m = evaluate(path, ctx.checker, ctx.start, ctx.goal)
+    known = _known(path, ctx)
+    m = evaluate(path, ctx.checker, ctx.start, ctx.goal, known=known)
     reasons = []
     if m.nodes == 0:
         reasons.append("empty path")
@@ -136,17 +153,20 @@ def _verdict(path: Path, ctx: Context, need_edges: bool) -> Verdict:
         reasons.append("does not start at the start")
     if m.nodes and ctx.goal is not None and sp.distance(path.states[-1], ctx.goal) > tol:
         reasons.append("does not end at the goal")
-    strict = strict_valid(path, ctx.checker)
+    strict = strict_valid(path, ctx.checker, known=known)
     return Verdict(not reasons, reasons, m, strict)
 
 
-def strict_valid(path: Path, checker, factor: float = STRICT_FACTOR) -> bool:
-    """OMPL's "correct solution strict": every node and edge valid at ``factor`` x finer resolution."""
+def strict_valid(path: Path, checker, factor: float = STRICT_FACTOR, known: np.ndarray | None = None) -> bool:
+    """OMPL's "correct solution strict": every node and edge valid at ``factor`` x finer
+    resolution (``known``: edges found valid on both grids before, not checked again)."""
     if len(path) == 0:
         return False
     q = path.states
     nodes = checker.valid_batch(q)
-    return bool(nodes.all() and checker.edges_valid(q, checker.resolution / factor, nodes=nodes).all())
+    if known is not None and factor != STRICT_FACTOR:
+        known = None  # what is known is the strict grid's answer, not this one's
+    return bool(nodes.all() and known_edges_valid(checker, q, nodes, known, checker.resolution / factor).all())
 
 
 @register("path_evaluator", "valid")

@@ -9,12 +9,20 @@ Kuffner and LaValle's RRT-Connect (ICRA 2000) grows one tree from each anchor an
   tuning per scene), a few uniformly in bounds; before sampling, each tree first tries to
   follow the hint itself (toward the hint nodes in order), which is all it takes when the
   operator was only a little off;
+- on jointed robots (joint space) the samples are uniform and no shifted hints are tried by
+  default (``joint_uniform_fraction``, ``joint_shift_fraction``): there the operator's path is
+  a weak guide (an arm's way around a shelf board leaves any tube around it), and RRT-Connect
+  between the anchors was 2-7x cheaper on the three real arms;
 - an extension that hits an obstacle keeps its last valid part, so the trees creep along
   obstacle surfaces into narrow passages (RRT-Connect's moves are in ``rrt_connect.py``; this
   module is the hint logic around them).
 
-Edges are checked at the checker's resolution and at the strict one (``validity.motion``).
-Each bridge is bounded by ``max_samples`` and ``time_limit`` (and the modifier's deadline). If a
+The search checks motions at the checker's resolution alone (``search_checks.Coarse``: early
+exit, about a fifth of the states of both grids); the bridge it finds is then verified at the
+checker's resolution and at the strict one (``validity.motion``); an edge of it that fails
+there is bridged again checking both grids throughout (``search_checks.Strict``), and if that
+fails, the whole search runs again that way, so a bridge is valid and strict-valid by
+construction either way. Each bridge is bounded by ``max_samples`` and ``time_limit`` (and the modifier's deadline). If a
 bridge fails, the segment is widened over its neighbouring invalid segments (or, at the path's
 ends, over more of the valid run) and bridged again, up to ``widen`` times; the segment note
 says so. A segment that still cannot be bridged is returned unchanged with ``fixed=False``.
@@ -31,10 +39,11 @@ from ..parts import Context, Segment, SegmentOutcome, Strategy, param, register
 from ..path import arc_lengths, locate
 from ..postprocess import greedy_shortcut
 from ..space import quat_conj, quat_mul, quat_normalize
-from ..standard_parts import anchors
-from ..validity.motion import chain_valid, motion_valid
+from ..standard_parts import anchors, remember
 from .retraction import RetractionParams, Retractor
 from .rrt_connect import REACHED, TRAPPED, RRTConnect, Tree, dedupe, join
+from ..validity.motion import path_motions_valid
+from ..search_checks import Coarse, Strict
 
 
 @dataclass(frozen=True)
@@ -43,8 +52,18 @@ class BridgeParams:
     # seconds per bridge attempt: a safety net only, so that results do not depend on the
     # machine's speed (the sample budget is what normally ends a failing attempt)
     time_limit: float = param(20.0, 1e-3, 3600)
-    uniform_fraction: float = param(0.1, 0, 1)  # share of samples drawn anywhere in bounds
-    shift_fraction: float = param(0.3, 0, 1)  # share of iterations that try the hint shifted as a whole
+    uniform_fraction: float = param(0.1, 0, 1)  # free body (SE(3)): share of samples drawn anywhere in bounds
+    shift_fraction: float = param(0.3, 0, 1)  # free body: share of iterations that try the hint shifted as a whole
+    # the same two on jointed robots (joint space): by default plain RRT-Connect between the
+    # anchors (after following the hint), because there the hint guides less: an arm's way
+    # around a shelf board leaves the tube around the operator's joint path, and a rigidly
+    # shifted joint path is rarely a fix (docs/strategies.md has the numbers)
+    joint_uniform_fraction: float = param(1.0, 0, 1)
+    joint_shift_fraction: float = param(0.0, 0, 1)
+    # searches per bridge, the shortest kept: an arm's ways around an obstacle can differ in
+    # length by a factor of two, and shortcutting never moves a path from one to the other
+    tries: int = param(1, 1, 16)  # free body
+    joint_tries: int = param(2, 1, 16)  # jointed robots
     retract: int = param(3, 0, 100)  # contact-guided corrections of a shifted hint (0: none)
     range_fraction: float = param(0.1, 1e-6, 1)  # longest extension, as a fraction of the space's extent
     widen: int = param(3, 0, 100)  # how many times a failing segment may be widened
@@ -52,17 +71,21 @@ class BridgeParams:
 
 
 class _Planner:
-    def __init__(self, ctx: Context, p: BridgeParams, deadline: float):
+    def __init__(self, ctx: Context, p: BridgeParams, deadline: float, motions):
         self.ctx, self.p, self.deadline = ctx, p, deadline
         self.space, self.checker = ctx.space, ctx.checker
-        self.rrt = RRTConnect(self.checker, p.range_fraction * self.space.extent, deadline)
+        self.motions = motions
+        joints = self.space.kind != "se3"
+        self.uniform = p.joint_uniform_fraction if joints else p.uniform_fraction
+        self.shift = p.joint_shift_fraction if joints else p.shift_fraction
+        self.rrt = RRTConnect(self.checker, p.range_fraction * self.space.extent, deadline, motions)
         self.extend, self.connect = self.rrt.extend, self.rrt.connect
         # contact-guided corrections of shifted hints, where the checker reports contacts
         self.retractor = Retractor(self.checker, RetractionParams()) if self.checker.supports_contacts else None
 
     def solve(self, qa, qb, hint: np.ndarray, rng: np.random.Generator) -> tuple[list | None, int]:
         """Nodes strictly between qa and qb (excluded), or None; and the samples used."""
-        if motion_valid(self.checker, qa, qb):
+        if self.motions.valid(qa, qb):
             return [], 0
         ta, tb = Tree(qa), Tree(qb)
         # 1. follow the hint: each tree extends toward the hint nodes in order (its own way)
@@ -76,8 +99,9 @@ class _Planner:
             if s2 == REACHED:
                 return join(ta, tb, tree, i, j), 0
         poly = np.vstack([qa[None], hint, qb[None]]) if len(hint) else np.vstack([qa, qb])
-        # 2. the hint's interior moved as a whole out of contact (an operator off by an offset)
-        if len(hint):
+        # 2. the hint's interior moved as a whole out of contact (an operator off by an offset);
+        # not where shifted hints are not tried at all (joint space, by default)
+        if len(hint) and self.shift > 0:
             chain = self._corrected(hint)
             if chain is not None:
                 got = self._through(ta, tb, chain)
@@ -91,7 +115,7 @@ class _Planner:
         samples, batch, portals = 0, [], []
         while samples < self.p.max_samples and time.monotonic() < self.deadline:
             samples += 1
-            if rng.random() < self.p.shift_fraction:
+            if rng.random() < self.shift:
                 chain = self._shifted(rng, poly, rmin, rmax)
                 if chain is not None:
                     portals.append(chain)
@@ -137,17 +161,12 @@ class _Planner:
         return self._corrected(chain)
 
     def _corrected(self, chain):
-        """``chain`` if valid, else up to ``p.retract`` rigid contact corrections of it."""
-        if chain_valid(self.checker, chain):
-            return chain
-        if self.retractor is None:
-            return None
+        """``chain`` if valid, else up to ``p.retract`` rigid contact corrections of it (None if
+        it stays invalid)."""
+        if self.retractor is None or self.p.retract == 0:
+            return chain if self.motions.chain(chain) else None
         travel = self.retractor.travel_dofs(chain[0], chain[-1])
-        for _ in range(self.p.retract):
-            chain = self.retractor.shift_chain(chain, travel)
-            if chain_valid(self.checker, chain):
-                return chain
-        return None
+        return self.retractor.correct(chain, travel, self.p.retract, strict=self.motions.strict)
 
     def _through(self, ta: Tree, tb: Tree, chain: np.ndarray):
         """Connect tree A to the chain's first node and tree B to its last: a solution or None."""
@@ -163,7 +182,7 @@ class _Planner:
     def _samples(self, rng, poly, cum, rmin, rmax, n):
         sp = self.space
         out = np.empty((n, sp.dim))
-        uni = rng.random(n) < self.p.uniform_fraction
+        uni = rng.random(n) < self.uniform
         out[uni] = sp.sample_uniform(rng, int(uni.sum()))
         k = int((~uni).sum())
         if k:
@@ -174,6 +193,33 @@ class _Planner:
             out[~uni] = sp.enforce_bounds(perturb(sp, rng, bases, rmin, rmax))
         return out
 
+
+
+def _strict(ctx: Context, p: BridgeParams, deadline: float, qa, qb, nodes: list, hint) -> tuple[list | None, int, str]:
+    """A coarse search's bridge made valid on both grids: (nodes, samples spent, note). Each
+    edge that fails the strict grid is bridged again on its own, checking both grids
+    throughout (two nearby valid nodes: usually a few samples); if one of those fails, the
+    whole search runs again that way."""
+    checker = ctx.checker
+    chain = np.array([qa, *nodes, qb])
+    ok = path_motions_valid(checker, chain)
+    remember(ctx, chain, ok)
+    if ok.all():
+        return nodes, 0, ""
+    out, used = [], 0
+    if checker.valid_batch(chain).all():
+        for k in range(len(chain) - 1):
+            if not ok[k]:
+                sub, n = _Planner(ctx, p, deadline, Strict(checker)).solve(chain[k], chain[k + 1], chain[k:k], ctx.rng)
+                used += n
+                if sub is None:
+                    break
+                out.extend(sub)
+            out.append(chain[k + 1])
+        else:
+            return dedupe(out[:-1]), used, f"{int((~ok).sum())} edge(s) re-bridged on the strict grid"
+    again, n = _Planner(ctx, p, deadline, Strict(checker)).solve(qa, qb, hint, ctx.rng)
+    return again, used + n, "searched again on both grids"
 
 
 def perturb(space, rng, qs: np.ndarray, rmin: float, rmax: float) -> np.ndarray:
@@ -222,13 +268,16 @@ class Bridge(Strategy):
                 return SegmentOutcome(states[segment.lo:segment.hi], False,
                                       f"no valid {which} to bridge from: the query's {which} is invalid or missing")
             deadline = ctx.deadline_within(p.time_limit)
-            planner = _Planner(ctx, p, deadline)
             hint = states[seg.lo:seg.hi]
-            nodes, n = planner.solve(np.asarray(qa, float), np.asarray(qb, float), hint, ctx.rng)
+            qa, qb = np.asarray(qa, float), np.asarray(qb, float)
+            nodes, n = self._search(ctx, deadline, qa, qb, hint)
+            if nodes is not None:
+                nodes, n2, how = _strict(ctx, p, deadline, qa, qb, nodes, hint)
+                n += n2
+                if how:
+                    notes.append(how)
             used += n
             if nodes is not None:
-                if p.simplify:  # the post-processing's greedy shortcut, on the bridge alone
-                    nodes = list(greedy_shortcut(np.array([qa, *nodes, qb]), ctx.checker, deadline)[1:-1])
                 out = np.array(head + list(nodes) + tail).reshape(-1, ctx.space.dim)
                 note = f"bridged {len(seg)} node(s) with {len(out)} in {n} sample(s)"
                 if w:
@@ -240,6 +289,27 @@ class Bridge(Strategy):
                 notes.append("out of time")
                 break
         return SegmentOutcome(states[segment.lo:segment.hi], False, "; ".join(notes) + "; not fixed")
+
+    def _search(self, ctx: Context, deadline: float, qa, qb, hint) -> tuple[list | None, int]:
+        """The coarse search's bridge (simplified): the shortest of ``tries`` searches (free body:
+        ``tries``; joints: ``joint_tries``), and the samples they used."""
+        p, coarse = self.params, Coarse(ctx.checker)
+        tries = p.joint_tries if ctx.space.kind != "se3" else p.tries
+        best, best_len, used = None, np.inf, 0
+        for _ in range(tries):
+            nodes, n = _Planner(ctx, p, deadline, coarse).solve(qa, qb, hint, ctx.rng)
+            used += n
+            if nodes is None:
+                break  # the budget is what one search may spend: no second try after a failure
+            chain = np.array([qa, *nodes, qb])
+            if p.simplify:  # the post-processing's greedy shortcut, on the bridge alone
+                chain = greedy_shortcut(chain, ctx.checker, deadline, coarse)
+            length = float(np.sum(ctx.space.distance_many(chain[:-1], chain[1:])))
+            if length < best_len:
+                best, best_len = list(chain[1:-1]), length
+            if not nodes:
+                break  # the direct motion: nothing is shorter
+        return best, used
 
     @staticmethod
     def _widened(segment: Segment, invalid: list, k: int | None, w: int, n: int) -> Segment | None:

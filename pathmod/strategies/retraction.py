@@ -24,6 +24,7 @@ import numpy as np
 from ..parts import Context, Segment, SegmentOutcome, Strategy, param, register
 from ..space import quat_from_rotvec, quat_mul, quat_normalize
 from ..standard_parts import anchors
+from ..search_checks import SPARSE_FACTOR
 from ..validity.motion import STRICT_FACTOR, edge_states, fine_resolution, motion_valid
 
 
@@ -62,6 +63,9 @@ class Retractor:
         self.own_collision = checker.contacts_from_model
         # by body: the checker's model may number geoms differently from scene.model
         self.agent_mask = np.isin(m.geom_bodyid, np.asarray(checker.scene.agent_bodies))
+        # a lone free joint (a rigid agent): its contact Jacobian rows have a closed form
+        free = [j for j in range(m.njnt) if int(m.jnt_bodyid[j]) in bodies]
+        self.free_joint = free[0] if len(free) == 1 and int(m.jnt_type[free[0]]) == 0 else None
 
     def _contacts(self, q: np.ndarray):
         """(depths, separating normals, points, agent geoms) at ``q``, with own kinematics at q
@@ -106,6 +110,46 @@ class Retractor:
         H = A.T @ A + 1e-9 * (1.0 + np.trace(A.T @ A)) * np.eye(A.shape[1])
         return self.w * np.linalg.solve(H, A.T @ b)
 
+    def steps(self, qs: np.ndarray) -> list:
+        """``step`` for many configurations: the same displacements, with the least-squares
+        problems of all of them solved at once (and, for a rigid agent, the contact Jacobian
+        rows in closed form instead of one ``mj_jac`` call per contact)."""
+        if self.free_joint is None:
+            return [self.step(q) for q in qs]
+        got, frames = [], []
+        body = self.m.jnt_bodyid[self.free_joint]
+        for k, q in enumerate(qs):
+            c = self._contacts(q)
+            if c is None:
+                continue
+            depth, normal, pos, _ = c
+            if len(depth) > self.max_contacts:  # the deepest ones carry the information
+                keep = np.argsort(-depth)[:self.max_contacts]
+                depth, normal, pos = depth[keep], normal[keep], pos[keep]
+            got.append((k, depth, normal, pos))
+            frames.append((self.d.xmat[body].copy(), self.d.xanchor[self.free_joint].copy()))
+        out = [None] * len(qs)
+        if not got:
+            return out
+        counts = np.array([len(g[1]) for g in got])
+        owner = np.repeat(np.arange(len(got)), counts)
+        depth, normal, pos = (np.concatenate([g[i] for g in got]) for i in (1, 2, 3))
+        R = np.array([f[0] for f in frames]).reshape(-1, 3, 3)
+        anchor = np.array([f[1] for f in frames])
+        # a free joint moves a point p at v + R w x (p - anchor) (v world, w body frame): the
+        # row of the contact normal n is [n, R^T ((p - anchor) x n)]
+        rot = np.einsum("mi,mij->mj", np.cross(pos - anchor[owner], normal), R[owner])
+        A = np.hstack([normal, rot]) * self.w
+        b = depth + self.margin
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        H = np.add.reduceat(A[:, :, None] * A[:, None, :], starts, axis=0)
+        g = np.add.reduceat(A * b[:, None], starts, axis=0)
+        H += (1e-9 * (1.0 + np.trace(H, axis1=1, axis2=2)))[:, None, None] * np.eye(6)
+        dq = self.w * np.linalg.solve(H, g[:, :, None])[:, :, 0]
+        for i, (k, *_rest) in enumerate(got):
+            out[k] = dq[i]
+        return out
+
     def apply(self, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
         qpos = self.checker.scene.full_qpos(q)
         qvel = np.zeros(self.m.nv)
@@ -122,20 +166,41 @@ class Retractor:
             q = self.apply(q, dq)
         return q, self.checker.is_valid(q)
 
-    def shift_chain(self, chain: np.ndarray, travel: np.ndarray | None = None, samples: int = 12) -> np.ndarray:
-        """One rigid correction of a whole chain of nodes: the mean retraction step of (up to
-        ``samples``) colliding states along it, without its component along ``travel`` (a dof
-        direction), applied to every node. Moves a chain that is off by an offset into a gap."""
+    def correct(self, chain: np.ndarray, travel: np.ndarray | None, iterations: int, strict: bool = True,
+                samples: int = 12) -> np.ndarray | None:
+        """``chain`` (nodes of a path) moved by up to ``iterations`` rigid corrections until it is
+        valid: every node and every state of the checker's grid and, if ``strict``, the strict
+        one; None if it is still invalid after them. Each correction is the mean retraction step
+        of (up to ``samples``) colliding states along the chain, without its component along
+        ``travel`` (a dof direction), applied to every node: it moves a chain that is off by an
+        offset into a gap. One look at the chain's states per iteration: a sparse grid first
+        (most chains collide there), the full grids only when it is clean."""
         checker, sp = self.checker, self.checker.space
-        both = (checker.resolution, fine_resolution(checker))
-        dense = np.vstack([chain, edge_states(sp, chain, np.arange(len(chain) - 1), both)[0]])
-        bad = np.flatnonzero(~checker.valid_batch(dense))
-        if len(bad) == 0:
-            return chain
-        pick = bad[np.linspace(0, len(bad) - 1, min(samples, len(bad))).astype(int)]
-        steps = [d for d in (self.step(dense[i]) for i in pick) if d is not None]
+        grids = (checker.resolution, fine_resolution(checker)) if strict else (checker.resolution,)
+        edges = np.arange(len(chain) - 1)
+        for i in range(iterations + 1):
+            dense = np.vstack([chain, edge_states(sp, chain, edges, (SPARSE_FACTOR * checker.resolution,))[0]])
+            bad = np.flatnonzero(~checker.valid_batch(dense))
+            if len(bad) == 0:
+                dense = edge_states(sp, chain, edges, grids)[0]
+                bad = np.flatnonzero(~checker.valid_batch(dense))
+                if len(bad) == 0:
+                    return chain
+            if i == iterations:
+                return None
+            chain = self._shifted(chain, dense[bad], travel, samples)
+            if chain is None:
+                return None
+        return None
+
+    def _shifted(self, chain: np.ndarray, colliding: np.ndarray, travel, samples: int) -> np.ndarray | None:
+        """``chain`` moved by the mean retraction step of (up to ``samples`` of) ``colliding``,
+        as far as the deepest needs (None: no step to take)."""
+        sp = self.checker.space
+        pick = colliding[np.linspace(0, len(colliding) - 1, min(samples, len(colliding))).astype(int)]
+        steps = [d for d in self.steps(pick) if d is not None]
         if not steps:
-            return chain
+            return None
         dq = np.mean(steps, axis=0)
         big = max(np.linalg.norm(s) for s in steps)
         if travel is not None and np.linalg.norm(travel) > 0:
@@ -143,7 +208,7 @@ class Retractor:
             dq = dq - (dq @ u) * u
         norm = np.linalg.norm(dq)
         if norm < 1e-12:
-            return chain
+            return None
         dq *= big / norm  # move as far as the deepest state needs, in the mean direction
         if sp.kind == "se3":  # mj_integratePos for a free joint, vectorised: p += v, q = q * exp(w)
             out = np.empty_like(chain)

@@ -3,8 +3,9 @@
 Kuffner and LaValle, "RRT-Connect: An efficient approach to single-query path planning" (ICRA
 2000). One change: an extension that hits an obstacle keeps its last valid part
 (``motion_last_valid``), backed off a little, so trees creep along obstacle surfaces into narrow
-passages. Every edge is checked at the checker's resolution and at the strict one
-(``validity.motion``). The sampling and the use of the operator's hint are bridge's (bridge.py).
+passages. Edges are checked by a ``search_checks`` policy: ``Strict`` (the checker's
+resolution and the strict one, ``validity.motion``) or ``Coarse`` (the checker's alone, for a
+search whose solution is verified afterwards). The sampling and the use of the operator's hint are bridge's (bridge.py).
 """
 
 from __future__ import annotations
@@ -13,7 +14,8 @@ import time
 
 import numpy as np
 
-from ..validity.motion import fine_resolution, motion_last_valid, motion_valid
+from ..validity.motion import fine_resolution
+from ..search_checks import Strict
 
 #: what ``extend`` did: blocked at once, moved part of the way, reached the target
 TRAPPED, ADVANCED, REACHED = 0, 1, 2
@@ -51,10 +53,12 @@ class Tree:
 
 class RRTConnect:
     """``extend`` and ``connect`` for one checker, with the longest extension ``step`` (space
-    distance units) and a ``deadline`` (``time.monotonic()``) that stops ``connect``."""
+    distance units), a ``deadline`` (``time.monotonic()``) that stops ``connect``, and the
+    ``motions`` policy (``search_checks.Strict`` by default)."""
 
-    def __init__(self, checker, step: float, deadline: float):
+    def __init__(self, checker, step: float, deadline: float, motions=None):
         self.checker, self.space = checker, checker.space
+        self.motions = motions or Strict(checker)
         self.range, self.deadline = step, deadline
         self.min_step = 2 * fine_resolution(checker)  # an extension shorter than this is not progress
 
@@ -64,15 +68,15 @@ class RRTConnect:
         if d < 1e-12:
             return REACHED, near
         q = target if d <= self.range else self.space.interpolate(tree.q[near], target, self.range / d)
-        ok, frac = motion_last_valid(self.checker, tree.q[near], q)
+        ok, frac = self.motions.last_valid(tree.q[near], q)
         if ok:
             return (REACHED if q is target else ADVANCED), tree.add(q, near)
         if frac * min(d, self.range) < self.min_step:
             return TRAPPED, near
         # keep the valid part, backed off a little from the obstacle; the shorter edge has its
-        # own discretisation, so it is checked again
+        # own discretisation, so it is checked again (``Strict``; a coarse search does not)
         q2 = self.space.normalize(self.space.interpolate(tree.q[near], q, frac * 0.9))
-        if not motion_valid(self.checker, tree.q[near], q2):
+        if not self.motions.backed_off(tree.q[near], q2):
             return TRAPPED, near
         return ADVANCED, tree.add(q2, near)
 

@@ -1,0 +1,116 @@
+"""How a search checks motions: at the checker's resolution while it searches, at both
+resolutions (``validity.motion``'s strict pair) only on what it keeps. Used by the bridge's
+RRT-Connect and hint portals (strategies/) and by the post-processing stages' random probes.
+
+A search (RRT-Connect, the bridge's hint portals) probes many motions and keeps a few. Checking
+every probe on both grids (the checker's and the 4x finer strict one) costs about 1.25x the
+strict grid's states per probe, five times what OMPL's planners pay (one grid). So searches run
+on ``Coarse`` (one grid, early exit) and the solution they return is verified on both grids
+(``validity.motion.path_motions_valid``); what fails that is searched again on ``Strict`` (both
+grids throughout), so the result is still valid and strict-valid by construction, and
+deterministic (bridge.py; a post-processing stage whose result fails runs again on ``Strict``
+with the same random draws, postprocess.py).
+
+Any state found invalid, on any grid, proves a motion invalid, so ``Coarse`` may also reject a
+chain on a sparser grid first (``chain``): most probed chains collide somewhere.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .validity.motion import (chain_valid, edge_last_valid, edge_states, edge_valid, edges_valid, motion_last_valid,
+                              motion_valid, path_motions_valid, quick_then_full)
+
+#: the sparser grid a coarse chain check tries first, as a multiple of the checker's resolution
+SPARSE_FACTOR = 4.0
+
+
+class Strict:
+    """Both grids on every motion (``validity.motion``'s two-resolution checks)."""
+    strict = True
+
+    def __init__(self, checker):
+        self.checker = checker
+
+    def valid(self, a, b) -> bool:
+        """Motion a -> b (``b`` included, ``a`` assumed valid)."""
+        return motion_valid(self.checker, a, b)
+
+    def probe(self, a, b) -> bool:
+        """``valid``, for a search whose probes mostly fail (shortcutting): the checker's grid
+        first, with early exit, then both."""
+        return quick_then_full(self.checker, a, b)
+
+    def last_valid(self, a, b) -> tuple[bool, float]:
+        return motion_last_valid(self.checker, a, b)
+
+    def backed_off(self, a, b) -> bool:
+        """Whether the motion a -> b, the part of a blocked motion that ``last_valid`` found valid
+        (shortened a little), is valid: its own discretisation differs, so it is checked again."""
+        return self.valid(a, b)
+
+    def chain(self, nodes) -> bool:
+        return chain_valid(self.checker, nodes)
+
+
+class Coarse(Strict):
+    """The checker's grid only, coarse to fine with early exit: for probes, not for results."""
+    strict = False
+
+    def valid(self, a, b) -> bool:
+        return self.checker.is_valid(b) and edge_valid(self.checker, a, b, check_ends=False)
+
+    probe = valid
+
+    def last_valid(self, a, b) -> tuple[bool, float]:
+        return edge_last_valid(self.checker, a, b)
+
+    def backed_off(self, a, b) -> bool:
+        return True  # ``last_valid`` walked it at the checker's resolution: enough for a probe
+
+    def chain(self, nodes) -> bool:
+        checker = self.checker
+        nodes = np.asarray(nodes, float)
+        ok = checker.valid_batch(nodes)
+        if not ok.all():
+            return False
+        edges = np.arange(len(nodes) - 1)
+        sparse, _ = edge_states(checker.space, nodes, edges, (SPARSE_FACTOR * checker.resolution,))
+        if len(sparse) and not checker.valid_batch(sparse).all():
+            return False
+        return bool(checker.edges_valid(nodes, nodes=ok).all())
+
+
+
+def pairs_valid(checker, a, b, resolutions=None) -> np.ndarray:
+    """Per pair ``a[k] -> b[k]``: both ends and the motion valid at ``resolutions`` (default:
+    both grids), in large batches (``validity.motion.edges_valid`` over the pairs laid end to
+    end, a NaN row between pairs, so the joining edges are invalid without a check and memory
+    stays bounded)."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    if len(a) == 0:
+        return np.zeros(0, bool)
+    rows = np.full((3 * len(a), a.shape[1]), np.nan)
+    rows[0::3], rows[1::3] = a, b
+    rows = rows[:-1]
+    if resolutions is None:
+        return path_motions_valid(checker, rows)[0::3]
+    return edges_valid(checker, rows, resolutions)[0::3]
+
+
+def edge_keys(q) -> list[bytes]:
+    """One key per edge of ``q``: its two nodes' bytes (the same motion, bit for bit, has the
+    same checked states, so a deterministic checker gives it the same answer)."""
+    q = np.ascontiguousarray(q, dtype=np.float64)
+    return [q[i].tobytes() + q[i + 1].tobytes() for i in range(len(q) - 1)]
+
+
+def new_edges_valid(checker, before, after) -> bool:
+    """Whether every edge of the path ``after`` that is not an edge of ``before`` (same two nodes,
+    bit for bit) is valid on both grids: what a stage that searched on ``Coarse`` must pass (the
+    edges of ``before``, an accepted path, passed already)."""
+    old = set(edge_keys(before))
+    new = [i for i, k in enumerate(edge_keys(after)) if k not in old]
+    after = np.asarray(after, float)
+    return bool(pairs_valid(checker, after[new], after[np.array(new, int) + 1]).all()) if new else True
