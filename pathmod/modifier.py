@@ -179,7 +179,8 @@ def _postprocess(path: Path, verdict: Verdict, settings: ModifierSettings, check
     The stages run one after the other probing motions on the checker's grid alone
     (``Context.coarse``), and the path evaluator judges the last path, in full, once: one check
     of the result on both grids instead of one per stage and per probe. Should it reject that
-    path, the work is done again the strict way: the strategy's path is judged in full (its
+    path (or find it not strict-valid where the strategy's path was), the work is done again
+    the strict way: the strategy's path is judged in full (its
     verdict may have relied on ``Context.verified``), then each stage, checking both grids, is
     judged as it runs; one whose path is rejected is discarded (``kept`` False) while the next
     runs on the path before it."""
@@ -194,7 +195,8 @@ def _postprocess(path: Path, verdict: Verdict, settings: ModifierSettings, check
     if ctx is None:  # no stage ran: the strategy's path, judged in full (see above)
         return path, full(path), records
     v = evaluator(current, ctx)
-    if v.accepted:
+    # the coarse probes must not cost what the stages guarantee: a strict-valid path stays so
+    if v.accepted and (v.strict_valid or not verdict.strict_valid):
         return current, v, records
     records, current = [], path
     verdict = full(path)

@@ -67,16 +67,17 @@ def test_a_coarse_bridge_that_fails_the_strict_grid_is_re_bridged(coarse_scene):
     assert path_motions_valid(checker, chain).all()
 
 
-@pytest.mark.parametrize("name", ["walls", "arm_shelf"])
-def test_default_result_is_strict_valid_from_scratch(name):
+@pytest.mark.parametrize("name, seed", [("walls", 2), ("walls", 6), ("arm_shelf", 2)])
+def test_default_result_is_strict_valid_from_scratch(name, seed):
     """The repair's verdicts skip edges they found valid before; a fresh checker, given the
-    result alone, agrees that it is valid and strict-valid."""
+    result alone, agrees that it is valid and strict-valid. (Walls, seed 6: the coarse
+    post-processing's path is valid but not strict-valid, so the stages run again.)"""
     sc = load_scene(name)
-    rep = repair(sc, sc.original_path(), make_settings(seed=2))
+    rep = repair(sc, sc.original_path(), make_settings(seed=seed))
     assert rep.accepted and rep.result.verdict.strict_valid
     fresh = sc.checker()
     m = evaluate(rep.path, fresh, sc.start, sc.goal)
     assert m.connects and m.colliding_nodes == 0 and m.invalid_edges == 0
     assert strict_valid(rep.path, fresh)
-    again = repair(sc, sc.original_path(), make_settings(seed=2))
+    again = repair(sc, sc.original_path(), make_settings(seed=seed))
     assert np.array_equal(again.path.states, rep.path.states)  # deterministic

@@ -71,7 +71,7 @@ class BridgeParams:
 
 
 class _Planner:
-    def __init__(self, ctx: Context, p: BridgeParams, deadline: float, motions):
+    def __init__(self, ctx: Context, p: BridgeParams, deadline: float, motions, retractor=None):
         self.ctx, self.p, self.deadline = ctx, p, deadline
         self.space, self.checker = ctx.space, ctx.checker
         self.motions = motions
@@ -80,8 +80,9 @@ class _Planner:
         self.shift = p.joint_shift_fraction if joints else p.shift_fraction
         self.rrt = RRTConnect(self.checker, p.range_fraction * self.space.extent, deadline, motions)
         self.extend, self.connect = self.rrt.extend, self.rrt.connect
-        # contact-guided corrections of shifted hints, where the checker reports contacts
-        self.retractor = Retractor(self.checker, RetractionParams()) if self.checker.supports_contacts else None
+        # contact-guided corrections of shifted hints, where the checker reports contacts (not
+        # needed where no shifted hint is tried)
+        self.retractor = retractor if self.shift > 0 else None
 
     def solve(self, qa, qb, hint: np.ndarray, rng: np.random.Generator) -> tuple[list | None, int]:
         """Nodes strictly between qa and qb (excluded), or None; and the samples used."""
@@ -195,7 +196,8 @@ class _Planner:
 
 
 
-def _strict(ctx: Context, p: BridgeParams, deadline: float, qa, qb, nodes: list, hint) -> tuple[list | None, int, str]:
+def _strict(ctx: Context, p: BridgeParams, deadline: float, qa, qb, nodes: list, hint,
+            retractor=None) -> tuple[list | None, int, str]:
     """A coarse search's bridge made valid on both grids: (nodes, samples spent, note). Each
     edge that fails the strict grid is bridged again on its own, checking both grids
     throughout (two nearby valid nodes: usually a few samples); if one of those fails, the
@@ -218,7 +220,7 @@ def _strict(ctx: Context, p: BridgeParams, deadline: float, qa, qb, nodes: list,
             out.append(chain[k + 1])
         else:
             return dedupe(out[:-1]), used, f"{int((~ok).sum())} edge(s) re-bridged on the strict grid"
-    again, n = _Planner(ctx, p, deadline, Strict(checker)).solve(qa, qb, hint, ctx.rng)
+    again, n = _Planner(ctx, p, deadline, Strict(checker), retractor).solve(qa, qb, hint, ctx.rng)
     return again, used + n, "searched again on both grids"
 
 
@@ -272,7 +274,7 @@ class Bridge(Strategy):
             qa, qb = np.asarray(qa, float), np.asarray(qb, float)
             nodes, n = self._search(ctx, deadline, qa, qb, hint)
             if nodes is not None:
-                nodes, n2, how = _strict(ctx, p, deadline, qa, qb, nodes, hint)
+                nodes, n2, how = _strict(ctx, p, deadline, qa, qb, nodes, hint, self._retractor(ctx.checker))
                 n += n2
                 if how:
                     notes.append(how)
@@ -290,6 +292,15 @@ class Bridge(Strategy):
                 break
         return SegmentOutcome(states[segment.lo:segment.hi], False, "; ".join(notes) + "; not fixed")
 
+    def _retractor(self, checker):
+        """One Retractor (it holds an MjData) per checker for this strategy's run, not one per
+        bridge; None if the checker reports no contacts."""
+        if not checker.supports_contacts:
+            return None
+        if getattr(self, "_retr", None) is None or self._retr.checker is not checker:
+            self._retr = Retractor(checker, RetractionParams())
+        return self._retr
+
     def _search(self, ctx: Context, deadline: float, qa, qb, hint) -> tuple[list | None, int]:
         """The coarse search's bridge (simplified): the shortest of ``tries`` searches (free body:
         ``tries``; joints: ``joint_tries``), and the samples they used."""
@@ -297,7 +308,7 @@ class Bridge(Strategy):
         tries = p.joint_tries if ctx.space.kind != "se3" else p.tries
         best, best_len, used = None, np.inf, 0
         for _ in range(tries):
-            nodes, n = _Planner(ctx, p, deadline, coarse).solve(qa, qb, hint, ctx.rng)
+            nodes, n = _Planner(ctx, p, deadline, coarse, self._retractor(ctx.checker)).solve(qa, qb, hint, ctx.rng)
             used += n
             if nodes is None:
                 break  # the budget is what one search may spend: no second try after a failure
