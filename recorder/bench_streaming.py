@@ -3,9 +3,10 @@
 Per scene, ``--episodes`` (5) episodes of ``--seconds`` (60) at 1 kHz are recorded by a recorder
 running as its own process (``pathmod serve recorder``, live repair on, ``--repair-source``
 proxy by default): the scripted operator with collision feedback on walls and hook_rigid
-(seeds 1..N), and on the jointed arm arm_shelf (the scripted operator drives SE(3) agents only)
-the scene's leader-arm path played once over the episode with a seeded tremor
-(``pathmod.bench.feedback.device_trajectory``), through the same feedback loop. The three
+(seeds 1..N), and on the jointed arm arm_shelf the scripted operator too where it can drive an
+arm (else the scene's leader-arm path played once over the episode with a seeded tremor,
+``pathmod.bench.feedback.device_trajectory``; the table says which), through the same feedback
+loop. The three
 scenes' operators record at the same time, one device each, so the recorder's live worker takes
 3 kHz. Per episode: ``repair_ready_ms`` (from the device's stop sample to the live-repaired path
 written and published, from ``summary.json``) and the live repair's own ``finish`` time; then, in
@@ -56,12 +57,16 @@ class ReplayDevice(Device):
 
 
 def _device(scene, seed: int, seconds: float):
-    from .devices import make_device
-    if scene.space.kind == "se3":
-        return make_device("scripted", scene, seed=seed, duration=seconds)
+    """The scripted operator; on a scene it cannot drive (a jointed arm, before it learnt to),
+    the leader-arm path replayed with a seeded tremor."""
+    from .devices import DeviceError, make_device
+    try:
+        return make_device("scripted", scene, seed=seed, duration=seconds).open()
+    except DeviceError:
+        pass
     from pathmod.bench.feedback import device_trajectory
     return ReplayDevice(scene, device_trajectory(scene, int(seconds * 1000) + 1, seed, pass_seconds=seconds),
-                        f"leader-arm-seed{seed}")
+                        f"leader-arm-seed{seed}").open()
 
 
 def _strict(scene, path) -> bool:
@@ -81,7 +86,7 @@ def _record(session, store, scenes, seeds, seconds, log):
     for seed in seeds:
         chans = []
         for name in scenes:
-            dev = _device(load_scene(name), seed, seconds).open()
+            dev = _device(load_scene(name), seed, seconds)
             chans.append(DeviceChannel(session, dev, f"bench-{name.replace('_', '-')}-{seed}"))
         t0 = time.monotonic()
         stats = run_loop(chans, 1000.0, linger=0.5)
@@ -161,7 +166,7 @@ def run(args) -> int:
         ready = np.array([s.get("repair_ready_ms", np.nan) for s in eps], float)
         fin = np.array([(s.get("live_repair") or {}).get("finish_ms", np.nan) for s in eps], float)
         ratios = np.array([b["ratio"] if b["ratio"] is not None else np.nan for b in batch], float)
-        row = {"episodes": len(eps), "ready_p50_ms": float(np.nanmedian(ready)), "ready_max_ms": float(np.nanmax(ready)),
+        row = {"episodes": len(eps), "device": sorted({str(s.get("device_kind")) for s in eps}), "ready_p50_ms": float(np.nanmedian(ready)), "ready_max_ms": float(np.nanmax(ready)),
                "finish_p50_ms": float(np.nanmedian(fin)), "batch_p50_s": float(np.median([b["batch_s"] for b in batch])),
                "batch_max_s": float(max(b["batch_s"] for b in batch)),
                "live_strict_valid": sum(b["live_ok"] for b in batch), "batch_strict_valid": sum(b["batch_ok"] for b in batch),
@@ -188,6 +193,7 @@ def run(args) -> int:
     print(f"targets: repair_ready_ms p50 <= {TARGET_P50_MS:g}, max <= {TARGET_MAX_MS:g} (walls, hook_rigid); "
           "strict-valid; length <= 1.1x batch. batch = pathmod.repair, in this process, on the stream the recorder "
           "publishes for repair (summary repair_source).")
+    print("devices: " + ", ".join(f"{n} {'/'.join(rows[n]['device'])}" for n in scenes))
     print()
     print("where repair_ready_ms goes, p50 (max) per phase, ms (recorder/live.py PHASES):")
     print("scene       " + " ".join(f"{k:>13s}" for k in PHASES))
