@@ -249,8 +249,20 @@ def cmd_bench(args) -> int:
     if args.which not in BENCHMARKS:
         raise CliError(f"unknown benchmark {args.which!r} (choose from {', '.join(BENCHMARKS)})")
     import importlib
+    # Some benchmarks use benchmarks/ (the OMPL peers), which lives in the repository checkout
+    # and is not installed: an editable install finds it beside the package.
+    checkout = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    if os.path.isfile(os.path.join(checkout, "benchmarks", "__init__.py")) and checkout not in sys.path:
+        sys.path.append(checkout)
     mod, fn = BENCHMARKS[args.which].split(":")
-    return getattr(importlib.import_module(mod), fn)(args)
+    try:
+        module = importlib.import_module(mod)
+    except ModuleNotFoundError as e:
+        if e.name != "benchmarks" and not (e.name or "").startswith("benchmarks."):
+            raise
+        raise CliError(f"pathmod bench {args.which} needs the repository checkout (its benchmarks/ folder): "
+                       "install pathmod with pip install -e from a clone") from None
+    return getattr(module, fn)(args)
 
 
 # --- parser ------------------------------------------------------------------------------
