@@ -60,10 +60,15 @@ class BridgeParams:
     # shifted joint path is rarely a fix (docs/strategies.md has the numbers)
     joint_uniform_fraction: float = param(1.0, 0, 1)
     joint_shift_fraction: float = param(0.0, 0, 1)
-    # searches per bridge, the shortest kept: an arm's ways around an obstacle can differ in
-    # length by a factor of two, and shortcutting never moves a path from one to the other
+    # searches per bridge at most, the shortest kept: an arm's ways around an obstacle can differ
+    # in length by a factor of two, and shortcutting never moves a path from one to the other
     tries: int = param(1, 1, 16)  # free body
     joint_tries: int = param(2, 1, 16)  # jointed robots
+    # no further search once the bridge, shortcut together with the valid runs beside it, is at
+    # most this many times as long as the operator's path over the same stretch (arm_shelf: the
+    # short way around the board is about 2x, the long one 3-4x; a first search that is good
+    # enough, the common case on jaco_shelf and pusher_table, is the only one)
+    good_enough: float = param(2.5, 1, 1000)
     retract: int = param(3, 0, 100)  # contact-guided corrections of a shifted hint (0: none)
     range_fraction: float = param(0.1, 1e-6, 1)  # longest extension, as a fraction of the space's extent
     widen: int = param(3, 0, 100)  # how many times a failing segment may be widened
@@ -272,7 +277,7 @@ class Bridge(Strategy):
             deadline = ctx.deadline_within(p.time_limit)
             hint = states[seg.lo:seg.hi]
             qa, qb = np.asarray(qa, float), np.asarray(qb, float)
-            nodes, n = self._search(ctx, deadline, qa, qb, hint)
+            nodes, n = self._search(ctx, deadline, qa, qb, hint, self._runs(seg, invalid, ctx))
             if nodes is not None:
                 nodes, n2, how = _strict(ctx, p, deadline, qa, qb, nodes, hint, self._retractor(ctx.checker))
                 n += n2
@@ -301,11 +306,31 @@ class Bridge(Strategy):
             self._retr = Retractor(checker, RetractionParams())
         return self._retr
 
-    def _search(self, ctx: Context, deadline: float, qa, qb, hint) -> tuple[list | None, int]:
-        """The coarse search's bridge (simplified): the shortest of ``tries`` searches (free body:
-        ``tries``; joints: ``joint_tries``), and the samples they used."""
-        p, coarse = self.params, Coarse(ctx.checker)
-        tries = p.joint_tries if ctx.space.kind != "se3" else p.tries
+    @staticmethod
+    def _runs(seg: Segment, invalid: list, ctx: Context) -> tuple[np.ndarray, np.ndarray]:
+        """The path's valid nodes before ``qa`` and after ``qb``, up to the neighbouring invalid
+        segments: what the post-processing shortcuts a bridge together with."""
+        states = ctx.states
+        left = right = states[:0]
+        if seg.before is not None:
+            lo = max([s.after for s in invalid if s.after is not None and s.after <= seg.before], default=0)
+            left = states[lo:seg.before]
+        if seg.after is not None:
+            hi = min([s.before for s in invalid if s.before is not None and s.before >= seg.after],
+                     default=len(states) - 1)
+            right = states[seg.after + 1:hi + 1]
+        return left, right
+
+    def _search(self, ctx: Context, deadline: float, qa, qb, hint, runs) -> tuple[list | None, int]:
+        """The coarse search's bridge (simplified): the shortest of up to ``tries`` searches (free
+        body: ``tries``; joints: ``joint_tries``), and the samples they used. A bridge is judged
+        by the length of the stretch the post-processing will see (``runs``: the valid nodes
+        beside it, greedily shortcut with it), not by its own: where the anchors lie in a
+        detour, a bridge that is longer alone can give the shorter path."""
+        p, coarse, sp = self.params, Coarse(ctx.checker), ctx.space
+        tries = p.joint_tries if sp.kind != "se3" else p.tries
+        length = lambda q: float(np.sum(sp.distance_many(q[:-1], q[1:])))
+        operator = length(np.vstack([runs[0], qa, hint, qb, runs[1]]))
         best, best_len, used = None, np.inf, 0
         for _ in range(tries):
             nodes, n = _Planner(ctx, p, deadline, coarse, self._retractor(ctx.checker)).solve(qa, qb, hint, ctx.rng)
@@ -315,11 +340,11 @@ class Bridge(Strategy):
             chain = np.array([qa, *nodes, qb])
             if p.simplify:  # the post-processing's greedy shortcut, on the bridge alone
                 chain = greedy_shortcut(chain, ctx.checker, deadline, coarse)
-            length = float(np.sum(ctx.space.distance_many(chain[:-1], chain[1:])))
-            if length < best_len:
-                best, best_len = list(chain[1:-1]), length
-            if not nodes:
-                break  # the direct motion: nothing is shorter
+            whole = length(greedy_shortcut(np.vstack([runs[0], chain, runs[1]]), ctx.checker, deadline, coarse))
+            if whole < best_len:
+                best, best_len = list(chain[1:-1]), whole
+            if not nodes or best_len <= p.good_enough * operator:
+                break  # the direct motion (nothing is shorter), or short enough
         return best, used
 
     @staticmethod
