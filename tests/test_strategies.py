@@ -55,6 +55,20 @@ def test_bridge_is_deterministic():
     assert a.accepted and c.accepted
 
 
+def test_bridge_on_an_arm_stops_searching_once_good_enough():
+    # good_enough 1000: any first search is good enough, so the result is that of one search;
+    # good_enough 1 (never reached here): every search runs and the shortest stretch is kept
+    sc = load_scene("arm_shelf")
+    q = sc.original_path().states
+    run = lambda **b: _run(sc, q, ["bridge"], seed=1, params={"bridge": {"time_limit": 3600, **b}})[0]
+    one, enough = run(joint_tries=1), run(joint_tries=3, good_enough=1000)
+    assert one.accepted and enough.accepted
+    assert np.array_equal(one.path.states, enough.path.states)
+    every, again = run(joint_tries=3, good_enough=1), run(joint_tries=3, good_enough=1)
+    assert every.accepted and np.array_equal(every.path.states, again.path.states)
+    assert not np.array_equal(every.path.states, one.path.states)
+
+
 def test_bridge_failure_is_reported_and_widened_not_hidden():
     sc = closed_wall()
     states = line(sc)
