@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .validity.motion import (chain_valid, edge_last_valid, edge_states, edge_valid, edges_valid, motion_last_valid,
+from .validity.motion import (chain_valid, edge_last_valid, edge_valid, edges_valid, motion_last_valid,
                               motion_valid, path_motions_valid, quick_then_full)
 
 #: the sparser grid a coarse chain check tries first, as a multiple of the checker's resolution
@@ -76,8 +76,7 @@ class Coarse(Strict):
         if not ok.all():
             return False
         edges = np.arange(len(nodes) - 1)
-        sparse, _ = edge_states(checker.space, nodes, edges, (SPARSE_FACTOR * checker.resolution,))
-        if len(sparse) and not checker.valid_batch(sparse).all():
+        if not checker.edges_interior_valid(nodes, edges, (SPARSE_FACTOR * checker.resolution,)).all():
             return False
         return bool(checker.edges_valid(nodes, nodes=ok).all())
 
