@@ -170,14 +170,16 @@ def _vector(a: dict, what: str, dim: int | None) -> np.ndarray:
 # --- feedback (pathmod.feedback), on <prefix>/teleop/<device>/feedback for viewers ---------
 def encode_feedback(device: str, seq: int, t_mono_ns: int, result) -> bytes:
     """One sample's feedback (a ``pathmod.feedback.FeedbackResult``); ``distance`` is None when
-    no obstacle is within the margin."""
+    no obstacle is within the margin, ``gradient`` when the result has none."""
+    grad = getattr(result, "gradient", None)
     return msgpack.packb({
         "v": VERSION, "type": "feedback", "device": device, "seq": int(seq), "t_mono": int(t_mono_ns),
         "depth": float(result.depth), "normal": [float(x) for x in result.normal],
         "distance": None if math.isinf(result.distance) else float(result.distance),
         "in_contact": bool(result.in_contact), "proxy": encode_array(np.asarray(result.proxy, dtype=np.float64)),
         "pull": encode_array(np.asarray(result.pull, dtype=np.float64)), "searches": int(result.searches),
-        "checks": int(result.checks), "margin": float(result.margin)}, use_bin_type=True)
+        "checks": int(result.checks), "margin": float(result.margin),
+        "gradient": None if grad is None else encode_array(np.asarray(grad, dtype=np.float64))}, use_bin_type=True)
 
 
 class _Feedback(TypedDict):
@@ -195,16 +197,22 @@ class _Feedback(TypedDict):
     searches: _NonNeg
     checks: _NonNeg
     margin: Annotated[float, Meta(ge=0)]
+    gradient: _Array | None
 
 
 _FEEDBACK = msgspec.msgpack.Decoder(_Feedback)
 
 
 def decode_feedback(blob) -> dict:
-    """A validated feedback map, ``proxy`` and ``pull`` as float64 vectors. Raises MessageError."""
+    """A validated feedback map, ``proxy``, ``pull`` and ``gradient`` (or None) as float64
+    vectors; ``gradient`` has ``pull``'s dimension. Raises MessageError."""
     m = _decode_schema(_FEEDBACK, blob, "feedback")
     m["proxy"] = _vector(m["proxy"], "proxy", None)
     m["pull"] = _vector(m["pull"], "pull", None)
+    if m["gradient"] is not None:
+        m["gradient"] = _vector(m["gradient"], "gradient", None)
+        if len(m["gradient"]) != len(m["pull"]):
+            raise MessageError(f"feedback gradient has dimension {len(m['gradient'])}, its pull {len(m['pull'])}")
     if not all(map(math.isfinite, [m["depth"], *m["normal"]] + ([m["distance"]] if m["distance"] is not None else []))):
         raise MessageError("feedback has NaN or infinite values")
     return m

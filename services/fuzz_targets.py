@@ -168,12 +168,14 @@ def _recorder_targets() -> list[Target]:
     def feedback_seeds():  # what a teleop loop publishes on .../feedback (pathmod.feedback's result)
         from pathmod.feedback import FeedbackResult
         return [M.encode_feedback("op7", 41, 10 ** 12, FeedbackResult(0.01, np.array([1.0, 0, 0]), d, q, c, 2, 5,
-                                                                        np.zeros(6), 0.2))
-                for d, c in ((0.05, True), (float("inf"), False))]
+                                                                        np.zeros(6), 0.2, g))
+                for d, c, g in ((0.05, True, np.array([0.0, 0, 1, 0.1, 0, 0])), (float("inf"), False, None))]
 
     def check_feedback(m):
         assert m["proxy"].dtype == np.float64 and np.isfinite(m["proxy"]).all() and np.isfinite(m["pull"]).all()
         assert m["distance"] is None or m["distance"] >= 0
+        g = m["gradient"]
+        assert g is None or (g.dtype == np.float64 and g.shape == m["pull"].shape and np.isfinite(g).all())
 
     return [Target("sample", sample, (M.MessageError,), sample_seeds, check_sample),
             Target("feedback", M.decode_feedback, (M.MessageError,), feedback_seeds, check_feedback),

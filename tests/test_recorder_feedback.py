@@ -71,6 +71,7 @@ def test_proxy_stream_end_to_end(net):  # noqa: F811
         seqs.append(m["seq"])
         assert m["device"] == "fb-walls" and np.array_equal(m["proxy"], proxy[m["seq"]])
         assert m["margin"] > 0 and (m["distance"] is None or m["distance"] >= 0)
+        assert m["gradient"].shape == m["pull"].shape == (6,)
     assert seqs == sorted(seqs) and any(messages.decode_feedback(b)["in_contact"] for b in got)
 
 
@@ -98,6 +99,34 @@ def local():
     with zenoh.open(loopback_config(port, listen=True, mode="router")), zenoh.open(loopback_config(port)) as srv, \
             zenoh.open(loopback_config(port)) as dev:
         yield srv, dev
+
+
+def test_feedback_gradient_on_the_bus(local):
+    """The distance's gradient rides on ``.../feedback`` (a real session on loopback) exactly as
+    the loop computed it: pull's dimension (6 on walls, the joints on the arm), zeros beyond the
+    margin, the field's direction within it."""
+    srv, dev = local
+    for name, seed, dim in (("walls", 1, 6), ("arm_shelf", 3, 4)):
+        scene = load_scene(name)
+        raw, _ = truth(scene, seed, 1.0)
+        fb = Feedback(scene)
+        want = [fb.step(q).gradient for q in raw]  # the same inputs, the same results
+        got = []
+        sub = srv.declare_subscriber(Keys().teleop(f"grad-{name}", "feedback"), lambda s: got.append(bytes(s.payload)))
+        try:
+            time.sleep(0.3)  # the subscriber's declaration reaches the device's session
+            teleop(dev, make_device("scripted", scene, seed=seed, duration=1.0), f"grad-{name}", linger=0.2)
+        finally:
+            sub.undeclare()
+        ms = [messages.decode_feedback(b) for b in got]
+        assert len(ms) > 0.5 * len(raw)  # DROP may lose a few
+        for m in ms:
+            assert m["gradient"].dtype == np.float64 and m["gradient"].shape == (dim,)
+            assert np.array_equal(m["gradient"], want[m["seq"]])
+            if m["distance"] is None:
+                assert not m["gradient"].any()  # beyond the margin: no field
+        near = [m for m in ms if m["distance"] is not None and m["distance"] > 0]
+        assert near and all(np.linalg.norm(m["gradient"]) > 0 for m in near)
 
 
 def test_raw_repair_source_and_no_feedback(local, tmp_path):
@@ -145,9 +174,19 @@ def test_feedback_and_proxy_messages_are_validated():
     blob = messages.encode_feedback("dev", 3, 10, r)
     m = messages.decode_feedback(blob)
     assert m["seq"] == 3 and np.array_equal(m["proxy"], r.proxy) and m["distance"] is None  # nothing near the start
+    assert np.array_equal(m["gradient"], r.gradient) and m["gradient"].shape == m["pull"].shape
     for bad in (b"\xff", b"", messages.pack({"type": "feedback"}), blob[:-3]):
         with pytest.raises(messages.MessageError):
             messages.decode_feedback(bad)
+    # the gradient is strict too: pull's dimension, finite, and present (nil when there is none)
+    good = messages.unpack(blob)
+    for grad, msg in ((messages.encode_array(np.zeros(5)), "dimension 5"),
+                      (messages.encode_array(np.full(6, math.inf)), "NaN")):
+        with pytest.raises(messages.MessageError, match=msg):
+            messages.decode_feedback(messages.pack({**good, "gradient": grad}))
+    with pytest.raises(messages.MessageError):
+        messages.decode_feedback(messages.pack({k: v for k, v in good.items() if k != "gradient"}))
+    assert messages.decode_feedback(messages.pack({**good, "gradient": None}))["gradient"] is None
     q = scene.start
     s = messages.decode_sample(messages.encode_sample("d", 0, 1, 2, q, proxy=q))
     assert np.array_equal(s["proxy"], q)
