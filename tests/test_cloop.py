@@ -175,3 +175,73 @@ def test_c_edges_interpolation_and_answers_are_numpys(name):
         assert 0 < c.stats.states - before <= int((counts - 1).sum())
         np.testing.assert_array_equal(got, Checker.edges_interior_valid(c, X, edges, res))
         assert not got.all()
+
+
+def _colliding_states(scene, checker, n=400):
+    """Colliding states on the original path and its edges, and a few valid ones."""
+    P = scene.original_path().states
+    E = np.concatenate([P, edge_states(scene.space, P, np.arange(len(P) - 1), (scene.resolution / 8,))[0]])
+    bad = E[~checker.valid_batch(E)]
+    return np.concatenate([bad[np.linspace(0, len(bad) - 1, min(n, len(bad))).astype(int)], E[:50]])
+
+
+@pytest.mark.parametrize("name", ["walls", "hook_rigid", "jaco_shelf", "pusher_table"])
+def test_contact_batch_equals_the_contacts_state_by_state(name):
+    """One C call gives the very contacts ``contacts(q)`` gives per state (the retractor's
+    corrections read them), and the free body's pose as mj_kinematics leaves it."""
+    scene = load_scene(name)
+    c = scene.checker("mujoco")
+    assert c.engine == "c"
+    Q = _colliding_states(scene, c)
+    free = [j for j in range(c.model.njnt) if c.model.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE]
+    joint = free[0] if free else -1
+    body = int(c.model.jnt_bodyid[joint]) if free else -1
+    b = c.contacts_batch(Q, body, joint)
+    assert len(b.count) == len(Q) and b.count.sum() == len(b.depth) > len(Q) // 2
+    at = np.concatenate([[0], np.cumsum(b.count)])
+    d = mujoco.MjData(c.model)
+    for i, q in enumerate(Q):
+        want = c.contacts(q)
+        assert b.count[i] == len(want)
+        s = slice(at[i], at[i + 1])
+        np.testing.assert_array_equal(b.depth[s], [x.depth for x in want])
+        np.testing.assert_array_equal(b.normal[s].reshape(-1, 3), np.reshape([x.normal for x in want], (-1, 3)))
+        np.testing.assert_array_equal(b.pos[s].reshape(-1, 3), np.reshape([x.pos for x in want], (-1, 3)))
+        np.testing.assert_array_equal(b.agent_geom[s], [x.agent_geom for x in want])
+        if free:
+            d.qpos[:] = scene.full_qpos(q)
+            mujoco.mj_kinematics(c.model, d)
+            np.testing.assert_array_equal(b.xmat[i], d.xmat[body])
+            np.testing.assert_array_equal(b.xanchor[i], d.xanchor[joint])
+    assert (b.xmat is None) == (not free)
+    # more contacts than the first buffer holds: asked again, whole
+    tight = c._cloop.contacts(Q, c._agent_flags, body, joint, room=1)
+    for x, y in zip(tight, (b.count, b.depth, b.normal, b.pos, b.agent_geom)):
+        np.testing.assert_array_equal(x, y)
+    assert c.contacts_batch(Q[:0]).count.shape == (0,)
+    with pytest.raises(ValueError, match="dimension"):
+        c.contacts_batch(np.zeros((2, scene.space.dim + 1)))
+
+
+@pytest.mark.parametrize("name", ["walls", "hook_rigid", "arm_shelf", "jaco_shelf"])
+def test_invalid_states_in_c_equal_the_materialised_ones(name):
+    """The C collection of a chain's invalid states (nodes, then each grid's edge states) gives
+    the default's rows bit for bit, in its order, and counts the same states."""
+    from pathmod.validity.base import Checker
+    scene = load_scene(name)
+    c = scene.checker("mujoco")
+    P = scene.original_path().states
+    rng = np.random.default_rng(0)
+    most = 0
+    for lo in [*rng.integers(0, len(P) - 60, size=6), *np.flatnonzero(~c.valid_batch(P[:-60]))[::40]]:
+        chain = P[lo:lo + 60:5]  # edges long enough for interior states
+        for res, nodes in (((scene.resolution * 4,), True), ((scene.resolution, scene.resolution / 4), False)):
+            s0 = c.stats.states
+            got = c.invalid_states(chain, res, nodes)
+            s1 = c.stats.states
+            want = Checker.invalid_states(c, chain, res, nodes)
+            assert s1 - s0 == c.stats.states - s1
+            np.testing.assert_array_equal(got, want)
+            most = max(most, len(got))
+    assert most > 16  # more than the first buffer holds: asked again
+    assert c.invalid_states(P[:1], (scene.resolution,), nodes=False).shape == (0, scene.space.dim)

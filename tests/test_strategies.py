@@ -286,3 +286,37 @@ def test_retraction_and_bridge_with_the_fcl_checker():
         r = modify(Path(states, scene.space), ck, ModifierSettings(strategies=(method,)), scene.start, scene.goal,
                    scene=scene)
         assert r.accepted and r.verdict.strict_valid, (method, [s.note for s in _segments(r)])
+
+
+def test_retraction_steps_from_the_contact_batch_equal_the_state_by_state_ones():
+    """A rigid agent's correction steps read the checker's contacts in one C call where it has
+    it, else state by state (no C compiler): the same displacements, bit for bit."""
+    from pathmod.strategies.retraction import Retractor, RetractionParams
+    from pathmod.validity import cloop
+    if cloop.load() is None:
+        pytest.skip("no C loop here (no compiler)")
+    sc = load_scene("walls")
+    c, py = sc.checker(), sc.checker(engine="loop")
+    assert c.engine == "c" and py.contacts_batch(sc.original_path().states[:2]) is None
+    q = sc.original_path().states
+    bad = q[~c.valid_batch(q)][::3]
+    got, want = Retractor(c, RetractionParams()).steps(bad), Retractor(py, RetractionParams()).steps(bad)
+    assert sum(x is not None for x in got) == len(bad)
+    for x, y in zip(got, want):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_walls_repair_is_the_same_with_and_without_the_c_loop():
+    """The default pipeline on Walls (bridge with contact-guided shifted hints): the C loop's
+    contact batch and chain checks change nothing but the time; the repair is strict-valid."""
+    from pathmod.validity import cloop
+    if cloop.load() is None:
+        pytest.skip("no C loop here (no compiler)")
+    sc = load_scene("walls")
+    path = sc.original_path()
+    for seed in (0, 6):
+        c, py = sc.checker(), sc.checker(engine="loop")
+        a = repair(sc, path, make_settings(seed=seed), c)
+        b = repair(sc, path, make_settings(seed=seed), py)
+        assert a.accepted and a.result.verdict.strict_valid and strict_valid(a.path, sc.checker())
+        np.testing.assert_array_equal(a.path.states, b.path.states)

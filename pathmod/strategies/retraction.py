@@ -16,6 +16,7 @@ from the previous node of the modified segment on, is valid.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import mujoco
@@ -25,7 +26,7 @@ from ..parts import Context, Segment, SegmentOutcome, Strategy, param, register
 from ..space import quat_from_rotvec, quat_mul, quat_normalize
 from ..standard_parts import anchors
 from ..search_checks import SPARSE_FACTOR
-from ..validity.motion import STRICT_FACTOR, edge_states, fine_resolution, motion_valid
+from ..validity.motion import STRICT_FACTOR, fine_resolution, motion_valid
 
 
 @dataclass(frozen=True)
@@ -116,26 +117,59 @@ class Retractor:
         rows in closed form instead of one ``mj_jac`` call per contact)."""
         if self.free_joint is None:
             return [self.step(q) for q in qs]
-        got, frames = [], []
-        body = self.m.jnt_bodyid[self.free_joint]
-        for k, q in enumerate(qs):
-            c = self._contacts(q)
-            if c is None:
-                continue
-            depth, normal, pos, _ = c
-            if len(depth) > self.max_contacts:  # the deepest ones carry the information
-                keep = np.argsort(-depth)[:self.max_contacts]
-                depth, normal, pos = depth[keep], normal[keep], pos[keep]
-            got.append((k, depth, normal, pos))
-            frames.append((self.d.xmat[body].copy(), self.d.xanchor[self.free_joint].copy()))
         out = [None] * len(qs)
-        if not got:
-            return out
-        counts = np.array([len(g[1]) for g in got])
-        owner = np.repeat(np.arange(len(got)), counts)
-        depth, normal, pos = (np.concatenate([g[i] for g in got]) for i in (1, 2, 3))
-        R = np.array([f[0] for f in frames]).reshape(-1, 3, 3)
-        anchor = np.array([f[1] for f in frames])
+        for k, dq in zip(*self._free_steps(qs)):
+            out[k] = dq
+        return out
+
+    def _free_contacts(self, qs: np.ndarray):
+        """A rigid agent's contacts at each of ``qs``, the deepest ``max_contacts`` of each: (the
+        indices of the states in contact, contacts per such state, depths, normals, points, the
+        body's rotation matrix and the joint's anchor per such state). From the checker's batch
+        (one C call) where it has one, else state by state; the same values either way."""
+        body = int(self.m.jnt_bodyid[self.free_joint])
+        b = self.checker.contacts_batch(qs, body, self.free_joint)
+        if b is None:
+            got, frames = [], []
+            for k, q in enumerate(qs):
+                c = self._contacts(q)
+                if c is None:
+                    continue
+                got.append((k, *self._deepest(*c[:3])))
+                frames.append((self.d.xmat[body].copy(), self.d.xanchor[self.free_joint].copy()))
+            if not got:
+                return (np.zeros(0, int),) + (None,) * 6
+            ks = np.array([g[0] for g in got])
+            counts = np.array([len(g[1]) for g in got])
+            depth, normal, pos = (np.concatenate([g[i] for g in got]) for i in (1, 2, 3))
+            R = np.array([f[0] for f in frames]).reshape(-1, 3, 3)
+            anchor = np.array([f[1] for f in frames])
+            return ks, counts, depth, normal, pos, R, anchor
+        ks = np.flatnonzero(b.count)
+        if not len(ks):
+            return (ks,) + (None,) * 6
+        counts, depth, normal, pos = b.count[ks], b.depth, b.normal, b.pos
+        if (counts > self.max_contacts).any():  # per state, the same choice as _deepest
+            starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+            idx = np.concatenate([s + (np.arange(c) if c <= self.max_contacts else np.argsort(-depth[s:s + c])[:self.max_contacts])
+                                  for s, c in zip(starts, counts)])
+            depth, normal, pos = depth[idx], normal[idx], pos[idx]
+            counts = np.minimum(counts, self.max_contacts)
+        return ks, counts, depth, normal, pos, b.xmat[ks].reshape(-1, 3, 3), b.xanchor[ks]
+
+    def _deepest(self, depth, normal, pos):
+        if len(depth) > self.max_contacts:  # the deepest ones carry the information
+            keep = np.argsort(-depth)[:self.max_contacts]
+            depth, normal, pos = depth[keep], normal[keep], pos[keep]
+        return depth, normal, pos
+
+    def _free_steps(self, qs: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """A rigid agent's ``step`` at each of ``qs``: (the indices of the states in contact, their
+        displacements as rows)."""
+        ks, counts, depth, normal, pos, R, anchor = self._free_contacts(qs)
+        if not len(ks):
+            return ks, None
+        owner = np.repeat(np.arange(len(ks)), counts)
         # a free joint moves a point p at v + R w x (p - anchor) (v world, w body frame): the
         # row of the contact normal n is [n, R^T ((p - anchor) x n)]
         rot = np.einsum("mi,mij->mj", np.cross(pos - anchor[owner], normal), R[owner])
@@ -145,10 +179,7 @@ class Retractor:
         H = np.add.reduceat(A[:, :, None] * A[:, None, :], starts, axis=0)
         g = np.add.reduceat(A * b[:, None], starts, axis=0)
         H += (1e-9 * (1.0 + np.trace(H, axis1=1, axis2=2)))[:, None, None] * np.eye(6)
-        dq = self.w * np.linalg.solve(H, g[:, :, None])[:, :, 0]
-        for i, (k, *_rest) in enumerate(got):
-            out[k] = dq[i]
-        return out
+        return ks, self.w * np.linalg.solve(H, g[:, :, None])[:, :, 0]
 
     def apply(self, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
         qpos = self.checker.scene.full_qpos(q)
@@ -175,20 +206,17 @@ class Retractor:
         ``travel`` (a dof direction), applied to every node: it moves a chain that is off by an
         offset into a gap. One look at the chain's states per iteration: a sparse grid first
         (most chains collide there), the full grids only when it is clean."""
-        checker, sp = self.checker, self.checker.space
+        checker = self.checker
         grids = (checker.resolution, fine_resolution(checker)) if strict else (checker.resolution,)
-        edges = np.arange(len(chain) - 1)
         for i in range(iterations + 1):
-            dense = np.vstack([chain, edge_states(sp, chain, edges, (SPARSE_FACTOR * checker.resolution,))[0]])
-            bad = np.flatnonzero(~checker.valid_batch(dense))
+            bad = checker.invalid_states(chain, (SPARSE_FACTOR * checker.resolution,))
             if len(bad) == 0:
-                dense = edge_states(sp, chain, edges, grids)[0]
-                bad = np.flatnonzero(~checker.valid_batch(dense))
+                bad = checker.invalid_states(chain, grids, nodes=False)
                 if len(bad) == 0:
                     return chain
             if i == iterations:
                 return None
-            chain = self._shifted(chain, dense[bad], travel, samples)
+            chain = self._shifted(chain, bad, travel, samples)
             if chain is None:
                 return None
         return None
@@ -198,15 +226,20 @@ class Retractor:
         as far as the deepest needs (None: no step to take)."""
         sp = self.checker.space
         pick = colliding[np.linspace(0, len(colliding) - 1, min(samples, len(colliding))).astype(int)]
-        steps = [d for d in self.steps(pick) if d is not None]
-        if not steps:
+        if self.free_joint is not None:
+            steps = self._free_steps(pick)[1]
+        else:
+            steps = [d for d in self.steps(pick) if d is not None]
+            steps = np.array(steps) if steps else None
+        if steps is None:
             return None
         dq = np.mean(steps, axis=0)
-        big = max(np.linalg.norm(s) for s in steps)
-        if travel is not None and np.linalg.norm(travel) > 0:
-            u = travel / np.linalg.norm(travel)
+        big = math.sqrt(max(float(s @ s) for s in steps))  # np.linalg.norm of a vector: sqrt(x . x)
+        tn = np.linalg.norm(travel) if travel is not None else 0.0
+        if tn > 0:
+            u = travel / tn
             dq = dq - (dq @ u) * u
-        norm = np.linalg.norm(dq)
+        norm = math.sqrt(dq @ dq)  # np.linalg.norm's own formula for a vector
         if norm < 1e-12:
             return None
         dq *= big / norm  # move as far as the deepest state needs, in the mean direction

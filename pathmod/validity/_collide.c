@@ -420,3 +420,111 @@ int64_t pathmod_edge_states(const ctx_t* c, const edge_t* edge, const double* ts
   for (int64_t i = 0; i < n; i++) bad |= interpolate(edge, ts[i], c->dim, out + i * c->dim);
   return bad ? -2 : n;
 }
+
+/* Contacts of many configurations (the retractor's corrections, pathmod/strategies/retraction.py):
+ * per state, mj_kinematics + mj_collision on the first thread's mjData, exactly what the Python
+ * path does state by state, and the contacts packed state after state, in MuJoCo's order, as
+ * MujocoChecker.contacts reports them: depth max(0, -dist) (numpy's maximum: NaN stays), the
+ * normal frame[0..2] turned to point away from the agent (it points from geom[0] to geom[1]),
+ * pos, and the agent's geom (agent[g] != 0 for agent geoms). At most ``cap`` contacts in all;
+ * returns how many there were (more than cap: the caller asks again with room for all), and
+ * ncon per state; when body/jnt >= 0, that body's xmat and that joint's xanchor per state (a
+ * free joint's contact Jacobian in closed form). One thread: these batches are a dozen states. */
+typedef struct {
+  int64_t cap;
+  int body, jnt;            /* -1: not wanted */
+  const uint8_t* agent;     /* per geom: 1 for the agent's */
+  int32_t* ncon;            /* n */
+  double* depth;            /* cap */
+  double* normal;           /* cap x 3 */
+  double* pos;              /* cap x 3 */
+  int32_t* geom;            /* cap */
+  double* xmat;             /* n x 9 */
+  double* xanchor;          /* n x 3 */
+} contacts_t;
+
+int64_t pathmod_contacts(ctx_t* c, const double* qs, int64_t n, contacts_t* o) {
+  const mjModel* m = c->m;
+  mjData* d = c->ds[0];
+  int64_t total = 0;
+  for (int64_t i = 0; i < n; i++) {
+    set_qpos(c, d, qs + i * c->dim);
+    mj_kinematics(m, d);
+    mj_collision(m, d);
+    o->ncon[i] = d->ncon;
+    for (int j = 0; j < d->ncon; j++, total++) {
+      if (total >= o->cap) continue;  /* counted, not stored */
+      const mjContact* con = d->contact + j;
+      int flip = o->agent[con->geom[0]] != 0;
+      double v = -con->dist;
+      o->depth[total] = 0.0 >= v ? 0.0 : v;
+      for (int r = 0; r < 3; r++) {
+        o->normal[3 * total + r] = flip ? -con->frame[r] : con->frame[r];
+        o->pos[3 * total + r] = con->pos[r];
+      }
+      o->geom[total] = flip ? con->geom[0] : con->geom[1];
+    }
+    if (o->body >= 0) {
+      for (int r = 0; r < 9; r++) o->xmat[9 * i + r] = d->xmat[9 * o->body + r];
+    }
+    if (o->jnt >= 0) {
+      for (int r = 0; r < 3; r++) o->xanchor[3 * i + r] = d->xanchor[3 * o->jnt + r];
+    }
+  }
+  return total;
+}
+
+/* Collect mode (the retractor's corrections): the invalid states among ``nodes`` (n rows of dim;
+ * NULL or n = 0: none), then among the interior states of the edges of ``E`` (NULL: none), each
+ * resolution's in turn, edge by edge, k = 1 .. n - 1: motion.edge_states' order, interpolated as
+ * space.interpolate_pairs does. Invalid states are copied to ``out`` in that order (at most
+ * ``cap`` rows); returns how many there were (more than cap: the caller asks again with room for
+ * all), -1 when out of memory, -2 on a zero quaternion; *checked gets the states checked (all
+ * of them). One thread: these chains are short. */
+int64_t pathmod_collect(ctx_t* c, const double* nodes, int64_t n, const edges_t* E, double* out, int64_t cap,
+                        int64_t* checked) {
+  const plan_t* plan = mjcb_contactfilter ? NULL : c->plan;
+  ctx_t local = *c;
+  local.plan = plan;
+  size_t nbox = plan ? (size_t)(plan->nagent + plan->nworld) : 0;
+  double* buf = (double*)malloc(sizeof(double) * (6 * (nbox + 1) + (size_t)c->dim));
+  if (!buf) return -1;
+  job_t j = {.c = &local, .d = c->ds[0], .boxes = buf, .q = buf + 6 * (nbox + 1), .nt = 1};
+  int dim = c->dim;
+  int64_t bad = 0, seen = 0;
+  for (int64_t i = 0; nodes && i < n; i++) {
+    const double* q = nodes + i * dim;
+    seen++;
+    if (!(in_bounds(&local, q) && !collides(&j, q))) {
+      if (bad < cap)
+        for (int k = 0; k < dim; k++) out[bad * dim + k] = q[k];
+      bad++;
+    }
+  }
+  edge_t e = {.kind = E ? E->kind : 0};
+  for (int r = 0; E && r < E->nres; r++) {
+    for (int64_t i = 0; i < E->m; i++) {
+      e.a = E->a + i * dim;
+      e.b = E->b + i * dim;
+      if (E->kind) {
+        e.lin = E->lin[i];
+        e.theta = E->theta[i];
+        e.s = E->s[i];
+      }
+      int64_t parts = E->counts[i * E->nres + r];
+      for (int64_t k = 1; k < parts; k++) {
+        j.bad |= interpolate(&e, (double)k / (double)parts, dim, j.q);
+        seen++;
+        if (!(in_bounds(&local, j.q) && !collides(&j, j.q))) {
+          if (bad < cap)
+            for (int x = 0; x < dim; x++) out[bad * dim + x] = j.q[x];
+          bad++;
+        }
+      }
+    }
+  }
+  c->fallbacks += j.fallbacks;
+  free(buf);
+  *checked = seen;
+  return j.bad ? -2 : bad;
+}

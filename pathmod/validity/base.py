@@ -41,6 +41,19 @@ class CheckStats:
         return CheckStats(self.states - before.states, self.edges - before.edges)
 
 
+@dataclass
+class ContactBatch:
+    """The contacts of many configurations (``Checker.contacts_batch``), flattened state by state
+    in the order the collision test made them."""
+    count: np.ndarray  # (n,) contacts per configuration
+    depth: np.ndarray  # (total,) penetration depth, >= 0
+    normal: np.ndarray  # (total, 3) unit vectors: moving the agent along one separates its pair
+    pos: np.ndarray  # (total, 3) contact points
+    agent_geom: np.ndarray  # (total,) the agent's geom of each pair
+    xmat: np.ndarray | None = None  # (n, 9) the orientation of the body asked for, per configuration
+    xanchor: np.ndarray | None = None  # (n, 3) the anchor of the joint asked for
+
+
 class Checker:
     """Base class: bounds, counting, edge discretisation. See the module docstring."""
 
@@ -130,10 +143,26 @@ class Checker:
         interpolates them itself and stops each edge at its first invalid state."""
         return motion.edges_interior_valid(self, states, edges, resolutions)
 
+    def invalid_states(self, chain, resolutions, nodes: bool = True) -> np.ndarray:
+        """The invalid states among ``chain``'s nodes (if ``nodes``), then among the interior
+        states each of ``resolutions`` checks on its edges (``motion.edge_states``), in that
+        order, as rows. This default materialises them; the MuJoCo C loop collects them itself."""
+        chain = np.asarray(chain, dtype=np.float64)
+        dense = motion.edge_states(self.space, chain, np.arange(len(chain) - 1), resolutions)[0]
+        if nodes:
+            dense = np.vstack([chain, dense])
+        return dense[~self.valid_batch(dense)] if len(dense) else dense
+
     def contacts(self, q) -> list:
         """Agent-world contacts at ``q`` (depth, separating normal, point, geoms); checkers that
         can compute them override this and set ``supports_contacts = True``."""
         raise NotImplementedError(f"the {self.name} checker does not report contacts")
+
+    def contacts_batch(self, qs, body: int = -1, joint: int = -1) -> ContactBatch | None:
+        """The contacts of many configurations at once (the same as ``contacts`` state by state),
+        with the world pose of MuJoCo body ``body`` and the anchor of joint ``joint`` where asked
+        for (>= 0); None when this checker has no batch path: then ask ``contacts`` per state."""
+        return None
 
     def penetration(self, q) -> tuple[float, np.ndarray]:
         """Deepest penetration and its separating normal (0 and zeros when free)."""

@@ -92,7 +92,10 @@ def load():
         lib.pathmod_check_edge.argtypes = [P, P, P, N]     # ctx, edge, fractions, n
         lib.pathmod_edge_states.argtypes = [P, P, P, N, P]  # ctx, edge, fractions, n, out
         lib.pathmod_check_edges.argtypes = [P, P, N]       # ctx, edges, total interior states
-        for f in (lib.pathmod_check, lib.pathmod_check_edge, lib.pathmod_edge_states, lib.pathmod_check_edges):
+        lib.pathmod_contacts.argtypes = [P, P, N, P]       # ctx, rows, n, contacts_t
+        lib.pathmod_collect.argtypes = [P, P, N, P, P, N, P]  # ctx, nodes, n, edges, out, cap, checked
+        for f in (lib.pathmod_check, lib.pathmod_check_edge, lib.pathmod_edge_states, lib.pathmod_check_edges,
+                  lib.pathmod_contacts, lib.pathmod_collect):
             f.restype = N
         _lib = lib
     except (OSError, subprocess.SubprocessError, AttributeError) as e:
@@ -185,6 +188,14 @@ class _Edges(ctypes.Structure):
                 ("counts", ctypes.c_void_p), ("out", ctypes.c_void_p), ("next", ctypes.c_int64)]
 
 
+class _Contacts(ctypes.Structure):
+    """``contacts_t`` in ``_collide.c``."""
+    _fields_ = [("cap", ctypes.c_int64), ("body", ctypes.c_int), ("jnt", ctypes.c_int), ("agent", ctypes.c_void_p),
+                ("ncon", ctypes.c_void_p), ("depth", ctypes.c_void_p), ("normal", ctypes.c_void_p),
+                ("pos", ctypes.c_void_p), ("geom", ctypes.c_void_p), ("xmat", ctypes.c_void_p),
+                ("xanchor", ctypes.c_void_p)]
+
+
 class CLoop:
     """Validity of many configurations of one model in C, on ``nthread`` threads: in bounds
     (the first ``len(low)`` coordinates within ``low``..``high``) and collision-free, through
@@ -209,6 +220,8 @@ class CLoop:
             raise OSError(f"C loop unavailable: {load.error}")
         self._fn, self._edge_fn, self._states_fn = lib.pathmod_check, lib.pathmod_check_edge, lib.pathmod_edge_states
         self._edges_fn = lib.pathmod_check_edges
+        self._contacts_fn = lib.pathmod_contacts
+        self._collect_fn = lib.pathmod_collect
         self.model = model
         self.nthread = max(1, int(nthread))
         self._datas = [mujoco.MjData(model) for _ in range(self.nthread)]
@@ -314,6 +327,65 @@ class CLoop:
         if checked == -2:
             raise ValueError("zero quaternion")
         return out.view(bool), checked
+
+    def contacts(self, qs: np.ndarray, agent: np.ndarray, body: int = -1, joint: int = -1, room: int = 16) -> tuple:
+        """``mj_kinematics`` + ``mj_collision`` at each of ``qs`` (rows of ``dim``), in C, and the
+        contacts as ``MujocoChecker.contacts`` reports them, packed state after state in MuJoCo's
+        order: (ncon per state, depth, separating normal, pos, agent geom; ``agent``: a flag per
+        geom, nonzero for the agent's), then the pose of ``body`` (xmat, 9 per state) and the
+        anchor of ``joint`` (3) when asked for (>= 0). These are mj_collision's contacts, all of
+        them (the pair loop stops at the first); ``room``: contacts per state the first buffer
+        holds. New arrays."""
+        qs = np.ascontiguousarray(qs, dtype=np.float64)
+        if qs.ndim != 2 or qs.shape[1] != self.dim:
+            raise ValueError(f"expected configurations of dimension {self.dim}, got shape {qs.shape}")
+        agent = np.ascontiguousarray(agent, dtype=np.uint8)
+        if agent.shape != (self.model.ngeom,):
+            raise ValueError(f"expected a flag per geom ({self.model.ngeom}), got shape {agent.shape}")
+        n, cap = len(qs), max(1, room * len(qs))
+        ncon, xmat, xanchor = np.zeros(n, np.int32), np.empty((n, 9)), np.empty((n, 3))
+        while True:
+            depth, normal, pos, geom = np.empty(cap), np.empty((cap, 3)), np.empty((cap, 3)), np.empty(cap, np.int32)
+            C = _Contacts(cap, body, joint, *(x.ctypes.data for x in (agent, ncon, depth, normal, pos, geom, xmat, xanchor)))
+            total = int(self._contacts_fn(self._ctx_p, qs.ctypes.data, n, ctypes.addressof(C)))
+            if total <= cap:
+                return ncon, depth[:total], normal[:total], pos[:total], geom[:total], xmat, xanchor
+            cap = total  # more than room for: once more with room for all
+
+    def invalid_states(self, nodes: np.ndarray | None, a: np.ndarray, b: np.ndarray,
+                       counts: np.ndarray) -> tuple[np.ndarray, int]:
+        """The invalid ones among ``nodes`` (rows of ``dim``, or None), then among the interior
+        states of the edges a[i] -> b[i] for each part count (row i of ``counts``, edges x
+        resolutions), resolution by resolution, edge by edge: the states of ``motion.edge_states``
+        in its order, interpolated as ``space.interpolate_pairs`` does; and how many states were
+        checked (all)."""
+        nodes = None if nodes is None else np.ascontiguousarray(nodes, dtype=np.float64).reshape(-1, self.dim)
+        n = 0 if nodes is None else len(nodes)
+        m = len(a)
+        keep = []
+        E = None
+        if m:
+            a, b, lin, theta, sine = self._pair_params(a, b)
+            counts = np.ascontiguousarray(counts, dtype=np.int64).reshape(m, -1)
+            keep = [a, b, lin, theta, sine, counts]
+            addr = [None if x is None else x.ctypes.data for x in (lin, theta, sine)]
+            E = _Edges(m, int(self.kind == "se3"), a.ctypes.data, b.ctypes.data, *addr, counts.shape[1],
+                       counts.ctypes.data, None, 0)
+        cap = max(16, n)
+        checked = ctypes.c_int64(0)
+        while True:
+            out = np.empty((cap, self.dim))
+            k = int(self._collect_fn(self._ctx_p, None if nodes is None else nodes.ctypes.data, n,
+                                     None if E is None else ctypes.addressof(E), out.ctypes.data, cap,
+                                     ctypes.byref(checked)))
+            if k == -2:
+                raise ValueError("zero quaternion")
+            if k == -1:
+                raise MemoryError("C loop scratch")
+            if k <= cap:
+                del keep
+                return out[:k], int(checked.value)
+            cap = k  # more than room for: once more with room for all
 
     def _pair_params(self, a, b):
         """(a, b with b's quaternions on a's hemisphere, lin, theta, sin theta) per edge: the very

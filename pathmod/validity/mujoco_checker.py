@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from .base import Checker
+from .base import Checker, ContactBatch
 
 try:  # mujoco >= 4
     from mujoco import batch as mjbatch
@@ -126,7 +126,8 @@ class MujocoChecker(Checker):
         self.data = mujoco.MjData(self.model)
         self.adr = np.asarray(scene.qpos_adr)
         # geom ids of the collision copy (capsules may have been split), not of scene.model
-        self.agent_geoms = set(np.flatnonzero(np.isin(self.model.geom_bodyid, scene.agent_bodies)).tolist())
+        self._agent_flags = np.isin(self.model.geom_bodyid, scene.agent_bodies).astype(np.uint8)
+        self.agent_geoms = set(np.flatnonzero(self._agent_flags).tolist())
         self.nthread = nthread if nthread is not None else (os.cpu_count() or 1)
         self.batch_size = batch_size
         self._batch = None
@@ -173,6 +174,16 @@ class MujocoChecker(Checker):
 
     def _collision_free_one(self, q: np.ndarray) -> bool:
         return self._collide_one(q) == 0
+
+    def contacts_batch(self, qs, body: int = -1, joint: int = -1) -> ContactBatch | None:
+        """``contacts`` of every row of ``qs`` in one C call (the C loop's ``contacts``: the same
+        two MuJoCo calls on the same model, so the same contacts); None without the C loop."""
+        if self._cloop is None:
+            return None
+        ncon, depth, normal, pos, agent, xmat, xanchor = self._cloop.contacts(self._states(qs), self._agent_flags,
+                                                                               body, joint)
+        return ContactBatch(ncon.astype(np.int64), depth, normal, pos, agent.astype(np.int64),
+                            xmat if body >= 0 else None, xanchor if joint >= 0 else None)
 
     # --- the C loop: bounds and collisions in one call --------------------------------
     def is_valid(self, q) -> bool:
@@ -222,6 +233,18 @@ class MujocoChecker(Checker):
         ok, checked = self._cloop.edges_valid(a, b, counts)
         self.stats.states += checked
         return ok
+
+    def invalid_states(self, chain, resolutions, nodes: bool = True) -> np.ndarray:
+        if self._cloop is None:
+            return super().invalid_states(chain, resolutions, nodes)
+        chain = self._states(chain)
+        a, b = chain[:-1], chain[1:]
+        d = self.space.distance_many(a, b) if len(a) else np.zeros(0)
+        # the same counts as motion.edge_states (Checker.segments for all edges at once)
+        counts = np.stack([np.maximum(1, np.ceil(d / r - 1e-9)).astype(np.int64) for r in resolutions], axis=1)
+        bad, checked = self._cloop.invalid_states(chain if nodes else None, a, b, counts)
+        self.stats.states += checked
+        return bad
 
     def _vector(self, q) -> np.ndarray:
         if type(q) is np.ndarray and q.dtype == np.float64 and q.shape == (self.space.dim,):
