@@ -1,14 +1,18 @@
 """``pathmod bench recorder``: N scripted devices at 1 kHz into one recorder for T seconds.
 
-Phase 1 (load): samples lost, latency from publish to durable write (the sample's publish
-stamp to the moment its record was written to the file, as the recorder measures it at each
-flush; CLOCK_MONOTONIC is shared by processes on one machine), recorder CPU (from /proc), and
-the publishers' achieved rate. Phase 2 (crash): the same load, the recorder killed with
+Phase 1 (load): samples lost (each device's sequence numbers 0..n-1 that are in no episode
+file, counted from the files; duplicates there and the recorder's own counts beside them),
+latency from publish to durable write (the sample's publish stamp to the moment its record was
+written to the file, as the recorder measures it at each flush; CLOCK_MONOTONIC is shared by
+processes on one machine), recorder CPU (from /proc), and the publishers' achieved rate. Phase 2 (crash): the same load, the recorder killed with
 SIGKILL half way; samples published before the kill but not in the files (at most the flush
 interval's worth plus what was in flight), of them those published 20 ms or more before the kill
 (no longer in flight: what the recorder itself had not written), then after a restart and the
 history replay.
 
+The devices play their planned motion (``--device-feedback``: each operator simulated tick by
+tick against the collision feedback, which one loop cannot do for eight at 1 kHz on a small
+machine; the loop-rate row says the rate each device achieved, the load actually offered).
 The recorder runs as a subprocess (``pathmod serve recorder``); the router and the devices run in
 this process (one loop steps every device each millisecond, as the teleop publisher does).
 
@@ -31,6 +35,8 @@ import sys
 import tempfile
 import threading
 import time
+
+import msgpack
 
 from services.procs import ROOT, child_env, free_port, wait_until
 
@@ -63,7 +69,6 @@ def floor_sink(port: int, out: str, store: str) -> None:
     """The bare subscriber of the floor measurement (run as ``python -m recorder.bench floor``):
     drain zenoh's queue as the recorder does, append each batch's payloads to one file with one
     write, and histogram publish -> write; on SIGTERM, write the percentiles to ``out`` (JSON)."""
-    import msgpack
     import numpy as np
     import zenoh
     from services.zenoh_config import loopback_config
@@ -117,18 +122,46 @@ def _summaries(store):
     return out
 
 
-def _disk_samples(store) -> dict:
-    out = {}
-    for d in os.listdir(store):
+def stored_counts(store: str, sent: dict[str, int]) -> dict:
+    """What the episode files under ``store`` hold against what each device sent (``sent``:
+    device id -> n, the device used sequence numbers 0..n-1), read from the files themselves:
+    ``stored`` (distinct numbers in a file), ``lost`` (sent, in no file: never negative),
+    ``duplicates`` (sample records beyond the first of their number), ``unexpected`` (numbers
+    beyond what the device had sent), each per device (``per_device``) and summed. Every device
+    counts against its own n: with feedback, each scripted operator's episode has its own length."""
+    seqs: dict[str, set] = {d: set() for d in sent}
+    dup = dict.fromkeys(sent, 0)
+    for d in sorted(os.listdir(store)) if os.path.isdir(store) else []:
         fn = os.path.join(store, d, "episode.rec")
-        if os.path.isfile(fn):
-            recs = ef.read_records(fn).records
-            dev = ef.unpack(recs[0][1])["device"] if recs and recs[0][0] == ef.HEADER else d
-            out[dev] = sum(1 for k, _ in recs if k == ef.SAMPLE)
-    return out
+        if not os.path.isfile(fn):
+            continue
+        recs = ef.read_records(fn).records
+        if not recs or recs[0][0] != ef.HEADER:
+            continue
+        dev = ef.unpack(recs[0][1])["device"]
+        have = seqs.setdefault(dev, set())
+        dup.setdefault(dev, 0)
+        for kind, payload in recs:
+            if kind == ef.SAMPLE:
+                seq = msgpack.unpackb(payload)["seq"]
+                if seq in have:
+                    dup[dev] += 1
+                have.add(seq)
+    per = {}
+    for dev, have in seqs.items():
+        n = sent.get(dev, 0)
+        inside = sum(1 for q in have if 0 <= q < n)
+        per[dev] = {"sent": n, "stored": len(have), "lost": n - inside, "duplicates": dup[dev],
+                    "unexpected": len(have) - inside}
+    return {**{k: sum(v[k] for v in per.values()) for k in ("sent", "stored", "lost", "duplicates", "unexpected")},
+            "per_device": per}
 
 
-def _devices(session, n, seconds, rate):
+def _devices(session, n, seconds, rate, feedback=False):
+    """``n`` scripted operators. Without feedback (the default) each plays its planned motion,
+    simulated when it opens, so one loop can step eight at 1 kHz; with it each operator is
+    simulated tick by tick against the feedback, which costs this loop more than a millisecond
+    per tick for eight of them (the achieved rate row says what was offered)."""
     from pathmod.scenes import load_scene
     from .devices import make_device
     from .teleop import DeviceChannel
@@ -136,12 +169,12 @@ def _devices(session, n, seconds, rate):
     for i in range(n):
         scene = load_scene("walls" if i % 2 == 0 else "hook_rigid")
         d = make_device("scripted", scene, seed=i, duration=seconds, rate_hz=rate).open()
-        chans.append(DeviceChannel(session, d, f"bench-{i}", history_seconds=max(60.0, seconds)))
+        chans.append(DeviceChannel(session, d, f"bench-{i}", history_seconds=max(60.0, seconds), feedback=feedback))
     return chans
 
 
 def _phase(session, port, store, n, seconds, rate, flush, kill_at=None, each_batch=True, floor=False, nice=0,
-           live=True):
+           live=True, feedback=False):
     from .client import status
     from .teleop import run_loop
     rec = _spawn_recorder(port, store, flush, each_batch, nice, live)
@@ -152,7 +185,7 @@ def _phase(session, port, store, n, seconds, rate, flush, kill_at=None, each_bat
             raise RuntimeError("the recorder did not start")
         if sink is not None:
             time.sleep(1.0)  # its subscription must be known before the first sample
-        chans = _devices(session, n, seconds, rate)
+        chans = _devices(session, n, seconds, rate, feedback)
         res["recorder_nice"] = _nice_of(rec.pid)
         cpu0, t0 = _cpu_seconds(rec.pid), time.monotonic()
         stats = {}
@@ -160,14 +193,14 @@ def _phase(session, port, store, n, seconds, rate, flush, kill_at=None, each_bat
         th.start()
         if kill_at is not None:
             time.sleep(max(0.0, kill_at - OLD))
-            old = [c.seq for c in chans]  # published OLD s before the kill: no longer in flight
+            old = {c.id: c.seq for c in chans}  # published OLD s before the kill: no longer in flight
             time.sleep(OLD)
-            res["published_at_kill"] = sum(c.seq for c in chans)
+            at_kill = {c.id: c.seq for c in chans}
             os.kill(rec.pid, signal.SIGKILL)
             rec.wait()
-            disk = _disk_samples(store)
-            res["on_disk_after_kill"] = sum(disk.values())
-            res["old_not_on_disk"] = sum(max(0, o - disk.get(c.id, 0)) for o, c in zip(old, chans))
+            res["published_at_kill"] = sum(at_kill.values())
+            res["on_disk_after_kill"] = stored_counts(store, at_kill)["stored"]
+            res["old_not_on_disk"] = stored_counts(store, old)["lost"]  # of those, the numbers in no file
             rec = _spawn_recorder(port, store, flush, each_batch, nice, live)
         th.join()
         if sink is not None:
@@ -177,14 +210,17 @@ def _phase(session, port, store, n, seconds, rate, flush, kill_at=None, each_bat
                 res["floor_ms"] = json.load(f)
         res["load_seconds"] = time.monotonic() - t0
         res["cpu_seconds"] = _cpu_seconds(rec.pid) - (cpu0 if kill_at is None else 0.0)
-        res["published"] = sum(c.seq for c in chans)
-        res["expected_per_device"] = chans[0].seq
+        sent = {c.id: c.seq for c in chans}
+        res["published"] = sum(sent.values())
         res["publisher"] = stats
         done = wait_until(lambda: (lambda s: s if len(s) >= n else None)(_summaries(store)), 120, 0.2) or _summaries(store)
-        res["stored"] = sum(s.get("samples", 0) for s in done)
-        res["lost_in_gaps"] = sum(s.get("lost", 0) for s in done)
         res["episodes"] = len(done)
         res["interrupted"] = sum(1 for s in done if s.get("interrupted"))
+        # the recorder's own accounts: numbers it declared lost (GAP records) and ones it
+        # received twice (counted, never stored)
+        res["declared_lost"] = sum(s.get("lost", 0) for s in done)
+        res["duplicates_received"] = sum(s.get("duplicates", 0) for s in done)
+        res["counts"] = stored_counts(store, sent)
         if kill_at is None:
             st = status(session)
             res["latency_ms"] = {k: st[f"latency_{k}_ms"] for k in ("p50", "p99", "max")}
@@ -215,30 +251,36 @@ def run(args) -> int:
     floor = not getattr(args, "no_floor", False)
     nice = getattr(args, "recorder_nice", -10)
     live = getattr(args, "recorder_live_repair", True)
+    feedback = getattr(args, "device_feedback", False)
     tmp = tempfile.mkdtemp(prefix="pathmod-bench-recorder-")
     port = free_port()
     out = {"devices": n, "seconds": seconds, "rate_hz": rate, "flush_interval_s": flush, "write_each_batch": each_batch,
-           "recorder_nice_asked": nice, "live_repair": live}
+           "recorder_nice_asked": nice, "live_repair": live, "device_feedback": feedback}
     try:
         with zenoh.open(loopback_config(port, listen=True, mode="router")) as session:
             load = _phase(session, port, os.path.join(tmp, "load"), n, seconds, rate, flush, each_batch=each_batch,
-                          floor=floor, nice=nice, live=live)
+                          floor=floor, nice=nice, live=live, feedback=feedback)
             out["load"] = load
             crash = None
             if not args.no_kill:
                 cs = min(seconds, 10.0)
                 crash = _phase(session, port, os.path.join(tmp, "crash"), n, cs, rate, flush, kill_at=cs / 2,
-                               each_batch=each_batch, nice=nice, live=live)
+                               each_batch=each_batch, nice=nice, live=live, feedback=feedback)
                 out["crash"] = crash
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    exp = load["expected_per_device"] * n
-    lost = exp - load["stored"]
+    cnt = load["counts"]
+    lost = cnt["lost"]
     lat = load["latency_ms"]
     pub = load["publisher"]
-    rows = [("samples published", f"{load['published']}", ""),
-            ("samples stored", f"{load['stored']}", ""),
-            ("samples lost", f"{lost}", "0"),
+    ticks, late = pub.get("ticks", 0), pub.get("late_ticks", 0)
+    offered = pub.get("rate_hz", 0.0)
+    rows = [("samples sent (sequence numbers, all devices)", f"{cnt['sent']}", ""),
+            ("samples stored (distinct, in the episode files)", f"{cnt['stored']}", ""),
+            ("samples lost (sent, in no episode file)", f"{lost}", "0"),
+            ("  declared lost by the recorder (GAP records)", f"{load['declared_lost']}", f"{lost} (the same)"),
+            ("duplicates in the episode files", f"{cnt['duplicates']}", "0"),
+            ("duplicates received (recorder, not stored)", f"{load['duplicates_received']}", "reported"),
             ("publish -> durable write p50", f"{lat['p50']:.1f} ms", ""),
             ("publish -> durable write p99", f"{lat['p99']:.1f} ms", "< 20 ms"),
             ("publish -> durable write max", f"{lat['max']:.1f} ms", ""),
@@ -248,24 +290,29 @@ def run(args) -> int:
                ("recorder p99 - floor p99", f"{lat['p99'] - fl['p99']:.1f} ms", "(the recorder's share)")]
               if (fl := load.get("floor_ms")) and fl.get("p99") is not None else []),
             ("recorder CPU", f"{100 * load['recorder_cpu_fraction']:.0f}% of one core", "reported"),
-            ("publisher loop rate", f"{pub.get('rate_hz', 0):.1f} Hz ({pub.get('late_ticks', 0)} late ticks)", f"{rate:g} Hz")]
+            # the loop's achieved tick rate is the rate each device published at: below the
+            # target, the recorder was offered less load than the heading says
+            ("publisher loop rate (each device)", f"{offered:.1f} Hz", f"{rate:g} Hz"),
+            ("  ticks started > 1 period behind schedule", f"{late} of {ticks}", "reported")]
     if crash:
+        cc = crash["counts"]
         per = crash["published_at_kill"] - crash["on_disk_after_kill"]
-        cexp = crash["expected_per_device"] * n
+        crate = crash["publisher"].get("rate_hz") or rate
         rows += [("kill -9 under load: published before kill", f"{crash['published_at_kill']}", ""),
                  ("  on disk right after the kill", f"{crash['on_disk_after_kill']}", ""),
-                 ("  lost before replay", f"{per} ({per / n / rate * 1000:.1f} ms per device)", f"<= flush ({flush * 1000:g} ms) + in flight"),
+                 ("  lost before replay", f"{per} ({per / n / crate * 1000:.1f} ms per device)", f"<= flush ({flush * 1000:g} ms) + in flight"),
                  (f"  of them published >= {OLD * 1000:g} ms before the kill", f"{crash['old_not_on_disk']}",
                   f"0 (the recorder's own buffer: <= {flush * 1000:g} ms)"),
-                 ("  lost after restart + history replay", f"{cexp - crash['stored']}", "0"),
+                 ("  lost after restart + history replay", f"{cc['lost']}", "0"),
+                 ("  duplicates in the episode files", f"{cc['duplicates']}", "0"),
                  ("  episodes marked interrupted", f"{crash['interrupted']} of {crash['episodes']}", f"{n}")]
         out["crash_lost_before_replay"] = per
-        out["crash_lost_after_replay"] = cexp - crash["stored"]
+        out["crash_lost_after_replay"] = cc["lost"]
     out["lost"] = lost
     load1 = os.getloadavg()[0]
     out["load_average_after"] = load1
-    print(f"recorder benchmark: {n} scripted devices x {rate:g} Hz for {seconds:g} s into one recorder"
-          f" (flush interval {flush * 1000:g} ms, write each batch {'on' if each_batch else 'off'}, recorder at nice "
+    print(f"recorder benchmark: {n} scripted devices (feedback {'on' if feedback else 'off'}) x {rate:g} Hz for "
+          f"{seconds:g} s into one recorder (flush interval {flush * 1000:g} ms, write each batch {'on' if each_batch else 'off'}, recorder at nice "
           f"{load['recorder_nice']}{'' if load['recorder_nice'] == nice else f', asked {nice}'}); machine: {os.cpu_count()} cores, load average {load1:.1f} at the end")
     w = max(len(r[0]) for r in rows) + 2
     print(f"{'':<{w}}{'measured':<36}target")
@@ -274,7 +321,8 @@ def run(args) -> int:
     if args.json:
         with open(args.json, "w") as f:
             json.dump(out, f, indent=1)
-    return 0 if lost == 0 else 1
+    ok = lost == 0 and cnt["duplicates"] == 0 and (not crash or crash["counts"]["lost"] == crash["counts"]["duplicates"] == 0)
+    return 0 if ok else 1
 
 
 if __name__ == "__main__":  # python -m recorder.bench floor PORT OUT STORE (the floor measurement's subscriber)

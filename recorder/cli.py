@@ -292,6 +292,9 @@ def register(sub, serve_sub) -> None:
         g.add_argument("--repair-source", choices=("proxy", "raw"),
                        help="streaming: the stream the recorder repairs (default: proxy, the recorder's own)")
         g.add_argument("--rate", type=float, default=1000.0, help="recorder: rate per device (Hz)")
+        g.add_argument("--device-feedback", action=argparse.BooleanOptionalAction, default=False,
+                       help="recorder: the scripted devices run the collision feedback (default: off, their planned "
+                            "motion: one loop cannot simulate eight operators with feedback at 1 kHz)")
         g.add_argument("--no-kill", action="store_true", help="recorder: skip the kill -9 phase")
         g.add_argument("--flush-interval", type=float, default=0.005, help="recorder: the recorder's --flush-interval")
         g.add_argument("--no-floor", action="store_true", help="recorder: skip the bare-subscriber floor measurement")

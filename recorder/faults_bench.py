@@ -32,6 +32,8 @@ import time
 from services.faults import NetnsError, NetnsLink, TcpRelay, device_command, samples_sent, start_router
 from services.procs import ROOT, child_env, free_port, wait_until
 
+from .bench import stored_counts
+
 KINDS = ("netns", "relay-resume", "relay-drop")
 
 
@@ -108,7 +110,8 @@ def partition_episode(store: str, kind: str = "netns", hold: float = 10.0, befor
                 sent = samples_sent(out, device)
                 s = _summary(rec, store, device)
                 return {"kind": kind, "hold_s": t_heal - t_cut,
-                        "sent": sent, "samples": s["samples"], "on_disk": s["on_disk"], "lost": s["lost"], "missing": sent - s["samples"],
+                        "sent": sent, "samples": s["samples"], "on_disk": s["on_disk"], "lost": s["lost"],
+                        "missing": stored_counts(store, {device: sent})["lost"],
                         "recovered": s["recovered"], "status": s["status"], "back_s": back,
                         "lease_expired": links.reconnects > reconnects, "device_restarts": rec.counters["device_restarts"]}
             finally:
@@ -188,7 +191,8 @@ def router_restart(store: str, rounds: int = 1, streaming: bool = True, down: fl
                     t.join(120)
                     ch.close()
                     s = _summary(rec, store, ch.id)
-                    out.update(sent=ch.seq, samples=s["samples"], on_disk=s["on_disk"], lost=s["lost"], missing=ch.seq - s["samples"],
+                    out.update(sent=ch.seq, samples=s["samples"], on_disk=s["on_disk"], lost=s["lost"],
+                               missing=stored_counts(store, {ch.id: ch.seq})["lost"],
                                recovered=s["recovered"], status=s["status"])
             finally:
                 if ch is not None and t is not None and t.is_alive():
@@ -221,7 +225,8 @@ def run(args) -> int:
                 xs = [b[who] for b in r["rounds"]]
                 rows.append((f"router restart{', device at 1 kHz' if streaming else ', idle'}: {who}", len(xs),
                              _p(xs, statistics.median), _p(xs, max),
-                             f"{r['missing'] + r['lost']}" if streaming and who == "device" else "-", "-"))
+                             # sent and in no episode file (the recorder's declared-lost numbers among them)
+                             f"{r['missing']}" if streaming and who == "device" else "-", "-"))
         # each kind for `hold` s (zenoh's lease, 10 s, may expire), and one within the lease
         for kind, h in [(k, hold) for k in KINDS] + [("netns", 4.0)]:
             res = []
@@ -235,7 +240,7 @@ def run(args) -> int:
             if res:
                 xs = [r["back_s"] for r in res]
                 rows.append((label, len(res), _p(xs, statistics.median), _p(xs, max),
-                             str(sum(r["missing"] + r["lost"] for r in res)),
+                             str(sum(r["missing"] for r in res)),
                              f"{sum(r['lease_expired'] for r in res)}/{len(res)} lease expired; "
                              f"{sum(r['recovered'] for r in res)} from history; "
                              f"{sum(r['status'] == 'complete' for r in res)}/{len(res)} complete"))

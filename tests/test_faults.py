@@ -101,6 +101,7 @@ def _assert_whole(r):
     assert r["status"] == "complete" and r["lost"] == 0, r
     assert r["samples"] == r["sent"], r  # every sample the device published is in the episode
     assert r["on_disk"] == r["sent"], r  # its file holds sequence numbers 0..sent-1, each once
+    assert r["missing"] == 0, r  # the benchmark's count of the same (recorder.bench.stored_counts)
     assert r["device_restarts"] == 0, r
 
 
