@@ -22,13 +22,6 @@ def _zargs(p):
     p.add_argument("--prefix", default="pathmod", help="key expression prefix (default: pathmod)")
 
 
-def _term_as_interrupt():
-    """SIGTERM (what process managers send) shuts down as cleanly as Ctrl-C; returns the old handler."""
-    def h(*_):
-        raise KeyboardInterrupt
-    return signal.signal(signal.SIGTERM, h)
-
-
 def cmd_teleop(args) -> int:
     import zenoh
     from pathmod.cli import CliError
@@ -145,7 +138,6 @@ def _add_device_options(p) -> None:
 
 
 def cmd_serve_recorder(args) -> int:
-    import time
     import zenoh
     from services.zenoh_config import DEFAULT_ROUTER, config_from_args
     from .service import Recorder, RecorderSettings
@@ -158,17 +150,21 @@ def cmd_serve_recorder(args) -> int:
                                 publish=not args.no_publish, resume_timeout=args.resume_timeout,
                                 repair_source=args.repair_source, live_repair=args.live_repair,
                                 live_seed=args.live_seed)
-    _term_as_interrupt()
+    # SIGINT/SIGTERM set an event instead of raising KeyboardInterrupt wherever the main thread
+    # happens to be: one that came right after the liveliness token (inside start(), or before
+    # the wait began) used to skip rec.close() and exit 130
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
     if args.nice:
         _set_nice(args.nice)
     with zenoh.open(config_from_args(args, default_connect=(DEFAULT_ROUTER,))) as session:
-        rec = Recorder(session, settings).start()
-        print(f"recorder {args.id}: storing in {os.path.abspath(args.store)}", flush=True)
+        rec = Recorder(session, settings)
         try:
-            while True:
-                time.sleep(1.0)
-        except KeyboardInterrupt:
-            pass
+            rec.start()
+            print(f"recorder {args.id}: storing in {os.path.abspath(args.store)}", flush=True)
+            while not stop.wait(0.2):
+                pass
         finally:
             rec.close()
     return 0

@@ -150,7 +150,8 @@ class Recorder(Streams, Episodes, Publishing, Control):
     def close(self) -> None:
         self._stop.set()
         self.q.put(("wake", None, None, 0))
-        self._thread.join(timeout=10)
+        if self._thread.ident is not None:  # a start that failed part way is closed too
+            self._thread.join(timeout=10)
         for d in reversed(self._decls):
             try:
                 d.undeclare()

@@ -120,32 +120,39 @@ class FakeService:
             d.undeclare()
 
 
-def _times_asked(ss, cs, error: ErrorReply, policy: RetryPolicy, path, timeout: float) -> np.ndarray:
-    """When a fake service answering always ``error`` was asked, until the client gave up."""
+def _times_asked(ss, cs, error: ErrorReply, policy: RetryPolicy, path, timeout: float):
+    """When a fake service answering always ``error`` was asked, until the client gave up, and
+    the waits the client chose between rounds (what it then slept: never less, on a loaded
+    machine sometimes more, so upper bounds are checked on these)."""
     fake = FakeService(ss, error.service, error)
+    waits = []
     try:
         with RepairClient(cs, retry=policy) as client:
             wait_services(client, [error.service])
+            chosen = client._round_wait
+            client._round_wait = lambda *a: waits.append(chosen(*a)) or waits[-1]
             with pytest.raises(RequestTimeout):
                 client.repair("narrow", path, timeout=timeout)
     finally:
         fake.close()
-    return np.array(fake.times)
+    return np.array(fake.times), np.array(waits)
 
 
 def test_busy_hints_are_honoured_and_without_one_the_backoff_is_jittered(valid_path):
     port = free_port()
     with zenoh.open(loopback_config(port, listen=True)) as ss, zenoh.open(loopback_config(port)) as cs:
-        times = _times_asked(ss, cs, ErrorReply("busy", "full", None, "hinting", retry_after=0.3),
-                             RetryPolicy(seed=2), valid_path, 1.3)
+        times, waits = _times_asked(ss, cs, ErrorReply("busy", "full", None, "hinting", retry_after=0.3),
+                                    RetryPolicy(seed=2), valid_path, 1.3)
         gaps = np.diff(times)
-        assert len(times) >= 3 and all(0.3 <= g < 0.3 * 1.2 + 0.25 for g in gaps), gaps
+        # asked again no sooner than the hint said, and each wait chosen within the hint's jitter
+        # (the last one is cut short by the deadline)
+        assert len(times) >= 3 and all(g >= 0.3 for g in gaps), gaps
+        assert len(waits) >= 2 and all(0.0 <= w <= 0.3 * 1.2 for w in waits), waits
         # no hint: exponential backoff with full jitter (random, so only bounded: waits never
         # exceed the cap, and the number of tries stays far below a busy loop's)
-        times = _times_asked(ss, cs, ErrorReply("busy", "full", None, "silent"),
-                             RetryPolicy(base=0.02, cap=0.2, seed=3), valid_path, 1.5)
-        gaps = np.diff(times)
-        assert 4 <= len(times) < 60 and gaps.max() < 0.2 + 0.25, (len(times), gaps)
+        times, waits = _times_asked(ss, cs, ErrorReply("busy", "full", None, "silent"),
+                                    RetryPolicy(base=0.02, cap=0.2, seed=3), valid_path, 1.5)
+        assert 4 <= len(times) < 60 and len(waits) >= 3 and waits.max() <= 0.2, (len(times), waits)
 
 
 def test_unknown_scene_is_retried_on_another_service(tmp_path, valid_path):

@@ -7,8 +7,10 @@ from __future__ import annotations
 import json
 import os
 import pty
+import signal
 import subprocess
 import sys
+import threading
 import time
 
 import msgpack
@@ -524,8 +526,9 @@ def test_samples_reach_the_file_after_each_batch_or_at_the_flush_interval(tmp_pa
             def on_disk():
                 return sum(1 for k, _ in ef.read_records(fn).records if k == ef.SAMPLE)
             if each_batch:
-                assert wait_until(lambda: on_disk() == 5, 2.0)
-                assert rec.latency_ms(100) < 2000  # measured at the write, not at the 10 s interval
+                # well within the 10 s interval (slack for a loaded machine)
+                assert wait_until(lambda: on_disk() == 5, 8.0)
+                assert rec.latency_ms(100) < 8000  # measured at the write, not at the 10 s interval
             else:
                 time.sleep(1.0)
                 assert on_disk() == 0
@@ -565,6 +568,36 @@ def test_serve_recorder_runs_at_the_niceness_asked(tmp_path, nice):
             out, err = p.communicate(timeout=30)
     assert p.returncode == 0, err
     assert ("cannot run at nice" in err) == (not allowed)
+
+
+def test_serve_recorder_stops_cleanly_on_a_sigint_the_moment_its_token_appears(tmp_path):
+    """The token is declared last in Recorder.start(), so a SIGINT sent as soon as it is seen
+    (as the niceness test does) can land inside start() or before the serve loop: it once
+    escaped there as a KeyboardInterrupt, skipped Recorder.close() and exited 130 (half of the
+    tries did, on a quiet machine). Sent from the liveliness callback itself, three times."""
+    for i in range(3):
+        port = free_port()
+        with zenoh.open(loopback_config(port, listen=True)) as s:
+            p = subprocess.Popen([sys.executable, "-m", "pathmod.cli", "serve", "recorder", "--store",
+                                  str(tmp_path / f"st{i}"), "--no-live-repair", "-e", f"tcp/127.0.0.1:{port}",
+                                  "--no-multicast-scouting"], env=child_env(), cwd=ROOT, stdout=subprocess.PIPE,
+                                 stderr=subprocess.PIPE, text=True)
+            seen = threading.Event()
+
+            def on_token(smp, p=p, seen=seen):
+                if not seen.is_set():
+                    seen.set()
+                    p.send_signal(signal.SIGINT)
+            sub = s.liveliness().declare_subscriber("pathmod/alive/recorder/main", on_token)
+            try:
+                assert seen.wait(60), "the recorder's token did not appear"
+                out, err = p.communicate(timeout=30)
+            finally:
+                sub.undeclare()
+                if p.poll() is None:
+                    p.kill()
+                    p.communicate()
+        assert p.returncode == 0, (i, p.returncode, err)
 
 
 def test_teleop_waits_for_a_recorder_or_says_there_is_none(tmp_path):

@@ -7,12 +7,12 @@ from __future__ import annotations
 import math
 import os
 import threading
-import time
 
 import numpy as np
 import pytest
 import zenoh
 
+from _recorder_net import recorder_seen
 from conftest import free_port
 from pathmod.feedback import Feedback
 from pathmod.path import load_path
@@ -133,7 +133,7 @@ def test_raw_repair_source_and_no_feedback(local, tmp_path):
     srv, dev = local
     scene = load_scene("walls")
     with Recorder(srv, RecorderSettings(str(tmp_path), repair_source="raw", publish=False)) as rec:
-        time.sleep(0.3)
+        recorder_seen(dev)  # its subscribers reach the device's first puts
         teleop(dev, make_device("scripted", scene, seed=2, duration=0.5), "src-raw", linger=0.2)
         teleop(dev, make_device("scripted", scene, seed=2, duration=0.5), "no-fb", linger=0.2, feedback=False)
         eps = wait_for(lambda: {e["device"]: e for e in rec.done.values()} if len(rec.done) == 2 else None)
@@ -153,7 +153,7 @@ def test_device_that_disconnects_mid_episode(local, tmp_path):
     raw, proxy = truth(scene, 5, 2.0)
     settings = RecorderSettings(str(tmp_path), publish=False, spacing=None, resume_timeout=1.0)
     with Recorder(srv, settings) as rec:
-        time.sleep(0.3)
+        recorder_seen(dev)  # its subscribers reach the device's first puts
         d = make_device("scripted", scene, seed=5, duration=2.0).open()
         ch = DeviceChannel(dev, d, "vanishing")
         stop = threading.Event()

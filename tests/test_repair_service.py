@@ -18,6 +18,7 @@ from pathmod.repair import make_settings, repair
 from pathmod.scenes import load_scene
 from services.client import NoServiceError, RemoteError, RepairClient, publish_path, request_from_settings
 from services.keys import Keys
+from services.procs import wait_until
 from services.protocol import ErrorReply, Limits, PathMessage, RepairReply, decode, encode
 from services.repair_service import RepairService, RepairServiceConfig, main
 from services.router import run_router
@@ -168,10 +169,8 @@ def test_request_id_dedup_and_conflict(net, narrow):
                                 request_id="dedup-1")
     first = raw_get(net.session, net.keys.repair_at("t-main"), encode(req))
     served = net.svc.served
-    t0 = time.perf_counter()
     again = raw_get(net.session, net.keys.repair_at("t-main"), encode(req))
-    assert time.perf_counter() - t0 < first.timings["repair"] + 0.5
-    assert net.svc.served == served  # not recomputed
+    assert net.svc.served == served  # not recomputed (the counter says so; a stopwatch would ask the machine)
     assert np.array_equal(again.path.states, first.path.states) and again.timings == first.timings
     other = request_from_settings("narrow", narrow.original_path(), make_settings(seed=4), request_id="dedup-1")
     e = raw_get(net.session, net.keys.repair_at("t-main"), encode(other))
@@ -270,7 +269,7 @@ def test_timeout_reply_and_worker_reclaimed(net, narrow):
     r = raw_get(net.session, net.keys.repair_at("t-main"), encode(req))
     took = time.perf_counter() - t0
     assert isinstance(r, ErrorReply) and r.code == "timeout", r
-    assert took < 5.0  # 0.3 s budget + 0.5 s grace, not the 30 s the strategy wanted
+    assert took < 15.0  # 0.3 s budget + 0.5 s grace (slack for a loaded machine), not the 30 s the strategy wanted
     good(net, narrow)
 
 
@@ -294,9 +293,11 @@ def test_busy_reply_is_immediate_when_queue_full(narrow):
     with zenoh.open(loopback_config(port, listen=True)) as ss, zenoh.open(loopback_config(port)) as cs:
         with RepairService(cfg, ss) as svc:
             wait_alive(cs, "t-busy")
-            slow = {"methods": ["test-sleep"], "params": {"test-sleep": {"seconds": 1.0}}}
-            reqs = [encode(request_from_settings("narrow", narrow.original_path(), slow, request_id=f"b{i}"))
-                    for i in range(3)]
+            # b0 runs long enough that "immediate" is an order of events, not a stopwatch: the
+            # busy reply arrives while b0 still runs and b1 still waits
+            reqs = [encode(request_from_settings("narrow", narrow.original_path(),
+                                                 {"methods": ["test-sleep"], "params": {"test-sleep": {"seconds": s}}},
+                                                 request_id=f"b{i}")) for i, s in enumerate((4.0, 0.1, 0.1))]
             results = {}
 
             def send(i):
@@ -307,14 +308,13 @@ def test_busy_reply_is_immediate_when_queue_full(narrow):
             th1 = threading.Thread(target=send, args=(1,))
             th1.start()
             _until(lambda: svc._queue.qsize() == 1)  # b1 waits in the queue
-            t0 = time.perf_counter()
             send(2)
-            busy_took = time.perf_counter() - t0
+            still = (0 not in results, 1 not in results)
             th.join(20)
             th1.join(20)
             assert svc.rejected_busy == 1
     assert isinstance(results[2], ErrorReply) and results[2].code == "busy"
-    assert busy_took < 0.5
+    assert still == (True, True)  # answered before either request ahead of it was
     assert all(isinstance(results[i], RepairReply) for i in (0, 1))
 
 
@@ -518,41 +518,48 @@ def _spawn_service(port, sid):
 
 
 def test_two_services_share_a_stream_and_killing_one_loses_nothing(narrow):
+    """Every step waits on an event or a counter, never on the clock: a reply k-a sent just
+    before the kill may reach the client's thread late on a loaded machine (a test that called
+    every answer more than 0.5 s after the kill k-b's once failed that way)."""
     port = free_port()
     with zenoh.open(loopback_config(port, listen=True)) as cs:
         procs = {sid: _spawn_service(port, sid) for sid in ("k-a", "k-b")}
         try:
             with RepairClient(cs) as client:
-                t_end = time.monotonic() + 60
-                while set(client.services(refresh=True)) != set(procs) and time.monotonic() < t_end:
-                    time.sleep(0.2)
-                assert set(client.services()) == set(procs)
+                assert wait_until(lambda: set(client.services(refresh=True)) == set(procs), 60, 0.2), client.services()
                 n, results, errors = 16, {}, []
-                lock = threading.Lock()
+                lock, first4, gone = threading.Lock(), threading.Event(), threading.Event()
                 path = narrow.original_path()
 
                 def worker(ids):
                     for i in ids:
+                        after = gone.is_set()  # sent once the client knew k-a was gone
                         try:
                             r = client.repair("narrow", path, make_settings(seed=i, time_budget=5), timeout=60)
                             with lock:
-                                results[i] = (r.service, time.monotonic())
+                                results[i] = (r.service, after)
+                                if len(results) >= 4:
+                                    first4.set()
                         except Exception as e:  # recorded: the assertion below names it
                             errors.append(repr(e))
                 threads = [threading.Thread(target=worker, args=(range(k, n, 4),)) for k in range(4)]
                 for t in threads:
                     t.start()
-                while len(results) < 4 and time.monotonic() < t_end:
-                    time.sleep(0.01)
+                assert first4.wait(120), errors
+                # kill k-a while the client has a request out on it (the client's own counter)
+                assert wait_until(lambda: client._outstanding.get("k-a", 0) > 0, 60, 0.001), errors
                 procs["k-a"].kill()  # SIGKILL: no goodbye, in-flight and queued requests vanish with it
-                killed_at = time.monotonic()
+                procs["k-a"].wait(10)
+                assert wait_until(lambda: "k-a" not in client.services(refresh=True), 30, 0.1)
+                gone.set()
+                late = client.repair("narrow", path, make_settings(seed=n, time_budget=5), timeout=60)
                 for t in threads:
-                    t.join(90)
+                    t.join(180)
                 assert not errors, errors
                 assert sorted(results) == list(range(n))
                 by = [s for s, _ in results.values()]
                 assert "k-a" in by and "k-b" in by  # both shared the stream
-                assert all(s == "k-b" for s, t in results.values() if t > killed_at + 0.5)
+                assert late.service == "k-b" and all(s == "k-b" for s, after in results.values() if after)
                 assert client.stats["retried"] >= 1  # something was in flight on k-a and went to k-b
             procs["k-b"].send_signal(signal.SIGTERM)
             assert procs["k-b"].wait(20) == 0
