@@ -7,6 +7,8 @@ edge passed ``validity.motion.motion_valid`` (the checker's resolution and the s
 valid path stays valid and strict-valid. The generic modifier re-evaluates the result and
 discards a stage that broke the path anyway. Stages take their parameters from
 ``ctx.params`` (``--param shortcut.max_steps=500``) and respect the modifier's deadline.
+This file runs past 400 lines on purpose: the stages share the checking helpers above them, and
+one module keeps every registered stage in the one obvious place.
 
 - ``shortcut``: a greedy pass (from each node, jump as far ahead as a valid straight motion
   allows), then OMPL's ``shortcutPath``: random pairs of points anywhere on the path.
@@ -15,6 +17,8 @@ discards a stage that broke the path anyway. Stages take their parameters from
 - ``reduce-vertices``: OMPL's ``reduceVertices``: drop the nodes between nearby random pairs.
 - ``smooth``: OMPL's ``smoothBSpline``: subdivide, then move every other node toward the
   midpoint of its neighbours' midpoints when both new motions are valid.
+- ``relax``: move each interior node (SE(3): its rotation, then its position) toward the
+  straight motion between its neighbours, as far as stays valid.
 - ``resample``: split long edges and merge short ones toward a node spacing.
 """
 
@@ -300,6 +304,53 @@ def smooth(path: Path, ctx: Context) -> Path:
     return Path(q, space, dict(path.metadata))
 
 
+# --- relax -------------------------------------------------------------------------
+@dataclass(frozen=True)
+class RelaxParams:
+    sweeps: int = param(4, 0, 100)  # passes over the interior nodes (each stops early once nothing moves)
+    tries: int = param(3, 1, 20)  # blends tried per node and component: 1, 1/2, 1/4, ...
+    time_limit: float = param(10.0, 1e-3, 3600)  # seconds: a safety net only
+
+
+@register("postprocess", "relax", params=RelaxParams)
+def relax(path: Path, ctx: Context) -> Path:
+    """Each interior node in turn, one component at a time (SE(3): rotation, then position;
+    joints: all at once), moves toward its place on the straight motion between its neighbours
+    (at its arc-length fraction), fully or by 1/2, 1/4, ... of the way, the first blend that is
+    shorter and whose node and two motions are valid. A node that random shortcuts keep because
+    no straight motion past it is valid (a recording's turn of the wrist, say) still loses the
+    part of its detour that obstacles allow. Deterministic: no random draws."""
+    p = _params(RelaxParams, ctx, "relax")
+    deadline = ctx.deadline_within(p.time_limit)
+    space, checker = path.space, ctx.checker
+    q = path.states.copy()
+    comps = [np.arange(3, 7), np.arange(0, 3)] if space.kind == "se3" else [np.arange(space.dim)]
+    for _ in range(p.sweeps):
+        moved = False
+        for i in range(1, len(q) - 1):
+            for comp in comps:
+                if time.monotonic() > deadline:
+                    return Path(q, space, dict(path.metadata))
+                a, b = space.distance(q[i - 1], q[i]), space.distance(q[i], q[i + 1])
+                if a + b <= 0:
+                    continue
+                aim = space.interpolate(q[i - 1], q[i + 1], a / (a + b))
+                for k in range(p.tries):
+                    t = space.interpolate(q[i], aim, 0.5 ** k)
+                    new = q[i].copy()
+                    new[comp] = t[comp]
+                    new = space.normalize(new)
+                    if space.distance(q[i - 1], new) + space.distance(new, q[i + 1]) >= a + b - 1e-9:
+                        break  # no shorter (a smaller blend would not be either)
+                    if (checker.is_valid(new) and motion_valid(checker, q[i - 1], new)
+                            and motion_valid(checker, new, q[i + 1])):
+                        q[i], moved = new, True
+                        break
+        if not moved:
+            break
+    return Path(q, space, dict(path.metadata))
+
+
 # --- resample ------------------------------------------------------------------------
 @dataclass(frozen=True)
 class ResampleParams:
@@ -358,5 +409,5 @@ def resample(path: Path, ctx: Context) -> Path:
     return Path(np.array(out), space, dict(path.metadata))
 
 
-__all__ = ["shortcut", "partial_shortcut", "reduce_vertices", "smooth", "resample", "greedy_shortcut",
+__all__ = ["shortcut", "partial_shortcut", "reduce_vertices", "smooth", "relax", "resample", "greedy_shortcut",
            "random_shortcut"]

@@ -17,12 +17,15 @@ path however it was fed):
    follows its hint node by node). A stretch whose repair fails stays open and is retried with
    twice the slack. Valid nodes are passed on once they are ``context`` behind the newest node.
 3. **string-pulling** (``pathmod.stringpull``): the valid chain stage 2 passes on is kept taut
-   as it grows; the committed prefix is polished by the batch post-processing stages and frozen
-   piece by piece, each piece checked once by the strict path evaluator.
+   as it grows; the newest corners are polished by the batch post-processing stages at every
+   commit, and the whole path so far every ``prefix_spacing`` of chain (the *prefix polish*: the
+   worker's idle time while recording, spent on what batch post-processing does once at the
+   end); each edge is checked once by the strict path evaluator.
 
 ``finish(goal=None)`` repairs the tail (the open stretch, if any), commits the last node,
-polishes the corner before it and settles the last edges: about two edges' work, whatever the
-recording's length. A recording that ends
+polishes the *junction* (the nodes no prefix polish saw and the corner before them; the whole
+path when it has at most ``polish_window`` nodes, as a short recording's has) and settles the
+last edges: a few edges' work on a long recording. A recording that ends
 inside an obstacle ends at its last valid node; one that starts inside an obstacle begins at its
 first valid node (both are reported, and the result is then not ``accepted``).
 
@@ -61,6 +64,13 @@ class StreamingSettings:
         ``repair``'s default chain).
     probe_spacing: arc length between two string-pulling probes (smaller: shorter, more checks).
     probe_growth: probes are also at least this fraction of the visible stretch apart.
+    lookahead: a node found invisible from the anchor commits the farthest visible one only once
+        the chain has stayed out of view this long past it (batch shortcut's doubling search
+        likewise jumps past a node a tremor or a turn of the body hides; 0: at once).
+    prefix_polish, prefix_spacing: the stages run over the whole committed path every
+        ``prefix_spacing`` of chain arc length (0: never), with longer searches than the
+        per-commit ``polish`` (``pathmod.stringpull.PREFIX_PARAMS``); ``relax`` unwinds the turns
+        of the body the anchors keep from a noisy recording.
     context: valid path held back behind the newest node, given to a stretch repair as room to widen.
     slack: valid path needed after a colliding run before its stretch counts as finished.
     hint_spacing: node spacing a stretch is thinned to before it is repaired.
@@ -70,12 +80,12 @@ class StreamingSettings:
         it is passed on: a detour the repair took (a needless roll, say) is straightened while
         the whole stretch is still at hand.
     polish: post-processing stages run on the last ``polish_window`` committed nodes every
-        ``polish_every`` commits while recording, and once more at ``finish``; after each, all
-        but the last ``polish_keep`` are frozen (the work left for ``finish`` is about that much).
+        ``polish_every`` commits while recording, and on the junction at ``finish``.
     postprocess: stages run on each piece of the path as it leaves the polish window. ``polish``
         then ``postprocess`` are batch repair's ``DEFAULT_POSTPROCESS``.
-    finish_window: ``finish`` polishes the last this many nodes (3: the corner at the last
-        anchor, the only one no polish while recording could move; 0: none).
+    finish_window: ``finish`` polishes the nodes committed since the last prefix polish and this
+        many more (3: the corner at the last anchor, which no polish while recording could
+        move; 0: no polish at finish), or the whole path if it has at most ``polish_window``.
     finish_budget: seconds for ``finish``'s polishing and post-processing: a safety net (the
         work is bounded by ``finish_window`` and the last edges; results do not depend on the
         machine's speed unless it runs out). The tail repair and the strict check are not cut.
@@ -85,6 +95,9 @@ class StreamingSettings:
     params: Mapping[str, Mapping] = field(default_factory=lambda: MappingProxyType({}))
     probe_spacing: float = 1.0
     probe_growth: float = 0.1
+    lookahead: float = 120.0
+    prefix_polish: tuple[str, ...] = ("shortcut", "partial-shortcut", "relax", "reduce-vertices")
+    prefix_spacing: float = 100.0
     context: float = 40.0
     slack: float = 20.0
     hint_spacing: float = 1.0
@@ -166,7 +179,8 @@ class StreamingRepairer:
         # stage 3
         self._puller = StringPuller(self.checker, PullSettings(
             self.s.probe_spacing * res, self.s.probe_growth, self.s.polish, self.s.polish_every,
-            self.s.polish_window, self.s.postprocess, self.s.seed), self.s.params, scene)
+            self.s.polish_window, self.s.postprocess, self.s.seed, self.s.lookahead * res, self.s.prefix_polish,
+            self.s.prefix_spacing * res), self.s.params, scene)
         self._final = False  # finish() has started: nodes passed on are not probed one by one
         self._stream_seconds = 0.0
         self._finished: StreamResult | None = None

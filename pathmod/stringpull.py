@@ -8,20 +8,26 @@ touch, without waiting for the chain to end:
   stretch visible so far, since a probe's cost grows with it), the straight motion from the last
   committed node (the anchor) to the newest node is checked (``quick_then_full``: both
   resolutions). When it fails, a bisection finds the farthest node still visible, which is
-  committed and becomes the anchor: batch ``shortcut``'s greedy pass, one probe at a time;
+  committed and becomes the anchor: batch ``shortcut``'s greedy pass, one probe at a time. A
+  failed probe commits only once the chain has stayed out of view for ``lookahead`` (a hidden
+  node is jumped over, as the greedy pass's doubling search does);
 - **polish**: every ``polish_every`` commits, the ``polish`` stages (batch ``shortcut`` and
   ``reduce-vertices``, registered post-processing stages run as they are) rework the last
   ``polish_window`` committed nodes, their first node and the anchor fixed;
+- **prefix polish**: every ``prefix_spacing`` of chain arc length, the farthest visible node is
+  committed and the ``prefix_polish`` stages (with ``relax``, and longer searches:
+  ``PREFIX_PARAMS``) rework the whole committed path, the start and the anchor fixed;
 - **settle**: each edge between committed nodes goes through the ``postprocess`` stages
   (``resample``, on the edge as a two-node path) and the ``strict`` path evaluator once,
   remembered by its two nodes; so is the edge from the anchor to the last visible probe, ahead
   of time, since that is where the path ends if the chain stops now.
 
-``finish(deadline)`` commits that last visible node and the chain's last node, polishes the last
-``polish`` (3) nodes (the corner at the anchor), settles the edges left and returns the path with
+``finish(deadline)`` commits that last visible node and the chain's last node, polishes the
+junction (the nodes committed since the last prefix polish and ``polish`` (3) more; the whole
+path when it has at most ``polish_window`` nodes), settles the edges left and returns the path with
 a verdict combined from its edges' (a path is strict-valid exactly when every edge, as a two-node
 path, is; the whole path is evaluated again only if an edge failed). The work left at the end is
-about the last two edges, not the path. Every decision depends on the nodes alone, never on how
+about the junction's few edges, not the path. Every decision depends on the nodes alone, never on how
 they were split into pushes; the stages' time limits are safety nets only.
 """
 
@@ -44,11 +50,16 @@ POLISH_PARAMS = {"shortcut": {"max_steps": 30, "max_empty_steps": 10},
                  # each settled edge is checked by the strict evaluator right after (and kept
                  # unsplit if that fails): checking every part first would do the work twice
                  "resample": {"check_splits": False}}
+# the prefix polish runs every ``prefix_every`` commits over the whole committed path: longer
+# searches, as batch post-processing runs once over the whole path
+PREFIX_PARAMS = {"shortcut": {"max_steps": 100, "max_empty_steps": 20},
+                 "partial-shortcut": {"max_steps": 100, "max_empty_steps": 30}}
 
 
 @dataclass(frozen=True)
 class PullSettings:
-    """probe_spacing: space distance units; the rest as in ``StreamingSettings``."""
+    """probe_spacing, lookahead, prefix_spacing: space distance units; the rest as in
+    ``StreamingSettings``."""
     probe_spacing: float
     probe_growth: float = 0.1
     polish: tuple[str, ...] = ("shortcut", "partial-shortcut", "reduce-vertices")
@@ -56,6 +67,9 @@ class PullSettings:
     polish_window: int = 16
     postprocess: tuple[str, ...] = ("resample",)
     seed: int = 0
+    lookahead: float = 0.0
+    prefix_polish: tuple[str, ...] = ("shortcut", "partial-shortcut", "reduce-vertices")
+    prefix_spacing: float = 0.0
 
 
 class _Buf:
@@ -88,15 +102,19 @@ class StringPuller:
         # the polish runs after every commit, on a few nodes: a short random search each time does
         # what batch's long one does once (the user's parameters for a stage replace these)
         self.params = {**POLISH_PARAMS, **(params or {})}
+        self.prefix_params = {**PREFIX_PARAMS, **(params or {})}
         self._chain, self._arc = _Buf(self.space.dim), _Buf()
         self._committed: list[int] = []  # indices into the chain: the anchors
         self._good = 0  # farthest chain index known visible from the last anchor
+        self._bad = None  # first chain index past _good found invisible from the anchor (None: none yet)
         self._next_probe = 0.0  # arc length at which the next probe is due
         self._nodes: list[np.ndarray] = []  # the committed nodes, polished (ends at the anchor)
         self._settled: dict[bytes, tuple] = {}  # edge (its two nodes) -> (inserted nodes, verdict)
         self._provisional = None  # (key, settled) of the edge from the anchor to the last visible probe
         self._fresh = self._polishes = 0
-        self.stats = {"probes": 0, "commits": 0, "polishes": 0, "settled": 0}
+        self._prefix_arc = 0.0  # chain arc length at the last prefix polish
+        self._since_prefix = 0  # commits since the last prefix polish (the junction at the end)
+        self.stats = {"probes": 0, "commits": 0, "polishes": 0, "prefix_polishes": 0, "settled": 0}
 
     def __len__(self) -> int:
         return self._chain.n
@@ -121,15 +139,50 @@ class StringPuller:
             j = int(np.searchsorted(carc, self._next_probe, side="left"))
             if j >= self._chain.n:
                 break
-            self._visible_to(j)
+            self._probe(j)
+            if self.s.prefix_spacing and carc[j] - self._prefix_arc >= self.s.prefix_spacing:
+                self._polish_prefix(j)
             a = self._committed[-1]
-            if j > a + 1:  # settled ahead of time: at the end, finish() commits it (the edge is ready)
-                key = c[a].tobytes() + c[j].tobytes()
+            if self._good > a + 1 and self._good == j:  # settled ahead of time: at the end, finish()
+                key = c[a].tobytes() + c[j].tobytes()  # commits it (the edge is ready)
                 self._provisional = (key, self._settle_edge(c[a], c[j], None))
             # where a probe fails the bisection finds the farthest visible node all the same, so
             # probes may thin out as the visible stretch (and each probe's cost) grows
             span = carc[j] - carc[self._committed[-1]]
             self._next_probe = carc[j] + max(self.s.probe_spacing, self.s.probe_growth * span)
+
+    def _probe(self, j: int) -> None:
+        """Probe chain node ``j`` from the anchor. A node found invisible does not commit at once:
+        the chain may come back into view (a tremor's twist, a noisy rotation), as batch
+        ``shortcut``'s doubling search jumps past such nodes. Only once the chain has stayed out
+        of view for ``lookahead`` of arc length past the first invisible node is the farthest
+        visible node (bisected between the last visible probe and the invisible one after it)
+        committed; the newest node is then probed again from the new anchor."""
+        ch, c, carc = self.checker, self._chain.view, self._arc.view
+        while True:
+            a = self._committed[-1]
+            self.stats["probes"] += 1
+            if j <= self._good or j == a + 1 or quick_then_full(ch, c[a], c[j]):
+                self._good, self._bad = max(self._good, j), None
+                return
+            if self._bad is None:
+                self._bad = j
+            if carc[j] - carc[self._bad] < self.s.lookahead:
+                return
+            self._commit(self._bisect(self._bad))
+
+    def _bisect(self, bad: int) -> int:
+        """The farthest node before ``bad`` visible from the anchor, from the last visible probe."""
+        ch, c = self.checker, self._chain.view
+        a = self._committed[-1]
+        good = max(self._good, a + 1)
+        while bad - good > 1:
+            mid = (good + bad) // 2
+            if quick_then_full(ch, c[a], c[mid]):
+                good = mid
+            else:
+                bad = mid
+        return good
 
     def _visible_to(self, j: int) -> None:
         """Make chain node ``j`` visible from the anchor, committing nodes on the way."""
@@ -138,21 +191,15 @@ class StringPuller:
             a = self._committed[-1]
             self.stats["probes"] += 1
             if j <= self._good or j == a + 1 or quick_then_full(ch, c[a], c[j]):
-                self._good = max(self._good, j)
+                self._good, self._bad = max(self._good, j), None
                 return
-            good, bad = max(self._good, a + 1), j
-            while bad - good > 1:
-                mid = (good + bad) // 2
-                if quick_then_full(ch, c[a], c[mid]):
-                    good = mid
-                else:
-                    bad = mid
-            self._commit(good)
+            self._commit(self._bisect(j if self._bad is None else self._bad))
 
     def _commit(self, i: int, polish: bool = True) -> None:
         self._committed.append(i)
-        self._good = i
+        self._good, self._bad = i, None
         self._nodes.append(self._chain.view[i].copy())
+        self._since_prefix += 1
         self.stats["commits"] += 1
         self._fresh += 1
         if polish:
@@ -160,23 +207,43 @@ class StringPuller:
                 self._polish()
             self._settle()
 
-    def _ctx(self, rng_key: list, start, goal, deadline, name: str) -> Context:
+    def _ctx(self, rng_key: list, start, goal, deadline, name: str, params=None) -> Context:
         return Context(self.checker, np.random.default_rng([self.s.seed, *rng_key]), start, goal, deadline,
-                       dict(self.params.get(name, {})), scene=self.scene)
+                       dict((params or self.params).get(name, {})), scene=self.scene)
 
-    def _polish(self, deadline: float | None = None, window: int | None = None) -> None:
+    def _polish(self, deadline: float | None = None, window: int | None = None, stages=None, params=None,
+                key: int = 2000, rounds: int = 1) -> None:
         """The ``polish`` stages on the last ``window`` (``polish_window``) committed nodes; their
-        first and last node stay where they are (the nodes before and the anchor do not move)."""
+        first and last node stay where they are (the nodes before and the anchor do not move).
+        ``rounds``: run the stages again while a round shortens the piece by 0.1% or more (a
+        shortcut may only show once reduce-vertices has dropped the nodes beside it)."""
         self._fresh = 0
         w = np.array(self._nodes[-(window or self.s.polish_window):])
         if len(w) < 3:
             return
         p = Path(w, self.space)
-        for k, name in enumerate(self.s.polish):
-            p = lookup("postprocess", name)(p, self._ctx([2000 + k, self._polishes], w[0], w[-1], deadline, name))
+        for r in range(rounds):
+            before = p.length()
+            for k, name in enumerate(stages or self.s.polish):
+                p = lookup("postprocess", name)(p, self._ctx([key + k, self._polishes, r], w[0], w[-1], deadline, name,
+                                                             params))
+            if len(p) < 3 or p.length() > before * (1 - 1e-3) or (deadline is not None and time.monotonic() > deadline):
+                break
         self._polishes += 1
         self.stats["polishes"] += 1
         self._nodes[-len(w):] = list(p.states)
+
+    def _polish_prefix(self, j: int) -> None:
+        """Commit the farthest visible node (so that the path up to the newest probe ``j`` can be
+        polished), then the ``prefix_polish`` stages on every committed node (the first and the
+        anchor fixed): the whole path so far, while the chain grows."""
+        self._prefix_arc = float(self._arc.view[j])
+        if self._good > self._committed[-1]:
+            self._commit(self._good)
+        self.stats["prefix_polishes"] += 1
+        self._polish(None, len(self._nodes), self.s.prefix_polish, self.prefix_params, key=3000, rounds=3)
+        self._since_prefix = 0
+        self._settle()
 
     def _settle(self, deadline: float | None = None) -> None:
         """Post-process and check each edge between committed nodes that has not been yet
@@ -224,7 +291,12 @@ class StringPuller:
             self._visible_to(last)
             self._commit(last, polish=False)
         if polish >= 3:
-            self._polish(deadline, polish)
+            # the junction: the nodes no prefix polish saw and the corner before them, or the
+            # whole path when it is short enough (a short recording: little was polished before,
+            # and only now is its end known); rounds, since the stages may unlock each other
+            n = len(self._nodes)
+            w = n if n <= self.s.polish_window else min(self.s.polish_window, polish + self._since_prefix)
+            self._polish(deadline, w, rounds=3)
         self._settle(deadline)
         parts = [self._nodes[0][None]]
         verdicts = []

@@ -15,7 +15,7 @@ from pathmod.validity.motion import path_motions_valid
 
 from _scenes import gap_wall
 
-STAGES = ["shortcut", "partial-shortcut", "reduce-vertices", "smooth", "resample"]
+STAGES = ["shortcut", "partial-shortcut", "reduce-vertices", "smooth", "relax", "resample"]
 
 
 def _around_the_wall(sc, n_per_leg=15, jitter=0.0, seed=0):
@@ -51,7 +51,7 @@ def test_stage_keeps_a_valid_path_valid_and_strict(setup, stage):
     assert strict_valid(out, checker)
 
 
-@pytest.mark.parametrize("stage", ["shortcut", "partial-shortcut", "reduce-vertices"])
+@pytest.mark.parametrize("stage", ["shortcut", "partial-shortcut", "reduce-vertices", "relax"])
 def test_shortening_stages_do_not_lengthen(setup, stage):
     sc, checker, path = setup
     out = lookup("postprocess", stage)(path, _ctx(checker, sc))
@@ -73,6 +73,23 @@ def test_stage_is_deterministic(setup, stage):
     a = lookup("postprocess", stage)(path, _ctx(checker, sc, seed=5))
     b = lookup("postprocess", stage)(path, _ctx(checker, sc, seed=5))
     assert np.array_equal(a.states, b.states)
+
+
+def test_relax_unwinds_a_turned_wrist_as_far_as_the_wall_allows():
+    """Through the gap with the body turned by 3 rad in it (a noisy recording's rotation): relax
+    turns it back toward its neighbours' rotation (the identity) and moves the nodes toward the
+    lines between their neighbours only as far as the wall allows."""
+    from pathmod.space import quat_angle, quat_from_rotvec
+    sc = gap_wall()
+    checker = sc.checker()
+    turned = np.concatenate([[1.0, 0.8, 0.0], quat_from_rotvec(np.array([0.0, 0.0, 3.0]))])
+    q = np.array([sc.start, [0.6, 0.8, 0, 1, 0, 0, 0], turned, [1.4, 0.8, 0, 1, 0, 0, 0], sc.goal], float)
+    assert path_motions_valid(checker, q).all()
+    out = lookup("postprocess", "relax")(Path(q, sc.space), _ctx(checker, sc))
+    assert strict_valid(out, checker) and len(out) == len(q)
+    assert out.length() < 0.8 * Path(q, sc.space).length()
+    assert quat_angle(out.states[2:3, 3:], q[0:1, 3:])[0] < 0.5  # unwound (from 3 rad)
+    assert out.states[2, 1] > 0.55  # still through the gap (y in [0.6, 1] minus the body's size)
 
 
 def test_smooth_rounds_corners(setup):

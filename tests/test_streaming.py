@@ -175,10 +175,11 @@ def test_settings_are_checked():
 
 
 def test_an_ompl_app_mesh_problem_checked_with_fcl(shared_dir):
-    """A model nobody here wrote: OMPL.app's Easy problem (meshes, FCL), its noisy path densified.
-    Both are strict-valid; the length is not held to 1.1x here: batch repair spends seconds
-    shortcutting the whole wandering path at random, which finish() has no time for (the
-    streaming path is still far shorter than the recording)."""
+    """A model nobody here wrote: OMPL.app's Easy problem (meshes, FCL), its noisy path densified
+    (large turns of the body while it drifts). Both strict-valid, and the streaming path no longer
+    than 1.1x batch's: the string-puller's anchors keep the recording's turns, which the prefix
+    polish (relax) and the junction at finish (the whole short path, now that its end is known)
+    take out."""
     import os
     pytest.importorskip("trimesh")
     from pathmod.scenes.ompl_app import noisy_path
@@ -187,4 +188,38 @@ def test_an_ompl_app_mesh_problem_checked_with_fcl(shared_dir):
     b = batch(scene, q)
     r = stream_repair(scene, q, StreamingSettings(seed=3))
     assert r.stretches and b.accepted and r.accepted and r.strict_valid
-    assert strict_ok(scene, r.path, q[0], q[-1]) and r.path.length() < 0.8 * Path(q, scene.space).length()
+    assert strict_ok(scene, r.path, q[0], q[-1])
+    assert r.path.length() <= 1.1 * b.path.length()  # 0.99x when written (2.7x before the prefix polish)
+
+
+@pytest.fixture(scope="module")
+def arm_recording():
+    """6 s of the scripted arm operator on arm_shelf at 1 kHz with collision feedback: the proxy
+    stream, as the recorder repairs it."""
+    from recorder.feedback_bench import operate
+    scene = load_scene("arm_shelf")
+    _, proxy = operate(scene, 2, 6.0, True)
+    return scene, proxy
+
+
+def test_streaming_on_a_jointed_arm_is_no_longer_than_batch(arm_recording):
+    """The arm's visible stretches are long (a few anchors in a recording), and the corners
+    between them were left uncut (1.10x batch's at 60 s): the prefix polish while recording and
+    the junction at finish cut them."""
+    scene, q = arm_recording
+    b = batch(scene, q)
+    r = stream_repair(scene, q, StreamingSettings(seed=3), batch=50)
+    assert b.accepted and r.accepted and r.strict_valid
+    assert strict_ok(scene, r.path, q[0], q[-1])
+    assert r.path.length() <= 1.1 * b.path.length()  # 0.70x when written
+
+
+def test_the_prefix_polish_runs_while_recording_and_is_cut_independent(arm_recording):
+    scene, q = arm_recording
+    rep = StreamingRepairer(scene, StreamingSettings(seed=4))
+    for i in range(0, len(q), 333):
+        rep.extend(q[i:i + 333])
+    assert rep._puller.stats["prefix_polishes"] >= 2  # before finish: the work left at stop is the tail
+    a = rep.finish()
+    b = stream_repair(scene, q, StreamingSettings(seed=4), batch=17)
+    assert np.array_equal(a.path.states, b.path.states)
