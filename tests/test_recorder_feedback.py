@@ -114,7 +114,10 @@ def test_feedback_gradient_on_the_bus(local):
         got = []
         sub = srv.declare_subscriber(Keys().teleop(f"grad-{name}", "feedback"), lambda s: got.append(bytes(s.payload)))
         try:
-            time.sleep(0.3)  # the subscriber's declaration reaches the device's session
+            # the subscriber's declaration has reached the device's session (matched, not slept on)
+            probe = dev.declare_publisher(Keys().teleop(f"grad-{name}", "feedback"))
+            wait_for(lambda: probe.matching_status.matching)
+            probe.undeclare()
             teleop(dev, make_device("scripted", scene, seed=seed, duration=1.0), f"grad-{name}", linger=0.2)
         finally:
             sub.undeclare()
