@@ -42,16 +42,17 @@ def _float_pair(a, b, dim: int):
 def quat_normalize(q: np.ndarray) -> np.ndarray:
     """Unit quaternions (w, x, y, z) with w >= 0, vectorised over the last axis."""
     q = np.asarray(q, dtype=np.float64)
-    n = np.linalg.norm(q, axis=-1, keepdims=True)
-    if np.any(n < 1e-12):
+    n = np.sqrt(np.add.reduce(q * q, axis=-1, keepdims=True))  # np.linalg.norm's own formula, without its overhead
+    if (n < 1e-12).any():
         raise ValueError("zero quaternion")
     q = q / n
     return np.where(q[..., :1] < 0, -q, q)
 
 
 def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    aw, ax, ay, az = np.moveaxis(np.asarray(a), -1, 0)
-    bw, bx, by, bz = np.moveaxis(np.asarray(b), -1, 0)
+    a, b = np.asarray(a), np.asarray(b)
+    aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+    bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
     return np.stack([
         aw * bw - ax * bx - ay * by - az * bz,
         aw * bx + ax * bw + ay * bz - az * by,
@@ -67,7 +68,7 @@ def quat_conj(q: np.ndarray) -> np.ndarray:
 
 def quat_from_rotvec(v: np.ndarray) -> np.ndarray:
     v = np.asarray(v, dtype=np.float64)
-    theta = np.linalg.norm(v, axis=-1, keepdims=True)
+    theta = np.sqrt(np.add.reduce(v * v, axis=-1, keepdims=True))  # np.linalg.norm's formula
     half = 0.5 * theta
     # sin(x)/x is smooth at 0; np.sinc(x/pi) == sin(x)/x
     k = 0.5 * np.sinc(half / np.pi)
@@ -169,7 +170,9 @@ class SE3Space:
 
     def distance_many(self, a, b) -> np.ndarray:
         a, b = _as_states(a, 7), _as_states(b, 7)
-        return np.linalg.norm(a[:, :3] - b[:, :3], axis=1) + self.rotation_weight * quat_angle(a[:, 3:], b[:, 3:])
+        d = a[:, :3] - b[:, :3]
+        # np.linalg.norm(d, axis=1)'s own formula, without its overhead
+        return np.sqrt(np.add.reduce(d * d, axis=1)) + self.rotation_weight * quat_angle(a[:, 3:], b[:, 3:])
 
     def interpolate(self, a, b, t) -> np.ndarray:
         """States at fractions ``t`` (scalar or array) from ``a`` to ``b``."""

@@ -288,22 +288,32 @@ def test_retraction_and_bridge_with_the_fcl_checker():
         assert r.accepted and r.verdict.strict_valid, (method, [s.note for s in _segments(r)])
 
 
-def test_retraction_steps_from_the_contact_batch_equal_the_state_by_state_ones():
-    """A rigid agent's correction steps read the checker's contacts in one C call where it has
-    it, else state by state (no C compiler): the same displacements, bit for bit."""
+@pytest.mark.parametrize("name,max_contacts", [("walls", 16), ("hook_rigid", 16), ("walls", 2)])
+def test_retraction_steps_in_c_equal_the_numpy_ones(name, max_contacts):
+    """A rigid agent's correction steps: in C up to the solve on the MuJoCo checker's C loop,
+    else in numpy from the contacts state by state (no C compiler): the same displacements, bit
+    for bit (with few contacts allowed, states with more go the numpy way, deepest first)."""
     from pathmod.strategies.retraction import Retractor, RetractionParams
     from pathmod.validity import cloop
     if cloop.load() is None:
         pytest.skip("no C loop here (no compiler)")
-    sc = load_scene("walls")
+    sc = load_scene(name)
     c, py = sc.checker(), sc.checker(engine="loop")
-    assert c.engine == "c" and py.contacts_batch(sc.original_path().states[:2]) is None
+    assert c.engine == "c" and py.c_loop is None and py.contacts_batch(sc.original_path().states[:2]) is None
     q = sc.original_path().states
-    bad = q[~c.valid_batch(q)][::3]
-    got, want = Retractor(c, RetractionParams()).steps(bad), Retractor(py, RetractionParams()).steps(bad)
-    assert sum(x is not None for x in got) == len(bad)
+    bad = np.concatenate([q[~c.valid_batch(q)][::3], q[:3]])
+    rc, rp = Retractor(c, RetractionParams()), Retractor(py, RetractionParams())
+    assert rc.c_loop is not None and rp.c_loop is None
+    rc.max_contacts = rp.max_contacts = max_contacts
+    got, want = rc.steps(bad), rp.steps(bad)
+    assert sum(x is not None for x in got) == len(bad) - 3 + sum(not c.is_valid(x) for x in q[:3])
     for x, y in zip(got, want):
-        np.testing.assert_array_equal(x, y)
+        assert (x is None) == (y is None)
+        if x is not None:
+            np.testing.assert_array_equal(x, y)
+    flag, H, g = c.c_loop.rigid_steps(bad, rc._agent_flags, int(rc.m.jnt_bodyid[rc.free_joint]), rc.free_joint,
+                                      rc.w, rc.margin, max_contacts)
+    assert (flag == 2).any() == (max_contacts == 2)
 
 
 def test_walls_repair_is_the_same_with_and_without_the_c_loop():

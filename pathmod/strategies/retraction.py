@@ -16,6 +16,7 @@ from the previous node of the modified segment on, is valid.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -67,6 +68,10 @@ class Retractor:
         # a lone free joint (a rigid agent): its contact Jacobian rows have a closed form
         free = [j for j in range(m.njnt) if int(m.jnt_bodyid[j]) in bodies]
         self.free_joint = free[0] if len(free) == 1 and int(m.jnt_type[free[0]]) == 0 else None
+        # a rigid agent on the MuJoCo checker's C loop: its steps up to the solve in C (the same
+        # values as the numpy path below, which serves every other case)
+        self.c_loop = checker.c_loop if self.own_collision and self.free_joint is not None else None
+        self._agent_flags = self.agent_mask.astype(np.uint8)
 
     def _contacts(self, q: np.ndarray):
         """(depths, separating normals, points, agent geoms) at ``q``, with own kinematics at q
@@ -166,6 +171,15 @@ class Retractor:
     def _free_steps(self, qs: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """A rigid agent's ``step`` at each of ``qs``: (the indices of the states in contact, their
         displacements as rows)."""
+        if self.c_loop is not None:
+            body = int(self.m.jnt_bodyid[self.free_joint])
+            flag, H, g = self.c_loop.rigid_steps(qs, self._agent_flags, body, self.free_joint, self.w, self.margin,
+                                                 self.max_contacts)
+            if not (flag == 2).any():  # else the numpy path picks the deepest contacts
+                ks = np.flatnonzero(flag)
+                if not len(ks):
+                    return ks, None
+                return ks, self.w * np.linalg.solve(H[ks], g[ks][:, :, None])[:, :, 0]
         ks, counts, depth, normal, pos, R, anchor = self._free_contacts(qs)
         if not len(ks):
             return ks, None
@@ -178,7 +192,7 @@ class Retractor:
         starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
         H = np.add.reduceat(A[:, :, None] * A[:, None, :], starts, axis=0)
         g = np.add.reduceat(A * b[:, None], starts, axis=0)
-        H += (1e-9 * (1.0 + np.trace(H, axis1=1, axis2=2)))[:, None, None] * np.eye(6)
+        H += (1e-9 * (1.0 + np.trace(H, axis1=1, axis2=2)))[:, None, None] * _EYE6
         return ks, self.w * np.linalg.solve(H, g[:, :, None])[:, :, 0]
 
     def apply(self, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
@@ -225,7 +239,7 @@ class Retractor:
         """``chain`` moved by the mean retraction step of (up to ``samples`` of) ``colliding``,
         as far as the deepest needs (None: no step to take)."""
         sp = self.checker.space
-        pick = colliding[np.linspace(0, len(colliding) - 1, min(samples, len(colliding))).astype(int)]
+        pick = colliding[_spread(len(colliding), samples)]
         if self.free_joint is not None:
             steps = self._free_steps(pick)[1]
         else:
@@ -257,6 +271,23 @@ class Retractor:
             t[:3] = b[:3] - a[:3]
             return t
         return np.asarray(b, float) - np.asarray(a, float)
+
+
+_EYE6 = np.eye(6)
+_EYE6.flags.writeable = False
+
+
+@functools.lru_cache(maxsize=1024)
+def _spread_cached(n: int, k: int) -> np.ndarray:
+    out = np.linspace(0, n - 1, min(k, n)).astype(int)
+    out.flags.writeable = False
+    return out
+
+
+def _spread(n: int, k: int) -> np.ndarray:
+    """Up to ``k`` indices spread evenly over ``range(n)``, first and last included (cached: the
+    same few sizes recur in every correction)."""
+    return _spread_cached(int(n), int(k))
 
 
 @register("strategy", "retraction")

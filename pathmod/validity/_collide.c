@@ -528,3 +528,86 @@ int64_t pathmod_collect(ctx_t* c, const double* nodes, int64_t n, const edges_t*
   *checked = seen;
   return j.bad ? -2 : bad;
 }
+
+/* numpy's pairwise sum of x[0], x[s], ... (n of them, n <= 128): the order np.add.reduce adds
+ * in (numpy's pairwise_sum: below 8 terms one by one from -0.0, else 8 accumulators). */
+static double np_pairwise(const double* x, int n, int s) {
+  if (n < 8) {
+    double r = -0.0;
+    for (int i = 0; i < n; i++) r += x[i * s];
+    return r;
+  }
+  double r[8];
+  for (int j = 0; j < 8; j++) r[j] = x[j * s];
+  int i = 8;
+  for (; i < n - (n % 8); i += 8)
+    for (int j = 0; j < 8; j++) r[j] += x[(i + j) * s];
+  double res = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]));
+  for (; i < n; i++) res += x[i * s];
+  return res;
+}
+
+/* np.add.reduceat over one segment of n >= 1 rows: the first, plus the pairwise sum of the rest. */
+static double np_segment(const double* x, int n, int s) {
+  return n == 1 ? x[0] : x[0] + np_pairwise(x + s, n - 1, s);
+}
+
+/* A rigid agent's retraction step (pathmod/strategies/retraction.py, Retractor._free_steps), up
+ * to the linear solve: per state, its contacts (as pathmod_contacts reads them), then the normal
+ * equations H dq' = g of the damped least squares, with numpy's very operations in numpy's order
+ * (np.cross, einsum, np.add.reduceat, np.trace), so H and g equal the numpy path's bit for bit
+ * (tests compare them). flag[i]: 0 no contact, 1 H and g written, 2 more than max_contacts
+ * contacts (the caller picks the deepest in numpy). Row of contact c: [n w[0..2], (R^T ((p -
+ * anchor) x n)) w[3..5]], right-hand side depth + margin. */
+#define RIGID_MAX 128
+int64_t pathmod_rigid_steps(ctx_t* c, const double* qs, int64_t n, const uint8_t* agent, int body, int jnt,
+                            const double* w, double margin, int max_contacts, uint8_t* flag, double* H, double* g) {
+  const mjModel* m = c->m;
+  mjData* d = c->ds[0];
+  if (max_contacts > RIGID_MAX) max_contacts = RIGID_MAX;
+  double P[RIGID_MAX * 36], G[RIGID_MAX * 6];
+  for (int64_t i = 0; i < n; i++) {
+    set_qpos(c, d, qs + i * c->dim);
+    mj_kinematics(m, d);
+    mj_collision(m, d);
+    int k = d->ncon;
+    flag[i] = k == 0 ? 0 : (k > max_contacts ? 2 : 1);
+    if (flag[i] != 1) continue;
+    const double* R = d->xmat + 9 * body;
+    const double* an = d->xanchor + 3 * jnt;
+    for (int ci = 0; ci < k; ci++) {
+      const mjContact* con = d->contact + ci;
+      int flip = agent[con->geom[0]] != 0;
+      double v = -con->dist;
+      double depth = 0.0 >= v ? 0.0 : v;
+      double nr[3], x[3], cr[3], A[6];
+      for (int r = 0; r < 3; r++) {
+        nr[r] = flip ? -con->frame[r] : con->frame[r];
+        x[r] = con->pos[r] - an[r];
+      }
+      cr[0] = x[1] * nr[2] - x[2] * nr[1];
+      cr[1] = x[2] * nr[0] - x[0] * nr[2];
+      cr[2] = x[0] * nr[1] - x[1] * nr[0];
+      for (int r = 0; r < 3; r++) {
+        double rot = ((0.0 + cr[0] * R[r]) + cr[1] * R[3 + r]) + cr[2] * R[6 + r];
+        A[r] = nr[r] * w[r];
+        A[3 + r] = rot * w[3 + r];
+      }
+      double b = depth + margin;
+      for (int r = 0; r < 6; r++) {
+        for (int s = 0; s < 6; s++) P[36 * ci + 6 * r + s] = A[r] * A[s];
+        G[6 * ci + r] = A[r] * b;
+      }
+    }
+    double* h = H + 36 * i;
+    double* gi = g + 6 * i;
+    for (int e = 0; e < 36; e++) h[e] = np_segment(P + e, k, 36);
+    for (int e = 0; e < 6; e++) gi[e] = np_segment(G + e, k, 6);
+    double tr = 0.0;
+    for (int r = 0; r < 6; r++) tr += h[7 * r];
+    double reg = 1e-9 * (1.0 + tr);
+    for (int r = 0; r < 6; r++)
+      for (int s = 0; s < 6; s++) h[6 * r + s] += reg * (r == s ? 1.0 : 0.0);
+  }
+  return n;
+}

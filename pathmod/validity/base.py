@@ -66,6 +66,9 @@ class Checker:
     #: ``mj_collision`` on ``model`` makes exactly the contacts that make a state invalid (the
     #: retractor then reads MuJoCo's contact arrays directly instead of calling ``contacts``)
     contacts_from_model = False
+    #: the C loop behind this checker (``validity.cloop.CLoop`` over ``model``), for callers that
+    #: run their own C routines on the same model (the retractor's steps); None when there is none
+    c_loop = None
     #: the constructor takes ``nthread=`` (batches are split over that many threads)
     threaded = False
     #: ``distance(q)`` gives the exact agent-world distance (``quality.Clearance`` uses it)

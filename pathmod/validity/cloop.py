@@ -94,8 +94,11 @@ def load():
         lib.pathmod_check_edges.argtypes = [P, P, N]       # ctx, edges, total interior states
         lib.pathmod_contacts.argtypes = [P, P, N, P]       # ctx, rows, n, contacts_t
         lib.pathmod_collect.argtypes = [P, P, N, P, P, N, P]  # ctx, nodes, n, edges, out, cap, checked
+        I, D = ctypes.c_int, ctypes.c_double
+        # ctx, rows, n, agent flags, body, joint, weights, margin, max contacts, flag, H, g
+        lib.pathmod_rigid_steps.argtypes = [P, P, N, P, I, I, P, D, I, P, P, P]
         for f in (lib.pathmod_check, lib.pathmod_check_edge, lib.pathmod_edge_states, lib.pathmod_check_edges,
-                  lib.pathmod_contacts, lib.pathmod_collect):
+                  lib.pathmod_contacts, lib.pathmod_collect, lib.pathmod_rigid_steps):
             f.restype = N
         _lib = lib
     except (OSError, subprocess.SubprocessError, AttributeError) as e:
@@ -222,6 +225,7 @@ class CLoop:
         self._edges_fn = lib.pathmod_check_edges
         self._contacts_fn = lib.pathmod_contacts
         self._collect_fn = lib.pathmod_collect
+        self._rigid_fn = lib.pathmod_rigid_steps
         self.model = model
         self.nthread = max(1, int(nthread))
         self._datas = [mujoco.MjData(model) for _ in range(self.nthread)]
@@ -351,6 +355,26 @@ class CLoop:
             if total <= cap:
                 return ncon, depth[:total], normal[:total], pos[:total], geom[:total], xmat, xanchor
             cap = total  # more than room for: once more with room for all
+
+    def rigid_steps(self, qs: np.ndarray, agent: np.ndarray, body: int, joint: int, w: np.ndarray, margin: float,
+                    max_contacts: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """A rigid agent's retraction step up to the solve (``Retractor._free_steps``), in C: per
+        state of ``qs``, (flag: 0 no contact, 1 solved below, 2 more than ``max_contacts``
+        contacts; H, 6 x 6; g, 6) of the damped least squares ``H x = g``, equal bit for bit to
+        the numpy path's (``agent``: a flag per geom; ``body``, ``joint``: the free body and its
+        joint; ``w``: the dof weights)."""
+        qs = np.ascontiguousarray(qs, dtype=np.float64)
+        if qs.ndim != 2 or qs.shape[1] != self.dim:
+            raise ValueError(f"expected configurations of dimension {self.dim}, got shape {qs.shape}")
+        agent = np.ascontiguousarray(agent, dtype=np.uint8)
+        w = np.ascontiguousarray(w, dtype=np.float64)
+        if agent.shape != (self.model.ngeom,) or w.shape != (6,):
+            raise ValueError("expected a flag per geom and 6 weights")
+        n = len(qs)
+        flag, H, g = np.zeros(n, np.uint8), np.zeros((n, 6, 6)), np.zeros((n, 6))
+        self._rigid_fn(self._ctx_p, qs.ctypes.data, n, agent.ctypes.data, int(body), int(joint), w.ctypes.data,
+                       float(margin), int(max_contacts), flag.ctypes.data, H.ctypes.data, g.ctypes.data)
+        return flag, H, g
 
     def invalid_states(self, nodes: np.ndarray | None, a: np.ndarray, b: np.ndarray,
                        counts: np.ndarray) -> tuple[np.ndarray, int]:

@@ -134,6 +134,10 @@ class MujocoChecker(Checker):
         self._cloop = None
         self.engine = self._pick_engine(engine)
 
+    @property
+    def c_loop(self):
+        return self._cloop
+
     def _pick_engine(self, engine: str) -> str:
         if engine in ("auto", "c"):
             from .cloop import CLoop, pair_plan
