@@ -148,6 +148,12 @@ def edge_last_valid(checker, a, b, resolution: float | None = None) -> tuple[boo
     return last_valid(checker, a, b, np.arange(1, n + 1) / n)
 
 
+def part_counts(d, resolution: float) -> np.ndarray:
+    """Parts per edge of length ``d`` (an array) at ``resolution``: ``Checker.segments`` for many
+    edges at once (1.0, not 1: a Python int there costs numpy a slow type promotion)."""
+    return np.maximum(1.0, np.ceil(d / resolution - 1e-9)).astype(np.int64)
+
+
 def edge_states(space, states: np.ndarray, edges: np.ndarray, resolutions) -> tuple[np.ndarray, np.ndarray]:
     """The interior states that each resolution checks on the given ``edges`` (indices ``i`` of
     ``states[i] -> states[i + 1]``), in one array, and the edge index each belongs to."""
@@ -156,7 +162,7 @@ def edge_states(space, states: np.ndarray, edges: np.ndarray, resolutions) -> tu
     idx, ts = [], []
     for res in resolutions:
         # the same counts as Checker.segments(), for all edges at once
-        n = np.maximum(1, np.ceil(d / res - 1e-9)).astype(np.int64)
+        n = part_counts(d, res)
         cnt = n - 1
         if cnt.sum() == 0:
             continue
@@ -188,7 +194,7 @@ def edges_valid(checker, states, resolutions=None, nodes: np.ndarray | None = No
         return out
     # states per edge, to cut the edges into blocks of bounded size (memory on long paths)
     d = checker.space.distance_many(states[todo], states[todo + 1])
-    counts = [np.maximum(1, np.ceil(d / r - 1e-9)).astype(np.int64) for r in resolutions]
+    counts = [part_counts(d, r) for r in resolutions]
     per_edge = sum(counts) - len(counts)
     long = per_edge > MAX_BATCH
     for i in np.flatnonzero(long):  # a long edge alone, streamed: never all its states at once
@@ -208,7 +214,7 @@ def edges_interior_valid(checker, states, edges, resolutions) -> np.ndarray:
     if not len(edges):
         return out
     d = checker.space.distance_many(states[edges], states[edges + 1])
-    per_edge = sum(np.maximum(1, np.ceil(d / r - 1e-9)).astype(np.int64) - 1 for r in resolutions)
+    per_edge = sum(part_counts(d, r) - 1 for r in resolutions)
     block = np.cumsum(per_edge) // MAX_BATCH
     for k in np.unique(block):
         qs, owner = edge_states(checker.space, states, edges[block == k], resolutions)

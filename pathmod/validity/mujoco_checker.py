@@ -30,6 +30,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from . import motion
 from .base import Checker, ContactBatch
 
 try:  # mujoco >= 4
@@ -231,10 +232,7 @@ class MujocoChecker(Checker):
         states = np.asarray(states, dtype=np.float64)
         edges = np.asarray(edges, dtype=np.int64)
         a, b = states[edges], states[edges + 1]
-        d = self.space.distance_many(a, b) if len(edges) else np.zeros(0)
-        # the same counts as motion.edge_states (Checker.segments for all edges at once)
-        counts = np.stack([np.maximum(1, np.ceil(d / r - 1e-9)).astype(np.int64) for r in resolutions], axis=1)
-        ok, checked = self._cloop.edges_valid(a, b, counts)
+        ok, checked = self._cloop.edges_valid(a, b, self._part_counts(a, b, resolutions))
         self.stats.states += checked
         return ok
 
@@ -243,12 +241,14 @@ class MujocoChecker(Checker):
             return super().invalid_states(chain, resolutions, nodes)
         chain = self._states(chain)
         a, b = chain[:-1], chain[1:]
-        d = self.space.distance_many(a, b) if len(a) else np.zeros(0)
-        # the same counts as motion.edge_states (Checker.segments for all edges at once)
-        counts = np.stack([np.maximum(1, np.ceil(d / r - 1e-9)).astype(np.int64) for r in resolutions], axis=1)
-        bad, checked = self._cloop.invalid_states(chain if nodes else None, a, b, counts)
+        bad, checked = self._cloop.invalid_states(chain if nodes else None, a, b, self._part_counts(a, b, resolutions))
         self.stats.states += checked
         return bad
+
+    def _part_counts(self, a, b, resolutions) -> np.ndarray:
+        """Edges x resolutions: the parts of each edge a[i] -> b[i], as motion.edge_states counts them."""
+        d = self.space.distance_many(a, b) if len(a) else np.zeros(0)
+        return np.stack([motion.part_counts(d, r) for r in resolutions], axis=1)
 
     def _vector(self, q) -> np.ndarray:
         if type(q) is np.ndarray and q.dtype == np.float64 and q.shape == (self.space.dim,):
