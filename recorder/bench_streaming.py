@@ -13,7 +13,9 @@ written and published, from ``summary.json``) and the live repair's own ``finish
 this process, the batch repair (``pathmod.repair.repair``, default settings, ``query="path"``) of
 the same recording as the recorder publishes it for repair (``summary["repair_source"]``: the
 proxy stream, one node per sample, or the raw one resampled at the scene's resolution) and the
-length ratio. Both paths are re-checked here with the strict path evaluator. Targets (issue
+length ratio. Both paths are re-checked here with the strict path evaluator. Then, offline, OMPL.app's
+Easy problem (``easy_rows``: no operator drives it; its noisy paths fed as the worker is fed).
+Targets (issue
 #10): repair_ready_ms p50 <= 50 and max <= 100 on walls and hook_rigid; strict-valid; length <=
 1.1x batch.
 """
@@ -134,6 +136,51 @@ def _batch(name, summ, seed):
             "batch_nodes_in": len(rec), "live_nodes": len(live), "samples": summ.get("samples")}
 
 
+def _ompl_easy():
+    """OMPL.app's Easy.cfg in ../shared beside the checkout (or beside the worktrees' parent), or None."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    for up in (os.path.dirname(root), os.path.dirname(os.path.dirname(root))):
+        f = os.path.join(up, "shared", "scenes", "ompl_app", "Easy.cfg")
+        if os.path.isfile(f):
+            return f
+    return None
+
+
+def easy_rows(episodes: int) -> dict | None:
+    """OMPL.app Easy (SE(3) meshes, FCL), offline: no operator can drive it, so each seed's noisy
+    path (``pathmod.scenes.ompl_app.noisy_path``, its large turns of the body while it drifts),
+    densified to 3000 nodes, is fed to a ``StreamingRepairer`` in 64-node batches as the worker
+    is fed; ``finish`` timed; batch repair of the same nodes with the same seed."""
+    cfg = _ompl_easy()
+    if cfg is None:
+        return None
+    from pathmod.path import Path, arc_lengths, resample
+    from pathmod.repair import make_settings, repair
+    from pathmod.scenes import load_scene
+    from pathmod.scenes.ompl_app import noisy_path
+    from pathmod.streaming import StreamingSettings, stream_repair
+    scene = load_scene(cfg)
+    eps = []
+    for seed in range(episodes):
+        q = noisy_path(scene, seed).states
+        q = resample(q, scene.space, arc_lengths(q, scene.space)[-1] / 2999)
+        t0 = time.perf_counter()
+        b = repair(scene, Path(q, scene.space), make_settings(seed=seed), query="path")
+        tb = time.perf_counter() - t0
+        r = stream_repair(scene, q, StreamingSettings(seed=seed), batch=64)
+        eps.append({"finish_ms": 1e3 * r.finish_seconds, "stream_s": r.stream_seconds, "batch_s": tb,
+                    "live_ok": r.accepted and _strict(scene, r.path), "batch_ok": b.accepted and _strict(scene, b.path),
+                    "ratio": r.path.length() / b.path.length() if b.accepted else None})
+    ratios = [e["ratio"] for e in eps if e["ratio"] is not None]
+    return {"episodes": episodes, "finish_p50_ms": float(np.median([e["finish_ms"] for e in eps])),
+            "finish_max_ms": float(max(e["finish_ms"] for e in eps)),
+            "stream_p50_s": float(np.median([e["stream_s"] for e in eps])),
+            "batch_p50_s": float(np.median([e["batch_s"] for e in eps])),
+            "live_strict_valid": sum(e["live_ok"] for e in eps), "batch_strict_valid": sum(e["batch_ok"] for e in eps),
+            "ratio_p50": float(np.median(ratios)) if ratios else None, "ratio_max": max(ratios) if ratios else None,
+            "episodes_detail": eps}
+
+
 def run(args) -> int:
     import zenoh
     from services.zenoh_config import loopback_config
@@ -200,11 +247,20 @@ def run(args) -> int:
     for name in scenes:
         p50, mx = rows[name]["phases_p50_ms"], rows[name]["phases_max_ms"]
         print(f"{name:11s} " + " ".join(f"{p50[k]:6.1f} ({mx[k]:4.0f})" if k in p50 else f"{'-':>13s}" for k in PHASES))
+    easy = easy_rows(max(episodes, 5))
+    if easy is not None:
+        fmt = lambda x: "-" if x is None else f"{x:.3f}"  # noqa: E731
+        print()
+        print(f"OMPL.app Easy, offline ({easy['episodes']} noisy paths, 3000 nodes, fed in 64-node batches): finish "
+              f"p50 {easy['finish_p50_ms']:.1f} ms, max {easy['finish_max_ms']:.1f} ms (while streaming "
+              f"{easy['stream_p50_s']:.2f} s p50); batch {easy['batch_p50_s']:.2f} s p50; strict-valid "
+              f"{easy['live_strict_valid']}/{easy['episodes']} live, {easy['batch_strict_valid']}/{easy['episodes']} "
+              f"batch; length live/batch p50 {fmt(easy['ratio_p50'])}, max {fmt(easy['ratio_max'])}")
     out = args.json or os.path.join("benchmarks", "results", "streaming.json")
     if os.path.isdir(os.path.dirname(out) or "."):
         with open(out, "w") as f:
             json.dump({"seconds": seconds, "episodes": episodes, "repair_source": source, "scenes": rows,
-                       "cpus": os.cpu_count()}, f, indent=1)
+                       "ompl_easy_offline": easy, "cpus": os.cpu_count(), "load_average": os.getloadavg()}, f, indent=1)
         print(f"numbers in {out}")
     shutil.rmtree(store, ignore_errors=True)
     return 0
