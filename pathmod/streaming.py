@@ -24,7 +24,7 @@ path however it was fed):
 
 ``finish(goal=None)`` repairs the tail (the open stretch, if any), commits the last node,
 polishes the *junction* (the nodes no prefix polish saw and the corner before them; the whole
-path when it has at most ``polish_window`` nodes, as a short recording's has) and settles the
+path after a short recording, one with fewer than ``finish_whole`` prefix polishes) and settles the
 last edges: a few edges' work on a long recording. A recording that ends
 inside an obstacle ends at its last valid node; one that starts inside an obstacle begins at its
 first valid node (both are reported, and the result is then not ``accepted``).
@@ -85,7 +85,10 @@ class StreamingSettings:
         then ``postprocess`` are batch repair's ``DEFAULT_POSTPROCESS``.
     finish_window: ``finish`` polishes the nodes committed since the last prefix polish and this
         many more (3: the corner at the last anchor, which no polish while recording could
-        move; 0: no polish at finish), or the whole path if it has at most ``polish_window``.
+        move; 0: no polish at finish).
+    finish_whole: after fewer prefix polishes than this (a recording shorter than that many
+        ``prefix_spacing`` of chain), ``finish`` polishes the whole path instead: little of it
+        was polished with its end known, and it is short, so the work stays bounded.
     finish_budget: seconds for ``finish``'s polishing and post-processing: a safety net (the
         work is bounded by ``finish_window`` and the last edges; results do not depend on the
         machine's speed unless it runs out). The tail repair and the strict check are not cut.
@@ -107,6 +110,7 @@ class StreamingSettings:
     polish_every: int = 1
     polish_window: int = 16
     finish_window: int = 3
+    finish_whole: int = 4
     postprocess: tuple[str, ...] = ("resample",)
     finish_budget: float = 0.5
 
@@ -180,7 +184,7 @@ class StreamingRepairer:
         self._puller = StringPuller(self.checker, PullSettings(
             self.s.probe_spacing * res, self.s.probe_growth, self.s.polish, self.s.polish_every,
             self.s.polish_window, self.s.postprocess, self.s.seed, self.s.lookahead * res, self.s.prefix_polish,
-            self.s.prefix_spacing * res), self.s.params, scene)
+            self.s.prefix_spacing * res, self.s.finish_whole), self.s.params, scene)
         self._final = False  # finish() has started: nodes passed on are not probed one by one
         self._stream_seconds = 0.0
         self._finished: StreamResult | None = None

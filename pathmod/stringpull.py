@@ -24,7 +24,7 @@ touch, without waiting for the chain to end:
 
 ``finish(deadline)`` commits that last visible node and the chain's last node, polishes the
 junction (the nodes committed since the last prefix polish and ``polish`` (3) more; the whole
-path when it has at most ``polish_window`` nodes), settles the edges left and returns the path with
+path when fewer than ``finish_whole`` prefix polishes ran), settles the edges left and returns the path with
 a verdict combined from its edges' (a path is strict-valid exactly when every edge, as a two-node
 path, is; the whole path is evaluated again only if an edge failed). The work left at the end is
 about the junction's few edges, not the path. Every decision depends on the nodes alone, never on how
@@ -70,6 +70,7 @@ class PullSettings:
     lookahead: float = 0.0
     prefix_polish: tuple[str, ...] = ("shortcut", "partial-shortcut", "reduce-vertices")
     prefix_spacing: float = 0.0
+    finish_whole: int = 4
 
 
 class _Buf:
@@ -291,12 +292,15 @@ class StringPuller:
             self._visible_to(last)
             self._commit(last, polish=False)
         if polish >= 3:
-            # the junction: the nodes no prefix polish saw and the corner before them, or the
-            # whole path when it is short enough (a short recording: little was polished before,
-            # and only now is its end known); rounds, since the stages may unlock each other
-            n = len(self._nodes)
-            w = n if n <= self.s.polish_window else min(self.s.polish_window, polish + self._since_prefix)
-            self._polish(deadline, w, rounds=3)
+            # the junction: the nodes no prefix polish saw and the corner before them; the whole
+            # path after a short recording (fewer than ``finish_whole`` prefix polishes: most of
+            # it was never polished with its end known, and it is short: fewer than that many
+            # prefix_spacing of chain), in rounds while they gain (reduce-vertices leaves a few
+            # long edges whose corners the next round's shortcuts cut)
+            if self.stats["prefix_polishes"] < self.s.finish_whole:
+                self._polish(deadline, len(self._nodes), rounds=6)
+            else:
+                self._polish(deadline, min(self.s.polish_window, polish + self._since_prefix))
         self._settle(deadline)
         parts = [self._nodes[0][None]]
         verdicts = []
