@@ -69,6 +69,29 @@ def test_bridge_on_an_arm_stops_searching_once_good_enough():
     assert not np.array_equal(every.path.states, one.path.states)
 
 
+def test_bridge_on_arm_shelf_takes_the_way_over_the_board():
+    # arm_shelf has two ways around its top board: over it (the elbow stays >= 0, ~2.7 rad) and
+    # under it (the shoulder dips, the elbow bends back below -1, ~5.5 rad); shortcutting never
+    # moves a path from one to the other. Sampling the operator's box first finds the way over
+    # on every seed here; sampling the whole bounds at once (margin 1) goes under on some.
+    sc = load_scene("arm_shelf")
+    path = sc.original_path()
+    checker = sc.checker()
+
+    def run(seed, **bridge):
+        rep = repair(sc, path, make_settings(seed=seed, params={"bridge": {"time_limit": 3600, **bridge}}), checker)
+        assert rep.accepted and rep.result.verdict.strict_valid
+        return rep.path
+
+    seeds = range(6)
+    boxed = [run(s) for s in seeds]
+    assert all(p.states[:, 2].min() > -0.3 for p in boxed)
+    assert max(p.length() for p in boxed) < 1.6 * path.length()
+    assert np.array_equal(run(0).states, boxed[0].states)  # same seed, same path
+    anywhere = [run(s, joint_box_margin=1.0) for s in seeds]
+    assert any(p.states[:, 2].min() < -1.0 for p in anywhere)
+
+
 def test_bridge_failure_is_reported_and_widened_not_hidden():
     sc = closed_wall()
     states = line(sc)

@@ -60,6 +60,13 @@ class BridgeParams:
     # shifted joint path is rarely a fix (docs/strategies.md has the numbers)
     joint_uniform_fraction: float = param(1.0, 0, 1)
     joint_shift_fraction: float = param(0.0, 0, 1)
+    # ... and those uniform samples are drawn in the box spanned by the anchors and the hint,
+    # widened by this fraction of each joint's range, its margin doubling every
+    # ``joint_box_doubling`` samples until it is the whole bounds (1: the bounds at once): the
+    # ways around an obstacle that stay near the operator's are found first, and they are the
+    # short ones (arm_shelf: above the board ~2.7 rad, the way under it ~5.5)
+    joint_box_margin: float = param(0.15, 0, 1)
+    joint_box_doubling: int = param(256, 1, 1_000_000)
     # searches per bridge at most, the shortest kept: an arm's ways around an obstacle can differ
     # in length by a factor of two, and shortcutting never moves a path from one to the other
     tries: int = param(1, 1, 16)  # free body
@@ -130,7 +137,7 @@ class _Planner:
                         return got, samples
                 continue
             if not batch:
-                batch = list(self._samples(rng, poly, cum, rmin, rmax, 32))
+                batch = list(self._samples(rng, poly, cum, rmin, rmax, 32, samples))
             target = batch.pop()
             status, i = self.extend(a, target)
             if status != TRAPPED:
@@ -144,6 +151,18 @@ class _Planner:
                             return got, samples
             a, b = b, a
         return None, samples
+
+    def _uniform(self, rng, poly, n, spent):
+        """``n`` uniform samples: in bounds (free body), or in the hint's box with a margin that
+        grows with the samples ``spent`` (joints, ``joint_box_margin``)."""
+        sp = self.space
+        margin = self.p.joint_box_margin * 2.0 ** (spent / self.p.joint_box_doubling)
+        if sp.kind == "se3" or margin >= 1:
+            return sp.sample_uniform(rng, n)
+        low, high = np.asarray(sp.low, float), np.asarray(sp.high, float)
+        pad = margin * (high - low)
+        return rng.uniform(np.maximum(low, poly.min(axis=0) - pad), np.minimum(high, poly.max(axis=0) + pad),
+                           size=(n, sp.dim))
 
     def _shifted(self, rng, poly, rmin, rmax):
         """The hint polyline moved as a whole by one random displacement across the direction
@@ -185,11 +204,11 @@ class _Planner:
         nodes = ta.branch(ia)[1:] + list(chain[1:-1]) + tb.branch(ib)[::-1][:-1]
         return dedupe(nodes)
 
-    def _samples(self, rng, poly, cum, rmin, rmax, n):
+    def _samples(self, rng, poly, cum, rmin, rmax, n, spent=0):
         sp = self.space
         out = np.empty((n, sp.dim))
         uni = rng.random(n) < self.uniform
-        out[uni] = sp.sample_uniform(rng, int(uni.sum()))
+        out[uni] = self._uniform(rng, poly, int(uni.sum()), spent)
         k = int((~uni).sum())
         if k:
             # a point on the hint polyline, then a perturbation of log-uniform size
