@@ -25,12 +25,13 @@ one module keeps every registered stage in the one obvious place.
 from __future__ import annotations
 
 import time
+from bisect import bisect_right
 from dataclasses import dataclass
 
 import numpy as np
 
 from .parts import Context, make_params, param, register
-from .path import Path, arc_lengths, locate
+from .path import Path, arc_lengths
 from .search_checks import Coarse, Strict, new_edges_valid, pairs_valid
 from .validity.motion import edge_valid, motion_valid
 
@@ -39,10 +40,12 @@ def _params(cls, ctx: Context, name: str):
     return make_params(cls, dict(ctx.params or {}), name)
 
 
-def _point_at(space, q: np.ndarray, cum: np.ndarray, s: float) -> tuple[int, np.ndarray]:
-    """(edge index, state) at arc length ``s``."""
-    i, t = locate(cum, s)
-    return int(i), space.interpolate(q[i], q[i + 1], float(t))
+def _locate(cum: list, s: float) -> tuple[int, float]:
+    """``path.locate`` for one arc length, in Python floats (the same values; ``cum`` as a list:
+    a loop over single points pays no numpy call here)."""
+    i = min(max(bisect_right(cum, s) - 1, 0), max(len(cum) - 2, 0))
+    span = cum[i + 1] - cum[i]
+    return i, (min(max((s - cum[i]) / span, 0.0), 1.0) if span > 0 else 0.0)
 
 
 # --- shortcut ------------------------------------------------------------------------
@@ -117,24 +120,23 @@ def random_shortcut(q: np.ndarray, checker, rng, max_steps: int, max_empty: int,
     motions = motions or Strict(checker)
     empty = 0
     min_gain = 1e-3 * float(np.sum(space.distance_many(q[:-1], q[1:]))) if len(q) > 1 else 0.0
+    cum = None
     for _ in range(max_steps):
         if len(q) < 3 or empty >= max_empty or time.monotonic() > deadline:
             break
-        cum = arc_lengths(q, space)
-        s1, s2 = np.sort(rng.uniform(0, cum[-1], size=2))
-        i, a = _point_at(space, q, cum, s1)
-        j, b = _point_at(space, q, cum, s2)
+        if cum is None:  # the path changed
+            cum = arc_lengths(q, space).tolist()
+        s1, s2 = np.sort(rng.uniform(0, cum[-1], size=2)).tolist()
+        (i, t1), (j, t2) = _locate(cum, s1), _locate(cum, s2)
         if j <= i:
             empty += 1
             continue
         # snap to a node when the point is close to it (fewer, cleaner nodes)
         tol = 1e-3 * cum[-1]
-        left = [q[i]] if s1 - cum[i] > tol else []
-        right = [q[j + 1]] if cum[j + 1] - s2 > tol else []
-        if not left:
-            a = q[i]
-        if not right:
-            b = q[j + 1]
+        left = s1 - cum[i] > tol
+        right = cum[j + 1] - s2 > tol
+        a = space.interpolate(q[i], q[i + 1], t1) if left else q[i]
+        b = space.interpolate(q[j], q[j + 1], t2) if right else q[j + 1]
         old_len = (s2 if right else cum[j + 1]) - (s1 if left else cum[i])
         if space.distance(a, b) >= old_len - min_gain:  # not worth its motion checks
             empty += 1
@@ -146,7 +148,7 @@ def random_shortcut(q: np.ndarray, checker, rng, max_steps: int, max_empty: int,
             continue
         piece = ([a] if left else [q[i]]) + ([b] if right else [q[j + 1]])
         q = np.vstack([q[:i + 1] if left else q[:i], np.array(piece), q[j + 1:] if right else q[j + 2:]])
-        empty = 0
+        cum, empty = None, 0
     return q
 
 

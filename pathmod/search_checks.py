@@ -19,11 +19,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from .validity.motion import (chain_valid, edge_last_valid, edge_valid, edges_valid, motion_last_valid,
+from .validity.motion import (MAX_BATCH, chain_valid, edge_last_valid, edge_valid, edges_valid, motion_last_valid,
                               motion_valid, path_motions_valid, quick_then_full)
 
 #: the sparser grid a coarse chain check tries first, as a multiple of the checker's resolution
 SPARSE_FACTOR = 4.0
+#: ``k / n`` for k = 1..n, per n up to ``_FRACTIONS_MAX`` (at most ~1 MB in all): the fractions
+#: ``Coarse.last_valid`` walks (read-only, shared)
+_FRACTIONS: dict[int, np.ndarray] = {}
+_FRACTIONS_MAX = 512
 
 
 class Strict:
@@ -64,7 +68,23 @@ class Coarse(Strict):
     probe = valid
 
     def last_valid(self, a, b) -> tuple[bool, float]:
-        return edge_last_valid(self.checker, a, b)
+        """``validity.motion.edge_last_valid`` at the checker's resolution, its one-chunk case
+        inline (a search calls this for every extension: the layers cost more than the checks)."""
+        checker = self.checker
+        n = checker.segments(a, b)
+        if n > MAX_BATCH:
+            return edge_last_valid(checker, a, b)
+        checker.stats.edges += 1
+        ts = _FRACTIONS.get(n)
+        if ts is None:
+            ts = np.arange(1, n + 1) / n
+            if n <= _FRACTIONS_MAX:
+                ts.flags.writeable = False
+                _FRACTIONS[n] = ts
+        k = checker.edge_first_invalid(a, b, ts)
+        if k == n:
+            return True, 1.0
+        return False, float(ts[k - 1]) if k > 0 else 0.0
 
     def backed_off(self, a, b) -> bool:
         return True  # ``last_valid`` walked it at the checker's resolution: enough for a probe

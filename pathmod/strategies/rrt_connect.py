@@ -10,6 +10,7 @@ search whose solution is verified afterwards). The sampling and the use of the o
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -38,6 +39,11 @@ class Tree:
         return self.n - 1
 
     def nearest(self, space, q) -> tuple[int, float]:
+        if space.kind == "joints":  # Euclidean: the squares' argmin, one square root (the same values)
+            diff = self.q[:self.n] - q
+            d2 = np.add.reduce(diff * diff, axis=1)  # what np.linalg.norm sums
+            i = int(np.argmin(d2))
+            return i, math.sqrt(d2[i])
         d = space.distance_many(self.q[:self.n], q)
         i = int(np.argmin(d))
         return i, float(d[i])
