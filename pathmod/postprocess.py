@@ -32,7 +32,7 @@ import numpy as np
 
 from .parts import Context, make_params, param, register
 from .path import Path, arc_lengths
-from .search_checks import Coarse, Strict, new_edges_valid, pairs_valid
+from .search_checks import SPARSE_FACTOR, Coarse, Strict, new_edges_valid, pairs_valid
 from .validity.motion import edge_valid, motion_valid
 
 
@@ -59,13 +59,21 @@ class ShortcutParams:
 
 def greedy_shortcut(q: np.ndarray, checker, deadline: float = float("inf"), motions=None) -> np.ndarray:
     """From each kept node, jump to a far node with a valid straight motion (doubling search,
-    then bisection back to the first failure): O(n log n) motion checks. Probes are checked on
-    the checker's grid; each jump is then checked on both unless ``motions`` is
-    ``search_checks.Coarse`` (a caller that verifies the result itself)."""
+    then bisection back to the first failure): O(n log n) motion probes. Probes are checked on
+    a grid ``SPARSE_FACTOR`` times sparser than the checker's (most of them are thrown away:
+    a probe that passes is superseded by a longer one); the jump chosen is then checked on the
+    checker's grid, and on both unless ``motions`` is ``search_checks.Coarse`` (a caller that
+    verifies the result itself), backing off toward the next node while it fails."""
     strict = motions is None or motions.strict
     n = len(q)
     if n < 3:
         return q
+    sparse = SPARSE_FACTOR * checker.resolution
+    probe = lambda a, b: edge_valid(checker, a, b, sparse, check_ends=False)  # noqa: E731
+    if strict:
+        full = lambda a, b: motion_valid(checker, a, b)  # noqa: E731
+    else:
+        full = lambda a, b: edge_valid(checker, a, b, check_ends=False)  # noqa: E731
     out, i = [0], 0
     while i < n - 1 and time.monotonic() < deadline:
         good, bad, k = i + 1, None, 2
@@ -73,7 +81,7 @@ def greedy_shortcut(q: np.ndarray, checker, deadline: float = float("inf"), moti
             j = min(i + k, n - 1)
             if j <= good:
                 break
-            if not edge_valid(checker, q[i], q[j], check_ends=False):
+            if not probe(q[i], q[j]):
                 bad = j
                 break
             good = j
@@ -82,12 +90,12 @@ def greedy_shortcut(q: np.ndarray, checker, deadline: float = float("inf"), moti
             k *= 2
         while bad is not None and bad - good > 1:
             mid = (good + bad) // 2
-            if edge_valid(checker, q[i], q[mid], check_ends=False):
+            if probe(q[i], q[mid]):
                 good = mid
             else:
                 bad = mid
-        while strict and good > i + 1 and not motion_valid(checker, q[i], q[good]):
-            good = i + 1 + (good - i - 1) // 2  # the strict states failed: back off
+        while good > i + 1 and not full(q[i], q[good]):
+            good = i + 1 + (good - i - 1) // 2  # the finer states failed: back off
         out.append(good)
         i = good
     if out[-1] != n - 1:  # out of time: keep the rest as it was
@@ -169,6 +177,7 @@ def shortcut(path: Path, ctx: Context) -> Path:
 class PartialShortcutParams:
     max_steps: int = param(100, 0, 1_000_000)
     max_empty_steps: int = param(30, 0, 1_000_000)
+    min_gain: float = param(0.005, 0, 1)  # skip a change that saves less than this fraction of the path's length (not worth its checks)
     time_limit: float = param(10.0, 1e-3, 3600)  # seconds: a safety net only
 
 
@@ -181,38 +190,43 @@ def _components(space) -> list[np.ndarray]:
 @register("postprocess", "partial-shortcut", params=PartialShortcutParams)
 def partial_shortcut(path: Path, ctx: Context) -> Path:
     """OMPL's partialShortcutPath: between two random nodes, one component of the intermediate
-    nodes is set to its interpolation between the two; kept when valid and shorter."""
+    nodes is set to its interpolation between the two; kept when valid and shorter. Probes on
+    the checker's grid (``_lazily``), like ``shortcut``."""
     p = _params(PartialShortcutParams, ctx, "partial-shortcut")
     deadline = ctx.deadline_within(p.time_limit)
     space, checker, rng = path.space, ctx.checker, ctx.rng
-    q = path.states.copy()
     comps = _components(space)
-    empty = 0
-    for _ in range(p.max_steps):
-        n = len(q)
-        if n < 3 or empty >= p.max_empty_steps or time.monotonic() > deadline:
-            break
-        i, j = np.sort(rng.choice(n, size=2, replace=False))
-        if j - i < 2:
-            empty += 1
-            continue
-        comp = comps[int(rng.integers(len(comps)))]
-        cum = arc_lengths(q[i:j + 1], space)
-        ts = cum[1:-1] / cum[-1] if cum[-1] > 0 else np.linspace(0, 1, j - i + 1)[1:-1]
-        interp = space.interpolate(q[i], q[j], ts)
-        new = q[i + 1:j].copy()
-        new[:, comp] = interp[:, comp]
-        new = space.normalize(new)
-        piece = np.vstack([q[i][None], new, q[j][None]])
-        if arc_lengths(piece, space)[-1] >= cum[-1] - 1e-9:
-            empty += 1
-            continue
-        if checker.valid_batch(new).all() and all(motion_valid(checker, a, b) for a, b in zip(piece[:-1], piece[1:])):
-            q[i + 1:j] = new
-            empty = 0
-        else:
-            empty += 1
-    return Path(q, space, dict(path.metadata))
+
+    def search(motions):
+        q = path.states.copy()
+        min_gain = max(1e-9, p.min_gain * path.length())
+        empty = 0
+        for _ in range(p.max_steps):
+            n = len(q)
+            if n < 3 or empty >= p.max_empty_steps or time.monotonic() > deadline:
+                break
+            i, j = np.sort(rng.choice(n, size=2, replace=False))
+            if j - i < 2:
+                empty += 1
+                continue
+            comp = comps[int(rng.integers(len(comps)))]
+            cum = arc_lengths(q[i:j + 1], space)
+            ts = cum[1:-1] / cum[-1] if cum[-1] > 0 else np.linspace(0, 1, j - i + 1)[1:-1]
+            interp = space.interpolate(q[i], q[j], ts)
+            new = q[i + 1:j].copy()
+            new[:, comp] = interp[:, comp]
+            new = space.normalize(new)
+            piece = np.vstack([q[i][None], new, q[j][None]])
+            if arc_lengths(piece, space)[-1] >= cum[-1] - min_gain:  # not worth its checks
+                empty += 1
+                continue
+            if motions.chain(piece):  # nodes, then all edges coarse to fine (early exit)
+                q[i + 1:j] = new
+                empty = 0
+            else:
+                empty += 1
+        return q
+    return Path(_lazily(search, path.states, ctx), space, dict(path.metadata))
 
 
 # --- reduce vertices -----------------------------------------------------------------

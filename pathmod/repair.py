@@ -17,7 +17,7 @@ from .summary import RepairSummary
 
 #: the chain ``pathmod repair`` runs without ``--method`` (docs/strategies.md explains the choice)
 DEFAULT_METHODS: tuple[str, ...] = ("bridge",)
-DEFAULT_POSTPROCESS: tuple[str, ...] = ("shortcut", "reduce-vertices", "resample")
+DEFAULT_POSTPROCESS: tuple[str, ...] = ("shortcut", "partial-shortcut", "reduce-vertices", "resample")
 #: seconds ``pathmod repair`` allows without ``--time-budget`` (the library's default is no
 #: limit): far above any built-in scene's repair, short enough that a mistaken job ends
 DEFAULT_TIME_BUDGET: float = 60.0

@@ -68,9 +68,11 @@ class BridgeParams:
     joint_box_margin: float = param(0.15, 0, 1)
     joint_box_doubling: int = param(256, 1, 1_000_000)
     # searches per bridge at most, the shortest kept: an arm's ways around an obstacle can differ
-    # in length by a factor of two, and shortcutting never moves a path from one to the other
+    # in length by a factor of two, and shortcutting never moves a path from one to the other;
+    # with the box above, a second search on the three real arms never ran (every first one was
+    # good enough) and judging the first one cost 3-13% of the checks, so one by default
     tries: int = param(1, 1, 16)  # free body
-    joint_tries: int = param(2, 1, 16)  # jointed robots
+    joint_tries: int = param(1, 1, 16)  # jointed robots
     # no further search once the bridge, shortcut together with the valid runs beside it, is at
     # most this many times as long as the operator's path over the same stretch (arm_shelf: the
     # short way around the board is about 2x, the long one 3-4x; a first search that is good
@@ -359,6 +361,8 @@ class Bridge(Strategy):
             chain = np.array([qa, *nodes, qb])
             if p.simplify:  # the post-processing's greedy shortcut, on the bridge alone
                 chain = greedy_shortcut(chain, ctx.checker, deadline, coarse)
+            if tries == 1:
+                return list(chain[1:-1]), used  # nothing to compare it with: no stretch to judge
             whole = length(greedy_shortcut(np.vstack([runs[0], chain, runs[1]]), ctx.checker, deadline, coarse))
             if whole < best_len:
                 best, best_len = list(chain[1:-1]), whole
