@@ -92,6 +92,23 @@ def test_bridge_on_arm_shelf_takes_the_way_over_the_board():
     assert any(p.states[:, 2].min() < -1.0 for p in anywhere)
 
 
+def test_partial_shortcut_takes_out_a_one_joint_detour_on_arm_shelf():
+    # over the board, some searches swing the yaw past the shelf (below 0, the goal's yaw) and
+    # back: no straight shortcut removes that, one joint interpolated alone (the default
+    # pipeline's partial-shortcut) does
+    sc = load_scene("arm_shelf")
+    path, checker = sc.original_path(), sc.checker()
+    without = ("shortcut", "reduce-vertices", "resample")
+    fixed = 0
+    for seed in (0, 2, 4):
+        straight = repair(sc, path, make_settings(seed=seed, postprocess=without), checker).path
+        default = repair(sc, path, make_settings(seed=seed), checker)
+        assert default.accepted and default.result.verdict.strict_valid
+        assert straight.states[:, 0].min() < -0.3  # the detour
+        fixed += default.path.states[:, 0].min() > -0.05 and default.path.length() < 0.8 * straight.length()
+    assert fixed >= 2
+
+
 def test_bridge_failure_is_reported_and_widened_not_hidden():
     sc = closed_wall()
     states = line(sc)
