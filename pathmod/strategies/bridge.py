@@ -12,7 +12,9 @@ Kuffner and LaValle's RRT-Connect (ICRA 2000) grows one tree from each anchor an
 - on jointed robots (joint space) the samples are uniform and no shifted hints are tried by
   default (``joint_uniform_fraction``, ``joint_shift_fraction``): there the operator's path is
   a weak guide (an arm's way around a shelf board leaves any tube around it), and RRT-Connect
-  between the anchors was 2-7x cheaper on the three real arms;
+  between the anchors was 2-7x cheaper on the three real arms; but uniform in the box of the
+  operator's joints first, growing to the bounds (``joint_box_margin``), so that the way around
+  an obstacle near the operator's, the short one, is found first;
 - an extension that hits an obstacle keeps its last valid part, so the trees creep along
   obstacle surfaces into narrow passages (RRT-Connect's moves are in ``rrt_connect.py``; this
   module is the hint logic around them).
