@@ -22,6 +22,18 @@ def recorder_seen(session, prefix="pathmod", timeout=20.0):
                       timeout), "the recorder's token did not appear"
 
 
+def run_channels(chans, linger: float = 0.3) -> None:
+    """Step the device channels ``chans`` together at 1 kHz until every device is done, then
+    close each channel and its device (also when the loop fails)."""
+    from recorder.teleop import run_loop
+    try:
+        run_loop(chans, 1000.0, linger=linger)
+    finally:
+        for c in chans:
+            c.close()
+            c.device.close()
+
+
 def _matched(publisher, what: str) -> None:
     assert wait_until(lambda: publisher.matching_status.matching, 20), f"no {what} subscriber appeared"
     publisher.undeclare()

@@ -7,14 +7,14 @@ from __future__ import annotations
 import os
 
 import msgpack
-from _recorder_net import recorder_net
+from _recorder_net import recorder_net, run_channels
 
 from pathmod.scenes import load_scene
 from recorder import episode_file as ef
 from recorder.bench import stored_counts
 from recorder.devices import make_device
 from recorder.finalize import load_episode
-from recorder.teleop import DeviceChannel, LossSimulation, run_loop
+from recorder.teleop import DeviceChannel, LossSimulation
 from services.procs import wait_until
 
 FORGET = set(range(100, 105)) | {300}  # neither published nor kept in history: lost for good
@@ -40,12 +40,7 @@ def test_bench_counts_match_the_episode_files(tmp_path):
             d = make_device("scripted", load_scene(scene), seed=seed, duration=dur).open()
             chans.append(DeviceChannel(net["dev"], d, name, feedback=fb,
                                        loss=LossSimulation(forget=set(forget)) if forget else None))
-        try:
-            run_loop(chans, 1000.0, linger=0.5)
-        finally:
-            for c in chans:
-                c.close()
-                c.device.close()
+        run_channels(chans, linger=0.5)
         names = {c.id for c in chans}
         assert wait_until(lambda: names <= {e.get("device") for e in net["rec"].done.values()}, 30), "not finalised"
         sent = {c.id: c.seq for c in chans}

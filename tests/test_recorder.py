@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from _recorder_net import recorder_net, recorder_seen  # noqa: F401  (recorder_seen: for the modules that import it from here)
+from _recorder_net import recorder_net, recorder_seen, run_channels  # noqa: F401  (recorder_seen: for the modules that import it from here)
 from conftest import ROOT, child_env, free_port
 from pathmod.metrics import evaluate
 from pathmod.path import load_path
@@ -103,12 +103,7 @@ def test_several_devices_at_once(net):
     for name, scene, seed in devs:
         d = make_device("scripted", scene, seed=seed, duration=1.0).open()
         chans.append(DeviceChannel(net["dev"], d, name, feedback=False))
-    try:
-        run_loop(chans, 1000.0, linger=0.3)
-    finally:
-        for c in chans:
-            c.close()
-            c.device.close()
+    run_channels(chans)
     for name, scene, _ in devs:
         (ep,) = finished(net, name)
         s = summary(net, ep["episode"])
