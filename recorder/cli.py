@@ -226,9 +226,11 @@ def register(sub, serve_sub) -> None:
     _add_device_options(p)
     p.add_argument("--no-feedback", action="store_true",
                    help="no collision feedback: no proxy stream, the device feels nothing (default: on)")
-    p.add_argument("--realtime", action="store_true",
-                   help="pace the device loop as a haptic loop: SCHED_FIFO when permitted, pinned to one CPU, memory "
-                        "locked, no collector pauses, spinning the last 200 us to each tick (pathmod.realtime)")
+    p.add_argument("--realtime", action=argparse.BooleanOptionalAction, default=True,
+                   help="pace the device loop as a haptic loop (default: on; --no-realtime: plain sleeps): SCHED_FIFO "
+                        "where permitted, pinned to one CPU, memory locked as touched, the collector paused, the GIL "
+                        "handed over within 100 us, spinning the last 200 us to each tick (pathmod.realtime); what "
+                        "the system refuses is skipped, and the summary says what was applied")
     _zargs(p)
     p.set_defaults(fn=cmd_teleop)
 

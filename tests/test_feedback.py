@@ -361,5 +361,32 @@ def test_bench_feedback_prints_its_table(tmp_path):
     # the floor: a bare loop paced the same way ran at the same time, and its misses are subtracted
     assert "floor" in r.stdout and "step share" in r.stdout
     for x in res:
-        assert 0 < x["floor"]["frames"] <= 500 and x["floor"]["granted"] == x["granted"]
+        # the floor runs one priority below the step's loop (it never delays it), otherwise alike
+        want = x["granted"].replace("SCHED_FIFO 10,", "SCHED_FIFO 9,")
+        assert 0 < x["floor"]["frames"] <= 500 and x["floor"]["granted"] == want
         assert x["excess_share"] == pytest.approx(x["missed_share"] - x["floor"]["missed_share"])
+        assert 0 <= x["missed_with_floor"] <= x["missed"] and x["stalls"] >= 0 and x["stalled_ms"] >= 0
+        assert x["steal_ms"] is None or x["steal_ms"] >= 0
+    assert "steal ms" in r.stdout and "shared" in r.stdout and "load average" in r.stdout
+
+
+def test_missed_frames_and_stalls_are_counted():
+    """A stall of 5 ms: the frame it hit and the 4 after it (catching up) start late and miss;
+    one run of late frames, 5 ms lost. A slow step alone misses without a stall."""
+    from pathmod.bench.feedback import _misses
+    woke, cost = np.zeros(100), np.full(100, 50e-6)
+    woke[10:15] = [5e-3, 4e-3, 3e-3, 2e-3, 1e-3]
+    cost[50] = 1.2e-3
+    m = _misses(woke, cost)
+    assert m["missed"] == 6 and m["missed_woke_late"] == 5 and m["stalls"] == 1
+    assert m["stalled_ms"] == pytest.approx(5.0) and m["missed_share"] == pytest.approx(0.06)
+
+
+def test_the_floor_measured_apart():
+    from pathmod.bench.feedback import run_scene
+    r = run_scene("walls", 0.2, floor="apart")
+    fl = r["floor"]
+    assert r["floor_mode"] == "apart" and fl["frames"] == fl["before"]["frames"] + fl["after"]["frames"] > 0
+    assert fl["missed"] == fl["before"]["missed"] + fl["after"]["missed"] and "missed_with_floor" not in r
+    with pytest.raises(ValueError, match="floor"):
+        run_scene("walls", 0.1, floor="sometimes")

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import gc
 import os
+import sys
 import time
 
 import numpy as np
@@ -15,7 +16,7 @@ from pathmod.realtime import RealtimeLoop, RealtimeSettings
 
 def test_the_loop_restores_what_it_changed():
     affinity, gc_on = os.sched_getaffinity(0), gc.isenabled()
-    policy = os.sched_getscheduler(0)
+    policy, switch, rss = os.sched_getscheduler(0), sys.getswitchinterval(), _status_kb("VmRSS")
     with RealtimeLoop(1e-3) as loop:
         g = loop.granted
         assert g["cpu"] == max(affinity) and os.sched_getaffinity(0) == {g["cpu"]}
@@ -23,17 +24,28 @@ def test_the_loop_restores_what_it_changed():
         if g["priority"].startswith("SCHED_FIFO"):
             assert os.sched_getscheduler(0) == os.SCHED_FIFO
         assert "CPU" in loop.describe() and "spin 200 us" in loop.describe()
+        # a thread holding the GIL hands it over within 100 us, not Python's 5 ms
+        assert sys.getswitchinterval() == pytest.approx(1e-4) and g["switch_interval_us"] == 100
+        if g["memory_locked"]:  # locked as touched: nothing was faulted in up front
+            assert _status_kb("VmLck") > 0 and _status_kb("VmRSS") < rss + 50_000
     assert os.sched_getaffinity(0) == affinity and gc.isenabled() == gc_on and gc.get_freeze_count() == 0
-    assert os.sched_getscheduler(0) == policy
+    assert os.sched_getscheduler(0) == policy and sys.getswitchinterval() == switch
+    assert _status_kb("VmLck") == 0
+
+
+def _status_kb(field: str) -> int:
+    with open("/proc/self/status") as f:
+        return next(int(line.split()[1]) for line in f if line.startswith(field + ":"))
 
 
 def test_a_plain_loop_changes_nothing():
     affinity = os.sched_getaffinity(0)
-    plain = RealtimeSettings(priority=0, cpu=None, lock_memory=False, gc_off=False, spin=0.0)
+    switch = sys.getswitchinterval()
+    plain = RealtimeSettings(priority=0, cpu=None, lock_memory=False, gc_off=False, spin=0.0, switch_interval=None)
     with RealtimeLoop(1e-3, plain) as loop:
         assert loop.granted["cpu"] is None and not loop.granted["memory_locked"] and not loop.granted["gc_off"]
         assert loop.granted["priority"].startswith("normal") and os.sched_getaffinity(0) == affinity
-        assert gc.isenabled()
+        assert gc.isenabled() and sys.getswitchinterval() == switch and "GIL" not in loop.describe()
 
 
 def test_wait_returns_at_each_tick_never_before_it():
@@ -46,7 +58,7 @@ def test_wait_returns_at_each_tick_never_before_it():
 
 
 def test_bad_settings_are_clear_errors():
-    for kw in ({"priority": 100}, {"spin": -1.0}, {"gc_interval": -1.0}):
+    for kw in ({"priority": 100}, {"spin": -1.0}, {"gc_interval": -1.0}, {"switch_interval": 0.0}):
         with pytest.raises(ValueError):
             RealtimeSettings(**kw)
     with pytest.raises(ValueError, match="period"):
@@ -80,3 +92,19 @@ def test_the_teleop_loop_paced_as_a_haptic_loop():
     t = np.array(chans[0].times)
     # after the first, each tick starts at or after its deadline (absolute, 1 ms apart)
     assert np.all(t[1:] >= t[0] + np.arange(1, 200) * 1e-3 - 1e-3)
+
+
+def test_the_teleop_command_paces_its_loop_by_default():
+    from pathmod.cli import build_parser
+    ap = build_parser()
+    base = ["teleop", "--device", "scripted", "--scene", "walls"]
+    assert ap.parse_args(base).realtime is True and ap.parse_args(base + ["--realtime"]).realtime is True
+    assert ap.parse_args(base + ["--no-realtime"]).realtime is False
+
+
+def test_steal_time_is_read_or_none():
+    from pathmod.realtime import steal_seconds
+    total, cpu0 = steal_seconds(), steal_seconds(0)
+    if total is not None:  # Linux: the sum over CPUs is at least one CPU's
+        assert total >= cpu0 >= 0
+    assert steal_seconds(10 ** 6) is None

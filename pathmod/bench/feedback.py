@@ -83,34 +83,70 @@ def paced(loop, frames: int, work=None, offset: float = 0.0) -> dict:
 def _misses(woke: np.ndarray, cost: np.ndarray) -> dict:
     late = woke + cost > PERIOD  # finished after the next tick
     woke_late = woke > 0.5 * PERIOD  # started half a period late: the process was not running
+    # a stall: a run of frames that woke late (after one, the loop catches up: each frame of the
+    # run starts late); its length is its first frame's lateness
+    starts = woke_late & ~np.r_[False, woke_late[:-1]]
     return {"missed": int(late.sum()), "missed_share": float(late.mean()) if len(late) else 0.0,
             "missed_woke_late": int((late & woke_late).sum()), "woke_p99_us": float(np.percentile(woke, 99) * 1e6),
-            "woke_max_us": float(woke.max() * 1e6)}
+            "woke_max_us": float(woke.max() * 1e6), "stalls": int(starts.sum()),
+            "stalled_ms": float(woke[starts].sum() * 1e3)}
 
 
 def floor_main(t0: float, frames: int, out: str, settings: dict) -> None:
     """The floor (``python -m pathmod.bench.feedback floor T0 FRAMES OUT SETTINGS``): a bare
-    loop with the step loop's priority, CPU and pacing, half a period after its ticks, at the
-    same time; its misses are the host's."""
-    from ..realtime import RealtimeLoop, RealtimeSettings
-    with RealtimeLoop(PERIOD, RealtimeSettings(**settings), t0=t0) as loop:
+    loop with the step loop's CPU and pacing, half a period after its ticks, at the same time;
+    its misses are the host's. ``missed_frames``: the frame numbers it missed (frame k's tick is
+    half a period after the step's frame k)."""
+    from ..realtime import RealtimeLoop, RealtimeSettings, steal_seconds
+    with RealtimeLoop(PERIOD, RealtimeSettings(**settings), t0=t0 if t0 > 0 else None) as loop:  # 0: when ready
+        cpu = loop.granted.get("cpu")
+        steal = steal_seconds(cpu)
         r = paced(loop, frames, None, offset=0.5 * PERIOD)
+        steal = _delta_ms(steal, steal_seconds(cpu))
         granted = loop.describe()
+    late = np.flatnonzero(r["woke"] + r["cost"] > PERIOD) + r["first"]
     with open(out, "w") as f:
-        json.dump({"frames": len(r["woke"]), "granted": granted, **_misses(r["woke"], r["cost"])}, f)
+        json.dump({"frames": len(r["woke"]), "granted": granted, "steal_ms": steal, **_misses(r["woke"], r["cost"]),
+                   "missed_frames": late.tolist()}, f)
 
 
-def _spawn_floor(t0: float, frames: int, out: str, settings) -> subprocess.Popen:
+def _delta_ms(a, b):
+    return None if a is None or b is None else round((b - a) * 1e3)
+
+
+def _spawn_floor(t0: float, frames: int, out: str, settings, below: bool = True) -> subprocess.Popen:
     env = dict(os.environ)
     root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    # ``below``: one priority below the step's loop, so that on the shared CPU the floor never
+    # delays the step (after a stall, while both catch up, the step's loop goes first)
+    floor = dataclasses.replace(settings, priority=settings.priority - 1) if below and settings.priority > 1 else settings
     return subprocess.Popen([sys.executable, "-m", "pathmod.bench.feedback", "floor", repr(t0), str(frames), out,
-                             json.dumps(dataclasses.asdict(settings))], env=env)
+                             json.dumps(dataclasses.asdict(floor))], env=env)
 
 
-def run_scene(name: str, seconds: float, seed: int = 0, settings=None, floor: bool = True) -> dict:
-    """One scene's paced run, with its floor measured by a concurrent bare loop."""
-    from ..realtime import RealtimeLoop, RealtimeSettings
+def run_floor(seconds: float, settings) -> dict:
+    """A floor on its own (no step running): for a floor measured before and after a scene."""
+    frames = max(1, int(round(seconds / PERIOD)))
+    tmp = tempfile.mkdtemp(prefix="pathmod-floor-")
+    try:
+        child = _spawn_floor(0.0, frames, os.path.join(tmp, "floor.json"), settings, below=False)
+        child.wait(timeout=seconds + 60)
+        with open(os.path.join(tmp, "floor.json")) as f:
+            out = json.load(f)
+        out.pop("missed_frames")
+        return out
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def run_scene(name: str, seconds: float, seed: int = 0, settings=None, floor: str | None = "concurrent") -> dict:
+    """One scene's paced run, with its floor: ``"concurrent"`` (a bare loop in another process
+    at the same time, on the same CPU: it sees the same host stalls), ``"apart"`` (half the
+    frames just before the scene and half just after, with nothing else of ours running) or None."""
+    from ..realtime import RealtimeLoop, RealtimeSettings, steal_seconds
+    if floor not in ("concurrent", "apart", None):
+        raise ValueError(f"floor must be 'concurrent', 'apart' or None, got {floor!r}")
     settings = settings or RealtimeSettings()
     scene = load_scene(name)
     frames = max(1, int(round(seconds / PERIOD)))
@@ -127,12 +163,16 @@ def run_scene(name: str, seconds: float, seed: int = 0, settings=None, floor: bo
         contact[k] = r.in_contact
         checks[k] = r.checks
 
+    before = run_floor(seconds / 2, settings) if floor == "apart" else None
     tmp = tempfile.mkdtemp(prefix="pathmod-floor-")
     t0 = time.perf_counter() + 2.0  # time for the floor process to start
-    child = _spawn_floor(t0, frames, os.path.join(tmp, "floor.json"), settings) if floor else None
+    child = _spawn_floor(t0, frames, os.path.join(tmp, "floor.json"), settings) if floor == "concurrent" else None
     try:
         with RealtimeLoop(PERIOD, settings, t0=t0) as loop:
+            cpu = loop.granted.get("cpu")
+            steal = steal_seconds(cpu)
             r = paced(loop, frames, work)
+            steal = _delta_ms(steal, steal_seconds(cpu))
             granted = loop.describe()
         fl = None
         if child is not None:
@@ -143,13 +183,23 @@ def run_scene(name: str, seconds: float, seed: int = 0, settings=None, floor: bo
         if child is not None and child.poll() is None:
             child.kill()
         shutil.rmtree(tmp, ignore_errors=True)
+    if floor == "apart":
+        after = run_floor(seconds / 2, settings)
+        fl = {"frames": before["frames"] + after["frames"], "granted": before["granted"], "before": before, "after": after,
+              **{k: before[k] + after[k] for k in ("missed", "stalls", "stalled_ms")}}
+        fl["missed_share"] = fl["missed"] / fl["frames"]
     us = r["cost"] * 1e6
     sl = slice(r["first"], frames)
     m = _misses(r["woke"], r["cost"])
     out = {"scene": name, "frames": len(us), "contact_share": float(contact[sl].mean()),
            "p50_us": float(np.percentile(us, 50)), "p99_us": float(np.percentile(us, 99)), "max_us": float(us.max()),
            **m, "checks_p50": float(np.median(checks[sl])), "checks_max": int(checks[sl].max()), "granted": granted,
-           "floor": fl}
+           "steal_ms": steal, "floor_mode": floor, "floor": fl}
+    if fl is not None and "missed_frames" in fl:
+        # a miss the floor shared (its frame just before or after missed too): the host stalled both
+        shared = set(fl.pop("missed_frames"))
+        late = np.flatnonzero(r["woke"] + r["cost"] > PERIOD) + r["first"]
+        out["missed_with_floor"] = int(sum(1 for k in late if shared & {k - 1, k, k + 1}))
     out["excess_share"] = m["missed_share"] - (fl["missed_share"] if fl else 0.0)
     out["target_met"] = bool(out["p99_us"] <= TARGET_P99_US and m["missed_share"] <= TARGET_MISSED)
     return out
@@ -157,19 +207,30 @@ def run_scene(name: str, seconds: float, seed: int = 0, settings=None, floor: bo
 
 def format_table(results: list[dict]) -> str:
     head = (f"{'scene':<12}{'frames':>8}{'contact':>9}{'p50 us':>9}{'p99 us':>9}{'max us':>9}{'missed':>9}"
-            f"{'woke late':>11}{'floor':>9}{'step share':>12}{'checks':>9}  target")
+            f"{'woke late':>11}{'stalls/ms':>11}{'steal ms':>10}{'floor':>9}{'shared':>8}{'step share':>12}{'checks':>9}  target")
     lines = [head]
     for r in results:
         fl = r.get("floor")
         floor = f"{100 * fl['missed_share']:>8.2f}%" if fl else f"{'-':>9}"
         share = f"{100 * r['excess_share']:>11.2f}%" if fl else f"{'-':>12}"
+        shared = f"{r['missed_with_floor']:>8d}" if "missed_with_floor" in r else f"{'-':>8}"
+        steal = f"{r['steal_ms']:>10d}" if r.get("steal_ms") is not None else f"{'-':>10}"
         lines.append(f"{r['scene']:<12}{r['frames']:>8}{100 * r['contact_share']:>8.1f}%{r['p50_us']:>9.1f}"
                      f"{r['p99_us']:>9.1f}{r['max_us']:>9.0f}{100 * r['missed_share']:>8.2f}%{r['missed_woke_late']:>11d}"
-                     f"{floor}{share}{r['checks_p50']:>5.0f}/{r['checks_max']:<3d}  {'met' if r['target_met'] else 'NOT met'}")
+                     f"{r['stalls']:>6d}/{r['stalled_ms']:<4.0f}{steal}{floor}{shared}{share}"
+                     f"{r['checks_p50']:>5.0f}/{r['checks_max']:<3d}  {'met' if r['target_met'] else 'NOT met'}")
+    mode = next((r.get("floor_mode") for r in results if r.get("floor")), None)
     lines += ["missed: frames that ended after the next tick; woke late: of those, frames that started more than half a "
               "period after their tick (the process was not running: the host, not the step)",
-              "floor: a bare loop, same priority, CPU and pacing, no step, run at the same time half a period after the "
-              "step's ticks: the share of its ticks the host delayed past the deadline anyway; step share = missed - floor"]
+              "stalls/ms: runs of frames that woke late, and the time lost in them; steal ms: the host's steal time on "
+              "the loop's CPU during the run (/proc/stat, 10 ms resolution)",
+              ("floor: a bare loop, same CPU and pacing, one priority lower, no step, run at the same time half a period "
+               "after the step's ticks: the share of its ticks the host delayed past the deadline anyway; shared: "
+               "missed frames of the step the floor missed too (its frame just before or after)"
+               if mode == "concurrent" else
+               "floor: a bare loop, same priority, CPU and pacing, run for half the frames before the scene and half "
+               "after it (not at the same time: the host's stalls differ from one minute to the next)")
+              + "; step share = missed - floor"]
     return "\n".join(lines)
 
 
@@ -187,9 +248,14 @@ def run_cost(args, extra: dict | None = None) -> int:
     load = os.getloadavg()
     print(f"feedback step at 1 kHz, {seconds:g} s per scene, {os.cpu_count()} CPUs, load average {load[0]:.2f}")
     print(f"targets: p99 <= {TARGET_P99_US:.0f} us, missed deadlines <= {100 * TARGET_MISSED:.1f}%\n")
-    results = [run_scene(n, seconds, settings=settings) for n in names]
+    results = []
+    for n in names:
+        before = os.getloadavg()[0]
+        results.append({**run_scene(n, seconds, settings=settings), "load_average": [before, os.getloadavg()[0]]})
     print(f"loop: {results[0]['granted']}" + (f"; floor: {results[0]['floor']['granted']}" if results[0]["floor"] else ""))
     print(format_table(results))
+    print("load average (1 min) before/after each scene: "
+          + ", ".join(f"{r['scene']} {r['load_average'][0]:.2f}/{r['load_average'][1]:.2f}" for r in results))
     out = args.json or "bench-feedback.json"
     with open(out, "w") as f:
         json.dump({"benchmark": "feedback", "date": time.strftime("%Y-%m-%d %H:%M"), "machine": platform.platform(),
