@@ -77,8 +77,9 @@ def cmd_teleop(args) -> int:
             signal.signal(sig, h)
         if "samples" in stats:  # the device ran: say what it sent, however it ended
             print(f"{dev_id}: {stats['samples']} samples at {stats.get('rate_hz', 0.0):.1f} Hz (nominal "
-                  f"{dev.rate_hz:g}), {stats.get('late_ticks', 0)} late ticks"
-                  + (f" (loop: {stats['realtime']})" if "realtime" in stats else ""), flush=True)
+                  f"{dev.rate_hz:g}), {stats.get('late_ticks', 0)} late ticks", flush=True)
+            if "realtime" in stats:  # its own line: the summary above keeps its form
+                print(f"{dev_id}: loop paced as {stats['realtime']}", flush=True)
     return 0
 
 
