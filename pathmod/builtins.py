@@ -8,3 +8,4 @@ part outside the package registers itself when its module is imported (docs/exte
 from . import standard_parts  # noqa: F401  (node evaluators, segmenters, segment and path evaluators)
 from .strategies import random_walk, ordered_random_walk, retraction, bridge  # noqa: F401
 from . import postprocess  # noqa: F401  (shortcut, partial-shortcut, reduce-vertices, smooth, resample)
+from . import sweep  # noqa: F401  (sweep: the continuous-motion certificate)

@@ -17,7 +17,9 @@ from .summary import RepairSummary
 
 #: the chain ``pathmod repair`` runs without ``--method`` (docs/strategies.md explains the choice)
 DEFAULT_METHODS: tuple[str, ...] = ("bridge",)
-DEFAULT_POSTPROCESS: tuple[str, ...] = ("shortcut", "partial-shortcut", "reduce-vertices", "resample")
+#: ``sweep`` last: it certifies the final edges' continuous motion (a no-op for checkers that do
+#: not measure distance, the MuJoCo one)
+DEFAULT_POSTPROCESS: tuple[str, ...] = ("shortcut", "partial-shortcut", "reduce-vertices", "resample", "sweep")
 #: seconds ``pathmod repair`` allows without ``--time-budget`` (the library's default is no
 #: limit): far above any built-in scene's repair, short enough that a mistaken job ends
 DEFAULT_TIME_BUDGET: float = 60.0

@@ -101,9 +101,9 @@ def test_default_repair_of_the_operator_path_is_accepted_and_does_not_tunnel(apa
 def test_default_resolution_of_the_ompl_app_problems_does_not_tunnel(shared_dir, name):
     """cubicles' resolution is 2.44 (a quarter of its 9.75-thick walls): no edge of the noisy
     inputs that it passes collides when checked 10x finer, and the default repair is valid at 10x
-    finer too but for at most one grazing edge: a repaired path hugs obstacles, and FCL checks
-    surfaces only, so an edge valid on both grids can still cross a corner between them (main
-    before #9's coarse probing: 1 of 36 seeds had one such edge on cubicles; after: 3 of 36)."""
+    finer too: the ``sweep`` stage certifies the continuous motion of every edge (before it, a
+    repaired edge hugging a wall could clip a corner between two checked states: 3 of 36 seeds
+    on cubicles)."""
     s = load_scene(os.path.join(shared_dir, "scenes", "ompl_app", f"{name}.cfg"))
     checker = s.checker()
     assert s.resolution_rule.reason == "thinnest part" and s.resolution > 2.0
@@ -114,4 +114,16 @@ def test_default_resolution_of_the_ompl_app_problems_does_not_tunnel(shared_dir,
     rep = repair(s, s.original_path(), make_settings(seed=0), checker)
     assert rep.accepted and rep.result.verdict.strict_valid
     fine = evaluate(rep.path, s.checker(resolution=s.resolution / 10), s.start, s.goal)
-    assert fine.colliding_nodes == 0 and fine.invalid_edges <= 1
+    assert fine.connects and fine.colliding_nodes == 0 and fine.invalid_edges == 0
+
+
+@pytest.mark.parametrize("seed", [7, 17, 23])
+def test_default_repairs_that_grazed_a_wall_on_cubicles_are_valid_10x_finer(shared_dir, seed):
+    """The seeds whose default repair (operator path and repair seeded alike) had one edge clip a
+    wall's corner between checked states before the ``sweep`` stage: every node and edge is
+    valid at a tenth of the resolution now."""
+    s = load_scene(os.path.join(shared_dir, "scenes", "ompl_app", "cubicles.cfg"))
+    rep = repair(s, noisy_path(s, seed), make_settings(seed=seed), s.checker())
+    assert rep.accepted and rep.result.verdict.strict_valid
+    fine = evaluate(rep.path, s.checker(resolution=s.resolution / 10), s.start, s.goal)
+    assert fine.connects and fine.colliding_nodes == 0 and fine.invalid_edges == 0

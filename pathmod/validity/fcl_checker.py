@@ -272,10 +272,26 @@ class FclChecker(Checker):
 
     def distance(self, q) -> float:
         """Smallest agent-world distance at ``q`` over the tested pairs (0 when in contact)."""
-        self._set_pose(q)
-        req = fcl.DistanceRequest()
-        best = np.inf
-        for a, obj, *_ in self._queries:
-            for w in self.partners[a]:
-                best = min(best, fcl.distance(obj, self.world_objects[w], req, fcl.DistanceResult()))
-        return float(max(best, 0.0))
+        return float(self.distances(np.asarray(q, float)[None])[0])
+
+    def distances(self, qs) -> np.ndarray:
+        """``distance`` of each of ``qs``, with the poses ``valid_batch`` uses (a free body's for
+        the whole batch in numpy: one state's pose through ``_set_pose`` cost 4x FCL's distance
+        query itself on cubicles)."""
+        qs = np.asarray(qs, dtype=np.float64).reshape(-1, self.space.dim)
+        out = np.full(len(qs), np.inf)
+        if not self._queries:
+            return out
+        req, dist, Result = fcl.DistanceRequest(), fcl.distance, fcl.DistanceResult
+        pairs = [(obj, [self.world_objects[w] for w in self.partners[a]]) for a, obj, *_ in self._queries]
+        if self._rigid:
+            pos, quat = self._poses_rigid(qs)
+        for i in range(len(qs)):
+            if self._rigid:
+                for k, (obj, _) in enumerate(pairs):
+                    obj.setQuatRotation(quat[i, k])
+                    obj.setTranslation(pos[i, k])
+            else:
+                self._pose_from_kinematics(qs[i])
+            out[i] = min(dist(obj, w, req, Result()) for obj, ws in pairs for w in ws)
+        return np.maximum(out, 0.0)

@@ -1,0 +1,167 @@
+"""Swept motions: whether the whole continuous motion between checked states is free, and the
+``sweep`` post-processing stage that certifies a path's edges that way and detours those that
+graze (docs/validity.md, "Grazing between checked states").
+
+A motion check tests states at most ``resolution`` apart. The rule (resolution.py) makes that
+enough to rule out tunnelling, not grazing: a repaired path is pulled taut against obstacles, so
+some of its checked states lie a hair off a wall (cubicles: clearance 0.001-0.03 at states 0.61
+apart on the strict grid), and between two of them a corner of the robot can clip a corner of
+the wall (0.01-0.13 deep), which a 10x finer check then finds. A finer grid only moves the
+problem; a bound on the motion between the states settles it.
+
+The certificate is conservative advancement. Along a motion no agent point moves more than
+``lever * distance`` (``motion_lever``), so the clearance changes no faster: a state of
+clearance ``D`` frees every state within ``D / lever`` of it, and an interval whose two ends'
+clearances cover its length is free. An interval that is not is split at the middle of its
+uncovered part; that state is checked (a collision ends the search: the edge grazes) and
+measured. Intervals shorter than ``tolerance`` are accepted: what can hide in one is a
+penetration below ``tolerance / 2``. It needs a checker with ``distance`` (``supports_distance``:
+FCL; the stage leaves paths of other checkers as they are).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from .parts import Context, make_params, param, register
+from .path import Path
+from .validity.motion import STRICT_FACTOR, motion_valid
+
+
+def motion_lever(scene, space) -> float:
+    """An upper bound on how far an agent point moves per unit of space distance: the
+    resolution rule's lever (``resolution.lever``), which for SE(3) assumes a rotation weight of
+    at least the agent's bounding radius (the scene's default), corrected when it is smaller."""
+    from .resolution import lever
+    if scene is None:
+        return 1.0 if space.kind == "se3" else float("nan")
+    L = lever(scene)
+    if space.kind == "se3":
+        L *= max(1.0, float(scene.bounding_radius) / float(space.rotation_weight))
+    return L
+
+
+def clearances(checker, states) -> np.ndarray:
+    """The checker's agent-world distance at each state (its batched ``distances`` if it has one)."""
+    states = np.asarray(states, float).reshape(-1, checker.space.dim)
+    if hasattr(checker, "distances"):
+        return np.asarray(checker.distances(states), float)
+    return np.array([checker.distance(q) for q in states])
+
+
+def first_graze(checker, a, b, da: float, db: float, lever: float, tolerance: float,
+                budget: int = 256) -> tuple[str, float]:
+    """Whether the motion a -> b (both ends valid, of clearances ``da``, ``db``) is free:
+    ("free", 1.0), ("hit", t) with a colliding state at fraction ``t``, or ("unproven", t) when
+    ``budget`` distance queries did not settle it (``t``: where it was still open)."""
+    space = checker.space
+    length = lever * space.distance(a, b)
+    if length <= 0:
+        return "free", 1.0
+    open_ = [(0.0, float(da), 1.0, float(db))]
+    used = 0
+    while open_:
+        t0, d0, t1, d1 = open_.pop()
+        lo, hi = t0 + d0 / length, t1 - d1 / length  # what the two ends leave uncovered
+        if lo >= hi or (hi - lo) * length < tolerance:
+            continue
+        tm = 0.5 * (lo + hi)
+        qm = space.interpolate(a, b, tm)
+        if not checker.is_valid(qm):
+            return "hit", tm
+        if used >= budget:
+            return "unproven", tm
+        used += 1
+        dm = float(clearances(checker, qm)[0])
+        open_ += [(tm, dm, t1, d1), (t0, d0, tm, dm)]  # the earlier half first
+    return "free", 1.0
+
+
+@dataclass(frozen=True)
+class SweepParams:
+    tolerance: float = param(1e-3, 1e-9, 1.0)  # accepted interval, as a fraction of the checker's resolution
+    budget: int = param(256, 1, 1_000_000)  # distance queries per edge before it counts as unproven
+    radii: int = param(6, 1, 40)  # detour sizes tried: the strict grid's step x 1, 2, 4, ...
+    samples: int = param(8, 1, 1000)  # detour states drawn per size
+    depth: int = param(4, 0, 20)  # rounds of detours on a detour's own edges
+    time_limit: float = param(10.0, 1e-3, 3600)  # seconds: a safety net only
+
+
+class _Sweeper:
+    """One stage run: the certificate with its settings, and the detours."""
+
+    def __init__(self, ctx: Context, p: SweepParams):
+        self.ctx, self.p, self.checker = ctx, p, ctx.checker
+        self.space = ctx.checker.space
+        self.lever = motion_lever(getattr(ctx.checker, "scene", None) or ctx.scene, self.space)
+        self.tolerance = p.tolerance * ctx.checker.resolution
+        self.grazing = 0  # edges found grazing (or unproven)
+        self.left = 0  # of those, left as they were (no detour found)
+
+    def graze(self, a, b, da, db):
+        return first_graze(self.checker, a, b, da, db, self.lever, self.tolerance, self.p.budget)
+
+    def detour(self, a, b, da, db, t):
+        """(m, clearance of m) with a -> m -> b valid on both grids, preferring a state whose two
+        motions are free, the shortest first; None if no drawn state gives valid motions."""
+        space, checker, rng = self.space, self.checker, self.ctx.rng
+        qt = space.interpolate(a, b, t)
+        step = checker.resolution / STRICT_FACTOR
+        fallback = None
+        for k in range(self.p.radii):
+            cand = space.sample_near(rng, qt, step * 2.0 ** k, self.p.samples)
+            cand = cand[checker.valid_batch(cand)]
+            if not len(cand):
+                continue
+            cand = cand[np.argsort(space.distance_many(cand, a) + space.distance_many(cand, b), kind="stable")]
+            dm = clearances(checker, cand)
+            for m, d in zip(cand, dm):
+                if not (motion_valid(checker, a, m) and motion_valid(checker, m, b)):
+                    continue
+                if self.graze(a, m, da, d)[0] == "free" and self.graze(m, b, d, db)[0] == "free":
+                    return m, float(d)
+                if fallback is None:
+                    fallback = (m, float(d))
+            if time.monotonic() > self.deadline:
+                break
+        return fallback
+
+    def run(self, q: np.ndarray) -> np.ndarray:
+        self.deadline = self.ctx.deadline_within(self.p.time_limit)
+        d = clearances(self.checker, q)
+        out, dout = [q[0]], [float(d[0])]
+        pending = [(q[k], float(d[k]), 0) for k in range(len(q) - 1, 0, -1)]  # next node on top
+        while pending:
+            b, db, depth = pending.pop()
+            a, da = out[-1], dout[-1]
+            if time.monotonic() <= self.deadline:
+                status, t = self.graze(a, b, da, db)
+                if status != "free":
+                    self.grazing += depth == 0
+                    found = self.detour(a, b, da, db, t) if depth < self.p.depth else None
+                    if found is not None:  # check a -> m, then m -> b, again (a round deeper)
+                        pending += [(b, db, depth + 1), (found[0], found[1], depth + 1)]
+                        continue
+                    self.left += 1
+            out.append(b)
+            dout.append(db)
+        return np.array(out)
+
+
+@register("postprocess", "sweep", params=SweepParams)
+def sweep(path: Path, ctx: Context) -> Path:
+    """Certify every edge's continuous motion (``first_graze``) where the checker measures
+    distance, and replace an edge that grazes by two through a nearby state (``a -> m -> b``,
+    both valid on both grids, preferably free); each new edge is certified the same way."""
+    p = make_params(SweepParams, dict(ctx.params or {}), "sweep")
+    if not getattr(ctx.checker, "supports_distance", False) or len(path) < 2:
+        return path
+    s = _Sweeper(ctx, p)
+    q = s.run(path.states)
+    meta = dict(path.metadata)
+    if s.grazing:
+        meta["sweep"] = {"grazing": s.grazing, "left": s.left}
+    return Path(q, path.space, meta)
