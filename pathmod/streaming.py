@@ -122,7 +122,9 @@ class StreamingSettings:
             raise ValueError("streaming needs stretch_time_limit > 0 and finish_budget >= 0")
         if self.polish_every < 1 or self.polish_window < 3:
             raise ValueError("streaming needs polish_every >= 1 and polish_window >= 3")
-        for name in (*self.polish, *self.postprocess, *self.stretch_postprocess):
+        if not (self.lookahead >= 0 and self.prefix_spacing >= 0 and self.finish_whole >= 0):
+            raise ValueError("streaming needs lookahead, prefix_spacing, finish_whole >= 0")
+        for name in (*self.polish, *self.prefix_polish, *self.postprocess, *self.stretch_postprocess):
             lookup("postprocess", name)
         make_settings(self.methods, self.params)  # unknown strategies and bad parameters fail here
 

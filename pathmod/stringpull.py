@@ -50,8 +50,8 @@ POLISH_PARAMS = {"shortcut": {"max_steps": 30, "max_empty_steps": 10},
                  # each settled edge is checked by the strict evaluator right after (and kept
                  # unsplit if that fails): checking every part first would do the work twice
                  "resample": {"check_splits": False}}
-# the prefix polish runs every ``prefix_every`` commits over the whole committed path: longer
-# searches, as batch post-processing runs once over the whole path
+# the prefix polish runs every ``prefix_spacing`` of chain over the whole committed path: longer
+# searches, as batch post-processing's (run once over the whole path)
 PREFIX_PARAMS = {"shortcut": {"max_steps": 100, "max_empty_steps": 20},
                  "partial-shortcut": {"max_steps": 100, "max_empty_steps": 30}}
 

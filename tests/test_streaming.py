@@ -172,6 +172,10 @@ def test_settings_are_checked():
         StreamingSettings(polish=("no-such-stage",))
     with pytest.raises(ValueError, match="unknown"):
         StreamingSettings(methods=("no-such-strategy",))
+    with pytest.raises(ValueError, match="unknown"):
+        StreamingSettings(prefix_polish=("shortcut", "no-such-stage"))
+    with pytest.raises(ValueError, match="lookahead"):
+        StreamingSettings(lookahead=-1)
 
 
 def test_an_ompl_app_mesh_problem_checked_with_fcl(shared_dir):
