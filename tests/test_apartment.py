@@ -117,11 +117,12 @@ def test_default_resolution_of_the_ompl_app_problems_does_not_tunnel(shared_dir,
     assert fine.connects and fine.colliding_nodes == 0 and fine.invalid_edges == 0
 
 
-@pytest.mark.parametrize("seed", [7, 17, 23])
+@pytest.mark.parametrize("seed", [7, 8, 29])
 def test_default_repairs_that_grazed_a_wall_on_cubicles_are_valid_10x_finer(shared_dir, seed):
     """The seeds whose default repair (operator path and repair seeded alike) had one edge clip a
-    wall's corner between checked states before the ``sweep`` stage: every node and edge is
-    valid at a tenth of the resolution now."""
+    wall's corner between checked states before the ``sweep`` stage (with partial-shortcut in the
+    pipeline; 7, 17 and 23 without it): every node and edge is valid at a tenth of the
+    resolution now."""
     s = load_scene(os.path.join(shared_dir, "scenes", "ompl_app", "cubicles.cfg"))
     rep = repair(s, noisy_path(s, seed), make_settings(seed=seed), s.checker())
     assert rep.accepted and rep.result.verdict.strict_valid
