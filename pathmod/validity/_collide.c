@@ -252,6 +252,17 @@ static int collides(job_t* j, const double* q) {
   return 0;
 }
 
+/* Edge i of many edges, as one edge_t. */
+static edge_t edge_of(const edges_t* E, int64_t i, int dim) {
+  edge_t e = {.kind = E->kind, .a = E->a + i * dim, .b = E->b + i * dim};
+  if (E->kind) {
+    e.lin = E->lin[i];
+    e.theta = E->theta[i];
+    e.s = E->s[i];
+  }
+  return e;
+}
+
 /* The state of edge e at fraction t into q (dim values); 0, or 1 on a zero quaternion. */
 static int interpolate(const edge_t* e, double t, int dim, double* q) {
   if (e->kind == 0) {
@@ -292,19 +303,12 @@ static int valid(job_t* j, int64_t i) {
 static void run_edges(job_t* j) {
   const edges_t* E = j->edges;
   int dim = j->c->dim;
-  edge_t e = {.kind = E->kind};
   for (;;) {
     int64_t i0 = __atomic_fetch_add(&((edges_t*)E)->next, 8, __ATOMIC_RELAXED);
     if (i0 >= E->m) return;
     int64_t i1 = i0 + 8 < E->m ? i0 + 8 : E->m;
     for (int64_t i = i0; i < i1; i++) {
-      e.a = E->a + i * dim;
-      e.b = E->b + i * dim;
-      if (E->kind) {
-        e.lin = E->lin[i];
-        e.theta = E->theta[i];
-        e.s = E->s[i];
-      }
+      edge_t e = edge_of(E, i, dim);
       int ok = 1;
       for (int r = 0; r < E->nres && ok; r++) {
         int64_t n = E->counts[i * E->nres + r];
@@ -501,16 +505,9 @@ int64_t pathmod_collect(ctx_t* c, const double* nodes, int64_t n, const edges_t*
       bad++;
     }
   }
-  edge_t e = {.kind = E ? E->kind : 0};
   for (int r = 0; E && r < E->nres; r++) {
     for (int64_t i = 0; i < E->m; i++) {
-      e.a = E->a + i * dim;
-      e.b = E->b + i * dim;
-      if (E->kind) {
-        e.lin = E->lin[i];
-        e.theta = E->theta[i];
-        e.s = E->s[i];
-      }
+      edge_t e = edge_of(E, i, dim);
       int64_t parts = E->counts[i * E->nres + r];
       for (int64_t k = 1; k < parts; k++) {
         j.bad |= interpolate(&e, (double)k / (double)parts, dim, j.q);
