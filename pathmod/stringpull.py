@@ -152,14 +152,16 @@ class StringPuller:
             span = carc[j] - carc[self._committed[-1]]
             self._next_probe = carc[j] + max(self.s.probe_spacing, self.s.probe_growth * span)
 
-    def _probe(self, j: int) -> None:
+    def _probe(self, j: int, lookahead: float | None = None) -> None:
         """Probe chain node ``j`` from the anchor. A node found invisible does not commit at once:
         the chain may come back into view (a tremor's twist, a noisy rotation), as batch
         ``shortcut``'s doubling search jumps past such nodes. Only once the chain has stayed out
         of view for ``lookahead`` of arc length past the first invisible node is the farthest
         visible node (bisected between the last visible probe and the invisible one after it)
-        committed; the newest node is then probed again from the new anchor."""
+        committed; the newest node is then probed again from the new anchor. ``lookahead`` 0 (the
+        end of the chain): commit until ``j`` is visible."""
         ch, c, carc = self.checker, self._chain.view, self._arc.view
+        lookahead = self.s.lookahead if lookahead is None else lookahead
         while True:
             a = self._committed[-1]
             self.stats["probes"] += 1
@@ -168,7 +170,7 @@ class StringPuller:
                 return
             if self._bad is None:
                 self._bad = j
-            if carc[j] - carc[self._bad] < self.s.lookahead:
+            if carc[j] - carc[self._bad] < lookahead:
                 return
             self._commit(self._bisect(self._bad))
 
@@ -184,17 +186,6 @@ class StringPuller:
             else:
                 bad = mid
         return good
-
-    def _visible_to(self, j: int) -> None:
-        """Make chain node ``j`` visible from the anchor, committing nodes on the way."""
-        ch, c = self.checker, self._chain.view
-        while True:
-            a = self._committed[-1]
-            self.stats["probes"] += 1
-            if j <= self._good or j == a + 1 or quick_then_full(ch, c[a], c[j]):
-                self._good, self._bad = max(self._good, j), None
-                return
-            self._commit(self._bisect(j if self._bad is None else self._bad))
 
     def _commit(self, i: int, polish: bool = True) -> None:
         self._committed.append(i)
@@ -289,7 +280,7 @@ class StringPuller:
         if self._good > self._committed[-1] + 1 and last > self._good:
             self._commit(self._good, polish=False)  # its edge was settled ahead of time
         if last > self._committed[-1]:
-            self._visible_to(last)
+            self._probe(last, lookahead=0.0)  # nothing comes after it: make it visible
             self._commit(last, polish=False)
         if polish >= 3:
             # the junction: the nodes no prefix polish saw and the corner before them; the whole
