@@ -6,8 +6,9 @@
   the smoothness is the sum of ``k^2`` (0 for a straight path, lower is smoother).
 - ``clearance(scene, path)``: the smallest distance between the agent and the world over the
   path's nodes (OMPL's ``PathGeometric::clearance`` takes the minimum over states too), from
-  MuJoCo's ``mj_geomDistance`` between every agent geom and every world geom that could collide
-  with it, capped at ``distmax``; also the mean over nodes. Negative means penetration.
+  MuJoCo's ``mj_geomDistance`` over the agent-world geom pairs the checkers test
+  (``validity.distance.AgentWorldDistance``, on the scene's own model), capped at ``distmax``;
+  also the mean over nodes. Negative means penetration.
 """
 
 from __future__ import annotations
@@ -42,33 +43,29 @@ def smoothness(path: Path) -> float:
 class Clearance:
     """Distances between the agent and the world for one scene (holds an MjData: one per thread).
 
-    Scenes whose default checker measures distances itself (``supports_distance``: FCL, the default
-    for meshes, whose convex hulls MuJoCo would measure) use that checker's exact ``distance``
-    instead (0 in contact, never negative)."""
+    Scenes whose default checker measures distances itself (``supports_distance``: MuJoCo's, the
+    same pairs on its collision model, in C; FCL's, the default for meshes that are not convex,
+    on the triangles, 0 in contact, never negative) use that checker's ``distance`` (``checker``
+    if it measures one, else a new ``scene.checker()``); the loop here is for the others."""
 
     def __init__(self, scene, distmax: float | None = None, checker=None):
         from .validity import checker_class
+        from .validity.distance import AgentWorldDistance
         self.exact = None
         if checker_class(scene.default_checker).supports_distance:
             self.exact = checker if getattr(checker, "supports_distance", False) else scene.checker()
         m = scene.model
         self.m, self.d, self.scene = m, mujoco.MjData(m), scene
-        agent = set(int(g) for g in scene.agent_geoms)
-        world = [g for g in range(m.ngeom) if g not in agent]
-        # the pairs the collision filters allow (the checker's own rule)
-        self.pairs = [(a, w) for a in agent for w in world
-                      if (m.geom_contype[a] & m.geom_conaffinity[w]) or (m.geom_contype[w] & m.geom_conaffinity[a])]
         lo, hi = scene.world_aabb()
         self.distmax = float(distmax if distmax is not None else np.linalg.norm(hi - lo))
+        self.measure = AgentWorldDistance(m, scene.agent_geoms, self.distmax, slack=0.0)
 
     def at(self, q) -> float:
         if self.exact is not None:
             return self.exact.distance(np.asarray(q, float))
         self.d.qpos[:] = self.scene.full_qpos(np.asarray(q, float))
         mujoco.mj_kinematics(self.m, self.d)
-        if not self.pairs:
-            return self.distmax
-        return min(mujoco.mj_geomDistance(self.m, self.d, a, w, self.distmax, None) for a, w in self.pairs)
+        return self.measure.at(self.d)
 
     def of(self, path: Path) -> dict:
         if len(path) == 0:

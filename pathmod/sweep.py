@@ -15,8 +15,9 @@ clearance ``D`` frees every state within ``D / lever`` of it, and an interval wh
 clearances cover its length is free. An interval that is not is split at the middle of its
 uncovered part; that state is checked (a collision ends the search: the edge grazes) and
 measured. Intervals shorter than ``tolerance`` are accepted: what can hide in one is a
-penetration below ``tolerance / 2``. It needs a checker with ``distance`` (``supports_distance``:
-FCL; the stage leaves paths of other checkers as they are).
+penetration below ``tolerance / 2``. It needs a checker whose ``distance`` is a lower bound
+(``supports_distance``: FCL's; MuJoCo's, ``validity.distance``, unless a pair's is doubtful); the
+stage returns other checkers' paths as they are, marked unproven in the metadata.
 """
 
 from __future__ import annotations
@@ -45,11 +46,14 @@ def motion_lever(scene, space) -> float:
 
 
 def clearances(checker, states) -> np.ndarray:
-    """The checker's agent-world distance at each state (its batched ``distances`` if it has one)."""
+    """The checker's agent-world distance at each state (its batched ``distances`` if it has one),
+    never below 0: a signed distance's depth frees nothing."""
     states = np.asarray(states, float).reshape(-1, checker.space.dim)
     if hasattr(checker, "distances"):
-        return np.asarray(checker.distances(states), float)
-    return np.array([checker.distance(q) for q in states])
+        d = np.asarray(checker.distances(states), float)
+    else:
+        d = np.array([checker.distance(q) for q in states])
+    return np.maximum(d, 0.0)
 
 
 def first_graze(checker, a, b, da: float, db: float, lever: float, tolerance: float,
@@ -157,8 +161,11 @@ def sweep(path: Path, ctx: Context) -> Path:
     distance, and replace an edge that grazes by two through a nearby state (``a -> m -> b``,
     both valid on both grids, preferably free); each new edge is certified the same way."""
     p = make_params(SweepParams, dict(ctx.params or {}), "sweep")
-    if not getattr(ctx.checker, "supports_distance", False) or len(path) < 2:
+    if len(path) < 2:
         return path
+    if not getattr(ctx.checker, "supports_distance", False):  # no bound: nothing proven, nothing changed
+        why = getattr(ctx.checker, "distance_doubt", None) or f"the {ctx.checker.name} checker measures no distance"
+        return Path(path.states, path.space, {**path.metadata, "sweep": {"unproven": len(path) - 1, "why": why}})
     s = _Sweeper(ctx, p)
     q = s.run(path.states)
     meta = dict(path.metadata)

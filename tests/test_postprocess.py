@@ -175,7 +175,8 @@ def test_clearance_sign_and_report():
     c = Clearance(sc)
     free = np.array([0, 0, 0, 1, 0, 0, 0], float)  # 0.85 from the wall's face minus the cube
     inside = np.array([1, 0, 0, 1, 0, 0, 0], float)
-    assert c.at(free) == pytest.approx(1.0 - 0.05 - 0.1, abs=1e-6)
+    # the MuJoCo checker's distance: a lower bound, GJK's tolerance (1e-6) below the measure
+    assert 1.0 - 0.05 - 0.1 - 2e-6 <= c.at(free) <= 1.0 - 0.05 - 0.1
     assert c.at(inside) < 0
     q = quality(sc, Path(np.array([free, free]), sc.space), c)
-    assert q["clearance_min"] == pytest.approx(0.85, abs=1e-6) and q["smoothness"] == 0.0
+    assert q["clearance_min"] == pytest.approx(0.85, abs=2e-6) and q["smoothness"] == 0.0

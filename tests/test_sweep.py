@@ -1,16 +1,25 @@
 """The continuous-motion certificate (pathmod.sweep) and the ``sweep`` stage: a motion whose
-checked states all miss a corner that it clips in between, on a real FCL mesh scene; the
-default repairs of the OMPL.app problems at 10x finer are in test_apartment.py."""
+checked states all miss a corner that it clips in between, on a real FCL mesh scene and with
+MuJoCo's distance (a free body and a hinge arm); MuJoCo's distance against quality.py's clearance
+and FCL's triangles, its cap, the pairs it cannot bound (the stage then changes nothing); the
+lever sampled on the Jaco and the pusher; default repairs of walls and the Jaco certified and
+valid at 10x finer. The OMPL.app problems at 10x finer are in test_apartment.py."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
+import mujoco
+
 from pathmod.parts import Context
 from pathmod.path import Path
+from pathmod.quality import Clearance
+from pathmod.repair import make_settings, repair
 from pathmod.scene import Scene
-from pathmod.sweep import first_graze, motion_lever, sweep
+from pathmod.scenes import load_scene
+from pathmod.sweep import clearances, first_graze, motion_lever, sweep
+from pathmod.validity.distance import AgentWorldDistance
 from pathmod.validity.motion import motion_valid
 from test_fcl_checker import box_mesh, mesh_xml
 
@@ -72,6 +81,188 @@ def test_the_sweep_stage_detours_the_grazing_edge_and_keeps_free_ones(scene):
     assert all(motion_valid(checker, x, y) for x, y in zip(out.states[:-1], out.states[1:]))
     again = Context(checker, np.random.default_rng(0), q[0], q[-1], scene=scene)
     np.testing.assert_array_equal(sweep(path, again).states, out.states)  # deterministic
-    # a checker that measures no distance: the stage leaves the path alone
-    mj = Context(scene.checker("mujoco", resolution=1.2), np.random.default_rng(0), q[0], q[-1], scene=scene)
-    assert sweep(path, mj) is path
+
+
+# --- MuJoCo's distance --------------------------------------------------------------------------
+
+def box_corner_scene() -> Scene:
+    """``corner_scene`` with a MuJoCo box instead of the mesh: its default checker is MuJoCo's."""
+    xml = """<mujoco><worldbody><geom name="block" type="box" size="1 1 1"/>
+      <body name="agent"><freejoint/><geom type="sphere" size="0.1"/></body>
+      </worldbody></mujoco>"""
+    return Scene.from_xml(xml, name="box_corner", bounds=np.array([-3, -3, -3, 3, 3, 3.0]))
+
+
+def hinge_scene() -> Scene:
+    """A rod on a hinge about z, on a vertical slide, whose tip sphere (radius 0.05, 1 m out)
+    passes the end of a thin bar at angle 0, height 0: it touches the bar for angles within
+    about 0.06 rad of 0 (at that height); raised 0.1 it passes over."""
+    xml = """<mujoco><compiler angle="radian"/><worldbody>
+      <geom name="bar" type="box" pos="1.5 0 0" size="0.53 0.01 0.03"/>
+      <body name="arm"><joint name="yaw" type="hinge" axis="0 0 1" range="-1.5 1.5"/>
+        <joint name="lift" type="slide" axis="0 0 1" range="-0.5 0.5"/>
+        <geom type="sphere" size="0.05" pos="1 0 0"/></body>
+      </worldbody></mujoco>"""
+    return Scene.from_xml(xml, name="hinge", agent="arm")
+
+
+def test_mujoco_sweep_detours_an_edge_that_grazes_between_checked_states():
+    s = box_corner_scene()
+    checker = s.checker(resolution=1.2)
+    assert checker.name == "mujoco" and checker.supports_distance
+    a, b = at(-0.4), at(0.6)
+    assert not checker.is_valid(at(0.0)) and motion_valid(checker, a, b)  # both grids miss it
+    assert first_graze(checker, a, b, checker.distance(a), checker.distance(b), 1.0, 1e-3)[0] == "hit"
+    q = np.stack([at(-1.4, 0.3), a, b, at(1.6, 0.3)])
+    out = sweep(Path(q, s.space), Context(checker, np.random.default_rng(0), q[0], q[-1], scene=s))
+    assert out.metadata["sweep"] == {"grazing": 1, "left": 0} and len(out) > len(q)
+    np.testing.assert_array_equal(out.states[:2], q[:2])
+    assert checker.edges_valid(out.states, resolution=1e-3).all()
+    L = motion_lever(s, s.space)
+    d = clearances(checker, out.states)
+    assert all(first_graze(checker, x, y, dx, dy, L, 1e-3 * 1.2)[0] == "free"
+               for x, y, dx, dy in zip(out.states[:-1], out.states[1:], d[:-1], d[1:]))
+
+
+def test_mujoco_sweep_detours_a_hinge_arm_edge_through_the_lever():
+    s = hinge_scene()
+    checker = s.checker(resolution=1.3)  # one part: the strict grid checks -0.2, 0.1, 0.4
+    a, b = np.array([-0.5, 0.0]), np.array([0.7, 0.0])
+    assert not checker.is_valid(np.array([0.0, 0.0])) and motion_valid(checker, a, b)
+    L = motion_lever(s, s.space)
+    assert L == pytest.approx(np.hypot(1.05, 1.0))  # the tip sphere's far side; the slide
+    assert first_graze(checker, a, b, checker.distance(a), checker.distance(b), L, 1e-3)[0] == "hit"
+    q = np.array([[-1.2, 0.0], [-0.5, 0.0], [0.7, 0.0], [1.2, 0.0]])
+    out = sweep(Path(q, s.space), Context(checker, np.random.default_rng(0), q[0], q[-1], scene=s))
+    assert out.metadata["sweep"]["grazing"] == 1 and out.metadata["sweep"]["left"] == 0
+    assert checker.edges_valid(out.states, resolution=1e-4).all()
+    # a motion 0.1 above the bar all along is certified as it is
+    far = np.array([[-1.2, 0.18], [1.2, 0.18]])
+    assert sweep(Path(far, s.space), Context(checker, np.random.default_rng(0), far[0], far[-1], scene=s)).metadata \
+        .get("sweep") is None
+
+
+@pytest.mark.parametrize("name", ["walls", "jaco_shelf", "pusher_table"])
+def test_mujoco_distance_agrees_with_quality_clearance(name):
+    """The checker's distance (C, its collision model: capsules split, pairs rejected by bounds)
+    against quality.py's own loop over the same pairs on the scene's model (Python, every pair),
+    at valid states, many near obstacles; quality's clearance on these scenes is the checker's."""
+    s = load_scene(name)
+    checker, clear = s.checker(), Clearance(s)
+    rng = np.random.default_rng(3)
+    q = s.space.sample_uniform(rng, 600)
+    q = q[checker.valid_batch(q)][:200]
+    d = checker.distances(q)
+    own, data = AgentWorldDistance(s.model, s.agent_geoms, clear.distmax, slack=0.0), mujoco.MjData(s.model)
+    ref = []
+    for x in q:
+        data.qpos[:] = s.full_qpos(x)
+        mujoco.mj_kinematics(s.model, data)
+        ref.append(own.at(data))
+    ref = np.array(ref)
+    assert (ref < 0.05).sum() >= 5 and np.all(d > 0)
+    assert np.all(d <= ref + 1e-9)  # the slack: never above the measure
+    np.testing.assert_allclose(d, ref, atol=1e-5)  # GJK on split capsules vs the scene's own pairs
+    assert [clear.at(x) for x in q[:20]] == d[:20].tolist() and checker.distance(q[0]) == d[0]
+
+
+def test_mujoco_distance_of_a_concave_mesh_is_a_lower_bound_of_the_triangles():
+    """MuJoCo measures a mesh as its convex hull, which holds every vertex: never farther than
+    FCL's triangles (an L-shaped mesh, whose hull fills the notch)."""
+    v, f = box_mesh([((-1, -1, -1), (1, -0.6, 1)), ((-1, -0.6, -1), (-0.6, 1, 1))])
+    xml = f"""<mujoco><asset>{mesh_xml("ell", v, f)}</asset><worldbody>
+      <geom name="ell" type="mesh" mesh="ell"/>
+      <body name="agent"><freejoint/><geom type="box" size="0.1 0.05 0.08"/></body>
+      </worldbody></mujoco>"""
+    s = Scene.from_xml(xml, name="ell", bounds=np.array([-2, -2, -2, 2, 2, 2.0]))
+    mj, fc = s.checker("mujoco", resolution=0.05), s.checker("fcl", resolution=0.05)
+    assert mj.supports_distance
+    q = s.space.sample_uniform(np.random.default_rng(0), 400)
+    q = q[fc.valid_batch(q)]
+    dm, df = mj.distances(q), fc.distances(q)
+    assert np.all(dm <= df + 1e-9)
+    assert np.any(dm < df - 0.1)  # in the notch: the hull is nearer than the triangles
+
+
+def test_a_capped_distance_is_a_lower_bound_only():
+    s = box_corner_scene()
+    capped = s.checker(resolution=1.2, distmax=0.05)
+    full = s.checker(resolution=1.2)
+    far = at(0.0, 1.5)
+    assert full.distance(far) > 1.0 and capped.distance(far) == pytest.approx(0.05)
+    a, b = at(-0.4), at(0.6)
+    assert first_graze(capped, a, b, capped.distance(a), capped.distance(b), 1.0, 1e-3)[0] == "hit"
+    a2, b2 = at(-0.4, 0.12), at(0.6, 0.12)
+    assert first_graze(capped, a2, b2, capped.distance(a2), capped.distance(b2), 1.0, 1e-3) == ("free", 1.0)
+
+
+@pytest.mark.parametrize("case", ["capsule-box pair", "nativeccd off"])
+def test_pairs_mujoco_cannot_bound_leave_the_path_unproven(case):
+    """A capsule in an explicit <pair> with a box (MuJoCo's capsule-box collider), or box-box
+    without nativeccd (the legacy distance): no certificate, the path is returned as it was."""
+    if case == "capsule-box pair":
+        agent, extra = '<geom name="rod" type="capsule" size="0.05 0.2"/>', '<contact><pair geom1="rod" geom2="block"/></contact>'
+        option = ""
+    else:
+        agent, extra, option = '<geom type="box" size="0.1 0.1 0.1"/>', "", '<option><flag nativeccd="disable"/></option>'
+    xml = f"""<mujoco>{option}<worldbody><geom name="block" type="box" size="1 1 1"/>
+      <body name="agent"><freejoint/>{agent}</body></worldbody>{extra}</mujoco>"""
+    s = Scene.from_xml(xml, name="doubt", bounds=np.array([-3, -3, -3, 3, 3, 3.0]))
+    checker = s.checker(resolution=1.2)
+    assert not checker.supports_distance
+    assert ("capsule-box" if case == "capsule-box pair" else "nativeccd") in checker.distance_doubt
+    q = np.stack([at(-1.4, 0.3), at(-0.4, 0.3), at(0.6, 0.3)])
+    out = sweep(Path(q, s.space), Context(checker, np.random.default_rng(0), q[0], q[-1], scene=s))
+    np.testing.assert_array_equal(out.states, q)
+    assert out.metadata["sweep"]["unproven"] == 2 and out.metadata["sweep"]["why"] == checker.distance_doubt
+
+
+def _point_travel(scene, a, b, local, steps=48):
+    """How far each point ``local`` (per agent geom, in its frame) travels along a -> b."""
+    m, d = scene.model, mujoco.MjData(scene.model)
+    g = np.asarray(sorted(scene.agent_geoms))
+    prev, travel = None, np.zeros(local.shape[:2])
+    for t in np.linspace(0.0, 1.0, steps + 1):
+        d.qpos[:] = scene.full_qpos(scene.space.interpolate(a, b, t))
+        mujoco.mj_kinematics(m, d)
+        x = d.geom_xpos[g][:, None, :] + np.einsum("gij,gkj->gki", d.geom_xmat[g].reshape(-1, 3, 3), local)
+        if prev is not None:
+            travel += np.linalg.norm(x - prev, axis=2)
+        prev = x
+    return travel
+
+
+@pytest.mark.parametrize("name", ["jaco_shelf", "pusher_table"])
+def test_the_lever_bounds_every_agent_point_per_unit_of_joint_distance(name):
+    """Points on every agent geom's bounding sphere (which holds the geom) travel no farther than
+    ``lever`` times the joint-space distance, on long and short random motions (measured: at most
+    0.51 of the lever on the Jaco, 0.44 on the pusher)."""
+    s = load_scene(name)
+    L = motion_lever(s, s.space)
+    g = np.asarray(sorted(s.agent_geoms))
+    rng = np.random.default_rng(0)
+    u = rng.normal(size=(len(g), 12, 3))
+    local = u / np.linalg.norm(u, axis=2, keepdims=True) * s.model.geom_rbound[g][:, None, None]
+    worst = 0.0
+    for k in range(16):
+        a, b = s.space.sample_uniform(rng, 2)
+        if k % 2:
+            b = s.space.interpolate(a, b, 0.05)
+        worst = max(worst, _point_travel(s, a, b, local).max() / s.space.distance(a, b))
+    assert 0.2 * L < worst <= L
+
+
+@pytest.mark.parametrize("name", ["walls", "jaco_shelf"])
+def test_default_mujoco_repairs_are_certified_and_valid_10x_finer(name):
+    s = load_scene(name)
+    checker = s.checker()
+    rep = repair(s, s.original_path(), make_settings(seed=0), checker)
+    assert rep.accepted and rep.result.verdict.strict_valid
+    P = rep.path.states
+    L, tol = motion_lever(s, s.space), 1e-3 * checker.resolution
+    d = clearances(checker, P)
+    status = [first_graze(checker, x, y, dx, dy, L, tol, budget=4096)[0]
+              for x, y, dx, dy in zip(P[:-1], P[1:], d[:-1], d[1:])]
+    assert status == ["free"] * (len(P) - 1)
+    fine = s.checker(resolution=s.resolution / 10)
+    assert fine.valid_batch(P).all() and fine.edges_valid(P).all()

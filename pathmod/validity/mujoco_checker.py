@@ -112,13 +112,16 @@ class MujocoChecker(Checker):
     name = "mujoco"
     supports_contacts = True
     contacts_from_model = True  # collision_model() keeps only agent-world pairs
+    #: ``distance``/``distances``: MuJoCo's signed distance (``validity.distance``); an instance
+    #: whose pairs include one that gives no lower bound sets this False (``distance_doubt`` says why)
+    supports_distance = True
     threaded = True
     engines = ("auto", "c", "batch", "loop")
     #: below this many configurations the Python loop beats a batch call's fixed cost
     batch_threshold = 8
 
     def __init__(self, scene, resolution: float, nthread: int | None = None, batch_size: int = 8192,
-                 engine: str = "auto"):
+                 engine: str = "auto", distmax: float | None = None):
         super().__init__(scene.space, resolution)
         if engine not in self.engines:
             raise ValueError(f"unknown engine {engine!r} (choose from {', '.join(self.engines)})")
@@ -134,6 +137,21 @@ class MujocoChecker(Checker):
         self._batch = None
         self._cloop = None
         self.engine = self._pick_engine(engine)
+        from .distance import AgentWorldDistance
+        if distmax is None:
+            lo, hi = scene.world_aabb()
+            distmax = float(np.linalg.norm(hi - lo))
+        #: the pairs distances are measured over, and the cap (``distmax``; default: the world's
+        #: diagonal): a capped distance is a lower bound only
+        self.distance_model = AgentWorldDistance(self.model, self.agent_geoms, distmax)
+        self.distance_doubt = self.distance_model.doubt
+        from .cloop import pair_plan
+        plan = self._cloop.plan if self._cloop is not None else pair_plan(self.model, self.agent_geoms)
+        if plan is None:  # mj_collision alone decides contacts: what they are is not pairwise distance
+            self.distance_doubt = "the model's collision options (flexes, overrides, sleeping) are not pairwise"
+        if self.distance_doubt:
+            self.supports_distance = False
+        self._cdist = None
 
     @property
     def c_loop(self):
@@ -189,6 +207,31 @@ class MujocoChecker(Checker):
                                                                                body, joint)
         return ContactBatch(ncon.astype(np.int64), depth, normal, pos, agent.astype(np.int64),
                             xmat if body >= 0 else None, xanchor if joint >= 0 else None)
+
+    def distance(self, q) -> float:
+        """Signed agent-world distance at ``q`` (negative: penetration depth), capped at
+        ``distance_model.distmax``, a lower bound when ``supports_distance`` (``validity.distance``)."""
+        return float(self.distances(np.asarray(q, float)[None])[0])
+
+    def distances(self, qs) -> np.ndarray:
+        """``distance`` of each of ``qs``: one C call (``_distance.c``), else a Python loop."""
+        qs = self._states(qs)
+        if not np.isfinite(qs).all():
+            raise ValueError("configurations have NaN or infinite coordinates")
+        if self._cdist is None:
+            from .distance import CDistances
+            try:
+                self._cdist = CDistances(self.distance_model, self.adr)
+            except OSError:
+                self._cdist = False
+        if self._cdist:
+            return self._cdist(qs)
+        d, out = self.data, np.empty(len(qs))
+        for i, q in enumerate(qs):
+            d.qpos[self.adr] = q
+            mujoco.mj_kinematics(self.model, d)
+            out[i] = self.distance_model.at(d)
+        return out
 
     # --- the C loop: bounds and collisions in one call --------------------------------
     def is_valid(self, q) -> bool:
