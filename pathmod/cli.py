@@ -300,8 +300,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", metavar="FILE", help="where to write the numbers as JSON")
     p.add_argument("--scenes", help="comma-separated scene names (default: all that apply)")
     p.add_argument("--quick", action="store_true", help="a short run (CI smoke test)")
-    p.add_argument("--seconds", type=float, help="duration of a timed benchmark (feedback: per scene, default 30; recorder: default 60)")
-    p.add_argument("--against", metavar="REF", help="validity: also measure the calls on this code (a git ref or a checkout's folder): before/after")
+    p.add_argument("--seconds", type=float, help="duration of a timed benchmark (feedback: per scene, default 30; tick: per scene and code, default 10; recorder: default 60)")
+    p.add_argument("--against", metavar="REF", help="validity, tick: also measure this code (a git ref or a checkout's folder): before/after in one run")
     p.set_defaults(fn=cmd_bench)
 
     serve = sub.add_parser("serve", help="run a service").add_subparsers(dest="service", required=True)

@@ -373,11 +373,11 @@ def test_bench_feedback_prints_its_table(tmp_path):
 def test_missed_frames_and_stalls_are_counted():
     """A stall of 5 ms: the frame it hit and the 4 after it (catching up) start late and miss;
     one run of late frames, 5 ms lost. A slow step alone misses without a stall."""
-    from pathmod.bench.feedback import _misses
+    from pathmod.bench.feedback import misses
     woke, cost = np.zeros(100), np.full(100, 50e-6)
     woke[10:15] = [5e-3, 4e-3, 3e-3, 2e-3, 1e-3]
     cost[50] = 1.2e-3
-    m = _misses(woke, cost)
+    m = misses(woke, cost)
     assert m["missed"] == 6 and m["missed_woke_late"] == 5 and m["stalls"] == 1
     assert m["stalled_ms"] == pytest.approx(5.0) and m["missed_share"] == pytest.approx(0.06)
 

@@ -12,7 +12,8 @@ BENCHMARKS = {
     "validity": "pathmod.bench.validity:run",
     "compare": "benchmarks.compare:run",  # needs the repository checkout (benchmarks/ is not installed)
     "streaming": "recorder.bench_streaming:run",  # live repair at stop vs batch (needs zenoh)
-    "feedback": "recorder.feedback_bench:run",  # the feedback step at 1 kHz, and the scripted operator with it
+    "feedback": "recorder.feedback_bench:run",
+    "tick": "recorder.tick_bench:run",  # the whole teleop tick at 1 kHz, phase by phase, with the host's floor (needs zenoh)  # the feedback step at 1 kHz, and the scripted operator with it
     "load": "pathmod.bench.load:run",  # scene load time with the default resolution (meshes, arms)
     "faults": "recorder.faults_bench:run",  # a router restart and a 10 s partition: reconnect times, samples lost (needs zenoh)
     "large": "pathmod.bench.large:run",  # the large mesh problem: repair vs OMPL simplify, peak RSS (needs the checkout)

@@ -80,7 +80,7 @@ def paced(loop, frames: int, work=None, offset: float = 0.0) -> dict:
     return {"first": first, "woke": woke[first:], "cost": cost[first:]}
 
 
-def _misses(woke: np.ndarray, cost: np.ndarray) -> dict:
+def misses(woke: np.ndarray, cost: np.ndarray) -> dict:
     late = woke + cost > PERIOD  # finished after the next tick
     woke_late = woke > 0.5 * PERIOD  # started half a period late: the process was not running
     # a stall: a run of frames that woke late (after one, the loop catches up: each frame of the
@@ -106,7 +106,7 @@ def floor_main(t0: float, frames: int, out: str, settings: dict) -> None:
         granted = loop.describe()
     late = np.flatnonzero(r["woke"] + r["cost"] > PERIOD) + r["first"]
     with open(out, "w") as f:
-        json.dump({"frames": len(r["woke"]), "granted": granted, "steal_ms": steal, **_misses(r["woke"], r["cost"]),
+        json.dump({"frames": len(r["woke"]), "granted": granted, "steal_ms": steal, **misses(r["woke"], r["cost"]),
                    "missed_frames": late.tolist()}, f)
 
 
@@ -114,7 +114,9 @@ def _delta_ms(a, b):
     return None if a is None or b is None else round((b - a) * 1e3)
 
 
-def _spawn_floor(t0: float, frames: int, out: str, settings, below: bool = True) -> subprocess.Popen:
+def spawn_floor(t0: float, frames: int, out: str, settings, below: bool = True) -> subprocess.Popen:
+    """Start the floor's process (``floor_main``): ``frames`` ticks from ``t0`` (0: when ready),
+    writing its JSON to ``out``; ``read_floor`` waits for it. Also used by ``pathmod bench tick``."""
     env = dict(os.environ)
     root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
@@ -125,15 +127,31 @@ def _spawn_floor(t0: float, frames: int, out: str, settings, below: bool = True)
                              json.dumps(dataclasses.asdict(floor))], env=env)
 
 
+def read_floor(child: subprocess.Popen, out: str, seconds: float) -> dict:
+    """Wait for a floor's process (at most ``seconds`` + 60 s) and return what it wrote."""
+    try:
+        child.wait(timeout=seconds + 60)
+    finally:
+        if child.poll() is None:
+            child.kill()
+    with open(out) as f:
+        return json.load(f)
+
+
+def shared_with_floor(late_frames, floor_missed_frames) -> int:
+    """How many of the step's late frames the floor missed too (its frame just before or after,
+    or the same): the host stalled both."""
+    shared = set(floor_missed_frames)
+    return int(sum(1 for k in late_frames if shared & {k - 1, k, k + 1}))
+
+
 def run_floor(seconds: float, settings) -> dict:
     """A floor on its own (no step running): for a floor measured before and after a scene."""
     frames = max(1, int(round(seconds / PERIOD)))
     tmp = tempfile.mkdtemp(prefix="pathmod-floor-")
     try:
-        child = _spawn_floor(0.0, frames, os.path.join(tmp, "floor.json"), settings, below=False)
-        child.wait(timeout=seconds + 60)
-        with open(os.path.join(tmp, "floor.json")) as f:
-            out = json.load(f)
+        child = spawn_floor(0.0, frames, os.path.join(tmp, "floor.json"), settings, below=False)
+        out = read_floor(child, os.path.join(tmp, "floor.json"), seconds)
         out.pop("missed_frames")
         return out
     finally:
@@ -166,7 +184,7 @@ def run_scene(name: str, seconds: float, seed: int = 0, settings=None, floor: st
     before = run_floor(seconds / 2, settings) if floor == "apart" else None
     tmp = tempfile.mkdtemp(prefix="pathmod-floor-")
     t0 = time.perf_counter() + 2.0  # time for the floor process to start
-    child = _spawn_floor(t0, frames, os.path.join(tmp, "floor.json"), settings) if floor == "concurrent" else None
+    child = spawn_floor(t0, frames, os.path.join(tmp, "floor.json"), settings) if floor == "concurrent" else None
     try:
         with RealtimeLoop(PERIOD, settings, t0=t0) as loop:
             cpu = loop.granted.get("cpu")
@@ -174,11 +192,7 @@ def run_scene(name: str, seconds: float, seed: int = 0, settings=None, floor: st
             r = paced(loop, frames, work)
             steal = _delta_ms(steal, steal_seconds(cpu))
             granted = loop.describe()
-        fl = None
-        if child is not None:
-            child.wait(timeout=seconds + 60)
-            with open(os.path.join(tmp, "floor.json")) as f:
-                fl = json.load(f)
+        fl = read_floor(child, os.path.join(tmp, "floor.json"), seconds) if child is not None else None
     finally:
         if child is not None and child.poll() is None:
             child.kill()
@@ -190,16 +204,15 @@ def run_scene(name: str, seconds: float, seed: int = 0, settings=None, floor: st
         fl["missed_share"] = fl["missed"] / fl["frames"]
     us = r["cost"] * 1e6
     sl = slice(r["first"], frames)
-    m = _misses(r["woke"], r["cost"])
+    m = misses(r["woke"], r["cost"])
     out = {"scene": name, "frames": len(us), "contact_share": float(contact[sl].mean()),
            "p50_us": float(np.percentile(us, 50)), "p99_us": float(np.percentile(us, 99)), "max_us": float(us.max()),
            **m, "checks_p50": float(np.median(checks[sl])), "checks_max": int(checks[sl].max()), "granted": granted,
            "steal_ms": steal, "floor_mode": floor, "floor": fl}
     if fl is not None and "missed_frames" in fl:
         # a miss the floor shared (its frame just before or after missed too): the host stalled both
-        shared = set(fl.pop("missed_frames"))
         late = np.flatnonzero(r["woke"] + r["cost"] > PERIOD) + r["first"]
-        out["missed_with_floor"] = int(sum(1 for k in late if shared & {k - 1, k, k + 1}))
+        out["missed_with_floor"] = shared_with_floor(late, fl.pop("missed_frames"))
     out["excess_share"] = m["missed_share"] - (fl["missed_share"] if fl else 0.0)
     out["target_met"] = bool(out["p99_us"] <= TARGET_P99_US and m["missed_share"] <= TARGET_MISSED)
     return out

@@ -134,15 +134,9 @@ def _calls(names: list[str], reps: int, against: str | None) -> list[dict]:
 def _calls_at(ref: str, names: list[str], reps: int) -> list[dict]:
     """``validity_calls`` run on other code: ``ref`` is a checkout's folder, or a git ref of this
     repository (exported to a temporary folder)."""
-    import subprocess
-    import tempfile
-    if os.path.isdir(ref):
-        return _calls_in(os.path.abspath(ref), ref, names, reps)
-    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-    with tempfile.TemporaryDirectory(prefix="pathmod-bench-") as tmp:
-        archive = subprocess.run(["git", "-C", root, "archive", ref], capture_output=True, check=True).stdout
-        subprocess.run(["tar", "-x", "-C", tmp], input=archive, check=True)
-        return _calls_in(tmp, ref, names, reps)
+    from .checkout import checkout
+    with checkout(ref) as folder:
+        return _calls_in(folder, ref, names, reps)
 
 
 def _calls_in(folder: str, label: str, names: list[str], reps: int) -> list[dict]:
