@@ -89,6 +89,11 @@ class StreamingSettings:
     finish_whole: after fewer prefix polishes than this (a recording shorter than that many
         ``prefix_spacing`` of chain), ``finish`` polishes the whole path instead: little of it
         was polished with its end known, and it is short, so the work stays bounded.
+    finish_chord: when ``finish`` polishes the whole path, the straight motion from its start to
+        its end is first repaired like a stretch (``_chord``) and replaces the path when shorter:
+        random shortcuts only cut between points of the path they are given, so a path that passed
+        an opening with the body turned (the recording's turn) keeps it; the chord's repair passes
+        it the short way (OMPL.app Easy: the seeds at 1.2-1.7x batch come to 0.9-1.05x).
     finish_budget: seconds for ``finish``'s polishing and post-processing: a safety net (the
         work is bounded by ``finish_window`` and the last edges; results do not depend on the
         machine's speed unless it runs out). The tail repair and the strict check are not cut.
@@ -113,6 +118,7 @@ class StreamingSettings:
     finish_whole: int = 4
     postprocess: tuple[str, ...] = ("resample",)
     finish_budget: float = 0.5
+    finish_chord: bool = True
 
     def __post_init__(self):
         if not (self.probe_spacing > 0 and self.probe_growth >= 0 and self.context >= 0 and self.slack > 0
@@ -296,9 +302,9 @@ class StreamingRepairer:
         keep = np.searchsorted(arc, np.arange(arc[0], arc[-1], self._hint))
         return self._raw.view[s:f + 1][np.unique(np.concatenate([keep, [len(arc) - 1]]))]
 
-    def _modify(self, states: np.ndarray, seed: int):
+    def _modify(self, states: np.ndarray, seed: int, time_budget: float | None = None):
         settings = make_settings(self.s.methods, self.s.params, seed=seed, postprocess=self.s.stretch_postprocess,
-                                 time_budget=self.s.stretch_time_limit, path_evaluator="strict")
+                                 time_budget=time_budget or self.s.stretch_time_limit, path_evaluator="strict")
         sub = Path(states, self.space)
         self.repairing.set()
         try:
@@ -354,8 +360,20 @@ class StreamingRepairer:
         if self._next < end and not self._repair_whole_tail(end):
             reasons.append("the tail could not be repaired")
             self._emit(self._raw.view[self._next:end])  # kept, so that the result shows where it fails
-        path, verdict = self._puller.finish(time.monotonic() + self.s.finish_budget, self.s.finish_window)
+        path, verdict = self._puller.finish(time.monotonic() + self.s.finish_budget, self.s.finish_window,
+                                            self._chord if self.s.finish_chord else None)
         return self._result(path, reasons, verdict)
+
+    def _chord(self, a: np.ndarray, b: np.ndarray) -> np.ndarray | None:
+        """The straight motion a -> b (nodes every ``hint_spacing``) repaired like a stretch: a
+        path along the chord, for ``StringPuller.finish`` to weigh against the string (None: the
+        repair failed). Its own seed; ``finish_budget`` as a safety net."""
+        n = max(1, int(np.ceil(self.space.distance(a, b) / self._hint)))
+        hint = self.space.interpolate(a, b, np.arange(n + 1) / n)
+        hint[0], hint[-1] = a, b
+        r = self._modify(hint, int(np.random.SeedSequence([self.s.seed, 1, 0]).generate_state(1)[0]),
+                         self.s.finish_budget)
+        return r.path.states if r.accepted else None
 
     def _repair_whole_tail(self, end: int) -> bool:
         """The tail's repair failed: once more, with the whole path so far as room to widen."""

@@ -115,7 +115,8 @@ class StringPuller:
         self._fresh = self._polishes = 0
         self._prefix_arc = 0.0  # chain arc length at the last prefix polish
         self._since_prefix = 0  # commits since the last prefix polish (the junction at the end)
-        self.stats = {"probes": 0, "commits": 0, "polishes": 0, "prefix_polishes": 0, "settled": 0}
+        self.stats = {"probes": 0, "commits": 0, "polishes": 0, "prefix_polishes": 0, "settled": 0,
+                      "chords": 0}
 
     def __len__(self) -> int:
         return self._chain.n
@@ -268,11 +269,13 @@ class StringPuller:
         return np.array(self._nodes)
 
     # --- end ---------------------------------------------------------------------------
-    def finish(self, deadline: float | None = None, polish: int = 0) -> tuple[Path, Verdict]:
+    def finish(self, deadline: float | None = None, polish: int = 0, chord=None) -> tuple[Path, Verdict]:
         """Commit the last node, settle the edges left (stages stop at ``deadline``): the path
         and its strict verdict (combined from the edges'; the whole path is evaluated again only
         when an edge failed). ``polish``: first polish the last ``polish`` nodes (if 3 or more:
-        the corner at the last anchor, which no polish so far could move)."""
+        the corner at the last anchor, which no polish so far could move). ``chord``: when the
+        whole path is polished, ``chord(first, last)`` may return a valid path between the two
+        (the straight motion repaired); it replaces the committed nodes when it is shorter."""
         if not self._chain.n:
             empty = Path(np.zeros((0, self.space.dim)), self.space)
             return empty, Verdict(False, ["empty path"], PathMetrics(0.0, 0, 0, 0, 0, False), False)
@@ -289,6 +292,7 @@ class StringPuller:
             # prefix_spacing of chain), in rounds while they gain (reduce-vertices leaves a few
             # long edges whose corners the next round's shortcuts cut)
             if self.stats["prefix_polishes"] < self.s.finish_whole:
+                self._try_chord(chord)
                 self._polish(deadline, len(self._nodes), rounds=6)
             else:
                 self._polish(deadline, min(self.s.polish_window, polish + self._since_prefix))
@@ -305,6 +309,26 @@ class StringPuller:
             return path, Verdict(True, [], m, all(v.strict_valid for v in verdicts))
         ctx = self._ctx([0], path.states[0], path.states[-1], None, "")
         return path, lookup("path_evaluator", "strict")(path, ctx)
+
+    def _try_chord(self, chord) -> None:
+        """The committed nodes replaced by ``chord(first, last)`` when that is shorter. The random
+        shortcuts only ever cut between points of the path they are given, so a path whose
+        recording passed an opening with the body turned keeps its turn (OMPL.app Easy: 1.5-1.7x
+        batch's length whatever the draws); the straight motion from the start to the end,
+        repaired, follows the chord instead (2-3% over the shortest on Easy, every seed)."""
+        if chord is None or len(self._nodes) < 3:
+            return
+        a, b = self._nodes[0], self._nodes[-1]
+        c = chord(a, b)
+        if c is None or len(c) < 2:
+            return
+        c = np.array(c, float)
+        if self.space.distance(c[0], a) > 1e-9 or self.space.distance(c[-1], b) > 1e-9:
+            return
+        c[0], c[-1] = a, b  # the anchors, bit for bit (their edges are looked up by their bytes)
+        if arc_lengths(c, self.space)[-1] < arc_lengths(np.array(self._nodes), self.space)[-1]:
+            self._nodes = list(c)
+            self.stats["chords"] += 1
 
     def reset(self, nodes: np.ndarray) -> None:
         """Start again from a valid path (kept as it is: every node committed)."""

@@ -196,6 +196,26 @@ def test_an_ompl_app_mesh_problem_checked_with_fcl(shared_dir):
     assert r.path.length() <= 1.1 * b.path.length()  # 0.99x when written (2.7x before the prefix polish)
 
 
+@pytest.mark.parametrize("seed", [1, 14])
+def test_ompl_app_easy_a_recording_that_passed_the_opening_turned_is_no_longer_than_batch(shared_dir, seed):
+    """The benchmark's Easy row, its seeds that failed (1.73x and 1.46x batch): the recording
+    passes the wall's opening with the body turned 110-120 degrees, the string keeps the turn and
+    no shortcut between points of it takes it out. finish weighs the chord from start to goal,
+    repaired like a stretch (``finish_chord``): about the shortest path (200), 0.74x and 1.00x
+    batch when written. As the benchmark: 3000 nodes in 64-node batches, the same seed."""
+    import os
+    pytest.importorskip("trimesh")
+    from pathmod.scenes.ompl_app import noisy_path
+    scene = load_scene(os.path.join(shared_dir, "scenes", "ompl_app", "Easy.cfg"))
+    q = dense(scene, noisy_path(scene, seed).states, 3000)
+    b = batch(scene, q, seed)
+    r = stream_repair(scene, q, StreamingSettings(seed=seed), batch=64)
+    assert b.accepted and r.accepted and r.strict_valid and strict_ok(scene, r.path, q[0], q[-1])
+    assert r.path.length() <= 1.1 * b.path.length()
+    off = stream_repair(scene, q, StreamingSettings(seed=seed, finish_chord=False), batch=64)
+    assert off.accepted and r.path.length() < off.path.length()  # the chord is what shortened it
+
+
 @pytest.fixture(scope="module")
 def arm_recording():
     """6 s of the scripted arm operator on arm_shelf at 1 kHz with collision feedback: the proxy
