@@ -24,8 +24,9 @@ path however it was fed):
 
 ``finish(goal=None)`` repairs the tail (the open stretch, if any), commits the last node,
 polishes the *junction* (the nodes no prefix polish saw and the corner before them; the whole
-path after a short recording, one with fewer than ``finish_whole`` prefix polishes) and settles the
-last edges: a few edges' work on a long recording. A recording that ends
+path after a short recording, one with fewer than ``finish_whole`` prefix polishes, once the
+straight motion from its start to its end, repaired like a stretch, has replaced it if shorter:
+``finish_chord``) and settles the last edges: a few edges' work on a long recording. A recording that ends
 inside an obstacle ends at its last valid node; one that starts inside an obstacle begins at its
 first valid node (both are reported, and the result is then not ``accepted``).
 
@@ -89,14 +90,17 @@ class StreamingSettings:
     finish_whole: after fewer prefix polishes than this (a recording shorter than that many
         ``prefix_spacing`` of chain), ``finish`` polishes the whole path instead: little of it
         was polished with its end known, and it is short, so the work stays bounded.
-    finish_chord: when ``finish`` polishes the whole path, the straight motion from its start to
-        its end is first repaired like a stretch (``_chord``) and replaces the path when shorter:
-        random shortcuts only cut between points of the path they are given, so a path that passed
-        an opening with the body turned (the recording's turn) keeps it; the chord's repair passes
-        it the short way (OMPL.app Easy: the seeds at 1.2-1.7x batch come to 0.9-1.05x).
+    finish_chord: when ``finish`` polishes the whole path and it is more than this fraction
+        longer than the straight distance from its start to its end, that straight motion is
+        first repaired like a stretch (``_chord``) and replaces the path when shorter (None:
+        never). Random shortcuts only cut between points of the path they are given, so a path
+        that passed an opening with the body turned (the recording's turn) keeps it; the chord's
+        repair passes it the short way (OMPL.app Easy: seeds at 1.2-1.7x batch come to 0.7-1.0x).
+        A path already about straight (walls' original: 1.7% over) is not worth the repair.
     finish_budget: seconds for ``finish``'s polishing and post-processing: a safety net (the
         work is bounded by ``finish_window`` and the last edges; results do not depend on the
-        machine's speed unless it runs out). The tail repair and the strict check are not cut.
+        machine's speed unless it runs out). The tail repair and the strict check are not cut; the
+        chord's repair has its own ``finish_budget``.
     """
     seed: int = 0
     methods: tuple[str, ...] | None = None
@@ -118,7 +122,7 @@ class StreamingSettings:
     finish_whole: int = 4
     postprocess: tuple[str, ...] = ("resample",)
     finish_budget: float = 0.5
-    finish_chord: bool = True
+    finish_chord: float | None = 0.1
 
     def __post_init__(self):
         if not (self.probe_spacing > 0 and self.probe_growth >= 0 and self.context >= 0 and self.slack > 0
@@ -128,8 +132,9 @@ class StreamingSettings:
             raise ValueError("streaming needs stretch_time_limit > 0 and finish_budget >= 0")
         if self.polish_every < 1 or self.polish_window < 3:
             raise ValueError("streaming needs polish_every >= 1 and polish_window >= 3")
-        if not (self.lookahead >= 0 and self.prefix_spacing >= 0 and self.finish_whole >= 0):
-            raise ValueError("streaming needs lookahead, prefix_spacing, finish_whole >= 0")
+        if not (self.lookahead >= 0 and self.prefix_spacing >= 0 and self.finish_whole >= 0
+                and (self.finish_chord is None or self.finish_chord >= 0)):
+            raise ValueError("streaming needs lookahead, prefix_spacing, finish_whole, finish_chord >= 0")
         for name in (*self.polish, *self.prefix_polish, *self.postprocess, *self.stretch_postprocess):
             lookup("postprocess", name)
         make_settings(self.methods, self.params)  # unknown strategies and bad parameters fail here
@@ -192,7 +197,7 @@ class StreamingRepairer:
         self._puller = StringPuller(self.checker, PullSettings(
             self.s.probe_spacing * res, self.s.probe_growth, self.s.polish, self.s.polish_every,
             self.s.polish_window, self.s.postprocess, self.s.seed, self.s.lookahead * res, self.s.prefix_polish,
-            self.s.prefix_spacing * res, self.s.finish_whole), self.s.params, scene)
+            self.s.prefix_spacing * res, self.s.finish_whole, self.s.finish_chord), self.s.params, scene)
         self._final = False  # finish() has started: nodes passed on are not probed one by one
         self._stream_seconds = 0.0
         self._finished: StreamResult | None = None
@@ -361,7 +366,7 @@ class StreamingRepairer:
             reasons.append("the tail could not be repaired")
             self._emit(self._raw.view[self._next:end])  # kept, so that the result shows where it fails
         path, verdict = self._puller.finish(time.monotonic() + self.s.finish_budget, self.s.finish_window,
-                                            self._chord if self.s.finish_chord else None)
+                                            None if self.s.finish_chord is None else self._chord)
         return self._result(path, reasons, verdict)
 
     def _chord(self, a: np.ndarray, b: np.ndarray) -> np.ndarray | None:

@@ -24,7 +24,8 @@ touch, without waiting for the chain to end:
 
 ``finish(deadline)`` commits that last visible node and the chain's last node, polishes the
 junction (the nodes committed since the last prefix polish and ``polish`` (3) more; the whole
-path when fewer than ``finish_whole`` prefix polishes ran), settles the edges left and returns the path with
+path when fewer than ``finish_whole`` prefix polishes ran, after weighing it against the
+``chord`` the caller repairs from its start to its end), settles the edges left and returns the path with
 a verdict combined from its edges' (a path is strict-valid exactly when every edge, as a two-node
 path, is; the whole path is evaluated again only if an edge failed). The work left at the end is
 about the junction's few edges, not the path. Every decision depends on the nodes alone, never on how
@@ -71,6 +72,7 @@ class PullSettings:
     prefix_polish: tuple[str, ...] = ("shortcut", "partial-shortcut", "reduce-vertices")
     prefix_spacing: float = 0.0
     finish_whole: int = 4
+    chord_excess: float | None = 0.1  # StreamingSettings.finish_chord
 
 
 class _Buf:
@@ -292,7 +294,10 @@ class StringPuller:
             # prefix_spacing of chain), in rounds while they gain (reduce-vertices leaves a few
             # long edges whose corners the next round's shortcuts cut)
             if self.stats["prefix_polishes"] < self.s.finish_whole:
+                t0 = time.monotonic()
                 self._try_chord(chord)
+                if deadline is not None:  # the chord's repair has its own safety net
+                    deadline += time.monotonic() - t0
                 self._polish(deadline, len(self._nodes), rounds=6)
             else:
                 self._polish(deadline, min(self.s.polish_window, polish + self._since_prefix))
@@ -311,14 +316,17 @@ class StringPuller:
         return path, lookup("path_evaluator", "strict")(path, ctx)
 
     def _try_chord(self, chord) -> None:
-        """The committed nodes replaced by ``chord(first, last)`` when that is shorter. The random
+        """The committed nodes replaced by ``chord(first, last)`` when that is shorter (asked only
+        when they are more than ``chord_excess`` longer than the straight distance). The random
         shortcuts only ever cut between points of the path they are given, so a path whose
         recording passed an opening with the body turned keeps its turn (OMPL.app Easy: 1.5-1.7x
         batch's length whatever the draws); the straight motion from the start to the end,
         repaired, follows the chord instead (2-3% over the shortest on Easy, every seed)."""
-        if chord is None or len(self._nodes) < 3:
-            return
         a, b = self._nodes[0], self._nodes[-1]
+        length = arc_lengths(np.array(self._nodes), self.space)[-1]
+        if (chord is None or self.s.chord_excess is None or len(self._nodes) < 3
+                or length <= (1 + self.s.chord_excess) * self.space.distance(a, b)):
+            return
         c = chord(a, b)
         if c is None or len(c) < 2:
             return
@@ -326,7 +334,7 @@ class StringPuller:
         if self.space.distance(c[0], a) > 1e-9 or self.space.distance(c[-1], b) > 1e-9:
             return
         c[0], c[-1] = a, b  # the anchors, bit for bit (their edges are looked up by their bytes)
-        if arc_lengths(c, self.space)[-1] < arc_lengths(np.array(self._nodes), self.space)[-1]:
+        if arc_lengths(c, self.space)[-1] < length:
             self._nodes = list(c)
             self.stats["chords"] += 1
 

@@ -146,6 +146,11 @@ def _ompl_easy():
     return None
 
 
+#: noisy paths (seeds 0..N-1) of the offline Easy row at least: its lengths vary from seed to seed
+#: (batch's alone 200-350), so five told little
+EASY_SEEDS = 10
+
+
 def easy_rows(episodes: int) -> dict | None:
     """OMPL.app Easy (SE(3) meshes, FCL), offline: no operator can drive it, so each seed's noisy
     path (``pathmod.scenes.ompl_app.noisy_path``, its large turns of the body while it drifts),
@@ -247,7 +252,7 @@ def run(args) -> int:
     for name in scenes:
         p50, mx = rows[name]["phases_p50_ms"], rows[name]["phases_max_ms"]
         print(f"{name:11s} " + " ".join(f"{p50[k]:6.1f} ({mx[k]:4.0f})" if k in p50 else f"{'-':>13s}" for k in PHASES))
-    easy = easy_rows(max(episodes, 5))
+    easy = easy_rows(max(episodes, EASY_SEEDS))
     if easy is not None:
         fmt = lambda x: "-" if x is None else f"{x:.3f}"  # noqa: E731
         print()

@@ -176,6 +176,8 @@ def test_settings_are_checked():
         StreamingSettings(prefix_polish=("shortcut", "no-such-stage"))
     with pytest.raises(ValueError, match="lookahead"):
         StreamingSettings(lookahead=-1)
+    with pytest.raises(ValueError, match="finish_chord"):
+        StreamingSettings(finish_chord=-0.1)
 
 
 def test_an_ompl_app_mesh_problem_checked_with_fcl(shared_dir):
@@ -212,7 +214,7 @@ def test_ompl_app_easy_a_recording_that_passed_the_opening_turned_is_no_longer_t
     r = stream_repair(scene, q, StreamingSettings(seed=seed), batch=64)
     assert b.accepted and r.accepted and r.strict_valid and strict_ok(scene, r.path, q[0], q[-1])
     assert r.path.length() <= 1.1 * b.path.length()
-    off = stream_repair(scene, q, StreamingSettings(seed=seed, finish_chord=False), batch=64)
+    off = stream_repair(scene, q, StreamingSettings(seed=seed, finish_chord=None), batch=64)
     assert off.accepted and r.path.length() < off.path.length()  # the chord is what shortened it
 
 
