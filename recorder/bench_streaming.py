@@ -2,13 +2,16 @@
 
 Per scene, ``--episodes`` (5) episodes of ``--seconds`` (60) at 1 kHz are recorded by a recorder
 running as its own process (``pathmod serve recorder``, live repair on, ``--repair-source``
-proxy by default): the scripted operator with collision feedback on walls and hook_rigid
-(seeds 1..N), and on the jointed arm arm_shelf the scripted operator too where it can drive an
-arm (else the scene's leader-arm path played once over the episode with a seeded tremor,
-``pathmod.bench.feedback.device_trajectory``; the table says which), through the same feedback
-loop. The three
-scenes' operators record at the same time, one device each, so the recorder's live worker takes
-3 kHz. Per episode: ``repair_ready_ms`` (from the device's stop sample to the live-repaired path
+proxy by default): the scripted operator with collision feedback on walls, hook_rigid and the
+jointed arm arm_shelf (seeds 1..N). Each operator is its own ``pathmod teleop`` process, paced
+as that command paces it by default (realtime: SCHED_FIFO where permitted, the collector off,
+sleep then spin to each tick; not pinned, as three share 2 CPUs: recorder.operator_procs),
+publishing over loopback zenoh, as a real session runs; the three scenes' operators record at
+the same time, so the recorder's live worker takes 3 kHz. (Stepped in one loop of this process,
+three operators with feedback kept no 1 kHz: 60 s recorded in 81-102 s.) Each operator's loop
+numbers are printed beside the recording: its wall time, achieved rate and late ticks (started
+over one period behind), and the samples the recorder lost.
+Per episode: ``repair_ready_ms`` (from the device's stop sample to the live-repaired path
 written and published, from ``summary.json``) and the live repair's own ``finish`` time; then, in
 this process, the batch repair (``pathmod.repair.repair``, default settings, ``query="path"``) of
 the same recording as the recorder publishes it for repair (``summary["repair_source"]``: the
@@ -22,53 +25,23 @@ Targets (issue
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 
 import numpy as np
 
 from services.procs import child_env, free_port, wait_until
 
-from .devices.base import Command, Device
 from .live import PHASES
 
 SCENES = ("walls", "hook_rigid", "arm_shelf")
 TARGET_P50_MS, TARGET_MAX_MS = 50.0, 100.0
-
-
-class ReplayDevice(Device):
-    """Plays a given array of configurations at ``rate_hz``, with start and stop events."""
-    kind = "replay"
-    rate_hz = 1000.0
-
-    def __init__(self, scene, states: np.ndarray, operator: str = "replay"):
-        super().__init__(scene, operator=operator)
-        self.states, self._k = np.asarray(states, float), 0
-
-    def read(self) -> Command:
-        k, n = self._k, len(self.states)
-        events = ([{"event": "start"}] if k == 0 else []) + ([{"event": "stop"}] if k == n - 1 else [])
-        self._k += 1
-        return Command(self.states[min(k, n - 1)].copy(), 0 if k >= n - 1 else 1, events, done=k >= n - 1)
-
-
-def _device(scene, seed: int, seconds: float):
-    """The scripted operator; on a scene it cannot drive (a jointed arm, before it learnt to),
-    the leader-arm path replayed with a seeded tremor."""
-    from .devices import DeviceError, make_device
-    try:
-        return make_device("scripted", scene, seed=seed, duration=seconds).open()
-    except DeviceError:
-        pass
-    from pathmod.bench.feedback import device_trajectory
-    return ReplayDevice(scene, device_trajectory(scene, int(seconds * 1000) + 1, seed, pass_seconds=seconds),
-                        f"leader-arm-seed{seed}").open()
 
 
 def _strict(scene, path) -> bool:
@@ -80,29 +53,48 @@ def _strict(scene, path) -> bool:
     return strict_path(path, ctx).accepted
 
 
-def _record(session, store, scenes, seeds, seconds, log):
-    """Record one episode per scene at once for each seed; the summaries, per scene."""
-    from pathmod.scenes import load_scene
-    from .teleop import DeviceChannel, run_loop
+@contextlib.contextmanager
+def recorder_bus(store: str, source: str = "proxy"):
+    """A zenoh router in this process on a free loopback port (yielded) and a recorder on it as
+    its own process (``pathmod serve recorder --store STORE``, live repair on, ``--repair-source
+    SOURCE``), up once its liveliness token is seen; the recorder is stopped on leaving."""
+    import zenoh
+    from services.zenoh_config import loopback_config
+    from .client import wait_for_recorder
+    port = free_port()
+    rec = subprocess.Popen([sys.executable, "-m", "pathmod.cli", "serve", "recorder", "--store", store,
+                            "--repair-source", source, "-m", "peer", "-e", f"tcp/127.0.0.1:{port}",
+                            "--no-multicast-scouting"], stdout=subprocess.DEVNULL, env=child_env())
+    try:
+        with zenoh.open(loopback_config(port, listen=True, mode="router")) as session:
+            if not wait_for_recorder(session, "pathmod", "main", 60):
+                raise RuntimeError("the recorder did not come up")
+            yield port
+    finally:
+        rec.terminate()
+        rec.wait(10)
+
+
+def record(port, store, scenes, seeds, seconds, log):
+    """Record one episode per scene at once for each seed, each scene's scripted operator a
+    ``pathmod teleop`` process of its own (recorder.operator_procs); per scene, the summaries,
+    each with the operator's loop numbers under ``"operator"``."""
+    from .operator_procs import OperatorRun, run_operators
     out = {s: [] for s in scenes}
     for seed in seeds:
-        chans = []
-        for name in scenes:
-            dev = _device(load_scene(name), seed, seconds)
-            chans.append(DeviceChannel(session, dev, f"bench-{name.replace('_', '-')}-{seed}"))
+        runs = [OperatorRun(name, f"bench-{name.replace('_', '-')}-{seed}", options=(("seed", seed), ("duration", seconds)))
+                for name in scenes]
         t0 = time.monotonic()
-        stats = run_loop(chans, 1000.0, linger=0.5)
-        for ch in chans:
-            ch.close()
-            ch.device.close()
-        for name, ch in zip(scenes, chans):
-            summ = wait_until(lambda: _summary(store, ch.id), 120, 0.05)
+        ops = run_operators(runs, port, store + "-operators", timeout=3 * seconds + 120)
+        for name, run, op in zip(scenes, runs, ops):
+            summ = wait_until(lambda: _summary(store, run.device_id), 120, 0.05)
             if summ is None:
-                raise RuntimeError(f"no live repair result for {ch.id}")
-            out[name].append(summ)
-        log(f"  seed {seed}: {seconds:g} s recorded in {time.monotonic() - t0:.1f} s "
-            f"(loop {stats['rate_hz']:.0f} Hz, {stats['late_ticks']} late ticks); repair_ready_ms "
-            + ", ".join(f"{n} {out[n][-1].get('repair_ready_ms', float('nan')):.0f}" for n in scenes))
+                raise RuntimeError(f"no live repair result for {run.device_id}")
+            out[name].append({**summ, "operator": op})
+        log(f"  seed {seed} ({time.monotonic() - t0:.0f} s with the processes' start): " + "; ".join(
+            f"{n} {op['samples']} samples in {op['seconds']:.1f} s ({op['rate_hz']:.1f} Hz, {op['late_ticks']} late "
+            f"ticks, {out[n][-1].get('lost', 0)} lost), ready {out[n][-1].get('repair_ready_ms', float('nan')):.0f} ms"
+            for n, op in zip(scenes, ops)))
     return out
 
 
@@ -114,7 +106,7 @@ def _summary(store, device):
                     s = json.load(f)
             except (OSError, ValueError):
                 return None
-            if s.get("recorded") and ("repair_ready_ms" in s or "error" in (s.get("live_repair") or {})):
+            if s.get("device") == device and s.get("recorded") and ("repair_ready_ms" in s or "error" in (s.get("live_repair") or {})):
                 return {**s, "dir": os.path.join(store, eid)}
     return None
 
@@ -187,30 +179,22 @@ def easy_rows(episodes: int) -> dict | None:
 
 
 def run(args) -> int:
-    import zenoh
-    from services.zenoh_config import loopback_config
     seconds = args.seconds or 60.0
     source = getattr(args, "repair_source", None) or "proxy"
     episodes = getattr(args, "episodes", None) or (1 if args.quick else 5)
     scenes = [s for s in (args.scenes.split(",") if args.scenes else SCENES) if s]
-    port, store = free_port(), tempfile.mkdtemp(prefix="pathmod-bench-streaming-")
+    store = tempfile.mkdtemp(prefix="pathmod-bench-streaming-")
+    load0 = os.getloadavg()
     log = lambda m: print(m, flush=True)  # noqa: E731
-    rec = subprocess.Popen([sys.executable, "-m", "pathmod.cli", "serve", "recorder", "--store", store,
-                            "--repair-source", source, "-m", "peer", "-e", f"tcp/127.0.0.1:{port}",
-                            "--no-multicast-scouting"], stdout=subprocess.DEVNULL, env=child_env())
     try:
-        with zenoh.open(loopback_config(port, listen=True, mode="router")) as session:
-            from .client import wait_for_recorder
-            if not wait_for_recorder(session, "pathmod", "main", 60):
-                raise RuntimeError("the recorder did not come up")
+        with recorder_bus(store, source) as port:
             log(f"streaming repair: {episodes} episode(s) x {seconds:g} s at 1 kHz per scene ({', '.join(scenes)}), "
-                f"one operator per scene at once, feedback on, the {source} stream repaired; recorder and its live "
-                "worker in their own processes")
-            _record(session, store, scenes, [900], 1.0, lambda m: None)  # warm-up: the worker loads the scenes
-            got = _record(session, store, scenes, range(1, episodes + 1), seconds, log)
+                f"one operator per scene at once, each its own `pathmod teleop` process (realtime pacing, feedback "
+                f"on), the {source} stream repaired; recorder and its live worker in their own processes")
+            record(port, store, scenes, [900], 1.0, lambda m: None)  # warm-up: the worker loads the scenes
+            got = record(port, store, scenes, range(1, episodes + 1), seconds, log)
     finally:
-        rec.terminate()
-        rec.wait(10)
+        shutil.rmtree(store + "-operators", ignore_errors=True)
     rows, table = {}, []
     for name in scenes:
         eps = got[name]
@@ -226,6 +210,11 @@ def run(args) -> int:
                "ratio_max": float(np.nanmax(ratios)) if np.isfinite(ratios).any() else None,
                "samples": [s.get("samples") for s in eps], "episodes_detail": [{**b, "repair_ready_ms": r}
                                                                              for b, r in zip(batch, ready.tolist())]}
+        ops = [s["operator"] for s in eps]
+        row["operators"] = [{"samples": o["samples"], "recorded_s": o["samples"] / o["nominal_hz"], "loop_s": o["seconds"],
+                             "rate_hz": o["rate_hz"], "late_ticks": o["late_ticks"], "ticks": o["ticks"],
+                             "process_s": o["process_s"], "stored": s.get("samples"), "lost": s.get("lost"),
+                             "realtime": o.get("realtime")} for o, s in zip(ops, eps)]
         phases = [(s.get("live_repair") or {}).get("phases_ms") or {} for s in eps]
         row["phases_p50_ms"] = {k: float(np.median([p[k] for p in phases if k in p])) for k in PHASES
                                 if any(k in p for p in phases)}
@@ -247,6 +236,18 @@ def run(args) -> int:
           "publishes for repair (summary repair_source).")
     print("devices: " + ", ".join(f"{n} {'/'.join(rows[n]['device'])}" for n in scenes))
     print()
+    print("the operators, each a `pathmod teleop` process (per episode: samples at 1 kHz, the device loop's wall time, "
+          "ticks started over 1 ms late):")
+    print("scene       recorded_s  loop_s p50   max  rate_hz min  late ticks p50   max  of ticks  lost")
+    for name in scenes:
+        o = rows[name]["operators"]
+        late = [x["late_ticks"] for x in o]
+        print(f"{name:11s} {np.median([x['recorded_s'] for x in o]):10.1f} {np.median([x['loop_s'] for x in o]):11.1f} "
+              f"{max(x['loop_s'] for x in o):5.1f} {min(x['rate_hz'] for x in o):12.1f} {np.median(late):14.0f} "
+              f"{max(late):5d} {sum(x['ticks'] for x in o):9d} {sum(x['lost'] or 0 for x in o):5d}")
+    print(f"paced as: {rows[scenes[0]]['operators'][0]['realtime'] or 'plain sleeps'}; load average "
+          f"{load0[0]:.1f} at the start, {os.getloadavg()[0]:.1f} at the end ({os.cpu_count()} CPUs)")
+    print()
     print("where repair_ready_ms goes, p50 (max) per phase, ms (recorder/live.py PHASES):")
     print("scene       " + " ".join(f"{k:>13s}" for k in PHASES))
     for name in scenes:
@@ -265,7 +266,7 @@ def run(args) -> int:
     if os.path.isdir(os.path.dirname(out) or "."):
         with open(out, "w") as f:
             json.dump({"seconds": seconds, "episodes": episodes, "repair_source": source, "scenes": rows,
-                       "ompl_easy_offline": easy, "cpus": os.cpu_count(), "load_average": os.getloadavg()}, f, indent=1)
+                       "ompl_easy_offline": easy, "cpus": os.cpu_count(), "load_average_start": load0, "load_average": os.getloadavg()}, f, indent=1)
         print(f"numbers in {out}")
     shutil.rmtree(store, ignore_errors=True)
     return 0

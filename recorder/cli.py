@@ -45,6 +45,8 @@ def cmd_teleop(args) -> int:
         dev = make_device(args.device, scene, **_device_options(args, owner))
     except (DeviceError, TypeError) as e:
         raise CliError(str(e)) from None
+    if args.realtime and args.cpu not in (None, -1) and args.cpu not in os.sched_getaffinity(0):
+        raise CliError(f"--cpu {args.cpu}: not a CPU this process may use ({sorted(os.sched_getaffinity(0))})")
     stop, running = threading.Event(), threading.Event()
 
     def interrupt(*_):
@@ -67,7 +69,7 @@ def cmd_teleop(args) -> int:
             try:
                 teleop(session, dev, dev_id, args.prefix, stop, args.linger, history_seconds=args.history,
                        stats=stats, feedback=not args.no_feedback,
-                       realtime=RealtimeSettings() if args.realtime else None)
+                       realtime=RealtimeSettings(cpu=args.cpu) if args.realtime else None)
             except DeviceError as e:
                 raise CliError(str(e)) from None
     except KeyboardInterrupt:  # Ctrl-C (or SIGTERM) is how most sessions end
@@ -80,7 +82,20 @@ def cmd_teleop(args) -> int:
                   f"{dev.rate_hz:g}), {stats.get('late_ticks', 0)} late ticks", flush=True)
             if "realtime" in stats:  # its own line: the summary above keeps its form
                 print(f"{dev_id}: loop paced as {stats['realtime']}", flush=True)
+        if args.stats_json:  # for a program that runs operators as processes (pathmod bench streaming)
+            with open(args.stats_json, "w") as f:
+                json.dump({**stats, "device": dev_id, "nominal_hz": dev.rate_hz}, f)
     return 0
+
+
+def _cpu_arg(text: str):
+    """``--cpu``: an integer, or ``any`` (None: not pinned)."""
+    if text == "any":
+        return None
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--cpu takes a CPU number or 'any', got {text!r}") from None
 
 
 def _device_options(args, operator: str | None = None) -> dict:
@@ -232,6 +247,11 @@ def register(sub, serve_sub) -> None:
                         "where permitted, pinned to one CPU, memory locked as touched, the collector paused, the GIL "
                         "handed over within 100 us, spinning the last 200 us to each tick (pathmod.realtime); what "
                         "the system refuses is skipped, and the summary says what was applied")
+    p.add_argument("--cpu", type=_cpu_arg, default=-1, metavar="N|any",
+                   help="with --realtime: the CPU the loop is pinned to (default -1: the last one; 'any': not pinned, "
+                        "as for several devices on one small machine)")
+    p.add_argument("--stats-json", metavar="FILE", help="when the session ends, write its numbers there as JSON "
+                   "(samples, published, ticks, seconds, rate_hz, late_ticks: ticks started over one period late, realtime)")
     _zargs(p)
     p.set_defaults(fn=cmd_teleop)
 

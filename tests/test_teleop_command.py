@@ -62,6 +62,7 @@ def test_every_config_field_is_a_teleop_option():
     (["--device", "scripted", "--opt", "bogus=1"], "device 'scripted' has no option 'bogus'"),
     (["--device", "scripted", "--duration", "0"], "duration must be positive"),
     (["--device", "spacemouse", "--deadzone", "1.5"], "deadzone must be in [0, 1)"),
+    (["--device", "scripted", "--cpu", "4096"], "--cpu 4096: not a CPU this process may use"),
 ])
 def test_bad_device_options_are_one_clear_line(capsys, argv, message):
     assert main(["teleop", "--scene", "walls", *argv]) == 2  # refused before any zenoh session opens
