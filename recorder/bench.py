@@ -10,11 +10,15 @@ interval's worth plus what was in flight), of them those published 20 ms or more
 (no longer in flight: what the recorder itself had not written), then after a restart and the
 history replay.
 
-The devices play their planned motion (``--device-feedback``: each operator simulated tick by
-tick against the collision feedback, which one loop cannot do for eight at 1 kHz on a small
-machine; the loop-rate row says the rate each device achieved, the load actually offered).
-The recorder runs as a subprocess (``pathmod serve recorder``); the router and the devices run in
-this process (one loop steps every device each millisecond, as the teleop publisher does).
+Each device is its own ``pathmod teleop`` process (recorder.operator_procs), with its own zenoh
+session, as operators run them; the router runs in this process, the recorder as a subprocess
+(``pathmod serve recorder``). The devices play their planned motion and sleep to each tick:
+``--device-realtime`` paces them as ``pathmod teleop`` does by default, which spins the last
+200 us before each tick, 1.6 of a 2-CPU machine for eight; ``--device-feedback`` simulates each
+operator tick by tick against the collision feedback, 150-300 us a tick, more than 2 CPUs for
+eight (the loop-rate row then says the rate the slowest device achieved, the load actually
+offered). What each device had sent by the kill is read from the publish stamps in the
+finished files (CLOCK_MONOTONIC, shared by the processes), which the replay completed.
 
 The floor: this machine's virtual CPUs stall for tens of milliseconds a few times a second
 (a Python loop that only sleeps 1 ms sees it), so an absolute p99 says as much about the
@@ -122,15 +126,11 @@ def _summaries(store):
     return out
 
 
-def stored_counts(store: str, sent: dict[str, int]) -> dict:
-    """What the episode files under ``store`` hold against what each device sent (``sent``:
-    device id -> n, the device used sequence numbers 0..n-1), read from the files themselves:
-    ``stored`` (distinct numbers in a file), ``lost`` (sent, in no file: never negative),
-    ``duplicates`` (sample records beyond the first of their number), ``unexpected`` (numbers
-    beyond what the device had sent), each per device (``per_device``) and summed. Every device
-    counts against its own n: with feedback, each scripted operator's episode has its own length."""
-    seqs: dict[str, set] = {d: set() for d in sent}
-    dup = dict.fromkeys(sent, 0)
+def read_store(store: str) -> tuple[dict, dict]:
+    """The sample records of the episode files under ``store``: per device id, ``{seq: publish
+    stamp (t_mono, ns)}`` of the first record of each number, and how many records repeated one."""
+    stamps: dict[str, dict] = {}
+    dup: dict[str, int] = {}
     for d in sorted(os.listdir(store)) if os.path.isdir(store) else []:
         fn = os.path.join(store, d, "episode.rec")
         if not os.path.isfile(fn):
@@ -139,44 +139,62 @@ def stored_counts(store: str, sent: dict[str, int]) -> dict:
         if not recs or recs[0][0] != ef.HEADER:
             continue
         dev = ef.unpack(recs[0][1])["device"]
-        have = seqs.setdefault(dev, set())
+        have = stamps.setdefault(dev, {})
         dup.setdefault(dev, 0)
         for kind, payload in recs:
             if kind == ef.SAMPLE:
-                seq = msgpack.unpackb(payload)["seq"]
-                if seq in have:
+                m = msgpack.unpackb(payload)
+                if m["seq"] in have:
                     dup[dev] += 1
-                have.add(seq)
+                else:
+                    have[m["seq"]] = m["t_mono"]
+    return stamps, dup
+
+
+def stored_counts(store: str, sent: dict[str, int], read: tuple[dict, dict] | None = None) -> dict:
+    """What the episode files under ``store`` hold against what each device sent (``sent``:
+    device id -> n, the device used sequence numbers 0..n-1), read from the files themselves
+    (or from ``read``, what :func:`read_store` returned earlier): ``stored`` (distinct numbers
+    in a file), ``lost`` (sent, in no file: never negative), ``duplicates`` (sample records
+    beyond the first of their number), ``unexpected`` (numbers beyond what the device had sent),
+    each per device (``per_device``) and summed. Every device counts against its own n: with
+    feedback, each scripted operator's episode has its own length."""
+    stamps, dup = read if read is not None else read_store(store)
     per = {}
-    for dev, have in seqs.items():
-        n = sent.get(dev, 0)
+    for dev in sorted(set(sent) | set(stamps)):
+        have, n = stamps.get(dev, {}), sent.get(dev, 0)
         inside = sum(1 for q in have if 0 <= q < n)
-        per[dev] = {"sent": n, "stored": len(have), "lost": n - inside, "duplicates": dup[dev],
+        per[dev] = {"sent": n, "stored": len(have), "lost": n - inside, "duplicates": dup.get(dev, 0),
                     "unexpected": len(have) - inside}
     return {**{k: sum(v[k] for v in per.values()) for k in ("sent", "stored", "lost", "duplicates", "unexpected")},
             "per_device": per}
 
 
-def _devices(session, n, seconds, rate, feedback=False):
-    """``n`` scripted operators. Without feedback (the default) each plays its planned motion,
-    simulated when it opens, so one loop can step eight at 1 kHz; with it each operator is
-    simulated tick by tick against the feedback, which costs this loop more than a millisecond
-    per tick for eight of them (the achieved rate row says what was offered)."""
-    from pathmod.scenes import load_scene
-    from .devices import make_device
-    from .teleop import DeviceChannel
-    chans = []
-    for i in range(n):
-        scene = load_scene("walls" if i % 2 == 0 else "hook_rigid")
-        d = make_device("scripted", scene, seed=i, duration=seconds, rate_hz=rate).open()
-        chans.append(DeviceChannel(session, d, f"bench-{i}", history_seconds=max(60.0, seconds), feedback=feedback))
-    return chans
+def published_by(read: tuple[dict, dict], t_ns: int) -> dict[str, int]:
+    """Per device, how many samples it had stamped for publishing by ``t_ns`` (CLOCK_MONOTONIC,
+    shared by the processes of one machine), from the stamps the files hold: one more than the
+    highest number stamped by then (a device numbers its samples in the order it stamps them)."""
+    return {dev: 1 + max((q for q, t in have.items() if t <= t_ns), default=-1) for dev, have in read[0].items()}
+
+
+def _operators(n, seconds, rate, feedback=False, realtime=False):
+    """``n`` scripted operators, each its own ``pathmod teleop`` process (recorder.operator_procs).
+    Without feedback (the default) each plays its planned motion, simulated when it opens. Their
+    loops sleep to each tick (``realtime`` False, ``--no-realtime``): teleop's default pacing
+    spins the last 200 us before each tick, which for eight loops is 1.6 of this machine's 2
+    CPUs; with feedback each operator is also simulated tick by tick against the collision
+    feedback, 150-300 us a tick, more than the 2 CPUs for eight (the rate row says what was offered)."""
+    from .operator_procs import OperatorRun
+    return [OperatorRun("walls" if i % 2 == 0 else "hook_rigid", f"bench-{i}",
+                        options=(("seed", i), ("duration", seconds), ("rate_hz", rate)), feedback=feedback,
+                        realtime=realtime, linger=3.0, history=max(60.0, seconds)) for i in range(n)]
 
 
 def _phase(session, port, store, n, seconds, rate, flush, kill_at=None, each_batch=True, floor=False, nice=0,
-           live=True, feedback=False):
+           live=True, feedback=False, realtime=False):
+    from services.keys import Keys
     from .client import status
-    from .teleop import run_loop
+    from .operator_procs import run_operators
     rec = _spawn_recorder(port, store, flush, each_batch, nice, live)
     sink = _spawn_floor(port, store + "-floor") if floor else None
     res = {}
@@ -185,24 +203,32 @@ def _phase(session, port, store, n, seconds, rate, flush, kill_at=None, each_bat
             raise RuntimeError("the recorder did not start")
         if sink is not None:
             time.sleep(1.0)  # its subscription must be known before the first sample
-        chans = _devices(session, n, seconds, rate, feedback)
+        runs = _operators(n, seconds, rate, feedback, realtime)
         res["recorder_nice"] = _nice_of(rec.pid)
-        cpu0, t0 = _cpu_seconds(rec.pid), time.monotonic()
-        stats = {}
-        th = threading.Thread(target=lambda: stats.update(run_loop(chans, rate, linger=3.0)), daemon=True)
+        ops, failed = [], []
+
+        def operate():
+            try:
+                ops.extend(run_operators(runs, port, store + "-operators", timeout=2 * seconds + 180))
+            except BaseException as e:  # raised again below, in this thread
+                failed.append(e)
+        th = threading.Thread(target=operate, daemon=True)
         th.start()
-        if kill_at is not None:
-            time.sleep(max(0.0, kill_at - OLD))
-            old = {c.id: c.seq for c in chans}  # published OLD s before the kill: no longer in flight
-            time.sleep(OLD)
-            at_kill = {c.id: c.seq for c in chans}
+        # the load starts once every device's loop is up (its token is declared just before)
+        alive = Keys().alive_all("teleop")
+        if not wait_until(lambda: failed or len(list(session.liveliness().get(alive, timeout=1.0))) >= n, 120):
+            raise RuntimeError("the operators did not all start")
+        cpu0, t0 = _cpu_seconds(rec.pid), time.monotonic()
+        if kill_at is not None and not failed:
+            time.sleep(kill_at)
+            kill_ns = time.monotonic_ns()
             os.kill(rec.pid, signal.SIGKILL)
             rec.wait()
-            res["published_at_kill"] = sum(at_kill.values())
-            res["on_disk_after_kill"] = stored_counts(store, at_kill)["stored"]
-            res["old_not_on_disk"] = stored_counts(store, old)["lost"]  # of those, the numbers in no file
+            at_kill = read_store(store)  # what was on disk when the recorder died
             rec = _spawn_recorder(port, store, flush, each_batch, nice, live)
         th.join()
+        if failed:
+            raise failed[0]
         if sink is not None:
             sink.terminate()
             sink.wait(20)
@@ -210,9 +236,12 @@ def _phase(session, port, store, n, seconds, rate, flush, kill_at=None, each_bat
                 res["floor_ms"] = json.load(f)
         res["load_seconds"] = time.monotonic() - t0
         res["cpu_seconds"] = _cpu_seconds(rec.pid) - (cpu0 if kill_at is None else 0.0)
-        sent = {c.id: c.seq for c in chans}
+        sent = {o["device"]: o["samples"] for o in ops}
         res["published"] = sum(sent.values())
-        res["publisher"] = stats
+        res["operators"] = ops
+        res["publisher"] = {"ticks": sum(o["ticks"] for o in ops), "late_ticks": sum(o["late_ticks"] for o in ops),
+                            "rate_hz": min(o["rate_hz"] for o in ops), "rate_hz_max": max(o["rate_hz"] for o in ops),
+                            "seconds": max(o["seconds"] for o in ops), "paced": ops[0].get("realtime", "plain sleeps")}
         done = wait_until(lambda: (lambda s: s if len(s) >= n else None)(_summaries(store)), 120, 0.2) or _summaries(store)
         res["episodes"] = len(done)
         res["interrupted"] = sum(1 for s in done if s.get("interrupted"))
@@ -220,14 +249,20 @@ def _phase(session, port, store, n, seconds, rate, flush, kill_at=None, each_bat
         # received twice (counted, never stored)
         res["declared_lost"] = sum(s.get("lost", 0) for s in done)
         res["duplicates_received"] = sum(s.get("duplicates", 0) for s in done)
-        res["counts"] = stored_counts(store, sent)
-        if kill_at is None:
+        final = read_store(store)
+        res["counts"] = stored_counts(store, sent, final)
+        if kill_at is not None:
+            # what each device had stamped by the kill (and OLD s before it: no longer in
+            # flight), from the stamps of the finished files, which the replay completed
+            published = published_by(final, kill_ns)
+            res["published_at_kill"] = sum(published.values())
+            res["on_disk_after_kill"] = stored_counts(store, published, at_kill)["stored"]
+            res["old_not_on_disk"] = stored_counts(store, published_by(final, kill_ns - int(OLD * 1e9)), at_kill)["lost"]
+        else:
             st = status(session)
             res["latency_ms"] = {k: st[f"latency_{k}_ms"] for k in ("p50", "p99", "max")}
             res["bus_latency_ms"] = {k: st[f"bus_latency_{k}_ms"] for k in ("p50", "p99")}
             res["recorder_cpu_fraction"] = res["cpu_seconds"] / res["load_seconds"]
-        for c in chans:
-            c.close()
     finally:
         if sink is not None and sink.poll() is None:
             sink.kill()
@@ -252,20 +287,22 @@ def run(args) -> int:
     nice = getattr(args, "recorder_nice", -10)
     live = getattr(args, "recorder_live_repair", True)
     feedback = getattr(args, "device_feedback", False)
+    realtime = getattr(args, "device_realtime", False)
     tmp = tempfile.mkdtemp(prefix="pathmod-bench-recorder-")
     port = free_port()
     out = {"devices": n, "seconds": seconds, "rate_hz": rate, "flush_interval_s": flush, "write_each_batch": each_batch,
-           "recorder_nice_asked": nice, "live_repair": live, "device_feedback": feedback}
+           "recorder_nice_asked": nice, "live_repair": live, "device_feedback": feedback,
+           "device_realtime": realtime, "load_average_start": os.getloadavg()[0]}
     try:
         with zenoh.open(loopback_config(port, listen=True, mode="router")) as session:
             load = _phase(session, port, os.path.join(tmp, "load"), n, seconds, rate, flush, each_batch=each_batch,
-                          floor=floor, nice=nice, live=live, feedback=feedback)
+                          floor=floor, nice=nice, live=live, feedback=feedback, realtime=realtime)
             out["load"] = load
             crash = None
             if not args.no_kill:
                 cs = min(seconds, 10.0)
                 crash = _phase(session, port, os.path.join(tmp, "crash"), n, cs, rate, flush, kill_at=cs / 2,
-                               each_batch=each_batch, nice=nice, live=live, feedback=feedback)
+                               each_batch=each_batch, nice=nice, live=live, feedback=feedback, realtime=realtime)
                 out["crash"] = crash
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -292,8 +329,9 @@ def run(args) -> int:
             ("recorder CPU", f"{100 * load['recorder_cpu_fraction']:.0f}% of one core", "reported"),
             # the loop's achieved tick rate is the rate each device published at: below the
             # target, the recorder was offered less load than the heading says
-            ("publisher loop rate (each device)", f"{offered:.1f} Hz", f"{rate:g} Hz"),
-            ("  ticks started > 1 period behind schedule", f"{late} of {ticks}", "reported")]
+            ("publisher loop rate (slowest device)", f"{offered:.1f} Hz", f"{rate:g} Hz"),
+            ("  ticks started > 1 period behind schedule", f"{late} of {ticks}", "reported"),
+            ("  paced as", pub.get("paced") or "plain sleeps", "")]
     if crash:
         cc = crash["counts"]
         per = crash["published_at_kill"] - crash["on_disk_after_kill"]
@@ -311,9 +349,10 @@ def run(args) -> int:
     out["lost"] = lost
     load1 = os.getloadavg()[0]
     out["load_average_after"] = load1
-    print(f"recorder benchmark: {n} scripted devices (feedback {'on' if feedback else 'off'}) x {rate:g} Hz for "
+    print(f"recorder benchmark: {n} scripted devices, each its own `pathmod teleop` process (feedback "
+          f"{'on' if feedback else 'off'}, {'realtime pacing' if realtime else 'plain sleeps'}) x {rate:g} Hz for "
           f"{seconds:g} s into one recorder (flush interval {flush * 1000:g} ms, write each batch {'on' if each_batch else 'off'}, recorder at nice "
-          f"{load['recorder_nice']}{'' if load['recorder_nice'] == nice else f', asked {nice}'}); machine: {os.cpu_count()} cores, load average {load1:.1f} at the end")
+          f"{load['recorder_nice']}{'' if load['recorder_nice'] == nice else f', asked {nice}'}); machine: {os.cpu_count()} cores, load average {out['load_average_start']:.1f} at the start, {load1:.1f} at the end")
     w = max(len(r[0]) for r in rows) + 2
     print(f"{'':<{w}}{'measured':<36}target")
     for a, b, c in rows:

@@ -313,7 +313,11 @@ def register(sub, serve_sub) -> None:
         g.add_argument("--rate", type=float, default=1000.0, help="recorder: rate per device (Hz)")
         g.add_argument("--device-feedback", action=argparse.BooleanOptionalAction, default=False,
                        help="recorder: the scripted devices run the collision feedback (default: off, their planned "
-                            "motion: one loop cannot simulate eight operators with feedback at 1 kHz)")
+                            "motion: eight operators simulated against the feedback at 1 kHz, 150-300 us a tick each, "
+                            "need more than 2 CPUs)")
+        g.add_argument("--device-realtime", action=argparse.BooleanOptionalAction, default=False,
+                       help="recorder: pace each device process as `pathmod teleop` does by default (default: off, plain "
+                            "sleeps: eight paced loops spin 200 us before each tick, 1.6 of 2 CPUs)")
         g.add_argument("--no-kill", action="store_true", help="recorder: skip the kill -9 phase")
         g.add_argument("--flush-interval", type=float, default=0.005, help="recorder: the recorder's --flush-interval")
         g.add_argument("--no-floor", action="store_true", help="recorder: skip the bare-subscriber floor measurement")

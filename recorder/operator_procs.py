@@ -40,11 +40,14 @@ class OperatorRun:
     cpu: str = "any"
     #: seconds the process keeps serving its history after the device is done
     linger: float = 0.5
+    #: seconds of samples the process keeps for a recorder that missed some
+    history: float = 60.0
 
 
 def _command(run: OperatorRun, port: int, stats_json: str) -> list[str]:
     cmd = [sys.executable, "-m", "pathmod.cli", "teleop", "--device", run.device, "--scene", run.scene,
-           "--device-id", run.device_id, "--linger", str(run.linger), "--stats-json", stats_json,
+           "--device-id", run.device_id, "--linger", str(run.linger), "--history", str(run.history),
+           "--stats-json", stats_json,
            "--realtime" if run.realtime else "--no-realtime", "--cpu", str(run.cpu),
            "-m", "client", "-e", f"tcp/127.0.0.1:{port}", "--no-multicast-scouting"]
     if not run.feedback:

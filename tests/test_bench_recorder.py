@@ -11,7 +11,7 @@ from _recorder_net import recorder_net, run_channels
 
 from pathmod.scenes import load_scene
 from recorder import episode_file as ef
-from recorder.bench import stored_counts
+from recorder.bench import published_by, read_store, stored_counts
 from recorder.devices import make_device
 from recorder.finalize import load_episode
 from recorder.teleop import DeviceChannel, LossSimulation
@@ -48,6 +48,13 @@ def test_bench_counts_match_the_episode_files(tmp_path):
         done = {e["device"]: e for e in net["rec"].done.values() if e.get("device") in names}
 
     got = stored_counts(store, sent)
+    # what each device had stamped by a given moment, from the stamps in the files (the crash
+    # phase's "published before the kill"): all of it by the end; exactly 0..k by seq k's stamp
+    read = read_store(store)
+    assert published_by(read, 2 ** 62) == sent
+    stamps = read[0]["cnt-lossy"]
+    assert published_by(read, stamps[250])["cnt-lossy"] == 251 and published_by(read, stamps[0] - 1)["cnt-lossy"] == 0
+    assert stored_counts(store, sent, read) == got
     for dev, n in sent.items():
         seqs = set(load_episode(_episode_file(store, dev))["seqs"].tolist())
         c = got["per_device"][dev]
