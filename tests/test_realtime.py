@@ -68,7 +68,7 @@ def test_bad_settings_are_clear_errors():
             pass
 
 
-def test_the_teleop_loop_paced_as_a_haptic_loop():
+def test_the_teleop_loop_paced_as_a_haptic_loop(monkeypatch):
     """recorder.teleop.run_loop with ``realtime``: every channel stepped once per tick until it
     is done, the granted pacing reported, and the process left as it was."""
     from recorder.teleop import run_loop
@@ -85,13 +85,23 @@ def test_the_teleop_loop_paced_as_a_haptic_loop():
             pass
 
     chans = [Channel(200), Channel(120)]
+    waits = []  # (ticks stepped so far, the tick waited for): what the loop asked of the pacer
+    wait = RealtimeLoop.wait
+    monkeypatch.setattr(RealtimeLoop, "wait", lambda loop, tick: waits.append((len(chans[0].times), tick))
+                        or wait(loop, tick))
     affinity = os.sched_getaffinity(0)
     stats = run_loop(chans, 1000.0, linger=0.0, realtime=RealtimeSettings(lock_memory=False))
     assert [len(c.times) for c in chans] == [200, 120] and stats["ticks"] == 200
     assert "CPU" in stats["realtime"] and os.sched_getaffinity(0) == affinity and gc.isenabled()
+    # the pacer waited after each tick except those already a period late (which it counts), each
+    # time for the next tick of one absolute schedule 1 ms apart (not 1 ms after the last step)
+    assert len(waits) + stats["late_ticks"] == 200 and len(waits) > 0, (len(waits), stats)
+    k, tick = np.array(waits).T
+    t0 = tick - k * 1e-3
+    assert np.allclose(t0, t0[0], rtol=0, atol=1e-9), t0 - t0[0]
+    # and no tick ran before its time, however late others were (a loaded machine only delays)
     t = np.array(chans[0].times)
-    # after the first, each tick starts at or after its deadline (absolute, 1 ms apart)
-    assert np.all(t[1:] >= t[0] + np.arange(1, 200) * 1e-3 - 1e-3)
+    assert np.all(t[1:] >= t0[0] + np.arange(1, 200) * 1e-3), t[1:] - t0[0] - np.arange(1, 200) * 1e-3
 
 
 def test_the_teleop_command_paces_its_loop_by_default():

@@ -72,45 +72,61 @@ def bus():
         yield port, dev
 
 
-def start_device(session, name, seconds, seed=7):
+def start_device(session, name, seconds, seed=7, hold=None):
+    """A scripted device publishing in a thread; ``hold``: (n, event): it pauses after ``n``
+    samples until ``event`` is set."""
     d = make_device("scripted", load_scene("walls"), seed=seed, duration=seconds).open()
     ch = DeviceChannel(session, d, name, feedback=False)  # the planned motion: known sample counts
     ch.stop = threading.Event()
-    t = threading.Thread(target=run_loop, args=([ch], 1000.0, ch.stop, 1.0), daemon=True)
+    on_tick = None if hold is None else (lambda k: k < hold[0] or hold[1].wait())
+    t = threading.Thread(target=run_loop, args=([ch], 1000.0, ch.stop, 1.0, on_tick), daemon=True)
     t.start()
     return ch, t
 
 
+def samples_on_disk(store) -> int:
+    eids = episode_dirs(store)
+    if not eids:
+        return 0
+    return sum(1 for k, _ in ef.read_records(os.path.join(store, eids[0], "episode.rec")).records if k == ef.SAMPLE)
+
+
 def record_then_kill(port, session, store, name, seconds, after):
     """A recorder records device ``name`` (a ``seconds`` route) and is SIGKILLed once ``after``
-    samples are out; returns the still-running device's (channel, thread)."""
+    samples are in its episode file (written while it records, not at its end: the wait is for
+    that, with no bound on how late); returns the device's (channel, thread), still publishing,
+    the samples the file had before the kill and those published by then. The device pauses
+    500 samples on if the file is not there yet, so that it is mid-route at the kill however
+    slow the machine (on a quiet one it never pauses)."""
     p = spawn_recorder(port, store)
+    killed, ch = threading.Event(), None
     try:
         wait_for(lambda: recorder_alive(session))
-        ch, t = start_device(session, name, seconds)
-        wait_for(lambda: ch.seq > after, 10, 0.01)
+        ch, t = start_device(session, name, seconds, hold=(after + 500, killed))
+        seen = wait_for(lambda: (lambda n: n if n >= after else None)(samples_on_disk(store)), 60, 0.01)
     finally:
         p.send_signal(signal.SIGKILL)
         p.wait()
-    return ch, t
+        published = ch.seq if ch else 0
+        killed.set()
+    return ch, t, seen, published
 
 
 def test_kill9_mid_episode_then_restart_recovers_everything(bus, tmp_path):
     port, session = bus
     store = str(tmp_path / "store")
-    ch, t = record_then_kill(port, session, store, "crash-dev", 3.0, 1200)
-    published = ch.seq
+    ch, t, seen, published = record_then_kill(port, session, store, "crash-dev", 3.0, 1200)
     p = None
     try:
         (eid,) = episode_dirs(store)
         rec = os.path.join(store, eid, "episode.rec")
         on_disk = ef.read_records(rec)
         samples = sum(1 for k, _ in on_disk.records if k == ef.SAMPLE)
-        # what reached the disk is all but the last flush interval's and the bus's in-flight worth
-        # (the loss bound itself is measured by `pathmod bench recorder`; a loaded 2-core CI
-        # machine can leave a few hundred ms in flight, so the test only bounds it loosely)
+        # what was in the file before the kill is still there (how much the last flush interval
+        # and the bus hold back, in ms, is measured by `pathmod bench recorder`, not here); the
+        # device is mid-route
         assert on_disk.records[0][0] == ef.HEADER
-        assert published - 1500 < samples <= published, (published, samples)
+        assert seen <= samples <= published < 3001, (seen, samples, published)
         # simulate a write torn by the crash: half a record at the end
         torn = ef.frame(ef.SAMPLE, b"z" * 120)[:57]
         with open(rec, "ab") as f:
@@ -147,7 +163,7 @@ def test_kill9_mid_episode_then_restart_recovers_everything(bus, tmp_path):
 def test_kill9_and_the_device_is_gone(bus, tmp_path):
     port, session = bus
     store = str(tmp_path / "store")
-    ch, t = record_then_kill(port, session, store, "gone-dev", 3.0, 800)
+    ch, t, _, _ = record_then_kill(port, session, store, "gone-dev", 3.0, 800)
     p = None
     try:
         ch.stop.set()  # the device goes away with the recorder down: nothing to replay
@@ -172,7 +188,7 @@ def test_kill9_and_the_device_finishes_before_the_restart(bus, tmp_path):
     lost although no live sample ever comes again."""
     port, session = bus
     store = str(tmp_path / "store")
-    ch, t = record_then_kill(port, session, store, "done-dev", 2.0, 600)
+    ch, t, _, _ = record_then_kill(port, session, store, "done-dev", 2.0, 600)
     p = None
     try:
         t.join(10)  # the route is over (and the final heartbeat sent) before the recorder is back

@@ -3,6 +3,9 @@ deterministic; the default pipeline handles the trivial and bad cases."""
 
 from __future__ import annotations
 
+import sys
+import time
+
 import numpy as np
 import pytest
 
@@ -125,13 +128,40 @@ def test_bridge_failure_is_reported_and_widened_not_hidden():
     assert r.verdict.metrics.colliding_nodes > 0
 
 
-def test_bridge_respects_the_time_budget():
+class WorkClock:
+    """``time`` for pathmod's modules with ``monotonic()`` counting the states ``checker`` checked,
+    ``dt`` seconds each: a deadline then falls after a known amount of work, however loaded the
+    machine (everything else is the real ``time``)."""
+
+    def __init__(self, checker, dt: float):
+        self.checker, self.dt = checker, dt
+
+    def monotonic(self) -> float:
+        return self.checker.stats.states * self.dt
+
+    def __getattr__(self, name):
+        return getattr(time, name)
+
+
+def test_bridge_respects_the_time_budget(monkeypatch):
+    """The modifier's budget ends the bridge, not its own longer ``time_limit`` or its samples:
+    on a wall with no gap, unbudgeted, it checks ~480k states (4 x 2000 samples); with a budget
+    of 50k states' worth it stops after about that much work and says the time ran out."""
     sc = closed_wall()
-    import time
-    t = time.perf_counter()
-    r, _ = _run(sc, line(sc), ["bridge"], params={"bridge": {"time_limit": 5.0}}, time_budget=0.5)
-    assert time.perf_counter() - t < 3.0
-    assert not r.accepted
+    checker, dt = sc.checker(), 1e-5  # 0.5 s = 50k states; the bridge's 5 s = 500k
+    clock = WorkClock(checker, dt)
+    lookup("strategy", "bridge")  # its modules imported, so that they are given the clock
+    for name, mod in list(sys.modules.items()):
+        if name.startswith("pathmod") and getattr(mod, "time", None) is time:
+            monkeypatch.setattr(mod, "time", clock)
+    s = ModifierSettings(strategies=("bridge",), postprocess=(), params={"bridge": {"time_limit": 5.0}},
+                         time_budget=0.5)
+    r = modify(Path(line(sc), sc.space), checker, s, sc.start, sc.goal, scene=sc)
+    assert not r.accepted and any("time budget" in x for x in r.verdict.reasons), r.verdict.reasons
+    (seg,) = _segments(r)
+    assert "out of time" in seg.note and "not fixed" in seg.note, seg.note
+    # it worked until the deadline (50k), then only finished the sample in hand and judged the path
+    assert 50_000 < r.checks < 60_000, r.checks
 
 
 def test_bridge_over_a_bad_edge_between_valid_nodes():
