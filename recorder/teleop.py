@@ -30,6 +30,7 @@ from services.keys import DEFAULT_PREFIX, Keys, check_id
 from services.protocol import ErrorReply, encode
 
 from . import messages
+from .tick_encoding import TickEncoder
 
 HISTORY_BATCH = 500  # samples per history reply
 
@@ -65,6 +66,8 @@ class DeviceChannel:
                                          device.rate_hz, device.kind, device.operator,
                                          **{k: v for k, v in device.info().items() if k not in ("kind", "rate_hz", "operator")},
                                          run=self.run, pid=os.getpid(), feedback=self.feedback is not None)
+        # the sample's and the feedback's msgpack layout, made once (recorder/tick_encoding.py)
+        self._encoder = TickEncoder(self.id, self.run, device.scene.space.dim, proxy=self.feedback is not None)
         self._history = collections.deque(maxlen=max(1, int(history_seconds * device.rate_hz)))
         self._lock = threading.Lock()
         self.published = 0
@@ -103,25 +106,31 @@ class DeviceChannel:
     def step(self) -> bool:
         """Read the device once and publish its sample; False once the device is done."""
         cmd = self.device.read()
-        events = list(cmd.events)
-        for e in events:
-            if e["event"] == "start":
-                e["info"] = self.info
+        events = cmd.events
+        if events:
+            events = list(events)
+            for e in events:
+                if e["event"] == "start":
+                    e["info"] = self.info
         now_m, now_w = time.monotonic_ns(), time.time_ns()
         felt = self._feel(cmd.q)
-        raw = messages.encode_sample(self.id, self.seq, now_m, now_w, cmd.q, cmd.buttons, events, self.run,
-                                     proxy=None if self.feedback is None else self.feedback.proxy)
+        enc = self._encoder
+        proxy = None if self.feedback is None else felt.proxy if felt is not None else self.feedback.proxy
+        raw = enc.sample(self.seq, now_m, now_w, cmd.q, cmd.buttons, events, proxy)
+        # both encoded before either put: the second put finds zenoh's sender awake (a put that
+        # has to wake it costs ~20 us, one right after it ~2 us)
+        fb = None if felt is None else enc.feedback(self.seq, now_m, felt)
         # history before the put: a recorder that sees a gap can always fetch what preceded it
         if self.seq not in self.loss.forget:
             with self._lock:
                 self._history.append((self.seq, raw))
-        if self.seq not in self.loss.drop and self.seq not in self.loss.forget:
-            self._pub.put(raw, attachment=self.token)
-            self.published += 1
+            if self.seq not in self.loss.drop:
+                self._pub.put(raw, attachment=self.token)
+                self.published += 1
+        if fb is not None:
+            self._feedback_pub.put(fb)
         for e in events:
             self._events.put(messages.pack({"type": "event", "device": self.id, "seq": self.seq, **e}))
-        if felt is not None:
-            self._feedback_pub.put(messages.encode_feedback(self.id, self.seq, now_m, felt))
         self.seq += 1
         if time.monotonic() - self._last_info > 1.0:
             self._heartbeat()
