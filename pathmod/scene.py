@@ -268,6 +268,13 @@ class Scene:
             return ResolutionRule(float(self.resolution_override), "given")
         return resolution_rule(self)
 
+    @cached_property
+    def lever(self) -> float:
+        """``resolution.lever``: how far an agent point moves at most per unit of space distance
+        (cached: on an arm it walks every agent geom up every joint's chain, 3 ms on the pusher)."""
+        from .resolution import lever
+        return lever(self)
+
     @property
     def thinnest_part(self) -> float:
         """Thinnest part that can touch (inf if none is finite): the rule's ``t``."""

@@ -29,6 +29,7 @@ import numpy as np
 
 from .parts import Context, make_params, param, register
 from .path import Path
+from .space import interpolate_pairs
 from .validity.motion import STRICT_FACTOR, motion_valid
 
 
@@ -36,21 +37,21 @@ def motion_lever(scene, space) -> float:
     """An upper bound on how far an agent point moves per unit of space distance: the
     resolution rule's lever (``resolution.lever``), which for SE(3) assumes a rotation weight of
     at least the agent's bounding radius (the scene's default), corrected when it is smaller."""
-    from .resolution import lever
     if scene is None:
         return 1.0 if space.kind == "se3" else float("nan")
-    L = lever(scene)
+    L = scene.lever
     if space.kind == "se3":
         L *= max(1.0, float(scene.bounding_radius) / float(space.rotation_weight))
     return L
 
 
-def clearances(checker, states) -> np.ndarray:
+def clearances(checker, states, cap=None) -> np.ndarray:
     """The checker's agent-world distance at each state (its batched ``distances`` if it has one),
-    never below 0: a signed distance's depth frees nothing."""
+    never below 0 (a signed distance's depth frees nothing), perhaps capped at ``cap`` (one value
+    per state: as much as the certificate can use there; any lower bound serves)."""
     states = np.asarray(states, float).reshape(-1, checker.space.dim)
     if hasattr(checker, "distances"):
-        d = np.asarray(checker.distances(states), float)
+        d = np.asarray(checker.distances(states) if cap is None else checker.distances(states, cap), float)
     else:
         d = np.array([checker.distance(q) for q in states])
     return np.maximum(d, 0.0)
@@ -61,27 +62,57 @@ def first_graze(checker, a, b, da: float, db: float, lever: float, tolerance: fl
     """Whether the motion a -> b (both ends valid, of clearances ``da``, ``db``) is free:
     ("free", 1.0), ("hit", t) with a colliding state at fraction ``t``, or ("unproven", t) when
     ``budget`` distance queries did not settle it (``t``: where it was still open)."""
+    status, t = first_grazes(checker, np.asarray(a, float)[None], np.asarray(b, float)[None],
+                             np.array([da], float), np.array([db], float), lever, tolerance, budget)
+    return status[0], float(t[0])
+
+
+def first_grazes(checker, a, b, da, db, lever: float, tolerance: float,
+                 budget: int = 256) -> tuple[list[str], np.ndarray]:
+    """``first_graze`` of the motions a[i] -> b[i] at once: every edge's open intervals are split
+    a level at a time, and a level's states are checked and measured in one batch each (the
+    cost is then the checker's batch calls, about as many as the deepest edge has levels, not
+    one Python round per query). Returns each edge's status and fraction."""
     space = checker.space
-    length = lever * space.distance(a, b)
-    if length <= 0:
-        return "free", 1.0
-    open_ = [(0.0, float(da), 1.0, float(db))]
-    used = 0
-    while open_:
-        t0, d0, t1, d1 = open_.pop()
-        lo, hi = t0 + d0 / length, t1 - d1 / length  # what the two ends leave uncovered
-        if lo >= hi or (hi - lo) * length < tolerance:
-            continue
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    n = len(a)
+    length = lever * space.distance_many(a, b) if n else np.zeros(0)
+    status, where = np.zeros(n, np.int8), np.ones(n)  # 0 free, 1 hit, 2 unproven
+    used = np.zeros(n, np.int64)
+    live = np.flatnonzero(length > 0)
+    E, T0, D0 = live, np.zeros(len(live)), np.asarray(da, float)[live]
+    T1, D1 = np.ones(len(live)), np.asarray(db, float)[live]
+    while len(E):
+        Lh = length[E]
+        lo, hi = T0 + D0 / Lh, T1 - D1 / Lh  # what the two ends leave uncovered
+        keep = (lo < hi) & ((hi - lo) * Lh >= tolerance) & (status[E] == 0)
+        E, T0, D0, T1, D1, lo, hi = (x[keep] for x in (E, T0, D0, T1, D1, lo, hi))
         tm = 0.5 * (lo + hi)
-        qm = space.interpolate(a, b, tm)
-        if not checker.is_valid(qm):
-            return "hit", tm
-        if used >= budget:
-            return "unproven", tm
-        used += 1
-        dm = float(clearances(checker, qm)[0])
-        open_ += [(tm, dm, t1, d1), (t0, d0, tm, dm)]  # the earlier half first
-    return "free", 1.0
+        # an edge whose level would take it past its budget stops, unproven where it was open
+        count = np.bincount(E, minlength=n)
+        over = np.flatnonzero(used + count > budget)
+        if len(over):
+            first = {}
+            for e, t in zip(E, tm):
+                first.setdefault(int(e), float(t))
+            status[over], where[over] = 2, [first[int(e)] for e in over]
+            keep = status[E] == 0
+            E, T0, D0, T1, D1, tm, lo, hi = (x[keep] for x in (E, T0, D0, T1, D1, tm, lo, hi))
+        if not len(E):
+            break
+        used += np.bincount(E, minlength=n)
+        Q = interpolate_pairs(space, a[E], b[E], tm)
+        ok = checker.valid_batch(Q)
+        for k in np.flatnonzero(~ok):  # the earliest colliding state of each edge at this level
+            e = E[k]
+            if status[e] != 1 or tm[k] < where[e]:
+                status[e], where[e] = 1, tm[k]
+        go = ok & (status[E] == 0)
+        E, T0, D0, T1, D1, tm, Q, half = (x[go] for x in (E, T0, D0, T1, D1, tm, Q, 0.5 * (hi - lo)))
+        # as much as the state can use: the clearance that covers its whole uncovered interval
+        dm = clearances(checker, Q, half * length[E]) if len(Q) else np.zeros(0)
+        E, T0, D0, T1, D1 = (np.concatenate(p) for p in ((E, E), (T0, tm), (D0, dm), (tm, T1), (dm, D1)))
+    return [("free", "hit", "unproven")[k] for k in status], where
 
 
 @dataclass(frozen=True)
@@ -135,19 +166,24 @@ class _Sweeper:
 
     def run(self, q: np.ndarray) -> np.ndarray:
         self.deadline = self.ctx.deadline_within(self.p.time_limit)
-        d = clearances(self.checker, q)
+        # a node's clearance beyond what covers its longer edge is of no use to the certificate
+        reach = self.lever * self.space.distance_many(q[:-1], q[1:])
+        d = clearances(self.checker, q, np.maximum(np.append(reach, 0.0), np.insert(reach, 0, 0.0)))
+        # the path's own edges all at once (first_grazes); detours' edges one by one
+        first, at = first_grazes(self.checker, q[:-1], q[1:], d[:-1], d[1:], self.lever, self.tolerance,
+                                 self.p.budget)
         out, dout = [q[0]], [float(d[0])]
-        pending = [(q[k], float(d[k]), 0) for k in range(len(q) - 1, 0, -1)]  # next node on top
+        pending = [(q[k], float(d[k]), 0, k - 1) for k in range(len(q) - 1, 0, -1)]  # next node on top
         while pending:
-            b, db, depth = pending.pop()
+            b, db, depth, edge = pending.pop()
             a, da = out[-1], dout[-1]
             if time.monotonic() <= self.deadline:
-                status, t = self.graze(a, b, da, db)
+                status, t = (first[edge], at[edge]) if edge >= 0 else self.graze(a, b, da, db)
                 if status != "free":
                     self.grazing += depth == 0
                     found = self.detour(a, b, da, db, t) if depth < self.p.depth else None
                     if found is not None:  # check a -> m, then m -> b, again (a round deeper)
-                        pending += [(b, db, depth + 1), (found[0], found[1], depth + 1)]
+                        pending += [(b, db, depth + 1, -1), (found[0], found[1], depth + 1, -1)]
                         continue
                     self.left += 1
             out.append(b)

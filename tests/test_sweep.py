@@ -18,7 +18,7 @@ from pathmod.quality import Clearance
 from pathmod.repair import make_settings, repair
 from pathmod.scene import Scene
 from pathmod.scenes import load_scene
-from pathmod.sweep import clearances, first_graze, motion_lever, sweep
+from pathmod.sweep import clearances, first_graze, first_grazes, motion_lever, sweep
 from pathmod.validity.distance import AgentWorldDistance
 from pathmod.validity.motion import motion_valid
 from test_fcl_checker import box_mesh, mesh_xml
@@ -182,6 +182,23 @@ def test_mujoco_distance_of_a_concave_mesh_is_a_lower_bound_of_the_triangles():
     dm, df = mj.distances(q), fc.distances(q)
     assert np.all(dm <= df + 1e-9)
     assert np.any(dm < df - 0.1)  # in the notch: the hull is nearer than the triangles
+
+
+def test_edges_certified_together_as_one_by_one_and_capped_distances():
+    s = box_corner_scene()
+    checker = s.checker(resolution=1.2)
+    A = np.stack([at(-0.4), at(-0.4, 0.12), at(-1.4, 0.3), at(0.6, 0.3)])
+    B = np.stack([at(0.6), at(0.6, 0.12), at(-0.4, 0.3), at(0.6, 0.3)])  # the last: no motion
+    dA, dB = clearances(checker, A), clearances(checker, B)
+    status, t = first_grazes(checker, A, B, dA, dB, 1.0, 1e-3)
+    assert status == ["hit", "free", "free", "free"] and not checker.is_valid(s.space.interpolate(A[0], B[0], t[0]))
+    assert [first_graze(checker, a, b, x, y, 1.0, 1e-3)[0] for a, b, x, y in zip(A, B, dA, dB)] == status
+    full = checker.distances(A)
+    capped = checker.distances(A, np.array([0.01, 1.0, 0.05, 0.0]))
+    assert np.all(capped <= np.minimum(full, [0.01, 1.0, 0.05, 0.0]) + 1e-12)
+    np.testing.assert_allclose(capped, np.minimum(full, [0.01, 1.0, 0.05, 0.0]), atol=2e-6)
+    with pytest.raises(ValueError):
+        checker.distances(np.full((1, 7), np.nan))
 
 
 def test_a_capped_distance_is_a_lower_bound_only():

@@ -40,15 +40,17 @@ static double bound(const mjModel* m, const mjData* d, int a, int w) {
   return sqrt(s) - m->geom_rbound[a];
 }
 
-/* out[i] = the distance of configuration qs[i] (capped at distmax); returns the pairs measured. */
+/* out[i] = the distance of configuration qs[i], capped at distmax and at cap[i] when cap is given
+ * (a caller that needs to know only whether the distance reaches cap[i]: a small cap rejects
+ * most pairs by their bounds and stops GJK early); returns the pairs measured. */
 int64_t pathmod_distances(const mjModel* m, mjData* d, const dplan_t* p, const double* qs, int64_t n,
-                          double* out) {
+                          const double* cap, double* out) {
   int64_t calls = 0;
   for (int64_t i = 0; i < n; i++) {
     const double* q = qs + i * p->dim;
     for (int k = 0; k < p->dim; k++) d->qpos[p->adr[k]] = q[k];
     mj_kinematics(m, d);
-    double best = p->distmax;
+    double best = cap && cap[i] < p->distmax ? cap[i] : p->distmax;
     for (int k = 0; k < p->npair; k++) {
       int a = p->agent[k], w = p->world[k];
       if (bound(m, d, a, w) >= best) continue;

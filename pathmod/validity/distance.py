@@ -86,9 +86,10 @@ class AgentWorldDistance:
         more = f" (and {len(self.doubtful) - 1} more pairs)" if len(self.doubtful) > 1 else ""
         return f"geoms {a} and {w}, {why}{more}"
 
-    def at(self, d: mujoco.MjData) -> float:
-        """The distance at ``d``'s kinematics (Python; the C loop computes the same, with rejections)."""
-        best = self.distmax
+    def at(self, d: mujoco.MjData, cap: float = np.inf) -> float:
+        """The distance at ``d``'s kinematics, capped at ``distmax`` and ``cap`` (Python; the C loop
+        computes the same, with rejections)."""
+        best = min(self.distmax, cap)
         for a, w in self.pairs:
             x = mujoco.mj_geomDistance(self.model, d, a, w, best, None)
             if x < best:
@@ -113,7 +114,7 @@ def _load():
         from .cloop import _build
         fn = ctypes.CDLL(_build(_SRC, "pathmod_distance")).pathmod_distances
         fn.restype = ctypes.c_int64
-        fn.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_int64, ctypes.c_void_p]
+        fn.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p]
         _fn = fn
     return _fn
 
@@ -137,9 +138,12 @@ class CDistances:
                            self._a["adr"].ctypes.data, dist.distmax, dist.slack)
         self.measured = 0  # pairs measured so far (the rest were rejected by their bounds)
 
-    def __call__(self, qs: np.ndarray) -> np.ndarray:
+    def __call__(self, qs: np.ndarray, cap=None) -> np.ndarray:
         qs = np.ascontiguousarray(qs, dtype=np.float64).reshape(-1, self.dim)
         out = np.empty(len(qs))
+        if cap is not None:
+            cap = np.ascontiguousarray(np.broadcast_to(np.asarray(cap, np.float64), (len(qs),)))
         self.measured += int(self._fn(self.m._address, self.d._address, ctypes.addressof(self._plan),
-                                      qs.ctypes.data, len(qs), out.ctypes.data))
+                                      qs.ctypes.data, len(qs), None if cap is None else cap.ctypes.data,
+                                      out.ctypes.data))
         return out

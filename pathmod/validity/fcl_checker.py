@@ -274,10 +274,11 @@ class FclChecker(Checker):
         """Smallest agent-world distance at ``q`` over the tested pairs (0 when in contact)."""
         return float(self.distances(np.asarray(q, float)[None])[0])
 
-    def distances(self, qs) -> np.ndarray:
+    def distances(self, qs, cap=None) -> np.ndarray:
         """``distance`` of each of ``qs``, with the poses ``valid_batch`` uses (a free body's for
         the whole batch in numpy: one state's pose through ``_set_pose`` cost 4x FCL's distance
-        query itself on cubicles)."""
+        query itself on cubicles). ``cap`` is accepted for the protocol (MuJoCo's distance stops
+        there) and unused: FCL measures the whole distance."""
         qs = np.asarray(qs, dtype=np.float64).reshape(-1, self.space.dim)
         out = np.full(len(qs), np.inf)
         if not self._queries:

@@ -213,8 +213,10 @@ class MujocoChecker(Checker):
         ``distance_model.distmax``, a lower bound when ``supports_distance`` (``validity.distance``)."""
         return float(self.distances(np.asarray(q, float)[None])[0])
 
-    def distances(self, qs) -> np.ndarray:
-        """``distance`` of each of ``qs``: one C call (``_distance.c``), else a Python loop."""
+    def distances(self, qs, cap=None) -> np.ndarray:
+        """``distance`` of each of ``qs``: one C call (``_distance.c``), else a Python loop. ``cap``
+        (one value or one per state): also capped there, for a caller that needs to know only
+        whether the distance reaches it (the sweep certificate): a small cap makes it cheaper."""
         qs = self._states(qs)
         if not np.isfinite(qs).all():
             raise ValueError("configurations have NaN or infinite coordinates")
@@ -225,12 +227,13 @@ class MujocoChecker(Checker):
             except OSError:
                 self._cdist = False
         if self._cdist:
-            return self._cdist(qs)
+            return self._cdist(qs, cap)
+        caps = np.broadcast_to(np.inf if cap is None else np.asarray(cap, float), (len(qs),))
         d, out = self.data, np.empty(len(qs))
         for i, q in enumerate(qs):
             d.qpos[self.adr] = q
             mujoco.mj_kinematics(self.model, d)
-            out[i] = self.distance_model.at(d)
+            out[i] = self.distance_model.at(d, caps[i])
         return out
 
     # --- the C loop: bounds and collisions in one call --------------------------------
