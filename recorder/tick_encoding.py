@@ -1,11 +1,11 @@
 """The two messages a device sends every tick, packed with a layout made once per channel.
 
-``messages.encode_sample`` and ``encode_feedback`` build a dict and let msgpack walk it: 4-6 us
-a message hot, 15-30 us in a paced 1 kHz loop whose caches the rest of the machine has cooled
+``messages.encode_sample`` and ``encode_feedback`` build a dict and let msgpack walk it: 4.4 and
+6.7 us hot, about 35 us the two in a paced 1 kHz loop whose caches the rest of the machine has cooled
 (``pathmod bench tick``). What changes from tick to tick is a few numbers and two or three
 float64 vectors of a fixed size, so :class:`TickEncoder` precomputes everything else (the map
 header, the keys, the device id, the run, the arrays' dtype and shape) and packs each message
-with one ``struct.Struct.pack`` call (under 1 us).
+with one ``struct.Struct.pack`` call (0.7 and 1.6 us hot, against 4.4 and 6.7).
 
 The bytes are an ordinary msgpack map, decoded by the same strict decoders as before
 (``messages.decode_sample`` / ``decode_feedback``) into the same map: integers are always packed
