@@ -4,8 +4,9 @@ Per scene, ``--episodes`` (5) episodes of ``--seconds`` (60) at 1 kHz are record
 running as its own process (``pathmod serve recorder``, live repair on, ``--repair-source``
 proxy by default): the scripted operator with collision feedback on walls, hook_rigid and the
 jointed arm arm_shelf (seeds 1..N). Each operator is its own ``pathmod teleop`` process, paced
-as that command paces it by default (realtime: SCHED_FIFO where permitted, the collector off,
-sleep then spin to each tick; not pinned, as three share 2 CPUs: recorder.operator_procs),
+as that command paces it by default (realtime: SCHED_FIFO where permitted, the collector off),
+except that it sleeps to each tick without spinning the last 200 us and is not pinned, as three
+share 2 CPUs (recorder.operator_procs: the spins starved the live worker),
 publishing over loopback zenoh, as a real session runs; the three scenes' operators record at
 the same time, so the recorder's live worker takes 3 kHz. (Stepped in one loop of this process,
 three operators with feedback kept no 1 kHz: 60 s recorded in 81-102 s.) Each operator's loop
@@ -82,8 +83,10 @@ def record(port, store, scenes, seeds, seconds, log):
     from .operator_procs import OperatorRun, run_operators
     out = {s: [] for s in scenes}
     for seed in seeds:
-        runs = [OperatorRun(name, f"bench-{name.replace('_', '-')}-{seed}", options=(("seed", seed), ("duration", seconds)))
-                for name in scenes]
+        # paced as teleop paces by default, but sleeping to each tick instead of spinning the
+        # last 200 us (OperatorRun.spin_us: three spins here starved the live worker)
+        runs = [OperatorRun(name, f"bench-{name.replace('_', '-')}-{seed}", options=(("seed", seed), ("duration", seconds)),
+                            spin_us=0) for name in scenes]
         t0 = time.monotonic()
         ops = run_operators(runs, port, store + "-operators", timeout=3 * seconds + 120)
         for name, run, op in zip(scenes, runs, ops):
@@ -189,7 +192,7 @@ def run(args) -> int:
     try:
         with recorder_bus(store, source) as port:
             log(f"streaming repair: {episodes} episode(s) x {seconds:g} s at 1 kHz per scene ({', '.join(scenes)}), "
-                f"one operator per scene at once, each its own `pathmod teleop` process (realtime pacing, feedback "
+                f"one operator per scene at once, each its own `pathmod teleop` process (realtime pacing, no spin, feedback "
                 f"on), the {source} stream repaired; recorder and its live worker in their own processes")
             record(port, store, scenes, [900], 1.0, lambda m: None)  # warm-up: the worker loads the scenes
             got = record(port, store, scenes, range(1, episodes + 1), seconds, log)

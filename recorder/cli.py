@@ -47,6 +47,8 @@ def cmd_teleop(args) -> int:
         raise CliError(str(e)) from None
     if args.realtime and args.cpu not in (None, -1) and args.cpu not in os.sched_getaffinity(0):
         raise CliError(f"--cpu {args.cpu}: not a CPU this process may use ({sorted(os.sched_getaffinity(0))})")
+    if not args.spin_us >= 0:
+        raise CliError(f"--spin-us must be 0 or more, got {args.spin_us:g}")
     stop, running = threading.Event(), threading.Event()
 
     def interrupt(*_):
@@ -69,7 +71,7 @@ def cmd_teleop(args) -> int:
             try:
                 teleop(session, dev, dev_id, args.prefix, stop, args.linger, history_seconds=args.history,
                        stats=stats, feedback=not args.no_feedback,
-                       realtime=RealtimeSettings(cpu=args.cpu) if args.realtime else None)
+                       realtime=RealtimeSettings(cpu=args.cpu, spin=args.spin_us * 1e-6) if args.realtime else None)
             except DeviceError as e:
                 raise CliError(str(e)) from None
     except KeyboardInterrupt:  # Ctrl-C (or SIGTERM) is how most sessions end
@@ -250,6 +252,9 @@ def register(sub, serve_sub) -> None:
     p.add_argument("--cpu", type=_cpu_arg, default=-1, metavar="N|any",
                    help="with --realtime: the CPU the loop is pinned to (default -1: the last one; 'any': not pinned, "
                         "as for several devices on one small machine)")
+    p.add_argument("--spin-us", type=float, default=200.0, metavar="US",
+                   help="with --realtime: spin on the clock the last US microseconds before each tick (default 200, "
+                        "20%% of a CPU at 1 kHz; 0: sleep only, for several devices sharing a small machine)")
     p.add_argument("--stats-json", metavar="FILE", help="when the session ends, write its numbers there as JSON "
                    "(samples, published, ticks, seconds, rate_hz, late_ticks: ticks started over one period late, realtime)")
     _zargs(p)

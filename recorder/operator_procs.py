@@ -38,6 +38,11 @@ class OperatorRun:
     #: last CPU, which suits one device per machine; several operators sharing a 2-core machine
     #: would stack their spin-waits (200 us a tick each) on that one CPU
     cpu: str = "any"
+    #: microseconds the paced loop spins before each tick (teleop's default: 200, 20% of a CPU
+    #: at 1 kHz, which on a real set-up is the operator's own machine's; three operators
+    #: spinning on this 2-CPU machine starved the recorder's live worker: hook_rigid's repaired
+    #: path ready 3.9 s after stop, the arm's 12.8 s). 0: sleep to each tick, still SCHED_FIFO
+    spin_us: float = 200.0
     #: seconds the process keeps serving its history after the device is done
     linger: float = 0.5
     #: seconds of samples the process keeps for a recorder that missed some
@@ -48,7 +53,7 @@ def _command(run: OperatorRun, port: int, stats_json: str) -> list[str]:
     cmd = [sys.executable, "-m", "pathmod.cli", "teleop", "--device", run.device, "--scene", run.scene,
            "--device-id", run.device_id, "--linger", str(run.linger), "--history", str(run.history),
            "--stats-json", stats_json,
-           "--realtime" if run.realtime else "--no-realtime", "--cpu", str(run.cpu),
+           "--realtime" if run.realtime else "--no-realtime", "--cpu", str(run.cpu), "--spin-us", str(run.spin_us),
            "-m", "client", "-e", f"tcp/127.0.0.1:{port}", "--no-multicast-scouting"]
     if not run.feedback:
         cmd.append("--no-feedback")

@@ -63,6 +63,7 @@ def test_every_config_field_is_a_teleop_option():
     (["--device", "scripted", "--duration", "0"], "duration must be positive"),
     (["--device", "spacemouse", "--deadzone", "1.5"], "deadzone must be in [0, 1)"),
     (["--device", "scripted", "--cpu", "4096"], "--cpu 4096: not a CPU this process may use"),
+    (["--device", "scripted", "--spin-us", "-1"], "--spin-us must be 0 or more"),
 ])
 def test_bad_device_options_are_one_clear_line(capsys, argv, message):
     assert main(["teleop", "--scene", "walls", *argv]) == 2  # refused before any zenoh session opens
