@@ -12,12 +12,13 @@ history replay.
 
 Each device is its own ``pathmod teleop`` process (recorder.operator_procs), with its own zenoh
 session, as operators run them; the router runs in this process, the recorder as a subprocess
-(``pathmod serve recorder``). The devices play their planned motion and sleep to each tick:
-``--device-realtime`` paces them as ``pathmod teleop`` does by default, which spins the last
-200 us before each tick, 1.6 of a 2-CPU machine for eight; ``--device-feedback`` simulates each
-operator tick by tick against the collision feedback, 150-300 us a tick, more than 2 CPUs for
-eight (the loop-rate row then says the rate the slowest device achieved, the load actually
-offered). What each device had sent by the kill is read from the publish stamps in the
+(``pathmod serve recorder``). The devices play their planned motion, paced as ``pathmod teleop``
+paces them by default (SCHED_FIFO, memory locked, the collector off; ``--no-device-realtime``:
+plain sleeps) except that they sleep to each tick: teleop's spin over the last 200 us before each
+tick would be 1.6 of a 2-CPU machine for eight. ``--device-feedback`` simulates each operator
+tick by tick against the collision feedback, 150-300 us a tick, more than 2 CPUs for eight (the
+loop-rate row then says the rate the slowest device achieved, the load actually offered).
+What each device had sent by the kill is read from the publish stamps in the
 finished files (CLOCK_MONOTONIC, shared by the processes), which the replay completed.
 
 The floor: this machine's virtual CPUs stall for tens of milliseconds a few times a second
@@ -177,21 +178,22 @@ def published_by(read: tuple[dict, dict], t_ns: int) -> dict[str, int]:
     return {dev: 1 + max((q for q, t in have.items() if t <= t_ns), default=-1) for dev, have in read[0].items()}
 
 
-def _operators(n, seconds, rate, feedback=False, realtime=False):
+def _operators(n, seconds, rate, feedback=False, realtime=True):
     """``n`` scripted operators, each its own ``pathmod teleop`` process (recorder.operator_procs).
     Without feedback (the default) each plays its planned motion, simulated when it opens. Their
-    loops sleep to each tick (``realtime`` False, ``--no-realtime``): teleop's default pacing
-    spins the last 200 us before each tick, which for eight loops is 1.6 of this machine's 2
-    CPUs; with feedback each operator is also simulated tick by tick against the collision
-    feedback, 150-300 us a tick, more than the 2 CPUs for eight (the rate row says what was offered)."""
+    loops are paced as teleop paces them by default (``realtime``: SCHED_FIFO where permitted,
+    memory locked, the collector off) but sleep to each tick: teleop's spin over the last 200 us
+    before each tick would be 1.6 of this machine's 2 CPUs for eight. With feedback each
+    operator is also simulated tick by tick against the collision feedback, 150-300 us a tick,
+    more than the 2 CPUs for eight (the rate row says what was offered)."""
     from .operator_procs import OperatorRun
     return [OperatorRun("walls" if i % 2 == 0 else "hook_rigid", f"bench-{i}",
                         options=(("seed", i), ("duration", seconds), ("rate_hz", rate)), feedback=feedback,
-                        realtime=realtime, linger=3.0, history=max(60.0, seconds)) for i in range(n)]
+                        realtime=realtime, spin_us=0, linger=3.0, history=max(60.0, seconds)) for i in range(n)]
 
 
 def _phase(session, port, store, n, seconds, rate, flush, kill_at=None, each_batch=True, floor=False, nice=0,
-           live=True, feedback=False, realtime=False):
+           live=True, feedback=False, realtime=True):
     from services.keys import Keys
     from .client import status
     from .operator_procs import run_operators
@@ -287,7 +289,7 @@ def run(args) -> int:
     nice = getattr(args, "recorder_nice", -10)
     live = getattr(args, "recorder_live_repair", True)
     feedback = getattr(args, "device_feedback", False)
-    realtime = getattr(args, "device_realtime", False)
+    realtime = getattr(args, "device_realtime", True)
     tmp = tempfile.mkdtemp(prefix="pathmod-bench-recorder-")
     port = free_port()
     out = {"devices": n, "seconds": seconds, "rate_hz": rate, "flush_interval_s": flush, "write_each_batch": each_batch,
@@ -350,7 +352,7 @@ def run(args) -> int:
     load1 = os.getloadavg()[0]
     out["load_average_after"] = load1
     print(f"recorder benchmark: {n} scripted devices, each its own `pathmod teleop` process (feedback "
-          f"{'on' if feedback else 'off'}, {'realtime pacing' if realtime else 'plain sleeps'}) x {rate:g} Hz for "
+          f"{'on' if feedback else 'off'}, {'realtime pacing, no spin' if realtime else 'plain sleeps'}) x {rate:g} Hz for "
           f"{seconds:g} s into one recorder (flush interval {flush * 1000:g} ms, write each batch {'on' if each_batch else 'off'}, recorder at nice "
           f"{load['recorder_nice']}{'' if load['recorder_nice'] == nice else f', asked {nice}'}); machine: {os.cpu_count()} cores, load average {out['load_average_start']:.1f} at the start, {load1:.1f} at the end")
     w = max(len(r[0]) for r in rows) + 2
