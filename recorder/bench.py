@@ -12,12 +12,15 @@ history replay.
 
 Each device is its own ``pathmod teleop`` process (recorder.operator_procs), with its own zenoh
 session, as operators run them; the router runs in this process, the recorder as a subprocess
-(``pathmod serve recorder``). The devices play their planned motion, paced as ``pathmod teleop``
-paces them by default (SCHED_FIFO, memory locked, the collector off; ``--no-device-realtime``:
-plain sleeps) except that they sleep to each tick: teleop's spin over the last 200 us before each
-tick would be 1.6 of a 2-CPU machine for eight. ``--device-feedback`` simulates each operator
-tick by tick against the collision feedback, 150-300 us a tick, more than 2 CPUs for eight (the
-loop-rate row then says the rate the slowest device achieved, the load actually offered).
+(``pathmod serve recorder``). The devices play their planned motion and sleep to each tick
+(``--no-realtime``). ``--device-realtime`` paces them as ``pathmod teleop`` does by default
+(SCHED_FIFO, memory locked, the collector off), less its spin over the last 200 us before each
+tick (1.6 of a 2-CPU machine for eight): their ticks then keep time (0.7% late against 18%),
+but eight SCHED_FIFO loops on 2 CPUs delay the recorder's and the floor subscriber's receiving
+threads (p99 145-174 ms against 12 ms), so the table would measure that instead of the recorder.
+``--device-feedback`` simulates each operator tick by tick against the collision feedback,
+150-300 us a tick, more than 2 CPUs for eight (the loop-rate row then says the rate the slowest
+device achieved, the load actually offered).
 What each device had sent by the kill is read from the publish stamps in the
 finished files (CLOCK_MONOTONIC, shared by the processes), which the replay completed.
 
@@ -178,14 +181,11 @@ def published_by(read: tuple[dict, dict], t_ns: int) -> dict[str, int]:
     return {dev: 1 + max((q for q, t in have.items() if t <= t_ns), default=-1) for dev, have in read[0].items()}
 
 
-def _operators(n, seconds, rate, feedback=False, realtime=True):
+def _operators(n, seconds, rate, feedback=False, realtime=False):
     """``n`` scripted operators, each its own ``pathmod teleop`` process (recorder.operator_procs).
-    Without feedback (the default) each plays its planned motion, simulated when it opens. Their
-    loops are paced as teleop paces them by default (``realtime``: SCHED_FIFO where permitted,
-    memory locked, the collector off) but sleep to each tick: teleop's spin over the last 200 us
-    before each tick would be 1.6 of this machine's 2 CPUs for eight. With feedback each
-    operator is also simulated tick by tick against the collision feedback, 150-300 us a tick,
-    more than the 2 CPUs for eight (the rate row says what was offered)."""
+    Without feedback (the default) each plays its planned motion, simulated when it opens, and
+    sleeps to each tick; ``realtime``: paced as teleop paces by default, without the spin (the
+    module docstring says why both are off by default)."""
     from .operator_procs import OperatorRun
     return [OperatorRun("walls" if i % 2 == 0 else "hook_rigid", f"bench-{i}",
                         options=(("seed", i), ("duration", seconds), ("rate_hz", rate)), feedback=feedback,
@@ -193,7 +193,7 @@ def _operators(n, seconds, rate, feedback=False, realtime=True):
 
 
 def _phase(session, port, store, n, seconds, rate, flush, kill_at=None, each_batch=True, floor=False, nice=0,
-           live=True, feedback=False, realtime=True):
+           live=True, feedback=False, realtime=False):
     from services.keys import Keys
     from .client import status
     from .operator_procs import run_operators
@@ -289,7 +289,7 @@ def run(args) -> int:
     nice = getattr(args, "recorder_nice", -10)
     live = getattr(args, "recorder_live_repair", True)
     feedback = getattr(args, "device_feedback", False)
-    realtime = getattr(args, "device_realtime", True)
+    realtime = getattr(args, "device_realtime", False)
     tmp = tempfile.mkdtemp(prefix="pathmod-bench-recorder-")
     port = free_port()
     out = {"devices": n, "seconds": seconds, "rate_hz": rate, "flush_interval_s": flush, "write_each_batch": each_batch,

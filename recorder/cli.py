@@ -320,10 +320,12 @@ def register(sub, serve_sub) -> None:
                        help="recorder: the scripted devices run the collision feedback (default: off, their planned "
                             "motion: eight operators simulated against the feedback at 1 kHz, 150-300 us a tick each, "
                             "need more than 2 CPUs)")
-        g.add_argument("--device-realtime", action=argparse.BooleanOptionalAction, default=True,
+        g.add_argument("--device-realtime", action=argparse.BooleanOptionalAction, default=False,
                        help="recorder: pace each device process as `pathmod teleop` does by default, SCHED_FIFO where "
-                            "permitted, but sleeping to each tick (default: on; teleop's 200 us spin before each tick "
-                            "would be 1.6 of 2 CPUs for eight; off: plain sleeps)")
+                            "permitted, but sleeping to each tick (teleop's 200 us spin would be 1.6 of 2 CPUs for "
+                            "eight); default: off, plain sleeps: eight SCHED_FIFO loops on 2 CPUs delay the recorder's "
+                            "and the floor's receiving threads (p99 145-174 ms against 12 ms), so the table would "
+                            "measure them instead of the recorder")
         g.add_argument("--no-kill", action="store_true", help="recorder: skip the kill -9 phase")
         g.add_argument("--flush-interval", type=float, default=0.005, help="recorder: the recorder's --flush-interval")
         g.add_argument("--no-floor", action="store_true", help="recorder: skip the bare-subscriber floor measurement")
