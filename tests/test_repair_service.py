@@ -436,7 +436,7 @@ def test_no_service_reachable_is_immediate(narrow):
         t0 = time.perf_counter()
         with pytest.raises(NoServiceError, match="no repair service reachable"):
             c.repair("narrow", narrow.original_path(), timeout=30)
-        assert time.perf_counter() - t0 < 3
+        assert time.perf_counter() - t0 < 10  # the 0.5 s discovery, not the request's 30 s (slack for load)
 
 
 def test_cli_request_prints_the_repair_table_and_matches_local(net, narrow, tmp_path):

@@ -17,6 +17,12 @@ from pathmod.streaming import StreamingRepairer, StreamingSettings, stream_repai
 from pathmod.standard_parts import strict_path
 
 
+# finish's polish stops at ``finish_budget`` (0.5 s), a safety net that a loaded 2-core machine
+# nears (walls' finish took up to 0.45 s beside two busy loops): the same-path tests lift it, as
+# a path that depends on the machine's speed is not what they are about
+UNCUT = 60.0
+
+
 def dense(scene, q: np.ndarray, n: int) -> np.ndarray:
     """About ``n`` nodes evenly spaced along the polyline ``q`` (a densely sampled device)."""
     return resample(q, scene.space, arc_lengths(q, scene.space)[-1] / (n - 1))
@@ -63,8 +69,8 @@ def test_streaming_agrees_with_batch_on_a_scripted_recording():
 def test_same_seed_same_path_however_the_stream_is_cut():
     scene = load_scene("walls")
     q = dense(scene, scene.original_path().states, 3000)
-    a = stream_repair(scene, q, StreamingSettings(seed=5), batch=1000)
-    b = stream_repair(scene, q, StreamingSettings(seed=5), batch=7)
+    a = stream_repair(scene, q, StreamingSettings(seed=5, finish_budget=UNCUT), batch=1000)
+    b = stream_repair(scene, q, StreamingSettings(seed=5, finish_budget=UNCUT), batch=7)
     assert np.array_equal(a.path.states, b.path.states)
     assert [(s["lo"], s["hi"], s["to"]) for s in a.stretches] == [(s["lo"], s["hi"], s["to"]) for s in b.stretches]
 
@@ -242,10 +248,10 @@ def test_streaming_on_a_jointed_arm_is_no_longer_than_batch(arm_recording):
 
 def test_the_prefix_polish_runs_while_recording_and_is_cut_independent(arm_recording):
     scene, q = arm_recording
-    rep = StreamingRepairer(scene, StreamingSettings(seed=4))
+    rep = StreamingRepairer(scene, StreamingSettings(seed=4, finish_budget=UNCUT))
     for i in range(0, len(q), 333):
         rep.extend(q[i:i + 333])
     assert rep._puller.stats["prefix_polishes"] >= 2  # before finish: the work left at stop is the tail
     a = rep.finish()
-    b = stream_repair(scene, q, StreamingSettings(seed=4), batch=17)
+    b = stream_repair(scene, q, StreamingSettings(seed=4, finish_budget=UNCUT), batch=17)
     assert np.array_equal(a.path.states, b.path.states)
