@@ -70,6 +70,7 @@ import numpy as np
 
 from .validity.mujoco_checker import collision_model
 from .validity.motion import STRICT_FACTOR
+from .validity.pairs import allowed_pairs
 
 
 @dataclass(frozen=True)
@@ -281,15 +282,12 @@ class Feedback:
         m, d = self.model, self._dg
         mujoco.mj_kinematics(m, d)
         agent, world = np.flatnonzero(self._is_agent), np.flatnonzero(~self._is_agent)
-        ct, ca = m.geom_contype, m.geom_conaffinity
-        allowed = ((ct[agent][:, None] & ca[world][None, :]) | (ct[world][None, :] & ca[agent][:, None])) != 0
-        for p in range(m.npair):  # explicit pairs bypass the bit filters
-            for a_, w_ in ((m.pair_geom1[p], m.pair_geom2[p]), (m.pair_geom2[p], m.pair_geom1[p])):
-                ia, iw = np.flatnonzero(agent == a_), np.flatnonzero(world == w_)
-                if len(ia) and len(iw):
-                    allowed[ia[0], iw[0]] = True
-        ia, iw = np.nonzero(allowed)
-        pa, pw = agent[ia], world[iw]
+        # the checker's own pairs (validity/pairs.py): contact bits alone also paired a link with
+        # its parent body (the Jaco's link_1 and ring_1 with the base, always touching), so the
+        # distance read 0 and the proxy was held where the checker says free
+        pairs = sorted(allowed_pairs(m, agent, world))
+        pa = np.array([a for a, _ in pairs], dtype=int)
+        pw = np.array([w for _, w in pairs], dtype=int)
         centers, halves = np.zeros((len(pw), 3)), np.zeros((len(pw), 3))
         for k, g in enumerate(pw):
             R = d.geom_xmat[g].reshape(3, 3)

@@ -291,6 +291,30 @@ def test_distance_matches_mujoco_geom_distance(name):
     assert compared > 20
 
 
+@pytest.mark.parametrize("name", ["jaco_shelf", "pusher_table"])
+def test_distance_is_the_checkers_on_models_nobody_here_wrote(name):
+    """The distance is measured over the pairs the checker tests (validity/pairs.py): on the
+    Jaco, contact bits alone also paired link_1 and ring_1 with the base they hang from (always
+    touching), and the distance read 0 at the start, 0.075 from anything the checker sees."""
+    scene = load_scene(name)
+    fb, checker = Feedback(scene), scene.checker()
+    assert checker.supports_distance
+    device = dense(scene, scene.original_path().states, 0.2 * scene.resolution)
+    compared = beyond = 0
+    for q in device[::11]:
+        r = fb.step(q)
+        best = float(checker.distance(r.proxy))
+        if best < fb.margin - 1e-6:
+            assert r.distance == pytest.approx(max(best, 0.0), abs=1e-5)
+            compared += 1
+        elif best > fb.margin + 1e-6:
+            assert r.distance == math.inf
+            beyond += 1
+    assert beyond > 10
+    r = Feedback(scene).step(scene.start)
+    assert (r.distance == math.inf) == (float(checker.distance(scene.start)) > fb.margin)
+
+
 @pytest.mark.parametrize("name", ["arm_shelf", "hook_rigid"])
 def test_gradient_is_how_fast_the_distance_grows(name):
     """Within the margin, ``gradient`` is the nearest distance's derivative over the proxy's
