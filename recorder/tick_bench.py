@@ -7,7 +7,7 @@ rounds) in a process of its own (recorder/tick_measure.py), publishing to a zeno
 another process that subscribes to the samples and the feedback, as a recorder and a viewer
 would. The table gives per phase p50/p99/max, the share of frames whose step ended after its
 1 ms deadline, and the floor: a bare loop paced the same way on the same CPU at the same time
-(``pathmod.bench.feedback.spawn_floor``, as ``pathmod bench feedback`` runs it), whose misses
+(``pathmod.bench.feedback.start_floor``, as ``pathmod bench feedback`` runs it), whose misses
 are the host's, so the step's own share is the difference. It also checks that the router
 received every sample the channels published (congestion control BLOCK).
 
@@ -32,7 +32,7 @@ import time
 
 import numpy as np
 
-from pathmod.bench.feedback import misses, read_floor, shared_with_floor, spawn_floor
+from pathmod.bench.feedback import misses, read_floor, release_floor, shared_with_floor, start_floor
 from services.procs import ROOT, child_env, free_port
 
 from . import tick_measure
@@ -89,8 +89,9 @@ def run_once(folder: str, scene: str, frames: int, seed: int, settings, tmp: str
                 f"runpy.run_path({tick_measure.__file__!r}, run_name='__main__')")
         meas = _start([sys.executable, "-c", code, scene, str(port), str(frames), str(seed), meas_out,
                        json.dumps(dataclasses.asdict(settings))], folder, dict(os.environ, PYTHONPATH=folder))
-        t0 = time.perf_counter() + 1.5  # the floor's process starts in well under that
-        floor = spawn_floor(t0, frames, floor_out, settings)
+        floor = start_floor(frames, floor_out, settings)
+        t0 = time.perf_counter() + 0.2  # both are ready: only their loops' setup comes before it
+        release_floor(floor, t0)
         meas.stdin.write(f"{t0!r}\n")
         meas.stdin.close()
         if meas.wait(timeout=frames * PERIOD * 3 + 120) != 0:

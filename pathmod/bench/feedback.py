@@ -81,23 +81,30 @@ def paced(loop, frames: int, work=None, offset: float = 0.0) -> dict:
 
 
 def misses(woke: np.ndarray, cost: np.ndarray) -> dict:
+    if len(woke) == 0:  # a loop that ran no frame (it started after its last tick): nothing to count
+        return {"missed": 0, "missed_share": 0.0, "missed_woke_late": 0, "woke_p99_us": float("nan"),
+                "woke_max_us": float("nan"), "stalls": 0, "stalled_ms": 0.0}
     late = woke + cost > PERIOD  # finished after the next tick
     woke_late = woke > 0.5 * PERIOD  # started half a period late: the process was not running
     # a stall: a run of frames that woke late (after one, the loop catches up: each frame of the
     # run starts late); its length is its first frame's lateness
     starts = woke_late & ~np.r_[False, woke_late[:-1]]
-    return {"missed": int(late.sum()), "missed_share": float(late.mean()) if len(late) else 0.0,
+    return {"missed": int(late.sum()), "missed_share": float(late.mean()),
             "missed_woke_late": int((late & woke_late).sum()), "woke_p99_us": float(np.percentile(woke, 99) * 1e6),
             "woke_max_us": float(woke.max() * 1e6), "stalls": int(starts.sum()),
             "stalled_ms": float(woke[starts].sum() * 1e3)}
 
 
-def floor_main(t0: float, frames: int, out: str, settings: dict) -> None:
+def floor_main(t0: float | None, frames: int, out: str, settings: dict) -> None:
     """The floor (``python -m pathmod.bench.feedback floor T0 FRAMES OUT SETTINGS``): a bare
     loop with the step loop's CPU and pacing, half a period after its ticks, at the same time;
     its misses are the host's. ``missed_frames``: the frame numbers it missed (frame k's tick is
-    half a period after the step's frame k)."""
+    half a period after the step's frame k). T0 ``-``: print ``ready`` once started, then read
+    T0 from stdin (``start_floor``), so a slow start cannot eat the frames."""
     from ..realtime import RealtimeLoop, RealtimeSettings, steal_seconds
+    if t0 is None:
+        print("ready", flush=True)
+        t0 = float(sys.stdin.readline())
     with RealtimeLoop(PERIOD, RealtimeSettings(**settings), t0=t0 if t0 > 0 else None) as loop:  # 0: when ready
         cpu = loop.granted.get("cpu")
         steal = steal_seconds(cpu)
@@ -114,17 +121,39 @@ def _delta_ms(a, b):
     return None if a is None or b is None else round((b - a) * 1e3)
 
 
-def spawn_floor(t0: float, frames: int, out: str, settings, below: bool = True) -> subprocess.Popen:
-    """Start the floor's process (``floor_main``): ``frames`` ticks from ``t0`` (0: when ready),
-    writing its JSON to ``out``; ``read_floor`` waits for it. Also used by ``pathmod bench tick``."""
+def spawn_floor(t0: float | None, frames: int, out: str, settings, below: bool = True) -> subprocess.Popen:
+    """Start the floor's process (``floor_main``): ``frames`` ticks from ``t0`` (0: when ready;
+    None: the handshake of ``start_floor``), writing its JSON to ``out``; ``read_floor`` waits
+    for it."""
     env = dict(os.environ)
     root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     # ``below``: one priority below the step's loop, so that on the shared CPU the floor never
     # delays the step (after a stall, while both catch up, the step's loop goes first)
     floor = dataclasses.replace(settings, priority=settings.priority - 1) if below and settings.priority > 1 else settings
-    return subprocess.Popen([sys.executable, "-m", "pathmod.bench.feedback", "floor", repr(t0), str(frames), out,
-                             json.dumps(dataclasses.asdict(floor))], env=env)
+    handshake = t0 is None
+    return subprocess.Popen([sys.executable, "-m", "pathmod.bench.feedback", "floor", "-" if handshake else repr(t0),
+                             str(frames), out, json.dumps(dataclasses.asdict(floor))], env=env,
+                            stdin=subprocess.PIPE if handshake else None,
+                            stdout=subprocess.PIPE if handshake else None, text=handshake)
+
+
+def start_floor(frames: int, out: str, settings, below: bool = True) -> subprocess.Popen:
+    """A concurrent floor's process, started and waiting for its T0 (``release_floor``): the
+    caller picks T0 once every loop is ready, so none loses frames to a slow start (a fixed
+    head start did under load: the floor ran 0 frames). Used by ``pathmod bench tick`` too."""
+    child = spawn_floor(None, frames, out, settings, below)
+    line = child.stdout.readline()
+    if line.strip() != "ready":
+        child.kill()
+        raise RuntimeError(f"the floor's process did not start (it said {line!r}, exit {child.wait()})")
+    return child
+
+
+def release_floor(child: subprocess.Popen, t0: float) -> None:
+    """Give a floor from ``start_floor`` its first tick's time (``time.perf_counter`` seconds)."""
+    child.stdin.write(f"{t0!r}\n")
+    child.stdin.close()
 
 
 def read_floor(child: subprocess.Popen, out: str, seconds: float) -> dict:
@@ -183,8 +212,10 @@ def run_scene(name: str, seconds: float, seed: int = 0, settings=None, floor: st
 
     before = run_floor(seconds / 2, settings) if floor == "apart" else None
     tmp = tempfile.mkdtemp(prefix="pathmod-floor-")
-    t0 = time.perf_counter() + 2.0  # time for the floor process to start
-    child = spawn_floor(t0, frames, os.path.join(tmp, "floor.json"), settings) if floor == "concurrent" else None
+    child = start_floor(frames, os.path.join(tmp, "floor.json"), settings) if floor == "concurrent" else None
+    t0 = time.perf_counter() + 0.2  # both loops' setup (scheduling, memory lock) comes before it
+    if child is not None:
+        release_floor(child, t0)
     try:
         with RealtimeLoop(PERIOD, settings, t0=t0) as loop:
             cpu = loop.granted.get("cpu")
@@ -281,7 +312,8 @@ def run_cost(args, extra: dict | None = None) -> int:
 
 if __name__ == "__main__":  # the floor's process (see floor_main)
     if len(sys.argv) == 6 and sys.argv[1] == "floor":
-        floor_main(float(sys.argv[2]), int(sys.argv[3]), sys.argv[4], json.loads(sys.argv[5]))
+        floor_main(None if sys.argv[2] == "-" else float(sys.argv[2]), int(sys.argv[3]), sys.argv[4],
+                   json.loads(sys.argv[5]))
     else:
         sys.exit("usage: python -m pathmod.bench.feedback floor T0 FRAMES OUT.json SETTINGS_JSON "
                  "(run by `pathmod bench feedback`)")
