@@ -97,6 +97,9 @@ class StreamingSettings:
         that passed an opening with the body turned (the recording's turn) keeps it; the chord's
         repair passes it the short way (OMPL.app Easy: seeds at 1.2-1.7x batch come to 0.7-1.0x).
         A path already about straight (walls' original: 1.7% over) is not worth the repair.
+        The chord's repair need not follow the recording: where an obstacle could be passed on
+        either side, it may take the other side than the operator did (None keeps the recorded
+        route, as batch repair does).
     finish_budget: seconds for ``finish``'s polishing and post-processing: a safety net (the
         work is bounded by ``finish_window`` and the last edges; results do not depend on the
         machine's speed unless it runs out). The tail repair and the strict check are not cut; the

@@ -46,7 +46,9 @@ LABELS = {"read": "read", "feel": "feedback + feel", "encode": "encode", "puts":
 
 def sink_main(port: int, out: str) -> None:
     """The router the channels publish to (``python -m recorder.tick_bench sink PORT OUT``),
-    subscribed to their samples and feedback; on SIGTERM writes the counts to ``out``."""
+    subscribed to their samples and feedback. Once told on stdin how many samples were
+    published, it waits (at most 30 s) until it has them all, then writes the counts to ``out``
+    (SIGTERM: at once): a fixed wait lost the last samples' delivery race under load."""
     import zenoh
 
     from services.keys import Keys
@@ -62,7 +64,11 @@ def sink_main(port: int, out: str) -> None:
     with zenoh.open(loopback_config(port, listen=True, mode="router")) as session:
         subs = [session.declare_subscriber(Keys().teleop_all(leaf), count(leaf)) for leaf in got]
         print("ready", flush=True)
-        stop.wait()
+        line = sys.stdin.readline()
+        want = int(line) if line.strip() else 0
+        deadline = time.monotonic() + 30.0
+        while got["state"] < want and time.monotonic() < deadline and not stop.is_set():
+            stop.wait(0.01)
         for s in subs:
             s.undeclare()
     with open(out, "w") as f:
@@ -97,9 +103,10 @@ def run_once(folder: str, scene: str, frames: int, seed: int, settings, tmp: str
         if meas.wait(timeout=frames * PERIOD * 3 + 120) != 0:
             raise RuntimeError(f"measuring {scene} in {folder} failed (exit {meas.returncode})")
         fl = read_floor(floor, floor_out, frames * PERIOD)
-        time.sleep(0.3)  # the last samples reach the router
-        sink.send_signal(signal.SIGTERM)
-        sink.wait(timeout=30)
+        with np.load(meas_out) as z:
+            sink.stdin.write(f"{int(z['published'])}\n")  # it waits until it has them all
+        sink.stdin.close()
+        sink.wait(timeout=60)
         with open(sink_out) as f:
             got = json.load(f)
     finally:
