@@ -56,6 +56,20 @@ def _summary(rec, store: str, device: str, timeout: float = 120.0) -> dict:
     return s
 
 
+def _silent_device(proc, link, links, rec) -> str:
+    """What a device not heard again after a partition was doing (a failure's message)."""
+    parts = [f"router: {links.lost} links lost, {links.reconnects} regained; recorder: {dict(rec.counters)}"]
+    if proc.poll() is None:
+        parts.append("the device process is alive")
+        if link:
+            r = subprocess.run(["ip", "netns", "exec", link.ns, "ss", "-tnoi"], capture_output=True, text=True)
+            parts.append(f"its sockets: {r.stdout.strip()}")
+        proc.kill()
+    out, err = proc.communicate(timeout=30)
+    parts.append(f"device exit {proc.returncode}; stdout: {out[-1000:]!r}; stderr: {err[-3000:]!r}")
+    return "\n".join(parts)
+
+
 def partition_episode(store: str, kind: str = "netns", hold: float = 10.0, before: float = 2.0,
                       after: float = 4.0, resume_timeout: float = 5.0) -> dict:
     """One device episode with a ``hold``-second partition ``before`` s in (see the module doc).
@@ -103,8 +117,11 @@ def partition_episode(store: str, kind: str = "netns", hold: float = 10.0, befor
                 else:
                     relay.release()
                 t_heal = time.monotonic()
-                n = rec.counters["received"]
-                _wait(lambda: rec.counters["received"] > n, 60, "the device to be heard again")
+                # heard again: a live sample, or (the route ended while cut off) its history fetched
+                n, m = rec.counters["received"], rec.counters["stored"]
+                if not wait_until(lambda: rec.counters["received"] > n or rec.counters["stored"] > m, 60, 0.005):
+                    raise TimeoutError("timed out waiting for the device to be heard again: "
+                                       + _silent_device(proc, link, links, rec))
                 back = time.monotonic() - t_heal
                 out, err = proc.communicate(timeout=before + hold + after + 120)
                 sent = samples_sent(out, device)

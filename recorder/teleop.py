@@ -213,6 +213,11 @@ def run_loop(channels: list[DeviceChannel], rate_hz: float, stop: threading.Even
     end = time.monotonic() + linger
     while time.monotonic() < end and not stop.is_set():
         time.sleep(0.02)
+        # and again each second: one put while the link was down is gone, and a recorder that hears
+        # the device again only now (a partition healed after the route ended) must learn the tail
+        for c in channels:
+            if time.monotonic() - c._last_info > 1.0:
+                c._heartbeat()
     return stats
 
 

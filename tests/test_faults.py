@@ -139,3 +139,14 @@ def test_a_partition_through_a_relay_loses_nothing(tmp_path, kind):
     _assert_whole(r)
     if kind == "relay-drop":
         assert r["recovered"] > 0, r  # what was in flight when the connection was reset came from history
+
+
+def test_a_route_that_ends_while_cut_off_loses_nothing(tmp_path):
+    """The device's route ends 1 s before the connection is reset (what a late heal does to the
+    namespace test on a loaded machine: `ip link set up` waits for the kernel's rtnl lock while a
+    namespace is deleted): its end-of-route heartbeat died with the connection, so only the
+    heartbeats it repeats while lingering tell the recorder, once reconnected, which tail to fetch."""
+    from recorder.faults_bench import partition_episode
+    r = partition_episode(str(tmp_path), "relay-drop", hold=3.0, before=1.0, after=-1.0)
+    _assert_whole(r)
+    assert r["recovered"] > 0, r
