@@ -68,6 +68,11 @@ class NetnsLink:
                     break
                 except NetnsError:
                     continue
+            # while the link is down its connected route goes, and packets for the guest would
+            # take the default route off this machine: a blackhole behind it keeps them here
+            self._net = f"10.{b}.{c}.{d}/30"
+            _ip("route", "add", "blackhole", self._net, "metric", "4000")
+            self._made.append("route")
             _ip("link", "set", self.outer, "up")
             _ip("addr", "add", f"{self.guest}/30", "dev", self.inner, ns=self.ns)
             _ip("link", "set", self.inner, "up", ns=self.ns)
@@ -89,7 +94,8 @@ class NetnsLink:
     def close(self) -> None:
         for what in reversed(self._made):
             try:
-                _ip(*(("link", "del", self.outer) if what == "veth" else ("netns", "del", self.ns)))
+                _ip(*{"veth": ("link", "del", self.outer), "ns": ("netns", "del", self.ns),
+                       "route": ("route", "del", "blackhole", self._net, "metric", "4000")}[what])
             except (NetnsError, subprocess.TimeoutExpired):
                 pass  # deleting the namespace deletes the veth's other end too
         self._made = []

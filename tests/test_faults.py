@@ -122,6 +122,33 @@ def test_a_10s_partition_in_a_network_namespace_loses_nothing(tmp_path):
           f"{r['recovered']} samples from history")
 
 
+def test_a_cut_link_keeps_its_packets_on_this_machine():
+    """While the veth is down its connected route is gone: without the blackhole behind it, the
+    kernel routed packets for the namespace's address out of eth0 to the default gateway."""
+    import subprocess
+
+    from services.faults import NetnsError, NetnsLink
+    try:
+        link = NetnsLink()
+    except NetnsError as e:
+        pytest.skip(f"no network namespace here ({e})")
+
+    def route():
+        r = subprocess.run(["ip", "route", "get", link.guest], capture_output=True, text=True)
+        return r.returncode, r.stdout
+    with link:
+        code, out = route()
+        assert code == 0 and link.outer in out
+        link.cut()
+        code, out = route()
+        assert code != 0 or ("via" not in out and link.outer not in out), out  # blackhole: EINVAL
+        link.heal()
+        code, out = route()
+        assert code == 0 and link.outer in out
+    routes = subprocess.run(["ip", "route"], capture_output=True, text=True).stdout
+    assert link._net.split("/")[0] not in routes  # closing takes the blackhole away too
+
+
 @pytest.mark.parametrize("kind", ["relay-resume", "relay-drop"])
 def test_a_partition_through_a_relay_loses_nothing(tmp_path, kind):
     """Where namespaces are not permitted too: a TCP relay between the device and the router stops
