@@ -6,11 +6,11 @@ FROM python:3.11-slim
 # MuJoCo's wheel needs no GL for collision checking; libgomp is not needed either.
 ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1
 WORKDIR /opt/pathmod
-COPY pyproject.toml README.md ./
+COPY pyproject.toml README.md constraints.txt ./
 COPY pathmod ./pathmod
 COPY services ./services
 COPY recorder ./recorder
-RUN pip install . && useradd --create-home pathmod
+RUN pip install -c constraints.txt . && useradd --create-home pathmod
 USER pathmod
 WORKDIR /home/pathmod
 # owned by pathmod, so the compose file's named volumes mounted here start writable by it

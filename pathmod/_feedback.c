@@ -469,3 +469,20 @@ int pathmod_feedback_step(const mjModel* m, mjData* d, mjData* dg, const fb_cfg*
   }
   return 0;
 }
+
+#include "_layout.h"
+PM_LAYOUT_BEGIN(pathmod_feedback_layout)
+  PM_SIZE(fb_cfg), PM_FIELD(fb_cfg, ndof), PM_FIELD(fb_cfg, nbound), PM_FIELD(fb_cfg, se3),
+  PM_FIELD(fb_cfg, quat_adr), PM_FIELD(fb_cfg, max_searches), PM_FIELD(fb_cfg, bisect_steps),
+  PM_FIELD(fb_cfg, pgs_sweeps), PM_FIELD(fb_cfg, npair), PM_FIELD(fb_cfg, rot_weight),
+  PM_FIELD(fb_cfg, substep), PM_FIELD(fb_cfg, max_travel), PM_FIELD(fb_cfg, margin), PM_FIELD(fb_cfg, skin),
+  PM_FIELD(fb_cfg, touch), PM_FIELD(fb_cfg, dofs), PM_FIELD(fb_cfg, bound_qadr), PM_FIELD(fb_cfg, bound_dof),
+  PM_FIELD(fb_cfg, bound_lo), PM_FIELD(fb_cfg, bound_hi), PM_FIELD(fb_cfg, minv),
+  PM_FIELD(fb_cfg, pair_world), PM_FIELD(fb_cfg, pair_agent), PM_FIELD(fb_cfg, pair_center),
+  PM_FIELD(fb_cfg, pair_half), PM_FIELD(fb_cfg, pair_reach), PM_FIELD(fb_cfg, is_agent),
+  PM_FIELD(fb_cfg, work), PM_SIZE(fb_out), PM_FIELD(fb_out, depth), PM_FIELD(fb_out, distance),
+  PM_FIELD(fb_out, normal), PM_FIELD(fb_out, in_contact), PM_FIELD(fb_out, searches),
+  PM_FIELD(fb_out, checks), PM_FIELD(fb_out, device_free), PM_FIELD(fb_out, at_device), PM_SIZE(fb_memo),
+  PM_FIELD(fb_memo, n), PM_FIELD(fb_memo, pad), PM_FIELD(fb_memo, normal), PM_FIELD(fb_memo, gap),
+  PM_FIELD(fb_memo, rows)
+PM_LAYOUT_END(pathmod_feedback_layout)

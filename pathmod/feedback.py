@@ -185,11 +185,15 @@ def _load():
     global _lib
     if _lib is None:
         from .validity.cloop import _build
+        from .validity.clayout import check, read_table
         try:
-            fn = ctypes.CDLL(_build(_SRC, "pathmod_feedback")).pathmod_feedback_step
+            lib = ctypes.CDLL(_build(_SRC, "pathmod_feedback"))
         except (OSError, subprocess.SubprocessError) as e:
             raise OSError(f"the feedback step could not be built (it needs a C compiler and the mujoco "
                           f"wheel's headers): {e}") from None
+        check(read_table(lib, "pathmod_feedback_layout"), {"fb_cfg": _Cfg, "fb_out": _Out, "fb_memo": _Memo},
+              "_feedback.c")
+        fn = lib.pathmod_feedback_step
         fn.restype = ctypes.c_int
         fn.argtypes = [ctypes.c_void_p] * 11
         _lib = fn

@@ -29,13 +29,26 @@ def _same_as_trimesh(path: str) -> None:
     a, b = _triangles(v, f), _triangles(tv, tf)
     assert a.shape == b.shape
     scale = float(np.ptp(tv, axis=0).max())
-    np.testing.assert_allclose(a, b, atol=1e-7 * scale)  # float32 rounding at most
+    # each triangle (its 9 coordinates, vertex order included) has its own counterpart within
+    # float32 rounding: matched by nearest row, not by sorted position (a coordinate on a
+    # rounding boundary of the sort key reorders rows: spirelli's 36.4575)
+    from scipy.spatial import cKDTree
+    for x, y, who in ((a, b, "trimesh's"), (b, a, "ours")):
+        dist = cKDTree(y).query(x)[0]
+        assert dist.max() <= 3e-7 * scale, f"{path}: a triangle {dist.max()} from any of {who}"
 
 
 def test_reader_matches_trimesh_on_the_shipped_problems(shared_dir):
     d = os.path.join(shared_dir, "scenes", "ompl_app")
     files = sorted(f for f in os.listdir(d) if f.endswith(".dae"))
-    assert len(files) == 4
+    # the meshes every problem there names, whatever problems the folder holds now
+    named = set()
+    for cfg in (f for f in os.listdir(d) if f.endswith(".cfg")):
+        for line in open(os.path.join(d, cfg)):
+            key, _, value = line.partition("=")
+            if key.strip() in ("robot", "world"):
+                named.add(value.strip())
+    assert named and named <= set(files), f"meshes named by a .cfg but missing: {sorted(named - set(files))}"
     for f in files:
         _same_as_trimesh(os.path.join(d, f))
 

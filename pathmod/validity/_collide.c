@@ -608,3 +608,22 @@ int64_t pathmod_rigid_steps(ctx_t* c, const double* qs, int64_t n, const uint8_t
   }
   return n;
 }
+
+#include "_layout.h"
+PM_LAYOUT_BEGIN(pathmod_collide_layout)
+  PM_SIZE(plan_t), PM_FIELD(plan_t, npair), PM_FIELD(plan_t, g1), PM_FIELD(plan_t, g2),
+  PM_FIELD(plan_t, margin), PM_FIELD(plan_t, boxbox), PM_FIELD(plan_t, aslot), PM_FIELD(plan_t, wslot),
+  PM_FIELD(plan_t, nagent), PM_FIELD(plan_t, agent), PM_FIELD(plan_t, nworld), PM_FIELD(plan_t, world),
+  PM_SIZE(ctx_t), PM_FIELD(ctx_t, m), PM_FIELD(ctx_t, ds), PM_FIELD(ctx_t, nthread), PM_FIELD(ctx_t, dim),
+  PM_FIELD(ctx_t, adr), PM_FIELD(ctx_t, nbound), PM_FIELD(ctx_t, lo), PM_FIELD(ctx_t, hi), PM_FIELD(ctx_t, plan),
+  PM_FIELD(ctx_t, min_per_thread), PM_FIELD(ctx_t, fallbacks),
+  PM_SIZE(edge_t), PM_FIELD(edge_t, kind), PM_FIELD(edge_t, a), PM_FIELD(edge_t, b), PM_FIELD(edge_t, lin),
+  PM_FIELD(edge_t, theta), PM_FIELD(edge_t, s),
+  PM_SIZE(edges_t), PM_FIELD(edges_t, m), PM_FIELD(edges_t, kind), PM_FIELD(edges_t, a), PM_FIELD(edges_t, b),
+  PM_FIELD(edges_t, lin), PM_FIELD(edges_t, theta), PM_FIELD(edges_t, s), PM_FIELD(edges_t, nres),
+  PM_FIELD(edges_t, counts), PM_FIELD(edges_t, out), PM_FIELD(edges_t, next),
+  PM_SIZE(contacts_t), PM_FIELD(contacts_t, cap), PM_FIELD(contacts_t, body), PM_FIELD(contacts_t, jnt),
+  PM_FIELD(contacts_t, agent), PM_FIELD(contacts_t, ncon), PM_FIELD(contacts_t, depth),
+  PM_FIELD(contacts_t, normal), PM_FIELD(contacts_t, pos), PM_FIELD(contacts_t, geom), PM_FIELD(contacts_t, xmat),
+  PM_FIELD(contacts_t, xanchor)
+PM_LAYOUT_END(pathmod_collide_layout)

@@ -62,3 +62,9 @@ int64_t pathmod_distances(const mjModel* m, mjData* d, const dplan_t* p, const d
   }
   return calls;
 }
+
+#include "_layout.h"
+PM_LAYOUT_BEGIN(pathmod_distance_layout)
+  PM_SIZE(dplan_t), PM_FIELD(dplan_t, npair), PM_FIELD(dplan_t, agent), PM_FIELD(dplan_t, world),
+  PM_FIELD(dplan_t, dim), PM_FIELD(dplan_t, adr), PM_FIELD(dplan_t, distmax), PM_FIELD(dplan_t, slack)
+PM_LAYOUT_END(pathmod_distance_layout)

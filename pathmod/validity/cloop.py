@@ -36,8 +36,10 @@ import numpy as np
 from ..cache import cache_dir
 
 _SRC = os.path.join(os.path.dirname(os.path.abspath(__file__)), "_collide.c")
+_LAYOUT_H = os.path.join(os.path.dirname(os.path.abspath(__file__)), "_layout.h")
 _lib = None
 _tried = False
+_layout_error = None
 
 
 def _build(src_path: str = _SRC, stem: str = "pathmod_collide") -> str:
@@ -49,6 +51,8 @@ def _build(src_path: str = _SRC, stem: str = "pathmod_collide") -> str:
         raise OSError(f"the mujoco package at {mjdir} ships no headers or library")
     with open(src_path, "rb") as f:
         src = f.read()
+    with open(_LAYOUT_H, "rb") as f:  # included by every source: part of the key
+        src += f.read()
     # -ffp-contract=off: no fused multiply-adds, so C arithmetic rounds as numpy's does
     flags = ["-O2", "-ffp-contract=off", "-shared", "-fPIC"]
     key = hashlib.sha256(src + mujoco.__version__.encode() + libs[-1].encode() + sys.platform.encode()
@@ -62,7 +66,7 @@ def _build(src_path: str = _SRC, stem: str = "pathmod_collide") -> str:
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=out_dir)
     os.close(fd)
     # link the very library the Python bindings loaded, so both share one copy of MuJoCo
-    cmd = [cc, *flags, f"-I{inc}", "-o", tmp, src_path, libs[-1], f"-Wl,-rpath,{mjdir}", "-lpthread", "-lm"]
+    cmd = [cc, *flags, f"-I{inc}", f"-I{os.path.dirname(_LAYOUT_H)}", "-o", tmp, src_path, libs[-1], f"-Wl,-rpath,{mjdir}", "-lpthread", "-lm"]
     try:
         r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
         if r.returncode != 0:
@@ -77,7 +81,9 @@ def _build(src_path: str = _SRC, stem: str = "pathmod_collide") -> str:
 def load():
     """The ctypes library (``pathmod_check``, ``pathmod_check_edge``), or None (reason in
     ``load.error``)."""
-    global _lib, _tried
+    global _lib, _tried, _layout_error
+    if _layout_error is not None:
+        raise _layout_error
     if _tried:
         return _lib
     _tried = True
@@ -100,6 +106,13 @@ def load():
         for f in (lib.pathmod_check, lib.pathmod_check_edge, lib.pathmod_edge_states, lib.pathmod_check_edges,
                   lib.pathmod_contacts, lib.pathmod_collect, lib.pathmod_rigid_steps):
             f.restype = N
+        # outside the fallback below: a mismatch is a bug to fix, not a reason to run slower
+        from .clayout import LayoutError
+        try:
+            check_layout_of(lib)
+        except LayoutError as e:
+            _layout_error = e
+            raise
         _lib = lib
     except (OSError, subprocess.SubprocessError, AttributeError) as e:
         load.error = str(e)
@@ -108,6 +121,13 @@ def load():
 
 
 load.error = None
+
+
+def check_layout_of(lib) -> None:
+    """``_collide.c``'s structs against their ctypes mirrors here (``clayout``)."""
+    from .clayout import check, read_table
+    check(read_table(lib, "pathmod_collide_layout"),
+          {"plan_t": _Plan, "ctx_t": _Ctx, "edge_t": _Edge, "edges_t": _Edges, "contacts_t": _Contacts}, "_collide.c")
 
 
 class _Plan(ctypes.Structure):

@@ -112,7 +112,10 @@ def _load():
     global _fn
     if _fn is None:
         from .cloop import _build
-        fn = ctypes.CDLL(_build(_SRC, "pathmod_distance")).pathmod_distances
+        from .clayout import check, read_table
+        lib = ctypes.CDLL(_build(_SRC, "pathmod_distance"))
+        check(read_table(lib, "pathmod_distance_layout"), {"dplan_t": _Plan}, "_distance.c")
+        fn = lib.pathmod_distances
         fn.restype = ctypes.c_int64
         fn.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p]
         _fn = fn

@@ -84,6 +84,22 @@ def _capsules_as_cylinder_and_spheres(scene) -> mujoco.MjModel:
     return spec.compile()
 
 
+def _refresh_body_filters(m: mujoco.MjModel) -> None:
+    """Recompute each body's contype/conaffinity (the OR of its geoms') after geom filters change.
+
+    Why: the compiler stores these per-body aggregates, and MuJoCo 4.2's mj_collision culls with
+    them before any geom test (a world geom against the other body's aggregate bits). With geom
+    bits rewritten after compiling and body bits stale, it silently dropped 96% of the Jaco's
+    contacts (arm contype 3/conaffinity 2 against the world's 1/1: every arm-world pair culled;
+    the pair loop and mj_geomDistance still saw them). mujoco_support's canary checks this."""
+    if not hasattr(m, "body_contype"):
+        return
+    m.body_contype[:] = 0
+    m.body_conaffinity[:] = 0
+    np.bitwise_or.at(m.body_contype, m.geom_bodyid, m.geom_contype)
+    np.bitwise_or.at(m.body_conaffinity, m.geom_bodyid, m.geom_conaffinity)
+
+
 def collision_model(scene) -> mujoco.MjModel:
     """A copy of the scene's model whose filters only let agent-world pairs collide."""
     m = _capsules_as_cylinder_and_spheres(scene)
@@ -94,6 +110,7 @@ def collision_model(scene) -> mujoco.MjModel:
     ct, ca = m.geom_contype.copy(), m.geom_conaffinity.copy()
     m.geom_contype[:] = np.where(agent, ct << 16, ct)
     m.geom_conaffinity[:] = np.where(agent, ca, ca << 16)
+    _refresh_body_filters(m)
     m.geom_margin[:] = 0.0
     m.geom_gap[:] = 0.0
     # explicit <pair>s bypass the bit filters: keep only agent-world ones
@@ -121,7 +138,10 @@ class MujocoChecker(Checker):
     batch_threshold = 8
 
     def __init__(self, scene, resolution: float, nthread: int | None = None, batch_size: int = 8192,
-                 engine: str = "auto", distmax: float | None = None):
+                 engine: str = "auto", distmax: float | None = None, _verify: bool = True):
+        if _verify:  # once per process: this MuJoCo collides as the checker needs (mujoco_support)
+            from .mujoco_support import verify
+            verify()
         super().__init__(scene.space, resolution)
         if engine not in self.engines:
             raise ValueError(f"unknown engine {engine!r} (choose from {', '.join(self.engines)})")

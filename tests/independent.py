@@ -1,0 +1,105 @@
+"""An independent re-check of configurations, for tests: nothing here goes through pathmod's
+collision model, pair tables or C loops.
+
+- ``pairs``: the geom pairs MuJoCo itself would test, read off ``mj_collision`` on a copy of
+  the scene's own model with a huge margin (every pair its filters let through reports a
+  contact), kept when exactly one geom is the agent's (or, with ``self_pairs``, both are);
+- ``fcl_depths``: per configuration, FCL on each geom's convex hull (scipy's hull of the mesh's
+  vertices, not MuJoCo's) and FCL's primitives, posed by ``mj_kinematics``: the deepest
+  penetration over those pairs (0 when touching, negative: the smallest separation);
+- ``mj_colliding``: ``mj_collision`` on the scene's own model, any contact with ``dist < 0``
+  on one of those pairs.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import fcl
+import mujoco
+import numpy as np
+from scipy.spatial import ConvexHull
+
+G = mujoco.mjtGeom
+
+
+def _fcl_geom(m, g):
+    t, s = int(m.geom_type[g]), m.geom_size[g]
+    if t == G.mjGEOM_BOX:
+        return fcl.Box(*(2 * s))
+    if t == G.mjGEOM_SPHERE:
+        return fcl.Sphere(float(s[0]))
+    if t == G.mjGEOM_CAPSULE:
+        return fcl.Capsule(float(s[0]), 2 * float(s[1]))
+    if t == G.mjGEOM_CYLINDER:
+        return fcl.Cylinder(float(s[0]), 2 * float(s[1]))
+    if t == G.mjGEOM_ELLIPSOID:
+        return fcl.Ellipsoid(*map(float, s))
+    if t == G.mjGEOM_PLANE:
+        return fcl.Halfspace(np.array([0.0, 0.0, 1.0]), 0.0)
+    if t == G.mjGEOM_MESH:
+        mid = int(m.geom_dataid[g])
+        v = np.asarray(m.mesh_vert[m.mesh_vertadr[mid]:m.mesh_vertadr[mid] + m.mesh_vertnum[mid]], float)
+        hull = ConvexHull(v)
+        faces = np.hstack([np.full((len(hull.simplices), 1), 3), hull.simplices]).ravel()
+        return fcl.Convex(v, len(hull.simplices), faces)
+    raise ValueError(f"independent check: geom type {t} not supported")
+
+
+class Independent:
+    def __init__(self, scene, self_pairs: bool = False):
+        self.scene = scene
+        self.m = m = scene.model
+        self.d = mujoco.MjData(m)
+        agent = np.isin(m.geom_bodyid, scene.agent_bodies)
+        probe = copy.copy(m)  # a deep copy
+        probe.geom_margin[:] = 1e4
+        if hasattr(probe, "body_margin"):  # the broadphase culls body pairs by these aggregates
+            probe.body_margin[:] = 1e4
+        probe.pair_margin[:] = 1e4
+        dp = mujoco.MjData(probe)
+        dp.qpos[:] = m.qpos0
+        mujoco.mj_kinematics(probe, dp)
+        mujoco.mj_collision(probe, dp)
+        pairs = set()
+        for c in dp.contact[:dp.ncon]:
+            a, b = int(c.geom1), int(c.geom2)
+            if agent[a] != agent[b] or (self_pairs and agent[a] and agent[b]):
+                pairs.add((a, b) if agent[a] else (b, a))
+        self.pairs = sorted(pairs)
+        self._geoms = {g: _fcl_geom(m, g) for p in self.pairs for g in p}
+
+    def _pose(self, q):
+        self.d.qpos[:] = self.scene.full_qpos(q)
+        mujoco.mj_kinematics(self.m, self.d)
+
+    def _obj(self, g):
+        return fcl.CollisionObject(self._geoms[g], fcl.Transform(self.d.geom_xmat[g].reshape(3, 3).copy(),
+                                                                 self.d.geom_xpos[g].copy()))
+
+    def fcl_depths(self, qs) -> np.ndarray:
+        out = np.empty(len(qs))
+        for i, q in enumerate(qs):
+            self._pose(q)
+            worst = -np.inf
+            for a, w in self.pairs:
+                oa, ow = self._obj(a), self._obj(w)
+                req = fcl.CollisionRequest(num_max_contacts=8, enable_contact=True)
+                res = fcl.CollisionResult()
+                if fcl.collide(oa, ow, req, res):
+                    depth = max([c.penetration_depth for c in res.contacts] + [0.0])
+                else:
+                    dres = fcl.DistanceResult()
+                    depth = -fcl.distance(oa, ow, fcl.DistanceRequest(), dres)
+                worst = max(worst, depth)
+            out[i] = worst
+        return out
+
+    def mj_colliding(self, qs) -> np.ndarray:
+        want = set(self.pairs) | {(w, a) for a, w in self.pairs}
+        out = np.empty(len(qs), bool)
+        for i, q in enumerate(qs):
+            self._pose(q)
+            mujoco.mj_collision(self.m, self.d)
+            out[i] = any(c.dist < 0 and (int(c.geom1), int(c.geom2)) in want for c in self.d.contact[:self.d.ncon])
+        return out
