@@ -35,8 +35,10 @@ DEFAULT_MAX_CHECKS = 2e7
 
 # --- shared helpers ----------------------------------------------------------------------
 def add_scene_args(p: argparse.ArgumentParser, checker: bool = True) -> None:
-    p.add_argument("scene", help="built-in scene name (see `pathmod scenes`), an MJCF file or an OMPL.app .cfg")
-    p.add_argument("--agent", help="name of the moving body (default: the only body with a free joint)")
+    p.add_argument("scene", help="built-in scene name (see `pathmod scenes`), an MJCF (.xml) or URDF (.urdf) "
+                   "file, or an OMPL.app .cfg")
+    p.add_argument("--agent", help="name of the moving body (default: the only body with a free joint, else the "
+                   "only topmost jointed body, as for a fixed-base arm)")
     if checker:
         p.add_argument("--checker", choices=tuple(CHECKERS),
                        help="validity checker (default: the scene's; fcl for mesh scenes, else mujoco)")
@@ -58,14 +60,18 @@ def open_checker(scene, args):
         raise CliError(f"checker {args.checker!r} is not available: {e}") from None
 
 
-def rule_text(scene, checker, states, given: bool) -> str:
+def rule_text(scene, checker, states, given: bool, expected: int | None = None,
+              what: str = "checks for this path") -> str:
     """The resolution rule's outcome for this run: the resolution, what set it (``given``: by
-    --resolution, so the rule was not computed), and how many states a whole-path check of
-    ``states`` tests (docs/validity.md)."""
+    --resolution, so the rule was not computed), and how many states the run is expected to
+    test (``expected``: the guard's number, which --progress's bar starts from; default a
+    whole-path check of ``states``; docs/validity.md)."""
     from .resolution import ResolutionRule, expected_checks
     rule = ResolutionRule(checker.resolution, "given") if given else scene.resolution_rule
     units = "rad" if scene.space.kind == "joints" else ""
-    return f"{rule.text(units)}; checker {checker.name}; about {expected_checks(scene.space, states, checker.resolution):,} checks for this path"
+    if expected is None:
+        expected = expected_checks(scene.space, states, checker.resolution)
+    return f"{rule.text(units)}; checker {checker.name}; about {expected:,} {what}"
 
 
 METRIC_ROWS = (("length", "Path length", "{:.2f}"), ("nodes", "Nodes", "{:d}"),
@@ -88,8 +94,10 @@ def metrics_table(columns: dict[str, PathMetrics | dict]) -> str:
     return "\n".join(lines)
 
 
-def repair_report_text(summary) -> str:
-    """The table ``pathmod repair`` and ``pathmod request`` print (from a ``RepairSummary``)."""
+def repair_report_text(summary, checks: int | None = None) -> str:
+    """The table ``pathmod repair`` and ``pathmod request`` print (from a ``RepairSummary``).
+    ``checks``: every check the command ran (the repair's and its evaluation before and after,
+    what --progress's bar counted), printed on the result line beside the repair's own."""
     after = summary.after.as_dict() if summary.after is not None else {}
     out = [metrics_table({"before": summary.before.as_dict(), "after": after})]
     out.append(f"strict re-check (4x finer): {'pass' if summary.strict_valid else 'fail'}")
@@ -109,7 +117,10 @@ def repair_report_text(summary) -> str:
     budget = [r for r in summary.reasons if r.startswith("time budget")]
     out.append(f"result: {'ACCEPTED' if summary.accepted else 'NOT ACCEPTED'}"
                f"{': ' + budget[0] if budget and not summary.accepted else ''}"
-               f" in {summary.seconds * 1000:.1f} ms, {summary.checks} validity checks")
+               f" in {summary.seconds * 1000:.1f} ms, " + (
+                   f"{summary.checks:,} validity checks" if checks is None else
+                   f"{checks:,} validity checks ({summary.checks:,} repairing, {checks - summary.checks:,} "
+                   "evaluating the path before and after)"))
     return "\n".join(out)
 
 
@@ -198,29 +209,34 @@ def cmd_repair(args) -> int:
     scene = scene.covering(path.states)  # the checker repair() will use: the progress bar watches it
     checker = open_checker(scene, args)
     settings = settings_from_args(args)
-    print(rule_text(scene, checker, path.states, args.resolution is not None), flush=True)
     # the strict node evaluation checks the path at the resolution and at a 4x finer one
     fine = expected_checks(scene.space, path.states, checker.resolution / STRICT_FACTOR)
-    with guard(args, fine + expected_checks(scene.space, path.states, checker.resolution)) as bar:
+    expected = fine + expected_checks(scene.space, path.states, checker.resolution)
+    print(rule_text(scene, checker, path.states, args.resolution is not None, expected,
+                    "checks to evaluate this path (at it and 4x finer; the repair's search adds to that)"), flush=True)
+    with guard(args, expected) as bar:
         if bar is not None:
             bar.watch(checker)
+        c0 = checker.stats.states
         try:
             report = repair(scene, path, settings, checker, query=args.query)
         except ValueError as e:
             raise CliError(str(e)) from None
+        ran = checker.stats.states - c0
     report.path.metadata.update({"scene": scene.name, "repaired_by": list(settings.strategies), "seed": args.seed})
     report.path.save(args.output)
     summary = report.summary(scene)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(summary.to_plain(), f, indent=1)
-    print(repair_report_text(summary))
+    print(repair_report_text(summary, ran))
     print(f"wrote {args.output}")
     return 0 if report.accepted else 1
 
 
 def cmd_scenes(args) -> int:
     from .scenes import BUILTIN, load_scene
+    from .scenes.robots import ROBOTS
     if args.action == "export":
         if not args.name or not args.dir:
             raise CliError("usage: pathmod scenes export NAME DIR")
@@ -238,9 +254,16 @@ def cmd_scenes(args) -> int:
         return 0
     if args.action not in (None, "list"):
         raise CliError(f"unknown scenes action {args.action!r} (list, export)")
-    for name in BUILTIN:
+    from .scenes import missing_package
+    for name, spec in BUILTIN.items():
+        need = missing_package(name)
+        if need:  # listed without loading: loading it would only say the package is missing
+            print(f"{name:<12} joints {'':<28} {spec['description']}  [needs {need}: pip install 'pathmod[robots]']")
+            continue
         s = load_scene(name)
-        print(f"{name:<12} {s.space.kind:<6} dim {s.space.dim}  resolution {s.resolution:g}  {s.description}")
+        res = f"{s.resolution:.3g}{' rad' if s.space.kind == 'joints' else ''}"
+        print(f"{name:<12} {s.space.kind:<6} dim {s.space.dim}  resolution {res:<11} {spec['description']}"
+              + (f"  [robot from {ROBOTS[spec['robot']][0]}]" if "robot" in spec else ""))
     return 0
 
 
@@ -288,10 +311,15 @@ def build_parser() -> argparse.ArgumentParser:
     guard_args(p)
     p.set_defaults(fn=cmd_repair)
 
-    p = sub.add_parser("scenes", help="list the built-in scenes, or export one")
-    p.add_argument("action", nargs="?", help="list (default) or export")
-    p.add_argument("name", nargs="?")
-    p.add_argument("dir", nargs="?")
+    p = sub.add_parser("scenes", help="list the built-in scenes, or export one",
+                       description="List the built-in scenes (name, space, dimension, resolution, what it "
+                       "shows; a scene whose robot ships with an optional package is listed as needing it, "
+                       "without loading it), or export one as a self-contained MJCF file and its noisy path.",
+                       epilog="examples: pathmod scenes; pathmod scenes export walls out/")
+    p.add_argument("action", nargs="?", choices=("list", "export"), help="list (the default) or export")
+    p.add_argument("name", nargs="?", help="export: the built-in scene to export (a name from the list)")
+    p.add_argument("dir", nargs="?", help="export: the folder to write NAME.xml and NAME.original.npy into "
+                   "(made if missing)")
     p.set_defaults(fn=cmd_scenes)
 
     p = sub.add_parser("bench", help="run a benchmark and print its table")

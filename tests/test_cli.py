@@ -21,6 +21,39 @@ def test_scenes_list_and_export(tmp_path):
     assert m["nodes"] == 502 and m["colliding_nodes"] == 77
 
 
+def test_scenes_lists_every_builtin_without_its_optional_package(tmp_path):
+    # issue 21: right after the README's demo install (no dm_control, no gymnasium) `pathmod
+    # scenes` listed five scenes and exited 2 on the Jaco; a missing package is marked instead.
+    # The packages are hidden as a missing one is (find_spec answers None for them).
+    import subprocess
+    import sys
+    from conftest import ROOT, child_env
+    from pathmod.scenes import BUILTIN
+    code = ("import sys; sys.modules['dm_control'] = None; sys.modules['gymnasium'] = None\n"
+            "from pathmod.cli import main; sys.exit(main(['scenes']))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=child_env(),
+                       cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    lines = {ln.split()[0]: ln for ln in r.stdout.splitlines() if ln.strip()}
+    assert set(lines) == set(BUILTIN)
+    assert "[needs dm_control: pip install 'pathmod[robots]']" in lines["jaco_shelf"]
+    assert "[needs gymnasium: pip install 'pathmod[robots]']" in lines["pusher_table"]
+    assert "needs" not in lines["walls"] and "resolution 0.05" in lines["walls"]
+
+
+def test_help_texts_describe_every_argument():
+    # issue 21: `scenes --help` described none of its arguments, check/repair's omitted URDF and
+    # --agent's the fixed-base-arm rule
+    r = run_cli("scenes", "--help")
+    assert r.returncode == 0
+    for arg in ("{list,export}", "name", "dir"):
+        line = next(ln for ln in r.stdout.splitlines() if ln.strip().startswith(arg))
+        assert len(line.split()) > 1, line  # a description beside the argument
+    for cmd in ("check", "repair"):
+        text = " ".join(run_cli(cmd, "--help").stdout.split())
+        assert "URDF" in text and "fixed-base arm" in text, text
+
+
 def test_repair_random_walk_writes_output_and_exit_code(tmp_path):
     run_cli("scenes", "export", "walls", tmp_path)
     out = tmp_path / "out.msgpack"

@@ -3,6 +3,7 @@ fails fast naming --resolution (exit 2) unless --force or --progress; --progress
 stderr; a repair whose time budget runs out says so and exits 1, never hangs."""
 
 import json
+import re
 
 import numpy as np
 
@@ -61,3 +62,27 @@ def test_a_spent_time_budget_is_a_clear_not_accepted(tmp_path):
     assert not rep["accepted"] and any(x.startswith("time budget") for x in rep["reasons"])
     r = run_cli("repair", "walls", path, "-o", out, "--time-budget", -1)
     assert r.returncode == 2 and "--time-budget" in r.stderr
+
+
+def test_progress_header_bar_and_result_line_agree(tmp_path):
+    # one total (issue 21): the header's estimate is the bar's starting total, and the bar ends
+    # at the count the result line prints (before: "about 1,002" in the header, a bar to
+    # 3.00k that ran to 11.4k, and 10447 on the result line)
+    _, path = export_walls(tmp_path)
+    r = run_cli("repair", "walls", path, "-o", tmp_path / "out.npy", "--progress", "--seed", 1)
+    assert r.returncode == 0, r.stderr
+    num = lambda s: int(s.replace(",", ""))  # noqa: E731
+    header = num(re.search(r"about ([0-9,]+) checks", r.stdout).group(1))
+    bars = re.findall(r"\|\s*([0-9,]+)/([0-9,]+) checks", r.stderr)
+    assert bars, r.stderr
+    assert num(bars[0][1]) == header
+    final = num(re.search(r"result: ACCEPTED in [0-9.]+ ms, ([0-9,]+) validity checks", r.stdout).group(1))
+    assert (num(bars[-1][0]), num(bars[-1][1])) == (final, final)
+    assert final > header  # the repair searched beyond evaluating the path
+    # check: the header's estimate, the bar and the count printed after the table agree too
+    r = run_cli("check", "walls", path, "--progress")
+    assert r.returncode == 0, r.stderr
+    header = num(re.search(r"about ([0-9,]+) checks", r.stdout).group(1))
+    bars = re.findall(r"\|\s*([0-9,]+)/([0-9,]+) checks", r.stderr)
+    counted = num(re.search(r"([0-9,]+) validity checks", r.stdout).group(1))
+    assert num(bars[0][1]) == header and (num(bars[-1][0]), num(bars[-1][1])) == (counted, counted)

@@ -182,6 +182,18 @@ def builtin_names() -> list[str]:
     return list(BUILTIN)
 
 
+def missing_package(name: str) -> str | None:
+    """The pip package built-in scene ``name`` needs and this environment lacks, else None;
+    found without importing (or loading) anything."""
+    robot = BUILTIN[name].get("robot")
+    if robot is None:
+        return None
+    import importlib.util
+    from .robots import ROBOTS
+    pip, module = ROBOTS[robot][:2]
+    return None if importlib.util.find_spec(module) is not None else pip
+
+
 _cache: dict[str, Scene] = {}
 
 
@@ -208,4 +220,4 @@ def load_scene(name: str, agent: str | None = None) -> Scene:
     raise SceneError(f"unknown scene {name!r} (built-in: {', '.join(BUILTIN)}; or give an MJCF file)")
 
 
-__all__ = ["BUILTIN", "builtin_names", "load_scene", "Scene", "SceneError"]
+__all__ = ["BUILTIN", "builtin_names", "load_scene", "missing_package", "Scene", "SceneError"]
