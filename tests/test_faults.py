@@ -59,7 +59,9 @@ def test_a_router_restart_mid_episode_loses_nothing(tmp_path):
             rec = Recorder(srv, RecorderSettings(str(tmp_path), resume_timeout=15.0)).start()
             try:
                 wait_for(lambda: list(dev.liveliness().get(Keys().alive("main", "recorder"), timeout=1.0)))
-                d = make_device("scripted", load_scene("walls"), seed=2, duration=4.0).open()
+                # long enough to outlast a slow reconnect (zenoh retries 1 s -> 4 s; at load 4+ the
+                # recorder heard the device again only after a 4 s route had ended)
+                d = make_device("scripted", load_scene("walls"), seed=2, duration=10.0).open()
                 ch = DeviceChannel(dev, d, "through-restart")
                 t = threading.Thread(target=run_loop, args=([ch], d.rate_hz, None, 3.0), daemon=True)
                 t.start()
