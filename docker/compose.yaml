@@ -1,8 +1,10 @@
 # A router, a repair service, the recorder and a scripted operator on one Docker network, in
 # secure mode: TLS with client certificates, a password per identity, and the router's
 # default-deny access control (docs/security.md).
-# UNTESTED here (no Docker engine on the build machines); see docker/README.md.
 # Run from the repository root:  docker compose -f docker/compose.yaml up --build
+# (or podman-compose). docker/smoke.sh builds the image and runs this file as written, with podman
+# on a locally built base image, and checks the operator's episode comes back repaired and valid
+# (docker/README.md has what it printed).
 #
 # `secure-init` writes the CA, the identities and their zenoh configs into the `secure` volume
 # once (run again, it keeps what exists); every other service mounts it read-only and starts
@@ -15,7 +17,8 @@
 
 services:
   secure-init:
-    build: {context: .., dockerfile: docker/Dockerfile}
+    # BASE: any Debian-based image with Python 3.11 (docker/Dockerfile)
+    build: {context: .., dockerfile: docker/Dockerfile, args: {BASE: "${BASE:-python:3.11-slim}"}}
     image: pathmod:latest
     # --operator NAME (repeatable) for more operators; the router's certificate names `router`
     # (what the containers connect to) and localhost (the published port, from the host)
