@@ -109,6 +109,8 @@ def repair_report_text(summary, checks: int | None = None) -> str:
     for p in summary.postprocess:
         out.append(f"postprocess {p['stage']}: length {p['length_before']:.2f} -> {p['length_after']:.2f}"
                    f"{'' if p['kept'] else ' (discarded: it broke the path)'}")
+    if summary.checks_by_stage:
+        out.append("checks per stage: " + ", ".join(f"{k} {v:,}" for k, v in summary.checks_by_stage.items()))
     q = summary.quality
     if q:
         f = lambda v: "-" if v is None else f"{v:.4g}"

@@ -44,7 +44,7 @@ def known_edges_valid(checker, q: np.ndarray, nodes_ok: np.ndarray, known, resol
     ok = nodes_ok[:-1] & nodes_ok[1:]
     todo = np.flatnonzero(ok & ~np.asarray(known, bool))
     if len(todo):
-        ok[todo] = pairs_valid(checker, q[todo], q[todo + 1], (resolution or checker.resolution,))
+        ok[todo] = pairs_valid(checker, q[todo], q[todo + 1], (resolution or checker.resolution,), ends_valid=True)
     return ok
 
 
@@ -62,16 +62,28 @@ def join_query(path: Path, start, goal, tol: float) -> Path:
 
 
 def evaluate(path: Path, checker, start=None, goal=None, resolution: float | None = None,
-             tol: float | None = None, known: np.ndarray | None = None) -> PathMetrics:
+             tol: float | None = None, known: np.ndarray | None = None, keep: dict | None = None,
+             known_nodes: np.ndarray | None = None) -> PathMetrics:
     """The paper's columns for ``path``; ``tol`` for its ends (default ``end_tolerance``).
     ``known``: per edge, True where that very motion (same nodes, bit for bit) was found valid
-    at this resolution earlier in the same repair; those edges are not checked again."""
+    at this resolution earlier in the same repair; those edges are not checked again. ``keep``:
+    a dict that receives the per-node and per-edge answers (``nodes``, ``edges``) and the
+    ``resolution`` they are for, for a caller that checks the same path again (``repair``).
+    ``known_nodes``: per node, True where it was found valid earlier (not checked again)."""
     q = path.states
     n = len(q)
     if n == 0:
         return PathMetrics(0.0, 0, 0, 0, 0, False)
-    nodes_ok = checker.valid_batch(q)
+    if known_nodes is None or not np.any(known_nodes):
+        nodes_ok = checker.valid_batch(q)
+    else:
+        nodes_ok = np.ones(n, bool)
+        todo = np.flatnonzero(~np.asarray(known_nodes, bool))
+        if len(todo):
+            nodes_ok[todo] = checker.valid_batch(q[todo])
     edges_ok = known_edges_valid(checker, q, nodes_ok, known, resolution)
+    if keep is not None:
+        keep.update(states=q, nodes=nodes_ok.copy(), edges=edges_ok.copy(), resolution=resolution or checker.resolution)
     # runs of collision-free nodes joined by valid edges; colliding nodes belong to none.
     # A run starts at every valid node whose incoming edge is invalid (an edge touching a
     # colliding node is invalid, so this covers runs after colliding nodes too).

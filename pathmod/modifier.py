@@ -78,6 +78,10 @@ class Attempt:
     seconds: float
     nodes_in: int
     nodes_out: int
+    # where ``checks`` went: step 1 (node evaluation), step 4 (the segments' modifications,
+    # per segment in ``segments``) and step 5 (the path verdict)
+    node_checks: int = 0
+    verdict_checks: int = 0
 
 
 @dataclass
@@ -91,14 +95,17 @@ class ModifyResult:
     checks: int
     edges: int
     seconds: float
+    # the checks of ``checks`` per stage, in the order they ran (``stage_checks``)
+    checks_by_stage: dict = field(default_factory=dict)
 
     def summary(self) -> dict:
         m = self.verdict.metrics
         return {"accepted": self.accepted, "strategy": self.strategy, "checks": self.checks,
-                "seconds": self.seconds, "metrics": m.as_dict() if m else None,
+                "checks_by_stage": dict(self.checks_by_stage), "seconds": self.seconds, "metrics": m.as_dict() if m else None,
                 "strict_valid": self.verdict.strict_valid, "reasons": self.verdict.reasons,
                 "attempts": [{"strategy": a.strategy, "accepted": a.verdict.accepted, "reasons": a.verdict.reasons,
-                              "checks": a.checks, "seconds": a.seconds,
+                              "checks": a.checks, "node_checks": a.node_checks, "verdict_checks": a.verdict_checks,
+                              "seconds": a.seconds,
                               "segments": [s.__dict__ for s in a.segments if s.decision != "keep"]}
                              for a in self.attempts],
                 "postprocess": self.postprocess}
@@ -121,7 +128,9 @@ def apply_strategy(states: np.ndarray, strategy, settings: ModifierSettings, ctx
     segmenter = lookup("segmenter", settings.segmenter or strategy.segmenter)
     seg_eval = lookup("segment_evaluator", settings.segment_evaluator or strategy.segment_evaluator)
     ctx.states = states
+    n0 = ctx.checker.stats.states
     ctx.report = node_eval(states, ctx)  # step 1
+    ctx.node_checks = ctx.checker.stats.states - n0
     segments = ctx.segments = segmenter(ctx.report, ctx)  # step 2 (Algorithm 2.1)
     repl: list[tuple[int, int, np.ndarray]] = []  # (lo, hi, nodes replacing states[lo:hi])
     reports = []
@@ -161,10 +170,10 @@ TIME_BUDGET_REASON = "time budget ({:g} s) ran out"
 
 
 def _stage(name: str, k: int, path: Path, settings: ModifierSettings, checker, start, goal, deadline, scene,
-           coarse: bool = False):
+           coarse: bool = False, verified: set | None = None):
     """Post-processing stage ``name`` (the ``k``-th run) on ``path``: (candidate, its record, ctx)."""
     ctx = Context(checker, np.random.default_rng([settings.seed, 1000 + k]), start, goal, deadline,
-                  _params(settings, name), scene=scene, coarse=coarse)
+                  _params(settings, name), scene=scene, coarse=coarse, verified=verified)
     p0, t1 = checker.stats.states, time.perf_counter()
     candidate = lookup("postprocess", name)(path, ctx)
     return candidate, {"stage": name, "kept": True, "length_before": path.length(), "length_after": candidate.length(),
@@ -173,8 +182,9 @@ def _stage(name: str, k: int, path: Path, settings: ModifierSettings, checker, s
 
 
 def _postprocess(path: Path, verdict: Verdict, settings: ModifierSettings, checker, start, goal, deadline, scene,
-                 evaluator):
-    """The accepted ``path`` through ``settings.postprocess``: (path, its verdict, one record per stage).
+                 evaluator, verified: set | None = None):
+    """The accepted ``path`` through ``settings.postprocess``: (path, its verdict, one record per
+    stage, the checks of work redone: ``stage_checks``'s ``redo``).
 
     The stages run one after the other probing motions on the checker's grid alone
     (``Context.coarse``), and the path evaluator judges the last path, in full, once: one check
@@ -183,23 +193,29 @@ def _postprocess(path: Path, verdict: Verdict, settings: ModifierSettings, check
     the strict way: the strategy's path is judged in full (its
     verdict may have relied on ``Context.verified``), then each stage, checking both grids, is
     judged as it runs; one whose path is rejected is discarded (``kept`` False) while the next
-    runs on the path before it."""
+    runs on the path before it. ``verified``: the edges proven valid on both grids earlier in
+    this repair (``Context.verified``), to which the coarse pass's stages add theirs (``sweep``:
+    the motions it proved free everywhere); the judgement of the last path skips them."""
     expired = lambda: deadline is not None and time.monotonic() > deadline  # noqa: E731
     records, current, ctx = [], path, None
     for k, name in enumerate(settings.postprocess):
         if expired():
             break  # the budget is spent: the accepted path as it is
-        current, rec, ctx = _stage(name, k, current, settings, checker, start, goal, deadline, scene, coarse=True)
+        current, rec, ctx = _stage(name, k, current, settings, checker, start, goal, deadline, scene, coarse=True,
+                                   verified=verified)
         records.append(rec)
     full = lambda p: evaluator(p, Context(checker, np.random.default_rng(0), start, goal, deadline, scene=scene))  # noqa: E731
     if ctx is None:  # no stage ran: the strategy's path, judged in full (see above)
-        return path, full(path), records
+        return path, full(path), records, {}
     v = evaluator(current, ctx)
     # the coarse probes must not cost what the stages guarantee: a strict-valid path stays so
     if v.accepted and (v.strict_valid or not verdict.strict_valid):
-        return current, v, records
+        return current, v, records, {}
+    redo = {"coarse pass (redone strictly)": sum(r["checks"] for r in records)}
     records, current = [], path
+    c0 = checker.stats.states
     verdict = full(path)
+    redo["strategy's path, judged in full"] = checker.stats.states - c0
     for k, name in enumerate(settings.postprocess):
         if not verdict.accepted or expired():
             break  # (the strategy's path, judged in full this time, is not accepted either)
@@ -209,12 +225,13 @@ def _postprocess(path: Path, verdict: Verdict, settings: ModifierSettings, check
         records.append(rec)
         if v.accepted:
             current, verdict = candidate, v
-    return current, verdict, records
+    return current, verdict, records, redo
 
 
 def modify(path: Path, checker, settings: ModifierSettings | None = None, start=None, goal=None,
-           scene=None) -> ModifyResult:
-    """Run the generic modifier. ``start``/``goal`` default to the path's first and last nodes."""
+           scene=None, prior: dict | None = None) -> ModifyResult:
+    """Run the generic modifier. ``start``/``goal`` default to the path's first and last nodes.
+    ``prior``: the input's answers at the checker's resolution (``Context.prior``)."""
     settings = settings or ModifierSettings()
     t0 = time.perf_counter()
     deadline = None if settings.time_budget is None else time.monotonic() + settings.time_budget
@@ -225,16 +242,16 @@ def modify(path: Path, checker, settings: ModifierSettings | None = None, start=
         goal = path.states[-1] if goal is None else goal
     evaluator = lookup("path_evaluator", settings.path_evaluator)
     attempts: list[Attempt] = []
-    # edges found valid on both grids during the strategies, so that their path verdict does
-    # not check them again; kept only when post-processing follows, whose last path the
-    # evaluator then judges in full (the returned path is always checked edge by edge)
+    # edges proven valid on both grids during the repair (the strategies' checks, the sweep
+    # stage's certificates), so that no path verdict checks them again; kept only when
+    # post-processing follows (without it, the returned path is checked edge by edge)
     verified = set() if settings.postprocess else None
     current = path
     result_path, verdict, used = path, None, None
     for k, name in enumerate(settings.strategies):
         strategy = lookup("strategy", name)(_params(settings, name))
         ctx = Context(checker, np.random.default_rng([settings.seed, k]), start, goal, deadline,
-                      _params(settings, name), scene=scene, verified=verified)
+                      _params(settings, name), scene=scene, verified=verified, prior=prior)
         a0, t1 = checker.stats.states, time.perf_counter()
         src = current if settings.fallback_input == "previous" else path
         if len(src) == 0:
@@ -243,9 +260,10 @@ def modify(path: Path, checker, settings: ModifierSettings | None = None, start=
         else:
             new, reports = apply_strategy(src.states, strategy, settings, ctx)
         new_path = Path(new, space, dict(path.metadata))
+        v0 = checker.stats.states
         verdict = evaluator(new_path, ctx)  # step 5 (Algorithm 2.3)
         attempts.append(Attempt(name, reports, verdict, checker.stats.states - a0, time.perf_counter() - t1,
-                                len(src), len(new_path)))
+                                len(src), len(new_path), ctx.node_checks, checker.stats.states - v0))
         current = result_path = new_path
         if verdict.accepted:
             used = name
@@ -255,12 +273,36 @@ def modify(path: Path, checker, settings: ModifierSettings | None = None, start=
     expired = deadline is not None and time.monotonic() > deadline
     if used is None and expired and verdict is not None:
         verdict.reasons.append(TIME_BUDGET_REASON.format(settings.time_budget))
-    post = []
+    post, redo = [], {}
     if used is not None and settings.postprocess:
-        result_path, verdict, post = _postprocess(result_path, verdict, settings, checker, start, goal, deadline,
-                                                  scene, evaluator)
+        result_path, verdict, post, redo = _postprocess(result_path, verdict, settings, checker, start, goal, deadline,
+                                                        scene, evaluator, verified)
+    total = checker.stats.states - s0
     return ModifyResult(result_path, used is not None and verdict.accepted, attempts, used, post, verdict,
-                        checker.stats.states - s0, checker.stats.edges - e0, time.perf_counter() - t0)
+                        total, checker.stats.edges - e0, time.perf_counter() - t0,
+                        stage_checks(attempts, post, total, redo))
+
+
+def stage_checks(attempts, post, total: int, redo: dict | None = None) -> dict:
+    """Where a repair's ``total`` checks went, per stage in the order they ran: each strategy's
+    node evaluation, segments (their modifications) and verdict (``NAME: nodes``, ``NAME:
+    segments``, ``NAME: verdict``; a strategy tried twice gets ``#2``), each post-processing
+    stage (its records' checks, a stage run twice summed), and ``final verdict``: what is left,
+    the evaluator's judgement of the post-processed path (both grids), plus the judgement of the
+    strategy's path when post-processing ran again strictly. ``redo``: the checks of a
+    post-processing pass that was redone strictly (``_postprocess``), under their own names."""
+    out: dict[str, int] = {}
+    for k, a in enumerate(attempts):
+        tag = a.strategy if k == 0 or all(b.strategy != a.strategy for b in attempts[:k]) else f"{a.strategy}#{k + 1}"
+        seg = a.checks - a.node_checks - a.verdict_checks
+        out[f"{tag}: nodes"], out[f"{tag}: segments"], out[f"{tag}: verdict"] = a.node_checks, seg, a.verdict_checks
+    out.update({k: int(v) for k, v in (redo or {}).items()})
+    for r in post:
+        out[r["stage"]] = out.get(r["stage"], 0) + int(r["checks"])
+    out["final verdict"] = total - sum(out.values()) if post else 0
+    if not post:
+        del out["final verdict"]
+    return out
 
 
 __all__ = ["Attempt", "ModifierSettings", "ModifyResult", "apply_strategy", "modify", "Context", "NodeReport",

@@ -128,6 +128,11 @@ class Context:
     # it fails), so a post-processing stage may probe on the checker's grid alone
     # (``search_checks.Coarse``)
     coarse: bool = False
+    node_checks: int = 0  # the checks step 1 spent on ``states`` (the modifier's accounting)
+    # the input's per-node and per-edge answers at the checker's resolution, found before the
+    # modifier ran (``metrics.evaluate``'s ``keep``: states, nodes, edges, resolution), so that
+    # step 1 on the same states need not check them again (``standard_parts.prior_answers``)
+    prior: dict | None = None
 
     @property
     def space(self):

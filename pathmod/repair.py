@@ -10,6 +10,8 @@ from dataclasses import dataclass
 from types import MappingProxyType
 from typing import Mapping
 
+import numpy as np
+
 from .metrics import PathMetrics, end_tolerance, evaluate, join_query
 from .modifier import ModifierSettings, ModifyResult, modify
 from .path import Path
@@ -30,6 +32,7 @@ class RepairReport:
     before: PathMetrics
     result: ModifyResult
     input: Path | None = None
+    before_checks: int = 0  # what ``before`` cost (the input's metrics, outside the modifier)
 
     @property
     def path(self) -> Path:
@@ -55,7 +58,12 @@ class RepairReport:
         s = self.result.summary()
         return RepairSummary(s["accepted"], s["strategy"], self.before, self.after, s["strict_valid"], s["checks"],
                              s["seconds"], tuple(s["reasons"]), tuple(s["attempts"]), tuple(s["postprocess"]),
-                             self.quality(scene) if scene is not None else None)
+                             self.quality(scene) if scene is not None else None, self.checks_by_stage())
+
+    def checks_by_stage(self) -> dict:
+        """Where the repair's checks went: ``input metrics`` (``before``), then the modifier's
+        stages (``ModifyResult.checks_by_stage``)."""
+        return {"input metrics": self.before_checks, **self.result.checks_by_stage}
 
 
 def make_settings(methods=None, params=None, seed: int = 0, time_budget: float | None = None,
@@ -98,6 +106,22 @@ def settings_from_data(data: dict, trusted: bool = False) -> ModifierSettings:
     return s
 
 
+def _joined_prior(checker, prior: dict, joined, states) -> dict:
+    """``prior`` (the answers for ``states``) extended to ``joined``, which is ``states`` with a
+    query end added before and/or after: the added nodes and edges checked, the rest reused."""
+    from .search_checks import pairs_valid
+    head = int(not np.array_equal(joined[0], states[0]))
+    tail = len(joined) - len(states) - head
+    extra = [0] * head + ([len(joined) - 1] if tail else [])
+    nodes = np.concatenate([np.zeros(head, bool), prior["nodes"], np.zeros(tail, bool)])
+    nodes[extra] = checker.valid_batch(joined[extra])
+    edges = np.concatenate([np.zeros(head, bool), prior["edges"], np.zeros(tail, bool)])
+    new = [0] * head + ([len(joined) - 2] if tail else [])
+    new = np.array(new, int)
+    edges[new] = pairs_valid(checker, joined[new], joined[new + 1], (checker.resolution,))
+    return {**prior, "states": joined, "nodes": nodes, "edges": edges}
+
+
 def repair(scene, path: Path, settings: ModifierSettings | None = None, checker=None,
            query: str = "scene") -> RepairReport:
     """Repair ``path`` in ``scene``.
@@ -118,8 +142,12 @@ def repair(scene, path: Path, settings: ModifierSettings | None = None, checker=
     goal = scene.goal if query == "scene" else None
     if len(path) and start is None:
         start, goal = path.states[0], path.states[-1]
-    before = evaluate(path, checker, start, goal)
+    c0, prior = checker.stats.states, {}
+    before = evaluate(path, checker, start, goal, keep=prior)
+    before_checks = checker.stats.states - c0
     # ends within the tolerance of the query become exact, by a motion checked like any edge
     joined = join_query(path, start, goal, end_tolerance(scene.space, checker.resolution))
-    result = modify(joined, checker, settings or make_settings(), start, goal, scene=scene)
-    return RepairReport(before, result, path)
+    if joined is not path and len(path):
+        prior = _joined_prior(checker, prior, joined.states, path.states)
+    result = modify(joined, checker, settings or make_settings(), start, goal, scene=scene, prior=prior)
+    return RepairReport(before, result, path, before_checks)

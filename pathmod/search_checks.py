@@ -102,20 +102,25 @@ class Coarse(Strict):
 
 
 
-def pairs_valid(checker, a, b, resolutions=None) -> np.ndarray:
+def pairs_valid(checker, a, b, resolutions=None, ends_valid: bool = False) -> np.ndarray:
     """Per pair ``a[k] -> b[k]``: both ends and the motion valid at ``resolutions`` (default:
     both grids), in large batches (``validity.motion.edges_valid`` over the pairs laid end to
     end, a NaN row between pairs, so the joining edges are invalid without a check and memory
-    stays bounded)."""
+    stays bounded). ``ends_valid``: the caller knows every end is valid, so they are not checked
+    again (the motions' interiors are)."""
     a, b = np.asarray(a, float), np.asarray(b, float)
     if len(a) == 0:
         return np.zeros(0, bool)
     rows = np.full((3 * len(a), a.shape[1]), np.nan)
     rows[0::3], rows[1::3] = a, b
     rows = rows[:-1]
+    nodes = None
+    if ends_valid:
+        nodes = np.ones(len(rows), bool)
+        nodes[2::3] = False  # the NaN separators
     if resolutions is None:
-        return path_motions_valid(checker, rows)[0::3]
-    return edges_valid(checker, rows, resolutions)[0::3]
+        return path_motions_valid(checker, rows, nodes)[0::3]
+    return edges_valid(checker, rows, resolutions, nodes)[0::3]
 
 
 def edge_keys(q) -> list[bytes]:

@@ -14,13 +14,28 @@ from .metrics import end_tolerance, evaluate, known_edges_valid
 from .parts import Context, NodeReport, Segment, Verdict, register
 from .path import Path
 from .search_checks import edge_keys
-from .validity.motion import STRICT_FACTOR, path_motions_valid
+from .validity.motion import STRICT_FACTOR, fine_resolution, path_motions_valid
 
 
 # --- 1. node evaluation ------------------------------------------------------------------
+def prior_answers(states: np.ndarray, ctx: Context):
+    """(nodes, edges) valid at the checker's resolution from ``ctx.prior``, when it holds the
+    answers for exactly these states (the input's metrics, ``repair``), else None: the same
+    deterministic checker on the same bytes gives the same answers, so they are not checked
+    twice."""
+    p = ctx.prior
+    if (not p or p.get("resolution") != ctx.checker.resolution or p["states"].shape != states.shape
+            or not np.array_equal(p["states"], states)):
+        return None
+    return p["nodes"], p["edges"]
+
+
 @register("node_evaluator", "collision")
 def collision_nodes(states: np.ndarray, ctx: Context) -> NodeReport:
     """The paper's Random Walk criterion: a node is invalid if it collides (or is out of bounds)."""
+    known = prior_answers(states, ctx)
+    if known is not None:
+        return NodeReport(known[0].copy())
     return NodeReport(ctx.checker.valid_batch(states) if len(states) else np.zeros(0, bool))
 
 
@@ -30,6 +45,9 @@ def collision_and_edges(states: np.ndarray, ctx: Context) -> NodeReport:
     status and connectivity")."""
     if len(states) == 0:
         return NodeReport(np.zeros(0, bool), np.zeros(0, bool))
+    known = prior_answers(states, ctx)
+    if known is not None:
+        return NodeReport(known[0].copy(), known[1].copy())
     nodes = ctx.checker.valid_batch(states)
     edges = ctx.checker.edges_valid(states, nodes=nodes)
     return NodeReport(nodes, edges)
@@ -38,11 +56,19 @@ def collision_and_edges(states: np.ndarray, ctx: Context) -> NodeReport:
 @register("node_evaluator", "collision-and-strict-edges")
 def collision_and_strict_edges(states: np.ndarray, ctx: Context) -> NodeReport:
     """Nodes by collision; an edge is valid only if it is at the checker's resolution and at the
-    strict one, so the repaired path also passes the strict re-check."""
+    strict one, so the repaired path also passes the strict re-check. With the input's answers
+    at the checker's resolution (``prior_answers``) only the edges valid there are checked, on
+    the strict grid alone: the same answers."""
     if len(states) == 0:
         return NodeReport(np.zeros(0, bool), np.zeros(0, bool))
-    nodes = ctx.checker.valid_batch(states)
-    edges = path_motions_valid(ctx.checker, states, nodes)
+    known = prior_answers(states, ctx)
+    if known is not None:
+        nodes, coarse = known[0].copy(), known[1]
+        # edges invalid at the checker's resolution are "known" here only to skip them
+        edges = coarse & known_edges_valid(ctx.checker, states, nodes, ~coarse, fine_resolution(ctx.checker))
+    else:
+        nodes = ctx.checker.valid_batch(states)
+        edges = path_motions_valid(ctx.checker, states, nodes)
     remember(ctx, states, edges)
     return NodeReport(nodes, edges)
 
@@ -139,7 +165,10 @@ def modify_invalid(segment: Segment, ctx: Context) -> str:
 # --- 5. path evaluation (Algorithm 2.3) --------------------------------------------------
 def _verdict(path: Path, ctx: Context, need_edges: bool) -> Verdict:
     known = _known(path, ctx)
-    m = evaluate(path, ctx.checker, ctx.start, ctx.goal, known=known)
+    # an edge proven valid proves its two nodes valid: neither is checked again
+    known_nodes = None if known is None else np.append(known, False) | np.insert(known, 0, False)
+    answers = {}
+    m = evaluate(path, ctx.checker, ctx.start, ctx.goal, known=known, keep=answers, known_nodes=known_nodes)
     reasons = []
     if m.nodes == 0:
         reasons.append("empty path")
@@ -153,17 +182,19 @@ def _verdict(path: Path, ctx: Context, need_edges: bool) -> Verdict:
         reasons.append("does not start at the start")
     if m.nodes and ctx.goal is not None and sp.distance(path.states[-1], ctx.goal) > tol:
         reasons.append("does not end at the goal")
-    strict = strict_valid(path, ctx.checker, known=known)
+    strict = strict_valid(path, ctx.checker, known=known, nodes=answers.get("nodes"))
     return Verdict(not reasons, reasons, m, strict)
 
 
-def strict_valid(path: Path, checker, factor: float = STRICT_FACTOR, known: np.ndarray | None = None) -> bool:
+def strict_valid(path: Path, checker, factor: float = STRICT_FACTOR, known: np.ndarray | None = None,
+                 nodes: np.ndarray | None = None) -> bool:
     """OMPL's "correct solution strict": every node and edge valid at ``factor`` x finer
-    resolution (``known``: edges found valid on both grids before, not checked again)."""
+    resolution (``known``: edges found valid on both grids before, not checked again;
+    ``nodes``: the nodes' validity, when the caller has it)."""
     if len(path) == 0:
         return False
     q = path.states
-    nodes = checker.valid_batch(q)
+    nodes = checker.valid_batch(q) if nodes is None else np.asarray(nodes, bool)
     if known is not None and factor != STRICT_FACTOR:
         known = None  # what is known is the strict grid's answer, not this one's
     return bool(nodes.all() and known_edges_valid(checker, q, nodes, known, checker.resolution / factor).all())

@@ -28,6 +28,8 @@ class RepairSummary:
     accepted. attempts: one map per strategy tried (strategy, accepted, reasons, checks, seconds,
     segments: the modified segments' reports). postprocess: one map per stage (stage,
     length_before, length_after, kept, ...). quality: optional, ``RepairReport.quality``.
+    checks_by_stage: where ``checks`` went, stage name -> checks, in the order they ran
+    (``pathmod.modifier.stage_checks``; the input's metrics first).
     """
 
     accepted: bool
@@ -41,6 +43,7 @@ class RepairSummary:
     attempts: tuple[dict, ...] = ()
     postprocess: tuple[dict, ...] = ()
     quality: dict | None = None
+    checks_by_stage: dict | None = None
 
     def to_plain(self) -> dict:
         from .codec import to_plain
@@ -51,6 +54,8 @@ class RepairSummary:
                "postprocess": to_plain(list(self.postprocess))}
         if self.quality is not None:
             out["quality"] = to_plain(self.quality)
+        if self.checks_by_stage is not None:
+            out["checks_by_stage"] = {str(k): int(v) for k, v in self.checks_by_stage.items()}
         return out
 
     @classmethod
@@ -77,11 +82,15 @@ class RepairSummary:
         strict = m.get("strict_valid")
         if strict is not None and not isinstance(strict, bool):
             raise ValueError("summary 'strict_valid' must be a boolean or null")
+        by_stage = m.get("checks_by_stage")
+        if by_stage is not None and not (isinstance(by_stage, dict) and all(
+                isinstance(k, str) and isinstance(v, int) and not isinstance(v, bool) for k, v in by_stage.items())):
+            raise ValueError("summary 'checks_by_stage' must be a map of stage name to integer")
         after = m.get("after")
         return cls(_get(m, "accepted", bool), strategy, _metrics(_get(m, "before", dict), "before"),
                    None if after is None else _metrics(after, "after"), strict,
                    _get(m, "checks", int), float(seconds), tuple(reasons), tuple(lists["attempts"]),
-                   tuple(lists["postprocess"]), quality)
+                   tuple(lists["postprocess"]), quality, by_stage)
 
 
 _MISSING = object()

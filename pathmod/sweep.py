@@ -29,6 +29,7 @@ import numpy as np
 
 from .parts import Context, make_params, param, register
 from .path import Path
+from .search_checks import edge_keys
 from .space import interpolate_pairs
 from .validity.motion import STRICT_FACTOR, motion_valid
 
@@ -58,21 +59,26 @@ def clearances(checker, states, cap=None) -> np.ndarray:
 
 
 def first_graze(checker, a, b, da: float, db: float, lever: float, tolerance: float,
-                budget: int = 256) -> tuple[str, float]:
+                budget: int = 256, detail: bool = False):
     """Whether the motion a -> b (both ends valid, of clearances ``da``, ``db``) is free:
     ("free", 1.0), ("hit", t) with a colliding state at fraction ``t``, or ("unproven", t) when
-    ``budget`` distance queries did not settle it (``t``: where it was still open)."""
-    status, t = first_grazes(checker, np.asarray(a, float)[None], np.asarray(b, float)[None],
-                             np.array([da], float), np.array([db], float), lever, tolerance, budget)
-    return status[0], float(t[0])
+    ``budget`` distance queries did not settle it (``t``: where it was still open). With
+    ``detail``, a third value: whether it is covered (``first_grazes``)."""
+    out = first_grazes(checker, np.asarray(a, float)[None], np.asarray(b, float)[None],
+                       np.array([da], float), np.array([db], float), lever, tolerance, budget, detail)
+    return (out[0][0], float(out[1][0])) + ((bool(out[2][0]),) if detail else ())
 
 
 def first_grazes(checker, a, b, da, db, lever: float, tolerance: float,
-                 budget: int = 256) -> tuple[list[str], np.ndarray]:
+                 budget: int = 256, detail: bool = False):
     """``first_graze`` of the motions a[i] -> b[i] at once: every edge's open intervals are split
     a level at a time, and a level's states are checked and measured in one batch each (the
     cost is then the checker's batch calls, about as many as the deepest edge has levels, not
-    one Python round per query). Returns each edge's status and fraction."""
+    one Python round per query). Returns each edge's status and fraction; with ``detail``, also
+    per edge whether it is ``covered``: free with every interval covered by its ends'
+    clearances, none accepted for being shorter than ``tolerance``. A covered motion is free
+    everywhere, so no discrete check of it, on any grid, can find a collision (the path
+    evaluator need not check it again: ``sweep``)."""
     space = checker.space
     a, b = np.asarray(a, float), np.asarray(b, float)
     n = len(a)
@@ -80,12 +86,15 @@ def first_grazes(checker, a, b, da, db, lever: float, tolerance: float,
     status, where = np.zeros(n, np.int8), np.ones(n)  # 0 free, 1 hit, 2 unproven
     used = np.zeros(n, np.int64)
     live = np.flatnonzero(length > 0)
+    loose = np.zeros(n, bool)  # an interval of the edge was accepted for its size alone
     E, T0, D0 = live, np.zeros(len(live)), np.asarray(da, float)[live]
     T1, D1 = np.ones(len(live)), np.asarray(db, float)[live]
     while len(E):
         Lh = length[E]
         lo, hi = T0 + D0 / Lh, T1 - D1 / Lh  # what the two ends leave uncovered
-        keep = (lo < hi) & ((hi - lo) * Lh >= tolerance) & (status[E] == 0)
+        small = (lo < hi) & ((hi - lo) * Lh < tolerance)
+        loose[E[small]] = True
+        keep = (lo < hi) & ~small & (status[E] == 0)
         E, T0, D0, T1, D1, lo, hi = (x[keep] for x in (E, T0, D0, T1, D1, lo, hi))
         tm = 0.5 * (lo + hi)
         # an edge whose level would take it past its budget stops, unproven where it was open
@@ -112,7 +121,10 @@ def first_grazes(checker, a, b, da, db, lever: float, tolerance: float,
         # as much as the state can use: the clearance that covers its whole uncovered interval
         dm = clearances(checker, Q, half * length[E]) if len(Q) else np.zeros(0)
         E, T0, D0, T1, D1 = (np.concatenate(p) for p in ((E, E), (T0, tm), (D0, dm), (tm, T1), (dm, D1)))
-    return [("free", "hit", "unproven")[k] for k in status], where
+    names = [("free", "hit", "unproven")[k] for k in status]
+    if detail:
+        return names, where, (status == 0) & ~loose
+    return names, where
 
 
 @dataclass(frozen=True)
@@ -135,9 +147,10 @@ class _Sweeper:
         self.tolerance = p.tolerance * ctx.checker.resolution
         self.grazing = 0  # edges found grazing (or unproven)
         self.left = 0  # of those, left as they were (no detour found)
+        self.covered = []  # (a, b) of the output's edges proven free everywhere (``first_grazes``)
 
-    def graze(self, a, b, da, db):
-        return first_graze(self.checker, a, b, da, db, self.lever, self.tolerance, self.p.budget)
+    def graze(self, a, b, da, db, detail: bool = False):
+        return first_graze(self.checker, a, b, da, db, self.lever, self.tolerance, self.p.budget, detail)
 
     def detour(self, a, b, da, db, t):
         """(m, clearance of m) with a -> m -> b valid on both grids, preferring a state whose two
@@ -170,15 +183,17 @@ class _Sweeper:
         reach = self.lever * self.space.distance_many(q[:-1], q[1:])
         d = clearances(self.checker, q, np.maximum(np.append(reach, 0.0), np.insert(reach, 0, 0.0)))
         # the path's own edges all at once (first_grazes); detours' edges one by one
-        first, at = first_grazes(self.checker, q[:-1], q[1:], d[:-1], d[1:], self.lever, self.tolerance,
-                                 self.p.budget)
+        first, at, cov = first_grazes(self.checker, q[:-1], q[1:], d[:-1], d[1:], self.lever, self.tolerance,
+                                      self.p.budget, detail=True)
         out, dout = [q[0]], [float(d[0])]
         pending = [(q[k], float(d[k]), 0, k - 1) for k in range(len(q) - 1, 0, -1)]  # next node on top
         while pending:
             b, db, depth, edge = pending.pop()
             a, da = out[-1], dout[-1]
             if time.monotonic() <= self.deadline:
-                status, t = (first[edge], at[edge]) if edge >= 0 else self.graze(a, b, da, db)
+                status, t, c = (first[edge], at[edge], cov[edge]) if edge >= 0 else self.graze(a, b, da, db, True)
+                if c:
+                    self.covered.append((a, b))
                 if status != "free":
                     self.grazing += depth == 0
                     found = self.detour(a, b, da, db, t) if depth < self.p.depth else None
@@ -195,7 +210,9 @@ class _Sweeper:
 def sweep(path: Path, ctx: Context) -> Path:
     """Certify every edge's continuous motion (``first_graze``) where the checker measures
     distance, and replace an edge that grazes by two through a nearby state (``a -> m -> b``,
-    both valid on both grids, preferably free); each new edge is certified the same way."""
+    both valid on both grids, preferably free); each new edge is certified the same way. The
+    edges proven free everywhere (covered) go into ``ctx.verified``, when the caller keeps one:
+    the path evaluator then checks only the rest on its grids."""
     p = make_params(SweepParams, dict(ctx.params or {}), "sweep")
     if len(path) < 2:
         return path
@@ -204,6 +221,8 @@ def sweep(path: Path, ctx: Context) -> Path:
         return Path(path.states, path.space, {**path.metadata, "sweep": {"unproven": len(path) - 1, "why": why}})
     s = _Sweeper(ctx, p)
     q = s.run(path.states)
+    if ctx.verified is not None:  # proven free everywhere: the path evaluator need not check them
+        ctx.verified.update(edge_keys(np.array([a, b]))[0] for a, b in s.covered)
     meta = dict(path.metadata)
     if s.grazing:
         meta["sweep"] = {"grazing": s.grazing, "left": s.left}

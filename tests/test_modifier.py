@@ -187,3 +187,47 @@ def test_max_steps_of_2_63_is_refused():
         make_settings(["random-walk"], {"random-walk": {"max_steps": 2 ** 63}})
     with pytest.raises(ValueError, match="shortcut: max_steps must be an integer"):
         make_settings(None, {"shortcut": {"max_steps": 2 ** 63}})
+
+
+def test_checks_by_stage_add_up_to_the_repair_and_name_every_stage():
+    """Where a default repair's checks go: the input's metrics, the strategy's node evaluation,
+    segments and verdict, each post-processing stage, the final verdict; together they are
+    every check the repair made."""
+    from pathmod.repair import DEFAULT_POSTPROCESS, make_settings, repair
+    scene = load_scene("narrow")
+    checker = scene.checker()
+    c0 = checker.stats.states
+    rep = repair(scene, scene.original_path(), make_settings(seed=2), checker)
+    by_stage = rep.checks_by_stage()
+    assert list(by_stage) == ["input metrics", "bridge: nodes", "bridge: segments", "bridge: verdict",
+                              *DEFAULT_POSTPROCESS, "final verdict"]
+    assert sum(by_stage.values()) == checker.stats.states - c0
+    assert sum(v for k, v in by_stage.items() if k != "input metrics") == rep.result.checks
+    assert by_stage["bridge: segments"] == sum(s.checks for s in rep.result.attempts[0].segments)
+    assert rep.summary().to_plain()["checks_by_stage"] == by_stage
+
+
+def test_the_node_evaluation_reuses_the_inputs_answers():
+    """The strict node evaluation on states whose answers at the checker's resolution are known
+    (``Context.prior``: the input's metrics) gives the same nodes and edges as checking from
+    scratch, and checks only the strict grid of the edges valid at the checker's resolution."""
+    from pathmod.metrics import evaluate
+    from pathmod.parts import Context
+    scene = load_scene("walls")
+    checker = scene.checker()
+    path = scene.original_path()
+    ev = lookup("node_evaluator", "collision-and-strict-edges")
+    s0 = checker.stats.states
+    fresh = ev(path.states, Context(checker, np.random.default_rng(0)))
+    c0 = checker.stats.states
+    prior = {}
+    evaluate(path, checker, keep=prior)
+    c1 = checker.stats.states
+    again = ev(path.states, Context(checker, np.random.default_rng(0), prior=prior))
+    assert np.array_equal(again.nodes, fresh.nodes) and np.array_equal(again.edges, fresh.edges)
+    assert (~fresh.edges).any() and (~fresh.nodes).any()  # the input has both kinds to get right
+    # the input's metrics and the second evaluation together cost what the first did alone
+    assert checker.stats.states - c0 <= c0 - s0
+    # other states than the prior's: checked from scratch, the same answers
+    other = ev(path.states[1:], Context(checker, np.random.default_rng(0), prior=prior))
+    assert np.array_equal(other.edges, fresh.edges[1:])

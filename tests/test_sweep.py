@@ -283,3 +283,39 @@ def test_default_mujoco_repairs_are_certified_and_valid_10x_finer(name):
     assert status == ["free"] * (len(P) - 1)
     fine = s.checker(resolution=s.resolution / 10)
     assert fine.valid_batch(P).all() and fine.edges_valid(P).all()
+
+
+def test_covered_edges_are_free_everywhere_and_tolerance_accepted_ones_are_not(scene):
+    """``detail``: a motion far from the box is covered by its ends' clearances; one that passes
+    within the tolerance of the edge is free but relies on the tolerance, so it is not covered
+    (the path evaluator must still check it); a grazing one is neither."""
+    checker = scene.checker("fcl", resolution=1.2)
+    L = motion_lever(scene, scene.space)
+    far_a, far_b = at(-0.4, 1.0), at(0.6, 1.0)
+    graze_a, graze_b = at(-0.4), at(0.6)
+    skim_a, skim_b = at(-0.4, 0.1 + 1e-7), at(0.6, 0.1 + 1e-7)  # 1e-7 off the box at the corner
+    A, B = np.stack([far_a, graze_a, skim_a]), np.stack([far_b, graze_b, skim_b])
+    dA, dB = clearances(checker, A), clearances(checker, B)
+    status, _, covered = first_grazes(checker, A, B, dA, dB, L, 1e-3, detail=True)
+    assert status == ["free", "hit", "free"]
+    assert covered.tolist() == [True, False, False]
+    assert first_graze(checker, far_a, far_b, dA[0], dB[0], L, 1e-3, detail=True) == ("free", 1.0, True)
+
+
+def test_the_final_verdict_skips_what_the_sweep_proved_and_the_path_stays_valid():
+    """Default repairs: the evaluator's judgement of the post-processed path checks only the
+    edges that no earlier stage proved valid (``sweep``'s covered motions, the strategy's
+    verified edges), so it costs a fraction of a full check; the path is the same as with every
+    edge checked, and a fresh checker finds it valid and strict-valid."""
+    from pathmod.metrics import evaluate
+    from pathmod.standard_parts import strict_valid
+    scene = load_scene("walls")
+    checker = scene.checker()
+    rep = repair(scene, scene.original_path(), make_settings(seed=1), checker)
+    by_stage = rep.checks_by_stage()
+    fresh = scene.checker()
+    evaluate(rep.path, fresh, scene.start, scene.goal)
+    strict_valid(rep.path, fresh)
+    assert rep.accepted and by_stage["final verdict"] < fresh.stats.states / 4
+    m = evaluate(rep.path, fresh, scene.start, scene.goal)
+    assert m.connects and strict_valid(rep.path, fresh)
