@@ -236,6 +236,35 @@ def cmd_repair(args) -> int:
     return 0 if report.accepted else 1
 
 
+def cmd_retime(args) -> int:
+    from . import trajectory as tj
+    scene = open_scene(args)
+    try:
+        limits = tj.limits_for(scene, args.vmax, args.amax)
+        times, states = tj.load_timed(args.input, scene.space)
+        settings = tj.RetimeSettings(dt=args.dt, follow_tol=args.follow_tol)
+        scene = scene.covering(states)
+        checker = open_checker(scene, args)
+        if args.repaired:
+            path = load_path(args.repaired, scene.space).states
+            if times is None:
+                raise CliError("--repaired needs INPUT to be a recording with its times (.npz t, q)")
+            traj = tj.retime(scene.space, path, limits, operator=(times, states), settings=settings, checker=checker)
+        else:
+            traj = tj.retime(scene.space, states, limits, times=times, settings=settings, checker=checker)
+    except tj.TrajectoryError as e:
+        raise CliError(str(e)) from None
+    traj.metadata.update({"scene": scene.name, "input": os.path.basename(args.input)})
+    valid, checked = traj.metadata["valid"], traj.metadata["states_checked"]
+    root, ext = os.path.splitext(args.output)
+    outs = [args.output] if ext.lower() in (".npz", ".msgpack") else [root + ".npz", root + ".msgpack"]
+    for out in outs:
+        traj.save(out)
+    print(tj.summary_text(traj, valid, checked, checker.resolution))
+    print("wrote " + ", ".join(outs))
+    return 0 if valid and traj.metadata["within_limits"] else 1
+
+
 def cmd_scenes(args) -> int:
     from .scenes import BUILTIN, load_scene
     from .scenes.robots import ROBOTS
@@ -312,6 +341,22 @@ def build_parser() -> argparse.ArgumentParser:
     method_args(p)
     guard_args(p)
     p.set_defaults(fn=cmd_repair)
+
+    p = sub.add_parser("retime", help="time a path (or a repaired path with a recording's timing) within velocity and acceleration limits",
+                       description="Make a trajectory (t, q, qd, qdd) of a path within velocity and acceleration "
+                       "limits: where the path follows the recording it keeps the recording's timing, elsewhere "
+                       "TOPP-RA times it; every state it passes is checked (docs/path-format.md).",
+                       epilog="examples: pathmod retime walls rep.npy -o out; "
+                       "pathmod retime walls rec.npz --repaired rep.npy -o out.npz --vmax 1 2 --amax 4 8")
+    add_scene_args(p)
+    p.add_argument("input", help="a recording with its times (.npz with t and q, or a .msgpack trajectory), or a bare path (.npy/.msgpack)")
+    p.add_argument("-o", "--output", required=True, help="OUT.npz or OUT.msgpack (t, q, qd, qdd); without a suffix, both")
+    p.add_argument("--repaired", metavar="PATH", help="the repaired path to time, keeping INPUT's timing where it follows INPUT")
+    p.add_argument("--vmax", type=float, nargs="+", help="velocity limit: one value or one per joint (SE(3): linear angular); default: the model's, else built-in")
+    p.add_argument("--amax", type=float, nargs="+", help="acceleration limit, as --vmax")
+    p.add_argument("--dt", type=float, help="sample period in seconds (default: the recording's, else 0.001)")
+    p.add_argument("--follow-tol", type=float, help="how near the path must stay to the recording to keep its timing (default: 2x the resolution)")
+    p.set_defaults(fn=cmd_retime)
 
     p = sub.add_parser("scenes", help="list the built-in scenes, or export one",
                        description="List the built-in scenes (name, space, dimension, resolution, what it "

@@ -1,0 +1,961 @@
+"""Timed repair: a repaired path becomes a trajectory (t, q, qd, qdd) within a robot's limits.
+
+Where the repaired path follows the operator's own stretch (within ``follow_tol`` of the
+recording), the motion keeps the operator's timing: each recorded sample is projected onto the
+repaired path, and the path position reached at each instant is the operator's progress (mapped
+by arc length, smoothed over ``smooth_s`` so that hand tremor does not become acceleration).
+Where the repair replaced a stretch, or where the operator's own timing would break a limit, the
+motion is time-parameterised with TOPP-RA (``toppra``), starting and ending at the path speeds of
+its neighbours, so the junctions are continuous in velocity.
+
+The geometric path is one C2 cubic spline through the repaired path, sampled every ``spacing``
+(so it stays within a fraction of a millimetre of the repaired polyline, and rounds its corners
+instead of stopping at them); :func:`retime` checks every state of the spline between the
+trajectory's first and last positions with the scene's checker at its resolution, and says so.
+
+Limits: joints, per joint ``|qd| <= vmax`` and ``|qdd| <= amax``; SE(3), the linear velocity and
+acceleration norms and the angular ones (``vmax = (linear, angular)``). For SE(3) TOPP-RA is given
+per-coordinate bounds that imply the norm bounds (position axes: ``v/sqrt(3)``; quaternion
+components: ``w/4``, since ``|omega| = 2|qdot|``), so replaced stretches are up to 2x slower
+than time-optimal in rotation; the result is checked against the norms themselves.
+
+Velocities and accelerations are the time derivatives of the positions: joints, of each joint;
+SE(3), the world-frame twist ``(v, omega)`` and its derivative (so ``qd``/``qdd`` have 6 columns
+for a 7-column ``q``). File formats: docs/path-format.md.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import os
+from dataclasses import dataclass, field
+
+import msgpack
+import numpy as np
+
+from .codec import CodecError, check_depth, decode_array, encode_array, unpack_limited
+from .path import PathError, arc_lengths, validate_states
+from .space import quat_mul, quat_normalize, space_from_description
+
+FORMAT = "pathmod.trajectory"
+VERSION = 1
+
+#: defaults when neither the model nor the command line gives limits (rad or m per s, per s^2)
+DEFAULT_JOINT_V, DEFAULT_JOINT_A = 1.0, 4.0
+DEFAULT_LIN_V, DEFAULT_LIN_A = 0.5, 2.0
+DEFAULT_ANG_V, DEFAULT_ANG_A = 2.0, 8.0
+#: the limits TOPP-RA is given, as a fraction of the real ones: it enforces them at its grid
+#: points only, and the spline between two of them may ask a little more
+SOLVER_MARGIN = 0.95
+
+
+class TrajectoryError(ValueError):
+    """A trajectory that cannot be made or loaded (one-line message)."""
+
+
+# --- limits ------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Limits:
+    """Velocity and acceleration limits. Joints: one value per joint. SE(3): (linear, angular)."""
+
+    vmax: tuple[float, ...]
+    amax: tuple[float, ...]
+    source: str = "default"
+
+    def __post_init__(self):
+        for name in ("vmax", "amax"):
+            v = np.asarray(getattr(self, name), float)
+            if v.ndim != 1 or not len(v) or not np.all(np.isfinite(v)) or np.any(v <= 0):
+                raise TrajectoryError(f"{name} must be positive numbers, got {getattr(self, name)}")
+
+    def describe(self) -> dict:
+        return {"vmax": list(map(float, self.vmax)), "amax": list(map(float, self.amax)), "source": self.source}
+
+
+def _expand(values, n: int, name: str) -> tuple[float, ...]:
+    v = [float(x) for x in values]
+    if len(v) == 1:
+        v = v * n
+    if len(v) != n:
+        raise TrajectoryError(f"{name} takes 1 or {n} values, got {len(v)}")
+    return tuple(v)
+
+
+def model_limits(scene) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """Joint velocity/acceleration limits the model states: a URDF's ``<limit velocity=>``, or an
+    MJCF's ``<custom><numeric name="pathmod_vmax"/"pathmod_amax">`` (one value or one per joint;
+    MJCF itself has no joint velocity limit). None where the model says nothing."""
+    v = a = None
+    m = scene.model
+    for name in ("pathmod_vmax", "pathmod_amax"):
+        try:
+            data = np.array(m.numeric(name).data, float)
+        except (KeyError, IndexError, ValueError):
+            continue
+        if name.endswith("vmax"):
+            v = data
+        else:
+            a = data
+    src = getattr(scene, "source", None)
+    if v is None and src and src.lower().endswith(".urdf") and scene.space.kind == "joints":
+        import xml.etree.ElementTree as ET
+        try:
+            root = ET.parse(src).getroot()
+        except (ET.ParseError, OSError):
+            return v, a
+        by_name = {}
+        for j in root.iter("joint"):
+            lim = j.find("limit")
+            if lim is not None and lim.get("velocity"):
+                by_name[j.get("name")] = float(lim.get("velocity"))
+        names = scene.space.names
+        if names and all(n in by_name for n in names):
+            v = np.array([by_name[n] for n in names])
+    return v, a
+
+
+def limits_for(scene_or_space, vmax=None, amax=None) -> Limits:
+    """The limits to respect: given values (``--vmax/--amax``: one value, or one per joint;
+    SE(3): linear and angular) win, then the model's (:func:`model_limits`), then the defaults."""
+    space = getattr(scene_or_space, "space", scene_or_space)
+    n = space.dim if space.kind == "joints" else 2
+    mv = ma = None
+    if hasattr(scene_or_space, "model"):
+        mv, ma = model_limits(scene_or_space)
+    dv = (DEFAULT_JOINT_V,) * n if space.kind == "joints" else (DEFAULT_LIN_V, DEFAULT_ANG_V)
+    da = (DEFAULT_JOINT_A,) * n if space.kind == "joints" else (DEFAULT_LIN_A, DEFAULT_ANG_A)
+    sources = []
+    if vmax is not None:
+        v, _ = _expand(np.atleast_1d(vmax), n, "--vmax"), sources.append("vmax given")
+    elif mv is not None:
+        v, _ = _expand(mv, n, "model vmax"), sources.append("vmax from the model")
+    else:
+        v = dv
+    if amax is not None:
+        a, _ = _expand(np.atleast_1d(amax), n, "--amax"), sources.append("amax given")
+    elif ma is not None:
+        a, _ = _expand(ma, n, "model amax"), sources.append("amax from the model")
+    else:
+        a = da
+    return Limits(v, a, ", ".join(sources) or "default")
+
+
+# --- the trajectory ----------------------------------------------------------------------
+@dataclass
+class Trajectory:
+    """Samples of a timed motion: ``t`` (N), ``q`` (N x D), ``qd``/``qdd`` (N x D', D' = D for
+    joints, 6 for SE(3): the world-frame twist). ``stretches``: what timed each part."""
+
+    t: np.ndarray
+    q: np.ndarray
+    qd: np.ndarray
+    qdd: np.ndarray
+    space: object
+    metadata: dict = field(default_factory=dict)
+    stretches: list = field(default_factory=list)
+
+    @property
+    def duration(self) -> float:
+        return float(self.t[-1] - self.t[0]) if len(self.t) else 0.0
+
+    def arrays(self) -> dict:
+        return {"t": self.t, "q": self.q, "qd": self.qd, "qdd": self.qdd}
+
+    def to_msgpack(self) -> bytes:
+        return msgpack.packb({"format": FORMAT, "version": VERSION, "space": self.space.describe(),
+                              **{k: encode_array(v) for k, v in self.arrays().items()},
+                              "stretches": self.stretches, "metadata": self.metadata}, use_bin_type=True)
+
+    def to_plain(self) -> dict:
+        """The message form (arrays through pathmod.codec), as a reply carries it."""
+        return {"format": FORMAT, "version": VERSION, "space": self.space.describe(),
+                **{k: encode_array(v) for k, v in self.arrays().items()}, "stretches": self.stretches}
+
+    @classmethod
+    def from_plain(cls, m) -> "Trajectory":
+        if not isinstance(m, dict) or m.get("format") != FORMAT:
+            raise TrajectoryError("not a pathmod trajectory (missing format 'pathmod.trajectory')")
+        if m.get("version") != VERSION:
+            raise TrajectoryError(f"unsupported trajectory version {m.get('version')!r} (this reads {VERSION})")
+        try:
+            check_depth(m, what="trajectory")
+            space = space_from_description(m.get("space"))
+            t = decode_array(m.get("t"), ndim=1)
+            arrs = [validate_states(decode_array(m.get(k), ndim=2), d)
+                    for k, d in (("q", space.dim), ("qd", tangent_dim(space)), ("qdd", tangent_dim(space)))]
+        except (CodecError, ValueError) as e:
+            raise TrajectoryError(f"bad trajectory: {e}") from None
+        _check_lengths(t, *arrs)
+        meta = m.get("metadata") or {}
+        stretches = m.get("stretches") or []
+        if not isinstance(meta, dict) or not isinstance(stretches, list):
+            raise TrajectoryError("bad trajectory: metadata must be a map and stretches a list")
+        return cls(t.astype(float), *arrs, space=space, metadata=meta, stretches=stretches)
+
+    @classmethod
+    def from_msgpack(cls, blob: bytes) -> "Trajectory":
+        try:
+            m = unpack_limited(blob, 100_000, 10_000, raw=False)
+        except Exception as e:
+            raise TrajectoryError(f"not a msgpack trajectory file: {e}") from None
+        return cls.from_plain(m)
+
+    def save(self, filename: str) -> str:
+        """``.npz`` (arrays t, q, qd, qdd) or ``.msgpack`` (docs/path-format.md); written to a
+        temporary name and renamed."""
+        ext = os.path.splitext(filename)[1].lower()
+        tmp = filename + ".tmp"
+        if ext == ".npz":
+            buf = io.BytesIO()
+            np.savez(buf, **self.arrays())
+            data = buf.getvalue()
+        elif ext == ".msgpack":
+            data = self.to_msgpack()
+        else:
+            raise TrajectoryError(f"unknown trajectory file type {ext!r} (use .npz or .msgpack)")
+        with open(tmp, "wb") as f:
+            f.write(data)
+        os.replace(tmp, filename)
+        return filename
+
+
+def tangent_dim(space) -> int:
+    return 6 if space.kind == "se3" else space.dim
+
+
+def _check_lengths(t, q, qd, qdd) -> None:
+    if not (len(t) == len(q) == len(qd) == len(qdd)):
+        raise TrajectoryError(f"t, q, qd, qdd have different lengths ({len(t)}, {len(q)}, {len(qd)}, {len(qdd)})")
+    if len(t) and (not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0)):
+        raise TrajectoryError("times must be finite and strictly increasing")
+
+
+def load_trajectory(filename: str, space) -> Trajectory:
+    """A ``.npz`` or ``.msgpack`` trajectory; ``space`` is authoritative for ``.npz``."""
+    if not os.path.exists(filename):
+        raise TrajectoryError(f"no such file: {filename}")
+    ext = os.path.splitext(filename)[1].lower()
+    if ext == ".msgpack":
+        with open(filename, "rb") as f:
+            return Trajectory.from_msgpack(f.read())
+    if ext != ".npz":
+        raise TrajectoryError(f"unknown trajectory file type {ext!r} (use .npz or .msgpack)")
+    try:
+        with np.load(filename, allow_pickle=False) as z:
+            t, q, qd, qdd = (np.asarray(z[k], float) for k in ("t", "q", "qd", "qdd"))
+    except (KeyError, ValueError, OSError) as e:
+        raise TrajectoryError(f"cannot read {filename}: {e}") from None
+    try:
+        q = validate_states(q, space.dim)
+        qd, qdd = (validate_states(a, tangent_dim(space)) for a in (qd, qdd))
+    except PathError as e:
+        raise TrajectoryError(str(e)) from None
+    _check_lengths(t, q, qd, qdd)
+    return Trajectory(t, q, qd, qdd, space)
+
+
+def load_timed(filename: str, space) -> tuple[np.ndarray | None, np.ndarray]:
+    """A recording to retime: ``.npz`` with ``t`` (N) and ``q`` (N x D) (a trajectory file is
+    one), a ``.msgpack`` trajectory, or a bare path (``.npy``/``.msgpack`` path: times None)."""
+    from .path import load_path
+    ext = os.path.splitext(filename)[1].lower()
+    if not os.path.exists(filename):
+        raise TrajectoryError(f"no such file: {filename}")
+    if ext == ".npz":
+        try:
+            with np.load(filename, allow_pickle=False) as z:
+                t, q = np.asarray(z["t"], float), np.asarray(z["q"], float)
+        except (KeyError, ValueError, OSError) as e:
+            raise TrajectoryError(f"cannot read {filename} (an .npz needs arrays t and q): {e}") from None
+        q = validate_states(q, space.dim)
+        if t.shape != (len(q),):
+            raise TrajectoryError(f"t has shape {t.shape}, q has {len(q)} rows")
+        _check_lengths(t, q, q, q)
+        return t, q
+    if ext == ".msgpack":
+        with open(filename, "rb") as f:
+            blob = f.read()
+        try:
+            tr = Trajectory.from_msgpack(blob)
+            return tr.t, validate_states(tr.q, space.dim)
+        except TrajectoryError as e:
+            if "missing format" not in str(e):
+                raise
+    return None, load_path(filename, space).states
+
+
+# --- geometry ----------------------------------------------------------------------------
+def _coords(space, states: np.ndarray) -> np.ndarray:
+    """Spline coordinates: joints as they are; SE(3) position and a sign-continuous quaternion."""
+    x = np.array(states, float)
+    if space.kind == "se3":
+        q = x[:, 3:]
+        flips = np.cumprod(np.where(np.sum(q[1:] * q[:-1], axis=1) < 0, -1.0, 1.0))
+        q[1:] *= flips[:, None]
+    return x
+
+
+def densify(space, states: np.ndarray, spacing: float, fine=()) -> np.ndarray:
+    """The polyline's own states every ``spacing`` at most (its nodes kept, duplicates dropped);
+    ``fine``: (u0, u1, spacing) arc-length intervals knotted more densely."""
+    states = np.asarray(states, float)
+    # a node nearer than a quarter knot to the last one kept is dropped (a 1 kHz recording has
+    # thousands per knot: the spline through all of them would follow the hand's tremor)
+    cum = arc_lengths(states, space)
+    keep = np.zeros(len(states), bool)
+    keep[0] = True
+    last = 0.0
+    for i in np.flatnonzero(np.diff(cum, prepend=-np.inf) > 0):  # in order; a Python loop on nodes
+        if cum[i] - last >= 0.25 * spacing:
+            keep[i], last = True, cum[i]
+    if not keep[-1] and cum[-1] > 0:  # the last node always, in place of the last kept one
+        kept = np.flatnonzero(keep)
+        if len(kept) > 1:
+            keep[kept[-1]] = False
+        keep[-1] = True
+    states = states[keep]
+    d = space.distance_many(states[:-1], states[1:]) if len(states) > 1 else np.zeros(0)
+    at = np.concatenate([[0.0], np.cumsum(d)])
+    out = [states[:1]]
+    for i, di in enumerate(d):
+        h = spacing
+        for u0, u1, hf in fine:
+            if at[i] <= u1 and at[i + 1] >= u0:
+                h = min(h, hf)
+        n = max(1, int(math.ceil(di / h)))
+        out.append(space.interpolate(states[i], states[i + 1], np.arange(1, n + 1) / n))
+    return np.concatenate(out)
+
+
+class GeometricPath:
+    """C2 cubic spline through ``states`` by arc length (the space's distance), with toppra's
+    path interface (``__call__(s, order)``, ``dof``, ``path_interval``) over ``[lo, hi]``."""
+
+    def __init__(self, space, states: np.ndarray, spline=None, lo: float | None = None, hi: float | None = None):
+        from scipy.interpolate import CubicSpline
+        self.space = space
+        if spline is None:
+            self.nodes = np.asarray(states, float)
+            self.u = arc_lengths(self.nodes, space)
+            spline = CubicSpline(self.u, _coords(space, self.nodes), bc_type="natural")
+        self.spline = spline
+        self.fine: list = []  # (u0, u1, spacing) where the knots are denser
+        self.spacing = float(np.median(np.diff(spline.x))) if len(spline.x) > 1 else 1.0
+        self.lo = float(spline.x[0] if lo is None else lo)
+        self.hi = float(spline.x[-1] if hi is None else hi)
+
+    @property
+    def length(self) -> float:
+        return self.hi - self.lo
+
+    def __call__(self, s, order: int = 0):
+        return self.spline(np.clip(s, self.lo, self.hi), order)
+
+    @property
+    def dof(self) -> int:
+        return self.spline.c.shape[-1]
+
+    @property
+    def path_interval(self):
+        return np.array([self.lo, self.hi])
+
+    @property
+    def waypoints(self):
+        return None
+
+    def positions(self, s) -> np.ndarray:
+        x = self(s)
+        if self.space.kind == "se3":
+            x = x.copy()
+            x[..., 3:] = quat_normalize(x[..., 3:])
+        return x
+
+
+def _twist(space, x, xd, xdd=None):
+    """Joints: (xd, xdd). SE(3): world-frame (v, omega) and (a, alpha) from the spline's
+    coordinates and their derivatives (the quaternion normalised: omega = 2 vec(d(q/|q|) q*))."""
+    if space.kind != "se3":
+        return xd, xdd
+    q, qd = x[:, 3:], xd[:, 3:]
+    n = np.linalg.norm(q, axis=1, keepdims=True)
+    u = q / n
+    ud = qd / n - u * np.sum(u * qd, axis=1, keepdims=True) / n
+    conj = u * np.array([1.0, -1.0, -1.0, -1.0])
+    w = 2.0 * quat_mul(ud, conj)[:, 1:]
+    v = np.concatenate([xd[:, :3], w], axis=1)
+    if xdd is None:
+        return v, None
+    qdd = xdd[:, 3:]
+    # d/dt of ud: differentiate the normalisation once more
+    a1 = np.sum(u * qd, axis=1, keepdims=True)
+    udd = (qdd - ud * a1 - u * (np.sum(ud * qd, axis=1, keepdims=True) + np.sum(u * qdd, axis=1, keepdims=True))) / n \
+        - ud * a1 / n
+    alpha = 2.0 * quat_mul(udd, conj)[:, 1:]  # the ud x ud* term is real: no vector part
+    return v, np.concatenate([xdd[:, :3], alpha], axis=1)
+
+
+def exceeds(space, limits: Limits, qd: np.ndarray, qdd: np.ndarray, slack: float = 1e-6) -> np.ndarray:
+    """Per sample: True where a velocity or acceleration limit is broken."""
+    if space.kind == "se3":
+        vl, va = np.linalg.norm(qd[:, :3], axis=1), np.linalg.norm(qd[:, 3:], axis=1)
+        al, aa = np.linalg.norm(qdd[:, :3], axis=1), np.linalg.norm(qdd[:, 3:], axis=1)
+        v, a = limits.vmax, limits.amax
+        return (vl > v[0] * (1 + slack)) | (va > v[1] * (1 + slack)) | (al > a[0] * (1 + slack)) | (aa > a[1] * (1 + slack))
+    return np.any(np.abs(qd) > np.asarray(limits.vmax) * (1 + slack), axis=1) | \
+        np.any(np.abs(qdd) > np.asarray(limits.amax) * (1 + slack), axis=1)
+
+
+def usage(space, limits: Limits, qd: np.ndarray, qdd: np.ndarray) -> tuple[float, float]:
+    """The largest fraction of the velocity and of the acceleration limits used (1: at them)."""
+    if not len(qd):
+        return 0.0, 0.0
+    if space.kind == "se3":
+        v = np.stack([np.linalg.norm(qd[:, :3], axis=1), np.linalg.norm(qd[:, 3:], axis=1)], axis=1)
+        a = np.stack([np.linalg.norm(qdd[:, :3], axis=1), np.linalg.norm(qdd[:, 3:], axis=1)], axis=1)
+    else:
+        v, a = np.abs(qd), np.abs(qdd)
+    return float(np.max(v / np.asarray(limits.vmax))), float(np.max(a / np.asarray(limits.amax)))
+
+
+def _solver_bounds(space, limits: Limits) -> tuple[np.ndarray, np.ndarray]:
+    """Per spline coordinate bounds that imply the limits (module docstring)."""
+    if space.kind == "se3":
+        (lv, av), (la, aa) = limits.vmax, limits.amax
+        v = np.array([lv, av])  # norms: _speed_cap
+        a = np.array([la / math.sqrt(3)] * 3 + [aa / 4] * 4)
+    else:
+        v, a = np.asarray(limits.vmax, float), np.asarray(limits.amax, float)
+    return v * SOLVER_MARGIN, a * SOLVER_MARGIN
+
+
+# --- the time law ------------------------------------------------------------------------
+class _Timeline:
+    """The path as a function of one parameter sigma: on the operator's stretches sigma is the
+    operator's own clock (the path position there is the operator's smoothed, projected
+    progress S(sigma)); on the others S(sigma) is a cubic Hermite from the left neighbour's path
+    speed to the right one's, so x(sigma) = g(S(sigma)) is C1 across every junction. A last,
+    dummy coordinate has derivative 1 on the operator's stretches and 0 elsewhere: a velocity
+    limit of 1 on it is 'never faster than the operator', and TOPP-RA, being time-optimal,
+    then runs at exactly the operator's pace wherever the limits allow it."""
+
+    def __init__(self, path: GeometricPath, pieces: list, lo: float | None = None, hi: float | None = None):
+        self.path, self.pieces = path, pieces  # (kind, sigma_a, sigma_b, S(sigma, order), clock offset)
+        self.starts = np.array([p[1] for p in pieces])
+        self.lo = pieces[0][1] if lo is None else lo
+        self.hi = pieces[-1][2] if hi is None else hi
+
+    def window(self, a: float, b: float) -> "_Timeline":
+        """The same function over [a, b] (toppra solves over its path's whole interval)."""
+        return _Timeline(self.path, self.pieces, a, b)
+
+    def S(self, sig: np.ndarray):
+        sig = np.atleast_1d(np.asarray(sig, float))
+        k = np.clip(np.searchsorted(self.starts, sig, side="right") - 1, 0, len(self.pieces) - 1)
+        s, s1, s2, dummy = (np.empty(len(sig)) for _ in range(4))
+        for i, (kind, a, b, f, _) in enumerate(self.pieces):
+            sel = k == i
+            if np.any(sel):
+                x = np.clip(sig[sel], a, b)
+                s[sel], s1[sel], s2[sel] = f(x, 0), f(x, 1), f(x, 2)
+                dummy[sel] = 1.0 if kind == "operator" else 0.0
+        return s, s1, s2, dummy
+
+    def __call__(self, sig, order: int = 0):
+        scalar = np.ndim(sig) == 0
+        s, s1, s2, dummy = self.S(sig)
+        g = self.path
+        if order == 0:
+            out = np.concatenate([g(s), np.atleast_1d(np.asarray(sig, float))[:, None]], axis=1)
+        elif order == 1:
+            out = np.concatenate([g(s, 1) * s1[:, None], dummy[:, None]], axis=1)
+        else:
+            out = np.concatenate([g(s, 2) * (s1 * s1)[:, None] + g(s, 1) * s2[:, None], np.zeros((len(s), 1))], axis=1)
+        return out[0] if scalar else out
+
+    @property
+    def dof(self) -> int:
+        return self.path.dof + 1
+
+    @property
+    def path_interval(self):
+        return np.array([self.lo, self.hi])
+
+    @property
+    def waypoints(self):
+        return None
+
+
+def _hermite(sa: float, sb: float, ra: float, rb: float, lam: float, a: float):
+    """S(sigma) on [a, a + lam] from sa to sb with slopes ra, rb (cubic Hermite)."""
+    def f(x, order):
+        u = (x - a) / lam
+        if order == 0:
+            h00, h10, h01, h11 = 2 * u**3 - 3 * u**2 + 1, u**3 - 2 * u**2 + u, -2 * u**3 + 3 * u**2, u**3 - u**2
+            return h00 * sa + h10 * lam * ra + h01 * sb + h11 * lam * rb
+        if order == 1:
+            h00, h10, h01, h11 = 6 * u**2 - 6 * u, 3 * u**2 - 4 * u + 1, -6 * u**2 + 6 * u, 3 * u**2 - 2 * u
+            return (h00 * sa + h01 * sb) / lam + h10 * ra + h11 * rb
+        h00, h10, h01, h11 = 12 * u - 6, 6 * u - 4, -12 * u + 6, 6 * u - 2
+        return (h00 * sa + h01 * sb) / lam**2 + (h10 * ra + h11 * rb) / lam
+    return f
+
+
+def _smooth(y: np.ndarray, sigma: float) -> np.ndarray:
+    """Gaussian smoothing (sigma in samples) with odd-reflected ends, so a constant speed at an
+    end survives; then the ends are put back exactly."""
+    if sigma <= 0 or len(y) < 3:
+        return y.copy()
+    r = int(min(3 * sigma, len(y) - 1))
+    k = np.exp(-0.5 * (np.arange(-r, r + 1) / sigma) ** 2)
+    k /= k.sum()
+    pad = np.concatenate([2 * y[0] - y[r:0:-1], y, 2 * y[-1] - y[-2:-r - 2:-1]])
+    out = np.convolve(pad, k, mode="valid")
+    ramp = np.linspace(0.0, 1.0, len(y))
+    return out + (y[0] - out[0]) * (1 - ramp) + (y[-1] - out[-1]) * ramp
+
+
+def _weights(space) -> np.ndarray:
+    if space.kind == "se3":
+        return np.array([1.0, 1.0, 1.0] + [space.rotation_weight] * 4)
+    return np.ones(space.dim)
+
+
+def project(space, dense: np.ndarray, u: np.ndarray, q_op: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each operator state's nearest dense point of the repaired path: (its arc position,
+    distance in the spline's weighted coordinates)."""
+    from scipy.spatial import cKDTree
+    w = _weights(space)
+    tree = cKDTree(_coords(space, dense) * w)
+    x = _coords(space, q_op) * w
+    if space.kind == "se3":  # the quaternion sign nearer the path's
+        alt = x.copy()
+        alt[:, 3:] *= -1
+        d1, i1 = tree.query(x)
+        d2, i2 = tree.query(alt)
+        d, i = np.where(d2 < d1, d2, d1), np.where(d2 < d1, i2, i1)
+    else:
+        d, i = tree.query(x)
+    return u[i], d
+
+
+@dataclass(frozen=True)
+class RetimeSettings:
+    """``dt``: output sample period (default: the recording's median period, else 1 ms).
+    ``follow_tol``: how near the repaired path must stay to the recording for its timing to be
+    kept (default: twice the checking resolution when given, else 1% of the path's length).
+    ``spacing``: spline knots (default: path length / 2000, at most the resolution).
+    ``smooth_s``: the operator's progress smoothed over this (Gaussian sigma; hand tremor is
+    7-12 Hz). ``grid_hz``: TOPP-RA grid points per second of the operator's stretches,
+    ``grid_per_unit`` per metre (radian) of the others. ``min_stretch_s``: shorter runs near the
+    path are not kept as the operator's."""
+
+    dt: float | None = None
+    follow_tol: float | None = None
+    spacing: float | None = None
+    smooth_s: float = 0.05
+    grid_hz: float = 100.0
+    grid_per_unit: float = 400.0
+    min_grid: int = 20
+    min_stretch_s: float = 0.1
+    pad_s: float = 0.25
+    check_every: int = 4
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """[start, end) index runs where ``mask`` is True."""
+    m = np.concatenate([[False], mask, [False]]).astype(np.int8)
+    d = np.diff(m)
+    return list(zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1)))
+
+
+def _operator_runs(space, dense, path, t_op, q_op, tol, settings):
+    """(sigma_a, sigma_b, S spline over the operator's clock) for each run of recorded samples
+    that stays within ``tol`` of the path and moves forward along it."""
+    from scipy.interpolate import CubicSpline
+    # projected every few samples (the recording moves far less than a knot per sample)
+    k = max(1, min(8, int(len(q_op) / max(len(dense), 1))))
+    idx = np.unique(np.append(np.arange(0, len(q_op), k), len(q_op) - 1))
+    u_k, d_k = project(space, dense, path.u, q_op[idx])
+    u_op, dist = np.interp(np.arange(len(q_op)), idx, u_k), np.interp(np.arange(len(q_op)), idx, d_k)
+    um = np.maximum.accumulate(u_op)
+    near = (dist <= tol) & (u_op >= um - tol)
+    runs, last = [], -np.inf
+    dt = float(np.median(np.diff(t_op)))
+    for a, b in _runs(near):
+        if b - a < 3 or t_op[b - 1] - t_op[a] < settings.min_stretch_s:
+            continue
+        tt, uu = t_op[a:b], um[a:b]
+        if uu[0] <= last + 1e-9:  # starts where an earlier run ended: only what is new
+            keep = uu > last + 1e-9
+            if keep.sum() < 3:
+                continue
+            tt, uu = tt[keep], uu[keep]
+        if uu[-1] - uu[0] <= 1e-9 or tt[-1] - tt[0] < settings.min_stretch_s:
+            continue
+        n = int(math.floor((tt[-1] - tt[0]) / dt)) + 1
+        grid = tt[0] + np.arange(n) * dt
+        s = _smooth(np.interp(grid, tt, uu), settings.smooth_s / dt)
+        knots = max(4, int(round((grid[-1] - grid[0]) / 0.01)) + 1)  # a knot every 10 ms: C2
+        kt = np.linspace(grid[0], grid[-1], knots)
+        spl = CubicSpline(kt, np.interp(kt, grid, s))
+        runs.append((float(kt[0]), float(kt[-1]), spl))
+        last = float(s[-1])
+    return runs
+
+
+def _speed_cap(space, vb, x1: np.ndarray) -> np.ndarray:
+    """The largest path speed (d sigma / dt) each derivative row ``x1`` (spline coordinates
+    and the dummy) allows: joints, per joint; SE(3), the linear speed's norm and the angular
+    one's (|omega| = 2 |d quat / dt| for a unit quaternion), exactly rather than per axis; the
+    dummy, 1 (the operator's pace)."""
+    with np.errstate(divide="ignore", over="ignore"):
+        if space.kind == "se3":
+            caps = [vb[0] / np.linalg.norm(x1[:, :3], axis=1), vb[1] / (2 * np.linalg.norm(x1[:, 3:7], axis=1))]
+        else:
+            caps = [np.min(vb[None, :] / np.abs(x1[:, :-1]), axis=1)]
+        caps.append(1.0 / np.abs(x1[:, -1]))
+    return np.minimum(np.min(np.stack(caps), axis=0), 1e6)
+
+
+def _make_speed_bound():
+    import toppra.constraint as constraint
+
+    class SpeedBound(constraint.LinearConstraint):
+        """A velocity constraint as toppra's own (an upper bound on sigma-dot squared per grid
+        point), from :func:`_speed_cap`."""
+
+        def __init__(self, space, vb, dof):
+            super().__init__()
+            self.space, self.vb, self.dof = space, vb, dof
+
+        def compute_constraint_params(self, path, gridpoints):
+            cap = _speed_cap(self.space, self.vb, path(gridpoints, 1))
+            xbound = np.stack([np.zeros(len(gridpoints)), cap * cap], axis=1)
+            return None, None, None, None, None, None, xbound
+
+    return SpeedBound
+
+
+def _SpeedBound(space, vb, dof):
+    global _SPEED_BOUND
+    if _SPEED_BOUND is None:
+        _SPEED_BOUND = _make_speed_bound()
+    return _SPEED_BOUND(space, vb, dof)
+
+
+_SPEED_BOUND = None
+
+
+def _topp(line: _Timeline, vb, ab, grid: np.ndarray, sd_start: float = 0.0, sd_end: float = 0.0):
+    import toppra
+    import toppra.algorithm as algo
+    import toppra.constraint as constraint
+    toppra.setup_logging("ERROR")
+    big = 1e9
+    a = np.append(ab, big)
+    pc_vel = _SpeedBound(line.path.space, vb, line.dof)
+    pc_acc = constraint.JointAccelerationConstraint(np.stack([-a, a], axis=1),
+                                                    discretization_scheme=constraint.DiscretizationType.Interpolation)
+    try:
+        inst = algo.TOPPRA([pc_vel, pc_acc], line, gridpoints=grid, parametrizer="ParametrizeConstAccel")
+        inst.compute_parameterization(sd_start, sd_end)
+    except Exception as e:  # toppra raises on degenerate inputs
+        raise TrajectoryError(f"TOPP-RA failed: {e}") from None
+    data = inst.problem_data
+    if data.return_code != algo.ParameterizationReturnCode.Ok or data.sd_vec is None:
+        raise TrajectoryError(f"TOPP-RA found no time law within the limits ({data.return_code})")
+    ss = np.asarray(data.gridpoints, float)
+    sd = np.sqrt(np.maximum(np.asarray(data.sd_vec, float), 0.0) ** 2)
+    ds = np.diff(ss)
+    v = sd[:-1] + sd[1:]
+    if np.any(v <= 0):
+        raise TrajectoryError("TOPP-RA's time law stops inside the path")
+    times = np.concatenate([[0.0], np.cumsum(2 * ds / v)])
+    sdd = (sd[1:] ** 2 - sd[:-1] ** 2) / (2 * ds)
+    return ss, sd, np.append(sdd, 0.0), times
+
+
+def retime(space, states, limits: Limits, times=None, operator=None, settings: RetimeSettings = RetimeSettings(),
+           resolution: float | None = None, checker=None) -> Trajectory:
+    """Time the path ``states`` (the repaired path) within ``limits``.
+
+    ``operator``: the recording ``(t, q)`` (seconds, N x D) whose timing the result keeps where
+    the path follows it; ``times``: the path's own times (``states`` then is the recording);
+    neither: the path is timed from rest to rest. ``checker``: every state the motion passes is
+    checked at its resolution; where the spline's rounded corners are not valid, the knots are
+    made 4x denser (twice at most: the spline then stays within a sixteenth of the first
+    spacing of the polyline), and ``metadata['valid']`` says what the last check found.
+    """
+    resolution = resolution or (checker.resolution if checker is not None else None)
+    fine: list = []
+    for attempt in range(3):
+        traj = _retime(space, states, limits, times, operator, settings, resolution, settings.spacing, fine)
+        if checker is None:
+            return traj
+        ok, n, bad_u = check_valid(traj, checker, where=True)
+        traj.metadata.update({"valid": ok, "states_checked": n, "resolution": float(checker.resolution),
+                              "fine_knots": [list(map(float, f)) for f in fine]})
+        if ok:
+            return traj
+        # knots 8x denser around each invalid state (the rounded corner hugs the polyline)
+        h = traj.metadata["spacing"]
+        f = 8.0 ** (attempt + 1)
+        fine = fine + [(u - 10 * h, u + 10 * h, h / f) for u in bad_u]
+    return traj
+
+
+def _retime(space, states, limits, times, operator, settings, resolution, spacing, fine=()) -> Trajectory:
+    states = validate_states(states, space.dim)
+    if len(states) < 2:
+        raise TrajectoryError("a path to time needs at least two states")
+    if times is not None:
+        operator = (np.asarray(times, float), states)
+    total = float(arc_lengths(states, space)[-1])
+    if total <= 0:
+        raise TrajectoryError("the path does not move (zero length)")
+    spacing = spacing or min(total / 2000, resolution or np.inf)
+    dense = densify(space, states, spacing, fine)
+    path = GeometricPath(space, dense)
+    path.fine, path.spacing = list(fine), spacing
+    L = path.hi
+    tol = settings.follow_tol or (2 * resolution if resolution else 0.01 * total)
+    vb, ab = _solver_bounds(space, limits)
+    t_op = None
+    if operator is not None:
+        t_op, q_op = np.asarray(operator[0], float), validate_states(operator[1], space.dim)
+        if t_op.shape != (len(q_op),) or len(t_op) < 2:
+            raise TrajectoryError("the recording's times and states differ in length (or fewer than 2)")
+        _check_lengths(t_op, q_op, q_op, q_op)
+    dt = settings.dt or (float(np.median(np.diff(t_op))) if t_op is not None else 1e-3)
+    runs = _operator_runs(space, dense, path, t_op, q_op, tol, settings) if t_op is not None else []
+    # the pieces over sigma: operator runs on their own clock, the gaps between as Hermites
+    pieces, sig, s_at, r_at = [], 0.0, 0.0, 0.0
+    r_nom = L / (t_op[-1] - t_op[0]) if t_op is not None and t_op[-1] > t_op[0] else 1.0
+    floor = 1e-6 * max(r_nom, 1e-9)
+
+    def gap(sa, sb, ra, rb):
+        nonlocal sig
+        if sb - sa <= 1e-9 * max(1.0, L):  # nothing left (rounding at the operator's last sample)
+            return
+        ra, rb = max(ra, floor), max(rb, floor)
+        lam = (sb - sa) / max(0.5 * (ra + rb), r_nom)
+        pieces.append(("retimed", sig, sig + lam, _hermite(sa, sb, ra, rb, lam, sig), None))
+        sig += lam
+
+    for ta, tb, spl in runs:
+        sa, sb = float(spl(ta)), float(spl(tb))
+        gap(s_at, sa, r_at, float(spl(ta, 1)))
+        off = sig - ta
+        pieces.append(("operator", sig, sig + (tb - ta), _shifted(spl, off), off))
+        sig += tb - ta
+        s_at, r_at = sb, float(spl(tb, 1))
+    gap(s_at, L, r_at, 0.0)
+    line = _Timeline(path, pieces)
+    t0 = float(t_op[0]) if t_op is not None else 0.0
+    extra, scale = [], 1.0
+    for attempt in range(4):
+        ss, sd, sdd, tgrid, windows = _time_law(space, line, limits, vb, ab, dt, settings, extra, scale)
+        tt, s, q, qd, qdd, sig_t = _sample(space, line, ss, sd, sdd, tgrid, dt)
+        over = exceeds(space, limits, qd, qdd)
+        if not over.any():
+            break
+        # between TOPP-RA's grid points, or between the operator check's samples: retime
+        # around each such moment on a grid twice as fine, and check again
+        extra = extra + [[sig_t[i] - 0.02, sig_t[min(j, len(sig_t) - 1)] + 0.02] for i, j in _runs(over)]
+        scale *= 2.0
+        # and a margin as large as the overshoot (a corner's curvature peaking between two grid
+        # points of the finer grid still)
+        vr, ar = usage(space, limits, qd, qdd)
+        vb, ab = vb / max(1.0, vr) * 0.99, ab / max(1.0, ar) * 0.99
+    dur = float(tgrid[-1])
+    # the stretches: where each piece starts and ends in time (sigma -> t through the grid)
+    t_of = lambda v: float(np.interp(v, ss, tgrid)) + t0  # noqa: E731
+    stretches = []
+    for kind, a, b, f, off in pieces:
+        st = {"kind": kind, "s": [float(f(a, 0)), float(f(b, 0))], "t": [t_of(a), t_of(b)]}
+        if kind == "operator":  # the same stretch on the recording's clock, and how much of it
+            st["operator_t"] = [float(a - off), float(b - off)]  # runs at exactly its pace
+            st["kept_s"] = float((b - a) - sum(max(0.0, min(b, w1) - max(a, w0)) for w0, w1 in windows))
+        stretches.append(st)
+    vr, ar = usage(space, limits, qd, qdd)
+    meta = {"limits": limits.describe(), "dt": dt, "follow_tol": tol, "spacing": spacing,
+            "path_length": L, "duration": dur, "topp_windows": windows,
+            "within_limits": bool(vr <= 1 + 1e-6 and ar <= 1 + 1e-6), "velocity_use": vr, "acceleration_use": ar,
+            "operator_duration": float(t_op[-1] - t_op[0]) if t_op is not None else None}
+    traj = Trajectory(tt + t0, q, qd, qdd, space, meta, stretches)
+    traj._path, traj._s = path, s  # noqa: SLF001 (check_valid samples the spline, not only the samples)
+    return traj
+
+
+def _sample(space, line, ss, sd, sdd, tgrid, dt):
+    """The time law's rows sampled every ``dt``: times (from 0), s, q, qd, qdd, sigma."""
+    path = line.path
+    dur = float(tgrid[-1])
+    tt = np.arange(int(math.floor(dur / dt + 1e-9)) + 1) * dt
+    if tt[-1] < dur - 1e-9:
+        tt = np.append(tt, dur)
+    i = np.clip(np.searchsorted(tgrid, tt, side="right") - 1, 0, len(tgrid) - 2)
+    h = tt - tgrid[i]
+    sig_t = np.minimum(ss[i] + sd[i] * h + 0.5 * sdd[i] * h * h, ss[-1])
+    sigd = sd[i] + sdd[i] * h
+    sigdd = sdd[i]
+    s, s1, s2, _ = line.S(sig_t)
+    sd_t, sdd_t = s1 * sigd, s2 * sigd * sigd + s1 * sigdd
+    x, x1, x2 = path(s), path(s, 1), path(s, 2)
+    qd, qdd = _twist(space, x, x1 * sd_t[:, None], x2 * (sd_t * sd_t)[:, None] + x1 * sdd_t[:, None])
+    return tt, s, path.positions(s), qd, qdd, sig_t
+
+
+def _time_law(space, line: _Timeline, limits, vb, ab, dt, settings, extra=(), scale: float = 1.0):
+    """sigma's time law as rows (sigma, sigma-dot, sigma-ddot, t), constant acceleration from
+    one row to the next: sigma-dot = 1 (the operator's pace) on the operator's stretches
+    wherever that keeps every limit; TOPP-RA in windows around the rest (the replaced
+    stretches, and the operator's moments beyond the limits, padded by ``settings.pad_s`` into
+    the operator's time on each side, where it starts and ends at the operator's pace). A
+    window TOPP-RA cannot solve grows (its pad doubles) until it covers the path."""
+    lo, hi = line.lo, line.hi
+    bad = [list(e) for e in extra]  # sigma intervals to retime
+    for kind, a, b, f, _ in line.pieces:
+        if kind != "operator":
+            bad.append([a, b])
+            continue
+        sg = np.linspace(a, b, max(3, int(math.ceil((b - a) / (settings.check_every * dt))) + 1))
+        x, x1, x2 = line(sg), line(sg, 1), line(sg, 2)
+        qd, qdd = _twist(space, x[:, :-1], x1[:, :-1], x2[:, :-1])
+        over = exceeds(space, limits, qd, qdd, slack=-(1 - SOLVER_MARGIN))  # at the solver's margin
+        for i, j in _runs(over):
+            bad.append([sg[i], sg[min(j, len(sg) - 1)]])
+    pad = settings.pad_s
+    while True:
+        wins = []
+        for a, b in sorted(bad):
+            a, b = max(lo, a - pad), min(hi, b + pad)
+            if wins and a <= wins[-1][1]:
+                wins[-1][1] = max(wins[-1][1], b)
+            else:
+                wins.append([a, b])
+        solved, failed = [], False
+        for a, b in wins:
+            res = _topp_window(line, vb, ab, a, b, settings, scale, at_rest=(a <= lo and line.pieces[0][0] != "operator",
+                                                                       b >= hi and line.pieces[-1][0] != "operator"))
+            if res is None:
+                failed = True
+                break
+            solved.append(res)
+        if not failed:
+            break
+        if pad > (hi - lo):
+            res = _topp_window(line, vb, ab, lo, hi, settings, scale, at_rest=(True, True))
+            if res is None:
+                raise TrajectoryError("TOPP-RA found no time law for this path within the limits")
+            wins, solved = [[lo, hi]], [res]
+            break
+        pad *= 2
+    # the rows: sigma-dot = 1 between the windows
+    rows_s, rows_sd, rows_sdd, rows_dt = [], [], [], []
+    cur = lo
+    for (a, b), (ss, sd, sdd, tg) in zip(wins, solved):
+        if a > cur:
+            rows_s.append([cur]); rows_sd.append([1.0]); rows_sdd.append([0.0]); rows_dt.append([a - cur])
+        rows_s.append(ss[:-1]); rows_sd.append(sd[:-1]); rows_sdd.append(sdd[:-1]); rows_dt.append(np.diff(tg))
+        cur = b
+    if cur < hi:
+        rows_s.append([cur]); rows_sd.append([1.0]); rows_sdd.append([0.0]); rows_dt.append([hi - cur])
+    ss = np.concatenate(rows_s + [[hi]])
+    sd = np.concatenate(rows_sd + [[solved[-1][1][-1] if wins and wins[-1][1] >= hi else 1.0]])
+    sdd = np.concatenate(rows_sdd + [[0.0]])
+    tg = np.concatenate([[0.0], np.cumsum(np.concatenate(rows_dt))])
+    return ss, sd, sdd, tg, [[float(a), float(b)] for a, b in wins]
+
+
+def _topp_window(line, vb, ab, a, b, settings, scale, at_rest):
+    n_op = n_rt = 0
+    for kind, pa, pb, f, _ in line.pieces:
+        ov = min(b, pb) - max(a, pa)
+        if ov <= 0:
+            continue
+        if kind == "operator":
+            n_op += ov * settings.grid_hz
+        else:
+            # at least a grid point per knot: the curvature of a rounded corner lives between them
+            per = max(settings.grid_per_unit, 1.0 / max(line.path.spacing, 1e-9))
+            n_rt += abs(float(f(min(b, pb), 0)) - float(f(max(a, pa), 0))) * per
+    n = max(settings.min_grid, int(math.ceil(scale * (n_op + n_rt))))
+    sd0 = 0.0 if at_rest[0] else 1.0
+    sd1 = 0.0 if at_rest[1] else 1.0
+    # every junction inside the window is a grid point: S'' jumps there, and TOPP-RA keeps the
+    # limits at its grid points only
+    joints = [p[1] for p in line.pieces if a < p[1] < b]
+    extra = [np.zeros(0)]
+    if line.path.fine:  # knots made denser (around a corner near an obstacle): as dense a grid
+        sg = np.linspace(a, b, 4001)
+        s_of = line.S(sg)[0]
+        for u0, u1, h in line.path.fine:
+            if u1 < s_of[0] or u0 > s_of[-1]:
+                continue
+            g0, g1 = np.interp([u0, u1], s_of, sg)
+            extra.append(np.linspace(g0, g1, int(min(3000, max(2, (min(u1, s_of[-1]) - max(u0, s_of[0])) / h)))))
+    grid = np.unique(np.concatenate([np.linspace(a, b, n + 1), joints, *extra]))
+    grid = grid[np.concatenate([[True], np.diff(grid) > 1e-9 * max(1.0, b - a)])]
+    grid[0], grid[-1] = a, b  # exactly the window's ends (toppra insists)
+    try:
+        return _topp(line.window(a, b), vb, ab, grid, sd0, sd1)
+    except TrajectoryError:
+        return None
+
+
+def _shifted(spl, off: float):
+    return lambda x, order: spl(x - off, order)
+
+
+def check_valid(traj: Trajectory, checker, where: bool = False):
+    """Every position the trajectory passes (the spline from its first to its last position,
+    every half knot and at most every half resolution, each edge checked at the resolution):
+    (all valid, states checked), and with ``where`` the arc positions of the invalid edges."""
+    path = getattr(traj, "_path", None)
+    if path is None:
+        states, u = traj.q, None
+    else:
+        # as finely as the knots (the spline bends between them) and the resolution, whichever
+        # is finer; each edge between two such states is checked at the resolution
+        step = checker.resolution * 0.5
+        n = max(2, int(math.ceil(path.length / step)) + 1)
+        k = path.u
+        # and every sample of the trajectory itself (a rounded corner can dip a fraction of a
+        # millimetre past a chord between two of the others)
+        u = np.unique(np.concatenate([np.linspace(path.lo, path.hi, n), k, 0.5 * (k[1:] + k[:-1]),
+                                      getattr(traj, "_s", np.zeros(0))]))
+        states = path.positions(u)
+    before = checker.stats.states
+    ok_edges = checker.edges_valid(states)
+    ok = bool(np.all(ok_edges))
+    checked = int(checker.stats.states - before)
+    if not where:
+        return ok, checked
+    bad = [] if u is None else [float(x) for x in u[:-1][~ok_edges]]
+    merged = []
+    for x in bad:  # one entry per run
+        if not merged or x - merged[-1] > 2 * step:
+            merged.append(x)
+    return ok, checked, merged
+
+
+def summary_text(traj: Trajectory, valid: bool | None = None, checked: int = 0, resolution: float | None = None) -> str:
+    """The lines ``pathmod retime`` prints."""
+    m = traj.metadata
+    lim = m["limits"]
+    ops = [s for s in traj.stretches if s["kind"] == "operator"]
+    kept = sum(s["t"][1] - s["t"][0] for s in ops)
+    lines = [f"limits ({lim['source']}): vmax {lim['vmax']}, amax {lim['amax']}"
+             + (" (SE(3): linear, angular)" if traj.space.kind == "se3" else ""),
+             f"duration {traj.duration:.3f} s" + (f" (the recording's {m['operator_duration']:.3f} s: "
+                                                    f"{traj.duration / m['operator_duration']:.3f}x)" if m.get("operator_duration") else ""),
+             f"{len(ops)} stretch(es) at the operator's timing ({kept:.3f} s), "
+             f"{len(traj.stretches) - len(ops)} retimed by TOPP-RA; {len(traj.t)} samples every {m['dt'] * 1e3:.3g} ms",
+             f"limits used: velocity {m['velocity_use']:.3f}, acceleration {m['acceleration_use']:.3f} of the limits"
+             f" ({'within' if m['within_limits'] else 'NOT within'})"]
+    if valid is not None:
+        lines.append(f"every state the motion passes: {'valid' if valid else 'NOT valid'} at resolution {resolution:g}"
+                     f" ({checked:,} states checked)")
+    return "\n".join(lines)
