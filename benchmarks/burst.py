@@ -25,9 +25,11 @@ import time
 
 import numpy as np
 
-from .bench import _Service
-from .client import RepairClient, RetryPolicy
-from .procs import free_port
+from benchmarks.service import _Service
+from services.client import RepairClient, RetryPolicy
+from services.procs import free_port
+
+from benchmarks.support import common_args
 
 POLICIES = {"hint": RetryPolicy(seed=1), "backoff": RetryPolicy(use_hints=False, seed=1)}
 
@@ -69,9 +71,13 @@ def _valid_path():
     return r.path.states
 
 
+def add_args(p) -> None:
+    common_args(p, seeds=5)  # rounds of the burst (at most 10)
+
+
 def run(args) -> int:
     import zenoh
-    from .zenoh_config import loopback_config
+    from services.zenoh_config import loopback_config
     quick = getattr(args, "quick", False)
     n = 50 if quick else 200
     rounds = 1 if quick else max(1, min(getattr(args, "seeds", 3) or 3, 10))

@@ -1,4 +1,4 @@
-"""Which fallback chain should ``pathmod repair`` run by default? ``python -m benchmarks.chains``.
+"""``pathmod bench chains``: which fallback chain should ``pathmod repair`` run by default?
 
 Runs candidate strategy chains (same post-processing) on every built-in scene and prints accepted
 runs (strict re-check included), median validity checks (machine-independent), median time and
@@ -14,20 +14,30 @@ import time
 
 import numpy as np
 
+from benchmarks.support import common_args
+
 CHAINS = (("bridge",), ("retraction", "bridge"), ("ordered-random-walk", "bridge"), ("retraction",),
           ("ordered-random-walk",))
 
 
+def add_args(p) -> None:
+    common_args(p, seeds=5, scenes="every built-in scene")
+
+
 def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.chains")
+    add_args(ap)
+    return run(ap.parse_args(argv))
+
+
+def run(args) -> int:
     from pathmod.standard_parts import strict_valid
     from pathmod.repair import DEFAULT_POSTPROCESS, make_settings, repair
     from pathmod.scenes import BUILTIN, load_scene
-    ap = argparse.ArgumentParser(prog="python -m benchmarks.chains")
-    ap.add_argument("--seeds", type=int, default=5)
-    ap.add_argument("--scenes", help="comma-separated (default: all built-in)")
-    ap.add_argument("--json", default="bench-chains.json")
-    args = ap.parse_args(argv)
     names = args.scenes.split(",") if args.scenes else list(BUILTIN)
+    seeds = 1 if args.quick else args.seeds
+    if args.quick and not args.scenes:
+        names = names[:2]
     rows, out = [], []
     for name in names:
         sc = load_scene(name)
@@ -36,7 +46,7 @@ def main(argv=None) -> int:
         checker.valid_batch(path.states)
         for chain in CHAINS:
             runs = []
-            for seed in range(args.seeds):
+            for seed in range(seeds):
                 c0, t0 = checker.stats.states, time.perf_counter()
                 rep = repair(sc, path, make_settings(list(chain), seed=seed, postprocess=DEFAULT_POSTPROCESS), checker)
                 dt, checks = time.perf_counter() - t0, checker.stats.states - c0
@@ -54,7 +64,7 @@ def main(argv=None) -> int:
             ln = "-" if row["median_length"] is None else f"{row['median_length']:.2f}"
             print(f"{name:<11}{row['chain']:<30}{row['accepted']:>3}/{row['runs']:<3}{row['median_checks']:>10.0f}"
                   f"{row['median_seconds']:>9.3f}{ln:>10}", flush=True)
-    with open(args.json, "w") as f:
+    with open(args.json or "bench-chains.json", "w") as f:
         json.dump({"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "postprocess": list(DEFAULT_POSTPROCESS),
                    "rows": out}, f, indent=1)
     return 0

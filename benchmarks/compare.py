@@ -1,4 +1,4 @@
-"""Repair methods side by side: ``python -m benchmarks.compare`` (or ``pathmod bench compare``).
+"""``pathmod bench compare``: repair methods side by side (also ``python -m benchmarks.compare``).
 
 On each scene, the same input path (the scene's operator-like original) and the same validity
 checker (the scene's default checker at the scene's resolution) for every method:
@@ -13,7 +13,7 @@ checker (the scene's default checker at the scene's resolution) for every method
 A run is *accepted* when our checker finds it starts at the start, ends at the goal, has no
 colliding node and no invalid edge, and passes the strict (4x finer) re-check. OMPL runs one
 process per seed (its RNG can only be seeded before the first draw, and not with 0, so our seed k is
-OMPL's k + 1): ``benchmarks/ompl_runner.py``.
+OMPL's k + 1): ``benchmarks/support/ompl_runner.py``.
 On jointed arms (arm_shelf, jaco_shelf, pusher_table) OMPL plans in a ``RealVectorStateSpace``
 over the joints' bounds with the same checker and motion resolution: the joint-space peer.
 Prints one table per scene and writes JSON (every run).
@@ -33,6 +33,8 @@ import time
 import numpy as np
 
 from services.procs import ROOT, child_env
+
+from benchmarks.support import common_args
 
 METHODS = ("pathmod", "random-walk", "ompl-repair", "ompl-rrtconnect")
 
@@ -63,7 +65,7 @@ def _ompl(scene_name: str, path_file: str, seed: int, time_limit: float,
     limit = 3 * time_limit + 120  # both OMPL runs are bounded by time_limit; this is for hangs
     try:
         # OMPL's RNG takes no seed 0 (it warns and uses 1): our seed k is OMPL's k + 1
-        r = subprocess.run([sys.executable, "-m", "benchmarks.ompl_runner", scene_name, path_file, str(seed + 1),
+        r = subprocess.run([sys.executable, "-m", "benchmarks.support.ompl_runner", scene_name, path_file, str(seed + 1),
                             str(time_limit), ",".join(runs)], capture_output=True, text=True, cwd=ROOT, env=env,
                            timeout=limit)
     except subprocess.TimeoutExpired:
@@ -191,8 +193,17 @@ def default_scenes() -> list[str]:
     return list(BUILTIN) + extra
 
 
+def add_args(p) -> None:
+    common_args(p, seeds=20, scenes="every built-in scene, then the OMPL.app problems beside the checkout")
+    p.add_argument("--time-limit", type=float, help="OMPL RRTConnect time limit in seconds (default 10; --quick 2)")
+    p.add_argument("--methods", help=f"comma-separated subset of {','.join(METHODS)}")
+    p.add_argument("--render", metavar="FILE", help="print a saved result file as a Markdown table and exit")
+
+
 def run(args) -> int:
-    """Entry point for ``pathmod bench compare`` (its shared flags: --seeds --scenes --quick --json)."""
+    """Entry point for ``pathmod bench compare`` and ``python -m benchmarks.compare``."""
+    if getattr(args, "render", None):
+        return render(args.render)
     quick = getattr(args, "quick", False)
     seeds = 2 if quick else (args.seeds if getattr(args, "seeds", None) else 20)
     time_limit = getattr(args, "time_limit", None) or (2.0 if quick else 10.0)
@@ -228,22 +239,17 @@ def _write(out, seeds, time_limit, methods, results) -> None:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.compare", description=__doc__.split("\n")[0])
-    ap.add_argument("--scenes", help="comma-separated scene names (default: every built-in scene)")
-    ap.add_argument("--seeds", type=int, default=20, help="seeds per scene and method (default 20)")
-    ap.add_argument("--time-limit", type=float, help="OMPL RRTConnect time limit in seconds (default 10)")
-    ap.add_argument("--methods", help=f"comma-separated subset of {','.join(METHODS)}")
-    ap.add_argument("--quick", action="store_true", help="2 seeds, 2 s limit: a smoke test")
-    ap.add_argument("--json", help="output file (default bench-compare.json)")
-    ap.add_argument("--render", metavar="FILE", help="print a saved result file as a Markdown table and exit")
-    args = ap.parse_args(argv)
-    if args.render:
-        with open(args.render) as f:
-            data = json.load(f)
-        print(f"{data['date']}, {data['machine']}; {data['seeds']} seeds, RRTConnect limit {data['time_limit']} s")
-        print()
-        print(markdown_table(data["results"]))
-        return 0
-    return run(args)
+    add_args(ap)
+    return run(ap.parse_args(argv))
+
+
+def render(file: str) -> int:
+    with open(file) as f:
+        data = json.load(f)
+    print(f"{data['date']}, {data['machine']}; {data['seeds']} seeds, RRTConnect limit {data['time_limit']} s")
+    print()
+    print(markdown_table(data["results"]))
+    return 0
 
 
 if __name__ == "__main__":

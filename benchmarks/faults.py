@@ -29,10 +29,12 @@ import tempfile
 import threading
 import time
 
-from services.faults import NetnsError, NetnsLink, TcpRelay, device_command, samples_sent, start_router
+from benchmarks.support.faults import NetnsError, NetnsLink, TcpRelay, device_command, samples_sent, start_router
 from services.procs import ROOT, child_env, free_port, wait_until
 
-from .bench import stored_counts
+from benchmarks.recorder import stored_counts
+
+from benchmarks.support import common_args
 
 KINDS = ("netns", "relay-resume", "relay-drop")
 
@@ -49,7 +51,7 @@ def _summary(rec, store: str, device: str, timeout: float = 120.0) -> dict:
                f"{device}'s episode to finish")[0]
     with open(os.path.join(store, ep["episode"], "summary.json")) as f:
         s = json.load(f)
-    from .finalize import load_episode
+    from recorder.finalize import load_episode
     seqs = load_episode(os.path.join(store, ep["episode"], "episode.rec"))["seqs"]
     # what is on disk: the episode file's sequence numbers, each once, from 0
     s["on_disk"] = len(seqs) if list(seqs) == list(range(len(seqs))) else -1
@@ -77,7 +79,7 @@ def partition_episode(store: str, kind: str = "netns", hold: float = 10.0, befor
     import zenoh
     from services.link_watch import LinkWatch
     from services.zenoh_config import make_config
-    from .service import Recorder, RecorderSettings
+    from recorder.service import Recorder, RecorderSettings
     if kind not in KINDS:
         raise ValueError(f"kind must be one of {KINDS}, not {kind!r}")
     link = NetnsLink() if kind == "netns" else None
@@ -168,9 +170,9 @@ def router_restart(store: str, rounds: int = 1, streaming: bool = True, down: fl
     from services.repair_service import RepairService, RepairServiceConfig
     from services.zenoh_config import make_config
     from pathmod.scenes import load_scene
-    from .devices import make_device
-    from .service import Recorder, RecorderSettings
-    from .teleop import DeviceChannel, run_loop
+    from recorder.devices import make_device
+    from recorder.service import Recorder, RecorderSettings
+    from recorder.teleop import DeviceChannel, run_loop
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
     router, _ = start_router([ep])
@@ -226,6 +228,10 @@ def router_restart(store: str, rounds: int = 1, streaming: bool = True, down: fl
 # --- the benchmark ---------------------------------------------------------------------------
 def _p(xs, f):
     return f"{f(xs):.2f}" if xs else "-"
+
+
+def add_args(p) -> None:
+    common_args(p, seeds=5, seconds="how long the partition lasts (default 10)")  # seeds: rounds (at most 5)
 
 
 def run(args) -> int:

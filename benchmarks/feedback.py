@@ -1,4 +1,4 @@
-"""``pathmod bench feedback``: the feedback step's cost (pathmod/bench/feedback.py), then the
+"""``pathmod bench feedback``: the feedback step's cost (benchmarks/support/feedback_loop.py), then the
 scripted operator with and without force feedback.
 
 The operator part runs each seeded operator (``--seeds``, default 5; 4 s routes as in the demo)
@@ -13,11 +13,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from pathmod.bench.feedback import run_cost
+from benchmarks.support.feedback_loop import run_cost
 from pathmod.feedback import Feedback
 from pathmod.scenes import load_scene
 
-from .devices import make_device
+from recorder.devices import make_device
+
+from benchmarks.support import common_args
 
 TARGET_RAW_RATIO = 0.10
 SCENES = ("walls", "hook_rigid", "arm_shelf")
@@ -81,6 +83,11 @@ def format_operator(rows: list[dict]) -> str:
                      f"{r['proxy_nodes']:>13}{r['proxy_edges']:>13}{r['ticks_with'] / r['ticks_without']:>7.2f}x"
                      f"{r['reached_goal']:>5}/{r['seeds']:<3}  {'met' if r['target_met'] else 'NOT met'}")
     return "\n".join(lines)
+
+
+def add_args(p) -> None:
+    common_args(p, seeds=5, scenes="walls,hook_rigid,arm_shelf",
+                seconds="the feedback step's run per scene (default 30; --quick 3)")
 
 
 def run(args) -> int:

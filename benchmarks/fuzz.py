@@ -1,6 +1,6 @@
 """``pathmod bench fuzz``: 10^5 fuzz inputs per decoder, then fuzzed payloads to live services.
 
-1. Offline: each decoder of services/fuzz_targets.py runs in a child process of its own under a
+1. Offline: each decoder of benchmarks/support/fuzz_targets.py runs in a child process of its own under a
    memory limit (``RLIMIT_AS``: its size after start-up plus ``--memory-mb``), so a decoder that
    allocates without bound fails with MemoryError (a crash) instead of taking the machine. Input
    ``i`` is ``generate(target, Random(f"{seed}:{decoder}:{i}"))``, so any input can be made again
@@ -34,7 +34,8 @@ import tempfile
 import threading
 import time
 
-from .procs import ROOT, child_env, free_port, limit_memory, wait_until
+from services.procs import ROOT, child_env, free_port, limit_memory, wait_until
+from benchmarks.support import common_args
 
 PREFIX = "pathmod"
 
@@ -44,8 +45,8 @@ def child(name: str, start: int, stop: int, skip: set, seed: int, time_limit: fl
           progress_file: str) -> None:
     """Run inputs ``start..stop-1`` (but ``skip``) of decoder ``name``; print a JSON line of counts
     every 5000 inputs and at the end (the counts so far survive a kill)."""
-    from . import fuzz
-    from .fuzz_targets import targets
+    from benchmarks.support import fuzz
+    from benchmarks.support.fuzz_targets import targets
     t = targets()[name]
     seeds = t.seeds()
     fuzz.install_alarm()
@@ -90,8 +91,8 @@ def save(out: str, name: str, data: bytes) -> str:
 def offline(name: str, n: int, seed: int, time_limit: float, memory_mb: float, out: str) -> dict:
     """All ``n`` inputs of one decoder; a child that stops making progress (stuck in C code) or
     dies is replaced, and resumes after the input it was on, which is counted and saved."""
-    from . import fuzz
-    from .fuzz_targets import targets
+    from benchmarks.support import fuzz
+    from benchmarks.support.fuzz_targets import targets
     total: collections.Counter = collections.Counter()
     findings, seconds, peak, start, skip = [], 0.0, 0.0, 0, set()
     stall = max(30.0, 10 * time_limit)
@@ -100,7 +101,7 @@ def offline(name: str, n: int, seed: int, time_limit: float, memory_mb: float, o
     os.close(fd)
     try:
         while start < n:
-            proc = subprocess.Popen([sys.executable, "-m", "services.fuzz_bench", "child", name, str(start), str(n),
+            proc = subprocess.Popen([sys.executable, "-m", "benchmarks.fuzz", "child", name, str(start), str(n),
                                      ",".join(map(str, sorted(skip))), str(seed), str(time_limit), str(memory_mb), out,
                                      progress], cwd=ROOT, env=child_env(), stdout=subprocess.PIPE,
                                     stderr=subprocess.DEVNULL)
@@ -149,8 +150,8 @@ def offline(name: str, n: int, seed: int, time_limit: float, memory_mb: float, o
 
 # --- live: fuzzed payloads to a real repair service and recorder ------------------------------
 def _payloads(name: str, n: int, seed: int):
-    from . import fuzz
-    from .fuzz_targets import targets
+    from benchmarks.support import fuzz
+    from benchmarks.support.fuzz_targets import targets
     t = targets()[name]
     seeds = t.seeds()
     for i in range(n):
@@ -184,8 +185,8 @@ def fuzz_repair(session, n: int, seed: int = 1, threads: int = 4, timeout: float
     the error code), ``missing`` (no reply in ``timeout``) and ``undecodable`` replies. Payloads
     whose reply is in ``LIVE_FAILURES`` are appended to ``found`` as (kind, payload, message)."""
     import zenoh
-    from .keys import Keys
-    from .protocol import ErrorReply, Limits, ProtocolError, decode
+    from services.keys import Keys
+    from services.protocol import ErrorReply, Limits, ProtocolError, decode
     key = Keys(PREFIX).repair
     counts: collections.Counter = collections.Counter()
     lock = threading.Lock()
@@ -226,7 +227,7 @@ def fuzz_recorder(session, n: int, seed: int = 1, recorder_id: str = "main", tim
     answered). Counts what was sent, and control replies by ok/err (an error message)/missing."""
     import msgpack
     import zenoh
-    from .keys import Keys
+    from services.keys import Keys
     keys = Keys(PREFIX)
     counts: collections.Counter = collections.Counter()
     block = zenoh.CongestionControl.BLOCK
@@ -276,8 +277,8 @@ def live(n: int, seed: int, corpus: str) -> dict:
     from pathmod.repair import make_settings
     from pathmod.scenes import load_scene
     from recorder.client import status, wait_for_recorder
-    from .client import RepairClient
-    from .zenoh_config import loopback_config
+    from services.client import RepairClient
+    from services.zenoh_config import loopback_config
     port = free_port()
     store = tempfile.mkdtemp(prefix="pathmod-fuzz-store-")
     ep = ["-e", f"tcp/127.0.0.1:{port}", "--no-multicast-scouting"]
@@ -324,7 +325,7 @@ def live(n: int, seed: int, corpus: str) -> dict:
 
 # --- the command ---------------------------------------------------------------------------------
 def run(args) -> int:
-    from .fuzz_targets import targets
+    from benchmarks.support.fuzz_targets import targets
     quick = getattr(args, "quick", False)
     n = args.inputs or (2000 if quick else 100_000)
     names = [d for spec in (args.decoder or []) for d in spec.split(",")] or list(targets())
@@ -375,15 +376,16 @@ def run(args) -> int:
     return 1 if failed else 0
 
 
-def add_args(bench_parser) -> None:
-    g = bench_parser.add_argument_group("fuzz benchmark")
-    g.add_argument("--inputs", type=int, help="fuzz: inputs per decoder (default 100000; --quick 2000)")
-    g.add_argument("--decoder", action="append", metavar="NAME", help="fuzz: only these decoders (repeat or comma-separate)")
-    g.add_argument("--fuzz-seed", type=int, default=1, help="fuzz: seed of the inputs (input i is the same for a seed)")
-    g.add_argument("--time-limit", type=float, default=1.0, help="fuzz: seconds per input before it is a hang")
-    g.add_argument("--memory-mb", type=float, default=1024, help="fuzz: megabytes a decoder's process may grow by")
-    g.add_argument("--live", type=int, help="fuzz: payloads to the live services (default 20000; --quick 200; 0: none)")
-    g.add_argument("--corpus-out", metavar="DIR", help="fuzz: where failing inputs are written (default: a temp dir)")
+def add_args(p) -> None:
+    common_args(p)
+    p.add_argument("--inputs", type=int, help="inputs per decoder (default 100000; --quick 2000)")
+    p.add_argument("--decoder", action="append", metavar="NAME", help="only these decoders (repeat or comma-separate)")
+    p.add_argument("--seed", "--fuzz-seed", dest="fuzz_seed", type=int, default=1,
+                   help="seed of the inputs (input i is the same for a seed)")
+    p.add_argument("--time-limit", type=float, default=1.0, help="seconds per input before it is a hang")
+    p.add_argument("--memory-mb", type=float, default=1024, help="megabytes a decoder's process may grow by")
+    p.add_argument("--live", type=int, help="payloads to the live services (default 20000; --quick 200; 0: none)")
+    p.add_argument("--corpus-out", metavar="DIR", help="where failing inputs are written (default: a temp dir)")
 
 
 if __name__ == "__main__" and sys.argv[1:2] == ["child"]:

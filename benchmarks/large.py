@@ -1,12 +1,12 @@
 """``pathmod bench large``: repair on the large mesh problem against OMPL's simplifier.
 
-The problem is the synthetic Apartment (``pathmod.bench.apartment``, written into a temporary
+The problem is the synthetic Apartment (``benchmarks.support.apartment``, written into a temporary
 folder: the real Apartment is not installed here; ``--scenes FILE.cfg`` takes another problem): 3.9 MB of COLLADA, a piano among rooms, the
 operator-like input ``noisy_path(scene, 0)`` (colliding nodes and invalid edges). Every method
 gets the same input and the same checker (the scene's default: FCL at the default resolution):
 
 - ``pathmod``: the default pipeline (``benchmarks.compare``), one run per seed;
-- ``ompl-repair``: OMPL's ``PathSimplifier.simplify`` on the input (``benchmarks/ompl_runner.py``,
+- ``ompl-repair``: OMPL's ``PathSimplifier.simplify`` on the input (``benchmarks/support/ompl_runner.py``,
   one process per seed).
 
 Targets (issue #9): pathmod's median time at most 2x OMPL's, its median length at most 1.05x,
@@ -21,6 +21,8 @@ import os
 import subprocess
 import sys
 import tempfile
+
+from benchmarks.support import common_args
 
 TIME_RATIO, LENGTH_RATIO, RSS_MB = 2.0, 1.05, 500.0
 
@@ -46,9 +48,13 @@ def peak_rss(cfg: str, seed: int = 0) -> dict:
     return json.loads(r.stdout.strip().splitlines()[-1])
 
 
+def add_args(p) -> None:
+    common_args(p, seeds=5, scenes="the synthetic Apartment; or an OMPL.app .cfg")
+
+
 def run(args) -> int:
     from benchmarks.compare import format_table, run_scene
-    from .apartment import write_apartment
+    from benchmarks.support.apartment import write_apartment
     quick = getattr(args, "quick", False)
     seeds = 2 if quick else (getattr(args, "seeds", None) or 5)
     time_limit = 20.0

@@ -1,6 +1,6 @@
 """``pathmod bench load``: how long a scene takes to load with its default resolution.
 
-Rows: the synthetic Apartment (``pathmod.bench.apartment``: the real one is not installed here),
+Rows: the synthetic Apartment (``benchmarks.support.apartment``: the real one is not installed here),
 at its real size (3.9 MB of SketchUp-style COLLADA, 22 000 triangles written, 11 000 once each
 side is merged), at 2 x 10^5 written triangles (10^5 in the scene, 35 MB), and that same scene
 written single-sided by trimesh (10^5 triangles, shared vertices, 6 MB), the OMPL.app problems
@@ -19,6 +19,8 @@ import os
 import subprocess
 import sys
 import tempfile
+
+from benchmarks.support import common_args
 
 TARGET_S = 2.0
 
@@ -54,7 +56,7 @@ def _row(scene: str, mode: str, cache: str) -> dict:
 
 def default_scenes(tmp: str) -> list[str]:
     from benchmarks.compare import OMPL_APP  # the checkout's ../shared, if present
-    from .apartment import write_apartment
+    from benchmarks.support.apartment import write_apartment
     big = write_apartment(os.path.join(tmp, "apartment_1e5"), triangles=200_000, name="Apartment_1e5")
     out = [write_apartment(os.path.join(tmp, "apartment")),  # Apartment-sized: 3.9 MB, 22 000 triangles
            big, single_sided(big, os.path.join(tmp, "apartment_1e5_single"))]
@@ -74,7 +76,7 @@ def single_sided(cfg: str, folder: str) -> str:
     text); returns the new ``.cfg``."""
     import shutil
     import trimesh
-    from ..scenes.ompl_app import YUP_TO_ZUP, read_cfg, read_mesh
+    from pathmod.scenes.ompl_app import YUP_TO_ZUP, read_cfg, read_mesh
     os.makedirs(folder, exist_ok=True)
     c = read_cfg(cfg)
     v, f = read_mesh(c["world"], cache=False)
@@ -85,6 +87,10 @@ def single_sided(cfg: str, folder: str) -> str:
     os.replace(os.path.join(folder, os.path.basename(cfg)), out)
     os.replace(os.path.join(folder, os.path.basename(cfg)[:-4] + ".path"), out[:-4] + ".path")
     return out
+
+
+def add_args(p) -> None:
+    common_args(p, scenes="the stand-in Apartment, OMPL.app's problems if at hand, the arms, the URDFs")
 
 
 def run(args) -> int:

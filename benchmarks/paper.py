@@ -12,9 +12,11 @@ import time
 
 import numpy as np
 
-from ..metrics import evaluate
-from ..modifier import ModifierSettings, modify
-from ..scenes import BUILTIN, load_scene
+from pathmod.metrics import evaluate
+from pathmod.modifier import ModifierSettings, modify
+from pathmod.scenes import BUILTIN, load_scene
+
+from benchmarks.support import common_args
 
 COLS = ("length", "nodes", "colliding_nodes", "invalid_edges", "components")
 
@@ -56,6 +58,10 @@ def format_scene(res: dict) -> str:
         f"{'Paper: Random Walk':<26}{p['directions']:>6}{p['max_steps']:>7}{p['step_size']:>7g}{pp['random_walk']['length']:>18g}{pp['random_walk']['nodes']:>14d}{pp['random_walk']['collisions']:>13d}{pp['random_walk']['invalid_edges']:>15d}",
     ]
     return "\n".join(rows)
+
+
+def add_args(p) -> None:
+    common_args(p, seeds=5, scenes="the paper's scenes")
 
 
 def run(args) -> int:

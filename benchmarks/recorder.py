@@ -10,7 +10,7 @@ interval's worth plus what was in flight), of them those published 20 ms or more
 (no longer in flight: what the recorder itself had not written), then after a restart and the
 history replay.
 
-Each device is its own ``pathmod teleop`` process (recorder.operator_procs), with its own zenoh
+Each device is its own ``pathmod teleop`` process (benchmarks.support.operators), with its own zenoh
 session, as operators run them; the router runs in this process, the recorder as a subprocess
 (``pathmod serve recorder``). The devices play their planned motion and sleep to each tick
 (``--no-realtime``). ``--device-realtime`` paces them as ``pathmod teleop`` does by default
@@ -48,7 +48,8 @@ import msgpack
 
 from services.procs import ROOT, child_env, free_port, wait_until
 
-from . import episode_file as ef
+from recorder import episode_file as ef
+from benchmarks.support import common_args
 
 
 def _nice_of(pid: int) -> int:
@@ -74,14 +75,14 @@ def _spawn_recorder(port: int, store: str, flush: float, each_batch: bool = True
 
 
 def floor_sink(port: int, out: str, store: str) -> None:
-    """The bare subscriber of the floor measurement (run as ``python -m recorder.bench floor``):
+    """The bare subscriber of the floor measurement (run as ``python -m benchmarks.recorder floor``):
     drain zenoh's queue as the recorder does, append each batch's payloads to one file with one
     write, and histogram publish -> write; on SIGTERM, write the percentiles to ``out`` (JSON)."""
     import numpy as np
     import zenoh
     from services.zenoh_config import loopback_config
-    from .latency import LAT_BIN_NS, LAT_BINS, hist_percentile_ms
-    from .service import DRAIN_BATCH, IDLE_SLEEP, SAMPLE_QUEUE
+    from recorder.latency import LAT_BIN_NS, LAT_BINS, hist_percentile_ms
+    from recorder.service import DRAIN_BATCH, IDLE_SLEEP, SAMPLE_QUEUE
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     hist = np.zeros(LAT_BINS, dtype=np.int64)
@@ -112,7 +113,7 @@ def floor_sink(port: int, out: str, store: str) -> None:
 
 def _spawn_floor(port: int, store: str) -> subprocess.Popen:
     os.makedirs(store, exist_ok=True)
-    return subprocess.Popen([sys.executable, "-m", "recorder.bench", "floor", str(port), os.path.join(store, "floor.json"),
+    return subprocess.Popen([sys.executable, "-m", "benchmarks.recorder", "floor", str(port), os.path.join(store, "floor.json"),
                              store], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=child_env(), cwd=ROOT)
 
 
@@ -182,11 +183,11 @@ def published_by(read: tuple[dict, dict], t_ns: int) -> dict[str, int]:
 
 
 def _operators(n, seconds, rate, feedback=False, realtime=False):
-    """``n`` scripted operators, each its own ``pathmod teleop`` process (recorder.operator_procs).
+    """``n`` scripted operators, each its own ``pathmod teleop`` process (benchmarks.support.operators).
     Without feedback (the default) each plays its planned motion, simulated when it opens, and
     sleeps to each tick; ``realtime``: paced as teleop paces by default, without the spin (the
     module docstring says why both are off by default)."""
-    from .operator_procs import OperatorRun
+    from benchmarks.support.operators import OperatorRun
     return [OperatorRun("walls" if i % 2 == 0 else "hook_rigid", f"bench-{i}",
                         options=(("seed", i), ("duration", seconds), ("rate_hz", rate)), feedback=feedback,
                         realtime=realtime, spin_us=0, linger=3.0, history=max(60.0, seconds)) for i in range(n)]
@@ -195,8 +196,8 @@ def _operators(n, seconds, rate, feedback=False, realtime=False):
 def _phase(session, port, store, n, seconds, rate, flush, kill_at=None, each_batch=True, floor=False, nice=0,
            live=True, feedback=False, realtime=False):
     from services.keys import Keys
-    from .client import status
-    from .operator_procs import run_operators
+    from recorder.client import status
+    from benchmarks.support.operators import run_operators
     rec = _spawn_recorder(port, store, flush, each_batch, nice, live)
     sink = _spawn_floor(port, store + "-floor") if floor else None
     res = {}
@@ -275,6 +276,29 @@ def _phase(session, port, store, n, seconds, rate, flush, kill_at=None, each_bat
             except subprocess.TimeoutExpired:
                 rec.kill()
     return res
+
+
+def add_args(p) -> None:
+    import argparse
+    common_args(p, seconds="the run's length (default 60)")
+    p.add_argument("--devices", type=int, default=8, help="scripted devices")
+    p.add_argument("--recorder-live-repair", action=argparse.BooleanOptionalAction, default=True,
+                   help="the recorder's --live-repair (default: on)")
+    p.add_argument("--rate", type=float, default=1000.0, help="rate per device (Hz)")
+    p.add_argument("--device-feedback", action=argparse.BooleanOptionalAction, default=False,
+                   help="the scripted devices run the collision feedback (default: off, their planned motion: eight "
+                        "operators simulated against the feedback at 1 kHz, 150-300 us a tick each, need more than 2 CPUs)")
+    p.add_argument("--device-realtime", action=argparse.BooleanOptionalAction, default=False,
+                   help="pace each device process as `pathmod teleop` does by default, SCHED_FIFO where permitted, but "
+                        "sleeping to each tick (teleop's 200 us spin would be 1.6 of 2 CPUs for eight); default: off, "
+                        "plain sleeps: eight SCHED_FIFO loops on 2 CPUs delay the recorder's and the floor's receiving "
+                        "threads (p99 145-174 ms against 12 ms), so the table would measure them instead of the recorder")
+    p.add_argument("--no-kill", action="store_true", help="skip the kill -9 phase")
+    p.add_argument("--flush-interval", type=float, default=0.005, help="the recorder's --flush-interval")
+    p.add_argument("--no-floor", action="store_true", help="skip the bare-subscriber floor measurement")
+    p.add_argument("--recorder-nice", type=int, default=-10, help="the recorder's --nice (default -10; 0 for normal priority)")
+    p.add_argument("--write-each-batch", action=argparse.BooleanOptionalAction, default=True,
+                   help="the recorder's --write-each-batch")
 
 
 def run(args) -> int:
@@ -366,8 +390,8 @@ def run(args) -> int:
     return 0 if ok else 1
 
 
-if __name__ == "__main__":  # python -m recorder.bench floor PORT OUT STORE (the floor measurement's subscriber)
+if __name__ == "__main__":  # python -m benchmarks.recorder floor PORT OUT STORE (the floor measurement's subscriber)
     if len(sys.argv) == 5 and sys.argv[1] == "floor":
         floor_sink(int(sys.argv[2]), sys.argv[3], sys.argv[4])
     else:
-        sys.exit("usage: python -m recorder.bench floor PORT OUT.json STORE_DIR (run by `pathmod bench recorder`)")
+        sys.exit("usage: python -m benchmarks.recorder floor PORT OUT.json STORE_DIR (run by `pathmod bench recorder`)")

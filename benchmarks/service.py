@@ -37,8 +37,10 @@ import time
 
 import numpy as np
 
-from .client import RepairClient
-from .procs import ROOT, child_env, free_port, wait_until
+from services.client import RepairClient
+from services.procs import ROOT, child_env, free_port, wait_until
+
+from benchmarks.support import common_args
 
 
 
@@ -71,10 +73,10 @@ class _Service:
 
 
 def echo_main(port: int) -> None:
-    """The floor's queryable (``python -m services.bench echo PORT``): on ``pathmod/bench/echo``
+    """The floor's queryable (``python -m benchmarks.service echo PORT``): on ``pathmod/bench/echo``
     with parameters ``wait=<s>;bytes=<n>``, sleep ``wait`` seconds and reply with ``n`` bytes."""
     import zenoh
-    from .zenoh_config import loopback_config
+    from services.zenoh_config import loopback_config
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     with zenoh.open(loopback_config(port)) as session:
@@ -118,8 +120,8 @@ def _valid_path(scene, n=1000):
 def overhead(client, reps: int, echo: bool = True) -> list[dict]:
     from pathmod.repair import make_settings, repair
     from pathmod.scenes import load_scene
-    from .client import request_from_settings
-    from .protocol import encode
+    from services.client import request_from_settings
+    from services.protocol import encode
     rows = []
     cases = [("valid 1000-node path (narrow)", "narrow", _valid_path(load_scene("narrow")), "path"),
              ("walls original, 1002 nodes", "walls", load_scene("walls").original_path(), "scene")]
@@ -196,9 +198,13 @@ def throughput(client, n: int, concurrency: int = 4) -> dict:
     return {"requests": n, "seconds": wall, "per_second": n / wall}
 
 
+def add_args(p) -> None:
+    common_args(p)
+
+
 def run(args) -> int:
     import zenoh
-    from .zenoh_config import loopback_config
+    from services.zenoh_config import loopback_config
     quick = getattr(args, "quick", False)
     reps = 10 if quick else 50
     n, rounds = (8, 1) if quick else (16, 3)
@@ -208,7 +214,7 @@ def run(args) -> int:
     with zenoh.open(loopback_config(port, listen=True)) as session, RepairClient(session) as client:
         # the overhead service's worker gets every core for its batches, as the local repair does
         svc = _Service(port, 1, "bench-overhead", worker_threads=os.cpu_count() or 1)
-        echo = subprocess.Popen([sys.executable, "-m", "services.bench", "echo", str(port)], cwd=ROOT,
+        echo = subprocess.Popen([sys.executable, "-m", "benchmarks.service", "echo", str(port)], cwd=ROOT,
                                 env=child_env(),
                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         try:
@@ -278,8 +284,8 @@ def format_table(res: dict) -> str:
     return "\n".join(lines)
 
 
-if __name__ == "__main__":  # python -m services.bench echo PORT (the floor's queryable)
+if __name__ == "__main__":  # python -m benchmarks.service echo PORT (the floor's queryable)
     if len(sys.argv) == 3 and sys.argv[1] == "echo":
         echo_main(int(sys.argv[2]))
     else:
-        sys.exit("usage: python -m services.bench echo PORT (run by `pathmod bench service`)")
+        sys.exit("usage: python -m benchmarks.service echo PORT (run by `pathmod bench service`)")

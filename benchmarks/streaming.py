@@ -6,7 +6,7 @@ proxy by default): the scripted operator with collision feedback on walls, hook_
 jointed arm arm_shelf (seeds 1..N). Each operator is its own ``pathmod teleop`` process, paced
 as that command paces it by default (realtime: SCHED_FIFO where permitted, the collector off),
 except that it sleeps to each tick without spinning the last 200 us and is not pinned, as three
-share 2 CPUs (recorder.operator_procs: the spins starved the live worker),
+share 2 CPUs (benchmarks.support.operators: the spins starved the live worker),
 publishing over loopback zenoh, as a real session runs; the three scenes' operators record at
 the same time, so the recorder's live worker takes 3 kHz. (Stepped in one loop of this process,
 three operators with feedback kept no 1 kHz: 60 s recorded in 81-102 s.) Each operator's loop
@@ -39,7 +39,9 @@ import numpy as np
 
 from services.procs import child_env, free_port, wait_until
 
-from .live import PHASES
+from recorder.live import PHASES
+
+from benchmarks.support import common_args
 
 SCENES = ("walls", "hook_rigid", "arm_shelf")
 TARGET_P50_MS, TARGET_MAX_MS = 50.0, 100.0
@@ -61,7 +63,7 @@ def recorder_bus(store: str, source: str = "proxy"):
     SOURCE``), up once its liveliness token is seen; the recorder is stopped on leaving."""
     import zenoh
     from services.zenoh_config import loopback_config
-    from .client import wait_for_recorder
+    from recorder.client import wait_for_recorder
     port = free_port()
     rec = subprocess.Popen([sys.executable, "-m", "pathmod.cli", "serve", "recorder", "--store", store,
                             "--repair-source", source, "-m", "peer", "-e", f"tcp/127.0.0.1:{port}",
@@ -78,9 +80,9 @@ def recorder_bus(store: str, source: str = "proxy"):
 
 def record(port, store, scenes, seeds, seconds, log):
     """Record one episode per scene at once for each seed, each scene's scripted operator a
-    ``pathmod teleop`` process of its own (recorder.operator_procs); per scene, the summaries,
+    ``pathmod teleop`` process of its own (benchmarks.support.operators); per scene, the summaries,
     each with the operator's loop numbers under ``"operator"``."""
-    from .operator_procs import OperatorRun, run_operators
+    from benchmarks.support.operators import OperatorRun, run_operators
     out = {s: [] for s in scenes}
     for seed in seeds:
         # paced as teleop paces by default, but sleeping to each tick instead of spinning the
@@ -179,6 +181,13 @@ def easy_rows(episodes: int) -> dict | None:
             "live_strict_valid": sum(e["live_ok"] for e in eps), "batch_strict_valid": sum(e["batch_ok"] for e in eps),
             "ratio_p50": float(np.median(ratios)) if ratios else None, "ratio_max": max(ratios) if ratios else None,
             "episodes_detail": eps}
+
+
+def add_args(p) -> None:
+    common_args(p, scenes=",".join(SCENES), seconds="each episode's length (default 60)")
+    p.add_argument("--episodes", type=int, help="episodes per scene (default 5; --quick 1)")
+    p.add_argument("--repair-source", choices=("proxy", "raw"),
+                   help="the stream the recorder repairs (default: proxy, the recorder's own)")
 
 
 def run(args) -> int:

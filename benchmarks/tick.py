@@ -3,11 +3,11 @@
 For each scene (default walls, hook_rigid and the jointed arm arm_shelf) the scripted operator's
 ``DeviceChannel.step`` (its read, the feedback step and feel, the encodings of the sample and of
 the feedback, their puts, the history) runs paced at 1 kHz for ``--seconds`` (default 10, in two
-rounds) in a process of its own (recorder/tick_measure.py), publishing to a zenoh router in
+rounds) in a process of its own (benchmarks/support/tick_measure.py), publishing to a zenoh router in
 another process that subscribes to the samples and the feedback, as a recorder and a viewer
 would. The table gives per phase p50/p99/max, the share of frames whose step ended after its
 1 ms deadline, and the floor: a bare loop paced the same way on the same CPU at the same time
-(``pathmod.bench.feedback.start_floor``, as ``pathmod bench feedback`` runs it), whose misses
+(``benchmarks.support.feedback_loop.start_floor``, as ``pathmod bench feedback`` runs it), whose misses
 are the host's, so the step's own share is the difference. It also checks that the router
 received every sample the channels published (congestion control BLOCK).
 
@@ -32,11 +32,13 @@ import time
 
 import numpy as np
 
-from pathmod.bench.feedback import misses, read_floor, release_floor, shared_with_floor, start_floor
+from benchmarks.support.feedback_loop import misses, read_floor, release_floor, shared_with_floor, start_floor
 from services.procs import ROOT, child_env, free_port
 
-from . import tick_measure
-from .tick_measure import PERIOD, PHASES
+from benchmarks.support import tick_measure
+from benchmarks.support.tick_measure import PERIOD, PHASES
+
+from benchmarks.support import common_args
 
 SCENES = ("walls", "hook_rigid", "arm_shelf")
 ROUNDS = 2  # each code runs its scene twice, alternating: a minute's noise hits both (--quick: once)
@@ -45,7 +47,7 @@ LABELS = {"read": "read", "feel": "feedback + feel", "encode": "encode", "puts":
 
 
 def sink_main(port: int, out: str) -> None:
-    """The router the channels publish to (``python -m recorder.tick_bench sink PORT OUT``),
+    """The router the channels publish to (``python -m benchmarks.tick sink PORT OUT``),
     subscribed to their samples and feedback. Once told on stdin how many samples were
     published, it waits (at most 30 s) until it has them all, then writes the counts to ``out``
     (SIGTERM: at once): a fixed wait lost the last samples' delivery race under load."""
@@ -88,7 +90,7 @@ def run_once(folder: str, scene: str, frames: int, seed: int, settings, tmp: str
     """One paced run of ``scene`` on the code in ``folder``, with its router and its floor."""
     port = free_port()
     sink_out, meas_out, floor_out = (os.path.join(tmp, n) for n in ("sink.json", "tick.npz", "floor.json"))
-    sink = _start([sys.executable, "-m", "recorder.tick_bench", "sink", str(port), sink_out], ROOT, child_env())
+    sink = _start([sys.executable, "-m", "benchmarks.tick", "sink", str(port), sink_out], ROOT, child_env())
     meas = floor = None
     try:
         code = ("import runpy, sys; sys.argv = ['tick_measure'] + sys.argv[1:];"
@@ -180,8 +182,12 @@ NOTES = ("missed deadline: frames whose step ended after the next tick (a late t
          "are timed around the calls (about 0.2 us each added); puts = sample + feedback (+ events).")
 
 
+def add_args(p) -> None:
+    common_args(p, scenes=",".join(SCENES), seconds="per scene and code (default 10; --quick 1)", against=True)
+
+
 def run(args) -> int:
-    from pathmod.bench.checkout import checkout
+    from benchmarks.support.checkout import checkout
     from pathmod.realtime import RealtimeSettings
     names = args.scenes.split(",") if args.scenes else list(SCENES)
     seconds = args.seconds if getattr(args, "seconds", None) else (1.0 if args.quick else 10.0)
@@ -224,8 +230,8 @@ def run(args) -> int:
     return 0 if ok else 1
 
 
-if __name__ == "__main__":  # python -m recorder.tick_bench sink PORT OUT (the router the channels publish to)
+if __name__ == "__main__":  # python -m benchmarks.tick sink PORT OUT (the router the channels publish to)
     if len(sys.argv) == 4 and sys.argv[1] == "sink":
         sink_main(int(sys.argv[2]), sys.argv[3])
     else:
-        sys.exit("usage: python -m recorder.tick_bench sink PORT OUT.json (run by `pathmod bench tick`)")
+        sys.exit("usage: python -m benchmarks.tick sink PORT OUT.json (run by `pathmod bench tick`)")

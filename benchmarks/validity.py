@@ -23,8 +23,10 @@ import time
 
 import numpy as np
 
-from ..scenes import load_scene
-from ..validity.mujoco_checker import MujocoChecker, mjbatch
+from pathmod.scenes import load_scene
+from pathmod.validity.mujoco_checker import MujocoChecker, mjbatch
+
+from benchmarks.support import common_args
 
 TARGETS = {"walls": 1_000_000, "hook_rigid": 600_000}
 
@@ -80,7 +82,7 @@ def run_scene(name: str, n: int, reps: int) -> dict:
                                  "rate": None, "same_as_loop": None, "error": str(e)})
                     continue
                 if engine == "c-mj_collision":  # the C loop as it was: mj_collision per state
-                    from ..validity.cloop import CLoop
+                    from pathmod.validity.cloop import CLoop
                     ck._cloop = CLoop(ck.model, ck.adr, threads, None, scene.space.low, scene.space.high, scene.space.kind)
                 label = {"c": "mujoco C loop", "c-mj_collision": "mujoco C loop, mj_collision",
                          "batch": "mujoco.batch"}[engine]
@@ -120,7 +122,7 @@ def format_scene(res: dict) -> str:
 def _calls(names: list[str], reps: int, against: str | None) -> list[dict]:
     """``validity_calls`` on this code (pair loop, and the C loop on mj_collision), and on the
     git ref ``against`` in a subprocess (its code, this file's measurements)."""
-    from . import validity_calls
+    from benchmarks.support import validity_calls
     runs = []
     for name in names:
         runs.append({"code": "this", **validity_calls.measure(name, reps)})
@@ -134,7 +136,7 @@ def _calls(names: list[str], reps: int, against: str | None) -> list[dict]:
 def _calls_at(ref: str, names: list[str], reps: int) -> list[dict]:
     """``validity_calls`` run on other code: ``ref`` is a checkout's folder, or a git ref of this
     repository (exported to a temporary folder)."""
-    from .checkout import checkout
+    from benchmarks.support.checkout import checkout
     with checkout(ref) as folder:
         return _calls_in(folder, ref, names, reps)
 
@@ -142,7 +144,7 @@ def _calls_at(ref: str, names: list[str], reps: int) -> list[dict]:
 def _calls_in(folder: str, label: str, names: list[str], reps: int) -> list[dict]:
     import subprocess
     import sys
-    from . import validity_calls
+    from benchmarks.support import validity_calls
     code = ("import runpy, sys; sys.argv = ['validity_calls'] + sys.argv[1:];"
             f"runpy.run_path({validity_calls.__file__!r}, run_name='__main__')")
     r = subprocess.run([sys.executable, "-c", code, "--scenes", ",".join(names), "--reps", str(reps)],
@@ -170,6 +172,10 @@ def format_calls(runs: list[dict]) -> str:
             lines.append(f"  {call:<26}" + "".join(f"{c:>26}" for c in cells))
         lines.append("")
     return "\n".join(lines)
+
+
+def add_args(p) -> None:
+    common_args(p, scenes="walls,hook_rigid,arm_shelf", against=True)
 
 
 def run(args) -> int:

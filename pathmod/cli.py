@@ -11,6 +11,7 @@ import argparse
 import contextlib
 import json
 import os
+import re
 import sys
 
 import numpy as np
@@ -298,29 +299,46 @@ def cmd_scenes(args) -> int:
     return 0
 
 
-def cmd_bench(args) -> int:
-    from .bench import BENCHMARKS
-    if args.which not in BENCHMARKS:
-        raise CliError(f"unknown benchmark {args.which!r} (choose from {', '.join(BENCHMARKS)})")
-    import importlib
-    # Some benchmarks use benchmarks/ (the OMPL peers), which lives in the repository checkout
-    # and is not installed: an editable install finds it beside the package.
-    checkout = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    if os.path.isfile(os.path.join(checkout, "benchmarks", "__init__.py")) and checkout not in sys.path:
-        sys.path.append(checkout)
-    mod, fn = BENCHMARKS[args.which].split(":")
-    try:
-        module = importlib.import_module(mod)
-    except ModuleNotFoundError as e:
-        if e.name != "benchmarks" and not (e.name or "").startswith("benchmarks."):
-            raise
-        raise CliError(f"pathmod bench {args.which} needs the repository checkout (its benchmarks/ folder): "
-                       "install pathmod with pip install -e from a clone") from None
-    return getattr(module, fn)(args)
+#: the entry-point group a benchmark registers under: NAME = "module" where the module has
+#: ``add_args(parser)`` and ``run(args) -> int`` (benchmarks/, docs/extending.md)
+BENCHMARK_GROUP = "pathmod.benchmarks"
+
+
+def _add_benchmarks(sub, load: bool = True) -> None:
+    """``pathmod bench NAME ...``: one subcommand per registered benchmark, each with its own
+    flags. A benchmark's module is imported only when ``bench`` is the command, so the other
+    commands do not pay for them."""
+    from importlib.metadata import entry_points
+    p = sub.add_parser("bench", help="run a benchmark and print its table (pathmod bench --help lists them)",
+                       description="Run a benchmark and print its table; each writes its numbers as JSON.")
+    bsub = p.add_subparsers(dest="benchmark", metavar="NAME", required=True)
+    if not load:
+        return
+    for ep in sorted(entry_points(group=BENCHMARK_GROUP), key=lambda e: e.name):
+        try:
+            mod = ep.load()
+        except ImportError as e:  # a benchmark whose extra is not installed: listed, says why when run
+            q = bsub.add_parser(ep.name, help=f"(not available: {e})")
+            q.set_defaults(fn=lambda args, e=e, name=ep.name: _unavailable(name, e))
+            continue
+        doc = (mod.__doc__ or "").strip()
+        # the help line: the docstring's first sentence, without its "``pathmod bench NAME``: "
+        first = re.sub(r"^``pathmod bench [\w-]+``:\s*", "", " ".join(doc.split("\n\n")[0].split()))
+        first = first.split(". ")[0].rstrip(".").replace("``", "")
+        q = bsub.add_parser(ep.name, help=first, description=doc,
+                            formatter_class=argparse.RawDescriptionHelpFormatter)
+        mod.add_args(q)
+        q.set_defaults(fn=mod.run)
+
+
+def _unavailable(name, e) -> int:
+    raise CliError(f"pathmod bench {name} cannot run here: {e}")
 
 
 # --- parser ------------------------------------------------------------------------------
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(benchmarks: bool = True) -> argparse.ArgumentParser:
+    """The whole parser; ``benchmarks`` False leaves ``pathmod bench``'s subcommands out (their
+    modules are not imported)."""
     ap = argparse.ArgumentParser(prog="pathmod", description="Capture and repair motion paths.")
     sub = ap.add_subparsers(dest="command", required=True)
 
@@ -369,15 +387,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "(made if missing)")
     p.set_defaults(fn=cmd_scenes)
 
-    p = sub.add_parser("bench", help="run a benchmark and print its table")
-    p.add_argument("which", help="paper, validity, ...")
-    p.add_argument("--seeds", type=int, default=5, help="number of seeds")
-    p.add_argument("--json", metavar="FILE", help="where to write the numbers as JSON")
-    p.add_argument("--scenes", help="comma-separated scene names (default: all that apply)")
-    p.add_argument("--quick", action="store_true", help="a short run (CI smoke test)")
-    p.add_argument("--seconds", type=float, help="duration of a timed benchmark (feedback: per scene, default 30; tick: per scene and code, default 10; recorder: default 60)")
-    p.add_argument("--against", metavar="REF", help="validity, tick: also measure this code (a git ref or a checkout's folder): before/after in one run")
-    p.set_defaults(fn=cmd_bench)
+    _add_benchmarks(sub, benchmarks)
 
     serve = sub.add_parser("serve", help="run a service").add_subparsers(dest="service", required=True)
     _load_plugins(sub, serve)
@@ -391,7 +401,8 @@ def _load_plugins(sub, serve) -> None:
 
 
 def main(argv=None) -> int:
-    ap = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    ap = build_parser(benchmarks=argv[:1] == ["bench"])
     args = ap.parse_args(argv)
     try:
         return int(args.fn(args) or 0)

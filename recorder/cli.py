@@ -1,5 +1,5 @@
 """Capture commands: ``pathmod teleop``, ``pathmod serve recorder``, ``pathmod recorder OP``,
-``pathmod demo``; and the options of ``pathmod bench recorder``.
+``pathmod demo``.
 
 zenoh (and the device back ends) are imported only inside the command functions, so building
 the parser stays cheap.
@@ -305,31 +305,3 @@ def register(sub, serve_sub) -> None:
     p.add_argument("--workers", type=int, default=1, help="repair service worker processes (default 1)")
     p.add_argument("--port", type=int, help="router port (default: a free one)")
     p.set_defaults(fn=cmd_demo)
-
-    bench = sub.choices.get("bench")
-    if bench is not None:  # options of `pathmod bench recorder`
-        g = bench.add_argument_group("recorder benchmark")
-        g.add_argument("--devices", type=int, default=8, help="recorder: scripted devices")
-        g.add_argument("--episodes", type=int, help="streaming: episodes per scene (default 5)")
-        g.add_argument("--recorder-live-repair", action=argparse.BooleanOptionalAction, default=True,
-                       help="recorder: the recorder's --live-repair (default: on)")
-        g.add_argument("--repair-source", choices=("proxy", "raw"),
-                       help="streaming: the stream the recorder repairs (default: proxy, the recorder's own)")
-        g.add_argument("--rate", type=float, default=1000.0, help="recorder: rate per device (Hz)")
-        g.add_argument("--device-feedback", action=argparse.BooleanOptionalAction, default=False,
-                       help="recorder: the scripted devices run the collision feedback (default: off, their planned "
-                            "motion: eight operators simulated against the feedback at 1 kHz, 150-300 us a tick each, "
-                            "need more than 2 CPUs)")
-        g.add_argument("--device-realtime", action=argparse.BooleanOptionalAction, default=False,
-                       help="recorder: pace each device process as `pathmod teleop` does by default, SCHED_FIFO where "
-                            "permitted, but sleeping to each tick (teleop's 200 us spin would be 1.6 of 2 CPUs for "
-                            "eight); default: off, plain sleeps: eight SCHED_FIFO loops on 2 CPUs delay the recorder's "
-                            "and the floor's receiving threads (p99 145-174 ms against 12 ms), so the table would "
-                            "measure them instead of the recorder")
-        g.add_argument("--no-kill", action="store_true", help="recorder: skip the kill -9 phase")
-        g.add_argument("--flush-interval", type=float, default=0.005, help="recorder: the recorder's --flush-interval")
-        g.add_argument("--no-floor", action="store_true", help="recorder: skip the bare-subscriber floor measurement")
-        g.add_argument("--recorder-nice", type=int, default=-10,
-                       help="recorder: the recorder's --nice (default -10; 0 for normal priority)")
-        g.add_argument("--write-each-batch", action=argparse.BooleanOptionalAction, default=True,
-                       help="recorder: the recorder's --write-each-batch")

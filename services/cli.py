@@ -236,7 +236,3 @@ def register(sub, serve_sub) -> None:
     _add_router(sub)
     from .secure import register as register_secure  # cryptography is imported only when it runs
     register_secure(sub)
-    bench = sub.choices.get("bench")
-    if bench is not None:  # options of `pathmod bench fuzz`
-        from .fuzz_bench import add_args
-        add_args(bench)

@@ -1,4 +1,4 @@
-"""The large mesh problem (the synthetic Apartment, pathmod.bench.apartment) and the safety of the
+"""The large mesh problem (the synthetic Apartment, benchmarks.support.apartment) and the safety of the
 default resolution on the OMPL.app problems: default repairs re-checked 10x finer."""
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ pytest.importorskip("trimesh")
 
 @pytest.fixture(scope="module")
 def apartment(tmp_path_factory):
-    from pathmod.bench.apartment import write_apartment
+    from benchmarks.support.apartment import write_apartment
     d = tmp_path_factory.mktemp("apartment")
     cfg = write_apartment(str(d), triangles=4000)  # the real layout, coarser chair legs
     return load_scene(cfg)

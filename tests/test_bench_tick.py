@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 
 from conftest import ROOT, run_cli
-from recorder.tick_measure import PHASES
+from benchmarks.support.tick_measure import PHASES
 
 
 def test_bench_tick_quick_against_a_checkout(tmp_path):

@@ -54,7 +54,7 @@ def test_reader_matches_trimesh_on_the_shipped_problems(shared_dir):
 
 
 def test_reader_matches_trimesh_on_the_synthetic_apartment(tmp_path):
-    from pathmod.bench.apartment import write_apartment
+    from benchmarks.support.apartment import write_apartment
     write_apartment(str(tmp_path), triangles=4000)
     for f in ("Apartment_env.dae", "Apartment_robot.dae"):  # node matrices, instance_node, lines
         _same_as_trimesh(str(tmp_path / f))

@@ -103,7 +103,7 @@ def _assert_whole(r):
     assert r["status"] == "complete" and r["lost"] == 0, r
     assert r["samples"] == r["sent"], r  # every sample the device published is in the episode
     assert r["on_disk"] == r["sent"], r  # its file holds sequence numbers 0..sent-1, each once
-    assert r["missing"] == 0, r  # the benchmark's count of the same (recorder.bench.stored_counts)
+    assert r["missing"] == 0, r  # the benchmark's count of the same (benchmarks.recorder.stored_counts)
     assert r["device_restarts"] == 0, r
 
 
@@ -112,8 +112,8 @@ def test_a_10s_partition_in_a_network_namespace_loses_nothing(tmp_path):
     1 s into the episode the link goes down for 10 s (a blackhole: no FIN, no RST;
     zenoh's 10 s lease may or may not expire), then up. The device's history covers the gap: the
     episode ends normally with every sample published."""
-    from recorder.faults_bench import partition_episode
-    from services.faults import NetnsError
+    from benchmarks.faults import partition_episode
+    from benchmarks.support.faults import NetnsError
     try:
         r = partition_episode(str(tmp_path), "netns", hold=10.0, before=1.0, after=2.0)
     except NetnsError as e:
@@ -129,7 +129,7 @@ def test_a_cut_link_keeps_its_packets_on_this_machine():
     kernel routed packets for the namespace's address out of eth0 to the default gateway."""
     import subprocess
 
-    from services.faults import NetnsError, NetnsLink
+    from benchmarks.support.faults import NetnsError, NetnsLink
     try:
         link = NetnsLink()
     except NetnsError as e:
@@ -157,8 +157,8 @@ def test_a_partition_through_a_relay_loses_nothing(tmp_path, kind):
     forwarding (holds the bytes, closes nothing), then forwards them (resume) or resets the
     connection (drop). 3 s here (within zenoh's lease: the transport survives a resume); 10 s
     when the machine cannot run the namespace test, and in ``pathmod bench faults``."""
-    from recorder.faults_bench import partition_episode
-    from services.faults import NetnsError, NetnsLink
+    from benchmarks.faults import partition_episode
+    from benchmarks.support.faults import NetnsError, NetnsLink
     try:
         NetnsLink().close()
         hold = 3.0
@@ -175,7 +175,7 @@ def test_a_route_that_ends_while_cut_off_loses_nothing(tmp_path):
     namespace test on a loaded machine: `ip link set up` waits for the kernel's rtnl lock while a
     namespace is deleted): its end-of-route heartbeat died with the connection, so only the
     heartbeats it repeats while lingering tell the recorder, once reconnected, which tail to fetch."""
-    from recorder.faults_bench import partition_episode
+    from benchmarks.faults import partition_episode
     r = partition_episode(str(tmp_path), "relay-drop", hold=3.0, before=1.0, after=-1.0)
     _assert_whole(r)
     assert r["recovered"] > 0, r

@@ -397,7 +397,7 @@ def test_bench_feedback_prints_its_table(tmp_path):
 def test_missed_frames_and_stalls_are_counted():
     """A stall of 5 ms: the frame it hit and the 4 after it (catching up) start late and miss;
     one run of late frames, 5 ms lost. A slow step alone misses without a stall."""
-    from pathmod.bench.feedback import misses
+    from benchmarks.support.feedback_loop import misses
     woke, cost = np.zeros(100), np.full(100, 50e-6)
     woke[10:15] = [5e-3, 4e-3, 3e-3, 2e-3, 1e-3]
     cost[50] = 1.2e-3
@@ -407,7 +407,7 @@ def test_missed_frames_and_stalls_are_counted():
 
 
 def test_the_floor_measured_apart():
-    from pathmod.bench.feedback import run_scene
+    from benchmarks.support.feedback_loop import run_scene
     r = run_scene("walls", 0.2, floor="apart")
     fl = r["floor"]
     assert r["floor_mode"] == "apart" and fl["frames"] == fl["before"]["frames"] + fl["after"]["frames"] > 0

@@ -17,7 +17,7 @@ from pathmod.feedback import Feedback
 from pathmod.scenes import load_scene
 from recorder.devices import make_device
 from recorder.devices.spacemouse import AxisState
-from recorder.feedback_bench import drive
+from benchmarks.feedback import drive
 
 
 @pytest.mark.parametrize("name", ["walls", "hook_rigid"])

@@ -1,4 +1,4 @@
-"""Fuzzing every decoder (services/fuzz.py, services/fuzz_targets.py), deterministically: each one
+"""Fuzzing every decoder (benchmarks/support/fuzz.py, benchmarks/support/fuzz_targets.py), deterministically: each one
 returns a usable value or raises its documented error, for raw bytes, for valid messages with a
 value replaced by one hypothesis draws, and for the mutation engine's inputs. The crashers found
 so far (tests/fuzz_corpus/<decoder>/) are replayed one by one. ``pathmod bench fuzz`` runs 10^5
@@ -15,8 +15,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from pathmod.codec import MAX_CONTAINERS, MAX_ITEMS, CodecError, check_depth, unpack_limited
-from services import fuzz
-from services.fuzz_targets import targets
+from benchmarks.support import fuzz
+from benchmarks.support.fuzz_targets import targets
 
 TARGETS = targets()
 CORPUS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "fuzz_corpus")

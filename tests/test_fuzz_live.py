@@ -15,7 +15,7 @@ from conftest import free_port
 from pathmod.repair import make_settings
 from pathmod.scenes import load_scene
 from services.client import RepairClient, request_from_settings
-from services.fuzz_bench import fuzz_recorder, fuzz_repair, real_episode
+from benchmarks.fuzz import fuzz_recorder, fuzz_repair, real_episode
 from services.keys import Keys
 from services.procs import wait_until
 from services.protocol import ErrorReply, Limits, RepairReply, decode, encode
@@ -83,7 +83,7 @@ def test_a_node_1e77_away_is_a_bad_path_not_a_dead_worker(net):
 
 
 def test_metadata_nested_1000_deep_is_rejected_at_decode(net):
-    from services.fuzz import deep
+    from benchmarks.support.fuzz import deep
     r = ask(net["session"], msgpack.packb(_request(metadata={"x": deep(1000)}), use_bin_type=True))
     assert isinstance(r, ErrorReply) and r.code == "too_large" and "levels deep" in r.message
 

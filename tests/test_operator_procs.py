@@ -1,4 +1,4 @@
-"""Operators as their own processes (recorder.operator_procs), as ``pathmod bench streaming``
+"""Operators as their own processes (benchmarks.support.operators), as ``pathmod bench streaming``
 records: each scripted operator a ``pathmod teleop`` process with its realtime pacing and
 feedback, into a recorder process over real loopback zenoh; a couple of seconds per episode."""
 
@@ -6,9 +6,9 @@ from __future__ import annotations
 
 import pytest
 
-from recorder.bench import stored_counts
-from recorder.bench_streaming import record, recorder_bus
-from recorder.operator_procs import OperatorRun, run_operators
+from benchmarks.recorder import stored_counts
+from benchmarks.streaming import record, recorder_bus
+from benchmarks.support.operators import OperatorRun, run_operators
 
 
 def test_two_operator_processes_record_whole_episodes_with_nothing_lost(tmp_path):

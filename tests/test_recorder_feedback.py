@@ -19,7 +19,7 @@ from pathmod.path import load_path
 from pathmod.scenes import load_scene
 from recorder import messages
 from recorder.devices import make_device
-from recorder.feedback_bench import drive
+from benchmarks.feedback import drive
 from recorder.finalize import load_episode
 from recorder.service import Recorder, RecorderSettings
 from recorder.teleop import DeviceChannel, run_loop, teleop

@@ -228,7 +228,7 @@ def test_ompl_app_easy_a_recording_that_passed_the_opening_turned_is_no_longer_t
 def arm_recording():
     """6 s of the scripted arm operator on arm_shelf at 1 kHz with collision feedback: the proxy
     stream, as the recorder repairs it."""
-    from recorder.feedback_bench import operate
+    from benchmarks.feedback import operate
     scene = load_scene("arm_shelf")
     _, proxy = operate(scene, 2, 6.0, True)
     return scene, proxy

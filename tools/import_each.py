@@ -1,4 +1,4 @@
-"""Import every module of pathmod, recorder and services alone, first, in a fresh interpreter.
+"""Import every module of pathmod, recorder, services and benchmarks alone, first, in a fresh interpreter.
 
 ``python tools/import_each.py`` prints one line per module that fails and exits 1 if any did.
 A module that only imports after some other module of ours was imported (an import circle, a
@@ -17,7 +17,7 @@ import subprocess
 import sys
 import traceback
 
-PACKAGES = ("pathmod", "recorder", "services")
+PACKAGES = ("pathmod", "recorder", "services", "benchmarks")
 THIRD_PARTY = ("numpy", "mujoco", "msgpack", "fcl", "zenoh")
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

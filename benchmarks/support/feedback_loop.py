@@ -28,9 +28,9 @@ import time
 
 import numpy as np
 
-from ..feedback import Feedback
-from ..path import arc_lengths, locate
-from ..scenes import load_scene
+from pathmod.feedback import Feedback
+from pathmod.path import arc_lengths, locate
+from pathmod.scenes import load_scene
 
 TARGET_P99_US = 200.0
 TARGET_MISSED = 0.001
@@ -96,12 +96,12 @@ def misses(woke: np.ndarray, cost: np.ndarray) -> dict:
 
 
 def floor_main(t0: float | None, frames: int, out: str, settings: dict) -> None:
-    """The floor (``python -m pathmod.bench.feedback floor T0 FRAMES OUT SETTINGS``): a bare
+    """The floor (``python -m benchmarks.support.feedback_loop floor T0 FRAMES OUT SETTINGS``): a bare
     loop with the step loop's CPU and pacing, half a period after its ticks, at the same time;
     its misses are the host's. ``missed_frames``: the frame numbers it missed (frame k's tick is
     half a period after the step's frame k). T0 ``-``: print ``ready`` once started, then read
     T0 from stdin (``start_floor``), so a slow start cannot eat the frames."""
-    from ..realtime import RealtimeLoop, RealtimeSettings, steal_seconds
+    from pathmod.realtime import RealtimeLoop, RealtimeSettings, steal_seconds
     if t0 is None:
         print("ready", flush=True)
         t0 = float(sys.stdin.readline())
@@ -132,7 +132,7 @@ def spawn_floor(t0: float | None, frames: int, out: str, settings, below: bool =
     # delays the step (after a stall, while both catch up, the step's loop goes first)
     floor = dataclasses.replace(settings, priority=settings.priority - 1) if below and settings.priority > 1 else settings
     handshake = t0 is None
-    return subprocess.Popen([sys.executable, "-m", "pathmod.bench.feedback", "floor", "-" if handshake else repr(t0),
+    return subprocess.Popen([sys.executable, "-m", "benchmarks.support.feedback_loop", "floor", "-" if handshake else repr(t0),
                              str(frames), out, json.dumps(dataclasses.asdict(floor))], env=env,
                             stdin=subprocess.PIPE if handshake else None,
                             stdout=subprocess.PIPE if handshake else None, text=handshake)
@@ -191,7 +191,7 @@ def run_scene(name: str, seconds: float, seed: int = 0, settings=None, floor: st
     """One scene's paced run, with its floor: ``"concurrent"`` (a bare loop in another process
     at the same time, on the same CPU: it sees the same host stalls), ``"apart"`` (half the
     frames just before the scene and half just after, with nothing else of ours running) or None."""
-    from ..realtime import RealtimeLoop, RealtimeSettings, steal_seconds
+    from pathmod.realtime import RealtimeLoop, RealtimeSettings, steal_seconds
     if floor not in ("concurrent", "apart", None):
         raise ValueError(f"floor must be 'concurrent', 'apart' or None, got {floor!r}")
     settings = settings or RealtimeSettings()
@@ -280,12 +280,12 @@ def format_table(results: list[dict]) -> str:
 
 def run(args) -> int:
     """The step's cost (this module); ``pathmod bench feedback`` adds the scripted operator's
-    table (recorder/feedback_bench.py) when the recorder package is installed."""
+    table (benchmarks/feedback.py) when the recorder package is installed."""
     return run_cost(args)
 
 
 def run_cost(args, extra: dict | None = None) -> int:
-    from ..realtime import RealtimeSettings
+    from pathmod.realtime import RealtimeSettings
     names = args.scenes.split(",") if args.scenes else ["walls", "hook_rigid", "arm_shelf"]
     seconds = args.seconds if getattr(args, "seconds", None) else (3.0 if args.quick else 30.0)
     settings = RealtimeSettings()
@@ -315,5 +315,5 @@ if __name__ == "__main__":  # the floor's process (see floor_main)
         floor_main(None if sys.argv[2] == "-" else float(sys.argv[2]), int(sys.argv[3]), sys.argv[4],
                    json.loads(sys.argv[5]))
     else:
-        sys.exit("usage: python -m pathmod.bench.feedback floor T0 FRAMES OUT.json SETTINGS_JSON "
+        sys.exit("usage: python -m benchmarks.support.feedback_loop floor T0 FRAMES OUT.json SETTINGS_JSON "
                  "(run by `pathmod bench feedback`)")

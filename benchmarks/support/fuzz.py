@@ -9,9 +9,9 @@ other exception, never a hang, never unbounded memory. ``run_one`` gives the ver
 Inputs come from ``generate(target, rnd)``: raw random bytes, or a valid seed mutated with
 msgpack-structured mutations (wrong types, NaN and infinities, integers at 2**63, huge shapes,
 containers nested 500-1000 levels deep, deleted and unknown fields) and byte mutations (bit flips,
-truncation, splices). ``rnd`` is a ``random.Random``: the benchmark (services/fuzz_bench.py) seeds
+truncation, splices). ``rnd`` is a ``random.Random``: the benchmark (benchmarks/fuzz.py) seeds
 one per input; the tests hand in hypothesis's, so the same code runs in both. The targets and
-their seeds: services/fuzz_targets.py.
+their seeds: benchmarks/support/fuzz_targets.py.
 
 Verdicts: ``ok`` and ``rejected`` pass; ``crash`` (another exception, or an accepted value that
 its callers cannot use), ``internal`` (the documented error, but raised by a decoder's catch-all

@@ -24,7 +24,7 @@ import tempfile
 import msgpack
 import numpy as np
 
-from .fuzz import Target, mutate_bytes, mutate_value
+from benchmarks.support.fuzz import Target, mutate_bytes, mutate_value
 
 @functools.lru_cache(maxsize=None)
 def _scene():

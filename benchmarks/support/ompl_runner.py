@@ -1,4 +1,4 @@
-"""One seeded OMPL run in its own process: ``python -m benchmarks.ompl_runner SCENE PATH.npy SEED TIME [RUNS]``
+"""One seeded OMPL run in its own process: ``python -m benchmarks.support.ompl_runner SCENE PATH.npy SEED TIME [RUNS]``
 (RUNS: comma-separated ``ompl-repair``, ``ompl-rrtconnect``; default both).
 
 OMPL's ``RNG.setSeed`` only works before the first random draw, so each seed needs a fresh

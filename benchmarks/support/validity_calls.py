@@ -11,7 +11,7 @@ runs), best of ``reps``.
 This file uses only calls that older checkouts have too, and is run as a script against any
 checkout (``--against REF`` in ``pathmod bench validity``): before and after in one run. It
 also measures OMPL's per-check cost with the same checker when OMPL is installed: OMPL's
-``isValid`` through the Python callable ``benchmarks/ompl_runner.py`` gives it, and OMPL's
+``isValid`` through the Python callable ``benchmarks/support/ompl_runner.py`` gives it, and OMPL's
 ``checkMotion`` on the same edges.
 """
 
@@ -88,16 +88,14 @@ def measure(name: str, reps: int = 5, variant: str | None = None) -> dict:
 
 def _ompl_rows(scene, checker, Q, edges, reps) -> list | None:
     """OMPL calling this checker: ``si.isValid`` per state and ``si.checkMotion`` per edge."""
-    import os
-    import pathmod
-    root = os.path.dirname(os.path.dirname(os.path.abspath(pathmod.__file__)))
-    if root not in sys.path:  # benchmarks/ sits beside pathmod/ in a checkout (not installed)
-        sys.path.append(root)
     try:
         from ompl import base as ob, util as ou  # noqa: F401
-        from benchmarks.ompl_runner import _setup
     except ImportError:
         return None
+    try:
+        from benchmarks.support.ompl_runner import _setup
+    except ImportError:  # measuring a checkout from before benchmarks/support/ (--against)
+        from benchmarks.ompl_runner import _setup
     ou.setLogLevel(ou.LOG_ERROR)
     ss, si, space, to_q, from_q = _setup(scene, checker)
 
