@@ -24,7 +24,6 @@ import collections
 import os
 import threading
 import time
-from dataclasses import dataclass, field
 
 from services.keys import DEFAULT_PREFIX, Keys, check_id
 from services.protocol import ErrorReply, encode
@@ -35,21 +34,13 @@ from .tick_encoding import TickEncoder
 HISTORY_BATCH = 500  # samples per history reply
 
 
-@dataclass
-class LossSimulation:
-    """Test hook: sequence numbers never put on the wire (``drop``, still served from history)
-    and ones lost for good (``forget``: neither published nor kept in history)."""
-
-    drop: set = field(default_factory=set)
-    forget: set = field(default_factory=set)
-    info: bool = True  # False: the info put when the channel opens never arrives (the heartbeats do)
-
-
 class DeviceChannel:
-    """One device's publisher, token, history and queryables on a session."""
+    """One device's publisher, token, history and queryables on a session. ``_send`` and
+    ``_announce`` are the two places a sample and the opening info reach the wire: the tests'
+    lossy channel overrides them (tests/_lossy.py)."""
 
     def __init__(self, session, device, device_id: str, prefix: str = DEFAULT_PREFIX,
-                 history_seconds: float = 60.0, loss: LossSimulation | None = None, feedback: bool = True):
+                 history_seconds: float = 60.0, feedback: bool = True):
         import zenoh
         self.device, self.id, self.prefix = device, check_id(device_id, "device id"), prefix
         self.feedback = None
@@ -61,7 +52,6 @@ class DeviceChannel:
         # stream to it and ignores messages for this device id without it (docs/security.md)
         self.token = os.urandom(16)
         self.seq = 0
-        self.loss = loss or LossSimulation()
         self.info = messages.device_info(device_id, device.scene.name, device.scene.space.describe(),
                                          device.rate_hz, device.kind, device.operator,
                                          **{k: v for k, v in device.info().items() if k not in ("kind", "rate_hz", "operator")},
@@ -82,9 +72,19 @@ class DeviceChannel:
             k("info"), lambda q: q.reply(q.key_expr, messages.pack({"type": "info", **self.info, "seq": self.seq - 1}),
                              attachment=self.token))
         self._qhist = session.declare_queryable(k("history"), self._serve_history)
-        if self.loss.info:
-            self._info_pub.put(messages.pack({"type": "info", **self.info}), attachment=self.token)
+        self._announce()
         self._last_info = time.monotonic()
+
+    def _announce(self) -> None:
+        self._info_pub.put(messages.pack({"type": "info", **self.info}), attachment=self.token)
+
+    def _send(self, seq: int, raw: bytes) -> None:
+        """Keep ``raw`` in the history, then put it: history first, so a recorder that sees a gap
+        can always fetch what preceded it."""
+        with self._lock:
+            self._history.append((seq, raw))
+        self._pub.put(raw, attachment=self.token)
+        self.published += 1
 
     def _serve_history(self, query) -> None:
         try:
@@ -120,13 +120,7 @@ class DeviceChannel:
         # both encoded before either put: the second put finds zenoh's sender awake (a put that
         # has to wake it costs ~20 us, one right after it ~2 us)
         fb = None if felt is None else enc.feedback(self.seq, now_m, felt)
-        # history before the put: a recorder that sees a gap can always fetch what preceded it
-        if self.seq not in self.loss.forget:
-            with self._lock:
-                self._history.append((self.seq, raw))
-            if self.seq not in self.loss.drop:
-                self._pub.put(raw, attachment=self.token)
-                self.published += 1
+        self._send(self.seq, raw)
         if fb is not None:
             self._feedback_pub.put(fb)
         for e in events:
@@ -222,14 +216,15 @@ def run_loop(channels: list[DeviceChannel], rate_hz: float, stop: threading.Even
 
 
 def teleop(session, device, device_id: str, prefix: str = DEFAULT_PREFIX, stop=None, linger: float = 1.0,
-           loss: LossSimulation | None = None, history_seconds: float = 60.0, stats: dict | None = None,
-           feedback: bool = True, realtime=None) -> dict:
+           history_seconds: float = 60.0, stats: dict | None = None, feedback: bool = True, realtime=None,
+           channel: type | None = None) -> dict:
     """Open ``device``, publish it until it is done (or ``stop``), close everything. Returns (and
     fills in ``stats``, also when interrupted) the loop's numbers, ``samples`` and ``published``.
-    ``feedback``: run the collision feedback (the module docstring); ``realtime``: see run_loop."""
+    ``feedback``: run the collision feedback (the module docstring); ``realtime``: see run_loop;
+    ``channel``: the DeviceChannel class to publish with (a test's lossy one)."""
     stats = {} if stats is None else stats
     with device:
-        ch = DeviceChannel(session, device, device_id, prefix, history_seconds, loss, feedback)
+        ch = (channel or DeviceChannel)(session, device, device_id, prefix, history_seconds, feedback)
         try:
             run_loop([ch], device.rate_hz, stop, linger, stats=stats, realtime=realtime)
         finally:

@@ -1,4 +1,4 @@
-"""The counting of ``pathmod bench recorder`` (recorder.bench.stored_counts) on a real recording:
+"""The counting of ``pathmod bench recorder`` (benchmarks.recorder.stored_counts) on a real recording:
 three devices of different lengths into a recorder on loopback zenoh, one losing samples for
 good, the numbers checked against the episode files themselves."""
 
@@ -11,10 +11,11 @@ from _recorder_net import recorder_net, run_channels
 
 from pathmod.scenes import load_scene
 from recorder import episode_file as ef
-from recorder.bench import published_by, read_store, stored_counts
+from benchmarks.recorder import published_by, read_store, stored_counts
 from recorder.devices import make_device
 from recorder.finalize import load_episode
-from recorder.teleop import DeviceChannel, LossSimulation
+from recorder.teleop import DeviceChannel
+from _lossy import lossy
 from services.procs import wait_until
 
 FORGET = set(range(100, 105)) | {300}  # neither published nor kept in history: lost for good
@@ -38,8 +39,7 @@ def test_bench_counts_match_the_episode_files(tmp_path):
         chans = []
         for name, scene, seed, dur, fb, forget in specs:
             d = make_device("scripted", load_scene(scene), seed=seed, duration=dur).open()
-            chans.append(DeviceChannel(net["dev"], d, name, feedback=fb,
-                                       loss=LossSimulation(forget=set(forget)) if forget else None))
+            chans.append((lossy(forget=forget) if forget else DeviceChannel)(net["dev"], d, name, feedback=fb))
         run_channels(chans, linger=0.5)
         names = {c.id for c in chans}
         assert wait_until(lambda: names <= {e.get("device") for e in net["rec"].done.values()}, 30), "not finalised"

@@ -25,7 +25,8 @@ from recorder import messages
 from recorder.devices import make_device
 from recorder.finalize import load_episode
 from recorder.service import Recorder, RecorderSettings
-from recorder.teleop import DeviceChannel, LossSimulation, run_loop, teleop
+from recorder.teleop import DeviceChannel, run_loop, teleop
+from _lossy import lossy
 from services.keys import Keys
 from services.procs import wait_until
 from services.zenoh_config import loopback_config
@@ -66,7 +67,7 @@ def test_forged_samples_neither_end_the_episode_nor_displace_real_ones(net):
     rec, evil = net["rec"], net["evil"]
     name = "victim"
     d = make_device("scripted", load_scene("walls"), seed=3, duration=1.5).open()
-    ch = DeviceChannel(net["dev"], d, name, loss=LossSimulation(drop=set(range(300, 340))))  # fetched from history
+    ch = lossy(drop=range(300, 340))(net["dev"], d, name)  # fetched from history
     forged_q = np.full(len(d.scene.start), 0.123)
 
     def forged(seq, run, events=()):

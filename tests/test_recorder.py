@@ -30,7 +30,8 @@ from services.protocol import decode
 from recorder.client import ControlError, control, status
 from recorder.devices import make_device
 from recorder.service import Recorder, RecorderSettings
-from recorder.teleop import DeviceChannel, LossSimulation, run_loop, teleop
+from recorder.teleop import DeviceChannel, run_loop, teleop
+from _lossy import lossy
 from services.procs import wait_until
 from services.zenoh_config import loopback_config
 
@@ -115,7 +116,7 @@ def test_dropped_samples_are_fetched_from_history(net):
     before = net["rec"].counters["recovered"]
     drop = set(range(100, 150)) | {500, 998, 999, 1000}  # including the tail and the stop event
     teleop(net["dev"], make_device("scripted", load_scene("walls"), seed=5, duration=1.0), "gap-recover",
-           linger=1.0, loss=LossSimulation(drop=drop), feedback=False)
+           linger=1.0, channel=lossy(drop=drop), feedback=False)
     (ep,) = finished(net, "gap-recover")
     s = summary(net, ep["episode"])
     assert s["samples"] == 1001 and s["lost"] == 0 and s["gaps"] == []
@@ -135,7 +136,7 @@ def test_a_gap_longer_than_one_history_reply_is_fetched_in_one_query(net, tmp_pa
     with Recorder(net["srv"], s) as rec:
         recorder_seen(net["dev"], "gaplong")
         teleop(net["dev"], make_device("scripted", load_scene("walls"), seed=8, duration=2.0), "gap-long",
-               "gaplong", linger=1.0, loss=LossSimulation(drop=drop), feedback=False)
+               "gaplong", linger=1.0, channel=lossy(drop=drop), feedback=False)
         (ep,) = wait_for(lambda: [e for e in rec.done.values() if e.get("device") == "gap-long"])
     assert (ep["samples"], ep["lost"], ep["gaps"], ep["recovered"]) == (2001, 0, [], len(drop))
 
@@ -146,7 +147,7 @@ def test_samples_that_arrive_before_the_device_info_are_fetched_again(net):
     after them arrive before any info, so they cannot be stored yet; once the info comes (the
     heartbeat), the recorder fetches all of them from the device's history."""
     teleop(net["dev"], make_device("scripted", load_scene("walls"), seed=3, duration=0.5), "late-info",
-           linger=1.0, loss=LossSimulation(drop={0, 1, 2}, info=False), feedback=False)
+           linger=1.0, channel=lossy(drop={0, 1, 2}, info=False), feedback=False)
     (ep,) = finished(net, "late-info", repaired=False)
     s = summary(net, ep["episode"])
     assert (s["samples"], s["lost"], s["gaps"], s["status"]) == (501, 0, [], "complete")
@@ -156,7 +157,7 @@ def test_lost_samples_are_recorded_as_gaps(net):
     before = net["rec"].counters["lost"]
     forget = set(range(200, 210)) | {700}
     teleop(net["dev"], make_device("scripted", load_scene("walls"), seed=6, duration=1.0), "gap-lost",
-           linger=1.0, loss=LossSimulation(forget=forget), feedback=False)
+           linger=1.0, channel=lossy(forget=forget), feedback=False)
     (ep,) = finished(net, "gap-lost")
     s = summary(net, ep["episode"])
     assert s["gaps"] == [[200, 209], [700, 700]] and s["lost"] == 11

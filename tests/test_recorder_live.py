@@ -22,7 +22,8 @@ from recorder import messages
 from recorder.devices import make_device
 from recorder.live import LiveRepairs
 from recorder.service import Recorder, RecorderSettings
-from recorder.teleop import DeviceChannel, LossSimulation, run_loop, teleop
+from recorder.teleop import DeviceChannel, run_loop, teleop
+from _lossy import lossy
 from services.keys import Keys
 from services.procs import wait_until
 from services.zenoh_config import loopback_config
@@ -81,9 +82,9 @@ def test_an_episode_is_repaired_while_it_records_and_published_at_stop(net):
 
 def test_samples_lost_on_the_bus_are_fetched_before_the_live_repair_goes_on(net):
     scene = load_scene("hook_rigid")
-    loss = LossSimulation(drop=set(range(400, 450)) | {1200, 1201, 2500})
+    loss = lossy(drop=set(range(400, 450)) | {1200, 1201, 2500})
     sent = teleop(net["dev"], make_device("scripted", scene, seed=3, duration=3.0), "live-gaps", linger=0.5,
-                  loss=loss)["samples"]
+                  channel=loss)["samples"]
     (ep,) = live_done(net, "live-gaps")
     assert ep["lost"] == 0 and ep["samples"] == sent
     assert ep["live_repair"]["nodes_in"] == sent and ep["live_repair"]["accepted"]

@@ -29,7 +29,8 @@ from recorder import messages
 from recorder.client import ControlError, control, status, wait_for_recorder
 from recorder.devices import make_device
 from recorder.service import Recorder, RecorderSettings
-from recorder.teleop import LossSimulation, teleop
+from recorder.teleop import teleop
+from _lossy import lossy
 from services.client import RepairClient, RequestTimeout, request_from_settings
 from services.keys import Keys
 from services.pki import issue, make_ca
@@ -246,7 +247,7 @@ def test_secure_run_records_and_repairs_while_bob_and_the_viewer_attack(sec):
             started.set()
             return orig_read()
         device.read = read
-        stats = teleop(sec.s["alice"], device, dev, linger=1.0, loss=LossSimulation(drop=set(range(300, 310))),
+        stats = teleop(sec.s["alice"], device, dev, linger=1.0, channel=lossy(drop=set(range(300, 310))),
                        feedback=False)
         t.join()
         wait_for(lambda: any(k.endswith("bob.sentinel2/state") for k, _ in got))
