@@ -25,6 +25,7 @@ COPY README.md ./
 COPY pathmod ./pathmod
 COPY services ./services
 COPY recorder ./recorder
+COPY benchmarks ./benchmarks
 RUN pip install --no-deps -c constraints.txt . && rm -rf build
 USER pathmod
 WORKDIR /home/pathmod

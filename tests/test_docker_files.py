@@ -109,6 +109,6 @@ def test_the_image_copies_every_package_the_command_loads():
     with open(os.path.join(ROOT, "pyproject.toml"), "rb") as f:
         project = tomllib.load(f)
     packages = {p.rstrip("*") for p in project["tool"]["setuptools"]["packages"]["find"]["include"]}
-    entry_modules = {v.split(".")[0] for v in project["project"]["entry-points"]["pathmod.commands"].values()}
+    entry_modules = {v.split(".")[0] for group in project["project"]["entry-points"].values() for v in group.values()}
     assert packages <= copied and entry_modules <= copied, (packages, entry_modules, copied)
     assert "pyproject.toml" in text and "README.md" in text  # the build needs both
