@@ -14,6 +14,10 @@ A run is *accepted* when our checker finds it starts at the start, ends at the g
 colliding node and no invalid edge, and passes the strict (4x finer) re-check. OMPL runs one
 process per seed (its RNG can only be seeded before the first draw, and not with 0, so our seed k is
 OMPL's k + 1): ``benchmarks/support/ompl_runner.py``.
+On the OMPL.app problems (``.cfg``) each seed ``k`` repairs its own operator path,
+``noisy_path(scene, k)`` (the input row shows seed 0's), for every method alike: ten seeds are
+ten noisy paths, as a user's recordings would be. Our runs also record where their checks went
+(``checks_by_stage``, ``pathmod.modifier.stage_checks``), printed as a second table of medians.
 On jointed arms (arm_shelf, jaco_shelf, pusher_table) OMPL plans in a ``RealVectorStateSpace``
 over the joints' bounds with the same checker and motion resolution: the joint-space peer.
 Prints one table per scene and writes JSON (every run).
@@ -78,7 +82,9 @@ def _ompl(scene_name: str, path_file: str, seed: int, time_limit: float,
     return json.loads(lines[-1])
 
 
-def run_scene(name: str, seeds: int, time_limit: float, methods, log=print) -> dict:
+def run_scene(name: str, seeds: int, time_limit: float, methods, log=print, budget: float | None = 60.0) -> dict:
+    """One scene's runs; ``budget``: our repairs' time budget (``pathmod repair``'s default, 60 s:
+    what a user gets; the hard OMPL.app puzzles can take that long)."""
     from pathmod.metrics import evaluate
     from pathmod.quality import Clearance, quality
     from pathmod.repair import make_settings, repair
@@ -86,6 +92,9 @@ def run_scene(name: str, seeds: int, time_limit: float, methods, log=print) -> d
     scene = load_scene(name)
     checker = scene.checker()
     path = scene.original_path()
+    per_seed = name.endswith(".cfg")  # OMPL.app: one noisy operator path per seed
+    if per_seed:
+        from pathmod.scenes.ompl_app import noisy_path
     checker.valid_batch(path.states)  # build the batch checker once, outside every timing
     clearance = Clearance(scene, checker=checker)
     original = {**evaluate(path, checker, scene.start, scene.goal).as_dict(), **quality(scene, path, clearance)}
@@ -96,12 +105,16 @@ def run_scene(name: str, seeds: int, time_limit: float, methods, log=print) -> d
         path_file = os.path.join(tmp, "input.npy")
         np.save(path_file, path.states)
         for seed in range(seeds):
+            if per_seed:
+                path = noisy_path(scene, seed)
+                np.save(path_file, path.states)
             if "pathmod" in runs:
                 c0, t0 = checker.stats.states, time.perf_counter()
-                rep = repair(scene, path, make_settings(seed=seed), checker)
+                rep = repair(scene, path, make_settings(seed=seed, time_budget=budget), checker)
                 dt, checks = time.perf_counter() - t0, checker.stats.states - c0
                 runs["pathmod"].append(_evaluate(scene, checker, rep.path.states, dt, checks, clearance,
-                                                 {"seed": seed, "strategy": rep.result.strategy}))
+                                                 {"seed": seed, "strategy": rep.result.strategy,
+                                                  "checks_by_stage": rep.checks_by_stage()}))
             if "random-walk" in runs:
                 c0, t0 = checker.stats.states, time.perf_counter()
                 rep = repair(scene, path, make_settings(["random-walk"], {"random-walk": rw_params}, seed=seed,
@@ -120,7 +133,7 @@ def run_scene(name: str, seeds: int, time_limit: float, methods, log=print) -> d
                                                clearance, {"seed": seed, "solved": o.get("solved")}))
             log(f"  {name} seed {seed}: " + ", ".join(
                 f"{m} {'ok' if r[-1]['accepted'] else 'FAIL'} {r[-1]['seconds'] or 0:.2f}s" for m, r in runs.items()))
-    return {"scene": name, "original": original, "params": {"random-walk": rw_params, "time_limit": time_limit},
+    return {"scene": name, "original": original, "inputs": "noisy_path(scene, seed)" if per_seed else "original_path()", "params": {"random-walk": rw_params, "time_limit": time_limit},
             "runs": runs, "summary": {m: summarise(r) for m, r in runs.items()}}
 
 
@@ -129,9 +142,18 @@ def _median(vals):
     return float(np.median(vals)) if vals else None
 
 
+def stage_medians(runs: list[dict]) -> dict | None:
+    """The median checks of each stage over the runs that report them (None if none does)."""
+    runs = [r["checks_by_stage"] for r in runs if r.get("checks_by_stage")]
+    if not runs:
+        return None
+    names = list(dict.fromkeys(k for r in runs for k in r))
+    return {k: float(np.median([r.get(k, 0) for r in runs])) for k in names}
+
+
 def summarise(runs: list[dict]) -> dict:
     ok = [r for r in runs if r["accepted"]]
-    return {"runs": len(runs), "accepted": len(ok), "success": len(ok) / len(runs) if runs else 0.0,
+    return {"median_checks_by_stage": stage_medians(runs),"runs": len(runs), "accepted": len(ok), "success": len(ok) / len(runs) if runs else 0.0,
             "median_seconds": _median([r["seconds"] for r in runs]),
             "median_length": _median([r["length"] for r in ok]),
             "median_colliding_nodes": _median([r["colliding_nodes"] for r in runs]),
@@ -165,6 +187,27 @@ _COLUMNS = (("scene", -12, "scene"), ("method", -17, "method"), ("accepted", 10,
             ("smooth", 10, "smoothness"), ("clear", 8, "clearance"))
 
 
+def stage_table(results: list[dict], markdown: bool = False) -> str:
+    """Our runs' median checks per stage, one row per scene (the stages as columns, in the order
+    they ran; a strategy's fallback or a strict re-run adds its own), beside OMPL's whole repair
+    (``ompl-repair``: simplifyMax on the same inputs) when it ran."""
+    rows = [(os.path.basename(r["scene"]), r["summary"]["pathmod"].get("median_checks_by_stage") or {},
+             (r["summary"].get("ompl-repair") or {}).get("median_checks"), r["summary"]["pathmod"]["median_checks"])
+            for r in results if "pathmod" in r["summary"]]
+    if not rows:
+        return ""
+    stages = list(dict.fromkeys(k for _, st, _, _ in rows for k in st))
+    head = ["scene", *stages, "pathmod total", "ompl-repair"]
+    cell = lambda v: "-" if v is None else f"{v:.0f}"  # noqa: E731
+    body = [[name, *(cell(st.get(k)) for k in stages), cell(total), cell(ompl)] for name, st, ompl, total in rows]
+    if markdown:
+        line = lambda c: "| " + " | ".join(c) + " |"  # noqa: E731
+        return "\n".join([line(head), "|---" * len(head) + "|", *(line(b) for b in body)])
+    w = [max(len(str(x)) for x in col) + 2 for col in zip(head, *body)]
+    fmt = lambda c: "".join(f"{x:<{w[0]}}" if i == 0 else f"{x:>{w[i]}}" for i, x in enumerate(c))  # noqa: E731
+    return "\n".join([fmt(head), *(fmt(b) for b in body)])
+
+
 def format_table(results: list[dict]) -> str:
     def line(cells):
         return "".join(f"{c:<{-w}}" if w < 0 else f"{c:>{w}}" for c, (_, w, _) in zip(cells, _COLUMNS))
@@ -189,7 +232,8 @@ def markdown_table(results: list[dict]) -> str:
 def default_scenes() -> list[str]:
     """Every built-in scene, then the OMPL.app problems beside the checkout, if present."""
     from pathmod.scenes import BUILTIN
-    extra = [os.path.join(OMPL_APP, f) for f in ("Easy.cfg", "cubicles.cfg") if os.path.isfile(os.path.join(OMPL_APP, f))]
+    extra = [os.path.join(OMPL_APP, f) for f in ("Easy.cfg", "cubicles.cfg", "alpha-1.5.cfg", "spirelli.cfg")
+             if os.path.isfile(os.path.join(OMPL_APP, f))]
     return list(BUILTIN) + extra
 
 
@@ -222,6 +266,9 @@ def run(args) -> int:
         _write(out, seeds, time_limit, methods, results)  # after every scene: a long run keeps what it has
     print()
     print(format_table(results))
+    print()
+    print("pathmod's validity checks per stage (medians over seeds):")
+    print(stage_table(results))
     print("accepted: start to goal, no colliding node, no invalid edge, strict 4x re-check passed (our checker); "
           "time, checks: medians over all runs; length, smoothness, clearance: medians over accepted runs")
     print(f"wrote {out}")
@@ -249,6 +296,10 @@ def render(file: str) -> int:
     print(f"{data['date']}, {data['machine']}; {data['seeds']} seeds, RRTConnect limit {data['time_limit']} s")
     print()
     print(markdown_table(data["results"]))
+    stages = stage_table(data["results"], markdown=True)
+    if stages:
+        print()
+        print(stages)
     return 0
 
 

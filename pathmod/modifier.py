@@ -169,6 +169,32 @@ def apply_strategy(states: np.ndarray, strategy, settings: ModifierSettings, ctx
 TIME_BUDGET_REASON = "time budget ({:g} s) ran out"
 
 
+def stuck_where(attempts, states: np.ndarray, se3: bool = False, most: int = 3) -> str:
+    """Where the last attempt is stuck, for the reason a repair out of time gives: how many of
+    its invalid segments it fixed (its path, with those, is what the repair returns), and the
+    first ``most`` it did not: their nodes in that attempt's input ``states``, the configuration
+    the segment starts at (SE(3): its position) and the strategy's note, cut short; then those it
+    had no time to try."""
+    if not attempts:
+        return ""
+    a = attempts[-1]
+    tried = [r for r in a.segments if r.decision == "modify"]
+    stuck = [r for r in tried if not r.fixed]
+    untried = [r for r in a.segments if r.decision == "out of time" and r.kind == "invalid"]
+    out = (f": the best partial path is returned ({len(tried) - len(stuck)} of {len(tried) + len(untried)} "
+           "invalid segment(s) fixed)")
+    for r in stuck[:most]:
+        q = states[min(r.lo, len(states) - 1)] if len(states) else None
+        near = "" if q is None else " near (" + ", ".join(f"{v:.4g}" for v in q[:3 if se3 else 7]) + ")"
+        out += f"; stuck at nodes {r.lo}:{r.hi}{near}" + (f": {r.note[:160]}" if r.note else "")
+    if len(stuck) > most:
+        out += f"; {len(stuck) - most} more stuck"
+    if untried:
+        out += "; no time to try nodes " + ", ".join(f"{r.lo}:{r.hi}" for r in untried[:most]) + \
+               (f" and {len(untried) - most} more" if len(untried) > most else "")
+    return out
+
+
 def _stage(name: str, k: int, path: Path, settings: ModifierSettings, checker, start, goal, deadline, scene,
            coarse: bool = False, verified: set | None = None):
     """Post-processing stage ``name`` (the ``k``-th run) on ``path``: (candidate, its record, ctx)."""
@@ -272,7 +298,7 @@ def modify(path: Path, checker, settings: ModifierSettings | None = None, start=
             break
     expired = deadline is not None and time.monotonic() > deadline
     if used is None and expired and verdict is not None:
-        verdict.reasons.append(TIME_BUDGET_REASON.format(settings.time_budget))
+        verdict.reasons.append(TIME_BUDGET_REASON.format(settings.time_budget) + stuck_where(attempts, src.states, space.kind == "se3"))
     post, redo = [], {}
     if used is not None and settings.postprocess:
         result_path, verdict, post, redo = _postprocess(result_path, verdict, settings, checker, start, goal, deadline,

@@ -53,3 +53,12 @@ def dip(scene: Scene, n: int = 101, depth: float = 0.05) -> np.ndarray:
 
 def line(scene: Scene, n: int = 101) -> np.ndarray:
     return scene.space.interpolate(scene.start, scene.goal, np.linspace(0, 1, n))
+
+
+def cage() -> Scene:
+    """A closed box (walls 0.1 thick, inside 0.5 x 0.5) around x = 1 on the line: a line from
+    start to goal enters it through one wall and leaves through the other, so its nodes inside
+    are valid but no motion leads out of the box from them."""
+    walls = "\n".join(f'    <geom type="box" pos="{x} {y} 0" size="{sx} {sy} 0.5"/>' for x, y, sx, sy in
+                      ((0.7, 0, 0.05, 0.35), (1.3, 0, 0.05, 0.35), (1, 0.3, 0.35, 0.05), (1, -0.3, 0.35, 0.05)))
+    return _scene("cage", walls)

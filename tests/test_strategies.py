@@ -16,7 +16,7 @@ from pathmod.path import Path
 from pathmod.repair import DEFAULT_METHODS, make_settings, repair
 from pathmod.scenes import load_scene
 
-from _scenes import closed_wall, dip, gap_wall, line, side_wall
+from _scenes import cage, closed_wall, dip, gap_wall, line, side_wall
 
 
 def _run(scene, states, methods, seed=0, post=(), params=None, start=None, goal=None, time_budget=None):
@@ -126,6 +126,40 @@ def test_bridge_failure_is_reported_and_widened_not_hidden():
     # the unfixed segment is returned as it was: the colliding nodes are still there
     assert np.array_equal(r.path.states, states)
     assert r.verdict.metrics.colliding_nodes > 0
+
+
+def test_bridge_attempts_take_turns_so_a_hopeless_one_does_not_spend_its_whole_budget():
+    """A line through a closed box: the segment entering it has an anchor inside the box, from
+    which no bridge exists, and only its widening (over the segment leaving it) has one. The
+    attempts run in rounds (``first_samples``, doubling), so the widened one is found after the
+    hopeless one spent its first round, not its whole ``max_samples``: the same kind of repair
+    for a fraction of the checks of trying them one after the other."""
+    sc = cage()
+    states = line(sc)
+    checker = sc.checker()
+    assert not checker.valid_batch(states).all() and checker.is_valid(states[50])  # inside the box
+    slow = {"time_limit": 3600, "max_samples": 2000}
+    rounds, _ = _run(sc, states, ["bridge"], params={"bridge": {**slow, "first_samples": 100}})
+    one_by_one, _ = _run(sc, states, ["bridge"], params={"bridge": {**slow, "first_samples": 2000}})
+    for r in (rounds, one_by_one):
+        assert r.accepted and strict_valid(r.path, checker)
+        (seg,) = [s for s in _segments(r)]
+        assert "widened" in seg.note and "bridge over 28:43" in seg.note, seg.note
+    assert "failed (2000 samples)" in _segments(one_by_one)[0].note  # the hopeless attempt, all of it
+    assert "left after 100 samples" in _segments(rounds)[0].note  # its first round only
+    assert rounds.checks < one_by_one.checks / 3, (rounds.checks, one_by_one.checks)
+
+
+def test_a_repair_out_of_time_says_where_it_is_stuck():
+    """Out of time, the repair returns the partial path and its reason names the segment it was
+    stuck on (nodes and where they start) and what it had no time to try."""
+    sc = closed_wall()
+    states = line(sc)
+    r, _ = _run(sc, states, ["bridge"], params={"bridge": {"time_limit": 3600}}, time_budget=0.2)
+    (reason,) = [x for x in r.verdict.reasons if x.startswith("time budget")]
+    seg = _segments(r)[0]
+    assert f"stuck at nodes {seg.lo}:{seg.hi} near (" in reason, reason
+    assert "the best partial path is returned (0 of 1 invalid segment(s) fixed)" in reason, reason
 
 
 class WorkClock:

@@ -83,6 +83,12 @@ class BridgeParams:
     retract: int = param(3, 0, 100)  # contact-guided corrections of a shifted hint (0: none)
     range_fraction: float = param(0.1, 1e-6, 1)  # longest extension, as a fraction of the space's extent
     widen: int = param(3, 0, 100)  # how many times a failing segment may be widened
+    # samples a bridge attempt may spend before the wider ones get their turn: the attempts
+    # (the segment and each widening) run in rounds, each resuming its search where it stopped
+    # with this budget doubled, up to ``max_samples`` each (so none is spent twice: a narrow
+    # passage that only a wider segment gets around no longer costs ``max_samples`` per
+    # narrower attempt first); ``max_samples`` or more: one attempt after the other
+    first_samples: int = param(500, 1, 1_000_000)
     simplify: bool = True  # shortcut the bridge itself before returning it
 
 
@@ -95,6 +101,7 @@ class _Planner:
         self.uniform = p.joint_uniform_fraction if joints else p.uniform_fraction
         self.shift = p.joint_shift_fraction if joints else p.shift_fraction
         self.rrt = RRTConnect(self.checker, p.range_fraction * self.space.extent, deadline, motions)
+        self.spent = 0.0  # seconds this planner has run (``Bridge.modify`` resumes it)
         self.extend, self.connect = self.rrt.extend, self.rrt.connect
         # contact-guided corrections of shifted hints, where the checker reports contacts (not
         # needed where no shifted hint is tried)
@@ -102,6 +109,17 @@ class _Planner:
 
     def solve(self, qa, qb, hint: np.ndarray, rng: np.random.Generator) -> tuple[list | None, int]:
         """Nodes strictly between qa and qb (excluded), or None; and the samples used."""
+        steps = self.steps(qa, qb, hint, rng)
+        try:
+            while True:
+                next(steps)
+        except StopIteration as done:
+            return done.value
+
+    def steps(self, qa, qb, hint: np.ndarray, rng: np.random.Generator):
+        """``solve`` as a generator: it yields the samples spent before each sample it draws (a
+        caller may stop there and resume later, ``Bridge.modify``'s rounds), and returns what
+        ``solve`` returns. The deadline is read at each sample (a caller may move it)."""
         if self.motions.valid(qa, qb):
             return [], 0
         ta, tb = Tree(qa), Tree(qb)
@@ -131,6 +149,9 @@ class _Planner:
         a, b = ta, tb
         samples, batch, portals = 0, [], []
         while samples < self.p.max_samples and time.monotonic() < self.deadline:
+            yield samples
+            if time.monotonic() >= self.deadline:
+                break
             samples += 1
             if rng.random() < self.shift:
                 chain = self._shifted(rng, poly, rmin, rmax)
@@ -274,6 +295,24 @@ def perturb(space, rng, qs: np.ndarray, rmin: float, rmax: float) -> np.ndarray:
     return qs + g * (logr(n) / norm)[:, None]
 
 
+@dataclass
+class _Attempt:
+    """One of a segment's bridge attempts (``w`` widenings), its search paused between rounds."""
+    w: int
+    seg: Segment
+    qa: np.ndarray
+    qb: np.ndarray
+    head: list
+    tail: list
+    hint: np.ndarray
+    runs: tuple
+    gen: object = None  # the search (``_Planner.steps``), once started
+    planner: object = None
+    paused: int = 0  # samples spent when it last paused
+    samples: int = 0  # samples spent, once done
+    done: bool = False
+
+
 @register("strategy", "bridge")
 class Bridge(Strategy):
     node_evaluator = "collision-and-strict-edges"
@@ -284,7 +323,8 @@ class Bridge(Strategy):
         p, states = self.params, ctx.states
         invalid = [s for s in ctx.segments if s.kind == "invalid"]  # the modifier's segmentation
         k = next((i for i, s in enumerate(invalid) if (s.lo, s.hi) == (segment.lo, segment.hi)), None)
-        notes, used = [], 0
+        notes, used, levels, prev = [], 0, [], None
+        # the attempts: the segment, then each widening (``widen``), each with its own search
         for w in range(p.widen + 1):
             seg = segment if w == 0 else self._widened(segment, invalid, k, w, len(states))
             if seg is None:
@@ -295,30 +335,85 @@ class Bridge(Strategy):
             qa, qb, head, tail = anchors(seg, ctx)
             if qa is None or qb is None:
                 which = "start" if qa is None else "goal"
-                return SegmentOutcome(states[segment.lo:segment.hi], False,
-                                      f"no valid {which} to bridge from: the query's {which} is invalid or missing")
-            deadline = ctx.deadline_within(p.time_limit)
-            hint = states[seg.lo:seg.hi]
-            qa, qb = np.asarray(qa, float), np.asarray(qb, float)
-            nodes, n = self._search(ctx, deadline, qa, qb, hint, self._runs(seg, invalid, ctx))
-            if nodes is not None:
-                nodes, n2, how = _strict(ctx, p, deadline, qa, qb, nodes, hint, self._retractor(ctx.checker))
-                n += n2
-                if how:
-                    notes.append(how)
-            used += n
-            if nodes is not None:
-                out = np.array(head + list(nodes) + tail).reshape(-1, ctx.space.dim)
-                note = f"bridged {len(seg)} node(s) with {len(out)} in {n} sample(s)"
-                if w:
-                    notes.append(f"widened to nodes {seg.lo}:{seg.hi}")
-                    return SegmentOutcome(out, True, "; ".join(notes + [note]), widened_to=(seg.lo, seg.hi))
-                return SegmentOutcome(out, True, note)
-            notes.append(f"bridge over {seg.lo}:{seg.hi} failed ({n} samples)")
+                why = f"no valid {which} to bridge from: the query's {which} is invalid or missing"
+                if not levels:
+                    return SegmentOutcome(states[segment.lo:segment.hi], False, why)
+                notes.append(f"widening to nodes {seg.lo}:{seg.hi}: {why}")
+                break
+            levels.append(_Attempt(w, seg, np.asarray(qa, float), np.asarray(qb, float), head, tail,
+                                   states[seg.lo:seg.hi], self._runs(seg, invalid, ctx)))
+        # rounds: each open attempt's search resumes with the budget, doubled every round
+        budget = min(p.first_samples, p.max_samples)
+        while True:
+            for lv in levels:
+                if lv.done:
+                    continue
+                if ctx.expired():
+                    break  # the open searches stay paused (below)
+                found = self._advance(lv, budget, ctx)
+                if not lv.done:
+                    continue
+                used += lv.samples
+                if found is not None:
+                    nodes, n2, how = found
+                    used += n2
+                    for other in levels:  # the narrower searches it overtook, paused
+                        if other.gen is not None and not other.done:
+                            used += other.paused
+                            notes.append(f"bridge over {other.seg.lo}:{other.seg.hi} left after {other.paused} samples")
+                    if how:
+                        notes.append(how)
+                    out = np.array(lv.head + list(nodes) + lv.tail).reshape(-1, ctx.space.dim)
+                    note = f"bridged {len(lv.seg)} node(s) with {len(out)} in {lv.samples + n2} sample(s)"
+                    if lv.w:
+                        notes.append(f"widened to nodes {lv.seg.lo}:{lv.seg.hi}")
+                        return SegmentOutcome(out, True, "; ".join(notes + [note]),
+                                              widened_to=(lv.seg.lo, lv.seg.hi))
+                    return SegmentOutcome(out, True, "; ".join(notes + [note]))
+                notes.append(f"bridge over {lv.seg.lo}:{lv.seg.hi} failed ({lv.samples} samples)")
             if ctx.expired():
                 notes.append("out of time")
                 break
+            if all(lv.done for lv in levels):
+                break
+            budget = min(2 * budget, p.max_samples)
+        for lv in levels:  # out of time: what the open searches spent
+            if not lv.done:
+                used += lv.paused
+                notes.append(f"bridge over {lv.seg.lo}:{lv.seg.hi} stopped ({lv.paused} samples)")
         return SegmentOutcome(states[segment.lo:segment.hi], False, "; ".join(notes) + "; not fixed")
+
+    def _advance(self, lv: "_Attempt", budget: int, ctx: Context):
+        """Run attempt ``lv``'s coarse search until it has spent ``budget`` samples (it pauses, to
+        resume in a later round) or ends (``lv.done``). On a solution: the bridge made valid on
+        both grids (``_search``'s simplification and further tries, then ``_strict``):
+        (nodes, samples spent there, note), or None if that failed."""
+        p = self.params
+        if lv.gen is None:
+            lv.planner = _Planner(ctx, p, ctx.deadline_within(p.time_limit), Coarse(ctx.checker),
+                                  self._retractor(ctx.checker))
+            lv.gen = lv.planner.steps(lv.qa, lv.qb, lv.hint, ctx.rng)
+        else:  # its own time limit counts the time it ran, not the other attempts'
+            lv.planner.deadline = lv.planner.rrt.deadline = ctx.deadline_within(p.time_limit - lv.planner.spent)
+        t0 = time.monotonic()
+        try:
+            while True:
+                lv.paused = next(lv.gen)
+                if lv.paused >= budget:
+                    return None
+        except StopIteration as end:
+            nodes, lv.samples = end.value
+            lv.done = True
+        finally:
+            lv.planner.spent += time.monotonic() - t0
+        if nodes is None:
+            return None
+        deadline = ctx.deadline_within(p.time_limit)
+        nodes, n = self._search(ctx, deadline, lv.qa, lv.qb, lv.hint, lv.runs, first=nodes)
+        if nodes is None:
+            return None
+        nodes, n2, how = _strict(ctx, p, deadline, lv.qa, lv.qb, nodes, lv.hint, self._retractor(ctx.checker))
+        return None if nodes is None else (nodes, n + n2, how)
 
     def _retractor(self, checker):
         """One Retractor (it holds an MjData) per checker for this strategy's run, not one per
@@ -344,9 +439,10 @@ class Bridge(Strategy):
             right = states[seg.after + 1:hi + 1]
         return left, right
 
-    def _search(self, ctx: Context, deadline: float, qa, qb, hint, runs) -> tuple[list | None, int]:
+    def _search(self, ctx: Context, deadline: float, qa, qb, hint, runs, first=None) -> tuple[list | None, int]:
         """The coarse search's bridge (simplified): the shortest of up to ``tries`` searches (free
-        body: ``tries``; joints: ``joint_tries``), and the samples they used. A bridge is judged
+        body: ``tries``; joints: ``joint_tries``), and the samples they used (``first``: the
+        nodes the first search found, already run: its samples are not counted here). A bridge is judged
         by the length of the stretch the post-processing will see (``runs``: the valid nodes
         beside it, greedily shortcut with it), not by its own: where the anchors lie in a
         detour, a bridge that is longer alone can give the shorter path."""
@@ -355,9 +451,12 @@ class Bridge(Strategy):
         length = lambda q: float(np.sum(sp.distance_many(q[:-1], q[1:])))
         operator = length(np.vstack([runs[0], qa, hint, qb, runs[1]]))
         best, best_len, used = None, np.inf, 0
-        for _ in range(tries):
-            nodes, n = _Planner(ctx, p, deadline, coarse, self._retractor(ctx.checker)).solve(qa, qb, hint, ctx.rng)
-            used += n
+        for t in range(tries):
+            if t == 0 and first is not None:
+                nodes = first
+            else:
+                nodes, n = _Planner(ctx, p, deadline, coarse, self._retractor(ctx.checker)).solve(qa, qb, hint, ctx.rng)
+                used += n
             if nodes is None:
                 break  # the budget is what one search may spend: no second try after a failure
             chain = np.array([qa, *nodes, qb])
