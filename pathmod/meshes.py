@@ -139,24 +139,35 @@ def mesh_thickness(verts, faces, ray: Ray | None = None, cache: bool = True) -> 
     return t
 
 
+def sample_surface(v: np.ndarray, f: np.ndarray, count: int, rng: np.random.Generator):
+    """``count`` points on the triangles, area-weighted, and their faces: trimesh's
+    ``sample.sample_surface`` (trimesh 4-5) step for step, the same numbers bit for bit from the
+    same generator (``tests/test_resolution.py``), without importing trimesh (about a second of
+    a cold load: scipy and more)."""
+    tris = v[f]
+    vec = tris[:, 1:, :] - tris[:, :2, :]  # trimesh's triangles.cross: v1 - v0, v2 - v1
+    crosses = np.cross(vec[:, 0], vec[:, 1])
+    weight_cum = np.cumsum(np.sqrt((crosses ** 2).sum(axis=1)) / 2.0)
+    face_pick = rng.random(count) * weight_cum[-1]
+    face_index = np.searchsorted(weight_cum, face_pick)
+    tri_origins = v[f[:, 0]]
+    tri_vectors = v[f[:, 1:]].copy()
+    tri_vectors -= np.tile(tri_origins, (1, 2)).reshape((-1, 2, 3))
+    tri_origins, tri_vectors = tri_origins[face_index], tri_vectors[face_index]
+    lengths = rng.random((len(tri_vectors), 2, 1))
+    lengths[lengths.sum(axis=1).reshape(-1) > 1.0] -= 1.0
+    lengths = np.abs(lengths)
+    return (tri_vectors * lengths).sum(axis=1) + tri_origins, face_index
+
+
 def _measure(v: np.ndarray, f: np.ndarray, ray: Ray | None) -> float:
     tris = v[f]
     n = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
     area2 = np.linalg.norm(n, axis=1)
     if len(f) < 2 or not np.any(area2 > 0):
         return 0.0
-    # area-weighted points on the surface (trimesh's sampler; seeded: same mesh, same answer)
-    rng = np.random.default_rng(0)
-    try:
-        import trimesh
-        pts, fi = trimesh.sample.sample_surface(trimesh.Trimesh(v, f, process=False), SAMPLES, seed=rng)
-    except ImportError:  # the same draw without trimesh: a face by area, a point by barycentres
-        fi = rng.choice(len(f), SAMPLES, p=area2 / area2.sum())
-        a, b = rng.random((2, SAMPLES))
-        flip = a + b > 1
-        a[flip], b[flip] = 1 - a[flip], 1 - b[flip]
-        t0 = tris[fi]
-        pts = t0[:, 0] + a[:, None] * (t0[:, 1] - t0[:, 0]) + b[:, None] * (t0[:, 2] - t0[:, 0])
+    # area-weighted points on the surface, seeded: same mesh, same answer
+    pts, fi = sample_surface(v, f, SAMPLES, np.random.default_rng(0))
     normals = n[fi] / area2[fi, None]
     diag = float(np.linalg.norm(v.max(axis=0) - v.min(axis=0)))
     eps = COINCIDENT * max(diag, 1e-12)

@@ -159,3 +159,32 @@ def test_thickness_is_cached_by_content(tmp_path, monkeypatch):
     w = v.copy()
     w[0, 0] += 1e-9  # other content, other key
     assert meshes._key(w, f) != meshes._key(v, f)
+
+
+def test_surface_sampler_is_trimeshs_bit_for_bit_without_importing_it():
+    """``meshes.sample_surface`` draws what trimesh's ``sample.sample_surface`` draws from the same
+    generator (so a thickness, and the resolution it sets, is the same with or without trimesh
+    installed), on a real link mesh and on a mesh with slivers and a zero-area face."""
+    import subprocess
+    import sys
+    trimesh = pytest.importorskip("trimesh")
+    from pathmod.meshes import sample_surface
+    m = load_scene("jaco_shelf").model
+    k = int(np.argmax(m.mesh_facenum))
+    v = np.asarray(m.mesh_vert[m.mesh_vertadr[k]:m.mesh_vertadr[k] + m.mesh_vertnum[k]], float)
+    f = np.asarray(m.mesh_face[m.mesh_faceadr[k]:m.mesh_faceadr[k] + m.mesh_facenum[k]], np.int64)
+    rng = np.random.default_rng(5)
+    sv = rng.normal(size=(40, 3))
+    sf = np.vstack([rng.integers(0, 40, size=(60, 3)), [[0, 0, 1]], [[3, 4, 3]]])
+    for verts, faces in ((v, f), (sv, sf)):
+        mine = sample_surface(verts, faces, 1024, np.random.default_rng(0))
+        theirs = trimesh.sample.sample_surface(trimesh.Trimesh(verts, faces, process=False), 1024,
+                                               seed=np.random.default_rng(0))
+        assert np.array_equal(mine[0], theirs[0]) and np.array_equal(mine[1], theirs[1])
+    # measuring a thickness does not import trimesh (a cold load's second or so)
+    code = ("import sys, numpy as np; from pathmod.meshes import mesh_thickness;"
+            "v = np.array([[0,0,0],[1,0,0],[0,1,0],[0,0,1.]]); f = np.array([[0,2,1],[0,1,3],[0,3,2],[1,2,3]]);"
+            "mesh_thickness(v, f, ray=lambda o, d: np.full(len(o), 0.5), cache=False);"
+            "print('trimesh' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "False"
