@@ -14,16 +14,20 @@ import os
 import re
 import sys
 
-import numpy as np
+# the command line renders nothing: without this, importing MuJoCo sets up a GL context (glfw),
+# measured 0.5-1 s of its 1.4-4 s import on this 2-core machine at load 10; a user's own MUJOCO_GL is kept
+os.environ.setdefault("MUJOCO_GL", "disable")
 
-from .metrics import PathMetrics, evaluate
-from .progress import progress_bar
-from .repair import DEFAULT_TIME_BUDGET
-from .path import PathError, load_path
-from .resolution import expected_checks
-from .scene import SceneError
-from .validity.motion import STRICT_FACTOR
-from .validity import CHECKERS
+import numpy as np  # noqa: E402
+
+from .metrics import PathMetrics, evaluate  # noqa: E402
+from .progress import progress_bar  # noqa: E402
+from .repair import DEFAULT_TIME_BUDGET  # noqa: E402
+from .path import PathError, load_path  # noqa: E402
+from .resolution import expected_checks  # noqa: E402
+from .scene import SceneError  # noqa: E402
+from .validity.motion import STRICT_FACTOR  # noqa: E402
+from .validity import CHECKERS  # noqa: E402
 
 
 class CliError(Exception):

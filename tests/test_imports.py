@@ -33,3 +33,16 @@ def test_a_module_that_needs_another_imported_first_is_caught(tmp_path):
         assert import_each.import_in_fork("circ") is None
     finally:
         sys.path.remove(str(tmp_path))
+
+
+def test_the_command_line_does_not_set_up_mujocos_gl_unless_asked():
+    """``pathmod.cli`` (the ``pathmod`` command) renders nothing, so MuJoCo is imported without its
+    GL context (glfw, a third of its import); a MUJOCO_GL the user set is kept."""
+    code = "import sys, os, pathmod.cli, mujoco; print('glfw' in sys.modules, os.environ['MUJOCO_GL'])"
+    env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True,
+                         timeout=120).stdout.split()
+    assert out == ["False", "disable"]
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120,
+                         env={**env, "MUJOCO_GL": "glfw"}).stdout.split()
+    assert out == ["True", "glfw"]
