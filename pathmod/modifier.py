@@ -199,7 +199,8 @@ def _stage(name: str, k: int, path: Path, settings: ModifierSettings, checker, s
            coarse: bool = False, verified: set | None = None):
     """Post-processing stage ``name`` (the ``k``-th run) on ``path``: (candidate, its record, ctx)."""
     ctx = Context(checker, np.random.default_rng([settings.seed, 1000 + k]), start, goal, deadline,
-                  _params(settings, name), scene=scene, coarse=coarse, verified=verified)
+                  _params(settings, name), scene=scene, coarse=coarse, verified=verified,
+                  later=tuple(settings.postprocess[k + 1:]) if coarse else ())
     p0, t1 = checker.stats.states, time.perf_counter()
     candidate = lookup("postprocess", name)(path, ctx)
     return candidate, {"stage": name, "kept": True, "length_before": path.length(), "length_after": candidate.length(),

@@ -129,6 +129,9 @@ class Context:
     # (``search_checks.Coarse``)
     coarse: bool = False
     node_checks: int = 0  # the checks step 1 spent on ``states`` (the modifier's accounting)
+    # the post-processing stages that run after this one on its result (what a coarse stage may
+    # leave to a later one: ``resample`` leaves its splits to ``sweep``'s certificate)
+    later: tuple = ()
     # the input's per-node and per-edge answers at the checker's resolution, found before the
     # modifier ran (``metrics.evaluate``'s ``keep``: states, nodes, edges, resolution), so that
     # step 1 on the same states need not check them again (``standard_parts.prior_answers``)

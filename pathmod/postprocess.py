@@ -406,7 +406,11 @@ def resample(path: Path, ctx: Context) -> Path:
         parts = int(np.ceil(d / spacing - 1e-9))
         if parts >= 2 and d > 1.5 * spacing:
             mids[k] = np.vstack([a[None], space.interpolate(a, b, np.arange(1, parts) / parts), b[None]])
-    if mids and p.check_splits and time.monotonic() < deadline:
+    # coarse, with ``sweep`` to come on a checker it can certify: the parts lie on motions that
+    # were valid whole, and the certificate proves each part free or detours it (the path's
+    # judgement then checks what it did not cover), so checking them here proves nothing more
+    swept = ctx.coarse and "sweep" in ctx.later and getattr(checker, "supports_distance", False)
+    if mids and p.check_splits and not swept and time.monotonic() < deadline:
         chains = list(mids.values())
         grids = (checker.resolution,) if ctx.coarse else None  # None: both (see _lazily for coarse)
         ok = pairs_valid(checker, np.concatenate([c[:-1] for c in chains]), np.concatenate([c[1:] for c in chains]),
@@ -414,7 +418,7 @@ def resample(path: Path, ctx: Context) -> Path:
         owner = np.repeat(np.arange(len(chains)), [len(c) - 1 for c in chains])
         bad = set(np.unique(owner[~ok]).tolist())
         mids = {k: c[1:-1] for n, (k, c) in enumerate(mids.items()) if n not in bad}  # a failed edge stays whole
-    elif not p.check_splits:  # the caller judges the result at once (see ResampleParams)
+    elif not p.check_splits or swept:  # the caller judges the result at once (see ResampleParams)
         mids = {k: c[1:-1] for k, c in mids.items()}
     else:
         mids = {}

@@ -125,6 +125,28 @@ def test_resample_without_split_checks_splits_a_blocked_edge_and_checks_nothing(
     assert not strict_valid(split, checker)
 
 
+def test_coarse_resample_leaves_its_splits_to_the_sweep_that_follows(setup):
+    """In the coarse pass, with ``sweep`` still to come on a checker that measures distance, the
+    parts of a split edge are not checked (the certificate proves them free or detours them);
+    without a sweep to come they are, and the default pipeline's result stays valid and
+    strict-valid either way."""
+    sc, checker, path = setup
+    assert checker.supports_distance
+    short = lookup("postprocess", "shortcut")(path, _ctx(checker, sc))
+    sweeping = Context(checker, np.random.default_rng(0), sc.start, sc.goal, params={"spacing": 0.1}, scene=sc,
+                       coarse=True, later=("sweep",))
+    c0 = checker.stats.states
+    a = lookup("postprocess", "resample")(short, sweeping)
+    c1 = checker.stats.states
+    alone = Context(checker, np.random.default_rng(0), sc.start, sc.goal, params={"spacing": 0.1}, scene=sc,
+                    coarse=True)
+    b = lookup("postprocess", "resample")(short, alone)
+    assert np.array_equal(a.states, b.states) and len(a) > len(short)
+    assert c1 - c0 < (checker.stats.states - c1) / 4  # the merges' checks only
+    swept = lookup("postprocess", "sweep")(a, Context(checker, np.random.default_rng(0), sc.start, sc.goal, scene=sc))
+    assert strict_valid(swept, checker) and path_motions_valid(checker, swept.states).all()
+
+
 def test_unknown_stage_parameter_is_an_error(setup):
     sc, checker, path = setup
     with pytest.raises(ValueError, match="unknown parameter"):
