@@ -304,4 +304,9 @@ def register(sub, serve_sub) -> None:
     p.add_argument("--scenes", default="walls,hook_rigid", help="comma-separated scenes")
     p.add_argument("--workers", type=int, default=1, help="repair service worker processes (default 1)")
     p.add_argument("--port", type=int, help="router port (default: a free one)")
+    p.add_argument("--reaction-ms", type=float, default=40.0,
+                   help="the operator's reaction delay with feedback on, in ms (default 40): its hand overshoots "
+                        "into the obstacles before the force pushes it back, so the raw stream collides")
+    p.add_argument("--no-second", action="store_true",
+                   help="skip the second episode per scene (feedback off: a badly colliding path repaired)")
     p.set_defaults(fn=cmd_demo)

@@ -2,17 +2,25 @@
 
 It starts, on loopback, a zenoh router (in this process), the recorder service
 (``pathmod serve recorder``) and the repair service (``pathmod serve repair``) as subprocesses,
-then one scripted haptic operator per scene (``pathmod teleop --device scripted``, subprocesses,
-concurrently), with collision feedback on (the operator feels the proxy's spring and slides along
-obstacles). Each operator records one episode; the recorder repairs its proxy stream live while
-it records (recorder.live) and has the repaired path ready ``repair_ready_ms`` after the stop;
-it then finalises the episode and publishes it; the repair service repairs it too; the recorder
-stores that result. The demo prints the paper's table for each scene (raw, proxy, live repaired,
-repaired by the service) with ``repair_ready_ms`` beside it, writes ``<scene>.recorded.npy``
-(raw), ``<scene>.proxy.npy``, ``<scene>.live_repaired.npy``, ``<scene>.repaired.npy`` (the
-service's) and ``<scene>.png`` (raw, proxy and live repaired paths) into ``--out``, shuts
-everything down and exits non-zero if any step failed. A repair that is not accepted counts as
-a failed step: the point of the product is that every recorded path comes back valid.
+then two scripted haptic operators per scene (``pathmod teleop --device scripted``, subprocesses,
+one per scene at a time):
+
+- *with collision feedback*: the operator feels the proxy's spring, but as a person does, after
+  a reaction delay (``--reaction-ms``, default 40): the hand (the raw device stream) overshoots
+  into the obstacles before the force pushes it back, while the proxy stays out of them;
+- *without feedback* (``--no-feedback``): the same operator's raw stream cuts through obstacle
+  edges badly, and only the repair can fix it.
+
+Each operator records one episode; the recorder repairs it live while it records (the proxy
+stream, or the raw one without feedback: recorder.live) and has the repaired path ready
+``repair_ready_ms`` after the stop; it then finalises the episode and publishes it; the repair
+service repairs it too; the recorder stores that result. The demo prints, per episode, the
+paper's table (colliding nodes and invalid edges among it) for the raw, proxy, live repaired and
+service-repaired paths, with ``repair_ready_ms`` beside it, and writes
+``<scene>[.nofeedback].recorded.npy`` (raw), ``.proxy.npy``, ``.live_repaired.npy``,
+``.repaired.npy`` (the service's) and ``.png`` (recorder.plot) into ``--out``, shuts everything
+down and exits non-zero if any step failed. A repair that is not accepted counts as a failed
+step: the point of the product is that every recorded path comes back valid.
 """
 
 from __future__ import annotations
@@ -22,6 +30,8 @@ import signal
 import subprocess
 import sys
 import time
+
+import numpy as np
 
 from services.procs import child_env, free_port, stop_process, wait_until
 
@@ -88,43 +98,57 @@ def run_demo(args) -> int:
             _wait(lambda: probe.matching_status.matching or _dead(procs), 30, "the repair service to subscribe")
             probe.undeclare()
             _check(procs)
+            # (scene, feedback on, device id, file stem)
+            runs = [(s, fb, f"demo-{s.replace('_', '-')}{'' if fb else '-nofeedback'}", s if fb else f"{s}.nofeedback")
+                    for s in scenes for fb in ((True,) if args.no_second else (True, False))]
             print(f"demo: services up in {time.monotonic() - t0:.1f} s; recording "
-                  f"{', '.join(scenes)} ({args.duration:g} s each at 1 kHz, collision feedback on, "
-                  "repaired live)", flush=True)
-            for s in scenes:
-                procs[f"teleop-{s}"] = _spawn(["teleop", "--device", "scripted", "--scene", s, "--device-id",
-                                               f"demo-{s.replace('_', '-')}", "--seed", str(args.seed),
-                                               "--duration", str(args.duration), *zargs],
-                                              os.path.join(logs, f"teleop-{s}.log"))
-            for s in scenes:
-                p = procs[f"teleop-{s}"]
-                try:
-                    rc = p.wait(args.duration + 60)
-                except subprocess.TimeoutExpired:
-                    rc = None
-                if rc != 0:
-                    failures.append(f"teleop {s} exited with {rc} (see {logs})")
+                  f"{', '.join(scenes)} ({args.duration:g} s each at 1 kHz, repaired live): with collision feedback "
+                  f"(the operator reacts {args.reaction_ms:g} ms late, so its hand overshoots into obstacles)"
+                  + ("" if args.no_second else ", and again without feedback"), flush=True)
+            # in two waves, one operator per scene at a time: four real-time device loops at once
+            # on a 2-core machine starved the recorder (episodes finalised minutes late); and
+            # without the spin (--spin-us 0), which on a shared machine takes a core's fifth each
+            for wave in (True, False):
+                for s, fb, dev, _ in runs:
+                    if fb != wave:
+                        continue
+                    extra = ["--reaction-ms", str(args.reaction_ms)] if fb else ["--no-feedback"]
+                    procs[f"teleop-{dev}"] = _spawn(["teleop", "--device", "scripted", "--scene", s, "--device-id",
+                                                     dev, "--seed", str(args.seed), "--duration", str(args.duration),
+                                                     "--spin-us", "0", *extra, *zargs],
+                                                    os.path.join(logs, f"teleop-{dev}.log"))
+                for s, fb, dev, _ in runs:
+                    if fb != wave:
+                        continue
+                    p = procs[f"teleop-{dev}"]
+                    try:
+                        rc = p.wait(args.duration + 60)
+                    except subprocess.TimeoutExpired:
+                        rc = None
+                    if rc != 0:
+                        failures.append(f"teleop {dev} exited with {rc} (see {logs})")
 
             def episodes():
                 try:
                     lst = control(session, "list")["episodes"]
                 except ControlError:
                     return None
-                got = {e.get("scene"): e for e in lst
+                got = {e.get("device"): e for e in lst
                        if e.get("device", "").startswith("demo-") and e.get("episode") not in old}
-                return got if all(s in got and got[s].get("repaired") and _live_done(got[s]) for s in scenes) else None
+                done = all(d in got and got[d].get("repaired") and _live_done(got[d]) for _, _, d, _ in runs)
+                return got if done else None
             try:
                 eps = _wait(episodes, 90, "the repaired paths", step=0.2)
             except DemoError as e:
                 failures.append(str(e))
                 eps = {}
-            for s in scenes:
-                e = eps.get(s)
+            for s, fb, dev, stem in runs:
+                e = eps.get(dev)
                 if not e:
-                    failures.append(f"no repaired episode for {s}")
+                    failures.append(f"no repaired episode for {dev}")
                     continue
-                failures += _show(load_scene(s), s, os.path.join(store, e["episode"]), e, out, metrics_table, evaluate,
-                                  plot_paths)
+                failures += _show(load_scene(s), s, stem, fb, args.reaction_ms, os.path.join(store, e["episode"]), e,
+                                  out, metrics_table, evaluate, plot_paths)
     except DemoError as e:
         failures.append(str(e))
     finally:
@@ -144,8 +168,9 @@ def _live_done(e: dict) -> bool:
     return "repair_ready_ms" in e or "live_repaired" in e or e.get("live_error") is not None
 
 
-def _show(scene, s: str, d: str, e: dict, out: str, metrics_table, evaluate, plot_paths) -> list[str]:
-    """Print one scene's table and repair_ready_ms, write its arrays and picture: the failures."""
+def _show(scene, s: str, stem: str, feedback: bool, reaction_ms: float, d: str, e: dict, out: str, metrics_table,
+          evaluate, plot_paths) -> list[str]:
+    """Print one episode's table and repair_ready_ms, write its arrays and picture: the failures."""
     import json
     failures = []
     raw = _load(os.path.join(d, "recorded.msgpack"), scene)
@@ -158,27 +183,27 @@ def _show(scene, s: str, d: str, e: dict, out: str, metrics_table, evaluate, plo
         summ = json.load(f)
     checker = scene.checker()
     a, b = raw.states[0], raw.states[-1]
-    paths = {"raw": raw, "proxy": proxy, "live repaired": live, "repaired": rep}
+    paths = {"raw": raw, "proxy": proxy, "live repair": live, "service repair": rep}
     table = {k: evaluate(p, checker, a, b) for k, p in paths.items() if p is not None}
-    raw.save(os.path.join(out, f"{s}.recorded.npy"))
-    rep.save(os.path.join(out, f"{s}.repaired.npy"))
-    drawn = {"raw": raw.states}
+    raw.save(os.path.join(out, f"{stem}.recorded.npy"))
+    rep.save(os.path.join(out, f"{stem}.repaired.npy"))
     if proxy is not None:
-        proxy.save(os.path.join(out, f"{s}.proxy.npy"))
-        drawn["proxy"] = proxy.states
-    else:
-        failures.append(f"{s}: no proxy stream (was collision feedback off?)")
+        proxy.save(os.path.join(out, f"{stem}.proxy.npy"))
+    elif feedback:
+        failures.append(f"{stem}: no proxy stream (was collision feedback off?)")
     if live is not None:
-        live.save(os.path.join(out, f"{s}.live_repaired.npy"))
-        drawn["repaired"] = live.states
+        live.save(os.path.join(out, f"{stem}.live_repaired.npy"))
     else:
-        failures.append(f"{s}: no live repaired path ({(summ.get('live_repair') or {}).get('error', 'no result')})")
-        drawn["repaired"] = rep.states
-    plot_paths(scene, drawn, os.path.join(out, f"{s}.png"),
-               f"{s}: a scripted operator with collision feedback, repaired live",
-               {k: ~checker.valid_batch(q) for k, q in drawn.items()})
+        failures.append(f"{stem}: no live repaired path ({(summ.get('live_repair') or {}).get('error', 'no result')})")
+    drawn = {k: p.states for k, p in paths.items() if p is not None}
     meta = raw.metadata
-    print(f"\n== {s}: episode {e['episode']}")
+    how = (f"collision feedback on, the operator reacting {reaction_ms:g} ms late" if feedback else
+           "collision feedback off")
+    plot_paths(scene, drawn, os.path.join(out, f"{stem}.png"),
+               f"{s}: a scripted haptic operator, {how}; its path repaired live and by the repair service",
+               {k: ~checker.valid_batch(q) for k, q in drawn.items()}, table,
+               times=None if proxy is None else {"proxy": np.arange(len(proxy.states)) / meta["rate_nominal_hz"]})
+    print(f"\n== {s} ({how}): episode {e['episode']}")
     print(f"   {meta['samples']} samples at {meta['rate_achieved_hz']:.0f} Hz (nominal "
           f"{meta['rate_nominal_hz']:.0f}), {meta['lost']} lost, resampled to {meta['nodes']} nodes"
           f" (spacing {meta['resampled_spacing']})")
@@ -194,11 +219,11 @@ def _show(scene, s: str, d: str, e: dict, out: str, metrics_table, evaluate, plo
     for k, line in enumerate(lines):
         print(f"{line:<{width}}   {side[k] if k < len(side) else ''}".rstrip())
     acc = rep.metadata.get("accepted")
-    print(f"   repair {'accepted' if acc else 'not accepted' if acc is not None else 'done'}")
+    print(f"   repair {'accepted' if acc else 'not accepted' if acc is not None else 'done'}; picture {stem}.png")
     if not acc:
-        failures.append(f"{s}: the repaired path was not accepted")
+        failures.append(f"{stem}: the repaired path was not accepted")
     if live is not None and not info.get("accepted"):
-        failures.append(f"{s}: the live repaired path was not accepted")
+        failures.append(f"{stem}: the live repaired path was not accepted")
     return failures
 
 

@@ -37,6 +37,7 @@ normal. An episode with feedback can therefore last longer than
 
 from __future__ import annotations
 
+import collections
 from dataclasses import dataclass
 
 import numpy as np
@@ -57,6 +58,9 @@ class ScriptedConfig(DeviceConfig):
     haptic_hz: float = option(15.0, "with feedback: the device's spring toward the proxy, as the hand's natural "
                                     "frequency in Hz (the arm tracks its aim at about 2 Hz)")
     contact_pace: float = option(0.3, "with feedback: the operator's pace while in contact (1 = the plan's)")
+    reaction_ms: float = option(0.0, "with feedback: the operator's reaction delay in ms: the hand responds to "
+                                     "what the device rendered that long ago, so it overshoots into an obstacle "
+                                     "before the force pushes it back (a person: 100-200 ms; 0: at once)")
 
     def __post_init__(self):
         super().__post_init__()
@@ -64,6 +68,8 @@ class ScriptedConfig(DeviceConfig):
             raise DeviceError("duration must be positive")
         if not self.haptic_hz > 0 or not 0 < self.contact_pace <= 1:
             raise DeviceError("haptic_hz must be positive and contact_pace in (0, 1]")
+        if not 0 <= self.reaction_ms <= 2000:
+            raise DeviceError("reaction_ms must be between 0 and 2000")
 
 
 @register_device("scripted", ScriptedConfig)
@@ -96,6 +102,8 @@ class ScriptedDevice(Device):
                                                  self._plan)
         self._k = 0
         self._op = None
+        self._delay = int(round(self.config.reaction_ms / 1000.0 * self.rate_hz))
+        self._felt = collections.deque()
         # the online operator is made here, not on the first feedback: the plan takes ~20 ms,
         # twenty frames of a 1 kHz loop (the plan is only read, so one serves every episode)
         self._ready = Operator(self._plan, self.route, self.scene.space, self.dt, self.config.haptic_hz,
@@ -107,6 +115,11 @@ class ScriptedDevice(Device):
         if self._op is None and self._k == 1:
             self._op = self._ready
         if self._op is not None:
+            if self._delay:  # the hand answers the feedback of reaction_ms ago (none felt before that)
+                self._felt.append(feedback)
+                if len(self._felt) <= self._delay:
+                    return
+                feedback = self._felt.popleft()
             self._op.feel(feedback)
 
     @property
