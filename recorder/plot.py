@@ -56,10 +56,13 @@ def _hull(p: np.ndarray) -> np.ndarray:
         return p
     p = p[np.lexsort((p[:, 1], p[:, 0]))]
 
+    def cross(o, a, b) -> float:
+        return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
+
     def half(pts):
         h = []
-        for q in pts:
-            while len(h) >= 2 and np.cross(h[-1] - h[-2], q - h[-2]) <= 0:
+        for q in pts.tolist():
+            while len(h) >= 2 and cross(h[-2], h[-1], q) <= 0:
                 h.pop()
             h.append(q)
         return h[:-1]
@@ -294,15 +297,36 @@ def plot_paths(scene, paths: dict, filename: str, title: str = "", colliding: di
     _bars(fig.add_subplot(gs[2 if se3 else 1, 1]), paths, metrics)
     if title:
         fig.suptitle(title, fontsize=13, weight="bold", y=0.985)
+    overlaps = tick_overlaps(fig)
     # what was drawn, readable from the file (PNG text chunk "Description"): a test can check it
     drawn = "; ".join(f"{label}: {len(q)} nodes" for label, q in paths.items())
     marked = ", ".join(f"{label} {int(np.sum(colliding[label]))}" for label in paths if label in colliding)
     bodies_txt = ", ".join(f"{label} {len(bl)}" for label, bl in drawn_bodies)
     fig.savefig(filename, dpi=100, bbox_inches="tight",
                 metadata={"Description": f"paths: {drawn}" + (f" | colliding nodes marked: {marked}" if marked else "")
-                          + (f" | body boxes drawn: {bodies_txt}" if bodies_txt else "")})
+                          + (f" | body boxes drawn: {bodies_txt}" if bodies_txt else "")
+                          + f" | tick labels overlapping: {overlaps}"})
     plt.close(fig)
     return filename
+
+
+def tick_overlaps(fig, pad: float = 1.0) -> int:
+    """Pairs of tick labels of one axes (x, y and z together) whose boxes, grown by ``pad``
+    pixels, overlap once drawn: 0 in a picture whose ticks can be read (the old 3D view's y ticks
+    ran into each other and into the x axis's)."""
+    fig.canvas.draw()
+    r = fig.canvas.get_renderer()
+    n = 0
+    for ax in fig.axes:
+        axes = [ax.xaxis, ax.yaxis] + ([ax.zaxis] if hasattr(ax, "zaxis") else [])
+        boxes = []
+        for a in axes:  # the labels drawn: ticks inside the axis's view (matplotlib keeps a few outside)
+            lo, hi = sorted(a.get_view_interval())
+            eps = 1e-9 * max(1.0, hi - lo)
+            boxes += [t.label1.get_window_extent(r).padded(pad) for t in a.get_major_ticks()
+                      if lo - eps <= t.get_loc() <= hi + eps and t.label1.get_visible() and t.label1.get_text()]
+        n += sum(1 for i in range(len(boxes)) for j in range(i + 1, len(boxes)) if boxes[i].overlaps(boxes[j]))
+    return n
 
 
 def _overview_3d(fig, where, obstacles, traces, colliding, unit, span):
@@ -329,8 +353,9 @@ def _overview_3d(fig, where, obstacles, traces, colliding, unit, span):
     ax.set_ylim(mid[1] - half[1], mid[1] + half[1])
     ax.set_zlim(mid[2] - half[2], mid[2] + half[2])
     ax.set_box_aspect((3, 1, 1))
-    for a in (ax.xaxis, ax.yaxis, ax.zaxis):  # few ticks: the short axes' labels overlapped
-        a.set_major_locator(MaxNLocator(3 if a is not ax.xaxis else 6))
+    # few ticks: the short axes' labels ran into each other (tick_overlaps counts them)
+    for a, n in ((ax.xaxis, 6), (ax.yaxis, 2), (ax.zaxis, 3)):
+        a.set_major_locator(MaxNLocator(n))
     ax.tick_params(labelsize=7, pad=0)
     ax.set_xlabel(f"x ({unit})", fontsize=8, labelpad=6)
     ax.set_ylabel(f"y ({unit})", fontsize=8, labelpad=2)

@@ -58,7 +58,8 @@ def test_demo_records_repairs_and_draws(tmp_path):
             # chunk says what it drew)
             with Image.open(out / f"{stem}.png") as im:
                 drawn = im.text["Description"]
-            paths, marked, bodies = drawn.split(" | ")
+            paths, marked, bodies, ticks = drawn.split(" | ")
+            assert ticks == "tick labels overlapping: 0"
             assert paths == "paths: " + "; ".join(f"{k}: {n} nodes" for k, n in zip(labels, counts))
             assert marked == "colliding nodes marked: " + ", ".join(
                 f"{k} {raw.colliding_nodes if k == 'raw' else 0}" for k in labels)
@@ -100,3 +101,26 @@ def test_demo_fails_cleanly_on_a_bad_scene(tmp_path):
     r = subprocess.run([sys.executable, "-m", "pathmod.cli", "demo", "--out", str(tmp_path / "d"), "--scenes", "atlantis"],
                        capture_output=True, text=True, timeout=60, env=env, cwd=ROOT)
     assert r.returncode == 2 and "unknown scene 'atlantis'" in r.stderr
+
+
+def test_pictures_have_readable_ticks_units_and_the_body(tmp_path):
+    # issue 21: the old 3D view's y tick labels ran into one another (24 overlapping pairs on
+    # walls); the picture counts its own overlapping tick labels, and that count can be nonzero
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from recorder.plot import plot_paths, tick_overlaps
+    fig, ax = plt.subplots(figsize=(2, 2))
+    ax.set_yticks(np.linspace(0, 1, 60))
+    assert tick_overlaps(fig) > 0
+    plt.close(fig)
+    for name in ("walls", "hook_rigid"):
+        sc = load_scene(name)
+        q = sc.original_path().states
+        bad = ~sc.checker().valid_batch(q)
+        png = tmp_path / f"{name}.png"
+        plot_paths(sc, {"raw": q}, str(png), name, {"raw": bad}, {"raw": evaluate(Path(q, sc.space), sc.checker())})
+        with Image.open(png) as im:
+            parts = im.text["Description"].split(" | ")
+        assert parts[0] == f"paths: raw: {len(q)} nodes" and parts[1] == f"colliding nodes marked: raw {bad.sum()}"
+        assert parts[2].startswith("body boxes drawn: raw ") and parts[-1] == "tick labels overlapping: 0"
