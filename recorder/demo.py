@@ -25,6 +25,7 @@ step: the point of the product is that every recorded path comes back valid.
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -85,6 +86,8 @@ def run_demo(args) -> int:
     procs: dict[str, subprocess.Popen] = {}
     failures: list[str] = []
     t0 = time.monotonic()
+    rows: list[dict] = []
+    load0 = os.getloadavg()[0]
     print(f"demo: output in {os.path.abspath(out)}; router on {ep}", flush=True)
     try:
         with zenoh.open(loopback_config(port, listen=True, mode="router")) as session:
@@ -147,8 +150,10 @@ def run_demo(args) -> int:
                 if not e:
                     failures.append(f"no repaired episode for {dev}")
                     continue
-                failures += _show(load_scene(s), s, stem, fb, args.reaction_ms, os.path.join(store, e["episode"]), e,
-                                  out, metrics_table, evaluate, plot_paths)
+                failed, row = _show(load_scene(s), s, stem, fb, args.reaction_ms, os.path.join(store, e["episode"]),
+                                    e, out, metrics_table, evaluate, plot_paths)
+                failures += failed
+                rows.append(row)
     except DemoError as e:
         failures.append(str(e))
     finally:
@@ -156,8 +161,16 @@ def run_demo(args) -> int:
             rc = stop_process(p)
             if name in ("recorder", "repair") and rc not in (0, -signal.SIGINT, 130):
                 failures.append(f"{name} exited with {rc} (see {logs})")
+    took = time.monotonic() - t0
+    # what this run measured, for a README or a benchmark table to quote (the first command's
+    # timing in README.md comes from one: benchmarks/results/first-command.json)
+    with open(os.path.join(out, "demo.json"), "w") as f:
+        json.dump({"date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "seconds": round(took, 1),
+                   "load_start": round(load0, 2), "load_end": round(os.getloadavg()[0], 2), "cpus": os.cpu_count(),
+                   "duration": args.duration, "reaction_ms": args.reaction_ms, "seed": args.seed,
+                   "episodes": rows, "failures": failures}, f, indent=1)
     print(f"\ndemo: wrote {', '.join(sorted(f for f in os.listdir(out) if f.endswith(('.npy', '.png'))))}"
-          f" in {out} ({time.monotonic() - t0:.1f} s)")
+          f", demo.json in {out} ({took:.1f} s)")
     for f in failures:
         print(f"demo: FAILED: {f}", file=sys.stderr)
     return 1 if failures else 0
@@ -169,9 +182,9 @@ def _live_done(e: dict) -> bool:
 
 
 def _show(scene, s: str, stem: str, feedback: bool, reaction_ms: float, d: str, e: dict, out: str, metrics_table,
-          evaluate, plot_paths) -> list[str]:
-    """Print one episode's table and repair_ready_ms, write its arrays and picture: the failures."""
-    import json
+          evaluate, plot_paths) -> tuple[list[str], dict]:
+    """Print one episode's table and repair_ready_ms, write its arrays and picture: the failures,
+    and the episode's figures (for demo.json)."""
     failures = []
     raw = _load(os.path.join(d, "recorded.msgpack"), scene)
     proxy_file = os.path.join(d, "proxy.msgpack")
@@ -224,7 +237,11 @@ def _show(scene, s: str, stem: str, feedback: bool, reaction_ms: float, d: str, 
         failures.append(f"{stem}: the repaired path was not accepted")
     if live is not None and not info.get("accepted"):
         failures.append(f"{stem}: the live repaired path was not accepted")
-    return failures
+    row = {"episode": e["episode"], "scene": s, "feedback": feedback, "samples": meta["samples"], "lost": meta["lost"],
+           "repair_ready_ms": ready, "paths": {k: {"length": round(m.length, 4), "nodes": m.nodes,
+                                                   "colliding_nodes": m.colliding_nodes,
+                                                   "invalid_edges": m.invalid_edges} for k, m in table.items()}}
+    return failures, row
 
 
 def _load(filename, scene):
