@@ -27,7 +27,7 @@ import numpy as np
 
 from benchmarks.service import _Service
 from services.client import RepairClient, RetryPolicy
-from services.procs import free_port
+from services.net.procs import free_port
 
 from benchmarks.support import common_args
 
@@ -77,7 +77,7 @@ def add_args(p) -> None:
 
 def run(args) -> int:
     import zenoh
-    from services.zenoh_config import loopback_config
+    from services.net.zenoh_config import loopback_config
     quick = getattr(args, "quick", False)
     n = 50 if quick else 200
     rounds = 1 if quick else max(1, min(getattr(args, "seeds", 3) or 3, 10))

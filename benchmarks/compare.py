@@ -36,7 +36,7 @@ import time
 
 import numpy as np
 
-from services.procs import ROOT, child_env
+from services.net.procs import ROOT, child_env
 
 from benchmarks.support import common_args
 

@@ -7,7 +7,7 @@ runs over a few rounds (router restarts: ``--seeds``, at most 5; partitions: at 
   and started again on the same port, while the recorder, a repair service and a device (each a
   zenoh client session of it, in this process) run; ``streaming`` rounds with the scripted
   device publishing at 1 kHz throughout. Measured per session: from the moment the router's port
-  accepts connections again to the session's zenoh link regained (services/link_watch.py); and
+  accepts connections again to the session's zenoh link regained (services/net/link_watch.py); and
   the episode's samples lost (the device's history covers the gap).
 - **partition** (:func:`partition_episode`): a device process (``pathmod teleop``, scripted, 1
   kHz) cut off from the router for ``hold`` seconds mid-episode: a veth link set down between
@@ -30,7 +30,7 @@ import threading
 import time
 
 from benchmarks.support.faults import NetnsError, NetnsLink, TcpRelay, device_command, samples_sent, start_router
-from services.procs import ROOT, child_env, free_port, wait_until
+from services.net.procs import ROOT, child_env, free_port, wait_until
 
 from benchmarks.recorder import stored_counts
 
@@ -77,8 +77,8 @@ def partition_episode(store: str, kind: str = "netns", hold: float = 10.0, befor
     """One device episode with a ``hold``-second partition ``before`` s in (see the module doc).
     Raises NetnsError where ``kind`` is ``netns`` and namespaces are not permitted."""
     import zenoh
-    from services.link_watch import LinkWatch
-    from services.zenoh_config import make_config
+    from services.net.link_watch import LinkWatch
+    from services.net.zenoh_config import make_config
     from recorder.service import Recorder, RecorderSettings
     if kind not in KINDS:
         raise ValueError(f"kind must be one of {KINDS}, not {kind!r}")
@@ -166,9 +166,9 @@ def router_restart(store: str, rounds: int = 1, streaming: bool = True, down: fl
     (``streaming``) a 1 kHz device run; per round the seconds from the router listening again to
     each session's link regained; with a device, its episode's summary."""
     import zenoh
-    from services.link_watch import LinkWatch
-    from services.repair_service import RepairService, RepairServiceConfig
-    from services.zenoh_config import make_config
+    from services.net.link_watch import LinkWatch
+    from services.repair_service import RepairService, RepairServiceSettings
+    from services.net.zenoh_config import make_config
     from pathmod.scenes import load_scene
     from recorder.devices import make_device
     from recorder.service import Recorder, RecorderSettings
@@ -180,13 +180,13 @@ def router_restart(store: str, rounds: int = 1, streaming: bool = True, down: fl
     out = {"rounds": [], "streaming": streaming}
     try:
         with zenoh.open(conf) as srv, zenoh.open(conf) as rep, zenoh.open(conf) as dev:
-            svc = RepairService(RepairServiceConfig(workers=1, log=lambda s: None), rep).start()
+            svc = RepairService(RepairServiceSettings(workers=1, log=lambda s: None), rep).start()
             rec = Recorder(srv, RecorderSettings(store, publish=False, spacing=None, live_repair=False,
                                                  resume_timeout=15.0)).start()
             dev_links = LinkWatch(dev)
             t = ch = None
             try:
-                from services.keys import Keys
+                from services.net.keys import Keys
                 _wait(lambda: list(dev.liveliness().get(Keys().alive("main", "recorder"), timeout=1.0)), 60,
                       "the recorder's token")
                 counters = {"repair": lambda: svc.status().reconnects, "recorder": lambda: rec.status()["reconnects"],

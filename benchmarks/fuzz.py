@@ -34,7 +34,7 @@ import tempfile
 import threading
 import time
 
-from services.procs import ROOT, child_env, free_port, limit_memory, wait_until
+from services.net.procs import ROOT, child_env, free_port, limit_memory, wait_until
 from benchmarks.support import common_args
 
 PREFIX = "pathmod"
@@ -185,8 +185,8 @@ def fuzz_repair(session, n: int, seed: int = 1, threads: int = 4, timeout: float
     the error code), ``missing`` (no reply in ``timeout``) and ``undecodable`` replies. Payloads
     whose reply is in ``LIVE_FAILURES`` are appended to ``found`` as (kind, payload, message)."""
     import zenoh
-    from services.keys import Keys
-    from services.protocol import ErrorReply, Limits, ProtocolError, decode
+    from services.net.keys import Keys
+    from services.net.protocol import ErrorReply, Limits, ProtocolError, decode
     key = Keys(PREFIX).repair
     counts: collections.Counter = collections.Counter()
     lock = threading.Lock()
@@ -227,7 +227,7 @@ def fuzz_recorder(session, n: int, seed: int = 1, recorder_id: str = "main", tim
     answered). Counts what was sent, and control replies by ok/err (an error message)/missing."""
     import msgpack
     import zenoh
-    from services.keys import Keys
+    from services.net.keys import Keys
     keys = Keys(PREFIX)
     counts: collections.Counter = collections.Counter()
     block = zenoh.CongestionControl.BLOCK
@@ -278,7 +278,7 @@ def live(n: int, seed: int, corpus: str) -> dict:
     from pathmod.scenes import load_scene
     from recorder.client import status, wait_for_recorder
     from services.client import RepairClient
-    from services.zenoh_config import loopback_config
+    from services.net.zenoh_config import loopback_config
     port = free_port()
     store = tempfile.mkdtemp(prefix="pathmod-fuzz-store-")
     ep = ["-e", f"tcp/127.0.0.1:{port}", "--no-multicast-scouting"]

@@ -40,7 +40,7 @@ print(json.dumps({"seconds": time.perf_counter() - t0, "peak_rss_mb": resource.g
 
 
 def peak_rss(cfg: str, seed: int = 0) -> dict:
-    from services.procs import child_env
+    from services.net.procs import child_env
     r = subprocess.run([sys.executable, "-c", _CHILD, cfg, str(seed)], capture_output=True, text=True,
                        env=child_env(), timeout=900)
     if r.returncode != 0:

@@ -45,7 +45,7 @@ print(json.dumps({"import": t1 - t0, "load": t2 - t1, "rule": t3 - t2, "total": 
 
 
 def _row(scene: str, mode: str, cache: str) -> dict:
-    from services.procs import child_env
+    from services.net.procs import child_env
     env = child_env(PATHMOD_CACHE=cache)
     r = subprocess.run([sys.executable, "-c", _CHILD, scene, mode], capture_output=True, text=True, env=env,
                        timeout=900)

@@ -46,7 +46,7 @@ import time
 
 import msgpack
 
-from services.procs import ROOT, child_env, free_port, wait_until
+from services.net.procs import ROOT, child_env, free_port, wait_until
 
 from recorder import episode_file as ef
 from benchmarks.support import common_args
@@ -80,7 +80,7 @@ def floor_sink(port: int, out: str, store: str) -> None:
     write, and histogram publish -> write; on SIGTERM, write the percentiles to ``out`` (JSON)."""
     import numpy as np
     import zenoh
-    from services.zenoh_config import loopback_config
+    from services.net.zenoh_config import loopback_config
     from recorder.latency import LAT_BIN_NS, LAT_BINS, hist_percentile_ms
     from recorder.service import DRAIN_BATCH, IDLE_SLEEP, SAMPLE_QUEUE
     stop = threading.Event()
@@ -195,7 +195,7 @@ def _operators(n, seconds, rate, feedback=False, realtime=False):
 
 def _phase(session, port, store, n, seconds, rate, flush, kill_at=None, each_batch=True, floor=False, nice=0,
            live=True, feedback=False, realtime=False):
-    from services.keys import Keys
+    from services.net.keys import Keys
     from recorder.client import status
     from benchmarks.support.operators import run_operators
     rec = _spawn_recorder(port, store, flush, each_batch, nice, live)
@@ -303,7 +303,7 @@ def add_args(p) -> None:
 
 def run(args) -> int:
     import zenoh
-    from services.zenoh_config import loopback_config
+    from services.net.zenoh_config import loopback_config
     n, seconds, rate = args.devices, args.seconds or 60.0, args.rate  # --seconds: pathmod's bench option
     if args.quick:
         n, seconds = min(n, 4), min(seconds, 5.0)

@@ -38,7 +38,7 @@ import time
 import numpy as np
 
 from services.client import RepairClient
-from services.procs import ROOT, child_env, free_port, wait_until
+from services.net.procs import ROOT, child_env, free_port, wait_until
 
 from benchmarks.support import common_args
 
@@ -76,7 +76,7 @@ def echo_main(port: int) -> None:
     """The floor's queryable (``python -m benchmarks.service echo PORT``): on ``pathmod/bench/echo``
     with parameters ``wait=<s>;bytes=<n>``, sleep ``wait`` seconds and reply with ``n`` bytes."""
     import zenoh
-    from services.zenoh_config import loopback_config
+    from services.net.zenoh_config import loopback_config
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     with zenoh.open(loopback_config(port)) as session:
@@ -121,7 +121,7 @@ def overhead(client, reps: int, echo: bool = True) -> list[dict]:
     from pathmod.repair import make_settings, repair
     from pathmod.scenes import load_scene
     from services.client import request_from_settings
-    from services.protocol import encode
+    from services.net.protocol import encode
     rows = []
     cases = [("valid 1000-node path (narrow)", "narrow", _valid_path(load_scene("narrow")), "path"),
              ("walls original, 1002 nodes", "walls", load_scene("walls").original_path(), "scene")]
@@ -204,7 +204,7 @@ def add_args(p) -> None:
 
 def run(args) -> int:
     import zenoh
-    from services.zenoh_config import loopback_config
+    from services.net.zenoh_config import loopback_config
     quick = getattr(args, "quick", False)
     reps = 10 if quick else 50
     n, rounds = (8, 1) if quick else (16, 3)

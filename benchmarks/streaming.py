@@ -37,7 +37,7 @@ import time
 
 import numpy as np
 
-from services.procs import child_env, free_port, wait_until
+from services.net.procs import child_env, free_port, wait_until
 
 from recorder.live import PHASES
 
@@ -62,7 +62,7 @@ def recorder_bus(store: str, source: str = "proxy"):
     its own process (``pathmod serve recorder --store STORE``, live repair on, ``--repair-source
     SOURCE``), up once its liveliness token is seen; the recorder is stopped on leaving."""
     import zenoh
-    from services.zenoh_config import loopback_config
+    from services.net.zenoh_config import loopback_config
     from recorder.client import wait_for_recorder
     port = free_port()
     rec = subprocess.Popen([sys.executable, "-m", "pathmod.cli", "serve", "recorder", "--store", store,

@@ -33,7 +33,7 @@ import time
 import numpy as np
 
 from benchmarks.support.feedback_loop import misses, read_floor, release_floor, shared_with_floor, start_floor
-from services.procs import ROOT, child_env, free_port
+from services.net.procs import ROOT, child_env, free_port
 
 from benchmarks.support import tick_measure
 from benchmarks.support.tick_measure import PERIOD, PHASES
@@ -53,8 +53,8 @@ def sink_main(port: int, out: str) -> None:
     (SIGTERM: at once): a fixed wait lost the last samples' delivery race under load."""
     import zenoh
 
-    from services.keys import Keys
-    from services.zenoh_config import loopback_config
+    from services.net.keys import Keys
+    from services.net.zenoh_config import loopback_config
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     got = {"state": 0, "feedback": 0}

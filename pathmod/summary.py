@@ -1,7 +1,7 @@
 """The result of a repair in one typed shape, from the library to the wire and into the recorder.
 
 ``RepairReport.summary()`` makes a ``RepairSummary``; the repair service's reply carries its
-``to_plain()`` map (services/protocol.py), a client or the recorder gets it back with
+``to_plain()`` map (services/net/protocol.py), a client or the recorder gets it back with
 ``from_plain()``, and ``pathmod.cli.repair_report_text`` prints it. ``to_plain`` gives only
 msgpack/JSON types; ``from_plain`` checks every field and raises ValueError, so it is safe on
 data from the network.

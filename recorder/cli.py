@@ -15,18 +15,21 @@ import signal
 import sys
 import threading
 
+from services.net.control import CONTROL_OPS
+from services.net.keys import DEFAULT_PREFIX
+
 
 def _zargs(p):
-    from services.zenoh_config import add_zenoh_args
+    from services.net.zenoh_config import add_zenoh_args
     add_zenoh_args(p)
-    p.add_argument("--prefix", default="pathmod", help="key expression prefix (default: pathmod)")
+    p.add_argument("--prefix", default=DEFAULT_PREFIX, help=f"key expression prefix (default: {DEFAULT_PREFIX})")
 
 
 def cmd_teleop(args) -> int:
     import zenoh
     from pathmod.cli import CliError
     from pathmod.scenes import load_scene
-    from services.zenoh_config import DEFAULT_ROUTER, config_from_args, config_identity
+    from services.net.zenoh_config import DEFAULT_ROUTER, config_from_args, config_identity
     from .client import wait_for_recorder
     from .devices import DeviceError, make_device
     from pathmod.realtime import RealtimeSettings
@@ -157,7 +160,7 @@ def _add_device_options(p) -> None:
 
 def cmd_serve_recorder(args) -> int:
     import zenoh
-    from services.zenoh_config import DEFAULT_ROUTER, config_from_args
+    from services.net.zenoh_config import DEFAULT_ROUTER, config_from_args
     from .service import Recorder, RecorderSettings
     spacing = args.spacing
     if spacing not in ("auto",):
@@ -201,7 +204,7 @@ def _set_nice(nice: int) -> None:
 def cmd_recorder(args) -> int:
     import zenoh
     from pathmod.cli import CliError
-    from services.zenoh_config import DEFAULT_ROUTER, config_from_args
+    from services.net.zenoh_config import DEFAULT_ROUTER, config_from_args
     from .client import ControlError, control, status, wait_for_recorder
     fields = {k: v for k, v in (("device", args.device), ("episode", args.episode), ("label", args.label),
                                 ("format", args.format)) if v}
@@ -288,7 +291,7 @@ def register(sub, serve_sub) -> None:
     p.set_defaults(fn=cmd_serve_recorder)
 
     p = sub.add_parser("recorder", help="control a running recorder")
-    p.add_argument("op", choices=("status", "list", "get", "start", "stop", "pause", "resume", "mark", "discard", "export"))
+    p.add_argument("op", choices=("status", *CONTROL_OPS))
     p.add_argument("--device")
     p.add_argument("--episode")
     p.add_argument("--label")

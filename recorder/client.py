@@ -2,14 +2,15 @@
 
 from __future__ import annotations
 
-from services.keys import DEFAULT_PREFIX, Keys
-from services.protocol import ProtocolError, decode
+from services.net.keys import DEFAULT_PREFIX, Keys
+from services.net.protocol import ProtocolError, decode
 
-from . import messages
+from services.net import capture as messages
+from services.net.control import control_target
 
 
 class ControlError(RuntimeError):
-    """The recorder refused a request (``code``: an error code of ``services.protocol.ERROR_CODES``;
+    """The recorder refused a request (``code``: an error code of ``services.net.protocol.ERROR_CODES``;
     the message says why) or did not answer (``code`` None)."""
 
     def __init__(self, message: str, code: str | None = None):
@@ -57,7 +58,7 @@ def control(session, op: str, prefix: str = DEFAULT_PREFIX, recorder_id: str = "
     """Send ``{"op": op, **fields}`` to the recorder's control queryable; raises ControlError."""
     req = {"op": op, **fields}
     try:
-        key = Keys(prefix).control(recorder_id, op, messages.control_target(req))
+        key = Keys(prefix).control(recorder_id, op, control_target(req))
     except ValueError as e:  # a target that cannot be a key chunk (wildcards, '/')
         raise ControlError(str(e)) from None
     return _get(session, key, messages.pack(req), timeout)

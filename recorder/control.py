@@ -13,11 +13,12 @@ import os
 import time
 
 from . import episode_file as ef
-from services.keys import check_id
+from services.net.keys import check_id
 
-from services.protocol import ErrorReply, ProtocolError, encode
+from services.net.protocol import ErrorReply, ProtocolError, encode
 
-from . import messages
+from services.net import capture as messages
+from services.net.control import check_control_key, decode_control
 from .episodes import read_summary
 from .streams import Stream
 
@@ -28,14 +29,14 @@ class Control:
     def _on_control(self, query, *_):
         try:
             payload = query.payload.to_bytes() if query.payload is not None else b""
-            req = messages.decode_control(payload)
-            messages.check_control_key(query.key_expr, self.keys.recorder(self.s.recorder_id, "control"), req)
+            req = decode_control(payload)
+            check_control_key(query.key_expr, self.keys.recorder(self.s.recorder_id, "control"), req)
             handler = getattr(self, f"_op_{req['op']}", None) or self._op_episode_event
             reply = handler(req, query)
         except ProtocolError as e:
             self._reject_control(query, e.code, e.message)
             return
-        except messages.MessageError as e:
+        except messages.ProtocolError as e:
             self._reject_control(query, e.code, str(e))
             return
         except (ValueError, KeyError) as e:  # a bad id (KeyExprError) or a missing field
@@ -45,7 +46,7 @@ class Control:
             query.reply(query.key_expr, messages.pack({"type": "control_reply", "ok": True, **reply}))
 
     def _reject_control(self, query, code: str, msg: str) -> None:
-        """The network's one error reply (``services.protocol.ErrorReply``), as the repair service sends it."""
+        """The network's one error reply (``services.net.protocol.ErrorReply``), as the repair service sends it."""
         self._error("bad_control", f"control: {msg}")
         query.reply(query.key_expr, encode(ErrorReply(code, msg, None, self.s.recorder_id)))
 

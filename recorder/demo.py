@@ -34,7 +34,7 @@ import time
 
 import numpy as np
 
-from services.procs import child_env, free_port, stop_process, wait_until
+from services.net.procs import child_env, free_port, stop_process, wait_until
 
 PREFIX = "pathmod"
 
@@ -61,8 +61,8 @@ def run_demo(args) -> int:
     from pathmod.cli import metrics_table
     from pathmod.metrics import evaluate
     from pathmod.scenes import load_scene
-    from services.zenoh_config import loopback_config
-    from services.keys import Keys
+    from services.net.zenoh_config import loopback_config
+    from services.net.keys import Keys
     from .client import ControlError, control
     from .plot import plot_paths
 

@@ -120,7 +120,7 @@ class Episodes:
 
     def _new_episode(self, st: Stream, s0: int, source: str) -> Episode:
         stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime())
-        # an episode id is a path id too (services.keys.check_id: at most 128 characters), so a
+        # an episode id is a path id too (services.net.keys.check_id: at most 128 characters), so a
         # long device id is cut: 80 + stamp + a 19-digit s0 + a ".k" suffix still fit
         eid = base = f"{st.device[:80]}-{stamp}-{s0}"
         k = 1

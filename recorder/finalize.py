@@ -12,7 +12,7 @@ from pathmod.path import Path, resample  # noqa: F401  (resample: one helper, in
 from pathmod.space import space_from_description
 
 from . import episode_file as ef
-from . import messages
+from services.net import capture as messages
 
 
 def load_episode(filename: str) -> dict:
@@ -27,7 +27,7 @@ def load_episode(filename: str) -> dict:
         if kind == ef.SAMPLE:
             try:
                 m = messages.decode_sample(payload)
-            except messages.MessageError:
+            except messages.ProtocolError:
                 bad += 1  # cannot happen for files this recorder wrote; counted, never used
                 continue
             by_seq.setdefault(m["seq"], (m["t_mono"], m["t_wall"], m["q"], m["buttons"], m.get("proxy")))

@@ -70,7 +70,7 @@ class LiveRepairs:
         import queue
         import subprocess
         import sys
-        from services.procs import child_env
+        from services.net.procs import child_env
         # a child interpreter of its own (not multiprocessing: it would run the parent's main
         # script again, and forking a process that runs zenoh's threads is unsafe); pickled
         # messages over its stdin/stdout, written by a sender thread so the writer never blocks

@@ -20,11 +20,11 @@ from __future__ import annotations
 import os
 import time
 
-from services.keys import Keys
-from services.protocol import ErrorReply, RepairReply
-from services.reply_cache import digest
+from services.net.keys import Keys
+from services.net.protocol import ErrorReply, RepairReply
+from services.net.keys import digest
 
-from . import messages
+from services.net import capture as messages
 from .episodes import read_summary, write_summary
 from .finalize import episode_path, load_episode, proxy_path
 from .live import PHASES
@@ -176,7 +176,7 @@ class Publishing:
         pid = Keys.chunk(key)
         try:
             m = messages.decode_repaired(payload)
-        except messages.MessageError as e:
+        except messages.ProtocolError as e:
             self._error("rejected", f"repaired {pid}: {e}")
             return
         if isinstance(m, RepairReply) and m.service == self._live_service:

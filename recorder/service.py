@@ -34,9 +34,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.keys import DEFAULT_PREFIX, Keys, check_id
+from services.net.keys import DEFAULT_PREFIX, Keys, check_id
 
-from . import messages
+from services.net import capture as messages
 from .control import Control
 from .episodes import Episodes
 from .latency import LAT_BIN_NS, LAT_BINS, hist_percentile_ms
@@ -73,7 +73,7 @@ class RecorderSettings:
     repair_source: str = "proxy"
     live_repair: bool = True  # repair each episode as it records (recorder.live), the repair_source stream
     live_seed: int = 0  # the live repair's seed
-    scene_dir: str | None = None  # scenes beyond the built-ins a device's info may name (services/scene_registry.py)
+    scene_dir: str | None = None  # scenes beyond the built-ins a device's info may name (services/net/scene_registry.py)
     rebind_after: float = 3.0  # another session may take over a device id once its own fell silent this long
     device_expiry: float = 60.0  # a device silent this long with nothing open is forgotten
 
@@ -116,7 +116,7 @@ class Recorder(Streams, Episodes, Publishing, Control):
         self._per_source = collections.Counter()  # source token -> streams bound to it
         self._tokens: set[str] = set()  # device ids whose liveliness token is alive
         self._next_expiry = 0.0
-        from services.scene_registry import SceneRegistry
+        from services.net.scene_registry import SceneRegistry
         self.scenes = SceneRegistry(settings.scene_dir)
 
     # --- lifecycle -----------------------------------------------------------------------
@@ -128,7 +128,7 @@ class Recorder(Streams, Episodes, Publishing, Control):
         sys.setswitchinterval(min(sys.getswitchinterval(), SWITCH_INTERVAL_S))
         self.live.start()  # first: a resumed episode's live repair is fed while the store is read
         self._recover_store()
-        from services.link_watch import LinkWatch
+        from services.net.link_watch import LinkWatch
         self._links = LinkWatch(self.session)
         k, rid = self.keys, self.s.recorder_id
         put = self.q.put

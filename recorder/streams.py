@@ -21,9 +21,9 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 from . import episode_file as ef
-from services.keys import Keys, check_id
+from services.net.keys import Keys, check_id
 
-from . import messages
+from services.net import capture as messages
 from .latency import LAT_BIN_US, LAT_BINS
 
 #: a sample this far beyond the last one is rejected, not taken as a gap: no device loses five
@@ -106,8 +106,8 @@ class Streams:
                 if len(self._key_dev) < 10_000:
                     self._key_dev[key] = dev
             if m["device"] != dev:
-                raise messages.MessageError(f"sample from {m['device']!r} published on the key of {dev!r}")
-        except (messages.MessageError, ValueError) as e:
+                raise messages.ProtocolError("invalid_field", f"sample from {m['device']!r} published on the key of {dev!r}")
+        except (messages.ProtocolError, ValueError) as e:
             self._error("rejected", f"{key}: {e}")
             return
         self.rx_hist[min(LAT_BINS - 1, max(0, (rx_ns - m["t_mono"]) // 1000 // LAT_BIN_US))] += 1
@@ -302,7 +302,7 @@ class Streams:
     def _set_info(self, st: Stream, info: dict) -> None:
         try:
             messages.check_info(info)
-        except messages.MessageError as e:
+        except messages.ProtocolError as e:
             self._error("rejected", f"info from {st.device}: {e}")
             return
         run = info.get("run")
@@ -336,8 +336,8 @@ class Streams:
             m = messages.decode_info(payload)
             dev = Keys.chunk(key, -2)
             if m.get("device") != dev:
-                raise messages.MessageError("info device does not match its key")
-        except (messages.MessageError, ValueError) as e:
+                raise messages.ProtocolError("invalid_field", "info device does not match its key")
+        except (messages.ProtocolError, ValueError) as e:
             self._error("rejected", f"{key}: {e}")
             return
         try:
@@ -430,13 +430,13 @@ class Streams:
             return  # a history reply from another session than the device's (a fake queryable)
         try:
             raws = messages.decode_history(reply.ok.payload.to_bytes())
-        except messages.MessageError as e:
+        except messages.ProtocolError as e:
             self._error("rejected", f"history from {dev}: {e}")
             return
         for raw in raws:
             try:
                 s = messages.decode_sample(raw)
-            except messages.MessageError as e:
+            except messages.ProtocolError as e:
                 self._error("rejected", f"history sample from {dev}: {e}")
                 continue
             if s["device"] == dev:

@@ -25,10 +25,10 @@ import os
 import threading
 import time
 
-from services.keys import DEFAULT_PREFIX, Keys, check_id
-from services.protocol import ErrorReply, encode
+from services.net.keys import DEFAULT_PREFIX, Keys, check_id
+from services.net.protocol import ErrorReply, encode
 
-from . import messages
+from services.net import capture as messages
 from .tick_encoding import TickEncoder
 
 HISTORY_BATCH = 500  # samples per history reply

@@ -24,7 +24,7 @@ import struct
 import msgpack
 import numpy as np
 
-from . import messages
+from services.net import capture as messages
 
 _F8 = np.dtype("<f8")
 _EMPTY_LIST = b"\x90"

@@ -1,6 +1,6 @@
 """The router's access control for ``pathmod secure``: default deny, and per role exactly what it does.
 
-Every key expression comes from the key module (``services.keys.Keys``, with wildcards in id
+Every key expression comes from the key module (``services.net.keys.Keys``, with wildcards in id
 positions), so the rules follow when a key changes. zenoh's ACL (checked with eclipse-zenoh 1.10) filters the
 messages that cross the router, per subject, in two directions: *ingress* is what a subject sends
 to the router, *egress* what the router sends to it. A message is allowed when its key
@@ -29,9 +29,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from recorder.messages import DEVICE_OPS, EPISODE_OPS
+from .net.control import DEVICE_OPS, EPISODE_OPS
 
-from .keys import Keys
+from .net.keys import Keys
 
 # zenoh 1.x ACL message kinds
 MESSAGES = ("put", "delete", "declare_subscriber", "query", "declare_queryable", "reply",

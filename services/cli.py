@@ -8,11 +8,12 @@ With no zenoh flags (and no ``ZENOH_CONFIG``) every command connects to the loca
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 
-from .keys import DEFAULT_PREFIX
-from .zenoh_config import DEFAULT_ROUTER, add_zenoh_args, config_from_args
+from .net.keys import DEFAULT_PREFIX
+from .net.zenoh_config import DEFAULT_ROUTER, add_zenoh_args, config_from_args
 
 
 def _zenoh_conf(args, **kw):
@@ -35,12 +36,13 @@ def _open(conf):
 # --- serve repair ------------------------------------------------------------------------
 def cmd_serve_repair(args) -> int:
     from pathmod.cli import CliError
-    from .protocol import Limits
-    from .repair_service import RepairServiceConfig, main
+    from .net.protocol import Limits
+    from .repair_service import main
+    from .settings import RepairServiceSettings
     try:
         k, _, n = args.auto_shard.partition("/")
         limits = Limits(max_bytes=args.max_bytes, max_nodes=args.max_nodes)
-        config = RepairServiceConfig(
+        config = RepairServiceSettings(
             prefix=args.prefix, service_id=args.id, workers=args.workers, queue_limit=args.queue,
             scene_dir=args.scene_dir, plugins=tuple(args.plugin), default_time_budget=args.default_time_budget,
             max_time_budget=args.max_time_budget, timeout_grace=args.timeout_grace, limits=limits,
@@ -64,37 +66,40 @@ def cmd_serve_repair(args) -> int:
 
 
 def _add_serve_repair(serve_sub) -> None:
+    from .settings import RepairServiceSettings
+    d = {f.name: f.default for f in dataclasses.fields(RepairServiceSettings)}  # the one place defaults live
+    lim = d["limits"]
     p = serve_sub.add_parser("repair", help="serve repairs over zenoh (worker processes, bounded queue)")
-    p.add_argument("--prefix", default=DEFAULT_PREFIX, help="key expression prefix")
+    p.add_argument("--prefix", default=d["prefix"], help="key expression prefix")
     p.add_argument("--id", help="service id in key expressions (default: repair-<random>)")
     p.add_argument("--workers", type=int, help="worker processes (default: one per core)")
-    p.add_argument("--queue", type=int, default=16, help="requests that may wait; beyond it the reply is 'busy'")
+    p.add_argument("--queue", type=int, default=d["queue_limit"], help="requests that may wait; beyond it the reply is 'busy'")
     p.add_argument("--scene-dir", help="directory of extra scenes, <name>.xml, requested by name")
     p.add_argument("--plugin", action="append", default=[], metavar="MODULE",
                    help="module to import in the service and its workers (registers strategies)")
-    p.add_argument("--default-time-budget", type=float, default=10.0, help="seconds when a request gives none")
-    p.add_argument("--max-time-budget", type=float, default=120.0, help="most seconds a request may ask for")
-    p.add_argument("--timeout-grace", type=float, default=0.5, help="seconds past the budget before a worker is killed")
-    p.add_argument("--max-nodes", type=int, default=100_000, help="largest path accepted")
-    p.add_argument("--max-bytes", type=int, default=16 * 1024 * 1024, help="largest message accepted")
-    p.add_argument("--cache-size", type=int, default=1024, help="answers kept for retried request ids")
-    p.add_argument("--cache-mb", type=float, default=256, help="megabytes of answers kept for retried request ids")
-    p.add_argument("--auto-repair", action=argparse.BooleanOptionalAction, default=True,
+    p.add_argument("--default-time-budget", type=float, default=d["default_time_budget"], help="seconds when a request gives none")
+    p.add_argument("--max-time-budget", type=float, default=d["max_time_budget"], help="most seconds a request may ask for")
+    p.add_argument("--timeout-grace", type=float, default=d["timeout_grace"], help="seconds past the budget before a worker is killed")
+    p.add_argument("--max-nodes", type=int, default=lim.max_nodes, help="largest path accepted")
+    p.add_argument("--max-bytes", type=int, default=lim.max_bytes, help="largest message accepted")
+    p.add_argument("--cache-size", type=int, default=d["cache_size"], help="answers kept for retried request ids")
+    p.add_argument("--cache-mb", type=float, default=d["cache_bytes"] / (1024 * 1024), help="megabytes of answers kept for retried request ids")
+    p.add_argument("--auto-repair", action=argparse.BooleanOptionalAction, default=d["auto_repair"],
                    help="repair paths published on <prefix>/paths/<id>, publish on <prefix>/repaired/<id>")
-    p.add_argument("--auto-shard", default="0/1", metavar="K/N",
+    p.add_argument("--auto-shard", default="{}/{}".format(*d["auto_shard"]), metavar="K/N",
                    help="with N services, each takes the recorded paths whose id hashes to K mod N")
     p.add_argument("--auto-method", action="append", default=[], metavar="NAME",
                    help="strategy chain for recorded paths (default: pathmod's default chain)")
-    p.add_argument("--auto-seed", type=int, default=0, help="seed for recorded paths")
+    p.add_argument("--auto-seed", type=int, default=d["auto_seed"], help="seed for recorded paths")
     p.add_argument("--auto-time-budget", type=float, help="budget for recorded paths (default: --default-time-budget)")
-    p.add_argument("--auto-query", choices=("path", "scene"), default="path",
+    p.add_argument("--auto-query", choices=("path", "scene"), default=d["auto_query"],
                    help="recorded paths keep their own ends (path) or go to the scene's start/goal")
     p.add_argument("--worker-threads", type=int,
                    help="MuJoCo batch threads per worker (default: cores divided among the workers)")
-    p.add_argument("--worker-memory", type=float, default=2048, metavar="MB",
+    p.add_argument("--worker-memory", type=float, default=d["worker_memory_mb"], metavar="MB",
                    help="megabytes a worker may grow past its start (RLIMIT_AS); a request needing more fails "
                         "with 'resource' (0: no limit)")
-    p.add_argument("--drain-timeout", type=float, default=10.0, help="seconds running work may finish on shutdown")
+    p.add_argument("--drain-timeout", type=float, default=d["drain_timeout"], help="seconds running work may finish on shutdown")
     add_zenoh_args(p)
     p.set_defaults(fn=cmd_serve_repair)
 

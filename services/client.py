@@ -31,8 +31,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .keys import DEFAULT_PREFIX, Keys
-from .protocol import (DEFAULT_LIMITS, RETRYABLE, ErrorReply, PathMessage, ProtocolError, RepairReply, RepairRequest,
+from .net.keys import DEFAULT_PREFIX, Keys
+from .net.protocol import (DEFAULT_LIMITS, RETRYABLE, ErrorReply, PathMessage, ProtocolError, RepairReply, RepairRequest,
                        StatusReply, decode, encode)
 
 

@@ -9,16 +9,10 @@ succeed later. Not thread safe: the service calls it under its own lock.
 
 from __future__ import annotations
 
-import zlib
 from collections import OrderedDict
 
-from .protocol import ProtocolError
-
-
-def digest(payload: bytes) -> bytes:
-    """Fingerprint of a request, to tell a retry from a reused id (a client bug, not an attack:
-    crc32 and length are enough, and cost a tenth of a cryptographic hash on a 56 kB path)."""
-    return len(payload).to_bytes(8, "little") + zlib.crc32(payload).to_bytes(4, "little")
+from .net.keys import digest  # noqa: F401  (the fingerprint lives with the ids)
+from .net.protocol import ProtocolError
 
 
 class ReplyCache:

@@ -16,7 +16,7 @@ import threading
 def run_router(conf, stop: threading.Event | None = None, ready: threading.Event | None = None) -> int:
     """Route until ``stop`` is set or SIGINT/SIGTERM arrives."""
     import zenoh
-    from .zenoh_config import describe_config
+    from .net.zenoh_config import describe_config
     stop = stop or threading.Event()
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):

@@ -118,7 +118,7 @@ def router_config(s: SecureSettings, ca, cert) -> dict:
             "transport": {"link": {"tls": {"root_ca_certificate_base64": _b64(ca.cert_pem),
                                            "listen_certificate_base64": _b64(cert.cert_pem),
                                            "listen_private_key_base64": _b64(cert.key_pem), "enable_mtls": True}},
-                          # relative to this file's directory (services.zenoh_config resolves it)
+                          # relative to this file's directory (services.net.zenoh_config resolves it)
                           "auth": {"usrpwd": {"dictionary_file": "usrpwd.txt"}}},
             "access_control": acl_config(sorted(s.roles().items()), s.prefix)}
 

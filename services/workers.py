@@ -21,8 +21,8 @@ import time
 
 # modules every worker needs, imported once in the fork server so a (re)started worker is ready
 # in milliseconds instead of the second a fresh interpreter takes to import numpy and MuJoCo
-_PRELOAD = ["numpy", "mujoco", "pathmod.repair", "pathmod.scenes", "pathmod.strategies", "services.scene_registry",
-            "services.protocol"]
+_PRELOAD = ["numpy", "mujoco", "pathmod.repair", "pathmod.scenes", "pathmod.strategies", "services.net.scene_registry",
+            "services.net.protocol"]
 
 
 def _context():
@@ -41,7 +41,7 @@ def run_task(task: dict, registry, checkers: dict, loading=lambda done: None, nt
     from pathmod.repair import repair, settings_from_data
     from pathmod.scene import SceneError
     from pathmod.validity import checker_class
-    from .scene_registry import UnknownScene
+    from .net.scene_registry import UnknownScene
     cold = task["scene"] not in checkers
     if cold:
         loading(False)
@@ -75,7 +75,7 @@ def encode_reply(info: dict, scene, states, summary, seconds: float) -> bytes:
     """The repair reply's bytes. ``summary``: the report's ``RepairSummary``. ``info``:
     request_id, service, path_id, scene, seed, metadata, received and sent (CLOCK_MONOTONIC,
     which every process of a machine shares)."""
-    from .protocol import PathMessage, RepairReply, encode
+    from .net.protocol import PathMessage, RepairReply, encode
     meta = dict(info["metadata"])
     meta.update({"scene": info["scene"], "repaired_by": summary.strategy, "seed": info["seed"],
                  "service": info["service"]})
@@ -93,10 +93,10 @@ def _worker_main(conn, scene_dir, plugins, nthread, memory_mb=None):
     try:
         for mod in plugins:
             importlib.import_module(mod)
-        from .scene_registry import SceneRegistry
+        from .net.scene_registry import SceneRegistry
         registry = SceneRegistry(scene_dir)
         if memory_mb:
-            from .procs import limit_memory
+            from .net.procs import limit_memory
             limit_memory(memory_mb)
     except Exception as e:
         conn.send(("failed", f"{type(e).__name__}: {e}"))

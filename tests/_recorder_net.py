@@ -10,9 +10,9 @@ import zenoh
 
 from conftest import free_port
 from recorder.service import Recorder, RecorderSettings
-from services.keys import Keys
-from services.procs import wait_until
-from services.zenoh_config import loopback_config
+from services.net.keys import Keys
+from services.net.procs import wait_until
+from services.net.zenoh_config import loopback_config
 
 
 def recorder_seen(session, prefix="pathmod", timeout=20.0):
@@ -46,7 +46,7 @@ def recorder_net(store: str, *, repair_service: bool = False, replies: bool = Fa
     from the device session ``dev``. ``repair_service``: a one-worker repair service on the
     recorder's session too, subscribed to ``paths/*``. ``replies``: a list collecting what
     ``dev`` hears on ``repaired/*``, once the recorder's puts reach it."""
-    from services.repair_service import RepairService, RepairServiceConfig
+    from services.repair_service import RepairService, RepairServiceSettings
     port = free_port()
     with contextlib.ExitStack() as stack:
         stack.enter_context(zenoh.open(loopback_config(port, listen=True, mode="router")))
@@ -57,7 +57,7 @@ def recorder_net(store: str, *, repair_service: bool = False, replies: bool = Fa
             sub = dev.declare_subscriber(Keys().repaired_all, lambda s: got.append(s.payload.to_bytes()))
             stack.callback(sub.undeclare)
         if repair_service:
-            svc = RepairService(RepairServiceConfig(workers=1, log=lambda s: None), srv).start()
+            svc = RepairService(RepairServiceSettings(workers=1, log=lambda s: None), srv).start()
             stack.callback(svc.close)
         rec = Recorder(srv, RecorderSettings(store, **settings)).start()
         stack.callback(rec.close)

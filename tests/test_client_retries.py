@@ -17,10 +17,10 @@ from pathmod.repair import make_settings, repair
 from pathmod.scenes import load_scene
 from services.admission import WaitLine
 from services.client import RemoteError, RepairClient, RequestTimeout, RetryPolicy
-from services.keys import Keys
-from services.protocol import ErrorReply, Limits, ProtocolError, decode, encode
-from services.repair_service import RepairService, RepairServiceConfig
-from services.zenoh_config import loopback_config
+from services.net.keys import Keys
+from services.net.protocol import ErrorReply, Limits, ProtocolError, decode, encode
+from services.repair_service import RepairService, RepairServiceSettings
+from services.net.zenoh_config import loopback_config
 
 QUIET = dict(log=lambda m: None)
 
@@ -67,7 +67,7 @@ def valid_path():
 def test_a_burst_of_200_requests_on_one_service_is_all_served_with_few_retries(valid_path):
     port = free_port()
     n = 200
-    cfg = RepairServiceConfig(service_id="burst", workers=1, queue_limit=8, **QUIET)
+    cfg = RepairServiceSettings(service_id="burst", workers=1, queue_limit=8, **QUIET)
     with zenoh.open(loopback_config(port, listen=True)) as ss, zenoh.open(loopback_config(port)) as cs:
         with RepairService(cfg, ss) as svc, RepairClient(cs, retry=RetryPolicy(seed=1)) as client:
             wait_services(client, ["burst"])
@@ -163,8 +163,8 @@ def test_unknown_scene_is_retried_on_another_service(tmp_path, valid_path):
     port = free_port()
     with zenoh.open(loopback_config(port, listen=True)) as s1, zenoh.open(loopback_config(port)) as s2, \
             zenoh.open(loopback_config(port)) as cs:
-        with RepairService(RepairServiceConfig(service_id="has-it", workers=1, scene_dir=str(tmp_path), **QUIET), s1), \
-                RepairService(RepairServiceConfig(service_id="lacks-it", workers=1, **QUIET), s2), \
+        with RepairService(RepairServiceSettings(service_id="has-it", workers=1, scene_dir=str(tmp_path), **QUIET), s1), \
+                RepairService(RepairServiceSettings(service_id="lacks-it", workers=1, **QUIET), s2), \
                 RepairClient(cs) as client:
             wait_services(client, ["has-it", "lacks-it"])
             served = {client.repair("custom", valid_path, timeout=30, seed=i).service for i in range(4)}

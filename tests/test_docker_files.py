@@ -20,8 +20,8 @@ from conftest import ROOT, child_env, free_port
 from pathmod.metrics import evaluate
 from pathmod.path import Path
 from pathmod.scenes import load_scene
-from services.procs import stop_process, wait_until
-from services.zenoh_config import make_config
+from services.net.procs import stop_process, wait_until
+from services.net.zenoh_config import make_config
 
 yaml = pytest.importorskip("yaml")
 COMPOSE = os.path.join(ROOT, "docker", "compose.yaml")

@@ -21,9 +21,9 @@ from pathmod.scenes import load_scene
 from recorder.devices import make_device
 from recorder.service import Recorder, RecorderSettings
 from recorder.teleop import DeviceChannel, run_loop
-from services.keys import Keys
-from services.procs import wait_until
-from services.zenoh_config import loopback_config
+from services.net.keys import Keys
+from services.net.procs import wait_until
+from services.net.zenoh_config import loopback_config
 
 
 def wait_for(pred, timeout=60.0):
@@ -49,13 +49,13 @@ def start_router(port):
 
 
 def test_a_router_restart_mid_episode_loses_nothing(tmp_path):
-    from services.repair_service import RepairService, RepairServiceConfig
+    from services.repair_service import RepairService, RepairServiceSettings
     port = free_port()
     router = start_router(port)
     conf = loopback_config(port, mode="client")
     try:
         with zenoh.open(conf) as srv, zenoh.open(conf) as rep, zenoh.open(conf) as dev:
-            svc = RepairService(RepairServiceConfig(workers=1, log=lambda s: None), rep).start()
+            svc = RepairService(RepairServiceSettings(workers=1, log=lambda s: None), rep).start()
             rec = Recorder(srv, RecorderSettings(str(tmp_path), resume_timeout=15.0)).start()
             try:
                 wait_for(lambda: list(dev.liveliness().get(Keys().alive("main", "recorder"), timeout=1.0)))

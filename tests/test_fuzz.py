@@ -97,7 +97,7 @@ def test_corpus_crasher_is_handled(name, file):
 def test_the_verdicts_catch_what_they_should():
     """The harness itself: a decoder that raises something else is a crash, a catch-all's error is
     internal, a slow one is a hang, a value its callers cannot use is a crash."""
-    from services.protocol import ProtocolError
+    from services.net.protocol import ProtocolError
 
     def boom(b):
         raise KeyError("x")
@@ -142,7 +142,7 @@ def test_container_and_entry_count_is_bounded_while_unpacking():
 
 
 def test_deep_metadata_is_rejected_at_decode_with_a_clear_error():
-    from services.protocol import PathMessage, ProtocolError, RepairRequest, decode, encode
+    from services.net.protocol import PathMessage, ProtocolError, RepairRequest, decode, encode
     from pathmod.scenes import load_scene
     s = load_scene("narrow")
     for depth in (500, 1000):
@@ -155,47 +155,47 @@ def test_deep_metadata_is_rejected_at_decode_with_a_clear_error():
 
 
 def test_sample_counters_fit_the_int64_arrays_of_a_finished_episode():
-    from recorder import messages as M
+    from services.net import capture as M
     M.decode_sample(M.encode_sample("d", 2 ** 63 - 1, 0, 0, np.zeros(7)))
-    with pytest.raises(M.MessageError):
+    with pytest.raises(M.ProtocolError):
         M.decode_sample(M.encode_sample("d", 2 ** 63, 0, 0, np.zeros(7)))
 
 
 def test_device_info_needs_a_usable_space():
-    from recorder import messages as M
+    from services.net import capture as M
     good = M.device_info("d", "walls", {"type": "se3", "low": [0, 0, 0], "high": [1, 1, 1]}, 100.0, "scripted")
     assert M.check_info(good) is good
     for space in ({"type": "se3", "low": 5}, {"type": "se3", "low": [1, 1, 1], "high": [0, 0, 0]}, {"type": "tesseract"}):
-        with pytest.raises(M.MessageError, match="device info 'space'"):
+        with pytest.raises(M.ProtocolError, match="device info 'space'"):
             M.check_info({**good, "space": space})
 
 
 def test_device_info_run_and_seq_are_integers():
     """Found by the live fuzzing: an info whose ``run`` was a list made the recorder's comparison
     with the stream's run raise (an internal error per message)."""
-    from recorder import messages as M
+    from services.net import capture as M
     good = M.device_info("d", "walls", {"type": "se3", "low": [0, 0, 0], "high": [1, 1, 1]}, 100.0, "scripted", run=5)
     assert M.decode_info(M.pack({"type": "info", **good, "seq": 3}))["seq"] == 3
     for k, v in (("run", [1]), ("run", "5"), ("seq", {}), ("run", 2 ** 63), ("seq", -1), ("run", True)):
-        with pytest.raises(M.MessageError, match=f"'{k}' must be a non-negative 63-bit integer"):
+        with pytest.raises(M.ProtocolError, match=f"device info: .* at `\\$.{k}`"):
             M.decode_info(M.pack({"type": "info", **good, k: v}))
 
 
 def test_history_reply_samples_must_be_raw_bytes():
     """``bytes(n)`` of an integer allocates n zero bytes: a history reply listing 10**12 as a
     sample must not reach it."""
-    from recorder import messages as M
+    from services.net import capture as M
     raw = M.encode_sample("d", 0, 0, 0, np.zeros(7))
     assert M.decode_history(M.pack({"type": "history", "device": "d", "samples": [raw]})) == [raw]
     for samples in (10 ** 12, [10 ** 12], "abc", [raw, "x"], {"a": raw}):
-        with pytest.raises(M.MessageError, match="list of raw samples"):
+        with pytest.raises(M.ProtocolError, match="history reply: .* at `\\$.samples"):
             M.decode_history(M.pack({"type": "history", "device": "d", "samples": samples}))
-    with pytest.raises(M.MessageError, match="must be bytes"):
+    with pytest.raises(M.ProtocolError, match="must be bytes"):
         M.decode_sample(10 ** 12)
 
 
 def test_far_away_nodes_are_rejected_when_fitted_to_the_scene():
-    from services.protocol import ProtocolError, fit_states
+    from services.net.protocol import ProtocolError, fit_states
     from pathmod.scenes import load_scene
     s = load_scene("narrow")
     states = s.original_path().states.copy()

@@ -16,19 +16,19 @@ from pathmod.repair import make_settings
 from pathmod.scenes import load_scene
 from services.client import RepairClient, request_from_settings
 from benchmarks.fuzz import fuzz_recorder, fuzz_repair, real_episode
-from services.keys import Keys
-from services.procs import wait_until
-from services.protocol import ErrorReply, Limits, RepairReply, decode, encode
-from services.zenoh_config import loopback_config
+from services.net.keys import Keys
+from services.net.procs import wait_until
+from services.net.protocol import ErrorReply, Limits, RepairReply, decode, encode
+from services.net.zenoh_config import loopback_config
 
 
 @pytest.fixture(scope="module")
 def net(tmp_path_factory):
     from recorder.service import Recorder, RecorderSettings
-    from services.repair_service import RepairService, RepairServiceConfig
+    from services.repair_service import RepairService, RepairServiceSettings
     port = free_port()
     store = str(tmp_path_factory.mktemp("store"))
-    cfg = RepairServiceConfig(service_id="fuzz-svc", workers=1, default_time_budget=1.0, max_time_budget=2.0,
+    cfg = RepairServiceSettings(service_id="fuzz-svc", workers=1, default_time_budget=1.0, max_time_budget=2.0,
                               auto_repair=False, log=lambda s: None)
     with zenoh.open(loopback_config(port, listen=True, mode="router")) as router, \
             zenoh.open(loopback_config(port)) as srv, zenoh.open(loopback_config(port)) as cs:

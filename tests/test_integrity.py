@@ -21,15 +21,15 @@ import zenoh
 
 from conftest import free_port
 from pathmod.scenes import load_scene
-from recorder import messages
+from services.net import capture as messages
 from recorder.devices import make_device
 from recorder.finalize import load_episode
 from recorder.service import Recorder, RecorderSettings
 from recorder.teleop import DeviceChannel, run_loop, teleop
 from _lossy import lossy
-from services.keys import Keys
-from services.procs import wait_until
-from services.zenoh_config import loopback_config
+from services.net.keys import Keys
+from services.net.procs import wait_until
+from services.net.zenoh_config import loopback_config
 
 BLOCK = zenoh.CongestionControl.BLOCK
 
@@ -205,15 +205,15 @@ def test_a_repair_result_is_stored_only_when_it_answers_the_recorders_request(tm
     """Attack 5: a bare path put on ``repaired/<episode>``, a repair reply with a made-up request
     id and an error reply for the episode change nothing; the real service's answer (its
     request id echoes the nonce of the path the recorder published) is stored."""
-    from services.protocol import ErrorReply, PathMessage, RepairReply, decode, encode
-    from services.repair_service import RepairService, RepairServiceConfig
+    from services.net.protocol import ErrorReply, PathMessage, RepairReply, decode, encode
+    from services.repair_service import RepairService, RepairServiceSettings
     port = free_port()
     sc = load_scene("walls")
     with zenoh.open(loopback_config(port, listen=True, mode="router")) as srv, \
             zenoh.open(loopback_config(port)) as dev, zenoh.open(loopback_config(port)) as evil:
         real = []
         tap = evil.declare_subscriber(Keys().repaired_all, lambda s: real.append(s.payload.to_bytes()))
-        svc = RepairService(RepairServiceConfig(workers=1, log=lambda s: None), srv).start()
+        svc = RepairService(RepairServiceSettings(workers=1, log=lambda s: None), srv).start()
         rec = Recorder(srv, RecorderSettings(str(tmp_path))).start()
         try:
             wait_for(lambda: list(dev.liveliness().get(Keys().alive("main", "recorder"), timeout=1.0)))
@@ -256,8 +256,8 @@ def test_the_client_takes_only_the_asked_services_answer_to_its_request(tmp_path
     another name with the request's id. The client ignores and counts all three (``ignored``)
     and returns the real service's repair."""
     from services.client import RepairClient
-    from services.protocol import PathMessage, RepairReply, decode, encode
-    from services.repair_service import RepairService, RepairServiceConfig
+    from services.net.protocol import PathMessage, RepairReply, decode, encode
+    from services.repair_service import RepairService, RepairServiceSettings
     from pathmod.summary import RepairSummary
     port = free_port()
     sc = load_scene("narrow")
@@ -266,7 +266,7 @@ def test_the_client_takes_only_the_asked_services_answer_to_its_request(tmp_path
             zenoh.open(loopback_config(port, mode="client")) as rep, \
             zenoh.open(loopback_config(port, mode="client")) as evil, \
             zenoh.open(loopback_config(port, mode="client")) as cli:
-        svc = RepairService(RepairServiceConfig(service_id="real", workers=1, log=lambda s: None), rep).start()
+        svc = RepairService(RepairServiceSettings(service_id="real", workers=1, log=lambda s: None), rep).start()
         answered = threading.Event()  # the real service starts on a request only once the stranger has answered it
         real_on_query = svc._on_query
         svc._on_query = lambda q, key: (answered.wait(30), real_on_query(q, key))

@@ -9,8 +9,8 @@ from pathmod.codec import encode_array
 from pathmod.metrics import PathMetrics
 from pathmod.scenes import load_scene
 from pathmod.summary import RepairSummary
-from services.keys import Keys, KeyExprError, check_id
-from services.protocol import (ERROR_CODES, VERSION, ErrorReply, Limits, PathMessage, ProtocolError, RepairReply,
+from services.net.keys import Keys, KeyExprError, check_id
+from services.net.protocol import (ERROR_CODES, VERSION, ErrorReply, Limits, PathMessage, ProtocolError, RepairReply,
                                RepairRequest, StatusReply, decode, encode, fit_states)
 
 

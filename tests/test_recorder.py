@@ -24,16 +24,16 @@ from pathmod.metrics import evaluate
 from pathmod.path import load_path
 from pathmod.scenes import load_scene
 from recorder import episode_file as ef
-from recorder import messages
-from services.keys import Keys, check_id
-from services.protocol import decode
+from services.net import capture as messages
+from services.net.keys import Keys, check_id
+from services.net.protocol import decode
 from recorder.client import ControlError, control, status
 from recorder.devices import make_device
 from recorder.service import Recorder, RecorderSettings
 from recorder.teleop import DeviceChannel, run_loop, teleop
 from _lossy import lossy
-from services.procs import wait_until
-from services.zenoh_config import loopback_config
+from services.net.procs import wait_until
+from services.net.zenoh_config import loopback_config
 
 
 def wait_for(pred, timeout=20.0, step=0.05):
@@ -478,7 +478,7 @@ def test_repair_errors_are_stored_and_garbage_answers_rejected(net):
 
 
 def test_path_is_republished_until_a_repair_service_answers(tmp_path):
-    from services.repair_service import RepairService, RepairServiceConfig
+    from services.repair_service import RepairService, RepairServiceSettings
     port = free_port()
     with zenoh.open(loopback_config(port, listen=True, mode="router")) as router, \
             zenoh.open(loopback_config(port)) as s:
@@ -487,7 +487,7 @@ def test_path_is_republished_until_a_repair_service_answers(tmp_path):
             teleop(s, make_device("scripted", load_scene("walls"), seed=9, duration=0.5), "late", linger=0.2)
             (ep,) = wait_for(lambda: [e for e in rec.done.values() if e.get("device") == "late"], 20)
             assert ep["status"] == "complete" and not ep.get("repaired")  # nobody repairs yet
-            svc = RepairService(RepairServiceConfig(workers=1, log=lambda m: None), s).start()
+            svc = RepairService(RepairServiceSettings(workers=1, log=lambda m: None), s).start()
             try:
                 wait_for(lambda: rec.done[ep["episode"]].get("repaired"), 30)
             finally:

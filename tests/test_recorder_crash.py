@@ -30,8 +30,8 @@ from recorder import episode_file as ef
 from recorder.devices import make_device
 from recorder.finalize import load_episode
 from recorder.teleop import DeviceChannel, run_loop
-from services.procs import wait_until
-from services.zenoh_config import loopback_config
+from services.net.procs import wait_until
+from services.net.zenoh_config import loopback_config
 
 
 def spawn_recorder(port, store, *extra):

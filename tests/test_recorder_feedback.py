@@ -17,14 +17,14 @@ from conftest import free_port
 from pathmod.feedback import Feedback
 from pathmod.path import load_path
 from pathmod.scenes import load_scene
-from recorder import messages
+from services.net import capture as messages
 from recorder.devices import make_device
 from benchmarks.feedback import drive
 from recorder.finalize import load_episode
 from recorder.service import Recorder, RecorderSettings
 from recorder.teleop import DeviceChannel, run_loop, teleop
-from services.keys import Keys
-from services.zenoh_config import loopback_config
+from services.net.keys import Keys
+from services.net.zenoh_config import loopback_config
 from test_recorder import finished, net, summary, wait_for  # noqa: F401  (net: the module's router, repair service, recorder)
 
 
@@ -179,15 +179,15 @@ def test_feedback_and_proxy_messages_are_validated():
     assert m["seq"] == 3 and np.array_equal(m["proxy"], r.proxy) and m["distance"] is None  # nothing near the start
     assert np.array_equal(m["gradient"], r.gradient) and m["gradient"].shape == m["pull"].shape
     for bad in (b"\xff", b"", messages.pack({"type": "feedback"}), blob[:-3]):
-        with pytest.raises(messages.MessageError):
+        with pytest.raises(messages.ProtocolError):
             messages.decode_feedback(bad)
     # the gradient is strict too: pull's dimension, finite, and present (nil when there is none)
     good = messages.unpack(blob)
     for grad, msg in ((messages.encode_array(np.zeros(5)), "dimension 5"),
                       (messages.encode_array(np.full(6, math.inf)), "NaN")):
-        with pytest.raises(messages.MessageError, match=msg):
+        with pytest.raises(messages.ProtocolError, match=msg):
             messages.decode_feedback(messages.pack({**good, "gradient": grad}))
-    with pytest.raises(messages.MessageError):
+    with pytest.raises(messages.ProtocolError):
         messages.decode_feedback(messages.pack({k: v for k, v in good.items() if k != "gradient"}))
     assert messages.decode_feedback(messages.pack({**good, "gradient": None}))["gradient"] is None
     q = scene.start
@@ -195,7 +195,7 @@ def test_feedback_and_proxy_messages_are_validated():
     assert np.array_equal(s["proxy"], q)
     assert "proxy" not in messages.decode_sample(messages.encode_sample("d", 0, 1, 2, q))
     for proxy, msg in ((q[:6], "dimension"), (np.full(7, math.nan), "NaN")):
-        with pytest.raises(messages.MessageError, match=msg):
+        with pytest.raises(messages.ProtocolError, match=msg):
             messages.decode_sample(messages.encode_sample("d", 0, 1, 2, q, proxy=proxy))
 
 

@@ -10,7 +10,7 @@ import pytest
 
 from pathmod.scenes import load_scene
 from recorder import episode_file as ef
-from recorder import messages
+from services.net import capture as messages
 from recorder.finalize import achieved_rate, episode_path, load_episode, resample
 
 
@@ -136,7 +136,7 @@ def test_messages_reject_bad_samples():
         bad.append(msgpack.packb({**m, k: v}))
     bad.append(messages.encode_sample("d", 1, 2, 3, np.full(7, np.nan)))
     for b in bad:
-        with pytest.raises(messages.MessageError):
+        with pytest.raises(messages.ProtocolError):
             messages.decode_sample(b)
 
 

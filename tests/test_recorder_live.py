@@ -18,15 +18,15 @@ from pathmod.parts import Context
 from pathmod.path import load_path
 from pathmod.scenes import load_scene
 from pathmod.standard_parts import strict_path
-from recorder import messages
+from services.net import capture as messages
 from recorder.devices import make_device
 from recorder.live import LiveRepairs
 from recorder.service import Recorder, RecorderSettings
 from recorder.teleop import DeviceChannel, run_loop, teleop
 from _lossy import lossy
-from services.keys import Keys
-from services.procs import wait_until
-from services.zenoh_config import loopback_config
+from services.net.keys import Keys
+from services.net.procs import wait_until
+from services.net.zenoh_config import loopback_config
 
 
 @pytest.fixture(scope="module")

@@ -17,12 +17,12 @@ from pathmod.codec import encode_array
 from pathmod.repair import make_settings, repair
 from pathmod.scenes import load_scene
 from services.client import NoServiceError, RemoteError, RepairClient, publish_path, request_from_settings
-from services.keys import Keys
-from services.procs import wait_until
-from services.protocol import ErrorReply, Limits, PathMessage, RepairReply, decode, encode
-from services.repair_service import RepairService, RepairServiceConfig, main
+from services.net.keys import Keys
+from services.net.procs import wait_until
+from services.net.protocol import ErrorReply, Limits, PathMessage, RepairReply, decode, encode
+from services.repair_service import RepairService, RepairServiceSettings, main
 from services.router import run_router
-from services.zenoh_config import loopback_config, make_config
+from services.net.zenoh_config import loopback_config, make_config
 
 PLUGINS = ("service_plugins",)  # tests/ is on sys.path (conftest), for pytest and python -m pytest alike
 QUIET = dict(log=lambda m: None)
@@ -46,7 +46,7 @@ def net(tmp_path_factory, narrow):
     secret.write_text(narrow.xml)
     os.symlink(secret, scene_dir / "escape.xml")  # a link out of the directory must not resolve
     port = free_port()
-    cfg = RepairServiceConfig(service_id="t-main", workers=1, scene_dir=str(scene_dir), plugins=PLUGINS,
+    cfg = RepairServiceSettings(service_id="t-main", workers=1, scene_dir=str(scene_dir), plugins=PLUGINS,
                               limits=Limits(max_nodes=5000, max_bytes=1 << 20), default_time_budget=5.0,
                               max_time_budget=10.0, **QUIET)
     with zenoh.open(loopback_config(port, listen=True)) as ss, zenoh.open(loopback_config(port)) as cs:
@@ -152,7 +152,7 @@ def test_ompl_app_scene_from_scene_directory(tmp_path, shared_dir):
     port = free_port()
     # no time budget on either side: a budget that cuts in on a loaded machine would make the two
     # paths differ for no fault of the service (the service's default is only a safety net here)
-    cfg = RepairServiceConfig(service_id="t-mesh", workers=1, scene_dir=str(tmp_path), default_time_budget=120,
+    cfg = RepairServiceSettings(service_id="t-mesh", workers=1, scene_dir=str(tmp_path), default_time_budget=120,
                               **QUIET)
     with zenoh.open(loopback_config(port, listen=True)) as ss, zenoh.open(loopback_config(port)) as cs:
         with RepairService(cfg, ss), RepairClient(cs) as client:
@@ -179,7 +179,7 @@ def test_request_id_dedup_and_conflict(net, narrow):
 
 def test_reply_cache_is_bounded(narrow):
     port = free_port()
-    cfg = RepairServiceConfig(service_id="t-cache", workers=1, cache_size=1, **QUIET)
+    cfg = RepairServiceSettings(service_id="t-cache", workers=1, cache_size=1, **QUIET)
     with zenoh.open(loopback_config(port, listen=True)) as ss, zenoh.open(loopback_config(port)) as cs:
         with RepairService(cfg, ss) as svc:
             wait_alive(cs, "t-cache")
@@ -289,7 +289,7 @@ def _until(cond, timeout=20.0):
 
 def test_busy_reply_is_immediate_when_queue_full(narrow):
     port = free_port()
-    cfg = RepairServiceConfig(service_id="t-busy", workers=1, queue_limit=1, plugins=PLUGINS, **QUIET)
+    cfg = RepairServiceSettings(service_id="t-busy", workers=1, queue_limit=1, plugins=PLUGINS, **QUIET)
     with zenoh.open(loopback_config(port, listen=True)) as ss, zenoh.open(loopback_config(port)) as cs:
         with RepairService(cfg, ss) as svc:
             wait_alive(cs, "t-busy")
@@ -320,7 +320,7 @@ def test_busy_reply_is_immediate_when_queue_full(narrow):
 
 def test_two_workers_run_two_requests_at_once(narrow):
     port = free_port()
-    cfg = RepairServiceConfig(service_id="t-pool", workers=2, plugins=PLUGINS, **QUIET)
+    cfg = RepairServiceSettings(service_id="t-pool", workers=2, plugins=PLUGINS, **QUIET)
     with zenoh.open(loopback_config(port, listen=True)) as ss, zenoh.open(loopback_config(port)) as cs:
         with RepairService(cfg, ss) as svc, RepairClient(cs) as client:
             wait_alive(cs, "t-pool")  # on a loaded machine the token may take longer than discovery waits
@@ -345,7 +345,7 @@ def test_two_workers_run_two_requests_at_once(narrow):
 def test_clean_shutdown_rejects_queued_and_stops_running(narrow):
     port = free_port()
     stop, ready = threading.Event(), threading.Event()
-    cfg = RepairServiceConfig(service_id="t-stop", workers=1, queue_limit=4, plugins=PLUGINS, drain_timeout=0.3,
+    cfg = RepairServiceSettings(service_id="t-stop", workers=1, queue_limit=4, plugins=PLUGINS, drain_timeout=0.3,
                               zenoh=loopback_config(port, listen=True), **QUIET)
     th = threading.Thread(target=main, args=(cfg, stop, ready))
     th.start()
@@ -406,7 +406,7 @@ def test_auto_shard_takes_only_its_share(narrow):
     mine = next(i for i in ids if zlib.crc32(i.encode()) % 2 == 1)
     other = next(i for i in ids if zlib.crc32(i.encode()) % 2 == 0)
     port = free_port()
-    cfg = RepairServiceConfig(service_id="t-shard", workers=1, auto_shard=(1, 2), **QUIET)
+    cfg = RepairServiceSettings(service_id="t-shard", workers=1, auto_shard=(1, 2), **QUIET)
     got, done = {}, threading.Event()
     with zenoh.open(loopback_config(port, listen=True)) as ss, zenoh.open(loopback_config(port)) as cs:
         with RepairService(cfg, ss) as svc:
@@ -497,7 +497,7 @@ def test_router_in_process_routes_between_clients(narrow):
     th.start()
     try:
         assert ready.wait(10)
-        cfg = RepairServiceConfig(service_id="t-routed", workers=1, **QUIET)
+        cfg = RepairServiceSettings(service_id="t-routed", workers=1, **QUIET)
         with zenoh.open(loopback_config(port, mode="client")) as ss, zenoh.open(loopback_config(port, mode="client")) as cs:
             with RepairService(cfg, ss), RepairClient(cs) as client:
                 wait_alive(cs, "t-routed")
@@ -595,7 +595,7 @@ def test_a_request_past_the_worker_memory_limit_fails_alone(narrow):
     that request; the worker is replaced and the next request is served. (20 million random-walk
     directions, which once took a worker past 900 MB, are out of range now: ``bad_settings``.)"""
     port = free_port()
-    cfg = RepairServiceConfig(service_id="t-mem", workers=1, worker_memory_mb=256, default_time_budget=5.0,
+    cfg = RepairServiceSettings(service_id="t-mem", workers=1, worker_memory_mb=256, default_time_budget=5.0,
                               plugins=PLUGINS, **QUIET)
     with zenoh.open(loopback_config(port, listen=True)) as ss, zenoh.open(loopback_config(port)) as cs:
         with RepairService(cfg, ss) as svc, RepairClient(cs) as client:
@@ -612,3 +612,20 @@ def test_a_request_past_the_worker_memory_limit_fails_alone(narrow):
             good = client.repair("narrow", narrow.original_path(), make_settings(seed=1, time_budget=5), timeout=60)
             assert isinstance(good, RepairReply) and good.service == "t-mem"
             assert svc._handles[0].restarts == 1  # replaced once, for the request that ran out
+
+
+def test_settings_are_frozen_and_are_where_the_cli_defaults_come_from():
+    """RepairServiceSettings was the one settings class that could change under a running
+    service; ``pathmod serve repair``'s defaults are read from it, not restated."""
+    import dataclasses
+    from pathmod.cli import build_parser
+    s = RepairServiceSettings(workers=2)
+    assert (s.workers, s.worker_threads) == (2, max(1, (os.cpu_count() or 1) // 2)) and s.service_id.startswith("repair-")
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        s.queue_limit = 3
+    a = build_parser(benchmarks=False).parse_args(["serve", "repair"])
+    d = RepairServiceSettings()
+    assert (a.queue, a.default_time_budget, a.max_time_budget, a.timeout_grace, a.cache_size, a.auto_seed, a.auto_query,
+            a.worker_memory, a.drain_timeout, a.max_nodes, a.max_bytes, a.cache_mb * 1024 * 1024) == (
+        d.queue_limit, d.default_time_budget, d.max_time_budget, d.timeout_grace, d.cache_size, d.auto_seed, d.auto_query,
+        d.worker_memory_mb, d.drain_timeout, d.limits.max_nodes, d.limits.max_bytes, d.cache_bytes)

@@ -78,7 +78,7 @@ def test_check_a_robot_with_relative_meshdir_from_another_cwd(tmp_path):
 
 
 def test_the_service_registry_loads_the_users_model(tmp_path):
-    from services.scene_registry import SceneRegistry
+    from services.net.scene_registry import SceneRegistry
     f = _robot_dir(tmp_path)
     user = Scene.from_file(str(f))
     served = SceneRegistry(str(f.parent)).get("robot_scene")

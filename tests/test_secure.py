@@ -25,20 +25,20 @@ import zenoh
 
 from conftest import free_port, run_cli
 from pathmod.scenes import load_scene
-from recorder import messages
+from services.net import capture as messages
 from recorder.client import ControlError, control, status, wait_for_recorder
 from recorder.devices import make_device
 from recorder.service import Recorder, RecorderSettings
 from recorder.teleop import teleop
 from _lossy import lossy
 from services.client import RepairClient, RequestTimeout, request_from_settings
-from services.keys import Keys
+from services.net.keys import Keys
 from services.pki import issue, make_ca
-from services.procs import wait_until
-from services.protocol import PathMessage, decode, encode
-from services.repair_service import RepairService, RepairServiceConfig
+from services.net.procs import wait_until
+from services.net.protocol import PathMessage, decode, encode
+from services.repair_service import RepairService, RepairServiceSettings
 from services.secure import SecureSettings, init
-from services.zenoh_config import config_identity, make_config
+from services.net.zenoh_config import config_identity, make_config
 
 pytest.importorskip("cryptography")
 K = Keys()
@@ -133,7 +133,7 @@ def sec(tmp_path_factory):
                     for name in ("repair", "recorder", "alice", "bob", "viewer")}
         try:
             n.router, n.s = router, sessions
-            n.svc = RepairService(RepairServiceConfig(service_id="real", workers=1, log=lambda m: None),
+            n.svc = RepairService(RepairServiceSettings(service_id="real", workers=1, log=lambda m: None),
                                   sessions["repair"]).start()
             n.rec = Recorder(sessions["recorder"], RecorderSettings(n.store, recovery_delay=0.01)).start()
             assert wait_for_recorder(sessions["alice"], timeout=20)

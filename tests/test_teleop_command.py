@@ -21,8 +21,8 @@ from pathmod.path import load_path
 from pathmod.scenes import load_scene
 from recorder.devices import DEVICES, cli_options
 from recorder.service import Recorder, RecorderSettings
-from services.procs import wait_until
-from services.zenoh_config import loopback_config
+from services.net.procs import wait_until
+from services.net.zenoh_config import loopback_config
 
 SUMMARY = re.compile(r"^(\S+): (\d+) samples at ([\d.]+) Hz \(nominal ([\d.]+)\), (\d+) late ticks$", re.M)
 

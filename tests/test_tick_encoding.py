@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 
 from pathmod.feedback import Feedback, FeedbackResult
 from pathmod.scenes import load_scene
-from recorder import messages
+from services.net import capture as messages
 from recorder.tick_encoding import TickEncoder
 
 U63 = st.integers(0, 2 ** 63 - 1)
@@ -55,7 +55,7 @@ def test_sample_outside_the_layout_is_the_generic_encoders():
         seq, buttons = c.get("seq", 1), c.get("buttons", 0)
         fast = enc.sample(seq, 2, 3, c["q"], buttons, [], c["proxy"])
         assert fast == messages.encode_sample("op7", seq, 2, 3, c["q"], buttons, [], 5, proxy=c["proxy"])
-    with pytest.raises(messages.MessageError):
+    with pytest.raises(messages.ProtocolError):
         messages.decode_sample(enc.sample(-1, 2, 3, q, 0, [], q))
     with pytest.raises(OverflowError):  # beyond 64 bits: msgpack refuses it, as it did
         enc.sample(1, 2, 3, q, 2 ** 64, [], q)

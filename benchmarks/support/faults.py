@@ -28,7 +28,7 @@ import sys
 import threading
 import time
 
-from services.procs import ROOT, child_env
+from services.net.procs import ROOT, child_env
 
 
 class NetnsError(RuntimeError):

@@ -1,9 +1,9 @@
 """The fuzz targets: every decoder as its callers use it, with valid seeds and a usability check.
 
 ``targets()`` names them in the benchmark's table order: the wire protocol's ``request``,
-``reply``, ``path-msg`` and ``status`` (services/protocol.py ``decode`` then ``fit_states``),
+``reply``, ``path-msg`` and ``status`` (services/net/protocol.py ``decode`` then ``fit_states``),
 the capture side's ``sample``, ``info``, ``history``, ``control`` and ``repaired``
-(recorder/messages.py), the array ``codec`` (pathmod/codec.py), path files (``path-npy``,
+(services/net/capture.py), the array ``codec`` (pathmod/codec.py), path files (``path-npy``,
 ``path-msgpack``: pathmod/path.py ``load_path``) and ``episode`` files (recorder/episode_file.py ``read_records``, then
 recorder/finalize.py ``load_episode``). A target's ``check`` says what its callers need of an
 accepted value: a request pickles for a worker and encodes again; a device's info gives a space
@@ -42,7 +42,7 @@ def _pickles(*values) -> None:
 
 def _protocol_targets() -> list[Target]:
     from pathmod.summary import RepairSummary
-    from services import protocol as P
+    from services.net import protocol as P
 
     def path_msg(meta=None, ts=True):
         s = _states()
@@ -107,9 +107,10 @@ def _protocol_targets() -> list[Target]:
 
 
 def _recorder_targets() -> list[Target]:
-    from recorder import messages as M
+    from services.net import capture as M
+    from services.net import control as C
     from pathmod.summary import RepairSummary
-    from services import protocol as P
+    from services.net import protocol as P
 
     q = _states(1)[0]
 
@@ -146,7 +147,7 @@ def _recorder_targets() -> list[Target]:
         for raw in M.decode_history(b):
             try:
                 out.append(M.decode_sample(raw))
-            except M.MessageError:
+            except M.ProtocolError:
                 pass  # counted and skipped, one sample at a time
         return out
 
@@ -177,13 +178,13 @@ def _recorder_targets() -> list[Target]:
         g = m["gradient"]
         assert g is None or (g.dtype == np.float64 and g.shape == m["pull"].shape and np.isfinite(g).all())
 
-    return [Target("sample", sample, (M.MessageError,), sample_seeds, check_sample),
-            Target("feedback", M.decode_feedback, (M.MessageError,), feedback_seeds, check_feedback),
-            Target("info", M.decode_info, (M.MessageError,), info_seeds, check_info),
-            Target("history", history, (M.MessageError,), history_seeds, lambda ms: [check_sample(m) for m in ms]),
-            Target("control", M.decode_control, (M.MessageError,), control_seeds,
+    return [Target("sample", sample, (M.ProtocolError,), sample_seeds, check_sample),
+            Target("feedback", M.decode_feedback, (M.ProtocolError,), feedback_seeds, check_feedback),
+            Target("info", M.decode_info, (M.ProtocolError,), info_seeds, check_info),
+            Target("history", history, (M.ProtocolError,), history_seeds, lambda ms: [check_sample(m) for m in ms]),
+            Target("control", C.decode_control, (M.ProtocolError,), control_seeds,
                    lambda m: msgpack.packb(m, use_bin_type=True)),
-            Target("repaired", M.decode_repaired, (M.MessageError, P.ProtocolError), repaired_seeds, check_repaired)]
+            Target("repaired", M.decode_repaired, (M.ProtocolError,), repaired_seeds, check_repaired)]
 
 
 def _file_targets() -> list[Target]:
@@ -241,7 +242,7 @@ def _file_targets() -> list[Target]:
 
 def _episode_target(tmp: str) -> Target:
     from recorder import episode_file as ef
-    from recorder import messages as M
+    from services.net import capture as M
     from recorder.finalize import load_episode
 
     def seeds():

@@ -18,7 +18,7 @@ import sys
 import time
 from dataclasses import dataclass
 
-from services.procs import ROOT, child_env
+from services.net.procs import ROOT, child_env
 
 
 @dataclass(frozen=True)

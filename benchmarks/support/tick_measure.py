@@ -5,7 +5,7 @@ absolute deadlines from a given ``T0``: a late tick is caught up, as ``recorder.
 does), one 4 s episode after another (the ticks that pass while the next device and channel are
 made are skipped), publishing to a subscriber in another process. Each phase is timed from
 outside, by wrapping what the step calls: the device's ``read``, the channel's ``_feel`` (the
-feedback step and the device's ``feel``), the encoders (``recorder.messages.encode_sample`` and
+feedback step and the device's ``feel``), the encoders (``services.net.capture.encode_sample`` and
 ``encode_feedback``, or the channel's ``_encoder`` when it has one) and the publishers' ``put``.
 Only these calls are used, which every checkout since the tick was first measured has, so the
 file runs as a script on other code too (``--against REF``: its code, these timings).
@@ -74,10 +74,10 @@ def measure(scene_name: str, port: int, frames: int, seed: int, out: str, settin
 
     from pathmod.realtime import RealtimeLoop, RealtimeSettings
     from pathmod.scenes import load_scene
-    from recorder import messages
+    from services.net import capture as messages
     from recorder.devices import make_device
     from recorder.teleop import DeviceChannel
-    from services.zenoh_config import loopback_config
+    from services.net.zenoh_config import loopback_config
 
     scene = load_scene(scene_name)
     acc = [0.0] * 6

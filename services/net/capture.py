@@ -2,7 +2,7 @@
 
 Every message is a msgpack map with ``"v": 1`` and a ``"type"``; arrays go through
 :mod:`pathmod.codec` (raw little-endian bytes). Decoders validate everything and raise
-:class:`MessageError` with a message that says what is wrong, so a service can count and reject
+:class:`ProtocolError` with a message that says what is wrong, so a service can count and reject
 bad input without crashing. The schemas are written down in docs/recorder.md.
 """
 
@@ -20,6 +20,9 @@ from msgspec import Meta
 from pathmod.codec import CodecError, check_depth, encode_array, unpack_limited
 from pathmod.space import space_from_description
 
+from .errors import ProtocolError
+from .schema import as_bytes, conform, decode_with
+
 VERSION = 1
 #: largest payload a decoder accepts (a sample is ~150 bytes; a path of 100k SE(3) nodes ~6 MB)
 MAX_SAMPLE_BYTES = 64 * 1024
@@ -28,46 +31,31 @@ MAX_PATH_BYTES = 64 * 1024 * 1024
 EVENTS = ("start", "stop", "mark", "discard", "pause", "resume")
 
 
-class MessageError(ValueError):
-    """A payload that is not a valid message of the expected type; ``code`` is one of the error
-    codes of ``services.protocol.ERROR_CODES`` (the one error vocabulary of the network)."""
-
-    def __init__(self, message: str, code: str = "invalid_field"):
-        super().__init__(message)
-        self.code = code
-
-
-def _bytes(blob, what: str) -> bytes:
-    if not isinstance(blob, (bytes, bytearray, memoryview)):  # bytes(10**12) would allocate a terabyte
-        raise MessageError(f"{what} must be bytes, got {type(blob).__name__}")
-    return bytes(blob)
-
-
 def _unpack(blob, limit: int, what: str) -> dict:
-    blob = _bytes(blob, what)
+    blob = as_bytes(blob, what)
     if len(blob) > limit:
-        raise MessageError(f"{what} of {len(blob)} bytes exceeds the limit of {limit}", "too_large")
+        raise ProtocolError("too_large", f"{what} of {len(blob)} bytes exceeds the limit of {limit}")
     try:
         m = unpack_limited(blob, raw=False, strict_map_key=True)
     except CodecError as e:
-        raise MessageError(f"{what}: {e}") from None
+        raise ProtocolError("invalid_field", f"{what}: {e}") from None
     except Exception as e:
-        raise MessageError(f"{what} is not msgpack: {e}", "bad_message") from None
+        raise ProtocolError("bad_message", f"{what} is not msgpack: {e}") from None
     if not isinstance(m, dict):
-        raise MessageError(f"{what} must be a msgpack map, got {type(m).__name__}", "bad_message")
+        raise ProtocolError("bad_message", f"{what} must be a msgpack map, got {type(m).__name__}")
     try:  # before anything recurses into it (the episode header packs a device's info)
         check_depth(m, what=what)
     except CodecError as e:
-        raise MessageError(str(e)) from None
+        raise ProtocolError("invalid_field", str(e)) from None
     if m.get("v") != VERSION:
-        raise MessageError(f"{what} has unsupported version {m.get('v')!r} (this reads {VERSION})", "unsupported_version")
+        raise ProtocolError("unsupported_version", f"{what} has unsupported version {m.get('v')!r} (this reads {VERSION})")
     return m
 
 
 def _int(m: dict, key: str, what: str, lo: int = 0) -> int:
     v = m.get(key)
     if not isinstance(v, int) or isinstance(v, bool) or v < lo:
-        raise MessageError(f"{what} field {key!r} must be an integer >= {lo}, got {v!r}")
+        raise ProtocolError("invalid_field", f"{what} field {key!r} must be an integer >= {lo}, got {v!r}")
     return v
 
 
@@ -121,37 +109,20 @@ class _Sample(_SampleOptional):
 _SAMPLE = msgspec.msgpack.Decoder(_Sample)
 
 
-def _decode_schema(decoder, blob, what: str) -> dict:
-    """``decoder.decode(blob)`` (a msgspec schema, checked in C) with every failure a MessageError."""
-    blob = _bytes(blob, what)
-    if len(blob) > MAX_SAMPLE_BYTES:
-        raise MessageError(f"{what} of {len(blob)} bytes exceeds the limit of {MAX_SAMPLE_BYTES}")
-    try:
-        return decoder.decode(blob)
-    except msgspec.ValidationError as e:
-        if str(e).endswith("`$.v`"):
-            raise MessageError(f"{what} has an unsupported protocol version (this reads {VERSION}): {e}") from None
-        raise MessageError(f"invalid {what}: {e}") from None
-    except msgspec.DecodeError as e:
-        raise MessageError(f"{what} is not msgpack: {e}") from None
-    except RecursionError:  # msgspec recurses into nested containers (free maps nested deep)
-        raise MessageError(f"{what} nests maps and lists too deep") from None
-
-
 def decode_sample(blob, dim: int | None = None) -> dict:
     """A validated sample map; ``"q"`` decoded to a finite float64 vector (read-only)."""
-    m = _decode_schema(_SAMPLE, blob, "sample")
+    m = decode_with(_SAMPLE, blob, "sample", MAX_SAMPLE_BYTES, VERSION)
     m["q"] = _vector(m["q"], "configuration", dim)
     if "proxy" in m:
         m["proxy"] = _vector(m["proxy"], "proxy", len(m["q"]))
     ev = m.setdefault("events", [])
     if ev:
         if not all(e.get("event") in EVENTS for e in ev):
-            raise MessageError(f"sample events must be maps with 'event' in {EVENTS}")
+            raise ProtocolError("invalid_field", f"sample events must be maps with 'event' in {EVENTS}")
         try:  # events are packed again into the episode file
             check_depth(ev, what="sample events")
         except CodecError as e:
-            raise MessageError(str(e)) from None
+            raise ProtocolError("invalid_field", str(e)) from None
     return m
 
 
@@ -159,11 +130,11 @@ def _vector(a: dict, what: str, dim: int | None) -> np.ndarray:
     """A sample's schema-checked array map -> a finite float64 vector (read-only)."""
     n, data = a["shape"][0], a["data"]
     if len(data) != 8 * n:
-        raise MessageError(f"sample {what} has {len(data)} bytes of data for shape [{n}]")
+        raise ProtocolError("invalid_field", f"sample {what} has {len(data)} bytes of data for shape [{n}]")
     if not all(map(math.isfinite, struct.unpack(f"<{n}d", data))):
-        raise MessageError(f"sample {what} has NaN or infinite values")
+        raise ProtocolError("invalid_field", f"sample {what} has NaN or infinite values")
     if dim is not None and n != dim:
-        raise MessageError(f"sample {what} has dimension {n}, the device's space needs {dim}")
+        raise ProtocolError("invalid_field", f"sample {what} has dimension {n}, the device's space needs {dim}")
     return np.frombuffer(data, dtype="<f8")
 
 
@@ -205,16 +176,16 @@ _FEEDBACK = msgspec.msgpack.Decoder(_Feedback)
 
 def decode_feedback(blob) -> dict:
     """A validated feedback map, ``proxy``, ``pull`` and ``gradient`` (or None) as float64
-    vectors; ``gradient`` has ``pull``'s dimension. Raises MessageError."""
-    m = _decode_schema(_FEEDBACK, blob, "feedback")
+    vectors; ``gradient`` has ``pull``'s dimension. Raises ProtocolError."""
+    m = decode_with(_FEEDBACK, blob, "feedback", MAX_SAMPLE_BYTES, VERSION)
     m["proxy"] = _vector(m["proxy"], "proxy", None)
     m["pull"] = _vector(m["pull"], "pull", None)
     if m["gradient"] is not None:
         m["gradient"] = _vector(m["gradient"], "gradient", None)
         if len(m["gradient"]) != len(m["pull"]):
-            raise MessageError(f"feedback gradient has dimension {len(m['gradient'])}, its pull {len(m['pull'])}")
+            raise ProtocolError("invalid_field", f"feedback gradient has dimension {len(m['gradient'])}, its pull {len(m['pull'])}")
     if not all(map(math.isfinite, [m["depth"], *m["normal"]] + ([m["distance"]] if m["distance"] is not None else []))):
-        raise MessageError("feedback has NaN or infinite values")
+        raise ProtocolError("invalid_field", "feedback has NaN or infinite values")
     return m
 
 
@@ -225,25 +196,26 @@ def device_info(device: str, scene: str, space: dict, rate_hz: float, kind: str,
             "operator": operator, **extra}
 
 
+class _InfoOptional(TypedDict, total=False):
+    run: _NonNeg | None  # compared with the stream's: an integer or nothing
+    seq: _NonNeg | None
+
+
+class _Info(_InfoOptional):
+    device: str
+    scene: str
+    kind: str
+    rate_hz: Annotated[float, Meta(gt=0, lt=1e6)]
+    space: dict[str, Any]
+
+
 def check_info(info) -> dict:
-    if not isinstance(info, dict):
-        raise MessageError("device info must be a map")
-    for k in ("device", "scene", "kind"):
-        if not isinstance(info.get(k), str):
-            raise MessageError(f"device info field {k!r} must be a string")
-    r = info.get("rate_hz")
-    if not isinstance(r, (int, float)) or not (0 < r < 1e6) or not math.isfinite(r):
-        raise MessageError(f"device info 'rate_hz' must be a positive number, got {r!r}")
-    if not isinstance(info.get("space"), dict):
-        raise MessageError("device info 'space' must be a space description map")
-    for k in ("run", "seq"):  # compared with the stream's: an integer or nothing
-        v = info.get(k)
-        if v is not None and (not isinstance(v, int) or isinstance(v, bool) or not 0 <= v < 2 ** 63):
-            raise MessageError(f"device info {k!r} must be a non-negative 63-bit integer, got {type(v).__name__}")
+    """``info`` if it is a device info map (extra fields kept), else ProtocolError."""
+    conform(info, _Info, "device info")
     try:  # the recorder builds the episode's path in this space
         space_from_description(info["space"])
     except ValueError as e:
-        raise MessageError(f"device info 'space': {e}") from None
+        raise ProtocolError("invalid_field", f"device info 'space': {e}") from None
     return info
 
 
@@ -256,14 +228,14 @@ def decode_info(blob) -> dict:
     return check_info(m)
 
 
+class _History(TypedDict, total=False):
+    samples: list[bytes]
+
+
 def decode_history(blob) -> list:
     """A device's history reply ``{"type": "history", "device", "samples": [raw sample, ...]}``:
     the raw samples (each still to be checked by ``decode_sample``)."""
-    m = _unpack(blob, MAX_PATH_BYTES, "history reply")
-    raws = m.get("samples", [])
-    if not isinstance(raws, list) or not all(isinstance(r, bytes) for r in raws):
-        raise MessageError("history reply 'samples' must be a list of raw samples")
-    return raws
+    return conform(_unpack(blob, MAX_PATH_BYTES, "history reply"), _History, "history reply").get("samples", [])
 
 
 def pack(m: dict) -> bytes:
@@ -272,43 +244,6 @@ def pack(m: dict) -> bytes:
 
 def unpack(blob, what: str = "message", limit: int = MAX_SAMPLE_BYTES) -> dict:
     return _unpack(blob, limit, what)
-
-
-# --- control requests --------------------------------------------------------------------
-DEVICE_OPS = ("start", "stop", "pause", "resume", "mark", "discard")  # act on one device's episode
-EPISODE_OPS = ("get", "export")  # read one stored episode
-CONTROL_OPS = (*DEVICE_OPS, "list", *EPISODE_OPS)
-
-
-def control_target(req: dict) -> str | None:
-    """What a control request acts on: its device, its episode, or nothing (``list``)."""
-    return req.get("device") if req.get("op") in DEVICE_OPS else req.get("episode") if req.get("op") in EPISODE_OPS else None
-
-
-def check_control_key(key: str, control_key: str, req: dict) -> None:
-    """A request sent to ``<control_key>/<op>[/<target>]`` must be that op on that target, so an
-    access-control rule on the key (``pathmod secure``: an operator controls only its own
-    devices) binds the payload too. Requests on the bare ``control_key`` are not checked."""
-    key = str(key)
-    if key == control_key:
-        return
-    tail = key[len(control_key) + 1:].split("/") if key.startswith(control_key + "/") else None
-    target = control_target(req)
-    if tail != [req["op"]] + ([target] if target is not None else []):
-        raise MessageError(f"control request {req['op']!r} on {target!r} sent to key {key!r}, which names another")
-
-
-def decode_control(blob) -> dict:
-    """``{"v":1, "op": one of CONTROL_OPS, "device"?: str, "episode"?: str, ...}``."""
-    m = _unpack(blob, MAX_SAMPLE_BYTES, "control request")
-    op = m.get("op")
-    if op not in CONTROL_OPS:
-        raise MessageError(f"unknown control op {op!r} (one of {', '.join(CONTROL_OPS)})")
-    if op in DEVICE_OPS and not isinstance(m.get("device"), str):
-        raise MessageError(f"control op {op!r} needs a 'device' string")
-    if op in EPISODE_OPS and not isinstance(m.get("episode"), str):
-        raise MessageError(f"control op {op!r} needs an 'episode' string")
-    return m
 
 
 # --- paths published for repair ----------------------------------------------------------
@@ -320,8 +255,8 @@ MAX_WIRE_GAPS = 200
 def encode_path_message(path_id: str, scene: str, space: dict, states: np.ndarray, timestamps=None,
                         metadata: dict | None = None) -> bytes:
     """The one place a recorded path is put on the wire (``<prefix>/paths/<path id>``): the
-    services' ``path`` message (services/protocol.py, docs/protocol.md). ``timestamps`` are seconds."""
-    from services.protocol import PathMessage, encode
+    services' ``path`` message (services/net/protocol.py, docs/protocol.md). ``timestamps`` are seconds."""
+    from .protocol import PathMessage, encode
     meta = dict(metadata or {})
     if len(meta.get("gaps") or ()) > MAX_WIRE_GAPS:
         meta["gaps"] = meta["gaps"][:MAX_WIRE_GAPS]
@@ -335,7 +270,7 @@ def encode_live_repaired(path_id: str, scene: str, path, summary, service: str) 
     """The recorder's live repair on ``<prefix>/repaired/<path id>``: the repair service's own
     ``repair_reply`` (``summary``: a ``pathmod.summary.RepairSummary``), so every consumer reads
     both alike; ``service`` names the recorder."""
-    from services.protocol import PathMessage, RepairReply, encode
+    from .protocol import PathMessage, RepairReply, encode
     msg = PathMessage(np.asarray(path.states, dtype=np.float64), path_id, scene, path.space.describe(), None,
                       dict(path.metadata))
     return encode(RepairReply(path_id, service, msg, summary))
@@ -344,9 +279,6 @@ def encode_live_repaired(path_id: str, scene: str, path, summary, service: str) 
 def decode_repaired(blob):
     """What the repair service publishes on ``<prefix>/repaired/<path id>``, as the protocol's
     typed message: a ``RepairReply`` (path and ``RepairSummary``), an ``ErrorReply`` or a bare
-    ``PathMessage``. Raises MessageError."""
-    from services.protocol import ProtocolError, decode
-    try:
-        return decode(bytes(blob), expect=("repair_reply", "error", "path"))
-    except ProtocolError as e:
-        raise MessageError(f"{e.code}: {e.message}") from None
+    ``PathMessage``. Raises ProtocolError."""
+    from .protocol import decode
+    return decode(blob, expect=("repair_reply", "error", "path"))

@@ -22,6 +22,7 @@ wildcards or a file name outside the store.
 from __future__ import annotations
 
 import re
+import zlib
 from dataclasses import dataclass
 
 DEFAULT_PREFIX = "pathmod"
@@ -142,3 +143,9 @@ class Keys:
         """One chunk of a concrete key: -1 is the id of ``alive/<kind>/<id>``, ``paths/<id>`` and
         ``repaired/<id>``; -2 the device of ``teleop/<device>/<leaf>``."""
         return str(key_expr).split("/")[index]
+
+
+def digest(payload: bytes) -> bytes:
+    """Fingerprint of a request, to tell a retry from a reused id (a client bug, not an attack:
+    crc32 and length are enough, and cost a tenth of a cryptographic hash on a 56 kB path)."""
+    return len(payload).to_bytes(8, "little") + zlib.crc32(payload).to_bytes(4, "little")

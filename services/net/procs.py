@@ -8,7 +8,7 @@ import subprocess
 import time
 
 #: the checkout holding pathmod, services and recorder (a subprocess must import these same ones)
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
 def free_port() -> int:

@@ -19,50 +19,20 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Annotated, Any, Literal, Required, TypedDict
 
 import msgpack
 import numpy as np
+from msgspec import Meta
 
 from pathmod.codec import (MAX_CONTAINERS, MAX_DEPTH, MAX_ITEMS, CodecError, check_depth, decode_array, encode_array, to_plain,
                            unpack_limited)
 from pathmod.summary import RepairSummary
 
+from .errors import ERROR_CODES, RETRYABLE, ProtocolError  # noqa: F401  (the protocol's vocabulary)
+from .schema import conform
+
 VERSION = 1
-
-#: every error code a service replies with, and what it means (docs/protocol.md repeats these)
-ERROR_CODES = {
-    "bad_message": "not a msgpack map (garbage bytes, truncated, or not a map)",
-    "unsupported_version": "the message's protocol version is not one this service speaks",
-    "invalid_field": "a field is missing, has the wrong type, or an out-of-range value",
-    "bad_path": "the path does not fit the scene (dimension, NaN/inf, unnormalised quaternion)",
-    "too_large": "more bytes or nodes than the service's configured limit",
-    "unknown_scene": "the scene name is not in the service's registry (or is not a safe name)",
-    "bad_settings": "unknown strategy, post-processing stage or parameter",
-    "busy": "the service's queue is full; retry later or on another service",
-    "timeout": "the repair exceeded its time budget; the worker was stopped",
-    "worker_crashed": "the worker process died while repairing this request",
-    "resource": "the repair needed more memory than a worker may use (the service's --worker-memory)",
-    "conflict": "this request id was already used for a different request",
-    "not_found": "no such device or episode (recorder control)",
-    "invalid_state": "the device or episode is not in a state that allows this (recorder control: already "
-                     "recording, not paused...)",
-    "shutting_down": "the service is stopping and did not run this request",
-    "internal": "an unexpected error in the service (a bug: please report it)",
-}
-
-#: codes after which a client may retry the same request on another service
-RETRYABLE = frozenset({"busy", "shutting_down"})
-
-
-class ProtocolError(ValueError):
-    """A message that cannot be accepted; ``code`` is a key of ``ERROR_CODES``."""
-
-    def __init__(self, code: str, message: str, request_id: str | None = None):
-        assert code in ERROR_CODES, code
-        super().__init__(message)
-        self.code, self.message, self.request_id = code, message, request_id
-        self.retry_after: float | None = None  # busy: seconds the service suggests waiting
-
 
 @dataclass(frozen=True)
 class Limits:
@@ -81,37 +51,66 @@ class Limits:
 DEFAULT_LIMITS = Limits()
 
 
-# --- field helpers -----------------------------------------------------------------------
-_MISSING = object()
+# --- schemas (services/net/schema.py: msgspec, checked in C) -----------------------------
+# What a field is; what a schema cannot say (arrays, finite floats, limits) from_map checks after.
+_Name = Annotated[str, Meta(min_length=1, max_length=128)]
+_Names = Annotated[list[_Name], Meta(max_length=32)]
+_Map = dict[str, Any]
 
 
-def _field(m: dict, key: str, types, what: str, *, required: bool = True, default=None, rid=None):
-    v = m.get(key, _MISSING)
-    if v is _MISSING or (v is None and not required):
-        if required:
-            raise ProtocolError("invalid_field", f"{what} is missing '{key}'", rid)
-        return default
-    if isinstance(v, bool) and bool not in (types if isinstance(types, tuple) else (types,)):
-        raise ProtocolError("invalid_field", f"{what}: '{key}' must be {_names(types)}, got a bool", rid)
-    if not isinstance(v, types):
-        raise ProtocolError("invalid_field", f"{what}: '{key}' must be {_names(types)}, got {type(v).__name__}", rid)
-    return v
+class _Path(TypedDict, total=False):
+    states: Required[_Map]
+    path_id: str | None
+    scene: str | None
+    space: _Map | None
+    timestamps: _Map | None
+    metadata: _Map | None
 
 
-def _names(types) -> str:
-    types = types if isinstance(types, tuple) else (types,)
-    return " or ".join({"str": "a string", "int": "an integer", "float": "a number", "dict": "a map",
-                        "list": "a list", "bool": "a boolean", "bytes": "bytes"}.get(t.__name__, t.__name__)
-                       for t in types)
+class _Request(TypedDict, total=False):
+    request_id: Required[_Name]
+    scene: Required[str]
+    path: Required[_Map]
+    methods: _Names | None
+    params: dict[str, _Map] | None
+    postprocess: _Names | None
+    path_evaluator: str | None
+    seed: Annotated[int, Meta(ge=0, le=2 ** 63 - 1)] | None
+    time_budget: Annotated[float, Meta(gt=0)] | None
+    query: Literal["scene", "path"] | None
 
 
-def _str_list(m, key, what, rid, max_items=32) -> list[str] | None:
-    v = _field(m, key, (list, tuple), what, required=False, rid=rid)
-    if v is None:
-        return None
-    if len(v) > max_items or not all(isinstance(s, str) and 0 < len(s) <= 128 for s in v):
-        raise ProtocolError("invalid_field", f"{what}: '{key}' must be a list of at most {max_items} names", rid)
-    return list(v)
+class _Reply(TypedDict, total=False):
+    request_id: Required[str]
+    service: Required[str]
+    path: Required[_Map]
+    summary: Required[_Map]
+    timings: _Map | None
+
+
+class _Error(TypedDict, total=False):
+    code: Required[Literal[tuple(ERROR_CODES)]]
+    message: Required[str]
+    request_id: str | None
+    service: str | None
+    retry_after: Annotated[float, Meta(ge=0, le=3600)] | None
+
+
+class _Status(TypedDict, total=False):
+    service: Required[str]
+    workers: Required[int]
+    busy_workers: Required[int]
+    queue_depth: Required[int]
+    queue_limit: Required[int]
+    served: Required[int]
+    failed: Required[int]
+    rejected_busy: Required[int]
+    median_latency: float | None
+    uptime: Required[float]
+    scenes: Required[list]
+    auto_repair: Required[bool]
+    state: Required[str]
+    reconnects: int | None
 
 
 def _finite(x: float, what: str, rid) -> float:
@@ -166,11 +165,9 @@ class PathMessage:
 
     @classmethod
     def from_map(cls, m: dict, limits: Limits, rid=None, what: str = "path") -> "PathMessage":
-        if not isinstance(m, dict):
-            raise ProtocolError("invalid_field", f"{what} must be a map", rid)
-        arr = _field(m, "states", dict, what, rid=rid)
+        m = conform(m, _Path, what, rid)
         try:
-            states = decode_array(arr, max_bytes=limits.max_bytes, ndim=2)
+            states = decode_array(m["states"], max_bytes=limits.max_bytes, ndim=2)
         except CodecError as e:
             code = "too_large" if "exceeds the limit" in str(e) else "bad_path"
             raise ProtocolError(code, f"{what} states: {e}", rid) from None
@@ -184,7 +181,7 @@ class PathMessage:
         if not np.isfinite(states).all():  # the whole-array test first: a tenth of the per-row one
             bad = ~np.isfinite(states).all(axis=1)
             raise ProtocolError("bad_path", f"{what} has NaN or infinite values (first at node {int(np.argmax(bad))})", rid)
-        ts = _field(m, "timestamps", dict, what, required=False, rid=rid)
+        ts = m.get("timestamps")
         if ts is not None:
             try:
                 ts = decode_array(ts, max_bytes=limits.max_bytes, ndim=1).astype(np.float64)
@@ -194,18 +191,14 @@ class PathMessage:
                 raise ProtocolError("bad_path", f"{what} has {n} nodes but {len(ts)} timestamps", rid)
             if not np.isfinite(ts).all() or np.any(np.diff(ts) < 0):
                 raise ProtocolError("bad_path", f"{what} timestamps must be finite and non-decreasing", rid)
-        path_id = _field(m, "path_id", str, what, required=False, rid=rid)
+        path_id = m.get("path_id")
         if path_id is not None:
             from .keys import KeyExprError, check_id
             try:
                 check_id(path_id, "path id")
             except KeyExprError as e:
                 raise ProtocolError("invalid_field", f"{what}: {e}", rid) from None
-        scene = _field(m, "scene", str, what, required=False, rid=rid)
-        space = _field(m, "space", dict, what, required=False, rid=rid)
-        meta = _field(m, "metadata", dict, what, required=False, default={}, rid=rid)
-        if not all(isinstance(k, str) for k in meta):
-            raise ProtocolError("invalid_field", f"{what}: metadata keys must be strings", rid)
+        scene, space, meta = m.get("scene"), m.get("space"), m.get("metadata") or {}
         if len(msgpack.packb(meta, use_bin_type=True)) > limits.max_metadata_bytes:
             raise ProtocolError("too_large", f"{what}: metadata exceeds {limits.max_metadata_bytes} bytes", rid)
         return cls(states, path_id, scene, space, ts, dict(meta))
@@ -243,30 +236,17 @@ class RepairRequest:
 
     @classmethod
     def from_map(cls, m: dict, limits: Limits, rid=None) -> "RepairRequest":
-        rid = _field(m, "request_id", str, "repair request", rid=None)
-        if not 0 < len(rid) <= 128:
-            raise ProtocolError("invalid_field", "request_id must be 1-128 characters", None)
         what = "repair request"
-        scene = _field(m, "scene", str, what, rid=rid)
-        path = PathMessage.from_map(_field(m, "path", dict, what, rid=rid), limits, rid)
-        params = _field(m, "params", dict, what, required=False, default={}, rid=rid)
-        for name, p in params.items():
-            if not isinstance(name, str) or not isinstance(p, dict) or not all(isinstance(k, str) for k in p):
-                raise ProtocolError("invalid_field", "params must map part names to maps of parameter values", rid)
-        seed = _field(m, "seed", int, what, required=False, default=0, rid=rid)
-        if not 0 <= seed < 2 ** 63:
-            raise ProtocolError("invalid_field", "seed must be a non-negative 63-bit integer", rid)
-        budget = _field(m, "time_budget", (int, float), what, required=False, rid=rid)
+        rid = m.get("request_id")  # named in the error reply only when it is a valid id
+        rid = rid if isinstance(rid, str) and 0 < len(rid) <= 128 else None
+        m = conform(m, _Request, what, rid)
+        path = PathMessage.from_map(m["path"], limits, rid)
+        budget = m.get("time_budget")
         if budget is not None:
             budget = _finite(budget, "time_budget", rid)
-            if budget <= 0:
-                raise ProtocolError("invalid_field", "time_budget must be positive", rid)
-        query = _field(m, "query", str, what, required=False, default="scene", rid=rid)
-        if query not in ("scene", "path"):
-            raise ProtocolError("invalid_field", f"query must be 'scene' or 'path', got {query!r}", rid)
-        return cls(rid, scene, path, _str_list(m, "methods", what, rid), {k: dict(v) for k, v in params.items()},
-                   _str_list(m, "postprocess", what, rid),
-                   _field(m, "path_evaluator", str, what, required=False, rid=rid), seed, budget, query)
+        seed, query = m.get("seed"), m.get("query")
+        return cls(m["request_id"], m["scene"], path, m.get("methods"), m.get("params") or {}, m.get("postprocess"),
+                   m.get("path_evaluator"), 0 if seed is None else seed, budget, query or "scene")
 
 
 @message("repair_reply")
@@ -293,14 +273,14 @@ class RepairReply:
     @classmethod
     def from_map(cls, m: dict, limits: Limits, rid=None) -> "RepairReply":
         what = "repair reply"
-        rid = _field(m, "request_id", str, what)
-        path = PathMessage.from_map(_field(m, "path", dict, what, rid=rid), limits, rid)
+        m = conform(m, _Reply, what, rid)
+        rid = m["request_id"]
+        path = PathMessage.from_map(m["path"], limits, rid)
         try:
-            summary = RepairSummary.from_plain(_field(m, "summary", dict, what, rid=rid))
+            summary = RepairSummary.from_plain(m["summary"])
         except ValueError as e:
             raise ProtocolError("invalid_field", f"{what}: {e}", rid) from None
-        return cls(rid, _field(m, "service", str, what, rid=rid), path, summary,
-                   _field(m, "timings", dict, what, required=False, default={}, rid=rid))
+        return cls(rid, m["service"], path, summary, m.get("timings") or {})
 
 
 @message("error")
@@ -324,14 +304,8 @@ class ErrorReply:
 
     @classmethod
     def from_map(cls, m: dict, limits: Limits, rid=None) -> "ErrorReply":
-        code = _field(m, "code", str, "error")
-        if code not in ERROR_CODES:
-            raise ProtocolError("invalid_field", f"unknown error code {code!r}")
-        wait = _field(m, "retry_after", (int, float), "error", required=False)
-        if wait is not None and not (math.isfinite(wait) and 0 <= wait <= 3600):
-            raise ProtocolError("invalid_field", f"error: 'retry_after' must be 0-3600 seconds, got {wait!r}")
-        return cls(code, _field(m, "message", str, "error"), _field(m, "request_id", str, "error", required=False),
-                   _field(m, "service", str, "error", required=False), None if wait is None else float(wait))
+        m = conform(m, _Error, "error")
+        return cls(m["code"], m["message"], m.get("request_id"), m.get("service"), m.get("retry_after"))
 
 
 @message("status")
@@ -352,21 +326,17 @@ class StatusReply:
     scenes: list = field(default_factory=list)
     auto_repair: bool = False
     state: str = "running"  # "starting", "running", "stopping"
-    reconnects: int = 0  # zenoh links the service's session regained (services/link_watch.py)
+    reconnects: int = 0  # zenoh links the service's session regained (services/net/link_watch.py)
 
     def to_map(self) -> dict:
         return to_plain(dict(self.__dict__))
 
     @classmethod
     def from_map(cls, m: dict, limits: Limits, rid=None) -> "StatusReply":
-        w = "status"
-        ints = {k: _field(m, k, int, w) for k in ("workers", "busy_workers", "queue_depth", "queue_limit", "served",
-                                                   "failed", "rejected_busy")}
-        return cls(_field(m, "service", str, w), **ints,
-                   median_latency=_field(m, "median_latency", (int, float), w, required=False),
-                   uptime=float(_field(m, "uptime", (int, float), w)), scenes=_field(m, "scenes", list, w),
-                   auto_repair=_field(m, "auto_repair", bool, w), state=_field(m, "state", str, w),
-                   reconnects=_field(m, "reconnects", int, w, required=False) or 0)
+        m = conform(m, _Status, "status")
+        m["reconnects"] = m.get("reconnects") or 0
+        m.setdefault("median_latency", None)
+        return cls(**m)
 
 
 # --- encode / decode ---------------------------------------------------------------------
