@@ -60,7 +60,7 @@ class ScriptedConfig(DeviceConfig):
     contact_pace: float = option(0.3, "with feedback: the operator's pace while in contact (1 = the plan's)")
     reaction_ms: float = option(0.0, "with feedback: the operator's reaction delay in ms: the hand responds to "
                                      "what the device rendered that long ago, so it overshoots into an obstacle "
-                                     "before the force pushes it back (a person: 100-200 ms; 0: at once)")
+                                     "before the force pushes it back (the demo uses 40; from about 70 ms the delayed spring oscillates; 0: at once)")
 
     def __post_init__(self):
         super().__post_init__()
