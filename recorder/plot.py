@@ -24,8 +24,8 @@ import numpy as np
 
 #: label -> how that path is drawn (the demo's four paths; any other label gets a grey line)
 STYLE = {
-    "raw": dict(color="#d62728", lw=1.3, ls=(0, (5, 2)), z=3, name="raw device stream"),
-    "proxy": dict(color="#ff9f1c", lw=1.1, ls="-", z=4, name="proxy (held out of obstacles)"),
+    "raw": dict(color="#d62728", lw=1.5, ls=(0, (5, 2)), z=4.5, name="raw device stream"),
+    "proxy": dict(color="#ff9f1c", lw=1.1, ls="-", z=4, name="proxy (held out of obstacles)"),  # under the raw dashes
     "live repair": dict(color="#2ca02c", lw=3.2, ls="-", z=5, name="live repair"),
     "service repair": dict(color="#1f3b99", lw=1.4, ls=(0, (1, 1.2)), z=6, name="service repair"),
 }
