@@ -114,6 +114,28 @@ static int deepest(ctx_t* x, double* depth, double normal[3]) {
   return k;
 }
 
+/* row = n . J(c): how fast motion dq moves contact con's agent geom along n (out of the other
+ * geom); a self contact (both geoms the agent's) moves both: the row is the relative motion,
+ * n . (J_geom0(c) - J_geom1(c)). Needs mj_comPos. */
+static void contact_row(ctx_t* x, const mjContact* con, const double n[3], double* row) {
+  const fb_cfg* c = x->c;
+  const mjModel* m = x->m;
+  int g0 = con->geom[0], g1 = con->geom[1];
+  int first = c->is_agent[g0];
+  mj_jac(m, x->d, x->jacp, NULL, con->pos, m->geom_bodyid[first ? g0 : g1]);
+  for (int j = 0; j < c->ndof; j++) {
+    int col = c->dofs[j];
+    row[j] = n[0] * x->jacp[col] + n[1] * x->jacp[m->nv + col] + n[2] * x->jacp[2 * m->nv + col];
+  }
+  if (first && c->is_agent[g1]) {
+    mj_jac(m, x->d, x->jacp, NULL, con->pos, m->geom_bodyid[g1]);
+    for (int j = 0; j < c->ndof; j++) {
+      int col = c->dofs[j];
+      row[j] -= n[0] * x->jacp[col] + n[1] * x->jacp[m->nv + col] + n[2] * x->jacp[2 * m->nv + col];
+    }
+  }
+}
+
 /* constraint rows (row . dq >= 0) of the blocked state last checked; returns how many were
  * written (at most cap); *deep: the row of the deepest contact (-1 for bounds) */
 static int rows(ctx_t* x, double* J, int cap, int* deep) {
@@ -142,12 +164,7 @@ static int rows(ctx_t* x, double* J, int cap, int* deep) {
     int first = c->is_agent[g0];
     double sgn = first ? -1.0 : 1.0;
     for (int j = 0; j < 3; j++) n[j] = sgn * con->frame[j];
-    mj_jac(m, d, x->jacp, NULL, con->pos, m->geom_bodyid[first ? g0 : g1]);
-    double* row = J + k * c->ndof;
-    for (int j = 0; j < c->ndof; j++) {
-      int col = c->dofs[j];
-      row[j] = n[0] * x->jacp[col] + n[1] * x->jacp[m->nv + col] + n[2] * x->jacp[2 * m->nv + col];
-    }
+    contact_row(x, con, n, J + k * c->ndof);
     if (i == kd) *deep = k;
     k++;
   }
@@ -166,12 +183,10 @@ static double contact_rate(ctx_t* x, const double* dq) {
   int g0 = con->geom[0], g1 = con->geom[1];
   if (g0 < 0 || g1 < 0) return 0.0;
   mj_comPos(m, d);
-  mj_jac(m, d, x->jacp, NULL, con->pos, m->geom_bodyid[c->is_agent[g0] ? g0 : g1]);
+  double row[FB_MAXDOF];
+  contact_row(x, con, n, row);
   double rate = 0.0;
-  for (int j = 0; j < c->ndof; j++) {
-    int col = c->dofs[j];
-    rate -= dq[j] * (n[0] * x->jacp[col] + n[1] * x->jacp[m->nv + col] + n[2] * x->jacp[2 * m->nv + col]);
-  }
+  for (int j = 0; j < c->ndof; j++) rate -= dq[j] * row[j];
   return rate;
 }
 

@@ -44,6 +44,13 @@ def add_scene_args(p: argparse.ArgumentParser, checker: bool = True) -> None:
                    "file, or an OMPL.app .cfg")
     p.add_argument("--agent", help="name of the moving body (default: the only body with a free joint, else the "
                    "only topmost jointed body, as for a fixed-base arm)")
+    p.add_argument("--no-self-collision", action="store_true",
+                   help="do not test the agent's self pairs (a jointed robot's links against each other)")
+    p.add_argument("--srdf", metavar="FILE", help="allow the <disable_collisions> pairs of this SRDF to touch")
+    p.add_argument("--allow-pair", nargs=2, action="append", metavar=("BODY1", "BODY2"), default=[],
+                   help="allow these two bodies of the agent to touch (repeatable)")
+    p.add_argument("--keyframe", metavar="NAME|INDEX",
+                   help="the reference pose of everything outside the space (default: the model's first keyframe, else qpos0)")
     if checker:
         p.add_argument("--checker", choices=tuple(CHECKERS),
                        help="validity checker (default: the scene's; fcl for mesh scenes, else mujoco)")
@@ -53,7 +60,31 @@ def add_scene_args(p: argparse.ArgumentParser, checker: bool = True) -> None:
 
 def open_scene(args):
     from .scenes import load_scene
-    return load_scene(args.scene, agent=getattr(args, "agent", None))
+    if getattr(args, "srdf", None) and not os.path.isfile(args.srdf):
+        raise CliError(f"no such SRDF file: {args.srdf}")
+    return load_scene(args.scene, agent=getattr(args, "agent", None),
+                      self_collision=False if getattr(args, "no_self_collision", False) else None,
+                      srdf=getattr(args, "srdf", None), allow_pairs=tuple(map(tuple, getattr(args, "allow_pair", []) or [])),
+                      keyframe=getattr(args, "keyframe", None))
+
+
+def scene_lines(scene) -> list[str]:
+    """What ``check`` and ``repair`` say about the scene before they start: the reference pose
+    (jointed agents, or a model with keyframes) and the self pairs (docs/validity.md)."""
+    out = []
+    if scene.space.kind == "joints" or scene.model.nkey:
+        out.append(scene.reference_text)
+    line = scene.self_collision_text()
+    if line:
+        out.append(line)
+    return out
+
+
+def verdict_caveat(scene) -> str:
+    """What the verdict's line must say the check did not cover ("" when it covered everything)."""
+    if not scene.self_collision and len(scene.agent_bodies) > 1:
+        return " (self-collision not checked)"
+    return ""
 
 
 def open_checker(scene, args):
@@ -99,10 +130,11 @@ def metrics_table(columns: dict[str, PathMetrics | dict]) -> str:
     return "\n".join(lines)
 
 
-def repair_report_text(summary, checks: int | None = None) -> str:
+def repair_report_text(summary, checks: int | None = None, caveat: str = "") -> str:
     """The table ``pathmod repair`` and ``pathmod request`` print (from a ``RepairSummary``).
     ``checks``: every check the command ran (the repair's and its evaluation before and after,
-    what --progress's bar counted), printed on the result line beside the repair's own."""
+    what --progress's bar counted), printed on the result line beside the repair's own;
+    ``caveat``: a limit of the check, said on the verdict's line."""
     after = summary.after.as_dict() if summary.after is not None else {}
     out = [metrics_table({"before": summary.before.as_dict(), "after": after})]
     out.append(f"strict re-check (4x finer): {'pass' if summary.strict_valid else 'fail'}")
@@ -122,7 +154,7 @@ def repair_report_text(summary, checks: int | None = None) -> str:
         out.append(f"smoothness {f(q['before']['smoothness'])} -> {f(q['after']['smoothness'])}, "
                    f"clearance (min over nodes) {f(q['before']['clearance_min'])} -> {f(q['after']['clearance_min'])}")
     budget = [r for r in summary.reasons if r.startswith("time budget")]
-    out.append(f"result: {'ACCEPTED' if summary.accepted else 'NOT ACCEPTED'}"
+    out.append(f"result: {'ACCEPTED' if summary.accepted else 'NOT ACCEPTED'}{caveat}"
                f"{': ' + budget[0] if budget and not summary.accepted else ''}"
                f" in {summary.seconds * 1000:.1f} ms, " + (
                    f"{summary.checks:,} validity checks" if checks is None else
@@ -196,7 +228,10 @@ def cmd_check(args) -> int:
     path = load_path(args.path, scene.space)
     scene = scene.covering(path.states)  # as repair does: the path may define the workspace
     checker = open_checker(scene, args)
-    print(rule_text(scene, checker, path.states, args.resolution is not None), file=sys.stderr if args.json else sys.stdout, flush=True)
+    out = sys.stderr if args.json else sys.stdout
+    for line in scene_lines(scene):
+        print(line, file=out)
+    print(rule_text(scene, checker, path.states, args.resolution is not None), file=out, flush=True)
     with guard(args, expected_checks(scene.space, path.states, checker.resolution)) as bar:
         if bar is not None:
             bar.watch(checker)
@@ -205,7 +240,7 @@ def cmd_check(args) -> int:
         print(json.dumps(m.as_dict()))
     else:
         print(metrics_table({os.path.basename(args.path): m}))
-        print(f"{checker.stats.states:,} validity checks")
+        print(f"{checker.stats.states:,} validity checks{verdict_caveat(scene)}")
     return 0
 
 
@@ -216,6 +251,8 @@ def cmd_repair(args) -> int:
     scene = scene.covering(path.states)  # the checker repair() will use: the progress bar watches it
     checker = open_checker(scene, args)
     settings = settings_from_args(args)
+    for line in scene_lines(scene):
+        print(line)
     # the strict node evaluation checks the path at the resolution and at a 4x finer one
     fine = expected_checks(scene.space, path.states, checker.resolution / STRICT_FACTOR)
     expected = fine + expected_checks(scene.space, path.states, checker.resolution)
@@ -236,7 +273,7 @@ def cmd_repair(args) -> int:
     if args.json:
         with open(args.json, "w") as f:
             json.dump(summary.to_plain(), f, indent=1)
-    print(repair_report_text(summary, ran))
+    print(repair_report_text(summary, ran, verdict_caveat(scene)))
     print(f"wrote {args.output}")
     return 0 if report.accepted else 1
 

@@ -357,7 +357,7 @@ class Feedback:
         return q
 
     def _full(self, q) -> np.ndarray:
-        full = self.model.qpos0.copy()
+        full = self.model.qpos0.copy()  # the collision model's qpos0 is the reference pose
         full[self._adr] = q
         return full
 

@@ -5,7 +5,9 @@ Rule: ``resolution = min(cap, max(floor, t / (4 L)))``, where
 - ``t`` is the thinnest part that can touch: the smallest positive thickness among the geoms of
   the agent-world pairs a checker tests (``validity.pairs.allowed_pairs``: contype/conaffinity,
   ``<exclude>``, the parent-child rule, explicit ``<pair>``). Visual geoms (contype =
-  conaffinity = 0) and geoms that can only meet their own side never count. A mesh's thickness
+  conaffinity = 0) and geoms that can only meet their own side never count; the agent's tested
+  self pairs (``validity.pairs.self_pairs``) count too: two agent parts approach at up to twice
+  the lever, i.e. t / 2 per step, still less than the t + t either needs to pass the other. A mesh's thickness
   is a low percentile over area-weighted samples (``meshes.mesh_thickness``), so slivers and
   degenerate triangles do not set it; zero-thickness surfaces are skipped (crossing one still
   needs the agent part's own thickness, which the minimum includes);
@@ -117,6 +119,9 @@ def resolution_rule(scene) -> ResolutionRule:
     agent = [int(g) for g in scene.agent_geoms]
     aset = set(agent)
     pairs = allowed_pairs(m, agent, [g for g in range(m.ngeom) if g not in aset])
+    if scene.self_allowed is not None:  # both geoms of a tested self pair can touch
+        from .validity.pairs import self_pairs
+        pairs |= set(self_pairs(m, agent, scene.self_allowed))
     counted = sorted({g for p in pairs for g in p})
     extent = scene.space.extent
     L = lever(scene)

@@ -85,9 +85,19 @@ class Scene:
     spec_template: object = field(default=None, repr=False, compare=False)
     #: the compiled model, when the constructor has it already
     compiled: object = field(default=None, repr=False, compare=False)
+    #: test the agent's self pairs (jointed agents; docs/validity.md): never off by default
+    self_collision: bool = True
+    #: an SRDF whose <disable_collisions> pairs are allowed to touch (validity.acm)
+    srdf: str | None = None
+    #: (body, body) name pairs allowed to touch (``--allow-pair``)
+    allow_pairs: tuple = ()
+    #: the reference pose: a keyframe's name or index; None: the model's first keyframe, else qpos0
+    keyframe: object = None
 
     def __post_init__(self):
         m = self.model
+        self.allow_pairs = tuple(tuple(p) for p in self.allow_pairs)
+        self._reference()  # a bad --keyframe is an error before anything else
         try:
             self.agent_body = m.body(self.agent).id
         except KeyError:
@@ -191,10 +201,65 @@ class Scene:
             raise SceneError(f"cannot load MJCF for {self.name}: {e}") from None
 
     # --- geometry facts --------------------------------------------------------------
+    def _reference(self) -> tuple[np.ndarray, str]:
+        m = self.model
+        k = self.keyframe
+        if k is None:
+            if m.nkey == 0:
+                return m.qpos0.copy(), "qpos0 (the model has no keyframe)"
+            k = 0
+        if isinstance(k, str) and not k.lstrip("-").isdigit():
+            try:
+                k = m.key(k).id
+            except KeyError:
+                names = [m.key(i).name for i in range(m.nkey)]
+                raise SceneError(f"no keyframe named {self.keyframe!r} (the model has "
+                                 + (", ".join(repr(n) for n in names) if names else "none") + ")") from None
+        k = int(k)
+        if not 0 <= k < m.nkey:
+            raise SceneError(f"keyframe {k} does not exist (the model has {m.nkey})")
+        name = m.key(k).name
+        label = f"keyframe {k}" + (f" {name!r}" if name else "")
+        if self.keyframe is None:
+            label += f" (the model's first of {m.nkey})"
+        return np.array(m.key_qpos[k], float), label
+
+    @cached_property
+    def reference_qpos(self) -> np.ndarray:
+        """The full qpos where everything outside the space stays: the keyframe (``keyframe``;
+        default the model's first) or qpos0. A new array each time is not needed: do not write."""
+        return self._reference()[0]
+
+    @property
+    def reference_text(self) -> str:
+        """``reference pose: keyframe 0 'home' (the model's first of 2)``: which pose is used."""
+        return f"reference pose: {self._reference()[1]}"
+
+    @cached_property
+    def allowed_collisions(self):
+        """The agent's allowed-collision matrix (``validity.acm``), None when self-collision is
+        not checked."""
+        if not self.self_collision:
+            return None
+        from .validity.acm import allowed_collisions
+        return allowed_collisions(self, self.srdf, self.allow_pairs)
+
+    @property
+    def self_allowed(self):
+        """Body pairs allowed to touch (lower id first), or None: self pairs are not tested."""
+        acm = self.allowed_collisions
+        return None if acm is None else acm.allowed
+
+    def self_collision_text(self) -> str | None:
+        """The one line ``check`` and ``repair`` print about self pairs (None: a rigid agent)."""
+        acm = self.allowed_collisions
+        if acm is None:
+            return "self pairs: not checked (--no-self-collision)" if len(self.agent_bodies) > 1 else None
+        return acm.text() if acm.candidates else None
+
     def _kinematics_at(self, qpos: np.ndarray | None = None) -> mujoco.MjData:
         d = mujoco.MjData(self.model)
-        if qpos is not None:
-            d.qpos[:] = qpos
+        d.qpos[:] = self.reference_qpos if qpos is None else qpos
         mujoco.mj_kinematics(self.model, d)
         return d
 
@@ -298,7 +363,7 @@ class Scene:
         return Path(self.original_factory(self), self.space, {"scene": self.name, "kind": "original"})
 
     def full_qpos(self, q: np.ndarray) -> np.ndarray:
-        qpos = self.model.qpos0.copy()
+        qpos = self.reference_qpos.copy()
         qpos[self.qpos_adr] = q
         return qpos
 

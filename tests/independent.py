@@ -3,7 +3,9 @@ collision model, pair tables or C loops.
 
 - ``pairs``: the geom pairs MuJoCo itself would test, read off ``mj_collision`` on a copy of
   the scene's own model with a huge margin (every pair its filters let through reports a
-  contact), kept when exactly one geom is the agent's (or, with ``self_pairs``, both are);
+  contact), kept when exactly one geom is the agent's, or (``self_pairs``, the default) both
+  are, unless their two bodies touch at the scene's reference pose (FCL on the hulls, or raw
+  ``mj_collision``) or are named in ``allowed`` (body name pairs: an SRDF's, the user's);
 - ``fcl_depths``: per configuration, FCL on each geom's convex hull (scipy's hull of the mesh's
   vertices, not MuJoCo's) and FCL's primitives, posed by ``mj_kinematics``: the deepest
   penetration over those pairs (0 when touching, negative: the smallest separation);
@@ -47,7 +49,7 @@ def _fcl_geom(m, g):
 
 
 class Independent:
-    def __init__(self, scene, self_pairs: bool = False):
+    def __init__(self, scene, self_pairs: bool = True, allowed=()):
         self.scene = scene
         self.m = m = scene.model
         self.d = mujoco.MjData(m)
@@ -58,16 +60,32 @@ class Independent:
             probe.body_margin[:] = 1e4
         probe.pair_margin[:] = 1e4
         dp = mujoco.MjData(probe)
-        dp.qpos[:] = m.qpos0
+        ref = np.array(scene.reference_qpos, float)
+        dp.qpos[:] = ref
         mujoco.mj_kinematics(probe, dp)
         mujoco.mj_collision(probe, dp)
-        pairs = set()
+        pairs, selfs = set(), set()
         for c in dp.contact[:dp.ncon]:
             a, b = int(c.geom1), int(c.geom2)
-            if agent[a] != agent[b] or (self_pairs and agent[a] and agent[b]):
+            if agent[a] != agent[b]:
                 pairs.add((a, b) if agent[a] else (b, a))
+            elif self_pairs and agent[a] and agent[b]:
+                selfs.add((min(a, b), max(a, b)))
         self.pairs = sorted(pairs)
-        self._geoms = {g: _fcl_geom(m, g) for p in self.pairs for g in p}
+        self._geoms = {g: _fcl_geom(m, g) for p in self.pairs + sorted(selfs) for g in p}
+        bodies = lambda a, b: frozenset((int(m.geom_bodyid[a]), int(m.geom_bodyid[b])))
+        named = {frozenset((m.body(x).id, m.body(y).id)) for x, y in allowed}
+        self.d.qpos[:] = ref
+        mujoco.mj_kinematics(m, self.d)
+        mujoco.mj_collision(m, self.d)
+        touching = {bodies(int(c.geom1), int(c.geom2)) for c in self.d.contact[:self.d.ncon] if c.dist < 0}
+        for a, b in selfs:
+            if fcl.collide(self._obj(a), self._obj(b), fcl.CollisionRequest(), fcl.CollisionResult()):
+                touching.add(bodies(a, b))
+        #: body pairs allowed to touch: in contact at the reference pose, or named
+        self.allowed = {p for p in touching | named if any(bodies(a, b) == p for a, b in selfs)}
+        self.self_pairs = sorted(p for p in selfs if bodies(*p) not in self.allowed)
+        self.pairs = sorted(pairs) + self.self_pairs
 
     def _pose(self, q):
         self.d.qpos[:] = self.scene.full_qpos(q)

@@ -17,7 +17,7 @@ pytestmark = pytest.mark.skipif(cloop.load() is None, reason="no C loop here (no
 def loops(scene):
     """(pair loop, mj_collision loop) over the same collision model, one thread each."""
     c = scene.checker("mujoco", nthread=1)
-    plan = cloop.pair_plan(c.model, c.agent_geoms)
+    plan = cloop.pair_plan(c.model, c.agent_geoms, c.self_pairs)
     assert plan is not None
     low, high = scene.space.low, scene.space.high
     kind = scene.space.kind

@@ -89,7 +89,7 @@ def test_mujoco_and_fcl_agree(name):
     tol = 1e-3 * scene.bounding_radius
     agent = [int(g) for g in scene.agent_geoms]
     world = [g for g in range(scene.model.ngeom) if g not in agent]
-    pairs = sorted(allowed_pairs(scene.model, agent, world))
+    pairs = sorted(allowed_pairs(scene.model, agent, world)) + list(fc.self_pairs or ())  # both test self pairs
     for i in np.flatnonzero(a != b):
         dist = signed_distance(scene, pairs, Q[i], cap=1.0)
         # (a deep disagreement may be MuJoCo's capsule-piercing-box miss: docs/validity.md)

@@ -153,7 +153,12 @@ def test_mujoco_distance_agrees_with_quality_clearance(name):
     q = s.space.sample_uniform(rng, 600)
     q = q[checker.valid_batch(q)][:200]
     d = checker.distances(q)
-    own, data = AgentWorldDistance(s.model, s.agent_geoms, clear.distmax, slack=0.0), mujoco.MjData(s.model)
+    # the checker's distance counts its tested self pairs at half (validity/distance.py); the
+    # reference measures the same pairs on the scene's own model
+    from pathmod.validity.pairs import self_pairs
+    own = AgentWorldDistance(s.model, s.agent_geoms, clear.distmax, slack=0.0,
+                             self_pairs=self_pairs(s.model, s.agent_geoms, s.self_allowed))
+    data = mujoco.MjData(s.model)
     ref = []
     for x in q:
         data.qpos[:] = s.full_qpos(x)

@@ -197,8 +197,26 @@ def missing_package(name: str) -> str | None:
 _cache: dict[str, Scene] = {}
 
 
-def load_scene(name: str, agent: str | None = None) -> Scene:
-    """A built-in scene by name, an MJCF file (``agent``: the moving body's name) or an OMPL.app ``.cfg``."""
+#: Scene options ``load_scene`` passes on (docs/validity.md: self-collision; the reference pose)
+SCENE_OPTIONS = ("self_collision", "srdf", "allow_pairs", "keyframe")
+
+
+def load_scene(name: str, agent: str | None = None, **options) -> Scene:
+    """A built-in scene by name, an MJCF file (``agent``: the moving body's name) or an OMPL.app
+    ``.cfg``. ``options``: ``Scene`` fields of ``SCENE_OPTIONS`` (``self_collision=False``,
+    ``srdf=FILE``, ``allow_pairs=[(body, body)]``, ``keyframe=NAME|INDEX``)."""
+    bad = set(options) - set(SCENE_OPTIONS)
+    if bad:
+        raise TypeError(f"load_scene() got unknown options {sorted(bad)}")
+    options = {k: v for k, v in options.items() if v is not None and v != () and v != []}
+    scene = _load(name, agent)
+    if options:
+        import dataclasses
+        scene = dataclasses.replace(scene, **options)
+    return scene
+
+
+def _load(name: str, agent: str | None) -> Scene:
     if name in BUILTIN:
         if name not in _cache:
             spec = BUILTIN[name]

@@ -74,8 +74,9 @@ class Retractor:
         self._agent_flags = self.agent_mask.astype(np.uint8)
 
     def _contacts(self, q: np.ndarray):
-        """(depths, separating normals, points, agent geoms) at ``q``, with own kinematics at q
-        (a checker need not leave its MjData there: FCL poses the body directly)."""
+        """(depths, separating normals, points, agent geoms, other geoms) at ``q``, with own
+        kinematics at q (a checker need not leave its MjData there: FCL poses the body directly).
+        The other geom of a self contact is the agent's too."""
         self.d.qpos[:] = self.checker.scene.full_qpos(q)
         mujoco.mj_kinematics(self.m, self.d)
         if self.own_collision:  # the MuJoCo checker's model: read MuJoCo's contacts as arrays
@@ -88,12 +89,13 @@ class Retractor:
             flip = self.agent_mask[g1]  # frame normal points from geom1 to geom2
             normal = np.where(flip[:, None], -1.0, 1.0) * c.frame[:n, :3]
             agent = np.where(flip, g1, c.geom2[:n])
-            return np.maximum(0.0, -c.dist[:n]), normal, np.array(c.pos[:n]), agent
+            other = np.where(flip, c.geom2[:n], g1)
+            return np.maximum(0.0, -c.dist[:n]), normal, np.array(c.pos[:n]), agent, other
         cs = self.checker.contacts(q)
         if not cs:
             return None
         return (np.array([x.depth for x in cs]), np.array([x.normal for x in cs]), np.array([x.pos for x in cs]),
-                np.array([x.agent_geom for x in cs]))
+                np.array([x.agent_geom for x in cs]), np.array([x.world_geom for x in cs]))
 
     def step(self, q: np.ndarray) -> np.ndarray | None:
         """The dof displacement that moves every contact of ``q`` out by its depth plus the
@@ -101,15 +103,18 @@ class Retractor:
         got = self._contacts(q)
         if got is None:
             return None
-        depth, normal, pos, agent = got
+        depth, normal, pos, agent, other = got
         if len(depth) > self.max_contacts:  # the deepest ones carry the information
             keep = np.argsort(-depth)[:self.max_contacts]
-            depth, normal, pos, agent = depth[keep], normal[keep], pos[keep], agent[keep]
+            depth, normal, pos, agent, other = depth[keep], normal[keep], pos[keep], agent[keep], other[keep]
         mujoco.mj_comPos(self.m, self.d)  # mj_jac needs cdof and subtree_com
         rows = np.empty((len(depth), len(self.dofs)))
         for k in range(len(depth)):
             mujoco.mj_jac(self.m, self.d, self.jacp, None, pos[k], int(self.m.geom_bodyid[agent[k]]))
             rows[k] = normal[k] @ self.jacp[:, self.dofs]
+            if self.agent_mask[other[k]]:  # a self contact: both sides move, the row is relative
+                mujoco.mj_jac(self.m, self.d, self.jacp, None, pos[k], int(self.m.geom_bodyid[other[k]]))
+                rows[k] -= normal[k] @ self.jacp[:, self.dofs]
         A = rows * self.w
         b = depth + self.margin
         # damped least squares (Levenberg-Marquardt step): min-norm-like, cheap, no SVD

@@ -8,7 +8,8 @@
  * (batch mode) or the first configuration that is not (first-invalid mode, stopping early).
  * A configuration's collision test is one of two, with the same answers (tests compare them):
  * - mj_kinematics + mj_collision;
- * - mj_kinematics, then only the agent-world geom pairs that mj_collision could test
+ * - mj_kinematics, then only the agent-world geom pairs that mj_collision could test, and the
+ *   agent's tested self pairs
  *   (pathmod/validity/pairs.py), each behind cheap conservative rejections (AABBs of the static
  *   world once per call, each agent geom's AABB once per state, MuJoCo's bounding-sphere rule),
  *   then MuJoCo's own narrowphase function for the pair (mjCOLLISIONFUNC), stopping at the
@@ -30,7 +31,8 @@ typedef struct {
   const double* margin;     /* the margin mj_collision gives the pair */
   const uint8_t* boxbox;    /* both boxes: contacts go through the box-box post-filter */
   const int32_t* aslot;     /* the pair's agent geom, as an index into agent[] */
-  const int32_t* wslot;     /* the pair's world geom, as an index into world[] */
+  const int32_t* wslot;     /* the pair's world geom, as an index into world[] (self pairs: agent[]) */
+  const uint8_t* self;      /* a self pair: both geoms move (their boxes are the agent's) */
   int nagent;
   const int32_t* agent;     /* agent geoms that appear in a pair */
   int nworld;
@@ -235,7 +237,7 @@ static int collides(job_t* j, const double* q) {
     int p = k == 0 ? j->hot : (k <= j->hot ? k - 1 : k);
     int g1 = P->g1[p], g2 = P->g2[p];
     double margin = P->margin[p];
-    if (boxes_apart(abox + 6 * P->aslot[p], wbox + 6 * P->wslot[p])) continue;
+    if (boxes_apart(abox + 6 * P->aslot[p], (P->self[p] ? abox : wbox) + 6 * P->wslot[p])) continue;
     if (spheres_apart(m, d, g1, g2, margin)) continue;
     mjfCollision f = mjCOLLISIONFUNC[m->geom_type[g1]][m->geom_type[g2]];
     if (!f) continue;
@@ -613,6 +615,7 @@ int64_t pathmod_rigid_steps(ctx_t* c, const double* qs, int64_t n, const uint8_t
 PM_LAYOUT_BEGIN(pathmod_collide_layout)
   PM_SIZE(plan_t), PM_FIELD(plan_t, npair), PM_FIELD(plan_t, g1), PM_FIELD(plan_t, g2),
   PM_FIELD(plan_t, margin), PM_FIELD(plan_t, boxbox), PM_FIELD(plan_t, aslot), PM_FIELD(plan_t, wslot),
+  PM_FIELD(plan_t, self),
   PM_FIELD(plan_t, nagent), PM_FIELD(plan_t, agent), PM_FIELD(plan_t, nworld), PM_FIELD(plan_t, world),
   PM_SIZE(ctx_t), PM_FIELD(ctx_t, m), PM_FIELD(ctx_t, ds), PM_FIELD(ctx_t, nthread), PM_FIELD(ctx_t, dim),
   PM_FIELD(ctx_t, adr), PM_FIELD(ctx_t, nbound), PM_FIELD(ctx_t, lo), PM_FIELD(ctx_t, hi), PM_FIELD(ctx_t, plan),

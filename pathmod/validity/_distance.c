@@ -15,7 +15,8 @@
 typedef struct {
   int npair;
   const int32_t* agent;     /* pair k: agent geom agent[k], world geom world[k] */
-  const int32_t* world;
+  const int32_t* world;     /* (for a self pair, the agent's other geom) */
+  const double* scale;      /* the factor pair k's distance counts with: 1, a self pair's 0.5 */
   int dim;                  /* coordinates per configuration, written at qpos[adr] */
   const int32_t* adr;
   double distmax;           /* the cap */
@@ -53,8 +54,9 @@ int64_t pathmod_distances(const mjModel* m, mjData* d, const dplan_t* p, const d
     double best = cap && cap[i] < p->distmax ? cap[i] : p->distmax;
     for (int k = 0; k < p->npair; k++) {
       int a = p->agent[k], w = p->world[k];
-      if (bound(m, d, a, w) >= best) continue;
-      double x = mj_geomDistance(m, d, a, w, best, NULL);
+      double s = p->scale[k];
+      if (bound(m, d, a, w) * s >= best) continue;
+      double x = mj_geomDistance(m, d, a, w, best / s, NULL) * s;
       calls++;
       if (x < best) best = x - p->slack;  /* x == best: capped, no closer than best */
     }
@@ -66,5 +68,5 @@ int64_t pathmod_distances(const mjModel* m, mjData* d, const dplan_t* p, const d
 #include "_layout.h"
 PM_LAYOUT_BEGIN(pathmod_distance_layout)
   PM_SIZE(dplan_t), PM_FIELD(dplan_t, npair), PM_FIELD(dplan_t, agent), PM_FIELD(dplan_t, world),
-  PM_FIELD(dplan_t, dim), PM_FIELD(dplan_t, adr), PM_FIELD(dplan_t, distmax), PM_FIELD(dplan_t, slack)
+  PM_FIELD(dplan_t, scale), PM_FIELD(dplan_t, dim), PM_FIELD(dplan_t, adr), PM_FIELD(dplan_t, distmax), PM_FIELD(dplan_t, slack)
 PM_LAYOUT_END(pathmod_distance_layout)

@@ -7,7 +7,7 @@ does only kinematics and collision, on ``nthread`` POSIX threads with one ``mjDa
 one of two ways with the same answers:
 
 - ``pairs`` (the default, ``pair_plan``): only the agent-world geom pairs ``mj_collision`` could
-  test (``pairs.allowed_pairs``), behind AABB and bounding-sphere rejections, through MuJoCo's own
+  test (``pairs.allowed_pairs``) and the agent's tested self pairs (``pairs.self_pairs``), behind AABB and bounding-sphere rejections, through MuJoCo's own
   narrowphase functions, stopping at the first contact: no broadphase over the whole scene;
 - ``mj_collision`` itself (``pair_plan`` returns None for models it cannot plan exactly: flexes,
   sleeping, contact overrides, ...).
@@ -134,7 +134,7 @@ class _Plan(ctypes.Structure):
     """``plan_t`` in ``_collide.c``."""
     _fields_ = [("npair", ctypes.c_int), ("g1", ctypes.c_void_p), ("g2", ctypes.c_void_p),
                 ("margin", ctypes.c_void_p), ("boxbox", ctypes.c_void_p), ("aslot", ctypes.c_void_p),
-                ("wslot", ctypes.c_void_p), ("nagent", ctypes.c_int), ("agent", ctypes.c_void_p),
+                ("wslot", ctypes.c_void_p), ("self", ctypes.c_void_p), ("nagent", ctypes.c_int), ("agent", ctypes.c_void_p),
                 ("nworld", ctypes.c_int), ("world", ctypes.c_void_p)]
 
 
@@ -144,33 +144,40 @@ _UNPLANNED_ENABLE = ("mjENBL_OVERRIDE", "mjENBL_SLEEP", "mjENBL_IPC", "mjENBL_SP
 
 
 class PairPlan:
-    """The agent-world pairs of ``model`` that ``_collide.c``'s pair loop tests, as C arrays."""
+    """The pairs of ``model`` that ``_collide.c``'s pair loop tests, as C arrays: agent-world
+    ``pairs`` (agent geom first), then the agent's ``self_pairs`` (both geoms move: their second
+    geom's box is the agent's, recomputed per state)."""
 
-    def __init__(self, pairs: list[tuple[int, int]], model: mujoco.MjModel, margins: dict):
+    def __init__(self, pairs: list[tuple[int, int]], model: mujoco.MjModel, margins: dict, self_pairs=()):
         t = model.geom_type
         g1, g2 = [], []
-        for a, w in pairs:  # mj_collideGeoms' order: lower geom type first
+        self_pairs = list(self_pairs)
+        for a, w in pairs + self_pairs:  # mj_collideGeoms' order: lower geom type first
             g1.append(a if t[a] <= t[w] else w)
             g2.append(w if t[a] <= t[w] else a)
         self.pairs = pairs
-        agent = sorted({a for a, _ in pairs})
+        self.self_pairs = self_pairs
+        agent = sorted({a for a, _ in pairs} | {g for p in self_pairs for g in p})
         world = sorted({w for _, w in pairs})
         box = int(mujoco.mjtGeom.mjGEOM_BOX)
         self._arrays = dict(
             g1=np.array(g1, np.int32), g2=np.array(g2, np.int32),
-            margin=np.array([margins[p] for p in pairs], np.float64),
-            boxbox=np.array([t[a] == box and t[w] == box for a, w in pairs], np.uint8),
-            aslot=np.array([agent.index(a) for a, _ in pairs], np.int32),
-            wslot=np.array([world.index(w) for _, w in pairs], np.int32),
+            margin=np.array([margins[p] for p in pairs] + [0.0] * len(self_pairs), np.float64),
+            boxbox=np.array([t[a] == box and t[w] == box for a, w in pairs + self_pairs], np.uint8),
+            aslot=np.array([agent.index(a) for a, _ in pairs + self_pairs], np.int32),
+            wslot=np.array([world.index(w) for _, w in pairs] + [agent.index(b) for _, b in self_pairs], np.int32),
+            self=np.array([0] * len(pairs) + [1] * len(self_pairs), np.uint8),
             agent=np.array(agent, np.int32), world=np.array(world, np.int32))
         A = self._arrays
-        self.struct = _Plan(len(pairs), *(A[k].ctypes.data for k in ("g1", "g2", "margin", "boxbox", "aslot", "wslot")),
+        self.struct = _Plan(len(pairs) + len(self_pairs),
+                            *(A[k].ctypes.data for k in ("g1", "g2", "margin", "boxbox", "aslot", "wslot", "self")),
                             len(agent), A["agent"].ctypes.data, len(world), A["world"].ctypes.data)
 
 
-def pair_plan(model: mujoco.MjModel, agent_geoms) -> PairPlan | None:
+def pair_plan(model: mujoco.MjModel, agent_geoms, self_pairs=None) -> PairPlan | None:
     """The pair loop's plan for ``model`` (agent geoms given, every other geom is the static
-    world), or None when only ``mj_collision`` itself gives the exact answer (see
+    world; ``self_pairs``: the agent-agent pairs tested too, margins zero as in the checker's
+    collision model), or None when only ``mj_collision`` itself gives the exact answer (see
     ``_UNPLANNED_ENABLE``, flexes)."""
     from .pairs import allowed_pairs
     bits = model.opt.enableflags
@@ -187,7 +194,7 @@ def pair_plan(model: mujoco.MjModel, agent_geoms) -> PairPlan | None:
             explicit[k] = max(explicit.get(k, 0.0), float(model.pair_margin[p]))
     for a, w in pairs:  # a pair tested both ways (bits and <pair>) gets the larger margin
         margins[(a, w)] = max(float(max(model.geom_margin[a], model.geom_margin[w])), explicit.get((a, w), 0.0))
-    return PairPlan(pairs, model, margins)
+    return PairPlan(pairs, model, margins, self_pairs or ())
 
 
 class _Ctx(ctypes.Structure):

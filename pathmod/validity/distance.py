@@ -25,6 +25,11 @@ What ``mj_geomDistance`` gives, by pair (MuJoCo 4.0.1, ``mjCOLLISIONFUNC``; docs
   ``maxhullvert``, which makes MuJoCo's hull a subset of the vertices' hull: still what the
   checker collides, no longer a bound for the triangles.
 
+Self pairs (``self_pairs``: both geoms on the agent) count at half their distance: two agent
+points move apart at most twice the lever per unit of space distance (each moves at most the
+lever), so half the self distance frees as much of an edge, at the one lever, as the agent-world
+distance does. The value is then a clearance per unit of lever, what the sweep certificate needs.
+
 Every value is capped at ``distmax`` (``mj_geomDistance`` returns ``distmax`` when nothing is
 closer): a capped value is only a lower bound, which is all a certificate uses.
 """
@@ -66,13 +71,21 @@ class AgentWorldDistance:
     measured but no bound (``doubt``); a certificate needs it empty. ``slack`` (default: GJK's
     tolerance, ``opt.ccd_tolerance``) is taken off every measured distance: 0 for a report."""
 
-    def __init__(self, model: mujoco.MjModel, agent_geoms, distmax: float, slack: float | None = None):
+    def __init__(self, model: mujoco.MjModel, agent_geoms, distmax: float, slack: float | None = None,
+                 self_pairs=None):
         m = self.model = model
         agent = sorted(int(g) for g in agent_geoms)
         aset = set(agent)
         pairs = sorted(allowed_pairs(m, agent, [g for g in range(m.ngeom) if g not in aset]))
         t = m.geom_type
-        self.pairs = [(a, w) for a, w in pairs if not (int(t[a]) in _NO_COLLIDER and int(t[w]) in _NO_COLLIDER)]
+        keep = lambda a, w: not (int(t[a]) in _NO_COLLIDER and int(t[w]) in _NO_COLLIDER)
+        self.pairs = [(a, w) for a, w in pairs if keep(a, w)]
+        #: per pair, the factor its distance counts with (1; a self pair's 0.5: module docstring)
+        self.scales = [1.0] * len(self.pairs)
+        for a, b in self_pairs or ():
+            if keep(a, b):
+                self.pairs.append((a, b))
+                self.scales.append(0.5)
         self.doubtful = [(a, w, why) for a, w in self.pairs if (why := doubt(m, a, w))]
         self.distmax = float(distmax)
         self.slack = float(m.opt.ccd_tolerance if slack is None else slack)
@@ -90,8 +103,8 @@ class AgentWorldDistance:
         """The distance at ``d``'s kinematics, capped at ``distmax`` and ``cap`` (Python; the C loop
         computes the same, with rejections)."""
         best = min(self.distmax, cap)
-        for a, w in self.pairs:
-            x = mujoco.mj_geomDistance(self.model, d, a, w, best, None)
+        for (a, w), s in zip(self.pairs, self.scales):
+            x = mujoco.mj_geomDistance(self.model, d, a, w, best / s, None) * s
             if x < best:
                 best = x - self.slack
         return best
@@ -100,8 +113,8 @@ class AgentWorldDistance:
 class _Plan(ctypes.Structure):
     """``dplan_t`` in ``_distance.c``."""
     _fields_ = [("npair", ctypes.c_int), ("agent", ctypes.c_void_p), ("world", ctypes.c_void_p),
-                ("dim", ctypes.c_int), ("adr", ctypes.c_void_p), ("distmax", ctypes.c_double),
-                ("slack", ctypes.c_double)]
+                ("scale", ctypes.c_void_p), ("dim", ctypes.c_int), ("adr", ctypes.c_void_p),
+                ("distmax", ctypes.c_double), ("slack", ctypes.c_double)]
 
 
 _SRC = os.path.join(os.path.dirname(os.path.abspath(__file__)), "_distance.c")
@@ -135,9 +148,11 @@ class CDistances:
         self.d = mujoco.MjData(self.m)
         self._a = {"agent": np.array([a for a, _ in dist.pairs], np.int32),
                    "world": np.array([w for _, w in dist.pairs], np.int32),
+                   "scale": np.array(dist.scales, np.float64),
                    "adr": np.ascontiguousarray(adr, dtype=np.int32)}
         self.dim = len(self._a["adr"])
-        self._plan = _Plan(len(dist.pairs), self._a["agent"].ctypes.data, self._a["world"].ctypes.data, self.dim,
+        self._plan = _Plan(len(dist.pairs), self._a["agent"].ctypes.data, self._a["world"].ctypes.data,
+                           self._a["scale"].ctypes.data, self.dim,
                            self._a["adr"].ctypes.data, dist.distmax, dist.slack)
         self.measured = 0  # pairs measured so far (the rest were rejected by their bounds)
 

@@ -20,7 +20,7 @@ not parent and child through welds (unless ``filterparent`` is disabled; the wor
 exempt), not excluded by ``<exclude>``; explicit ``<pair>`` elements are added regardless. Margins
 are ignored (as the MuJoCo checker zeroes them): touching or penetrating is a collision.
 
-Poses: world geoms are placed once at ``qpos0``. For a single free body the agent geom poses are
+Poses: world geoms are placed once at the scene's reference pose. For a single free body the agent geom poses are
 computed for the whole batch in numpy; otherwise (joint-space arms) ``mj_kinematics`` runs per
 configuration on ``scene.full_qpos(q)``. Each agent geom is queried against an FCL broadphase
 (``DynamicAABBTreeCollisionManager``) holding exactly the world geoms it may collide with, so the
@@ -87,7 +87,8 @@ class FclChecker(Checker):
         m = self.model = scene.model
         self.adr = np.asarray(scene.qpos_adr)
         self.data = mujoco.MjData(m)
-        mujoco.mj_kinematics(m, self.data)  # world poses at qpos0
+        self.data.qpos[:] = scene.reference_qpos
+        mujoco.mj_kinematics(m, self.data)  # world poses at the reference pose
         agent = [int(g) for g in scene.agent_geoms]
         aset = set(agent)
         world = [g for g in range(m.ngeom) if g not in aset]
@@ -126,6 +127,17 @@ class FclChecker(Checker):
                 mgr = None
             self._queries.append((a, obj, mgr, direct))
         self._managers = managers
+        # the agent's tested self pairs (validity/pairs.self_pairs, minus the allowed-collision
+        # matrix), tested pairwise after the world: both objects move
+        from .pairs import self_pairs
+        self.self_pairs = (None if scene.self_allowed is None
+                           else self_pairs(m, agent, scene.self_allowed))
+        for g in {g for p in self.self_pairs or () for g in p}:
+            if g not in self.agent_objects:
+                self.agent_objects[g] = fcl.CollisionObject(self._geom(g))
+        self._self = [(self.agent_objects[a], self.agent_objects[b]) for a, b in self.self_pairs or ()]
+        queried = {q[0] for q in self._queries}
+        self._posed_extra = [(g, o) for g, o in self.agent_objects.items() if g not in queried]
         self._request = fcl.CollisionRequest()
         # single free body: geom poses = body pose * fixed local offset, vectorised per batch
         self._rigid = scene.space.kind == "se3" and len(scene.agent_bodies) == 1
@@ -160,6 +172,9 @@ class FclChecker(Checker):
 
     def _collides_now(self) -> bool:
         req, collide, Result = self._request, fcl.collide, fcl.CollisionResult
+        for o1, o2 in self._self:
+            if collide(o1, o2, req, Result()):
+                return True
         for _, obj, mgr, direct in self._queries:
             for w in direct:
                 if collide(obj, w, req, Result()):
@@ -179,7 +194,7 @@ class FclChecker(Checker):
 
     def _collision_free(self, qs: np.ndarray) -> np.ndarray:
         out = np.empty(len(qs), dtype=bool)
-        if not self._queries:
+        if not self._queries and not self._self:
             out[:] = True
             return out
         if self._rigid:
@@ -212,7 +227,7 @@ class FclChecker(Checker):
             if not inb[i]:
                 k = i
                 break
-            if not self._queries:
+            if not self._queries and not self._self:
                 continue
             if self._rigid:
                 for j, obj in enumerate(objs):
@@ -227,7 +242,7 @@ class FclChecker(Checker):
         return k
 
     def _collision_free_one(self, q: np.ndarray) -> bool:
-        if not self._queries:
+        if not self._queries and not self._self:
             return True
         self._pose_from_kinematics(q)  # one mj_kinematics beats the vectorised path for one state
         return not self._collides_now()
@@ -237,6 +252,8 @@ class FclChecker(Checker):
         d.qpos[self.adr] = q
         mujoco.mj_kinematics(self.model, d)
         for a, obj, *_ in self._queries:
+            self._place(obj, d.geom_xpos[a], d.geom_xmat[a])
+        for a, obj in self._posed_extra:
             self._place(obj, d.geom_xpos[a], d.geom_xmat[a])
 
     def _set_pose(self, q: np.ndarray) -> None:
@@ -268,10 +285,20 @@ class FclChecker(Checker):
                         nn = np.linalg.norm(n)
                         out.append(Contact(max(0.0, float(c.penetration_depth)), n / nn if nn > 0 else n,
                                            np.asarray(c.pos, float), a, w))
+        for (a, b), (o1, o2) in zip(self.self_pairs or (), self._self):
+            res = fcl.CollisionResult()
+            if fcl.collide(o1, o2, req, res):
+                for c in res.contacts:
+                    n = -np.asarray(c.normal, float)
+                    nn = np.linalg.norm(n)
+                    out.append(Contact(max(0.0, float(c.penetration_depth)), n / nn if nn > 0 else n,
+                                       np.asarray(c.pos, float), a, b))
         return out
 
     def distance(self, q) -> float:
-        """Smallest agent-world distance at ``q`` over the tested pairs (0 when in contact)."""
+        """Smallest agent-world distance at ``q`` over the tested pairs (0 when in contact), and
+        half of each tested self pair's (two agent points approach at up to twice the lever:
+        ``validity.distance``)."""
         return float(self.distances(np.asarray(q, float)[None])[0])
 
     def distances(self, qs, cap=None) -> np.ndarray:
@@ -281,7 +308,7 @@ class FclChecker(Checker):
         there) and unused: FCL measures the whole distance."""
         qs = np.asarray(qs, dtype=np.float64).reshape(-1, self.space.dim)
         out = np.full(len(qs), np.inf)
-        if not self._queries:
+        if not self._queries and not self._self:
             return out
         req, dist, Result = fcl.DistanceRequest(), fcl.distance, fcl.DistanceResult
         pairs = [(obj, [self.world_objects[w] for w in self.partners[a]]) for a, obj, *_ in self._queries]
@@ -294,5 +321,6 @@ class FclChecker(Checker):
                     obj.setTranslation(pos[i, k])
             else:
                 self._pose_from_kinematics(qs[i])
-            out[i] = min(dist(obj, w, req, Result()) for obj, ws in pairs for w in ws)
+            out[i] = min([dist(obj, w, req, Result()) for obj, ws in pairs for w in ws]
+                         + [0.5 * dist(o1, o2, req, Result()) for o1, o2 in self._self])
         return np.maximum(out, 0.0)

@@ -48,9 +48,10 @@ class Contact:
     world_geom: int
 
 
-def _capsules_as_cylinder_and_spheres(scene) -> mujoco.MjModel:
+def _capsules_as_cylinder_and_spheres(scene, excludes=()) -> mujoco.MjModel:
     """The scene's model with every capsule replaced by the same shape built from a cylinder and
-    two end spheres (an exact union).
+    two end spheres (an exact union), and an ``<exclude>`` for each body pair of ``excludes``
+    (ids: the allowed-collision matrix's pairs, so mj_collision itself never reports them).
 
     Why: MuJoCo 4.0.1's capsule-box collider misses a capsule that pierces a thin box with both
     ends sticking out (no contact, positive distance); sphere-box and the general convex
@@ -60,12 +61,26 @@ def _capsules_as_cylinder_and_spheres(scene) -> mujoco.MjModel:
     capsules = [g for g in range(src.ngeom) if int(src.geom_type[g]) == int(mujoco.mjtGeom.mjGEOM_CAPSULE)]
     paired = set(src.pair_geom1.tolist()) | set(src.pair_geom2.tolist())
     capsules = [g for g in capsules if g not in paired]
-    if not capsules:
+    if not capsules and not excludes:
         return copy.copy(src)  # the scene's own model (its filters are rewritten on the copy)
     spec = scene.spec()
     geoms = list(spec.geoms)
+    bodies = list(spec.bodies)
     if len(geoms) != src.ngeom or any(int(geoms[g].type) != int(mujoco.mjtGeom.mjGEOM_CAPSULE) for g in capsules):
-        return copy.copy(src)  # cannot match spec to model: keep it as is
+        capsules = []  # cannot match spec to model: keep them as they are
+    names = []  # the excluded bodies by name (the compiler may fuse static bodies: ids differ)
+    for pair in excludes:
+        two = []
+        for b in pair:
+            name = src.body(b).name
+            if not name:
+                if len(bodies) != src.nbody:
+                    raise ValueError(f"body #{b} has no name: cannot exclude it for the allowed-collision matrix")
+                name = bodies[b].name = f"pathmod_body_{b}"
+            two.append(name)
+        names.append(two)
+    if not capsules and not excludes:
+        return copy.copy(src)
     from ..space import quat_to_matrix
     for g in capsules:
         gs = geoms[g]
@@ -81,7 +96,13 @@ def _capsules_as_cylinder_and_spheres(scene) -> mujoco.MjModel:
             gs.parent.add_geom(type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[r, 0, 0], pos=pos + sign * h * axis,
                                contype=int(src.geom_contype[g]), conaffinity=int(src.geom_conaffinity[g]),
                                group=int(src.geom_group[g]))
-    return spec.compile()
+    for n1, n2 in names:
+        e = spec.add_exclude()
+        e.bodyname1, e.bodyname2 = n1, n2
+    m = spec.compile()
+    if m.nbody != src.nbody or any(m.body(b).name != src.body(b).name for pair in excludes for b in pair):
+        raise ValueError("the collision model's bodies do not match the scene's")
+    return m
 
 
 def _refresh_body_filters(m: mujoco.MjModel) -> None:
@@ -101,22 +122,32 @@ def _refresh_body_filters(m: mujoco.MjModel) -> None:
 
 
 def collision_model(scene) -> mujoco.MjModel:
-    """A copy of the scene's model whose filters only let agent-world pairs collide."""
-    m = _capsules_as_cylinder_and_spheres(scene)
+    """A copy of the scene's model whose filters only let agent-world pairs and the agent's
+    tested self pairs collide, with everything outside the space at the reference pose."""
+    from .pairs import body_pair, self_pairs
+    allowed = scene.self_allowed  # None: self pairs not tested
+    excludes = ()
+    if allowed:  # only the allowed pairs MuJoCo would otherwise test need an <exclude>
+        src = scene.model
+        excludes = sorted({body_pair(src, a, b) for a, b in self_pairs(src, scene.agent_geoms)} & allowed)
+    m = _capsules_as_cylinder_and_spheres(scene, excludes)
     if np.any(m.geom_contype >= 1 << 16) or np.any(m.geom_conaffinity >= 1 << 16):
         raise ValueError("contype/conaffinity above 16 bits are not supported")
     # bodies keep their ids in the copy; geoms may not (split capsules), so go by body
     agent = np.isin(m.geom_bodyid, scene.agent_bodies)
     ct, ca = m.geom_contype.copy(), m.geom_conaffinity.copy()
-    m.geom_contype[:] = np.where(agent, ct << 16, ct)
+    # agent-world pairs match through the high bits only; agent-agent ones, when tested, through
+    # the original low bits (an agent keeps its contype there too); world-world never match
+    m.geom_contype[:] = np.where(agent, (ct << 16) | (ct if allowed is not None else 0), ct)
     m.geom_conaffinity[:] = np.where(agent, ca, ca << 16)
     _refresh_body_filters(m)
     m.geom_margin[:] = 0.0
     m.geom_gap[:] = 0.0
-    # explicit <pair>s bypass the bit filters: keep only agent-world ones
+    m.qpos0[:] = scene.reference_qpos  # every MjData made from it starts there (world at the pose)
+    # explicit <pair>s bypass the bit filters: keep agent-world ones and the tested self ones
     for p in range(m.npair):
         g1, g2 = m.pair_geom1[p], m.pair_geom2[p]
-        if agent[g1] == agent[g2]:
+        if agent[g1] == agent[g2] and (not agent[g1] or allowed is None or body_pair(m, g1, g2) in allowed):
             m.pair_geom1[p] = m.pair_geom2[p] = g1  # a geom never collides with itself
         m.pair_margin[p] = 0.0
         m.pair_gap[p] = 0.0
@@ -128,7 +159,7 @@ def collision_model(scene) -> mujoco.MjModel:
 class MujocoChecker(Checker):
     name = "mujoco"
     supports_contacts = True
-    contacts_from_model = True  # collision_model() keeps only agent-world pairs
+    contacts_from_model = True  # collision_model() keeps only agent-world and tested self pairs
     #: ``distance``/``distances``: MuJoCo's signed distance (``validity.distance``); an instance
     #: whose pairs include one that gives no lower bound sets this False (``distance_doubt`` says why)
     supports_distance = True
@@ -152,6 +183,10 @@ class MujocoChecker(Checker):
         # geom ids of the collision copy (capsules may have been split), not of scene.model
         self._agent_flags = np.isin(self.model.geom_bodyid, scene.agent_bodies).astype(np.uint8)
         self.agent_geoms = set(np.flatnonzero(self._agent_flags).tolist())
+        from .pairs import self_pairs
+        #: agent-agent geom pairs tested (the collision model's ids); None: self-collision off
+        self.self_pairs = (None if scene.self_allowed is None
+                           else self_pairs(self.model, self.agent_geoms, scene.self_allowed))
         self.nthread = nthread if nthread is not None else (os.cpu_count() or 1)
         self.batch_size = batch_size
         self._batch = None
@@ -163,10 +198,11 @@ class MujocoChecker(Checker):
             distmax = float(np.linalg.norm(hi - lo))
         #: the pairs distances are measured over, and the cap (``distmax``; default: the world's
         #: diagonal): a capped distance is a lower bound only
-        self.distance_model = AgentWorldDistance(self.model, self.agent_geoms, distmax)
+        self.distance_model = AgentWorldDistance(self.model, self.agent_geoms, distmax, self_pairs=self.self_pairs)
         self.distance_doubt = self.distance_model.doubt
         from .cloop import pair_plan
-        plan = self._cloop.plan if self._cloop is not None else pair_plan(self.model, self.agent_geoms)
+        plan = self._cloop.plan if self._cloop is not None else pair_plan(self.model, self.agent_geoms,
+                                                                          self.self_pairs)
         if plan is None:  # mj_collision alone decides contacts: what they are is not pairwise distance
             self.distance_doubt = "the model's collision options (flexes, overrides, sleeping) are not pairwise"
         if self.distance_doubt:
@@ -181,7 +217,8 @@ class MujocoChecker(Checker):
         if engine in ("auto", "c"):
             from .cloop import CLoop, pair_plan
             try:
-                self._cloop = CLoop(self.model, self.adr, self.nthread, pair_plan(self.model, self.agent_geoms),
+                self._cloop = CLoop(self.model, self.adr, self.nthread,
+                                    pair_plan(self.model, self.agent_geoms, self.self_pairs),
                                     self.space.low, self.space.high, self.space.kind)
                 return "c"
             except OSError:
