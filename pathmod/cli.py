@@ -42,8 +42,12 @@ DEFAULT_MAX_CHECKS = 2e7
 def add_scene_args(p: argparse.ArgumentParser, checker: bool = True) -> None:
     p.add_argument("scene", help="built-in scene name (see `pathmod scenes`), an MJCF (.xml) or URDF (.urdf) "
                    "file, or an OMPL.app .cfg")
-    p.add_argument("--agent", help="name of the moving body (default: the only body with a free joint, else the "
-                   "only topmost jointed body, as for a fixed-base arm)")
+    p.add_argument("--agent", action="append", metavar="BODY",
+                   help="the moving body; repeat it for several (their joints, in model order, make one space; "
+                   "pairs between them are self pairs). Default: the only movable part (a free body or a "
+                   "fixed-base arm's topmost jointed body); with several, the command lists them")
+    p.add_argument("--joints", metavar="NAME,...", help="only these joints of the agent(s) move (a planning "
+                   "group); the others stay at the reference pose")
     p.add_argument("--no-self-collision", action="store_true",
                    help="do not test the agent's self pairs (a jointed robot's links against each other)")
     p.add_argument("--srdf", metavar="FILE", help="allow the <disable_collisions> pairs of this SRDF to touch")
@@ -65,13 +69,42 @@ def open_scene(args):
     return load_scene(args.scene, agent=getattr(args, "agent", None),
                       self_collision=False if getattr(args, "no_self_collision", False) else None,
                       srdf=getattr(args, "srdf", None), allow_pairs=tuple(map(tuple, getattr(args, "allow_pair", []) or [])),
-                      keyframe=getattr(args, "keyframe", None))
+                      keyframe=getattr(args, "keyframe", None),
+                      joints=tuple(j for j in (getattr(args, "joints", None) or "").split(",") if j))
+
+
+def with_path_reference(scene, path, args):
+    """The scene at the reference pose ``path``'s metadata carries (``reference``: written by
+    ``pathmod repair``), unless --keyframe says otherwise (docs/path-format.md)."""
+    ref = path.metadata.get("reference") if isinstance(path.metadata, dict) else None
+    if getattr(args, "keyframe", None) is not None or not isinstance(ref, dict) or "qpos" not in ref:
+        return scene
+    import dataclasses
+    label = f"from the path file ({ref.get('pose', 'given')})"
+    try:
+        if np.array_equal(np.asarray(ref["qpos"], float), scene.reference_qpos):
+            return scene  # the pose the scene has anyway
+        return dataclasses.replace(scene, reference=np.asarray(ref["qpos"], float), reference_label=label)
+    except (TypeError, ValueError) as e:
+        raise CliError(f"the path file's reference pose does not fit the scene: {e}") from None
+
+
+def path_metadata(scene) -> dict:
+    """What ``pathmod repair`` records about the scene in the path it writes: the agents, the
+    planning group and the reference pose (so ``check`` of that file uses the same pose)."""
+    label = scene.reference_text.removeprefix("reference pose: ")
+    out = {"agents": list(scene.agents), "reference": {"pose": label, "qpos": scene.reference_qpos.tolist()}}
+    if scene.joints:
+        out["joints"] = list(scene.joints)
+    return out
 
 
 def scene_lines(scene) -> list[str]:
     """What ``check`` and ``repair`` say about the scene before they start: the reference pose
     (jointed agents, or a model with keyframes) and the self pairs (docs/validity.md)."""
     out = []
+    if scene.agent_from == "default" or len(scene.agents) > 1 or scene.joints:
+        out.append(scene.agent_text)
     if scene.space.kind == "joints" or scene.model.nkey:
         out.append(scene.reference_text)
     line = scene.self_collision_text()
@@ -226,6 +259,7 @@ def guard(args, expected: int):
 def cmd_check(args) -> int:
     scene = open_scene(args)
     path = load_path(args.path, scene.space)
+    scene = with_path_reference(scene, path, args)
     scene = scene.covering(path.states)  # as repair does: the path may define the workspace
     checker = open_checker(scene, args)
     out = sys.stderr if args.json else sys.stdout
@@ -236,6 +270,11 @@ def cmd_check(args) -> int:
         if bar is not None:
             bar.watch(checker)
         m = evaluate(path, checker, scene.start, scene.goal)
+    from .ends import end_problems
+    problems = end_problems(scene, checker, *((scene.start, scene.goal) if scene.start is not None
+                                              else (path.states[0], path.states[-1]) if len(path) else (None, None)))
+    for line in problems:
+        print(line, file=out)
     if args.json:
         print(json.dumps(m.as_dict()))
     else:
@@ -248,6 +287,7 @@ def cmd_repair(args) -> int:
     from .repair import repair
     scene = open_scene(args)
     path = load_path(args.input, scene.space)
+    scene = with_path_reference(scene, path, args)
     scene = scene.covering(path.states)  # the checker repair() will use: the progress bar watches it
     checker = open_checker(scene, args)
     settings = settings_from_args(args)
@@ -258,6 +298,20 @@ def cmd_repair(args) -> int:
     expected = fine + expected_checks(scene.space, path.states, checker.resolution)
     print(rule_text(scene, checker, path.states, args.resolution is not None, expected,
                     "checks to evaluate this path (at it and 4x finer; the repair's search adds to that)"), flush=True)
+    start = scene.start if args.query == "scene" else None
+    goal = scene.goal if args.query == "scene" else None
+    if len(path) and start is None:
+        start, goal = path.states[0], path.states[-1]
+    from .ends import end_problems
+    problems = end_problems(scene, checker, start, goal)
+    if problems:  # no repair can move an end: refuse at once, saying which and why
+        before = evaluate(path, checker, start, goal)
+        print(metrics_table({"before": before}))
+        print(f"result: NOT ACCEPTED{verdict_caveat(scene)}: {'; '.join(problems)} (nothing written)")
+        if args.json:
+            with open(args.json, "w") as f:
+                json.dump({"accepted": False, "reasons": problems, "before": before.as_dict()}, f, indent=1)
+        return 1
     with guard(args, expected) as bar:
         if bar is not None:
             bar.watch(checker)
@@ -267,7 +321,8 @@ def cmd_repair(args) -> int:
         except ValueError as e:
             raise CliError(str(e)) from None
         ran = checker.stats.states - c0
-    report.path.metadata.update({"scene": scene.name, "repaired_by": list(settings.strategies), "seed": args.seed})
+    report.path.metadata.update({"scene": scene.name, "repaired_by": list(settings.strategies), "seed": args.seed,
+                                 **path_metadata(scene)})
     report.path.save(args.output)
     summary = report.summary(scene)
     if args.json:

@@ -226,7 +226,7 @@ class Feedback:
         self._se3 = self.space.kind == "se3"
         agent_bodies = set(scene.agent_bodies.tolist())
         dofs = []
-        for j in range(m.njnt):
+        for j in scene.joint_ids:  # the space's joints, in its order (several agents: one space)
             if m.jnt_bodyid[j] in agent_bodies:
                 n = 6 if int(m.jnt_type[j]) == int(mujoco.mjtJoint.mjJNT_FREE) else 1
                 dofs.extend(range(m.jnt_dofadr[j], m.jnt_dofadr[j] + n))

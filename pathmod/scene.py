@@ -93,33 +93,72 @@ class Scene:
     allow_pairs: tuple = ()
     #: the reference pose: a keyframe's name or index; None: the model's first keyframe, else qpos0
     keyframe: object = None
+    #: every agent body (``--agent`` repeated), ``agent`` first: their joints, in model order,
+    #: make one space, and pairs between them are self pairs; () : ``agent`` alone
+    agents: tuple = ()
+    #: a planning group: only these joints of the agents (``--joints``); (): all of them
+    joints: tuple = ()
+    #: how the agent was chosen: "given", "mjcf" (pathmod_agent) or "default" (the only candidate)
+    agent_from: str = "given"
+    #: an explicit reference pose (a full qpos, e.g. from a path file's metadata) and what it was;
+    #: None: ``keyframe``'s rule
+    reference: object = None
+    reference_label: str = "given"
 
     def __post_init__(self):
         m = self.model
         self.allow_pairs = tuple(tuple(p) for p in self.allow_pairs)
         self._reference()  # a bad --keyframe is an error before anything else
-        try:
-            self.agent_body = m.body(self.agent).id
-        except KeyError:
-            raise SceneError(f"scene {self.name!r} has no body named {self.agent!r}") from None
-        if self.agent_body == 0:
-            raise SceneError("the agent cannot be the world body")
-        # the agent: its body and every descendant
-        bodies = {self.agent_body}
+        names = tuple(self.agents) or (self.agent,)
+        if self.agent not in names:
+            names = (self.agent,) + names
+        if len(set(names)) != len(names):
+            raise SceneError(f"an agent is named twice: {', '.join(names)}")
+        self.agent, self.agents = names[0], names
+        roots = []
+        for a in names:
+            try:
+                b = m.body(a).id
+            except KeyError:
+                raise SceneError(f"scene {self.name!r} has no body named {a!r}") from None
+            if b == 0:
+                raise SceneError("the agent cannot be the world body")
+            roots.append(b)
+        self.agent_body = roots[0]
+        self.agent_roots = np.array(roots)
+        # the agent: each named body and every descendant
+        bodies = set(roots)
         for b in range(m.nbody):
             p = b
             while p > 0 and p not in bodies:
                 p = m.body_parentid[p]
             if p in bodies:
                 bodies.add(b)
+        for a, b in zip(names, roots):  # one agent inside another would move twice
+            p = int(m.body_parentid[b])
+            while p > 0:
+                if p in roots:
+                    raise SceneError(f"agent {a!r} is inside agent {m.body(p).name!r}: name only the outer one")
+                p = int(m.body_parentid[p])
         self.agent_bodies = np.array(sorted(bodies))
         self.agent_geoms = np.flatnonzero(np.isin(m.geom_bodyid, self.agent_bodies))
         if len(self.agent_geoms) == 0:
             raise SceneError(f"agent {self.agent!r} has no geoms to collide with")
-        joints = [j for j in range(m.njnt) if m.jnt_bodyid[j] in bodies]
+        joints = [j for j in range(m.njnt) if m.jnt_bodyid[j] in bodies]  # model order
+        if self.joints:  # a planning group: the other joints stay at the reference pose
+            self.joints = tuple(self.joints)
+            known = {m.joint(j).name: j for j in joints}
+            bad = [n for n in self.joints if n not in known]
+            if bad:
+                raise SceneError(f"--joints: {bad[0]!r} is not a joint of the agent (its joints: "
+                                 f"{', '.join(list(known)[:12])}{', ...' if len(known) > 12 else ''})")
+            joints = [j for j in joints if m.joint(j).name in set(self.joints)]
         self.joint_ids = np.array(joints, dtype=int)
         if not joints:
             raise SceneError(f"agent {self.agent!r} has no joints: it cannot move")
+        if len(names) > 1 and any(int(m.jnt_type[j]) == int(mujoco.mjtJoint.mjJNT_FREE) for j in joints):
+            raise SceneError("several agents make one joint space: each must be jointed (hinge and slide joints), "
+                             "not a free body")
         types = [int(m.jnt_type[j]) for j in joints]
         J = mujoco.mjtJoint
         if types[0] == int(J.mjJNT_FREE) and len(joints) == 1:
@@ -155,7 +194,19 @@ class Scene:
             m = spec.copy().compile()  # the template stays uncompiled for checkers to copy
         except Exception as e:
             raise SceneError(f"cannot load MJCF {source or name}: {e}") from None
-        agent = agent or _custom_text(m, "pathmod_agent") or _default_agent(m)
+        if isinstance(agent, (list, tuple)):  # several agents (--agent repeated)
+            agent = tuple(agent)
+            if len(agent) > 1:
+                kw.setdefault("agents", agent)
+            agent = agent[0] if agent else None
+        if agent:
+            kw.setdefault("agent_from", "given")
+        elif _custom_text(m, "pathmod_agent"):
+            agent = _custom_text(m, "pathmod_agent")
+            kw.setdefault("agent_from", "mjcf")
+        else:
+            agent = _default_agent(m)
+            kw.setdefault("agent_from", "default")
         kw.setdefault("start", _custom_numeric(m, "pathmod_start"))
         kw.setdefault("goal", _custom_numeric(m, "pathmod_goal"))
         kw.setdefault("bounds", _custom_numeric(m, "pathmod_bounds"))
@@ -203,6 +254,11 @@ class Scene:
     # --- geometry facts --------------------------------------------------------------
     def _reference(self) -> tuple[np.ndarray, str]:
         m = self.model
+        if self.reference is not None:
+            r = np.asarray(self.reference, float)
+            if r.shape != (m.nq,) or not np.isfinite(r).all():
+                raise SceneError(f"the reference pose must be {m.nq} finite numbers (the model's qpos), got shape {r.shape}")
+            return r.copy(), self.reference_label
         k = self.keyframe
         if k is None:
             if m.nkey == 0:
@@ -229,6 +285,15 @@ class Scene:
         """The full qpos where everything outside the space stays: the keyframe (``keyframe``;
         default the model's first) or qpos0. A new array each time is not needed: do not write."""
         return self._reference()[0]
+
+    @property
+    def agent_text(self) -> str:
+        """``agent: fr3_link1 (the only movable part; 9 joints)``: which agent is used and why."""
+        names = ", ".join(self.agents)
+        dim = f"{self.space.dim}-D {'SE(3)' if self.space.kind == 'se3' else 'joint space'}"
+        why = {"default": "the only movable part", "mjcf": "the model's pathmod_agent"}.get(self.agent_from, "given")
+        group = f", joints {', '.join(self.joints)}" if self.joints else ""
+        return f"agent{'s' if len(self.agents) > 1 else ''}: {names} ({why}; {dim}{group})"
 
     @property
     def reference_text(self) -> str:
@@ -265,10 +330,15 @@ class Scene:
 
     @cached_property
     def bounding_radius(self) -> float:
-        """Largest distance from the agent's root frame to any point of its geoms."""
+        """Largest distance from the agent's root frame to any point of its geoms (several agents:
+        the largest of each from its own root)."""
         m, d = self.model, self._kinematics_at()
-        root = d.xpos[self.agent_body]
-        return float(max(np.linalg.norm(d.geom_xpos[g] - root) + m.geom_rbound[g] for g in self.agent_geoms))
+        best = 0.0
+        for r in self.agent_roots:
+            sub = [g for g in self.agent_geoms if _inside(m, int(m.geom_bodyid[g]), int(r))]
+            root = d.xpos[r]
+            best = max([best] + [float(np.linalg.norm(d.geom_xpos[g] - root) + m.geom_rbound[g]) for g in sub])
+        return best
 
     def world_aabb(self) -> tuple[np.ndarray, np.ndarray]:
         """Axis-aligned box around every finite world geom."""
@@ -378,22 +448,42 @@ def _default_checker(m: mujoco.MjModel) -> str:
     return "mujoco"
 
 
-def _default_agent(m: mujoco.MjModel) -> str:
-    """The only free body; without free bodies, the only topmost jointed body (a fixed-base arm)."""
-    free = [m.body(m.jnt_bodyid[j]).name for j in range(m.njnt) if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE]
-    if len(free) == 1:
-        return free[0]
-    if free:
-        raise SceneError(f"name the agent body with --agent: the model has {len(free)} free bodies")
+def _inside(m: mujoco.MjModel, b: int, root: int) -> bool:
+    while b > 0 and b != root:
+        b = int(m.body_parentid[b])
+    return b == root
+
+
+def agent_candidates(m: mujoco.MjModel) -> list[tuple[str, str]]:
+    """(body name, what moves it) of every part that could be the agent: each free body, and each
+    topmost jointed body without a free joint above it (a fixed-base arm)."""
+    J = mujoco.mjtJoint
+    out = []
     jointed = {int(m.jnt_bodyid[j]) for j in range(m.njnt)}
-    roots = []
     for b in sorted(jointed):
         p = int(m.body_parentid[b])
         while p > 0 and p not in jointed:
             p = int(m.body_parentid[p])
-        if p == 0:
-            roots.append(m.body(b).name or f"body #{b}")
-    if len(roots) != 1:
-        raise SceneError(f"name the agent body with --agent: the model has {len(roots)} movable parts"
-                         + (f" ({', '.join(roots[:6])})" if roots else ""))
-    return roots[0]
+        if p != 0:
+            continue
+        js = [j for j in range(m.njnt) if _inside(m, int(m.jnt_bodyid[j]), b)]
+        name = m.body(b).name or f"body #{b}"
+        if any(int(m.jnt_type[j]) == int(J.mjJNT_FREE) for j in js) and int(m.jnt_bodyid[js[0]]) == b:
+            out.append((name, "a free body, 7 coordinates"))
+        else:
+            n = sum(1 for j in js if int(m.jnt_type[j]) in (int(J.mjJNT_HINGE), int(J.mjJNT_SLIDE)))
+            out.append((name, f"{n} joint{'s' if n != 1 else ''}"))
+    return out
+
+
+def _default_agent(m: mujoco.MjModel) -> str:
+    """The only part that can move (a free body or a topmost jointed body); several: SceneError
+    listing them, so the user names one (or several) with --agent."""
+    cands = agent_candidates(m)
+    if len(cands) == 1:
+        return cands[0][0]
+    if not cands:
+        raise SceneError("the model has no body with joints: nothing can move")
+    listed = ", ".join(f"{n} ({what})" for n, what in cands[:8]) + (", ..." if len(cands) > 8 else "")
+    raise SceneError(f"name the agent with --agent (repeat it for several): the model has {len(cands)} "
+                     f"movable parts: {listed}")

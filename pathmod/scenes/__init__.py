@@ -198,17 +198,21 @@ _cache: dict[str, Scene] = {}
 
 
 #: Scene options ``load_scene`` passes on (docs/validity.md: self-collision; the reference pose)
-SCENE_OPTIONS = ("self_collision", "srdf", "allow_pairs", "keyframe")
+SCENE_OPTIONS = ("self_collision", "srdf", "allow_pairs", "keyframe", "joints")
 
 
 def load_scene(name: str, agent: str | None = None, **options) -> Scene:
     """A built-in scene by name, an MJCF file (``agent``: the moving body's name) or an OMPL.app
-    ``.cfg``. ``options``: ``Scene`` fields of ``SCENE_OPTIONS`` (``self_collision=False``,
-    ``srdf=FILE``, ``allow_pairs=[(body, body)]``, ``keyframe=NAME|INDEX``)."""
+    ``.cfg``. ``agent`` may be several names: their joints make one space (``Scene.agents``).
+    ``options``: ``Scene`` fields of ``SCENE_OPTIONS`` (``self_collision=False``, ``srdf=FILE``,
+    ``allow_pairs=[(body, body)]``, ``keyframe=NAME|INDEX``, ``joints=[name, ...]``)."""
+    if isinstance(agent, (list, tuple)):
+        agent = tuple(agent) if len(agent) > 1 else (agent[0] if agent else None)
     bad = set(options) - set(SCENE_OPTIONS)
     if bad:
         raise TypeError(f"load_scene() got unknown options {sorted(bad)}")
-    options = {k: v for k, v in options.items() if v is not None and v != () and v != []}
+    options = {k: (tuple(v) if isinstance(v, list) else v) for k, v in options.items()
+               if v is not None and v != () and v != []}
     scene = _load(name, agent)
     if options:
         import dataclasses

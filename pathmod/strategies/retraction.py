@@ -49,7 +49,7 @@ class Retractor:
         self.m, self.d = m, mujoco.MjData(m)
         bodies = set(int(b) for b in checker.scene.agent_bodies)
         dofs = []
-        for j in range(m.njnt):
+        for j in checker.scene.joint_ids:  # the space's joints (a planning group leaves others fixed)
             if int(m.jnt_bodyid[j]) in bodies:
                 nd = {0: 6, 1: 3, 2: 1, 3: 1}[int(m.jnt_type[j])]
                 dofs.extend(range(m.jnt_dofadr[j], m.jnt_dofadr[j] + nd))

@@ -107,6 +107,16 @@ class FclChecker(Checker):
         self.partners: dict[int, tuple[int, ...]] = {}
         # half-spaces have infinite bounding boxes, which crash FCL's AABB tree: test them pairwise
         unbounded = {w for w in self.world_objects if m.geom_type[w] == G.mjGEOM_PLANE}
+        # FCL's distance between a mesh (BVH) and a Halfspace crashes (python-fcl 0.7, seen with a
+        # Jaco over a plane floor): distances to a plane are taken to a 2 km box whose top face is
+        # the plane, the same distance anywhere within a kilometre of the geom's origin
+        self._distance_objects = dict(self.world_objects)
+        for w in unbounded:
+            R = self.data.geom_xmat[w].reshape(3, 3)
+            half = 1e3
+            obj = fcl.CollisionObject(fcl.Box(2 * half, 2 * half, 2 * half))
+            self._place(obj, self.data.geom_xpos[w] - half * R[:, 2], self.data.geom_xmat[w])
+            self._distance_objects[w] = obj
         for a in agent:
             partners = tuple(sorted(w for aa, w in pairs if aa == a))
             self.partners[a] = partners
@@ -311,7 +321,7 @@ class FclChecker(Checker):
         if not self._queries and not self._self:
             return out
         req, dist, Result = fcl.DistanceRequest(), fcl.distance, fcl.DistanceResult
-        pairs = [(obj, [self.world_objects[w] for w in self.partners[a]]) for a, obj, *_ in self._queries]
+        pairs = [(obj, [self._distance_objects[w] for w in self.partners[a]]) for a, obj, *_ in self._queries]
         if self._rigid:
             pos, quat = self._poses_rigid(qs)
         for i in range(len(qs)):
