@@ -123,7 +123,16 @@ def _refresh_body_filters(m: mujoco.MjModel) -> None:
 
 def collision_model(scene) -> mujoco.MjModel:
     """A copy of the scene's model whose filters only let agent-world pairs and the agent's
-    tested self pairs collide, with everything outside the space at the reference pose."""
+    tested self pairs collide, with everything outside the space at the reference pose. Built
+    once per scene (a spec compile when capsules are split or pairs excluded: 50 ms on the Jaco),
+    then copied (every checker owns its copy)."""
+    made = scene.__dict__.get("_collision_model")
+    if made is None:
+        made = scene.__dict__["_collision_model"] = _collision_model(scene)
+    return copy.copy(made)
+
+
+def _collision_model(scene) -> mujoco.MjModel:
     from .pairs import body_pair, self_pairs
     allowed = scene.self_allowed  # None: self pairs not tested
     excludes = ()
