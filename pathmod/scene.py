@@ -287,6 +287,15 @@ class Scene:
         return self._reference()[0]
 
     @property
+    def ref(self) -> str:
+        """The scene reference that loads this scene again (``scenes.scene_reference``): the name
+        and the options that made it, what a device announces and a repair request names."""
+        from .scenes import scene_reference
+        agents = self.agents if self.agent_from == "given" else None
+        return scene_reference(self.name, agents, joints=self.joints, keyframe=self.keyframe,
+                               self_collision=self.self_collision)
+
+    @property
     def agent_text(self) -> str:
         """``agent: fr3_link1 (the only movable part; 9 joints)``: which agent is used and why."""
         names = ", ".join(self.agents)

@@ -35,7 +35,8 @@ def cmd_teleop(args) -> int:
     from pathmod.realtime import RealtimeSettings
 
     from .teleop import teleop
-    scene = load_scene(args.scene)
+    scene = load_scene(args.scene, agent=args.agent, joints=tuple(j for j in (args.joints or "").split(",") if j),
+                       keyframe=args.keyframe, self_collision=False if args.no_self_collision else None)
     conf = config_from_args(args, default_connect=(DEFAULT_ROUTER,))
     # under a `pathmod secure` operator identity the router passes only its own devices, NAME.<...>
     ident = config_identity(conf)
@@ -232,7 +233,13 @@ def register(sub, serve_sub) -> None:
     import recorder.devices  # noqa: F401  (registers the built-in devices; imports no zenoh)
     p = sub.add_parser("teleop", help="drive the agent with a device and publish its samples over zenoh")
     p.add_argument("--device", required=True, choices=sorted(DEVICES), help="input device")
-    p.add_argument("--scene", required=True, help="scene the agent moves in")
+    p.add_argument("--scene", required=True, help="scene the agent moves in (a name, a file, or a scene reference "
+                   "NAME?agent=A,B&joints=...: docs/protocol.md)")
+    p.add_argument("--agent", action="append", metavar="BODY", help="the moving body; repeat it for several arms in "
+                   "one space (default: the scene's)")
+    p.add_argument("--joints", metavar="NAME,...", help="only these joints move (the rest stays at the reference pose)")
+    p.add_argument("--keyframe", metavar="NAME|INDEX", help="the reference pose (default: the first keyframe, else qpos0)")
+    p.add_argument("--no-self-collision", action="store_true", help="feedback ignores the agent's self pairs")
     p.add_argument("--device-id", help="id in key expressions (default: DEVICE-PID; under a `pathmod secure` "
                    "operator config: NAME.DEVICE-PID)")
     p.add_argument("--rate", type=float, help="sample rate in Hz (default: the device's: " + ", ".join(

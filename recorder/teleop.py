@@ -52,7 +52,7 @@ class DeviceChannel:
         # stream to it and ignores messages for this device id without it (docs/security.md)
         self.token = os.urandom(16)
         self.seq = 0
-        self.info = messages.device_info(device_id, device.scene.name, device.scene.space.describe(),
+        self.info = messages.device_info(device_id, device.scene.ref, device.scene.space.describe(),
                                          device.rate_hz, device.kind, device.operator,
                                          **{k: v for k, v in device.info().items() if k not in ("kind", "rate_hz", "operator")},
                                          run=self.run, pid=os.getpid(), feedback=self.feedback is not None)

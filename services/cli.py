@@ -171,7 +171,8 @@ def cmd_request(args) -> int:
 def _add_request(sub) -> None:
     from pathmod.cli import method_args
     p = sub.add_parser("request", help="repair a path on a repair service over zenoh (prints what `repair` prints)")
-    p.add_argument("scene", help="scene name known to the service (built-ins, or its --scene-dir)")
+    p.add_argument("scene", help="scene name known to the service (built-ins, or its --scene-dir), or a scene "
+                   "reference NAME?agent=A,B&joints=J1,J2&keyframe=K&self_collision=off (docs/protocol.md)")
     p.add_argument("input", help="path file (.npy or .msgpack)")
     p.add_argument("-o", "--output", required=True, help="where to write the repaired path (.npy or .msgpack)")
     p.add_argument("--query", choices=("scene", "path"), default="scene",

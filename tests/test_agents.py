@@ -86,6 +86,16 @@ def test_a_default_agent_is_printed(tmp_path, capsys):
     assert "agent: b_1 (the only movable part; 6-D joint space)" in capsys.readouterr().out
 
 
+def arm_arm_query(s):
+    """(valid start, a state with arm-arm contact only, valid goal, all such states)."""
+    c = s.checker("mujoco")
+    world_only = dataclasses.replace(s, self_collision=False).checker("mujoco")
+    Q = s.space.sample_uniform(np.random.default_rng(0), 4000)
+    v, vw = c.valid_batch(Q), world_only.valid_batch(Q)
+    bad = [q for q in Q[vw & ~v] if arm_arm(c, q)]
+    return Q[v][0], bad[0], Q[v][1], bad
+
+
 def test_two_arms_make_one_space_and_their_contact_is_repaired(rig_file):
     s = load_scene(rig_file, agent=list(ARMS))
     assert s.agents == ARMS and s.space.dim == 12
@@ -206,3 +216,45 @@ def test_a_goal_in_self_collision_is_refused_with_the_bodies_named(tmp_path, cap
     np.save(P, s.space.interpolate(bad, start, np.linspace(0, 1, 10)))
     assert main(["repair", fr3, str(P), "-o", str(out), "--checker", "mujoco", "--query", "path"]) == 1
     assert "start is outside the joint limits: fr3_joint4 = 0 (range -3.042 .. -0.1518)" in capsys.readouterr().out
+
+
+def test_a_scene_reference_carries_the_agents_over_the_wire(rig_file, tmp_path):
+    """``NAME?agent=A,B``: what a device announces and a repair request names; a repair service
+    with the rig in its scene directory repairs the 12-D path as the library does."""
+    import zenoh
+    from conftest import free_port
+    from services.client import RepairClient
+    from services.repair_service import RepairService, RepairServiceConfig
+    from services.net.zenoh_config import loopback_config
+    from pathmod.scenes import parse_reference
+    s = load_scene(rig_file, agent=list(ARMS), keyframe=None)
+    ref = s.ref
+    assert ref == "two_jacos?agent=left/b_1,right/b_1"
+    assert parse_reference(ref) == ("two_jacos", ARMS, {})
+    again = load_scene(os.path.join(os.path.dirname(rig_file), ref.replace("two_jacos", "two_jacos.xml", 1)))
+    assert again.space == s.space and again.ref == ref
+    group = load_scene(rig_file, agent=list(ARMS), joints=("left/joint_1", "right/joint_1"), self_collision=False)
+    assert group.ref == "two_jacos?agent=left/b_1,right/b_1&joints=left/joint_1,right/joint_1&self_collision=off"
+    scene_dir = tmp_path / "scenes"
+    scene_dir.mkdir()
+    # the MuJoCo checker on both sides (FCL on exact Jaco meshes is the slow default on arms)
+    (scene_dir / "two_jacos.xml").write_text(rig_xml('<custom><text name="pathmod_checker" data="mujoco"/></custom>'))
+    a, q, b, _ = arm_arm_query(s)
+    P = Path(np.concatenate([s.space.interpolate(a, q, np.linspace(0, 1, 40)),
+                             s.space.interpolate(q, b, np.linspace(0, 1, 40))[1:]]), s.space)
+    settings = make_settings(seed=1)
+    local = repair(s, P, settings, s.checker("mujoco"), query="path")
+    port = free_port()
+    cfg = RepairServiceConfig(service_id="t-arms", workers=1, scene_dir=str(scene_dir), default_time_budget=120,
+                              max_time_budget=120, log=lambda m: None)
+    with zenoh.open(loopback_config(port, listen=True)) as ss, zenoh.open(loopback_config(port)) as cs:
+        with RepairService(cfg, ss), RepairClient(cs) as client:
+            end = __import__("time").monotonic() + 20
+            while "t-arms" not in client.services(refresh=True):
+                assert __import__("time").monotonic() < end
+            r = client.repair(ref, P, settings, timeout=120, query="path")
+            assert r.accepted and r.path.states.shape[1] == 12
+            assert np.array_equal(r.path.states, local.path.states)
+            from services.client import RemoteError
+            with pytest.raises(RemoteError, match="left/b_1 \\(6 joints\\), right/b_1"):
+                client.repair("two_jacos", P, settings, timeout=60)

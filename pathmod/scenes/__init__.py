@@ -201,6 +201,50 @@ _cache: dict[str, Scene] = {}
 SCENE_OPTIONS = ("self_collision", "srdf", "allow_pairs", "keyframe", "joints")
 
 
+def scene_reference(name: str, agent=None, **options) -> str:
+    """A scene and its options as one string, what crosses the wire (a device's info, a repair
+    request's ``scene``): ``NAME`` alone, or ``NAME?agent=A,B&joints=J1,J2&keyframe=K&self_collision=off``
+    (docs/protocol.md). ``parse_reference`` reads it back; ``load_scene`` takes either."""
+    parts = []
+    agents = [agent] if isinstance(agent, str) else list(agent or ())
+    if agents:
+        parts.append("agent=" + ",".join(agents))
+    if options.get("joints"):
+        parts.append("joints=" + ",".join(options["joints"]))
+    if options.get("keyframe") is not None:
+        parts.append(f"keyframe={options['keyframe']}")
+    if options.get("self_collision") is False:
+        parts.append("self_collision=off")
+    for p in parts:
+        if any(c in p.split("=", 1)[1] for c in "?&="):
+            raise SceneError(f"a scene reference cannot carry {p!r}: names with ?, & or = are not supported")
+    return name + ("?" + "&".join(parts) if parts else "")
+
+
+def parse_reference(ref: str) -> tuple[str, tuple | None, dict]:
+    """(name, agents or None, options) of a ``scene_reference`` string; SceneError if malformed."""
+    name, sep, query = ref.partition("?")
+    agents, options = None, {}
+    if not sep:
+        return name, None, options
+    for item in query.split("&"):
+        key, eq, value = item.partition("=")
+        if not eq or not value:
+            raise SceneError(f"scene reference {ref!r}: expected KEY=VALUE, got {item!r}")
+        if key == "agent":
+            agents = tuple(value.split(","))
+        elif key == "joints":
+            options["joints"] = tuple(value.split(","))
+        elif key == "keyframe":
+            options["keyframe"] = value
+        elif key == "self_collision" and value in ("on", "off"):
+            options["self_collision"] = value == "on"
+        else:
+            raise SceneError(f"scene reference {ref!r}: unknown option {item!r} (agent, joints, keyframe, "
+                             "self_collision=on|off)")
+    return name, agents, options
+
+
 def load_scene(name: str, agent: str | None = None, **options) -> Scene:
     """A built-in scene by name, an MJCF file (``agent``: the moving body's name) or an OMPL.app
     ``.cfg``. ``agent`` may be several names: their joints make one space (``Scene.agents``).
@@ -208,6 +252,10 @@ def load_scene(name: str, agent: str | None = None, **options) -> Scene:
     ``allow_pairs=[(body, body)]``, ``keyframe=NAME|INDEX``, ``joints=[name, ...]``)."""
     if isinstance(agent, (list, tuple)):
         agent = tuple(agent) if len(agent) > 1 else (agent[0] if agent else None)
+    if "?" in name:  # a scene reference: its options, then the arguments' on top
+        name, ref_agents, ref_options = parse_reference(name)
+        agent = agent or ref_agents
+        options = {**ref_options, **{k: v for k, v in options.items() if v is not None}}
     bad = set(options) - set(SCENE_OPTIONS)
     if bad:
         raise TypeError(f"load_scene() got unknown options {sorted(bad)}")

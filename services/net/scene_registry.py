@@ -56,21 +56,27 @@ class SceneRegistry:
         return None
 
     def get(self, name: str) -> Scene:
-        """The scene called ``name``; UnknownScene if there is none (or the name is unsafe);
-        SceneError if its file does not load."""
-        if not isinstance(name, str) or not _NAME.match(name):
-            raise UnknownScene(f"invalid scene name {name!r}: scenes are named by one word of A-Z a-z 0-9 _ -")
+        """The scene called ``name`` (or a scene reference, ``NAME?agent=A,B&joints=...``:
+        ``pathmod.scenes.scene_reference``; the options name bodies, joints and keyframes of the
+        model, never a file); UnknownScene if there is none (or the name is unsafe); SceneError if
+        its file does not load or an option does not fit it."""
+        agents, options, base = None, {}, name
+        if isinstance(name, str) and "?" in name:
+            from pathmod.scenes import parse_reference
+            base, agents, options = parse_reference(name)
+        if not isinstance(base, str) or not _NAME.match(base):
+            raise UnknownScene(f"invalid scene name {base!r}: scenes are named by one word of A-Z a-z 0-9 _ -")
         with self._lock:
             if name in self._cache:
                 return self._cache[name]
         from pathmod.scenes import BUILTIN, load_scene
-        if name in BUILTIN:
-            scene = load_scene(name)
+        if base in BUILTIN:
+            scene = load_scene(base, agent=agents, **options)
         else:
-            f = self._file(name)
+            f = self._file(base)
             if f is None:
-                raise UnknownScene(f"unknown scene {name!r} (this service has: {', '.join(self.names())})")
-            scene = load_scene(f)
+                raise UnknownScene(f"unknown scene {base!r} (this service has: {', '.join(self.names())})")
+            scene = load_scene(f, agent=agents, **options)
         with self._lock:
             self._cache[name] = scene
         return scene
