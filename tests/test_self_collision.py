@@ -113,6 +113,10 @@ def test_self_collision_found_and_repaired_on_the_fr3():
     assert report.before.colliding_nodes > 0
     assert report.accepted and report.after.colliding_nodes == 0
     assert recheck(scene, report.path, c.resolution) == 0
+    # the sweep certificate ran on it, self pairs included (at half their distance), and left
+    # no edge uncertified
+    assert c.supports_distance and report.path.metadata.get("sweep", {}).get("left", 0) == 0
+    assert "unproven" not in report.path.metadata.get("sweep", {})
     # without self-collision the same path passes where it goes through the arm: the
     # independent check catches that one
     off = dataclasses.replace(scene, self_collision=False)

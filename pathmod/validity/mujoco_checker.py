@@ -1,11 +1,16 @@
 """MuJoCo validity checker: ``mj_kinematics`` + ``mj_collision`` on the scene's own model.
 
 The checker works on a private copy of the model whose collision filters are rewritten so that
-MuJoCo itself generates only agent-world contacts, which makes "any contact" mean "invalid":
+MuJoCo itself generates only agent-world contacts and the agent's tested self pairs, which makes
+"any contact" mean "invalid":
 
 - original contype/conaffinity bits are kept in the low 16 bits for world geoms and moved to the
   high 16 bits on one side for agent geoms, so agent-world pairs collide exactly when the
-  original bits say so, while world-world and agent-agent pairs can never match;
+  original bits say so, while world-world pairs can never match; an agent geom keeps its
+  contype in the low bits too when self pairs are tested, so agent-agent pairs match as the
+  original bits say, and the allowed-collision matrix's body pairs are ``<exclude>``d
+  (``validity.acm``; docs/validity.md, "Self-collision");
+- everything outside the space stands at the scene's reference pose (the model's ``qpos0``);
 - margins and gaps are zeroed so a contact means touching or penetrating, not "near".
 
 Batches of configurations go through one of three engines, all giving identical answers (the
