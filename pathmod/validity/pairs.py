@@ -74,13 +74,10 @@ def self_pairs(m: mujoco.MjModel, agent_geoms, allowed_bodies=frozenset()) -> li
 def allowed_pairs(m: mujoco.MjModel, agent_geoms, world_geoms) -> set[tuple[int, int]]:
     """(agent geom, world geom) pairs that ``mj_collision`` would test (see module docstring)."""
     pairs: set[tuple[int, int]] = set()
-    if m.opt.disableflags & (mujoco.mjtDisableBit.mjDSBL_CONTACT | mujoco.mjtDisableBit.mjDSBL_CONSTRAINT):
+    f = _filters(m)
+    if f is None:
         return pairs
-    filterparent = not (m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_FILTERPARENT)
-    excluded = set()
-    for sig in m.exclude_signature:
-        b1, b2 = int(sig) >> 16, int(sig) & 0xFFFF
-        excluded.add((b1, b2)); excluded.add((b2, b1))
+    filterparent, excluded = f
     ct, ca = m.geom_contype, m.geom_conaffinity
     weld = m.body_weldid
     for a in agent_geoms:
