@@ -43,11 +43,16 @@ def why_invalid(scene, checker, q) -> str | None:
 
 def end_problems(scene, checker, start, goal) -> list[str]:
     """``["start is in collision: ...", "goal is outside the joint limits: ..."]`` for the query
-    ends that are invalid (an end that is None is not checked)."""
+    ends that are invalid (an end that is None is not checked). A diagnosis, not part of the
+    path's check: ``checker.stats`` is left as it was."""
     out = []
-    for name, q in (("start", start), ("goal", goal)):
-        if q is not None:
-            why = why_invalid(scene, checker, q)
-            if why:
-                out.append(f"{name} is {why}")
+    states = checker.stats.states
+    try:
+        for name, q in (("start", start), ("goal", goal)):
+            if q is not None:
+                why = why_invalid(scene, checker, q)
+                if why:
+                    out.append(f"{name} is {why}")
+    finally:
+        checker.stats.states = states
     return out
