@@ -258,3 +258,21 @@ def test_a_scene_reference_carries_the_agents_over_the_wire(rig_file, tmp_path):
             from services.client import RemoteError
             with pytest.raises(RemoteError, match="left/b_1 \\(6 joints\\), right/b_1"):
                 client.repair("two_jacos", P, settings, timeout=60)
+
+
+def test_a_device_drives_the_two_arm_space(rig_file):
+    """The scripted operator on the 12-D space of both arms: 12-D samples, announced as the
+    scene's reference (what the recorder and the repair service load), its feedback proxy valid
+    for the checker that sees arm-arm contact."""
+    from recorder.devices import make_device
+    from pathmod.feedback import Feedback
+    s = load_scene(rig_file, agent=list(ARMS))
+    a, q, b, _ = arm_arm_query(s)
+    scene = dataclasses.replace(s, start=a, goal=b)
+    dev = make_device("scripted", scene, seed=1, duration=0.5).open()
+    assert dev.scene.ref == "two_jacos?agent=left/b_1,right/b_1"
+    cmds = [dev.read() for _ in range(50)]
+    assert all(np.shape(c.q) == (12,) for c in cmds)
+    fb, checker = Feedback(scene, start=a), scene.checker("mujoco")
+    for c in cmds:
+        assert checker.is_valid(fb.step(c.q).proxy)
