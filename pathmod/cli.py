@@ -187,6 +187,8 @@ def repair_report_text(summary, checks: int | None = None, caveat: str = "") -> 
         out.append(f"smoothness {f(q['before']['smoothness'])} -> {f(q['after']['smoothness'])}, "
                    f"clearance (min over nodes) {f(q['before']['clearance_min'])} -> {f(q['after']['clearance_min'])}")
     budget = [r for r in summary.reasons if r.startswith("time budget")]
+    if not summary.accepted and not summary.attempts and summary.reasons:  # refused before any search
+        budget = ["; ".join(summary.reasons)]
     out.append(f"result: {'ACCEPTED' if summary.accepted else 'NOT ACCEPTED'}{caveat}"
                f"{': ' + budget[0] if budget and not summary.accepted else ''}"
                f" in {summary.seconds * 1000:.1f} ms, " + (

@@ -145,6 +145,13 @@ def repair(scene, path: Path, settings: ModifierSettings | None = None, checker=
     c0, prior = checker.stats.states, {}
     before = evaluate(path, checker, start, goal, keep=prior)
     before_checks = checker.stats.states - c0
+    from .ends import end_problems
+    problems = end_problems(scene, checker, start, goal)
+    if problems:  # no repair moves a query end: refused at once, the reason says which and why
+        from .modifier import ModifyResult
+        from .parts import Verdict
+        return RepairReport(before, ModifyResult(path, False, [], None, [], Verdict(False, problems, before, None),
+                                                 0, 0, 0.0), path, before_checks)
     # ends within the tolerance of the query become exact, by a motion checked like any edge
     joined = join_query(path, start, goal, end_tolerance(scene.space, checker.resolution))
     if joined is not path and len(path):

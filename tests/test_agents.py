@@ -210,6 +210,12 @@ def test_a_goal_in_self_collision_is_refused_with_the_bodies_named(tmp_path, cap
     # both named bodies are the arm's own links
     a, b = line.split("goal is in collision: ")[1].split(";")[0].split(" (")[0].split(" touches ")
     assert {a, b} <= {s.model.body(i).name for i in s.agent_bodies}
+    # the library (what the repair service runs) refuses it the same way, without a search
+    from pathmod.path import load_path
+    r = repair(s, load_path(str(P), s.space), make_settings(seed=1), c, query="path")
+    assert not r.accepted and r.result.checks == 0 and r.result.verdict.reasons[0].startswith("goal is in collision: fr3_")
+    from pathmod.cli import repair_report_text
+    assert "result: NOT ACCEPTED: goal is in collision: fr3_" in repair_report_text(r.summary())
     # a start outside the joint limits, the same way
     bad = start.copy()
     bad[3] = 0.0  # fr3_joint4's range ends at -0.15
