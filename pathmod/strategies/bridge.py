@@ -406,6 +406,9 @@ class Bridge(Strategy):
             lv.done = True
         finally:
             lv.planner.spent += time.monotonic() - t0
+        if nodes is None and ctx.expired():  # cut by the modifier's deadline: stopped, not failed
+            lv.done, lv.paused = False, lv.samples
+            return None
         if nodes is None:
             return None
         deadline = ctx.deadline_within(p.time_limit)
