@@ -110,3 +110,16 @@ def test_scalar_distance_is_distance_many_bit_for_bit(space):
     assert space.distance(A[0].tolist(), B[0]) == space.distance_many(A[:1], B[:1])[0]
     with pytest.raises(ValueError):
         space.distance(np.zeros(space.dim + 1), B[0])
+
+
+def test_cross3_is_numpys_cross_bit_for_bit():
+    """``space.cross3`` (the FCL checker's poses, the retractor's contact rows) gives
+    ``np.cross``'s values exactly, broadcast as the callers broadcast, over magnitudes from 1e-8
+    to 1e8."""
+    from pathmod.space import cross3
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(20000, 3)) * 10.0 ** rng.integers(-8, 8, size=(20000, 1))
+    y = rng.normal(size=(20000, 3))
+    assert np.array_equal(cross3(x, y), np.cross(x, y))
+    u, lp = rng.normal(size=(50, 1, 3)), rng.normal(size=(1, 4, 3))
+    assert np.array_equal(cross3(u, lp), np.cross(u, lp)) and cross3(u, lp).shape == (50, 4, 3)

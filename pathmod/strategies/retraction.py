@@ -24,7 +24,7 @@ import mujoco
 import numpy as np
 
 from ..parts import Context, Segment, SegmentOutcome, Strategy, param, register
-from ..space import quat_from_rotvec, quat_mul, quat_normalize
+from ..space import cross3, quat_from_rotvec, quat_mul, quat_normalize
 from ..standard_parts import anchors
 from ..search_checks import SPARSE_FACTOR
 from ..validity.motion import STRICT_FACTOR, fine_resolution, motion_valid
@@ -191,7 +191,7 @@ class Retractor:
         owner = np.repeat(np.arange(len(ks)), counts)
         # a free joint moves a point p at v + R w x (p - anchor) (v world, w body frame): the
         # row of the contact normal n is [n, R^T ((p - anchor) x n)]
-        rot = np.einsum("mi,mij->mj", np.cross(pos - anchor[owner], normal), R[owner])
+        rot = np.einsum("mi,mij->mj", cross3(pos - anchor[owner], normal), R[owner])
         A = np.hstack([normal, rot]) * self.w
         b = depth + self.margin
         starts = np.concatenate([[0], np.cumsum(counts)[:-1]])

@@ -38,7 +38,7 @@ import fcl
 import mujoco
 import numpy as np
 
-from ..space import quat_mul
+from ..space import cross3, quat_mul
 from .base import Checker
 from .mujoco_checker import Contact
 from .pairs import allowed_pairs
@@ -175,8 +175,8 @@ class FclChecker(Checker):
         lp = self._local_pos[None]
         # rotate local offsets by q: v + 2 w (u x v) + 2 u x (u x v), u = vector part
         w, u = q[..., :1], q[..., 1:]
-        t = 2.0 * np.cross(u, lp)
-        pos = p + lp + w * t + np.cross(u, t)
+        t = 2.0 * cross3(u, lp)
+        pos = p + lp + w * t + cross3(u, t)
         quat = quat_mul(q, self._local_quat[None])
         return pos, quat
 
