@@ -142,3 +142,35 @@ def test_cli_prints_the_self_pairs_and_the_caveat(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "self pairs: not checked (--no-self-collision)" in out
     assert "result: ACCEPTED (self-collision not checked)" in out
+
+
+ALWAYS = """<mujoco><compiler angle="radian"/>
+  <worldbody>
+    <geom name="floor" type="plane" size="3 3 0.1" pos="0 0 -1"/>
+    <body name="a"><joint name="ja" axis="0 0 1" range="-1 1"/>
+      <geom name="a_box" type="box" pos="0.3 0 0" size="0.1 0.2 0.1"/>
+      <body name="b" pos="0.6 0 0"><joint name="jb" axis="0 0 1" range="-0.1 0.1"/>
+        <geom name="b_rod" type="capsule" fromto="0.02 0 0 0.15 0 0" size="0.02"/>
+        <body name="c" pos="0.2 0 0"><joint name="jc" axis="0 0 1" range="2.9 3.1"/>
+          <geom name="c_ball" type="sphere" pos="0.45 0 0" size="0.05"/>
+        </body>
+      </body>
+    </body>
+  </worldbody>
+</mujoco>"""
+
+
+def test_a_pair_always_in_contact_is_allowed(tmp_path):
+    """c's ball lies inside a's box over all of c's range (2.9-3.1 rad), not at qpos0 (outside
+    that range): not a "Default" pair, an "Always" one, as MoveIt's Setup Assistant finds them."""
+    f = tmp_path / "always.xml"
+    f.write_text(ALWAYS)
+    s = load_scene(str(f))
+    acm = s.allowed_collisions
+    assert [acm.pair_name(p) for p in acm.always] == ["a-c"] and acm.default == ()
+    assert "always in contact: a-c" in s.self_collision_text()
+    Q = s.space.sample_uniform(np.random.default_rng(5), 200)
+    assert s.checker("mujoco").valid_batch(Q).all()  # the pair is not tested
+    # and it does touch in each of them (the independent check allows only what touches at the
+    # reference pose)
+    assert Independent(s).mj_colliding(Q).all()
