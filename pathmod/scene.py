@@ -109,9 +109,9 @@ class Scene:
         m = self.model
         self.allow_pairs = tuple(tuple(p) for p in self.allow_pairs)
         self._reference()  # a bad --keyframe is an error before anything else
-        names = tuple(self.agents) or (self.agent,)
-        if self.agent not in names:
-            names = (self.agent,) + names
+        # ``agents`` holds ``agent`` (from_xml puts both); an ``agent`` outside it replaces them
+        # all (dataclasses.replace(scene, agent=...) means another agent, not one more)
+        names = tuple(self.agents) if self.agent in tuple(self.agents) else (self.agent,)
         if len(set(names)) != len(names):
             raise SceneError(f"an agent is named twice: {', '.join(names)}")
         self.agent, self.agents = names[0], names
