@@ -4,8 +4,9 @@
  * the installed mujoco wheel) and called through ctypes, which releases the GIL. Each thread
  * owns one mjData over the shared, read-only mjModel (MuJoCo's documented pattern).
  *
- * pathmod_check answers, for many configurations, "in bounds and collision-free?": every flag
- * (batch mode) or the first configuration that is not (first-invalid mode, stopping early).
+ * pathmod_check_all answers, for many configurations, "in bounds and collision-free?" (every
+ * flag); pathmod_first_invalid the first configuration that is not (stopping early);
+ * pathmod_check_edge the same over an edge's states, pathmod_check_edges every edge of a path.
  * A configuration's collision test is one of two, with the same answers (tests compare them):
  * - mj_kinematics + mj_collision;
  * - mj_kinematics, then only the agent-world geom pairs that mj_collision could test, and the
@@ -54,7 +55,7 @@ typedef struct {
   int64_t fallbacks;        /* states the pair loop left to mj_collision (box-box post-filter) */
 } ctx_t;
 
-/* Blocks of states a thread takes at a time in first-invalid mode. */
+/* Blocks of states a thread takes at a time in FIRST_INVALID. */
 #define BLOCK 64
 
 /* An edge's states, interpolated in C exactly as pathmod/space.py does in numpy (same
@@ -85,21 +86,37 @@ typedef struct {
   int64_t next;             /* the next edge a thread takes (atomic) */
 } edges_t;
 
+/* What one threaded call computes; each public entry point below runs exactly one. */
+typedef enum {
+  EVERY_STATE,              /* out[i] for each of n states (pathmod_check_all) */
+  FIRST_INVALID,            /* the lowest invalid of n states, stopping early (pathmod_first_invalid,
+                               pathmod_check_edge) */
+  EVERY_EDGE                /* edges->out[i] for each edge (pathmod_check_edges) */
+} task_t;
+
+/* Where the states of EVERY_STATE and FIRST_INVALID come from. */
+typedef enum {
+  ROWS,                     /* rows of qs (n x dim) */
+  EDGE_AT                   /* the states of ``edge`` at fractions ts[0..n) */
+} source_t;
+
 typedef struct {
   const ctx_t* c;
   mjData* d;
-  const edges_t* edges;     /* edges mode, else: */
-  int64_t checked;          /* edges mode: states checked, up to each edge's first invalid one */
-  const double* qs;         /* rows of configurations, or NULL: states of ``edge`` at ``ts`` */
-  const double* ts;
-  const edge_t* edge;
+  task_t task;
+  source_t source;
+  const edges_t* edges;     /* EVERY_EDGE */
+  int64_t checked;          /* EVERY_EDGE: states checked, up to each edge's first invalid one */
+  const double* qs;         /* ROWS */
+  const double* ts;         /* EDGE_AT */
+  const edge_t* edge;       /* EDGE_AT */
   double* q;                /* per-thread buffer for one interpolated state */
   int bad;                  /* a zero quaternion came out of the interpolation */
   int64_t n;
-  uint8_t* out;             /* NULL: first-invalid mode */
-  int t, nt;                /* this thread, of nt: batch mode takes a contiguous share, first-invalid
-                               mode takes blocks t, t + nt, ... */
-  int64_t* found;           /* first-invalid mode: lowest invalid index seen (shared, atomic) */
+  uint8_t* out;             /* EVERY_STATE */
+  int t, nt;                /* this thread, of nt: EVERY_STATE takes a contiguous share,
+                               FIRST_INVALID takes blocks t, t + nt, ... */
+  int64_t* found;           /* FIRST_INVALID: lowest invalid index seen (shared, atomic) */
   int64_t fallbacks;
   double* boxes;            /* per-thread scratch: agent and world AABBs */
   int world_done;
@@ -291,7 +308,7 @@ static int interpolate(const edge_t* e, double t, int dim, double* q) {
 }
 
 static const double* state(job_t* j, int64_t i) {
-  if (j->qs) return j->qs + i * j->c->dim;
+  if (j->source == ROWS) return j->qs + i * j->c->dim;
   j->bad |= interpolate(j->edge, j->ts[i], j->c->dim, j->q);
   return j->q;
 }
@@ -301,7 +318,7 @@ static int valid(job_t* j, int64_t i) {
   return in_bounds(j->c, q) && !collides(j, q);
 }
 
-/* Edges mode: take edges a few at a time; each edge's states in order, up to its first invalid. */
+/* EVERY_EDGE: take edges a few at a time; each edge's states in order, up to its first invalid. */
 static void run_edges(job_t* j) {
   const edges_t* E = j->edges;
   int dim = j->c->dim;
@@ -325,55 +342,81 @@ static void run_edges(job_t* j) {
   }
 }
 
-static void* run(void* arg) {
-  job_t* j = (job_t*)arg;
-  if (j->edges) {
-    run_edges(j);
-    return NULL;
-  }
-  if (j->out) {
-    int64_t lo = j->n * j->t / j->nt, hi = j->n * (j->t + 1) / j->nt;
-    for (int64_t i = lo; i < hi; i++) j->out[i] = (uint8_t)valid(j, i);
-    return NULL;
-  }
+static void run_every_state(job_t* j) {
+  int64_t lo = j->n * j->t / j->nt, hi = j->n * (j->t + 1) / j->nt;
+  for (int64_t i = lo; i < hi; i++) j->out[i] = (uint8_t)valid(j, i);
+}
+
+static void run_first_invalid(job_t* j) {
   for (int64_t b = (int64_t)j->t * BLOCK; b < j->n; b += (int64_t)j->nt * BLOCK) {
-    if (__atomic_load_n(j->found, __ATOMIC_RELAXED) < b) break;  /* an earlier state failed */
+    if (__atomic_load_n(j->found, __ATOMIC_RELAXED) < b) return;  /* an earlier state failed */
     int64_t e = b + BLOCK < j->n ? b + BLOCK : j->n;
     for (int64_t i = b; i < e; i++) {
       if (!valid(j, i)) {
         int64_t cur = __atomic_load_n(j->found, __ATOMIC_RELAXED);
         while (i < cur && !__atomic_compare_exchange_n(j->found, &cur, i, 0, __ATOMIC_RELAXED, __ATOMIC_RELAXED)) {
         }
-        return NULL;
+        return;
       }
     }
+  }
+}
+
+static void* run(void* arg) {
+  job_t* j = (job_t*)arg;
+  switch (j->task) {
+    case EVERY_STATE: run_every_state(j); break;
+    case FIRST_INVALID: run_first_invalid(j); break;
+    case EVERY_EDGE: run_edges(j); break;
   }
   return NULL;
 }
 
-static int64_t check(ctx_t* c, const double* qs, const edge_t* edge, const double* ts, int64_t n,
-                     uint8_t* out, edges_t* edges) {
+/* What a threaded call found, each kind of answer in its own field. */
+typedef struct {
+  int error;                /* 0; NO_MEMORY; ZERO_QUATERNION (an interpolation met one) */
+  int64_t first;            /* FIRST_INVALID: the lowest invalid index, or n */
+  int64_t checked;          /* EVERY_EDGE: states checked */
+} outcome_t;
+
+#define NO_MEMORY (-1)
+#define ZERO_QUATERNION (-2)
+
+/* Runs ``proto``'s task over ``work`` units (states, or EVERY_EDGE's interior states) on up to
+ * c->nthread threads, the caller's included; ``proto`` gives the task, source and buffers, each
+ * thread gets a copy with its own mjData, scratch and share. */
+static outcome_t run_threads(ctx_t* c, job_t proto, int64_t work) {
+  outcome_t res = {0, work, 0};
   int nt = c->nthread < 1 ? 1 : c->nthread;
   int64_t per = c->min_per_thread < 1 ? 1 : c->min_per_thread;
-  if (n / per < nt) nt = (int)(n / per);
+  if (work / per < nt) nt = (int)(work / per);
   if (nt < 1) nt = 1;
   if (nt > 64) nt = 64;
   const plan_t* plan = mjcb_contactfilter ? NULL : c->plan;  /* a user filter: only mj_collision knows */
   size_t nbox = plan ? (size_t)(plan->nagent + plan->nworld) : 0;
   size_t scratch = 6 * (nbox + 1) + (size_t)c->dim;  /* boxes, then one state */
   double* buf = (double*)malloc(sizeof(double) * scratch * (size_t)nt);
-  if (!buf) return -1;
+  if (!buf) {
+    res.error = NO_MEMORY;
+    return res;
+  }
   ctx_t local = *c;
   local.plan = plan;
-  int64_t found = n;
+  int64_t found = work;
   job_t jobs[64];
   pthread_t tid[64];
   int started[64] = {0};
   for (int t = 0; t < nt; t++) {
     double* mine = buf + scratch * (size_t)t;
-    jobs[t] = (job_t){.c = &local, .d = c->ds[t], .edges = edges, .qs = qs, .ts = ts, .edge = edge,
-                      .q = mine + 6 * (nbox + 1), .n = n, .out = out, .t = t, .nt = nt,
-                      .found = &found, .boxes = mine};
+    jobs[t] = proto;
+    jobs[t].c = &local;
+    jobs[t].d = c->ds[t];
+    jobs[t].q = mine + 6 * (nbox + 1);
+    jobs[t].n = work;
+    jobs[t].t = t;
+    jobs[t].nt = nt;
+    jobs[t].found = &found;
+    jobs[t].boxes = mine;
   }
   for (int t = 1; t < nt; t++) {
     started[t] = pthread_create(&tid[t], NULL, run, &jobs[t]) == 0;
@@ -384,38 +427,46 @@ static int64_t check(ctx_t* c, const double* qs, const edge_t* edge, const doubl
     if (started[t]) pthread_join(tid[t], NULL);
   }
   int bad = 0;
-  int64_t checked = 0;
   for (int t = 0; t < nt; t++) {
     c->fallbacks += jobs[t].fallbacks;
     bad |= jobs[t].bad;
-    checked += jobs[t].checked;
+    res.checked += jobs[t].checked;
   }
   free(buf);
-  if (bad) return -2;
-  if (edges) return checked;
-  return out ? n : found;
+  res.first = found;
+  if (bad) res.error = ZERO_QUATERNION;
+  return res;
 }
 
-/* Batch mode (out given): out[i] = 1 if configuration i (row i of qs, n x dim) is in bounds and
- * collision-free; returns n. First-invalid mode (out NULL): returns the lowest i whose
- * configuration is not, or n, checking in blocks and stopping early. Uses up to c->nthread
- * threads, the caller's included. Returns -1 when out of memory. */
-int64_t pathmod_check(ctx_t* c, const double* qs, int64_t n, uint8_t* out) {
-  return check(c, qs, NULL, NULL, n, out, NULL);
+/* out[i] = 1 if configuration i (row i of qs, n x dim) is in bounds and collision-free, for
+ * every i; returns n, or -1 when out of memory. */
+int64_t pathmod_check_all(ctx_t* c, const double* qs, int64_t n, uint8_t* out) {
+  outcome_t r = run_threads(c, (job_t){.task = EVERY_STATE, .source = ROWS, .qs = qs, .out = out}, n);
+  return r.error ? r.error : n;
 }
 
-/* First-invalid mode over the states of an edge at fractions ts[0..n): the lowest i whose state
- * is out of bounds or collides, else n; -2 if the interpolation met a zero quaternion. */
+/* The lowest i whose configuration (row i of qs) is out of bounds or collides, or n when none
+ * is, checking in blocks and stopping early; -1 when out of memory. */
+int64_t pathmod_first_invalid(ctx_t* c, const double* qs, int64_t n) {
+  outcome_t r = run_threads(c, (job_t){.task = FIRST_INVALID, .source = ROWS, .qs = qs}, n);
+  return r.error ? r.error : r.first;
+}
+
+/* The same over the states of an edge at fractions ts[0..n): the lowest invalid i, else n; -1
+ * when out of memory, -2 if the interpolation met a zero quaternion. */
 int64_t pathmod_check_edge(ctx_t* c, const edge_t* edge, const double* ts, int64_t n) {
-  return check(c, NULL, edge, ts, n, NULL, NULL);
+  outcome_t r = run_threads(c, (job_t){.task = FIRST_INVALID, .source = EDGE_AT, .edge = edge, .ts = ts}, n);
+  return r.error ? r.error : r.first;
 }
 
-/* Edges mode: edges->out[i] = every interior state of edge i valid (in bounds and collision-free);
- * returns the states checked (each edge's up to its first invalid one), -2 on a zero quaternion.
- * Threads take edges 8 at a time; ``work`` (the total interior states) decides how many run. */
+/* edges->out[i] = every interior state of edge i valid (in bounds and collision-free); returns
+ * the states checked (each edge's up to its first invalid one), -1 when out of memory, -2 on a
+ * zero quaternion. Threads take edges 8 at a time; ``work`` (the total interior states) decides
+ * how many run. */
 int64_t pathmod_check_edges(ctx_t* c, edges_t* edges, int64_t work) {
   edges->next = 0;
-  return check(c, NULL, NULL, NULL, work, NULL, edges);
+  outcome_t r = run_threads(c, (job_t){.task = EVERY_EDGE, .edges = edges}, work);
+  return r.error ? r.error : r.checked;
 }
 
 /* The states of an edge at fractions ts[0..n) into out (n x dim): what pathmod_check_edge checks,

@@ -79,7 +79,7 @@ def _build(src_path: str = _SRC, stem: str = "pathmod_collide") -> str:
 
 
 def load():
-    """The ctypes library (``pathmod_check``, ``pathmod_check_edge``), or None (reason in
+    """The ctypes library (``pathmod_check_all``, ``pathmod_first_invalid``, ...), or None (reason in
     ``load.error``)."""
     global _lib, _tried, _layout_error
     if _layout_error is not None:
@@ -94,7 +94,8 @@ def load():
     try:
         lib = ctypes.CDLL(_build())
         P, N = ctypes.c_void_p, ctypes.c_int64
-        lib.pathmod_check.argtypes = [P, P, N, P]          # ctx, rows, n, out (or NULL)
+        lib.pathmod_check_all.argtypes = [P, P, N, P]      # ctx, rows, n, out
+        lib.pathmod_first_invalid.argtypes = [P, P, N]     # ctx, rows, n
         lib.pathmod_check_edge.argtypes = [P, P, P, N]     # ctx, edge, fractions, n
         lib.pathmod_edge_states.argtypes = [P, P, P, N, P]  # ctx, edge, fractions, n, out
         lib.pathmod_check_edges.argtypes = [P, P, N]       # ctx, edges, total interior states
@@ -103,7 +104,7 @@ def load():
         I, D = ctypes.c_int, ctypes.c_double
         # ctx, rows, n, agent flags, body, joint, weights, margin, max contacts, flag, H, g
         lib.pathmod_rigid_steps.argtypes = [P, P, N, P, I, I, P, D, I, P, P, P]
-        for f in (lib.pathmod_check, lib.pathmod_check_edge, lib.pathmod_edge_states, lib.pathmod_check_edges,
+        for f in (lib.pathmod_check_all, lib.pathmod_first_invalid, lib.pathmod_check_edge, lib.pathmod_edge_states, lib.pathmod_check_edges,
                   lib.pathmod_contacts, lib.pathmod_collect, lib.pathmod_rigid_steps):
             f.restype = N
         # outside the fallback below: a mismatch is a bug to fix, not a reason to run slower
@@ -248,7 +249,8 @@ class CLoop:
         lib = load()
         if lib is None:
             raise OSError(f"C loop unavailable: {load.error}")
-        self._fn, self._edge_fn, self._states_fn = lib.pathmod_check, lib.pathmod_check_edge, lib.pathmod_edge_states
+        self._all_fn, self._first_fn = lib.pathmod_check_all, lib.pathmod_first_invalid
+        self._edge_fn, self._states_fn = lib.pathmod_check_edge, lib.pathmod_edge_states
         self._edges_fn = lib.pathmod_check_edges
         self._contacts_fn = lib.pathmod_contacts
         self._collect_fn = lib.pathmod_collect
@@ -304,22 +306,27 @@ class CLoop:
         """Per configuration: in bounds and collision-free (a new bool array)."""
         p, n, keep = self._rows(qs)
         if n <= self.small:
-            self._fn(self._ctx_p, p, n, self._obuf_p)
+            if self._all_fn(self._ctx_p, p, n, self._obuf_p) < 0:
+                raise MemoryError("the C loop could not allocate its scratch buffers")
             return self._obuf[:n].astype(bool)
         out = np.empty(n, dtype=np.uint8)
-        self._fn(self._ctx_p, p, n, out.ctypes.data)
+        if self._all_fn(self._ctx_p, p, n, out.ctypes.data) < 0:
+            raise MemoryError("the C loop could not allocate its scratch buffers")
         return out.view(bool)
 
     def one(self, q: np.ndarray) -> bool:
         """One configuration (a float64 vector of ``dim``): in bounds and collision-free."""
         self._qbuf[0] = q
-        return self._fn(self._ctx_p, self._qbuf_p, 1, None) == 1
+        return self._first_fn(self._ctx_p, self._qbuf_p, 1) == 1
 
     def first_invalid(self, qs: np.ndarray) -> int:
         """Index of the first configuration that is out of bounds or collides, else ``len(qs)``;
         checks in order and stops there (threads take interleaved blocks)."""
         p, n, keep = self._rows(qs)
-        return int(self._fn(self._ctx_p, p, n, None)) if n else 0
+        k = int(self._first_fn(self._ctx_p, p, n)) if n else 0
+        if k < 0:
+            raise MemoryError("the C loop could not allocate its scratch buffers")
+        return k
 
     def edge_first_invalid(self, a: np.ndarray, b: np.ndarray, ts: np.ndarray) -> int:
         """``first_invalid`` of the states of a -> b (float64 vectors of ``dim``) at fractions
