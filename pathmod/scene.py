@@ -23,7 +23,7 @@ Loading keeps the file's own folder: ``Scene.from_file`` parses with ``MjSpec.fr
 absolute path, so relative ``meshdir``, textures and ``<include>`` resolve against the file, not
 the working directory, and ``<custom>`` values come from the compiled model at full precision.
 Checkers get copies of that same spec or model (``scene.spec()``, ``scene.model``), never a
-re-written text. URDF files go through MuJoCo's own URDF compiler (``scenes.urdf``).
+re-written text. URDF files go through MuJoCo's own URDF compiler (``scenes.urdf``, from ``load_scene``).
 
 Default checking resolution: ``pathmod.resolution`` (the rule, and what set it).
 """
@@ -44,6 +44,12 @@ from .space import JointSpace, SE3Space, Space
 
 class SceneError(ValueError):
     """A scene that cannot be loaded or does not define a usable agent."""
+
+
+def scene_name(path: str) -> str:
+    """A scene file's name: its file name without the extension."""
+    import os
+    return os.path.splitext(os.path.basename(path))[0]
 
 
 def _custom_numeric(m: mujoco.MjModel, name: str) -> np.ndarray | None:
@@ -218,23 +224,22 @@ class Scene:
 
     @classmethod
     def from_file(cls, filename: str, agent: str | None = None, **kw) -> "Scene":
-        """An MJCF (or URDF) file, loaded against its own folder whatever the working directory."""
+        """An MJCF file, loaded against its own folder whatever the working directory. (A URDF
+        needs preparing first: ``pathmod.scenes.load_scene`` does that, scenes/urdf.py; this
+        module stays below scenes/ and never imports it.)"""
         import os
         if not os.path.isfile(filename):
             raise SceneError(f"no such scene file: {filename}")
         path = os.path.abspath(filename)
-        name = os.path.splitext(os.path.basename(filename))[0]
         if path.lower().endswith(".urdf"):
-            from .scenes.urdf import urdf_spec
-            xml, spec = urdf_spec(path)
-        else:
-            try:
-                with open(path, encoding="utf-8") as f:
-                    xml = f.read()
-                spec = mujoco.MjSpec.from_file(path)
-            except Exception as e:
-                raise SceneError(f"cannot load MJCF {filename}: {e}") from None
-        return cls.from_xml(xml, name=name, agent=agent, source=path, spec=spec, **kw)
+            raise SceneError(f"{filename} is a URDF: load it with pathmod.scenes.load_scene")
+        try:
+            with open(path, encoding="utf-8") as f:
+                xml = f.read()
+            spec = mujoco.MjSpec.from_file(path)
+        except Exception as e:
+            raise SceneError(f"cannot load MJCF {filename}: {e}") from None
+        return cls.from_xml(xml, name=scene_name(path), agent=agent, source=path, spec=spec, **kw)
 
     def spec(self) -> mujoco.MjSpec:
         """A fresh copy of the scene's MjSpec (compiles to ``model``, assets from the scene's folder)."""

@@ -13,7 +13,7 @@ from importlib import resources
 
 import numpy as np
 
-from ..scene import Scene, SceneError
+from ..scene import Scene, SceneError, scene_name
 from ..space import quat_from_rotvec, quat_mul, quat_normalize
 
 
@@ -285,6 +285,11 @@ def _load(name: str, agent: str | None) -> Scene:
     if name.endswith(".cfg"):  # an OMPL.app problem: meshes, checked with FCL
         from .ompl_app import load_ompl_app
         return load_ompl_app(name)
+    if name.lower().endswith(".urdf") and os.path.isfile(name):
+        from .urdf import urdf_spec
+        path = os.path.abspath(name)
+        xml, spec = urdf_spec(path)
+        return Scene.from_xml(xml, name=scene_name(path), agent=agent, source=path, spec=spec)
     if name.endswith((".xml", ".urdf")) or os.path.sep in name:
         return Scene.from_file(name, agent=agent)
     raise SceneError(f"unknown scene {name!r} (built-in: {', '.join(BUILTIN)}; or give an MJCF file)")
