@@ -114,3 +114,15 @@ def test_bench_paper_quick(tmp_path):
     hook = [x for x in data["results"] if x["scene"] == "hook_rigid"][0]
     assert hook["random_walk"]["solved"] == 0  # the paper's result: it fails Hook-Rigid
     assert hook["random_walk"]["stats"]["colliding_nodes"]["mean"] == 0
+
+
+def test_python_dash_m_pathmod_is_the_command():
+    import subprocess
+    import sys
+    from conftest import ROOT, child_env
+    r = subprocess.run([sys.executable, "-m", "pathmod", "scenes"], capture_output=True, text=True, timeout=120,
+                       env=child_env(), cwd=ROOT)
+    assert r.returncode == 0 and "walls" in r.stdout, r.stderr
+    r = subprocess.run([sys.executable, "-m", "pathmod", "check", "walls", "no-such.npy"], capture_output=True,
+                       text=True, timeout=120, env=child_env(), cwd=ROOT)
+    assert r.returncode == 2 and r.stderr.startswith("pathmod: error:"), r.stderr
