@@ -66,13 +66,22 @@ def finished(net, device, n=1, repaired=True):
 
 
 # --- end to end ------------------------------------------------------------------------------
-def test_scripted_operator_end_to_end(net):
+@pytest.fixture(scope="module")
+def e2e(net):
+    """A scripted operator's episode in walls, recorded and repaired: (teleop's stats, the
+    episode). Module-scoped, so each test that reads it also runs alone."""
     scene = load_scene("walls")
     # the raw stream only (feedback off): the recording is the planned motion, compared below
     stats = teleop(net["dev"], make_device("scripted", scene, seed=1, duration=1.0), "e2e-walls", linger=0.3,
                    feedback=False)
-    assert stats["samples"] == 1001
     (ep,) = finished(net, "e2e-walls")
+    return stats, ep
+
+
+def test_scripted_operator_end_to_end(net, e2e):
+    scene = load_scene("walls")
+    stats, ep = e2e
+    assert stats["samples"] == 1001
     d = os.path.join(net["store"], ep["episode"])
     for f in ("episode.rec", "recorded.msgpack", "recorded.npy", "repaired.msgpack", "repaired.npy", "summary.json"):
         assert os.path.exists(os.path.join(d, f)), f
@@ -379,11 +388,9 @@ def test_bad_control_requests_get_clear_errors(net):
 
 
 # --- exports -------------------------------------------------------------------------------
-def test_mcap_and_npy_export(net):
+def test_mcap_and_npy_export(net, e2e):
     from mcap.reader import make_reader
-    (ep,) = finished(net, "e2e-walls") if episodes_of(net, "e2e-walls") else [None]
-    if ep is None:
-        pytest.skip("needs the end-to-end test's episode")
+    ep = e2e[1]
     out = control(net["dev"], "export", episode=ep["episode"], format="mcap")["file"]
     topics = {}
     with open(out, "rb") as f:
@@ -526,7 +533,11 @@ def test_samples_reach_the_file_after_each_batch_or_at_the_flush_interval(tmp_pa
                 assert wait_until(lambda: on_disk() == 5, 8.0)
                 assert rec.latency_ms(100) < 8000  # measured at the write, not at the 10 s interval
             else:
-                time.sleep(1.0)
+                # two control round trips through the writer's queue, one after the other: the
+                # second is handled in a later batch than the samples', so the write that batch
+                # would have done has happened if it was going to; all five are still in memory
+                for _ in range(2):
+                    control(dev, "list")
                 assert on_disk() == 0
         finally:
             rec.close()

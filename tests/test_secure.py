@@ -326,9 +326,21 @@ def test_only_the_repair_service_answers_repairs(sec):
             q.undeclare()
 
 
-def test_the_viewer_reads_but_cannot_request_repairs_or_control(sec):
+@pytest.fixture(scope="module")
+def episode(sec):
+    """An episode of alice's, repaired: the one the attacks test recorded, or, when that test did
+    not run first (this test file run in part), one recorded here."""
     if not getattr(sec, "episode", None):
-        pytest.skip("needs the secure run's episode")
+        dev = "alice.scripted-2"
+        teleop(sec.s["alice"], make_device("scripted", load_scene("walls"), seed=2, duration=0.5, operator="alice"), dev,
+               linger=0.5, feedback=False)
+        ep = wait_for(lambda: next((e for e in sec.rec.done.values() if e.get("device") == dev and e.get("repaired")),
+                                   None))
+        sec.episode = ep["episode"]
+    return sec.episode
+
+
+def test_the_viewer_reads_but_cannot_request_repairs_or_control(sec, episode):
     v = sec.s["viewer"]
     assert wait_for_recorder(v)
     eps = control(v, "list")["episodes"]
@@ -349,9 +361,7 @@ def test_the_viewer_reads_but_cannot_request_repairs_or_control(sec):
         assert [s.service for s in c.status(timeout=2)] == ["real"]  # status is reading
 
 
-def test_operators_control_and_read_only_their_own_episodes(sec):
-    if not getattr(sec, "episode", None):
-        pytest.skip("needs the secure run's episode")
+def test_operators_control_and_read_only_their_own_episodes(sec, episode):
     alice, bob = sec.s["alice"], sec.s["bob"]
     assert control(alice, "get", episode=sec.episode)["episode"]["episode"] == sec.episode
     with pytest.raises(ControlError, match="no recorder answered"):
