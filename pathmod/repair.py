@@ -84,7 +84,7 @@ def make_settings(methods=None, params=None, seed: int = 0, time_budget: float |
 
 def settings_to_data(settings: ModifierSettings) -> dict:
     """Validated settings as plain data (lists, dicts, numbers: msgpack- and pickle-safe), to
-    send to another process, which rebuilds them with ``settings_from_data(data, trusted=True)``."""
+    send to another process, which rebuilds them with ``settings_from_data(data)``."""
     from dataclasses import fields
     out = {f.name: getattr(settings, f.name) for f in fields(ModifierSettings)}
     out.update(strategies=list(settings.strategies), postprocess=list(settings.postprocess),
@@ -92,18 +92,13 @@ def settings_to_data(settings: ModifierSettings) -> dict:
     return out
 
 
-def settings_from_data(data: dict, trusted: bool = False) -> ModifierSettings:
-    """``ModifierSettings`` from ``settings_to_data``'s output. ``trusted``: the data came from
-    settings that were validated already (a repair service's worker, fed by the service), so
-    the checks of ``ModifierSettings`` are not run again; never use it on data from a network."""
+def settings_from_data(data: dict) -> ModifierSettings:
+    """``ModifierSettings`` from ``settings_to_data``'s output, checked like any other (a few
+    microseconds: a worker rebuilding what its service checked pays that, and nothing built
+    from data can skip the checks)."""
     kw = dict(data, strategies=tuple(data["strategies"]), postprocess=tuple(data["postprocess"]),
               params=MappingProxyType({k: MappingProxyType(dict(v)) for k, v in data["params"].items()}))
-    if not trusted:
-        return ModifierSettings(**kw)
-    s = object.__new__(ModifierSettings)  # what the frozen dataclass's __init__ does, minus __post_init__
-    for k, v in kw.items():
-        object.__setattr__(s, k, v)
-    return s
+    return ModifierSettings(**kw)
 
 
 def _joined_prior(checker, prior: dict, joined, states) -> dict:

@@ -56,7 +56,10 @@ def run_task(task: dict, registry, checkers: dict, loading=lambda done: None, nt
     finally:
         if cold:
             loading(True)
-    settings = settings_from_data(task["settings"], trusted=True)
+    try:
+        settings = settings_from_data(task["settings"])
+    except ValueError as e:  # the service checked them; a worker whose plugins differ may not know a part
+        return ("error", "bad_settings", str(e))
     checker = checkers[task["scene"]]
     try:
         path = Path(task["states"], scene.space)

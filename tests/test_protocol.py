@@ -296,12 +296,13 @@ def test_settings_travel_as_data_validated_once():
                       postprocess=["shortcut"], path_evaluator="strict")
     data = settings_to_data(s)
     assert pickle.loads(pickle.dumps(data)) == data  # what a worker's task carries
-    assert settings_from_data(data) == s == settings_from_data(data, trusted=True)
-    # the worker's rebuild does not check again (the service did); an untrusted rebuild does
+    assert settings_from_data(data) == s
+    # every rebuild checks, the worker's too: data cannot make settings that skipped the checks
     bogus = dict(data, strategies=["no-such-strategy"])
-    assert settings_from_data(bogus, trusted=True).strategies == ("no-such-strategy",)
     with pytest.raises(ValueError, match="no-such-strategy"):
         settings_from_data(bogus)
+    with pytest.raises(TypeError):
+        settings_from_data(data, trusted=True)  # the bypass is gone
     # the request carries the same settings, field for field
     req = decode(encode(request_from_settings("narrow", np.zeros((2, 7)), s)))
     assert make_settings(req.methods, req.params, req.seed, req.time_budget, req.postprocess,
