@@ -111,7 +111,7 @@ def _device_options(args, operator: str | None = None) -> dict:
     from pathmod.cli import CliError
     from .devices import DEVICES, cli_options
     opts = {k: v for k, v in (("rate_hz", args.rate), ("operator", args.operator or operator)) if v}
-    own = {name for name, _ in cli_options(DEVICES[args.device].Config)}
+    own = {name for name, _ in cli_options(DEVICES[args.device].Settings)}
     for name in sorted(_all_device_options()):
         if hasattr(args, f"dev_{name}"):  # given (the default is SUPPRESS)
             if name not in own:
@@ -134,7 +134,7 @@ def _all_device_options() -> dict[str, list[str]]:
     from .devices import DEVICES, cli_options
     out: dict[str, list[str]] = {}
     for kind, cls in sorted(DEVICES.items()):
-        for name, _ in cli_options(cls.Config):
+        for name, _ in cli_options(cls.Settings):
             out.setdefault(name, []).append(kind)
     return out
 
@@ -145,13 +145,13 @@ def _add_device_options(p) -> None:
     added: set[str] = set()
     takers = _all_device_options()
     for kind, cls in sorted(DEVICES.items()):
-        opts = [(n, kw) for n, kw in cli_options(cls.Config) if n not in added]
+        opts = [(n, kw) for n, kw in cli_options(cls.Settings) if n not in added]
         if not opts:
             continue
         g = p.add_argument_group(f"{kind} device options")
         for name, kw in opts:
             added.add(name)
-            default = next(f.default for f in dataclasses.fields(cls.Config) if f.name == name)
+            default = next(f.default for f in dataclasses.fields(cls.Settings) if f.name == name)
             devs = takers[name]
             who = "" if devs == [kind] else f" [{', '.join(devs)}]"
             shown = "" if default is None or kw.get("action") else f" (default: {default})"

@@ -42,8 +42,8 @@ def test_registry_has_the_three_devices(walls):
 
 
 def test_each_device_takes_its_options_as_a_config(walls):
-    from recorder.devices.scripted import ScriptedConfig
-    cfg = ScriptedConfig(seed=4, duration=1.0, rate_hz=500.0)
+    from recorder.devices.scripted import ScriptedSettings
+    cfg = ScriptedSettings(seed=4, duration=1.0, rate_hz=500.0)
     a, b = DEVICES["scripted"](walls, cfg), make_device("scripted", walls, seed=4, duration=1.0, rate_hz=500.0)
     assert a.config == b.config == cfg and a.rate_hz == 500.0 and a.seed == 4
     with a, b:
@@ -51,7 +51,7 @@ def test_each_device_takes_its_options_as_a_config(walls):
     with pytest.raises(DeviceError, match=r"device 'keyboard' has no option 'seed' \(its options: .*hold"):
         make_device("keyboard", walls, seed=1)
     for kind, cls in DEVICES.items():  # every device has its own config, validated when made
-        assert cls.Config.__dataclass_params__.frozen, kind
+        assert cls.Settings.__dataclass_params__.frozen, kind
         with pytest.raises(DeviceError, match="rate must be positive"):
             make_device(kind, walls, rate_hz=0)
 

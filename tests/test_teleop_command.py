@@ -51,7 +51,7 @@ def episode_of(rec, device):
 def test_every_config_field_is_a_teleop_option():
     help_text = build_parser()._subparsers._group_actions[0].choices["teleop"].format_help()
     for kind, cls in DEVICES.items():
-        for name, _ in cli_options(cls.Config):
+        for name, _ in cli_options(cls.Settings):
             assert f"--{name.replace('_', '-')}" in help_text, (kind, name)
     assert "scripted device options" in help_text and "--seed" in help_text and "--deadzone" in help_text
     assert "--fd" not in help_text  # cli=False: a Python-only field
@@ -97,7 +97,7 @@ def sweep_module():
 
 
 def test_a_device_added_as_the_guide_says(rec, sweep_module, capsys):
-    assert DEVICES["sweep"] is sweep_module.SweepDevice and DEVICES["sweep"].Config is sweep_module.SweepConfig
+    assert DEVICES["sweep"] is sweep_module.SweepDevice and DEVICES["sweep"].Settings is sweep_module.SweepSettings
     # step 3: `pathmod teleop --device sweep --scene walls --steps N`, into a recorder on loopback
     rc = main(["teleop", "--device", "sweep", "--scene", "walls", "--steps", "60", "--device-id", "guide-sweep",
                "--linger", "0.5", *zflags(rec)])

@@ -6,18 +6,18 @@ The teleop loop calls ``read()`` at the device's fixed rate (``rate_hz``), so a 
 integrates velocities uses ``1 / rate_hz`` as its time step. Devices hold resources (a terminal
 in raw mode, a HID handle), hence ``open``/``close`` and the context manager.
 
-Each device declares its options as a frozen config dataclass (a :class:`DeviceConfig`
+Each device declares its options as a frozen settings dataclass (a :class:`DeviceSettings`
 subclass, one :func:`option` per field, validated in ``__post_init__``) and registers both under
 one name, as LeRobot's teleoperators do::
 
     @dataclass(frozen=True)
-    class GamepadConfig(DeviceConfig):
+    class GamepadSettings(DeviceSettings):
         deadzone: float = option(0.1, "stick deadzone, 0..1")
 
-    @register_device("gamepad", GamepadConfig)
+    @register_device("gamepad", GamepadSettings)
     class GamepadDevice(Device): ...
 
-``pathmod teleop`` turns every config field into a command-line option (``--deadzone``), so a
+``pathmod teleop`` turns every settings field into a command-line option (``--deadzone``), so a
 new device is one module in ``recorder/devices/`` plus its import line in
 ``recorder/devices/__init__.py``; nothing else names it.
 """
@@ -45,7 +45,7 @@ def option(default, help: str = "", *, cli: bool = True, choices=None, type=None
 
 
 @dataclass(frozen=True)
-class DeviceConfig:
+class DeviceSettings:
     """The options every device takes (on the CLI: ``--rate`` and ``--operator``)."""
 
     rate_hz: float | None = option(None, "samples per second (default: the device's own rate)", cli=False)
@@ -56,21 +56,22 @@ class DeviceConfig:
             raise DeviceError("rate must be positive")
 
 
-def register_device(name: str, config: type[DeviceConfig] = DeviceConfig):
+def register_device(name: str, config: type[DeviceSettings] = DeviceSettings):
     """Register a :class:`Device` subclass as ``name`` with its options ``config``."""
-    if not (isinstance(config, type) and issubclass(config, DeviceConfig)):
-        raise TypeError(f"device {name!r}: config must be a DeviceConfig subclass, got {config!r}")
+    if not (isinstance(config, type) and issubclass(config, DeviceSettings)):
+        raise TypeError(f"device {name!r}: config must be a DeviceSettings subclass, got {config!r}")
 
     def deco(cls):
         if name in DEVICES:
             raise ValueError(f"device {name!r} is already registered")
-        cls.kind, cls.Config = name, config
+        cls.kind, cls.Settings = name, config
+        cls.Config = config  # the name before *Settings was made one (kept for one release)
         DEVICES[name] = cls
         return cls
     return deco
 
 
-def make_config(config: type[DeviceConfig], kind: str, **options) -> DeviceConfig:
+def make_device_settings(config: type[DeviceSettings], kind: str, **options) -> DeviceSettings:
     """``config(**options)``, with an unknown option named clearly (and the known ones listed)."""
     known = {f.name for f in dataclasses.fields(config)}
     unknown = sorted(set(options) - known)
@@ -86,10 +87,10 @@ def make_device(name: str, scene, **options) -> "Device":
         cls = DEVICES[name]
     except KeyError:
         raise DeviceError(f"unknown device {name!r} (available: {', '.join(sorted(DEVICES))})") from None
-    return cls(scene, make_config(cls.Config, name, **options))
+    return cls(scene, make_device_settings(cls.Settings, name, **options))
 
 
-def cli_options(config: type[DeviceConfig]) -> list[tuple[str, dict]]:
+def cli_options(config: type[DeviceSettings]) -> list[tuple[str, dict]]:
     """The command-line options of a device config: ``[(field name, argparse keywords)]``, one
     per field marked ``cli`` (type from the field's annotation, or the ``type`` of its option)."""
     out = []
@@ -129,18 +130,19 @@ class Command:
 class Device:
     """Base class: subclasses set ``rate_hz`` and implement ``_open``, ``read`` and ``_close``.
 
-    ``Device(scene, config)`` or ``Device(scene, **options)`` (the fields of its ``Config``).
+    ``Device(scene, config)`` or ``Device(scene, **options)`` (the fields of its ``Settings``).
     ``usage``, when set, is what ``pathmod teleop`` tells the operator before the device starts.
     """
 
     kind = "device"
-    Config: type[DeviceConfig] = DeviceConfig
+    Settings: type[DeviceSettings] = DeviceSettings
+    Config = Settings  # the old name, kept for one release
     rate_hz: float = 100.0
     usage: str | None = None
 
-    def __init__(self, scene, config: DeviceConfig | None = None, **options):
+    def __init__(self, scene, config: DeviceSettings | None = None, **options):
         if config is None:
-            config = make_config(self.Config, self.kind, **options)
+            config = make_device_settings(self.Settings, self.kind, **options)
         elif options:
             raise TypeError("give a config or options, not both")
         self.scene, self.config = scene, config
@@ -186,3 +188,8 @@ class Device:
 
     def __exit__(self, *exc):
         self.close()
+
+
+#: the names before the *Settings naming was made one (kept for one release)
+DeviceConfig = DeviceSettings
+make_config = make_device_settings

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..twist import integrate_twist
-from .base import Command, Device, DeviceConfig, DeviceError, option, register_device
+from .base import Command, Device, DeviceSettings, DeviceError, option, register_device
 
 # key -> (index into the 6-vector twist [vx vy vz wx wy wz], sign)
 AXES = {"w": (0, 1), "s": (0, -1), "a": (1, 1), "d": (1, -1), "r": (2, 1), "f": (2, -1),
@@ -55,7 +55,7 @@ def default_speeds(scene) -> tuple[float, float]:
 
 
 @dataclass(frozen=True)
-class KeyboardConfig(DeviceConfig):
+class KeyboardSettings(DeviceSettings):
     hold: float = option(0.3, "seconds an axis stays held after its key (bridges key-repeat gaps)")
     linear_speed: float | None = option(None, "translation speed, scene units/s (default: 5%% of the workspace diagonal)")
     angular_speed: float | None = option(None, "rotation speed, rad/s (default: 0.8)")
@@ -63,12 +63,12 @@ class KeyboardConfig(DeviceConfig):
     status: object = option(None, "where contact is shown (a text stream; default: stderr)", cli=False)
 
 
-@register_device("keyboard", KeyboardConfig)
+@register_device("keyboard", KeyboardSettings)
 class KeyboardDevice(Device):
     rate_hz = 100.0
     usage = "keys: w/s a/d r/f move, u/o i/k j/l rotate, space start/stop, m mark, x discard, q quit"
 
-    def __init__(self, scene, config: KeyboardConfig | None = None, **options):
+    def __init__(self, scene, config: KeyboardSettings | None = None, **options):
         super().__init__(scene, config, **options)
         c = self.config
         self.operator = self.operator or os.environ.get("USER", "keyboard")
@@ -166,3 +166,6 @@ class KeyboardDevice(Device):
         else:
             out.write("\r[free]\n")
         out.flush()
+
+
+KeyboardConfig = KeyboardSettings  # the old name, kept for one release

@@ -46,12 +46,12 @@ from pathmod.path import arc_lengths, locate
 from pathmod.space import quat_from_rotvec, quat_mul, quat_normalize, slerp
 
 from ..routes import Route, route_for
-from .base import Command, Device, DeviceConfig, DeviceError, option, register_device
+from .base import Command, Device, DeviceSettings, DeviceError, option, register_device
 from .online_operator import Operator
 
 
 @dataclass(frozen=True)
-class ScriptedConfig(DeviceConfig):
+class ScriptedSettings(DeviceSettings):
     seed: int = option(0, "operator seed (same seed, same motion)")
     duration: float = option(4.0, "seconds for the route")
     route: Route | None = option(None, "the waypoints to follow (default: the scene's route)", cli=False)
@@ -72,11 +72,11 @@ class ScriptedConfig(DeviceConfig):
             raise DeviceError("reaction_ms must be between 0 and 2000")
 
 
-@register_device("scripted", ScriptedConfig)
+@register_device("scripted", ScriptedSettings)
 class ScriptedDevice(Device):
     rate_hz = 1000.0
 
-    def __init__(self, scene, config: ScriptedConfig | None = None, **options):
+    def __init__(self, scene, config: ScriptedSettings | None = None, **options):
         super().__init__(scene, config, **options)
         self._op: Operator | None = None
         self.seed, self.duration = int(self.config.seed), float(self.config.duration)
@@ -265,3 +265,6 @@ def simulate(route: Route, space, dt: float, duration: float, seed: int, pl: dic
     out[:, :3] = pos + route.tremor * fade * trem[:, :3]
     out[:, 3:] = quat_normalize(quat_mul(quat_from_rotvec(route.rot_error * 0.3 * fade * trem[:, 3:]), quat))
     return space.enforce_bounds(out), marks
+
+
+ScriptedConfig = ScriptedSettings  # the old name, kept for one release

@@ -29,7 +29,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from ..twist import integrate_twist
-from .base import Command, Device, DeviceConfig, DeviceError, option, register_device
+from .base import Command, Device, DeviceSettings, DeviceError, option, register_device
 from .keyboard import default_speeds, start_pose
 
 #: full-scale raw count of a 3Dconnexion axis (readings are divided by it to give [-1, 1])
@@ -146,7 +146,7 @@ BACKENDS = {"pyspacemouse": lambda path: _PySpaceMouseReader(), "hidraw": _Hidra
 
 
 @dataclass(frozen=True)
-class SpaceMouseConfig(DeviceConfig):
+class SpaceMouseSettings(DeviceSettings):
     backend: object = option("pyspacemouse", "how to read the device (or, in Python, a callable returning "
                              "an AxisState)", choices=tuple(BACKENDS), type=str)
     hidraw: str | None = option(None, "the /dev/hidrawN node the hidraw back end reads (default: the first SpaceMouse found)")
@@ -163,11 +163,11 @@ class SpaceMouseConfig(DeviceConfig):
             raise DeviceError(f"unknown SpaceMouse backend {self.backend!r} ({', '.join(BACKENDS)} or a callable)")
 
 
-@register_device("spacemouse", SpaceMouseConfig)
+@register_device("spacemouse", SpaceMouseSettings)
 class SpaceMouseDevice(Device):
     rate_hz = 100.0
 
-    def __init__(self, scene, config: SpaceMouseConfig | None = None, **options):
+    def __init__(self, scene, config: SpaceMouseSettings | None = None, **options):
         super().__init__(scene, config, **options)
         c = self.config
         self.operator = self.operator or os.environ.get("USER", "spacemouse")
@@ -225,3 +225,6 @@ class SpaceMouseDevice(Device):
         """A velocity device has no position of its own to spring back to: the next twist moves
         the proxy, so the pose slides along obstacles instead of drifting into them."""
         self.q = np.array(feedback.proxy, dtype=float)
+
+
+SpaceMouseConfig = SpaceMouseSettings  # the old name, kept for one release
