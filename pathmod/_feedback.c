@@ -1,5 +1,8 @@
 /* pathmod: one haptic feedback frame (the algorithm is described in pathmod/feedback.py).
  *
+ * (About 490 lines on purpose: one translation unit, so the compiler inlines the whole frame's
+ * path; the parts are in the order a frame runs them.)
+ *
  * Built on first use like pathmod/validity/_collide.c (cc against the MuJoCo headers and library
  * of the installed mujoco wheel) and called through ctypes, which releases the GIL. Why C: the
  * frame is a few dozen small MuJoCo calls and vector operations; from Python their fixed costs

@@ -1,5 +1,8 @@
 """The ``pathmod`` command line.
 
+(Over 400 lines: every library command and the table and option helpers they share, which the
+networked packages' commands reuse; each command is a cmd_* function and its parser lines.)
+
 Library commands live here; the networked packages (``services``, ``recorder``) add theirs
 through the ``pathmod.commands`` entry points, so importing pathmod never imports zenoh.
 Every user error prints one line ``pathmod: error: ...`` and exits 2.

@@ -1,6 +1,9 @@
 """Post-processing: stages ``(path, ctx) -> Path`` that improve an accepted path (registry kind
 ``"postprocess"``).
 
+(About 430 lines: the seven stages share the strict edge test and the greedy shortcut, one
+section each.)
+
 Each stage follows OMPL's ``PathSimplifier`` routine of the same name (ompl/geometric/src/
 PathSimplifier.cpp) and only ever replaces a piece of a valid path by a piece whose every new
 edge passed ``validity.motion.motion_valid`` (the checker's resolution and the strict 4x finer one), so a

@@ -1,5 +1,8 @@
 """Streaming repair: repair a path while it is being recorded, so little is left at stop.
 
+(About 430 lines: the three stages share the repairer's state, the settled prefix and its
+anchors, so they stay one class; string-pulling is its own module, stringpull.py.)
+
 ``StreamingRepairer(scene).extend(states)`` takes configurations as they arrive; ``finish()``
 returns the repaired path. Three stages run on every batch, each deciding from the nodes alone
 (never from how the stream was cut into batches, so the same recording and seed give the same

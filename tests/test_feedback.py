@@ -1,4 +1,6 @@
-"""Collision feedback (pathmod.feedback): the proxy never enters an obstacle, the normal points out
+"""(Over 400 lines: one scene fixture set shared by every feedback property.)
+
+Collision feedback (pathmod.feedback): the proxy never enters an obstacle, the normal points out
 of it, the distance within the margin comes before contact. Real MuJoCo scenes, checked with the
 scene's own checker (and its strict, 4x finer re-check)."""
 

@@ -1,4 +1,7 @@
-"""The recorder over real zenoh sessions: scripted operators end to end through the real repair
+"""(About 600 lines: the tests share one module-scoped bus with a recorder and a repair service,
+which costs seconds to start; split by topic below.)
+
+The recorder over real zenoh sessions: scripted operators end to end through the real repair
 service, several devices at once, gaps (recovered and lost), duplicates and out-of-order
 samples, malformed input, control requests, exports, and the keyboard through a pty."""
 

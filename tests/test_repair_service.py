@@ -1,4 +1,7 @@
-"""The repair service over real zenoh sessions on loopback (multicast off, free ports)."""
+"""The repair service over real zenoh sessions on loopback (multicast off, free ports).
+
+(About 630 lines: the tests share one module-scoped router and service, seconds to start.)
+"""
 
 import os
 import signal

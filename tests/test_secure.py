@@ -1,5 +1,7 @@
 """``pathmod secure``: the generated files, and the secure network they make, tried for real.
 
+(Over 400 lines: every role and attack runs on one generated TLS network, a module fixture.)
+
 A real router (the generated router.json5: TLS with mutual authentication, usrpwd, default-deny
 ACL) on a free loopback port, and real sessions from the generated configs: the repair service,
 the recorder, operators alice and bob and a viewer. Sessions without the right credentials

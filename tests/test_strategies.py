@@ -1,4 +1,6 @@
-"""The repair strategies: each fixes what it is meant to, reports what it cannot, and is
+"""(Over 400 lines: every strategy against the same scenes and cases, one section each.)
+
+The repair strategies: each fixes what it is meant to, reports what it cannot, and is
 deterministic; the default pipeline handles the trivial and bad cases."""
 
 from __future__ import annotations

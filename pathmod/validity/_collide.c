@@ -1,5 +1,9 @@
 /* pathmod: collision-free test of many configurations, in C.
  *
+ * (About 630 lines on purpose: one translation unit shared by every C path of the checker, so the
+ * per-state test inlines into each loop; sections: types, the pair test, interpolation, the
+ * threaded entry points, contacts, the retractor's collect, the rigid steps.)
+ *
  * Built on first use by pathmod/validity/cloop.py (cc, against the MuJoCo headers and library in
  * the installed mujoco wheel) and called through ctypes, which releases the GIL. Each thread
  * owns one mjData over the shared, read-only mjModel (MuJoCo's documented pattern).

@@ -1,5 +1,8 @@
 """The C loops behind MujocoChecker's batch path: ``_collide.c``, built on first use.
 
+(About 490 lines: the build, the ctypes mirror of the C structs and one method per C entry point;
+the pair plan is pairs.py, the layout check clayout.py.)
+
 Why: ``mujoco.batch`` runs ``mj_fwdPosition`` (inertia, factorisation, constraint assembly, ...)
 and copies each simulation's state in and out, so on 2 cores it stays well below what
 ``mj_kinematics`` + ``mj_collision`` cost in C (docs/validity.md has the numbers). ``_collide.c``
