@@ -68,6 +68,8 @@ def main(argv=None) -> int:
     try:
         dist = os.path.join(tmp, "dist")
         r = run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w", dist, ROOT])
+        if r.returncode != 0:  # this environment cannot build it (no setuptools): pip fetches the backend
+            r = run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "-w", dist, ROOT])
         if r.returncode != 0:
             report(False, "build the wheel", r.stderr.strip()[-600:])
             return 1
