@@ -1,5 +1,7 @@
 """Pictures of recorded and repaired paths in a scene (``pathmod demo``).
 
+(About 410 lines: the demo's pictures in one place: the scene's geometry, the poses drawn, the views.)
+
 Made to be looked at: the raw device stream in red with its colliding nodes marked, the proxy
 in orange, the live repair in thick green, the repair service's in dotted blue; start and goal
 marked; the agent's body drawn at a few poses (where the path passes each obstacle), so a

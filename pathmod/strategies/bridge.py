@@ -1,5 +1,8 @@
 """Hint-guided bridge: RRT-Connect between the valid nodes that bound an invalid segment.
 
+(About 490 lines: the planner, its strict check and the attempts that take turns share the
+bridge's parameters and deadline; rrt_connect.py holds the trees.)
+
 Kuffner and LaValle's RRT-Connect (ICRA 2000) grows one tree from each anchor and alternates
 "extend toward a sample" with "connect the other tree to the new node". Two changes make it a
 *repair* method rather than a planner:

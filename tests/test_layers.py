@@ -1,0 +1,138 @@
+"""The packages' layers, read from the source: each imports only from the layers below it.
+
+    pathmod (the library)  <  services.net (the network's vocabulary)  <  services, recorder  <  benchmarks
+
+services (the repair service) and recorder sit side by side and never import each other; both
+speak through services.net. Every import counts, also one inside a function (parsed from the
+AST, not observed at run time, so an import on a path no test takes is seen too). Inside the
+library, scene.py stays below scenes/ (scenes/ builds Scenes; scene.py never reaches up into it).
+"""
+
+from __future__ import annotations
+
+import ast
+import os
+
+import pytest
+
+from conftest import ROOT
+
+#: (module prefix, layer): the longest matching prefix names a module's layer
+LAYERS = (("pathmod", 0), ("services.net", 1), ("services", 2), ("recorder", 2), ("benchmarks", 3))
+PACKAGES = ("pathmod", "services", "recorder", "benchmarks")
+
+
+def layer(module: str) -> tuple[str, int] | None:
+    best = None
+    for prefix, n in LAYERS:
+        if (module == prefix or module.startswith(prefix + ".")) and (best is None or len(prefix) > len(best[0])):
+            best = (prefix, n)
+    return best
+
+
+def module_name(path: str) -> str:
+    rel = os.path.relpath(path, ROOT)[:-3].replace(os.sep, ".")
+    return rel[:-len(".__init__")] if rel.endswith(".__init__") else rel
+
+
+def imports(source: str, module: str, is_package: bool = False) -> list[tuple[int, str]]:
+    """Every module ``source`` imports, anywhere in it, as (line, absolute name); ``from X import
+    y`` yields ``X.y`` (y may be a module), relative imports resolved against ``module``."""
+    out = []
+    package = module if is_package else module.rpartition(".")[0]
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Import):
+            out += [(node.lineno, a.name) for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                parts = package.split(".")
+                parts = parts[:len(parts) - (node.level - 1)]
+                base = ".".join(parts + ([node.module] if node.module else []))
+            out += [(node.lineno, f"{base}.{a.name}" if a.name != "*" else base) for a in node.names]
+    return out
+
+
+def violations(source: str, module: str, is_package: bool = False) -> list[str]:
+    mine = layer(module)
+    bad = []
+    for line, name in imports(source, module, is_package):
+        theirs = layer(name)
+        if mine is None or theirs is None or theirs[0] == mine[0]:
+            continue
+        if theirs[1] >= mine[1]:  # upward, or a sibling of the same layer
+            bad.append(f"{module}:{line} imports {name} ({theirs[0]}, layer {theirs[1]}; {mine[0]} is layer {mine[1]})")
+    return bad
+
+
+def sources():
+    for pkg in PACKAGES:
+        for d, _, files in os.walk(os.path.join(ROOT, pkg)):
+            for f in files:
+                if f.endswith(".py"):
+                    path = os.path.join(d, f)
+                    yield path, module_name(path), f == "__init__.py"
+
+
+def test_every_import_points_down():
+    bad = []
+    for path, module, is_pkg in sources():
+        with open(path, encoding="utf-8") as f:
+            bad += violations(f.read(), module, is_pkg)
+    assert not bad, "\n".join(bad)
+
+
+def test_scene_stays_below_scenes():
+    with open(os.path.join(ROOT, "pathmod", "scene.py"), encoding="utf-8") as f:
+        found = [n for _, n in imports(f.read(), "pathmod.scene") if n.startswith("pathmod.scenes")]
+    assert not found, found
+
+
+@pytest.mark.parametrize("module,source,is_pkg,expect", [
+    # a lazy import inside a function is an import
+    ("pathmod.repair", "def f():\n    from services.net import keys\n", False, 1),
+    ("pathmod.cli", "import numpy\nimport zenoh_like.thing\n", False, 0),  # outside our packages: not ours to order
+    ("services.net.keys", "from ..repair_service import RepairService\n", False, 1),  # relative, upward
+    ("services.acl", "from recorder.messages import DEVICE_OPS\n", False, 1),  # a sibling
+    ("recorder.client", "import services.client\n", False, 1),
+    ("recorder.client", "from services import net\nfrom services.net.control import CONTROL_OPS\n", False, 0),
+    ("services", "from .net import keys\n", True, 0),  # a package's own relative import
+    ("benchmarks.tick", "from recorder.teleop import DeviceChannel\nimport pathmod.cli\n", False, 0),
+])
+def test_the_checker_sees_upward_and_sideways_imports(module, source, is_pkg, expect):
+    assert len(violations(source, module, is_pkg)) == expect, violations(source, module, is_pkg)
+
+
+def test_options_classes_are_named_settings():
+    """One naming for frozen options classes: *Settings (the *Config names are aliases only)."""
+    found = []
+    for path, module, _ in sources():
+        with open(path, encoding="utf-8") as f:
+            tree = ast.parse(f.read())
+        found += [f"{module}.{n.name}" for n in ast.walk(tree) if isinstance(n, ast.ClassDef) and n.name.endswith("Config")]
+    assert not found, found
+
+
+#: long files whose split is someone's open work (the lead's issue list says whose), not a reason
+#: written at their top yet: listed here so the list can only shrink
+UNSPLIT = {"pathmod/trajectory.py", "recorder/streams.py"}
+
+
+def test_long_files_say_why_at_their_top():
+    """A source file over 400 lines says why in its first 12 lines: "(About N lines ..." or
+    "(Over 400 lines ..."."""
+    import re
+    import subprocess
+    files = subprocess.run(["git", "-C", ROOT, "ls-files", "*.py", "*.c", "*.h", "*.sh"], capture_output=True,
+                           text=True, check=True).stdout.split()
+    bad = []
+    for rel in files:
+        path = os.path.join(ROOT, rel)
+        if not os.path.isfile(path):
+            continue
+        with open(path, encoding="utf-8") as f:
+            lines = f.readlines()
+        if len(lines) > 400 and rel not in UNSPLIT and not re.search(r"\((About|Over) [\d,]+ lines",
+                                                                      "".join(lines[:12])):
+            bad.append(f"{rel}: {len(lines)} lines")
+    assert not bad, bad
