@@ -11,7 +11,7 @@ import zenoh
 from conftest import free_port
 from recorder.service import Recorder, RecorderSettings
 from services.net.keys import Keys
-from services.net.procs import wait_until
+from _support import wait_until
 from services.net.zenoh_config import loopback_config
 
 

@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from services.net.procs import child_env, free_port  # noqa: F401  (tests import them from here)
+from _support import child_env, free_port  # noqa: F401  (tests import them from here too)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # shared/ sits beside the clone (CI, /work/main); git worktrees sit one level deeper (/work/wt/NAME)

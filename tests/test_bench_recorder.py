@@ -16,7 +16,7 @@ from recorder.devices import make_device
 from recorder.finalize import load_episode
 from recorder.teleop import DeviceChannel
 from _lossy import lossy
-from services.net.procs import wait_until
+from _support import wait_until
 
 FORGET = set(range(100, 105)) | {300}  # neither published nor kept in history: lost for good
 

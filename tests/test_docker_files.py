@@ -20,7 +20,7 @@ from conftest import ROOT, child_env, free_port
 from pathmod.metrics import evaluate
 from pathmod.path import Path
 from pathmod.scenes import load_scene
-from services.net.procs import stop_process, wait_until
+from _support import stop_process, wait_until
 from services.net.zenoh_config import make_config
 
 yaml = pytest.importorskip("yaml")

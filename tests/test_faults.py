@@ -22,14 +22,9 @@ from recorder.devices import make_device
 from recorder.service import Recorder, RecorderSettings
 from recorder.teleop import DeviceChannel, run_loop
 from services.net.keys import Keys
-from services.net.procs import wait_until
+from _support import wait_for, wait_until  # noqa: F401
 from services.net.zenoh_config import loopback_config
 
-
-def wait_for(pred, timeout=60.0):
-    v = wait_until(pred, timeout, 0.05)
-    assert v, "timed out"
-    return v
 
 
 def start_router(port):

@@ -17,7 +17,7 @@ from pathmod.scenes import load_scene
 from services.client import RepairClient, request_from_settings
 from benchmarks.fuzz import fuzz_recorder, fuzz_repair, real_episode
 from services.net.keys import Keys
-from services.net.procs import wait_until
+from _support import wait_until
 from services.net.protocol import ErrorReply, Limits, RepairReply, decode, encode
 from services.net.zenoh_config import loopback_config
 

@@ -28,16 +28,11 @@ from recorder.service import Recorder, RecorderSettings
 from recorder.teleop import DeviceChannel, run_loop, teleop
 from _lossy import lossy
 from services.net.keys import Keys
-from services.net.procs import wait_until
+from _support import wait_for, wait_until  # noqa: F401
 from services.net.zenoh_config import loopback_config
 
 BLOCK = zenoh.CongestionControl.BLOCK
 
-
-def wait_for(pred, timeout=60.0):
-    v = wait_until(pred, timeout, 0.02)
-    assert v, "timed out"
-    return v
 
 
 @pytest.fixture

@@ -35,14 +35,9 @@ from recorder.devices import make_device
 from recorder.service import Recorder, RecorderSettings
 from recorder.teleop import DeviceChannel, run_loop, teleop
 from _lossy import lossy
-from services.net.procs import wait_until
+from _support import wait_for, wait_until  # noqa: F401
 from services.net.zenoh_config import loopback_config
 
-
-def wait_for(pred, timeout=20.0, step=0.05):
-    v = wait_until(pred, timeout, step)
-    assert v, "timed out"
-    return v
 
 
 @pytest.fixture(scope="module")

@@ -30,7 +30,7 @@ from recorder import episode_file as ef
 from recorder.devices import make_device
 from recorder.finalize import load_episode
 from recorder.teleop import DeviceChannel, run_loop
-from services.net.procs import wait_until
+from _support import wait_for, wait_until  # noqa: F401
 from services.net.zenoh_config import loopback_config
 
 
@@ -41,11 +41,6 @@ def spawn_recorder(port, store, *extra):
                              f"tcp/127.0.0.1:{port}", "--no-multicast-scouting", *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env, cwd=ROOT)
 
-
-def wait_for(pred, timeout=30.0, step=0.05):
-    v = wait_until(pred, timeout, step)
-    assert v, "timed out"
-    return v
 
 
 def recorder_alive(session):

@@ -25,7 +25,7 @@ from recorder.service import Recorder, RecorderSettings
 from recorder.teleop import DeviceChannel, run_loop, teleop
 from _lossy import lossy
 from services.net.keys import Keys
-from services.net.procs import wait_until
+from _support import wait_until
 from services.net.zenoh_config import loopback_config
 
 

@@ -21,7 +21,7 @@ from pathmod.repair import make_settings, repair
 from pathmod.scenes import load_scene
 from services.client import NoServiceError, RemoteError, RepairClient, publish_path, request_from_settings
 from services.net.keys import Keys
-from services.net.procs import wait_until
+from _support import wait_until
 from services.net.protocol import ErrorReply, Limits, PathMessage, RepairReply, decode, encode
 from services.repair_service import RepairService, RepairServiceSettings, main
 from services.router import run_router

@@ -36,7 +36,7 @@ from _lossy import lossy
 from services.client import RepairClient, RequestTimeout, request_from_settings
 from services.net.keys import Keys
 from services.pki import issue, make_ca
-from services.net.procs import wait_until
+from _support import wait_for, wait_until  # noqa: F401
 from services.net.protocol import PathMessage, decode, encode
 from services.repair_service import RepairService, RepairServiceSettings
 from services.secure import SecureSettings, init
@@ -45,11 +45,6 @@ from services.net.zenoh_config import config_identity, make_config
 pytest.importorskip("cryptography")
 K = Keys()
 
-
-def wait_for(pred, timeout=30.0):
-    v = wait_until(pred, timeout, 0.02)
-    assert v, "timed out"
-    return v
 
 
 def load(fn) -> dict:

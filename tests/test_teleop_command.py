@@ -21,7 +21,7 @@ from pathmod.path import load_path
 from pathmod.scenes import load_scene
 from recorder.devices import DEVICES, cli_options
 from recorder.service import Recorder, RecorderSettings
-from services.net.procs import wait_until
+from _support import wait_until
 from services.net.zenoh_config import loopback_config
 
 SUMMARY = re.compile(r"^(\S+): (\d+) samples at ([\d.]+) Hz \(nominal ([\d.]+)\), (\d+) late ticks$", re.M)
