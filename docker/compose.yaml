@@ -34,7 +34,7 @@ services:
     volumes:
       - secure:/home/pathmod/secure:ro
     ports:
-      - "7447:7447/tcp"   # so `pathmod services -c viewer.json5 -e tls/localhost:7447` works from the host
+      - "7447:7447/tcp"   # so `pathmod remote list -c viewer.json5 -e tls/localhost:7447` works from the host
     depends_on:
       secure-init: {condition: service_completed_successfully}
     restart: unless-stopped

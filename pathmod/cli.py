@@ -167,7 +167,7 @@ def metrics_table(columns: dict[str, PathMetrics | dict]) -> str:
 
 
 def repair_report_text(summary, checks: int | None = None, caveat: str = "") -> str:
-    """The table ``pathmod repair`` and ``pathmod request`` print (from a ``RepairSummary``).
+    """The table ``pathmod repair`` and ``pathmod remote repair`` print (from a ``RepairSummary``).
     ``checks``: every check the command ran (the repair's and its evaluation before and after,
     what --progress's bar counted), printed on the result line beside the repair's own;
     ``caveat``: a limit of the check, said on the verdict's line."""

@@ -1,4 +1,7 @@
-"""Networked commands: ``serve repair``, ``request``, ``services``, ``router``.
+"""Networked commands: ``serve repair``, ``remote repair``, ``remote list``, ``router``.
+
+``request`` and ``services`` are the old names of ``remote repair`` and ``remote list`` (kept for
+one release; they say so on stderr).
 
 zenoh is imported only inside the command functions, so ``pathmod`` itself never needs it.
 With no zenoh flags (and no ``ZENOH_CONFIG``) every command connects to the local router at
@@ -173,9 +176,8 @@ def cmd_request(args) -> int:
     return 0 if reply.accepted else 1
 
 
-def _add_request(sub) -> None:
+def _add_request(p) -> None:
     from pathmod.cli import method_args
-    p = sub.add_parser("request", help="repair a path on a repair service over zenoh (prints what `repair` prints)")
     p.add_argument("scene", help="scene name known to the service (built-ins, or its --scene-dir), or a scene "
                    "reference NAME?agent=A,B&joints=J1,J2&keyframe=K&self_collision=off (docs/protocol.md)")
     p.add_argument("input", help="path file (.npy or .msgpack)")
@@ -189,7 +191,6 @@ def _add_request(sub) -> None:
     p.add_argument("--request-id", help="idempotency key (default: random); a retry with it gets the same answer")
     method_args(p)
     add_zenoh_args(p)
-    p.set_defaults(fn=cmd_request)
 
 
 # --- services ----------------------------------------------------------------------------
@@ -218,13 +219,39 @@ def cmd_services(args) -> int:
     return 0
 
 
-def _add_services(sub) -> None:
-    p = sub.add_parser("services", help="list the live repair services and their status")
+def _add_services(p) -> None:
     p.add_argument("--prefix", default=DEFAULT_PREFIX, help="key expression prefix")
     p.add_argument("--discovery-timeout", type=float, default=1.0, help="seconds to wait for answers")
     p.add_argument("--json", action="store_true", help="print JSON")
     add_zenoh_args(p)
+
+
+def _renamed(fn, old: str, new: str):
+    """``fn`` under its old name: says the new one on stderr, then runs."""
+    def run(args) -> int:
+        import sys
+        print(f"pathmod: note: `pathmod {old}` is now `pathmod {new}` (the old name goes in the next release)",
+              file=sys.stderr)
+        return fn(args)
+    return run
+
+
+def _add_remote(sub) -> None:
+    remote = sub.add_parser("remote", help="use the repair services on the network (repair, list)")
+    rs = remote.add_subparsers(dest="remote", metavar="ACTION", required=True)
+    p = rs.add_parser("repair", help="repair a path on a repair service over zenoh (prints what `repair` prints)")
+    _add_request(p)
+    p.set_defaults(fn=cmd_request)
+    p = rs.add_parser("list", help="list the live repair services and their status")
+    _add_services(p)
     p.set_defaults(fn=cmd_services)
+    # the old names, for one release
+    p = sub.add_parser("request", help="old name of `remote repair`")
+    _add_request(p)
+    p.set_defaults(fn=_renamed(cmd_request, "request", "remote repair"))
+    p = sub.add_parser("services", help="old name of `remote list`")
+    _add_services(p)
+    p.set_defaults(fn=_renamed(cmd_services, "services", "remote list"))
 
 
 # --- router ------------------------------------------------------------------------------
@@ -242,8 +269,7 @@ def _add_router(sub) -> None:
 def register(sub, serve_sub) -> None:
     """Add this package's commands to the ``pathmod`` CLI; zenoh is imported only when one runs."""
     _add_serve_repair(serve_sub)
-    _add_request(sub)
-    _add_services(sub)
+    _add_remote(sub)
     _add_router(sub)
     from .secure import register as register_secure  # cryptography is imported only when it runs
     register_secure(sub)

@@ -86,7 +86,7 @@ def test_compose_services_work_together_as_written_in_secure_mode(tmp_path):
         m = evaluate(Path(np.load(found[0]), scene.space), scene.checker())
         assert m.colliding_nodes == 0 and m.invalid_edges == 0
         # from the host: the generated viewer config works, a plain tcp session does not connect
-        r = subprocess.run([sys.executable, "-m", "pathmod.cli", "services", "--json", "-c",
+        r = subprocess.run([sys.executable, "-m", "pathmod.cli", "remote", "list", "--json", "-c",
                             os.path.join(conf_dir, "viewer.json5")], env=child_env(), capture_output=True,
                            text=True, timeout=60)
         assert r.returncode == 0 and len(json.loads(r.stdout)) == 1, r.stdout + r.stderr

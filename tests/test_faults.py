@@ -80,7 +80,7 @@ def test_a_router_restart_mid_episode_loses_nothing(tmp_path):
                 # the status shows the reconnects: the recorder's, the service's (pathmod services)
                 assert rec.status()["reconnects"] >= 1
                 assert wait_for(lambda: svc.status().reconnects >= 1)
-                out = subprocess.run([sys.executable, "-m", "pathmod.cli", "services", "-e", f"tcp/127.0.0.1:{port}",
+                out = subprocess.run([sys.executable, "-m", "pathmod.cli", "remote", "list", "-e", f"tcp/127.0.0.1:{port}",
                                       "--no-multicast-scouting", "--json"], capture_output=True, text=True,
                                      env=child_env(), cwd=ROOT, timeout=60)
                 assert json.loads(out.stdout)[0]["reconnects"] >= 1, out

@@ -447,16 +447,16 @@ def test_cli_request_prints_the_repair_table_and_matches_local(net, narrow, tmp_
     np.save(src, narrow.original_path().states)
     out = tmp_path / "out.msgpack"
     zflags = ["-e", f"tcp/127.0.0.1:{net.port}", "--no-multicast-scouting"]
-    p = run_cli("request", "narrow", src, "-o", out, "--seed", 5, "--time-budget", 5, *zflags, timeout=120)
+    p = run_cli("remote", "repair", "narrow", src, "-o", out, "--seed", 5, "--time-budget", 5, *zflags, timeout=120)
     assert p.returncode in (0, 1), p.stderr
     assert "Colliding nodes" in p.stdout and "result:" in p.stdout and "served by t-main" in p.stdout
     from pathmod.path import Path
     got = Path.from_msgpack(out.read_bytes())
     local = repair(narrow, narrow.original_path(), make_settings(seed=5, time_budget=5))
     assert np.array_equal(got.states, local.path.states)
-    p = run_cli("request", "atlantis", src, "-o", out, *zflags, timeout=120)
+    p = run_cli("remote", "repair", "atlantis", src, "-o", out, *zflags, timeout=120)
     assert p.returncode == 2 and "unknown_scene" in p.stderr
-    p = run_cli("request", "narrow", src, "-o", out, "-e", f"tcp/127.0.0.1:{free_port()}", "--no-multicast-scouting",
+    p = run_cli("remote", "repair", "narrow", src, "-o", out, "-e", f"tcp/127.0.0.1:{free_port()}", "--no-multicast-scouting",
                 "--discovery-timeout", "0.5", timeout=60)
     assert p.returncode == 2 and "no repair service reachable" in p.stderr
 
@@ -467,17 +467,24 @@ def test_cli_zenoh_config_file_cfg_flag_and_services_listing(net, narrow, tmp_pa
     conf = tmp_path / "zenoh.json5"
     conf.write_text('{mode: "peer", connect: {endpoints: ["tcp/127.0.0.1:%d"]}, scouting: {multicast: {enabled: false}}}'
                     % net.port)
-    p = run_cli("request", "narrow", src, "-o", tmp_path / "a.npy", "--seed", 1, "--time-budget", 10,
+    p = run_cli("remote", "repair", "narrow", src, "-o", tmp_path / "a.npy", "--seed", 1, "--time-budget", 10,
                 env={"ZENOH_CONFIG": str(conf)}, timeout=120)
     assert p.returncode in (0, 1), p.stderr
     assert "served by t-main" in p.stdout
-    p = run_cli("request", "narrow", src, "-o", tmp_path / "b.npy", "--seed", 1, "--time-budget", 10,
+    p = run_cli("remote", "repair", "narrow", src, "-o", tmp_path / "b.npy", "--seed", 1, "--time-budget", 10,
                 "--cfg", f'connect/endpoints:["tcp/127.0.0.1:{net.port}"]', "--no-multicast-scouting", timeout=120)
     assert p.returncode in (0, 1), p.stderr
     assert np.array_equal(np.load(tmp_path / "a.npy"), np.load(tmp_path / "b.npy"))
-    p = run_cli("services", "-e", f"tcp/127.0.0.1:{net.port}", "--no-multicast-scouting", timeout=60)
+    p = run_cli("remote", "list", "-e", f"tcp/127.0.0.1:{net.port}", "--no-multicast-scouting", timeout=60)
     assert p.returncode == 0 and "t-main" in p.stdout and "running" in p.stdout, p.stdout + p.stderr
-    p = run_cli("request", "narrow", src, "-o", tmp_path / "c.npy", "--cfg", "nonsense", timeout=60)
+    # the old names still run, and say the new ones
+    p = run_cli("services", "-e", f"tcp/127.0.0.1:{net.port}", "--no-multicast-scouting", timeout=60)
+    assert p.returncode == 0 and "t-main" in p.stdout and "is now `pathmod remote list`" in p.stderr, p.stderr
+    p = run_cli("request", "narrow", src, "-o", tmp_path / "d.npy", "--seed", 1, "--time-budget", 10,
+                "--cfg", f'connect/endpoints:["tcp/127.0.0.1:{net.port}"]', "--no-multicast-scouting", timeout=120)
+    assert p.returncode in (0, 1) and "is now `pathmod remote repair`" in p.stderr, p.stderr
+    assert np.array_equal(np.load(tmp_path / "a.npy"), np.load(tmp_path / "d.npy"))
+    p = run_cli("remote", "repair", "narrow", src, "-o", tmp_path / "c.npy", "--cfg", "nonsense", timeout=60)
     assert p.returncode == 2 and "KEY:VALUE" in p.stderr
 
 

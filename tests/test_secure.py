@@ -376,7 +376,7 @@ def test_operators_control_and_read_only_their_own_episodes(sec, episode):
 
 def test_the_commands_take_the_generated_configs(sec, tmp_path):
     """`pathmod services`, `recorder list/get` and `request` with nothing but -c FILE."""
-    r = run_cli("services", "-c", sec.files["viewer"], "--json", timeout=60)
+    r = run_cli("remote", "list", "-c", sec.files["viewer"], "--json", timeout=60)
     assert r.returncode == 0, r.stderr
     assert [s["service"] for s in json.loads(r.stdout)] == ["real"]
     r = run_cli("recorder", "list", "-c", sec.files["viewer"], timeout=60)
@@ -384,10 +384,10 @@ def test_the_commands_take_the_generated_configs(sec, tmp_path):
     assert "episodes" in json.loads(r.stdout)
     scene = load_scene("narrow")
     np.save(tmp_path / "in.npy", np.linspace(scene.start, scene.goal, 40))
-    r = run_cli("request", "narrow", tmp_path / "in.npy", "-o", tmp_path / "out.npy", "--time-budget", "5",
+    r = run_cli("remote", "repair", "narrow", tmp_path / "in.npy", "-o", tmp_path / "out.npy", "--time-budget", "5",
                 "-c", sec.files["alice"], timeout=120)
     assert r.returncode in (0, 1) and "served by real" in r.stdout, r.stdout + r.stderr
-    r = run_cli("request", "narrow", tmp_path / "in.npy", "-o", tmp_path / "out2.npy", "--timeout", "2",
+    r = run_cli("remote", "repair", "narrow", tmp_path / "in.npy", "-o", tmp_path / "out2.npy", "--timeout", "2",
                 "-c", sec.files["viewer"], timeout=60)
     assert r.returncode != 0 and not (tmp_path / "out2.npy").exists()
     # teleop under an operator's config refuses a device id the router would drop
