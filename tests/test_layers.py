@@ -103,14 +103,57 @@ def test_the_checker_sees_upward_and_sideways_imports(module, source, is_pkg, ex
     assert len(violations(source, module, is_pkg)) == expect, violations(source, module, is_pkg)
 
 
-def test_options_classes_are_named_settings():
-    """One naming for frozen options classes: *Settings (the *Config names are aliases only)."""
-    found = []
+def _frozen_dataclass(node: ast.ClassDef) -> bool:
+    return any(isinstance(d, ast.Call) and getattr(d.func, "id", None) == "dataclass"
+               and any(k.arg == "frozen" and getattr(k.value, "value", False) is True for k in d.keywords)
+               for d in node.decorator_list)
+
+
+def test_options_classes_are_frozen_settings():
+    """One naming for options classes: *Settings, each a frozen dataclass (the old *Config names
+    are aliases only)."""
+    named_config, not_frozen = [], []
     for path, module, _ in sources():
         with open(path, encoding="utf-8") as f:
             tree = ast.parse(f.read())
-        found += [f"{module}.{n.name}" for n in ast.walk(tree) if isinstance(n, ast.ClassDef) and n.name.endswith("Config")]
-    assert not found, found
+        for n in ast.walk(tree):
+            if isinstance(n, ast.ClassDef) and n.name.endswith("Config"):
+                named_config.append(f"{module}.{n.name}")
+            if isinstance(n, ast.ClassDef) and n.name.endswith("Settings") and not _frozen_dataclass(n):
+                not_frozen.append(f"{module}.{n.name}")
+    assert not named_config and not not_frozen, (named_config, not_frozen)
+
+
+#: the library's layers, top first (docs/design.md draws them): a module of one imports none above it
+LIBRARY = (("streaming", "stringpull"), ("repair",), ("modifier",), ("builtins",),
+           ("standard_parts", "strategies", "postprocess", "sweep"), ("parts",), ("metrics", "search_checks"),
+           ("validity",), ("path", "space", "codec"))
+
+
+def test_the_library_layers_point_down():
+    rank = {m: i for i, group in enumerate(LIBRARY) for m in group}
+    bad = []
+    for path, module, is_pkg in sources():
+        parts = module.split(".")
+        if parts[0] != "pathmod" or len(parts) < 2 or parts[1] not in rank:
+            continue
+        with open(path, encoding="utf-8") as f:
+            found = imports(f.read(), module, is_pkg)
+        for line, name in found:
+            other = name.split(".")
+            if other[0] == "pathmod" and len(other) > 1 and rank.get(other[1], 99) < rank[parts[1]]:
+                bad.append(f"{module}:{line} imports {name}")
+    assert not bad, bad
+
+
+def test_the_library_never_imports_zenoh():
+    bad = []
+    for path, module, is_pkg in sources():
+        if module.split(".")[0] == "pathmod":
+            with open(path, encoding="utf-8") as f:
+                bad += [f"{module}:{line}" for line, name in imports(f.read(), module, is_pkg)
+                        if name.split(".")[0] == "zenoh"]
+    assert not bad, bad
 
 
 #: long files whose split is someone's open work (the lead's issue list says whose), not a reason
