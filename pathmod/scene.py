@@ -1,5 +1,8 @@
 """A scene: an MJCF world plus the name of the moving body (the agent) and a query.
 
+(About 550 lines: the Scene reads its agents, joints, keyframe, bounds and query from one model,
+and its scene references name them; the loaders are scenes/, the resolution rule resolution.py.)
+
 The agent's joints define the configuration space: one free joint gives SE(3); hinge and slide
 joints give a bounded joint space with the model's limits. Everything else in the model is the
 world (obstacles).
@@ -44,6 +47,50 @@ from .space import JointSpace, SE3Space, Space
 
 class SceneError(ValueError):
     """A scene that cannot be loaded or does not define a usable agent."""
+
+
+def scene_reference(name: str, agent=None, **options) -> str:
+    """A scene and its options as one string, what crosses the wire (a device's info, a repair
+    request's ``scene``): ``NAME`` alone, or ``NAME?agent=A,B&joints=J1,J2&keyframe=K&self_collision=off``
+    (docs/protocol.md). ``parse_reference`` reads it back; ``load_scene`` takes either."""
+    parts = []
+    agents = [agent] if isinstance(agent, str) else list(agent or ())
+    if agents:
+        parts.append("agent=" + ",".join(agents))
+    if options.get("joints"):
+        parts.append("joints=" + ",".join(options["joints"]))
+    if options.get("keyframe") is not None:
+        parts.append(f"keyframe={options['keyframe']}")
+    if options.get("self_collision") is False:
+        parts.append("self_collision=off")
+    for p in parts:
+        if any(c in p.split("=", 1)[1] for c in "?&="):
+            raise SceneError(f"a scene reference cannot carry {p!r}: names with ?, & or = are not supported")
+    return name + ("?" + "&".join(parts) if parts else "")
+
+
+def parse_reference(ref: str) -> tuple[str, tuple | None, dict]:
+    """(name, agents or None, options) of a ``scene_reference`` string; SceneError if malformed."""
+    name, sep, query = ref.partition("?")
+    agents, options = None, {}
+    if not sep:
+        return name, None, options
+    for item in query.split("&"):
+        key, eq, value = item.partition("=")
+        if not eq or not value:
+            raise SceneError(f"scene reference {ref!r}: expected KEY=VALUE, got {item!r}")
+        if key == "agent":
+            agents = tuple(value.split(","))
+        elif key == "joints":
+            options["joints"] = tuple(value.split(","))
+        elif key == "keyframe":
+            options["keyframe"] = value
+        elif key == "self_collision" and value in ("on", "off"):
+            options["self_collision"] = value == "on"
+        else:
+            raise SceneError(f"scene reference {ref!r}: unknown option {item!r} (agent, joints, keyframe, "
+                             "self_collision=on|off)")
+    return name, agents, options
 
 
 def scene_name(path: str) -> str:
@@ -293,9 +340,8 @@ class Scene:
 
     @property
     def ref(self) -> str:
-        """The scene reference that loads this scene again (``scenes.scene_reference``): the name
+        """The scene reference that loads this scene again (``scene_reference``): the name
         and the options that made it, what a device announces and a repair request names."""
-        from .scenes import scene_reference
         agents = self.agents if self.agent_from == "given" else None
         return scene_reference(self.name, agents, joints=self.joints, keyframe=self.keyframe,
                                self_collision=self.self_collision)

@@ -13,7 +13,7 @@ from importlib import resources
 
 import numpy as np
 
-from ..scene import Scene, SceneError, scene_name
+from ..scene import Scene, SceneError, parse_reference, scene_name, scene_reference  # noqa: F401  (part of this API)
 from ..space import quat_from_rotvec, quat_mul, quat_normalize
 
 
@@ -199,50 +199,6 @@ _cache: dict[str, Scene] = {}
 
 #: Scene options ``load_scene`` passes on (docs/validity.md: self-collision; the reference pose)
 SCENE_OPTIONS = ("self_collision", "srdf", "allow_pairs", "keyframe", "joints")
-
-
-def scene_reference(name: str, agent=None, **options) -> str:
-    """A scene and its options as one string, what crosses the wire (a device's info, a repair
-    request's ``scene``): ``NAME`` alone, or ``NAME?agent=A,B&joints=J1,J2&keyframe=K&self_collision=off``
-    (docs/protocol.md). ``parse_reference`` reads it back; ``load_scene`` takes either."""
-    parts = []
-    agents = [agent] if isinstance(agent, str) else list(agent or ())
-    if agents:
-        parts.append("agent=" + ",".join(agents))
-    if options.get("joints"):
-        parts.append("joints=" + ",".join(options["joints"]))
-    if options.get("keyframe") is not None:
-        parts.append(f"keyframe={options['keyframe']}")
-    if options.get("self_collision") is False:
-        parts.append("self_collision=off")
-    for p in parts:
-        if any(c in p.split("=", 1)[1] for c in "?&="):
-            raise SceneError(f"a scene reference cannot carry {p!r}: names with ?, & or = are not supported")
-    return name + ("?" + "&".join(parts) if parts else "")
-
-
-def parse_reference(ref: str) -> tuple[str, tuple | None, dict]:
-    """(name, agents or None, options) of a ``scene_reference`` string; SceneError if malformed."""
-    name, sep, query = ref.partition("?")
-    agents, options = None, {}
-    if not sep:
-        return name, None, options
-    for item in query.split("&"):
-        key, eq, value = item.partition("=")
-        if not eq or not value:
-            raise SceneError(f"scene reference {ref!r}: expected KEY=VALUE, got {item!r}")
-        if key == "agent":
-            agents = tuple(value.split(","))
-        elif key == "joints":
-            options["joints"] = tuple(value.split(","))
-        elif key == "keyframe":
-            options["keyframe"] = value
-        elif key == "self_collision" and value in ("on", "off"):
-            options["self_collision"] = value == "on"
-        else:
-            raise SceneError(f"scene reference {ref!r}: unknown option {item!r} (agent, joints, keyframe, "
-                             "self_collision=on|off)")
-    return name, agents, options
 
 
 def load_scene(name: str, agent: str | None = None, **options) -> Scene:

@@ -1,5 +1,8 @@
 """MuJoCo validity checker: ``mj_kinematics`` + ``mj_collision`` on the scene's own model.
 
+(About 410 lines: the collision model, the batch engines and the contact queries share the
+checker's private model copy; the C loop is cloop.py, the pair plan pairs.py.)
+
 The checker works on a private copy of the model whose collision filters are rewritten so that
 MuJoCo itself generates only agent-world contacts and the agent's tested self pairs, which makes
 "any contact" mean "invalid":
