@@ -29,6 +29,7 @@ from .repair import DEFAULT_TIME_BUDGET  # noqa: E402
 from .path import PathError, load_path  # noqa: E402
 from .resolution import expected_checks  # noqa: E402
 from .scene import SceneError  # noqa: E402
+from .semantics import semantics_lines  # noqa: E402
 from .validity.motion import STRICT_FACTOR  # noqa: E402
 from .validity import CHECKERS  # noqa: E402
 
@@ -60,7 +61,8 @@ def add_scene_args(p: argparse.ArgumentParser, checker: bool = True) -> None:
                    help="the reference pose of everything outside the space (default: the model's first keyframe, else qpos0)")
     if checker:
         p.add_argument("--checker", choices=tuple(CHECKERS),
-                       help="validity checker (default: the scene's; fcl for mesh scenes, else mujoco)")
+                       help="validity checker (default: the scene's: mujoco for a jointed robot, MuJoCo's semantics with "
+                            "meshes as convex hulls; fcl, exact triangles, for a free body with a mesh that is not convex)")
         p.add_argument("--resolution", type=float, help="edge checking resolution in distance units "
                        "(default: derived from the scene's thinnest part, docs/validity.md)")
 
@@ -271,7 +273,9 @@ def cmd_check(args) -> int:
     for line in scene_lines(scene):
         print(line, file=out)
     print(rule_text(scene, checker, path.states, args.resolution is not None), file=out, flush=True)
-    with guard(args, expected_checks(scene.space, path.states, checker.resolution)) as bar:
+    expected = expected_checks(scene.space, path.states, checker.resolution)
+    print("\n".join(semantics_lines(scene, checker, expected, args.checker is not None)), file=out, flush=True)
+    with guard(args, expected) as bar:
         if bar is not None:
             bar.watch(checker)
         m = evaluate(path, checker, scene.start, scene.goal)
@@ -303,6 +307,8 @@ def cmd_repair(args) -> int:
     expected = fine + expected_checks(scene.space, path.states, checker.resolution)
     print(rule_text(scene, checker, path.states, args.resolution is not None, expected,
                     "checks to evaluate this path (at it and 4x finer; the repair's search adds to that)"), flush=True)
+    print("\n".join(semantics_lines(scene, checker, expected, args.checker is not None,
+                                    "checks to evaluate this path")), flush=True)
     start = scene.start if args.query == "scene" else None
     goal = scene.goal if args.query == "scene" else None
     if len(path) and start is None:

@@ -131,8 +131,10 @@ class Scene:
     description: str = ""
     paper: dict = field(default_factory=dict)  # the paper's table for this scene, if any
     source: str | None = None  # file the scene came from, if any
-    #: "fcl" when the MJCF says so (pathmod_checker) or has a non-convex colliding mesh (MuJoCo
-    #: collides a mesh as its convex hull), else "mujoco"
+    #: the MJCF's pathmod_checker if any; "mujoco" for a jointed robot (MuJoCo's semantics: each
+    #: mesh as its convex hull, world meshes far from convex as convex parts: ``pathmod.convex``);
+    #: "fcl" for a free body when a colliding mesh is not convex; else "mujoco"
+    #: (``_default_checker``; ``checker_reason`` says which)
     default_checker: str = "mujoco"
     #: the parsed MJCF (its own folder set) that ``spec()`` copies; None: parse ``xml``
     spec_template: object = field(default=None, repr=False, compare=False)
@@ -263,11 +265,17 @@ class Scene:
         kw.setdefault("start", _custom_numeric(m, "pathmod_start"))
         kw.setdefault("goal", _custom_numeric(m, "pathmod_goal"))
         kw.setdefault("bounds", _custom_numeric(m, "pathmod_bounds"))
-        kw.setdefault("default_checker", _custom_text(m, "pathmod_checker") or _default_checker(m))
+        given = kw.pop("default_checker", None) or _custom_text(m, "pathmod_checker")
         res = _custom_numeric(m, "pathmod_resolution")
         if res is not None and res.size:
             kw.setdefault("resolution_override", float(res[0]))
-        return cls(name=name, xml=xml, agent=agent, source=source, spec_template=spec, compiled=m, **kw)
+        scene = cls(name=name, xml=xml, agent=agent, source=source, spec_template=spec, compiled=m,
+                    default_checker=given or "mujoco", **kw)
+        if given:
+            scene.checker_reason = "the scene names it (pathmod_checker)"
+        else:
+            scene.default_checker, scene.checker_reason = _default_checker(scene)
+        return scene
 
     @classmethod
     def from_file(cls, filename: str, agent: str | None = None, **kw) -> "Scene":
@@ -439,6 +447,19 @@ class Scene:
         grown.bounds_from = "model and path"
         return grown
 
+    #: why ``default_checker`` is what it is (printed by check and repair)
+    checker_reason = "the default"
+
+    @cached_property
+    def convex_world(self):
+        """``pathmod.convex.decomposed_model`` for a jointed robot (None otherwise, or when no
+        world mesh needs it): what the MuJoCo checker collides instead of the world meshes'
+        hulls. Computed once (and cached on disk by content)."""
+        if self.space.kind != "joints":
+            return None
+        from .convex import decomposed_model
+        return decomposed_model(self)
+
     #: where the SE(3) bounds came from: "mjcf" (pathmod_bounds or the .cfg), "model" (the
     #: obstacles' box plus the agent's radius), or "model and path" (grown by ``covering``)
     bounds_from = "mjcf"
@@ -498,14 +519,29 @@ class Scene:
         return qpos
 
 
-def _default_checker(m: mujoco.MjModel) -> str:
-    """"fcl" when a colliding mesh is not convex (MuJoCo would see its convex hull), else "mujoco"."""
+def _default_checker(scene: Scene) -> tuple[str, str]:
+    """(checker kind, why). A jointed robot: "mujoco", MuJoCo's semantics in the C loop (its link
+    meshes as convex hulls, which contain them: conservative; world meshes far from convex as
+    convex parts, ``pathmod.convex``): FCL on exact link triangles cost 64x more per check on
+    the FR3 (128 against 2.0 us), the 100-300x slower repairs of issue 18. A free body: "fcl"
+    when a colliding mesh is not convex (MuJoCo would see its hull: a hole would be solid), else
+    "mujoco"."""
+    if scene.space.kind == "joints":
+        return "mujoco", "a jointed robot: MuJoCo's semantics (each mesh as MuJoCo compiles it, its convex hull)"
+    g = nonconvex_mesh(scene.model)
+    if g is not None:
+        return "fcl", f"mesh {scene.model.geom(g).name or g} is not convex (MuJoCo would collide its convex hull)"
+    return "mujoco", "no mesh that is not convex: MuJoCo's collision is exact here"
+
+
+def nonconvex_mesh(m: mujoco.MjModel) -> int | None:
+    """The first colliding mesh geom that is not convex (MuJoCo sees its hull instead), or None."""
     from .meshes import mesh_is_convex
     for g in range(m.ngeom):
         if (int(m.geom_type[g]) == int(mujoco.mjtGeom.mjGEOM_MESH) and (m.geom_contype[g] or m.geom_conaffinity[g])
                 and not mesh_is_convex(m, int(m.geom_dataid[g]))):
-            return "fcl"
-    return "mujoco"
+            return g
+    return None
 
 
 def _inside(m: mujoco.MjModel, b: int, root: int) -> bool:

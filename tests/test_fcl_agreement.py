@@ -64,8 +64,8 @@ def signed_distance(scene, pairs, q, cap):
 def _primitive_scenes() -> list[str]:
     """Built-ins where MuJoCo is exact: no colliding non-convex mesh (a robot's link meshes collide
     as convex hulls in MuJoCo and as triangles in FCL: they differ by design, docs/validity.md)."""
-    from pathmod.scene import _default_checker
-    return [n for n in builtin_names() if _default_checker(load_scene(n).model) == "mujoco"]
+    from pathmod.scene import nonconvex_mesh
+    return [n for n in builtin_names() if nonconvex_mesh(load_scene(n).model) is None]
 
 
 @pytest.mark.parametrize("name", _primitive_scenes())

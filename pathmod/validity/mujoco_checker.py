@@ -65,13 +65,14 @@ def _capsules_as_cylinder_and_spheres(scene, excludes=()) -> mujoco.MjModel:
     ends sticking out (no contact, positive distance); sphere-box and the general convex
     collider used for cylinder-box do not. Capsules named in an explicit <pair> are left alone.
     """
-    src = scene.model
+    convex = getattr(scene, "convex_world", None)  # world meshes as convex parts (pathmod.convex)
+    src = convex[1] if convex else scene.model
     capsules = [g for g in range(src.ngeom) if int(src.geom_type[g]) == int(mujoco.mjtGeom.mjGEOM_CAPSULE)]
     paired = set(src.pair_geom1.tolist()) | set(src.pair_geom2.tolist())
     capsules = [g for g in capsules if g not in paired]
     if not capsules and not excludes:
         return copy.copy(src)  # the scene's own model (its filters are rewritten on the copy)
-    spec = scene.spec()
+    spec = convex[0].copy() if convex else scene.spec()
     geoms = list(spec.geoms)
     bodies = list(spec.bodies)
     if len(geoms) != src.ngeom or any(int(geoms[g].type) != int(mujoco.mjtGeom.mjGEOM_CAPSULE) for g in capsules):
@@ -108,6 +109,9 @@ def _capsules_as_cylinder_and_spheres(scene, excludes=()) -> mujoco.MjModel:
         e = spec.add_exclude()
         e.bodyname1, e.bodyname2 = n1, n2
     m = spec.compile()
+    if convex:  # the meshes the parts replace stay in the spec: not colliding (pathmod.convex)
+        from ..convex import switch_off
+        switch_off(m, convex[4])
     if m.nbody != src.nbody or any(m.body(b).name != src.body(b).name for pair in excludes for b in pair):
         raise ValueError("the collision model's bodies do not match the scene's")
     return m
@@ -131,7 +135,8 @@ def _refresh_body_filters(m: mujoco.MjModel) -> None:
 
 def collision_model(scene) -> mujoco.MjModel:
     """A copy of the scene's model whose filters only let agent-world pairs and the agent's
-    tested self pairs collide, with everything outside the space at the reference pose. Built
+    tested self pairs collide, with everything outside the space at the reference pose (for a
+    jointed robot, with world meshes far from convex as convex parts: ``Scene.convex_world``). Built
     once per scene (a spec compile when capsules are split or pairs excluded: 50 ms on the Jaco),
     then copied (every checker owns its copy)."""
     made = scene.__dict__.get("_collision_model")

@@ -1,0 +1,108 @@
+"""What a checker's "collision" means for a scene, why that checker, and what it will cost.
+
+``check`` and ``repair`` print ``semantics_lines(scene, checker, expected, given)`` before any
+work: the checker's semantics (MuJoCo's: each mesh as its convex hull, world meshes far from
+convex as convex parts; FCL's: exact triangles), why it was chosen, the measured cost of one
+check (a few sampled states, timed: a figure, never a decision) times the expected number of
+checks, and, when the MuJoCo semantics would be much cheaper, by how much and the flag that
+picks it.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+
+import mujoco
+import numpy as np
+
+#: states timed to estimate one check's cost
+SAMPLES = 32
+#: above this many times the MuJoCo semantics' cost, the lines say so and name --checker mujoco
+FAR = 5.0
+
+
+def _sample(scene, n: int) -> np.ndarray:
+    sp = scene.space
+    rng = np.random.default_rng(0)
+    if sp.kind == "joints":
+        return rng.uniform(sp.low, sp.high, (n, sp.dim))
+    q = np.empty((n, 7))
+    q[:, :3] = rng.uniform(sp.low, sp.high, (n, 3))
+    r = rng.normal(size=(n, 4))
+    q[:, 3:] = r / np.linalg.norm(r, axis=1, keepdims=True)
+    return q
+
+
+def check_cost(checker, scene, n: int = SAMPLES) -> float:
+    """Seconds one ``valid_batch`` state costs on ``checker`` (its counters are left as they were)."""
+    qs = _sample(scene, n)
+    before = checker.stats.snapshot()
+    checker.valid_batch(qs[:2])  # first-call costs (buffers) are not a check's
+    t0 = time.perf_counter()
+    for q in qs:
+        checker.valid_batch(q[None])
+    dt = (time.perf_counter() - t0) / n
+    checker.stats.states, checker.stats.edges = before.states, before.edges
+    return dt
+
+
+def mujoco_cost(scene, n: int = SAMPLES) -> float:
+    """Seconds a MuJoCo-semantics check costs on ``scene`` (kinematics and collision of the
+    scene's model from Python: about what the C loop costs plus 1-2 us), without building a checker."""
+    m = copy.copy(scene.model)
+    m.geom_margin[:] = 0.0
+    d = mujoco.MjData(m)
+    adr = np.asarray(scene.qpos_adr)
+    qs = _sample(scene, n)
+    t0 = time.perf_counter()
+    for q in qs:
+        d.qpos[adr] = q
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_collision(m, d)
+    return (time.perf_counter() - t0) / n
+
+
+def _us(s: float) -> str:
+    return f"{s * 1e6:.0f} us" if s >= 1e-5 else f"{s * 1e6:.1f} us"
+
+
+def _secs(s: float) -> str:
+    return f"{s:.2g} s" if s < 10 else f"{s:.0f} s"
+
+
+def semantics(scene, checker) -> str:
+    """The checker's collision semantics on this scene, in words."""
+    if checker.name == "fcl":
+        return "exact triangles (FCL)"
+    if checker.name != "mujoco":
+        return f"the {checker.name} checker's"
+    out = "MuJoCo's semantics (each mesh as its convex hull"
+    convex = scene.convex_world if scene.space.kind == "joints" else None
+    if convex:
+        out += "; " + "; ".join(d.text(name) for name, d in convex[2].items())
+    hulls = convex[3] if convex else ([] if scene.space.kind != "joints" else _hull_meshes(scene))
+    if hulls:
+        out += "; " + ", ".join(f"world mesh {w.name} as its hull ({w.hull_ratio:.1f}x its volume)" for w in hulls)
+    return out + ")"
+
+
+def _hull_meshes(scene):
+    from .convex import world_meshes
+    return [w for w in world_meshes(scene) if not w.decompose]
+
+
+def semantics_lines(scene, checker, expected: int, given: bool, what: str = "checks") -> list[str]:
+    """The lines ``check`` and ``repair`` print (see the module docstring). ``given``: the
+    checker was named by --checker; ``what``: what the ``expected`` checks are."""
+    why = "--checker given" if given else scene.checker_reason
+    cost = check_cost(checker, scene)
+    lines = [f"collision: {checker.name} checker, {semantics(scene, checker)}; why: {why}",
+             f"expected cost: ~{_us(cost)} a check x about {expected:,} {what} = ~{_secs(cost * expected)}"]
+    if checker.name != "mujoco":
+        fast = mujoco_cost(scene)
+        ratio = cost / max(fast, 1e-9)
+        if ratio > FAR:
+            lines[-1] += (f"; {ratio:.0f}x the MuJoCo semantics' ~{_us(fast)} a check (~{_secs(fast * expected)}): "
+                          "--checker mujoco for convex hulls")
+    return lines
