@@ -16,6 +16,7 @@ import json
 import os
 import re
 import sys
+import time
 
 # the command line renders nothing: without this, importing MuJoCo sets up a GL context (glfw),
 # measured 0.5-1 s of its 1.4-4 s import on this 2-core machine at load 10; a user's own MUJOCO_GL is kept
@@ -181,21 +182,31 @@ def repair_report_text(summary, checks: int | None = None, caveat: str = "") -> 
         out.append(f"strategy {a['strategy']}: {'accepted' if a['accepted'] else 'rejected'}"
                    f" ({len(a['segments'])} segment(s) modified, {fixed} fixed, {a['checks']} checks,"
                    f" {a['seconds'] * 1000:.1f} ms){'' if a['accepted'] else ': ' + '; '.join(a['reasons'])}")
+    cut = ""
     for p in summary.postprocess:
+        if p.get("note"):  # the time budget ended post-processing: the strategy's judged path
+            cut = p["note"]
+            out.append(f"postprocess: {cut}")
+            continue
         out.append(f"postprocess {p['stage']}: length {p['length_before']:.2f} -> {p['length_after']:.2f}"
-                   f"{'' if p['kept'] else ' (discarded: it broke the path)'}")
+                   f"{'' if p['kept'] else ' (discarded: ' + ('cut short by the time budget' if cut else 'it broke the path') + ')'}")
     if summary.checks_by_stage:
         out.append("checks per stage: " + ", ".join(f"{k} {v:,}" for k, v in summary.checks_by_stage.items()))
     q = summary.quality
+    if summary.before.colliding_nodes is None:
+        out.append("before: not measured past length and nodes (the time budget ran out during its checks)")
     if q:
         f = lambda v: "-" if v is None else f"{v:.4g}"
+        note = q["after"].get("clearance_note") or q["before"].get("clearance_note")
         out.append(f"smoothness {f(q['before']['smoothness'])} -> {f(q['after']['smoothness'])}, "
-                   f"clearance (min over nodes) {f(q['before']['clearance_min'])} -> {f(q['after']['clearance_min'])}")
+                   f"clearance (min over nodes) {f(q['before']['clearance_min'])} -> {f(q['after']['clearance_min'])}"
+                   + (f" ({note})" if note else ""))
     budget = [r for r in summary.reasons if r.startswith("time budget")]
     if not summary.accepted and not summary.attempts and summary.reasons:  # refused before any search
         budget = ["; ".join(summary.reasons)]
     out.append(f"result: {'ACCEPTED' if summary.accepted else 'NOT ACCEPTED'}{caveat}"
                f"{': ' + budget[0] if budget and not summary.accepted else ''}"
+               f"{' (post-processing cut short by the time budget)' if cut and summary.accepted else ''}"
                f" in {summary.seconds * 1000:.1f} ms, " + (
                    f"{summary.checks:,} validity checks" if checks is None else
                    f"{checks:,} validity checks ({summary.checks:,} repairing, {checks - summary.checks:,} "
@@ -326,16 +337,21 @@ def cmd_repair(args) -> int:
     with guard(args, expected) as bar:
         if bar is not None:
             bar.watch(checker)
+            bar.phase("repair")
         c0 = checker.stats.states
         try:
-            report = repair(scene, path, settings, checker, query=args.query)
+            # the budget counts from the command's start (args.started): loading, the input's
+            # metrics, the repair and the quality figures are all inside it
+            report = repair(scene, path, settings, checker, query=args.query, started=getattr(args, "started", None))
         except ValueError as e:
             raise CliError(str(e)) from None
         ran = checker.stats.states - c0
+        if bar is not None:
+            bar.phase("quality figures")
+        summary = report.summary(scene)
     report.path.metadata.update({"scene": scene.name, "repaired_by": list(settings.strategies), "seed": args.seed,
                                  **path_metadata(scene)})
     report.path.save(args.output)
-    summary = report.summary(scene)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(summary.to_plain(), f, indent=1)
@@ -508,9 +524,11 @@ def _load_plugins(sub, serve) -> None:
 
 
 def main(argv=None) -> int:
+    started = time.monotonic()  # a command's time budget counts from here
     argv = sys.argv[1:] if argv is None else list(argv)
     ap = build_parser(benchmarks=argv[:1] == ["bench"])
     args = ap.parse_args(argv)
+    args.started = started
     try:
         return int(args.fn(args) or 0)
     except (CliError, PathError, SceneError) as e:

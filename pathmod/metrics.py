@@ -17,12 +17,14 @@ from .search_checks import pairs_valid
 
 @dataclass(frozen=True)
 class PathMetrics:
+    """The paper's columns; the last four are None when not measured (a repair's time budget
+    ran out during the input's checks: ``repair.unmeasured``)."""
     length: float
     nodes: int
-    colliding_nodes: int
-    invalid_edges: int
-    components: int
-    connects: bool
+    colliding_nodes: int | None
+    invalid_edges: int | None
+    components: int | None
+    connects: bool | None
 
     def as_dict(self) -> dict:
         return asdict(self)

@@ -24,6 +24,7 @@ import numpy as np
 from . import builtins  # noqa: F401  (registers the built-in parts, once)
 from .parts import (Context, NodeReport, Segment, SegmentOutcome, SegmentReport, Strategy, Verdict, check_params,
                     lookup, register)
+from .budget import OutOfTime, hard_stop
 from .path import Path
 
 
@@ -209,7 +210,7 @@ def _stage(name: str, k: int, path: Path, settings: ModifierSettings, checker, s
 
 
 def _postprocess(path: Path, verdict: Verdict, settings: ModifierSettings, checker, start, goal, deadline, scene,
-                 evaluator, verified: set | None = None):
+                 evaluator, verified: set | None = None, records: list | None = None):
     """The accepted ``path`` through ``settings.postprocess``: (path, its verdict, one record per
     stage, the checks of work redone: ``stage_checks``'s ``redo``).
 
@@ -222,9 +223,11 @@ def _postprocess(path: Path, verdict: Verdict, settings: ModifierSettings, check
     judged as it runs; one whose path is rejected is discarded (``kept`` False) while the next
     runs on the path before it. ``verified``: the edges proven valid on both grids earlier in
     this repair (``Context.verified``), to which the coarse pass's stages add theirs (``sweep``:
-    the motions it proved free everywhere); the judgement of the last path skips them."""
+    the motions it proved free everywhere); the judgement of the last path skips them.
+    ``records`` is filled as the stages run (a caller cut short by ``OutOfTime`` keeps what ran)."""
     expired = lambda: deadline is not None and time.monotonic() > deadline  # noqa: E731
-    records, current, ctx = [], path, None
+    records = [] if records is None else records
+    current, ctx = path, None
     for k, name in enumerate(settings.postprocess):
         if expired():
             break  # the budget is spent: the accepted path as it is
@@ -239,7 +242,8 @@ def _postprocess(path: Path, verdict: Verdict, settings: ModifierSettings, check
     if v.accepted and (v.strict_valid or not verdict.strict_valid):
         return current, v, records, {}
     redo = {"coarse pass (redone strictly)": sum(r["checks"] for r in records)}
-    records, current = [], path
+    records.clear()
+    current = path
     c0 = checker.stats.states
     verdict = full(path)
     redo["strategy's path, judged in full"] = checker.stats.states - c0
@@ -256,12 +260,23 @@ def _postprocess(path: Path, verdict: Verdict, settings: ModifierSettings, check
 
 
 def modify(path: Path, checker, settings: ModifierSettings | None = None, start=None, goal=None,
-           scene=None, prior: dict | None = None) -> ModifyResult:
+           scene=None, prior: dict | None = None, deadline: float | None = None,
+           stop: float | None = None) -> ModifyResult:
     """Run the generic modifier. ``start``/``goal`` default to the path's first and last nodes.
-    ``prior``: the input's answers at the checker's resolution (``Context.prior``)."""
-    settings = settings or ModifierSettings()
+    ``prior``: the input's answers at the checker's resolution (``Context.prior``).
+
+    ``deadline`` (``time.monotonic()``): when the strategies and stages stop (default: now plus
+    ``settings.time_budget``). ``stop``: the hard end (``budget.hard_stop``): a check after it
+    ends the call with what it has: the last judged path (a stage cut short is dropped; a
+    strategy's path cut before its verdict is returned not accepted, saying so)."""
+    with hard_stop(checker, stop):
+        return _modify(path, checker, settings or ModifierSettings(), start, goal, scene, prior, deadline)
+
+
+def _modify(path, checker, settings, start, goal, scene, prior, deadline) -> ModifyResult:
     t0 = time.perf_counter()
-    deadline = None if settings.time_budget is None else time.monotonic() + settings.time_budget
+    if deadline is None and settings.time_budget is not None:
+        deadline = time.monotonic() + settings.time_budget
     s0, e0 = checker.stats.states, checker.stats.edges
     space = path.space
     if len(path):
@@ -281,14 +296,21 @@ def modify(path: Path, checker, settings: ModifierSettings | None = None, start=
                       _params(settings, name), scene=scene, verified=verified, prior=prior)
         a0, t1 = checker.stats.states, time.perf_counter()
         src = current if settings.fallback_input == "previous" else path
-        if len(src) == 0:
-            new = src.states
-            reports = []
-        else:
-            new, reports = apply_strategy(src.states, strategy, settings, ctx)
-        new_path = Path(new, space, dict(path.metadata))
-        v0 = checker.stats.states
-        verdict = evaluator(new_path, ctx)  # step 5 (Algorithm 2.3)
+        new_path, reports, v0 = src, [], None
+        try:
+            if len(src):
+                new, reports = apply_strategy(src.states, strategy, settings, ctx)
+                new_path = Path(new, space, dict(path.metadata))
+            v0 = checker.stats.states
+            verdict = evaluator(new_path, ctx)  # step 5 (Algorithm 2.3)
+        except OutOfTime:  # the hard end (budget.hard_stop): this attempt's path, not judged
+            when = "judging" if v0 is not None else "repairing"
+            verdict = Verdict(False, [TIME_BUDGET_REASON.format(settings.time_budget) + f" while {when} {name}'s path"])
+            attempts.append(Attempt(name, reports, verdict, checker.stats.states - a0, time.perf_counter() - t1,
+                                    len(src), len(new_path), ctx.node_checks,
+                                    0 if v0 is None else checker.stats.states - v0))
+            result_path = new_path
+            break
         attempts.append(Attempt(name, reports, verdict, checker.stats.states - a0, time.perf_counter() - t1,
                                 len(src), len(new_path), ctx.node_checks, checker.stats.states - v0))
         current = result_path = new_path
@@ -298,12 +320,19 @@ def modify(path: Path, checker, settings: ModifierSettings | None = None, start=
         if ctx.expired():
             break
     expired = deadline is not None and time.monotonic() > deadline
-    if used is None and expired and verdict is not None:
+    if used is None and expired and verdict is not None and not any(r.startswith("time budget") for r in verdict.reasons):
         verdict.reasons.append(TIME_BUDGET_REASON.format(settings.time_budget) + stuck_where(attempts, src.states, space.kind == "se3"))
     post, redo = [], {}
     if used is not None and settings.postprocess:
-        result_path, verdict, post, redo = _postprocess(result_path, verdict, settings, checker, start, goal, deadline,
-                                                        scene, evaluator, verified)
+        try:
+            result_path, verdict, post, redo = _postprocess(result_path, verdict, settings, checker, start, goal,
+                                                            deadline, scene, evaluator, verified, post)
+        except OutOfTime:  # the hard end: the strategy's path and its verdict, the stages' work dropped
+            for rec in post:
+                rec["kept"] = False
+            post.append({"stage": "(the rest)", "kept": False, "length_before": result_path.length(),
+                         "length_after": result_path.length(), "nodes_after": len(result_path), "checks": 0,
+                         "seconds": 0.0, "note": "time budget ran out: the strategy's judged path is returned"})
     total = checker.stats.states - s0
     return ModifyResult(result_path, used is not None and verdict.accepted, attempts, used, post, verdict,
                         total, checker.stats.edges - e0, time.perf_counter() - t0,

@@ -28,6 +28,10 @@ class _Bar:
         self.checker, self.base = checker, checker.stats.states
         self.thread.start()
 
+    def phase(self, name: str) -> None:
+        """Name what runs now (a phase that checks nothing still shows, with its elapsed time)."""
+        self.bar.set_description_str(name, refresh=True)
+
     @property
     def count(self) -> int:
         """Checks run since ``watch``."""

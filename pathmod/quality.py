@@ -14,6 +14,7 @@
 from __future__ import annotations
 
 import math
+import time
 
 import mujoco
 import numpy as np
@@ -43,17 +44,24 @@ def smoothness(path: Path) -> float:
 class Clearance:
     """Distances between the agent and the world for one scene (holds an MjData: one per thread).
 
-    Scenes whose default checker measures distances itself (``supports_distance``: MuJoCo's, the
-    same pairs on its collision model, in C; FCL's, the default for meshes that are not convex,
-    on the triangles, 0 in contact, never negative) use that checker's ``distance`` (``checker``
-    if it measures one, else a new ``scene.checker()``); the loop here is for the others."""
+    The checker in use measures them when it can (``supports_distance``: MuJoCo's, the same
+    pairs on its collision model, in C; FCL's on the triangles, 0 in contact, never negative):
+    the figures then mean what its verdict means, and cost what its checks cost (issue 18: the
+    figures always took FCL, 30 s on an arm checked in 0.15 s). Without ``checker``, the scene's
+    default checker if it measures distance; the loop here is for the others. ``stop``
+    (``time.monotonic()``): past it, ``of`` measures no more (the repair's time budget)."""
 
-    def __init__(self, scene, distmax: float | None = None, checker=None):
+    #: states measured per call between two looks at ``stop``
+    CHUNK = 64
+
+    def __init__(self, scene, distmax: float | None = None, checker=None, stop: float | None = None):
         from .validity import checker_class
         from .validity.distance import AgentWorldDistance
-        self.exact = None
-        if checker_class(scene.default_checker).supports_distance:
-            self.exact = checker if getattr(checker, "supports_distance", False) else scene.checker()
+        self.exact, self.stop = None, stop
+        if checker is not None and getattr(checker, "supports_distance", False):
+            self.exact = checker
+        elif checker is None and checker_class(scene.default_checker).supports_distance:
+            self.exact = scene.checker()
         m = scene.model
         self.m, self.d, self.scene = m, mujoco.MjData(m), scene
         lo, hi = scene.world_aabb()
@@ -68,9 +76,16 @@ class Clearance:
         return self.measure.at(self.d)
 
     def of(self, path: Path) -> dict:
+        """Min and mean over the nodes; None for both (and ``note``) when ``stop`` passes first."""
         if len(path) == 0:
             return {"min": None, "mean": None}
-        c = np.array([self.at(q) for q in path.states])
+        out = []
+        for s in range(0, len(path), self.CHUNK):
+            if self.stop is not None and time.monotonic() > self.stop:
+                return {"min": None, "mean": None, "note": "not measured: the time budget ran out"}
+            qs = path.states[s:s + self.CHUNK]
+            out.append(self.exact.distances(qs) if self.exact is not None else [self.at(q) for q in qs])
+        c = np.concatenate(out)
         return {"min": float(c.min()), "mean": float(c.mean())}
 
 
@@ -82,4 +97,6 @@ def quality(scene, path: Path, clearance: Clearance | None = None) -> dict:
     except Exception:  # a scene without MuJoCo geometry (e.g. mesh-only): no clearance
         c = {"min": None, "mean": None}
     out["clearance_min"], out["clearance_mean"] = c["min"], c["mean"]
+    if "note" in c:
+        out["clearance_note"] = c["note"]
     return out

@@ -6,12 +6,14 @@ seed give the same repaired path wherever it runs.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import time
+from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import Mapping
 
 import numpy as np
 
+from .budget import HARD, OutOfTime, hard_stop
 from .metrics import PathMetrics, end_tolerance, evaluate, join_query
 from .modifier import ModifierSettings, ModifyResult, modify
 from .path import Path
@@ -33,6 +35,9 @@ class RepairReport:
     result: ModifyResult
     input: Path | None = None
     before_checks: int = 0  # what ``before`` cost (the input's metrics, outside the modifier)
+    #: the checker the repair used (quality figures use it too) and the budget's hard end
+    checker: object = field(default=None, repr=False)
+    stop: float | None = None
 
     @property
     def path(self) -> Path:
@@ -47,9 +52,11 @@ class RepairReport:
         return self.result.accepted
 
     def quality(self, scene) -> dict:
-        """Length, nodes, smoothness (OMPL's) and clearance, before and after (pathmod.quality)."""
+        """Length, nodes, smoothness (OMPL's) and clearance, before and after (pathmod.quality),
+        with the checker the repair used, and within its time budget (a clearance that does not
+        fit is None, ``clearance_note`` says why)."""
         from .quality import Clearance, quality
-        c = Clearance(scene)
+        c = Clearance(scene, checker=self.checker, stop=self.stop)
         return {"before": quality(scene, self.input, c), "after": quality(scene, self.path, c)}
 
     def summary(self, scene=None) -> RepairSummary:
@@ -117,13 +124,29 @@ def _joined_prior(checker, prior: dict, joined, states) -> dict:
     return {**prior, "states": joined, "nodes": nodes, "edges": edges}
 
 
+#: the share of the budget kept for the verdict of the last path at least (the strategies and
+#: stages stop before it), and at most (a checker slow enough to need more ends with the hard stop)
+RESERVE = (0.05, 0.5)
+
+
+def unmeasured(path: Path) -> PathMetrics:
+    """The metrics of a path whose checks the time budget cut short: length and nodes only."""
+    return PathMetrics(path.length(), len(path), None, None, None, None)
+
+
 def repair(scene, path: Path, settings: ModifierSettings | None = None, checker=None,
-           query: str = "scene") -> RepairReport:
+           query: str = "scene", started: float | None = None) -> RepairReport:
     """Repair ``path`` in ``scene``.
 
     query: "scene" repairs toward the scene's start and goal when it has them (the path's own
     ends otherwise); "path" always keeps the path's own first and last nodes as the query (what a
     recorded operator path wants).
+
+    The time budget (``settings.time_budget``) counts from ``started`` (``time.monotonic()``,
+    default now; the CLI passes its own start) and bounds everything: the input's metrics, the
+    strategies and stages (they stop early enough to leave the verdict of the last path its
+    measured cost, ``RESERVE``), the verdicts and the quality figures (``summary``): any check
+    after ``HARD`` x the budget ends the work with what it has (``budget.hard_stop``).
     """
     if query not in ("scene", "path"):
         raise ValueError("query must be 'scene' or 'path'")
@@ -137,8 +160,16 @@ def repair(scene, path: Path, settings: ModifierSettings | None = None, checker=
     goal = scene.goal if query == "scene" else None
     if len(path) and start is None:
         start, goal = path.states[0], path.states[-1]
-    c0, prior = checker.stats.states, {}
-    before = evaluate(path, checker, start, goal, keep=prior)
+    settings = settings or make_settings()
+    t0 = time.monotonic() if started is None else started
+    budget = settings.time_budget
+    stop = None if budget is None else t0 + HARD * budget
+    c0, t1, prior = checker.stats.states, time.monotonic(), {}  # the deadlines' clock
+    with hard_stop(checker, stop):
+        try:
+            before = evaluate(path, checker, start, goal, keep=prior)
+        except OutOfTime:
+            before, prior = unmeasured(path), {}
     before_checks = checker.stats.states - c0
     from .ends import end_problems
     problems = end_problems(scene, checker, start, goal)
@@ -146,10 +177,25 @@ def repair(scene, path: Path, settings: ModifierSettings | None = None, checker=
         from .modifier import ModifyResult
         from .parts import Verdict
         return RepairReport(before, ModifyResult(path, False, [], None, [], Verdict(False, problems, before, None),
-                                                 0, 0, 0.0), path, before_checks)
+                                                 0, 0, 0.0), path, before_checks, checker, stop)
+    deadline = None
+    if budget is not None:
+        # the verdict of the last path costs about what the input's metrics cost, twice (the
+        # checker's grid and the strict one, 4x finer): keep that much for it
+        per_state = (time.monotonic() - t1) / max(1, before_checks)
+        from .resolution import expected_checks
+        from .validity.motion import STRICT_FACTOR
+        verdict = per_state * (expected_checks(scene.space, path.states, checker.resolution)
+                               + expected_checks(scene.space, path.states, checker.resolution / STRICT_FACTOR))
+        deadline = t0 + budget - min(max(verdict, RESERVE[0] * budget), RESERVE[1] * budget)
     # ends within the tolerance of the query become exact, by a motion checked like any edge
     joined = join_query(path, start, goal, end_tolerance(scene.space, checker.resolution))
-    if joined is not path and len(path):
-        prior = _joined_prior(checker, prior, joined.states, path.states)
-    result = modify(joined, checker, settings or make_settings(), start, goal, scene=scene, prior=prior)
-    return RepairReport(before, result, path, before_checks)
+    with hard_stop(checker, stop):
+        try:
+            if prior and joined is not path and len(path):
+                prior = _joined_prior(checker, prior, joined.states, path.states)
+        except OutOfTime:
+            prior = {}
+    result = modify(joined, checker, settings, start, goal, scene=scene, prior=prior or None, deadline=deadline,
+                    stop=stop)
+    return RepairReport(before, result, path, before_checks, checker, stop)

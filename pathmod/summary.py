@@ -114,7 +114,10 @@ def _metrics(m, what: str) -> PathMetrics:
     kw = {}
     for f in fields(PathMetrics):
         v = m.get(f.name)
-        ok = isinstance(v, bool) if f.type in (bool, "bool") else (
+        if v is None and f.name not in ("length", "nodes"):  # not measured: the time budget ran out
+            kw[f.name] = None
+            continue
+        ok = isinstance(v, bool) if str(f.type).startswith("bool") or f.type is bool else (
             isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v))
         if not ok:
             raise ValueError(f"summary {what!r}: {f.name!r} must be a {f.type}, got {v!r}")

@@ -93,12 +93,15 @@ class Checker:
         if qs.ndim == 1:
             qs = qs[None, :]
         out = self.space.in_bounds_many(qs)
-        self.stats.states += len(qs)
-        # in chunks: a checker's own per-state buffers stay bounded on a long path
-        for s in range(0, len(qs), motion.MAX_BATCH):
-            part = out[s:s + motion.MAX_BATCH]
+        # in chunks: a checker's own per-state buffers stay bounded on a long path; each counted
+        # as it is checked, so that a time budget's hard stop (``pathmod.budget``: smaller
+        # chunks) falls between two of them, not after the whole batch
+        step = getattr(self.stats, "chunk", motion.MAX_BATCH)
+        for s in range(0, len(qs), step):
+            self.stats.states += len(out[s:s + step])
+            part = out[s:s + step]
             if part.any():
-                part[part] = self._collision_free(qs[s:s + motion.MAX_BATCH][part])
+                part[part] = self._collision_free(qs[s:s + step][part])
         return out
 
     def first_invalid(self, qs) -> int:

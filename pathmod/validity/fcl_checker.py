@@ -324,7 +324,10 @@ class FclChecker(Checker):
         pairs = [(obj, [self._distance_objects[w] for w in self.partners[a]]) for a, obj, *_ in self._queries]
         if self._rigid:
             pos, quat = self._poses_rigid(qs)
+        from ..budget import check
         for i in range(len(qs)):
+            if i % 64 == 0:
+                check(self.stats)  # a repair's time budget bounds distances too (the sweep's, 49 s on an arm)
             if self._rigid:
                 for k, (obj, _) in enumerate(pairs):
                     obj.setQuatRotation(quat[i, k])

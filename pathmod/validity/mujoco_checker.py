@@ -296,6 +296,8 @@ class MujocoChecker(Checker):
         """``distance`` of each of ``qs``: one C call (``_distance.c``), else a Python loop. ``cap``
         (one value or one per state): also capped there, for a caller that needs to know only
         whether the distance reaches it (the sweep certificate): a small cap makes it cheaper."""
+        from ..budget import check
+        check(self.stats)  # past a repair's hard stop, no more distances either
         qs = self._states(qs)
         if not np.isfinite(qs).all():
             raise ValueError("configurations have NaN or infinite coordinates")
