@@ -397,6 +397,11 @@ def cmd_scenes(args) -> int:
             raise CliError("usage: pathmod scenes export NAME DIR")
         scene = load_scene(args.name)
         os.makedirs(args.dir, exist_ok=True)
+        if args.name.lower().endswith(".urdf"):  # MJCF, not the prepared URDF's text: meshes copied beside it
+            from .scenes.urdf import export_mjcf
+            xml_file, out = export_mjcf(scene, args.dir)
+            print(f"wrote {xml_file} (MJCF) and {len(out) - 1} mesh file(s) in {os.path.join(args.dir, 'meshes')}")
+            return 0
         xml_file = os.path.join(args.dir, f"{scene.name}.xml")
         with open(xml_file, "w") as f:
             f.write(scene.xml)

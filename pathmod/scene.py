@@ -293,6 +293,7 @@ class Scene:
                 xml = f.read()
             spec = mujoco.MjSpec.from_file(path)
         except Exception as e:
+            _refuse_urdf_include(filename, xml if "xml" in locals() else "")
             raise SceneError(f"cannot load MJCF {filename}: {e}") from None
         return cls.from_xml(xml, name=scene_name(path), agent=agent, source=path, spec=spec, **kw)
 
@@ -542,6 +543,16 @@ def nonconvex_mesh(m: mujoco.MjModel) -> int | None:
                 and not mesh_is_convex(m, int(m.geom_dataid[g]))):
             return g
     return None
+
+
+def _refuse_urdf_include(filename: str, xml: str) -> None:
+    """A SceneError naming the supported way when an MJCF that failed to load ``<include>``s a
+    URDF (``<include>`` pastes MJCF text; a URDF is not MJCF: MuJoCo says "unrecognized element")."""
+    import re
+    for inc in re.findall(r"<include\s+file\s*=\s*[\"']([^\"']+\.urdf)[\"']", xml, re.I):
+        raise SceneError(f"{filename} includes the URDF {inc}: <include> pastes MJCF text and a URDF is not MJCF; "
+                         f"export it (pathmod scenes export {inc} DIR) and <attach> the MJCF it writes "
+                         "(docs/scenes.md, 'A robot in a cell'), or add the obstacles to the URDF as fixed links")
 
 
 def _inside(m: mujoco.MjModel, b: int, root: int) -> bool:
