@@ -4,13 +4,12 @@
 work: the checker's semantics (MuJoCo's: each mesh as its convex hull, world meshes far from
 convex as convex parts; FCL's: exact triangles), why it was chosen, the measured cost of one
 check (a few sampled states, timed: a figure, never a decision) times the expected number of
-checks, and, when the MuJoCo semantics would be much cheaper, by how much and the flag that
-picks it.
+checks, and for another checker, the MuJoCo semantics' cost beside it and the flag that picks
+them ("far above" past ``FAR`` times).
 """
 
 from __future__ import annotations
 
-import copy
 import time
 
 import mujoco
@@ -18,7 +17,7 @@ import numpy as np
 
 #: states timed to estimate one check's cost
 SAMPLES = 32
-#: above this many times the MuJoCo semantics' cost, the lines say so and name --checker mujoco
+#: above this many times the MuJoCo semantics' cost, the line says "far above"
 FAR = 5.0
 
 
@@ -48,10 +47,11 @@ def check_cost(checker, scene, n: int = SAMPLES) -> float:
 
 
 def mujoco_cost(scene, n: int = SAMPLES) -> float:
-    """Seconds a MuJoCo-semantics check costs on ``scene`` (kinematics and collision of the
-    scene's model from Python: about what the C loop costs plus 1-2 us), without building a checker."""
-    m = copy.copy(scene.model)
-    m.geom_margin[:] = 0.0
+    """Seconds a MuJoCo-semantics check costs on ``scene``: kinematics and collision of the
+    MuJoCo checker's collision model (agent-world pairs only) from Python, about what its C loop
+    costs plus 1-2 us, without building the checker."""
+    from .validity.mujoco_checker import collision_model
+    m = collision_model(scene)
     d = mujoco.MjData(m)
     adr = np.asarray(scene.qpos_adr)
     qs = _sample(scene, n)
@@ -99,10 +99,9 @@ def semantics_lines(scene, checker, expected: int, given: bool, what: str = "che
     cost = check_cost(checker, scene)
     lines = [f"collision: {checker.name} checker, {semantics(scene, checker)}; why: {why}",
              f"expected cost: ~{_us(cost)} a check x about {expected:,} {what} = ~{_secs(cost * expected)}"]
-    if checker.name != "mujoco":
+    if checker.name != "mujoco":  # the flag is always named; "far" only past FAR (a measured figure)
         fast = mujoco_cost(scene)
         ratio = cost / max(fast, 1e-9)
-        if ratio > FAR:
-            lines[-1] += (f"; {ratio:.0f}x the MuJoCo semantics' ~{_us(fast)} a check (~{_secs(fast * expected)}): "
-                          "--checker mujoco for convex hulls")
+        lines[-1] += (f"; {'far above' if ratio > FAR else 'against'} the MuJoCo semantics' ~{_us(fast)} a check "
+                      f"(~{_secs(fast * expected)}, {ratio:.0f}x less): --checker mujoco for convex hulls")
     return lines

@@ -75,4 +75,4 @@ def test_check_prints_semantics_why_and_cost_and_names_the_flag(tmp_path):
     r = run_cli("check", FR3, p, "--checker", "fcl")
     assert r.returncode == 0, r.stderr
     assert "collision: fcl checker, exact triangles (FCL); why: --checker given" in r.stdout
-    assert "--checker mujoco" in r.stdout  # FCL costs far more per check here: the flag is named
+    assert "the MuJoCo semantics' ~" in r.stdout and "--checker mujoco" in r.stdout  # the cheaper way, named
