@@ -49,9 +49,9 @@ def urdf_cell(folder, monkeypatch) -> str:
 
 def test_urdf_cell_with_fixed_links_as_the_docs_say(tmp_path, monkeypatch):
     """The table and the bin are fixed links: world geoms, not the robot's; the default checker is
-    MuJoCo's with the bin as convex parts; a straight joint path through the table is repaired, and
-    an independent re-check (tests/independent.py: MuJoCo's own contacts on the scene's model)
-    finds no arm-table contact on any state of the result."""
+    MuJoCo's with the bin as convex parts; a short straight joint motion through the table or the
+    bin is repaired, and independent re-checks (MuJoCo's own contacts on the model with the bin's
+    parts, FCL on the exact triangles) find no contact with the world on any state of the result."""
     _models()
     monkeypatch.setenv("PATHMOD_CACHE", str(tmp_path / "cache"))
     from independent import Independent
@@ -68,19 +68,18 @@ def test_urdf_cell_with_fixed_links_as_the_docs_say(tmp_path, monkeypatch):
     c = s.checker()
     # a straight joint motion between two valid poses that dips the arm through the table
     rng = np.random.default_rng(3)
-    cm = c.model  # the checker's geom ids (the bin's parts added)
-    table_c = {g for g in range(cm.ngeom) if cm.geom_type[g] == 6 and cm.geom_size[g, 0] == pytest.approx(0.6)}
+    world_c = set(np.flatnonzero(c._agent_flags == 0).tolist())  # the checker's geom ids (the bin's parts added)
     def above(q):  # every link above the table (a pose under it is valid but out of reach)
         d = mujoco.MjData(m)
         d.qpos[:] = s.full_qpos(q)
         mujoco.mj_kinematics(m, d)
         return bool(np.all(d.xpos[s.agent_bodies, 2] > 0.05))
-    for _ in range(4000):  # a short motion (an operator's, not a random pair across the space)
+    for _ in range(20000):  # a short motion (an operator's, not a random pair across the space)
         a = rng.uniform(s.space.low, s.space.high)
         b = np.clip(a + rng.normal(0.0, 0.7, s.space.dim), s.space.low, s.space.high)
         mid = s.space.interpolate(a, b, [0.5])[0]
         if c.is_valid(a) and c.is_valid(b) and not c.is_valid(mid) and above(a) and above(b):
-            if table_c & {int(x.world_geom) for x in c.contacts(mid)}:
+            if world_c & {int(x.world_geom) for x in c.contacts(mid)}:  # the table or the bin, not itself
                 break
     else:
         pytest.fail("no blocked motion found")
@@ -92,8 +91,8 @@ def test_urdf_cell_with_fixed_links_as_the_docs_say(tmp_path, monkeypatch):
     dense = np.vstack([q, edge_states(s.space, q, np.arange(len(q) - 1), (c.resolution / 2,))[0]])
     # MuJoCo's own contacts on the model with the bin as its parts (the scene's own model has the
     # bin's hull, which the checker does not use by design), and FCL on the exact triangles
-    hits = Independent(SimpleNamespace(model=s.convex_world[1], agent_bodies=s.agent_bodies,
-                                       full_qpos=s.full_qpos)).mj_colliding(dense)
+    hits = Independent(SimpleNamespace(model=s.convex_world[1], agent_bodies=s.agent_bodies, full_qpos=s.full_qpos,
+                                       reference_qpos=s.reference_qpos)).mj_colliding(dense)
     assert not hits.any(), f"{hits.sum()} of {len(dense)} states touch the world"
     assert s.checker("fcl").valid_batch(dense).all()
 
