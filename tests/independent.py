@@ -75,6 +75,11 @@ class Independent:
         self._geoms = {g: _fcl_geom(m, g) for p in self.pairs + sorted(selfs) for g in p}
         bodies = lambda a, b: frozenset((int(m.geom_bodyid[a]), int(m.geom_bodyid[b])))
         named = {frozenset((m.body(x).id, m.body(y).id)) for x, y in allowed}
+        # the reference pose, every joint of the space inside its range (out of range: the middle)
+        x = ref[scene.qpos_adr]
+        if scene.space.kind == "joints":
+            lo, hi = np.asarray(scene.space.low), np.asarray(scene.space.high)
+            ref[scene.qpos_adr] = np.where((x >= lo) & (x <= hi), x, (lo + hi) / 2)
         self.d.qpos[:] = ref
         mujoco.mj_kinematics(m, self.d)
         mujoco.mj_collision(m, self.d)

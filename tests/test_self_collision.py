@@ -53,17 +53,31 @@ def test_the_matrix_allows_what_touches_at_the_reference_pose():
     s = load_scene(FR3)
     acm = s.allowed_collisions
     names = {acm.pair_name(p) for p in acm.default}
-    # the FIELD_NOTES' measurement: link5-link7 and the two fingers touch at the zero pose
-    assert names == {"fr3_link5-fr3_link7", "fr3_leftfinger-fr3_rightfinger"}
+    # the fingers touch at the default pose (qpos0 with joints 4 and 6, outside their ranges there,
+    # at their ranges' middle: link5-link7 touch at qpos0, not there)
+    assert names == {"fr3_leftfinger-fr3_rightfinger"}
     assert len(acm.tested) > 10
-    assert s.self_collision_text().startswith(f"self pairs: {len(acm.tested)} tested, 2 allowed (at the reference pose:")
+    assert s.self_collision_text().startswith(f"self pairs: {len(acm.tested)} tested, 1 allowed (at the reference pose:")
     # the independent check allows the same pairs by its own means (FCL on hulls, raw mj_collision)
     ind = Independent(s)
     assert {frozenset(p) for p in acm.default} == ind.allowed
-    # the reference pose itself is then collision-free (though joint 4 is outside its range there)
-    ref = s.reference_qpos[s.qpos_adr]
-    assert not s.space.in_bounds(ref) and s.checker("mujoco")._collision_free(ref[None])[0]
+    # the default pose (qpos0, joints 4 and 6 moved into their ranges) is then valid
+    from pathmod.validity.acm import default_pose
+    ref = default_pose(s)[s.qpos_adr]
+    assert not s.space.in_bounds(s.reference_qpos[s.qpos_adr]) and s.checker("mujoco").is_valid(ref)
     assert not ind.mj_colliding(ref[None])[0]
+
+
+def test_the_default_pose_keeps_the_joints_in_their_ranges():
+    """dm_control's Jaco has qpos0 outside two joint ranges, folded onto itself: measured there,
+    6 of its 10 self pairs were allowed. At MoveIt's default values (a joint outside its range
+    at the range's middle) none touch, and all 10 are tested."""
+    from pathmod.validity.acm import default_pose
+    s = load_scene("jaco_shelf")
+    x = s.reference_qpos[s.qpos_adr]
+    assert not s.space.in_bounds(x) and s.space.in_bounds(default_pose(s)[s.qpos_adr])
+    acm = s.allowed_collisions
+    assert acm.default == () and len(acm.tested) == 10 and not Independent(s).allowed
 
 
 def test_srdf_and_allow_pair_are_allowed_and_counted():
@@ -134,7 +148,7 @@ def test_cli_prints_the_self_pairs_and_the_caveat(tmp_path, capsys):
     assert main(["check", FR3, str(f), "--checker", "mujoco"]) == 0
     out = capsys.readouterr().out
     assert "reference pose: qpos0 (the model has no keyframe)" in out
-    assert "self pairs: " in out and "fr3_link5-fr3_link7" in out
+    assert "self pairs: " in out and "fr3_leftfinger-fr3_rightfinger" in out
     rows = dict(line.rsplit(None, 1) for line in out.splitlines() if line.startswith("Colliding nodes"))
     assert int(rows["Colliding nodes"]) > 0
     assert main(["repair", FR3, str(f), "-o", str(tmp_path / "r.npy"), "--checker", "mujoco", "--query", "path",
@@ -149,10 +163,10 @@ ALWAYS = """<mujoco><compiler angle="radian"/>
     <geom name="floor" type="plane" size="3 3 0.1" pos="0 0 -1"/>
     <body name="a"><joint name="ja" axis="0 0 1" range="-1 1"/>
       <geom name="a_box" type="box" pos="0.3 0 0" size="0.1 0.2 0.1"/>
-      <body name="b" pos="0.6 0 0"><joint name="jb" axis="0 0 1" range="-0.1 0.1"/>
+      <body name="b" pos="0.6 0 0"><joint name="jb" type="slide" axis="0 0 1" range="-0.01 0.01"/>
         <geom name="b_rod" type="capsule" fromto="0.02 0 0 0.15 0 0" size="0.02"/>
-        <body name="c" pos="0.2 0 0"><joint name="jc" axis="0 0 1" range="2.9 3.1"/>
-          <geom name="c_ball" type="sphere" pos="0.45 0 0" size="0.05"/>
+        <body name="c"><joint name="jc" type="slide" axis="-1 0 0" range="0 0.2"/>
+          <geom name="c_ball" type="sphere" pos="-0.149999 0 0" size="0.05"/>
         </body>
       </body>
     </body>
@@ -161,8 +175,9 @@ ALWAYS = """<mujoco><compiler angle="radian"/>
 
 
 def test_a_pair_always_in_contact_is_allowed(tmp_path):
-    """c's ball lies inside a's box over all of c's range (2.9-3.1 rad), not at qpos0 (outside
-    that range): not a "Default" pair, an "Always" one, as MoveIt's Setup Assistant finds them."""
+    """c's ball is 1e-6 clear of a's box at qpos0 (c's slide at 0, the end of its range) and
+    inside it anywhere else in the range: not a "Default" pair, an "Always" one (in all of the
+    1000 seeded samples), as MoveIt's Setup Assistant finds them."""
     f = tmp_path / "always.xml"
     f.write_text(ALWAYS)
     s = load_scene(str(f))

@@ -6,7 +6,8 @@ link's convex hull overlaps its neighbour's two joints away, fingers rest agains
 Testing those would make every state invalid, so, as MoveIt's Setup Assistant does, body pairs
 are allowed to touch when they are
 
-- in contact at the reference pose ("Default": the scene's keyframe or qpos0);
+- in contact at the reference pose ("Default": the scene's keyframe or qpos0, with any joint of
+  the space outside its range at the range's middle: ``default_pose``);
 - in contact in every one of ``samples`` seeded uniform states of the space ("Always");
 - listed in an SRDF's ``<disable_collisions link1= link2=>`` (``--srdf FILE``);
 - named by the user (``--allow-pair BODY1 BODY2``).
@@ -122,6 +123,21 @@ def _touching(m, d, candidates) -> set:
     return out
 
 
+def default_pose(scene) -> np.ndarray:
+    """The pose "Default" pairs are measured at: the reference pose, with each joint of the space
+    that lies outside its range moved to the middle of the range (MoveIt's default values: a
+    robot is never at a pose its limits forbid). Why: dm_control's Jaco has qpos0 outside two
+    joint ranges, folded onto itself, which allowed 6 of its 10 self pairs; at the default pose
+    none touch. The FR3's qpos0 has joint 4 outside its range, where link5 and link7 touch."""
+    ref = np.array(scene.reference_qpos, float)
+    if scene.space.kind != "joints":
+        return ref
+    x = ref[scene.qpos_adr]
+    lo, hi = np.asarray(scene.space.low, float), np.asarray(scene.space.high, float)
+    ref[scene.qpos_adr] = np.where((x >= lo) & (x <= hi), x, (lo + hi) / 2)
+    return ref
+
+
 def measured(scene, samples: int = SAMPLES, seed: int = SEED) -> tuple[list, list]:
     """(pairs in contact at the reference pose, pairs in contact in every sample), body ids,
     among the body pairs MuJoCo would test; cached by content."""
@@ -129,7 +145,7 @@ def measured(scene, samples: int = SAMPLES, seed: int = SEED) -> tuple[list, lis
     candidates = {body_pair(m, a, b) for a, b in self_pairs(m, scene.agent_geoms)}
     if not candidates:  # a rigid agent: nothing to measure or cache
         return [], []
-    ref = scene.reference_qpos
+    ref = default_pose(scene)
     key = _model_key(scene, ref, samples, seed)
     path = os.path.join(cache_dir("acm"), f"{key}.json")
     try:
