@@ -251,4 +251,5 @@ def _load(name: str, agent: str | None) -> Scene:
     raise SceneError(f"unknown scene {name!r} (built-in: {', '.join(BUILTIN)}; or give an MJCF file)")
 
 
-__all__ = ["BUILTIN", "builtin_names", "load_scene", "missing_package", "Scene", "SceneError"]
+__all__ = ["BUILTIN", "builtin_names", "load_scene", "missing_package", "parse_reference", "scene_reference", "Scene",
+           "SceneError"]
