@@ -46,21 +46,13 @@ def check_cost(checker, scene, n: int = SAMPLES) -> float:
     return dt
 
 
-def mujoco_cost(scene, n: int = SAMPLES) -> float:
-    """Seconds a MuJoCo-semantics check costs on ``scene``: kinematics and collision of the
-    MuJoCo checker's collision model (agent-world pairs only) from Python, about what its C loop
-    costs plus 1-2 us, without building the checker."""
-    from .validity.mujoco_checker import collision_model
-    m = collision_model(scene)
-    d = mujoco.MjData(m)
-    adr = np.asarray(scene.qpos_adr)
-    qs = _sample(scene, n)
-    t0 = time.perf_counter()
-    for q in qs:
-        d.qpos[adr] = q
-        mujoco.mj_kinematics(m, d)
-        mujoco.mj_collision(m, d)
-    return (time.perf_counter() - t0) / n
+def mujoco_cost(scene, resolution: float, n: int = SAMPLES) -> float:
+    """Seconds a MuJoCo-semantics check costs on ``scene``: ``check_cost`` of a MuJoCo checker
+    (its collision model is built once per scene, its C loop once per machine). A Python loop of
+    mj_collision over the whole model is no estimate of the C loop's pair plan: 297 against 14 us
+    a check on the UR5 cell with self pairs."""
+    from .validity.mujoco_checker import MujocoChecker
+    return check_cost(MujocoChecker(scene, resolution), scene, n)
 
 
 def _us(s: float) -> str:
@@ -100,7 +92,7 @@ def semantics_lines(scene, checker, expected: int, given: bool, what: str = "che
     lines = [f"collision: {checker.name} checker, {semantics(scene, checker)}; why: {why}",
              f"expected cost: ~{_us(cost)} a check x about {expected:,} {what} = ~{_secs(cost * expected)}"]
     if checker.name != "mujoco":  # the flag is always named; "far" only past FAR (a measured figure)
-        fast = mujoco_cost(scene)
+        fast = mujoco_cost(scene, checker.resolution)
         ratio = cost / max(fast, 1e-9)
         lines[-1] += (f"; {'far above' if ratio > FAR else 'against'} the MuJoCo semantics' ~{_us(fast)} a check "
                       f"(~{_secs(fast * expected)}, {ratio:.0f}x less): --checker mujoco for convex hulls")
