@@ -89,9 +89,18 @@ def run_scene(name: str, seeds: int, time_limit: float, methods, log=print, budg
     from pathmod.quality import Clearance, quality
     from pathmod.repair import make_settings, repair
     from pathmod.scenes import load_scene
-    scene = load_scene(name)
+    from benchmarks.support.cells import CELLS, cell_original
+    from pathmod.path import Path
+    cell_dir, target = None, name
+    if name in CELLS:  # built now from pip-installed models, in a folder kept for the run
+        cell_dir = tempfile.mkdtemp(prefix=f"pathmod-{name}-")
+        target = CELLS[name](cell_dir)  # the OMPL process loads the same file
+        scene = load_scene(target)
+        path = Path(cell_original(scene), scene.space, {"scene": scene.name, "kind": "original"})
+    else:
+        scene = load_scene(name)
+        path = scene.original_path()
     checker = scene.checker()
-    path = scene.original_path()
     per_seed = name.endswith(".cfg")  # OMPL.app: one noisy operator path per seed
     if per_seed:
         from pathmod.scenes.ompl_app import noisy_path
@@ -123,7 +132,7 @@ def run_scene(name: str, seeds: int, time_limit: float, methods, log=print, budg
                 runs["random-walk"].append(_evaluate(scene, checker, rep.path.states, dt, checks, clearance,
                                                      {"seed": seed}))
             if "ompl-repair" in runs or "ompl-rrtconnect" in runs:
-                out = _ompl(name, path_file, seed, time_limit,
+                out = _ompl(target, path_file, seed, time_limit,
                             tuple(m for m in ("ompl-repair", "ompl-rrtconnect") if m in runs))
                 for key in ("ompl-repair", "ompl-rrtconnect"):
                     if key not in runs:
@@ -133,7 +142,10 @@ def run_scene(name: str, seeds: int, time_limit: float, methods, log=print, budg
                                                clearance, {"seed": seed, "solved": o.get("solved")}))
             log(f"  {name} seed {seed}: " + ", ".join(
                 f"{m} {'ok' if r[-1]['accepted'] else 'FAIL'} {r[-1]['seconds'] or 0:.2f}s" for m, r in runs.items()))
-    return {"scene": name, "original": original, "inputs": "noisy_path(scene, seed)" if per_seed else "original_path()", "params": {"random-walk": rw_params, "time_limit": time_limit},
+    if cell_dir is not None:
+        import shutil
+        shutil.rmtree(cell_dir, ignore_errors=True)
+    return {"scene": name, "original": original, "inputs": "noisy_path(scene, seed)" if per_seed else ("support.cells.cell_original(scene)" if cell_dir else "original_path()"), "params": {"random-walk": rw_params, "time_limit": time_limit},
             "runs": runs, "summary": {m: summarise(r) for m, r in runs.items()}}
 
 
@@ -230,11 +242,16 @@ def markdown_table(results: list[dict]) -> str:
 
 
 def default_scenes() -> list[str]:
-    """Every built-in scene, then the OMPL.app problems beside the checkout, if present."""
+    """Every built-in scene, the cells built from pip-installed models (``support.cells``: when
+    their package is installed), then the OMPL.app problems beside the checkout, if present."""
+    from benchmarks.support.cells import CELLS, UR5
     from pathmod.scenes import BUILTIN
+    import importlib.util
+    have = {"ur5_cell": os.path.isfile(UR5), "two_jacos": importlib.util.find_spec("dm_control") is not None}
+    cells = [c for c in CELLS if have.get(c, True)]
     extra = [os.path.join(OMPL_APP, f) for f in ("Easy.cfg", "cubicles.cfg", "alpha-1.5.cfg", "spirelli.cfg")
              if os.path.isfile(os.path.join(OMPL_APP, f))]
-    return list(BUILTIN) + extra
+    return list(BUILTIN) + cells + extra
 
 
 def add_args(p) -> None:
