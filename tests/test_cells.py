@@ -7,7 +7,6 @@ ROS_PACKAGE_PATH; an MJCF that <include>s a URDF refused with the supported way.
 import os
 import re
 import sys
-from types import SimpleNamespace
 
 import mujoco
 import numpy as np
@@ -35,6 +34,16 @@ def doc_snippet(tag: str) -> str:
     m = re.search(r"```xml\n<!-- cell: " + tag + r" -->\n(.*?)```", text, re.S)
     assert m, f"docs/scenes.md has no '<!-- cell: {tag} -->' block"
     return m.group(1)
+
+
+class WithModel:
+    """``scene`` with another compiled model of the same bodies and joints (the bin as its parts)."""
+
+    def __init__(self, scene, model):
+        self._scene, self.model = scene, model
+
+    def __getattr__(self, name):
+        return getattr(self._scene, name)
 
 
 def urdf_cell(folder, monkeypatch) -> str:
@@ -92,8 +101,7 @@ def test_urdf_cell_with_fixed_links_as_the_docs_say(tmp_path, monkeypatch):
     dense = np.vstack([q, edge_states(s.space, q, np.arange(len(q) - 1), (c.resolution / 2,))[0]])
     # MuJoCo's own contacts on the model with the bin as its parts (the scene's own model has the
     # bin's hull, which the checker does not use by design), and FCL on the exact triangles
-    hits = Independent(SimpleNamespace(model=s.convex_world[1], agent_bodies=s.agent_bodies, full_qpos=s.full_qpos,
-                                       reference_qpos=s.reference_qpos)).mj_colliding(dense)
+    hits = Independent(WithModel(s, s.convex_world[1])).mj_colliding(dense)
     assert not hits.any(), f"{hits.sum()} of {len(dense)} states touch the world"
     assert s.checker("fcl").valid_batch(dense).all()
 
