@@ -29,12 +29,13 @@ from __future__ import annotations
 import io
 import math
 import os
+import time
 from dataclasses import dataclass, field
 
 import msgpack
 import numpy as np
 
-from .codec import CodecError, check_depth, decode_array, encode_array, unpack_limited
+from .codec import CodecError, check_depth, decode_array, encode_array, to_plain, unpack_limited
 from .path import PathError, arc_lengths, validate_states
 from .space import quat_mul, quat_normalize, space_from_description
 
@@ -47,7 +48,7 @@ DEFAULT_LIN_V, DEFAULT_LIN_A = 0.5, 2.0
 DEFAULT_ANG_V, DEFAULT_ANG_A = 2.0, 8.0
 #: the limits TOPP-RA is given, as a fraction of the real ones: it enforces them at its grid
 #: points only, and the spline between two of them may ask a little more
-SOLVER_MARGIN = 0.95
+SOLVER_MARGIN = 0.9
 
 
 class TrajectoryError(ValueError):
@@ -163,14 +164,13 @@ class Trajectory:
         return {"t": self.t, "q": self.q, "qd": self.qd, "qdd": self.qdd}
 
     def to_msgpack(self) -> bytes:
-        return msgpack.packb({"format": FORMAT, "version": VERSION, "space": self.space.describe(),
-                              **{k: encode_array(v) for k, v in self.arrays().items()},
-                              "stretches": self.stretches, "metadata": self.metadata}, use_bin_type=True)
+        return msgpack.packb(self.to_plain(), use_bin_type=True)
 
     def to_plain(self) -> dict:
         """The message form (arrays through pathmod.codec), as a reply carries it."""
         return {"format": FORMAT, "version": VERSION, "space": self.space.describe(),
-                **{k: encode_array(v) for k, v in self.arrays().items()}, "stretches": self.stretches}
+                **{k: encode_array(v) for k, v in self.arrays().items()}, "stretches": self.stretches,
+                "metadata": to_plain(self.metadata)}
 
     @classmethod
     def from_plain(cls, m) -> "Trajectory":
@@ -541,7 +541,7 @@ def project(space, dense: np.ndarray, u: np.ndarray, q_op: np.ndarray) -> tuple[
 
 @dataclass(frozen=True)
 class RetimeSettings:
-    """``dt``: output sample period (default: the recording's median period, else 1 ms).
+    """``dt``: output sample period (default: the recording's mean period, else 1 ms).
     ``follow_tol``: how near the repaired path must stay to the recording for its timing to be
     kept (default: twice the checking resolution when given, else 1% of the path's length).
     ``spacing``: spline knots (default: path length / 2000, at most the resolution).
@@ -557,6 +557,8 @@ class RetimeSettings:
     grid_hz: float = 100.0
     grid_per_unit: float = 400.0
     min_grid: int = 20
+    max_grid: int = 6000
+    budget_s: float = 20.0
     min_stretch_s: float = 0.1
     pad_s: float = 0.25
     check_every: int = 4
@@ -581,7 +583,7 @@ def _operator_runs(space, dense, path, t_op, q_op, tol, settings):
     um = np.maximum.accumulate(u_op)
     near = (dist <= tol) & (u_op >= um - tol)
     runs, last = [], -np.inf
-    dt = float(np.median(np.diff(t_op)))
+    dt = float(t_op[-1] - t_op[0]) / (len(t_op) - 1)
     for a, b in _runs(near):
         if b - a < 3 or t_op[b - 1] - t_op[a] < settings.min_stretch_s:
             continue
@@ -689,6 +691,7 @@ def retime(space, states, limits: Limits, times=None, operator=None, settings: R
     """
     resolution = resolution or (checker.resolution if checker is not None else None)
     fine: list = []
+    t_end = time.monotonic() + settings.budget_s
     for attempt in range(3):
         traj = _retime(space, states, limits, times, operator, settings, resolution, settings.spacing, fine)
         if checker is None:
@@ -696,7 +699,7 @@ def retime(space, states, limits: Limits, times=None, operator=None, settings: R
         ok, n, bad_u = check_valid(traj, checker, where=True)
         traj.metadata.update({"valid": ok, "states_checked": n, "resolution": float(checker.resolution),
                               "fine_knots": [list(map(float, f)) for f in fine]})
-        if ok:
+        if ok or time.monotonic() > t_end:
             return traj
         # knots 8x denser around each invalid state (the rounded corner hugs the polyline)
         h = traj.metadata["spacing"]
@@ -727,7 +730,8 @@ def _retime(space, states, limits, times, operator, settings, resolution, spacin
         if t_op.shape != (len(q_op),) or len(t_op) < 2:
             raise TrajectoryError("the recording's times and states differ in length (or fewer than 2)")
         _check_lengths(t_op, q_op, q_op, q_op)
-    dt = settings.dt or (float(np.median(np.diff(t_op))) if t_op is not None else 1e-3)
+    # the recording's mean period (a device that fell behind sends bursts: the median lies)
+    dt = settings.dt or (float(t_op[-1] - t_op[0]) / (len(t_op) - 1) if t_op is not None else 1e-3)
     runs = _operator_runs(space, dense, path, t_op, q_op, tol, settings) if t_op is not None else []
     # the pieces over sigma: operator runs on their own clock, the gaps between as Hermites
     pieces, sig, s_at, r_at = [], 0.0, 0.0, 0.0
@@ -754,6 +758,7 @@ def _retime(space, states, limits, times, operator, settings, resolution, spacin
     line = _Timeline(path, pieces)
     t0 = float(t_op[0]) if t_op is not None else 0.0
     extra, scale = [], 1.0
+    deadline = time.monotonic() + settings.budget_s
     for attempt in range(4):
         ss, sd, sdd, tgrid, windows = _time_law(space, line, limits, vb, ab, dt, settings, extra, scale)
         tt, s, q, qd, qdd, sig_t = _sample(space, line, ss, sd, sdd, tgrid, dt)
@@ -767,7 +772,9 @@ def _retime(space, states, limits, times, operator, settings, resolution, spacin
         # and a margin as large as the overshoot (a corner's curvature peaking between two grid
         # points of the finer grid still)
         vr, ar = usage(space, limits, qd, qdd)
-        vb, ab = vb / max(1.0, vr) * 0.99, ab / max(1.0, ar) * 0.99
+        vb, ab = vb / min(1.1, max(1.0, vr)) * 0.99, ab / min(1.1, max(1.0, ar)) * 0.99  # 10% a round at most
+        if time.monotonic() > deadline:
+            break
     dur = float(tgrid[-1])
     # the stretches: where each piece starts and ends in time (sigma -> t through the grid)
     t_of = lambda v: float(np.interp(v, ss, tgrid)) + t0  # noqa: E731
@@ -823,7 +830,7 @@ def _time_law(space, line: _Timeline, limits, vb, ab, dt, settings, extra=(), sc
         sg = np.linspace(a, b, max(3, int(math.ceil((b - a) / (settings.check_every * dt))) + 1))
         x, x1, x2 = line(sg), line(sg, 1), line(sg, 2)
         qd, qdd = _twist(space, x[:, :-1], x1[:, :-1], x2[:, :-1])
-        over = exceeds(space, limits, qd, qdd, slack=-(1 - SOLVER_MARGIN))  # at the solver's margin
+        over = exceeds(space, limits, qd, qdd, slack=-0.02)  # 2% below: it is checked every few samples
         for i, j in _runs(over):
             bad.append([sg[i], sg[min(j, len(sg) - 1)]])
     pad = settings.pad_s
@@ -838,20 +845,21 @@ def _time_law(space, line: _Timeline, limits, vb, ab, dt, settings, extra=(), sc
         solved, failed = [], False
         for a, b in wins:
             res = _topp_window(line, vb, ab, a, b, settings, scale, at_rest=(a <= lo and line.pieces[0][0] != "operator",
-                                                                       b >= hi and line.pieces[-1][0] != "operator"))
+                                                                       b >= hi and line.pieces[-1][0] != "operator"),
+                               dense=extra)
             if res is None:
                 failed = True
                 break
             solved.append(res)
         if not failed:
             break
-        if pad > (hi - lo):
-            res = _topp_window(line, vb, ab, lo, hi, settings, scale, at_rest=(True, True))
+        if pad > min(hi - lo, 4.0):  # the pads grew 0.25 -> 1 -> 4 s: the whole path from rest to rest
+            res = _topp_window(line, vb, ab, lo, hi, settings, scale, at_rest=(True, True), dense=extra)
             if res is None:
                 raise TrajectoryError("TOPP-RA found no time law for this path within the limits")
             wins, solved = [[lo, hi]], [res]
             break
-        pad *= 2
+        pad *= 4
     # the rows: sigma-dot = 1 between the windows
     rows_s, rows_sd, rows_sdd, rows_dt = [], [], [], []
     cur = lo
@@ -869,7 +877,7 @@ def _time_law(space, line: _Timeline, limits, vb, ab, dt, settings, extra=(), sc
     return ss, sd, sdd, tg, [[float(a), float(b)] for a, b in wins]
 
 
-def _topp_window(line, vb, ab, a, b, settings, scale, at_rest):
+def _topp_window(line, vb, ab, a, b, settings, scale, at_rest, dense=()):
     n_op = n_rt = 0
     for kind, pa, pb, f, _ in line.pieces:
         ov = min(b, pb) - max(a, pa)
@@ -881,21 +889,24 @@ def _topp_window(line, vb, ab, a, b, settings, scale, at_rest):
             # at least a grid point per knot: the curvature of a rounded corner lives between them
             per = max(settings.grid_per_unit, 1.0 / max(line.path.spacing, 1e-9))
             n_rt += abs(float(f(min(b, pb), 0)) - float(f(max(a, pa), 0))) * per
-    n = max(settings.min_grid, int(math.ceil(scale * (n_op + n_rt))))
+    # bounded: toppra costs ~0.1 ms a grid point; a coarse grid's overshoot between its points is
+    # caught by the check after sampling, and the margin grows to match
+    n = min(settings.max_grid, max(settings.min_grid, int(math.ceil(scale * (n_op + n_rt)))))
     sd0 = 0.0 if at_rest[0] else 1.0
     sd1 = 0.0 if at_rest[1] else 1.0
     # every junction inside the window is a grid point: S'' jumps there, and TOPP-RA keeps the
     # limits at its grid points only
     joints = [p[1] for p in line.pieces if a < p[1] < b]
-    extra = [np.zeros(0)]
-    if line.path.fine:  # knots made denser (around a corner near an obstacle): as dense a grid
-        sg = np.linspace(a, b, 4001)
-        s_of = line.S(sg)[0]
-        for u0, u1, h in line.path.fine:
-            if u1 < s_of[0] or u0 > s_of[-1]:
-                continue
-            g0, g1 = np.interp([u0, u1], s_of, sg)
-            extra.append(np.linspace(g0, g1, int(min(3000, max(2, (min(u1, s_of[-1]) - max(u0, s_of[0])) / h)))))
+    # every spline knot is a grid point too: a rounded corner's curvature peaks at its knots
+    sg = np.linspace(a, b, 20001)
+    s_of = np.maximum.accumulate(line.S(sg)[0])
+    knots = line.path.u[(line.path.u > s_of[0]) & (line.path.u < s_of[-1])]
+    if len(knots) > settings.max_grid:
+        knots = knots[:: int(math.ceil(len(knots) / settings.max_grid))]
+    extra = [np.interp(knots, s_of, sg)]
+    for e0, e1 in dense:  # where a sampled motion overshot: a grid as fine as the samples, and finer
+        if e1 > a and e0 < b:
+            extra.append(np.linspace(max(a, e0), min(b, e1), int(50 * scale) + 2))
     grid = np.unique(np.concatenate([np.linspace(a, b, n + 1), joints, *extra]))
     grid = grid[np.concatenate([[True], np.diff(grid) > 1e-9 * max(1.0, b - a)])]
     grid[0], grid[-1] = a, b  # exactly the window's ends (toppra insists)

@@ -202,7 +202,41 @@ def _set_nice(nice: int) -> None:
               f"staying at nice {os.getpriority(os.PRIO_PROCESS, 0)}", file=sys.stderr, flush=True)
 
 
+def cmd_export_dir(args) -> int:
+    """``pathmod recorder export EPISODE_DIR --format F -o OUT``: from the episode's folder, no
+    recorder needed."""
+    from pathmod.cli import CliError
+    from pathmod.trajectory import TrajectoryError
+    from .export import EXPORTERS, export_episode
+    fmt = args.format or "mcap"
+    if fmt not in EXPORTERS and fmt != "lerobot":
+        raise CliError(f"unknown export format {fmt!r}")
+    dirs = [args.dir] + list(args.more or [])
+    for d in dirs:
+        if not os.path.isfile(os.path.join(d, "episode.rec")):
+            raise CliError(f"{d} is not an episode folder (no episode.rec)")
+    if len(dirs) > 1 and fmt != "lerobot":
+        raise CliError(f"--format {fmt} exports one episode (lerobot takes several)")
+    out = args.output or (os.path.join(dirs[0], "lerobot") if fmt == "lerobot" else
+                          os.path.join(dirs[0], f"{os.path.basename(os.path.abspath(dirs[0]))}.{'mcap' if fmt.startswith('mcap') else fmt}"))
+    try:
+        if fmt == "lerobot":
+            from .export_lerobot import export_lerobot
+            f = export_lerobot(dirs, out, fps=args.fps)
+        else:
+            f = export_episode(os.path.join(dirs[0], "episode.rec"), out, fmt)
+    except (ValueError, RuntimeError, TrajectoryError, OSError) as e:
+        raise CliError(str(e)) from None
+    print(f"wrote {f}")
+    return 0
+
+
 def cmd_recorder(args) -> int:
+    if args.op == "export" and args.dir:
+        return cmd_export_dir(args)
+    if args.dir:
+        from pathmod.cli import CliError
+        raise CliError(f"EPISODE_DIR is for export only (recorder {args.op} asks the running recorder)")
     import zenoh
     from pathmod.cli import CliError
     from services.net.zenoh_config import DEFAULT_ROUTER, config_from_args
@@ -302,7 +336,13 @@ def register(sub, serve_sub) -> None:
     p.add_argument("--device")
     p.add_argument("--episode")
     p.add_argument("--label")
-    p.add_argument("--format", choices=("mcap", "npy"))
+    p.add_argument("dir", nargs="?", metavar="EPISODE_DIR", help="export: an episode's folder (recordings/<episode>/): "
+                   "exported here, without asking a recorder")
+    p.add_argument("more", nargs="*", metavar="EPISODE_DIR", help="--format lerobot: more episodes for the same dataset")
+    p.add_argument("--format", choices=("mcap", "mcap-ros2", "npy", "lerobot"),
+                   help="export: mcap (JSON, Foxglove), mcap-ros2 (ROS 2 messages, ros2 bag), npy, lerobot (a LeRobot v3 dataset; EPISODE_DIR only)")
+    p.add_argument("-o", "--output", help="export with EPISODE_DIR: the file (mcap, npy) or new folder (lerobot) to write")
+    p.add_argument("--fps", type=int, default=100, help="--format lerobot: frames per second (default 100)")
     p.add_argument("--id", default="main", help="recorder id")
     _zargs(p)
     p.set_defaults(fn=cmd_recorder)

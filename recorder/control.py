@@ -88,7 +88,7 @@ class Control:
 
         def job():  # minutes of samples take seconds to export: never on the writer thread
             try:
-                f = export_episode(os.path.join(d, "episode.rec"), os.path.join(d, f"{eid}.{fmt}"), fmt)
+                f = export_episode(os.path.join(d, "episode.rec"), os.path.join(d, f"{eid}.ros2.mcap" if fmt == "mcap-ros2" else f"{eid}.{fmt}"), fmt)
                 query.reply(query.key_expr, messages.pack({"type": "control_reply", "ok": True, "file": f}))
             except Exception as e:
                 self._reject_control(query, "internal", f"export failed: {type(e).__name__}: {e}")

@@ -6,7 +6,11 @@ MCAP topics, all JSON-encoded with JSON Schemas:
   Foxglove's 3D panel shows the agent moving;
 - ``/pathmod/<device>/sample``: ``pathmod.Sample`` (seq, monotonic and wall ns, configuration,
   buttons), the exact recorded data;
-- ``/pathmod/<device>/events``: ``pathmod.Event`` (start, stop, mark, ..., gaps, recoveries).
+- ``/pathmod/<device>/events``: ``pathmod.Event`` (start, stop, mark, ..., gaps, recoveries);
+- ``/pathmod/<device>/path/{raw,proxy,repaired}`` (SE(3)): ``foxglove.PosesInFrame``, each path
+  in one message, so Foxglove's 3D panel draws it as one polyline.
+
+``mcap-ros2`` (recorder/export_ros2.py) writes ROS 2 messages instead, as ``ros2 bag`` reads them.
 
 Log time is the sample's wall-clock time. ``.npy`` export is the N x D configurations in
 sequence order (the same as a path file); ``<name>.timestamps.npy`` beside it holds
@@ -28,11 +32,30 @@ POSE_SCHEMA = {"type": "object", "title": "foxglove.PoseInFrame", "properties": 
     "pose": {"type": "object", "properties": {
         "position": {"type": "object", "properties": {k: {"type": "number"} for k in "xyz"}},
         "orientation": {"type": "object", "properties": {k: {"type": "number"} for k in "xyzw"}}}}}}
+POSES_SCHEMA = {"type": "object", "title": "foxglove.PosesInFrame", "properties": {
+    "timestamp": POSE_SCHEMA["properties"]["timestamp"], "frame_id": {"type": "string"},
+    "poses": {"type": "array", "items": POSE_SCHEMA["properties"]["pose"]}}}
 SAMPLE_SCHEMA = {"type": "object", "title": "pathmod.Sample", "properties": {
     "seq": {"type": "integer"}, "t_mono_ns": {"type": "integer"}, "t_wall_ns": {"type": "integer"},
     "q": {"type": "array", "items": {"type": "number"}}, "buttons": {"type": "integer"}}}
 EVENT_SCHEMA = {"type": "object", "title": "pathmod.Event", "properties": {
     "event": {"type": "string"}, "seq": {"type": "integer"}, "label": {"type": "string"}}}
+
+
+def _pose(q) -> dict:
+    return {"position": dict(zip("xyz", map(float, q[:3]))),
+            "orientation": {"w": float(q[3]), "x": float(q[4]), "y": float(q[5]), "z": float(q[6])}}
+
+
+def _repaired_states(d: str):
+    """The episode's repaired path (the service's, else the live repair's), or None."""
+    from pathmod.path import Path
+    for name in ("repaired.msgpack", "live_repaired.msgpack"):
+        f = os.path.join(d, name)
+        if os.path.exists(f):
+            with open(f, "rb") as fh:
+                return Path.from_msgpack(fh.read()).states
+    return None
 
 
 def export_mcap(episode_file: str, out: str) -> str:
@@ -64,6 +87,19 @@ def export_mcap(episode_file: str, out: str) -> str:
                         "pose": {"position": dict(zip("xyz", map(float, q[:3]))),
                                  "orientation": {"w": float(q[3]), "x": float(q[4]), "y": float(q[5]), "z": float(q[6])}}}
                 w.add_message(ch_pose, log_time=tw, publish_time=tw, sequence=int(seq) & 0xFFFFFFFF, data=json.dumps(pose).encode())
+        if space_kind == "se3":  # each path as one polyline: foxglove.PosesInFrame, one message a track
+            ch_paths = {}
+            tracks = [("raw", ep["states"])] + ([("proxy", ep["proxy"])] if ep.get("proxy") is not None else [])
+            rep = _repaired_states(os.path.dirname(os.path.abspath(episode_file)))
+            if rep is not None:
+                tracks.append(("repaired", rep))
+            schema = reg("foxglove.PosesInFrame", POSES_SCHEMA)
+            for kind, states in tracks:
+                ch_paths[kind] = w.register_channel(topic=f"/pathmod/{dev}/path/{kind}", message_encoding="json",
+                                                    schema_id=schema)
+                w.add_message(ch_paths[kind], log_time=t0, publish_time=t0, data=json.dumps(
+                    {"timestamp": {"sec": t0 // 10**9, "nsec": t0 % 10**9}, "frame_id": "world",
+                     "poses": [_pose(q) for q in states]}).encode())
         seq_time = dict(zip(map(int, ep["seqs"]), map(int, ep["t_wall"])))
         extra = [{"event": "gap", "seq": g["from"], "label": f"lost {g['from']}..{g['to']}"} for g in ep["gaps"]]
         extra += [{"event": "recovery", "seq": r.get("last_seq") or 0, "label": f"recovered after a crash, {r.get('dropped_bytes', 0)} torn bytes dropped"}
@@ -85,7 +121,12 @@ def export_npy(episode_file: str, out: str) -> str:
     return out if out.endswith(".npy") else out + ".npy"
 
 
-EXPORTERS = {"mcap": export_mcap, "npy": export_npy}
+def export_mcap_ros2(episode_file: str, out: str) -> str:
+    from .export_ros2 import export_mcap_ros2 as ros2
+    return ros2(episode_file, out)
+
+
+EXPORTERS = {"mcap": export_mcap, "mcap-ros2": export_mcap_ros2, "npy": export_npy}
 
 
 def export_episode(episode_file: str, out: str, fmt: str = "mcap") -> str:

@@ -84,6 +84,42 @@ class Publishing:
         if self.s.publish and len(path) >= 2:
             self._publish(meta["episode"], proxy if source == "proxy.msgpack" else path)
             self._pending_publish[meta["episode"]] = [time.monotonic() + self.s.republish_interval, self.s.republish_count]
+        if summary.get("live_repaired"):  # the live repair's, until the service answers
+            self._store_timed(d, meta["episode"], info.get("scene", ""), ep)
+
+    def _store_timed(self, d: str, pid: str, scene_name: str, ep: dict | None = None) -> None:
+        """The timed repair (recorder.timed) beside the repaired path, with the scene's limits,
+        made by a child process at low priority (a minute's episode takes about a second of
+        numpy and TOPP-RA: in this process it would hold the GIL the writer needs), one at a
+        time; what went wrong, if anything, is a summary field (the repaired path stays as is)."""
+        import queue
+        import threading
+        if getattr(self, "_timed_q", None) is None:
+            self._timed_q = queue.Queue()
+            threading.Thread(target=self._timed_loop, name="recorder-timed", daemon=True).start()
+        try:
+            scene = self.scenes.get(scene_name)
+            self._timed_q.put((d, pid, scene.source or scene.name))
+        except Exception as e:
+            self._merge_summary(d, pid, {"timed_error": f"{type(e).__name__}: {e}"})
+
+    def _timed_loop(self) -> None:
+        import json
+        import subprocess
+        import sys
+        while True:
+            d, pid, scene_ref = self._timed_q.get()
+            try:
+                r = subprocess.run([sys.executable, "-m", "recorder.timed", d, scene_ref], capture_output=True, text=True,
+                                   timeout=300, preexec_fn=lambda: os.nice(10))
+                lines = r.stdout.strip().splitlines()
+                fields = json.loads(lines[-1]) if lines else {"timed_error": (r.stderr.strip().splitlines() or ["failed"])[-1]}
+            except (subprocess.TimeoutExpired, OSError, ValueError) as e:
+                fields = {"timed_error": f"{type(e).__name__}: {e}"}
+            try:
+                self._merge_summary(d, pid, fields)
+            except OSError:
+                pass  # the episode's folder is gone (discarded): nothing to add to
 
     def _publish_live(self, d: str, pid: str, scene: str, stamps: tuple) -> None:
         """On the live thread, at stop: the live repair's result (recorder.live), stored as
@@ -218,6 +254,7 @@ class Publishing:
         self._merge_summary(d, pid, {"repaired": "repaired.msgpack", "repaired_nodes": len(rp),
                                      "repair_accepted": reply.accepted if reply else None})
         self.counters["repaired"] += 1
+        self._store_timed(d, pid, summ.get("scene") or "")
 
     def _merge_summary(self, d: str, pid: str, fields: dict) -> None:
         """Add ``fields`` to an episode's summary (the finisher and the live thread both write it)."""
