@@ -30,6 +30,10 @@ import zlib
 from collections import deque
 from dataclasses import dataclass, field
 
+#: seconds a worker has, past the repair's budget, for a requested timed repair (pathmod.trajectory:
+#: TOPP-RA's first import alone takes about 2 s; RetimeSettings.budget_s bounds the rest)
+TIMED_GRACE_S = 30.0
+
 
 from .net.keys import Keys
 from .net.protocol import ErrorReply, ProtocolError, RepairRequest, StatusReply, decode, encode, fit_states
@@ -299,10 +303,13 @@ class RepairService:
         except (ValueError, TypeError, KeyError) as e:
             raise ProtocolError("bad_settings", str(e).strip("'\""), rid) from None
         task = {"scene": req.scene, "states": states, "settings": settings_to_data(settings), "query": req.query,
+                "timed": req.timed, "timestamps": req.path.timestamps,
                 "reply": {"request_id": rid, "service": self.sid, "path_id": path_id or req.path.path_id,
                           "scene": req.scene, "seed": req.seed, "metadata": req.path.metadata,
                           "received": received, "sent": None}}
-        return Job(req, task, fingerprint, received, budget + c.timeout_grace, path_id=path_id or req.path.path_id)
+        # the timed repair runs after the repair, in the same worker: its own time on top
+        timed = TIMED_GRACE_S if req.timed is not None else 0.0
+        return Job(req, task, fingerprint, received, budget + c.timeout_grace + timed, path_id=path_id or req.path.path_id)
 
     # --- running ---------------------------------------------------------------------------
     def _runner(self, handle: WorkerHandle) -> None:

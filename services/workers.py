@@ -71,10 +71,20 @@ def run_task(task: dict, registry, checkers: dict, loading=lambda done: None, nt
     except (ValueError, TypeError) as e:  # a part that refuses this path or scene at run time
         return ("error", "bad_settings", f"{type(e).__name__}: {e}")
     seconds = time.perf_counter() - t0
-    return ("ok", encode_reply(task["reply"], scene, report.path.states, report.summary(), seconds))
+    traj = None
+    if task.get("timed") is not None:  # the timed repair (pathmod.trajectory), when asked for
+        from pathmod import trajectory as tj
+        try:
+            lim = tj.limits_for(scene, task["timed"].get("vmax"), task["timed"].get("amax"))
+            ts = task.get("timestamps")
+            traj = tj.retime(scene.space, report.path.states, lim, checker=checker,
+                             operator=(ts, task["states"]) if ts is not None else None)
+        except tj.TrajectoryError as e:
+            return ("error", "bad_path", f"timed repair: {e}")
+    return ("ok", encode_reply(task["reply"], scene, report.path.states, report.summary(), seconds, traj))
 
 
-def encode_reply(info: dict, scene, states, summary, seconds: float) -> bytes:
+def encode_reply(info: dict, scene, states, summary, seconds: float, trajectory=None) -> bytes:
     """The repair reply's bytes. ``summary``: the report's ``RepairSummary``. ``info``:
     request_id, service, path_id, scene, seed, metadata, received and sent (CLOCK_MONOTONIC,
     which every process of a machine shares)."""
@@ -86,7 +96,8 @@ def encode_reply(info: dict, scene, states, summary, seconds: float) -> bytes:
     reply = RepairReply(info["request_id"], info["service"],
                         PathMessage(states, info["path_id"], info["scene"], scene.space.describe(), None, meta),
                         summary,
-                        {"queued": info["sent"] - info["received"], "repair": seconds, "service": now - info["received"]})
+                        {"queued": info["sent"] - info["received"], "repair": seconds, "service": now - info["received"]},
+                        trajectory)
     return encode(reply)
 
 

@@ -231,6 +231,8 @@ def _bad_cases(narrow):
         "unknown param": (msgpack.packb(request_map(narrow, params={"random-walk": {"wings": 2}})), "bad_settings"),
         "bad param": (msgpack.packb(request_map(narrow, params={"random-walk": {"directions": 0}})), "bad_settings"),
         "budget": (msgpack.packb(request_map(narrow, time_budget=1e6)), "invalid_field"),
+        "timed key": (msgpack.packb(request_map(narrow, timed={"jerk": [1.0]})), "invalid_field"),
+        "timed value": (msgpack.packb(request_map(narrow, timed={"vmax": [0.0]})), "invalid_field"),
     }
 
 
@@ -639,3 +641,26 @@ def test_settings_are_frozen_and_are_where_the_cli_defaults_come_from():
             a.worker_memory, a.drain_timeout, a.max_nodes, a.max_bytes, a.cache_mb * 1024 * 1024) == (
         d.queue_limit, d.default_time_budget, d.max_time_budget, d.timeout_grace, d.cache_size, d.auto_seed, d.auto_query,
         d.worker_memory_mb, d.drain_timeout, d.limits.max_nodes, d.limits.max_bytes, d.cache_bytes)
+
+
+# --- the timed repair, when asked for ----------------------------------------------------
+def test_timed_repair_in_the_reply(net, narrow):
+    """``timed`` in the request: the reply carries the repaired path's trajectory, within the
+    limits asked for, and keeping the path's own timestamps where the repair left it alone;
+    without it, no trajectory (older clients see what they saw)."""
+    from pathmod import trajectory as tj
+    from services.net.protocol import PathMessage
+    path = narrow.original_path()
+    ts = np.linspace(0.0, 20.0, len(path))
+    m = request_map(narrow, request_id="timed-1", timed={"vmax": [2.0, 4.0], "amax": [8.0, 16.0]})
+    m["path"] = PathMessage.from_path(path, timestamps=ts).to_map()
+    r = raw_get(net.session, net.keys.repair_at("t-main"), msgpack.packb(m, use_bin_type=True))
+    assert isinstance(r, RepairReply), r
+    tr = r.trajectory
+    assert isinstance(tr, tj.Trajectory) and tr.metadata["within_limits"] and tr.metadata["valid"]
+    assert tr.metadata["limits"]["vmax"] == [2.0, 4.0] and tr.metadata["operator_duration"] == pytest.approx(20.0)
+    assert np.allclose(tr.q[0], r.path.states[0]) and np.allclose(tr.q[-1], r.path.states[-1], atol=1e-6)
+    assert np.all(np.linalg.norm(tr.qd[:, :3], axis=1) <= 2.0 + 1e-9)
+    plain = raw_get(net.session, net.keys.repair_at("t-main"), encode(request_from_settings(
+        "narrow", path, make_settings(seed=1, time_budget=5), request_id="untimed-1")))
+    assert isinstance(plain, RepairReply) and plain.trajectory is None

@@ -78,6 +78,7 @@ class _Request(TypedDict, total=False):
     seed: Annotated[int, Meta(ge=0, le=2 ** 63 - 1)] | None
     time_budget: Annotated[float, Meta(gt=0)] | None
     query: Literal["scene", "path"] | None
+    timed: _Map | None
 
 
 class _Reply(TypedDict, total=False):
@@ -86,6 +87,7 @@ class _Reply(TypedDict, total=False):
     path: Required[_Map]
     summary: Required[_Map]
     timings: _Map | None
+    trajectory: _Map | None
 
 
 class _Error(TypedDict, total=False):
@@ -224,11 +226,15 @@ class RepairRequest:
     seed: int = 0
     time_budget: float | None = None
     query: str = "scene"
+    #: ask for the timed repair too: ``{}`` (the scene's limits) or ``{"vmax": [...], "amax": [...]}``
+    #: (``pathmod.trajectory.limits_for``); the path's ``timestamps``, when sent, are the
+    #: recording's times whose timing it keeps. None: the path only
+    timed: dict | None = None
 
     def to_map(self) -> dict:
         m = {"request_id": self.request_id, "scene": self.scene, "path": self.path.to_map(),
              "params": to_plain(self.params), "seed": int(self.seed), "query": self.query}
-        for k in ("methods", "postprocess", "path_evaluator", "time_budget"):
+        for k in ("methods", "postprocess", "path_evaluator", "time_budget", "timed"):
             v = getattr(self, k)
             if v is not None:
                 m[k] = list(v) if isinstance(v, (list, tuple)) else v
@@ -245,8 +251,18 @@ class RepairRequest:
         if budget is not None:
             budget = _finite(budget, "time_budget", rid)
         seed, query = m.get("seed"), m.get("query")
+        timed = m.get("timed")
+        if timed is not None:
+            extra = set(timed) - {"vmax", "amax"}
+            if extra:
+                raise ProtocolError("invalid_field", f"{what}: timed takes vmax and amax only, not {sorted(extra)}", rid)
+            for k in ("vmax", "amax"):
+                v = timed.get(k)
+                if v is not None and (not isinstance(v, list) or not 0 < len(v) <= 64 or not all(
+                        isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and x > 0 for x in v)):
+                    raise ProtocolError("invalid_field", f"{what}: timed.{k} must be 1 to 64 positive numbers", rid)
         return cls(m["request_id"], m["scene"], path, m.get("methods"), m.get("params") or {}, m.get("postprocess"),
-                   m.get("path_evaluator"), 0 if seed is None else seed, budget, query or "scene")
+                   m.get("path_evaluator"), 0 if seed is None else seed, budget, query or "scene", timed)
 
 
 @message("repair_reply")
@@ -261,14 +277,19 @@ class RepairReply:
     path: PathMessage
     summary: RepairSummary
     timings: dict = field(default_factory=dict)
+    #: the timed repair (``pathmod.trajectory.Trajectory``) when the request asked for it
+    trajectory: object = None
 
     @property
     def accepted(self) -> bool:
         return self.summary.accepted
 
     def to_map(self) -> dict:
-        return {"request_id": self.request_id, "service": self.service, "path": self.path.to_map(),
-                "summary": self.summary.to_plain(), "timings": to_plain(self.timings)}
+        m = {"request_id": self.request_id, "service": self.service, "path": self.path.to_map(),
+             "summary": self.summary.to_plain(), "timings": to_plain(self.timings)}
+        if self.trajectory is not None:
+            m["trajectory"] = self.trajectory.to_plain()
+        return m
 
     @classmethod
     def from_map(cls, m: dict, limits: Limits, rid=None) -> "RepairReply":
@@ -280,7 +301,14 @@ class RepairReply:
             summary = RepairSummary.from_plain(m["summary"])
         except ValueError as e:
             raise ProtocolError("invalid_field", f"{what}: {e}", rid) from None
-        return cls(rid, m["service"], path, summary, m.get("timings") or {})
+        traj = m.get("trajectory")
+        if traj is not None:
+            from pathmod.trajectory import Trajectory, TrajectoryError
+            try:
+                traj = Trajectory.from_plain(traj)
+            except TrajectoryError as e:
+                raise ProtocolError("invalid_field", f"{what}: {e}", rid) from None
+        return cls(rid, m["service"], path, summary, m.get("timings") or {}, traj)
 
 
 @message("error")
