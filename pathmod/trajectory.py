@@ -693,8 +693,16 @@ def retime(space, states, limits: Limits, times=None, operator=None, settings: R
     fine: list = []
     t_end = time.monotonic() + settings.budget_s
     for attempt in range(3):
-        traj = _retime(space, states, limits, times, operator, settings, resolution, settings.spacing, fine)
-        if checker is None:
+        try:
+            traj = _retime(space, states, limits, times, operator, settings, resolution, settings.spacing, fine)
+        except TrajectoryError as e:
+            if "TOPP-RA" not in str(e):
+                raise
+            traj = stop_at_nodes(space, states, limits, settings.dt or 1e-3, reason=str(e))
+        if checker is None or traj.metadata.get("fallback"):
+            if checker is not None:
+                ok, n = check_valid(traj, checker)
+                traj.metadata.update({"valid": ok, "states_checked": n, "resolution": float(checker.resolution)})
             return traj
         ok, n, bad_u = check_valid(traj, checker, where=True)
         traj.metadata.update({"valid": ok, "states_checked": n, "resolution": float(checker.resolution),
@@ -706,6 +714,63 @@ def retime(space, states, limits: Limits, times=None, operator=None, settings: R
         f = 8.0 ** (attempt + 1)
         fine = fine + [(u - 10 * h, u + 10 * h, h / f) for u in bad_u]
     return traj
+
+
+def stop_at_nodes(space, states, limits: Limits, dt: float, reason: str = "") -> Trajectory:
+    """The fallback that always exists: each edge of the polyline from rest to rest, a
+    trapezoidal (or triangular) profile of the fraction along it within the limits, so every
+    position is on the path itself. Slow (it stops at every node), and said so in the metadata."""
+    states = validate_states(states, space.dim)
+    d = space.distance_many(states[:-1], states[1:])
+    states = np.concatenate([states[:1], states[1:][d > 1e-12]])
+    ts, qs, qds, qdds, clock, stretches = [], [], [], [], 0.0, []
+    for a, b in zip(states[:-1], states[1:]):
+        if space.kind == "se3":
+            from .space import quat_angle
+            lp, th = float(np.linalg.norm(b[:3] - a[:3])), float(quat_angle(a[3:], b[3:]))
+            vf = min(limits.vmax[0] / lp if lp > 0 else np.inf, limits.vmax[1] / th if th > 0 else np.inf)
+            af = min(limits.amax[0] / lp if lp > 0 else np.inf, limits.amax[1] / th if th > 0 else np.inf)
+        else:
+            dq = np.abs(b - a)
+            with np.errstate(divide="ignore"):
+                vf, af = float(np.min(np.asarray(limits.vmax) / dq)), float(np.min(np.asarray(limits.amax) / dq))
+        vf, af = vf * SOLVER_MARGIN, af * SOLVER_MARGIN
+        ta = vf / af
+        if af * ta * ta >= 1.0:  # triangular: never reaches vf
+            ta = math.sqrt(1.0 / af)
+            tc, vpk = 0.0, af * ta
+        else:
+            vpk = vf
+            tc = (1.0 - af * ta * ta) / vf
+        T = 2 * ta + tc
+        tt = np.arange(int(math.floor(T / dt)) + 1) * dt
+        f = np.where(tt < ta, 0.5 * af * tt * tt, np.where(tt < ta + tc, 0.5 * af * ta * ta + vpk * (tt - ta),
+                                                                1.0 - 0.5 * af * np.maximum(T - tt, 0) ** 2))
+        fd = np.where(tt < ta, af * tt, np.where(tt < ta + tc, vpk, af * np.maximum(T - tt, 0)))
+        fdd = np.where(tt < ta, af, np.where(tt < ta + tc, 0.0, -af))
+        q = space.interpolate(a, b, np.clip(f, 0, 1))
+        if space.kind == "se3":
+            from .space import quat_conj, quat_mul
+            rel = quat_mul(b[3:], quat_conj(a[3:]))
+            rel = rel * (-1.0 if rel[0] < 0 else 1.0)
+            ang = 2 * math.atan2(float(np.linalg.norm(rel[1:])), float(rel[0]))
+            axis = rel[1:] / np.linalg.norm(rel[1:]) if np.linalg.norm(rel[1:]) > 0 else np.zeros(3)
+            tang = np.concatenate([b[:3] - a[:3], axis * ang])
+        else:
+            tang = b - a
+        ts.append(clock + tt); qs.append(q); qds.append(fd[:, None] * tang); qdds.append(fdd[:, None] * tang)
+        stretches.append({"kind": "retimed", "t": [clock, clock + T]})
+        clock += T
+    ts.append([clock]); qs.append(states[-1:]); qds.append(np.zeros((1, tangent_dim(space))))
+    qdds.append(np.zeros((1, tangent_dim(space))))
+    t = np.concatenate(ts)
+    keep = np.concatenate([[True], np.diff(t) > 1e-12])
+    q, qd, qdd = np.concatenate(qs)[keep], np.concatenate(qds)[keep], np.concatenate(qdds)[keep]
+    vr, ar = usage(space, limits, qd, qdd)
+    meta = {"limits": limits.describe(), "dt": dt, "duration": clock, "fallback": "stop at every node: " + reason,
+            "within_limits": bool(vr <= 1 + 1e-6 and ar <= 1 + 1e-6), "velocity_use": vr, "acceleration_use": ar,
+            "operator_duration": None, "topp_windows": []}
+    return Trajectory(t[keep], q, qd, qdd, space, meta, stretches)
 
 
 def _retime(space, states, limits, times, operator, settings, resolution, spacing, fine=()) -> Trajectory:

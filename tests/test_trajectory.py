@@ -211,3 +211,19 @@ def test_cli_retime(tmp_path):
     assert r.returncode == 2 and r.stderr.startswith("pathmod: error:") and len(r.stderr.strip().splitlines()) == 1
     r = run_cli("retime", "walls", tmp_path / "rep.npy", "-o", tmp_path / "x.npz", "--vmax", 1, 2, 3)
     assert r.returncode == 2 and "--vmax takes 1 or 2 values" in r.stderr
+
+
+@pytest.mark.parametrize("name,vmax,amax", [("walls", (0.5, 2.0), (2.0, 8.0)), ("arm_shelf", 1.0, 4.0)])
+def test_stop_at_nodes_fallback_is_on_the_path_and_within_limits(name, vmax, amax):
+    """What retime falls back to when TOPP-RA finds no time law: each edge from rest to rest,
+    every position on the repaired polyline itself."""
+    scene = load_scene(name)
+    path = repair(scene, scene.original_path(), make_settings(seed=1)).path.states
+    lim = tj.limits_for(scene, vmax, amax)
+    traj = tj.stop_at_nodes(scene.space, path, lim, 1e-3, reason="test")
+    check_independently(traj, lim, scene.checker())
+    assert traj.metadata["fallback"].startswith("stop at every node") and traj.metadata["within_limits"]
+    # at rest at every node, and nowhere off the polyline (the nodes are samples, in order)
+    idx = [int(np.argmin(np.linalg.norm(traj.q - p, axis=1))) for p in path]
+    assert idx == sorted(idx) and np.allclose(traj.q[idx], path, atol=1e-9)
+    assert np.allclose(traj.qd[idx], 0, atol=1e-9)
