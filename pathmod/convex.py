@@ -187,9 +187,17 @@ def _inside_mesh(v, f, pts) -> np.ndarray:
     return out
 
 
-def _hull_planes(pv: np.ndarray) -> np.ndarray:
-    from scipy.spatial import ConvexHull
-    return ConvexHull(pv).equations  # (k, 4): n . x + d <= 0 inside
+def _hull_planes(pv: np.ndarray, pf: np.ndarray) -> np.ndarray:
+    """(k, 4) planes ``n . x + d <= 0`` inside, of a convex part from its own faces (CoACD's parts
+    are hulls), oriented away from its centroid (no scipy needed)."""
+    tri = pv[pf]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    norm = np.linalg.norm(n, axis=1)
+    ok = norm > 1e-12 * max(float(np.ptp(pv, axis=0).max()), 1e-12) ** 2
+    n, a = n[ok] / norm[ok, None], tri[ok, 0]
+    flip = np.einsum("ij,ij->i", n, pv.mean(axis=0) - a) > 0
+    n[flip] = -n[flip]
+    return np.hstack([n, -np.einsum("ij,ij->i", n, a)[:, None]])
 
 
 def deviation(v, f, parts, samples: int = SAMPLES) -> dict:
@@ -197,7 +205,7 @@ def deviation(v, f, parts, samples: int = SAMPLES) -> dict:
     rng = np.random.default_rng(0)
     v, f = np.asarray(v, float), np.asarray(f, np.int64)
     scale = float(np.ptp(v, axis=0).max())
-    planes = [_hull_planes(pv) for pv, _ in parts]
+    planes = [_hull_planes(np.asarray(pv, float), np.asarray(pf)) for pv, pf in parts]
     inside_part = lambda x: np.any([np.all(x @ e[:, :3].T + e[:, 3] <= 1e-9 * scale, axis=1)  # noqa: E731
                                     for e in planes], axis=0)
     # short: the mesh's surface points no part contains, and their distance to the parts
