@@ -23,6 +23,15 @@ def test_a_jointed_robot_defaults_to_mujoco_and_a_free_mesh_body_to_fcl():
     # its link meshes are not convex: FCL on the triangles was picked (64x the cost per check)
     assert fr3.default_checker == "mujoco" and "jointed robot" in fr3.checker_reason
     assert fr3.checker().engine == "c"
+    # gymnasium's pusher and dm_control's Jaco as they ship: the same rule, said the same way
+    from pathmod.scenes.robots import robot_file
+    for f, agent in ((robot_file("pusher"), "r_shoulder_pan_link"), (robot_file("jaco"), None)):
+        s = load_scene(f, agent=agent)
+        assert s.default_checker == "mujoco" and "jointed robot" in s.checker_reason, f
+    # a free body with a mesh that is not convex keeps FCL, and says why
+    from test_fcl_checker import wall_scene
+    w = wall_scene()
+    assert w.default_checker == "fcl" and "not convex" in w.checker_reason
 
 
 def test_bin_decomposed_cached_and_faithful(tmp_path, monkeypatch):
