@@ -898,33 +898,44 @@ def _time_law(space, line: _Timeline, limits, vb, ab, dt, settings, extra=(), sc
         over = exceeds(space, limits, qd, qdd, slack=-0.02)  # 2% below: it is checked every few samples
         for i, j in _runs(over):
             bad.append([sg[i], sg[min(j, len(sg) - 1)]])
-    pad = settings.pad_s
+    # each interval's own pad: a window TOPP-RA cannot solve grows (0.25 -> 1 -> 4 s into the
+    # operator's time on each side) without touching the others; past that it becomes the whole
+    # path from rest to rest
+    bad = sorted(bad)
+    pads = [settings.pad_s] * len(bad)
+    done: dict = {}  # (a, b) -> solution, kept across rounds
     while True:
-        wins = []
-        for a, b in sorted(bad):
-            a, b = max(lo, a - pad), min(hi, b + pad)
+        wins, members = [], []
+        for i, (a, b) in enumerate(bad):
+            a, b = max(lo, a - pads[i]), min(hi, b + pads[i])
             if wins and a <= wins[-1][1]:
                 wins[-1][1] = max(wins[-1][1], b)
+                members[-1].append(i)
             else:
                 wins.append([a, b])
-        solved, failed = [], False
-        for a, b in wins:
-            res = _topp_window(line, vb, ab, a, b, settings, scale, at_rest=(a <= lo and line.pieces[0][0] != "operator",
-                                                                       b >= hi and line.pieces[-1][0] != "operator"),
-                               dense=extra)
-            if res is None:
-                failed = True
+                members.append([i])
+        solved, failed = [], None
+        for k, (a, b) in enumerate(wins):
+            key = (a, b)
+            if key not in done:
+                done[key] = _topp_window(line, vb, ab, a, b, settings, scale,
+                                         at_rest=(a <= lo and line.pieces[0][0] != "operator",
+                                                  b >= hi and line.pieces[-1][0] != "operator"), dense=extra)
+            if done[key] is None:
+                failed = k
                 break
-            solved.append(res)
-        if not failed:
+            solved.append(done[key])
+        if failed is None:
             break
-        if pad > min(hi - lo, 4.0):  # the pads grew 0.25 -> 1 -> 4 s: the whole path from rest to rest
+        grown = [i for i in members[failed]]
+        if max(pads[i] for i in grown) > min(hi - lo, 4.0):
             res = _topp_window(line, vb, ab, lo, hi, settings, scale, at_rest=(True, True), dense=extra)
             if res is None:
                 raise TrajectoryError("TOPP-RA found no time law for this path within the limits")
             wins, solved = [[lo, hi]], [res]
             break
-        pad *= 4
+        for i in grown:
+            pads[i] *= 4
     # the rows: sigma-dot = 1 between the windows
     rows_s, rows_sd, rows_sdd, rows_dt = [], [], [], []
     cur = lo
