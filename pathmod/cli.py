@@ -126,6 +126,17 @@ def verdict_caveat(scene) -> str:
     return ""
 
 
+def sweep_caveat(metadata: dict) -> str:
+    """What the verdict's line must say when the ``sweep`` stage could not certify the motion
+    between checked states (its checker measures no distance, or edges still graze)."""
+    sw = (metadata or {}).get("sweep") or {}
+    if sw.get("unproven"):
+        return f" (motion between checked states not certified on {sw['unproven']} edge(s): {sw.get('why', 'no distance')})"
+    if sw.get("left"):
+        return f" ({sw['left']} edge(s) graze between checked states: motion not certified there)"
+    return ""
+
+
 def open_checker(scene, args):
     if args.resolution is not None and not (args.resolution > 0 and np.isfinite(args.resolution)):
         raise CliError("--resolution must be a positive number")
@@ -355,7 +366,7 @@ def cmd_repair(args) -> int:
     if args.json:
         with open(args.json, "w") as f:
             json.dump(summary.to_plain(), f, indent=1)
-    print(repair_report_text(summary, ran, verdict_caveat(scene)))
+    print(repair_report_text(summary, ran, verdict_caveat(scene) + sweep_caveat(report.path.metadata)))
     print(f"wrote {args.output}")
     return 0 if report.accepted else 1
 

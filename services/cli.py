@@ -163,12 +163,14 @@ def cmd_request(args) -> int:
         with open(args.json, "w") as f:
             json.dump(to_plain({**reply.summary.to_plain(), "service": reply.service, "timings": reply.timings}), f,
                       indent=1)
+    from pathmod.cli import sweep_caveat
     from pathmod.scenes import parse_reference
     try:  # a reference that turned self pairs off says so on the verdict's line, as `repair` does
         off = parse_reference(args.scene)[2].get("self_collision") is False
     except ValueError:
         off = False
-    print(repair_report_text(reply.summary, caveat=" (self-collision not checked)" if off else ""))
+    print(repair_report_text(reply.summary, caveat=(" (self-collision not checked)" if off else "")
+                             + sweep_caveat(reply.path.metadata)))
     t = reply.timings
     print(f"served by {reply.service}: repair {t.get('repair', 0) * 1000:.1f} ms, in service "
           f"{t.get('service', 0) * 1000:.1f} ms, command total {rtt * 1000:.1f} ms")

@@ -126,3 +126,26 @@ def test_python_dash_m_pathmod_is_the_command():
     r = subprocess.run([sys.executable, "-m", "pathmod", "check", "walls", "no-such.npy"], capture_output=True,
                        text=True, timeout=120, env=child_env(), cwd=ROOT)
     assert r.returncode == 2 and r.stderr.startswith("pathmod: error:"), r.stderr
+
+
+def test_an_uncertified_sweep_is_said_on_the_verdict_line(tmp_path):
+    """With nativeccd off MuJoCo's distances give no bound, so sweep certifies nothing: the
+    result line says so instead of a bare ACCEPTED (and a certified repair says nothing)."""
+    from _scenes import gap_wall
+    from pathmod.cli import sweep_caveat
+    xml = gap_wall().xml
+    off = tmp_path / "gap_wall_legacy.xml"
+    off.write_text(xml.replace("<option ", '<option><flag nativeccd="disable"/></option>\n  <option ', 1))
+    path = tmp_path / "p.npy"
+    np.save(path, np.array([[0, 0, 0, 1, 0, 0, 0], [2, 0, 0, 1, 0, 0, 0]], float))
+    r = run_cli("repair", off, path, "-o", tmp_path / "r.npy", "--seed", "1", "--checker", "mujoco")
+    line = [x for x in r.stdout.splitlines() if x.startswith("result:")][0]
+    assert r.returncode == 0 and line.startswith("result: ACCEPTED (motion between checked states not certified"), r.stdout
+    assert "nativeccd" in line
+    on = tmp_path / "gap_wall.xml"
+    on.write_text(xml)
+    r = run_cli("repair", on, path, "-o", tmp_path / "r2.npy", "--seed", "1", "--checker", "mujoco")
+    line = [x for x in r.stdout.splitlines() if x.startswith("result:")][0]
+    assert r.returncode == 0 and line.startswith("result: ACCEPTED in "), r.stdout
+    assert sweep_caveat({"sweep": {"grazing": 2, "left": 1}}).startswith(" (1 edge(s) graze")
+    assert sweep_caveat({"sweep": {"grazing": 2, "left": 0}}) == "" == sweep_caveat({})
