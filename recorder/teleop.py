@@ -162,6 +162,85 @@ class DeviceChannel:
                 pass
 
 
+class RecorderWatch:
+    """Tells the operator, within about a second, what the device cannot see from its own loop:
+    that no recorder is subscribed to its samples (they go nowhere: a recorder not started, or
+    on another zenoh network), and what a recorder's status says of its store (a full disk).
+    One thread, off the device's loop; each state is said once when it begins and when it ends."""
+
+    PERIOD = 0.25  # how often the publisher's matching status is read
+    UNMATCHED_S = 1.0  # unmatched this long (a new session's routes take a moment) before it is said
+
+    def __init__(self, session, channel: "DeviceChannel", warn=None, status_every: float = 1.0):
+        import sys
+        self.session, self.ch, self.status_every = session, channel, status_every
+        self.warn = warn or (lambda m: print(m, file=sys.stderr, flush=True))
+        self.said: list[str] = []  # everything said, in order (teleop's stats["warnings"])
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="teleop-watch", daemon=True)
+
+    def start(self) -> "RecorderWatch":
+        self._thread.start()
+        return self
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(2)
+
+    def _say(self, msg: str) -> None:
+        self.said.append(msg)
+        self.warn(msg)
+
+    def _run(self) -> None:
+        key = Keys(self.ch.prefix).teleop(self.ch.id, "state")
+        unmatched_since, warned, next_status, store = time.monotonic(), False, 0.0, {}
+        while not self._stop.wait(self.PERIOD):
+            now = time.monotonic()
+            try:
+                matched = self.ch._pub.matching_status.matching
+            except Exception:  # the session is closing
+                return
+            if matched:
+                unmatched_since = now
+                if warned:
+                    self._say(f"{self.ch.id}: a recorder is subscribed to {key} again")
+                    warned = False
+            elif not warned and now - unmatched_since >= self.UNMATCHED_S:
+                self._say(f"{self.ch.id}: no recorder is subscribed to {key}: these samples are NOT recorded "
+                          "(is `pathmod serve recorder` running, connected to the same router?)")
+                warned = True
+            if matched and now >= next_status:
+                next_status = now + self.status_every
+                store = self._check_store(store)
+
+    def _check_store(self, said: dict) -> dict:
+        """Each recorder's store state from its status (``store.state``); said when it changes."""
+        try:
+            replies = list(self.session.get(Keys(self.ch.prefix).recorder("*", "status"), timeout=1.0))
+        except Exception:
+            return said
+        now = dict(said)
+        for r in replies:
+            if r.ok is None:
+                continue
+            try:
+                m = messages.unpack(r.ok.payload.to_bytes(), "status", messages.MAX_PATH_BYTES)
+                rid, st = str(m.get("recorder")), m.get("store") or {}
+            except (messages.MessageError, AttributeError):
+                continue
+            state = st.get("state", "ok") if isinstance(st, dict) else "ok"
+            if state != said.get(rid, "ok"):
+                if state == "disk_full":
+                    self._say(f"{self.ch.id}: recorder {rid}: disk full: samples are held in its memory "
+                              f"({st.get('held_samples', '?')} so far) and written when space returns")
+                elif state == "ok":
+                    self._say(f"{self.ch.id}: recorder {rid}: store writable again")
+                else:
+                    self._say(f"{self.ch.id}: recorder {rid}: store {state}")
+            now[rid] = state
+        return now
+
+
 def run_loop(channels: list[DeviceChannel], rate_hz: float, stop: threading.Event | None = None,
              linger: float = 1.0, on_tick=None, stats: dict | None = None, realtime=None) -> dict:
     """Step every channel at ``rate_hz`` (absolute deadlines, so the average rate holds even when
@@ -217,17 +296,20 @@ def run_loop(channels: list[DeviceChannel], rate_hz: float, stop: threading.Even
 
 def teleop(session, device, device_id: str, prefix: str = DEFAULT_PREFIX, stop=None, linger: float = 1.0,
            history_seconds: float = 60.0, stats: dict | None = None, feedback: bool = True, realtime=None,
-           channel: type | None = None) -> dict:
+           channel: type | None = None, warn=None) -> dict:
     """Open ``device``, publish it until it is done (or ``stop``), close everything. Returns (and
-    fills in ``stats``, also when interrupted) the loop's numbers, ``samples`` and ``published``.
-    ``feedback``: run the collision feedback (the module docstring); ``realtime``: see run_loop;
-    ``channel``: the DeviceChannel class to publish with (a test's lossy one)."""
+    fills in ``stats``, also when interrupted) the loop's numbers, ``samples`` and ``published``,
+    and ``warnings``: what :class:`RecorderWatch` told the operator (``warn``: how; default
+    stderr). ``feedback``: run the collision feedback (the module docstring); ``realtime``: see
+    run_loop; ``channel``: the DeviceChannel class to publish with (a test's lossy one)."""
     stats = {} if stats is None else stats
     with device:
         ch = (channel or DeviceChannel)(session, device, device_id, prefix, history_seconds, feedback)
+        watch = RecorderWatch(session, ch, warn).start()
         try:
             run_loop([ch], device.rate_hz, stop, linger, stats=stats, realtime=realtime)
         finally:
+            watch.close()
             ch.close()
-            stats.update(device=device_id, samples=ch.seq, published=ch.published)
+            stats.update(device=device_id, samples=ch.seq, published=ch.published, warnings=list(watch.said))
     return stats

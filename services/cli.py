@@ -5,7 +5,8 @@ one release; they say so on stderr).
 
 zenoh is imported only inside the command functions, so ``pathmod`` itself never needs it.
 With no zenoh flags (and no ``ZENOH_CONFIG``) every command connects to the local router at
-``tcp/127.0.0.1:7447`` (``pathmod router`` listens there by default) and also scouts by multicast.
+``tcp/127.0.0.1:7447`` (``pathmod router`` listens there by default) as a zenoh client, with
+scouting off (services/net/zenoh_config.py).
 """
 
 from __future__ import annotations
@@ -259,7 +260,10 @@ def _add_remote(sub) -> None:
 # --- router ------------------------------------------------------------------------------
 def cmd_router(args) -> int:
     from .router import run_router
-    return run_router(_zenoh_conf(args, default_mode="router", default_listen=(DEFAULT_ROUTER,)))
+    from .net.zenoh_config import apply_caps
+    conf = _zenoh_conf(args, default_mode="router", default_listen=(DEFAULT_ROUTER,))
+    apply_caps(conf)  # message size, sessions, device-message sizes, history-query rate
+    return run_router(conf)
 
 
 def _add_router(sub) -> None:

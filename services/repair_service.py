@@ -20,6 +20,7 @@ published on ``<prefix>/repaired/<id>``.
 
 from __future__ import annotations
 
+import importlib
 import queue
 import signal
 import statistics
@@ -367,6 +368,11 @@ def main(config: RepairServiceSettings, stop: threading.Event | None = None, rea
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop.set())
+    # the configuration first: a bad scene directory or plugin is its own one-line error, not
+    # hidden behind "cannot connect" when the router is not up yet (every command is a client now)
+    SceneRegistry(config.scene_dir)
+    for mod in config.plugins:
+        importlib.import_module(mod)
     with zenoh.open(config.zenoh if config.zenoh is not None else zenoh.Config()) as session:
         service = RepairService(config, session)
         try:

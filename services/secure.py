@@ -29,6 +29,7 @@ import secrets
 from dataclasses import dataclass
 
 from .acl import acl_config
+from .net.zenoh_config import wire_caps
 
 DEFAULT_LISTEN = "tls/127.0.0.1:7447"
 SERVICE_ROLES = ("router", "repair", "recorder")  # one identity each, named after the role
@@ -113,13 +114,17 @@ def _scouting() -> dict:
 def router_config(s: SecureSettings, ca, cert) -> dict:
     """The router: listens on ``s.listen``, requires a CA-signed client certificate and a
     password from the dictionary, and enforces the ACL."""
+    caps = wire_caps(s.prefix, router=True)
     return {"mode": "router", "metadata": {"pathmod": {"role": "router", "name": "router"}},
             "listen": {"endpoints": [s.listen]}, "scouting": _scouting(),
             "transport": {"link": {"tls": {"root_ca_certificate_base64": _b64(ca.cert_pem),
                                            "listen_certificate_base64": _b64(cert.cert_pem),
-                                           "listen_private_key_base64": _b64(cert.key_pem), "enable_mtls": True}},
+                                           "listen_private_key_base64": _b64(cert.key_pem), "enable_mtls": True},
+                                   **caps["transport"]["link"]},
+                          "unicast": caps["transport"]["unicast"],
                           # relative to this file's directory (services.net.zenoh_config resolves it)
                           "auth": {"usrpwd": {"dictionary_file": "usrpwd.txt"}}},
+            "low_pass_filter": caps["low_pass_filter"], "downsampling": caps["downsampling"],
             "access_control": acl_config(sorted(s.roles().items()), s.prefix)}
 
 
@@ -128,7 +133,8 @@ def client_config(s: SecureSettings, name: str, role: str, ca, cert, password: s
             "connect": {"endpoints": [s.client_endpoint]}, "scouting": _scouting(),
             "transport": {"link": {"tls": {"root_ca_certificate_base64": _b64(ca.cert_pem),
                                            "connect_certificate_base64": _b64(cert.cert_pem),
-                                           "connect_private_key_base64": _b64(cert.key_pem), "enable_mtls": True}},
+                                           "connect_private_key_base64": _b64(cert.key_pem), "enable_mtls": True},
+                                   **wire_caps(s.prefix, router=False)["transport"]["link"]},
                           "auth": {"usrpwd": {"user": name, "password": password}}}}
 
 
