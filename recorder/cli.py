@@ -161,8 +161,15 @@ def _add_device_options(p) -> None:
 
 def cmd_serve_recorder(args) -> int:
     import zenoh
-    from services.net.zenoh_config import DEFAULT_ROUTER, config_from_args
+    from pathmod.cli import CliError
+    from services.net.zenoh_config import DEFAULT_ROUTER, config_from_args, config_identity
     from .service import Recorder, RecorderSettings
+    from .store import StoreError, check_store
+    conf = config_from_args(args, default_connect=(DEFAULT_ROUTER,))
+    try:  # before any session: a store that cannot be written is one line and exit 2
+        check_store(args.store)
+    except StoreError as e:
+        raise CliError(str(e)) from None
     spacing = args.spacing
     if spacing not in ("auto",):
         spacing = float(spacing) or None
@@ -171,7 +178,9 @@ def cmd_serve_recorder(args) -> int:
                                 fsync=args.fsync, spacing=spacing,
                                 publish=not args.no_publish, resume_timeout=args.resume_timeout,
                                 repair_source=args.repair_source, live_repair=args.live_repair,
-                                live_seed=args.live_seed)
+                                live_seed=args.live_seed,
+                                # a `pathmod secure` router passes NAME.<...> ids only from user NAME
+                                identity="owner" if config_identity(conf) else "session")
     # SIGINT/SIGTERM set an event instead of raising KeyboardInterrupt wherever the main thread
     # happens to be: one that came right after the liveliness token (inside start(), or before
     # the wait began) used to skip rec.close() and exit 130
@@ -180,7 +189,7 @@ def cmd_serve_recorder(args) -> int:
         signal.signal(sig, lambda *_: stop.set())
     if args.nice:
         _set_nice(args.nice)
-    with zenoh.open(config_from_args(args, default_connect=(DEFAULT_ROUTER,))) as session:
+    with zenoh.open(conf) as session:
         rec = Recorder(session, settings)
         try:
             rec.start()

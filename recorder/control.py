@@ -20,6 +20,7 @@ from services.net.protocol import ErrorReply, ProtocolError, encode
 from services.net import capture as messages
 from services.net.control import check_control_key, decode_control
 from .episodes import read_summary
+from .store import MAX_EXPORTS, store_code
 from .streams import Stream
 
 
@@ -39,6 +40,10 @@ class Control:
         except messages.ProtocolError as e:
             self._reject_control(query, e.code, str(e))
             return
+        except OSError as e:  # the store: a full disk, no descriptors left
+            self._store_failed(e, f"control {getattr(query, 'key_expr', '')}")
+            self._reject_control(query, store_code(e), f"store: {e.strerror or e}")
+            return
         except (ValueError, KeyError) as e:  # a bad id (KeyExprError) or a missing field
             self._reject_control(query, "invalid_field", str(e) if not isinstance(e, KeyError) else f"unknown {e}")
             return
@@ -51,21 +56,20 @@ class Control:
         query.reply(query.key_expr, encode(ErrorReply(code, msg, None, self.s.recorder_id)))
 
     def _op_list(self, req, query) -> dict:
-        eps = [ep.brief() for st in self.streams.values() for ep in [st.episode, *st.closing] if ep]
+        eps = self._active_briefs()
         shown = ("episode", "device", "status", "samples", "lost", "scene", "repaired", "interrupted", "repair_ready_ms",
                  "live_repaired", "live_error")
         return {"episodes": eps + [{k: v for k, v in s.items() if k in shown} for s in self.done.values()]}
 
     def _op_get(self, req, query) -> dict:
         eid = check_id(req["episode"], "episode id")
-        for st in self.streams.values():
-            for ep in [st.episode, *st.closing]:
-                if ep is not None and ep.id == eid:
-                    return {"episode": ep.brief()}
+        for b in self._active_briefs():
+            if b["episode"] == eid:
+                return {"episode": b}
         s = self.done.get(eid) or read_summary(os.path.join(self.s.store, eid))
         if s is None:
             raise ProtocolError("not_found", f"no episode {eid!r}")
-        out = {"episode": s, "dir": os.path.join(self.s.store, eid)}
+        out = {"episode": s, "dir": eid}  # relative to the store: replies never disclose its path
         if req.get("states"):
             from pathmod.codec import encode_array
             from pathmod.path import Path
@@ -89,10 +93,17 @@ class Control:
         def job():  # minutes of samples take seconds to export: never on the writer thread
             try:
                 f = export_episode(os.path.join(d, "episode.rec"), os.path.join(d, f"{eid}.ros2.mcap" if fmt == "mcap-ros2" else f"{eid}.{fmt}"), fmt)
-                query.reply(query.key_expr, messages.pack({"type": "control_reply", "ok": True, "file": f}))
+                query.reply(query.key_expr, messages.pack({"type": "control_reply", "ok": True,
+                                                           "file": os.path.relpath(f, self.s.store)}))
+            except OSError as e:
+                self._reject_control(query, store_code(e), f"export failed: {e.strerror or e}")
             except Exception as e:
                 self._reject_control(query, "internal", f"export failed: {type(e).__name__}: {e}")
-        self._finisher.submit(job)
+        # exports have their own queue (one thread), a few per identity: twenty exports by one
+        # operator delayed another's episode by 27 s when they shared the finisher (issue 23)
+        who = (read_summary(d) or {}).get("device") or eid
+        if not self._exports.submit(self._identity_of_device(who), job):
+            raise ProtocolError("busy", f"{MAX_EXPORTS} exports already queued for this identity; try again later")
         return None
 
     def _device_stream(self, req) -> Stream:

@@ -16,10 +16,17 @@ is always a clean sequence of frames.
 Durability: records are buffered and written to the file (the kernel's page cache) at least
 every ``flush_interval`` seconds, which is what survives ``kill -9``; ``fsync=True`` also forces
 them to disk on each flush (survives power loss, costs a disk round trip).
+
+Descriptors: a writer does not hold its file open. The writers of a process share one
+:class:`FilePool` of at most ``FilePool.limit`` descriptors, the least recently written closed
+first, so a thousand open episodes (a flood of started ones) cost 32 descriptors, not a thousand
+(a recorder at EMFILE also took zenoh down with it: issue 23). Files are opened with
+``O_NOFOLLOW``: a symlink planted in the store is refused, never written through.
 """
 
 from __future__ import annotations
 
+import errno
 import os
 import struct
 import time
@@ -40,24 +47,90 @@ def frame(kind: int, payload: bytes) -> bytes:
     return _HEAD.pack(MAGIC, kind, len(payload), crc) + payload
 
 
-class EpisodeWriter:
-    """Buffered append-only writer. Not thread safe: one owner thread calls append and flush."""
+OPEN_FLAGS = os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_NOFOLLOW | getattr(os, "O_CLOEXEC", 0)
 
-    def __init__(self, filename: str, flush_interval: float = 0.005, fsync: bool = False):
+
+class FilePool:
+    """The descriptors of a process's episode writers: at most ``limit`` open, the least recently
+    used closed to make room. One owner thread (the recorder's writer), like the writers."""
+
+    def __init__(self, limit: int = 32):
+        import collections
+        self.limit = limit
+        self._open: collections.OrderedDict = collections.OrderedDict()  # writer -> None, LRU first
+
+    def fd(self, w: "EpisodeWriter") -> int:
+        if w.fd is not None:
+            self._open.move_to_end(w, last=True) if w in self._open else None
+            return w.fd
+        while len(self._open) >= self.limit:
+            self._evict()
+        try:
+            fd = os.open(w.filename, OPEN_FLAGS, 0o644)
+        except OSError as e:
+            if e.errno != errno.EMFILE or not self._open:
+                raise
+            while self._open:  # the process is out of descriptors: give back all of ours, once
+                self._evict()
+            fd = os.open(w.filename, OPEN_FLAGS, 0o644)
+        w.fd = fd
+        self._open[w] = None
+        return fd
+
+    def _evict(self) -> None:
+        w, _ = self._open.popitem(last=False)
+        self.release(w)
+
+    def release(self, w: "EpisodeWriter", sync: bool = False) -> None:
+        self._open.pop(w, None)
+        if w.fd is not None:
+            fd, w.fd = w.fd, None
+            try:
+                if sync:
+                    os.fsync(fd)
+            finally:
+                os.close(fd)
+
+    def __len__(self) -> int:
+        return len(self._open)
+
+
+#: the pool every writer uses unless given its own
+POOL = FilePool()
+
+
+class EpisodeWriter:
+    """Buffered append-only writer. Not thread safe: one owner thread calls append and flush.
+
+    The file is created at once (so a bad store fails here); afterwards it is open only while the
+    pool keeps it (``fd`` is None when not)."""
+
+    def __init__(self, filename: str, flush_interval: float = 0.005, fsync: bool = False,
+                 pool: FilePool | None = None):
         self.filename = filename
-        self.fd = os.open(filename, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        self.pool = POOL if pool is None else pool
+        self.fd: int | None = None
+        self.closed = False
         self.flush_interval = flush_interval
         self.fsync = fsync
         self._buf = bytearray()
         self._stamps: list[int] = []  # publish times (monotonic ns) of the samples in the buffer
+        self.samples_buffered = 0  # SAMPLE records in the buffer (made durable by the next flush)
         self.last_flush = time.monotonic()
         self.records = 0
+        self.pool.fd(self)
 
     def append(self, kind: int, payload: bytes, stamp_ns: int | None = None) -> None:
         self._buf += frame(kind, payload)
         if stamp_ns is not None:
             self._stamps.append(stamp_ns)
+        if kind == SAMPLE:
+            self.samples_buffered += 1
         self.records += 1
+
+    @property
+    def buffered_bytes(self) -> int:
+        return len(self._buf)
 
     def append_map(self, kind: int, m: dict) -> None:
         self.append(kind, msgpack.packb(m, use_bin_type=True))
@@ -70,29 +143,34 @@ class EpisodeWriter:
         return bool(self._buf) and now - self.last_flush >= self.flush_interval
 
     def flush(self) -> list[int]:
-        """Write the buffer out; returns the publish stamps of the samples made durable."""
+        """Write the buffer out; returns the publish stamps of the samples made durable. An
+        OSError (a full disk: ENOSPC) leaves what was not written in the buffer, for the next
+        flush to continue exactly where this one stopped (a record cut by it is completed then)."""
         if self._buf:
+            fd = self.pool.fd(self)
             view = memoryview(self._buf)
             written = 0
             try:
                 while written < len(view):
-                    written += os.write(self.fd, view[written:])
+                    written += os.write(fd, view[written:])
             finally:
                 view.release()
                 del self._buf[:written]  # on an error (disk full) the rest is kept for the next flush
             if self.fsync:
-                os.fsync(self.fd)
+                os.fsync(fd)
         self.last_flush = time.monotonic()
+        self.samples_flushed, self.samples_buffered = self.samples_buffered, 0
         stamps, self._stamps = self._stamps, []
         return stamps
 
     def close(self, sync: bool = True) -> None:
-        if self.fd is not None:
+        """Flush and let go of the file; on an OSError nothing is closed (call again later)."""
+        if not self.closed:
             self.flush()
-            if sync:
-                os.fsync(self.fd)
-            os.close(self.fd)
-            self.fd = None
+            if sync and self.fd is None:
+                self.pool.fd(self)
+            self.pool.release(self, sync)
+            self.closed = True
 
 
 @dataclass

@@ -18,7 +18,7 @@ from __future__ import annotations
 import json
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -81,6 +81,8 @@ class Episode:
     t_last: int | None = None
     t_stop_ns: int | None = None  # CLOCK_MONOTONIC of the stop: the stop sample's stamp, or when a control stop came
     t_stopped_ns: int | None = None  # when the recorder handled the stop (repair_ready_ms's phases)
+    identity: str = ""  # whose it is, for the finisher's fair queue (recorder.service.identity_of)
+    dropped: list = field(default_factory=list)  # [lo, hi] runs not kept while the disk was full
 
     def holds(self, seq: int) -> bool:
         return seq >= self.s0 and (self.s1 is None or seq <= self.s1)
@@ -132,11 +134,11 @@ class Episodes:
             except FileExistsError:
                 k += 1
                 eid = f"{base}.{k}"
-        w = ef.EpisodeWriter(os.path.join(d, "episode.rec"), self.s.flush_interval, self.s.fsync)
+        w = ef.EpisodeWriter(os.path.join(d, "episode.rec"), self.s.flush_interval, self.s.fsync, self._files)
         w.append_map(ef.HEADER, {"format": "pathmod.episode", "version": 1, "episode": eid, "device": st.device,
                                  "info": st.info, "s0": s0, "recorder": self.s.recorder_id,
                                  "created_wall_ns": time.time_ns(), "source": source})
-        ep = Episode(eid, st.device, d, w, dict(st.info), s0)
+        ep = Episode(eid, st.device, d, w, dict(st.info), s0, identity=self._identity(st))
         st.episode = ep
         if self.live.enabled:
             self.live.open(eid, st.info.get("scene", ""), s0, st.info.get("space"))
@@ -145,7 +147,6 @@ class Episodes:
             if seq >= s0 and seq not in ep.received:
                 w.append(ef.SAMPLE, raw, None)
                 ep.received.add(seq)
-                self.counters["stored"] += 1
         st.idle.clear()
         return ep
 
@@ -189,7 +190,11 @@ class Episodes:
         ep.status = "discarded"
         self.live.drop(ep.id)
         ep.writer.append_map(ef.FOOTER, {"status": "discarded", "t_wall_ns": time.time_ns()})
-        ep.writer.close()
+        try:
+            ep.writer.close()
+        except OSError as e:  # the footer waits for space; the episode stays discarded
+            self._store_failed(e, f"discarding {ep.id}")
+            self._unwritten.append(ep)
         if st.episode is ep:
             st.episode = None
         if ep in st.closing:
@@ -207,14 +212,35 @@ class Episodes:
         status = "interrupted" if ep.interrupted else "complete"
         # the live repair's tail goes first: the footer's fsync can take tens of ms
         if self.live.close_feed(ep.id):  # its own thread: the path is ready long before the finisher's
-            self._live_begin()
-            self._live_thread.submit(self._safe, self._publish_live, ep.dir, ep.id, ep.info.get("scene"),
+            self._live_begin(ep.id)
+            self._live_thread.submit(ep.identity, self._safe, self._publish_live, ep.dir, ep.id, ep.info.get("scene"),
                                      (ep.t_stop_ns, ep.t_stopped_ns))
+        for lo, hi in ep.dropped:  # what a full disk made us give up, as lost as any gap
+            ep.writer.append_map(ef.GAP, {"from": lo, "to": hi, "reason": "disk full"})
         ep.writer.append_map(ef.FOOTER, {"status": status, "s0": ep.s0, "s1": ep.s1, "duplicates": ep.duplicates,
                                          "out_of_order": ep.out_of_order, "recovered": ep.recovered,
                                          "lost": ep.lost, "samples": len(ep.received), "t_wall_ns": time.time_ns()})
-        ep.writer.close(sync=True)
-        self._finisher.submit(self._safe, self._finalise, ep.dir, ep.brief())
+        self._unwritten.append(ep)  # listed ("writing") until its footer is on disk
+        if self.store_state == "ok":
+            self._close_file(ep)
+
+    def _close_file(self, ep: Episode) -> None:
+        """The stopped episode's file written out, synced and let go, then finalised; on a full
+        disk it stays in ``_unwritten`` (listed) and the writer's tick tries again."""
+        try:
+            ep.writer.close(sync=True)
+        except OSError as e:
+            self._store_failed(e, f"closing {ep.id}")
+            return
+        self.counters["stored"] += ep.writer.samples_flushed
+        self._unwritten.remove(ep)
+        if ep.status != "discarded":
+            self._submit_finalise(ep.dir, ep.brief(), ep.identity)
+
+    def _submit_finalise(self, d: str, brief: dict, identity: str = "") -> None:
+        self._finalising[brief["episode"]] = brief
+        self._finisher.submit(identity or brief.get("device", ""), self._finalise_job, d, brief, identity,
+                              time.monotonic())
 
     # --- crash recovery --------------------------------------------------------------------
     def _resume_live(self, ep: Episode, ep_data: dict, st: Stream) -> None:
@@ -235,6 +261,10 @@ class Episodes:
         for eid in sorted(os.listdir(self.s.store)):
             d = os.path.join(self.s.store, eid)
             rec = os.path.join(d, "episode.rec")
+            if os.path.islink(d) or os.path.islink(rec) or os.path.islink(os.path.join(d, "summary.json")):
+                # a link planted in the store would have recovery truncate and append to its target
+                self._error("rejected", f"store entry {eid!r}: a symbolic link, refused (left as is)")
+                continue
             if not os.path.isfile(rec):
                 continue
             summ = read_summary(d)
@@ -250,10 +280,10 @@ class Episodes:
                 self.errors.append(f"{rec}: no readable header, left as is")
                 continue
             if ep_data["footer"] is not None:  # died while finalising: finish the job
-                self._finisher.submit(self._safe, self._finalise, d, {"episode": eid, "device": header["device"]})
+                self._submit_finalise(d, {"episode": eid, "device": header["device"]})
                 continue
             info = header["info"]
-            w = ef.EpisodeWriter(rec, self.s.flush_interval, self.s.fsync)
+            w = ef.EpisodeWriter(rec, self.s.flush_interval, self.s.fsync, self._files)
             seqs = ep_data["seqs"]
             w.append_map(ef.RECOVERY, {"records": len(res.records), "dropped_bytes": res.torn_bytes,
                                        "problem": res.problem, "samples": int(len(seqs)),

@@ -278,8 +278,24 @@ def worker(inp, out) -> None:
                 answer(eid, {"error": f"{type(e).__name__}: {e}"})
 
 
+def die_with_parent(period: float = 0.5) -> None:
+    """Exit (at once, whatever the worker is doing) when the process that started this one is
+    gone: a recorder killed with SIGKILL left its worker repairing at 100% of a core, because a
+    busy worker never reads the end of its pipe (issue 23)."""
+    import os
+    parent = os.getppid()
+
+    def watch():
+        while True:
+            time.sleep(period)
+            if os.getppid() != parent:
+                os._exit(0)
+    threading.Thread(target=watch, name="live-parent-watch", daemon=True).start()
+
+
 if __name__ == "__main__":
     import sys
+    die_with_parent()
     _out = sys.stdout.buffer
     sys.stdout = sys.stderr  # the pipe carries pickles only
     worker(sys.stdin.buffer, _out)

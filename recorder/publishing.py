@@ -29,7 +29,7 @@ from .episodes import read_summary, write_summary
 from .finalize import episode_path, load_episode, proxy_path
 from .live import PHASES
 
-LIVE_YIELD_S = 2.0  # the longest the finisher waits for pending live repairs
+LIVE_YIELD_S = 1.0  # the longest the finisher waits for an episode's own live repair (from its stop)
 
 
 class Publishing:
@@ -46,23 +46,39 @@ class Publishing:
                 return None
         return float(sp) if sp else None
 
-    # the finisher (seconds of Python for a long episode) yields to the live thread: sharing the
-    # GIL with it would add tens of ms to repair_ready_ms (bounded: a stuck worker cannot hold it)
-    def _live_begin(self) -> None:
-        with self._live_cv:
-            self._live_pending += 1
+    # the finisher (seconds of Python for a long episode) yields to the episode's own live result:
+    # sharing the GIL with its hand-off would add tens of ms to repair_ready_ms. Only its own, and
+    # at most LIVE_YIELD_S from when it was queued: waiting for *every* pending live result (as
+    # this did) made each of a flood's 200 finalisings wait up to 2 s (issue 23)
+    def _live_begin(self, eid: str) -> None:
+        import threading
+        self._live_done[eid] = threading.Event()
 
-    def _live_end(self) -> None:
-        with self._live_cv:
-            self._live_pending -= 1
-            self._live_cv.notify_all()
+    def _live_end(self, eid: str) -> None:
+        ev = self._live_done.pop(eid, None)
+        if ev is not None:
+            ev.set()
 
-    def _yield_to_live(self) -> None:
-        with self._live_cv:
-            self._live_cv.wait_for(lambda: self._live_pending == 0, LIVE_YIELD_S)
+    def _finalise_job(self, d: str, brief: dict, identity: str, t_queued: float) -> None:
+        """On a finisher thread: finalise, or on a store error (a full disk) queue it again for
+        when the store is writable (it stays listed as finalizing meanwhile)."""
+        eid = brief["episode"]
+        try:
+            ev = self._live_done.get(eid)
+            if ev is not None:
+                ev.wait(max(0.0, t_queued + LIVE_YIELD_S - time.monotonic()))
+            self._finalise(d, brief)
+        except OSError as e:
+            self._store_failed(e, f"finalising {eid}")
+            self._refinalise.put((d, brief, identity))
+            return
+        except Exception as e:
+            self._error("internal_errors", f"finalising {eid}: {type(e).__name__}: {e}")
+            import traceback
+            traceback.print_exc()
+        self._finalising.pop(eid, None)
 
     def _finalise(self, d: str, brief: dict) -> None:
-        self._yield_to_live()
         ep = load_episode(os.path.join(d, "episode.rec"))
         info = (ep["header"] or {}).get("info") or {}
         path, meta = episode_path(ep, self._spacing(info.get("scene", "")))
@@ -128,7 +144,7 @@ class Publishing:
         try:
             self._publish_live_result(d, pid, scene, stamps)
         finally:
-            self._live_end()
+            self._live_end(pid)
 
     def _publish_live_result(self, d: str, pid: str, scene: str, stamps: tuple) -> None:
         res = self.live.result(pid)
@@ -197,7 +213,7 @@ class Publishing:
                     del self._pending_publish[pid]
                 else:
                     self._pending_publish[pid] = [now + self.s.republish_interval, left - 1]
-                    self._finisher.submit(self._safe, self._republish, pid)
+                    self._finisher.submit("republish", self._safe, self._republish, pid)
 
     def _republish(self, pid: str) -> None:
         summ = self.done.get(pid)

@@ -2,9 +2,11 @@
 
 Threads: samples wait in zenoh's own FIFO and other messages are enqueued by small callbacks;
 one *writer* thread drains both and owns all state (streams, episodes, files) and does the
-decoding, gap bookkeeping, writing and flushing, so no state is shared; a *finisher* thread turns
-closed episodes into paths, stores them and publishes them (reading a long episode back must not
-delay other devices' writes). Control requests are answered by the writer thread in order with
+decoding, gap bookkeeping, writing and flushing, so no state is shared; two *finisher* threads
+turn closed episodes into paths, store them and publish them (reading a long episode back must
+not delay other devices' writes), taking jobs round-robin per identity (recorder.fair); exports
+have their own queue. A store that fails (a full disk, no descriptors: recorder.store) keeps the
+samples in memory, bounded, and says so in status. Control requests are answered by the writer thread in order with
 the samples, so "stop" means "after the last sample seen".
 
 This module holds the writer loop, the zenoh wiring and the status. The work is in four parts,
@@ -24,12 +26,12 @@ Files (docs/recorder.md): ``<store>/<episode>/episode.rec`` (append-only, see ep
 from __future__ import annotations
 
 import collections
+import errno
 import os
 import queue
 import threading
 import time
 import traceback
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -39,6 +41,9 @@ from services.net.keys import DEFAULT_PREFIX, Keys, check_id
 from services.net import capture as messages
 from .control import Control
 from .episodes import Episodes
+from .fair import FairPool
+from .store import MAX_EXPORTS, StoreError, check_store, store_code  # noqa: F401  (StoreError: the CLI's)
+from . import episode_file as ef
 from .latency import LAT_BIN_NS, LAT_BINS, hist_percentile_ms
 from .live import LiveRepairs
 from .publishing import Publishing
@@ -48,8 +53,7 @@ SAMPLE_QUEUE = 200_000  # samples waiting for the writer; when full, zenoh pushe
 IDLE_SLEEP = (0.0005, 0.02)  # the writer's poll period when nothing arrives: streaming, silent
 DRAIN_BATCH = 64  # samples handled between writes while catching up (a few ms of work)
 SWITCH_INTERVAL_S = 0.001  # the GIL switch interval the recorder runs with (Python default: 0.005)
-
-
+DISK_RETRY_S = 0.2  # while the disk is full, how often writing is tried again
 @dataclass(frozen=True)
 class RecorderSettings:
     """How a recorder stores, flushes, recovers and publishes; the defaults are the CLI's."""
@@ -76,8 +80,18 @@ class RecorderSettings:
     scene_dir: str | None = None  # scenes beyond the built-ins a device's info may name (services/net/scene_registry.py)
     rebind_after: float = 3.0  # another session may take over a device id once its own fell silent this long
     device_expiry: float = 60.0  # a device silent this long with nothing open is forgotten
+    #: samples held in memory while the disk is full (bytes, all episodes); beyond it new samples
+    #: are counted as lost (GAP records "disk full"), never silently dropped
+    max_held_bytes: int = 256 * 1024 * 1024
+    open_files: int = 32  # episode files open at once (recorder.episode_file.FilePool)
+    finishers: int = 2  # finisher threads (finalising episodes, fair per identity)
+    #: whose work is whose in the fair queues: "session" (the device session's token) or "owner"
+    #: (the NAME of NAME.<...> device ids, which a `pathmod secure` router enforces per user)
+    identity: str = "session"
 
     def __post_init__(self):
+        if self.identity not in ("session", "owner"):
+            raise ValueError(f"identity must be 'session' or 'owner', not {self.identity!r}")
         if self.repair_source not in ("proxy", "raw"):
             raise ValueError(f"repair_source must be 'proxy' or 'raw', not {self.repair_source!r}")
 
@@ -89,7 +103,14 @@ class Recorder(Streams, Episodes, Publishing, Control):
         self.session, self.s = session, settings
         check_id(settings.recorder_id, "recorder id")
         self.keys = Keys(settings.prefix)
-        os.makedirs(settings.store, exist_ok=True)
+        check_store(settings.store)
+        self._files = ef.FilePool(settings.open_files)
+        self.store_state = "ok"  # ok | disk_full | too_many_files | store_error (status "store")
+        self._store_retry = 0.0  # while not ok: when writing is tried again
+        self._held_bytes = 0  # bytes in the writers' buffers when the last write failed (plus since)
+        self._unwritten: list = []  # stopped episodes whose footer is not on disk yet (listed)
+        self._finalising: dict[str, dict] = {}  # episode id -> brief, until its summary is written
+        self._refinalise: queue.SimpleQueue = queue.SimpleQueue()  # (dir, brief, identity): failed on the store
         self.q: queue.SimpleQueue = queue.SimpleQueue()
         self.streams: dict[str, Stream] = {}
         self.done: dict[str, dict] = {}  # finalised episodes: id -> summary
@@ -98,11 +119,14 @@ class Recorder(Streams, Episodes, Publishing, Control):
         self.lat_hist = np.zeros(LAT_BINS, dtype=np.int64)  # publish -> durable write
         self.rx_hist = np.zeros(LAT_BINS, dtype=np.int64)  # publish -> taken off zenoh's queue (the bus's share)
         self._stop = threading.Event()
-        self._finisher = ThreadPoolExecutor(1, thread_name_prefix="recorder-finish")
-        self._live_thread = ThreadPoolExecutor(1, thread_name_prefix="recorder-live")  # live repair results
+        # finalising closed episodes and storing repairs, fair per identity (recorder.fair); exports
+        # have their own (minutes of samples take seconds), a few queued per identity at most
+        self._finisher = FairPool(settings.finishers, "recorder-finish")
+        self._exports = FairPool(1, "recorder-export", max_queued=MAX_EXPORTS)
+        self._live_thread = FairPool(2, "recorder-live")  # live repair results, fair per identity too
         self._summary_lock = threading.Lock()  # summary.json: the finisher and the live thread
         self._live_fields: dict[str, dict] = {}  # live repair fields waiting for the finisher's summary
-        self._live_cv, self._live_pending = threading.Condition(), 0  # live results not yet published
+        self._live_done: dict[str, tuple] = {}  # episode id -> (its live result published, by when to wait)
         self._thread = threading.Thread(target=self._run, name="recorder-writer", daemon=True)
         self._decls = []
         self._t0 = time.monotonic()
@@ -138,7 +162,7 @@ class Recorder(Streams, Episodes, Publishing, Control):
         self._state_sub = S.declare_subscriber(k.teleop_all("state"), zenoh.handlers.FifoChannel(SAMPLE_QUEUE))
         self._decls = [self._state_sub,
             S.declare_subscriber(k.teleop_all("info"), lambda smp: put(("info", smp.key_expr, smp.payload.to_bytes(), _token(smp)))),
-            S.declare_subscriber(k.repaired_all, lambda smp: self._finisher.submit(self._safe, self._on_repaired, str(smp.key_expr), smp.payload.to_bytes())),
+            S.declare_subscriber(k.repaired_all, lambda smp: self._finisher.submit("repaired", self._safe, self._on_repaired, str(smp.key_expr), smp.payload.to_bytes())),
             S.liveliness().declare_subscriber(k.alive_all("teleop"), lambda smp: put(("alive", smp.key_expr, smp.kind == zenoh.SampleKind.PUT, 0)), history=True),
             S.declare_queryable(k.recorder(rid, "control") + "/**", lambda qr: put(("control", qr, None, 0))),
             S.declare_queryable(k.recorder(rid, "status"), lambda qr: qr.reply(qr.key_expr, messages.pack({"type": "status", **self.status()}))),
@@ -160,13 +184,21 @@ class Recorder(Streams, Episodes, Publishing, Control):
         self._decls = []
         if getattr(self, "_links", None) is not None:
             self._links.close()
-        self._finisher.shutdown(wait=True)
-        self._live_thread.shutdown(wait=True)
-        self.live.close()
+        # what has not started is dropped: a stop under a backlog is prompt, and every episode
+        # whose finalising was dropped has its footer on disk, so the next start finalises it
+        self.live.close()  # first: a live thread waiting on the worker is released at once
+        dropped = self._finisher.shutdown(cancel=True) + self._exports.shutdown(cancel=True)
+        self._live_thread.shutdown(cancel=True)
+        if dropped:
+            print(f"recorder {self.s.recorder_id}: {dropped} finalising job(s) left for the next start", flush=True)
         left = [ep for st in self.streams.values() for ep in [st.episode, *st.closing]
-                if ep is not None and ep.writer.fd is not None]
+                if ep is not None and not ep.writer.closed] + [ep for ep in self._unwritten if not ep.writer.closed]
         for ep in left:  # left open on purpose: the next start resumes it
-            ep.writer.close(sync=len(left) <= 8)
+            try:
+                ep.writer.close(sync=len(left) <= 8)
+            except OSError as e:  # a full disk: what is not written is lost (counted)
+                self._store_failed(e, f"closing {ep.id}")
+                self.counters["lost"] += ep.writer.samples_buffered
         if len(left) > 8:
             os.sync()  # one sync for them all: an fsync each took 11 s for 900 (a flood's episodes)
 
@@ -183,7 +215,7 @@ class Recorder(Streams, Episodes, Publishing, Control):
     def status(self) -> dict:
         c = self.counters
         up = time.monotonic() - self._t0
-        active = [ep.brief() for st in list(self.streams.values()) for ep in [st.episode, *st.closing] if ep]
+        active = self._active_briefs()
         return {"recorder": self.s.recorder_id, "uptime_s": up, "cpu_s": time.process_time() - self._cpu0,
                 "cpu_fraction": (time.process_time() - self._cpu0) / up if up > 0 else 0.0,
                 "received": c["received"], "stored": c["stored"], "rejected": c["rejected"],
@@ -197,7 +229,39 @@ class Recorder(Streams, Episodes, Publishing, Control):
                 "latency_p50_ms": self.latency_ms(50), "latency_p99_ms": self.latency_ms(99),
                 "latency_max_ms": self.latency_ms(100), "queue": self.q.qsize(),
                 "bus_latency_p50_ms": self.latency_ms(50, self.rx_hist), "bus_latency_p99_ms": self.latency_ms(99, self.rx_hist),
-                "devices": sorted(self.streams), "errors": list(self.errors)}
+                "devices": sorted(self.streams), "errors": list(self.errors),
+                "disk_full": c["disk_full"], "too_many_files": c["too_many_files"], "store_errors": c["store_error"],
+                "store": {"state": self.store_state, "held_bytes": self._held_bytes,
+                          "held_samples": sum(ep.writer.samples_buffered for ep in list(self._writers()))},
+                "finisher_queue": self._finisher.queued()}
+
+    def _active_briefs(self) -> list[dict]:
+        """Every episode not finalised yet: recording, closing, writing (its footer waits for
+        space) or finalising (the finisher's queue): none drops out of ``list`` meanwhile."""
+        out = [ep.brief() for st in list(self.streams.values()) for ep in [st.episode, *st.closing] if ep]
+        out += [{**ep.brief(), "status": "writing", "store": self.store_state} for ep in list(self._unwritten)]
+        out += [{**b, "status": "finalizing"} for b in list(self._finalising.values())]
+        return out
+
+    def _store_failed(self, e: OSError, what: str) -> None:
+        """A write to the store failed: its own counter (``disk_full``, ``too_many_files``,
+        ``store_error``), the store's state for status and devices, and a retry soon."""
+        code = store_code(e)
+        self.counters[code] += 1
+        if self.store_state != code:
+            self.errors.append(f"store: {what}: {e.strerror or e} ({code}): samples held in memory, retried "
+                               f"every {DISK_RETRY_S:g} s")
+            print(f"recorder {self.s.recorder_id}: store {code.replace('_', ' ')}: {what}: {e.strerror or e}",
+                  flush=True)
+        self.store_state = code
+        self._store_retry = time.monotonic() + DISK_RETRY_S
+
+    def _store_ok(self) -> None:
+        if self.store_state != "ok":
+            self.errors.append(f"store writable again ({self._held_bytes} bytes were held)")
+            print(f"recorder {self.s.recorder_id}: store writable again", flush=True)
+        self.store_state = "ok"
+        self._held_bytes = 0
 
     def _error(self, counter: str, msg: str) -> None:
         self.counters[counter] += 1
@@ -244,6 +308,8 @@ class Recorder(Streams, Episodes, Publishing, Control):
     def _guard(self, fn, what, *a) -> None:
         try:
             fn(*a)
+        except OSError as e:  # the store (a full disk, no descriptors): never an "internal" error
+            self._store_failed(e, what)
         except Exception as e:  # one bad message never stops the recorder
             self._error("internal_errors", f"{what}: {type(e).__name__}: {e}")
             if self.counters["internal_errors"] <= 10:
@@ -252,6 +318,8 @@ class Recorder(Streams, Episodes, Publishing, Control):
     def _safe(self, fn, *a):
         try:
             fn(*a)
+        except OSError as e:
+            self._store_failed(e, fn.__name__)
         except Exception as e:
             self._error("internal_errors", f"{fn.__name__}: {type(e).__name__}: {e}")
             traceback.print_exc()
@@ -266,18 +334,33 @@ class Recorder(Streams, Episodes, Publishing, Control):
     def _writers(self):
         for st in self.streams.values():
             for ep in [st.episode, *st.closing]:
-                if ep is not None and ep.writer.fd is not None:
+                if ep is not None and not ep.writer.closed:
                     yield ep
+        yield from (ep for ep in self._unwritten if not ep.writer.closed)
 
     def _flush_all(self, force=False) -> None:
         now = time.monotonic()
+        if self.store_state != "ok" and now < self._store_retry and not (force and self._stop.is_set()):
+            return  # the disk is full: the buffers wait (bounded, max_held_bytes) for the next try
+        failed = False
         for ep in list(self._writers()):
-            if ep.writer.pending and (force or ep.writer.due(now)):
-                stamps = ep.writer.flush()
+            w = ep.writer
+            if w.pending and (force or w.due(now) or self.store_state != "ok"):
+                try:
+                    stamps = w.flush()
+                except OSError as e:
+                    self._store_failed(e, f"writing {ep.id}")
+                    failed = True
+                    break  # the others wait too: one try per retry period, not one per file
                 self.counters["flushes"] += 1
+                self.counters["stored"] += w.samples_flushed
                 t, h = time.monotonic_ns(), self.lat_hist
                 for s in stamps:  # a few stamps per write: a plain loop beats numpy's call overhead
                     h[min(LAT_BINS - 1, max(0, (t - s) // LAT_BIN_NS))] += 1
+        if failed:
+            self._held_bytes = sum(ep.writer.buffered_bytes for ep in self._writers())
+        elif self.store_state != "ok":
+            self._store_ok()
 
     def _tick(self, flush_pending: bool = False) -> None:
         self._flush_all(force=flush_pending)
@@ -299,6 +382,11 @@ class Recorder(Streams, Episodes, Publishing, Control):
                 self._stop_episode(st, st.max_seq, interrupted=True)
             for c in list(st.closing):
                 self._maybe_finish(st, c)
+        if self._unwritten and self.store_state == "ok":
+            for ep in list(self._unwritten):
+                self._close_file(ep)
+        while self.store_state == "ok" and not self._refinalise.empty():
+            self._submit_finalise(*self._refinalise.get_nowait())
         self._republish_due(now)
         if self.live.feeds:
             self.live.tick(now)

@@ -113,6 +113,22 @@ class Streams:
         self.rx_hist[min(LAT_BINS - 1, max(0, (rx_ns - m["t_mono"]) // 1000 // LAT_BIN_US))] += 1
         self._on_sample(m, payload, live=True, src=src)
 
+    # --- identities: whose work the finisher's fair queues hold (recorder.fair) ---------------
+    def _identity(self, st: Stream) -> str:
+        return self._identity_of_device(st.device, st.source)
+
+    def _identity_of_device(self, device: str, source: bytes | None = None) -> str:
+        """``user:<name>`` for ``<name>.<...>`` device ids when the router enforces that naming
+        (``identity="owner"``, secure mode); else ``session:<token>``, the device session the
+        stream is bound to (open mode: a session that forges a new token per device id gets a
+        share per token, within MAX_PER_SOURCE and MAX_DEVICES)."""
+        if self.s.identity == "owner" and "." in device:
+            return "user:" + device.split(".", 1)[0]
+        if source is None:
+            st = self.streams.get(device)
+            source = st.source if st is not None else None
+        return "session:" + source.hex() if source else "device:" + device
+
     # --- sources: a stream is bound to the session that announced it ------------------------
     def _stream(self, dev: str, src: bytes | None = None) -> Stream:
         """The stream of ``dev``, made (bound to ``src``; None: the first source heard, for an
@@ -274,14 +290,15 @@ class Streams:
                     self._new_episode(st, seq, source="device")
                 ep = st.episode
         if ep is not None and ep.status != "discarded" and not ep.paused and seq not in ep.received:
-            ep.writer.append(ef.SAMPLE, payload, m["t_mono"] if live else None)
-            ep.received.add(seq)
+            # (counted as stored once written: recorder.service._flush_all)
+            if self.store_state == "ok" or self._hold(ep, seq, len(payload)):
+                ep.writer.append(ef.SAMPLE, payload, m["t_mono"] if live else None)
+                ep.received.add(seq)
             if self.live.feeds:
                 self.live.add(ep.id, seq, self.live.state_of(m), st.missing.__contains__)
             t = m["t_mono"]
             ep.t_first = t if ep.t_first is None else min(ep.t_first, t)
             ep.t_last = t if ep.t_last is None else max(ep.t_last, t)
-            self.counters["stored"] += 1
         elif ep is None:
             st.idle.append((seq, payload))
         for e in events:
@@ -292,6 +309,21 @@ class Streams:
         if st.closing:
             for c in list(st.closing):
                 self._maybe_finish(st, c)
+
+    def _hold(self, ep: Episode, seq: int, size: int) -> bool:
+        """While the store cannot be written: keep the sample in memory if the held bytes stay
+        under ``max_held_bytes``; else it is lost, and counted so (a GAP record "disk full")."""
+        if self._held_bytes + size <= self.s.max_held_bytes:
+            self._held_bytes += size
+            return True
+        ep.lost += 1
+        self.counters["lost"] += 1
+        self.counters["lost_disk_full"] += 1
+        if ep.dropped and ep.dropped[-1][1] == seq - 1:
+            ep.dropped[-1][1] = seq
+        else:
+            ep.dropped.append([seq, seq])
+        return False
 
     def _episode_for(self, st: Stream, seq: int) -> Episode | None:
         for ep in [st.episode, *st.closing]:

@@ -226,7 +226,7 @@ class RecorderWatch:
             try:
                 m = messages.unpack(r.ok.payload.to_bytes(), "status", messages.MAX_PATH_BYTES)
                 rid, st = str(m.get("recorder")), m.get("store") or {}
-            except (messages.MessageError, AttributeError):
+            except (messages.ProtocolError, AttributeError):
                 continue
             state = st.get("state", "ok") if isinstance(st, dict) else "ok"
             if state != said.get(rid, "ok"):

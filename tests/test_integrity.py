@@ -231,7 +231,8 @@ def test_a_repair_result_is_stored_only_when_it_answers_the_recorders_request(tm
             for b in forged:
                 evil.put(Keys().repaired(ep["episode"]), b, congestion_control=BLOCK)
             wait_for(lambda: rec.counters["unrequested"] >= len(forged))
-            rec._finisher.submit(lambda: None).result(10)  # every forged put handled
+            handled = threading.Event()  # queued behind every forged put (one identity's jobs run in order)
+            assert rec._finisher.submit("repaired", handled.set) and handled.wait(10)
             assert np.array_equal(np.load(os.path.join(d, "repaired.npy")), before)
             with open(os.path.join(d, "summary.json")) as f:
                 s = json.load(f)

@@ -327,7 +327,8 @@ def test_control_stop_finalises_the_episode(net):
     assert ep["status"] == "complete" and ep["samples"] == 30
     assert any(e["episode"] == eid and e["status"] == "complete" for e in control(d.s, "list")["episodes"])
     full = control(d.s, "get", episode=eid, states=True)
-    assert full["dir"] == os.path.join(net["store"], eid) and full["recorded"]["shape"][1] == 7
+    # relative to the store: a reply never discloses where the store is (issue 23)
+    assert full["dir"] == eid and full["recorded"]["shape"][1] == 7
 
 
 def test_the_longest_device_id_still_makes_a_valid_episode_id(net):
@@ -390,6 +391,8 @@ def test_mcap_and_npy_export(net, e2e):
     from mcap.reader import make_reader
     ep = e2e[1]
     out = control(net["dev"], "export", episode=ep["episode"], format="mcap")["file"]
+    assert not os.path.isabs(out)  # relative to the store (issue 23)
+    out = os.path.join(net["store"], out)
     topics = {}
     with open(out, "rb") as f:
         reader = make_reader(f)
@@ -402,7 +405,7 @@ def test_mcap_and_npy_export(net, e2e):
     assert pose["frame_id"] == "world" and set(pose["pose"]["orientation"]) == set("xyzw")
     ev = [e["event"] for e in topics["/pathmod/e2e-walls/events"]]
     assert ev.count("mark") == 5 and "stop" in ev
-    npy = control(net["dev"], "export", episode=ep["episode"], format="npy")["file"]
+    npy = os.path.join(net["store"], control(net["dev"], "export", episode=ep["episode"], format="npy")["file"])
     assert np.load(npy).shape == (1001, 7)
     assert np.load(npy.replace(".npy", ".timestamps.npy")).shape == (1001, 3)
 
@@ -520,7 +523,7 @@ def test_samples_reach_the_file_after_each_batch_or_at_the_flush_interval(tmp_pa
             r = RawDevice(dev, f"flush-{int(each_batch)}")
             for seq in range(5):
                 r.put(r.sample(seq, [{"event": "start"}] if seq == 0 else []))
-            wait_for(lambda: rec.counters["stored"] >= 5)
+            wait_for(lambda: sum(e["samples"] for e in rec.status()["episodes_active"]) >= 5)  # handled
             (d,) = [e for e in os.listdir(store) if os.path.isdir(os.path.join(store, e))]
             fn = os.path.join(store, d, "episode.rec")
 
@@ -537,9 +540,12 @@ def test_samples_reach_the_file_after_each_batch_or_at_the_flush_interval(tmp_pa
                 for _ in range(2):
                     control(dev, "list")
                 assert on_disk() == 0
+                # "stored" counts what is in the file, not what waits in memory (issue 23: a full
+                # disk had it count 302,162 samples that never reached the disk)
+                assert rec.counters["stored"] == 0
         finally:
             rec.close()
-        assert on_disk() == 5
+        assert on_disk() == 5 and rec.counters["stored"] == 5
 
 
 def _nice_of_threads(pid):

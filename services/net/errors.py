@@ -26,6 +26,9 @@ ERROR_CODES = {
     "invalid_state": "the device or episode is not in a state that allows this (recorder control: already "
                      "recording, not paused...)",
     "shutting_down": "the service is stopping and did not run this request",
+    "disk_full": "the recorder's store is full (recorder control: samples wait in memory until space returns)",
+    "too_many_files": "the recorder is out of file descriptors (recorder control)",
+    "store_error": "the recorder's store could not be written (recorder control)",
     "internal": "an unexpected error in the service (a bug: please report it)",
 }
 

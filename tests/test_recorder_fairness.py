@@ -1,0 +1,152 @@
+"""Fair under load (issue 23): one identity's backlog of episodes does not hold up another's, a
+stop under a backlog is prompt and loses nothing, and the live worker dies with its recorder."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+from _recorder_net import recorder_net
+from conftest import ROOT, child_env
+from recorder.fair import FairPool
+from services.net.procs import wait_until
+from test_store_faults import Raw, wait_for
+
+
+def test_fair_pool_takes_identities_in_turn():
+    gate, order = threading.Event(), []
+    pool = FairPool(1, "t")
+    pool.submit("a", gate.wait)  # holds the one worker while the queues fill
+    for i in range(20):
+        pool.submit("a", order.append, f"a{i}")
+    pool.submit("b", order.append, "b0")
+    pool.submit("b", order.append, "b1")
+    gate.set()
+    assert wait_until(lambda: len(order) == 22, 10)
+    # b's first goes before a's next (a just had the worker), then they alternate until b is done
+    assert order[:4] == ["b0", "a0", "b1", "a1"] and order[4:] == [f"a{i}" for i in range(2, 20)]
+    pool.shutdown()
+    capped = FairPool(1, "c", max_queued=2)
+    g2 = threading.Event()
+    assert capped.submit("x", g2.wait) and wait_until(lambda: capped.running == 1, 10)
+    assert capped.submit("x", g2.wait) and capped.submit("x", g2.wait)
+    assert not capped.submit("x", g2.wait) and capped.submit("y", g2.wait)  # a cap per identity
+    g2.set()
+    capped.shutdown(cancel=False)
+
+
+def _episodes(dev, n, start_seq=0):
+    seq = start_seq
+    for _ in range(n):
+        dev.put(seq, [{"event": "start"}])
+        dev.put(seq + 1, [{"event": "stop"}])
+        seq += 2
+    return seq
+
+
+def _footers(store, device):
+    """Episode files of ``device`` that end in a footer (the writer queues them for the finisher then)."""
+    from recorder import episode_file as ef
+    n = 0
+    for e in os.listdir(store):
+        f = os.path.join(store, e, "episode.rec")
+        if e.startswith(device + "-") and os.path.isfile(f):
+            recs = ef.read_records(f).records
+            n += bool(recs) and recs[-1][0] == ef.FOOTER
+    return n
+
+
+def test_another_identitys_backlog_does_not_delay_an_episode(tmp_path):
+    """30 short episodes of one device session queue for the finisher, then another session's
+    one: it is finalised among the first few, not after the backlog (a single FIFO finisher
+    finalised it 19 min after its stop)."""
+    with recorder_net(str(tmp_path / "s"), live_repair=False) as net:
+        rec = net["rec"]
+        gate, order = threading.Event(), []
+        orig = rec._finalise
+
+        def slow(d, brief):  # every finisher thread waits until the whole backlog is queued
+            gate.wait(30)
+            orig(d, brief)
+            order.append(brief.get("device"))
+        rec._finalise = slow
+        flood, legit = Raw(net["dev"], "flood"), Raw(net["dev"], "legit")
+        _episodes(flood, 30)
+        _episodes(legit, 1)
+        wait_for(lambda: rec.counters["received"] >= 62)
+        wait_for(lambda: _footers(net["store"], "legit") == 1)  # its stop handled: queued behind the flood's
+        time.sleep(0.2)
+        gate.set()
+        wait_for(lambda: order.count("flood") + order.count("legit") == 31, 60)
+        # in completion order: the two held by the gate, the one taken before it in turn, and one
+        # or two more the other thread finished while it ran; FIFO put it last (index 30)
+        assert order.index("legit") <= 5, order
+
+
+def test_a_stop_under_a_backlog_is_prompt_and_the_backlog_is_finished_at_the_next_start(tmp_path):
+    store = str(tmp_path / "s")
+    with recorder_net(store, live_repair=False) as net:
+        rec = net["rec"]
+        gate, finished = threading.Event(), []
+        orig = rec._finalise
+
+        def slow(d, brief):
+            gate.wait(30)
+            orig(d, brief)
+            finished.append(brief["episode"])
+        rec._finalise = slow
+        flood = Raw(net["dev"], "backlog")
+        _episodes(flood, 20)
+        wait_for(lambda: rec.counters["received"] >= 40)
+        wait_for(lambda: len(os.listdir(store)) >= 20)
+        time.sleep(0.3)
+        closer = threading.Thread(target=rec.close)
+        closer.start()
+        time.sleep(0.3)
+        gate.set()  # the running finalisings end; the queued ones are left for the next start
+        closer.join(30)
+        assert not closer.is_alive()
+        assert len(finished) < 20, len(finished)
+    with recorder_net(store, live_repair=False) as net:
+        rec = net["rec"]
+        wait_for(lambda: len([e for e in rec.done.values() if e.get("status") == "complete"]) == 20, 60)
+        assert all(e["samples"] == 2 for e in rec.done.values())
+
+
+def test_the_live_worker_exits_when_its_recorder_is_killed(tmp_path):
+    """A live worker whose recorder got SIGKILL exits even while something still holds its pipe
+    (a busy worker never reads the pipe's end): it watches its parent."""
+    code = (
+        "import os, subprocess, sys, time\n"
+        "r, w = os.pipe()\n"
+        # a bystander keeps the pipe's write end open, as a busy worker's unread pipe would be
+        "keep = subprocess.Popen(['sleep', '120'], pass_fds=[w])\n"
+        "p = subprocess.Popen([sys.executable, '-m', 'recorder.live'], stdin=r, stdout=subprocess.PIPE)\n"
+        "import pickle; assert pickle.load(p.stdout)[0] == 'ready'\n"  # up, and waiting for work
+        "print(p.pid, keep.pid, flush=True)\n"
+        "time.sleep(120)\n")
+    parent = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, cwd=ROOT,
+                              env=child_env())
+    worker, keeper = map(int, parent.stdout.readline().split())
+    try:
+        assert os.path.exists(f"/proc/{worker}")
+        parent.send_signal(signal.SIGKILL)
+        parent.wait(10)
+
+        def gone():
+            try:
+                with open(f"/proc/{worker}/stat") as f:
+                    return f.read().split()[2] == "Z"  # a zombie: exited, not reaped yet
+            except FileNotFoundError:
+                return True
+        assert wait_until(gone, 15), "the live worker outlived its recorder"
+    finally:
+        for pid in (worker, keeper):
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
