@@ -27,6 +27,9 @@ from .finalize import load_episode
 from .streams import GapRequest, Stream
 
 
+MAX_STARTS = 100_000  # episode starts remembered against replays (device, run, first seq)
+
+
 class SeqSet:
     """The sequence numbers an episode holds, one bit each from the episode's first (``base``)."""
 
@@ -140,6 +143,9 @@ class Episodes:
                                  "created_wall_ns": time.time_ns(), "source": source})
         ep = Episode(eid, st.device, d, w, dict(st.info), s0, identity=self._identity(st))
         st.episode = ep
+        self._starts[(st.device, st.run, s0)] = eid
+        if len(self._starts) > MAX_STARTS:
+            self._starts.popitem(last=False)
         if self.live.enabled:
             self.live.open(eid, st.info.get("scene", ""), s0, st.info.get("space"))
         # samples that arrived before a late (recovered) start event belong to it
@@ -305,6 +311,7 @@ class Episodes:
             st.last_rx = time.monotonic()
             ep.resume_deadline = time.monotonic() + self.s.resume_timeout
             st.episode = ep
+            self._starts[(ep.device, st.run, ep.s0)] = eid
             self._resume_live(ep, ep_data, st)
             if stops:
                 self._stop_episode(st, int(stops[-1]["seq"]))

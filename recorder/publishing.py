@@ -239,12 +239,15 @@ class Publishing:
             self._error("rejected", f"repaired path for unknown episode {pid!r}")
             return
         rid = getattr(m, "request_id", None)
-        if rid is None or rid not in self._asked.get(pid, ()):
+        if rid is None or rid not in self._asked.get(pid, ()) or rid in self._answered.get(pid, ()):
+            # (or one already answered: a forged reply reusing an id seen in clear, sent after the
+            # genuine one, replaced repaired.npy before: issue 23)
             # a bare path, or an answer to nothing this recorder asked (attack 5 of issue #12)
             self._error("unrequested", f"repaired {pid}: not an answer to a request of this recorder "
                                        f"(request id {rid!r}): ignored")
             return
         self._pending_publish.pop(pid, None)
+        self._answered.setdefault(pid, set()).add(rid)  # one accepted reply per request id
         if isinstance(m, ErrorReply):
             self.errors.append(f"repair of {pid} failed: {m.code}: {m.message}")
             self._merge_summary(d, pid, {"repair_error": f"{m.code}: {m.message}"})

@@ -137,6 +137,10 @@ class Recorder(Streams, Episodes, Publishing, Control):
         self._live_service = f"live:{settings.recorder_id}"  # the service name of its repaired paths
         self._nonces: dict[str, str] = {}  # path id -> the nonce its published path carries
         self._asked: dict[str, set] = {}  # path id -> request ids of the repairs this recorder asked for
+        self._answered: dict[str, set] = {}  # path id -> request ids whose reply was accepted (once each)
+        #: (device, run, first seq) of the episodes started lately: a replay of a start after the
+        #: device was forgotten (device_expiry) must not make the same episode again (issue 23)
+        self._starts: collections.OrderedDict = collections.OrderedDict()
         self._per_source = collections.Counter()  # source token -> streams bound to it
         self._tokens: set[str] = set()  # device ids whose liveliness token is alive
         self._next_expiry = 0.0

@@ -286,7 +286,7 @@ class Streams:
             if e["event"] == "start":
                 if st.episode is not None and st.episode.holds(seq) and st.episode.s0 < seq:
                     self._stop_episode(st, seq - 1)
-                if st.episode is None or st.episode.s0 != seq:
+                if (st.episode is None or st.episode.s0 != seq) and not self._replayed(st, seq):
                     self._new_episode(st, seq, source="device")
                 ep = st.episode
         if ep is not None and ep.status != "discarded" and not ep.paused and seq not in ep.received:
@@ -323,6 +323,17 @@ class Streams:
             ep.dropped[-1][1] = seq
         else:
             ep.dropped.append([seq, seq])
+        return False
+
+    def _replayed(self, st: Stream, seq: int) -> bool:
+        """Whether an episode of this device run already began at ``seq`` (a replayed start)."""
+        key = (st.device, st.run, seq)
+        if st.run is not None and key in self._starts:
+            self.counters["replayed_starts"] += 1
+            if self.counters["replayed_starts"] == 1 or self.counters["replayed_starts"] % 1000 == 0:
+                self.errors.append(f"start of {st.device} at {seq} (run {st.run}) replayed: that episode exists "
+                                   f"({self._starts[key]}); not started again")
+            return True
         return False
 
     def _episode_for(self, st: Stream, seq: int) -> Episode | None:

@@ -70,7 +70,7 @@ class SecureSettings:
         ids = {r: r for r in SERVICE_ROLES}
         for role, names in (("operator", self.operators), ("viewer", self.viewers)):
             for n in names:
-                if not isinstance(n, str) or not _NAME.match(n):
+                if not isinstance(n, str) or not _NAME.fullmatch(n):
                     raise SecureInitError(f"{role} name {n!r} must be 1-24 characters of letters, digits, '_', '-'")
                 if n in _RESERVED:
                     raise SecureInitError(f"{role} name {n!r} is reserved ({', '.join(sorted(_RESERVED))})")

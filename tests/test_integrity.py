@@ -225,9 +225,13 @@ def test_a_repair_result_is_stored_only_when_it_answers_the_recorders_request(tm
             two = np.array([sc.start, sc.goal], dtype=float)
             fake_reply = RepairReply(f"auto:{ep['episode']}:{'0' * 64}", genuine.service,
                                      PathMessage(two, ep["episode"], "walls", sc.space.describe()), genuine.summary)
+            # the last: the genuine reply's own request id, seen in clear, with a 2-node path, sent
+            # after the genuine reply (issue 23: it replaced repaired.npy, 47 nodes became 2)
+            reused = RepairReply(genuine.request_id, genuine.service,
+                                 PathMessage(two, ep["episode"], "walls", sc.space.describe()), genuine.summary)
             forged = [encode(PathMessage(two, ep["episode"], "walls", sc.space.describe())), encode(fake_reply),
                       encode(ErrorReply("internal", "forged", None, "fake")),
-                      encode(ErrorReply("internal", "forged", "auto:x:y", "fake"))]
+                      encode(ErrorReply("internal", "forged", "auto:x:y", "fake")), encode(reused)]
             for b in forged:
                 evil.put(Keys().repaired(ep["episode"]), b, congestion_control=BLOCK)
             wait_for(lambda: rec.counters["unrequested"] >= len(forged))
@@ -300,3 +304,32 @@ def test_the_client_takes_only_the_asked_services_answer_to_its_request(tmp_path
             if stranger is not None:
                 stranger.undeclare()
             svc.close()
+
+
+def test_ids_with_a_trailing_newline_are_refused():
+    """``$`` matches before a final newline: with ``match`` "alice\\n" passed check_id (issue 23)."""
+    from services.net.keys import KeyExprError, check_id
+    from services.net.scene_registry import SceneRegistry
+    for bad in ("alice\n", "walls\n", "a\nb"):
+        with pytest.raises(KeyExprError):
+            check_id(bad)
+    assert check_id("alice.arm-1_2") == "alice.arm-1_2"
+    with pytest.raises(Exception, match="scene"):
+        SceneRegistry(None).get("walls\n")
+
+
+def test_a_replay_after_the_device_is_forgotten_makes_no_new_episode(tmp_path):
+    """A recorded episode's samples put again once the recorder has forgotten the device
+    (device_expiry) used to make a second, duplicate complete episode (issue 23)."""
+    from _recorder_net import recorder_net
+    from test_store_faults import Raw
+    with recorder_net(str(tmp_path), live_repair=False, device_expiry=0.5) as net:
+        rec, d = net["rec"], Raw(net["dev"], "replayed")
+        for _ in range(2):
+            for seq in range(5):
+                d.put(seq, [{"event": "start"}] if seq == 0 else [{"event": "stop"}] if seq == 4 else [])
+            wait_for(lambda: [e for e in rec.done.values() if e.get("device") == "replayed"])
+            wait_for(lambda: "replayed" not in rec.streams)  # forgotten
+        wait_for(lambda: rec.counters["replayed_starts"] >= 1)
+        assert len([e for e in rec.done.values() if e.get("device") == "replayed"]) == 1
+        assert not [b for b in rec.status()["episodes_active"] if b["device"] == "replayed"]

@@ -45,7 +45,8 @@ class KeyExprError(ValueError):
 
 def check_id(value: str, what: str = "id") -> str:
     """``value`` if it is a valid id (one safe key chunk and path segment), else KeyExprError."""
-    if not isinstance(value, str) or not _ID.match(value) or value in (".", ".."):
+    # fullmatch: "$" also matches before a final newline, so match() let "alice\n" through
+    if not isinstance(value, str) or not _ID.fullmatch(value) or value in (".", ".."):
         raise KeyExprError(f"{what} must be {ID_RULE}, got {value!r}")
     return value
 
@@ -79,7 +80,7 @@ class Keys:
         check_prefix(self.prefix)
 
     def _id(self, value: str, what: str) -> str:
-        if self.patterns and isinstance(value, str) and _PATTERN.match(value):
+        if self.patterns and isinstance(value, str) and _PATTERN.fullmatch(value):
             return value
         return check_id(value, what)
 

@@ -41,7 +41,7 @@ class SceneRegistry:
         if self.scene_dir:
             for f in sorted(os.listdir(self.scene_dir)):
                 stem, ext = os.path.splitext(f)
-                if ext in _EXTS and _NAME.match(stem) and stem not in out and self._file(stem):
+                if ext in _EXTS and _NAME.fullmatch(stem) and stem not in out and self._file(stem):
                     out.append(stem)
         return out
 
@@ -64,7 +64,7 @@ class SceneRegistry:
         if isinstance(name, str) and "?" in name:
             from pathmod.scenes import parse_reference
             base, agents, options = parse_reference(name)
-        if not isinstance(base, str) or not _NAME.match(base):
+        if not isinstance(base, str) or not _NAME.fullmatch(base):
             raise UnknownScene(f"invalid scene name {base!r}: scenes are named by one word of A-Z a-z 0-9 _ -")
         with self._lock:
             if name in self._cache:
