@@ -186,7 +186,7 @@ class Episodes:
         st.closing.append(ep)
         if interrupted:
             # nothing more will come: whatever is still missing is lost
-            pending = sorted(s for s in st.missing if ep.holds(s))
+            pending = st.missing.within(ep.s0, ep.s1)
             if pending:
                 st.requests = [r for r in st.requests if r.hi < ep.s0 or r.lo > ep.s1]
                 self._declare_lost(st, pending)
@@ -211,7 +211,7 @@ class Episodes:
     def _maybe_finish(self, st: Stream, ep: Episode) -> None:
         if ep.status != "closing":
             return
-        if any(ep.holds(s) for s in st.missing):
+        if st.missing.any_in(ep.s0, ep.s1):
             return
         ep.status = "finalizing"
         st.closing.remove(ep)
@@ -304,10 +304,12 @@ class Episodes:
                          received=SeqSet(int(header["s0"]), seqs), interrupted=True)
             stops = [e for e in ep_data["events"] if e.get("event") == "stop"]
             st.max_seq = int(seqs[-1]) if len(seqs) else ep.s0 - 1
-            holes = np.setdiff1d(np.arange(ep.s0, st.max_seq + 1), seqs).tolist()
-            if holes:
-                st.missing.update(holes)
-                st.requests.append(GapRequest(holes[0], holes[-1], due=time.monotonic()))
+            holes = np.setdiff1d(np.arange(ep.s0, st.max_seq + 1), seqs)
+            if len(holes):
+                cuts = np.flatnonzero(np.diff(holes) != 1)  # the runs of consecutive holes
+                for a, b in zip(np.r_[0, cuts + 1], np.r_[cuts, len(holes) - 1]):
+                    st.missing.add(int(holes[a]), int(holes[b]))
+                st.requests.append(GapRequest(int(holes[0]), int(holes[-1]), due=time.monotonic()))
             st.last_rx = time.monotonic()
             ep.resume_deadline = time.monotonic() + self.s.resume_timeout
             st.episode = ep

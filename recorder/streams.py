@@ -24,6 +24,7 @@ from . import episode_file as ef
 from services.net.keys import Keys, check_id
 
 from services.net import capture as messages
+from .gaps import Gaps
 from .latency import LAT_BIN_US, LAT_BINS
 
 #: a sample this far beyond the last one is rejected, not taken as a gap: no device loses five
@@ -64,7 +65,7 @@ class Stream:
     run: int | None = None
     info: dict | None = None
     max_seq: int = -1
-    missing: set = field(default_factory=set)
+    missing: Gaps = field(default_factory=Gaps)  # ranges, never one entry per number
     requests: list[GapRequest] = field(default_factory=list)
     # the last samples outside any episode, (seq, raw): a start event recovered late claims them
     idle: collections.deque = field(default_factory=lambda: collections.deque(maxlen=2048))
@@ -368,7 +369,7 @@ class Streams:
         if st.episode is not None:
             self._stop_episode(st, st.max_seq, interrupted=True)
         st.max_seq, st.requests, st.pre_info = -1, [], None
-        st.missing = set()
+        st.missing = Gaps()
         st.idle.clear()
         st.run = run
         self.counters["device_restarts"] += 1
@@ -441,17 +442,16 @@ class Streams:
 
     # --- gaps and recovery -----------------------------------------------------------------
     def _add_missing(self, st: Stream, lo: int, hi: int) -> None:
-        st.missing.update(range(lo, hi + 1))
+        st.missing.add(lo, hi)
         st.requests.append(GapRequest(lo, hi, due=time.monotonic() + self.s.recovery_delay))
 
     def _ask_history(self, st: Stream, r: GapRequest) -> None:
         import zenoh
-        lo, hi = r.lo, r.hi
-        still = [s for s in range(lo, hi + 1) if s in st.missing]
-        if not still:
+        still = st.missing.span(r.lo, r.hi)
+        if still is None:
             st.requests.remove(r)
             return
-        r.lo, r.hi = still[0], still[-1]
+        r.lo, r.hi = still
         r.attempts += 1
         r.in_flight = True
         dev, put = st.device, self.q.put
@@ -490,25 +490,21 @@ class Streams:
         if st is None or r not in st.requests:
             return
         r.in_flight = False
-        still = [s for s in range(r.lo, r.hi + 1) if s in st.missing]
-        if not still:
+        if not st.missing.any_in(r.lo, r.hi):
             st.requests.remove(r)
         elif r.attempts < self.s.recovery_retries:
             r.due = time.monotonic() + self.s.recovery_delay * 5 * r.attempts
         else:
             st.requests.remove(r)
-            self._declare_lost(st, still)
+            self._declare_lost(st, st.missing.within(r.lo, r.hi))
         for c in list(st.closing):
             self._maybe_finish(st, c)
 
-    def _declare_lost(self, st: Stream, seqs: list) -> None:
-        st.missing.difference_update(seqs)
-        self.counters["lost"] += len(seqs)
-        runs, start = [], seqs[0]
-        for a, b in zip(seqs, seqs[1:] + [None]):
-            if b != a + 1:
-                runs.append((start, a))
-                start = b
+    def _declare_lost(self, st: Stream, runs: list[tuple[int, int]]) -> None:
+        """``runs`` (inclusive ranges) will never come: lost, each a GAP record in its episode."""
+        for lo, hi in runs:
+            st.missing.remove(lo, hi)
+            self.counters["lost"] += hi - lo + 1
         for lo, hi in runs:
             for ep in [st.episode, *st.closing]:
                 if ep is None:

@@ -20,6 +20,7 @@ for viewers and remote devices (congestion control DROP: a viewer must never slo
 
 from __future__ import annotations
 
+import bisect
 import collections
 import os
 import threading
@@ -32,6 +33,34 @@ from services.net import capture as messages
 from .tick_encoding import TickEncoder
 
 HISTORY_BATCH = 500  # samples per history reply
+#: history queries a device answers per second (a burst of twice that); beyond it the reply is
+#: ``busy``: a recorder asks a few per gap, a viewer's flood is cut here (and at the router:
+#: services/zenoh_config.HISTORY_QUERIES_HZ per link)
+HISTORY_QUERIES_PER_S = 20.0
+#: samples one history query returns at most (30 s at 1 kHz); a recorder asks again for the rest
+MAX_HISTORY_QUERY = 30_000
+
+
+def _seq_of(item) -> int:
+    return item[0]
+
+
+class TokenBucket:
+    """``take()`` is True at most ``rate`` times a second on average, ``burst`` at once."""
+
+    def __init__(self, rate: float, burst: float):
+        self.rate, self.burst, self.tokens, self.t = rate, burst, burst, time.monotonic()
+        self._lock = threading.Lock()
+
+    def take(self) -> bool:
+        with self._lock:
+            now = time.monotonic()
+            self.tokens = min(self.burst, self.tokens + (now - self.t) * self.rate)
+            self.t = now
+            if self.tokens >= 1.0:
+                self.tokens -= 1.0
+                return True
+            return False
 
 
 class DeviceChannel:
@@ -59,7 +88,7 @@ class DeviceChannel:
         # the sample's and the feedback's msgpack layout, made once (recorder/tick_encoding.py)
         self._encoder = TickEncoder(self.id, self.run, device.scene.space.dim, proxy=self.feedback is not None)
         self._history = collections.deque(maxlen=max(1, int(history_seconds * device.rate_hz)))
-        self._lock = threading.Lock()
+        self._bucket = TokenBucket(HISTORY_QUERIES_PER_S, 2 * HISTORY_QUERIES_PER_S)
         self.published = 0
         k = lambda leaf: Keys(prefix).teleop(device_id, leaf)  # noqa: E731
         self._pub = session.declare_publisher(k("state"), congestion_control=zenoh.CongestionControl.BLOCK)
@@ -81,8 +110,7 @@ class DeviceChannel:
     def _send(self, seq: int, raw: bytes) -> None:
         """Keep ``raw`` in the history, then put it: history first, so a recorder that sees a gap
         can always fetch what preceded it."""
-        with self._lock:
-            self._history.append((seq, raw))
+        self._history.append((seq, raw))  # no lock: one append is atomic, and readers copy (below)
         self._pub.put(raw, attachment=self.token)
         self.published += 1
 
@@ -94,8 +122,18 @@ class DeviceChannel:
             query.reply(query.key_expr, encode(ErrorReply("invalid_field", "history takes integer from= and to=",
                                                           None, self.id)))
             return
-        with self._lock:
-            found = [raw for s, raw in self._history if lo <= s <= hi]
+        if not self._bucket.take():
+            query.reply(query.key_expr, encode(ErrorReply(
+                "busy", f"more than {HISTORY_QUERIES_PER_S:g} history queries a second; try again", None, self.id)))
+            return
+        # the device's loop never waits for this: the deque is copied in one C call (no lock; the
+        # loop's appends are atomic) and searched here. It held a lock while a Python loop scanned
+        # 60,000 samples, and 400 viewer queries took its late ticks from 8 to 260 (issue 23)
+        snap = list(self._history)
+        a = bisect.bisect_left(snap, lo, key=_seq_of)
+        b = bisect.bisect_right(snap, hi, lo=a, key=_seq_of)
+        found = [raw for _, raw in snap[a:min(b, a + MAX_HISTORY_QUERY)]]
+        del snap
         for i in range(0, len(found), HISTORY_BATCH):
             query.reply(query.key_expr, messages.pack({"type": "history", "device": self.id,
                                                        "samples": found[i:i + HISTORY_BATCH]}), attachment=self.token)

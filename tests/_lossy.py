@@ -21,8 +21,7 @@ def lossy(drop=(), forget=(), info: bool = True) -> type:
             if seq in forget:
                 return
             if seq in drop:
-                with self._lock:
-                    self._history.append((seq, raw))
+                self._history.append((seq, raw))
                 return
             super()._send(seq, raw)
 

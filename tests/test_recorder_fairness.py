@@ -150,3 +150,44 @@ def test_the_live_worker_exits_when_its_recorder_is_killed(tmp_path):
                 os.kill(pid, signal.SIGKILL)
             except ProcessLookupError:
                 pass
+
+
+def test_history_queries_are_rate_limited_and_bounded():
+    """A flood of history queries gets ``busy`` beyond the device's rate (400 viewer queries made a
+    device send 2 GB in 20 s, issue 23), and one query returns at most MAX_HISTORY_QUERY samples."""
+    import zenoh
+    from conftest import free_port
+    from pathmod.scenes import load_scene
+    from services.net import capture as messages
+    from recorder.devices import make_device
+    from recorder.teleop import MAX_HISTORY_QUERY, DeviceChannel
+    from services.net.keys import Keys
+    from services.net.zenoh_config import loopback_config
+    port = free_port()
+    with zenoh.open(loopback_config(port, listen=True, mode="router")), \
+            zenoh.open(loopback_config(port, mode="client")) as a, zenoh.open(loopback_config(port, mode="client")) as b:
+        dev = make_device("scripted", load_scene("walls"), seed=1, duration=1.0)
+        ch = DeviceChannel(a, dev, "hist", feedback=False)
+        try:
+            for seq in range(60_000):
+                ch._history.append((seq, messages.pack({"seq": seq})))
+            key = Keys().teleop("hist", "history")
+            assert wait_until(lambda: list(b.get(f"{key}?from=0;to=0", timeout=2.0)), 20)
+
+            def ask(sel):
+                got = {"samples": 0, "busy": 0}
+                for r in b.get(sel, timeout=10.0, consolidation=zenoh.ConsolidationMode.NONE):
+                    m = messages.unpack(r.ok.payload.to_bytes(), "reply", messages.MAX_PATH_BYTES)
+                    if m.get("type") == "history":
+                        got["samples"] += len(m["samples"])
+                    elif m.get("code") == "busy":
+                        got["busy"] += 1
+                return got
+            wide = ask(f"{key}?from=0;to=59999")
+            assert wide["samples"] == MAX_HISTORY_QUERY
+            results = [ask(f"{key}?from=5;to=9") for _ in range(100)]
+            served = sum(r["samples"] == 5 for r in results)
+            assert sum(r["busy"] for r in results) >= 40 and served <= 60, (served, results[-1])
+        finally:
+            ch.close()
+            dev.close()

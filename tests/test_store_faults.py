@@ -235,3 +235,54 @@ def test_symlinks_planted_in_the_store_are_refused(tmp_path):
         errs = list(net["rec"].errors)
     assert victim.read_bytes() == before
     assert sum("symbolic link" in e for e in errs) == 2, errs
+
+
+# --- gaps as ranges ----------------------------------------------------------------------------
+def test_gaps_match_a_set_of_numbers():
+    import random
+    from recorder.gaps import Gaps
+    rnd = random.Random(7)
+    for _ in range(200):
+        g, ref = Gaps(), set()
+        for _ in range(40):
+            a = rnd.randrange(200)
+            b = a + rnd.randrange(30)
+            op = rnd.random()
+            if op < 0.5:
+                g.add(a, b)
+                ref.update(range(a, b + 1))
+            elif op < 0.8:
+                g.remove(a, b)
+                ref.difference_update(range(a, b + 1))
+            else:
+                g.discard(a)
+                ref.discard(a)
+            lo = rnd.randrange(200)
+            hi = lo + rnd.randrange(60)
+            assert [x for r in g.within(lo, hi) for x in range(r[0], r[1] + 1)] == sorted(x for x in ref if lo <= x <= hi)
+            assert len(g) == len(ref) and g.any_in(lo, hi) == any(lo <= x <= hi for x in ref)
+            assert (a in g) == (a in ref)
+
+
+def _rss_mb() -> float:
+    with open("/proc/self/status") as f:
+        return next(int(line.split()[1]) for line in f if line.startswith("VmRSS")) / 1024
+
+
+def test_far_sequence_jumps_cost_a_range_each_not_a_number_each(tmp_path):
+    """20 samples whose numbers jump by 299,999 each: 6 million missing numbers, kept as 20 ranges
+    (a set of them grew the recorder by hundreds of MB: issue 23); all of them end up lost,
+    counted, as 20 GAP records."""
+    with recorder_net(str(tmp_path), live_repair=False, recovery_timeout=0.3, recovery_retries=1) as net:
+        rec, d = net["rec"], Raw(net["dev"], "jumper")
+        rss0 = _rss_mb()
+        d.put(0, [{"event": "start"}])
+        for k in range(1, 21):
+            d.put(k * 299_999)
+        wait_for(lambda: rec.counters["received"] >= 21)
+        assert _rss_mb() - rss0 < 100
+        assert len(rec.streams["jumper"].missing.ranges()) <= 20
+        d.put(20 * 299_999 + 1, [{"event": "stop"}])
+        (ep,) = wait_for(lambda: [e for e in rec.done.values() if e.get("device") == "jumper"], 60)
+        assert ep["samples"] == 22 and ep["lost"] == 20 * 299_998, ep
+        assert len(load_episode(os.path.join(str(tmp_path), ep["episode"], "episode.rec"))["gaps"]) == 20

@@ -1,0 +1,85 @@
+"""Missing sequence numbers kept as ranges, never one entry per number.
+
+150 samples whose sequence numbers each jumped by 299,999 made the recorder track 45 million
+missing numbers in a set (315 MB -> 1,004 MB, its writer stalled 10 s: issue 23). A gap is one
+``[lo, hi]`` pair here, whatever its length; membership, adding, removing one number and
+clipping to an episode are O(log gaps).
+"""
+
+from __future__ import annotations
+
+import bisect
+
+
+class Gaps:
+    """Disjoint, sorted, inclusive ranges of integers."""
+
+    __slots__ = ("_lo", "_hi")
+
+    def __init__(self):
+        self._lo: list[int] = []
+        self._hi: list[int] = []
+
+    def __bool__(self) -> bool:
+        return bool(self._lo)
+
+    def __len__(self) -> int:
+        return sum(h - lo + 1 for lo, h in zip(self._lo, self._hi))
+
+    def __contains__(self, seq: int) -> bool:
+        i = bisect.bisect_right(self._lo, seq) - 1
+        return i >= 0 and seq <= self._hi[i]
+
+    def ranges(self) -> list[tuple[int, int]]:
+        return list(zip(self._lo, self._hi))
+
+    def add(self, lo: int, hi: int) -> None:
+        """Add ``lo..hi``, merged with the ranges it touches."""
+        if hi < lo:
+            return
+        i = bisect.bisect_left(self._hi, lo - 1)  # first range ending at or after lo - 1
+        j = bisect.bisect_right(self._lo, hi + 1)  # ranges before j start at or before hi + 1
+        if i < j:
+            lo, hi = min(lo, self._lo[i]), max(hi, self._hi[j - 1])
+        self._lo[i:j] = [lo]
+        self._hi[i:j] = [hi]
+
+    def remove(self, lo: int, hi: int) -> None:
+        """Remove ``lo..hi`` (what is not there is ignored)."""
+        if hi < lo:
+            return
+        i = bisect.bisect_left(self._hi, lo)
+        j = bisect.bisect_right(self._lo, hi)
+        if i >= j:
+            return
+        keep_lo, keep_hi = [], []
+        if self._lo[i] < lo:
+            keep_lo.append(self._lo[i])
+            keep_hi.append(lo - 1)
+        if self._hi[j - 1] > hi:
+            keep_lo.append(hi + 1)
+            keep_hi.append(self._hi[j - 1])
+        self._lo[i:j] = keep_lo
+        self._hi[i:j] = keep_hi
+
+    def discard(self, seq: int) -> None:
+        self.remove(seq, seq)
+
+    def within(self, lo: int, hi: int | None) -> list[tuple[int, int]]:
+        """The ranges inside ``lo..hi`` (None: no upper end), clipped to it."""
+        top = float("inf") if hi is None else hi
+        i = bisect.bisect_left(self._hi, lo)
+        out = []
+        while i < len(self._lo) and self._lo[i] <= top:
+            out.append((max(lo, self._lo[i]), self._hi[i] if hi is None else min(hi, self._hi[i])))
+            i += 1
+        return out
+
+    def any_in(self, lo: int, hi: int | None) -> bool:
+        i = bisect.bisect_left(self._hi, lo)
+        return i < len(self._lo) and (hi is None or self._lo[i] <= hi)
+
+    def span(self, lo: int, hi: int) -> tuple[int, int] | None:
+        """The first and last missing numbers within ``lo..hi``, or None."""
+        r = self.within(lo, hi)
+        return (r[0][0], r[-1][1]) if r else None
