@@ -80,6 +80,7 @@ class RecorderSettings:
     scene_dir: str | None = None  # scenes beyond the built-ins a device's info may name (services/net/scene_registry.py)
     rebind_after: float = 3.0  # another session may take over a device id once its own fell silent this long
     device_expiry: float = 60.0  # a device silent this long with nothing open is forgotten
+    episode_idle_expiry: float = 30.0  # an episode whose device is silent this long is ended (interrupted)
     #: samples held in memory while the disk is full (bytes, all episodes); beyond it new samples
     #: are counted as lost (GAP records "disk full"), never silently dropped
     max_held_bytes: int = 256 * 1024 * 1024
@@ -142,6 +143,7 @@ class Recorder(Streams, Episodes, Publishing, Control):
         #: device was forgotten (device_expiry) must not make the same episode again (issue 23)
         self._starts: collections.OrderedDict = collections.OrderedDict()
         self._per_source = collections.Counter()  # source token -> streams bound to it
+        self._per_owner = collections.Counter()  # user (identity "owner") -> streams of its NAME.* ids
         self._tokens: set[str] = set()  # device ids whose liveliness token is alive
         self._next_expiry = 0.0
         from services.net.scene_registry import SceneRegistry

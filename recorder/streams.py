@@ -118,6 +118,10 @@ class Streams:
     def _identity(self, st: Stream) -> str:
         return self._identity_of_device(st.device, st.source)
 
+    def _owner(self, device: str) -> str | None:
+        """The user a device id belongs to when the router enforces NAME.<...> (secure mode)."""
+        return device.split(".", 1)[0] if self.s.identity == "owner" and "." in device else None
+
     def _identity_of_device(self, device: str, source: bytes | None = None) -> str:
         """``user:<name>`` for ``<name>.<...>`` device ids when the router enforces that naming
         (``identity="owner"``, secure mode); else ``session:<token>``, the device session the
@@ -138,10 +142,16 @@ class Streams:
         if st is None:
             if self._per_source[src] >= MAX_PER_SOURCE:
                 raise ValueError(f"too many devices ({MAX_PER_SOURCE}) from one session; not tracking {dev!r}")
+            owner = self._owner(dev)
+            if owner is not None and self._per_owner[owner] >= MAX_PER_SOURCE:
+                # one user's 1,000 NAME.* ids filled the table and locked another out (issue 23)
+                raise ValueError(f"too many devices ({MAX_PER_SOURCE}) of user {owner!r}; not tracking {dev!r}")
             if len(self.streams) >= MAX_DEVICES and not self._evict_idle():
                 raise ValueError(f"too many devices ({MAX_DEVICES}) recording; not tracking {dev!r}")
             st = self.streams[dev] = Stream(dev, source=src, src_rx=time.monotonic())
             self._per_source[src] += 1
+            if owner is not None:
+                self._per_owner[owner] += 1
         return st
 
     def _from_source(self, st: Stream, src: bytes, live: bool = True) -> bool:
@@ -209,10 +219,23 @@ class Streams:
         self._per_source[st.source] -= 1
         if self._per_source[st.source] <= 0:
             del self._per_source[st.source]
+        owner = self._owner(st.device)
+        if owner is not None:
+            self._per_owner[owner] -= 1
+            if self._per_owner[owner] <= 0:
+                del self._per_owner[owner]
         self.counters["expired"] += 1
 
     def _expire_idle(self, now: float) -> None:
-        """Forget devices silent for ``device_expiry`` seconds with nothing open (on the tick)."""
+        """Forget devices silent for ``device_expiry`` seconds with nothing open, and end the
+        episodes of devices silent ``episode_idle_expiry`` seconds (on the tick): a started
+        episode nobody sends to is a descriptor, memory and a table place held for nothing (a
+        flood's never-ending starts). Ended interrupted: stored and finalised, never discarded."""
+        for st in list(self.streams.values()):
+            if (st.episode is not None and not st.requests and st.episode.resume_deadline is None
+                    and now - st.last_rx > self.s.episode_idle_expiry):
+                self._stop_episode(st, st.max_seq, interrupted=True)
+                self.counters["idle_episodes_ended"] += 1
         for st in list(self.streams.values()):
             if (st.episode is None and not st.closing and not st.requests
                     and now - max(st.last_rx, st.src_rx) > self.s.device_expiry):

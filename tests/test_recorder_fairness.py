@@ -191,3 +191,26 @@ def test_history_queries_are_rate_limited_and_bounded():
         finally:
             ch.close()
             dev.close()
+
+
+def test_one_user_holds_at_most_its_share_of_devices_and_idle_episodes_end(tmp_path):
+    """Under a `pathmod secure` router (identity "owner") one user's ids beyond 64 are refused, so
+    another user still records (1,000 alice.* tokens locked bob out: issue 23); an episode whose
+    device falls silent is ended (interrupted, stored) after episode_idle_expiry."""
+    with recorder_net(str(tmp_path), live_repair=False, identity="owner", episode_idle_expiry=1.0) as net:
+        rec = net["rec"]
+        flood = [Raw(net["dev"], f"alice.d{i}") for i in range(100)]
+        for d in flood:
+            d.put(0, [{"event": "start"}])
+        wait_for(lambda: rec.counters["rejected"] >= 36)
+        assert len([s for s in rec.streams if s.startswith("alice.")]) == 64
+        bob = Raw(net["dev"], "bob.arm")
+        for seq in range(50):
+            bob.put(seq, [{"event": "start"}] if seq == 0 else [{"event": "stop"}] if seq == 49 else [])
+        (ep,) = wait_for(lambda: [e for e in rec.done.values() if e.get("device") == "bob.arm"])
+        assert ep["samples"] == 50 and ep["status"] == "complete"
+        # alice's started episodes get nothing more: ended as interrupted once idle, all stored
+        wait_for(lambda: len([e for e in rec.done.values() if e.get("device", "").startswith("alice.")]) == 64, 30)
+        assert all(e["status"] == "interrupted" and e["samples"] == 1
+                   for e in rec.done.values() if e["device"].startswith("alice."))
+        assert rec.counters["idle_episodes_ended"] == 64
