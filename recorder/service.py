@@ -1,5 +1,8 @@
 """The recorder service: every device's samples -> durable episode files -> paths for repair.
 
+(About 400 lines: the writer loop, the zenoh wiring, status and the store's state; splitting the
+recorder into explicit parts is issue 20's item 3, still to do.)
+
 Threads: samples wait in zenoh's own FIFO and other messages are enqueued by small callbacks;
 one *writer* thread drains both and owns all state (streams, episodes, files) and does the
 decoding, gap bookkeeping, writing and flushing, so no state is shared; two *finisher* threads
@@ -307,7 +310,9 @@ class Recorder(Streams, Episodes, Publishing, Control):
             else:  # while devices stream, poll fast; after 0.2 s of silence back off (costs ~nothing)
                 idle = IDLE_SLEEP[0] if now - last_busy < 0.2 else IDLE_SLEEP[1]
                 if self._has_buffered():
-                    idle = min(idle, max(0.0, self._next_deadline() - now))
+                    # (a full disk's buffers wait for the retry, not for their long-past deadlines)
+                    due = self._next_deadline() if self.store_state == "ok" else self._store_retry
+                    idle = min(idle, max(0.0, due - now))
                 time.sleep(idle)
         self._flush_all(force=True)
 
