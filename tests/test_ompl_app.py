@@ -61,6 +61,17 @@ def test_shipped_path_is_valid_with_fcl(problem):
     assert not s.checker("mujoco").valid_batch(p.states).all()
 
 
+@pytest.mark.parametrize("name", ["alpha-1.5", "spirelli"])
+def test_shipped_puzzle_paths_are_valid_with_fcl(shared_dir, name):
+    # robots of several COLLADA primitives: OMPL.app centres them on the mean of the vertices as
+    # listed (assimp's sceneCenter), not of the merged ones, which made 4 of alpha-1.5's 103 and
+    # 113 of spirelli's 172 shipped states collide
+    s = load_scene(os.path.join(shared_dir, "scenes", "ompl_app", f"{name}.cfg"))
+    p = shipped_path(s)
+    m = evaluate(p, s.checker("fcl"), s.start, s.goal)
+    assert m.colliding_nodes == 0 and m.invalid_edges == 0 and m.connects
+
+
 def test_noisy_path_collides_and_is_deterministic(problem):
     s = problem
     a, b, other = noisy_path(s, 0), noisy_path(s, 0), noisy_path(s, 1)

@@ -6,7 +6,10 @@
 
 - meshes are read by ``scenes.collada`` (numpy; trimesh for other formats or constructs, the
   ``mesh`` extra), cached by content, and turned Z-up as OMPL.app's loader does: a vertex (x, y, z) becomes (x, z, -y), a proper rotation;
-- the robot mesh is shifted so the mean of its unique vertices is its frame's origin;
+- the robot mesh is shifted so the mean of its vertices as the file lists them (each
+  primitive's own, before merging: what assimp's ``sceneCenter`` averages for OMPL.app) is its
+  frame's origin; the mean of the merged, unique vertices differs where primitives share
+  corners, and made 4 of alpha-1.5's 103 and 113 of spirelli's 172 shipped states collide;
 - ``.cfg`` start/goal and ``.path`` states are already in that Z-up frame; we only reorder the
   quaternion: a ``.path`` line ``x y z qx qy qz qw`` becomes ``x y z qw qx qy qz``;
 - duplicate (double-sided) triangles are dropped; meshes are not split.
@@ -44,21 +47,24 @@ def _convert(filename: str, centre: bool) -> tuple[np.ndarray, np.ndarray]:
         raise SceneError(f"cannot read mesh {filename}: {e}") from None
     if len(f) == 0:
         raise SceneError(f"mesh {filename} has no triangles")
-    v, f = merge_vertices(np.asarray(v, float), np.asarray(f, np.int64))
+    v = np.asarray(v, float)
+    # OMPL.app's centre: the mean of the vertices as listed, before any merging (see above)
+    mean = v.mean(axis=0) @ YUP_TO_ZUP.T
+    v, f = merge_vertices(v, np.asarray(f, np.int64))
     v = v @ YUP_TO_ZUP.T
     f = f[unique_rows(np.sort(f, axis=1))[0]]  # double-sided exports repeat each triangle reversed
     if centre:
-        v = v - np.unique(v, axis=0).mean(axis=0)
+        v = v - mean
     return v, f
 
 
 def read_mesh(filename: str, centre: bool = False, cache: bool = True) -> tuple[np.ndarray, np.ndarray]:
-    """Vertices (Z-up, optionally centred on the mean of unique vertices) and unique triangles,
+    """Vertices (Z-up, optionally centred as OMPL.app centres a robot) and unique triangles,
     cached by the file's content (``scenes.collada``: numpy COLLADA reader, trimesh otherwise)."""
     if not os.path.isfile(filename):
         raise SceneError(f"mesh file not found: {filename}")
     from .collada import cached_mesh
-    return cached_mesh(filename, lambda p: _convert(p, centre), tag=f"ompl_app centre={centre}", cache=cache)
+    return cached_mesh(filename, lambda p: _convert(p, centre), tag=f"ompl_app centre={centre} listed-mean", cache=cache)
 
 
 def axis_angle_quat(theta: float, axis) -> np.ndarray:
@@ -154,7 +160,7 @@ def _mesh_xml(name: str, v: np.ndarray, f: np.ndarray) -> str:
 def build_mjcf(name: str, env, robot, bounds, start, goal) -> str:
     nums = lambda a: " ".join(f"{x:.10g}" for x in np.asarray(a).ravel())
     return f"""<mujoco model="{name}">
-  <!-- OMPL.app problem {name}, converted by pathmod (Z up; robot centred on its mean vertex).
+  <!-- OMPL.app problem {name}, converted by pathmod (Z up; robot centred on the mean of its listed vertices).
        MuJoCo collides these meshes as convex hulls: check with FCL (pathmod_checker). -->
   <option gravity="0 0 0"/>
   <custom>
