@@ -199,6 +199,10 @@ def repair_report_text(summary, checks: int | None = None, caveat: str = "") -> 
             cut = p["note"]
             out.append(f"postprocess: {cut}")
             continue
+        if p.get("cut"):  # the budget's deadline passed during or before it: machine-dependent
+            out.append(f"postprocess {p['stage']}: length {p['length_before']:.2f} -> {p['length_after']:.2f}"
+                       f" ({p['cut']}: this result depends on the machine's speed)")
+            continue
         out.append(f"postprocess {p['stage']}: length {p['length_before']:.2f} -> {p['length_after']:.2f}"
                    f"{'' if p['kept'] else ' (discarded: ' + ('cut short by the time budget' if cut else 'it broke the path') + ')'}")
     if summary.checks_by_stage:

@@ -168,6 +168,12 @@ def apply_strategy(states: np.ndarray, strategy, settings: ModifierSettings, ctx
 
 #: the reason a repair whose budget ran out before a path was accepted gives
 TIME_BUDGET_REASON = "time budget ({:g} s) ran out"
+#: a post-processing record's ``cut``: the budget's deadline passed while the stage ran (it may
+#: have stopped early), or before it (not run). The only wall-clock stop of a repair is its
+#: budget (the parts have no time limit of their own by default, ``parts.OWN_TIME_LIMIT``), and a
+#: result it cut depends on the machine's speed, so it says so
+CUT_SHORT = "cut short by the time budget"
+CUT_SKIPPED = "not run: the time budget ran out"
 
 
 def stuck_where(attempts, states: np.ndarray, se3: bool = False, most: int = 3) -> str:
@@ -227,13 +233,24 @@ def _postprocess(path: Path, verdict: Verdict, settings: ModifierSettings, check
     ``records`` is filled as the stages run (a caller cut short by ``OutOfTime`` keeps what ran)."""
     expired = lambda: deadline is not None and time.monotonic() > deadline  # noqa: E731
     records = [] if records is None else records
+
+    def skipped(k: int, at: Path) -> None:  # the stages the budget left no time for, said so
+        records.extend({"stage": n, "kept": False, "length_before": at.length(), "length_after": at.length(),
+                        "nodes_after": len(at), "checks": 0, "seconds": 0.0, "cut": CUT_SKIPPED}
+                       for n in settings.postprocess[k:])
+
+    def ran(rec: dict) -> dict:  # the budget's deadline passed while it ran: it may have stopped early
+        if expired():
+            rec["cut"] = CUT_SHORT
+        return rec
     current, ctx = path, None
     for k, name in enumerate(settings.postprocess):
         if expired():
-            break  # the budget is spent: the accepted path as it is
+            skipped(k, current)  # the budget is spent: the accepted path as it is
+            break
         current, rec, ctx = _stage(name, k, current, settings, checker, start, goal, deadline, scene, coarse=True,
                                    verified=verified)
-        records.append(rec)
+        records.append(ran(rec))
     full = lambda p: evaluator(p, Context(checker, np.random.default_rng(0), start, goal, deadline, scene=scene))  # noqa: E731
     if ctx is None:  # no stage ran: the strategy's path, judged in full (see above)
         return path, full(path), records, {}
@@ -248,12 +265,15 @@ def _postprocess(path: Path, verdict: Verdict, settings: ModifierSettings, check
     verdict = full(path)
     redo["strategy's path, judged in full"] = checker.stats.states - c0
     for k, name in enumerate(settings.postprocess):
-        if not verdict.accepted or expired():
+        if not verdict.accepted:
             break  # (the strategy's path, judged in full this time, is not accepted either)
+        if expired():
+            skipped(k, current)
+            break
         candidate, rec, ctx = _stage(name, k, current, settings, checker, start, goal, deadline, scene)
         v = evaluator(candidate, ctx)
         rec["kept"] = v.accepted  # a stage that broke the path is discarded, never returned
-        records.append(rec)
+        records.append(ran(rec))
         if v.accepted:
             current, verdict = candidate, v
     return current, verdict, records, redo

@@ -147,9 +147,13 @@ class Context:
     def expired(self) -> bool:
         return self.time_left() <= 0
 
-    def deadline_within(self, limit: float) -> float:
+    def deadline_within(self, limit: float | None) -> float:
         """A ``time.monotonic()`` deadline ``limit`` seconds away, or the modifier's, if sooner
-        (a part's own ``time_limit`` never outlives the whole call's budget)."""
+        (a part's own ``time_limit`` never outlives the whole call's budget). ``limit`` None or
+        0: no limit of the part's own (the parts' default, ``OWN_TIME_LIMIT``), the modifier's
+        deadline alone (infinite without one)."""
+        if not limit:
+            return float("inf") if self.deadline is None else self.deadline
         return time.monotonic() + min(limit, max(0.0, self.time_left()))
 
 
@@ -168,6 +172,12 @@ class Strategy:
 
     def modify(self, segment: Segment, ctx: Context) -> SegmentOutcome:  # pragma: no cover
         raise NotImplementedError
+
+
+#: the parts' own ``time_limit`` (seconds): by default none (0), so that what a part does depends
+#: on the seed alone, never on the machine's speed; the one wall-clock stop is the whole call's
+#: budget, and a result it cut says so (``Verdict.reasons``, a stage record's ``cut``)
+OWN_TIME_LIMIT = 0.0
 
 
 def param(default, lo, hi):

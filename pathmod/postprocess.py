@@ -33,7 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .parts import Context, make_params, param, register
+from .parts import Context, make_params, OWN_TIME_LIMIT, param, register
 from .path import Path, arc_lengths
 from .search_checks import SPARSE_FACTOR, Coarse, Strict, new_edges_valid, pairs_valid
 from .validity.motion import edge_valid, motion_valid
@@ -57,7 +57,7 @@ class ShortcutParams:
     max_steps: int = param(100, 0, 1_000_000)  # random shortcut attempts
     max_empty_steps: int = param(20, 0, 1_000_000)  # stop after this many attempts in a row that changed nothing
     greedy: bool = True  # run the greedy farthest-jump pass first
-    time_limit: float = param(10.0, 1e-3, 3600)  # seconds: a safety net (results should not depend on machine speed)
+    time_limit: float = param(OWN_TIME_LIMIT, 0, 3600)  # seconds of its own, 0: none (only the call's budget)
 
 
 def greedy_shortcut(q: np.ndarray, checker, deadline: float = float("inf"), motions=None) -> np.ndarray:
@@ -181,7 +181,7 @@ class PartialShortcutParams:
     max_steps: int = param(100, 0, 1_000_000)
     max_empty_steps: int = param(30, 0, 1_000_000)
     min_gain: float = param(0.005, 0, 1)  # skip a change that saves less than this fraction of the path's length (not worth its checks)
-    time_limit: float = param(10.0, 1e-3, 3600)  # seconds: a safety net only
+    time_limit: float = param(OWN_TIME_LIMIT, 0, 3600)  # seconds of its own, 0: none (only the call's budget)
 
 
 def _components(space) -> list[np.ndarray]:
@@ -238,7 +238,7 @@ class ReduceVerticesParams:
     max_steps: int = param(0, 0, 10_000_000)  # 0: as many as the path has nodes (OMPL's default)
     max_empty_steps: int = param(0, 0, 10_000_000)  # 0: as many as the path has nodes
     range_ratio: float = param(0.33, 0, 1)  # how far apart (in nodes, as a fraction of the path) a pair may be
-    time_limit: float = param(10.0, 1e-3, 3600)  # seconds: a safety net only
+    time_limit: float = param(OWN_TIME_LIMIT, 0, 3600)  # seconds of its own, 0: none (only the call's budget)
 
 
 @register("postprocess", "reduce-vertices", params=ReduceVerticesParams)
@@ -277,7 +277,7 @@ class SmoothParams:
     max_steps: int = param(3, 0, 20)  # subdivide-and-smooth rounds (OMPL: 5)
     min_change: float = param(0.0, 0, 1e6)  # skip moves smaller than this (space distance units)
     max_nodes: int = param(2000, 2, 1_000_000)  # stop subdividing beyond this many nodes
-    time_limit: float = param(10.0, 1e-3, 3600)  # seconds: a safety net only
+    time_limit: float = param(OWN_TIME_LIMIT, 0, 3600)  # seconds of its own, 0: none (only the call's budget)
 
 
 def _subdivide(q: np.ndarray, checker) -> np.ndarray:
@@ -328,7 +328,7 @@ def smooth(path: Path, ctx: Context) -> Path:
 class RelaxParams:
     sweeps: int = param(4, 0, 100)  # passes over the interior nodes (each stops early once nothing moves)
     tries: int = param(3, 1, 20)  # blends tried per node and component: 1, 1/2, 1/4, ...
-    time_limit: float = param(10.0, 1e-3, 3600)  # seconds: a safety net only
+    time_limit: float = param(OWN_TIME_LIMIT, 0, 3600)  # seconds of its own, 0: none (only the call's budget)
 
 
 @register("postprocess", "relax", params=RelaxParams)
@@ -374,7 +374,7 @@ def relax(path: Path, ctx: Context) -> Path:
 @dataclass(frozen=True)
 class ResampleParams:
     spacing: float = param(0.0, 0, 1e6)  # target node spacing (space distance units); 0: 8 x the checker's resolution
-    time_limit: float = param(10.0, 1e-3, 3600)  # seconds: a safety net only
+    time_limit: float = param(OWN_TIME_LIMIT, 0, 3600)  # seconds of its own, 0: none (only the call's budget)
     # False: split long edges without checking the parts, for a caller that runs the strict
     # path evaluator on the result right after (pathmod.stringpull: one vectorised check, not
     # four coarse-to-fine ones per part) and keeps the unsplit edge if it fails

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .parts import Context, make_params, param, register
+from .parts import Context, make_params, OWN_TIME_LIMIT, param, register
 from .path import Path
 from .search_checks import edge_keys
 from .space import interpolate_pairs
@@ -134,7 +134,7 @@ class SweepParams:
     radii: int = param(6, 1, 40)  # detour sizes tried: the strict grid's step x 1, 2, 4, ...
     samples: int = param(8, 1, 1000)  # detour states drawn per size
     depth: int = param(4, 0, 20)  # rounds of detours on a detour's own edges
-    time_limit: float = param(10.0, 1e-3, 3600)  # seconds: a safety net only
+    time_limit: float = param(OWN_TIME_LIMIT, 0, 3600)  # seconds of its own, 0: none (only the call's budget)
 
 
 class _Sweeper:

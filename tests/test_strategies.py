@@ -200,6 +200,42 @@ def test_bridge_respects_the_time_budget(monkeypatch):
     assert 50_000 < r.checks < 60_000, r.checks
 
 
+def _clocked(monkeypatch, checker, dt):
+    """pathmod's modules given ``WorkClock(checker, dt)``: a machine ``dt`` seconds per state."""
+    clock = WorkClock(checker, dt)
+    lookup("strategy", "bridge")
+    for name, mod in list(sys.modules.items()):
+        if name.startswith("pathmod") and getattr(mod, "time", None) is time:
+            monkeypatch.setattr(mod, "time", clock)
+
+
+def test_a_repair_depends_on_its_seed_not_on_the_machines_speed(monkeypatch):
+    """The default pipeline on a machine 10^4 times slower (each checked state 10 ms of the
+    clock) gives the same path as on this one: no part stops on its own wall-clock limit (the
+    bridge's 20 s and the stages' 10 s did: 2,000 and 1,000 states' worth here). The only
+    wall-clock stop is the call's budget, and a result it cut says so."""
+    sc = gap_wall()
+    states = line(sc)
+    settings = make_settings(seed=0)
+    quick = repair(sc, Path(states, sc.space), settings, sc.checker())
+    assert quick.accepted and quick.result.checks > 3000
+    checker = sc.checker()
+    with monkeypatch.context() as m:
+        _clocked(m, checker, 1e-2)
+        slow = repair(sc, Path(states, sc.space), settings, checker)
+    assert slow.accepted and np.array_equal(slow.path.states, quick.path.states)
+    assert slow.result.checks == quick.result.checks
+    assert not any(r.get("cut") for r in slow.result.postprocess)
+    # with a budget that runs out in post-processing, the records say which stages it cut
+    checker = sc.checker()
+    with monkeypatch.context() as m:
+        _clocked(m, checker, 1e-2)
+        budget = (quick.result.checks - sum(r["checks"] for r in quick.result.postprocess) // 2) * 1e-2 / 0.95
+        cut = repair(sc, Path(states, sc.space), make_settings(seed=0, time_budget=budget), checker)
+    assert cut.accepted and cut.result.verdict.strict_valid
+    assert [r["cut"] for r in cut.result.postprocess if r.get("cut")], cut.result.postprocess
+
+
 def test_bridge_over_a_bad_edge_between_valid_nodes():
     sc = gap_wall()
     states = np.array([sc.start, sc.goal])  # two valid nodes, one edge through the wall

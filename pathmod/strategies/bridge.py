@@ -27,7 +27,7 @@ exit, about a fifth of the states of both grids); the bridge it finds is then ve
 checker's resolution and at the strict one (``validity.motion``); an edge of it that fails
 there is bridged again checking both grids throughout (``search_checks.Strict``), and if that
 fails, the whole search runs again that way, so a bridge is valid and strict-valid by
-construction either way. Each bridge is bounded by ``max_samples`` and ``time_limit`` (and the modifier's deadline). If a
+construction either way. Each bridge is bounded by ``max_samples`` (and the modifier's deadline; ``time_limit`` if set). If a
 bridge fails, the segment is widened over its neighbouring invalid segments (or, at the path's
 ends, over more of the valid run) and bridged again, up to ``widen`` times; the segment note
 says so. A segment that still cannot be bridged is returned unchanged with ``fixed=False``.
@@ -40,7 +40,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..parts import Context, Segment, SegmentOutcome, Strategy, param, register
+from ..parts import Context, Segment, SegmentOutcome, Strategy, OWN_TIME_LIMIT, param, register
 from ..path import arc_lengths, locate
 from ..postprocess import greedy_shortcut
 from ..space import quat_conj, quat_mul, quat_normalize
@@ -54,9 +54,10 @@ from ..search_checks import Coarse, Strict
 @dataclass(frozen=True)
 class BridgeParams:
     max_samples: int = param(2000, 1, 1_000_000)  # samples per bridge attempt (each widening gets a fresh budget)
-    # seconds per bridge attempt: a safety net only, so that results do not depend on the
-    # machine's speed (the sample budget is what normally ends a failing attempt)
-    time_limit: float = param(20.0, 1e-3, 3600)
+    # seconds per bridge attempt, 0: none (the default): the sample budget ends a failing attempt,
+    # so the result depends on the seed alone; the modifier's budget is the one wall-clock stop
+    # (a 20 s limit here made alpha-1.5's repairs differ between a quiet and a loaded machine)
+    time_limit: float = param(OWN_TIME_LIMIT, 0, 3600)
     uniform_fraction: float = param(0.1, 0, 1)  # free body (SE(3)): share of samples drawn anywhere in bounds
     shift_fraction: float = param(0.3, 0, 1)  # free body: share of iterations that try the hint shifted as a whole
     # the same two on jointed robots (joint space): by default plain RRT-Connect between the
@@ -396,8 +397,10 @@ class Bridge(Strategy):
             lv.planner = _Planner(ctx, p, ctx.deadline_within(p.time_limit), Coarse(ctx.checker),
                                   self._retractor(ctx.checker))
             lv.gen = lv.planner.steps(lv.qa, lv.qb, lv.hint, ctx.rng)
-        else:  # its own time limit counts the time it ran, not the other attempts'
-            lv.planner.deadline = lv.planner.rrt.deadline = ctx.deadline_within(p.time_limit - lv.planner.spent)
+        elif p.time_limit:  # its own time limit counts the time it ran, not the other attempts'
+            lv.planner.deadline = lv.planner.rrt.deadline = ctx.deadline_within(max(1e-9, p.time_limit - lv.planner.spent))
+        else:
+            lv.planner.deadline = lv.planner.rrt.deadline = ctx.deadline_within(None)
         t0 = time.monotonic()
         try:
             while True:
