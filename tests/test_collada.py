@@ -137,7 +137,7 @@ def test_converted_meshes_are_cached_by_content(tmp_path, monkeypatch, shared_di
     np.testing.assert_array_equal(t, t2)
     monkeypatch.undo()
     monkeypatch.setenv("PATHMOD_CACHE", str(tmp_path / "cache"))
-    vc, _ = read_mesh(str(f), centre=True)  # another conversion, another entry
+    vc, _ = read_mesh(str(f), centre="unique")  # another conversion, another entry
     assert not np.allclose(vc, v) and len(os.listdir(tmp_path / "cache" / "meshes")) == 2
     f.write_text(open(src).read().replace("<matrix>1.0000000", "<matrix>2.0000000", 1))  # other content
     v3, _ = read_mesh(str(f))

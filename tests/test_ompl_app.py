@@ -61,15 +61,35 @@ def test_shipped_path_is_valid_with_fcl(problem):
     assert not s.checker("mujoco").valid_batch(p.states).all()
 
 
-@pytest.mark.parametrize("name", ["alpha-1.5", "spirelli"])
-def test_shipped_puzzle_paths_are_valid_with_fcl(shared_dir, name):
-    # robots of several COLLADA primitives: OMPL.app centres them on the mean of the vertices as
-    # listed (assimp's sceneCenter), not of the merged ones, which made 4 of alpha-1.5's 103 and
-    # 113 of spirelli's 172 shipped states collide
-    s = load_scene(os.path.join(shared_dir, "scenes", "ompl_app", f"{name}.cfg"))
-    p = shipped_path(s)
-    m = evaluate(p, s.checker("fcl"), s.start, s.goal)
+@pytest.mark.parametrize("name,colliding", [("alpha-1.5", 4), ("spirelli", 113)])
+def test_puzzle_robots_centred_as_the_problems_document(shared_dir, name, colliding):
+    # shared/scenes/ompl_app/README.md: the robot is centred on the mean of its unique vertices,
+    # and under that convention the shipped puzzle paths collide (repair inputs as they are);
+    # robot.centre = listed (assimp's sceneCenter: the mean of the vertices as the file lists
+    # them) is the other reading, under which every shipped path is valid
+    from pathmod.scenes.ompl_app import load_ompl_app
+    cfg = os.path.join(shared_dir, "scenes", "ompl_app", f"{name}.cfg")
+    s = load_scene(cfg)
+    m = evaluate(shipped_path(s), s.checker("fcl"), s.start, s.goal)
+    assert m.colliding_nodes == colliding
+    listed = load_ompl_app(cfg, robot_centre="listed")
+    m = evaluate(shipped_path(listed), listed.checker("fcl"), listed.start, listed.goal)
     assert m.colliding_nodes == 0 and m.invalid_edges == 0 and m.connects
+
+
+def test_robot_centre_in_the_cfg(shared_dir, tmp_path):
+    from pathmod.scenes.ompl_app import load_ompl_app, read_cfg
+    src = os.path.join(shared_dir, "scenes", "ompl_app", "alpha-1.5.cfg")
+    text = open(src).read().replace("[problem]", "[problem]\nrobot.centre = listed", 1)
+    for mesh in ("alpha_env-1.5.dae", "alpha_robot.dae"):
+        os.symlink(os.path.join(os.path.dirname(src), mesh), tmp_path / mesh)
+    (tmp_path / "alpha-1.5.cfg").write_text(text)
+    assert read_cfg(str(tmp_path / "alpha-1.5.cfg"))["robot_centre"] == "listed"
+    a, b = load_ompl_app(str(tmp_path / "alpha-1.5.cfg")), load_ompl_app(src, robot_centre="listed")
+    assert a.xml == b.xml
+    (tmp_path / "alpha-1.5.cfg").write_text(text.replace("= listed", "= middle"))
+    with pytest.raises(SceneError, match="robot.centre is 'middle'"):
+        read_cfg(str(tmp_path / "alpha-1.5.cfg"))
 
 
 def test_noisy_path_collides_and_is_deterministic(problem):

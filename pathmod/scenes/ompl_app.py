@@ -6,10 +6,13 @@
 
 - meshes are read by ``scenes.collada`` (numpy; trimesh for other formats or constructs, the
   ``mesh`` extra), cached by content, and turned Z-up as OMPL.app's loader does: a vertex (x, y, z) becomes (x, z, -y), a proper rotation;
-- the robot mesh is shifted so the mean of its vertices as the file lists them (each
-  primitive's own, before merging: what assimp's ``sceneCenter`` averages for OMPL.app) is its
-  frame's origin; the mean of the merged, unique vertices differs where primitives share
-  corners, and made 4 of alpha-1.5's 103 and 113 of spirelli's 172 shipped states collide;
+- the robot mesh is shifted so the mean of its unique vertices is its frame's origin: the
+  convention the problems ship with (shared/scenes/ompl_app/README.md), under which alpha-1.5's
+  shipped path has 4 colliding nodes of 103 and spirelli's 113 of 172, repair inputs as they
+  are. ``robot.centre = listed`` in a ``.cfg`` (or ``load_ompl_app(f, robot_centre="listed")``)
+  centres on the mean of the vertices as the file lists them, each primitive's own, which is
+  what assimp's ``sceneCenter`` averages; it differs where primitives share corners, and with it
+  every shipped path of the four problems is valid;
 - ``.cfg`` start/goal and ``.path`` states are already in that Z-up frame; we only reorder the
   quaternion: a ``.path`` line ``x y z qx qy qz qw`` becomes ``x y z qw qx qy qz``;
 - duplicate (double-sided) triangles are dropped; meshes are not split.
@@ -37,7 +40,12 @@ from ..space import quat_from_rotvec, quat_mul, quat_normalize
 YUP_TO_ZUP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
 
 
-def _convert(filename: str, centre: bool) -> tuple[np.ndarray, np.ndarray]:
+#: how a robot mesh is centred: ``unique`` (the mean of its merged vertices, the default) or
+#: ``listed`` (the mean of the vertices as the file lists them, assimp's sceneCenter)
+ROBOT_CENTRES = ("unique", "listed")
+
+
+def _convert(filename: str, centre: str | None) -> tuple[np.ndarray, np.ndarray]:
     from .collada import merge_vertices, read_mesh_file, unique_rows
     try:
         v, f = read_mesh_file(filename)
@@ -48,23 +56,26 @@ def _convert(filename: str, centre: bool) -> tuple[np.ndarray, np.ndarray]:
     if len(f) == 0:
         raise SceneError(f"mesh {filename} has no triangles")
     v = np.asarray(v, float)
-    # OMPL.app's centre: the mean of the vertices as listed, before any merging (see above)
-    mean = v.mean(axis=0) @ YUP_TO_ZUP.T
+    listed_mean = v.mean(axis=0) @ YUP_TO_ZUP.T  # before merging: each primitive's own corners
     v, f = merge_vertices(v, np.asarray(f, np.int64))
     v = v @ YUP_TO_ZUP.T
     f = f[unique_rows(np.sort(f, axis=1))[0]]  # double-sided exports repeat each triangle reversed
-    if centre:
-        v = v - mean
+    if centre == "unique":
+        v = v - np.unique(v, axis=0).mean(axis=0)
+    elif centre == "listed":
+        v = v - listed_mean
     return v, f
 
 
-def read_mesh(filename: str, centre: bool = False, cache: bool = True) -> tuple[np.ndarray, np.ndarray]:
-    """Vertices (Z-up, optionally centred as OMPL.app centres a robot) and unique triangles,
+def read_mesh(filename: str, centre: str | None = None, cache: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices (Z-up; ``centre``: None, or one of ``ROBOT_CENTRES``) and unique triangles,
     cached by the file's content (``scenes.collada``: numpy COLLADA reader, trimesh otherwise)."""
+    if centre not in (None, *ROBOT_CENTRES):
+        raise SceneError(f"unknown robot centre {centre!r} (one of {', '.join(ROBOT_CENTRES)})")
     if not os.path.isfile(filename):
         raise SceneError(f"mesh file not found: {filename}")
     from .collada import cached_mesh
-    return cached_mesh(filename, lambda p: _convert(p, centre), tag=f"ompl_app centre={centre} listed-mean", cache=cache)
+    return cached_mesh(filename, lambda p: _convert(p, centre), tag=f"ompl_app centre={centre}", cache=cache)
 
 
 def axis_angle_quat(theta: float, axis) -> np.ndarray:
@@ -111,8 +122,11 @@ def read_cfg(filename: str) -> dict:
         if not np.all(bounds[:3] < bounds[3:]):
             raise SceneError(f"{filename}: volume.min must be below volume.max")
     name = p.get("name", os.path.splitext(os.path.basename(filename))[0])
+    centre = p.get("robot.centre", "unique").strip()
+    if centre not in ROBOT_CENTRES:
+        raise SceneError(f"{filename}: robot.centre is {centre!r}, not one of {', '.join(ROBOT_CENTRES)}")
     return {"name": name, "robot": os.path.join(base, p["robot"]), "world": os.path.join(base, p["world"]),
-            "start": pose("start"), "goal": pose("goal"), "bounds": bounds}
+            "start": pose("start"), "goal": pose("goal"), "bounds": bounds, "robot_centre": centre}
 
 
 def read_ompl_path(filename: str) -> np.ndarray:
@@ -157,10 +171,10 @@ def _mesh_xml(name: str, v: np.ndarray, f: np.ndarray) -> str:
     return f'<mesh name="{name}" inertia="shell" vertex="{vs}" face="{fs}"/>'
 
 
-def build_mjcf(name: str, env, robot, bounds, start, goal) -> str:
+def build_mjcf(name: str, env, robot, bounds, start, goal, robot_centre: str = "unique") -> str:
     nums = lambda a: " ".join(f"{x:.10g}" for x in np.asarray(a).ravel())
     return f"""<mujoco model="{name}">
-  <!-- OMPL.app problem {name}, converted by pathmod (Z up; robot centred on the mean of its listed vertices).
+  <!-- OMPL.app problem {name}, converted by pathmod (Z up; robot centred: {robot_centre}).
        MuJoCo collides these meshes as convex hulls: check with FCL (pathmod_checker). -->
   <option gravity="0 0 0"/>
   <custom>
@@ -269,16 +283,18 @@ def noisy_path(scene: Scene, seed: int = 0, spacing: float | None = None, jitter
     return Path(sp.normalize(q), sp, {"scene": scene.name, "kind": "noisy", "seed": seed})
 
 
-def load_ompl_app(filename: str) -> Scene:
-    """An OMPL.app problem (``.cfg``) as a Scene with the FCL checker as its default."""
+def load_ompl_app(filename: str, robot_centre: str | None = None) -> Scene:
+    """An OMPL.app problem (``.cfg``) as a Scene with the FCL checker as its default.
+    ``robot_centre`` (one of ``ROBOT_CENTRES``) overrides the file's ``robot.centre``."""
     cfg = read_cfg(filename)
+    centre = robot_centre or cfg["robot_centre"]
     env = read_mesh(cfg["world"])
-    robot = read_mesh(cfg["robot"], centre=True)
+    robot = read_mesh(cfg["robot"], centre=centre)
     bounds = cfg["bounds"]
     if bounds is None:  # OMPL.app: the environment's vertices' box, grown to hold start and goal
         ends = np.stack([cfg["start"][:3], cfg["goal"][:3]])
         bounds = np.concatenate([np.minimum(env[0].min(0), ends.min(0)), np.maximum(env[0].max(0), ends.max(0))])
-    xml = build_mjcf(cfg["name"], env, robot, bounds, cfg["start"], cfg["goal"])
+    xml = build_mjcf(cfg["name"], env, robot, bounds, cfg["start"], cfg["goal"], centre)
     return Scene.from_xml(xml, name=cfg["name"], source=os.path.abspath(filename),
                           original_factory=lambda s: noisy_path(s, 0).states,
                           description=f"OMPL.app problem {cfg['name']} (meshes, FCL)")
