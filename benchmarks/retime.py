@@ -9,14 +9,19 @@ repair (``pathmod.repair``, the default pipeline, the recording's own ends). Row
 - ``repaired``: the scripted recording through the obstacles and its repair;
 
 each with the time to retime (``pathmod.trajectory.retime`` after the repaired path is ready,
-without and with the validity check of every state; target at most 50 ms without), samples,
-limits used and whether every limit and state held. Limits: ``--vmax/--amax`` are not
-flags here; each scene's row uses limits above what its scripted operator does (printed).
+without and with the validity check of every state; target at most 50 ms without; the median
+of ``--repeat`` runs, wall clock and this process's CPU time, since on a shared machine the
+wall clock also counts other processes' turns), the same retiming with toppra's Python passes
+and numpy's sampling in place of pathmod.topp's C (``py ms``, interleaved in the same run, so
+the ratio holds whatever the load), samples, limits used and whether every limit and state
+held. Limits: ``--vmax/--amax`` are not flags here; each scene's row uses limits above what its
+scripted operator does (printed).
 """
 
 from __future__ import annotations
 
 import json
+import os
 import time
 
 import numpy as np
@@ -30,6 +35,18 @@ SCENES = {"walls": ((6.0, 8.0), (60.0, 80.0)), "arm_shelf": ((2.0,), (12.0,))}
 
 def add_args(p) -> None:
     common_args(p, scenes=", ".join(SCENES), seconds="recording length in seconds (default 60)")
+    p.add_argument("--repeat", type=int, default=5, help="timed runs per row, median printed (default 5; --quick 2)")
+
+
+def _timed(fn, repeat):
+    """Median wall and CPU milliseconds of ``repeat`` calls, and the last result."""
+    walls, cpus, out = [], [], None
+    for _ in range(max(1, repeat)):
+        t0, c0 = time.perf_counter(), time.process_time()
+        out = fn()
+        walls.append((time.perf_counter() - t0) * 1e3)
+        cpus.append((time.process_time() - c0) * 1e3)
+    return float(np.median(walls)), float(np.median(cpus)), out
 
 
 def _human(space, path, seconds, rng):
@@ -39,6 +56,7 @@ def _human(space, path, seconds, rng):
 
 
 def run(args) -> int:
+    from pathmod import topp
     from pathmod import trajectory as tj
     from pathmod.path import Path
     from pathmod.repair import make_settings, repair
@@ -47,9 +65,12 @@ def run(args) -> int:
     from recorder.routes import route_for
     seconds = getattr(args, "seconds", None) or (10.0 if args.quick else 60.0)
     names = args.scenes.split(",") if getattr(args, "scenes", None) else list(SCENES)
+    repeat = 2 if args.quick and getattr(args, "repeat", 5) == 5 else getattr(args, "repeat", 5)
     rows = []
-    print(f"{'scene':<11}{'case':<18}{'samples':>8}{'retime ms':>11}{'+check ms':>11}{'duration x':>12}"
-          f"{'at op pace':>11}{'v use':>7}{'a use':>7}  ok")
+    print(f"passes: {'C (pathmod.topp)' if topp.available() else 'toppra (no C: ' + str(topp.error) + ')'}; "
+          f"median of {repeat} runs")
+    print(f"{'scene':<11}{'case':<18}{'samples':>8}{'retime ms':>11}{'cpu ms':>8}{'py ms':>8}{'+check ms':>11}"
+          f"{'duration x':>12}{'at op pace':>11}{'v use':>7}{'a use':>7}  ok")
     for name in names:
         scene = load_scene(name)
         v, a = SCENES.get(name, (None, None))
@@ -62,27 +83,36 @@ def run(args) -> int:
         cases = [("nothing repaired", rep, _human(scene.space, rep, seconds, np.random.default_rng(0))),
                  ("repaired", rep, (t, states))]
         for case, path, (tt, qq) in cases:
-            t0 = time.perf_counter()
-            tr = tj.retime(scene.space, path, lim, operator=(tt, qq))
-            ms = (time.perf_counter() - t0) * 1e3
-            t0 = time.perf_counter()
-            trc = tj.retime(scene.space, path, lim, operator=(tt, qq), checker=checker)
-            ms_c = (time.perf_counter() - t0) * 1e3
+            walls, cpus, pys = [], [], []
+            for _ in range(max(1, repeat)):  # interleaved: both see the same load
+                w, c, tr = _timed(lambda: tj.retime(scene.space, path, lim, operator=(tt, qq)), 1)
+                walls.append(w)
+                cpus.append(c)
+                with topp.disabled():
+                    pys.append(_timed(lambda: tj.retime(scene.space, path, lim, operator=(tt, qq)), 1)[0])
+            ms, cpu, py = float(np.median(walls)), float(np.median(cpus)), float(np.median(pys))
+            ms_c, _, trc = _timed(lambda: tj.retime(scene.space, path, lim, operator=(tt, qq), checker=checker), 1)
             m = trc.metadata
             ratio = trc.duration / (tt[-1] - tt[0])
             pace = sum(s["kept_s"] for s in trc.stretches if s["kind"] == "operator") / (tt[-1] - tt[0])
             ok = m["within_limits"] and m.get("valid")
-            rows.append({"scene": name, "case": case, "samples": len(trc.t), "retime_ms": ms, "with_check_ms": ms_c,
+            rows.append({"scene": name, "case": case, "samples": len(trc.t), "retime_ms": ms, "retime_cpu_ms": cpu,
+                         "python_passes_ms": py, "with_check_ms": ms_c, "repeat": repeat,
                          "duration_ratio": ratio, "operator_pace_share": pace, "velocity_use": m["velocity_use"],
                          "acceleration_use": m["acceleration_use"], "within_limits": m["within_limits"],
                          "valid": m.get("valid"), "limits": lim.describe(), "seconds": seconds})
-            print(f"{name:<11}{case:<18}{len(trc.t):>8}{ms:>11.0f}{ms_c:>11.0f}{ratio:>11.3f}x{pace:>10.1%}"
+            print(f"{name:<11}{case:<18}{len(trc.t):>8}{ms:>11.0f}{cpu:>8.0f}{py:>8.0f}{ms_c:>11.0f}{ratio:>11.3f}x{pace:>10.1%}"
                   f"{m['velocity_use']:>7.2f}{m['acceleration_use']:>7.2f}  {'yes' if ok else 'NO'}")
         print(f"{'':<11}limits {lim.describe()['vmax']} / {lim.describe()['amax']}")
     worst = max(r["retime_ms"] for r in rows)
+    worst_cpu = max(r["retime_cpu_ms"] for r in rows)
+    speedup = min(r["python_passes_ms"] / r["retime_ms"] for r in rows)
     same = [r["duration_ratio"] for r in rows if r["case"] == "nothing repaired"]
-    print(f"targets: retime <= {TARGET_MS:.0f} ms after the repaired path is ready: worst {worst:.0f} ms "
-          f"({'met' if worst <= TARGET_MS else 'NOT met'}); nothing repaired <= {TARGET_RATIO}x: "
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"targets: retime <= {TARGET_MS:.0f} ms after the repaired path is ready: worst {worst:.0f} ms wall, "
+          f"{worst_cpu:.0f} ms CPU at load {load:.1f} on {os.cpu_count()} cores "
+          f"({'met' if worst <= TARGET_MS else 'NOT met'}; at least {speedup:.1f}x the Python passes); "
+          f"nothing repaired <= {TARGET_RATIO}x: "
           f"worst {max(same):.3f}x ({'met' if max(same) <= TARGET_RATIO else 'NOT met'})")
     if args.json:
         with open(args.json, "w") as f:

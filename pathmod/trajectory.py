@@ -406,6 +406,17 @@ def exceeds(space, limits: Limits, qd: np.ndarray, qdd: np.ndarray, slack: float
         np.any(np.abs(qdd) > np.asarray(limits.amax) * (1 + slack), axis=1)
 
 
+def use_per_sample(space, limits: Limits, qd: np.ndarray, qdd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per sample, the largest fraction of the velocity and of the acceleration limits used."""
+    if space.kind == "se3":
+        n = lambda x: np.sqrt(np.einsum("ij,ij->i", x, x))  # noqa: E731
+        v, a = limits.vmax, limits.amax
+        return (np.maximum(n(qd[:, :3]) / v[0], n(qd[:, 3:]) / v[1]),
+                np.maximum(n(qdd[:, :3]) / a[0], n(qdd[:, 3:]) / a[1]))
+    return (np.max(np.abs(qd) / np.asarray(limits.vmax), axis=1, initial=0.0),
+            np.max(np.abs(qdd) / np.asarray(limits.amax), axis=1, initial=0.0))
+
+
 def usage(space, limits: Limits, qd: np.ndarray, qdd: np.ndarray) -> tuple[float, float]:
     """The largest fraction of the velocity and of the acceleration limits used (1: at them)."""
     if not len(qd):
@@ -439,27 +450,51 @@ class _Timeline:
     limit of 1 on it is 'never faster than the operator', and TOPP-RA, being time-optimal,
     then runs at exactly the operator's pace wherever the limits allow it."""
 
-    def __init__(self, path: GeometricPath, pieces: list, lo: float | None = None, hi: float | None = None):
+    def __init__(self, path: GeometricPath, pieces: list, lo: float | None = None, hi: float | None = None,
+                 _pp=None):
         self.path, self.pieces = path, pieces  # (kind, sigma_a, sigma_b, S(sigma, order), clock offset)
         self.starts = np.array([p[1] for p in pieces])
+        self.is_op = np.array([1.0 if p[0] == "operator" else 0.0 for p in pieces])
         self.lo = pieces[0][1] if lo is None else lo
         self.hi = pieces[-1][2] if hi is None else hi
+        self.Sx, self.Sc = _pp if _pp is not None else _as_ppoly(pieces)
+        self._cache: dict = {}
 
     def window(self, a: float, b: float) -> "_Timeline":
         """The same function over [a, b] (toppra solves over its path's whole interval)."""
-        return _Timeline(self.path, self.pieces, a, b)
+        return _Timeline(self.path, self.pieces, a, b, _pp=(self.Sx, self.Sc))
 
     def S(self, sig: np.ndarray):
-        sig = np.atleast_1d(np.asarray(sig, float))
+        """S(sigma) and its first two derivatives (one piecewise cubic: the pieces' own
+        polynomials), and the dummy's derivative (1 on the operator's stretches)."""
+        from scipy.interpolate import PPoly
+        sig = np.clip(np.atleast_1d(np.asarray(sig, float)), self.Sx[0], self.Sx[-1])
+        pp = self._cache.get("pp")
+        if pp is None:
+            pp = self._cache["pp"] = PPoly(self.Sc, self.Sx)
         k = np.clip(np.searchsorted(self.starts, sig, side="right") - 1, 0, len(self.pieces) - 1)
-        s, s1, s2, dummy = (np.empty(len(sig)) for _ in range(4))
-        for i, (kind, a, b, f, _) in enumerate(self.pieces):
-            sel = k == i
-            if np.any(sel):
-                x = np.clip(sig[sel], a, b)
-                s[sel], s1[sel], s2[sel] = f(x, 0), f(x, 1), f(x, 2)
-                dummy[sel] = 1.0 if kind == "operator" else 0.0
-        return s, s1, s2, dummy
+        return pp(sig), pp(sig, 1), pp(sig, 2), self.is_op[k]
+
+    def sample(self, limits: Limits, sig, sigd=1.0, sigdd=0.0):
+        """At each sigma (with its time derivatives): s, q, qd, qdd (the twist for SE(3)), and the
+        largest fraction of the velocity and of the acceleration limits used (C where built)."""
+        from . import topp
+        path, space = self.path, self.path.space
+        if topp.available() and path.spline.c.shape[-1] <= topp._MAXDIM:
+            return topp.sample(self.Sx, self.Sc, path.spline, path.lo, path.hi, space.kind == "se3", limits.vmax,
+                               limits.amax, sig, sigd, sigdd)
+        sig = np.asarray(sig, float)
+        sigd, sigdd = np.broadcast_to(sigd, sig.shape), np.broadcast_to(sigdd, sig.shape)
+        s, s1, s2, _ = self.S(sig)
+        sd_t, sdd_t = s1 * sigd, s2 * sigd * sigd + s1 * sigdd
+        x, x1, x2 = path(s), path(s, 1), path(s, 2)
+        qd, qdd = _twist(space, x, x1 * sd_t[:, None], x2 * (sd_t * sd_t)[:, None] + x1 * sdd_t[:, None])
+        q = x
+        if space.kind == "se3":
+            q = x.copy()
+            q[:, 3:] = quat_normalize(x[:, 3:])
+        vr, ar = use_per_sample(space, limits, qd, qdd)
+        return s, q, qd, qdd, vr, ar
 
     def __call__(self, sig, order: int = 0):
         scalar = np.ndim(sig) == 0
@@ -484,6 +519,24 @@ class _Timeline:
     @property
     def waypoints(self):
         return None
+
+
+def _as_ppoly(pieces) -> tuple[np.ndarray, np.ndarray]:
+    """The pieces' S(sigma) as one piecewise cubic (breakpoints, scipy PPoly coefficients):
+    an operator piece is its own spline shifted; a Hermite one polynomial."""
+    xs, cs = [np.array([pieces[0][1]])], []
+    for kind, a, b, f, _ in pieces:
+        if isinstance(f, _Shifted):
+            bp = a + (f.spl.x - f.spl.x[0])
+            bp[-1] = b
+            xs.append(bp[1:])
+            cs.append(f.spl.c)
+        else:  # a cubic: its Taylor coefficients at a
+            lam = b - a
+            d2a, d2b = float(f(a, 2)), float(f(b, 2))
+            xs.append(np.array([b]))
+            cs.append(np.array([[(d2b - d2a) / (6 * lam)], [0.5 * d2a], [float(f(a, 1))], [float(f(a, 0))]]))
+    return np.concatenate(xs), np.concatenate(cs, axis=1)
 
 
 def _hermite(sa: float, sb: float, ra: float, rb: float, lam: float, a: float):
@@ -521,22 +574,44 @@ def _weights(space) -> np.ndarray:
     return np.ones(space.dim)
 
 
-def project(space, dense: np.ndarray, u: np.ndarray, q_op: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def project(space, dense: np.ndarray, u: np.ndarray, q_op: np.ndarray,
+            within: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
     """Each operator state's nearest dense point of the repaired path: (its arc position,
-    distance in the spline's weighted coordinates)."""
+    distance in the spline's weighted coordinates). States farther than ``within`` get
+    distance inf and the arc position of the last state before them that was nearer (0 at
+    first): they say nothing of the operator's progress (and a k-d tree search for a far
+    point's neighbour visits most of the tree: bounded, it is 10x faster on the arm)."""
     from scipy.spatial import cKDTree
     w = _weights(space)
-    tree = cKDTree(_coords(space, dense) * w)
-    x = _coords(space, q_op) * w
-    if space.kind == "se3":  # the quaternion sign nearer the path's
-        alt = x.copy()
-        alt[:, 3:] *= -1
-        d1, i1 = tree.query(x)
-        d2, i2 = tree.query(alt)
-        d, i = np.where(d2 < d1, d2, d1), np.where(d2 < d1, i2, i1)
+    pts, x = _coords(space, dense) * w, _coords(space, q_op) * w
+    if space.kind == "se3":
+        # q and -q are one rotation: both sides in the hemisphere w >= 0, where two unit
+        # quaternions with w >= 1/sqrt(2) each are nearer than either is to the other's negative;
+        # so the path's states with a smaller w are in the tree with both signs, and only the
+        # recording's states with a smaller w are looked up with both
+        pts[:, 3:] *= np.where(pts[:, 3:4] < 0, -1.0, 1.0)
+        x[:, 3:] *= np.where(x[:, 3:4] < 0, -1.0, 1.0)
+        c = space.rotation_weight / math.sqrt(2)
+        low = np.flatnonzero(pts[:, 3] < c)
+        flip = pts[low].copy()
+        flip[:, 3:] *= -1
+        owner = np.concatenate([np.arange(len(pts)), low])
+        tree = cKDTree(np.concatenate([pts, flip]))
+        d, i = tree.query(x, distance_upper_bound=within)
+        both = np.flatnonzero(x[:, 3] < c)
+        if len(both):
+            alt = x[both].copy()
+            alt[:, 3:] *= -1
+            d2, i2 = tree.query(alt, distance_upper_bound=within)
+            better = d2 < d[both]
+            d[both[better]], i[both[better]] = d2[better], i2[better]
+        i = np.where(i < len(owner), owner[np.minimum(i, len(owner) - 1)], len(u))
     else:
-        d, i = tree.query(x)
-    return u[i], d
+        d, i = cKDTree(pts).query(x, distance_upper_bound=within)
+    found = np.isfinite(d)
+    last = np.maximum.accumulate(np.where(found, np.arange(len(d)), -1))
+    uu = np.where(last >= 0, u[np.clip(i[np.maximum(last, 0)], 0, len(u) - 1)], 0.0)
+    return uu, d
 
 
 @dataclass(frozen=True)
@@ -578,7 +653,9 @@ def _operator_runs(space, dense, path, t_op, q_op, tol, settings):
     # projected every few samples (the recording moves far less than a knot per sample)
     k = max(1, min(8, int(len(q_op) / max(len(dense), 1))))
     idx = np.unique(np.append(np.arange(0, len(q_op), k), len(q_op) - 1))
-    u_k, d_k = project(space, dense, path.u, q_op[idx])
+    # beyond 4 tol a state is far from the path whatever its nearest point (project)
+    u_k, d_k = project(space, dense, path.u, q_op[idx], within=4 * tol)
+    d_k = np.where(np.isfinite(d_k), d_k, 1e300)
     u_op, dist = np.interp(np.arange(len(q_op)), idx, u_k), np.interp(np.arange(len(q_op)), idx, d_k)
     um = np.maximum.accumulate(u_op)
     near = (dist <= tol) & (u_op >= um - tol)
@@ -649,7 +726,37 @@ def _SpeedBound(space, vb, dof):
 _SPEED_BOUND = None
 
 
+def _accel_rows(space, ab, x1: np.ndarray, x2: np.ndarray):
+    """The acceleration rows ``lo <= A u + B x <= hi`` at each grid point (pathmod.topp), from
+    the derivatives of the spline coordinates (the dummy dropped: it has no limit)."""
+    return x1[:, :-1], x2[:, :-1], -np.asarray(ab, float), np.asarray(ab, float)
+
+
 def _topp(line: _Timeline, vb, ab, grid: np.ndarray, sd_start: float = 0.0, sd_end: float = 0.0):
+    from . import topp
+    if topp.available():
+        space = line.path.space
+        x1, x2 = line(grid, 1), line(grid, 2)
+        A, B, lo, hi = _accel_rows(space, ab, x1, x2)
+        cap = _speed_cap(space, vb, x1)
+        try:
+            x, _, _ = topp.solve(grid, A, B, lo, hi, cap * cap, sd_start ** 2, sd_end ** 2)
+        except topp.ToppFailed as e:
+            raise TrajectoryError(f"TOPP-RA found no time law within the limits ({e})") from None
+        ss, sd = np.asarray(grid, float), np.sqrt(np.maximum(x, 0.0))
+    else:
+        ss, sd = _toppra(line, vb, ab, grid, sd_start, sd_end)
+    ds = np.diff(ss)
+    v = sd[:-1] + sd[1:]
+    if np.any(v <= 0):
+        raise TrajectoryError("TOPP-RA's time law stops inside the path")
+    times = np.concatenate([[0.0], np.cumsum(2 * ds / v)])
+    sdd = (sd[1:] ** 2 - sd[:-1] ** 2) / (2 * ds)
+    return ss, sd, np.append(sdd, 0.0), times
+
+
+def _toppra(line: _Timeline, vb, ab, grid: np.ndarray, sd_start: float, sd_end: float):
+    """The same law from toppra's own passes (where pathmod.topp's C is not available)."""
     import toppra
     import toppra.algorithm as algo
     import toppra.constraint as constraint
@@ -667,15 +774,7 @@ def _topp(line: _Timeline, vb, ab, grid: np.ndarray, sd_start: float = 0.0, sd_e
     data = inst.problem_data
     if data.return_code != algo.ParameterizationReturnCode.Ok or data.sd_vec is None:
         raise TrajectoryError(f"TOPP-RA found no time law within the limits ({data.return_code})")
-    ss = np.asarray(data.gridpoints, float)
-    sd = np.sqrt(np.maximum(np.asarray(data.sd_vec, float), 0.0) ** 2)
-    ds = np.diff(ss)
-    v = sd[:-1] + sd[1:]
-    if np.any(v <= 0):
-        raise TrajectoryError("TOPP-RA's time law stops inside the path")
-    times = np.concatenate([[0.0], np.cumsum(2 * ds / v)])
-    sdd = (sd[1:] ** 2 - sd[:-1] ** 2) / (2 * ds)
-    return ss, sd, np.append(sdd, 0.0), times
+    return np.asarray(data.gridpoints, float), np.sqrt(np.maximum(np.asarray(data.sd_vec, float), 0.0) ** 2)
 
 
 def retime(space, states, limits: Limits, times=None, operator=None, settings: RetimeSettings = RetimeSettings(),
@@ -816,18 +915,18 @@ def _retime(space, states, limits, times, operator, settings, resolution, spacin
         sa, sb = float(spl(ta)), float(spl(tb))
         gap(s_at, sa, r_at, float(spl(ta, 1)))
         off = sig - ta
-        pieces.append(("operator", sig, sig + (tb - ta), _shifted(spl, off), off))
+        pieces.append(("operator", sig, sig + (tb - ta), _Shifted(spl, off), off))
         sig += tb - ta
         s_at, r_at = sb, float(spl(tb, 1))
     gap(s_at, L, r_at, 0.0)
     line = _Timeline(path, pieces)
     t0 = float(t_op[0]) if t_op is not None else 0.0
-    extra, scale = [], 1.0
+    extra, scale = [], 2.0
     deadline = time.monotonic() + settings.budget_s
     for attempt in range(4):
         ss, sd, sdd, tgrid, windows = _time_law(space, line, limits, vb, ab, dt, settings, extra, scale)
-        tt, s, q, qd, qdd, sig_t = _sample(space, line, ss, sd, sdd, tgrid, dt)
-        over = exceeds(space, limits, qd, qdd)
+        tt, s, q, qd, qdd, sig_t, vr_t, ar_t = _sample(space, line, limits, ss, sd, sdd, tgrid, dt)
+        over = (vr_t > 1 + 1e-6) | (ar_t > 1 + 1e-6)
         if not over.any():
             break
         # between TOPP-RA's grid points, or between the operator check's samples: retime
@@ -836,7 +935,7 @@ def _retime(space, states, limits, times, operator, settings, resolution, spacin
         scale *= 2.0
         # and a margin as large as the overshoot (a corner's curvature peaking between two grid
         # points of the finer grid still)
-        vr, ar = usage(space, limits, qd, qdd)
+        vr, ar = float(vr_t.max()), float(ar_t.max())
         vb, ab = vb / min(1.1, max(1.0, vr)) * 0.99, ab / min(1.1, max(1.0, ar)) * 0.99  # 10% a round at most
         if time.monotonic() > deadline:
             break
@@ -850,7 +949,7 @@ def _retime(space, states, limits, times, operator, settings, resolution, spacin
             st["operator_t"] = [float(a - off), float(b - off)]  # runs at exactly its pace
             st["kept_s"] = float((b - a) - sum(max(0.0, min(b, w1) - max(a, w0)) for w0, w1 in windows))
         stretches.append(st)
-    vr, ar = usage(space, limits, qd, qdd)
+    vr, ar = float(vr_t.max()), float(ar_t.max())
     meta = {"limits": limits.describe(), "dt": dt, "follow_tol": tol, "spacing": spacing,
             "path_length": L, "duration": dur, "topp_windows": windows,
             "within_limits": bool(vr <= 1 + 1e-6 and ar <= 1 + 1e-6), "velocity_use": vr, "acceleration_use": ar,
@@ -860,9 +959,9 @@ def _retime(space, states, limits, times, operator, settings, resolution, spacin
     return traj
 
 
-def _sample(space, line, ss, sd, sdd, tgrid, dt):
-    """The time law's rows sampled every ``dt``: times (from 0), s, q, qd, qdd, sigma."""
-    path = line.path
+def _sample(space, line, limits, ss, sd, sdd, tgrid, dt):
+    """The time law's rows sampled every ``dt``: times (from 0), s, q, qd, qdd, sigma, and the
+    fractions of the limits used."""
     dur = float(tgrid[-1])
     tt = np.arange(int(math.floor(dur / dt + 1e-9)) + 1) * dt
     if tt[-1] < dur - 1e-9:
@@ -872,11 +971,8 @@ def _sample(space, line, ss, sd, sdd, tgrid, dt):
     sig_t = np.minimum(ss[i] + sd[i] * h + 0.5 * sdd[i] * h * h, ss[-1])
     sigd = sd[i] + sdd[i] * h
     sigdd = sdd[i]
-    s, s1, s2, _ = line.S(sig_t)
-    sd_t, sdd_t = s1 * sigd, s2 * sigd * sigd + s1 * sigdd
-    x, x1, x2 = path(s), path(s, 1), path(s, 2)
-    qd, qdd = _twist(space, x, x1 * sd_t[:, None], x2 * (sd_t * sd_t)[:, None] + x1 * sdd_t[:, None])
-    return tt, s, path.positions(s), qd, qdd, sig_t
+    s, q, qd, qdd, vr, ar = line.sample(limits, sig_t, sigd, sigdd)
+    return tt, s, q, qd, qdd, sig_t, vr, ar
 
 
 def _time_law(space, line: _Timeline, limits, vb, ab, dt, settings, extra=(), scale: float = 1.0):
@@ -887,17 +983,7 @@ def _time_law(space, line: _Timeline, limits, vb, ab, dt, settings, extra=(), sc
     the operator's time on each side, where it starts and ends at the operator's pace). A
     window TOPP-RA cannot solve grows (its pad doubles) until it covers the path."""
     lo, hi = line.lo, line.hi
-    bad = [list(e) for e in extra]  # sigma intervals to retime
-    for kind, a, b, f, _ in line.pieces:
-        if kind != "operator":
-            bad.append([a, b])
-            continue
-        sg = np.linspace(a, b, max(3, int(math.ceil((b - a) / (settings.check_every * dt))) + 1))
-        x, x1, x2 = line(sg), line(sg, 1), line(sg, 2)
-        qd, qdd = _twist(space, x[:, :-1], x1[:, :-1], x2[:, :-1])
-        over = exceeds(space, limits, qd, qdd, slack=-0.02)  # 2% below: it is checked every few samples
-        for i, j in _runs(over):
-            bad.append([sg[i], sg[min(j, len(sg) - 1)]])
+    bad = [list(e) for e in extra] + _over_limits(line, limits, dt, settings)  # sigma intervals to retime
     # each interval's own pad: a window TOPP-RA cannot solve grows (0.25 -> 1 -> 4 s into the
     # operator's time on each side) without touching the others; past that it becomes the whole
     # path from rest to rest
@@ -953,6 +1039,26 @@ def _time_law(space, line: _Timeline, limits, vb, ab, dt, settings, extra=(), sc
     return ss, sd, sdd, tg, [[float(a), float(b)] for a, b in wins]
 
 
+def _over_limits(line: _Timeline, limits, dt, settings) -> list:
+    """The replaced stretches, and the operator's moments beyond the limits (sigma intervals;
+    the same for every round of one timeline, so kept on it)."""
+    key = ("over", dt, settings.check_every)
+    if key in line._cache:  # noqa: SLF001
+        return [list(b) for b in line._cache[key]]  # noqa: SLF001
+    bad = []
+    for kind, a, b, f, _ in line.pieces:
+        if kind != "operator":
+            bad.append([a, b])
+            continue
+        sg = np.linspace(a, b, max(3, int(math.ceil((b - a) / (settings.check_every * dt))) + 1))
+        _, _, _, _, vr, ar = line.sample(limits, sg)
+        over = (vr > 0.98) | (ar > 0.98)  # 2% below: it is checked every few samples
+        for i, j in _runs(over):
+            bad.append([sg[i], sg[min(j, len(sg) - 1)]])
+    line._cache[key] = [list(b) for b in bad]  # noqa: SLF001
+    return bad
+
+
 def _topp_window(line, vb, ab, a, b, settings, scale, at_rest, dense=()):
     n_op = n_rt = 0
     for kind, pa, pb, f, _ in line.pieces:
@@ -992,8 +1098,14 @@ def _topp_window(line, vb, ab, a, b, settings, scale, at_rest, dense=()):
         return None
 
 
-def _shifted(spl, off: float):
-    return lambda x, order: spl(x - off, order)
+class _Shifted:
+    """S(sigma) = spl(sigma - off): an operator run's progress on the timeline's clock."""
+
+    def __init__(self, spl, off: float):
+        self.spl, self.off = spl, off
+
+    def __call__(self, x, order):
+        return self.spl(x - self.off, order)
 
 
 def check_valid(traj: Trajectory, checker, where: bool = False):

@@ -1,6 +1,6 @@
 """An installed wheel works without the checkout: pathmod built into a wheel, installed into a
 fresh venv in a temporary folder (the dependencies from this environment, nothing fetched), run
-from there: every package imports from the venv, the three C paths build from the wheel's own
+from there: every package imports from the venv, the four C paths build from the wheel's own
 sources and load, and a benchmark runs (tools/wheel_check.py; by hand it runs them all)."""
 
 from __future__ import annotations
@@ -21,5 +21,6 @@ def test_an_installed_wheel_uses_the_c_paths_and_runs_a_benchmark():
     assert r.returncode == 0, out
     for line in ("every package imports from the venv", "the C path _collide.c builds and loads",
                  "the C path _distance.c builds and loads", "the C path _feedback.c builds and loads",
+                 "the C path _topp.c builds and loads",
                  "pathmod bench paper --quick"):
         assert f"ok   {line}" in out, out

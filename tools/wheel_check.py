@@ -8,7 +8,8 @@ working directory and an empty compile cache:
 
 - checks that every module it imports comes from the venv, not the checkout;
 - checks that the C paths are in use: the checker's loop (``_collide.c``), the distance loop
-  (``_distance.c``) and the feedback step (``_feedback.c``) compile from the wheel's sources;
+  (``_distance.c``), the feedback step (``_feedback.c``) and the retiming passes (``_topp.c``)
+  compile from the wheel's sources;
 - runs ``pathmod bench NAME --quick`` for each BENCH named (``all``: every registered one).
 
 Prints one line per check and exits 1 if any failed. tests/test_wheel.py runs it for one benchmark.
@@ -41,6 +42,8 @@ for name, fn in (("distance", distance_load), ("feedback", feedback_load)):
         out[name] = None
     except OSError as e:
         out[name] = str(e)
+from pathmod import topp
+out["topp"] = None if topp.available() else (topp.error or "not loaded")
 out["cache"] = sorted(os.listdir(os.environ["PATHMOD_CACHE"]))
 print(json.dumps(out))
 """
@@ -105,7 +108,8 @@ def main(argv=None) -> int:
         probe = json.loads(r.stdout.strip().splitlines()[-1])
         outside = {m: f for m, f in probe["files"].items() if not f.startswith(venv)}
         report(not outside, "every package imports from the venv", ", ".join(f"{m} from {f}" for m, f in outside.items()))
-        for name, src in (("collide", "_collide.c"), ("distance", "_distance.c"), ("feedback", "_feedback.c")):
+        for name, src in (("collide", "_collide.c"), ("distance", "_distance.c"), ("feedback", "_feedback.c"),
+                          ("topp", "_topp.c")):
             report(probe[name] is None, f"the C path {src} builds and loads", probe[name] or "")
         names = args.benchmarks
         if names == ["all"]:
