@@ -13,26 +13,27 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import os
 import re
 import sys
 import time
+from typing import TYPE_CHECKING
 
 # the command line renders nothing: without this, importing MuJoCo sets up a GL context (glfw),
 # measured 0.5-1 s of its 1.4-4 s import on this 2-core machine at load 10; a user's own MUJOCO_GL is kept
 os.environ.setdefault("MUJOCO_GL", "disable")
 
-import numpy as np  # noqa: E402
+# Nothing heavy at import: numpy, MuJoCo and the library are imported by the commands that use
+# them, so `pathmod --help` and the networked commands do not pay for them (issue #19)
 
-from .metrics import PathMetrics, evaluate  # noqa: E402
-from .progress import progress_bar  # noqa: E402
-from .repair import DEFAULT_TIME_BUDGET  # noqa: E402
-from .path import PathError, load_path  # noqa: E402
-from .resolution import expected_checks  # noqa: E402
-from .scene import SceneError  # noqa: E402
-from .semantics import semantics_lines  # noqa: E402
-from .validity.motion import STRICT_FACTOR  # noqa: E402
-from .validity import CHECKERS  # noqa: E402
+if TYPE_CHECKING:
+    from .metrics import PathMetrics
+
+#: pathmod.repair.DEFAULT_TIME_BUDGET (tests keep them equal)
+DEFAULT_TIME_BUDGET = 60.0
+#: the commands defined here: run without loading the plugins' commands (services, recorder)
+LIBRARY_COMMANDS = ("check", "repair", "retime", "scenes", "bench")
 
 
 class CliError(Exception):
@@ -61,6 +62,7 @@ def add_scene_args(p: argparse.ArgumentParser, checker: bool = True) -> None:
     p.add_argument("--keyframe", metavar="NAME|INDEX",
                    help="the reference pose of everything outside the space (default: the model's first keyframe, else qpos0)")
     if checker:
+        from .validity import CHECKERS  # the registry alone: no checker is imported
         p.add_argument("--checker", choices=tuple(CHECKERS),
                        help="validity checker (default: the scene's: mujoco for a jointed robot, MuJoCo's semantics with "
                             "meshes as convex hulls; fcl, exact triangles, for a free body with a mesh that is not convex)")
@@ -86,6 +88,7 @@ def with_path_reference(scene, path, args):
     if getattr(args, "keyframe", None) is not None or not isinstance(ref, dict) or "qpos" not in ref:
         return scene
     import dataclasses
+    import numpy as np
     label = f"from the path file ({ref.get('pose', 'given')})"
     try:
         if np.array_equal(np.asarray(ref["qpos"], float), scene.reference_qpos):
@@ -138,7 +141,7 @@ def sweep_caveat(metadata: dict) -> str:
 
 
 def open_checker(scene, args):
-    if args.resolution is not None and not (args.resolution > 0 and np.isfinite(args.resolution)):
+    if args.resolution is not None and not (args.resolution > 0 and math.isfinite(args.resolution)):
         raise CliError("--resolution must be a positive number")
     try:
         return scene.checker(args.checker, args.resolution)
@@ -167,6 +170,7 @@ METRIC_ROWS = (("length", "Path length", "{:.2f}"), ("nodes", "Nodes", "{:d}"),
 
 def metrics_table(columns: dict[str, PathMetrics | dict]) -> str:
     """Rows are the paper's columns, one column per path (e.g. before / after)."""
+    from .metrics import PathMetrics
     cols = {k: (v.as_dict() if isinstance(v, PathMetrics) else v) for k, v in columns.items()}
     width = max(len(r[1]) for r in METRIC_ROWS) + 2
     cw = max(12, *(len(k) + 2 for k in cols))
@@ -264,7 +268,7 @@ def settings_from_args(args):
             params.setdefault(name, {})[field] = value
     post = () if args.no_postprocess else args.postprocess
     budget = DEFAULT_TIME_BUDGET if args.time_budget is None else (args.time_budget or None)
-    if budget is not None and not (budget > 0 and np.isfinite(budget)):
+    if budget is not None and not (budget > 0 and math.isfinite(budget)):
         raise CliError("--time-budget must be a positive number of seconds (0: unlimited)")
     try:
         return make_settings(methods or None, params, args.seed, budget, post)
@@ -285,11 +289,16 @@ def guard(args, expected: int):
     if expected > args.max_checks and not (args.force or args.progress):
         raise CliError(f"this job would run about {expected:,} validity checks (more than --max-checks "
                        f"{args.max_checks:.0e}): give a coarser --resolution, or --force / --progress to run it anyway")
+    from .progress import progress_bar
     return progress_bar(checker=None, total=expected) if args.progress else contextlib.nullcontext()
 
 
 # --- commands ----------------------------------------------------------------------------
 def cmd_check(args) -> int:
+    from .metrics import evaluate
+    from .path import load_path
+    from .resolution import expected_checks
+    from .semantics import semantics_lines
     scene = open_scene(args)
     path = load_path(args.path, scene.space)
     scene = with_path_reference(scene, path, args)
@@ -319,7 +328,12 @@ def cmd_check(args) -> int:
 
 
 def cmd_repair(args) -> int:
+    from .metrics import evaluate
+    from .path import load_path
     from .repair import repair
+    from .resolution import expected_checks
+    from .semantics import semantics_lines
+    from .validity.motion import STRICT_FACTOR
     scene = open_scene(args)
     path = load_path(args.input, scene.space)
     scene = with_path_reference(scene, path, args)
@@ -377,6 +391,7 @@ def cmd_repair(args) -> int:
 
 def cmd_retime(args) -> int:
     from . import trajectory as tj
+    from .path import load_path
     scene = open_scene(args)
     try:
         limits = tj.limits_for(scene, args.vmax, args.amax)
@@ -479,9 +494,9 @@ def _unavailable(name, e) -> int:
 
 
 # --- parser ------------------------------------------------------------------------------
-def build_parser(benchmarks: bool = True) -> argparse.ArgumentParser:
+def build_parser(benchmarks: bool = True, plugins: bool = True) -> argparse.ArgumentParser:
     """The whole parser; ``benchmarks`` False leaves ``pathmod bench``'s subcommands out (their
-    modules are not imported)."""
+    modules are not imported), ``plugins`` False the networked packages' commands."""
     ap = argparse.ArgumentParser(prog="pathmod", description="Capture and repair motion paths.")
     sub = ap.add_subparsers(dest="command", required=True)
 
@@ -532,8 +547,9 @@ def build_parser(benchmarks: bool = True) -> argparse.ArgumentParser:
 
     _add_benchmarks(sub, benchmarks)
 
-    serve = sub.add_parser("serve", help="run a service").add_subparsers(dest="service", required=True)
-    _load_plugins(sub, serve)
+    if plugins:
+        serve = sub.add_parser("serve", help="run a service").add_subparsers(dest="service", required=True)
+        _load_plugins(sub, serve)
     return ap
 
 
@@ -543,15 +559,28 @@ def _load_plugins(sub, serve) -> None:
         ep.load()(sub, serve)
 
 
+def _user_errors() -> tuple[type, ...]:
+    """The exceptions that are the user's errors (one line, exit 2): CliError, and PathError and
+    SceneError when their modules were imported (otherwise none of them can have been raised)."""
+    out = [CliError]
+    for mod, name in (("pathmod.path", "PathError"), ("pathmod.scene", "SceneError")):
+        if mod in sys.modules:
+            out.append(getattr(sys.modules[mod], name))
+    return tuple(out)
+
+
 def main(argv=None) -> int:
     started = time.monotonic()  # a command's time budget counts from here
     argv = sys.argv[1:] if argv is None else list(argv)
-    ap = build_parser(benchmarks=argv[:1] == ["bench"])
+    # a library command does not load the plugins (their imports were 30-60 ms of `pathmod repair`)
+    ap = build_parser(benchmarks=argv[:1] == ["bench"], plugins=argv[:1] not in [[c] for c in LIBRARY_COMMANDS])
     args = ap.parse_args(argv)
     args.started = started
     try:
         return int(args.fn(args) or 0)
-    except (CliError, PathError, SceneError) as e:
+    except Exception as e:
+        if not isinstance(e, _user_errors()):
+            raise
         print(f"pathmod: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -46,3 +46,34 @@ def test_the_command_line_does_not_set_up_mujocos_gl_unless_asked():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120,
                          env={**env, "MUJOCO_GL": "glfw"}).stdout.split()
     assert out == ["True", "glfw"]
+
+
+def _modules_after(code: str) -> set[str]:
+    out = subprocess.run([sys.executable, "-c", code + "\nprint(' '.join(sorted(sys.modules)))"], capture_output=True,
+                         text=True, cwd=ROOT, timeout=300)
+    assert out.returncode == 0, out.stderr
+    return {m.split(".")[0] for m in out.stdout.split()} | set(out.stdout.split())
+
+
+def test_importing_the_command_line_imports_no_numpy_nor_mujoco():
+    """`pathmod.cli` imports the library inside the commands that use it (issue #19)."""
+    mods = _modules_after("import sys, pathmod.cli\npathmod.cli.build_parser(benchmarks=False, plugins=False)")
+    assert not mods & {"numpy", "mujoco", "fcl", "pathmod.scene", "pathmod.repair"}, mods
+
+
+def test_a_library_command_loads_no_networked_plugin(tmp_path):
+    """`pathmod check` and `repair` do not import services, recorder, zenoh or msgspec: their commands
+    are not registered when a library command runs (they were 30-60 ms of each repair's start)."""
+    path = tmp_path / "walls.npy"
+    code = ("import sys\nfrom pathmod.scenes import load_scene\nfrom pathmod.cli import main\n"
+            f"load_scene('walls').original_path().save({str(path)!r})\n"
+            f"rc = main(['check', 'walls', {str(path)!r}])\nassert rc == 0, rc")
+    mods = _modules_after(code)
+    assert "pathmod.metrics" in mods  # the command ran
+    assert not mods & {"services", "recorder", "zenoh", "msgspec"}, mods & {"services", "recorder", "zenoh", "msgspec"}
+
+
+def test_the_command_lines_constants_are_the_librarys():
+    from pathmod import cli, repair
+    assert cli.DEFAULT_TIME_BUDGET == repair.DEFAULT_TIME_BUDGET
+    assert set(cli.LIBRARY_COMMANDS) <= set(cli.build_parser(benchmarks=False)._subparsers._group_actions[0].choices)

@@ -13,6 +13,7 @@ from pathmod.validity import mujoco_checker, mujoco_support
 @pytest.fixture
 def fresh(monkeypatch):
     monkeypatch.setattr(mujoco_support, "_verified", None)
+    monkeypatch.setattr(mujoco_support, "_engines_ok", set())
 
 
 def test_the_installed_mujoco_passes(fresh):
@@ -59,3 +60,38 @@ def test_a_release_outside_the_tested_range_warns(fresh, monkeypatch):
     monkeypatch.setattr(mujoco_support, "TESTED", ((1, 0), (1, 1)))
     with pytest.warns(RuntimeWarning, match="outside the range"):
         mujoco_support.verify()
+
+
+def test_a_checker_verifies_the_engines_it_answers_with(fresh, monkeypatch):
+    """A checker runs the canary on its own engine and the Python loop behind its contacts, not on
+    mujoco.batch it never uses (issue #19: that engine's import and model were loading time); a
+    release that gets its engine wrong is still refused before it answers."""
+    from pathmod.scenes import load_scene
+    scene = load_scene("walls")
+    built = []
+    real = mujoco_checker.MujocoChecker.__init__
+
+    def spy(self, *a, **kw):
+        built.append(kw.get("engine", "auto"))
+        real(self, *a, **kw)
+    monkeypatch.setattr(mujoco_checker.MujocoChecker, "__init__", spy)
+    c = mujoco_checker.MujocoChecker(scene, 0.05)
+    assert "batch" not in built and c.engine in built and "loop" in built
+    assert {e for _, e in mujoco_support._engines_ok} == {c.engine, "loop"}
+    assert mujoco_support._verified is None  # not every engine: a later batch checker verifies its own
+    mujoco_checker.MujocoChecker(scene, 0.05)  # verified once per process and engine
+    assert built.count("loop") == 1
+    mujoco_checker.MujocoChecker(scene, 0.05, engine="batch")
+    assert built.count("batch") == 2  # that checker, and the canary's on its engine
+
+    monkeypatch.setattr(mujoco_support, "_engines_ok", set())
+    deaf = mujoco_checker.collision_model
+
+    def no_contacts(sc):
+        m = deaf(sc)
+        m.geom_contype[:] = 0
+        m.body_contype[:] = 0
+        return m
+    monkeypatch.setattr(mujoco_checker, "collision_model", no_contacts)
+    with pytest.raises(RuntimeError, match="reports wrong contacts"):
+        mujoco_checker.MujocoChecker(scene, 0.05)

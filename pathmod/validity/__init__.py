@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
-from .base import Checker, CheckStats
-from .motion import bisection_order
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from .base import Checker, CheckStats
+    from .motion import bisection_order
 
 #: checker kind -> "module:Class"; a new checker is one module plus one line here
 CHECKERS = {
@@ -26,3 +29,14 @@ def make_checker(kind: str, scene, resolution: float, **kw) -> Checker:
 
 
 __all__ = ["Checker", "CheckStats", "bisection_order", "make_checker", "checker_class", "CHECKERS"]
+
+
+def __getattr__(name: str):
+    # the checkers' base classes (numpy) on first use: the command line reads CHECKERS without them
+    if name in ("Checker", "CheckStats"):
+        from . import base
+        return getattr(base, name)
+    if name == "bisection_order":
+        from .motion import bisection_order
+        return bisection_order
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

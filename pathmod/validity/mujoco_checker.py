@@ -41,10 +41,20 @@ import numpy as np
 from . import motion
 from .base import Checker, ContactBatch
 
-try:  # mujoco >= 4
-    from mujoco import batch as mjbatch
-except ImportError:  # pragma: no cover - older mujoco
-    mjbatch = None
+
+def _mjbatch():
+    """``mujoco.batch``, or None (older mujoco); imported on first use (17 ms, and difflib)."""
+    try:
+        from mujoco import batch
+    except ImportError:  # pragma: no cover - older mujoco
+        return None
+    return batch
+
+
+def __getattr__(name: str):
+    if name == "mjbatch":  # the module attribute benchmarks import
+        return _mjbatch()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 @dataclass
@@ -192,9 +202,6 @@ class MujocoChecker(Checker):
 
     def __init__(self, scene, resolution: float, nthread: int | None = None, batch_size: int = 8192,
                  engine: str = "auto", distmax: float | None = None, _verify: bool = True):
-        if _verify:  # once per process: this MuJoCo collides as the checker needs (mujoco_support)
-            from .mujoco_support import verify
-            verify()
         super().__init__(scene.space, resolution)
         if engine not in self.engines:
             raise ValueError(f"unknown engine {engine!r} (choose from {', '.join(self.engines)})")
@@ -214,6 +221,9 @@ class MujocoChecker(Checker):
         self._batch = None
         self._cloop = None
         self.engine = self._pick_engine(engine)
+        if _verify:  # once per process and engine: this MuJoCo collides as the checker needs (mujoco_support)
+            from .mujoco_support import verify
+            verify((self.engine, "loop"))  # contacts() runs mj_collision from Python whatever the engine
         from .distance import AgentWorldDistance
         if distmax is None:
             lo, hi = scene.world_aabb()
@@ -246,7 +256,7 @@ class MujocoChecker(Checker):
             except OSError:
                 if engine == "c":
                     raise
-        if engine in ("auto", "batch") and mjbatch is not None:
+        if engine in ("auto", "batch") and _mjbatch() is not None:
             return "batch"
         if engine == "batch":
             raise OSError("mujoco.batch is not available in this mujoco version")
@@ -406,7 +416,7 @@ class MujocoChecker(Checker):
         if self._batch is None:
             # not persistent: the state rows (bound qpos) are the input of every call, and one
             # MjData per thread instead of one per simulation runs about twice as fast here
-            self._batch = mjbatch.Batch(self.model, self.batch_size, self.nthread, persistent=False)
+            self._batch = _mjbatch().Batch(self.model, self.batch_size, self.nthread, persistent=False)
             self._qpos = self._batch.bind("qpos")
             self._qpos[:] = self.model.qpos0
             self._ncon = self._batch.bind("ncon").reshape(-1)

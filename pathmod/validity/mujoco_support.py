@@ -33,26 +33,34 @@ _CANARY = """<mujoco model="pathmod_canary">
   </worldbody>
 </mujoco>"""
 
-_verified: str | None = None
+_verified: str | None = None  # the release every engine passed on
+_engines_ok: set[tuple[str, str]] = set()  # (release, engine) pairs that passed
 
 
 def version() -> tuple[int, int]:
     return tuple(int(x) for x in mujoco.__version__.split(".")[:2])
 
 
-def verify() -> None:
-    """Run the canary once per process; raise RuntimeError if this MuJoCo gets it wrong, warn
-    if its version is outside the tested range."""
+def verify(engines=None) -> None:
+    """Run the canary on ``engines`` (default: every engine this machine has) once per process;
+    raise RuntimeError if this MuJoCo gets it wrong, warn if its version is outside the tested
+    range. A checker verifies the engines it answers with (its own and the Python loop behind
+    its ``contacts``): an engine it does not use costs nothing (mujoco.batch's import and model,
+    issue #19)."""
     global _verified
     if _verified == mujoco.__version__:
         return
-    if not TESTED[0] <= version() < TESTED[1]:
+    from .mujoco_checker import MujocoChecker
+    todo = [e for e in MujocoChecker.engines[1:] if engines is None or
+            (e in engines and (mujoco.__version__, e) not in _engines_ok)]
+    if not todo:
+        return
+    if not TESTED[0] <= version() < TESTED[1] and not any(v == mujoco.__version__ for v, _ in _engines_ok):
         warnings.warn(f"mujoco {mujoco.__version__} is outside the range pathmod is tested on "
                       f"(>= {'.'.join(map(str, TESTED[0]))}, < {'.'.join(map(str, TESTED[1]))}); "
                       "tools/check_latest.sh runs the suite against it", RuntimeWarning, stacklevel=3)
     from ..scene import Scene
     scene = Scene.from_xml(_CANARY, name="pathmod_canary", agent="agent")
-    from .mujoco_checker import MujocoChecker
     # The agent's bits match the world's one way only (contype 3 & conaffinity 1), as on
     # dm_control's Jaco: 4.2's broadphase then culled every pair when the per-body bits were
     # stale. (state, colliding?): the mesh's hull into the wall, clear of it, the capsule piercing the
@@ -62,7 +70,7 @@ def verify() -> None:
     Q = np.array([q for q, _ in cases], float)
     want = np.array([c for _, c in cases])
     wrong = []
-    for engine in MujocoChecker.engines[1:]:
+    for engine in todo:
         try:
             c = MujocoChecker(scene, 0.01, nthread=1, engine=engine, _verify=False)
         except OSError:
@@ -77,4 +85,6 @@ def verify() -> None:
                            f"({'; '.join(wrong)}): pathmod refuses to check paths with it. Install a tested "
                            f"release: pip install 'mujoco>={'.'.join(map(str, TESTED[0]))},"
                            f"<{'.'.join(map(str, TESTED[1]))}'")
-    _verified = mujoco.__version__
+    _engines_ok.update((mujoco.__version__, e) for e in todo)  # passed, or absent here
+    if engines is None:
+        _verified = mujoco.__version__
