@@ -110,6 +110,7 @@ def _add_serve_repair(serve_sub) -> None:
 
 # --- request -----------------------------------------------------------------------------
 def _read_path(filename: str):
+    """(states or Path, timestamps or None): a path file, or a recording (.npz with t and q)."""
     import numpy as np
     from pathmod.cli import CliError
     from pathmod.path import Path, PathError
@@ -118,15 +119,25 @@ def _read_path(filename: str):
     ext = os.path.splitext(filename)[1].lower()
     try:
         if ext == ".npy":
-            return np.load(filename, allow_pickle=False)
+            return np.load(filename, allow_pickle=False), None
         if ext == ".msgpack":
             with open(filename, "rb") as f:
-                return Path.from_msgpack(f.read())
-    except PathError:
+                return Path.from_msgpack(f.read()), None
+        if ext == ".npz":  # a recording with its times, as `pathmod retime` reads it
+            with np.load(filename, allow_pickle=False) as z:
+                if "t" not in z or "q" not in z:
+                    raise CliError(f"{filename}: a recording (.npz) needs arrays t and q")
+                t, q = np.asarray(z["t"], dtype=np.float64), np.asarray(z["q"], dtype=np.float64)
+            if t.ndim != 1 or q.ndim != 2 or len(t) != len(q):
+                raise CliError(f"{filename}: t has shape {t.shape}, q {q.shape} (want N and N x D)")
+            if not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
+                raise CliError(f"{filename}: the times t must be finite and increasing")
+            return q, t
+    except (PathError, CliError):
         raise
     except Exception as e:
         raise CliError(f"cannot read {filename}: {e}") from None
-    raise CliError(f"unknown path file type {ext!r} (use .npy or .msgpack)")
+    raise CliError(f"unknown path file type {ext!r} (use .npy, .msgpack, or .npz with t and q)")
 
 
 def cmd_request(args) -> int:
@@ -141,9 +152,15 @@ def cmd_request(args) -> int:
     fields = {"methods": list(settings.strategies) if args.method else None,
               "params": {k: dict(v) for k, v in settings.params.items()},
               "postprocess": [] if args.no_postprocess else (args.postprocess or None)}
-    src = _read_path(args.input)
-    req = request_from_settings(args.scene, src, fields, seed=args.seed, time_budget=args.time_budget,
-                                query=args.query, request_id=args.request_id)
+    src, stamps = _read_path(args.input)
+    if (args.vmax or args.amax) and not args.timed:
+        raise CliError("--vmax/--amax are the timed repair's limits: give --timed OUT too")
+    timed = {"vmax": args.vmax, "amax": args.amax} if args.timed else None
+    try:
+        req = request_from_settings(args.scene, src, fields, seed=args.seed, time_budget=args.time_budget,
+                                    query=args.query, request_id=args.request_id, timed=timed, timestamps=stamps)
+    except ValueError as e:
+        raise CliError(str(e)) from None
     conf = _zenoh_conf(args, default_connect=(DEFAULT_ROUTER,))
     t0 = time.perf_counter()
     with _open(conf) as session:
@@ -176,15 +193,34 @@ def cmd_request(args) -> int:
     print(f"served by {reply.service}: repair {t.get('repair', 0) * 1000:.1f} ms, in service "
           f"{t.get('service', 0) * 1000:.1f} ms, command total {rtt * 1000:.1f} ms")
     print(f"wrote {args.output}")
-    return 0 if reply.accepted else 1
+    if not args.timed:
+        return 0 if reply.accepted else 1
+    traj = reply.trajectory
+    if traj is None:
+        raise CliError(f"{reply.service} sent no timed repair (a service older than the protocol's 'timed' field?)")
+    from pathmod import trajectory as tj
+    m = traj.metadata
+    print(tj.summary_text(traj, m.get("valid"), int(m.get("states_checked", 0)), m.get("resolution")))
+    root, ext = os.path.splitext(args.timed)
+    outs = [args.timed] if ext.lower() in (".npz", ".msgpack") else [root + ".npz", root + ".msgpack"]
+    for out in outs:
+        traj.save(out)
+    print("wrote " + ", ".join(outs))
+    return 0 if reply.accepted and m.get("valid") and m.get("within_limits") else 1
 
 
 def _add_request(p) -> None:
     from pathmod.cli import method_args
     p.add_argument("scene", help="scene name known to the service (built-ins, or its --scene-dir), or a scene "
                    "reference NAME?agent=A,B&joints=J1,J2&keyframe=K&self_collision=off (docs/protocol.md)")
-    p.add_argument("input", help="path file (.npy or .msgpack)")
+    p.add_argument("input", help="path file (.npy or .msgpack), or a recording with its times (.npz with t and q, "
+                   "whose timing --timed keeps)")
     p.add_argument("-o", "--output", required=True, help="where to write the repaired path (.npy or .msgpack)")
+    p.add_argument("--timed", metavar="OUT", help="also ask for the timed repair and write it: OUT.npz or OUT.msgpack "
+                   "(t, q, qd, qdd, as `pathmod retime`); without a suffix, both")
+    p.add_argument("--vmax", type=float, nargs="+", help="the timed repair's velocity limit: one value or one per joint "
+                   "(SE(3): linear angular); default: the service's model, else built-in")
+    p.add_argument("--amax", type=float, nargs="+", help="the timed repair's acceleration limit, as --vmax")
     p.add_argument("--query", choices=("scene", "path"), default="scene",
                    help="repair toward the scene's start/goal (default) or keep the path's own ends")
     p.add_argument("--json", metavar="FILE", help="also write the full reply as JSON")

@@ -54,7 +54,7 @@ class RequestTimeout(TimeoutError):
 
 
 def request_from_settings(scene: str, path, settings=None, *, seed=None, time_budget=None, query="scene",
-                          request_id=None, path_id=None) -> RepairRequest:
+                          request_id=None, path_id=None, timed=None, timestamps=None) -> RepairRequest:
     """A RepairRequest from what ``pathmod.repair.repair`` takes.
 
     ``settings``: a ``ModifierSettings`` (its strategies, parameters, post-processing, evaluator,
@@ -63,6 +63,12 @@ def request_from_settings(scene: str, path, settings=None, *, seed=None, time_bu
     other than the defaults, raise ValueError rather than being dropped), a dict of
     RepairRequest fields (methods, params, postprocess, path_evaluator), or None (the service's
     defaults). ``seed``/``time_budget`` override. ``path``: a Path or an N x D array.
+
+    ``timed``: ask for the timed repair too (the reply's ``trajectory``, a
+    ``pathmod.trajectory.Trajectory``): True (the scene's limits) or a dict with ``vmax`` and/or
+    ``amax`` (one value or one per joint; SE(3): linear, angular). ``timestamps``: the path's
+    times (N seconds, increasing), when it is a recording: the timed repair keeps that timing
+    wherever the repair follows it (else it is timed from rest to rest).
     """
     from pathmod.modifier import ModifierSettings
     from pathmod.repair import settings_to_data
@@ -81,11 +87,37 @@ def request_from_settings(scene: str, path, settings=None, *, seed=None, time_bu
         fields["seed"] = seed
     if time_budget is not None:
         fields["time_budget"] = time_budget
+    if timed is not None and timed is not False:
+        fields["timed"] = _timed_field(timed)
+    if timestamps is not None:
+        timestamps = np.asarray(timestamps, dtype=np.float64)
+        n = len(path.states) if hasattr(path, "states") else len(path)
+        if timestamps.shape != (n,) or not np.all(np.isfinite(timestamps)) or np.any(np.diff(timestamps) <= 0):
+            raise ValueError(f"timestamps must be {n} finite, increasing seconds (one per state), got shape "
+                             f"{timestamps.shape}")
     if hasattr(path, "states") and hasattr(path, "space"):
-        pm = PathMessage.from_path(path, path_id=path_id, scene=scene)
+        pm = PathMessage.from_path(path, path_id=path_id, scene=scene, timestamps=timestamps)
     else:
-        pm = PathMessage(np.asarray(path, dtype=np.float64), path_id=path_id, scene=scene)
+        pm = PathMessage(np.asarray(path, dtype=np.float64), path_id=path_id, scene=scene, timestamps=timestamps)
     return RepairRequest(request_id or uuid.uuid4().hex, scene, pm, query=query, **fields)
+
+
+def _timed_field(timed) -> dict:
+    """The request's ``timed`` map from True or {"vmax": ..., "amax": ...} (checked here, so a
+    bad limit is a ValueError before anything is sent)."""
+    if timed is True:
+        return {}
+    if not isinstance(timed, dict) or set(timed) - {"vmax", "amax"}:
+        raise ValueError(f"timed must be True or a dict of vmax and amax, got {timed!r}")
+    out = {}
+    for k, v in timed.items():
+        if v is None:
+            continue
+        vals = [float(x) for x in np.atleast_1d(np.asarray(v, dtype=np.float64))]
+        if not 0 < len(vals) <= 64 or not all(np.isfinite(x) and x > 0 for x in vals):
+            raise ValueError(f"timed {k} must be 1 to 64 positive numbers, got {v!r}")
+        out[k] = vals
+    return out
 
 
 def publish_path(session, msg: PathMessage, prefix: str = DEFAULT_PREFIX) -> str:
@@ -203,7 +235,9 @@ class RepairClient:
     # --- requests --------------------------------------------------------------------------
     def repair(self, scene: str, path, settings=None, *, timeout: float = 60.0, **kw) -> RepairReply:
         """Repair ``path`` in the service-side scene ``scene``; see ``request_from_settings`` for
-        ``settings`` and the keywords. Raises NoServiceError, RemoteError or RequestTimeout."""
+        ``settings`` and the keywords (``timed=True`` or ``timed={"vmax": ..., "amax": ...}``:
+        the reply's ``trajectory`` is the timed repair; ``timestamps``: the recording's times it
+        keeps). Raises NoServiceError, RemoteError or RequestTimeout."""
         return self.submit(request_from_settings(scene, path, settings, **kw), timeout=timeout)
 
     def submit(self, request: RepairRequest, timeout: float = 60.0) -> RepairReply:

@@ -664,3 +664,51 @@ def test_timed_repair_in_the_reply(net, narrow):
     plain = raw_get(net.session, net.keys.repair_at("t-main"), encode(request_from_settings(
         "narrow", path, make_settings(seed=1, time_budget=5), request_id="untimed-1")))
     assert isinstance(plain, RepairReply) and plain.trajectory is None
+
+
+def test_client_and_cli_ask_for_the_timed_repair(net, narrow, tmp_path):
+    """RepairClient.repair(timed=..., timestamps=...) and ``remote repair --timed OUT``: the
+    service's trajectory comes back (written as ``pathmod retime`` writes it), within the limits
+    asked for when re-differentiated here, on the recording's clock; bad limits or times are
+    refused before anything is sent."""
+    from pathmod import trajectory as tj
+    from test_trajectory import check_independently
+    path = narrow.original_path()
+    ts = np.linspace(0.0, 20.0, len(path))
+    lim = tj.Limits((2.0, 4.0), (8.0, 16.0))
+    r = net.client.repair("narrow", path, make_settings(seed=1, time_budget=5), timed={"vmax": [2.0, 4.0],
+                          "amax": [8.0, 16.0]}, timestamps=ts, timeout=120)
+    tr = r.trajectory
+    assert isinstance(tr, tj.Trajectory) and tr.metadata["valid"] and tr.metadata["within_limits"]
+    assert tr.metadata["operator_duration"] == pytest.approx(20.0) and tr.metadata["limits"]["amax"] == [8.0, 16.0]
+    check_independently(tr, lim, narrow.checker())
+    assert np.allclose(tr.q[0], r.path.states[0]) and np.allclose(tr.q[-1], r.path.states[-1], atol=1e-6)
+    # True: the scene's limits (the built-in defaults for an MJCF without pathmod_vmax)
+    r2 = net.client.repair("narrow", path, make_settings(seed=1, time_budget=5), timed=True, timeout=120)
+    assert r2.trajectory.metadata["limits"]["vmax"] == [tj.DEFAULT_LIN_V, tj.DEFAULT_ANG_V]
+    assert r2.trajectory.metadata["operator_duration"] is None  # no times: from rest to rest
+    for bad, match in (({"timed": {"jerk": [1.0]}}, "vmax and amax"), ({"timed": {"vmax": [0.0]}}, "positive"),
+                       ({"timed": True, "timestamps": ts[:-1]}, "one per state"),
+                       ({"timed": True, "timestamps": ts[::-1]}, "increasing")):
+        with pytest.raises(ValueError, match=match):
+            net.client.repair("narrow", path, timeout=5, **bad)
+
+    rec = tmp_path / "rec.npz"
+    np.savez(rec, t=ts, q=path.states)
+    zflags = ["-e", f"tcp/127.0.0.1:{net.port}", "--no-multicast-scouting"]
+    p = run_cli("remote", "repair", "narrow", rec, "-o", tmp_path / "rep.npy", "--seed", 1, "--time-budget", 5,
+                "--timed", tmp_path / "tr", "--vmax", 2, 4, "--amax", 8, 16, *zflags, timeout=120)
+    assert p.returncode in (0, 1), p.stderr
+    assert "limits (vmax given, amax given)" in p.stdout and "the recording's 20.000 s" in p.stdout, p.stdout
+    assert "every state the motion passes: valid" in p.stdout
+    for ext in (".npz", ".msgpack"):
+        got = tj.load_trajectory(str(tmp_path / ("tr" + ext)), narrow.space)
+        assert np.allclose(got.q, tr.q) and np.allclose(got.t, tr.t)
+        check_independently(got, lim)
+    p = run_cli("remote", "repair", "narrow", rec, "-o", tmp_path / "rep.npy", "--vmax", 2, *zflags, timeout=60)
+    assert p.returncode == 2 and "give --timed OUT too" in p.stderr
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, q=path.states)
+    p = run_cli("remote", "repair", "narrow", bad, "-o", tmp_path / "rep.npy", "--timed", tmp_path / "x.npz", *zflags,
+                timeout=60)
+    assert p.returncode == 2 and "needs arrays t and q" in p.stderr
