@@ -81,7 +81,7 @@ def floor_sink(port: int, out: str, store: str) -> None:
     import numpy as np
     import zenoh
     from services.net.zenoh_config import loopback_config
-    from recorder.latency import LAT_BIN_NS, LAT_BINS, hist_percentile_ms
+    from recorder.service.latency import LAT_BIN_NS, LAT_BINS, hist_percentile_ms
     from recorder.service import DRAIN_BATCH, IDLE_SLEEP, SAMPLE_QUEUE
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())

@@ -62,7 +62,7 @@ def run(args) -> int:
     from pathmod.repair import make_settings, repair
     from pathmod.scenes import load_scene
     from recorder.devices.scripted import simulate
-    from recorder.routes import route_for
+    from recorder.devices.routes import route_for
     seconds = getattr(args, "seconds", None) or (10.0 if args.quick else 60.0)
     names = args.scenes.split(",") if getattr(args, "scenes", None) else list(SCENES)
     repeat = 2 if args.quick and getattr(args, "repeat", 5) == 5 else getattr(args, "repeat", 5)

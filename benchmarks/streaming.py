@@ -39,7 +39,7 @@ import numpy as np
 
 from services.net.procs import child_env, free_port, wait_until
 
-from recorder.live import PHASES
+from recorder.service.live import PHASES
 
 from benchmarks.support import common_args
 

@@ -164,7 +164,7 @@ def cmd_serve_recorder(args) -> int:
     from pathmod.cli import CliError
     from services.net.zenoh_config import DEFAULT_ROUTER, config_from_args, config_identity
     from .service import Recorder, RecorderSettings
-    from .store import StoreError, check_store
+    from .service.store import StoreError, check_store
     conf = config_from_args(args, default_connect=(DEFAULT_ROUTER,))
     try:  # before any session: a store that cannot be written is one line and exit 2
         check_store(args.store)

@@ -12,7 +12,7 @@ one per scene at a time):
   edges badly, and only the repair can fix it.
 
 Each operator records one episode; the recorder repairs it live while it records (the proxy
-stream, or the raw one without feedback: recorder.live) and has the repaired path ready
+stream, or the raw one without feedback: recorder.service.live) and has the repaired path ready
 ``repair_ready_ms`` after the stop; it then finalises the episode and publishes it; the repair
 service repairs it too; the recorder stores that result. The demo prints, per episode, the
 paper's table (colliding nodes and invalid edges among it) for the raw, proxy, live repaired and

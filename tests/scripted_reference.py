@@ -8,7 +8,7 @@ import numpy as np
 
 from pathmod.path import locate
 from pathmod.space import quat_from_rotvec, quat_mul, quat_normalize, slerp
-from recorder.routes import Route
+from recorder.devices.routes import Route
 
 
 class ReferenceOperator:

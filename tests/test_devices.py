@@ -17,7 +17,7 @@ from pathmod.scenes import load_scene
 from pathmod.space import quat_angle
 from recorder.devices import DEVICES, DeviceError, make_device
 from recorder.devices.spacemouse import AxisState, decode_report, twist_from_state
-from recorder.twist import integrate_twist
+from recorder.devices.twist import integrate_twist
 
 
 @pytest.fixture(scope="module")

@@ -158,7 +158,7 @@ def test_the_library_never_imports_zenoh():
 
 #: long files whose split is someone's open work (the lead's issue list says whose), not a reason
 #: written at their top yet: listed here so the list can only shrink
-UNSPLIT = {"pathmod/trajectory.py", "recorder/streams.py"}
+UNSPLIT = {"pathmod/trajectory.py", "recorder/service/streams.py"}
 
 
 def test_long_files_say_why_at_their_top():

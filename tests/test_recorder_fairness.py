@@ -12,7 +12,7 @@ import time
 
 from _recorder_net import recorder_net
 from conftest import ROOT, child_env
-from recorder.fair import FairPool
+from recorder.service.fair import FairPool
 from services.net.procs import wait_until
 from test_store_faults import Raw, wait_for
 
@@ -125,7 +125,7 @@ def test_the_live_worker_exits_when_its_recorder_is_killed(tmp_path):
         "r, w = os.pipe()\n"
         # a bystander keeps the pipe's write end open, as a busy worker's unread pipe would be
         "keep = subprocess.Popen(['sleep', '120'], pass_fds=[w])\n"
-        "p = subprocess.Popen([sys.executable, '-m', 'recorder.live'], stdin=r, stdout=subprocess.PIPE)\n"
+        "p = subprocess.Popen([sys.executable, '-m', 'recorder.service.live'], stdin=r, stdout=subprocess.PIPE)\n"
         "import pickle; assert pickle.load(p.stdout)[0] == 'ready'\n"  # up, and waiting for work
         "print(p.pid, keep.pid, flush=True)\n"
         "time.sleep(120)\n")

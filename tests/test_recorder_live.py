@@ -1,4 +1,4 @@
-"""The recorder's live repair (recorder.live): each episode repaired while it records, the result
+"""The recorder's live repair (recorder.service.live): each episode repaired while it records, the result
 written and published at stop with repair_ready_ms; gaps filled first; a device that vanishes;
 the hand-over order on the writer's side; off means off."""
 
@@ -20,7 +20,7 @@ from pathmod.scenes import load_scene
 from pathmod.standard_parts import strict_path
 from services.net import capture as messages
 from recorder.devices import make_device
-from recorder.live import LiveRepairs
+from recorder.service.live import LiveRepairs
 from recorder.service import Recorder, RecorderSettings
 from recorder.teleop import DeviceChannel, run_loop, teleop
 from _lossy import lossy

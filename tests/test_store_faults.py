@@ -240,7 +240,7 @@ def test_symlinks_planted_in_the_store_are_refused(tmp_path):
 # --- gaps as ranges ----------------------------------------------------------------------------
 def test_gaps_match_a_set_of_numbers():
     import random
-    from recorder.gaps import Gaps
+    from recorder.service.gaps import Gaps
     rnd = random.Random(7)
     for _ in range(200):
         g, ref = Gaps(), set()

@@ -55,7 +55,7 @@ def test_streaming_agrees_with_batch_on_dense_originals(name):
 
 def test_streaming_agrees_with_batch_on_a_scripted_recording():
     from recorder.devices.scripted import simulate
-    from recorder.routes import route_for
+    from recorder.devices.routes import route_for
     scene = load_scene("walls")
     q, _ = simulate(route_for(scene), scene.space, 1e-3, 6.0, seed=4)  # 6 s at 1 kHz
     b = batch(scene, q)

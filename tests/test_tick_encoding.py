@@ -1,4 +1,4 @@
-"""recorder.tick_encoding: the per-channel layouts decode, with the strict decoders, to exactly
+"""recorder.teleop.tick_encoding: the per-channel layouts decode, with the strict decoders, to exactly
 the maps the generic encoders make; anything outside the layout goes through the generic ones."""
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 from pathmod.feedback import Feedback, FeedbackResult
 from pathmod.scenes import load_scene
 from services.net import capture as messages
-from recorder.tick_encoding import TickEncoder
+from recorder.teleop.tick_encoding import TickEncoder
 
 U63 = st.integers(0, 2 ** 63 - 1)
 FLOATS = st.floats(allow_nan=False, allow_infinity=False, width=64)

@@ -63,7 +63,7 @@ def check_independently(traj: tj.Trajectory, limits: tj.Limits, checker=None):
 
 def scripted(scene, seconds, seed=1):
     from recorder.devices.scripted import simulate
-    from recorder.routes import route_for
+    from recorder.devices.routes import route_for
     states, _ = simulate(route_for(scene), scene.space, 1e-3, seconds, seed)
     return np.arange(len(states)) * 1e-3, states
 

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..twist import integrate_twist
+from .twist import integrate_twist
 from .base import Command, Device, DeviceSettings, DeviceError, option, register_device
 
 # key -> (index into the 6-vector twist [vx vy vz wx wy wz], sign)

@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-from ..routes import Route
+from .routes import Route
 
 
 def _dot(a, b) -> float:

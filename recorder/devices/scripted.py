@@ -9,7 +9,7 @@ the distance's gradient over the joints (``FeedbackResult.gradient``).
 Real haptic devices (Phantom, Novint Falcon) report at 1 kHz, so that is the default rate. The
 operator model, all of it drawn from ``numpy.random.default_rng(seed)`` (same seed, same motion):
 
-- *aim*: the operator aims at each waypoint of the scene's route (:mod:`recorder.routes`) with a
+- *aim*: the operator aims at each waypoint of the scene's route (:mod:`recorder.devices.routes`) with a
   seeded aiming error, so the agent sometimes clips a window frame or a slot edge;
 - *arm*: the agent follows the moving aim point like an under-damped spring (natural frequency
   ``stiffness_hz``, damping ratio ``damping`` < 1): it lags, overshoots turns and corrects, and
@@ -45,7 +45,7 @@ import numpy as np
 from pathmod.path import arc_lengths, locate
 from pathmod.space import quat_from_rotvec, quat_mul, quat_normalize, slerp
 
-from ..routes import Route, route_for
+from .routes import Route, route_for
 from .base import Command, Device, DeviceSettings, DeviceError, option, register_device
 from .online_operator import Operator
 

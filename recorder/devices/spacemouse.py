@@ -28,7 +28,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from ..twist import integrate_twist
+from .twist import integrate_twist
 from .base import Command, Device, DeviceSettings, DeviceError, option, register_device
 from .keyboard import default_speeds, start_pose
 

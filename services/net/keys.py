@@ -3,7 +3,7 @@ under one configurable prefix, and the one rule for the ids in them.
 
 With the default prefix ``pathmod`` (docs/protocol.md has the full table)::
 
-    pathmod/teleop/<device id>/<leaf>   a device: state, info, events, history (recorder/teleop.py)
+    pathmod/teleop/<device id>/<leaf>   a device: state, info, events, history (recorder/teleop/publisher.py)
     pathmod/recorder/<id>/<leaf>        a recorder: status, control (and control/<op>[/<target>])
     pathmod/repair                      repair queryable, any service (complete: one answers)
     pathmod/repair/<service id>         repair queryable of one service (what the client uses)

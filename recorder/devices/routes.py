@@ -95,7 +95,7 @@ def route_for(scene) -> Route:
     if scene.name in ROUTES:
         return ROUTES[scene.name]()
     if scene.start is None or scene.goal is None:
-        from .devices.base import DeviceError
+        from .base import DeviceError
         raise DeviceError(f"scene {scene.name!r} has no route and no start/goal for the scripted operator")
     if scene.space.kind != "se3":  # joints: the straight line in joint space
         ext = float(np.linalg.norm(np.subtract(scene.space.high, scene.space.low)))

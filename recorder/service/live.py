@@ -1,6 +1,6 @@
 """Live repair: every episode's stream goes to a ``pathmod.streaming`` repairer while it records.
 
-The repairers run in one worker *process* (``python -m recorder.live``), so the recorder's
+The repairers run in one worker *process* (``python -m recorder.service.live``), so the recorder's
 sample path never waits for the GIL behind a stretch's repair: the writer thread only appends
 each stored sample to its episode's batch (``add``) and, on its tick, queues full batches
 (``tick``), which a sender thread pickles to the worker's stdin. Samples go over in sequence
@@ -8,12 +8,12 @@ order: one past a gap waits until the gap is filled from the device's history or
 (``skip``); numbers the episode will never hold (a pause) are skipped. When the episode closes,
 the writer hands over the rest and asks for the result (``close_feed``); the recorder's live
 thread waits for it (``result``): the worker repairs the tail and answers with the repaired
-states and the repairer's summary (recorder.publishing stores and publishes it).
+states and the repairer's summary (recorder.service.publishing stores and publishes it).
 
 Which configuration is repaired is the ``stream`` setting: ``proxy`` (the sample's ``proxy``,
 the collision-feedback proxy, when the device sends one; else its ``q``), ``raw`` (always ``q``)
 or ``off``. An episode resumed after a recorder crash gets a new repairer, fed first with the
-samples its file holds (recorder.episodes ``_resume_live``), then with the rest as they come.
+samples its file holds (recorder.service.episodes ``_resume_live``), then with the rest as they come.
 """
 
 from __future__ import annotations
@@ -74,7 +74,7 @@ class LiveRepairs:
         # a child interpreter of its own (not multiprocessing: it would run the parent's main
         # script again, and forking a process that runs zenoh's threads is unsafe); pickled
         # messages over its stdin/stdout, written by a sender thread so the writer never blocks
-        self._proc = subprocess.Popen([sys.executable, "-m", "recorder.live"], stdin=subprocess.PIPE,
+        self._proc = subprocess.Popen([sys.executable, "-m", "recorder.service.live"], stdin=subprocess.PIPE,
                                       stdout=subprocess.PIPE, env=child_env())
         self._outbox: queue.SimpleQueue = queue.SimpleQueue()
         self._sender = threading.Thread(target=self._send_loop, name="recorder-live-send", daemon=True)

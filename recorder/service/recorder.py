@@ -7,8 +7,8 @@ Threads: samples wait in zenoh's own FIFO and other messages are enqueued by sma
 one *writer* thread drains both and owns all state (streams, episodes, files) and does the
 decoding, gap bookkeeping, writing and flushing, so no state is shared; two *finisher* threads
 turn closed episodes into paths, store them and publish them (reading a long episode back must
-not delay other devices' writes), taking jobs round-robin per identity (recorder.fair); exports
-have their own queue. A store that fails (a full disk, no descriptors: recorder.store) keeps the
+not delay other devices' writes), taking jobs round-robin per identity (recorder.service.fair); exports
+have their own queue. A store that fails (a full disk, no descriptors: recorder.service.store) keeps the
 samples in memory, bounded, and says so in status. Control requests are answered by the writer thread in order with
 the samples, so "stop" means "after the last sample seen".
 
@@ -16,10 +16,10 @@ This module holds the writer loop, the zenoh wiring and the status. The work is 
 one module each, which :class:`Recorder` combines (mixins over the one state the writer owns, so
 a sample costs as few Python calls as when it was one class):
 
-- recorder.streams: samples, device info and liveliness, sequence gaps and their recovery;
-- recorder.episodes: episodes (start, events, stop, discard, close) and crash recovery;
-- recorder.publishing: closed episode -> path -> repair service -> repaired path (finisher);
-- recorder.control: the control requests.
+- recorder.service.streams: samples, device info and liveliness, sequence gaps and their recovery;
+- recorder.service.episodes: episodes (start, events, stop, discard, close) and crash recovery;
+- recorder.service.publishing: closed episode -> path -> repair service -> repaired path (finisher);
+- recorder.service.control: the control requests.
 
 Files (docs/recorder.md): ``<store>/<episode>/episode.rec`` (append-only, see episode_file),
 ``recorded.msgpack`` / ``recorded.npy`` (the finalised path), ``repaired.msgpack`` /
@@ -46,7 +46,7 @@ from .control import Control
 from .episodes import Episodes
 from .fair import FairPool
 from .store import MAX_EXPORTS, StoreError, check_store, store_code  # noqa: F401  (StoreError: the CLI's)
-from . import episode_file as ef
+from .. import episode_file as ef
 from .latency import LAT_BIN_NS, LAT_BINS, hist_percentile_ms
 from .live import LiveRepairs
 from .publishing import Publishing
@@ -78,7 +78,7 @@ class RecorderSettings:
     #: which stream is published for repair when the device sent both: "proxy" (the feedback's
     #: collision-free proxy, proxy.msgpack) or "raw" (the device's own, recorded.msgpack)
     repair_source: str = "proxy"
-    live_repair: bool = True  # repair each episode as it records (recorder.live), the repair_source stream
+    live_repair: bool = True  # repair each episode as it records (recorder.service.live), the repair_source stream
     live_seed: int = 0  # the live repair's seed
     scene_dir: str | None = None  # scenes beyond the built-ins a device's info may name (services/net/scene_registry.py)
     rebind_after: float = 3.0  # another session may take over a device id once its own fell silent this long
@@ -123,7 +123,7 @@ class Recorder(Streams, Episodes, Publishing, Control):
         self.lat_hist = np.zeros(LAT_BINS, dtype=np.int64)  # publish -> durable write
         self.rx_hist = np.zeros(LAT_BINS, dtype=np.int64)  # publish -> taken off zenoh's queue (the bus's share)
         self._stop = threading.Event()
-        # finalising closed episodes and storing repairs, fair per identity (recorder.fair); exports
+        # finalising closed episodes and storing repairs, fair per identity (recorder.service.fair); exports
         # have their own (minutes of samples take seconds), a few queued per identity at most
         self._finisher = FairPool(settings.finishers, "recorder-finish")
         self._exports = FairPool(1, "recorder-export", max_queued=MAX_EXPORTS)

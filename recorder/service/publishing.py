@@ -26,7 +26,7 @@ from services.net.keys import digest
 
 from services.net import capture as messages
 from .episodes import read_summary, write_summary
-from .finalize import episode_path, load_episode, proxy_path
+from ..finalize import episode_path, load_episode, proxy_path
 from .live import PHASES
 
 LIVE_YIELD_S = 1.0  # the longest the finisher waits for an episode's own live repair (from its stop)
@@ -138,7 +138,7 @@ class Publishing:
                 pass  # the episode's folder is gone (discarded): nothing to add to
 
     def _publish_live(self, d: str, pid: str, scene: str, stamps: tuple) -> None:
-        """On the live thread, at stop: the live repair's result (recorder.live), stored as
+        """On the live thread, at stop: the live repair's result (recorder.service.live), stored as
         ``live_repaired.msgpack`` / ``.npy`` and published on ``repaired/<id>``; its fields go into
         the summary (now, or when the finisher writes it)."""
         try:

@@ -4,13 +4,13 @@ An episode is started by the device's ``start`` event or a control ``start``, en
 (or interrupted: the device restarted or vanished), thrown away by ``discard``. Its samples go to
 an append-only ``episode.rec`` (see episode_file); once stopped and nothing within it is still
 being fetched, the file gets a footer and is closed, and the finisher thread turns it into a
-path (recorder.publishing). After a crash (or a stop while recording) the next start finds the
+path (recorder.service.publishing). After a crash (or a stop while recording) the next start finds the
 files without a footer, truncates them to their last good record and resumes them.
 
 :class:`Episodes` is one part of :class:`recorder.service.Recorder` (a mixin over the writer
 thread's state): it uses the Recorder's ``s``, ``streams``, ``done``, ``counters``, ``errors``,
-``_finisher``, ``_safe``, and ``_stream`` / ``_declare_lost`` of recorder.streams and
-``_finalise`` of recorder.publishing. Runs on the writer thread (recovery: before it starts).
+``_finisher``, ``_safe``, and ``_stream`` / ``_declare_lost`` of recorder.service.streams and
+``_finalise`` of recorder.service.publishing. Runs on the writer thread (recovery: before it starts).
 """
 
 from __future__ import annotations
@@ -22,8 +22,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import episode_file as ef
-from .finalize import load_episode
+from .. import episode_file as ef
+from ..finalize import load_episode
 from .streams import GapRequest, Stream
 
 

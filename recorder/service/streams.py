@@ -10,7 +10,7 @@ device's start time) means the device restarted: its sequence begins again.
 :class:`Streams` is one part of :class:`recorder.service.Recorder` (a mixin over the writer
 thread's state, so the per-sample path costs no more calls than one class did): it uses the
 Recorder's ``s``, ``session``, ``q``, ``streams``, ``counters``, ``rx_hist``, ``_error`` and the
-episode operations of :class:`recorder.episodes.Episodes`. Runs on the writer thread only.
+episode operations of :class:`recorder.service.episodes.Episodes`. Runs on the writer thread only.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import time
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
-from . import episode_file as ef
+from .. import episode_file as ef
 from services.net.keys import Keys, check_id
 
 from services.net import capture as messages
@@ -114,7 +114,7 @@ class Streams:
         self.rx_hist[min(LAT_BINS - 1, max(0, (rx_ns - m["t_mono"]) // 1000 // LAT_BIN_US))] += 1
         self._on_sample(m, payload, live=True, src=src)
 
-    # --- identities: whose work the finisher's fair queues hold (recorder.fair) ---------------
+    # --- identities: whose work the finisher's fair queues hold (recorder.service.fair) ---------------
     def _identity(self, st: Stream) -> str:
         return self._identity_of_device(st.device, st.source)
 

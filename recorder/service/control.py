@@ -4,7 +4,7 @@ resume, mark, discard), answered by the writer thread in order with the samples,
 
 :class:`Control` is one part of :class:`recorder.service.Recorder` (a mixin): it uses the
 Recorder's ``s``, ``streams``, ``done``, ``_error``, ``_finisher`` and the episode operations of
-recorder.episodes.
+recorder.service.episodes.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from __future__ import annotations
 import os
 import time
 
-from . import episode_file as ef
+from .. import episode_file as ef
 from services.net.keys import check_id
 
 from services.net.protocol import ErrorReply, ProtocolError, encode
@@ -81,7 +81,7 @@ class Control:
         return out
 
     def _op_export(self, req, query) -> None:
-        from .export import EXPORTERS, export_episode
+        from ..export import EXPORTERS, export_episode
         eid = check_id(req["episode"], "episode id")
         d = os.path.join(self.s.store, eid)
         if not os.path.isfile(os.path.join(d, "episode.rec")):
