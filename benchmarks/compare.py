@@ -20,7 +20,9 @@ ten noisy paths, as a user's recordings would be. Our runs also record where the
 (``checks_by_stage``, ``pathmod.modifier.stage_checks``), printed as a second table of medians.
 On jointed arms (arm_shelf, jaco_shelf, pusher_table) OMPL plans in a ``RealVectorStateSpace``
 over the joints' bounds with the same checker and motion resolution: the joint-space peer.
-Prints one table per scene and writes JSON (every run).
+Prints one table per scene, then issue 19's targets, each judged from this run's medians
+(``target_table``: the paper's scenes' median times, the OMPL.app problems against OMPL's repair,
+the arms against RRTConnect), and writes JSON (every run).
 """
 
 from __future__ import annotations
@@ -220,6 +222,69 @@ def stage_table(results: list[dict], markdown: bool = False) -> str:
     return "\n".join([fmt(head), *(fmt(b) for b in body)])
 
 
+#: issue 19's time targets for pathmod's median repair on the paper's scenes, in seconds
+PAPER_TARGETS = {"narrow": 0.05, "walls": 0.05, "hook_rigid": 0.25}
+
+
+def _quartiles(vals) -> str:
+    vals = [v for v in vals if v is not None]
+    return "-" if not vals else "{:.3f}-{:.3f}".format(*np.percentile(vals, [25, 75]))
+
+
+def target_rows(results: list[dict]):
+    """(scene, target, pathmod's figure, the peer's or the limit, met?) per target that these
+    results can judge (issue 19): the paper's scenes' median times (``PAPER_TARGETS``, with
+    pathmod's p25-p75); on the OMPL.app problems checks and time at most ``ompl-repair``'s and
+    valid wherever it is; elsewhere, against ``ompl-rrtconnect`` where it ran (the arms): time
+    at most 0.5x and length at most 1.1x."""
+    f = lambda v: "-" if v is None else (f"{v:.3f}" if abs(v) < 100 else f"{v:,.0f}")  # noqa: E731
+    for res in results:
+        name, summ = os.path.basename(res["scene"]), res["summary"]
+        ours = summ.get("pathmod")
+        if not ours:
+            continue
+        t, runs = ours["median_seconds"], res["runs"]["pathmod"]
+        key = os.path.splitext(name)[0]
+        if key in PAPER_TARGETS:
+            limit = PAPER_TARGETS[key]
+            yield [name, f"median time <= {limit} s", f"{f(t)} (p25-p75 {_quartiles([r['seconds'] for r in runs])})",
+                   f"{limit}", "yes" if t is not None and t <= limit else "no"]
+        peer = summ.get("ompl-repair") if name.endswith(".cfg") else summ.get("ompl-rrtconnect")
+        if not peer:
+            continue
+        label = "ompl-repair" if name.endswith(".cfg") else "ompl-rrtconnect"
+        pt, pc, pl = peer["median_seconds"], peer["median_checks"], peer["median_length"]
+        if name.endswith(".cfg"):
+            c = ours["median_checks"]
+            yield [name, f"checks <= {label}'s", f(c), f(pc), "yes" if None not in (c, pc) and c <= pc else "no"]
+            yield [name, f"time <= {label}'s", f(t), f(pt), "yes" if None not in (t, pt) and t <= pt else "no"]
+            mine = {r["seed"]: r["accepted"] for r in runs}
+            theirs = {r["seed"]: r["accepted"] for r in res["runs"][label]}
+            fine = all(mine.get(k, False) for k, v in theirs.items() if v)
+            yield [name, "valid wherever OMPL's is, and where not", f"{ours['accepted']}/{ours['runs']}",
+                   f"{peer['accepted']}/{peer['runs']}", "yes" if fine and ours["accepted"] == ours["runs"] else "no"]
+        else:
+            ratio = None if None in (t, pt) or not pt else t / pt
+            yield [name, f"time <= 0.5x {label}'s", f"{f(t)} ({f(ratio)}x)", f(pt),
+                   "yes" if ratio is not None and ratio <= 0.5 else "no"]
+            lr = None if None in (ours["median_length"], pl) or not pl else ours["median_length"] / pl
+            yield [name, f"length <= 1.1x {label}'s", f"{f(ours['median_length'])} ({f(lr)}x)", f(pl),
+                   "yes" if lr is not None and lr <= 1.1 else "no"]
+
+
+def target_table(results: list[dict], markdown: bool = False) -> str:
+    """``target_rows`` as a table ("" when no target applies)."""
+    body = list(target_rows(results))
+    if not body:
+        return ""
+    head = ["scene", "target", "pathmod", "peer / limit", "met?"]
+    if markdown:
+        line = lambda c: "| " + " | ".join(c) + " |"  # noqa: E731
+        return "\n".join([line(head), "|---" * len(head) + "|", *(line(b) for b in body)])
+    w = [max(len(str(x)) for x in col) + 2 for col in zip(head, *body)]
+    return "\n".join("".join(f"{x:<{w[i]}}" for i, x in enumerate(c)) for c in [head, *body])
+
+
 def format_table(results: list[dict]) -> str:
     def line(cells):
         return "".join(f"{c:<{-w}}" if w < 0 else f"{c:>{w}}" for c, (_, w, _) in zip(cells, _COLUMNS))
@@ -286,6 +351,11 @@ def run(args) -> int:
     print()
     print("pathmod's validity checks per stage (medians over seeds):")
     print(stage_table(results))
+    targets = target_table(results)
+    if targets:
+        print()
+        print("issue 19's targets (medians; times on this machine, in this run):")
+        print(targets)
     print("accepted: start to goal, no colliding node, no invalid edge, strict 4x re-check passed (our checker); "
           "time, checks: medians over all runs; length, smoothness, clearance: medians over accepted runs")
     print(f"wrote {out}")
@@ -317,6 +387,10 @@ def render(file: str) -> int:
     if stages:
         print()
         print(stages)
+    targets = target_table(data["results"], markdown=True)
+    if targets:
+        print()
+        print(targets)
     return 0
 
 

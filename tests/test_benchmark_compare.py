@@ -65,3 +65,31 @@ def test_compare_has_the_cells_built_from_pip_installed_models(cell):
     assert res["original"]["colliding_nodes"] > 0
     (run,) = res["runs"]["pathmod"]
     assert run["accepted"] and run["colliding_nodes"] == 0 and run["invalid_edges"] == 0
+
+
+def test_target_table_judges_the_issue_19_targets():
+    """The paper's scenes against their median-time targets, an OMPL.app problem against OMPL's
+    repair (checks, time, validity seed by seed), an arm against RRTConnect (0.5x time, 1.1x
+    length): each row says whether it is met, from the runs' medians."""
+    from benchmarks.compare import target_rows, target_table
+    run = lambda seed, ok, t=0.04, checks=100: {"seed": seed, "accepted": ok, "seconds": t, "checks": checks,  # noqa: E731
+                                                "length": 1.0, "colliding_nodes": 0, "invalid_edges": 0}
+    walls = [run(0, True, 0.04), run(1, True, 0.06), run(2, True, 0.045)]
+    mine = [run(0, True, 1.0, 50), run(1, True, 1.0, 70)]
+    theirs = [run(0, True, 2.0, 90), run(1, False, 2.0, 60)]
+    arm = [run(0, True, 0.2), run(1, True, 0.2)]
+    rrt = [run(0, True, 0.3), run(1, True, 0.3)]
+    res = [{"scene": "walls", "runs": {"pathmod": walls}, "summary": {"pathmod": summarise(walls)}},
+           {"scene": "/x/alpha.cfg", "runs": {"pathmod": mine, "ompl-repair": theirs},
+            "summary": {"pathmod": summarise(mine), "ompl-repair": summarise(theirs)}},
+           {"scene": "arm_shelf", "runs": {"pathmod": arm, "ompl-rrtconnect": rrt},
+            "summary": {"pathmod": summarise(arm), "ompl-rrtconnect": summarise(rrt)}}]
+    rows = {(r[0], r[1].split()[0]): r[-1] for r in target_rows(res)}
+    assert rows[("walls", "median")] == "yes"  # 0.045 s
+    assert rows[("alpha.cfg", "checks")] == "yes" and rows[("alpha.cfg", "time")] == "yes"
+    assert rows[("alpha.cfg", "valid")] == "yes"
+    assert rows[("arm_shelf", "time")] == "no" and rows[("arm_shelf", "length")] == "yes"  # 0.67x, 1.0x
+    mine[1]["accepted"] = False  # invalid where OMPL's repair was not: still "no" (not valid everywhere)
+    res[1]["summary"]["pathmod"] = summarise(mine)
+    assert {(r[0], r[1].split()[0]): r[-1] for r in target_rows(res)}[("alpha.cfg", "valid")] == "no"
+    assert "| walls | median time <= 0.05 s |" in target_table(res, markdown=True)
