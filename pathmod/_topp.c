@@ -95,8 +95,14 @@ int pathmod_topp(int n, int m, int interp, const double* s, const double* A, con
   for (int i = 0; i + 1 < n; i++) {
     int nr = stage_rows(i, n, m, interp, s, A, B, lo, hi, K[2 * (i + 1)], K[2 * (i + 1) + 1], ra, rb, rh);
     double up = INFINITY;
-    for (int p = 0; p < nr; p++) /* the largest u the rows allow at this x */
-      if (ra[p] > 0) up = fmin(up, (rh[p] - rb[p] * x[i]) / ra[p]);
+    for (int p = 0; p < nr; p++) { /* the largest u the rows allow at this x */
+      if (ra[p] <= 0) continue;
+      double rem = rh[p] - rb[p] * x[i];
+      /* x_i on a row's boundary, a rounding past it: u <= 0 there, not -rounding / a (which a
+       * nearly vanishing a turns into a huge braking) */
+      if (rem < 0 && rem > -1e-9 * (fabs(rh[p]) + fabs(rb[p] * x[i]))) rem = 0;
+      up = fmin(up, rem / ra[p]);
+    }
     double d = s[i + 1] - s[i], xnext = x[i] + 2.0 * d * up;
     /* rounding can leave x_i a hair outside K_i: stay inside the next set */
     xnext = fmin(fmax(xnext, K[2 * (i + 1)]), K[2 * (i + 1) + 1]);

@@ -13,11 +13,13 @@ The geometric path is one C2 cubic spline through the repaired path, sampled eve
 instead of stopping at them); :func:`retime` checks every state of the spline between the
 trajectory's first and last positions with the scene's checker at its resolution, and says so.
 
-Limits: joints, per joint ``|qd| <= vmax`` and ``|qdd| <= amax``; SE(3), the linear velocity and
-acceleration norms and the angular ones (``vmax = (linear, angular)``). For SE(3) TOPP-RA is given
-per-coordinate bounds that imply the norm bounds (position axes: ``v/sqrt(3)``; quaternion
-components: ``w/4``, since ``|omega| = 2|qdot|``), so replaced stretches are up to 2x slower
-than time-optimal in rotation; the result is checked against the norms themselves.
+Limits: joints, per joint ``|qd| <= vmax`` and ``|qdd| <= amax``; SE(3), the norms of the linear
+velocity and acceleration and the angular rate and acceleration of the world-frame twist
+(``vmax = (linear, angular)``). For SE(3) TOPP-RA is given the norms themselves: the speeds
+exactly (``|v|`` and ``|omega|`` per unit path speed), each acceleration norm as a 16-gon
+inscribed in its disk in the plane the acceleration lies in (within 2% of the norm in every
+direction), so a replaced stretch is time-optimal to about 2% in any direction of motion; the
+result is checked against the norms themselves.
 
 Velocities and accelerations are the time derivatives of the positions: joints, of each joint;
 SE(3), the world-frame twist ``(v, omega)`` and its derivative (so ``qd``/``qdd`` have 6 columns
@@ -430,14 +432,9 @@ def usage(space, limits: Limits, qd: np.ndarray, qdd: np.ndarray) -> tuple[float
 
 
 def _solver_bounds(space, limits: Limits) -> tuple[np.ndarray, np.ndarray]:
-    """Per spline coordinate bounds that imply the limits (module docstring)."""
-    if space.kind == "se3":
-        (lv, av), (la, aa) = limits.vmax, limits.amax
-        v = np.array([lv, av])  # norms: _speed_cap
-        a = np.array([la / math.sqrt(3)] * 3 + [aa / 4] * 4)
-    else:
-        v, a = np.asarray(limits.vmax, float), np.asarray(limits.amax, float)
-    return v * SOLVER_MARGIN, a * SOLVER_MARGIN
+    """The bounds TOPP-RA is given: per joint, or SE(3)'s (linear, angular) norms
+    (:func:`_speed_cap`, :func:`_accel_rows`), a margin below the limits."""
+    return np.asarray(limits.vmax, float) * SOLVER_MARGIN, np.asarray(limits.amax, float) * SOLVER_MARGIN
 
 
 # --- the time law ------------------------------------------------------------------------
@@ -683,14 +680,15 @@ def _operator_runs(space, dense, path, t_op, q_op, tol, settings):
     return runs
 
 
-def _speed_cap(space, vb, x1: np.ndarray) -> np.ndarray:
+def _speed_cap(space, vb, x1: np.ndarray, x: np.ndarray | None = None) -> np.ndarray:
     """The largest path speed (d sigma / dt) each derivative row ``x1`` (spline coordinates
-    and the dummy) allows: joints, per joint; SE(3), the linear speed's norm and the angular
-    one's (|omega| = 2 |d quat / dt| for a unit quaternion), exactly rather than per axis; the
-    dummy, 1 (the operator's pace)."""
-    with np.errstate(divide="ignore", over="ignore"):
+    and the dummy; SE(3): at positions ``x``) allows: joints, per joint; SE(3), the norm of the
+    linear velocity and the angular rate |omega| of the normalised quaternion (exactly, not per
+    axis); the dummy, 1 (the operator's pace)."""
+    with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
         if space.kind == "se3":
-            caps = [vb[0] / np.linalg.norm(x1[:, :3], axis=1), vb[1] / (2 * np.linalg.norm(x1[:, 3:7], axis=1))]
+            w, _ = _twist(space, x[:, :7], x1[:, :7])
+            caps = [vb[0] / _norm(x1[:, :3]), vb[1] / _norm(w[:, 3:])]
         else:
             caps = [np.min(vb[None, :] / np.abs(x1[:, :-1]), axis=1)]
         caps.append(1.0 / np.abs(x1[:, -1]))
@@ -709,36 +707,103 @@ def _make_speed_bound():
             self.space, self.vb, self.dof = space, vb, dof
 
         def compute_constraint_params(self, path, gridpoints):
-            cap = _speed_cap(self.space, self.vb, path(gridpoints, 1))
+            cap = _speed_cap(self.space, self.vb, path(gridpoints, 1), path(gridpoints, 0))
             xbound = np.stack([np.zeros(len(gridpoints)), cap * cap], axis=1)
             return None, None, None, None, None, None, xbound
 
-    return SpeedBound
+    class RowsBound(constraint.JointAccelerationConstraint):
+        """:func:`_accel_rows` as toppra's acceleration constraint (its rows in place of the
+        joints: toppra's own formulation, interpolation scheme)."""
+
+        def __init__(self, space, ab):
+            self.space, self.ab = space, ab
+            m = 2 * _POLYGON if space.kind == "se3" else len(ab)
+            super().__init__(np.zeros((m, 2)))
+
+        def compute_constraint_params(self, path, gridpoints, *args, **kwargs):
+            x, x1, x2 = path(gridpoints, 0), path(gridpoints, 1), path(gridpoints, 2)
+            A, B, lo, hi = _accel_rows(self.space, self.ab, x, x1, x2)
+            self.alim = np.stack([lo, hi], axis=1)
+            return super().compute_constraint_params(_Rows(A, B, gridpoints), gridpoints, *args, **kwargs)
+
+    return SpeedBound, RowsBound
+
+
+class _Rows:
+    """Rows as a toppra path whose derivatives are the rows' coefficients (RowsBound)."""
+
+    def __init__(self, A, B, grid):
+        self.A, self.B, self.grid, self.dof = A, B, grid, A.shape[1]
+
+    def __call__(self, s, order=0):
+        i = np.searchsorted(self.grid, s)
+        return self.A[i] if order == 1 else self.B[i]
 
 
 def _SpeedBound(space, vb, dof):
-    global _SPEED_BOUND
-    if _SPEED_BOUND is None:
-        _SPEED_BOUND = _make_speed_bound()
-    return _SPEED_BOUND(space, vb, dof)
+    global _BOUNDS
+    if _BOUNDS is None:
+        _BOUNDS = _make_speed_bound()
+    return _BOUNDS[0](space, vb, dof)
 
 
-_SPEED_BOUND = None
+def _RowsBound(space, ab):
+    global _BOUNDS
+    if _BOUNDS is None:
+        _BOUNDS = _make_speed_bound()
+    return _BOUNDS[1](space, ab)
 
 
-def _accel_rows(space, ab, x1: np.ndarray, x2: np.ndarray):
+_BOUNDS = None
+#: SE(3): each norm bound |A u + B x| <= r is kept by this many two-sided rows: the 2K-gon
+#: inscribed in the disk of radius r in the plane of A and B (where the acceleration lies)
+_POLYGON = 8
+
+
+def _norm(x: np.ndarray) -> np.ndarray:
+    return np.sqrt(np.einsum("ij,ij->i", x, x))
+
+
+def _polygon_rows(A: np.ndarray, B: np.ndarray, r: float):
+    """Rows ``-h <= a u + b x <= h`` (h = r cos(pi / 2K)) whose polygon lies inside the disk
+    |A u + B x| <= r for every (u, x): A u + B x = (alpha1 u + beta1 x) e1 + beta2 x e2 in the
+    orthonormal basis (e1, e2) of span(A, B), and the rows are its components along K
+    directions spread over half a turn."""
+    nA = _norm(A)
+    ok = nA > 1e-12 * max(1.0, float(nA.max(initial=0.0)))
+    e1 = np.where(ok[:, None], A / np.where(ok, nA, 1.0)[:, None], 0.0)
+    a1 = np.where(ok, nA, 0.0)
+    b1 = np.where(ok, np.einsum("ij,ij->i", B, e1), _norm(B))  # where A vanishes: along B
+    b2 = np.where(ok, _norm(B - b1[:, None] * e1), 0.0)
+    th = np.arange(_POLYGON) * math.pi / _POLYGON
+    c, sn = np.cos(th), np.sin(th)
+    c[np.abs(c) < 1e-12] = 0.0  # cos(pi/2): a row on x alone, not one with a vanishing u term
+    h = r * math.cos(math.pi / (2 * _POLYGON))
+    return a1[:, None] * c, b1[:, None] * c + b2[:, None] * sn, np.full(_POLYGON, -h), np.full(_POLYGON, h)
+
+
+def _accel_rows(space, ab, x: np.ndarray, x1: np.ndarray, x2: np.ndarray):
     """The acceleration rows ``lo <= A u + B x <= hi`` at each grid point (pathmod.topp), from
-    the derivatives of the spline coordinates (the dummy dropped: it has no limit)."""
-    return x1[:, :-1], x2[:, :-1], -np.asarray(ab, float), np.asarray(ab, float)
+    the positions and derivatives of the spline coordinates (the dummy dropped: it has no
+    limit). Joints: q' u + q'' x per joint. SE(3): the linear acceleration is p' u + p'' x, the
+    angular one omega_s u + alpha_s x (the twist of the normalised quaternion per unit path
+    speed, and its quadratic term: :func:`_twist` at s-dot = 1, s-ddot = 0); each norm within
+    its bound through :func:`_polygon_rows`."""
+    if space.kind != "se3":
+        return x1[:, :-1], x2[:, :-1], -np.asarray(ab, float), np.asarray(ab, float)
+    w, al = _twist(space, x[:, :7], x1[:, :7], x2[:, :7])
+    lin = _polygon_rows(x1[:, :3], x2[:, :3], float(ab[0]))
+    ang = _polygon_rows(w[:, 3:], al[:, 3:], float(ab[1]))
+    return tuple(np.concatenate([p, q], axis=-1) for p, q in zip(lin, ang))
 
 
 def _topp(line: _Timeline, vb, ab, grid: np.ndarray, sd_start: float = 0.0, sd_end: float = 0.0):
     from . import topp
     if topp.available():
         space = line.path.space
-        x1, x2 = line(grid, 1), line(grid, 2)
-        A, B, lo, hi = _accel_rows(space, ab, x1, x2)
-        cap = _speed_cap(space, vb, x1)
+        x, x1, x2 = line(grid, 0), line(grid, 1), line(grid, 2)
+        A, B, lo, hi = _accel_rows(space, ab, x, x1, x2)
+        cap = _speed_cap(space, vb, x1, x)
         try:
             x, _, _ = topp.solve(grid, A, B, lo, hi, cap * cap, sd_start ** 2, sd_end ** 2)
         except topp.ToppFailed as e:
@@ -759,13 +824,9 @@ def _toppra(line: _Timeline, vb, ab, grid: np.ndarray, sd_start: float, sd_end: 
     """The same law from toppra's own passes (where pathmod.topp's C is not available)."""
     import toppra
     import toppra.algorithm as algo
-    import toppra.constraint as constraint
     toppra.setup_logging("ERROR")
-    big = 1e9
-    a = np.append(ab, big)
     pc_vel = _SpeedBound(line.path.space, vb, line.dof)
-    pc_acc = constraint.JointAccelerationConstraint(np.stack([-a, a], axis=1),
-                                                    discretization_scheme=constraint.DiscretizationType.Interpolation)
+    pc_acc = _RowsBound(line.path.space, ab)
     try:
         inst = algo.TOPPRA([pc_vel, pc_acc], line, gridpoints=grid, parametrizer="ParametrizeConstAccel")
         inst.compute_parameterization(sd_start, sd_end)

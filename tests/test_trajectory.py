@@ -227,3 +227,49 @@ def test_stop_at_nodes_fallback_is_on_the_path_and_within_limits(name, vmax, ama
     idx = [int(np.argmin(np.linalg.norm(traj.q - p, axis=1))) for p in path]
     assert idx == sorted(idx) and np.allclose(traj.q[idx], path, atol=1e-9)
     assert np.allclose(traj.qd[idx], 0, atol=1e-9)
+
+
+def _se3_line(d, axis=None, angle=0.0):
+    """Rest-to-rest SE(3) motion: translate by d, rotate by ``angle`` about ``axis``."""
+    from pathmod.space import quat_from_rotvec
+    q = np.zeros((2, 7))
+    q[:, 3] = 1.0
+    q[1, :3] = d
+    if axis is not None:
+        q[1, 3:] = quat_from_rotvec(np.asarray(axis, float) / np.linalg.norm(axis) * angle)
+    return q
+
+
+def test_se3_limits_are_norms_in_every_direction():
+    """SE(3)'s limits are the norms of the linear velocity and acceleration and the angular rate
+    and acceleration: a move along an axis takes as long as the same move along a diagonal, a
+    rotation about z as long as one about an oblique axis, each within 10% of the time-optimal
+    profile at the limits (the solver's 10% margin and 2% polygon); the per-axis bounds made
+    the axis move 1.3x the optimum. Every limit checked on the re-differentiated motion."""
+    scene = load_scene("walls")
+    sp = scene.space
+    lim = tj.Limits((1.0, 2.0), (2.0, 4.0))
+
+    def optimum(d, v, a):  # trapezoid (or triangle) from rest to rest
+        return 2 * np.sqrt(d / a) if d <= v * v / a else d / v + v / a
+
+    durations = {}
+    for name, q, (d, v, a) in (
+            ("x", _se3_line([1.0, 0, 0]), (1.0, 1.0, 2.0)),
+            ("diagonal", _se3_line(np.ones(3) / np.sqrt(3)), (1.0, 1.0, 2.0)),
+            ("about z", _se3_line([0, 0, 0], [0, 0, 1], 3.0), (3.0, 2.0, 4.0)),
+            ("oblique", _se3_line([0, 0, 0], [1, -2, 0.5], 3.0), (3.0, 2.0, 4.0))):
+        traj = tj.retime(sp, q, lim)
+        check_independently(traj, lim)
+        assert traj.metadata["within_limits"]
+        durations[name] = traj.duration
+        assert traj.duration <= 1.10 * optimum(d, v, a), (name, traj.duration, optimum(d, v, a))
+        assert traj.metadata["acceleration_use"] > 0.85, name
+    assert durations["x"] == pytest.approx(durations["diagonal"], rel=0.01)
+    assert durations["about z"] == pytest.approx(durations["oblique"], rel=0.01)
+    # a screw (both at once): each norm within its own limit, one of them at it
+    traj = tj.retime(sp, _se3_line([0.6, -0.3, 0.2], [0.3, 1, 0], 2.0), lim)
+    check_independently(traj, lim)
+    v, a = rediff(sp, traj.t, traj.q)
+    use = np.max(norms(sp, v) / np.asarray(lim.vmax), 0), np.max(norms(sp, a)[2:-2] / np.asarray(lim.amax), 0)
+    assert max(use[0].max(), use[1].max()) > 0.85
