@@ -117,10 +117,25 @@ def _params(settings: ModifierSettings, name: str) -> dict:
 
 
 def _superseded(r: tuple, lo: int, hi: int) -> bool:
-    """Whether replacement ``r = (r_lo, r_hi, nodes)`` falls within a widened one over ``lo:hi``:
-    it starts inside, overlaps it, or is an empty insertion at its end."""
+    """Whether replacement ``r = (r_lo, r_hi, nodes, ...)`` falls within a widened one over
+    ``lo:hi``: it starts inside, overlaps it, or is an empty insertion at its end."""
     r_lo, r_hi = r[0], r[1]
     return lo <= r_lo < hi or (r_lo < hi and lo < r_hi) or r_lo == r_hi == hi
+
+
+def _restored(r: tuple, lo: int) -> list:
+    """The replacements that ``r`` (a widened one, now superseded itself) had superseded and
+    that end before ``lo - 1``, the anchor of the replacement superseding ``r`` (recursively):
+    their segments lie outside the new replacement, and without them the input's invalid
+    nodes there would come back (spirelli seed 8: a wider bridge over 27:125 dropped the one
+    over 21:73, which had dropped the fix of 21:23, and nodes 21-22 collided again)."""
+    out = []
+    for q in r[3]:
+        if q[1] <= lo - 1:
+            out.append(q)
+        else:
+            out.extend(_restored(q, lo))
+    return out
 
 
 def apply_strategy(states: np.ndarray, strategy, settings: ModifierSettings, ctx: Context):
@@ -133,7 +148,8 @@ def apply_strategy(states: np.ndarray, strategy, settings: ModifierSettings, ctx
     ctx.report = node_eval(states, ctx)  # step 1
     ctx.node_checks = ctx.checker.stats.states - n0
     segments = ctx.segments = segmenter(ctx.report, ctx)  # step 2 (Algorithm 2.1)
-    repl: list[tuple[int, int, np.ndarray]] = []  # (lo, hi, nodes replacing states[lo:hi])
+    # (lo, hi, nodes replacing states[lo:hi], the replacements it superseded)
+    repl: list[tuple[int, int, np.ndarray, list]] = []
     reports = []
     covered = -1  # a strategy may widen a segment over its neighbours: they are then merged
     for i, seg in enumerate(segments):  # Algorithm 2.2
@@ -149,15 +165,19 @@ def apply_strategy(states: np.ndarray, strategy, settings: ModifierSettings, ctx
         t0 = time.perf_counter()
         out = strategy.modify(seg, ctx)  # step 4
         lo, hi = out.widened_to or (seg.lo, seg.hi)
+        dropped = []
         if out.widened_to:  # the wider replacement supersedes earlier ones inside it
+            dropped = [r for r in repl if _superseded(r, lo, hi)]
             repl = [r for r in repl if not _superseded(r, lo, hi)]
+            # a dropped one that reached left of ``lo``: what it had superseded there comes back
+            repl.extend(q for r in dropped if r[0] < lo for q in _restored(r, lo))
             covered = hi
-        repl.append((lo, hi, np.asarray(out.states, float).reshape(-1, states.shape[1])))
+        repl.append((lo, hi, np.asarray(out.states, float).reshape(-1, states.shape[1]), dropped))
         reports.append(SegmentReport(i, seg.kind, seg.lo, seg.hi, "modify", strategy.name, hi - lo, len(out.states),
                                      out.fixed, ctx.checker.stats.since(before).states,
                                      time.perf_counter() - t0, out.note))
     parts, cur = [], 0
-    for lo, hi, nodes in sorted(repl, key=lambda r: (r[0], r[1])):
+    for lo, hi, nodes, _ in sorted(repl, key=lambda r: (r[0], r[1])):
         parts.append(states[cur:lo])
         parts.append(nodes)
         cur = hi

@@ -110,6 +110,41 @@ def test_widened_segment_replaces_its_neighbours(walls):
         REGISTRY["strategy"].pop("test-widen")
 
 
+def test_a_wider_replacement_keeps_the_fixes_left_of_it(walls):
+    """Three invalid runs A, B, C: A is fixed alone, B's bridge is widened over A and B
+    (superseding A's fix), then C's is widened back over B and C only. B's wide replacement
+    goes, and A's own fix must come back: before, A's colliding nodes were returned as they
+    were (spirelli seed 8: 2 colliding nodes, 3 invalid edges in an 'all fixed' repair)."""
+    marks = {}
+
+    class Layered(Strategy):
+        name = "test-layered"
+
+        def modify(self, segment, ctx):
+            runs = [g for g in ctx.segments if g.kind == "invalid"]
+            k = next(i for i, g in enumerate(runs) if g.lo == segment.lo)
+            node = ctx.states[segment.lo:segment.lo + 1].copy()
+            node[0, 1] = -100.0 - k  # a marker: which run's replacement this is
+            marks[k] = node[0, 1]
+            if k == 1:
+                return SegmentOutcome(node, True, "over A and B", widened_to=(runs[0].lo, segment.hi))
+            if k == 2:
+                return SegmentOutcome(node, True, "over B and C", widened_to=(runs[1].lo, segment.hi))
+            return SegmentOutcome(node, True, "alone")
+    register("strategy", "test-layered")(Layered)
+    try:
+        p = walls.original_path()
+        r = modify(p, walls.checker(), ModifierSettings(strategies=("test-layered",)))
+        y = r.path.states[:, 1]
+        a, b, c = [g for g in r.attempts[0].segments if g.kind == "invalid"][:3]
+        assert marks[0] in y and marks[2] in y and marks[1] not in y  # A's fix back, B's wide one gone
+        # A's nodes replaced by its one node, in A's place; B to C's by C's one node, after it
+        assert list(np.flatnonzero(y == marks[0])) == [a.lo]
+        assert list(np.flatnonzero(y == marks[2])) == [a.lo + 1 + (b.lo - a.hi)]
+    finally:
+        REGISTRY["strategy"].pop("test-layered")
+
+
 def test_unknown_parts_are_clear_errors():
     with pytest.raises(ValueError, match="unknown strategy 'nope'"):
         ModifierSettings(strategies=("nope",))
