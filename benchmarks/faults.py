@@ -73,9 +73,11 @@ def _silent_device(proc, link, links, rec) -> str:
 
 
 def partition_episode(store: str, kind: str = "netns", hold: float = 10.0, before: float = 2.0,
-                      after: float = 4.0, resume_timeout: float = 5.0) -> dict:
-    """One device episode with a ``hold``-second partition ``before`` s in (see the module doc).
-    Raises NetnsError where ``kind`` is ``netns`` and namespaces are not permitted."""
+                      after: float = 4.0, resume_timeout: float = 5.0, refuse: float = 0.0) -> dict:
+    """One device episode with a ``hold``-second partition ``before`` s in (see the module doc);
+    ``refuse``: with ``relay-drop``, the router stays unreachable that many seconds after the
+    reset (each new connection closed at once). Raises NetnsError where ``kind`` is ``netns`` and
+    namespaces are not permitted."""
     import zenoh
     from services.net.link_watch import LinkWatch
     from services.net.zenoh_config import make_config
@@ -115,7 +117,7 @@ def partition_episode(store: str, kind: str = "netns", hold: float = 10.0, befor
                 if link:
                     link.heal()
                 elif kind == "relay-drop":
-                    relay.drop()
+                    relay.drop(refuse)
                 else:
                     relay.release()
                 t_heal = time.monotonic()
@@ -125,7 +127,7 @@ def partition_episode(store: str, kind: str = "netns", hold: float = 10.0, befor
                     raise TimeoutError("timed out waiting for the device to be heard again: "
                                        + _silent_device(proc, link, links, rec))
                 back = time.monotonic() - t_heal
-                out, err = proc.communicate(timeout=before + hold + after + 120)
+                out, err = proc.communicate(timeout=before + hold + max(0.0, after) + refuse + 120)
                 sent = samples_sent(out, device)
                 s = _summary(rec, store, device)
                 return {"kind": kind, "hold_s": t_heal - t_cut,

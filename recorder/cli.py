@@ -29,7 +29,7 @@ def cmd_teleop(args) -> int:
     import zenoh
     from pathmod.cli import CliError
     from pathmod.scenes import load_scene
-    from services.net.zenoh_config import DEFAULT_ROUTER, config_from_args, config_identity
+    from services.net.zenoh_config import DEFAULT_ROUTER, config_from_args, config_identity, device_config
     from .client import wait_for_recorder
     from .devices import DeviceError, make_device
     from pathmod.realtime import RealtimeSettings
@@ -37,7 +37,7 @@ def cmd_teleop(args) -> int:
     from .teleop import teleop
     scene = load_scene(args.scene, agent=args.agent, joints=tuple(j for j in (args.joints or "").split(",") if j),
                        keyframe=args.keyframe, self_collision=False if args.no_self_collision else None)
-    conf = config_from_args(args, default_connect=(DEFAULT_ROUTER,))
+    conf = device_config(config_from_args(args, default_connect=(DEFAULT_ROUTER,)))
     # under a `pathmod secure` operator identity the router passes only its own devices, NAME.<...>
     ident = config_identity(conf)
     owner = ident[1] if ident and ident[0] == "operator" else None
@@ -74,7 +74,7 @@ def cmd_teleop(args) -> int:
             running.set()
             try:
                 teleop(session, dev, dev_id, args.prefix, stop, args.linger, history_seconds=args.history,
-                       stats=stats, feedback=not args.no_feedback,
+                       stats=stats, feedback=not args.no_feedback, reconnect_wait=args.reconnect_wait,
                        realtime=RealtimeSettings(cpu=args.cpu, spin=args.spin_us * 1e-6) if args.realtime else None)
             except DeviceError as e:
                 raise CliError(str(e)) from None
@@ -290,6 +290,9 @@ def register(sub, serve_sub) -> None:
     p.add_argument("--operator", help="operator name stored with the episodes (default: the config's operator)")
     p.add_argument("--opt", action="append", default=[], metavar="KEY=VALUE", help="any device option (JSON value)")
     p.add_argument("--linger", type=float, default=2.0, help="seconds to keep serving history after the device is done")
+    p.add_argument("--reconnect-wait", type=float, default=30.0, metavar="SECONDS",
+                   help="when no recorder is reachable as the device ends (the link to the router is down), "
+                        "keep serving its history up to SECONDS more for one to come back and fetch the tail")
     p.add_argument("--wait-recorder", type=float, default=0.0, metavar="SECONDS",
                    help="wait up to SECONDS for a recorder before the device starts (a scripted operator started "
                         "with the recorder, as in docker/); default 0: start at once")

@@ -102,19 +102,23 @@ def _assert_whole(r):
     assert r["device_restarts"] == 0, r
 
 
-@pytest.mark.skipif(os.environ.get("PATHMOD_NETNS_PARTITION") != "1",
-                    reason="flaky: in 1 of 2 fresh-clone CI runs at load ~2 the device in the namespace "
-                           "was never heard again within 60 s of the heal (router: 1 link lost, 0 "
-                           "regained); PATHMOD_NETNS_PARTITION=1 runs it (issue 23's note)")
 def test_a_10s_partition_in_a_network_namespace_loses_nothing(tmp_path):
     """The device process in its own network namespace, joined to the router's by a veth pair;
     1 s into the episode the link goes down for 10 s (a blackhole: no FIN, no RST;
     zenoh's 10 s lease may or may not expire), then up. The device's history covers the gap: the
-    episode ends normally with every sample published."""
+    episode ends normally with every sample published.
+
+    The route ends 2 s after the heal is asked for, but the heal itself can be late: `ip link set
+    up` waits for the kernel's rtnl lock while other namespaces are made or deleted (one returned
+    20.2 s after the cut for this 10 s hold). The device then waits, serving its history, until a
+    recorder answers again (it used to exit 3 s after its route, cut off, and was never heard
+    again: the flaky failure of issue 23), and the recorder keeps the episode open 30 s
+    (``resume_timeout``; its 5 s default ends a partition longer than the lease plus 5 s as
+    interrupted, docs/security.md)."""
     from benchmarks.faults import partition_episode
     from benchmarks.support.faults import NetnsError
     try:
-        r = partition_episode(str(tmp_path), "netns", hold=10.0, before=1.0, after=2.0)
+        r = partition_episode(str(tmp_path), "netns", hold=10.0, before=1.0, after=2.0, resume_timeout=30.0)
     except NetnsError as e:
         pytest.skip(f"no network namespace here ({e}); test_a_partition_through_a_relay_loses_nothing covers it")
     _assert_whole(r)
@@ -176,5 +180,18 @@ def test_a_route_that_ends_while_cut_off_loses_nothing(tmp_path):
     heartbeats it repeats while lingering tell the recorder, once reconnected, which tail to fetch."""
     from benchmarks.faults import partition_episode
     r = partition_episode(str(tmp_path), "relay-drop", hold=3.0, before=1.0, after=-1.0)
+    _assert_whole(r)
+    assert r["recovered"] > 0, r
+
+
+def test_a_device_that_ends_while_its_router_is_unreachable_waits_to_be_heard(tmp_path):
+    """The route ends while cut off, and the router stays unreachable 6 s after the reset: longer
+    than the device's 3 s linger. The device (zenoh client) keeps serving its history until it has
+    reconnected and a recorder is subscribed again (``--reconnect-wait``), so the recorder fetches
+    the tail; it used to exit after its linger with the tail never delivered (issue 23's flaky
+    netns test: the device was never heard again after the heal)."""
+    from benchmarks.faults import partition_episode
+    r = partition_episode(str(tmp_path), "relay-drop", hold=3.0, before=1.0, after=-1.0, refuse=6.0,
+                          resume_timeout=15.0)
     _assert_whole(r)
     assert r["recovered"] > 0, r

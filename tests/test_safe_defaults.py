@@ -48,6 +48,19 @@ def test_a_command_with_no_flags_is_a_client_with_scouting_off(monkeypatch):
     assert _get(config_from_args(_args("--no-multicast-scouting")), "scouting/multicast/enabled") is False
 
 
+def test_a_device_session_waits_1s_not_5s_for_a_full_queue(monkeypatch):
+    """`pathmod teleop`'s session: a BLOCK put waits at most 1 s for room before zenoh closes the
+    link (its default, 5 s, froze the 1 kHz loop that long in a partition and started the link's
+    close so late that the device was back up to 8 s after the heal); a value the config sets is
+    kept."""
+    from services.net.zenoh_config import BLOCK_CLOSE_KEY, device_config
+    monkeypatch.delenv("ZENOH_CONFIG", raising=False)
+    assert _get(config_from_args(_args()), BLOCK_CLOSE_KEY) == 5_000_000  # other commands: zenoh's own
+    assert _get(device_config(config_from_args(_args())), BLOCK_CLOSE_KEY) == 1_000_000
+    mine = device_config(config_from_args(_args("--cfg", f"{BLOCK_CLOSE_KEY}:250000")))
+    assert _get(mine, BLOCK_CLOSE_KEY) == 250_000
+
+
 def test_the_router_caps_what_enters_it():
     """A `pathmod router` refuses device messages larger than a sample may be (its low_pass_filter;
     the message-size cap, MAX_MESSAGE_BYTES, is checked in the config test), and passes messages

@@ -9,7 +9,7 @@
 - :class:`TcpRelay`: where namespaces are not permitted, a userspace TCP relay between a client
   and its router. ``hold()`` stops forwarding (the bytes wait in the kernel's buffers, nothing
   is closed), ``release()`` forwards again, ``drop()`` resets every connection (new ones are
-  accepted).
+  accepted; ``drop(refuse=S)`` closes those made in the next S seconds).
 - :func:`start_router`, :func:`wait_listening`: a ``pathmod router`` process, and the moment its
   port accepts connections again (what a reconnect time is measured from).
 - :func:`device_command`: ``pathmod teleop`` with the scripted device, as a separate process.
@@ -119,6 +119,7 @@ class TcpRelay:
         self._lock = threading.Lock()
         self._socks: list[socket.socket] = []
         self._closed = False
+        self._refuse_until = 0.0  # drop(refuse=): connections accepted before this are closed at once
         self.connections = 0  # accepted so far
         threading.Thread(target=self._accept, daemon=True, name="relay-accept").start()
 
@@ -128,6 +129,9 @@ class TcpRelay:
                 a, _ = self._srv.accept()
             except OSError:
                 return
+            if time.monotonic() < self._refuse_until:  # the router unreachable: closed at once
+                a.close()
+                continue
             try:
                 b = socket.create_connection(self.target, timeout=5)
             except OSError:
@@ -165,8 +169,11 @@ class TcpRelay:
     def release(self) -> None:
         self._open.set()
 
-    def drop(self) -> None:
-        """Reset every connection (RST: a middlebox that forgot them), then forward again."""
+    def drop(self, refuse: float = 0.0) -> None:
+        """Reset every connection (RST: a middlebox that forgot them), then forward again; for
+        ``refuse`` seconds more, new connections are closed as soon as they are accepted (the
+        router unreachable for that long)."""
+        self._refuse_until = time.monotonic() + refuse
         with self._lock:
             socks, self._socks = self._socks, []
         for s in socks:

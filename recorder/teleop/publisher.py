@@ -72,6 +72,7 @@ class DeviceChannel:
                  history_seconds: float = 60.0, feedback: bool = True):
         import zenoh
         self.device, self.id, self.prefix = device, check_id(device_id, "device id"), prefix
+        self.session = session
         self.feedback = None
         if feedback:
             from pathmod.feedback import Feedback
@@ -96,6 +97,11 @@ class DeviceChannel:
         self._info_pub = session.declare_publisher(k("info"))
         self._feedback_pub = session.declare_publisher(k("feedback")) if self.feedback else None
         self._token = session.liveliness().declare_token(Keys(prefix).alive(device_id, "teleop"))
+        # a recorder's token has been seen: at the route's end the device waits for one only if it
+        # has lost it (run_loop), not when none was ever there
+        self.heard_once = False
+        self._recorders = session.liveliness().declare_subscriber(Keys(prefix).alive_all("recorder"),
+                                                                  self._on_recorder, history=True)
         # the info answered with the last sequence number published, as the heartbeat carries it
         self._qinfo = session.declare_queryable(
             k("info"), lambda q: q.reply(q.key_expr, messages.pack({"type": "info", **self.info, "seq": self.seq - 1}),
@@ -103,6 +109,11 @@ class DeviceChannel:
         self._qhist = session.declare_queryable(k("history"), self._serve_history)
         self._announce()
         self._last_info = time.monotonic()
+
+    def _on_recorder(self, sample) -> None:
+        import zenoh
+        if sample.kind == zenoh.SampleKind.PUT:
+            self.heard_once = True
 
     def _announce(self) -> None:
         self._info_pub.put(messages.pack({"type": "info", **self.info}), attachment=self.token)
@@ -191,7 +202,8 @@ class DeviceChannel:
         self._info_pub.put(messages.pack({"type": "info", **self.info, "closed": True,
                                          **({"seq": self.seq - 1} if self.seq else {})}),
                            attachment=self.token)
-        for e in (self._qhist, self._qinfo, self._token, self._info_pub, self._events, self._pub, self._feedback_pub):
+        for e in (self._recorders, self._qhist, self._qinfo, self._token, self._info_pub, self._events, self._pub,
+                  self._feedback_pub):
             if e is None:
                 continue
             try:
@@ -279,11 +291,42 @@ class RecorderWatch:
         return now
 
 
+class _Reach:
+    """Whether a recorder can hear the channels now: one answers a status query through their
+    session (asked at most every ``every`` s). Zenoh's matching status is no help here: while a
+    link cut off by a blackhole is being closed (up to ~12 s) the publisher still reports its
+    subscriber. Channels that never saw a recorder's token have nobody to wait for."""
+
+    def __init__(self, channels, every: float = 0.5, timeout: float = 0.5):
+        self.channels, self.every, self.timeout = channels, every, timeout
+        self._next, self._ok = 0.0, True
+
+    def heard(self, now: float) -> bool:
+        if now >= self._next:
+            self._ok = all(self._asks(c) for c in self.channels if getattr(c, "heard_once", False))
+            self._next = time.monotonic() + self.every
+        return self._ok
+
+    def _asks(self, ch) -> bool:
+        import zenoh
+        try:
+            # DROP: a query stuck behind a dead link must not hold this loop (or the link) up
+            replies = ch.session.get(Keys(ch.prefix, patterns=True).recorder("*", "status"), timeout=self.timeout,
+                                     congestion_control=zenoh.CongestionControl.DROP)
+            return any(r.ok is not None for r in replies)
+        except Exception:  # the session is closing: nobody is going to hear it now
+            return True
+
+
 def run_loop(channels: list[DeviceChannel], rate_hz: float, stop: threading.Event | None = None,
-             linger: float = 1.0, on_tick=None, stats: dict | None = None, realtime=None) -> dict:
+             linger: float = 1.0, on_tick=None, stats: dict | None = None, realtime=None,
+             reconnect_wait: float = 30.0) -> dict:
     """Step every channel at ``rate_hz`` (absolute deadlines, so the average rate holds even when
     one tick is late) until all devices are done or ``stop`` is set; then keep serving history for
-    ``linger`` seconds. Returns the achieved rate and how many ticks ran late; ``stats`` (a dict)
+    ``linger`` seconds while a recorder answers, and up to ``reconnect_wait`` seconds more while
+    none does (the link to the router is down at the route's end: once zenoh reconnects, the
+    recorder fetches the tail from this history; a device that exited instead lost it, issue 23;
+    ``stats["waited_s"]`` says how long it waited). Returns the achieved rate and how many ticks ran late; ``stats`` (a dict)
     gets the same numbers even when an exception (Ctrl-C) ends the loop. ``realtime`` (a
     ``pathmod.realtime.RealtimeSettings``): pace the loop as a haptic loop (real-time priority,
     pinned, memory locked, no collector pauses, sleep then spin to each tick; ``stats["realtime"]``
@@ -321,31 +364,38 @@ def run_loop(channels: list[DeviceChannel], rate_hz: float, stop: threading.Even
         stats.update(ticks=ticks, seconds=elapsed, rate_hz=ticks / elapsed if elapsed > 0 else 0.0, late_ticks=late)
     for c in channels:
         c._heartbeat()  # reveals a lost tail while the history is still served
-    end = time.monotonic() + linger
-    while time.monotonic() < end and not stop.is_set():
+    t_end = time.monotonic()
+    served, give_up, last, reach = 0.0, t_end + linger + max(0.0, reconnect_wait), t_end, _Reach(channels)
+    while served < linger and time.monotonic() < give_up and not stop.is_set():
         time.sleep(0.02)
+        now = time.monotonic()
+        # only time a recorder can hear the device counts towards the linger: unheard, the tail waits here
+        if reach.heard(now):
+            served += now - last
+        last = time.monotonic()
         # and again each second: one put while the link was down is gone, and a recorder that hears
         # the device again only now (a partition healed after the route ended) must learn the tail
         for c in channels:
             if time.monotonic() - c._last_info > 1.0:
                 c._heartbeat()
+    stats["waited_s"] = max(0.0, time.monotonic() - t_end - served)
     return stats
 
 
 def teleop(session, device, device_id: str, prefix: str = DEFAULT_PREFIX, stop=None, linger: float = 1.0,
            history_seconds: float = 60.0, stats: dict | None = None, feedback: bool = True, realtime=None,
-           channel: type | None = None, warn=None) -> dict:
+           channel: type | None = None, warn=None, reconnect_wait: float = 30.0) -> dict:
     """Open ``device``, publish it until it is done (or ``stop``), close everything. Returns (and
     fills in ``stats``, also when interrupted) the loop's numbers, ``samples`` and ``published``,
     and ``warnings``: what :class:`RecorderWatch` told the operator (``warn``: how; default
     stderr). ``feedback``: run the collision feedback (the module docstring); ``realtime``: see
-    run_loop; ``channel``: the DeviceChannel class to publish with (a test's lossy one)."""
+    run_loop (and ``reconnect_wait``); ``channel``: the DeviceChannel class to publish with (a test's lossy one)."""
     stats = {} if stats is None else stats
     with device:
         ch = (channel or DeviceChannel)(session, device, device_id, prefix, history_seconds, feedback)
         watch = RecorderWatch(session, ch, warn).start()
         try:
-            run_loop([ch], device.rate_hz, stop, linger, stats=stats, realtime=realtime)
+            run_loop([ch], device.rate_hz, stop, linger, stats=stats, realtime=realtime, reconnect_wait=reconnect_wait)
         finally:
             watch.close()
             ch.close()

@@ -34,6 +34,17 @@ ZENOH_DEFAULT_MAX_MESSAGE = 1 << 30
 #: repaired) of the repair protocol's largest (services.net.protocol.Limits.max_bytes, 16 MiB), plus
 #: a megabyte of headers and metadata; anything larger is refused by the transport
 MAX_MESSAGE_BYTES = 2 * 16 * 1024 * 1024 + 1024 * 1024
+#: zenoh closes a link when a BLOCK put has waited this long for room in a full transmission
+#: queue (microseconds; its default is 5 s). On a device that is also how long its 1 kHz loop
+#: stands still: cut off from the router by a blackhole, the device's 5 s put froze the loop and
+#: closed the link 5.7 s in; zenoh reconnects only once the close is done, and closing a TCP link
+#: with unsent bytes takes the flush (2.5 s) and SO_LINGER (10 s, fixed in the wheel), so after a
+#: 10 s partition the device was back up to 8 s late, past the recorder's resume_timeout (issue 23:
+#: the flaky netns test). At 1 s the loop stands still 1 s, the close starts ~1.6 s in and is over
+#: by ~14 s in at worst (0.23-0.26 s after the heal in 5 of 5 runs, against 0.44-0.48 s).
+DEVICE_BLOCK_CLOSE_US = 1_000_000
+BLOCK_CLOSE_KEY = "transport/link/tx/queue/congestion_control/block/wait_before_close"
+ZENOH_DEFAULT_BLOCK_CLOSE_US = 5_000_000
 # config entries that name files
 FILE_KEYS = ("transport/auth/usrpwd/dictionary_file", *(f"transport/link/tls/{k}" for k in (
     "root_ca_certificate", "listen_private_key", "listen_certificate", "connect_private_key", "connect_certificate")))
@@ -172,6 +183,14 @@ def config_identity(conf) -> tuple[str, str] | None:
     if isinstance(m, dict) and isinstance(m.get("role"), str) and isinstance(m.get("name"), str):
         return m["role"], m["name"]
     return None
+
+
+def device_config(conf):
+    """``conf`` for a device's session (``pathmod teleop``): ``DEVICE_BLOCK_CLOSE_US`` where the
+    config keeps zenoh's default; returns ``conf``."""
+    if _get(conf, BLOCK_CLOSE_KEY) == ZENOH_DEFAULT_BLOCK_CLOSE_US:
+        conf.insert_json5(BLOCK_CLOSE_KEY, json.dumps(DEVICE_BLOCK_CLOSE_US))
+    return conf
 
 
 def config_from_args(args: argparse.Namespace, default_mode: str | None = "client", default_connect=(),
