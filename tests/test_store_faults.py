@@ -176,6 +176,32 @@ def test_a_disk_that_fills_at_an_episodes_end_loses_nothing(small_disk):
         assert rec.counters["internal_errors"] == 0, list(rec.errors)
 
 
+def test_a_device_says_when_its_recorders_disk_is_full(small_disk):
+    """The device's watch reads each recorder's status and tells the operator when the store is
+    full and when it is writable again (its status query named the recorder id ``*`` with the
+    id rule, which refuses wildcards: the error was swallowed and nothing was ever said)."""
+    import threading
+
+    from recorder.devices import make_device
+    from recorder.teleop import teleop
+    disk, fill, free = small_disk
+    said: list = []
+    with recorder_net(os.path.join(disk, "store"), live_repair=False) as net:
+        rec = net["rec"]
+        t = threading.Thread(target=teleop, args=(net["dev"], make_device("scripted", load_scene("walls"), seed=1,
+                                                                           duration=6.0), "watch-full"),
+                             kwargs=dict(linger=0.5, feedback=False, warn=said.append), daemon=True)
+        t.start()
+        wait_for(lambda: rec.counters["stored"] >= 200)
+        fill()
+        wait_for(lambda: any("disk full" in m for m in said), 20)
+        free()
+        wait_for(lambda: any("store writable again" in m for m in said), 20)
+        t.join(30)
+        (ep,) = wait_for(lambda: [e for e in done_of(rec, "watch-full") if e.get("status") == "complete"], 30)
+        assert ep["lost"] == 0, ep
+
+
 def test_beyond_the_memory_bound_a_full_disk_loses_samples_and_says_so(small_disk):
     """With only ~40 samples' worth of memory for a full disk, the rest are lost and counted as
     lost, in the summary and as GAP records, never reported as stored."""

@@ -266,7 +266,7 @@ class RecorderWatch:
     def _check_store(self, said: dict) -> dict:
         """Each recorder's store state from its status (``store.state``); said when it changes."""
         try:
-            replies = list(self.session.get(Keys(self.ch.prefix).recorder("*", "status"), timeout=1.0))
+            replies = list(self.session.get(Keys(self.ch.prefix, patterns=True).recorder("*", "status"), timeout=1.0))
         except Exception:
             return said
         now = dict(said)
