@@ -168,3 +168,20 @@ def test_noisy_path_without_noise_is_the_densified_shipped_path(problem):
     q = noisy_path(s, 3)
     np.testing.assert_allclose(np.linalg.norm(q.states[:, 3:], axis=1), 1.0)
     assert s.space.in_bounds_many(q.states).all()
+
+
+def test_bridge_tries_no_contact_corrected_hints_on_triangle_meshes(shared_dir):
+    """FCL's contacts between two triangle meshes are per-triangle estimates
+    (``contacts_estimated``), so the bridge draws no shifted hints there by default
+    (``mesh_shift_fraction`` 0): the default repair of Easy is the one with ``shift_fraction``
+    0, and ``mesh_shift_fraction`` brings them back. Boxes (walls) keep exact contacts."""
+    from pathmod.repair import make_settings, repair
+    s = load_scene(os.path.join(shared_dir, "scenes", "ompl_app", "Easy.cfg"))
+    c = s.checker()
+    assert c.contacts_estimated and not load_scene("walls").checker("fcl").contacts_estimated
+    path = noisy_path(s, 0)
+    run = lambda **b: repair(s, path, make_settings(seed=0, params={"bridge": b}), c)  # noqa: E731
+    default, off, on = run(), run(shift_fraction=0.0), run(mesh_shift_fraction=0.3)
+    assert default.accepted and default.result.verdict.strict_valid
+    assert np.array_equal(default.path.states, off.path.states)
+    assert on.accepted and not np.array_equal(on.path.states, default.path.states)

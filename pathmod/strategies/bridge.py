@@ -66,6 +66,13 @@ class BridgeParams:
     # shifted joint path is rarely a fix (docs/strategies.md has the numbers)
     joint_uniform_fraction: float = param(1.0, 0, 1)
     joint_shift_fraction: float = param(0.0, 0, 1)
+    # a free body whose checker's contacts are estimates (``Checker.contacts_estimated``: FCL
+    # between triangle meshes, the OMPL.app problems): no shifted hints by default. Their
+    # contact corrections took 80% of the bridge's time on alpha-1.5 and spirelli (FCL's
+    # per-triangle steps for one chain ranged 0.03-41 units), and without corrections a shifted
+    # hint was rarely valid; seeds 0-9 with 0 against 0.3: alpha-1.5 7.7k-53k checks per repair
+    # against 9.7k-1.27M, spirelli 6 of 10 accepted against 5, Easy and cubicles 7% fewer
+    mesh_shift_fraction: float = param(0.0, 0, 1)
     # ... and those uniform samples are drawn in the box spanned by the anchors and the hint,
     # widened by this fraction of each joint's range, its margin doubling every
     # ``joint_box_doubling`` samples until it is the whole bounds (1: the bounds at once): the
@@ -103,7 +110,8 @@ class _Planner:
         self.motions = motions
         joints = self.space.kind != "se3"
         self.uniform = p.joint_uniform_fraction if joints else p.uniform_fraction
-        self.shift = p.joint_shift_fraction if joints else p.shift_fraction
+        self.shift = p.joint_shift_fraction if joints else (
+            p.mesh_shift_fraction if getattr(self.checker, "contacts_estimated", False) else p.shift_fraction)
         self.rrt = RRTConnect(self.checker, p.range_fraction * self.space.extent, deadline, motions)
         self.spent = 0.0  # seconds this planner has run (``Bridge.modify`` resumes it)
         self.extend, self.connect = self.rrt.extend, self.rrt.connect

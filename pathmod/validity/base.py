@@ -66,6 +66,10 @@ class Checker:
     #: ``mj_collision`` on ``model`` makes exactly the contacts that make a state invalid (the
     #: retractor then reads MuJoCo's contact arrays directly instead of calling ``contacts``)
     contacts_from_model = False
+    #: ``contacts`` gives estimates, not the penetration (FCL between two triangle meshes: a
+    #: per-triangle depth and normal), so a step along them need not free a state (the bridge
+    #: then tries no contact-corrected hints, ``BridgeParams.mesh_shift_fraction``)
+    contacts_estimated = False
     #: the C loop behind this checker (``validity.cloop.CLoop`` over ``model``), for callers that
     #: run their own C routines on the same model (the retractor's steps); None when there is none
     c_loop = None

@@ -117,6 +117,9 @@ class FclChecker(Checker):
             obj = fcl.CollisionObject(fcl.Box(2 * half, 2 * half, 2 * half))
             self._place(obj, self.data.geom_xpos[w] - half * R[:, 2], self.data.geom_xmat[w])
             self._distance_objects[w] = obj
+        mesh = lambda g: m.geom_type[g] == G.mjGEOM_MESH  # noqa: E731
+        # FCL's contact between two BVHs is a per-triangle estimate (``contacts``)
+        self.contacts_estimated = any(mesh(a) and mesh(w) for a, w in pairs)
         for a in agent:
             partners = tuple(sorted(w for aa, w in pairs if aa == a))
             self.partners[a] = partners
