@@ -233,7 +233,7 @@ def cmd_export_dir(args) -> int:
             from .export_lerobot import export_lerobot
             f = export_lerobot(dirs, out, fps=args.fps)
         else:
-            f = export_episode(os.path.join(dirs[0], "episode.rec"), out, fmt)
+            f = export_episode(os.path.join(dirs[0], "episode.rec"), out, fmt, link=args.link)
     except (ValueError, RuntimeError, TrajectoryError, OSError) as e:
         raise CliError(str(e)) from None
     print(f"wrote {f}")
@@ -355,6 +355,8 @@ def register(sub, serve_sub) -> None:
                    help="export: mcap (JSON, Foxglove), mcap-ros2 (ROS 2 messages, ros2 bag), npy, lerobot (a LeRobot v3 dataset; EPISODE_DIR only)")
     p.add_argument("-o", "--output", help="export with EPISODE_DIR: the file (mcap, npy) or new folder (lerobot) to write")
     p.add_argument("--fps", type=int, default=100, help="--format lerobot: frames per second (default 100)")
+    p.add_argument("--link", metavar="BODY", help="--format mcap: the body whose world poses a jointed agent's path "
+                   "tracks show (default: the end of its chain, e.g. Jaco's b_6)")
     p.add_argument("--id", default="main", help="recorder id")
     _zargs(p)
     p.set_defaults(fn=cmd_recorder)

@@ -7,8 +7,12 @@ MCAP topics, all JSON-encoded with JSON Schemas:
 - ``/pathmod/<device>/sample``: ``pathmod.Sample`` (seq, monotonic and wall ns, configuration,
   buttons), the exact recorded data;
 - ``/pathmod/<device>/events``: ``pathmod.Event`` (start, stop, mark, ..., gaps, recoveries);
-- ``/pathmod/<device>/path/{raw,proxy,repaired}`` (SE(3)): ``foxglove.PosesInFrame``, each path
-  in one message, so Foxglove's 3D panel draws it as one polyline.
+- ``/pathmod/<device>/path/{raw,proxy,repaired}``: ``foxglove.PosesInFrame``, each path in one
+  message, so Foxglove's 3D panel draws it as one polyline: SE(3), the agent's poses; a jointed
+  agent, the world poses of its end link (``pathmod.links``: MuJoCo forward kinematics of the
+  scene the episode names; ``link`` picks another body; the channel's metadata says which),
+  which ``/pathmod/<device>/pose`` then shows moving. A scene that does not load here leaves
+  them out, said on stderr.
 
 ``mcap-ros2`` (recorder/export_ros2.py) writes ROS 2 messages instead, as ``ros2 bag`` reads them.
 
@@ -21,6 +25,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 
 import numpy as np
 
@@ -58,7 +63,26 @@ def _repaired_states(d: str):
     return None
 
 
-def export_mcap(episode_file: str, out: str) -> str:
+def _link_poses(header: dict, tracks: list, link: str | None):
+    """(link name, {kind: N x 7 poses}) of a jointed agent's ``link`` along each track, or
+    (None, {}) with the reason on stderr when the episode's scene does not load here."""
+    from pathmod.links import LinkError, end_link, link_poses
+    from pathmod.scenes import load_scene
+    ref = (header.get("info") or {}).get("scene")
+    try:
+        scene = load_scene(ref)
+        name = link or end_link(scene)
+        return name, {kind: link_poses(scene, states, name) for kind, states in tracks}
+    except LinkError:
+        raise
+    except Exception as e:  # a scene of another machine, a robot package not installed here
+        print(f"mcap export: no link poses (scene {ref!r} does not load here: {e})", file=sys.stderr)
+        return None, {}
+
+
+def export_mcap(episode_file: str, out: str, link: str | None = None) -> str:
+    """The episode as MCAP (module docstring); ``link``: the body whose poses a jointed agent's
+    path tracks show (default: the end of its chain)."""
     try:
         from mcap.writer import Writer
     except ImportError:
@@ -68,6 +92,14 @@ def export_mcap(episode_file: str, out: str) -> str:
     dev = header.get("device", "device")
     space_kind = ((header.get("info") or {}).get("space") or {}).get("type")
     t0 = int(ep["t_wall"][0]) if len(ep["t_wall"]) else int(header.get("created_wall_ns", 0))
+    tracks = [("raw", ep["states"])] + ([("proxy", ep["proxy"])] if ep.get("proxy") is not None else [])
+    rep = _repaired_states(os.path.dirname(os.path.abspath(episode_file)))
+    if rep is not None:
+        tracks.append(("repaired", rep))
+    if space_kind == "se3" and link is None:
+        link_name, poses = None, dict(tracks)
+    else:
+        link_name, poses = _link_poses(header, tracks, link)
     with open(out + ".tmp", "wb") as f:
         w = Writer(f)
         w.start(profile="", library="pathmod-recorder")
@@ -78,28 +110,24 @@ def export_mcap(episode_file: str, out: str) -> str:
                                   schema_id=reg("pathmod.Sample", SAMPLE_SCHEMA))
         ch_e = w.register_channel(topic=f"/pathmod/{dev}/events", message_encoding="json",
                                   schema_id=reg("pathmod.Event", EVENT_SCHEMA))
-        for seq, tm, tw, q in zip(ep["seqs"], ep["t_mono"], ep["t_wall"], ep["states"]):
+        raw_poses = poses.get("raw")
+        for i, (seq, tm, tw, q) in enumerate(zip(ep["seqs"], ep["t_mono"], ep["t_wall"], ep["states"])):
             tw = int(tw)
             w.add_message(ch_s, log_time=tw, publish_time=tw, sequence=int(seq) & 0xFFFFFFFF, data=json.dumps(
                 {"seq": int(seq), "t_mono_ns": int(tm), "t_wall_ns": tw, "q": [float(v) for v in q]}).encode())
-            if space_kind == "se3":
+            if raw_poses is not None:
                 pose = {"timestamp": {"sec": tw // 10**9, "nsec": tw % 10**9}, "frame_id": "world",
-                        "pose": {"position": dict(zip("xyz", map(float, q[:3]))),
-                                 "orientation": {"w": float(q[3]), "x": float(q[4]), "y": float(q[5]), "z": float(q[6])}}}
+                        "pose": _pose(raw_poses[i])}
                 w.add_message(ch_pose, log_time=tw, publish_time=tw, sequence=int(seq) & 0xFFFFFFFF, data=json.dumps(pose).encode())
-        if space_kind == "se3":  # each path as one polyline: foxglove.PosesInFrame, one message a track
-            ch_paths = {}
-            tracks = [("raw", ep["states"])] + ([("proxy", ep["proxy"])] if ep.get("proxy") is not None else [])
-            rep = _repaired_states(os.path.dirname(os.path.abspath(episode_file)))
-            if rep is not None:
-                tracks.append(("repaired", rep))
+        if poses:  # each path as one polyline: foxglove.PosesInFrame, one message a track
             schema = reg("foxglove.PosesInFrame", POSES_SCHEMA)
-            for kind, states in tracks:
-                ch_paths[kind] = w.register_channel(topic=f"/pathmod/{dev}/path/{kind}", message_encoding="json",
-                                                    schema_id=schema)
-                w.add_message(ch_paths[kind], log_time=t0, publish_time=t0, data=json.dumps(
+            meta = {"link": link_name} if link_name else {}
+            for kind, _ in tracks:
+                ch = w.register_channel(topic=f"/pathmod/{dev}/path/{kind}", message_encoding="json",
+                                        schema_id=schema, metadata=meta)
+                w.add_message(ch, log_time=t0, publish_time=t0, data=json.dumps(
                     {"timestamp": {"sec": t0 // 10**9, "nsec": t0 % 10**9}, "frame_id": "world",
-                     "poses": [_pose(q) for q in states]}).encode())
+                     "poses": [_pose(q) for q in poses[kind]]}).encode())
         seq_time = dict(zip(map(int, ep["seqs"]), map(int, ep["t_wall"])))
         extra = [{"event": "gap", "seq": g["from"], "label": f"lost {g['from']}..{g['to']}"} for g in ep["gaps"]]
         extra += [{"event": "recovery", "seq": r.get("last_seq") or 0, "label": f"recovered after a crash, {r.get('dropped_bytes', 0)} torn bytes dropped"}
@@ -129,7 +157,11 @@ def export_mcap_ros2(episode_file: str, out: str) -> str:
 EXPORTERS = {"mcap": export_mcap, "mcap-ros2": export_mcap_ros2, "npy": export_npy}
 
 
-def export_episode(episode_file: str, out: str, fmt: str = "mcap") -> str:
+def export_episode(episode_file: str, out: str, fmt: str = "mcap", link: str | None = None) -> str:
     if fmt not in EXPORTERS:
         raise ValueError(f"unknown export format {fmt!r} ({', '.join(EXPORTERS)})")
+    if link is not None:
+        if fmt != "mcap":
+            raise ValueError(f"--link is for --format mcap (its path tracks), not {fmt}")
+        return export_mcap(episode_file, out, link=link)
     return EXPORTERS[fmt](episode_file, out)

@@ -24,12 +24,16 @@ from test_trajectory import check_independently
 
 @pytest.fixture(scope="module")
 def episodes(tmp_path_factory):
-    """A walls (SE(3)) and an arm_shelf (joints) scripted episode, recorded and repaired."""
+    """A walls (SE(3)), an arm_shelf and a Jaco (dm_control's arm: joints) scripted episode,
+    recorded and repaired."""
     store = str(tmp_path_factory.mktemp("store"))
     out = {}
     with recorder_net(store, repair_service=True, recovery_delay=0.01) as net:
-        for name, dev in (("walls", "timed-walls"), ("arm_shelf", "timed.arm-1")):
-            teleop(net["dev"], make_device("scripted", load_scene(name), seed=1, duration=3.0), dev, linger=0.3)
+        for name, dev in (("walls", "timed-walls"), ("arm_shelf", "timed.arm-1"), ("jaco_shelf", "timed-jaco")):
+            # Jaco without collision feedback: the live feedback step stalls on it (reported); the
+            # repair and the timed repair are what these tests read
+            teleop(net["dev"], make_device("scripted", load_scene(name), seed=1, duration=3.0), dev, linger=0.3,
+                   feedback=name != "jaco_shelf")
 
             def done(dev=dev):
                 eps = [e for e in net["rec"].done.values() if e.get("device") == dev]
@@ -215,3 +219,66 @@ def test_foxglove_export_has_each_path_as_one_polyline(episodes, tmp_path):
     assert set(paths) == {f"/pathmod/timed-walls/path/{k}" for k in ("raw", "proxy", "repaired")}
     r = run_cli("recorder", "export", str(tmp_path), "--format", "mcap-ros2", "-o", tmp_path / "x.mcap")
     assert r.returncode == 2 and "not an episode folder" in r.stderr
+
+
+def test_foxglove_export_draws_a_jointed_arm_by_its_end_link(episodes, tmp_path):
+    """A jointed agent (dm_control's Jaco): the raw and repaired paths as PosesInFrame
+    polylines of its end link's world pose, and that pose per sample, equal to MuJoCo's forward
+    kinematics computed here; ``--link`` picks another body; an unknown one is a clear error."""
+    import mujoco
+    from mcap.reader import make_reader
+    from pathmod.path import load_path
+    d = episodes["jaco_shelf"]
+    scene = load_scene("jaco_shelf")
+    m = scene.model
+    data = mujoco.MjData(m)
+
+    def fk(q, body):
+        data.qpos[:] = scene.full_qpos(q)
+        mujoco.mj_kinematics(m, data)
+        return np.array(data.xpos[m.body(body).id]), np.array(data.xquat[m.body(body).id])
+
+    def read(f):
+        paths, poses, meta = {}, [], {}
+        with open(f, "rb") as fh:
+            for schema, channel, msg in make_reader(fh).iter_messages():
+                if schema.name == "foxglove.PosesInFrame":
+                    paths[channel.topic] = json.loads(msg.data)
+                    meta[channel.topic] = dict(channel.metadata)
+                elif schema.name == "foxglove.PoseInFrame":
+                    poses.append(json.loads(msg.data)["pose"])
+        return paths, poses, meta
+
+    def same(pose, body, q):
+        p, quat = fk(q, body)
+        got_q = np.array([pose["orientation"][k] for k in "wxyz"])
+        return np.allclose([pose["position"][k] for k in "xyz"], p, atol=1e-9) and \
+            np.isclose(abs(got_q @ quat), 1.0, atol=1e-9)
+
+    out = tmp_path / "jaco.mcap"
+    r = run_cli("recorder", "export", d, "--format", "mcap", "-o", out)
+    assert r.returncode == 0, r.stderr
+    paths, poses, meta = read(out)
+    ep = load_episode(os.path.join(d, "episode.rec"))
+    rep = load_path(os.path.join(d, "repaired.msgpack"), scene.space).states
+    topic = "/pathmod/timed-jaco/path/{}".format
+    # (no proxy track: recorded without feedback)
+    assert set(paths) == {topic(k) for k in ("raw", "repaired")} and ep.get("proxy") is None
+    assert all(v == {"link": "jaco/b_6"} for v in meta.values())
+    raw, repaired = paths[topic("raw")]["poses"], paths[topic("repaired")]["poses"]
+    assert len(raw) == len(ep["states"]) == len(poses) and len(repaired) == len(rep)
+    for i in range(0, len(raw), 97):
+        assert same(raw[i], "jaco/b_6", ep["states"][i]) and same(poses[i], "jaco/b_6", ep["states"][i])
+    assert all(same(p, "jaco/b_6", q) for p, q in zip(repaired, rep))
+    # the hand moves: the polyline is not a point
+    xyz = np.array([[p["position"][k] for k in "xyz"] for p in raw])
+    assert np.ptp(xyz, axis=0).max() > 0.05
+    r = run_cli("recorder", "export", d, "--format", "mcap", "-o", tmp_path / "b3.mcap", "--link", "jaco/b_3")
+    assert r.returncode == 0, r.stderr
+    paths, _, meta = read(tmp_path / "b3.mcap")
+    assert meta[topic("repaired")] == {"link": "jaco/b_3"}
+    assert all(same(p, "jaco/b_3", q) for p, q in zip(paths[topic("repaired")]["poses"], rep))
+    r = run_cli("recorder", "export", d, "--format", "mcap", "-o", tmp_path / "x.mcap", "--link", "jaco/nose")
+    assert r.returncode == 2 and "no body named 'jaco/nose'" in r.stderr and not (tmp_path / "x.mcap").exists()
+    r = run_cli("recorder", "export", d, "--format", "npy", "-o", tmp_path / "x.npy", "--link", "jaco/b_3")
+    assert r.returncode == 2 and "--link is for --format mcap" in r.stderr
