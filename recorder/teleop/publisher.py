@@ -291,31 +291,20 @@ class RecorderWatch:
         return now
 
 
-class _Reach:
-    """Whether a recorder can hear the channels now: one answers a status query through their
-    session (asked at most every ``every`` s). Zenoh's matching status is no help here: while a
-    link cut off by a blackhole is being closed (up to ~12 s) the publisher still reports its
-    subscriber. Channels that never saw a recorder's token have nobody to wait for."""
-
-    def __init__(self, channels, every: float = 0.5, timeout: float = 0.5):
-        self.channels, self.every, self.timeout = channels, every, timeout
-        self._next, self._ok = 0.0, True
-
-    def heard(self, now: float) -> bool:
-        if now >= self._next:
-            self._ok = all(self._asks(c) for c in self.channels if getattr(c, "heard_once", False))
-            self._next = time.monotonic() + self.every
-        return self._ok
-
-    def _asks(self, ch) -> bool:
-        import zenoh
-        try:
-            # DROP: a query stuck behind a dead link must not hold this loop (or the link) up
-            replies = ch.session.get(Keys(ch.prefix, patterns=True).recorder("*", "status"), timeout=self.timeout,
-                                     congestion_control=zenoh.CongestionControl.DROP)
-            return any(r.ok is not None for r in replies)
+def _answered(channels, timeout: float = 0.5) -> bool:
+    """A recorder answers a status query through each channel's session (zenoh's matching status
+    is no help: while a link cut off by a blackhole is being closed, up to ~12 s, the publisher
+    still reports its subscriber). Channels that never saw a recorder's token have nobody to wait for."""
+    import zenoh
+    for c in channels:
+        try:  # DROP: a query stuck behind a dead link must not hold this loop (or the link) up
+            if getattr(c, "heard_once", False) and not any(r.ok is not None for r in c.session.get(
+                    Keys(c.prefix, patterns=True).recorder("*", "status"), timeout=timeout,
+                    congestion_control=zenoh.CongestionControl.DROP)):
+                return False
         except Exception:  # the session is closing: nobody is going to hear it now
-            return True
+            pass
+    return True
 
 
 def run_loop(channels: list[DeviceChannel], rate_hz: float, stop: threading.Event | None = None,
@@ -365,13 +354,13 @@ def run_loop(channels: list[DeviceChannel], rate_hz: float, stop: threading.Even
     for c in channels:
         c._heartbeat()  # reveals a lost tail while the history is still served
     t_end = time.monotonic()
-    served, give_up, last, reach = 0.0, t_end + linger + max(0.0, reconnect_wait), t_end, _Reach(channels)
+    served, give_up, last, heard, ask = 0.0, t_end + linger + max(0.0, reconnect_wait), t_end, True, 0.0
     while served < linger and time.monotonic() < give_up and not stop.is_set():
         time.sleep(0.02)
         now = time.monotonic()
-        # only time a recorder can hear the device counts towards the linger: unheard, the tail waits here
-        if reach.heard(now):
-            served += now - last
+        if now >= ask:  # only time a recorder can hear the device counts: unheard, the tail waits here
+            heard, ask = _answered(channels), time.monotonic() + 0.5
+        served += (now - last) if heard else 0.0
         last = time.monotonic()
         # and again each second: one put while the link was down is gone, and a recorder that hears
         # the device again only now (a partition healed after the route ended) must learn the tail
