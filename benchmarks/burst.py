@@ -86,7 +86,8 @@ def run(args) -> int:
     out = {"requests": n, "rounds": rounds, "cpus": os.cpu_count(), "load_before": os.getloadavg()[0],
            "policies": {k: [] for k in POLICIES}}
     with zenoh.open(loopback_config(port, listen=True)) as session:
-        svc = _Service(port, 1, "bench-burst", extra=("--queue", "8"))
+        # one client session stands for 200 clients: its identity may fill the whole queue
+        svc = _Service(port, 1, "bench-burst", extra=("--queue", "8", "--identity-queue", "8"))
         try:
             with RepairClient(session) as c:
                 svc.wait(c)

@@ -14,7 +14,9 @@ The roles:
   ``NAME.<anything>``), declares their liveliness tokens and answers their info and history
   queries; starts, stops, pauses, marks and discards only its own devices' episodes and reads and
   exports only its own episodes (control keys carry the op and the target, and the recorder
-  checks the payload names the same); lists episodes; requests repairs and reads service status.
+  checks the payload names the same); lists episodes; requests repairs (on
+  ``repair/<service>/NAME``, its own name: the service queues fairly per name) and reads service
+  status.
 - **repair**: alone answers ``pathmod/repair`` (and its own per-service key and status) and
   declares ``alive/repair/*`` tokens; receives recorded paths and alone publishes ``repaired/``.
 - **recorder**: alone receives device samples, queries device history, answers control and
@@ -94,10 +96,13 @@ def role_grants(role: str, name: str = "", prefix: str = "pathmod") -> list[Gran
     """What ``role`` may do (``name``: the operator's name)."""
     k, w, p = Keys(prefix), Keys(prefix, patterns=True), prefix
     repair_keys = (k.repair, f"{k.repair}/*")
+    # a request that names its sender, <prefix>/repair/<service>/<identity>: the service queues
+    # fairly per identity, and an operator may name only itself
+    named = f"{k.repair}/*/*"
     if role == "router":
         return []  # the router's own session is not filtered; its links to others carry no grants
     if role == "repair":
-        return [*learn(p), *serve(*repair_keys, k.status_all()), *token(k.alive_all()),
+        return [*learn(p), *serve(*repair_keys, named, k.status_all()), *token(k.alive_all()),
                 *subscribe(k.paths_all), *publish(k.repaired_all)]
     if role == "recorder":
         dev = k.teleop_all
@@ -114,7 +119,7 @@ def role_grants(role: str, name: str = "", prefix: str = "pathmod") -> list[Gran
                 *serve(dev("info"), dev("history")),
                 *ask(*control, w.control("*", "list"), w.recorder("*", "status")),
                 *watch(k.alive_all("recorder")),
-                *ask(*repair_keys, k.status_all()), *watch(k.alive_all())]
+                *ask(*repair_keys, w.repair_by("*", name), k.status_all()), *watch(k.alive_all())]
     if role == "viewer":
         read = [w.control("*", "list"), w.control("*", "get", "*"), w.recorder("*", "status"),
                 k.teleop_all("info"), k.teleop_all("history"), k.status_all()]

@@ -7,6 +7,11 @@ away is told to come back after about the time n queued repairs take on the serv
 (``retry_after``, seconds): the turned-away requests return roughly one per freed slot, in the
 order they first arrived. A request that comes back keeps its place in line; one that was
 admitted, or has not come back within ``expiry`` seconds, leaves it.
+
+The queue itself, :class:`FairQueue`: admitted requests per identity (the client's name in its
+request key), taken fairly, with a bound per identity on requests waiting and on seconds of
+repair budget in flight (issue 23: 16 maximum-budget requests from one client held a one-worker
+service for ~32 minutes).
 """
 
 from __future__ import annotations
@@ -65,3 +70,92 @@ class WaitLine:
     def __len__(self) -> int:
         with self._lock:
             return len(self._line)
+
+
+class QueueFull(Exception):
+    """The whole queue is full (the service answers ``busy``)."""
+
+
+class OverQuota(Exception):
+    """One identity has as much queued, or as many budget-seconds in flight, as it may."""
+
+
+class FairQueue:
+    """Admitted jobs, queued per identity and taken fairly: ``get`` serves, of the identities with
+    a job waiting, the one served longest ago (never served first, then the oldest job), so one
+    identity's flood waits behind its own jobs, not in front of everyone's. Bounds: ``limit``
+    jobs queued in all (beyond: ``QueueFull``); per identity ``per_identity`` queued and
+    ``budget_s`` seconds of repair budget in flight, queued or running, until ``done`` (beyond:
+    ``OverQuota``). ``exempt`` identities (the service's own recorded-path jobs) count only towards
+    ``limit``. Thread safe."""
+
+    def __init__(self, limit: int, per_identity: int, budget_s: float, exempt=()):
+        self.limit, self.per_identity, self.budget_s = limit, per_identity, budget_s
+        self.exempt = frozenset(exempt)
+        self._q: dict[str, deque] = {}
+        self._in_flight: dict[str, float] = {}  # identity -> budget seconds queued or running
+        self._served: dict[str, int] = {}  # identity -> the turn it was last served at
+        self._turn = self._seq = self._n = 0
+        self._cv = threading.Condition()
+
+    def put(self, identity: str, job, budget: float) -> None:
+        with self._cv:
+            if self._n >= self.limit:
+                raise QueueFull(f"{self._n} requests queued")
+            if identity not in self.exempt:
+                queued, held = len(self._q.get(identity, ())), self._in_flight.get(identity, 0.0)
+                if queued >= self.per_identity:
+                    raise OverQuota(f"{identity!r} has {queued} requests queued here (at most {self.per_identity})")
+                if held + budget > self.budget_s:
+                    raise OverQuota(f"{identity!r} has {held:g} s of repair budget in flight here; {budget:g} s more "
+                                    f"would pass its {self.budget_s:g} s")
+            self._seq += 1
+            self._q.setdefault(identity, deque()).append((self._seq, job, budget))
+            self._in_flight[identity] = self._in_flight.get(identity, 0.0) + budget
+            self._n += 1
+            self._cv.notify()
+
+    def get(self, timeout: float):
+        """``(identity, job, budget)``, fairly; ``queue.Empty`` after ``timeout`` s with none."""
+        import queue
+        with self._cv:
+            if not self._n and not self._cv.wait_for(lambda: self._n > 0, timeout):
+                raise queue.Empty
+            who = min(self._q, key=lambda i: (self._served.get(i, -1), self._q[i][0][0]))
+            dq = self._q[who]
+            _, job, budget = dq.popleft()
+            if not dq:
+                del self._q[who]
+            self._n -= 1
+            self._turn += 1
+            self._served[who] = self._turn
+            if len(self._served) > 4 * self.limit + 64:  # forget identities long gone (bounded memory)
+                for i in sorted(self._served, key=self._served.get)[:len(self._served) // 2]:
+                    if i not in self._q:
+                        del self._served[i]
+            return who, job, budget
+
+    def done(self, identity: str, budget: float) -> None:
+        """A job taken by ``get`` (or drained) has finished: its budget leaves the identity's share."""
+        with self._cv:
+            left = self._in_flight.get(identity, 0.0) - budget
+            if left > 1e-9:
+                self._in_flight[identity] = left
+            else:
+                self._in_flight.pop(identity, None)
+
+    def drain(self) -> list:
+        """Every queued ``(identity, job, budget)``, removed (shutdown)."""
+        with self._cv:
+            out = [(who, job, b) for who, dq in self._q.items() for _, job, b in dq]
+            self._q.clear()
+            self._n = 0
+            return out
+
+    def qsize(self) -> int:
+        with self._cv:
+            return self._n
+
+    def in_flight(self, identity: str) -> float:
+        with self._cv:
+            return self._in_flight.get(identity, 0.0)

@@ -55,6 +55,7 @@ def cmd_serve_repair(args) -> int:
             auto_methods=tuple(args.auto_method) or None, auto_seed=args.auto_seed,
             auto_time_budget=args.auto_time_budget, auto_query=args.auto_query, drain_timeout=args.drain_timeout,
             worker_threads=args.worker_threads, worker_memory_mb=args.worker_memory,
+            identity_queue=args.identity_queue, identity_budget=args.identity_budget,
             zenoh=_zenoh_conf(args, default_connect=(DEFAULT_ROUTER,)))
     except (ValueError, ImportError) as e:
         raise CliError(str(e)) from None
@@ -104,6 +105,12 @@ def _add_serve_repair(serve_sub) -> None:
                    help="megabytes a worker may grow past its start (RLIMIT_AS); a request needing more fails "
                         "with 'resource' (0: no limit)")
     p.add_argument("--drain-timeout", type=float, default=d["drain_timeout"], help="seconds running work may finish on shutdown")
+    p.add_argument("--identity-queue", type=int, default=d["identity_queue"], metavar="N",
+                   help="requests one identity (an operator; in open mode a client session) may have waiting; "
+                        "beyond it the reply is 'over_quota'")
+    p.add_argument("--identity-budget", type=float, default=d["identity_budget"], metavar="SECONDS",
+                   help="seconds of repair budget one identity may have queued or running at once (at least "
+                        "--max-time-budget); beyond it the reply is 'over_quota'")
     add_zenoh_args(p)
     p.set_defaults(fn=cmd_serve_repair)
 
@@ -162,10 +169,13 @@ def cmd_request(args) -> int:
     except ValueError as e:
         raise CliError(str(e)) from None
     conf = _zenoh_conf(args, default_connect=(DEFAULT_ROUTER,))
+    from .net.zenoh_config import config_identity
+    ident = config_identity(conf)  # under `pathmod secure`: the name the router's ACL lets it send as
     t0 = time.perf_counter()
     with _open(conf) as session:
         try:
-            with RepairClient(session, args.prefix, discovery_timeout=args.discovery_timeout) as client:
+            with RepairClient(session, args.prefix, discovery_timeout=args.discovery_timeout,
+                              identity=ident[1] if ident else None) as client:
                 reply = client.submit(req, timeout=args.timeout)
         except NoServiceError as e:
             raise CliError(str(e)) from None

@@ -5,12 +5,15 @@ client asks for them once (``liveliness().get``, bounded by ``discovery_timeout`
 the set current with a liveliness subscriber, so choosing a service costs nothing per request.
 
 Spreading: each request goes to the live service this client has the fewest requests
-outstanding on (ties in turn), addressed at ``<prefix>/repair/<id>``.
+outstanding on (ties in turn), addressed at ``<prefix>/repair/<id>/<identity>``: the service
+queues requests fairly per identity (``identity``: under a ``pathmod secure`` config the
+operator's name, which the router's ACL requires; else this session's zenoh id).
 
 Failure: a service that vanishes mid-request (its session closes or its process dies) ends the
 zenoh query with no reply; the client then sends the same request, with the same request id, to
 another live service, until one answers or the caller's deadline passes. ``busy`` and
-``shutting_down`` replies are retried the same way, and so is ``unknown_scene`` (services may
+``shutting_down`` replies are retried the same way (and ``over_quota``: this identity's share of the
+service is taken by its own requests), and so is ``unknown_scene`` (services may
 serve different scene directories) until every live service has said it. Once every service is
 busy or gone the client waits before the next round: as long as the busy reply's
 ``retry_after`` hint says (the request's turn in the service's line, services/admission.py),
@@ -31,7 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .net.keys import DEFAULT_PREFIX, Keys
+from .net.keys import DEFAULT_PREFIX, Keys, check_id
 from .net.protocol import (DEFAULT_LIMITS, RETRYABLE, ErrorReply, PathMessage, ProtocolError, RepairReply, RepairRequest,
                        StatusReply, decode, encode)
 
@@ -155,8 +158,9 @@ class RepairClient:
     """
 
     def __init__(self, session, prefix: str = DEFAULT_PREFIX, discovery_timeout: float = 1.0,
-                 limits=DEFAULT_LIMITS, retry: RetryPolicy = RetryPolicy()):
+                 limits=DEFAULT_LIMITS, retry: RetryPolicy = RetryPolicy(), identity: str | None = None):
         self.session, self.keys, self.limits = session, Keys(prefix), limits
+        self.identity = check_id(identity, "identity") if identity is not None else str(session.info.zid())
         self.discovery_timeout = discovery_timeout
         self.retry = retry
         self._rng = random.Random(retry.seed)
@@ -248,12 +252,14 @@ class RepairClient:
         no_scene: dict[str, ErrorReply] = {}  # services that do not know the scene (for good)
         come_back: dict[str, float] = {}  # busy service -> when its hint says this request's turn comes
         tried: set[str] = set()
+        last: str | None = None  # the last refusal or silence, for the timeout's message
         sends = rounds = 0
         while True:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 raise RequestTimeout(f"no repair reply within {timeout:g} s (request {request.request_id}; "
-                                     f"tried {', '.join(sorted(tried)) or 'no service'})")
+                                     f"tried {', '.join(sorted(tried)) or 'no service'}"
+                                     + (f"; last: {last}" if last else "") + ")")
             sid = self._pick(avoid | set(no_scene))
             if sid is None:
                 if not tried:  # never found one: say so now rather than wait out the deadline
@@ -280,7 +286,7 @@ class RepairClient:
                 # target ALL: every queryable on the service's key gets it, so another session's
                 # queryable there (nearer, or declared first) cannot take the query from the real
                 # service, whose answer _answer picks out; zenoh's BEST_MATCHING sends it to one
-                replies = self.session.get(self.keys.repair_at(sid), payload=payload, timeout=remaining,
+                replies = self.session.get(self.keys.repair_by(sid, self.identity), payload=payload, timeout=remaining,
                                            target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE,
                                            congestion_control=zenoh.CongestionControl.BLOCK)
                 reply = self._answer(replies, sid, request.request_id)
@@ -291,8 +297,11 @@ class RepairClient:
                 avoid.add(sid)
                 continue
             if reply.ok is None:
-                raise RemoteError(ErrorReply("internal", f"zenoh error reply: {reply.err.payload.to_bytes()!r}",
-                                             request.request_id, sid))
+                err = reply.err.payload.to_bytes()
+                if err == b"Timeout":  # zenoh's own: the deadline passed with the service still at it
+                    last = f"{sid} accepted the request and had not answered when the time was up"
+                    continue
+                raise RemoteError(ErrorReply("internal", f"zenoh error reply: {err!r}", request.request_id, sid))
             try:
                 msg = decode(reply.ok.payload.to_bytes(), self.limits, expect=("repair_reply", "error"))
             except ProtocolError as e:
@@ -306,6 +315,7 @@ class RepairClient:
                 no_scene[sid] = msg
                 continue
             if msg.code in RETRYABLE:
+                last = f"{msg.code} from {sid}: {msg.message}"
                 avoid.add(sid)
                 if msg.retry_after is not None and self.retry.use_hints:
                     come_back[sid] = time.monotonic() + msg.retry_after * (1 + self._rng.random() * self.retry.hint_jitter)

@@ -7,7 +7,11 @@ the protocol are modules of their own.)
 Flow: a query on ``<prefix>/repair`` or ``<prefix>/repair/<service id>`` is decoded and fully
 validated in the zenoh callback (bad input gets its error reply at once), checked against the
 reply cache (a repeated request id gets the stored answer), then put on a bounded queue (full:
-an immediate ``busy`` reply). One runner thread per worker process takes jobs off the queue and
+an immediate ``busy`` reply) that is fair per identity (services/admission.FairQueue: the last
+chunk of ``<prefix>/repair/<service id>/<identity>``, which the router's ACL ties to the
+operator in secure mode; each identity may hold ``identity_queue`` requests queued and
+``identity_budget`` seconds of repair budget in flight, beyond them an immediate ``over_quota``
+reply). One runner thread per worker process takes jobs off the queue and
 waits for the answer at most the job's budget plus a grace period; a worker that overruns is
 killed (``timeout`` reply) and one that dies is replaced (``worker_crashed`` reply). The worker
 encodes a successful reply itself; the service caches those bytes and forwards them. Recorded
@@ -36,12 +40,16 @@ from dataclasses import dataclass, field
 TIMED_GRACE_S = 30.0
 
 
-from .net.keys import Keys
+from .net.keys import Keys, check_id
 from .net.protocol import ErrorReply, ProtocolError, RepairRequest, StatusReply, decode, encode, fit_states
 from .reply_cache import ReplyCache, digest
 from .settings import RepairServiceConfig, RepairServiceSettings  # noqa: F401  (Config: the old name)
 from .net.scene_registry import SceneRegistry, UnknownScene
-from .admission import WaitLine
+from .admission import FairQueue, OverQuota, QueueFull, WaitLine
+
+#: the identity of a request sent on a key that names none (``<prefix>/repair``,
+#: ``<prefix>/repair/<service id>``: older clients), and of the service's own recorded-path jobs
+ANONYMOUS, RECORDED = "anonymous", "recorded-paths"
 from .workers import WorkerHandle
 
 
@@ -54,6 +62,8 @@ class Job:
     hard_timeout: float
     waiters: list = field(default_factory=list)  # callables taking the answer's bytes
     path_id: str | None = None
+    identity: str = ANONYMOUS
+    budget: float = 0.0  # seconds of repair it may take (its share of the identity's budget in flight)
 
 
 def _blocking():
@@ -70,13 +80,15 @@ class RepairService:
         self._links = None  # LinkWatch, from start()
         self.keys = Keys(config.prefix)
         self.registry = SceneRegistry(config.scene_dir)
-        self._queue: queue.Queue = queue.Queue(maxsize=config.queue_limit)
+        # recorded paths count only towards the whole queue: their publisher is the recorder,
+        # and a burst of episodes ending at once must not be refused for being one identity
+        self._queue = FairQueue(config.queue_limit, config.identity_queue, config.identity_budget, exempt=(RECORDED,))
         self._lock = threading.Lock()
         self._cache = ReplyCache(config.cache_size, config.cache_bytes)  # guarded by _lock
         self._inflight: dict[str, Job] = {}
         self._latencies: deque = deque(maxlen=1000)
         self._line = WaitLine(config.workers)  # the busy reply's retry_after
-        self.served = self.failed = self.rejected_busy = self.busy_workers = 0
+        self.served = self.failed = self.rejected_busy = self.rejected_quota = self.busy_workers = 0
         # recorded paths heard on paths/*, and those left to other shards (what tests wait on)
         self.auto_received = self.auto_skipped = 0
         self.state = "starting"
@@ -114,6 +126,8 @@ class RepairService:
                                                complete=True))
         mine = self.keys.repair_at(self.sid)
         self._decls.append(s.declare_queryable(mine, lambda q: self._on_query(q, mine), complete=True))
+        # <prefix>/repair/<id>/<identity>: what the client sends on (its identity, for fairness)
+        self._decls.append(s.declare_queryable(f"{mine}/*", lambda q: self._on_query(q, mine), complete=True))
         self._decls.append(s.declare_queryable(self.keys.status(self.sid), self._on_status, complete=True))
         if c.auto_repair:
             self._paths_sub = s.declare_subscriber(self.keys.paths_all, self._on_path)
@@ -137,13 +151,8 @@ class RepairService:
             self._token.undeclare()
         if self._paths_sub is not None:
             self._paths_sub.undeclare()
-        while True:  # queued but not started: the client can retry elsewhere
-            try:
-                job = self._queue.get_nowait()
-            except queue.Empty:
-                break
-            if job is not None:
-                self._finish(job, ("error", "shutting_down", "the service stopped before running this request"))
+        for _, job, _ in self._queue.drain():  # queued but not started: the client can retry elsewhere
+            self._finish(job, ("error", "shutting_down", "the service stopped before running this request"))
         deadline = time.monotonic() + self.config.drain_timeout
         for t in self._runners:
             t.join(max(0.0, deadline - time.monotonic()))
@@ -184,11 +193,12 @@ class RepairService:
     def _on_query(self, query, key: str) -> None:
         received = time.monotonic()
         payload = query.payload.to_bytes() if query.payload is not None else b""
+        asked = str(query.key_expr)  # a reply's key must be the query's own (it may name an identity)
 
         def answer(data: bytes, q=query):
             try:
                 # a reply's congestion control is the query's: the client asks with BLOCK
-                q.reply(key, data)
+                q.reply(asked, data)
             except Exception as e:  # the querier may be gone: nothing to do but note it
                 self._log(f"reply failed: {e}")
             finally:
@@ -198,11 +208,23 @@ class RepairService:
             if self._closed.is_set():
                 raise ProtocolError("shutting_down", "the service is stopping")
             req = decode(payload, self.config.limits, expect="repair_request")
-            self._admit(req, digest(payload), answer, received)
+            self._admit(req, digest(payload), answer, received, identity=self._identity(asked, key))
         except ProtocolError as e:
             self._reject(e, answer)
         except Exception as e:  # never let a bug leave the query unanswered
             self._reject(ProtocolError("internal", f"{type(e).__name__}: {e}"), answer)
+
+    def _identity(self, asked: str, key: str) -> str:
+        """The identity a query names: the chunk after ``key`` (``<prefix>/repair/<id>/<identity>``),
+        else ``ANONYMOUS``. In secure mode the router's ACL lets an operator send only on its own
+        name; in open mode it is what the client says (one session's default: its zenoh id)."""
+        rest = asked[len(key):].lstrip("/") if asked.startswith(key) else ""
+        if not rest:
+            return ANONYMOUS
+        try:
+            return check_id(rest, "identity")
+        except ValueError as e:
+            raise ProtocolError("invalid_field", str(e)) from None
 
     def _on_path(self, sample) -> None:
         """A recorded path: repair it if it falls in this service's shard, publish the result."""
@@ -235,7 +257,7 @@ class RepairService:
             c = self.config
             req = RepairRequest(rid, pm.scene, pm, list(c.auto_methods) if c.auto_methods else None, {}, None, None,
                                 c.auto_seed, c.auto_time_budget, c.auto_query)
-            self._admit(req, fingerprint, publish, time.monotonic(), path_id=path_id)
+            self._admit(req, fingerprint, publish, time.monotonic(), path_id=path_id, identity=RECORDED)
         except ProtocolError as e:
             e.request_id = e.request_id or rid
             self._reject(e, publish)
@@ -246,11 +268,14 @@ class RepairService:
         with self._lock:
             if e.code == "busy":
                 self.rejected_busy += 1
+            elif e.code == "over_quota":
+                self.rejected_quota += 1
             else:
                 self.failed += 1
         waiter(encode(ErrorReply.from_exception(e, self.sid)))
 
-    def _admit(self, req: RepairRequest, fingerprint: bytes, waiter, received: float, path_id: str | None = None) -> None:
+    def _admit(self, req: RepairRequest, fingerprint: bytes, waiter, received: float, path_id: str | None = None,
+               identity: str = ANONYMOUS) -> None:
         rid = req.request_id
         with self._lock:
             hit = self._cache.get(rid, fingerprint)  # a retry of a finished request: its answer (or conflict)
@@ -264,6 +289,7 @@ class RepairService:
             waiter(hit)
             return
         job = self._prepare(req, fingerprint, received, path_id)
+        job.identity = identity
         job.waiters.append(waiter)
         with self._lock:
             if rid in self._inflight:  # lost a race with an identical request: join it
@@ -272,11 +298,16 @@ class RepairService:
             if self._closed.is_set():
                 raise ProtocolError("shutting_down", "the service is stopping", rid)
             try:
-                self._queue.put_nowait(job)
-            except queue.Full:
+                self._queue.put(identity, job, job.budget)
+            except QueueFull:
                 e = ProtocolError("busy", f"service {self.sid} has {self.config.queue_limit} requests queued; "
                                   "retry later or on another service", rid)
                 e.retry_after = self._line.turned_away(rid)
+                raise e from None
+            except OverQuota as why:
+                e = ProtocolError("over_quota", f"service {self.sid}: {why}; retry when one of them is done "
+                                  "(pathmod serve repair --identity-queue, --identity-budget)", rid)
+                e.retry_after = self._line.turned_away(rid)  # in line like a busy one: spaced out
                 raise e from None
             self._line.admitted(rid)
             self._inflight[rid] = job
@@ -310,13 +341,14 @@ class RepairService:
                           "received": received, "sent": None}}
         # the timed repair runs after the repair, in the same worker: its own time on top
         timed = TIMED_GRACE_S if req.timed is not None else 0.0
-        return Job(req, task, fingerprint, received, budget + c.timeout_grace + timed, path_id=path_id or req.path.path_id)
+        return Job(req, task, fingerprint, received, budget + c.timeout_grace + timed, path_id=path_id or req.path.path_id,
+                   budget=budget)
 
     # --- running ---------------------------------------------------------------------------
     def _runner(self, handle: WorkerHandle) -> None:
         while True:
             try:
-                job = self._queue.get(timeout=0.2)  # the timeout only bounds how late an idle runner sees close()
+                _, job, _ = self._queue.get(timeout=0.2)  # the timeout only bounds how late an idle runner sees close()
             except queue.Empty:
                 if self._closed.is_set():
                     return
@@ -345,6 +377,7 @@ class RepairService:
             data, ok = answer[1], True
         else:
             data, ok = encode(ErrorReply(answer[1], answer[2], req.request_id, self.sid)), False
+        self._queue.done(job.identity, job.budget)
         with self._lock:
             if ok:
                 self._cache.put(req.request_id, job.digest, data)

@@ -28,6 +28,11 @@ class RepairServiceSettings:
     batch threads per worker (None: the cores divided among the workers, at least 1).
     worker_memory_mb: megabytes a worker's address space may grow past its size at start
     (RLIMIT_AS); a request that needs more fails alone with ``resource`` (0: no limit).
+    identity_queue / identity_budget: per identity (the client's name in its request key: the
+    operator in secure mode, a session in open mode), requests that may wait and seconds of repair
+    budget that may be queued or running at once; beyond either the reply is ``over_quota``
+    (16 maximum-budget requests from one client held a one-worker service for ~32 minutes,
+    issue 23). identity_budget must be at least max_time_budget.
     """
 
     prefix: str = DEFAULT_PREFIX
@@ -51,6 +56,8 @@ class RepairServiceSettings:
     drain_timeout: float = 10.0
     worker_threads: int | None = None
     worker_memory_mb: float = 2048.0
+    identity_queue: int = 4
+    identity_budget: float = 240.0
     zenoh: object = None  # a zenoh.Config for main(); None: zenoh's defaults
     log: object = field(default=None, repr=False)  # callable(str) for one-line events; None: stderr
 
@@ -67,6 +74,9 @@ class RepairServiceSettings:
             raise ValueError(f"auto_shard must be (k, n) with 0 <= k < n, got {self.auto_shard}")
         if not (0 < self.default_time_budget <= self.max_time_budget):
             raise ValueError("need 0 < default_time_budget <= max_time_budget")
+        if self.identity_queue < 1 or not self.identity_budget >= self.max_time_budget:
+            raise ValueError(f"need identity_queue >= 1 and identity_budget >= max_time_budget "
+                             f"({self.max_time_budget:g} s), got {self.identity_queue} and {self.identity_budget:g}")
         if self.auto_query not in ("scene", "path"):
             raise ValueError("auto_query must be 'scene' or 'path'")
 

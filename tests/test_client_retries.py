@@ -67,7 +67,8 @@ def valid_path():
 def test_a_burst_of_200_requests_on_one_service_is_all_served_with_few_retries(valid_path):
     port = free_port()
     n = 200
-    cfg = RepairServiceSettings(service_id="burst", workers=1, queue_limit=8, **QUIET)
+    # one client session stands for 200 clients here: its identity may fill the whole queue
+    cfg = RepairServiceSettings(service_id="burst", workers=1, queue_limit=8, identity_queue=8, **QUIET)
     with zenoh.open(loopback_config(port, listen=True)) as ss, zenoh.open(loopback_config(port)) as cs:
         with RepairService(cfg, ss) as svc, RepairClient(cs, retry=RetryPolicy(seed=1)) as client:
             wait_services(client, ["burst"])
@@ -107,7 +108,7 @@ class FakeService:
     def __init__(self, session, sid, error: ErrorReply):
         self.times = []
         k = Keys()
-        self._decls = [session.declare_queryable(k.repair_at(sid), self._on, complete=True),
+        self._decls = [session.declare_queryable(f"{k.repair_at(sid)}/*", self._on, complete=True),
                        session.liveliness().declare_token(k.alive(sid))]
         self.error = error
 

@@ -290,7 +290,8 @@ def test_the_client_takes_only_the_asked_services_answer_to_its_request(tmp_path
                 real_summary = first.summary.to_plain()
                 assert c.stats.get("ignored", 0) == 0
                 answered.clear()
-                stranger = evil.declare_queryable(Keys().repair_at("real"), forge, complete=True)
+                # on every key the client may ask the real service on (it names its identity after it)
+                stranger = evil.declare_queryable(f"{Keys().repair_at('real')}/**", forge, complete=True)
                 # declarations travel in order: once the client sees a token declared after the
                 # queryable, the router knows the queryable
                 mark = evil.liveliness().declare_token("pathmod/test/stranger")

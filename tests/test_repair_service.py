@@ -712,3 +712,104 @@ def test_client_and_cli_ask_for_the_timed_repair(net, narrow, tmp_path):
     p = run_cli("remote", "repair", "narrow", bad, "-o", tmp_path / "rep.npy", "--timed", tmp_path / "x.npz", *zflags,
                 timeout=60)
     assert p.returncode == 2 and "needs arrays t and q" in p.stderr
+
+
+# --- fair per identity (issue 23: 16 maximum-budget requests held a one-worker service ~32 min) ---
+def _sleep_request(narrow, rid, seconds, budget):
+    return encode(request_from_settings("narrow", narrow.original_path(),
+                                        {"methods": ["test-sleep"], "params": {"test-sleep": {"seconds": seconds}}},
+                                        request_id=rid, time_budget=budget))
+
+
+def test_one_identitys_flood_neither_starves_another_nor_grows_past_its_share(narrow):
+    """One worker; "flood" sends four requests at once, "victim" one after them. Flood's first
+    runs, two more wait (``identity_queue`` 2) and its fourth is refused ``over_quota`` at once;
+    the victim's request, sent last, runs next (the identity served longest ago goes first), so it
+    is answered before flood's queued two. Before, the queue was one line: the victim waited
+    behind every request of the flood, and nothing bounded one identity's share."""
+    port = free_port()
+    cfg = RepairServiceSettings(service_id="t-fair", workers=1, queue_limit=16, identity_queue=2, plugins=PLUGINS,
+                                **QUIET)
+    order, results = [], {}
+    with zenoh.open(loopback_config(port, listen=True)) as ss, zenoh.open(loopback_config(port)) as cs:
+        with RepairService(cfg, ss) as svc:
+            wait_alive(cs, "t-fair")
+            k = Keys()
+
+            def send(who, rid, seconds=0.3):
+                results[rid] = raw_get(cs, k.repair_by("t-fair", who), _sleep_request(narrow, rid, seconds, 5), 60)
+                order.append(rid)
+            ths = [threading.Thread(target=send, args=("flood", "f0", 2.0))]
+            ths[0].start()
+            _until(lambda: svc.busy_workers == 1)  # f0 runs
+            for rid in ("f1", "f2"):
+                ths.append(threading.Thread(target=send, args=("flood", rid)))
+                ths[-1].start()
+            _until(lambda: svc._queue.qsize() == 2)
+            send("flood", "f3")  # over its share: answered at once, while f0 still runs
+            refused_early = "f0" not in results
+            ths.append(threading.Thread(target=send, args=("victim", "v0")))
+            ths[-1].start()
+            _until(lambda: svc._queue.qsize() == 3)
+            for t in ths:
+                t.join(60)
+            assert svc.rejected_quota == 1
+    assert isinstance(results["f3"], ErrorReply) and results["f3"].code == "over_quota", results["f3"]
+    assert "'flood' has 2 requests queued" in results["f3"].message and results["f3"].retry_after is not None
+    assert refused_early
+    assert all(isinstance(results[r], RepairReply) for r in ("f0", "f1", "f2", "v0")), results
+    assert order.index("v0") < order.index("f1") and order.index("v0") < order.index("f2"), order
+
+
+def test_one_identity_may_hold_at_most_its_budget_seconds_in_flight(narrow):
+    """``identity_budget`` 10 s: two requests of 4 s budget are taken (one running, one queued),
+    a third would make 12 s and is refused ``over_quota`` with the figures; another identity's
+    4 s request is taken; once the first two are done the same identity is taken again. A
+    request over ``max_time_budget`` is its own clear error."""
+    port = free_port()
+    cfg = RepairServiceSettings(service_id="t-budget", workers=1, default_time_budget=4.0, max_time_budget=5.0,
+                                identity_budget=10.0,
+                                plugins=PLUGINS, **QUIET)
+    results = {}
+    with zenoh.open(loopback_config(port, listen=True)) as ss, zenoh.open(loopback_config(port)) as cs:
+        with RepairService(cfg, ss) as svc:
+            wait_alive(cs, "t-budget")
+            k = Keys()
+
+            def send(who, rid, budget=4.0, seconds=0.5):
+                results[rid] = raw_get(cs, k.repair_by("t-budget", who), _sleep_request(narrow, rid, seconds, budget), 60)
+            ths = [threading.Thread(target=send, args=("a", "a0"), kwargs=dict(seconds=1.5))]
+            ths[0].start()
+            _until(lambda: svc.busy_workers == 1)
+            ths.append(threading.Thread(target=send, args=("a", "a1")))
+            ths[-1].start()
+            _until(lambda: svc._queue.qsize() == 1)
+            send("a", "a2")
+            ths.append(threading.Thread(target=send, args=("b", "b0")))
+            ths[-1].start()
+            for t in ths:
+                t.join(60)
+            send("a", "a3")  # a's budget is free again
+            send("a", "big", budget=6.0)
+    assert isinstance(results["a2"], ErrorReply) and results["a2"].code == "over_quota", results["a2"]
+    assert "8 s of repair budget in flight" in results["a2"].message and "10 s" in results["a2"].message
+    assert all(isinstance(results[r], RepairReply) for r in ("a0", "a1", "b0", "a3")), results
+    assert results["big"].code == "invalid_field" and "exceeds this service's limit of 5 s" in results["big"].message
+
+
+def test_the_clients_timeout_is_a_timeout_not_an_internal_error(net, narrow):
+    """A request still running when the client's time is up raises RequestTimeout naming the
+    service that had it (zenoh's own "Timeout" reply was reported as an ``internal`` error)."""
+    from services.client import RequestTimeout
+    with pytest.raises(RequestTimeout, match="t-main accepted the request and had not answered"):
+        net.client.repair("narrow", narrow.original_path(),
+                          {"methods": ["test-sleep"], "params": {"test-sleep": {"seconds": 2.0}}}, timeout=0.7,
+                          time_budget=3)
+    good(net, narrow)  # and the service still serves (the sleeping request ends on its own)
+
+
+def test_settings_refuse_an_identity_budget_below_one_request():
+    with pytest.raises(ValueError, match="identity_budget >= max_time_budget"):
+        RepairServiceSettings(max_time_budget=120.0, identity_budget=60.0)
+    with pytest.raises(ValueError, match="identity_queue >= 1"):
+        RepairServiceSettings(identity_queue=0)

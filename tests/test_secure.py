@@ -304,11 +304,17 @@ def test_only_the_repair_service_answers_repairs(sec):
     token = sec.s["bob"].liveliness().declare_token(K.alive("fake"))
     try:
         path = np.linspace(scene.start, scene.goal, 40)
-        with RepairClient(sec.s["alice"], discovery_timeout=0.5) as c:
+        with RepairClient(sec.s["alice"], discovery_timeout=0.5, identity="alice") as c:
             assert c.services(refresh=True) == ["real"]
             served = [c.repair("narrow", path, timeout=60, seed=i, time_budget=5).service for i in range(4)]
             assert c.stats.get("ignored", 0) == 0
         assert served == ["real"] * 4
+        # the service queues fairly per identity, the last chunk of the key: alice may name only
+        # herself (a request in bob's name, to take his share, is dropped at the router)
+        with RepairClient(sec.s["alice"], discovery_timeout=0.5, identity="bob") as c:
+            assert c.services(refresh=True) == ["real"]
+            with pytest.raises(RequestTimeout):
+                c.repair("narrow", path, timeout=3, seed=1, time_budget=1)
         # a plain query to every queryable on pathmod/repair: only the real service is asked
         req = encode(request_from_settings("narrow", path, None, seed=9, time_budget=5))
         replies = list(sec.s["alice"].get(K.repair, payload=req, target=zenoh.QueryTarget.ALL, timeout=30,

@@ -18,6 +18,8 @@ ERROR_CODES = {
     "unknown_scene": "the scene name is not in the service's registry (or is not a safe name)",
     "bad_settings": "unknown strategy, post-processing stage or parameter",
     "busy": "the service's queue is full; retry later or on another service",
+    "over_quota": "this identity already has as many requests queued, or as many seconds of repair budget "
+                  "in flight, as the service allows one identity; retry when one of them is done",
     "timeout": "the repair exceeded its time budget; the worker was stopped",
     "worker_crashed": "the worker process died while repairing this request",
     "resource": "the repair needed more memory than a worker may use (the service's --worker-memory)",
@@ -33,7 +35,7 @@ ERROR_CODES = {
 }
 
 #: codes after which a client may retry the same request on another service
-RETRYABLE = frozenset({"busy", "shutting_down"})
+RETRYABLE = frozenset({"busy", "over_quota", "shutting_down"})
 
 
 class ProtocolError(ValueError):

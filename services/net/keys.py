@@ -6,7 +6,8 @@ With the default prefix ``pathmod`` (docs/protocol.md has the full table)::
     pathmod/teleop/<device id>/<leaf>   a device: state, info, events, history (recorder/teleop/publisher.py)
     pathmod/recorder/<id>/<leaf>        a recorder: status, control (and control/<op>[/<target>])
     pathmod/repair                      repair queryable, any service (complete: one answers)
-    pathmod/repair/<service id>         repair queryable of one service (what the client uses)
+    pathmod/repair/<service id>         repair queryable of one service
+    pathmod/repair/<service id>/<who>   the same, naming the sender (what the client uses)
     pathmod/status/repair/<service id>  status queryable of each repair service
     pathmod/paths/<path id>             recorded paths (path messages, published by the recorder)
     pathmod/repaired/<path id>          repaired paths (repair replies or errors, by the service)
@@ -117,6 +118,11 @@ class Keys:
 
     def repair_at(self, service_id: str) -> str:
         return f"{self.prefix}/repair/{self._id(service_id, 'service id')}"
+
+    def repair_by(self, service_id: str, identity: str) -> str:
+        """``<prefix>/repair/<service id>/<identity>``: a request that names its sender (the
+        service queues fairly per identity; the router's ACL ties the name to the operator)."""
+        return f"{self.repair_at(service_id)}/{self._id(identity, 'identity')}"
 
     def status(self, service_id: str) -> str:
         return f"{self.prefix}/status/repair/{self._id(service_id, 'service id')}"
