@@ -21,6 +21,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import zipfile
 from dataclasses import dataclass
 
 import numpy as np
@@ -71,7 +72,7 @@ def _load(path: str) -> Decomposition | None:
             meta = json.loads(str(z["meta"]))
             parts = tuple((z[f"v{i}"], z[f"f{i}"]) for i in range(meta["n"]))
         return Decomposition(parts, meta["short"], meta["excess"], meta["volume_ratio"], meta["seconds"])
-    except (OSError, KeyError, ValueError):
+    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):  # corrupt (CRC-32): decompose again
         return None
 
 

@@ -242,11 +242,15 @@ class Scene:
     # --- construction ----------------------------------------------------------------
     @classmethod
     def from_xml(cls, xml: str, name: str = "scene", agent: str | None = None, source: str | None = None,
-                 spec=None, **kw) -> "Scene":
-        """A scene from MJCF text (``spec``: that text already parsed, its folder set)."""
+                 spec=None, model=None, **kw) -> "Scene":
+        """A scene from MJCF text (``spec``: that text already parsed, its folder set; ``model``: that
+        text compiled, e.g. from a cache: then the text is parsed only if a checker needs its spec)."""
         try:
-            spec = spec if spec is not None else mujoco.MjSpec.from_string(xml)
-            m = spec.copy().compile()  # the template stays uncompiled for checkers to copy
+            if model is not None:
+                m = model
+            else:
+                spec = spec if spec is not None else mujoco.MjSpec.from_string(xml)
+                m = spec.copy().compile()  # the template stays uncompiled for checkers to copy
         except Exception as e:
             raise SceneError(f"cannot load MJCF {source or name}: {e}") from None
         if isinstance(agent, (list, tuple)):  # several agents (--agent repeated)

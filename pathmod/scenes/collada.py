@@ -28,14 +28,13 @@ from __future__ import annotations
 
 import hashlib
 import math
-import os
 import warnings
 import xml.etree.ElementTree as ET
 from typing import Callable
 
 import numpy as np
 
-from ..cache import cache_dir
+from ..cache import code_key, file_digest, load_arrays, store_arrays
 
 
 class Unsupported(ValueError):
@@ -296,32 +295,30 @@ def merge_vertices(v: np.ndarray, f: np.ndarray, digits: int = 8) -> tuple[np.nd
     return v[first], inv[f]
 
 
-_CACHE_VERSION = b"mesh-v1"
+_CACHE_VERSION = b"mesh-v2"
+
+
+def _mesh_ok(a: dict) -> bool:
+    v, f = a["v"], a["f"]
+    return (v.ndim == 2 and v.shape[1] == 3 and v.dtype == np.float64 and f.ndim == 2 and f.shape[1] == 3
+            and f.dtype == np.int64 and (len(f) == 0 or (f.min() >= 0 and f.max() < len(v)))
+            and bool(np.isfinite(v).all()))
 
 
 def cached_mesh(path: str, convert: Callable[[str], tuple[np.ndarray, np.ndarray]], tag: str = "",
                 cache: bool = True) -> tuple[np.ndarray, np.ndarray]:
-    """``convert(path)``, stored in the cache keyed by the file's content (and ``tag``: what
-    ``convert`` does), read back on the next call."""
+    """``convert(path)``, stored in the cache keyed by the file's content, ``tag`` (what ``convert``
+    does) and the source of this module and ``convert``'s, read back on the next call
+    (``pathmod.cache``: an unreadable or corrupt entry is converted again)."""
     if not cache:
         return convert(path)
-    h = hashlib.sha256(_CACHE_VERSION + tag.encode() + b"\0")
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    d = cache_dir("meshes")
-    out = os.path.join(d, h.hexdigest()[:32] + ".npz")
-    try:
-        with np.load(out) as z:
-            return z["v"], z["f"]
-    except (OSError, KeyError, ValueError):
-        pass
+    mods = tuple(dict.fromkeys((__name__, getattr(convert, "__module__", None) or __name__)))
+    h = hashlib.sha256(_CACHE_VERSION + code_key(*mods) + tag.encode() + b"\0")
+    key = file_digest(path, h).hexdigest()[:32]
+    hit = load_arrays("meshes", key, ("v", "f"), _mesh_ok)
+    if hit is not None:
+        return hit["v"], hit["f"]
     v, f = convert(path)
-    try:
-        os.makedirs(d, exist_ok=True)
-        tmp = f"{out}.{os.getpid()}.npz"
-        np.savez(tmp, v=v, f=f)
-        os.replace(tmp, out)  # atomic: a concurrent reader never sees half a file
-    except OSError:
-        pass  # a read-only cache costs time, not correctness
+    v, f = np.ascontiguousarray(v, np.float64), np.ascontiguousarray(f, np.int64)
+    store_arrays("meshes", key, v=v, f=f)
     return v, f

@@ -27,6 +27,7 @@ jittered, drifting into obstacles, with dropped nodes; ``scene.original_path()``
 from __future__ import annotations
 
 import configparser
+import hashlib
 import math
 import os
 
@@ -288,13 +289,65 @@ def load_ompl_app(filename: str, robot_centre: str | None = None) -> Scene:
     ``robot_centre`` (one of ``ROBOT_CENTRES``) overrides the file's ``robot.centre``."""
     cfg = read_cfg(filename)
     centre = robot_centre or cfg["robot_centre"]
+    kw = dict(name=cfg["name"], source=os.path.abspath(filename), original_factory=lambda s: noisy_path(s, 0).states,
+              description=f"OMPL.app problem {cfg['name']} (meshes, FCL)")
+    key = _scene_key(filename, cfg, centre)
+    built = _cached_scene(key)
+    if built is not None:
+        return Scene.from_xml(built[0], model=built[1], **kw)
+    scene = Scene.from_xml(_scene_xml(cfg, centre), **kw)
+    _store_scene(key, scene)
+    return scene
+
+
+def _scene_xml(cfg: dict, centre: str | None) -> str:
     env = read_mesh(cfg["world"])
     robot = read_mesh(cfg["robot"], centre=centre)
     bounds = cfg["bounds"]
     if bounds is None:  # OMPL.app: the environment's vertices' box, grown to hold start and goal
         ends = np.stack([cfg["start"][:3], cfg["goal"][:3]])
         bounds = np.concatenate([np.minimum(env[0].min(0), ends.min(0)), np.maximum(env[0].max(0), ends.max(0))])
-    xml = build_mjcf(cfg["name"], env, robot, bounds, cfg["start"], cfg["goal"], centre)
-    return Scene.from_xml(xml, name=cfg["name"], source=os.path.abspath(filename),
-                          original_factory=lambda s: noisy_path(s, 0).states,
-                          description=f"OMPL.app problem {cfg['name']} (meshes, FCL)")
+    return build_mjcf(cfg["name"], env, robot, bounds, cfg["start"], cfg["goal"], centre)
+
+
+# --- the built scene, cached: its MJCF text and MuJoCo's compile of it (MJB) -----------------
+# Why: on spirelli (21 000 triangles) the text took 33 ms CPU and MuJoCo's parse and compile 31 ms;
+# the cached entry loads in about 2. The key holds everything the text and the compile depend on:
+# the .cfg, both mesh files, the robot centre, this module's and the COLLADA reader's source, the
+# MuJoCo release.
+_SCENE_VERSION = b"ompl_app-scene-v1"
+
+
+def _scene_key(filename: str, cfg: dict, centre) -> str:
+    import mujoco
+    from ..cache import code_key, file_digest
+    h = hashlib.sha256(_SCENE_VERSION + code_key(__name__, "pathmod.scenes.collada")
+                       + f"{centre} mujoco {mujoco.__version__}".encode())
+    for f in (filename, cfg["world"], cfg["robot"]):
+        if not os.path.isfile(f):
+            raise SceneError(f"mesh file not found: {f}")
+        file_digest(f, h).update(b"\0")
+    return h.hexdigest()[:32]
+
+
+def _cached_scene(key: str):
+    """(MJCF text, compiled model) of a cached build, or None (none, or not whole: rebuilt)."""
+    import mujoco
+    from ..cache import load_arrays
+    hit = load_arrays("scenes", key, ("xml", "mjb"), lambda a: a["xml"].dtype == np.uint8 and a["mjb"].dtype == np.uint8)
+    if hit is None:
+        return None
+    try:
+        model = mujoco.MjModel.from_binary_path("scene.mjb", {"scene.mjb": hit["mjb"].tobytes()})
+        return hit["xml"].tobytes().decode("utf-8"), model
+    except Exception:  # an MJB this MuJoCo cannot read (the CRC held): build it again
+        return None
+
+
+def _store_scene(key: str, scene: Scene) -> None:
+    import mujoco
+    from ..cache import store_arrays
+    m = scene.model
+    mjb = np.empty(mujoco.mj_sizeModel(m), np.uint8)
+    mujoco.mj_saveModel(m, None, mjb)
+    store_arrays("scenes", key, xml=np.frombuffer(scene.xml.encode("utf-8"), np.uint8), mjb=mjb)
