@@ -98,6 +98,56 @@ def test_polylist_polygons_instances_and_transforms(tmp_path):
     assert np.allclose(tri[4], [[0, 20, 5], [0, 24, 5], [-1, 24, 5]], atol=1e-6)
 
 
+def _without_lxml(monkeypatch):
+    import builtins
+    real = builtins.__import__
+
+    def no_lxml(name, *a, **kw):
+        if name == "lxml" or name.startswith("lxml."):
+            raise ImportError("hidden by the test")
+        return real(name, *a, **kw)
+    monkeypatch.setattr(builtins, "__import__", no_lxml)
+
+
+def test_lxml_and_elementtree_read_the_same_triangles(tmp_path, shared_dir, monkeypatch):
+    """lxml parses when installed (4x faster on alpha-1.5); ElementTree, the fallback, reads the
+    very same arrays, namespaces, comments and processing instructions included."""
+    pytest.importorskip("lxml")
+    d = os.path.join(shared_dir, "scenes", "ompl_app")
+    odd = tmp_path / "odd.dae"  # comments and a PI between elements, the default namespace again below
+    odd.write_text(_DOC.replace("<library_geometries>", "<!-- c --><?pi x?><library_geometries>")
+                   .replace("<node><rotate>", "<node xmlns=\"http://www.collada.org/2005/11/COLLADASchema\"><!-- r -->"
+                            "<rotate>"))
+    files = [os.path.join(d, f) for f in ("alpha_robot.dae", "Easy_env.dae", "spirelli_robot.dae")] + [str(odd)]
+    with_lxml = [read_collada(f) for f in files]
+    _without_lxml(monkeypatch)
+    for f, (v, t) in zip(files, with_lxml):
+        v2, t2 = read_collada(f)
+        np.testing.assert_array_equal(v, v2)
+        np.testing.assert_array_equal(t, t2)
+    assert len(with_lxml[-1][1]) == 8
+    with pytest.raises(ValueError, match="not valid XML"):
+        bad = tmp_path / "bad.dae"
+        bad.write_text(_DOC[:300])
+        read_collada(str(bad))
+
+
+def test_a_document_without_collada_namespace_or_with_a_prefix_reads_the_same(tmp_path):
+    plain = tmp_path / "plain.dae"
+    plain.write_text(_DOC.replace(' xmlns="http://www.collada.org/2005/11/COLLADASchema"', ""))
+    prefixed = tmp_path / "prefixed.dae"  # every element in a prefixed namespace
+    import re
+    body = re.sub(r"<(/?)([a-z_]+)", r"<\1c:\2", _DOC.split("\n", 1)[1]).replace(
+        'xmlns="http', 'xmlns:c="http', 1)
+    prefixed.write_text(body)
+    v, t = read_collada(str(plain))
+    assert len(t) == 8
+    for f in (prefixed,):
+        v2, t2 = read_collada(str(f))
+        np.testing.assert_array_equal(v, v2)
+        np.testing.assert_array_equal(t, t2)
+
+
 def test_what_the_reader_does_not_handle_goes_to_trimesh(tmp_path):
     f = tmp_path / "strips.dae"
     f.write_text(_DOC.replace("<polygons count=\"1\">", "<tristrips count=\"1\">").replace("</polygons>", "</tristrips>"))

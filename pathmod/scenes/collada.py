@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import re
 import warnings
 import xml.etree.ElementTree as ET
 from typing import Callable
@@ -54,10 +55,46 @@ def _numbers(text: str | None, dtype) -> np.ndarray:
             raise ValueError(f"malformed number list: {text.strip()[:60]!r}...") from None
 
 
-def _strip_ns(root: ET.Element) -> None:
+def _strip_ns(root) -> None:
     for el in root.iter():
         if isinstance(el.tag, str) and el.tag[0] == "{":
             el.tag = el.tag.split("}", 1)[1]
+
+
+#: the root's default namespace declaration (COLLADA's schema), dropped from the text before
+#: parsing: the same tree as stripping every tag's namespace after, without a Python loop over
+#: every element (34 000 on alpha-1.5)
+_ROOT_XMLNS = re.compile(rb"(<COLLADA\b[^>]*?)\sxmlns\s*=\s*(\"[^\"]*\"|'[^']*')")
+
+
+def _parse(path: str):
+    """The document's root element, namespaces stripped. lxml when installed (the ``mesh`` extra:
+    pycollada's dependency), about 4x faster than ElementTree on alpha-1.5's 3.2 MB (43 against
+    200 ms CPU here); comments, processing instructions and entities are not kept; ElementTree
+    otherwise."""
+    with open(path, "rb") as f:
+        data = f.read()
+    head = _ROOT_XMLNS.sub(rb"\1", data[:4096], count=1)
+    data = head + data[4096:]
+    try:
+        from lxml import etree
+    except ImportError:
+        etree = None
+    if etree is not None:
+        parser = etree.XMLParser(remove_comments=True, remove_pis=True, resolve_entities=False, no_network=True,
+                                 huge_tree=True)
+        try:
+            root = etree.fromstring(data, parser)
+        except etree.XMLSyntaxError as e:
+            raise ValueError(f"not valid XML: {e}") from None
+    else:
+        try:
+            root = ET.fromstring(data)
+        except ET.ParseError as e:
+            raise ValueError(f"not valid XML: {e}") from None
+    if b"xmlns" in data:
+        _strip_ns(root)  # other namespace declarations (prefixed, or again below the root)
+    return root
 
 
 def _ref(url: str | None) -> str:
@@ -66,9 +103,11 @@ def _ref(url: str | None) -> str:
     return url[1:]
 
 
-def _positions(mesh: ET.Element, sources: dict[str, ET.Element]) -> dict[str, np.ndarray]:
-    """Every source id (and every <vertices> id) that gives positions -> N x 3 array."""
+def _positions(mesh, sources: dict) -> "Callable[[str], np.ndarray]":
+    """A resolver: a <vertices> id (its POSITION input) or a source id -> N x 3 array, parsed on
+    first use only (alpha-1.5's 1 781 geometries of <lines> are never parsed)."""
     cache: dict[str, np.ndarray] = {}
+    vertices = {vs.get("id"): vs for vs in mesh.findall("vertices")}
 
     def source(sid: str) -> np.ndarray:
         if sid not in cache:
@@ -86,16 +125,19 @@ def _positions(mesh: ET.Element, sources: dict[str, ET.Element]) -> dict[str, np
             cache[sid] = data.reshape(-1, stride)[:, :3].astype(np.float32).astype(float)
         return cache[sid]
 
-    out = {}
-    for vs in mesh.findall("vertices"):
+    def resolve(key: str) -> np.ndarray:
+        vs = vertices.get(key)
+        if vs is None:
+            return source(key)
         for inp in vs.findall("input"):
             if inp.get("semantic") == "POSITION":
-                out[vs.get("id")] = source(_ref(inp.get("source")))
-    out["__source__"] = source  # type: ignore[assignment]
-    return out
+                return source(_ref(inp.get("source")))
+        raise Unsupported(f"<vertices> #{key} has no POSITION input")
+
+    return resolve
 
 
-def _primitive_triangles(prim: ET.Element, positions: dict) -> tuple[np.ndarray, np.ndarray] | None:
+def _primitive_triangles(prim, positions) -> tuple[np.ndarray, np.ndarray] | None:
     """(vertices, triangles) of one primitive, or None when it has no triangles (lines)."""
     tag = prim.tag
     if tag in ("lines", "linestrips"):
@@ -109,7 +151,7 @@ def _primitive_triangles(prim: ET.Element, positions: dict) -> tuple[np.ndarray,
         return None
     off = int(vin[0].get("offset", "0"))
     key = _ref(vin[0].get("source"))
-    verts = positions[key] if key in positions else positions["__source__"](key)
+    verts = positions(key)
     if tag == "polygons":
         if prim.find("ph") is not None:
             raise Unsupported("<polygons> with holes")
@@ -174,11 +216,7 @@ def read_collada(path: str) -> tuple[np.ndarray, np.ndarray]:
     """Triangles of a COLLADA file with its scene graph applied: (vertices N x 3, faces M x 3).
 
     Vertices are not merged (each primitive keeps its own); see the module docstring."""
-    try:
-        root = ET.parse(path).getroot()
-    except ET.ParseError as e:
-        raise ValueError(f"not valid XML: {e}") from None
-    _strip_ns(root)
+    root = _parse(path)
     if root.tag != "COLLADA":
         raise ValueError(f"not COLLADA (root element <{root.tag}>)")
     geoms: dict[str, ET.Element] = {g.get("id"): g for g in root.iterfind("library_geometries/geometry")}
@@ -193,15 +231,14 @@ def read_collada(path: str) -> tuple[np.ndarray, np.ndarray]:
             mesh = g.find("mesh")
             if mesh is None:
                 raise Unsupported(f"geometry #{gid} is not a <mesh>")
-            sources = {s.get("id"): s for s in mesh.findall("source")}
-            pos = _positions(mesh, sources)
+            prims = [p for p in mesh if p.tag not in ("source", "vertices", "extra")]
             parts = []
-            for prim in mesh:
-                if prim.tag in ("source", "vertices", "extra"):
-                    continue
-                got = _primitive_triangles(prim, pos)
-                if got is not None and len(got[1]):
-                    parts.append(got)
+            if any(p.tag not in ("lines", "linestrips") for p in prims):  # not only edges (SketchUp's)
+                pos = _positions(mesh, {s.get("id"): s for s in mesh.findall("source")})
+                for prim in prims:
+                    got = _primitive_triangles(prim, pos)
+                    if got is not None and len(got[1]):
+                        parts.append(got)
             parsed[gid] = parts
         return parsed[gid]
 
