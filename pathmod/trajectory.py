@@ -982,7 +982,7 @@ def _retime(space, states, limits, times, operator, settings, resolution, spacin
     gap(s_at, L, r_at, 0.0)
     line = _Timeline(path, pieces)
     t0 = float(t_op[0]) if t_op is not None else 0.0
-    extra, scale = [], 2.0
+    extra, scale = [], 1.0
     deadline = time.monotonic() + settings.budget_s
     for attempt in range(4):
         ss, sd, sdd, tgrid, windows = _time_law(space, line, limits, vb, ab, dt, settings, extra, scale)
@@ -1012,7 +1012,8 @@ def _retime(space, states, limits, times, operator, settings, resolution, spacin
         stretches.append(st)
     vr, ar = float(vr_t.max()), float(ar_t.max())
     meta = {"limits": limits.describe(), "dt": dt, "follow_tol": tol, "spacing": spacing,
-            "path_length": L, "duration": dur, "topp_windows": windows,
+            "path_length": L, "duration": dur, "topp_windows": windows, "rounds": attempt + 1,
+            "window_solves": line._cache.get("window_solves", []),  # noqa: SLF001
             "within_limits": bool(vr <= 1 + 1e-6 and ar <= 1 + 1e-6), "velocity_use": vr, "acceleration_use": ar,
             "operator_duration": float(t_op[-1] - t_op[0]) if t_op is not None else None}
     traj = Trajectory(tt + t0, q, qd, qdd, space, meta, stretches)
@@ -1065,9 +1066,9 @@ def _time_law(space, line: _Timeline, limits, vb, ab, dt, settings, extra=(), sc
         for k, (a, b) in enumerate(wins):
             key = (a, b)
             if key not in done:
-                done[key] = _topp_window(line, vb, ab, a, b, settings, scale,
-                                         at_rest=(a <= lo and line.pieces[0][0] != "operator",
-                                                  b >= hi and line.pieces[-1][0] != "operator"), dense=extra)
+                done[key] = _checked_window(space, line, limits, vb, ab, a, b, settings, scale,
+                                            (a <= lo and line.pieces[0][0] != "operator",
+                                             b >= hi and line.pieces[-1][0] != "operator"), extra, dt)
             if done[key] is None:
                 failed = k
                 break
@@ -1076,7 +1077,7 @@ def _time_law(space, line: _Timeline, limits, vb, ab, dt, settings, extra=(), sc
             break
         grown = [i for i in members[failed]]
         if max(pads[i] for i in grown) > min(hi - lo, 4.0):
-            res = _topp_window(line, vb, ab, lo, hi, settings, scale, at_rest=(True, True), dense=extra)
+            res = _checked_window(space, line, limits, vb, ab, lo, hi, settings, scale, (True, True), extra, dt)
             if res is None:
                 raise TrajectoryError("TOPP-RA found no time law for this path within the limits")
             wins, solved = [[lo, hi]], [res]
@@ -1118,6 +1119,31 @@ def _over_limits(line: _Timeline, limits, dt, settings) -> list:
             bad.append([sg[i], sg[min(j, len(sg) - 1)]])
     line._cache[key] = [list(b) for b in bad]  # noqa: SLF001
     return bad
+
+
+def _checked_window(space, line, limits, vb, ab, a, b, settings, scale, at_rest, dense, dt, rounds: int = 3):
+    """A window's time law (:func:`_topp_window`), its motion sampled every ``dt`` and checked
+    against every limit; where it overshoots (between two grid points: a tight corner where the
+    motion nearly stops), the window alone is solved again on a grid twice as fine there and a
+    margin as large as the overshoot, so one window's corner costs that window, not a round of
+    the whole trajectory."""
+    res = None
+    solves = line._cache.setdefault("window_solves", [])  # noqa: SLF001 ([a, b, solves], metadata)
+    solves.append([float(a), float(b), 0])
+    for _ in range(rounds):
+        res = _topp_window(line, vb, ab, a, b, settings, scale, at_rest, dense=dense)
+        solves[-1][2] += 1
+        if res is None:
+            return None
+        *_, sig_t, vr, ar = _sample(space, line, limits, *res, dt)
+        over = (vr > 1 + 1e-6) | (ar > 1 + 1e-6)
+        if not over.any():
+            return res
+        dense = list(dense) + [[sig_t[i] - 0.02, sig_t[min(j, len(sig_t) - 1)] + 0.02] for i, j in _runs(over)]
+        scale *= 2.0
+        v, u = float(vr.max()), float(ar.max())
+        vb, ab = vb / min(1.1, max(1.0, v)) * 0.99, ab / min(1.1, max(1.0, u)) * 0.99
+    return res  # the whole trajectory's check decides what next
 
 
 def _topp_window(line, vb, ab, a, b, settings, scale, at_rest, dense=()):

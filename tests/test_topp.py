@@ -122,3 +122,22 @@ def test_se3_quaternion_signs_in_projection():
     rec[:, 3:] *= np.where(np.arange(len(ang)) % 2 == 0, -1.0, 1.0)[:, None]
     uu, d = tj.project(sp, dense, u, rec)
     assert np.allclose(uu, u) and np.allclose(d, 0, atol=1e-9)
+
+
+def test_a_window_that_overshoots_is_solved_again_alone():
+    """The 60 s walls recording of ``pathmod bench retime``, repaired: its motion nearly stops in
+    a tight corner of the operator's own path (17.13 s in), where the first time law overshoots
+    the acceleration limit between two grid points. That window is solved again on its own, so
+    the whole trajectory is sampled once (rounds 1), and every limit holds."""
+    from pathmod.path import Path
+    from pathmod.repair import make_settings, repair
+    from recorder.devices.routes import route_for
+    from recorder.devices.scripted import simulate
+    scene = load_scene("walls")
+    states, _ = simulate(route_for(scene), scene.space, 1e-3, 60.0, 1)
+    rep = repair(scene, Path(states, scene.space), make_settings(seed=1), query="path").path.states
+    lim = tj.limits_for(scene, (6.0, 8.0), (60.0, 80.0))
+    tr = tj.retime(scene.space, rep, lim, operator=(np.arange(len(states)) * 1e-3, states))
+    assert tr.metadata["within_limits"] and tr.metadata["rounds"] == 1
+    again = [w for w in tr.metadata["window_solves"] if w[2] > 1]
+    assert again and all(w[0] < 17.13 < w[1] for w in again), tr.metadata["window_solves"]

@@ -267,6 +267,11 @@ def test_se3_limits_are_norms_in_every_direction():
         assert traj.metadata["acceleration_use"] > 0.85, name
     assert durations["x"] == pytest.approx(durations["diagonal"], rel=0.01)
     assert durations["about z"] == pytest.approx(durations["oblique"], rel=0.01)
+    # toppra's own passes with the same rows (the fallback without a C compiler): the same law
+    from pathmod import topp
+    with topp.disabled():
+        for name, q in (("x", _se3_line([1.0, 0, 0])), ("oblique", _se3_line([0, 0, 0], [1, -2, 0.5], 3.0))):
+            assert tj.retime(sp, q, lim).duration == pytest.approx(durations[name], rel=1e-4)
     # a screw (both at once): each norm within its own limit, one of them at it
     traj = tj.retime(sp, _se3_line([0.6, -0.3, 0.2], [0.3, 1, 0], 2.0), lim)
     check_independently(traj, lim)
