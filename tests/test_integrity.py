@@ -248,6 +248,59 @@ def test_a_repair_result_is_stored_only_when_it_answers_the_recorders_request(tm
             svc.close()
 
 
+def test_a_forged_answer_sent_before_the_genuine_one_is_flagged_when_it_comes(tmp_path):
+    """The limit of an open router: a sniffer of ``paths/<episode>`` computes the recorder's request
+    id and answers at once with a 2-node path, before the real service has repaired anything. The
+    recorder cannot tell the two apart (nothing on the wire is secret from a sniffer): the first
+    is kept, and when the genuine answer comes, different, the episode's summary says the repair
+    was contested (``repair_conflict``) and ``conflicting`` counts it; before, the genuine answer
+    was dropped as ``unrequested`` and nothing said so. In secure mode only the repair identity
+    may publish ``repaired/`` (tests/test_secure.py), so no forged answer arrives first."""
+    from services.net.keys import digest
+    from services.net.protocol import PathMessage, RepairReply, decode, encode
+    from services.repair_service import RepairService, RepairServiceSettings
+    port = free_port()
+    sc = load_scene("walls")
+    two = np.array([sc.start, sc.goal], dtype=float)
+    from pathmod.repair import make_settings, repair
+    summary = repair(sc, sc.original_path(), make_settings(seed=1, time_budget=2)).summary()  # a real one's shape
+    with zenoh.open(loopback_config(port, listen=True, mode="router")) as srv, \
+            zenoh.open(loopback_config(port)) as dev, zenoh.open(loopback_config(port)) as evil:
+        svc = RepairService(RepairServiceSettings(workers=1, log=lambda s: None), srv).start()
+        rec = Recorder(srv, RecorderSettings(str(tmp_path))).start()
+        real, forged = [], []
+        tap = evil.declare_subscriber(Keys().repaired_all, lambda s: real.append(s.payload.to_bytes()))
+
+        def forge(sample):  # answer every recorded path at once, under the id the recorder will expect
+            pid = Keys.chunk(sample.key_expr)
+            rid = f"auto:{pid}:{digest(sample.payload.to_bytes()).hex()}"
+            evil.put(Keys().repaired(pid), encode(RepairReply(rid, "repair-forged", PathMessage(
+                two, pid, "walls", sc.space.describe()), summary)), congestion_control=BLOCK)
+            forged.append(rid)
+        spy = evil.declare_subscriber(Keys().paths_all, forge)
+        try:
+            wait_for(lambda: list(dev.liveliness().get(Keys().alive("main", "recorder"), timeout=1.0)))
+            for k in (Keys().paths("probe"), Keys().repaired("probe")):
+                probe = dev.declare_publisher(k)
+                wait_for(lambda: probe.matching_status.matching)
+                probe.undeclare()
+            teleop(dev, make_device("scripted", sc, seed=1, duration=0.3), "contested", linger=0.2)
+            ep = wait_for(lambda: [e for e in rec.done.values() if e.get("device") == "contested"
+                                   and e.get("repair_conflict")] or None, 60)[0]
+            # the same request, answered twice: the real service's answer came after the forged one
+            wait_for(lambda: [b for b in real if (m := decode(b, expect="repair_reply")).request_id == forged[0]
+                              and m.service == svc.sid])
+            assert rec.counters["conflicting"] == 1 and rec.status()["conflicting"] == 1
+            assert forged[0] in ep["repair_conflict"] and "either may be forged" in ep["repair_conflict"]
+            # what the limit means: the first answer is the one kept
+            assert len(np.load(os.path.join(str(tmp_path), ep["episode"], "repaired.npy"))) == 2
+        finally:
+            spy.undeclare()
+            tap.undeclare()
+            rec.close()
+            svc.close()
+
+
 def test_the_client_takes_only_the_asked_services_answer_to_its_request(tmp_path):
     """Attack 5, the client's side: a stranger's queryable on the real service's own key gets
     every request (the client asks all queryables there, QueryTarget.ALL, so it cannot take the

@@ -239,7 +239,16 @@ class Publishing:
             self._error("rejected", f"repaired path for unknown episode {pid!r}")
             return
         rid = getattr(m, "request_id", None)
-        if rid is None or rid not in self._asked.get(pid, ()) or rid in self._answered.get(pid, ()):
+        first = self._answered.get(pid, {}).get(rid)
+        if first is not None and first != digest(payload):
+            # a second, different answer to one request: on an open router either may be the forged
+            # one (a sniffer of paths/<id> computes the request id, and can answer before the
+            # service does); the first stays, and the episode says it was contested (issue 23)
+            self.counters["conflicting"] += 1
+            self._merge_summary(d, pid, {"repair_conflict": f"request {rid} was answered twice with different "
+                                         "results; the first is kept, and on an open router either may be "
+                                         "forged (docs/security.md)"})
+        if rid is None or rid not in self._asked.get(pid, ()) or first is not None:
             # (or one already answered: a forged reply reusing an id seen in clear, sent after the
             # genuine one, replaced repaired.npy before: issue 23)
             # a bare path, or an answer to nothing this recorder asked (attack 5 of issue #12)
@@ -247,7 +256,7 @@ class Publishing:
                                        f"(request id {rid!r}): ignored")
             return
         self._pending_publish.pop(pid, None)
-        self._answered.setdefault(pid, set()).add(rid)  # one accepted reply per request id
+        self._answered.setdefault(pid, {})[rid] = digest(payload)  # one accepted reply per request id
         if isinstance(m, ErrorReply):
             self.errors.append(f"repair of {pid} failed: {m.code}: {m.message}")
             self._merge_summary(d, pid, {"repair_error": f"{m.code}: {m.message}"})

@@ -141,7 +141,7 @@ class Recorder(Streams, Episodes, Publishing, Control):
         self._live_service = f"live:{settings.recorder_id}"  # the service name of its repaired paths
         self._nonces: dict[str, str] = {}  # path id -> the nonce its published path carries
         self._asked: dict[str, set] = {}  # path id -> request ids of the repairs this recorder asked for
-        self._answered: dict[str, set] = {}  # path id -> request ids whose reply was accepted (once each)
+        self._answered: dict[str, dict] = {}  # path id -> {request id: digest of the one reply accepted}
         #: (device, run, first seq) of the episodes started lately: a replay of a start after the
         #: device was forgotten (device_expiry) must not make the same episode again (issue 23)
         self._starts: collections.OrderedDict = collections.OrderedDict()
@@ -232,7 +232,7 @@ class Recorder(Streams, Episodes, Publishing, Control):
                 "duplicates": c["duplicates"], "out_of_order": c["out_of_order"],
                 "recovered": c["recovered"], "lost": c["lost"], "flushes": c["flushes"],
                 "foreign": c["foreign"], "rebinds": c["rebinds"], "expired": c["expired"],
-                "evicted_episodes": c["evicted_episodes"], "unrequested": c["unrequested"],
+                "evicted_episodes": c["evicted_episodes"], "unrequested": c["unrequested"], "conflicting": c["conflicting"],
                 "reconnects": self._links.reconnects if getattr(self, "_links", None) else 0,
                 "episodes_active": active, "episodes_done": len(self.done), "repaired": c["repaired"],
                 "latency_p50_ms": self.latency_ms(50), "latency_p99_ms": self.latency_ms(99),
