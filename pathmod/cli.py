@@ -572,6 +572,10 @@ def _user_errors() -> tuple[type, ...]:
 def main(argv=None) -> int:
     started = time.monotonic()  # a command's time budget counts from here
     argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] in (["check"], ["repair"], ["retime"]):
+        # a first run's C loops compile on another core while this process imports and loads
+        from .validity.cbuild import prebuild
+        prebuild()
     # a library command does not load the plugins (their imports were 30-60 ms of `pathmod repair`)
     ap = build_parser(benchmarks=argv[:1] == ["bench"], plugins=argv[:1] not in [[c] for c in LIBRARY_COMMANDS])
     args = ap.parse_args(argv)

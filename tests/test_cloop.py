@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import mujoco
 import numpy as np
 import pytest
@@ -245,3 +247,53 @@ def test_invalid_states_in_c_equal_the_materialised_ones(name):
             most = max(most, len(got))
     assert most > 16  # more than the first buffer holds: asked again
     assert c.invalid_states(P[:1], (scene.resolution,), nodes=False).shape == (0, scene.space.dim)
+
+
+def test_prebuild_compiles_both_loops_beside_the_load_once(tmp_path, monkeypatch):
+    """A first run's C loops compile in a background thread (the command imports and reads its
+    scene meanwhile); the loader waits for that build instead of starting its own, and a compiler
+    that fails there is still the loader's error (issue #19)."""
+    import subprocess
+    import threading
+
+    from pathmod.validity import cbuild
+    monkeypatch.setenv("PATHMOD_CACHE", str(tmp_path / "c"))
+    runs = []
+    real_run = subprocess.run
+    gate = threading.Event()
+
+    def counted(cmd, *a, **kw):
+        runs.append(cmd[-5])  # the source compiled
+        gate.wait(60)  # held until the loader is waiting: it must not compile it too
+        return real_run(cmd, *a, **kw)
+    monkeypatch.setattr(cbuild.subprocess, "run", counted)
+    cbuild.prebuild()
+    srcs = ((cbuild.COLLIDE_SRC, "pathmod_collide"), (cbuild.DISTANCE_SRC, "pathmod_distance"))
+    targets = {cbuild.plan(s, n)[0] for s, n in srcs}
+    assert set(cbuild._building) == targets
+    threading.Timer(0.5, gate.set).start()
+    path = cloop._build()  # the loader's call: waits for the background thread
+    assert path in targets and os.path.isfile(path)
+    assert os.path.isfile(cbuild.build(*srcs[1]))
+    assert sorted(runs) == sorted(s for s, _ in srcs) and not cbuild._building
+    cbuild.prebuild()  # both built: nothing to do
+    assert not cbuild._building and len(runs) == 2
+
+    monkeypatch.setenv("PATHMOD_CACHE", str(tmp_path / "d"))
+    monkeypatch.setenv("CC", "false")
+    cbuild.prebuild()
+    with pytest.raises(OSError, match="false failed"):
+        cloop._build()
+    assert not [f for f in os.listdir(tmp_path / "d") if not f.endswith(".so")]  # no temporary left
+
+
+def test_the_build_plan_needs_no_mujoco_import():
+    """The command line starts the compiler before importing MuJoCo: the plan finds the wheel's
+    headers and library without it, and names the same library as after the import."""
+    code = ("import sys\nfrom pathmod.validity import cbuild\nt = cbuild.plan(cbuild.COLLIDE_SRC, 'x')[0]\n"
+            "assert 'mujoco' not in sys.modules and 'numpy' not in sys.modules\nimport mujoco\n"
+            "assert cbuild.plan(cbuild.COLLIDE_SRC, 'x')[0] == t\nprint('ok')")
+    import subprocess
+    import sys
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.stdout.strip() == "ok", r.stderr

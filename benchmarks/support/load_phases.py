@@ -18,6 +18,7 @@ import io
 import json
 import os
 import sys
+import threading
 import time
 
 T0 = time.perf_counter()
@@ -54,6 +55,7 @@ ABSORB = {"canary", "MuJoCo cost figure"}
 APART = {"imports", "canary", "C loop build"}
 _absorbing = 0
 
+_MAIN = threading.main_thread()
 spent: dict[str, float] = {}  # wall seconds per step, without the steps it calls
 cpu: dict[str, float] = {}  # this process's CPU seconds, likewise (a compiler's are not in it)
 _stack: list[list[float]] = []  # the children's wall and CPU time of each open step
@@ -77,6 +79,8 @@ def _close(label: str, t: tuple[float, float]) -> None:
 def timed(label, fn):
     def wrapper(*a, **kw):
         global _absorbing
+        if threading.current_thread() is not _MAIN:  # a background build: the main thread's wait is timed
+            return fn(*a, **kw)
         if _absorbing and label not in APART:
             return fn(*a, **kw)
         t = _clock()

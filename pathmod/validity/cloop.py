@@ -17,7 +17,8 @@ one of two ways with the same answers:
 
 The library is compiled with the system C compiler (``cc``, or ``$CC``) against the headers and
 ``libmujoco`` that ship inside the installed ``mujoco`` wheel, into a cache directory
-(``pathmod.cache.cache_dir()``: ``$PATHMOD_CACHE``, else ``$XDG_CACHE_HOME/pathmod``), keyed by the source and the MuJoCo version.
+(``pathmod.cache.cache_dir()``: ``$PATHMOD_CACHE``, else ``$XDG_CACHE_HOME/pathmod``), keyed by the
+source and that MuJoCo library (``cbuild.py``, which can start it early in the background).
 ``load()`` returns None, with the reason in ``load.error``, when that is not possible (no
 compiler, no headers, ``PATHMOD_NO_CLOOP=1``): callers then fall back to ``mujoco.batch``.
 """
@@ -25,60 +26,23 @@ compiler, no headers, ``PATHMOD_NO_CLOOP=1``): callers then fall back to ``mujoc
 from __future__ import annotations
 
 import ctypes
-import glob
 import math
-import hashlib
 import os
 import subprocess
-import sys
-import tempfile
 
 import mujoco
 import numpy as np
 
-from ..cache import cache_dir
+from .cbuild import COLLIDE_SRC, build
 
-_SRC = os.path.join(os.path.dirname(os.path.abspath(__file__)), "_collide.c")
-_LAYOUT_H = os.path.join(os.path.dirname(os.path.abspath(__file__)), "_layout.h")
+_SRC = COLLIDE_SRC
 _lib = None
 _tried = False
 _layout_error = None
 
 
-def _build(src_path: str = _SRC, stem: str = "pathmod_collide") -> str:
-    """Compile ``src_path`` into a cached shared library (also used by ``pathmod.feedback``)."""
-    mjdir = os.path.dirname(os.path.abspath(mujoco.__file__))
-    inc = os.path.join(mjdir, "include")
-    libs = sorted(glob.glob(os.path.join(mjdir, "libmujoco.so*")) + glob.glob(os.path.join(mjdir, "libmujoco*.dylib")))
-    if not os.path.isfile(os.path.join(inc, "mujoco", "mujoco.h")) or not libs:
-        raise OSError(f"the mujoco package at {mjdir} ships no headers or library")
-    with open(src_path, "rb") as f:
-        src = f.read()
-    with open(_LAYOUT_H, "rb") as f:  # included by every source: part of the key
-        src += f.read()
-    # -ffp-contract=off: no fused multiply-adds, so C arithmetic rounds as numpy's does
-    flags = ["-O2", "-ffp-contract=off", "-shared", "-fPIC"]
-    key = hashlib.sha256(src + mujoco.__version__.encode() + libs[-1].encode() + sys.platform.encode()
-                         + " ".join(flags).encode()).hexdigest()[:16]
-    out_dir = cache_dir()
-    target = os.path.join(out_dir, f"{stem}_{key}.so")
-    if os.path.isfile(target):
-        return target
-    os.makedirs(out_dir, exist_ok=True)
-    cc = os.environ.get("CC", "cc")
-    fd, tmp = tempfile.mkstemp(suffix=".so", dir=out_dir)
-    os.close(fd)
-    # link the very library the Python bindings loaded, so both share one copy of MuJoCo
-    cmd = [cc, *flags, f"-I{inc}", f"-I{os.path.dirname(_LAYOUT_H)}", "-o", tmp, src_path, libs[-1], f"-Wl,-rpath,{mjdir}", "-lpthread", "-lm"]
-    try:
-        r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
-        if r.returncode != 0:
-            raise OSError(f"{cc} failed: {r.stderr.strip()[:500]}")
-        os.replace(tmp, target)  # atomic: concurrent builders never see a partial file
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return target
+# the build (compiler, cache key, the early background start) is cbuild.py: it imports no MuJoCo
+_build = build
 
 
 def load():
