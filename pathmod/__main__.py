@@ -2,6 +2,6 @@
 
 import sys
 
-from pathmod.cli import main
+from pathmod.cli import run
 
-sys.exit(main())
+sys.exit(run())

@@ -149,3 +149,23 @@ def test_an_uncertified_sweep_is_said_on_the_verdict_line(tmp_path):
     assert r.returncode == 0 and line.startswith("result: ACCEPTED in "), r.stdout
     assert sweep_caveat({"sweep": {"grazing": 2, "left": 1}}).startswith(" (1 edge(s) graze")
     assert sweep_caveat({"sweep": {"grazing": 2, "left": 0}}) == "" == sweep_caveat({})
+
+
+def test_library_commands_exit_without_the_last_garbage_collections(tmp_path, monkeypatch):
+    """`run` (the console script) freezes the collector after a library command: the interpreter's
+    final collections over everything a repair made took 200-700 ms of wall (issue #19); the
+    result is written all the same. Networked and other commands exit as Python does."""
+    import gc
+
+    from pathmod import cli
+    from pathmod.scenes import load_scene
+    frozen = []
+    monkeypatch.setattr(gc, "freeze", lambda: frozen.append(True))
+    path = tmp_path / "walls.npy"
+    load_scene("walls").original_path().save(str(path))
+    out = tmp_path / "out.npy"
+    assert cli.run(["repair", "walls", str(path), "-o", str(out)]) == 0
+    assert frozen == [True] and out.stat().st_size > 0
+    assert cli.run(["check", "walls", str(out)]) == 0 and frozen == [True, True]
+    monkeypatch.setattr(cli, "main", lambda argv: 0)
+    assert cli.run(["router"]) == 0 and frozen == [True, True]
