@@ -799,7 +799,8 @@ def _accel_rows(space, ab, x: np.ndarray, x1: np.ndarray, x2: np.ndarray):
 
 def _topp(line: _Timeline, vb, ab, grid: np.ndarray, sd_start: float = 0.0, sd_end: float = 0.0):
     from . import topp
-    if topp.available():
+    m = 2 * _POLYGON if line.path.space.kind == "se3" else len(ab)
+    if topp.available() and 4 * m + 2 <= topp._MAXROWS:  # (127 joints at most in C)
         space = line.path.space
         x, x1, x2 = line(grid, 0), line(grid, 1), line(grid, 2)
         A, B, lo, hi = _accel_rows(space, ab, x, x1, x2)
