@@ -35,7 +35,9 @@ first valid node (both are reported, and the result is then not ``accepted``).
 
 Thread safety: ``extend`` and ``finish`` take one lock, so ``finish`` called from another thread
 while a stretch is being repaired waits for that repair, then completes the path. The checker
-must not be used by other threads meanwhile (checkers are not thread safe).
+must not be used by other threads meanwhile (checkers are not thread safe); one checker may
+serve several repairers in turn (the recorder's live worker shares one per scene): each counts
+only the checks its own ``extend`` and ``finish`` made.
 
 Bounds: nodes outside the scene's bounds count as invalid (batch ``repair`` grows the bounds to
 cover a path that leaves them; a stream cannot know its extent in advance).
@@ -207,6 +209,7 @@ class StreamingRepairer:
         self._final = False  # finish() has started: nodes passed on are not probed one by one
         self._stream_seconds = 0.0
         self._finished: StreamResult | None = None
+        self._checks = self._fin0 = 0  # checks of this stream's own calls (the checker may be shared)
 
     # --- input -------------------------------------------------------------------------
     def extend(self, states) -> None:
@@ -222,9 +225,12 @@ class StreamingRepairer:
                 raise ValueError("streaming repair: extend() after finish()")
             if len(q) == 0:
                 return
-            t0 = time.perf_counter()
-            self._evaluate(q)
-            self._pass_on()
+            t0, c0 = time.perf_counter(), self.checker.stats.states
+            try:
+                self._evaluate(q)
+                self._pass_on()
+            finally:
+                self._checks += self.checker.stats.states - c0
             self._stream_seconds += time.perf_counter() - t0
 
     def __len__(self) -> int:
@@ -350,6 +356,7 @@ class StreamingRepairer:
                 self.extend(goal)
         with self._lock:
             if self._finished is None:
+                self._fin0 = self.checker.stats.states
                 self._finished = self._finish()
                 self._finished.finish_seconds = time.perf_counter() - t0
             return self._finished
@@ -415,7 +422,7 @@ class StreamingRepairer:
         return StreamResult(path, ok and not reasons, bool(verdict and verdict.strict_valid),
                             reasons + (verdict.reasons if verdict else []), self.stretches, self._raw.n,
                             self._stream_seconds, 0.0, verdict.metrics if verdict else None,
-                            self.recording_metrics(), self.checker.stats.states)
+                            self.recording_metrics(), self._checks + self.checker.stats.states - self._fin0)
 
 
 def stream_repair(scene, states, settings: StreamingSettings | None = None, batch: int = 50, checker=None,

@@ -143,3 +143,55 @@ def test_off_means_no_worker_and_no_live_fields(tmp_path):
         (ep,) = wait_until(lambda: [e for e in rec.done.values() if e.get("device") == "no-live"], 20)
         assert "live_repair" not in ep and "repair_ready_ms" not in ep and "live_repaired" not in ep
         assert not os.path.exists(os.path.join(n["store"], ep["episode"], "live_repaired.msgpack"))
+
+
+def test_the_live_worker_loads_each_scene_once_and_keeps_a_bounded_few(monkeypatch):
+    """Episodes of one scene share the worker's loaded scene and checker (loaded per episode, a
+    scene cost ~1.6 MB each: 1,000 fake episodes took the worker to 1.8 GB, issue 23), and each
+    result is what a repairer of its own gives, check count included, though their feeds
+    interleave. Scenes beyond ``SCENE_CACHE`` push out the least recently used."""
+    import io
+    import pickle
+
+    import pathmod.scenes
+    from pathmod.streaming import StreamingRepairer, StreamingSettings
+    from recorder.service import live
+    loads = []
+    real_load = pathmod.scenes.load_scene
+    monkeypatch.setattr(pathmod.scenes, "load_scene", lambda name, **kw: loads.append(name) or real_load(name, **kw))
+    monkeypatch.setattr(live, "SCENE_CACHE", 2, raising=False)
+    sc = real_load("walls")
+    rng = np.random.default_rng(3)
+    base = sc.original_path().states[:500]
+    paths = {f"e{i}": base + rng.normal(0, 0.02, base.shape) * [1, 1, 1, 0, 0, 0, 0] for i in range(3)}
+    msgs = [("open", eid, "walls", 7) for eid in paths]
+    for k in range(0, len(base), 20):  # the four feeds interleaved, as episodes recorded at once
+        msgs += [("extend", eid, p[k:k + 20]) for eid, p in paths.items()]
+    msgs += [("finish", eid, 0) for eid in paths]
+    msgs += [("open", f"o-{i}", name, 7) for i, name in enumerate(("narrow", "walls", "hook_rigid", "walls", "narrow"))]
+    msgs.append(("quit",))
+    inp, out = io.BytesIO(b"".join(pickle.dumps(m) for m in msgs)), io.BytesIO()
+    live.worker(inp, out)
+    out.seek(0)
+    got = {}
+    while True:
+        try:
+            kind, eid, res = pickle.load(out)
+        except EOFError:
+            break
+        if kind == "result":
+            got[eid] = res
+    # walls once for three episodes and again after (kept: used last); hook_rigid pushes narrow out
+    assert loads == ["walls", "narrow", "hook_rigid", "narrow"], loads
+    for eid, p in paths.items():
+        alone = StreamingRepairer(real_load("walls"), StreamingSettings(seed=7))
+        for k in range(0, len(p), 20):
+            alone.extend(p[k:k + 20])
+        want = alone.finish()
+        assert np.allclose(got[eid]["states"], want.path.states), eid
+        # the checks its own feed made, though the checker served two other feeds between them
+        assert got[eid]["repair_summary"]["checks"] == want.checks > 0, eid
+        timeless = lambda m: {k: v for k, v in m.items() if k not in ("stream_seconds", "finish_seconds", "stretches")}  # noqa: E731
+        assert timeless(got[eid]["summary"]) == timeless(want.summary()), eid
+        assert [{k: v for k, v in st.items() if k != "seconds"} for st in got[eid]["summary"]["stretches"]] == \
+            [{k: v for k, v in st.items() if k != "seconds"} for st in want.summary()["stretches"]], eid

@@ -224,13 +224,32 @@ class LiveRepairs:
         return {**self._results.pop(eid), "space": self.spaces.pop(eid, None)}
 
 
+#: scenes (each with one checker) the worker keeps loaded for the next episode of the same scene
+SCENE_CACHE = 8
+
+
 def worker(inp, out) -> None:
     """The worker process: one StreamingRepairer per episode, fed in order. Reads pickled
-    messages from ``inp``, writes ``("result", episode, dict)`` to ``out``."""
+    messages from ``inp``, writes ``("result", episode, dict)`` to ``out``. Episodes of one scene
+    share its loaded scene and checker (one thread feeds them in turn; each repairer counts its
+    own checks): loaded per episode, a scene cost ~1.6 MB each, and 1,000 fake episodes took the
+    worker to 1.8 GB (issue 23); the last ``SCENE_CACHE`` scenes used are kept."""
+    import collections
     import pickle
-    from pathmod.scenes import load_scene
+    import pathmod.scenes
     from pathmod.streaming import StreamingRepairer, StreamingSettings
     reps: dict = {}
+    scenes: collections.OrderedDict = collections.OrderedDict()  # name -> (scene, checker), least recent first
+
+    def shared(name):
+        if name in scenes:
+            scenes.move_to_end(name)
+        else:
+            sc = pathmod.scenes.load_scene(name)
+            scenes[name] = (sc, sc.checker())
+            while len(scenes) > SCENE_CACHE:  # episodes still open on an evicted scene keep theirs
+                scenes.popitem(last=False)
+        return scenes[name]
 
     def answer(eid, result, kind="result"):
         pickle.dump((kind, eid, result), out, protocol=pickle.HIGHEST_PROTOCOL)
@@ -250,7 +269,8 @@ def worker(inp, out) -> None:
             if op == "open":
                 _, _, scene, seed = msg
                 try:
-                    reps[eid] = StreamingRepairer(load_scene(scene), StreamingSettings(seed=seed))
+                    sc, checker = shared(scene)
+                    reps[eid] = StreamingRepairer(sc, StreamingSettings(seed=seed), checker)
                 except Exception as e:  # an unknown scene: no live repair for it
                     reps[eid] = f"{type(e).__name__}: {e}"
             elif op == "extend":
