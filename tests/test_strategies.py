@@ -152,6 +152,23 @@ def test_bridge_attempts_take_turns_so_a_hopeless_one_does_not_spend_its_whole_b
     assert rounds.checks < one_by_one.checks / 3, (rounds.checks, one_by_one.checks)
 
 
+def test_a_segment_whose_every_attempt_spent_its_samples_gets_more():
+    """gap_wall seed 0 with 25 samples per attempt: every attempt (the segment and its three
+    widenings) spends them. Without escalation the repair fails; with it the attempts go on
+    with 50, then 100 each, and the first widening is bridged. Where some attempt succeeds
+    within its samples (seed 2), escalation changes nothing."""
+    sc = gap_wall()
+    run = lambda seed, esc: _run(sc, line(sc), ["bridge"], seed=seed, params={  # noqa: E731
+        "bridge": {"max_samples": 25, "first_samples": 25, "escalate": esc}})[0]
+    stuck, more = run(0, 0), run(0, 2)
+    assert not stuck.accepted and "failed (25 samples)" in _segments(stuck)[0].note
+    assert more.accepted and more.verdict.strict_valid
+    note = _segments(more)[0].note
+    assert "every attempt spent its samples: up to 50 each" in note and "widened to nodes" in note, note
+    a, b = run(2, 0), run(2, 2)
+    assert a.accepted and np.array_equal(a.path.states, b.path.states) and a.checks == b.checks
+
+
 def test_a_repair_out_of_time_says_where_it_is_stuck():
     """Out of time, the repair returns the partial path and its reason names the segment it was
     stuck on (nodes and where they start) and what it had no time to try."""

@@ -100,6 +100,11 @@ class BridgeParams:
     # passage that only a wider segment gets around no longer costs ``max_samples`` per
     # narrower attempt first); ``max_samples`` or more: one attempt after the other
     first_samples: int = param(500, 1, 1_000_000)
+    # when every attempt of a segment has spent its ``max_samples`` and none found a bridge,
+    # they all go on with twice as many, up to this many times (0: never): only a segment that
+    # would fail otherwise spends more (spirelli seed 5's attempts each needed more than 2,000
+    # samples; with 8,000 it is bridged), and the time budget still ends the search
+    escalate: int = param(2, 0, 10)
     simplify: bool = True  # shortcut the bridge itself before returning it
 
 
@@ -114,6 +119,7 @@ class _Planner:
             p.mesh_shift_fraction if getattr(self.checker, "contacts_estimated", False) else p.shift_fraction)
         self.rrt = RRTConnect(self.checker, p.range_fraction * self.space.extent, deadline, motions)
         self.spent = 0.0  # seconds this planner has run (``Bridge.modify`` resumes it)
+        self.limit = p.max_samples  # samples it may draw (``Bridge.modify``'s rounds escalate it)
         self.extend, self.connect = self.rrt.extend, self.rrt.connect
         # contact-guided corrections of shifted hints, where the checker reports contacts (not
         # needed where no shifted hint is tried)
@@ -160,7 +166,7 @@ class _Planner:
         rmax = max(cum[-1], 0.05 * self.space.extent, rmin * 2)
         a, b = ta, tb
         samples, batch, portals = 0, [], []
-        while samples < self.p.max_samples and time.monotonic() < self.deadline:
+        while samples < self.limit and time.monotonic() < self.deadline:
             yield samples
             if time.monotonic() >= self.deadline:
                 break
@@ -354,11 +360,15 @@ class Bridge(Strategy):
                 break
             levels.append(_Attempt(w, seg, np.asarray(qa, float), np.asarray(qb, float), head, tail,
                                    states[seg.lo:seg.hi], self._runs(seg, invalid, ctx)))
-        # rounds: each open attempt's search resumes with the budget, doubled every round
-        budget = min(p.first_samples, p.max_samples)
+        # rounds: each open attempt's search resumes with the budget, doubled every round, up to
+        # ``cap`` samples each (an attempt there is exhausted: it pauses); when every attempt is
+        # exhausted or failed, the cap doubles (``escalate`` times) and the rounds go on
+        cap = p.max_samples
+        budget = min(p.first_samples, cap)
+        raised = 0
         while True:
             for lv in levels:
-                if lv.done:
+                if lv.done or (lv.gen is not None and lv.paused >= cap):
                     continue
                 if ctx.expired():
                     break  # the open searches stay paused (below)
@@ -369,10 +379,12 @@ class Bridge(Strategy):
                 if found is not None:
                     nodes, n2, how = found
                     used += n2
-                    for other in levels:  # the narrower searches it overtook, paused
+                    for other in levels:  # the searches it overtook: exhausted, or paused
                         if other.gen is not None and not other.done:
                             used += other.paused
-                            notes.append(f"bridge over {other.seg.lo}:{other.seg.hi} left after {other.paused} samples")
+                            span = f"bridge over {other.seg.lo}:{other.seg.hi}"
+                            notes.append(f"{span} failed ({other.paused} samples)" if other.paused >= cap
+                                         else f"{span} left after {other.paused} samples")
                     if how:
                         notes.append(how)
                     out = np.array(lv.head + list(nodes) + lv.tail).reshape(-1, ctx.space.dim)
@@ -388,11 +400,18 @@ class Bridge(Strategy):
                 break
             if all(lv.done for lv in levels):
                 break
-            budget = min(2 * budget, p.max_samples)
-        for lv in levels:  # out of time: what the open searches spent
+            if all(lv.done or lv.paused >= cap for lv in levels) and budget >= cap:
+                if raised == p.escalate:
+                    break
+                raised += 1
+                cap *= 2
+                notes.append(f"every attempt spent its samples: up to {cap} each")
+            budget = min(2 * budget, cap)
+        for lv in levels:  # exhausted, or out of time: what the open searches spent
             if not lv.done:
                 used += lv.paused
-                notes.append(f"bridge over {lv.seg.lo}:{lv.seg.hi} stopped ({lv.paused} samples)")
+                what = "failed" if lv.paused >= cap else "stopped"
+                notes.append(f"bridge over {lv.seg.lo}:{lv.seg.hi} {what} ({lv.paused} samples)")
         return SegmentOutcome(states[segment.lo:segment.hi], False, "; ".join(notes) + "; not fixed")
 
     def _advance(self, lv: "_Attempt", budget: int, ctx: Context):
@@ -404,6 +423,8 @@ class Bridge(Strategy):
         if lv.gen is None:
             lv.planner = _Planner(ctx, p, ctx.deadline_within(p.time_limit), Coarse(ctx.checker),
                                   self._retractor(ctx.checker))
+            # the rounds pause it at their cap; the search itself may go as far as they escalate
+            lv.planner.limit = p.max_samples * 2 ** p.escalate
             lv.gen = lv.planner.steps(lv.qa, lv.qb, lv.hint, ctx.rng)
         elif p.time_limit:  # its own time limit counts the time it ran, not the other attempts'
             lv.planner.deadline = lv.planner.rrt.deadline = ctx.deadline_within(max(1e-9, p.time_limit - lv.planner.spent))
