@@ -22,11 +22,15 @@ Descriptors: a writer does not hold its file open. The writers of a process shar
 first, so a thousand open episodes (a flood of started ones) cost 32 descriptors, not a thousand
 (a recorder at EMFILE also took zenoh down with it: issue 23). Files are opened with
 ``O_NOFOLLOW``: a symlink planted in the store is refused, never written through.
+
+The episode folder's other file, ``summary.json`` (what the recorder says of the episode), is
+read and written here too (``read_summary``, ``write_summary``).
 """
 
 from __future__ import annotations
 
 import errno
+import json
 import os
 import struct
 import time
@@ -222,3 +226,20 @@ def truncate_to(filename: str, good_bytes: int) -> None:
 
 def unpack(payload: bytes) -> dict:
     return msgpack.unpackb(payload, raw=False)
+
+
+# --- the episode folder's summary.json -------------------------------------------------------
+def write_summary(d: str, summary: dict) -> None:
+    """``<d>/summary.json``, replaced atomically (a crash leaves the old one or the new one)."""
+    tmp = os.path.join(d, "summary.json.tmp")
+    with open(tmp, "w") as f:
+        json.dump(summary, f, indent=1, default=lambda o: o.item() if hasattr(o, "item") else str(o))
+    os.replace(tmp, os.path.join(d, "summary.json"))
+
+
+def read_summary(d: str) -> dict | None:
+    try:
+        with open(os.path.join(d, "summary.json")) as f:
+            return json.load(f)
+    except (OSError, ValueError):
+        return None

@@ -33,7 +33,7 @@ def repaired_file(d: str) -> str | None:
 def recording(d: str, ep: dict | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
     """(times in seconds from the first sample, the repaired stream's states, the episode)."""
     ep = ep or load_episode(os.path.join(d, "episode.rec"))
-    from .service.episodes import read_summary
+    from .episode_file import read_summary
     summ = read_summary(d) or {}
     states = ep["proxy"] if (summ.get("repair_source") == "proxy.msgpack" and ep.get("proxy") is not None) else ep["states"]
     t = (ep["t_mono"] - ep["t_mono"][0]) / 1e9 if len(ep["t_mono"]) else np.zeros(0)

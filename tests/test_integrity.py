@@ -155,7 +155,7 @@ def test_a_flood_that_declares_tokens_too_gives_way_once_silent(net):
     sc = load_scene("walls")
     tokens = [evil.liveliness().declare_token(Keys().alive(f"floodT-{i}", "teleop")) for i in range(1100)]
     try:
-        wait_for(lambda: sum(1 for d in list(rec._tokens) if d.startswith("floodT-")) >= 1000)
+        wait_for(lambda: sum(1 for d in list(rec.table.tokens) if d.startswith("floodT-")) >= 1000)
         for i in range(1100):
             dev = f"floodT-{i}"
             info = messages.device_info(dev, "walls", sc.space.describe(), 1000.0, "x", "x", run=1)
@@ -236,7 +236,7 @@ def test_a_repair_result_is_stored_only_when_it_answers_the_recorders_request(tm
                 evil.put(Keys().repaired(ep["episode"]), b, congestion_control=BLOCK)
             wait_for(lambda: rec.counters["unrequested"] >= len(forged))
             handled = threading.Event()  # queued behind every forged put (one identity's jobs run in order)
-            assert rec._finisher.submit("repaired", handled.set) and handled.wait(10)
+            assert rec.publisher.finisher.submit("repaired", handled.set) and handled.wait(10)
             assert np.array_equal(np.load(os.path.join(d, "repaired.npy")), before)
             with open(os.path.join(d, "summary.json")) as f:
                 s = json.load(f)

@@ -158,7 +158,7 @@ def test_the_library_never_imports_zenoh():
 
 #: long files whose split is someone's open work (the lead's issue list says whose), not a reason
 #: written at their top yet: listed here so the list can only shrink
-UNSPLIT = {"pathmod/trajectory.py", "recorder/service/streams.py"}
+UNSPLIT = {"pathmod/trajectory.py"}
 
 
 def test_long_files_say_why_at_their_top():
@@ -179,3 +179,62 @@ def test_long_files_say_why_at_their_top():
                                                                       "".join(lines[:12])):
             bad.append(f"{rel}: {len(lines)} lines")
     assert not bad, bad
+
+
+# --- the recorder's import graph -----------------------------------------------------------
+def import_graph(package: str, root: str = ROOT) -> dict[str, set[str]]:
+    """module -> the modules of ``package`` it imports (anywhere in it, lazily or under
+    TYPE_CHECKING too); ``from X import y`` points at ``X.y`` when that is a module, else at ``X``."""
+    mods = {}
+    for d, _, files in os.walk(os.path.join(root, package)):
+        for f in files:
+            if f.endswith(".py"):
+                path = os.path.join(d, f)
+                rel = os.path.relpath(path, root)[:-3].replace(os.sep, ".")
+                mods[rel[:-len(".__init__")] if rel.endswith(".__init__") else rel] = (path, f == "__init__.py")
+    graph = {}
+    for m, (path, is_pkg) in mods.items():
+        with open(path, encoding="utf-8") as fh:
+            found = imports(fh.read(), m, is_pkg)
+        targets = {n if n in mods else n.rpartition(".")[0] for _, n in found}
+        graph[m] = {t for t in targets if t in mods and t != m}
+    return graph
+
+
+def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """Every import circle a depth-first walk meets, each as the modules round it."""
+    state, stack, found = {}, [], []
+
+    def walk(u):
+        state[u] = "open"
+        stack.append(u)
+        for v in sorted(graph[u]):
+            if state.get(v) == "open":
+                found.append(stack[stack.index(v):] + [v])
+            elif v not in state:
+                walk(v)
+        stack.pop()
+        state[u] = "done"
+    for m in sorted(graph):
+        if m not in state:
+            walk(m)
+    return found
+
+
+def test_the_recorders_import_graph_has_no_circle():
+    """Each part of the recorder imports only the parts below it (streams.py and episodes.py
+    imported each other while they were mixins of one class)."""
+    graph = import_graph("recorder")
+    assert {"recorder.service.streams", "recorder.service.episodes", "recorder.teleop.publisher"} <= set(graph)
+    assert not cycles(graph), cycles(graph)
+
+
+def test_the_circle_check_sees_a_circle(tmp_path):
+    pkg = tmp_path / "circ"
+    (pkg / "sub").mkdir(parents=True)
+    for f, text in {"__init__.py": "", "a.py": "from .sub import b\n", "sub/__init__.py": "",
+                    "sub/b.py": "def f():\n    from ..c import C\n", "c.py": "from circ import a\nC = 1\n",
+                    "d.py": "from circ.c import C\n"}.items():
+        (pkg / f).write_text(text)
+    found = cycles(import_graph("circ", str(tmp_path)))
+    assert found == [["circ.a", "circ.sub.b", "circ.c", "circ.a"]], found

@@ -67,13 +67,13 @@ def test_another_identitys_backlog_does_not_delay_an_episode(tmp_path):
     with recorder_net(str(tmp_path / "s"), live_repair=False) as net:
         rec = net["rec"]
         gate, order = threading.Event(), []
-        orig = rec._finalise
+        orig = rec.publisher._finalise
 
         def slow(d, brief):  # every finisher thread waits until the whole backlog is queued
             gate.wait(30)
             orig(d, brief)
             order.append(brief.get("device"))
-        rec._finalise = slow
+        rec.publisher._finalise = slow
         flood, legit = Raw(net["dev"], "flood"), Raw(net["dev"], "legit")
         _episodes(flood, 30)
         _episodes(legit, 1)
@@ -92,13 +92,13 @@ def test_a_stop_under_a_backlog_is_prompt_and_the_backlog_is_finished_at_the_nex
     with recorder_net(store, live_repair=False) as net:
         rec = net["rec"]
         gate, finished = threading.Event(), []
-        orig = rec._finalise
+        orig = rec.publisher._finalise
 
         def slow(d, brief):
             gate.wait(30)
             orig(d, brief)
             finished.append(brief["episode"])
-        rec._finalise = slow
+        rec.publisher._finalise = slow
         flood = Raw(net["dev"], "backlog")
         _episodes(flood, 20)
         wait_for(lambda: rec.counters["received"] >= 40)

@@ -141,7 +141,7 @@ def test_messages_reject_bad_samples():
 
 
 def test_seqset():
-    from recorder.service.episodes import SeqSet
+    from recorder.service.gaps import SeqSet
     s = SeqSet(100, [100, 101, 5000])
     assert len(s) == 3 and 100 in s and 5000 in s and 102 not in s and 99 not in s and 10**9 not in s
     s.add(101)

@@ -75,7 +75,7 @@ def test_an_episode_is_repaired_while_it_records_and_published_at_stop(net):
     assert m.summary.before.colliding_nodes > 0  # the operator clipped the windows; the repair did not
     assert not on_disk.get("repaired") and not os.path.exists(os.path.join(d, "repaired.msgpack"))
     # `pathmod recorder list` shows it
-    listed = net["rec"]._op_list({}, None)["episodes"]
+    listed = net["rec"].control._op_list({}, None)["episodes"]
     (row,) = [e for e in listed if e["episode"] == ep["episode"]]
     assert row["repair_ready_ms"] == on_disk["repair_ready_ms"]
 

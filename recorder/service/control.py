@@ -2,9 +2,8 @@
 resume, mark, discard), answered by the writer thread in order with the samples, so "stop" means
 "after the last sample seen". Bad requests get one error reply and are counted in ``bad_control``.
 
-:class:`Control` is one part of :class:`recorder.service.Recorder` (a mixin): it uses the
-Recorder's ``s``, ``streams``, ``done``, ``_error``, ``_finisher`` and the episode operations of
-recorder.service.episodes.
+:class:`Control` runs on the writer thread (exports on their own queue); what it may touch is
+in its constructor.
 """
 
 from __future__ import annotations
@@ -12,22 +11,36 @@ from __future__ import annotations
 import os
 import time
 
-from .. import episode_file as ef
-from services.net.keys import check_id
-
-from services.net.protocol import ErrorReply, ProtocolError, encode
-
 from services.net import capture as messages
 from services.net.control import check_control_key, decode_control
-from .episodes import read_summary
+from services.net.keys import check_id
+from services.net.protocol import ErrorReply, ProtocolError, encode
+
+from .. import episode_file as ef
+from ..episode_file import read_summary
+from .episodes import Catalogue, EpisodeBook
+from .fair import FairPool, identity_of
 from .store import MAX_EXPORTS, store_code
-from .streams import Stream
+from .table import Stream
 
 
 class Control:
-    """One handler per op (``_op_<name>``); the episode events share one."""
+    """One handler per op (``_op_<name>``); the episode events share one. Given: ``settings``
+    (recorder_id, store, identity), ``keys``, ``streams`` (device -> Stream: read), ``book``
+    (episodes started, events, the active ones listed), ``catalogue`` (the finished ones: read),
+    ``tally`` and ``store`` (the store's health: told of a failed write). Owns: the exports'
+    queue (one thread, fair per identity)."""
 
-    def _on_control(self, query, *_):
+    def __init__(self, settings, keys, streams: dict, book: EpisodeBook, catalogue: Catalogue, tally, store):
+        self.s, self.keys, self.streams, self.book, self.catalogue = settings, keys, streams, book, catalogue
+        self.tally, self.store = tally, store
+        # exports have their own queue (minutes of samples take seconds), a few queued per identity
+        self.exports = FairPool(1, "recorder-export", max_queued=MAX_EXPORTS)
+
+    def close(self) -> int:
+        return self.exports.shutdown(cancel=True)
+
+    def on_control(self, query, *_):
         try:
             payload = query.payload.to_bytes() if query.payload is not None else b""
             req = decode_control(payload)
@@ -41,7 +54,7 @@ class Control:
             self._reject_control(query, e.code, str(e))
             return
         except OSError as e:  # the store: a full disk, no descriptors left
-            self._store_failed(e, f"control {getattr(query, 'key_expr', '')}")
+            self.store.failed(e, f"control {getattr(query, 'key_expr', '')}")
             self._reject_control(query, store_code(e), f"store: {e.strerror or e}")
             return
         except (ValueError, KeyError) as e:  # a bad id (KeyExprError) or a missing field
@@ -52,21 +65,21 @@ class Control:
 
     def _reject_control(self, query, code: str, msg: str) -> None:
         """The network's one error reply (``services.net.protocol.ErrorReply``), as the repair service sends it."""
-        self._error("bad_control", f"control: {msg}")
+        self.tally.error("bad_control", f"control: {msg}")
         query.reply(query.key_expr, encode(ErrorReply(code, msg, None, self.s.recorder_id)))
 
     def _op_list(self, req, query) -> dict:
-        eps = self._active_briefs()
+        eps = self.book.active_briefs()
         shown = ("episode", "device", "status", "samples", "lost", "scene", "repaired", "interrupted", "repair_ready_ms",
                  "live_repaired", "live_error")
-        return {"episodes": eps + [{k: v for k, v in s.items() if k in shown} for s in self.done.values()]}
+        return {"episodes": eps + [{k: v for k, v in s.items() if k in shown} for s in self.catalogue.done.values()]}
 
     def _op_get(self, req, query) -> dict:
         eid = check_id(req["episode"], "episode id")
-        for b in self._active_briefs():
+        for b in self.book.active_briefs():
             if b["episode"] == eid:
                 return {"episode": b}
-        s = self.done.get(eid) or read_summary(os.path.join(self.s.store, eid))
+        s = self.catalogue.done.get(eid) or read_summary(os.path.join(self.s.store, eid))
         if s is None:
             raise ProtocolError("not_found", f"no episode {eid!r}")
         out = {"episode": s, "dir": eid}  # relative to the store: replies never disclose its path
@@ -102,7 +115,8 @@ class Control:
         # exports have their own queue (one thread), a few per identity: twenty exports by one
         # operator delayed another's episode by 27 s when they shared the finisher (issue 23)
         who = (read_summary(d) or {}).get("device") or eid
-        if not self._exports.submit(self._identity_of_device(who), job):
+        st = self.streams.get(who)
+        if not self.exports.submit(identity_of(self.s.identity, who, st.source if st is not None else None), job):
             raise ProtocolError("busy", f"{MAX_EXPORTS} exports already queued for this identity; try again later")
         return None
 
@@ -117,7 +131,7 @@ class Control:
         st = self._device_stream(req)
         if st.episode is not None:
             raise ProtocolError("invalid_state", f"device {st.device!r} is already recording episode {st.episode.id}")
-        ep = self._new_episode(st, st.max_seq + 1, source="control")  # from the next sample on
+        ep = self.book.new_episode(st, st.max_seq + 1, source="control")  # from the next sample on
         ep.writer.append_map(ef.EVENT, {"event": "start", "seq": ep.s0, "source": "control", "t_wall_ns": time.time_ns()})
         return {"episode": ep.id, "s0": ep.s0}
 
@@ -130,5 +144,5 @@ class Control:
         if op == "pause" and ep.paused or op == "resume" and not ep.paused:
             raise ProtocolError("invalid_state", f"episode {ep.id} is already {'paused' if ep.paused else 'recording'}")
         extra = {"label": req["label"]} if "label" in req else {}
-        self._episode_event(st, ep, op, st.max_seq, extra, source="control")
+        self.book.event(st, ep, op, st.max_seq, extra, source="control")
         return {"episode": ep.id, "seq": st.max_seq}

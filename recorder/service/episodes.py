@@ -3,58 +3,32 @@
 An episode is started by the device's ``start`` event or a control ``start``, ended by ``stop``
 (or interrupted: the device restarted or vanished), thrown away by ``discard``. Its samples go to
 an append-only ``episode.rec`` (see episode_file); once stopped and nothing within it is still
-being fetched, the file gets a footer and is closed, and the finisher thread turns it into a
-path (recorder.service.publishing). After a crash (or a stop while recording) the next start finds the
-files without a footer, truncates them to their last good record and resumes them.
+being fetched, the file gets a footer and is closed, and the episode is handed on to be
+finalised into a path (the ``finalise`` callback: recorder.service.publishing). After a crash (or
+a stop while recording) the next start finds the files without a footer, truncates them to their
+last good record and resumes them.
 
-:class:`Episodes` is one part of :class:`recorder.service.Recorder` (a mixin over the writer
-thread's state): it uses the Recorder's ``s``, ``streams``, ``done``, ``counters``, ``errors``,
-``_finisher``, ``_safe``, and ``_stream`` / ``_declare_lost`` of recorder.service.streams and
-``_finalise`` of recorder.service.publishing. Runs on the writer thread (recovery: before it starts).
+:class:`EpisodeBook` runs on the writer thread (recovery: before it starts). What it is given
+and may touch is in its constructor; it never sees the zenoh session.
 """
 
 from __future__ import annotations
 
-import json
+import collections
 import os
 import time
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 
 from .. import episode_file as ef
+from ..episode_file import read_summary, write_summary
 from ..finalize import load_episode
-from .streams import GapRequest, Stream
-
+from .fair import identity_of
+from .gaps import SeqSet
 
 MAX_STARTS = 100_000  # episode starts remembered against replays (device, run, first seq)
-
-
-class SeqSet:
-    """The sequence numbers an episode holds, one bit each from the episode's first (``base``)."""
-
-    def __init__(self, base: int, seqs=()):
-        self.base, self.bits, self.n = base, bytearray(), 0
-        for q in seqs:
-            self.add(int(q))
-
-    def add(self, seq: int) -> None:
-        i = seq - self.base
-        if i < 0:
-            raise ValueError("sequence number before the episode")
-        byte, bit = i >> 3, 1 << (i & 7)
-        if byte >= len(self.bits):
-            self.bits.extend(bytes(max(byte + 1 - len(self.bits), len(self.bits), 1024)))
-        if not self.bits[byte] & bit:
-            self.bits[byte] |= bit
-            self.n += 1
-
-    def __contains__(self, seq: int) -> bool:
-        i = seq - self.base
-        return 0 <= i and (i >> 3) < len(self.bits) and bool(self.bits[i >> 3] & (1 << (i & 7)))
-
-    def __len__(self) -> int:
-        return self.n
 
 
 @dataclass
@@ -84,7 +58,7 @@ class Episode:
     t_last: int | None = None
     t_stop_ns: int | None = None  # CLOCK_MONOTONIC of the stop: the stop sample's stamp, or when a control stop came
     t_stopped_ns: int | None = None  # when the recorder handled the stop (repair_ready_ms's phases)
-    identity: str = ""  # whose it is, for the finisher's fair queue (recorder.service.identity_of)
+    identity: str = ""  # whose it is, for the finisher's fair queue (recorder.service.fair.identity_of)
     dropped: list = field(default_factory=list)  # [lo, hi] runs not kept while the disk was full
 
     def holds(self, seq: int) -> bool:
@@ -104,26 +78,69 @@ class Episode:
         return (len(self.received) - 1) / ((self.t_last - self.t_first) / 1e9)
 
 
-def write_summary(d: str, summary: dict) -> None:
-    """``<d>/summary.json``, replaced atomically (a crash leaves the old one or the new one)."""
-    tmp = os.path.join(d, "summary.json.tmp")
-    with open(tmp, "w") as f:
-        json.dump(summary, f, indent=1, default=lambda o: o.item() if hasattr(o, "item") else str(o))
-    os.replace(tmp, os.path.join(d, "summary.json"))
+@dataclass
+class Catalogue:
+    """The episodes past recording. The book (writer thread) lists discarded and recovered ones
+    in ``done``; the publisher (finisher threads) adds each it finalises and removes it from
+    ``finalising``; control and status read both."""
+
+    done: dict[str, dict] = field(default_factory=dict)  # finalised: id -> its summary
+    finalising: dict[str, dict] = field(default_factory=dict)  # id -> brief, until its summary is written
 
 
-def read_summary(d: str) -> dict | None:
-    try:
-        with open(os.path.join(d, "summary.json")) as f:
-            return json.load(f)
-    except (OSError, ValueError):
-        return None
+class EpisodeBook:
+    """Opening, events, stopping, discarding and closing episodes; resuming them after a crash.
 
+    Given: ``settings`` (store, flush_interval, fsync, recorder_id, identity, resume_timeout,
+    recovery_retries), ``files`` (the episode files' descriptor pool), ``streams`` (device ->
+    Stream: read; a Stream's ``episode``, ``closing``, ``missing``, ``requests`` written as its
+    episodes open and close), ``catalogue`` (``done`` written for discarded and recovered
+    episodes), ``tally``, ``store`` (the store's health: read, told of a failed write), ``live``
+    (the live repairs: fed, closed, dropped), and two callbacks: ``finalise(dir, brief,
+    identity)`` once a stopped episode's file is closed, ``publish_live(episode)`` once its
+    live repair has its last sample. Owns: the files waiting for space (``unwritten``) and the
+    starts seen lately (``starts``, against replays)."""
 
-class Episodes:
-    """Opening, events, stopping, discarding and closing episodes; resuming them after a crash."""
+    def __init__(self, settings, files: ef.FilePool, streams: dict, catalogue: Catalogue, tally, store, live,
+                 finalise: Callable[[str, dict, str], None], publish_live: Callable[[Episode], None]):
+        self.s, self.files, self.streams, self.catalogue = settings, files, streams, catalogue
+        self.tally, self.counters, self.store, self.live = tally, tally.counters, store, live
+        self.finalise, self.publish_live = finalise, publish_live
+        self.unwritten: list[Episode] = []  # stopped episodes whose footer is not on disk yet (listed)
+        #: (device, run, first seq) of the episodes started lately: a replay of a start after the
+        #: device was forgotten (device_expiry) must not make the same episode again (issue 23)
+        self.starts: collections.OrderedDict = collections.OrderedDict()
 
-    def _new_episode(self, st: Stream, s0: int, source: str) -> Episode:
+    # --- what is open ----------------------------------------------------------------------
+    def writers(self):
+        """Every episode whose file is still open: recording, closing, or waiting for space."""
+        for st in self.streams.values():
+            for ep in [st.episode, *st.closing]:
+                if ep is not None and not ep.writer.closed:
+                    yield ep
+        yield from (ep for ep in self.unwritten if not ep.writer.closed)
+
+    def active_briefs(self) -> list[dict]:
+        """Every episode not finalised yet: recording, closing, writing (its footer waits for
+        space) or finalising (the finisher's queue): none drops out of ``list`` meanwhile."""
+        out = [ep.brief() for st in list(self.streams.values()) for ep in [st.episode, *st.closing] if ep]
+        out += [{**ep.brief(), "status": "writing", "store": self.store.state} for ep in list(self.unwritten)]
+        out += [{**b, "status": "finalizing"} for b in list(self.catalogue.finalising.values())]
+        return out
+
+    # --- an episode's life -----------------------------------------------------------------
+    def replayed(self, st, seq: int) -> bool:
+        """Whether an episode of this device run already began at ``seq`` (a replayed start)."""
+        key = (st.device, st.run, seq)
+        if st.run is not None and key in self.starts:
+            self.counters["replayed_starts"] += 1
+            if self.counters["replayed_starts"] == 1 or self.counters["replayed_starts"] % 1000 == 0:
+                self.tally.errors.append(f"start of {st.device} at {seq} (run {st.run}) replayed: that episode "
+                                         f"exists ({self.starts[key]}); not started again")
+            return True
+        return False
+
+    def new_episode(self, st, s0: int, source: str) -> Episode:
         stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime())
         # an episode id is a path id too (services.net.keys.check_id: at most 128 characters), so a
         # long device id is cut: 80 + stamp + a 19-digit s0 + a ".k" suffix still fit
@@ -137,15 +154,15 @@ class Episodes:
             except FileExistsError:
                 k += 1
                 eid = f"{base}.{k}"
-        w = ef.EpisodeWriter(os.path.join(d, "episode.rec"), self.s.flush_interval, self.s.fsync, self._files)
+        w = ef.EpisodeWriter(os.path.join(d, "episode.rec"), self.s.flush_interval, self.s.fsync, self.files)
         w.append_map(ef.HEADER, {"format": "pathmod.episode", "version": 1, "episode": eid, "device": st.device,
                                  "info": st.info, "s0": s0, "recorder": self.s.recorder_id,
                                  "created_wall_ns": time.time_ns(), "source": source})
-        ep = Episode(eid, st.device, d, w, dict(st.info), s0, identity=self._identity(st))
+        ep = Episode(eid, st.device, d, w, dict(st.info), s0, identity=identity_of(self.s.identity, st.device, st.source))
         st.episode = ep
-        self._starts[(st.device, st.run, s0)] = eid
-        if len(self._starts) > MAX_STARTS:
-            self._starts.popitem(last=False)
+        self.starts[(st.device, st.run, s0)] = eid
+        if len(self.starts) > MAX_STARTS:
+            self.starts.popitem(last=False)
         if self.live.enabled:
             self.live.open(eid, st.info.get("scene", ""), s0, st.info.get("space"))
         # samples that arrived before a late (recovered) start event belong to it
@@ -156,15 +173,15 @@ class Episodes:
         st.idle.clear()
         return ep
 
-    def _episode_event(self, st: Stream, ep: Episode, ev: str, seq: int, extra: dict, source: str) -> None:
+    def event(self, st, ep: Episode, ev: str, seq: int, extra: dict, source: str) -> None:
         rec = {"event": ev, "seq": seq, "source": source, "t_wall_ns": time.time_ns()}
         if "label" in extra:
             rec["label"] = str(extra["label"])[:200]
         ep.writer.append_map(ef.EVENT, rec)
         if ev == "stop":
-            self._stop_episode(st, seq)
+            self.stop(st, seq)
         elif ev == "discard":
-            self._discard(st, ep)
+            self.discard(st, ep)
         elif ev == "pause":
             ep.paused = True
         elif ev == "resume":
@@ -172,7 +189,7 @@ class Episodes:
         elif ev == "mark":
             ep.marks += 1
 
-    def _stop_episode(self, st: Stream, s1: int, interrupted: bool = False) -> None:
+    def stop(self, st, s1: int, interrupted: bool = False) -> None:
         ep = st.episode
         if ep is None:
             return
@@ -189,26 +206,46 @@ class Episodes:
             pending = st.missing.within(ep.s0, ep.s1)
             if pending:
                 st.requests = [r for r in st.requests if r.hi < ep.s0 or r.lo > ep.s1]
-                self._declare_lost(st, pending)
-        self._maybe_finish(st, ep)
+                self.declare_lost(st, pending)
+        self.maybe_finish(st, ep)
 
-    def _discard(self, st: Stream, ep: Episode) -> None:
+    def interrupt(self, st) -> None:
+        """End the device's recording at its last sample, interrupted (stored and finalised)."""
+        self.stop(st, st.max_seq, interrupted=True)
+
+    def discard(self, st, ep: Episode) -> None:
         ep.status = "discarded"
         self.live.drop(ep.id)
         ep.writer.append_map(ef.FOOTER, {"status": "discarded", "t_wall_ns": time.time_ns()})
         try:
             ep.writer.close()
         except OSError as e:  # the footer waits for space; the episode stays discarded
-            self._store_failed(e, f"discarding {ep.id}")
-            self._unwritten.append(ep)
+            self.store.failed(e, f"discarding {ep.id}")
+            self.unwritten.append(ep)
         if st.episode is ep:
             st.episode = None
         if ep in st.closing:
             st.closing.remove(ep)
-        self.done[ep.id] = {**ep.brief(), "status": "discarded"}
-        write_summary(ep.dir, self.done[ep.id])
+        done = self.catalogue.done
+        done[ep.id] = {**ep.brief(), "status": "discarded"}
+        write_summary(ep.dir, done[ep.id])
 
-    def _maybe_finish(self, st: Stream, ep: Episode) -> None:
+    def declare_lost(self, st, runs: list[tuple[int, int]]) -> None:
+        """``runs`` (inclusive ranges) will never come: lost, each a GAP record in its episode."""
+        for lo, hi in runs:
+            st.missing.remove(lo, hi)
+            self.counters["lost"] += hi - lo + 1
+        for lo, hi in runs:
+            for ep in [st.episode, *st.closing]:
+                if ep is None:
+                    continue
+                a, b = max(lo, ep.s0), hi if ep.s1 is None else min(hi, ep.s1)
+                if a <= b:
+                    self.live.skip(ep.id, a, b, st.missing.__contains__)
+                    ep.lost += b - a + 1
+                    ep.writer.append_map(ef.GAP, {"from": a, "to": b, "after_retries": self.s.recovery_retries})
+
+    def maybe_finish(self, st, ep: Episode) -> None:
         if ep.status != "closing":
             return
         if st.missing.any_in(ep.s0, ep.s1):
@@ -218,38 +255,54 @@ class Episodes:
         status = "interrupted" if ep.interrupted else "complete"
         # the live repair's tail goes first: the footer's fsync can take tens of ms
         if self.live.close_feed(ep.id):  # its own thread: the path is ready long before the finisher's
-            self._live_begin(ep.id)
-            self._live_thread.submit(ep.identity, self._safe, self._publish_live, ep.dir, ep.id, ep.info.get("scene"),
-                                     (ep.t_stop_ns, ep.t_stopped_ns))
+            self.publish_live(ep)
         for lo, hi in ep.dropped:  # what a full disk made us give up, as lost as any gap
             ep.writer.append_map(ef.GAP, {"from": lo, "to": hi, "reason": "disk full"})
         ep.writer.append_map(ef.FOOTER, {"status": status, "s0": ep.s0, "s1": ep.s1, "duplicates": ep.duplicates,
                                          "out_of_order": ep.out_of_order, "recovered": ep.recovered,
                                          "lost": ep.lost, "samples": len(ep.received), "t_wall_ns": time.time_ns()})
-        self._unwritten.append(ep)  # listed ("writing") until its footer is on disk
-        if self.store_state == "ok":
+        self.unwritten.append(ep)  # listed ("writing") until its footer is on disk
+        if self.store.state == "ok":
             self._close_file(ep)
+
+    def finish_closing(self) -> None:
+        """On the tick: the episodes whose stop waited for missing samples, and (once the store
+        is writable) the files that waited for space."""
+        for st in list(self.streams.values()):
+            for c in list(st.closing):
+                self.maybe_finish(st, c)
+        if self.unwritten and self.store.state == "ok":
+            for ep in list(self.unwritten):
+                self._close_file(ep)
 
     def _close_file(self, ep: Episode) -> None:
         """The stopped episode's file written out, synced and let go, then finalised; on a full
-        disk it stays in ``_unwritten`` (listed) and the writer's tick tries again."""
+        disk it stays in ``unwritten`` (listed) and the writer's tick tries again."""
         try:
             ep.writer.close(sync=True)
         except OSError as e:
-            self._store_failed(e, f"closing {ep.id}")
+            self.store.failed(e, f"closing {ep.id}")
             return
         self.counters["stored"] += ep.writer.samples_flushed
-        self._unwritten.remove(ep)
+        self.unwritten.remove(ep)
         if ep.status != "discarded":
-            self._submit_finalise(ep.dir, ep.brief(), ep.identity)
+            self.finalise(ep.dir, ep.brief(), ep.identity)
 
-    def _submit_finalise(self, d: str, brief: dict, identity: str = "") -> None:
-        self._finalising[brief["episode"]] = brief
-        self._finisher.submit(identity or brief.get("device", ""), self._finalise_job, d, brief, identity,
-                              time.monotonic())
+    def close_files(self) -> None:
+        """At shutdown: every open file written and closed, left without a footer on purpose
+        (the next start resumes it)."""
+        left = list(self.writers())
+        for ep in left:
+            try:
+                ep.writer.close(sync=len(left) <= 8)
+            except OSError as e:  # a full disk: what is not written is lost (counted)
+                self.store.failed(e, f"closing {ep.id}")
+                self.counters["lost"] += ep.writer.samples_buffered
+        if len(left) > 8:
+            os.sync()  # one sync for them all: an fsync each took 11 s for 900 (a flood's episodes)
 
     # --- crash recovery --------------------------------------------------------------------
-    def _resume_live(self, ep: Episode, ep_data: dict, st: Stream) -> None:
+    def _resume_live(self, ep: Episode, ep_data: dict, st) -> None:
         """A resumed episode gets live repair too: a new repairer is fed what the file holds, in
         sequence order, before the samples still to come (from history or live) follow it."""
         if not self.live.enabled:
@@ -260,22 +313,24 @@ class Episodes:
             m = {"q": ep_data["states"][k], "proxy": proxy[k] if proxy is not None else None}
             self.live.add(ep.id, seq, self.live.state_of(m), st.missing.__contains__)
 
-    def _recover_store(self) -> None:
+    def recover(self, stream_for: Callable, request_gap: Callable) -> None:
         """Finished episodes are listed; an episode file without a footer (the recorder died)
         is truncated to its last good record, marked interrupted, and resumed: samples of the
-        same device run continue it, and what the recorder missed is fetched from history."""
+        same device run continue it, and what the recorder missed is fetched from history.
+        ``stream_for(device)`` gives the device's Stream (made if new); ``request_gap(st, lo,
+        hi)`` asks its history for ``lo..hi`` now."""
         for eid in sorted(os.listdir(self.s.store)):
             d = os.path.join(self.s.store, eid)
             rec = os.path.join(d, "episode.rec")
             if os.path.islink(d) or os.path.islink(rec) or os.path.islink(os.path.join(d, "summary.json")):
                 # a link planted in the store would have recovery truncate and append to its target
-                self._error("rejected", f"store entry {eid!r}: a symbolic link, refused (left as is)")
+                self.tally.error("rejected", f"store entry {eid!r}: a symbolic link, refused (left as is)")
                 continue
             if not os.path.isfile(rec):
                 continue
             summ = read_summary(d)
             if summ is not None and summ.get("status") in ("complete", "interrupted", "discarded"):
-                self.done[eid] = summ
+                self.catalogue.done[eid] = summ
                 continue
             res = ef.read_records(rec)
             if res.torn_bytes:
@@ -283,21 +338,21 @@ class Episodes:
             ep_data = load_episode(rec)
             header = ep_data["header"]
             if header is None:
-                self.errors.append(f"{rec}: no readable header, left as is")
+                self.tally.errors.append(f"{rec}: no readable header, left as is")
                 continue
             if ep_data["footer"] is not None:  # died while finalising: finish the job
-                self._submit_finalise(d, {"episode": eid, "device": header["device"]})
+                self.finalise(d, {"episode": eid, "device": header["device"]}, "")
                 continue
             info = header["info"]
-            w = ef.EpisodeWriter(rec, self.s.flush_interval, self.s.fsync, self._files)
+            w = ef.EpisodeWriter(rec, self.s.flush_interval, self.s.fsync, self.files)
             seqs = ep_data["seqs"]
             w.append_map(ef.RECOVERY, {"records": len(res.records), "dropped_bytes": res.torn_bytes,
                                        "problem": res.problem, "samples": int(len(seqs)),
                                        "last_seq": int(seqs[-1]) if len(seqs) else None, "t_wall_ns": time.time_ns()})
             w.flush()
             self.counters["recovered_episodes"] += 1
-            self.errors.append(f"recovered episode {eid}: {len(seqs)} samples, {res.torn_bytes} torn bytes dropped")
-            st = self._stream(header["device"])
+            self.tally.errors.append(f"recovered episode {eid}: {len(seqs)} samples, {res.torn_bytes} torn bytes dropped")
+            st = stream_for(header["device"])
             st.use_info(info)
             st.run = info.get("run")
             ep = Episode(eid, header["device"], d, w, dict(info), int(header["s0"]),
@@ -309,11 +364,11 @@ class Episodes:
                 cuts = np.flatnonzero(np.diff(holes) != 1)  # the runs of consecutive holes
                 for a, b in zip(np.r_[0, cuts + 1], np.r_[cuts, len(holes) - 1]):
                     st.missing.add(int(holes[a]), int(holes[b]))
-                st.requests.append(GapRequest(int(holes[0]), int(holes[-1]), due=time.monotonic()))
+                request_gap(st, int(holes[0]), int(holes[-1]))
             st.last_rx = time.monotonic()
             ep.resume_deadline = time.monotonic() + self.s.resume_timeout
             st.episode = ep
-            self._starts[(ep.device, st.run, ep.s0)] = eid
+            self.starts[(ep.device, st.run, ep.s0)] = eid
             self._resume_live(ep, ep_data, st)
             if stops:
-                self._stop_episode(st, int(stops[-1]["seq"]))
+                self.stop(st, int(stops[-1]["seq"]))

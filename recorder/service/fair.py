@@ -14,6 +14,17 @@ import collections
 import threading
 
 
+def identity_of(mode: str, device: str, source: bytes | None) -> str:
+    """Whose work a device's is. ``mode`` "owner" (a `pathmod secure` router enforces
+    NAME.<...> device ids per user): ``user:<name>`` for such ids; otherwise the device session
+    the stream is bound to, ``session:<token>`` (open mode: a session that forges a new token
+    per device id gets a share per token, within the stream table's limits), or
+    ``device:<id>`` when no session is known yet."""
+    if mode == "owner" and "." in device:
+        return "user:" + device.split(".", 1)[0]
+    return "session:" + source.hex() if source else "device:" + device
+
+
 class FairPool:
     """``submit(identity, fn, *args)``; ``max_queued`` per identity (None: unbounded) makes
     ``submit`` refuse (return False) beyond it."""

@@ -1,9 +1,10 @@
-"""Missing sequence numbers kept as ranges, never one entry per number.
+"""Sequence numbers: those a stream misses, kept as ranges, and those an episode holds, as bits.
 
 150 samples whose sequence numbers each jumped by 299,999 made the recorder track 45 million
 missing numbers in a set (315 MB -> 1,004 MB, its writer stalled 10 s: issue 23). A gap is one
 ``[lo, hi]`` pair here, whatever its length; membership, adding, removing one number and
-clipping to an episode are O(log gaps).
+clipping to an episode are O(log gaps). What an episode holds is one bit per number from its
+first (:class:`SeqSet`).
 """
 
 from __future__ import annotations
@@ -83,3 +84,30 @@ class Gaps:
         """The first and last missing numbers within ``lo..hi``, or None."""
         r = self.within(lo, hi)
         return (r[0][0], r[-1][1]) if r else None
+
+
+class SeqSet:
+    """The sequence numbers an episode holds, one bit each from the episode's first (``base``)."""
+
+    def __init__(self, base: int, seqs=()):
+        self.base, self.bits, self.n = base, bytearray(), 0
+        for q in seqs:
+            self.add(int(q))
+
+    def add(self, seq: int) -> None:
+        i = seq - self.base
+        if i < 0:
+            raise ValueError("sequence number before the episode")
+        byte, bit = i >> 3, 1 << (i & 7)
+        if byte >= len(self.bits):
+            self.bits.extend(bytes(max(byte + 1 - len(self.bits), len(self.bits), 1024)))
+        if not self.bits[byte] & bit:
+            self.bits[byte] |= bit
+            self.n += 1
+
+    def __contains__(self, seq: int) -> bool:
+        i = seq - self.base
+        return 0 <= i and (i >> 3) < len(self.bits) and bool(self.bits[i >> 3] & (1 << (i & 7)))
+
+    def __len__(self) -> int:
+        return self.n

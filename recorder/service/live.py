@@ -13,7 +13,8 @@ states and the repairer's summary (recorder.service.publishing stores and publis
 Which configuration is repaired is the ``stream`` setting: ``proxy`` (the sample's ``proxy``,
 the collision-feedback proxy, when the device sends one; else its ``q``), ``raw`` (always ``q``)
 or ``off``. An episode resumed after a recorder crash gets a new repairer, fed first with the
-samples its file holds (recorder.service.episodes ``_resume_live``), then with the rest as they come.
+samples its file holds (recorder.service.episodes, ``EpisodeBook.recover``), then with the rest
+as they come.
 """
 
 from __future__ import annotations

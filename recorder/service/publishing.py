@@ -10,30 +10,95 @@ Until the repair service answers on ``repaired/<id>`` the path is re-published e
 recorded path and stored as ``repaired.msgpack`` / ``repaired.npy`` (or, when the repair failed,
 as ``repair_error`` in the summary).
 
-:class:`Publishing` is one part of :class:`recorder.service.Recorder` (a mixin): it uses the
-Recorder's ``s``, ``session``, ``done``, ``counters``, ``errors``, ``_error``, ``_finisher`` and
-``_safe``.
+:class:`Publisher` owns the threads this runs on (the finishers, fair per identity, and the
+live results' own) and is handed everything else it touches in its constructor.
 """
 
 from __future__ import annotations
 
 import os
+import queue
+import threading
 import time
 
-from services.net.keys import Keys
-from services.net.protocol import ErrorReply, RepairReply
-from services.net.keys import digest
-
 from services.net import capture as messages
-from .episodes import read_summary, write_summary
+from services.net.keys import Keys, digest
+from services.net.protocol import ErrorReply, RepairReply
+
+from ..episode_file import read_summary, write_summary
 from ..finalize import episode_path, load_episode, proxy_path
+from .episodes import Catalogue, Episode
+from .fair import FairPool
 from .live import PHASES
 
 LIVE_YIELD_S = 1.0  # the longest the finisher waits for an episode's own live repair (from its stop)
 
 
-class Publishing:
-    """Finalising closed episodes into paths, publishing them, storing the repair's answer."""
+class Publisher:
+    """Finalising closed episodes into paths, publishing them, storing the repair's answer.
+
+    Given: ``settings`` (store, spacing, publish, repair_source, republish_*, recorder_id,
+    finishers), ``session`` and ``keys`` (puts on ``paths/<id>`` and ``repaired/<id>``),
+    ``scenes`` (the scene registry: resolutions, limits), ``catalogue`` (``done`` and
+    ``finalising`` written), ``tally``, ``store`` (the store's health: told of a failed write,
+    read before a retry), ``live`` (the live repairs' results, read) and ``guard`` (runs each job).
+    Owns: the finisher and live-result pools, the summary files' lock, the nonces and request ids
+    of what it published, the re-publishing schedule and the finalisings to retry."""
+
+    def __init__(self, settings, session, keys, scenes, catalogue: Catalogue, tally, store, live, guard):
+        self.s, self.session, self.keys, self.scenes, self.catalogue = settings, session, keys, scenes, catalogue
+        self.done = catalogue.done
+        self.tally, self.counters, self.store, self.live, self.guard = tally, tally.counters, store, live, guard
+        # finalising closed episodes and storing repairs, fair per identity (recorder.service.fair)
+        self.finisher = FairPool(settings.finishers, "recorder-finish")
+        self._live_pool = FairPool(2, "recorder-live")  # live repair results, fair per identity too
+        self.live_service = f"live:{settings.recorder_id}"  # the service name of its repaired paths
+        self._summary_lock = threading.Lock()  # summary.json: the finisher and the live thread
+        self._live_fields: dict[str, dict] = {}  # live repair fields waiting for the finisher's summary
+        self._live_done: dict[str, threading.Event] = {}  # episode id -> set once its live result is published
+        self._refinalise: queue.SimpleQueue = queue.SimpleQueue()  # (dir, brief, identity): failed on the store
+        self._pending_publish: dict[str, list] = {}  # path id -> [next time, count left]
+        self._nonces: dict[str, str] = {}  # path id -> the nonce its published path carries
+        self._asked: dict[str, set] = {}  # path id -> request ids of the repairs this recorder asked for
+        self._answered: dict[str, dict] = {}  # path id -> {request id: digest of the one reply accepted}
+        self._timed_q: queue.Queue | None = None
+
+    # --- what the other parts hand over ------------------------------------------------------
+    def finalise_later(self, d: str, brief: dict, identity: str = "") -> None:
+        """A closed episode's file (``d``), to be finalised on a finisher thread; listed as
+        finalizing until its summary is written."""
+        self.catalogue.finalising[brief["episode"]] = brief
+        self.finisher.submit(identity or brief.get("device", ""), self.guard.job, self._finalise_job, d, brief,
+                             identity, time.monotonic())
+
+    def publish_live_later(self, ep: Episode) -> None:
+        """The episode's live repair has its last sample: its result is stored and published on
+        the live thread (the path is ready long before the finisher's)."""
+        self._live_done[ep.id] = threading.Event()
+        self._live_pool.submit(ep.identity, self.guard.job, self._publish_live, ep.dir, ep.id, ep.info.get("scene"),
+                               (ep.t_stop_ns, ep.t_stopped_ns))
+
+    def repaired_later(self, key: str, payload: bytes) -> None:
+        """A message on ``repaired/<id>`` (a zenoh callback): checked and stored by a finisher."""
+        self.finisher.submit("repaired", self.guard.job, self._on_repaired, key, payload)
+
+    def tick(self, now: float) -> None:
+        """On the writer's tick: finalisings that failed on the store again once it is writable,
+        and the re-publishings that are due."""
+        while self.store.state == "ok" and not self._refinalise.empty():
+            self.finalise_later(*self._refinalise.get_nowait())
+        self._republish_due(now)
+
+    def queued(self) -> int:
+        return self.finisher.queued()
+
+    def close(self) -> int:
+        """Drop what has not started (a stop under a backlog is prompt: every episode whose
+        finalising was dropped has its footer on disk, so the next start finalises it); returns
+        how many were dropped."""
+        dropped = self.finisher.shutdown(cancel=True)
+        self._live_pool.shutdown(cancel=True)
+        return dropped
 
     def _spacing(self, scene_name: str):
         sp = self.s.spacing
@@ -42,7 +107,7 @@ class Publishing:
             try:
                 return self.scenes.get(scene_name).resolution
             except Exception as e:
-                self.errors.append(f"scene {scene_name!r}: {e}: path not resampled")
+                self.tally.errors.append(f"scene {scene_name!r}: {e}: path not resampled")
                 return None
         return float(sp) if sp else None
 
@@ -50,10 +115,6 @@ class Publishing:
     # sharing the GIL with its hand-off would add tens of ms to repair_ready_ms. Only its own, and
     # at most LIVE_YIELD_S from when it was queued: waiting for *every* pending live result (as
     # this did) made each of a flood's 200 finalisings wait up to 2 s (issue 23)
-    def _live_begin(self, eid: str) -> None:
-        import threading
-        self._live_done[eid] = threading.Event()
-
     def _live_end(self, eid: str) -> None:
         ev = self._live_done.pop(eid, None)
         if ev is not None:
@@ -69,14 +130,14 @@ class Publishing:
                 ev.wait(max(0.0, t_queued + LIVE_YIELD_S - time.monotonic()))
             self._finalise(d, brief)
         except OSError as e:
-            self._store_failed(e, f"finalising {eid}")
+            self.store.failed(e, f"finalising {eid}")
             self._refinalise.put((d, brief, identity))
             return
         except Exception as e:
-            self._error("internal_errors", f"finalising {eid}: {type(e).__name__}: {e}")
+            self.tally.error("internal_errors", f"finalising {eid}: {type(e).__name__}: {e}")
             import traceback
             traceback.print_exc()
-        self._finalising.pop(eid, None)
+        self.catalogue.finalising.pop(eid, None)
 
     def _finalise(self, d: str, brief: dict) -> None:
         ep = load_episode(os.path.join(d, "episode.rec"))
@@ -108,9 +169,7 @@ class Publishing:
         made by a child process at low priority (a minute's episode takes about a second of
         numpy and TOPP-RA: in this process it would hold the GIL the writer needs), one at a
         time; what went wrong, if anything, is a summary field (the repaired path stays as is)."""
-        import queue
-        import threading
-        if getattr(self, "_timed_q", None) is None:
+        if self._timed_q is None:
             self._timed_q = queue.Queue()
             threading.Thread(target=self._timed_loop, name="recorder-timed", daemon=True).start()
         try:
@@ -170,7 +229,7 @@ class Publishing:
             import zenoh
             from pathmod.summary import RepairSummary
             msg = messages.encode_live_repaired(pid, scene or "", path, RepairSummary.from_plain(res["repair_summary"]),
-                                                self._live_service)
+                                                self.live_service)
             self.session.put(self.keys.repaired(pid), msg, congestion_control=zenoh.CongestionControl.BLOCK)
         t_pub = time.monotonic_ns()
         out = {"live_repair": info, "live_repaired": "live_repaired.msgpack"}
@@ -213,7 +272,7 @@ class Publishing:
                     del self._pending_publish[pid]
                 else:
                     self._pending_publish[pid] = [now + self.s.republish_interval, left - 1]
-                    self._finisher.submit("republish", self._safe, self._republish, pid)
+                    self.finisher.submit("republish", self.guard.job, self._republish, pid)
 
     def _republish(self, pid: str) -> None:
         summ = self.done.get(pid)
@@ -229,14 +288,14 @@ class Publishing:
         try:
             m = messages.decode_repaired(payload)
         except messages.ProtocolError as e:
-            self._error("rejected", f"repaired {pid}: {e}")
+            self.tally.error("rejected", f"repaired {pid}: {e}")
             return
-        if isinstance(m, RepairReply) and m.service == self._live_service:
+        if isinstance(m, RepairReply) and m.service == self.live_service:
             return  # this recorder's own live repair, stored when it was published
         d = os.path.join(self.s.store, pid)
         summ = self.done.get(pid) or read_summary(d)
         if summ is None or not os.path.exists(os.path.join(d, "recorded.msgpack")):
-            self._error("rejected", f"repaired path for unknown episode {pid!r}")
+            self.tally.error("rejected", f"repaired path for unknown episode {pid!r}")
             return
         rid = getattr(m, "request_id", None)
         first = self._answered.get(pid, {}).get(rid)
@@ -252,13 +311,13 @@ class Publishing:
             # (or one already answered: a forged reply reusing an id seen in clear, sent after the
             # genuine one, replaced repaired.npy before: issue 23)
             # a bare path, or an answer to nothing this recorder asked (attack 5 of issue #12)
-            self._error("unrequested", f"repaired {pid}: not an answer to a request of this recorder "
-                                       f"(request id {rid!r}): ignored")
+            self.tally.error("unrequested", f"repaired {pid}: not an answer to a request of this recorder "
+                                            f"(request id {rid!r}): ignored")
             return
         self._pending_publish.pop(pid, None)
         self._answered.setdefault(pid, {})[rid] = digest(payload)  # one accepted reply per request id
         if isinstance(m, ErrorReply):
-            self.errors.append(f"repair of {pid} failed: {m.code}: {m.message}")
+            self.tally.errors.append(f"repair of {pid} failed: {m.code}: {m.message}")
             self._merge_summary(d, pid, {"repair_error": f"{m.code}: {m.message}"})
             return
         from pathmod.path import Path
@@ -268,7 +327,7 @@ class Publishing:
         reply = m if isinstance(m, RepairReply) else None
         pm = reply.path if reply is not None else m
         if pm.states.shape[1:] != (rec.space.dim,):
-            self._error("rejected", f"repaired {pid}: states of dimension {pm.states.shape[1:]} for a {rec.space.dim}-D space")
+            self.tally.error("rejected", f"repaired {pid}: states of dimension {pm.states.shape[1:]} for a {rec.space.dim}-D space")
             return
         meta = {**pm.metadata, "episode": pid, "repaired_from": source}
         if reply is not None:
