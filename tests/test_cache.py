@@ -131,6 +131,17 @@ def test_other_content_gets_another_key(easy, tmp_path):
     assert scenes[0] in _entries(tmp_path, "scenes")  # older entries stay, never read for this content
 
 
+def test_a_copy_under_another_name_is_its_own_scene(easy, tmp_path):
+    """A .cfg without name= takes its file's name, which its content does not hold."""
+    import re
+    text = re.sub(r"(?m)^name\s*=.*\n", "", (easy / "Easy.cfg").read_text())
+    for n in ("One", "Other"):
+        (easy / f"{n}.cfg").write_text(text)
+    a = load_ompl_app(str(easy / "One.cfg"))
+    b = load_ompl_app(str(easy / "Other.cfg"))
+    assert (a.name, b.name) == ("One", "Other") and 'model="Other"' in b.xml and b.model.names.startswith(b"Other")
+
+
 def test_the_key_holds_the_code_that_computes_the_entry(easy, tmp_path, monkeypatch):
     load_ompl_app(str(easy / "Easy.cfg"))
     monkeypatch.setitem(cache._code, ("pathmod.scenes.ompl_app", "pathmod.scenes.collada"), b"edited")

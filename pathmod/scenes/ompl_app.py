@@ -321,8 +321,9 @@ _SCENE_VERSION = b"ompl_app-scene-v1"
 def _scene_key(filename: str, cfg: dict, centre) -> str:
     import mujoco
     from ..cache import code_key, file_digest
+    # the name too: without a name= line it is the file's name, which the content does not hold
     h = hashlib.sha256(_SCENE_VERSION + code_key(__name__, "pathmod.scenes.collada")
-                       + f"{centre} mujoco {mujoco.__version__}".encode())
+                       + f"{centre} mujoco {mujoco.__version__} {cfg['name']!r}".encode())
     for f in (filename, cfg["world"], cfg["robot"]):
         if not os.path.isfile(f):
             raise SceneError(f"mesh file not found: {f}")
