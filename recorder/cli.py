@@ -19,10 +19,10 @@ from services.net.control import CONTROL_OPS
 from services.net.keys import DEFAULT_PREFIX
 
 
-def _zargs(p):
+def _zargs(p, prefix: str = DEFAULT_PREFIX):
     from services.net.zenoh_config import add_zenoh_args
     add_zenoh_args(p)
-    p.add_argument("--prefix", default=DEFAULT_PREFIX, help=f"key expression prefix (default: {DEFAULT_PREFIX})")
+    p.add_argument("--prefix", default=prefix, help=f"key expression prefix (default: {prefix})")
 
 
 def cmd_teleop(args) -> int:
@@ -163,24 +163,15 @@ def cmd_serve_recorder(args) -> int:
     import zenoh
     from pathmod.cli import CliError
     from services.net.zenoh_config import DEFAULT_ROUTER, config_from_args, config_identity
-    from .service import Recorder, RecorderSettings
+    from .service import Recorder
     from .service.store import StoreError, check_store
     conf = config_from_args(args, default_connect=(DEFAULT_ROUTER,))
     try:  # before any session: a store that cannot be written is one line and exit 2
         check_store(args.store)
     except StoreError as e:
         raise CliError(str(e)) from None
-    spacing = args.spacing
-    if spacing not in ("auto",):
-        spacing = float(spacing) or None
-    settings = RecorderSettings(store=args.store, prefix=args.prefix, recorder_id=args.id,
-                                flush_interval=args.flush_interval, write_each_batch=args.write_each_batch,
-                                fsync=args.fsync, spacing=spacing,
-                                publish=not args.no_publish, resume_timeout=args.resume_timeout,
-                                repair_source=args.repair_source, live_repair=args.live_repair,
-                                live_seed=args.live_seed,
-                                # a `pathmod secure` router passes NAME.<...> ids only from user NAME
-                                identity="owner" if config_identity(conf) else "session")
+    # a `pathmod secure` router passes NAME.<...> ids only from user NAME
+    settings = settings_from_args(args, identity="owner" if config_identity(conf) else "session")
     # SIGINT/SIGTERM set an event instead of raising KeyboardInterrupt wherever the main thread
     # happens to be: one that came right after the liveliness token (inside start(), or before
     # the wait began) used to skip rec.close() and exit 130
@@ -199,6 +190,38 @@ def cmd_serve_recorder(args) -> int:
         finally:
             rec.close()
     return 0
+
+
+#: ``pathmod serve recorder``'s options that are RecorderSettings fields: flag dest -> field
+SERVE_FIELDS = {"store": "store", "prefix": "prefix", "id": "recorder_id", "flush_interval": "flush_interval",
+                "write_each_batch": "write_each_batch", "fsync": "fsync", "spacing": "spacing",
+                "resume_timeout": "resume_timeout", "repair_source": "repair_source", "live_repair": "live_repair",
+                "live_seed": "live_seed"}
+DEFAULT_STORE = "recordings"  # the command's own: the class has no default store
+
+
+def _recorder_defaults() -> dict:
+    """RecorderSettings' defaults, the one place they live (read by the flags below)."""
+    from .service.settings import RecorderSettings
+    return {f.name: f.default for f in dataclasses.fields(RecorderSettings)}
+
+
+def _onoff(flag: bool) -> str:
+    return "on" if flag else "off"
+
+
+def settings_from_args(args, identity: str = "session"):
+    """The RecorderSettings ``pathmod serve recorder`` runs with."""
+    from pathmod.cli import CliError
+    from .service.settings import RecorderSettings
+    spacing = args.spacing
+    if spacing != "auto":
+        try:
+            spacing = float(spacing) or None
+        except ValueError:
+            raise CliError(f"--spacing takes 'auto' or a number, got {spacing!r}") from None
+    return RecorderSettings(**{f: getattr(args, a) for a, f in SERVE_FIELDS.items() if a != "spacing"},
+                            spacing=spacing, publish=not args.no_publish, identity=identity)
 
 
 def _set_nice(nice: int) -> None:
@@ -316,31 +339,36 @@ def register(sub, serve_sub) -> None:
     _zargs(p)
     p.set_defaults(fn=cmd_teleop)
 
+    d = _recorder_defaults()
     p = serve_sub.add_parser("recorder", help="record every device's episodes, publish them for repair")
-    p.add_argument("--store", default="recordings", help="directory for episodes (default: ./recordings)")
-    p.add_argument("--id", default="main", help="recorder id in key expressions")
-    p.add_argument("--flush-interval", type=float, default=0.005,
-                   help="the longest a received record waits in memory before it is written, in seconds (default 0.005)")
-    p.add_argument("--write-each-batch", action=argparse.BooleanOptionalAction, default=True,
-                   help="write after every batch of samples handled, at most 64 (default: on; off: write only at "
-                        "the flush interval, fewer system calls, higher latency)")
-    p.add_argument("--fsync", action="store_true", help="fsync on every flush (survives power loss, slower)")
+    p.add_argument("--store", default=DEFAULT_STORE, help=f"directory for episodes (default: ./{DEFAULT_STORE})")
+    p.add_argument("--id", default=d["recorder_id"], help="recorder id in key expressions (default: %(default)s)")
+    p.add_argument("--flush-interval", type=float, default=d["flush_interval"],
+                   help="the longest a received record waits in memory before it is written, in seconds "
+                        "(default %(default)s)")
+    p.add_argument("--write-each-batch", action=argparse.BooleanOptionalAction, default=d["write_each_batch"],
+                   help=f"write after every batch of samples handled, at most 64 (default: {_onoff(d['write_each_batch'])}; "
+                        "off: write only at the flush interval, fewer system calls, higher latency)")
+    p.add_argument("--fsync", action=argparse.BooleanOptionalAction, default=d["fsync"],
+                   help=f"fsync on every flush (survives power loss, slower; default: {_onoff(d['fsync'])})")
     p.add_argument("--nice", type=int, default=0,
                    help="run at this niceness, e.g. -10 so repairs and other work on the machine cannot delay "
                         "samples (lowering it needs root or CAP_SYS_NICE; default: unchanged)")
-    p.add_argument("--spacing", default="auto", help="resample finished paths to this node spacing; 'auto' (the"
-                   " scene's checking resolution) or 0 (keep every sample)")
-    p.add_argument("--resume-timeout", type=float, default=5.0,
-                   help="seconds to wait for the device of an interrupted episode before finalising it")
-    p.add_argument("--no-publish", action="store_true", help="do not publish finished paths for repair")
-    p.add_argument("--repair-source", choices=("proxy", "raw"), default="proxy",
+    p.add_argument("--spacing", default=d["spacing"], help="resample finished paths to this node spacing; 'auto' (the"
+                   " scene's checking resolution) or 0 (keep every sample); default: %(default)s")
+    p.add_argument("--resume-timeout", type=float, default=d["resume_timeout"],
+                   help="seconds to wait for the device of an interrupted episode before finalising it "
+                        "(default %(default)s)")
+    p.add_argument("--no-publish", action="store_true", default=not d["publish"],
+                   help="do not publish finished paths for repair")
+    p.add_argument("--repair-source", choices=("proxy", "raw"), default=d["repair_source"],
                    help="the stream published for repair when a device sends both: the feedback's proxy "
-                        "(default) or the device's raw one")
-    p.add_argument("--live-repair", action=argparse.BooleanOptionalAction, default=True,
+                        "or the device's raw one (default: %(default)s)")
+    p.add_argument("--live-repair", action=argparse.BooleanOptionalAction, default=d["live_repair"],
                    help="repair each episode while it records (pathmod.streaming, in a worker process; the stream "
-                        "--repair-source names) and publish the result at stop (default: on)")
-    p.add_argument("--live-seed", type=int, default=0, help="seed of the live repair")
-    _zargs(p)
+                        f"--repair-source names) and publish the result at stop (default: {_onoff(d['live_repair'])})")
+    p.add_argument("--live-seed", type=int, default=d["live_seed"], help="seed of the live repair (default %(default)s)")
+    _zargs(p, d["prefix"])
     p.set_defaults(fn=cmd_serve_recorder)
 
     p = sub.add_parser("recorder", help="control a running recorder")

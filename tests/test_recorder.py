@@ -617,3 +617,41 @@ def test_teleop_waits_for_a_recorder_or_says_there_is_none(tmp_path):
         r = run_cli("teleop", "--device", "scripted", "--scene", "walls", "--duration", "0.2", "--wait-recorder", "1",
                     "-e", f"tcp/127.0.0.1:{port}", "--no-multicast-scouting", timeout=60)
     assert r.returncode == 2 and "no recorder reachable under 'pathmod' within 1 s" in r.stderr
+
+
+# --- `pathmod serve recorder`'s options ------------------------------------------------------
+#: the command's flags that set a RecorderSettings field (argparse dest -> field), and --no-publish
+SERVE_FLAGS = {"id": "recorder_id", "flush_interval": "flush_interval", "write_each_batch": "write_each_batch",
+               "fsync": "fsync", "spacing": "spacing", "resume_timeout": "resume_timeout", "prefix": "prefix",
+               "repair_source": "repair_source", "live_repair": "live_repair", "live_seed": "live_seed"}
+
+
+def test_the_serve_commands_defaults_are_the_settings_classs(monkeypatch):
+    """RecorderSettings is the one place the defaults live: `pathmod serve recorder` with no flags
+    runs with them, and a changed default shows up in the command without touching it."""
+    import dataclasses
+    from pathmod.cli import build_parser
+
+    def parsed(*argv):
+        return build_parser(benchmarks=False).parse_args(["serve", "recorder", *argv])
+    fields = {f.name: f for f in dataclasses.fields(RecorderSettings)}
+    changed = {"recorder_id": "other", "flush_interval": 0.25, "write_each_batch": False, "fsync": True,
+               "spacing": "auto-not", "resume_timeout": 7.5, "prefix": "elsewhere", "repair_source": "raw",
+               "live_repair": False, "live_seed": 9, "publish": False}
+    for name, value in changed.items():
+        assert fields[name].default != value
+        monkeypatch.setattr(fields[name], "default", value)
+    a = parsed()
+    assert {f: getattr(a, dest) for dest, f in SERVE_FLAGS.items()} == {k: v for k, v in changed.items() if k != "publish"}
+    assert a.no_publish is True
+    assert parsed("--no-fsync").fsync is False and parsed("--spacing", "0.1").spacing == "0.1"
+    monkeypatch.undo()
+    from recorder.cli import settings_from_args
+    assert settings_from_args(parsed()) == RecorderSettings(store="recordings")
+
+
+def test_a_bad_spacing_is_one_line(tmp_path, capsys):
+    from pathmod.cli import main
+    assert main(["serve", "recorder", "--store", str(tmp_path), "--spacing", "fine"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["pathmod: error: --spacing takes 'auto' or a number, got 'fine'"], err
