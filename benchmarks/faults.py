@@ -1,6 +1,6 @@
-"""``pathmod bench faults``: a router restart and a 10 s partition, timed, with samples lost.
+"""``pathmod bench faults``: a router restart, a 10 s partition, floods and a full disk, timed.
 
-Two scenarios, each a function tests/test_faults.py runs once and asserts on, and the benchmark
+The scenarios, each a function tests/test_faults.py runs once and asserts on, and the benchmark
 runs over a few rounds (router restarts: ``--seeds``, at most 5; partitions: at most 2; ``--quick``: 1)
 
 - **router restart** (:func:`router_restart`): a ``pathmod router`` process killed with SIGKILL
@@ -15,6 +15,10 @@ runs over a few rounds (router restarts: ``--seeds``, at most 5; partitions: at 
   then forwards them (``relay-resume``) or resets the connection (``relay-drop``). Measured: from
   the heal to the recorder hearing the device again, whether zenoh's lease expired (the router
   closed the device's transport), and the samples published that the episode lacks.
+- **what an operator gets under load** (issue 23): a scripted operator's 3 s episode alone, then
+  while another session holds 1,000 started episodes open (:func:`flood_episodes`), and with the
+  store's tmpfs full from 0.5 s before its stop for 10 s (:func:`disk_full_at_end`): seconds from
+  its stop to the episode finalised, samples not stored, ``repair_ready_ms``.
 """
 
 from __future__ import annotations
@@ -29,7 +33,8 @@ import tempfile
 import threading
 import time
 
-from benchmarks.support.faults import NetnsError, NetnsLink, TcpRelay, device_command, samples_sent, start_router
+from benchmarks.support.faults import (NetnsError, NetnsLink, TcpRelay, device_command, fill_to_the_last_byte,
+                                       samples_sent, start_router)
 from services.net.procs import ROOT, child_env, free_port, wait_until
 
 from benchmarks.recorder import stored_counts
@@ -227,6 +232,112 @@ def router_restart(store: str, rounds: int = 1, streaming: bool = True, down: fl
     return out
 
 
+# --- floods and a full disk (issue 23): what a legitimate operator gets meanwhile ---------------
+def _operator(rec, session, device_id: str, seconds: float, during=None) -> dict:
+    """A scripted operator (walls, 1 kHz, no feedback) on ``session``; ``during(t0)`` runs in this
+    thread while it records (a fault). Its episode: samples stored of those sent, lost, status,
+    seconds from its stop to the episode finalised (polled every 5 ms) and ``repair_ready_ms``."""
+    from pathmod.scenes import load_scene
+    from recorder.devices import make_device
+    from recorder.teleop import teleop
+    box: dict = {}
+    t = threading.Thread(target=lambda: box.update(teleop(session, make_device(
+        "scripted", load_scene("walls"), seed=1, duration=seconds), device_id, linger=0.5, feedback=False)),
+        daemon=True)
+    t0 = time.monotonic()
+    t.start()
+    if during is not None:
+        during(t0)
+    ep = _wait(lambda: next((e for e in list(rec.done.values()) if e.get("device") == device_id), None),
+               300 + seconds, f"{device_id}'s episode")
+    t_done = time.time()
+    t.join(120)
+    if rec.s.live_repair:
+        ep = _wait(lambda: (lambda e: e if "repair_ready_ms" in e or "live_error" in e else None)(
+            rec.done.get(ep["episode"], ep)), 60, f"{device_id}'s live repair")
+    t_stop = ep["t_start_wall_ns"] / 1e9 + ep["duration_s"]
+    return {"sent": box.get("samples", 0), "samples": ep["samples"], "lost": ep["lost"], "status": ep["status"],
+            "finalised_s": t_done - t_stop, "repair_ready_ms": ep.get("repair_ready_ms")}
+
+
+def _recorder_net(store: str, **settings):
+    """A router session with a recorder on it, and two client sessions (the operator's, another's)."""
+    import contextlib
+
+    import zenoh
+    from services.net.keys import Keys
+    from services.net.zenoh_config import make_config
+    from recorder.service import Recorder, RecorderSettings
+
+    @contextlib.contextmanager
+    def net():
+        port = free_port()
+        ep = f"tcp/127.0.0.1:{port}"
+        with zenoh.open(make_config("router", listen=[ep])) as router, \
+                zenoh.open(make_config("client", connect=[ep])) as dev, \
+                zenoh.open(make_config("client", connect=[ep])) as other:
+            rec = Recorder(router, RecorderSettings(store, publish=False, **settings)).start()
+            try:
+                _wait(lambda: list(dev.liveliness().get(Keys().alive("main", "recorder"), timeout=1.0)), 60,
+                      "the recorder's token")
+                yield rec, dev, other
+            finally:
+                rec.close()
+    return net()
+
+
+def flood_episodes(store: str, n: int = 1000, seconds: float = 3.0) -> dict:
+    """An operator's episode alone, then with ``n`` started episodes from another session (each
+    under a fresh attachment, as the flood of issue 23) held open in the recorder."""
+    import zenoh
+    from pathmod.scenes import load_scene
+    from services.net import capture as messages
+    from services.net.keys import Keys
+    sc = load_scene("walls")
+    with _recorder_net(store) as (rec, dev, evil):
+        idle = _operator(rec, dev, f"idle-{os.getpid()}", seconds)
+        base = rec.counters["received"]
+        for i in range(n):
+            d = f"flood-{os.getpid()}-{i}"
+            info = messages.device_info(d, "walls", sc.space.describe(), 1000.0, "x", "x", run=1)
+            evil.put(Keys().teleop(d, "state"), messages.encode_sample(d, 0, 0, 0, sc.start, 0,
+                     [{"event": "start", "info": info}], 1), attachment=os.urandom(16),
+                     congestion_control=zenoh.CongestionControl.BLOCK)
+        _wait(lambda: rec.counters["received"] >= base + n, 120, "the flood")
+        open_ = lambda: sum(1 for st in list(rec.streams.values()) if st.episode is not None)  # noqa: E731
+        wait_until(lambda: open_() >= n, 10, 0.01)  # the last few may still be being handled
+        held = open_()
+        flooded = _operator(rec, dev, f"flooded-{os.getpid()}", seconds)
+    return {"idle": idle, "flood": flooded, "held": held}
+
+
+def disk_full_at_end(base: str, seconds: float = 3.0, full_for: float = 10.0) -> dict:
+    """The store on a 6 MB tmpfs, filled to the last byte 0.5 s before the operator's stop and
+    freed ``full_for`` s later (issue 23's target: 0 lost); ``held``: samples the recorder held in
+    memory meanwhile. Raises OSError where a tmpfs cannot be mounted."""
+    disk = os.path.join(base, "disk")
+    os.makedirs(disk, exist_ok=True)
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=6m", "tmpfs", disk], capture_output=True, text=True)
+    if r.returncode:
+        raise OSError(f"cannot mount a tmpfs: {r.stderr.strip() or r.returncode}")
+    filler = os.path.join(disk, "filler")
+    marks: dict = {}
+
+    def fault(t0):
+        time.sleep(max(0.0, t0 + seconds - 0.5 - time.monotonic()))
+        fill_to_the_last_byte(filler)
+        time.sleep(full_for)
+        marks["held"] = rec.status()["store"].get("held_samples", 0)
+        os.unlink(filler)
+    try:
+        with _recorder_net(os.path.join(disk, "store"), live_repair=False) as (rec, dev, _):
+            out = _operator(rec, dev, f"full-{os.getpid()}", seconds, during=fault)
+            out.update(marks, disk_full=rec.counters["disk_full"], internal=rec.counters["internal_errors"])
+    finally:
+        subprocess.run(["umount", "-l", disk], capture_output=True)
+    return out
+
+
 # --- the benchmark ---------------------------------------------------------------------------
 def _p(xs, f):
     return f"{f(xs):.2f}" if xs else "-"
@@ -269,6 +380,22 @@ def run(args) -> int:
                              f"{sum(r['lease_expired'] for r in res)}/{len(res)} lease expired; "
                              f"{sum(r['recovered'] for r in res)} from history; "
                              f"{sum(r['status'] == 'complete' for r in res)}/{len(res)} complete"))
+        # what a legitimate operator's 3 s episode gets under each (issue 23): seconds from its stop
+        # to its episode finalised, samples sent and not stored
+        n = 200 if quick else 1000
+        f = flood_episodes(os.path.join(tmp, "flood"), n)
+        for label, r in (("operator alone", f["idle"]), (f"operator, {n} started episodes held", f["flood"])):
+            rows.append((label, 1, f"{r['finalised_s']:.2f}", f"{r['finalised_s']:.2f}", str(r["sent"] - r["samples"]),
+                         f"{r['samples']}/{r['sent']} stored, {r['status']}; repair_ready_ms "
+                         f"{r['repair_ready_ms'] or 0:.0f}" + (f"; {f['held']} episodes open" if r is f["flood"] else "")))
+        label = "operator, disk full 10 s from 0.5 s before stop"
+        try:
+            r = disk_full_at_end(os.path.join(tmp, "disk"))
+            rows.append((label, 1, f"{r['finalised_s']:.2f}", f"{r['finalised_s']:.2f}", str(r["sent"] - r["samples"]),
+                         f"{r['samples']}/{r['sent']} stored, {r['status']}; {r['held']} samples held in memory; "
+                         f"{r['internal']} internal errors"))
+        except OSError as e:
+            rows.append((label, 0, "-", "-", "-", f"skipped: {e}"))
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     load1 = os.getloadavg()
@@ -278,7 +405,8 @@ def run(args) -> int:
              f"{'fault':<46}{'rounds':>7}{'p50 s':>8}{'max s':>8}{'lost':>6}  notes"]
     lines += [f"{a:<46}{b:>7}{c:>8}{d:>8}{e:>6}  {f}" for a, b, c, d, e, f in rows]
     lines.append("targets (issue #12): reconnect within 5 s of a router restart; 0 samples lost after a restart "
-                 "and after a 10 s partition")
+                 "and after a 10 s partition; (issue 23) under a flood the operator's episode finalised within 2 s "
+                 "of its stop and repair_ready_ms within 2x alone; 0 lost to a disk full 10 s")
     print("\n".join(lines))
     if getattr(args, "json", None):
         with open(args.json, "w") as f:

@@ -195,3 +195,22 @@ def test_a_device_that_ends_while_its_router_is_unreachable_waits_to_be_heard(tm
                           resume_timeout=15.0)
     _assert_whole(r)
     assert r["recovered"] > 0, r
+
+
+def test_an_operator_under_a_flood_of_started_episodes_and_a_full_disk_loses_nothing(tmp_path):
+    """What ``pathmod bench faults`` measures for issue 23, small: 300 started episodes held open by
+    another session, then a full store (tmpfs) from 0.5 s before the operator's stop for 2 s; the
+    operator's episode is complete with every sample both times, and the numbers the benchmark
+    prints are there."""
+    from benchmarks.faults import disk_full_at_end, flood_episodes
+    f = flood_episodes(str(tmp_path / "flood"), n=300, seconds=1.0)
+    assert f["held"] >= 300
+    for r in (f["idle"], f["flood"]):
+        assert r["status"] == "complete" and r["lost"] == 0 and r["samples"] == r["sent"] > 0, f
+        assert r["finalised_s"] > 0 and r["repair_ready_ms"] > 0, f
+    try:
+        d = disk_full_at_end(str(tmp_path / "disk"), seconds=1.0, full_for=2.0)
+    except OSError as e:
+        pytest.skip(str(e))
+    assert d["status"] == "complete" and d["lost"] == 0 and d["samples"] == d["sent"] > 0, d
+    assert d["held"] > 0 and d["disk_full"] >= 1 and d["internal"] == 0, d

@@ -121,16 +121,8 @@ def small_disk(tmp_path):
     filler = d / "filler"
 
     def fill():
-        fd = os.open(filler, os.O_WRONLY | os.O_APPEND | os.O_CREAT)
-        try:
-            for size in (65536, 512, 1):  # to the last byte: a full disk is full
-                try:
-                    while True:
-                        os.write(fd, b"\0" * size)
-                except OSError:
-                    pass
-        finally:
-            os.close(fd)
+        from benchmarks.support.faults import fill_to_the_last_byte
+        fill_to_the_last_byte(str(filler))  # to the last byte: a full disk is full
 
     def free():
         os.unlink(filler)

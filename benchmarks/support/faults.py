@@ -190,6 +190,20 @@ class TcpRelay:
         self.drop()
 
 
+def fill_to_the_last_byte(filename: str) -> None:
+    """Append zeros to ``filename`` until its file system is full, to the last byte (a full disk)."""
+    fd = os.open(filename, os.O_WRONLY | os.O_APPEND | os.O_CREAT)
+    try:
+        for size in (65536, 512, 1):
+            try:
+                while True:
+                    os.write(fd, b"\0" * size)
+            except OSError:
+                pass
+    finally:
+        os.close(fd)
+
+
 def wait_listening(port: int, host: str = "127.0.0.1", timeout: float = 60.0, step: float = 0.005) -> float:
     """Poll until ``host:port`` accepts a TCP connection; returns the time.monotonic() it did."""
     end = time.monotonic() + timeout
