@@ -32,6 +32,7 @@ def cmd_teleop(args) -> int:
     from services.net.zenoh_config import DEFAULT_ROUTER, config_from_args, config_identity, device_config
     from .client import wait_for_recorder
     from .devices import DeviceError, make_device
+    from .devices.flags import device_options
     from pathmod.realtime import RealtimeSettings
 
     from .teleop import teleop
@@ -46,7 +47,7 @@ def cmd_teleop(args) -> int:
         raise CliError(f"as operator {owner!r}, device ids must start with '{owner}.' (the router drops any other), "
                        f"got {dev_id!r}")
     try:
-        dev = make_device(args.device, scene, **_device_options(args, owner))
+        dev = make_device(args.device, scene, **device_options(args, owner))
     except (DeviceError, TypeError) as e:
         raise CliError(str(e)) from None
     if args.realtime and args.cpu not in (None, -1) and args.cpu not in os.sched_getaffinity(0):
@@ -102,61 +103,6 @@ def _cpu_arg(text: str):
         return int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"--cpu takes a CPU number or 'any', got {text!r}") from None
-
-
-def _device_options(args, operator: str | None = None) -> dict:
-    """The chosen device's options: the common ones (``operator`` when none is given), its own
-    config fields given on the command line, and ``--opt KEY=VALUE``; an option of another
-    device is an error, not ignored."""
-    from pathmod.cli import CliError
-    from .devices import DEVICES, cli_options
-    opts = {k: v for k, v in (("rate_hz", args.rate), ("operator", args.operator or operator)) if v}
-    own = {name for name, _ in cli_options(DEVICES[args.device].Settings)}
-    for name in sorted(_all_device_options()):
-        if hasattr(args, f"dev_{name}"):  # given (the default is SUPPRESS)
-            if name not in own:
-                raise CliError(f"--{name.replace('_', '-')} is not an option of the {args.device} device "
-                               f"(its options: {', '.join('--' + o.replace('_', '-') for o in sorted(own)) or 'none'})")
-            opts[name] = getattr(args, f"dev_{name}")
-    for item in args.opt:
-        k, sep, v = item.partition("=")
-        if not sep:
-            raise CliError(f"--opt takes KEY=VALUE, got {item!r}")
-        try:
-            opts[k] = json.loads(v)
-        except json.JSONDecodeError:
-            opts[k] = v
-    return opts
-
-
-def _all_device_options() -> dict[str, list[str]]:
-    """Every registered device's command-line options: option name -> the devices that take it."""
-    from .devices import DEVICES, cli_options
-    out: dict[str, list[str]] = {}
-    for kind, cls in sorted(DEVICES.items()):
-        for name, _ in cli_options(cls.Settings):
-            out.setdefault(name, []).append(kind)
-    return out
-
-
-def _add_device_options(p) -> None:
-    """One option group per device, from its config (an option two devices share appears once)."""
-    from .devices import DEVICES, cli_options
-    added: set[str] = set()
-    takers = _all_device_options()
-    for kind, cls in sorted(DEVICES.items()):
-        opts = [(n, kw) for n, kw in cli_options(cls.Settings) if n not in added]
-        if not opts:
-            continue
-        g = p.add_argument_group(f"{kind} device options")
-        for name, kw in opts:
-            added.add(name)
-            default = next(f.default for f in dataclasses.fields(cls.Settings) if f.name == name)
-            devs = takers[name]
-            who = "" if devs == [kind] else f" [{', '.join(devs)}]"
-            shown = "" if default is None or kw.get("action") else f" (default: {default})"
-            g.add_argument(f"--{name.replace('_', '-')}", dest=f"dev_{name}", default=argparse.SUPPRESS,
-                           **{**kw, "help": kw["help"] + shown + who})
 
 
 def cmd_serve_recorder(args) -> int:
@@ -297,6 +243,7 @@ def register(sub, serve_sub) -> None:
     """Add this package's commands to the ``pathmod`` CLI; zenoh is imported only when one runs."""
     from .devices.base import DEVICES
     import recorder.devices  # noqa: F401  (registers the built-in devices; imports no zenoh)
+    from .devices.flags import add_device_options
     p = sub.add_parser("teleop", help="drive the agent with a device and publish its samples over zenoh")
     p.add_argument("--device", required=True, choices=sorted(DEVICES), help="input device")
     p.add_argument("--scene", required=True, help="scene the agent moves in (a name, a file, or a scene reference "
@@ -320,7 +267,7 @@ def register(sub, serve_sub) -> None:
                    help="wait up to SECONDS for a recorder before the device starts (a scripted operator started "
                         "with the recorder, as in docker/); default 0: start at once")
     p.add_argument("--history", type=float, default=60.0, help="seconds of samples kept for recovery")
-    _add_device_options(p)
+    add_device_options(p)
     p.add_argument("--no-feedback", action="store_true",
                    help="no collision feedback: no proxy stream, the device feels nothing (default: on)")
     p.add_argument("--realtime", action=argparse.BooleanOptionalAction, default=True,
