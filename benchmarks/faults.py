@@ -295,6 +295,7 @@ def flood_episodes(store: str, n: int = 1000, seconds: float = 3.0) -> dict:
     from services.net.keys import Keys
     sc = load_scene("walls")
     with _recorder_net(store) as (rec, dev, evil):
+        _operator(rec, dev, f"warm-{os.getpid()}", 0.5)  # the live worker's first episode loads its scene
         idle = _operator(rec, dev, f"idle-{os.getpid()}", seconds)
         base = rec.counters["received"]
         for i in range(n):
