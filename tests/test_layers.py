@@ -156,11 +156,6 @@ def test_the_library_never_imports_zenoh():
     assert not bad, bad
 
 
-#: long files whose split is someone's open work (the lead's issue list says whose), not a reason
-#: written at their top yet: listed here so the list can only shrink
-UNSPLIT = {"pathmod/trajectory.py"}
-
-
 def test_long_files_say_why_at_their_top():
     """A source file over 400 lines says why in its first 12 lines: "(About N lines ..." or
     "(Over 400 lines ..."."""
@@ -175,8 +170,7 @@ def test_long_files_say_why_at_their_top():
             continue
         with open(path, encoding="utf-8") as f:
             lines = f.readlines()
-        if len(lines) > 400 and rel not in UNSPLIT and not re.search(r"\((About|Over) [\d,]+ lines",
-                                                                      "".join(lines[:12])):
+        if len(lines) > 400 and not re.search(r"\((About|Over) [\d,]+ lines", "".join(lines[:12])):
             bad.append(f"{rel}: {len(lines)} lines")
     assert not bad, bad
 
