@@ -18,7 +18,9 @@ runs over a few rounds (router restarts: ``--seeds``, at most 5; partitions: at 
 - **what an operator gets under load** (issue 23): a scripted operator's 3 s episode alone, then
   while another session holds 1,000 started episodes open (:func:`flood_episodes`), and with the
   store's tmpfs full from 0.5 s before its stop for 10 s (:func:`disk_full_at_end`): seconds from
-  its stop to the episode finalised, samples not stored, ``repair_ready_ms``.
+  its stop to the episode finalised, samples not stored, ``repair_ready_ms``; and a repair
+  request on a one-worker service while another identity has 16 requests out that each take
+  their whole budget (:func:`repair_monopoly`).
 """
 
 from __future__ import annotations
@@ -339,6 +341,52 @@ def disk_full_at_end(base: str, seconds: float = 3.0, full_for: float = 10.0) ->
     return out
 
 
+def repair_monopoly(n: int = 16, budget: float = 2.0) -> dict:
+    """One worker; identity ``flood`` sends ``n`` requests at once that each take their whole
+    ``budget`` (benchmarks/support/budget_strategy.py), then ``victim`` one ordinary repair.
+    Returns the victim's seconds to its answer alone and under the flood, and the flood's
+    ``over_quota`` replies (before the fair queue the victim waited behind all ``n``)."""
+    import zenoh
+    from pathmod.scenes import load_scene
+    from services.client import RepairClient, RequestTimeout
+    from services.net.zenoh_config import loopback_config
+    from services.repair_service import RepairService, RepairServiceSettings
+    port = free_port()
+    path = load_scene("narrow").original_path()
+    cfg = RepairServiceSettings(service_id="bench-monopoly", workers=1, plugins=("benchmarks.support.budget_strategy",),
+                                log=lambda m: None)
+    with zenoh.open(loopback_config(port, listen=True)) as ss, zenoh.open(loopback_config(port)) as cs:
+        with RepairService(cfg, ss) as svc, RepairClient(cs, identity="flood") as flood, \
+                RepairClient(cs, identity="victim") as victim:
+            _wait(lambda: victim.services(refresh=True) == ["bench-monopoly"], 60, "the service")
+
+            def ask():
+                t = time.monotonic()
+                victim.repair("narrow", path, timeout=n * budget + 120, seed=1, time_budget=5)
+                return time.monotonic() - t
+            ask()  # the worker loads the scene
+            alone = ask()
+            served = []
+
+            def one(i):
+                try:
+                    flood.repair("narrow", path, {"methods": ["bench-use-budget"], "postprocess": []},
+                                 timeout=n * budget + 60, seed=i, time_budget=budget)
+                    served.append(i)
+                except RequestTimeout:
+                    pass
+            threads = [threading.Thread(target=one, args=(i,), daemon=True) for i in range(n)]
+            for t in threads:
+                t.start()
+            _wait(lambda: svc.busy_workers == 1 and svc._queue.qsize() >= 1, 60, "the flood")
+            under = ask()
+            quota = svc.rejected_quota
+            for t in threads:
+                t.join(n * budget + 120)
+    return {"alone_s": alone, "flooded_s": under, "over_quota": quota, "flood_served": len(served), "n": n,
+            "budget": budget}
+
+
 # --- the benchmark ---------------------------------------------------------------------------
 def _p(xs, f):
     return f"{f(xs):.2f}" if xs else "-"
@@ -389,6 +437,11 @@ def run(args) -> int:
             rows.append((label, 1, f"{r['finalised_s']:.2f}", f"{r['finalised_s']:.2f}", str(r["sent"] - r["samples"]),
                          f"{r['samples']}/{r['sent']} stored, {r['status']}; repair_ready_ms "
                          f"{r['repair_ready_ms'] or 0:.0f}" + (f"; {f['held']} episodes open" if r is f["flood"] else "")))
+        m = repair_monopoly(8 if quick else 16)
+        rows.append(("repair request alone (1 worker)", 1, f"{m['alone_s']:.2f}", f"{m['alone_s']:.2f}", "-", "-"))
+        rows.append((f"repair request, another identity sends {m['n']} x {m['budget']:g} s", 1, f"{m['flooded_s']:.2f}",
+                     f"{m['flooded_s']:.2f}", "-", f"{m['over_quota']} over_quota replies to the flood; "
+                     f"{m['flood_served']}/{m['n']} of it served in the end"))
         label = "operator, disk full 10 s from 0.5 s before stop"
         try:
             r = disk_full_at_end(os.path.join(tmp, "disk"))

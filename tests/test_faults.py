@@ -214,3 +214,13 @@ def test_an_operator_under_a_flood_of_started_episodes_and_a_full_disk_loses_not
         pytest.skip(str(e))
     assert d["status"] == "complete" and d["lost"] == 0 and d["samples"] == d["sent"] > 0, d
     assert d["held"] > 0 and d["disk_full"] >= 1 and d["internal"] == 0, d
+
+
+def test_the_repair_monopoly_benchmark_serves_the_victim_and_the_whole_flood():
+    """``pathmod bench faults``'s repair-queue row, small: six requests that each take their whole
+    0.5 s budget from one identity (one over its share of four waiting, so refused ``over_quota``
+    and retried), and a victim's repair meanwhile: everything is served in the end."""
+    from benchmarks.faults import repair_monopoly
+    m = repair_monopoly(6, 0.5)
+    assert m["flood_served"] == 6 and m["over_quota"] >= 1, m
+    assert m["alone_s"] > 0 and m["flooded_s"] > 0, m
