@@ -314,6 +314,38 @@ def flood_episodes(store: str, n: int = 1000, seconds: float = 3.0) -> dict:
     return {"idle": idle, "flood": flooded, "held": held}
 
 
+def finisher_backlog(store: str, n: int = 200, seconds: float = 3.0) -> dict:
+    """An operator's episode alone, then one during whose last 0.3 s another session's device
+    sends ``n`` short episodes (a start and a stop each) for the finisher to finalise (issue 23:
+    behind one FIFO finisher another operator's episode was finalised 19 min after its stop);
+    ``done_before``: how many of those were finalised when the last was sent."""
+    import zenoh
+    from pathmod.scenes import load_scene
+    from services.net import capture as messages
+    from services.net.keys import Keys
+    sc = load_scene("walls")
+    d = f"backlog-{os.getpid()}"
+    info = messages.device_info(d, "walls", sc.space.describe(), 1000.0, "x", "x", run=1)
+    token = os.urandom(16)
+    with _recorder_net(store) as (rec, dev, other):
+        _operator(rec, dev, f"warm-{os.getpid()}", 0.5)  # the live worker's first episode loads its scene
+        idle = _operator(rec, dev, f"alone-{os.getpid()}", seconds)
+        marks: dict = {}
+
+        def backlog(t0):  # sent just before the operator's stop: its episode queues behind them
+            time.sleep(max(0.0, t0 + seconds - 0.3 - time.monotonic()))
+            for i in range(n):
+                for k, ev in enumerate(({"event": "start", "info": info}, {"event": "stop"})):
+                    other.put(Keys().teleop(d, "state"), messages.encode_sample(d, 2 * i + k, 0, 0, sc.start, 0, [ev], 1),
+                              attachment=token, congestion_control=zenoh.CongestionControl.BLOCK)
+            marks["done_at_stop"] = sum(1 for e in list(rec.done.values()) if e.get("device") == d)
+        backlogged = _operator(rec, dev, f"behind-{os.getpid()}", seconds, during=backlog)
+        queued = marks["done_at_stop"]
+        finalised = _wait(lambda: sum(1 for e in list(rec.done.values()) if e.get("device") == d) >= n or None,
+                          300, "the backlog finalised")
+    return {"idle": idle, "backlog": backlogged, "n": n, "done_before": queued, "backlog_done": bool(finalised)}
+
+
 def disk_full_at_end(base: str, seconds: float = 3.0, full_for: float = 10.0) -> dict:
     """The store on a 6 MB tmpfs, filled to the last byte 0.5 s before the operator's stop and
     freed ``full_for`` s later (issue 23's target: 0 lost); ``held``: samples the recorder held in
@@ -437,6 +469,13 @@ def run(args) -> int:
             rows.append((label, 1, f"{r['finalised_s']:.2f}", f"{r['finalised_s']:.2f}", str(r["sent"] - r["samples"]),
                          f"{r['samples']}/{r['sent']} stored, {r['status']}; repair_ready_ms "
                          f"{r['repair_ready_ms'] or 0:.0f}" + (f"; {f['held']} episodes open" if r is f["flood"] else "")))
+        b = finisher_backlog(os.path.join(tmp, "backlog"), 50 if quick else 200)
+        r = b["backlog"]
+        rows.append((f"operator, {b['n']} short episodes of another to finalise", 1, f"{r['finalised_s']:.2f}",
+                     f"{r['finalised_s']:.2f}", str(r["sent"] - r["samples"]),
+                     f"{r['samples']}/{r['sent']} stored, {r['status']}; repair_ready_ms {r['repair_ready_ms'] or 0:.0f} "
+                     f"(alone {b['idle']['repair_ready_ms'] or 0:.0f}); {b['done_before']}/{b['n']} of the backlog "
+                     "finalised when its last was sent"))
         m = repair_monopoly(8 if quick else 16)
         rows.append(("repair request alone (1 worker)", 1, f"{m['alone_s']:.2f}", f"{m['alone_s']:.2f}", "-", "-"))
         rows.append((f"repair request, another identity sends {m['n']} x {m['budget']:g} s", 1, f"{m['flooded_s']:.2f}",
