@@ -42,11 +42,14 @@ class _StoppingStats(CheckStats):
 
 @contextmanager
 def hard_stop(checker, at: float | None):
-    """While inside, any check ``checker`` counts after ``at`` raises ``OutOfTime`` (None: no stop)."""
+    """While inside, any check ``checker`` counts after ``at`` raises ``OutOfTime`` (None: no stop).
+    Nested stops keep the earliest: a part's own stop (the bridge's, at the modifier's deadline)
+    never outlives the repair's."""
     if at is None or checker is None:
         yield
         return
     old = checker.stats
+    at = min(at, old.__dict__.get("stop_at", float("inf")))
     new = _StoppingStats.__new__(_StoppingStats)
     new.__dict__.update(states=old.states, edges=old.edges, stop_at=at)
     checker.stats = new
@@ -55,6 +58,11 @@ def hard_stop(checker, at: float | None):
     finally:
         old.states, old.edges = new.__dict__["states"], new.__dict__["edges"]
         checker.stats = old
+
+
+def stop_of(checker) -> float | None:
+    """The hard stop ``checker`` is under (``time.monotonic()``), or None."""
+    return None if checker is None else checker.stats.__dict__.get("stop_at")
 
 
 def expired(at: float | None) -> bool:

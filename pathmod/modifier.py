@@ -1,5 +1,8 @@
 """The generic path modifier (paper sections 2.1-2.2, Algorithms 2.1-2.3).
 
+(About 420 lines: the five steps, the fallback chain and the post-processing passes share one
+result, its time budget's cuts and its accounting of checks.)
+
 ``modify(path, checker, settings)`` runs, for each strategy in ``settings.strategies`` in turn:
 node evaluation, segmentation, segment evaluation, segment modification, path evaluation; it
 returns as soon as a path is accepted, otherwise it falls back to the next strategy, applied to
@@ -163,7 +166,15 @@ def apply_strategy(states: np.ndarray, strategy, settings: ModifierSettings, ctx
             continue
         before = ctx.checker.stats.snapshot()
         t0 = time.perf_counter()
-        out = strategy.modify(seg, ctx)  # step 4
+        try:
+            out = strategy.modify(seg, ctx)  # step 4
+        except OutOfTime as cut:  # the repair's hard stop: the segments fixed so far are kept
+            reports.append(SegmentReport(i, seg.kind, seg.lo, seg.hi, "modify", strategy.name, len(seg), len(seg),
+                                         False, ctx.checker.stats.since(before).states, time.perf_counter() - t0,
+                                         "cut by the time budget's hard stop"))
+            reports += [SegmentReport(j, s.kind, s.lo, s.hi, "out of time", nodes_in=len(s), nodes_out=len(s))
+                        for j, s in enumerate(segments) if j > i and s.lo >= covered]
+            raise Partial(_splice(states, repl), reports) from cut
         lo, hi = out.widened_to or (seg.lo, seg.hi)
         dropped = []
         if out.widened_to:  # the wider replacement supersedes earlier ones inside it
@@ -176,14 +187,27 @@ def apply_strategy(states: np.ndarray, strategy, settings: ModifierSettings, ctx
         reports.append(SegmentReport(i, seg.kind, seg.lo, seg.hi, "modify", strategy.name, hi - lo, len(out.states),
                                      out.fixed, ctx.checker.stats.since(before).states,
                                      time.perf_counter() - t0, out.note))
+    return _splice(states, repl), reports
+
+
+class Partial(OutOfTime):
+    """``OutOfTime`` during step 4, with what the strategy had done: ``states`` (the segments
+    modified before the cut, in place) and ``reports`` (the cut one and those after it included)."""
+
+    def __init__(self, states: np.ndarray, reports: list):
+        super().__init__()
+        self.states, self.reports = states, reports
+
+
+def _splice(states: np.ndarray, repl: list) -> np.ndarray:
+    """``states`` with each replacement ``(lo, hi, nodes)`` in place of ``states[lo:hi]``."""
     parts, cur = [], 0
     for lo, hi, nodes, _ in sorted(repl, key=lambda r: (r[0], r[1])):
         parts.append(states[cur:lo])
         parts.append(nodes)
         cur = hi
     parts.append(states[cur:])
-    new = np.concatenate(parts)
-    return new, reports
+    return np.concatenate(parts)
 
 
 #: the reason a repair whose budget ran out before a path was accepted gives
@@ -194,6 +218,12 @@ TIME_BUDGET_REASON = "time budget ({:g} s) ran out"
 #: result it cut depends on the machine's speed, so it says so
 CUT_SHORT = "cut short by the time budget"
 CUT_SKIPPED = "not run: the time budget ran out"
+
+
+def _ran_out(settings: ModifierSettings) -> str:
+    """``TIME_BUDGET_REASON`` for these settings (a caller's own deadline or stop, no budget: no figure)."""
+    b = settings.time_budget
+    return "time ran out" if b is None else TIME_BUDGET_REASON.format(b)
 
 
 def stuck_where(attempts, states: np.ndarray, se3: bool = False, most: int = 3) -> str:
@@ -343,9 +373,16 @@ def _modify(path, checker, settings, start, goal, scene, prior, deadline) -> Mod
                 new_path = Path(new, space, dict(path.metadata))
             v0 = checker.stats.states
             verdict = evaluator(new_path, ctx)  # step 5 (Algorithm 2.3)
-        except OutOfTime:  # the hard end (budget.hard_stop): this attempt's path, not judged
+        except OutOfTime as cut:  # the hard end (budget.hard_stop): this attempt's path, not judged
             when = "judging" if v0 is not None else "repairing"
-            verdict = Verdict(False, [TIME_BUDGET_REASON.format(settings.time_budget) + f" while {when} {name}'s path"])
+            why = _ran_out(settings) + f" while {when} {name}'s path"
+            if isinstance(cut, Partial):  # cut inside step 4: the segments it fixed are kept
+                new_path, reports = Path(cut.states, space, dict(path.metadata)), cut.reports
+                fixed = sum(1 for r in reports if r.decision == "modify" and r.fixed)
+                todo = sum(1 for r in reports if r.kind == "invalid" and r.decision != "keep")
+                why += (f": the partial path is returned, not judged ({fixed} of {todo} invalid segment(s) "
+                        "fixed; no check can run past the hard stop)")
+            verdict = Verdict(False, [why])
             attempts.append(Attempt(name, reports, verdict, checker.stats.states - a0, time.perf_counter() - t1,
                                     len(src), len(new_path), ctx.node_checks,
                                     0 if v0 is None else checker.stats.states - v0))
@@ -360,8 +397,8 @@ def _modify(path, checker, settings, start, goal, scene, prior, deadline) -> Mod
         if ctx.expired():
             break
     expired = deadline is not None and time.monotonic() > deadline
-    if used is None and expired and verdict is not None and not any(r.startswith("time budget") for r in verdict.reasons):
-        verdict.reasons.append(TIME_BUDGET_REASON.format(settings.time_budget) + stuck_where(attempts, src.states, space.kind == "se3"))
+    if used is None and expired and verdict is not None and not any(r.startswith(("time budget", "time ran out")) for r in verdict.reasons):
+        verdict.reasons.append(_ran_out(settings) + stuck_where(attempts, src.states, space.kind == "se3"))
     post, redo = [], {}
     if used is not None and settings.postprocess:
         try:

@@ -9,6 +9,7 @@ import time
 
 import numpy as np
 
+from pathmod.validity.fcl_checker import FclChecker
 from pathmod.validity.mujoco_checker import MujocoChecker
 
 DT = 1e-3  # work-clock seconds per state checked or measured
@@ -61,3 +62,18 @@ def work_clock(monkeypatch) -> Work:
         if name.startswith("pathmod") and getattr(mod, "time", None) is time:
             monkeypatch.setattr(mod, "time", clock)
     return clock
+
+
+class SlowFcl(FclChecker):
+    """FCL on exact triangles (slow for real on a robot's meshes), each state it tests costing
+    ``DT`` of ``WORK`` (``_collides_now``: valid_batch, first_invalid and is_valid alike), each
+    distance measured too, like ``SlowChecker``."""
+    name = "slow-fcl"
+
+    def _collides_now(self):
+        Work.done += 1
+        return super()._collides_now()
+
+    def distances(self, qs, cap=None):
+        Work.done += len(np.atleast_2d(qs))
+        return super().distances(qs, cap)

@@ -1,6 +1,6 @@
 """Hint-guided bridge: RRT-Connect between the valid nodes that bound an invalid segment.
 
-(About 490 lines: the planner, its strict check and the attempts that take turns share the
+(About 520 lines: the planner, its strict check and the attempts that take turns share the
 bridge's parameters and deadline; rrt_connect.py holds the trees.)
 
 Kuffner and LaValle's RRT-Connect (ICRA 2000) grows one tree from each anchor and alternates
@@ -27,7 +27,10 @@ exit, about a fifth of the states of both grids); the bridge it finds is then ve
 checker's resolution and at the strict one (``validity.motion``); an edge of it that fails
 there is bridged again checking both grids throughout (``search_checks.Strict``), and if that
 fails, the whole search runs again that way, so a bridge is valid and strict-valid by
-construction either way. Each bridge is bounded by ``max_samples`` (and the modifier's deadline; ``time_limit`` if set). If a
+construction either way. Each bridge is bounded by ``max_samples`` (``time_limit`` if set), and
+by the modifier's deadline, checks included (a hard stop inside the bridge: a bridge found in
+time whose strict check it cuts is returned unverified, ``fixed=False``, for the path's verdict
+to judge). If a
 bridge fails, the segment is widened over its neighbouring invalid segments (or, at the path's
 ends, over more of the valid run) and bridged again, up to ``widen`` times; the segment note
 says so. A segment that still cannot be bridged is returned unchanged with ``fixed=False``.
@@ -40,6 +43,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..budget import OutOfTime, expired, hard_stop, stop_of
 from ..parts import Context, Segment, SegmentOutcome, Strategy, OWN_TIME_LIMIT, param, register
 from ..path import arc_lengths, locate
 from ..postprocess import greedy_shortcut
@@ -338,6 +342,21 @@ class Bridge(Strategy):
     Params = BridgeParams
 
     def modify(self, segment: Segment, ctx: Context) -> SegmentOutcome:
+        # the modifier's deadline is a hard stop inside the bridge: a check after it raises
+        # OutOfTime, caught where the bridge can keep what it has (below). Without it the checks
+        # after a search (the bridge's shortcut, its strict check) ran on: 12.8 s of work past
+        # the deadline on jaco_shelf with a 1 ms check, the time kept for the path's verdict
+        self._outer = stop_of(ctx.checker)
+        with hard_stop(ctx.checker, ctx.deadline):
+            return self._modify(segment, ctx)
+
+    def _cut(self) -> None:
+        """Called on ``OutOfTime`` inside: the repair's own hard stop passes it on (the modifier
+        keeps what the other segments got); the bridge's deadline ends the bridge."""
+        if expired(self._outer):
+            raise
+
+    def _modify(self, segment: Segment, ctx: Context) -> SegmentOutcome:
         p, states = self.params, ctx.states
         invalid = [s for s in ctx.segments if s.kind == "invalid"]  # the modifier's segmentation
         k = next((i for i, s in enumerate(invalid) if (s.lo, s.hi) == (segment.lo, segment.hi)), None)
@@ -377,7 +396,7 @@ class Bridge(Strategy):
                     continue
                 used += lv.samples
                 if found is not None:
-                    nodes, n2, how = found
+                    nodes, n2, how, verified = found
                     used += n2
                     for other in levels:  # the searches it overtook: exhausted, or paused
                         if other.gen is not None and not other.done:
@@ -391,9 +410,9 @@ class Bridge(Strategy):
                     note = f"bridged {len(lv.seg)} node(s) with {len(out)} in {lv.samples + n2} sample(s)"
                     if lv.w:
                         notes.append(f"widened to nodes {lv.seg.lo}:{lv.seg.hi}")
-                        return SegmentOutcome(out, True, "; ".join(notes + [note]),
+                        return SegmentOutcome(out, verified, "; ".join(notes + [note]),
                                               widened_to=(lv.seg.lo, lv.seg.hi))
-                    return SegmentOutcome(out, True, "; ".join(notes + [note]))
+                    return SegmentOutcome(out, verified, "; ".join(notes + [note]))
                 notes.append(f"bridge over {lv.seg.lo}:{lv.seg.hi} failed ({lv.samples} samples)")
             if ctx.expired():
                 notes.append("out of time")
@@ -418,7 +437,8 @@ class Bridge(Strategy):
         """Run attempt ``lv``'s coarse search until it has spent ``budget`` samples (it pauses, to
         resume in a later round) or ends (``lv.done``). On a solution: the bridge made valid on
         both grids (``_search``'s simplification and further tries, then ``_strict``):
-        (nodes, samples spent there, note), or None if that failed."""
+        (nodes, samples spent there, note, True), or None if that failed; the deadline cutting
+        those checks: (the search's nodes, samples, note, False), valid on the checker's grid."""
         p = self.params
         if lv.gen is None:
             lv.planner = _Planner(ctx, p, ctx.deadline_within(p.time_limit), Coarse(ctx.checker),
@@ -439,19 +459,32 @@ class Bridge(Strategy):
         except StopIteration as end:
             nodes, lv.samples = end.value
             lv.done = True
+        except OutOfTime:  # a check past the deadline: the search is over (stopped, below)
+            self._cut()
+            nodes = None
         finally:
             lv.planner.spent += time.monotonic() - t0
         if nodes is None and ctx.expired():  # cut by the modifier's deadline: stopped, not failed
-            lv.done, lv.paused = False, lv.samples
+            lv.done, lv.paused = False, max(lv.samples, lv.paused)
             return None
         if nodes is None:
             return None
         deadline = ctx.deadline_within(p.time_limit)
-        nodes, n = self._search(ctx, deadline, lv.qa, lv.qb, lv.hint, lv.runs, first=nodes)
+        try:
+            nodes, n = self._search(ctx, deadline, lv.qa, lv.qb, lv.hint, lv.runs, first=nodes)
+        except OutOfTime:  # the search's bridge as it was found, unsimplified
+            self._cut()
+            n = 0
         if nodes is None:
             return None
-        nodes, n2, how = _strict(ctx, p, deadline, lv.qa, lv.qb, nodes, lv.hint, self._retractor(ctx.checker))
-        return None if nodes is None else (nodes, n + n2, how)
+        try:
+            got, n2, how = _strict(ctx, p, deadline, lv.qa, lv.qb, nodes, lv.hint, self._retractor(ctx.checker))
+        except OutOfTime:
+            # the bridge is valid on the checker's grid as searched, but its strict check did not
+            # finish: kept, not claimed fixed; the path's verdict checks it on both grids
+            self._cut()
+            return nodes, n, "found on the checker's grid; its strict check cut by the deadline", False
+        return None if got is None else (got, n + n2, how, True)
 
     def _retractor(self, checker):
         """One Retractor (it holds an MjData) per checker for this strategy's run, not one per

@@ -237,6 +237,9 @@ class FclChecker(Checker):
             pos, quat = self._poses_rigid(qs[:stop])
             objs = [q[1] for q in self._queries]
         for i in range(n):
+            # counted as it is checked (``k + 1`` in all), so that a time budget's hard stop
+            # (``pathmod.budget``) falls between two states, not after a whole strict edge
+            self.stats.states += 1
             if not inb[i]:
                 k = i
                 break
@@ -251,7 +254,6 @@ class FclChecker(Checker):
             if self._collides_now():
                 k = i
                 break
-        self.stats.states += k + 1 if k < n else n
         return k
 
     def _collision_free_one(self, q: np.ndarray) -> bool:
