@@ -116,6 +116,8 @@ def cmd_serve_recorder(args) -> int:
         check_store(args.store)
     except StoreError as e:
         raise CliError(str(e)) from None
+    if args.scene_dir and not os.path.isdir(args.scene_dir):
+        raise CliError(f"scene directory {args.scene_dir!r} does not exist")
     # a `pathmod secure` router passes NAME.<...> ids only from user NAME
     settings = settings_from_args(args, identity="owner" if config_identity(conf) else "session")
     # SIGINT/SIGTERM set an event instead of raising KeyboardInterrupt wherever the main thread
@@ -142,7 +144,7 @@ def cmd_serve_recorder(args) -> int:
 SERVE_FIELDS = {"store": "store", "prefix": "prefix", "id": "recorder_id", "flush_interval": "flush_interval",
                 "write_each_batch": "write_each_batch", "fsync": "fsync", "spacing": "spacing",
                 "resume_timeout": "resume_timeout", "repair_source": "repair_source", "live_repair": "live_repair",
-                "live_seed": "live_seed"}
+                "live_seed": "live_seed", "scene_dir": "scene_dir"}
 DEFAULT_STORE = "recordings"  # the command's own: the class has no default store
 
 
@@ -315,6 +317,9 @@ def register(sub, serve_sub) -> None:
                    help="repair each episode while it records (pathmod.streaming, in a worker process; the stream "
                         f"--repair-source names) and publish the result at stop (default: {_onoff(d['live_repair'])})")
     p.add_argument("--live-seed", type=int, default=d["live_seed"], help="seed of the live repair (default %(default)s)")
+    p.add_argument("--scene-dir", metavar="DIR", default=d["scene_dir"],
+                   help="directory of extra scenes, <name>.xml, that devices name (give the repair service the "
+                        "same --scene-dir): a device on two arms of DIR/two_jacos.xml announces two_jacos?agent=...")
     _zargs(p, d["prefix"])
     p.set_defaults(fn=cmd_serve_recorder)
 

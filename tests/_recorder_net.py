@@ -56,8 +56,9 @@ def recorder_net(store: str, *, repair_service: bool = False, replies: bool = Fa
         if replies:
             sub = dev.declare_subscriber(Keys().repaired_all, lambda s: got.append(s.payload.to_bytes()))
             stack.callback(sub.undeclare)
-        if repair_service:
-            svc = RepairService(RepairServiceSettings(workers=1, log=lambda s: None), srv).start()
+        if repair_service:  # the recorder's scene directory is the service's too
+            svc = RepairService(RepairServiceSettings(workers=1, log=lambda s: None,
+                                                      scene_dir=settings.get("scene_dir")), srv).start()
             stack.callback(svc.close)
         rec = Recorder(srv, RecorderSettings(store, **settings)).start()
         stack.callback(rec.close)

@@ -50,10 +50,11 @@ class LiveRepairs:
     """The recorder's handle on the worker process. ``open``/``add``/``skip``/``tick``/``drop`` run
     on the writer thread, ``finish`` on the finisher thread."""
 
-    def __init__(self, stream: str = "proxy", seed: int = 0, timeout: float = 60.0):
+    def __init__(self, stream: str = "proxy", seed: int = 0, timeout: float = 60.0, scene_dir: str | None = None):
         if stream not in STREAMS:
             raise ValueError(f"live repair stream must be one of {', '.join(STREAMS)}")
         self.stream, self.seed, self.timeout = stream, int(seed), float(timeout)
+        self.scene_dir = scene_dir  # the recorder's (scene names resolve as the repair service resolves them)
         self.feeds: dict[str, _Feed] = {}
         self._results: dict[str, tuple] = {}
         self._ready: dict[str, threading.Event] = {}
@@ -75,8 +76,9 @@ class LiveRepairs:
         # a child interpreter of its own (not multiprocessing: it would run the parent's main
         # script again, and forking a process that runs zenoh's threads is unsafe); pickled
         # messages over its stdin/stdout, written by a sender thread so the writer never blocks
-        self._proc = subprocess.Popen([sys.executable, "-m", "recorder.service.live"], stdin=subprocess.PIPE,
-                                      stdout=subprocess.PIPE, env=child_env())
+        self._proc = subprocess.Popen([sys.executable, "-m", "recorder.service.live",
+                                       *([self.scene_dir] if self.scene_dir else [])],
+                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=child_env())
         self._outbox: queue.SimpleQueue = queue.SimpleQueue()
         self._sender = threading.Thread(target=self._send_loop, name="recorder-live-send", daemon=True)
         self._reader = threading.Thread(target=self._read, name="recorder-live-results", daemon=True)
@@ -229,16 +231,22 @@ class LiveRepairs:
 SCENE_CACHE = 8
 
 
-def worker(inp, out) -> None:
+def worker(inp, out, scene_dir: str | None = None) -> None:
     """The worker process: one StreamingRepairer per episode, fed in order. Reads pickled
     messages from ``inp``, writes ``("result", episode, dict)`` to ``out``. Episodes of one scene
     share its loaded scene and checker (one thread feeds them in turn; each repairer counts its
     own checks): loaded per episode, a scene cost ~1.6 MB each, and 1,000 fake episodes took the
-    worker to 1.8 GB (issue 23); the last ``SCENE_CACHE`` scenes used are kept."""
+    worker to 1.8 GB (issue 23); the last ``SCENE_CACHE`` scenes used are kept. A device's scene
+    is looked up by name as the recorder and the repair service look it up (the built-ins and
+    ``scene_dir``: ``services.net.scene_registry``), its reference's agents and joints included:
+    a file name would find no scene of the recorder's directory (a device on two arms of
+    ``<scene_dir>/two_jacos.xml`` announces ``two_jacos?agent=...``), nor should it open one
+    outside it."""
     import collections
     import pickle
-    import pathmod.scenes
+    from services.net.scene_registry import SceneRegistry
     from pathmod.streaming import StreamingRepairer, StreamingSettings
+    registry = SceneRegistry(scene_dir, cache=False)  # the bounded cache below holds them
     reps: dict = {}
     scenes: collections.OrderedDict = collections.OrderedDict()  # name -> (scene, checker), least recent first
 
@@ -246,7 +254,7 @@ def worker(inp, out) -> None:
         if name in scenes:
             scenes.move_to_end(name)
         else:
-            sc = pathmod.scenes.load_scene(name)
+            sc = registry.get(name)
             scenes[name] = (sc, sc.checker())
             while len(scenes) > SCENE_CACHE:  # episodes still open on an evicted scene keep theirs
                 scenes.popitem(last=False)
@@ -319,4 +327,4 @@ if __name__ == "__main__":
     die_with_parent()
     _out = sys.stdout.buffer
     sys.stdout = sys.stderr  # the pipe carries pickles only
-    worker(sys.stdin.buffer, _out)
+    worker(sys.stdin.buffer, _out, sys.argv[1] if len(sys.argv) > 1 else None)

@@ -174,7 +174,10 @@ class Publisher:
             threading.Thread(target=self._timed_loop, name="recorder-timed", daemon=True).start()
         try:
             scene = self.scenes.get(scene_name)
-            self._timed_q.put((d, pid, scene.source or scene.name))
+            # its file (the child has no scene directory) with the reference's options: the
+            # agents of a two-arm device (without them: "name the agent", no timed repair)
+            options = scene.ref[len(scene.name):] if scene.ref.startswith(scene.name) else ""
+            self._timed_q.put((d, pid, (scene.source or scene.name) + options))
         except Exception as e:
             self._merge_summary(d, pid, {"timed_error": f"{type(e).__name__}: {e}"})
 

@@ -28,8 +28,9 @@ class UnknownScene(LookupError):
 class SceneRegistry:
     """Thread-safe, caching lookup of scenes by name."""
 
-    def __init__(self, scene_dir: str | None = None):
+    def __init__(self, scene_dir: str | None = None, cache: bool = True):
         self.scene_dir = os.path.realpath(scene_dir) if scene_dir else None
+        self.cache = cache  # False: every get loads (a caller that bounds its own cache)
         if self.scene_dir and not os.path.isdir(self.scene_dir):
             raise SceneError(f"scene directory {scene_dir!r} does not exist")
         self._cache: dict[str, Scene] = {}
@@ -77,6 +78,7 @@ class SceneRegistry:
             if f is None:
                 raise UnknownScene(f"unknown scene {base!r} (this service has: {', '.join(self.names())})")
             scene = load_scene(f, agent=agents, **options)
-        with self._lock:
-            self._cache[name] = scene
+        if self.cache:
+            with self._lock:
+                self._cache[name] = scene
         return scene
