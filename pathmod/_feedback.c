@@ -1,6 +1,6 @@
 /* pathmod: one haptic feedback frame (the algorithm is described in pathmod/feedback.py).
  *
- * (About 490 lines on purpose: one translation unit, so the compiler inlines the whole frame's
+ * (About 540 lines on purpose: one translation unit, so the compiler inlines the whole frame's
  * path; the parts are in the order a frame runs them.)
  *
  * Built on first use like pathmod/validity/_collide.c (cc against the MuJoCo headers and library
@@ -23,7 +23,7 @@ typedef struct {
   int nbound;                /* bounded coordinates (SE(3): x y z; joints: all) */
   int se3;                   /* 1: one free joint (dofs: linear world, angular body frame) */
   int quat_adr;              /* qpos index of the free joint's quaternion */
-  int max_searches, bisect_steps, pgs_sweeps, npair;
+  int max_searches, bisect_steps, pgs_sweeps, npair, nself;
   double rot_weight, substep, max_travel, margin;
   double skin;               /* gap (world length) a stop before a contact aims to leave */
   double touch;              /* obstacles nearer the proxy than this become the next frame's rows */
@@ -38,6 +38,9 @@ typedef struct {
   const double* pair_center; /* world geom's box (world frame), npair x 3 */
   const double* pair_half;
   const double* pair_reach;  /* agent geom's bounding radius + max(margin, touch) */
+  const int32_t* self_a;     /* the agent's tested self pairs (arm-arm, link-link): both move, */
+  const int32_t* self_b;     /* so their bounds are per state: the two bounding spheres */
+  const double* self_reach;  /* both geoms' bounding radii + max(margin, touch) */
   const uint8_t* is_agent;   /* per geom */
   double* work;              /* scratch: 4 nq + 2 nv + 3 nv doubles */
 } fb_cfg;
@@ -329,17 +332,29 @@ static int chord_valid(ctx_t* x, const double* start, const double* end) {
   return 1;
 }
 
-/* memo's row for a contact at point pos (on the agent's side) with normal n out of the obstacle */
-static void seed_row(ctx_t* x, mjData* dg, int agent, const double pos[3], const double n[3], double gap,
-                     fb_memo* memo) {
+/* n . J(pos) of body `body` over the agent's dofs, added with sign `sgn` to row */
+static void add_jac(ctx_t* x, mjData* dg, int body, const double pos[3], const double n[3], double sgn,
+                    double* row) {
   const fb_cfg* c = x->c;
   const mjModel* m = x->m;
-  mj_jac(m, dg, x->jacp, NULL, pos, m->geom_bodyid[agent]);
-  double* row = memo->rows + memo->n * c->ndof;
+  mj_jac(m, dg, x->jacp, NULL, pos, body);
   for (int j = 0; j < c->ndof; j++) {
     int col = c->dofs[j];
-    row[j] = n[0] * x->jacp[col] + n[1] * x->jacp[m->nv + col] + n[2] * x->jacp[2 * m->nv + col];
+    row[j] += sgn * (n[0] * x->jacp[col] + n[1] * x->jacp[m->nv + col] + n[2] * x->jacp[2 * m->nv + col]);
   }
+}
+
+/* memo's row for a contact at point pos (on the agent's side) with normal n out of the obstacle;
+ * an obstacle that is the agent's own geom (a self pair: the other arm, another link) moves
+ * too: the row is the relative motion, as contact_row's */
+static void seed_row(ctx_t* x, mjData* dg, int other, int agent, const double pos[3], const double n[3],
+                     double gap, fb_memo* memo) {
+  const fb_cfg* c = x->c;
+  const mjModel* m = x->m;
+  double* row = memo->rows + memo->n * c->ndof;
+  mju_zero(row, c->ndof);
+  add_jac(x, dg, m->geom_bodyid[agent], pos, n, 1.0, row);
+  if (c->is_agent[other]) add_jac(x, dg, m->geom_bodyid[other], pos, n, -1.0, row);
   memo->gap[memo->n++] = gap > 0 ? gap : 0.0;
 }
 
@@ -360,14 +375,14 @@ static void seed(ctx_t* x, mjData* dg, int world, int agent, const double ft[6],
     if (!(con[i].dist < c->touch)) continue;
     double sgn = first ? -1.0 : 1.0;  /* normal: g1 -> g2; wanted: out of the obstacle */
     for (int j = 0; j < 3; j++) n[j] = sgn * con[i].normal[j];
-    seed_row(x, dg, agent, con[i].pos, n, con[i].dist, memo);
+    seed_row(x, dg, world, agent, con[i].pos, n, con[i].dist, memo);
   }
   if (nc == 0) {  /* the collider found nothing within touch (box-box with a margin can miss) */
     double len;
     n[0] = ft[3] - ft[0]; n[1] = ft[4] - ft[1]; n[2] = ft[5] - ft[2];
     len = mju_normalize3(n);
     if (!(len > 1e-3 * c->touch)) return;  /* too small a gap to give a direction: left to the searches */
-    seed_row(x, dg, agent, ft + 3, n, dist, memo);
+    seed_row(x, dg, world, agent, ft + 3, n, dist, memo);
   }
   if (dist < *nearest_seed) {
     *nearest_seed = dist;
@@ -376,27 +391,41 @@ static void seed(ctx_t* x, mjData* dg, int world, int agent, const double ft[6],
   }
 }
 
-/* distance from the proxy's kinematics in dg to the nearest obstacle within the margin; the
- * obstacles within `touch` become memo's rows */
+/* candidate k of nearest(): (the other geom, the agent's geom) of world pair k, or of self pair
+ * k - npair (both the agent's) */
+static void pair_of(const fb_cfg* c, int k, int* other, int* agent) {
+  if (k < c->npair) { *other = c->pair_world[k]; *agent = c->pair_agent[k]; }
+  else { *other = c->self_a[k - c->npair]; *agent = c->self_b[k - c->npair]; }
+}
+
+/* distance from the proxy's kinematics in dg to the nearest obstacle within the margin (a world
+ * geom, or the agent's own for a tested self pair: the other arm); the obstacles within `touch`
+ * become memo's rows */
 static double nearest(ctx_t* x, mjData* dg, const double* p, double normal[3], fb_memo* memo, double* grad) {
   const fb_cfg* c = x->c;
   const mjModel* m = x->m;
   double reach = c->margin > c->touch ? c->margin : c->touch;
   memo->n = 0;
-  if (reach <= 0 || c->npair == 0) return INFINITY;
+  if (reach <= 0 || c->npair + c->nself == 0) return INFINITY;
   mju_copy(dg->qpos, p, m->nq);
   mj_kinematics(m, dg);
   double lbs[FB_MAXCAND];
   int ids[FB_MAXCAND], nc = 0;
-  for (int i = 0; i < c->npair; i++) {
-    /* lower bound: the agent geom's bounding sphere against the world geom's box */
-    const double* xa = dg->geom_xpos + 3 * c->pair_agent[i];
-    double s = 0.0;
-    for (int j = 0; j < 3; j++) {
-      double g = fabs(xa[j] - c->pair_center[3 * i + j]) - c->pair_half[3 * i + j];
-      if (g > 0) s += g * g;
+  for (int i = 0; i < c->npair + c->nself; i++) {
+    double s = 0.0, lb;
+    if (i < c->npair) {  /* lower bound: the agent geom's bounding sphere against the world geom's box */
+      const double* xa = dg->geom_xpos + 3 * c->pair_agent[i];
+      for (int j = 0; j < 3; j++) {
+        double g = fabs(xa[j] - c->pair_center[3 * i + j]) - c->pair_half[3 * i + j];
+        if (g > 0) s += g * g;
+      }
+      lb = sqrt(s) - c->pair_reach[i];
+    } else {  /* a self pair: the two bounding spheres where they are now */
+      int k = i - c->npair;
+      const double *xa = dg->geom_xpos + 3 * c->self_a[k], *xb = dg->geom_xpos + 3 * c->self_b[k];
+      for (int j = 0; j < 3; j++) s += (xa[j] - xb[j]) * (xa[j] - xb[j]);
+      lb = sqrt(s) - c->self_reach[k];
     }
-    double lb = sqrt(s) - c->pair_reach[i];
     if (lb >= 0.0) continue;
     if (nc == FB_MAXCAND && lb >= lbs[nc - 1]) continue;
     int j = nc < FB_MAXCAND ? nc++ : nc - 1;  /* insertion sort, the largest drops out when full */
@@ -405,16 +434,17 @@ static double nearest(ctx_t* x, mjData* dg, const double* p, double normal[3], f
     ids[j] = i;
   }
   double best = c->margin, ft[6], best_ft[6], nearest_seed = INFINITY;
-  int found = 0, comp = 0, best_agent = -1;
+  int found = 0, comp = 0, best_agent = -1, best_other = -1;
   for (int k = 0; k < nc; k++) {
     double bound = best > c->touch ? best : c->touch;
     if (lbs[k] + reach >= bound) break;  /* sorted: no later pair can be nearer */
-    int i = ids[k];
-    double dist = mj_geomDistance(m, dg, c->pair_world[i], c->pair_agent[i], bound, ft);
-    if (dist < best) { best = dist; mju_copy(best_ft, ft, 6); found = 1; best_agent = c->pair_agent[i]; }
+    int other, agent;
+    pair_of(c, ids[k], &other, &agent);
+    double dist = mj_geomDistance(m, dg, other, agent, bound, ft);
+    if (dist < best) { best = dist; mju_copy(best_ft, ft, 6); found = 1; best_agent = agent; best_other = other; }
     if (dist < c->touch && memo->n < FB_MAXSEED) {
       if (!comp) { mj_comPos(m, dg); comp = 1; }
-      seed(x, dg, c->pair_world[i], c->pair_agent[i], ft, dist, memo, &nearest_seed);
+      seed(x, dg, other, agent, ft, dist, memo, &nearest_seed);
     }
   }
   if (!found) return INFINITY;
@@ -423,11 +453,9 @@ static double nearest(ctx_t* x, mjData* dg, const double* p, double normal[3], f
   for (int j = 0; j < 3; j++) normal[j] = nv > 1e-12 ? v[j] / nv : 0.0;
   if (nv > 1e-12) {  /* the distance's gradient over the agent's dofs: the normal at its witness point */
     if (!comp) mj_comPos(m, dg);
-    mj_jac(m, dg, x->jacp, NULL, best_ft + 3, m->geom_bodyid[best_agent]);
-    for (int j = 0; j < c->ndof; j++) {
-      int col = c->dofs[j];
-      grad[j] = normal[0] * x->jacp[col] + normal[1] * x->jacp[m->nv + col] + normal[2] * x->jacp[2 * m->nv + col];
-    }
+    add_jac(x, dg, m->geom_bodyid[best_agent], best_ft + 3, normal, 1.0, grad);
+    /* a self pair: the other witness point moves too, and away along -normal is apart */
+    if (c->is_agent[best_other]) add_jac(x, dg, m->geom_bodyid[best_other], best_ft, normal, -1.0, grad);
   }
   return best > 0 ? best : 0.0;
 }
@@ -492,12 +520,13 @@ int pathmod_feedback_step(const mjModel* m, mjData* d, mjData* dg, const fb_cfg*
 PM_LAYOUT_BEGIN(pathmod_feedback_layout)
   PM_SIZE(fb_cfg), PM_FIELD(fb_cfg, ndof), PM_FIELD(fb_cfg, nbound), PM_FIELD(fb_cfg, se3),
   PM_FIELD(fb_cfg, quat_adr), PM_FIELD(fb_cfg, max_searches), PM_FIELD(fb_cfg, bisect_steps),
-  PM_FIELD(fb_cfg, pgs_sweeps), PM_FIELD(fb_cfg, npair), PM_FIELD(fb_cfg, rot_weight),
+  PM_FIELD(fb_cfg, pgs_sweeps), PM_FIELD(fb_cfg, npair), PM_FIELD(fb_cfg, nself), PM_FIELD(fb_cfg, rot_weight),
   PM_FIELD(fb_cfg, substep), PM_FIELD(fb_cfg, max_travel), PM_FIELD(fb_cfg, margin), PM_FIELD(fb_cfg, skin),
   PM_FIELD(fb_cfg, touch), PM_FIELD(fb_cfg, dofs), PM_FIELD(fb_cfg, bound_qadr), PM_FIELD(fb_cfg, bound_dof),
   PM_FIELD(fb_cfg, bound_lo), PM_FIELD(fb_cfg, bound_hi), PM_FIELD(fb_cfg, minv),
   PM_FIELD(fb_cfg, pair_world), PM_FIELD(fb_cfg, pair_agent), PM_FIELD(fb_cfg, pair_center),
-  PM_FIELD(fb_cfg, pair_half), PM_FIELD(fb_cfg, pair_reach), PM_FIELD(fb_cfg, is_agent),
+  PM_FIELD(fb_cfg, pair_half), PM_FIELD(fb_cfg, pair_reach), PM_FIELD(fb_cfg, self_a), PM_FIELD(fb_cfg, self_b),
+  PM_FIELD(fb_cfg, self_reach), PM_FIELD(fb_cfg, is_agent),
   PM_FIELD(fb_cfg, work), PM_SIZE(fb_out), PM_FIELD(fb_out, depth), PM_FIELD(fb_out, distance),
   PM_FIELD(fb_out, normal), PM_FIELD(fb_out, in_contact), PM_FIELD(fb_out, searches),
   PM_FIELD(fb_out, checks), PM_FIELD(fb_out, device_free), PM_FIELD(fb_out, at_device), PM_SIZE(fb_memo),

@@ -48,7 +48,9 @@ the fixed cost of each of its few dozen small MuJoCo calls would exceed the per-
 loaded machine. Nothing is allocated per frame except the result's arrays. In free space a frame
 is one collision call at the device (none more when the device is within a strict step of the
 proxy, or its straight motion ends at the device, whose check that was), kinematics at the proxy
-and ``mj_geomDistance`` for the agent-world pairs whose bounding boxes come within the margin; in
+and ``mj_geomDistance`` for the agent-world pairs whose bounding boxes come within the margin
+(and the agent's self pairs whose bounding spheres do: another arm is an obstacle that moves,
+for the distance, its gradient and the carried rows alike); in
 contact a few more calls per search (``result.checks`` counts them; ``pathmod bench feedback``
 times them). A frame's edge that is one whole straight move has been checked at the strict
 spacing already; only a bent or cut-short one gets its chord checked. The distance uses
@@ -158,11 +160,11 @@ _MAXSEED = 16  # FB_MAXSEED
 class _Cfg(ctypes.Structure):
     """``fb_cfg`` in _feedback.c (same field order)."""
     _fields_ = [(n, ctypes.c_int) for n in ("ndof", "nbound", "se3", "quat_adr", "max_searches", "bisect_steps",
-                                             "pgs_sweeps", "npair")] + \
+                                             "pgs_sweeps", "npair", "nself")] + \
                [(n, ctypes.c_double) for n in ("rot_weight", "substep", "max_travel", "margin", "skin", "touch")] + \
                [(n, ctypes.c_void_p) for n in ("dofs", "bound_qadr", "bound_dof", "bound_lo", "bound_hi", "minv",
                                                "pair_world", "pair_agent", "pair_center", "pair_half", "pair_reach",
-                                               "is_agent", "work")]
+                                               "self_a", "self_b", "self_reach", "is_agent", "work")]
 
 
 class _Memo(ctypes.Structure):
@@ -236,6 +238,8 @@ class Feedback:
         lo, hi = np.asarray(self.space.low, float), np.asarray(self.space.high, float)
         self._is_agent = np.isin(m.geom_bodyid, scene.agent_bodies)
         pw, pa, centers, halves = self._pairs()
+        sa, sb = self._self_pairs()
+        reach = max(self.margin, self.touch)
         # arrays the C step reads; kept as attributes so they live as long as the struct
         self._arrays = a = {
             "dofs": np.asarray(dofs, np.int32),
@@ -249,13 +253,15 @@ class Feedback:
                      else np.ones(len(dofs))),
             "pair_world": pw.astype(np.int32), "pair_agent": pa.astype(np.int32),
             "pair_center": np.ascontiguousarray(centers), "pair_half": np.ascontiguousarray(halves),
-            "pair_reach": m.geom_rbound[pa] + max(self.margin, self.touch),
+            "pair_reach": m.geom_rbound[pa] + reach,
+            "self_a": sa.astype(np.int32), "self_b": sb.astype(np.int32),
+            "self_reach": m.geom_rbound[sa] + m.geom_rbound[sb] + reach,
             "is_agent": self._is_agent.astype(np.uint8),
             "work": np.zeros(4 * m.nq + 5 * m.nv),
         }
         self._cfg = _Cfg(ndof=len(dofs), nbound=len(lo), se3=int(self._se3),
                          quat_adr=int(self._adr[3]) if self._se3 else 0, max_searches=int(s.max_searches),
-                         bisect_steps=int(s.bisect_steps), pgs_sweeps=int(s.pgs_sweeps), npair=len(pw),
+                         bisect_steps=int(s.bisect_steps), pgs_sweeps=int(s.pgs_sweeps), npair=len(pw), nself=len(sa),
                          rot_weight=float(w), substep=self.substep, max_travel=self.max_travel, margin=self.margin,
                          skin=self.skin, touch=self.touch,
                          **{k: v.ctypes.data for k, v in a.items()})
@@ -301,6 +307,15 @@ class Feedback:
         halves[~np.isfinite(halves)] = np.inf  # planes, height fields: always candidates
         centers[~np.isfinite(centers)] = 0.0
         return pw, pa, centers, halves
+
+    def _self_pairs(self):
+        """The agent's tested self pairs (arm-arm, link-link), read off the collision model (its
+        filters leave out the allowed-collision matrix); none when self-collision is off."""
+        if self.scene.self_allowed is None:
+            return np.zeros(0, int), np.zeros(0, int)
+        from .validity.pairs import self_pairs
+        pairs = self_pairs(self.model, np.flatnonzero(self._is_agent), self.scene.self_allowed)
+        return np.array([a for a, _ in pairs], dtype=int), np.array([b for _, b in pairs], dtype=int)
 
     # --- public ----------------------------------------------------------------------------
     def reset(self, q=None) -> None:

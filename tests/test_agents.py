@@ -282,3 +282,52 @@ def test_a_device_drives_the_two_arm_space(rig_file):
     fb, checker = Feedback(scene, start=a), scene.checker("mujoco")
     for c in cmds:
         assert checker.is_valid(fb.step(c.q).proxy)
+
+
+def test_feedback_measures_the_distance_between_two_arms(rig_file):
+    """Two arms approaching each other: the feedback's distance, force-field gradient and the
+    rows it carries to the next frame cover the agent's self pairs (arm-arm) as they cover
+    agent-world ones. Before, only agent-world pairs were measured: the distance stayed inf
+    until the proxy hit the other arm, with no force field and no carried rows there."""
+    from pathmod.feedback import Feedback
+    s = load_scene(rig_file, agent=list(ARMS))
+    a, q, _, _ = arm_arm_query(s)
+    c = s.checker("mujoco")
+    P = s.space.interpolate(a, q, np.linspace(0, 1, 200))
+    start = P[int(np.argmin(c.valid_batch(P))) - 3]  # a little before the arms touch
+    frames = s.space.interpolate(start, q, np.linspace(0, 1, int(s.space.distance(start, q) / (0.5 * c.resolution))))
+    ind = Independent(s)
+    m, d = s.model, mujoco.MjData(s.model)
+    side = lambda g: m.body(int(m.geom_bodyid[g])).name.split("/")[0]  # noqa: E731
+    cross = [(g1, g2) for g1, g2 in ind.self_pairs if side(g1) != side(g2)]
+    assert cross
+
+    def distances(x, cap):  # independent: (arm-arm, arm-world), MuJoCo's own model and pairs
+        d.qpos[:] = s.full_qpos(x)
+        mujoco.mj_kinematics(m, d)
+        ft = np.zeros(6)
+        world = [p for p in ind.pairs if p not in set(ind.self_pairs)]
+        return (min(mujoco.mj_geomDistance(m, d, g1, g2, cap, ft) for g1, g2 in cross),
+                min(mujoco.mj_geomDistance(m, d, g1, g2, cap, ft) for g1, g2 in world))
+
+    fb = Feedback(s, start=start)
+    measured = held = 0
+    for x in frames:
+        r = fb.step(x)
+        assert c.is_valid(r.proxy)
+        arms, world = distances(r.proxy, 2 * fb.margin)
+        assert world > fb.margin  # nothing but the other arm is within the margin
+        if arms >= fb.margin:
+            assert r.distance == np.inf
+            continue
+        assert r.distance == pytest.approx(max(arms, 0.0), abs=1e-6), (r.distance, arms)
+        if r.distance > fb.touch:  # the force field's direction: along it the arms move apart
+            measured += 1
+            g = r.gradient / np.linalg.norm(r.gradient)
+            assert distances(r.proxy + 1e-3 * g, 2 * fb.margin)[0] > arms
+        elif r.in_contact:  # resting against the other arm: its rows are carried to the next frame
+            held += 1
+            assert fb._memo.n > 0
+        if measured >= 10 and held >= 10:
+            break
+    assert measured >= 10 and held >= 10, (measured, held)
