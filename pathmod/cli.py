@@ -122,11 +122,17 @@ def scene_lines(scene) -> list[str]:
     return out
 
 
-def verdict_caveat(scene) -> str:
+def verdict_caveat(scene, checker=None) -> str:
     """What the verdict's line must say the check did not cover ("" when it covered everything)."""
+    out = ""
     if not scene.self_collision and len(scene.agent_bodies) > 1:
-        return " (self-collision not checked)"
-    return ""
+        out += " (self-collision not checked)"
+    for w in scene.undecomposed if checker is not None else ():  # CoACD gave no parts (pathmod.convex)
+        if checker.name == "fcl":
+            out += f" (world mesh {w.name} on its triangles, FCL: a part wholly inside it is not seen; no convex parts: {w.left})"
+        elif checker.name == "mujoco":
+            out += f" (world mesh {w.name} as its convex hull, solid where the mesh is open; no convex parts: {w.left})"
+    return out
 
 
 def sweep_caveat(metadata: dict) -> str:
@@ -323,7 +329,7 @@ def cmd_check(args) -> int:
         print(json.dumps(m.as_dict()))
     else:
         print(metrics_table({os.path.basename(args.path): m}))
-        print(f"{checker.stats.states:,} validity checks{verdict_caveat(scene)}")
+        print(f"{checker.stats.states:,} validity checks{verdict_caveat(scene, checker)}")
     return 0
 
 
@@ -358,7 +364,7 @@ def cmd_repair(args) -> int:
     if problems:  # no repair can move an end: refuse at once, saying which and why
         before = evaluate(path, checker, start, goal)
         print(metrics_table({"before": before}))
-        print(f"result: NOT ACCEPTED{verdict_caveat(scene)}: {'; '.join(problems)} (nothing written)")
+        print(f"result: NOT ACCEPTED{verdict_caveat(scene, checker)}: {'; '.join(problems)} (nothing written)")
         if args.json:
             with open(args.json, "w") as f:
                 json.dump({"accepted": False, "reasons": problems, "before": before.as_dict()}, f, indent=1)
@@ -384,7 +390,7 @@ def cmd_repair(args) -> int:
     if args.json:
         with open(args.json, "w") as f:
             json.dump(summary.to_plain(), f, indent=1)
-    print(repair_report_text(summary, ran, verdict_caveat(scene) + sweep_caveat(report.path.metadata)))
+    print(repair_report_text(summary, ran, verdict_caveat(scene, checker) + sweep_caveat(report.path.metadata)))
     print(f"wrote {args.output}")
     return 0 if report.accepted else 1
 

@@ -1,5 +1,8 @@
 """Non-convex world meshes as convex parts, so MuJoCo's collision stays faithful to them.
 
+(About 480 lines: the decomposition, its measure against the mesh and the scene's model with the
+parts, one question each, share the cache and the parameters here.)
+
 MuJoCo collides a mesh as its convex hull: a bin or a shelf is solid to it, and a gripper inside
 the bin is "in collision". ``decompose(v, f)`` splits such a mesh into convex parts with CoACD
 (collision-aware approximate convex decomposition, ``pip install coacd``), whose union follows
@@ -7,6 +10,14 @@ the mesh; ``decomposed_model(scene)`` gives the scene's model with every collidi
 *world* mesh of a jointed scene replaced by its parts (the original geom kept, not colliding), which
 the MuJoCo checker's collision model is built from. The robot's own link meshes stay convex
 hulls (a hull contains its mesh: conservative, never a missed contact).
+
+CoACD runs in a child process under a time cap (``TIME_LIMIT``, ``$PATHMOD_COACD_SECONDS``): its
+C++ cannot be interrupted in process, and on some meshes it runs for minutes (220 s on the Jaco's
+1000-face base with merging). A mesh it does not decompose (out of time, failed, over
+``MAX_FACES`` faces, CoACD not installed) is said so (``WorldMesh.left``): the scene then
+defaults to FCL's exact triangles (``Scene`` ``_default_checker``), not to the mesh's hull, which
+would be solid, and the verdict's line names the limit of that check (``verdict_caveat``). A time
+out is cached like parts (for that cap), so the next load does not wait again.
 
 The parts are computed once per mesh and cached (``pathmod.cache``, key: the vertices, faces,
 the parameters here and CoACD's version), together with how far they are from the mesh
@@ -18,9 +29,12 @@ over the mesh's (Monte Carlo, union: overlaps are not counted twice).
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
+import subprocess
+import sys
 import zipfile
 from dataclasses import dataclass
 
@@ -31,8 +45,10 @@ from .cache import cache_dir
 #: CoACD's concavity threshold (its default) and seed: the same mesh gives the same parts
 THRESHOLD = 0.05
 SEED = 0
-#: meshes with more faces are left as hulls (CoACD would take minutes): the scene line says so
+#: meshes with more faces are not given to CoACD (it would take minutes): the scene line says so
 MAX_FACES = 5000
+#: seconds CoACD may take on one mesh (``$PATHMOD_COACD_SECONDS`` overrides it; a bin takes 4.7 s)
+TIME_LIMIT = 60.0
 #: surface samples for ``deviation``
 SAMPLES = 4000
 _VERSION = "convex-v1 merge=False"
@@ -57,6 +73,24 @@ def _coacd():
     except ImportError:
         return None
     return coacd
+
+
+class Undecomposed(Exception):
+    """CoACD gave no parts for a mesh (out of time, or it failed): the message says which."""
+
+
+def time_limit() -> float:
+    """CoACD's time cap per mesh, in seconds (``$PATHMOD_COACD_SECONDS``, else ``TIME_LIMIT``)."""
+    raw = os.environ.get("PATHMOD_COACD_SECONDS")
+    if raw is None:
+        return TIME_LIMIT
+    try:
+        v = float(raw)
+    except ValueError:
+        v = float("nan")
+    if not v > 0:
+        raise ValueError(f"PATHMOD_COACD_SECONDS must be a positive number of seconds, not {raw!r}")
+    return v
 
 
 def _key(v: np.ndarray, f: np.ndarray, version: str) -> str:
@@ -89,28 +123,76 @@ def _store(path: str, d: Decomposition) -> None:
         pass  # a read-only cache costs time, not correctness
 
 
-def decompose(verts, faces) -> Decomposition | None:
-    """Convex parts of a mesh (cached), or None when CoACD is not installed."""
+def decompose(verts, faces, limit: float | None = None) -> Decomposition | None:
+    """Convex parts of a mesh (cached), or None when CoACD is not installed; ``Undecomposed``
+    when CoACD did not finish within ``limit`` seconds (default ``time_limit()``) or failed."""
     coacd = _coacd()
     if coacd is None:
         return None
+    limit = time_limit() if limit is None else float(limit)
     v = np.asarray(verts, float).reshape(-1, 3)
     f = np.asarray(faces, np.int64).reshape(-1, 3)
-    path = os.path.join(cache_dir("convex"), _key(v, f, getattr(coacd, "__version__", "?")) + ".npz")
+    key = _key(v, f, getattr(coacd, "__version__", "?"))
+    path = os.path.join(cache_dir("convex"), key + ".npz")
     hit = _load(path)
     if hit is not None:
         return hit
+    # an earlier time out at this cap (or a larger one): not waited for again
+    timed_out = os.path.join(cache_dir("convex"), key + ".timeout")
+    try:
+        with open(timed_out) as fh:
+            was = float(fh.read())
+        if was >= limit:
+            raise Undecomposed(f"CoACD did not finish within {was:g} s in an earlier run, "
+                               "PATHMOD_COACD_SECONDS gives it longer")
+    except (OSError, ValueError):
+        pass
+    import tempfile
     import time
-    coacd.set_log_level("error")
-    t0 = time.perf_counter()
-    # merge off: 4.7 s instead of 12 s on a bin, 14 parts instead of 8, the same 0.05 mm off it
-    raw = coacd.run_coacd(coacd.Mesh(v, f), threshold=THRESHOLD, seed=SEED, merge=False)
-    seconds = time.perf_counter() - t0
-    parts = tuple((np.asarray(pv, float), np.asarray(pf, np.int64)) for pv, pf in raw)
+    with tempfile.TemporaryDirectory(prefix="pathmod-coacd-") as tmp:
+        src, out = os.path.join(tmp, "mesh.npz"), os.path.join(tmp, "parts.npz")
+        np.savez(src, v=v, f=f)
+        # the checkout first on the child's path, so that it runs this module (installed or not)
+        root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+        env = dict(os.environ, PYTHONPATH=root + os.pathsep + os.environ.get("PYTHONPATH", ""))
+        t0 = time.perf_counter()
+        try:
+            r = subprocess.run([sys.executable, "-m", "pathmod.convex", src, out], capture_output=True, text=True,
+                               timeout=limit, env=env)
+        except subprocess.TimeoutExpired:  # subprocess.run has killed it
+            try:
+                os.makedirs(os.path.dirname(timed_out), exist_ok=True)
+                with open(timed_out, "w") as fh:
+                    fh.write(f"{limit:g}")
+            except OSError:
+                pass
+            raise Undecomposed(f"CoACD did not finish within {limit:g} s, PATHMOD_COACD_SECONDS gives it longer") \
+                from None
+        seconds = time.perf_counter() - t0
+        if r.returncode != 0 or not os.path.exists(out):
+            last = (r.stderr.strip().splitlines() or [f"exit status {r.returncode}"])[-1]
+            raise Undecomposed(f"CoACD failed: {last[:200]}")
+        with np.load(out) as z:
+            parts = tuple((z[f"v{i}"], z[f"f{i}"]) for i in range(int(z["n"])))
     dev = deviation(v, f, parts)
     d = Decomposition(parts, dev["short"], dev["excess"], dev["volume_ratio"], seconds)
     _store(path, d)
     return d
+
+
+def _run(src: str, out: str) -> None:
+    """The child's work (``python -m pathmod.convex MESH.npz PARTS.npz``): CoACD on the mesh."""
+    coacd = _coacd()
+    with np.load(src) as z:
+        v, f = z["v"], z["f"]
+    coacd.set_log_level("error")
+    # merge off: 4.7 s instead of 12 s on a bin, 14 parts instead of 8, the same 0.05 mm off it
+    raw = coacd.run_coacd(coacd.Mesh(v, f), threshold=THRESHOLD, seed=SEED, merge=False)
+    arrays = {}
+    for i, (pv, pf) in enumerate(raw):
+        arrays[f"v{i}"], arrays[f"f{i}"] = np.asarray(pv, float), np.asarray(pf, np.int64)
+    np.savez(out + ".tmp.npz", n=len(raw), **arrays)
+    os.replace(out + ".tmp.npz", out)
 
 
 # --- how far the parts are from the mesh ---------------------------------------------
@@ -243,10 +325,17 @@ class WorldMesh:
     name: str
     faces: int
     hull_ratio: float  # the hull's volume over the mesh's (inf: an open mesh, no volume)
+    #: why a mesh far from convex got no parts ("": it did, or needs none)
+    left: str = ""
+
+    @property
+    def far(self) -> bool:
+        """Far from convex: its hull would be solid where the mesh is not."""
+        return self.hull_ratio > HULL_RATIO
 
     @property
     def decompose(self) -> bool:
-        return self.hull_ratio > HULL_RATIO and self.faces <= MAX_FACES
+        return self.far and self.faces <= MAX_FACES
 
 
 def _volume(v: np.ndarray, f: np.ndarray) -> float:
@@ -292,28 +381,54 @@ def world_meshes(scene) -> list[WorldMesh]:
     return out
 
 
-def decomposed_model(scene):
-    """(spec, model, {geom name: Decomposition}, [WorldMesh left as hulls], originals) with every
-    colliding world mesh far from convex (``WorldMesh.decompose``) as convex parts; None when
-    there is none to replace (or CoACD is not installed: the hulls are then named as such).
-    ``originals``: how to find the replaced geoms in a model compiled from ``spec`` (they stay,
-    for drawing, and ``switch_off`` makes them non-colliding there)."""
+@dataclass(frozen=True)
+class Decomposed:
+    """``decomposition(scene)``: the scene's model with the world meshes far from convex as
+    convex parts (``spec`` and ``model`` None when none got parts), the parts by geom name, the
+    world meshes left as hulls (nearly convex ones, and those far from convex CoACD gave no parts:
+    ``left`` says why; ``undecomposed`` lists these), and how to find the replaced geoms
+    (``switch_off``)."""
+    spec: object
+    model: object
+    parts: dict
+    hulls: list
+    originals: list
+
+    @property
+    def undecomposed(self) -> list:
+        return [w for w in self.hulls if w.left]
+
+    def as_tuple(self):
+        """``decomposed_model``'s answer."""
+        return None if self.model is None else (self.spec, self.model, self.parts, self.hulls, self.originals)
+
+
+def decomposition(scene) -> Decomposed | None:
+    """Every colliding world mesh far from convex (``WorldMesh.far``) as convex parts (CoACD,
+    under its time cap); None when the world has no mesh far from convex."""
     import mujoco
     meshes = world_meshes(scene)
-    todo = [w for w in meshes if w.decompose]
-    if not todo:
+    far = [w for w in meshes if w.far]
+    if not far:
         return None
     m = scene.model
     spec = scene.spec()
-    done, hulls, originals = {}, [w for w in meshes if not w.decompose], []
-    for w in todo:
+    done, hulls, originals = {}, [w for w in meshes if not w.far], []
+    for w in far:
+        if w.faces > MAX_FACES:
+            hulls.append(dataclasses.replace(w, left=f"{w.faces} faces, over the {MAX_FACES} CoACD is given"))
+            continue
         g = w.geom
         mid = int(m.geom_dataid[g])
         va, vn = int(m.mesh_vertadr[mid]), int(m.mesh_vertnum[mid])
         fa, fn = int(m.mesh_faceadr[mid]), int(m.mesh_facenum[mid])
-        d = decompose(m.mesh_vert[va:va + vn], m.mesh_face[fa:fa + fn])
+        try:
+            d = decompose(m.mesh_vert[va:va + vn], m.mesh_face[fa:fa + fn])
+        except Undecomposed as e:
+            hulls.append(dataclasses.replace(w, left=str(e)))
+            continue
         if d is None:
-            hulls.append(w)
+            hulls.append(dataclasses.replace(w, left="CoACD is not installed (pip install coacd)"))
             continue
         done[w.name] = d
         # by the compiled body, not the spec's geom list: a URDF's fixed links are fused into
@@ -330,13 +445,25 @@ def decomposed_model(scene):
                           condim=int(m.geom_condim[g]), priority=int(m.geom_priority[g]))
         originals.append((b, m.mesh(mid).name, m.geom_pos[g].copy(), m.geom_quat[g].copy()))
     if not done:
-        return None
+        return Decomposed(None, None, {}, hulls, [])
     try:
         model = spec.compile()
-    except Exception:  # a part MuJoCo will not compile: the hulls, named as such
-        return None
+    except Exception as e:  # a part MuJoCo will not compile: the hulls, said why
+        why = f"its parts did not compile: {str(e).splitlines()[0][:120] if str(e) else type(e).__name__}"
+        left = [dataclasses.replace(w, left=why) for w in far if w.name in done]
+        return Decomposed(None, None, {}, hulls + left, [])
     switch_off(model, originals)
-    return spec, model, done, hulls, originals
+    return Decomposed(spec, model, done, hulls, originals)
+
+
+def decomposed_model(scene):
+    """(spec, model, {geom name: Decomposition}, [WorldMesh left as hulls], originals) with every
+    colliding world mesh far from convex as convex parts (``decomposition``); None when there is
+    none to replace or none got parts (the hulls are then named as such). ``originals``: how to
+    find the replaced geoms in a model compiled from ``spec`` (they stay, for drawing, and
+    ``switch_off`` makes them non-colliding there)."""
+    d = decomposition(scene)
+    return None if d is None else d.as_tuple()
 
 
 def switch_off(model, originals) -> None:
@@ -347,3 +474,7 @@ def switch_off(model, originals) -> None:
         for g in np.flatnonzero((model.geom_bodyid == b) & (model.geom_dataid == mid)):
             if np.allclose(model.geom_pos[g], pos) and np.allclose(model.geom_quat[g], quat):
                 model.geom_contype[g] = model.geom_conaffinity[g] = 0
+
+
+if __name__ == "__main__":  # the child ``decompose`` runs CoACD in (its time cap)
+    _run(sys.argv[1], sys.argv[2])

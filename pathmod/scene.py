@@ -456,14 +456,26 @@ class Scene:
     checker_reason = "the default"
 
     @cached_property
-    def convex_world(self):
-        """``pathmod.convex.decomposed_model`` for a jointed robot (None otherwise, or when no
-        world mesh needs it): what the MuJoCo checker collides instead of the world meshes'
-        hulls. Computed once (and cached on disk by content)."""
+    def convex(self):
+        """``pathmod.convex.decomposition`` for a jointed robot (None otherwise, or when no world
+        mesh is far from convex): the parts, and the meshes left as hulls with why. Computed once
+        (and cached on disk by content; CoACD under its time cap)."""
         if self.space.kind != "joints":
             return None
-        from .convex import decomposed_model
-        return decomposed_model(self)
+        from .convex import decomposition
+        return decomposition(self)
+
+    @cached_property
+    def convex_world(self):
+        """``pathmod.convex.decomposed_model`` for a jointed robot (None otherwise, or when no
+        world mesh got parts): what the MuJoCo checker collides instead of the world meshes'
+        hulls."""
+        return None if self.convex is None else self.convex.as_tuple()
+
+    @property
+    def undecomposed(self) -> list:
+        """The world meshes far from convex that got no parts (``WorldMesh.left`` says why)."""
+        return [] if self.convex is None else self.convex.undecomposed
 
     #: where the SE(3) bounds came from: "mjcf" (pathmod_bounds or the .cfg), "model" (the
     #: obstacles' box plus the agent's radius), or "model and path" (grown by ``covering``)
@@ -528,10 +540,16 @@ def _default_checker(scene: Scene) -> tuple[str, str]:
     """(checker kind, why). A jointed robot: "mujoco", MuJoCo's semantics in the C loop (its link
     meshes as convex hulls, which contain them: conservative; world meshes far from convex as
     convex parts, ``pathmod.convex``): FCL on exact link triangles cost 64x more per check on
-    the FR3 (128 against 2.0 us), the 100-300x slower repairs of issue 18. A free body: "fcl"
+    the FR3 (128 against 2.0 us), the 100-300x slower repairs of issue 18; "fcl" when such a
+    world mesh got no parts (CoACD out of time, failed, not installed). A free body: "fcl"
     when a colliding mesh is not convex (MuJoCo would see its hull: a hole would be solid), else
     "mujoco"."""
     if scene.space.kind == "joints":
+        left = scene.undecomposed
+        if left:  # its hull would be solid where the mesh is open (a bin): the triangles instead
+            w = left[0]
+            return "fcl", (f"world mesh {w.name} is far from convex (its hull {w.hull_ratio:.1f}x its volume) and got "
+                           f"no convex parts: {w.left}; FCL checks its triangles")
         return "mujoco", "a jointed robot: MuJoCo's semantics (each mesh as MuJoCo compiles it, its convex hull)"
     g = nonconvex_mesh(scene.model)
     if g is not None:

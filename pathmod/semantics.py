@@ -70,18 +70,19 @@ def semantics(scene, checker) -> str:
     if checker.name != "mujoco":
         return f"the {checker.name} checker's"
     out = "MuJoCo's semantics (each mesh as its convex hull"
-    convex = scene.convex_world if scene.space.kind == "joints" else None
-    if convex:
-        out += "; " + "; ".join(d.text(name) for name, d in convex[2].items())
-    hulls = convex[3] if convex else ([] if scene.space.kind != "joints" else _hull_meshes(scene))
+    convex = scene.convex if scene.space.kind == "joints" else None
+    if convex is not None:
+        out += "".join("; " + d.text(name) for name, d in convex.parts.items())
+    hulls = convex.hulls if convex is not None else ([] if scene.space.kind != "joints" else _hull_meshes(scene))
     if hulls:
-        out += "; " + ", ".join(f"world mesh {w.name} as its hull ({w.hull_ratio:.1f}x its volume)" for w in hulls)
+        out += "; " + ", ".join(f"world mesh {w.name} as its hull ({w.hull_ratio:.1f}x its volume"
+                                + (f": {w.left}" if w.left else "") + ")" for w in hulls)
     return out + ")"
 
 
 def _hull_meshes(scene):
     from .convex import world_meshes
-    return [w for w in world_meshes(scene) if not w.decompose]
+    return [w for w in world_meshes(scene) if not w.far]
 
 
 def semantics_lines(scene, checker, expected: int, given: bool, what: str = "checks") -> list[str]:

@@ -85,3 +85,40 @@ def test_check_prints_semantics_why_and_cost_and_names_the_flag(tmp_path):
     assert r.returncode == 0, r.stderr
     assert "collision: fcl checker, exact triangles (FCL); why: --checker given" in r.stdout
     assert "the MuJoCo semantics' ~" in r.stdout and "--checker mujoco" in r.stdout  # the cheaper way, named
+
+
+def test_coacd_out_of_time_falls_back_to_the_exact_triangles(tmp_path, monkeypatch):
+    """CoACD runs under a time cap (a child process; ``PATHMOD_COACD_SECONDS``): before there was
+    none, only a 5000-face guard, and it ran 220 s on the Jaco's 1000-face base with merging. A
+    mesh it does not finish is checked on its exact triangles (FCL) instead of as its hull, which
+    would be solid where the bin is open: the scene says why, the time out is cached (the next
+    load does not wait again), and the verdict's line names the limit of the check."""
+    env = {"PATHMOD_CACHE": str(tmp_path / "cache"), "PATHMOD_COACD_SECONDS": "0.01"}
+    for k, v in env.items():
+        monkeypatch.setenv(k, v)
+    path = jaco_cell(tmp_path)
+    s = Scene.from_file(path, agent="jaco/b_1")
+    assert s.default_checker == "fcl", s.checker_reason
+    assert s.checker_reason.startswith("world mesh bin is far from convex (its hull 4.8x its volume) and got no "
+                                       "convex parts: CoACD did not finish within 0.01 s"), s.checker_reason
+    assert [n for n in os.listdir(tmp_path / "cache" / "convex") if n.endswith(".timeout")]
+    again = Scene.from_file(path, agent="jaco/b_1")  # cached: said so, CoACD not run again
+    assert "in an earlier run" in again.undecomposed[0].left and again.convex_world is None
+    # honest: the hand inside the open bin is free for the triangles, "colliding" for the hull
+    q = np.random.default_rng(0).uniform(s.space.low, s.space.high, (1500, s.space.dim))
+    exact, hull = s.checker().valid_batch(q), s.checker("mujoco").valid_batch(q)
+    assert not np.any(hull & ~exact) and np.count_nonzero(exact & ~hull) >= 5
+    # what check prints: the semantics and why, and the limit of the check on its verdict line
+    good = q[exact][0]
+    p = tmp_path / "p.npy"
+    np.save(p, np.array([good, good]))
+    r = run_cli("check", path, p, "--agent", "jaco/b_1", env=env)
+    assert r.returncode == 0, r.stderr
+    assert "collision: fcl checker, exact triangles (FCL); why: world mesh bin is far from convex" in r.stdout
+    last = r.stdout.strip().splitlines()[-1]
+    assert last.endswith("validity checks (world mesh bin on its triangles, FCL: a part wholly inside it is not "
+                         "seen; no convex parts: CoACD did not finish within 0.01 s in an earlier run, "
+                         "PATHMOD_COACD_SECONDS gives it longer)"), last
+    r = run_cli("check", path, p, "--agent", "jaco/b_1", "--checker", "mujoco", env=env)
+    assert "world mesh bin as its hull (4.8x its volume: CoACD did not finish" in r.stdout, r.stdout
+    assert "(world mesh bin as its convex hull, solid where the mesh is open;" in r.stdout.strip().splitlines()[-1]
