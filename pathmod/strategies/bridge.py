@@ -348,7 +348,11 @@ class Bridge(Strategy):
         # the deadline on jaco_shelf with a 1 ms check, the time kept for the path's verdict
         self._outer = stop_of(ctx.checker)
         with hard_stop(ctx.checker, ctx.deadline):
-            return self._modify(segment, ctx)
+            try:
+                return self._modify(segment, ctx)
+            except OutOfTime:  # past the deadline where nothing is kept (the anchors' checks)
+                self._cut()
+                return SegmentOutcome(ctx.states[segment.lo:segment.hi], False, "out of time; not fixed")
 
     def _cut(self) -> None:
         """Called on ``OutOfTime`` inside: the repair's own hard stop passes it on (the modifier
