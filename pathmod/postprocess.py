@@ -1,7 +1,7 @@
 """Post-processing: stages ``(path, ctx) -> Path`` that improve an accepted path (registry kind
 ``"postprocess"``).
 
-(About 430 lines: the seven stages share the strict edge test and the greedy shortcut, one
+(About 450 lines: the seven stages share the strict edge test and the greedy shortcut, one
 section each.)
 
 Each stage follows OMPL's ``PathSimplifier`` routine of the same name (ompl/geometric/src/
@@ -60,16 +60,21 @@ class ShortcutParams:
     time_limit: float = param(OWN_TIME_LIMIT, 0, 3600)  # seconds of its own, 0: none (only the call's budget)
 
 
-def greedy_shortcut(q: np.ndarray, checker, deadline: float = float("inf"), motions=None) -> np.ndarray:
+def greedy_shortcut(q: np.ndarray, checker, deadline: float = float("inf"), motions=None,
+                    proven: list | None = None) -> np.ndarray:
     """From each kept node, jump to a far node with a valid straight motion (doubling search,
     then bisection back to the first failure): O(n log n) motion probes. Probes are checked on
     a grid ``SPARSE_FACTOR`` times sparser than the checker's (most of them are thrown away:
     a probe that passes is superseded by a longer one); the jump chosen is then checked on the
     checker's grid, and on both unless ``motions`` is ``search_checks.Coarse`` (a caller that
-    verifies the result itself), backing off toward the next node while it fails."""
+    verifies the result itself), backing off toward the next node while it fails. ``proven``
+    (a list): filled with one bool per edge of the result, whether that check passed on it (an
+    edge kept from ``q`` as it was is not checked here)."""
     strict = motions is None or motions.strict
     n = len(q)
     if n < 3:
+        if proven is not None:
+            proven.extend([False] * max(0, n - 1))
         return q
     sparse = SPARSE_FACTOR * checker.resolution
     probe = lambda a, b: edge_valid(checker, a, b, sparse, check_ends=False)  # noqa: E731
@@ -97,11 +102,19 @@ def greedy_shortcut(q: np.ndarray, checker, deadline: float = float("inf"), moti
                 good = mid
             else:
                 bad = mid
-        while good > i + 1 and not full(q[i], q[good]):
+        checked = False
+        while good > i + 1:
+            if full(q[i], q[good]):
+                checked = True
+                break
             good = i + 1 + (good - i - 1) // 2  # the finer states failed: back off
+        if proven is not None:
+            proven.append(checked)
         out.append(good)
         i = good
     if out[-1] != n - 1:  # out of time: keep the rest as it was
+        if proven is not None:
+            proven.extend([False] * (n - 1 - out[-1]))
         out.extend(range(out[-1] + 1, n))
     return q[out]
 
@@ -153,7 +166,7 @@ def random_shortcut(q: np.ndarray, checker, rng, max_steps: int, max_empty: int,
             empty += 1
             continue
         ok = motions.probe(a, b)
-        ok = ok and (not left or motions.valid(q[i], a)) and (not right or motions.valid(b, q[j + 1]))
+        ok = ok and (not left or motions.piece(q[i], a)) and (not right or motions.piece(b, q[j + 1]))
         if not ok:
             empty += 1
             continue

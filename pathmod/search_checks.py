@@ -54,6 +54,11 @@ class Strict:
         (shortened a little), is valid: its own discretisation differs, so it is checked again."""
         return self.valid(a, b)
 
+    def piece(self, a, b) -> bool:
+        """Whether a -> b, a part of an edge of a path whose edges are valid, is valid: its own
+        discretisation differs, so it is checked again."""
+        return self.valid(a, b)
+
     def chain(self, nodes) -> bool:
         return chain_valid(self.checker, nodes)
 
@@ -88,6 +93,11 @@ class Coarse(Strict):
 
     def backed_off(self, a, b) -> bool:
         return True  # ``last_valid`` walked it at the checker's resolution: enough for a probe
+
+    def piece(self, a, b) -> bool:
+        # part of an edge valid on the checker's grid: enough for a probe (a shortcut's two end
+        # pieces cost as much as its probe: 3.0k of 6.8k states a repair on ur5_cell)
+        return True
 
     def chain(self, nodes) -> bool:
         checker = self.checker

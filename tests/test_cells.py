@@ -165,3 +165,38 @@ def test_mjcf_including_a_urdf_points_at_the_supported_way(tmp_path):
                                        '</worldbody></mujoco>')
     with pytest.raises(SceneError, match=r"includes .*ur5_gripper.urdf.*pathmod scenes export .*<attach"):
         load_scene(str(tmp_path / "cell.xml"))
+
+
+def test_the_ur5_cell_repair_skips_checks_it_has_proven(tmp_path, monkeypatch):
+    """``pathmod bench compare``'s ur5_cell was 12% slower than OMPL's RRTConnect + simplifyMax
+    with 1.7x its checks, in the shortcut stage and the bridge. Two sets of those checks
+    proved nothing new: a random shortcut's two end pieces (parts of edges valid on the
+    checker's grid, probed again there: 3.0k of the stage's 6.8k states a repair) and the
+    checker's grid of a bridge's edges the bridge's own shortcut had just checked on it (a fifth
+    of its strict check). Without them the repaired paths are the same, bit for bit (and
+    tools/repair_hashes.py's on the built-in scenes), with fewer checks: here 23,534 -> 21,212
+    (seed 2)."""
+    _models()
+    monkeypatch.setenv("PATHMOD_CACHE", str(tmp_path / "cache"))
+    sys.path.insert(0, ROOT)
+    from benchmarks.support.cells import cell_original, ur5_cell
+    from pathmod.path import Path
+    from pathmod.repair import make_settings, repair
+    from pathmod.search_checks import Coarse
+    import pathmod.strategies.bridge as bridge
+    scene = load_scene(ur5_cell(str(tmp_path / "cell")))
+    path = Path(cell_original(scene), scene.space)
+
+    def run():
+        checker = scene.checker()
+        rep = repair(scene, path, make_settings(seed=2), checker)
+        assert rep.accepted and rep.result.verdict.strict_valid
+        return rep.path.states, rep.checks_by_stage()
+    states, stages = run()
+    with monkeypatch.context() as m:  # what was checked before: the pieces, both grids everywhere
+        m.setattr(Coarse, "piece", Coarse.valid)
+        m.setattr(bridge, "_both_grids", lambda checker, chain, proven=None: bridge.path_motions_valid(checker, chain))
+        old_states, old = run()
+    assert np.array_equal(states, old_states)
+    assert stages["shortcut"] < old["shortcut"] and stages["bridge: segments"] < old["bridge: segments"], (stages, old)
+    assert sum(stages.values()) < 0.95 * sum(old.values()), (stages, old)

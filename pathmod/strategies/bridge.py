@@ -1,6 +1,6 @@
 """Hint-guided bridge: RRT-Connect between the valid nodes that bound an invalid segment.
 
-(About 520 lines: the planner, its strict check and the attempts that take turns share the
+(About 550 lines: the planner, its strict check and the attempts that take turns share the
 bridge's parameters and deadline; rrt_connect.py holds the trees.)
 
 Kuffner and LaValle's RRT-Connect (ICRA 2000) grows one tree from each anchor and alternates
@@ -51,7 +51,7 @@ from ..space import quat_conj, quat_mul, quat_normalize
 from ..standard_parts import anchors, remember
 from .retraction import RetractionParams, Retractor
 from .rrt_connect import REACHED, TRAPPED, RRTConnect, Tree, dedupe, join
-from ..validity.motion import path_motions_valid
+from ..validity.motion import edges_valid, fine_resolution, path_motions_valid
 from ..search_checks import Coarse, Strict
 
 
@@ -268,14 +268,15 @@ class _Planner:
 
 
 def _strict(ctx: Context, p: BridgeParams, deadline: float, qa, qb, nodes: list, hint,
-            retractor=None) -> tuple[list | None, int, str]:
+            retractor=None, proven=None) -> tuple[list | None, int, str]:
     """A coarse search's bridge made valid on both grids: (nodes, samples spent, note). Each
     edge that fails the strict grid is bridged again on its own, checking both grids
     throughout (two nearby valid nodes: usually a few samples); if one of those fails, the
-    whole search runs again that way."""
+    whole search runs again that way. ``proven``: per edge, already checked valid on the
+    checker's grid (only the strict one is left to check there)."""
     checker = ctx.checker
     chain = np.array([qa, *nodes, qb])
-    ok = path_motions_valid(checker, chain)
+    ok = _both_grids(checker, chain, proven)
     remember(ctx, chain, ok)
     if ok.all():
         return nodes, 0, ""
@@ -293,6 +294,20 @@ def _strict(ctx: Context, p: BridgeParams, deadline: float, qa, qb, nodes: list,
             return dedupe(out[:-1]), used, f"{int((~ok).sum())} edge(s) re-bridged on the strict grid"
     again, n = _Planner(ctx, p, deadline, Strict(checker), retractor).solve(qa, qb, hint, ctx.rng)
     return again, used + n, "searched again on both grids"
+
+
+def _both_grids(checker, chain: np.ndarray, proven=None) -> np.ndarray:
+    """``path_motions_valid(checker, chain)``, without the checker's grid on the edges ``proven``
+    valid there (the same answers, a fifth fewer states on those edges)."""
+    if proven is None or len(proven) != len(chain) - 1 or not any(proven):
+        return path_motions_valid(checker, chain)
+    nodes = checker.valid_batch(chain)
+    out = nodes[:-1] & nodes[1:]
+    fine = fine_resolution(checker)
+    for e in np.flatnonzero(out):
+        grids = (fine,) if proven[e] else (checker.resolution, fine)
+        out[e] = edges_valid(checker, chain[e:e + 2], grids, nodes[e:e + 2])[0]
+    return out
 
 
 def perturb(space, rng, qs: np.ndarray, rmin: float, rmax: float) -> np.ndarray:
@@ -475,14 +490,15 @@ class Bridge(Strategy):
             return None
         deadline = ctx.deadline_within(p.time_limit)
         try:
-            nodes, n = self._search(ctx, deadline, lv.qa, lv.qb, lv.hint, lv.runs, first=nodes)
+            nodes, n, proven = self._search(ctx, deadline, lv.qa, lv.qb, lv.hint, lv.runs, first=nodes)
         except OutOfTime:  # the search's bridge as it was found, unsimplified
             self._cut()
-            n = 0
+            n, proven = 0, None
         if nodes is None:
             return None
         try:
-            got, n2, how = _strict(ctx, p, deadline, lv.qa, lv.qb, nodes, lv.hint, self._retractor(ctx.checker))
+            got, n2, how = _strict(ctx, p, deadline, lv.qa, lv.qb, nodes, lv.hint, self._retractor(ctx.checker),
+                                   proven)
         except OutOfTime:
             # the bridge is valid on the checker's grid as searched, but its strict check did not
             # finish: kept, not claimed fixed; the path's verdict checks it on both grids
@@ -514,10 +530,12 @@ class Bridge(Strategy):
             right = states[seg.after + 1:hi + 1]
         return left, right
 
-    def _search(self, ctx: Context, deadline: float, qa, qb, hint, runs, first=None) -> tuple[list | None, int]:
+    def _search(self, ctx: Context, deadline: float, qa, qb, hint, runs, first=None) -> tuple[list | None, int, list]:
         """The coarse search's bridge (simplified): the shortest of up to ``tries`` searches (free
-        body: ``tries``; joints: ``joint_tries``), and the samples they used (``first``: the
-        nodes the first search found, already run: its samples are not counted here). A bridge is judged
+        body: ``tries``; joints: ``joint_tries``), the samples they used (``first``: the
+        nodes the first search found, already run: its samples are not counted here), and per
+        edge of qa -> bridge -> qb whether the shortcut checked it on the checker's grid (``_strict``
+        then checks only the strict grid there: 20% of its states). A bridge is judged
         by the length of the stretch the post-processing will see (``runs``: the valid nodes
         beside it, greedily shortcut with it), not by its own: where the anchors lie in a
         detour, a bridge that is longer alone can give the shorter path."""
@@ -525,7 +543,7 @@ class Bridge(Strategy):
         tries = p.joint_tries if sp.kind != "se3" else p.tries
         length = lambda q: float(np.sum(sp.distance_many(q[:-1], q[1:])))
         operator = length(np.vstack([runs[0], qa, hint, qb, runs[1]]))
-        best, best_len, used = None, np.inf, 0
+        best, best_len, used, best_proven = None, np.inf, 0, None
         for t in range(tries):
             if t == 0 and first is not None:
                 nodes = first
@@ -534,17 +552,18 @@ class Bridge(Strategy):
                 used += n
             if nodes is None:
                 break  # the budget is what one search may spend: no second try after a failure
-            chain = np.array([qa, *nodes, qb])
+            chain, proven = np.array([qa, *nodes, qb]), []
             if p.simplify:  # the post-processing's greedy shortcut, on the bridge alone
-                chain = greedy_shortcut(chain, ctx.checker, deadline, coarse)
+                chain = greedy_shortcut(chain, ctx.checker, deadline, coarse, proven)
+            proven = proven or None
             if tries == 1:
-                return list(chain[1:-1]), used  # nothing to compare it with: no stretch to judge
+                return list(chain[1:-1]), used, proven  # nothing to compare it with: no stretch to judge
             whole = length(greedy_shortcut(np.vstack([runs[0], chain, runs[1]]), ctx.checker, deadline, coarse))
             if whole < best_len:
-                best, best_len = list(chain[1:-1]), whole
+                best, best_len, best_proven = list(chain[1:-1]), whole, proven
             if not nodes or best_len <= p.good_enough * operator:
                 break  # the direct motion (nothing is shorter), or short enough
-        return best, used
+        return best, used, best_proven
 
     @staticmethod
     def _widened(segment: Segment, invalid: list, k: int | None, w: int, n: int) -> Segment | None:
