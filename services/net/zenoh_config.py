@@ -41,7 +41,8 @@ MAX_MESSAGE_BYTES = 2 * 16 * 1024 * 1024 + 1024 * 1024
 #: with unsent bytes takes the flush (2.5 s) and SO_LINGER (10 s, fixed in the wheel), so after a
 #: 10 s partition the device was back up to 8 s late, past the recorder's resume_timeout (issue 23:
 #: the flaky netns test). At 1 s the loop stands still 1 s, the close starts ~1.6 s in and is over
-#: by ~14 s in at worst (0.23-0.26 s after the heal in 5 of 5 runs, against 0.44-0.48 s).
+#: by ~14 s in at worst, not ~18 s (the usual case, the close ending at the heal, is no faster:
+#: heard again 0.22-0.47 s after it in 9 runs, 0.44-0.48 s in 6 runs before).
 DEVICE_BLOCK_CLOSE_US = 1_000_000
 BLOCK_CLOSE_KEY = "transport/link/tx/queue/congestion_control/block/wait_before_close"
 ZENOH_DEFAULT_BLOCK_CLOSE_US = 5_000_000
