@@ -1,5 +1,8 @@
 """``pathmod bench recorder``: N scripted devices at 1 kHz into one recorder for T seconds.
 
+(About 440 lines: one benchmark's load, crash and before/after phases, the floor's subscriber
+and the counting from the episode files, which tests/test_bench_recorder.py checks alone.)
+
 Phase 1 (load): samples lost (each device's sequence numbers 0..n-1 that are in no episode
 file, counted from the files; duplicates there and the recorder's own counts beside them),
 latency from publish to durable write (the sample's publish stamp to the moment its record was
@@ -30,6 +33,10 @@ machine's moment as about the recorder. During phase 1 a bare subscriber in a th
 (``floor_sink``: the recorder's drain loop, one write per batch, no bookkeeping) takes the same
 samples at the same time; its publish -> write latency is the floor any Python recorder on this
 bus and machine would see, and the difference is the recorder's own share.
+
+``--against REF`` (a git ref or a checkout's folder): after this code's run, the same load phase
+into a recorder running REF's code, then into this code's again, and a table of the three
+(lost, latency, floor, CPU): before/after in one run, on the same machine's moment.
 """
 
 from __future__ import annotations
@@ -63,15 +70,24 @@ def _cpu_seconds(pid: int) -> float:
     return (int(parts[11]) + int(parts[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def recorder_env(code: str | None = None) -> dict:
+    """The recorder process's environment: this checkout's code, or ``code`` (a folder holding
+    other code: ``--against``) first on PYTHONPATH."""
+    env = child_env()
+    if code is not None:
+        env["PYTHONPATH"] = code + os.pathsep + env["PYTHONPATH"]
+    return env
+
+
 def _spawn_recorder(port: int, store: str, flush: float, each_batch: bool = True, nice: int = 0,
-                    live: bool = True) -> subprocess.Popen:
+                    live: bool = True, code: str | None = None) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "pathmod.cli", "serve", "recorder", "--store", store, "--spacing", "0",
                              "--live-repair" if live else "--no-live-repair",
                              "--no-publish", "--flush-interval", str(flush), "--nice", str(nice),
                              "--write-each-batch" if each_batch else "--no-write-each-batch",
                              "--resume-timeout", "3", "-m", "peer",
                              "-e", f"tcp/127.0.0.1:{port}", "--no-multicast-scouting"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=child_env())
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=recorder_env(code))
 
 
 def floor_sink(port: int, out: str, store: str) -> None:
@@ -194,11 +210,11 @@ def _operators(n, seconds, rate, feedback=False, realtime=False):
 
 
 def _phase(session, port, store, n, seconds, rate, flush, kill_at=None, each_batch=True, floor=False, nice=0,
-           live=True, feedback=False, realtime=False):
+           live=True, feedback=False, realtime=False, code=None):
     from services.net.keys import Keys
     from recorder.client import status
     from benchmarks.support.operators import run_operators
-    rec = _spawn_recorder(port, store, flush, each_batch, nice, live)
+    rec = _spawn_recorder(port, store, flush, each_batch, nice, live, code)
     sink = _spawn_floor(port, store + "-floor") if floor else None
     res = {}
     try:
@@ -228,7 +244,7 @@ def _phase(session, port, store, n, seconds, rate, flush, kill_at=None, each_bat
             os.kill(rec.pid, signal.SIGKILL)
             rec.wait()
             at_kill = read_store(store)  # what was on disk when the recorder died
-            rec = _spawn_recorder(port, store, flush, each_batch, nice, live)
+            rec = _spawn_recorder(port, store, flush, each_batch, nice, live, code)
         th.join()
         if failed:
             raise failed[0]
@@ -280,7 +296,7 @@ def _phase(session, port, store, n, seconds, rate, flush, kill_at=None, each_bat
 
 def add_args(p) -> None:
     import argparse
-    common_args(p, seconds="the run's length (default 60)")
+    common_args(p, seconds="the run's length (default 60)", against=True)
     p.add_argument("--devices", type=int, default=8, help="scripted devices")
     p.add_argument("--recorder-live-repair", action=argparse.BooleanOptionalAction, default=True,
                    help="the recorder's --live-repair (default: on)")
@@ -330,6 +346,18 @@ def run(args) -> int:
                 crash = _phase(session, port, os.path.join(tmp, "crash"), n, cs, rate, flush, kill_at=cs / 2,
                                each_batch=each_batch, nice=nice, live=live, feedback=feedback, realtime=realtime)
                 out["crash"] = crash
+            if getattr(args, "against", None):
+                # the same load once more, the recorder from REF (the devices, the bus and the
+                # floor as they are), then this code's again: before/after in one run, each side
+                # measured once before and once after the other
+                from benchmarks.support.checkout import checkout
+                with checkout(args.against) as code:
+                    out["against"] = {"ref": args.against, "load": _phase(
+                        session, port, os.path.join(tmp, "against"), n, seconds, rate, flush, each_batch=each_batch,
+                        floor=floor, nice=nice, live=live, feedback=feedback, realtime=realtime, code=code)}
+                out["load_again"] = _phase(session, port, os.path.join(tmp, "again"), n, seconds, rate, flush,
+                                           each_batch=each_batch, floor=floor, nice=nice, live=live, feedback=feedback,
+                                           realtime=realtime)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     cnt = load["counts"]
@@ -383,6 +411,18 @@ def run(args) -> int:
     print(f"{'':<{w}}{'measured':<36}target")
     for a, b, c in rows:
         print(f"{a:<{w}}{b:<36}{c}")
+    if "against" in out:
+        print(f"\nbefore/after, the same load into each recorder in turn (this code, {out['against']['ref']}, this "
+              "code again):")
+        print(f"{'code':<22}{'lost':>6}{'p50 ms':>9}{'p99 ms':>9}{'max ms':>9}{'floor p99':>11}{'p99-floor':>11}{'CPU':>6}")
+        for name, ph in (("this code", load), (out["against"]["ref"][:21], out["against"]["load"]),
+                         ("this code, again", out["load_again"])):
+            fl = (ph.get("floor_ms") or {}).get("p99")
+            lt = ph["latency_ms"]
+            floor_cols = ("", "") if fl is None else (f"{fl:.1f}", f"{lt['p99'] - fl:.1f}")
+            print(f"{name:<22}{ph['counts']['lost']:>6}{lt['p50']:>9.1f}{lt['p99']:>9.1f}{lt['max']:>9.1f}"
+                  f"{floor_cols[0]:>11}{floor_cols[1]:>11}{100 * ph['recorder_cpu_fraction']:>5.0f}%")
+        lost += out["against"]["load"]["counts"]["lost"] + out["load_again"]["counts"]["lost"]
     if args.json:
         with open(args.json, "w") as f:
             json.dump(out, f, indent=1)

@@ -80,3 +80,20 @@ def test_bench_counts_match_the_episode_files(tmp_path):
     half = stored_counts(store, {"cnt-lossy": 200})["per_device"]["cnt-lossy"]
     assert half["lost"] == 5 and half["stored"] == sent["cnt-lossy"] - len(FORGET)
     assert half["unexpected"] == half["stored"] - (200 - 5)
+
+
+def test_against_runs_the_recorder_from_the_other_code(tmp_path):
+    """``pathmod bench recorder --against REF``: the recorder process imports REF's code, not
+    this checkout's (the other code's folder first on its PYTHONPATH)."""
+    import subprocess
+    import sys
+    from benchmarks.recorder import recorder_env
+    (tmp_path / "recorder").mkdir()
+    (tmp_path / "recorder" / "__init__.py").write_text("")
+    code = "import recorder; print(recorder.__file__)"
+    other = subprocess.run([sys.executable, "-c", code], env=recorder_env(str(tmp_path)), capture_output=True,
+                           text=True, check=True, cwd=str(tmp_path.parent)).stdout.strip()
+    mine = subprocess.run([sys.executable, "-c", code], env=recorder_env(), capture_output=True, text=True,
+                          check=True, cwd=str(tmp_path.parent)).stdout.strip()
+    assert other == str(tmp_path / "recorder" / "__init__.py")
+    assert mine != other and mine.endswith(os.path.join("recorder", "__init__.py"))
