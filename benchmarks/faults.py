@@ -1,5 +1,8 @@
 """``pathmod bench faults``: a router restart, a 10 s partition, floods and a full disk, timed.
 
+(About 510 lines: one scenario function per fault, each shared with tests/test_faults.py, and
+the table that runs them; splitting them would split what a test and its benchmark share.)
+
 The scenarios, each a function tests/test_faults.py runs once and asserts on, and the benchmark
 runs over a few rounds (router restarts: ``--seeds``, at most 5; partitions: at most 2; ``--quick``: 1)
 

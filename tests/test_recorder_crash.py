@@ -178,19 +178,23 @@ def test_kill9_and_the_device_is_gone(bus, tmp_path):
 
 
 def test_kill9_and_the_device_finishes_before_the_restart(bus, tmp_path):
-    """The device ends its route while no recorder runs, but still serves its history: the
-    restarted recorder asks it for its last sequence number and fetches the rest, so nothing is
-    lost although no live sample ever comes again."""
+    """The device ends its route while no recorder runs, and keeps serving its history while no
+    recorder answers (run_loop's reconnect_wait): the restarted recorder asks it for its last
+    sequence number and fetches the rest, so nothing is lost although no live sample ever comes
+    again; once heard, the device finishes."""
     port, session = bus
     store = str(tmp_path / "store")
     ch, t, _, _ = record_then_kill(port, session, store, "done-dev", 2.0, 600)
     p = None
     try:
-        t.join(10)  # the route is over (and the final heartbeat sent) before the recorder is back
-        assert not t.is_alive() and ch.seq == 2001
+        wait_for(lambda: ch.seq == 2001, 20)  # the route is over before the recorder is back
+        t.join(3)
+        assert t.is_alive()  # nobody has heard the tail yet: the device waits instead of exiting
         (eid,) = episode_dirs(store)
         p = spawn_recorder(port, store)
         s = wait_for(lambda: read_summary(store, eid), 30)
+        t.join(15)
+        assert not t.is_alive()  # heard: it lingers its second and ends
         ch.close()
         assert s["status"] == "interrupted" and s["samples"] == 2001 and s["lost"] == 0, s
         assert list(load_episode(os.path.join(store, eid, "episode.rec"))["seqs"]) == list(range(2001))
