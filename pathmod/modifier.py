@@ -8,7 +8,9 @@ node evaluation, segmentation, segment evaluation, segment modification, path ev
 returns as soon as a path is accepted, otherwise it falls back to the next strategy, applied to
 the previous attempt's path (``fallback_input="previous"``) or to the input again ("original").
 Accepted paths then go through the post-processing stages in ``settings.postprocess``, each of
-which must never turn a valid path invalid.
+which must never turn a valid path invalid. (About 460 lines: the strategies' loop, the
+post-processing driver and the strict bridge after it share one repair's memories of checked
+edges, ``verified`` and ``deferred``, and its accounting; split apart they would pass them all.)
 
 Layers (imports run one way): space -> validity -> parts -> {standard parts, strategies,
 post-processing} -> this module -> repair. Importing this module registers the built-in parts
@@ -29,6 +31,7 @@ from .parts import (Context, NodeReport, Segment, SegmentOutcome, SegmentReport,
                     lookup, register)
 from .budget import OutOfTime, hard_stop
 from .path import Path
+from .standard_parts import STRICT_REASON
 
 
 @dataclass(frozen=True)
@@ -253,10 +256,10 @@ def stuck_where(attempts, states: np.ndarray, se3: bool = False, most: int = 3) 
 
 
 def _stage(name: str, k: int, path: Path, settings: ModifierSettings, checker, start, goal, deadline, scene,
-           coarse: bool = False, verified: set | None = None):
+           coarse: bool = False, verified: set | None = None, deferred: set | None = None):
     """Post-processing stage ``name`` (the ``k``-th run) on ``path``: (candidate, its record, ctx)."""
     ctx = Context(checker, np.random.default_rng([settings.seed, 1000 + k]), start, goal, deadline,
-                  _params(settings, name), scene=scene, coarse=coarse, verified=verified,
+                  _params(settings, name), scene=scene, coarse=coarse, verified=verified, deferred=deferred,
                   later=tuple(settings.postprocess[k + 1:]) if coarse else ())
     p0, t1 = checker.stats.states, time.perf_counter()
     candidate = lookup("postprocess", name)(path, ctx)
@@ -265,8 +268,35 @@ def _stage(name: str, k: int, path: Path, settings: ModifierSettings, checker, s
                        "seconds": time.perf_counter() - t1}, ctx
 
 
+def _strict_fix(path: Path, name: str, settings: ModifierSettings, checker, start, goal, scene, evaluator,
+                verified: set | None, deferred: set | None, records: list):
+    """``path`` (accepted) with its edges that fail the strict grid bridged by strategy ``name``,
+    and its verdict; or None when that did not give an accepted, strict-valid path. The edges
+    of the input whose strict check was deferred (``Context.deferred``) and that the
+    post-processing kept are checked on the strict grid by the final verdict; one that fails
+    there (or a stage's edge that does) is bridged here, on both grids, as the node evaluation
+    would have had it bridged before the post-processing. The strict node evaluation skips the
+    edges ``verified`` holds (the final verdict's), so only the failing ones are checked again.
+    No deadline of its own (a bridge between two connected nodes is short); the hard stop
+    (``budget.hard_stop``) still ends it. Adds a record ``strict bridge`` to ``records``."""
+    strategy = lookup("strategy", name)(_params(settings, name))
+    ctx = Context(checker, np.random.default_rng([settings.seed, 2000]), start, goal, None, _params(settings, name),
+                  scene=scene, verified=verified, deferred=deferred)
+    c0, t0 = checker.stats.states, time.perf_counter()
+    new, reports = apply_strategy(path.states, strategy, settings, ctx)
+    fixed = Path(new, path.space, dict(path.metadata))
+    v = evaluator(fixed, ctx)
+    good = v.accepted and v.strict_valid is True
+    records.append({"stage": "strict bridge", "kept": good, "length_before": path.length(),
+                    "length_after": fixed.length(), "nodes_after": len(fixed), "checks": checker.stats.states - c0,
+                    "seconds": time.perf_counter() - t0,
+                    "bridged": sum(1 for r in reports if r.decision == "modify")})
+    return (fixed, v) if good else None
+
+
 def _postprocess(path: Path, verdict: Verdict, settings: ModifierSettings, checker, start, goal, deadline, scene,
-                 evaluator, verified: set | None = None, records: list | None = None):
+                 evaluator, verified: set | None = None, records: list | None = None, deferred: set | None = None,
+                 used: str | None = None):
     """The accepted ``path`` through ``settings.postprocess``: (path, its verdict, one record per
     stage, the checks of work redone: ``stage_checks``'s ``redo``).
 
@@ -280,7 +310,10 @@ def _postprocess(path: Path, verdict: Verdict, settings: ModifierSettings, check
     runs on the path before it. ``verified``: the edges proven valid on both grids earlier in
     this repair (``Context.verified``), to which the coarse pass's stages add theirs (``sweep``:
     the motions it proved free everywhere); the judgement of the last path skips them.
-    ``records`` is filled as the stages run (a caller cut short by ``OutOfTime`` keeps what ran)."""
+    ``records`` is filled as the stages run (a caller cut short by ``OutOfTime`` keeps what ran).
+    ``deferred``: the edges whose strict check was deferred (``Context.deferred``): the judgement
+    of the last path checks those it kept on the strict grid, and one that fails there is
+    bridged by strategy ``used`` (``_strict_fix``) before any work is redone."""
     expired = lambda: deadline is not None and time.monotonic() > deadline  # noqa: E731
     records = [] if records is None else records
 
@@ -299,14 +332,24 @@ def _postprocess(path: Path, verdict: Verdict, settings: ModifierSettings, check
             skipped(k, current)  # the budget is spent: the accepted path as it is
             break
         current, rec, ctx = _stage(name, k, current, settings, checker, start, goal, deadline, scene, coarse=True,
-                                   verified=verified)
+                                   verified=verified, deferred=deferred)
         records.append(ran(rec))
     full = lambda p: evaluator(p, Context(checker, np.random.default_rng(0), start, goal, deadline, scene=scene))  # noqa: E731
+
+    def strict(p: Path, v: Verdict, expected: bool) -> tuple[Path, Verdict]:
+        """An accepted path's strict failures bridged, where a strict-valid path was expected."""
+        # (the ``strict`` evaluator rejects such a path: the same failure)
+        if (used is None or deferred is None or v.strict_valid or not expected
+                or not (v.accepted or v.reasons == [STRICT_REASON])):
+            return p, v
+        return _strict_fix(p, used, settings, checker, start, goal, scene, evaluator, verified, deferred,
+                           records) or (p, v)
     if ctx is None:  # no stage ran: the strategy's path, judged in full (see above)
-        return path, full(path), records, {}
-    v = evaluator(current, ctx)
+        return (*strict(path, full(path), verdict.strict_valid is not False), records, {})
+    current, v = strict(current, evaluator(current, ctx), verdict.strict_valid is not False)
     # the coarse probes must not cost what the stages guarantee: a strict-valid path stays so
-    if v.accepted and (v.strict_valid or not verdict.strict_valid):
+    # (a strategy's verdict that left the strict grid to this judgement has strict_valid None)
+    if v.accepted and (v.strict_valid or verdict.strict_valid is False):
         return current, v, records, {}
     redo = {"coarse pass (redone strictly)": sum(r["checks"] for r in records)}
     records.clear()
@@ -314,6 +357,9 @@ def _postprocess(path: Path, verdict: Verdict, settings: ModifierSettings, check
     c0 = checker.stats.states
     verdict = full(path)
     redo["strategy's path, judged in full"] = checker.stats.states - c0
+    # its deferred edges had not been strict-checked: those that fail are bridged first, as the
+    # node evaluation used to have them bridged before the post-processing
+    current, verdict = strict(path, verdict, True)
     for k, name in enumerate(settings.postprocess):
         if not verdict.accepted:
             break  # (the strategy's path, judged in full this time, is not accepted either)
@@ -358,12 +404,16 @@ def _modify(path, checker, settings, start, goal, scene, prior, deadline) -> Mod
     # stage's certificates), so that no path verdict checks them again; kept only when
     # post-processing follows (without it, the returned path is checked edge by edge)
     verified = set() if settings.postprocess else None
+    # the input's edges valid on the checker's grid, whose strict grid is checked only where the
+    # post-processing keeps them (``_postprocess``); without post-processing, checked at once
+    deferred = set() if settings.postprocess else None
     current = path
     result_path, verdict, used = path, None, None
     for k, name in enumerate(settings.strategies):
         strategy = lookup("strategy", name)(_params(settings, name))
         ctx = Context(checker, np.random.default_rng([settings.seed, k]), start, goal, deadline,
-                      _params(settings, name), scene=scene, verified=verified, prior=prior)
+                      _params(settings, name), scene=scene, verified=verified, prior=prior, deferred=deferred,
+                      lazy=deferred is not None)
         a0, t1 = checker.stats.states, time.perf_counter()
         src = current if settings.fallback_input == "previous" else path
         new_path, reports, v0 = src, [], None
@@ -403,7 +453,8 @@ def _modify(path, checker, settings, start, goal, scene, prior, deadline) -> Mod
     if used is not None and settings.postprocess:
         try:
             result_path, verdict, post, redo = _postprocess(result_path, verdict, settings, checker, start, goal,
-                                                            deadline, scene, evaluator, verified, post)
+                                                            deadline, scene, evaluator, verified, post, deferred,
+                                                            used)
         except OutOfTime:  # the hard end: the strategy's path and its verdict, the stages' work dropped
             for rec in post:
                 rec["kept"] = False

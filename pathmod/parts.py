@@ -124,6 +124,13 @@ class Context:
     # part that checks an edge that way may add it, and the path evaluator does not check
     # those again (None: no memory, everything is checked)
     verified: set | None = None
+    # edges found valid on the checker's grid whose strict check is deferred (``lazy``): the
+    # input's edges, checked on the strict grid only if post-processing keeps them (the final
+    # verdict), and bridged then if they fail there (``modifier._strict_fix``)
+    deferred: set | None = None
+    # the strict node evaluator and this part's path verdict leave the strict grid of the edges
+    # they find valid on the checker's grid to that later check (``deferred``)
+    lazy: bool = False
     # the caller checks the result on both grids itself (and redoes the work with this False if
     # it fails), so a post-processing stage may probe on the checker's grid alone
     # (``search_checks.Coarse``)

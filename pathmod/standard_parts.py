@@ -58,17 +58,40 @@ def collision_and_strict_edges(states: np.ndarray, ctx: Context) -> NodeReport:
     """Nodes by collision; an edge is valid only if it is at the checker's resolution and at the
     strict one, so the repaired path also passes the strict re-check. With the input's answers
     at the checker's resolution (``prior_answers``) only the edges valid there are checked, on
-    the strict grid alone: the same answers."""
+    the strict grid alone: the same answers. Edges in ``ctx.verified`` are not checked again,
+    edges in ``ctx.deferred`` not on the checker's grid.
+
+    ``ctx.lazy`` (post-processing follows, ``modifier``): edges on the checker's grid alone; those
+    valid there go into ``ctx.deferred``, and their strict grid is checked only if the
+    post-processing keeps them (most are shortcut away), where one that fails is bridged."""
     if len(states) == 0:
         return NodeReport(np.zeros(0, bool), np.zeros(0, bool))
+    proven, coarse_known = _known_edges(states, ctx)
     known = prior_answers(states, ctx)
     if known is not None:
         nodes, coarse = known[0].copy(), known[1]
-        # edges invalid at the checker's resolution are "known" here only to skip them
-        edges = coarse & known_edges_valid(ctx.checker, states, nodes, ~coarse, fine_resolution(ctx.checker))
     else:
-        nodes = ctx.checker.valid_batch(states)
+        known_nodes = None if proven is None else np.append(proven, False) | np.insert(proven, 0, False)
+        nodes = np.ones(len(states), bool)
+        todo = np.arange(len(states)) if known_nodes is None else np.flatnonzero(~known_nodes)
+        if len(todo):
+            nodes[todo] = ctx.checker.valid_batch(states[todo])
+        coarse = None
+    skip = proven if coarse_known is None else proven | coarse_known
+    if ctx.lazy:  # the strict grid is left to the check of what is kept
+        if coarse is None:
+            coarse = known_edges_valid(ctx.checker, states, nodes, skip)
+        if ctx.deferred is not None:
+            ctx.deferred.update(k for k, ok, p in zip(edge_keys(states), coarse, proven) if ok and not p)
+        return NodeReport(nodes, coarse)
+    if coarse is None and not skip.any():  # nothing known: both grids in one pass
         edges = path_motions_valid(ctx.checker, states, nodes)
+        remember(ctx, states, edges)
+        return NodeReport(nodes, edges)
+    if coarse is None:  # edges known valid on the checker's grid need only the strict one
+        coarse = known_edges_valid(ctx.checker, states, nodes, skip)
+    # edges invalid at the checker's resolution are "known" here only to skip them
+    edges = coarse & known_edges_valid(ctx.checker, states, nodes, ~coarse | proven, fine_resolution(ctx.checker))
     remember(ctx, states, edges)
     return NodeReport(nodes, edges)
 
@@ -79,11 +102,15 @@ def remember(ctx: Context, states: np.ndarray, edges_ok: np.ndarray) -> None:
         ctx.verified.update(k for k, ok in zip(edge_keys(states), edges_ok) if ok)
 
 
-def _known(path: Path, ctx: Context) -> np.ndarray | None:
-    """Per edge of ``path``: whether it is in ``ctx.verified`` (None without a memory)."""
-    if not ctx.verified or len(path) < 2:
-        return None
-    return np.array([k in ctx.verified for k in edge_keys(path.states)])
+def _known_edges(states: np.ndarray, ctx: Context) -> tuple[np.ndarray, np.ndarray | None]:
+    """Per edge of ``states``: whether it is in ``ctx.verified`` (both grids; all False without a
+    memory), and whether it is in ``ctx.deferred`` (the checker's grid; None without one)."""
+    n = max(0, len(states) - 1)
+    if n == 0 or (not ctx.verified and not ctx.deferred):
+        return np.zeros(n, bool), None
+    keys = edge_keys(states)
+    proven = np.array([k in ctx.verified for k in keys]) if ctx.verified else np.zeros(n, bool)
+    return proven, (np.array([k in ctx.deferred for k in keys]) if ctx.deferred else None)
 
 
 # --- 2. segmentation (Algorithm 2.1) -----------------------------------------------------
@@ -164,11 +191,12 @@ def modify_invalid(segment: Segment, ctx: Context) -> str:
 
 # --- 5. path evaluation (Algorithm 2.3) --------------------------------------------------
 def _verdict(path: Path, ctx: Context, need_edges: bool) -> Verdict:
-    known = _known(path, ctx)
+    proven, deferred = _known_edges(path.states, ctx)
     # an edge proven valid proves its two nodes valid: neither is checked again
-    known_nodes = None if known is None else np.append(known, False) | np.insert(known, 0, False)
+    coarse_known = proven if deferred is None else proven | deferred
+    known_nodes = np.append(coarse_known, False) | np.insert(coarse_known, 0, False)
     answers = {}
-    m = evaluate(path, ctx.checker, ctx.start, ctx.goal, known=known, keep=answers, known_nodes=known_nodes)
+    m = evaluate(path, ctx.checker, ctx.start, ctx.goal, known=coarse_known, keep=answers, known_nodes=known_nodes)
     reasons = []
     if m.nodes == 0:
         reasons.append("empty path")
@@ -182,8 +210,25 @@ def _verdict(path: Path, ctx: Context, need_edges: bool) -> Verdict:
         reasons.append("does not start at the start")
     if m.nodes and ctx.goal is not None and sp.distance(path.states[-1], ctx.goal) > tol:
         reasons.append("does not end at the goal")
-    strict = strict_valid(path, ctx.checker, known=known, nodes=answers.get("nodes"))
-    return Verdict(not reasons, reasons, m, strict)
+    if m.nodes == 0:
+        return Verdict(False, reasons, m, False)
+    waiting = ctx.lazy and deferred is not None and bool((deferred & ~proven).any())
+    strict = strict_edges(path, ctx.checker, known=(proven | deferred) if waiting else proven,
+                          nodes=answers["nodes"])
+    if ctx.verified is not None and not waiting:
+        # checked on both grids now: a later verdict (or the strict bridge of what fails) skips them
+        remember(ctx, path.states, strict & answers["edges"])
+    # with edges whose strict check waits (``ctx.lazy``), strictness is not known yet
+    ok = bool(answers["nodes"].all() and strict.all())
+    return Verdict(not reasons, reasons, m, None if waiting and ok else ok)
+
+
+def strict_edges(path: Path, checker, known: np.ndarray | None = None, nodes: np.ndarray | None = None) -> np.ndarray:
+    """Per edge of ``path``: valid at the strict resolution (``known``: edges found valid on both
+    grids before, not checked again; ``nodes``: the nodes' validity, when the caller has it)."""
+    q = path.states
+    nodes = checker.valid_batch(q) if nodes is None else np.asarray(nodes, bool)
+    return known_edges_valid(checker, q, nodes, known, fine_resolution(checker))
 
 
 def strict_valid(path: Path, checker, factor: float = STRICT_FACTOR, known: np.ndarray | None = None,
@@ -216,7 +261,11 @@ def collision_free_path(path: Path, ctx: Context) -> Verdict:
 def strict_path(path: Path, ctx: Context) -> Verdict:
     """``valid`` and also valid at 4x finer resolution."""
     v = _verdict(path, ctx, need_edges=True)
-    if v.accepted and not v.strict_valid:
+    if v.accepted and v.strict_valid is False:  # (None: its strict check waits, ``ctx.lazy``)
         v.accepted = False
-        v.reasons.append("fails the 4x finer re-check")
+        v.reasons.append(STRICT_REASON)
     return v
+
+
+#: the reason the ``strict`` path evaluator gives a path valid but for the strict re-check
+STRICT_REASON = "fails the 4x finer re-check"

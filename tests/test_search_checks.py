@@ -10,6 +10,7 @@ import pytest
 
 from pathmod.metrics import evaluate
 from pathmod.parts import Context
+from pathmod.path import Path
 from pathmod.repair import make_settings, repair
 from pathmod.scenes import load_scene
 from pathmod.search_checks import Coarse, Strict, edge_keys, new_edges_valid, pairs_valid
@@ -80,4 +81,79 @@ def test_default_result_is_strict_valid_from_scratch(name, seed):
     assert m.connects and m.colliding_nodes == 0 and m.invalid_edges == 0
     assert strict_valid(rep.path, fresh)
     again = repair(sc, sc.original_path(), make_settings(seed=seed))
+    assert np.array_equal(again.path.states, rep.path.states)  # deterministic
+
+
+def _independently_strict(scene, states, checker) -> bool:
+    """No node and no state of the strict grid colliding by ``tests/independent.py`` (MuJoCo's
+    own model, none of pathmod's pair tables or C loops)."""
+    from independent import Independent
+    from pathmod.validity.motion import edge_states, fine_resolution
+    inner, _ = edge_states(scene.space, states, np.arange(len(states) - 1), (fine_resolution(checker),))
+    return not Independent(scene).mj_colliding(np.concatenate([states, inner])).any()
+
+
+def test_an_input_edge_kept_by_post_processing_that_fails_the_strict_grid_is_bridged(coarse_scene):
+    """The node evaluation checks the input's edges on the checker's grid alone (their strict
+    grid is deferred); an edge the post-processing keeps and that fails the strict grid is
+    bridged after it, so the repair is still strict-valid. (Old code: the strict grid of every
+    input edge was checked up front and no ``strict bridge`` ran.)"""
+    sc, checker = coarse_scene
+    a, b = _thin_miss(checker)  # valid on the checker's grid, through the wall on the strict one
+    q = np.array([sc.start, a, b, sc.goal])
+    keep_all = make_settings(postprocess=("shortcut",), params={"shortcut": {"greedy": False, "max_steps": 0}})
+    rep = repair(sc, Path(q, sc.space), keep_all, checker)
+    stages = rep.checks_by_stage()
+    assert stages["bridge: nodes"] == 0 and stages["bridge: segments"] == 0  # nothing invalid on its grid
+    fix = [r for r in rep.result.postprocess if r["stage"] == "strict bridge"]
+    assert len(fix) == 1 and fix[0]["kept"] and fix[0]["bridged"] == 1 and stages["strict bridge"] > 0
+    assert rep.accepted and rep.result.verdict.strict_valid
+    out = rep.path.states
+    assert not any(np.array_equal(out[i], a) and np.array_equal(out[i + 1], b) for i in range(len(out) - 1))
+    fresh = sc.checker(resolution=0.35)
+    assert strict_valid(rep.path, fresh) and evaluate(rep.path, fresh, sc.start, sc.goal).connects
+    assert _independently_strict(sc, out, fresh)
+    again = repair(sc, Path(q, sc.space), keep_all, sc.checker(resolution=0.35))
+    assert np.array_equal(again.path.states, out)  # deterministic
+
+
+def _input_strict_cost(scene, states) -> int:
+    """The checks the strict grid of the input's edges valid on the checker's grid costs: what
+    the node evaluation used to spend on them up front."""
+    from pathmod.metrics import known_edges_valid
+    from pathmod.validity.motion import fine_resolution
+    c = scene.checker()
+    keep = {}
+    evaluate(Path(states, scene.space), c, keep=keep)
+    s0 = c.stats.states
+    known_edges_valid(c, states, keep["nodes"], ~keep["edges"], fine_resolution(c))
+    return c.stats.states - s0
+
+
+@pytest.mark.parametrize("name", ["arm_shelf", "cubicles"])
+def test_only_the_kept_input_edges_are_checked_on_the_strict_grid(name, shared_dir):
+    """Per-stage records of a default repair: the node evaluation spends nothing on the strict
+    grid (arm_shelf seed 2: 1,192 checks before; cubicles seed 0: 6,451), and what the final
+    verdict and the strict bridge check of the kept edges costs less than that; the result is
+    strict-valid by a fresh checker (and by tests/independent.py on MuJoCo's model)."""
+    import os
+    if name == "cubicles":
+        from pathmod.scenes.ompl_app import noisy_path
+        sc = load_scene(os.path.join(shared_dir, "scenes", "ompl_app", "cubicles.cfg"))
+        path, seed = noisy_path(sc, 0), 0
+    else:
+        sc = load_scene(name)
+        path, seed = sc.original_path(), 2
+    rep = repair(sc, path, make_settings(seed=seed))
+    stages = rep.checks_by_stage()
+    up_front = _input_strict_cost(sc, path.states)
+    assert up_front > 1000
+    assert stages["bridge: nodes"] == 0
+    assert stages["final verdict"] + stages.get("strict bridge", 0) < up_front / 2
+    assert rep.accepted and rep.result.verdict.strict_valid
+    fresh = sc.checker()
+    assert strict_valid(rep.path, fresh) and evaluate(rep.path, fresh, sc.start, sc.goal).connects
+    if name != "cubicles":  # (independent.py takes convex hulls: not the OMPL.app's triangle meshes)
+        assert _independently_strict(sc, rep.path.states, fresh)
+    again = repair(sc, path, make_settings(seed=seed))
     assert np.array_equal(again.path.states, rep.path.states)  # deterministic
