@@ -143,11 +143,14 @@ def _as_ppoly(pieces) -> tuple[np.ndarray, np.ndarray]:
     an operator piece is its own spline shifted; a Hermite one polynomial."""
     xs, cs = [np.array([pieces[0][1]])], []
     for kind, a, b, f, _ in pieces:
-        if isinstance(f, _Shifted):
-            bp = a + (f.spl.x - f.spl.x[0])
+        if isinstance(f, _Shifted):  # its own polynomials, on the part of its clock it runs
+            c0, c1 = a - f.off, b - f.off
+            eps = 1e-12 * max(1.0, abs(c1))
+            starts = np.concatenate([[c0], f.spl.x[(f.spl.x > c0 + eps) & (f.spl.x < c1 - eps)]])
+            bp = a + (np.append(starts, c1) - c0)
             bp[-1] = b
             xs.append(bp[1:])
-            cs.append(f.spl.c)
+            cs.append(np.stack([f.spl(starts, 3) / 6, f.spl(starts, 2) / 2, f.spl(starts, 1), f.spl(starts, 0)]))
         else:  # a cubic: its Taylor coefficients at a
             lam = b - a
             d2a, d2b = float(f(a, 2)), float(f(b, 2))
@@ -297,7 +300,42 @@ def _operator_runs(space, dense, path, t_op, q_op, tol, settings):
         spl = CubicSpline(kt, np.interp(kt, grid, s))
         runs.append((float(kt[0]), float(kt[-1]), spl))
         last = float(s[-1])
-    return runs
+    return _within_path(runs, path, dt, settings)
+
+
+def _within_path(runs, path, dt, settings):
+    """The runs cut where their progress S leaves [0, L]: the spline through the smoothed
+    progress can pass the path's end by a hair while the operator still moves (the progress
+    saturates at L), and past it the positions stand still while S' says they move. The last
+    run ends where S reaches L, the first starts where S reaches 0 (a run left shorter than
+    ``min_stretch_s`` is dropped)."""
+    def crossing(spl, a, b, level, rising):
+        g = np.linspace(a, b, max(3, int(math.ceil((b - a) / dt)) + 1))  # every sample
+        out = spl(g) > level if rising else spl(g) < level
+        if not out.any():
+            return None
+        k = int(np.argmax(out)) if rising else len(g) - 1 - int(np.argmax(out[::-1]))
+        if rising and k == 0 or not rising and k == len(g) - 1:
+            return a if rising else b
+        lo, hi = (g[k - 1], g[k]) if rising else (g[k], g[k + 1])
+        for _ in range(60):  # bisection to the crossing: lo and hi each side of it
+            mid = 0.5 * (lo + hi)
+            if (spl(mid) > level if rising else spl(mid) < level) == rising:
+                hi = mid
+            else:
+                lo = mid
+        return lo if rising else hi
+    if runs:
+        ta, tb, spl = runs[-1]
+        c = crossing(spl, ta, tb, path.hi, True)
+        if c is not None:
+            runs[-1] = (ta, float(c), spl)
+    if runs:
+        ta, tb, spl = runs[0]
+        c = crossing(spl, ta, tb, path.lo, False)
+        if c is not None:
+            runs[0] = (float(c), tb, spl)
+    return [r for r in runs if r[1] - r[0] >= settings.min_stretch_s]
 
 
 def _speed_cap(space, vb, x1: np.ndarray, x: np.ndarray | None = None) -> np.ndarray:

@@ -278,3 +278,26 @@ def test_se3_limits_are_norms_in_every_direction():
     v, a = rediff(sp, traj.t, traj.q)
     use = np.max(norms(sp, v) / np.asarray(lim.vmax), 0), np.max(norms(sp, a)[2:-2] / np.asarray(lim.amax), 0)
     assert max(use[0].max(), use[1].max()) > 0.85
+
+
+def test_operator_progress_past_the_path_end_is_cut():
+    """An operator run's progress S(t) that passes the repaired path's end L (the smoothed
+    progress of a hand still moving when its projection reaches the end) ends where S reaches
+    L: past it the positions would stand still while the velocities said they move (a
+    recorded walls episode broke the re-differentiated acceleration limit 1.2x that way)."""
+    from scipy.interpolate import CubicSpline
+
+    class _P:
+        lo, hi = 0.0, 1.0
+
+    t = np.linspace(0.0, 2.0, 201)
+    over = CubicSpline(t, 1.05 * np.sin(0.5 * np.pi * t / 2.0))  # reaches 1 at t = 1.58
+    under = CubicSpline(t, -0.02 + t / 2.0)  # starts below 0, reaches it at t = 0.04
+    runs = tj._within_path([(0.0, 2.0, under), (0.0, 2.0, over)], _P, 1e-3, tj.RetimeSettings())
+    (a0, b0, _), (a1, b1, spl) = runs
+    assert a0 == pytest.approx(0.04, abs=1e-9) and b0 == 2.0
+    assert a1 == 0.0 and float(spl(b1)) == pytest.approx(1.0, abs=1e-12) and b1 == pytest.approx(
+        2 / (0.5 * np.pi) * np.arcsin(1 / 1.05) * 2 / 2, rel=1e-3)
+    # a run that ends inside the path is left alone
+    inside = CubicSpline(t, 0.9 * t / 2.0)
+    assert tj._within_path([(0.0, 2.0, inside)], _P, 1e-3, tj.RetimeSettings())[0][:2] == (0.0, 2.0)
