@@ -260,7 +260,7 @@ def run(args) -> int:
     print(f"paced as: {rows[scenes[0]]['operators'][0]['realtime'] or 'plain sleeps'}; load average "
           f"{load0[0]:.1f} at the start, {os.getloadavg()[0]:.1f} at the end ({os.cpu_count()} CPUs)")
     print()
-    print("where repair_ready_ms goes, p50 (max) per phase, ms (recorder/live.py PHASES):")
+    print("where repair_ready_ms goes, p50 (max) per phase, ms (recorder/service/live.py PHASES):")
     print("scene       " + " ".join(f"{k:>13s}" for k in PHASES))
     for name in scenes:
         p50, mx = rows[name]["phases_p50_ms"], rows[name]["phases_max_ms"]

@@ -86,7 +86,7 @@ class DeviceChannel:
                                          device.rate_hz, device.kind, device.operator,
                                          **{k: v for k, v in device.info().items() if k not in ("kind", "rate_hz", "operator")},
                                          run=self.run, pid=os.getpid(), feedback=self.feedback is not None)
-        # the sample's and the feedback's msgpack layout, made once (recorder/tick_encoding.py)
+        # the sample's and the feedback's msgpack layout, made once (recorder/teleop/tick_encoding.py)
         self._encoder = TickEncoder(self.id, self.run, device.scene.space.dim, proxy=self.feedback is not None)
         self._history = collections.deque(maxlen=max(1, int(history_seconds * device.rate_hz)))
         self._bucket = TokenBucket(HISTORY_QUERIES_PER_S, 2 * HISTORY_QUERIES_PER_S)
