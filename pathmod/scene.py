@@ -41,12 +41,9 @@ from typing import Callable
 import mujoco
 import numpy as np
 
+from .errors import SceneError
 from .path import Path, validate_states
 from .space import JointSpace, SE3Space, Space
-
-
-class SceneError(ValueError):
-    """A scene that cannot be loaded or does not define a usable agent."""
 
 
 def scene_reference(name: str, agent=None, **options) -> str:

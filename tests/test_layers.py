@@ -127,7 +127,7 @@ def test_options_classes_are_frozen_settings():
 #: the library's layers, top first (docs/design.md draws them): a module of one imports none above it
 LIBRARY = (("streaming", "stringpull"), ("repair",), ("modifier",), ("builtins",),
            ("standard_parts", "strategies", "postprocess", "sweep"), ("parts",), ("metrics", "search_checks"),
-           ("validity",), ("path", "space", "codec"))
+           ("validity",), ("path", "space", "codec", "errors"))
 
 
 def test_the_library_layers_point_down():
@@ -220,6 +220,14 @@ def test_the_recorders_import_graph_has_no_circle():
     imported each other while they were mixins of one class)."""
     graph = import_graph("recorder")
     assert {"recorder.service.streams", "recorder.service.episodes", "recorder.teleop.publisher"} <= set(graph)
+    assert not cycles(graph), cycles(graph)
+
+
+def test_the_librarys_import_graph_has_no_circle():
+    """pathmod's modules import downward only, lazy imports included (the canary is handed the
+    checker and scene classes it proves; SceneError and the body filters live below both)."""
+    graph = import_graph("pathmod")
+    assert {"pathmod.scene", "pathmod.validity.acm", "pathmod.validity.mujoco_support"} <= set(graph)
     assert not cycles(graph), cycles(graph)
 
 

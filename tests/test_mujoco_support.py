@@ -7,6 +7,7 @@ import copy
 import mujoco
 import pytest
 
+from pathmod.scene import Scene
 from pathmod.validity import mujoco_checker, mujoco_support
 
 
@@ -17,7 +18,7 @@ def fresh(monkeypatch):
 
 
 def test_the_installed_mujoco_passes(fresh):
-    mujoco_support.verify()
+    mujoco_support.verify(mujoco_checker.MujocoChecker, Scene)
     assert mujoco_support._verified == mujoco.__version__
     assert mujoco_support.TESTED[0] <= mujoco_support.version() < mujoco_support.TESTED[1]
 
@@ -33,14 +34,14 @@ def test_a_collision_model_that_loses_contacts_is_refused(fresh, monkeypatch):
 
     monkeypatch.setattr(mujoco_checker, "collision_model", deaf)
     with pytest.raises(RuntimeError, match="reports wrong contacts.*refuses.*pip install 'mujoco>="):
-        mujoco_support.verify()
+        mujoco_support.verify(mujoco_checker.MujocoChecker, Scene)
     assert mujoco_support._verified is None
 
 
 def test_stale_per_body_filters_are_caught_where_mujoco_culls_by_them(fresh, monkeypatch):
     """The bug 4.2 exposed: without the refresh, this MuJoCo's mj_collision loses the canary's
     contacts, and the canary says so (skipped on releases that never read the aggregates)."""
-    from pathmod.scene import Scene
+
     scene = Scene.from_xml(mujoco_support._CANARY, name="canary", agent="agent")
     m = copy.copy(mujoco_checker.collision_model(scene))
     d = mujoco.MjData(m)
@@ -51,15 +52,15 @@ def test_stale_per_body_filters_are_caught_where_mujoco_culls_by_them(fresh, mon
     mujoco.mj_collision(m, d)
     if d.ncon:
         pytest.skip(f"mujoco {mujoco.__version__} does not cull by per-body filters")
-    monkeypatch.setattr(mujoco_checker, "_refresh_body_filters", lambda m: None)
+    monkeypatch.setattr(mujoco_checker, "refresh_body_filters", lambda m: None)
     with pytest.raises(RuntimeError, match="wrong contacts"):
-        mujoco_support.verify()
+        mujoco_support.verify(mujoco_checker.MujocoChecker, Scene)
 
 
 def test_a_release_outside_the_tested_range_warns(fresh, monkeypatch):
     monkeypatch.setattr(mujoco_support, "TESTED", ((1, 0), (1, 1)))
     with pytest.warns(RuntimeWarning, match="outside the range"):
-        mujoco_support.verify()
+        mujoco_support.verify(mujoco_checker.MujocoChecker, Scene)
 
 
 def test_a_checker_verifies_the_engines_it_answers_with(fresh, monkeypatch):

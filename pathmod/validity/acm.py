@@ -30,6 +30,8 @@ import mujoco
 import numpy as np
 
 from ..cache import cache_dir
+from ..errors import SceneError
+from .body_filters import refresh_body_filters
 from .pairs import body_pair, self_pairs
 
 #: seeded uniform samples for "always in contact" (MoveIt's default is 10 000; a pair in
@@ -107,8 +109,7 @@ def _probe(scene) -> mujoco.MjModel:
         if world[m.pair_geom1[p]] or world[m.pair_geom2[p]]:
             m.pair_geom1[p] = m.pair_geom2[p] = m.pair_geom1[p]
         m.pair_margin[p] = m.pair_gap[p] = 0.0
-    from .mujoco_checker import _refresh_body_filters
-    _refresh_body_filters(m)
+    refresh_body_filters(m)
     return m
 
 
@@ -178,7 +179,6 @@ def measured(scene, samples: int = SAMPLES, seed: int = SEED) -> tuple[list, lis
 
 def read_srdf(filename: str) -> list[tuple[str, str]]:
     """The ``<disable_collisions link1= link2=>`` pairs of an SRDF file."""
-    from ..scene import SceneError
     try:
         root = ET.parse(filename).getroot()
     except (OSError, ET.ParseError) as e:
@@ -194,7 +194,6 @@ def read_srdf(filename: str) -> list[tuple[str, str]]:
 def allowed_collisions(scene, srdf: str | None = None, allow=(), samples: int = SAMPLES,
                        seed: int = SEED) -> AllowedCollisions:
     """The matrix of ``scene``'s agent (module docstring). ``allow``: (body, body) names."""
-    from ..scene import SceneError
     m = scene.model
     names = {b: m.body(b).name or f"body #{b}" for b in range(m.nbody)}
     tested_all = {body_pair(m, a, b) for a, b in self_pairs(m, scene.agent_geoms)}

@@ -40,6 +40,7 @@ import numpy as np
 
 from . import motion
 from .base import Checker, ContactBatch
+from .body_filters import refresh_body_filters
 
 
 def _mjbatch():
@@ -127,22 +128,6 @@ def _capsules_as_cylinder_and_spheres(scene, excludes=()) -> mujoco.MjModel:
     return m
 
 
-def _refresh_body_filters(m: mujoco.MjModel) -> None:
-    """Recompute each body's contype/conaffinity (the OR of its geoms') after geom filters change.
-
-    Why: the compiler stores these per-body aggregates, and MuJoCo 4.2's mj_collision culls with
-    them before any geom test (a world geom against the other body's aggregate bits). With geom
-    bits rewritten after compiling and body bits stale, it silently dropped 96% of the Jaco's
-    contacts (arm contype 3/conaffinity 2 against the world's 1/1: every arm-world pair culled;
-    the pair loop and mj_geomDistance still saw them). mujoco_support's canary checks this."""
-    if not hasattr(m, "body_contype"):
-        return
-    m.body_contype[:] = 0
-    m.body_conaffinity[:] = 0
-    np.bitwise_or.at(m.body_contype, m.geom_bodyid, m.geom_contype)
-    np.bitwise_or.at(m.body_conaffinity, m.geom_bodyid, m.geom_conaffinity)
-
-
 def collision_model(scene) -> mujoco.MjModel:
     """A copy of the scene's model whose filters only let agent-world pairs and the agent's
     tested self pairs collide, with everything outside the space at the reference pose (for a
@@ -172,7 +157,7 @@ def _collision_model(scene) -> mujoco.MjModel:
     # the original low bits (an agent keeps its contype there too); world-world never match
     m.geom_contype[:] = np.where(agent, (ct << 16) | (ct if allowed is not None else 0), ct)
     m.geom_conaffinity[:] = np.where(agent, ca, ca << 16)
-    _refresh_body_filters(m)
+    refresh_body_filters(m)
     m.geom_margin[:] = 0.0
     m.geom_gap[:] = 0.0
     m.qpos0[:] = scene.reference_qpos  # every MjData made from it starts there (world at the pose)
@@ -223,7 +208,7 @@ class MujocoChecker(Checker):
         self.engine = self._pick_engine(engine)
         if _verify:  # once per process and engine: this MuJoCo collides as the checker needs (mujoco_support)
             from .mujoco_support import verify
-            verify((self.engine, "loop"))  # contacts() runs mj_collision from Python whatever the engine
+            verify(type(self), type(scene), (self.engine, "loop"))  # contacts() runs mj_collision from Python whatever the engine
         from .distance import AgentWorldDistance
         if distmax is None:
             lo, hi = scene.world_aabb()

@@ -41,8 +41,10 @@ def version() -> tuple[int, int]:
     return tuple(int(x) for x in mujoco.__version__.split(".")[:2])
 
 
-def verify(engines=None) -> None:
-    """Run the canary on ``engines`` (default: every engine this machine has) once per process;
+def verify(checker_cls, scene_cls, engines=None) -> None:
+    """Run the canary through ``checker_cls`` (MujocoChecker; passed in, so this module imports
+    neither the checker nor the scene it proves) on a ``scene_cls`` scene, on ``engines``
+    (default: every engine this machine has) once per process;
     raise RuntimeError if this MuJoCo gets it wrong, warn if its version is outside the tested
     range. A checker verifies the engines it answers with (its own and the Python loop behind
     its ``contacts``): an engine it does not use costs nothing (mujoco.batch's import and model,
@@ -50,8 +52,7 @@ def verify(engines=None) -> None:
     global _verified
     if _verified == mujoco.__version__:
         return
-    from .mujoco_checker import MujocoChecker
-    todo = [e for e in MujocoChecker.engines[1:] if engines is None or
+    todo = [e for e in checker_cls.engines[1:] if engines is None or
             (e in engines and (mujoco.__version__, e) not in _engines_ok)]
     if not todo:
         return
@@ -59,8 +60,7 @@ def verify(engines=None) -> None:
         warnings.warn(f"mujoco {mujoco.__version__} is outside the range pathmod is tested on "
                       f"(>= {'.'.join(map(str, TESTED[0]))}, < {'.'.join(map(str, TESTED[1]))}); "
                       "tools/check_latest.sh runs the suite against it", RuntimeWarning, stacklevel=3)
-    from ..scene import Scene
-    scene = Scene.from_xml(_CANARY, name="pathmod_canary", agent="agent")
+    scene = scene_cls.from_xml(_CANARY, name="pathmod_canary", agent="agent")
     # The agent's bits match the world's one way only (contype 3 & conaffinity 1), as on
     # dm_control's Jaco: 4.2's broadphase then culled every pair when the per-body bits were
     # stale. (state, colliding?): the mesh's hull into the wall, clear of it, the capsule piercing the
@@ -72,7 +72,7 @@ def verify(engines=None) -> None:
     wrong = []
     for engine in todo:
         try:
-            c = MujocoChecker(scene, 0.01, nthread=1, engine=engine, _verify=False)
+            c = checker_cls(scene, 0.01, nthread=1, engine=engine, _verify=False)
         except OSError:
             continue  # an engine this machine lacks (no compiler, no mujoco.batch)
         got = ~c.valid_batch(Q)
