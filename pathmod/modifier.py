@@ -31,6 +31,7 @@ from .parts import (Context, NodeReport, Segment, SegmentOutcome, SegmentReport,
                     lookup, register)
 from .budget import OutOfTime, hard_stop
 from .path import Path
+from .search_checks import edge_keys
 from .standard_parts import STRICT_REASON
 
 
@@ -256,10 +257,12 @@ def stuck_where(attempts, states: np.ndarray, se3: bool = False, most: int = 3) 
 
 
 def _stage(name: str, k: int, path: Path, settings: ModifierSettings, checker, start, goal, deadline, scene,
-           coarse: bool = False, verified: set | None = None, deferred: set | None = None):
+           coarse: bool = False, verified: set | None = None, deferred: set | None = None,
+           sparse: set | None = None):
     """Post-processing stage ``name`` (the ``k``-th run) on ``path``: (candidate, its record, ctx)."""
     ctx = Context(checker, np.random.default_rng([settings.seed, 1000 + k]), start, goal, deadline,
                   _params(settings, name), scene=scene, coarse=coarse, verified=verified, deferred=deferred,
+                  sparse=sparse,
                   later=tuple(settings.postprocess[k + 1:]) if coarse else ())
     p0, t1 = checker.stats.states, time.perf_counter()
     candidate = lookup("postprocess", name)(path, ctx)
@@ -270,13 +273,14 @@ def _stage(name: str, k: int, path: Path, settings: ModifierSettings, checker, s
 
 def _strict_fix(path: Path, name: str, settings: ModifierSettings, checker, start, goal, scene, evaluator,
                 verified: set | None, deferred: set | None, records: list):
-    """``path`` (accepted) with its edges that fail the strict grid bridged by strategy ``name``,
-    and its verdict; or None when that did not give an accepted, strict-valid path. The edges
-    of the input whose strict check was deferred (``Context.deferred``) and that the
+    """``path`` (no colliding node) with its edges that fail either grid bridged by strategy
+    ``name``, and its verdict; or None when that did not give an accepted, strict-valid path.
+    The edges of the input whose strict check was deferred (``Context.deferred``) and that the
     post-processing kept are checked on the strict grid by the final verdict; one that fails
-    there (or a stage's edge that does) is bridged here, on both grids, as the node evaluation
-    would have had it bridged before the post-processing. The strict node evaluation skips the
-    edges ``verified`` holds (the final verdict's), so only the failing ones are checked again.
+    there (or a stage's edge that fails a grid: ``search_checks.Sparse``) is bridged here, on
+    both grids, as the node evaluation would have had it bridged before the post-processing.
+    The strict node evaluation skips the edges ``verified`` holds (the final verdict's), so
+    only the failing ones are checked again.
     No deadline of its own (a bridge between two connected nodes is short); the hard stop
     (``budget.hard_stop``) still ends it. Adds a record ``strict bridge`` to ``records``."""
     strategy = lookup("strategy", name)(_params(settings, name))
@@ -327,21 +331,30 @@ def _postprocess(path: Path, verdict: Verdict, settings: ModifierSettings, check
             rec["cut"] = CUT_SHORT
         return rec
     current, ctx = path, None
+    # the edges ``partial-shortcut`` passed on the sparse grid alone, where what fails is bridged
+    sparse = set() if used is not None and deferred is not None else None
     for k, name in enumerate(settings.postprocess):
         if expired():
             skipped(k, current)  # the budget is spent: the accepted path as it is
             break
         current, rec, ctx = _stage(name, k, current, settings, checker, start, goal, deadline, scene, coarse=True,
-                                   verified=verified, deferred=deferred)
+                                   verified=verified, deferred=deferred, sparse=sparse)
         records.append(ran(rec))
     full = lambda p: evaluator(p, Context(checker, np.random.default_rng(0), start, goal, deadline, scene=scene))  # noqa: E731
 
     def strict(p: Path, v: Verdict, expected: bool) -> tuple[Path, Verdict]:
-        """An accepted path's strict failures bridged, where a strict-valid path was expected."""
-        # (the ``strict`` evaluator rejects such a path: the same failure)
-        if (used is None or deferred is None or v.strict_valid or not expected
-                or not (v.accepted or v.reasons == [STRICT_REASON])):
+        """``p``'s failing edges bridged (``_strict_fix``) where a strict-valid path was expected
+        and ``v`` rejects nothing else: (path, verdict), as given when that is not the case."""
+        # an invalid edge between valid nodes (``Sparse``) is bridged the same way; the
+        # ``strict`` evaluator rejects a path that fails only the strict grid: the same failure
+        if used is None or deferred is None or not expected or (v.accepted and v.strict_valid):
             return p, v
+        m = v.metrics
+        if not (m is not None and m.nodes and not m.colliding_nodes
+                and all(r == STRICT_REASON or r.endswith("invalid edge(s)") for r in v.reasons)):
+            return p, v
+        if m.invalid_edges and not all(k in verified or k in sparse for k in edge_keys(p.states)):
+            return p, v  # an invalid edge no ``Sparse`` chain made: a broken stage, discarded below
         return _strict_fix(p, used, settings, checker, start, goal, scene, evaluator, verified, deferred,
                            records) or (p, v)
     if ctx is None:  # no stage ran: the strategy's path, judged in full (see above)

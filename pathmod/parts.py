@@ -131,6 +131,10 @@ class Context:
     # the strict node evaluator and this part's path verdict leave the strict grid of the edges
     # they find valid on the checker's grid to that later check (``deferred``)
     lazy: bool = False
+    # with ``coarse``: the edges a stage passed on the sparse grid alone (``search_checks.Sparse``),
+    # which the caller's judgement of the last path checks on both grids, bridging one that
+    # fails (``modifier._strict_fix``); None: a stage checks the checker's full grid itself
+    sparse: set | None = None
     # the caller checks the result on both grids itself (and redoes the work with this False if
     # it fails), so a post-processing stage may probe on the checker's grid alone
     # (``search_checks.Coarse``)

@@ -35,7 +35,7 @@ import numpy as np
 
 from .parts import Context, make_params, OWN_TIME_LIMIT, param, register
 from .path import Path, arc_lengths
-from .search_checks import SPARSE_FACTOR, Coarse, Strict, new_edges_valid, pairs_valid
+from .search_checks import SPARSE_FACTOR, Coarse, Sparse, Strict, new_edges_valid, pairs_valid
 from .validity.motion import edge_valid, motion_valid
 
 
@@ -214,6 +214,9 @@ def partial_shortcut(path: Path, ctx: Context) -> Path:
     comps = _components(space)
 
     def search(motions):
+        # a caller that judges the result and bridges what fails (``ctx.sparse``) is left the
+        # checker's full grid: ``Sparse``
+        chain = Sparse(checker, ctx.sparse).chain if ctx.coarse and ctx.sparse is not None else motions.chain
         q = path.states.copy()
         min_gain = max(1e-9, p.min_gain * path.length())
         empty = 0
@@ -236,7 +239,7 @@ def partial_shortcut(path: Path, ctx: Context) -> Path:
             if arc_lengths(piece, space)[-1] >= cum[-1] - min_gain:  # not worth its checks
                 empty += 1
                 continue
-            if motions.chain(piece):  # nodes, then all edges coarse to fine (early exit)
+            if chain(piece):  # nodes, then all edges coarse to fine (early exit)
                 q[i + 1:j] = new
                 empty = 0
             else:

@@ -111,6 +111,31 @@ class Coarse(Strict):
         return bool(checker.edges_valid(nodes, nodes=ok).all())
 
 
+class Sparse(Coarse):
+    """``Coarse``, but a chain is checked on the sparser grid alone (its nodes, then its edges
+    every ``SPARSE_FACTOR`` x the checker's resolution): for a stage whose caller judges the last
+    path on both grids and bridges what fails there (``modifier._postprocess``), so that the
+    edges a stage changes and a later one replaces are never walked on the full grid.
+    ``partial-shortcut``: on the three arms no chain that passed the sparse grid failed the
+    checker's, and that second pass was 14% of jaco_shelf's checks (6k a repair). ``kept``: the
+    set the edges of a chain that passed go into (``Context.sparse``)."""
+
+    def __init__(self, checker, kept: set):
+        super().__init__(checker)
+        self.kept = kept
+
+    def chain(self, nodes) -> bool:
+        checker = self.checker
+        nodes = np.asarray(nodes, float)
+        if not checker.valid_batch(nodes).all():
+            return False
+        edges = np.arange(len(nodes) - 1)
+        if not checker.edges_interior_valid(nodes, edges, (SPARSE_FACTOR * checker.resolution,)).all():
+            return False
+        self.kept.update(edge_keys(nodes))
+        return True
+
+
 
 def pairs_valid(checker, a, b, resolutions=None, ends_valid: bool = False) -> np.ndarray:
     """Per pair ``a[k] -> b[k]``: both ends and the motion valid at ``resolutions`` (default:

@@ -13,7 +13,7 @@ from pathmod.parts import Context
 from pathmod.path import Path
 from pathmod.repair import make_settings, repair
 from pathmod.scenes import load_scene
-from pathmod.search_checks import Coarse, Strict, edge_keys, new_edges_valid, pairs_valid
+from pathmod.search_checks import SPARSE_FACTOR, Coarse, Strict, edge_keys, new_edges_valid, pairs_valid
 from pathmod.standard_parts import strict_valid
 from pathmod.strategies.bridge import BridgeParams, _strict
 from pathmod.validity.motion import motion_valid, path_motions_valid
@@ -157,3 +157,61 @@ def test_only_the_kept_input_edges_are_checked_on_the_strict_grid(name, shared_d
         assert _independently_strict(sc, rep.path.states, fresh)
     again = repair(sc, path, make_settings(seed=seed))
     assert np.array_equal(again.path.states, rep.path.states)  # deterministic
+
+
+def test_sparse_chains_leave_the_full_grid_to_the_last_judgement(monkeypatch):
+    """In the default pipeline, ``partial-shortcut`` checks a changed chain on the sparse grid
+    alone (``Sparse``), the last path's judgement does the rest: arm_shelf seed 2 gives the same
+    path, bit for bit, for fewer of that stage's checks than with the full grid too (``Coarse``),
+    and the result is strict-valid from scratch."""
+    from pathmod import search_checks
+    sc = load_scene("arm_shelf")
+    rep = repair(sc, sc.original_path(), make_settings(seed=2))
+    monkeypatch.setattr(search_checks.Sparse, "chain", search_checks.Coarse.chain)
+    full = repair(sc, sc.original_path(), make_settings(seed=2))
+    assert np.array_equal(rep.path.states, full.path.states)
+    sparse_checks, full_checks = rep.checks_by_stage()["partial-shortcut"], full.checks_by_stage()["partial-shortcut"]
+    assert sparse_checks < 0.6 * full_checks  # (1,493 against 4,406)
+    fresh = sc.checker()
+    assert rep.result.verdict.strict_valid and strict_valid(rep.path, fresh)
+    assert _independently_strict(sc, rep.path.states, fresh)
+
+
+def test_sparse_misses_what_the_checker_grid_catches_and_the_bridge_mends_it():
+    """A chain that passes the sparse grid may fail the checker's; when a coarse stage leaves
+    such an edge in the last path, it is bridged after the stages (``strict bridge``) instead
+    of the whole post-processing being redone strictly. (Old code: no such bridge, the stage
+    was discarded.)"""
+    sc = gap_wall()
+    checker = sc.checker(resolution=0.12)  # sparse grid 0.48: wider than the cube plus the wall
+    miss = None
+    for x0 in np.linspace(0.3, 0.7, 81):
+        a, b = np.array([x0, 0, 0, 1, 0, 0, 0]), np.array([x0 + 0.95, 0, 0, 1, 0, 0, 0])
+        sparse = checker.edges_interior_valid(np.array([a, b]), np.arange(1), (SPARSE_FACTOR * checker.resolution,))
+        if sparse.all() and not Coarse(checker).chain([a, b]):
+            miss = a, b
+            break
+    assert miss is not None
+    a, b = miss
+
+    from pathmod.parts import register as reg
+
+    @reg("postprocess", "test-sparse-hole")
+    def _hole(path, ctx):  # a coarse stage that keeps an edge only the sparse grid passed
+        from pathmod.search_checks import Sparse
+        assert Sparse(ctx.checker, ctx.sparse).chain([a, b])
+        return Path(np.array([path.states[0], a, b, path.states[-1]]), path.space)
+    try:
+        q = np.array([sc.start, [0.2, 0.8, 0, 1, 0, 0, 0], [1.8, 0.8, 0, 1, 0, 0, 0], sc.goal], float)
+        rep = repair(sc, Path(q, sc.space), make_settings(postprocess=("test-sparse-hole",)), checker)
+    finally:
+        from pathmod.parts import REGISTRY
+        REGISTRY["postprocess"].pop("test-sparse-hole", None)
+    fix = [r for r in rep.result.postprocess if r["stage"] == "strict bridge"]
+    assert len(fix) == 1 and fix[0]["kept"] and fix[0]["bridged"] >= 1
+    assert rep.result.postprocess[0]["stage"] == "test-sparse-hole" and rep.result.postprocess[0]["kept"]
+    assert rep.accepted and rep.result.verdict.strict_valid
+    fresh = sc.checker(resolution=0.12)
+    assert strict_valid(rep.path, fresh) and evaluate(rep.path, fresh, sc.start, sc.goal).connects
+    assert _independently_strict(sc, rep.path.states, fresh)
+
