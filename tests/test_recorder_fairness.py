@@ -214,3 +214,20 @@ def test_one_user_holds_at_most_its_share_of_devices_and_idle_episodes_end(tmp_p
         assert all(e["status"] == "interrupted" and e["samples"] == 1
                    for e in rec.done.values() if e["device"].startswith("alice."))
         assert rec.counters["idle_episodes_ended"] == 64
+
+
+def test_an_episode_started_before_any_sample_is_not_idle_at_once(tmp_path):
+    """The idle clock starts with the episode: a control start for a device heard only by its
+    info (no sample yet) was ended as idle on the next second's tick (seen in CI under load:
+    the stop then said "has no episode recording")."""
+    from recorder.client import control
+    from test_recorder import PacedDevice
+    with recorder_net(str(tmp_path), live_repair=False, episode_idle_expiry=3.0) as net:
+        d = PacedDevice(net, "slow-start")
+        eid = control(d.s, "start", device=d.name)["episode"]
+        time.sleep(1.5)  # past the 1 s expiry tick, within the 3 s idle limit
+        d.send(5)
+        control(d.s, "stop", device=d.name)
+        ep = wait_for(lambda: net["rec"].done.get(eid))
+        assert ep["status"] == "complete" and ep["samples"] == 5, ep
+        assert net["rec"].counters["idle_episodes_ended"] == 0

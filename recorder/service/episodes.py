@@ -60,6 +60,7 @@ class Episode:
     t_stopped_ns: int | None = None  # when the recorder handled the stop (repair_ready_ms's phases)
     identity: str = ""  # whose it is, for the finisher's fair queue (recorder.service.fair.identity_of)
     dropped: list = field(default_factory=list)  # [lo, hi] runs not kept while the disk was full
+    opened: float = field(default_factory=time.monotonic)  # an idle episode's silence counts from here at most
 
     def holds(self, seq: int) -> bool:
         return seq >= self.s0 and (self.s1 is None or seq <= self.s1)

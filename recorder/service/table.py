@@ -191,7 +191,9 @@ class StreamTable:
         flood's never-ending starts). Ended interrupted: stored and finalised, never discarded."""
         for st in list(self.streams.values()):
             if (st.episode is not None and not st.requests and st.episode.resume_deadline is None
-                    and now - st.last_rx > self.s.episode_idle_expiry):
+                    and now - max(st.last_rx, st.episode.opened) > self.s.episode_idle_expiry):
+                # from the start at most: a control start before the device's first sample
+                # (only its info heard: last_rx 0) ended the new episode on the next tick
                 self.interrupt(st)
                 self.counters["idle_episodes_ended"] += 1
         for st in list(self.streams.values()):
