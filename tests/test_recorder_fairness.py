@@ -231,3 +231,26 @@ def test_an_episode_started_before_any_sample_is_not_idle_at_once(tmp_path):
         ep = wait_for(lambda: net["rec"].done.get(eid))
         assert ep["status"] == "complete" and ep["samples"] == 5, ep
         assert net["rec"].counters["idle_episodes_ended"] == 0
+
+
+def test_an_episode_finished_while_still_listed_as_finalising_reads_as_done(tmp_path):
+    """The finisher files an episode under done before it leaves finalising: in that moment
+    `get` answered with the finalising brief (no dir, no states: seen in CI) and `list` showed
+    the episode twice. Both now take the finished summary."""
+    from types import SimpleNamespace
+    from recorder.service.control import Control
+    eid = "dev-1"
+    (tmp_path / eid).mkdir()
+    done = {eid: {"episode": eid, "device": "dev", "status": "complete", "samples": 3}}
+    book = SimpleNamespace(active_briefs=lambda: [{"episode": eid, "device": "dev", "status": "finalizing"},
+                                                  {"episode": "dev-2", "device": "dev", "status": "recording"}])
+    c = Control(SimpleNamespace(store=str(tmp_path), recorder_id="r", identity="open"), None, {}, book,
+                SimpleNamespace(done=done), None, None)
+    try:
+        got = c._op_get({"episode": eid}, None)
+        assert got["dir"] == eid and got["episode"]["status"] == "complete"
+        assert c._op_get({"episode": "dev-2"}, None)["episode"]["status"] == "recording"
+        listed = [(e["episode"], e["status"]) for e in c._op_list({}, None)["episodes"]]
+        assert sorted(listed) == [(eid, "complete"), ("dev-2", "recording")]
+    finally:
+        c.close()

@@ -68,18 +68,28 @@ class Control:
         self.tally.error("bad_control", f"control: {msg}")
         query.reply(query.key_expr, encode(ErrorReply(code, msg, None, self.s.recorder_id)))
 
+    def _active(self) -> list[dict]:
+        """The active briefs, less any episode finished meanwhile: the finisher files an episode
+        under done before it leaves finalising, and a reply that met it in both showed it twice
+        (list) or as finalising without its states (get, seen in CI)."""
+        briefs = self.book.active_briefs()
+        done = self.catalogue.done
+        return [b for b in briefs if b["episode"] not in done]
+
     def _op_list(self, req, query) -> dict:
-        eps = self.book.active_briefs()
+        eps = self._active()
         shown = ("episode", "device", "status", "samples", "lost", "scene", "repaired", "interrupted", "repair_ready_ms",
                  "live_repaired", "live_error")
-        return {"episodes": eps + [{k: v for k, v in s.items() if k in shown} for s in self.catalogue.done.values()]}
+        return {"episodes": eps + [{k: v for k, v in s.items() if k in shown} for s in list(self.catalogue.done.values())]}
 
     def _op_get(self, req, query) -> dict:
         eid = check_id(req["episode"], "episode id")
-        for b in self.book.active_briefs():
-            if b["episode"] == eid:
-                return {"episode": b}
-        s = self.catalogue.done.get(eid) or read_summary(os.path.join(self.s.store, eid))
+        s = self.catalogue.done.get(eid)
+        if s is None:
+            for b in self._active():
+                if b["episode"] == eid:
+                    return {"episode": b}
+            s = self.catalogue.done.get(eid) or read_summary(os.path.join(self.s.store, eid))
         if s is None:
             raise ProtocolError("not_found", f"no episode {eid!r}")
         out = {"episode": s, "dir": eid}  # relative to the store: replies never disclose its path
