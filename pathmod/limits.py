@@ -92,18 +92,19 @@ def limits_for(scene_or_space, vmax=None, amax=None) -> Limits:
     dv = (DEFAULT_JOINT_V,) * n if space.kind == "joints" else (DEFAULT_LIN_V, DEFAULT_ANG_V)
     da = (DEFAULT_JOINT_A,) * n if space.kind == "joints" else (DEFAULT_LIN_A, DEFAULT_ANG_A)
     sources = []
-    if vmax is not None:
-        v, _ = _expand(np.atleast_1d(vmax), n, "--vmax"), sources.append("vmax given")
-    elif mv is not None:
-        v, _ = _expand(mv, n, "model vmax"), sources.append("vmax from the model")
-    else:
-        v = dv
-    if amax is not None:
-        a, _ = _expand(np.atleast_1d(amax), n, "--amax"), sources.append("amax given")
-    elif ma is not None:
-        a, _ = _expand(ma, n, "model amax"), sources.append("amax from the model")
-    else:
-        a = da
+
+    def pick(given, model, default, label):
+        # given beats the model beats the default; the source is named in Limits.source
+        if given is not None:
+            sources.append(f"{label} given")
+            return _expand(np.atleast_1d(given), n, f"--{label}")
+        if model is not None:
+            sources.append(f"{label} from the model")
+            return _expand(model, n, f"model {label}")
+        return default
+
+    v = pick(vmax, mv, dv, "vmax")
+    a = pick(amax, ma, da, "amax")
     return Limits(v, a, ", ".join(sources) or "default")
 
 

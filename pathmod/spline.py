@@ -58,7 +58,22 @@ def densify(space, states: np.ndarray, spacing: float, fine=()) -> np.ndarray:
     return np.concatenate(out)
 
 
-class GeometricPath:
+class _ToppraPath:
+    """toppra's path interface over ``[lo, hi]`` (no waypoints: toppra picks its own grid)."""
+
+    lo: float
+    hi: float
+
+    @property
+    def path_interval(self):
+        return np.array([self.lo, self.hi])
+
+    @property
+    def waypoints(self):
+        return None
+
+
+class GeometricPath(_ToppraPath):
     """C2 cubic spline through ``states`` by arc length (the space's distance), with toppra's
     path interface (``__call__(s, order)``, ``dof``, ``path_interval``) over ``[lo, hi]``."""
 
@@ -85,14 +100,6 @@ class GeometricPath:
     @property
     def dof(self) -> int:
         return self.spline.c.shape[-1]
-
-    @property
-    def path_interval(self):
-        return np.array([self.lo, self.hi])
-
-    @property
-    def waypoints(self):
-        return None
 
     def positions(self, s) -> np.ndarray:
         x = self(s)

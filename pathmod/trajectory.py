@@ -44,13 +44,13 @@ from .limits import (DEFAULT_ANG_A, DEFAULT_ANG_V, DEFAULT_JOINT_A, DEFAULT_JOIN
                      DEFAULT_LIN_V, Limits, exceeds, limits_for, model_limits, usage, use_per_sample)
 from .path import arc_lengths, validate_states
 from .space import quat_normalize
-from .spline import GeometricPath, coords as _coords, densify, twist as _twist  # noqa: F401
+from .spline import GeometricPath, _ToppraPath, coords as _coords, densify, twist as _twist  # noqa: F401
 from .timed_motion import (FORMAT, VERSION, Trajectory, TrajectoryError, _check_lengths, load_timed,  # noqa: F401
                            load_trajectory, tangent_dim)
 
 
 # --- the time law ------------------------------------------------------------------------
-class _Timeline:
+class _Timeline(_ToppraPath):
     """The path as a function of one parameter sigma: on the operator's stretches sigma is the
     operator's own clock (the path position there is the operator's smoothed, projected
     progress S(sigma)); on the others S(sigma) is a cubic Hermite from the left neighbour's path
@@ -120,14 +120,6 @@ class _Timeline:
     @property
     def dof(self) -> int:
         return self.path.dof + 1
-
-    @property
-    def path_interval(self):
-        return np.array([self.lo, self.hi])
-
-    @property
-    def waypoints(self):
-        return None
 
 
 def _as_ppoly(pieces) -> tuple[np.ndarray, np.ndarray]:
