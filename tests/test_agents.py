@@ -13,6 +13,7 @@ import mujoco
 import numpy as np
 import pytest
 
+from benchmarks.support.cells import ARMS, arm_arm, two_jacos_xml  # noqa: F401  (test_live_arms takes them from here)
 from independent import Independent
 from pathmod.cli import main
 from pathmod.path import Path
@@ -21,28 +22,16 @@ from pathmod.scene import Scene, SceneError
 from pathmod.scenes import load_scene
 from pathmod.validity.motion import edge_states
 
-ARMS = ("left/b_1", "right/b_1")
-
-
 def rig_xml(keyframes: str = "") -> str:
-    """Two Jacos facing each other across a table (0.7 m apart, so their grippers can meet), a
-    free cube on the table."""
+    """The bench's two Jacos (benchmarks.support.cells) with a free cube on the table, and no
+    checker named (the default is under test here)."""
     from pathmod.scenes.robots import robot_file
     try:
-        f = robot_file("jaco")
+        robot_file("jaco")
     except SceneError as e:
         pytest.skip(str(e))
-    return f'''<mujoco model="two_jacos">
-  <asset><model name="jaco" file="{f}"/></asset>
-  <worldbody>
-    <geom name="floor" type="plane" size="2 2 0.1"/>
-    <geom name="table" type="box" pos="0 0 0.1" size="0.12 0.25 0.1"/>
-    <frame pos="-0.35 0 0"><attach model="jaco" body="b_base" prefix="left/"/></frame>
-    <frame pos="0.35 0 0" euler="0 0 180"><attach model="jaco" body="b_base" prefix="right/"/></frame>
-    <body name="cube" pos="0 0 0.25"><freejoint/><geom name="cube" type="box" size="0.03 0.03 0.03"/></body>
-  </worldbody>
-  {keyframes}
-</mujoco>'''
+    cube = '<body name="cube" pos="0 0 0.25"><freejoint/><geom name="cube" type="box" size="0.03 0.03 0.03"/></body>'
+    return two_jacos_xml(bodies=cube, keyframes=keyframes, checker=None)
 
 
 @pytest.fixture(scope="module")
@@ -50,17 +39,6 @@ def rig_file(tmp_path_factory):
     f = tmp_path_factory.mktemp("rig") / "two_jacos.xml"
     f.write_text(rig_xml())
     return str(f)
-
-
-def arm_arm(checker, q) -> bool:
-    """A contact between a geom of the left arm and one of the right, in the checker's model."""
-    m = checker.model
-    d = mujoco.MjData(m)
-    d.qpos[checker.adr] = q
-    mujoco.mj_kinematics(m, d)
-    mujoco.mj_collision(m, d)
-    side = lambda g: m.body(int(m.geom_bodyid[g])).name.split("/")[0]
-    return any({side(c.geom1), side(c.geom2)} == {"left", "right"} for c in d.contact[:d.ncon])
 
 
 def test_the_ambiguous_default_agent_is_refused_with_the_candidates(rig_file, capsys):

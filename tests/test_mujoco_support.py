@@ -17,22 +17,28 @@ def fresh(monkeypatch):
     monkeypatch.setattr(mujoco_support, "_engines_ok", set())
 
 
+@pytest.fixture
+def deaf_models(monkeypatch):
+    """Patch the checker's collision model so mj_collision reports nothing (every geom's bits off)."""
+    real = mujoco_checker.collision_model
+
+    def deaf(scene):
+        m = real(scene)
+        m.geom_contype[:] = 0
+        m.body_contype[:] = 0
+        return m
+
+    return lambda: monkeypatch.setattr(mujoco_checker, "collision_model", deaf)
+
+
 def test_the_installed_mujoco_passes(fresh):
     mujoco_support.verify(mujoco_checker.MujocoChecker, Scene)
     assert mujoco_support._verified == mujoco.__version__
     assert mujoco_support.TESTED[0] <= mujoco_support.version() < mujoco_support.TESTED[1]
 
 
-def test_a_collision_model_that_loses_contacts_is_refused(fresh, monkeypatch):
-    real = mujoco_checker.collision_model
-
-    def deaf(scene):  # every geom's bits off: mj_collision reports nothing
-        m = real(scene)
-        m.geom_contype[:] = 0
-        m.body_contype[:] = 0
-        return m
-
-    monkeypatch.setattr(mujoco_checker, "collision_model", deaf)
+def test_a_collision_model_that_loses_contacts_is_refused(fresh, deaf_models):
+    deaf_models()
     with pytest.raises(RuntimeError, match="reports wrong contacts.*refuses.*pip install 'mujoco>="):
         mujoco_support.verify(mujoco_checker.MujocoChecker, Scene)
     assert mujoco_support._verified is None
@@ -63,7 +69,7 @@ def test_a_release_outside_the_tested_range_warns(fresh, monkeypatch):
         mujoco_support.verify(mujoco_checker.MujocoChecker, Scene)
 
 
-def test_a_checker_verifies_the_engines_it_answers_with(fresh, monkeypatch):
+def test_a_checker_verifies_the_engines_it_answers_with(fresh, monkeypatch, deaf_models):
     """A checker runs the canary on its own engine and the Python loop behind its contacts, not on
     mujoco.batch it never uses (issue #19: that engine's import and model were loading time); a
     release that gets its engine wrong is still refused before it answers."""
@@ -86,13 +92,6 @@ def test_a_checker_verifies_the_engines_it_answers_with(fresh, monkeypatch):
     assert built.count("batch") == 2  # that checker, and the canary's on its engine
 
     monkeypatch.setattr(mujoco_support, "_engines_ok", set())
-    deaf = mujoco_checker.collision_model
-
-    def no_contacts(sc):
-        m = deaf(sc)
-        m.geom_contype[:] = 0
-        m.body_contype[:] = 0
-        return m
-    monkeypatch.setattr(mujoco_checker, "collision_model", no_contacts)
+    deaf_models()
     with pytest.raises(RuntimeError, match="reports wrong contacts"):
         mujoco_checker.MujocoChecker(scene, 0.05)

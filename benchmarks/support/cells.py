@@ -103,7 +103,8 @@ def ur5_cell(folder: str) -> str:
 ARMS = ("left/b_1", "right/b_1")
 
 
-def _arm_arm(checker, q) -> bool:
+def arm_arm(checker, q) -> bool:
+    """A contact between a geom of the left arm and one of the right, in the checker's model."""
     import mujoco
     m = checker.model
     d = mujoco.MjData(m)
@@ -114,36 +115,46 @@ def _arm_arm(checker, q) -> bool:
     return any({side(c.geom1), side(c.geom2)} == {"left", "right"} for c in d.contact[:d.ncon])
 
 
+def two_jacos_xml(custom: str = "", bodies: str = "", keyframes: str = "", checker: str | None = "mujoco") -> str:
+    """Two of dm_control's Jacos facing each other across a table, 0.7 m apart so their grippers
+    can meet; ``custom``, ``bodies`` and ``keyframes`` are added as given (the tests add a free
+    cube and keyframes, the bench its query). ``checker=None`` leaves the checker to the default."""
+    from pathmod.scenes.robots import robot_file
+    named = f'<text name="pathmod_checker" data="{checker}"/>' if checker else ""
+    return f"""<mujoco model="two_jacos">
+  <asset><model name="jaco" file="{robot_file('jaco')}"/></asset>
+  <custom>{named}{custom}</custom>
+  <worldbody>
+    <geom name="floor" type="plane" size="2 2 0.1"/>
+    <geom name="table" type="box" pos="0 0 0.1" size="0.12 0.25 0.1"/>
+    <frame pos="-0.35 0 0"><attach model="jaco" body="b_base" prefix="left/"/></frame>
+    <frame pos="0.35 0 0" euler="0 0 180"><attach model="jaco" body="b_base" prefix="right/"/></frame>
+    {bodies}
+  </worldbody>
+  {keyframes}
+</mujoco>
+"""
+
+
 def two_jacos(folder: str) -> str:
     """Write the two-arm rig into ``folder``; returns its scene reference (file and agents). The
     query: two valid poses of 4000 uniform samples (seed 0) and, between them on the operator's
     path (``pathmod_via``), the first sample where only the arms touch each other."""
     import dataclasses
     from pathmod.scenes import load_scene
-    from pathmod.scenes.robots import robot_file
     os.makedirs(folder, exist_ok=True)
     path = os.path.join(folder, "two_jacos.xml")
 
     def write(custom: str) -> None:
         with open(path, "w", encoding="utf-8") as f:
-            f.write(f"""<mujoco model="two_jacos">
-  <asset><model name="jaco" file="{robot_file('jaco')}"/></asset>
-  <custom><text name="pathmod_checker" data="mujoco"/>{custom}</custom>
-  <worldbody>
-    <geom name="floor" type="plane" size="2 2 0.1"/>
-    <geom name="table" type="box" pos="0 0 0.1" size="0.12 0.25 0.1"/>
-    <frame pos="-0.35 0 0"><attach model="jaco" body="b_base" prefix="left/"/></frame>
-    <frame pos="0.35 0 0" euler="0 0 180"><attach model="jaco" body="b_base" prefix="right/"/></frame>
-  </worldbody>
-</mujoco>
-""")
+            f.write(two_jacos_xml(custom))
     write("")
     ref = f"{path}?agent={','.join(ARMS)}"
     s = load_scene(ref)
     c, world_only = s.checker(), dataclasses.replace(s, self_collision=False).checker()
     Q = s.space.sample_uniform(np.random.default_rng(0), 4000)
     v, vw = c.valid_batch(Q), world_only.valid_batch(Q)
-    via = next(q for q in Q[vw & ~v] if _arm_arm(c, q))
+    via = next(q for q in Q[vw & ~v] if arm_arm(c, q))
     num = lambda name, q: f'<numeric name="{name}" data="{" ".join(f"{x:.9g}" for x in q)}"/>'  # noqa: E731
     write(num("pathmod_start", Q[v][0]) + num("pathmod_goal", Q[v][1]) + num("pathmod_via", via))
     return ref
