@@ -87,6 +87,8 @@ def cmd_teleop(args) -> int:
         if "samples" in stats:  # the device ran: say what it sent, however it ended
             print(f"{dev_id}: {stats['samples']} samples at {stats.get('rate_hz', 0.0):.1f} Hz (nominal "
                   f"{dev.rate_hz:g}), {stats.get('late_ticks', 0)} late ticks", flush=True)
+            if getattr(dev, "end_reason", None):  # the device gave up short of its goal
+                print(f"{dev_id}: ended early: {dev.end_reason}", flush=True)
             if "realtime" in stats:  # its own line: the summary above keeps its form
                 print(f"{dev_id}: loop paced as {stats['realtime']}", flush=True)
         if args.stats_json:  # for a program that runs operators as processes (pathmod bench streaming)

@@ -91,6 +91,8 @@ def episode_path(ep: dict, spacing: float | None) -> tuple[Path, dict]:
         "recovered": footer.get("recovered", 0),
         "interrupted": bool(ep["recoveries"]) or footer.get("status") == "interrupted",
         "recoveries": ep["recoveries"], "marks": marks,
+        # why the device ended the episode short of its goal (its stop event's reason), or None
+        "stop_reason": next((e["reason"] for e in ep["events"] if e.get("event") == "stop" and e.get("reason")), None),
         "resampled_spacing": spacing or None, "nodes": int(len(states)),
         "t_start_wall_ns": int(ep["t_wall"][0]) if len(seqs) else None,
         "duration_s": float((ep["t_mono"][-1] - ep["t_mono"][0]) / 1e9) if len(seqs) > 1 else 0.0,

@@ -18,7 +18,11 @@ class ReferenceOperator:
     the rendering spring and field accelerate the hand, contact slows the progress and fades the
     aiming error (``alpha``: 1 = the plan's error, 0 = aiming at the true opening)."""
 
-    def __init__(self, pl: dict, route: Route, space, dt: float, haptic_hz: float, contact_pace: float):
+    #: the motion's reference only: how an episode ends (giving up) is Operator's alone
+    end_reason = None
+
+    def __init__(self, pl: dict, route: Route, space, dt: float, haptic_hz: float, contact_pace: float,
+                 stall_s: float = 0.0, max_duration: float = 0.0):
         self.pl, self.route, self.space, self.dt = pl, route, space, dt
         self.wh, self.contact_pace = 2 * np.pi * haptic_hz, contact_pace
         w0, zeta = 2 * np.pi * route.stiffness_hz, route.damping

@@ -57,6 +57,39 @@ def test_scripted_leader_arm_operator_with_feedback_on_a_jointed_arm():
     assert not np.allclose(other[1000], raw0[1000])
 
 
+def test_a_scripted_operator_held_at_an_obstacle_gives_up_and_says_why():
+    """dm_control's Jaco on jaco_shelf: with feedback the hand is held at the shelf (the lead cap
+    stops the aim), 98% along its route, and never docked: the episode never ended. Now it ends
+    once no progress is made for ``stall_s``, its stop event saying the goal was not reached; a
+    ``max_duration`` shorter than that ends it at the cap, saying so."""
+    scene = load_scene("jaco_shelf")
+    dev = make_device("scripted", scene, seed=1, duration=3.0)
+    limit = 20_000  # 20 s of ticks: far past any honest end of a 3 s episode
+    events, n = [], 0
+    with dev:
+        from pathmod.feedback import Feedback
+        fb = Feedback(scene)
+        for n in range(1, limit + 1):
+            c = dev.read()
+            dev.feel(fb.step(c.q))
+            events += c.events
+            if c.done:
+                break
+    assert c.done and n < 11_000, n  # before the default cap, 3 x duration + 2 s
+    (stop,) = [e for e in events if e["event"] == "stop"]
+    assert "held at an obstacle" in stop["reason"] and "the goal was not reached" in stop["reason"], stop
+    assert dev.end_reason == stop["reason"]
+    assert scene.space.distance(c.q, scene.goal) > 1e-3  # it did not get there
+    capped = make_device("scripted", scene, seed=1, duration=3.0, max_duration=2.5)
+    raw, _ = drive(scene, capped, True, limit)
+    assert len(raw) == 2500 and capped.end_reason.startswith("out of time after 2.5 s"), (len(raw), capped.end_reason)
+    # one that gets there says nothing
+    arm = load_scene("arm_shelf")
+    done = make_device("scripted", arm, seed=3, duration=4.0)
+    drive(arm, done, True, limit)
+    assert done.end_reason is None
+
+
 def test_scripted_operator_with_feedback_stays_seeded():
     scene = load_scene("walls")
     a, pa = drive(scene, make_device("scripted", scene, seed=3, duration=1.5), True)

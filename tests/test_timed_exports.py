@@ -30,10 +30,9 @@ def episodes(tmp_path_factory):
     out = {}
     with recorder_net(store, repair_service=True, recovery_delay=0.01) as net:
         for name, dev in (("walls", "timed-walls"), ("arm_shelf", "timed.arm-1"), ("jaco_shelf", "timed-jaco")):
-            # Jaco without collision feedback: the live feedback step stalls on it (reported); the
-            # repair and the timed repair are what these tests read
-            teleop(net["dev"], make_device("scripted", load_scene(name), seed=1, duration=3.0), dev, linger=0.3,
-                   feedback=name != "jaco_shelf")
+            # all with collision feedback; the Jaco is held at the shelf and gives up (its episode
+            # never ended before: the operator stopped only at the goal)
+            teleop(net["dev"], make_device("scripted", load_scene(name), seed=1, duration=3.0), dev, linger=0.3)
 
             def done(dev=dev):
                 eps = [e for e in net["rec"].done.values() if e.get("device") == dev]
@@ -262,8 +261,12 @@ def test_foxglove_export_draws_a_jointed_arm_by_its_end_link(episodes, tmp_path)
     ep = load_episode(os.path.join(d, "episode.rec"))
     rep = load_path(os.path.join(d, "repaired.msgpack"), scene.space).states
     topic = "/pathmod/timed-jaco/path/{}".format
-    # (no proxy track: recorded without feedback)
-    assert set(paths) == {topic(k) for k in ("raw", "repaired")} and ep.get("proxy") is None
+    # recorded with feedback: the proxy's track beside the raw one
+    assert set(paths) == {topic(k) for k in ("raw", "proxy", "repaired")} and ep.get("proxy") is not None
+    with open(os.path.join(d, "summary.json")) as f:
+        summ = json.load(f)
+    # the operator gave up at the shelf, and the episode says so
+    assert "the goal was not reached" in summ["stop_reason"] and summ["samples"] < 11_000, summ.get("stop_reason")
     assert all(v == {"link": "jaco/b_6"} for v in meta.values())
     raw, repaired = paths[topic("raw")]["poses"], paths[topic("repaired")]["poses"]
     assert len(raw) == len(ep["states"]) == len(poses) and len(repaired) == len(rep)

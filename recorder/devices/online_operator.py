@@ -111,8 +111,16 @@ class Operator:
     aiming error (``alpha``: 1 = the plan's error, 0 = aiming at the true opening). Floats per
     tick (the module docstring)."""
 
-    def __init__(self, pl: dict, route: Route, space, dt: float, haptic_hz: float, contact_pace: float):
+    def __init__(self, pl: dict, route: Route, space, dt: float, haptic_hz: float, contact_pace: float,
+                 stall_s: float = 0.0, max_duration: float = 0.0):
         self.pl, self.route, self.space, self.dt = pl, route, space, dt
+        # giving up: no progress worth the name (under a twentieth of the plan's pace) for
+        # ``stall_s``, or ``max_duration`` over (0: never); ``end_reason`` says which
+        self.stall_ticks = int(round(stall_s / dt)) if stall_s > 0 else 0
+        self.stall_gain = 0.05 * pl["v_free"] * stall_s
+        self.max_ticks = int(round(max_duration / dt)) if max_duration > 0 else 0
+        self._held = (0, 0.0)  # (tick, progress) the last time progress was worth the name
+        self.end_reason: str | None = None
         self.wh, self.contact_pace = 2 * np.pi * haptic_hz, contact_pace
         w0, zeta = 2 * np.pi * route.stiffness_hz, route.damping
         self.w0, self.kp, self.kd = w0, w0 * w0 * dt, 2 * zeta * w0 * dt
@@ -187,6 +195,22 @@ class Operator:
             else:
                 self.wrist = [x - dt * x / 0.5 for x in self.wrist]
 
+    def _gives_up(self) -> bool:
+        """Whether the operator stops here, short of the goal (``end_reason`` then says why)."""
+        if self.s >= self.pl["total"]:
+            return False  # docking at the goal
+        k0, s0 = self._held
+        if self.s - s0 >= self.stall_gain:
+            self._held = (self.k, self.s)
+        done_pct = 100.0 * self.s / self.pl["total"] if self.pl["total"] > 0 else 100.0
+        if self.stall_ticks and self.k - self._held[0] >= self.stall_ticks:
+            self.end_reason = (f"held at an obstacle {done_pct:.0f}% along the route: no progress for "
+                               f"{self.stall_ticks * self.dt:g} s; the goal was not reached")
+        elif self.max_ticks and self.k >= self.max_ticks:
+            self.end_reason = (f"out of time after {self.max_ticks * self.dt:g} s, {done_pct:.0f}% along the "
+                               "route; the goal was not reached")
+        return self.end_reason is not None
+
     def tick(self):
         """The next state, the marks passed, and whether this is the last tick."""
         pl, dt, k = self.pl, self.dt, self.k
@@ -220,7 +244,7 @@ class Operator:
             push = self.guard * inward
             shake = [x - push * nj for x, nj in zip(shake, self.normal)]
         self.k += 1
-        done = self.docked >= pl["settle"]
+        done = self.docked >= pl["settle"] or self._gives_up()
         hand = [min(max(pj + x, lo), hi) for pj, x, lo, hi in zip(p, shake, self._low, self._high)]
         if not self.se3:
             return np.array(hand), marks, done

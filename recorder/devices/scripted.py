@@ -32,7 +32,10 @@ instead of sinking in; feeling contact, the operator slows down (``contact_pace`
 its aiming error toward the route's true opening, and lets that correction go once free; the
 wrist yields to the felt torque, and the stiff device holds the tremor back along the surface
 normal. An episode with feedback can therefore last longer than
-``duration``.
+``duration``. It does not last forever: held at an obstacle it cannot slide past (its progress
+under a twentieth of the plan's pace for ``stall_s``), or past ``max_duration``, the operator
+gives up and the episode ends there, its ``stop`` event saying why (``reason``: the goal was not
+reached); dm_control's Jaco on jaco_shelf, seed 1, is held at the shelf 98% along its route.
 """
 
 from __future__ import annotations
@@ -58,6 +61,11 @@ class ScriptedSettings(DeviceSettings):
     haptic_hz: float = option(15.0, "with feedback: the device's spring toward the proxy, as the hand's natural "
                                     "frequency in Hz (the arm tracks its aim at about 2 Hz)")
     contact_pace: float = option(0.3, "with feedback: the operator's pace while in contact (1 = the plan's)")
+    stall_s: float = option(1.5, "with feedback: the operator gives up (the episode ends, the goal not reached) when "
+                                 "its progress along the route stays under a twentieth of the plan's pace this many seconds "
+                                 "(held at an obstacle it cannot slide past; 0: never)")
+    max_duration: float = option(0.0, "with feedback: the episode ends after this many seconds, reached or not "
+                                      "(0: 3 x duration + 2)")
     reaction_ms: float = option(0.0, "with feedback: the operator's reaction delay in ms: the hand responds to "
                                      "what the device rendered that long ago, so it overshoots into an obstacle "
                                      "before the force pushes it back (the demo uses 40; from about 70 ms the delayed spring oscillates; 0: at once)")
@@ -68,6 +76,8 @@ class ScriptedSettings(DeviceSettings):
             raise DeviceError("duration must be positive")
         if not self.haptic_hz > 0 or not 0 < self.contact_pace <= 1:
             raise DeviceError("haptic_hz must be positive and contact_pace in (0, 1]")
+        if not (self.stall_s >= 0 and self.max_duration >= 0):
+            raise DeviceError("stall_s and max_duration must not be negative")
         if not 0 <= self.reaction_ms <= 2000:
             raise DeviceError("reaction_ms must be between 0 and 2000")
 
@@ -92,6 +102,12 @@ class ScriptedDevice(Device):
         self._marks: dict[int, str] = {}
         self._k = 0
 
+    @property
+    def end_reason(self) -> str | None:
+        """Why the episode ended short of the goal (the online operator gave up or ran out of
+        time), or None (it reached the goal, or has not ended)."""
+        return None if self._op is None else self._op.end_reason
+
     def info(self) -> dict:
         return {**super().info(), "seed": self.seed, "duration": self.duration}
 
@@ -106,8 +122,9 @@ class ScriptedDevice(Device):
         self._felt = collections.deque()
         # the online operator is made here, not on the first feedback: the plan takes ~20 ms,
         # twenty frames of a 1 kHz loop (the plan is only read, so one serves every episode)
+        cap = self.config.max_duration or 3 * self.duration + 2
         self._ready = Operator(self._plan, self.route, self.scene.space, self.dt, self.config.haptic_hz,
-                               self.config.contact_pace)
+                               self.config.contact_pace, self.config.stall_s, cap)
 
     def feel(self, feedback) -> None:
         """Feedback for the sample just read. From the first tick on, the motion becomes the
@@ -134,7 +151,8 @@ class ScriptedDevice(Device):
         if self._op is not None:
             q, marks, done = self._op.tick()
             self._k += 1
-            events = [{"event": "mark", "label": m} for m in marks] + ([{"event": "stop"}] if done else [])
+            stop = {"event": "stop", **({"reason": self._op.end_reason} if self._op.end_reason else {})}
+            events = [{"event": "mark", "label": m} for m in marks] + ([stop] if done else [])
             return Command(q, buttons=0 if done else 1, events=events, done=done)
         n = len(self._states)
         k = min(self._k, n - 1)

@@ -178,6 +178,8 @@ class EpisodeBook:
         rec = {"event": ev, "seq": seq, "source": source, "t_wall_ns": time.time_ns()}
         if "label" in extra:
             rec["label"] = str(extra["label"])[:200]
+        if ev == "stop" and extra.get("reason"):  # the device ended it short of its goal, and says why
+            rec["reason"] = str(extra["reason"])[:300]
         ep.writer.append_map(ef.EVENT, rec)
         if ev == "stop":
             self.stop(st, seq)
