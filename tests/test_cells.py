@@ -175,7 +175,8 @@ def test_the_ur5_cell_repair_skips_checks_it_has_proven(tmp_path, monkeypatch):
     checker's grid of a bridge's edges the bridge's own shortcut had just checked on it (a fifth
     of its strict check). Without them the repaired paths are the same, bit for bit (and
     tools/repair_hashes.py's on the built-in scenes), with fewer checks: here 23,534 -> 21,212
-    (seed 2)."""
+    (seed 2); 12,570 since the bridge leaves its strict grid to the check of what is kept
+    (``joint_defer_strict``)."""
     _models()
     monkeypatch.setenv("PATHMOD_CACHE", str(tmp_path / "cache"))
     sys.path.insert(0, ROOT)
@@ -187,16 +188,17 @@ def test_the_ur5_cell_repair_skips_checks_it_has_proven(tmp_path, monkeypatch):
     scene = load_scene(ur5_cell(str(tmp_path / "cell")))
     path = Path(cell_original(scene), scene.space)
 
-    def run():
+    def run(params=None):
         checker = scene.checker()
-        rep = repair(scene, path, make_settings(seed=2), checker)
+        rep = repair(scene, path, make_settings(seed=2, params=params), checker)
         assert rep.accepted and rep.result.verdict.strict_valid
         return rep.path.states, rep.checks_by_stage()
     states, stages = run()
     with monkeypatch.context() as m:  # what was checked before: the pieces, both grids everywhere
         m.setattr(Coarse, "piece", Coarse.valid)
         m.setattr(bridge, "_both_grids", lambda checker, chain, proven=None: bridge.path_motions_valid(checker, chain))
-        old_states, old = run()
+        # (and the bridge's strict grid at once, not left to the check of what is kept)
+        old_states, old = run({"bridge": {"joint_defer_strict": False}})
     assert np.array_equal(states, old_states)
     assert stages["shortcut"] < old["shortcut"] and stages["bridge: segments"] < old["bridge: segments"], (stages, old)
     assert sum(stages.values()) < 0.95 * sum(old.values()), (stages, old)

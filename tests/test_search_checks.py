@@ -215,3 +215,58 @@ def test_sparse_misses_what_the_checker_grid_catches_and_the_bridge_mends_it():
     assert strict_valid(rep.path, fresh) and evaluate(rep.path, fresh, sc.start, sc.goal).connects
     assert _independently_strict(sc, rep.path.states, fresh)
 
+
+
+def test_a_deferred_bridge_that_fails_the_strict_grid_is_bridged_after_post_processing(coarse_scene):
+    """With post-processing, a bridge valid on the checker's grid leaves its strict grid to the
+    check of what is kept (``defer_strict``): here the bridge is the thin-miss motion itself
+    (its two anchors see each other on the checker's grid), kept by a shortcut stage that changes
+    nothing, and it is bridged on both grids after it, so the repair is still strict-valid.
+    Without ``defer_strict`` the bridge re-bridges it at once, and no ``strict bridge`` runs.
+    (Old code: no such parameter.)"""
+    from pathmod.validity.motion import edge_states, fine_resolution
+    sc, checker = coarse_scene
+    a, b = _thin_miss(checker)
+    inner, _ = edge_states(sc.space, np.array([a, b]), np.arange(1), (fine_resolution(checker),))
+    c = inner[~checker.valid_batch(inner)][0]  # on the strict grid, in the wall: an invalid node
+    q = np.array([sc.start, a, c, b, sc.goal])
+    assert checker.valid_batch(q).tolist() == [True, True, False, True, True]
+    params = {"shortcut": {"greedy": False, "max_steps": 0}, "bridge": {"defer_strict": True}}
+    rep = repair(sc, Path(q, sc.space), make_settings(postprocess=("shortcut",), params=params), checker)
+    seg = [r for r in rep.result.attempts[0].segments if r.decision == "modify"]
+    assert len(seg) == 1 and seg[0].fixed and "re-bridged" not in seg[0].note
+    fix = [r for r in rep.result.postprocess if r["stage"] == "strict bridge"]
+    assert len(fix) == 1 and fix[0]["kept"] and fix[0]["bridged"] == 1
+    assert rep.accepted and rep.result.verdict.strict_valid
+    fresh = sc.checker(resolution=0.35)
+    assert strict_valid(rep.path, fresh) and evaluate(rep.path, fresh, sc.start, sc.goal).connects
+    assert _independently_strict(sc, rep.path.states, fresh)
+    again = repair(sc, Path(q, sc.space), make_settings(postprocess=("shortcut",), params=params),
+                   sc.checker(resolution=0.35))
+    assert np.array_equal(again.path.states, rep.path.states)  # deterministic
+    params["bridge"]["defer_strict"] = False  # checked at once: re-bridged inside the bridge
+    now = repair(sc, Path(q, sc.space), make_settings(postprocess=("shortcut",), params=params),
+                 sc.checker(resolution=0.35))
+    seg = [r for r in now.result.attempts[0].segments if r.decision == "modify"]
+    assert "re-bridged" in seg[0].note and not any(r["stage"] == "strict bridge" for r in now.result.postprocess)
+    assert now.accepted and now.result.verdict.strict_valid
+
+
+@pytest.mark.parametrize("name, seed", [("arm_shelf", 2), ("pusher_table", 1)])
+def test_a_joint_space_bridge_leaves_its_strict_grid_to_the_check_of_what_is_kept(name, seed):
+    """On a real arm the default bridge spends no check on its strict grid (``joint_defer_strict``:
+    arm_shelf seed 2 20,960 -> 17,805 checks in "bridge: segments", pusher_table seed 1 5,980 -> 2,634), the
+    post-processed path is the same, and it is strict-valid from scratch (a fresh checker and
+    tests/independent.py)."""
+    sc = load_scene(name)
+    rep = repair(sc, sc.original_path(), make_settings(seed=seed))
+    off = repair(sc, sc.original_path(), make_settings(seed=seed, params={"bridge": {"joint_defer_strict": False}}))
+    saved = off.checks_by_stage()["bridge: segments"] - rep.checks_by_stage()["bridge: segments"]
+    assert saved > 2000
+    assert rep.result.checks < off.result.checks - 2000
+    assert np.array_equal(rep.path.states, off.path.states)  # no kept bridge edge failed its strict grid
+    assert rep.accepted and rep.result.verdict.strict_valid
+    fresh = sc.checker()
+    m = evaluate(rep.path, fresh, sc.start, sc.goal)
+    assert m.connects and m.colliding_nodes == 0 and m.invalid_edges == 0 and strict_valid(rep.path, fresh)
+    assert _independently_strict(sc, rep.path.states, fresh)

@@ -52,7 +52,8 @@ from ..standard_parts import anchors, remember
 from .retraction import RetractionParams, Retractor
 from .rrt_connect import REACHED, TRAPPED, RRTConnect, Tree, dedupe, join
 from ..validity.motion import edges_valid, fine_resolution, path_motions_valid
-from ..search_checks import Coarse, Strict
+from ..search_checks import Coarse, Strict, edge_keys
+from ..metrics import known_edges_valid
 
 
 @dataclass(frozen=True)
@@ -110,6 +111,14 @@ class BridgeParams:
     # samples; with 8,000 it is bridged), and the time budget still ends the search
     escalate: int = param(2, 0, 10)
     simplify: bool = True  # shortcut the bridge itself before returning it
+    # where post-processing follows (``Context.lazy``), a bridge valid on the checker's grid
+    # leaves its strict grid to the check of what the post-processing keeps (``Context.deferred``,
+    # as the input's edges do; one that fails there is bridged strictly, ``modifier._strict_fix``):
+    # most of a bridge is shortcut away, and its strict check was 4x its checker's grid
+    # (ur5_cell: 2.8-6.0k of a bridge's 4.5-8.3k checks, on a detour the shortcuts pull in).
+    # Joints by default; the free body (SE(3)) checks at once (docs/strategies.md)
+    defer_strict: bool = False  # free body
+    joint_defer_strict: bool = True  # jointed robots
 
 
 class _Planner:
@@ -294,6 +303,23 @@ def _strict(ctx: Context, p: BridgeParams, deadline: float, qa, qb, nodes: list,
             return dedupe(out[:-1]), used, f"{int((~ok).sum())} edge(s) re-bridged on the strict grid"
     again, n = _Planner(ctx, p, deadline, Strict(checker), retractor).solve(qa, qb, hint, ctx.rng)
     return again, used + n, "searched again on both grids"
+
+
+def _deferred(ctx: Context, qa, qb, nodes: list, proven=None) -> bool:
+    """Whether the coarse search's bridge qa -> ``nodes`` -> qb is valid on the checker's grid
+    (its nodes, and the edges ``proven`` does not mark as checked there: a search's backed-off
+    extensions and the edges its shortcut kept were not walked on their own grid); if so its
+    edges go into ``ctx.deferred``, their strict grid left to the check of what is kept."""
+    checker = ctx.checker
+    chain = np.array([qa, *nodes, qb])
+    ok = checker.valid_batch(chain)
+    if not ok.all():
+        return False
+    known = None if proven is None or len(proven) != len(chain) - 1 else np.asarray(proven, bool)
+    if not known_edges_valid(checker, chain, ok, known).all():
+        return False
+    ctx.deferred.update(edge_keys(chain))
+    return True
 
 
 def _both_grids(checker, chain: np.ndarray, proven=None) -> np.ndarray:
@@ -496,6 +522,9 @@ class Bridge(Strategy):
             n, proven = 0, None
         if nodes is None:
             return None
+        defer = p.joint_defer_strict if ctx.space.kind != "se3" else p.defer_strict
+        if defer and ctx.lazy and ctx.deferred is not None and _deferred(ctx, lv.qa, lv.qb, nodes, proven):
+            return nodes, n, "", True
         try:
             got, n2, how = _strict(ctx, p, deadline, lv.qa, lv.qb, nodes, lv.hint, self._retractor(ctx.checker),
                                    proven)
