@@ -7,10 +7,10 @@ FROM ${BASE}
 
 ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 \
     PATH=/opt/venv/bin:$PATH
-# A C compiler: pathmod compiles its collision, distance and feedback loops on first use
-# (pathmod/validity/cloop.py); without one the MuJoCo checker falls back to mujoco.batch at
+# A C compiler: pathmod's install builds its collision, distance, feedback and retiming loops
+# (pathmod/validity/cbuild.py); without one the MuJoCo checker falls back to mujoco.batch at
 # about 40% of the speed and the teleop feedback to Python. python:3.11-slim has none, so it is
-# installed here (about 60 MB) and the loops are built below, once, at image build time.
+# installed here (about 60 MB) and the loops are built below, once, by `pip install .`.
 RUN command -v cc >/dev/null || (apt-get update && apt-get install -y --no-install-recommends gcc libc6-dev \
     && rm -rf /var/lib/apt/lists/*)
 WORKDIR /opt/pathmod
@@ -26,15 +26,18 @@ COPY pathmod ./pathmod
 COPY services ./services
 COPY recorder ./recorder
 COPY benchmarks ./benchmarks
+# (the build environment fetches setuptools and mujoco-core, the headers the loops compile against)
 RUN pip install --no-deps -c constraints.txt . && rm -rf build
 USER pathmod
 WORKDIR /home/pathmod
 # owned by pathmod, so the compose file's named volumes mounted here start writable by it
 RUN mkdir -p /home/pathmod/secure /home/pathmod/recordings
-# the C loops, compiled into pathmod's cache (~/.cache/pathmod) now rather than in every
-# container's first check; fails the build if the compiler cannot build them
-RUN python -c "from pathmod.validity import cloop, distance; from pathmod import feedback; \
-assert cloop.load() is not None, cloop.load.error; assert distance._load() is not None; assert feedback._load() is not None; print('C loops built')"
+# the C loops load as pip built them, with no compiler at first use (CC=false); fails the build
+# if the install did not build them
+RUN CC=false python -c "from pathmod.validity import cbuild, cloop, distance; from pathmod import feedback, topp; \
+assert all(cbuild.prebuilt(src, stem) for stem, src in cbuild.SOURCES.items()), 'the install built no C loops'; \
+assert cloop.load() is not None, cloop.load.error; distance._load(); feedback._load(); assert topp.available(), topp.error; \
+print('C loops built at install')"
 
 # SIGTERM (docker stop) shuts the services down cleanly: in-flight work finishes or is rejected
 STOPSIGNAL SIGTERM

@@ -122,9 +122,11 @@ say "episode $EP recorded and repaired; the recorder's episode list through the 
 $ENGINE exec "$REC" pathmod recorder list -c /home/pathmod/secure/viewer.json5 --cfg connect/timeout_ms:30000 2>&1 \
   | grep -E '"(episode|status|samples|lost|scene|repaired|repair_ready_ms)"' | sed 's/^ */  /' || true
 # the fast paths, not the fallbacks: the image's C loops load in the running container
-$ENGINE exec "$REC" python -c "from pathmod.validity import cloop; from pathmod import feedback; feedback._load(); \
-print('  C loops:', 'compiled, loaded' if cloop.load() else 'NOT loaded: ' + str(cloop.load.error))" 2>&1 | tee "$WORK/cloop.txt"
-grep -q "compiled, loaded" "$WORK/cloop.txt" || { echo "smoke: FAILED: the C loops do not load in the image"; exit 1; }
+# (the ones pip built at install, not compiled at first use)
+$ENGINE exec "$REC" python -c "from pathmod.validity import cbuild, cloop; from pathmod import feedback; feedback._load(); \
+pre = all(cbuild.prebuilt(src, stem) for stem, src in cbuild.SOURCES.items()); \
+print('  C loops:', ('built at install, loaded' if pre else 'NOT built at install') if cloop.load() else 'NOT loaded: ' + str(cloop.load.error))" 2>&1 | tee "$WORK/cloop.txt"
+grep -q "built at install, loaded" "$WORK/cloop.txt" || { echo "smoke: FAILED: the C loops are not the install's"; exit 1; }
 say "checking the repaired path inside the recorder's container (pathmod check walls ... --json):"
 $ENGINE exec "$REC" pathmod check walls "recordings/$EP/repaired.npy" --json >"$WORK/check.json" 2>"$WORK/check.err" \
   || { cat "$WORK/check.err"; echo "smoke: FAILED: pathmod check"; exit 1; }

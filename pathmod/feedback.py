@@ -43,7 +43,7 @@ interior states. Validity is decided by the checker's own collision model (``col
 agent-world pairs, no margins), so "valid" means what ``scene.checker()`` says (the MuJoCo
 checker; for mesh scenes whose default is FCL, MuJoCo's convex hulls make the proxy conservative).
 
-The frame runs in C (``_feedback.c``, built on first use like the checker's C loop): from Python,
+The frame runs in C (``_feedback.c``, built at install like the checker's C loop): from Python,
 the fixed cost of each of its few dozen small MuJoCo calls would exceed the per-frame budget on a
 loaded machine. Nothing is allocated per frame except the result's arrays. In free space a frame
 is one collision call at the device (none more when the device is within a strict step of the
@@ -183,7 +183,7 @@ _lib = None
 
 
 def _load():
-    """The compiled step (built on first use, cached like the checker's C loop)."""
+    """The compiled step (built at install, else on first use, like the checker's C loop)."""
     global _lib
     if _lib is None:
         from .validity.cloop import _build

@@ -258,6 +258,7 @@ def test_prebuild_compiles_both_loops_beside_the_load_once(tmp_path, monkeypatch
 
     from pathmod.validity import cbuild
     monkeypatch.setenv("PATHMOD_CACHE", str(tmp_path / "c"))
+    monkeypatch.setenv("PATHMOD_NO_PREBUILT", "1")  # the first-use build, as without an install-time one
     runs = []
     real_run = subprocess.run
     gate = threading.Event()

@@ -44,7 +44,8 @@ def test_smoke_builds_and_runs_the_compose_stack():
     r = subprocess.run([SMOKE], capture_output=True, text=True, timeout=1400, cwd=ROOT)
     assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-2000:]
     out = r.stdout
-    assert "C loops: compiled, loaded" in out  # the image has a compiler: the fast paths, not the fallbacks
+    # the image has a compiler: the fast paths, built by pip at install, not the fallbacks
+    assert "C loops: built at install, loaded" in out
     assert "operator exited with 0" in out and '"status": "complete"' in out and '"lost": 0' in out
     # the repaired path, re-checked in the container with pathmod's own checker
     assert "colliding_nodes 0, invalid_edges 0, components 1" in out

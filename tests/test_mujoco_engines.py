@@ -87,7 +87,8 @@ def test_c_loop_builds_into_a_fresh_cache(tmp_path):
     if shutil.which(os.environ.get("CC", "cc")) is None:
         pytest.skip("no C compiler")
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    env = dict(os.environ, PATHMOD_CACHE=str(tmp_path), PYTHONPATH=root)
+    # the first-use build, as on an install that did not build the loops
+    env = dict(os.environ, PATHMOD_CACHE=str(tmp_path), PYTHONPATH=root, PATHMOD_NO_PREBUILT="1")
     code = "from pathmod.validity import cloop; import sys; sys.exit(0 if cloop.load() else cloop.load.error)"
     r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr

@@ -1,7 +1,8 @@
 """An installed wheel works without the checkout: pathmod built into a wheel, installed into a
 fresh venv in a temporary folder (the dependencies from this environment, nothing fetched), run
-from there: every package imports from the venv, the four C paths build from the wheel's own
-sources and load, and a benchmark runs (tools/wheel_check.py; by hand it runs them all)."""
+from there: the wheel carries the four C libraries built at install time, every package imports
+from the venv, each C path loads its library from there with no compiler (nothing compiled at
+first use), and a benchmark runs (tools/wheel_check.py; by hand it runs them all)."""
 
 from __future__ import annotations
 
@@ -19,8 +20,22 @@ def test_an_installed_wheel_uses_the_c_paths_and_runs_a_benchmark():
                        capture_output=True, text=True, timeout=900)
     out = r.stdout + r.stderr
     assert r.returncode == 0, out
-    for line in ("every package imports from the venv", "the C path _collide.c builds and loads",
-                 "the C path _distance.c builds and loads", "the C path _feedback.c builds and loads",
-                 "the C path _topp.c builds and loads",
-                 "pathmod bench paper --quick"):
+    for line in ("the wheel carries the 4 C libraries", "every package imports from the venv",
+                 *(f"the C path {src} loads its library built at install"
+                   for src in ("_collide.c", "_distance.c", "_feedback.c", "_topp.c")),
+                 "nothing compiled at first use", "pathmod bench paper --quick"):
         assert f"ok   {line}" in out, out
+
+
+def test_the_install_time_build_uses_the_locked_mujoco():
+    """pip gives the build environment no constraints: pyproject.toml pins the MuJoCo the C loops
+    compile against at install, and it must be the locked one, or the installed libraries never
+    match the installed MuJoCo and every first use compiles again (tools/lock.sh copies it)."""
+    import re
+    import tomllib
+    with open(os.path.join(ROOT, "pyproject.toml"), "rb") as f:
+        requires = tomllib.load(f)["build-system"]["requires"]
+    (pin,) = [r for r in requires if r.startswith("mujoco-core")]
+    with open(os.path.join(ROOT, "constraints.txt")) as f:
+        locked = dict(re.findall(r"^([\w.-]+)==(\S+)", f.read(), re.M))
+    assert pin == f"mujoco-core=={locked['mujoco-core']}" and locked["mujoco"] == locked["mujoco-core"], (pin, locked.get("mujoco"))

@@ -7,9 +7,10 @@ environment's site-packages, without fetching anything), then, with the temporar
 working directory and an empty compile cache:
 
 - checks that every module it imports comes from the venv, not the checkout;
-- checks that the C paths are in use: the checker's loop (``_collide.c``), the distance loop
-  (``_distance.c``), the feedback step (``_feedback.c``) and the retiming passes (``_topp.c``)
-  compile from the wheel's sources;
+- checks that the wheel carries the four C libraries built at install time (the checker's loop
+  ``_collide.c``, the distance loop ``_distance.c``, the feedback step ``_feedback.c``, the
+  retiming passes ``_topp.c``) and that each C path loads its library from the venv with no
+  compiler (``CC=false``) and leaves the compile cache empty;
 - runs ``pathmod bench NAME --quick`` for each BENCH named (``all``: every registered one).
 
 Prints one line per check and exits 1 if any failed. tests/test_wheel.py runs it for one benchmark.
@@ -44,7 +45,10 @@ for name, fn in (("distance", distance_load), ("feedback", feedback_load)):
         out[name] = str(e)
 from pathmod import topp
 out["topp"] = None if topp.available() else (topp.error or "not loaded")
-out["cache"] = sorted(os.listdir(os.environ["PATHMOD_CACHE"]))
+from pathmod.validity import cbuild
+out["libs"] = {stem: cbuild.prebuilt(src, stem) for stem, src in cbuild.SOURCES.items()}
+cache = os.environ["PATHMOD_CACHE"]
+out["cache"] = sorted(os.listdir(cache)) if os.path.isdir(cache) else []
 print(json.dumps(out))
 """
 
@@ -78,6 +82,9 @@ def main(argv=None) -> int:
             return 1
         (whl,) = [os.path.join(dist, f) for f in os.listdir(dist) if f.endswith(".whl")]
         report(True, "build the wheel", os.path.basename(whl))
+        import zipfile
+        libs = sorted(n for n in zipfile.ZipFile(whl).namelist() if n.endswith(".so"))
+        report(len(libs) == 4, "the wheel carries the 4 C libraries", ", ".join(libs) or "none")
         venv = os.path.join(tmp, "venv")
         r = run([sys.executable, "-m", "venv", venv])
         if r.returncode != 0:
@@ -99,7 +106,10 @@ def main(argv=None) -> int:
             return 1
         # the venv alone: no PYTHONPATH, the checkout nowhere on the path, an empty compile cache
         env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PATHMOD_NO_CLOOP", "VIRTUAL_ENV")}
-        env.update(PATHMOD_CACHE=os.path.join(tmp, "cache"), PATH=os.path.join(venv, "bin") + os.pathsep + env.get("PATH", ""))
+        # CC=false: a C path that would compile at first use fails instead
+        env.update(PATHMOD_CACHE=os.path.join(tmp, "cache"), PATH=os.path.join(venv, "bin") + os.pathsep + env.get("PATH", ""),
+                   CC="false")
+        env.pop("PATHMOD_NO_PREBUILT", None)
         r = run([py, "-c", _PROBE], cwd=tmp, env=env)
         if r.returncode != 0:
             report(False, "import from the venv", r.stderr.strip()[-600:])
@@ -110,7 +120,11 @@ def main(argv=None) -> int:
         report(not outside, "every package imports from the venv", ", ".join(f"{m} from {f}" for m, f in outside.items()))
         for name, src in (("collide", "_collide.c"), ("distance", "_distance.c"), ("feedback", "_feedback.c"),
                           ("topp", "_topp.c")):
-            report(probe[name] is None, f"the C path {src} builds and loads", probe[name] or "")
+            lib = probe["libs"][f"pathmod_{name}"]
+            ok = probe[name] is None and lib is not None and lib.startswith(venv)
+            report(ok, f"the C path {src} loads its library built at install", probe[name] or str(lib))
+        compiled = [f for f in probe["cache"] if f.endswith(".so")]
+        report(not compiled, "nothing compiled at first use", ", ".join(compiled))
         names = args.benchmarks
         if names == ["all"]:
             r = run([py, "-c", "from importlib.metadata import entry_points; "

@@ -1,12 +1,18 @@
-"""Compiling pathmod's C loops (``_collide.c``, ``_distance.c``, ``pathmod/_feedback.c``) into the
-cache, and starting that early in the background (``prebuild``).
+"""Compiling pathmod's C loops (``_collide.c``, ``_distance.c``, ``pathmod/_feedback.c``,
+``pathmod/_topp.c``): at install time beside their sources (``BuildC``, setuptools' ``build_ext``
+for pyproject.toml), else at first use into the cache, started early in the background
+(``prebuild``).
 
 Each library is compiled with the system C compiler (``cc``, or ``$CC``) against the headers and
-``libmujoco`` inside the installed ``mujoco`` wheel, into ``pathmod.cache.cache_dir()``, keyed by
-its source, the shared header, that library file (path, size, modification time: a new MuJoCo
-release is a new file), the platform and the flags. Nothing here imports MuJoCo or numpy, so a
-command can start the compiler before its own imports (issue #19: a first run's compile is 0.4 s
-of CPU, 0.8-1 s of wall on 2 cores, the largest part of a cold load).
+``libmujoco`` inside the ``mujoco`` wheel. Installed ones (``prebuilt``) are named by their source,
+the shared header, that library's file name and size (a MuJoCo release: its structs' layout), the
+platform and the flags; one whose name does not match what is installed now (an edited source in
+an editable install, another MuJoCo) is not used. Otherwise the library is compiled into
+``pathmod.cache.cache_dir()``, keyed by the same plus the MuJoCo library's path and modification
+time. Nothing here imports MuJoCo or numpy, so a command can start the compiler before its own
+imports (issue #19: a first run's compile is 0.4 s of CPU, 0.8-1 s of wall on 2 cores, the largest
+part of a cold load; an install that built them skips it). ``PATHMOD_NO_PREBUILT=1`` ignores the
+installed libraries (to test the fallback).
 """
 
 from __future__ import annotations
@@ -19,12 +25,19 @@ import sys
 import tempfile
 import threading
 
-from ..cache import cache_dir
+# no package-relative import at module level: setuptools loads this file alone, by its path, for
+# BuildC (pyproject.toml's cmdclass), in a build environment without pathmod's dependencies
 
 _HERE = os.path.dirname(os.path.abspath(__file__))
 COLLIDE_SRC = os.path.join(_HERE, "_collide.c")
 DISTANCE_SRC = os.path.join(_HERE, "_distance.c")
 LAYOUT_H = os.path.join(_HERE, "_layout.h")
+FEEDBACK_SRC = os.path.join(os.path.dirname(_HERE), "_feedback.c")
+TOPP_SRC = os.path.join(os.path.dirname(_HERE), "_topp.c")
+#: library stem -> its source: every C library pathmod loads (pyproject.toml's ext-modules list
+#: the same: pathmod.validity.<stem> for the first two, pathmod.<stem> for the others)
+SOURCES = {"pathmod_collide": COLLIDE_SRC, "pathmod_distance": DISTANCE_SRC,
+           "pathmod_feedback": FEEDBACK_SRC, "pathmod_topp": TOPP_SRC}
 #: -ffp-contract=off: no fused multiply-adds, so C arithmetic rounds as numpy's does
 FLAGS = ("-O2", "-ffp-contract=off", "-shared", "-fPIC")
 
@@ -40,24 +53,71 @@ def _mujoco_dir() -> str:
     return os.path.abspath(list(spec.submodule_search_locations)[0])
 
 
-def plan(src_path: str, stem: str) -> tuple[str, list[str], list[str]]:
-    """(the cached library's path, the compiler's arguments before ``-o OUT`` and after it)."""
-    mjdir = _mujoco_dir()
-    inc = os.path.join(mjdir, "include")
+def _mujoco_lib(mjdir: str) -> str:
+    """The MuJoCo library inside the wheel at ``mjdir`` (OSError without it or its headers)."""
     libs = sorted(glob.glob(os.path.join(mjdir, "libmujoco.so*")) + glob.glob(os.path.join(mjdir, "libmujoco*.dylib")))
-    if not os.path.isfile(os.path.join(inc, "mujoco", "mujoco.h")) or not libs:
+    if not os.path.isfile(os.path.join(mjdir, "include", "mujoco", "mujoco.h")) or not libs:
         raise OSError(f"the mujoco package at {mjdir} ships no headers or library")
+    return libs[-1]
+
+
+def _key(src_path: str, mjlib: str) -> "hashlib._Hash":
+    """What a library depends on wherever it was built: its source, the shared header, MuJoCo's
+    release (its library's file name and size), the platform and the flags."""
     h = hashlib.sha256()
     for f in (src_path, LAYOUT_H):  # the header is included by every source: part of the key
         with open(f, "rb") as fh:
             h.update(fh.read())
-    st = os.stat(libs[-1])
-    h.update(f"{libs[-1]} {st.st_size} {st.st_mtime_ns} {sys.platform} {' '.join(FLAGS)}".encode())
-    target = os.path.join(cache_dir(), f"{stem}_{h.hexdigest()[:16]}.so")
+    h.update(f"{os.path.basename(mjlib)} {os.path.getsize(mjlib)} {sys.platform} {' '.join(FLAGS)}".encode())
+    return h
+
+
+def prebuilt_name(src_path: str, stem: str, mjdir: str) -> str:
+    """The file name an install-time build of ``src_path`` gets (beside the source)."""
+    return f"{stem}_{_key(src_path, _mujoco_lib(mjdir)).hexdigest()[:16]}.so"
+
+
+def prebuilt(src_path: str, stem: str) -> str | None:
+    """The library built at install time for this source and this MuJoCo, if there is one."""
+    if os.environ.get("PATHMOD_NO_PREBUILT"):
+        return None
+    try:
+        path = os.path.join(os.path.dirname(src_path), prebuilt_name(src_path, stem, _mujoco_dir()))
+    except OSError:
+        return None
+    return path if os.path.isfile(path) else None
+
+
+def command(src_path: str, mjdir: str, out: str, rpath: bool = True) -> list[str]:
+    """The compiler's command line that builds ``src_path`` into ``out``. Linked against the very
+    library the Python bindings load, so both share one copy of MuJoCo: by its path (``rpath``),
+    or, for a library built at install time in a build environment that is then deleted, by its
+    name alone (``load_prebuilt`` loads MuJoCo's library first)."""
+    mjlib = _mujoco_lib(mjdir)
     cc = os.environ.get("CC", "cc")
-    # link the very library the Python bindings load, so both share one copy of MuJoCo
-    return (target, [cc, *FLAGS, f"-I{inc}", f"-I{_HERE}"],
-            [src_path, libs[-1], f"-Wl,-rpath,{mjdir}", "-lpthread", "-lm"])
+    return [cc, *FLAGS, f"-I{os.path.join(mjdir, 'include')}", f"-I{_HERE}", "-o", out, src_path, mjlib,
+            *([f"-Wl,-rpath,{mjdir}"] if rpath else []), "-lpthread", "-lm"]
+
+
+def plan(src_path: str, stem: str) -> tuple[str, list[str], list[str]]:
+    """(the cached library's path, the compiler's arguments before ``-o OUT`` and after it)."""
+    from ..cache import cache_dir
+    mjdir = _mujoco_dir()
+    mjlib = _mujoco_lib(mjdir)
+    h = _key(src_path, mjlib)
+    st = os.stat(mjlib)  # the cache is per machine: a replaced file of the same name is rebuilt
+    h.update(f"{mjlib} {st.st_mtime_ns}".encode())
+    target = os.path.join(cache_dir(), f"{stem}_{h.hexdigest()[:16]}.so")
+    cmd = command(src_path, mjdir, "OUT")
+    i = cmd.index("-o")
+    return target, cmd[:i], cmd[i + 2:]
+
+
+def _load_mujoco_lib() -> None:
+    """Load the installed MuJoCo library (once; a no-op after ``import mujoco``), so that a library
+    built at install time, which names it without a path, links against this one."""
+    import ctypes
+    ctypes.CDLL(_mujoco_lib(_mujoco_dir()))
 
 
 #: library path -> the thread compiling it in the background (``prebuild``)
@@ -66,7 +126,12 @@ _building: dict[str, threading.Thread] = {}
 
 def build(src_path: str = COLLIDE_SRC, stem: str = "pathmod_collide") -> str:
     """Compile ``src_path`` into a cached shared library, or wait for ``prebuild``'s compile of it;
-    its path. OSError when the compiler fails or there are no headers."""
+    its path. The library built at install time when there is one. OSError when the compiler
+    fails or there are no headers."""
+    done = prebuilt(src_path, stem)
+    if done is not None:
+        _load_mujoco_lib()
+        return done
     target, pre, post = plan(src_path, stem)
     pending = _building.get(target)
     if pending is not None and pending is not threading.current_thread():
@@ -97,6 +162,8 @@ def prebuild() -> None:
         return
     todo = []
     for src, stem in ((COLLIDE_SRC, "pathmod_collide"), (DISTANCE_SRC, "pathmod_distance")):
+        if prebuilt(src, stem) is not None:
+            continue  # built at install time
         try:
             target = plan(src, stem)[0]
         except OSError:
@@ -120,3 +187,43 @@ def prebuild() -> None:
     for target, _, _ in todo:
         _building[target] = t
     t.start()
+
+
+def __getattr__(name: str):
+    # BuildC on demand: setuptools is imported only by the build that asks for it
+    if name == "BuildC":
+        return _build_c_class()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def _build_c_class():
+    """setuptools' ``build_ext`` that builds the C libraries (pyproject.toml's ext-modules) with
+    the command the first-use build runs (same compiler, flags and headers, so the same
+    arithmetic), named as ``prebuilt`` looks for them. A library that cannot be built (no
+    compiler, no MuJoCo in the build environment) is skipped with a warning: it is then compiled at
+    first use, as before."""
+    from setuptools.command.build_ext import build_ext
+    from setuptools.errors import CompileError
+
+    class BuildC(build_ext):
+        def get_ext_filename(self, fullname: str) -> str:
+            *pkg, stem = fullname.split(".")
+            try:
+                name = prebuilt_name(SOURCES[stem], stem, _mujoco_dir())
+            except OSError:
+                name = f"{stem}.so"  # cannot be built: build_extension says why
+            return os.path.join(*pkg, name)
+
+        def build_extension(self, ext) -> None:
+            stem = ext.name.rsplit(".", 1)[-1]
+            out = self.get_ext_fullpath(ext.name)
+            os.makedirs(os.path.dirname(out), exist_ok=True)
+            try:
+                cmd = command(SOURCES[stem], _mujoco_dir(), out, rpath=False)
+                r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+            except (OSError, subprocess.SubprocessError) as e:
+                raise CompileError(f"{stem}: {e}") from None
+            if r.returncode != 0:
+                raise CompileError(f"{stem}: {cmd[0]} failed: {r.stderr.strip()[:500]}")
+
+    return BuildC

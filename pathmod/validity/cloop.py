@@ -1,4 +1,4 @@
-"""The C loops behind MujocoChecker's batch path: ``_collide.c``, built on first use.
+"""The C loops behind MujocoChecker's batch path: ``_collide.c``, built at install (else on first use).
 
 (About 490 lines: the build, the ctypes mirror of the C structs and one method per C entry point;
 the pair plan is pairs.py, the layout check clayout.py.)
@@ -16,7 +16,8 @@ one of two ways with the same answers:
   sleeping, contact overrides, ...).
 
 The library is compiled with the system C compiler (``cc``, or ``$CC``) against the headers and
-``libmujoco`` that ship inside the installed ``mujoco`` wheel, into a cache directory
+``libmujoco`` of the ``mujoco`` wheel: by pip at install, beside this file, or, where the install
+did not build it for this source and this MuJoCo, at first use into a cache directory
 (``pathmod.cache.cache_dir()``: ``$PATHMOD_CACHE``, else ``$XDG_CACHE_HOME/pathmod``), keyed by the
 source and that MuJoCo library (``cbuild.py``, which can start it early in the background).
 ``load()`` returns None, with the reason in ``load.error``, when that is not possible (no

@@ -19,7 +19,7 @@ MuJoCo itself generates only agent-world contacts and the agent's tested self pa
 Batches of configurations go through one of three engines, all giving identical answers (the
 same two MuJoCo calls on the same model; tests compare them):
 
-- ``"c"``: a small C loop (``cloop.py``, built on first use) calling ``mj_kinematics`` +
+- ``"c"``: a small C loop (``cloop.py``, built at install, else on first use) calling ``mj_kinematics`` +
   ``mj_collision`` on ``nthread`` threads: the fastest (docs/validity.md);
 - ``"batch"``: ``mujoco.batch`` (mujoco >= 4), ``forward(stage=mjSTAGE_POS)`` on all cores;
 - ``"loop"``: the per-configuration Python loop.
