@@ -500,11 +500,15 @@ def _unavailable(name, e) -> int:
 
 
 # --- parser ------------------------------------------------------------------------------
-def build_parser(benchmarks: bool = True, plugins: bool = True) -> argparse.ArgumentParser:
+def build_parser(benchmarks: bool = True, plugins: bool = True, command: str | None = None) -> argparse.ArgumentParser:
     """The whole parser; ``benchmarks`` False leaves ``pathmod bench``'s subcommands out (their
-    modules are not imported), ``plugins`` False the networked packages' commands."""
+    modules are not imported), ``plugins`` False the networked packages' commands. ``command``:
+    the one command this parser is built for (``""``: none, as for ``pathmod --help``); a plugin
+    may leave the options of its other commands out, where they cost imports
+    (``sub.pathmod_command``). None: every command complete."""
     ap = argparse.ArgumentParser(prog="pathmod", description="Capture and repair motion paths.")
     sub = ap.add_subparsers(dest="command", required=True)
+    sub.pathmod_command = command  # read through builds()
 
     p = sub.add_parser("check", help="print a path's metrics in a scene")
     add_scene_args(p)
@@ -559,6 +563,12 @@ def build_parser(benchmarks: bool = True, plugins: bool = True) -> argparse.Argu
     return ap
 
 
+def builds(sub, name: str) -> bool:
+    """Whether the parser ``sub`` belongs to is built with command ``name``'s options (for a
+    plugin's ``register``: see ``build_parser``'s ``command``)."""
+    return getattr(sub, "pathmod_command", None) in (None, name)
+
+
 def _load_plugins(sub, serve) -> None:
     from importlib.metadata import entry_points
     for ep in entry_points(group="pathmod.commands"):
@@ -583,7 +593,10 @@ def main(argv=None) -> int:
         from .validity.cbuild import prebuild
         prebuild()
     # a library command does not load the plugins (their imports were 30-60 ms of `pathmod repair`)
-    ap = build_parser(benchmarks=argv[:1] == ["bench"], plugins=argv[:1] not in [[c] for c in LIBRARY_COMMANDS])
+    # a plugin command's parser complete, the others as their names and help lines
+    command = argv[0] if argv and not argv[0].startswith("-") else ""
+    ap = build_parser(benchmarks=argv[:1] == ["bench"], plugins=argv[:1] not in [[c] for c in LIBRARY_COMMANDS],
+                      command=command)
     args = ap.parse_args(argv)
     args.started = started
     try:

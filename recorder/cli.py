@@ -244,11 +244,24 @@ def cmd_demo(args) -> int:
 
 
 def register(sub, serve_sub) -> None:
-    """Add this package's commands to the ``pathmod`` CLI; zenoh is imported only when one runs."""
+    """Add this package's commands to the ``pathmod`` CLI; zenoh is imported only when one runs.
+    ``teleop``'s options come from the registered devices (their modules import numpy): they
+    are added only when the parser is built for ``teleop`` or for every command
+    (``pathmod.cli.builds``), and ``serve recorder`` only for ``serve``."""
+    from pathmod.cli import builds
+    p = sub.add_parser("teleop", help="drive the agent with a device and publish its samples over zenoh")
+    if builds(sub, "teleop"):
+        _teleop_args(p)
+    p.set_defaults(fn=cmd_teleop)
+    if builds(sub, "serve"):
+        _add_serve_recorder(serve_sub)
+    _register_rest(sub)
+
+
+def _teleop_args(p) -> None:
     from .devices.base import DEVICES
     import recorder.devices  # noqa: F401  (registers the built-in devices; imports no zenoh)
     from .devices.flags import add_device_options
-    p = sub.add_parser("teleop", help="drive the agent with a device and publish its samples over zenoh")
     p.add_argument("--device", required=True, choices=sorted(DEVICES), help="input device")
     p.add_argument("--scene", required=True, help="scene the agent moves in (a name, a file, or a scene reference "
                    "NAME?agent=A,B&joints=...: docs/protocol.md)")
@@ -288,8 +301,9 @@ def register(sub, serve_sub) -> None:
     p.add_argument("--stats-json", metavar="FILE", help="when the session ends, write its numbers there as JSON "
                    "(samples, published, ticks, seconds, rate_hz, late_ticks: ticks started over one period late, realtime)")
     _zargs(p)
-    p.set_defaults(fn=cmd_teleop)
 
+
+def _add_serve_recorder(serve_sub) -> None:
     d = _recorder_defaults()
     p = serve_sub.add_parser("recorder", help="record every device's episodes, publish them for repair")
     p.add_argument("--store", default=DEFAULT_STORE, help=f"directory for episodes (default: ./{DEFAULT_STORE})")
@@ -325,6 +339,8 @@ def register(sub, serve_sub) -> None:
     _zargs(p, d["prefix"])
     p.set_defaults(fn=cmd_serve_recorder)
 
+
+def _register_rest(sub) -> None:
     p = sub.add_parser("recorder", help="control a running recorder")
     p.add_argument("op", choices=("status", *CONTROL_OPS))
     p.add_argument("--device")

@@ -319,8 +319,11 @@ def _add_router(sub) -> None:
 
 
 def register(sub, serve_sub) -> None:
-    """Add this package's commands to the ``pathmod`` CLI; zenoh is imported only when one runs."""
-    _add_serve_repair(serve_sub)
+    """Add this package's commands to the ``pathmod`` CLI; zenoh is imported only when one runs
+    (and ``serve repair``'s settings only when the parser is built for ``serve``)."""
+    from pathmod.cli import builds
+    if builds(sub, "serve"):
+        _add_serve_repair(serve_sub)
     _add_remote(sub)
     _add_router(sub)
     from .secure import register as register_secure  # cryptography is imported only when it runs

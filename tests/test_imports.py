@@ -61,6 +61,24 @@ def test_importing_the_command_line_imports_no_numpy_nor_mujoco():
     assert not mods & {"numpy", "mujoco", "fcl", "pathmod.scene", "pathmod.repair"}, mods
 
 
+def test_pathmod_help_lists_every_command_without_numpy():
+    """`pathmod --help` (and a plugin command's help) imports only what its parser needs: the
+    device options of `teleop` (numpy, through the devices' modules) only for `teleop`, `serve`'s
+    settings only for `serve` (issue #19)."""
+    code = ("import contextlib, io, sys\nfrom pathmod.cli import main\nout = io.StringIO()\n"
+            "with contextlib.redirect_stdout(out), contextlib.suppress(SystemExit):\n    main([{}])\n"
+            "assert {!r} in out.getvalue(), out.getvalue()")
+    mods = _modules_after(code.format("'--help'", "teleop "))
+    assert not mods & {"numpy", "mujoco", "recorder.devices", "services.settings"}, mods & {"numpy", "mujoco", "recorder.devices", "services.settings"}
+    mods = _modules_after(code.format("'recorder', '--help'", "--episode"))
+    assert not mods & {"numpy", "mujoco", "recorder.devices"}, mods & {"numpy", "recorder.devices"}
+    # the command asked for gets its whole parser
+    mods = _modules_after(code.format("'teleop', '--help'", "scripted device options"))
+    assert "recorder.devices" in mods
+    mods = _modules_after(code.format("'serve', 'repair', '--help'", "--workers"))
+    assert "services.settings" in mods
+
+
 def test_a_library_command_loads_no_networked_plugin(tmp_path):
     """`pathmod check` and `repair` do not import services, recorder, zenoh or msgspec: their commands
     are not registered when a library command runs (they were 30-60 ms of each repair's start)."""
