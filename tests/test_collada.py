@@ -98,6 +98,40 @@ def test_polylist_polygons_instances_and_transforms(tmp_path):
     assert np.allclose(tri[4], [[0, 20, 5], [0, 24, 5], [-1, 24, 5]], atol=1e-6)
 
 
+_EDGES = """ <geometry id="edge{i}"><mesh>
+  <source id="e{i}p"><float_array id="e{i}a" count="6">0 0 0 {i} 1 0</float_array>
+   <technique_common><accessor source="#e{i}a" count="2" stride="3"/></technique_common></source>
+  <vertices id="e{i}v"><input semantic="POSITION" source="#e{i}p"/></vertices>
+  <lines count="1"><input semantic="VERTEX" source="#e{i}v" offset="0"/><p>0 1</p></lines>
+ </mesh></geometry>
+"""
+
+
+def test_edge_only_geometries_are_left_out_before_parsing(tmp_path):
+    """SketchUp's edges (geometries of <lines> only, and their instances) are cut from the text
+    before the XML parse (2.6 of alpha-1.5's 3.2 MB): the same triangles as parsing them, and a
+    geometry with faces, lines beside them, a comment or CDATA keeps everything (issue #19)."""
+    edges = "".join(_EDGES.format(i=i) for i in (1, 2))
+    doc = (_DOC.replace("</library_geometries>", edges + "</library_geometries>")
+           .replace('<instance_geometry url="#quad"/>\n', '<instance_geometry url="#edge1">'
+                    '<bind_material><technique_common/></bind_material></instance_geometry>'
+                    '<instance_geometry url="#quad"/><instance_geometry url="#edge2"/>\n'))
+    f = tmp_path / "edges.dae"
+    f.write_text(doc)
+    kept, dropped = collada._drop_edge_geometries(doc.encode())
+    assert dropped == {"edge1", "edge2"}  # "quad" has lines too, beside its faces: kept
+    assert b"edge" not in kept and b'id="quad"' in kept
+    v, t = read_collada(str(f))
+    assert len(t) == 2 * 4
+    _same_as_trimesh(str(f))
+    plain = tmp_path / "shapes.dae"
+    plain.write_text(_DOC)
+    np.testing.assert_array_equal(read_collada(str(plain))[1], t)
+    for hidden in ("<!-- </geometry> -->", "<![CDATA[ x ]]>"):
+        whole = doc.replace("<library_nodes>", hidden + "<library_nodes>").encode()
+        assert collada._drop_edge_geometries(whole) == (whole, set())
+
+
 def _without_lxml(monkeypatch):
     import builtins
     real = builtins.__import__

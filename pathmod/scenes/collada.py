@@ -67,13 +67,85 @@ def _strip_ns(root) -> None:
 _ROOT_XMLNS = re.compile(rb"(<COLLADA\b[^>]*?)\sxmlns\s*=\s*(\"[^\"]*\"|'[^']*')")
 
 
-def _parse(path: str):
+#: the primitives that hold triangles (a <mesh> with none of them is only edges: lines,
+#: linestrips), and comments and CDATA (where markup-like text could hide)
+_FACE_OR_HIDDEN = re.compile(rb"<(?:tri(?:angles|strips|fans)|pol(?:ylist|ygons))[\s/>]|<!--|<!\[CDATA\[")
+_ID = re.compile(rb"""\sid\s*=\s*(?:"([^"]*)"|'([^']*)')""")
+_URL = re.compile(rb"""\surl\s*=\s*(?:"#([^"]*)"|'#([^']*)')""")
+
+
+def _tag_at(data: bytes, i: int, tag: bytes) -> bool:
+    """``data[i:]`` opens element ``tag`` (not one whose name only starts with it)."""
+    j = i + len(tag)
+    return data.startswith(tag, i) and j < len(data) and data[j] in b" \t\r\n/>"
+
+
+def _drop_edge_geometries(data: bytes) -> tuple[bytes, set[str]]:
+    """The document without its edge-only geometries and their instances, and those geometries'
+    ids. Why: SketchUp exports write every edge as a <geometry> of <lines>, which carry no
+    triangles (``read_collada`` skips them): on alpha-1.5 they are 1 777 of 1 778 geometries and,
+    with their 1 777 <instance_geometry> elements, 2.6 of the file's 3.2 MB, which the XML parser
+    would otherwise build into elements. Only a <geometry> whose <mesh> names no face primitive
+    is dropped, found by byte search; a document with comments or CDATA (where such text could
+    hide) is returned whole."""
+    import bisect
+    faces = []  # where each face primitive starts (one pass over the document)
+    for m in _FACE_OR_HIDDEN.finditer(data):
+        if data[m.start() + 1] == ord("!"):
+            return data, set()
+        faces.append(m.start())
+    out, dropped, pos = [], set(), 0
+    i = data.find(b"<geometry")
+    while i >= 0:
+        if not _tag_at(data, i, b"<geometry"):
+            i = data.find(b"<geometry", i + 1)
+            continue
+        end = data.find(b"</geometry>", i)
+        if end < 0:
+            return data, set()  # malformed: the parser says so
+        end += len(b"</geometry>")
+        m = _ID.search(data, i, data.find(b">", i) + 1)  # bounded searches: no copy of the block
+        k = bisect.bisect_left(faces, i)
+        if m and (k == len(faces) or faces[k] >= end) and data.find(b"<mesh", i, end) >= 0:
+            out.append(data[pos:i])
+            dropped.add((m.group(1) or m.group(2) or b"").decode())
+            pos = end
+        i = data.find(b"<geometry", end)
+    if not dropped:
+        return data, dropped
+    out.append(data[pos:])
+    data, out, pos = b"".join(out), [], 0
+    # their instances: each emits nothing (a geometry without triangles)
+    i = data.find(b"<instance_geometry")
+    while i >= 0:
+        close = data.find(b">", i)
+        if close < 0:
+            return data, dropped
+        m = _URL.search(data, i, close + 1)
+        if data[close - 1:close] == b"/":
+            end = close + 1
+        else:
+            end = data.find(b"</instance_geometry>", close)
+            end = -1 if end < 0 else end + len(b"</instance_geometry>")
+        if end > 0 and m and (m.group(1) or m.group(2) or b"").decode() in dropped:
+            out.append(data[pos:i])
+            pos = end
+        i = data.find(b"<instance_geometry", max(end, close))
+    out.append(data[pos:])
+    return b"".join(out), dropped
+
+
+def _parse(path: str, drop_edges: bool = False):
     """The document's root element, namespaces stripped. lxml when installed (the ``mesh`` extra:
     pycollada's dependency), about 4x faster than ElementTree on alpha-1.5's 3.2 MB (43 against
     200 ms CPU here); comments, processing instructions and entities are not kept; ElementTree
-    otherwise."""
+    otherwise. ``drop_edges``: (root, the ids of the edge-only geometries left out,
+    ``_drop_edge_geometries``)."""
     with open(path, "rb") as f:
         data = f.read()
+    dropped: set[str] = set()
+    if drop_edges:
+        data, dropped = _drop_edge_geometries(data)
     head = _ROOT_XMLNS.sub(rb"\1", data[:4096], count=1)
     data = head + data[4096:]
     try:
@@ -94,7 +166,7 @@ def _parse(path: str):
             raise ValueError(f"not valid XML: {e}") from None
     if b"xmlns" in data:
         _strip_ns(root)  # other namespace declarations (prefixed, or again below the root)
-    return root
+    return (root, dropped) if drop_edges else root
 
 
 def _ref(url: str | None) -> str:
@@ -216,7 +288,7 @@ def read_collada(path: str) -> tuple[np.ndarray, np.ndarray]:
     """Triangles of a COLLADA file with its scene graph applied: (vertices N x 3, faces M x 3).
 
     Vertices are not merged (each primitive keeps its own); see the module docstring."""
-    root = _parse(path)
+    root, edges_only = _parse(path, drop_edges=True)
     if root.tag != "COLLADA":
         raise ValueError(f"not COLLADA (root element <{root.tag}>)")
     geoms: dict[str, ET.Element] = {g.get("id"): g for g in root.iterfind("library_geometries/geometry")}
@@ -225,6 +297,8 @@ def read_collada(path: str) -> tuple[np.ndarray, np.ndarray]:
 
     def geometry(gid: str) -> list:
         if gid not in parsed:
+            if gid in edges_only and gid not in geoms:
+                return []  # dropped before parsing: no triangles
             g = geoms.get(gid)
             if g is None:
                 raise Unsupported(f"geometry #{gid} not found")
