@@ -22,5 +22,9 @@ def test_phase_table_times_each_loading_step_cold_and_warm(tmp_path, shared_dir)
         assert k in cold["steps"], k
     # the warm run read the converted meshes from the cache the cold run filled: nothing parsed
     assert cold["steps"]["COLLADA parse"] > 0 and warm["steps"].get("COLLADA parse", 0.0) == 0.0
-    assert cold["cpu_children"] > 0 and warm["cpu_children"] == 0  # the C loop was compiled once
+    from pathmod.validity import cbuild
+    if all(cbuild.prebuilt(cbuild.SOURCES[s], s) for s in ("pathmod_collide", "pathmod_distance")):
+        assert cold["cpu_children"] == 0 == warm["cpu_children"]  # built at install: no compiler ran
+    else:  # an install that did not build them (or an edited source): compiled once, then cached
+        assert cold["cpu_children"] > 0 and warm["cpu_children"] == 0
     assert cold["total"] >= sum(cold["steps"].values()) - 1e-9
