@@ -177,14 +177,19 @@ def phases(tmp: str, scenes: list[tuple[str, str]], repeat: int, against: str | 
             codes.insert(0, (stack.enter_context(checkout(against)), against))
         for name, cfg in scenes:
             path = _input_path(cfg, os.path.join(tmp, "in", name.split()[0]), tmp)
-            for code, label in codes:
-                pyc = tempfile.mkdtemp(dir=tmp)
+            pycs = [tempfile.mkdtemp(dir=tmp) for _ in codes]
+            for (code, _), pyc in zip(codes, pycs):
                 _phase_run(cfg, path, tempfile.mkdtemp(dir=tmp), pyc, code)  # writes the bytecode
-                cold, warm = [], []
-                for _ in range(repeat):
+            runs = {label: ([], []) for _, label in codes}
+            # the codes in turn within each repeat: a shared machine's load drifts over minutes,
+            # and should weigh on both sides of a comparison alike
+            for _ in range(repeat):
+                for (code, label), pyc in zip(codes, pycs):
                     cache = tempfile.mkdtemp(dir=tmp)
-                    cold.append(_phase_run(cfg, path, cache, pyc, code))
-                    warm.append(_phase_run(cfg, path, cache, pyc, code))
+                    runs[label][0].append(_phase_run(cfg, path, cache, pyc, code))
+                    runs[label][1].append(_phase_run(cfg, path, cache, pyc, code))
+            for _, label in codes:
+                cold, warm = runs[label]
                 results.append({"scene": name, "code": label, "cold": _median_rows(cold), "warm": _median_rows(warm)})
     cols = [(r, k) for r in results for k in ("cold", "warm")]
     steps = []
