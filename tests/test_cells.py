@@ -202,3 +202,42 @@ def test_the_ur5_cell_repair_skips_checks_it_has_proven(tmp_path, monkeypatch):
     assert np.array_equal(states, old_states)
     assert stages["shortcut"] < old["shortcut"] and stages["bridge: segments"] < old["bridge: segments"], (stages, old)
     assert sum(stages.values()) < 0.95 * sum(old.values()), (stages, old)
+
+
+def test_the_ur5_cell_bridge_starts_near_the_operators_path(tmp_path, monkeypatch):
+    """The bridge's first samples lie in a tight box around the operator's joints
+    (``joint_box_first``): on ur5_cell (URDF joints spanning 4 pi) the box of 0.15 of each range
+    let the first bridge leave the operator's path by 0.7-1.5 rad, a detour the post-processing
+    then spent most of its checks pulling in. Now it stays within 0.5 rad on these seeds and the
+    repair costs at most three quarters of the checks, within 2% as long, strict-valid (a fresh checker,
+    MuJoCo's own contacts on the model with the bin's parts, FCL on the exact triangles).
+    (Old code: no such parameter.)"""
+    _models()
+    monkeypatch.setenv("PATHMOD_CACHE", str(tmp_path / "cache"))
+    sys.path.insert(0, ROOT)
+    from independent import Independent
+    from benchmarks.support.cells import cell_original, ur5_cell
+    from pathmod.path import Path
+    from pathmod.repair import make_settings, repair
+    from pathmod.standard_parts import strict_valid
+    from pathmod.validity.motion import edge_states, fine_resolution
+    scene = load_scene(ur5_cell(str(tmp_path / "cell")))
+    q = cell_original(scene)
+    path = Path(q, scene.space)
+    off = lambda states: max(float(np.min(np.linalg.norm(q - s, axis=1))) for s in states)  # noqa: E731
+    for seed in (0, 2):
+        tight = repair(scene, path, make_settings(["bridge"], seed=seed, postprocess=()))
+        wide = repair(scene, path, make_settings(["bridge"], {"bridge": {"joint_box_first": 1.0}}, seed=seed,
+                                                 postprocess=()))
+        assert tight.accepted and wide.accepted
+        assert off(tight.path.states) < 0.5 < 1.0 < off(wide.path.states)
+        rep = repair(scene, path, make_settings(seed=seed))
+        before = repair(scene, path, make_settings(seed=seed, params={"bridge": {"joint_box_first": 1.0}}))
+        assert rep.result.checks < 0.75 * before.result.checks
+        assert rep.path.length() < 1.02 * before.path.length()
+        fresh = scene.checker()
+        assert rep.accepted and rep.result.verdict.strict_valid and strict_valid(rep.path, fresh)
+        s = rep.path.states
+        dense = np.vstack([s, edge_states(scene.space, s, np.arange(len(s) - 1), (fine_resolution(fresh),))[0]])
+        assert not Independent(WithModel(scene, scene.convex_world[1])).mj_colliding(dense).any()
+        assert scene.checker("fcl").valid_batch(dense).all()

@@ -65,7 +65,10 @@ def test_bridge_on_an_arm_stops_searching_once_good_enough():
     # good_enough 1 (never reached here): every search runs and the shortest stretch is kept
     sc = load_scene("arm_shelf")
     q = sc.original_path().states
-    run = lambda **b: _run(sc, q, ["bridge"], seed=1, params={"bridge": {"time_limit": 3600, **b}})[0]
+    # (the first samples in the whole margin's box, ``joint_box_first`` 1: the tight first box
+    # makes seed 1's first search the shortest of three, so every search would give its path)
+    run = lambda **b: _run(sc, q, ["bridge"], seed=1,
+                           params={"bridge": {"time_limit": 3600, "joint_box_first": 1.0, **b}})[0]
     one, enough = run(joint_tries=1), run(joint_tries=3, good_enough=1000)
     assert one.accepted and enough.accepted
     assert np.array_equal(one.path.states, enough.path.states)
@@ -103,11 +106,14 @@ def test_partial_shortcut_takes_out_a_one_joint_detour_on_arm_shelf():
     # pipeline's partial-shortcut) does
     sc = load_scene("arm_shelf")
     path, checker = sc.original_path(), sc.checker()
+    # (bridges whose first samples span the whole margin's box, ``joint_box_first`` 1, make that
+    # detour on these seeds; the tight first box of the default avoids it there)
     without = ("shortcut", "reduce-vertices", "resample")
+    wide = {"bridge": {"joint_box_first": 1.0}}
     fixed = 0
     for seed in (0, 2, 4):
-        straight = repair(sc, path, make_settings(seed=seed, postprocess=without), checker).path
-        default = repair(sc, path, make_settings(seed=seed), checker)
+        straight = repair(sc, path, make_settings(seed=seed, postprocess=without, params=wide), checker).path
+        default = repair(sc, path, make_settings(seed=seed, params=wide), checker)
         assert default.accepted and default.result.verdict.strict_valid
         assert straight.states[:, 0].min() < -0.3  # the detour
         fixed += default.path.states[:, 0].min() > -0.05 and default.path.length() < 0.8 * straight.length()

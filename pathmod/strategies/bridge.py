@@ -85,6 +85,17 @@ class BridgeParams:
     # short ones (arm_shelf: above the board ~2.7 rad, the way under it ~5.5)
     joint_box_margin: float = param(0.15, 0, 1)
     joint_box_doubling: int = param(256, 1, 1_000_000)
+    # ... and the first samples in a tighter box still: its margin this fraction of each joint's
+    # range, doubling every ``joint_box_first_doubling`` samples until it meets the one above
+    # (samples are drawn 32 at a time: with these defaults the first 32 are in the tight box,
+    # the rest as before; ``joint_box_margin`` 1 is still the bounds at once). Where a way
+    # around stays close to the operator's, the first bridge is then no detour: ur5_cell's URDF
+    # joints span 4 pi, so 0.15 of them let the first sample (which joins the trees) lie up to
+    # 1.9 rad off the operator's path, and pulling that detour in cost the post-processing
+    # 5.5k checks. Seeds 0-19, medians: ur5_cell 12,333 -> 7,737 checks, pusher_table 10,284 ->
+    # 8,573, arm_shelf 16,540 -> 15,112, jaco_shelf and two_jacos within 1% (docs/benchmarks.md)
+    joint_box_first: float = param(0.03, 0, 1)
+    joint_box_first_doubling: int = param(8, 1, 1_000_000)
     # searches per bridge at most, the shortest kept: an arm's ways around an obstacle can differ
     # in length by a factor of two, and shortcutting never moves a path from one to the other;
     # with the box above, a second search on the three real arms never ran (every first one was
@@ -211,9 +222,10 @@ class _Planner:
     def _uniform(self, rng, poly, n, spent):
         """``n`` uniform samples: in bounds (free body), or in the hint's box with a margin that
         grows with the samples ``spent`` (joints, ``joint_box_margin``)."""
-        sp = self.space
-        margin = self.p.joint_box_margin * 2.0 ** (spent / self.p.joint_box_doubling)
-        if sp.kind == "se3" or margin >= 1:
+        sp, p = self.space, self.p
+        margin = min(p.joint_box_margin * 2.0 ** (spent / p.joint_box_doubling),
+                     p.joint_box_first * 2.0 ** (spent / p.joint_box_first_doubling))
+        if sp.kind == "se3" or margin >= 1 or p.joint_box_margin >= 1:
             return sp.sample_uniform(rng, n)
         low, high = np.asarray(sp.low, float), np.asarray(sp.high, float)
         pad = margin * (high - low)
