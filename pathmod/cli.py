@@ -468,10 +468,31 @@ def cmd_scenes(args) -> int:
 BENCHMARK_GROUP = "pathmod.benchmarks"
 
 
-def _add_benchmarks(sub, load: bool = True) -> None:
+def _help_line(doc: str) -> str:
+    """A benchmark's help line: its docstring's first sentence, without "``pathmod bench NAME``: "."""
+    first = re.sub(r"^``pathmod bench [\w-]+``:\s*", "", " ".join(doc.strip().split("\n\n")[0].split()))
+    return first.split(". ")[0].rstrip(".").replace("``", "")
+
+
+def _module_docstring(module: str) -> str:
+    """A module's docstring read from its source, without importing it (its parent package is)."""
+    import importlib.util
+    try:
+        spec = importlib.util.find_spec(module)
+        with open(spec.origin, encoding="utf-8") as f:
+            src = f.read(16384)
+    except (ImportError, AttributeError, TypeError, OSError, ValueError):
+        return ""
+    m = re.match(r"""\s*(?:#[^\n]*\n\s*)*[rRuU]?(\"\"\"|\'\'\')(.*?)\1""", src, re.S)
+    return m.group(2) if m else ""
+
+
+def _add_benchmarks(sub, load: bool = True, only: str | None = None) -> None:
     """``pathmod bench NAME ...``: one subcommand per registered benchmark, each with its own
     flags. A benchmark's module is imported only when ``bench`` is the command, so the other
-    commands do not pay for them."""
+    commands do not pay for them; ``only``: the one benchmark imported (its flags), the others
+    listed by their docstring's first sentence read from their source (``""``: none imported, as
+    for ``pathmod bench --help``; None: every one)."""
     from importlib.metadata import entry_points
     p = sub.add_parser("bench", help="run a benchmark and print its table (pathmod bench --help lists them)",
                        description="Run a benchmark and print its table; each writes its numbers as JSON.")
@@ -479,6 +500,9 @@ def _add_benchmarks(sub, load: bool = True) -> None:
     if not load:
         return
     for ep in sorted(entry_points(group=BENCHMARK_GROUP), key=lambda e: e.name):
+        if only is not None and ep.name != only:
+            bsub.add_parser(ep.name, help=_help_line(_module_docstring(ep.value)))
+            continue
         try:
             mod = ep.load()
         except ImportError as e:  # a benchmark whose extra is not installed: listed, says why when run
@@ -486,10 +510,7 @@ def _add_benchmarks(sub, load: bool = True) -> None:
             q.set_defaults(fn=lambda args, e=e, name=ep.name: _unavailable(name, e))
             continue
         doc = (mod.__doc__ or "").strip()
-        # the help line: the docstring's first sentence, without its "``pathmod bench NAME``: "
-        first = re.sub(r"^``pathmod bench [\w-]+``:\s*", "", " ".join(doc.split("\n\n")[0].split()))
-        first = first.split(". ")[0].rstrip(".").replace("``", "")
-        q = bsub.add_parser(ep.name, help=first, description=doc,
+        q = bsub.add_parser(ep.name, help=_help_line(doc), description=doc,
                             formatter_class=argparse.RawDescriptionHelpFormatter)
         mod.add_args(q)
         q.set_defaults(fn=mod.run)
@@ -500,12 +521,14 @@ def _unavailable(name, e) -> int:
 
 
 # --- parser ------------------------------------------------------------------------------
-def build_parser(benchmarks: bool = True, plugins: bool = True, command: str | None = None) -> argparse.ArgumentParser:
+def build_parser(benchmarks: bool = True, plugins: bool = True, command: str | None = None,
+                 argv: list[str] | None = None) -> argparse.ArgumentParser:
     """The whole parser; ``benchmarks`` False leaves ``pathmod bench``'s subcommands out (their
     modules are not imported), ``plugins`` False the networked packages' commands. ``command``:
     the one command this parser is built for (``""``: none, as for ``pathmod --help``); a plugin
     may leave the options of its other commands out, where they cost imports
-    (``sub.pathmod_command``). None: every command complete."""
+    (``sub.pathmod_command``), and ``bench`` imports only the benchmark ``argv`` names. None:
+    every command complete."""
     ap = argparse.ArgumentParser(prog="pathmod", description="Capture and repair motion paths.")
     sub = ap.add_subparsers(dest="command", required=True)
     sub.pathmod_command = command  # read through builds()
@@ -555,7 +578,11 @@ def build_parser(benchmarks: bool = True, plugins: bool = True, command: str | N
                    "(made if missing)")
     p.set_defaults(fn=cmd_scenes)
 
-    _add_benchmarks(sub, benchmarks)
+    # `bench NAME`: only NAME's module imported; `bench --help`: none
+    bench = None
+    if command == "bench":
+        bench = next((a for a in (argv or [])[1:2] if not a.startswith("-")), "")
+    _add_benchmarks(sub, benchmarks, bench)
 
     if plugins:
         serve = sub.add_parser("serve", help="run a service").add_subparsers(dest="service", required=True)
@@ -596,7 +623,7 @@ def main(argv=None) -> int:
     # a plugin command's parser complete, the others as their names and help lines
     command = argv[0] if argv and not argv[0].startswith("-") else ""
     ap = build_parser(benchmarks=argv[:1] == ["bench"], plugins=argv[:1] not in [[c] for c in LIBRARY_COMMANDS],
-                      command=command)
+                      command=command, argv=argv)
     args = ap.parse_args(argv)
     args.started = started
     try:

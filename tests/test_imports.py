@@ -79,6 +79,18 @@ def test_pathmod_help_lists_every_command_without_numpy():
     assert "services.settings" in mods
 
 
+def test_bench_imports_only_the_benchmark_it_runs():
+    """`pathmod bench --help` lists every benchmark from its docstring without importing one (or
+    numpy); `pathmod bench NAME` imports NAME's module alone (issue #19)."""
+    code = ("import contextlib, io, sys\nfrom pathmod.cli import main\nout = io.StringIO()\n"
+            "with contextlib.redirect_stdout(out), contextlib.suppress(SystemExit):\n    main({})\n"
+            "assert {!r} in out.getvalue(), out.getvalue()")
+    mods = _modules_after(code.format(["bench", "--help"], "the paper's Tables 1-3 on our scenes"))
+    assert not {m for m in mods if m.startswith("benchmarks.")} and "numpy" not in mods, sorted(mods)
+    mods = _modules_after(code.format(["bench", "paper", "--help"], "--seeds"))
+    assert "benchmarks.paper" in mods and "benchmarks.compare" not in mods and "benchmarks.load" not in mods
+
+
 def test_a_library_command_loads_no_networked_plugin(tmp_path):
     """`pathmod check` and `repair` do not import services, recorder, zenoh or msgspec: their commands
     are not registered when a library command runs (they were 30-60 ms of each repair's start)."""
