@@ -35,7 +35,7 @@ import numpy as np
 
 from .parts import Context, make_params, OWN_TIME_LIMIT, param, register
 from .path import Path, arc_lengths
-from .search_checks import SPARSE_FACTOR, Coarse, Sparse, Strict, new_edges_valid, pairs_valid
+from .search_checks import SPARSE_FACTOR, Coarse, Sparse, Strict, edge_keys, new_edges_valid, pairs_valid
 from .validity.motion import edge_valid, motion_valid
 
 
@@ -437,7 +437,21 @@ def resample(path: Path, ctx: Context) -> Path:
         owner = np.repeat(np.arange(len(chains)), [len(c) - 1 for c in chains])
         bad = set(np.unique(owner[~ok]).tolist())
         mids = {k: c[1:-1] for n, (k, c) in enumerate(mids.items()) if n not in bad}  # a failed edge stays whole
-    elif not p.check_splits or swept:  # the caller judges the result at once (see ResampleParams)
+    elif swept and mids:
+        # ... but an edge may be valid on the checker's grid alone (its strict grid deferred,
+        # ``Context.deferred``): a split node off that grid can collide, which no certificate
+        # detours (maze seed 0: the whole post-processing redone strictly, 4x its checks). The
+        # split nodes are checked (one batch); an edge with a colliding one stays whole
+        # (the ones of edges proven on both grids, ``Context.verified``, are left to the sweep)
+        mids = {k: c[1:-1] for k, c in mids.items()}
+        keys = edge_keys(keep)
+        todo = [k for k in mids if ctx.verified is None or keys[k] not in ctx.verified]
+        if todo:
+            ok = checker.valid_batch(np.concatenate([mids[k] for k in todo]))
+            owner = np.repeat(todo, [len(mids[k]) for k in todo])
+            for k in set(np.unique(owner[~ok]).tolist()):
+                del mids[k]
+    elif not p.check_splits:  # the caller judges the result at once (see ResampleParams)
         mids = {k: c[1:-1] for k, c in mids.items()}
     else:
         mids = {}

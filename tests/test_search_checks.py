@@ -270,3 +270,55 @@ def test_a_joint_space_bridge_leaves_its_strict_grid_to_the_check_of_what_is_kep
     m = evaluate(rep.path, fresh, sc.start, sc.goal)
     assert m.connects and m.colliding_nodes == 0 and m.invalid_edges == 0 and strict_valid(rep.path, fresh)
     assert _independently_strict(sc, rep.path.states, fresh)
+
+
+def test_resample_keeps_an_edge_whole_where_a_split_node_would_collide(coarse_scene):
+    """In the coarse pass with ``sweep`` to come, ``resample`` leaves its splits to the sweep's
+    certificate; an edge valid on the checker's grid alone (its strict grid deferred) may hold
+    a split node inside the wall, which no certificate detours. Such an edge stays whole.
+    (Old code: 2-6 colliding split nodes here, and the whole post-processing redone strictly.)"""
+    from pathmod.postprocess import resample
+    sc, checker = coarse_scene
+    a, b = _thin_miss(checker)
+    for spacing in (0.05, 0.1, 0.2):
+        ctx = Context(checker, np.random.default_rng(0), params={"spacing": spacing}, coarse=True, later=("sweep",))
+        out = resample(Path(np.array([a, b]), sc.space), ctx)
+        assert checker.valid_batch(out.states).all()
+        assert np.array_equal(out.states, [a, b])
+    # an edge free on both grids is still split without checks of its own (the sweep's job)
+    free = np.array([[0, 0, 0, 1, 0, 0, 0], [0, 0.9, 0, 1, 0, 0, 0]], float)
+    ctx = Context(checker, np.random.default_rng(0), params={"spacing": 0.1}, coarse=True, later=("sweep",))
+    assert len(resample(Path(free, sc.space), ctx)) == 10
+
+
+def test_a_free_body_bridge_before_post_processing_defers_its_strict_grid(coarse_scene):
+    """By default (``defer_strict``) a free body's bridge with post-processing to come
+    (``Context.lazy``) is checked on the checker's grid and its edges go into
+    ``Context.deferred``; without post-processing they are checked on both grids at once.
+    (Old code: the free body's bridge checked both grids at once, ``deferred`` stayed empty.)"""
+    from pathmod.parts import lookup
+    from pathmod.strategies.bridge import Bridge
+    sc, _ = coarse_scene
+    q = sc.space.interpolate(sc.start, sc.goal, np.linspace(0, 1, 21))  # through the wall
+    spent = {}
+    for lazy in (True, False):
+        checker = sc.checker(resolution=0.35)
+        deferred = set()
+        ctx = Context(checker, np.random.default_rng(3), sc.start, sc.goal, None, {}, scene=sc, deferred=deferred,
+                      lazy=lazy, verified=set())
+        ctx.states = q
+        ctx.report = lookup("node_evaluator", "collision-and-strict-edges")(q, ctx)
+        ctx.segments = lookup("segmenter", "invalid-runs-and-edges")(ctx.report, ctx)
+        seg = next(s for s in ctx.segments if s.kind == "invalid")
+        s0 = checker.stats.states
+        out = Bridge({}).modify(seg, ctx)
+        spent[lazy] = checker.stats.states - s0
+        assert out.fixed
+        chain = np.vstack([q[seg.before], out.states, q[seg.after]])
+        keys = edge_keys(chain)
+        if lazy:
+            assert all(k in deferred for k in keys)
+            assert Coarse(checker).chain(chain)
+        else:
+            assert not (set(keys) & deferred) and path_motions_valid(checker, chain).all()
+    assert spent[True] < spent[False]

@@ -127,8 +127,9 @@ class BridgeParams:
     # as the input's edges do; one that fails there is bridged strictly, ``modifier._strict_fix``):
     # most of a bridge is shortcut away, and its strict check was 4x its checker's grid
     # (ur5_cell: 2.8-6.0k of a bridge's 4.5-8.3k checks, on a detour the shortcuts pull in).
-    # Joints by default; the free body (SE(3)) checks at once (docs/strategies.md)
-    defer_strict: bool = False  # free body
+    # Both by default: on the free body the strict grid of every bridge edge was 20-24k of
+    # spirelli's 58-70k checks a repair on its easy seeds (docs/strategies.md)
+    defer_strict: bool = True  # free body
     joint_defer_strict: bool = True  # jointed robots
 
 
