@@ -316,3 +316,26 @@ def test_first_invalid_matches_valid_batch():
             before = c.stats.states
             assert c.first_invalid(part) == k == Checker.first_invalid(c, part)
             assert c.stats.states - before - (min(k + 1, len(part))) == min(k + 1, len(part))  # both calls counted alike
+
+
+def test_one_mesh_body_fast_path_gives_the_general_loops_answers(shared_dir):
+    """A free mesh body against one environment mesh (every OMPL.app problem) takes
+    ``_first_invalid_one`` and its batch twin; they answer and count as the general loop does
+    (the same poses), near obstacles and out of bounds. (Old code: no such path.)"""
+    import os
+    from pathmod.scenes import load_scene
+    from pathmod.scenes.ompl_app import noisy_path
+    scene = load_scene(os.path.join(shared_dir, "scenes", "ompl_app", "alpha-1.5.cfg"))
+    fast, slow = scene.checker(), scene.checker()
+    assert fast._one is not None
+    slow._one = None  # the general loops
+    Q = noisy_path(scene, 0).states.copy()
+    Q[40, 0] = scene.space.high[0] + 1  # out of bounds
+    want = slow.valid_batch(Q)
+    assert not want.all() and want.any()
+    assert np.array_equal(fast.valid_batch(Q), want)
+    for start in range(0, len(Q), 23):
+        part = Q[start:start + 40]
+        s0, s1 = fast.stats.states, slow.stats.states
+        assert fast.first_invalid(part) == slow.first_invalid(part)
+        assert fast.stats.states - s0 == slow.stats.states - s1

@@ -154,6 +154,10 @@ class FclChecker(Checker):
         self._request = fcl.CollisionRequest()
         # single free body: geom poses = body pose * fixed local offset, vectorised per batch
         self._rigid = scene.space.kind == "se3" and len(scene.agent_bodies) == 1
+        # one free body, one agent geom, no self pairs, no broad phase: ``_first_invalid_one``
+        self._one = None
+        if self._rigid and len(self._queries) == 1 and not self._self and self._queries[0][2] is None:
+            self._one = (self._queries[0][1], list(self._queries[0][3]))
         if self._rigid:
             q_idx = [q[0] for q in self._queries]
             self._local_pos = np.asarray(m.geom_pos[q_idx], float)
@@ -210,6 +214,17 @@ class FclChecker(Checker):
         if not self._queries and not self._self:
             out[:] = True
             return out
+        if self._one is not None:  # (``_first_invalid_one``'s fast path)
+            pos, quat = self._poses_rigid(qs)
+            P, Q = pos[:, 0], quat[:, 0].tolist()
+            obj, direct = self._one
+            req, collide, Result = self._request, fcl.collide, fcl.CollisionResult
+            setq, sett = obj.setQuatRotation, obj.setTranslation
+            for i in range(len(qs)):
+                setq(Q[i])
+                sett(P[i])
+                out[i] = not any(collide(obj, w, req, Result()) for w in direct)
+            return out
         if self._rigid:
             pos, quat = self._poses_rigid(qs)
             objs = [q[1] for q in self._queries]
@@ -232,6 +247,8 @@ class FclChecker(Checker):
             qs = qs[None, :]
         inb = self.space.in_bounds_many(qs)
         n, k = len(qs), len(qs)
+        if self._one is not None:
+            return self._first_invalid_one(qs, inb)
         if self._rigid and self._queries:
             stop = n if inb.all() else int(np.argmin(inb))  # poses of the states before the first out of bounds
             pos, quat = self._poses_rigid(qs[:stop])
@@ -255,6 +272,29 @@ class FclChecker(Checker):
                 k = i
                 break
         return k
+
+    def _first_invalid_one(self, qs: np.ndarray, inb: np.ndarray) -> int:
+        """``first_invalid`` for one free body against one world object set without a broad
+        phase (``_one``: every mesh scene), with the same poses and answers: the poses as
+        Python floats and FCL called directly, without ``_collides_now``'s loops (the per-state
+        Python was about a third of a spirelli bridge's time)."""
+        n = len(qs)
+        stop = n if inb.all() else int(np.argmin(inb))
+        pos, quat = self._poses_rigid(qs[:stop])
+        P, Q = pos[:, 0], quat[:, 0].tolist()
+        obj, direct = self._one
+        stats, req, collide, Result = self.stats, self._request, fcl.collide, fcl.CollisionResult
+        setq, sett = obj.setQuatRotation, obj.setTranslation
+        for i in range(n):
+            stats.states += 1  # counted as it is checked (see ``first_invalid``)
+            if i == stop:
+                return i
+            setq(Q[i])
+            sett(P[i])
+            for w in direct:
+                if collide(obj, w, req, Result()):
+                    return i
+        return n
 
     def _collision_free_one(self, q: np.ndarray) -> bool:
         if not self._queries and not self._self:
