@@ -17,7 +17,8 @@ OMPL's k + 1): ``benchmarks/support/ompl_runner.py``.
 On the OMPL.app problems (``.cfg``) each seed ``k`` repairs its own operator path,
 ``noisy_path(scene, k)`` (the input row shows seed 0's), for every method alike: ten seeds are
 ten noisy paths, as a user's recordings would be. Our runs also record where their checks went
-(``checks_by_stage``, ``pathmod.modifier.stage_checks``), printed as a second table of medians.
+(``checks_by_stage``, ``pathmod.modifier.stage_checks``), printed as a second table of medians,
+and per modified segment (``checks_by_segment``, in the JSON).
 On jointed arms (arm_shelf, jaco_shelf, pusher_table) OMPL plans in a ``RealVectorStateSpace``
 over the joints' bounds with the same checker and motion resolution: the joint-space peer.
 Prints one table per scene, then issue 19's targets, each judged from this run's medians
@@ -125,7 +126,8 @@ def run_scene(name: str, seeds: int, time_limit: float, methods, log=print, budg
                 dt, checks = time.perf_counter() - t0, checker.stats.states - c0
                 runs["pathmod"].append(_evaluate(scene, checker, rep.path.states, dt, checks, clearance,
                                                  {"seed": seed, "strategy": rep.result.strategy,
-                                                  "checks_by_stage": rep.checks_by_stage()}))
+                                                  "checks_by_stage": rep.checks_by_stage(),
+                                                  "checks_by_segment": segment_checks(rep)}))
             if "random-walk" in runs:
                 c0, t0 = checker.stats.states, time.perf_counter()
                 rep = repair(scene, path, make_settings(["random-walk"], {"random-walk": rw_params}, seed=seed,
@@ -149,6 +151,14 @@ def run_scene(name: str, seeds: int, time_limit: float, methods, log=print, budg
         shutil.rmtree(cell_dir, ignore_errors=True)
     return {"scene": name, "original": original, "inputs": "noisy_path(scene, seed)" if per_seed else ("support.cells.cell_original(scene)" if cell_dir else "original_path()"), "params": {"random-walk": rw_params, "time_limit": time_limit},
             "runs": runs, "summary": {m: summarise(r) for m, r in runs.items()}}
+
+
+def segment_checks(rep) -> list:
+    """Where the strategies' segment checks went: [strategy, lo, hi, checks, seconds, fixed,
+    note] per modified segment (``SegmentReport``), in the order they ran (the ``--json`` file
+    only: spirelli's few widened bridges hold most of its checks)."""
+    return [[a.strategy, s.lo, s.hi, int(s.checks), round(float(s.seconds), 4), s.fixed, s.note]
+            for a in rep.result.attempts for s in a.segments if s.decision == "modify"]
 
 
 def _median(vals):

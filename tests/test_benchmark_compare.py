@@ -18,6 +18,11 @@ def test_run_scene_and_table():
     assert all(r["colliding_nodes"] == 0 and r["invalid_edges"] == 0 for r in res["runs"]["pathmod"])
     table = format_table([res])
     assert "pathmod" in table and "random-walk" in table and "narrow" in table
+    # per modified segment: where the strategy's checks went, summing to its segments' stage
+    for r in res["runs"]["pathmod"]:
+        segs = r["checks_by_segment"]
+        assert segs and all(s[0] == "bridge" and s[1] <= s[2] and s[3] >= 0 for s in segs)
+        assert sum(s[3] for s in segs) == r["checks_by_stage"]["bridge: segments"]
 
 
 def test_summarise_counts_only_accepted_lengths():
