@@ -35,7 +35,7 @@ import numpy as np
 
 from .parts import Context, make_params, OWN_TIME_LIMIT, param, register
 from .path import Path, arc_lengths
-from .search_checks import SPARSE_FACTOR, Coarse, Sparse, Strict, edge_keys, new_edges_valid, pairs_valid
+from .search_checks import SPARSE_FACTOR, Coarse, Sparse, SparseProbes, Strict, edge_keys, new_edges_valid, pairs_valid
 from .validity.motion import edge_valid, motion_valid
 
 
@@ -57,6 +57,10 @@ class ShortcutParams:
     max_steps: int = param(100, 0, 1_000_000)  # random shortcut attempts
     max_empty_steps: int = param(20, 0, 1_000_000)  # stop after this many attempts in a row that changed nothing
     greedy: bool = True  # run the greedy farthest-jump pass first
+    # where the caller judges the last path and bridges what fails there (``Context.sparse``):
+    # jumps and probes on the sparse grid alone (``SparseProbes``); jointed robots by default
+    sparse_jumps: bool = False  # free body (SE(3))
+    joint_sparse_jumps: bool = True  # jointed robots
     time_limit: float = param(OWN_TIME_LIMIT, 0, 3600)  # seconds of its own, 0: none (only the call's budget)
 
 
@@ -80,6 +84,8 @@ def greedy_shortcut(q: np.ndarray, checker, deadline: float = float("inf"), moti
     probe = lambda a, b: edge_valid(checker, a, b, sparse, check_ends=False)  # noqa: E731
     if strict:
         full = lambda a, b: motion_valid(checker, a, b)  # noqa: E731
+    elif hasattr(motions, "jump"):  # ``SparseProbes``: the full grid left to the caller
+        full = motions.jump
     else:
         full = lambda a, b: edge_valid(checker, a, b, check_ends=False)  # noqa: E731
     out, i = [0], 0
@@ -183,6 +189,9 @@ def shortcut(path: Path, ctx: Context) -> Path:
     q = path.states
 
     def search(motions):
+        sparse = p.sparse_jumps if path.space.kind == "se3" else p.joint_sparse_jumps
+        if sparse and ctx.coarse and ctx.sparse is not None:
+            motions = SparseProbes(ctx.checker, ctx.sparse)
         out = greedy_shortcut(q, ctx.checker, deadline, motions) if p.greedy else q
         return random_shortcut(out, ctx.checker, ctx.rng, p.max_steps, p.max_empty_steps, deadline, motions)
     return Path(_lazily(search, q, ctx), path.space, dict(path.metadata))

@@ -137,6 +137,36 @@ class Sparse(Coarse):
 
 
 
+class SparseProbes(Sparse):
+    """``Sparse`` for the motions of a straight-shortcut search (``shortcut``): a probe passes on
+    the sparser grid alone (its end, then its interior every ``SPARSE_FACTOR`` x the checker's
+    resolution), and a piece of an edge (a random shortcut's two ends) costs only its new node;
+    what passed goes into ``kept``, the full grid left to the caller's judgement of the last path
+    (most of these edges are replaced by a later shortcut or stage), which bridges one that
+    fails there (``modifier._strict_fix``)."""
+
+    def valid(self, a, b) -> bool:
+        checker = self.checker
+        if not (checker.is_valid(b) and edge_valid(checker, a, b, SPARSE_FACTOR * checker.resolution,
+                                                   check_ends=False)):
+            return False
+        self.kept.update(edge_keys(np.array([a, b])))
+        return True
+
+    probe = valid
+
+    def piece(self, a, b) -> bool:
+        if not self.checker.valid_batch(np.array([a, b])).all():  # the new node is a point of an edge
+            return False
+        self.kept.update(edge_keys(np.array([a, b])))
+        return True
+
+    def jump(self, a, b) -> bool:
+        """A greedy jump that passed its sparse probe: kept as it is (see above)."""
+        self.kept.update(edge_keys(np.array([a, b])))
+        return True
+
+
 def pairs_valid(checker, a, b, resolutions=None, ends_valid: bool = False) -> np.ndarray:
     """Per pair ``a[k] -> b[k]``: both ends and the motion valid at ``resolutions`` (default:
     both grids), in large batches (``validity.motion.edges_valid`` over the pairs laid end to

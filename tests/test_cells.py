@@ -176,7 +176,8 @@ def test_the_ur5_cell_repair_skips_checks_it_has_proven(tmp_path, monkeypatch):
     of its strict check). Without them the repaired paths are the same, bit for bit (and
     tools/repair_hashes.py's on the built-in scenes), with fewer checks: here 23,534 -> 21,212
     (seed 2); 12,570 since the bridge leaves its strict grid to the check of what is kept
-    (``joint_defer_strict``)."""
+    (``joint_defer_strict``), 5,198 with the bridge's tight first box and the shortcut stage's
+    sparse jumps (``joint_box_first``, ``joint_sparse_jumps``)."""
     _models()
     monkeypatch.setenv("PATHMOD_CACHE", str(tmp_path / "cache"))
     sys.path.insert(0, ROOT)
@@ -197,8 +198,9 @@ def test_the_ur5_cell_repair_skips_checks_it_has_proven(tmp_path, monkeypatch):
     with monkeypatch.context() as m:  # what was checked before: the pieces, both grids everywhere
         m.setattr(Coarse, "piece", Coarse.valid)
         m.setattr(bridge, "_both_grids", lambda checker, chain, proven=None: bridge.path_motions_valid(checker, chain))
-        # (and the bridge's strict grid at once, not left to the check of what is kept)
-        old_states, old = run({"bridge": {"joint_defer_strict": False}})
+        # (and the bridge's strict grid at once, the shortcut's full grid in the stage: not left
+        # to the check of what is kept)
+        old_states, old = run({"bridge": {"joint_defer_strict": False}, "shortcut": {"joint_sparse_jumps": False}})
     assert np.array_equal(states, old_states)
     assert stages["shortcut"] < old["shortcut"] and stages["bridge: segments"] < old["bridge: segments"], (stages, old)
     assert sum(stages.values()) < 0.95 * sum(old.values()), (stages, old)

@@ -13,7 +13,7 @@ from pathmod.parts import Context
 from pathmod.path import Path
 from pathmod.repair import make_settings, repair
 from pathmod.scenes import load_scene
-from pathmod.search_checks import SPARSE_FACTOR, Coarse, Strict, edge_keys, new_edges_valid, pairs_valid
+from pathmod.search_checks import SPARSE_FACTOR, Coarse, Sparse, Strict, edge_keys, new_edges_valid, pairs_valid
 from pathmod.standard_parts import strict_valid
 from pathmod.strategies.bridge import BridgeParams, _strict
 from pathmod.validity.motion import motion_valid, path_motions_valid
@@ -322,3 +322,50 @@ def test_a_free_body_bridge_before_post_processing_defers_its_strict_grid(coarse
         else:
             assert not (set(keys) & deferred) and path_motions_valid(checker, chain).all()
     assert spent[True] < spent[False]
+
+
+def test_a_shortcut_jump_on_the_sparse_grid_that_fails_the_full_one_is_bridged(coarse_scene):
+    """``sparse_jumps``: the shortcut stage's probes and greedy jumps pass on the sparse grid
+    alone, the full grid left to the judgement of the last path, which bridges a kept edge that
+    fails it. Here the greedy jump from the start to the node after the gap misses the wall on
+    the sparse grid and hits it on the checker's: kept by the stage, bridged after it, and the
+    repair is strict-valid (a fresh checker, tests/independent.py), deterministically; without
+    ``sparse_jumps`` the jump backs off and no ``strict bridge`` runs. (Old code: no such
+    parameter.)"""
+    sc, checker = coarse_scene
+    pose = lambda x, y: np.array([x, y, 0, 1, 0, 0, 0.0])  # noqa: E731
+    q = np.array([sc.start, pose(0.3, 0), pose(0.7, 0.8), pose(1.3, 0.8), pose(1.7, 0), sc.goal])  # through the gap
+    assert strict_valid(Path(q, sc.space), checker)
+    assert Sparse(checker, set()).chain(q[[1, 4]]) and not Coarse(checker).valid(q[1], q[4])
+    settings = lambda on: make_settings(postprocess=("shortcut",),  # noqa: E731
+                                        params={"shortcut": {"sparse_jumps": on, "max_steps": 0}})
+    rep = repair(sc, Path(q, sc.space), settings(True), checker)
+    fix = [r for r in rep.result.postprocess if r["stage"] == "strict bridge"]
+    assert len(fix) == 1 and fix[0]["kept"] and fix[0]["bridged"] == 1
+    assert rep.accepted and rep.result.verdict.strict_valid
+    fresh = sc.checker(resolution=0.35)
+    assert strict_valid(rep.path, fresh) and evaluate(rep.path, fresh, sc.start, sc.goal).connects
+    assert _independently_strict(sc, rep.path.states, fresh)
+    again = repair(sc, Path(q, sc.space), settings(True), sc.checker(resolution=0.35))
+    assert np.array_equal(again.path.states, rep.path.states)  # deterministic
+    off = repair(sc, Path(q, sc.space), settings(False), sc.checker(resolution=0.35))
+    assert off.accepted and off.result.verdict.strict_valid
+    assert not any(r["stage"] == "strict bridge" for r in off.result.postprocess)
+
+
+@pytest.mark.parametrize("name, seed", [("pusher_table", 1), ("jaco_shelf", 1)])
+def test_a_joint_space_shortcut_leaves_its_full_grid_to_the_check_of_what_is_kept(name, seed):
+    """On a real arm the default shortcut stage probes and jumps on the sparse grid alone
+    (``joint_sparse_jumps``): fewer checks in that stage, and the result strict-valid from
+    scratch (a fresh checker and tests/independent.py)."""
+    sc = load_scene(name)
+    rep = repair(sc, sc.original_path(), make_settings(seed=seed))
+    off = repair(sc, sc.original_path(), make_settings(seed=seed, params={"shortcut": {"joint_sparse_jumps": False}}))
+    assert rep.checks_by_stage()["shortcut"] < 0.6 * off.checks_by_stage()["shortcut"]
+    assert rep.result.checks < off.result.checks
+    assert rep.path.length() <= 1.01 * off.path.length()
+    assert rep.accepted and rep.result.verdict.strict_valid
+    fresh = sc.checker()
+    m = evaluate(rep.path, fresh, sc.start, sc.goal)
+    assert m.connects and m.colliding_nodes == 0 and m.invalid_edges == 0 and strict_valid(rep.path, fresh)
+    assert _independently_strict(sc, rep.path.states, fresh)
