@@ -137,6 +137,36 @@ class Sparse(Coarse):
 
 
 
+class SparseSearch(Coarse):
+    """``Coarse`` on the sparser grid (every ``SPARSE_FACTOR`` x the checker's resolution): for a
+    search whose result is then checked on the checker's grid (and bridged again where it fails
+    there: bridge.py), so that a tree's extensions, most of which end up in no bridge, cost a
+    quarter of their states."""
+
+    def valid(self, a, b) -> bool:
+        checker = self.checker
+        return checker.is_valid(b) and edge_valid(checker, a, b, SPARSE_FACTOR * checker.resolution, check_ends=False)
+
+    probe = valid
+
+    def last_valid(self, a, b) -> tuple[bool, float]:
+        checker = self.checker
+        n = checker.segments(a, b, SPARSE_FACTOR * checker.resolution)
+        if n > MAX_BATCH:
+            return edge_last_valid(checker, a, b, SPARSE_FACTOR * checker.resolution)
+        checker.stats.edges += 1
+        ts = _FRACTIONS.get(n)
+        if ts is None:
+            ts = np.arange(1, n + 1) / n
+            if n <= _FRACTIONS_MAX:
+                ts.flags.writeable = False
+                _FRACTIONS[n] = ts
+        k = checker.edge_first_invalid(a, b, ts)
+        if k == n:
+            return True, 1.0
+        return False, float(ts[k - 1]) if k > 0 else 0.0
+
+
 class SparseProbes(Sparse):
     """``Sparse`` for the motions of a straight-shortcut search (``shortcut``): a probe passes on
     the sparser grid alone (its end, then its interior every ``SPARSE_FACTOR`` x the checker's

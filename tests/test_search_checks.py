@@ -259,8 +259,9 @@ def test_a_joint_space_bridge_leaves_its_strict_grid_to_the_check_of_what_is_kep
     post-processed path is the same, and it is strict-valid from scratch (a fresh checker and
     tests/independent.py)."""
     sc = load_scene(name)
-    rep = repair(sc, sc.original_path(), make_settings(seed=seed))
-    off = repair(sc, sc.original_path(), make_settings(seed=seed, params={"bridge": {"joint_defer_strict": False}}))
+    coarse = {"joint_sparse_search": False}  # the search on the checker's grid, as it was then
+    rep = repair(sc, sc.original_path(), make_settings(seed=seed, params={"bridge": coarse}))
+    off = repair(sc, sc.original_path(), make_settings(seed=seed, params={"bridge": {**coarse, "joint_defer_strict": False}}))
     saved = off.checks_by_stage()["bridge: segments"] - rep.checks_by_stage()["bridge: segments"]
     assert saved > 2000
     assert rep.result.checks < off.result.checks - 2000
@@ -364,6 +365,49 @@ def test_a_joint_space_shortcut_leaves_its_full_grid_to_the_check_of_what_is_kep
     assert rep.checks_by_stage()["shortcut"] < 0.6 * off.checks_by_stage()["shortcut"]
     assert rep.result.checks < off.result.checks
     assert rep.path.length() <= 1.01 * off.path.length()
+    assert rep.accepted and rep.result.verdict.strict_valid
+    fresh = sc.checker()
+    m = evaluate(rep.path, fresh, sc.start, sc.goal)
+    assert m.connects and m.colliding_nodes == 0 and m.invalid_edges == 0 and strict_valid(rep.path, fresh)
+    assert _independently_strict(sc, rep.path.states, fresh)
+
+
+def test_a_sparse_search_whose_bridge_fails_the_checkers_grid_is_bridged_again(coarse_scene):
+    """``sparse_search``: the bridge's search probes on the sparse grid; what it finds is checked
+    on the checker's grid and an edge that fails there is bridged again on both grids. Here the
+    anchors see each other on the sparse grid through the wall (the checker's grid hits it):
+    re-bridged, and the repair is strict-valid (a fresh checker, tests/independent.py),
+    deterministically. (Old code: no such parameter.)"""
+    sc, checker = coarse_scene
+    pose = lambda x, y: np.array([x, y, 0, 1, 0, 0, 0.0])  # noqa: E731
+    q = np.array([sc.start, pose(0.3, 0), pose(1.0, 0), pose(1.7, 0), sc.goal])  # node 2 in the wall
+    assert checker.valid_batch(q).tolist() == [True, True, False, True, True]
+    assert Sparse(checker, set()).chain(q[[1, 3]]) and not Coarse(checker).valid(q[1], q[3])
+    settings = make_settings(postprocess=("shortcut",),
+                             params={"bridge": {"sparse_search": True}, "shortcut": {"max_steps": 0}})
+    rep = repair(sc, Path(q, sc.space), settings, checker)
+    seg = [r for r in rep.result.attempts[0].segments if r.decision == "modify"]
+    assert len(seg) == 1 and seg[0].fixed and "re-bridged" in seg[0].note
+    assert rep.accepted and rep.result.verdict.strict_valid
+    fresh = sc.checker(resolution=0.35)
+    assert strict_valid(rep.path, fresh) and evaluate(rep.path, fresh, sc.start, sc.goal).connects
+    assert _independently_strict(sc, rep.path.states, fresh)
+    again = repair(sc, Path(q, sc.space), settings, sc.checker(resolution=0.35))
+    assert np.array_equal(again.path.states, rep.path.states)  # deterministic
+
+
+@pytest.mark.parametrize("name, seed", [("arm_shelf", 2), ("jaco_shelf", 1)])
+def test_a_joint_space_bridge_searches_on_the_sparse_grid(name, seed):
+    """On a real arm the default bridge's search probes on the sparse grid
+    (``joint_sparse_search``): arm_shelf seed 2 and jaco_shelf seed 1 spend under 0.6x the
+    checks in "bridge: segments", and the result is strict-valid from scratch (a fresh checker
+    and tests/independent.py), about as long."""
+    sc = load_scene(name)
+    rep = repair(sc, sc.original_path(), make_settings(seed=seed))
+    off = repair(sc, sc.original_path(), make_settings(seed=seed, params={"bridge": {"joint_sparse_search": False}}))
+    assert rep.checks_by_stage()["bridge: segments"] < 0.6 * off.checks_by_stage()["bridge: segments"]
+    assert rep.result.checks < off.result.checks
+    assert rep.path.length() <= 1.05 * off.path.length()
     assert rep.accepted and rep.result.verdict.strict_valid
     fresh = sc.checker()
     m = evaluate(rep.path, fresh, sc.start, sc.goal)

@@ -106,10 +106,11 @@ def test_partial_shortcut_takes_out_a_one_joint_detour_on_arm_shelf():
     # pipeline's partial-shortcut) does
     sc = load_scene("arm_shelf")
     path, checker = sc.original_path(), sc.checker()
-    # (bridges whose first samples span the whole margin's box, ``joint_box_first`` 1, make that
-    # detour on these seeds; the tight first box of the default avoids it there)
+    # (the bridge this was written on makes that detour on these seeds: its first samples span
+    # the whole margin's box, ``joint_box_first`` 1, and it searches on the checker's grid; the
+    # default's tight first box avoids the detour there)
     without = ("shortcut", "reduce-vertices", "resample")
-    wide = {"bridge": {"joint_box_first": 1.0}}
+    wide = {"bridge": {"joint_box_first": 1.0, "joint_sparse_search": False}}
     fixed = 0
     for seed in (0, 2, 4):
         straight = repair(sc, path, make_settings(seed=seed, postprocess=without, params=wide), checker).path

@@ -52,7 +52,7 @@ from ..standard_parts import anchors, remember
 from .retraction import RetractionParams, Retractor
 from .rrt_connect import REACHED, TRAPPED, RRTConnect, Tree, dedupe, join
 from ..validity.motion import edges_valid, fine_resolution, path_motions_valid
-from ..search_checks import Coarse, Strict, edge_keys
+from ..search_checks import Coarse, SparseSearch, Strict, edge_keys
 from ..metrics import known_edges_valid
 
 
@@ -131,6 +131,16 @@ class BridgeParams:
     # spirelli's 58-70k checks a repair on its easy seeds (docs/strategies.md)
     defer_strict: bool = True  # free body
     joint_defer_strict: bool = True  # jointed robots
+    # with that deferral, the search itself probes on the sparse grid (``search_checks.
+    # SparseSearch``: every 4x the checker's resolution); its bridge, shortcut on the checker's
+    # grid, is checked there (``_deferred``), and an edge that fails is bridged again on both
+    # grids (``_strict``). A tree's extensions, most of which end up in no bridge, were 70% of
+    # arm_shelf's search checks. Seeds 0-9, medians: arm_shelf 13,706 -> 6,743 checks a repair,
+    # jaco_shelf 22,283 -> 15,912, two_jacos 26,460 -> 17,267, pusher_table 6,437 -> 6,131,
+    # ur5_cell 5,537 -> 5,293, the same median lengths (docs/strategies.md)
+    # free body (SE(3)), off: seeds 0-4 narrow +8% checks, walls -2%, hook_rigid -22%, maze -12%
+    sparse_search: bool = False
+    joint_sparse_search: bool = True  # jointed robots
 
 
 class _Planner:
@@ -499,7 +509,12 @@ class Bridge(Strategy):
         those checks: (the search's nodes, samples, note, False), valid on the checker's grid."""
         p = self.params
         if lv.gen is None:
-            lv.planner = _Planner(ctx, p, ctx.deadline_within(p.time_limit), Coarse(ctx.checker),
+            search = Coarse(ctx.checker)
+            sparse = p.joint_sparse_search if ctx.space.kind != "se3" else p.sparse_search
+            defer = p.joint_defer_strict if ctx.space.kind != "se3" else p.defer_strict
+            if sparse and defer and ctx.lazy and ctx.deferred is not None:
+                search = SparseSearch(ctx.checker)
+            lv.planner = _Planner(ctx, p, ctx.deadline_within(p.time_limit), search,
                                   self._retractor(ctx.checker))
             # the rounds pause it at their cap; the search itself may go as far as they escalate
             lv.planner.limit = p.max_samples * 2 ** p.escalate
