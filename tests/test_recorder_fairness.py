@@ -174,20 +174,32 @@ def test_history_queries_are_rate_limited_and_bounded():
             key = Keys().teleop("hist", "history")
             assert wait_until(lambda: list(b.get(f"{key}?from=0;to=0", timeout=2.0)), 20)
 
-            def ask(sel):
+            def ask(sel, done=None):
                 got = {"samples": 0, "busy": 0}
-                for r in b.get(sel, timeout=10.0, consolidation=zenoh.ConsolidationMode.NONE):
+
+                def on_reply(r):
                     m = messages.unpack(r.ok.payload.to_bytes(), "reply", messages.MAX_PATH_BYTES)
                     if m.get("type") == "history":
                         got["samples"] += len(m["samples"])
                     elif m.get("code") == "busy":
                         got["busy"] += 1
-                return got
-            wide = ask(f"{key}?from=0;to=59999")
-            assert wide["samples"] == MAX_HISTORY_QUERY
-            results = [ask(f"{key}?from=5;to=9") for _ in range(100)]
+                ended = threading.Event()
+                b.get(sel, zenoh.handlers.Callback(on_reply, lambda: (ended.set(), done is not None and done.append(1))),
+                      timeout=10.0, consolidation=zenoh.ConsolidationMode.NONE)
+                return got, ended
+            wide, ended = ask(f"{key}?from=0;to=59999")
+            assert ended.wait(30) and wide["samples"] == MAX_HISTORY_QUERY
+            # all 100 out at once: asked one after another, each waiting for its answer, on a
+            # loaded machine they came slower than the bucket refills (20 a second) and none was busy
+            done: list = []
+            t0 = time.monotonic()
+            results = [ask(f"{key}?from=5;to=9", done)[0] for _ in range(100)]
+            assert wait_until(lambda: len(done) == 100, 60)
+            elapsed = time.monotonic() - t0
             served = sum(r["samples"] == 5 for r in results)
-            assert sum(r["busy"] for r in results) >= 40 and served <= 60, (served, results[-1])
+            # a burst of 40, then 20 a second for as long as the 100 took to arrive
+            assert served + sum(r["busy"] for r in results) == 100, results
+            assert served <= 40 + 20 * elapsed + 1 and sum(r["busy"] for r in results) >= 1, (served, elapsed)
         finally:
             ch.close()
             dev.close()
@@ -254,3 +266,4 @@ def test_an_episode_finished_while_still_listed_as_finalising_reads_as_done(tmp_
         assert sorted(listed) == [(eid, "complete"), ("dev-2", "recording")]
     finally:
         c.close()
+

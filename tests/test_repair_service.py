@@ -558,8 +558,11 @@ def test_two_services_share_a_stream_and_killing_one_loses_nothing(narrow):
                 for t in threads:
                     t.start()
                 assert first4.wait(120), errors
-                # kill k-a while the client has a request out on it (the client's own counter)
-                assert wait_until(lambda: client._outstanding.get("k-a", 0) > 0, 60, 0.001), errors
+                # kill k-a while the client has two requests out on it (the client's own counter):
+                # with one worker, one of them is still waiting in k-a's queue, so it cannot have
+                # been answered (with one out, k-a could finish it and its reply be on the way
+                # before the kill: nothing then to retry)
+                assert wait_until(lambda: client._outstanding.get("k-a", 0) >= 2, 60, 0.001), errors
                 procs["k-a"].kill()  # SIGKILL: no goodbye, in-flight and queued requests vanish with it
                 procs["k-a"].wait(10)
                 assert wait_until(lambda: "k-a" not in client.services(refresh=True), 30, 0.1)

@@ -75,8 +75,10 @@ def test_the_router_caps_what_enters_it():
         with zenoh.open(conf) as a, zenoh.open(make_config("client", connect=[ep])) as b:
             got = []
             sub = b.declare_subscriber("pathmod/**", lambda s: got.append((str(s.key_expr), len(s.payload.to_bytes()))))
-            pub_dev = a.declare_publisher("pathmod/teleop/x/state")
-            pub_big = a.declare_publisher("pathmod/paths/x")
+            # BLOCK: with zenoh's default (DROP) a loaded machine may drop the 2 MB put (dozens of
+            # batches) at the sender or at the router's queue to b, which is not what is tested here
+            pub_dev = a.declare_publisher("pathmod/teleop/x/state", congestion_control=zenoh.CongestionControl.BLOCK)
+            pub_big = a.declare_publisher("pathmod/paths/x", congestion_control=zenoh.CongestionControl.BLOCK)
             assert wait_until(lambda: pub_dev.matching_status.matching and pub_big.matching_status.matching, 20)
             pub_dev.put(b"\0" * 200_000)  # larger than any sample (64 KiB)
             pub_dev.put(b"\0" * 1000)
