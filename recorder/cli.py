@@ -312,7 +312,7 @@ def _add_serve_recorder(serve_sub) -> None:
                    help="the longest a received record waits in memory before it is written, in seconds "
                         "(default %(default)s)")
     p.add_argument("--write-each-batch", action=argparse.BooleanOptionalAction, default=d["write_each_batch"],
-                   help=f"write after every batch of samples handled, at most 64 (default: {_onoff(d['write_each_batch'])}; "
+                   help=f"write after every batch of samples handled, at most 3 ms of them (default: {_onoff(d['write_each_batch'])}; "
                         "off: write only at the flush interval, fewer system calls, higher latency)")
     p.add_argument("--fsync", action=argparse.BooleanOptionalAction, default=d["fsync"],
                    help=f"fsync on every flush (survives power loss, slower; default: {_onoff(d['fsync'])})")

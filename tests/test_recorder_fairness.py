@@ -267,3 +267,46 @@ def test_an_episode_finished_while_still_listed_as_finalising_reads_as_done(tmp_
     finally:
         c.close()
 
+
+class _SlowIntake:
+    """The recorder's real sample subscriber, read ``dt`` seconds per sample of ``device``: a
+    writer held up (as another session's 200 short episodes held it, issue 23), with the
+    device's samples waiting in zenoh's queue while its info and token come through at once."""
+
+    def __init__(self, sub, device: str, dt: float):
+        self.sub, self.device, self.dt = sub, device, dt
+
+    def try_recv(self):
+        s = self.sub.try_recv()
+        if s is not None and self.device in str(s.key_expr):
+            time.sleep(self.dt)
+        return s
+
+
+def test_a_tail_still_in_the_recorders_queue_is_not_declared_lost(tmp_path, monkeypatch):
+    """A device ends while the recorder's writer is ~2 s behind on its samples: its closing info
+    (last sequence number) and token loss overtake the samples waiting in zenoh's queue, and its
+    history is gone by the time the writer reads them. Before, the info opened a gap of samples
+    the recorder held unread, the history query found no device, the gap was declared lost and
+    the samples (the stop among them) were dropped as duplicates when read: ~400 lost, the episode
+    open until its idle expiry. Now a gap is asked for only once the queue was empty since."""
+    from pathmod.scenes import load_scene
+    from recorder.devices import make_device
+    from recorder.service import Recorder
+    from recorder.teleop import teleop
+    name = "slowq"
+    orig_run = Recorder._run
+
+    def slowed(self):  # the writer thread reads through the slowed subscriber from its first sample
+        self._state_sub = _SlowIntake(self._state_sub, name, 0.003)
+        orig_run(self)
+    monkeypatch.setattr(Recorder, "_run", slowed)
+    with recorder_net(str(tmp_path / "s"), live_repair=False, spacing=None) as net:
+        rec = net["rec"]
+        stats = teleop(net["dev"], make_device("scripted", load_scene("walls"), seed=1, duration=1.0), name,
+                       linger=0.3, feedback=False)
+        # the device has gone (token and history) while most of its samples wait unread
+        assert rec.counters["received"] < stats["samples"], "the writer was not behind the device"
+        ep = wait_for(lambda: next((e for e in list(rec.done.values()) if e.get("device") == name), None), 20)
+        assert ep["status"] == "complete" and ep["samples"] == stats["samples"] == 1001 and ep["lost"] == 0, ep
+        assert rec.counters["duplicates"] == 0 and rec.counters["lost"] == 0

@@ -165,7 +165,7 @@ class EpisodeBook:
         if len(self.starts) > MAX_STARTS:
             self.starts.popitem(last=False)
         if self.live.enabled:
-            self.live.open(eid, st.info.get("scene", ""), s0, st.info.get("space"))
+            self.live.open(eid, st.info.get("scene", ""), s0, st.info.get("space"), ep.identity)
         # samples that arrived before a late (recovered) start event belong to it
         for seq, raw in list(st.idle):
             if seq >= s0 and seq not in ep.received:
@@ -279,10 +279,12 @@ class EpisodeBook:
                 self._close_file(ep)
 
     def _close_file(self, ep: Episode) -> None:
-        """The stopped episode's file written out, synced and let go, then finalised; on a full
-        disk it stays in ``unwritten`` (listed) and the writer's tick tries again."""
+        """The stopped episode's file written out and let go, then finalised (the finisher
+        fsyncs it first: on this thread 200 short episodes' fsyncs, 8 ms each on a busy disk,
+        held every other device's samples in the queue, issue 23); on a full disk it stays in
+        ``unwritten`` (listed) and the writer's tick tries again."""
         try:
-            ep.writer.close(sync=True)
+            ep.writer.close(sync=False)
         except OSError as e:
             self.store.failed(e, f"closing {ep.id}")
             return

@@ -1,4 +1,5 @@
-"""A small thread pool that is fair between identities (the recorder's finisher and exports).
+"""Fairness between identities: a small thread pool (the recorder's finisher, exports, the live
+worker) and the writer's intake lanes (:class:`Lanes`).
 
 Jobs are queued per identity and the workers take them round-robin over the identities that have
 any: one identity's two hundred start/stop episodes wait behind each other, not in front of
@@ -12,6 +13,7 @@ from __future__ import annotations
 
 import collections
 import threading
+import time
 
 
 def identity_of(mode: str, device: str, source: bytes | None) -> str:
@@ -29,8 +31,11 @@ class FairPool:
     """``submit(identity, fn, *args)``; ``max_queued`` per identity (None: unbounded) makes
     ``submit`` refuse (return False) beyond it."""
 
-    def __init__(self, workers: int, name: str, max_queued: int | None = None, on_error=None):
+    def __init__(self, workers: int, name: str, max_queued: int | None = None, on_error=None, pause=None):
+        """``pause()``: called before each job, outside the lock (may wait: the recorder's
+        finishers let its writer catch up first)."""
         self.max_queued = max_queued
+        self._pause = pause
         self._q: collections.OrderedDict[str, collections.deque] = collections.OrderedDict()
         self._cv = threading.Condition()
         self._closed = False
@@ -79,6 +84,8 @@ class FairPool:
                 fn, args = self._take()
                 self.running += 1
             try:
+                if self._pause is not None:
+                    self._pause()
                 fn(*args)
             except Exception as e:  # a job's failure is its own (the recorder's jobs report theirs)
                 if self._on_error is not None:
@@ -104,3 +111,56 @@ class FairPool:
             if t is not threading.current_thread():
                 t.join(timeout)
         return dropped
+
+
+class Lanes:
+    """The writer's intake: samples taken off zenoh's one queue into a lane per device session
+    (its token) and handled lane by lane, each for up to ``slice_s`` per turn, so one session's
+    expensive messages (another session's 400 start and stop samples, each an episode file
+    opened or closed: ~0.7 ms) do not hold another's cheap ones (~0.05 ms) behind them: an
+    operator's stop waited 0.4-1.3 s for them, most of its ``repair_ready_ms`` (issue 23). Per
+    session the order is zenoh's. At most ``max_held`` samples are held here; the rest wait in
+    zenoh's queue (which pushes back on the publishers when full). Writer thread only."""
+
+    def __init__(self, max_held: int = 1024, slice_s: float = 0.001):
+        self.max_held, self.slice_s = max_held, slice_s
+        self._lanes: collections.OrderedDict[bytes, collections.deque] = collections.OrderedDict()
+        self.held = 0
+
+    def __bool__(self) -> bool:
+        return self.held > 0
+
+    def fill(self, sub, token_of) -> bool:
+        """Take what ``sub`` (a zenoh FIFO handler) has, up to ``max_held``; True if it is empty."""
+        lanes = self._lanes
+        while self.held < self.max_held:
+            smp = sub.try_recv()
+            if smp is None:
+                return True
+            src = token_of(smp)
+            lane = lanes.get(src)
+            if lane is None:
+                lane = lanes[src] = collections.deque()
+            lane.append((str(smp.key_expr), smp.payload.to_bytes(), time.monotonic_ns(), src))
+            self.held += 1
+        return False
+
+    def drain(self, handle, budget_s: float) -> None:
+        """``handle(key, payload, rx_ns, src)`` for the held samples, lane by lane (each at
+        least one sample and up to ``slice_s`` per turn), for up to ``budget_s`` in all."""
+        lanes, clock = self._lanes, time.perf_counter
+        t_end = clock() + budget_s
+        while lanes:
+            src, lane = next(iter(lanes.items()))
+            t_lane = min(t_end, clock() + self.slice_s)
+            while lane:
+                handle(*lane.popleft())
+                self.held -= 1
+                if clock() >= t_lane:
+                    break
+            if lane:
+                lanes.move_to_end(src)  # its turn is over: the next session's comes
+            else:
+                del lanes[src]
+            if clock() >= t_end:
+                return

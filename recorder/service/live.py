@@ -91,14 +91,23 @@ class LiveRepairs:
 
     def _send_loop(self) -> None:
         import pickle
+        import queue
         while True:
-            msg = self._outbox.get()
+            # what is queued goes in one write: a write (and a wait for the GIL after it) per
+            # message made 600 of a flood's short episodes' messages cost ~0.3 s (issue 23)
+            msgs = [self._outbox.get()]
+            while msgs[-1][0] != "quit" and len(msgs) < 256:
+                try:
+                    msgs.append(self._outbox.get_nowait())
+                except queue.Empty:
+                    break
             try:
-                pickle.dump(msg, self._proc.stdin, protocol=pickle.HIGHEST_PROTOCOL)
+                for msg in msgs:
+                    pickle.dump(msg, self._proc.stdin, protocol=pickle.HIGHEST_PROTOCOL)
                 self._proc.stdin.flush()
             except (OSError, ValueError):  # the worker is gone: results will time out
                 return
-            if msg[0] == "quit":
+            if msgs[-1][0] == "quit":
                 return
 
     def close(self) -> None:
@@ -130,13 +139,14 @@ class LiveRepairs:
                 ev.set()
 
     # --- the writer thread ---------------------------------------------------------------
-    def open(self, eid: str, scene: str, s0: int, space: dict | None = None) -> None:
+    def open(self, eid: str, scene: str, s0: int, space: dict | None = None, identity: str = "") -> None:
+        """``identity``: whose episode it is; the worker takes identities' messages in turn."""
         if self._proc is None or not scene:
             return
         self.feeds[eid] = _Feed(s0, [], {}, time.monotonic())
         self._ready[eid] = threading.Event()
         self.spaces[eid] = space
-        self._put(("open", eid, scene, self.seed))
+        self._put(("open", eid, scene, self.seed, identity))
 
     def state_of(self, m: dict) -> np.ndarray:
         """The configuration of sample ``m`` that is repaired."""
@@ -233,7 +243,10 @@ SCENE_CACHE = 8
 
 def worker(inp, out, scene_dir: str | None = None) -> None:
     """The worker process: one StreamingRepairer per episode, fed in order. Reads pickled
-    messages from ``inp``, writes ``("result", episode, dict)`` to ``out``. Episodes of one scene
+    messages from ``inp``, writes ``("result", episode, dict)`` to ``out``. Each episode's
+    messages are handled in order, and the identities' (the ``open`` message's last field) in
+    turn (recorder.service.fair): one FIFO put an operator's finish behind another session's 200
+    short episodes in the pipe, 2.8 s of repair_ready_ms under load (issue 23). Episodes of one scene
     share its loaded scene and checker (one thread feeds them in turn; each repairer counts its
     own checks): loaded per episode, a scene cost ~1.6 MB each, and 1,000 fake episodes took the
     worker to 1.8 GB (issue 23); the last ``SCENE_CACHE`` scenes used are kept. A device's scene
@@ -265,18 +278,21 @@ def worker(inp, out, scene_dir: str | None = None) -> None:
         out.flush()
 
     answer(None, None, "ready")
+    from .fair import FairPool
+    jobs = FairPool(1, "live-worker")  # one thread handles every message: the repairers are its own
+    whose: dict = {}  # episode -> identity (the reader's; read and written by this thread only)
+    quit_ = threading.Event()
 
-    while True:
-        try:
-            msg = pickle.load(inp)
-        except (EOFError, OSError, pickle.UnpicklingError, KeyboardInterrupt):  # the recorder is gone
+    def handle(msg) -> None:
+        if quit_.is_set():
             return
         op, eid = msg[0], (msg[1] if len(msg) > 1 else None)
         try:
             if op == "quit":
+                quit_.set()
                 return
             if op == "open":
-                _, _, scene, seed = msg
+                _, _, scene, seed, *_ = msg
                 try:
                     sc, checker = shared(scene)
                     reps[eid] = StreamingRepairer(sc, StreamingSettings(seed=seed), checker)
@@ -292,19 +308,37 @@ def worker(inp, out, scene_dir: str | None = None) -> None:
                 r = reps.pop(eid, None)
                 if r is None or isinstance(r, str):
                     answer(eid, {"error": r or "no live repair for this episode"})
-                    continue
+                    return
                 t_in = time.monotonic_ns()
                 res = r.finish()
                 answer(eid, {"states": res.path.states, "summary": res.summary(), "accepted": res.accepted,
                              "repair_summary": res.repair_summary().to_plain(), "t_close_ns": msg[2],
                              "t_in_ns": t_in, "t_out_ns": time.monotonic_ns()})
-        except (BrokenPipeError, OSError):
-            return
+        except (BrokenPipeError, OSError):  # the recorder is gone
+            quit_.set()
         except Exception as e:  # one episode's failure never stops the others
             if isinstance(reps.get(eid), StreamingRepairer):
                 reps[eid] = f"{type(e).__name__}: {e}"
             if op == "finish":
                 answer(eid, {"error": f"{type(e).__name__}: {e}"})
+
+    try:
+        while not quit_.is_set():
+            try:
+                msg = pickle.load(inp)
+            except (EOFError, OSError, pickle.UnpicklingError, KeyboardInterrupt):  # the recorder is gone
+                return
+            op, eid = msg[0], (msg[1] if len(msg) > 1 else None)
+            if op == "open":
+                whose[eid] = msg[4] if len(msg) > 4 else ""
+            who = whose.get(eid, "")
+            if op in ("finish", "drop"):
+                whose.pop(eid, None)
+            jobs.submit(who, handle, msg)
+            if op == "quit":  # handled in turn with what came before it of its identity
+                quit_.wait()
+    finally:
+        jobs.shutdown(cancel=True)
 
 
 def die_with_parent(period: float = 0.5) -> None:
@@ -325,6 +359,9 @@ def die_with_parent(period: float = 0.5) -> None:
 if __name__ == "__main__":
     import sys
     die_with_parent()
+    # the reader (pipe -> queue) and the repairing thread share the GIL: with the default 5 ms a
+    # message read behind a busy repair waited up to 5 ms for it
+    sys.setswitchinterval(0.001)
     _out = sys.stdout.buffer
     sys.stdout = sys.stderr  # the pipe carries pickles only
     worker(sys.stdin.buffer, _out, sys.argv[1] if len(sys.argv) > 1 else None)

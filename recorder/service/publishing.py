@@ -20,6 +20,7 @@ import os
 import queue
 import threading
 import time
+from typing import Callable
 
 from services.net import capture as messages
 from services.net.keys import Keys, digest
@@ -32,6 +33,16 @@ from .fair import FairPool
 from .live import PHASES
 
 LIVE_YIELD_S = 1.0  # the longest the finisher waits for an episode's own live repair (from its stop)
+WRITER_FIRST_S = 1.0  # the longest a finisher's job waits for the writer to catch up with its queue
+
+
+def _sync(filename: str) -> None:
+    """fsync a closed episode file (the writer closes it unsynced: recorder.service.episodes)."""
+    fd = os.open(filename, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 class Publisher:
@@ -45,13 +56,16 @@ class Publisher:
     Owns: the finisher and live-result pools, the summary files' lock, the nonces and request ids
     of what it published, the re-publishing schedule and the finalisings to retry."""
 
-    def __init__(self, settings, session, keys, scenes, catalogue: Catalogue, tally, store, live, guard):
+    def __init__(self, settings, session, keys, scenes, catalogue: Catalogue, tally, store, live, guard,
+                 writer_behind: Callable[[], bool] = lambda: False):
         self.s, self.session, self.keys, self.scenes, self.catalogue = settings, session, keys, scenes, catalogue
         self.done = catalogue.done
         self.tally, self.counters, self.store, self.live, self.guard = tally, tally.counters, store, live, guard
+        self.writer_behind = writer_behind
         # finalising closed episodes and storing repairs, fair per identity (recorder.service.fair)
-        self.finisher = FairPool(settings.finishers, "recorder-finish")
-        self._live_pool = FairPool(2, "recorder-live")  # live repair results, fair per identity too
+        self.finisher = FairPool(settings.finishers, "recorder-finish", pause=self._let_the_writer_catch_up)
+        # live repair results, fair per identity too
+        self._live_pool = FairPool(2, "recorder-live", pause=self._let_the_writer_catch_up)
         self.live_service = f"live:{settings.recorder_id}"  # the service name of its repaired paths
         self._summary_lock = threading.Lock()  # summary.json: the finisher and the live thread
         self._live_fields: dict[str, dict] = {}  # live repair fields waiting for the finisher's summary
@@ -62,6 +76,15 @@ class Publisher:
         self._asked: dict[str, set] = {}  # path id -> request ids of the repairs this recorder asked for
         self._answered: dict[str, dict] = {}  # path id -> {request id: digest of the one reply accepted}
         self._timed_q: queue.Queue | None = None
+
+    def _let_the_writer_catch_up(self) -> None:
+        """Before each job: wait (at most ``WRITER_FIRST_S``) while the writer has samples
+        queued. These threads share its GIL: 200 short episodes' finalisings and live results
+        made each of its system calls wait ~1 ms for it, and 400 messages took it 1.1 s to read
+        while another operator's samples waited behind them (issue 23)."""
+        t_end = time.monotonic() + WRITER_FIRST_S
+        while self.writer_behind() and time.monotonic() < t_end:
+            time.sleep(0.002)
 
     # --- what the other parts hand over ------------------------------------------------------
     def finalise_later(self, d: str, brief: dict, identity: str = "") -> None:
@@ -125,6 +148,7 @@ class Publisher:
         when the store is writable (it stays listed as finalizing meanwhile)."""
         eid = brief["episode"]
         try:
+            _sync(os.path.join(d, "episode.rec"))  # its footer on disk before anything is made of it
             ev = self._live_done.get(eid)
             if ev is not None:
                 ev.wait(max(0.0, t_queued + LIVE_YIELD_S - time.monotonic()))

@@ -41,6 +41,7 @@ from services.net.keys import Keys, check_id
 from .. import episode_file as ef
 from .control import Control
 from .episodes import Catalogue, EpisodeBook
+from .fair import Lanes
 from .latency import LAT_BIN_NS, LAT_BINS, hist_percentile_ms
 from .live import LiveRepairs
 from .publishing import Publisher
@@ -53,7 +54,9 @@ from .tally import Guard, Tally
 
 SAMPLE_QUEUE = 200_000  # samples waiting for the writer; when full, zenoh pushes back on the publishers
 IDLE_SLEEP = (0.0005, 0.02)  # the writer's poll period when nothing arrives: streaming, silent
-DRAIN_BATCH = 64  # samples handled between writes while catching up (a few ms of work)
+DRAIN_BUDGET_S = 0.003  # seconds of samples handled between writes while catching up
+DRAIN_BATCH = 64  # samples per write of the bare floor sink (benchmarks/recorder.py) the writer is measured against
+INTAKE_HELD = 1024  # samples taken off zenoh's queue into the writer's lanes at most (fair.Lanes)
 SWITCH_INTERVAL_S = 0.001  # the GIL switch interval the recorder runs with (Python default: 0.005)
 
 
@@ -83,8 +86,9 @@ class Recorder:
         self.catalogue = Catalogue()
         self.done = self.catalogue.done  # finalised episodes: id -> summary
         self.streams: dict = {}  # device -> Stream (the table's)
+        self.behind = False  # the writer's last batch did not empty zenoh's sample queue
         self.publisher = Publisher(settings, session, self.keys, self.scenes, self.catalogue, self.tally,
-                                   self.health, self.live, self.guard)
+                                   self.health, self.live, self.guard, lambda: self.behind)
         self.book = EpisodeBook(settings, ef.FilePool(settings.open_files), self.streams, self.catalogue, self.tally,
                                 self.health, self.live, self.publisher.finalise_later, self.publisher.publish_live_later)
         self.table = StreamTable(settings, self.streams, self.tally, self.book.interrupt)
@@ -99,6 +103,7 @@ class Recorder:
         self._t0 = time.monotonic()
         self._cpu0 = time.process_time()
         self._next_expiry = 0.0
+        self.caught_up = time.monotonic()  # when the writer last found zenoh's sample queue empty
 
     @property
     def store_state(self) -> str:
@@ -193,15 +198,24 @@ class Recorder:
         handlers = {"info": intake.on_info, "alive": intake.on_alive, "control": self.control.on_control,
                     "history": intake.on_history, "history_done": recovery.on_history_done, "wake": lambda *a: None}
         sub, guard, on_sample = self._state_sub, self.guard, intake.on_sample_raw
+        lanes = Lanes(INTAKE_HELD)
+        handle = lambda *a: guard("sample", on_sample, *a)  # noqa: E731
         last_busy = time.monotonic()
         while not self._stop.is_set():
             busy = False
-            for _ in range(DRAIN_BATCH):  # samples first, in small batches so writes stay prompt
-                smp = sub.try_recv()
-                if smp is None:
-                    break
+            # samples first: what zenoh has queued, into one lane per device session, handled in
+            # turn for a few ms so writes stay prompt (recorder.service.fair.Lanes)
+            empty = lanes.fill(sub, token_of)
+            if lanes:
                 busy = True
-                guard("sample", on_sample, str(smp.key_expr), smp.payload.to_bytes(), time.monotonic_ns(), token_of(smp))
+                lanes.drain(handle, DRAIN_BUDGET_S)
+            if empty and not lanes:
+                # every sample that reached zenoh before now is handled (recovery.py: what a
+                # gap, or a device's token loss, seen before now may still wait for)
+                self.caught_up = time.monotonic()
+                self.behind = False
+            else:
+                self.behind = True
             for _ in range(1000):
                 try:
                     item = self.q.get_nowait()
@@ -212,7 +226,7 @@ class Recorder:
                 item = None  # a query is answered only once its last reference is gone
             # write what this batch added now (one write per file) instead of letting it wait out
             # the flush interval: a sample is durable once handled, and during a backlog after a
-            # stall every batch of DRAIN_BATCH samples is written as it is done. A failed write
+            # stall every DRAIN_BUDGET_S of samples is written as it is done. A failed write
             # (a full disk) is counted and its buffer kept for the next try.
             guard("tick", self._tick, self.s.write_each_batch)
             now = time.monotonic()
@@ -261,7 +275,7 @@ class Recorder:
     def _tick(self, flush_pending: bool = False) -> None:
         self._flush_all(force=flush_pending)
         now = time.monotonic()
-        self.recovery.due(now)
+        self.recovery.due(now, self.caught_up)
         book = self.book
         for st in list(self.streams.values()):
             ep = st.episode
@@ -271,9 +285,11 @@ class Recorder:
                 book.interrupt(st)
             # a device whose token went: at once if it said it was done; else it may be the
             # router that went (its clients reconnect within seconds and the device's history
-            # covers the gap), so wait resume_timeout for it
+            # covers the gap), so wait resume_timeout for it, and for its samples still in the
+            # queue (the token's loss overtakes them: recovery.py)
             grace = 1.0 if st.closed else self.s.resume_timeout
-            if st.episode is not None and not st.alive and now - max(st.last_rx, st.gone_at) > grace and not st.requests:
+            if (st.episode is not None and not st.alive and now - max(st.last_rx, st.gone_at) > grace
+                    and not st.requests and self.caught_up > st.gone_at):
                 book.interrupt(st)
         book.finish_closing()
         self.publisher.tick(now)

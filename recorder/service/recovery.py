@@ -5,6 +5,16 @@ sent ``recovery_delay`` after it opened (a late sample may still fill it) as a q
 device's history queryable, retried ``recovery_retries`` times; what is still missing after that
 is recorded as lost (a GAP record in the episode it falls in). The replies come back through the
 writer thread's queue, so their samples are handled in order with the live ones.
+
+A gap is asked for only once the writer has found zenoh's sample queue empty since the gap was
+seen (``caught_up``). A device's info (its heartbeat's last sequence number, its closing "done")
+and its token's loss come through callbacks and overtake the samples still waiting in that
+queue; zenoh delivers one link's messages in order, so those samples are in the queue before the
+info is. While a backlog held the writer (another session's 200 short episodes), the info opened
+a "gap" of samples the recorder had but had not read, the device's history was gone when it was
+asked, the gap was declared lost and the samples, read 12 ms later, were dropped as duplicates,
+the stop among them (issue 23: ~400 of an operator's 3,001 samples, its episode interrupted 30 s
+later). Past ``CATCH_UP_WAIT`` of a queue that never empties (an overloaded writer) it is asked anyway.
 """
 
 from __future__ import annotations
@@ -16,6 +26,8 @@ from services.net import capture as messages
 from services.net.keys import Keys
 
 from .table import GapRequest, Stream, StreamTable
+
+CATCH_UP_WAIT = 10.0  # s a gap waits for the writer to catch up with its sample queue at most
 
 
 def token_of(sample) -> bytes:
@@ -44,11 +56,12 @@ class GapRecovery:
         """Ask for ``lo..hi`` (already in ``st.missing``) at the next tick (a resumed episode's holes)."""
         st.requests.append(GapRequest(lo, hi, due=time.monotonic()))
 
-    def due(self, now: float) -> None:
-        """On the tick: send the requests whose time has come."""
+    def due(self, now: float, caught_up: float) -> None:
+        """On the tick: send the requests whose time has come; ``caught_up``: when the writer
+        last found the sample queue empty (a gap seen after it may be in the queue still)."""
         for st in list(self.table.streams.values()):
             for r in list(st.requests):
-                if not r.in_flight and now >= r.due:
+                if not r.in_flight and now >= r.due and (caught_up >= r.opened or now - r.opened > CATCH_UP_WAIT):
                     self.ask_history(st, r)
 
     def ask_history(self, st: Stream, r: GapRequest) -> None:

@@ -39,6 +39,8 @@ class GapRequest:
     attempts: int = 0  # history queries sent so far
     due: float = 0.0  # time.monotonic() at which to send the next one
     in_flight: bool = False  # a query is out and its replies not finished
+    #: when the gap was seen: it is asked for only once the intake has been empty since (GapRecovery.due)
+    opened: float = field(default_factory=time.monotonic)
 
 
 @dataclass
