@@ -1,6 +1,6 @@
 """``pathmod bench faults``: a router restart, a 10 s partition, floods and a full disk, timed.
 
-(About 510 lines: one scenario function per fault, each shared with tests/test_faults.py, and
+(About 670 lines: one scenario function per fault, each shared with tests/test_faults.py, and
 the table that runs them; splitting them would split what a test and its benchmark share.)
 
 The scenarios, each a function tests/test_faults.py runs once and asserts on, and the benchmark
@@ -19,11 +19,14 @@ runs over a few rounds (router restarts: ``--seeds``, at most 5; partitions: at 
   the heal to the recorder hearing the device again, whether zenoh's lease expired (the router
   closed the device's transport), and the samples published that the episode lacks.
 - **what an operator gets under load** (issue 23): a scripted operator's 3 s episode alone, then
-  while another session holds 1,000 started episodes open (:func:`flood_episodes`), and with the
-  store's tmpfs full from 0.5 s before its stop for 10 s (:func:`disk_full_at_end`): seconds from
-  its stop to the episode finalised, samples not stored, ``repair_ready_ms``; and a repair
-  request on a one-worker service while another identity has 16 requests out that each take
-  their whole budget (:func:`repair_monopoly`).
+  while another session holds 1,000 started episodes open (:func:`flood_episodes`), sends 200
+  short episodes during its last 0.3 s (:func:`finisher_backlog`), sends 400 history queries to
+  its device (:func:`history_load`), or holds 1,000 open in a recorder child limited to 256
+  descriptors (:func:`descriptor_flood`), and with the store's tmpfs full from 0.5 s before its
+  stop for 10 s (:func:`disk_full_at_end`): seconds from its stop to the episode finalised,
+  samples not stored, ``repair_ready_ms``, each against the issue's targets (:func:`done_when`);
+  and a repair request on a one-worker service while another identity has 16 requests out that
+  each take their whole budget (:func:`repair_monopoly`).
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ import shutil
 import signal
 import statistics
 import subprocess
+import sys
 import tempfile
 import threading
 import time
@@ -262,7 +266,9 @@ def _operator(rec, session, device_id: str, seconds: float, during=None) -> dict
             rec.done.get(ep["episode"], ep)), 60, f"{device_id}'s live repair")
     t_stop = ep["t_start_wall_ns"] / 1e9 + ep["duration_s"]
     return {"sent": box.get("samples", 0), "samples": ep["samples"], "lost": ep["lost"], "status": ep["status"],
-            "finalised_s": t_done - t_stop, "repair_ready_ms": ep.get("repair_ready_ms")}
+            "late_ticks": box.get("late_ticks"),
+            "finalised_s": t_done - t_stop, "repair_ready_ms": ep.get("repair_ready_ms"),
+            "phases_ms": (ep.get("live_repair") or {}).get("phases_ms")}
 
 
 def _recorder_net(store: str, **settings):
@@ -349,6 +355,125 @@ def finisher_backlog(store: str, n: int = 200, seconds: float = 3.0) -> dict:
     return {"idle": idle, "backlog": backlogged, "n": n, "done_before": queued, "backlog_done": bool(finalised)}
 
 
+def history_load(store: str, queries: int = 400, seconds: float = 3.0) -> dict:
+    """An operator's episode alone, then one while another session sends ``queries`` history
+    queries for its whole history to its device, spread over its first 2 s (at most 60% of it; issue 23: 400 made a
+    device send 2.07 GB in 20 s, its late ticks 8 -> 260). Returns both episodes (``late_ticks``:
+    the device's loop), the history bytes and replies the querier got, and how many were
+    ``busy`` (the device's own rate limit)."""
+    from services.net.keys import Keys
+    got = {"bytes": 0, "replies": 0, "busy": 0, "asked": 0}
+    lock = threading.Lock()
+
+    def on_reply(r):
+        with lock:
+            if r.ok is None:
+                return
+            b = r.ok.payload.to_bytes()
+            got["replies"] += 1
+            got["bytes"] += len(b)
+            got["busy"] += b"busy" in b[:200]
+    with _recorder_net(store) as (rec, dev, viewer):
+        import zenoh
+        _operator(rec, dev, f"warm-{os.getpid()}", 0.5)
+        idle = _operator(rec, dev, f"hq-alone-{os.getpid()}", seconds)
+        d = f"hq-{os.getpid()}"
+
+        spread = min(2.0, 0.6 * seconds)
+
+        def load(t0):
+            key = Keys().teleop(d, "history")
+            time.sleep(0.2)
+            for i in range(queries):  # spread over 2 s, each for everything the device holds
+                time.sleep(max(0.0, t0 + 0.2 + spread * i / queries - time.monotonic()))
+                viewer.get(f"{key}?from=0;to={2 ** 62}", zenoh.handlers.Callback(on_reply), timeout=10.0,
+                           consolidation=zenoh.ConsolidationMode.NONE)
+                got["asked"] += 1
+        loaded = _operator(rec, dev, d, seconds, during=load)
+    return {"idle": idle, "load": loaded, **got}
+
+
+def descriptor_flood(store: str, n: int = 1000, nofile: int = 256, seconds: float = 3.0) -> dict:
+    """A ``pathmod serve recorder`` child whose RLIMIT_NOFILE is ``nofile``, then ``n`` started
+    episodes from another session (each under a fresh attachment: n streams, n open episodes),
+    then an operator's episode (issue 23: at ~993 of 1,000 the recorder hit EMFILE, zenoh
+    panicked and status stopped answering; a real episode was not stored). Returns whether the
+    child answered status after the flood and after the operator, its counters, and the
+    operator's episode (polled from the store's summaries)."""
+    import resource
+
+    import zenoh
+    from pathmod.scenes import load_scene
+    from services.net import capture as messages
+    from services.net.keys import Keys
+    from services.net.zenoh_config import make_config
+    from recorder.teleop import teleop
+    from recorder.devices import make_device
+    sc = load_scene("walls")
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+
+    def limit():
+        resource.setrlimit(resource.RLIMIT_NOFILE, (nofile, nofile))
+
+    def status(s):
+        for r in s.get(Keys().recorder("main", "status"), timeout=5.0):
+            if r.ok is not None:
+                return messages.unpack(r.ok.payload.to_bytes(), "status", messages.MAX_PATH_BYTES)
+        return None
+
+    def summary(device):
+        for e in os.listdir(store):
+            if e.startswith(device + "-"):
+                try:
+                    with open(os.path.join(store, e, "summary.json")) as f:
+                        s = json.load(f)
+                except (OSError, ValueError):
+                    continue
+                if s.get("status") in ("complete", "interrupted") and ("repair_ready_ms" in s or "live_error" in s):
+                    return s
+        return None
+    os.makedirs(store, exist_ok=True)
+    with zenoh.open(make_config("router", listen=[ep])) as _router, \
+            zenoh.open(make_config("client", connect=[ep])) as dev, zenoh.open(make_config("client", connect=[ep])) as evil:
+        child = subprocess.Popen([sys.executable, "-m", "pathmod.cli", "serve", "recorder", "--store", store,
+                                  "--no-publish", "-e", ep], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                 text=True, env=child_env(), cwd=ROOT, preexec_fn=limit)
+        try:
+            _wait(lambda: list(dev.liveliness().get(Keys().alive("main", "recorder"), timeout=1.0)), 120,
+                  "the recorder's token")
+            for i in range(n):
+                d = f"nofile-{os.getpid()}-{i}"
+                info = messages.device_info(d, "walls", sc.space.describe(), 1000.0, "x", "x", run=1)
+                evil.put(Keys().teleop(d, "state"), messages.encode_sample(d, 0, 0, 0, sc.start, 0,
+                         [{"event": "start", "info": info}], 1), attachment=os.urandom(16),
+                         congestion_control=zenoh.CongestionControl.BLOCK)
+            _wait(lambda: (status(evil) or {}).get("received", 0) >= n, 120, "the flood")
+            after_flood = status(evil)
+            fds = len(os.listdir(f"/proc/{child.pid}/fd"))
+            d = f"nofile-op-{os.getpid()}"
+            st = teleop(dev, make_device("scripted", sc, seed=1, duration=seconds), d, linger=0.5, feedback=False)
+            t_end = time.time()
+            s = _wait(lambda: summary(d), 120, "the operator's episode")
+            t_done = time.time()
+            t_stop = s["t_start_wall_ns"] / 1e9 + s["duration_s"]
+            after = status(evil)
+        finally:
+            child.send_signal(signal.SIGINT)
+            try:
+                _, err = child.communicate(timeout=60)
+            except subprocess.TimeoutExpired:
+                child.kill()
+                _, err = child.communicate()
+    open_ = sum(1 for e in (after_flood or {}).get("episodes_active", []) if e.get("status") == "recording")
+    return {"n": n, "nofile": nofile, "answered_after_flood": after_flood is not None, "answered_after": after is not None,
+            "open_episodes": open_, "descriptors": fds, "too_many_files": (after or {}).get("too_many_files"),
+            "internal_errors": (after or {}).get("internal_errors"), "panicked": "panicked" in err,
+            "op": {"sent": st["samples"], "samples": s["samples"], "lost": s["lost"], "status": s["status"],
+                   "finalised_s": max(t_done, t_end) - t_stop, "repair_ready_ms": s.get("repair_ready_ms")},
+            "exit": child.returncode}
+
+
 def disk_full_at_end(base: str, seconds: float = 3.0, full_for: float = 10.0) -> dict:
     """The store on a 6 MB tmpfs, filled to the last byte 0.5 s before the operator's stop and
     freed ``full_for`` s later (issue 23's target: 0 lost); ``held``: samples the recorder held in
@@ -427,6 +552,30 @@ def _p(xs, f):
     return f"{f(xs):.2f}" if xs else "-"
 
 
+def done_when(r: dict, idle: dict | None) -> tuple[str, bool]:
+    """Issue 23's "Done when" for one operator episode under a flood: at least 99% of its samples
+    stored, finalised within 2 s of its stop, ``repair_ready_ms`` within 2x of ``idle``'s (the
+    same operator alone); the line that says so, and whether all held."""
+    frac = r["samples"] / r["sent"] if r["sent"] else 0.0
+    ok_s, ok_f = frac >= 0.99, r["finalised_s"] <= 2.0
+    parts = [f"{100 * frac:.1f}% stored ({'met' if ok_s else 'NOT met'})",
+             f"finalised {r['finalised_s']:.2f} s after stop ({'met' if ok_f else 'NOT met'})"]
+    ok_r = True
+    if idle is not None:
+        a, b = r.get("repair_ready_ms"), idle.get("repair_ready_ms")
+        ok_r = bool(a and b and a <= 2 * b)
+        parts.append(f"repair_ready_ms {a or 0:.0f} = {a / b if a and b else float('nan'):.1f}x alone's {b or 0:.0f} "
+                     f"({'met' if ok_r else 'NOT met'})")
+    return "; ".join(parts), ok_s and ok_f and ok_r
+
+
+def _op_row(label: str, r: dict, idle: dict | None, note: str) -> tuple:
+    line, _ = done_when(r, idle)
+    rr = f"; repair_ready_ms {r['repair_ready_ms'] or 0:.0f}" if idle is None else ""
+    return (label, 1, f"{r['finalised_s']:.2f}", f"{r['finalised_s']:.2f}", str(r["sent"] - r["samples"]),
+            f"{r['samples']}/{r['sent']} stored, {r['status']}{rr}; {line}" + (f"; {note}" if note else ""))
+
+
 def add_args(p) -> None:
     common_args(p, seeds=5, seconds="how long the partition lasts (default 10)")  # seeds: rounds (at most 5)
 
@@ -465,31 +614,42 @@ def run(args) -> int:
                              f"{sum(r['recovered'] for r in res)} from history; "
                              f"{sum(r['status'] == 'complete' for r in res)}/{len(res)} complete"))
         # what a legitimate operator's 3 s episode gets under each (issue 23): seconds from its stop
-        # to its episode finalised, samples sent and not stored
+        # to its episode finalised, samples sent and not stored, and the issue's three targets
         n = 200 if quick else 1000
         f = flood_episodes(os.path.join(tmp, "flood"), n)
-        for label, r in (("operator alone", f["idle"]), (f"operator, {n} started episodes held", f["flood"])):
-            rows.append((label, 1, f"{r['finalised_s']:.2f}", f"{r['finalised_s']:.2f}", str(r["sent"] - r["samples"]),
-                         f"{r['samples']}/{r['sent']} stored, {r['status']}; repair_ready_ms "
-                         f"{r['repair_ready_ms'] or 0:.0f}" + (f"; {f['held']} episodes open" if r is f["flood"] else "")))
+        rows.append(_op_row("operator alone", f["idle"], None, ""))
+        rows.append(_op_row(f"operator, {n} started episodes held", f["flood"], f["idle"], f"{f['held']} episodes open"))
         b = finisher_backlog(os.path.join(tmp, "backlog"), 50 if quick else 200)
-        r = b["backlog"]
-        rows.append((f"operator, {b['n']} short episodes of another to finalise", 1, f"{r['finalised_s']:.2f}",
-                     f"{r['finalised_s']:.2f}", str(r["sent"] - r["samples"]),
-                     f"{r['samples']}/{r['sent']} stored, {r['status']}; repair_ready_ms {r['repair_ready_ms'] or 0:.0f} "
-                     f"(alone {b['idle']['repair_ready_ms'] or 0:.0f}); {b['done_before']}/{b['n']} of the backlog "
-                     "finalised when its last was sent"))
+        rows.append(_op_row(f"operator, {b['n']} short episodes of another", b["backlog"], b["idle"],
+                            f"{b['done_before']}/{b['n']} of the backlog finalised when its last was sent"))
+        h = history_load(os.path.join(tmp, "history"), 100 if quick else 400)
+        rows.append(_op_row(f"operator, {h['asked']} history queries to it", h["load"], h["idle"],
+                            f"device late ticks {h['load']['late_ticks']} (alone {h['idle']['late_ticks']}); "
+                            f"it sent {h['bytes'] / 1e6:.1f} MB in {h['replies']} replies, {h['busy']} 'busy'"))
+        try:
+            x = descriptor_flood(os.path.join(tmp, "nofile"), 300 if quick else 1000)
+            rows.append(_op_row(f"operator, {x['n']} episodes open, RLIMIT_NOFILE {x['nofile']}", x["op"], f["idle"],
+                                f"recorder answered status after the flood: {x['answered_after_flood']}, after the "
+                                f"operator: {x['answered_after']}; {x['open_episodes']} open on {x['descriptors']} "
+                                f"descriptors; {x['too_many_files']} EMFILE, {x['internal_errors']} internal errors"
+                                + ("; zenoh PANICKED" if x["panicked"] else "") + " (idle: the first row's)"))
+        except OSError as e:  # RLIMIT_NOFILE not settable, no /proc
+            rows.append((f"operator, descriptor exhaustion", 0, "-", "-", "-", f"skipped: {e}"))
         m = repair_monopoly(8 if quick else 16)
         rows.append(("repair request alone (1 worker)", 1, f"{m['alone_s']:.2f}", f"{m['alone_s']:.2f}", "-", "-"))
+        x = m["flooded_s"] / m["alone_s"] if m["alone_s"] else float("nan")
         rows.append((f"repair request, another identity sends {m['n']} x {m['budget']:g} s", 1, f"{m['flooded_s']:.2f}",
-                     f"{m['flooded_s']:.2f}", "-", f"{m['over_quota']} over_quota replies to the flood; "
-                     f"{m['flood_served']}/{m['n']} of it served in the end"))
+                     f"{m['flooded_s']:.2f}", "-", f"{x:.1f}x alone (2x: {'met' if x <= 2 else 'NOT met'}; it waits "
+                     f"for the one request running, at most its {m['budget']:g} s budget: not preempted); "
+                     f"{m['over_quota']} over_quota replies to the flood; {m['flood_served']}/{m['n']} of it served in the end"))
         label = "operator, disk full 10 s from 0.5 s before stop"
         try:
             r = disk_full_at_end(os.path.join(tmp, "disk"))
-            rows.append((label, 1, f"{r['finalised_s']:.2f}", f"{r['finalised_s']:.2f}", str(r["sent"] - r["samples"]),
-                         f"{r['samples']}/{r['sent']} stored, {r['status']}; {r['held']} samples held in memory; "
-                         f"{r['internal']} internal errors"))
+            lost = r["sent"] - r["samples"]
+            rows.append((label, 1, f"{r['finalised_s']:.2f}", f"{r['finalised_s']:.2f}", str(lost),
+                         f"{r['samples']}/{r['sent']} stored, {r['status']} (0 lost: {'met' if lost == 0 else 'NOT met'}); "
+                         f"finalised {r['finalised_s'] - 9.5:.2f} s after the space returned; {r['held']} samples "
+                         f"held in memory; {r['internal']} internal errors"))
         except OSError as e:
             rows.append((label, 0, "-", "-", "-", f"skipped: {e}"))
     finally:
@@ -501,11 +661,13 @@ def run(args) -> int:
              f"{'fault':<46}{'rounds':>7}{'p50 s':>8}{'max s':>8}{'lost':>6}  notes"]
     lines += [f"{a:<46}{b:>7}{c:>8}{d:>8}{e:>6}  {f}" for a, b, c, d, e, f in rows]
     lines.append("targets (issue #12): reconnect within 5 s of a router restart; 0 samples lost after a restart "
-                 "and after a 10 s partition; (issue 23) under a flood the operator's episode finalised within 2 s "
-                 "of its stop and repair_ready_ms within 2x alone; 0 lost to a disk full 10 s")
+                 "and after a 10 s partition; (issue 23) under a flood >= 99% of the operator's samples stored, its "
+                 "episode finalised within 2 s of its stop and repair_ready_ms within 2x alone; 0 lost to a disk "
+                 "full 10 s")
     print("\n".join(lines))
     if getattr(args, "json", None):
         with open(args.json, "w") as f:
             json.dump({"rows": rows, "load_before": load0, "load_after": load1}, f, indent=1)
-    ok = all(r[4] in ("-", "0") for r in rows) and all(r[3] == "-" or float(r[3]) < 5.0 for r in rows[:6])
+    ok = (all(r[4] in ("-", "0") for r in rows) and all(r[3] == "-" or float(r[3]) < 5.0 for r in rows[:6])
+          and not any("NOT met" in r[5] and not r[0].startswith("repair request") for r in rows))
     return 0 if ok else 1

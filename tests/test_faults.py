@@ -224,3 +224,20 @@ def test_the_repair_monopoly_benchmark_serves_the_victim_and_the_whole_flood():
     m = repair_monopoly(6, 0.5)
     assert m["flood_served"] == 6 and m["over_quota"] >= 1, m
     assert m["alone_s"] > 0 and m["flooded_s"] > 0, m
+
+
+def test_the_history_load_and_descriptor_benchmarks_keep_the_operators_episode(tmp_path):
+    """``pathmod bench faults``'s history-query and descriptor rows, small: 120 history queries to
+    an operator's device in 0.6 s while it records (the device's own limit answers most ``busy``), and
+    300 started episodes held open in a ``pathmod serve recorder`` child allowed 256 descriptors
+    (one per episode ran out at ~993 of 1,000 before: zenoh panicked, status stopped answering):
+    the recorder answers, and the operator's episode is complete with every sample both times."""
+    from benchmarks.faults import descriptor_flood, history_load
+    h = history_load(str(tmp_path / "h"), queries=120, seconds=1.0)
+    assert h["asked"] == 120 and h["busy"] >= 1 and h["bytes"] > 0, h
+    for r in (h["idle"], h["load"]):
+        assert r["status"] == "complete" and r["samples"] == r["sent"] > 0 and r["late_ticks"] is not None, h
+    x = descriptor_flood(str(tmp_path / "d"), n=300, nofile=256, seconds=1.0)
+    assert x["answered_after_flood"] and x["answered_after"] and not x["panicked"], x
+    assert x["open_episodes"] == 300 and x["descriptors"] < 256 and x["internal_errors"] == 0, x
+    assert x["op"]["status"] == "complete" and x["op"]["samples"] == x["op"]["sent"] > 0, x
