@@ -625,7 +625,7 @@ def run(args) -> int:
         h = history_load(os.path.join(tmp, "history"), 100 if quick else 400)
         rows.append(_op_row(f"operator, {h['asked']} history queries to it", h["load"], h["idle"],
                             f"device late ticks {h['load']['late_ticks']} (alone {h['idle']['late_ticks']}); "
-                            f"it sent {h['bytes'] / 1e6:.1f} MB in {h['replies']} replies, {h['busy']} 'busy'"))
+                            f"it sent {h['bytes'] / 1e6:.1f} MB in {h['replies']} replies, {h['busy']} of them 'busy'"))
         try:
             x = descriptor_flood(os.path.join(tmp, "nofile"), 300 if quick else 1000)
             rows.append(_op_row(f"operator, {x['n']} episodes open, RLIMIT_NOFILE {x['nofile']}", x["op"], f["idle"],
