@@ -6,7 +6,9 @@ messages that cross the router, per subject, in two directions: *ingress* is wha
 to the router, *egress* what the router sends to it. A message is allowed when its key
 expression is *included in* an allowed one (a subscriber on ``pathmod/**`` is not included in
 ``pathmod/paths/*``). Subjects are matched by certificate common name AND usrpwd user name, so
-a session needs both the right certificate and the right password to act as a role.
+a session needs both the right certificate and the right password to act as a role. The common
+name is the identity's *current* certificate's, ``NAME#SERIAL`` (services.pki): zenoh compares
+it verbatim, so a certificate rotated away or of a removed identity matches no subject.
 
 The roles:
 
@@ -130,12 +132,14 @@ def role_grants(role: str, name: str = "", prefix: str = "pathmod") -> list[Gran
     raise ValueError(f"unknown role {role!r} (one of {', '.join(ROLES)})")
 
 
-def acl_config(identities, prefix: str = "pathmod") -> dict:
+def acl_config(identities, prefix: str = "pathmod", common_names: dict | None = None) -> dict:
     """The router's ``access_control`` section for ``identities``: (name, role) pairs.
 
-    One subject per identity (its certificate's common name and its usrpwd user, both required),
-    one rule per grant, and one policy tying an identity to its role's rules.
+    One subject per identity (its certificate's common name, ``common_names[name]``, default the
+    bare name, and its usrpwd user, the name; both required), one rule per grant, and one policy
+    tying an identity to its role's rules.
     """
+    common_names = common_names or {}
     rules, subjects, policies, by_role = [], [], [], {}
     for name, role in identities:
         if role == "router":
@@ -149,7 +153,8 @@ def acl_config(identities, prefix: str = "pathmod") -> dict:
                               "flows": list(g.flows), "key_exprs": list(g.key_exprs)})
                 ids.append(rid)
             by_role[key] = ids
-        subjects.append({"id": name, "cert_common_names": [name], "usernames": [name]})
+        subjects.append({"id": name, "cert_common_names": [common_names.get(name, name)],
+                         "usernames": [name]})
         policies.append({"id": f"{name}-is-{role}", "rules": by_role[key], "subjects": [name]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
             "policies": policies}

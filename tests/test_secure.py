@@ -16,6 +16,7 @@ from __future__ import annotations
 import base64
 import json
 import os
+import re
 import stat
 import threading
 import time
@@ -35,7 +36,7 @@ from recorder.teleop import teleop
 from _lossy import lossy
 from services.client import RepairClient, RequestTimeout, request_from_settings
 from services.net.keys import Keys
-from services.pki import issue, make_ca
+from services.pki import cert_common_name, issue, make_ca
 from _support import wait_for, wait_until  # noqa: F401
 from services.net.protocol import PathMessage, decode, encode
 from services.repair_service import RepairService, RepairServiceSettings
@@ -69,7 +70,10 @@ def test_init_writes_private_files_and_one_config_per_identity(tmp_path):
     acl = router["access_control"]
     assert acl["enabled"] and acl["default_permission"] == "deny"
     assert {s["id"] for s in acl["subjects"]} == set(files) - {"router"}
-    assert all(s["cert_common_names"] == [s["id"]] == s["usernames"] for s in acl["subjects"])
+    # each subject: the identity's user name and its current certificate's name, NAME#SERIAL
+    cns = {n: cert_common_name((d / "pki" / f"{n}.pem").read_bytes()) for n in files}
+    assert all(s["usernames"] == [s["id"]] and s["cert_common_names"] == [cns[s["id"]]] for s in acl["subjects"])
+    assert all(re.fullmatch(rf"{n}#[0-9a-f]{{20}}", cn) for n, cn in cns.items()) and len(set(cns.values())) == 7
     assert router["scouting"] == {"multicast": {"enabled": False}, "gossip": {"enabled": False}}
     for name in set(files) - {"router"}:
         c = load(files[name])
@@ -81,11 +85,11 @@ def test_init_writes_private_files_and_one_config_per_identity(tmp_path):
     # the router's dictionary is found next to its config whatever the working directory
     rconf = make_config(config_file=files["router"])
     assert json.loads(rconf.get_json("transport/auth/usrpwd/dictionary_file")) == str(d / "usrpwd.txt")
-    # the certificate's common name is the identity
+    # the certificate's common name is the identity and the certificate's serial number
     from cryptography import x509
     cert = x509.load_pem_x509_certificate(
         base64.b64decode(load(files["alice"])["transport"]["link"]["tls"]["connect_certificate_base64"]))
-    assert cert.subject.rfc4514_string() == "CN=alice"
+    assert cert.subject.rfc4514_string() == f"CN=alice#{cert.serial_number:x}"
 
 
 def test_init_again_keeps_credentials_rotates_what_is_asked_and_drops_removed_operators(tmp_path):
@@ -96,7 +100,13 @@ def test_init_again_keeps_credentials_rotates_what_is_asked_and_drops_removed_op
     assert again == first
     rotated = {n: load(f) for n, f in init(SecureSettings(d, rotate=("bob",), **s)).items()}
     changed = {n for n in first if rotated[n] != first[n]}
-    assert changed == {"bob"}  # the router config embeds no client credentials: unchanged too
+    # the router config embeds no client credentials, only the ACL's common names: bob's is new
+    assert changed == {"bob", "router"}
+    subjects = lambda conf: {x["id"]: x["cert_common_names"] for x in conf["access_control"]["subjects"]}  # noqa: E731
+    before, after = subjects(first["router"]), subjects(rotated["router"])
+    assert {n for n in before if before[n] != after[n]} == {"bob"}
+    first["router"]["access_control"], rotated["router"]["access_control"] = before, before
+    assert rotated["router"] == first["router"]
     pw = lambda c: c["transport"]["auth"]["usrpwd"]["password"]  # noqa: E731
     assert pw(rotated["bob"]) != pw(first["bob"])
     init(SecureSettings(d, operators=("alice", "carol")))
