@@ -169,19 +169,18 @@ def cmd_request(args) -> int:
     except ValueError as e:
         raise CliError(str(e)) from None
     conf = _zenoh_conf(args, default_connect=(DEFAULT_ROUTER,))
-    from .net.zenoh_config import config_identity
-    ident = config_identity(conf)  # under `pathmod secure`: the name the router's ACL lets it send as
+    from .client import IdentityError
     t0 = time.perf_counter()
     with _open(conf) as session:
         try:
-            with RepairClient(session, args.prefix, discovery_timeout=args.discovery_timeout,
-                              identity=ident[1] if ident else None) as client:
+            # under `pathmod secure` the identity is the config's certificate's: the name the router lets it send as
+            with RepairClient(session, args.prefix, discovery_timeout=args.discovery_timeout, config=conf) as client:
                 reply = client.submit(req, timeout=args.timeout)
         except NoServiceError as e:
             raise CliError(str(e)) from None
         except RemoteError as e:
             raise CliError(f"repair service error {e}") from None
-        except RequestTimeout as e:
+        except (RequestTimeout, IdentityError) as e:
             raise CliError(str(e)) from None
     rtt = time.perf_counter() - t0
     space = space_from_description(reply.path.space)
@@ -244,9 +243,15 @@ def _add_request(p) -> None:
 
 # --- services ----------------------------------------------------------------------------
 def cmd_services(args) -> int:
-    from .client import RepairClient
-    with _open(_zenoh_conf(args, default_connect=(DEFAULT_ROUTER,))) as session:
-        with RepairClient(session, args.prefix, discovery_timeout=args.discovery_timeout) as client:
+    from pathmod.cli import CliError
+    from .client import IdentityError, RepairClient
+    conf = _zenoh_conf(args, default_connect=(DEFAULT_ROUTER,))
+    with _open(conf) as session:
+        try:
+            client = RepairClient(session, args.prefix, discovery_timeout=args.discovery_timeout, config=conf)
+        except IdentityError as e:
+            raise CliError(str(e)) from None
+        with client:
             live = client.services()
             status = {s.service: s for s in client.status(timeout=args.discovery_timeout)}
     if args.json:

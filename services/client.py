@@ -7,7 +7,8 @@ the set current with a liveliness subscriber, so choosing a service costs nothin
 Spreading: each request goes to the live service this client has the fewest requests
 outstanding on (ties in turn), addressed at ``<prefix>/repair/<id>/<identity>``: the service
 queues requests fairly per identity (``identity``: under a ``pathmod secure`` config the
-operator's name, which the router's ACL requires; else this session's zenoh id).
+operator's name, which the router's ACL requires, read from the config's certificate when the
+config is given; else this session's zenoh id).
 
 Failure: a service that vanishes mid-request (its session closes or its process dies) ends the
 zenoh query with no reply; the client then sends the same request, with the same request id, to
@@ -34,7 +35,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .net.keys import DEFAULT_PREFIX, Keys, check_id
+from .identity import IdentityError, client_identity  # noqa: F401  (IdentityError: raised by RepairClient)
+from .net.keys import DEFAULT_PREFIX, Keys
 from .net.protocol import (DEFAULT_LIMITS, RETRYABLE, ErrorReply, PathMessage, ProtocolError, RepairReply, RepairRequest,
                        StatusReply, decode, encode)
 
@@ -153,14 +155,20 @@ class RetryPolicy:
 class RepairClient:
     """Send repairs to whichever repair services are alive. Thread safe; close() when done.
 
+    ``identity``/``config``: whose requests these are (``client_identity``): under ``pathmod
+    secure`` pass the identity's config (``config="sec/alice.json5"``), and the name is its
+    certificate's.
+
     ``stats``: ``sent`` (first tries), ``retried`` (queries re-sent after a vanish, busy or unknown
     scene) and ``retries`` (a histogram: answered requests by how many times they were re-sent).
     """
 
     def __init__(self, session, prefix: str = DEFAULT_PREFIX, discovery_timeout: float = 1.0,
-                 limits=DEFAULT_LIMITS, retry: RetryPolicy = RetryPolicy(), identity: str | None = None):
+                 limits=DEFAULT_LIMITS, retry: RetryPolicy = RetryPolicy(), identity: str | None = None,
+                 config=None):
         self.session, self.keys, self.limits = session, Keys(prefix), limits
-        self.identity = check_id(identity, "identity") if identity is not None else str(session.info.zid())
+        # see client_identity: identity, else config's certificate, else the zenoh id (open mode)
+        self.identity = client_identity(session, identity, config)
         self.discovery_timeout = discovery_timeout
         self.retry = retry
         self._rng = random.Random(retry.seed)

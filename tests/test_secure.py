@@ -34,7 +34,7 @@ from recorder.devices import make_device
 from recorder.service import Recorder, RecorderSettings
 from recorder.teleop import teleop
 from _lossy import lossy
-from services.client import RepairClient, RequestTimeout, request_from_settings
+from services.client import IdentityError, RepairClient, RequestTimeout, request_from_settings
 from services.net.keys import Keys
 from services.pki import cert_common_name, issue, make_ca
 from _support import wait_for, wait_until  # noqa: F401
@@ -144,7 +144,7 @@ def sec(tmp_path_factory):
                                   sessions["repair"]).start()
             n.rec = Recorder(sessions["recorder"], RecorderSettings(n.store, recovery_delay=0.01)).start()
             assert wait_for_recorder(sessions["alice"], timeout=20)
-            with RepairClient(sessions["alice"], discovery_timeout=0.5) as c:
+            with RepairClient(sessions["alice"], discovery_timeout=0.5, config=files["alice"]) as c:
                 wait_for(lambda: c.services(refresh=True) == ["real"], 20)
             yield n
         finally:
@@ -331,12 +331,41 @@ def test_only_the_repair_service_answers_repairs(sec):
                                           consolidation=zenoh.ConsolidationMode.NONE))
         assert [r.ok.payload.to_bytes() != b"fake" for r in replies] == [True]
         assert asked == []
-        with RepairClient(sec.s["viewer"], discovery_timeout=0.5) as c:
+        with RepairClient(sec.s["viewer"], discovery_timeout=0.5, config=sec.files["viewer"]) as c:
             assert c.services(refresh=True) == ["real"]  # the viewer sees the real token only
     finally:
         token.undeclare()
         for q in fake:
             q.undeclare()
+
+
+def test_the_client_names_the_identity_of_its_configs_certificate(sec, tmp_path):
+    """``RepairClient(session, config=...)`` sends as its certificate's identity (``alice#SERIAL``
+    is alice), and the router lets that through: the real service answers. Without config or
+    identity on a secure router's session the client says so at once (a request in its zenoh
+    id's name would be dropped at the router and only time out), and a config whose certificate
+    names nobody is a clear error too."""
+    scene = load_scene("narrow")
+    path = np.linspace(scene.start, scene.goal, 30)
+    with RepairClient(sec.s["alice"], discovery_timeout=0.5, config=sec.files["alice"]) as c:
+        assert c.identity == "alice"
+        assert c.repair("narrow", path, timeout=60, seed=3, time_budget=5).service == "real"
+    with RepairClient(sec.s["viewer"], discovery_timeout=0.5, config=make_config(config_file=sec.files["viewer"])) as c:
+        assert c.identity == "viewer"
+    with pytest.raises(IdentityError, match="config="):
+        RepairClient(sec.s["alice"], discovery_timeout=0.5)
+    as_file = json.loads(json.dumps(sec.conf["alice"]))  # the certificate in a file, not inline
+    tls = as_file["transport"]["link"]["tls"]
+    (tmp_path / "alice.pem").write_bytes(base64.b64decode(tls.pop("connect_certificate_base64")))
+    tls["connect_certificate"] = "alice.pem"  # relative to the config's own directory
+    (tmp_path / "file.json5").write_text(json.dumps(as_file))
+    with RepairClient(sec.s["alice"], discovery_timeout=0.5, config=str(tmp_path / "file.json5")) as c:
+        assert c.identity == "alice"
+    bad = json.loads(json.dumps(sec.conf["alice"]))
+    bad["transport"]["link"]["tls"]["connect_certificate_base64"] = base64.b64encode(b"not a certificate").decode()
+    (tmp_path / "bad.json5").write_text(json.dumps(bad))
+    with pytest.raises(IdentityError, match="not a PEM certificate"):
+        RepairClient(sec.s["alice"], discovery_timeout=0.5, config=str(tmp_path / "bad.json5"))
 
 
 @pytest.fixture(scope="module")
@@ -368,7 +397,7 @@ def test_the_viewer_reads_but_cannot_request_repairs_or_control(sec, episode):
         with pytest.raises(ControlError, match="no recorder answered"):
             control(v, op, timeout=1.0, **fields)
     scene = load_scene("narrow")
-    with RepairClient(v, discovery_timeout=0.5) as c:
+    with RepairClient(v, discovery_timeout=0.5, config=sec.files["viewer"]) as c:
         with pytest.raises(RequestTimeout):
             c.repair("narrow", np.linspace(scene.start, scene.goal, 20), timeout=1.5)
         assert [s.service for s in c.status(timeout=2)] == ["real"]  # status is reading
