@@ -51,7 +51,10 @@ def test_a_router_restart_mid_episode_loses_nothing(tmp_path):
     try:
         with zenoh.open(conf) as srv, zenoh.open(conf) as rep, zenoh.open(conf) as dev:
             svc = RepairService(RepairServiceSettings(workers=1, log=lambda s: None), rep).start()
-            rec = Recorder(srv, RecorderSettings(str(tmp_path), resume_timeout=15.0)).start()
+            # resume_timeout: what is tested is that nothing is lost when the device comes back, not how
+            # fast zenoh reconnects; under a CI suite at load 12+ the outage once outlasted 15 s
+            # (the episode ended interrupted at 538 of 11,600 samples) on code that passes alone
+            rec = Recorder(srv, RecorderSettings(str(tmp_path), resume_timeout=60.0)).start()
             try:
                 wait_for(lambda: list(dev.liveliness().get(Keys().alive("main", "recorder"), timeout=1.0)))
                 # long enough to outlast a slow reconnect (zenoh retries 1 s -> 4 s; at load 4+ the
@@ -75,7 +78,7 @@ def test_a_router_restart_mid_episode_loses_nothing(tmp_path):
                                        and e.get("repaired")] or None, 120)[0]
                 with open(os.path.join(str(tmp_path), ep["episode"], "summary.json")) as f:
                     s = json.load(f)
-                assert s["samples"] == ch.seq and s["lost"] == 0, s
+                assert s["samples"] == ch.seq and s["lost"] == 0, (f"heard again after {back:.1f} s", s)
                 assert s["recovered"] > 0  # the gap came from the device's history
                 # the status shows the reconnects: the recorder's, the service's (pathmod services)
                 assert rec.status()["reconnects"] >= 1
