@@ -121,11 +121,12 @@ def run_scene(name: str, seeds: int, time_limit: float, methods, log=print, budg
                 path = noisy_path(scene, seed)
                 np.save(path_file, path.states)
             if "pathmod" in runs:
-                c0, t0 = checker.stats.states, time.perf_counter()
+                c0, t0, u0 = checker.stats.states, time.perf_counter(), time.process_time()
                 rep = repair(scene, path, make_settings(seed=seed, time_budget=budget), checker)
                 dt, checks = time.perf_counter() - t0, checker.stats.states - c0
                 runs["pathmod"].append(_evaluate(scene, checker, rep.path.states, dt, checks, clearance,
                                                  {"seed": seed, "strategy": rep.result.strategy,
+                                                  "cpu_seconds": time.process_time() - u0,
                                                   "checks_by_stage": rep.checks_by_stage(),
                                                   "checks_by_segment": segment_checks(rep)}))
             if "random-walk" in runs:
@@ -143,7 +144,8 @@ def run_scene(name: str, seeds: int, time_limit: float, methods, log=print, budg
                         continue
                     o = (out or {}).get(key) or {}
                     runs[key].append(_evaluate(scene, checker, o.get("states"), o.get("seconds"), o.get("checks"),
-                                               clearance, {"seed": seed, "solved": o.get("solved")}))
+                                               clearance, {"seed": seed, "solved": o.get("solved"),
+                                                           "cpu_seconds": o.get("cpu_seconds")}))
             log(f"  {name} seed {seed}: " + ", ".join(
                 f"{m} {'ok' if r[-1]['accepted'] else 'FAIL'} {r[-1]['seconds'] or 0:.2f}s" for m, r in runs.items()))
     if cell_dir is not None:
@@ -179,6 +181,9 @@ def summarise(runs: list[dict]) -> dict:
     ok = [r for r in runs if r["accepted"]]
     return {"median_checks_by_stage": stage_medians(runs),"runs": len(runs), "accepted": len(ok), "success": len(ok) / len(runs) if runs else 0.0,
             "median_seconds": _median([r["seconds"] for r in runs]),
+            # this process's CPU alone: on a machine shared with other jobs, wall time is mostly
+            # theirs (Walls 0.09 s at load 5-7, 0.75 s at load 12); None where not measured
+            "median_cpu_seconds": _median([r.get("cpu_seconds") for r in runs]),
             "median_length": _median([r["length"] for r in ok]),
             "median_colliding_nodes": _median([r["colliding_nodes"] for r in runs]),
             "median_invalid_edges": _median([r["invalid_edges"] for r in runs]),
@@ -254,10 +259,12 @@ def target_rows(results: list[dict]):
         if not ours:
             continue
         t, runs = ours["median_seconds"], res["runs"]["pathmod"]
+        cpu = lambda s: "" if s.get("median_cpu_seconds") is None else f", CPU {f(s['median_cpu_seconds'])}"  # noqa: E731
         key = os.path.splitext(name)[0]
         if key in PAPER_TARGETS:
             limit = PAPER_TARGETS[key]
-            yield [name, f"median time <= {limit} s", f"{f(t)} (p25-p75 {_quartiles([r['seconds'] for r in runs])})",
+            yield [name, f"median time <= {limit} s",
+                   f"{f(t)} (p25-p75 {_quartiles([r['seconds'] for r in runs])}{cpu(ours)})",
                    f"{limit}", "yes" if t is not None and t <= limit else "no"]
         peer = summ.get("ompl-repair") if name.endswith(".cfg") else summ.get("ompl-rrtconnect")
         if not peer:
@@ -267,7 +274,8 @@ def target_rows(results: list[dict]):
         if name.endswith(".cfg"):
             c = ours["median_checks"]
             yield [name, f"checks <= {label}'s", f(c), f(pc), "yes" if None not in (c, pc) and c <= pc else "no"]
-            yield [name, f"time <= {label}'s", f(t), f(pt), "yes" if None not in (t, pt) and t <= pt else "no"]
+            yield [name, f"time <= {label}'s", f"{f(t)}{cpu(ours)}", f"{f(pt)}{cpu(peer)}",
+                   "yes" if None not in (t, pt) and t <= pt else "no"]
             mine = {r["seed"]: r["accepted"] for r in runs}
             theirs = {r["seed"]: r["accepted"] for r in res["runs"][label]}
             fine = all(mine.get(k, False) for k, v in theirs.items() if v)
@@ -275,7 +283,7 @@ def target_rows(results: list[dict]):
                    f"{peer['accepted']}/{peer['runs']}", "yes" if fine and ours["accepted"] == ours["runs"] else "no"]
         else:
             ratio = None if None in (t, pt) or not pt else t / pt
-            yield [name, f"time <= 0.5x {label}'s", f"{f(t)} ({f(ratio)}x)", f(pt),
+            yield [name, f"time <= 0.5x {label}'s", f"{f(t)} ({f(ratio)}x{cpu(ours)})", f"{f(pt)}{cpu(peer)}",
                    "yes" if ratio is not None and ratio <= 0.5 else "no"]
             lr = None if None in (ours["median_length"], pl) or not pl else ours["median_length"] / pl
             yield [name, f"length <= 1.1x {label}'s", f"{f(ours['median_length'])} ({f(lr)}x)", f(pl),

@@ -98,3 +98,22 @@ def test_target_table_judges_the_issue_19_targets():
     res[1]["summary"]["pathmod"] = summarise(mine)
     assert {(r[0], r[1].split()[0]): r[-1] for r in target_rows(res)}[("alpha.cfg", "valid")] == "no"
     assert "| walls | median time <= 0.05 s |" in target_table(res, markdown=True)
+
+
+def test_cpu_seconds_beside_wall_time():
+    """Our runs record this process's CPU seconds (the machine is shared: wall time is mostly
+    other jobs' there); the target rows show its median beside the wall median, and without
+    the figure (an old result file) they say nothing of it. (Old code: no CPU figure.)"""
+    from benchmarks.compare import target_rows
+    res = run_scene("narrow", 2, 1.0, ("pathmod",), log=lambda s: None)
+    runs = res["runs"]["pathmod"]
+    assert all(0 < r["cpu_seconds"] for r in runs)
+    s = res["summary"]["pathmod"]
+    assert s["median_cpu_seconds"] == float(np.median([r["cpu_seconds"] for r in runs]))
+    (row,) = list(target_rows([res]))
+    assert f"CPU {s['median_cpu_seconds']:.3f}" in row[2]
+    for r in runs:
+        del r["cpu_seconds"]
+    res["summary"]["pathmod"] = summarise(runs)
+    assert res["summary"]["pathmod"]["median_cpu_seconds"] is None
+    assert "CPU" not in list(target_rows([res]))[0][2]

@@ -98,10 +98,10 @@ def main(argv) -> int:
     # minutes on some inputs here
     if "ompl-repair" in runs:
         p = _path(og, ob, si, space, from_q, states)
-        c0, t0 = checker.stats.states, time.perf_counter()
+        c0, t0, u0 = checker.stats.states, time.perf_counter(), time.process_time()
         og.PathSimplifier(si).simplify(p, time_limit)
         out["ompl-repair"] = {"states": _states(p, to_q).tolist(), "seconds": time.perf_counter() - t0,
-                              "checks": checker.stats.states - c0}
+                              "cpu_seconds": time.process_time() - u0, "checks": checker.stats.states - c0}
     if "ompl-rrtconnect" not in runs:
         sys.stdout.write(json.dumps(out) + "\n")
         sys.stdout.flush()
@@ -112,7 +112,7 @@ def main(argv) -> int:
     from_q(goal, scene.goal)
     ss.setStartAndGoalStates(start, goal)
     ss.setPlanner(og.RRTConnect(si))
-    c0, t0 = checker.stats.states, time.perf_counter()
+    c0, t0, u0 = checker.stats.states, time.perf_counter(), time.process_time()
     solved = ss.solve(time_limit)
     exact = bool(solved) and ss.haveExactSolutionPath()
     res = {"solved": exact}
@@ -121,6 +121,7 @@ def main(argv) -> int:
         og.PathSimplifier(si).simplifyMax(p)
         res["states"] = _states(p, to_q).tolist()
     res["seconds"] = time.perf_counter() - t0
+    res["cpu_seconds"] = time.process_time() - u0
     res["checks"] = checker.stats.states - c0
     out["ompl-rrtconnect"] = res
     sys.stdout.write(json.dumps(out) + "\n")
