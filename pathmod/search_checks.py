@@ -138,22 +138,27 @@ class Sparse(Coarse):
 
 
 class SparseSearch(Coarse):
-    """``Coarse`` on the sparser grid (every ``SPARSE_FACTOR`` x the checker's resolution): for a
-    search whose result is then checked on the checker's grid (and bridged again where it fails
-    there: bridge.py), so that a tree's extensions, most of which end up in no bridge, cost a
-    quarter of their states."""
+    """``Coarse`` on a sparser grid (every ``factor`` x the checker's resolution, by default
+    ``SPARSE_FACTOR``): for a search whose result is then checked on the checker's grid (and
+    bridged again where it fails there: bridge.py), so that a tree's extensions, most of which
+    end up in no bridge, cost a fraction of their states. A motion it fails is invalid (any
+    state found invalid is); one it passes may still fail the checker's grid."""
+
+    def __init__(self, checker, factor: float = SPARSE_FACTOR):
+        super().__init__(checker)
+        self.res = factor * checker.resolution
 
     def valid(self, a, b) -> bool:
         checker = self.checker
-        return checker.is_valid(b) and edge_valid(checker, a, b, SPARSE_FACTOR * checker.resolution, check_ends=False)
+        return checker.is_valid(b) and edge_valid(checker, a, b, self.res, check_ends=False)
 
     probe = valid
 
     def last_valid(self, a, b) -> tuple[bool, float]:
         checker = self.checker
-        n = checker.segments(a, b, SPARSE_FACTOR * checker.resolution)
+        n = checker.segments(a, b, self.res)
         if n > MAX_BATCH:
-            return edge_last_valid(checker, a, b, SPARSE_FACTOR * checker.resolution)
+            return edge_last_valid(checker, a, b, self.res)
         checker.stats.edges += 1
         ts = _FRACTIONS.get(n)
         if ts is None:

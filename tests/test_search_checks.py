@@ -413,3 +413,39 @@ def test_a_joint_space_bridge_searches_on_the_sparse_grid(name, seed):
     m = evaluate(rep.path, fresh, sc.start, sc.goal)
     assert m.connects and m.colliding_nodes == 0 and m.invalid_edges == 0 and strict_valid(rep.path, fresh)
     assert _independently_strict(sc, rep.path.states, fresh)
+
+
+def test_the_free_body_on_triangle_meshes_searches_8x_sparser(shared_dir, monkeypatch):
+    """On an OMPL.app problem (FCL between triangle meshes: contacts are estimates) the default
+    bridge's search probes every 8x the checker's resolution (``mesh_sparse_factor``), and the
+    repair is strict-valid from scratch and deterministic; on a MuJoCo scene the free body's
+    search keeps the checker's grid. (Old code: no factor, the checker's grid on both.)"""
+    import os
+    from pathmod import search_checks
+    from pathmod.scenes.ompl_app import noisy_path
+    from pathmod.strategies import bridge
+    made = []
+
+    class Spy(search_checks.SparseSearch):
+        def __init__(self, checker, factor=SPARSE_FACTOR):
+            super().__init__(checker, factor)
+            made.append(self.res / checker.resolution)
+    monkeypatch.setattr(bridge, "SparseSearch", Spy)
+    sc = load_scene(os.path.join(shared_dir, "scenes", "ompl_app", "Easy.cfg"))
+    path = noisy_path(sc, 0)
+    rep = repair(sc, path, make_settings(seed=0))
+    assert made and set(made) == {8.0}
+    assert rep.accepted and rep.result.verdict.strict_valid
+    fresh = sc.checker()
+    assert strict_valid(rep.path, fresh) and evaluate(rep.path, fresh, sc.start, sc.goal).connects
+    again = repair(sc, path, make_settings(seed=0))
+    assert np.array_equal(again.path.states, rep.path.states)  # deterministic
+    made.clear()
+    walls = load_scene("walls")
+    assert repair(walls, walls.original_path(), make_settings(seed=0)).accepted and not made
+    # and the factor's grid is what is walked: a free motion costs its sparse grid's states
+    checker = sc.checker()
+    a, b = path.states[0], path.states[1]
+    s0 = checker.stats.states
+    search_checks.SparseSearch(checker, 8).last_valid(a, b)
+    assert checker.stats.states - s0 <= checker.segments(a, b, 8 * checker.resolution)

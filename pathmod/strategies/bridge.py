@@ -141,6 +141,13 @@ class BridgeParams:
     # free body (SE(3)), off: seeds 0-4 narrow +8% checks, walls -2%, hook_rigid -22%, maze -12%
     sparse_search: bool = False
     joint_sparse_search: bool = True  # jointed robots
+    # ... but where the checker's contacts are estimates (``Checker.contacts_estimated``: FCL
+    # between triangle meshes, the OMPL.app problems) the free body's search probes on a grid
+    # this many times sparser than the checker's (1: the checker's own). There a state check is
+    # 10-25 us of FCL and most probed motions are thrown away: 8x cut spirelli's checks a repair
+    # about in half (seeds 1-4, 6: 36-112k -> 21-46k), Easy and cubicles about unchanged
+    # (docs/strategies.md)
+    mesh_sparse_factor: float = param(8.0, 1.0, 64.0)
 
 
 class _Planner:
@@ -512,8 +519,12 @@ class Bridge(Strategy):
             search = Coarse(ctx.checker)
             sparse = p.joint_sparse_search if ctx.space.kind != "se3" else p.sparse_search
             defer = p.joint_defer_strict if ctx.space.kind != "se3" else p.defer_strict
-            if sparse and defer and ctx.lazy and ctx.deferred is not None:
-                search = SparseSearch(ctx.checker)
+            mesh = ctx.space.kind == "se3" and getattr(ctx.checker, "contacts_estimated", False)
+            if defer and ctx.lazy and ctx.deferred is not None:
+                if mesh and p.mesh_sparse_factor > 1:
+                    search = SparseSearch(ctx.checker, p.mesh_sparse_factor)
+                elif sparse:
+                    search = SparseSearch(ctx.checker)
             lv.planner = _Planner(ctx, p, ctx.deadline_within(p.time_limit), search,
                                   self._retractor(ctx.checker))
             # the rounds pause it at their cap; the search itself may go as far as they escalate
