@@ -72,13 +72,17 @@ class Coarse(Strict):
 
     probe = valid
 
+    #: the grid ``last_valid`` walks (None: the checker's resolution; ``SparseSearch``'s sparser)
+    res = None
+
     def last_valid(self, a, b) -> tuple[bool, float]:
-        """``validity.motion.edge_last_valid`` at the checker's resolution, its one-chunk case
-        inline (a search calls this for every extension: the layers cost more than the checks)."""
+        """``validity.motion.edge_last_valid`` at ``res`` (the checker's resolution), its
+        one-chunk case inline (a search calls this for every extension: the layers cost more
+        than the checks)."""
         checker = self.checker
-        n = checker.segments(a, b)
+        n = checker.segments(a, b, self.res)
         if n > MAX_BATCH:
-            return edge_last_valid(checker, a, b)
+            return edge_last_valid(checker, a, b, self.res)
         checker.stats.edges += 1
         ts = _FRACTIONS.get(n)
         if ts is None:
@@ -152,24 +156,7 @@ class SparseSearch(Coarse):
         checker = self.checker
         return checker.is_valid(b) and edge_valid(checker, a, b, self.res, check_ends=False)
 
-    probe = valid
-
-    def last_valid(self, a, b) -> tuple[bool, float]:
-        checker = self.checker
-        n = checker.segments(a, b, self.res)
-        if n > MAX_BATCH:
-            return edge_last_valid(checker, a, b, self.res)
-        checker.stats.edges += 1
-        ts = _FRACTIONS.get(n)
-        if ts is None:
-            ts = np.arange(1, n + 1) / n
-            if n <= _FRACTIONS_MAX:
-                ts.flags.writeable = False
-                _FRACTIONS[n] = ts
-        k = checker.edge_first_invalid(a, b, ts)
-        if k == n:
-            return True, 1.0
-        return False, float(ts[k - 1]) if k > 0 else 0.0
+    probe = valid  # (``last_valid``: Coarse's, on ``res``)
 
 
 class SparseProbes(Sparse):
