@@ -585,21 +585,25 @@ def test_serve_recorder_stops_cleanly_on_a_sigint_the_moment_its_token_appears(t
     """The token is declared last in Recorder.start(), so a SIGINT sent as soon as it is seen
     (as the niceness test does) can land inside start() or before the serve loop: it once
     escaped there as a KeyboardInterrupt, skipped Recorder.close() and exited 130 (half of the
-    tries did, on a quiet machine). Sent from the liveliness callback itself, three times."""
+    tries did, on a quiet machine). Sent from the liveliness callback itself, three times.
+    The recorder's id is this test's own: a recorder of another run on this machine, still
+    retrying a router port the kernel has since handed to this test, once connected here and its
+    "main" token made the SIGINT land while this one was still importing (CI, 2026-12-25)."""
     for i in range(3):
         port = free_port()
+        rid = f"sigint{os.getpid()}x{i}"
         with zenoh.open(loopback_config(port, listen=True)) as s:
             p = subprocess.Popen([sys.executable, "-m", "pathmod.cli", "serve", "recorder", "--store",
                                   str(tmp_path / f"st{i}"), "--no-live-repair", "-e", f"tcp/127.0.0.1:{port}",
-                                  "--no-multicast-scouting"], env=child_env(), cwd=ROOT, stdout=subprocess.PIPE,
-                                 stderr=subprocess.PIPE, text=True)
+                                  "--no-multicast-scouting", "--id", rid], env=child_env(), cwd=ROOT,
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
             seen = threading.Event()
 
             def on_token(smp, p=p, seen=seen):
                 if not seen.is_set():
                     seen.set()
                     p.send_signal(signal.SIGINT)
-            sub = s.liveliness().declare_subscriber("pathmod/alive/recorder/main", on_token)
+            sub = s.liveliness().declare_subscriber(f"pathmod/alive/recorder/{rid}", on_token)
             try:
                 assert seen.wait(60), "the recorder's token did not appear"
                 out, err = p.communicate(timeout=30)
