@@ -1,5 +1,8 @@
 """``pathmod bench compare``: repair methods side by side (also ``python -m benchmarks.compare``).
 
+(About 420 lines: the methods, the per-stage and per-segment check counts and the targets
+table read the same runs; split, each part would re-run or re-pass them.)
+
 On each scene, the same input path (the scene's operator-like original) and the same validity
 checker (the scene's default checker at the scene's resolution) for every method:
 

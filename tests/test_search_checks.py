@@ -1,7 +1,10 @@
 """Searches probe on the checker's grid and keep only what passes both grids (search_checks.py):
 a motion that only the strict grid catches is told apart, re-bridged by the bridge, and caught
 by the checks of what a stage adds; the default pipeline's result is strict-valid when checked
-from scratch by another checker."""
+from scratch by another checker.
+
+(About 450 lines: one grid mechanism per test, sharing the coarse scene, its thin miss and the
+from-scratch strict check.)"""
 
 from __future__ import annotations
 

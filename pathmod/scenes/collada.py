@@ -1,5 +1,8 @@
 """A fast COLLADA triangle reader, and the converted-mesh cache.
 
+(About 440 lines: the text pre-pass, the parse and the scene graph share the reader's
+conventions and one measured cost; split them and each would restate them.)
+
 OMPL.app problems ship their meshes as COLLADA (SketchUp exports: hundreds of ``<geometry>``
 elements, placed by ``<node>`` matrices, every face written twice with its own vertices). Reading
 a 10^5-triangle file with pycollada through trimesh took about 1 s, most of it building Python
