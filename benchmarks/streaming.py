@@ -2,8 +2,10 @@
 
 Per scene, ``--episodes`` (5) episodes of ``--seconds`` (60) at 1 kHz are recorded by a recorder
 running as its own process (``pathmod serve recorder``, live repair on, ``--repair-source``
-proxy by default): the scripted operator with collision feedback on walls, hook_rigid and the
-jointed arm arm_shelf (seeds 1..N). Each operator is its own ``pathmod teleop`` process, paced
+proxy by default): the scripted operator with collision feedback on walls, hook_rigid, the
+jointed arm arm_shelf and the two-arm rig two_jacos (two dm_control Jacos, one 12-D space,
+benchmarks.support.cells; its episodes last at most ``TWO_ARM_SECONDS``, 6 s: its route through
+the arms' contact is 13 rad) (seeds 1..N). Each operator is its own ``pathmod teleop`` process, paced
 as that command paces it by default (realtime: SCHED_FIFO where permitted, the collector off),
 except that it sleeps to each tick without spinning the last 200 us and is not pinned, as three
 share 2 CPUs (benchmarks.support.operators: the spins starved the live worker),
@@ -43,8 +45,19 @@ from recorder.service.live import PHASES
 
 from benchmarks.support import common_args
 
-SCENES = ("walls", "hook_rigid", "arm_shelf")
+SCENES = ("walls", "hook_rigid", "arm_shelf", "two_jacos")
 TARGET_P50_MS, TARGET_MAX_MS = 50.0, 100.0
+#: the two-arm rig's episodes (benchmarks.support.cells.two_jacos: start, the arms' contact, goal;
+#: 13 rad over 12 joints): 6 s is about 0.6 rad/s a joint, the Jaco's joint speed limit
+TWO_ARM_SECONDS = 6.0
+
+
+def _scene_ref(name: str, scene_dir: str | None) -> str:
+    """What an operator and this process load ``name`` by: the two-arm rig's file reference."""
+    if name == "two_jacos":
+        from benchmarks.support.cells import two_jacos
+        return two_jacos(scene_dir)
+    return name
 
 
 def _strict(scene, path) -> bool:
@@ -57,7 +70,7 @@ def _strict(scene, path) -> bool:
 
 
 @contextlib.contextmanager
-def recorder_bus(store: str, source: str = "proxy"):
+def recorder_bus(store: str, source: str = "proxy", scene_dir: str | None = None):
     """A zenoh router in this process on a free loopback port (yielded) and a recorder on it as
     its own process (``pathmod serve recorder --store STORE``, live repair on, ``--repair-source
     SOURCE``), up once its liveliness token is seen; the recorder is stopped on leaving."""
@@ -67,7 +80,8 @@ def recorder_bus(store: str, source: str = "proxy"):
     port = free_port()
     rec = subprocess.Popen([sys.executable, "-m", "pathmod.cli", "serve", "recorder", "--store", store,
                             "--repair-source", source, "-m", "peer", "-e", f"tcp/127.0.0.1:{port}",
-                            "--no-multicast-scouting"], stdout=subprocess.DEVNULL, env=child_env())
+                            "--no-multicast-scouting", *(["--scene-dir", scene_dir] if scene_dir else [])],
+                           stdout=subprocess.DEVNULL, env=child_env())
     try:
         with zenoh.open(loopback_config(port, listen=True, mode="router")) as session:
             if not wait_for_recorder(session, "pathmod", "main", 60):
@@ -78,7 +92,7 @@ def recorder_bus(store: str, source: str = "proxy"):
         rec.wait(10)
 
 
-def record(port, store, scenes, seeds, seconds, log):
+def record(port, store, scenes, seeds, seconds, log, refs=None, two_arm_seconds=TWO_ARM_SECONDS):
     """Record one episode per scene at once for each seed, each scene's scripted operator a
     ``pathmod teleop`` process of its own (benchmarks.support.operators); per scene, the summaries,
     each with the operator's loop numbers under ``"operator"``."""
@@ -87,8 +101,10 @@ def record(port, store, scenes, seeds, seconds, log):
     for seed in seeds:
         # paced as teleop paces by default, but sleeping to each tick instead of spinning the
         # last 200 us (OperatorRun.spin_us: three spins here starved the live worker)
-        runs = [OperatorRun(name, f"bench-{name.replace('_', '-')}-{seed}", options=(("seed", seed), ("duration", seconds)),
-                            spin_us=0) for name in scenes]
+        refs = refs or {}
+        runs = [OperatorRun(refs.get(name, name), f"bench-{name.replace('_', '-')}-{seed}",
+                            options=(("seed", seed), ("duration", min(seconds, two_arm_seconds) if name == "two_jacos"
+                                                      else seconds)), spin_us=0) for name in scenes]
         t0 = time.monotonic()
         ops = run_operators(runs, port, store + "-operators", timeout=3 * seconds + 120)
         for name, run, op in zip(scenes, runs, ops):
@@ -116,11 +132,11 @@ def _summary(store, device):
     return None
 
 
-def _batch(name, summ, seed):
+def _batch(name, summ, seed, ref=None):
     from pathmod.path import Path
     from pathmod.repair import make_settings, repair
     from pathmod.scenes import load_scene
-    scene = load_scene(name)
+    scene = load_scene(ref or name)
     with open(os.path.join(summ["dir"], summ.get("repair_source") or "recorded.msgpack"), "rb") as f:
         rec = Path.from_msgpack(f.read())  # the stream the recorder publishes for repair
     with open(os.path.join(summ["dir"], "live_repaired.msgpack"), "rb") as f:
@@ -196,21 +212,23 @@ def run(args) -> int:
     episodes = getattr(args, "episodes", None) or (1 if args.quick else 5)
     scenes = [s for s in (args.scenes.split(",") if args.scenes else SCENES) if s]
     store = tempfile.mkdtemp(prefix="pathmod-bench-streaming-")
+    scene_dir = os.path.join(store + "-scenes")
+    refs = {n: _scene_ref(n, scene_dir) for n in scenes}
     load0 = os.getloadavg()
     log = lambda m: print(m, flush=True)  # noqa: E731
     try:
-        with recorder_bus(store, source) as port:
+        with recorder_bus(store, source, scene_dir if os.path.isdir(scene_dir) else None) as port:
             log(f"streaming repair: {episodes} episode(s) x {seconds:g} s at 1 kHz per scene ({', '.join(scenes)}), "
                 f"one operator per scene at once, each its own `pathmod teleop` process (realtime pacing, no spin, feedback "
                 f"on), the {source} stream repaired; recorder and its live worker in their own processes")
-            record(port, store, scenes, [900], 1.0, lambda m: None)  # warm-up: the worker loads the scenes
-            got = record(port, store, scenes, range(1, episodes + 1), seconds, log)
+            record(port, store, scenes, [900], 1.0, lambda m: None, refs)  # warm-up: the worker loads the scenes
+            got = record(port, store, scenes, range(1, episodes + 1), seconds, log, refs)
     finally:
         shutil.rmtree(store + "-operators", ignore_errors=True)
     rows, table = {}, []
     for name in scenes:
         eps = got[name]
-        batch = [_batch(name, s, seed) for seed, s in enumerate(eps, 1)]
+        batch = [_batch(name, s, seed, refs[name]) for seed, s in enumerate(eps, 1)]
         ready = np.array([s.get("repair_ready_ms", np.nan) for s in eps], float)
         fin = np.array([(s.get("live_repair") or {}).get("finish_ms", np.nan) for s in eps], float)
         ratios = np.array([b["ratio"] if b["ratio"] is not None else np.nan for b in batch], float)
@@ -232,7 +250,7 @@ def run(args) -> int:
                                 if any(k in p for p in phases)}
         row["phases_max_ms"] = {k: float(max(p[k] for p in phases if k in p)) for k in row["phases_p50_ms"]}
         rows[name] = row
-        target = "" if name == "arm_shelf" else ("  ok" if row["ready_p50_ms"] <= TARGET_P50_MS and
+        target = "" if name in ("arm_shelf", "two_jacos") else ("  ok" if row["ready_p50_ms"] <= TARGET_P50_MS and
                                                  row["ready_max_ms"] <= TARGET_MAX_MS else "  MISSES")
         fmt = lambda x: "-" if x is None else f"{x:.3f}"  # noqa: E731
         table.append(f"{name:11s} {row['ready_p50_ms']:8.1f} {row['ready_max_ms']:8.1f} {row['finish_p50_ms']:9.1f} "
@@ -281,4 +299,5 @@ def run(args) -> int:
                        "ompl_easy_offline": easy, "cpus": os.cpu_count(), "load_average_start": load0, "load_average": os.getloadavg()}, f, indent=1)
         print(f"numbers in {out}")
     shutil.rmtree(store, ignore_errors=True)
+    shutil.rmtree(scene_dir, ignore_errors=True)
     return 0

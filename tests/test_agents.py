@@ -309,3 +309,17 @@ def test_feedback_measures_the_distance_between_two_arms(rig_file):
         if measured >= 10 and held >= 10:
             break
     assert measured >= 10 and held >= 10, (measured, held)
+
+
+def test_the_scripted_route_passes_the_models_via_configuration(tmp_path):
+    """A jointed scene without a route of its own: the straight line start -> goal, through the
+    model's ``pathmod_via`` when it has one (the bench's two-arm rig: the arms' contact), so the
+    operator of ``pathmod bench streaming`` drives the arms into each other."""
+    from benchmarks.support.cells import two_jacos
+    from pathmod.scene import _custom_numeric
+    from recorder.devices.routes import route_for
+    s = load_scene(two_jacos(str(tmp_path)))
+    via = _custom_numeric(s.model, "pathmod_via")
+    pos = route_for(s).positions()
+    assert len(pos) == 3 and np.allclose(pos[0], s.start) and np.allclose(pos[1], via) and np.allclose(pos[2], s.goal)
+    assert not s.checker().is_valid(via)  # only the arms touch there

@@ -91,7 +91,9 @@ ROUTES = {
 
 
 def route_for(scene) -> Route:
-    """The scene's route, or the straight start -> goal line for scenes without one."""
+    """The scene's route, or the straight start -> goal line for scenes without one (for a
+    jointed agent, through the model's ``pathmod_via`` configuration when it has one: the two-arm
+    rig's, where only the arms touch each other)."""
     if scene.name in ROUTES:
         return ROUTES[scene.name]()
     if scene.start is None or scene.goal is None:
@@ -99,13 +101,25 @@ def route_for(scene) -> Route:
         raise DeviceError(f"scene {scene.name!r} has no route and no start/goal for the scripted operator")
     if scene.space.kind != "se3":  # joints: the straight line in joint space
         ext = float(np.linalg.norm(np.subtract(scene.space.high, scene.space.low)))
-        return Route((Waypoint(tuple(map(float, scene.start))), Waypoint(tuple(map(float, scene.goal)))),
-                     tremor=ext * 3e-4, tight_radius=0.0)
+        via = _via(scene)
+        return Route((Waypoint(tuple(map(float, scene.start))),
+                      *([Waypoint(tuple(map(float, via)))] if via is not None else []),
+                      Waypoint(tuple(map(float, scene.goal)))), tremor=ext * 3e-4, tight_radius=0.0)
     rv = lambda q: _quat_to_rotvec(q)  # noqa: E731
     ext = float(np.linalg.norm(np.subtract(scene.space.high, scene.space.low)))
     return Route((Waypoint(tuple(scene.start[:3]), tuple(rv(scene.start[3:]))),
                   Waypoint(tuple(scene.goal[:3]), tuple(rv(scene.goal[3:])))),
                  tremor=ext * 3e-4, aim_error=0.0, tight_radius=0.0)
+
+
+def _via(scene):
+    """The model's ``pathmod_via`` configuration (one of the agent's dimension), or None."""
+    model = getattr(scene, "model", None)
+    if model is None:
+        return None
+    from pathmod.scene import _custom_numeric
+    via = _custom_numeric(model, "pathmod_via")
+    return via if via is not None and via.shape == (scene.space.dim,) else None
 
 
 def _quat_to_rotvec(q) -> np.ndarray:
