@@ -1,6 +1,6 @@
 """Streaming repair: repair a path while it is being recorded, so little is left at stop.
 
-(About 430 lines: the three stages share the repairer's state, the settled prefix and its
+(About 450 lines: the three stages share the repairer's state, the settled prefix and its
 anchors, so they stay one class; string-pulling is its own module, stringpull.py.)
 
 ``StreamingRepairer(scene).extend(states)`` takes configurations as they arrive; ``finish()``
@@ -105,6 +105,14 @@ class StreamingSettings:
         The chord's repair need not follow the recording: where an obstacle could be passed on
         either side, it may take the other side than the operator did (None keeps the recorded
         route, as batch repair does).
+    work_per_node: checks (states) the stream may spend per node of the valid chain (about a
+        sample: at 1 kHz, per ms of recording) before optional work is skipped: the polishes, the
+        prefix polishes, the edges settled ahead of time and the polish at finish (``pathmod.
+        stringpull``; the probes, the stretch repairs and the edges kept are done whatever it
+        costs, and counted). 60: two Jacos (12-D, 3-5 us a check) keep up with 0.2-0.35 of a
+        core; walls, hook_rigid and arm_shelf spend 3-9 and never meet it (0: no bound).
+    finish_reach: the polish at finish works on the junction's nodes within this arc length of
+        the end (resolutions; 0: all of them): on two arms three nodes spanned 5,000 resolutions.
     finish_budget: seconds for ``finish``'s polishing and post-processing: a safety net (the
         work is bounded by ``finish_window`` and the last edges; results do not depend on the
         machine's speed unless it runs out). The tail repair and the strict check are not cut; the
@@ -131,11 +139,15 @@ class StreamingSettings:
     postprocess: tuple[str, ...] = ("resample",)
     finish_budget: float = 0.5
     finish_chord: float | None = 0.1
+    work_per_node: float = 60.0
+    finish_reach: float = 600.0
 
     def __post_init__(self):
         if not (self.probe_spacing > 0 and self.probe_growth >= 0 and self.context >= 0 and self.slack > 0
                 and self.hint_spacing > 0):
             raise ValueError("streaming needs probe_spacing, slack, hint_spacing > 0 and probe_growth, context >= 0")
+        if not self.work_per_node >= 0:
+            raise ValueError("streaming needs work_per_node >= 0")
         if not (self.stretch_time_limit > 0 and self.finish_budget >= 0):
             raise ValueError("streaming needs stretch_time_limit > 0 and finish_budget >= 0")
         if self.polish_every < 1 or self.polish_window < 3:
@@ -161,6 +173,7 @@ class StreamResult:
     metrics: object = None  # PathMetrics of the result
     before: object = None  # PathMetrics of the recording (edges checked at both resolutions, as it streamed)
     checks: int = 0  # validity checks spent (states)
+    pulling: dict | None = None  # the string-pulling's counts (StringPuller.stats: work skipped for the bound included)
 
     def repair_summary(self):
         """As a ``pathmod.summary.RepairSummary`` (what a repair reply carries)."""
@@ -178,7 +191,7 @@ class StreamResult:
         return {"accepted": self.accepted, "strict_valid": self.strict_valid, "reasons": self.reasons,
                 "nodes_in": self.nodes_in, "nodes_out": len(self.path), "length": self.path.length(),
                 "stream_seconds": self.stream_seconds, "finish_seconds": self.finish_seconds,
-                "stretches": self.stretches}
+                "stretches": self.stretches, "checks": self.checks, "string_pulling": self.pulling}
 
 
 class StreamingRepairer:
@@ -205,7 +218,9 @@ class StreamingRepairer:
         self._puller = StringPuller(self.checker, PullSettings(
             self.s.probe_spacing * res, self.s.probe_growth, self.s.polish, self.s.polish_every,
             self.s.polish_window, self.s.postprocess, self.s.seed, self.s.lookahead * res, self.s.prefix_polish,
-            self.s.prefix_spacing * res, self.s.finish_whole, self.s.finish_chord), self.s.params, scene)
+            self.s.prefix_spacing * res, self.s.finish_whole, self.s.finish_chord, self.s.work_per_node,
+            self.s.finish_reach * res),
+            self.s.params, scene)
         self._final = False  # finish() has started: nodes passed on are not probed one by one
         self._stream_seconds = 0.0
         self._finished: StreamResult | None = None
@@ -333,8 +348,10 @@ class StreamingRepairer:
         """Repair raw nodes ``s..f`` (both kept: ``s`` was passed on, ``f`` is valid)."""
         t0 = time.perf_counter()
         states = self._thin(s, f)
+        c0 = self.checker.stats.states
         # the stretch's own seed: by where it starts, not by how many came before it
         r = self._modify(states, int(np.random.SeedSequence([self.s.seed, lo]).generate_state(1)[0]))
+        self._puller.charge(self.checker.stats.states - c0)  # the stream's work, against its bound
         self.stretches.append({"lo": lo, "hi": hi, "from": s, "to": f, "nodes_in": len(states), "nodes_out": len(r.path),
                                "accepted": r.accepted, "tail": self._final, "seconds": time.perf_counter() - t0})
         if r.accepted:
@@ -422,7 +439,8 @@ class StreamingRepairer:
         return StreamResult(path, ok and not reasons, bool(verdict and verdict.strict_valid),
                             reasons + (verdict.reasons if verdict else []), self.stretches, self._raw.n,
                             self._stream_seconds, 0.0, verdict.metrics if verdict else None,
-                            self.recording_metrics(), self._checks + self.checker.stats.states - self._fin0)
+                            self.recording_metrics(), self._checks + self.checker.stats.states - self._fin0,
+                            dict(self._puller.stats))
 
 
 def stream_repair(scene, states, settings: StreamingSettings | None = None, batch: int = 50, checker=None,

@@ -1,13 +1,17 @@
 """Incremental string-pulling: a valid chain of configurations in, a short path out, as it grows.
 
+(About 470 lines: the probes, the polishes, the work bound and the settled edges share the
+chain, its anchors and its settled edges, so they stay one class.)
+
 ``StringPuller.push(nodes)`` takes the next nodes of a chain whose every edge is valid (at the
 checker's resolution and the strict one); the puller keeps only the nodes a taut string would
 touch, without waiting for the chain to end:
 
 - **probes**: every ``probe_spacing`` of arc length (and at least ``probe_growth`` of the
   stretch visible so far, since a probe's cost grows with it), the straight motion from the last
-  committed node (the anchor) to the newest node is checked (``quick_then_full``: both
-  resolutions). When it fails, a bisection finds the farthest node still visible, which is
+  committed node (the anchor) to the newest node is checked on the checker's grid (the strict
+  grid once, on the edge a commit keeps: a commit whose edge fails it stops at the farthest node
+  whose edge passes). When it fails, a bisection finds the farthest node still visible, which is
   committed and becomes the anchor: batch ``shortcut``'s greedy pass, one probe at a time. A
   failed probe commits only once the chain has stayed out of view for ``lookahead`` (a hidden
   node is jumped over, as the greedy pass's doubling search does);
@@ -17,14 +21,21 @@ touch, without waiting for the chain to end:
 - **prefix polish**: every ``prefix_spacing`` of chain arc length, the farthest visible node is
   committed and the ``prefix_polish`` stages (with ``relax``, and longer searches:
   ``PREFIX_PARAMS``) rework the whole committed path, the start and the anchor fixed;
+- **the work bound**: a polish, a prefix polish and an edge settled ahead of time are optional:
+  each runs only while the checks spent (this puller's and what was ``charge``d to it: a
+  stream's stretch repairs) are within ``work_per_node`` per chain node so far (a count of nodes
+  and checks, never of seconds). The polish stages probe on the checker's grid and check nothing
+  they keep; the settling of the edges they make checks them (a failure runs the stages again,
+  checking everything, with the same draws);
 - **settle**: each edge between committed nodes goes through the ``postprocess`` stages
   (``resample``, on the edge as a two-node path) and the ``strict`` path evaluator once,
   remembered by its two nodes; so is the edge from the anchor to the last visible probe, ahead
   of time, since that is where the path ends if the chain stops now.
 
 ``finish(deadline)`` commits that last visible node and the chain's last node, polishes the
-junction (the nodes committed since the last prefix polish and ``polish`` (3) more; the whole
-path when fewer than ``finish_whole`` prefix polishes ran, after weighing it against the
+junction (the nodes committed since the last prefix polish and ``polish`` (3) more, those within
+``finish_reach`` of the end; none when out of credit; the whole path when fewer than
+``finish_whole`` prefix polishes were due, after weighing it against the
 ``chord`` the caller repairs from its start to its end), settles the edges left and returns the path with
 a verdict combined from its edges' (a path is strict-valid exactly when every edge, as a two-node
 path, is; the whole path is evaluated again only if an edge failed). The work left at the end is
@@ -43,7 +54,7 @@ from . import builtins  # noqa: F401  (the post-processing stages and path evalu
 from .metrics import PathMetrics
 from .parts import Context, Verdict, lookup
 from .path import Path, arc_lengths
-from .validity.motion import quick_then_full
+from .validity.motion import edge_valid, motion_valid, quick_then_full
 
 
 POLISH_PARAMS = {"shortcut": {"max_steps": 30, "max_empty_steps": 10},
@@ -73,6 +84,8 @@ class PullSettings:
     prefix_spacing: float = 0.0
     finish_whole: int = 4
     chord_excess: float | None = 0.1  # StreamingSettings.finish_chord
+    work_per_node: float = 0.0  # StreamingSettings.work_per_node (0: no bound)
+    finish_reach: float = 0.0  # StreamingSettings.finish_reach, in space distance units (0: no bound)
 
 
 class _Buf:
@@ -115,13 +128,42 @@ class StringPuller:
         self._settled: dict[bytes, tuple] = {}  # edge (its two nodes) -> (inserted nodes, verdict)
         self._provisional = None  # (key, settled) of the edge from the anchor to the last visible probe
         self._fresh = self._polishes = 0
-        self._prefix_arc = 0.0  # chain arc length at the last prefix polish
+        self._prefix_arc = 0.0  # chain arc length at the last prefix polish (run or skipped)
+        self._prefix_due = 0  # prefix polishes due so far, run or skipped for want of credit
         self._since_prefix = 0  # commits since the last prefix polish (the junction at the end)
+        # the work bound (``work_per_node``): checks (states) spent by this puller's own calls and
+        # charged to it (``charge``), counted at the decisions; _mark: the checker's count when
+        # last counted
+        self._spent, self._mark = 0, checker.stats.states
         self.stats = {"probes": 0, "commits": 0, "polishes": 0, "prefix_polishes": 0, "settled": 0,
-                      "chords": 0}
+                      "chords": 0, "skipped_polishes": 0, "skipped_prefix": 0, "skipped_provisional": 0, "strict_reruns": 0,
+                      "checks": 0}
 
     def __len__(self) -> int:
         return self._chain.n
+
+    # --- the work bound ----------------------------------------------------------------
+    def charge(self, checks: int) -> None:
+        """Count ``checks`` made for this chain elsewhere (a stretch's repair) against its credit."""
+        self._spent += int(checks)
+
+    def _count(self) -> None:
+        now = self.checker.stats.states
+        self._spent += now - self._mark
+        self._mark = now
+
+    def _credit(self, j: int) -> bool:
+        """Whether optional work (a polish, a prefix polish, an edge settled ahead of time) may
+        run at chain node ``j``: the checks spent so far are within ``work_per_node`` per node
+        up to ``j``. A count of nodes, not of seconds, so decisions depend on the nodes alone;
+        at 1 kHz a node is about a sample, so the bound is checks per second of recording: the
+        string-pulling keeps up with the operator on a scene whose checks are slow and whose
+        path is long in resolution steps (two 6-DOF arms), while a scene that spends less
+        never meets it."""
+        if not self.s.work_per_node:
+            return True
+        self._count()
+        return self._spent <= self.s.work_per_node * (j + 1)
 
     # --- growth ------------------------------------------------------------------------
     def push(self, q: np.ndarray, probe: bool = True) -> None:
@@ -129,6 +171,14 @@ class StringPuller:
         appends without probing (at the end, ``finish`` probes once for all of them)."""
         if not len(q):
             return
+        self._mark = self.checker.stats.states  # checks between calls are not this puller's
+        try:
+            self._push(q, probe)
+        finally:
+            self._count()
+            self.stats["checks"] = self._spent
+
+    def _push(self, q: np.ndarray, probe: bool) -> None:
         if self._chain.n:
             d = self.space.distance_many(np.vstack([self._chain.view[-1][None], q[:-1]]), q)
             arc = self._arc.view[-1] + np.cumsum(d)
@@ -145,11 +195,19 @@ class StringPuller:
                 break
             self._probe(j)
             if self.s.prefix_spacing and carc[j] - self._prefix_arc >= self.s.prefix_spacing:
-                self._polish_prefix(j)
+                self._prefix_due += 1
+                if self._credit(j):
+                    self._polish_prefix(j)
+                else:  # skipped, not put off: the next one is due a prefix_spacing on
+                    self._prefix_arc = float(carc[j])
+                    self.stats["skipped_prefix"] += 1
             a = self._committed[-1]
             if self._good > a + 1 and self._good == j:  # settled ahead of time: at the end, finish()
-                key = c[a].tobytes() + c[j].tobytes()  # commits it (the edge is ready)
-                self._provisional = (key, self._settle_edge(c[a], c[j], None))
+                if self._credit(j):  # commits it (the edge is ready)
+                    key = c[a].tobytes() + c[j].tobytes()
+                    self._provisional = (key, self._settle_edge(c[a], c[j], None))
+                else:
+                    self.stats["skipped_provisional"] += 1
             # where a probe fails the bisection finds the farthest visible node all the same, so
             # probes may thin out as the visible stretch (and each probe's cost) grows
             span = carc[j] - carc[self._committed[-1]]
@@ -168,7 +226,7 @@ class StringPuller:
         while True:
             a = self._committed[-1]
             self.stats["probes"] += 1
-            if j <= self._good or j == a + 1 or quick_then_full(ch, c[a], c[j]):
+            if j <= self._good or j == a + 1 or self._sees(c[a], c[j]):
                 self._good, self._bad = max(self._good, j), None
                 return
             if self._bad is None:
@@ -177,20 +235,37 @@ class StringPuller:
                 return
             self._commit(self._bisect(self._bad))
 
-    def _bisect(self, bad: int) -> int:
-        """The farthest node before ``bad`` visible from the anchor, from the last visible probe."""
+    def _sees(self, a, b) -> bool:
+        """The motion between two chain nodes (both valid) on the checker's grid: a probe. The
+        strict grid too cost 4x the states on every passing probe, and most pass (the visible
+        stretch grows); the commit checks it once (on two arms, strict probes spent 8-19% more
+        checks in all, and 2-7x the CPU at stop)."""
+        return edge_valid(self.checker, a, b, check_ends=False)
+
+    def _bisect(self, bad: int, strict: bool = False) -> int:
+        """The farthest node before ``bad`` visible from the anchor (on the checker's grid), from
+        the last visible probe; ``strict``: on both grids, from the node after the anchor."""
         ch, c = self.checker, self._chain.view
         a = self._committed[-1]
-        good = max(self._good, a + 1)
+        good = a + 1 if strict else max(self._good, a + 1)
         while bad - good > 1:
             mid = (good + bad) // 2
-            if quick_then_full(ch, c[a], c[mid]):
+            if (quick_then_full(ch, c[a], c[mid]) if strict else self._sees(c[a], c[mid])):
                 good = mid
             else:
                 bad = mid
         return good
 
     def _commit(self, i: int, polish: bool = True) -> None:
+        """Commit chain node ``i``, or, when the edge from the anchor to it fails the strict grid
+        (the probes only checked the checker's), the farthest node before it whose edge passes."""
+        a = self._committed[-1]
+        c = self._chain.view
+        if i > a + 1:
+            p = self._provisional
+            ready = p is not None and p[0] == c[a].tobytes() + c[i].tobytes() and p[1][1].accepted
+            if not ready and not motion_valid(self.checker, c[a], c[i]):
+                i = self._bisect(i, strict=True)
         self._committed.append(i)
         self._good, self._bad = i, None
         self._nodes.append(self._chain.view[i].copy())
@@ -199,7 +274,11 @@ class StringPuller:
         self._fresh += 1
         if polish:
             if self._fresh >= self.s.polish_every:
-                self._polish()
+                if self._credit(i):
+                    self._polish()
+                else:
+                    self._fresh = 0
+                    self.stats["skipped_polishes"] += 1
             self._settle()
 
     def _ctx(self, rng_key: list, start, goal, deadline, name: str, params=None) -> Context:
@@ -216,17 +295,45 @@ class StringPuller:
         w = np.array(self._nodes[-(window or self.s.polish_window):])
         if len(w) < 3:
             return
+        # the stages probe on the checker's grid alone and check nothing they keep: each edge
+        # they make is settled next (resampled, then both grids) all the same, so checking it
+        # first too did that work twice. An edge that fails its settling: the stages run again
+        # checking everything, with the same draws (``postprocess._lazily``, for the puller)
+        p = self._stages(w, stages, params, key, rounds, deadline, coarse=True)
+        fresh = self._verify(p.states, deadline)
+        if fresh is None:
+            self.stats["strict_reruns"] += 1
+            p = self._stages(w, stages, params, key, rounds, deadline, coarse=False)
+        else:
+            self._settled.update(fresh)
+        self._polishes += 1
+        self.stats["polishes"] += 1
+        self._nodes[-len(w):] = list(p.states)
+
+    def _stages(self, w, stages, params, key, rounds, deadline, coarse: bool) -> Path:
         p = Path(w, self.space)
         for r in range(rounds):
             before = p.length()
             for k, name in enumerate(stages or self.s.polish):
-                p = lookup("postprocess", name)(p, self._ctx([key + k, self._polishes, r], w[0], w[-1], deadline, name,
-                                                             params))
+                ctx = self._ctx([key + k, self._polishes, r], w[0], w[-1], deadline, name, params)
+                ctx.coarse = coarse
+                p = lookup("postprocess", name)(p, ctx)
             if len(p) < 3 or p.length() > before * (1 - 1e-3) or (deadline is not None and time.monotonic() > deadline):
                 break
-        self._polishes += 1
-        self.stats["polishes"] += 1
-        self._nodes[-len(w):] = list(p.states)
+        return p
+
+    def _verify(self, q: np.ndarray, deadline) -> dict | None:
+        """The edges of ``q`` not settled yet, settled ({key: settled}); None once one fails."""
+        out = {}
+        for a, b in zip(q[:-1], q[1:]):
+            key = a.tobytes() + b.tobytes()
+            if key in self._settled or key in out or (self._provisional and self._provisional[0] == key):
+                continue
+            got = self._settle_edge(a, b, deadline)
+            if not got[1].accepted:
+                return None
+            out[key] = got
+        return out
 
     def _polish_prefix(self, j: int) -> None:
         """Commit the farthest visible node (so that the path up to the newest probe ``j`` can be
@@ -281,26 +388,36 @@ class StringPuller:
         if not self._chain.n:
             empty = Path(np.zeros((0, self.space.dim)), self.space)
             return empty, Verdict(False, ["empty path"], PathMetrics(0.0, 0, 0, 0, 0, False), False)
+        self._mark = self.checker.stats.states
+        try:
+            return self._finish(deadline, polish, chord)
+        finally:
+            self._count()
+            self.stats["checks"] = self._spent
+
+    def _finish(self, deadline, polish, chord) -> tuple[Path, Verdict]:
         last = self._chain.n - 1
         if self._good > self._committed[-1] + 1 and last > self._good:
             self._commit(self._good, polish=False)  # its edge was settled ahead of time
-        if last > self._committed[-1]:
+        while last > self._committed[-1]:  # (a commit that fails the strict grid stops short)
             self._probe(last, lookahead=0.0)  # nothing comes after it: make it visible
             self._commit(last, polish=False)
-        if polish >= 3:
+        if polish >= 3 and not self._credit(last):
+            self.stats["skipped_polishes"] += 1  # out of credit: the edges are settled as they are
+        elif polish >= 3:
             # the junction: the nodes no prefix polish saw and the corner before them; the whole
             # path after a short recording (fewer than ``finish_whole`` prefix polishes: most of
             # it was never polished with its end known, and it is short: fewer than that many
             # prefix_spacing of chain), in rounds while they gain (reduce-vertices leaves a few
             # long edges whose corners the next round's shortcuts cut)
-            if self.stats["prefix_polishes"] < self.s.finish_whole:
+            if self._prefix_due < self.s.finish_whole:
                 t0 = time.monotonic()
                 self._try_chord(chord)
                 if deadline is not None:  # the chord's repair has its own safety net
                     deadline += time.monotonic() - t0
                 self._polish(deadline, len(self._nodes), rounds=6)
             else:
-                self._polish(deadline, min(self.s.polish_window, polish + self._since_prefix))
+                self._polish(deadline, self._junction(min(self.s.polish_window, polish + self._since_prefix)))
         self._settle(deadline)
         parts = [self._nodes[0][None]]
         verdicts = []
@@ -314,6 +431,16 @@ class StringPuller:
             return path, Verdict(True, [], m, all(v.strict_valid for v in verdicts))
         ctx = self._ctx([0], path.states[0], path.states[-1], None, "")
         return path, lookup("path_evaluator", "strict")(path, ctx)
+
+    def _junction(self, window: int) -> int:
+        """Of the last ``window`` committed nodes, how many lie within ``finish_reach`` of the
+        path's end: the polish at stop works on them, so its cost is bounded by arc length, not
+        by nodes (on two arms, three nodes spanned 5,000 resolution steps: 150 ms of checks)."""
+        if not self.s.finish_reach:
+            return window
+        tail = np.array(self._nodes[-window:])
+        back = arc_lengths(tail[::-1], self.space)  # from the end
+        return int(np.searchsorted(back, self.s.finish_reach, side="right"))
 
     def _try_chord(self, chord) -> None:
         """The committed nodes replaced by ``chord(first, last)`` when that is shorter (asked only

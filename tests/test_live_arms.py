@@ -43,36 +43,20 @@ def clean(scene, states) -> tuple[int, int]:
     return int(ind.mj_colliding(states).sum()), int(ind.mj_colliding(dense).sum())
 
 
-def near_query(scene):
-    """(start, a state where only the arms touch each other, goal): the state of
-    ``test_agents.arm_arm_query``, and, toward the two valid samples (of the same 4000) nearest
-    to it whose straight motion to it stays valid for its first three quarters, the states half
-    way (3.7 rad in all, where the far samples make 13: the live repair's string-pulling costs
-    about the path's length over the resolution, per chord)."""
-    c = scene.checker("mujoco")
-    _, q, _, _ = arm_arm_query(scene)
-    Q = scene.space.sample_uniform(np.random.default_rng(0), 4000)
-    V = Q[c.valid_batch(Q)]
-    ends = []
-    for i in np.argsort(np.linalg.norm(V - q, axis=1)):
-        ok = c.valid_batch(scene.space.interpolate(V[i], q, np.linspace(0, 1, 200)))
-        if ok[:150].all():
-            ends.append(scene.space.interpolate(V[i], q, [0.5])[0])
-        if len(ends) == 2:
-            return ends[0], q, ends[1]
-    raise AssertionError("no query near the arms' contact")
-
-
 def test_two_arms_are_recorded_and_repaired_live_and_by_the_service(rig, tmp_path):
     scene = load_scene(str(rig / "two_jacos.xml"), agent=list(ARMS))
     assert scene.ref == "two_jacos?agent=left/b_1,right/b_1"
-    a, q, b = near_query(scene)
+    # the query of test_agents (13 rad in all, through the arms' contact) at about the Jaco's
+    # joint speed limit (6 s: 0.6 rad/s a joint). The live repair's string-pulling had no bound
+    # on its work: this stream cost it 1.9M checks (320 a sample, 8-10 s of checking for 6 s of
+    # motion; 2 s of a shorter query took 7-24 s), so the test drove 3.7 rad instead
+    a, q, b, _ = arm_arm_query(scene)
     scene = dataclasses.replace(scene, start=a, goal=b)
     route = Route((Waypoint(tuple(a)), Waypoint(tuple(q)), Waypoint(tuple(b))), tight_radius=0.0)
     store = str(tmp_path / "store")
     with recorder_net(store, repair_service=True, replies=True, scene_dir=str(rig), repair_source="raw",
                       recovery_delay=0.01) as net:
-        dev = make_device("scripted", scene, seed=1, duration=2.0, route=route)
+        dev = make_device("scripted", scene, seed=1, duration=6.0, route=route)
         sent = teleop(net["dev"], dev, "arms", linger=0.3, feedback=False)["samples"]
 
         def done():  # live repair, the service's and the timed one (a child process) stored
@@ -86,14 +70,19 @@ def test_two_arms_are_recorded_and_repaired_live_and_by_the_service(rig, tmp_pat
     live = ep["live_repair"]
     assert live.get("error") is None and live["accepted"] and live["strict_valid"], live
     assert live["nodes_in"] == ep["samples"] == sent
+    # it kept up: the work within pathmod.streaming's work_per_node (60 checks a sample) and what
+    # must be done (the probes, the stretch's repair, the edges kept); 85 a sample when written
+    assert live["checks"] <= 120 * live["nodes_in"], live
+    assert live["string_pulling"]["skipped_prefix"] > 0, live["string_pulling"]
     # the timed repair loads the rig with both agents too (it said "name the agent" before)
     assert ep["timed_error"] is None and ep["timed"]["valid"], (ep.get("timed_error"), ep.get("timed"))
     rec = load_path(os.path.join(d, "recorded.msgpack"), scene.space)
     assert rec.states.shape[1] == 12
     # the operator drove the grippers into each other: arm-arm contact in the recording
     c = scene.checker("mujoco")
-    assert any(arm_arm(c, x) for x in rec.states), "the recorded path has no arm-arm contact"
-    assert clean(scene, rec.states)[0] > 0
+    few = rec.states[::10]  # every 10th of 6,000 samples (the contact lasts hundreds)
+    assert any(arm_arm(c, x) for x in few), "the recorded path has no arm-arm contact"
+    assert Independent(scene).mj_colliding(few).sum() > 0
     for name in ("live_repaired.msgpack", "repaired.msgpack"):
         path = load_path(os.path.join(d, name), scene.space)
         assert np.allclose(path.states[0], rec.states[0]) and np.allclose(path.states[-1], rec.states[-1]), name

@@ -255,3 +255,21 @@ def test_the_prefix_polish_runs_while_recording_and_is_cut_independent(arm_recor
     a = rep.finish()
     b = stream_repair(scene, q, StreamingSettings(seed=4, finish_budget=UNCUT), batch=17)
     assert np.array_equal(a.path.states, b.path.states)
+
+
+def test_the_work_bound_skips_polishing_alike_however_the_stream_is_cut(arm_recording):
+    """``work_per_node``: polishes, prefix polishes and edges settled ahead of time are skipped
+    while the checks spent exceed the bound per chain node (decided by counts of nodes and checks,
+    never of seconds), so the same stream gives the same path however it is cut, still
+    strict-valid, for fewer checks than without the bound."""
+    scene, q = arm_recording
+    tight = StreamingSettings(seed=4, finish_budget=UNCUT, work_per_node=3.0)
+    a = stream_repair(scene, q, tight, batch=333)
+    b = stream_repair(scene, q, tight, batch=17)
+    assert np.array_equal(a.path.states, b.path.states) and a.pulling == b.pulling
+    assert a.pulling["skipped_prefix"] > 0 and a.pulling["skipped_polishes"] > 0, a.pulling
+    assert a.accepted and a.strict_valid and strict_ok(scene, a.path, q[0], q[-1])
+    free = stream_repair(scene, q, StreamingSettings(seed=4, finish_budget=UNCUT, work_per_node=0), batch=50)
+    assert not any(v for k, v in free.pulling.items() if k.startswith("skipped")), free.pulling
+    assert a.pulling["checks"] < free.pulling["checks"]
+    assert a.summary()["string_pulling"] == a.pulling and a.summary()["checks"] == a.checks

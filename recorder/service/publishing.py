@@ -246,7 +246,9 @@ class Publisher:
         s = res["summary"]
         info = {"stream": self.live.stream, "accepted": res["accepted"], "strict_valid": s["strict_valid"],
                 "reasons": s["reasons"][:10], "nodes_in": s["nodes_in"], "nodes": s["nodes_out"], "length": s["length"],
-                "stretches": len(s["stretches"]), "stream_s": s["stream_seconds"], "finish_ms": 1e3 * s["finish_seconds"]}
+                "stretches": len(s["stretches"]), "stream_s": s["stream_seconds"], "finish_ms": 1e3 * s["finish_seconds"],
+                # the work bound's effect (pathmod.streaming work_per_node): checks, and polishes skipped
+                "checks": s.get("checks"), "string_pulling": s.get("string_pulling")}
         path = Path(res["states"], space_from_description(res["space"]),
                     {"episode": pid, "repair": "streaming", **{k: info[k] for k in ("stream", "accepted", "strict_valid")}})
         path.save(os.path.join(d, "live_repaired.msgpack"))
