@@ -65,10 +65,10 @@ class ShortcutParams:
 
 
 def greedy_shortcut(q: np.ndarray, checker, deadline: float = float("inf"), motions=None,
-                    proven: list | None = None) -> np.ndarray:
+                    proven: list | None = None, probe_factor: float = SPARSE_FACTOR) -> np.ndarray:
     """From each kept node, jump to a far node with a valid straight motion (doubling search,
     then bisection back to the first failure): O(n log n) motion probes. Probes are checked on
-    a grid ``SPARSE_FACTOR`` times sparser than the checker's (most of them are thrown away:
+    a grid ``probe_factor`` (``SPARSE_FACTOR``) times sparser than the checker's (most of them are thrown away:
     a probe that passes is superseded by a longer one); the jump chosen is then checked on the
     checker's grid, and on both unless ``motions`` is ``search_checks.Coarse`` (a caller that
     verifies the result itself), backing off toward the next node while it fails. ``proven``
@@ -80,7 +80,7 @@ def greedy_shortcut(q: np.ndarray, checker, deadline: float = float("inf"), moti
         if proven is not None:
             proven.extend([False] * max(0, n - 1))
         return q
-    sparse = SPARSE_FACTOR * checker.resolution
+    sparse = probe_factor * checker.resolution
     probe = lambda a, b: edge_valid(checker, a, b, sparse, check_ends=False)  # noqa: E731
     if strict:
         full = lambda a, b: motion_valid(checker, a, b)  # noqa: E731

@@ -202,3 +202,26 @@ def test_clearance_sign_and_report():
     assert c.at(inside) < 0
     q = quality(sc, Path(np.array([free, free]), sc.space), c)
     assert q["clearance_min"] == pytest.approx(0.85, abs=2e-6) and q["smoothness"] == 0.0
+
+
+def test_greedy_shortcut_probes_on_a_grid_as_sparse_as_asked():
+    """``greedy_shortcut``'s probes walk every ``probe_factor`` x the checker's resolution (the
+    bridge's own on triangle meshes: ``mesh_sparse_factor``); the jumps they choose are checked
+    on the checker's grid either way, so on a free detour the result is the same for fewer
+    checks. (Old code: the probes' grid fixed at 4x.)"""
+    from pathmod.postprocess import greedy_shortcut
+    from pathmod.search_checks import Coarse
+    sc = gap_wall()
+    checker = sc.checker(resolution=0.01)
+    t = np.linspace(0, 1, 41)
+    q = np.tile(np.array([0.0, -0.8, 0, 1, 0, 0, 0]), (41, 1))
+    q[:, 0] = 1.6 * t - 0.8  # left of the wall (x <= 0.8 - the cube), a bend in y
+    q[:, 1] = -0.8 + 0.3 * np.sin(np.pi * t)
+    assert checker.valid_batch(q).all()
+    out, spent = {}, {}
+    for factor in (4, 8):
+        s0 = checker.stats.states
+        out[factor] = greedy_shortcut(q, checker, motions=Coarse(checker), probe_factor=factor)
+        spent[factor] = checker.stats.states - s0
+    assert np.array_equal(out[4], out[8]) and len(out[8]) < len(q)
+    assert spent[8] < spent[4]

@@ -622,7 +622,11 @@ class Bridge(Strategy):
                 break  # the budget is what one search may spend: no second try after a failure
             chain, proven = np.array([qa, *nodes, qb]), []
             if p.simplify:  # the post-processing's greedy shortcut, on the bridge alone
-                chain = greedy_shortcut(chain, ctx.checker, deadline, coarse, proven)
+                # on triangle meshes its probes as sparse as the search's (``mesh_sparse_factor``):
+                # the jumps they choose are checked on the checker's grid all the same
+                mesh = sp.kind == "se3" and getattr(ctx.checker, "contacts_estimated", False) and p.mesh_sparse_factor > 1
+                chain = greedy_shortcut(chain, ctx.checker, deadline, coarse, proven,
+                                        **({"probe_factor": p.mesh_sparse_factor} if mesh else {}))
             proven = proven or None
             if tries == 1:
                 return list(chain[1:-1]), used, proven  # nothing to compare it with: no stretch to judge
