@@ -61,6 +61,11 @@ class ShortcutParams:
     # jumps and probes on the sparse grid alone (``SparseProbes``); jointed robots by default
     sparse_jumps: bool = False  # free body (SE(3))
     joint_sparse_jumps: bool = True  # jointed robots
+    # the free body where the checker's contacts are estimates (FCL between triangle meshes, the
+    # OMPL.app problems): seeds 0-9, the stage's checks about 60% fewer, a repair's Easy 1,966 ->
+    # 1,412, cubicles 7,614 -> 6,149, alpha-1.5 7,088 -> 6,460, spirelli (seeds 1-4, 6, 8, 9)
+    # 36,321 -> 34,230, as long or shorter (docs/strategies.md)
+    mesh_sparse_jumps: bool = True
     time_limit: float = param(OWN_TIME_LIMIT, 0, 3600)  # seconds of its own, 0: none (only the call's budget)
 
 
@@ -190,6 +195,8 @@ def shortcut(path: Path, ctx: Context) -> Path:
 
     def search(motions):
         sparse = p.sparse_jumps if path.space.kind == "se3" else p.joint_sparse_jumps
+        if path.space.kind == "se3" and getattr(ctx.checker, "contacts_estimated", False):
+            sparse = p.mesh_sparse_jumps
         if sparse and ctx.coarse and ctx.sparse is not None:
             motions = SparseProbes(ctx.checker, ctx.sparse)
         out = greedy_shortcut(q, ctx.checker, deadline, motions) if p.greedy else q

@@ -225,3 +225,34 @@ def test_greedy_shortcut_probes_on_a_grid_as_sparse_as_asked():
         spent[factor] = checker.stats.states - s0
     assert np.array_equal(out[4], out[8]) and len(out[8]) < len(q)
     assert spent[8] < spent[4]
+
+
+def test_shortcut_jumps_on_the_sparse_grid_on_triangle_meshes(shared_dir, monkeypatch):
+    """On an OMPL.app problem (FCL between triangle meshes) the default shortcut stage jumps and
+    probes on the sparse grid alone (``mesh_sparse_jumps``: ``SparseProbes``), the full grid left
+    to the judgement of the last path; on a MuJoCo free body it does not. The repair is
+    strict-valid from scratch and deterministic. (Old code: the free body never did.)"""
+    import os
+    from pathmod import postprocess, search_checks
+    from pathmod.repair import make_settings, repair
+    from pathmod.scenes import load_scene
+    from pathmod.scenes.ompl_app import noisy_path
+    from pathmod.metrics import evaluate
+    made = []
+
+    class Spy(search_checks.SparseProbes):
+        def __init__(self, checker, kept):
+            super().__init__(checker, kept)
+            made.append(checker.name)
+    monkeypatch.setattr(postprocess, "SparseProbes", Spy)
+    sc = load_scene(os.path.join(shared_dir, "scenes", "ompl_app", "Easy.cfg"))
+    path = noisy_path(sc, 1)
+    rep = repair(sc, path, make_settings(seed=1))
+    assert made
+    assert rep.accepted and rep.result.verdict.strict_valid
+    fresh = sc.checker()
+    assert strict_valid(rep.path, fresh) and evaluate(rep.path, fresh, sc.start, sc.goal).connects
+    assert np.array_equal(repair(sc, path, make_settings(seed=1)).path.states, rep.path.states)
+    made.clear()
+    walls = load_scene("walls")
+    assert repair(walls, walls.original_path(), make_settings(seed=0)).accepted and not made
