@@ -128,16 +128,21 @@ def test_a_window_that_overshoots_is_solved_again_alone():
     """The 60 s walls recording of ``pathmod bench retime``, repaired: its motion nearly stops in
     a tight corner of the operator's own path (17.13 s in), where the first time law overshoots
     the acceleration limit between two grid points. That window is solved again on its own, so
-    the whole trajectory is sampled once (rounds 1), and every limit holds."""
+    the whole trajectory is sampled once (rounds 1), and every limit holds. Whether the repaired
+    path keeps the corner's knots depends on the repair's seed (seed 1 stopped keeping them when
+    the shortcut stage changed, 2026-12-25), so the first seed that keeps them is used."""
     from pathmod.path import Path
     from pathmod.repair import make_settings, repair
     from recorder.devices.routes import route_for
     from recorder.devices.scripted import simulate
     scene = load_scene("walls")
     states, _ = simulate(route_for(scene), scene.space, 1e-3, 60.0, 1)
-    rep = repair(scene, Path(states, scene.space), make_settings(seed=1), query="path").path.states
     lim = tj.limits_for(scene, (6.0, 8.0), (60.0, 80.0))
-    tr = tj.retime(scene.space, rep, lim, operator=(np.arange(len(states)) * 1e-3, states))
-    assert tr.metadata["within_limits"] and tr.metadata["rounds"] == 1
-    again = [w for w in tr.metadata["window_solves"] if w[2] > 1]
+    for seed in (1, 2, 3, 4):
+        rep = repair(scene, Path(states, scene.space), make_settings(seed=seed), query="path").path.states
+        tr = tj.retime(scene.space, rep, lim, operator=(np.arange(len(states)) * 1e-3, states))
+        assert tr.metadata["within_limits"] and tr.metadata["rounds"] == 1, (seed, tr.metadata)
+        again = [w for w in tr.metadata["window_solves"] if w[2] > 1]
+        if again:
+            break
     assert again and all(w[0] < 17.13 < w[1] for w in again), tr.metadata["window_solves"]
