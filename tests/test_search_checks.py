@@ -96,6 +96,15 @@ def _independently_strict(scene, states, checker) -> bool:
     return not Independent(scene).mj_colliding(np.concatenate([states, inner])).any()
 
 
+def _assert_valid_from_scratch(sc, path) -> None:
+    """Connected, no colliding node or invalid edge, strict-valid by a fresh checker, and no
+    colliding state by ``tests/independent.py``."""
+    fresh = sc.checker()
+    m = evaluate(path, fresh, sc.start, sc.goal)
+    assert m.connects and m.colliding_nodes == 0 and m.invalid_edges == 0 and strict_valid(path, fresh)
+    assert _independently_strict(sc, path.states, fresh)
+
+
 def test_an_input_edge_kept_by_post_processing_that_fails_the_strict_grid_is_bridged(coarse_scene):
     """The node evaluation checks the input's edges on the checker's grid alone (their strict
     grid is deferred); an edge the post-processing keeps and that fails the strict grid is
@@ -270,10 +279,7 @@ def test_a_joint_space_bridge_leaves_its_strict_grid_to_the_check_of_what_is_kep
     assert rep.result.checks < off.result.checks - 2000
     assert np.array_equal(rep.path.states, off.path.states)  # no kept bridge edge failed its strict grid
     assert rep.accepted and rep.result.verdict.strict_valid
-    fresh = sc.checker()
-    m = evaluate(rep.path, fresh, sc.start, sc.goal)
-    assert m.connects and m.colliding_nodes == 0 and m.invalid_edges == 0 and strict_valid(rep.path, fresh)
-    assert _independently_strict(sc, rep.path.states, fresh)
+    _assert_valid_from_scratch(sc, rep.path)
 
 
 def test_resample_keeps_an_edge_whole_where_a_split_node_would_collide(coarse_scene):
@@ -369,10 +375,7 @@ def test_a_joint_space_shortcut_leaves_its_full_grid_to_the_check_of_what_is_kep
     assert rep.result.checks < off.result.checks
     assert rep.path.length() <= 1.01 * off.path.length()
     assert rep.accepted and rep.result.verdict.strict_valid
-    fresh = sc.checker()
-    m = evaluate(rep.path, fresh, sc.start, sc.goal)
-    assert m.connects and m.colliding_nodes == 0 and m.invalid_edges == 0 and strict_valid(rep.path, fresh)
-    assert _independently_strict(sc, rep.path.states, fresh)
+    _assert_valid_from_scratch(sc, rep.path)
 
 
 def test_a_sparse_search_whose_bridge_fails_the_checkers_grid_is_bridged_again(coarse_scene):
@@ -412,10 +415,7 @@ def test_a_joint_space_bridge_searches_on_the_sparse_grid(name, seed):
     assert rep.result.checks < off.result.checks
     assert rep.path.length() <= 1.05 * off.path.length()
     assert rep.accepted and rep.result.verdict.strict_valid
-    fresh = sc.checker()
-    m = evaluate(rep.path, fresh, sc.start, sc.goal)
-    assert m.connects and m.colliding_nodes == 0 and m.invalid_edges == 0 and strict_valid(rep.path, fresh)
-    assert _independently_strict(sc, rep.path.states, fresh)
+    _assert_valid_from_scratch(sc, rep.path)
 
 
 def test_the_free_body_on_triangle_meshes_searches_8x_sparser(shared_dir, monkeypatch):
