@@ -297,24 +297,30 @@ def _recorder_net(store: str, **settings):
     return net()
 
 
+def _start_flood(session, sc, prefix: str, n: int) -> None:
+    """``n`` devices' first samples, each a start event and each under a fresh attachment (a new
+    device session), sent blocking so that none is dropped before the recorder sees it."""
+    import zenoh
+    from services.net import capture as messages
+    from services.net.keys import Keys
+    for i in range(n):
+        d = f"{prefix}-{os.getpid()}-{i}"
+        info = messages.device_info(d, "walls", sc.space.describe(), 1000.0, "x", "x", run=1)
+        session.put(Keys().teleop(d, "state"), messages.encode_sample(d, 0, 0, 0, sc.start, 0,
+                    [{"event": "start", "info": info}], 1), attachment=os.urandom(16),
+                    congestion_control=zenoh.CongestionControl.BLOCK)
+
+
 def flood_episodes(store: str, n: int = 1000, seconds: float = 3.0) -> dict:
     """An operator's episode alone, then with ``n`` started episodes from another session (each
     under a fresh attachment, as the flood of issue 23) held open in the recorder."""
-    import zenoh
     from pathmod.scenes import load_scene
-    from services.net import capture as messages
-    from services.net.keys import Keys
     sc = load_scene("walls")
     with _recorder_net(store) as (rec, dev, evil):
         _operator(rec, dev, f"warm-{os.getpid()}", 0.5)  # the live worker's first episode loads its scene
         idle = _operator(rec, dev, f"idle-{os.getpid()}", seconds)
         base = rec.counters["received"]
-        for i in range(n):
-            d = f"flood-{os.getpid()}-{i}"
-            info = messages.device_info(d, "walls", sc.space.describe(), 1000.0, "x", "x", run=1)
-            evil.put(Keys().teleop(d, "state"), messages.encode_sample(d, 0, 0, 0, sc.start, 0,
-                     [{"event": "start", "info": info}], 1), attachment=os.urandom(16),
-                     congestion_control=zenoh.CongestionControl.BLOCK)
+        _start_flood(evil, sc, "flood", n)
         _wait(lambda: rec.counters["received"] >= base + n, 120, "the flood")
         open_ = lambda: sum(1 for st in list(rec.streams.values()) if st.episode is not None)  # noqa: E731
         wait_until(lambda: open_() >= n, 10, 0.01)  # the last few may still be being handled
@@ -442,12 +448,7 @@ def descriptor_flood(store: str, n: int = 1000, nofile: int = 256, seconds: floa
         try:
             _wait(lambda: list(dev.liveliness().get(Keys().alive("main", "recorder"), timeout=1.0)), 120,
                   "the recorder's token")
-            for i in range(n):
-                d = f"nofile-{os.getpid()}-{i}"
-                info = messages.device_info(d, "walls", sc.space.describe(), 1000.0, "x", "x", run=1)
-                evil.put(Keys().teleop(d, "state"), messages.encode_sample(d, 0, 0, 0, sc.start, 0,
-                         [{"event": "start", "info": info}], 1), attachment=os.urandom(16),
-                         congestion_control=zenoh.CongestionControl.BLOCK)
+            _start_flood(evil, sc, "nofile", n)
             _wait(lambda: (status(evil) or {}).get("received", 0) >= n, 120, "the flood")
             after_flood = status(evil)
             fds = len(os.listdir(f"/proc/{child.pid}/fd"))
