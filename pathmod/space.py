@@ -229,6 +229,15 @@ class SE3Space:
         out[3:] = quat_normalize(quat_mul(quat_from_rotvec(d[3:]), q[3:]))
         return out
 
+    def step_many(self, qs, d) -> np.ndarray:
+        """``step(qs[i], d[i], 1.0)`` for each row, vectorised: the same operations, so the same
+        values bit for bit (bridge's perturbations draw 32 at a time)."""
+        qs, d = _as_states(qs, 7), np.asarray(d, dtype=np.float64)
+        out = np.empty((len(qs), 7))
+        out[:, :3] = qs[:, :3] + d[:, :3]
+        out[:, 3:] = quat_normalize(quat_mul(quat_from_rotvec(d[:, 3:]), qs[:, 3:]))
+        return out
+
     def sample_near(self, rng: np.random.Generator, q, radius: float, n: int = 1) -> np.ndarray:
         """``n`` states within distance ``radius`` of ``q`` (uniform direction, uniform size)."""
         dirs = self.random_directions(rng, n)

@@ -123,3 +123,20 @@ def test_cross3_is_numpys_cross_bit_for_bit():
     assert np.array_equal(cross3(x, y), np.cross(x, y))
     u, lp = rng.normal(size=(50, 1, 3)), rng.normal(size=(1, 4, 3))
     assert np.array_equal(cross3(u, lp), np.cross(u, lp)) and cross3(u, lp).shape == (50, 4, 3)
+
+
+def test_step_many_is_step_bit_for_bit():
+    """``SE3Space.step_many`` (bridge's perturbations, 32 at a time) gives ``step``'s values
+    exactly: a repair is the same path whichever is used. Sizes from 1e-6 to 3, rows that only
+    translate or only rotate, as ``bridge.perturb`` draws them."""
+    sp = SE3Space((-5, -5, -5), (5, 5, 5), rotation_weight=0.7)
+    rng = np.random.default_rng(5)
+    n = 20000
+    qs = sp.sample_uniform(rng, n)
+    d = rng.normal(size=(n, 6))
+    d *= (10.0 ** rng.uniform(-6, 0.5, size=n) / np.linalg.norm(d, axis=1))[:, None]
+    d[::7, 3:] = 0.0
+    d[::11, :3] = 0.0
+    got = sp.step_many(qs, d)
+    assert np.array_equal(got, np.array([sp.step(q, x, 1.0) for q, x in zip(qs, d)]))
+    assert sp.step_many(qs[:0], d[:0]).shape == (0, 7)

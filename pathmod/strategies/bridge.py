@@ -380,7 +380,7 @@ def perturb(space, rng, qs: np.ndarray, rmin: float, rmax: float) -> np.ndarray:
         v *= (logr(n) * mask[:, 0] / np.linalg.norm(v, axis=1))[:, None]
         w = rng.normal(size=(n, 3))
         w *= (logr(n) * mask[:, 1] / np.linalg.norm(w, axis=1) / space.rotation_weight)[:, None]
-        return np.array([space.step(q, np.concatenate([dv, dw]), 1.0) for q, dv, dw in zip(qs, v, w)])
+        return space.step_many(qs, np.hstack([v, w]))
     mask = rng.random((n, space.dim)) < max(0.5, 1.0 / space.dim)
     g = rng.normal(size=(n, space.dim)) * mask
     norm = np.linalg.norm(g, axis=1)
