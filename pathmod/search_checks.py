@@ -172,7 +172,7 @@ class SparseProbes(Sparse):
         if not (checker.is_valid(b) and edge_valid(checker, a, b, SPARSE_FACTOR * checker.resolution,
                                                    check_ends=False)):
             return False
-        self.kept.update(edge_keys(np.array([a, b])))
+        self.kept.add(edge_key(a, b))
         return True
 
     probe = valid
@@ -180,12 +180,12 @@ class SparseProbes(Sparse):
     def piece(self, a, b) -> bool:
         if not self.checker.valid_batch(np.array([a, b])).all():  # the new node is a point of an edge
             return False
-        self.kept.update(edge_keys(np.array([a, b])))
+        self.kept.add(edge_key(a, b))
         return True
 
     def jump(self, a, b) -> bool:
         """A greedy jump that passed its sparse probe: kept as it is (see above)."""
-        self.kept.update(edge_keys(np.array([a, b])))
+        self.kept.add(edge_key(a, b))
         return True
 
 
@@ -214,7 +214,15 @@ def edge_keys(q) -> list[bytes]:
     """One key per edge of ``q``: its two nodes' bytes (the same motion, bit for bit, has the
     same checked states, so a deterministic checker gives it the same answer)."""
     q = np.ascontiguousarray(q, dtype=np.float64)
-    return [q[i].tobytes() + q[i + 1].tobytes() for i in range(len(q) - 1)]
+    if len(q) < 2:
+        return []
+    raw, w = q.tobytes(), q[0].nbytes  # one copy, sliced: the same bytes as each row's tobytes()
+    return [raw[i * w:(i + 2) * w] for i in range(len(q) - 1)]
+
+
+def edge_key(a, b) -> bytes:
+    """``edge_keys(np.array([a, b]))[0]``, without building the array."""
+    return np.ascontiguousarray(a, dtype=np.float64).tobytes() + np.ascontiguousarray(b, dtype=np.float64).tobytes()
 
 
 def new_edges_valid(checker, before, after) -> bool:

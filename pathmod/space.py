@@ -297,6 +297,11 @@ class JointSpace:
         return np.linalg.norm(a - b, axis=1)
 
     def interpolate(self, a, b, t) -> np.ndarray:
+        if (isinstance(t, float) and type(a) is np.ndarray and type(b) is np.ndarray and a.ndim == 1
+                and a.shape == b.shape and a.dtype == b.dtype == np.float64):
+            # one fraction: the same operations per component as below, without the array of
+            # fractions (a search interpolates once per extension)
+            return a + t * (b - a)
         a, b = np.asarray(a, float), np.asarray(b, float)
         ts = np.atleast_1d(np.asarray(t, dtype=np.float64))
         out = a + ts[:, None] * (b - a)

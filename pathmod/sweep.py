@@ -29,7 +29,7 @@ import numpy as np
 
 from .parts import Context, make_params, OWN_TIME_LIMIT, param, register
 from .path import Path
-from .search_checks import edge_keys
+from .search_checks import edge_key
 from .space import interpolate_pairs
 from .validity.motion import STRICT_FACTOR, motion_valid
 
@@ -222,7 +222,7 @@ def sweep(path: Path, ctx: Context) -> Path:
     s = _Sweeper(ctx, p)
     q = s.run(path.states)
     if ctx.verified is not None:  # proven free everywhere: the path evaluator need not check them
-        ctx.verified.update(edge_keys(np.array([a, b]))[0] for a, b in s.covered)
+        ctx.verified.update(edge_key(a, b) for a, b in s.covered)
     meta = dict(path.metadata)
     if s.grazing:
         meta["sweep"] = {"grazing": s.grazing, "left": s.left}

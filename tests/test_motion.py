@@ -35,6 +35,15 @@ def test_short_and_long_fraction_lists_agree():
             np.testing.assert_array_equal(out, levels)
 
 
+def test_cached_bisection_fractions_are_the_computed_ones_and_read_only():
+    for n in [*range(1, 140), 511, 512, 513, 1000]:
+        got = motion.bisection_fractions(n)
+        assert got.tobytes() == (motion.bisection_order(n) / n).tobytes()
+        assert motion.bisection_fractions(n) is got or n > motion._ORDERED_MAX
+    with pytest.raises(ValueError):
+        motion.bisection_fractions(40)[0] = 0.0  # shared between calls: nobody may change it
+
+
 @pytest.mark.parametrize("name", ["walls", "arm_shelf"])
 def test_motion_answers_equal_state_by_state_checks(name):
     scene = load_scene(name)

@@ -16,7 +16,7 @@ from pathmod.parts import Context
 from pathmod.path import Path
 from pathmod.repair import make_settings, repair
 from pathmod.scenes import load_scene
-from pathmod.search_checks import SPARSE_FACTOR, Coarse, Sparse, Strict, edge_keys, new_edges_valid, pairs_valid
+from pathmod.search_checks import SPARSE_FACTOR, Coarse, Sparse, Strict, edge_key, edge_keys, new_edges_valid, pairs_valid
 from pathmod.standard_parts import strict_valid
 from pathmod.strategies.bridge import BridgeParams, _strict
 from pathmod.validity.motion import motion_valid, path_motions_valid
@@ -59,6 +59,14 @@ def test_coarse_probes_miss_what_the_strict_grid_catches(coarse_scene):
     assert new_edges_valid(checker, np.array([a, b]), np.array([a, b]))
     assert checker.stats.states == s0
     assert len(edge_keys(np.array([a, mid, b]))) == 2
+
+
+def test_edge_keys_are_each_edge_s_two_nodes_bytes():
+    q = np.random.default_rng(0).normal(size=(5, 7))
+    assert edge_keys(q) == [q[i].tobytes() + q[i + 1].tobytes() for i in range(4)]
+    assert edge_keys(q[:1]) == [] and edge_keys(q[:0]) == []
+    assert edge_key(q[1], q[2]) == edge_keys(q)[1]
+    assert edge_key(list(q[1]), q[2].astype(np.float32).astype(float)) == edge_keys(np.array([q[1], q[2].astype(np.float32)]))[0]
 
 
 def test_a_coarse_bridge_that_fails_the_strict_grid_is_re_bridged(coarse_scene):

@@ -72,6 +72,18 @@ def test_joint_space():
     assert np.allclose(np.linalg.norm(d, axis=1), 1)
 
 
+def test_joint_interpolation_at_one_fraction_is_the_batch_one_bit_for_bit():
+    js = JointSpace((-3.0,) * 6, (3.0,) * 6)
+    rng = np.random.default_rng(3)
+    for _ in range(2000):
+        a, b = rng.uniform(-3, 3, (2, 6))
+        t = float(rng.random())
+        one = js.interpolate(a, b, t)
+        assert one.shape == (6,) and one.tobytes() == js.interpolate(a, b, np.array([t]))[0].tobytes()
+        assert one is not a and one is not b
+    assert js.interpolate([0, 0, 0, 0, 0, 0], [1, 1, 1, 1, 1, 1], 0.25).tolist() == [0.25] * 6  # lists too
+
+
 def test_descriptions_round_trip(se3):
     js = JointSpace((-1,), (1,), ("j",))
     for sp in (se3, js):

@@ -77,6 +77,18 @@ def test_bridge_on_an_arm_stops_searching_once_good_enough():
     assert not np.array_equal(every.path.states, one.path.states)
 
 
+def test_a_joint_space_bridge_makes_no_retractor_it_would_not_use(monkeypatch):
+    # no shifted hints in joint space by default, so no contact corrections: its MjData was
+    # 0.6 ms of a 20 ms repair
+    from pathmod.strategies import retraction
+    sc = load_scene("arm_shelf")
+
+    def refuse(*a, **k):
+        raise AssertionError("a Retractor was made")
+    monkeypatch.setattr(retraction.Retractor, "__init__", refuse)
+    assert repair(sc, sc.original_path(), make_settings(seed=0)).accepted
+
+
 def test_bridge_on_arm_shelf_takes_the_way_over_the_board():
     # arm_shelf has two ways around its top board: over it (the elbow stays >= 0, ~2.7 rad) and
     # under it (the shoulder dips, the elbow bends back below -1, ~5.5 rad); shortcutting never

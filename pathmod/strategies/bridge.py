@@ -155,10 +155,8 @@ class _Planner:
         self.ctx, self.p, self.deadline = ctx, p, deadline
         self.space, self.checker = ctx.space, ctx.checker
         self.motions = motions
-        joints = self.space.kind != "se3"
-        self.uniform = p.joint_uniform_fraction if joints else p.uniform_fraction
-        self.shift = p.joint_shift_fraction if joints else (
-            p.mesh_shift_fraction if getattr(self.checker, "contacts_estimated", False) else p.shift_fraction)
+        self.uniform = p.joint_uniform_fraction if self.space.kind != "se3" else p.uniform_fraction
+        self.shift = _shift_fraction(p, self.checker)
         self.rrt = RRTConnect(self.checker, p.range_fraction * self.space.extent, deadline, motions)
         self.spent = 0.0  # seconds this planner has run (``Bridge.modify`` resumes it)
         self.limit = p.max_samples  # samples it may draw (``Bridge.modify``'s rounds escalate it)
@@ -304,6 +302,13 @@ class _Planner:
             out[~uni] = sp.enforce_bounds(perturb(sp, rng, bases, rmin, rmax))
         return out
 
+
+
+def _shift_fraction(p: BridgeParams, checker) -> float:
+    """The share of a search's iterations that try the hint shifted as a whole, for this checker."""
+    if checker.space.kind != "se3":
+        return p.joint_shift_fraction
+    return p.mesh_shift_fraction if getattr(checker, "contacts_estimated", False) else p.shift_fraction
 
 
 def _strict(ctx: Context, p: BridgeParams, deadline: float, qa, qb, nodes: list, hint,
@@ -576,8 +581,9 @@ class Bridge(Strategy):
 
     def _retractor(self, checker):
         """One Retractor (it holds an MjData) per checker for this strategy's run, not one per
-        bridge; None if the checker reports no contacts."""
-        if not checker.supports_contacts:
+        bridge; None if the checker reports no contacts, or where no shifted hint is tried (the
+        only user: its MjData cost 0.6 ms a repair on the arms, 3% of it)."""
+        if not checker.supports_contacts or _shift_fraction(self.params, checker) <= 0:
             return None
         if getattr(self, "_retr", None) is None or self._retr.checker is not checker:
             self._retr = Retractor(checker, RetractionParams())

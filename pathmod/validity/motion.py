@@ -70,6 +70,24 @@ def bisection_order(n: int) -> np.ndarray:
     return i[np.argsort(-(j & -j), kind="stable")]
 
 
+#: ``bisection_order(n) / n`` per n up to ``_ORDERED_MAX``, read-only and shared: the fractions
+#: ``edge_valid`` and ``quick_then_full`` walk for a short edge (computing them each call in
+#: Python was 5% of an arm's repair)
+_ORDERED: dict[int, np.ndarray] = {}
+_ORDERED_MAX = 512
+
+
+def bisection_fractions(n: int) -> np.ndarray:
+    """``bisection_order(n) / n`` (the same values), cached for short edges; read-only."""
+    ts = _ORDERED.get(n)
+    if ts is None:
+        ts = bisection_order(n) / n
+        if n <= _ORDERED_MAX:
+            ts.flags.writeable = False
+            _ORDERED[n] = ts
+    return ts
+
+
 def coarse_to_fine_chunks(n: int, size: int | None = None):
     """Indices 1..n-1 of an edge split into n parts, coarse to fine (every 2^L-th index, then the
     odd multiples of 2^(L-1), ... down to the odd indices), in chunks of at most ``size``
@@ -111,7 +129,7 @@ def edge_valid(checker, a, b, resolution: float | None = None, check_ends: bool 
         return True
     if n > MAX_BATCH:  # a long edge: never hold its whole discretisation
         return all(_ordered_valid(checker, a, b, idx / n) for idx in coarse_to_fine_chunks(n))
-    return _ordered_valid(checker, a, b, bisection_order(n) / n)
+    return _ordered_valid(checker, a, b, bisection_fractions(n))
 
 
 def _ordered_valid(checker, a, b, ts: np.ndarray) -> bool:
@@ -276,7 +294,7 @@ def quick_then_full(checker, a, b) -> bool:
     if n + m > MAX_BATCH:
         return bool(edge_valid(checker, a, b, check_ends=False) and motion_valid(checker, a, b))
     checker.stats.edges += 1
-    coarse = bisection_order(n) / n
+    coarse = bisection_fractions(n)
     return _ordered_valid(checker, a, b, _levels(_grid(n, m), coarse))
 
 
