@@ -339,3 +339,22 @@ def test_one_mesh_body_fast_path_gives_the_general_loops_answers(shared_dir):
         s0, s1 = fast.stats.states, slow.stats.states
         assert fast.first_invalid(part) == slow.first_invalid(part)
         assert fast.stats.states - s0 == slow.stats.states - s1
+
+
+def test_one_mesh_body_poses_in_floats_are_the_batch_poses_bit_for_bit(shared_dir):
+    """The fast path's per-state pose in Python floats (``_pose_in_floats``) is the batch's numpy
+    pose (``_poses_rigid``) exactly, so the two loops place the body alike: random states with
+    unnormalised quaternions and a noisy path on alpha-1.5 (its mesh has a non-trivial local
+    offset and rotation). (Old code: no such pose.)"""
+    import os
+    from pathmod.scenes import load_scene
+    from pathmod.scenes.ompl_app import noisy_path
+    scene = load_scene(os.path.join(shared_dir, "scenes", "ompl_app", "alpha-1.5.cfg"))
+    c = scene.checker()
+    assert np.abs(c._local_pos).max() > 1 and abs(c._local_quat[0, 0]) < 0.9
+    rng = np.random.default_rng(7)
+    Q = np.vstack([scene.space.sample_uniform(rng, 5000), noisy_path(scene, 0).states])
+    Q[:, 3:] *= rng.uniform(0.99, 1.01, (len(Q), 1))
+    pos, quat = c._poses_rigid(Q)
+    for row, p, q in zip(Q.tolist(), pos[:, 0].tolist(), quat[:, 0].tolist()):
+        assert c._pose_one(row) == (p, q)

@@ -34,6 +34,8 @@ MuJoCo checker's values for retraction on primitive scenes.
 
 from __future__ import annotations
 
+import math
+
 import fcl
 import mujoco
 import numpy as np
@@ -72,6 +74,26 @@ def geom_to_fcl(m: mujoco.MjModel, g: int) -> fcl.CollisionGeometry:
         return bvh
     name = m.geom(g).name or f"#{g}"
     raise ValueError(f"FCL checker: geom {name} has unsupported type {mujoco.mjtGeom(t).name}")
+
+
+def _pose_in_floats(local_pos, local_quat):
+    """``FclChecker._poses_rigid`` for one geom and one state, in Python floats: the same
+    operations in the same order, so the same values bit for bit (checked on 200,000 random
+    states), at about 2 us a state against 50-65 us per numpy call. ``row``: x y z qw qx qy qz."""
+    lx, ly, lz = local_pos
+    bw, bx, by, bz = local_quat
+    sqrt = math.sqrt
+
+    def pose(row):
+        px, py, pz, w, x, y, z = row
+        n = sqrt(w * w + x * x + y * y + z * z)
+        w, x, y, z = w / n, x / n, y / n, z / n
+        t0, t1, t2 = 2.0 * (y * lz - z * ly), 2.0 * (z * lx - x * lz), 2.0 * (x * ly - y * lx)
+        return ([px + lx + w * t0 + (y * t2 - z * t1), py + ly + w * t1 + (z * t0 - x * t2),
+                 pz + lz + w * t2 + (x * t1 - y * t0)],
+                [w * bw - x * bx - y * by - z * bz, w * bx + x * bw + y * bz - z * by,
+                 w * by - x * bz + y * bw + z * bx, w * bz + x * by - y * bx + z * bw])
+    return pose
 
 
 class FclChecker(Checker):
@@ -162,6 +184,8 @@ class FclChecker(Checker):
             q_idx = [q[0] for q in self._queries]
             self._local_pos = np.asarray(m.geom_pos[q_idx], float)
             self._local_quat = np.asarray(m.geom_quat[q_idx], float)
+        if self._one is not None:
+            self._pose_one = _pose_in_floats(self._local_pos[0].tolist(), self._local_quat[0].tolist())
 
     def _geom(self, g: int) -> fcl.CollisionGeometry:
         # share one FCL geometry between objects of the same geom (BVH building is the costly part)
@@ -215,14 +239,13 @@ class FclChecker(Checker):
             out[:] = True
             return out
         if self._one is not None:  # (``_first_invalid_one``'s fast path)
-            pos, quat = self._poses_rigid(qs)
-            P, Q = pos[:, 0], quat[:, 0].tolist()
             obj, direct = self._one
-            req, collide, Result = self._request, fcl.collide, fcl.CollisionResult
-            setq, sett = obj.setQuatRotation, obj.setTranslation
-            for i in range(len(qs)):
-                setq(Q[i])
-                sett(P[i])
+            req, collide, Result, pose = self._request, fcl.collide, fcl.CollisionResult, self._pose_one
+            setq, sett, arr = obj.setQuatRotation, obj.setTranslation, np.array
+            for i, row in enumerate(qs.tolist()):
+                pos, quat = pose(row)
+                setq(quat)
+                sett(arr(pos))
                 out[i] = not any(collide(obj, w, req, Result()) for w in direct)
             return out
         if self._rigid:
@@ -245,10 +268,10 @@ class FclChecker(Checker):
         qs = np.asarray(qs, dtype=np.float64)
         if qs.ndim == 1:
             qs = qs[None, :]
+        if self._one is not None:
+            return self._first_invalid_one(qs)
         inb = self.space.in_bounds_many(qs)
         n, k = len(qs), len(qs)
-        if self._one is not None:
-            return self._first_invalid_one(qs, inb)
         if self._rigid and self._queries:
             stop = n if inb.all() else int(np.argmin(inb))  # poses of the states before the first out of bounds
             pos, quat = self._poses_rigid(qs[:stop])
@@ -273,28 +296,28 @@ class FclChecker(Checker):
                 break
         return k
 
-    def _first_invalid_one(self, qs: np.ndarray, inb: np.ndarray) -> int:
+    def _first_invalid_one(self, qs: np.ndarray) -> int:
         """``first_invalid`` for one free body against one world object set without a broad
-        phase (``_one``: every mesh scene), with the same poses and answers: the poses as
-        Python floats and FCL called directly, without ``_collides_now``'s loops (the per-state
-        Python was about a third of a spirelli bridge's time)."""
-        n = len(qs)
-        stop = n if inb.all() else int(np.argmin(inb))
-        pos, quat = self._poses_rigid(qs[:stop])
-        P, Q = pos[:, 0], quat[:, 0].tolist()
+        phase (``_one``: every mesh scene), with the same poses and answers: the bounds, the
+        pose (``_pose_in_floats``) and FCL per state in Python floats, only as far as the walk
+        goes. The per-state Python was about a third of a spirelli bridge's time, and the
+        batch's numpy pose 50-65 us a call where a walk checks 3-4 states on average."""
         obj, direct = self._one
-        stats, req, collide, Result = self.stats, self._request, fcl.collide, fcl.CollisionResult
-        setq, sett = obj.setQuatRotation, obj.setTranslation
-        for i in range(n):
+        stats, req, collide, Result, pose = self.stats, self._request, fcl.collide, fcl.CollisionResult, self._pose_one
+        setq, sett, arr = obj.setQuatRotation, obj.setTranslation, np.array
+        (lx, hx), (ly, hy), (lz, hz) = self._bounds
+        rows = qs.tolist()
+        for i, row in enumerate(rows):
             stats.states += 1  # counted as it is checked (see ``first_invalid``)
-            if i == stop:
+            if not (lx <= row[0] <= hx and ly <= row[1] <= hy and lz <= row[2] <= hz):  # NaN too
                 return i
-            setq(Q[i])
-            sett(P[i])
+            pos, quat = pose(row)
+            setq(quat)
+            sett(arr(pos))
             for w in direct:
                 if collide(obj, w, req, Result()):
                     return i
-        return n
+        return len(rows)
 
     def _collision_free_one(self, q: np.ndarray) -> bool:
         if not self._queries and not self._self:
