@@ -192,6 +192,47 @@ class SE3Space:
         out[:, 3:] = slerp(a[3:], b[3:], ts)
         return out if np.ndim(t) else out[0]
 
+    def interpolator(self, a, b):
+        """``interpolate(a, b, t)`` for one float ``t`` at a time, as a list of Python floats: the
+        same operations in the same order, with numpy only for the edge's dot product and angle
+        (``math.sin`` gives numpy's ``sin`` values here; tests/test_space.py checks the whole
+        state bit for bit), so that a walk along an edge that stops early computes only the
+        states it checks (the FCL checker's mesh-body walk: ``edge_first_invalid``)."""
+        a, b = np.asarray(a, float), np.asarray(b, float)
+        (ax, ay, az), (bx, by, bz) = a[:3].tolist(), b[:3].tolist()
+        dx, dy, dz = bx - ax, by - ay, bz - az
+        qa, qb = a[3:], b[3:]
+        dot = float(np.dot(qa, qb))
+        if dot < 0.0:  # shortest arc
+            qb = -qb
+            dot = -dot
+        (aw, ai, aj, ak), (bw, bi, bj, bk) = qa.tolist(), qb.tolist()
+        sqrt, sin = math.sqrt, math.sin
+        if dot > 0.9995:  # slerp's linear case
+            ew, ei, ej, ek = bw - aw, bi - ai, bj - aj, bk - ak
+
+            def at(t):
+                w, i, j, k = aw + t * ew, ai + t * ei, aj + t * ej, ak + t * ek
+                n = sqrt(w * w + i * i + j * j + k * k)
+                w, i, j, k = w / n, i / n, j / n, k / n
+                if w < 0:
+                    w, i, j, k = -w, -i, -j, -k
+                return [ax + t * dx, ay + t * dy, az + t * dz, w, i, j, k]
+            return at
+        theta = np.arccos(dot)
+        s = float(np.sin(theta))
+        theta = float(theta)
+
+        def at(t):
+            fa, fb = sin((1.0 - t) * theta) / s, sin(t * theta) / s
+            w, i, j, k = fa * aw + fb * bw, fa * ai + fb * bi, fa * aj + fb * bj, fa * ak + fb * bk
+            n = sqrt(w * w + i * i + j * j + k * k)
+            w, i, j, k = w / n, i / n, j / n, k / n
+            if w < 0:
+                w, i, j, k = -w, -i, -j, -k
+            return [ax + t * dx, ay + t * dy, az + t * dz, w, i, j, k]
+        return at
+
     # --- bounds ----------------------------------------------------------------------
     def in_bounds_many(self, q) -> np.ndarray:
         q = _as_states(q, 7)

@@ -358,3 +358,30 @@ def test_one_mesh_body_poses_in_floats_are_the_batch_poses_bit_for_bit(shared_di
     pos, quat = c._poses_rigid(Q)
     for row, p, q in zip(Q.tolist(), pos[:, 0].tolist(), quat[:, 0].tolist()):
         assert c._pose_one(row) == (p, q)
+
+
+def test_one_mesh_body_edge_walk_is_the_batch_walk(shared_dir):
+    """The mesh body's edge walk (``FclChecker.edge_first_invalid``: states interpolated and
+    checked one at a time) stops where the general walk (interpolate in batches, then
+    ``first_invalid``) stops, counting the same states: free, blocked and out-of-bounds edges of
+    a noisy alpha-1.5 path. (Old code: the general walk only.)"""
+    import os
+    from pathmod.scenes import load_scene
+    from pathmod.scenes.ompl_app import noisy_path
+    from pathmod.validity.base import Checker
+    scene = load_scene(os.path.join(shared_dir, "scenes", "ompl_app", "alpha-1.5.cfg"))
+    c = scene.checker()
+    assert c._one is not None
+    Q = noisy_path(scene, 0).states.copy()
+    Q[40, 0] = scene.space.high[0] + 1  # out of bounds
+    ends = set()
+    for a, b in zip(Q[:-1], Q[1:]):
+        n = c.segments(a, b)
+        ts = np.arange(1, n + 1) / n
+        s0 = c.stats.states
+        k = c.edge_first_invalid(a, b, ts)
+        s1 = c.stats.states
+        assert k == Checker.edge_first_invalid(c, a, b, ts)
+        assert s1 - s0 == c.stats.states - s1 == min(k + 1, n)
+        ends.add("free" if k == n else "blocked")
+    assert ends == {"free", "blocked"}

@@ -152,3 +152,21 @@ def test_step_many_is_step_bit_for_bit():
     got = sp.step_many(qs, d)
     assert np.array_equal(got, np.array([sp.step(q, x, 1.0) for q, x in zip(qs, d)]))
     assert sp.step_many(qs[:0], d[:0]).shape == (0, 7)
+
+
+def test_se3_interpolator_is_interpolate_bit_for_bit(se3):
+    """``SE3Space.interpolator`` (one float at a time, the FCL mesh walk's) gives the states
+    ``interpolate`` gives, exactly: random pairs, nearly equal rotations (slerp's linear case)
+    and opposite hemispheres (the shortest arc), at the ends and inside. (Old code: no such
+    method.)"""
+    rng = np.random.default_rng(11)
+    for k in range(3000):
+        a, b = se3.sample_uniform(rng, 2)
+        if k % 3 == 1:
+            b[3:] = quat_normalize(a[3:] + rng.normal(size=4) * 1e-3)
+        elif k % 3 == 2:
+            b[3:] = -b[3:]
+        ts = np.concatenate([[0.0, 1.0], rng.uniform(0, 1, 4)])
+        at = se3.interpolator(a, b)
+        for t, want in zip(ts.tolist(), se3.interpolate(a, b, ts).tolist()):
+            assert at(t) == want

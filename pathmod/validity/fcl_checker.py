@@ -319,6 +319,32 @@ class FclChecker(Checker):
                     return i
         return len(rows)
 
+    def edge_first_invalid(self, a, b, ts) -> int:
+        """``Checker.edge_first_invalid``; for the one mesh body (``_one``) each state is
+        interpolated (``SE3Space.interpolator``, the same values), posed and checked in Python
+        floats one at a time, so a blocked edge computes only the states it checks (the batch
+        interpolation was about 25 us a call, a third of a coarse probe's Python)."""
+        if self._one is None:
+            return super().edge_first_invalid(a, b, ts)
+        at = self.space.interpolator(a, b)
+        obj, direct = self._one
+        stats, req, collide, Result, pose = self.stats, self._request, fcl.collide, fcl.CollisionResult, self._pose_one
+        setq, sett, arr = obj.setQuatRotation, obj.setTranslation, np.array
+        (lx, hx), (ly, hy), (lz, hz) = self._bounds
+        ts = np.asarray(ts, dtype=np.float64).tolist()
+        for i, t in enumerate(ts):
+            row = at(t)
+            stats.states += 1  # counted as it is checked (see ``first_invalid``)
+            if not (lx <= row[0] <= hx and ly <= row[1] <= hy and lz <= row[2] <= hz):  # NaN too
+                return i
+            pos, quat = pose(row)
+            setq(quat)
+            sett(arr(pos))
+            for w in direct:
+                if collide(obj, w, req, Result()):
+                    return i
+        return len(ts)
+
     def _collision_free_one(self, q: np.ndarray) -> bool:
         if not self._queries and not self._self:
             return True
