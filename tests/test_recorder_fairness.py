@@ -87,6 +87,52 @@ def test_another_identitys_backlog_does_not_delay_an_episode(tmp_path):
         assert order.index("legit") <= 5, order
 
 
+def test_another_identitys_tiny_episodes_skip_the_live_worker_and_wait_for_an_operators_live_result(
+        tmp_path, monkeypatch):
+    """An operator's live repair is out (its result held back here) when another session sends
+    10 two-sample episodes: none of them reaches the live worker (their summaries say skipped),
+    and none is finalised before the operator's live result is published: the finishers yield
+    to it (they shared the cores with the worker's finish: 2-3x repair_ready_ms, issue 23)."""
+    from recorder.service import publishing
+    monkeypatch.setattr(publishing, "LIVE_YIELD_S", 60.0)  # the yield's bound is not what is tested
+    with recorder_net(str(tmp_path / "s")) as net:
+        rec, pub = net["rec"], net["rec"].publisher
+        gate, order = threading.Event(), []
+        result, finalise, publish = rec.live.result, pub._finalise, pub._publish_live_result
+
+        def held(eid):
+            if eid.startswith("legit-"):
+                gate.wait(30)
+            return result(eid)
+
+        def finalised(d, brief):
+            finalise(d, brief)
+            order.append(("finalised", brief["device"]))
+
+        def published(d, pid, scene, stamps):
+            publish(d, pid, scene, stamps)
+            order.append(("live", pid.split("-")[0]))
+        rec.live.result, pub._finalise, pub._publish_live_result = held, finalised, published
+        legit, flood = Raw(net["dev"], "legit"), Raw(net["dev"], "flood")
+        legit.put(0, [{"event": "start"}])
+        for seq in range(1, 40):
+            legit.put(seq)
+        legit.put(40, [{"event": "stop"}])
+        wait_for(lambda: _footers(net["store"], "legit") == 1)  # its feed closed: its live result is out
+        _episodes(flood, 10)
+        wait_for(lambda: _footers(net["store"], "flood") == 10)
+        time.sleep(0.5)  # (without the yield the finishers take the flood meanwhile)
+        gate.set()
+        wait_for(lambda: [k for k, _ in order].count("finalised") == 11 and ("live", "legit") in order, 60)
+        assert order[0] == ("live", "legit") and len(order) == 12, order
+        flood_done = [e for e in rec.done.values() if e["device"] == "flood"]
+        assert len(flood_done) == 10 and all("skipped" in e["live_repair"] and "repair_ready_ms" not in e
+                                             for e in flood_done), flood_done[:1]
+        assert rec.live.opened == 1  # the operator's repairer only
+        legit_done = next(e for e in rec.done.values() if e["device"] == "legit")
+        assert legit_done["live_repair"]["nodes_in"] == 41 and legit_done["repair_ready_ms"] > 0
+
+
 def test_a_stop_under_a_backlog_is_prompt_and_the_backlog_is_finished_at_the_next_start(tmp_path):
     store = str(tmp_path / "s")
     with recorder_net(store, live_repair=False) as net:

@@ -15,6 +15,12 @@ the collision-feedback proxy, when the device sends one; else its ``q``), ``raw`
 or ``off``. An episode resumed after a recorder crash gets a new repairer, fed first with the
 samples its file holds (recorder.service.episodes, ``EpisodeBook.recover``), then with the rest
 as they come.
+
+An episode reaches the worker only once it has ``LIVE_MIN`` samples or has recorded for
+``LIVE_MIN_S`` (:meth:`LiveRepairs.tick`); one that stops before either is not repaired live (its
+summary's ``live_repair`` says ``skipped``; the repair service repairs it as any other): another
+session's 200 two-sample episodes each cost the worker a repairer and a result, and the recorder
+a result to store, while an operator's tail was being repaired beside them (issue 23).
 """
 
 from __future__ import annotations
@@ -29,6 +35,8 @@ STREAMS = ("proxy", "raw", "off")
 MAX_WAITING = 120_000  # samples held behind a gap before an episode's live repair gives up
 BATCH = 64  # samples per hand-off, or whatever arrived within HANDOFF seconds
 HANDOFF = 0.01
+LIVE_MIN = 16  # samples before an episode's repairer is made in the worker ...
+LIVE_MIN_S = 0.25  # ... or seconds recording (a slow device); an episode stopped before either is skipped
 # repair_ready_ms, phase by phase (summary live_repair.phases_ms): the device's stop sample to the
 # recorder's handling of it (bus and intake queue); to the feed's close (missing samples fetched,
 # footer written and synced); to the worker starting finish() (hand-off, pipe, the worker's backlog);
@@ -43,6 +51,7 @@ class _Feed:
     batch: list
     waiting: dict  # seq -> state, past a gap
     last: float
+    opened: tuple | None  # the worker's ``open`` message, until it is sent (None once sent)
     failed: str | None = None
 
 
@@ -56,6 +65,8 @@ class LiveRepairs:
         self.stream, self.seed, self.timeout = stream, int(seed), float(timeout)
         self.scene_dir = scene_dir  # the recorder's (scene names resolve as the repair service resolves them)
         self.feeds: dict[str, _Feed] = {}
+        self.skipped: dict[str, str] = {}  # episode -> why it was not repaired live (read by the finisher)
+        self.opened = 0  # episodes handed to the worker
         self._results: dict[str, tuple] = {}
         self._ready: dict[str, threading.Event] = {}
         self.spaces: dict[str, dict | None] = {}  # episode -> its space's description (for the result)
@@ -143,10 +154,10 @@ class LiveRepairs:
         """``identity``: whose episode it is; the worker takes identities' messages in turn."""
         if self._proc is None or not scene:
             return
-        self.feeds[eid] = _Feed(s0, [], {}, time.monotonic())
+        # the worker hears of it once it is worth a repairer (tick): not at all if it stops first
+        self.feeds[eid] = _Feed(s0, [], {}, time.monotonic(), ("open", eid, scene, self.seed, identity))
         self._ready[eid] = threading.Event()
         self.spaces[eid] = space
-        self._put(("open", eid, scene, self.seed, identity))
 
     def state_of(self, m: dict) -> np.ndarray:
         """The configuration of sample ``m`` that is repaired."""
@@ -196,14 +207,24 @@ class LiveRepairs:
     def tick(self, now: float, final: str | None = None) -> None:
         """Hand full (or old enough) batches to the worker; ``final``: that episode's now."""
         for eid, f in self.feeds.items():
-            if f.batch and (len(f.batch) >= BATCH or now - f.last >= HANDOFF or eid == final):
+            if not f.batch:
+                continue
+            if f.opened is not None:
+                if len(f.batch) < LIVE_MIN and now - f.last < LIVE_MIN_S:
+                    continue  # (f.last: when it opened, until its first hand-off)
+                self._put(f.opened)
+                f.opened = None
+                self.opened += 1
+            if len(f.batch) >= BATCH or now - f.last >= HANDOFF or eid == final:
                 self._put(("extend", eid, np.array(f.batch)))
                 f.batch, f.last = [], now
 
     def drop(self, eid: str) -> None:
         """A discarded episode."""
-        if self.feeds.pop(eid, None) is not None:
-            self._put(("drop", eid))
+        f = self.feeds.pop(eid, None)
+        if f is not None:
+            if f.opened is None:
+                self._put(("drop", eid))
             self._ready.pop(eid, None)
             self.spaces.pop(eid, None)
 
@@ -216,9 +237,16 @@ class LiveRepairs:
         self.tick(time.monotonic(), final=eid)
         del self.feeds[eid]
         if f.failed:
-            self._put(("drop", eid))
+            if f.opened is None:
+                self._put(("drop", eid))
             self._results[eid] = {"error": f.failed}
             self._ready[eid].set()
+        elif f.opened is not None:  # never worth a repairer: nothing was sent, nothing to wait for
+            self._ready.pop(eid, None)
+            self.spaces.pop(eid, None)
+            self.skipped[eid] = (f"{len(f.batch) + len(f.waiting)} samples: not repaired live (it starts at "
+                                 f"{LIVE_MIN} samples or {LIVE_MIN_S:g} s)")
+            return False
         else:
             self._put(("finish", eid, time.monotonic_ns()))
         return True

@@ -70,6 +70,7 @@ class Publisher:
         self._summary_lock = threading.Lock()  # summary.json: the finisher and the live thread
         self._live_fields: dict[str, dict] = {}  # live repair fields waiting for the finisher's summary
         self._live_done: dict[str, threading.Event] = {}  # episode id -> set once its live result is published
+        self._live_whose: dict[str, tuple] = {}  # episode id -> (identity, until when others yield to it)
         self._refinalise: queue.SimpleQueue = queue.SimpleQueue()  # (dir, brief, identity): failed on the store
         self._pending_publish: dict[str, list] = {}  # path id -> [next time, count left]
         self._nonces: dict[str, str] = {}  # path id -> the nonce its published path carries
@@ -98,6 +99,7 @@ class Publisher:
         """The episode's live repair has its last sample: its result is stored and published on
         the live thread (the path is ready long before the finisher's)."""
         self._live_done[ep.id] = threading.Event()
+        self._live_whose[ep.id] = (ep.identity, time.monotonic() + LIVE_YIELD_S)
         self._live_pool.submit(ep.identity, self.guard.job, self._publish_live, ep.dir, ep.id, ep.info.get("scene"),
                                (ep.t_stop_ns, ep.t_stopped_ns))
 
@@ -139,14 +141,27 @@ class Publisher:
     # at most LIVE_YIELD_S from when it was queued: waiting for *every* pending live result (as
     # this did) made each of a flood's 200 finalisings wait up to 2 s (issue 23)
     def _live_end(self, eid: str) -> None:
+        self._live_whose.pop(eid, None)
         ev = self._live_done.pop(eid, None)
         if ev is not None:
             ev.set()
+
+    def _yield_to_others_live(self, identity: str) -> None:
+        """Before a finalising: wait while another identity's live result is pending, each up to
+        LIVE_YIELD_S from its stop. The finishers and the live worker share the machine's cores:
+        another session's 200 short episodes, finalised while an operator's tail was repaired,
+        took up to 3x its repair_ready_ms alone (the worker's finish ran ~80% of its wall
+        time off-CPU, issue 23). A few ms per live result, only while one is out."""
+        for eid, (who, until) in list(self._live_whose.items()):
+            ev = self._live_done.get(eid)
+            if who != identity and ev is not None:
+                ev.wait(max(0.0, until - time.monotonic()))
 
     def _finalise_job(self, d: str, brief: dict, identity: str, t_queued: float) -> None:
         """On a finisher thread: finalise, or on a store error (a full disk) queue it again for
         when the store is writable (it stays listed as finalizing meanwhile)."""
         eid = brief["episode"]
+        self._yield_to_others_live(identity)
         try:
             _sync(os.path.join(d, "episode.rec"))  # its footer on disk before anything is made of it
             ev = self._live_done.get(eid)
@@ -175,8 +190,10 @@ class Publisher:
             proxy.save(os.path.join(d, "proxy.npy"))
         source = "proxy.msgpack" if proxy is not None and self.s.repair_source == "proxy" else "recorded.msgpack"
         status = "interrupted" if meta["interrupted"] else "complete"
+        skipped = self.live.skipped.pop(meta["episode"], None)  # too short to be worth a live repairer
+        live = {"live_repair": {"stream": self.live.stream, "skipped": skipped}} if skipped else {}
         with self._summary_lock:  # the live repair's thread may be adding its fields
-            summary = {**brief, **meta, "status": status, "recorded": "recorded.msgpack",
+            summary = {**brief, **meta, **live, "status": status, "recorded": "recorded.msgpack",
                        "proxy": "proxy.msgpack" if proxy is not None else None,
                        "proxy_nodes": len(proxy) if proxy is not None else None,
                        "repair_source": source, "repaired": None, **self._live_fields.pop(meta["episode"], {})}
