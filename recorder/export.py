@@ -29,7 +29,7 @@ import sys
 
 import numpy as np
 
-from .finalize import load_episode
+from .finalize import load_episode, unfilled
 
 POSE_SCHEMA = {"type": "object", "title": "foxglove.PoseInFrame", "properties": {
     "timestamp": {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}},
@@ -129,7 +129,8 @@ def export_mcap(episode_file: str, out: str, link: str | None = None) -> str:
                     {"timestamp": {"sec": t0 // 10**9, "nsec": t0 % 10**9}, "frame_id": "world",
                      "poses": [_pose(q) for q in poses[kind]]}).encode())
         seq_time = dict(zip(map(int, ep["seqs"]), map(int, ep["t_wall"])))
-        extra = [{"event": "gap", "seq": g["from"], "label": f"lost {g['from']}..{g['to']}"} for g in ep["gaps"]]
+        extra = [{"event": "gap", "seq": lo, "label": f"lost {lo}..{hi}"}
+                 for lo, hi in unfilled([(g["from"], g["to"]) for g in ep["gaps"]], ep["seqs"])]
         extra += [{"event": "recovery", "seq": r.get("last_seq") or 0, "label": f"recovered after a crash, {r.get('dropped_bytes', 0)} torn bytes dropped"}
                   for r in ep["recoveries"]]
         for e in ep["events"] + extra:

@@ -41,6 +41,9 @@ def load_episode(filename: str) -> dict:
             recoveries.append(ef.unpack(payload))
         elif kind == ef.FOOTER:
             footer = ef.unpack(payload)
+    s1 = (footer or {}).get("s1")
+    if isinstance(s1, int):  # a stop that came late (recorder.service.streams): what followed it is not the episode's
+        by_seq = {s: v for s, v in by_seq.items() if s <= s1}
     seqs = np.array(sorted(by_seq), dtype=np.int64)
     dim = len(next(iter(by_seq.values()))[2]) if by_seq else 0
     states = np.array([by_seq[s][2] for s in seqs]).reshape(len(seqs), dim) if len(seqs) else np.zeros((0, 7))
@@ -52,6 +55,21 @@ def load_episode(filename: str) -> dict:
     return {"header": header, "footer": footer, "seqs": seqs, "states": states, "proxy": proxy, "t_mono": t_mono,
             "t_wall": t_wall, "events": events, "gaps": gaps, "recoveries": recoveries,
             "torn_bytes": res.torn_bytes, "problem": res.problem, "undecodable": bad}
+
+
+def unfilled(gaps, seqs: np.ndarray) -> list[list[int]]:
+    """The GAP records' ranges less the numbers the file holds: a sample declared lost can still
+    come, late (recorder.service.streams), after its GAP record was written."""
+    out = []
+    for lo, hi in gaps:
+        a = lo
+        for s in seqs[np.searchsorted(seqs, lo):np.searchsorted(seqs, hi, side="right")].tolist():
+            if s > a:
+                out.append([a, s - 1])
+            a = s + 1
+        if a <= hi:
+            out.append([a, hi])
+    return out
 
 
 def achieved_rate(t_mono: np.ndarray, seqs: np.ndarray | None = None) -> float:
@@ -78,6 +96,7 @@ def episode_path(ep: dict, spacing: float | None) -> tuple[Path, dict]:
     footer = ep["footer"] or {}
     seqs = ep["seqs"]
     marks = [{"seq": e.get("seq"), "label": e.get("label", "")} for e in ep["events"] if e.get("event") == "mark"]
+    gaps = unfilled([(g["from"], g["to"]) for g in ep["gaps"]], seqs)
     meta = {
         "episode": header.get("episode"), "scene": info.get("scene"), "device": info.get("device"),
         "device_kind": info.get("kind"), "operator": info.get("operator", ""),
@@ -85,8 +104,7 @@ def episode_path(ep: dict, spacing: float | None) -> tuple[Path, dict]:
         "rate_ratio": rate / nominal if nominal else None,
         "samples": int(len(seqs)), "seq_first": int(seqs[0]) if len(seqs) else None,
         "seq_last": int(seqs[-1]) if len(seqs) else None,
-        "gaps": [[g["from"], g["to"]] for g in ep["gaps"]],
-        "lost": int(sum(g["to"] - g["from"] + 1 for g in ep["gaps"])),
+        "gaps": gaps, "lost": int(sum(hi - lo + 1 for lo, hi in gaps)),
         "duplicates": footer.get("duplicates", 0), "out_of_order": footer.get("out_of_order", 0),
         "recovered": footer.get("recovered", 0),
         "interrupted": bool(ep["recoveries"]) or footer.get("status") == "interrupted",

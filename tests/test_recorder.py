@@ -205,6 +205,39 @@ def test_duplicates_and_out_of_order(net):
     assert c["duplicates"] - c0.get("duplicates", 0) == 2 and c["out_of_order"] - c0.get("out_of_order", 0) == 1
 
 
+def test_a_sample_declared_lost_that_comes_late_is_stored_and_its_stop_honoured(net):
+    """The stop's sample is lost on the bus, and with no history to fetch it from it is declared
+    lost; then it comes after all: it is stored and the episode ends there (it was dropped as a
+    duplicate, and the episode recorded on forever), lost goes back down; a genuine duplicate
+    stays one. Once its episode is finalised, a late sample stays lost (too_late)."""
+    rec = net["rec"]
+    c0 = dict(rec.counters)
+    delta = lambda k: rec.counters[k] - c0.get(k, 0)  # noqa: E731
+    r = RawDevice(net["dev"], "raw-late")
+    r.put(r.sample(0, [{"event": "start"}]))
+    for seq in [*range(1, 10), *range(11, 16)]:  # 10, the stop, never reaches the recorder
+        r.put(r.sample(seq))
+    wait_for(lambda: delta("lost") == 1)
+    r.put(r.sample(5))
+    r.put(r.sample(10, [{"event": "stop"}]))
+    (ep,) = finished(net, "raw-late", repaired=False)
+    s = summary(net, ep["episode"])
+    # what came after the stop (11..15) was the device's between episodes, not the episode's
+    assert (s["samples"], s["seq_last"], s["lost"], s["gaps"], s["status"]) == (11, 10, 0, [], "complete")
+    assert s["out_of_order"] == 1 and s["duplicates"] == 1
+    assert (delta("lost"), delta("recovered_late"), delta("duplicates")) == (0, 1, 1)
+    r2 = RawDevice(net["dev"], "raw-sealed")
+    for seq, ev in ((0, [{"event": "start"}]), (1, []), (2, []), (4, [])):
+        r2.put(r2.sample(seq, ev))
+    wait_for(lambda: delta("lost") == 1)
+    r2.put(r2.sample(5, [{"event": "stop"}]))
+    (ep2,) = finished(net, "raw-sealed", repaired=False)
+    assert (summary(net, ep2["episode"])["gaps"], ep2["lost"]) == ([[3, 3]], 1)
+    r2.put(r2.sample(3))
+    wait_for(lambda: delta("too_late") == 1)
+    assert (delta("lost"), delta("recovered_late"), delta("duplicates")) == (1, 1, 1)
+
+
 def test_malformed_samples_are_counted_and_never_stored(net):
     r = RawDevice(net["dev"], "raw-bad")
     rec = net["rec"]

@@ -29,6 +29,7 @@ from .fair import identity_of
 from .gaps import SeqSet
 
 MAX_STARTS = 100_000  # episode starts remembered against replays (device, run, first seq)
+MAX_LOST_RANGES = 4096  # declared-lost ranges a stream remembers for a late sample (the highest)
 
 
 @dataclass
@@ -237,7 +238,9 @@ class EpisodeBook:
         """``runs`` (inclusive ranges) will never come: lost, each a GAP record in its episode."""
         for lo, hi in runs:
             st.missing.remove(lo, hi)
+            st.lost.add(lo, hi)  # until its sample comes after all (recorder.service.streams)
             self.counters["lost"] += hi - lo + 1
+        st.lost.keep_last(MAX_LOST_RANGES)
         for lo, hi in runs:
             for ep in [st.episode, *st.closing]:
                 if ep is None:
@@ -255,6 +258,10 @@ class EpisodeBook:
             return
         ep.status = "finalizing"
         st.closing.remove(ep)
+        for lo, hi in st.lost.within(ep.s0, ep.s1):  # its file is closing: too late for them now
+            st.sealed.add(lo, hi)
+        st.lost.remove(ep.s0, ep.s1)
+        st.sealed.keep_last(MAX_LOST_RANGES)
         status = "interrupted" if ep.interrupted else "complete"
         # the live repair's tail goes first: the footer's fsync can take tens of ms
         if self.live.close_feed(ep.id):  # its own thread: the path is ready long before the finisher's

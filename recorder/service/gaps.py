@@ -34,6 +34,15 @@ class Gaps:
     def ranges(self) -> list[tuple[int, int]]:
         return list(zip(self._lo, self._hi))
 
+    @property
+    def nranges(self) -> int:
+        return len(self._lo)
+
+    def keep_last(self, n: int) -> None:
+        """Forget all but the ``n`` highest ranges (a bound on memory)."""
+        if len(self._lo) > n:
+            del self._lo[:len(self._lo) - n], self._hi[:len(self._hi) - n]
+
     def add(self, lo: int, hi: int) -> None:
         """Add ``lo..hi``, merged with the ranges it touches."""
         if hi < lo:

@@ -7,6 +7,12 @@ of order (stored, counted). A new ``run`` (the device's start time) means the de
 its sequence begins again. A sample goes to the episode that holds it (recorder.service.episodes),
 or, outside any, to the stream's ring of idle samples (a start recovered late claims them).
 
+A sample whose number was declared lost (its history gone, or the 10 s fallback) that comes
+after all is taken like any other, its events too: dropped as a duplicate, a late stop left its
+episode recording forever. It is counted ``recovered_late`` (lost goes down by one; its episode
+counts it out of order, or recovered when from history); once its episode is finalised it stays
+lost (``too_late``). Only a number already stored is a duplicate.
+
 This is the recorder's hot path (every sample, thousands a second, on the writer thread): the
 intake keeps direct references to what it uses, so a sample costs no more calls than it did
 when the recorder was one class.
@@ -109,6 +115,7 @@ class Intake:
         if seq > st.max_seq + MAX_SEQ_JUMP and st.max_seq >= 0:
             self.tally.error("rejected", f"sample {seq} from {st.device}: implausible jump from {st.max_seq}")
             return
+        late = False
         if seq > st.max_seq + 1:
             self.recovery.add_missing(st, st.max_seq + 1, seq - 1)
         elif seq <= st.max_seq:
@@ -118,6 +125,15 @@ class Intake:
                     self.counters["out_of_order"] += 1
                 else:
                     self.counters["recovered"] += 1
+            elif seq in st.lost:  # declared lost, and here after all
+                st.lost.discard(seq)
+                late = True
+                self.counters["lost"] -= 1
+                self.counters["recovered_late"] += 1
+            elif seq in st.sealed:  # declared lost, and its episode finalised since: it stays lost
+                st.sealed.discard(seq)
+                self.counters["too_late"] += 1
+                return
             else:
                 if live:
                     self.counters["duplicates"] += 1
@@ -131,6 +147,8 @@ class Intake:
             ep.recovered += 1
         if ep is not None and live and seq < st.max_seq:
             ep.out_of_order += 1
+        if late and ep is not None and ep.lost > 0:
+            ep.lost -= 1  # (its GAP record stays: recorder.finalize counts what the file holds)
         book = self.book
         # a start opens an episode that holds this sample; the other events apply after it
         for e in events:
@@ -211,7 +229,7 @@ class Intake:
         if st.episode is not None:
             self.book.interrupt(st)
         st.max_seq, st.requests, st.pre_info = -1, [], None
-        st.missing = Gaps()
+        st.missing, st.lost, st.sealed = Gaps(), Gaps(), Gaps()
         st.idle.clear()
         st.run = run
         self.counters["device_restarts"] += 1

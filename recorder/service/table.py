@@ -50,6 +50,9 @@ class Stream:
     info: dict | None = None
     max_seq: int = -1
     missing: Gaps = field(default_factory=Gaps)  # ranges, never one entry per number
+    # declared lost, and a late sample may still fill them (its episode open or closing) ...
+    lost: Gaps = field(default_factory=Gaps)
+    sealed: Gaps = field(default_factory=Gaps)  # ... or no longer: its episode was finalised
     requests: list[GapRequest] = field(default_factory=list)
     # the last samples outside any episode, (seq, raw): a start event recovered late claims them
     idle: collections.deque = field(default_factory=lambda: collections.deque(maxlen=2048))
