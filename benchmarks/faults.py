@@ -47,6 +47,7 @@ from benchmarks.support.faults import (NetnsError, NetnsLink, TcpRelay, device_c
 from services.net.procs import ROOT, child_env, free_port, wait_until
 
 from benchmarks.recorder import stored_counts
+from benchmarks.support.summaries import episode_summary
 
 from benchmarks.support import common_args
 
@@ -429,16 +430,8 @@ def descriptor_flood(store: str, n: int = 1000, nofile: int = 256, seconds: floa
         return None
 
     def summary(device):
-        for e in os.listdir(store):
-            if e.startswith(device + "-"):
-                try:
-                    with open(os.path.join(store, e, "summary.json")) as f:
-                        s = json.load(f)
-                except (OSError, ValueError):
-                    continue
-                if s.get("status") in ("complete", "interrupted") and ("repair_ready_ms" in s or "live_error" in s):
-                    return s
-        return None
+        return episode_summary(store, device, lambda s: s.get("status") in ("complete", "interrupted")
+                               and ("repair_ready_ms" in s or "live_error" in s))
     os.makedirs(store, exist_ok=True)
     with zenoh.open(make_config("router", listen=[ep])) as _router, \
             zenoh.open(make_config("client", connect=[ep])) as dev, zenoh.open(make_config("client", connect=[ep])) as evil:

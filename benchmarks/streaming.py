@@ -44,6 +44,7 @@ from services.net.procs import child_env, free_port, wait_until
 from recorder.service.live import PHASES
 
 from benchmarks.support import common_args
+from benchmarks.support.summaries import episode_summary
 
 SCENES = ("walls", "hook_rigid", "arm_shelf", "two_jacos")
 TARGET_P50_MS, TARGET_MAX_MS = 50.0, 100.0
@@ -120,16 +121,8 @@ def record(port, store, scenes, seeds, seconds, log, refs=None, two_arm_seconds=
 
 
 def _summary(store, device):
-    for eid in os.listdir(store):
-        if eid.startswith(device + "-"):
-            try:
-                with open(os.path.join(store, eid, "summary.json")) as f:
-                    s = json.load(f)
-            except (OSError, ValueError):
-                return None
-            if s.get("device") == device and s.get("recorded") and ("repair_ready_ms" in s or "error" in (s.get("live_repair") or {})):
-                return {**s, "dir": os.path.join(store, eid)}
-    return None
+    return episode_summary(store, device, lambda s: s.get("device") == device and s.get("recorded") and (
+        "repair_ready_ms" in s or "error" in (s.get("live_repair") or {})))
 
 
 def _batch(name, summ, seed, ref=None):
