@@ -43,7 +43,8 @@ def quat_normalize(q: np.ndarray) -> np.ndarray:
     """Unit quaternions (w, x, y, z) with w >= 0, vectorised over the last axis."""
     q = np.asarray(q, dtype=np.float64)
     n = np.sqrt(np.add.reduce(q * q, axis=-1, keepdims=True))  # np.linalg.norm's own formula, without its overhead
-    if (n < 1e-12).any():
+    # (n < 1e-12).any() without its Python wrapper (a NaN passes either way)
+    if n.size and np.minimum.reduce(n, axis=None) < 1e-12:
         raise ValueError("zero quaternion")
     q = q / n
     return np.where(q[..., :1] < 0, -q, q)
@@ -95,8 +96,9 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
 
 def quat_angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Rotation angle between unit quaternions, in [0, pi] (q and -q are the same rotation)."""
-    dot = np.abs(np.sum(np.asarray(a) * np.asarray(b), axis=-1))
-    return 2.0 * np.arccos(np.clip(dot, 0.0, 1.0))
+    # np.sum and np.clip without their Python wrappers (the same values: |dot| >= 0 or NaN)
+    dot = np.abs(np.add.reduce(np.asarray(a) * np.asarray(b), axis=-1))
+    return 2.0 * np.arccos(np.minimum(dot, 1.0))
 
 
 def slerp(a: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -185,6 +187,11 @@ class SE3Space:
 
     def interpolate(self, a, b, t) -> np.ndarray:
         """States at fractions ``t`` (scalar or array) from ``a`` to ``b``."""
+        if type(t) in (float, np.float64) and type(a) is np.ndarray and type(b) is np.ndarray \
+                and a.dtype == np.float64 and b.dtype == np.float64 and a.shape == (7,) and b.shape == (7,):
+            # one state: the same values in Python floats (``interpolator``), without a dozen
+            # numpy calls (bridge's samples, RRT-Connect's steps)
+            return np.array(self.interpolator(a, b)(float(t)))
         a, b = np.asarray(a, float), np.asarray(b, float)
         ts = np.atleast_1d(np.asarray(t, dtype=np.float64))
         out = np.empty((ts.size, 7))

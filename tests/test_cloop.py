@@ -298,3 +298,24 @@ def test_the_build_plan_needs_no_mujoco_import():
     import sys
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.stdout.strip() == "ok", r.stderr
+
+
+def test_se3_params_are_the_pair_params_and_distance_counts_bit_for_bit():
+    """``CLoop.se3_params`` (one dot product per edge for both) gives ``_pair_params``'s values
+    and the part counts ``space.distance_many`` gives, on random, nearly equal and
+    opposite-hemisphere pairs: so the C loop checks the same states."""
+    from pathmod.validity.motion import part_counts
+    scene = load_scene("walls")
+    c = scene.checker("mujoco")
+    sp = scene.space
+    rng = np.random.default_rng(7)
+    A, B = sp.sample_uniform(rng, 30000), sp.sample_uniform(rng, 30000)
+    B[:10000] = sp.normalize(A[:10000] + rng.normal(size=(10000, 7)) * 10.0 ** rng.uniform(-9, -1, (10000, 1)))
+    B[10000:15000, 3:] *= -1
+    B[15000:15100] = A[15000:15100]
+    res = (c.resolution * 4, c.resolution, c.resolution / 4)
+    got = c._cloop.se3_params(A, B, res, sp.rotation_weight)
+    for x, y in zip(got[:5], c._cloop._pair_params(A, B)):
+        np.testing.assert_array_equal(x, y)
+    d = sp.distance_many(A, B)
+    np.testing.assert_array_equal(got[5], np.stack([part_counts(d, r) for r in res], axis=1))

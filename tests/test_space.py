@@ -170,3 +170,19 @@ def test_se3_interpolator_is_interpolate_bit_for_bit(se3):
         at = se3.interpolator(a, b)
         for t, want in zip(ts.tolist(), se3.interpolate(a, b, ts).tolist()):
             assert at(t) == want
+
+
+def test_se3_interpolate_at_one_fraction_is_the_array_path_bit_for_bit():
+    """``interpolate(a, b, t)`` for one float ``t`` (computed in Python floats) equals the
+    vectorised path's state exactly, nearly equal and opposite-hemisphere pairs included."""
+    sp = SE3Space((-5, -5, -5), (5, 5, 5), rotation_weight=0.7)
+    rng = np.random.default_rng(8)
+    A, B = sp.sample_uniform(rng, 4000), sp.sample_uniform(rng, 4000)
+    B[:1000] = sp.normalize(A[:1000] + rng.normal(size=(1000, 7)) * 10.0 ** rng.uniform(-9, -1, (1000, 1)))
+    B[1000:2000, 3:] *= -1
+    ts = rng.uniform(0, 1, 4000)
+    ts[::9], ts[::13] = 0.0, 1.0
+    for a, b, t in zip(A, B, ts):
+        want = sp.interpolate(a, b, np.array([t]))[0]
+        assert np.array_equal(sp.interpolate(a, b, float(t)), want)
+        assert np.array_equal(sp.interpolate(a, b, np.float64(t)), want)

@@ -315,17 +315,19 @@ class CLoop:
             raise ValueError("zero quaternion")
         return k
 
-    def edges_valid(self, a: np.ndarray, b: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, int]:
+    def edges_valid(self, a: np.ndarray, b: np.ndarray, counts: np.ndarray | None,
+                    params=None) -> tuple[np.ndarray, int]:
         """Per edge a[i] -> b[i] (rows of ``dim``): every interior state ``k / n`` (k = 1 .. n - 1)
         valid, for each part count ``n`` in row i of ``counts`` (edges x resolutions), the states
         interpolated in C exactly as ``space.interpolate_pairs`` does; and the states checked
-        (each edge's up to its first invalid one)."""
+        (each edge's up to its first invalid one). ``params``: ``se3_params(a, b, ...)``, which
+        also gives the counts (``counts`` None then)."""
         m = len(a)
         out = np.ones(m, dtype=np.uint8)
         if not m:
             return out.view(bool), 0
-        a, b, lin, theta, sine = self._pair_params(a, b)
-        counts = np.ascontiguousarray(counts, dtype=np.int64).reshape(m, -1)
+        a, b, lin, theta, sine, *got = params if params is not None else self._pair_params(a, b)
+        counts = np.ascontiguousarray(got[0] if params is not None else counts, dtype=np.int64).reshape(m, -1)
         addr = [None if x is None else x.ctypes.data for x in (lin, theta, sine)]
         E = _Edges(m, int(self.kind == "se3"), a.ctypes.data, b.ctypes.data, *addr, counts.shape[1],
                    counts.ctypes.data, out.ctypes.data, 0)
@@ -379,20 +381,20 @@ class CLoop:
         return flag, H, g
 
     def invalid_states(self, nodes: np.ndarray | None, a: np.ndarray, b: np.ndarray,
-                       counts: np.ndarray) -> tuple[np.ndarray, int]:
+                       counts: np.ndarray | None, params=None) -> tuple[np.ndarray, int]:
         """The invalid ones among ``nodes`` (rows of ``dim``, or None), then among the interior
         states of the edges a[i] -> b[i] for each part count (row i of ``counts``, edges x
         resolutions), resolution by resolution, edge by edge: the states of ``motion.edge_states``
         in its order, interpolated as ``space.interpolate_pairs`` does; and how many states were
-        checked (all)."""
+        checked (all). ``params``: as for ``edges_valid``."""
         nodes = None if nodes is None else np.ascontiguousarray(nodes, dtype=np.float64).reshape(-1, self.dim)
         n = 0 if nodes is None else len(nodes)
         m = len(a)
         keep = []
         E = None
         if m:
-            a, b, lin, theta, sine = self._pair_params(a, b)
-            counts = np.ascontiguousarray(counts, dtype=np.int64).reshape(m, -1)
+            a, b, lin, theta, sine, *got = params if params is not None else self._pair_params(a, b)
+            counts = np.ascontiguousarray(got[0] if params is not None else counts, dtype=np.int64).reshape(m, -1)
             keep = [a, b, lin, theta, sine, counts]
             addr = [None if x is None else x.ctypes.data for x in (lin, theta, sine)]
             E = _Edges(m, int(self.kind == "se3"), a.ctypes.data, b.ctypes.data, *addr, counts.shape[1],
@@ -427,6 +429,27 @@ class CLoop:
         lin = dot > 0.9995
         theta = np.arccos(np.clip(dot, -1, 1))
         return a, b, lin.astype(np.uint8), theta, np.where(lin, 1.0, np.sin(theta))
+
+    def se3_params(self, a, b, resolutions, weight: float):
+        """``_pair_params(a, b)`` and the part counts of ``motion.part_counts`` at each of
+        ``resolutions`` (edges x resolutions) for SE(3) rows, from one quaternion dot product per
+        edge: ``space.distance_many``'s angle is ``2 * theta`` of the same ``arccos`` (both clip
+        ``|dot|`` to 1), so the distances, hence the counts, are the same bit for bit (half the
+        numpy calls of the two apart: ``Retractor.correct`` asks this for every chain it moves)."""
+        a = np.ascontiguousarray(a, dtype=np.float64)
+        b = np.array(b, dtype=np.float64, order="C")  # a copy: its quaternions may be flipped
+        qb = b[:, 3:]
+        dot = np.add.reduce(a[:, 3:] * qb, axis=1)
+        d = a[:, :3] - b[:, :3]
+        qb[dot < 0] *= -1
+        dot = np.abs(dot)
+        lin = dot > 0.9995
+        theta = np.arccos(np.minimum(dot, 1.0))  # np.clip(dot, -1, 1): dot >= 0 (or NaN)
+        dist = np.sqrt(np.add.reduce(d * d, axis=1)) + weight * (2.0 * theta)
+        counts = np.empty((len(a), len(resolutions)), dtype=np.int64)
+        for j, r in enumerate(resolutions):  # motion.part_counts
+            counts[:, j] = np.maximum(1.0, np.ceil(dist / r - 1e-9))
+        return a, b, lin.astype(np.uint8), theta, np.where(lin, 1.0, np.sin(theta)), counts
 
     def edges_states(self, a: np.ndarray, b: np.ndarray, counts: np.ndarray) -> np.ndarray:
         """The states ``edges_valid`` checks, edge by edge, each resolution's in turn (for tests:

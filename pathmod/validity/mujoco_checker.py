@@ -354,7 +354,7 @@ class MujocoChecker(Checker):
         states = np.asarray(states, dtype=np.float64)
         edges = np.asarray(edges, dtype=np.int64)
         a, b = states[edges], states[edges + 1]
-        ok, checked = self._cloop.edges_valid(a, b, self._part_counts(a, b, resolutions))
+        ok, checked = self._cloop.edges_valid(a, b, *self._edge_args(a, b, resolutions))
         self.stats.states += checked
         return ok
 
@@ -363,9 +363,16 @@ class MujocoChecker(Checker):
             return super().invalid_states(chain, resolutions, nodes)
         chain = self._states(chain)
         a, b = chain[:-1], chain[1:]
-        bad, checked = self._cloop.invalid_states(chain if nodes else None, a, b, self._part_counts(a, b, resolutions))
+        bad, checked = self._cloop.invalid_states(chain if nodes else None, a, b, *self._edge_args(a, b, resolutions))
         self.stats.states += checked
         return bad
+
+    def _edge_args(self, a, b, resolutions) -> tuple:
+        """(counts, params) for the C loop's edge calls: on SE(3) both from one pass
+        (``CLoop.se3_params``), else ``_part_counts`` and None."""
+        if self.space.kind == "se3" and len(a):
+            return None, self._cloop.se3_params(a, b, resolutions, self.space.rotation_weight)
+        return self._part_counts(a, b, resolutions), None
 
     def _part_counts(self, a, b, resolutions) -> np.ndarray:
         """Edges x resolutions: the parts of each edge a[i] -> b[i], as motion.edge_states counts them."""
