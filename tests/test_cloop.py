@@ -319,3 +319,71 @@ def test_se3_params_are_the_pair_params_and_distance_counts_bit_for_bit():
         np.testing.assert_array_equal(x, y)
     d = sp.distance_many(A, B)
     np.testing.assert_array_equal(got[5], np.stack([part_counts(d, r) for r in res], axis=1))
+
+
+def _extend_runs(sc, use_c: bool, seed: int):
+    """Two trees grown by random extends and connects (Coarse and SparseSearch, a deadline that
+    has passed included), in C or in Python: their nodes, parents, the answers and the counts."""
+    import math
+    from pathmod.search_checks import Coarse, SparseSearch
+    from pathmod.strategies.rrt_connect import RRTConnect, Tree
+    checker = sc.checker()
+    q = sc.original_path().states
+    rng = np.random.default_rng(seed)
+    out, trees = [], []
+    for motions in (Coarse(checker), SparseSearch(checker)):
+        rrt = RRTConnect(checker, 0.1 * sc.space.extent, math.inf, motions)
+        assert (rrt._c is not None) or not use_c
+        if not use_c:
+            rrt._c = None
+        ta, tb = Tree(q[0].copy()), Tree(q[-1].copy())
+        s0 = (checker.stats.states, checker.stats.edges)
+        for k in range(150):  # past 64 nodes: the C trees grow
+            target = sc.space.sample_uniform(rng, 1)[0]
+            status, i = rrt.extend(ta, target)
+            out.append((status, i))
+            if k % 3 == 0:
+                rrt.deadline = -math.inf if k % 9 == 0 else math.inf  # a passed deadline: one step
+                out.append(rrt.connect(tb, ta.q[i]))
+            ta, tb = tb, ta
+        trees.append((ta.q[:ta.n].tobytes(), ta.parent[:ta.n].tolist(), tb.q[:tb.n].tobytes(),
+                      tb.parent[:tb.n].tolist(), checker.stats.states - s0[0], checker.stats.edges - s0[1]))
+    return out, trees
+
+
+@pytest.mark.parametrize("name", ["arm_shelf", "pusher_table", "two_jacos"])
+def test_c_extend_and_connect_are_the_python_steps_bit_for_bit(name, tmp_path):
+    """RRT-Connect's extend and connect in C (``cloop.Extender``, used for a coarse search in
+    joint space) grow the same trees as the Python steps, with the same checks counted; 4, 7
+    and 12 joints (numpy sums 8 squares or more pairwise)."""
+    if name == "two_jacos":
+        from benchmarks.support.cells import CELLS
+        sc = load_scene(CELLS[name](str(tmp_path)))
+        from benchmarks.support.cells import cell_original
+        q = cell_original(sc)
+        sc.original_factory = lambda s, q=q: q
+    else:
+        sc = load_scene(name)
+    for seed in (0, 1):
+        c, py = _extend_runs(sc, True, seed), _extend_runs(sc, False, seed)
+        assert c == py
+        assert {s for s, _ in c[0]} == {0, 1, 2}  # trapped, advanced and reached, all compared
+        assert max(len(t[1]) for t in c[1]) > 64
+
+
+def test_c_extend_leaves_a_nan_target_to_python():
+    """A step numpy would answer by its NaN rules is taken in Python (``Extender.PYTHON``)."""
+    import math
+    from pathmod.search_checks import Coarse
+    from pathmod.strategies.rrt_connect import RRTConnect, Tree
+    sc = load_scene("arm_shelf")
+    checker = sc.checker()
+    rrt = RRTConnect(checker, 0.1 * sc.space.extent, math.inf, Coarse(checker))
+    tree = Tree(sc.original_path().states[0].copy())
+    target = np.full(sc.space.dim, np.nan)
+    assert rrt._c.run(tree, target, False, math.inf)[0] == rrt._c.PYTHON and tree.n == 1
+    with pytest.raises(ValueError):  # what the Python steps say of it
+        rrt.extend(tree, target)
+    rrt._c = None
+    with pytest.raises(ValueError):
+        rrt.extend(tree, target)

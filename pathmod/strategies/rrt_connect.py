@@ -6,6 +6,8 @@ Kuffner and LaValle, "RRT-Connect: An efficient approach to single-query path pl
 passages. Edges are checked by a ``search_checks`` policy: ``Strict`` (the checker's
 resolution and the strict one, ``validity.motion``) or ``Coarse`` (the checker's alone, for a
 search whose solution is verified afterwards). The sampling and the use of the operator's hint are bridge's (bridge.py).
+A coarse search in joint space on a checker with the C loop takes its steps in C
+(``MujocoChecker.extender``): the same steps bit for bit, without the Python per extension.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ import time
 import numpy as np
 
 from ..validity.motion import fine_resolution
-from ..search_checks import Strict
+from ..search_checks import Coarse, SparseSearch, Strict
 
 #: what ``extend`` did: blocked at once, moved part of the way, reached the target
 TRAPPED, ADVANCED, REACHED = 0, 1, 2
@@ -29,11 +31,17 @@ class Tree:
         self.q = np.empty((64, len(root)))
         self.parent = np.empty(64, dtype=np.int64)
         self.q[0], self.parent[0], self.n = root, -1, 1
+        self.addr = (self.q.ctypes.data, self.parent.ctypes.data)  # for the C extension (``RRTConnect``)
+
+    def grow(self) -> None:
+        """Twice the rows."""
+        self.q = np.concatenate([self.q, np.empty_like(self.q)])
+        self.parent = np.concatenate([self.parent, np.empty_like(self.parent)])
+        self.addr = (self.q.ctypes.data, self.parent.ctypes.data)
 
     def add(self, q, parent: int) -> int:
         if self.n == len(self.q):
-            self.q = np.concatenate([self.q, np.empty_like(self.q)])
-            self.parent = np.concatenate([self.parent, np.empty_like(self.parent)])
+            self.grow()
         self.q[self.n], self.parent[self.n] = q, parent
         self.n += 1
         return self.n - 1
@@ -67,9 +75,38 @@ class RRTConnect:
         self.motions = motions or Strict(checker)
         self.range, self.deadline = step, deadline
         self.min_step = 2 * fine_resolution(checker)  # an extension shorter than this is not progress
+        # a coarse search in joint space on a checker with the C loop: extend and connect in C,
+        # the same steps bit for bit (``validity.cloop.Extender``; Strict's two grids stay here)
+        self._c = None
+        if type(self.motions) in (Coarse, SparseSearch) and hasattr(checker, "extender"):
+            res = checker.resolution if self.motions.res is None else self.motions.res
+            self._c = checker.extender(res, step, self.min_step)
 
     def extend(self, tree: Tree, target) -> tuple[int, int]:
         """One step of ``tree`` toward ``target``: (status, index of the node it ended at)."""
+        if self._c is not None:
+            return self._in_c(tree, target, False)
+        return self._extend(tree, target)
+
+    def _in_c(self, tree: Tree, target, connect: bool) -> tuple[int, int]:
+        """``extend`` (or ``connect``) through the C extender: growing the tree when it is full,
+        counting its checks, and taking in Python a step it leaves to Python."""
+        while True:
+            status, i, tree.n, states, edges = self._c.run(tree, target, connect, self.deadline)
+            if edges:
+                stats = self.checker.stats
+                stats.edges += edges
+                stats.states += states  # last: under a hard stop this raises once it has passed
+            if status == self._c.FULL:
+                tree.grow()
+                continue
+            if status == self._c.PYTHON:
+                status, i = self._extend(tree, target)
+                if connect and status == ADVANCED and time.monotonic() <= self.deadline:
+                    continue
+            return status, i
+
+    def _extend(self, tree: Tree, target) -> tuple[int, int]:
         near, d = tree.nearest(self.space, target)
         if d < 1e-12:
             return REACHED, near
@@ -88,6 +125,8 @@ class RRTConnect:
 
     def connect(self, tree: Tree, target) -> tuple[int, int]:
         """Extend ``tree`` toward ``target`` until it is reached or blocked (or time is up)."""
+        if self._c is not None:
+            return self._in_c(tree, target, True)
         while True:
             status, i = self.extend(tree, target)
             if status != ADVANCED or time.monotonic() > self.deadline:

@@ -1,8 +1,9 @@
 /* pathmod: collision-free test of many configurations, in C.
  *
- * (About 630 lines on purpose: one translation unit shared by every C path of the checker, so the
+ * (About 820 lines on purpose: one translation unit shared by every C path of the checker, so the
  * per-state test inlines into each loop; sections: types, the pair test, interpolation, the
- * threaded entry points, contacts, the retractor's collect, the rigid steps.)
+ * threaded entry points, contacts, the retractor's collect, RRT-Connect's extension, the rigid
+ * steps.)
  *
  * Built on first use by pathmod/validity/cloop.py (cc, against the MuJoCo headers and library in
  * the installed mujoco wheel) and called through ctypes, which releases the GIL. Each thread
@@ -26,6 +27,7 @@
 #include <pthread.h>
 #include <stdint.h>
 #include <stdlib.h>
+#include <time.h>
 #include <mujoco/mujoco.h>
 
 /* The pairs a checker tests, built once per model in cloop.py. */
@@ -606,6 +608,135 @@ static double np_segment(const double* x, int n, int s) {
   return n == 1 ? x[0] : x[0] + np_pairwise(x + s, n - 1, s);
 }
 
+/* One step of RRT-Connect's "extend" in joint space under a coarse motion policy, or with
+ * ``connect`` the steps repeated while they advance and the clock is before ``deadline``
+ * (pathmod/strategies/rrt_connect.py, RRTConnect.extend and .connect, with search_checks.Coarse or
+ * SparseSearch: one grid of resolution ``res`` walked from the nearest node, a blocked motion kept
+ * up to 0.9 of its last valid fraction). The Python's operations in its order: nearest by numpy's
+ * sum of squares (np_pairwise), its first minimum; space.distance; fractions k / n; so the trees
+ * and the counts are the Python path's bit for bit (tests compare them). */
+typedef struct {
+  double* q;                /* the tree's nodes, cap rows of dim; a new one goes at row n */
+  int64_t* parent;
+  int64_t n, cap;
+  const double* target;
+  double range, res, min_step, deadline;  /* deadline: CLOCK_MONOTONIC seconds (time.monotonic) */
+  int connect;
+  int status;               /* TRAPPED 0, ADVANCED 1, REACHED 2; TREE_FULL 3: grow the tree and call
+                               again; PYTHON 4: this step is the Python path's (a very long motion) */
+  int64_t index;            /* the node the last step ended at */
+  int64_t states, edges;    /* checks made (added to) */
+} extend_t;
+
+#define EXTEND_MAX_DIM 128
+#define EXTEND_MAX_PARTS 65536 /* motion.MAX_BATCH: a longer motion is walked in chunks, in Python */
+
+static double monotonic_now(void) {
+  struct timespec t;
+  clock_gettime(CLOCK_MONOTONIC, &t);
+  return (double)t.tv_sec + (double)t.tv_nsec * 1e-9;
+}
+
+int64_t pathmod_extend(ctx_t* c, extend_t* x) {
+  int dim = c->dim;
+  if (dim < 1 || dim > EXTEND_MAX_DIM) return -3;
+  const plan_t* plan = mjcb_contactfilter ? NULL : c->plan;
+  size_t nbox = plan ? (size_t)(plan->nagent + plan->nworld) : 0;
+  double* buf = (double*)malloc(sizeof(double) * (6 * (nbox + 1) + (size_t)dim));
+  if (!buf) return NO_MEMORY;
+  ctx_t local = *c;
+  local.plan = plan;
+  job_t j = {.c = &local, .d = c->ds[0], .task = FIRST_INVALID, .source = EDGE_AT, .boxes = buf,
+             .q = buf + 6 * (nbox + 1)};
+  double sq[EXTEND_MAX_DIM], qn[EXTEND_MAX_DIM];
+  for (;;) {
+    if (x->n >= x->cap) {
+      x->status = 3;
+      break;
+    }
+    int64_t near = 0;
+    double best = 0.0;
+    int nan = 0;
+    for (int64_t i = 0; i < x->n; i++) {  /* np.argmin(np.add.reduce(diff * diff, axis=1)) */
+      const double* r = x->q + i * dim;
+      for (int k = 0; k < dim; k++) {
+        double dk = r[k] - x->target[k];
+        sq[k] = dk * dk;
+      }
+      double v = np_pairwise(sq, dim, 1);
+      if (v != v) {
+        nan = 1;
+        break;
+      }
+      if (i == 0 || v < best) {
+        best = v;
+        near = i;
+      }
+    }
+    if (nan) {  /* numpy's argmin picks the first NaN: rare enough for the Python path */
+      x->status = 4;
+      break;
+    }
+    double d = sqrt(best);
+    const double* a = x->q + near * dim;
+    x->index = near;
+    if (d < 1e-12) {
+      x->status = 2;
+      break;
+    }
+    int whole = d <= x->range;
+    if (whole) {
+      for (int k = 0; k < dim; k++) qn[k] = x->target[k];
+    } else {
+      double t = x->range / d;
+      for (int k = 0; k < dim; k++) qn[k] = a[k] + t * (x->target[k] - a[k]);
+    }
+    for (int k = 0; k < dim; k++) {  /* space.distance(a, qn) */
+      double dk = a[k] - qn[k];
+      sq[k] = dk * dk;
+    }
+    double parts = ceil(sqrt(np_pairwise(sq, dim, 1)) / x->res - 1e-9);
+    if (!(parts <= EXTEND_MAX_PARTS)) {
+      x->status = 4;
+      break;
+    }
+    int64_t n = parts < 1 ? 1 : (int64_t)parts;
+    edge_t e = {.kind = 0, .a = a, .b = qn};
+    int64_t bad = n;
+    for (int64_t i = 0; i < n; i++) {  /* Coarse.last_valid: fractions (i + 1) / n in order */
+      interpolate(&e, (double)(i + 1) / (double)n, dim, j.q);
+      if (!(in_bounds(&local, j.q) && !collides(&j, j.q))) {
+        bad = i;
+        break;
+      }
+    }
+    x->edges += 1;
+    x->states += bad < n ? bad + 1 : n;
+    double* out = x->q + x->n * dim;
+    if (bad == n) {
+      for (int k = 0; k < dim; k++) out[k] = qn[k];
+      x->status = whole ? 2 : 1;
+    } else {
+      double frac = bad > 0 ? (double)bad / (double)n : 0.0;
+      double m = x->range < d ? x->range : d;  /* Python's min(d, range) */
+      if (frac * m < x->min_step) {
+        x->status = 0;
+        break;
+      }
+      double t = frac * 0.9;  /* backed off; Coarse.backed_off: the walk checked it */
+      for (int k = 0; k < dim; k++) out[k] = a[k] + t * (qn[k] - a[k]);
+      x->status = 1;
+    }
+    x->parent[x->n] = near;
+    x->index = x->n;
+    x->n += 1;
+    if (!x->connect || x->status != 1 || monotonic_now() > x->deadline) break;
+  }
+  c->fallbacks += j.fallbacks;
+  free(buf);
+  return j.bad ? ZERO_QUATERNION : 0;
+}
+
 /* A rigid agent's retraction step (pathmod/strategies/retraction.py, Retractor._free_steps), up
  * to the linear solve: per state, its contacts (as pathmod_contacts reads them), then the normal
  * equations H dq' = g of the damped least squares, with numpy's very operations in numpy's order
@@ -683,5 +814,9 @@ PM_LAYOUT_BEGIN(pathmod_collide_layout)
   PM_SIZE(contacts_t), PM_FIELD(contacts_t, cap), PM_FIELD(contacts_t, body), PM_FIELD(contacts_t, jnt),
   PM_FIELD(contacts_t, agent), PM_FIELD(contacts_t, ncon), PM_FIELD(contacts_t, depth),
   PM_FIELD(contacts_t, normal), PM_FIELD(contacts_t, pos), PM_FIELD(contacts_t, geom), PM_FIELD(contacts_t, xmat),
-  PM_FIELD(contacts_t, xanchor)
+  PM_FIELD(contacts_t, xanchor),
+  PM_SIZE(extend_t), PM_FIELD(extend_t, q), PM_FIELD(extend_t, parent), PM_FIELD(extend_t, n),
+  PM_FIELD(extend_t, cap), PM_FIELD(extend_t, target), PM_FIELD(extend_t, range), PM_FIELD(extend_t, res),
+  PM_FIELD(extend_t, min_step), PM_FIELD(extend_t, deadline), PM_FIELD(extend_t, connect),
+  PM_FIELD(extend_t, status), PM_FIELD(extend_t, index), PM_FIELD(extend_t, states), PM_FIELD(extend_t, edges)
 PM_LAYOUT_END(pathmod_collide_layout)

@@ -1,6 +1,6 @@
 """The C loops behind MujocoChecker's batch path: ``_collide.c``, built at install (else on first use).
 
-(About 490 lines: the build, the ctypes mirror of the C structs and one method per C entry point;
+(About 520 lines: the build, the ctypes mirror of the C structs and one method per C entry point;
 the pair plan is pairs.py, the layout check clayout.py.)
 
 Why: ``mujoco.batch`` runs ``mj_fwdPosition`` (inertia, factorisation, constraint assembly, ...)
@@ -72,8 +72,9 @@ def load():
         I, D = ctypes.c_int, ctypes.c_double
         # ctx, rows, n, agent flags, body, joint, weights, margin, max contacts, flag, H, g
         lib.pathmod_rigid_steps.argtypes = [P, P, N, P, I, I, P, D, I, P, P, P]
+        lib.pathmod_extend.argtypes = [P, P]  # ctx, extend_t
         for f in (lib.pathmod_check_all, lib.pathmod_first_invalid, lib.pathmod_check_edge, lib.pathmod_edge_states, lib.pathmod_check_edges,
-                  lib.pathmod_contacts, lib.pathmod_collect, lib.pathmod_rigid_steps):
+                  lib.pathmod_contacts, lib.pathmod_collect, lib.pathmod_rigid_steps, lib.pathmod_extend):
             f.restype = N
         # outside the fallback below: a mismatch is a bug to fix, not a reason to run slower
         from .clayout import LayoutError
@@ -96,7 +97,8 @@ def check_layout_of(lib) -> None:
     """``_collide.c``'s structs against their ctypes mirrors here (``clayout``)."""
     from .clayout import check, read_table
     check(read_table(lib, "pathmod_collide_layout"),
-          {"plan_t": _Plan, "ctx_t": _Ctx, "edge_t": _Edge, "edges_t": _Edges, "contacts_t": _Contacts}, "_collide.c")
+          {"plan_t": _Plan, "ctx_t": _Ctx, "edge_t": _Edge, "edges_t": _Edges, "contacts_t": _Contacts,
+           "extend_t": _Extend}, "_collide.c")
 
 
 class _Plan(ctypes.Structure):
@@ -195,6 +197,51 @@ class _Contacts(ctypes.Structure):
                 ("xanchor", ctypes.c_void_p)]
 
 
+class _Extend(ctypes.Structure):
+    """``extend_t`` in ``_collide.c``."""
+    _fields_ = [("q", ctypes.c_void_p), ("parent", ctypes.c_void_p), ("n", ctypes.c_int64), ("cap", ctypes.c_int64),
+                ("target", ctypes.c_void_p), ("range", ctypes.c_double), ("res", ctypes.c_double),
+                ("min_step", ctypes.c_double), ("deadline", ctypes.c_double), ("connect", ctypes.c_int),
+                ("status", ctypes.c_int), ("index", ctypes.c_int64), ("states", ctypes.c_int64),
+                ("edges", ctypes.c_int64)]
+
+
+class Extender:
+    """RRT-Connect's ``extend`` and ``connect`` in C (``pathmod_extend``) for one joint-space
+    ``CLoop``, one motion grid ``res``, one longest extension ``step`` and one shortest
+    progress ``min_step``: what ``rrt_connect.RRTConnect`` does with a ``search_checks.Coarse``
+    policy, bit for bit, without the Python per extension (about 15 us of each 20 on arm_shelf).
+    ``run`` works on a ``rrt_connect.Tree``'s arrays (their addresses ``tree.addr``); the caller
+    counts the checks."""
+
+    #: ``run``'s answers besides the three statuses: the tree is full, or the step is the Python's
+    FULL, PYTHON = 3, 4
+
+    def __init__(self, loop: "CLoop", res: float, step: float, min_step: float):
+        self._fn, self._ctx_p = loop._extend_fn, loop._ctx_p
+        self._target = np.zeros(loop.dim)
+        self._x = _Extend(None, None, 0, 0, self._target.ctypes.data, float(step), float(res), float(min_step),
+                          math.inf, 0, 0, 0, 0, 0)
+        self._x_p = ctypes.addressof(self._x)
+
+    def run(self, tree, target, connect: bool, deadline: float):
+        """From ``tree`` (``q``: rows, ``n`` of them in use; ``parent``: int64; ``addr``: their
+        addresses) toward ``target``: one extension, or with ``connect`` extensions while they
+        advance and ``time.monotonic()`` is at most ``deadline``. Returns (status, index, n,
+        states, edges): ``FULL`` when every row is in use (grow the arrays, call again), ``PYTHON``
+        for a step the Python must take (nothing changed in that step)."""
+        x = self._x
+        x.q, x.parent = tree.addr
+        self._target[:] = target
+        x.n, x.cap, x.connect, x.deadline, x.states, x.edges = tree.n, len(tree.q), connect, deadline, 0, 0
+        r = self._fn(self._ctx_p, self._x_p)
+        if r == -1:
+            raise MemoryError("the C loop could not allocate its scratch buffers")
+        if r < 0:
+            raise ValueError(f"no C extension for this space (error {r})")
+        return x.status, x.index, x.n, x.states, x.edges
+
+
 class CLoop:
     """Validity of many configurations of one model in C, on ``nthread`` threads: in bounds
     (the first ``len(low)`` coordinates within ``low``..``high``) and collision-free, through
@@ -223,6 +270,7 @@ class CLoop:
         self._contacts_fn = lib.pathmod_contacts
         self._collect_fn = lib.pathmod_collect
         self._rigid_fn = lib.pathmod_rigid_steps
+        self._extend_fn = lib.pathmod_extend
         self.model = model
         self.nthread = max(1, int(nthread))
         self._datas = [mujoco.MjData(model) for _ in range(self.nthread)]

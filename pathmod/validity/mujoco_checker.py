@@ -230,6 +230,19 @@ class MujocoChecker(Checker):
     def c_loop(self):
         return self._cloop
 
+    def extender(self, res: float, step: float, min_step: float):
+        """RRT-Connect's extension in C (``cloop.Extender``) for motions walked on grid ``res``,
+        or None: no C loop, not joint space, or a subclass that checks states or motions its
+        own way (the C steps would bypass it)."""
+        from ..space import JointSpace
+        cls = type(self)
+        if (self._cloop is None or type(self.space) is not JointSpace or self._cloop.kind != "joints"
+                or cls.edge_first_invalid is not MujocoChecker.edge_first_invalid
+                or cls.segments is not Checker.segments):
+            return None
+        from .cloop import Extender
+        return Extender(self._cloop, res, step, min_step)
+
     def _pick_engine(self, engine: str) -> str:
         if engine in ("auto", "c"):
             from .cloop import CLoop, pair_plan
