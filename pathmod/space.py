@@ -342,7 +342,8 @@ class JointSpace:
 
     def distance_many(self, a, b) -> np.ndarray:
         a, b = _as_states(a, self.dim), _as_states(b, self.dim)
-        return np.linalg.norm(a - b, axis=1)
+        d = a - b
+        return np.sqrt(np.add.reduce(d * d, axis=1))  # np.linalg.norm(d, axis=1)'s own formula, without its overhead
 
     def interpolate(self, a, b, t) -> np.ndarray:
         if (isinstance(t, float) and type(a) is np.ndarray and type(b) is np.ndarray and a.ndim == 1

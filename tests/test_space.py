@@ -84,6 +84,16 @@ def test_joint_interpolation_at_one_fraction_is_the_batch_one_bit_for_bit():
     assert js.interpolate([0, 0, 0, 0, 0, 0], [1, 1, 1, 1, 1, 1], 0.25).tolist() == [0.25] * 6  # lists too
 
 
+def test_joint_distances_are_numpys_norm_bit_for_bit():
+    rng = np.random.default_rng(4)
+    for dim in range(1, 15):  # numpy sums 8 squares or more pairwise
+        js = JointSpace((-5.0,) * dim, (5.0,) * dim)
+        a, b = rng.uniform(-5, 5, (2, 50, dim))
+        assert js.distance_many(a, b).tobytes() == np.linalg.norm(a - b, axis=1).tobytes()
+        assert js.distance_many(a[0], b).tobytes() == np.linalg.norm(a[0] - b, axis=1).tobytes()
+        assert js.distance(a[0], b[0]) == float(js.distance_many(a[0], b[0])[0])
+
+
 def test_descriptions_round_trip(se3):
     js = JointSpace((-1,), (1,), ("j",))
     for sp in (se3, js):
