@@ -1,5 +1,8 @@
 """Configuration spaces: SE(3) for a free-flying body, a bounded real vector for joints.
 
+(About 400 lines: the two spaces, their batch and single-state fast paths, and the quaternion
+helpers they share; every other module's geometry goes through here.)
+
 A space answers the geometric questions every other part asks: distance, interpolation,
 bounds, normalisation, and random sampling (always from a caller's ``numpy.random.Generator``,
 so results are reproducible from a seed).
