@@ -1,5 +1,8 @@
 """FCL validity checker: exact triangle meshes, built from the same MJCF model as the scene.
 
+(About 430 lines: the geometry conversion, the per-state poses and the one-mesh-body loops share
+the checker's FCL objects; split, each would rebuild or re-pass them.)
+
 Geometry (MuJoCo geom -> FCL):
 
 - box, sphere, capsule, cylinder, ellipsoid -> the FCL primitive of the same size (FCL's capsule
