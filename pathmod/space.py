@@ -18,6 +18,7 @@ interpolated motion, which is what makes a checking resolution in distance units
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 
@@ -63,15 +64,25 @@ def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton products (w, x, y, z), broadcast over leading axes:
+
+        w = aw bw - ax bx - ay by - az bz        x = aw bx + ax bw + ay bz - az by
+        y = aw by - ax bz + ay bw + az bx        z = aw bz + ax by - ay bx + az bw
+
+    summed left to right as written, a's component m giving every output's m-th term: four
+    products of a column of ``a`` with ``b`` permuted and signed (``x - y`` is ``x + (-y)`` and
+    a sign flip is exact in IEEE arithmetic, so the same values bit for bit as the 28 column
+    operations written out, in a third of the numpy calls)."""
     a, b = np.asarray(a), np.asarray(b)
-    aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
-    bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
-    return np.stack([
-        aw * bw - ax * bx - ay * by - az * bz,
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-    ], axis=-1)
+    out = a[..., 0:1] * b
+    for m in (1, 2, 3):
+        out = out + a[..., m:m + 1] * (b[..., _QPERM[m]] * _QSIGN[m])
+    return out
+
+
+# quat_mul's term m: which of b's components goes with a's m-th into each output, and its sign
+_QPERM = (None, [1, 0, 3, 2], [2, 3, 0, 1], [3, 2, 1, 0])
+_QSIGN = (None, np.array([-1.0, 1.0, -1.0, 1.0]), np.array([-1.0, 1.0, 1.0, -1.0]), np.array([-1.0, -1.0, 1.0, 1.0]))
 
 
 def quat_conj(q: np.ndarray) -> np.ndarray:
@@ -80,12 +91,28 @@ def quat_conj(q: np.ndarray) -> np.ndarray:
 
 
 def quat_from_rotvec(v: np.ndarray) -> np.ndarray:
+    if type(v) is np.ndarray and v.shape == (3,) and v.dtype == np.float64:
+        return np.array(_rotvec_one(*v.tolist()))
     v = np.asarray(v, dtype=np.float64)
     theta = np.sqrt(np.add.reduce(v * v, axis=-1, keepdims=True))  # np.linalg.norm's formula
     half = 0.5 * theta
     # sin(x)/x is smooth at 0; np.sinc(x/pi) == sin(x)/x
     k = 0.5 * np.sinc(half / np.pi)
     return np.concatenate([np.cos(half), v * k], axis=-1)
+
+
+def _rotvec_one(x: float, y: float, z: float) -> list:
+    """``quat_from_rotvec`` of one rotation vector in Python floats: the same operations (numpy
+    sums the 3 squares left to right; ``np.sinc(u)`` is ``sin(pi u) / (pi u)``, eps at 0; math's
+    sin and cos are numpy's here), so the same values bit for bit (the retractor's corrections)."""
+    half = 0.5 * math.sqrt(x * x + y * y + z * z)
+    u = math.pi * (half / math.pi)
+    u = u if u else _EPS
+    k = 0.5 * (math.sin(u) / u)
+    return [math.cos(half), x * k, y * k, z * k]
+
+
+_EPS = float(np.finfo(np.float64).eps)
 
 
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
@@ -297,8 +324,15 @@ class SE3Space:
 
     def enforce_bounds(self, q) -> np.ndarray:
         q = self.normalize(q)
-        q[..., :3] = np.clip(q[..., :3], self.low, self.high)
+        # np.clip(q[..., :3], self.low, self.high)'s values, without its wrappers and the bounds'
+        # conversion each call (bridge's chains and samples, the retractor's corrections)
+        lo, hi = self._bounds
+        q[..., :3] = np.minimum(np.maximum(q[..., :3], lo), hi)
         return q
+
+    @functools.cached_property
+    def _bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        return np.asarray(self.low, dtype=np.float64), np.asarray(self.high, dtype=np.float64)
 
 
 @dataclass(frozen=True)

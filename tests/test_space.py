@@ -196,3 +196,40 @@ def test_se3_interpolate_at_one_fraction_is_the_array_path_bit_for_bit():
         want = sp.interpolate(a, b, np.array([t]))[0]
         assert np.array_equal(sp.interpolate(a, b, float(t)), want)
         assert np.array_equal(sp.interpolate(a, b, np.float64(t)), want)
+
+
+def test_one_rotation_vector_and_bounds_take_the_batch_values_bit_for_bit():
+    """``quat_from_rotvec`` of one vector (Python floats) is the batch's row exactly, zero and
+    tiny angles included; ``enforce_bounds`` clips as ``np.clip`` does (signed zeros too)."""
+    rng = np.random.default_rng(9)
+    V = rng.normal(size=(20000, 3)) * 10.0 ** rng.uniform(-12, 1, size=(20000, 1))
+    V[:10], V[10:20, 1:] = 0.0, 0.0
+    batch = quat_from_rotvec(V)
+    assert all(np.array_equal(quat_from_rotvec(v), row) for v, row in zip(V, batch))
+    sp = SE3Space((-1, -2, -3), (1, 2, 3), rotation_weight=0.5)
+    Q = rng.normal(size=(5000, 7)) * 3
+    Q[::5, 0], Q[::7, 1], Q[::11, 2] = -1.0, 2.0, -0.0
+    want = sp.normalize(Q)
+    want[:, :3] = np.clip(want[:, :3], sp.low, sp.high)
+    got = sp.enforce_bounds(Q)
+    assert np.array_equal(got, want) and np.array_equal(np.signbit(got), np.signbit(want))
+    assert np.array_equal(sp.enforce_bounds(Q[3]), want[3])
+
+
+def test_quat_mul_is_the_written_out_product_bit_for_bit():
+    """``quat_mul``'s permuted, signed terms give the Hamilton product written out component by
+    component, summed left to right, exactly: broadcast shapes, signed zeros and magnitudes from
+    1e-8 to 1e8 (every rotation in pathmod goes through it)."""
+    def written_out(a, b):
+        aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+        bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
+        return np.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                         aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], axis=-1)
+    rng = np.random.default_rng(10)
+    A = rng.normal(size=(20000, 4)) * 10.0 ** rng.uniform(-8, 8, (20000, 1))
+    B = rng.normal(size=(20000, 4))
+    A[:50], A[50:100, 1], B[100:150] = 0.0, -0.0, -0.0
+    for a, b in ((A, B), (A, B[:1]), (A[:1], B), (A[5], B[7]), (A[:10, None, :], B[None, :20, :])):
+        want, got = written_out(a, b), quat_mul(a, b)
+        assert got.shape == want.shape
+        assert np.array_equal(got, want) and np.array_equal(np.signbit(got), np.signbit(want))
