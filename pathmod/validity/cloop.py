@@ -251,8 +251,12 @@ class CLoop:
     Holds one ``MjData`` per thread; like every checker, not for use from several Python threads.
     """
 
-    #: below this many configurations per thread, starting a thread costs more than it saves
-    min_per_thread = 256
+    #: below this many configurations per thread, starting a thread costs more than it saves:
+    #: besides its start, a call waits for its slowest thread, and on a busy machine (every
+    #: benchmark here) that one may wait for a core. At 256 the arms' 1,000-state path checks
+    #: ran on two threads; at 2048 (interleaved repairs, seeds 0-9 x 4, load 5-6), wall medians
+    #: pusher_table 31.2 -> 27.5 ms, arm_shelf 17.1 -> 14.9, jaco_shelf 50.0 -> 40.9, CPU 2-8% less
+    min_per_thread = 2048
     #: batches up to this size are copied into a buffer of the loop's own (cheaper than asking
     #: numpy for the address of every small array)
     small = 64
