@@ -381,10 +381,11 @@ def perturb(space, rng, qs: np.ndarray, rmin: float, rmax: float) -> np.ndarray:
     if space.kind == "se3":
         mask = rng.random((n, 2)) < 0.6
         mask[~mask.any(axis=1), rng.integers(2)] = True
+        # np.linalg.norm(v, axis=1)'s own formula, without its overhead (the same values)
         v = rng.normal(size=(n, 3))
-        v *= (logr(n) * mask[:, 0] / np.linalg.norm(v, axis=1))[:, None]
+        v *= (logr(n) * mask[:, 0] / np.sqrt(np.add.reduce(v * v, axis=1)))[:, None]
         w = rng.normal(size=(n, 3))
-        w *= (logr(n) * mask[:, 1] / np.linalg.norm(w, axis=1) / space.rotation_weight)[:, None]
+        w *= (logr(n) * mask[:, 1] / np.sqrt(np.add.reduce(w * w, axis=1)) / space.rotation_weight)[:, None]
         return space.step_many(qs, np.hstack([v, w]))
     mask = rng.random((n, space.dim)) < max(0.5, 1.0 / space.dim)
     g = rng.normal(size=(n, space.dim)) * mask

@@ -252,7 +252,7 @@ class Retractor:
             steps = np.array(steps) if steps else None
         if steps is None:
             return None
-        dq = np.mean(steps, axis=0)
+        dq = np.add.reduce(steps, axis=0) / len(steps)  # np.mean's own operations, without its wrappers
         big = math.sqrt(max(float(s @ s) for s in steps))  # np.linalg.norm of a vector: sqrt(x . x)
         tn = np.linalg.norm(travel) if travel is not None else 0.0
         if tn > 0:
