@@ -228,6 +228,7 @@ def partial_shortcut(path: Path, ctx: Context) -> Path:
     deadline = ctx.deadline_within(p.time_limit)
     space, checker, rng = path.space, ctx.checker, ctx.rng
     comps = _components(space)
+    joints = space.kind != "se3"  # a component is one joint: nothing to normalise
 
     def search(motions):
         # a caller that judges the result and bridges what fails (``ctx.sparse``) is left the
@@ -247,12 +248,18 @@ def partial_shortcut(path: Path, ctx: Context) -> Path:
             comp = comps[int(rng.integers(len(comps)))]
             cum = arc_lengths(q[i:j + 1], space)
             ts = cum[1:-1] / cum[-1] if cum[-1] > 0 else np.linspace(0, 1, j - i + 1)[1:-1]
-            interp = space.interpolate(q[i], q[j], ts)
-            new = q[i + 1:j].copy()
-            new[:, comp] = interp[:, comp]
-            new = space.normalize(new)
-            piece = np.vstack([q[i][None], new, q[j][None]])
-            if arc_lengths(piece, space)[-1] >= cum[-1] - min_gain:  # not worth its checks
+            if joints:  # one joint's column of space.interpolate (the same values), in place
+                c = comp[0]
+                piece = q[i:j + 1].copy()
+                piece[1:-1, c] = q[i, c] + ts * (q[j, c] - q[i, c])
+                new = piece[1:-1]
+            else:
+                interp = space.interpolate(q[i], q[j], ts)
+                new = q[i + 1:j].copy()
+                new[:, comp] = interp[:, comp]
+                new = space.normalize(new)
+                piece = np.vstack([q[i][None], new, q[j][None]])
+            if np.cumsum(space.distance_many(piece[:-1], piece[1:]))[-1] >= cum[-1] - min_gain:  # not worth its checks
                 empty += 1
                 continue
             if chain(piece):  # nodes, then all edges coarse to fine (early exit)
