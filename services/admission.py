@@ -113,7 +113,7 @@ class FairQueue:
             self._q.setdefault(identity, deque()).append((self._seq, job, budget))
             self._in_flight[identity] = self._in_flight.get(identity, 0.0) + budget
             self._n += 1
-            self._cv.notify()
+            self._cv.notify_all()  # the runners and the spares' watch (``wait``) alike
 
     def get(self, timeout: float):
         """``(identity, job, budget)``, fairly; ``queue.Empty`` after ``timeout`` s with none."""
@@ -121,19 +121,41 @@ class FairQueue:
         with self._cv:
             if not self._n and not self._cv.wait_for(lambda: self._n > 0, timeout):
                 raise queue.Empty
-            who = min(self._q, key=lambda i: (self._served.get(i, -1), self._q[i][0][0]))
-            dq = self._q[who]
-            _, job, budget = dq.popleft()
-            if not dq:
-                del self._q[who]
-            self._n -= 1
-            self._turn += 1
-            self._served[who] = self._turn
-            if len(self._served) > 4 * self.limit + 64:  # forget identities long gone (bounded memory)
-                for i in sorted(self._served, key=self._served.get)[:len(self._served) // 2]:
-                    if i not in self._q:
-                        del self._served[i]
-            return who, job, budget
+            return self._pop(min(self._q, key=self._order))
+
+    def take(self, allow):
+        """Like ``get``, among the identities ``allow(identity)`` accepts (called with the queue's
+        lock held: it must not take another lock), without waiting; None if none has a job."""
+        with self._cv:
+            who = [i for i in self._q if allow(i)]
+            return self._pop(min(who, key=self._order)) if who else None
+
+    def wait(self, timeout: float) -> None:
+        """Until a job is put, or ``timeout`` s."""
+        with self._cv:
+            self._cv.wait(timeout)
+
+    def waiting(self) -> list[str]:
+        """The identities with a job queued."""
+        with self._cv:
+            return list(self._q)
+
+    def _order(self, who: str):  # the identity served longest ago first (never: -1), then the oldest job
+        return self._served.get(who, -1), self._q[who][0][0]
+
+    def _pop(self, who: str):
+        dq = self._q[who]
+        _, job, budget = dq.popleft()
+        if not dq:
+            del self._q[who]
+        self._n -= 1
+        self._turn += 1
+        self._served[who] = self._turn
+        if len(self._served) > 4 * self.limit + 64:  # forget identities long gone (bounded memory)
+            for i in sorted(self._served, key=self._served.get)[:len(self._served) // 2]:
+                if i not in self._q:
+                    del self._served[i]
+        return who, job, budget
 
     def done(self, identity: str, budget: float) -> None:
         """A job taken by ``get`` (or drained) has finished: its budget leaves the identity's share."""

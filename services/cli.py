@@ -56,6 +56,7 @@ def cmd_serve_repair(args) -> int:
             auto_time_budget=args.auto_time_budget, auto_query=args.auto_query, drain_timeout=args.drain_timeout,
             worker_threads=args.worker_threads, worker_memory_mb=args.worker_memory,
             identity_queue=args.identity_queue, identity_budget=args.identity_budget,
+            spare_workers=args.spare_workers, preempt_after=args.preempt_after,
             zenoh=_zenoh_conf(args, default_connect=(DEFAULT_ROUTER,)))
     except (ValueError, ImportError) as e:
         raise CliError(str(e)) from None
@@ -111,6 +112,13 @@ def _add_serve_repair(serve_sub) -> None:
     p.add_argument("--identity-budget", type=float, default=d["identity_budget"], metavar="SECONDS",
                    help="seconds of repair budget one identity may have queued or running at once (at least "
                         "--max-time-budget); beyond it the reply is 'over_quota'")
+    p.add_argument("--spare-workers", type=int, default=d["spare_workers"], metavar="N",
+                   help="spare worker processes: when every worker is busy and an identity with nothing running "
+                        "waits, a spare serves it while the longest-running request (another identity's) is "
+                        "paused, its paused seconds not charged to its budget; at most --workers run at once "
+                        "(0: no spares, no pausing; each spare is one more worker's memory)")
+    p.add_argument("--preempt-after", type=float, default=d["preempt_after"], metavar="SECONDS",
+                   help="a request may be paused for another identity's once it has run this long")
     add_zenoh_args(p)
     p.set_defaults(fn=cmd_serve_repair)
 

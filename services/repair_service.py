@@ -13,7 +13,9 @@ operator in secure mode; each identity may hold ``identity_queue`` requests queu
 ``identity_budget`` seconds of repair budget in flight, beyond them an immediate ``over_quota``
 reply). One runner thread per worker process takes jobs off the queue and
 waits for the answer at most the job's budget plus a grace period; a worker that overruns is
-killed (``timeout`` reply) and one that dies is replaced (``worker_crashed`` reply). The worker
+killed (``timeout`` reply) and one that dies is replaced (``worker_crashed`` reply). When every
+worker is busy and an identity with nothing running waits, a spare worker serves it while the
+longest-running request is paused (services/preempt.py; its paused seconds are not charged). The worker
 encodes a successful reply itself; the service caches those bytes and forwards them. Recorded
 paths published on ``<prefix>/paths/<id>`` go through the same queue and their results are
 published on ``<prefix>/repaired/<id>``.
@@ -50,7 +52,8 @@ from .admission import FairQueue, OverQuota, QueueFull, WaitLine
 #: the identity of a request sent on a key that names none (``<prefix>/repair``,
 #: ``<prefix>/repair/<service id>``: older clients), and of the service's own recorded-path jobs
 ANONYMOUS, RECORDED = "anonymous", "recorded-paths"
-from .workers import WorkerHandle
+from .workers import WorkerHandle, start_all
+from .preempt import Spares
 
 
 @dataclass
@@ -64,6 +67,7 @@ class Job:
     path_id: str | None = None
     identity: str = ANONYMOUS
     budget: float = 0.0  # seconds of repair it may take (its share of the identity's budget in flight)
+    started: float = 0.0  # when a worker took it (monotonic)
 
 
 def _blocking():
@@ -95,6 +99,10 @@ class RepairService:
         self._started = time.monotonic()
         self._handles: list[WorkerHandle] = []
         self._runners: list[threading.Thread] = []
+        self._running: dict[int, tuple] = {}  # worker index -> (handle, job) it runs (workers only, not spares)
+        self._busy: dict[str, int] = {}  # identity -> its jobs running (paused ones too, on spares too)
+        self._busy_ids: frozenset = frozenset()  # the same, read without the lock (FairQueue.take's filter)
+        self._spares = Spares(self, config.spare_workers, config.preempt_after)
         self._decls: list = []
         self._token = self._paths_sub = None
         self._closed = threading.Event()
@@ -108,19 +116,18 @@ class RepairService:
         self._links = LinkWatch(self.session)
         self._handles = [WorkerHandle(i, c.scene_dir, c.plugins, c.worker_threads, memory_mb=c.worker_memory_mb or None)
                          for i in range(c.workers)]
-        try:
-            for h in self._handles:
-                h.start()
-            for h in self._handles:
-                h.wait_ready()
-        except BaseException:
-            for h in self._handles:
-                h.close(0.5)
-            raise
+        start_all(self._handles)
         for h in self._handles:
             t = threading.Thread(target=self._runner, args=(h,), name=f"{self.sid}-runner-{h.index}", daemon=True)
             t.start()
             self._runners.append(t)
+        try:
+            self._spares.start()
+        except BaseException:
+            self._closed.set()
+            for h in self._handles:
+                h.close(0.5)
+            raise
         s = self.session
         self._decls.append(s.declare_queryable(self.keys.repair, lambda q: self._on_query(q, self.keys.repair),
                                                complete=True))
@@ -134,7 +141,8 @@ class RepairService:
         self.state = "running"
         # the token last: a client that sees it can be served at once
         self._token = s.liveliness().declare_token(self.keys.alive(self.sid))
-        self._log(f"repair service {self.sid} ready: {c.workers} worker(s), queue {c.queue_limit}, prefix "
+        self._log(f"repair service {self.sid} ready: {c.workers} worker(s) + {c.spare_workers} spare, queue "
+                  f"{c.queue_limit}, prefix "
                   f"{c.prefix!r}, auto-repair {'on' if c.auto_repair else 'off'}")
         return self
 
@@ -154,17 +162,18 @@ class RepairService:
         for _, job, _ in self._queue.drain():  # queued but not started: the client can retry elsewhere
             self._finish(job, ("error", "shutting_down", "the service stopped before running this request"))
         deadline = time.monotonic() + self.config.drain_timeout
-        for t in self._runners:
+        runners, handles = self._runners + self._spares.threads, self._handles + self._spares.handles
+        for t in runners:  # a paused request is continued when its spare's is done
             t.join(max(0.0, deadline - time.monotonic()))
-        for h in self._handles:
+        for h in handles:
             h.closed = True
-            if any(t.is_alive() for t in self._runners):
+            if any(t.is_alive() for t in runners):
                 h.interrupt()  # the runner then reports shutting_down to its job's waiters
-        for t in self._runners:
+        for t in runners:
             t.join(5.0)
         for d in self._decls:
             d.undeclare()
-        for h in self._handles:
+        for h in handles:
             h.close()
         self._log(f"repair service {self.sid} stopped: served {self.served}, failed {self.failed}")
 
@@ -356,19 +365,33 @@ class RepairService:
             if self._closed.is_set():
                 self._finish(job, ("error", "shutting_down", "the service stopped before running this request"))
                 continue
-            with self._lock:
-                self.busy_workers += 1
-            job.task["reply"]["sent"] = t0 = time.monotonic()
-            try:
-                answer = handle.run(job.task, job.hard_timeout)
-            except Exception as e:
-                answer = ("error", "internal", f"{type(e).__name__}: {e}")
-            self._line.ran(time.monotonic() - t0)
-            if self._closed.is_set() and answer[0] == "error" and answer[1] in ("worker_crashed", "timeout"):
-                answer = ("error", "shutting_down", "the service stopped while this request ran")
-            with self._lock:
-                self.busy_workers -= 1
-            self._finish(job, answer)
+            self._run_on(handle, job, primary=True)
+
+    def _run_on(self, handle: WorkerHandle, job: Job, primary: bool) -> None:
+        """Run ``job`` on ``handle`` (a worker's, or a spare's: services/preempt.py) and answer it."""
+        with self._lock:
+            self.busy_workers += primary
+            if primary:
+                self._running[handle.index] = (handle, job)
+            self._busy[job.identity] = self._busy.get(job.identity, 0) + 1
+            self._busy_ids = frozenset(self._busy)
+        job.task["reply"]["sent"] = job.started = t0 = time.monotonic()
+        try:
+            answer = handle.run(job.task, job.hard_timeout)
+        except Exception as e:
+            answer = ("error", "internal", f"{type(e).__name__}: {e}")
+        self._line.ran(time.monotonic() - t0 - handle.held())
+        if self._closed.is_set() and answer[0] == "error" and answer[1] in ("worker_crashed", "timeout"):
+            answer = ("error", "shutting_down", "the service stopped while this request ran")
+        with self._lock:
+            self.busy_workers -= primary
+            if primary:
+                self._running.pop(handle.index, None)
+            left = self._busy.pop(job.identity, 1) - 1
+            if left:
+                self._busy[job.identity] = left
+            self._busy_ids = frozenset(self._busy)
+        self._finish(job, answer)
 
     def _finish(self, job: Job, answer: tuple) -> None:
         """Cache and send the answer; the worker has already encoded a successful reply."""

@@ -32,7 +32,11 @@ class RepairServiceSettings:
     operator in secure mode, a session in open mode), requests that may wait and seconds of repair
     budget that may be queued or running at once; beyond either the reply is ``over_quota``
     (16 maximum-budget requests from one client held a one-worker service for ~32 minutes,
-    issue 23). identity_budget must be at least max_time_budget.
+    issue 23). identity_budget must be at least max_time_budget. spare_workers / preempt_after:
+    spare worker processes that serve an identity with nothing running while every worker is busy,
+    the longest-running request (another identity's, running at least preempt_after seconds)
+    paused meanwhile, at most its own budget in all and without its paused seconds charged
+    (services/preempt.py; 0 spares: no pausing).
     """
 
     prefix: str = DEFAULT_PREFIX
@@ -58,6 +62,8 @@ class RepairServiceSettings:
     worker_memory_mb: float = 2048.0
     identity_queue: int = 4
     identity_budget: float = 240.0
+    spare_workers: int = 1
+    preempt_after: float = 0.05
     zenoh: object = None  # a zenoh.Config for main(); None: zenoh's defaults
     log: object = field(default=None, repr=False)  # callable(str) for one-line events; None: stderr
 
@@ -77,6 +83,9 @@ class RepairServiceSettings:
         if self.identity_queue < 1 or not self.identity_budget >= self.max_time_budget:
             raise ValueError(f"need identity_queue >= 1 and identity_budget >= max_time_budget "
                              f"({self.max_time_budget:g} s), got {self.identity_queue} and {self.identity_budget:g}")
+        if self.spare_workers < 0 or not self.preempt_after >= 0:
+            raise ValueError(f"need spare_workers >= 0 and preempt_after >= 0, got {self.spare_workers} and "
+                             f"{self.preempt_after:g}")
         if self.auto_query not in ("scene", "path"):
             raise ValueError("auto_query must be 'scene' or 'path'")
 

@@ -44,3 +44,24 @@ class Crash(Strategy):
 
     def modify(self, segment, ctx):
         os._exit(3)
+
+
+@dataclass(frozen=True)
+class WorkParams:
+    seconds: float = 1.0
+
+
+@register("strategy", "test-work")
+class Work(Strategy):
+    """Does ``seconds`` of work per segment (10 ms steps, counted, so a pause does not do any
+    of it) and fails if the budget's deadline comes first: a request whose paused seconds were
+    charged to its budget cannot finish."""
+    Params = WorkParams
+
+    def modify(self, segment, ctx):
+        steps = round(self.params.seconds / 0.01)
+        for done in range(steps):
+            if ctx.deadline is not None and time.monotonic() > ctx.deadline:
+                raise ValueError(f"out of budget after {done} of {steps} steps of work")
+            time.sleep(0.01)
+        return SegmentOutcome(ctx.states[segment.lo:segment.hi], False, "worked")

@@ -731,8 +731,9 @@ def test_one_identitys_flood_neither_starves_another_nor_grows_past_its_share(na
     is answered before flood's queued two. Before, the queue was one line: the victim waited
     behind every request of the flood, and nothing bounded one identity's share."""
     port = free_port()
+    # no spare: the queue's order alone (a spare would run the victim's at once: tests/test_preempt.py)
     cfg = RepairServiceSettings(service_id="t-fair", workers=1, queue_limit=16, identity_queue=2, plugins=PLUGINS,
-                                **QUIET)
+                                spare_workers=0, **QUIET)
     order, results = [], {}
     with zenoh.open(loopback_config(port, listen=True)) as ss, zenoh.open(loopback_config(port)) as cs:
         with RepairService(cfg, ss) as svc:
