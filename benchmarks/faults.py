@@ -495,11 +495,25 @@ def disk_full_at_end(base: str, seconds: float = 3.0, full_for: float = 10.0) ->
     return out
 
 
-def repair_monopoly(n: int = 16, budget: float = 2.0) -> dict:
-    """One worker; identity ``flood`` sends ``n`` requests at once that each take their whole
-    ``budget`` (benchmarks/support/budget_strategy.py), then ``victim`` one ordinary repair.
-    Returns the victim's seconds to its answer alone and under the flood, and the flood's
-    ``over_quota`` replies (before the fair queue the victim waited behind all ``n``)."""
+def _memory_mb(pid) -> tuple | None:
+    """(resident, proportional) megabytes of process ``pid``: RSS counts the pages it shares
+    with the fork server and the other workers in full, PSS its share of them."""
+    try:
+        with open(f"/proc/{pid}/smaps_rollup") as f:
+            kb = dict(line.split()[:2] for line in f if line.startswith(("Rss:", "Pss:")))
+        return int(kb["Rss:"]) / 1024, int(kb["Pss:"]) / 1024
+    except (OSError, KeyError, ValueError, TypeError):
+        return None
+
+
+def repair_monopoly(n: int = 16, budget: float = 2.0, asks: int = 3) -> dict:
+    """One worker (and the service's default spare); identity ``flood`` sends ``n`` requests at
+    once that each take their whole ``budget`` (benchmarks/support/budget_strategy.py), then
+    ``victim`` ``asks`` ordinary repairs one after another. Returns the victim's seconds to each
+    answer alone and under the flood (and their medians), the flood's ``over_quota`` replies,
+    what the flood's repairs got (their own seconds, not counting the seconds paused for the
+    victim) and the processes' memory (before the fair queue the victim waited behind all ``n``;
+    before the spare, behind the one running)."""
     import zenoh
     from pathmod.scenes import load_scene
     from services.client import RepairClient, RequestTimeout
@@ -519,26 +533,49 @@ def repair_monopoly(n: int = 16, budget: float = 2.0) -> dict:
                 victim.repair("narrow", path, timeout=n * budget + 120, seed=1, time_budget=5)
                 return time.monotonic() - t
             ask()  # the worker loads the scene
-            alone = ask()
+            # and the spare then loads it too (it readies itself with the workers' scenes while idle)
+            _wait(lambda: all("narrow" in h.scenes for h in svc._spares.handles), 60, "the spare")
+            alone = [ask() for _ in range(asks)]
+            mem = {"worker": _memory_mb(svc._handles[0].proc.pid),
+                   "spare": _memory_mb(svc._spares.handles[0].proc.pid) if svc._spares.handles else None}
             served = []
 
             def one(i):
                 try:
-                    flood.repair("narrow", path, {"methods": ["bench-use-budget"], "postprocess": []},
-                                 timeout=n * budget + 60, seed=i, time_budget=budget)
-                    served.append(i)
+                    r = flood.repair("narrow", path, {"methods": ["bench-use-budget"], "postprocess": []},
+                                     timeout=n * budget + 60, seed=i, time_budget=budget)
+                    served.append((r.timings.get("repair", 0.0), r.timings.get("paused", 0.0)))
                 except RequestTimeout:
                     pass
             threads = [threading.Thread(target=one, args=(i,), daemon=True) for i in range(n)]
             for t in threads:
                 t.start()
             _wait(lambda: svc.busy_workers == 1 and svc._queue.qsize() >= 1, 60, "the flood")
-            under = ask()
+            under = [ask() for _ in range(asks)]
             quota = svc.rejected_quota
             for t in threads:
                 t.join(n * budget + 120)
-    return {"alone_s": alone, "flooded_s": under, "over_quota": quota, "flood_served": len(served), "n": n,
-            "budget": budget}
+            preempted = svc._spares.preempted
+    return {"alone_s": statistics.median(alone), "flooded_s": statistics.median(under), "alone": alone,
+            "flooded": under, "over_quota": quota, "flood_served": len(served), "n": n, "budget": budget,
+            "flood_repair_s": sorted(r for r, _ in served), "paused_s": sum(p for _, p in served),
+            "preempted": preempted, "memory_mb": mem}
+
+
+def _monopoly_rows(m: dict) -> list:
+    """The alone and flooded rows of :func:`repair_monopoly`; the 2x target on the medians."""
+    x = m["flooded_s"] / m["alone_s"] if m["alone_s"] else float("nan")
+    rs = m["flood_repair_s"]
+    ran = f"{rs[0]:.2f}-{rs[-1]:.2f} s" if rs else "-"
+    mem = "; ".join(f"{k} {v[0]:.0f} MB resident, {v[1]:.0f} MB proportional" for k, v in m["memory_mb"].items() if v)
+    return [("repair request alone (1 worker)", len(m["alone"]), f"{m['alone_s']:.2f}", f"{max(m['alone']):.2f}", "-",
+             mem or "-"),
+            (f"repair request, another identity sends {m['n']} x {m['budget']:g} s", len(m["flooded"]),
+             f"{m['flooded_s']:.2f}", f"{max(m['flooded']):.2f}", "-",
+             f"p50 {x:.1f}x alone's (2x: {'met' if x <= 2 else 'NOT met'}); the flood's running request was paused "
+             f"{m['preempted']} time(s), {m['paused_s']:.2f} s in all, not charged: its repairs ran {ran} of their "
+             f"{m['budget']:g} s budgets; {m['over_quota']} over_quota replies to the flood; "
+             f"{m['flood_served']}/{m['n']} of it served in the end")]
 
 
 # --- the benchmark ---------------------------------------------------------------------------
@@ -629,13 +666,7 @@ def run(args) -> int:
                                 + ("; zenoh PANICKED" if x["panicked"] else "") + " (idle: the first row's)"))
         except OSError as e:  # RLIMIT_NOFILE not settable, no /proc
             rows.append((f"operator, descriptor exhaustion", 0, "-", "-", "-", f"skipped: {e}"))
-        m = repair_monopoly(8 if quick else 16)
-        rows.append(("repair request alone (1 worker)", 1, f"{m['alone_s']:.2f}", f"{m['alone_s']:.2f}", "-", "-"))
-        x = m["flooded_s"] / m["alone_s"] if m["alone_s"] else float("nan")
-        rows.append((f"repair request, another identity sends {m['n']} x {m['budget']:g} s", 1, f"{m['flooded_s']:.2f}",
-                     f"{m['flooded_s']:.2f}", "-", f"{x:.1f}x alone (2x: {'met' if x <= 2 else 'NOT met'}; it waits "
-                     f"for the one request running, at most its {m['budget']:g} s budget: not preempted); "
-                     f"{m['over_quota']} over_quota replies to the flood; {m['flood_served']}/{m['n']} of it served in the end"))
+        rows += _monopoly_rows(repair_monopoly(8 if quick else 16))
         label = "operator, disk full 10 s from 0.5 s before stop"
         try:
             r = disk_full_at_end(os.path.join(tmp, "disk"))
@@ -663,5 +694,5 @@ def run(args) -> int:
         with open(args.json, "w") as f:
             json.dump({"rows": rows, "load_before": load0, "load_after": load1}, f, indent=1)
     ok = (all(r[4] in ("-", "0") for r in rows) and all(r[3] == "-" or float(r[3]) < 5.0 for r in rows[:6])
-          and not any("NOT met" in r[5] and not r[0].startswith("repair request") for r in rows))
+          and not any("NOT met" in r[5] for r in rows))
     return 0 if ok else 1
