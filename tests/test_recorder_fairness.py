@@ -129,6 +129,11 @@ def test_another_identitys_tiny_episodes_skip_the_live_worker_and_wait_for_an_op
         assert len(flood_done) == 10 and all("skipped" in e["live_repair"] and "repair_ready_ms" not in e
                                              for e in flood_done), flood_done[:1]
         assert rec.live.opened == 1  # the operator's repairer only
+        lone = Raw(net["dev"], "lone")  # one sample, held open past LIVE_MIN_S: nothing to repair yet
+        lone.put(0, [{"event": "start"}])
+        wait_for(lambda: any(e["device"] == "lone" for e in rec.book.active_briefs()))
+        time.sleep(0.4)
+        assert rec.live.opened == 1
         legit_done = next(e for e in rec.done.values() if e["device"] == "legit")
         assert legit_done["live_repair"]["nodes_in"] == 41 and legit_done["repair_ready_ms"] > 0
 

@@ -16,8 +16,8 @@ or ``off``. An episode resumed after a recorder crash gets a new repairer, fed f
 samples its file holds (recorder.service.episodes, ``EpisodeBook.recover``), then with the rest
 as they come.
 
-An episode reaches the worker only once it has ``LIVE_MIN`` samples or has recorded for
-``LIVE_MIN_S`` (:meth:`LiveRepairs.tick`); one that stops before either is not repaired live (its
+An episode reaches the worker only once it has ``LIVE_MIN`` samples, or two and has recorded
+for ``LIVE_MIN_S`` (:meth:`LiveRepairs.tick`); one that stops before is not repaired live (its
 summary's ``live_repair`` says ``skipped``; the repair service repairs it as any other): another
 session's 200 two-sample episodes each cost the worker a repairer and a result, and the recorder
 a result to store, while an operator's tail was being repaired beside them (issue 23).
@@ -36,7 +36,7 @@ MAX_WAITING = 120_000  # samples held behind a gap before an episode's live repa
 BATCH = 64  # samples per hand-off, or whatever arrived within HANDOFF seconds
 HANDOFF = 0.01
 LIVE_MIN = 16  # samples before an episode's repairer is made in the worker ...
-LIVE_MIN_S = 0.25  # ... or seconds recording (a slow device); an episode stopped before either is skipped
+LIVE_MIN_S = 0.25  # ... or two and seconds recording (a slow device); one stopped before is skipped
 # repair_ready_ms, phase by phase (summary live_repair.phases_ms): the device's stop sample to the
 # recorder's handling of it (bus and intake queue); to the feed's close (missing samples fetched,
 # footer written and synced); to the worker starting finish() (hand-off, pipe, the worker's backlog);
@@ -210,8 +210,8 @@ class LiveRepairs:
             if not f.batch:
                 continue
             if f.opened is not None:
-                if len(f.batch) < LIVE_MIN and now - f.last < LIVE_MIN_S:
-                    continue  # (f.last: when it opened, until its first hand-off)
+                if len(f.batch) < LIVE_MIN and (now - f.last < LIVE_MIN_S or len(f.batch) < 2):
+                    continue  # (f.last: its opening until its first hand-off; one sample: nothing to repair)
                 self._put(f.opened)
                 f.opened = None
                 self.opened += 1
@@ -245,7 +245,7 @@ class LiveRepairs:
             self._ready.pop(eid, None)
             self.spaces.pop(eid, None)
             self.skipped[eid] = (f"{len(f.batch) + len(f.waiting)} samples: not repaired live (it starts at "
-                                 f"{LIVE_MIN} samples or {LIVE_MIN_S:g} s)")
+                                 f"{LIVE_MIN} samples, or 2 and {LIVE_MIN_S:g} s)")
             return False
         else:
             self._put(("finish", eid, time.monotonic_ns()))
