@@ -111,6 +111,8 @@ def run_scene(name: str, seeds: int, time_limit: float, methods, log=print, budg
     if per_seed:
         from pathmod.scenes.ompl_app import noisy_path
     checker.valid_batch(path.states)  # build the batch checker once, outside every timing
+    if getattr(checker, "supports_distance", False):  # ... and what its first capped distance builds
+        checker.distances(path.states[:1], 1.0)  # (the FCL mesh body's coal BVHs: 0.1 s on spirelli)
     clearance = Clearance(scene, checker=checker)
     original = {**evaluate(path, checker, scene.start, scene.goal).as_dict(), **quality(scene, path, clearance)}
     paper = scene.paper or {}

@@ -10,7 +10,10 @@ collision model, pair tables or C loops.
   vertices, not MuJoCo's) and FCL's primitives, posed by ``mj_kinematics``: the deepest
   penetration over those pairs (0 when touching, negative: the smallest separation);
 - ``mj_colliding``: ``mj_collision`` on the scene's own model, any contact with ``dist < 0``
-  on one of those pairs.
+  on one of those pairs;
+- ``triangles_colliding`` (``Independent(scene, triangles=True)``): FCL on each mesh's own
+  triangles (a BVH built here from the model's mesh arrays), posed by ``mj_kinematics``: for
+  the OMPL.app problems, whose meshes are far from convex (their hulls overlap everywhere).
 """
 
 from __future__ import annotations
@@ -25,7 +28,7 @@ from scipy.spatial import ConvexHull
 G = mujoco.mjtGeom
 
 
-def _fcl_geom(m, g):
+def _fcl_geom(m, g, triangles=False):
     t, s = int(m.geom_type[g]), m.geom_size[g]
     if t == G.mjGEOM_BOX:
         return fcl.Box(*(2 * s))
@@ -42,6 +45,13 @@ def _fcl_geom(m, g):
     if t == G.mjGEOM_MESH:
         mid = int(m.geom_dataid[g])
         v = np.asarray(m.mesh_vert[m.mesh_vertadr[mid]:m.mesh_vertadr[mid] + m.mesh_vertnum[mid]], float)
+        if triangles:
+            f = np.asarray(m.mesh_face[m.mesh_faceadr[mid]:m.mesh_faceadr[mid] + m.mesh_facenum[mid]])
+            bvh = fcl.BVHModel()
+            bvh.beginModel(len(f), len(v))
+            bvh.addSubModel(v, f)
+            bvh.endModel()
+            return bvh
         hull = ConvexHull(v)
         faces = np.hstack([np.full((len(hull.simplices), 1), 3), hull.simplices]).ravel()
         return fcl.Convex(v, len(hull.simplices), faces)
@@ -49,7 +59,7 @@ def _fcl_geom(m, g):
 
 
 class Independent:
-    def __init__(self, scene, self_pairs: bool = True, allowed=()):
+    def __init__(self, scene, self_pairs: bool = True, allowed=(), triangles: bool = False):
         self.scene = scene
         self.m = m = scene.model
         self.d = mujoco.MjData(m)
@@ -72,7 +82,7 @@ class Independent:
             elif self_pairs and agent[a] and agent[b]:
                 selfs.add((min(a, b), max(a, b)))
         self.pairs = sorted(pairs)
-        self._geoms = {g: _fcl_geom(m, g) for p in self.pairs + sorted(selfs) for g in p}
+        self._geoms = {g: _fcl_geom(m, g, triangles) for p in self.pairs + sorted(selfs) for g in p}
         bodies = lambda a, b: frozenset((int(m.geom_bodyid[a]), int(m.geom_bodyid[b])))
         named = {frozenset((m.body(x).id, m.body(y).id)) for x, y in allowed}
         # the reference pose, every joint of the space inside its range (out of range: the middle)
@@ -126,3 +136,14 @@ class Independent:
             mujoco.mj_collision(self.m, self.d)
             out[i] = any(c.dist < 0 and (int(c.geom1), int(c.geom2)) in want for c in self.d.contact[:self.d.ncon])
         return out
+
+    def triangles_colliding(self, qs) -> np.ndarray:
+        """Per configuration: FCL finds a tested pair touching (``triangles=True``: exact
+        triangle meshes; a body wholly inside a closed mesh is not seen, as with any BVH)."""
+        out = np.empty(len(qs), bool)
+        for i, q in enumerate(qs):
+            self._pose(q)
+            out[i] = any(fcl.collide(self._obj(a), self._obj(w), fcl.CollisionRequest(), fcl.CollisionResult())
+                         for a, w in self.pairs)
+        return out
+

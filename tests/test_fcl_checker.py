@@ -385,3 +385,61 @@ def test_one_mesh_body_edge_walk_is_the_batch_walk(shared_dir):
         assert s1 - s0 == c.stats.states - s1 == min(k + 1, n)
         ends.add("free" if k == n else "blocked")
     assert ends == {"free", "blocked"}
+
+
+@pytest.fixture(scope="module")
+def alpha(shared_dir):
+    import os
+    from pathmod.scenes import load_scene
+    return load_scene(os.path.join(shared_dir, "scenes", "ompl_app", "alpha-1.5.cfg"))
+
+
+def test_capped_mesh_distances_are_lower_bounds_that_reach_the_cap(alpha):
+    """With a cap, the mesh body's distances come from coal's margin test where it proves one
+    (``_capped_distances``): never above FCL's exact distance, just above the cap where the
+    distance clears it, a fraction of it on the ladder's next rung, FCL's exact value below
+    that; without a cap, FCL's exact distance. Valid states along a noisy alpha-1.5 path,
+    caps drawn around each state's distance. (Old code: the exact distance everywhere.)"""
+    pytest.importorskip("coal")
+    from pathmod.scenes.ompl_app import noisy_path
+    from pathmod.space import interpolate_pairs
+    c, exact = alpha.checker(), alpha.checker()
+    exact.use_coal = False
+    P = noisy_path(alpha, 0).states
+    Q = np.vstack([P, interpolate_pairs(alpha.space, P[:-1], P[1:], np.full(len(P) - 1, 0.5))])[::3]
+    Q = Q[c.valid_batch(Q)]
+    D = exact.distances(Q)
+    rng = np.random.default_rng(3)
+    cap = D * rng.choice([0.2, 0.5, 0.9, 1.5, 4.0], len(D))
+    got = c.distances(Q, cap)
+    assert c._coal_state  # coal answered
+    assert np.all(got <= D)
+    f, g = c._LADDER
+    top = D >= cap * (1 + 1e-4)
+    mid = ~top & (D >= g * cap * (1 + 1e-4))
+    low = D < g * cap
+    assert top.sum() > 10 and mid.sum() > 5 and low.sum() > 5
+    assert np.array_equal(got[top], cap[top] * f * (1 + c._ABOVE))
+    assert np.array_equal(got[mid], cap[mid] * g * (1 + c._ABOVE))
+    assert np.allclose(got[low], D[low], rtol=0, atol=1e-12)
+    assert np.array_equal(c.distances(Q), D)
+    assert np.array_equal(exact.distances(Q, cap), D)  # use_coal False: FCL's exact distances
+
+
+def test_repair_certified_through_coal_is_free_on_the_triangles_10x_finer(alpha):
+    """A default repair of a noisy alpha-1.5 path, its edges certified by the sweep through
+    coal's margin test: accepted, and no state 10x finer than the checker's grid touches the
+    world in an independent check (FCL on the meshes' own triangles, posed by mj_kinematics:
+    tests/independent.py). (Old code: the sweep without coal.)"""
+    pytest.importorskip("coal")
+    from independent import Independent
+    from pathmod.repair import make_settings, repair
+    from pathmod.scenes.ompl_app import noisy_path
+    from pathmod.validity.motion import edge_states
+    c = alpha.checker()
+    rep = repair(alpha, noisy_path(alpha, 5), make_settings(seed=5), c)
+    assert rep.accepted and c._coal_state
+    P = rep.path.states
+    dense = np.vstack([P, edge_states(alpha.space, P, np.arange(len(P) - 1), (c.resolution / 10,))[0]])
+    assert len(dense) > 10 * len(P)
+    assert not Independent(alpha, triangles=True).triangles_colliding(dense).any()

@@ -411,12 +411,19 @@ class FclChecker(Checker):
     def distances(self, qs, cap=None) -> np.ndarray:
         """``distance`` of each of ``qs``, with the poses ``valid_batch`` uses (a free body's for
         the whole batch in numpy: one state's pose through ``_set_pose`` cost 4x FCL's distance
-        query itself on cubicles). ``cap`` is accepted for the protocol (MuJoCo's distance stops
-        there) and unused: FCL measures the whole distance."""
+        query itself on cubicles). ``cap`` (one value for all states, or one per state): a lower
+        bound that reaches it is enough there (the sweep's certificate uses no more). For the
+        one mesh body with coal installed (``_capped_distances``) a state is then given a
+        value just above its cap, or a fraction of it, where a margin test proves the distance
+        at least that; elsewhere, and without a cap, FCL measures the whole distance."""
         qs = np.asarray(qs, dtype=np.float64).reshape(-1, self.space.dim)
         out = np.full(len(qs), np.inf)
         if not self._queries and not self._self:
             return out
+        if cap is not None and self.use_coal:
+            mirror = self._coal_mirror()
+            if mirror is not None:
+                return self._capped_distances(mirror, qs, cap)
         req, dist, Result = fcl.DistanceRequest(), fcl.distance, fcl.DistanceResult
         pairs = [(obj, [self._distance_objects[w] for w in self.partners[a]]) for a, obj, *_ in self._queries]
         if self._rigid:
@@ -433,4 +440,99 @@ class FclChecker(Checker):
                 self._pose_from_kinematics(qs[i])
             out[i] = min([dist(obj, w, req, Result()) for obj, ws in pairs for w in ws]
                          + [0.5 * dist(o1, o2, req, Result()) for o1, o2 in self._self])
+        return np.maximum(out, 0.0)
+
+    # --- distances capped, through coal's margin test -------------------------------
+    #: answer capped distances with coal's margin test where it can (``_coal_mirror``);
+    #: False: FCL's exact distance always (tests compare the two)
+    use_coal = True
+    #: the margins tried, as fractions of a state's cap, before FCL's exact distance. The sweep's
+    #: distance time on spirelli seeds 2, 4, 6 (same run): FCL alone 0.57, 0.55, 0.51 s; (1,)
+    #: 0.45, 0.42, 0.39; (1, 0.5) 0.38, 0.37, 0.30, for 14-17 more of the sweep's checks (a
+    #: bound below the distance leaves more of an edge to split); (1, 0.35) 0.36, 0.29, 0.25 but
+    #: 160-260 more checks, which spirelli's checks target (at OMPL's median) cannot spare
+    _LADDER = (1.0, 0.5)
+    #: coal's GJK between two triangles stops within a relative gap of 1e-6 of the distance
+    #: (its default ``gjk_tolerance``), so a margin test finds "free" only where the distance is
+    #: at least ``margin * (1 - 1e-6)``: the margin is the bound widened by ``_WIDEN``, and the
+    #: value reported the bound times ``1 + _ABOVE``: below what the test proved, and above the
+    #: bound (so that the sweep's interval at the cap is covered whatever the rounding)
+    _WIDEN, _ABOVE = 1e-5, 1e-6
+
+    def _coal_mirror(self):
+        """(coal, agent BVH, [(world BVH, its transform)], a transform to pose) of the one free
+        mesh body against meshes only (``_one`` with every partner a mesh: the OMPL.app
+        problems), built on the first capped query (60 ms of import and 60 ms of BVHs on
+        spirelli, which plain checks never need); None where coal is not installed or a geom
+        is not a mesh. Both BVHs are OBBRSS of the same triangles as FCL's."""
+        got = getattr(self, "_coal_state", None)
+        if got is not None:
+            return got or None
+        self._coal_state = False
+        if self._one is None:
+            return None
+        m = self.model
+        a = self._queries[0][0]
+        if m.geom_type[a] != G.mjGEOM_MESH or any(m.geom_type[w] != G.mjGEOM_MESH for w in self.partners[a]):
+            return None
+        try:
+            import coal
+        except ImportError:
+            return None
+
+        def bvh(g):
+            mid = int(m.geom_dataid[g])
+            va, vn = int(m.mesh_vertadr[mid]), int(m.mesh_vertnum[mid])
+            fa, fn = int(m.mesh_faceadr[mid]), int(m.mesh_facenum[mid])
+            b = coal.BVHModelOBBRSS()
+            b.beginModel(fn, vn)
+            b.addVertices(np.asarray(m.mesh_vert[va:va + vn], float))
+            b.addTriangles(np.asarray(m.mesh_face[fa:fa + fn], np.int64))
+            b.endModel()
+            return b
+
+        world = [(bvh(w), coal.Transform3s(np.array(self.data.geom_xmat[w].reshape(3, 3)),
+                                           np.array(self.data.geom_xpos[w]))) for w in self.partners[a]]
+        self._coal_state = (coal, bvh(a), world, coal.Transform3s())
+        return self._coal_state
+
+    def _capped_distances(self, mirror, qs: np.ndarray, cap) -> np.ndarray:
+        """``distances`` with a cap, for the one mesh body: per state, coal's collision test
+        with a security margin (is the body within it of the world?) at each of ``_LADDER``'s
+        fractions of the cap, the first that finds it free giving the bound; FCL's exact
+        distance where none does. A margin test costs 65-100 us on alpha-1.5 and spirelli,
+        FCL's distance 250-330 us (coal's own exact distance was no faster than FCL's here);
+        about half of the sweep's states have a distance above their cap."""
+        coal, agent, world, T = mirror
+        n = len(qs)
+        caps = np.broadcast_to(np.asarray(cap, float), (n,)).tolist()
+        pos, quat = self._poses_rigid(qs)
+        P, Q = pos[:, 0], quat[:, 0].tolist()
+        creq = coal.CollisionRequest()
+        creq.num_max_contacts = 1
+        collide, Quat, CResult = coal.collide, coal.Quaternion, coal.CollisionResult
+        obj = self._one[0]
+        setq, sett = obj.setQuatRotation, obj.setTranslation
+        fdist, freq, FResult = fcl.distance, fcl.DistanceRequest(), fcl.DistanceResult
+        exact = [self._distance_objects[w] for w in self.partners[self._queries[0][0]]]
+        widen, above = 1.0 + self._WIDEN, 1.0 + self._ABOVE
+        from ..budget import check
+        out = np.empty(n)
+        for i in range(n):
+            if i % 64 == 0:
+                check(self.stats)  # a repair's time budget bounds distances too
+            c, bound = caps[i], None
+            if c > 0.0 and math.isfinite(c):
+                T.setQuatRotation(Quat(*Q[i]))
+                T.setTranslation(P[i])
+                for f in self._LADDER:
+                    creq.security_margin = c * f * widen
+                    if not any(collide(agent, T, w, Tw, creq, CResult()) for w, Tw in world):
+                        bound = c * f * above
+                        break
+            if bound is None:
+                setq(Q[i])
+                sett(P[i])
+                bound = min([fdist(obj, w, freq, FResult()) for w in exact])
+            out[i] = bound
         return np.maximum(out, 0.0)
