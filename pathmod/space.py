@@ -1,5 +1,8 @@
 """Configuration spaces: SE(3) for a free-flying body, a bounded real vector for joints.
 
+(About 440 lines: the two spaces and the quaternion helpers they share, with the float paths
+that must give the numpy paths' values bit for bit kept beside them.)
+
 (About 400 lines: the two spaces, their batch and single-state fast paths, and the quaternion
 helpers they share; every other module's geometry goes through here.)
 

@@ -1,4 +1,7 @@
-"""FclChecker on small hand-made MJCF models: meshes with holes, filters, primitives, arms."""
+"""FclChecker on small hand-made MJCF models: meshes with holes, filters, primitives, arms.
+
+(About 450 lines: those models, then the one-mesh-body fast paths and capped distances on
+alpha-1.5, which share the models' helpers and the alpha fixture.)"""
 
 from __future__ import annotations
 

@@ -1,5 +1,8 @@
 """FCL validity checker: exact triangle meshes, built from the same MJCF model as the scene.
 
+(About 540 lines: the geometry, the pair filters, the poses, the check loops and the distances
+all use one checker's FCL objects; coal's margin tests mirror the same meshes.)
+
 (About 430 lines: the geometry conversion, the per-state poses and the one-mesh-body loops share
 the checker's FCL objects; split, each would rebuild or re-pass them.)
 
