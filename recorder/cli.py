@@ -146,7 +146,7 @@ def cmd_serve_recorder(args) -> int:
 SERVE_FIELDS = {"store": "store", "prefix": "prefix", "id": "recorder_id", "flush_interval": "flush_interval",
                 "write_each_batch": "write_each_batch", "fsync": "fsync", "spacing": "spacing",
                 "resume_timeout": "resume_timeout", "repair_source": "repair_source", "live_repair": "live_repair",
-                "live_seed": "live_seed", "scene_dir": "scene_dir"}
+                "live_seed": "live_seed", "live_per_identity": "live_per_identity", "scene_dir": "scene_dir"}
 DEFAULT_STORE = "recordings"  # the command's own: the class has no default store
 
 
@@ -333,6 +333,9 @@ def _add_serve_recorder(serve_sub) -> None:
                    help="repair each episode while it records (pathmod.streaming, in a worker process; the stream "
                         f"--repair-source names) and publish the result at stop (default: {_onoff(d['live_repair'])})")
     p.add_argument("--live-seed", type=int, default=d["live_seed"], help="seed of the live repair (default %(default)s)")
+    p.add_argument("--live-per-identity", type=int, metavar="N", default=d["live_per_identity"],
+                   help="episodes of one identity repaired live at once; one beyond is left to the repair service "
+                        "(default %(default)s)")
     p.add_argument("--scene-dir", metavar="DIR", default=d["scene_dir"],
                    help="directory of extra scenes, <name>.xml, that devices name (give the repair service the "
                         "same --scene-dir): a device on two arms of DIR/two_jacos.xml announces two_jacos?agent=...")

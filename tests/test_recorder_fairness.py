@@ -10,6 +10,8 @@ import sys
 import threading
 import time
 
+import pytest
+
 from _recorder_net import recorder_net
 from conftest import ROOT, child_env
 from recorder.service.fair import FairPool
@@ -361,3 +363,41 @@ def test_a_tail_still_in_the_recorders_queue_is_not_declared_lost(tmp_path, monk
         ep = wait_for(lambda: next((e for e in list(rec.done.values()) if e.get("device") == name), None), 20)
         assert ep["status"] == "complete" and ep["samples"] == stats["samples"] == 1001 and ep["lost"] == 0, ep
         assert rec.counters["duplicates"] == 0 and rec.counters["lost"] == 0
+
+
+def test_one_identity_has_at_most_its_bound_of_live_repairers_at_once():
+    """Five episodes of identity ``a`` (bound 3) and one of ``b``, each worth a repairer, in a
+    real worker: three of ``a``'s and ``b``'s get one, the other two of ``a`` are skipped with
+    the reason (the repair service repairs them), and once ``a``'s results are back its next
+    episode gets a repairer again (before the bound a flood's every episode took one)."""
+    import numpy as np
+    from pathmod.scenes import load_scene
+    from recorder.service.live import LIVE_MIN, LiveRepairs
+    sc = load_scene("walls")
+    states = np.linspace(sc.start, sc.start, LIVE_MIN + 4)  # at rest: repaired fast, valid
+    live = LiveRepairs("raw", per_identity=3, timeout=120).start()
+    try:
+        def episode(eid, who):
+            live.open(eid, "walls", 0, sc.space.describe(), who)
+            for seq, q in enumerate(states):
+                live.add(eid, seq, q, lambda s: False)
+        for i in range(5):
+            episode(f"a{i}", "session:a")
+        episode("b0", "session:b")
+        live.tick(time.monotonic())
+        assert live.opened == 4 and live.live_of == {"session:a": 3, "session:b": 1}
+        assert sorted(live.skipped) == ["a3", "a4"] and "live_per_identity" in live.skipped["a3"]
+        assert not live.close_feed("a3")  # skipped: no result to wait for
+        assert live.result("a3") is None
+        for eid in ("a0", "a1", "a2", "b0"):
+            assert live.close_feed(eid)
+            r = live.result(eid)
+            assert "error" not in r and len(r["states"]) >= 2, r
+        assert live.live_of == {}
+        episode("a5", "session:a")
+        live.tick(time.monotonic())
+        assert live.opened == 5 and "a5" not in live.skipped
+        with pytest.raises(ValueError):
+            LiveRepairs("raw", per_identity=0)
+    finally:
+        live.close()

@@ -319,7 +319,7 @@ class EpisodeBook:
         sequence order, before the samples still to come (from history or live) follow it."""
         if not self.live.enabled:
             return
-        self.live.open(ep.id, ep.info.get("scene", ""), ep.s0, ep.info.get("space"))
+        self.live.open(ep.id, ep.info.get("scene", ""), ep.s0, ep.info.get("space"), ep.identity)
         proxy = ep_data["proxy"]
         for k, seq in enumerate(ep_data["seqs"].tolist()):
             m = {"q": ep_data["states"][k], "proxy": proxy[k] if proxy is not None else None}

@@ -21,6 +21,18 @@ for ``LIVE_MIN_S`` (:meth:`LiveRepairs.tick`); one that stops before is not repa
 summary's ``live_repair`` says ``skipped``; the repair service repairs it as any other): another
 session's 200 two-sample episodes each cost the worker a repairer and a result, and the recorder
 a result to store, while an operator's tail was being repaired beside them (issue 23).
+
+At most ``per_identity`` episodes of one identity (recorder.service.fair.identity_of; the
+recorder's ``live_per_identity``) have a repairer in the worker at once, counted from its
+``open`` until its result is back: one that reaches the worker while its identity has that many
+is not repaired live (``skipped`` says why; the repair service repairs it as any other). Skipped,
+not held for a slot: a slot frees only when an episode has stopped and been repaired, so a held
+one would be repaired from a backlog of its whole recording just when the operator wants it
+done, and its samples would wait in the recorder's memory meanwhile. A flood of long episodes
+from one identity thus costs the worker at most that many repairers, each taken in turn with
+the operator's; the default (8) leaves room for one operator's several arms and devices at once
+(in secure mode every device of one user is one identity). Episodes of no known identity
+(resumed after a crash) are not counted.
 """
 
 from __future__ import annotations
@@ -53,15 +65,25 @@ class _Feed:
     last: float
     opened: tuple | None  # the worker's ``open`` message, until it is sent (None once sent)
     failed: str | None = None
+    identity: str = ""
 
 
 class LiveRepairs:
     """The recorder's handle on the worker process. ``open``/``add``/``skip``/``tick``/``drop`` run
     on the writer thread, ``finish`` on the finisher thread."""
 
-    def __init__(self, stream: str = "proxy", seed: int = 0, timeout: float = 60.0, scene_dir: str | None = None):
+    def __init__(self, stream: str = "proxy", seed: int = 0, timeout: float = 60.0, scene_dir: str | None = None,
+                 per_identity: int = 8):
         if stream not in STREAMS:
             raise ValueError(f"live repair stream must be one of {', '.join(STREAMS)}")
+        if per_identity < 1:
+            raise ValueError(f"live repairs per identity must be at least 1, not {per_identity}")
+        self.per_identity = int(per_identity)
+        # identity -> its episodes with a repairer in the worker (opened, result not back yet),
+        # and whose each of those is; the writer adds, the result reader takes away
+        self.live_of: dict[str, int] = {}
+        self._live_who: dict[str, str] = {}
+        self._live_lock = threading.Lock()
         self.stream, self.seed, self.timeout = stream, int(seed), float(timeout)
         self.scene_dir = scene_dir  # the recorder's (scene names resolve as the repair service resolves them)
         self.feeds: dict[str, _Feed] = {}
@@ -144,6 +166,7 @@ class LiveRepairs:
                 self.ready.set()
                 continue
             result["t_read_ns"] = time.monotonic_ns()
+            self._release(eid)
             self._results[eid] = result
             ev = self._ready.get(eid)
             if ev is not None:
@@ -155,7 +178,8 @@ class LiveRepairs:
         if self._proc is None or not scene:
             return
         # the worker hears of it once it is worth a repairer (tick): not at all if it stops first
-        self.feeds[eid] = _Feed(s0, [], {}, time.monotonic(), ("open", eid, scene, self.seed, identity))
+        self.feeds[eid] = _Feed(s0, [], {}, time.monotonic(), ("open", eid, scene, self.seed, identity),
+                                identity=identity)
         self._ready[eid] = threading.Event()
         self.spaces[eid] = space
 
@@ -206,23 +230,51 @@ class LiveRepairs:
 
     def tick(self, now: float, final: str | None = None) -> None:
         """Hand full (or old enough) batches to the worker; ``final``: that episode's now."""
+        over = []
         for eid, f in self.feeds.items():
             if not f.batch:
                 continue
             if f.opened is not None:
                 if len(f.batch) < LIVE_MIN and (now - f.last < LIVE_MIN_S or len(f.batch) < 2):
                     continue  # (f.last: its opening until its first hand-off; one sample: nothing to repair)
+                if f.identity:
+                    with self._live_lock:
+                        if self.live_of.get(f.identity, 0) >= self.per_identity:
+                            over.append(eid)
+                            continue
+                        self.live_of[f.identity] = self.live_of.get(f.identity, 0) + 1
+                        self._live_who[eid] = f.identity
                 self._put(f.opened)
                 f.opened = None
                 self.opened += 1
             if len(f.batch) >= BATCH or now - f.last >= HANDOFF or eid == final:
                 self._put(("extend", eid, np.array(f.batch)))
                 f.batch, f.last = [], now
+        for eid in over:  # never sent to the worker: nothing to drop there, no result to wait for
+            self.feeds.pop(eid)
+            self._ready.pop(eid, None)
+            self.spaces.pop(eid, None)
+            self.skipped[eid] = (f"not repaired live: its identity had {self.per_identity} episodes with a live "
+                                 f"repairer (live_per_identity)")
+
+    def _release(self, eid: str) -> None:
+        """Episode ``eid``'s repairer (if it got one) no longer counts against its identity: its
+        result is back, or it was dropped."""
+        with self._live_lock:
+            who = self._live_who.pop(eid, None)
+            if who is not None:
+                n = self.live_of.get(who, 0) - 1
+                if n > 0:
+                    self.live_of[who] = n
+                else:
+                    self.live_of.pop(who, None)
 
     def drop(self, eid: str) -> None:
         """A discarded episode."""
+        self.skipped.pop(eid, None)
         f = self.feeds.pop(eid, None)
         if f is not None:
+            self._release(eid)
             if f.opened is None:
                 self._put(("drop", eid))
             self._ready.pop(eid, None)
@@ -235,8 +287,11 @@ class LiveRepairs:
         if f is None:
             return False
         self.tick(time.monotonic(), final=eid)
-        del self.feeds[eid]
+        f = self.feeds.pop(eid, None)
+        if f is None:  # over its identity's bound (tick): skipped
+            return False
         if f.failed:
+            self._release(eid)
             if f.opened is None:
                 self._put(("drop", eid))
             self._results[eid] = {"error": f.failed}

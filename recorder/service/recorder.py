@@ -80,7 +80,7 @@ class Recorder:
         self.lat_hist = np.zeros(LAT_BINS, dtype=np.int64)  # publish -> durable write
         self.rx_hist = np.zeros(LAT_BINS, dtype=np.int64)  # publish -> taken off zenoh's queue (the bus's share)
         self.live = LiveRepairs(settings.repair_source if settings.live_repair else "off", settings.live_seed,
-                                scene_dir=settings.scene_dir)
+                                scene_dir=settings.scene_dir, per_identity=settings.live_per_identity)
         from services.net.scene_registry import SceneRegistry
         self.scenes = SceneRegistry(settings.scene_dir)
         self.catalogue = Catalogue()

@@ -43,6 +43,9 @@ class RecorderSettings:
     max_held_bytes: int = 256 * 1024 * 1024
     open_files: int = 32  # episode files open at once (recorder.episode_file.FilePool)
     finishers: int = 2  # finisher threads (finalising episodes, fair per identity)
+    #: episodes of one identity repaired live at once (recorder.service.live); one beyond is not
+    #: repaired live (its summary's live_repair.skipped says so) and the repair service repairs it
+    live_per_identity: int = 8
     #: whose work is whose in the fair queues: "session" (the device session's token) or "owner"
     #: (the NAME of NAME.<...> device ids, which a `pathmod secure` router enforces per user)
     identity: str = "session"
@@ -50,5 +53,7 @@ class RecorderSettings:
     def __post_init__(self):
         if self.identity not in ("session", "owner"):
             raise ValueError(f"identity must be 'session' or 'owner', not {self.identity!r}")
+        if not isinstance(self.live_per_identity, int) or self.live_per_identity < 1:
+            raise ValueError(f"live_per_identity must be a whole number of at least 1, not {self.live_per_identity!r}")
         if self.repair_source not in ("proxy", "raw"):
             raise ValueError(f"repair_source must be 'proxy' or 'raw', not {self.repair_source!r}")
