@@ -118,7 +118,8 @@ def _add_serve_repair(serve_sub) -> None:
                         "paused, its paused seconds not charged to its budget; at most --workers run at once "
                         "(0: no spares, no pausing; each spare is one more worker's memory)")
     p.add_argument("--preempt-after", type=float, default=d["preempt_after"], metavar="SECONDS",
-                   help="a request may be paused for another identity's once it has run this long")
+                   help="a request may be paused for another identity's once it has run this long (0: at "
+                        "once; more lets short requests finish unpaused, and the waiter waits up to that long)")
     add_zenoh_args(p)
     p.set_defaults(fn=cmd_serve_repair)
 

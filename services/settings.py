@@ -63,7 +63,7 @@ class RepairServiceSettings:
     identity_queue: int = 4
     identity_budget: float = 240.0
     spare_workers: int = 1
-    preempt_after: float = 0.05
+    preempt_after: float = 0.0
     zenoh: object = None  # a zenoh.Config for main(); None: zenoh's defaults
     log: object = field(default=None, repr=False)  # callable(str) for one-line events; None: stderr
 
