@@ -161,7 +161,7 @@ def random_shortcut(q: np.ndarray, checker, rng, max_steps: int, max_empty: int,
             break
         if cum is None:  # the path changed
             cum = arc_lengths(q, space).tolist()
-        s1, s2 = np.sort(rng.uniform(0, cum[-1], size=2)).tolist()
+        s1, s2 = sorted(rng.uniform(0, cum[-1], size=2).tolist())  # np.sort's order, without its call
         (i, t1), (j, t2) = _locate(cum, s1), _locate(cum, s2)
         if j <= i:
             empty += 1
@@ -241,7 +241,7 @@ def partial_shortcut(path: Path, ctx: Context) -> Path:
             n = len(q)
             if n < 3 or empty >= p.max_empty_steps or time.monotonic() > deadline:
                 break
-            i, j = np.sort(rng.choice(n, size=2, replace=False))
+            i, j = sorted(rng.choice(n, size=2, replace=False).tolist())
             if j - i < 2:
                 empty += 1
                 continue

@@ -116,6 +116,7 @@ def _known_edges(states: np.ndarray, ctx: Context) -> tuple[np.ndarray, np.ndarr
 # --- 2. segmentation (Algorithm 2.1) -----------------------------------------------------
 def _runs(flags: np.ndarray):
     """(value, lo, hi) for each maximal run of equal values."""
+    flags = flags.tolist() if isinstance(flags, np.ndarray) else flags  # Python values compare faster
     n = len(flags)
     i = 0
     while i < n:

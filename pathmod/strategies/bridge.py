@@ -243,7 +243,9 @@ class _Planner:
                      p.joint_box_first * 2.0 ** (spent / p.joint_box_first_doubling))
         if sp.kind == "se3" or margin >= 1 or p.joint_box_margin >= 1:
             return sp.sample_uniform(rng, n)
-        low, high = np.asarray(sp.low, float), np.asarray(sp.high, float)
+        if getattr(self, "_bounds", None) is None:  # the space's, as arrays once per planner
+            self._bounds = np.asarray(sp.low, float), np.asarray(sp.high, float)
+        low, high = self._bounds
         pad = margin * (high - low)
         return rng.uniform(np.maximum(low, poly.min(axis=0) - pad), np.minimum(high, poly.max(axis=0) + pad),
                            size=(n, sp.dim))
