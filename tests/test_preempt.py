@@ -136,6 +136,25 @@ def test_a_paused_worker_that_is_killed_answers_worker_crashed(narrow):
     assert isinstance(after, RepairReply), after
 
 
+def test_a_spare_that_crashes_answers_worker_crashed_and_the_paused_request_goes_on(narrow):
+    """The victim's request kills the spare's process: it gets ``worker_crashed``, the hog's
+    paused request is continued and answered, and a new spare serves the next victim."""
+    with _Two("t-sparecrash") as t:
+        # 3 s: the new spare loads the scene before it takes v1, and the hog runs on meanwhile
+        t.send("hog", "h0", _request(narrow, "h0", "test-sleep", 3.0, 5.0))
+        _until(lambda: t.svc.busy_workers == 1, "the hog's request never ran")
+        t.send("victim", "v0", encode(request_from_settings("narrow", narrow.original_path(),
+                                                            {"methods": ["test-crash"]}, request_id="v0")))
+        _until(lambda: "v0" in t.results, "the victim was never answered")
+        t.send("victim", "v1", _request(narrow, "v1", "test-sleep", 0.05, 5.0))
+        t.join()
+        served = t.svc._spares.served
+    assert isinstance(t.results["v0"], ErrorReply) and t.results["v0"].code == "worker_crashed", t.results["v0"]
+    assert isinstance(t.results["h0"], RepairReply) and t.results["h0"].timings.get("paused", 0) > 0, t.results["h0"]
+    assert isinstance(t.results["v1"], RepairReply), t.results["v1"]
+    assert t.order.index("v1") < t.order.index("h0") and served == 2, (t.order, served)
+
+
 def test_serve_repair_refuses_negative_spares():
     p = run_cli("serve", "repair", "--spare-workers", "-1", timeout=60)
     assert p.returncode == 2 and "spare_workers >= 0" in p.stderr
