@@ -387,3 +387,31 @@ def test_c_extend_leaves_a_nan_target_to_python():
     rrt._c = None
     with pytest.raises(ValueError):
         rrt.extend(tree, target)
+
+
+def test_c_connect_deadline_is_on_the_callers_clock(monkeypatch):
+    """A service worker's ``time.monotonic`` leaves out the seconds it was held stopped
+    (services/workers.py); the C connect compares with CLOCK_MONOTONIC, so the deadline it is
+    given is moved onto that clock. Unmoved, a worker once paused 1,000 s would stop every
+    connect after one step: the same seed, another path."""
+    import math
+    import time
+    from pathmod.search_checks import Coarse
+    from pathmod.strategies.rrt_connect import RRTConnect, Tree
+    sc = load_scene("arm_shelf")
+    checker = sc.checker()
+    q = sc.original_path().states
+    rng = np.random.default_rng(0)
+    targets = sc.space.sample_uniform(rng, 40)
+
+    def connects(deadline):
+        rrt = RRTConnect(checker, 0.1 * sc.space.extent, deadline, Coarse(checker))
+        assert rrt._c is not None
+        tree = Tree(q[0].copy())
+        return [(rrt.connect(tree, t), tree.n) for t in targets]
+
+    free = connects(math.inf)
+    assert max(n for _, n in free) > len(targets) + 1  # some connect took several steps
+    real = time.monotonic
+    monkeypatch.setattr(time, "monotonic", lambda: real() - 1000.0)
+    assert connects(time.monotonic() + 600.0) == free

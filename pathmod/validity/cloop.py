@@ -30,6 +30,7 @@ import ctypes
 import math
 import os
 import subprocess
+import time
 
 import mujoco
 import numpy as np
@@ -233,6 +234,9 @@ class Extender:
         x = self._x
         x.q, x.parent = tree.addr
         self._target[:] = target
+        if math.isfinite(deadline):  # into the C side's clock: a service worker's time.monotonic
+            # leaves out the seconds it was held stopped (services/workers.py), CLOCK_MONOTONIC does not
+            deadline += time.clock_gettime(time.CLOCK_MONOTONIC) - time.monotonic()
         x.n, x.cap, x.connect, x.deadline, x.states, x.edges = tree.n, len(tree.q), connect, deadline, 0, 0
         r = self._fn(self._ctx_p, self._x_p)
         if r == -1:
