@@ -60,6 +60,8 @@ def test_an_episode_is_repaired_while_it_records_and_published_at_stop(net):
     assert on_disk["repair_ready_ms"] > 0 and on_disk["live_repaired"] == "live_repaired.msgpack"
     live = on_disk["live_repair"]
     assert live["accepted"] and live["strict_valid"] and live["stream"] == "raw"
+    # finish()'s CPU time, at most its wall time (the rest off a core)
+    assert 0 < live["finish_cpu_ms"] <= live["phases_ms"]["finish"] + 0.01
     assert live["nodes_in"] == on_disk["samples"] == sent and live["stretches"] >= 1
     # the live path, re-checked from scratch, runs from the recording's first to its last sample
     rec = load_path(os.path.join(d, "recorded.msgpack"), scene.space)

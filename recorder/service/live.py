@@ -53,6 +53,7 @@ LIVE_MIN_S = 0.25  # ... or two and seconds recording (a slow device); one stopp
 # recorder's handling of it (bus and intake queue); to the feed's close (missing samples fetched,
 # footer written and synced); to the worker starting finish() (hand-off, pipe, the worker's backlog);
 # finish() itself; the result back to the recorder; to its live thread; files written; published
+# (live_repair.finish_cpu_ms: the CPU time of finish(); its wall time less that is time off a core)
 PHASES = ("to_recorder", "close", "to_worker", "finish", "back", "handoff", "write", "publish")
 
 
@@ -392,11 +393,13 @@ def worker(inp, out, scene_dir: str | None = None) -> None:
                 if r is None or isinstance(r, str):
                     answer(eid, {"error": r or "no live repair for this episode"})
                     return
-                t_in = time.monotonic_ns()
+                t_in, c_in = time.monotonic_ns(), time.thread_time_ns()
                 res = r.finish()
+                # the CPU finish() took beside its wall time: the rest it waited for a core
+                cpu = time.thread_time_ns() - c_in
                 answer(eid, {"states": res.path.states, "summary": res.summary(), "accepted": res.accepted,
                              "repair_summary": res.repair_summary().to_plain(), "t_close_ns": msg[2],
-                             "t_in_ns": t_in, "t_out_ns": time.monotonic_ns()})
+                             "t_in_ns": t_in, "t_out_ns": time.monotonic_ns(), "finish_cpu_ns": cpu})
         except (BrokenPipeError, OSError):  # the recorder is gone
             quit_.set()
         except Exception as e:  # one episode's failure never stops the others

@@ -287,6 +287,8 @@ class Publisher:
                      res.get("t_read_ns"), t_got, t_saved, t_pub]
             if None not in marks:
                 info["phases_ms"] = {k: (b - a) / 1e6 for k, a, b in zip(PHASES, marks[:-1], marks[1:])}
+        if res.get("finish_cpu_ns") is not None:
+            info["finish_cpu_ms"] = res["finish_cpu_ns"] / 1e6
         self.counters["live_repaired"] += 1
         self._add_live_fields(d, pid, out)
 
