@@ -1,6 +1,6 @@
 """``pathmod bench faults``: a router restart, a 10 s partition, floods and a full disk, timed.
 
-(About 670 lines: one scenario function per fault, each shared with tests/test_faults.py, and
+(About 770 lines: one scenario function per fault, each shared with tests/test_faults.py, and
 the table that runs them; splitting them would split what a test and its benchmark share.)
 
 The scenarios, each a function tests/test_faults.py runs once and asserts on, and the benchmark
@@ -18,13 +18,16 @@ runs over a few rounds (router restarts: ``--seeds``, at most 5; partitions: at 
   then forwards them (``relay-resume``) or resets the connection (``relay-drop``). Measured: from
   the heal to the recorder hearing the device again, whether zenoh's lease expired (the router
   closed the device's transport), and the samples published that the episode lacks.
-- **what an operator gets under load** (issue 23): a scripted operator's 3 s episode alone, then
-  while another session holds 1,000 started episodes open (:func:`flood_episodes`), sends 200
+- **what an operator gets under load** (issue 23): a scripted operator's 3 s episode alone (the
+  median of three runs), then while another session, in a process of its own
+  (benchmarks/support/flood_proc.py), holds 1,000 started episodes open (:func:`flood_episodes`), sends 200
   short episodes during its last 0.3 s (:func:`finisher_backlog`), sends 400 history queries to
   its device (:func:`history_load`), or holds 1,000 open in a recorder child limited to 256
   descriptors (:func:`descriptor_flood`), and with the store's tmpfs full from 0.5 s before its
   stop for 10 s (:func:`disk_full_at_end`): seconds from its stop to the episode finalised,
-  samples not stored, ``repair_ready_ms``, each against the issue's targets (:func:`done_when`);
+  samples not stored, ``repair_ready_ms``, each against the issue's targets (:func:`done_when`).
+  Under the four floods the recorder is a ``pathmod serve recorder`` child behind a ``pathmod
+  router`` process, as deployed (the operator's device is a thread of this process);
   and a repair request on a one-worker service while another identity has 16 requests out that
   each take their whole budget (:func:`repair_monopoly`).
 """
@@ -243,13 +246,54 @@ def router_restart(store: str, rounds: int = 1, streaming: bool = True, down: fl
 
 
 # --- floods and a full disk (issue 23): what a legitimate operator gets meanwhile ---------------
-def _operator(rec, session, device_id: str, seconds: float, during=None) -> dict:
+# Each flood runs in a process of its own (benchmarks/support/flood_proc.py) with its own zenoh
+# session, and the recorder in a `pathmod serve recorder` child behind a `pathmod router`
+# process, as deployed: an attacker is another process (another machine), and in this process
+# the flood's sending shared one GIL with the recorder and the operator's device. What is left
+# here is the operator's device (a teleop thread, as `pathmod teleop` runs it) and the polling of
+# the store. (The full-disk row keeps an in-process recorder: it reads the recorder's memory.)
+ALONES = 3  # alone runs per row; the row's "alone" is their median (one noisy run once decided it)
+
+
+class _InProcess:
+    """The operator's episode as an in-process recorder sees it (``rec.done``)."""
+
+    def __init__(self, rec):
+        self.rec = rec
+        self.live_repair = rec.s.live_repair
+
+    def finalised(self, device: str):
+        return next((e for e in list(self.rec.done.values()) if e.get("device") == device), None)
+
+    def repaired(self, ep: dict):
+        e = self.rec.done.get(ep["episode"], ep)
+        return e if "repair_ready_ms" in e or "live_error" in e else None
+
+
+class _Store:
+    """The operator's episode as the store's ``summary.json`` files say (a recorder child)."""
+    live_repair = True
+
+    def __init__(self, store: str):
+        self.store = store
+
+    def finalised(self, device: str):
+        return episode_summary(self.store, device, lambda s: s.get("status") in ("complete", "interrupted"))
+
+    def repaired(self, ep: dict):
+        return episode_summary(self.store, ep["device"], lambda s: s.get("status") in ("complete", "interrupted")
+                               and ("repair_ready_ms" in s or "live_error" in s))
+
+
+def _operator(watch, session, device_id: str, seconds: float, during=None) -> dict:
     """A scripted operator (walls, 1 kHz, no feedback) on ``session``; ``during(t0)`` runs in this
     thread while it records (a fault). Its episode: samples stored of those sent, lost, status,
     seconds from its stop to the episode finalised (polled every 5 ms) and ``repair_ready_ms``."""
     from pathmod.scenes import load_scene
     from recorder.devices import make_device
     from recorder.teleop import teleop
+    if not isinstance(watch, (_InProcess, _Store)):
+        watch = _InProcess(watch)
     box: dict = {}
     t = threading.Thread(target=lambda: box.update(teleop(session, make_device(
         "scripted", load_scene("walls"), seed=1, duration=seconds), device_id, linger=0.5, feedback=False)),
@@ -258,18 +302,17 @@ def _operator(rec, session, device_id: str, seconds: float, during=None) -> dict
     t.start()
     if during is not None:
         during(t0)
-    ep = _wait(lambda: next((e for e in list(rec.done.values()) if e.get("device") == device_id), None),
-               300 + seconds, f"{device_id}'s episode")
+    ep = _wait(lambda: watch.finalised(device_id), 300 + seconds, f"{device_id}'s episode")
     t_done = time.time()
     t.join(120)
-    if rec.s.live_repair:
-        ep = _wait(lambda: (lambda e: e if "repair_ready_ms" in e or "live_error" in e else None)(
-            rec.done.get(ep["episode"], ep)), 60, f"{device_id}'s live repair")
+    if watch.live_repair:
+        ep = _wait(lambda: watch.repaired(ep), 60, f"{device_id}'s live repair")
     t_stop = ep["t_start_wall_ns"] / 1e9 + ep["duration_s"]
     return {"sent": box.get("samples", 0), "samples": ep["samples"], "lost": ep["lost"], "status": ep["status"],
             "late_ticks": box.get("late_ticks"),
             "finalised_s": t_done - t_stop, "repair_ready_ms": ep.get("repair_ready_ms"),
-            "phases_ms": (ep.get("live_repair") or {}).get("phases_ms")}
+            "phases_ms": (ep.get("live_repair") or {}).get("phases_ms"),
+            "finish_cpu_ms": (ep.get("live_repair") or {}).get("finish_cpu_ms")}
 
 
 def _recorder_net(store: str, **settings):
@@ -298,174 +341,191 @@ def _recorder_net(store: str, **settings):
     return net()
 
 
-def _start_flood(session, sc, prefix: str, n: int) -> None:
-    """``n`` devices' first samples, each a start event and each under a fresh attachment (a new
-    device session), sent blocking so that none is dropped before the recorder sees it."""
-    import zenoh
-    from services.net import capture as messages
-    from services.net.keys import Keys
-    for i in range(n):
-        d = f"{prefix}-{os.getpid()}-{i}"
-        info = messages.device_info(d, "walls", sc.space.describe(), 1000.0, "x", "x", run=1)
-        session.put(Keys().teleop(d, "state"), messages.encode_sample(d, 0, 0, 0, sc.start, 0,
-                    [{"event": "start", "info": info}], 1), attachment=os.urandom(16),
-                    congestion_control=zenoh.CongestionControl.BLOCK)
+class _Deployed:
+    """A ``pathmod router`` process, a ``pathmod serve recorder`` child of it (``nofile``: its
+    RLIMIT_NOFILE) storing in ``store``, and the operator's client session (``dev``) here."""
 
-
-def flood_episodes(store: str, n: int = 1000, seconds: float = 3.0) -> dict:
-    """An operator's episode alone, then with ``n`` started episodes from another session (each
-    under a fresh attachment, as the flood of issue 23) held open in the recorder."""
-    from pathmod.scenes import load_scene
-    sc = load_scene("walls")
-    with _recorder_net(store) as (rec, dev, evil):
-        _operator(rec, dev, f"warm-{os.getpid()}", 0.5)  # the live worker's first episode loads its scene
-        idle = _operator(rec, dev, f"idle-{os.getpid()}", seconds)
-        base = rec.counters["received"]
-        _start_flood(evil, sc, "flood", n)
-        _wait(lambda: rec.counters["received"] >= base + n, 120, "the flood")
-        open_ = lambda: sum(1 for st in list(rec.streams.values()) if st.episode is not None)  # noqa: E731
-        wait_until(lambda: open_() >= n, 10, 0.01)  # the last few may still be being handled
-        held = open_()
-        flooded = _operator(rec, dev, f"flooded-{os.getpid()}", seconds)
-    return {"idle": idle, "flood": flooded, "held": held}
-
-
-def finisher_backlog(store: str, n: int = 200, seconds: float = 3.0) -> dict:
-    """An operator's episode alone, then one during whose last 0.3 s another session's device
-    sends ``n`` short episodes (a start and a stop each) for the finisher to finalise (issue 23:
-    behind one FIFO finisher another operator's episode was finalised 19 min after its stop);
-    ``done_before``: how many of those were finalised when the last was sent."""
-    import zenoh
-    from pathmod.scenes import load_scene
-    from services.net import capture as messages
-    from services.net.keys import Keys
-    sc = load_scene("walls")
-    d = f"backlog-{os.getpid()}"
-    info = messages.device_info(d, "walls", sc.space.describe(), 1000.0, "x", "x", run=1)
-    token = os.urandom(16)
-    with _recorder_net(store) as (rec, dev, other):
-        _operator(rec, dev, f"warm-{os.getpid()}", 0.5)  # the live worker's first episode loads its scene
-        idle = _operator(rec, dev, f"alone-{os.getpid()}", seconds)
-        marks: dict = {}
-
-        def backlog(t0):  # sent just before the operator's stop: its episode queues behind them
-            time.sleep(max(0.0, t0 + seconds - 0.3 - time.monotonic()))
-            for i in range(n):
-                for k, ev in enumerate(({"event": "start", "info": info}, {"event": "stop"})):
-                    other.put(Keys().teleop(d, "state"), messages.encode_sample(d, 2 * i + k, 0, 0, sc.start, 0, [ev], 1),
-                              attachment=token, congestion_control=zenoh.CongestionControl.BLOCK)
-            marks["done_at_stop"] = sum(1 for e in list(rec.done.values()) if e.get("device") == d)
-        backlogged = _operator(rec, dev, f"behind-{os.getpid()}", seconds, during=backlog)
-        queued = marks["done_at_stop"]
-        finalised = _wait(lambda: sum(1 for e in list(rec.done.values()) if e.get("device") == d) >= n or None,
-                          300, "the backlog finalised")
-    return {"idle": idle, "backlog": backlogged, "n": n, "done_before": queued, "backlog_done": bool(finalised)}
-
-
-def history_load(store: str, queries: int = 400, seconds: float = 3.0) -> dict:
-    """An operator's episode alone, then one while another session sends ``queries`` history
-    queries for its whole history to its device, spread over its first 2 s (at most 60% of it; issue 23: 400 made a
-    device send 2.07 GB in 20 s, its late ticks 8 -> 260). Returns both episodes (``late_ticks``:
-    the device's loop), the history bytes and replies the querier got, and how many were
-    ``busy`` (the device's own rate limit)."""
-    from services.net.keys import Keys
-    got = {"bytes": 0, "replies": 0, "busy": 0, "asked": 0}
-    lock = threading.Lock()
-
-    def on_reply(r):
-        with lock:
-            if r.ok is None:
-                return
-            b = r.ok.payload.to_bytes()
-            got["replies"] += 1
-            got["bytes"] += len(b)
-            got["busy"] += b"busy" in b[:200]
-    with _recorder_net(store) as (rec, dev, viewer):
+    def __init__(self, store: str, nofile: int | None = None):
         import zenoh
-        _operator(rec, dev, f"warm-{os.getpid()}", 0.5)
-        idle = _operator(rec, dev, f"hq-alone-{os.getpid()}", seconds)
-        d = f"hq-{os.getpid()}"
+        from services.net.keys import Keys
+        from services.net.zenoh_config import make_config
+        self.store, self.nofile = store, nofile
+        os.makedirs(store, exist_ok=True)
+        self.ep = f"tcp/127.0.0.1:{free_port()}"
+        self.router, _ = start_router([self.ep])
+        self.child = None
+        try:
+            self.dev = zenoh.open(make_config("client", connect=[self.ep]))
+            self.child = subprocess.Popen([sys.executable, "-m", "pathmod.cli", "serve", "recorder", "--store", store,
+                                           "--no-publish", "-e", self.ep], stdout=subprocess.DEVNULL,
+                                          stderr=subprocess.PIPE, text=True, env=child_env(), cwd=ROOT,
+                                          preexec_fn=self._limit if nofile else None)
+            _wait(lambda: list(self.dev.liveliness().get(Keys().alive("main", "recorder"), timeout=1.0)), 120,
+                  "the recorder's token")
+        except BaseException:
+            self.close()
+            raise
+        self.watch = _Store(store)
+        self.err = ""
 
-        spread = min(2.0, 0.6 * seconds)
+    def _limit(self):
+        import resource
+        resource.setrlimit(resource.RLIMIT_NOFILE, (self.nofile, self.nofile))
 
-        def load(t0):
-            key = Keys().teleop(d, "history")
-            time.sleep(0.2)
-            for i in range(queries):  # spread over 2 s, each for everything the device holds
-                time.sleep(max(0.0, t0 + 0.2 + spread * i / queries - time.monotonic()))
-                viewer.get(f"{key}?from=0;to={2 ** 62}", zenoh.handlers.Callback(on_reply), timeout=10.0,
-                           consolidation=zenoh.ConsolidationMode.NONE)
-                got["asked"] += 1
-        loaded = _operator(rec, dev, d, seconds, during=load)
-    return {"idle": idle, "load": loaded, **got}
-
-
-def descriptor_flood(store: str, n: int = 1000, nofile: int = 256, seconds: float = 3.0) -> dict:
-    """A ``pathmod serve recorder`` child whose RLIMIT_NOFILE is ``nofile``, then ``n`` started
-    episodes from another session (each under a fresh attachment: n streams, n open episodes),
-    then an operator's episode (issue 23: at ~993 of 1,000 the recorder hit EMFILE, zenoh
-    panicked and status stopped answering; a real episode was not stored). Returns whether the
-    child answered status after the flood and after the operator, its counters, and the
-    operator's episode (polled from the store's summaries)."""
-    import resource
-
-    import zenoh
-    from pathmod.scenes import load_scene
-    from services.net import capture as messages
-    from services.net.keys import Keys
-    from services.net.zenoh_config import make_config
-    from recorder.teleop import teleop
-    from recorder.devices import make_device
-    sc = load_scene("walls")
-    port = free_port()
-    ep = f"tcp/127.0.0.1:{port}"
-
-    def limit():
-        resource.setrlimit(resource.RLIMIT_NOFILE, (nofile, nofile))
-
-    def status(s):
-        for r in s.get(Keys().recorder("main", "status"), timeout=5.0):
+    def status(self):
+        from services.net import capture as messages
+        from services.net.keys import Keys
+        for r in self.dev.get(Keys().recorder("main", "status"), timeout=5.0):
             if r.ok is not None:
                 return messages.unpack(r.ok.payload.to_bytes(), "status", messages.MAX_PATH_BYTES)
         return None
 
-    def summary(device):
-        return episode_summary(store, device, lambda s: s.get("status") in ("complete", "interrupted")
-                               and ("repair_ready_ms" in s or "live_error" in s))
-    os.makedirs(store, exist_ok=True)
-    with zenoh.open(make_config("router", listen=[ep])) as _router, \
-            zenoh.open(make_config("client", connect=[ep])) as dev, zenoh.open(make_config("client", connect=[ep])) as evil:
-        child = subprocess.Popen([sys.executable, "-m", "pathmod.cli", "serve", "recorder", "--store", store,
-                                  "--no-publish", "-e", ep], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                                 text=True, env=child_env(), cwd=ROOT, preexec_fn=limit)
-        try:
-            _wait(lambda: list(dev.liveliness().get(Keys().alive("main", "recorder"), timeout=1.0)), 120,
-                  "the recorder's token")
-            _start_flood(evil, sc, "nofile", n)
-            _wait(lambda: (status(evil) or {}).get("received", 0) >= n, 120, "the flood")
-            after_flood = status(evil)
-            fds = len(os.listdir(f"/proc/{child.pid}/fd"))
-            d = f"nofile-op-{os.getpid()}"
-            st = teleop(dev, make_device("scripted", sc, seed=1, duration=seconds), d, linger=0.5, feedback=False)
-            t_end = time.time()
-            s = _wait(lambda: summary(d), 120, "the operator's episode")
-            t_done = time.time()
-            t_stop = s["t_start_wall_ns"] / 1e9 + s["duration_s"]
-            after = status(evil)
-        finally:
-            child.send_signal(signal.SIGINT)
+    def operator(self, device_id: str, seconds: float, during=None) -> dict:
+        return _operator(self.watch, self.dev, device_id, seconds, during)
+
+    def alone(self, tag: str, seconds: float, n: int = ALONES) -> dict:
+        """A warm-up episode (the live worker's first loads its scene), then ``n`` alone; the
+        median run by ``repair_ready_ms`` (``runs``: all ``n``)."""
+        self.operator(f"warm-{tag}-{os.getpid()}", 0.5)
+        runs = [self.operator(f"{tag}-alone{i}-{os.getpid()}", seconds) for i in range(n)]
+        by = sorted(runs, key=lambda r: r["repair_ready_ms"] or 0.0)
+        return {**by[(len(by) - 1) // 2], "repair_ready_ms": statistics.median(r["repair_ready_ms"] or 0.0 for r in runs),
+                "runs": runs}
+
+    def flood(self, kind: str, **args):
+        from benchmarks.support.flood_proc import Flood
+        return Flood(self.ep, kind, **args)
+
+    def close(self) -> None:
+        if self.child is not None:
+            self.child.send_signal(signal.SIGINT)
             try:
-                _, err = child.communicate(timeout=60)
+                _, self.err = self.child.communicate(timeout=60)
             except subprocess.TimeoutExpired:
-                child.kill()
-                _, err = child.communicate()
-    open_ = sum(1 for e in (after_flood or {}).get("episodes_active", []) if e.get("status") == "recording")
+                self.child.kill()
+                _, self.err = self.child.communicate()
+        if getattr(self, "dev", None) is not None:
+            self.dev.close()
+        self.router.kill()
+        self.router.wait()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def _open_episodes(st: dict | None) -> int:
+    return sum(1 for e in (st or {}).get("episodes_active", []) if e.get("status") == "recording")
+
+
+def _held_flood(net: _Deployed, n: int, prefix: str) -> dict:
+    """``n`` started episodes from a flood process, each under a fresh attachment, held open;
+    the recorder's status once it has received them all (and what it holds)."""
+    base = (net.status() or {}).get("received", 0)
+    fl = net.flood("start", n=n, prefix=f"{prefix}-{os.getpid()}")
+    try:
+        fl.go()
+        fl.wait_sent()
+        _wait(lambda: (net.status() or {}).get("received", 0) >= base + n, 120, "the flood")
+        wait_until(lambda: _open_episodes(net.status()) >= n, 10, 0.05)  # the last few may still be being handled
+        fl.end()
+    finally:
+        fl.close()
+    return net.status()
+
+
+def flood_episodes(store: str, n: int = 1000, seconds: float = 3.0, alones: int = ALONES) -> dict:
+    """An operator's episode alone (the median of ``alones``), then with ``n`` started episodes
+    from another process's session (each under a fresh attachment, as the flood of issue 23)
+    held open in the recorder."""
+    with _Deployed(store) as net:
+        idle = net.alone("idle", seconds, alones)
+        held = _open_episodes(_held_flood(net, n, "flood"))
+        flooded = net.operator(f"flooded-{os.getpid()}", seconds)
+    return {"idle": idle, "flood": flooded, "held": held}
+
+
+def finisher_backlog(store: str, n: int = 200, seconds: float = 3.0, alones: int = ALONES) -> dict:
+    """An operator's episode alone (the median of ``alones``), then one during whose last 0.3 s
+    another process's device sends ``n`` short episodes (a start and a stop each) for the
+    finisher to finalise (issue 23: behind one FIFO finisher another operator's episode was
+    finalised 19 min after its stop); ``done_before``: how many of those were finalised when
+    the last was sent."""
+    d = f"backlog-{os.getpid()}"
+
+    def finalised():  # the backlog's episodes with a finalised summary
+        k = 0
+        for e in os.listdir(store):
+            if e.startswith(d + "-"):
+                try:
+                    with open(os.path.join(store, e, "summary.json")) as f:
+                        k += json.load(f).get("status") in ("complete", "interrupted")
+                except (OSError, ValueError):
+                    pass
+        return k
+    with _Deployed(store) as net:
+        idle = net.alone("backlog", seconds, alones)
+        marks: dict = {}
+        fl = net.flood("backlog", n=n, device=d)
+        try:
+            def backlog(t0):  # sent just before the operator's stop: its episode queues behind them
+                time.sleep(max(0.0, t0 + seconds - 0.3 - time.monotonic()))
+                fl.go()
+                fl.wait_sent()
+                marks["done_at_stop"] = finalised()
+            backlogged = net.operator(f"behind-{os.getpid()}", seconds, during=backlog)
+            fl.end()
+        finally:
+            fl.close()
+        ok = _wait(lambda: finalised() >= n or None, 300, "the backlog finalised")
+    return {"idle": idle, "backlog": backlogged, "n": n, "done_before": marks["done_at_stop"], "backlog_done": bool(ok)}
+
+
+def history_load(store: str, queries: int = 400, seconds: float = 3.0, alones: int = ALONES) -> dict:
+    """An operator's episode alone (the median of ``alones``), then one while another process's
+    session sends ``queries`` history queries for its whole history to its device, spread over
+    its first 2 s (at most 60% of it; issue 23: 400 made a device send 2.07 GB in 20 s, its late
+    ticks 8 -> 260), through a ``pathmod router`` (its per-link query limit applies). Returns
+    both episodes (``late_ticks``: the device's loop), the history bytes and replies the querier
+    got, and how many were ``busy`` (the device's own rate limit)."""
+    d = f"hq-{os.getpid()}"
+    spread = min(2.0, 0.6 * seconds)
+    with _Deployed(store) as net:
+        idle = net.alone("hq", seconds, alones)
+        fl = net.flood("history", queries=queries, device=d, spread=spread)
+        try:
+            def load(t0):
+                time.sleep(max(0.0, t0 + 0.2 - time.monotonic()))
+                fl.go()
+            loaded = net.operator(d, seconds, during=load)
+            got = fl.end()
+        finally:
+            fl.close()
+    return {"idle": idle, "load": loaded, **got}
+
+
+def descriptor_flood(store: str, n: int = 1000, nofile: int = 256, seconds: float = 3.0,
+                     alones: int = ALONES) -> dict:
+    """A ``pathmod serve recorder`` child whose RLIMIT_NOFILE is ``nofile``: an operator's
+    episode alone (the median of ``alones``), then ``n`` started episodes from another process's
+    session (each under a fresh attachment: n streams, n open episodes), then an operator's
+    episode (issue 23: at ~993 of 1,000 the recorder hit EMFILE, zenoh panicked and status
+    stopped answering; a real episode was not stored). Returns whether the child answered
+    status after the flood and after the operator, its counters, and the operator's episodes
+    (polled from the store's summaries)."""
+    with _Deployed(store, nofile) as net:
+        idle = net.alone("nofile", seconds, alones)
+        after_flood = _held_flood(net, n, "nofile")
+        fds = len(os.listdir(f"/proc/{net.child.pid}/fd"))
+        op = net.operator(f"nofile-op-{os.getpid()}", seconds)
+        after = net.status()
     return {"n": n, "nofile": nofile, "answered_after_flood": after_flood is not None, "answered_after": after is not None,
-            "open_episodes": open_, "descriptors": fds, "too_many_files": (after or {}).get("too_many_files"),
-            "internal_errors": (after or {}).get("internal_errors"), "panicked": "panicked" in err,
-            "op": {"sent": st["samples"], "samples": s["samples"], "lost": s["lost"], "status": s["status"],
-                   "finalised_s": max(t_done, t_end) - t_stop, "repair_ready_ms": s.get("repair_ready_ms")},
-            "exit": child.returncode}
+            "open_episodes": _open_episodes(after_flood), "descriptors": fds,
+            "too_many_files": (after or {}).get("too_many_files"),
+            "internal_errors": (after or {}).get("internal_errors"), "panicked": "panicked" in net.err,
+            "idle": idle, "op": op, "exit": net.child.returncode}
 
 
 def disk_full_at_end(base: str, seconds: float = 3.0, full_for: float = 10.0) -> dict:
@@ -600,9 +660,28 @@ def done_when(r: dict, idle: dict | None) -> tuple[str, bool]:
     return "; ".join(parts), ok_s and ok_f and ok_r
 
 
+def _alone_note(idle: dict) -> str:
+    """What a row's "alone" is: the median of its alone runs, in the same recorder."""
+    runs = idle.get("runs") or [idle]
+    ms = ", ".join(f"{x['repair_ready_ms'] or 0:.0f}" for x in runs)
+    return f"alone: median of {len(runs)} runs in the same recorder before the flood ({ms} ms)"
+
+
+def _finish_note(r: dict, idle: dict) -> str:
+    """The live worker's finish() of the operator's tail, wall and CPU, flooded and alone: the
+    wall time it did not spend on a core is the machine's (recorder.service.live)."""
+    def one(x):
+        w, c = (x.get("phases_ms") or {}).get("finish"), x.get("finish_cpu_ms")
+        return f"{w:.0f} ms ({c:.0f} CPU)" if w is not None and c is not None else None
+    a, b = one(r), one(idle)
+    return f"finish() {a}, alone {b}" if a and b else ""
+
+
 def _op_row(label: str, r: dict, idle: dict | None, note: str) -> tuple:
     line, _ = done_when(r, idle)
     rr = f"; repair_ready_ms {r['repair_ready_ms'] or 0:.0f}" if idle is None else ""
+    if idle is not None:
+        note = "; ".join(x for x in (note, _alone_note(idle), _finish_note(r, idle)) if x)
     return (label, 1, f"{r['finalised_s']:.2f}", f"{r['finalised_s']:.2f}", str(r["sent"] - r["samples"]),
             f"{r['samples']}/{r['sent']} stored, {r['status']}{rr}; {line}" + (f"; {note}" if note else ""))
 
@@ -648,7 +727,7 @@ def run(args) -> int:
         # to its episode finalised, samples sent and not stored, and the issue's three targets
         n = 200 if quick else 1000
         f = flood_episodes(os.path.join(tmp, "flood"), n)
-        rows.append(_op_row("operator alone", f["idle"], None, ""))
+        rows.append(_op_row("operator alone", f["idle"], None, _alone_note(f["idle"])))
         rows.append(_op_row(f"operator, {n} started episodes held", f["flood"], f["idle"], f"{f['held']} episodes open"))
         b = finisher_backlog(os.path.join(tmp, "backlog"), 50 if quick else 200)
         rows.append(_op_row(f"operator, {b['n']} short episodes of another", b["backlog"], b["idle"],
@@ -656,14 +735,16 @@ def run(args) -> int:
         h = history_load(os.path.join(tmp, "history"), 100 if quick else 400)
         rows.append(_op_row(f"operator, {h['asked']} history queries to it", h["load"], h["idle"],
                             f"device late ticks {h['load']['late_ticks']} (alone {h['idle']['late_ticks']}); "
-                            f"it sent {h['bytes'] / 1e6:.1f} MB in {h['replies']} replies, {h['busy']} of them 'busy'"))
+                            f"it sent {h['bytes'] / 1e6:.1f} MB in {h['replies']} replies, {h['busy']} of them 'busy'; "
+                            f"{h['with_data']} queries got samples, {h['asked'] - h.get('answered', 0)} no reply "
+                            f"(pathmod router: 50 a second per link)"))
         try:
             x = descriptor_flood(os.path.join(tmp, "nofile"), 300 if quick else 1000)
-            rows.append(_op_row(f"operator, {x['n']} episodes open, RLIMIT_NOFILE {x['nofile']}", x["op"], f["idle"],
+            rows.append(_op_row(f"operator, {x['n']} episodes open, RLIMIT_NOFILE {x['nofile']}", x["op"], x["idle"],
                                 f"recorder answered status after the flood: {x['answered_after_flood']}, after the "
                                 f"operator: {x['answered_after']}; {x['open_episodes']} open on {x['descriptors']} "
                                 f"descriptors; {x['too_many_files']} EMFILE, {x['internal_errors']} internal errors"
-                                + ("; zenoh PANICKED" if x["panicked"] else "") + " (idle: the first row's)"))
+                                + ("; zenoh PANICKED" if x["panicked"] else "")))
         except OSError as e:  # RLIMIT_NOFILE not settable, no /proc
             rows.append((f"operator, descriptor exhaustion", 0, "-", "-", "-", f"skipped: {e}"))
         rows += _monopoly_rows(repair_monopoly(8 if quick else 16))

@@ -206,7 +206,7 @@ def test_an_operator_under_a_flood_of_started_episodes_and_a_full_disk_loses_not
     operator's episode is complete with every sample both times, and the numbers the benchmark
     prints are there."""
     from benchmarks.faults import disk_full_at_end, flood_episodes
-    f = flood_episodes(str(tmp_path / "flood"), n=300, seconds=1.0)
+    f = flood_episodes(str(tmp_path / "flood"), n=300, seconds=1.0, alones=1)
     assert f["held"] >= 300
     for r in (f["idle"], f["flood"]):
         assert r["status"] == "complete" and r["lost"] == 0 and r["samples"] == r["sent"] > 0, f
@@ -231,16 +231,18 @@ def test_the_repair_monopoly_benchmark_serves_the_victim_and_the_whole_flood():
 
 def test_the_history_load_and_descriptor_benchmarks_keep_the_operators_episode(tmp_path):
     """``pathmod bench faults``'s history-query and descriptor rows, small: 120 history queries to
-    an operator's device in 0.6 s while it records (the device's own limit answers most ``busy``), and
+    an operator's device in 0.6 s while it records from another process, through a ``pathmod
+    router`` (its 50 a second per link and the device's own limit refuse most), and
     300 started episodes held open in a ``pathmod serve recorder`` child allowed 256 descriptors
     (one per episode ran out at ~993 of 1,000 before: zenoh panicked, status stopped answering):
     the recorder answers, and the operator's episode is complete with every sample both times."""
     from benchmarks.faults import descriptor_flood, history_load
-    h = history_load(str(tmp_path / "h"), queries=120, seconds=1.0)
-    assert h["asked"] == 120 and h["busy"] >= 1 and h["bytes"] > 0, h
+    h = history_load(str(tmp_path / "h"), queries=120, seconds=1.0, alones=1)
+    # a limit held: the device's (busy) or the router's (dropped: no reply); some got data
+    assert h["asked"] == 120 and h["with_data"] < 120 and h["bytes"] > 0, h
     for r in (h["idle"], h["load"]):
         assert r["status"] == "complete" and r["samples"] == r["sent"] > 0 and r["late_ticks"] is not None, h
-    x = descriptor_flood(str(tmp_path / "d"), n=300, nofile=256, seconds=1.0)
+    x = descriptor_flood(str(tmp_path / "d"), n=300, nofile=256, seconds=1.0, alones=1)
     assert x["answered_after_flood"] and x["answered_after"] and not x["panicked"], x
     assert x["open_episodes"] == 300 and x["descriptors"] < 256 and x["internal_errors"] == 0, x
     assert x["op"]["status"] == "complete" and x["op"]["samples"] == x["op"]["sent"] > 0, x
