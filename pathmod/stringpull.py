@@ -327,8 +327,16 @@ class StringPuller:
         out = {}
         for a, b in zip(q[:-1], q[1:]):
             key = a.tobytes() + b.tobytes()
-            if key in self._settled or key in out or (self._provisional and self._provisional[0] == key):
+            if key in self._settled or key in out:
                 continue
+            if self._provisional and self._provisional[0] == key:
+                # the edge to the last visible probe, settled ahead of time on the probes' grid
+                # alone: kept only if it passed its settling (a polish that joined the anchor to
+                # that node over a failed one went on to the final path, which the verdict
+                # rejected: a streamed Walls recording with bridge.sparse_search on)
+                if self._provisional[1][1].accepted:
+                    continue
+                return None
             got = self._settle_edge(a, b, deadline)
             if not got[1].accepted:
                 return None

@@ -66,6 +66,22 @@ def test_streaming_agrees_with_batch_on_a_scripted_recording():
     assert len(r.path) < len(q) / 20  # the committed prefix stays compact
 
 
+def test_a_polish_keeps_the_edge_settled_ahead_of_time_only_if_it_passed():
+    """The puller settles the edge from the anchor to the last visible probe ahead of time, on
+    the probes' grid alone; a polish that joins the anchor to that node keeps the edge only if
+    its settling passed (else the stages run again checking everything). Here (a scripted Walls
+    recording, the bridge searching on the sparse grid) the polish joined the start to a node
+    over a failed one: the final path's first edge failed the strict re-check and the stream
+    was not accepted. (Old code: the polish kept it whatever its settling said.)"""
+    from recorder.devices.scripted import simulate
+    from recorder.devices.routes import route_for
+    scene = load_scene("walls")
+    q, _ = simulate(route_for(scene), scene.space, 1e-3, 6.0, seed=4)
+    r = stream_repair(scene, q, StreamingSettings(seed=3, params={"bridge": {"sparse_search": True}}), batch=20)
+    assert r.accepted and r.strict_valid and not r.reasons
+    assert strict_ok(scene, r.path, q[0], q[-1])
+
+
 def test_same_seed_same_path_however_the_stream_is_cut():
     scene = load_scene("walls")
     q = dense(scene, scene.original_path().states, 3000)
