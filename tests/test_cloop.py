@@ -1,4 +1,7 @@
-"""The C loop's pair test and its C interpolation give mj_collision's and numpy's answers exactly."""
+"""The C loop's pair test and its C interpolation give mj_collision's and numpy's answers exactly.
+
+(About 420 lines: one comparison per C entry point, against mj_collision or the Python path,
+sharing the scenes' near-contact state helpers.)"""
 
 from __future__ import annotations
 

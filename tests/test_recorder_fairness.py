@@ -1,5 +1,7 @@
 """Fair under load (issue 23): one identity's backlog of episodes does not hold up another's, a
-stop under a backlog is prompt and loses nothing, and the live worker dies with its recorder."""
+stop under a backlog is prompt and loses nothing, and the live worker dies with its recorder.
+
+(About 400 lines: the fairness cases share the episode and footer helpers of one recorder.)"""
 
 from __future__ import annotations
 

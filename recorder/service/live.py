@@ -1,5 +1,8 @@
 """Live repair: every episode's stream goes to a ``pathmod.streaming`` repairer while it records.
 
+(About 450 lines: both ends of one pipe, the recorder's ``LiveRepairs`` and the ``worker`` it
+starts, kept in one file so that the two sides of the protocol change together.)
+
 The repairers run in one worker *process* (``python -m recorder.service.live``), so the recorder's
 sample path never waits for the GIL behind a stretch's repair: the writer thread only appends
 each stored sample to its episode's batch (``add``) and, on its tick, queues full batches
