@@ -313,7 +313,10 @@ def test_a_free_body_bridge_before_post_processing_defers_its_strict_grid(coarse
     """By default (``defer_strict``) a free body's bridge with post-processing to come
     (``Context.lazy``) is checked on the checker's grid and its edges go into
     ``Context.deferred``; without post-processing they are checked on both grids at once.
-    (Old code: the free body's bridge checked both grids at once, ``deferred`` stayed empty.)"""
+    (Old code: the free body's bridge checked both grids at once, ``deferred`` stayed empty.)
+    The search here probes on the checker's grid (``sparse_search`` off): on the sparse grid it
+    steps over this thin wall, and such a bridge is bridged again on both grids instead (the
+    test after the next one)."""
     from pathmod.parts import lookup
     from pathmod.strategies.bridge import Bridge
     sc, _ = coarse_scene
@@ -329,7 +332,7 @@ def test_a_free_body_bridge_before_post_processing_defers_its_strict_grid(coarse
         ctx.segments = lookup("segmenter", "invalid-runs-and-edges")(ctx.report, ctx)
         seg = next(s for s in ctx.segments if s.kind == "invalid")
         s0 = checker.stats.states
-        out = Bridge({}).modify(seg, ctx)
+        out = Bridge({"sparse_search": False}).modify(seg, ctx)
         spent[lazy] = checker.stats.states - s0
         assert out.fixed
         chain = np.vstack([q[seg.before], out.states, q[seg.after]])
@@ -430,7 +433,8 @@ def test_the_free_body_on_triangle_meshes_searches_8x_sparser(shared_dir, monkey
     """On an OMPL.app problem (FCL between triangle meshes: contacts are estimates) the default
     bridge's search probes every 8x the checker's resolution (``mesh_sparse_factor``), and the
     repair is strict-valid from scratch and deterministic; on a MuJoCo scene the free body's
-    search keeps the checker's grid. (Old code: no factor, the checker's grid on both.)"""
+    search probes every 4x (``sparse_search``, as the joint-space search does). (Old code: no
+    factor, the checker's grid on both.)"""
     import os
     from pathmod import search_checks
     from pathmod.scenes.ompl_app import noisy_path
@@ -453,7 +457,7 @@ def test_the_free_body_on_triangle_meshes_searches_8x_sparser(shared_dir, monkey
     assert np.array_equal(again.path.states, rep.path.states)  # deterministic
     made.clear()
     walls = load_scene("walls")
-    assert repair(walls, walls.original_path(), make_settings(seed=0)).accepted and not made
+    assert repair(walls, walls.original_path(), make_settings(seed=0)).accepted and set(made) == {SPARSE_FACTOR}
     # and the factor's grid is what is walked: a free motion costs its sparse grid's states
     checker = sc.checker()
     a, b = path.states[0], path.states[1]

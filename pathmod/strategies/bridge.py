@@ -138,8 +138,11 @@ class BridgeParams:
     # arm_shelf's search checks. Seeds 0-9, medians: arm_shelf 13,706 -> 6,743 checks a repair,
     # jaco_shelf 22,283 -> 15,912, two_jacos 26,460 -> 17,267, pusher_table 6,437 -> 6,131,
     # ur5_cell 5,537 -> 5,293, the same median lengths (docs/strategies.md)
-    # free body (SE(3)), off: seeds 0-4 narrow +8% checks, walls -2%, hook_rigid -22%, maze -12%
-    sparse_search: bool = False
+    # free body (SE(3)) too: seeds 0-39, off -> on, median (total) checks a repair: narrow
+    # +1.6% (-6.3%), walls -1.8% (-1.0%), hook_rigid -18% (-32%), maze -26% (-29%); the worst
+    # seed's hook_rigid 91k -> 18k, maze 40k -> 21k; every repair strict-valid, lengths alike
+    # (docs/benchmarks.md; seeds 0-4 alone had shown narrow +8%)
+    sparse_search: bool = True
     joint_sparse_search: bool = True  # jointed robots
     # ... but where the checker's contacts are estimates (``Checker.contacts_estimated``: FCL
     # between triangle meshes, the OMPL.app problems) the free body's search probes on a grid
