@@ -50,7 +50,6 @@ from benchmarks.support.faults import (NetnsError, NetnsLink, TcpRelay, device_c
 from services.net.procs import ROOT, child_env, free_port, wait_until
 
 from benchmarks.recorder import stored_counts
-from benchmarks.support.summaries import episode_summary
 
 from benchmarks.support import common_args
 
@@ -271,18 +270,36 @@ class _InProcess:
 
 
 class _Store:
-    """The operator's episode as the store's ``summary.json`` files say (a recorder child)."""
+    """The operator's episode as the store's ``summary.json`` files say (a recorder child). Its
+    folder is found once, then only its summary is read: listing a store of 1,000 flood
+    episodes every 5 ms took this process 0.12 of a core (0.6 ms a poll) just when the worker
+    repaired the operator's tail (a summary is written once finalised, not while recording)."""
     live_repair = True
 
     def __init__(self, store: str):
         self.store = store
+        self._dirs: dict = {}  # device -> its episode's folder
+
+    def _read(self, device: str):
+        d = self._dirs.get(device)
+        if d is None:
+            d = next((e for e in os.listdir(self.store) if e.startswith(device + "-")), None)
+            if d is None:
+                return None
+            self._dirs[device] = d
+        try:
+            with open(os.path.join(self.store, d, "summary.json")) as f:
+                return json.load(f)
+        except (OSError, ValueError):  # not written yet, or being replaced
+            return None
 
     def finalised(self, device: str):
-        return episode_summary(self.store, device, lambda s: s.get("status") in ("complete", "interrupted"))
+        s = self._read(device)
+        return s if s and s.get("status") in ("complete", "interrupted") else None
 
     def repaired(self, ep: dict):
-        return episode_summary(self.store, ep["device"], lambda s: s.get("status") in ("complete", "interrupted")
-                               and ("repair_ready_ms" in s or "live_error" in s))
+        s = self.finalised(ep["device"])
+        return s if s and ("repair_ready_ms" in s or "live_error" in s) else None
 
 
 def _operator(watch, session, device_id: str, seconds: float, during=None) -> dict:
@@ -455,16 +472,10 @@ def finisher_backlog(store: str, n: int = 200, seconds: float = 3.0, alones: int
     the last was sent."""
     d = f"backlog-{os.getpid()}"
 
-    def finalised():  # the backlog's episodes with a finalised summary
-        k = 0
-        for e in os.listdir(store):
-            if e.startswith(d + "-"):
-                try:
-                    with open(os.path.join(store, e, "summary.json")) as f:
-                        k += json.load(f).get("status") in ("complete", "interrupted")
-                except (OSError, ValueError):
-                    pass
-        return k
+    def finalised():  # the backlog's episodes with a summary (written once finalised), cheaply:
+        # this runs at the operator's stop, beside the worker's repair of its tail
+        return sum(os.path.exists(os.path.join(store, e, "summary.json")) for e in os.listdir(store)
+                   if e.startswith(d + "-"))
     with _Deployed(store) as net:
         idle = net.alone("backlog", seconds, alones)
         marks: dict = {}
