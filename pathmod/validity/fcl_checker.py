@@ -275,7 +275,7 @@ class FclChecker(Checker):
         if qs.ndim == 1:
             qs = qs[None, :]
         if self._one is not None:
-            return self._first_invalid_one(qs)
+            return self._first_invalid_one(qs.tolist())
         inb = self.space.in_bounds_many(qs)
         n, k = len(qs), len(qs)
         if self._rigid and self._queries:
@@ -302,17 +302,18 @@ class FclChecker(Checker):
                 break
         return k
 
-    def _first_invalid_one(self, qs: np.ndarray) -> int:
+    def _first_invalid_one(self, rows) -> int:
         """``first_invalid`` for one free body against one world object set without a broad
         phase (``_one``: every mesh scene), with the same poses and answers: the bounds, the
         pose (``_pose_in_floats``) and FCL per state in Python floats, only as far as the walk
         goes. The per-state Python was about a third of a spirelli bridge's time, and the
-        batch's numpy pose 50-65 us a call where a walk checks 3-4 states on average."""
+        batch's numpy pose 50-65 us a call where a walk checks 3-4 states on average. ``rows``:
+        states as lists of floats, in order (an iterator is read only as far as the walk)."""
         obj, direct = self._one
         stats, req, collide, Result, pose = self.stats, self._request, fcl.collide, fcl.CollisionResult, self._pose_one
         setq, sett, arr = obj.setQuatRotation, obj.setTranslation, np.array
         (lx, hx), (ly, hy), (lz, hz) = self._bounds
-        rows = qs.tolist()
+        i = -1
         for i, row in enumerate(rows):
             stats.states += 1  # counted as it is checked (see ``first_invalid``)
             if not (lx <= row[0] <= hx and ly <= row[1] <= hy and lz <= row[2] <= hz):  # NaN too
@@ -323,7 +324,7 @@ class FclChecker(Checker):
             for w in direct:
                 if collide(obj, w, req, Result()):
                     return i
-        return len(rows)
+        return i + 1
 
     def edge_first_invalid(self, a, b, ts) -> int:
         """``Checker.edge_first_invalid``; for the one mesh body (``_one``) each state is
@@ -332,24 +333,7 @@ class FclChecker(Checker):
         interpolation was about 25 us a call, a third of a coarse probe's Python)."""
         if self._one is None:
             return super().edge_first_invalid(a, b, ts)
-        at = self.space.interpolator(a, b)
-        obj, direct = self._one
-        stats, req, collide, Result, pose = self.stats, self._request, fcl.collide, fcl.CollisionResult, self._pose_one
-        setq, sett, arr = obj.setQuatRotation, obj.setTranslation, np.array
-        (lx, hx), (ly, hy), (lz, hz) = self._bounds
-        ts = np.asarray(ts, dtype=np.float64).tolist()
-        for i, t in enumerate(ts):
-            row = at(t)
-            stats.states += 1  # counted as it is checked (see ``first_invalid``)
-            if not (lx <= row[0] <= hx and ly <= row[1] <= hy and lz <= row[2] <= hz):  # NaN too
-                return i
-            pos, quat = pose(row)
-            setq(quat)
-            sett(arr(pos))
-            for w in direct:
-                if collide(obj, w, req, Result()):
-                    return i
-        return len(ts)
+        return self._first_invalid_one(map(self.space.interpolator(a, b), np.asarray(ts, dtype=np.float64).tolist()))
 
     def _collision_free_one(self, q: np.ndarray) -> bool:
         if not self._queries and not self._self:
