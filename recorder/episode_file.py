@@ -110,8 +110,12 @@ class EpisodeWriter:
     pool keeps it (``fd`` is None when not)."""
 
     def __init__(self, filename: str, flush_interval: float = 0.005, fsync: bool = False,
-                 pool: FilePool | None = None):
+                 pool: FilePool | None = None, dirty: set | None = None):
         self.filename = filename
+        # ``dirty``: the owner's set of writers with something buffered, joined on the first
+        # append after a flush, so the owner's flush loop visits those only, not every open
+        # episode (1,000 held open cost the recorder's writer a fifth of a core: issue 23)
+        self._dirty = dirty
         self.pool = POOL if pool is None else pool
         self.fd: int | None = None
         self.closed = False
@@ -125,6 +129,8 @@ class EpisodeWriter:
         self.pool.fd(self)
 
     def append(self, kind: int, payload: bytes, stamp_ns: int | None = None) -> None:
+        if not self._buf and self._dirty is not None:
+            self._dirty.add(self)
         self._buf += frame(kind, payload)
         if stamp_ns is not None:
             self._stamps.append(stamp_ns)

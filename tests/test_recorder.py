@@ -581,6 +581,37 @@ def test_samples_reach_the_file_after_each_batch_or_at_the_flush_interval(tmp_pa
         assert on_disk() == 5 and rec.counters["stored"] == 5
 
 
+def test_the_writer_visits_only_episodes_with_something_to_write(tmp_path, monkeypatch):
+    """The writer's flush loop goes over the episodes with something buffered, not over every
+    open one: 1,000 episodes held open by a flood cost its loop a fifth of a core, the time an
+    operator's live repair waited for (issue 23). Old code: every open writer asked each pass."""
+    port = free_port()
+    store = str(tmp_path)
+    with zenoh.open(loopback_config(port, listen=True)) as srv, zenoh.open(loopback_config(port)) as dev:
+        rec = Recorder(srv, RecorderSettings(store, flush_interval=0.005)).start()
+        try:
+            recorder_seen(dev)
+            devs = [RawDevice(dev, f"held-{i}") for i in range(40)]
+            for r in devs:
+                r.put(r.sample(0, [{"event": "start"}]))
+            wait_for(lambda: sum(e["samples"] for e in rec.status()["episodes_active"]) >= 40)
+            wait_for(lambda: rec.counters["stored"] >= 40)  # all on disk: nothing buffered
+            asked = []
+            real = ef.EpisodeWriter.pending
+            monkeypatch.setattr(ef.EpisodeWriter, "pending", property(lambda w: asked.append(w) or real.fget(w)))
+            time.sleep(0.3)  # many passes of the writer's loop (it polls every few ms)
+            assert len(asked) == 0
+            devs[7].put(devs[7].sample(1, []))
+            wait_for(lambda: rec.counters["stored"] >= 41)
+            assert {w.filename for w in asked} <= {next(e for e in rec.book.writers()
+                                                         if e.device == "held-7").writer.filename}
+        finally:
+            rec.close()
+    held7 = [d for d in os.listdir(store) if d.startswith("held-7")]
+    recs = ef.read_records(os.path.join(store, held7[0], "episode.rec")).records
+    assert sum(1 for k, _ in recs if k == ef.SAMPLE) == 2
+
+
 def _nice_of_threads(pid):
     """Niceness of each thread of ``pid``, the main thread first."""
     out = []

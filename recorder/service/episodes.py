@@ -109,6 +109,7 @@ class EpisodeBook:
         self.tally, self.counters, self.store, self.live = tally, tally.counters, store, live
         self.finalise, self.publish_live = finalise, publish_live
         self.unwritten: list[Episode] = []  # stopped episodes whose footer is not on disk yet (listed)
+        self.dirty: set = set()  # writers with something buffered (EpisodeWriter's ``dirty``): what a flush visits
         #: (device, run, first seq) of the episodes started lately: a replay of a start after the
         #: device was forgotten (device_expiry) must not make the same episode again (issue 23)
         self.starts: collections.OrderedDict = collections.OrderedDict()
@@ -156,7 +157,8 @@ class EpisodeBook:
             except FileExistsError:
                 k += 1
                 eid = f"{base}.{k}"
-        w = ef.EpisodeWriter(os.path.join(d, "episode.rec"), self.s.flush_interval, self.s.fsync, self.files)
+        w = ef.EpisodeWriter(os.path.join(d, "episode.rec"), self.s.flush_interval, self.s.fsync, self.files,
+                                 self.dirty)
         w.append_map(ef.HEADER, {"format": "pathmod.episode", "version": 1, "episode": eid, "device": st.device,
                                  "info": st.info, "s0": s0, "recorder": self.s.recorder_id,
                                  "created_wall_ns": time.time_ns(), "source": source})
@@ -356,7 +358,8 @@ class EpisodeBook:
                 self.finalise(d, {"episode": eid, "device": header["device"]}, "")
                 continue
             info = header["info"]
-            w = ef.EpisodeWriter(rec, self.s.flush_interval, self.s.fsync, self.files)
+            w = ef.EpisodeWriter(rec, self.s.flush_interval, self.s.fsync, self.files,
+                                 self.dirty)
             seqs = ep_data["seqs"]
             w.append_map(ef.RECOVERY, {"records": len(res.records), "dropped_bytes": res.torn_bytes,
                                        "problem": res.problem, "samples": int(len(seqs)),

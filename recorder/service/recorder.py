@@ -29,6 +29,7 @@ Files (docs/recorder.md): ``<store>/<episode>/episode.rec`` (append-only, see ep
 
 from __future__ import annotations
 
+import os
 import queue
 import threading
 import time
@@ -243,33 +244,36 @@ class Recorder:
         self._flush_all(force=True)
 
     def _has_buffered(self) -> bool:
-        return any(ep.writer.pending for ep in self.book.writers())
+        return any(w.pending for w in self.book.dirty)
 
     def _next_deadline(self) -> float:
-        return min((ep.writer.last_flush + ep.writer.flush_interval for ep in self.book.writers() if ep.writer.pending),
-                   default=time.monotonic())
+        return min((w.last_flush + w.flush_interval for w in self.book.dirty if w.pending), default=time.monotonic())
 
     def _flush_all(self, force=False) -> None:
-        now, health = time.monotonic(), self.health
+        now, health, dirty = time.monotonic(), self.health, self.book.dirty
         if health.state != "ok" and now < health.retry_at and not (force and self._stop.is_set()):
             return  # the disk is full: the buffers wait (bounded, max_held_bytes) for the next try
         failed = False
-        for ep in list(self.book.writers()):
-            w = ep.writer
-            if w.pending and (force or w.due(now) or health.state != "ok"):
+        for w in list(dirty):  # only the writers with something buffered (not every open episode)
+            if not w.pending:  # written since it joined (closed, or flushed by its owner)
+                dirty.discard(w)
+                continue
+            if force or w.due(now) or health.state != "ok":
                 try:
                     stamps = w.flush()
                 except OSError as e:
-                    health.failed(e, f"writing {ep.id}")
+                    health.failed(e, f"writing {os.path.basename(os.path.dirname(w.filename))}")
                     failed = True
                     break  # the others wait too: one try per retry period, not one per file
+                if not w.pending:
+                    dirty.discard(w)
                 self.counters["flushes"] += 1
                 self.counters["stored"] += w.samples_flushed
                 t, h = time.monotonic_ns(), self.lat_hist
                 for s in stamps:  # a few stamps per write: a plain loop beats numpy's call overhead
                     h[min(LAT_BINS - 1, max(0, (t - s) // LAT_BIN_NS))] += 1
         if failed:
-            health.held_bytes = sum(ep.writer.buffered_bytes for ep in self.book.writers())
+            health.held_bytes = sum(w.buffered_bytes for w in dirty)
         elif health.state != "ok":
             health.recovered()
 
