@@ -410,6 +410,30 @@ class Scene:
             best = max([best] + [float(np.linalg.norm(d.geom_xpos[g] - root) + m.geom_rbound[g]) for g in sub])
         return best
 
+    @cached_property
+    def agent_points(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(points (n, 3), radii (n,)) in the agent root's frame whose balls cover every agent
+        geom and its contact margin: a mesh by its convex hull's vertices, any other geom by its
+        bounding sphere. What ``sweep.MotionBound`` needs to bound how far the agent's points
+        travel about a given axis; None unless the agent has one root."""
+        if len(self.agent_roots) != 1:
+            return None
+        m, d = self.model, self._kinematics_at()
+        r = int(self.agent_roots[0])
+        root, rot = d.xpos[r], d.xmat[r].reshape(3, 3)
+        pts, rad = [], []
+        for g in self.agent_geoms:
+            g = int(g)
+            if not _inside(m, int(m.geom_bodyid[g]), r):
+                continue
+            v, rho = _geom_points(m, g)
+            world = d.geom_xpos[g] + v @ d.geom_xmat[g].reshape(3, 3).T
+            pts.append((world - root) @ rot)
+            rad.append(np.full(len(v), rho + float(m.geom_margin[g])))
+        if not pts:
+            return None
+        return np.vstack(pts), np.concatenate(rad)
+
     def world_aabb(self) -> tuple[np.ndarray, np.ndarray]:
         """Axis-aligned box around every finite world geom."""
         m, d = self.model, self._kinematics_at()
@@ -572,6 +596,50 @@ def _refuse_urdf_include(filename: str, xml: str) -> None:
         raise SceneError(f"{filename} includes the URDF {inc}: <include> pastes MJCF text and a URDF is not MJCF; "
                          f"export it (pathmod scenes export {inc} DIR) and <attach> the MJCF it writes "
                          "(docs/scenes.md, 'A robot in a cell'), or add the obstacles to the URDF as fixed links")
+
+
+def _geom_points(m: mujoco.MjModel, g: int) -> tuple[np.ndarray, float]:
+    """Points in geom ``g``'s frame and one radius whose balls' hull holds the geom: a mesh's
+    hull vertices, a box's (or a cylinder's or an ellipsoid's box's) corners, a capsule's two
+    end centres with its radius; else its centre with MuJoCo's bounding radius."""
+    G, t, size = mujoco.mjtGeom, int(m.geom_type[g]), m.geom_size[g]
+    if t == int(G.mjGEOM_MESH) and m.geom_dataid[g] >= 0:
+        mid = int(m.geom_dataid[g])
+        v = np.asarray(m.mesh_vert[m.mesh_vertadr[mid]:m.mesh_vertadr[mid] + m.mesh_vertnum[mid]], float)
+        return _hull_vertices(m, mid, v)
+    half = {int(G.mjGEOM_BOX): size, int(G.mjGEOM_ELLIPSOID): size,
+            int(G.mjGEOM_CYLINDER): (size[0], size[0], size[1])}.get(t)
+    if half is not None:
+        corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
+        return corners * np.asarray(half, float), 0.0
+    if t == int(G.mjGEOM_CAPSULE):
+        return np.array([[0.0, 0.0, -size[1]], [0.0, 0.0, size[1]]]), float(size[0])
+    return np.zeros((1, 3)), float(m.geom_rbound[g])
+
+
+def _hull_vertices(m: mujoco.MjModel, mid: int, v: np.ndarray) -> tuple[np.ndarray, float]:
+    """The vertices of mesh ``mid``'s convex hull as MuJoCo compiled it (``mesh_graph``; every
+    point of the mesh is a convex combination of them: spirelli's robot, 2,460 vertices -> 322),
+    with how far any vertex lies outside its faces (a radius for them); else all of ``v``, 0 (no
+    hull, or one cut short by ``maxhullvert``)."""
+    adr = int(m.mesh_graphadr[mid])
+    if adr < 0:
+        return v, 0.0
+    g = m.mesh_graph
+    nv, nf = int(g[adr]), int(g[adr + 1])
+    ids = np.asarray(g[adr + 2 + nv:adr + 2 + 2 * nv], int)
+    faces = np.asarray(g[adr + 2 + 3 * nv + 3 * nf:adr + 2 + 3 * nv + 6 * nf], int).reshape(nf, 3)
+    if nf == 0 or len(ids) < 4 or ids.min() < 0 or ids.max() >= len(v) or faces.min() < 0 or faces.max() >= len(v):
+        return v, 0.0
+    a, b, c = v[faces[:, 0]], v[faces[:, 1]], v[faces[:, 2]]
+    n = np.cross(b - a, c - a)
+    n *= np.where(np.einsum("ij,ij->i", n, v[ids].mean(axis=0) - a) > 0, -1.0, 1.0)[:, None]  # outward
+    n /= np.maximum(np.linalg.norm(n, axis=1), 1e-300)[:, None]
+    # how far a vertex lies outside the faces: float32 rounding (1e-7 of the size) pads the radius
+    excess = max(float(np.max((v @ n.T) - np.einsum("ij,ij->i", n, a)[None, :])), 0.0)
+    if excess > 1e-5 * (float(np.max(np.abs(v))) or 1.0):
+        return v, 0.0
+    return v[ids], excess
 
 
 def _inside(m: mujoco.MjModel, b: int, root: int) -> bool:

@@ -10,9 +10,9 @@ the wall (0.01-0.13 deep), which a 10x finer check then finds. A finer grid only
 problem; a bound on the motion between the states settles it.
 
 The certificate is conservative advancement. Along a motion no agent point moves more than
-``lever * distance`` (``motion_lever``), so the clearance changes no faster: a state of
-clearance ``D`` frees every state within ``D / lever`` of it, and an interval whose two ends'
-clearances cover its length is free. An interval that is not is split at the middle of its
+its bound (``MotionBound``: ``lever * distance``, or on a free body the tighter screw bound), so
+the clearance changes no faster: a state of clearance ``D`` frees every state within ``D`` of
+travel of it, and an interval whose two ends' clearances cover its length is free. An interval that is not is split at the middle of its
 uncovered part; that state is checked (a collision ends the search: the edge grazes) and
 measured. Intervals shorter than ``tolerance`` are accepted: what can hide in one is a
 penetration below ``tolerance / 2``. It needs a checker whose ``distance`` is a lower bound
@@ -30,7 +30,7 @@ import numpy as np
 from .parts import Context, make_params, OWN_TIME_LIMIT, param, register
 from .path import Path
 from .search_checks import edge_key
-from .space import interpolate_pairs
+from .space import interpolate_pairs, quat_conj, quat_mul
 from .validity.motion import STRICT_FACTOR, motion_valid
 
 
@@ -44,6 +44,65 @@ def motion_lever(scene, space) -> float:
     if space.kind == "se3":
         L *= max(1.0, float(scene.bounding_radius) / float(space.rotation_weight))
     return L
+
+
+class MotionBound:
+    """How far any agent point travels along each motion a -> b at most: what a clearance is
+    divided by in the certificate. ``lever * distance`` (``motion_lever``) in general. For a free
+    body whose geometry is known (``Scene.agent_points``), the screw bound, which is tighter: the
+    interpolated motion is a translation ``dp`` and a rotation by ``theta`` about one fixed world
+    axis ``u`` (slerp's), both at constant speed, so a point at distance ``r`` from the axis
+    through the body's origin moves at a speed of at most
+    ``sqrt(dp_par**2 + (|dp_perp| + theta * r)**2)`` (its rotational velocity is perpendicular
+    to ``u``), with ``r`` the largest over the agent's points for that axis. Nearly equal
+    orientations are interpolated linearly then normalised (``slerp``'s linear case), whose
+    angular speed peaks at ``tan(theta/4) / (theta/4)`` times the average: that factor is
+    included. Never above ``lever * distance`` (the smaller of two bounds is one). Random
+    edges: 0.81x of it on spirelli's robot (median), 0.80x on Hook-Rigid's, 0.98x on Walls' box."""
+
+    def __init__(self, scene, space):
+        self.space = space
+        self.lever = motion_lever(scene, space)
+        got = getattr(scene, "agent_points", None) if space.kind == "se3" else None
+        self.points, self.radii = got if got is not None else (None, None)
+        if self.points is not None:
+            self._sq = np.add.reduce(self.points * self.points, axis=1)
+
+    def lengths(self, a, b) -> np.ndarray:
+        a, b = np.asarray(a, float).reshape(-1, self.space.dim), np.asarray(b, float).reshape(-1, self.space.dim)
+        base = self.lever * self.space.distance_many(a, b)
+        if self.points is None or not len(a):
+            return base
+        dp = b[:, :3] - a[:, :3]
+        r = quat_mul(b[:, 3:], quat_conj(a[:, 3:]))  # the world-frame rotation a -> b
+        r[r[:, 0] < 0] *= -1.0  # the shortest arc, as slerp takes it (its sign is qa . qb's)
+        s = np.sqrt(np.add.reduce(r[:, 1:] * r[:, 1:], axis=1))
+        theta = 2.0 * np.arctan2(s, r[:, 0])
+        u = r[:, 1:] / np.where(s > 0, s, 1.0)[:, None]
+        # the axis in the body frame at a: u rotated by conj(qa)
+        w, v = a[:, 3:4], -a[:, 4:7]
+        c = np.cross(v, u)
+        ub = u + 2.0 * (w * c + np.cross(v, c))
+        reach = np.empty(len(a))
+        for k in range(0, len(a), 256):  # the points' distances from each edge's axis
+            proj = ub[k:k + 256] @ self.points.T
+            reach[k:k + 256] = np.max(np.sqrt(np.maximum(self._sq - proj * proj, 0.0)) + self.radii, axis=1)
+        lin = np.abs(r[:, 0]) > 0.9995 - 1e-9  # slerp's linear case (qa . qb is r's scalar part)
+        q4 = np.maximum(theta / 4.0, 1e-300)
+        theta = np.where(lin & (theta > 0), theta * (np.tan(q4) / q4), theta)
+        par = np.abs(np.add.reduce(dp * u, axis=1)) * (s > 0)
+        perp = np.sqrt(np.maximum(np.add.reduce(dp * dp, axis=1) - par * par, 0.0))
+        screw = np.sqrt(par * par + (perp + theta * reach) ** 2) * (1.0 + 1e-12)
+        return np.minimum(screw, base)
+
+
+def _bound(lever, space) -> MotionBound:
+    """``lever`` as a MotionBound: one already, or a number (a constant lever)."""
+    if isinstance(lever, MotionBound):
+        return lever
+    out = MotionBound(None, space)
+    out.lever = float(lever)
+    return out
 
 
 def clearances(checker, states, cap=None) -> np.ndarray:
@@ -82,7 +141,7 @@ def first_grazes(checker, a, b, da, db, lever: float, tolerance: float,
     space = checker.space
     a, b = np.asarray(a, float), np.asarray(b, float)
     n = len(a)
-    length = lever * space.distance_many(a, b) if n else np.zeros(0)
+    length = _bound(lever, space).lengths(a, b) if n else np.zeros(0)
     status, where = np.zeros(n, np.int8), np.ones(n)  # 0 free, 1 hit, 2 unproven
     used = np.zeros(n, np.int64)
     live = np.flatnonzero(length > 0)
@@ -143,7 +202,7 @@ class _Sweeper:
     def __init__(self, ctx: Context, p: SweepParams):
         self.ctx, self.p, self.checker = ctx, p, ctx.checker
         self.space = ctx.checker.space
-        self.lever = motion_lever(getattr(ctx.checker, "scene", None) or ctx.scene, self.space)
+        self.lever = MotionBound(getattr(ctx.checker, "scene", None) or ctx.scene, self.space)
         self.tolerance = p.tolerance * ctx.checker.resolution
         self.grazing = 0  # edges found grazing (or unproven)
         self.left = 0  # of those, left as they were (no detour found)
@@ -180,7 +239,7 @@ class _Sweeper:
     def run(self, q: np.ndarray) -> np.ndarray:
         self.deadline = self.ctx.deadline_within(self.p.time_limit)
         # a node's clearance beyond what covers its longer edge is of no use to the certificate
-        reach = self.lever * self.space.distance_many(q[:-1], q[1:])
+        reach = self.lever.lengths(q[:-1], q[1:])
         d = clearances(self.checker, q, np.maximum(np.append(reach, 0.0), np.insert(reach, 0, 0.0)))
         # the path's own edges all at once (first_grazes); detours' edges one by one
         first, at, cov = first_grazes(self.checker, q[:-1], q[1:], d[:-1], d[1:], self.lever, self.tolerance,

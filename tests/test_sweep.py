@@ -324,3 +324,71 @@ def test_the_final_verdict_skips_what_the_sweep_proved_and_the_path_stays_valid(
     assert rep.accepted and by_stage["final verdict"] < fresh.stats.states / 4
     m = evaluate(rep.path, fresh, scene.start, scene.goal)
     assert m.connects and strict_valid(rep.path, fresh)
+
+
+def _geom_vertices(m, g):
+    """Geom ``g``'s own vertices in its frame, from the model (a mesh's, a box's corners)."""
+    if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH:
+        mid = m.geom_dataid[g]
+        return np.asarray(m.mesh_vert[m.mesh_vertadr[mid]:m.mesh_vertadr[mid] + m.mesh_vertnum[mid]], float)
+    assert m.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX
+    return np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float) * m.geom_size[g]
+
+
+@pytest.mark.parametrize("name", ["spirelli", "hook_rigid"])
+def test_the_screw_bound_covers_every_agent_vertex_and_is_tighter(name, shared_dir):
+    """MotionBound's per-edge length against the path every vertex of the agent travels, posed
+    by MuJoCo's own kinematics along ``interpolate`` (screw motions, large turns, and orientations
+    within slerp's linear case): never exceeded, and shorter than ``lever * distance``."""
+    from pathmod.sweep import MotionBound
+    import os
+    scene = load_scene(os.path.join(shared_dir, "scenes", "ompl_app", "spirelli.cfg") if name == "spirelli" else name)
+    sp, m = scene.space, scene.model
+    bound = MotionBound(scene, sp)
+    rng = np.random.default_rng(3)
+    A = sp.sample_uniform(rng, 24)
+    B = A.copy()
+    B[:, :3] += rng.normal(size=(24, 3)) * 0.5
+    B[:12, 3:] = sp.sample_uniform(rng, 12)[:, 3:]  # large turns
+    B[12:, 3:] = A[12:, 3:] + rng.normal(size=(12, 4)) * 0.004  # slerp's linear case (|dot| > 0.9995)
+    B[12:, 3:] /= np.linalg.norm(B[12:, 3:], axis=1)[:, None]
+    assert np.all(np.abs(np.sum(A[12:, 3:] * B[12:, 3:], axis=1)) > 0.9995)
+    L = bound.lengths(A, B)
+    base = motion_lever(scene, sp) * sp.distance_many(A, B)
+    d = mujoco.MjData(m)
+    geoms = [int(g) for g in scene.agent_geoms]
+    verts = {g: _geom_vertices(m, g) for g in geoms}
+    adr = int(m.jnt_qposadr[scene.joint_ids[0]])
+    ratio = []
+    for a, b, lim in zip(A, B, L):
+        last, travelled = None, 0.0
+        for q in sp.interpolate(a, b, np.linspace(0.0, 1.0, 401)):
+            d.qpos[adr:adr + 7] = q
+            mujoco.mj_kinematics(m, d)
+            now = np.vstack([d.geom_xpos[g] + verts[g] @ d.geom_xmat[g].reshape(3, 3).T for g in geoms])
+            if last is not None:
+                travelled = travelled + np.linalg.norm(now - last, axis=1)
+            last = now
+        ratio.append(float(np.max(travelled)) / lim)
+    assert max(ratio) <= 1.0 + 1e-9
+    assert min(ratio) > 0.5  # a bound, not a vacuous one
+    assert np.all(L <= base * (1 + 1e-12)) and np.median(L / base) < 0.9
+
+
+def test_a_mesh_hull_cut_short_gives_every_vertex():
+    """``Scene.agent_points`` takes a mesh's hull vertices from MuJoCo only when every vertex lies
+    inside that hull: an octahedron with a dent (a vertex inside its hull) gives its 6 corners;
+    with ``maxhullvert`` 4 the compiled hull is a tetrahedron that leaves corners out, and the
+    points are all 7 vertices."""
+    v = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1], [0.2, 0.2, 0.2]], float) * 0.2
+    # the face 0-2-4 dented through vertex 6
+    f = np.array([[0, 2, 6], [2, 4, 6], [4, 0, 6], [2, 1, 4], [1, 3, 4], [3, 0, 4],
+                  [2, 0, 5], [1, 2, 5], [3, 1, 5], [0, 3, 5]])
+    for hull, expect in (("", 6), (' maxhullvert="4"', 7)):
+        xml = f"""<mujoco><asset><mesh name="oct"{hull} vertex="{' '.join(map(str, v.ravel()))}"
+          face="{' '.join(map(str, f.ravel()))}"/></asset><worldbody><geom type="box" size="1 1 0.1" pos="0 0 -3"/>
+          <body name="agent"><freejoint/><geom type="mesh" mesh="oct"/></body></worldbody></mujoco>"""
+        s = Scene.from_xml(xml, name="oct", bounds=np.array([-3, -3, -3, 3, 3, 3.0]))
+        pts, rad = s.agent_points
+        assert len(pts) == expect
+        assert np.max(np.linalg.norm(pts, axis=1)) <= 0.2 + 1e-6
