@@ -1,6 +1,6 @@
 """A scene: an MJCF world plus the name of the moving body (the agent) and a query.
 
-(About 550 lines: the Scene reads its agents, joints, keyframe, bounds and query from one model,
+(About 680 lines: the Scene reads its agents, joints, keyframe, bounds and query from one model,
 and its scene references name them; the loaders are scenes/, the resolution rule resolution.py.)
 
 The agent's joints define the configuration space: one free joint gives SE(3); hinge and slide

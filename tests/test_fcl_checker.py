@@ -413,17 +413,20 @@ def test_capped_mesh_distances_are_lower_bounds_that_reach_the_cap(alpha):
     Q = Q[c.valid_batch(Q)]
     D = exact.distances(Q)
     rng = np.random.default_rng(3)
-    cap = D * rng.choice([0.2, 0.5, 0.9, 1.5, 4.0], len(D))
+    cap = D * rng.choice([0.07, 0.2, 0.5, 0.9, 1.5, 3.0, 6.0, 12.0], len(D))
     got = c.distances(Q, cap)
     assert c._coal_state  # coal answered
     assert np.all(got <= D)
-    f, g = c._LADDER
-    top = D >= cap * (1 + 1e-4)
-    mid = ~top & (D >= g * cap * (1 + 1e-4))
-    low = D < g * cap
-    assert top.sum() > 10 and mid.sum() > 5 and low.sum() > 5
-    assert np.array_equal(got[top], cap[top] * f * (1 + c._ABOVE))
-    assert np.array_equal(got[mid], cap[mid] * g * (1 + c._ABOVE))
+    ladder = c._LADDER
+    assert ladder[0] == 1.0 and all(x > y for x, y in zip(ladder, ladder[1:]))
+    done = np.zeros(len(D), bool)
+    for f in ladder:  # the first rung the distance clears (a margin of 1e-4 off either side)
+        at = ~done & (D >= f * cap * (1 + 1e-4))
+        assert at.sum() > 3, f
+        assert np.array_equal(got[at], cap[at] * f * (1 + c._ABOVE))
+        done |= at | ((D >= f * cap * (1 - 1e-4)) & ~at)  # within 1e-4 of a rung: either answer
+    low = D < ladder[-1] * cap
+    assert low.sum() > 3
     assert np.allclose(got[low], D[low], rtol=0, atol=1e-12)
     assert np.array_equal(c.distances(Q), D)
     assert np.array_equal(exact.distances(Q, cap), D)  # use_coal False: FCL's exact distances

@@ -437,8 +437,12 @@ class FclChecker(Checker):
     #: distance time on spirelli seeds 2, 4, 6 (same run): FCL alone 0.57, 0.55, 0.51 s; (1,)
     #: 0.45, 0.42, 0.39; (1, 0.5) 0.38, 0.37, 0.30, for 14-17 more of the sweep's checks (a
     #: bound below the distance leaves more of an edge to split); (1, 0.35) 0.36, 0.29, 0.25 but
-    #: 160-260 more checks, which spirelli's checks target (at OMPL's median) cannot spare
-    _LADDER = (1.0, 0.5)
+    #: 160-260 more checks, which spirelli's checks target (at OMPL's median) could not spare.
+    #: With the sweep's screw bound (fewer states, 30-45% fewer of its checks) the deeper ladder
+    #: pays: spirelli seeds 1-4, 8, 9 together, (1, 0.5) -> (1, 0.5, 0.25, 0.125): FCL's exact
+    #: distances 1,913 -> 271 (540 us each), margin tests 11.9k -> 15.4k (55-130 us), the
+    #: sweep's checks 3,972 -> 4,437, the same paths
+    _LADDER = (1.0, 0.5, 0.25, 0.125)
     #: coal's GJK between two triangles stops within a relative gap of 1e-6 of the distance
     #: (its default ``gjk_tolerance``), so a margin test finds "free" only where the distance is
     #: at least ``margin * (1 - 1e-6)``: the margin is the bound widened by ``_WIDEN``, and the
