@@ -170,6 +170,7 @@ def apply_strategy(states: np.ndarray, strategy, settings: ModifierSettings, ctx
             continue
         before = ctx.checker.stats.snapshot()
         t0 = time.perf_counter()
+        ctx.replaced = [(r[0], r[1]) for r in repl]
         try:
             out = strategy.modify(seg, ctx)  # step 4
         except OutOfTime as cut:  # the repair's hard stop: the segments fixed so far are kept

@@ -147,6 +147,9 @@ class Context:
     # modifier ran (``metrics.evaluate``'s ``keep``: states, nodes, edges, resolution), so that
     # step 1 on the same states need not check them again (``standard_parts.prior_answers``)
     prior: dict | None = None
+    # the spans ``(lo, hi)`` of ``states`` that this strategy's earlier segments replaced (the
+    # modifier's step 4): a widened segment must not start its bridge from a node in one
+    replaced: list | None = None
 
     @property
     def space(self):

@@ -92,6 +92,27 @@ def test_fallback_applies_the_next_strategy(walls):
         REGISTRY["strategy"].pop("test-drop")
 
 
+def test_a_strategy_sees_the_spans_its_earlier_segments_replaced(walls):
+    """``Context.replaced``: before each segment, the (lo, hi) of the replacements made so far
+    in this strategy's pass (a widening bridge must not start inside one)."""
+    seen = []
+
+    class Record(Strategy):
+        name = "test-replaced"
+
+        def modify(self, segment, ctx):
+            seen.append(list(ctx.replaced))
+            return SegmentOutcome(ctx.states[segment.lo:segment.hi], False, "kept")
+    register("strategy", "test-replaced")(Record)
+    try:
+        p = walls.original_path()
+        r = modify(p, walls.checker(), ModifierSettings(strategies=("test-replaced",)))
+        spans = [(s.lo, s.hi) for s in r.attempts[0].segments if s.decision == "modify"]
+        assert len(spans) == 5 and seen == [spans[:i] for i in range(5)]
+    finally:
+        REGISTRY["strategy"].pop("test-replaced")
+
+
 def test_widened_segment_replaces_its_neighbours(walls):
     class Widen(Strategy):
         name = "test-widen"

@@ -171,6 +171,58 @@ def test_bridge_attempts_take_turns_so_a_hopeless_one_does_not_spend_its_whole_b
     assert rounds.checks < one_by_one.checks / 3, (rounds.checks, one_by_one.checks)
 
 
+def test_a_widening_on_one_side_keeps_the_good_anchor_of_the_other():
+    """The cage's entering segment (28:43) has its second anchor in the box: widening on that
+    side alone (over the segment leaving the box) is enough. With ``one_sided`` (the default)
+    the attempts widen one side, then the other, then both, so the bridge found keeps the
+    first anchor (27) and replaces only 28:73; widened on both sides at once (the old order)
+    it also moved the first anchor away into the valid run (12:73)."""
+    sc = cage()
+    states = line(sc)
+    one, checker = _run(sc, states, ["bridge"])
+    both, _ = _run(sc, states, ["bridge"], params={"bridge": {"one_sided": False}})
+    for r in (one, both):
+        assert r.accepted and strict_valid(r.path, checker)
+    assert "widened to nodes 28:73" in _segments(one)[0].note, _segments(one)[0].note
+    assert "widened to nodes 12:73" in _segments(both)[0].note, _segments(both)[0].note
+
+
+def test_attempts_with_the_same_anchor_grow_one_tree():
+    """A segment's attempts share the tree rooted at an anchor they have in common: what one
+    attempt explored from there (valid on the same grid) is where the next one starts."""
+    from pathmod.parts import Context
+    from pathmod.search_checks import Coarse
+    from pathmod.strategies.bridge import BridgeParams, _Planner
+    sc = cage()
+    states, checker = line(sc), sc.checker()
+    ctx = Context(checker=checker, rng=np.random.default_rng(0))
+    trees = {}
+    qa, qb, qc = states[27], states[50], states[73]  # outside, in the box, outside past it
+    first = _Planner(ctx, BridgeParams(), time.monotonic() + 3600, Coarse(checker))
+    first.trees, first.limit = trees, 50
+    assert first.solve(qa, qb, states[28:50], ctx.rng)[0] is None  # no way into the box
+    (left, _) = trees.values()
+    grown = left.n
+    assert grown > 1
+    second = _Planner(ctx, BridgeParams(), time.monotonic() + 3600, Coarse(checker))
+    second.trees = trees
+    nodes, _ = second.solve(qa, qc, states[28:73], ctx.rng)
+    assert nodes is not None and len(trees) == 3 and trees[qa.tobytes()] is left and left.n >= grown
+
+
+def test_a_widening_does_not_start_inside_an_earlier_replacement():
+    """A widened segment whose first anchor was replaced by an earlier segment's bridge starts
+    where that replacement starts (it supersedes it whole): bridged from the replaced anchor,
+    the input's nodes between the two starts came back (spirelli seed 0: 21 colliding nodes)."""
+    from pathmod.parts import Segment
+    from pathmod.strategies.bridge import _clear_of
+    seg = Segment("invalid", 97, 179, 96, 179)
+    assert _clear_of(seg, [(45, 65), (65, 112)]) == Segment("invalid", 65, 179, 64, 179)
+    assert _clear_of(seg, [(45, 65), (113, 129)]) == seg  # anchor 96 is still on the path
+    assert _clear_of(seg, [(0, 100)]) == Segment("invalid", 0, 179, None, 179)  # from the start
+    assert _clear_of(seg, None) == seg
+
+
 def test_a_segment_whose_every_attempt_spent_its_samples_gets_more():
     """gap_wall seed 0 with 25 samples per attempt: every attempt (the segment and its three
     widenings) spends them. Without escalation the repair fails; with it the attempts go on

@@ -33,7 +33,9 @@ time whose strict check it cuts is returned unverified, ``fixed=False``, for the
 to judge). If a
 bridge fails, the segment is widened over its neighbouring invalid segments (or, at the path's
 ends, over more of the valid run) and bridged again, up to ``widen`` times; the segment note
-says so. A segment that still cannot be bridged is returned unchanged with ``fixed=False``.
+says so. The attempts (the segment, then each widening, on one side alone before both:
+``one_sided``) take turns in rounds and grow one tree per anchor they share. A segment that
+still cannot be bridged is returned unchanged with ``fixed=False``.
 """
 
 from __future__ import annotations
@@ -121,6 +123,15 @@ class BridgeParams:
     # would fail otherwise spends more (spirelli seed 5's attempts each needed more than 2,000
     # samples; with 8,000 it is bridged), and the time budget still ends the search
     escalate: int = param(2, 0, 10)
+    # the widenings on one side of the segment alone before both: the attempts are the segment,
+    # then per widening ``w`` the segment widened by ``w`` on its left only, on its right only,
+    # and on both sides (False: both sides only, the old order), and attempts with an anchor in
+    # common grow one tree there (``_Planner.trees``). A hard segment usually has one anchor in
+    # a pocket (spirelli seeds 2, 6, 8: every pair with that anchor failed 3,000-6,000 samples,
+    # the pairs without it were bridged in 80-1,300), and widening both sides also moved the
+    # good anchor away. Spirelli seeds 0-19, medians: 36,081 -> 23,573 checks a repair
+    # (docs/strategies.md)
+    one_sided: bool = True
     simplify: bool = True  # shortcut the bridge itself before returning it
     # where post-processing follows (``Context.lazy``), a bridge valid on the checker's grid
     # leaves its strict grid to the check of what the post-processing keeps (``Context.deferred``,
@@ -168,6 +179,19 @@ class _Planner:
         # needed where no shifted hint is tried)
         self.retractor = retractor if self.shift > 0 else None
 
+    trees = None  # anchor bytes -> Tree, shared by a segment's attempts (``Bridge._advance``)
+
+    def _tree(self, q):
+        """The tree rooted at ``q``: the one a segment's earlier attempt grew from the same
+        anchor (its nodes are valid on the same grid, found by the same kind of search), or a
+        new one."""
+        if self.trees is None:
+            return Tree(q)
+        key = np.asarray(q, float).tobytes()
+        if key not in self.trees:
+            self.trees[key] = Tree(q)
+        return self.trees[key]
+
     def solve(self, qa, qb, hint: np.ndarray, rng: np.random.Generator) -> tuple[list | None, int]:
         """Nodes strictly between qa and qb (excluded), or None; and the samples used."""
         steps = self.steps(qa, qb, hint, rng)
@@ -183,7 +207,7 @@ class _Planner:
         ``solve`` returns. The deadline is read at each sample (a caller may move it)."""
         if self.motions.valid(qa, qb):
             return [], 0
-        ta, tb = Tree(qa), Tree(qb)
+        ta, tb = self._tree(qa), self._tree(qb)
         # 1. follow the hint: each tree extends toward the hint nodes in order (its own way)
         for tree, other, order in ((ta, tb, hint), (tb, ta, hint[::-1])):
             i = 0
@@ -309,6 +333,17 @@ class _Planner:
 
 
 
+def _clear_of(seg: Segment, replaced) -> Segment:
+    """``seg`` with its start moved back to that of an earlier replacement its first anchor lies
+    in (``Context.replaced``): that anchor is no longer on the path, and a bridge from it would
+    bring back the input's nodes between the two starts (spirelli seed 0, one-sided widenings:
+    a bridge over 97:179 after one over 65:112 left 21 colliding nodes)."""
+    for lo, hi in replaced or ():
+        if seg.before is not None and lo <= seg.before < hi:
+            return Segment(seg.kind, lo, seg.hi, lo - 1 if lo > 0 else None, seg.after)
+    return seg
+
+
 def _shift_fraction(p: BridgeParams, checker) -> float:
     """The share of a search's iterations that try the hint shifted as a whole, for this checker."""
     if checker.space.kind != "se3":
@@ -415,6 +450,7 @@ class _Attempt:
     paused: int = 0  # samples spent when it last paused
     samples: int = 0  # samples spent, once done
     done: bool = False
+    trees: dict = None
 
 
 @register("strategy", "bridge")
@@ -446,15 +482,21 @@ class Bridge(Strategy):
         p, states = self.params, ctx.states
         invalid = [s for s in ctx.segments if s.kind == "invalid"]  # the modifier's segmentation
         k = next((i for i, s in enumerate(invalid) if (s.lo, s.hi) == (segment.lo, segment.hi)), None)
-        notes, used, levels, prev = [], 0, [], None
-        # the attempts: the segment, then each widening (``widen``), each with its own search
-        for w in range(p.widen + 1):
-            seg = segment if w == 0 else self._widened(segment, invalid, k, w, len(states))
+        notes, used, levels = [], 0, []
+        # the attempts: the segment, then each widening (``widen``), each with its own search;
+        # with ``one_sided``, each widening on one side alone first (left, right), then both
+        seen = set()
+        for wl, wr in self._levels(p):
+            w = max(wl, wr)
+            seg = segment if w == 0 else self._widened(segment, invalid, k, wl, wr, len(states))
             if seg is None:
                 break
-            if w and (seg.lo, seg.hi, seg.before, seg.after) == (prev.lo, prev.hi, prev.before, prev.after):
-                break  # cannot widen any further
-            prev = seg
+            seg = _clear_of(seg, ctx.replaced)
+            w = int((seg.lo, seg.hi) != (segment.lo, segment.hi))  # widened: ``widened_to``
+            key = (seg.lo, seg.hi, seg.before, seg.after)
+            if key in seen:
+                continue  # cannot widen any further on that side
+            seen.add(key)
             qa, qb, head, tail = anchors(seg, ctx)
             if qa is None or qb is None:
                 which = "start" if qa is None else "goal"
@@ -462,9 +504,12 @@ class Bridge(Strategy):
                 if not levels:
                     return SegmentOutcome(states[segment.lo:segment.hi], False, why)
                 notes.append(f"widening to nodes {seg.lo}:{seg.hi}: {why}")
-                break
+                continue  # a widening on the other side may still have its anchors
             levels.append(_Attempt(w, seg, np.asarray(qa, float), np.asarray(qb, float), head, tail,
                                    states[seg.lo:seg.hi], self._runs(seg, invalid, ctx)))
+        shared = {}  # anchor -> tree, one for all the attempts from that anchor
+        for lv in levels:
+            lv.trees = shared
         # rounds: each open attempt's search resumes with the budget, doubled every round, up to
         # ``cap`` samples each (an attempt there is exhausted: it pauses); when every attempt is
         # exhausted or failed, the cap doubles (``escalate`` times) and the rounds go on
@@ -540,6 +585,7 @@ class Bridge(Strategy):
                                   self._retractor(ctx.checker))
             # the rounds pause it at their cap; the search itself may go as far as they escalate
             lv.planner.limit = p.max_samples * 2 ** p.escalate
+            lv.planner.trees = lv.trees
             lv.gen = lv.planner.steps(lv.qa, lv.qb, lv.hint, ctx.rng)
         elif p.time_limit:  # its own time limit counts the time it ran, not the other attempts'
             lv.planner.deadline = lv.planner.rrt.deadline = ctx.deadline_within(max(1e-9, p.time_limit - lv.planner.spent))
@@ -650,19 +696,27 @@ class Bridge(Strategy):
         return best, used, best_proven
 
     @staticmethod
-    def _widened(segment: Segment, invalid: list, k: int | None, w: int, n: int) -> Segment | None:
-        """The segment merged with ``w`` invalid neighbours on each side; where there are none,
-        the anchor moves ``w`` times the segment's span further into the valid run."""
+    def _levels(p: BridgeParams) -> list[tuple[int, int]]:
+        """The attempts' widenings (left, right), in the order they take their turns."""
+        if not p.one_sided:
+            return [(w, w) for w in range(p.widen + 1)]
+        return [(0, 0)] + [lr for w in range(1, p.widen + 1) for lr in ((0, w), (w, 0), (w, w))]
+
+    @staticmethod
+    def _widened(segment: Segment, invalid: list, k: int | None, wl: int, wr: int, n: int) -> Segment | None:
+        """The segment merged with ``wl`` invalid neighbours before it and ``wr`` after it; where
+        there are none, the anchor moves that many times the segment's span further into the
+        valid run."""
         span = max(4, (segment.after if segment.after is not None else n) -
                    (segment.before if segment.before is not None else -1))
         if k is None:
             return None
-        first, last = invalid[max(0, k - w)], invalid[min(len(invalid) - 1, k + w)]
+        first, last = invalid[max(0, k - wl)], invalid[min(len(invalid) - 1, k + wr)]
         before, after = first.before, last.after
-        if k - w < 0 and before is not None:  # no more invalid neighbours before: extend into valid nodes
-            before = max(0, before - (w - k) * span)
-        if k + w >= len(invalid) and after is not None:
-            after = min(n - 1, after + (k + w - len(invalid) + 1) * span)
+        if wl and k - wl < 0 and before is not None:  # no more invalid neighbours before: extend into valid nodes
+            before = max(0, before - (wl - k) * span)
+        if wr and k + wr >= len(invalid) and after is not None:
+            after = min(n - 1, after + (k + wr - len(invalid) + 1) * span)
         lo = before + 1 if before is not None else 0
         hi = after if after is not None else n
         return Segment("invalid", lo, hi, before, after)
