@@ -7,11 +7,13 @@ passages. Edges are checked by a ``search_checks`` policy: ``Strict`` (the check
 resolution and the strict one, ``validity.motion``) or ``Coarse`` (the checker's alone, for a
 search whose solution is verified afterwards). The sampling and the use of the operator's hint are bridge's (bridge.py).
 A coarse search in joint space on a checker with the C loop takes its steps in C
-(``MujocoChecker.extender``): the same steps bit for bit, without the Python per extension.
+(``MujocoChecker.extender``): the same steps bit for bit, without the Python per extension. In
+SE(3) the nearest node is found in C (``Tree.nearest``), numpy's node and distance bit for bit.
 """
 
 from __future__ import annotations
 
+import ctypes
 import math
 import time
 
@@ -24,6 +26,20 @@ from ..search_checks import Coarse, SparseSearch, Strict
 TRAPPED, ADVANCED, REACHED = 0, 1, 2
 
 
+_SE3_NEAREST = None  # the C nearest neighbour in SE(3) (``_se3_nearest``); False: not available
+
+
+def _se3_nearest():
+    """``_collide.c``'s ``pathmod_se3_nearest``, or None without the C loops (no compiler,
+    ``PATHMOD_NO_CLOOP``): numpy's path then."""
+    global _SE3_NEAREST
+    if _SE3_NEAREST is None:
+        from ..validity import cloop
+        lib = cloop.load()
+        _SE3_NEAREST = False if lib is None else lib.pathmod_se3_nearest
+    return _SE3_NEAREST or None
+
+
 class Tree:
     """Nodes in a growing array (vectorised nearest neighbour), each with its parent's index."""
 
@@ -32,6 +48,10 @@ class Tree:
         self.parent = np.empty(64, dtype=np.int64)
         self.q[0], self.parent[0], self.n = root, -1, 1
         self.addr = (self.q.ctypes.data, self.parent.ctypes.data)  # for the C extension (``RRTConnect``)
+        # the C nearest neighbour's target and answer (``nearest``), one per tree
+        self._target = np.empty(len(root))
+        self._answer = (ctypes.c_double * 2)()
+        self._io = (self._target.ctypes.data, ctypes.addressof(self._answer))
 
     def grow(self) -> None:
         """Twice the rows."""
@@ -52,6 +72,16 @@ class Tree:
             d2 = np.add.reduce(diff * diff, axis=1)  # what np.linalg.norm sums
             i = int(np.argmin(d2))
             return i, math.sqrt(d2[i])
+        c = _se3_nearest() if space.kind == "se3" else None
+        if c is not None:
+            # in C: the node numpy's argmin picks (or -1: not sure), its translation part and
+            # |dot|; its distance from those as ``distance_many`` computes it, bit for bit (at
+            # 130 nodes, 26 us a call in numpy against about 3 here)
+            self._target[:] = q
+            i = c(self.addr[0], self.n, self._io[0], space.rotation_weight, self._io[1])
+            if i >= 0:
+                s, dot = self._answer
+                return i, float(s + space.rotation_weight * (2.0 * np.arccos(min(dot, 1.0))))
         d = space.distance_many(self.q[:self.n], q)
         i = int(np.argmin(d))
         return i, float(d[i])

@@ -1,9 +1,9 @@
 /* pathmod: collision-free test of many configurations, in C.
  *
- * (About 820 lines on purpose: one translation unit shared by every C path of the checker, so the
+ * (About 860 lines on purpose: one translation unit shared by every C path of the checker, so the
  * per-state test inlines into each loop; sections: types, the pair test, interpolation, the
  * threaded entry points, contacts, the retractor's collect, RRT-Connect's extension, the rigid
- * steps.)
+ * steps, RRT-Connect's nearest node in SE(3), which the FCL checker's searches use too.)
  *
  * Built on first use by pathmod/validity/cloop.py (cc, against the MuJoCo headers and library in
  * the installed mujoco wheel) and called through ctypes, which releases the GIL. Each thread
@@ -795,6 +795,46 @@ int64_t pathmod_rigid_steps(ctx_t* c, const double* qs, int64_t n, const uint8_t
       for (int s = 0; s < 6; s++) h[6 * r + s] += reg * (r == s ? 1.0 : 0.0);
   }
   return n;
+}
+
+/* RRT-Connect's nearest node in SE(3) (pathmod/strategies/rrt_connect.py, Tree.nearest): the
+ * index numpy's np.argmin(space.distance_many(tree, target)) picks, for the Python to compute that
+ * node's distance itself; -1 when this cannot be sure (a NaN, or another node within tol of it:
+ * the Python takes numpy's path). Row i: x y z qw qx qy qz. The distance is
+ *   |p_i - p_t| + w * 2 acos(min(|q_i . q_t|, 1)),
+ * its translation part summed as numpy does (-0.0 + x^2 + y^2 + z^2, one sqrt: exact), the angle
+ * through libm's acos, which differs from numpy's (SIMD) arccos by an ulp or two: so every node is
+ * compared by a value within a few ulps of numpy's, and the node kept is numpy's wherever no
+ * other one is within tol (1e-9 relative, a million times those ulps) of it. A node whose
+ * translation part alone exceeds the best so far plus tol is skipped (the angle term is >= 0).
+ * out: the kept node's translation part and |dot|, numpy's values bit for bit. */
+int64_t pathmod_se3_nearest(const double* q, int64_t n, const double* t, double w, double* out) {
+  double best = INFINITY, second = INFINITY, bs = 0.0, bdot = 0.0;
+  int64_t bi = -1;
+  for (int64_t i = 0; i < n; i++) {
+    const double* r = q + 7 * i;
+    double dx = r[0] - t[0], dy = r[1] - t[1], dz = r[2] - t[2];
+    double s = sqrt(((-0.0 + dx * dx) + dy * dy) + dz * dz);
+    if (s != s) return -1;
+    double tol = 1e-9 * (1.0 + w + (best < INFINITY ? best : s));
+    if (s > best + tol) continue;  /* cannot be within tol of the best: its distance is >= s */
+    double dot = fabs(((((-0.0 + r[3] * t[3]) + r[4] * t[4]) + r[5] * t[5]) + r[6] * t[6]));
+    if (dot != dot) return -1;
+    double d = s + w * (2.0 * acos(dot < 1.0 ? dot : 1.0));
+    if (d < best) {
+      second = best;
+      best = d;
+      bi = i;
+      bs = s;
+      bdot = dot;
+    } else if (d < second) {
+      second = d;
+    }
+  }
+  if (bi < 0 || second <= best + 1e-9 * (1.0 + w + best)) return -1;
+  out[0] = bs;
+  out[1] = bdot;
+  return bi;
 }
 
 #include "_layout.h"

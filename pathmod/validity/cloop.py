@@ -74,8 +74,10 @@ def load():
         # ctx, rows, n, agent flags, body, joint, weights, margin, max contacts, flag, H, g
         lib.pathmod_rigid_steps.argtypes = [P, P, N, P, I, I, P, D, I, P, P, P]
         lib.pathmod_extend.argtypes = [P, P]  # ctx, extend_t
+        lib.pathmod_se3_nearest.argtypes = [P, N, P, ctypes.c_double, P]  # tree, n, target, weight, out
         for f in (lib.pathmod_check_all, lib.pathmod_first_invalid, lib.pathmod_check_edge, lib.pathmod_edge_states, lib.pathmod_check_edges,
-                  lib.pathmod_contacts, lib.pathmod_collect, lib.pathmod_rigid_steps, lib.pathmod_extend):
+                  lib.pathmod_contacts, lib.pathmod_collect, lib.pathmod_rigid_steps, lib.pathmod_extend,
+                  lib.pathmod_se3_nearest):
             f.restype = N
         # outside the fallback below: a mismatch is a bug to fix, not a reason to run slower
         from .clayout import LayoutError
