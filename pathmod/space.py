@@ -238,15 +238,18 @@ class SE3Space:
         (``math.sin`` gives numpy's ``sin`` values here; tests/test_space.py checks the whole
         state bit for bit), so that a walk along an edge that stops early computes only the
         states it checks (the FCL checker's mesh-body walk: ``edge_first_invalid``)."""
-        a, b = np.asarray(a, float), np.asarray(b, float)
-        (ax, ay, az), (bx, by, bz) = a[:3].tolist(), b[:3].tolist()
+        pair = _float_pair(a, b, 7)
+        ra, rb = pair if pair is not None else (np.asarray(a, float).tolist(), np.asarray(b, float).tolist())
+        ax, ay, az, aw, ai, aj, ak = ra
+        bx, by, bz, bw, bi, bj, bk = rb
         dx, dy, dz = bx - ax, by - ay, bz - az
-        qa, qb = a[3:], b[3:]
-        dot = float(np.dot(qa, qb))
+        # slerp's np.dot of the two quaternions: numpy's dot of 4 float64 sums the products left
+        # to right, as written here (tests/test_space.py compares); without np.dot, np.sin and
+        # the slices an interpolator cost 4.7 us, now 2.5 (32k a spirelli search of 2 seeds)
+        dot = aw * bw + ai * bi + aj * bj + ak * bk
         if dot < 0.0:  # shortest arc
-            qb = -qb
+            bw, bi, bj, bk = -bw, -bi, -bj, -bk
             dot = -dot
-        (aw, ai, aj, ak), (bw, bi, bj, bk) = qa.tolist(), qb.tolist()
         sqrt, sin = math.sqrt, math.sin
         if dot > 0.9995:  # slerp's linear case
             ew, ei, ej, ek = bw - aw, bi - ai, bj - aj, bk - ak
@@ -259,9 +262,8 @@ class SE3Space:
                     w, i, j, k = -w, -i, -j, -k
                 return [ax + t * dx, ay + t * dy, az + t * dz, w, i, j, k]
             return at
-        theta = np.arccos(dot)
-        s = float(np.sin(theta))
-        theta = float(theta)
+        theta = float(np.arccos(dot))
+        s = sin(theta)  # libm's sin is numpy's (as in ``at``)
 
         def at(t):
             fa, fb = sin((1.0 - t) * theta) / s, sin(t * theta) / s
