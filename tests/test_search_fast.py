@@ -1,5 +1,6 @@
 """The free-body search's fast paths give the numpy paths' values bit for bit, on the states a
-real search meets: RRT-Connect's nearest neighbour in SE(3) in C (``Tree.nearest``)."""
+real search meets: RRT-Connect's nearest neighbour in SE(3) in C (``Tree.nearest``), and the FCL
+mesh body's walk, which counts its states in chunks."""
 
 from __future__ import annotations
 
@@ -71,3 +72,32 @@ def test_c_nearest_ties_and_duplicates_take_numpys_first_minimum():
                 tree.add(r, 0)
             for q in (sp.sample_uniform(rng, 1)[0], qs[int(rng.integers(0, n))].copy(), qs[0] * [1, 1, 1, -1, -1, -1, -1]):
                 assert tree.nearest(sp, q) == numpy_nearest(tree, sp, q)
+
+
+def test_mesh_walk_counts_in_chunks_exactly_and_stops_on_the_budget(alpha):
+    """The mesh body's walk (``_first_invalid_one``) counts its states 16 at a time, with one
+    FCL result reused: the same answers and the same counts as the general walk on edges of 1
+    to 300 states, free and blocked (the 16th, 17th, 32nd state, ...), and a passed hard stop
+    still ends a walk within 16 states."""
+    from pathmod.budget import OutOfTime, hard_stop
+    from pathmod.scenes.ompl_app import noisy_path
+    from pathmod.validity.base import Checker
+    c = alpha.checker()
+    assert c._one is not None
+    Q = noisy_path(alpha, 0).states
+    seen = set()
+    for n in (1, 15, 16, 17, 31, 32, 33, 100, 300):
+        ts = np.arange(1, n + 1) / n
+        for a, b in zip(Q[:-40:7], Q[40::7]):
+            s0 = c.stats.states
+            k = c.edge_first_invalid(a, b, ts)
+            s1 = c.stats.states
+            assert k == Checker.edge_first_invalid(c, a, b, ts)
+            assert s1 - s0 == c.stats.states - s1 == min(k + 1, n)
+            seen.add((k == n, k >= 16))
+    assert {(True, True), (False, True), (False, False)} <= seen, seen
+    import time
+    s0 = c.stats.states
+    with hard_stop(c, time.monotonic() - 1.0), pytest.raises(OutOfTime):
+        c.edge_first_invalid(Q[0], Q[0], np.arange(1, 301) / 300)
+    assert 0 < c.stats.states - s0 <= 16

@@ -180,6 +180,9 @@ class FclChecker(Checker):
         queried = {q[0] for q in self._queries}
         self._posed_extra = [(g, o) for g, o in self.agent_objects.items() if g not in queried]
         self._request = fcl.CollisionRequest()
+        # the one mesh body's walks (``_first_invalid_one``): a result FCL fills and nothing
+        # reads, and the position setTranslation copies from (np.array per state cost 0.2 us more)
+        self._result, self._position = fcl.CollisionResult(), np.empty(3)
         # single free body: geom poses = body pose * fixed local offset, vectorised per batch
         self._rigid = scene.space.kind == "se3" and len(scene.agent_bodies) == 1
         # one free body, one agent geom, no self pairs, no broad phase: ``_first_invalid_one``
@@ -246,13 +249,19 @@ class FclChecker(Checker):
             return out
         if self._one is not None:  # (``_first_invalid_one``'s fast path)
             obj, direct = self._one
-            req, collide, Result, pose = self._request, fcl.collide, fcl.CollisionResult, self._pose_one
-            setq, sett, arr = obj.setQuatRotation, obj.setTranslation, np.array
+            req, collide, pose, res = self._request, fcl.collide, self._pose_one, self._result
+            setq, sett, p = obj.setQuatRotation, obj.setTranslation, self._position
             for i, row in enumerate(qs.tolist()):
-                pos, quat = pose(row)
+                (p[0], p[1], p[2]), quat = pose(row)
                 setq(quat)
-                sett(arr(pos))
-                out[i] = not any(collide(obj, w, req, Result()) for w in direct)
+                sett(p)
+                free = True
+                for w in direct:
+                    if collide(obj, w, req, res):
+                        free, res = False, fcl.CollisionResult()  # (``_first_invalid_one``)
+                        break
+                out[i] = free
+            self._result = res
             return out
         if self._rigid:
             pos, quat = self._poses_rigid(qs)
@@ -310,21 +319,34 @@ class FclChecker(Checker):
         batch's numpy pose 50-65 us a call where a walk checks 3-4 states on average. ``rows``:
         states as lists of floats, in order (an iterator is read only as far as the walk)."""
         obj, direct = self._one
-        stats, req, collide, Result, pose = self.stats, self._request, fcl.collide, fcl.CollisionResult, self._pose_one
-        setq, sett, arr = obj.setQuatRotation, obj.setTranslation, np.array
+        stats, req, collide, pose, res = self.stats, self._request, fcl.collide, self._pose_one, self._result
+        setq, sett, p = obj.setQuatRotation, obj.setTranslation, self._position
+        first, rest = direct[0], direct[1:]
         (lx, hx), (ly, hy), (lz, hz) = self._bounds
         i = -1
         for i, row in enumerate(rows):
-            stats.states += 1  # counted as it is checked (see ``first_invalid``)
+            # counted as checked (see ``first_invalid``), 16 at a time: the count's hook
+            # (``budget.hard_stop``) cost 0.6 us a state, a tenth of the walk's Python
+            if i & 15 == 15:
+                stats.states += 16
             if not (lx <= row[0] <= hx and ly <= row[1] <= hy and lz <= row[2] <= hz):  # NaN too
-                return i
-            pos, quat = pose(row)
+                break
+            (p[0], p[1], p[2]), quat = pose(row)
             setq(quat)
-            sett(arr(pos))
-            for w in direct:
-                if collide(obj, w, req, Result()):
-                    return i
-        return i + 1
+            sett(p)
+            # one result for every call until a collision adds its contact to it (python-fcl
+            # fills it; nothing here reads it): a new one then
+            if collide(obj, first, req, res) or (rest and any(collide(obj, w, req, res) for w in rest)):
+                self._result = fcl.CollisionResult()
+                break
+        else:  # every state valid
+            i += 1
+            if i & 15:
+                stats.states += i & 15
+            return i
+        if (i + 1) & 15:
+            stats.states += (i + 1) & 15
+        return i
 
     def edge_first_invalid(self, a, b, ts) -> int:
         """``Checker.edge_first_invalid``; for the one mesh body (``_one``) each state is
