@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import sys
 import time
+import types
 
 import numpy as np
 import pytest
@@ -221,6 +222,40 @@ def test_a_widening_does_not_start_inside_an_earlier_replacement():
     assert _clear_of(seg, [(45, 65), (113, 129)]) == seg  # anchor 96 is still on the path
     assert _clear_of(seg, [(0, 100)]) == Segment("invalid", 0, 179, None, 179)  # from the start
     assert _clear_of(seg, None) == seg
+
+
+def test_in_each_round_the_attempt_whose_trees_reach_least_goes_first(monkeypatch):
+    """The rounds' order (``order_by_reach``, the default on triangle meshes): after the first round, the open attempts take
+    their turns by the share of their samples that their trees reached in one extension, the
+    lowest first. A constructed case on the cage's entering segment, its attempts' searches
+    replaced by scripted ones: the segment's own (28:43) reaches 30% of its samples and never
+    connects, its widening on the right (28:73) 0% and connects at its 600th sample, the others
+    20%, never. With the order, 28:73 resumes first in round 2 and 28:43 is left after its 500
+    samples of round 1; in the old order 28:43 spent its 1,000 of round 2 before."""
+    from pathmod.strategies import bridge as B
+    rates = {(28, 43): 0.3, (28, 73): 0.0}
+
+    def scripted(self, lv, budget, ctx):
+        span = (lv.seg.lo, lv.seg.hi)
+        lv.gen = lv.gen or object()
+        win = span == (28, 73) and budget >= 600
+        lv.paused = 600 if win else budget
+        lv.planner = types.SimpleNamespace(reached=rates.get(span, 0.2) * lv.paused)
+        if win:
+            lv.done, lv.samples = True, 600
+            return [], 0, "", True
+        return None
+    monkeypatch.setattr(B.Bridge, "_advance", scripted)
+    sc = cage()
+    notes = {}
+    for order in (True, False):
+        r, _ = _run(sc, line(sc), ["bridge"], params={"bridge": {"order_by_reach": order}})
+        notes[order] = _segments(r)[0].note
+    assert "bridge over 28:43 left after 500 samples" in notes[True], notes[True]
+    assert "widened to nodes 28:73" in notes[True] and "in 600 sample(s)" in notes[True], notes[True]
+    assert "bridge over 28:43 left after 1000 samples" in notes[False], notes[False]
+    r, _ = _run(sc, line(sc), ["bridge"])  # not by default on MuJoCo's scenes
+    assert _segments(r)[0].note == notes[False]
 
 
 def test_a_segment_whose_every_attempt_spent_its_samples_gets_more():

@@ -129,9 +129,24 @@ class BridgeParams:
     # common grow one tree there (``_Planner.trees``). A hard segment usually has one anchor in
     # a pocket (spirelli seeds 2, 6, 8: every pair with that anchor failed 3,000-6,000 samples,
     # the pairs without it were bridged in 80-1,300), and widening both sides also moved the
-    # good anchor away. Spirelli seeds 0-19, medians: 36,081 -> 23,573 checks a repair
+    # good anchor away. Spirelli seeds 0-19, medians: 35,320 -> 23,237 checks a repair
     # (docs/strategies.md)
     one_sided: bool = True
+    # after the first round, the open attempts take their turns by the share of their samples
+    # their trees reached in one extension, the lowest first (False: in the order above). In
+    # a maze of narrow corridors a tree that reaches most of its samples explores a roomy
+    # region and has not found the passage: on spirelli, attempts with an anchor in a pocket
+    # reached 4-30% of their first 500 samples, and every attempt that won 0.6-1.9% (seeds
+    # 0-13). Where the checker's contacts are estimates (``mesh_order_by_reach``: the OMPL.app
+    # problems) by default, not elsewhere: in an open scene a tree reaches most samples
+    # anyway (gap_wall's winning widening went last every round and lost its draws)
+    order_by_reach: bool = False
+    mesh_order_by_reach: bool = True
+    # ``first_samples`` where the checker's contacts are estimates (``Checker.contacts_estimated``:
+    # FCL between triangle meshes): there a hard segment has up to 10 attempts, and with the
+    # order above a smaller first round gets the winner its turn sooner. Spirelli seeds 0-39,
+    # median checks a repair 31,890 (500) -> 23,721 (125)
+    mesh_first_samples: int = param(125, 1, 1_000_000)
     simplify: bool = True  # shortcut the bridge itself before returning it
     # where post-processing follows (``Context.lazy``), a bridge valid on the checker's grid
     # leaves its strict grid to the check of what the post-processing keeps (``Context.deferred``,
@@ -173,6 +188,7 @@ class _Planner:
         self.shift = _shift_fraction(p, self.checker)
         self.rrt = RRTConnect(self.checker, p.range_fraction * self.space.extent, deadline, motions)
         self.spent = 0.0  # seconds this planner has run (``Bridge.modify`` resumes it)
+        self.reached = 0  # samples its tree reached in one extension (``Bridge._modify``'s order)
         self.limit = p.max_samples  # samples it may draw (``Bridge.modify``'s rounds escalate it)
         self.extend, self.connect = self.rrt.extend, self.rrt.connect
         # contact-guided corrections of shifted hints, where the checker reports contacts (not
@@ -250,6 +266,7 @@ class _Planner:
                 batch = list(self._samples(rng, poly, cum, rmin, rmax, 32, samples))
             target = batch.pop()
             status, i = self.extend(a, target)
+            self.reached += status == REACHED
             if status != TRAPPED:
                 s2, j = self.connect(b, a.q[i])
                 if s2 == REACHED:
@@ -514,10 +531,12 @@ class Bridge(Strategy):
         # ``cap`` samples each (an attempt there is exhausted: it pauses); when every attempt is
         # exhausted or failed, the cap doubles (``escalate`` times) and the rounds go on
         cap = p.max_samples
-        budget = min(p.first_samples, cap)
+        mesh = ctx.space.kind == "se3" and getattr(ctx.checker, "contacts_estimated", False)
+        budget = min(p.mesh_first_samples if mesh else p.first_samples, cap)
+        by_reach = p.mesh_order_by_reach if mesh else p.order_by_reach
         raised = 0
         while True:
-            for lv in levels:
+            for lv in sorted(levels, key=self._reach) if by_reach else levels:
                 if lv.done or (lv.gen is not None and lv.paused >= cap):
                     continue
                 if ctx.expired():
@@ -563,6 +582,12 @@ class Bridge(Strategy):
                 what = "failed" if lv.paused >= cap else "stopped"
                 notes.append(f"bridge over {lv.seg.lo}:{lv.seg.hi} {what} ({lv.paused} samples)")
         return SegmentOutcome(states[segment.lo:segment.hi], False, "; ".join(notes) + "; not fixed")
+
+    @staticmethod
+    def _reach(lv: "_Attempt") -> float:
+        """The share of its samples attempt ``lv``'s trees reached in one extension (0 before
+        it ran)."""
+        return lv.planner.reached / lv.paused if lv.planner is not None and lv.paused else 0.0
 
     def _advance(self, lv: "_Attempt", budget: int, ctx: Context):
         """Run attempt ``lv``'s coarse search until it has spent ``budget`` samples (it pauses, to
