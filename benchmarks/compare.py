@@ -1,6 +1,6 @@
 """``pathmod bench compare``: repair methods side by side (also ``python -m benchmarks.compare``).
 
-(About 420 lines: the methods, the per-stage and per-segment check counts and the targets
+(About 460 lines: the methods, the per-stage and per-segment check counts and the targets
 table read the same runs; split, each part would re-run or re-pass them.)
 
 On each scene, the same input path (the scene's operator-like original) and the same validity
@@ -24,6 +24,10 @@ ten noisy paths, as a user's recordings would be. Our runs also record where the
 and per modified segment (``checks_by_segment``, in the JSON).
 On jointed arms (arm_shelf, jaco_shelf, pusher_table) OMPL plans in a ``RealVectorStateSpace``
 over the joints' bounds with the same checker and motion resolution: the joint-space peer.
+With ``--end-to-end``, each OMPL.app seed's repair also runs as a user runs it, ``pathmod repair``
+in a process of its own (imports, the scene's load, the repair, the file written), its wall time
+against OMPL's repair time plus 1 s (issue 19), and OMPL's whole process (ompl's imports and the
+scene's load through pathmod's loader: OMPL.app's own loader is not in the pip package) beside it.
 Prints one table per scene, then issue 19's targets, each judged from this run's medians
 (``target_table``: the paper's scenes' median times, the OMPL.app problems against OMPL's repair,
 the arms against RRTConnect), and writes JSON (every run).
@@ -88,7 +92,24 @@ def _ompl(scene_name: str, path_file: str, seed: int, time_limit: float,
     return json.loads(lines[-1])
 
 
-def run_scene(name: str, seeds: int, time_limit: float, methods, log=print, budget: float | None = 60.0) -> dict:
+def _cold_repair(scene_name: str, path_file: str, seed: int, out_file: str) -> dict:
+    """``pathmod repair`` as a user runs it, in a process of its own (imports, the scene's load
+    with its mesh cache, the repair, the output written): its wall seconds and the sha1 of the
+    states it wrote (the in-process repair's, when the command gives the same path)."""
+    import hashlib
+    t0 = time.perf_counter()
+    r = subprocess.run([sys.executable, "-m", "pathmod", "repair", scene_name, path_file, "-o", out_file,
+                        "--seed", str(seed)], capture_output=True, text=True, cwd=ROOT, env=child_env(), timeout=600)
+    wall = time.perf_counter() - t0
+    if r.returncode not in (0, 1) or not os.path.isfile(out_file):  # 1: written, not accepted
+        sys.stderr.write(f"pathmod repair failed ({scene_name}, seed {seed}): {r.stderr[-500:]}\n")
+        return {"wall_with_load": None}
+    states = np.ascontiguousarray(np.load(out_file, allow_pickle=False), float)
+    return {"wall_with_load": wall, "sha1": hashlib.sha1(states.tobytes()).hexdigest()}
+
+
+def run_scene(name: str, seeds: int, time_limit: float, methods, log=print, budget: float | None = 60.0,
+              end_to_end: bool = False) -> dict:
     """One scene's runs; ``budget``: our repairs' time budget (``pathmod repair``'s default, 60 s:
     what a user gets; the hard OMPL.app puzzles can take that long)."""
     from pathmod.metrics import evaluate
@@ -129,8 +150,15 @@ def run_scene(name: str, seeds: int, time_limit: float, methods, log=print, budg
                 c0, t0, u0 = checker.stats.states, time.perf_counter(), time.process_time()
                 rep = repair(scene, path, make_settings(seed=seed, time_budget=budget), checker)
                 dt, checks = time.perf_counter() - t0, checker.stats.states - c0
+                if end_to_end and per_seed:
+                    import hashlib
+                    cold = _cold_repair(target, path_file, seed, os.path.join(tmp, "out.npy"))
+                    cold["same_path"] = cold.get("sha1") == hashlib.sha1(
+                        np.ascontiguousarray(rep.path.states).tobytes()).hexdigest()
+                else:
+                    cold = {}
                 runs["pathmod"].append(_evaluate(scene, checker, rep.path.states, dt, checks, clearance,
-                                                 {"seed": seed, "strategy": rep.result.strategy,
+                                                 {**cold, "seed": seed, "strategy": rep.result.strategy,
                                                   "cpu_seconds": time.process_time() - u0,
                                                   "checks_by_stage": rep.checks_by_stage(),
                                                   "checks_by_segment": segment_checks(rep)}))
@@ -142,15 +170,18 @@ def run_scene(name: str, seeds: int, time_limit: float, methods, log=print, budg
                 runs["random-walk"].append(_evaluate(scene, checker, rep.path.states, dt, checks, clearance,
                                                      {"seed": seed}))
             if "ompl-repair" in runs or "ompl-rrtconnect" in runs:
+                t0 = time.perf_counter()
                 out = _ompl(target, path_file, seed, time_limit,
                             tuple(m for m in ("ompl-repair", "ompl-rrtconnect") if m in runs))
+                process = time.perf_counter() - t0  # its process: ompl's imports, the scene's load, the runs
                 for key in ("ompl-repair", "ompl-rrtconnect"):
                     if key not in runs:
                         continue
                     o = (out or {}).get(key) or {}
                     runs[key].append(_evaluate(scene, checker, o.get("states"), o.get("seconds"), o.get("checks"),
                                                clearance, {"seed": seed, "solved": o.get("solved"),
-                                                           "cpu_seconds": o.get("cpu_seconds")}))
+                                                           "cpu_seconds": o.get("cpu_seconds"),
+                                                           "process_seconds": process}))
             log(f"  {name} seed {seed}: " + ", ".join(
                 f"{m} {'ok' if r[-1]['accepted'] else 'FAIL'} {r[-1]['seconds'] or 0:.2f}s" for m, r in runs.items()))
     if cell_dir is not None:
@@ -189,6 +220,9 @@ def summarise(runs: list[dict]) -> dict:
             # this process's CPU alone: on a machine shared with other jobs, wall time is mostly
             # theirs (Walls 0.09 s at load 5-7, 0.75 s at load 12); None where not measured
             "median_cpu_seconds": _median([r.get("cpu_seconds") for r in runs]),
+            # ``--end-to-end``: a cold ``pathmod repair`` process, load included; OMPL's process
+            "median_wall_with_load": _median([r.get("wall_with_load") for r in runs]),
+            "median_process_seconds": _median([r.get("process_seconds") for r in runs]),
             "median_length": _median([r["length"] for r in ok]),
             "median_colliding_nodes": _median([r["colliding_nodes"] for r in runs]),
             "median_invalid_edges": _median([r["invalid_edges"] for r in runs]),
@@ -281,6 +315,13 @@ def target_rows(results: list[dict]):
             yield [name, f"checks <= {label}'s", f(c), f(pc), "yes" if None not in (c, pc) and c <= pc else "no"]
             yield [name, f"time <= {label}'s", f"{f(t)}{cpu(ours)}", f"{f(pt)}{cpu(peer)}",
                    "yes" if None not in (t, pt) and t <= pt else "no"]
+            wl = ours.get("median_wall_with_load")
+            if wl is not None and pt is not None:
+                same = sum(bool(r.get("same_path")) for r in runs)
+                yield [name, f"wall time, load included <= {label}'s + 1 s",
+                       f"{f(wl)} (pathmod repair, {same}/{len(runs)} the same path)",
+                       f"{f(pt + 1.0)} (its process: {f(peer.get('median_process_seconds'))})",
+                       "yes" if wl <= pt + 1.0 else "no"]
             mine = {r["seed"]: r["accepted"] for r in runs}
             theirs = {r["seed"]: r["accepted"] for r in res["runs"][label]}
             fine = all(mine.get(k, False) for k, v in theirs.items() if v)
@@ -347,6 +388,9 @@ def add_args(p) -> None:
     p.add_argument("--time-limit", type=float, help="OMPL RRTConnect time limit in seconds (default 10; --quick 2)")
     p.add_argument("--methods", help=f"comma-separated subset of {','.join(METHODS)}")
     p.add_argument("--render", metavar="FILE", help="print a saved result file as a Markdown table and exit")
+    p.add_argument("--end-to-end", action="store_true",
+                   help="on the OMPL.app problems also time each seed's `pathmod repair` in a process of its "
+                        "own, load included (issue 19's wall-time target)")
 
 
 def run(args) -> int:
@@ -367,7 +411,8 @@ def run(args) -> int:
     out = getattr(args, "json", None) or "bench-compare.json"
     for name in names:
         print(f"scene {name}: {seeds} seed(s)", flush=True)
-        results.append(run_scene(name, seeds, time_limit, methods, log=lambda s: print(s, flush=True)))
+        results.append(run_scene(name, seeds, time_limit, methods, log=lambda s: print(s, flush=True),
+                                 end_to_end=getattr(args, "end_to_end", False)))
         _write(out, seeds, time_limit, methods, results)  # after every scene: a long run keeps what it has
     print()
     print(format_table(results))

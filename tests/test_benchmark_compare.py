@@ -117,3 +117,20 @@ def test_cpu_seconds_beside_wall_time():
     res["summary"]["pathmod"] = summarise(runs)
     assert res["summary"]["pathmod"]["median_cpu_seconds"] is None
     assert "CPU" not in list(target_rows([res]))[0][2]
+
+
+def test_end_to_end_times_the_command_and_gets_the_librarys_path(shared_dir):
+    """``--end-to-end``: each seed's ``pathmod repair`` in its own process, load included, on a
+    real OMPL.app problem: its wall time recorded, and the command's output is the path the
+    in-process repair found for that seed (the CLI and the library give the same repair); the
+    wall-time target is judged from it."""
+    from benchmarks.compare import target_rows
+    easy = os.path.join(shared_dir, "scenes", "ompl_app", "Easy.cfg")
+    res = run_scene(easy, 2, 1.0, ("pathmod",), log=lambda s: None, end_to_end=True)
+    runs = res["runs"]["pathmod"]
+    assert all(r["wall_with_load"] > r["seconds"] and r["same_path"] for r in runs)
+    assert res["summary"]["pathmod"]["median_wall_with_load"] > 0
+    res["runs"]["ompl-repair"] = [{**r, "process_seconds": 1.0} for r in runs]  # a stand-in peer
+    res["summary"]["ompl-repair"] = summarise(res["runs"]["ompl-repair"])
+    rows = [r for r in target_rows([res]) if r[1].startswith("wall time")]
+    assert rows and rows[0][2].endswith("2/2 the same path)")
