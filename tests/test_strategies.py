@@ -275,6 +275,22 @@ def test_a_segment_whose_every_attempt_spent_its_samples_gets_more():
     assert a.accepted and np.array_equal(a.path.states, b.path.states) and a.checks == b.checks
 
 
+def test_a_segment_whose_every_attempt_failed_is_widened_further_first():
+    """``more_widen`` (2 by default on triangle meshes): when every attempt has spent its
+    samples, the segment is widened once more (its widening's attempts from the first round's
+    budget) before the samples escalate. The cage's entering segment with no widening of its
+    own (``widen`` 0) and no escalation: its only attempt, from inside the box, fails; one
+    widening more (over the segment leaving the box) and it is bridged."""
+    sc = cage()
+    params = {"widen": 0, "max_samples": 50, "first_samples": 50, "escalate": 0, "time_limit": 3600}
+    stuck, _ = _run(sc, line(sc), ["bridge"], params={"bridge": params})
+    more, checker = _run(sc, line(sc), ["bridge"], params={"bridge": {**params, "more_widen": 1}})
+    assert not stuck.accepted and "bridge over 28:43 failed (50 samples); not fixed" in _segments(stuck)[0].note
+    assert more.accepted and strict_valid(more.path, checker)
+    note = _segments(more)[0].note
+    assert "every attempt spent its samples: widened 1 times; widened to nodes 28:73" in note, note
+
+
 def test_a_repair_out_of_time_says_where_it_is_stuck():
     """Out of time, the repair returns the partial path and its reason names the segment it was
     stuck on (nodes and where they start) and what it had no time to try."""

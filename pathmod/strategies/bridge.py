@@ -142,6 +142,15 @@ class BridgeParams:
     # anyway (gap_wall's winning widening went last every round and lost its draws)
     order_by_reach: bool = False
     mesh_order_by_reach: bool = True
+    # when every attempt has spent its ``max_samples``, the segment is first widened further,
+    # one more time (the three attempts of that widening, from the first round's budget) up to
+    # this many times, before the samples escalate (``mesh_more_widen`` where the checker's
+    # contacts are estimates; 0 elsewhere: not measured there). Spirelli seed 27's first hard
+    # segment has anchors in pockets at every widening up to 3 (its operator drifted 5-7 units
+    # away for 60 nodes); its 10 attempts spent 8,000 samples each and the repair failed (715k
+    # checks, the 60 s budget); one widening more, and it is bridged in 12 samples (28k checks)
+    more_widen: int = param(0, 0, 100)
+    mesh_more_widen: int = param(2, 0, 100)
     # ``first_samples`` where the checker's contacts are estimates (``Checker.contacts_estimated``:
     # FCL between triangle meshes): there a hard segment has up to 10 attempts, and with the
     # order above a smaller first round gets the winner its turn sooner. Spirelli seeds 0-39,
@@ -503,27 +512,10 @@ class Bridge(Strategy):
         # the attempts: the segment, then each widening (``widen``), each with its own search;
         # with ``one_sided``, each widening on one side alone first (left, right), then both
         seen = set()
-        for wl, wr in self._levels(p):
-            w = max(wl, wr)
-            seg = segment if w == 0 else self._widened(segment, invalid, k, wl, wr, len(states))
-            if seg is None:
-                break
-            seg = _clear_of(seg, ctx.replaced)
-            w = int((seg.lo, seg.hi) != (segment.lo, segment.hi))  # widened: ``widened_to``
-            key = (seg.lo, seg.hi, seg.before, seg.after)
-            if key in seen:
-                continue  # cannot widen any further on that side
-            seen.add(key)
-            qa, qb, head, tail = anchors(seg, ctx)
-            if qa is None or qb is None:
-                which = "start" if qa is None else "goal"
-                why = f"no valid {which} to bridge from: the query's {which} is invalid or missing"
-                if not levels:
-                    return SegmentOutcome(states[segment.lo:segment.hi], False, why)
-                notes.append(f"widening to nodes {seg.lo}:{seg.hi}: {why}")
-                continue  # a widening on the other side may still have its anchors
-            levels.append(_Attempt(w, seg, np.asarray(qa, float), np.asarray(qb, float), head, tail,
-                                   states[seg.lo:seg.hi], self._runs(seg, invalid, ctx)))
+        made = self._attempts(segment, self._levels(p), invalid, k, ctx, seen, notes, True)
+        if isinstance(made, SegmentOutcome):
+            return made
+        levels += made
         shared = {}  # anchor -> tree, one for all the attempts from that anchor
         for lv in levels:
             lv.trees = shared
@@ -532,9 +524,11 @@ class Bridge(Strategy):
         # exhausted or failed, the cap doubles (``escalate`` times) and the rounds go on
         cap = p.max_samples
         mesh = ctx.space.kind == "se3" and getattr(ctx.checker, "contacts_estimated", False)
-        budget = min(p.mesh_first_samples if mesh else p.first_samples, cap)
+        first = min(p.mesh_first_samples if mesh else p.first_samples, cap)
+        budget = first
         by_reach = p.mesh_order_by_reach if mesh else p.order_by_reach
-        raised = 0
+        raised, extra, made = 0, 0, []
+        more = p.mesh_more_widen if mesh else p.more_widen
         while True:
             for lv in sorted(levels, key=self._reach) if by_reach else levels:
                 if lv.done or (lv.gen is not None and lv.paused >= cap):
@@ -567,9 +561,27 @@ class Bridge(Strategy):
             if ctx.expired():
                 notes.append("out of time")
                 break
+            # every attempt failed, or spent what the rounds give it
+            spent = all(lv.done or lv.paused >= cap for lv in levels) and (
+                budget >= cap or all(lv.done for lv in levels))
+            if spent and extra < more:
+                while extra < more:  # first wider attempts, from the first round's budget
+                    extra += 1
+                    w = p.widen + extra
+                    pairs = ((0, w), (w, 0), (w, w)) if p.one_sided else ((w, w),)
+                    made = self._attempts(segment, pairs, invalid, k, ctx, seen, notes)
+                    if made:
+                        break
+                if made:
+                    for lv in made:
+                        lv.trees = shared
+                    levels += made
+                    notes.append(f"every attempt spent its samples: widened {w} times")
+                    budget, made = first, []
+                    continue
             if all(lv.done for lv in levels):
                 break
-            if all(lv.done or lv.paused >= cap for lv in levels) and budget >= cap:
+            if spent and budget >= cap:
                 if raised == p.escalate:
                     break
                 raised += 1
@@ -582,6 +594,35 @@ class Bridge(Strategy):
                 what = "failed" if lv.paused >= cap else "stopped"
                 notes.append(f"bridge over {lv.seg.lo}:{lv.seg.hi} {what} ({lv.paused} samples)")
         return SegmentOutcome(states[segment.lo:segment.hi], False, "; ".join(notes) + "; not fixed")
+
+    def _attempts(self, segment: Segment, pairs, invalid: list, k, ctx: Context, seen: set, notes: list,
+                  first: bool = False):
+        """The attempts for the widenings ``pairs`` ((left, right) each) not ``seen`` yet; with
+        ``first`` (the segment's own attempt is the first pair), the outcome when the segment
+        itself has no anchor to bridge from."""
+        states, out = ctx.states, []
+        for wl, wr in pairs:
+            w = max(wl, wr)
+            seg = segment if w == 0 else self._widened(segment, invalid, k, wl, wr, len(states))
+            if seg is None:
+                break
+            seg = _clear_of(seg, ctx.replaced)
+            w = int((seg.lo, seg.hi) != (segment.lo, segment.hi))  # widened: ``widened_to``
+            key = (seg.lo, seg.hi, seg.before, seg.after)
+            if key in seen:
+                continue  # cannot widen any further on that side
+            seen.add(key)
+            qa, qb, head, tail = anchors(seg, ctx)
+            if qa is None or qb is None:
+                which = "start" if qa is None else "goal"
+                why = f"no valid {which} to bridge from: the query's {which} is invalid or missing"
+                if first and not out:
+                    return SegmentOutcome(states[segment.lo:segment.hi], False, why)
+                notes.append(f"widening to nodes {seg.lo}:{seg.hi}: {why}")
+                continue  # a widening on the other side may still have its anchors
+            out.append(_Attempt(w, seg, np.asarray(qa, float), np.asarray(qb, float), head, tail,
+                                states[seg.lo:seg.hi], self._runs(seg, invalid, ctx)))
+        return out
 
     @staticmethod
     def _reach(lv: "_Attempt") -> float:
