@@ -1,6 +1,6 @@
 """Configuration spaces: SE(3) for a free-flying body, a bounded real vector for joints.
 
-(About 440 lines: the two spaces and the quaternion helpers they share, with the float paths
+(About 460 lines: the two spaces and the quaternion helpers they share, with the float paths
 that must give the numpy paths' values bit for bit kept beside them.)
 
 (About 400 lines: the two spaces, their batch and single-state fast paths, and the quaternion
@@ -232,26 +232,38 @@ class SE3Space:
         out[:, 3:] = slerp(a[3:], b[3:], ts)
         return out if np.ndim(t) else out[0]
 
-    def interpolator(self, a, b):
-        """``interpolate(a, b, t)`` for one float ``t`` at a time, as a list of Python floats: the
-        same operations in the same order, with numpy only for the edge's dot product and angle
-        (``math.sin`` gives numpy's ``sin`` values here; tests/test_space.py checks the whole
-        state bit for bit), so that a walk along an edge that stops early computes only the
-        states it checks (the FCL checker's mesh-body walk: ``edge_first_invalid``)."""
+    def slerp_params(self, a, b) -> tuple[list, list, bool, float, float]:
+        """``interpolate``'s edge a -> b in Python floats: (a, b with b's quaternion on a's
+        hemisphere, slerp's linear case, theta, sin theta; 0 and 1 in the linear case), the
+        values ``interpolator`` and the FCL mesh body's C walk compute each state from."""
         pair = _float_pair(a, b, 7)
         ra, rb = pair if pair is not None else (np.asarray(a, float).tolist(), np.asarray(b, float).tolist())
-        ax, ay, az, aw, ai, aj, ak = ra
-        bx, by, bz, bw, bi, bj, bk = rb
-        dx, dy, dz = bx - ax, by - ay, bz - az
+        aw, ai, aj, ak = ra[3:]
+        bw, bi, bj, bk = rb[3:]
         # slerp's np.dot of the two quaternions: numpy's dot of 4 float64 sums the products left
         # to right, as written here (tests/test_space.py compares); without np.dot, np.sin and
         # the slices an interpolator cost 4.7 us, now 2.5 (32k a spirelli search of 2 seeds)
         dot = aw * bw + ai * bi + aj * bj + ak * bk
         if dot < 0.0:  # shortest arc
-            bw, bi, bj, bk = -bw, -bi, -bj, -bk
+            rb[3:] = -bw, -bi, -bj, -bk
             dot = -dot
-        sqrt, sin = math.sqrt, math.sin
         if dot > 0.9995:  # slerp's linear case
+            return ra, rb, True, 0.0, 1.0
+        theta = float(np.arccos(dot))
+        return ra, rb, False, theta, math.sin(theta)  # libm's sin is numpy's (as in ``interpolator``)
+
+    def interpolator(self, a, b):
+        """``interpolate(a, b, t)`` for one float ``t`` at a time, as a list of Python floats: the
+        same operations in the same order, with numpy only for the edge's angle (``math.sin``
+        gives numpy's ``sin`` values here; tests/test_space.py checks the whole state bit for
+        bit), so that a walk along an edge that stops early computes only the states it checks
+        (the FCL checker's mesh-body walk without its C loop: ``edge_first_invalid``)."""
+        ra, rb, lin, theta, s = self.slerp_params(a, b)
+        ax, ay, az, aw, ai, aj, ak = ra
+        bx, by, bz, bw, bi, bj, bk = rb
+        dx, dy, dz = bx - ax, by - ay, bz - az
+        sqrt, sin = math.sqrt, math.sin
+        if lin:
             ew, ei, ej, ek = bw - aw, bi - ai, bj - aj, bk - ak
 
             def at(t):
@@ -262,8 +274,6 @@ class SE3Space:
                     w, i, j, k = -w, -i, -j, -k
                 return [ax + t * dx, ay + t * dy, az + t * dz, w, i, j, k]
             return at
-        theta = float(np.arccos(dot))
-        s = sin(theta)  # libm's sin is numpy's (as in ``at``)
 
         def at(t):
             fa, fb = sin((1.0 - t) * theta) / s, sin(t * theta) / s

@@ -1,6 +1,6 @@
 """The free-body search's fast paths give the numpy paths' values bit for bit, on the states a
 real search meets: RRT-Connect's nearest neighbour in SE(3) in C (``Tree.nearest``), and the FCL
-mesh body's walk, which counts its states in chunks."""
+mesh body's walk, its states and poses computed in C, its states counted in chunks."""
 
 from __future__ import annotations
 
@@ -74,19 +74,24 @@ def test_c_nearest_ties_and_duplicates_take_numpys_first_minimum():
                 assert tree.nearest(sp, q) == numpy_nearest(tree, sp, q)
 
 
-def test_mesh_walk_counts_in_chunks_exactly_and_stops_on_the_budget(alpha):
-    """The mesh body's walk (``_first_invalid_one``) counts its states 16 at a time, with one
-    FCL result reused: the same answers and the same counts as the general walk on edges of 1
-    to 300 states, free and blocked (the 16th, 17th, 32nd state, ...), and a passed hard stop
-    still ends a walk within 16 states."""
+@pytest.mark.parametrize("in_c", [True, False])
+def test_mesh_walk_counts_in_chunks_exactly_and_stops_on_the_budget(alpha, in_c):
+    """The mesh body's walk (states and poses in C, or without the C loops in Python:
+    ``_first_invalid_one``) counts its states in chunks, with one FCL result reused: the same
+    answers and the same counts as the general walk on edges of 1 to 300 states, free and
+    blocked (the 8th, 16th, 17th, 32nd state, ...), and a passed hard stop still ends a walk
+    within 16 states."""
     from pathmod.budget import OutOfTime, hard_stop
     from pathmod.scenes.ompl_app import noisy_path
     from pathmod.validity.base import Checker
     c = alpha.checker()
     assert c._one is not None
+    if not in_c:
+        c._body_fns = False  # as without a compiler
+    assert (c._body_c() is not None) == in_c
     Q = noisy_path(alpha, 0).states
     seen = set()
-    for n in (1, 15, 16, 17, 31, 32, 33, 100, 300):
+    for n in (1, 7, 8, 9, 15, 16, 17, 31, 32, 33, 100, 300):
         ts = np.arange(1, n + 1) / n
         for a, b in zip(Q[:-40:7], Q[40::7]):
             s0 = c.stats.states
@@ -96,8 +101,66 @@ def test_mesh_walk_counts_in_chunks_exactly_and_stops_on_the_budget(alpha):
             assert s1 - s0 == c.stats.states - s1 == min(k + 1, n)
             seen.add((k == n, k >= 16))
     assert {(True, True), (False, True), (False, False)} <= seen, seen
+    R = Q.copy()
+    R[40, 0] = alpha.space.high[0] + 1  # out of bounds
+    for start in range(0, len(R), 9):
+        part = R[start:start + 50]
+        s0 = c.stats.states
+        k = c.first_invalid(part)
+        s1 = c.stats.states
+        assert k == Checker.first_invalid(c, part) and s1 - s0 == c.stats.states - s1 == min(k + 1, len(part))
     import time
     s0 = c.stats.states
     with hard_stop(c, time.monotonic() - 1.0), pytest.raises(OutOfTime):
         c.edge_first_invalid(Q[0], Q[0], np.arange(1, 301) / 300)
     assert 0 < c.stats.states - s0 <= 16
+
+
+def test_c_mesh_body_states_and_poses_are_the_pythons_bit_for_bit(alpha):
+    """``_collide.c``'s states of an edge (``pathmod_body_edge``) and poses of given states
+    (``pathmod_body_rows``) for the one mesh body are ``SE3Space.interpolator``'s states and
+    ``_pose_in_floats``' poses exactly, and stop at the Python's first state out of bounds:
+    random edges (slerp's linear case, opposite hemispheres, some leaving the bounds) and a
+    noisy alpha-1.5 path's."""
+    from pathmod.scenes.ompl_app import noisy_path
+    c = alpha.checker()
+    fns = c._body_c()
+    assert fns is not None
+    sp = alpha.space
+    lo, hi = np.array(sp.low), np.array(sp.high)
+    rng = np.random.default_rng(5)
+    P = noisy_path(alpha, 1).states
+    edges = list(zip(P[:-1], P[1:]))
+    for k in range(1200):
+        a, b = sp.sample_uniform(rng, 2)
+        if k % 4 == 1:
+            b[3:] = a[3:] + rng.normal(size=4) * 1e-3
+            b[3:] /= np.linalg.norm(b[3:])
+        elif k % 4 == 2:
+            b[3:] = -b[3:]
+        elif k % 4 == 3:
+            b[:3] = hi + (hi - lo) * 0.1
+        edges.append((a, b))
+    e, t, const, o = c._body_io
+    (lx, hx), (ly, hy), (lz, hz) = c._bounds
+    out_seen = 0
+    for a, b in edges:
+        ts = np.sort(rng.uniform(0, 1, 8))
+        ra, rb, lin, theta, s = sp.slerp_params(a, b)
+        c._body_edge[:] = [*ra, *rb, lin, theta, s]
+        c._body_ts[:8] = ts
+        k = fns[0](e, t, 8, const, o)
+        at = sp.interpolator(a, b)
+        rows = [at(x) for x in ts.tolist()]
+        inside = [lx <= r[0] <= hx and ly <= r[1] <= hy and lz <= r[2] <= hz for r in rows]
+        assert k == (inside.index(False) if False in inside else 8)
+        out_seen += k < 8
+        for i in range(k):
+            pos, quat = c._pose_one(rows[i])
+            assert c._body_out[i].tolist() == quat + pos
+        R = np.array(rows)
+        assert fns[1](R.ctypes.data, 8, const, 0, o) == 8
+        for i in range(8):
+            pos, quat = c._pose_one(rows[i])
+            assert c._body_out[i].tolist() == quat + pos
+    assert out_seen > 50

@@ -1,9 +1,10 @@
 /* pathmod: collision-free test of many configurations, in C.
  *
- * (About 860 lines on purpose: one translation unit shared by every C path of the checker, so the
+ * (About 930 lines on purpose: one translation unit shared by every C path of the checker, so the
  * per-state test inlines into each loop; sections: types, the pair test, interpolation, the
  * threaded entry points, contacts, the retractor's collect, RRT-Connect's extension, the rigid
- * steps, RRT-Connect's nearest node in SE(3), which the FCL checker's searches use too.)
+ * steps; for the FCL checker's searches: RRT-Connect's nearest node in SE(3), the one mesh
+ * body's states and poses.)
  *
  * Built on first use by pathmod/validity/cloop.py (cc, against the MuJoCo headers and library in
  * the installed mujoco wheel) and called through ctypes, which releases the GIL. Each thread
@@ -835,6 +836,73 @@ int64_t pathmod_se3_nearest(const double* q, int64_t n, const double* t, double 
   out[0] = bs;
   out[1] = bdot;
   return bi;
+}
+
+/* The FCL checker's one free mesh body (pathmod/validity/fcl_checker.py, _first_invalid_one): the
+ * states of an edge at fractions ts (SE3Space.interpolator's ``at``) and each state's agent geom
+ * pose (_pose_in_floats), with the Python's very operations in its order, so the same floats bit
+ * for bit (tests compare them); the FCL calls stay in Python. */
+static int body_pose(const double* q, const double* c, double* out) {
+  double w = q[3], x = q[4], y = q[5], z = q[6];
+  double n = sqrt(w * w + x * x + y * y + z * z);
+  if (n == 0.0) return 1;  /* Python's ZeroDivisionError: the Python path raises it */
+  w = w / n, x = x / n, y = y / n, z = z / n;
+  double lx = c[0], ly = c[1], lz = c[2], bw = c[3], bx = c[4], by = c[5], bz = c[6];
+  double t0 = 2.0 * (y * lz - z * ly), t1 = 2.0 * (z * lx - x * lz), t2 = 2.0 * (x * ly - y * lx);
+  out[0] = w * bw - x * bx - y * by - z * bz;  /* the geom's quaternion first: FCL reads 4 values */
+  out[1] = w * bx + x * bw + y * bz - z * by;
+  out[2] = w * by - x * bz + y * bw + z * bx;
+  out[3] = w * bz + x * by - y * bx + z * bw;
+  out[4] = q[0] + lx + w * t0 + (y * t2 - z * t1);
+  out[5] = q[1] + ly + w * t1 + (z * t0 - x * t2);
+  out[6] = q[2] + lz + w * t2 + (x * t1 - y * t0);
+  return 0;
+}
+
+static int in_box(const double* q, const double* c) {
+  return c[7] <= q[0] && q[0] <= c[10] && c[8] <= q[1] && q[1] <= c[11] && c[9] <= q[2] && q[2] <= c[12];
+}
+
+/* States first .. first + n - 1 of an edge e (a[7], b[7] with b's quaternion on a's hemisphere,
+ * slerp's linear case flag, theta, sin theta: SE3Space.slerp_params) at fractions ts, each posed
+ * into out (7 a state: the geom's quaternion, then its position); c: the geom's local position and
+ * quaternion, then the position bounds (lo[3], hi[3]). Returns how many states from the first are
+ * in bounds (n when all are), or -2 on a zero quaternion. */
+int64_t pathmod_body_edge(const double* e, const double* ts, int64_t n, const double* c, double* out) {
+  const double *a = e, *b = e + 7;
+  int lin = e[14] != 0.0;
+  double theta = e[15], s = e[16];
+  double dx = b[0] - a[0], dy = b[1] - a[1], dz = b[2] - a[2];
+  double ew = b[3] - a[3], ei = b[4] - a[4], ej = b[5] - a[5], ek = b[6] - a[6];
+  for (int64_t k = 0; k < n; k++) {
+    double t = ts[k], q[7], w, i, j, l;
+    if (lin) {
+      w = a[3] + t * ew, i = a[4] + t * ei, j = a[5] + t * ej, l = a[6] + t * ek;
+    } else {
+      double fa = sin((1.0 - t) * theta) / s, fb = sin(t * theta) / s;
+      w = fa * a[3] + fb * b[3], i = fa * a[4] + fb * b[4], j = fa * a[5] + fb * b[5], l = fa * a[6] + fb * b[6];
+    }
+    double nrm = sqrt(w * w + i * i + j * j + l * l);
+    if (nrm == 0.0) return -2;
+    w = w / nrm, i = i / nrm, j = j / nrm, l = l / nrm;
+    if (w < 0) w = -w, i = -i, j = -j, l = -l;
+    q[0] = a[0] + t * dx, q[1] = a[1] + t * dy, q[2] = a[2] + t * dz;
+    q[3] = w, q[4] = i, q[5] = j, q[6] = l;
+    if (!in_box(q, c)) return k;
+    if (body_pose(q, c, out + 7 * k)) return -2;
+  }
+  return n;
+}
+
+/* The poses of n states (rows of 7) into out, as pathmod_body_edge; with ``bounds``, stopping at the
+ * first state out of bounds (how many are in bounds from the first, n when all are). -2 on a zero
+ * quaternion. */
+int64_t pathmod_body_rows(const double* rows, int64_t n, const double* c, int bounds, double* out) {
+  for (int64_t k = 0; k < n; k++) {
+    if (bounds && !in_box(rows + 7 * k, c)) return k;
+    if (body_pose(rows + 7 * k, c, out + 7 * k)) return -2;
+  }
+  return n;
 }
 
 #include "_layout.h"

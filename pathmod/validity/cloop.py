@@ -75,9 +75,11 @@ def load():
         lib.pathmod_rigid_steps.argtypes = [P, P, N, P, I, I, P, D, I, P, P, P]
         lib.pathmod_extend.argtypes = [P, P]  # ctx, extend_t
         lib.pathmod_se3_nearest.argtypes = [P, N, P, ctypes.c_double, P]  # tree, n, target, weight, out
+        lib.pathmod_body_edge.argtypes = [P, P, N, P, P]  # edge, fractions, n, constants, out
+        lib.pathmod_body_rows.argtypes = [P, N, P, ctypes.c_int, P]  # rows, n, constants, bounds?, out
         for f in (lib.pathmod_check_all, lib.pathmod_first_invalid, lib.pathmod_check_edge, lib.pathmod_edge_states, lib.pathmod_check_edges,
                   lib.pathmod_contacts, lib.pathmod_collect, lib.pathmod_rigid_steps, lib.pathmod_extend,
-                  lib.pathmod_se3_nearest):
+                  lib.pathmod_se3_nearest, lib.pathmod_body_edge, lib.pathmod_body_rows):
             f.restype = N
         # outside the fallback below: a mismatch is a bug to fix, not a reason to run slower
         from .clayout import LayoutError

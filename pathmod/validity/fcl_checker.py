@@ -1,6 +1,6 @@
 """FCL validity checker: exact triangle meshes, built from the same MJCF model as the scene.
 
-(About 540 lines: the geometry, the pair filters, the poses, the check loops and the distances
+(About 650 lines: the geometry, the pair filters, the poses, the check loops and the distances
 all use one checker's FCL objects; coal's margin tests mirror the same meshes.)
 
 (About 430 lines: the geometry conversion, the per-state poses and the one-mesh-body loops share
@@ -183,6 +183,7 @@ class FclChecker(Checker):
         # the one mesh body's walks (``_first_invalid_one``): a result FCL fills and nothing
         # reads, and the position setTranslation copies from (np.array per state cost 0.2 us more)
         self._result, self._position = fcl.CollisionResult(), np.empty(3)
+        self._body_fns, self._body_ts = None, np.empty(0)  # the mesh body's C poses (``_body_c``)
         # single free body: geom poses = body pose * fixed local offset, vectorised per batch
         self._rigid = scene.space.kind == "se3" and len(scene.agent_bodies) == 1
         # one free body, one agent geom, no self pairs, no broad phase: ``_first_invalid_one``
@@ -251,6 +252,20 @@ class FclChecker(Checker):
             obj, direct = self._one
             req, collide, pose, res = self._request, fcl.collide, self._pose_one, self._result
             setq, sett, p = obj.setQuatRotation, obj.setTranslation, self._position
+            posed = self._posed_rows(qs)
+            if posed is not None:  # the poses from C (``_walk_posed``)
+                for i, r in enumerate(posed):
+                    setq(r)
+                    p[0], p[1], p[2] = r[4], r[5], r[6]
+                    sett(p)
+                    free = True
+                    for w in direct:
+                        if collide(obj, w, req, res):
+                            free, res = False, fcl.CollisionResult()
+                            break
+                    out[i] = free
+                self._result = res
+                return out
             for i, row in enumerate(qs.tolist()):
                 (p[0], p[1], p[2]), quat = pose(row)
                 setq(quat)
@@ -284,7 +299,21 @@ class FclChecker(Checker):
         if qs.ndim == 1:
             qs = qs[None, :]
         if self._one is not None:
-            return self._first_invalid_one(qs.tolist())
+            fns = self._body_c()
+            if fns is None:
+                return self._first_invalid_one(qs.tolist())
+            qs = np.ascontiguousarray(qs)
+            n, base = len(qs), qs.ctypes.data
+            _, _, c, o = self._body_io
+            for c0 in range(0, n, 8):
+                m = min(n - c0, 8)
+                k = fns[1](base + 56 * c0, m, c, 1, o)
+                if k < 0:  # a zero quaternion: the Python walk from there raises where it did
+                    return c0 + self._first_invalid_one(qs[c0:].tolist())
+                j = self._walk_posed(k, m)
+                if j < m:
+                    return c0 + j
+            return n
         inb = self.space.in_bounds_many(qs)
         n, k = len(qs), len(qs)
         if self._rigid and self._queries:
@@ -349,13 +378,87 @@ class FclChecker(Checker):
         return i
 
     def edge_first_invalid(self, a, b, ts) -> int:
-        """``Checker.edge_first_invalid``; for the one mesh body (``_one``) each state is
-        interpolated (``SE3Space.interpolator``, the same values), posed and checked in Python
-        floats one at a time, so a blocked edge computes only the states it checks (the batch
-        interpolation was about 25 us a call, a third of a coarse probe's Python)."""
+        """``Checker.edge_first_invalid``; for the one mesh body (``_one``) the states are
+        interpolated and posed in C 8 at a time (``pathmod_body_edge``: ``SE3Space.interpolator``'s
+        states and ``_pose_in_floats``' poses bit for bit) and checked by FCL one at a time, so a
+        blocked edge computes little more than the states it checks (the Python's interpolation
+        and pose were 2.1 us a state, the batch interpolation before them 25 us a call). Without
+        the C loops, the same in Python floats (``_first_invalid_one``)."""
         if self._one is None:
             return super().edge_first_invalid(a, b, ts)
-        return self._first_invalid_one(map(self.space.interpolator(a, b), np.asarray(ts, dtype=np.float64).tolist()))
+        fns = self._body_c()
+        if fns is None:
+            return self._first_invalid_one(map(self.space.interpolator(a, b), np.asarray(ts, dtype=np.float64).tolist()))
+        ts = np.asarray(ts, dtype=np.float64)
+        n = len(ts)
+        ra, rb, lin, theta, s = self.space.slerp_params(a, b)
+        self._body_edge[:] = [*ra, *rb, lin, theta, s]
+        self._posing(n)
+        self._body_ts[:n] = ts
+        e, t, c, o = self._body_io
+        edge = fns[0]
+        for c0 in range(0, n, 8):  # 8 states at a time: a spirelli walk stops after 5 of 23 on average
+            m = min(n - c0, 8)
+            k = edge(e, t + 8 * c0, m, c, o)
+            if k < 0:  # a zero quaternion: the Python walk from there raises where it did
+                return c0 + self._first_invalid_one(map(self.space.interpolator(a, b), ts[c0:].tolist()))
+            j = self._walk_posed(k, m)
+            if j < m:
+                return c0 + j
+        return n
+
+    def _body_c(self):
+        """``_collide.c``'s (``pathmod_body_edge``, ``pathmod_body_rows``): the one mesh body's
+        states and poses in C, the Python's floats bit for bit; None without the C loops (no
+        compiler, ``PATHMOD_NO_CLOOP``): the Python walk then (``_first_invalid_one``)."""
+        got = self._body_fns
+        if got is None:
+            from . import cloop
+            lib = cloop.load()
+            got = self._body_fns = False if lib is None else (lib.pathmod_body_edge, lib.pathmod_body_rows)
+            (lx, hx), (ly, hy), (lz, hz) = self._bounds
+            self._body_const = np.array([*self._local_pos[0].tolist(), *self._local_quat[0].tolist(), lx, ly, lz, hx, hy, hz])
+            self._body_edge = np.empty(17)
+            self._posing(64)
+        return got or None
+
+    def _posing(self, n: int) -> np.ndarray:
+        """The C poses' buffer (and the fractions'), for at least ``n`` states."""
+        if n > len(self._body_ts):
+            self._body_out = np.empty((max(n, 2 * len(self._body_ts)), 7))
+            self._body_ts = np.empty(len(self._body_out))
+            self._body_io = (self._body_edge.ctypes.data, self._body_ts.ctypes.data,
+                             self._body_const.ctypes.data, self._body_out.ctypes.data)
+        return self._body_out
+
+    def _posed_rows(self, qs: np.ndarray):
+        """The C poses of ``qs`` as lists (quaternion, then position), or None (no C loops)."""
+        fns = self._body_c()
+        if fns is None or not len(qs):
+            return None
+        qs = np.ascontiguousarray(qs, dtype=np.float64)
+        out = self._posing(len(qs))
+        k = fns[1](qs.ctypes.data, len(qs), self._body_io[2], 0, self._body_io[3])
+        return out[:k].tolist() if k == len(qs) else None
+
+    def _walk_posed(self, k: int, n: int) -> int:
+        """``_first_invalid_one``'s walk over up to 8 states whose poses C computed
+        (``_body_out``: the first ``k`` of ``n`` are in bounds): FCL per state, stopping at the
+        first collision, or at state ``k`` when it is out of bounds; counted once checked."""
+        obj, direct = self._one
+        req, collide, res, p = self._request, fcl.collide, self._result, self._position
+        setq, sett = obj.setQuatRotation, obj.setTranslation
+        first, rest = direct[0], direct[1:]
+        for j, r in enumerate(self._body_out[:k].tolist()):
+            setq(r)  # FCL reads the quaternion's 4 values, the row's first
+            p[0], p[1], p[2] = r[4], r[5], r[6]
+            sett(p)
+            if collide(obj, first, req, res) or (rest and any(collide(obj, w, req, res) for w in rest)):
+                self._result = fcl.CollisionResult()  # (``_first_invalid_one``)
+                self.stats.states += j + 1
+                return j
+        self.stats.states += k + (k < n)  # with the state out of bounds, checked
+        return k
 
     def _collision_free_one(self, q: np.ndarray) -> bool:
         if not self._queries and not self._self:
