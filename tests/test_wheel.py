@@ -39,3 +39,24 @@ def test_the_install_time_build_uses_the_locked_mujoco():
     with open(os.path.join(ROOT, "constraints.txt")) as f:
         locked = dict(re.findall(r"^([\w.-]+)==(\S+)", f.read(), re.M))
     assert pin == f"mujoco-core=={locked['mujoco-core']}" and locked["mujoco"] == locked["mujoco-core"], (pin, locked.get("mujoco"))
+
+
+def test_a_reused_build_directory_keeps_only_the_library_of_the_current_source(tmp_path):
+    """A build directory that already holds a library built for an older source (another name,
+    ``cbuild.prebuilt_name``) gets the new one in its place, not beside it: the wheel built from a
+    checkout whose C source changed since its last build carried both (tools/wheel_check.py:
+    "the wheel carries the 4 C libraries" failed)."""
+    from setuptools import Distribution, Extension
+    from pathmod.validity import cbuild
+    ext = Extension("pathmod.pathmod_topp", [os.path.join(ROOT, "pathmod", "_topp.c")])
+    cmd = cbuild.BuildC(Distribution({"name": "pathmod", "ext_modules": [ext]}))
+    cmd.build_lib, cmd.build_temp = str(tmp_path / "lib"), str(tmp_path / "tmp")
+    cmd.ensure_finalized()
+    out = cmd.get_ext_fullpath(ext.name)
+    os.makedirs(os.path.dirname(out))
+    stale = os.path.join(os.path.dirname(out), "pathmod_topp_0123456789abcdef.so")
+    open(stale, "wb").close()
+    other = os.path.join(os.path.dirname(out), "pathmod_feedback_0123456789abcdef.so")
+    open(other, "wb").close()
+    cmd.build_extension(ext)
+    assert os.path.isfile(out) and not os.path.exists(stale) and os.path.exists(other)

@@ -225,5 +225,10 @@ def _build_c_class():
                 raise CompileError(f"{stem}: {e}") from None
             if r.returncode != 0:
                 raise CompileError(f"{stem}: {cmd[0]} failed: {r.stderr.strip()[:500]}")
+            # a build directory reused after the source changed still holds the library built
+            # for the old source (another name): it would go into the wheel too
+            for old in glob.glob(os.path.join(os.path.dirname(out), f"{stem}_*.so")):
+                if os.path.abspath(old) != os.path.abspath(out):
+                    os.unlink(old)
 
     return BuildC
