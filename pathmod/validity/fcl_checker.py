@@ -250,25 +250,14 @@ class FclChecker(Checker):
             return out
         if self._one is not None:  # (``_first_invalid_one``'s fast path)
             obj, direct = self._one
-            req, collide, pose, res = self._request, fcl.collide, self._pose_one, self._result
+            req, collide, res = self._request, fcl.collide, self._result
             setq, sett, p = obj.setQuatRotation, obj.setTranslation, self._position
-            posed = self._posed_rows(qs)
-            if posed is not None:  # the poses from C (``_walk_posed``)
-                for i, r in enumerate(posed):
-                    setq(r)
-                    p[0], p[1], p[2] = r[4], r[5], r[6]
-                    sett(p)
-                    free = True
-                    for w in direct:
-                        if collide(obj, w, req, res):
-                            free, res = False, fcl.CollisionResult()
-                            break
-                    out[i] = free
-                self._result = res
-                return out
-            for i, row in enumerate(qs.tolist()):
-                (p[0], p[1], p[2]), quat = pose(row)
-                setq(quat)
+            posed = self._posed_rows(qs)  # (quaternion, position) rows from C (``_walk_posed``) ...
+            if posed is None:  # ... or from the Python floats
+                posed = [[*quat, *pos] for pos, quat in map(self._pose_one, qs.tolist())]
+            for i, r in enumerate(posed):
+                setq(r)  # FCL reads the quaternion's 4 values, the row's first
+                p[0], p[1], p[2] = r[4], r[5], r[6]
                 sett(p)
                 free = True
                 for w in direct:
