@@ -370,11 +370,17 @@ def _clear_of(seg: Segment, replaced) -> Segment:
     return seg
 
 
+def _on_meshes(checker) -> bool:
+    """A free body whose checker's contacts are estimates (``Checker.contacts_estimated``: FCL
+    between triangle meshes, the OMPL.app problems): where the ``mesh_*`` parameters apply."""
+    return checker.space.kind == "se3" and bool(getattr(checker, "contacts_estimated", False))
+
+
 def _shift_fraction(p: BridgeParams, checker) -> float:
     """The share of a search's iterations that try the hint shifted as a whole, for this checker."""
     if checker.space.kind != "se3":
         return p.joint_shift_fraction
-    return p.mesh_shift_fraction if getattr(checker, "contacts_estimated", False) else p.shift_fraction
+    return p.mesh_shift_fraction if _on_meshes(checker) else p.shift_fraction
 
 
 def _strict(ctx: Context, p: BridgeParams, deadline: float, qa, qb, nodes: list, hint,
@@ -523,7 +529,7 @@ class Bridge(Strategy):
         # ``cap`` samples each (an attempt there is exhausted: it pauses); when every attempt is
         # exhausted or failed, the cap doubles (``escalate`` times) and the rounds go on
         cap = p.max_samples
-        mesh = ctx.space.kind == "se3" and getattr(ctx.checker, "contacts_estimated", False)
+        mesh = _on_meshes(ctx.checker)
         first = min(p.mesh_first_samples if mesh else p.first_samples, cap)
         budget = first
         by_reach = p.mesh_order_by_reach if mesh else p.order_by_reach
@@ -568,8 +574,7 @@ class Bridge(Strategy):
                 while extra < more:  # first wider attempts, from the first round's budget
                     extra += 1
                     w = p.widen + extra
-                    pairs = ((0, w), (w, 0), (w, w)) if p.one_sided else ((w, w),)
-                    made = self._attempts(segment, pairs, invalid, k, ctx, seen, notes)
+                    made = self._attempts(segment, self._sides(p, w), invalid, k, ctx, seen, notes)
                     if made:
                         break
                 if made:
@@ -641,7 +646,7 @@ class Bridge(Strategy):
             search = Coarse(ctx.checker)
             sparse = p.joint_sparse_search if ctx.space.kind != "se3" else p.sparse_search
             defer = p.joint_defer_strict if ctx.space.kind != "se3" else p.defer_strict
-            mesh = ctx.space.kind == "se3" and getattr(ctx.checker, "contacts_estimated", False)
+            mesh = _on_meshes(ctx.checker)
             if defer and ctx.lazy and ctx.deferred is not None:
                 if mesh and p.mesh_sparse_factor > 1:
                     search = SparseSearch(ctx.checker, p.mesh_sparse_factor)
@@ -748,7 +753,7 @@ class Bridge(Strategy):
             if p.simplify:  # the post-processing's greedy shortcut, on the bridge alone
                 # on triangle meshes its probes as sparse as the search's (``mesh_sparse_factor``):
                 # the jumps they choose are checked on the checker's grid all the same
-                mesh = sp.kind == "se3" and getattr(ctx.checker, "contacts_estimated", False) and p.mesh_sparse_factor > 1
+                mesh = _on_meshes(ctx.checker) and p.mesh_sparse_factor > 1
                 chain = greedy_shortcut(chain, ctx.checker, deadline, coarse, proven,
                                         **({"probe_factor": p.mesh_sparse_factor} if mesh else {}))
             proven = proven or None
@@ -764,9 +769,13 @@ class Bridge(Strategy):
     @staticmethod
     def _levels(p: BridgeParams) -> list[tuple[int, int]]:
         """The attempts' widenings (left, right), in the order they take their turns."""
-        if not p.one_sided:
-            return [(w, w) for w in range(p.widen + 1)]
-        return [(0, 0)] + [lr for w in range(1, p.widen + 1) for lr in ((0, w), (w, 0), (w, w))]
+        return [(0, 0)] + [lr for w in range(1, p.widen + 1) for lr in Bridge._sides(p, w)]
+
+    @staticmethod
+    def _sides(p: BridgeParams, w: int) -> tuple[tuple[int, int], ...]:
+        """Widening ``w``'s attempts, (left, right) each: one side alone, then both
+        (``one_sided``), or both only."""
+        return ((0, w), (w, 0), (w, w)) if p.one_sided else ((w, w),)
 
     @staticmethod
     def _widened(segment: Segment, invalid: list, k: int | None, wl: int, wr: int, n: int) -> Segment | None:
